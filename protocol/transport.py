@@ -1,0 +1,332 @@
+"""The one transport interface (modelled on python-can's BusABC) and the inbound filter every backend uses.
+
+A backend (Zenoh, CAN) subclasses Transport and implements four small hooks:
+
+    _encode(msg) -> item          message -> whatever the backend writes (bytes, a can.Message, ...)
+    _decode(item) -> msg          raises protocol.codec.DecodeError(reason) for invalid input
+    _write(item) -> None          put one item on the wire (must be thread-safe: the fault pump calls it)
+    _close_backend() -> None
+
+and calls `self._deliver(item)` from its receive thread/callback for every inbound item. The base class
+does the rest: fault injection on send, decode + InboundFilter on receive, the bounded inbound queue,
+counters. A backend whose items are not bytes overrides `_corrupt_item` for the fault injector.
+
+Rejection reasons counted in `rejects` (reason -> count):
+    codec:   "length", "version", "type", "crc", "nonfinite"   (see protocol.codec)
+    filter:  "role"     a message type this role never receives (e.g. a JointState at the plant), or a
+                        Heartbeat whose role field is not the peer's role
+             "sender"   sender_id is not the paired peer (a second controller), or a non-Heartbeat
+                        message before pairing
+             "seq"      seq not strictly greater than the last accepted seq of that sender and type
+             "range"    |tau_i| > tau_max_Nm (NaN also fails this test) in a TorqueCommand
+    queue:   "overflow" a valid message was dropped because the inbound queue was full (oldest first)
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from abc import ABC, abstractmethod
+from collections import deque
+from collections.abc import Callable
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from protocol.codec import DecodeError
+from protocol.faults import FaultConfig, FaultInjector, corrupt_bytes
+from protocol.messages import ROLE_CONTROLLER, ROLE_PLANT, Heartbeat, JointState, TorqueCommand
+
+log = logging.getLogger(__name__)
+
+Role = Literal["plant", "controller"]
+Message = JointState | TorqueCommand | Heartbeat
+
+# What each role may receive, and the role number its peer announces in Heartbeat.role.
+_ACCEPTED_TYPES: dict[str, tuple[type, ...]] = {
+    "plant": (TorqueCommand, Heartbeat),
+    "controller": (JointState, Heartbeat),
+}
+_PEER_ROLE = {"plant": ROLE_CONTROLLER, "controller": ROLE_PLANT}
+
+
+class InboundFilterConfig(BaseModel):
+    """Checks applied to every inbound message, whatever the transport."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    peer_sender_id: int = Field(
+        default=0,
+        ge=0,
+        le=2**32 - 1,
+        description="sender_id of the only peer accepted; 0 = pair with the first peer Heartbeat",
+    )
+    tau_max_Nm: float = Field(
+        default=200.0, gt=0.0, le=1e5, description="reject TorqueCommands with any |tau_i| above this, N*m"
+    )
+    rx_queue_len: int = Field(
+        default=64, ge=1, le=65536, description="inbound queue capacity, messages (oldest dropped when full)"
+    )
+    log_interval_s: float = Field(
+        default=1.0,
+        ge=0.0,
+        le=3600.0,
+        description="at most one log line per rejection reason per interval, s",
+    )
+
+
+class InboundFilter:
+    """Accepts or rejects decoded inbound messages; counts and logs (rate-limited) every rejection.
+
+    Transport-agnostic: it sees messages (or a codec reason), never bytes or frames.
+
+    Pairing: with peer_sender_id = 0 the filter pairs with the sender_id of the first Heartbeat that
+    announces the peer's role; until then every other message is rejected as "sender". Pairing is first
+    come, first served: it keeps a stray second controller out once a first one is paired, but it is no
+    authentication (use Zenoh ACL / TLS for that).
+
+    Sequence numbers: per (sender, message type) seq must strictly increase, which rejects duplicates,
+    replays of old traffic and out-of-order arrivals. One reset is allowed: a Heartbeat with seq 0 from
+    the paired peer means "I restarted" and clears that peer's seq history (so a restarted controller
+    with the same sender_id is not locked out). Consequence: someone replaying a captured seq-0
+    heartbeat re-opens a replay window; forged traffic is for the ACL/TLS layer to stop, not this filter.
+
+    Thread-safe: backends may call it from several receive threads.
+    """
+
+    def __init__(
+        self,
+        role: Role,
+        config: InboundFilterConfig | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        name: str = "",
+    ):
+        if role not in _ACCEPTED_TYPES:
+            raise ValueError(f"role must be 'plant' or 'controller', not {role!r}")
+        self.role = role
+        self.config = config or InboundFilterConfig()
+        self._clock = clock
+        self._name = name or role
+        self._accepted_types = _ACCEPTED_TYPES[role]
+        self._peer_role = _PEER_ROLE[role]
+        self._tau_max = self.config.tau_max_Nm
+        self.peer_id: int | None = self.config.peer_sender_id or None
+        self._last_seq: dict[tuple[int, type], int] = {}
+        self.rejects: dict[str, int] = {}
+        self.accepted = 0
+        self._lock = threading.Lock()
+        # Rate-limited logging: per reason, time of last line and count since then.
+        self._log_last_s: dict[str, float] = {}
+        self._log_pending: dict[str, int] = {}
+
+    def check(self, msg: Any) -> str | None:
+        """Return None if msg is accepted (and record its seq), else the rejection reason (counted)."""
+        with self._lock:
+            reason = self._check_locked(msg)
+            if reason is None:
+                self.accepted += 1
+                return None
+            self._count(reason, msg)
+            return reason
+
+    def reject(self, reason: str, detail: Any = None) -> None:
+        """Count a rejection decided elsewhere (a codec DecodeError, a queue overflow)."""
+        with self._lock:
+            self._count(reason, detail)
+
+    def _check_locked(self, msg: Any) -> str | None:
+        mtype = type(msg)
+        if mtype not in self._accepted_types:
+            return "role"
+        sender = msg.sender_id
+        if mtype is Heartbeat:
+            if msg.role != self._peer_role:
+                return "role"
+            if self.peer_id is None:
+                self.peer_id = sender
+                log.info("%s: paired with peer sender_id %d (first heartbeat)", self._name, sender)
+            elif sender != self.peer_id:
+                return "sender"
+            if msg.seq == 0:
+                # Peer restart announcement: forget its seq history (documented replay trade-off).
+                for key in [k for k in self._last_seq if k[0] == sender]:
+                    del self._last_seq[key]
+        elif sender != self.peer_id:
+            return "sender"
+        key = (sender, mtype)
+        last = self._last_seq.get(key)
+        if last is not None and msg.seq <= last:
+            return "seq"
+        if mtype is TorqueCommand:
+            tau_max = self._tau_max
+            for tau_i in msg.tau:
+                if not abs(tau_i) <= tau_max:  # NaN fails too
+                    return "range"
+        self._last_seq[key] = msg.seq
+        return None
+
+    def _count(self, reason: str, detail: Any) -> None:
+        self.rejects[reason] = self.rejects.get(reason, 0) + 1
+        pending = self._log_pending.get(reason, 0) + 1
+        now = self._clock()
+        last = self._log_last_s.get(reason)
+        if last is None or now - last >= self.config.log_interval_s:
+            since = "" if last is None else f" in the last {now - last:.1f} s"
+            log.warning(
+                "%s: rejected %d inbound message(s) (%s)%s, %d in total; latest: %.200r",
+                self._name, pending, reason, since, self.rejects[reason], detail,
+            )  # fmt: skip
+            self._log_last_s[reason] = now
+            self._log_pending[reason] = 0
+        else:
+            self._log_pending[reason] = pending
+
+
+class Transport(ABC):
+    """One bidirectional link between the plant and the controller.
+
+    send(msg): encode and write (through the fault injector when faults are configured).
+    recv(timeout_s): next VALID inbound message in arrival order, or None after timeout_s
+        (0 polls, None blocks). Invalid input never raises: it is counted in `rejects`.
+    Counters: `sent` (send() calls, whatever faults then do), `received` (messages queued for recv),
+    `rejects` (reason -> count, see the module docstring).
+    """
+
+    def __init__(
+        self,
+        role: Role,
+        filter_config: InboundFilterConfig | None = None,
+        faults: FaultConfig | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        name: str = "",
+    ):
+        self.role = role
+        self.filter = InboundFilter(role, filter_config, clock=clock, name=name or role)
+        self.sent = 0
+        self.received = 0
+        self._queue: deque = deque()
+        self._queue_len = self.filter.config.rx_queue_len
+        self._queue_cv = threading.Condition()
+        self._closed = False
+        # Faults off (the normal case) costs one `is None` test per send.
+        self._faults: FaultInjector | None = None
+        self._pump: threading.Thread | None = None
+        self._pump_cv = threading.Condition()
+        if faults is not None and faults.enabled:
+            self._faults = FaultInjector(faults, clock=clock, corrupt=self._corrupt_item)
+            if faults.needs_timer:
+                self._pump = threading.Thread(
+                    target=self._pump_loop, name=f"{name or role}-faults", daemon=True
+                )
+                self._pump.start()
+
+    @property
+    def rejects(self) -> dict[str, int]:
+        return self.filter.rejects
+
+    @property
+    def fault_stats(self) -> dict[str, int] | None:
+        return None if self._faults is None else self._faults.stats
+
+    # ---- backend hooks -------------------------------------------------------------------------
+    @abstractmethod
+    def _encode(self, msg: Message) -> Any: ...
+
+    @abstractmethod
+    def _decode(self, item: Any) -> Message: ...
+
+    @abstractmethod
+    def _write(self, item: Any) -> None: ...
+
+    @abstractmethod
+    def _close_backend(self) -> None: ...
+
+    def _corrupt_item(self, item: Any, rng, n_bytes: int) -> Any:
+        return corrupt_bytes(item, rng, n_bytes)
+
+    # ---- public API ----------------------------------------------------------------------------
+    def send(self, msg: Message) -> None:
+        if self._closed:
+            raise RuntimeError("transport is closed")
+        item = self._encode(msg)
+        self.sent += 1
+        if self._faults is None:
+            self._write(item)
+            return
+        with self._pump_cv:
+            now_items = self._faults.submit(item)
+            self._pump_cv.notify()
+        for it in now_items:
+            self._write(it)
+
+    def recv(self, timeout_s: float | None = 0.0) -> Message | None:
+        with self._queue_cv:
+            if not self._queue:
+                if timeout_s is not None and timeout_s <= 0.0:
+                    return None
+                self._queue_cv.wait_for(lambda: self._queue or self._closed, timeout_s)
+                if not self._queue:
+                    return None
+            return self._queue.popleft()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        with self._pump_cv:
+            self._pump_cv.notify()
+        if self._pump is not None:
+            self._pump.join(timeout=1.0)
+        with self._queue_cv:
+            self._queue_cv.notify_all()
+        self._close_backend()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ---- receive path (backend thread) -----------------------------------------------------------
+    def _deliver(self, item: Any) -> None:
+        """Decode, filter and queue one inbound item. Never raises."""
+        try:
+            msg = self._decode(item)
+        except DecodeError as exc:
+            self.filter.reject(exc.reason, exc)
+            return
+        except Exception as exc:  # a backend decoder bug must not kill the receive thread
+            self.filter.reject("type", exc)
+            return
+        if self.filter.check(msg) is not None:
+            return
+        with self._queue_cv:
+            if len(self._queue) >= self._queue_len:
+                self._queue.popleft()
+                overflow = True
+            else:
+                overflow = False
+            self._queue.append(msg)
+            self.received += 1
+            self._queue_cv.notify()
+        if overflow:
+            self.filter.reject("overflow", "inbound queue full, oldest dropped")
+
+    # ---- fault pump: writes delayed / held items when they fall due -------------------------------
+    def _pump_loop(self) -> None:
+        faults = self._faults
+        assert faults is not None
+        while not self._closed:
+            with self._pump_cv:
+                due = faults.due()
+                if not due:
+                    next_s = faults.next_due_s()
+                    wait = 0.05 if next_s is None else max(0.0, next_s - faults.now())
+                    self._pump_cv.wait(min(wait, 0.05))
+                    continue
+            for it in due:
+                try:
+                    self._write(it)
+                except Exception as exc:  # closed underneath us, etc.
+                    log.debug("fault pump write failed: %s", exc)

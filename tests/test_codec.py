@@ -1,0 +1,159 @@
+import math
+import random
+import struct
+import zlib
+
+import pytest
+
+from protocol import codec
+from protocol.codec import DecodeError, decode, encode
+from protocol.messages import PROTOCOL_VERSION, Heartbeat, JointState, TorqueCommand
+
+
+def js(**kw):
+    base = dict(
+        sender_id=7, seq=123456789012, plant_time_ns=5_000_000, send_time_ns=987654321,
+        q=(0.25, -1.5), qdot=(0.01, -0.02), force_N=(3.5, -40.25), flags=0b101, pass_index=3,
+    )  # fmt: skip
+    base.update(kw)
+    return JointState(**base)
+
+
+def tc(**kw):
+    base = dict(
+        sender_id=9, seq=42, state_seq=41, state_send_time_ns=111, send_time_ns=222,
+        tau=(12.5, -7.75), kn=0.003, flags=1,
+    )  # fmt: skip
+    base.update(kw)
+    return TorqueCommand(**base)
+
+
+def hb(**kw):
+    base = dict(
+        sender_id=9, seq=5, send_time_ns=333, role=2, status=1, cycles=10_000, misses=3,
+        max_consecutive_misses=2, success_rate=0.97, extra={"p99_us": 120.5, "note": "ok"},
+    )  # fmt: skip
+    base.update(kw)
+    return Heartbeat(**base)
+
+
+def reseal(data: bytes) -> bytes:
+    """Recompute the CRC trailer after a deliberate edit, so a later check is what fails."""
+    body = data[:-4]
+    return body + struct.pack("<I", zlib.crc32(body))
+
+
+@pytest.mark.parametrize("msg", [js(), tc(), hb(), hb(extra={}), js(flags=0, q=(-0.0, 1e300))])
+def test_round_trip(msg):
+    data = encode(msg)
+    assert decode(data) == msg
+    assert decode(bytearray(data)) == msg
+    assert decode(memoryview(data)) == msg
+
+
+def test_sizes_are_compact():
+    assert len(encode(js())) == 92
+    assert len(encode(tc())) == 72
+    assert len(encode(hb(extra={}))) == 58
+
+
+def test_heartbeat_extra_nonfinite_arrives_as_none():
+    out = decode(encode(hb(extra={"mean": float("nan"), "max": float("inf"), "n": 2})))
+    assert out.extra == {"mean": None, "max": None, "n": 2}
+
+
+def test_short_and_long_inputs_are_length():
+    data = encode(tc())
+    for bad in (b"", b"GH", data[:19], b"\0" * (codec.MAX_MESSAGE_BYTES + 1)):
+        with pytest.raises(DecodeError) as ei:
+            decode(bad)
+        assert ei.value.reason == "length"
+
+
+def test_truncated_fixed_message_is_length():
+    # Drop one float worth of body but keep a valid CRC: size is wrong for the type.
+    data = encode(js())
+    with pytest.raises(DecodeError) as ei:
+        decode(reseal(data[:-12] + data[-4:]))
+    assert ei.value.reason == "length"
+
+
+def test_flipped_byte_is_crc():
+    data = bytearray(encode(js()))
+    data[30] ^= 0x40
+    with pytest.raises(DecodeError) as ei:
+        decode(bytes(data))
+    assert ei.value.reason == "crc"
+
+
+def test_wrong_version_and_magic():
+    data = bytearray(encode(tc()))
+    data[2] = PROTOCOL_VERSION + 1
+    with pytest.raises(DecodeError) as ei:
+        decode(reseal(bytes(data)))
+    assert ei.value.reason == "version"
+    data = bytearray(encode(tc()))
+    data[0:2] = b"XX"
+    with pytest.raises(DecodeError) as ei:
+        decode(reseal(bytes(data)))
+    assert ei.value.reason == "version"
+
+
+def test_unknown_type():
+    data = bytearray(encode(tc()))
+    data[3] = 99
+    with pytest.raises(DecodeError) as ei:
+        decode(reseal(bytes(data)))
+    assert ei.value.reason == "type"
+
+
+def test_bad_heartbeat_extra_is_type():
+    fixed = encode(hb(extra={}))[:-4]
+    for blob in (b"{not json", b"[1,2]", b"\xff\xfe"):
+        with pytest.raises(DecodeError) as ei:
+            decode(reseal(fixed + blob + b"\0\0\0\0"))
+        assert ei.value.reason == "type"
+
+
+@pytest.mark.parametrize(
+    "msg",
+    [
+        js(q=(math.nan, 0.0)), js(qdot=(0.0, math.inf)), js(force_N=(-math.inf, 0.0)),
+        tc(tau=(math.nan, 0.0)), tc(tau=(0.0, -math.inf)), tc(kn=math.nan),
+        hb(success_rate=math.nan),
+    ],
+)  # fmt: skip
+def test_nonfinite_floats_rejected(msg):
+    data = encode(msg)  # encode is permissive on purpose: the receiver is the guard
+    with pytest.raises(DecodeError) as ei:
+        decode(data)
+    assert ei.value.reason == "nonfinite"
+
+
+def test_encode_rejects_out_of_range_integers():
+    with pytest.raises(ValueError):
+        encode(js(sender_id=-1))
+    with pytest.raises(ValueError):
+        encode(tc(seq=2**64))
+    with pytest.raises(TypeError):
+        encode("not a message")
+
+
+def test_random_garbage_only_raises_decode_error():
+    rng = random.Random(1)
+    good = [encode(js()), encode(tc()), encode(hb())]
+    reasons = set()
+    for i in range(3000):
+        if i % 2:
+            data = bytes(rng.randrange(256) for _ in range(rng.randrange(0, 120)))
+        else:
+            buf = bytearray(rng.choice(good))
+            for _ in range(rng.randrange(1, 4)):
+                buf[rng.randrange(len(buf))] ^= rng.randrange(1, 256)
+            data = bytes(buf)
+        try:
+            decode(data)
+        except DecodeError as exc:
+            assert exc.reason in codec.DECODE_REASONS
+            reasons.add(exc.reason)
+    assert {"length", "crc"} <= reasons

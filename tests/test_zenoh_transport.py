@@ -1,0 +1,256 @@
+"""Zenoh transport on loopback: sessions in this process, free ports, scouting off."""
+
+import json
+import socket
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from pydantic import ValidationError
+
+from protocol.faults import FaultConfig
+from protocol.keys import rig_keys
+from protocol.messages import ROLE_CONTROLLER, ROLE_PLANT, Heartbeat, JointState, TorqueCommand
+from protocol.transport import InboundFilterConfig
+from protocol.zenoh_transport import ZenohConfig, ZenohTransport
+
+REPO = Path(__file__).resolve().parents[1]
+PLANT_ID, CTRL_ID, ROGUE_ID = 1, 2, 3
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def recv_all(t, timeout_s=1.0, want=None):
+    """Collect inbound messages until `want` of them arrived or nothing came for timeout_s."""
+    out = []
+    while want is None or len(out) < want:
+        m = t.recv(timeout_s)
+        if m is None:
+            break
+        out.append(m)
+    return out
+
+
+def wait_until(pred, timeout_s=3.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return pred()
+
+
+@pytest.fixture
+def endpoint():
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+@pytest.fixture
+def closing():
+    opened = []
+    yield opened.append
+    for t in reversed(opened):
+        t.close()
+
+
+def open_pair(endpoint, closing, plant_cfg=None, ctrl_cfg=None, **plant_kw):
+    plant = ZenohTransport("plant", plant_cfg or ZenohConfig(listen_endpoints=[endpoint]), **plant_kw)
+    closing(plant)
+    ctrl = ZenohTransport("controller", ctrl_cfg or ZenohConfig(connect_endpoints=[endpoint]))
+    closing(ctrl)
+    assert ctrl.wait_for_peer(5.0) and plant.wait_for_peer(5.0)
+    return plant, ctrl
+
+
+def handshake(plant, ctrl, ctrl_id=CTRL_ID):
+    ctrl.send(Heartbeat(ctrl_id, 0, time.monotonic_ns(), ROLE_CONTROLLER, 1))
+    plant.send(Heartbeat(PLANT_ID, 0, time.monotonic_ns(), ROLE_PLANT, 1))
+    assert isinstance(plant.recv(3.0), Heartbeat)
+    assert isinstance(ctrl.recv(3.0), Heartbeat)
+
+
+def test_state_and_command_exchange(endpoint, closing):
+    plant, ctrl = open_pair(endpoint, closing)
+    handshake(plant, ctrl)
+    for seq in range(1, 21):
+        sent = JointState(
+            PLANT_ID, seq, seq * 1000, time.monotonic_ns(), (0.1 * seq, -0.2), (0.0, 1.0), (5.0, -3.0)
+        )
+        plant.send(sent)
+        got = ctrl.recv(3.0)
+        assert got == sent
+        ctrl.send(
+            TorqueCommand(CTRL_ID, seq, got.seq, got.send_time_ns, time.monotonic_ns(), (1.5, -seq * 0.5))
+        )
+        cmd = plant.recv(3.0)
+        assert isinstance(cmd, TorqueCommand)
+        assert (
+            cmd.state_seq == seq and cmd.state_send_time_ns == sent.send_time_ns and cmd.tau[1] == -seq * 0.5
+        )
+    assert plant.sent == 21 and ctrl.received == 21
+    assert ctrl.sent == 21 and plant.received == 21
+    assert plant.rejects == {} and ctrl.rejects == {}
+    assert ctrl.filter.peer_id == PLANT_ID and plant.filter.peer_id == CTRL_ID
+
+
+def test_second_controller_rejected_and_counted(endpoint, closing):
+    plant, ctrl = open_pair(endpoint, closing)
+    handshake(plant, ctrl)
+    rogue = ZenohTransport("controller", ZenohConfig(connect_endpoints=[endpoint]))
+    closing(rogue)
+    assert rogue.wait_for_peer(5.0)
+    rogue.send(Heartbeat(ROGUE_ID, 0, 0, ROLE_CONTROLLER, 1))
+    for seq in range(1, 6):
+        rogue.send(TorqueCommand(ROGUE_ID, seq, 0, 0, 0, (9.0, 9.0)))
+        ctrl.send(TorqueCommand(CTRL_ID, seq, 0, 0, 0, (1.0, 1.0)))
+    got = recv_all(plant, timeout_s=0.5, want=5)
+    assert [(m.sender_id, m.seq) for m in got] == [(CTRL_ID, s) for s in range(1, 6)]
+    assert wait_until(lambda: plant.rejects.get("sender") == 6)  # 1 heartbeat + 5 commands
+    assert set(plant.rejects) == {"sender"}
+
+
+def test_configured_peer_id_and_range_check(endpoint, closing):
+    plant, ctrl = open_pair(
+        endpoint, closing, filter_config=InboundFilterConfig(peer_sender_id=CTRL_ID, tau_max_Nm=10.0)
+    )
+    ctrl.send(TorqueCommand(CTRL_ID, 1, 0, 0, 0, (11.0, 0.0)))  # no heartbeat needed: peer configured
+    ctrl.send(TorqueCommand(CTRL_ID, 2, 0, 0, 0, (10.0, -10.0)))
+    (cmd,) = recv_all(plant, timeout_s=0.5, want=1)
+    assert cmd.seq == 2
+    assert plant.rejects == {"range": 1}
+
+
+def test_corruption_on_the_wire_counted_as_crc(endpoint, closing):
+    plant = ZenohTransport("plant", ZenohConfig(listen_endpoints=[endpoint]))
+    closing(plant)
+    ctrl = ZenohTransport(
+        "controller", ZenohConfig(connect_endpoints=[endpoint]), faults=FaultConfig(corrupt_pct=50.0, seed=1)
+    )
+    closing(ctrl)
+    assert ctrl.wait_for_peer(5.0)
+    ctrl.send(Heartbeat(CTRL_ID, 0, 0, ROLE_CONTROLLER, 1))  # may itself be corrupted
+    for seq in range(1, 101):
+        ctrl.send(TorqueCommand(CTRL_ID, seq, 0, 0, 0, (1.0, 1.0)))
+    corrupted = ctrl.fault_stats["corrupted"]
+    assert 30 <= corrupted <= 70
+    assert wait_until(lambda: sum(plant.rejects.values()) + plant.received == 101)
+    # A flipped byte almost always breaks the CRC; a flip in the CRC trailer breaks it too.
+    assert plant.rejects.get("crc", 0) + plant.rejects.get("sender", 0) >= corrupted
+    assert plant.rejects.get("crc", 0) >= corrupted - 1
+
+
+def test_wait_for_peer_times_out_and_rigs_are_isolated(endpoint, closing):
+    plant = ZenohTransport("plant", ZenohConfig(rig="rigA", listen_endpoints=[endpoint]))
+    closing(plant)
+    t0 = time.monotonic()
+    assert not plant.wait_for_peer(0.2)
+    assert time.monotonic() - t0 >= 0.15
+    other = ZenohTransport("controller", ZenohConfig(rig="rigB", connect_endpoints=[endpoint]))
+    closing(other)
+    assert not other.wait_for_peer(0.5)  # connected, but to another rig's keys
+    other.send(TorqueCommand(CTRL_ID, 1, 0, 0, 0, (1.0, 1.0)))
+    assert plant.recv(0.3) is None
+    same = ZenohTransport("controller", ZenohConfig(rig="rigA", connect_endpoints=[endpoint]))
+    closing(same)
+    assert same.wait_for_peer(5.0) and plant.wait_for_peer(5.0)
+
+
+def test_connect_to_nothing_fails_fast():
+    t0 = time.monotonic()
+    with pytest.raises(zenoh.ZError):
+        ZenohTransport(
+            "controller",
+            ZenohConfig(connect_endpoints=[f"tcp/127.0.0.1:{free_port()}"], connect_timeout_s=0.3),
+        )
+    assert time.monotonic() - t0 < 5.0
+
+
+def test_session_config_scouting_always_off():
+    cfg = ZenohConfig(json5_overrides={"transport/unicast/max_sessions": 4}).to_zenoh_config("plant")
+    assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(cfg.get_json("scouting/gossip/enabled")) is False
+    assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(cfg.get_json("transport/unicast/max_sessions")) == 4
+    ctrl = ZenohConfig().to_zenoh_config("controller")
+    assert json.loads(ctrl.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(ctrl.get_json("listen/endpoints")) == []
+    with pytest.raises(ValidationError):
+        ZenohConfig(json5_overrides={"scouting/multicast/enabled": True})
+    with pytest.raises(ValidationError):
+        ZenohConfig(rig="a/*")
+    with pytest.raises(ValidationError):
+        ZenohConfig(connect_endpoints=["127.0.0.1:7447"])
+    for name in ("plant", "controller", "plant-tls", "plant-acl", "controller-acl"):
+        path = REPO / "configs" / "zenoh" / f"{name}.json5"
+        cfg = ZenohConfig(base_config_path=str(path)).to_zenoh_config("plant")
+        assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+
+
+def test_keys():
+    k = rig_keys("lab2/grind", "rig7")
+    assert (k.state, k.command) == ("lab2/grind/rig7/state", "lab2/grind/rig7/command")
+    assert k.heartbeat("plant") == "lab2/grind/rig7/heartbeat/plant"
+    assert k.heartbeat("controller") == "lab2/grind/rig7/heartbeat/controller"
+    for bad in (("", "r"), ("a/", "r"), ("a", "r/x"), ("a/**", "r"), ("a", "$r")):
+        with pytest.raises(ValueError):
+            rig_keys(*bad)
+
+
+# ------------------------------------------------- access control (configs/zenoh/plant-acl.json5)
+
+
+def acl_pair(tmp_path, endpoint, closing, acl: bool):
+    creds = tmp_path / "creds.txt"
+    creds.write_text("controller:pw-c\nobserver:pw-o\n")
+    plant_cfg = ZenohConfig(
+        base_config_path=str(REPO / "configs" / "zenoh" / ("plant-acl.json5" if acl else "plant.json5")),
+        listen_endpoints=[endpoint],
+        json5_overrides={
+            "transport/auth/usrpwd": {"user": "plant", "password": "pw-p", "dictionary_file": str(creds)}
+        },
+    )
+    plant = ZenohTransport("plant", plant_cfg)
+    closing(plant)
+
+    def controller(user, password):
+        t = ZenohTransport(
+            "controller",
+            ZenohConfig(
+                connect_endpoints=[endpoint],
+                json5_overrides={"transport/auth/usrpwd": {"user": user, "password": password}},
+            ),
+        )
+        closing(t)
+        assert t.wait_for_peer(5.0)  # subscribing is allowed for everyone
+        return t
+
+    return plant, controller("controller", "pw-c"), controller("observer", "pw-o")
+
+
+@pytest.mark.parametrize("acl", [True, False])
+def test_acl_denies_second_publisher(tmp_path, endpoint, closing, acl):
+    """With the ACL, the observer's puts on the command key never reach the plant, even when it forges
+    the controller's sender_id (which the InboundFilter alone could not tell apart). Without the ACL
+    (control case) the same forged commands do get through."""
+    plant, ctrl, observer = acl_pair(tmp_path, endpoint, closing, acl)
+    ctrl.send(Heartbeat(CTRL_ID, 0, 0, ROLE_CONTROLLER, 1))
+    assert isinstance(plant.recv(3.0), Heartbeat)
+    for seq in range(1, 6):
+        ctrl.send(TorqueCommand(CTRL_ID, seq, 0, 0, 0, (1.0, 1.0)))
+        observer.send(TorqueCommand(CTRL_ID, 1000 + seq, 0, 0, 0, (9.0, 9.0)))  # forged
+    got = recv_all(plant, timeout_s=0.5)
+    genuine = [m.seq for m in got if m.seq < 1000]
+    forged = [m.seq for m in got if m.seq >= 1000]
+    if acl:
+        assert genuine == [1, 2, 3, 4, 5]
+        assert forged == []
+    else:
+        assert forged  # the forged stream interleaves; seq filtering keeps only increasing ones
+    # The plant's state still reaches the observer (observing is allowed).
+    plant.send(Heartbeat(PLANT_ID, 0, 0, ROLE_PLANT, 1))
+    assert isinstance(observer.recv(3.0), Heartbeat)
