@@ -1,0 +1,26 @@
+# Paper case 1 (Fig. 3): a 1 mm deep pit; Fn ~60 N, 0 N over the pit (no contact), back to ~60 N.
+# Eq. 17 positions, eq. 18 gains. What the paper leaves open, chosen here:
+#   - pit: 1 mm deep, 5 mm wide with 0.5 mm raised-cosine edges,
+#     centred 15 mm into a 30 mm scan; the part moves past the tool at v_w = 20 mm/s (1.5 s per pass)
+#   - arm: uniform rods, gravity in the arm's plane (-y); control at 1 kHz with one cycle of command
+#     delay and 20 kHz physics (the rates of the live HIL rig)
+scenario:
+  name: paper_case1_pit
+  passes: 1
+workpiece:
+  surface: {point_m: [0.6, 0.0], normal: [1.0, 0.0]}   # the paper's vertical surface X_w = 0.6 m
+  length_mm: 30.0
+  feed: workpiece
+  feed_speed_mps: 0.02
+  features:
+    - {kind: pit, center_mm: 15.0, depth_mm: 1.0, width_mm: 5.0, edge_mm: 0.5}
+control:
+  period_s: 0.001
+  kp: 10000.0
+  kv: 100.0
+  kn: 10.0
+  F_nmax_N: 150.0
+  desired: {x_m: 0.600145, y_m: 0.1, elbow: 1}
+plant:
+  physics_rate_hz: 20000
+  command_delay_cycles: 1

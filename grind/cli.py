@@ -1,0 +1,144 @@
+"""`grind` command line: sim, analyze, plant, controller, up, can-budget.
+
+Exit codes: 0 ok, 2 bad config or usage, 3 run stopped by a fault or instability (see metrics.json
+`status`), 4 the peer process was lost, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import yaml
+
+from hil_core.config import Config, ConfigError, config_from_dict
+
+EXIT_OK, EXIT_CONFIG, EXIT_FAULT, EXIT_PEER_LOST, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
+
+
+def _apply_override(data: dict, assignment: str) -> None:
+    """`a.b.c=value` (value parsed as YAML) into the nested config mapping."""
+    if "=" not in assignment:
+        raise ConfigError(assignment, "an override must look like key.path=value")
+    key, raw = assignment.split("=", 1)
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError:
+        raise ConfigError(key, f"cannot parse value {raw!r}") from None
+    node = data
+    parts = key.split(".")
+    for p in parts[:-1]:
+        if node.get(p) is None:
+            node[p] = {}
+        node = node[p]
+        if not isinstance(node, dict):
+            raise ConfigError(key, f"{p} is not a section")
+    node[parts[-1]] = value
+
+
+def load_with_overrides(path: str, overrides: list[str] | None = None) -> Config:
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as e:
+        raise ConfigError("<file>", f"cannot read {p}: {e.strerror}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ConfigError("<file>", f"{p} is not valid YAML: {str(e).splitlines()[0]}") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError("<root>", "the config must be a YAML mapping")
+    for o in overrides or []:
+        _apply_override(data, o)
+    return config_from_dict(data, base_dir=p.parent)
+
+
+def _add_config_args(sp: argparse.ArgumentParser) -> None:
+    sp.add_argument("config", help="scenario YAML file")
+    sp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a config key, e.g. --set control.kn=1.0 (repeatable)")
+
+
+def cmd_sim(args) -> int:
+    from grind.sim import simulate, write_outputs
+
+    cfg = load_with_overrides(args.config, args.set)
+    res = simulate(cfg, progress=not args.quiet)
+    out = Path(args.out) if args.out else Path("runs") / cfg.scenario.name
+    write_outputs(res, out, plots=not args.no_plots)
+    m = res.metrics
+    print(summary_table(m))
+    print(f"wrote {out}/metrics.json, timeseries.csv" + ("" if args.no_plots else ", plots.png"))
+    return EXIT_OK if m["status"] == "ok" else EXIT_FAULT
+
+
+def summary_table(m: dict) -> str:
+    rows = [("status", m.get("status"))]
+    for i, p in enumerate(m.get("passes", [])):
+        rows.append((f"pass {i + 1}", ""))
+        for k in ("fn_nominal_N", "fn_max_N", "fn_feature_median_N", "fn_feature_min_N", "fn_feature_std_N",
+                  "feature_height_mm", "feature_removed_mm", "feature_remaining_mm", "kn_active_fraction",
+                  "position_error_max_mm"):
+            v = p.get(k)
+            rows.append((f"  {k}", "-" if v is None else f"{v:.4g}"))
+    for k in ("control_period_s", "sim_time_s", "wall_time_s", "realtime_factor"):
+        if k in m:
+            rows.append((k, m[k]))
+    w = max(len(r[0]) for r in rows)
+    return "\n".join(f"{a:<{w}}  {b}" for a, b in rows)
+
+
+def cmd_analyze(args) -> int:
+    from grind.analyze import analyze, format_report
+
+    cfg = load_with_overrides(args.config, args.set)
+    a = analyze(cfg)
+    print(json.dumps(a, indent=2) if args.json else format_report(a))
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="grind", description="Adaptive hybrid position/force control for grinding: "
+                                 "offline simulator, analysis, and the live HIL processes.")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    sp = sub.add_parser("sim", help="offline lockstep simulation")
+    _add_config_args(sp)
+    sp.add_argument("--out", help="output directory (default runs/<scenario name>)")
+    sp.add_argument("--no-plots", action="store_true")
+    sp.add_argument("--quiet", action="store_true", help="no progress lines")
+    sp.set_defaults(func=cmd_sim)
+    sp = sub.add_parser("analyze", help="contact stiffness, normal mass and discrete-time stability of kn")
+    _add_config_args(sp)
+    sp.add_argument("--json", action="store_true")
+    sp.set_defaults(func=cmd_analyze)
+    _register_optional(sub)
+    return ap
+
+
+def _register_optional(sub) -> None:
+    """Subcommands of the live system register here (kept apart so `sim` works without them)."""
+    try:
+        from grind import live_cli
+    except ImportError:
+        return
+    live_cli.register(sub, _add_config_args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as e:
+        print(f"grind: config error: {e}", file=sys.stderr)
+        return EXIT_CONFIG
+    except KeyboardInterrupt:
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

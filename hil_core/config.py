@@ -1,0 +1,326 @@
+"""Scenario configuration: one YAML file describes the arm, the workpiece, the grinding process, the
+control law, the plant emulator, safety limits, transports, timing budgets and telemetry.
+
+Validated with pydantic (extra keys forbidden, every key has a default, a unit and a range); any
+problem becomes a ConfigError naming the key, which the CLI turns into one line and exit status 2.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, Literal, Union
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from hil_core.arm import ArmParams, SurfaceFrame, inverse_kinematics
+
+
+class ConfigError(Exception):
+    """Invalid configuration: `key` is the dotted path of the offending key."""
+
+    def __init__(self, key: str, message: str):
+        super().__init__(f"{key}: {message}")
+        self.key = key
+        self.message = message
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+
+Pair = tuple[float, float]
+
+
+class ArmConfig(_Strict):
+    link_lengths_m: tuple[Annotated[float, Field(gt=0.01, le=5.0)], Annotated[float, Field(gt=0.01, le=5.0)]] = (
+        0.4, 0.4)
+    link_masses_kg: tuple[Annotated[float, Field(gt=0.0, le=500.0)], Annotated[float, Field(gt=0.0, le=500.0)]] = (
+        2.0, 2.0)
+    com_fractions: tuple[Annotated[float, Field(ge=0.0, le=1.0)], Annotated[float, Field(ge=0.0, le=1.0)]] = (
+        0.5, 0.5)
+    # null: uniform rods, m l^2 / 12 about the centre of mass
+    link_inertias_kgm2: tuple[Annotated[float, Field(ge=0.0)], Annotated[float, Field(ge=0.0)]] | None = None
+    gravity_mps2: float = Field(9.81, ge=0.0, le=50.0)
+    # unit vector in the arm's plane; (0, -1) = gravity acts in the plane, along -y. magnitude 0 = horizontal arm
+    gravity_direction: Pair = (0.0, -1.0)
+    joint_damping_Nms: tuple[Annotated[float, Field(ge=0.0, le=100.0)], Annotated[float, Field(ge=0.0, le=100.0)]] = (
+        0.0, 0.0)
+    tau_max_Nm: float = Field(200.0, gt=0.0, le=10000.0)  # actuator saturation, each joint
+
+    @model_validator(mode="after")
+    def _unit_gravity(self):
+        if math.hypot(*self.gravity_direction) < 1e-9:
+            raise ValueError("gravity_direction must be a non-zero vector")
+        return self
+
+    def params(self) -> ArmParams:
+        gn = math.hypot(*self.gravity_direction)
+        g = (self.gravity_mps2 * self.gravity_direction[0] / gn, self.gravity_mps2 * self.gravity_direction[1] / gn)
+        return ArmParams.uniform_rods(
+            self.link_lengths_m, self.link_masses_kg, self.com_fractions, self.link_inertias_kgm2, g,
+            self.joint_damping_Nms,
+        )
+
+
+class SurfaceConfig(_Strict):
+    point_m: Pair = (0.6, 0.0)  # a point of the nominal (flat) surface line
+    normal: Pair = (1.0, 0.0)  # direction into the material; the tool scans along normal rotated +90 deg
+
+    @model_validator(mode="after")
+    def _unit_normal(self):
+        if math.hypot(*self.normal) < 1e-9:
+            raise ValueError("normal must be a non-zero vector")
+        return self
+
+    def frame(self) -> SurfaceFrame:
+        n = math.hypot(*self.normal)
+        return SurfaceFrame(self.normal[0] / n, self.normal[1] / n)
+
+
+class LumpFeature(_Strict):
+    kind: Literal["lump"]
+    center_mm: float = Field(ge=-1e4, le=1e4)
+    height_mm: float = Field(gt=0.0, le=50.0)
+    width_mm: float = Field(5.0, gt=0.0, le=1e4)  # full width at the base
+    edge_mm: float = Field(1.5, ge=0.0, le=1e4)  # length of each raised-cosine flank (inside width)
+
+
+class PitFeature(_Strict):
+    kind: Literal["pit"]
+    center_mm: float = Field(ge=-1e4, le=1e4)
+    depth_mm: float = Field(gt=0.0, le=50.0)
+    width_mm: float = Field(5.0, gt=0.0, le=1e4)
+    edge_mm: float = Field(0.5, ge=0.0, le=1e4)
+
+
+class StepFeature(_Strict):
+    kind: Literal["step"]
+    at_mm: float = Field(ge=-1e4, le=1e4)
+    height_mm: float = Field(ge=-50.0, le=50.0)  # > 0 step up (towards the tool), < 0 step down
+    edge_mm: float = Field(0.2, ge=0.0, le=1e4)
+
+
+class RampFeature(_Strict):
+    kind: Literal["ramp"]
+    start_mm: float = Field(ge=-1e4, le=1e4)
+    end_mm: float = Field(ge=-1e4, le=1e4)
+    height_mm: float = Field(ge=-50.0, le=50.0)  # height reached at end_mm, kept after it
+
+
+class SineFeature(_Strict):
+    kind: Literal["sine"]
+    start_mm: float = Field(ge=-1e4, le=1e4)
+    end_mm: float = Field(ge=-1e4, le=1e4)
+    amplitude_mm: float = Field(gt=0.0, le=10.0)
+    wavelength_mm: float = Field(gt=0.0, le=1e4)
+
+
+class FileFeature(_Strict):
+    kind: Literal["file"]
+    path: str  # CSV with columns s_mm,height_mm (relative paths: relative to the config file)
+
+
+Feature = Annotated[
+    Union[LumpFeature, PitFeature, StepFeature, RampFeature, SineFeature, FileFeature], Field(discriminator="kind")
+]
+
+
+class WorkpieceConfig(_Strict):
+    surface: SurfaceConfig = SurfaceConfig()
+    length_mm: float = Field(30.0, gt=0.0, le=5000.0)  # length of the part along the scan (s = 0 .. length)
+    lead_mm: float = Field(3.0, ge=0.0, le=1000.0)  # air before and after the part: each pass starts and ends off it
+    chamfer_mm: float = Field(1.0, ge=0.0, le=100.0)  # 45-degree chamfer on the part's leading and trailing edges
+    resolution_um: float = Field(2.0, ge=0.1, le=100.0)  # profile sample spacing
+    # "workpiece": the part moves past a fixed tool (the paper); "tool": the tool follows a path along a fixed part
+    feed: Literal["workpiece", "tool"] = "workpiece"
+    feed_speed_mps: float = Field(0.02, gt=0.0, le=1.0)  # v_w
+    features: list[Feature] = []
+
+
+class GrindingConfig(_Strict):
+    """Younis-Sadek-El-Wardani force model (paper eqs. 3-7), units as in the model: mm, N, s."""
+
+    width_mm: float = Field(10.0, gt=0.0, le=1000.0)  # w
+    wheel_diameter_mm: float = Field(100.0, gt=0.0, le=2000.0)  # ds
+    wheel_speed_mps: float = Field(30.0, gt=0.0, le=200.0)  # vg
+    loaded_area_pct: float = Field(10.0, ge=0.0, le=100.0)  # La
+    k1_N_per_mm2: float = Field(29000.0, ge=0.0, le=1e7)
+    KL_N_per_mm2_pct: float = Field(0.060, ge=0.0, le=100.0)
+    alpha_f_N_per_mm2: float = Field(540.0, ge=0.0, le=1e6)
+    mu: float = Field(0.45, ge=0.0, le=5.0)
+    lambda_: float = Field(0.30, ge=0.0, le=5.0, alias="lambda")
+    # +1: the tool drags the part along the scan direction t (friction-like); -1: opposite
+    tangential_sign: Literal[1, -1] = 1
+
+
+class DesiredConfig(_Strict):
+    x_m: float = Field(0.600145, ge=-10.0, le=10.0)  # eq. 17
+    y_m: float = Field(0.1, ge=-10.0, le=10.0)
+    elbow: Literal[1, -1] = 1  # sign of q2 (+1 gives the paper's effective normal mass of ~0.94 kg)
+
+
+class ControlConfig(_Strict):
+    period_s: float = Field(0.001, ge=1e-5, le=0.1)
+    kp: float = Field(1.0e4, ge=0.0, le=1e8)  # eq. 18, 1/s^2 (times identity)
+    kv: float = Field(100.0, ge=0.0, le=1e5)  # eq. 18, 1/s
+    kn: float = Field(10.0, ge=0.0, le=1e4)  # eq. 16, value of kn when the branch is active
+    F_nmax_N: float = Field(150.0, gt=0.0, le=1e5)
+    F_nd_N: float | None = Field(None, gt=0.0, le=1e5)  # null: F_nmax_N
+    hysteresis_N: float = Field(0.0, ge=0.0, le=1e4)  # kn turns off below F_nmax - hysteresis (0 = paper)
+    tau_hat_rate_limit_Nm_per_s: float | None = Field(None, gt=0.0, le=1e7)  # null: no limit (paper)
+    desired: DesiredConfig = DesiredConfig()
+    nominal_arm: ArmConfig | None = None  # the controller's model; null: same as the plant's arm (no mismatch)
+
+
+class SensorConfig(_Strict):
+    bias_N: Pair = (0.0, 0.0)
+    noise_std_N: float = Field(0.0, ge=0.0, le=1000.0)
+    lowpass_hz: float | None = Field(None, gt=0.0, le=1e6)  # first-order low-pass; null: none
+    seed: int = Field(0, ge=0)
+
+
+class PlantConfig(_Strict):
+    physics_rate_hz: float = Field(20000.0, ge=100.0, le=1e6)
+    command_delay_cycles: int = Field(1, ge=0, le=20)  # offline sim: ZOH command applied this many periods late
+    sensor: SensorConfig = SensorConfig()
+    watchdog_s: float = Field(0.020, gt=0.0, le=10.0)  # no valid command for this long: plant safe reaction
+
+
+class SafetyConfig(_Strict):
+    hard_force_limit_N: float | None = Field(None, gt=0.0, le=1e5)  # null: 2 x F_nmax
+    consecutive_miss_limit_s: float = Field(0.020, gt=0.0, le=10.0)
+    retract_mm: float = Field(5.0, ge=0.0, le=200.0)  # safe stop: back off along -n by this much
+    retract_time_s: float = Field(0.2, gt=0.0, le=10.0)
+    max_state_age_s: float = Field(0.002, gt=0.0, le=1.0)  # never compute on an older state
+    runaway_position_error_m: float = Field(0.05, gt=0.0, le=10.0)  # sim: stop as numerically unstable
+
+
+class ScenarioConfig(_Strict):
+    name: str = "unnamed"
+    passes: int = Field(1, ge=1, le=50)
+    # per pass; null: the time to scan workpiece.length_mm at feed_speed_mps
+    pass_duration_s: float | None = Field(None, gt=0.0, le=1e5)
+
+
+class Config(_Strict):
+    scenario: ScenarioConfig = ScenarioConfig()
+    arm: ArmConfig = ArmConfig()
+    workpiece: WorkpieceConfig = WorkpieceConfig()
+    grinding: GrindingConfig = GrindingConfig()
+    control: ControlConfig = ControlConfig()
+    plant: PlantConfig = PlantConfig()
+    safety: SafetyConfig = SafetyConfig()
+    # sections owned by the transport / runtime / telemetry layers are validated by their own models;
+    # kept as plain mappings here so this module depends on nothing but the arm model
+    runtime: dict = {}
+
+    # ---- derived values ----
+    @property
+    def F_nd_N(self) -> float:
+        return self.control.F_nd_N if self.control.F_nd_N is not None else self.control.F_nmax_N
+
+    @property
+    def hard_force_limit_N(self) -> float:
+        s = self.safety.hard_force_limit_N
+        return s if s is not None else 2.0 * self.control.F_nmax_N
+
+    @property
+    def pass_duration_s(self) -> float:
+        if self.scenario.pass_duration_s is not None:
+            return self.scenario.pass_duration_s
+        w = self.workpiece
+        return (w.length_mm + 2.0 * w.lead_mm) * 1e-3 / w.feed_speed_mps
+
+    @property
+    def substeps(self) -> int:
+        return max(1, round(self.plant.physics_rate_hz * self.control.period_s))
+
+    def nominal_arm(self) -> ArmConfig:
+        return self.control.nominal_arm if self.control.nominal_arm is not None else self.arm
+
+
+def _check_semantics(cfg: Config) -> None:
+    """Cross-key checks pydantic field constraints cannot express."""
+    d = cfg.control.desired
+    try:
+        inverse_kinematics(cfg.arm.params(), d.x_m, d.y_m, d.elbow)
+    except ValueError as e:
+        raise ConfigError("control.desired", f"desired position refused: {e}") from None
+    if cfg.workpiece.feed == "tool":
+        # the path runs along the tangent for the whole pass: its end must be reachable too
+        f = cfg.workpiece.surface.frame()
+        L = cfg.pass_duration_s * cfg.workpiece.feed_speed_mps  # the whole scan, lead-in and lead-out included
+        try:
+            inverse_kinematics(cfg.arm.params(), d.x_m + f.tx * L, d.y_m + f.ty * L, d.elbow)
+        except ValueError as e:
+            raise ConfigError("workpiece.length_mm", f"end of the tool path refused: {e}") from None
+    ratio = cfg.plant.physics_rate_hz * cfg.control.period_s
+    if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+        raise ConfigError(
+            "plant.physics_rate_hz",
+            f"must be an integer multiple of the control rate {1.0 / cfg.control.period_s:g} Hz (got {ratio:g} x)",
+        )
+    if 2 * cfg.workpiece.chamfer_mm >= cfg.workpiece.length_mm:
+        raise ConfigError("workpiece.chamfer_mm", "two chamfers must fit inside length_mm")
+    for i, f in enumerate(cfg.workpiece.features):
+        if isinstance(f, (RampFeature, SineFeature)) and f.end_mm <= f.start_mm:
+            raise ConfigError(f"workpiece.features.{i}.end_mm", "must be greater than start_mm")
+        if isinstance(f, (LumpFeature, PitFeature)) and 2 * f.edge_mm > f.width_mm:
+            raise ConfigError(f"workpiece.features.{i}.edge_mm", "two edges must fit inside width_mm")
+
+
+def _format_validation_error(e: ValidationError) -> ConfigError:
+    err = e.errors()[0]
+    loc = [str(x) for x in err["loc"]]
+    # discriminated unions insert the tag into the location; drop it so the key path stays readable
+    loc = [x for x in loc if x not in ("lump", "pit", "step", "ramp", "sine", "file")]
+    key = ".".join(loc) or "<root>"
+    msg = err["msg"]
+    if err["type"] == "extra_forbidden":
+        msg = "unknown key"
+    elif err["type"] == "missing":
+        msg = "required key is missing"
+    elif "input" in err and err["type"] not in ("missing",):
+        msg = f"{msg} (got {err['input']!r})"
+    return ConfigError(key, msg)
+
+
+def config_from_dict(data: dict, base_dir: Path | None = None) -> Config:
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError("<root>", "the config must be a YAML mapping")
+    try:
+        cfg = Config.model_validate(data)
+    except ValidationError as e:
+        raise _format_validation_error(e) from None
+    _check_semantics(cfg)
+    if base_dir is not None:
+        # resolve sampled-profile paths relative to the config file
+        feats = []
+        for f in cfg.workpiece.features:
+            if isinstance(f, FileFeature) and not Path(f.path).is_absolute():
+                f = f.model_copy(update={"path": str((base_dir / f.path).resolve())})
+            feats.append(f)
+        cfg = cfg.model_copy(update={"workpiece": cfg.workpiece.model_copy(update={"features": feats})})
+    return cfg
+
+
+def load_config(path: str | Path) -> Config:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ConfigError("<file>", f"cannot read {path}: {e.strerror}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ConfigError("<file>", f"{path} is not valid YAML: {str(e).splitlines()[0]}") from None
+    return config_from_dict(data, base_dir=path.parent)
+
+
+def resolved_dict(cfg: Config) -> dict:
+    """The fully resolved config as plain data (for metrics.json)."""
+    return cfg.model_dump(mode="json", by_alias=True)

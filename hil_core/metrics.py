@@ -1,0 +1,134 @@
+"""Run metrics, computed the same way for an offline simulation and a live run, so the two can be
+compared key by key.
+
+Input: per-control-cycle records (numpy arrays) and the workpiece profile at the start and end of
+every pass. Keys are documented in the README (metrics.json).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from hil_core.config import (
+    Config,
+    FileFeature,
+    LumpFeature,
+    PitFeature,
+    RampFeature,
+    SineFeature,
+    StepFeature,
+)
+
+RECORD_FIELDS = ("t", "pass_index", "s_mm", "Fn", "Fn_peak", "kn", "error_normal_m")
+SETTLE_S = 0.05  # initial transient excluded from the nominal force
+
+
+def feature_extent_mm(f) -> tuple[float, float] | None:
+    """Where a feature changes the surface (for excluding it from the flat-surface statistics)."""
+    if isinstance(f, (LumpFeature, PitFeature)):
+        return f.center_mm - f.width_mm / 2, f.center_mm + f.width_mm / 2
+    if isinstance(f, StepFeature):
+        return f.at_mm - f.edge_mm / 2, math.inf  # after a step the surface is no longer the nominal one
+    if isinstance(f, (RampFeature,)):
+        return f.start_mm, math.inf
+    if isinstance(f, SineFeature):
+        return f.start_mm, f.end_mm
+    if isinstance(f, FileFeature):
+        return -math.inf, math.inf
+    return None
+
+
+def feature_middle_mm(f) -> tuple[float, float, float] | None:
+    """(lo, hi, centre) of the middle half of a feature, or None where that is not defined."""
+    if isinstance(f, (LumpFeature, PitFeature)):
+        return f.center_mm - f.width_mm / 4, f.center_mm + f.width_mm / 4, f.center_mm
+    if isinstance(f, (RampFeature, SineFeature)):
+        q = (f.end_mm - f.start_mm) / 4
+        return f.start_mm + q, f.end_mm - q, 0.5 * (f.start_mm + f.end_mm)
+    if isinstance(f, StepFeature):
+        return f.at_mm + f.edge_mm, f.at_mm + f.edge_mm + 2.0, f.at_mm + f.edge_mm + 1.0
+    return None
+
+
+def feature_height_signed_mm(f) -> float | None:
+    if isinstance(f, LumpFeature):
+        return f.height_mm
+    if isinstance(f, PitFeature):
+        return -f.depth_mm
+    if isinstance(f, (StepFeature, RampFeature)):
+        return f.height_mm
+    if isinstance(f, SineFeature):
+        return f.amplitude_mm
+    return None
+
+
+def _f(x) -> float | None:
+    """JSON-friendly float: None for empty/NaN, rounded to keep files readable."""
+    if x is None:
+        return None
+    x = float(x)
+    if not math.isfinite(x):
+        return None
+    return round(x, 6)
+
+
+def pass_metrics(cfg: Config, rec: dict, k: int, s_grid: np.ndarray, before: np.ndarray, after: np.ndarray) -> dict:
+    sel = rec["pass_index"] == k
+    t = rec["t"][sel]
+    s = rec["s_mm"][sel]
+    Fn = rec["Fn"][sel]
+    peak = rec["Fn_peak"][sel]
+    kn = rec["kn"][sel]
+    err = rec["error_normal_m"][sel]
+    t_pass = t - k * cfg.pass_duration_s if len(t) else t
+    feats = cfg.workpiece.features
+
+    wpc = cfg.workpiece
+    flat = (t_pass >= SETTLE_S) & (s >= wpc.chamfer_mm + 1.0) & (s <= wpc.length_mm - wpc.chamfer_mm - 1.0)
+    for f in feats:
+        ext = feature_extent_mm(f)
+        if ext is not None:
+            flat &= ~((s >= ext[0] - 1.0) & (s <= ext[1] + 1.0))
+    out = {
+        "fn_nominal_N": _f(np.median(Fn[flat])) if flat.any() else None,
+        "fn_max_N": _f(peak.max()) if len(peak) else None,
+        "fn_feature_median_N": None,
+        "fn_feature_min_N": None,
+        "fn_feature_max_N": None,
+        "fn_feature_std_N": None,
+        "feature_height_mm": None,
+        "feature_removed_mm": None,
+        "feature_remaining_mm": None,
+        "kn_active_fraction": _f(np.mean(kn > 0)) if len(kn) else None,
+        "position_error_max_mm": _f(np.abs(err).max() * 1e3) if len(err) else None,
+    }
+    if feats:
+        f = feats[0]
+        mid = feature_middle_mm(f)
+        out["feature_height_mm"] = _f(feature_height_signed_mm(f))
+        if mid is not None:
+            lo, hi, c = mid
+            m = (s >= lo) & (s <= hi)
+            if m.any():
+                out["fn_feature_median_N"] = _f(np.median(Fn[m]))
+                out["fn_feature_min_N"] = _f(Fn[m].min())
+                out["fn_feature_max_N"] = _f(peak[m].max())
+                out["fn_feature_std_N"] = _f(Fn[m].std())
+            # removal over the middle half (median: robust to the switching ripple's scallops)
+            mg = (s_grid >= lo) & (s_grid <= hi)
+            removed = float(np.median(before[mg] - after[mg])) if mg.any() else 0.0
+            out["feature_removed_mm"] = 0.0 if isinstance(f, PitFeature) else _f(max(removed, 0.0))
+            # what is left of a lump above the level the flat surface was cut to
+            flat_after = after[(s_grid < feature_extent_mm(f)[0] - 1.0) & (s_grid > wpc.chamfer_mm + 1.0)]
+            if isinstance(f, LumpFeature) and len(flat_after) and mg.any():
+                out["feature_remaining_mm"] = _f(np.median(after[mg]) - np.median(flat_after))
+    return out
+
+
+def run_metrics(cfg: Config, rec: dict, s_grid, profiles: list[tuple[np.ndarray, np.ndarray]]) -> dict:
+    passes = [pass_metrics(cfg, rec, k, s_grid, b, a) for k, (b, a) in enumerate(profiles)]
+    m = dict(passes[0]) if passes else {}
+    m["passes"] = passes
+    return m

@@ -1,0 +1,64 @@
+"""The scenario's timeline, shared by plant and controller: which pass, how far into it, where the
+desired tool path is. Pure functions of the config and the plant time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from hil_core.config import Config
+
+
+@dataclass(frozen=True, slots=True)
+class Timeline:
+    pass_duration_s: float
+    passes: int
+    feed_speed_mps: float
+    tool_feed: bool  # True: the tool moves along the part ("tool"); False: the part moves ("workpiece")
+    lead_mm: float  # the scan starts this far before the part (s = -lead_mm)
+    x_d: float
+    y_d: float
+    tx: float
+    ty: float
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> "Timeline":
+        f = cfg.workpiece.surface.frame()
+        d = cfg.control.desired
+        return cls(cfg.pass_duration_s, cfg.scenario.passes, cfg.workpiece.feed_speed_mps,
+                   cfg.workpiece.feed == "tool", cfg.workpiece.lead_mm, d.x_m, d.y_m, f.tx, f.ty)
+
+    @property
+    def total_s(self) -> float:
+        return self.pass_duration_s * self.passes
+
+    def phase(self, t: float) -> tuple[int, float]:
+        """(pass index, time into that pass); past the end: the last pass at its end."""
+        if t >= self.total_s:
+            return self.passes - 1, self.pass_duration_s
+        k = int(t // self.pass_duration_s)
+        return k, t - k * self.pass_duration_s
+
+    def scan_mm(self, t: float) -> float:
+        """Where on the part (s, mm) the desired tool point is: -lead_mm at the start of a pass.
+
+        Part feed: every pass runs -lead -> L + lead, starting and ending in the air beside the part
+        (the part is brought back between passes). Tool feed: the path goes back and forth, so odd
+        passes run the other way (no jump of the arm).
+        """
+        k, tp = self.phase(t)
+        travel = self.feed_speed_mps * tp * 1e3
+        if self.tool_feed and k % 2 == 1:
+            return self.pass_duration_s * self.feed_speed_mps * 1e3 - self.lead_mm - travel
+        return travel - self.lead_mm
+
+    def desired(self, t: float) -> tuple[float, float, float, float]:
+        """(x, y, xdot, ydot) of the desired tool point (eq. 17; constant when the part moves)."""
+        if not self.tool_feed:
+            return self.x_d, self.y_d, 0.0, 0.0
+        k, _ = self.phase(t)
+        s_m = (self.scan_mm(t) + self.lead_mm) * 1e-3  # path length from the start point
+        v = self.feed_speed_mps * (-1.0 if k % 2 == 1 else 1.0)
+        if t >= self.total_s:
+            v = 0.0
+        return self.x_d + self.tx * s_m, self.y_d + self.ty * s_m, self.tx * v, self.ty * v

@@ -1,0 +1,80 @@
+"""Message schema shared by the plant emulator and the controller daemon.
+
+Plain dataclasses: the one definition every transport (Zenoh binary codec, CAN/DBC) encodes.
+Units are SI. Angles in rad, torques in N*m, forces in N, times in ns.
+
+Force convention: `force_N` is the contact force the tool exerts on the workpiece, in the world
+frame (x, y), as the wrist F/T sensor reports it after the plant's sensor model (bias, noise,
+low-pass). The controller projects it onto the surface normal to get Fn.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+PROTOCOL_VERSION = 1
+
+# Plant status flags (JointState.flags)
+FLAG_FAULT = 1 << 0  # plant tripped (watchdog, hard force limit, ...): commands ignored until re-armed
+FLAG_SAFE_REACTION = 1 << 1  # plant is applying its own safe reaction (hold / retract)
+FLAG_HELD_LAST = 1 << 2  # no fresh command this cycle: last torque held (one-cycle substitute)
+FLAG_DONE = 1 << 3  # scenario finished (all passes done)
+
+# Command flags (TorqueCommand.flags)
+CMD_KN_ACTIVE = 1 << 0  # eq. 16: force-feedback branch active in this command
+CMD_SAFE_STOP = 1 << 1  # controller is retracting / stopping
+CMD_FINAL = 1 << 2  # last command of the run: plant may stop
+
+
+@dataclass(slots=True)
+class JointState:
+    """Plant -> controller, once per drive cycle."""
+
+    sender_id: int
+    seq: int
+    plant_time_ns: int  # plant's scenario time (starts at 0)
+    send_time_ns: int  # time.monotonic_ns() at send (same-host latency measurement)
+    q: tuple[float, float]
+    qdot: tuple[float, float]
+    force_N: tuple[float, float]
+    flags: int = 0
+    pass_index: int = 0
+
+
+@dataclass(slots=True)
+class TorqueCommand:
+    """Controller -> plant, one per state received (plant clock) or per controller tick."""
+
+    sender_id: int
+    seq: int
+    state_seq: int  # seq of the JointState this command was computed from
+    state_send_time_ns: int  # echo of JointState.send_time_ns (round-trip measurement)
+    send_time_ns: int
+    tau: tuple[float, float]
+    kn: float = 0.0
+    flags: int = 0
+
+
+@dataclass(slots=True)
+class Heartbeat:
+    """Either side, periodically (e.g. 10 Hz): liveness, status and the deadline monitor summary."""
+
+    sender_id: int
+    seq: int
+    send_time_ns: int
+    role: int  # 1 = plant, 2 = controller
+    status: int  # 0 ok, 1 running, 2 stopping, 3 fault
+    cycles: int = 0
+    misses: int = 0
+    max_consecutive_misses: int = 0
+    success_rate: float = 1.0  # rolling, last 100 cycles
+    extra: dict = field(default_factory=dict)  # not encoded on CAN; JSON-able stats on Zenoh
+
+
+ROLE_PLANT = 1
+ROLE_CONTROLLER = 2
+
+STATUS_OK = 0
+STATUS_RUNNING = 1
+STATUS_STOPPING = 2
+STATUS_FAULT = 3
