@@ -1,0 +1,119 @@
+"""The Rerun web viewer shows our telemetry: headless Chromium, screenshot through DevTools."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from hil_core.telemetry import rerun_cli
+
+REPO = Path(__file__).resolve().parents[1]
+CHROMIUM = "/usr/bin/chromium"
+MAGENTA = (255, 0, 255)  # the kn series colour: no other element of the viewer uses it
+
+pytestmark = [
+    pytest.mark.browser,
+    pytest.mark.skipif(not os.path.exists(CHROMIUM), reason=f"{CHROMIUM} missing (apt-get install chromium)"),
+]
+
+FEEDER = textwrap.dedent(
+    """
+    import json, sys, time
+    import numpy as np
+    import rerun as rr
+    from hil_core.blueprint import grind_blueprint
+    from hil_core.telemetry import Telemetry, TelemetryConfig
+    # Queue larger than the whole feed: this test is about the viewer, not about drops.
+    cfg = TelemetryConfig(sink="connect", url=sys.argv[1], recording_id="browser-test", queue_cycles=10000)
+    tel = Telemetry(cfg, "plant", blueprint=grind_blueprint())
+    tel.log_static("controller/kn", rr.SeriesLines(colors=[[255, 0, 255]], widths=[4.0], names=["kn"]))
+    x = np.linspace(0.0, 0.1, 100)
+    tel.log_surface("before", x, np.zeros_like(x))
+    for i in range(2000):
+        t = i * 1e-3
+        tel.log("controller", t, {"kn": 1.0 + 0.5 * np.sin(6.0 * t)})
+        tel.log("controller/force", t, {"Fn_measured": 60 + 10 * np.sin(4 * t), "F_nmax": 150.0})
+        tel.log("plant/force", t, {"Fn": 60 + 10 * np.sin(4 * t + 0.1), "Ft": 20.0})
+        tel.log_arm(t, [[0, 0], [0.5, 0.3 + 0.1 * np.sin(t)], [0.9, 0.1]], (0.9, 0.05), 0.05)
+        if i % 100 == 0:
+            time.sleep(0.02)  # pace like a real loop so the bounded queue does not overflow
+    tel.log_surface("after", x, -0.3 * np.exp(-(((x - 0.05) / 0.01) ** 2)), t_s=2.0)
+    tel.close()
+    s = tel.stats()
+    print(json.dumps({"drops": s.total_drops, "sent": s.total_rows_sent, "errors": s.sink_errors}))
+    """
+)
+
+
+def _load_tool():
+    path = REPO / "tools" / "viewer_screenshot.py"
+    spec = importlib.util.spec_from_file_location("viewer_screenshot", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _wait_for_port(port: int, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+    raise TimeoutError(f"nothing listens on 127.0.0.1:{port}")
+
+
+def test_web_viewer_renders_streamed_telemetry(tmp_path: Path) -> None:
+    pytest.importorskip("websocket", reason="websocket-client not installed")
+    pytest.importorskip("PIL", reason="Pillow not installed")
+    vs = _load_tool()
+    env = dict(os.environ)
+    env["XDG_CONFIG_HOME"] = str(tmp_path / "xdg_config")  # private rerun config: analytics off
+    env["XDG_DATA_HOME"] = str(tmp_path / "xdg_data")
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    subprocess.run([*rerun_cli(), "analytics", "disable"], env=env,
+                   capture_output=True, check=True, timeout=30)
+    grpc_port, web_port = vs.free_port(), vs.free_port()
+    server = subprocess.Popen(
+        [*rerun_cli(), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
+         "--web-viewer-port", str(web_port)],
+        env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    try:
+        _wait_for_port(grpc_port, 20.0)
+        _wait_for_port(web_port, 20.0)
+        feed = subprocess.run([sys.executable, "-c", FEEDER, f"rerun+http://127.0.0.1:{grpc_port}/proxy"],
+                              env=env, cwd=REPO, capture_output=True, text=True, timeout=60)
+        assert feed.returncode == 0, feed.stderr[-2000:]
+        stats = json.loads(feed.stdout.strip().splitlines()[-1])
+        assert stats["drops"] == 0 and stats["errors"] == 0 and stats["sent"] > 8000, stats
+
+        out = tmp_path / "viewer.png"
+        ok, took_s = vs.screenshot(
+            vs.viewer_url(web_port, grpc_port), out,
+            ready=lambda png: vs.count_colour(png, MAGENTA) > 300, timeout_s=60.0,
+        )
+        print(f"viewer screenshot: {out} (ready={ok} after {took_s:.1f} s)")
+        png = out.read_bytes()
+        colours, std = vs.png_colour_stats(png)
+        # An empty page is one colour with zero spread; the loaded layout has hundreds of colours,
+        # and the kn series (magenta) is drawn as a thick curve.
+        assert ok, f"kn series never appeared within 60 s (see {out})"
+        assert colours > 200 and std > 10.0, (colours, std)
+        assert vs.count_colour(png, MAGENTA) > 300
+    finally:
+        server.terminate()
+        try:
+            server.wait(10)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait(5)
