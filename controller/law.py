@@ -17,8 +17,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from hil_core.arm import ArmParams, SurfaceFrame, bias_forces, forward_kinematics, jacobian, jacobian_dot_qdot
-from hil_core.arm import mass_matrix
+from hil_core.arm import (
+    ArmParams,
+    SurfaceFrame,
+    bias_forces,
+    forward_kinematics,
+    jacobian,
+    jacobian_dot_qdot,
+    mass_matrix,
+)
 from hil_core.config import Config
 from hil_core.scenario import Timeline
 

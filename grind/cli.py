@@ -29,13 +29,20 @@ def _apply_override(data: dict, assignment: str) -> None:
         raise ConfigError(key, f"cannot parse value {raw!r}") from None
     node = data
     parts = key.split(".")
-    for p in parts[:-1]:
-        if node.get(p) is None:
+    for depth, p in enumerate(parts):
+        last = depth == len(parts) - 1
+        if isinstance(node, list):  # list items by index: workpiece.features.0.height_mm=0.5
+            if not p.isdigit() or int(p) >= len(node):
+                raise ConfigError(key, f"{p!r} is not an index of a list of {len(node)}")
+            p = int(p)
+        elif not isinstance(node, dict):
+            raise ConfigError(key, f"{parts[depth - 1]} is not a section")
+        elif not last and node.get(p) is None:
             node[p] = {}
-        node = node[p]
-        if not isinstance(node, dict):
-            raise ConfigError(key, f"{p} is not a section")
-    node[parts[-1]] = value
+        if last:
+            node[p] = value
+        else:
+            node = node[p]
 
 
 def load_with_overrides(path: str, overrides: list[str] | None = None) -> Config:

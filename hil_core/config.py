@@ -15,6 +15,12 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from hil_core.arm import ArmParams, SurfaceFrame, inverse_kinematics
+from hil_core.rt import RtConfig
+from hil_core.telemetry import TelemetryConfig
+from hil_core.timing import TimingConfig
+from protocol.faults import FaultConfig
+from protocol.transport import InboundFilterConfig
+from protocol.zenoh_transport import ZenohConfig
 
 
 class ConfigError(Exception):
@@ -197,6 +203,21 @@ class SafetyConfig(_Strict):
     runaway_position_error_m: float = Field(0.05, gt=0.0, le=10.0)  # sim: stop as numerically unstable
 
 
+class TransportConfig(_Strict):
+    """How the two live processes talk (the offline simulator ignores this section)."""
+
+    kind: Literal["zenoh", "can"] = "zenoh"
+    # plant: the emulator's drive cycle is the clock (libfranka-like); controller: the daemon's own timer
+    clock: Literal["plant", "controller"] = "plant"
+    plant_sender_id: int = Field(1, ge=1, le=2**16 - 1)
+    controller_sender_id: int = Field(2, ge=1, le=2**16 - 1)
+    zenoh: ZenohConfig = ZenohConfig()
+    can: dict = {}  # validated by protocol.can_transport.CanConfig when kind is "can"
+    inbound: InboundFilterConfig = InboundFilterConfig()
+    faults: FaultConfig = FaultConfig()  # transport-side fault injection (sending side), off by default
+    ready_timeout_s: float = Field(10.0, gt=0.0, le=600.0)  # wait this long for the peer at start
+
+
 class ScenarioConfig(_Strict):
     name: str = "unnamed"
     passes: int = Field(1, ge=1, le=50)
@@ -212,9 +233,10 @@ class Config(_Strict):
     control: ControlConfig = ControlConfig()
     plant: PlantConfig = PlantConfig()
     safety: SafetyConfig = SafetyConfig()
-    # sections owned by the transport / runtime / telemetry layers are validated by their own models;
-    # kept as plain mappings here so this module depends on nothing but the arm model
-    runtime: dict = {}
+    transport: TransportConfig = TransportConfig()
+    rt: RtConfig = RtConfig()
+    timing: TimingConfig = TimingConfig()
+    telemetry: TelemetryConfig = TelemetryConfig()
 
     # ---- derived values ----
     @property

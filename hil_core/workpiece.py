@@ -1,4 +1,5 @@
-"""The workpiece (shared model: the plant's truth, the controller's estimate): a surface profile sampled along the scan direction, with material removal.
+"""The workpiece, a shared model (the plant's truth, the controller's estimate): a surface profile
+sampled along the scan direction, with material removal.
 
 Coordinates: s (mm) runs along the surface tangent from the start of the scanned length; the profile
 h(s) (mm) is how far the material stands out of the nominal surface line towards the tool (a lump is
@@ -82,7 +83,7 @@ def load_profile_csv(path: str) -> tuple[np.ndarray, np.ndarray]:
                 raise ValueError(f"{path}: non-finite value in row {row!r}")
             s_vals.append(s)
             h_vals.append(h)
-    if len(s_vals) < 2 or any(b <= a for a, b in zip(s_vals, s_vals[1:])):
+    if len(s_vals) < 2 or any(b <= a for a, b in zip(s_vals, s_vals[1:], strict=False)):
         raise ValueError(f"{path}: needs at least two rows with strictly increasing s_mm")
     return np.array(s_vals), np.array(h_vals)
 

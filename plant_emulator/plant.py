@@ -17,8 +17,8 @@ from dataclasses import dataclass
 from hil_core.arm import ArmParams, SurfaceFrame, forward_kinematics, inverse_kinematics
 from hil_core.config import Config
 from hil_core.scenario import Timeline
-from plant_emulator.contact import ContactParams
 from hil_core.workpiece import AIR_MM, Workpiece
+from plant_emulator.contact import ContactParams
 
 
 @dataclass(frozen=True, slots=True)
