@@ -1,0 +1,254 @@
+"""`grind up CONFIG`: run the live HIL pair on this machine.
+
+Starts the plant emulator and the controller daemon as two separate child processes (they talk only
+over the configured transport, loopback by default), waits until both report READY over the
+sd_notify protocol (each child gets its own NOTIFY_SOCKET, exactly as under systemd), forwards
+SIGINT/SIGTERM, and ends with a summary table. Telemetry: by default each child saves its own .rrd
+and the launcher merges them into DIR/recording.rrd (one recording id, one timeline); `--viewer`
+starts a local Rerun web viewer (bound to 127.0.0.1) and both children stream to it live.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from grind.cli import EXIT_CONFIG, EXIT_FAULT, EXIT_OK, load_with_overrides
+
+VIEWER_GRPC_PORT = 9876
+VIEWER_WEB_PORT = 9090
+
+
+class _Child:
+    def __init__(self, role: str, argv: list[str], notify_dir: Path, log_path: Path):
+        self.role = role
+        self.sock_path = notify_dir / f"{role}.sock"
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(str(self.sock_path))
+        self.sock.setblocking(False)
+        env = dict(os.environ, NOTIFY_SOCKET=str(self.sock_path), PYTHONUNBUFFERED="1")
+        self.log = open(log_path, "w")
+        self.proc = subprocess.Popen(argv, env=env, stdout=self.log, stderr=subprocess.STDOUT,
+                                     start_new_session=True)
+        self.ready = False
+        self.status = ""
+
+    def poll_notify(self) -> None:
+        while True:
+            try:
+                msg = self.sock.recv(4096).decode(errors="replace")
+            except BlockingIOError:
+                return
+            for line in msg.splitlines():
+                if line == "READY=1":
+                    self.ready = True
+                elif line.startswith("STATUS="):
+                    self.status = line[7:]
+
+    def terminate(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                self.proc.send_signal(signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+
+    def close(self) -> None:
+        self.sock.close()
+        self.log.close()
+
+
+def _child_argv(role: str, args, out: Path, rerun: list[str]) -> list[str]:
+    argv = [sys.executable, "-m", "grind.cli", role, args.config, "--out", str(out)]
+    for s in args.set:
+        argv += ["--set", s]
+    return argv + ["--rerun", *rerun]
+
+
+def _start_viewer() -> subprocess.Popen:
+    from hil_core.telemetry import rerun_cli
+
+    argv = rerun_cli() + ["--serve-web", "--bind", "127.0.0.1", "--port", str(VIEWER_GRPC_PORT),
+                          "--web-viewer-port", str(VIEWER_WEB_PORT)]
+    return subprocess.Popen(argv, env=dict(os.environ, RERUN_ANALYTICS="0"), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+
+
+def summary_rows(metrics: dict, plant: dict | None) -> list[tuple[str, str, str]]:
+    """(key, controller's estimate, plant's truth) for the summary table."""
+    keys = ("fn_nominal_N", "fn_max_N", "fn_feature_median_N", "feature_removed_mm", "feature_remaining_mm",
+            "kn_active_fraction", "position_error_max_mm")
+
+    def fmt(v):
+        return "-" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
+
+    rows = [("status", fmt(metrics.get("status")), fmt(plant.get("status") if plant else None))]
+    for i, p in enumerate(metrics.get("passes", [])):
+        pp = (plant or {}).get("passes", [{}] * (i + 1))
+        pp = pp[i] if i < len(pp) else {}
+        rows.append((f"pass {i + 1}", "", ""))
+        rows += [(f"  {k}", fmt(p.get(k)), fmt(pp.get(k))) for k in keys]
+    t = metrics.get("timing", {})
+    q = t.get("quantities", {})
+    for name in ("state_to_command_us", "rtt_us", "lateness_us", "state_age_us", "compute_us"):
+        if name in q:
+            rows.append((f"{name} p50/p99/p99.9/max",
+                         "/".join(fmt(q[name].get(k)) for k in ("p50", "p99", "p999", "max")), ""))
+    for k in ("cycles", "misses", "max_consecutive_misses"):
+        if k in t:
+            pt = (plant or {}).get("timing", {}).get(k)
+            rows.append((k, fmt(t[k]), fmt(pt)))
+    return rows
+
+
+def format_summary(rows) -> str:
+    w0 = max(len(r[0]) for r in rows)
+    w1 = max(len(r[1]) for r in rows + [("", "controller", "")])
+    head = f"{'':<{w0}}  {'controller':<{w1}}  plant (truth)"
+    return "\n".join([head] + [f"{a:<{w0}}  {b:<{w1}}  {c}" for a, b, c in rows])
+
+
+def cmd_up(args) -> int:
+    cfg = load_with_overrides(args.config, args.set)  # refuse a bad config before starting anything
+    out = Path(args.out) if args.out else Path("runs") / cfg.scenario.name
+    out.mkdir(parents=True, exist_ok=True)
+    from hil_core.telemetry import merge_rrd, new_recording_id
+
+    rec_id = new_recording_id()
+    args.set = list(args.set) + [f"telemetry.recording_id={rec_id}"]
+    viewer = None
+    mode = list(args.rerun) if args.rerun else ["save"]
+    if args.viewer:
+        viewer = _start_viewer()
+        mode = ["connect", f"rerun+http://127.0.0.1:{VIEWER_GRPC_PORT}/proxy"]
+        print(f"viewer: http://127.0.0.1:{VIEWER_WEB_PORT}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A"
+              f"{VIEWER_GRPC_PORT}%2Fproxy", flush=True)
+        time.sleep(1.0)
+
+    def rerun_for(role):
+        if mode[0] == "save" and len(mode) == 1:
+            return ["save", str(out / f"telemetry_{role}.rrd")]
+        return mode
+
+    notify_dir = Path(tempfile.mkdtemp(prefix="grind-up-"))
+    children = [
+        _Child("plant", _child_argv("plant", args, out, rerun_for("plant")), notify_dir, out / "plant.log"),
+        _Child("controller", _child_argv("controller", args, out, rerun_for("controller")), notify_dir,
+               out / "controller.log"),
+    ]
+    stop_requested = []
+
+    def on_signal(signum, _frame):
+        stop_requested.append(signum)
+        for c in children:
+            c.terminate()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    t_start = time.monotonic()
+    ready_deadline = t_start + cfg.transport.ready_timeout_s + 30.0  # + interpreter and library start-up
+    total = cfg.pass_duration_s * cfg.scenario.passes
+    announced = False
+    last_progress = t_start
+    grace_deadline = None
+    try:
+        while any(c.proc.poll() is None for c in children):
+            for c in children:
+                c.poll_notify()
+            now = time.monotonic()
+            if not announced and all(c.ready for c in children):
+                announced = True
+                t_run = now
+                print(f"up: plant pid {children[0].proc.pid} and controller pid {children[1].proc.pid} ready "
+                      f"({now - t_start:.1f} s); running {cfg.scenario.name} ({total:.1f} s)", flush=True)
+            if not announced and now > ready_deadline:
+                print("up: the processes did not become ready in time; stopping them", file=sys.stderr)
+                for c in children:
+                    c.terminate()
+                ready_deadline = float("inf")
+            if announced and now - last_progress >= 1.0:
+                last_progress = now
+                print(f"up: {min(now - t_run, total):.1f} / {total:.1f} s", flush=True)
+            if announced and args.duration is not None and now - t_run > args.duration:
+                for c in children:
+                    c.terminate()
+            if any(c.proc.poll() is not None for c in children):
+                # one side ended: give the other its own safe stop (watchdog / peer lost), then insist
+                if all(c.proc.poll() is not None for c in children):
+                    break
+                if grace_deadline is None:
+                    grace_deadline = now + 5.0
+                elif now > grace_deadline:
+                    for c in children:
+                        c.terminate()
+            time.sleep(0.02)
+        for c in children:
+            try:
+                c.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                c.proc.kill()
+                c.proc.wait()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        for c in children:
+            c.close()
+        if viewer is not None:
+            viewer.terminate()
+    codes = {c.role: c.proc.returncode for c in children}
+
+    rrds = [out / f"telemetry_{r}.rrd" for r in ("plant", "controller")]
+    if all(p.exists() for p in rrds):
+        try:
+            merge_rrd(rrds, out / "recording.rrd")
+            for p in rrds:
+                p.unlink()
+        except Exception as e:  # a failed merge must not hide the run's result
+            print(f"up: could not merge the recordings: {e}", file=sys.stderr)
+
+    metrics = _read_json(out / "metrics.json")
+    plant = _read_json(out / "plant_metrics.json")
+    if metrics is not None:
+        print(format_summary(summary_rows(metrics, plant)))
+        _plot_live(cfg, out)
+    print(f"up: exit codes {codes}; outputs in {out}/")
+    if any(v == EXIT_CONFIG for v in codes.values()):
+        return EXIT_CONFIG
+    if stop_requested and all(v in (0, 130, -signal.SIGTERM) for v in codes.values()):
+        return 130
+    bad = [v for v in codes.values() if v != EXIT_OK]
+    return EXIT_OK if not bad else (bad[0] if bad[0] > 0 else EXIT_FAULT)
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _plot_live(cfg, out: Path) -> None:
+    """plots.png from the plant's true time series (same layout as `grind sim`)."""
+    ts = out / "plant_timeseries.csv"
+    if not ts.exists():
+        return
+    import numpy as np
+
+    from grind.plots import plot_run
+
+    try:
+        arr = np.genfromtxt(ts, delimiter=",", names=True)
+        rec = {n: arr[n] for n in arr.dtype.names}
+        prof = np.genfromtxt(out / "plant_profile.csv", delimiter=",", names=True)
+        names = prof.dtype.names
+        s = prof[names[0]]
+        initial = prof[names[1]]
+        profiles = [(None, prof[n]) for n in names[2:]]
+        plot_run(cfg, rec, s, initial, profiles, out / "plots.png")
+    except Exception as e:
+        print(f"up: no plot: {e}", file=sys.stderr)

@@ -1,0 +1,9 @@
+#!/usr/bin/env bash
+# Create .venv and install the project with its test extras (idempotent).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+.venv/bin/pip install -q --upgrade pip
+.venv/bin/pip install -q -e '.[test]'
+.venv/bin/rerun analytics disable >/dev/null 2>&1 || true
