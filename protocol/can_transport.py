@@ -1,0 +1,231 @@
+"""Transport over CAN (python-can): SocketCAN (vcan0 or real), udp_multicast (netns only), virtual.
+
+Frames are defined by protocol/grinding.dbc and produced by protocol.can_codec. One transport item is the
+tuple of frames of one message, so the fault injector drops / delays / duplicates whole messages, and
+corrupts one frame of it (flip data bytes, change the DLC, or change the id).
+
+Receive path (one thread): frame -> CanCodec.decode (reassembly, counter, range; rejections counted in
+`rejects` under the codec's reasons, plus "bus" for a failing recv) -> Transport._deliver ->
+InboundFilter (the same role / sender / seq / range checks as every transport) -> queue.
+
+Sender identity: CAN data frames carry no sender id (the CAN id is the sender). Data frames are attributed
+to the peer the InboundFilter paired with (by the peer's Heartbeat, which carries its 32-bit sender id),
+so data before pairing is rejected as "sender", exactly as over Zenoh. A second node sending the same ids
+shows up as "counter" rejections (its counters interleave with the legitimate ones).
+
+udp_multicast: every bus also receives its own frames; frames with ids this role transmits are dropped
+(counted in `own_frames_dropped`). It may only be used inside a private network namespace whose only
+interface is loopback (tools/netns_run.sh): the constructor checks socket.if_nameindex() and refuses
+otherwise, so a stray config can never send multicast onto a real network.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+import time
+from collections.abc import Callable
+from typing import Any, Literal
+
+import can
+from pydantic import BaseModel, ConfigDict, Field
+
+from protocol.can_codec import CanCodec
+from protocol.codec import DecodeError
+from protocol.faults import FaultConfig
+from protocol.messages import ROLE_CONTROLLER, ROLE_PLANT, Heartbeat, JointState, TorqueCommand
+from protocol.transport import InboundFilterConfig, Message, Role, Transport
+
+log = logging.getLogger(__name__)
+
+
+class CanConfig(BaseModel):
+    """CAN transport settings (the `transport.can` section)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    interface: Literal["socketcan", "udp_multicast", "virtual"] = Field(
+        default="socketcan", description="python-can interface; udp_multicast only inside tools/netns_run.sh"
+    )
+    channel: str = Field(
+        default="vcan0", min_length=1, max_length=64,
+        description="socketcan: interface name; virtual: any bus name; udp_multicast: ignored (udp_group)",
+    )  # fmt: skip
+    layout: Literal["classic", "fd"] = Field(
+        default="fd", description="frame layout of protocol/grinding.dbc: classic (8-byte) or fd"
+    )
+    bitrate_bps: int = Field(
+        default=1_000_000, ge=10_000, le=1_000_000,
+        description="nominal (arbitration) bit rate, bit/s (SocketCAN: set by `ip link`; used by the budget)",
+    )  # fmt: skip
+    data_bitrate_bps: int = Field(
+        default=5_000_000, ge=1_000_000, le=12_000_000, description="CAN FD data-phase bit rate, bit/s"
+    )
+    receive_own_messages: bool = Field(default=False, description="socketcan/virtual: loop own frames back")
+    udp_group: str = Field(
+        default="239.74.163.2", pattern=r"^2(2[4-9]|3[0-9])\.\d{1,3}\.\d{1,3}\.\d{1,3}$",
+        description="udp_multicast IPv4 group (IPv6 does not deliver in a loopback-only netns)",
+    )  # fmt: skip
+    udp_port: int = Field(default=43113, ge=1024, le=65535, description="udp_multicast UDP port")
+    max_counter_gap: int = Field(
+        default=32, ge=1, le=127, description="largest forward jump of a rolling counter accepted, messages"
+    )
+    resync_after: int = Field(
+        default=3, ge=1, le=100,
+        description="consecutive in-sequence messages outside the window that resynchronise a stream, count",
+    )  # fmt: skip
+    rx_poll_s: float = Field(
+        default=0.05, gt=0.0, le=1.0, description="receive thread wake-up interval (close latency), s"
+    )
+
+
+def only_loopback() -> bool:
+    """True if this process's network namespace has no interface but lo (safe for multicast)."""
+    try:
+        names = [name for _, name in socket.if_nameindex()]
+    except OSError:
+        return False
+    return names == ["lo"]
+
+
+def open_bus(config: CanConfig) -> can.BusABC:
+    """The python-can bus for a config (refuses udp_multicast outside a loopback-only namespace)."""
+    fd = config.layout == "fd"
+    if config.interface == "udp_multicast":
+        if not only_loopback():
+            raise RuntimeError(
+                "udp_multicast refused: this network namespace has interfaces other than lo "
+                "(run inside tools/netns_run.sh)"
+            )
+        return can.Bus(interface="udp_multicast", channel=config.udp_group, port=config.udp_port,
+                       hop_limit=1, fd=fd, receive_own_messages=False)  # fmt: skip
+    if config.interface == "socketcan":
+        return can.Bus(interface="socketcan", channel=config.channel, fd=fd,
+                       receive_own_messages=config.receive_own_messages)  # fmt: skip
+    return can.Bus(interface="virtual", channel=config.channel,
+                   receive_own_messages=config.receive_own_messages)  # fmt: skip
+
+
+class CanTransport(Transport):
+    """Plant: sends JointState + its Heartbeat, receives TorqueCommand + the controller's Heartbeat.
+    Controller: the mirror image. See the module docstring."""
+
+    def __init__(
+        self,
+        role: Role,
+        config: CanConfig | None = None,
+        filter_config: InboundFilterConfig | None = None,
+        faults: FaultConfig | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        name: str = "",
+        bus: can.BusABC | None = None,
+    ):
+        self.config = config or CanConfig()
+        name = name or f"can-{role}"
+        super().__init__(role, filter_config, faults, clock=clock, name=name)
+        self.codec = CanCodec(
+            self.config.layout, self.config.max_counter_gap, self.config.resync_after,
+            on_reject=self.filter.reject,
+        )  # fmt: skip
+        self._my_role = ROLE_PLANT if role == "plant" else ROLE_CONTROLLER
+        self._tx_types = (JointState, Heartbeat) if role == "plant" else (TorqueCommand, Heartbeat)
+        self._own_ids = self.codec.tx_ids(self._my_role)
+        # Own frames come back only over udp_multicast (socketcan/virtual honour receive_own_messages).
+        self._drop_own = self.config.interface == "udp_multicast"
+        self.own_frames_dropped = 0
+        self.frames_received = 0
+        self._bus = bus if bus is not None else open_bus(self.config)
+        self._tx_lock = threading.Lock()
+        self._paired = threading.Event()
+        self._rx = threading.Thread(target=self._rx_loop, name=f"{name}-rx", daemon=True)
+        self._rx.start()
+
+    # ---- Transport hooks ---------------------------------------------------------------------------
+    def _encode(self, msg: Message) -> tuple[can.Message, ...]:
+        if type(msg) not in self._tx_types or (type(msg) is Heartbeat and msg.role != self._my_role):
+            raise TypeError(f"{self.role} does not send {type(msg).__name__}")
+        return tuple(self.codec.encode(msg))
+
+    def _decode(self, item: Any) -> Message:
+        return item  # the rx thread hands over messages already reassembled by the codec
+
+    def _write(self, item: tuple[can.Message, ...]) -> None:
+        with self._tx_lock:
+            for frame in item:
+                self._bus.send(frame)
+
+    def _corrupt_item(self, item: tuple[can.Message, ...], rng, n_bytes: int) -> tuple[can.Message, ...]:
+        frames = list(item)
+        i = rng.randrange(len(frames))
+        frames[i] = corrupt_frame(frames[i], rng, n_bytes)
+        return tuple(frames)
+
+    def _close_backend(self) -> None:
+        self._rx.join(timeout=2.0 + self.config.rx_poll_s)
+        try:
+            self._bus.shutdown()
+        except Exception as exc:  # already shut down
+            log.debug("can bus shutdown: %s", exc)
+
+    # ---- receive thread ----------------------------------------------------------------------------
+    def _rx_loop(self) -> None:
+        bus, codec, poll = self._bus, self.codec, self.config.rx_poll_s
+        while not self._closed:
+            try:
+                frame = bus.recv(timeout=poll)
+            except Exception as exc:  # bus gone (closed underneath us) or an OS error: log, keep going
+                if self._closed:
+                    return
+                self.filter.reject("bus", f"bus recv failed: {exc}")
+                time.sleep(poll)
+                continue
+            if frame is None:
+                continue
+            self.frames_received += 1
+            if self._drop_own and frame.arbitration_id in self._own_ids:
+                self.own_frames_dropped += 1
+                continue
+            try:
+                msg = codec.decode(frame, data_sender_id=self.filter.peer_id or 0)
+            except DecodeError as exc:
+                self.filter.reject(exc.reason, exc)
+                continue
+            except Exception as exc:  # a codec bug must not kill the receive thread
+                self.filter.reject("bus", exc)
+                continue
+            if msg is None:
+                continue
+            self._deliver(msg)
+            if type(msg) is Heartbeat and self.filter.peer_id is not None:
+                self._paired.set()
+
+    # ---- extras ----------------------------------------------------------------------------------
+    def wait_for_peer(self, timeout_s: float | None = None) -> bool:
+        """Block until a Heartbeat of the peer has been accepted (pairing). CAN has no subscriptions to
+        match, so the peer must be sending heartbeats meanwhile; keep sending yours while waiting."""
+        return self._paired.wait(timeout_s)
+
+    @property
+    def codec_stats(self) -> dict[str, int]:
+        return dict(self.codec.stats)
+
+
+def corrupt_frame(frame: can.Message, rng, n_bytes: int = 1) -> can.Message:
+    """A corrupted copy of a frame: flip bits in n_bytes data bytes, change the DLC, or change the id."""
+    data = bytearray(frame.data)
+    mode = rng.randrange(3)
+    arb = frame.arbitration_id
+    if mode == 0 and data:
+        for i in rng.sample(range(len(data)), min(n_bytes, len(data))):
+            data[i] ^= rng.randrange(1, 256)
+    elif mode == 1 or not data:
+        # Another valid length for the frame kind, so the bus accepts it and the receiver must catch it.
+        lengths = [n for n in ((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64) if frame.is_fd
+                               else range(9)) if n != len(data)]  # fmt: skip
+        n = rng.choice(lengths)
+        data = (data + bytes(64))[:n]
+    else:
+        arb = arb ^ (1 << rng.randrange(11))
+    return can.Message(arbitration_id=arb, data=bytes(data), is_extended_id=False, is_fd=frame.is_fd,
+                       bitrate_switch=frame.bitrate_switch, check=False)  # fmt: skip
