@@ -217,6 +217,7 @@ class Telemetry:
         self._stop = threading.Event()
         self._ready = threading.Event()
         self._closed = False
+        self._close_deadline = math.inf
         self._close_lock = threading.Lock()
         self._rec: Any = None
         self._thread: threading.Thread | None = None
@@ -352,6 +353,7 @@ class Telemetry:
             self._closed = True
         if self._thread is None:
             return
+        self._close_deadline = time.monotonic() + self.config.close_timeout_s
         self._stop.set()
         self._thread.join(self.config.close_timeout_s)
         if self._thread.is_alive():
@@ -425,7 +427,9 @@ class Telemetry:
             self._warn.warning("flush", "telemetry %s: flush failed: %s", self.process, exc)
 
     def _finish(self) -> None:
-        self._flush(timeout_s=self.config.close_timeout_s)
+        # Leave disconnect() some of close()'s budget: with an unreachable server it waits too.
+        remaining_s = self._close_deadline - time.monotonic()
+        self._flush(timeout_s=max(0.05, 0.5 * remaining_s))
         try:
             self._rec.disconnect()  # for save: writes the footer
         except Exception as exc:

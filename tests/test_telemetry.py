@@ -256,3 +256,24 @@ def test_config_is_validated() -> None:
     with pytest.raises(ValidationError):
         TelemetryConfig(sinks="save")  # extra key
     assert TelemetryConfig().path_for("plant") == Path("telemetry_plant.rrd")
+
+
+def test_unreachable_viewer_never_blocks_the_caller_and_close_is_bounded() -> None:
+    # Nothing listens on this port: rerun's connect/disconnect each wait seconds inside the worker.
+    cfg = TelemetryConfig(sink="connect", url=f"rerun+http://127.0.0.1:{free_port()}/proxy",
+                          recording_id="unreachable", queue_cycles=100, close_timeout_s=1.0)
+    tel = Telemetry(cfg, "controller")
+    worst_s = 0.0
+    for i in range(500):
+        t0 = time.perf_counter()
+        tel.log("controller/force", i * 1e-3, {"Fn_measured": float(i)})
+        worst_s = max(worst_s, time.perf_counter() - t0)
+    assert worst_s < 0.05  # generous; a blocking sender would stall for seconds
+    stats = tel.stats()
+    # Every call is accounted for; the worker is still importing/connecting, so most were dropped.
+    assert stats.drops.get("controller/force", 0) + stats.queue_len + stats.total_rows_sent == 500
+    assert stats.drops.get("controller/force", 0) >= 300
+    t0 = time.monotonic()
+    tel.close()
+    assert time.monotonic() - t0 < cfg.close_timeout_s + 1.0
+    assert tel.log("controller/force", 1.0, {"Fn_measured": 1.0}) is False  # closed: refused, no raise
