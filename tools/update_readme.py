@@ -1,0 +1,15 @@
+"""Regenerate the README's configuration reference between its markers (run after changing a config model)."""
+
+import re
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from tools.config_reference import table  # noqa: E402
+
+readme = Path(__file__).resolve().parent.parent / "README.md"
+text = readme.read_text()
+block = "<!-- CONFIG-REFERENCE -->\n" + table() + "\n<!-- /CONFIG-REFERENCE -->"
+text = re.sub(r"<!-- CONFIG-REFERENCE -->.*?(<!-- /CONFIG-REFERENCE -->|$)", lambda m: block, text, count=1,
+              flags=re.S) if "<!-- /CONFIG-REFERENCE -->" in text else text.replace("<!-- CONFIG-REFERENCE -->", block)
+readme.write_text(text)
