@@ -115,9 +115,7 @@ def decode(data: bytes) -> JointState | TorqueCommand | Heartbeat:
     if msg_type == MSG_JOINT_STATE:
         if body_end != _JS.size:
             raise DecodeError("length", f"JointState of {n} bytes")
-        (_, _, _, sender_id, seq, plant_t, send_t, q0, q1, qd0, qd1, f0, f1, flags, pass_index) = (
-            _JS.unpack_from(data)
-        )
+        (_, _, _, sender_id, seq, plant_t, send_t, q0, q1, qd0, qd1, f0, f1, flags, pass_index) = _JS.unpack_from(data)
         if not (
             _isfinite(q0) and _isfinite(q1) and _isfinite(qd0) and _isfinite(qd1)
             and _isfinite(f0) and _isfinite(f1)
@@ -136,17 +134,13 @@ def decode(data: bytes) -> JointState | TorqueCommand | Heartbeat:
     if msg_type == MSG_HEARTBEAT:
         if body_end < _HB.size:
             raise DecodeError("length", f"Heartbeat of {n} bytes")
-        (_, _, _, sender_id, seq, send_t, role, status, cycles, misses, max_consec, success) = (
-            _HB.unpack_from(data)
-        )
+        (_, _, _, sender_id, seq, send_t, role, status, cycles, misses, max_consec, success) = _HB.unpack_from(data)
         if not _isfinite(success):
             raise DecodeError("nonfinite", "Heartbeat.success_rate")
         extra: dict = {}
         if body_end > _HB.size:
             try:
-                extra = json.loads(
-                    bytes(data[_HB.size : body_end]).decode("utf-8"), parse_constant=_nonfinite_to_none
-                )
+                extra = json.loads(bytes(data[_HB.size : body_end]).decode("utf-8"), parse_constant=_nonfinite_to_none)
             except (UnicodeDecodeError, ValueError, RecursionError) as exc:
                 raise DecodeError("type", f"Heartbeat extra: {exc}") from None
             if not isinstance(extra, dict):

@@ -34,9 +34,7 @@ class FaultConfig(BaseModel):
 
     drop_pct: float = Field(default=0.0, ge=0.0, le=100.0, description="chance an item is dropped, percent")
     delay_s: float = Field(default=0.0, ge=0.0, le=10.0, description="fixed delay added to every item, s")
-    jitter_s: float = Field(
-        default=0.0, ge=0.0, le=10.0, description="extra uniform random delay 0..jitter_s, s"
-    )
+    jitter_s: float = Field(default=0.0, ge=0.0, le=10.0, description="extra uniform random delay 0..jitter_s, s")
     duplicate_pct: float = Field(default=0.0, ge=0.0, le=100.0, description="chance an item is sent twice, %")
     reorder_pct: float = Field(
         default=0.0, ge=0.0, le=100.0, description="chance an item swaps place with the next one, percent"

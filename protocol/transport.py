@@ -216,14 +216,17 @@ class Transport(ABC):
         if faults is not None and faults.enabled:
             self._faults = FaultInjector(faults, clock=clock, corrupt=self._corrupt_item)
             if faults.needs_timer:
-                self._pump = threading.Thread(
-                    target=self._pump_loop, name=f"{name or role}-faults", daemon=True
-                )
+                self._pump = threading.Thread(target=self._pump_loop, name=f"{name or role}-faults", daemon=True)
                 self._pump.start()
 
     @property
     def rejects(self) -> dict[str, int]:
         return self.filter.rejects
+
+    @property
+    def peer_id(self) -> int | None:
+        """sender_id of the paired peer (configured or learned from its first Heartbeat), else None."""
+        return self.filter.peer_id
 
     @property
     def fault_stats(self) -> dict[str, int] | None:

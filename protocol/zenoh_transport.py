@@ -5,7 +5,13 @@ controller connects to it; multicast scouting and gossip are always off (nothing
 link is explicit). Control-path publishers (state, command) use express=True, CongestionControl.DROP
 and Priority.REAL_TIME: a stalled peer must never stall the sender's loop (with BLOCK a stalled
 subscriber blocked put() for 5 s), and a late sample is worth less than the next one.
-Heartbeats use Priority.DATA so they never compete with the control path.
+Heartbeats use Priority.DATA: they are not on the real-time path.
+
+Ordering across keys is not guaranteed: the two subscriptions deliver on Zenoh's threads, and a
+command sent right after the controller's first heartbeat can reach the plant's queue before it
+(seen here in ~1 of 10 tries, with the same QoS on both keys too), to be rejected as "sender" since
+the plant is not paired yet. So pair first: the plant starts streaming states only once
+`transport.peer_id` is set (its controller's heartbeat arrived); the controller only commands in reply.
 
 Samples published before the peer's subscriber exists are lost: call wait_for_peer() before the
 first real-time exchange.
@@ -65,9 +71,7 @@ class ZenohConfig(BaseModel):
         description="fail open() if a connect endpoint is unreachable (else retry in background)",
     )
     tls_root_ca_path: str | None = Field(default=None, description="PEM CA that signed the listener's cert")
-    tls_cert_path: str | None = Field(
-        default=None, description="PEM certificate of this side (listener; mTLS)"
-    )
+    tls_cert_path: str | None = Field(default=None, description="PEM certificate of this side (listener; mTLS)")
     tls_key_path: str | None = Field(default=None, description="PEM private key matching tls_cert_path")
     tls_mtls: bool = Field(default=False, description="require and present client certificates (mutual TLS)")
     json5_overrides: dict[str, Any] = Field(
@@ -177,10 +181,11 @@ class ZenohTransport(Transport):
             self.session.close()
             raise
         self._control_type = JointState if role == "plant" else TorqueCommand
+        # Peer present = its subscribers for BOTH our keys exist (declarations may arrive one by one).
+        self._publishers = (self._control_pub, self._heartbeat_pub)
         self._matched = threading.Event()
-        self._matching_listener = self._control_pub.declare_matching_listener(self._on_matching)
-        if self._control_pub.matching_status.matching:
-            self._matched.set()
+        self._matching_listeners = [p.declare_matching_listener(self._on_matching) for p in self._publishers]
+        self._on_matching(None)
 
     # ---- Transport hooks ---------------------------------------------------------------------------
     def _encode(self, msg: Message) -> tuple[Any, bytes]:
@@ -217,15 +222,19 @@ class ZenohTransport(Transport):
             return
         self._deliver(payload)
 
-    def _on_matching(self, status: zenoh.MatchingStatus) -> None:
-        if status.matching:
+    def _on_matching(self, _status: zenoh.MatchingStatus | None) -> None:
+        if self._all_matched():
             self._matched.set()
         else:
             self._matched.clear()
 
+    def _all_matched(self) -> bool:
+        # zenoh 1.10 returns a MatchingStatus object here (its stub says bool): use .matching.
+        return all(p.matching_status.matching for p in self._publishers)
+
     # ---- extras ----------------------------------------------------------------------------------
     def wait_for_peer(self, timeout_s: float | None = None) -> bool:
-        """Block until the peer's subscriber for our control-path key exists (Zenoh matching status).
+        """Block until the peer's subscribers for our control and heartbeat keys exist (matching status).
 
         Returns False on timeout. Both sides should call it: each side's own publisher must match.
         """
@@ -235,8 +244,7 @@ class ZenohTransport(Transport):
             # The listener is the fast path; polling the status guards against a missed notification.
             if self._matched.wait(min(0.05, max(0.0, deadline - time.monotonic()))):
                 return True
-            # zenoh 1.10 returns a MatchingStatus object here (its stub says bool): use .matching.
-            if self._control_pub.matching_status.matching:
+            if self._all_matched():
                 self._matched.set()
                 return True
             if time.monotonic() >= deadline:

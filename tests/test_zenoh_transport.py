@@ -78,24 +78,18 @@ def test_state_and_command_exchange(endpoint, closing):
     plant, ctrl = open_pair(endpoint, closing)
     handshake(plant, ctrl)
     for seq in range(1, 21):
-        sent = JointState(
-            PLANT_ID, seq, seq * 1000, time.monotonic_ns(), (0.1 * seq, -0.2), (0.0, 1.0), (5.0, -3.0)
-        )
+        sent = JointState(PLANT_ID, seq, seq * 1000, time.monotonic_ns(), (0.1 * seq, -0.2), (0.0, 1.0), (5.0, -3.0))
         plant.send(sent)
         got = ctrl.recv(3.0)
         assert got == sent
-        ctrl.send(
-            TorqueCommand(CTRL_ID, seq, got.seq, got.send_time_ns, time.monotonic_ns(), (1.5, -seq * 0.5))
-        )
+        ctrl.send(TorqueCommand(CTRL_ID, seq, got.seq, got.send_time_ns, time.monotonic_ns(), (1.5, -seq * 0.5)))
         cmd = plant.recv(3.0)
         assert isinstance(cmd, TorqueCommand)
-        assert (
-            cmd.state_seq == seq and cmd.state_send_time_ns == sent.send_time_ns and cmd.tau[1] == -seq * 0.5
-        )
+        assert cmd.state_seq == seq and cmd.state_send_time_ns == sent.send_time_ns and cmd.tau[1] == -seq * 0.5
     assert plant.sent == 21 and ctrl.received == 21
     assert ctrl.sent == 21 and plant.received == 21
     assert plant.rejects == {} and ctrl.rejects == {}
-    assert ctrl.filter.peer_id == PLANT_ID and plant.filter.peer_id == CTRL_ID
+    assert ctrl.peer_id == PLANT_ID and plant.peer_id == CTRL_ID
 
 
 def test_second_controller_rejected_and_counted(endpoint, closing):
@@ -210,9 +204,7 @@ def acl_pair(tmp_path, endpoint, closing, acl: bool):
     plant_cfg = ZenohConfig(
         base_config_path=str(REPO / "configs" / "zenoh" / ("plant-acl.json5" if acl else "plant.json5")),
         listen_endpoints=[endpoint],
-        json5_overrides={
-            "transport/auth/usrpwd": {"user": "plant", "password": "pw-p", "dictionary_file": str(creds)}
-        },
+        json5_overrides={"transport/auth/usrpwd": {"user": "plant", "password": "pw-p", "dictionary_file": str(creds)}},
     )
     plant = ZenohTransport("plant", plant_cfg)
     closing(plant)
