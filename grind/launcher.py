@@ -199,7 +199,11 @@ def cmd_up(args) -> int:
         for c in children:
             c.close()
         if viewer is not None:
-            viewer.terminate()
+            # the rerun entry point is a wrapper around the real binary: stop the whole process group
+            try:
+                os.killpg(viewer.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
     codes = {c.role: c.proc.returncode for c in children}
 
     rrds = [out / f"telemetry_{r}.rrd" for r in ("plant", "controller")]
