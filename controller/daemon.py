@@ -1,0 +1,650 @@
+"""The controller as a live process: a thin imperative shell around controller.law.HybridForceLaw.
+
+Clock `plant` (default): block on recv for the next JointState (drained to the newest if several are
+queued; the skipped ones are misses), compute `law(state, period)` and send the TorqueCommand at once
+(state_seq and the state's send time echoed, CMD_KN_ACTIVE when eq. 16's branch is on).
+Clock `controller`: a FixedRateTimer (absolute deadlines, sleep then spin) wakes the loop; it drains to
+the newest state, records its age and the wake-up lateness, and computes on it if it is new.
+
+Either way the law never runs on a state older than safety.max_state_age_s (send_time_ns against
+time.monotonic_ns(): both processes on one host); such a state is a miss. Per cycle the deadline
+monitor (hil_core.timing) records state_age_us, compute_us (receipt or wake-up -> command sent),
+state_to_command_us (state sent -> command sent), period_us and, controller clock, lateness_us.
+
+Safe stop (status and exit code 3): consecutive misses longer than safety.consecutive_miss_limit_s, a
+measured Fn above the hard limit: `law.begin_retract` for safety.retract_time_s (commands flagged
+CMD_SAFE_STOP), then a CMD_FINAL command. A plant state with FLAG_FAULT: the plant ignores commands
+now, so the controller sends CMD_FINAL at once and stops. SIGTERM/SIGINT: the same retract, then
+CMD_FINAL, exit 130. Peer lost (no state for plant.watchdog_s, or the plant announced it is
+stopping): exit 4. Every run writes metrics.json (same keys as `grind sim` plus timing, transport),
+timeseries.csv, and on a trip flight_recorder_controller.csv (last 2 s).
+
+The controller has no access to the true workpiece: s_mm and the cut profile are estimated from its
+own nominal model (estimate_cut): a part sample the tool point crossed is cut down to the tool.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from controller.law import HybridForceLaw, RobotState
+from hil_core.config import Config, ConfigError, resolved_dict
+from hil_core.flight_recorder import FlightRecorder
+from hil_core.metrics import run_metrics
+from hil_core.rt import RtError, RtReport, apply_rt
+from hil_core.scenario import Timeline
+from hil_core.scheduler import FixedRateTimer
+from hil_core.sdnotify import SdNotifier, Watchdog, watchdog_period_s
+from hil_core.timing import DeadlineMonitor
+from hil_core.workpiece import Workpiece
+from protocol.messages import (
+    CMD_FINAL,
+    CMD_KN_ACTIVE,
+    CMD_SAFE_STOP,
+    FLAG_DONE,
+    FLAG_FAULT,
+    FLAG_HELD_LAST,
+    ROLE_CONTROLLER,
+    STATUS_FAULT,
+    STATUS_OK,
+    STATUS_RUNNING,
+    STATUS_STOPPING,
+    Heartbeat,
+    JointState,
+    TorqueCommand,
+)
+
+log = logging.getLogger("controller")
+
+EXIT_OK, EXIT_FAULT, EXIT_PEER_LOST, EXIT_INTERRUPTED = 0, 3, 4, 130
+
+TIMESERIES_COLUMNS = (
+    "t", "pass_index", "q1", "q2", "qd1", "qd2", "x", "y", "s_mm", "Fn", "Fn_peak", "Fn_measured", "kn",
+    "tau1", "tau2", "tau_p1", "tau_p2", "tau_bar1", "tau_bar2", "tau_hat1", "tau_hat2", "error_normal_m",
+    "tool_height_mm", "state_seq", "state_age_us", "state_to_command_us", "plant_flags",
+)
+RECORDER_COLUMNS = (
+    "t_s", "state_seq", "q1", "q2", "qd1", "qd2", "Fx", "Fy", "plant_flags", "state_age_us", "cmd_seq", "tau1",
+    "tau2", "kn", "cmd_flags", "state_to_command_us",
+)
+HEARTBEAT_PERIOD_S = 0.1
+FINAL_HEARTBEAT_WAIT_S = 0.5  # after the scenario: wait this long for the plant's final stats
+
+
+def estimate_cut(s_grid: np.ndarray, before: np.ndarray, s_mm: np.ndarray, tool_height_mm: np.ndarray) -> np.ndarray:
+    """The profile after a pass, estimated from the tool's track: every grid sample inside the scanned
+    range is cut down to the tool height there (linear interpolation between recorded cycles)."""
+    after = np.array(before, dtype=float)
+    ok = np.isfinite(s_mm) & np.isfinite(tool_height_mm)
+    s, h = s_mm[ok], tool_height_mm[ok]
+    if len(s) < 2:
+        return after
+    order = np.argsort(s, kind="stable")
+    s, h = s[order], h[order]
+    inside = (s_grid >= s[0]) & (s_grid <= s[-1])
+    after[inside] = np.minimum(after[inside], np.interp(s_grid[inside], s, h))
+    return after
+
+
+def _zenoh_config_for_controller(zc):
+    """One config file serves both sides: the controller dials connect_endpoints, by default the plant's
+    listen endpoints (default tcp/127.0.0.1:7447), and listens nowhere."""
+    connect = zc.connect_endpoints
+    if connect is None:
+        connect = zc.endpoints_for("plant")[0]
+    return zc.model_copy(update={"listen_endpoints": [], "connect_endpoints": list(connect)})
+
+
+def open_transport(cfg: Config):
+    """The controller's end of the configured transport (states accepted only from the paired plant)."""
+    t = cfg.transport
+    peer = t.inbound.peer_sender_id or t.plant_sender_id
+    inbound = t.inbound.model_copy(update={"peer_sender_id": peer})
+    faults = t.faults if t.faults.enabled else None
+    if t.kind == "zenoh":
+        from protocol.zenoh_transport import ZenohTransport
+
+        return ZenohTransport("controller", _zenoh_config_for_controller(t.zenoh), inbound, faults,
+                              name="controller")
+    from protocol.can_transport import CanConfig, CanTransport
+
+    try:
+        can_cfg = CanConfig.model_validate(t.can)
+    except Exception as e:
+        raise ConfigError("transport.can", str(e).splitlines()[-1]) from None
+    return CanTransport("controller", can_cfg, inbound, faults, name="controller")
+
+
+def io_threads_fifo(rt) -> str:
+    """Put the process under SCHED_FIFO (rt.priority - 30) BEFORE the transport starts its threads, so
+    they inherit it (as the systemd units do with CPUSchedulingPolicy=fifo): a receive thread left at
+    SCHED_OTHER was seen starved for 150 ms on a loaded 2-vCPU VM. apply_rt then raises the loop thread."""
+    if not rt.sched_fifo:
+        return "io threads inherited"
+    prio = max(1, rt.priority - 30)
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_FIFO or os.sched_getparam(0).sched_priority < prio:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    except (OSError, AttributeError) as e:
+        return f"io threads SCHED_OTHER ({e})"
+    return f"io threads FIFO {prio}"
+
+
+class ControllerDaemon:
+    """One run of the live controller. `run()` returns the exit code; outputs are written whatever happens."""
+
+    def __init__(self, cfg: Config, out_dir: Path, telemetry=None, notifier: SdNotifier | None = None):
+        self.cfg = cfg
+        self.out = Path(out_dir)
+        self.tel = telemetry
+        self.notifier = notifier or SdNotifier()
+        self.watchdog = Watchdog(self.notifier, watchdog_period_s())
+        self.stop_requested: str | None = None
+        self.Ts = cfg.control.period_s
+        self.law = HybridForceLaw.from_config(cfg)
+        self.arm = cfg.nominal_arm().params()
+        self.timeline = Timeline.from_config(cfg)
+        self.clock_mode = cfg.transport.clock
+        self.max_age_ns = int(cfg.safety.max_state_age_s * 1e9)
+        self.peer_lost_ns = int(cfg.plant.watchdog_s * 1e9)
+        self.hard_limit = cfg.hard_force_limit_N
+        self.tau_max = min(cfg.nominal_arm().tau_max_Nm, cfg.transport.inbound.tau_max_Nm)
+        budgets = dict(cfg.timing.budgets_us)
+        budgets.pop("kn_switch_us", None)  # measured on the plant side
+        # the command must be out before the plant's next cycle starts
+        budgets.setdefault("state_to_command_us", self.Ts * 1e6)
+        tcfg = cfg.timing.model_copy(update={"budgets_us": budgets,
+                                             "consecutive_miss_limit_s": cfg.safety.consecutive_miss_limit_s})
+        self.mon = DeadlineMonitor(tcfg)
+        self.recorder = FlightRecorder(RECORDER_COLUMNS, capacity_cycles=int(2.5 / self.Ts) + 10)
+        n_cycles = int(round(self.timeline.total_s / self.Ts))
+        self.rows = np.full((n_cycles + 16, len(TIMESERIES_COLUMNS)), np.nan)
+        self.n_rows = 0
+        self.rows_dropped = 0
+        self.last_row_t_ns = -1
+        # the nominal geometry of the scan (as PlantModel, from the controller's own config)
+        w = cfg.workpiece
+        self.frame = w.surface.frame()
+        self.px, self.py = w.surface.point_m
+        d = cfg.control.desired
+        self.s_origin_mm = ((d.x_m - self.px) * self.frame.tx + (d.y_m - self.py) * self.frame.ty) * 1e3
+        self.part_feed = w.feed == "workpiece"
+        self.transport = None
+        self.io_threads = "io threads inherited"
+        self.rt_report: RtReport | None = None
+        self.status = "ok"
+        self.exit_code = EXIT_OK
+        self.cmd_seq = 0
+        self.hb_seq = 0
+        self.last_state_seq: int | None = None
+        self.last_state_rx_ns = 0
+        self.last_rx_ns = 0
+        self.plant_final: dict | None = None
+        self.plant_status_text = ""
+        self.safe_stop: str | None = None  # reason of a safe stop in progress
+        self.safe_stop_t = 0.0
+        self.safe_stop_code = EXIT_FAULT
+        self.done = False
+        self.counts = {"commands_sent": 0, "stale_states": 0, "skipped_states": 0, "plant_held_last": 0,
+                       "fault_states": 0}
+        self.wall0 = time.perf_counter()
+        self.wall_loop_s = 0.0
+        self.t_first = None
+        self.t_last = 0.0
+
+    # ---- messaging --------------------------------------------------------------------------------
+    def _send_heartbeat(self, status: int, extra: dict | None = None) -> None:
+        m = self.mon
+        hb = Heartbeat(self.cfg.transport.controller_sender_id, self.hb_seq, time.monotonic_ns(),
+                       ROLE_CONTROLLER, status, cycles=m.cycles, misses=m.misses,
+                       max_consecutive_misses=m.max_consecutive_misses, success_rate=m.success_rate,
+                       extra=extra or {"status": self.safe_stop or self.status})
+        self.hb_seq += 1
+        try:
+            self.transport.send(hb)
+        except Exception as e:
+            log.debug("heartbeat send failed: %s", e)
+
+    def _on_heartbeat(self, hb: Heartbeat) -> None:
+        extra = hb.extra or {}
+        if extra.get("status"):
+            self.plant_status_text = str(extra["status"])
+        if extra.get("final"):
+            self.plant_final = extra
+        if hb.status == STATUS_STOPPING and not self.done and self.safe_stop is None:
+            self._end(f"peer lost: the plant is stopping ({self.plant_status_text or 'no reason given'})",
+                      EXIT_PEER_LOST)
+
+    def _end(self, status: str, code: int) -> None:
+        if self.status == "ok":
+            self.status, self.exit_code = status, code
+
+    def _begin_safe_stop(self, reason: str, t: float, code: int = EXIT_FAULT) -> None:
+        if self.safe_stop is not None:
+            return
+        self.safe_stop = reason
+        self.safe_stop_t = t
+        self.safe_stop_code = code
+        self.law.begin_retract(t, self.cfg.safety.retract_mm * 1e-3, self.cfg.safety.retract_time_s)
+        log.warning("safe stop at t=%.4f s: %s", t, reason)
+
+    # ---- one state ----------------------------------------------------------------------------------
+    def _process(self, st: JointState, rx_ns: int, lateness_us: float | None, period_us: float | None) -> bool:
+        """Compute and send the answer to one state. Returns True when the run is over."""
+        t = st.plant_time_ns * 1e-9
+        if st.flags & FLAG_DONE:
+            self._send(st, (0.0, 0.0), 0.0, CMD_FINAL)
+            self.done = True
+            return True
+        if st.flags & FLAG_FAULT:
+            self.counts["fault_states"] += 1
+            self._send(st, (0.0, 0.0), 0.0, CMD_FINAL | CMD_SAFE_STOP)
+            self._end(f"fault: the plant tripped ({self.plant_status_text or 'FLAG_FAULT'})", EXIT_FAULT)
+            return True
+        if st.flags & FLAG_HELD_LAST:
+            self.counts["plant_held_last"] += 1
+        if self.stop_requested is not None and self.safe_stop is None:
+            self._begin_safe_stop(f"interrupted ({self.stop_requested})", t, EXIT_INTERRUPTED)
+        age_ns = rx_ns - st.send_time_ns
+        vals = {"state_age_us": age_ns * 1e-3}
+        if lateness_us is not None:
+            vals["lateness_us"] = lateness_us
+        if period_us is not None:
+            vals["period_us"] = period_us
+        if age_ns > self.max_age_ns:
+            # never compute on an old state: a miss, the plant holds / substitutes
+            self.counts["stale_states"] += 1
+            miss = self.mon.cycle(missed=True, **vals)
+            self.watchdog.feed(not miss)
+            return self._check_trip(t)
+        fx, fy = st.force_N
+        out = self.law(RobotState(t, st.q[0], st.q[1], st.qdot[0], st.qdot[1], fx, fy), self.Ts)
+        flags = CMD_KN_ACTIVE if out.kn > 0.0 else 0
+        final = False
+        if self.safe_stop is not None:
+            flags |= CMD_SAFE_STOP
+            if t - self.safe_stop_t >= self.cfg.safety.retract_time_s:
+                flags |= CMD_FINAL
+                final = True
+        tm = self.tau_max
+        tau = (min(max(out.tau1, -tm), tm), min(max(out.tau2, -tm), tm))
+        if not (math.isfinite(tau[0]) and math.isfinite(tau[1])):
+            # the law never should; if it does, stop rather than send garbage (the plant would reject it)
+            self._send(st, (0.0, 0.0), 0.0, CMD_FINAL | CMD_SAFE_STOP)
+            self._end(f"fault: non-finite torque from the law at t={t:.4f} s", EXIT_FAULT)
+            return True
+        send_ns = self._send(st, tau, out.kn, flags, vals["state_age_us"])
+        vals["compute_us"] = (send_ns - rx_ns) * 1e-3
+        s2c_us = (send_ns - st.send_time_ns) * 1e-3
+        vals["state_to_command_us"] = s2c_us
+        miss = self.mon.cycle(**vals)
+        self.watchdog.feed(not miss)
+        self._record(st, t, out, tau, vals["state_age_us"], s2c_us, flags)
+        if final:
+            self._end(("fault: " if self.safe_stop_code == EXIT_FAULT else "") + self.safe_stop,
+                      self.safe_stop_code)
+            return True
+        if out.Fn > self.hard_limit and self.safe_stop is None:
+            self._begin_safe_stop(f"hard force limit: measured Fn {out.Fn:.1f} N > {self.hard_limit:g} N "
+                                  f"at t={t:.4f} s", t)
+        return self._check_trip(t)
+
+    def _check_trip(self, t: float) -> bool:
+        if self.safe_stop is None and self.mon.trip_due(self.Ts):
+            self._begin_safe_stop(f"{self.mon.consecutive_misses} consecutive misses "
+                                  f"(> safety.consecutive_miss_limit_s = {self.cfg.safety.consecutive_miss_limit_s:g}"
+                                  f" s) at t={t:.4f} s", t)
+        return False
+
+    def _send(self, st: JointState, tau, kn: float, flags: int, age_us: float = math.nan) -> int:
+        now = time.monotonic_ns()
+        cmd = TorqueCommand(self.cfg.transport.controller_sender_id, self.cmd_seq, st.seq, st.send_time_ns, now,
+                            tau, kn, flags)
+        self.cmd_seq += 1
+        self.transport.send(cmd)
+        self.counts["commands_sent"] += 1
+        self.recorder.append((st.plant_time_ns * 1e-9, st.seq, st.q[0], st.q[1], st.qdot[0], st.qdot[1],
+                              st.force_N[0], st.force_N[1], st.flags, age_us, cmd.seq, tau[0], tau[1], kn, flags,
+                              (now - st.send_time_ns) * 1e-3))
+        return now
+
+    def _record(self, st: JointState, t: float, out, tau, age_us: float, s2c_us: float, flags: int) -> None:
+        x, y = out.x, out.y
+        f = self.frame
+        s_mm = ((x - self.px) * f.tx + (y - self.py) * f.ty) * 1e3 - self.s_origin_mm
+        s_mm += self.timeline.scan_mm(t) if self.part_feed else -self.timeline.lead_mm
+        h_tool = -((x - self.px) * f.nx + (y - self.py) * f.ny) * 1e3
+        row = (t, st.pass_index, st.q[0], st.q[1], st.qdot[0], st.qdot[1], x, y, s_mm, out.Fn, out.Fn, out.Fn,
+               out.kn, tau[0], tau[1], out.tau_p[0], out.tau_p[1], out.tau_bar[0], out.tau_bar[1], out.tau_hat[0],
+               out.tau_hat[1], out.error_normal_m, h_tool, st.seq, age_us, s2c_us, st.flags)
+        if st.plant_time_ns == self.last_row_t_ns and self.n_rows:
+            self.rows[self.n_rows - 1] = row  # a re-sent sample (start-up): keep the newest answer
+        elif self.n_rows < len(self.rows):
+            self.rows[self.n_rows] = row
+            self.n_rows += 1
+        else:
+            self.rows_dropped += 1
+        self.last_row_t_ns = st.plant_time_ns
+        if self.t_first is None:
+            self.t_first = t
+        self.t_last = t
+        tel = self.tel
+        if tel is not None:
+            tel.log("controller/force", t, {"Fn_measured": out.Fn, "F_nmax": self.law.F_nmax})
+            tel.log("controller", t, {"kn": out.kn})
+            tel.log("controller/error", t, {"normal_mm": out.error_normal_m * 1e3})
+            tel.log("controller/tool", t, {"desired_x": out.x_d, "actual_x": x})
+            tel.log("controller/tau_p", t, out.tau_p)
+            tel.log("controller/tau_bar", t, out.tau_bar)
+            tel.log("controller/tau_hat", t, out.tau_hat)
+            tel.log("controller/timing", t, {"state_age_us": age_us, "state_to_command_us": s2c_us})
+
+    # ---- start-up -----------------------------------------------------------------------------------
+    def _open(self) -> bool:
+        """Open the transport, retrying until ready_timeout_s (the plant may not listen yet)."""
+        deadline = time.monotonic() + self.cfg.transport.ready_timeout_s
+        last_err = None
+        while self.stop_requested is None:
+            try:
+                self.transport = open_transport(self.cfg)
+                return True
+            except ConfigError:
+                raise
+            except Exception as e:  # zenoh: the plant's endpoint is not listening yet
+                last_err = e
+            if time.monotonic() > deadline:
+                break
+            time.sleep(0.2)
+        if self.stop_requested is not None:
+            self._end(f"interrupted ({self.stop_requested})", EXIT_INTERRUPTED)
+        else:
+            self._end(f"peer lost: cannot reach the plant within transport.ready_timeout_s = "
+                      f"{self.cfg.transport.ready_timeout_s:g} s ({last_err})", EXIT_PEER_LOST)
+        return False
+
+    def _handshake(self) -> bool:
+        """Our command publisher matched, then heartbeats until the plant's heartbeat arrives."""
+        deadline = time.monotonic() + self.cfg.transport.ready_timeout_s
+        while self.stop_requested is None and not self.transport.wait_for_peer(0.05):
+            if time.monotonic() > deadline:
+                self._end("peer lost: the plant's command subscriber did not appear within "
+                          f"transport.ready_timeout_s = {self.cfg.transport.ready_timeout_s:g} s", EXIT_PEER_LOST)
+                return False
+        next_hb = 0.0
+        while self.stop_requested is None:
+            now = time.monotonic()
+            if now >= next_hb:
+                self._send_heartbeat(STATUS_OK)
+                next_hb = now + 0.05
+            msg = self.transport.recv(0.02)
+            if type(msg) is Heartbeat:
+                self._on_heartbeat(msg)
+                self.last_state_rx_ns = time.monotonic_ns()  # the peer-lost clock starts now
+                return True
+            if type(msg) is JointState:  # its heartbeat was lost but it is publishing: good enough
+                self.pending_state = msg
+                self.last_state_rx_ns = time.monotonic_ns()
+                return True
+            if now > deadline:
+                self._end("peer lost: no plant heartbeat within transport.ready_timeout_s = "
+                          f"{self.cfg.transport.ready_timeout_s:g} s", EXIT_PEER_LOST)
+                return False
+        self._end(f"interrupted ({self.stop_requested})", EXIT_INTERRUPTED)
+        return False
+
+    # ---- loops --------------------------------------------------------------------------------------
+    def _drain_newest(self, first=None):
+        """(newest JointState among first + the queue, number of states passed over)."""
+        newest = first
+        skipped = 0
+        recv = self.transport.recv
+        while True:
+            msg = recv(0.0)
+            if msg is None:
+                return newest, skipped
+            if type(msg) is JointState:
+                if newest is not None:
+                    skipped += 1
+                newest = msg
+            elif type(msg) is Heartbeat:
+                self._on_heartbeat(msg)
+
+    def _loop_plant_clock(self) -> None:
+        recv = self.transport.recv
+        first_wait_ns = int(self.cfg.transport.ready_timeout_s * 1e9)
+        next_hb = time.monotonic() + HEARTBEAT_PERIOD_S
+        prev_rx = None
+        pending = getattr(self, "pending_state", None)
+        grace_s = 2.0 * self.Ts + 0.001
+        while True:
+            if self.status != "ok":
+                return
+            if pending is not None:
+                msg, pending = pending, None
+            else:
+                limit = self.peer_lost_ns if self.last_state_seq is not None else first_wait_ns
+                remaining = self.last_state_rx_ns + limit - time.monotonic_ns()
+                # always listen a little before judging: after a stall of this process (or of the whole
+                # VM) the queue or the next cycle's state shows whether the plant is still there
+                msg = recv(min(max(remaining * 1e-9, grace_s), HEARTBEAT_PERIOD_S))
+                if msg is None and remaining <= 0:
+                    self._peer_lost()
+                    return
+            now = time.monotonic()
+            if now >= next_hb:
+                next_hb = now + HEARTBEAT_PERIOD_S
+                self._send_heartbeat(STATUS_FAULT if self.safe_stop else STATUS_RUNNING)
+                self.watchdog.tick()
+            if msg is None:
+                if self.stop_requested is not None and self.last_state_seq is None:
+                    self._end(f"interrupted ({self.stop_requested})", EXIT_INTERRUPTED)
+                    return
+                continue
+            if type(msg) is Heartbeat:
+                self._on_heartbeat(msg)
+                continue
+            if type(msg) is not JointState:
+                continue
+            st, skipped = self._drain_newest(msg)
+            rx_ns = time.monotonic_ns()
+            self.last_state_rx_ns = rx_ns
+            # states never answered (lost on the way, or passed over because we were late) are misses
+            gap = skipped if self.last_state_seq is None else st.seq - self.last_state_seq - 1
+            self.counts["skipped_states"] += max(gap, 0)
+            for _ in range(min(max(gap, 0), 10_000)):
+                self.mon.cycle(missed=True)
+            self.last_state_seq = st.seq
+            period_us = (rx_ns - prev_rx) * 1e-3 if prev_rx is not None else None
+            prev_rx = rx_ns
+            if self._process(st, rx_ns, None, period_us):
+                return
+
+    def _loop_controller_clock(self) -> None:
+        timer = FixedRateTimer(self.Ts)
+        first_wait_ns = int(self.cfg.transport.ready_timeout_s * 1e9)
+        next_hb = time.monotonic() + HEARTBEAT_PERIOD_S
+        pending = getattr(self, "pending_state", None)
+        last_wake = None
+        empty_overdue = 0
+        timer.start()
+        while self.status == "ok":
+            tick = timer.wait()
+            wake_ns = tick.deadline_ns + tick.lateness_ns
+            lateness_us = tick.lateness_ns * 1e-3
+            period_us = (wake_ns - last_wake) * 1e-3 if last_wake is not None else None
+            last_wake = wake_ns
+            st, skipped = self._drain_newest(pending)
+            pending = None
+            now = time.monotonic()
+            if now >= next_hb:
+                next_hb = now + HEARTBEAT_PERIOD_S
+                self._send_heartbeat(STATUS_FAULT if self.safe_stop else STATUS_RUNNING)
+                self.watchdog.tick()
+            if self.status != "ok":
+                return
+            if st is not None and self.last_state_seq is not None and st.seq <= self.last_state_seq:
+                st = None
+            if st is None:
+                started = self.last_state_seq is not None
+                limit = self.peer_lost_ns if started else first_wait_ns
+                overdue = time.monotonic_ns() - self.last_state_rx_ns > limit
+                # two empty ticks past the limit: one late tick after a stall of our own is not a verdict
+                empty_overdue = empty_overdue + 1 if overdue else 0
+                if empty_overdue >= 2:
+                    self._peer_lost()
+                    return
+                if started:
+                    # no new state this tick: a miss (the plant holds its last torque for one cycle)
+                    miss = self.mon.cycle(missed=True, lateness_us=lateness_us)
+                    self.watchdog.feed(not miss)
+                    self._check_trip(self.t_last)
+                elif self.stop_requested is not None:
+                    self._end(f"interrupted ({self.stop_requested})", EXIT_INTERRUPTED)
+                    return
+                continue
+            empty_overdue = 0
+            self.counts["skipped_states"] += skipped
+            self.last_state_rx_ns = time.monotonic_ns()
+            self.last_state_seq = st.seq
+            if self._process(st, wake_ns, lateness_us, period_us):
+                return
+
+    def _peer_lost(self) -> None:
+        waited = (time.monotonic_ns() - self.last_state_rx_ns) * 1e-6
+        if self.last_state_seq is None:
+            self._end(f"peer lost: no state from the plant within {waited:.0f} ms of the handshake", EXIT_PEER_LOST)
+        else:
+            self._end(f"peer lost: no state from the plant for {waited:.0f} ms (plant.watchdog_s = "
+                      f"{self.cfg.plant.watchdog_s:g} s) after t={self.t_last:.4f} s", EXIT_PEER_LOST)
+
+    def _wait_plant_final(self) -> None:
+        deadline = time.monotonic() + FINAL_HEARTBEAT_WAIT_S
+        while self.plant_final is None and time.monotonic() < deadline:
+            msg = self.transport.recv(0.02)
+            if type(msg) is Heartbeat:
+                self._on_heartbeat(msg)
+
+    # ---- run ------------------------------------------------------------------------------------
+    def start_line(self) -> str:
+        t = self.cfg.transport
+        if t.kind == "zenoh":
+            zc = _zenoh_config_for_controller(t.zenoh)
+            where = f"zenoh {zc.mode} connect {zc.connect_endpoints}"
+        else:
+            where = f"can {t.can.get('interface', 'socketcan')}:{t.can.get('channel', 'vcan0')}"
+        rt = self.rt_report.line() if self.rt_report else "rt: not applied"
+        return (f"start {self.cfg.scenario.name} at {1.0 / self.Ts:g} Hz, transport {where}, "
+                f"clock {self.clock_mode}, {rt}, {self.io_threads}")
+
+    def summary_line(self) -> str:
+        s = self.mon.summary()
+        q = s["quantities"].get("state_to_command_us", {})
+        p999 = q.get("p999")
+        return (f"stop, {s['cycles']} cycles, {s['misses']} misses "
+                f"(max run {s['max_consecutive_misses']}), state->command p99.9 "
+                f"{p999 if p999 is not None else '-'} us, status {self.status}")
+
+    def run(self) -> int:
+        try:
+            self.io_threads = io_threads_fifo(self.cfg.rt)
+            if not self._open():
+                return self.exit_code
+            try:
+                self.rt_report = apply_rt(self.cfg.rt)
+            except RtError as e:
+                self.rt_report = e.report
+                log.error("%s", self.start_line())
+                self._end(f"fault: rt.strict: {e}", EXIT_FAULT)
+                return self.exit_code
+            log.info("%s", self.start_line())
+            if self._handshake():
+                self.notifier.ready(f"controller ready: {self.cfg.scenario.name}")
+                wall_loop0 = time.perf_counter()
+                if self.clock_mode == "plant":
+                    self._loop_plant_clock()
+                else:
+                    self._loop_controller_clock()
+                self.wall_loop_s = time.perf_counter() - wall_loop0
+                if self.done:
+                    self._wait_plant_final()
+            return self.exit_code
+        finally:
+            self.notifier.stopping(f"controller: {self.status}")
+            if self.transport is not None:
+                self._send_heartbeat(STATUS_STOPPING, {"status": self.status, "final": True})
+            try:
+                self.write_outputs()
+            finally:
+                if self.transport is not None:
+                    self.transport.close()
+                if self.tel is not None:
+                    self.tel.close()
+                log.info("%s", self.summary_line())
+
+    # ---- outputs --------------------------------------------------------------------------------------
+    def profiles(self, rec: dict) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
+        wp = Workpiece(self.cfg.workpiece)
+        before = wp.initial.copy()
+        out = []
+        n_passes = int(rec["pass_index"].max()) + 1 if len(rec["pass_index"]) else 1
+        for k in range(n_passes):
+            sel = rec["pass_index"] == k
+            after = estimate_cut(wp.s_mm, before, rec["s_mm"][sel], rec["tool_height_mm"][sel])
+            out.append((before, after))
+            before = after
+        return wp.s_mm, out
+
+    def metrics(self) -> dict:
+        cfg = self.cfg
+        rows = self.rows[: self.n_rows]
+        rec = {c: rows[:, i] for i, c in enumerate(TIMESERIES_COLUMNS)}
+        rec["pass_index"] = rec["pass_index"].astype(int)
+        s_grid, profiles = self.profiles(rec)
+        m = run_metrics(cfg, rec, s_grid, profiles)
+        timing = self.mon.summary()
+        timing["kn_switch"] = (self.plant_final or {}).get("kn_switch")
+        t = self.transport
+        span = (self.t_last - self.t_first + self.Ts) if self.t_first is not None else 0.0
+        m.update(
+            control_period_s=self.Ts,
+            physics_rate_hz=cfg.plant.physics_rate_hz,
+            command_delay_cycles=cfg.plant.command_delay_cycles,
+            sim_time_s=round(float(span), 9),
+            wall_time_s=round(time.perf_counter() - self.wall0, 3),
+            realtime_factor=round(span / self.wall_loop_s, 3) if self.wall_loop_s > 0 else None,
+            status=self.status,
+            clock=self.clock_mode,
+            timing=timing,
+            transport={
+                "kind": cfg.transport.kind,
+                "sent": t.sent if t else 0,
+                "received": t.received if t else 0,
+                "rejects": dict(t.rejects) if t else {},
+                "faults": t.fault_stats if t else None,
+            },
+            commands=dict(self.counts, rows_dropped=self.rows_dropped),
+            plant_status=self.plant_status_text or None,
+            rt=self.rt_report.as_dict() if self.rt_report else None,
+            config=resolved_dict(cfg),
+        )
+        return m
+
+    def write_outputs(self) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        if self.exit_code not in (EXIT_OK, EXIT_INTERRUPTED) and self.recorder.appended:
+            path = self.recorder.dump(self.out / "flight_recorder_controller.csv", self.status)
+            log.warning("flight recorder: %s", path)
+        m = self.metrics()
+        tmp = self.out / "metrics.json.tmp"
+        tmp.write_text(json.dumps(m, indent=2) + "\n")
+        tmp.replace(self.out / "metrics.json")
+        np.savetxt(self.out / "timeseries.csv", self.rows[: self.n_rows], delimiter=",",
+                   header=",".join(TIMESERIES_COLUMNS), comments="", fmt="%.9g")
+

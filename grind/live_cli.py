@@ -1,0 +1,114 @@
+"""The live subcommands of `grind`: plant, controller, up; and the shell both live processes share.
+
+`register(sub, add_config_args)` is called by grind.cli._register_optional. The plant and controller
+entry points (plant_emulator.service, controller.service, console scripts grind-plant and
+grind-controller) parse the same arguments and call `load_args_config`, `make_telemetry` and
+`run_daemon` from here: config + overrides, the --rerun sink, logging, signals.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import sys
+from pathlib import Path
+
+from hil_core.config import Config, ConfigError
+
+
+def register(sub, add_config_args) -> None:
+    from controller import service as controller_service
+    from plant_emulator import service as plant_service
+
+    sp = sub.add_parser("plant", help="the plant emulator as a live process (arm, grinding, workpiece, F/T sensor)")
+    plant_service.add_args(sp)
+    sp.set_defaults(func=plant_service.run)
+    sp = sub.add_parser("controller", help="the controller daemon as a live process (the paper's control law)")
+    controller_service.add_args(sp)
+    sp.set_defaults(func=controller_service.run)
+    sp = sub.add_parser("up", help="run plant and controller as two processes, then print a summary")
+    add_config_args(sp)
+    sp.add_argument("--duration", type=float, metavar="S", help="stop both after S seconds of the run")
+    sp.add_argument("--out", help="output directory (default runs/<scenario name>)")
+    sp.add_argument("--rerun", nargs="+", metavar=("MODE", "ARG"),
+                    help="telemetry: off | save [PATH] | connect URL (default: save, merged into recording.rrd)")
+    sp.add_argument("--viewer", action="store_true", help="start a local Rerun web viewer and stream to it")
+    sp.set_defaults(func=_cmd_up)
+
+
+def _cmd_up(args) -> int:
+    from grind.launcher import cmd_up  # the launcher is only needed for `up`
+
+    return cmd_up(args)
+
+
+def load_args_config(args) -> tuple[Config, Path]:
+    """(config with --set overrides, output directory) from the parsed plant/controller arguments."""
+    from grind.cli import load_with_overrides
+
+    path = args.config_opt or args.config
+    if args.config_opt and args.config and args.config_opt != args.config:
+        raise ConfigError("<args>", "give the config once (positional or --config)")
+    if not path:
+        raise ConfigError("<args>", "a config file is required (positional or --config)")
+    cfg = load_with_overrides(path, args.set)
+    out = Path(args.out) if args.out else Path("runs") / cfg.scenario.name
+    return cfg, out
+
+
+def telemetry_config(cfg: Config, rerun: list[str] | None):
+    """cfg.telemetry with the --rerun choice applied (re-validated: a bad URL is a ConfigError)."""
+    from pydantic import ValidationError
+
+    from hil_core.telemetry import TelemetryConfig
+
+    data = cfg.telemetry.model_dump()
+    if rerun:
+        mode, rest = rerun[0], rerun[1:]
+        if mode not in ("off", "save", "connect") or len(rest) > 1 or (mode == "off" and rest):
+            raise ConfigError("--rerun", f"expected off | save [PATH] | connect [URL], got {' '.join(rerun)!r}")
+        data["sink"] = mode
+        if rest:
+            data["path" if mode == "save" else "url"] = rest[0]
+    try:
+        return TelemetryConfig.model_validate(data)
+    except ValidationError as e:
+        err = e.errors()[0]
+        raise ConfigError("telemetry." + ".".join(str(x) for x in err["loc"]) if err["loc"] else "telemetry",
+                          err["msg"]) from None
+
+
+def make_telemetry(cfg: Config, rerun: list[str] | None, process: str):
+    """A hil_core.telemetry.Telemetry for this process, or None when the sink is off."""
+    tc = telemetry_config(cfg, rerun)
+    if tc.sink == "off":
+        return None
+    from hil_core.telemetry import Telemetry
+
+    blueprint = None
+    if process == "plant":  # the plant sends the viewer layout for both
+        try:
+            from hil_core.blueprint import grind_blueprint
+
+            blueprint = grind_blueprint()
+        except Exception as e:  # a layout problem must not cost the run
+            logging.getLogger(process).warning("no Rerun blueprint: %s", e)
+    return Telemetry(tc, process, blueprint=blueprint)
+
+
+def run_daemon(role: str, daemon) -> int:
+    """Logging, SIGTERM/SIGINT -> daemon.stop_requested, then daemon.run() (its exit code)."""
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s", stream=sys.stderr, force=True)
+    # apply_rt's own line is part of the daemon's start line; keep only its errors
+    logging.getLogger("hil_core.rt").setLevel(logging.ERROR)
+
+    def on_signal(signum, _frame):
+        if daemon.stop_requested is None:
+            daemon.stop_requested = signal.Signals(signum).name
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        return daemon.run()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)

@@ -1,0 +1,789 @@
+"""The plant emulator as a live process: a thin imperative shell around plant_emulator.plant.
+
+Clock `plant` (default): the emulator's drive cycle is the clock. Cycle k (period control.period_s, on
+hil_core.scheduler's FixedRateTimer):
+
+    drain the inbound queue  ->  pick the torque for this cycle: the command answering the state of cycle
+    k - plant.command_delay_cycles (as the offline simulator does)  ->  send JointState k (sensor model)
+    ->  step the physics one period  ->  wait (recv with a timeout) for the command answering state k
+    until the next cycle's deadline.
+
+Start-up: after the handshake (each side's control-path publisher matched and a Heartbeat from the
+peer), the plant "primes" the loop: it publishes sample 0 (re-sent every 10 ms with a new seq until
+answered) and waits for the first command, then starts its timer. Cycle 0 applies that first command,
+exactly as the simulator applies the first computed command before the delayed ones arrive.
+
+Clock `controller`: the plant still runs its fixed-rate physics and publishes each cycle; at each cycle
+start it applies the newest valid command received (no waiting).
+
+Misses and faults (issue 4 policies):
+  - no command for a cycle: the last torque is held for ONE cycle (FLAG_HELD_LAST); from the second
+    consecutive miss the plant applies its own hold (damped joint PD + gravity compensation,
+    FLAG_SAFE_REACTION) until a command comes back;
+  - no valid command for plant.watchdog_s of plant time (counted in cycles, so a stall of the plant
+    itself is not blamed on the controller), the controller's CMD_FINAL before the scenario's end, or a
+    true normal force above the hard limit (safety.hard_force_limit_N, default 2 x F_nmax): trip. The
+    plant applies its safe reaction (joint hold + retract along -n by safety.retract_mm over
+    safety.retract_time_s), sets FLAG_FAULT and ignores every command until re-armed. Re-arming is a
+    restart of the process (systemd's Restart=on-failure does it). It keeps publishing for the
+    retract time + 0.1 s, then dumps its flight recorder and exits;
+  - a command is applied at most once (dedupe by state_seq); duplicates are counted.
+Plant time is cycle count x period: a stalled plant does not jump its physics, it is late (lateness,
+skipped ticks counted as overruns).
+
+Outputs in the run directory: plant_metrics.json (hil_core.metrics.run_metrics of the TRUE records and
+the real workpiece profiles, timing, transport counters, status), plant_timeseries.csv, plant_profile.csv
+and, on a trip, flight_recorder_plant.csv (last 2 s).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hil_core.arm import bias_forces, forward_kinematics, inverse_kinematics, jacobian, mass_matrix
+from hil_core.config import Config, ConfigError, resolved_dict
+from hil_core.flight_recorder import FlightRecorder
+from hil_core.metrics import run_metrics
+from hil_core.rt import RtError, RtReport, apply_rt
+from hil_core.scheduler import FixedRateTimer
+from hil_core.sdnotify import SdNotifier, Watchdog, watchdog_period_s
+from hil_core.timing import DeadlineMonitor
+from plant_emulator.plant import PlantData, PlantModel, measure_force, step, tool_height_mm, tool_position
+from protocol.messages import (
+    CMD_FINAL,
+    CMD_KN_ACTIVE,
+    CMD_SAFE_STOP,
+    FLAG_DONE,
+    FLAG_FAULT,
+    FLAG_HELD_LAST,
+    FLAG_SAFE_REACTION,
+    ROLE_PLANT,
+    STATUS_FAULT,
+    STATUS_OK,
+    STATUS_RUNNING,
+    STATUS_STOPPING,
+    Heartbeat,
+    JointState,
+    TorqueCommand,
+)
+
+log = logging.getLogger("plant")
+
+EXIT_OK, EXIT_FAULT, EXIT_PEER_LOST, EXIT_INTERRUPTED = 0, 3, 4, 130
+
+TIMESERIES_COLUMNS = (
+    "t", "pass_index", "q1", "q2", "qd1", "qd2", "x", "y", "s_mm", "Fn", "Ft", "Fn_peak", "Fn_measured", "kn",
+    "tau1", "tau2", "error_normal_m", "surface_mm", "tool_height_mm", "cmd_state_seq", "flags", "rtt_us",
+    "lateness_us",
+)
+RECORDER_COLUMNS = (
+    "t_s", "seq", "q1", "q2", "qd1", "qd2", "Fn", "Ft", "Fx_measured", "Fy_measured", "tau1", "tau2",
+    "cmd_state_seq", "cmd_kn", "cmd_flags", "flags", "lateness_us",
+)
+RTT_COL = TIMESERIES_COLUMNS.index("rtt_us")
+HEARTBEAT_PERIOD_S = 0.1
+PRIME_RESEND_S = 0.01  # re-send sample 0 this often until the controller answers
+DONE_CYCLES = 50  # publish FLAG_DONE states at most this many cycles, waiting for CMD_FINAL
+POST_TRIP_EXTRA_S = 0.1  # after a trip: publish for retract_time_s + this, then stop
+KN_EVENT_TIMEOUT_S = 0.1  # a crossing not answered by kn within this counts as unanswered
+
+
+def _zenoh_config_for_plant(zc):
+    """One config file serves both sides: the plant listens on listen_endpoints (default loopback:7447)
+    and dials only connect endpoints it does not listen on itself (a router); see the controller."""
+    listen, connect = zc.endpoints_for("plant")
+    if zc.connect_endpoints is not None:
+        connect = [e for e in zc.connect_endpoints if e not in listen]
+    return zc.model_copy(update={"listen_endpoints": listen, "connect_endpoints": connect})
+
+
+def open_transport(cfg: Config):
+    """The plant's end of the configured transport (commands accepted only from the paired controller)."""
+    t = cfg.transport
+    peer = t.inbound.peer_sender_id or t.controller_sender_id
+    inbound = t.inbound.model_copy(update={"peer_sender_id": peer})
+    faults = t.faults if t.faults.enabled else None
+    if t.kind == "zenoh":
+        from protocol.zenoh_transport import ZenohTransport
+
+        return ZenohTransport("plant", _zenoh_config_for_plant(t.zenoh), inbound, faults, name="plant")
+    from protocol.can_transport import CanConfig, CanTransport
+
+    try:
+        can_cfg = CanConfig.model_validate(t.can)
+    except Exception as e:  # pydantic ValidationError: name the section
+        raise ConfigError("transport.can", str(e).splitlines()[-1]) from None
+    return CanTransport("plant", can_cfg, inbound, faults, name="plant")
+
+
+def io_threads_fifo(rt) -> str:
+    """Put the process under SCHED_FIFO (rt.priority - 30) BEFORE the transport starts its threads, so
+    they inherit it (as the systemd units do with CPUSchedulingPolicy=fifo): a receive thread left at
+    SCHED_OTHER was seen starved for 150 ms on a loaded 2-vCPU VM. apply_rt then raises the loop thread."""
+    if not rt.sched_fifo:
+        return "io threads inherited"
+    prio = max(1, rt.priority - 30)
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_FIFO or os.sched_getparam(0).sched_priority < prio:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    except (OSError, AttributeError) as e:
+        return f"io threads SCHED_OTHER ({e})"
+    return f"io threads FIFO {prio}"
+
+
+class JointHold:
+    """The plant's own hold: damped joint PD + gravity compensation from the plant's model.
+
+    The target pose starts where the arm is and, for the safe reaction, backs the tool off along -n by
+    retract_m over duration_s (raised cosine, zero velocity at both ends); the contact force is then not
+    compensated, so the tool yields out of the material. As the one-cycle substitute's successor (no
+    retract) it also feeds forward the measured contact force, capped at its magnitude when the hold
+    began (`force_cap_N`): the arm neither jumps back from the surface nor presses harder than it did,
+    and pushes into nothing once the contact is gone.
+    """
+
+    def __init__(self, model: PlantModel, data: PlantData, retract_m: float, duration_s: float,
+                 force_cap_N: float | None = None, bandwidth_hz: float = 10.0):
+        p = self.arm = model.arm
+        self.q_target = (data.q1, data.q2)
+        self.x0, self.y0 = forward_kinematics(p, data.q1, data.q2)
+        self.elbow = 1 if data.q2 >= 0.0 else -1
+        self.t0 = data.t
+        self.retract_m, self.duration_s = retract_m, duration_s
+        self.force_cap_N = force_cap_N
+        self.nx, self.ny = model.frame.nx, model.frame.ny
+        m11, _, m22 = mass_matrix(p, data.q2)
+        w = 2.0 * math.pi * bandwidth_hz
+        self.kp = (m11 * w * w, m22 * w * w)
+        self.kd = (2.0 * m11 * w, 2.0 * m22 * w)  # critically damped per joint
+
+    def torque(self, data: PlantData) -> tuple[float, float]:
+        if self.retract_m > 0.0:
+            u = min(max((data.t - self.t0) / self.duration_s, 0.0), 1.0)
+            r = self.retract_m * (0.5 - 0.5 * math.cos(math.pi * u))
+            try:
+                self.q_target = inverse_kinematics(self.arm, self.x0 - self.nx * r, self.y0 - self.ny * r,
+                                                   self.elbow)
+            except ValueError:
+                pass  # unreachable retract point: keep the last reachable target
+        q1, q2 = data.q1, data.q2
+        g1, g2 = bias_forces(self.arm, q1, q2, 0.0, 0.0)
+        tau1 = self.kp[0] * (self.q_target[0] - q1) - self.kd[0] * data.qd1 + g1
+        tau2 = self.kp[1] * (self.q_target[1] - q2) - self.kd[1] * data.qd2 + g2
+        if self.force_cap_N is not None:
+            fx, fy = data.meas_x, data.meas_y  # the wrist sensor's last report
+            f = math.hypot(fx, fy)
+            if f > self.force_cap_N > 0.0:
+                fx, fy = fx * self.force_cap_N / f, fy * self.force_cap_N / f
+            elif self.force_cap_N <= 0.0:
+                fx = fy = 0.0
+            j11, j12, j21, j22 = jacobian(self.arm, q1, q2)
+            tau1 += j11 * fx + j21 * fy
+            tau2 += j12 * fx + j22 * fy
+        return tau1, tau2
+
+
+class PlantDaemon:
+    """One run of the live plant. `run()` returns the exit code; outputs are written whatever happens."""
+
+    def __init__(self, cfg: Config, out_dir: Path, telemetry=None, notifier: SdNotifier | None = None):
+        if cfg.plant.command_delay_cycles < 1:
+            raise ConfigError("plant.command_delay_cycles",
+                              "a live plant needs >= 1 (the command computed from state k arrives during "
+                              "cycle k and can be applied at cycle k+1 at the earliest)")
+        self.cfg = cfg
+        self.out = Path(out_dir)
+        self.tel = telemetry
+        self.notifier = notifier or SdNotifier()
+        self.watchdog = Watchdog(self.notifier, watchdog_period_s())
+        self.stop_requested: str | None = None  # set by the signal handler
+        self.Ts = cfg.control.period_s
+        self.period_ns = int(round(self.Ts * 1e9))
+        self.model = PlantModel.from_config(cfg)
+        self.data = PlantData(self.model, cfg)
+        self.n_cycles = int(round(self.model.timeline.total_s / self.Ts))
+        self.delay = cfg.plant.command_delay_cycles
+        self.clock_mode = cfg.transport.clock
+        self.F_nmax = cfg.control.F_nmax_N
+        self.hard_limit = cfg.hard_force_limit_N
+        self.watchdog_cycles = max(1, int(math.ceil(cfg.plant.watchdog_s / self.Ts - 1e-9)))
+        budgets = dict(cfg.timing.budgets_us)
+        self.kn_budget_us = budgets.pop("kn_switch_us", (self.delay + 1) * self.Ts * 1e6)
+        tcfg = cfg.timing.model_copy(update={"budgets_us": budgets,
+                                             "consecutive_miss_limit_s": cfg.safety.consecutive_miss_limit_s})
+        self.mon = DeadlineMonitor(tcfg)
+        self.recorder = FlightRecorder(RECORDER_COLUMNS, capacity_cycles=int(2.5 / self.Ts) + 10)
+        self.rows = np.full((self.n_cycles, len(TIMESERIES_COLUMNS)), np.nan)
+        self.n_rows = 0
+        self.transport = None
+        self.io_threads = "io threads inherited"
+        self.rt_report: RtReport | None = None
+        self.status = "ok"
+        self.exit_code = EXIT_OK
+        # loop state
+        self.seq = 0  # JointState seq (also counts priming re-sends)
+        self.hb_seq = 0
+        self.cycle_seq_base = 0  # state seq of cycle k (k >= 1) = base + k
+        self.prime_seq = -1  # seq of the sample-0 state the controller answered
+        self.answers: dict[int, TorqueCommand] = {}  # cycle -> command answering that cycle's state
+        self.newest: TorqueCommand | None = None  # controller clock: newest unapplied command
+        self.waiting_cycle = -1  # cycle whose answer the plant is waiting for
+        self.last_applied_cycle = -1  # dedupe: a cycle's command is applied once
+        self.last_cmd_rx_cycle = 0  # watchdog: cycle in which the last valid command arrived
+        self.last_peer_rx_ns = 0  # any valid message from the controller
+        self.final_received: TorqueCommand | None = None
+        self.send_ns = np.zeros(256, dtype=np.int64)  # ring: send time of the state of cycle k
+        self.got_answer = bytearray(256)  # ring: answer of cycle k arrived before its cycle closed
+        self.rtt_us = np.full(256, np.nan)
+        self.tau = (0.0, 0.0)
+        self.miss_run = 0
+        self.hold: JointHold | None = None
+        self.fault: str | None = None
+        self.fault_t = 0.0
+        self.peer_gone = False
+        self.watchdog_trip = False
+        self.last_cmd: TorqueCommand | None = None
+        self.k = 0
+        # counters reported in plant_metrics.json
+        self.counts = {"commands_applied": 0, "held_last": 0, "substitute_hold": 0, "safe_reaction": 0,
+                       "late_commands": 0, "duplicate_answers": 0, "future_state_seq": 0,
+                       "ignored_after_fault": 0, "overrun_ticks": 0}
+        # kn switch latency (plant side): true Fn crosses F_nmax -> a CMD_KN_ACTIVE command is applied
+        self.kn_above = False
+        self.kn_event: tuple[int, int] | None = None  # (cycle, send time ns of that sample)
+        self.kn_lat_us: list[float] = []
+        self.kn_lat_cycles: list[int] = []
+        self.kn_unanswered = 0
+        self.profiles: list[tuple[np.ndarray, np.ndarray]] = []
+        self.wall0 = time.perf_counter()
+        self.wall_loop_s = 0.0
+
+    # ---- messages -----------------------------------------------------------------------------
+    def _cycle_of(self, state_seq: int) -> int | None:
+        if state_seq == self.prime_seq:
+            return 0
+        if state_seq > self.cycle_seq_base and self.prime_seq >= 0:
+            return state_seq - self.cycle_seq_base
+        return None
+
+    def _on_message(self, msg, rx_ns: int) -> None:
+        if type(msg) is Heartbeat:
+            self.last_peer_rx_ns = rx_ns
+            return
+        if type(msg) is not TorqueCommand:
+            return
+        self.last_peer_rx_ns = rx_ns
+        if self.fault is not None:
+            self.counts["ignored_after_fault"] += 1
+            return
+        if msg.flags & CMD_FINAL:
+            self.final_received = msg
+        cycle = self._cycle_of(msg.state_seq)
+        if cycle is None:
+            self.counts["late_commands"] += 1  # answers a priming state or something older
+            return
+        if cycle > self.k:
+            self.counts["future_state_seq"] += 1  # answers a state never sent: not ours to apply
+            return
+        if cycle <= self.last_applied_cycle or cycle in self.answers:
+            self.counts["duplicate_answers"] += 1
+            return
+        self.last_cmd_rx_cycle = self.k
+        i = cycle & 255
+        if not self.got_answer[i] and cycle >= self.k - 1:
+            self.got_answer[i] = 1
+            self.rtt_us[i] = (rx_ns - int(self.send_ns[i])) * 1e-3
+        if self.clock_mode == "controller":
+            if self.newest is None or msg.state_seq > self.newest.state_seq:
+                self.newest = msg
+            return
+        if cycle + self.delay < self.k:
+            self.counts["late_commands"] += 1  # its cycle to be applied has passed
+            return
+        self.answers[cycle] = msg
+
+    def _drain(self) -> None:
+        recv = self.transport.recv
+        while True:
+            msg = recv(0.0)
+            if msg is None:
+                return
+            self._on_message(msg, time.monotonic_ns())
+
+    def _send_heartbeat(self, status: int, final: bool = False) -> None:
+        m = self.mon
+        extra = {"t_s": round(self.data.t, 6), "status": self.fault or self.status,
+                 "kn_switch_events": len(self.kn_lat_us), "final": final}
+        if self.kn_lat_us:
+            extra["kn_switch_max_us"] = round(max(self.kn_lat_us), 1)
+        if final:
+            extra["kn_switch"] = self._kn_summary()
+        hb = Heartbeat(self.cfg.transport.plant_sender_id, self.hb_seq, time.monotonic_ns(), ROLE_PLANT, status,
+                       cycles=m.cycles, misses=m.misses, max_consecutive_misses=m.max_consecutive_misses,
+                       success_rate=m.success_rate, extra=extra)
+        self.hb_seq += 1
+        try:
+            self.transport.send(hb)
+        except Exception as e:  # a closed or broken transport must not stop the loop's own safe stop
+            log.debug("heartbeat send failed: %s", e)
+
+    def _send_state(self, flags: int, fx: float, fy: float) -> int:
+        d = self.data
+        now = time.monotonic_ns()
+        self.transport.send(JointState(
+            self.cfg.transport.plant_sender_id, self.seq, int(round(d.t * 1e9)), now, (d.q1, d.q2),
+            (d.qd1, d.qd2), (fx, fy), flags, d.pass_index))
+        self.seq += 1
+        return now
+
+    # ---- start-up -------------------------------------------------------------------------------
+    def _handshake(self) -> bool:
+        """Heartbeats until the controller's heartbeat arrived and our state publisher matched."""
+        deadline = time.monotonic() + self.cfg.transport.ready_timeout_s
+        got_peer = False
+        next_hb = 0.0
+        while self.stop_requested is None:
+            now = time.monotonic()
+            if now >= next_hb:
+                self._send_heartbeat(STATUS_OK)
+                next_hb = now + 0.05
+            msg = self.transport.recv(0.02)
+            if type(msg) is Heartbeat:
+                got_peer = True
+                self.last_peer_rx_ns = time.monotonic_ns()
+            if got_peer and self.transport.wait_for_peer(0.0):
+                return True
+            if now > deadline:
+                self._end("peer lost: no controller within transport.ready_timeout_s = "
+                          f"{self.cfg.transport.ready_timeout_s:g} s", EXIT_PEER_LOST)
+                return False
+        return False
+
+    def _prime(self) -> bool:
+        """Publish sample 0 until the controller answers it (the loop then starts in step)."""
+        deadline = time.monotonic() + self.cfg.transport.ready_timeout_s
+        fx, fy = measure_force(self.model, self.data)
+        self.sample0 = (fx, fy)
+        sent: dict[int, int] = {}
+        next_send = next_hb = 0.0
+        while self.stop_requested is None:
+            now = time.monotonic()
+            if now >= next_send:
+                sent[self.seq] = self._send_state(0, fx, fy)
+                next_send = now + PRIME_RESEND_S
+            if now >= next_hb:
+                self._send_heartbeat(STATUS_RUNNING)
+                next_hb = now + HEARTBEAT_PERIOD_S
+            msg = self.transport.recv(0.002)
+            if type(msg) is TorqueCommand and msg.state_seq in sent:
+                self.prime_seq = msg.state_seq
+                self.cycle_seq_base = self.seq - 1
+                self.answers[0] = msg
+                self.send_ns[0] = sent[msg.state_seq]
+                self.got_answer[0] = 1
+                self.rtt_us[0] = (time.monotonic_ns() - sent[msg.state_seq]) * 1e-3
+                self.newest = msg
+                self.last_peer_rx_ns = time.monotonic_ns()
+                return True
+            if msg is not None:
+                self.last_peer_rx_ns = time.monotonic_ns()
+            if now > deadline:
+                self._end("peer lost: the controller did not answer the first state within "
+                          f"transport.ready_timeout_s = {self.cfg.transport.ready_timeout_s:g} s", EXIT_PEER_LOST)
+                return False
+        return False
+
+    # ---- the loop ---------------------------------------------------------------------------------
+    def _trip(self, reason: str, peer_gone: bool = False) -> None:
+        if self.fault is not None:
+            return
+        self.fault = reason
+        self.fault_t = self.data.t
+        self.peer_gone = peer_gone
+        self.hold = JointHold(self.model, self.data, self.cfg.safety.retract_mm * 1e-3,
+                              self.cfg.safety.retract_time_s)
+        self.answers.clear()
+        self.newest = None
+        log.warning("trip at t=%.4f s: %s", self.data.t, reason)
+        self._send_heartbeat(STATUS_FAULT)  # tells the controller why, before the faulted states arrive
+
+    def _end(self, status: str, code: int) -> None:
+        if self.status == "ok":
+            self.status, self.exit_code = status, code
+
+    def _choose_torque(self, k: int):
+        """(tau, flags, kn of the applied command, its state_seq or -1, its flags)."""
+        if self.fault is not None:
+            self.counts["safe_reaction"] += 1
+            return self.hold.torque(self.data), FLAG_FAULT | FLAG_SAFE_REACTION, 0.0, -1, 0
+        if self.clock_mode == "controller":
+            cmd = self.newest
+            self.newest = None
+            if cmd is not None:
+                c = self._cycle_of(cmd.state_seq)
+                if c is None or c <= self.last_applied_cycle:
+                    cmd = None
+                else:
+                    self.last_applied_cycle = c
+        else:
+            j = k - self.delay
+            if j < 0:
+                # before the first answer is due the drive holds the first command (as the simulator does)
+                cmd = self.answers.get(0)
+                if cmd is not None:
+                    self.miss_run = 0
+                    self.tau = cmd.tau
+                    return cmd.tau, 0, cmd.kn, -1, cmd.flags
+            else:
+                cmd = self.answers.pop(j, None)
+                if cmd is not None:
+                    self.last_applied_cycle = j
+                for stale in [c for c in self.answers if c < j]:
+                    del self.answers[stale]
+        if cmd is not None:
+            self.miss_run = 0
+            self.hold = None
+            self.tau = cmd.tau
+            self.counts["commands_applied"] += 1
+            self.last_cmd = cmd
+            return cmd.tau, 0, cmd.kn, cmd.state_seq, cmd.flags
+        self.miss_run += 1
+        if self.miss_run == 1:
+            self.counts["held_last"] += 1
+            last = self.last_cmd
+            return self.tau, FLAG_HELD_LAST, (last.kn if last else 0.0), -1, (last.flags if last else 0)
+        if self.hold is None:
+            d = self.data
+            self.hold = JointHold(self.model, d, 0.0, 1.0, force_cap_N=math.hypot(d.meas_x, d.meas_y))
+        self.counts["substitute_hold"] += 1
+        self.tau = self.hold.torque(self.data)
+        return self.tau, FLAG_SAFE_REACTION, 0.0, -1, 0
+
+    def _close_cycle(self, j: int, lateness_us: float, compute_us: float, period_us: float | None) -> bool:
+        i = j & 255
+        vals = {"lateness_us": lateness_us, "compute_us": compute_us}
+        if period_us is not None:
+            vals["period_us"] = period_us
+        got = bool(self.got_answer[i])
+        if got:
+            vals["rtt_us"] = rtt = float(self.rtt_us[i])
+            if j < self.n_rows:
+                self.rows[j, RTT_COL] = rtt
+        miss = self.mon.cycle(missed=not got and self.fault is None, **vals)
+        self.got_answer[i] = 0
+        self.watchdog.feed(not miss)
+        return miss
+
+    def _kn_check(self, k: int, send_ns: int) -> None:
+        Fn = self.data.Fn
+        if not self.kn_above and Fn > self.F_nmax:
+            self.kn_above = True
+            if self.kn_event is None:
+                self.kn_event = (k, send_ns)
+        elif self.kn_above and Fn <= self.F_nmax - self.cfg.control.hysteresis_N:
+            self.kn_above = False
+
+    def _kn_applied(self, k: int, cmd_flags: int, kn: float, t_ns: int) -> None:
+        ev = self.kn_event
+        if ev is None:
+            return
+        if (cmd_flags & CMD_KN_ACTIVE) or kn > 0.0:
+            self.kn_lat_cycles.append(k - ev[0])
+            self.kn_lat_us.append((t_ns - ev[1]) * 1e-3)
+            self.kn_event = None
+        elif (k - ev[0]) * self.Ts > KN_EVENT_TIMEOUT_S:
+            self.kn_unanswered += 1
+            self.kn_event = None
+
+    def _kn_summary(self) -> dict:
+        us = np.array(self.kn_lat_us)
+        cyc = np.array(self.kn_lat_cycles)
+        n = len(us)
+        return {
+            "events": n,
+            "unanswered": self.kn_unanswered,
+            "p50_us": round(float(np.percentile(us, 50)), 1) if n else None,
+            "max_us": round(float(us.max()), 1) if n else None,
+            "p50_cycles": float(np.percentile(cyc, 50)) if n else None,
+            "max_cycles": int(cyc.max()) if n else None,
+            "budget_us": self.kn_budget_us,
+            "over_budget": int((us > self.kn_budget_us).sum()) if n else 0,
+        }
+
+    def _loop(self) -> None:
+        cfg, model, data = self.cfg, self.model, self.data
+        tel = self.tel
+        timer = FixedRateTimer(self.Ts)
+        wp = data.workpiece
+        pass_start_profile = wp.profile("before")
+        k_pass = 0
+        nx, ny = model.frame.nx, model.frame.ny
+        tl = model.timeline
+        F_nmax = self.F_nmax
+        prev = None  # (lateness_us, compute_us, period_us) of the previous cycle, closed after its wait
+        last_wake = None
+        next_hb = time.monotonic() + HEARTBEAT_PERIOD_S
+        post_trip_s = cfg.safety.retract_time_s + POST_TRIP_EXTRA_S
+        plant_clock = self.clock_mode == "plant"
+        spin_ns = timer.spin_ns
+        recv = self.transport.recv
+        surface_every = max(1, int(round(0.5 / self.Ts)))
+        arm_every = max(1, int(round(0.02 / self.Ts)))
+        wall_loop0 = time.perf_counter()
+        timer.start()
+        for k in range(self.n_cycles):
+            self.k = k
+            tick = timer.wait()
+            wake_ns = tick.deadline_ns + tick.lateness_ns
+            if tick.skipped:
+                self.counts["overrun_ticks"] += tick.skipped
+            self._drain()
+            if prev is not None:
+                self._close_cycle(k - 1, *prev)
+            if self.stop_requested is not None:
+                if self.fault is None:
+                    self._end(f"interrupted ({self.stop_requested})", EXIT_INTERRUPTED)
+                break
+            if self.fault is None:
+                if self.final_received is not None:
+                    self._trip(f"controller stopped before the end (CMD_FINAL"
+                               f"{'|CMD_SAFE_STOP' if self.final_received.flags & CMD_SAFE_STOP else ''} "
+                               f"at t={data.t:.4f} s)", peer_gone=True)
+                elif k - self.last_cmd_rx_cycle >= self.watchdog_cycles:
+                    self._trip(f"watchdog: no valid command for {(k - self.last_cmd_rx_cycle) * self.Ts * 1e3:.0f}"
+                               f" ms (plant.watchdog_s = {cfg.plant.watchdog_s:g} s)")
+                    self.watchdog_trip = True
+            elif data.t - self.fault_t >= post_trip_s:
+                break
+
+            if data.pass_index != k_pass:
+                self.profiles.append((pass_start_profile, wp.profile("before")))
+                pass_start_profile = wp.profile("before")
+                k_pass = data.pass_index
+            tau, flags, kn, cmd_seq, cmd_flags = self._choose_torque(k)
+
+            # sample k: sensor, state out
+            if k == 0:
+                fx, fy = self.sample0
+                send_ns = int(self.send_ns[0])
+            else:
+                fx, fy = measure_force(model, data)
+                send_ns = self._send_state(flags, fx, fy)
+                self.send_ns[k & 255] = send_ns
+            self._kn_check(k, send_ns)
+            t_apply = time.monotonic_ns()
+            self._kn_applied(k, cmd_flags, kn, t_apply)
+            x, y = tool_position(model, data)
+            t_s, fn_s, ft_s, s_s, hs_s = data.t, data.Fn, data.Ft, data.s_mm, data.h_surface_mm
+            q1, q2, qd1, qd2 = data.q1, data.q2, data.qd1, data.qd2
+
+            step(model, data, tau[0], tau[1])
+            t_done = time.monotonic_ns()
+            compute_us = (t_done - wake_ns) * 1e-3
+            lateness_us = tick.lateness_ns * 1e-3
+            period_us = (wake_ns - last_wake) * 1e-3 if last_wake is not None else None
+            last_wake = wake_ns
+            prev = (lateness_us, compute_us, period_us)
+
+            xd, yd, _, _ = tl.desired(t_s)
+            rtt = float(self.rtt_us[0]) if k == 0 else math.nan  # filled in when the cycle closes
+            self.rows[k] = (
+                t_s, data.pass_index, q1, q2, qd1, qd2, x, y, s_s, fn_s, ft_s, data.fn_peak, fx * nx + fy * ny,
+                kn, data.tau1, data.tau2, (xd - x) * nx + (yd - y) * ny, hs_s, tool_height_mm(model, x, y),
+                cmd_seq, flags, rtt, lateness_us,
+            )
+            self.n_rows = k + 1
+            self.recorder.append((t_s, self.seq - 1, q1, q2, qd1, qd2, fn_s, ft_s, fx, fy, data.tau1, data.tau2,
+                                  cmd_seq, kn, cmd_flags, flags, lateness_us))
+            if not all(map(math.isfinite, (data.q1, data.q2, data.qd1, data.qd2))):
+                self._end(f"fault: non-finite joint state at t={data.t:.4f} s", EXIT_FAULT)
+                break
+            if self.fault is None and data.fn_peak > self.hard_limit:
+                self._trip(f"hard force limit: true Fn {data.fn_peak:.1f} N > {self.hard_limit:g} N "
+                           f"at t={data.t:.4f} s")
+            if tel is not None:
+                tel.log("plant/force", t_s, {"Fn": fn_s, "Ft": ft_s, "F_nmax": F_nmax})
+                tel.log("plant/tool", t_s, {"x": x, "y": y})
+                if k % arm_every == 0:
+                    p = model.arm
+                    x1, y1 = p.l1 * math.cos(q1), p.l1 * math.sin(q1)
+                    tel.log_arm(t_s, ((0.0, 0.0), (x1, y1), (x, y)))
+                if k % surface_every == 0:
+                    tel.log_surface("after", wp.s_mm[::10] * 1e-3, wp.after[::10], t_s)
+            now_s = time.monotonic()
+            if now_s >= next_hb:
+                next_hb = now_s + HEARTBEAT_PERIOD_S
+                self._send_heartbeat(STATUS_FAULT if self.fault else STATUS_RUNNING)
+                self.watchdog.tick()
+
+            # wait for the answer to state k, until the next deadline (the timer spins the rest)
+            if plant_clock and self.fault is None:
+                self.waiting_cycle = k
+                deadline = timer.deadline_ns(tick.index + 1) - spin_ns
+                while k not in self.answers and self.final_received is None:
+                    remaining = deadline - time.monotonic_ns()
+                    if remaining <= 0:
+                        break
+                    msg = recv(remaining * 1e-9)
+                    if msg is not None:
+                        self._on_message(msg, time.monotonic_ns())
+        else:
+            self.k = self.n_cycles
+            if prev is not None:
+                self._drain()
+                self._close_cycle(self.n_cycles - 1, *prev)
+            if self.fault is None:
+                self._done_phase(timer)
+        self.wall_loop_s = time.perf_counter() - wall_loop0
+        self.profiles.append((pass_start_profile, wp.profile("after")))
+        if self.fault is not None:
+            if self.watchdog_trip:
+                # at the end of the safe reaction: is the controller still alive (its heartbeats)?
+                self.peer_gone = time.monotonic_ns() - self.last_peer_rx_ns > 3 * HEARTBEAT_PERIOD_S * 1e9
+            self._end(("peer lost: " if self.peer_gone else "fault: ") + self.fault,
+                      EXIT_PEER_LOST if self.peer_gone else EXIT_FAULT)
+
+    def _done_phase(self, timer: FixedRateTimer) -> None:
+        """Scenario over: publish FLAG_DONE states until the controller's CMD_FINAL (or DONE_CYCLES)."""
+        fx, fy = measure_force(self.model, self.data)
+        for _ in range(DONE_CYCLES):
+            timer.wait()
+            self._drain()
+            if self.final_received is not None or self.stop_requested is not None:
+                break
+            self._send_state(FLAG_DONE, fx, fy)
+        if self.final_received is None and self.stop_requested is None:
+            log.warning("no CMD_FINAL from the controller after the scenario's end")
+
+    # ---- run ------------------------------------------------------------------------------------
+    def start_line(self) -> str:
+        t = self.cfg.transport
+        if t.kind == "zenoh":
+            zc = _zenoh_config_for_plant(t.zenoh)
+            where = f"zenoh {zc.mode} listen {zc.listen_endpoints} connect {zc.connect_endpoints}"
+        else:
+            where = f"can {t.can.get('interface', 'socketcan')}:{t.can.get('channel', 'vcan0')}"
+        rt = self.rt_report.line() if self.rt_report else "rt: not applied"
+        return (f"start {self.cfg.scenario.name}, {self.n_cycles} cycles at {1.0 / self.Ts:g} Hz, "
+                f"transport {where}, clock {self.clock_mode}, {rt}, {self.io_threads}")
+
+    def summary_line(self) -> str:
+        s = self.mon.summary()
+        q = s["quantities"].get("rtt_us", {})
+        p999 = q.get("p999")
+        return (f"stop, {s['cycles']} cycles, {s['misses']} misses (max run {s['max_consecutive_misses']}), "
+                f"rtt p99.9 {p999 if p999 is not None else '-'} us, status {self.status}")
+
+    def run(self) -> int:
+        try:
+            self.io_threads = io_threads_fifo(self.cfg.rt)
+            try:
+                self.transport = open_transport(self.cfg)
+            except ConfigError:
+                raise
+            except Exception as e:
+                self._end(f"fault: cannot open the {self.cfg.transport.kind} transport: {e}", EXIT_FAULT)
+                return self.exit_code
+            try:
+                self.rt_report = apply_rt(self.cfg.rt)
+            except RtError as e:
+                self.rt_report = e.report
+                log.error("%s", self.start_line())
+                self._end(f"fault: rt.strict: {e}", EXIT_FAULT)
+                return self.exit_code
+            log.info("%s", self.start_line())
+            if self.tel is not None:
+                self._log_static_telemetry()
+            if self._handshake():
+                self.notifier.ready(f"plant ready: {self.cfg.scenario.name}")
+                if self._prime():
+                    self._loop()
+            if self.stop_requested is not None:
+                self._end(f"interrupted ({self.stop_requested})", EXIT_INTERRUPTED)
+            return self.exit_code
+        finally:
+            self.notifier.stopping(f"plant: {self.status}")
+            if self.transport is not None:
+                self._send_heartbeat(STATUS_FAULT if self.exit_code not in (EXIT_OK, EXIT_INTERRUPTED)
+                                     else STATUS_STOPPING, final=True)
+            try:
+                self.write_outputs()
+            finally:
+                if self.transport is not None:
+                    self.transport.close()
+                if self.tel is not None:
+                    self.tel.close()
+                log.info("%s", self.summary_line())
+
+    def _log_static_telemetry(self) -> None:
+        wp = self.data.workpiece
+        self.tel.log_surface("before", wp.s_mm[::10] * 1e-3, wp.initial[::10], None)
+
+    # ---- outputs ------------------------------------------------------------------------------------
+    def metrics(self) -> dict:
+        cfg = self.cfg
+        rows = self.rows[: self.n_rows]
+        rec = {c: rows[:, i] for i, c in enumerate(TIMESERIES_COLUMNS)}
+        rec["pass_index"] = rec["pass_index"].astype(int)
+        wp = self.data.workpiece
+        profiles = self.profiles or [(wp.profile("before"), wp.profile("after"))]
+        m = run_metrics(cfg, rec, wp.s_mm, profiles)
+        fn = rec["Fn"]
+        wall = time.perf_counter() - self.wall0
+        timing = self.mon.summary()
+        timing["kn_switch"] = self._kn_summary()
+        timing["overrun_ticks"] = self.counts["overrun_ticks"]
+        t = self.transport
+        m.update(
+            control_period_s=self.Ts,
+            physics_rate_hz=cfg.plant.physics_rate_hz,
+            command_delay_cycles=self.delay,
+            sim_time_s=round(float(self.n_rows * self.Ts), 9),
+            wall_time_s=round(wall, 3),
+            realtime_factor=round(self.n_rows * self.Ts / self.wall_loop_s, 3) if self.wall_loop_s > 0 else None,
+            status=self.status,
+            clock=self.clock_mode,
+            fn_true_max_N=float(np.nanmax(fn)) if len(fn) else None,
+            fn_peak_true_max_N=float(np.nanmax(rec["Fn_peak"])) if len(fn) else None,
+            hard_force_limit_N=self.hard_limit,
+            timing=timing,
+            transport={
+                "kind": cfg.transport.kind,
+                "sent": t.sent if t else 0,
+                "received": t.received if t else 0,
+                "rejects": dict(t.rejects) if t else {},
+                "faults": t.fault_stats if t else None,
+            },
+            commands=dict(self.counts),
+            fault=self.fault,
+            rt=self.rt_report.as_dict() if self.rt_report else None,
+            config=resolved_dict(cfg),
+        )
+        return m
+
+    def write_outputs(self) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        if self.fault is not None or self.exit_code not in (EXIT_OK, EXIT_INTERRUPTED):
+            if self.recorder.appended:
+                path = self.recorder.dump(self.out / "flight_recorder_plant.csv", self.fault or self.status)
+                log.warning("flight recorder: %s", path)
+        m = self.metrics()
+        tmp = self.out / "plant_metrics.json.tmp"
+        tmp.write_text(json.dumps(m, indent=2) + "\n")
+        tmp.replace(self.out / "plant_metrics.json")
+        rows = self.rows[: self.n_rows]
+        np.savetxt(self.out / "plant_timeseries.csv", rows, delimiter=",", header=",".join(TIMESERIES_COLUMNS),
+                   comments="", fmt="%.9g")
+        wp = self.data.workpiece
+        profiles = self.profiles or [(wp.profile("before"), wp.profile("after"))]
+        cols = [wp.s_mm, wp.initial] + [a for _, a in profiles]
+        names = ["s_mm", "initial_mm"] + [f"after_pass{i + 1}_mm" for i in range(len(profiles))]
+        np.savetxt(self.out / "plant_profile.csv", np.column_stack(cols), delimiter=",", header=",".join(names),
+                   comments="", fmt="%.6g")
