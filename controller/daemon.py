@@ -158,8 +158,12 @@ class ControllerDaemon:
         self.tau_max = min(cfg.nominal_arm().tau_max_Nm, cfg.transport.inbound.tau_max_Nm)
         budgets = dict(cfg.timing.budgets_us)
         budgets.pop("kn_switch_us", None)  # measured on the plant side
-        # the command must be out before the plant's next cycle starts
-        budgets.setdefault("state_to_command_us", self.Ts * 1e6)
+        budgets.pop("rtt_us", None)  # the plant's (state sent -> command received there)
+        if self.clock_mode == "plant":
+            budgets.pop("lateness_us", None)  # no timer of our own: we wake on the state
+        # plant clock: the command must be out before the plant's next cycle starts; controller clock: the
+        # state waits for our tick (up to a period) on top of that
+        budgets.setdefault("state_to_command_us", self.Ts * 1e6 * (1 if self.clock_mode == "plant" else 2))
         tcfg = cfg.timing.model_copy(update={"budgets_us": budgets,
                                              "consecutive_miss_limit_s": cfg.safety.consecutive_miss_limit_s})
         self.mon = DeadlineMonitor(tcfg)
@@ -473,6 +477,7 @@ class ControllerDaemon:
         pending = getattr(self, "pending_state", None)
         last_wake = None
         empty_overdue = 0
+        phased = False
         timer.start()
         while self.status == "ok":
             tick = timer.wait()
@@ -515,6 +520,32 @@ class ControllerDaemon:
             self.last_state_seq = st.seq
             if self._process(st, wake_ns, lateness_us, period_us):
                 return
+            if not phased and st.plant_time_ns > 0:
+                # The plant's loop runs (its start-up re-sends sample 0, t = 0). Two clocks of one period
+                # but arbitrary phase: a state arriving near our tick, or our command arriving near the
+                # plant's cycle start, makes jitter turn some cycles into two updates and the next into
+                # none. Lock the phase once so both margins are equal: with transit d each way and compute
+                # c, tick = arrival + (period - 2 d - c) / 2 (at least a tenth of a period).
+                phased = True
+                pending = self._next_state(3.0 * self.Ts)
+                if pending is not None:
+                    rx = time.monotonic_ns()
+                    d = rx - pending.send_time_ns
+                    margin = (timer.period_ns - 2 * d - 50_000) // 2
+                    timer.start(rx + min(max(margin, timer.period_ns // 10), timer.period_ns // 2))
+
+    def _next_state(self, timeout_s: float) -> JointState | None:
+        """Block until the next JointState (heartbeats handled on the way), or None after timeout_s."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
+                return None
+            msg = self.transport.recv(remaining)
+            if type(msg) is JointState:
+                return msg
+            if type(msg) is Heartbeat:
+                self._on_heartbeat(msg)
 
     def _peer_lost(self) -> None:
         waited = (time.monotonic_ns() - self.last_state_rx_ns) * 1e-6

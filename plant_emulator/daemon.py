@@ -215,7 +215,12 @@ class PlantDaemon:
         self.hard_limit = cfg.hard_force_limit_N
         self.watchdog_cycles = max(1, int(math.ceil(cfg.plant.watchdog_s / self.Ts - 1e-9)))
         budgets = dict(cfg.timing.budgets_us)
-        self.kn_budget_us = budgets.pop("kn_switch_us", (self.delay + 1) * self.Ts * 1e6)
+        for name in ("state_age_us", "state_to_command_us"):  # the controller's quantities
+            budgets.pop(name, None)
+        # plant clock: the answer to the crossing sample is applied `delay` cycles later, one held cycle
+        # allowed; controller clock: the command waits for our next cycle start on top
+        self.kn_budget_us = budgets.pop("kn_switch_us", (self.delay + (1 if self.clock_mode == "plant" else 2))
+                                        * self.Ts * 1e6)
         tcfg = cfg.timing.model_copy(update={"budgets_us": budgets,
                                              "consecutive_miss_limit_s": cfg.safety.consecutive_miss_limit_s})
         self.mon = DeadlineMonitor(tcfg)
@@ -234,6 +239,7 @@ class PlantDaemon:
         self.prime_seq = -1  # seq of the sample-0 state the controller answered
         self.answers: dict[int, TorqueCommand] = {}  # cycle -> command answering that cycle's state
         self.newest: TorqueCommand | None = None  # controller clock: newest unapplied command
+        self.fresh_rtt_us: float | None = None  # controller clock: a new command arrived this cycle
         self.waiting_cycle = -1  # cycle whose answer the plant is waiting for
         self.last_applied_cycle = -1  # dedupe: a cycle's command is applied once
         self.last_cmd_rx_cycle = 0  # watchdog: cycle in which the last valid command arrived
@@ -297,13 +303,15 @@ class PlantDaemon:
             return
         self.last_cmd_rx_cycle = self.k
         i = cycle & 255
+        if self.clock_mode == "controller":
+            # a cycle is served when any new command arrived during it (the newest is applied next)
+            if self.newest is None or msg.state_seq > self.newest.state_seq:
+                self.newest = msg
+                self.fresh_rtt_us = (rx_ns - int(self.send_ns[i])) * 1e-3 if cycle > self.k - 256 else math.nan
+            return
         if not self.got_answer[i] and cycle >= self.k - 1:
             self.got_answer[i] = 1
             self.rtt_us[i] = (rx_ns - int(self.send_ns[i])) * 1e-3
-        if self.clock_mode == "controller":
-            if self.newest is None or msg.state_seq > self.newest.state_seq:
-                self.newest = msg
-            return
         if cycle + self.delay < self.k:
             self.counts["late_commands"] += 1  # its cycle to be applied has passed
             return
@@ -390,6 +398,7 @@ class PlantDaemon:
                 self.got_answer[0] = 1
                 self.rtt_us[0] = (time.monotonic_ns() - sent[msg.state_seq]) * 1e-3
                 self.newest = msg
+                self.fresh_rtt_us = self.rtt_us[0]
                 self.last_peer_rx_ns = time.monotonic_ns()
                 return True
             if msg is not None:
@@ -471,13 +480,19 @@ class PlantDaemon:
         vals = {"lateness_us": lateness_us, "compute_us": compute_us}
         if period_us is not None:
             vals["period_us"] = period_us
-        got = bool(self.got_answer[i])
-        if got:
-            vals["rtt_us"] = rtt = float(self.rtt_us[i])
+        if self.clock_mode == "controller":
+            got = self.fresh_rtt_us is not None
+            rtt = self.fresh_rtt_us
+            self.fresh_rtt_us = None
+        else:
+            got = bool(self.got_answer[i])
+            rtt = float(self.rtt_us[i])
+            self.got_answer[i] = 0
+        if got and math.isfinite(rtt):
+            vals["rtt_us"] = rtt
             if j < self.n_rows:
                 self.rows[j, RTT_COL] = rtt
         miss = self.mon.cycle(missed=not got and self.fault is None, **vals)
-        self.got_answer[i] = 0
         self.watchdog.feed(not miss)
         return miss
 
