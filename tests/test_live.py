@@ -1,0 +1,259 @@
+"""The live pair: plant emulator and controller daemon as two OS processes over Zenoh on loopback, 1 kHz.
+
+A shortened case 3 (the 1 kHz-tuned law, a 16 mm part with a 1 mm lump, 1.1 s) is compared with the
+offline simulator of the same config. The live loop has the simulator's timing exactly (one cycle of
+command delay) except on missed cycles, where the plant holds / substitutes, so the comparison allows
+for a few: the force cap within 10 %, the removed depth within 15 %. A broken loop (no delay, a wrong
+sign, commands not applied) misses these by far. This VM is a loaded 2-vCPU machine where a whole
+process is sometimes stalled for 50-100 ms; the runs that test agreement therefore set the watchdog and
+the miss limit to 0.3 s (measured: a SCHED_FIFO 90 thread sleeping 0.5 ms here saw 20 gaps of 5-130 ms
+in 8 s while other work ran; the fault tests measure detection in plant cycles, which a stall of the
+whole VM does not advance).
+
+Helpers here are shared with test_live_faults.py and test_wire_rejects.py.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import CONFIGS, ROOT
+
+from grind.cli import load_with_overrides
+from grind.sim import simulate
+
+CONFIG = str(CONFIGS / "case3_1khz_tuned.yaml")
+SHORT = [
+    "scenario.passes=1",
+    "workpiece.length_mm=16",
+    "workpiece.features=[{kind: lump, center_mm: 8, height_mm: 1.0, width_mm: 6, edge_mm: 1.5}]",
+]
+GENEROUS = ["plant.watchdog_s=0.3", "safety.consecutive_miss_limit_s=0.3"]
+
+SIM_KEYS = ("fn_nominal_N", "fn_max_N", "fn_feature_median_N", "fn_feature_min_N", "fn_feature_max_N",
+            "fn_feature_std_N", "feature_height_mm", "feature_removed_mm", "feature_remaining_mm",
+            "kn_active_fraction", "position_error_max_mm", "passes", "control_period_s", "physics_rate_hz",
+            "command_delay_cycles", "sim_time_s", "wall_time_s", "realtime_factor", "status", "config")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Daemon:
+    """One live process started like a systemd service: its own NOTIFY_SOCKET, output to a log file."""
+
+    def __init__(self, role: str, out: Path, sets: list[str], config: str = CONFIG):
+        self.role = role
+        self.out = out
+        self.sock_path = out.parent / f"{out.name}-{role}.notify"
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(str(self.sock_path))
+        self.notices: list[str] = []
+        argv = [sys.executable, "-m", "grind.cli", role, config, "--out", str(out)]
+        for s in sets:
+            argv += ["--set", s]
+        self.log_path = out.parent / f"{out.name}-{role}.log"
+        self.log = open(self.log_path, "w")
+        env = dict(os.environ, NOTIFY_SOCKET=str(self.sock_path), PYTHONUNBUFFERED="1", RERUN_ANALYTICS="0")
+        self.proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=self.log, stderr=subprocess.STDOUT)
+
+    def _read_notices(self, timeout_s: float) -> None:
+        self.sock.settimeout(timeout_s)
+        try:
+            self.notices += self.sock.recv(4096).decode().splitlines()
+        except (TimeoutError, socket.timeout):
+            pass
+
+    def wait_notice(self, line: str, timeout_s: float = 30.0) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while line not in self.notices:
+            if time.monotonic() > deadline or (self.proc.poll() is not None and line not in self.notices):
+                self._read_notices(0.05)
+                return line in self.notices
+            self._read_notices(0.05)
+        return True
+
+    def wait(self, timeout_s: float = 40.0) -> int:
+        try:
+            return self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+            raise
+
+    def text(self) -> str:
+        self.log.flush()
+        return self.log_path.read_text()
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self.log.close()
+        self.sock.close()
+
+
+class Pair:
+    def __init__(self, tmp: Path, common=(), plant=(), controller=(), name="run", config: str = CONFIG):
+        self.port = free_port()
+        self.out = tmp / name
+        sets = [*SHORT, f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{self.port}]", *common]
+        self.plant = Daemon("plant", self.out, [*sets, *plant], config)
+        self.controller = Daemon("controller", self.out, [*sets, *controller], config)
+        self.cfg = load_with_overrides(config, [*sets, *plant])
+
+    def wait_ready(self, timeout_s: float = 30.0) -> None:
+        assert self.plant.wait_notice("READY=1", timeout_s), self.plant.text()
+        assert self.controller.wait_notice("READY=1", timeout_s), self.controller.text()
+
+    def wait(self, timeout_s: float = 40.0) -> tuple[int, int]:
+        return self.plant.wait(timeout_s), self.controller.wait(timeout_s)
+
+    def metrics(self) -> dict:
+        return json.loads((self.out / "metrics.json").read_text())
+
+    def plant_metrics(self) -> dict:
+        return json.loads((self.out / "plant_metrics.json").read_text())
+
+    def plant_series(self) -> np.ndarray:
+        return np.genfromtxt(self.out / "plant_timeseries.csv", delimiter=",", names=True)
+
+    def close(self) -> None:
+        self.plant.close()
+        self.controller.close()
+
+
+@pytest.fixture
+def pairs(tmp_path):
+    made: list[Pair] = []
+
+    def make(**kw) -> Pair:
+        p = Pair(tmp_path, **kw)
+        made.append(p)
+        return p
+
+    yield make
+    for p in made:
+        p.close()
+
+
+def assert_arm_safe(pair: Pair) -> np.ndarray:
+    """No NaN, the true force under the hard limit, no command applied twice. Returns the plant series."""
+    ts = pair.plant_series()
+    assert len(ts) > 0
+    for c in ("q1", "q2", "qd1", "qd2", "Fn", "tau1", "tau2"):
+        assert np.all(np.isfinite(ts[c])), c
+    assert ts["Fn_peak"].max() < pair.cfg.hard_force_limit_N
+    applied = ts["cmd_state_seq"][ts["cmd_state_seq"] >= 0]
+    assert np.all(np.diff(applied) > 0), "a command was applied twice (or out of order)"
+    return ts
+
+
+def test_live_pair_matches_offline_sim(pairs):
+    pair = pairs(common=GENEROUS)
+    pair.wait_ready()
+    rc_plant, rc_ctrl = pair.wait()
+    assert (rc_plant, rc_ctrl) == (0, 0), pair.plant.text() + pair.controller.text()
+    m, pm = pair.metrics(), pair.plant_metrics()
+    assert set(SIM_KEYS) <= set(m), set(SIM_KEYS) - set(m)
+    assert set(SIM_KEYS) <= set(pm)
+    assert m["status"] == "ok" and pm["status"] == "ok"
+
+    t = m["timing"]
+    n_cycles = round(pair.cfg.pass_duration_s / pair.cfg.control.period_s)
+    assert t["cycles"] >= n_cycles  # one per state answered or missed (plus start-up re-sends)
+    lat = t["quantities"]["state_to_command_us"]
+    assert lat["count"] > 0.9 * n_cycles
+    assert 0 < lat["p50"] <= lat["p99"] <= lat["p999"] <= lat["max"] + 1
+    assert {"misses", "max_consecutive_misses", "success_rate"} <= set(t)
+    assert m["transport"]["sent"] > 0.9 * n_cycles and m["transport"]["rejects"] == {}
+    # the plant stepped exactly the scenario's cycles and applied almost every command
+    assert pm["timing"]["cycles"] == n_cycles
+    assert pm["commands"]["commands_applied"] > 0.9 * n_cycles
+    # kn switch latency, measured on the plant, reaches the controller's metrics
+    kn = t["kn_switch"]
+    assert kn is not None and kn["events"] >= 1 and kn["max_cycles"] >= 1
+    assert kn == pm["timing"]["kn_switch"]
+
+    sim = simulate(pair.cfg).metrics
+    for got in (m, pm):  # the controller's estimate and the plant's truth
+        assert got["fn_max_N"] == pytest.approx(sim["fn_max_N"], rel=0.10)
+        assert got["fn_feature_median_N"] == pytest.approx(sim["fn_feature_median_N"], rel=0.05)
+        assert got["feature_removed_mm"] == pytest.approx(sim["feature_removed_mm"], rel=0.15)
+        assert got["kn_active_fraction"] == pytest.approx(sim["kn_active_fraction"], abs=0.1)
+    # the cap holds: the force in the middle of the lump sits at F_nmax, not at the uncapped ~300 N
+    assert pm["fn_feature_median_N"] == pytest.approx(pair.cfg.control.F_nmax_N, rel=0.1)
+    ts = assert_arm_safe(pair)
+    assert len(ts) == n_cycles
+    for name in ("timeseries.csv", "plant_profile.csv"):
+        assert (pair.out / name).stat().st_size > 0
+
+
+def test_controller_clock_mode(pairs):
+    pair = pairs(common=[*GENEROUS, "transport.clock=controller"])
+    pair.wait_ready()
+    assert pair.wait() == (0, 0), pair.plant.text() + pair.controller.text()
+    m, pm = pair.metrics(), pair.plant_metrics()
+    assert m["clock"] == "controller"
+    q = m["timing"]["quantities"]
+    assert q["lateness_us"]["count"] > 500 and q["state_age_us"]["count"] > 500
+    # the state used is at most about one period + transit old, and recorded every cycle
+    assert q["state_age_us"]["p50"] < 2000
+    sim = simulate(pair.cfg).metrics
+    assert pm["fn_max_N"] == pytest.approx(sim["fn_max_N"], rel=0.10)
+    assert pm["feature_removed_mm"] == pytest.approx(sim["feature_removed_mm"], rel=0.15)
+    assert_arm_safe(pair)
+
+
+def test_sigterm_controller_plant_reacts_safely(pairs):
+    pair = pairs(common=[*GENEROUS, "scenario.passes=2"])
+    pair.wait_ready()
+    time.sleep(0.5)
+    t0 = time.monotonic()
+    pair.controller.proc.send_signal(signal.SIGTERM)
+    rc_ctrl = pair.controller.wait(10)
+    stopped_s = time.monotonic() - t0
+    assert rc_ctrl == 130, pair.controller.text()
+    assert stopped_s < 1.0, f"controller took {stopped_s:.2f} s to stop"
+    rc_plant = pair.plant.wait(10)
+    assert rc_plant == 4, pair.plant.text()
+    m, pm = pair.metrics(), pair.plant_metrics()
+    assert m["status"] == "interrupted (SIGTERM)"
+    assert "controller stopped before the end" in pm["status"]
+    ts = assert_arm_safe(pair)
+    faulted = (ts["flags"].astype(int) & 1) != 0
+    assert faulted.any() and faulted[-1]
+    # the safe reaction retracted the tool: out of contact at the end, and the data up to the fault is kept
+    assert ts["Fn"][-1] < 1.0
+    assert ts["t"][np.argmax(faulted)] > 0.3
+    assert (pair.out / "flight_recorder_plant.csv").exists()
+    assert "trip at" in pair.plant.text()
+
+
+def test_sigterm_plant_controller_stops(pairs):
+    pair = pairs(common=[*GENEROUS, "scenario.passes=2"])
+    pair.wait_ready()
+    time.sleep(0.5)
+    t0 = time.monotonic()
+    pair.plant.proc.send_signal(signal.SIGTERM)
+    rc_plant = pair.plant.wait(10)
+    assert time.monotonic() - t0 < 1.0
+    rc_ctrl = pair.controller.wait(10)
+    assert (rc_plant, rc_ctrl) == (130, 4), pair.plant.text() + pair.controller.text()
+    m, pm = pair.metrics(), pair.plant_metrics()
+    assert pm["status"] == "interrupted (SIGTERM)"
+    assert m["status"].startswith("peer lost")
+    assert m["timing"]["cycles"] > 300  # the data up to the stop is in the output
+    assert (pair.out / "flight_recorder_controller.csv").exists()
