@@ -108,6 +108,28 @@ def cmd_analyze(args) -> int:
     return EXIT_OK
 
 
+def cmd_can_budget(args) -> int:
+    """Bus load and worst-case response times for the config's control rate (all four standard setups),
+    then the configured bus itself: exit 3 if it would be overloaded (the daemons refuse it too)."""
+    from protocol import can_budget
+    from protocol.can_transport import CanConfig
+
+    cfg = load_with_overrides(args.config, args.set)
+    rate = 1.0 / cfg.control.period_s
+    can_budget.main(["--rate", f"{rate:g}"] + (["--json"] if args.json else []))
+    try:
+        can = CanConfig.model_validate(cfg.transport.can)
+    except Exception as e:  # pydantic ValidationError: name the section
+        raise ConfigError("transport.can", str(e).splitlines()[-1].strip()) from None
+    try:
+        can_budget.check_budget(rate, can.bitrate_bps, can.layout, can.data_bitrate_bps if can.layout == "fd" else None)
+    except can_budget.BudgetError as e:
+        print(f"configured bus: OVERLOADED: {e}")
+        return EXIT_FAULT
+    print(f"configured bus ({can.layout}, {can.bitrate_bps / 1e6:g} Mbit/s): within budget")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="grind", description="Adaptive hybrid position/force control for grinding: "
                                  "offline simulator, analysis, and the live HIL processes.")
@@ -122,6 +144,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(sp)
     sp.add_argument("--json", action="store_true")
     sp.set_defaults(func=cmd_analyze)
+    sp = sub.add_parser("can-budget", help="CAN bus load and worst-case frame response times for a config")
+    _add_config_args(sp)
+    sp.add_argument("--json", action="store_true")
+    sp.set_defaults(func=cmd_can_budget)
     _register_optional(sub)
     return ap
 

@@ -47,3 +47,13 @@ def test_numerically_unstable_run_stops_with_a_clear_status(tmp_path):
     assert rc == 3
     assert m["status"].startswith("unstable")
     assert m["sim_time_s"] < 1.8
+
+
+def test_can_budget_reports_and_refuses_an_overloaded_bus(capsys):
+    cfg = str(CONFIGS / "paper_case3_lump_1mm.yaml")
+    assert main(["can-budget", cfg]) == 0
+    out = capsys.readouterr().out
+    assert "classic" in out and "within budget" in out
+    rc = main(["can-budget", cfg, "--set", "transport.can.layout=classic", "--set", "transport.can.bitrate_bps=500000"])
+    assert rc == 3 and "OVERLOADED" in capsys.readouterr().out
+    assert main(["can-budget", cfg, "--set", "transport.can.bitrate=1"]) == 2
