@@ -135,8 +135,8 @@ class Pair:
         self.controller.close()
 
 
-@pytest.fixture
-def pairs(tmp_path):
+def make_pairs(tmp_path):
+    """Generator behind the `pairs` fixture (test files that share it: `yield from make_pairs(tmp_path)`)."""
     made: list[Pair] = []
 
     def make(**kw) -> Pair:
@@ -147,6 +147,11 @@ def pairs(tmp_path):
     yield make
     for p in made:
         p.close()
+
+
+@pytest.fixture
+def pairs(tmp_path):
+    yield from make_pairs(tmp_path)
 
 
 def assert_arm_safe(pair: Pair) -> np.ndarray:
