@@ -1,0 +1,91 @@
+"""Bad input on the wire against a running plant: a raw Zenoh publisher on the command key sends each
+kind (wrong version, wrong length, NaN/inf, out-of-range torque, a replayed seq, a second controller's
+sender id) while the real controller runs the scenario. Every one is rejected and counted in
+plant_metrics.json, none is applied, the plant finishes the run, and the rejections are logged
+rate-limited.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import time
+import zlib
+
+import numpy as np
+import pytest
+import zenoh
+from test_live import GENEROUS, assert_arm_safe, make_pairs
+
+from protocol import codec
+from protocol.keys import rig_keys
+from protocol.messages import TorqueCommand
+from protocol.zenoh_transport import ZenohConfig
+
+MARK = 123.456  # torque value of every forged command: it must never show up among the applied torques
+N_EACH = 5
+
+
+@pytest.fixture
+def pairs(tmp_path):
+    yield from make_pairs(tmp_path)
+
+
+def _recrc(body: bytes) -> bytes:
+    return body + struct.pack("<I", zlib.crc32(body))
+
+
+def forged_payloads(controller_id: int) -> dict[str, list[bytes]]:
+    def cmd(sender=controller_id, seq=2**40, tau=(MARK, -MARK)):
+        return codec.encode(TorqueCommand(sender, seq, 10**9, 0, time.monotonic_ns(), tau, 0.0, 0))
+
+    out: dict[str, list[bytes]] = {k: [] for k in ("version", "length", "nonfinite", "range", "seq", "sender")}
+    for i in range(N_EACH):
+        good = cmd(seq=2**40 + i)
+        wrong_version = bytearray(good[:-4])
+        wrong_version[2] ^= 0x7F  # another protocol version, with a valid CRC
+        out["version"].append(_recrc(bytes(wrong_version)))
+        out["length"].append(_recrc(good[: -4 - 3 - i]))  # truncated body, CRC over what is there
+        out["nonfinite"].append(cmd(seq=2**40 + i, tau=(math.nan, 0.0) if i % 2 else (math.inf, MARK)))
+        out["range"].append(cmd(seq=2**40 + i, tau=(1.0e4, MARK)))  # |tau| above transport.inbound.tau_max_Nm
+        out["seq"].append(cmd(seq=i))  # a replay: seq long passed by the real controller
+        out["sender"].append(cmd(sender=controller_id + 7, seq=i))  # a second controller
+    return out
+
+
+def test_bad_commands_are_rejected_counted_never_applied(pairs):
+    pair = pairs(common=[*GENEROUS, "scenario.passes=2"])
+    pair.wait_ready()
+    zc = ZenohConfig(connect_endpoints=[f"tcp/127.0.0.1:{pair.port}"])
+    session = zenoh.open(zc.to_zenoh_config("controller"))
+    try:
+        pub = session.declare_publisher(rig_keys(zc.prefix, zc.rig).command)
+        deadline = time.monotonic() + 5.0
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert pub.matching_status.matching
+        time.sleep(0.3)  # well inside the run, past the controller's first commands
+        payloads = forged_payloads(pair.cfg.transport.controller_sender_id)
+        for i in range(N_EACH):
+            for items in payloads.values():
+                pub.put(items[i])
+            time.sleep(0.01)
+        assert pair.plant.proc.poll() is None  # still running
+    finally:
+        session.close()
+
+    assert pair.wait() == (0, 0), pair.plant.text() + pair.controller.text()
+    pm = pair.plant_metrics()
+    assert pm["status"] == "ok"
+    rejects = pm["transport"]["rejects"]
+    for reason in ("version", "length", "nonfinite", "range", "seq", "sender"):
+        assert rejects.get(reason, 0) == N_EACH, (reason, rejects)
+    # nothing forged got through the filter to the plant's own checks, nothing was applied
+    assert pm["commands"]["future_state_seq"] == 0
+    ts = assert_arm_safe(pair)
+    for c in ("tau1", "tau2"):
+        assert not np.any(np.isclose(np.abs(ts[c]), MARK, atol=1e-6))
+    assert pm["timing"]["cycles"] == round(2 * pair.cfg.pass_duration_s / pair.cfg.control.period_s)
+    # logged, rate-limited: at most a first line per reason plus one per second of run
+    lines = [ln for ln in pair.plant.text().splitlines() if "rejected" in ln]
+    assert 6 <= len(lines) <= 6 * 4
