@@ -122,6 +122,21 @@ def open_transport(cfg: Config):
     return CanTransport("controller", can_cfg, inbound, faults, name="controller")
 
 
+MLOCK_NOTE = " (mlockall skipped: telemetry is on)"
+
+
+def rt_config(rt, telemetry_on: bool):
+    """The rt section to apply. With telemetry on, no mlockall: Rerun maps large regions, and locking
+    them (MCL_CURRENT, or MCL_FUTURE as they come) cost 4-8 s of system time per second run and stalls of
+    the loop of 100+ ms here. In strict mode that conflict is a config error rather than a silent change."""
+    if telemetry_on and rt.mlockall:
+        if rt.strict:
+            raise ConfigError("rt.mlockall", "strict real-time with mlockall cannot run with telemetry on "
+                              "(set telemetry.sink=off / --rerun off, or rt.mlockall=false)")
+        return rt.model_copy(update={"mlockall": False})
+    return rt
+
+
 def io_threads_fifo(rt) -> str:
     """Put the process under SCHED_FIFO (rt.priority - 30) BEFORE the transport starts its threads, so
     they inherit it (as the systemd units do with CPUSchedulingPolicy=fifo): a receive thread left at
@@ -250,6 +265,7 @@ class ControllerDaemon:
         if st.flags & FLAG_FAULT:
             self.counts["fault_states"] += 1
             self._send(st, (0.0, 0.0), 0.0, CMD_FINAL | CMD_SAFE_STOP)
+            self._await_plant_reason()
             self._end(f"fault: the plant tripped ({self.plant_status_text or 'FLAG_FAULT'})", EXIT_FAULT)
             return True
         if st.flags & FLAG_HELD_LAST:
@@ -555,6 +571,14 @@ class ControllerDaemon:
             self._end(f"peer lost: no state from the plant for {waited:.0f} ms (plant.watchdog_s = "
                       f"{self.cfg.plant.watchdog_s:g} s) after t={self.t_last:.4f} s", EXIT_PEER_LOST)
 
+    def _await_plant_reason(self, timeout_s: float = 0.1) -> None:
+        """The plant announces its trip on a heartbeat, which a faulted state can overtake (lower priority)."""
+        deadline = time.monotonic() + timeout_s
+        while self.plant_status_text in ("", "ok") and time.monotonic() < deadline:
+            msg = self.transport.recv(0.01)
+            if type(msg) is Heartbeat:
+                self._on_heartbeat(msg)
+
     def _wait_plant_final(self) -> None:
         deadline = time.monotonic() + FINAL_HEARTBEAT_WAIT_S
         while self.plant_final is None and time.monotonic() < deadline:
@@ -572,7 +596,8 @@ class ControllerDaemon:
             where = f"can {t.can.get('interface', 'socketcan')}:{t.can.get('channel', 'vcan0')}"
         rt = self.rt_report.line() if self.rt_report else "rt: not applied"
         return (f"start {self.cfg.scenario.name} at {1.0 / self.Ts:g} Hz, transport {where}, "
-                f"clock {self.clock_mode}, {rt}, {self.io_threads}")
+                f"clock {self.clock_mode}, {rt}, {self.io_threads}"
+                + (MLOCK_NOTE if self.tel is not None and self.cfg.rt.mlockall else ""))
 
     def summary_line(self) -> str:
         s = self.mon.summary()
@@ -588,7 +613,7 @@ class ControllerDaemon:
             if not self._open():
                 return self.exit_code
             try:
-                self.rt_report = apply_rt(self.cfg.rt)
+                self.rt_report = apply_rt(rt_config(self.cfg.rt, self.tel is not None))
             except RtError as e:
                 self.rt_report = e.report
                 log.error("%s", self.start_line())

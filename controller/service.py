@@ -33,7 +33,7 @@ def run(args) -> int:
     from grind.live_cli import load_args_config, make_telemetry, run_daemon  # the CLI layer: config + overrides
 
     cfg, out = load_args_config(args)
-    tel = make_telemetry(cfg, getattr(args, "rerun", None), ROLE)
+    tel = make_telemetry(cfg, getattr(args, "rerun", None), ROLE, out)
     return run_daemon(ROLE, ControllerDaemon(cfg, out, telemetry=tel))
 
 

@@ -56,13 +56,17 @@ def load_args_config(args) -> tuple[Config, Path]:
     return cfg, out
 
 
-def telemetry_config(cfg: Config, rerun: list[str] | None):
-    """cfg.telemetry with the --rerun choice applied (re-validated: a bad URL is a ConfigError)."""
+def telemetry_config(cfg: Config, rerun: list[str] | None, out: Path | None = None):
+    """cfg.telemetry with the --rerun choice applied (re-validated: a bad URL is a ConfigError).
+    `--rerun save` without a path, with the config's default path, saves into the output directory."""
     from pydantic import ValidationError
 
     from hil_core.telemetry import TelemetryConfig
 
     data = cfg.telemetry.model_dump()
+    if rerun and rerun[0] == "save" and len(rerun) == 1 and out is not None and \
+            data["path"] == TelemetryConfig.model_fields["path"].default:
+        data["path"] = str(out / data["path"])
     if rerun:
         mode, rest = rerun[0], rerun[1:]
         if mode not in ("off", "save", "connect") or len(rest) > 1 or (mode == "off" and rest):
@@ -78,9 +82,9 @@ def telemetry_config(cfg: Config, rerun: list[str] | None):
                           err["msg"]) from None
 
 
-def make_telemetry(cfg: Config, rerun: list[str] | None, process: str):
+def make_telemetry(cfg: Config, rerun: list[str] | None, process: str, out: Path | None = None):
     """A hil_core.telemetry.Telemetry for this process, or None when the sink is off."""
-    tc = telemetry_config(cfg, rerun)
+    tc = telemetry_config(cfg, rerun, out)
     if tc.sink == "off":
         return None
     from hil_core.telemetry import Telemetry

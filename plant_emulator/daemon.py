@@ -123,6 +123,21 @@ def open_transport(cfg: Config):
     return CanTransport("plant", can_cfg, inbound, faults, name="plant")
 
 
+MLOCK_NOTE = " (mlockall skipped: telemetry is on)"
+
+
+def rt_config(rt, telemetry_on: bool):
+    """The rt section to apply. With telemetry on, no mlockall: Rerun maps large regions, and locking
+    them (MCL_CURRENT, or MCL_FUTURE as they come) cost 4-8 s of system time per second run and stalls of
+    the loop of 100+ ms here. In strict mode that conflict is a config error rather than a silent change."""
+    if telemetry_on and rt.mlockall:
+        if rt.strict:
+            raise ConfigError("rt.mlockall", "strict real-time with mlockall cannot run with telemetry on "
+                              "(set telemetry.sink=off / --rerun off, or rt.mlockall=false)")
+        return rt.model_copy(update={"mlockall": False})
+    return rt
+
+
 def io_threads_fifo(rt) -> str:
     """Put the process under SCHED_FIFO (rt.priority - 30) BEFORE the transport starts its threads, so
     they inherit it (as the systemd units do with CPUSchedulingPolicy=fifo): a receive thread left at
@@ -687,7 +702,8 @@ class PlantDaemon:
             where = f"can {t.can.get('interface', 'socketcan')}:{t.can.get('channel', 'vcan0')}"
         rt = self.rt_report.line() if self.rt_report else "rt: not applied"
         return (f"start {self.cfg.scenario.name}, {self.n_cycles} cycles at {1.0 / self.Ts:g} Hz, "
-                f"transport {where}, clock {self.clock_mode}, {rt}, {self.io_threads}")
+                f"transport {where}, clock {self.clock_mode}, {rt}, {self.io_threads}"
+                + (MLOCK_NOTE if self.tel is not None and self.cfg.rt.mlockall else ""))
 
     def summary_line(self) -> str:
         s = self.mon.summary()
@@ -707,7 +723,7 @@ class PlantDaemon:
                 self._end(f"fault: cannot open the {self.cfg.transport.kind} transport: {e}", EXIT_FAULT)
                 return self.exit_code
             try:
-                self.rt_report = apply_rt(self.cfg.rt)
+                self.rt_report = apply_rt(rt_config(self.cfg.rt, self.tel is not None))
             except RtError as e:
                 self.rt_report = e.report
                 log.error("%s", self.start_line())

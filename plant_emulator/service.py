@@ -33,7 +33,7 @@ def run(args) -> int:
     from plant_emulator.daemon import PlantDaemon
 
     cfg, out = load_args_config(args)
-    tel = make_telemetry(cfg, getattr(args, "rerun", None), ROLE)
+    tel = make_telemetry(cfg, getattr(args, "rerun", None), ROLE, out)
     return run_daemon(ROLE, PlantDaemon(cfg, out, telemetry=tel))
 
 

@@ -206,11 +206,20 @@ def test_live_pair_matches_offline_sim(pairs):
         assert (pair.out / name).stat().st_size > 0
 
 
-def test_controller_clock_mode(pairs):
-    pair = pairs(common=[*GENEROUS, "transport.clock=controller"])
+def test_controller_clock_mode_with_telemetry(pairs, tmp_path):
+    rrd = tmp_path / "tel_{process}.rrd"
+    pair = pairs(common=[*GENEROUS, "transport.clock=controller", "telemetry.sink=save", f"telemetry.path={rrd}"])
     pair.wait_ready()
     assert pair.wait() == (0, 0), pair.plant.text() + pair.controller.text()
     m, pm = pair.metrics(), pair.plant_metrics()
+    from hil_core.telemetry import read_rrd_entities, read_rrd_scalars
+
+    assert {"plant/force/Fn", "plant/tool/x", "plant/arm/links", "plant/surface/after"} <= read_rrd_entities(
+        tmp_path / "tel_plant.rrd")
+    ctl = read_rrd_scalars(tmp_path / "tel_controller.rrd")
+    for e in ("controller/force/Fn_measured", "controller/force/F_nmax", "controller/kn", "controller/tau_hat/0",
+              "controller/error/normal_mm", "controller/timing/state_age_us"):
+        assert len(ctl[e][0]) > 500, e
     assert m["clock"] == "controller"
     q = m["timing"]["quantities"]
     assert q["lateness_us"]["count"] > 500 and q["state_age_us"]["count"] > 500
