@@ -8,8 +8,9 @@ hil_core.scheduler's FixedRateTimer):
     ->  step the physics one period  ->  wait (recv with a timeout) for the command answering state k
     until the next cycle's deadline.
 
-Start-up: after the handshake (each side's control-path publisher matched and a Heartbeat from the
-peer), the plant "primes" the loop: it publishes sample 0 (re-sent every 10 ms with a new seq until
+Start-up: READY=1 (sd_notify) as soon as the transport listens (the systemd units start the controller
+after it); then the handshake (each side's control-path publisher matched and a Heartbeat from the
+peer); then the plant "primes" the loop: it publishes sample 0 (re-sent every 10 ms with a new seq until
 answered) and waits for the first command, then starts its timer. Cycle 0 applies that first command,
 exactly as the simulator applies the first computed command before the delayed ones arrive.
 
@@ -732,8 +733,11 @@ class PlantDaemon:
             log.info("%s", self.start_line())
             if self.tel is not None:
                 self._log_static_telemetry()
+            # READY once listening: under systemd the controller unit (After=grind-plant) starts only then,
+            # so waiting for the controller first would deadlock the two units
+            self.notifier.ready(f"plant listening: {self.cfg.scenario.name}, waiting for the controller")
             if self._handshake():
-                self.notifier.ready(f"plant ready: {self.cfg.scenario.name}")
+                self.notifier.status(f"plant running: {self.cfg.scenario.name}")
                 if self._prime():
                     self._loop()
             if self.stop_requested is not None:

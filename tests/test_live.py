@@ -69,19 +69,23 @@ class Daemon:
         env = dict(os.environ, NOTIFY_SOCKET=str(self.sock_path), PYTHONUNBUFFERED="1", RERUN_ANALYTICS="0")
         self.proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=self.log, stderr=subprocess.STDOUT)
 
-    def _read_notices(self, timeout_s: float) -> None:
+    def _read_notices(self, timeout_s: float) -> bool:
         self.sock.settimeout(timeout_s)
         try:
             self.notices += self.sock.recv(4096).decode().splitlines()
+            return True
         except (TimeoutError, socket.timeout):
-            pass
+            return False
 
     def wait_notice(self, line: str, timeout_s: float = 30.0) -> bool:
         deadline = time.monotonic() + timeout_s
         while line not in self.notices:
-            if time.monotonic() > deadline or (self.proc.poll() is not None and line not in self.notices):
-                self._read_notices(0.05)
+            if self.proc.poll() is not None:  # exited: whatever it sent is queued
+                while line not in self.notices and self._read_notices(0.05):
+                    pass
                 return line in self.notices
+            if time.monotonic() > deadline:
+                return False
             self._read_notices(0.05)
         return True
 
@@ -171,6 +175,8 @@ def test_live_pair_matches_offline_sim(pairs):
     pair.wait_ready()
     rc_plant, rc_ctrl = pair.wait()
     assert (rc_plant, rc_ctrl) == (0, 0), pair.plant.text() + pair.controller.text()
+    for d in (pair.plant, pair.controller):  # sd_notify: READY=1 (checked above), then STOPPING=1
+        assert d.wait_notice("STOPPING=1", 2.0), d.notices
     m, pm = pair.metrics(), pair.plant_metrics()
     assert set(SIM_KEYS) <= set(m), set(SIM_KEYS) - set(m)
     assert set(SIM_KEYS) <= set(pm)
@@ -269,5 +275,5 @@ def test_sigterm_plant_controller_stops(pairs):
     m, pm = pair.metrics(), pair.plant_metrics()
     assert pm["status"] == "interrupted (SIGTERM)"
     assert m["status"].startswith("peer lost")
-    assert m["timing"]["cycles"] > 300  # the data up to the stop is in the output
+    assert m["timing"]["cycles"] > 100  # the data up to the stop is in the output
     assert (pair.out / "flight_recorder_controller.csv").exists()

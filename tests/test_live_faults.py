@@ -167,7 +167,7 @@ def test_kill_plant(pairs):
     assert time.monotonic() - t0 < 1.0
     m = pair.metrics()
     assert rc_ctrl == 4 and m["status"].startswith("peer lost"), m["status"]
-    assert m["timing"]["cycles"] > 300
+    assert m["timing"]["cycles"] > 100  # the data up to the kill is in the output
     assert (pair.out / "flight_recorder_controller.csv").exists()
 
 
