@@ -684,8 +684,9 @@ class PlantDaemon:
     def _done_phase(self, timer: FixedRateTimer) -> None:
         """Scenario over: publish FLAG_DONE states until the controller's CMD_FINAL (or DONE_CYCLES)."""
         fx, fy = measure_force(self.model, self.data)
-        for _ in range(DONE_CYCLES):
+        for i in range(DONE_CYCLES):
             timer.wait()
+            self.k = self.n_cycles + i  # the DONE state of this cycle may be answered (with CMD_FINAL)
             self._drain()
             if self.final_received is not None or self.stop_requested is not None:
                 break
