@@ -11,7 +11,7 @@ time.monotonic_ns(): both processes on one host); such a state is a miss. Per cy
 monitor (hil_core.timing) records state_age_us, compute_us (receipt or wake-up -> command sent),
 state_to_command_us (state sent -> command sent), period_us and, controller clock, lateness_us.
 
-Safe stop (status and exit code 3): consecutive misses longer than safety.consecutive_miss_limit_s, a
+Safe stop (status and exit code 3): consecutive misses longer than timing.consecutive_miss_limit_s, a
 measured Fn above the hard limit: `law.begin_retract` for safety.retract_time_s (commands flagged
 CMD_SAFE_STOP), then a CMD_FINAL command. A plant state with FLAG_FAULT: the plant ignores commands
 now, so the controller sends CMD_FINAL at once and stops. SIGTERM/SIGINT: the same retract, then
@@ -28,7 +28,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import time
 from pathlib import Path
 
@@ -37,6 +36,7 @@ import numpy as np
 from controller.law import HybridForceLaw, RobotState
 from hil_core.config import Config, ConfigError, resolved_dict
 from hil_core.flight_recorder import FlightRecorder
+from hil_core.live import MLOCK_NOTE, io_threads_fifo, open_transport, rt_config, transport_description
 from hil_core.metrics import run_metrics
 from hil_core.rt import RtError, RtReport, apply_rt
 from hil_core.scenario import Timeline
@@ -93,65 +93,6 @@ def estimate_cut(s_grid: np.ndarray, before: np.ndarray, s_mm: np.ndarray, tool_
     return after
 
 
-def _zenoh_config_for_controller(zc):
-    """One config file serves both sides: the controller dials connect_endpoints, by default the plant's
-    listen endpoints (default tcp/127.0.0.1:7447), and listens nowhere."""
-    connect = zc.connect_endpoints
-    if connect is None:
-        connect = zc.endpoints_for("plant")[0]
-    return zc.model_copy(update={"listen_endpoints": [], "connect_endpoints": list(connect)})
-
-
-def open_transport(cfg: Config):
-    """The controller's end of the configured transport (states accepted only from the paired plant)."""
-    t = cfg.transport
-    peer = t.inbound.peer_sender_id or t.plant_sender_id
-    inbound = t.inbound.model_copy(update={"peer_sender_id": peer})
-    faults = t.faults if t.faults.enabled else None
-    if t.kind == "zenoh":
-        from protocol.zenoh_transport import ZenohTransport
-
-        return ZenohTransport("controller", _zenoh_config_for_controller(t.zenoh), inbound, faults,
-                              name="controller")
-    from protocol.can_transport import CanConfig, CanTransport
-
-    try:
-        can_cfg = CanConfig.model_validate(t.can)
-    except Exception as e:
-        raise ConfigError("transport.can", str(e).splitlines()[-1]) from None
-    return CanTransport("controller", can_cfg, inbound, faults, name="controller")
-
-
-MLOCK_NOTE = " (mlockall skipped: telemetry is on)"
-
-
-def rt_config(rt, telemetry_on: bool):
-    """The rt section to apply. With telemetry on, no mlockall: Rerun maps large regions, and locking
-    them (MCL_CURRENT, or MCL_FUTURE as they come) cost 4-8 s of system time per second run and stalls of
-    the loop of 100+ ms here. In strict mode that conflict is a config error rather than a silent change."""
-    if telemetry_on and rt.mlockall:
-        if rt.strict:
-            raise ConfigError("rt.mlockall", "strict real-time with mlockall cannot run with telemetry on "
-                              "(set telemetry.sink=off / --rerun off, or rt.mlockall=false)")
-        return rt.model_copy(update={"mlockall": False})
-    return rt
-
-
-def io_threads_fifo(rt) -> str:
-    """Put the process under SCHED_FIFO (rt.priority - 30) BEFORE the transport starts its threads, so
-    they inherit it (as the systemd units do with CPUSchedulingPolicy=fifo): a receive thread left at
-    SCHED_OTHER was seen starved for 150 ms on a loaded 2-vCPU VM. apply_rt then raises the loop thread."""
-    if not rt.sched_fifo:
-        return "io threads inherited"
-    prio = max(1, rt.priority - 30)
-    try:
-        if os.sched_getscheduler(0) != os.SCHED_FIFO or os.sched_getparam(0).sched_priority < prio:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-    except (OSError, AttributeError) as e:
-        return f"io threads SCHED_OTHER ({e})"
-    return f"io threads FIFO {prio}"
-
-
 class ControllerDaemon:
     """One run of the live controller. `run()` returns the exit code; outputs are written whatever happens."""
 
@@ -179,8 +120,7 @@ class ControllerDaemon:
         # plant clock: the command must be out before the plant's next cycle starts; controller clock: the
         # state waits for our tick (up to a period) on top of that
         budgets.setdefault("state_to_command_us", self.Ts * 1e6 * (1 if self.clock_mode == "plant" else 2))
-        tcfg = cfg.timing.model_copy(update={"budgets_us": budgets,
-                                             "consecutive_miss_limit_s": cfg.safety.consecutive_miss_limit_s})
+        tcfg = cfg.timing.model_copy(update={"budgets_us": budgets})
         self.mon = DeadlineMonitor(tcfg)
         self.recorder = FlightRecorder(RECORDER_COLUMNS, capacity_cycles=int(2.5 / self.Ts) + 10)
         n_cycles = int(round(self.timeline.total_s / self.Ts))
@@ -319,7 +259,7 @@ class ControllerDaemon:
     def _check_trip(self, t: float) -> bool:
         if self.safe_stop is None and self.mon.trip_due(self.Ts):
             self._begin_safe_stop(f"{self.mon.consecutive_misses} consecutive misses "
-                                  f"(> safety.consecutive_miss_limit_s = {self.cfg.safety.consecutive_miss_limit_s:g}"
+                                  f"(> timing.consecutive_miss_limit_s = {self.cfg.timing.consecutive_miss_limit_s:g}"
                                   f" s) at t={t:.4f} s", t)
         return False
 
@@ -373,7 +313,7 @@ class ControllerDaemon:
         last_err = None
         while self.stop_requested is None:
             try:
-                self.transport = open_transport(self.cfg)
+                self.transport = open_transport(self.cfg, "controller")
                 return True
             except ConfigError:
                 raise
@@ -588,12 +528,7 @@ class ControllerDaemon:
 
     # ---- run ------------------------------------------------------------------------------------
     def start_line(self) -> str:
-        t = self.cfg.transport
-        if t.kind == "zenoh":
-            zc = _zenoh_config_for_controller(t.zenoh)
-            where = f"zenoh {zc.mode} connect {zc.connect_endpoints}"
-        else:
-            where = f"can {t.can.get('interface', 'socketcan')}:{t.can.get('channel', 'vcan0')}"
+        where = transport_description(self.cfg, "controller")
         rt = self.rt_report.line() if self.rt_report else "rt: not applied"
         return (f"start {self.cfg.scenario.name} at {1.0 / self.Ts:g} Hz, transport {where}, "
                 f"clock {self.clock_mode}, {rt}, {self.io_threads}"

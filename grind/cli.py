@@ -11,57 +11,14 @@ import json
 import sys
 from pathlib import Path
 
-import yaml
-
-from hil_core.config import Config, ConfigError, config_from_dict
+from hil_core.config import Config, ConfigError, load_config
 
 EXIT_OK, EXIT_CONFIG, EXIT_FAULT, EXIT_PEER_LOST, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
 
 
-def _apply_override(data: dict, assignment: str) -> None:
-    """`a.b.c=value` (value parsed as YAML) into the nested config mapping."""
-    if "=" not in assignment:
-        raise ConfigError(assignment, "an override must look like key.path=value")
-    key, raw = assignment.split("=", 1)
-    try:
-        value = yaml.safe_load(raw)
-    except yaml.YAMLError:
-        raise ConfigError(key, f"cannot parse value {raw!r}") from None
-    node = data
-    parts = key.split(".")
-    for depth, p in enumerate(parts):
-        last = depth == len(parts) - 1
-        if isinstance(node, list):  # list items by index: workpiece.features.0.height_mm=0.5
-            if not p.isdigit() or int(p) >= len(node):
-                raise ConfigError(key, f"{p!r} is not an index of a list of {len(node)}")
-            p = int(p)
-        elif not isinstance(node, dict):
-            raise ConfigError(key, f"{parts[depth - 1]} is not a section")
-        elif not last and node.get(p) is None:
-            node[p] = {}
-        if last:
-            node[p] = value
-        else:
-            node = node[p]
-
-
 def load_with_overrides(path: str, overrides: list[str] | None = None) -> Config:
-    p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as e:
-        raise ConfigError("<file>", f"cannot read {p}: {e.strerror}") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        raise ConfigError("<file>", f"{p} is not valid YAML: {str(e).splitlines()[0]}") from None
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise ConfigError("<root>", "the config must be a YAML mapping")
-    for o in overrides or []:
-        _apply_override(data, o)
-    return config_from_dict(data, base_dir=p.parent)
+    """The config file with `--set` overrides applied (see hil_core.config.load_config)."""
+    return load_config(path, overrides or ())
 
 
 def _add_config_args(sp: argparse.ArgumentParser) -> None:

@@ -1,9 +1,8 @@
 """The live subcommands of `grind`: plant, controller, up; and the shell both live processes share.
 
-`register(sub, add_config_args)` is called by grind.cli._register_optional. The plant and controller
-entry points (plant_emulator.service, controller.service, console scripts grind-plant and
-grind-controller) parse the same arguments and call `load_args_config`, `make_telemetry` and
-`run_daemon` from here: config + overrides, the --rerun sink, logging, signals.
+`register(sub, add_config_args)` is called by grind.cli._register_optional. The console scripts
+grind-plant and grind-controller (the systemd units' ExecStart) are `plant_main` / `controller_main`
+here: the same arguments, the same config + overrides, --rerun sink, logging and signals.
 """
 
 from __future__ import annotations
@@ -15,17 +14,67 @@ from pathlib import Path
 
 from hil_core.config import Config, ConfigError
 
+DAEMONS = {
+    "plant": ("plant_emulator.daemon", "PlantDaemon",
+              "the plant emulator as a live process (arm, grinding, workpiece, F/T sensor)"),
+    "controller": ("controller.daemon", "ControllerDaemon",
+                   "the controller daemon as a live process (the paper's control law)"),
+}
+
+
+def add_daemon_args(ap) -> None:
+    """The arguments of `grind plant` / `grind controller` and of the grind-plant / grind-controller services."""
+    ap.add_argument("config", nargs="?", help="scenario YAML file")
+    ap.add_argument("--config", dest="config_opt", metavar="CONFIG", help="scenario YAML file (service form)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a config key, e.g. --set transport.clock=controller (repeatable)")
+    ap.add_argument("--out", help="output directory (default runs/<scenario name>)")
+    ap.add_argument("--rerun", nargs="+", metavar=("MODE", "ARG"),
+                    help="telemetry sink: off | save PATH | connect URL (default: the config's telemetry)")
+
+
+def run_role(role: str, args) -> int:
+    """Load the config (a ConfigError propagates: the caller prints it and exits 2) and run that daemon.
+
+    Exit codes as `grind` (grind/cli.py): 0 ok, 2 bad config or usage, 3 stopped by a fault (status in
+    the metrics file), 4 the peer was lost, 130 interrupted (SIGTERM/SIGINT: outputs are still written).
+    """
+    import importlib
+
+    module, cls, _ = DAEMONS[role]
+    daemon_cls = getattr(importlib.import_module(module), cls)
+    cfg, out = load_args_config(args)
+    tel = make_telemetry(cfg, getattr(args, "rerun", None), role, out)
+    return run_daemon(role, daemon_cls(cfg, out, telemetry=tel))
+
+
+def service_main(role: str, argv: list[str] | None = None) -> int:
+    """`grind-plant` / `grind-controller` (the form the systemd units use): `--config CONFIG ...`."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog=f"grind-{role}", description=f"Grinding HIL: {DAEMONS[role][2]}")
+    add_daemon_args(ap)
+    args = ap.parse_args(argv)
+    try:
+        return run_role(role, args)
+    except ConfigError as e:
+        print(f"grind-{role}: config error: {e}", file=sys.stderr)
+        return 2
+
+
+def plant_main(argv: list[str] | None = None) -> int:
+    return service_main("plant", argv)
+
+
+def controller_main(argv: list[str] | None = None) -> int:
+    return service_main("controller", argv)
+
 
 def register(sub, add_config_args) -> None:
-    from controller import service as controller_service
-    from plant_emulator import service as plant_service
-
-    sp = sub.add_parser("plant", help="the plant emulator as a live process (arm, grinding, workpiece, F/T sensor)")
-    plant_service.add_args(sp)
-    sp.set_defaults(func=plant_service.run)
-    sp = sub.add_parser("controller", help="the controller daemon as a live process (the paper's control law)")
-    controller_service.add_args(sp)
-    sp.set_defaults(func=controller_service.run)
+    for role, (_, _, help_text) in DAEMONS.items():
+        sp = sub.add_parser(role, help=help_text)
+        add_daemon_args(sp)
+        sp.set_defaults(func=lambda args, role=role: run_role(role, args))
     sp = sub.add_parser("up", help="run plant and controller as two processes, then print a summary")
     add_config_args(sp)
     sp.add_argument("--duration", type=float, metavar="S", help="stop both after S seconds of the run")

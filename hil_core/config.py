@@ -196,7 +196,6 @@ class PlantConfig(_Strict):
 
 class SafetyConfig(_Strict):
     hard_force_limit_N: float | None = Field(None, gt=0.0, le=1e5)  # null: 2 x F_nmax
-    consecutive_miss_limit_s: float = Field(0.020, gt=0.0, le=10.0)
     retract_mm: float = Field(5.0, ge=0.0, le=200.0)  # safe stop: back off along -n by this much
     retract_time_s: float = Field(0.2, gt=0.0, le=10.0)
     max_state_age_s: float = Field(0.002, gt=0.0, le=1.0)  # never compute on an older state
@@ -330,7 +329,35 @@ def config_from_dict(data: dict, base_dir: Path | None = None) -> Config:
     return cfg
 
 
-def load_config(path: str | Path) -> Config:
+def apply_override(data: dict, assignment: str) -> None:
+    """`a.b.c=value` (value parsed as YAML; list items by index, e.g. features.0.height_mm) into `data`."""
+    if "=" not in assignment:
+        raise ConfigError(assignment, "an override must look like key.path=value")
+    key, raw = assignment.split("=", 1)
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError:
+        raise ConfigError(key, f"cannot parse value {raw!r}") from None
+    node = data
+    parts = key.split(".")
+    for depth, p in enumerate(parts):
+        last = depth == len(parts) - 1
+        if isinstance(node, list):
+            if not p.isdigit() or int(p) >= len(node):
+                raise ConfigError(key, f"{p!r} is not an index of a list of {len(node)}")
+            p = int(p)
+        elif not isinstance(node, dict):
+            raise ConfigError(key, f"{parts[depth - 1]} is not a section")
+        elif not last and node.get(p) is None:
+            node[p] = {}
+        if last:
+            node[p] = value
+        else:
+            node = node[p]
+
+
+def load_config(path: str | Path, overrides: list[str] | tuple = ()) -> Config:
+    """Read, apply `key=value` overrides, validate. Every problem is a ConfigError naming the key."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -340,6 +367,12 @@ def load_config(path: str | Path) -> Config:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:
         raise ConfigError("<file>", f"{path} is not valid YAML: {str(e).splitlines()[0]}") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError("<root>", "the config must be a YAML mapping")
+    for o in overrides:
+        apply_override(data, o)
     return config_from_dict(data, base_dir=path.parent)
 
 

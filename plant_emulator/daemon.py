@@ -42,7 +42,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import time
 from pathlib import Path
 
@@ -51,6 +50,7 @@ import numpy as np
 from hil_core.arm import bias_forces, forward_kinematics, inverse_kinematics, jacobian, mass_matrix
 from hil_core.config import Config, ConfigError, resolved_dict
 from hil_core.flight_recorder import FlightRecorder
+from hil_core.live import MLOCK_NOTE, io_threads_fifo, open_transport, rt_config, transport_description
 from hil_core.metrics import run_metrics
 from hil_core.rt import RtError, RtReport, apply_rt
 from hil_core.scheduler import FixedRateTimer
@@ -94,64 +94,6 @@ PRIME_RESEND_S = 0.01  # re-send sample 0 this often until the controller answer
 DONE_CYCLES = 50  # publish FLAG_DONE states at most this many cycles, waiting for CMD_FINAL
 POST_TRIP_EXTRA_S = 0.1  # after a trip: publish for retract_time_s + this, then stop
 KN_EVENT_TIMEOUT_S = 0.1  # a crossing not answered by kn within this counts as unanswered
-
-
-def _zenoh_config_for_plant(zc):
-    """One config file serves both sides: the plant listens on listen_endpoints (default loopback:7447)
-    and dials only connect endpoints it does not listen on itself (a router); see the controller."""
-    listen, connect = zc.endpoints_for("plant")
-    if zc.connect_endpoints is not None:
-        connect = [e for e in zc.connect_endpoints if e not in listen]
-    return zc.model_copy(update={"listen_endpoints": listen, "connect_endpoints": connect})
-
-
-def open_transport(cfg: Config):
-    """The plant's end of the configured transport (commands accepted only from the paired controller)."""
-    t = cfg.transport
-    peer = t.inbound.peer_sender_id or t.controller_sender_id
-    inbound = t.inbound.model_copy(update={"peer_sender_id": peer})
-    faults = t.faults if t.faults.enabled else None
-    if t.kind == "zenoh":
-        from protocol.zenoh_transport import ZenohTransport
-
-        return ZenohTransport("plant", _zenoh_config_for_plant(t.zenoh), inbound, faults, name="plant")
-    from protocol.can_transport import CanConfig, CanTransport
-
-    try:
-        can_cfg = CanConfig.model_validate(t.can)
-    except Exception as e:  # pydantic ValidationError: name the section
-        raise ConfigError("transport.can", str(e).splitlines()[-1]) from None
-    return CanTransport("plant", can_cfg, inbound, faults, name="plant")
-
-
-MLOCK_NOTE = " (mlockall skipped: telemetry is on)"
-
-
-def rt_config(rt, telemetry_on: bool):
-    """The rt section to apply. With telemetry on, no mlockall: Rerun maps large regions, and locking
-    them (MCL_CURRENT, or MCL_FUTURE as they come) cost 4-8 s of system time per second run and stalls of
-    the loop of 100+ ms here. In strict mode that conflict is a config error rather than a silent change."""
-    if telemetry_on and rt.mlockall:
-        if rt.strict:
-            raise ConfigError("rt.mlockall", "strict real-time with mlockall cannot run with telemetry on "
-                              "(set telemetry.sink=off / --rerun off, or rt.mlockall=false)")
-        return rt.model_copy(update={"mlockall": False})
-    return rt
-
-
-def io_threads_fifo(rt) -> str:
-    """Put the process under SCHED_FIFO (rt.priority - 30) BEFORE the transport starts its threads, so
-    they inherit it (as the systemd units do with CPUSchedulingPolicy=fifo): a receive thread left at
-    SCHED_OTHER was seen starved for 150 ms on a loaded 2-vCPU VM. apply_rt then raises the loop thread."""
-    if not rt.sched_fifo:
-        return "io threads inherited"
-    prio = max(1, rt.priority - 30)
-    try:
-        if os.sched_getscheduler(0) != os.SCHED_FIFO or os.sched_getparam(0).sched_priority < prio:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-    except (OSError, AttributeError) as e:
-        return f"io threads SCHED_OTHER ({e})"
-    return f"io threads FIFO {prio}"
 
 
 class JointHold:
@@ -237,8 +179,7 @@ class PlantDaemon:
         # allowed; controller clock: the command waits for our next cycle start on top
         self.kn_budget_us = budgets.pop("kn_switch_us", (self.delay + (1 if self.clock_mode == "plant" else 2))
                                         * self.Ts * 1e6)
-        tcfg = cfg.timing.model_copy(update={"budgets_us": budgets,
-                                             "consecutive_miss_limit_s": cfg.safety.consecutive_miss_limit_s})
+        tcfg = cfg.timing.model_copy(update={"budgets_us": budgets})
         self.mon = DeadlineMonitor(tcfg)
         self.recorder = FlightRecorder(RECORDER_COLUMNS, capacity_cycles=int(2.5 / self.Ts) + 10)
         self.rows = np.full((self.n_cycles, len(TIMESERIES_COLUMNS)), np.nan)
@@ -696,12 +637,7 @@ class PlantDaemon:
 
     # ---- run ------------------------------------------------------------------------------------
     def start_line(self) -> str:
-        t = self.cfg.transport
-        if t.kind == "zenoh":
-            zc = _zenoh_config_for_plant(t.zenoh)
-            where = f"zenoh {zc.mode} listen {zc.listen_endpoints} connect {zc.connect_endpoints}"
-        else:
-            where = f"can {t.can.get('interface', 'socketcan')}:{t.can.get('channel', 'vcan0')}"
+        where = transport_description(self.cfg, "plant")
         rt = self.rt_report.line() if self.rt_report else "rt: not applied"
         return (f"start {self.cfg.scenario.name}, {self.n_cycles} cycles at {1.0 / self.Ts:g} Hz, "
                 f"transport {where}, clock {self.clock_mode}, {rt}, {self.io_threads}"
@@ -718,7 +654,7 @@ class PlantDaemon:
         try:
             self.io_threads = io_threads_fifo(self.cfg.rt)
             try:
-                self.transport = open_transport(self.cfg)
+                self.transport = open_transport(self.cfg, "plant")
             except ConfigError:
                 raise
             except Exception as e:

@@ -37,7 +37,7 @@ SHORT = [
     "workpiece.length_mm=16",
     "workpiece.features=[{kind: lump, center_mm: 8, height_mm: 1.0, width_mm: 6, edge_mm: 1.5}]",
 ]
-GENEROUS = ["plant.watchdog_s=0.3", "safety.consecutive_miss_limit_s=0.3"]
+GENEROUS = ["plant.watchdog_s=0.3", "timing.consecutive_miss_limit_s=0.3"]
 
 SIM_KEYS = ("fn_nominal_N", "fn_max_N", "fn_feature_median_N", "fn_feature_min_N", "fn_feature_max_N",
             "fn_feature_std_N", "feature_height_mm", "feature_removed_mm", "feature_remaining_mm",

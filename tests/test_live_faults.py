@@ -104,7 +104,7 @@ def test_corrupt_states(pairs):
 
 def test_freeze_controller_sender_trips_plant_watchdog(pairs):
     # the plant keeps the default 20 ms watchdog; the controller gets a generous peer-lost time
-    pair = pairs(common=["scenario.passes=3", "safety.consecutive_miss_limit_s=0.3"],
+    pair = pairs(common=["scenario.passes=3", "timing.consecutive_miss_limit_s=0.3"],
                  controller=["plant.watchdog_s=0.3", "transport.faults.freeze_at_s=2.0",
                              "transport.faults.freeze_for_s=0.1"])
     rc_plant, rc_ctrl = pair.wait()
@@ -126,7 +126,7 @@ def test_freeze_controller_sender_trips_plant_watchdog(pairs):
 
 def test_freeze_plant_sender_controller_detects(pairs):
     pair = pairs(common=["scenario.passes=3"],
-                 plant=["plant.watchdog_s=0.3", "safety.consecutive_miss_limit_s=0.3",
+                 plant=["plant.watchdog_s=0.3", "timing.consecutive_miss_limit_s=0.3",
                         "transport.faults.freeze_at_s=2.0", "transport.faults.freeze_for_s=0.2"],
                  controller=["plant.watchdog_s=0.05"])
     rc_plant, rc_ctrl = pair.wait()

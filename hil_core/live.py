@@ -1,0 +1,93 @@
+"""Pieces of the live shell shared by the plant emulator and the controller daemon: opening this side's
+end of the configured transport, the real-time setup that both apply, and the start-line wording."""
+
+from __future__ import annotations
+
+import os
+
+from hil_core.config import Config, ConfigError
+
+MLOCK_NOTE = " (mlockall skipped: telemetry is on)"
+
+
+def zenoh_config_for(role: str, zc):
+    """One config file serves both sides. The plant listens on listen_endpoints (default loopback:7447)
+    and dials only connect endpoints it does not listen on itself (a router); the controller dials
+    connect_endpoints, by default the plant's listen endpoints, and listens nowhere."""
+    if role == "plant":
+        listen, connect = zc.endpoints_for("plant")
+        if zc.connect_endpoints is not None:
+            connect = [e for e in zc.connect_endpoints if e not in listen]
+        return zc.model_copy(update={"listen_endpoints": listen, "connect_endpoints": connect})
+    connect = zc.connect_endpoints
+    if connect is None:
+        connect = zc.endpoints_for("plant")[0]
+    return zc.model_copy(update={"listen_endpoints": [], "connect_endpoints": list(connect)})
+
+
+def open_transport(cfg: Config, role: str):
+    """This side's end of the configured transport; inbound messages are accepted only from the paired peer."""
+    t = cfg.transport
+    peer = t.inbound.peer_sender_id or (t.controller_sender_id if role == "plant" else t.plant_sender_id)
+    inbound = t.inbound.model_copy(update={"peer_sender_id": peer})
+    faults = t.faults if t.faults.enabled else None
+    if t.kind == "zenoh":
+        from protocol.zenoh_transport import ZenohTransport
+
+        return ZenohTransport(role, zenoh_config_for(role, t.zenoh), inbound, faults, name=role)
+    from protocol.can_transport import CanTransport
+
+    return CanTransport(role, can_config(cfg), inbound, faults, name=role)
+
+
+def can_config(cfg: Config):
+    """transport.can validated (ConfigError naming the section), and refused when it overloads the bus."""
+    from protocol.can_budget import BudgetError, check_budget
+    from protocol.can_transport import CanConfig
+
+    try:
+        can = CanConfig.model_validate(cfg.transport.can)
+    except Exception as e:  # pydantic ValidationError
+        raise ConfigError("transport.can", str(e).splitlines()[-1].strip()) from None
+    if can.interface != "virtual":
+        try:
+            check_budget(1.0 / cfg.control.period_s, can.bitrate_bps, can.layout,
+                         can.data_bitrate_bps if can.layout == "fd" else None)
+        except BudgetError as e:
+            raise ConfigError("transport.can", f"the bus would be overloaded: {e}") from None
+    return can
+
+
+def transport_description(cfg: Config, role: str) -> str:
+    t = cfg.transport
+    if t.kind == "zenoh":
+        zc = zenoh_config_for(role, t.zenoh)
+        return f"zenoh {zc.mode} listen {zc.listen_endpoints} connect {zc.connect_endpoints}"
+    return f"can {t.can.get('interface', 'socketcan')}:{t.can.get('channel', 'vcan0')}"
+
+
+def rt_config(rt, telemetry_on: bool):
+    """The rt section to apply. With telemetry on, no mlockall: Rerun maps large regions, and locking
+    them (MCL_CURRENT, or MCL_FUTURE as they come) cost 4-8 s of system time per second run and stalls of
+    the loop of 100+ ms here. In strict mode that conflict is a config error rather than a silent change."""
+    if telemetry_on and rt.mlockall:
+        if rt.strict:
+            raise ConfigError("rt.mlockall", "strict real-time with mlockall cannot run with telemetry on "
+                              "(set telemetry.sink=off / --rerun off, or rt.mlockall=false)")
+        return rt.model_copy(update={"mlockall": False})
+    return rt
+
+
+def io_threads_fifo(rt) -> str:
+    """Put the process under SCHED_FIFO (rt.priority - 30) BEFORE the transport starts its threads, so
+    they inherit it (as the systemd units do with CPUSchedulingPolicy=fifo): a receive thread left at
+    SCHED_OTHER was seen starved for 150 ms on a loaded 2-vCPU VM. apply_rt then raises the loop thread."""
+    if not rt.sched_fifo:
+        return "io threads inherited"
+    prio = max(1, rt.priority - 30)
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_FIFO or os.sched_getparam(0).sched_priority < prio:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    except (OSError, AttributeError) as e:
+        return f"io threads SCHED_OTHER ({e})"
+    return f"io threads FIFO {prio}"
