@@ -1,0 +1,73 @@
+"""`grind up`: two separate OS processes on loopback, readiness over sd_notify, summary, recording and plot;
+SIGINT forwarded; a bad config refused before anything starts."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+from conftest import ROOT
+from test_live import CONFIG, GENEROUS, SHORT, free_port
+
+
+def up_argv(out, port, *extra):
+    argv = [sys.executable, "-m", "grind.cli", "up", CONFIG, "--out", str(out)]
+    for s in SHORT + GENEROUS + [f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{port}]"]:
+        argv += ["--set", s]
+    return argv + list(extra)
+
+
+def test_up_runs_the_pair_and_summarises(tmp_path):
+    out = tmp_path / "run"
+    r = subprocess.run(up_argv(out, free_port()), cwd=ROOT, capture_output=True, text=True, timeout=180,
+                       env=dict(os.environ, RERUN_ANALYTICS="0"))
+    assert r.returncode == 0, r.stdout + r.stderr
+    # readiness announced with two distinct child pids, then the summary table
+    ready = [line for line in r.stdout.splitlines() if line.startswith("up: plant pid")][0]
+    pids = [int(w) for w in ready.replace("(", " ").split() if w.isdigit()]
+    assert len(pids) == 2 and pids[0] != pids[1] and os.getpid() not in pids
+    assert "controller" in r.stdout and "plant (truth)" in r.stdout and "fn_max_N" in r.stdout
+    m = json.loads((out / "metrics.json").read_text())
+    p = json.loads((out / "plant_metrics.json").read_text())
+    assert m["status"] == "ok" and p["status"] == "ok"
+    assert abs(m["fn_max_N"] - p["fn_max_N"]) < 0.1 * p["fn_max_N"]  # measured vs true force agree
+    # they talked over loopback only: both start lines name the 127.0.0.1 endpoint
+    for role in ("plant", "controller"):
+        start = (out / f"{role}.log").read_text().splitlines()[0]
+        assert "127.0.0.1" in start and "0.0.0.0" not in start
+    assert (out / "recording.rrd").stat().st_size > 10_000  # both telemetry files merged into one
+    assert not (out / "telemetry_plant.rrd").exists()
+    assert (out / "plots.png").stat().st_size > 20_000
+
+
+def test_up_forwards_sigint_and_still_writes_the_summary(tmp_path):
+    out = tmp_path / "run"
+    argv = up_argv(out, free_port(), "--rerun", "off") + ["--set", "scenario.passes=5"]
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ, RERUN_ANALYTICS="0"))
+    t0 = time.monotonic()
+    for line in proc.stdout:
+        if line.startswith("up: plant pid"):
+            break
+        assert time.monotonic() - t0 < 90, "pair never became ready"
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    t_sig = time.monotonic()
+    rest = proc.stdout.read()
+    rc = proc.wait(timeout=30)
+    assert time.monotonic() - t_sig < 15
+    assert rc == 130, rest
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] != "ok" and m["sim_time_s"] < 5 * 1.1  # stopped early, outputs written
+    assert "up: exit codes" in rest
+
+
+def test_up_refuses_a_bad_config_before_starting(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "grind.cli", "up", CONFIG, "--out", str(tmp_path / "x"), "--set",
+                        "control.kp=-5"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "control.kp" in r.stderr
+    assert not (tmp_path / "x" / "plant.log").exists()
