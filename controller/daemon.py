@@ -42,6 +42,7 @@ from hil_core.rt import RtError, RtReport, apply_rt
 from hil_core.scenario import Timeline
 from hil_core.scheduler import FixedRateTimer
 from hil_core.sdnotify import SdNotifier, Watchdog, watchdog_period_s
+from hil_core.telemetry import telemetry_report
 from hil_core.timing import DeadlineMonitor
 from hil_core.workpiece import Workpiece
 from protocol.messages import (
@@ -127,6 +128,9 @@ class ControllerDaemon:
         self.rows = np.full((n_cycles + 16, len(TIMESERIES_COLUMNS)), np.nan)
         self.n_rows = 0
         self.rows_dropped = 0
+        # per-cycle cost of the telemetry call (ns), reported in metrics.json["telemetry"]
+        self.tel_ns = np.zeros(len(self.rows) if telemetry is not None else 0, dtype=np.int64)
+        self.n_tel = 0
         self.last_row_t_ns = -1
         # the nominal geometry of the scan (as PlantModel, from the controller's own config)
         w = cfg.workpiece
@@ -246,7 +250,7 @@ class ControllerDaemon:
         vals["state_to_command_us"] = s2c_us
         miss = self.mon.cycle(**vals)
         self.watchdog.feed(not miss)
-        self._record(st, t, out, tau, vals["state_age_us"], s2c_us, flags)
+        self._record(st, t, out, tau, vals["state_age_us"], s2c_us, flags, vals["compute_us"])
         if final:
             self._end(("fault: " if self.safe_stop_code == EXIT_FAULT else "") + self.safe_stop,
                       self.safe_stop_code)
@@ -275,7 +279,8 @@ class ControllerDaemon:
                               (now - st.send_time_ns) * 1e-3))
         return now
 
-    def _record(self, st: JointState, t: float, out, tau, age_us: float, s2c_us: float, flags: int) -> None:
+    def _record(self, st: JointState, t: float, out, tau, age_us: float, s2c_us: float, flags: int,
+                compute_us: float = math.nan) -> None:
         x, y = out.x, out.y
         f = self.frame
         s_mm = ((x - self.px) * f.tx + (y - self.py) * f.ty) * 1e3 - self.s_origin_mm
@@ -297,14 +302,25 @@ class ControllerDaemon:
         self.t_last = t
         tel = self.tel
         if tel is not None:
-            tel.log("controller/force", t, {"Fn_measured": out.Fn, "F_nmax": self.law.F_nmax})
-            tel.log("controller", t, {"kn": out.kn})
-            tel.log("controller/error", t, {"normal_mm": out.error_normal_m * 1e3})
-            tel.log("controller/tool", t, {"desired_x": out.x_d, "actual_x": x})
-            tel.log("controller/tau_p", t, out.tau_p)
-            tel.log("controller/tau_bar", t, out.tau_bar)
-            tel.log("controller/tau_hat", t, out.tau_hat)
-            tel.log("controller/timing", t, {"state_age_us": age_us, "state_to_command_us": s2c_us})
+            # after the command went out, one call (one queue entry) per cycle; the sender thread makes the
+            # columns. The deadline monitor's figures are this cycle's (it was recorded before).
+            m = self.mon
+            t_tel = time.perf_counter_ns()
+            tel.log("controller", t, {
+                "force/Fn_measured": out.Fn, "force/Fx_measured": st.force_N[0], "force/Fy_measured": st.force_N[1],
+                "force/F_nmax": self.law.F_nmax, "kn": out.kn,
+                "error/normal_mm": out.error_normal_m * 1e3, "s_mm": s_mm,
+                "tool/desired_x": out.x_d, "tool/actual_x": x, "tool/desired_y": out.y_d, "tool/actual_y": y,
+                "tau_p/0": out.tau_p[0], "tau_p/1": out.tau_p[1], "tau_bar/0": out.tau_bar[0],
+                "tau_bar/1": out.tau_bar[1], "tau_hat/0": out.tau_hat[0], "tau_hat/1": out.tau_hat[1],
+                "timing/state_age_us": age_us, "timing/state_to_command_us": s2c_us,
+                "timing/compute_us": compute_us, "deadline/misses": m.misses,
+                "deadline/consecutive_misses": m.consecutive_misses, "deadline/success_rate": m.success_rate,
+            })
+            dt_ns = time.perf_counter_ns() - t_tel
+            if self.n_tel < len(self.tel_ns):
+                self.tel_ns[self.n_tel] = dt_ns
+                self.n_tel += 1
 
     # ---- start-up -----------------------------------------------------------------------------------
     def _open(self) -> bool:
@@ -570,13 +586,13 @@ class ControllerDaemon:
             self.notifier.stopping(f"controller: {self.status}")
             if self.transport is not None:
                 self._send_heartbeat(STATUS_STOPPING, {"status": self.status, "final": True})
+            if self.tel is not None:
+                self.tel.close()  # before the outputs: metrics.json reports the final rows sent / drops
             try:
                 self.write_outputs()
             finally:
                 if self.transport is not None:
                     self.transport.close()
-                if self.tel is not None:
-                    self.tel.close()
                 log.info("%s", self.summary_line())
 
     # ---- outputs --------------------------------------------------------------------------------------
@@ -624,6 +640,7 @@ class ControllerDaemon:
             plant_status=self.plant_status_text or None,
             rt=self.rt_report.as_dict() if self.rt_report else None,
             config=resolved_dict(cfg),
+            telemetry=telemetry_report(self.tel, self.tel_ns[: self.n_tel]),
         )
         return m
 

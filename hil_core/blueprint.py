@@ -4,9 +4,10 @@ Usage: `Telemetry(config, "plant", blueprint=grind_blueprint())`; the blueprint 
 recording (saved into the plant's .rrd, or sent on connect), so the viewer opens on:
 
     | Normal force (Fn, Fn_measured, F_nmax) | Surface profile before/after (mm) |
-    | kn                                     | Arm (2D, m)                       |
-    | Normal error (mm)                      | Tool x (desired, actual, plant)   |
-    | Torques tau_p, tau_bar, tau_hat        | Timing (us)                       |
+    | kn                                     | Arm (2D, m): links, joints, wheel |
+    | Normal error (mm)                      | Tool position (desired, actual)   |
+    | Torques tau_p, tau_bar, tau_hat        | Timing (us), both processes       |
+    |                                        | Deadline monitor (misses)         |
 
 Entity paths are the ones agreed for hil_core.telemetry (see its docstring).
 """
@@ -46,10 +47,11 @@ def grind_blueprint() -> rrb.Blueprint:
     tool = rrb.TimeSeriesView(
         name="Tool x",
         origin="/",
-        contents=["controller/tool/desired_x", "controller/tool/actual_x", "plant/tool/x", "plant/tool/y"],
+        contents=["controller/tool/desired_x", "controller/tool/actual_x", "plant/tool/x"],
         overrides={
             "controller/tool/desired_x": _series(_RED, "desired x"),
-            "controller/tool/actual_x": _series(_BLUE, "actual x"),
+            "controller/tool/actual_x": _series(_BLUE, "actual x (controller)"),
+            "plant/tool/x": _series(_GREY, "x (plant)"),
         },
     )
     torques = rrb.TimeSeriesView(
@@ -57,7 +59,12 @@ def grind_blueprint() -> rrb.Blueprint:
         origin="/",
         contents=["controller/tau_p/**", "controller/tau_bar/**", "controller/tau_hat/**"],
     )
-    timing = rrb.TimeSeriesView(name="Timing (us)", origin="controller/timing")
+    timing = rrb.TimeSeriesView(name="Timing (us)", origin="/",
+                                contents=["controller/timing/**", "plant/timing/**"])
+    deadline = rrb.TimeSeriesView(
+        name="Deadline monitor", origin="/",
+        contents=["controller/deadline/misses", "controller/deadline/consecutive_misses"],
+    )
     surface = rrb.Spatial2DView(
         name="Surface profile (mm)",
         origin="plant/surface",
@@ -70,7 +77,7 @@ def grind_blueprint() -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(force, kn, error, torques),
-            rrb.Vertical(surface, arm, tool, timing),
+            rrb.Vertical(surface, arm, tool, timing, deadline),
             column_shares=[3, 2],
         ),
     )

@@ -55,6 +55,7 @@ from hil_core.metrics import run_metrics
 from hil_core.rt import RtError, RtReport, apply_rt
 from hil_core.scheduler import FixedRateTimer
 from hil_core.sdnotify import SdNotifier, Watchdog, watchdog_period_s
+from hil_core.telemetry import telemetry_report
 from hil_core.timing import DeadlineMonitor
 from plant_emulator.plant import PlantData, PlantModel, measure_force, step, tool_height_mm, tool_position
 from protocol.messages import (
@@ -184,6 +185,8 @@ class PlantDaemon:
         self.recorder = FlightRecorder(RECORDER_COLUMNS, capacity_cycles=int(2.5 / self.Ts) + 10)
         self.rows = np.full((self.n_cycles, len(TIMESERIES_COLUMNS)), np.nan)
         self.n_rows = 0
+        # per-cycle cost of the telemetry calls (ns), reported in plant_metrics.json["telemetry"]
+        self.tel_ns = np.zeros(self.n_cycles if telemetry is not None else 0, dtype=np.int64)
         self.transport = None
         self.io_threads = "io threads inherited"
         self.rt_report: RtReport | None = None
@@ -498,7 +501,6 @@ class PlantDaemon:
         k_pass = 0
         nx, ny = model.frame.nx, model.frame.ny
         tl = model.timeline
-        F_nmax = self.F_nmax
         prev = None  # (lateness_us, compute_us, period_us) of the previous cycle, closed after its wait
         last_wake = None
         next_hb = time.monotonic() + HEARTBEAT_PERIOD_S
@@ -506,8 +508,12 @@ class PlantDaemon:
         plant_clock = self.clock_mode == "plant"
         spin_ns = timer.spin_ns
         recv = self.transport.recv
-        surface_every = max(1, int(round(0.5 / self.Ts)))
+        # telemetry: one scalar row per cycle; geometry at low rate (arm 50 Hz, cut profile 10 Hz)
+        surface_every = max(1, int(round(0.1 / self.Ts)))
         arm_every = max(1, int(round(0.02 / self.Ts)))
+        part, part_x_m = self._part_profile_slice()
+        r_wheel = cfg.grinding.wheel_diameter_mm * 0.5e-3
+        l1 = model.arm.l1
         wall_loop0 = time.perf_counter()
         timer.start()
         for k in range(self.n_cycles):
@@ -581,14 +587,20 @@ class PlantDaemon:
                 self._trip(f"hard force limit: true Fn {data.fn_peak:.1f} N > {self.hard_limit:g} N "
                            f"at t={data.t:.4f} s")
             if tel is not None:
-                tel.log("plant/force", t_s, {"Fn": fn_s, "Ft": ft_s, "F_nmax": F_nmax})
-                tel.log("plant/tool", t_s, {"x": x, "y": y})
+                t_tel = time.perf_counter_ns()
+                tel.log("plant", t_s, {
+                    "force/Fn": fn_s, "force/Ft": ft_s, "force/Fn_peak": data.fn_peak,
+                    "force/Fn_measured": fx * nx + fy * ny, "kn_applied": kn, "s_mm": s_s, "surface_mm": hs_s,
+                    "tool/x": x, "tool/y": y, "timing/compute_us": compute_us, "timing/lateness_us": lateness_us,
+                })
                 if k % arm_every == 0:
-                    p = model.arm
-                    x1, y1 = p.l1 * math.cos(q1), p.l1 * math.sin(q1)
-                    tel.log_arm(t_s, ((0.0, 0.0), (x1, y1), (x, y)))
+                    # base, elbow, tool point; the wheel touches the part at the tool point, its centre
+                    # stands back from it along -n
+                    tel.log_arm(t_s, ((0.0, 0.0), (l1 * math.cos(q1), l1 * math.sin(q1)), (x, y)),
+                                (x - nx * r_wheel, y - ny * r_wheel), r_wheel)
                 if k % surface_every == 0:
-                    tel.log_surface("after", wp.s_mm[::10] * 1e-3, wp.after[::10], t_s)
+                    tel.log_surface("after", part_x_m, wp.after[part], t_s)
+                self.tel_ns[k] = time.perf_counter_ns() - t_tel
             now_s = time.monotonic()
             if now_s >= next_hb:
                 next_hb = now_s + HEARTBEAT_PERIOD_S
@@ -685,18 +697,27 @@ class PlantDaemon:
             if self.transport is not None:
                 self._send_heartbeat(STATUS_FAULT if self.exit_code not in (EXIT_OK, EXIT_INTERRUPTED)
                                      else STATUS_STOPPING, final=True)
+            if self.tel is not None:
+                self.tel.close()  # before the outputs: plant_metrics.json reports the final rows sent / drops
             try:
                 self.write_outputs()
             finally:
                 if self.transport is not None:
                     self.transport.close()
-                if self.tel is not None:
-                    self.tel.close()
                 log.info("%s", self.summary_line())
+
+    def _part_profile_slice(self) -> tuple[slice, np.ndarray]:
+        """Profile samples on the part only (the air around it sits at AIR_MM = -1 m and would squash the
+        plot), every 10th: (slice into the workpiece arrays, their s in m)."""
+        wp = self.data.workpiece
+        inside = np.nonzero((wp.s_mm >= 0.0) & (wp.s_mm <= self.cfg.workpiece.length_mm))[0]
+        part = slice(int(inside[0]), int(inside[-1]) + 1, 10) if len(inside) else slice(0, len(wp.s_mm), 10)
+        return part, wp.s_mm[part] * 1e-3
 
     def _log_static_telemetry(self) -> None:
         wp = self.data.workpiece
-        self.tel.log_surface("before", wp.s_mm[::10] * 1e-3, wp.initial[::10], None)
+        part, x_m = self._part_profile_slice()
+        self.tel.log_surface("before", x_m, wp.initial[part], None)
 
     # ---- outputs ------------------------------------------------------------------------------------
     def metrics(self) -> dict:
@@ -737,6 +758,7 @@ class PlantDaemon:
             fault=self.fault,
             rt=self.rt_report.as_dict() if self.rt_report else None,
             config=resolved_dict(cfg),
+            telemetry=telemetry_report(self.tel, self.tel_ns[: self.n_rows]),
         )
         return m
 
