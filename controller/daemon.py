@@ -571,6 +571,12 @@ class ControllerDaemon:
                 self._end(f"fault: rt.strict: {e}", EXIT_FAULT)
                 return self.exit_code
             log.info("%s", self.start_line())
+            if self.tel is not None:
+                # series colours as in hil_core/blueprint.py, but static on the data: any layout shows them
+                self.tel.log_series_style("controller/force/F_nmax", (230, 60, 60), "F_nmax", 2.5)
+                self.tel.log_series_style("controller/force/Fn_measured", (70, 130, 230), "Fn measured")
+                # the sender's start (import, SDK warm-up) holds the GIL for a while: not in the loop
+                self.tel.wait_ready(self.cfg.transport.ready_timeout_s)
             if self._handshake():
                 self.notifier.ready(f"controller ready: {self.cfg.scenario.name}")
                 wall_loop0 = time.perf_counter()

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -71,13 +72,88 @@ def _child_argv(role: str, args, out: Path, rerun: list[str]) -> list[str]:
     return argv + ["--rerun", *rerun]
 
 
-def _start_viewer() -> subprocess.Popen:
-    from hil_core.telemetry import rerun_cli
+def _port_free(port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
 
-    argv = rerun_cli() + ["--serve-web", "--bind", "127.0.0.1", "--port", str(VIEWER_GRPC_PORT),
-                          "--web-viewer-port", str(VIEWER_WEB_PORT)]
-    return subprocess.Popen(argv, env=dict(os.environ, RERUN_ANALYTICS="0"), stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
+
+def _pick_port(preferred: int, taken: set[int]) -> int:
+    """The usual port if it is free, else any free one (a second `grind up --viewer`, a test run)."""
+    if preferred not in taken and _port_free(preferred):
+        return preferred
+    while True:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if port not in taken:
+            return port
+
+
+def _listening(port: int) -> bool:
+    with socket.socket() as s:
+        s.settimeout(0.5)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+class _Viewer:
+    """`rerun --serve-web` bound to 127.0.0.1: a gRPC server the children stream to, and the web viewer's
+    page. Its own session (the CLI may fork), so stop() ends the whole group. Analytics off: the server
+    runs with a private config directory in which `rerun analytics disable` was run."""
+
+    def __init__(self, out: Path, timeout_s: float = 30.0):
+        from hil_core.telemetry import rerun_cli
+
+        self.grpc_port = _pick_port(VIEWER_GRPC_PORT, set())
+        self.web_port = _pick_port(VIEWER_WEB_PORT, {self.grpc_port})
+        self.home = Path(tempfile.mkdtemp(prefix="grind-viewer-"))
+        env = dict(os.environ, XDG_CONFIG_HOME=str(self.home / "config"), XDG_DATA_HOME=str(self.home / "data"))
+        subprocess.run([*rerun_cli(), "analytics", "disable"], env=env, stdout=subprocess.DEVNULL,
+                       stderr=subprocess.DEVNULL, timeout=30, check=False)
+        argv = rerun_cli() + ["--serve-web", "--bind", "127.0.0.1", "--port", str(self.grpc_port),
+                              "--web-viewer-port", str(self.web_port)]
+        self.log = open(out / "viewer.log", "w")
+        self.proc = subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL, stdout=self.log,
+                                     stderr=subprocess.STDOUT, start_new_session=True)
+        self.ready = self._wait(timeout_s)
+
+    def _wait(self, timeout_s: float) -> bool:
+        """Both ports accept connections (the children must not stream into nothing)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                return False
+            if _listening(self.grpc_port) and _listening(self.web_port):
+                return True
+            time.sleep(0.1)
+        return False
+
+    @property
+    def grpc_url(self) -> str:
+        return f"rerun+http://127.0.0.1:{self.grpc_port}/proxy"
+
+    @property
+    def page_url(self) -> str:
+        from urllib.parse import quote
+
+        return f"http://127.0.0.1:{self.web_port}/?url={quote(self.grpc_url, safe='')}"
+
+    def stop(self) -> None:
+        for sig, wait_s in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
+            try:
+                os.killpg(self.proc.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                self.proc.wait(wait_s)
+                break
+            except subprocess.TimeoutExpired:
+                continue
+        self.log.close()
+        shutil.rmtree(self.home, ignore_errors=True)
 
 
 def summary_rows(metrics: dict, plant: dict | None) -> list[tuple[str, str, str]]:
@@ -125,11 +201,15 @@ def cmd_up(args) -> int:
     viewer = None
     mode = list(args.rerun) if args.rerun else ["save"]
     if args.viewer:
-        viewer = _start_viewer()
-        mode = ["connect", f"rerun+http://127.0.0.1:{VIEWER_GRPC_PORT}/proxy"]
-        print(f"viewer: http://127.0.0.1:{VIEWER_WEB_PORT}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A"
-              f"{VIEWER_GRPC_PORT}%2Fproxy", flush=True)
-        time.sleep(1.0)
+        viewer = _Viewer(out)
+        if viewer.ready:
+            mode = ["connect", viewer.grpc_url]
+            print(f"viewer: {viewer.page_url}", flush=True)
+        else:
+            print(f"up: the Rerun viewer did not start (see {out / 'viewer.log'}); saving the recording "
+                  "instead", file=sys.stderr, flush=True)
+            viewer.stop()
+            viewer = None
 
     def rerun_for(role):
         if mode[0] == "save" and len(mode) == 1:
@@ -199,11 +279,7 @@ def cmd_up(args) -> int:
         for c in children:
             c.close()
         if viewer is not None:
-            # the rerun entry point is a wrapper around the real binary: stop the whole process group
-            try:
-                os.killpg(viewer.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
+            viewer.stop()
     codes = {c.role: c.proc.returncode for c in children}
 
     rrds = [out / f"telemetry_{r}.rrd" for r in ("plant", "controller")]

@@ -44,7 +44,10 @@ leading "/"), `read_rrd_entities(path) -> set[str]`.
 
 The worker thread demotes itself to SCHED_OTHER (and to `worker_cpus` if set) before it creates the
 RecordingStream, so neither it nor the threads Rerun spawns from it inherit a real-time policy or the
-real-time thread's CPU. The queue is safe for one producer thread per Telemetry (CPython deque);
+real-time thread's CPU. Once the process's main (loop) thread runs under SCHED_FIFO/RR, the worker itself
+(only it) moves to SCHED_FIFO 1: it holds the GIL while batching, and must not be kept off the CPU by
+ordinary processes meanwhile (priority inversion on the GIL, see _maybe_lift).
+The queue is safe for one producer thread per Telemetry (CPython deque);
 several producers may overshoot the bound by a few entries, nothing worse. The worker is Python and
 shares the GIL: it drains in slices and yields (time.sleep(0)) between sends; a daemon that cares
 about wake-up latency should also lower sys.setswitchinterval (CPython's default hand-over is 5 ms).
@@ -220,6 +223,7 @@ class Telemetry:
         self._close_deadline = math.inf
         self._close_lock = threading.Lock()
         self._rec: Any = None
+        self._lifted = False  # the sender runs at SCHED_FIFO 1 (see _maybe_lift)
         self._thread: threading.Thread | None = None
         if self._active:
             self._thread = threading.Thread(target=self._run, name=f"telemetry-{process}", daemon=True)
@@ -329,6 +333,21 @@ class Telemetry:
             self._caller_errors += 1
             return False
 
+    def log_series_style(self, entity_path: str, color_rgb: Sequence[int], name: str | None = None,
+                         width_px: float = 1.5) -> bool:
+        """Colour / name / width of one scalar series, static, built by the worker (the caller needs no
+        Rerun import). Unlike the blueprint's overrides it holds in any layout the viewer shows."""
+        try:
+            if not self._admit(entity_path):
+                return False
+            style = (tuple(int(c) for c in color_rgb), name, float(width_px))
+            if len(style[0]) != 3:
+                raise ValueError("color_rgb needs 3 components")
+            return self._push(entity_path, (_GEOMETRY, entity_path, None, "style", style))
+        except Exception:
+            self._caller_errors += 1
+            return False
+
     # ---- status ---------------------------------------------------------------------------------
 
     def stats(self) -> TelemetryStats:
@@ -387,6 +406,22 @@ class Telemetry:
             except (AttributeError, OSError) as exc:
                 self._warn.warning("affinity", "telemetry: cannot set worker_cpus: %s", exc)
 
+    def _maybe_lift(self) -> None:
+        """Once the main (loop) thread runs under a real-time policy, run the sender itself at SCHED_FIFO 1,
+        below every loop and io thread; Rerun's own threads were created before, at SCHED_OTHER, and stay
+        there. The sender holds the GIL while it batches: left at SCHED_OTHER, any busy non-real-time
+        process (a browser, a compiler) can keep it off the CPU while it holds the GIL, and the loop waits
+        for the GIL meanwhile (seen: a 300 ms stall and a watchdog trip with Chromium rendering the viewer).
+        At FIFO 1 it always runs on to its next GIL release. Checked once per flush (one syscall)."""
+        try:
+            if os.sched_getscheduler(threading.main_thread().native_id) not in (os.SCHED_FIFO, os.SCHED_RR):
+                return
+            self._lifted = True
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        except (AttributeError, OSError) as exc:
+            self._lifted = True  # do not retry every flush
+            self._warn.warning("lift", "telemetry: sender stays SCHED_OTHER: %s", exc)
+
     def _open_sink(self) -> Any:
         import rerun as rr  # deferred: ~250 ms, and only the worker needs it
 
@@ -410,14 +445,33 @@ class Telemetry:
             self._queue.clear()
             self._ready.set()
             return
+        self._warm_up()
         self._ready.set()
         period_s = self.config.flush_period_s
         while not self._stop.wait(period_s):
+            if not self._lifted:
+                self._maybe_lift()
             self._drain_once()
             self._flush(timeout_s=period_s)
         self._active = False  # refuse new rows, then send everything that is left
         self._drain_once()
         self._finish()
+
+    @staticmethod
+    def _warm_up() -> None:
+        """Build (not send) one of each batch the worker sends. The first use of these SDK paths costs
+        ~130 ms of lazy imports and set-up holding the GIL; paid here, before wait_ready() returns, it
+        does not stall the first cycles of the real-time loop."""
+        import rerun as rr
+
+        try:
+            z = np.zeros(2)
+            rr.TimeColumn(TIMELINE, duration=z)
+            rr.Scalars.columns(scalars=z)
+            rr.LineStrips2D([np.zeros((2, 2))], radii=-1.0)
+            rr.Points2D(np.zeros((2, 2)), radii=-4.0)
+        except Exception as exc:  # only a cost, never a failure
+            log_.debug("telemetry warm-up: %s", exc)
 
     def _flush(self, timeout_s: float) -> None:
         try:
@@ -541,6 +595,10 @@ class Telemetry:
                 x, h = payload
                 strip = np.stack([x * 1000.0, -h], axis=1)
                 self._rec.log(channel, rr.LineStrips2D([strip], radii=-1.0), static=static)
+            elif builder == "style":
+                color, name, width = payload
+                self._rec.log(channel, rr.SeriesLines(colors=[list(color)], widths=[width],
+                                                      names=[name] if name else None), static=True)
             else:
                 self._rec.log(channel, payload[0], static=True)
         except Exception as exc:

@@ -173,6 +173,10 @@ class PlantDaemon:
         self.F_nmax = cfg.control.F_nmax_N
         self.hard_limit = cfg.hard_force_limit_N
         self.watchdog_cycles = max(1, int(math.ceil(cfg.plant.watchdog_s / self.Ts - 1e-9)))
+        # The hold's torque is computed once per control cycle (zero-order hold), so its discrete-time
+        # stability depends on bandwidth x period: keep 10 Hz at 1 kHz, and the same product at slower
+        # rates (the ~100 Hz runs inside the QEMU vcan harness: 10 Hz there pushed the tool into the part).
+        self.hold_bw_hz = min(10.0, 0.01 / self.Ts)
         budgets = dict(cfg.timing.budgets_us)
         for name in ("state_age_us", "state_to_command_us"):  # the controller's quantities
             budgets.pop(name, None)
@@ -201,6 +205,7 @@ class PlantDaemon:
         self.newest: TorqueCommand | None = None  # controller clock: newest unapplied command
         self.fresh_rtt_us: float | None = None  # controller clock: a new command arrived this cycle
         self.waiting_cycle = -1  # cycle whose answer the plant is waiting for
+        self.last_closed_cycle = -1  # an answer arriving after its cycle closed is late, not a hit
         self.last_applied_cycle = -1  # dedupe: a cycle's command is applied once
         self.last_cmd_rx_cycle = 0  # watchdog: cycle in which the last valid command arrived
         self.last_peer_rx_ns = 0  # any valid message from the controller
@@ -269,7 +274,7 @@ class PlantDaemon:
                 self.newest = msg
                 self.fresh_rtt_us = (rx_ns - int(self.send_ns[i])) * 1e-3 if cycle > self.k - 256 else math.nan
             return
-        if not self.got_answer[i] and cycle >= self.k - 1:
+        if not self.got_answer[i] and cycle > self.last_closed_cycle:
             self.got_answer[i] = 1
             self.rtt_us[i] = (rx_ns - int(self.send_ns[i])) * 1e-3
         if cycle + self.delay < self.k:
@@ -377,7 +382,7 @@ class PlantDaemon:
         self.fault_t = self.data.t
         self.peer_gone = peer_gone
         self.hold = JointHold(self.model, self.data, self.cfg.safety.retract_mm * 1e-3,
-                              self.cfg.safety.retract_time_s)
+                              self.cfg.safety.retract_time_s, bandwidth_hz=self.hold_bw_hz)
         self.answers.clear()
         self.newest = None
         log.warning("trip at t=%.4f s: %s", self.data.t, reason)
@@ -430,13 +435,15 @@ class PlantDaemon:
             return self.tau, FLAG_HELD_LAST, (last.kn if last else 0.0), -1, (last.flags if last else 0)
         if self.hold is None:
             d = self.data
-            self.hold = JointHold(self.model, d, 0.0, 1.0, force_cap_N=math.hypot(d.meas_x, d.meas_y))
+            self.hold = JointHold(self.model, d, 0.0, 1.0, force_cap_N=math.hypot(d.meas_x, d.meas_y),
+                                  bandwidth_hz=self.hold_bw_hz)
         self.counts["substitute_hold"] += 1
         self.tau = self.hold.torque(self.data)
         return self.tau, FLAG_SAFE_REACTION, 0.0, -1, 0
 
     def _close_cycle(self, j: int, lateness_us: float, compute_us: float, period_us: float | None) -> bool:
         i = j & 255
+        self.last_closed_cycle = j
         vals = {"lateness_us": lateness_us, "compute_us": compute_us}
         if period_us is not None:
             vals["period_us"] = period_us
@@ -687,6 +694,9 @@ class PlantDaemon:
             self.notifier.ready(f"plant listening: {self.cfg.scenario.name}, waiting for the controller")
             if self._handshake():
                 self.notifier.status(f"plant running: {self.cfg.scenario.name}")
+                if self.tel is not None:
+                    # the sender's start (import, SDK warm-up) holds the GIL for a while: not in the loop
+                    self.tel.wait_ready(self.cfg.transport.ready_timeout_s)
                 if self._prime():
                     self._loop()
             if self.stop_requested is not None:
@@ -718,6 +728,9 @@ class PlantDaemon:
         wp = self.data.workpiece
         part, x_m = self._part_profile_slice()
         self.tel.log_surface("before", x_m, wp.initial[part], None)
+        # series colours as in hil_core/blueprint.py, but static on the data: they hold in any layout
+        self.tel.log_series_style("plant/force/Fn", (150, 150, 150), "Fn (plant, true)")
+        self.tel.log_series_style("plant/force/Fn_peak", (110, 110, 110), "Fn peak (plant, true)")
 
     # ---- outputs ------------------------------------------------------------------------------------
     def metrics(self) -> dict:

@@ -5,11 +5,13 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
 import textwrap
 import time
+import urllib.parse
 from pathlib import Path
 
 import pytest
@@ -117,3 +119,84 @@ def test_web_viewer_renders_streamed_telemetry(tmp_path: Path) -> None:
         except subprocess.TimeoutExpired:
             server.kill()
             server.wait(5)
+
+
+# ---- `grind up --viewer`: the live pair streams to the launcher's web viewer ---------------------------
+
+# The controller styles its F_nmax series red (static SeriesLines on the data, so in whatever layout the
+# viewer picks): no element of the viewer's own chrome has that colour, it shows only once data is drawn.
+F_NMAX_RED = (230, 60, 60)
+
+
+def _live_data_drawn(vs, png: bytes) -> bool:
+    return vs.count_colour(png, F_NMAX_RED, tol=30) > 300
+
+
+def test_grind_up_viewer_renders_the_live_run(tmp_path: Path) -> None:
+    """`grind up --viewer` serves the web viewer on 127.0.0.1 (free ports when the usual ones are taken),
+    both daemons stream to it, and headless Chromium (outside requests blocked) shows the live data while
+    the run is still going. SIGINT then stops the run and the viewer's whole process group."""
+    pytest.importorskip("websocket", reason="websocket-client not installed")
+    pytest.importorskip("PIL", reason="Pillow not installed")
+    sys.path.insert(0, str(REPO / "tests"))
+    from test_live import CONFIG, GENEROUS, SHORT, free_port
+
+    vs = _load_tool()
+    out = tmp_path / "run"
+    # 50 passes of 2.2 s (half the feed speed), stopped by SIGINT once the data shows: Chromium with a
+    # software rasterizer takes 10-60 s to load the viewer on a loaded 2-vCPU VM
+    sets = [*SHORT, *GENEROUS, "scenario.passes=50", "workpiece.feed_speed_mps=0.01",
+            f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{free_port()}]"]
+    argv = [sys.executable, "-m", "grind.cli", "up", CONFIG, "--out", str(out), "--viewer"]
+    for s in sets:
+        argv += ["--set", s]
+    env = dict(os.environ, XDG_CONFIG_HOME=str(tmp_path / "xdg_config"), XDG_DATA_HOME=str(tmp_path / "xdg_data"))
+    proc = subprocess.Popen(argv, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    lines: list[str] = []
+    try:
+        url = None
+        t0 = time.monotonic()
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith("viewer: "):  # printed once the server listens, before the pair starts
+                url = line.split(" ", 1)[1].strip()
+                break
+            assert time.monotonic() - t0 < 90, "".join(lines)
+        assert url is not None, "".join(lines)
+        parsed = urllib.parse.urlparse(url)
+        assert parsed.hostname == "127.0.0.1"
+        grpc = urllib.parse.urlparse(urllib.parse.parse_qs(parsed.query)["url"][0])
+        assert grpc.hostname == "127.0.0.1"
+        web_port, grpc_port = parsed.port, grpc.port
+
+        shot = tmp_path / "live_viewer.png"
+        ok, took_s = vs.screenshot(url, shot, ready=lambda png: _live_data_drawn(vs, png), timeout_s=90.0)
+        still_running = proc.poll() is None
+        png = shot.read_bytes()
+        colours, std = vs.png_colour_stats(png)
+        print(f"live viewer screenshot: {shot} (ready={ok} after {took_s:.1f} s, running={still_running}, "
+              f"{colours} colours)")
+        assert ok, f"the live data never showed within 90 s (see {shot})"
+        assert still_running, "the screenshot must be taken during the live run"
+        assert colours > 200 and std > 10.0, (colours, std)
+
+        proc.send_signal(signal.SIGINT)
+        rest = proc.stdout.read()
+        assert "up: plant pid" in "".join(lines) + rest
+        assert proc.wait(30) == 130, "".join(lines) + rest
+        for port in (web_port, grpc_port):  # the viewer went with the run
+            with socket.socket() as s:
+                assert s.connect_ex(("127.0.0.1", port)) != 0, f"port {port} still open after the run"
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["telemetry"]["sink"] == "connect" and m["telemetry"]["rows_sent"] > 1000, m["telemetry"]
+    finally:
+        if proc.poll() is None:
+            # SIGTERM: the launcher stops its children and the viewer (each in its own session, which a
+            # SIGKILL of the launcher would leave running)
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(40)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(10)
