@@ -411,7 +411,8 @@ def best(results: list[dict]) -> dict:
                 return ((r["controller"].get("misses") or 0) + (r["plant"].get("misses") or 0)
                         + (r["plant"].get("unapplied") or 0)
                         + (0 if r["target"]["ok_status"] else 10**9), s2c.get("p999") or math.inf)
-            out["best_placement"][f"{mode} {rate:g} Hz"] = min(rs, key=key)["placement"]
+            ran = [r for r in rs if r["target"]["ok_status"]]  # a placement whose runs all tripped is no best
+            out["best_placement"][f"{mode} {rate:g} Hz"] = min(ran, key=key)["placement"] if ran else None
     return out
 
 
