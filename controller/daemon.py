@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -42,7 +43,7 @@ from hil_core.rt import RtError, RtReport, apply_rt
 from hil_core.scenario import Timeline
 from hil_core.scheduler import FixedRateTimer
 from hil_core.sdnotify import SdNotifier, Watchdog, watchdog_period_s
-from hil_core.telemetry import telemetry_report
+from hil_core.telemetry import GIL_SWITCH_INTERVAL_S, telemetry_report
 from hil_core.timing import DeadlineMonitor
 from hil_core.workpiece import Workpiece
 from protocol.messages import (
@@ -575,6 +576,8 @@ class ControllerDaemon:
                 # series colours as in hil_core/blueprint.py, but static on the data: any layout shows them
                 self.tel.log_series_style("controller/force/F_nmax", (230, 60, 60), "F_nmax", 2.5)
                 self.tel.log_series_style("controller/force/Fn_measured", (70, 130, 230), "Fn measured")
+                # the sender shares the GIL: hand it back within ~0.2 ms, not CPython's 5 ms
+                sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
                 # the sender's start (import, SDK warm-up) holds the GIL for a while: not in the loop
                 self.tel.wait_ready(self.cfg.transport.ready_timeout_s)
             if self._handshake():

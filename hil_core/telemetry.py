@@ -50,7 +50,8 @@ ordinary processes meanwhile (priority inversion on the GIL, see _maybe_lift).
 The queue is safe for one producer thread per Telemetry (CPython deque);
 several producers may overshoot the bound by a few entries, nothing worse. The worker is Python and
 shares the GIL: it drains in slices and yields (time.sleep(0)) between sends; a daemon that cares
-about wake-up latency should also lower sys.setswitchinterval (CPython's default hand-over is 5 ms).
+about wake-up latency should also lower sys.setswitchinterval (CPython's default hand-over is 5 ms;
+the live daemons set GIL_SWITCH_INTERVAL_S when telemetry is on).
 """
 
 from __future__ import annotations
@@ -78,6 +79,10 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 log_ = logging.getLogger(__name__)
 
 TIMELINE = "plant_time"
+# GIL hand-over period for a real-time process with telemetry on (CPython default 5 ms): a loop thread that
+# wakes while the sender holds the GIL gets it back after at most about this long
+# (bench/bench_live_telemetry.py: save - off at p99 fell from ~+550 to ~+200 us state->command).
+GIL_SWITCH_INTERVAL_S = 0.0002
 APPLICATION_ID = "grind-hil"
 
 # Queue item kinds (first tuple element).

@@ -42,6 +42,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -55,7 +56,7 @@ from hil_core.metrics import run_metrics
 from hil_core.rt import RtError, RtReport, apply_rt
 from hil_core.scheduler import FixedRateTimer
 from hil_core.sdnotify import SdNotifier, Watchdog, watchdog_period_s
-from hil_core.telemetry import telemetry_report
+from hil_core.telemetry import GIL_SWITCH_INTERVAL_S, telemetry_report
 from hil_core.timing import DeadlineMonitor
 from plant_emulator.plant import PlantData, PlantModel, measure_force, step, tool_height_mm, tool_position
 from protocol.messages import (
@@ -695,6 +696,8 @@ class PlantDaemon:
             if self._handshake():
                 self.notifier.status(f"plant running: {self.cfg.scenario.name}")
                 if self.tel is not None:
+                    # the sender shares the GIL: hand it back within ~0.2 ms, not CPython's 5 ms
+                    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
                     # the sender's start (import, SDK warm-up) holds the GIL for a while: not in the loop
                     self.tel.wait_ready(self.cfg.transport.ready_timeout_s)
                 if self._prime():
