@@ -37,7 +37,7 @@ one miss is 1e6/N ppm: below 100 000 cycles "0 misses" does not resolve 10 ppm, 
 
     .venv/bin/python bench/bench_live.py --quick
     .venv/bin/python bench/bench_live.py --cycles 20000 --out out/bench_live.json
-    .venv/bin/python bench/bench_live.py --rates 1000 --cycles 100000 --placements split --out out/live_1k.json
+    .venv/bin/python bench/bench_live.py --rates 1000 --cycles 100000 --placements same --out out/1k.json
 """
 
 from __future__ import annotations
@@ -287,7 +287,8 @@ def run_once(config: str, rate_hz: float, mode: str, placement: str, cycles: int
             "cycles": pt.get("cycles"), "misses": pt.get("misses"), "marked_misses": pt.get("marked_misses"),
             "misses_per_million": pt.get("misses_per_million"),
             "max_consecutive_misses": pt.get("max_consecutive_misses"),
-            "rtt_us": _q(pt, "rtt_us"), "lateness_us": _q(pt, "lateness_us"), "compute_us": _q(pt, "compute_us"),
+            "rtt_us": _q(pt, "rtt_us"), "lateness_us": _q(pt, "lateness_us"),
+            "compute_us": _q(pt, "compute_us"),
             "overrun_ticks": pt.get("overrun_ticks"), "commands": pm.get("commands"), "rt": pm.get("rt"),
             "realtime_factor": pm.get("realtime_factor"),
         },
@@ -434,7 +435,7 @@ def machine_info() -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default=DEFAULT_CONFIG, help=f"scenario (default {DEFAULT_CONFIG})")
-    ap.add_argument("--cycles", type=int, default=20000, help="plant cycles per run, same count at every rate")
+    ap.add_argument("--cycles", type=int, default=20000, help="plant cycles per run, any rate")
     ap.add_argument("--rates", default="1000,2000,5000", help="control rates, Hz (comma list)")
     ap.add_argument("--modes", default="plant,controller", help="transport.clock values (comma list)")
     ap.add_argument("--placements", default="none,split,same",
@@ -443,7 +444,7 @@ def main(argv=None) -> int:
     ap.add_argument("--trip-limit-s", type=float, default=0.5,
                     help="plant.watchdog_s and the consecutive-miss limits for the runs, s (default 0.5)")
     ap.add_argument("--fixed-budgets", action="store_true",
-                    help="keep the config's timing budgets in us at every rate (default: scaled with the period)")
+                    help="keep the config's budgets in us at every rate (default: scaled with T)")
     ap.add_argument("--quick", action="store_true", help="smoke run: 2000 cycles, placement none (< 60 s)")
     ap.add_argument("--out", help="write all runs as JSON here")
     ap.add_argument("--keep", help="keep each run's output directory under this folder")
@@ -479,10 +480,12 @@ def main(argv=None) -> int:
                     r = run_once(args.config, rate, mode, placement, args.cycles, args, work)
                     results.append(r)
                     s2c = r["controller"].get("state_to_command_us") or {}
+                    codes = r["exit_codes"]
                     print(f"  {rate:g} Hz {mode:<10} {placement:<9} {time.monotonic() - t:5.1f} s: "
-                          f"s2c p99.9 {fmt(s2c.get('p999'))} us, misses c/p {fmt(r['controller'].get('misses'))}"
-                          f"/{fmt(r['plant'].get('misses'))}, status {r['status']}"
-                          + (f", exit {r['exit_codes']}" if any(r["exit_codes"].values()) else ""), flush=True)
+                          f"s2c p99.9 {fmt(s2c.get('p999'))} us, misses c/p "
+                          f"{fmt(r['controller'].get('misses'))}/{fmt(r['plant'].get('misses'))}, "
+                          f"status {r['status']}" + (f", exit {codes}" if any(codes.values()) else ""),
+                          flush=True)
     finally:
         if not args.keep:
             shutil.rmtree(work, ignore_errors=True)
@@ -493,17 +496,18 @@ def main(argv=None) -> int:
            "wall_s": round(time.monotonic() - t_all, 1), "summary": summary, "runs": results}
     print()
     print(table(results))
-    print("columns: c = controller, p = plant; s2c = controller state sent -> command sent; rtt = plant\n"
-          "  state sent -> command received; unappl = plant cycles without their due command; late =\n"
-          "  controller wake-up lateness (controller clock); age = state age at use; run = longest run of\n"
-          "  consecutive misses; kn = plant sample with Fn > F_nmax -> kn-active command applied; cpu = loop\n"
-          "  CPU share per process; other = the rest of the machine's load, CPUs; target * = too few cycles\n"
-          "  to resolve 10 ppm")
+    print("columns: c = controller, p = plant; s2c = controller state sent -> command sent; rtt =\n"
+          "  plant state sent -> command received; unappl = plant cycles without their due command;\n"
+          "  late = controller wake-up lateness (controller clock); age = state age at use; run = longest\n"
+          "  run of consecutive misses; kn = plant sample with Fn > F_nmax -> kn-active command applied;\n"
+          "  cpu = loop CPU share per process; other = the rest of the machine's load, CPUs; target * =\n"
+          "  too few cycles to resolve 10 ppm")
     for mode, top in summary["highest_rate_meeting_target"].items():
         print(f"highest rate meeting the target, clock {mode}: "
               + (f"{top['rate_hz']:g} Hz ({top['placement']}"
                  + (")" if top["resolvable"] else ", cycles too few to resolve 10 ppm)") if top else "none"))
-    print("best placement: " + ", ".join(f"{k}: {v}" for k, v in summary["best_placement"].items()))
+    bp = summary["best_placement"]
+    print("best placement: " + ", ".join(f"{k}: {v or 'n/a (all tripped)'}" for k, v in bp.items()))
     print(f"total wall {doc['wall_s']} s, load average now {os.getloadavg()[0]:.2f}")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
