@@ -37,7 +37,14 @@ import numpy as np
 from controller.law import HybridForceLaw, RobotState
 from hil_core.config import Config, ConfigError, resolved_dict
 from hil_core.flight_recorder import FlightRecorder
-from hil_core.live import MLOCK_NOTE, io_threads_fifo, open_transport, rt_config, transport_description
+from hil_core.live import (
+    MLOCK_NOTE,
+    can_metrics,
+    io_threads_fifo,
+    open_transport,
+    rt_config,
+    transport_description,
+)
 from hil_core.metrics import run_metrics
 from hil_core.rt import RtError, RtReport, apply_rt
 from hil_core.scenario import Timeline
@@ -182,6 +189,9 @@ class ControllerDaemon:
             self.plant_status_text = str(extra["status"])
         if extra.get("final"):
             self.plant_final = extra
+        elif self.done and self.plant_final is None and hb.status == STATUS_STOPPING:
+            # CAN carries no heartbeat extras: the plant's STOPPING after the end is its final one
+            self.plant_final = {}
         if hb.status == STATUS_STOPPING and not self.done and self.safe_stop is None:
             self._end(f"peer lost: the plant is stopping ({self.plant_status_text or 'no reason given'})",
                       EXIT_PEER_LOST)
@@ -644,6 +654,7 @@ class ControllerDaemon:
                 "received": t.received if t else 0,
                 "rejects": dict(t.rejects) if t else {},
                 "faults": t.fault_stats if t else None,
+                "can": can_metrics(t),
             },
             commands=dict(self.counts, rows_dropped=self.rows_dropped),
             plant_status=self.plant_status_text or None,

@@ -91,3 +91,21 @@ def io_threads_fifo(rt) -> str:
     except (OSError, AttributeError) as e:
         return f"io threads SCHED_OTHER ({e})"
     return f"io threads FIFO {prio}"
+
+
+def can_metrics(transport) -> dict | None:
+    """The CAN-only part of a metrics file's transport section (None for other transports): frame
+    counts, the codec's loss / resync counters, and whether the state's send time travels on the wire
+    (classic frames have no room for it: the receiver stamps its own receive time, so a classic run's
+    state_age_us and state_to_command_us start at the state's receipt; the plant's rtt_us is exact)."""
+    codec = getattr(transport, "codec", None)
+    if codec is None or not hasattr(transport, "frames_received"):
+        return None
+    return {
+        "interface": transport.config.interface,
+        "layout": codec.layout,
+        "frames_received": transport.frames_received,
+        "own_frames_dropped": transport.own_frames_dropped,
+        "codec": dict(codec.stats),
+        "state_send_time": "carried" if codec.is_fd else "receipt",
+    }

@@ -51,7 +51,14 @@ import numpy as np
 from hil_core.arm import bias_forces, forward_kinematics, inverse_kinematics, jacobian, mass_matrix
 from hil_core.config import Config, ConfigError, resolved_dict
 from hil_core.flight_recorder import FlightRecorder
-from hil_core.live import MLOCK_NOTE, io_threads_fifo, open_transport, rt_config, transport_description
+from hil_core.live import (
+    MLOCK_NOTE,
+    can_metrics,
+    io_threads_fifo,
+    open_transport,
+    rt_config,
+    transport_description,
+)
 from hil_core.metrics import run_metrics
 from hil_core.rt import RtError, RtReport, apply_rt
 from hil_core.scheduler import FixedRateTimer
@@ -769,6 +776,7 @@ class PlantDaemon:
                 "received": t.received if t else 0,
                 "rejects": dict(t.rejects) if t else {},
                 "faults": t.fault_stats if t else None,
+                "can": can_metrics(t),
             },
             commands=dict(self.counts),
             fault=self.fault,

@@ -1,0 +1,140 @@
+"""The live pair over CAN frames at 1 kHz (python-can udp_multicast in a private network namespace), against
+the same pair over Zenoh and against the offline simulator.
+
+Each leg is one `grind up` (both daemons as two processes) inside tools/netns_run.sh: a namespace whose
+only interface is loopback, so the multicast frames never leave it and Zenoh's default port 7447 is
+private to the leg. Scenario: test_live's shortened case 3 (1.1 s, 1100 cycles) with GENEROUS overrides
+(this VM stalls whole processes for 50-150 ms now and then).
+
+Both transports duplicate 3 % of what each side sends (transport.faults.duplicate_pct): over CAN the
+receiver's codec rejects the repeated counter ("counter"), over Zenoh the InboundFilter the repeated seq
+("seq"); either way a duplicate is counted in the metrics' transport section and never applied.
+
+Tolerances (as test_live against the simulator; a missed cycle makes the plant hold / substitute, and a
+few happen on this VM): peak force 10 %, the capped force over the lump 5 %, removed depth 15 %,
+kn-active fraction 0.1 absolute. A transport that delivered wrong values (a scaling error in the DBC,
+commands not applied, a wrong sign) misses them by far: without the cap the lump force reaches ~300 N.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from conftest import ROOT
+from test_live import CONFIG, GENEROUS, SHORT
+
+from grind.cli import load_with_overrides
+from grind.sim import simulate
+
+NETNS = ROOT / "tools" / "netns_run.sh"
+DUPLICATE_PCT = 3.0
+AGREE = {"fn_max_N": ("rel", 0.10), "fn_feature_median_N": ("rel", 0.05), "feature_removed_mm": ("rel", 0.15),
+         "kn_active_fraction": ("abs", 0.1)}
+
+
+def _netns_ok() -> bool:
+    try:
+        return subprocess.run([str(NETNS), "true"], capture_output=True, timeout=20).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(not _netns_ok(), reason="cannot create a network namespace here (unshare --net needs "
+                       "root or unprivileged user namespaces): udp_multicast runs only inside one"),
+]
+
+CAN_FD = ["transport.kind=can", "transport.can.interface=udp_multicast", "transport.can.layout=fd"]
+CAN_CLASSIC = ["transport.kind=can", "transport.can.interface=udp_multicast", "transport.can.layout=classic"]
+
+
+def run_leg(out, sets: list[str], timeout_s: float = 90.0) -> tuple[dict, dict, str]:
+    """One `grind up` inside its own network namespace; (controller metrics, plant metrics, its output)."""
+    argv = [str(NETNS), sys.executable, "-m", "grind.cli", "up", CONFIG, "--out", str(out), "--rerun", "off"]
+    for s in [*SHORT, *GENEROUS, f"transport.faults.duplicate_pct={DUPLICATE_PCT}", *sets]:
+        argv += ["--set", s]
+    p = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s,
+                       env=dict(os.environ, RERUN_ANALYTICS="0"))
+    logs = p.stdout + p.stderr + "".join((out / f"{r}.log").read_text() for r in ("plant", "controller")
+                                        if (out / f"{r}.log").exists())
+    assert p.returncode == 0, logs
+    return (json.loads((out / "metrics.json").read_text()), json.loads((out / "plant_metrics.json").read_text()),
+            logs)
+
+
+def assert_agree(got: dict, ref: dict, what: str) -> None:
+    for key, (kind, tol) in AGREE.items():
+        if kind == "rel":
+            assert got[key] == pytest.approx(ref[key], rel=tol), f"{what}: {key} {got[key]} vs {ref[key]}"
+        else:
+            assert got[key] == pytest.approx(ref[key], abs=tol), f"{what}: {key} {got[key]} vs {ref[key]}"
+
+
+def assert_duplicates_rejected(m: dict, peer: dict, reason: str, frames: tuple[int, int] = (1, 1)) -> None:
+    """Every duplicate the peer injected and this side read is rejected under `reason`, nothing else.
+    CAN counts rejections per frame: `frames` is the (fewest, most) frames of a message this side receives."""
+    dup = peer["transport"]["faults"]["duplicated"]
+    rejects = m["transport"]["rejects"]
+    assert dup > 0
+    assert set(rejects) <= {reason}, rejects
+    # a repeated seq-0 heartbeat is a restart announcement and is accepted; what the peer duplicated
+    # after this side stopped reading is never seen: allow for both
+    assert frames[0] * (dup - 3) <= rejects.get(reason, 0) <= frames[1] * dup, (rejects, dup)
+
+
+def test_case3_over_can_matches_zenoh_and_sim(tmp_path):
+    cfg = load_with_overrides(CONFIG, [*SHORT, *GENEROUS])
+    sim = simulate(cfg).metrics
+    n_cycles = round(cfg.pass_duration_s / cfg.control.period_s)
+    legs = {"zenoh": [], "can-fd": CAN_FD, "can-classic": CAN_CLASSIC}
+    res = {name: run_leg(tmp_path / name, sets) for name, sets in legs.items()}
+
+    zc, zp, _ = res["zenoh"]
+    for name, (m, pm, _logs) in res.items():
+        assert m["status"] == "ok" and pm["status"] == "ok", (name, m["status"], pm["status"])
+        assert pm["timing"]["cycles"] == n_cycles, name
+        assert pm["commands"]["commands_applied"] > 0.9 * n_cycles, (name, pm["commands"])
+        # the deadline monitor's figures, both sides
+        lat = m["timing"]["quantities"]["state_to_command_us"]
+        assert lat["count"] > 0.9 * n_cycles and 0 < lat["p50"] <= lat["p99"] <= lat["max"] + 1, name
+        rtt = pm["timing"]["quantities"]["rtt_us"]
+        assert rtt["count"] > 0.9 * n_cycles and 0 < rtt["p50"] <= rtt["p99"], name
+        assert pm["timing"]["kn_switch"]["events"] >= 1, name
+        assert_agree(pm, sim, f"{name} plant vs sim")
+        assert_agree(m, sim, f"{name} controller vs sim")
+        if name != "zenoh":
+            assert_agree(pm, zp, f"{name} plant vs zenoh plant")
+            assert_agree(m, zc, f"{name} controller vs zenoh controller")
+        # the cap holds (uncapped, the lump force is ~300 N)
+        assert pm["fn_feature_median_N"] == pytest.approx(cfg.control.F_nmax_N, rel=0.1), name
+        reason = "seq" if name == "zenoh" else "counter"
+        classic = name == "can-classic"  # 2 frames per command / heartbeat, 3 per state
+        assert_duplicates_rejected(pm, m, reason, (2, 2) if classic else (1, 1))
+        assert_duplicates_rejected(m, pm, reason, (2, 3) if classic else (1, 1))
+        # a duplicate is never applied: the commands the plant applied have strictly increasing state_seq
+        ts = np.genfromtxt(tmp_path / name / "plant_timeseries.csv", delimiter=",", names=True)
+        applied = ts["cmd_state_seq"][ts["cmd_state_seq"] >= 0]
+        assert len(applied) == pm["commands"]["commands_applied"] and np.all(np.diff(applied) > 0), name
+        assert ts["Fn_peak"].max() < cfg.hard_force_limit_N, name
+
+    for name, layout in (("can-fd", "fd"), ("can-classic", "classic")):
+        m, pm, logs = res[name]
+        assert m["transport"]["kind"] == "can" and "udp_multicast" in logs, name
+        for side in (m, pm):
+            c = side["transport"]["can"]
+            assert c["layout"] == layout and c["interface"] == "udp_multicast"
+            assert c["frames_received"] > n_cycles
+            # udp_multicast loops every frame back to its sender: all dropped, never decoded
+            assert c["own_frames_dropped"] > n_cycles
+            assert c["state_send_time"] == ("carried" if layout == "fd" else "receipt")
+            assert c["codec"]["resyncs"] == 0
+        # frames per message: fd 1, classic 3 per state and 2 per command (multi-frame sets)
+        per_state = 1 if layout == "fd" else 3
+        assert m["transport"]["can"]["frames_received"] >= per_state * pm["timing"]["cycles"]
+    assert zc["transport"]["can"] is None
