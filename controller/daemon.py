@@ -43,6 +43,7 @@ from hil_core.live import (
     io_threads_fifo,
     open_transport,
     rt_config,
+    spin_us_for,
     transport_description,
 )
 from hil_core.metrics import run_metrics
@@ -454,7 +455,7 @@ class ControllerDaemon:
                 return
 
     def _loop_controller_clock(self) -> None:
-        timer = FixedRateTimer(self.Ts)
+        timer = FixedRateTimer(self.Ts, spin_us=spin_us_for(self.Ts))
         first_wait_ns = int(self.cfg.transport.ready_timeout_s * 1e9)
         next_hb = time.monotonic() + HEARTBEAT_PERIOD_S
         pending = getattr(self, "pending_state", None)

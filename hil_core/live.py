@@ -66,6 +66,12 @@ def transport_description(cfg: Config, role: str) -> str:
     return f"can {t.can.get('interface', 'socketcan')}:{t.can.get('channel', 'vcan0')}"
 
 
+def spin_us_for(period_s: float) -> float:
+    """Busy-wait before each deadline: 200 us at 1 kHz, at most a quarter period at higher rates (a spin of a
+    whole period at 5 kHz kept both loops on the CPU at SCHED_FIFO and starved the transport's threads)."""
+    return min(200.0, period_s * 1e6 / 4.0)
+
+
 def rt_config(rt, telemetry_on: bool):
     """The rt section to apply. With telemetry on, no mlockall: Rerun maps large regions, and locking
     them (MCL_CURRENT, or MCL_FUTURE as they come) cost 4-8 s of system time per second run and stalls of

@@ -57,6 +57,7 @@ from hil_core.live import (
     io_threads_fifo,
     open_transport,
     rt_config,
+    spin_us_for,
     transport_description,
 )
 from hil_core.metrics import run_metrics
@@ -215,6 +216,7 @@ class PlantDaemon:
         self.waiting_cycle = -1  # cycle whose answer the plant is waiting for
         self.last_closed_cycle = -1  # an answer arriving after its cycle closed is late, not a hit
         self.last_applied_cycle = -1  # dedupe: a cycle's command is applied once
+        self.last_chosen_cycle = -1  # torque of this cycle is chosen: answers due by then are late
         self.last_cmd_rx_cycle = 0  # watchdog: cycle in which the last valid command arrived
         self.last_peer_rx_ns = 0  # any valid message from the controller
         self.final_received: TorqueCommand | None = None
@@ -274,21 +276,22 @@ class PlantDaemon:
         if cycle <= self.last_applied_cycle or cycle in self.answers:
             self.counts["duplicate_answers"] += 1
             return
-        self.last_cmd_rx_cycle = self.k
         i = cycle & 255
         if self.clock_mode == "controller":
             # a cycle is served when any new command arrived during it (the newest is applied next)
             if self.newest is None or msg.state_seq > self.newest.state_seq:
                 self.newest = msg
+                self.last_cmd_rx_cycle = self.k  # watchdog: fed only by a command that will be applied
                 self.fresh_rtt_us = (rx_ns - int(self.send_ns[i])) * 1e-3 if cycle > self.k - 256 else math.nan
             return
         if not self.got_answer[i] and cycle > self.last_closed_cycle:
             self.got_answer[i] = 1
             self.rtt_us[i] = (rx_ns - int(self.send_ns[i])) * 1e-3
-        if cycle + self.delay < self.k:
-            self.counts["late_commands"] += 1  # its cycle to be applied has passed
+        if cycle + self.delay <= self.last_chosen_cycle:
+            self.counts["late_commands"] += 1  # the torque of the cycle it was due in is already chosen
             return
         self.answers[cycle] = msg
+        self.last_cmd_rx_cycle = self.k  # watchdog: fed only by a command that can still be applied
 
     def _drain(self) -> None:
         recv = self.transport.recv
@@ -510,7 +513,7 @@ class PlantDaemon:
     def _loop(self) -> None:
         cfg, model, data = self.cfg, self.model, self.data
         tel = self.tel
-        timer = FixedRateTimer(self.Ts)
+        timer = FixedRateTimer(self.Ts, spin_us=spin_us_for(self.Ts))
         wp = data.workpiece
         pass_start_profile = wp.profile("before")
         k_pass = 0
@@ -561,6 +564,7 @@ class PlantDaemon:
                 pass_start_profile = wp.profile("before")
                 k_pass = data.pass_index
             tau, flags, kn, cmd_seq, cmd_flags = self._choose_torque(k)
+            self.last_chosen_cycle = k
 
             # sample k: sensor, state out
             if k == 0:
