@@ -130,6 +130,12 @@ class TelemetryConfig(BaseModel):
         default_factory=list, description="CPU ids for the worker thread (and Rerun's); empty = inherit"
     )
 
+    @field_validator("sink", mode="before")
+    @classmethod
+    def _yaml_off(cls, v):
+        # YAML 1.1 reads a bare `off` as false: `telemetry: {sink: off}` must mean "off"
+        return "off" if v is False else v
+
     @field_validator("decimate")
     @classmethod
     def _check_decimate(cls, v: dict[str, int]) -> dict[str, int]:
