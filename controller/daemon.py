@@ -587,6 +587,7 @@ class ControllerDaemon:
                 # series colours as in hil_core/blueprint.py, but static on the data: any layout shows them
                 self.tel.log_series_style("controller/force/F_nmax", (230, 60, 60), "F_nmax", 2.5)
                 self.tel.log_series_style("controller/force/Fn_measured", (70, 130, 230), "Fn measured")
+                self.tel.log_series_style("controller/kn", (255, 0, 255), "kn", 3.0)
                 # the sender shares the GIL: hand it back within ~0.2 ms, not CPython's 5 ms
                 sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
                 # the sender's start (import, SDK warm-up) holds the GIL for a while: not in the loop

@@ -123,13 +123,13 @@ def test_web_viewer_renders_streamed_telemetry(tmp_path: Path) -> None:
 
 # ---- `grind up --viewer`: the live pair streams to the launcher's web viewer ---------------------------
 
-# The controller styles its F_nmax series red (static SeriesLines on the data, so in whatever layout the
-# viewer picks): no element of the viewer's own chrome has that colour, it shows only once data is drawn.
-F_NMAX_RED = (230, 60, 60)
+# The controller styles its kn series magenta (static SeriesLines on the data, so in whatever layout the
+# viewer picks; seen: the web viewer's own grid, not the plant's blueprint): no element of the viewer's
+# chrome has that colour, it shows only once the live data is drawn.
 
 
 def _live_data_drawn(vs, png: bytes) -> bool:
-    return vs.count_colour(png, F_NMAX_RED, tol=30) > 300
+    return vs.count_colour(png, MAGENTA) > 300
 
 
 def test_grind_up_viewer_renders_the_live_run(tmp_path: Path) -> None:
@@ -145,7 +145,10 @@ def test_grind_up_viewer_renders_the_live_run(tmp_path: Path) -> None:
     out = tmp_path / "run"
     # 50 passes of 2.2 s (half the feed speed), stopped by SIGINT once the data shows: Chromium with a
     # software rasterizer takes 10-60 s to load the viewer on a loaded 2-vCPU VM
+    # the scalar rows decimated to 100 Hz: the web viewer on a software rasterizer cannot ingest 1 kHz x 35
+    # series here and starves the page (the DevTools calls then time out)
     sets = [*SHORT, *GENEROUS, "scenario.passes=50", "workpiece.feed_speed_mps=0.01",
+            "telemetry.decimate={controller: 10, plant: 10}",
             f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{free_port()}]"]
     argv = [sys.executable, "-m", "grind.cli", "up", CONFIG, "--out", str(out), "--viewer"]
     for s in sets:
@@ -189,7 +192,7 @@ def test_grind_up_viewer_renders_the_live_run(tmp_path: Path) -> None:
             with socket.socket() as s:
                 assert s.connect_ex(("127.0.0.1", port)) != 0, f"port {port} still open after the run"
         m = json.loads((out / "metrics.json").read_text())
-        assert m["telemetry"]["sink"] == "connect" and m["telemetry"]["rows_sent"] > 1000, m["telemetry"]
+        assert m["telemetry"]["sink"] == "connect" and m["telemetry"]["rows_sent"] > 100, m["telemetry"]
     finally:
         if proc.poll() is None:
             # SIGTERM: the launcher stops its children and the viewer (each in its own session, which a
