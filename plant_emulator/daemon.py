@@ -100,6 +100,7 @@ RECORDER_COLUMNS = (
 )
 RTT_COL = TIMESERIES_COLUMNS.index("rtt_us")
 HEARTBEAT_PERIOD_S = 0.1
+PROGRESS_PERIOD_S = 5.0  # a progress line (and sd_notify STATUS=) this often on long runs
 PRIME_RESEND_S = 0.01  # re-send sample 0 this often until the controller answers
 DONE_CYCLES = 50  # publish FLAG_DONE states at most this many cycles, waiting for CMD_FINAL
 POST_TRIP_EXTRA_S = 0.1  # after a trip: publish for retract_time_s + this, then stop
@@ -522,6 +523,7 @@ class PlantDaemon:
         prev = None  # (lateness_us, compute_us, period_us) of the previous cycle, closed after its wait
         last_wake = None
         next_hb = time.monotonic() + HEARTBEAT_PERIOD_S
+        next_progress = time.monotonic() + PROGRESS_PERIOD_S
         post_trip_s = cfg.safety.retract_time_s + POST_TRIP_EXTRA_S
         plant_clock = self.clock_mode == "plant"
         spin_ns = timer.spin_ns
@@ -625,6 +627,12 @@ class PlantDaemon:
                 next_hb = now_s + HEARTBEAT_PERIOD_S
                 self._send_heartbeat(STATUS_FAULT if self.fault else STATUS_RUNNING)
                 self.watchdog.tick()
+                if now_s >= next_progress:  # long runs: scenario time out of total, in the log and STATUS=
+                    next_progress = now_s + PROGRESS_PERIOD_S
+                    line = (f"t = {data.t:.1f} / {tl.total_s:.1f} s ({100.0 * k / self.n_cycles:.0f} %), pass "
+                            f"{data.pass_index + 1}/{tl.passes}, {self.mon.misses} misses")
+                    log.info("%s", line)
+                    self.notifier.status(f"plant running: {line}")
 
             # wait for the answer to state k, until the next deadline (the timer spins the rest)
             if plant_clock and self.fault is None:
