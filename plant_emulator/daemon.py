@@ -288,6 +288,10 @@ class PlantDaemon:
         if not self.got_answer[i] and cycle > self.last_closed_cycle:
             self.got_answer[i] = 1
             self.rtt_us[i] = (rx_ns - int(self.send_ns[i])) * 1e-3
+        elif self.last_closed_cycle - 250 < cycle <= self.last_closed_cycle and 0 < cycle < self.n_rows:
+            # after its cycle closed: a miss for the monitor, but its round trip still goes into the time
+            # series, or the column would hold only the answers faster than a period (censored percentiles)
+            self.rows[cycle, RTT_COL] = (rx_ns - int(self.send_ns[i])) * 1e-3
         if cycle + self.delay <= self.last_chosen_cycle:
             self.counts["late_commands"] += 1  # the torque of the cycle it was due in is already chosen
             return
