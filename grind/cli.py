@@ -30,6 +30,10 @@ def _add_config_args(sp: argparse.ArgumentParser) -> None:
 def cmd_sim(args) -> int:
     from grind.sim import simulate, write_outputs
 
+    if args.rerun and (args.rerun[0] not in ("off", "save", "connect") or len(args.rerun) > 2
+                       or (args.rerun[0] == "off" and len(args.rerun) > 1)):
+        raise ConfigError("--rerun", f"expected off | save [PATH] | connect [URL], got {' '.join(args.rerun)!r}")
+
     cfg = load_with_overrides(args.config, args.set)
     res = simulate(cfg, progress=not args.quiet)
     out = Path(args.out) if args.out else Path("runs") / cfg.scenario.name
@@ -37,6 +41,10 @@ def cmd_sim(args) -> int:
     m = res.metrics
     print(summary_table(m))
     print(f"wrote {out}/metrics.json, timeseries.csv" + ("" if args.no_plots else ", plots.png"))
+    if args.rerun and args.rerun[0] != "off":
+        from grind.sim_rerun import log_sim
+
+        print(f"rerun: {log_sim(res, args.rerun, str(out / 'recording.rrd'))}")
     return EXIT_OK if m["status"] == "ok" else EXIT_FAULT
 
 
@@ -96,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--out", help="output directory (default runs/<scenario name>)")
     sp.add_argument("--no-plots", action="store_true")
     sp.add_argument("--quiet", action="store_true", help="no progress lines")
+    sp.add_argument("--rerun", nargs="+", metavar=("MODE", "ARG"), default=None,
+                    help="also send the run to Rerun: off (default) | save [PATH] (default OUT/recording.rrd) | "
+                    "connect [URL]")
     sp.set_defaults(func=cmd_sim)
     sp = sub.add_parser("analyze", help="contact stiffness, normal mass and discrete-time stability of kn")
     _add_config_args(sp)

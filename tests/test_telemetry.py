@@ -277,3 +277,24 @@ def test_unreachable_viewer_never_blocks_the_caller_and_close_is_bounded() -> No
     tel.close()
     assert time.monotonic() - t0 < cfg.close_timeout_s + 1.0
     assert tel.log("controller/force", 1.0, {"Fn_measured": 1.0}) is False  # closed: refused, no raise
+
+
+def test_grind_sim_records_the_same_entities_as_the_live_processes(tmp_path):
+    """`grind sim --rerun save`: one .rrd with the plant and controller series the viewer layout expects."""
+    import json
+
+    from grind.cli import main
+    from hil_core.telemetry import read_rrd_entities, read_rrd_scalars
+
+    cfg = str(Path(__file__).resolve().parent.parent / "configs" / "paper_case2_lump_0p1mm.yaml")
+    out = tmp_path / "o"
+    assert main(["sim", cfg, "--out", str(out), "--quiet", "--no-plots", "--rerun", "save"]) == 0
+    rrd = out / "recording.rrd"
+    ents = read_rrd_entities(rrd)
+    for e in ("plant/force/Fn", "controller/kn", "controller/tau_hat/0", "plant/surface/before", "plant/surface/after"):
+        assert e in ents or "/" + e in ents, e
+    m = json.loads((out / "metrics.json").read_text())
+    t, fn = read_rrd_scalars(rrd)["plant/force/Fn"]
+    assert abs(float(np.max(fn)) - m["fn_max_N"]) < 0.5  # sampled series vs sub-step peak
+    assert len(t) == round(m["sim_time_s"] / m["control_period_s"])
+    assert main(["sim", cfg, "--out", str(out), "--rerun", "bogus"]) == 2
