@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import CONFIGS, ROOT
+from conftest import CONFIGS, ROOT, free_port
 
 from grind.cli import load_with_overrides
 from grind.sim import simulate
@@ -45,10 +45,6 @@ SIM_KEYS = ("fn_nominal_N", "fn_max_N", "fn_feature_median_N", "fn_feature_min_N
             "command_delay_cycles", "sim_time_s", "wall_time_s", "realtime_factor", "status", "config")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Daemon:

@@ -15,6 +15,7 @@ import urllib.parse
 from pathlib import Path
 
 import pytest
+from conftest import wait_for_port
 
 from hil_core.telemetry import rerun_cli
 
@@ -64,14 +65,6 @@ def _load_tool():
     return module
 
 
-def _wait_for_port(port: int, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.1)
-    raise TimeoutError(f"nothing listens on 127.0.0.1:{port}")
 
 
 def test_web_viewer_renders_streamed_telemetry(tmp_path: Path) -> None:
@@ -91,8 +84,8 @@ def test_web_viewer_renders_streamed_telemetry(tmp_path: Path) -> None:
         env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )
     try:
-        _wait_for_port(grpc_port, 20.0)
-        _wait_for_port(web_port, 20.0)
+        wait_for_port(grpc_port, 20.0)
+        wait_for_port(web_port, 20.0)
         feed = subprocess.run([sys.executable, "-c", FEEDER, f"rerun+http://127.0.0.1:{grpc_port}/proxy"],
                               env=env, cwd=REPO, capture_output=True, text=True, timeout=60)
         assert feed.returncode == 0, feed.stderr[-2000:]

@@ -1,12 +1,12 @@
 """Zenoh over TLS on loopback, with a CA and a server certificate made by openssl at test time."""
 
 import shutil
-import socket
 import subprocess
 import time
 
 import pytest
 import zenoh
+from conftest import free_port
 
 from protocol.messages import ROLE_CONTROLLER, Heartbeat, TorqueCommand
 from protocol.zenoh_transport import ZenohConfig, ZenohTransport
@@ -14,10 +14,6 @@ from protocol.zenoh_transport import ZenohConfig, ZenohTransport
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def openssl(*args, cwd):

@@ -1,12 +1,12 @@
 """Zenoh transport on loopback: sessions in this process, free ports, scouting off."""
 
 import json
-import socket
 import time
 from pathlib import Path
 
 import pytest
 import zenoh
+from conftest import free_port
 from pydantic import ValidationError
 
 from protocol.faults import FaultConfig
@@ -19,10 +19,6 @@ REPO = Path(__file__).resolve().parents[1]
 PLANT_ID, CTRL_ID, ROGUE_ID = 1, 2, 3
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def recv_all(t, timeout_s=1.0, want=None):
