@@ -184,6 +184,7 @@ class TelemetryStats:
     rejected: int = 0  # rows the worker could not convert (non-numeric, bad shape)
     caller_errors: int = 0  # exceptions swallowed inside log calls
     sink_errors: int = 0  # exceptions from the Rerun SDK in the worker
+    late_flushes: int = 0  # periodic flushes that did not finish within a flush period (data kept)
     queue_len: int = 0
 
     @property
@@ -226,6 +227,7 @@ class Telemetry:
         self._caller_errors = 0
         self._rejected = 0
         self._sink_errors = 0
+        self._late_flushes = 0
         self._paths: dict[tuple[str, Any], str] = {}
         self._warn = _RateLimitedLog()
         self._stop = threading.Event()
@@ -368,6 +370,7 @@ class Telemetry:
             rejected=self._rejected,
             caller_errors=self._caller_errors,
             sink_errors=self._sink_errors,
+            late_flushes=self._late_flushes,
             queue_len=len(self._queue),
         )
 
@@ -463,7 +466,7 @@ class Telemetry:
             if not self._lifted:
                 self._maybe_lift()
             self._drain_once()
-            self._flush(timeout_s=period_s)
+            self._flush(timeout_s=period_s, final=False)
         self._active = False  # refuse new rows, then send everything that is left
         self._drain_once()
         self._finish()
@@ -484,10 +487,15 @@ class Telemetry:
         except Exception as exc:  # only a cost, never a failure
             log_.debug("telemetry warm-up: %s", exc)
 
-    def _flush(self, timeout_s: float) -> None:
+    def _flush(self, timeout_s: float, final: bool = True) -> None:
         try:
             self._rec.flush(timeout_sec=timeout_s)
         except Exception as exc:
+            if not final:
+                # a periodic flush that ran out of time on a loaded machine: the SDK keeps the data and
+                # the next (or the final) flush sends it, so it is counted apart from real sink errors
+                self._late_flushes += 1
+                return
             self._sink_errors += 1
             self._warn.warning("flush", "telemetry %s: flush failed: %s", self.process, exc)
 
@@ -639,6 +647,7 @@ def telemetry_report(tel: Telemetry | None, call_ns: np.ndarray | None = None) -
         "rejected": s.rejected,
         "caller_errors": s.caller_errors,
         "sink_errors": s.sink_errors,
+        "late_flushes": s.late_flushes,
         "rows_sent_by_channel": dict(sorted(s.rows_sent.items())),
         "drops_by_channel": dict(sorted(s.drops.items())),
     }
