@@ -103,10 +103,12 @@ def test_corrupt_states(pairs):
 
 
 def test_freeze_controller_sender_trips_plant_watchdog(pairs):
-    # the plant keeps the default 20 ms watchdog; the controller gets a generous peer-lost time
+    # the plant's watchdog is 3x the 20 ms default: host stalls of this VM (up to ~150 ms, rare) must not trip
+    # it before the injected freeze; the controller gets a generous peer-lost time
     pair = pairs(common=["scenario.passes=3", "timing.consecutive_miss_limit_s=0.3"],
+                 plant=["plant.watchdog_s=0.06"],
                  controller=["plant.watchdog_s=0.3", "transport.faults.freeze_at_s=2.0",
-                             "transport.faults.freeze_for_s=0.1"])
+                             "transport.faults.freeze_for_s=0.25"])
     rc_plant, rc_ctrl = pair.wait()
     pm, m = pair.plant_metrics(), pair.metrics()
     # the controller sees the faulted states and stops; its last words are lost in the freeze, so at the
@@ -115,10 +117,10 @@ def test_freeze_controller_sender_trips_plant_watchdog(pairs):
     assert rc_ctrl == 3 and "plant tripped" in m["status"], m["status"]
     ts = assert_arm_safe(pair)
     i = _trip_index(ts)
-    watchdog_cycles = round(0.020 / pair.cfg.control.period_s)
-    # detected within the watchdog: no valid command for 20 cycles, trip at the next cycle start
+    watchdog_cycles = round(0.06 / pair.cfg.control.period_s)
+    # detected within the watchdog: no valid command for 60 cycles, trip at the next cycle start
     assert i - _last_command_before(ts, i) <= watchdog_cycles + 2
-    assert i > 100  # the run up to the fault is in the output
+    assert i > 1000  # the trip is the injected freeze (2 s after start), and the run up to it is in the output
     assert ts["Fn"][-1] < 1.0  # retracted
     assert "watchdog" in (pair.out / "flight_recorder_plant.csv").read_text().splitlines()[1]
     assert "trip at" in pair.plant.text()
@@ -143,7 +145,7 @@ def test_freeze_plant_sender_controller_detects(pairs):
 
 
 def test_kill_controller(pairs):
-    pair = pairs(common=["scenario.passes=2"], controller=["plant.watchdog_s=0.3"])
+    pair = pairs(common=["scenario.passes=2"], plant=["plant.watchdog_s=0.06"], controller=["plant.watchdog_s=0.3"])
     pair.wait_ready()
     time.sleep(0.6)
     pair.controller.proc.send_signal(signal.SIGKILL)
@@ -152,7 +154,8 @@ def test_kill_controller(pairs):
     assert rc_plant == 4 and pm["status"].startswith("peer lost: watchdog"), pm["status"]
     ts = assert_arm_safe(pair)
     i = _trip_index(ts)
-    assert i - _last_command_before(ts, i) <= round(0.020 / pair.cfg.control.period_s) + 2
+    assert i - _last_command_before(ts, i) <= round(0.06 / pair.cfg.control.period_s) + 2
+    assert i > 400  # the trip is the kill (0.6 s after ready), not an earlier host stall
     assert ts["Fn"][-1] < 1.0
     assert (pair.out / "flight_recorder_plant.csv").exists()
 
