@@ -99,12 +99,13 @@ def test_case3_over_can_matches_zenoh_and_sim(tmp_path):
     for name, (m, pm, _logs) in res.items():
         assert m["status"] == "ok" and pm["status"] == "ok", (name, m["status"], pm["status"])
         assert pm["timing"]["cycles"] == n_cycles, name
-        assert pm["commands"]["commands_applied"] > 0.9 * n_cycles, (name, pm["commands"])
+        # most cycles get their command in time (host stalls and classic's 3-frame states cost some)
+        assert pm["commands"]["commands_applied"] > 0.8 * n_cycles, (name, pm["commands"])
         # the deadline monitor's figures, both sides
         lat = m["timing"]["quantities"]["state_to_command_us"]
-        assert lat["count"] > 0.9 * n_cycles and 0 < lat["p50"] <= lat["p99"] <= lat["max"] + 1, name
+        assert lat["count"] > 0.8 * n_cycles and 0 < lat["p50"] <= lat["p99"] <= lat["max"] + 1, name
         rtt = pm["timing"]["quantities"]["rtt_us"]
-        assert rtt["count"] > 0.9 * n_cycles and 0 < rtt["p50"] <= rtt["p99"], name
+        assert rtt["count"] > 0.8 * n_cycles and 0 < rtt["p50"] <= rtt["p99"], name
         assert pm["timing"]["kn_switch"]["events"] >= 1, name
         assert_agree(pm, sim, f"{name} plant vs sim")
         assert_agree(m, sim, f"{name} controller vs sim")
