@@ -136,17 +136,18 @@ def make_telemetry(cfg: Config, rerun: list[str] | None, process: str, out: Path
     tc = telemetry_config(cfg, rerun, out)
     if tc.sink == "off":
         return None
-    from hil_core.telemetry import Telemetry
+    from hil_core.telemetry import GRIND_BLUEPRINT, Telemetry
 
-    blueprint = None
-    if process == "plant":  # the plant sends the viewer layout for both
+    # the plant sends the viewer layout for both; the telemetry process builds it (no rerun import here)
+    tel = Telemetry(tc, process, blueprint=GRIND_BLUEPRINT if process == "plant" else None)
+    if process == "plant":
         try:
-            from hil_core.blueprint import grind_blueprint
+            from hil_core.blueprint import scene_params
 
-            blueprint = grind_blueprint()
+            tel.log_scene(scene_params(cfg))  # static: the 2D views' axes and the workpiece wall
         except Exception as e:  # a layout problem must not cost the run
-            logging.getLogger(process).warning("no Rerun blueprint: %s", e)
-    return Telemetry(tc, process, blueprint=blueprint)
+            logging.getLogger(process).warning("no Rerun scene: %s", e)
+    return tel
 
 
 def run_daemon(role: str, daemon) -> int:

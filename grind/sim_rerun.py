@@ -1,57 +1,78 @@
-"""`grind sim --rerun save PATH | connect URL`: an offline run into Rerun, on the same entities and the
-same blueprint as the live processes (plant/... ground truth, controller/... what the law saw and did),
-so an offline and a live recording open side by side in one viewer layout.
+"""`grind sim --rerun save PATH | connect URL`: an offline run into Rerun, on the same entities, styles
+and scene as the live processes (plant/... ground truth, controller/... what the law saw and did) and
+the offline layout (hil_core.blueprint with live=False: no Timing or Deadline view, nothing is timed
+offline), so an offline and a live recording open side by side in one viewer layout.
 
-Offline there is no real-time loop to protect: the whole run is sent as columns after it finishes.
+Offline there is no real-time loop to protect: the whole run is sent as columns after it finishes,
+through the same RerunSink the live telemetry process uses (one timeline, plant_time).
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
 from hil_core.workpiece import AIR_MM
 
+ARM_RATE_HZ = 50.0  # as the live plant logs its arm
+
 
 def log_sim(res, rerun: list[str], default_path: str) -> str:
     """Send a SimResult to the sink named by `rerun` (as the daemons' --rerun); returns where it went."""
-    import rerun as rr
-
-    from hil_core.blueprint import grind_blueprint
-    from hil_core.telemetry import APPLICATION_ID, TIMELINE, new_recording_id
+    from hil_core.blueprint import grind_blueprint, scene_params
+    from hil_core.scenario import Timeline
+    from hil_core.telemetry import APPLICATION_ID, new_recording_id
+    from hil_core.telemetry_sender import RerunSink
 
     mode, rest = rerun[0], rerun[1:]
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=new_recording_id())
-    bp = grind_blueprint()
+    sink = RerunSink(APPLICATION_ID, new_recording_id(), process="sim")
+    bp = grind_blueprint(live=False)
     if mode == "save":
         where = rest[0] if rest else default_path
-        rec.save(where, default_blueprint=bp)
+        sink.open_save(where, bp)
     else:
         where = rest[0] if rest else "rerun+http://127.0.0.1:9876/proxy"
-        rec.connect_grpc(where, default_blueprint=bp)
+        sink.open_connect(where, bp)
+    cfg = res.cfg
     r = res.rec
     t = np.asarray(r["t"], dtype=np.float64)
-    F_nmax = res.cfg.control.F_nmax_N
-    series = {
-        "plant/force/Fn": r["Fn"], "plant/force/Ft": r["Ft"], "plant/force/Fn_peak": r["Fn_peak"],
-        "plant/tool/x": r["x"], "plant/tool/y": r["y"], "plant/s_mm": r["s_mm"], "plant/surface_mm": r["surface_mm"],
-        "controller/force/Fn_measured": r["Fn_measured"], "controller/force/F_nmax": np.full_like(t, F_nmax),
-        "controller/kn": r["kn"], "controller/error/normal_mm": r["error_normal_m"] * 1e3,
-        "controller/tool/actual_x": r["x"],
-        "controller/tau_p/0": r["tau_p1"], "controller/tau_p/1": r["tau_p2"],
-        "controller/tau_bar/0": r["tau_bar1"], "controller/tau_bar/1": r["tau_bar2"],
-        "controller/tau_hat/0": r["tau_hat1"], "controller/tau_hat/1": r["tau_hat2"],
+    tl = Timeline.from_config(cfg)
+    desired = np.array([tl.desired(float(ti))[:2] for ti in t]).reshape(-1, 2)
+    plant = {
+        "force/Fn": r["Fn"], "force/Ft": r["Ft"], "force/Fn_peak": r["Fn_peak"], "force/Fn_measured": r["Fn_measured"],
+        "kn_applied": r["kn"], "tool/x": r["x"], "tool/y": r["y"], "s_mm": r["s_mm"], "surface_mm": r["surface_mm"],
     }
-    index = [rr.TimeColumn(TIMELINE, duration=t)]
-    for path, v in series.items():
-        rec.send_columns(path, indexes=index, columns=rr.Scalars.columns(scalars=np.asarray(v, dtype=np.float64)))
-    solid = res.initial > AIR_MM + 1.0
-    s_mm = res.s_grid[solid]
-    rec.log("plant/surface/before", rr.LineStrips2D([np.stack([s_mm, -res.initial[solid]], axis=1)], radii=-1.0),
-            static=True)
+    controller = {
+        "force/Fn_measured": r["Fn_measured"], "force/F_nmax": np.full_like(t, cfg.control.F_nmax_N),
+        "kn": r["kn"], "error/normal_mm": r["error_normal_m"] * 1e3, "s_mm": r["s_mm"],
+        "tool/desired_x": desired[:, 0], "tool/actual_x": r["x"], "tool/desired_y": desired[:, 1],
+        "tool/actual_y": r["y"],
+        "tau_p/0": r["tau_p1"], "tau_p/1": r["tau_p2"], "tau_bar/0": r["tau_bar1"], "tau_bar/1": r["tau_bar2"],
+        "tau_hat/0": r["tau_hat1"], "tau_hat/1": r["tau_hat2"],
+    }
+    for channel, series in (("plant", plant), ("controller", controller)):
+        names = list(series)
+        sink.scalars(channel, names, t, np.column_stack([np.asarray(series[n], dtype=np.float64) for n in names]))
+
+    sink.scene(scene_params(cfg))
+    # the arm at the live plant's rate: base, elbow, tool point, the wheel behind the tool point along -n
+    f = cfg.workpiece.surface.frame()
+    l1 = cfg.arm.link_lengths_m[0]
+    r_wheel = cfg.grinding.wheel_diameter_mm * 0.5e-3
+    every = max(1, int(round(1.0 / (ARM_RATE_HZ * cfg.control.period_s))))
+    for k in range(0, len(t), every):
+        q1, x, y = float(r["q1"][k]), float(r["x"][k]), float(r["y"][k])
+        joints = np.array([[0.0, 0.0], [l1 * math.cos(q1), l1 * math.sin(q1)], [x, y]])
+        wheel = (np.array([x - f.nx * r_wheel, y - f.ny * r_wheel]), np.array([r_wheel, r_wheel]))
+        sink.arm(float(t[k]), joints, wheel)
+    # the part's profile (no air, every 10th sample as live): before static, after each pass at its end
+    solid = np.nonzero(res.initial > AIR_MM + 1.0)[0]
+    part = slice(int(solid[0]), int(solid[-1]) + 1, 10) if solid.size else slice(0, len(res.s_grid), 10)
+    x_m = res.s_grid[part] * 1e-3
+    sink.surface("before", None, x_m, res.initial[part])
     for k, (_, after) in enumerate(res.profiles):
-        rec.set_time(TIMELINE, duration=float(t[-1]) if k == len(res.profiles) - 1 else
-                     (k + 1) * res.cfg.pass_duration_s)
-        rec.log("plant/surface/after", rr.LineStrips2D([np.stack([s_mm, -after[solid]], axis=1)], radii=-1.0))
-    rec.flush()
-    rec.disconnect()
+        t_k = float(t[-1]) if k == len(res.profiles) - 1 else (k + 1) * cfg.pass_duration_s
+        sink.surface("after", t_k, x_m, after[part])
+    sink.close()
     return where

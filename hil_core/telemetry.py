@@ -1,31 +1,52 @@
-"""Rerun telemetry shared by the plant emulator and the controller.
+"""Rerun telemetry shared by the plant emulator and the controller, sent by a separate process.
 
-The real-time thread never touches the Rerun SDK: every call below only appends a small tuple to a
-bounded queue (drop-on-full, drops counted per channel) and returns. A background thread drains the
-queue every `flush_period_s`, batches the rows per channel into columns and sends them with
-`RecordingStream.send_columns` on the "plant_time" timeline (seconds, a duration timeline).
+In a real-time process only the loop thread runs Python: every call below packs one fixed-layout record
+into a preallocated shared-memory ring (a memfd mapped by both processes, single producer, single
+consumer, no lock) and returns; a record that does not fit is dropped and counted per channel. A
+separate telemetry process (hil_core/telemetry_sender.py, started by Telemetry()) maps the same ring,
+drains it every `flush_period_s`, batches the rows of each channel into columns and sends them with
+`RecordingStream.send_columns` on the one "plant_time" timeline (a duration timeline; log_time is
+turned off, so no second timeline appears). The daemon process never imports the Rerun SDK.
 
 API (all calls are cheap, never block and never raise into the caller; they return True if queued):
 
     cfg = TelemetryConfig(sink="save", path="run/tel_{process}.rrd", recording_id=run_id)
-    tel = Telemetry(cfg, process="controller")  # the plant adds blueprint=grind_blueprint()
+    tel = Telemetry(cfg, process="controller")  # the plant adds blueprint="hil_core.blueprint:grind_blueprint"
     tel.log("controller/force", t_s, {"Fn_measured": 60.1, "F_nmax": 150.0})
         # -> controller/force/Fn_measured, controller/force/F_nmax
     tel.log("controller/tau_p", t_s, (tau0, tau1))  # tuple/list/1-D array -> controller/tau_p/0, /1
-    tel.log("controller/timing", t_s, {"compute_us": 41.0})  # -> controller/timing/compute_us
     tel.log_arm(t_s, joints_xy, wheel_center_xy=(x, y), wheel_radii_m=(r, r))
         # -> plant/arm/links (line strip), plant/arm/joints (points), plant/arm/wheel (ellipse)
     tel.log_surface("before", x_m, height_mm, t_s=None)  # plant/surface/before; t_s=None -> static
-    tel.log_static("plant/arm/links", rr.LineStrips2D(...))  # any archetype, logged static by the worker
+    tel.log_scene(hil_core.blueprint.scene_params(cfg))  # static axes and the workpiece wall
+    tel.log_static("plant/arm/links", archetype)  # any picklable Rerun archetype, logged static
+    tel.log_series_style("controller/kn", (255, 0, 255), "kn", 3.0)
     tel.stats()   # TelemetryStats(rows_sent={channel: n}, drops={channel: n}, ...)
-    tel.close()   # drains the queue, flushes, disconnects (writes the .rrd footer); idempotent
+    tel.wait_ready()  # the telemetry process has opened its sink (call it before the loop starts)
+    tel.close()   # the sender drains the ring, flushes, disconnects (writes the .rrd footer); idempotent
 
 A "channel" is an entity path prefix; each value key (or index, for sequences) becomes a sub-entity
-holding one `rr.Scalars` series. Keys may contain "/", so a controller can send its whole cycle in
-one call: log("controller", t_s, {"kn": .., "force/F_nmax": .., "tau_p/0": .., "timing/compute_us": ..})
-(cheapest: ~1 us per cycle for 15 scalars, see bench/bench_telemetry.py).
-`decimate` (config) keeps every Nth call of a channel, e.g. {"plant/arm": 20}; decimated calls are
-neither queued nor counted as drops.
+holding one `rr.Scalars` series. Keys may contain "/", so a daemon sends its whole cycle in one call:
+log("controller", t_s, {"kn": .., "force/F_nmax": .., "tau_p/0": .., "timing/compute_us": ..}). The first
+call with a new (channel, keys) layout also writes the layout into the ring (once); later calls pack only
+the floats. Non-finite values are left out of the recording (no sample), as are the placeholders
+hil_core.blueprint.SERIES declares (the workpiece's -1000 mm "air"). Every series gets the colour and
+legend name of hil_core.blueprint.SERIES, static on the data. `decimate` keeps every Nth call of a
+channel, e.g. {"plant/arm": 20}; decimated calls are neither queued nor counted as drops.
+
+The ring: a header (the producer's write position; the consumer's read position and record count; the
+capacity) and `ring_kib` of records, each 24 bytes (kind, id, plant time, payload length) plus its
+payload padded to 8 bytes, wrapping at the end. The producer writes the record, then publishes its new
+position (one aligned 8-byte store); the consumer reads the position, copies the records out, then
+publishes how far it has read. x86-64 keeps stores in order, which is all this needs; a weakly ordered
+CPU would need a fence between the record and the position. At most `queue_cycles` records are in
+flight. The memfd has no name: nothing is left behind in /dev/shm, whatever ends the daemon.
+
+The telemetry process is a fresh interpreter (fork + exec, no inherited threads or locks). It puts
+itself back to SCHED_OTHER on all CPUs (or `worker_cpus`), whatever the daemon was started with,
+ignores SIGINT/SIGTERM/SIGHUP (the daemon closes it), and ends when the daemon asks (close()) or when
+the daemon is gone (EOF on its control pipe, e.g. after kill -9): either way it drains the ring and
+writes the file's footer first.
 
 Geometry helpers negate y because Rerun's 2D views point y down; arm geometry is in metres, the
 surface profile in millimetres on both axes (x_m is multiplied by 1000) so its shape is not distorted.
@@ -35,33 +56,27 @@ One recording from two processes: both use the same `recording_id` and `applicat
    a footer after close(); `merge_rrd([...], out)` (the `rerun rrd merge` CLI) makes ONE .rrd holding
    both processes' entities. This needs no server and is what the tests use.
  - sink "connect": both stream to one local server, e.g.
-   `rerun --serve-grpc --bind 127.0.0.1 --port 9876 --save run.rrd` (headless; `--save` also writes
-   one file, but without a footer when the server is interrupted) or
-   `rerun --serve-web --bind 127.0.0.1 --port 9876 --web-viewer-port 9090` for a browser.
+   `rerun --serve-grpc --bind 127.0.0.1 --port 9876 --save run.rrd` (headless) or
+   `rerun --serve-web --bind 127.0.0.1 --port 9876 --web-viewer-port 9090` for a browser. The process
+   that has a blueprint sends it as the active and default layout right after connecting and again after
+   its first rows, so a viewer that is already open switches to the project's layout by itself.
 `rerun_cli()` is the argv prefix of the CLI shipped in the wheel (for servers and merges).
 Read back: `read_rrd_scalars(path) -> {entity_path: (t_s, values)}` (entity paths without the
-leading "/"), `read_rrd_entities(path) -> set[str]`.
-
-The worker thread demotes itself to SCHED_OTHER (and to `worker_cpus` if set) before it creates the
-RecordingStream, so neither it nor the threads Rerun spawns from it inherit a real-time policy or the
-real-time thread's CPU. Once the process's main (loop) thread runs under SCHED_FIFO/RR, the worker itself
-(only it) moves to SCHED_FIFO 1: it holds the GIL while batching, and must not be kept off the CPU by
-ordinary processes meanwhile (priority inversion on the GIL, see _maybe_lift).
-The queue is safe for one producer thread per Telemetry (CPython deque);
-several producers may overshoot the bound by a few entries, nothing worse. The worker is Python and
-shares the GIL: it drains in slices and yields (time.sleep(0)) between sends; a daemon that cares
-about wake-up latency should also lower sys.setswitchinterval (CPython's default hand-over is 5 ms;
-the live daemons set GIL_SWITCH_INTERVAL_S when telemetry is on).
+leading "/"), `read_rrd_entities(path) -> set[str]`, `read_rrd_timelines(path) -> set[str]`.
 """
 
 from __future__ import annotations
 
 import atexit
-import collections
 import ipaddress
+import json
 import logging
 import math
+import mmap
 import os
+import pickle
+import select
+import struct
 import subprocess
 import sys
 import threading
@@ -79,15 +94,28 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 log_ = logging.getLogger(__name__)
 
 TIMELINE = "plant_time"
-# GIL hand-over period for a real-time process with telemetry on (CPython default 5 ms): a loop thread that
-# wakes while the sender holds the GIL gets it back after at most about this long
-# (bench/bench_live_telemetry.py: save - off at p99 fell from ~+550 to ~+200 us state->command).
+# GIL hand-over period the live daemons set with telemetry on (CPython default 5 ms). With the sender in
+# its own process nothing else in the daemon wants the GIL for long; kept for the daemons that set it.
 GIL_SWITCH_INTERVAL_S = 0.0002
 APPLICATION_ID = "grind-hil"
+# The viewer layout, as the telemetry process imports it (the daemon itself never imports rerun).
+GRIND_BLUEPRINT = "hil_core.blueprint:grind_blueprint"
 
-# Queue item kinds (first tuple element).
-_SCALARS = 0
-_GEOMETRY = 1
+# ---- the shared-memory ring (layout shared with hil_core/telemetry_sender.py) ------------------------
+RING_HEADER_BYTES = 192  # producer line, consumer line, constants: one 64-byte cache line each
+HEAD_OFF = 0  # u64 bytes written (producer)
+TAIL_OFF = 64  # u64 bytes read, u64 records read (consumer)
+CAP_OFF = 128  # u64 capacity in bytes, u32 magic
+RING_MAGIC = 0x47524E44
+REC = struct.Struct("<IIdI4x")  # kind, id, plant time (s; NaN = static), payload bytes
+U64 = struct.Struct("<Q")
+U64x2 = struct.Struct("<QQ")
+# record kinds
+K_SCHEMA, K_SCALARS, K_ARM, K_SURFACE, K_STYLE, K_STATIC, K_SCENE = 1, 2, 3, 4, 5, 6, 7
+
+
+def record_size(payload_bytes: int) -> int:
+    return REC.size + ((payload_bytes + 7) & ~7)
 
 
 class TelemetryConfig(BaseModel):
@@ -122,12 +150,21 @@ class TelemetryConfig(BaseModel):
         description="channel (entity prefix) -> keep every Nth call [1..100000], e.g. {'plant/arm': 20}",
     )
     queue_cycles: int = Field(
-        4096, ge=1, le=1_000_000, description="bounded queue length in log calls; calls beyond it are dropped"
+        4096, ge=1, le=1_000_000,
+        description="most records (log calls) in the ring at once; calls beyond it are dropped and counted",
     )
-    flush_period_s: float = Field(0.1, ge=0.001, le=10.0, description="worker batching/flush period, seconds")
+    ring_kib: int = Field(
+        4096, ge=64, le=1_048_576,
+        description="KiB of shared memory for the ring (a plant row ~0.2 KiB, a cut profile ~24 KiB); "
+                    "a call that does not fit is dropped and counted",
+    )
+    flush_period_s: float = Field(
+        0.1, ge=0.001, le=10.0, description="how often the telemetry process drains the ring and sends, seconds"
+    )
     close_timeout_s: float = Field(5.0, ge=0.1, le=120.0, description="max time close() waits, seconds")
     worker_cpus: list[int] = Field(
-        default_factory=list, description="CPU ids for the worker thread (and Rerun's); empty = inherit"
+        default_factory=list, description="CPU ids for the telemetry process; empty = every CPU (never the "
+                                          "daemon's pinning)"
     )
 
     @field_validator("sink", mode="before")
@@ -211,39 +248,79 @@ class _RateLimitedLog:
 
 
 class Telemetry:
-    """Drop-on-full telemetry queue plus a background Rerun sender. See the module docstring."""
+    """The daemon's side: packs records into the shared ring; a telemetry process sends them. See the
+    module docstring. `blueprint` is a 'module:function' spec (or such a function) that the telemetry
+    process calls to build the layout it sends; a Blueprint object is pickled across instead."""
 
     def __init__(self, config: TelemetryConfig, process: str, *, blueprint: Any = None) -> None:
         self.config = config
         self.process = process
-        self._blueprint = blueprint
         self._active = config.sink != "off"
-        self._capacity = config.queue_cycles
-        self._queue: collections.deque = collections.deque()
         self._decimate = dict(config.decimate)
         self._decimate_count: dict[str, int] = {}
-        self._drops: dict[str, int] = {}  # written by the producer thread only
-        self._rows_sent: dict[str, int] = {}  # written by the worker only
+        self._drops: dict[str, int] = {}
         self._caller_errors = 0
-        self._rejected = 0
-        self._sink_errors = 0
-        self._late_flushes = 0
-        self._paths: dict[tuple[str, Any], str] = {}
+        self._schemas: dict[tuple[str, Any], tuple[int, struct.Struct, int]] = {}
+        self._last_layout: dict[str, tuple[tuple, tuple[int, struct.Struct, int]]] = {}
         self._warn = _RateLimitedLog()
-        self._stop = threading.Event()
-        self._ready = threading.Event()
         self._closed = False
-        self._close_deadline = math.inf
         self._close_lock = threading.Lock()
-        self._rec: Any = None
-        self._lifted = False  # the sender runs at SCHED_FIFO 1 (see _maybe_lift)
-        self._thread: threading.Thread | None = None
-        if self._active:
-            self._thread = threading.Thread(target=self._run, name=f"telemetry-{process}", daemon=True)
-            self._thread.start()
-            atexit.register(self.close)
+        self._remote: dict[str, Any] = {}  # the telemetry process's last stats message
+        self._ready: bool | None = None  # None: not heard yet; False: the sink did not open
+        self._final = False
+        self._final_queue_len = 0
+        self._res_buf = b""
+        self._proc: subprocess.Popen | None = None
+        self._mm: mmap.mmap | None = None
+        if not self._active:
+            return
+        self._cap = max(4096, config.ring_kib * 1024) & ~7
+        self._max_records = config.queue_cycles
+        self._head = 0  # bytes written (local copy of the shared position)
+        self._head_records = 0
+        self._tail = 0  # the consumer's position, as last read
+        self._tail_records = 0
+        try:
+            self._start(_blueprint_spec(blueprint))
+        except Exception as exc:  # telemetry must never cost the run
+            log_.error("telemetry %s: cannot start the telemetry process: %s", process, exc)
+            self._active = False
+            return
+        atexit.register(self.close)
 
-    # ---- real-time side: append only --------------------------------------------------------------
+    def _start(self, blueprint: dict | None) -> None:
+        fd = os.memfd_create(f"grind-telemetry-{self.process}", os.MFD_CLOEXEC)
+        try:
+            size = RING_HEADER_BYTES + self._cap
+            os.ftruncate(fd, size)
+            self._mm = mmap.mmap(fd, size)
+            chunk = bytes(1 << 16)
+            for off in range(0, size, len(chunk)):  # touch every page now, not in the loop
+                n = min(len(chunk), size - off)
+                self._mm[off:off + n] = chunk[:n]
+            U64.pack_into(self._mm, CAP_OFF, self._cap)
+            struct.pack_into("<I", self._mm, CAP_OFF + 8, RING_MAGIC)
+            ctrl_r, self._ctrl_w = os.pipe()
+            self._res_r, res_w = os.pipe()
+            os.set_blocking(self._res_r, False)
+            spec = {
+                "config": self.config.model_dump(mode="json"), "process": self.process, "blueprint": blueprint,
+                "ring_fd": fd, "ring_bytes": size, "ctrl_fd": ctrl_r, "result_fd": res_w, "parent_pid": os.getpid(),
+            }
+            root = str(Path(__file__).resolve().parents[1])
+            env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
+            try:
+                self._proc = subprocess.Popen(
+                    [sys.executable, "-m", "hil_core.telemetry_sender", json.dumps(spec)],
+                    pass_fds=(fd, ctrl_r, res_w), stdin=subprocess.DEVNULL, env=env, close_fds=True,
+                )
+            finally:
+                os.close(ctrl_r)
+                os.close(res_w)
+        finally:
+            os.close(fd)
+
+    # ---- real-time side: pack and publish -----------------------------------------------------------
 
     def _keep(self, channel: str) -> bool:
         every = self._decimate.get(channel)
@@ -253,46 +330,118 @@ class Telemetry:
         self._decimate_count[channel] = n + 1
         return n % every == 0
 
+    def _drop(self, channel: str) -> bool:
+        self._drops[channel] = self._drops.get(channel, 0) + 1
+        return False
+
+    def _room(self, size: int) -> bool:
+        """Space for one record of `size` bytes; re-reads the consumer's position only when short."""
+        limit = self._max_records  # layout records are not counted: only log calls are
+        if self._head + size - self._tail <= self._cap and self._head_records - self._tail_records < limit:
+            return True
+        self._tail, self._tail_records = U64x2.unpack_from(self._mm, TAIL_OFF)
+        return self._head + size - self._tail <= self._cap and self._head_records - self._tail_records < limit
+
+    def _publish(self, size: int, counted: bool = True) -> None:
+        self._head += size
+        self._head_records += counted
+        U64.pack_into(self._mm, HEAD_OFF, self._head)
+
+    def _write_bytes(self, data: bytes | memoryview) -> None:
+        """Copy one whole record (header + payload) at the write position, wrapping if needed."""
+        pos = self._head % self._cap
+        n = len(data)
+        base = RING_HEADER_BYTES
+        if pos + n <= self._cap:
+            self._mm[base + pos:base + pos + n] = data
+        else:
+            first = self._cap - pos
+            self._mm[base + pos:base + self._cap] = data[:first]
+            self._mm[base:base + n - first] = data[first:]
+
+    def _put(self, channel: str, kind: int, ident: int, t_s: float | None, payload: bytes) -> bool:
+        size = record_size(len(payload))
+        if size > self._cap or not self._room(size):
+            return self._drop(channel)
+        rec = REC.pack(kind, ident, math.nan if t_s is None else float(t_s), len(payload)) + payload
+        self._write_bytes(rec + bytes(size - len(rec)))
+        self._publish(size, counted=kind != K_SCHEMA)
+        return True
+
+    def _schema(self, channel: str, keys: Any) -> tuple[int, struct.Struct, int] | None:
+        schema = self._schemas.get((channel, keys))
+        if schema is None:
+            if not keys:
+                raise ValueError("empty row")
+            schema = self._register(channel, keys)
+        return schema
+
+    def _register(self, channel: str, keys: Any) -> tuple[int, struct.Struct, int] | None:
+        """Write the layout record of a new (channel, keys) once; None if the ring has no room now."""
+        sid = len(self._schemas) + 1
+        names = list(keys) if isinstance(keys, tuple) else list(range(keys))
+        payload = json.dumps({"channel": channel, "names": [str(k) for k in names]}).encode()
+        if not self._put(channel, K_SCHEMA, sid, None, payload):
+            return None
+        width = len(names)
+        schema = (sid, struct.Struct(f"<IIdI4x{width}d"), REC.size + 8 * width)
+        self._schemas[(channel, keys)] = schema
+        return schema
+
     def log(
         self, channel: str, t_s: float, values: Mapping[str, float] | Sequence[float] | np.ndarray
     ) -> bool:
         """Queue one row of scalars: channel/<key> (dict) or channel/<index> (sequence) at plant time t_s."""
         try:
-            # Inlined _admit/_push checks: this is the per-cycle hot path.
+            # the per-cycle hot path: one dict lookup, one struct pack into the ring, one 8-byte store
             if not self._active:
                 return False
             if self._decimate and not self._keep(channel):
                 return False
-            if len(self._queue) >= self._capacity:
-                self._drops[channel] = self._drops.get(channel, 0) + 1
-                return False
             kind = type(values)
             if kind is dict:
-                item = (_SCALARS, channel, t_s, tuple(values), tuple(values.values()))
-            elif kind is tuple:
-                item = (_SCALARS, channel, t_s, None, values)
-            elif kind is np.ndarray:
-                item = (_SCALARS, channel, t_s, None, tuple(values.ravel().tolist()))
-            elif isinstance(values, Mapping):
-                item = (_SCALARS, channel, t_s, tuple(values.keys()), tuple(values.values()))
+                keys: Any = tuple(values)
+                vals: Any = values.values()
+                # the same dict layout as last time on this channel: one tuple comparison, no hashing
+                last = self._last_layout.get(channel)
+                if last is not None and last[0] == keys:
+                    schema = last[1]
+                else:
+                    schema = self._schema(channel, keys)
+                    if schema is None:
+                        return False
+                    self._last_layout[channel] = (keys, schema)
             else:
-                item = (_SCALARS, channel, t_s, None, tuple(values))
-            self._queue.append(item)
+                if kind is tuple:
+                    vals = values
+                elif kind is np.ndarray:
+                    vals = values.ravel().tolist()
+                elif isinstance(values, Mapping):
+                    vals = list(values.values())
+                else:
+                    vals = tuple(values)
+                keys = tuple(values.keys()) if isinstance(values, Mapping) else len(vals)
+                schema = self._schema(channel, keys)
+                if schema is None:
+                    return False
+            sid, st, size = schema
+            head = self._head
+            if (head + size - self._tail > self._cap
+                    or self._head_records - self._tail_records >= self._max_records):
+                if not self._room(size):
+                    return self._drop(channel)
+            pos = head % self._cap
+            if pos + size <= self._cap:
+                st.pack_into(self._mm, RING_HEADER_BYTES + pos, K_SCALARS, sid, t_s, size - REC.size, *vals)
+            else:
+                self._write_bytes(st.pack(K_SCALARS, sid, t_s, size - REC.size, *vals))
+            self._head = head + size
+            self._head_records += 1
+            U64.pack_into(self._mm, HEAD_OFF, self._head)
             return True
         except Exception:  # never raise into the real-time caller
             self._caller_errors += 1
             return False
-
-    def _admit(self, channel: str) -> bool:
-        """Active and not decimated away: checked before any conversion work is done."""
-        return self._active and (not self._decimate or self._keep(channel))
-
-    def _push(self, channel: str, item: tuple) -> bool:
-        if len(self._queue) >= self._capacity:
-            self._drops[channel] = self._drops.get(channel, 0) + 1
-            return False
-        self._queue.append(item)
-        return True
 
     def log_arm(
         self,
@@ -304,14 +453,15 @@ class Telemetry:
         """Arm in the plane: links as one line strip through the joints (base first, metres),
         the joints as points, the wheel as a circle/ellipse (radii (rx, ry) or one radius)."""
         try:
-            if not self._admit("plant/arm"):
+            if not self._active or (self._decimate and not self._keep("plant/arm")):
                 return False
             joints = np.array(joints_xy, dtype=np.float64).reshape(-1, 2)
-            wheel = None
+            parts = [joints.ravel()]
             if wheel_center_xy is not None and wheel_radii_m is not None:
                 radii = np.broadcast_to(np.asarray(wheel_radii_m, dtype=np.float64), (2,))
-                wheel = (np.array(wheel_center_xy, dtype=np.float64).reshape(2), radii.copy())
-            return self._push("plant/arm", (_GEOMETRY, "plant/arm", t_s, "arm", (joints, wheel)))
+                parts += [np.array(wheel_center_xy, dtype=np.float64).reshape(2), radii]
+            payload = np.concatenate(parts).astype("<f8").tobytes()
+            return self._put("plant/arm", K_ARM, len(joints), t_s, payload)
         except Exception:
             self._caller_errors += 1
             return False
@@ -325,78 +475,166 @@ class Telemetry:
             if which not in ("before", "after"):
                 raise ValueError(which)
             channel = f"plant/surface/{which}"
-            if not self._admit(channel):
+            if not self._active or (self._decimate and not self._keep(channel)):
                 return False
-            x = np.array(x_m, dtype=np.float64).ravel()
-            h = np.array(height_mm, dtype=np.float64).ravel()
+            x = np.asarray(x_m, dtype="<f8").ravel()
+            h = np.asarray(height_mm, dtype="<f8").ravel()
             if x.shape != h.shape:
                 raise ValueError("x_m and height_mm differ in length")
-            return self._push(channel, (_GEOMETRY, channel, t_s, "surface", (x, h)))
+            return self._put(channel, K_SURFACE, 0 if which == "before" else 1, t_s,
+                             x.tobytes() + h.tobytes())
         except Exception:
             self._caller_errors += 1
             return False
 
+    def _put_static(self, entity_path: str, kind: int, payload: bytes) -> bool:
+        if not self._active or (self._decimate and not self._keep(entity_path)):
+            return False
+        return self._put(entity_path, kind, 0, None, payload)
+
     def log_static(self, entity_path: str, archetype: Any) -> bool:
-        """Log any Rerun archetype as static data from the worker thread (styling, labels, ...)."""
+        """Log any (picklable) Rerun archetype as static data, from the telemetry process."""
         try:
-            if not self._admit(entity_path):
-                return False
-            return self._push(entity_path, (_GEOMETRY, entity_path, None, "static", (archetype,)))
+            return self._put_static(entity_path, K_STATIC, pickle.dumps((entity_path, archetype)))
         except Exception:
             self._caller_errors += 1
             return False
 
     def log_series_style(self, entity_path: str, color_rgb: Sequence[int], name: str | None = None,
                          width_px: float = 1.5) -> bool:
-        """Colour / name / width of one scalar series, static, built by the worker (the caller needs no
-        Rerun import). Unlike the blueprint's overrides it holds in any layout the viewer shows."""
+        """Colour / name / width of one scalar series, static on the data (it holds in any layout).
+        Series named in hil_core.blueprint.SERIES get their style there already."""
         try:
-            if not self._admit(entity_path):
-                return False
-            style = (tuple(int(c) for c in color_rgb), name, float(width_px))
-            if len(style[0]) != 3:
-                raise ValueError("color_rgb needs 3 components")
-            return self._push(entity_path, (_GEOMETRY, entity_path, None, "style", style))
+            color = [int(c) for c in color_rgb]
+            if len(color) not in (3, 4):
+                raise ValueError("color_rgb needs 3 (or 4) components")
+            payload = json.dumps({"path": entity_path, "color": color, "name": name, "width": float(width_px)})
+            return self._put_static(entity_path, K_STYLE, payload.encode())
+        except Exception:
+            self._caller_errors += 1
+            return False
+
+    def log_scene(self, params: Mapping[str, float]) -> bool:
+        """The static scene of hil_core.blueprint.scene_archetypes (axes, ticks, workpiece wall)."""
+        try:
+            return self._put_static("plant/scene", K_SCENE, json.dumps(dict(params)).encode())
         except Exception:
             self._caller_errors += 1
             return False
 
     # ---- status ---------------------------------------------------------------------------------
 
+    def _read_results(self, timeout_s: float = 0.0, until: str | None = None) -> None:
+        """Take in the telemetry process's messages (JSON lines): ready, periodic stats, final stats."""
+        if self._proc is None:
+            return
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                chunk = os.read(self._res_r, 65536)
+            except BlockingIOError:
+                chunk = None
+            except OSError:
+                chunk = b""
+            if chunk:
+                self._res_buf += chunk
+                *lines, self._res_buf = self._res_buf.split(b"\n")
+                for line in lines:
+                    self._on_result(line)
+                continue  # read all there is before deciding
+            if chunk == b"":  # the telemetry process is gone
+                if self._ready is None:
+                    self._ready = False
+                return
+            if until is None or (until == "ready" and self._ready is not None) or (until == "final" and self._final):
+                return
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return
+            select.select([self._res_r], [], [], left)
+
+    def _on_result(self, line: bytes) -> None:
+        try:
+            msg = json.loads(line)
+        except ValueError:
+            return
+        if "ready" in msg:
+            self._ready = bool(msg["ready"])
+            if not self._ready:
+                self._active = False  # nothing will drain the ring: stop filling it
+                log_.error("telemetry %s: cannot open sink %s: %s", self.process, self.config.sink,
+                           msg.get("error"))
+        if "stats" in msg:
+            self._remote = msg["stats"]
+        if msg.get("final"):
+            self._final = True
+
     def stats(self) -> TelemetryStats:
+        if self._proc is not None and not self._closed:
+            self._read_results()
+        r = self._remote
+        queue_len = self._final_queue_len
+        if self._mm is not None and not self._mm.closed:
+            queue_len = self._head_records - U64x2.unpack_from(self._mm, TAIL_OFF)[1]
         return TelemetryStats(
-            rows_sent=dict(self._rows_sent),
+            rows_sent=dict(r.get("rows_sent", {})),
             drops=dict(self._drops),
-            rejected=self._rejected,
+            rejected=int(r.get("rejected", 0)),
             caller_errors=self._caller_errors,
-            sink_errors=self._sink_errors,
-            late_flushes=self._late_flushes,
-            queue_len=len(self._queue),
+            sink_errors=int(r.get("sink_errors", 0)) + (1 if self._ready is False else 0),
+            late_flushes=int(r.get("late_flushes", 0)),
+            queue_len=queue_len,
         )
 
     def wait_ready(self, timeout_s: float = 10.0) -> bool:
-        """True once the worker has opened the sink (only useful in tests and tools)."""
-        return self._ready.wait(timeout_s)
+        """True once the telemetry process has opened its sink (call it before the real-time loop)."""
+        if self._proc is None:
+            return False
+        if self._ready is None and not self._closed:
+            self._read_results(timeout_s, until="ready")
+        return bool(self._ready)
 
     def close(self) -> None:
-        """Stop accepting rows, send what is queued, flush, disconnect. Safe to call twice."""
+        """Stop accepting rows; the telemetry process sends what is in the ring, flushes and disconnects
+        (the footer of a saved file), reports its counts and ends. Bounded by close_timeout_s. Idempotent."""
         with self._close_lock:
             if self._closed:
                 return
             self._closed = True
-        if self._thread is None:
-            return
-        self._close_deadline = time.monotonic() + self.config.close_timeout_s
-        self._stop.set()
-        self._thread.join(self.config.close_timeout_s)
-        if self._thread.is_alive():
-            self._warn.warning("close", "telemetry %s: worker did not finish within %.1f s",
-                               self.process, self.config.close_timeout_s)
         self._active = False
+        if self._proc is None:
+            return
+        t_end = time.monotonic() + self.config.close_timeout_s
+        try:
+            os.write(self._ctrl_w, b"c")
+        except OSError:
+            pass
+        self._read_results(self.config.close_timeout_s, until="final")
+        try:
+            self._proc.wait(max(0.1, t_end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            self._warn.warning("close", "telemetry %s: the telemetry process did not finish within %.1f s",
+                               self.process, self.config.close_timeout_s)
+            self._proc.kill()
+            self._proc.wait(5.0)
+        self._read_results()
+        queue_len = self._head_records - U64x2.unpack_from(self._mm, TAIL_OFF)[1]
+        self._final_queue_len = queue_len
+        for fd in (self._ctrl_w, self._res_r):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        self._mm.close()
         try:
             atexit.unregister(self.close)
         except Exception:
             pass
+
+    @property
+    def sender_pid(self) -> int | None:
+        """pid of the telemetry process (tests, tools)."""
+        return self._proc.pid if self._proc is not None else None
 
     def __enter__(self) -> Telemetry:
         return self
@@ -404,227 +642,16 @@ class Telemetry:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    # ---- worker ---------------------------------------------------------------------------------
 
-    def _demote_worker(self) -> None:
-        # Threads inherit the creator's scheduling policy and affinity; the sender must not compete
-        # with the real-time loop at real-time priority.
-        try:
-            if os.sched_getscheduler(0) != os.SCHED_OTHER:
-                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        except (AttributeError, OSError):
-            pass
-        if self.config.worker_cpus:
-            try:
-                os.sched_setaffinity(0, set(self.config.worker_cpus))
-            except (AttributeError, OSError) as exc:
-                self._warn.warning("affinity", "telemetry: cannot set worker_cpus: %s", exc)
-
-    def _maybe_lift(self) -> None:
-        """Once the main (loop) thread runs under a real-time policy, run the sender itself at SCHED_FIFO 1,
-        below every loop and io thread; Rerun's own threads were created before, at SCHED_OTHER, and stay
-        there. The sender holds the GIL while it batches: left at SCHED_OTHER, any busy non-real-time
-        process (a browser, a compiler) can keep it off the CPU while it holds the GIL, and the loop waits
-        for the GIL meanwhile (seen: a 300 ms stall and a watchdog trip with Chromium rendering the viewer).
-        At FIFO 1 it always runs on to its next GIL release. Checked once per flush (one syscall)."""
-        try:
-            if os.sched_getscheduler(threading.main_thread().native_id) not in (os.SCHED_FIFO, os.SCHED_RR):
-                return
-            self._lifted = True
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
-        except (AttributeError, OSError) as exc:
-            self._lifted = True  # do not retry every flush
-            self._warn.warning("lift", "telemetry: sender stays SCHED_OTHER: %s", exc)
-
-    def _open_sink(self) -> Any:
-        import rerun as rr  # deferred: ~250 ms, and only the worker needs it
-
-        rec = rr.RecordingStream(self.config.application_id, recording_id=self.config.recording_id)
-        if self.config.sink == "save":
-            path = self.config.path_for(self.process)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            rec.save(str(path), default_blueprint=self._blueprint)
-        else:
-            rec.connect_grpc(self.config.url, default_blueprint=self._blueprint)
-        return rec
-
-    def _run(self) -> None:
-        self._demote_worker()
-        try:
-            self._rec = self._open_sink()
-        except Exception as exc:
-            self._sink_errors += 1
-            log_.error("telemetry %s: cannot open sink %s: %s", self.process, self.config.sink, exc)
-            self._active = False  # log() becomes a no-op; nothing will ever drain the queue
-            self._queue.clear()
-            self._ready.set()
-            return
-        self._warm_up()
-        self._ready.set()
-        period_s = self.config.flush_period_s
-        while not self._stop.wait(period_s):
-            if not self._lifted:
-                self._maybe_lift()
-            self._drain_once()
-            self._flush(timeout_s=period_s, final=False)
-        self._active = False  # refuse new rows, then send everything that is left
-        self._drain_once()
-        self._finish()
-
-    @staticmethod
-    def _warm_up() -> None:
-        """Build (not send) one of each batch the worker sends. The first use of these SDK paths costs
-        ~130 ms of lazy imports and set-up holding the GIL; paid here, before wait_ready() returns, it
-        does not stall the first cycles of the real-time loop."""
-        import rerun as rr
-
-        try:
-            z = np.zeros(2)
-            rr.TimeColumn(TIMELINE, duration=z)
-            rr.Scalars.columns(scalars=z)
-            rr.LineStrips2D([np.zeros((2, 2))], radii=-1.0)
-            rr.Points2D(np.zeros((2, 2)), radii=-4.0)
-        except Exception as exc:  # only a cost, never a failure
-            log_.debug("telemetry warm-up: %s", exc)
-
-    def _flush(self, timeout_s: float, final: bool = True) -> None:
-        try:
-            self._rec.flush(timeout_sec=timeout_s)
-        except Exception as exc:
-            if not final:
-                # a periodic flush that ran out of time on a loaded machine: the SDK keeps the data and
-                # the next (or the final) flush sends it, so it is counted apart from real sink errors
-                self._late_flushes += 1
-                return
-            self._sink_errors += 1
-            self._warn.warning("flush", "telemetry %s: flush failed: %s", self.process, exc)
-
-    def _finish(self) -> None:
-        # Leave disconnect() some of close()'s budget: with an unreachable server it waits too.
-        remaining_s = self._close_deadline - time.monotonic()
-        self._flush(timeout_s=max(0.05, 0.5 * remaining_s))
-        try:
-            self._rec.disconnect()  # for save: writes the footer
-        except Exception as exc:
-            self._sink_errors += 1
-            log_.error("telemetry %s: disconnect failed: %s", self.process, exc)
-
-    def _entity(self, channel: str, key: Any) -> str:
-        path = self._paths.get((channel, key))
-        if path is None:
-            path = f"{channel}/{key}"
-            self._paths[(channel, key)] = path
-        return path
-
-    def _drain_once(self) -> None:
-        q = self._queue
-        groups: dict[tuple[str, Any], tuple[list[float], list[tuple]]] = {}
-        geometry: list[tuple] = []
-        for n in range(len(q)):
-            if n % 512 == 511:
-                time.sleep(0)  # hand the GIL to the real-time thread if it is waiting
-            item = q.popleft()
-            if item[0] == _SCALARS:
-                _, channel, t_s, keys, vals = item
-                group = groups.get((channel, keys if keys is not None else len(vals)))
-                if group is None:
-                    group = ([], [])
-                    groups[(channel, keys if keys is not None else len(vals))] = group
-                group[0].append(t_s)
-                group[1].append(vals)
-            else:
-                geometry.append(item)
-        for (channel, keys), (ts, rows) in groups.items():
-            self._send_scalars(channel, keys, ts, rows)
-        for item in geometry:
-            self._send_geometry(item)
-
-    def _send_scalars(self, channel: str, keys: Any, ts: list[float], rows: list[tuple]) -> None:
-        import rerun as rr
-
-        try:
-            t = np.asarray(ts, dtype=np.float64)
-            v = np.asarray(rows, dtype=np.float64).reshape(len(rows), -1)
-            if t.ndim != 1 or v.shape[1] == 0:
-                raise ValueError("empty row")
-        except (TypeError, ValueError):
-            # One bad row must not cost the good ones of the batch: convert row by row.
-            t, v = self._convert_rows(channel, ts, rows)
-            if t.size == 0:
-                return
-        names = keys if isinstance(keys, tuple) else range(v.shape[1])
-        index = [rr.TimeColumn(TIMELINE, duration=t)]
-        try:
-            for j, name in enumerate(names):
-                self._rec.send_columns(
-                    self._entity(channel, name), indexes=index, columns=rr.Scalars.columns(scalars=v[:, j])
-                )
-                time.sleep(0)  # as above: keep each GIL hold short
-        except Exception as exc:
-            self._sink_errors += 1
-            self._warn.warning("send", "telemetry %s: send_columns(%s) failed: %s",
-                               self.process, channel, exc)
-            return
-        self._rows_sent[channel] = self._rows_sent.get(channel, 0) + int(t.size)
-
-    def _convert_rows(
-        self, channel: str, ts: list[float], rows: list[tuple]
-    ) -> tuple[np.ndarray, np.ndarray]:
-        good_t: list[float] = []
-        good_v: list[np.ndarray] = []
-        for t_s, row in zip(ts, rows, strict=True):
-            try:
-                t_f = float(t_s)
-                vals = np.asarray(row, dtype=np.float64).ravel()
-                if vals.size == 0 or not math.isfinite(t_f):
-                    raise ValueError("empty row or non-finite time")
-            except (TypeError, ValueError) as exc:
-                self._rejected += 1
-                self._warn.warning("reject", "telemetry %s: rejected a row of %s: %s",
-                                   self.process, channel, exc)
-                continue
-            good_t.append(t_f)
-            good_v.append(vals)
-        if not good_t:
-            return np.empty(0), np.empty((0, 0))
-        return np.asarray(good_t), np.stack(good_v)
-
-    def _send_geometry(self, item: tuple) -> None:
-        import rerun as rr
-
-        _, channel, t_s, builder, payload = item
-        try:
-            if t_s is None:
-                static = True
-            else:
-                static = False
-                self._rec.set_time(TIMELINE, duration=float(t_s))
-            if builder == "arm":
-                joints, wheel = payload
-                flipped = joints * np.array([1.0, -1.0])
-                self._rec.log(f"{channel}/links", rr.LineStrips2D([flipped], radii=-1.5), static=static)
-                self._rec.log(f"{channel}/joints", rr.Points2D(flipped, radii=-4.0), static=static)
-                if wheel is not None:
-                    center, radii = wheel
-                    angle = np.linspace(0.0, 2.0 * np.pi, 65)
-                    ring = np.stack([center[0] + radii[0] * np.cos(angle),
-                                     -(center[1] + radii[1] * np.sin(angle))], axis=1)
-                    self._rec.log(f"{channel}/wheel", rr.LineStrips2D([ring], radii=-1.5), static=static)
-            elif builder == "surface":
-                x, h = payload
-                strip = np.stack([x * 1000.0, -h], axis=1)
-                self._rec.log(channel, rr.LineStrips2D([strip], radii=-1.0), static=static)
-            elif builder == "style":
-                color, name, width = payload
-                self._rec.log(channel, rr.SeriesLines(colors=[list(color)], widths=[width],
-                                                      names=[name] if name else None), static=True)
-            else:
-                self._rec.log(channel, payload[0], static=True)
-        except Exception as exc:
-            self._sink_errors += 1
-            self._warn.warning("geometry", "telemetry %s: logging %s failed: %s", self.process, channel, exc)
-            return
-        self._rows_sent[channel] = self._rows_sent.get(channel, 0) + 1
+def _blueprint_spec(blueprint: Any) -> dict | None:
+    """How the telemetry process gets the layout: by import path, or pickled."""
+    if blueprint is None:
+        return None
+    if isinstance(blueprint, str):
+        return {"spec": blueprint}
+    if callable(blueprint) and getattr(blueprint, "__module__", None) and "<" not in blueprint.__qualname__:
+        return {"spec": f"{blueprint.__module__}:{blueprint.__qualname__}"}
+    return {"pickle": pickle.dumps(blueprint).hex()}
 
 
 # ---- reporting (metrics.json) ----------------------------------------------------------------------
@@ -749,3 +776,8 @@ def read_rrd_scalars(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray
         order = np.argsort(t, kind="stable")
         out[entity] = (t[order], v[order])
     return out
+
+
+def read_rrd_timelines(path: str | Path) -> set[str]:
+    """Every timeline name used by any chunk of the file (static chunks use none)."""
+    return {str(name) for ch in _stream_chunks(path) for name in ch.timeline_names}

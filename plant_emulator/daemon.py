@@ -617,6 +617,9 @@ class PlantDaemon:
                     "force/Fn": fn_s, "force/Ft": ft_s, "force/Fn_peak": data.fn_peak,
                     "force/Fn_measured": fx * nx + fy * ny, "kn_applied": kn, "s_mm": s_s, "surface_mm": hs_s,
                     "tool/x": x, "tool/y": y, "timing/compute_us": compute_us, "timing/lateness_us": lateness_us,
+                    # the deadline monitor as of the last closed cycle, beside controller/deadline/*
+                    "deadline/misses": self.mon.misses, "deadline/consecutive_misses": self.mon.consecutive_misses,
+                    "deadline/success_rate": self.mon.success_rate,
                 })
                 if k % arm_every == 0:
                     # base, elbow, tool point; the wheel touches the part at the tool point, its centre

@@ -31,14 +31,16 @@ from conftest import ROOT
 from test_live import CONFIG, GENEROUS, SHORT, free_port
 
 from grind.cli import load_with_overrides
+from hil_core.blueprint import blueprint_entities
 from hil_core.metrics import feature_middle_mm
-from hil_core.telemetry import TIMELINE, read_rrd_entities, read_rrd_scalars
+from hil_core.telemetry import TIMELINE, read_rrd_entities, read_rrd_scalars, read_rrd_timelines
 
 PEAK_TOL_N = 0.01
 MEDIAN_TOL_N = 0.05
 
 PLANT_SCALARS = ("plant/force/Fn", "plant/force/Ft", "plant/force/Fn_peak", "plant/force/Fn_measured",
-                 "plant/s_mm", "plant/tool/x", "plant/tool/y", "plant/kn_applied", "plant/timing/compute_us")
+                 "plant/s_mm", "plant/tool/x", "plant/tool/y", "plant/kn_applied", "plant/timing/compute_us",
+                 "plant/deadline/misses", "plant/deadline/consecutive_misses", "plant/deadline/success_rate")
 CONTROLLER_SCALARS = (
     "controller/force/Fn_measured", "controller/force/F_nmax", "controller/kn", "controller/error/normal_mm",
     "controller/tool/desired_x", "controller/tool/actual_x", "controller/s_mm",
@@ -107,6 +109,8 @@ def test_one_recording_with_both_processes(live_run):
     entities = read_rrd_entities(rrd)
     missing = set(PLANT_SCALARS + CONTROLLER_SCALARS + GEOMETRY) - entities
     assert not missing, sorted(missing)
+    missing = blueprint_entities(live=True) - entities  # no view of the live layout is empty
+    assert not missing, sorted(missing)
 
     # nothing dropped, and the rows the processes say they sent are the rows in the file
     sc = read_rrd_scalars(rrd)
@@ -115,17 +119,36 @@ def test_one_recording_with_both_processes(live_run):
         tel = metrics["telemetry"]
         assert tel["sink"] == "save" and tel["drops"] == 0 and tel["sink_errors"] == 0, (name, tel)
         assert tel["rows_sent_by_channel"][channel] == len(sc[entity][0]), name
-        assert tel["call_us"]["count"] > 1000 and tel["call_us"]["p50"] > 0, tel
+        assert tel["call_us"]["count"] > 0.8 * metrics["timing"]["cycles"] and tel["call_us"]["p50"] > 0, tel
     assert pm["telemetry"]["rows_sent_by_channel"]["plant"] == pm["timing"]["cycles"]  # one row per cycle
     # geometry decimated: the arm at 50 Hz, the cut profile at 10 Hz (1.1 s run)
     assert 40 <= pm["telemetry"]["rows_sent_by_channel"]["plant/arm"] <= 70
     assert 8 <= pm["telemetry"]["rows_sent_by_channel"]["plant/surface/after"] <= 15
 
 
+def test_both_deadline_monitors_and_no_placeholders(live_run):
+    """plant/deadline/* beside controller/deadline/*, each ending at its process's final miss count; the
+    surface height under the tool has no -1000 mm "air" samples (they are left out, not drawn)."""
+    out, _ = live_run
+    sc = read_rrd_scalars(out / "recording.rrd")
+    for side, file in (("controller", "metrics.json"), ("plant", "plant_metrics.json")):
+        timing = json.loads((out / file).read_text())["timing"]
+        t, misses = sc[f"{side}/deadline/misses"]
+        assert len(t) > 0.8 * timing["cycles"], side
+        assert np.all(np.diff(misses) >= 0), side  # a running count
+        # logged before the last cycle(s) closed: at most a few short of the final count
+        assert timing["misses"] - 5 <= misses[-1] <= timing["misses"], (side, misses[-1], timing["misses"])
+        _, rate = sc[f"{side}/deadline/success_rate"]
+        assert np.all((rate >= 0.0) & (rate <= 1.0)), side
+    _, h = sc["plant/surface_mm"]
+    assert len(h) > 100 and h.min() > -100.0, h.min()
+
+
 def test_one_timeline_plant_time(live_run):
     """The controller logs each state at the plant time it carries: at equal time stamps its measured
     force is the plant's sensor sample (the same float over the wire)."""
     out, cfg = live_run
+    assert read_rrd_timelines(out / "recording.rrd") == {TIMELINE}  # no log_time beside plant_time
     sc = read_rrd_scalars(out / "recording.rrd")
     tc, fc = sc["controller/force/Fn_measured"]
     tp, fp = sc["plant/force/Fn_measured"]

@@ -166,7 +166,7 @@ def test_two_processes_connect_to_one_local_server_that_saves(tmp_path: Path) ->
 
 
 def test_drop_on_full_counts_drops_and_never_blocks(tmp_path: Path) -> None:
-    # The worker sleeps one flush period (10 s) before its first drain, so the tiny queue stays full.
+    # The telemetry process drains once per flush period (10 s): until close() the tiny ring stays full.
     cfg = TelemetryConfig(sink="save", path=str(tmp_path / "tiny_{process}.rrd"), queue_cycles=8,
                           flush_period_s=10.0, recording_id="drop-test")
     tel = Telemetry(cfg, "controller")
@@ -194,12 +194,13 @@ def test_bad_input_never_raises_and_is_counted(tmp_path: Path) -> None:
     cfg = TelemetryConfig(sink="save", path=str(tmp_path / "bad_{process}.rrd"), recording_id="bad")
     with Telemetry(cfg, "plant") as tel:
         assert tel.log("plant/force", 0.0, 12345) is False  # not iterable: caller error
-        assert tel.log("plant/force", 0.0, {"Fn": "not a number"}) is True  # rejected by the worker
+        assert tel.log("plant/force", 0.0, {"Fn": "not a number"}) is False  # cannot be packed: caller error
         assert tel.log_arm(0.0, [[0.0, 0.0, 0.0]]) is False  # odd shape
         assert tel.log_surface("sideways", [0.0], [0.0]) is False  # type: ignore[arg-type]
+        assert tel.log("plant/force", float("nan"), {"Fn": 3.0}) is True  # rejected by the sender: no time
         assert tel.log("plant/force", 1e-3, {"Fn": 7.0}) is True
     stats = tel.stats()
-    assert stats.caller_errors == 3
+    assert stats.caller_errors == 4
     assert stats.rejected == 1
     assert stats.rows_sent == {"plant/force": 1}
     t, v = read_rrd_scalars(tmp_path / "bad_plant.rrd")["plant/force/Fn"]
@@ -268,21 +269,117 @@ def test_unreachable_viewer_never_blocks_the_caller_and_close_is_bounded() -> No
 
 
 def test_grind_sim_records_the_same_entities_as_the_live_processes(tmp_path):
-    """`grind sim --rerun save`: one .rrd with the plant and controller series the viewer layout expects."""
+    """`grind sim --rerun save`: one .rrd with every entity the offline layout names (no empty view, desired
+    x included), the blueprint, one timeline (plant_time), and no -1000 mm placeholders."""
     import json
 
+    from rerun.chunk import RrdReader
+
     from grind.cli import main
-    from hil_core.telemetry import read_rrd_entities, read_rrd_scalars
+    from hil_core.blueprint import blueprint_entities
+    from hil_core.telemetry import TIMELINE, read_rrd_entities, read_rrd_scalars, read_rrd_timelines
 
     cfg = str(Path(__file__).resolve().parent.parent / "configs" / "paper_case2_lump_0p1mm.yaml")
     out = tmp_path / "o"
     assert main(["sim", cfg, "--out", str(out), "--quiet", "--no-plots", "--rerun", "save"]) == 0
     rrd = out / "recording.rrd"
     ents = read_rrd_entities(rrd)
-    for e in ("plant/force/Fn", "controller/kn", "controller/tau_hat/0", "plant/surface/before", "plant/surface/after"):
-        assert e in ents or "/" + e in ents, e
+    missing = blueprint_entities(live=False) - ents
+    assert not missing, sorted(missing)
+    assert "controller/tool/desired_x" in ents and "plant/arm/links" in ents
+    assert read_rrd_timelines(rrd) == {TIMELINE}
+    assert len(RrdReader(str(rrd)).blueprints()) == 1
     m = json.loads((out / "metrics.json").read_text())
-    t, fn = read_rrd_scalars(rrd)["plant/force/Fn"]
+    sc = read_rrd_scalars(rrd)
+    t, fn = sc["plant/force/Fn"]
     assert abs(float(np.max(fn)) - m["fn_max_N"]) < 0.5  # sampled series vs sub-step peak
     assert len(t) == round(m["sim_time_s"] / m["control_period_s"])
+    _, h = sc["plant/surface_mm"]
+    assert 0 < len(h) < len(t) and h.min() > -100.0  # over the air: left out
+    _, xd = sc["controller/tool/desired_x"]
+    assert np.allclose(xd, 0.600145)
     assert main(["sim", cfg, "--out", str(out), "--rerun", "bogus"]) == 2
+
+
+# ---- the telemetry process: its own scheduling, its end, the file's footer ------------------------------
+
+PARENT = textwrap.dedent(
+    """
+    import os, sys, time
+    from hil_core.telemetry import Telemetry, TelemetryConfig
+    rt = False
+    try:  # as a real-time daemon would be: FIFO and pinned, before the telemetry starts
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        rt = True
+    except OSError:
+        pass
+    os.sched_setaffinity(0, {0})
+    tel = Telemetry(TelemetryConfig(sink="save", path=sys.argv[1], recording_id="kill9"), "plant")
+    assert tel.wait_ready(30.0)
+    for i in range(500):
+        tel.log("plant/force", i * 1e-3, {"Fn": float(i)})
+    print(tel.sender_pid, int(rt), flush=True)
+    time.sleep(60)  # killed here
+    """
+)
+
+
+def _ended(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")  # reparented zombie: ended
+    except FileNotFoundError:
+        return True
+
+
+def test_sender_process_drops_rt_settings_and_survives_kill9_of_the_daemon(tmp_path: Path) -> None:
+    """The sender does not keep the daemon's SCHED_FIFO or CPU pinning; when the daemon is killed with
+    SIGKILL it notices (EOF on its control pipe), sends what was in the ring and writes the footer."""
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    rrd = tmp_path / "kill9.rrd"
+    parent = subprocess.Popen([sys.executable, "-c", PARENT, str(rrd)], cwd=REPO, stdout=subprocess.PIPE,
+                              text=True, env=dict(os.environ, PYTHONPATH=str(REPO)))
+    try:
+        line = parent.stdout.readline().split()
+        assert line, "the parent did not start"
+        pid, rt = int(line[0]), bool(int(line[1]))
+        assert os.sched_getscheduler(pid) == os.SCHED_OTHER
+        if os.cpu_count() and os.cpu_count() > 1:
+            assert len(os.sched_getaffinity(pid)) > 1, os.sched_getaffinity(pid)
+        parent.kill()
+        parent.wait(10)
+        deadline = time.monotonic() + 20.0
+        while not _ended(pid):
+            assert time.monotonic() < deadline, "the telemetry process outlived its daemon"
+            time.sleep(0.1)
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait(10)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        RrdReader(str(rrd)).recordings()
+    assert not [w for w in caught if "footer" in str(w.message)], [str(w.message) for w in caught]
+    t, v = read_rrd_scalars(rrd)["plant/force/Fn"]
+    np.testing.assert_array_equal(v, np.arange(500.0))  # every row of the ring reached the file
+    print(f"sender {pid}: SCHED_OTHER on {len(os.sched_getaffinity(pid)) if not _ended(pid) else 'all'} CPUs; "
+          f"daemon was FIFO: {rt}")
+
+
+def test_log_call_cost_is_a_few_microseconds(tmp_path: Path) -> None:
+    """A daemon-sized row (23 keys) costs microseconds: packing into the ring, no Python thread behind it.
+    Generous bound (a loaded 2-vCPU VM); the figure itself is in the README."""
+    import timeit
+
+    cfg = TelemetryConfig(sink="save", path=str(tmp_path / "cost_{process}.rrd"), recording_id="cost",
+                          queue_cycles=1_000_000, ring_kib=65536)
+    with Telemetry(cfg, "controller") as tel:
+        assert tel.wait_ready(30.0)
+        row = {f"key/{j}": float(j) for j in range(23)}
+        per_call_us = min(timeit.repeat(lambda: tel.log("controller", 0.5, row), number=5000, repeat=5)) / 5000 * 1e6
+    print(f"log() of a 23-key row: {per_call_us:.2f} us (best of 5 x 5000)")
+    assert per_call_us < 30.0
+    assert tel.stats().total_drops == 0 and tel.stats().rows_sent == {"controller": 25000}
