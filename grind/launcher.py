@@ -139,7 +139,11 @@ class _Viewer:
     def page_url(self) -> str:
         from urllib.parse import quote
 
-        return f"http://127.0.0.1:{self.web_port}/?url={quote(self.grpc_url, safe='')}"
+        # manifest_url on our own server: the page does not fetch the examples list from app.rerun.io
+        # (what else the page reaches out to, and cannot be turned off: tools/viewer_screenshot.py)
+        manifest = quote(f"http://127.0.0.1:{self.web_port}/examples_manifest.json", safe="")
+        return (f"http://127.0.0.1:{self.web_port}/?url={quote(self.grpc_url, safe='')}"
+                f"&manifest_url={manifest}&hide_welcome_screen")
 
     def stop(self) -> None:
         for sig, wait_s in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):

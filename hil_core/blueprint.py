@@ -24,7 +24,6 @@ Only this module and the telemetry sender import rerun; `scene_params` needs not
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 # Colours (RGB or RGBA). Magenta is used for kn only: the browser test finds the kn curve by it.
@@ -69,8 +68,8 @@ SERIES: dict[str, tuple] = {
     "controller/tau_p/1": ((140, 180, 250), "tau_p joint 2", 1.5),
     "controller/tau_bar/0": ((60, 180, 90), "tau_bar joint 1", 1.5),
     "controller/tau_bar/1": ((140, 220, 150), "tau_bar joint 2", 1.5),
-    "controller/tau_hat/0": ((230, 60, 60), "tau_hat joint 1", 1.5),
-    "controller/tau_hat/1": ((250, 150, 150), "tau_hat joint 2", 1.5),
+    "controller/tau_hat/0": ((170, 90, 230), "tau_hat joint 1", 1.5),
+    "controller/tau_hat/1": ((205, 165, 245), "tau_hat joint 2", 1.5),
     "controller/timing/compute_us": ((70, 130, 230), "compute (controller)", 1.0),
     "controller/timing/state_to_command_us": ((140, 180, 250), "state to command (controller)", 1.0),
     "controller/timing/state_age_us": ((120, 200, 230), "state age (controller)", 1.0),
@@ -93,7 +92,8 @@ VIEWS: tuple[tuple[str, str, str, tuple[str, ...], bool], ...] = (
     ("Torques (N m)", "time", "/",
      tuple(f"controller/{term}/{j}" for term in ("tau_p", "tau_bar", "tau_hat") for j in (0, 1)), False),
     ("Surface profile (mm)", "2d", "plant/surface",
-     ("plant/surface/before", "plant/surface/after", "plant/surface/axes", "plant/surface/ticks"), False),
+     ("plant/surface/before", "plant/surface/after", "plant/surface/axes", "plant/surface/ticks",
+      "plant/surface/legend"), False),
     ("Arm (m)", "2d", "plant/arm",
      ("plant/arm/links", "plant/arm/joints", "plant/arm/wheel", "plant/arm/workpiece", "plant/arm/axes",
       "plant/arm/ticks"), False),
@@ -127,9 +127,11 @@ def grind_blueprint(live: bool = True) -> Any:
         else:
             views[name] = rrb.Spatial2DView(name=name, origin=origin, background=list(VIEW_BACKGROUND_2D))
     left = [views[n] for n in LEFT_COLUMN]
-    right = [v for n, v in views.items() if n not in LEFT_COLUMN]
+    right_names = [n for n in views if n not in LEFT_COLUMN]
+    right = [views[n] for n in right_names]
+    shares = [2.0 if n in ("Surface profile (mm)", "Arm (m)") else 1.0 for n in right_names]  # 2D views taller
     return rrb.Blueprint(
-        rrb.Horizontal(rrb.Vertical(*left), rrb.Vertical(*right), column_shares=[3, 2]),
+        rrb.Horizontal(rrb.Vertical(*left), rrb.Vertical(*right, row_shares=shares), column_shares=[3, 2]),
         collapse_panels=False,
     )
 
@@ -170,32 +172,21 @@ def scene_params(cfg) -> dict:
     }
 
 
-def _nice_step(span: float, ticks: int = 6) -> float:
-    raw = max(span, 1e-9) / ticks
-    mag = 10.0 ** math.floor(math.log10(raw))
-    return next(m * mag for m in (1.0, 2.0, 5.0, 10.0) if m * mag >= raw)
-
-
-def _axes(x0: float, x1: float, y0: float, y1: float, unit: str) -> tuple[list, list, list]:
-    """(axis strips, tick points, tick labels) in data coordinates (y up; the caller negates y)."""
-    sx, sy = _nice_step(x1 - x0), _nice_step(y1 - y0)
-    tick = 0.012 * max(x1 - x0, y1 - y0)
+def _axes(x0: float, x1: float, y0: float, y1: float, x_ticks: list[float], y_ticks: list[float],
+          unit: str) -> tuple[list, list, list]:
+    """(axis strips, tick points, tick labels) in data coordinates (y up; the caller negates y). Few
+    labels: Rerun draws each on a box of fixed pixel size, and the views are small."""
+    tick = 0.015 * (x1 - x0)
     strips = [[(x0, 0.0), (x1, 0.0)], [(0.0, y0), (0.0, y1)]]
     points, labels = [], []
-    for k in range(math.ceil(x0 / sx), math.floor(x1 / sx) + 1):
-        v = k * sx
+    for v in x_ticks:
         strips.append([(v, -tick), (v, tick)])
-        points.append((v, -3 * tick))
-        labels.append(f"{v:g}")
-    for k in range(math.ceil(y0 / sy), math.floor(y1 / sy) + 1):
-        v = k * sy
-        if k == 0:
-            continue
+        points.append((v, -2.5 * tick))
+        labels.append(f"{v:g}" + (f" {unit}" if v == x_ticks[-1] else ""))
+    for v in y_ticks:
         strips.append([(-tick, v), (tick, v)])
-        points.append((-4 * tick, v))
-        labels.append(f"{v:g}")
-    points.append((x1, 3 * tick))
-    labels.append(unit)
+        points.append((-2.5 * tick, v))
+        labels.append(f"{v:+g} {unit}")
     return strips, points, labels
 
 
@@ -209,16 +200,25 @@ def scene_archetypes(p: dict) -> list[tuple[str, Any]]:
         return a * np.array([1.0, -1.0])
 
     out: list[tuple[str, Any]] = []
-    # surface view: s along the part (mm) and height (mm), the part plus a little margin
+    # surface view: s along the part (mm) and height (mm); y labelled at the top of the profile only
     L = p["length_mm"]
-    strips, pts, labels = _axes(-0.05 * L, 1.05 * L, min(-0.5, p["h_lo_mm"] - 0.3), max(0.5, p["h_hi_mm"] + 0.5),
-                                "mm")
+    top = round(p["h_hi_mm"], 2) if p["h_hi_mm"] > 0.05 else 0.5
+    strips, pts, labels = _axes(-0.03 * L, 1.03 * L, min(-0.3, p["h_lo_mm"] - 0.2), top + 0.3,
+                                [0.0, L], [top], "mm")
     out.append(("plant/surface/axes", rr.LineStrips2D([flip(s) for s in strips], colors=[AXIS], radii=-0.75)))
     out.append(("plant/surface/ticks", rr.Points2D(flip(pts), labels=labels, colors=[AXIS], radii=-1.0,
                                                   show_labels=True)))
-    # arm view: x, y in m around the base and the workpiece
+    # the legend: which colour is the uncut and which the cut profile, above the part
+    # (2 mm above the profile: a label box is about 20 px, and the view shows ~10 px per mm)
+    out.append(("plant/surface/legend", rr.Points2D(flip([(0.3 * L, top + 2.0), (0.7 * L, top + 2.0)]),
+                                                   labels=["uncut (before)", "cut (after)"],
+                                                   colors=[list(GREY), list(GREEN)], radii=-3.0,
+                                                   show_labels=True)))
+    # arm view: x, y in m from the base
     reach = p["reach_m"]
-    strips, pts, labels = _axes(-0.1 * reach, 1.15 * reach, -0.3 * reach, 0.6 * reach, "m")
+    half_reach = round(reach / 2, 2)
+    strips, pts, labels = _axes(-0.05 * reach, 1.1 * reach, -0.3 * reach, 0.6 * reach,
+                                [half_reach, round(reach, 2)], [round(0.5 * half_reach, 2)], "m")
     out.append(("plant/arm/axes", rr.LineStrips2D([flip(s) for s in strips], colors=[AXIS], radii=-0.75)))
     out.append(("plant/arm/ticks", rr.Points2D(flip(pts), labels=labels, colors=[AXIS], radii=-1.0,
                                               show_labels=True)))

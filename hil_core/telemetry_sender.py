@@ -192,23 +192,28 @@ class RerunSink:
         self._count(channel)
 
     def surface(self, which: str, t_s: float | None, x_m: np.ndarray, h_mm: np.ndarray) -> None:
-        """The part's profile at plant/surface/<which>, mm on both axes, labelled (its own legend)."""
+        """The part's profile at plant/surface/<which>, mm on both axes (y negated: Rerun's 2D y points down)."""
         from hil_core.blueprint import GREEN, GREY
 
         rr = self.rr
         channel = f"plant/surface/{which}"
         strip = np.stack([x_m * 1000.0, -h_mm], axis=1)
-        label = "before (uncut)" if which == "before" else "after (cut)"
-        try:
-            self._log(channel, rr.LineStrips2D([strip], radii=-1.5 if which == "before" else -1.0,
-                                               colors=[list(GREY if which == "before" else GREEN)],
-                                               labels=[label], show_labels=True), t_s)
+        try:  # the legend is part of the scene (hil_core.blueprint.scene_archetypes)
+            self._log(channel, rr.LineStrips2D([strip], radii=-2.0 if which == "before" else -1.0,
+                                               colors=[list(GREY if which == "before" else GREEN)]), t_s)
         except Exception as exc:
             self._error("surface", exc)
             return
         self._count(channel)
 
     def series_style(self, path: str, color: list[int], name: str | None, width: float) -> None:
+        """A caller's style; hil_core.blueprint.SERIES wins for the series it names (one legend vocabulary)."""
+        from hil_core.blueprint import SERIES
+
+        if path in SERIES:
+            self.style(path)
+            self._count(path)
+            return
         try:
             self.rec.log(path, self.rr.SeriesLines(colors=[color], widths=[width],
                                                    names=[name] if name else None), static=True)

@@ -1,15 +1,28 @@
-"""The Rerun web viewer shows our telemetry: headless Chromium, screenshot through DevTools."""
+"""The live viewer as a user sees it: headless Chromium on the Rerun web viewer (software GL, every request
+off 127.0.0.1 blocked), screenshots through DevTools, the project's layout found by colour (no OCR: see
+tools/viewer_screenshot.project_layout).
+
+Both live paths stream a real run of the pair (`grind up`) into a viewer:
+  - `--rerun connect URL` into a viewer the user started, already open in the browser before the run;
+  - `grind up --viewer`, the launcher's own viewer, opened once it prints its URL.
+Each must show the project's blueprint by itself (no "reset to default blueprint" by hand) while the run
+is still going. The rows are decimated (scalars 20 Hz, arm 5 Hz, cut profile 1 Hz) and the window is
+1280x800: the web viewer on a software rasterizer cannot ingest 1 kHz x 40 series here, and on a loaded
+2-vCPU VM one frame of the page has taken tens of seconds (a quiet machine shows the layout in ~30-60 s).
+
+GRIND_VIEWER_SCREENSHOT=PATH copies the --viewer screenshot there (the README's docs/viewer.png).
+"""
 
 from __future__ import annotations
 
 import importlib.util
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
-import textwrap
 import time
 import urllib.parse
 from pathlib import Path
@@ -21,40 +34,11 @@ from hil_core.telemetry import rerun_cli
 
 REPO = Path(__file__).resolve().parents[1]
 CHROMIUM = "/usr/bin/chromium"
-MAGENTA = (255, 0, 255)  # the kn series colour: no other element of the viewer uses it
 
 pytestmark = [
     pytest.mark.browser,
     pytest.mark.skipif(not os.path.exists(CHROMIUM), reason=f"{CHROMIUM} missing (apt-get install chromium)"),
 ]
-
-FEEDER = textwrap.dedent(
-    """
-    import json, sys, time
-    import numpy as np
-    import rerun as rr
-    from hil_core.blueprint import grind_blueprint
-    from hil_core.telemetry import Telemetry, TelemetryConfig
-    # Queue larger than the whole feed: this test is about the viewer, not about drops.
-    cfg = TelemetryConfig(sink="connect", url=sys.argv[1], recording_id="browser-test", queue_cycles=10000)
-    tel = Telemetry(cfg, "plant", blueprint=grind_blueprint())
-    tel.log_static("controller/kn", rr.SeriesLines(colors=[[255, 0, 255]], widths=[4.0], names=["kn"]))
-    x = np.linspace(0.0, 0.1, 100)
-    tel.log_surface("before", x, np.zeros_like(x))
-    for i in range(2000):
-        t = i * 1e-3
-        tel.log("controller", t, {"kn": 1.0 + 0.5 * np.sin(6.0 * t)})
-        tel.log("controller/force", t, {"Fn_measured": 60 + 10 * np.sin(4 * t), "F_nmax": 150.0})
-        tel.log("plant/force", t, {"Fn": 60 + 10 * np.sin(4 * t + 0.1), "Ft": 20.0})
-        tel.log_arm(t, [[0, 0], [0.5, 0.3 + 0.1 * np.sin(t)], [0.9, 0.1]], (0.9, 0.05), 0.05)
-        if i % 100 == 0:
-            time.sleep(0.02)  # pace like a real loop so the bounded queue does not overflow
-    tel.log_surface("after", x, -0.3 * np.exp(-(((x - 0.05) / 0.01) ** 2)), t_s=2.0)
-    tel.close()
-    s = tel.stats()
-    print(json.dumps({"drops": s.total_drops, "sent": s.total_rows_sent, "errors": s.sink_errors}))
-    """
-)
 
 
 def _load_tool():
@@ -65,90 +49,124 @@ def _load_tool():
     return module
 
 
-
-
-def test_web_viewer_renders_streamed_telemetry(tmp_path: Path) -> None:
+def _needs():
     pytest.importorskip("websocket", reason="websocket-client not installed")
     pytest.importorskip("PIL", reason="Pillow not installed")
+
+
+def _env(tmp_path: Path) -> dict[str, str]:
+    """Private rerun config dirs with analytics off (the CLI's; the web page's cannot be, see the tool)."""
+    env = dict(os.environ, XDG_CONFIG_HOME=str(tmp_path / "xdg_config"), XDG_DATA_HOME=str(tmp_path / "xdg_data"))
+    subprocess.run([*rerun_cli(), "analytics", "disable"], env=env, capture_output=True, check=True, timeout=30)
+    return env
+
+
+def _up_argv(out: Path, *extra: str) -> list[str]:
+    sys.path.insert(0, str(REPO / "tests"))
+    from test_live import CONFIG, GENEROUS, SHORT, free_port
+
+    # 50 passes at a fifth of the feed speed (275 s): stopped by SIGINT once the layout shows (a loaded VM has
+    # taken 2 minutes to show the first data). Sent in batches of 0.5 s: fewer, larger chunks for the page
+    # a safe stop on a host stall is not what this test is about: Chromium rendering on the CPU stalls the
+    # pair for hundreds of ms on a 2-vCPU VM, so watchdog and miss limit are seconds here
+    sets = [*SHORT, *GENEROUS, "plant.watchdog_s=5", "timing.consecutive_miss_limit_s=5",
+            "scenario.passes=50", "workpiece.feed_speed_mps=0.004", "telemetry.flush_period_s=0.5",
+            "telemetry.decimate={controller: 50, plant: 50, plant/arm: 10, plant/surface/after: 10}",
+            f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{free_port()}]"]
+    argv = [sys.executable, "-m", "grind.cli", "up", CONFIG, "--out", str(out), *extra]
+    for s in sets:
+        argv += ["--set", s]
+    return argv
+
+
+def _stop_run(proc: subprocess.Popen) -> str:
+    """SIGINT: the launcher stops both daemons (and its viewer); returns the rest of its output."""
+    proc.send_signal(signal.SIGINT)
+    try:
+        rest, _ = proc.communicate(timeout=40)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        rest, _ = proc.communicate(timeout=10)
+    return rest or ""
+
+
+def _assert_layout(vs, shot: Path, ok: bool, took_s: float, running: bool, outside: list[str]) -> None:
+    png = shot.read_bytes()
+    layout = vs.project_layout(png)
+    print(f"viewer screenshot: {shot} (layout={layout}, after {took_s:.1f} s, running={running})")
+    print("outside requests (blocked):", outside)
+    assert ok and layout["ok"], f"the project's layout never showed ({layout}); see {shot}"
+    assert running, "the screenshot must be taken during the live run"
+    # the page's own requests off 127.0.0.1 are the ones documented as not switchable, nothing else
+    allowed = ("https://tel.rerun.io/", "https://api.github.com/repos/rerun-io/rerun/releases",
+               "https://fonts.googleapis.com/", "https://fonts.gstatic.com/")
+    assert all(u.startswith(allowed) for u in outside), outside
+
+
+def test_connect_streams_into_an_open_viewer_which_shows_the_project_layout(tmp_path: Path) -> None:
+    """A viewer the user started (`rerun --serve-web --bind 127.0.0.1`), open in the browser with no data,
+    then `grind up --rerun connect URL`: the page switches to the project's layout by itself."""
+    _needs()
     vs = _load_tool()
-    env = dict(os.environ)
-    env["XDG_CONFIG_HOME"] = str(tmp_path / "xdg_config")  # private rerun config: analytics off
-    env["XDG_DATA_HOME"] = str(tmp_path / "xdg_data")
-    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
-    subprocess.run([*rerun_cli(), "analytics", "disable"], env=env,
-                   capture_output=True, check=True, timeout=30)
+    env = _env(tmp_path)
     grpc_port, web_port = vs.free_port(), vs.free_port()
     server = subprocess.Popen(
         [*rerun_cli(), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
          "--web-viewer-port", str(web_port)],
         env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        start_new_session=True,
     )
+    proc = None
     try:
         wait_for_port(grpc_port, 20.0)
         wait_for_port(web_port, 20.0)
-        feed = subprocess.run([sys.executable, "-c", FEEDER, f"rerun+http://127.0.0.1:{grpc_port}/proxy"],
-                              env=env, cwd=REPO, capture_output=True, text=True, timeout=60)
-        assert feed.returncode == 0, feed.stderr[-2000:]
-        stats = json.loads(feed.stdout.strip().splitlines()[-1])
-        assert stats["drops"] == 0 and stats["errors"] == 0 and stats["sent"] > 8000, stats
-
-        out = tmp_path / "viewer.png"
-        ok, took_s = vs.screenshot(
-            vs.viewer_url(web_port, grpc_port), out,
-            ready=lambda png: vs.count_colour(png, MAGENTA) > 300, timeout_s=60.0,
-        )
-        print(f"viewer screenshot: {out} (ready={ok} after {took_s:.1f} s)")
-        png = out.read_bytes()
-        colours, std = vs.png_colour_stats(png)
-        # An empty page is one colour with zero spread; the loaded layout has hundreds of colours,
-        # and the kn series (magenta) is drawn as a thick curve.
-        assert ok, f"kn series never appeared within 60 s (see {out})"
-        assert colours > 200 and std > 10.0, (colours, std)
-        assert vs.count_colour(png, MAGENTA) > 300
+        with vs.Browser() as browser:
+            browser.navigate(vs.viewer_url(web_port, grpc_port))
+            # the viewer's own page is up (hundreds of colours), still without any data
+            up, png = browser.wait_for(lambda p: vs.png_colour_stats(p)[0] > 150, timeout_s=90.0)
+            assert up, "the web viewer did not start"
+            assert not vs.project_layout(png)["ok"]
+            url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+            proc = subprocess.Popen(_up_argv(tmp_path / "run", "--rerun", "connect", url), cwd=REPO, env=env,
+                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                    start_new_session=True)
+            t0 = time.monotonic()
+            ok, png = browser.wait_for(lambda p: proc.poll() is not None or vs.project_layout(p)["ok"],
+                                       timeout_s=240.0, poll_s=5.0)
+            took_s = time.monotonic() - t0
+            assert proc.poll() is None, proc.communicate()[0][-3000:]
+            running = proc.poll() is None
+            shot = tmp_path / "connect_viewer.png"
+            shot.write_bytes(png)
+            outside = browser.outside_requests()
+        rest = _stop_run(proc)
+        _assert_layout(vs, shot, ok, took_s, running, outside)
+        assert proc.returncode == 130, rest[-3000:]
+        m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+        assert m["telemetry"]["sink"] == "connect" and m["telemetry"]["rows_sent"] > 100, m["telemetry"]
     finally:
-        server.terminate()
-        try:
-            server.wait(10)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            server.wait(5)
+        if proc is not None and proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            try:
+                os.killpg(server.pid, sig)
+                server.wait(10)
+                break
+            except (ProcessLookupError, subprocess.TimeoutExpired):
+                continue
 
 
-# ---- `grind up --viewer`: the live pair streams to the launcher's web viewer ---------------------------
-
-# The controller styles its kn series magenta (static SeriesLines on the data, so in whatever layout the
-# viewer picks; seen: the web viewer's own grid, not the plant's blueprint): no element of the viewer's
-# chrome has that colour, it shows only once the live data is drawn.
-
-
-def _live_data_drawn(vs, png: bytes) -> bool:
-    return vs.count_colour(png, MAGENTA) > 300
-
-
-def test_grind_up_viewer_renders_the_live_run(tmp_path: Path) -> None:
+def test_grind_up_viewer_shows_the_project_layout_during_the_run(tmp_path: Path) -> None:
     """`grind up --viewer` serves the web viewer on 127.0.0.1 (free ports when the usual ones are taken),
-    both daemons stream to it, and headless Chromium (outside requests blocked) shows the live data while
-    the run is still going. SIGINT then stops the run and the viewer's whole process group."""
-    pytest.importorskip("websocket", reason="websocket-client not installed")
-    pytest.importorskip("PIL", reason="Pillow not installed")
-    sys.path.insert(0, str(REPO / "tests"))
-    from test_live import CONFIG, GENEROUS, SHORT, free_port
-
+    both daemons stream to it, and the page opened on the printed URL shows the project's layout while
+    the run goes on. SIGINT then stops the run and the viewer's whole process group."""
+    _needs()
     vs = _load_tool()
+    env = _env(tmp_path)
     out = tmp_path / "run"
-    # 50 passes of 2.2 s (half the feed speed), stopped by SIGINT once the data shows: Chromium with a
-    # software rasterizer takes 10-60 s to load the viewer on a loaded 2-vCPU VM
-    # the scalar rows decimated to 100 Hz: the web viewer on a software rasterizer cannot ingest 1 kHz x 35
-    # series here and starves the page (the DevTools calls then time out)
-    sets = [*SHORT, *GENEROUS, "scenario.passes=50", "workpiece.feed_speed_mps=0.01",
-            "telemetry.decimate={controller: 10, plant: 10}",
-            f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{free_port()}]"]
-    argv = [sys.executable, "-m", "grind.cli", "up", CONFIG, "--out", str(out), "--viewer"]
-    for s in sets:
-        argv += ["--set", s]
-    env = dict(os.environ, XDG_CONFIG_HOME=str(tmp_path / "xdg_config"), XDG_DATA_HOME=str(tmp_path / "xdg_data"))
-    proc = subprocess.Popen(argv, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)
+    proc = subprocess.Popen(_up_argv(out, "--viewer"), cwd=REPO, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
     lines: list[str] = []
     try:
         url = None
@@ -162,25 +180,30 @@ def test_grind_up_viewer_renders_the_live_run(tmp_path: Path) -> None:
         assert url is not None, "".join(lines)
         parsed = urllib.parse.urlparse(url)
         assert parsed.hostname == "127.0.0.1"
-        grpc = urllib.parse.urlparse(urllib.parse.parse_qs(parsed.query)["url"][0])
+        query = urllib.parse.parse_qs(parsed.query, keep_blank_values=True)
+        grpc = urllib.parse.urlparse(query["url"][0])
         assert grpc.hostname == "127.0.0.1"
+        assert urllib.parse.urlparse(query["manifest_url"][0]).hostname == "127.0.0.1"
         web_port, grpc_port = parsed.port, grpc.port
 
         shot = tmp_path / "live_viewer.png"
-        ok, took_s = vs.screenshot(url, shot, ready=lambda png: _live_data_drawn(vs, png), timeout_s=90.0)
-        still_running = proc.poll() is None
-        png = shot.read_bytes()
-        colours, std = vs.png_colour_stats(png)
-        print(f"live viewer screenshot: {shot} (ready={ok} after {took_s:.1f} s, running={still_running}, "
-              f"{colours} colours)")
-        assert ok, f"the live data never showed within 90 s (see {shot})"
-        assert still_running, "the screenshot must be taken during the live run"
-        assert colours > 200 and std > 10.0, (colours, std)
-
-        proc.send_signal(signal.SIGINT)
-        rest = proc.stdout.read()
+        with vs.Browser() as browser:
+            browser.navigate(url)
+            t1 = time.monotonic()
+            ok, png = browser.wait_for(lambda p: proc.poll() is not None or vs.project_layout(p)["ok"],
+                                       timeout_s=240.0, poll_s=5.0)
+            took_s = time.monotonic() - t1
+            running = proc.poll() is None
+            shot.write_bytes(png)
+            outside = browser.outside_requests()
+        target = os.environ.get("GRIND_VIEWER_SCREENSHOT")
+        if target and ok:
+            Path(target).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(shot, target)
+        rest = _stop_run(proc)
+        _assert_layout(vs, shot, ok, took_s, running, outside)
         assert "up: plant pid" in "".join(lines) + rest
-        assert proc.wait(30) == 130, "".join(lines) + rest
+        assert proc.returncode == 130, "".join(lines) + rest
         for port in (web_port, grpc_port):  # the viewer went with the run
             with socket.socket() as s:
                 assert s.connect_ex(("127.0.0.1", port)) != 0, f"port {port} still open after the run"

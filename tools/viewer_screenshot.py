@@ -46,7 +46,7 @@ CHROMIUM_FLAGS = [
     # Everything but loopback fails to resolve: the page links web fonts on the internet.
     "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1",
     "--remote-debugging-address=127.0.0.1",
-    "--window-size=1600,1000",
+    "--window-size=1280,800",  # the software rasterizer's cost grows with the pixels
 ]
 
 
@@ -56,19 +56,32 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def viewer_url(web_port: int, grpc_port: int) -> str:
+# What the web viewer's page (rerun 0.41, served by `rerun --serve-web`) honours, from its index.html:
+# `manifest_url` pointed at the viewer's own server keeps it from fetching the examples list from
+# app.rerun.io, `hide_welcome_screen` skips the examples page, `persist=0` does not restore an earlier
+# session's layout from localStorage. Not switchable there (seen in DevTools with every parameter set,
+# `notebook=true` included): the web viewer's analytics (tel.rerun.io; `rerun analytics disable` only
+# configures the native CLI/viewer), its check for a newer release (api.github.com) and the page's web
+# fonts (fonts.googleapis.com). The page works without them: block outside requests (as below).
+def viewer_url(web_port: int, grpc_port: int, private: bool = True) -> str:
+    """The web viewer's page streaming from the gRPC server; private: the query parameters above."""
     proxy = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
-    return f"http://127.0.0.1:{web_port}/?url={urllib.parse.quote(proxy, safe='')}"
+    url = f"http://127.0.0.1:{web_port}/?url={urllib.parse.quote(proxy, safe='')}"
+    if private:
+        manifest = urllib.parse.quote(f"http://127.0.0.1:{web_port}/examples_manifest.json", safe="")
+        url += f"&manifest_url={manifest}&hide_welcome_screen&persist=0"
+    return url
 
 
 class Cdp:
-    """Minimal DevTools protocol client: one page target, synchronous calls."""
+    """Minimal DevTools protocol client: one page target, synchronous calls; events are kept."""
 
-    def __init__(self, ws_url: str, timeout_s: float = 30.0) -> None:
+    def __init__(self, ws_url: str, timeout_s: float = 90.0) -> None:
         import websocket  # websocket-client
 
         self._ws = websocket.create_connection(ws_url, timeout=timeout_s, suppress_origin=True)
         self._next_id = 0
+        self.events: list[dict] = []
 
     def call(self, method: str, **params: object) -> dict:
         self._next_id += 1
@@ -76,10 +89,12 @@ class Cdp:
         self._ws.send(json.dumps({"id": msg_id, "method": method, "params": params}))
         while True:
             reply = json.loads(self._ws.recv())
-            if reply.get("id") == msg_id:  # events (no id) are skipped
+            if reply.get("id") == msg_id:
                 if "error" in reply:
                     raise RuntimeError(f"{method}: {reply['error']}")
                 return reply.get("result", {})
+            if "method" in reply and len(self.events) < 100_000:
+                self.events.append(reply)
 
     def close(self) -> None:
         self._ws.close()
@@ -103,6 +118,56 @@ def count_colour(png: bytes, rgb: tuple[int, int, int], tol: int = 40) -> int:
     img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(np.int16)
     close = np.all(np.abs(img - np.array(rgb, dtype=np.int16)) <= tol, axis=-1)
     return int(close.sum())
+
+
+def _mask(img, rgb, tol: int):
+    import numpy as np
+
+    return np.all(np.abs(img.astype(np.int16) - np.array(rgb, dtype=np.int16)) <= tol, axis=-1)
+
+
+def project_layout(png: bytes) -> dict:
+    """Where the project's blueprint puts things, found by colour (no OCR), as a dict of figures and `ok`.
+
+    The blueprint alone gives the two 2D views (surface, arm) their VIEW_BACKGROUND_2D: the viewer's own
+    automatic layout never has that colour. With the layout shown, both lie in the right column (a large
+    patch of that colour, right of the middle of the page), and the left column, left of them, draws the
+    F_nmax line (red) in the normal force view at its top and the kn series (magenta) below it."""
+    import numpy as np
+    from PIL import Image
+
+    from hil_core.blueprint import MAGENTA, RED, VIEW_BACKGROUND_2D
+
+    img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+    h, w, _ = img.shape
+    bg = _mask(img, VIEW_BACKGROUND_2D, 4)
+    out: dict = {"bg_fraction": round(float(bg.mean()), 4)}
+    if bg.sum() < 0.02 * h * w:
+        out["ok"] = False
+        return out
+    cols = np.nonzero(bg.sum(axis=0) > 0.05 * h)[0]
+    rows = np.nonzero(bg.sum(axis=1) > 0.05 * w)[0]
+    if not cols.size or not rows.size:
+        out["ok"] = False
+        return out
+    x0 = int(cols.min())
+    out.update(bg_x0=x0, bg_x1=int(cols.max()), bg_y0=int(rows.min()), bg_y1=int(rows.max()))
+    left = img[:, :x0]
+    red = _mask(left, RED, 25)
+    magenta = _mask(left, MAGENTA, 40)
+    red_rows = np.nonzero(red.any(axis=1))[0]
+    mag_rows = np.nonzero(magenta.any(axis=1))[0]
+    out.update(red_px=int(red.sum()), magenta_px=int(magenta.sum()),
+               red_y=int(np.median(red_rows)) if red_rows.size else None,
+               magenta_y=int(np.median(mag_rows)) if mag_rows.size else None)
+    out["ok"] = bool(
+        x0 > 0.45 * w  # the 2D views are in the right column
+        and out["bg_y0"] < 0.4 * h  # the surface view at its top
+        and red.sum() > 150 and magenta.sum() > 150  # F_nmax and kn drawn, left of them
+        and out["red_y"] < out["magenta_y"]  # force view above the kn view
+        and out["red_y"] < 0.35 * h
+    )
+    return out
 
 
 def _wait_for_page_target(debug_port: int, timeout_s: float) -> str:
@@ -134,6 +199,76 @@ def _stop_group(proc: subprocess.Popen) -> None:
             continue
 
 
+def outside_urls(events: list[dict]) -> list[str]:
+    """URLs the page asked for on any host but 127.0.0.1 (the resolver rules make them fail)."""
+    urls = []
+    for ev in events:
+        if ev.get("method") != "Network.requestWillBeSent":
+            continue
+        url = ev["params"]["request"]["url"]
+        host = urllib.parse.urlparse(url).hostname
+        if url.startswith(("http:", "https:", "ws:", "wss:")) and host not in ("127.0.0.1", "localhost", "::1"):
+            urls.append(url)
+    return sorted(set(urls))
+
+
+class Browser:
+    """Headless Chromium driven over DevTools: open a page, screenshot it while it runs, list requests."""
+
+    def __init__(self, chromium: str = CHROMIUM) -> None:
+        self.debug_port = free_port()
+        self.profile = tempfile.mkdtemp(prefix="chromium-profile-")
+        self.proc = subprocess.Popen(
+            [chromium, *CHROMIUM_FLAGS, f"--remote-debugging-port={self.debug_port}",
+             f"--user-data-dir={self.profile}", "about:blank"],
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+        try:
+            self.cdp = Cdp(_wait_for_page_target(self.debug_port, 30.0))
+            self.cdp.call("Page.enable")
+            self.cdp.call("Network.enable")
+        except Exception:
+            self.close()
+            raise
+
+    def navigate(self, url: str) -> None:
+        self.cdp.call("Page.navigate", url=url)
+
+    def screenshot(self) -> bytes:
+        return base64.b64decode(self.cdp.call("Page.captureScreenshot", format="png")["data"])
+
+    def wait_for(self, ready: Callable[[bytes], bool], timeout_s: float, poll_s: float = 3.0) -> tuple[bool, bytes]:
+        """Screenshots every poll_s until ready(png) or timeout: (ready, the last screenshot)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            time.sleep(poll_s)
+            png = self.screenshot()
+            if ready(png):
+                return True, png
+            if time.monotonic() > deadline:
+                return False, png
+
+    def outside_requests(self) -> list[str]:
+        return outside_urls(self.cdp.events)
+
+    def close(self) -> None:
+        cdp = getattr(self, "cdp", None)
+        if cdp is not None:
+            try:
+                cdp.close()
+            except Exception:
+                pass
+        _stop_group(self.proc)
+        shutil.rmtree(self.profile, ignore_errors=True)
+
+    def __enter__(self) -> Browser:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 def screenshot(
     url: str,
     out_png: Path,
@@ -143,34 +278,10 @@ def screenshot(
     chromium: str = CHROMIUM,
 ) -> tuple[bool, float]:
     """Open url, poll screenshots until ready(png) or timeout; write the last one. (ready, seconds)."""
-    debug_port = free_port()
-    profile = tempfile.mkdtemp(prefix="chromium-profile-")
-    proc = subprocess.Popen(
-        [chromium, *CHROMIUM_FLAGS, f"--remote-debugging-port={debug_port}", f"--user-data-dir={profile}",
-         "about:blank"],
-        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
     t0 = time.monotonic()
-    png = b""
-    ok = False
-    try:
-        cdp = Cdp(_wait_for_page_target(debug_port, 30.0))
-        try:
-            cdp.call("Page.enable")
-            cdp.call("Page.navigate", url=url)
-            deadline = t0 + timeout_s
-            while True:
-                time.sleep(poll_s)
-                png = base64.b64decode(cdp.call("Page.captureScreenshot", format="png")["data"])
-                ok = ready(png)
-                if ok or time.monotonic() > deadline:
-                    break
-        finally:
-            cdp.close()
-    finally:
-        _stop_group(proc)
-        shutil.rmtree(profile, ignore_errors=True)
+    with Browser(chromium) as browser:
+        browser.navigate(url)
+        ok, png = browser.wait_for(ready, timeout_s, poll_s)
     out_png.parent.mkdir(parents=True, exist_ok=True)
     out_png.write_bytes(png)
     return ok, time.monotonic() - t0
