@@ -127,12 +127,15 @@ def _mask(img, rgb, tol: int):
 
 
 def project_layout(png: bytes) -> dict:
-    """Where the project's blueprint puts things, found by colour (no OCR), as a dict of figures and `ok`.
+    """Where the project's blueprint puts things, found by colour (no OCR): a dict of figures with
+    `layout` (the project's views are the ones shown), `data` (the live series are drawn where that
+    layout puts them) and `ok` (both).
 
-    The blueprint alone gives the two 2D views (surface, arm) their VIEW_BACKGROUND_2D: the viewer's own
-    automatic layout never has that colour. With the layout shown, both lie in the right column (a large
-    patch of that colour, right of the middle of the page), and the left column, left of them, draws the
-    F_nmax line (red) in the normal force view at its top and the kn series (magenta) below it."""
+    layout: the blueprint alone gives the two 2D views (surface, arm) their VIEW_BACKGROUND_2D, which the
+    viewer's own automatic layout never has; shown, both fill the top of the right column (a large patch
+    of that colour, right of the middle of the page, from near its top).
+    data: left of them, the left column draws the F_nmax line (red) in the normal force view at its top
+    and the kn series (magenta) in the view below it."""
     import numpy as np
     from PIL import Image
 
@@ -141,17 +144,14 @@ def project_layout(png: bytes) -> dict:
     img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
     h, w, _ = img.shape
     bg = _mask(img, VIEW_BACKGROUND_2D, 4)
-    out: dict = {"bg_fraction": round(float(bg.mean()), 4)}
-    if bg.sum() < 0.02 * h * w:
-        out["ok"] = False
-        return out
+    out: dict = {"bg_fraction": round(float(bg.mean()), 4), "layout": False, "data": False, "ok": False}
     cols = np.nonzero(bg.sum(axis=0) > 0.05 * h)[0]
     rows = np.nonzero(bg.sum(axis=1) > 0.05 * w)[0]
-    if not cols.size or not rows.size:
-        out["ok"] = False
+    if bg.sum() < 0.02 * h * w or not cols.size or not rows.size:
         return out
     x0 = int(cols.min())
     out.update(bg_x0=x0, bg_x1=int(cols.max()), bg_y0=int(rows.min()), bg_y1=int(rows.max()))
+    out["layout"] = bool(x0 > 0.45 * w and out["bg_y0"] < 0.15 * h and out["bg_y1"] < 0.6 * h)
     left = img[:, :x0]
     red = _mask(left, RED, 25)
     magenta = _mask(left, MAGENTA, 40)
@@ -160,13 +160,9 @@ def project_layout(png: bytes) -> dict:
     out.update(red_px=int(red.sum()), magenta_px=int(magenta.sum()),
                red_y=int(np.median(red_rows)) if red_rows.size else None,
                magenta_y=int(np.median(mag_rows)) if mag_rows.size else None)
-    out["ok"] = bool(
-        x0 > 0.45 * w  # the 2D views are in the right column
-        and out["bg_y0"] < 0.4 * h  # the surface view at its top
-        and red.sum() > 150 and magenta.sum() > 150  # F_nmax and kn drawn, left of them
-        and out["red_y"] < out["magenta_y"]  # force view above the kn view
-        and out["red_y"] < 0.35 * h
-    )
+    out["data"] = bool(red.sum() > 150 and magenta.sum() > 150  # F_nmax and kn drawn, left of the 2D views
+                       and out["red_y"] < out["magenta_y"] and out["red_y"] < 0.35 * h)  # force above kn
+    out["ok"] = out["layout"] and out["data"]
     return out
 
 
