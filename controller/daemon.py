@@ -25,7 +25,6 @@ own nominal model (estimate_cut): a part sample the tool point crossed is cut do
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import sys
@@ -37,20 +36,12 @@ import numpy as np
 from controller.law import HybridForceLaw, RobotState
 from hil_core.config import Config, ConfigError, resolved_dict
 from hil_core.flight_recorder import FlightRecorder
-from hil_core.live import (
-    MLOCK_NOTE,
-    can_metrics,
-    io_threads_fifo,
-    open_transport,
-    rt_config,
-    spin_us_for,
-    transport_description,
-)
+from hil_core.live import open_transport, spin_us_for
 from hil_core.metrics import run_metrics
-from hil_core.rt import RtError, RtReport, apply_rt
+from hil_core.node import ExitCode, Node, StopKind, write_json_atomic
 from hil_core.scenario import Timeline
 from hil_core.scheduler import FixedRateTimer
-from hil_core.sdnotify import SdNotifier, Watchdog, watchdog_period_s
+from hil_core.sdnotify import SdNotifier
 from hil_core.telemetry import GIL_SWITCH_INTERVAL_S, telemetry_report
 from hil_core.timing import DeadlineMonitor
 from hil_core.workpiece import Workpiece
@@ -61,7 +52,6 @@ from protocol.messages import (
     FLAG_DONE,
     FLAG_FAULT,
     FLAG_HELD_LAST,
-    ROLE_CONTROLLER,
     STATUS_FAULT,
     STATUS_OK,
     STATUS_RUNNING,
@@ -73,7 +63,8 @@ from protocol.messages import (
 
 log = logging.getLogger("controller")
 
-EXIT_OK, EXIT_FAULT, EXIT_PEER_LOST, EXIT_INTERRUPTED = 0, 3, 4, 130
+EXIT_OK, EXIT_FAULT, EXIT_PEER_LOST, EXIT_INTERRUPTED = (int(c) for c in (ExitCode.OK, ExitCode.FAULT,
+                                                         ExitCode.PEER_LOST, ExitCode.INTERRUPTED))
 
 TIMESERIES_COLUMNS = (
     "t", "pass_index", "q1", "q2", "qd1", "qd2", "x", "y", "s_mm", "Fn", "Fn_peak", "Fn_measured", "kn",
@@ -103,21 +94,18 @@ def estimate_cut(s_grid: np.ndarray, before: np.ndarray, s_mm: np.ndarray, tool_
     return after
 
 
-class ControllerDaemon:
-    """One run of the live controller. `run()` returns the exit code; outputs are written whatever happens."""
+class ControllerDaemon(Node):
+    """One run of the live controller. `run()` (hil_core.node) returns the exit code; outputs are written
+    whatever happens."""
+
+    ROLE = "controller"
+    log = log
 
     def __init__(self, cfg: Config, out_dir: Path, telemetry=None, notifier: SdNotifier | None = None):
-        self.cfg = cfg
-        self.out = Path(out_dir)
-        self.tel = telemetry
-        self.notifier = notifier or SdNotifier()
-        self.watchdog = Watchdog(self.notifier, watchdog_period_s())
-        self.stop_requested: str | None = None
-        self.Ts = cfg.control.period_s
+        super().__init__(cfg, out_dir, telemetry, notifier)
         self.law = HybridForceLaw.from_config(cfg)
         self.arm = cfg.nominal_arm().params()
         self.timeline = Timeline.from_config(cfg)
-        self.clock_mode = cfg.transport.clock
         self.max_age_ns = int(cfg.safety.max_state_age_s * 1e9)
         self.peer_lost_ns = int(cfg.plant.watchdog_s * 1e9)
         self.hard_limit = cfg.hard_force_limit_N
@@ -148,13 +136,7 @@ class ControllerDaemon:
         d = cfg.control.desired
         self.s_origin_mm = ((d.x_m - self.px) * self.frame.tx + (d.y_m - self.py) * self.frame.ty) * 1e3
         self.part_feed = w.feed == "workpiece"
-        self.transport = None
-        self.io_threads = "io threads inherited"
-        self.rt_report: RtReport | None = None
-        self.status = "ok"
-        self.exit_code = EXIT_OK
         self.cmd_seq = 0
-        self.hb_seq = 0
         self.last_state_seq: int | None = None
         self.last_state_rx_ns = 0
         self.last_rx_ns = 0
@@ -162,27 +144,16 @@ class ControllerDaemon:
         self.plant_status_text = ""
         self.safe_stop: str | None = None  # reason of a safe stop in progress
         self.safe_stop_t = 0.0
-        self.safe_stop_code = EXIT_FAULT
+        self.safe_stop_kind = StopKind.FAULT
         self.done = False
         self.counts = {"commands_sent": 0, "stale_states": 0, "skipped_states": 0, "plant_held_last": 0,
                        "fault_states": 0}
-        self.wall0 = time.perf_counter()
-        self.wall_loop_s = 0.0
         self.t_first = None
         self.t_last = 0.0
 
     # ---- messaging --------------------------------------------------------------------------------
     def _send_heartbeat(self, status: int, extra: dict | None = None) -> None:
-        m = self.mon
-        hb = Heartbeat(self.cfg.transport.controller_sender_id, self.hb_seq, time.monotonic_ns(),
-                       ROLE_CONTROLLER, status, cycles=m.cycles, misses=m.misses,
-                       max_consecutive_misses=m.max_consecutive_misses, success_rate=m.success_rate,
-                       extra=extra or {"status": self.safe_stop or self.status})
-        self.hb_seq += 1
-        try:
-            self.transport.send(hb)
-        except Exception as e:
-            log.debug("heartbeat send failed: %s", e)
+        self.send_heartbeat(status, extra or {"status": self.safe_stop or self.status})
 
     def _on_heartbeat(self, hb: Heartbeat) -> None:
         extra = hb.extra or {}
@@ -194,19 +165,14 @@ class ControllerDaemon:
             # CAN carries no heartbeat extras: the plant's STOPPING after the end is its final one
             self.plant_final = {}
         if hb.status == STATUS_STOPPING and not self.done and self.safe_stop is None:
-            self._end(f"peer lost: the plant is stopping ({self.plant_status_text or 'no reason given'})",
-                      EXIT_PEER_LOST)
+            self.end(StopKind.PEER_LOST, f"the plant is stopping ({self.plant_status_text or 'no reason given'})")
 
-    def _end(self, status: str, code: int) -> None:
-        if self.status == "ok":
-            self.status, self.exit_code = status, code
-
-    def _begin_safe_stop(self, reason: str, t: float, code: int = EXIT_FAULT) -> None:
+    def _begin_safe_stop(self, reason: str, t: float, kind: StopKind = StopKind.FAULT) -> None:
         if self.safe_stop is not None:
             return
         self.safe_stop = reason
         self.safe_stop_t = t
-        self.safe_stop_code = code
+        self.safe_stop_kind = kind
         self.law.begin_retract(t, self.cfg.safety.retract_mm * 1e-3, self.cfg.safety.retract_time_s)
         log.warning("safe stop at t=%.4f s: %s", t, reason)
 
@@ -222,12 +188,12 @@ class ControllerDaemon:
             self.counts["fault_states"] += 1
             self._send(st, (0.0, 0.0), 0.0, CMD_FINAL | CMD_SAFE_STOP)
             self._await_plant_reason()
-            self._end(f"fault: the plant tripped ({self.plant_status_text or 'FLAG_FAULT'})", EXIT_FAULT)
+            self.end(StopKind.FAULT, f"the plant tripped ({self.plant_status_text or 'FLAG_FAULT'})")
             return True
         if st.flags & FLAG_HELD_LAST:
             self.counts["plant_held_last"] += 1
         if self.stop_requested is not None and self.safe_stop is None:
-            self._begin_safe_stop(f"interrupted ({self.stop_requested})", t, EXIT_INTERRUPTED)
+            self._begin_safe_stop(f"interrupted ({self.stop_requested})", t, StopKind.INTERRUPTED)
         age_ns = rx_ns - st.send_time_ns
         vals = {"state_age_us": age_ns * 1e-3}
         if lateness_us is not None:
@@ -254,7 +220,7 @@ class ControllerDaemon:
         if not (math.isfinite(tau[0]) and math.isfinite(tau[1])):
             # the law never should; if it does, stop rather than send garbage (the plant would reject it)
             self._send(st, (0.0, 0.0), 0.0, CMD_FINAL | CMD_SAFE_STOP)
-            self._end(f"fault: non-finite torque from the law at t={t:.4f} s", EXIT_FAULT)
+            self.end(StopKind.FAULT, f"non-finite torque from the law at t={t:.4f} s")
             return True
         send_ns = self._send(st, tau, out.kn, flags, vals["state_age_us"])
         vals["compute_us"] = (send_ns - rx_ns) * 1e-3
@@ -264,8 +230,9 @@ class ControllerDaemon:
         self.watchdog.feed(not miss)
         self._record(st, t, out, tau, vals["state_age_us"], s2c_us, flags, vals["compute_us"])
         if final:
-            self._end(("fault: " if self.safe_stop_code == EXIT_FAULT else "") + self.safe_stop,
-                      self.safe_stop_code)
+            kind = self.safe_stop_kind
+            # an interrupted stop's reason already reads "interrupted (SIGTERM)"
+            self.end(kind, self.safe_stop[len(kind.prefix):] if kind is StopKind.INTERRUPTED else self.safe_stop)
             return True
         if out.Fn > self.hard_limit and self.safe_stop is None:
             self._begin_safe_stop(f"hard force limit: measured Fn {out.Fn:.1f} N > {self.hard_limit:g} N "
@@ -335,7 +302,7 @@ class ControllerDaemon:
                 self.n_tel += 1
 
     # ---- start-up -----------------------------------------------------------------------------------
-    def _open(self) -> bool:
+    def open(self) -> bool:
         """Open the transport, retrying until ready_timeout_s (the plant may not listen yet)."""
         deadline = time.monotonic() + self.cfg.transport.ready_timeout_s
         last_err = None
@@ -351,19 +318,19 @@ class ControllerDaemon:
                 break
             time.sleep(0.2)
         if self.stop_requested is not None:
-            self._end(f"interrupted ({self.stop_requested})", EXIT_INTERRUPTED)
+            self.interrupted()
         else:
-            self._end(f"peer lost: cannot reach the plant within transport.ready_timeout_s = "
-                      f"{self.cfg.transport.ready_timeout_s:g} s ({last_err})", EXIT_PEER_LOST)
+            self.end(StopKind.PEER_LOST, f"cannot reach the plant within transport.ready_timeout_s = "
+                     f"{self.cfg.transport.ready_timeout_s:g} s ({last_err})")
         return False
 
-    def _handshake(self) -> bool:
+    def handshake(self) -> bool:
         """Our command publisher matched, then heartbeats until the plant's heartbeat arrives."""
         deadline = time.monotonic() + self.cfg.transport.ready_timeout_s
         while self.stop_requested is None and not self.transport.wait_for_peer(0.05):
             if time.monotonic() > deadline:
-                self._end("peer lost: the plant's command subscriber did not appear within "
-                          f"transport.ready_timeout_s = {self.cfg.transport.ready_timeout_s:g} s", EXIT_PEER_LOST)
+                self.end(StopKind.PEER_LOST, "the plant's command subscriber did not appear within "
+                         f"transport.ready_timeout_s = {self.cfg.transport.ready_timeout_s:g} s")
                 return False
         next_hb = 0.0
         while self.stop_requested is None:
@@ -381,10 +348,10 @@ class ControllerDaemon:
                 self.last_state_rx_ns = time.monotonic_ns()
                 return True
             if now > deadline:
-                self._end("peer lost: no plant heartbeat within transport.ready_timeout_s = "
-                          f"{self.cfg.transport.ready_timeout_s:g} s", EXIT_PEER_LOST)
+                self.end(StopKind.PEER_LOST, "no plant heartbeat within transport.ready_timeout_s = "
+                         f"{self.cfg.transport.ready_timeout_s:g} s")
                 return False
-        self._end(f"interrupted ({self.stop_requested})", EXIT_INTERRUPTED)
+        self.interrupted()
         return False
 
     # ---- loops --------------------------------------------------------------------------------------
@@ -412,7 +379,7 @@ class ControllerDaemon:
         pending = getattr(self, "pending_state", None)
         grace_s = 2.0 * self.Ts + 0.001
         while True:
-            if self.status != "ok":
+            if not self.running:
                 return
             if pending is not None:
                 msg, pending = pending, None
@@ -432,7 +399,7 @@ class ControllerDaemon:
                 self.watchdog.tick()
             if msg is None:
                 if self.stop_requested is not None and self.last_state_seq is None:
-                    self._end(f"interrupted ({self.stop_requested})", EXIT_INTERRUPTED)
+                    self.interrupted()
                     return
                 continue
             if type(msg) is Heartbeat:
@@ -463,7 +430,7 @@ class ControllerDaemon:
         empty_overdue = 0
         phased = False
         timer.start()
-        while self.status == "ok":
+        while self.running:
             tick = timer.wait()
             wake_ns = tick.deadline_ns + tick.lateness_ns
             lateness_us = tick.lateness_ns * 1e-3
@@ -476,7 +443,7 @@ class ControllerDaemon:
                 next_hb = now + HEARTBEAT_PERIOD_S
                 self._send_heartbeat(STATUS_FAULT if self.safe_stop else STATUS_RUNNING)
                 self.watchdog.tick()
-            if self.status != "ok":
+            if not self.running:
                 return
             if st is not None and self.last_state_seq is not None and st.seq <= self.last_state_seq:
                 st = None
@@ -495,7 +462,7 @@ class ControllerDaemon:
                     self.watchdog.feed(not miss)
                     self._check_trip(self.t_last)
                 elif self.stop_requested is not None:
-                    self._end(f"interrupted ({self.stop_requested})", EXIT_INTERRUPTED)
+                    self.interrupted()
                     return
                 continue
             empty_overdue = 0
@@ -534,10 +501,10 @@ class ControllerDaemon:
     def _peer_lost(self) -> None:
         waited = (time.monotonic_ns() - self.last_state_rx_ns) * 1e-6
         if self.last_state_seq is None:
-            self._end(f"peer lost: no state from the plant within {waited:.0f} ms of the handshake", EXIT_PEER_LOST)
+            self.end(StopKind.PEER_LOST, f"no state from the plant within {waited:.0f} ms of the handshake")
         else:
-            self._end(f"peer lost: no state from the plant for {waited:.0f} ms (plant.watchdog_s = "
-                      f"{self.cfg.plant.watchdog_s:g} s) after t={self.t_last:.4f} s", EXIT_PEER_LOST)
+            self.end(StopKind.PEER_LOST, f"no state from the plant for {waited:.0f} ms (plant.watchdog_s = "
+                     f"{self.cfg.plant.watchdog_s:g} s) after t={self.t_last:.4f} s")
 
     def _await_plant_reason(self, timeout_s: float = 0.1) -> None:
         """The plant announces its trip on a heartbeat, which a faulted state can overtake (lower priority)."""
@@ -554,13 +521,36 @@ class ControllerDaemon:
             if type(msg) is Heartbeat:
                 self._on_heartbeat(msg)
 
-    # ---- run ------------------------------------------------------------------------------------
-    def start_line(self) -> str:
-        where = transport_description(self.cfg, "controller")
-        rt = self.rt_report.line() if self.rt_report else "rt: not applied"
-        return (f"start {self.cfg.scenario.name} at {1.0 / self.Ts:g} Hz, transport {where}, "
-                f"clock {self.clock_mode}, {rt}, {self.io_threads}"
-                + (MLOCK_NOTE if self.tel is not None and self.cfg.rt.mlockall else ""))
+    # ---- lifecycle (hil_core.node.Node.run) ---------------------------------------------------------
+    def start_head(self) -> str:
+        return f"start {self.cfg.scenario.name} at {1.0 / self.Ts:g} Hz"
+
+    def started(self) -> None:
+        if self.tel is not None:
+            # series colours as in hil_core/blueprint.py, but static on the data: any layout shows them
+            self.tel.log_series_style("controller/force/F_nmax", (230, 60, 60), "F_nmax", 2.5)
+            self.tel.log_series_style("controller/force/Fn_measured", (70, 130, 230), "Fn measured")
+            self.tel.log_series_style("controller/kn", (255, 0, 255), "kn", 3.0)
+            # the sender shares the GIL: hand it back within ~0.2 ms, not CPython's 5 ms
+            sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+            # the sender's start (import, SDK warm-up) holds the GIL for a while: not in the loop
+            self.tel.wait_ready(self.cfg.transport.ready_timeout_s)
+
+    def paired(self) -> None:
+        self.notifier.ready(f"controller ready: {self.cfg.scenario.name}")
+
+    def loop(self) -> None:
+        if self.clock_mode == "plant":
+            self._loop_plant_clock()
+        else:
+            self._loop_controller_clock()
+
+    def finished(self) -> None:
+        if self.done:
+            self._wait_plant_final()
+
+    def send_final_heartbeat(self) -> None:
+        self._send_heartbeat(STATUS_STOPPING, {"status": self.status, "final": True})
 
     def summary_line(self) -> str:
         s = self.mon.summary()
@@ -569,52 +559,6 @@ class ControllerDaemon:
         return (f"stop, {s['cycles']} cycles, {s['misses']} misses "
                 f"(max run {s['max_consecutive_misses']}), state->command p99.9 "
                 f"{p999 if p999 is not None else '-'} us, status {self.status}")
-
-    def run(self) -> int:
-        try:
-            self.io_threads = io_threads_fifo(self.cfg.rt)
-            if not self._open():
-                return self.exit_code
-            try:
-                self.rt_report = apply_rt(rt_config(self.cfg.rt, self.tel is not None))
-            except RtError as e:
-                self.rt_report = e.report
-                log.error("%s", self.start_line())
-                self._end(f"fault: rt.strict: {e}", EXIT_FAULT)
-                return self.exit_code
-            log.info("%s", self.start_line())
-            if self.tel is not None:
-                # series colours as in hil_core/blueprint.py, but static on the data: any layout shows them
-                self.tel.log_series_style("controller/force/F_nmax", (230, 60, 60), "F_nmax", 2.5)
-                self.tel.log_series_style("controller/force/Fn_measured", (70, 130, 230), "Fn measured")
-                self.tel.log_series_style("controller/kn", (255, 0, 255), "kn", 3.0)
-                # the sender shares the GIL: hand it back within ~0.2 ms, not CPython's 5 ms
-                sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-                # the sender's start (import, SDK warm-up) holds the GIL for a while: not in the loop
-                self.tel.wait_ready(self.cfg.transport.ready_timeout_s)
-            if self._handshake():
-                self.notifier.ready(f"controller ready: {self.cfg.scenario.name}")
-                wall_loop0 = time.perf_counter()
-                if self.clock_mode == "plant":
-                    self._loop_plant_clock()
-                else:
-                    self._loop_controller_clock()
-                self.wall_loop_s = time.perf_counter() - wall_loop0
-                if self.done:
-                    self._wait_plant_final()
-            return self.exit_code
-        finally:
-            self.notifier.stopping(f"controller: {self.status}")
-            if self.transport is not None:
-                self._send_heartbeat(STATUS_STOPPING, {"status": self.status, "final": True})
-            if self.tel is not None:
-                self.tel.close()  # before the outputs: metrics.json reports the final rows sent / drops
-            try:
-                self.write_outputs()
-            finally:
-                if self.transport is not None:
-                    self.transport.close()
-                log.info("%s", self.summary_line())
 
     # ---- outputs --------------------------------------------------------------------------------------
     def profiles(self, rec: dict) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
@@ -638,26 +582,11 @@ class ControllerDaemon:
         m = run_metrics(cfg, rec, s_grid, profiles)
         timing = self.mon.summary()
         timing["kn_switch"] = (self.plant_final or {}).get("kn_switch")
-        t = self.transport
         span = (self.t_last - self.t_first + self.Ts) if self.t_first is not None else 0.0
         m.update(
-            control_period_s=self.Ts,
-            physics_rate_hz=cfg.plant.physics_rate_hz,
-            command_delay_cycles=cfg.plant.command_delay_cycles,
-            sim_time_s=round(float(span), 9),
-            wall_time_s=round(time.perf_counter() - self.wall0, 3),
-            realtime_factor=round(span / self.wall_loop_s, 3) if self.wall_loop_s > 0 else None,
-            status=self.status,
-            clock=self.clock_mode,
+            **self.run_figures(span),
             timing=timing,
-            transport={
-                "kind": cfg.transport.kind,
-                "sent": t.sent if t else 0,
-                "received": t.received if t else 0,
-                "rejects": dict(t.rejects) if t else {},
-                "faults": t.fault_stats if t else None,
-                "can": can_metrics(t),
-            },
+            transport=self.transport_metrics(),
             commands=dict(self.counts, rows_dropped=self.rows_dropped),
             plant_status=self.plant_status_text or None,
             rt=self.rt_report.as_dict() if self.rt_report else None,
@@ -672,9 +601,7 @@ class ControllerDaemon:
             path = self.recorder.dump(self.out / "flight_recorder_controller.csv", self.status)
             log.warning("flight recorder: %s", path)
         m = self.metrics()
-        tmp = self.out / "metrics.json.tmp"
-        tmp.write_text(json.dumps(m, indent=2) + "\n")
-        tmp.replace(self.out / "metrics.json")
+        write_json_atomic(self.out / "metrics.json", m)
         np.savetxt(self.out / "timeseries.csv", self.rows[: self.n_rows], delimiter=",",
                    header=",".join(TIMESERIES_COLUMNS), comments="", fmt="%.9g")
 

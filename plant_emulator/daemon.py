@@ -39,7 +39,6 @@ and, on a trip, flight_recorder_plant.csv (last 2 s).
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import sys
@@ -51,19 +50,11 @@ import numpy as np
 from hil_core.arm import bias_forces, forward_kinematics, inverse_kinematics, jacobian, mass_matrix
 from hil_core.config import Config, ConfigError, resolved_dict
 from hil_core.flight_recorder import FlightRecorder
-from hil_core.live import (
-    MLOCK_NOTE,
-    can_metrics,
-    io_threads_fifo,
-    open_transport,
-    rt_config,
-    spin_us_for,
-    transport_description,
-)
+from hil_core.live import open_transport, spin_us_for
 from hil_core.metrics import run_metrics
-from hil_core.rt import RtError, RtReport, apply_rt
+from hil_core.node import ExitCode, Node, StopKind, write_json_atomic
 from hil_core.scheduler import FixedRateTimer
-from hil_core.sdnotify import SdNotifier, Watchdog, watchdog_period_s
+from hil_core.sdnotify import SdNotifier
 from hil_core.telemetry import GIL_SWITCH_INTERVAL_S, telemetry_report
 from hil_core.timing import DeadlineMonitor
 from plant_emulator.plant import PlantData, PlantModel, measure_force, step, tool_height_mm, tool_position
@@ -75,7 +66,6 @@ from protocol.messages import (
     FLAG_FAULT,
     FLAG_HELD_LAST,
     FLAG_SAFE_REACTION,
-    ROLE_PLANT,
     STATUS_FAULT,
     STATUS_OK,
     STATUS_RUNNING,
@@ -87,7 +77,8 @@ from protocol.messages import (
 
 log = logging.getLogger("plant")
 
-EXIT_OK, EXIT_FAULT, EXIT_PEER_LOST, EXIT_INTERRUPTED = 0, 3, 4, 130
+EXIT_OK, EXIT_FAULT, EXIT_PEER_LOST, EXIT_INTERRUPTED = (int(c) for c in (ExitCode.OK, ExitCode.FAULT,
+                                                         ExitCode.PEER_LOST, ExitCode.INTERRUPTED))
 
 TIMESERIES_COLUMNS = (
     "t", "pass_index", "q1", "q2", "qd1", "qd2", "x", "y", "s_mm", "Fn", "Ft", "Fn_peak", "Fn_measured", "kn",
@@ -159,27 +150,24 @@ class JointHold:
         return tau1, tau2
 
 
-class PlantDaemon:
-    """One run of the live plant. `run()` returns the exit code; outputs are written whatever happens."""
+class PlantDaemon(Node):
+    """One run of the live plant. `run()` (hil_core.node) returns the exit code; outputs are written whatever
+    happens."""
+
+    ROLE = "plant"
+    log = log
 
     def __init__(self, cfg: Config, out_dir: Path, telemetry=None, notifier: SdNotifier | None = None):
         if cfg.plant.command_delay_cycles < 1:
             raise ConfigError("plant.command_delay_cycles",
                               "a live plant needs >= 1 (the command computed from state k arrives during "
                               "cycle k and can be applied at cycle k+1 at the earliest)")
-        self.cfg = cfg
-        self.out = Path(out_dir)
-        self.tel = telemetry
-        self.notifier = notifier or SdNotifier()
-        self.watchdog = Watchdog(self.notifier, watchdog_period_s())
-        self.stop_requested: str | None = None  # set by the signal handler
-        self.Ts = cfg.control.period_s
+        super().__init__(cfg, out_dir, telemetry, notifier)
         self.period_ns = int(round(self.Ts * 1e9))
         self.model = PlantModel.from_config(cfg)
         self.data = PlantData(self.model, cfg)
         self.n_cycles = int(round(self.model.timeline.total_s / self.Ts))
         self.delay = cfg.plant.command_delay_cycles
-        self.clock_mode = cfg.transport.clock
         self.F_nmax = cfg.control.F_nmax_N
         self.hard_limit = cfg.hard_force_limit_N
         self.watchdog_cycles = max(1, int(math.ceil(cfg.plant.watchdog_s / self.Ts - 1e-9)))
@@ -201,14 +189,8 @@ class PlantDaemon:
         self.n_rows = 0
         # per-cycle cost of the telemetry calls (ns), reported in plant_metrics.json["telemetry"]
         self.tel_ns = np.zeros(self.n_cycles if telemetry is not None else 0, dtype=np.int64)
-        self.transport = None
-        self.io_threads = "io threads inherited"
-        self.rt_report: RtReport | None = None
-        self.status = "ok"
-        self.exit_code = EXIT_OK
         # loop state
         self.seq = 0  # JointState seq (also counts priming re-sends)
-        self.hb_seq = 0
         self.cycle_seq_base = 0  # state seq of cycle k (k >= 1) = base + k
         self.prime_seq = -1  # seq of the sample-0 state the controller answered
         self.answers: dict[int, TorqueCommand] = {}  # cycle -> command answering that cycle's state
@@ -244,8 +226,6 @@ class PlantDaemon:
         self.kn_lat_cycles: list[int] = []
         self.kn_unanswered = 0
         self.profiles: list[tuple[np.ndarray, np.ndarray]] = []
-        self.wall0 = time.perf_counter()
-        self.wall_loop_s = 0.0
 
     # ---- messages -----------------------------------------------------------------------------
     def _cycle_of(self, state_seq: int) -> int | None:
@@ -307,21 +287,13 @@ class PlantDaemon:
             self._on_message(msg, time.monotonic_ns())
 
     def _send_heartbeat(self, status: int, final: bool = False) -> None:
-        m = self.mon
         extra = {"t_s": round(self.data.t, 6), "status": self.fault or self.status,
                  "kn_switch_events": len(self.kn_lat_us), "final": final}
         if self.kn_lat_us:
             extra["kn_switch_max_us"] = round(max(self.kn_lat_us), 1)
         if final:
             extra["kn_switch"] = self._kn_summary()
-        hb = Heartbeat(self.cfg.transport.plant_sender_id, self.hb_seq, time.monotonic_ns(), ROLE_PLANT, status,
-                       cycles=m.cycles, misses=m.misses, max_consecutive_misses=m.max_consecutive_misses,
-                       success_rate=m.success_rate, extra=extra)
-        self.hb_seq += 1
-        try:
-            self.transport.send(hb)
-        except Exception as e:  # a closed or broken transport must not stop the loop's own safe stop
-            log.debug("heartbeat send failed: %s", e)
+        self.send_heartbeat(status, extra)
 
     def _send_state(self, flags: int, fx: float, fy: float) -> int:
         d = self.data
@@ -333,7 +305,7 @@ class PlantDaemon:
         return now
 
     # ---- start-up -------------------------------------------------------------------------------
-    def _handshake(self) -> bool:
+    def handshake(self) -> bool:
         """Heartbeats until the controller's heartbeat arrived and our state publisher matched."""
         deadline = time.monotonic() + self.cfg.transport.ready_timeout_s
         got_peer = False
@@ -350,8 +322,8 @@ class PlantDaemon:
             if got_peer and self.transport.wait_for_peer(0.0):
                 return True
             if now > deadline:
-                self._end("peer lost: no controller within transport.ready_timeout_s = "
-                          f"{self.cfg.transport.ready_timeout_s:g} s", EXIT_PEER_LOST)
+                self.end(StopKind.PEER_LOST, "no controller within transport.ready_timeout_s = "
+                         f"{self.cfg.transport.ready_timeout_s:g} s")
                 return False
         return False
 
@@ -385,8 +357,8 @@ class PlantDaemon:
             if msg is not None:
                 self.last_peer_rx_ns = time.monotonic_ns()
             if now > deadline:
-                self._end("peer lost: the controller did not answer the first state within "
-                          f"transport.ready_timeout_s = {self.cfg.transport.ready_timeout_s:g} s", EXIT_PEER_LOST)
+                self.end(StopKind.PEER_LOST, "the controller did not answer the first state within "
+                         f"transport.ready_timeout_s = {self.cfg.transport.ready_timeout_s:g} s")
                 return False
         return False
 
@@ -403,10 +375,6 @@ class PlantDaemon:
         self.newest = None
         log.warning("trip at t=%.4f s: %s", self.data.t, reason)
         self._send_heartbeat(STATUS_FAULT)  # tells the controller why, before the faulted states arrive
-
-    def _end(self, status: str, code: int) -> None:
-        if self.status == "ok":
-            self.status, self.exit_code = status, code
 
     def _choose_torque(self, k: int):
         """(tau, flags, kn of the applied command, its state_seq or -1, its flags)."""
@@ -551,7 +519,7 @@ class PlantDaemon:
                 self._close_cycle(k - 1, *prev)
             if self.stop_requested is not None:
                 if self.fault is None:
-                    self._end(f"interrupted ({self.stop_requested})", EXIT_INTERRUPTED)
+                    self.interrupted()
                 break
             if self.fault is None:
                 if self.final_received is not None:
@@ -606,7 +574,7 @@ class PlantDaemon:
             self.recorder.append((t_s, self.seq - 1, q1, q2, qd1, qd2, fn_s, ft_s, fx, fy, data.tau1, data.tau2,
                                   cmd_seq, kn, cmd_flags, flags, lateness_us))
             if not all(map(math.isfinite, (data.q1, data.q2, data.qd1, data.qd2))):
-                self._end(f"fault: non-finite joint state at t={data.t:.4f} s", EXIT_FAULT)
+                self.end(StopKind.FAULT, f"non-finite joint state at t={data.t:.4f} s")
                 break
             if self.fault is None and data.fn_peak > self.hard_limit:
                 self._trip(f"hard force limit: true Fn {data.fn_peak:.1f} N > {self.hard_limit:g} N "
@@ -662,8 +630,7 @@ class PlantDaemon:
             if self.watchdog_trip:
                 # at the end of the safe reaction: is the controller still alive (its heartbeats)?
                 self.peer_gone = time.monotonic_ns() - self.last_peer_rx_ns > 3 * HEARTBEAT_PERIOD_S * 1e9
-            self._end(("peer lost: " if self.peer_gone else "fault: ") + self.fault,
-                      EXIT_PEER_LOST if self.peer_gone else EXIT_FAULT)
+            self.end(StopKind.PEER_LOST if self.peer_gone else StopKind.FAULT, self.fault)
 
     def _done_phase(self, timer: FixedRateTimer) -> None:
         """Scenario over: publish FLAG_DONE states until the controller's CMD_FINAL (or DONE_CYCLES)."""
@@ -678,13 +645,9 @@ class PlantDaemon:
         if self.final_received is None and self.stop_requested is None:
             log.warning("no CMD_FINAL from the controller after the scenario's end")
 
-    # ---- run ------------------------------------------------------------------------------------
-    def start_line(self) -> str:
-        where = transport_description(self.cfg, "plant")
-        rt = self.rt_report.line() if self.rt_report else "rt: not applied"
-        return (f"start {self.cfg.scenario.name}, {self.n_cycles} cycles at {1.0 / self.Ts:g} Hz, "
-                f"transport {where}, clock {self.clock_mode}, {rt}, {self.io_threads}"
-                + (MLOCK_NOTE if self.tel is not None and self.cfg.rt.mlockall else ""))
+    # ---- lifecycle (hil_core.node.Node.run) ---------------------------------------------------------
+    def start_head(self) -> str:
+        return f"start {self.cfg.scenario.name}, {self.n_cycles} cycles at {1.0 / self.Ts:g} Hz"
 
     def summary_line(self) -> str:
         s = self.mon.summary()
@@ -693,54 +656,42 @@ class PlantDaemon:
         return (f"stop, {s['cycles']} cycles, {s['misses']} misses (max run {s['max_consecutive_misses']}), "
                 f"rtt p99.9 {p999 if p999 is not None else '-'} us, status {self.status}")
 
-    def run(self) -> int:
+    def open(self) -> bool:
         try:
-            self.io_threads = io_threads_fifo(self.cfg.rt)
-            try:
-                self.transport = open_transport(self.cfg, "plant")
-            except ConfigError:
-                raise
-            except Exception as e:
-                self._end(f"fault: cannot open the {self.cfg.transport.kind} transport: {e}", EXIT_FAULT)
-                return self.exit_code
-            try:
-                self.rt_report = apply_rt(rt_config(self.cfg.rt, self.tel is not None))
-            except RtError as e:
-                self.rt_report = e.report
-                log.error("%s", self.start_line())
-                self._end(f"fault: rt.strict: {e}", EXIT_FAULT)
-                return self.exit_code
-            log.info("%s", self.start_line())
-            if self.tel is not None:
-                self._log_static_telemetry()
-            # READY once listening: under systemd the controller unit (After=grind-plant) starts only then,
-            # so waiting for the controller first would deadlock the two units
-            self.notifier.ready(f"plant listening: {self.cfg.scenario.name}, waiting for the controller")
-            if self._handshake():
-                self.notifier.status(f"plant running: {self.cfg.scenario.name}")
-                if self.tel is not None:
-                    # the sender shares the GIL: hand it back within ~0.2 ms, not CPython's 5 ms
-                    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-                    # the sender's start (import, SDK warm-up) holds the GIL for a while: not in the loop
-                    self.tel.wait_ready(self.cfg.transport.ready_timeout_s)
-                if self._prime():
-                    self._loop()
-            if self.stop_requested is not None:
-                self._end(f"interrupted ({self.stop_requested})", EXIT_INTERRUPTED)
-            return self.exit_code
-        finally:
-            self.notifier.stopping(f"plant: {self.status}")
-            if self.transport is not None:
-                self._send_heartbeat(STATUS_FAULT if self.exit_code not in (EXIT_OK, EXIT_INTERRUPTED)
-                                     else STATUS_STOPPING, final=True)
-            if self.tel is not None:
-                self.tel.close()  # before the outputs: plant_metrics.json reports the final rows sent / drops
-            try:
-                self.write_outputs()
-            finally:
-                if self.transport is not None:
-                    self.transport.close()
-                log.info("%s", self.summary_line())
+            self.transport = open_transport(self.cfg, "plant")
+        except ConfigError:
+            raise
+        except Exception as e:
+            self.end(StopKind.FAULT, f"cannot open the {self.cfg.transport.kind} transport: {e}")
+            return False
+        return True
+
+    def started(self) -> None:
+        if self.tel is not None:
+            self._log_static_telemetry()
+        # READY once listening: under systemd the controller unit (After=grind-plant) starts only then,
+        # so waiting for the controller first would deadlock the two units
+        self.notifier.ready(f"plant listening: {self.cfg.scenario.name}, waiting for the controller")
+
+    def paired(self) -> None:
+        self.notifier.status(f"plant running: {self.cfg.scenario.name}")
+        if self.tel is not None:
+            # the sender shares the GIL: hand it back within ~0.2 ms, not CPython's 5 ms
+            sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+            # the sender's start (import, SDK warm-up) holds the GIL for a while: not in the loop
+            self.tel.wait_ready(self.cfg.transport.ready_timeout_s)
+
+    def loop(self) -> None:
+        if self._prime():
+            self._loop()
+
+    def finished(self) -> None:
+        if self.stop_requested is not None:
+            self.interrupted()
+
+    def send_final_heartbeat(self) -> None:
+        self._send_heartbeat(STATUS_FAULT if self.exit_code not in (EXIT_OK, EXIT_INTERRUPTED)
+                             else STATUS_STOPPING, final=True)
 
     def _part_profile_slice(self) -> tuple[slice, np.ndarray]:
         """Profile samples on the part only (the air around it sits at AIR_MM = -1 m and would squash the
@@ -768,32 +719,16 @@ class PlantDaemon:
         profiles = self.profiles or [(wp.profile("before"), wp.profile("after"))]
         m = run_metrics(cfg, rec, wp.s_mm, profiles)
         fn = rec["Fn"]
-        wall = time.perf_counter() - self.wall0
         timing = self.mon.summary()
         timing["kn_switch"] = self._kn_summary()
         timing["overrun_ticks"] = self.counts["overrun_ticks"]
-        t = self.transport
         m.update(
-            control_period_s=self.Ts,
-            physics_rate_hz=cfg.plant.physics_rate_hz,
-            command_delay_cycles=self.delay,
-            sim_time_s=round(float(self.n_rows * self.Ts), 9),
-            wall_time_s=round(wall, 3),
-            realtime_factor=round(self.n_rows * self.Ts / self.wall_loop_s, 3) if self.wall_loop_s > 0 else None,
-            status=self.status,
-            clock=self.clock_mode,
+            **self.run_figures(self.n_rows * self.Ts),
             fn_true_max_N=float(np.nanmax(fn)) if len(fn) else None,
             fn_peak_true_max_N=float(np.nanmax(rec["Fn_peak"])) if len(fn) else None,
             hard_force_limit_N=self.hard_limit,
             timing=timing,
-            transport={
-                "kind": cfg.transport.kind,
-                "sent": t.sent if t else 0,
-                "received": t.received if t else 0,
-                "rejects": dict(t.rejects) if t else {},
-                "faults": t.fault_stats if t else None,
-                "can": can_metrics(t),
-            },
+            transport=self.transport_metrics(),
             commands=dict(self.counts),
             fault=self.fault,
             rt=self.rt_report.as_dict() if self.rt_report else None,
@@ -809,9 +744,7 @@ class PlantDaemon:
                 path = self.recorder.dump(self.out / "flight_recorder_plant.csv", self.fault or self.status)
                 log.warning("flight recorder: %s", path)
         m = self.metrics()
-        tmp = self.out / "plant_metrics.json.tmp"
-        tmp.write_text(json.dumps(m, indent=2) + "\n")
-        tmp.replace(self.out / "plant_metrics.json")
+        write_json_atomic(self.out / "plant_metrics.json", m)
         rows = self.rows[: self.n_rows]
         np.savetxt(self.out / "plant_timeseries.csv", rows, delimiter=",", header=",".join(TIMESERIES_COLUMNS),
                    comments="", fmt="%.9g")

@@ -1,0 +1,249 @@
+"""The skeleton both live daemons share: one lifecycle, one stop reason, one place for exit codes.
+
+A node is one side of the rig (the plant emulator or the controller). `Node.run()` is the lifecycle,
+the same on both sides (ros2_control's configure -> activate -> update loop -> deactivate, in a few
+lines):
+
+    io threads FIFO -> open the transport -> real-time setup -> start line -> started()
+    -> handshake() -> paired() -> loop() -> finished()
+    finally: STOPPING to systemd, a final heartbeat, telemetry closed, outputs written, transport closed,
+             summary line
+
+A subclass implements only its own steps: open / handshake / loop, the heartbeat's extra fields, its
+metrics and its outputs. Everything about how a run ends lives here: `end(kind, detail)` records the
+FIRST reason a run stops (later ones are consequences), typed as a StopKind whose exit code is fixed,
+and `status` is the human text ("ok", "fault: ...", "peer lost: ...", "interrupted (SIGTERM)") that
+the metrics files, the summary line and the heartbeats carry.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass
+from enum import Enum, IntEnum
+from pathlib import Path
+from typing import Any
+
+from hil_core.config import Config
+from hil_core.live import MLOCK_NOTE, can_metrics, io_threads_fifo, rt_config, transport_description
+from hil_core.rt import RtError, RtReport, apply_rt
+from hil_core.sdnotify import SdNotifier, Watchdog, watchdog_period_s
+from hil_core.timing import DeadlineMonitor
+from protocol.messages import ROLE_CONTROLLER, ROLE_PLANT, Heartbeat
+
+
+class ExitCode(IntEnum):
+    """Process exit codes of every grind command (2: a configuration error, before anything runs)."""
+
+    OK = 0
+    CONFIG = 2
+    FAULT = 3
+    PEER_LOST = 4
+    INTERRUPTED = 130
+
+
+class StopKind(Enum):
+    """Why a run ended: (exit code, prefix of the status text)."""
+
+    OK = (ExitCode.OK, "")
+    FAULT = (ExitCode.FAULT, "fault: ")
+    PEER_LOST = (ExitCode.PEER_LOST, "peer lost: ")
+    INTERRUPTED = (ExitCode.INTERRUPTED, "interrupted ")
+
+    @property
+    def exit_code(self) -> ExitCode:
+        return self.value[0]
+
+    @property
+    def prefix(self) -> str:
+        return self.value[1]
+
+
+@dataclass(frozen=True, slots=True)
+class Stop:
+    kind: StopKind
+    detail: str = ""
+
+    @property
+    def status(self) -> str:
+        return "ok" if self.kind is StopKind.OK else self.kind.prefix + self.detail
+
+    @property
+    def exit_code(self) -> int:
+        return int(self.kind.exit_code)
+
+
+RUNNING = Stop(StopKind.OK)
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    """Write obj as indented JSON through a temporary file: a reader never sees half a file."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    tmp.replace(path)
+
+
+class Node:
+    """One live daemon. Subclasses set ROLE and implement open / handshake / loop / metrics / write_outputs."""
+
+    ROLE = ""  # "plant" or "controller"
+    log = logging.getLogger("node")
+
+    def __init__(self, cfg: Config, out_dir: Path, telemetry=None, notifier: SdNotifier | None = None):
+        self.cfg = cfg
+        self.out = Path(out_dir)
+        self.tel = telemetry
+        self.notifier = notifier or SdNotifier()
+        self.watchdog = Watchdog(self.notifier, watchdog_period_s())
+        self.stop_requested: str | None = None  # set by the signal handler (grind.live_cli)
+        self.Ts = cfg.control.period_s
+        self.clock_mode = cfg.transport.clock
+        self.transport = None
+        self.io_threads = "io threads inherited"
+        self.rt_report: RtReport | None = None
+        self.stop = RUNNING
+        self.hb_seq = 0
+        self.mon: DeadlineMonitor | None = None  # the subclass builds it with its own budgets
+        self.wall0 = time.perf_counter()
+        self.wall_loop_s = 0.0
+        t = cfg.transport
+        self.sender_id = t.plant_sender_id if self.ROLE == "plant" else t.controller_sender_id
+
+    # ---- how a run ends ---------------------------------------------------------------------------
+    @property
+    def status(self) -> str:
+        return self.stop.status
+
+    @property
+    def exit_code(self) -> int:
+        return self.stop.exit_code
+
+    @property
+    def running(self) -> bool:
+        return self.stop is RUNNING
+
+    def end(self, kind: StopKind, detail: str) -> None:
+        """Record why the run stops; the first reason wins (what follows it is a consequence)."""
+        if self.stop is RUNNING:
+            self.stop = Stop(kind, detail)
+
+    def interrupted(self) -> None:
+        self.end(StopKind.INTERRUPTED, f"({self.stop_requested})")
+
+    # ---- messaging ----------------------------------------------------------------------------------
+    def send_heartbeat(self, status: int, extra: dict) -> None:
+        """A heartbeat with this side's deadline-monitor figures; a broken transport never stops the caller."""
+        m = self.mon
+        hb = Heartbeat(self.sender_id, self.hb_seq, time.monotonic_ns(),
+                       ROLE_PLANT if self.ROLE == "plant" else ROLE_CONTROLLER, status,
+                       cycles=m.cycles, misses=m.misses, max_consecutive_misses=m.max_consecutive_misses,
+                       success_rate=m.success_rate, extra=extra)
+        self.hb_seq += 1
+        try:
+            self.transport.send(hb)
+        except Exception as e:  # closed or broken: the run's own safe stop must go on
+            self.log.debug("heartbeat send failed: %s", e)
+
+    # ---- lifecycle ----------------------------------------------------------------------------------
+    def open(self) -> bool:
+        raise NotImplementedError
+
+    def started(self) -> None:
+        """After the start line (transport open, rt applied)."""
+
+    def handshake(self) -> bool:
+        raise NotImplementedError
+
+    def paired(self) -> None:
+        """After a successful handshake, before the loop."""
+
+    def loop(self) -> None:
+        raise NotImplementedError
+
+    def finished(self) -> None:
+        """After the loop (or after a failed handshake)."""
+
+    def send_final_heartbeat(self) -> None:
+        raise NotImplementedError
+
+    def write_outputs(self) -> None:
+        raise NotImplementedError
+
+    def summary_line(self) -> str:
+        raise NotImplementedError
+
+    def start_head(self) -> str:
+        """The subclass's part of the start line, before the transport."""
+        raise NotImplementedError
+
+    def start_line(self) -> str:
+        rt = self.rt_report.line() if self.rt_report else "rt: not applied"
+        return (f"{self.start_head()}, transport {transport_description(self.cfg, self.ROLE)}, "
+                f"clock {self.clock_mode}, {rt}, {self.io_threads}"
+                + (MLOCK_NOTE if self.tel is not None and self.cfg.rt.mlockall else ""))
+
+    def _apply_rt(self) -> bool:
+        try:
+            self.rt_report = apply_rt(rt_config(self.cfg.rt, self.tel is not None))
+        except RtError as e:
+            self.rt_report = e.report
+            self.log.error("%s", self.start_line())
+            self.end(StopKind.FAULT, f"rt.strict: {e}")
+            return False
+        return True
+
+    def run(self) -> int:
+        """The whole lifecycle; returns the exit code. Outputs are written whatever happens."""
+        try:
+            self.io_threads = io_threads_fifo(self.cfg.rt)
+            if not self.open() or not self._apply_rt():
+                return self.exit_code
+            self.log.info("%s", self.start_line())
+            self.started()
+            if self.handshake():
+                self.paired()
+                wall_loop0 = time.perf_counter()
+                self.loop()
+                self.wall_loop_s = time.perf_counter() - wall_loop0
+            self.finished()
+            return self.exit_code
+        finally:
+            self.notifier.stopping(f"{self.ROLE}: {self.status}")
+            if self.transport is not None:
+                self.send_final_heartbeat()
+            if self.tel is not None:
+                self.tel.close()  # before the outputs: the metrics report the final rows sent / drops
+            try:
+                self.write_outputs()
+            finally:
+                if self.transport is not None:
+                    self.transport.close()
+                self.log.info("%s", self.summary_line())
+
+    # ---- outputs ------------------------------------------------------------------------------------
+    def transport_metrics(self) -> dict:
+        t = self.transport
+        return {
+            "kind": self.cfg.transport.kind,
+            "sent": t.sent if t else 0,
+            "received": t.received if t else 0,
+            "rejects": dict(t.rejects) if t else {},
+            "faults": t.fault_stats if t else None,
+            "can": can_metrics(t),
+        }
+
+    def run_figures(self, sim_time_s: float) -> dict:
+        """The metrics keys both sides report the same way."""
+        cfg = self.cfg
+        return dict(
+            control_period_s=self.Ts,
+            physics_rate_hz=cfg.plant.physics_rate_hz,
+            command_delay_cycles=cfg.plant.command_delay_cycles,
+            sim_time_s=round(float(sim_time_s), 9),
+            wall_time_s=round(time.perf_counter() - self.wall0, 3),
+            realtime_factor=round(sim_time_s / self.wall_loop_s, 3) if self.wall_loop_s > 0 else None,
+            status=self.status,
+            clock=self.clock_mode,
+        )
