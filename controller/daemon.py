@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.law import HybridForceLaw, RobotState
+from controller.law import RobotState, make_law
 from hil_core.config import Config, ConfigError, resolved_dict
 from hil_core.flight_recorder import FlightRecorder
 from hil_core.live import (
@@ -114,7 +114,7 @@ class ControllerDaemon:
         self.watchdog = Watchdog(self.notifier, watchdog_period_s())
         self.stop_requested: str | None = None
         self.Ts = cfg.control.period_s
-        self.law = HybridForceLaw.from_config(cfg)
+        self.law = make_law(cfg)
         self.arm = cfg.nominal_arm().params()
         self.timeline = Timeline.from_config(cfg)
         self.clock_mode = cfg.transport.clock

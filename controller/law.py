@@ -1,4 +1,8 @@
-"""The paper's adaptive hybrid position/force law (eqs. 8-11 with the switching rule of eq. 16).
+"""Control laws, chosen by name from config (`control.law`), all with libfranka's callback shape
+`law(state, dt) -> ControlOutput`: a pure function of the state and the law's own small memory.
+No I/O, no clock. `make_law(cfg)` builds the configured one.
+
+`paper`: the paper's adaptive hybrid position/force law (eqs. 8-11 with the switching rule of eq. 16).
 
     tau     = tau_p + tau_bar + tau_hat
     tau_p   = M(q) J^-1 (Xdd_d + kv (Xd_d - Xd) + kp (X_d - X) - Jdot qdot) + h(q, qdot)     eq. 9
@@ -6,16 +10,26 @@
     tau_hat = -kn J1^T (Fn - Fnd)         normal-force feedback                                 eq. 11
     kn      = 0 if Fn <= F_nmax, else kn_on                                                     eq. 16
 
-Shaped like libfranka's control callback: `law(state, dt) -> ControlOutput`, a pure function of the
-state and the law's own small memory (switch state, last tau_hat for the rate limit). No I/O, no clock.
 Two options the paper does not have, off by default: a hysteresis band on the switch and a rate limit
 on tau_hat (both help at real control rates, see `grind analyze`).
+
+`admittance`: the industrial baseline (ABB Force Control, UR force mode style). eq. 9 and 10 track a
+reference that a PI force loop shifts back along -n while Fn is above F_nmax (anti-windup: the shift
+stays within [0, max_shift]); below the cap, with the shift back at zero, it is the plain path.
+
+`force_limit`: holds Fn <= F_nmax by construction, no switched gain. From the measured force and the
+controller's contact model the depth of cut is known, so the tool position minus that depth is where
+the uncut surface is. The normal reference is the smooth minimum of the desired path and "surface +
+depth at F_nmax", the surface predicted across the known command delay when it advances. While the
+path is in charge, J^T F is predicted across the delay too (a stale J^T F pushes the tool into the part
+when the force falls away: the gouge after a lump); while the limit is in charge it is the measured one.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from hil_core.arm import (
     ArmParams,
@@ -26,8 +40,13 @@ from hil_core.arm import (
     jacobian_dot_qdot,
     mass_matrix,
 )
-from hil_core.config import Config
-from hil_core.scenario import Timeline
+from hil_core.contact import ContactParams
+
+if TYPE_CHECKING:  # the config (and through it the transports) is not needed to run a law
+    from hil_core.config import Config
+    from hil_core.scenario import Timeline
+
+LAWS = ("paper", "admittance", "force_limit")
 
 
 @dataclass(slots=True)
@@ -48,7 +67,7 @@ class ControlOutput:
     tau_p: tuple[float, float]
     tau_bar: tuple[float, float]
     tau_hat: tuple[float, float]
-    kn: float  # gain in force this cycle (0 or kn_on)
+    kn: float  # paper: gain in force this cycle (0 or kn_on); other laws: how much the force side is in charge (0..1)
     Fn: float  # measured normal force, N
     x: float  # tool position from the nominal model, m
     y: float
@@ -56,33 +75,36 @@ class ControlOutput:
     y_d: float
     error_normal_m: float  # n . (X_d - X): > 0 when the tool stands back from the desired path
     retracting: bool
+    shift_normal_m: float = 0.0  # n . (X_ref - X_d): how far the force side moved the reference (< 0: back)
 
 
-class HybridForceLaw:
-    def __init__(
-        self, arm: ArmParams, frame: SurfaceFrame, timeline: Timeline, *, kp: float, kv: float, kn: float,
-        F_nmax: float, F_nd: float, hysteresis_N: float = 0.0, tau_hat_rate_limit: float | None = None,
-    ):
+def _computed_torque(p: ArmParams, q1, q2, qd1, qd2, jac, x, y, vx, vy, ref, kp, kv):
+    """eq. 9 towards the reference (x, y, vx, vy, ax, ay) in task space: tau_p."""
+    j11, j12, j21, j22 = jac
+    xr, yr, vxr, vyr, axr, ayr = ref
+    jdx, jdy = jacobian_dot_qdot(p, q1, q2, qd1, qd2)
+    ax = axr + kv * (vxr - vx) + kp * (xr - x) - jdx
+    ay = ayr + kv * (vyr - vy) + kp * (yr - y) - jdy
+    det = j11 * j22 - j12 * j21
+    a1 = (j22 * ax - j12 * ay) / det
+    a2 = (j11 * ay - j21 * ax) / det
+    m11, m12, m22 = mass_matrix(p, q2)
+    h1, h2 = bias_forces(p, q1, q2, qd1, qd2)
+    return (m11 * a1 + m12 * a2 + h1, m12 * a1 + m22 * a2 + h2)
+
+
+class _PathLaw:
+    """What every law shares: the desired path (eq. 17, from the timeline) and the safe-stop retract."""
+
+    def __init__(self, arm: ArmParams, frame: SurfaceFrame, timeline: Timeline, *, kp: float, kv: float,
+                 F_nmax: float, F_nd: float):
         self.arm = arm
         self.frame = frame
         self.timeline = timeline
-        self.kp, self.kv, self.kn_on = kp, kv, kn
+        self.kp, self.kv = kp, kv
         self.F_nmax, self.F_nd = F_nmax, F_nd
-        self.hysteresis_N = hysteresis_N
-        self.tau_hat_rate_limit = tau_hat_rate_limit
-        self.active = False
-        self._tau_hat = (0.0, 0.0)
         self._retract = None  # (t_start, distance_m, duration_s)
         self._retract_origin = None  # desired point where the stop began
-
-    @classmethod
-    def from_config(cls, cfg: Config) -> "HybridForceLaw":
-        c = cfg.control
-        return cls(
-            cfg.nominal_arm().params(), cfg.workpiece.surface.frame(), Timeline.from_config(cfg),
-            kp=c.kp, kv=c.kv, kn=c.kn, F_nmax=c.F_nmax_N, F_nd=cfg.F_nd_N, hysteresis_N=c.hysteresis_N,
-            tau_hat_rate_limit=c.tau_hat_rate_limit_Nm_per_s,
-        )
 
     def begin_retract(self, t: float, distance_m: float, duration_s: float) -> None:
         """Safe stop: move the desired point back along -n (smoothly), force feedback off."""
@@ -112,25 +134,48 @@ class HybridForceLaw:
             axd, ayd = -n.nx * ra, -n.ny * ra
         return xd, yd, vxd, vyd, axd, ayd
 
+
+class HybridForceLaw(_PathLaw):
+    """`paper`: eqs. 8-11 with the switch of eq. 16, exactly as the paper writes them."""
+
+    name = "paper"
+
+    def __init__(
+        self, arm: ArmParams, frame: SurfaceFrame, timeline: Timeline, *, kp: float, kv: float, kn: float,
+        F_nmax: float, F_nd: float, hysteresis_N: float = 0.0, tau_hat_rate_limit: float | None = None,
+    ):
+        super().__init__(arm, frame, timeline, kp=kp, kv=kv, F_nmax=F_nmax, F_nd=F_nd)
+        self.kn_on = kn
+        self.hysteresis_N = hysteresis_N
+        self.tau_hat_rate_limit = tau_hat_rate_limit
+        self.active = False
+        self._tau_hat = (0.0, 0.0)
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> "HybridForceLaw":
+        """The paper's law from a config, whatever `control.law` says (see make_law for the configured one)."""
+        from hil_core.scenario import Timeline
+
+        c = cfg.control
+        return cls(
+            cfg.nominal_arm().params(), cfg.workpiece.surface.frame(), Timeline.from_config(cfg),
+            kp=c.kp, kv=c.kv, kn=c.kn, F_nmax=c.F_nmax_N, F_nd=cfg.F_nd_N, hysteresis_N=c.hysteresis_N,
+            tau_hat_rate_limit=c.tau_hat_rate_limit_Nm_per_s,
+        )
+
     def __call__(self, s: RobotState, dt: float) -> ControlOutput:
         p = self.arm
         q1, q2, qd1, qd2 = s.q1, s.q2, s.qd1, s.qd2
         x, y = forward_kinematics(p, q1, q2)
-        j11, j12, j21, j22 = jacobian(p, q1, q2)
+        jac = jacobian(p, q1, q2)
+        j11, j12, j21, j22 = jac
         vx = j11 * qd1 + j12 * qd2
         vy = j21 * qd1 + j22 * qd2
-        xd, yd, vxd, vyd, axd, ayd = self._desired(s.t)
+        ref = self._desired(s.t)
+        xd, yd = ref[0], ref[1]
 
         # eq. 9: computed torque in task space
-        jdx, jdy = jacobian_dot_qdot(p, q1, q2, qd1, qd2)
-        ax = axd + self.kv * (vxd - vx) + self.kp * (xd - x) - jdx
-        ay = ayd + self.kv * (vyd - vy) + self.kp * (yd - y) - jdy
-        det = j11 * j22 - j12 * j21
-        a1 = (j22 * ax - j12 * ay) / det
-        a2 = (j11 * ay - j21 * ax) / det
-        m11, m12, m22 = mass_matrix(p, q2)
-        h1, h2 = bias_forces(p, q1, q2, qd1, qd2)
-        tau_p = (m11 * a1 + m12 * a2 + h1, m12 * a1 + m22 * a2 + h2)
+        tau_p = _computed_torque(p, q1, q2, qd1, qd2, jac, x, y, vx, vy, ref, self.kp, self.kv)
 
         # eq. 10: J^T F
         tau_bar = (j11 * s.Fx + j21 * s.Fy, j12 * s.Fx + j22 * s.Fy)
@@ -163,3 +208,164 @@ class HybridForceLaw:
             tau_p=tau_p, tau_bar=tau_bar, tau_hat=tau_hat, kn=kn, Fn=Fn, x=x, y=y, x_d=xd, y_d=yd,
             error_normal_m=(xd - x) * nx + (yd - y) * ny, retracting=self._retract is not None,
         )
+
+
+class _ShiftedReferenceLaw(_PathLaw):
+    """eqs. 9 and 10 tracking the desired path shifted along the normal by what `_shift` decides."""
+
+    def _shift(self, s: RobotState, dt: float, z: float, vz: float, zd: float, vzd: float, Fn: float):
+        """(shift of the normal reference [m], its velocity, its acceleration, engagement 0..1, Fn for J^T F)."""
+        raise NotImplementedError
+
+    def __call__(self, s: RobotState, dt: float) -> ControlOutput:
+        p = self.arm
+        q1, q2, qd1, qd2 = s.q1, s.q2, s.qd1, s.qd2
+        x, y = forward_kinematics(p, q1, q2)
+        jac = jacobian(p, q1, q2)
+        j11, j12, j21, j22 = jac
+        vx = j11 * qd1 + j12 * qd2
+        vy = j21 * qd1 + j22 * qd2
+        xd, yd, vxd, vyd, axd, ayd = self._desired(s.t)
+        nx, ny = self.frame.nx, self.frame.ny
+        Fn = s.Fx * nx + s.Fy * ny
+        z, vz = x * nx + y * ny, vx * nx + vy * ny  # along the normal (into the part), m, m/s
+        zd, vzd = xd * nx + yd * ny, vxd * nx + vyd * ny
+        if self._retract is None:
+            dz, dv, da, engaged, Fn_comp = self._shift(s, dt, z, vz, zd, vzd, Fn)
+        else:  # safe stop: the retract path only, the measured force compensated as measured
+            dz = dv = da = engaged = 0.0
+            Fn_comp = Fn
+        ref = (xd + nx * dz, yd + ny * dz, vxd + nx * dv, vyd + ny * dv, axd + nx * da, ayd + ny * da)
+        tau_p = _computed_torque(p, q1, q2, qd1, qd2, jac, x, y, vx, vy, ref, self.kp, self.kv)
+        # eq. 10 with the normal component replaced by the law's (predicted) Fn; the tangential one scaled alike
+        scale = Fn_comp / Fn if Fn > 1e-9 else 1.0
+        fx, fy = s.Fx * scale, s.Fy * scale
+        tau_bar = (j11 * fx + j21 * fy, j12 * fx + j22 * fy)
+        return ControlOutput(
+            tau1=tau_p[0] + tau_bar[0], tau2=tau_p[1] + tau_bar[1], tau_p=tau_p, tau_bar=tau_bar,
+            tau_hat=(0.0, 0.0), kn=engaged, Fn=Fn, x=x, y=y, x_d=xd, y_d=yd,
+            error_normal_m=(xd - x) * nx + (yd - y) * ny, retracting=self._retract is not None, shift_normal_m=dz,
+        )
+
+
+class AdmittanceLaw(_ShiftedReferenceLaw):
+    """`admittance`: PI force loop on the normal position reference, engaged above F_nmax."""
+
+    name = "admittance"
+
+    def __init__(self, arm, frame, timeline, *, kp, kv, F_nmax, F_nd, kf_p: float, kf_i: float, max_shift_m: float):
+        super().__init__(arm, frame, timeline, kp=kp, kv=kv, F_nmax=F_nmax, F_nd=F_nd)
+        self.kf_p, self.kf_i, self.max_shift = kf_p, kf_i, max_shift_m
+        self.integral = 0.0  # m, the integral part of the shift back (>= 0)
+        self.engaged = False
+        self._prev_shift = 0.0
+        self._prev_dv = 0.0
+
+    def _shift(self, s, dt, z, vz, zd, vzd, Fn):
+        e = Fn - self.F_nd
+        if not self.engaged and Fn > self.F_nmax:
+            self.engaged = True
+        if self.engaged:
+            # anti-windup: integrate only while the total shift is inside [0, max_shift]
+            back = self.integral + self.kf_i * e * dt + self.kf_p * e
+            if 0.0 <= back <= self.max_shift:
+                self.integral += self.kf_i * e * dt
+            else:
+                self.integral = min(max(self.integral, 0.0), self.max_shift)
+            back = min(max(self.integral + self.kf_p * e, 0.0), self.max_shift)
+            if self.integral <= 0.0 and Fn <= self.F_nmax:
+                self.engaged, self.integral, back = False, 0.0, 0.0
+        else:
+            back = 0.0
+        dz = -back
+        dv = (dz - self._prev_shift) / dt
+        self._prev_shift = dz
+        self._prev_dv = dv
+        return dz, dv, 0.0, 1.0 if self.engaged else 0.0, Fn
+
+
+def _smooth_min(a: float, b: float, width: float) -> tuple[float, float]:
+    """C1 smooth minimum: exactly min(a, b) when they differ by more than `width`; (value, weight of b)."""
+    u = a - b
+    if width <= 0.0 or abs(u) >= width:
+        return (b, 1.0) if u > 0.0 else (a, 0.0)
+    w_b = 0.5 + 0.5 * u / width
+    return min(a, b) - (width - abs(u)) ** 2 / (4.0 * width), w_b
+
+
+class ForceLimitLaw(_ShiftedReferenceLaw):
+    """`force_limit`: the normal reference bounded by the predicted surface + the depth at F_nmax."""
+
+    name = "force_limit"
+
+    def __init__(self, arm, frame, timeline, *, kp, kv, F_nmax, F_nd, model: ContactParams, delay_cycles: int,
+                 period_s: float, blend_m: float, horizon_extra_cycles: float, surface_velocity_hz: float,
+                 contact_threshold_N: float, margin_N: float, delay_compensation: bool):
+        super().__init__(arm, frame, timeline, kp=kp, kv=kv, F_nmax=F_nmax, F_nd=F_nd)
+        self.model = model
+        self.delay = delay_cycles
+        self.period = period_s
+        self.blend = blend_m
+        self.horizon_s = (delay_cycles + horizon_extra_cycles) * period_s
+        self.alpha_v = 1.0 - math.exp(-2.0 * math.pi * surface_velocity_hz * period_s)
+        self.contact_N = contact_threshold_N
+        self.delay_comp = delay_compensation
+        self.depth_cap_m = model.depth_for_force(max(F_nmax - margin_N, 0.0)) * 1e-3
+        self.zs = None  # estimated normal position of the uncut surface under the tool, m (None: no contact)
+        self.vs = 0.0  # its velocity, filtered, m/s (< 0: the surface advances towards the tool)
+        self._prev_vref = None
+
+    def _shift(self, s, dt, z, vz, zd, vzd, Fn):
+        if Fn > self.contact_N:
+            S_m = self.model.depth_for_force(Fn) * 1e-3
+            zs = z - S_m
+            if self.zs is not None:
+                self.vs += self.alpha_v * ((zs - self.zs) / dt - self.vs)
+            self.zs = zs
+        else:
+            self.zs, self.vs, S_m = None, 0.0, 0.0
+        if self.zs is None:
+            z_ref, w, v_lim = zd, 0.0, 0.0
+        else:
+            v_adv = min(self.vs, 0.0)
+            z_lim = self.zs + v_adv * self.horizon_s + self.depth_cap_m
+            z_ref, w = _smooth_min(zd, z_lim, self.blend)
+            v_lim = self.vs
+        v_ref = (1.0 - w) * vzd + w * v_lim
+        a_ref = 0.0 if self._prev_vref is None else (v_ref - self._prev_vref) / dt
+        self._prev_vref = v_ref
+        Fn_comp = Fn
+        if self.delay_comp and self.zs is not None and w < 1.0:
+            # the force when this command acts: depth grows with the tool's and the surface's relative motion
+            # the force when this command acts, from the surface's motion only (the command is held over the
+            # period after its delay: its mean age is delay + 1/2 periods). The part of the stale force due
+            # to the tool's own motion is left in: it damps the tool like a dashpot k_c T (see analyze)
+            S_pred_mm = max(S_m - self.vs * (self.delay + 0.5) * dt, 0.0) * 1e3
+            Fn_pred = Fn * self.model.forces(S_pred_mm)[0] / self.model.forces(S_m * 1e3)[0]
+            Fn_comp = (1.0 - w) * Fn_pred + w * Fn
+        return z_ref - zd, v_ref - vzd, a_ref, w, Fn_comp
+
+
+def make_law(cfg: Config):
+    """The law `control.law` names, built from its config section; the plant's delay and the control
+    period come from `plant.command_delay_cycles` and `control.period_s`."""
+    from hil_core.scenario import Timeline
+
+    c = cfg.control
+    if c.law == "paper":
+        return HybridForceLaw.from_config(cfg)
+    common = dict(kp=c.kp, kv=c.kv, F_nmax=c.F_nmax_N, F_nd=cfg.F_nd_N)
+    arm, frame, tl = cfg.nominal_arm().params(), cfg.workpiece.surface.frame(), Timeline.from_config(cfg)
+    if c.law == "admittance":
+        a = c.admittance
+        return AdmittanceLaw(arm, frame, tl, kf_p=a.kp_m_per_N, kf_i=a.ki_m_per_Ns,
+                             max_shift_m=a.max_shift_mm * 1e-3, **common)
+    if c.law == "force_limit":
+        f = c.force_limit
+        model = ContactParams.from_config(cfg.contact_model(), cfg.workpiece.feed_speed_mps)
+        return ForceLimitLaw(
+            arm, frame, tl, model=model, delay_cycles=cfg.plant.command_delay_cycles, period_s=c.period_s,
+            blend_m=f.blend_mm * 1e-3, horizon_extra_cycles=f.horizon_extra_cycles,
+            surface_velocity_hz=f.surface_velocity_hz, contact_threshold_N=f.contact_threshold_N,
+            margin_N=f.margin_N, delay_compensation=f.delay_compensation, **common)
+    raise ValueError(f"unknown control.law {c.law!r}")

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.law import HybridForceLaw, RobotState
+from controller.law import RobotState, make_law
 from hil_core.config import Config, resolved_dict
 from hil_core.metrics import run_metrics
 from plant_emulator.plant import PlantData, PlantModel, measure_force, step, tool_height_mm, tool_position
@@ -37,7 +37,7 @@ class SimResult:
 def simulate(cfg: Config, progress: bool = False) -> SimResult:
     model = PlantModel.from_config(cfg)
     data = PlantData(model, cfg)
-    law = HybridForceLaw.from_config(cfg)
+    law = make_law(cfg)
     Ts = cfg.control.period_s
     n_cycles = int(round(model.timeline.total_s / Ts))
     delay = cfg.plant.command_delay_cycles

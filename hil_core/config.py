@@ -167,7 +167,59 @@ class DesiredConfig(_Strict):
     elbow: Literal[1, -1] = 1  # sign of q2 (+1 gives the paper's effective normal mass of ~0.94 kg)
 
 
+class ContactModelConfig(_Strict):
+    """The contact model the controller believes in: any `grinding` key set here overrides the plant's
+    (empty = the plant's own model). Only the `force_limit` law and `grind analyze` use it."""
+
+    width_mm: float | None = Field(None, gt=0.0, le=1000.0, description="mm, w; null = grinding.width_mm")
+    wheel_diameter_mm: float | None = Field(None, gt=0.0, le=2000.0, description="mm, ds; null = the plant's")
+    wheel_speed_mps: float | None = Field(None, gt=0.0, le=200.0, description="m/s, vg; null = the plant's")
+    loaded_area_pct: float | None = Field(None, ge=0.0, le=100.0, description="%, La; null = the plant's")
+    k1_N_per_mm2: float | None = Field(None, ge=0.0, le=1e7, description="N/mm^2; null = the plant's")
+    KL_N_per_mm2_pct: float | None = Field(None, ge=0.0, le=100.0, description="N/(mm^2 %); null = the plant's")
+    alpha_f_N_per_mm2: float | None = Field(None, ge=0.0, le=1e6, description="N/mm^2; null = the plant's")
+    mu: float | None = Field(None, ge=0.0, le=5.0, description="-; null = the plant's")
+    lambda_: float | None = Field(None, ge=0.0, le=5.0, alias="lambda", description="-; null = the plant's")
+    tangential_sign: Literal[1, -1] | None = Field(None, description="+1 / -1; null = the plant's")
+
+    def applied_to(self, g: GrindingConfig) -> GrindingConfig:
+        upd = {k: v for k, v in self.__dict__.items() if v is not None}
+        return g.model_copy(update=upd)
+
+
+class AdmittanceConfig(_Strict):
+    """`control.law: admittance`: the industrial baseline. Position control along the path; above F_nmax
+    a PI force loop shifts the normal position reference back (admittance), with anti-windup."""
+
+    kp_m_per_N: float = Field(2.0e-6, ge=0.0, le=1e-2, description="m/N, proportional shift of the reference "
+                              "per N of force error")
+    ki_m_per_Ns: float = Field(3.0e-4, ge=0.0, le=1.0, description="m/(N s), integral gain of the force loop")
+    max_shift_mm: float = Field(2.0, gt=0.0, le=100.0, description="mm, anti-windup: the reference moves back by "
+                                "at most this much (and never forward of the path)")
+
+
+class ForceLimitConfig(_Strict):
+    """`control.law: force_limit`: position control along the path, the normal reference bounded so the
+    force cannot pass F_nmax: surface estimated from the measured force (inverse contact model) plus
+    the tool position, predicted across the known command delay, smooth minimum with the path."""
+
+    blend_mm: float = Field(0.02, ge=0.0, le=10.0, description="mm, width of the smooth minimum between the "
+                            "path and the force limit (0 = a hard min)")
+    horizon_extra_cycles: float = Field(1.0, ge=0.0, le=50.0, description="control periods predicted beyond "
+                                        "plant.command_delay_cycles (an advancing surface only)")
+    surface_velocity_hz: float = Field(100.0, gt=0.0, le=1e5, description="Hz, first-order filter on the "
+                                       "estimated surface velocity")
+    contact_threshold_N: float = Field(2.0, ge=0.0, le=1e4, description="N, below this measured Fn the surface "
+                                       "position is unknown (no contact)")
+    margin_N: float = Field(0.0, ge=0.0, le=1e4, description="N, the limit is placed at F_nmax - margin_N")
+    delay_compensation: bool = Field(True, description="predict J^T F across the command delay while the path "
+                                     "(not the limit) is in charge")
+
+
 class ControlConfig(_Strict):
+    law: Literal["paper", "admittance", "force_limit"] = Field(
+        "paper", description="paper (eqs. 8-11 + 16) / admittance (PI force loop on the reference) / "
+        "force_limit (bounded reference)")
     period_s: float = Field(0.001, ge=1e-5, le=0.1)
     kp: float = Field(1.0e4, ge=0.0, le=1e8)  # eq. 18, 1/s^2 (times identity)
     kv: float = Field(100.0, ge=0.0, le=1e5)  # eq. 18, 1/s
@@ -178,6 +230,9 @@ class ControlConfig(_Strict):
     tau_hat_rate_limit_Nm_per_s: float | None = Field(None, gt=0.0, le=1e7)  # null: no limit (paper)
     desired: DesiredConfig = DesiredConfig()
     nominal_arm: ArmConfig | None = None  # the controller's model; null: same as the plant's arm (no mismatch)
+    admittance: AdmittanceConfig = AdmittanceConfig()
+    force_limit: ForceLimitConfig = ForceLimitConfig()
+    contact_model: ContactModelConfig = ContactModelConfig()
 
 
 class SensorConfig(_Strict):
@@ -257,6 +312,10 @@ class Config(_Strict):
     @property
     def substeps(self) -> int:
         return max(1, round(self.plant.physics_rate_hz * self.control.period_s))
+
+    def contact_model(self) -> GrindingConfig:
+        """The grinding model the controller believes in (control.contact_model over the plant's)."""
+        return self.control.contact_model.applied_to(self.grinding)
 
     def nominal_arm(self) -> ArmConfig:
         return self.control.nominal_arm if self.control.nominal_arm is not None else self.arm

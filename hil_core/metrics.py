@@ -23,6 +23,17 @@ from hil_core.config import (
 
 RECORD_FIELDS = ("t", "pass_index", "s_mm", "Fn", "Fn_peak", "kn", "error_normal_m")
 SETTLE_S = 0.05  # initial transient excluded from the nominal force
+CONTACT_N = 1.0  # Fn at or below this counts as no contact (contact_loss_ms; measured Fn is noisy live)
+REMOVED_MM = 1e-4  # a profile sample counts as cut when it lost more than this (gouge_max_mm)
+ABOVE_PATH_MM = 0.01  # contact_loss_ms: material standing this far above the desired path must be touched
+
+
+def desired_height_mm(cfg: Config) -> float:
+    """Height of the desired tool path in front of the nominal surface line, mm (-0.145 in the paper)."""
+    d = cfg.control.desired
+    f = cfg.workpiece.surface.frame()
+    px, py = cfg.workpiece.surface.point_m
+    return -((d.x_m - px) * f.nx + (d.y_m - py) * f.ny) * 1e3
 
 
 def feature_extent_mm(f) -> tuple[float, float] | None:
@@ -103,7 +114,24 @@ def pass_metrics(cfg: Config, rec: dict, k: int, s_grid: np.ndarray, before: np.
         "feature_remaining_mm": None,
         "kn_active_fraction": _f(np.mean(kn > 0)) if len(kn) else None,
         "position_error_max_mm": _f(np.abs(err).max() * 1e3) if len(err) else None,
+        "fn_overshoot_pct": _f((peak.max() / cfg.control.F_nmax_N - 1.0) * 100.0) if len(peak) else None,
     }
+    # gouge: the cut surface below the desired tool path, where this pass removed material that stood
+    # above the path (the surface meant to be cut flat; pit walls below it are not), on the part's face
+    # (the chamfered edges, where the tool runs off the part, are not)
+    h_d = desired_height_mm(cfg)
+    face = (s_grid > wpc.chamfer_mm) & (s_grid < wpc.length_mm - wpc.chamfer_mm)
+    cut = ((before - after) > REMOVED_MM) & (before > h_d) & face
+    out["gouge_max_mm"] = _f(max(float(np.max(h_d - after[cut])), 0.0)) if cut.any() else 0.0
+    # contact loss: no force while the tool is over material that stands above the desired path (pits,
+    # chamfers and the air around the part stand below it and are excluded by that)
+    if len(s):
+        h_under = np.interp(s, s_grid, before)
+        dt_cycle = cfg.control.period_s
+        lost = (Fn <= CONTACT_N) & (h_under > h_d + ABOVE_PATH_MM) & (t_pass >= SETTLE_S)
+        out["contact_loss_ms"] = _f(np.count_nonzero(lost) * dt_cycle * 1e3)
+    else:
+        out["contact_loss_ms"] = None
     if feats:
         f = feats[0]
         mid = feature_middle_mm(f)
