@@ -11,6 +11,7 @@ workpiece:
   features:
     - {kind: lump, center_mm: 15.0, height_mm: 1.0, width_mm: 10.0, edge_mm: 3.0}
 control:
+  law: paper      # eqs. 8-11 + 16 as the paper writes them (the reproduction stays honest)
   period_s: 0.001
   kp: 10000.0
   kv: 100.0

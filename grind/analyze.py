@@ -12,6 +12,13 @@ x'' + kv x' + (kp + kn k_c / m_n) x = 0. Discretised here the way the controller
 samples every T, the command held (ZOH) and applied d periods after its sample. The spectral radius
 of the resulting discrete closed loop tells whether each branch of the switch is stable, and a
 bisection over kn finds the largest stable gain.
+
+The other laws, linearised at the cap (the limit or the force loop in charge, static surface):
+- `force_limit`: the reference is the estimated surface plus the depth at F_nmax; the estimate is
+  x - F/k_m with k_m the stiffness of the controller's contact model, so a deviation x moves the
+  reference by x (1 - k_c/k_m): the position loop acts with kp k_c/k_m (kp itself with a right model);
+- `admittance`: the reference moves back by kf_p F + kf_i * integral of F (one integrator state).
+Both keep tau_bar = J^T F as measured (a stale one with the delay), as the law does at the cap.
 """
 
 from __future__ import annotations
@@ -23,7 +30,7 @@ from scipy.linalg import expm
 
 from hil_core.arm import inverse_kinematics, normal_effective_mass
 from hil_core.config import Config
-from plant_emulator.contact import ContactParams
+from hil_core.contact import ContactParams
 
 
 def discrete_loop(m: float, k_c: float, kp: float, kv: float, kn: float, T: float, delay: int) -> np.ndarray:
@@ -48,6 +55,38 @@ def discrete_loop(m: float, k_c: float, kp: float, kv: float, kn: float, T: floa
     for i in range(3, n):
         Acl[i, i - 1] = 1.0
     return Acl
+
+
+def shifted_reference_loop(m: float, k_c: float, kp: float, kv: float, T: float, delay: int, *,
+                           ref_gain: float = 0.0, kf_p: float = 0.0, kf_i: float = 0.0) -> np.ndarray:
+    """Closed loop of eq. 9 + 10 tracking a reference that moves with the normal deviation x:
+    x_ref = ref_gain x - kf_p k_c x - I, I_{k+1} = I_k + kf_i k_c x_k T. State [x, v, I, u_{k-1}..u_{k-d}]."""
+    A = np.array([[0.0, 1.0], [-k_c / m, 0.0]])
+    Maug = np.zeros((3, 3))
+    Maug[:2, :2] = A
+    Maug[:2, 2] = [0.0, 1.0 / m]
+    E = expm(Maug * T)
+    Ad, Bd = E[:2, :2], E[:2, 2]
+    # u = m (kp (x_ref - x) - kv v) + k_c x
+    Kx = m * kp * (ref_gain - kf_p * k_c - 1.0) + k_c
+    Kv = -m * kv
+    KI = -m * kp
+    n = 3 + delay
+    M = np.zeros((n, n))
+    row_u = np.array([Kx, Kv, KI])
+    if delay == 0:
+        M[:2, :3] = np.column_stack([Ad, np.zeros(2)]) + np.outer(Bd, row_u)
+    else:
+        M[:2, :2] = Ad
+        M[:2, n - 1] = Bd
+        M[3, :3] = row_u
+        for i in range(4, n):
+            M[i, i - 1] = 1.0
+    M[2, 0] = kf_i * k_c * T
+    M[2, 2] = 1.0
+    if kf_i == 0.0:  # no integrator: drop its (decoupled, marginal) state
+        M = np.delete(np.delete(M, 2, axis=0), 2, axis=1)
+    return M
 
 
 def spectral_radius(M: np.ndarray) -> float:
@@ -106,6 +145,34 @@ def analyze(cfg: Config) -> dict:
             b[kn_label]["stable"] = b[kn_label]["spectral_radius"] < 1.0
         b["largest_stable_kn"] = largest_stable_kn(m_n, k_c, c.kp, c.kv, T, d) if k_c > 0 else None
         out["branches"][label] = b
+    out["law"] = c.law
+    k_cap = contact.stiffness_N_per_m(depth_cap_mm)
+    if c.law == "force_limit":
+        model = ContactParams.from_config(cfg.contact_model(), cfg.workpiece.feed_speed_mps)
+        k_m = model.stiffness_N_per_m(model.depth_for_force(c.F_nmax_N))
+
+        def rho(ratio):
+            return spectral_radius(shifted_reference_loop(m_n, k_cap, c.kp, c.kv, T, d, ref_gain=1.0 - ratio))
+
+        ratio = k_cap / k_m
+        lo, hi = ratio, 1e3  # the largest k_c/k_m still stable, from the configured model up
+        if rho(lo) < 1.0:
+            for _ in range(60):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if rho(mid) < 1.0 else (lo, mid)
+        out["limit_loop"] = {
+            "law": "force_limit", "contact_stiffness_N_per_m": k_cap, "model_stiffness_N_per_m": k_m,
+            "effective_kp": c.kp * ratio, "spectral_radius": rho(ratio), "stable": rho(ratio) < 1.0,
+            "stiffness_ratio": ratio, "largest_stable_stiffness_ratio": lo if rho(ratio) < 1.0 else None,
+        }
+    elif c.law == "admittance":
+        a = c.admittance
+        r = spectral_radius(shifted_reference_loop(m_n, k_cap, c.kp, c.kv, T, d, ref_gain=0.0,
+                                                   kf_p=a.kp_m_per_N, kf_i=a.ki_m_per_Ns))
+        out["limit_loop"] = {
+            "law": "admittance", "contact_stiffness_N_per_m": k_cap, "force_loop_crossover_rad_s":
+            a.ki_m_per_Ns * k_cap, "spectral_radius": r, "stable": r < 1.0,
+        }
     return out
 
 
@@ -127,4 +194,21 @@ def format_report(a: dict) -> str:
             )
         if b["largest_stable_kn"] is not None:
             lines.append(f"  largest stable kn at this rate and delay: {b['largest_stable_kn']:.4g}")
+    lines.append(f"control.law: {a.get('law', 'paper')}" + (" (the kn branches above are the paper's)"
+                                                              if a.get("law", "paper") == "paper" else ""))
+    ll = a.get("limit_loop")
+    if ll is not None:
+        st = "stable" if ll["stable"] else "UNSTABLE"
+        if ll["law"] == "force_limit":
+            lines.append(
+                f"  at the cap: k_c = {ll['contact_stiffness_N_per_m']:.4g} N/m, the controller's model "
+                f"{ll['model_stiffness_N_per_m']:.4g} N/m (ratio {ll['stiffness_ratio']:.3g}): position loop "
+                f"with kp {ll['effective_kp']:.4g}, spectral radius {ll['spectral_radius']:.4f} -> {st}")
+            if ll["largest_stable_stiffness_ratio"] is not None:
+                lines.append(f"  stable while the true contact is at most {ll['largest_stable_stiffness_ratio']:.3g}x "
+                             "as stiff as the model")
+        else:
+            lines.append(
+                f"  at the cap: k_c = {ll['contact_stiffness_N_per_m']:.4g} N/m, force loop crossover "
+                f"{ll['force_loop_crossover_rad_s']:.4g} rad/s, spectral radius {ll['spectral_radius']:.4f} -> {st}")
     return "\n".join(lines)

@@ -1,4 +1,4 @@
-"""`grind` command line: sim, analyze, plant, controller, up, can-budget.
+"""`grind` command line: sim, sweep, analyze, plant, controller, up, can-budget.
 
 Exit codes: 0 ok, 2 bad config or usage, 3 run stopped by a fault or instability (see metrics.json
 `status`), 4 the peer process was lost, 130 interrupted.
@@ -54,7 +54,7 @@ def summary_table(m: dict) -> str:
         rows.append((f"pass {i + 1}", ""))
         for k in ("fn_nominal_N", "fn_max_N", "fn_feature_median_N", "fn_feature_min_N", "fn_feature_std_N",
                   "feature_height_mm", "feature_removed_mm", "feature_remaining_mm", "kn_active_fraction",
-                  "position_error_max_mm"):
+                  "position_error_max_mm", "fn_overshoot_pct", "gouge_max_mm", "contact_loss_ms"):
             v = p.get(k)
             rows.append((f"  {k}", "-" if v is None else f"{v:.4g}"))
     for k in ("control_period_s", "sim_time_s", "wall_time_s", "realtime_factor"):
@@ -116,6 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(sp)
     sp.add_argument("--json", action="store_true")
     sp.set_defaults(func=cmd_can_budget)
+    from grind import sweep
+
+    sweep.register(sub, _add_config_args)
     _register_optional(sub)
     return ap
 

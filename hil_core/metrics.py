@@ -25,7 +25,7 @@ RECORD_FIELDS = ("t", "pass_index", "s_mm", "Fn", "Fn_peak", "kn", "error_normal
 SETTLE_S = 0.05  # initial transient excluded from the nominal force
 CONTACT_N = 1.0  # Fn at or below this counts as no contact (contact_loss_ms; measured Fn is noisy live)
 REMOVED_MM = 1e-4  # a profile sample counts as cut when it lost more than this (gouge_max_mm)
-ABOVE_PATH_MM = 0.01  # contact_loss_ms: material standing this far above the desired path must be touched
+ABOVE_PATH_MM = 0.02  # contact_loss_ms: material standing this far above the desired path must be touched
 
 
 def desired_height_mm(cfg: Config) -> float:

@@ -1,0 +1,35 @@
+# Case 3 (the 1 mm lump) at the daemon's rate with the force-limiting law: Fn <= F_nmax by construction.
+# control.law: force_limit keeps position control along the path (eqs. 9-10, the paper's kp and kv) and
+# bounds the normal reference by the surface estimated from the measured force (inverse of the contact
+# model) plus the depth at F_nmax, predicted across the one cycle of command delay (README, "Control laws
+# at daemon rates"). Two passes: the first cuts the ~0.49 mm the cap allows, the second most of the rest.
+# Everything else is paper_case3_lump_1mm.yaml:
+#   - lump: 10 mm wide at the base with 3 mm raised-cosine flanks, centred 15 mm into a 30 mm scan;
+#     the part moves past the tool at v_w = 20 mm/s (1.8 s per pass with the 3 mm leads)
+#   - arm: uniform rods, gravity in the arm's plane (-y); control at 1 kHz with one cycle of command
+#     delay and 20 kHz physics (the rates of the live HIL rig)
+scenario:
+  name: case3_1khz_force_limit
+  passes: 2
+workpiece:
+  surface: {point_m: [0.6, 0.0], normal: [1.0, 0.0]}   # the paper's vertical surface X_w = 0.6 m
+  length_mm: 30.0
+  feed: workpiece
+  feed_speed_mps: 0.02
+  features:
+    - {kind: lump, center_mm: 15.0, height_mm: 1.0, width_mm: 10.0, edge_mm: 3.0}
+control:
+  law: force_limit
+  period_s: 0.001
+  kp: 10000.0
+  kv: 100.0
+  F_nmax_N: 150.0
+  desired: {x_m: 0.600145, y_m: 0.1, elbow: 1}
+  force_limit:
+    blend_mm: 0.02            # smooth minimum of path and limit over 20 um
+    horizon_extra_cycles: 1.0 # predict an advancing surface delay + 1 periods ahead
+    surface_velocity_hz: 100.0
+  contact_model: {}           # the controller believes the plant's own grinding model
+plant:
+  physics_rate_hz: 20000
+  command_delay_cycles: 1
