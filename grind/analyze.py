@@ -16,7 +16,8 @@ bisection over kn finds the largest stable gain.
 The other laws, linearised at the cap (the limit or the force loop in charge, static surface):
 - `force_limit`: the reference is the estimated surface plus the depth at F_nmax; the estimate is
   x - F/k_m with k_m the stiffness of the controller's contact model, so a deviation x moves the
-  reference by x (1 - k_c/k_m): the position loop acts with kp k_c/k_m (kp itself with a right model);
+  reference by x (1 - k_c/k_m) and its velocity by v (1 - k_c/k_m): the position loop acts with kp and
+  kv times k_c/k_m (kp and kv themselves with a right model; the one-sided prediction is left out);
 - `admittance`: the reference moves back by kf_p F + kf_i * integral of F (one integrator state).
 Both keep tau_bar = J^T F as measured (a stale one with the delay), as the law does at the cap.
 """
@@ -58,9 +59,11 @@ def discrete_loop(m: float, k_c: float, kp: float, kv: float, kn: float, T: floa
 
 
 def shifted_reference_loop(m: float, k_c: float, kp: float, kv: float, T: float, delay: int, *,
-                           ref_gain: float = 0.0, kf_p: float = 0.0, kf_i: float = 0.0) -> np.ndarray:
+                           ref_gain: float = 0.0, kf_p: float = 0.0, kf_i: float = 0.0,
+                           vel_ref_gain: float = 0.0) -> np.ndarray:
     """Closed loop of eq. 9 + 10 tracking a reference that moves with the normal deviation x:
-    x_ref = ref_gain x - kf_p k_c x - I, I_{k+1} = I_k + kf_i k_c x_k T. State [x, v, I, u_{k-1}..u_{k-d}]."""
+    x_ref = ref_gain x - kf_p k_c x - I, v_ref = vel_ref_gain v, I_{k+1} = I_k + kf_i k_c x_k T.
+    State [x, v, I, u_{k-1}..u_{k-d}]."""
     A = np.array([[0.0, 1.0], [-k_c / m, 0.0]])
     Maug = np.zeros((3, 3))
     Maug[:2, :2] = A
@@ -69,7 +72,7 @@ def shifted_reference_loop(m: float, k_c: float, kp: float, kv: float, T: float,
     Ad, Bd = E[:2, :2], E[:2, 2]
     # u = m (kp (x_ref - x) - kv v) + k_c x
     Kx = m * kp * (ref_gain - kf_p * k_c - 1.0) + k_c
-    Kv = -m * kv
+    Kv = -m * kv * (1.0 - vel_ref_gain)
     KI = -m * kp
     n = 3 + delay
     M = np.zeros((n, n))
@@ -151,8 +154,9 @@ def analyze(cfg: Config) -> dict:
         model = ContactParams.from_config(cfg.contact_model(), cfg.workpiece.feed_speed_mps)
         k_m = model.stiffness_N_per_m(model.depth_for_force(c.F_nmax_N))
 
-        def rho(ratio):
-            return spectral_radius(shifted_reference_loop(m_n, k_cap, c.kp, c.kv, T, d, ref_gain=1.0 - ratio))
+        def rho(ratio):  # the estimated surface's velocity is fed forward too: both gains scale with the ratio
+            return spectral_radius(shifted_reference_loop(m_n, k_cap, c.kp, c.kv, T, d, ref_gain=1.0 - ratio,
+                                                          vel_ref_gain=1.0 - ratio))
 
         ratio = k_cap / k_m
         lo, hi = ratio, 1e3  # the largest k_c/k_m still stable, from the configured model up
@@ -162,7 +166,7 @@ def analyze(cfg: Config) -> dict:
                 lo, hi = (mid, hi) if rho(mid) < 1.0 else (lo, mid)
         out["limit_loop"] = {
             "law": "force_limit", "contact_stiffness_N_per_m": k_cap, "model_stiffness_N_per_m": k_m,
-            "effective_kp": c.kp * ratio, "spectral_radius": rho(ratio), "stable": rho(ratio) < 1.0,
+            "effective_kp": c.kp * ratio, "effective_kv": c.kv * ratio, "spectral_radius": rho(ratio), "stable": rho(ratio) < 1.0,
             "stiffness_ratio": ratio, "largest_stable_stiffness_ratio": lo if rho(ratio) < 1.0 else None,
         }
     elif c.law == "admittance":
@@ -203,7 +207,7 @@ def format_report(a: dict) -> str:
             lines.append(
                 f"  at the cap: k_c = {ll['contact_stiffness_N_per_m']:.4g} N/m, the controller's model "
                 f"{ll['model_stiffness_N_per_m']:.4g} N/m (ratio {ll['stiffness_ratio']:.3g}): position loop "
-                f"with kp {ll['effective_kp']:.4g}, spectral radius {ll['spectral_radius']:.4f} -> {st}")
+                f"with kp {ll['effective_kp']:.4g}, kv {ll['effective_kv']:.4g}, spectral radius {ll['spectral_radius']:.4f} -> {st}")
             if ll["largest_stable_stiffness_ratio"] is not None:
                 lines.append(f"  stable while the true contact is at most {ll['largest_stable_stiffness_ratio']:.3g}x "
                              "as stiff as the model")
