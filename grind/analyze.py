@@ -166,7 +166,8 @@ def analyze(cfg: Config) -> dict:
                 lo, hi = (mid, hi) if rho(mid) < 1.0 else (lo, mid)
         out["limit_loop"] = {
             "law": "force_limit", "contact_stiffness_N_per_m": k_cap, "model_stiffness_N_per_m": k_m,
-            "effective_kp": c.kp * ratio, "effective_kv": c.kv * ratio, "spectral_radius": rho(ratio), "stable": rho(ratio) < 1.0,
+            "effective_kp": c.kp * ratio, "effective_kv": c.kv * ratio, "spectral_radius": rho(ratio),
+            "stable": rho(ratio) < 1.0,
             "stiffness_ratio": ratio, "largest_stable_stiffness_ratio": lo if rho(ratio) < 1.0 else None,
         }
     elif c.law == "admittance":
@@ -207,7 +208,8 @@ def format_report(a: dict) -> str:
             lines.append(
                 f"  at the cap: k_c = {ll['contact_stiffness_N_per_m']:.4g} N/m, the controller's model "
                 f"{ll['model_stiffness_N_per_m']:.4g} N/m (ratio {ll['stiffness_ratio']:.3g}): position loop "
-                f"with kp {ll['effective_kp']:.4g}, kv {ll['effective_kv']:.4g}, spectral radius {ll['spectral_radius']:.4f} -> {st}")
+                f"with kp {ll['effective_kp']:.4g}, kv {ll['effective_kv']:.4g}, spectral radius "
+                f"{ll['spectral_radius']:.4f} -> {st}")
             if ll["largest_stable_stiffness_ratio"] is not None:
                 lines.append(f"  stable while the true contact is at most {ll['largest_stable_stiffness_ratio']:.3g}x "
                              "as stiff as the model")

@@ -84,7 +84,7 @@ def plot_lump(series, out: Path) -> None:
 
     out.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(2, 1, figsize=(9, 7.5), constrained_layout=True, sharex=True)
-    for law, (s, fn, s_grid, initial, after) in zip(LAWS, series, strict=True):
+    for law, (s, fn, s_grid, _initial, after) in zip(LAWS, series, strict=True):
         ax[0].plot(s, fn, lw=0.9, label=law)
         h = np.array(after, dtype=float)
         h[h <= AIR_MM + 1.0] = np.nan
