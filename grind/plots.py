@@ -21,11 +21,13 @@ def plot_run(cfg: Config, rec: dict, s_grid, initial, profiles, path) -> None:
         ax[0].plot(t, rec["Fn_measured"], lw=0.6, alpha=0.6, label="Fn measured")
     ax[0].axhline(cfg.control.F_nmax_N, color="r", ls="--", lw=1, label=f"F_nmax = {cfg.control.F_nmax_N:g} N")
     ax[0].set_ylabel("normal force Fn [N]")
+    law = cfg.control.law
     ax[0].set_title(f"{cfg.scenario.name}: control {1 / cfg.control.period_s:g} Hz, "
-                    f"delay {cfg.plant.command_delay_cycles} cycle(s), kn = {cfg.control.kn:g}")
+                    f"delay {cfg.plant.command_delay_cycles} cycle(s), law {law}"
+                    + (f", kn = {cfg.control.kn:g}" if law == "paper" else ""))
     ax[0].legend(loc="upper right", fontsize=8)
     ax[1].step(t, rec["kn"], where="post", lw=0.8)
-    ax[1].set_ylabel("kn")
+    ax[1].set_ylabel("kn" if law == "paper" else "force side in charge (0..1)")
     ax[2].plot(t, rec["error_normal_m"] * 1e3, lw=0.8)
     ax[2].set_ylabel("normal position error [mm]")
     ax[2].set_xlabel("time [s]")
