@@ -313,6 +313,7 @@ class ForceLimitLaw(_ShiftedReferenceLaw):
         self.depth_cap_m = model.depth_for_force(max(F_nmax - margin_N, 0.0)) * 1e-3
         self.zs = None  # estimated normal position of the uncut surface under the tool, m (None: no contact)
         self.vs = 0.0  # its velocity, filtered, m/s (< 0: the surface advances towards the tool)
+        self._t_prev = None  # time of the last state: a live run may skip states, the estimate must not care
         self._prev_vref = None
 
     def _shift(self, s, dt, z, vz, zd, vzd, Fn):
@@ -320,10 +321,12 @@ class ForceLimitLaw(_ShiftedReferenceLaw):
             S_m = self.model.depth_for_force(Fn) * 1e-3
             zs = z - S_m
             if self.zs is not None:
-                self.vs += self.alpha_v * ((zs - self.zs) / dt - self.vs)
+                gap = s.t - self._t_prev if self._t_prev is not None and s.t > self._t_prev else dt
+                self.vs += self.alpha_v * ((zs - self.zs) / gap - self.vs)
             self.zs = zs
         else:
             self.zs, self.vs, S_m = None, 0.0, 0.0
+        self._t_prev = s.t
         if self.zs is None:
             z_ref, w, v_lim = zd, 0.0, 0.0
         else:

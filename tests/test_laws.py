@@ -184,3 +184,19 @@ def test_sweep_runs_a_grid_in_parallel_and_writes_csv_and_png(tmp_path, capsys):
     assert (tmp_path / "sweep.png").stat().st_size > 10_000
     assert "4/4" in capsys.readouterr().err
     assert main(["sweep", str(CONFIGS / LUMP), "--vary", "control.kx=1,2", "--out", str(tmp_path)]) == 2
+
+
+def test_smooth_min_is_the_min_outside_its_band_and_smooth_inside():
+    from controller.law import _smooth_min
+
+    assert _smooth_min(1.0, 2.0, 0.1) == (1.0, 0.0) and _smooth_min(2.0, 1.0, 0.1) == (1.0, 1.0)
+    v, w = _smooth_min(1.0, 1.0, 0.1)
+    assert v == pytest.approx(1.0 - 0.025) and w == 0.5
+    assert _smooth_min(1.0, 1.0999, 0.1)[0] == pytest.approx(1.0, abs=1e-7)  # C0 at the band's edge
+    assert _smooth_min(1.0, 1.05, 0.0) == (1.0, 0.0)  # width 0: a hard min
+
+
+def test_analyze_cli_prints_the_configured_laws_loop(capsys):
+    assert main(["analyze", str(CONFIGS / "case3_1khz_force_limit.yaml")]) == 0
+    out = capsys.readouterr().out
+    assert "control.law: force_limit" in out and "at the cap" in out and "-> stable" in out
