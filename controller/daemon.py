@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.law import HybridForceLaw, RobotState
+from controller.law import RobotState, make_law
 from hil_core.config import Config, ConfigError, resolved_dict
 from hil_core.flight_recorder import FlightRecorder
 from hil_core.live import open_transport, spin_us_for
@@ -103,7 +103,7 @@ class ControllerDaemon(Node):
 
     def __init__(self, cfg: Config, out_dir: Path, telemetry=None, notifier: SdNotifier | None = None):
         super().__init__(cfg, out_dir, telemetry, notifier)
-        self.law = HybridForceLaw.from_config(cfg)
+        self.law = make_law(cfg)
         self.arm = cfg.nominal_arm().params()
         self.timeline = Timeline.from_config(cfg)
         self.max_age_ns = int(cfg.safety.max_state_age_s * 1e9)
