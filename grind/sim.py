@@ -11,7 +11,6 @@ import json
 import math
 import sys
 import time
-from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +18,7 @@ import numpy as np
 from controller.law import RobotState, make_law
 from hil_core.config import Config, resolved_dict
 from hil_core.metrics import run_metrics
+from plant_emulator.drive import CommandMailbox
 from plant_emulator.plant import PlantData, PlantModel, measure_force, step, tool_height_mm, tool_position
 
 COLUMNS = (
@@ -47,7 +47,7 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
     profiles = []
     pass_start_profile = data.workpiece.profile("before")
     status = "ok"
-    pending: deque = deque()
+    mailbox = CommandMailbox(delay)
     wall0 = time.perf_counter()
     last_report = wall0
     k_pass = 0
@@ -60,12 +60,10 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
         fx, fy = measure_force(model, data)
         state = RobotState(data.t, data.q1, data.q2, data.qd1, data.qd2, fx, fy)
         out = law(state, Ts)
-        if delay == 0:
-            tau = (out.tau1, out.tau2)
-        else:
-            pending.append((out.tau1, out.tau2))
-            # before the first command has come through, the drive holds the first one computed
-            tau = pending.popleft() if len(pending) > delay else pending[0]
+        # the live plant's delay line: cycle k applies the answer to state k - delay; before that one is
+        # due, the drive holds the first command computed
+        mailbox.post(k, (out.tau1, out.tau2), k)
+        tau = mailbox.choose(k)[0]
         x, y = tool_position(model, data)
         t_sample = data.t
         fn_sample, ft_sample = data.Fn, data.Ft

@@ -57,6 +57,7 @@ from hil_core.scheduler import FixedRateTimer
 from hil_core.sdnotify import SdNotifier
 from hil_core.telemetry import GIL_SWITCH_INTERVAL_S, telemetry_report
 from hil_core.timing import DeadlineMonitor
+from plant_emulator.drive import CommandMailbox, KnSwitchLatency, MissPolicy, Post
 from plant_emulator.plant import PlantData, PlantModel, measure_force, step, tool_height_mm, tool_position
 from protocol.messages import (
     CMD_FINAL,
@@ -193,13 +194,11 @@ class PlantDaemon(Node):
         self.seq = 0  # JointState seq (also counts priming re-sends)
         self.cycle_seq_base = 0  # state seq of cycle k (k >= 1) = base + k
         self.prime_seq = -1  # seq of the sample-0 state the controller answered
-        self.answers: dict[int, TorqueCommand] = {}  # cycle -> command answering that cycle's state
-        self.newest: TorqueCommand | None = None  # controller clock: newest unapplied command
+        self.mailbox = CommandMailbox(self.delay, self.clock_mode)  # which command drives cycle k
+        self.misses = MissPolicy()
         self.fresh_rtt_us: float | None = None  # controller clock: a new command arrived this cycle
         self.waiting_cycle = -1  # cycle whose answer the plant is waiting for
         self.last_closed_cycle = -1  # an answer arriving after its cycle closed is late, not a hit
-        self.last_applied_cycle = -1  # dedupe: a cycle's command is applied once
-        self.last_chosen_cycle = -1  # torque of this cycle is chosen: answers due by then are late
         self.last_cmd_rx_cycle = 0  # watchdog: cycle in which the last valid command arrived
         self.last_peer_rx_ns = 0  # any valid message from the controller
         self.final_received: TorqueCommand | None = None
@@ -207,7 +206,6 @@ class PlantDaemon(Node):
         self.got_answer = bytearray(256)  # ring: answer of cycle k arrived before its cycle closed
         self.rtt_us = np.full(256, np.nan)
         self.tau = (0.0, 0.0)
-        self.miss_run = 0
         self.hold: JointHold | None = None
         self.fault: str | None = None
         self.fault_t = 0.0
@@ -220,11 +218,8 @@ class PlantDaemon(Node):
                        "late_commands": 0, "duplicate_answers": 0, "future_state_seq": 0,
                        "ignored_after_fault": 0, "overrun_ticks": 0}
         # kn switch latency (plant side): true Fn crosses F_nmax -> a CMD_KN_ACTIVE command is applied
-        self.kn_above = False
-        self.kn_event: tuple[int, int] | None = None  # (cycle, send time ns of that sample)
-        self.kn_lat_us: list[float] = []
-        self.kn_lat_cycles: list[int] = []
-        self.kn_unanswered = 0
+        self.kn = KnSwitchLatency(self.F_nmax, cfg.control.hysteresis_N, KN_EVENT_TIMEOUT_S / self.Ts,
+                                  self.kn_budget_us)
         self.profiles: list[tuple[np.ndarray, np.ndarray]] = []
 
     # ---- messages -----------------------------------------------------------------------------
@@ -249,19 +244,16 @@ class PlantDaemon(Node):
             self.final_received = msg
         cycle = self._cycle_of(msg.state_seq)
         if cycle is None:
-            self.counts["late_commands"] += 1  # answers a priming state or something older
+            self.counts[Post.UNKNOWN.value] += 1  # answers a priming state or something older
             return
-        if cycle > self.k:
-            self.counts["future_state_seq"] += 1  # answers a state never sent: not ours to apply
-            return
-        if cycle <= self.last_applied_cycle or cycle in self.answers:
-            self.counts["duplicate_answers"] += 1
+        posted = self.mailbox.post(cycle, msg, self.k)
+        if posted is Post.FUTURE or posted is Post.DUPLICATE:
+            self.counts[posted.value] += 1
             return
         i = cycle & 255
         if self.clock_mode == "controller":
             # a cycle is served when any new command arrived during it (the newest is applied next)
-            if self.newest is None or msg.state_seq > self.newest.state_seq:
-                self.newest = msg
+            if posted is Post.ACCEPTED:
                 self.last_cmd_rx_cycle = self.k  # watchdog: fed only by a command that will be applied
                 self.fresh_rtt_us = (rx_ns - int(self.send_ns[i])) * 1e-3 if cycle > self.k - 256 else math.nan
             return
@@ -272,10 +264,9 @@ class PlantDaemon(Node):
             # after its cycle closed: a miss for the monitor, but its round trip still goes into the time
             # series, or the column would hold only the answers faster than a period (censored percentiles)
             self.rows[cycle, RTT_COL] = (rx_ns - int(self.send_ns[i])) * 1e-3
-        if cycle + self.delay <= self.last_chosen_cycle:
+        if posted is Post.LATE:
             self.counts["late_commands"] += 1  # the torque of the cycle it was due in is already chosen
             return
-        self.answers[cycle] = msg
         self.last_cmd_rx_cycle = self.k  # watchdog: fed only by a command that can still be applied
 
     def _drain(self) -> None:
@@ -288,11 +279,11 @@ class PlantDaemon(Node):
 
     def _send_heartbeat(self, status: int, final: bool = False) -> None:
         extra = {"t_s": round(self.data.t, 6), "status": self.fault or self.status,
-                 "kn_switch_events": len(self.kn_lat_us), "final": final}
-        if self.kn_lat_us:
-            extra["kn_switch_max_us"] = round(max(self.kn_lat_us), 1)
+                 "kn_switch_events": len(self.kn.latency_us), "final": final}
+        if self.kn.latency_us:
+            extra["kn_switch_max_us"] = round(max(self.kn.latency_us), 1)
         if final:
-            extra["kn_switch"] = self._kn_summary()
+            extra["kn_switch"] = self.kn.summary()
         self.send_heartbeat(status, extra)
 
     def _send_state(self, flags: int, fx: float, fy: float) -> int:
@@ -346,11 +337,10 @@ class PlantDaemon(Node):
             if type(msg) is TorqueCommand and msg.state_seq in sent:
                 self.prime_seq = msg.state_seq
                 self.cycle_seq_base = self.seq - 1
-                self.answers[0] = msg
+                self.mailbox.post(0, msg, 0)
                 self.send_ns[0] = sent[msg.state_seq]
                 self.got_answer[0] = 1
                 self.rtt_us[0] = (time.monotonic_ns() - sent[msg.state_seq]) * 1e-3
-                self.newest = msg
                 self.fresh_rtt_us = self.rtt_us[0]
                 self.last_peer_rx_ns = time.monotonic_ns()
                 return True
@@ -371,8 +361,7 @@ class PlantDaemon(Node):
         self.peer_gone = peer_gone
         self.hold = JointHold(self.model, self.data, self.cfg.safety.retract_mm * 1e-3,
                               self.cfg.safety.retract_time_s, bandwidth_hz=self.hold_bw_hz)
-        self.answers.clear()
-        self.newest = None
+        self.mailbox.clear()
         log.warning("trip at t=%.4f s: %s", self.data.t, reason)
         self._send_heartbeat(STATUS_FAULT)  # tells the controller why, before the faulted states arrive
 
@@ -381,39 +370,21 @@ class PlantDaemon(Node):
         if self.fault is not None:
             self.counts["safe_reaction"] += 1
             return self.hold.torque(self.data), FLAG_FAULT | FLAG_SAFE_REACTION, 0.0, -1, 0
-        if self.clock_mode == "controller":
-            cmd = self.newest
-            self.newest = None
+        cmd, startup = self.mailbox.choose(k)
+        if startup:
+            # before the first answer is due the drive holds the first command (as the simulator does)
             if cmd is not None:
-                c = self._cycle_of(cmd.state_seq)
-                if c is None or c <= self.last_applied_cycle:
-                    cmd = None
-                else:
-                    self.last_applied_cycle = c
-        else:
-            j = k - self.delay
-            if j < 0:
-                # before the first answer is due the drive holds the first command (as the simulator does)
-                cmd = self.answers.get(0)
-                if cmd is not None:
-                    self.miss_run = 0
-                    self.tau = cmd.tau
-                    return cmd.tau, 0, cmd.kn, -1, cmd.flags
-            else:
-                cmd = self.answers.pop(j, None)
-                if cmd is not None:
-                    self.last_applied_cycle = j
-                for stale in [c for c in self.answers if c < j]:
-                    del self.answers[stale]
+                self.misses.hit()
+                self.tau = cmd.tau
+                return cmd.tau, 0, cmd.kn, -1, cmd.flags
         if cmd is not None:
-            self.miss_run = 0
+            self.misses.hit()
             self.hold = None
             self.tau = cmd.tau
             self.counts["commands_applied"] += 1
             self.last_cmd = cmd
             return cmd.tau, 0, cmd.kn, cmd.state_seq, cmd.flags
-        self.miss_run += 1
-        if self.miss_run == 1:
+        if self.misses.miss() == MissPolicy.HELD_LAST:
             self.counts["held_last"] += 1
             last = self.last_cmd
             return self.tau, FLAG_HELD_LAST, (last.kn if last else 0.0), -1, (last.flags if last else 0)
@@ -446,42 +417,6 @@ class PlantDaemon(Node):
         miss = self.mon.cycle(missed=not got and self.fault is None, **vals)
         self.watchdog.feed(not miss)
         return miss
-
-    def _kn_check(self, k: int, send_ns: int) -> None:
-        Fn = self.data.Fn
-        if not self.kn_above and Fn > self.F_nmax:
-            self.kn_above = True
-            if self.kn_event is None:
-                self.kn_event = (k, send_ns)
-        elif self.kn_above and Fn <= self.F_nmax - self.cfg.control.hysteresis_N:
-            self.kn_above = False
-
-    def _kn_applied(self, k: int, cmd_flags: int, kn: float, t_ns: int) -> None:
-        ev = self.kn_event
-        if ev is None:
-            return
-        if (cmd_flags & CMD_KN_ACTIVE) or kn > 0.0:
-            self.kn_lat_cycles.append(k - ev[0])
-            self.kn_lat_us.append((t_ns - ev[1]) * 1e-3)
-            self.kn_event = None
-        elif (k - ev[0]) * self.Ts > KN_EVENT_TIMEOUT_S:
-            self.kn_unanswered += 1
-            self.kn_event = None
-
-    def _kn_summary(self) -> dict:
-        us = np.array(self.kn_lat_us)
-        cyc = np.array(self.kn_lat_cycles)
-        n = len(us)
-        return {
-            "events": n,
-            "unanswered": self.kn_unanswered,
-            "p50_us": round(float(np.percentile(us, 50)), 1) if n else None,
-            "max_us": round(float(us.max()), 1) if n else None,
-            "p50_cycles": float(np.percentile(cyc, 50)) if n else None,
-            "max_cycles": int(cyc.max()) if n else None,
-            "budget_us": self.kn_budget_us,
-            "over_budget": int((us > self.kn_budget_us).sum()) if n else 0,
-        }
 
     def _loop(self) -> None:
         cfg, model, data = self.cfg, self.model, self.data
@@ -538,7 +473,6 @@ class PlantDaemon(Node):
                 pass_start_profile = wp.profile("before")
                 k_pass = data.pass_index
             tau, flags, kn, cmd_seq, cmd_flags = self._choose_torque(k)
-            self.last_chosen_cycle = k
 
             # sample k: sensor, state out
             if k == 0:
@@ -548,9 +482,9 @@ class PlantDaemon(Node):
                 fx, fy = measure_force(model, data)
                 send_ns = self._send_state(flags, fx, fy)
                 self.send_ns[k & 255] = send_ns
-            self._kn_check(k, send_ns)
+            self.kn.sample(k, data.Fn, send_ns)
             t_apply = time.monotonic_ns()
-            self._kn_applied(k, cmd_flags, kn, t_apply)
+            self.kn.applied(k, bool(cmd_flags & CMD_KN_ACTIVE) or kn > 0.0, t_apply)
             x, y = tool_position(model, data)
             t_s, fn_s, ft_s, s_s, hs_s = data.t, data.Fn, data.Ft, data.s_mm, data.h_surface_mm
             q1, q2, qd1, qd2 = data.q1, data.q2, data.qd1, data.qd2
@@ -610,7 +544,7 @@ class PlantDaemon(Node):
             if plant_clock and self.fault is None:
                 self.waiting_cycle = k
                 deadline = timer.deadline_ns(tick.index + 1) - spin_ns
-                while k not in self.answers and self.final_received is None:
+                while not self.mailbox.has_answer(k) and self.final_received is None:
                     remaining = deadline - time.monotonic_ns()
                     if remaining <= 0:
                         break
@@ -720,7 +654,7 @@ class PlantDaemon(Node):
         m = run_metrics(cfg, rec, wp.s_mm, profiles)
         fn = rec["Fn"]
         timing = self.mon.summary()
-        timing["kn_switch"] = self._kn_summary()
+        timing["kn_switch"] = self.kn.summary()
         timing["overrun_ticks"] = self.counts["overrun_ticks"]
         m.update(
             **self.run_figures(self.n_rows * self.Ts),

@@ -200,6 +200,7 @@ class Transport(ABC):
         faults: FaultConfig | None = None,
         clock: Callable[[], float] = time.monotonic,
         name: str = "",
+        pump_thread: bool = True,
     ):
         self.role = role
         self.filter = InboundFilter(role, filter_config, clock=clock, name=name or role)
@@ -215,7 +216,7 @@ class Transport(ABC):
         self._pump_cv = threading.Condition()
         if faults is not None and faults.enabled:
             self._faults = FaultInjector(faults, clock=clock, corrupt=self._corrupt_item)
-            if faults.needs_timer:
+            if faults.needs_timer and pump_thread:
                 self._pump = threading.Thread(target=self._pump_loop, name=f"{name or role}-faults", daemon=True)
                 self._pump.start()
 
@@ -315,6 +316,17 @@ class Transport(ABC):
             self._queue_cv.notify()
         if overflow:
             self.filter.reject("overflow", "inbound queue full, oldest dropped")
+
+    def pump_due(self) -> int:
+        """Write the delayed / held items whose time has come (what the pump thread does, for a transport
+        made with pump_thread=False and driven by an injected clock). Returns how many were written."""
+        if self._faults is None:
+            return 0
+        with self._pump_cv:
+            due = self._faults.due()
+        for it in due:
+            self._write(it)
+        return len(due)
 
     # ---- fault pump: writes delayed / held items when they fall due -------------------------------
     def _pump_loop(self) -> None:

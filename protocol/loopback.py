@@ -1,0 +1,56 @@
+"""An in-process transport pair: the same Transport API, codec, InboundFilter and fault injection as the
+Zenoh and CAN backends, with no threads and no sockets (ros2_control's mock hardware, for our wire).
+
+    plant, controller = loopback_pair(clock=fake_clock)
+    controller.send(cmd)          # encoded, through the sender's FaultInjector, decoded + filtered
+    plant.recv(0.0)               # at the receiver, queued in arrival order
+    plant.pump_due()              # delayed / reordered items whose (injected) time has come
+
+Delivery is synchronous: a send() that is not delayed by a fault is in the peer's queue when it
+returns, so a test drives both sides cycle by cycle, deterministically.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+from protocol import codec
+from protocol.faults import FaultConfig
+from protocol.transport import InboundFilterConfig, Message, Role, Transport
+
+
+class LoopbackTransport(Transport):
+    def __init__(self, role: Role, filter_config: InboundFilterConfig | None = None,
+                 faults: FaultConfig | None = None, clock: Callable[[], float] = time.monotonic, name: str = ""):
+        super().__init__(role, filter_config, faults, clock=clock, name=name or f"loopback-{role}",
+                         pump_thread=False)
+        self.peer: LoopbackTransport | None = None
+
+    def _encode(self, msg: Message) -> bytes:
+        return codec.encode(msg)
+
+    def _decode(self, item: bytes) -> Message:
+        return codec.decode(item)
+
+    def _write(self, item: bytes) -> None:
+        peer = self.peer
+        if peer is not None and not peer._closed:
+            peer._deliver(item)
+
+    def _close_backend(self) -> None:
+        self.peer = None
+
+    def wait_for_peer(self, timeout_s: float | None = None) -> bool:
+        return self.peer is not None
+
+
+def loopback_pair(*, plant_filter: InboundFilterConfig | None = None,
+                  controller_filter: InboundFilterConfig | None = None, plant_faults: FaultConfig | None = None,
+                  controller_faults: FaultConfig | None = None,
+                  clock: Callable[[], float] = time.monotonic) -> tuple[LoopbackTransport, LoopbackTransport]:
+    """(plant end, controller end), joined. Faults apply on the named side's sends."""
+    plant = LoopbackTransport("plant", plant_filter, plant_faults, clock)
+    controller = LoopbackTransport("controller", controller_filter, controller_faults, clock)
+    plant.peer, controller.peer = controller, plant
+    return plant, controller
