@@ -20,7 +20,7 @@ from hil_core.telemetry import TelemetryConfig
 from hil_core.timing import TimingConfig
 from protocol.faults import FaultConfig
 from protocol.transport import InboundFilterConfig
-from protocol.zenoh_transport import ZenohConfig
+from protocol.zenoh_config import ZenohConfig
 
 
 class ConfigError(Exception):

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 
-from hdrh.histogram import HdrHistogram
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 HIST_LOWEST_US = 1
@@ -72,6 +71,8 @@ class _Quantity:
                  "_mask", "_unit_mag", "_bucket_offset", "_half_mag", "_half_count")
 
     def __init__(self, budget_us: float | None):
+        from hdrh.histogram import HdrHistogram  # here: the config schema needs no hdrh
+
         h = self.hist = HdrHistogram(HIST_LOWEST_US, HIST_HIGHEST_US, HIST_SIGNIFICANT_DIGITS)
         self.counts = h.counts
         self._mask = h.sub_bucket_mask
@@ -110,7 +111,7 @@ class _Quantity:
         iv = int(v + 0.5) if v > 0.0 else 0
         return iv if iv <= HIST_HIGHEST_US else HIST_HIGHEST_US
 
-    def sync(self) -> HdrHistogram:
+    def sync(self):
         h = self.hist
         h.total_count = self.n
         if self.n:

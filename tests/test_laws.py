@@ -154,8 +154,9 @@ def test_contact_model_is_a_partial_override_of_the_plants():
     assert main(["sim", str(CONFIGS / LUMP), "--set", "control.contact_model.width=5", "--quiet"]) == 2
 
 
-def test_importing_the_law_does_not_import_transports_or_telemetry():
-    code = ("import sys, controller.law; bad = [m for m in ('zenoh', 'hdrh', 'rerun') if m in sys.modules]; "
+@pytest.mark.parametrize("module", ["controller.law", "hil_core.config", "plant_emulator.drive"])
+def test_importing_the_core_does_not_import_transports_or_telemetry(module):
+    code = (f"import sys, {module}; bad = [m for m in ('zenoh', 'hdrh', 'rerun') if m in sys.modules]; "
             "print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
