@@ -161,8 +161,9 @@ class ControllerDaemon(Node):
             self.plant_status_text = str(extra["status"])
         if extra.get("final"):
             self.plant_final = extra
-        elif self.done and self.plant_final is None and hb.status == STATUS_STOPPING:
-            # CAN carries no heartbeat extras: the plant's STOPPING after the end is its final one
+        elif (self.done and self.plant_final is None and hb.status == STATUS_STOPPING
+              and not self.transport.carries_heartbeat_extras):
+            # a wire without heartbeat extras (classic CAN): the plant's STOPPING after the end is its final one
             self.plant_final = {}
         if hb.status == STATUS_STOPPING and not self.done and self.safe_stop is None:
             self.end(StopKind.PEER_LOST, f"the plant is stopping ({self.plant_status_text or 'no reason given'})")

@@ -25,19 +25,29 @@ def zenoh_config_for(role: str, zc):
     return zc.model_copy(update={"listen_endpoints": [], "connect_endpoints": list(connect)})
 
 
+def _open_zenoh(cfg: Config, role: str, inbound, faults):
+    from protocol.zenoh_transport import ZenohTransport
+
+    return ZenohTransport(role, zenoh_config_for(role, cfg.transport.zenoh), inbound, faults, name=role)
+
+
+def _open_can(cfg: Config, role: str, inbound, faults):
+    from protocol.can_transport import CanTransport
+
+    return CanTransport(role, can_config(cfg), inbound, faults, name=role)
+
+
+# transport.kind -> opener(cfg, role, inbound filter config, faults or None), as python-can's backend table;
+# each backend is imported only when chosen
+TRANSPORTS = {"zenoh": _open_zenoh, "can": _open_can}
+
+
 def open_transport(cfg: Config, role: str):
     """This side's end of the configured transport; inbound messages are accepted only from the paired peer."""
     t = cfg.transport
     peer = t.inbound.peer_sender_id or (t.controller_sender_id if role == "plant" else t.plant_sender_id)
     inbound = t.inbound.model_copy(update={"peer_sender_id": peer})
-    faults = t.faults if t.faults.enabled else None
-    if t.kind == "zenoh":
-        from protocol.zenoh_transport import ZenohTransport
-
-        return ZenohTransport(role, zenoh_config_for(role, t.zenoh), inbound, faults, name=role)
-    from protocol.can_transport import CanTransport
-
-    return CanTransport(role, can_config(cfg), inbound, faults, name=role)
+    return TRANSPORTS[t.kind](cfg, role, inbound, t.faults if t.faults.enabled else None)
 
 
 def can_config(cfg: Config):
@@ -97,21 +107,3 @@ def io_threads_fifo(rt) -> str:
     except (OSError, AttributeError) as e:
         return f"io threads SCHED_OTHER ({e})"
     return f"io threads FIFO {prio}"
-
-
-def can_metrics(transport) -> dict | None:
-    """The CAN-only part of a metrics file's transport section (None for other transports): frame
-    counts, the codec's loss / resync counters, and whether the state's send time travels on the wire
-    (classic frames have no room for it: the receiver stamps its own receive time, so a classic run's
-    state_age_us and state_to_command_us start at the state's receipt; the plant's rtt_us is exact)."""
-    codec = getattr(transport, "codec", None)
-    if codec is None or not hasattr(transport, "frames_received"):
-        return None
-    return {
-        "interface": transport.config.interface,
-        "layout": codec.layout,
-        "frames_received": transport.frames_received,
-        "own_frames_dropped": transport.own_frames_dropped,
-        "codec": dict(codec.stats),
-        "state_send_time": "carried" if codec.is_fd else "receipt",
-    }

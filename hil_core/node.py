@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from hil_core.config import Config
-from hil_core.live import MLOCK_NOTE, can_metrics, io_threads_fifo, rt_config, transport_description
+from hil_core.live import MLOCK_NOTE, io_threads_fifo, rt_config, transport_description
 from hil_core.rt import RtError, RtReport, apply_rt
 from hil_core.sdnotify import SdNotifier, Watchdog, watchdog_period_s
 from hil_core.timing import DeadlineMonitor
@@ -231,7 +231,7 @@ class Node:
             "received": t.received if t else 0,
             "rejects": dict(t.rejects) if t else {},
             "faults": t.fault_stats if t else None,
-            "can": can_metrics(t),
+            "can": t.backend_metrics() if t else None,
         }
 
     def run_figures(self, sim_time_s: float) -> dict:

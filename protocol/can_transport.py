@@ -210,6 +210,23 @@ class CanTransport(Transport):
     def codec_stats(self) -> dict[str, int]:
         return dict(self.codec.stats)
 
+    @property
+    def carries_heartbeat_extras(self) -> bool:
+        return False  # the heartbeat frames carry the fixed fields only
+
+    def backend_metrics(self) -> dict:
+        """Frame counts, the codec's loss / resync counters, and whether the state's send time travels on
+        the wire (classic frames have no room for it: the receiver stamps its own receive time, so a classic
+        run's state_age_us and state_to_command_us start at the state's receipt; the plant's rtt_us is exact)."""
+        return {
+            "interface": self.config.interface,
+            "layout": self.codec.layout,
+            "frames_received": self.frames_received,
+            "own_frames_dropped": self.own_frames_dropped,
+            "codec": dict(self.codec.stats),
+            "state_send_time": "carried" if self.codec.is_fd else "receipt",
+        }
+
 
 def corrupt_frame(frame: can.Message, rng, n_bytes: int = 1) -> can.Message:
     """A corrupted copy of a frame: flip bits in n_bytes data bytes, change the DLC, or change the id."""

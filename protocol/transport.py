@@ -233,6 +233,17 @@ class Transport(ABC):
     def fault_stats(self) -> dict[str, int] | None:
         return None if self._faults is None else self._faults.stats
 
+    # What a backend adds about itself (overridden where it has more to say).
+    carries_heartbeat_extras = True  # False where the wire has no room for Heartbeat.extra (classic CAN)
+
+    def backend_metrics(self) -> dict | None:
+        """The backend's own section of a metrics file's transport block (None: nothing to add)."""
+        return None
+
+    def wait_for_peer(self, timeout_s: float | None = None) -> bool:
+        """Block until the peer can receive what we send (backend-specific); True by default."""
+        return True
+
     # ---- backend hooks -------------------------------------------------------------------------
     @abstractmethod
     def _encode(self, msg: Message) -> Any: ...
