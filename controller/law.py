@@ -41,6 +41,7 @@ from hil_core.arm import (
     mass_matrix,
 )
 from hil_core.contact import ContactParams
+from hil_core.profiles import raised_cosine
 
 if TYPE_CHECKING:  # the config (and through it the transports) is not needed to run a law
     from hil_core.config import Config
@@ -123,11 +124,7 @@ class _PathLaw:
             if self._retract_origin is None:
                 self._retract_origin = (xd, yd)
             xd, yd = self._retract_origin  # freeze the path where the stop began
-            u = min(max((t - t0) / dur, 0.0), 1.0)
-            # raised-cosine profile: zero velocity at both ends
-            r = dist * (0.5 - 0.5 * math.cos(math.pi * u))
-            rv = dist * 0.5 * math.pi / dur * math.sin(math.pi * u) if u < 1.0 else 0.0
-            ra = dist * 0.5 * (math.pi / dur) ** 2 * math.cos(math.pi * u) if u < 1.0 else 0.0
+            r, rv, ra = raised_cosine(t, t0, dist, dur)  # zero velocity at both ends
             n = self.frame
             xd, yd = xd - n.nx * r, yd - n.ny * r
             vxd, vyd = -n.nx * rv, -n.ny * rv
