@@ -132,14 +132,15 @@ def machine_busy_s() -> float:
 class Child:
     """One daemon started like a systemd service: its own NOTIFY_SOCKET, output to a log file."""
 
-    def __init__(self, role: str, config: str, out: Path, sets: list[str], pin: list[int] | None):
+    def __init__(self, role: str, config: str, out: Path, sets: list[str], pin: list[int] | None,
+                 rerun: str = "off"):
         self.role = role
         self.sock_path = out.parent / f"{out.name}-{role}.notify"
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.sock.bind(str(self.sock_path))
         self.sock.setblocking(False)
         self.ready = False
-        argv = [sys.executable, "-m", "grind.cli", role, config, "--out", str(out), "--rerun", "off"]
+        argv = [sys.executable, "-m", "grind.cli", role, config, "--out", str(out), "--rerun", rerun]
         for s in sets:
             argv += ["--set", s]
         self.log_path = out.parent / f"{out.name}-{role}.log"
@@ -223,7 +224,8 @@ def run_once(config: str, rate_hz: float, mode: str, placement: str, cycles: int
     for role in ("plant", "controller"):
         loop_cpus, whole = cpus[role]
         role_sets = sets + ([f"rt.cpu_affinity={loop_cpus}"] if loop_cpus is not None else [])
-        children[role] = Child(role, config, out, role_sets, loop_cpus if whole else None)
+        children[role] = Child(role, config, out, role_sets, loop_cpus if whole else None,
+                               getattr(args, "rerun", "off"))
     expected_s = n_cycles * cfg.control.period_s
     t0 = time.monotonic()
     load0 = os.getloadavg()

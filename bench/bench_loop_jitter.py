@@ -104,6 +104,8 @@ def run_variant(variant: str, seconds: float, rate_hz: float, spin_us: float, cp
         "cpu_affinity": sorted(os.sched_getaffinity(0)),
         "ticks": n,
         "skipped_ticks": timer.skipped_total,
+        # ticks whose wake-up came later than half a period: the floor for a pair's missed cycles
+        "late_half_period": int((lateness_ns > 0.5e9 / rate_hz).sum()),
         "wall_s": round(wall, 3),
         "cpu_percent": round(100.0 * busy / wall, 1),
         "loadavg_1min_at_start": load0,

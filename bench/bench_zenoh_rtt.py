@@ -63,7 +63,8 @@ def run_controller(endpoint: str, cpu: int | None) -> None:
         t.close()
 
 
-def run_variant(cycles: int, warmup: int, cpu: int | None) -> dict:
+def run_variant(cycles: int, warmup: int, cpu: int | None, period_s: float = 0.0) -> dict:
+    """period_s > 0: one exchange per period (sleep to an absolute deadline), as the rig runs."""
     import numpy as np
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -88,7 +89,13 @@ def run_variant(cycles: int, warmup: int, cpu: int | None) -> dict:
         n = 0
         gc.disable()
         t_start = time.monotonic()
+        t_next = t_start
         for seq in range(1, warmup + cycles + 1):
+            if period_s > 0.0:
+                t_next += period_s
+                pause = t_next - time.monotonic()
+                if pause > 0.0:
+                    time.sleep(pause)
             t0 = time.monotonic_ns()
             plant.send(JointState(PLANT_ID, seq, seq, t0, (0.1, 0.2), (0.0, 0.0), (1.0, 2.0)))
             while True:
@@ -135,6 +142,7 @@ def main() -> None:
     ap.add_argument("--cpu", type=int, default=None, help="CPU for the pinned variant (default: lowest)")
     ap.add_argument("--out", type=Path, default=None, help="JSON output path")
     ap.add_argument("--variants", default="unpinned,pinned", help="comma list: unpinned, pinned")
+    ap.add_argument("--period-ms", type=float, default=0.0, help="pace: one exchange per period (0: back to back)")
     ap.add_argument("--role", choices=["plant", "controller"], default="plant", help=argparse.SUPPRESS)
     ap.add_argument("--endpoint", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -151,7 +159,8 @@ def main() -> None:
         "variants": {},
     }
     for v in args.variants.split(","):
-        results["variants"][v] = run_variant(args.cycles, args.warmup, cpu if v == "pinned" else None)
+        results["variants"][v] = run_variant(args.cycles, args.warmup, cpu if v == "pinned" else None,
+                                             args.period_ms * 1e-3)
         print(v, json.dumps(results["variants"][v]), flush=True)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

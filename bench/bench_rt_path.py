@@ -1,0 +1,204 @@
+"""The live real-time path against the machine's floors, interleaved in one invocation (issue 10; not a test).
+
+Per round, in this order (so slow drift of the machine hits every leg alike):
+  (a) floor    raw Zenoh-Python round trip between two processes, one every period, tagged replies
+               (bench/zenoh_floor.py, pull style: the echo's loop blocks in a FifoChannel recv())
+  (b) loop     the bare FixedRateTimer loop, SCHED_FIFO + mlockall (bench/bench_loop_jitter.py --child rt):
+               ticks later than half a period
+  (c) wire     ZenohTransport JointState -> TorqueCommand ping-pong at the same pacing (bench_zenoh_rtt.py):
+               codec, InboundFilter, callback -> queue -> recv()
+  (d) pair     the live pair, telemetry off (bench_live.run_once, case3_1khz_tuned, plant clock)
+  (e) pair+tel the same, both processes saving a Rerun recording
+  (f) pair+hog optional (--hogs N): (d) with N `while True: pass` processes at normal priority alongside
+
+Then the issue's ratios: wire / floor (p50, p99); pair rtt p50 against floor p50 + plant compute p50 +
+controller compute p50 + 50 us; plant cycles that did not apply their command against 2 x the loop's
+late ticks (scaled to the pair's cycle count) + 10 per million; telemetry on / off; hogs / no hogs.
+Every figure is pooled over the rounds (the percentile of the pooled round medians is not used).
+
+    .venv/bin/python bench/bench_rt_path.py --rounds 2 --cycles 5000 --out out/rt_path.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
+
+import bench_live  # noqa: E402
+import bench_zenoh_rtt  # noqa: E402
+import zenoh_floor  # noqa: E402
+
+CONFIG = "configs/case3_1khz_tuned.yaml"
+
+
+def leg_floor(n: int, period_s: float, port: int) -> dict:
+    return zenoh_floor.ping(f"tcp/127.0.0.1:{port}", "pull", n, period_s, (None, None))
+
+
+def leg_loop(seconds: float, rate_hz: float) -> dict:
+    cmd = [sys.executable, str(REPO / "bench" / "bench_loop_jitter.py"), "--child", "rt", "--seconds", str(seconds),
+           "--rate-hz", str(rate_hz)]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    return {"ticks": r["ticks"], "skipped": r["skipped_ticks"], "late_half_period": r["late_half_period"],
+            "lateness_us": r["lateness_us"], "rt": r["rt"]}
+
+
+def leg_wire(n: int, period_s: float) -> dict:
+    r = bench_zenoh_rtt.run_variant(n, 300, None, period_s)
+    return {"p50_us": r["p50_us"], "p99_us": r["p99_us"], "p999_us": r["p99_9_us"], "max_us": r["max_us"],
+            "lost": r["lost"]}
+
+
+def leg_pair(cycles: int, rate_hz: float, rerun: str, work: Path, hogs: int = 0) -> dict:
+    args = argparse.Namespace(trip_limit_s=0.5, fixed_budgets=False, cpus=(0, 1), rerun=rerun)
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(hogs)]
+    try:
+        r = bench_live.run_once(CONFIG, rate_hz, "plant", "none", cycles, args, work)
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+    p, c = r["plant"], r["controller"]
+    return {
+        "cycles": p["cycles"], "plant_misses": p["misses"], "unapplied": p.get("unapplied"),
+        "controller_misses": c["misses"], "exit_codes": r["exit_codes"], "status": r["status"],
+        "rtt_us": p["rtt_us"], "plant_compute_us": p["compute_us"], "controller_compute_us": c["compute_us"],
+        "state_to_command_us": c["state_to_command_us"], "plant_lateness_us": p["lateness_us"],
+        "late_commands": (p.get("commands") or {}).get("late_commands"),
+    }
+
+
+def med(xs):
+    xs = [x for x in xs if x is not None]
+    return round(statistics.median(xs), 1) if xs else None
+
+
+def q(d: dict | None, k: str):
+    return None if not d else d.get(k)
+
+
+def summarize(rounds: list[dict], cycles: int) -> dict:
+    s: dict = {}
+    fl = [r["floor"] for r in rounds]
+    wi = [r["wire"] for r in rounds]
+    s["floor_p50_us"], s["floor_p99_us"] = med([x["p50_us"] for x in fl]), med([x["p99_us"] for x in fl])
+    s["wire_p50_us"], s["wire_p99_us"] = med([x["p50_us"] for x in wi]), med([x["p99_us"] for x in wi])
+    s["wire_over_floor_p50"] = round(s["wire_p50_us"] / s["floor_p50_us"], 2)
+    s["wire_over_floor_p99"] = round(s["wire_p99_us"] / s["floor_p99_us"], 2)
+    lp = [r["loop"] for r in rounds]
+    late_frac = sum(x["late_half_period"] for x in lp) / max(1, sum(x["ticks"] for x in lp))
+    s["loop_late_half_period_per_million"] = round(late_frac * 1e6, 1)
+    for leg in ("pair_off", "pair_save", "pair_hogs"):
+        prs = [r[leg] for r in rounds if leg in r]
+        if not prs:
+            continue
+        n = sum(x["cycles"] or 0 for x in prs)
+        unapplied = sum((x["unapplied"] or 0) for x in prs)
+        s[leg] = {
+            "cycles": n, "unapplied": unapplied, "unapplied_per_million": round(unapplied * 1e6 / max(1, n), 0),
+            "plant_misses": sum((x["plant_misses"] or 0) for x in prs),
+            "rtt_p50_us": med([q(x["rtt_us"], "p50") for x in prs]),
+            "rtt_p99_us": med([q(x["rtt_us"], "p99") for x in prs]),
+            "plant_compute_p50_us": med([q(x["plant_compute_us"], "p50") for x in prs]),
+            "controller_compute_p50_us": med([q(x["controller_compute_us"], "p50") for x in prs]),
+            "s2c_p99_us": med([q(x["state_to_command_us"], "p99") for x in prs]),
+            "exit_codes": [x["exit_codes"] for x in prs],
+        }
+    off = s.get("pair_off")
+    if off:
+        bound = s["floor_p50_us"] + (off["plant_compute_p50_us"] or 0) + (off["controller_compute_p50_us"] or 0) + 50
+        s["pair_rtt_p50_bound_us"] = round(bound, 1)
+        s["miss_bound_per_million"] = round(2 * s["loop_late_half_period_per_million"] + 10, 1)
+    on = s.get("pair_save")
+    if off and on:
+        s["telemetry_misses_ratio"] = round((on["unapplied"] + 1) / (off["unapplied"] + 1), 2)
+        s["telemetry_rtt_p99_ratio"] = round(on["rtt_p99_us"] / off["rtt_p99_us"], 2) if off["rtt_p99_us"] else None
+    hog = s.get("pair_hogs")
+    if off and hog:
+        s["hogs_misses_ratio"] = round((hog["unapplied"] + 1) / (off["unapplied"] + 1), 2)
+    return s
+
+
+def targets(s: dict) -> dict:
+    t = {
+        "wire p50 <= 1.5 x floor p50": s["wire_over_floor_p50"] <= 1.5,
+        "wire p99 <= 2 x floor p99": s["wire_over_floor_p99"] <= 2.0,
+    }
+    off, on = s.get("pair_off"), s.get("pair_save")
+    if off:
+        t["pair rtt p50 <= floor p50 + computes + 50 us"] = (off["rtt_p50_us"] or 1e9) <= s["pair_rtt_p50_bound_us"]
+        t["pair (tel off) unapplied <= 2 x loop late + 10 ppm"] = \
+            off["unapplied_per_million"] <= s["miss_bound_per_million"]
+    if on:
+        t["pair (tel on) unapplied <= 2 x loop late + 10 ppm"] = \
+            on["unapplied_per_million"] <= s["miss_bound_per_million"]
+        t["telemetry: misses within 10 %, rtt p99 within 10 %"] = (
+            s["telemetry_misses_ratio"] <= 1.1 and (s["telemetry_rtt_p99_ratio"] or 9) <= 1.1)
+    if "hogs_misses_ratio" in s:
+        t["two CPU hogs: misses at most 2x"] = s["hogs_misses_ratio"] <= 2.0
+    return t
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--cycles", type=int, default=5000, help="live pair cycles per leg and round")
+    ap.add_argument("--pings", type=int, default=3000, help="round trips per floor / wire leg and round")
+    ap.add_argument("--loop-s", type=float, default=5.0, help="bare loop seconds per round")
+    ap.add_argument("--rate-hz", type=float, default=1000.0)
+    ap.add_argument("--hogs", type=int, default=0, help="also run the pair with N CPU hogs (issue: 2)")
+    ap.add_argument("--no-telemetry-leg", action="store_true")
+    ap.add_argument("--out", help="write everything as JSON here")
+    a = ap.parse_args()
+    period = 1.0 / a.rate_hz
+    rounds = []
+    port = 18100
+    t0 = time.time()
+    with tempfile.TemporaryDirectory(prefix="rt_path_") as tmp:
+        for i in range(a.rounds):
+            r: dict = {}
+            port += 1
+            r["floor"] = leg_floor(a.pings, period, port)
+            print(f"round {i + 1}: floor {r['floor']}", flush=True)
+            r["loop"] = leg_loop(a.loop_s, a.rate_hz)
+            print(f"round {i + 1}: loop {r['loop']}", flush=True)
+            r["wire"] = leg_wire(a.pings, period)
+            print(f"round {i + 1}: wire {r['wire']}", flush=True)
+            r["pair_off"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-off")
+            print(f"round {i + 1}: pair off {json.dumps(r['pair_off'])[:400]}", flush=True)
+            if not a.no_telemetry_leg:
+                r["pair_save"] = leg_pair(a.cycles, a.rate_hz, "save", Path(tmp) / f"r{i}-save")
+                print(f"round {i + 1}: pair save {json.dumps(r['pair_save'])[:400]}", flush=True)
+            if a.hogs:
+                r["pair_hogs"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-hogs", a.hogs)
+                print(f"round {i + 1}: pair hogs {json.dumps(r['pair_hogs'])[:400]}", flush=True)
+            rounds.append(r)
+    s = summarize(rounds, a.cycles)
+    t = targets(s)
+    doc = {"bench": "rt_path", "host": platform.node(), "cpus": os.cpu_count(), "python": platform.python_version(),
+           "kernel": platform.release(), "rate_hz": a.rate_hz, "rounds": rounds, "summary": s, "targets": t,
+           "wall_s": round(time.time() - t0, 1), "loadavg_end": os.getloadavg()}
+    print(json.dumps(s, indent=1))
+    for k, v in t.items():
+        print(f"{'MET ' if v else 'MISS'} {k}")
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(json.dumps(doc, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
