@@ -206,7 +206,8 @@ class Node:
                 self.paired()
                 wall_loop0 = time.perf_counter()
                 self.loop()
-                self.wall_loop_s = time.perf_counter() - wall_loop0
+                if not self.wall_loop_s:  # a subclass may time its steady loop alone (the plant: no priming)
+                    self.wall_loop_s = time.perf_counter() - wall_loop0
             self.finished()
             return self.exit_code
         finally:

@@ -169,6 +169,12 @@ class PlantDaemon(Node):
         self.kn = KnSwitchLatency(self.F_nmax, cfg.control.hysteresis_N, KN_EVENT_TIMEOUT_S / self.Ts,
                                   self.kn_budget_us)
         self.profiles: list[tuple[np.ndarray, np.ndarray]] = []
+        # telemetry geometry: arm 50 Hz, cut profile 10 Hz (the scalars go out every cycle)
+        self.surface_every = max(1, int(round(0.1 / self.Ts)))
+        self.arm_every = max(1, int(round(0.02 / self.Ts)))
+        self.part = self._part_profile_slice()
+        self.r_wheel = cfg.grinding.wheel_diameter_mm * 0.5e-3
+        self.next_hb = self.next_progress = 0.0
 
     # ---- messages -----------------------------------------------------------------------------
     def _cycle_of(self, state_seq: int) -> int | None:
@@ -377,18 +383,11 @@ class PlantDaemon(Node):
         tl = model.timeline
         prev = None  # (lateness_us, compute_us, period_us) of the previous cycle, closed after its wait
         last_wake = None
-        next_hb = time.monotonic() + HEARTBEAT_PERIOD_S
-        next_progress = time.monotonic() + PROGRESS_PERIOD_S
+        self.next_hb = time.monotonic() + HEARTBEAT_PERIOD_S
+        self.next_progress = time.monotonic() + PROGRESS_PERIOD_S
         post_trip_s = cfg.safety.retract_time_s + POST_TRIP_EXTRA_S
         plant_clock = self.clock_mode == "plant"
         spin_ns = timer.spin_ns
-        recv = self.transport.recv
-        # telemetry: one scalar row per cycle; geometry at low rate (arm 50 Hz, cut profile 10 Hz)
-        surface_every = max(1, int(round(0.1 / self.Ts)))
-        arm_every = max(1, int(round(0.02 / self.Ts)))
-        part, part_x_m = self._part_profile_slice()
-        r_wheel = cfg.grinding.wheel_diameter_mm * 0.5e-3
-        l1 = model.arm.l1
         wall_loop0 = time.perf_counter()
         timer.start()
         for k in range(self.n_cycles):
@@ -400,20 +399,7 @@ class PlantDaemon(Node):
             self._drain()
             if prev is not None:
                 self._close_cycle(k - 1, *prev)
-            if self.stop_requested is not None:
-                if self.fault is None:
-                    self.interrupted()
-                break
-            if self.fault is None:
-                if self.final_received is not None:
-                    self._trip(f"controller stopped before the end (CMD_FINAL"
-                               f"{'|CMD_SAFE_STOP' if self.final_received.flags & CMD_SAFE_STOP else ''} "
-                               f"at t={data.t:.4f} s)", peer_gone=True)
-                elif k - self.last_cmd_rx_cycle >= self.watchdog_cycles:
-                    self._trip(f"watchdog: no valid command for {(k - self.last_cmd_rx_cycle) * self.Ts * 1e3:.0f}"
-                               f" ms (plant.watchdog_s = {cfg.plant.watchdog_s:g} s)")
-                    self.watchdog_trip = True
-            elif data.t - self.fault_t >= post_trip_s:
+            if not self._supervise(k, post_trip_s):
                 break
 
             if data.pass_index != k_pass:
@@ -468,37 +454,12 @@ class PlantDaemon(Node):
                     "force/Fn_measured": fx * nx + fy * ny, "kn_applied": kn, "s_mm": s_s, "surface_mm": hs_s,
                     "tool/x": x, "tool/y": y, "timing/compute_us": compute_us, "timing/lateness_us": lateness_us,
                 })
-                if k % arm_every == 0:
-                    # base, elbow, tool point; the wheel touches the part at the tool point, its centre
-                    # stands back from it along -n
-                    tel.log_arm(t_s, ((0.0, 0.0), (l1 * math.cos(q1), l1 * math.sin(q1)), (x, y)),
-                                (x - nx * r_wheel, y - ny * r_wheel), r_wheel)
-                if k % surface_every == 0:
-                    tel.log_surface("after", part_x_m, wp.after[part], t_s)
+                self._log_geometry(k, t_s, q1, x, y)
                 self.tel_ns[k] = time.perf_counter_ns() - t_tel
-            now_s = time.monotonic()
-            if now_s >= next_hb:
-                next_hb = now_s + HEARTBEAT_PERIOD_S
-                self._send_heartbeat(STATUS_FAULT if self.fault else STATUS_RUNNING)
-                self.watchdog.tick()
-                if now_s >= next_progress:  # long runs: scenario time out of total, in the log and STATUS=
-                    next_progress = now_s + PROGRESS_PERIOD_S
-                    line = (f"t = {data.t:.1f} / {tl.total_s:.1f} s ({100.0 * k / self.n_cycles:.0f} %), pass "
-                            f"{data.pass_index + 1}/{tl.passes}, {self.mon.misses} misses")
-                    log.info("%s", line)
-                    self.notifier.status(f"plant running: {line}")
-
+            self._periodic(k)
             # wait for the answer to state k, until the next deadline (the timer spins the rest)
             if plant_clock and self.fault is None:
-                self.waiting_cycle = k
-                deadline = timer.deadline_ns(tick.index + 1) - spin_ns
-                while not self.mailbox.has_answer(k) and self.final_received is None:
-                    remaining = deadline - time.monotonic_ns()
-                    if remaining <= 0:
-                        break
-                    msg = recv(remaining * 1e-9)
-                    if msg is not None:
-                        self._on_message(msg, time.monotonic_ns())
+                self._await_answer(k, timer.deadline_ns(tick.index + 1) - spin_ns)
         else:
             self.k = self.n_cycles
             if prev is not None:
@@ -513,6 +474,63 @@ class PlantDaemon(Node):
                 # at the end of the safe reaction: is the controller still alive (its heartbeats)?
                 self.peer_gone = time.monotonic_ns() - self.last_peer_rx_ns > 3 * HEARTBEAT_PERIOD_S * 1e9
             self.end(StopKind.PEER_LOST if self.peer_gone else StopKind.FAULT, self.fault)
+
+    def _supervise(self, k: int, post_trip_s: float) -> bool:
+        """Stop request, the controller's CMD_FINAL, the command watchdog; False when the loop must end."""
+        if self.stop_requested is not None:
+            if self.fault is None:
+                self.interrupted()
+            return False
+        if self.fault is None:
+            if self.final_received is not None:
+                self._trip(f"controller stopped before the end (CMD_FINAL"
+                           f"{'|CMD_SAFE_STOP' if self.final_received.flags & CMD_SAFE_STOP else ''} "
+                           f"at t={self.data.t:.4f} s)", peer_gone=True)
+            elif k - self.last_cmd_rx_cycle >= self.watchdog_cycles:
+                self._trip(f"watchdog: no valid command for {(k - self.last_cmd_rx_cycle) * self.Ts * 1e3:.0f}"
+                           f" ms (plant.watchdog_s = {self.cfg.plant.watchdog_s:g} s)")
+                self.watchdog_trip = True
+            return True
+        return self.data.t - self.fault_t < post_trip_s
+
+    def _log_geometry(self, k: int, t_s: float, q1: float, x: float, y: float) -> None:
+        """Telemetry at low rate: the arm at 50 Hz (base, elbow, tool point; the wheel touches the part at the
+        tool point, its centre stands back from it along -n), the cut profile at 10 Hz."""
+        if k % self.arm_every == 0:
+            nx, ny, r, l1 = self.model.frame.nx, self.model.frame.ny, self.r_wheel, self.model.arm.l1
+            self.tel.log_arm(t_s, ((0.0, 0.0), (l1 * math.cos(q1), l1 * math.sin(q1)), (x, y)),
+                             (x - nx * r, y - ny * r), r)
+        if k % self.surface_every == 0:
+            part, part_x_m = self.part
+            self.tel.log_surface("after", part_x_m, self.data.workpiece.after[part], t_s)
+
+    def _periodic(self, k: int) -> None:
+        """Heartbeat (and the systemd watchdog) every HEARTBEAT_PERIOD_S, a progress line on long runs."""
+        now_s = time.monotonic()
+        if now_s < self.next_hb:
+            return
+        self.next_hb = now_s + HEARTBEAT_PERIOD_S
+        self._send_heartbeat(STATUS_FAULT if self.fault else STATUS_RUNNING)
+        self.watchdog.tick()
+        if now_s >= self.next_progress:  # scenario time out of total, in the log and STATUS=
+            self.next_progress = now_s + PROGRESS_PERIOD_S
+            d, tl = self.data, self.model.timeline
+            line = (f"t = {d.t:.1f} / {tl.total_s:.1f} s ({100.0 * k / self.n_cycles:.0f} %), pass "
+                    f"{d.pass_index + 1}/{tl.passes}, {self.mon.misses} misses")
+            log.info("%s", line)
+            self.notifier.status(f"plant running: {line}")
+
+    def _await_answer(self, k: int, deadline_ns: int) -> None:
+        """Receive until the answer to state k (or the controller's final command) is in, or the deadline."""
+        self.waiting_cycle = k
+        recv = self.transport.recv
+        while not self.mailbox.has_answer(k) and self.final_received is None:
+            remaining = deadline_ns - time.monotonic_ns()
+            if remaining <= 0:
+                return
+            msg = recv(remaining * 1e-9)
+            if msg is not None:
+                self._on_message(msg, time.monotonic_ns())
 
     def _done_phase(self, timer: FixedRateTimer) -> None:
         """Scenario over: publish FLAG_DONE states until the controller's CMD_FINAL (or DONE_CYCLES)."""
