@@ -387,7 +387,6 @@ class PlantDaemon(Node):
         self.next_progress = time.monotonic() + PROGRESS_PERIOD_S
         post_trip_s = cfg.safety.retract_time_s + POST_TRIP_EXTRA_S
         plant_clock = self.clock_mode == "plant"
-        spin_ns = timer.spin_ns
         wall_loop0 = time.perf_counter()
         timer.start()
         for k in range(self.n_cycles):
@@ -457,9 +456,14 @@ class PlantDaemon(Node):
                 self._log_geometry(k, t_s, q1, x, y)
                 self.tel_ns[k] = time.perf_counter_ns() - t_tel
             self._periodic(k)
-            # wait for the answer to state k, until the next deadline (the timer spins the rest)
+            # wait for the answer to state k up to the next deadline itself: an answer due this cycle must be
+            # in the queue before the next cycle chooses its torque. (Waiting only until the timer's spin
+            # began lost every answer that came in the last spin_us: the spinning loop holds the GIL, so the
+            # transport's receive callback could not queue it before the next cycle's drain.) Answered early,
+            # the timer sleeps and spins to the deadline as usual; not answered, the next tick starts as soon
+            # as the wait times out (a few tens of us late).
             if plant_clock and self.fault is None:
-                self._await_answer(k, timer.deadline_ns(tick.index + 1) - spin_ns)
+                self._await_answer(k, timer.deadline_ns(tick.index + 1))
         else:
             self.k = self.n_cycles
             if prev is not None:
