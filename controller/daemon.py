@@ -39,7 +39,7 @@ from hil_core.flight_recorder import FlightRecorder
 from hil_core.live import open_transport, spin_us_for
 from hil_core.metrics import run_metrics
 from hil_core.node import ExitCode, Node, StopKind, write_json_atomic
-from hil_core.scenario import Timeline
+from hil_core.scenario import PartCoordinates, Timeline
 from hil_core.scheduler import FixedRateTimer
 from hil_core.sdnotify import SdNotifier
 from hil_core.telemetry import GIL_SWITCH_INTERVAL_S, telemetry_report
@@ -129,13 +129,7 @@ class ControllerDaemon(Node):
         self.tel_ns = np.zeros(len(self.rows) if telemetry is not None else 0, dtype=np.int64)
         self.n_tel = 0
         self.last_row_t_ns = -1
-        # the nominal geometry of the scan (as PlantModel, from the controller's own config)
-        w = cfg.workpiece
-        self.frame = w.surface.frame()
-        self.px, self.py = w.surface.point_m
-        d = cfg.control.desired
-        self.s_origin_mm = ((d.x_m - self.px) * self.frame.tx + (d.y_m - self.py) * self.frame.ty) * 1e3
-        self.part_feed = w.feed == "workpiece"
+        self.part = PartCoordinates.from_config(cfg)  # s_mm and tool height from the nominal model
         self.cmd_seq = 0
         self.last_state_seq: int | None = None
         self.last_state_rx_ns = 0
@@ -262,10 +256,7 @@ class ControllerDaemon(Node):
     def _record(self, st: JointState, t: float, out, tau, age_us: float, s2c_us: float, flags: int,
                 compute_us: float = math.nan) -> None:
         x, y = out.x, out.y
-        f = self.frame
-        s_mm = ((x - self.px) * f.tx + (y - self.py) * f.ty) * 1e3 - self.s_origin_mm
-        s_mm += self.timeline.scan_mm(t) if self.part_feed else -self.timeline.lead_mm
-        h_tool = -((x - self.px) * f.nx + (y - self.py) * f.ny) * 1e3
+        s_mm, h_tool = self.part.s_mm(x, y, t), self.part.height_mm(x, y)
         row = (t, st.pass_index, st.q[0], st.q[1], st.qdot[0], st.qdot[1], x, y, s_mm, out.Fn, out.Fn, out.Fn,
                out.kn, tau[0], tau[1], out.tau_p[0], out.tau_p[1], out.tau_bar[0], out.tau_bar[1], out.tau_hat[0],
                out.tau_hat[1], out.error_normal_m, h_tool, st.seq, age_us, s2c_us, st.flags)

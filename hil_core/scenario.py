@@ -62,3 +62,37 @@ class Timeline:
         if t >= self.total_s:
             v = 0.0
         return self.x_d + self.tx * s_m, self.y_d + self.ty * s_m, self.tx * v, self.ty * v
+
+
+@dataclass(frozen=True, slots=True)
+class PartCoordinates:
+    """Where a tool point is relative to the part, defined once for the plant (true position) and the
+    controller (its nominal model): s_mm along the part (s = 0 at the part's leading edge, as the workpiece
+    profile) and the height of the tool in front of the nominal surface line, mm. (The plant's physics
+    sub-step inlines the same arithmetic for speed.)"""
+
+    nx: float
+    ny: float
+    tx: float
+    ty: float
+    x0: float  # a point of the nominal surface line, m
+    y0: float
+    s_origin_mm: float  # tangential coordinate (world) of the scan's start point
+    part_feed: bool  # the part moves past the tool (workpiece feed)
+    timeline: Timeline
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> "PartCoordinates":
+        f = cfg.workpiece.surface.frame()
+        x0, y0 = cfg.workpiece.surface.point_m
+        d = cfg.control.desired
+        s_origin_mm = ((d.x_m - x0) * f.tx + (d.y_m - y0) * f.ty) * 1e3
+        return cls(f.nx, f.ny, f.tx, f.ty, x0, y0, s_origin_mm, cfg.workpiece.feed == "workpiece",
+                   Timeline.from_config(cfg))
+
+    def s_mm(self, x: float, y: float, t: float) -> float:
+        s = ((x - self.x0) * self.tx + (y - self.y0) * self.ty) * 1e3 - self.s_origin_mm
+        return s + (self.timeline.scan_mm(t) if self.part_feed else -self.timeline.lead_mm)
+
+    def height_mm(self, x: float, y: float) -> float:
+        return -((x - self.x0) * self.nx + (y - self.y0) * self.ny) * 1e3

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 from hil_core.arm import ArmParams, SurfaceFrame, forward_kinematics, inverse_kinematics
 from hil_core.config import Config
-from hil_core.scenario import Timeline
+from hil_core.scenario import PartCoordinates, Timeline
 from hil_core.workpiece import AIR_MM, Workpiece
 from plant_emulator.contact import ContactParams
 
@@ -41,6 +41,7 @@ class PlantModel:
     noise_std: float
     lowpass_alpha: float  # 1 = no filtering
     seed: int
+    part: PartCoordinates  # s_mm and tool height, as the controller computes them (step() inlines them)
 
     @classmethod
     def from_config(cls, cfg: Config) -> "PlantModel":
@@ -60,6 +61,7 @@ class PlantModel:
             part_feed=cfg.workpiece.feed == "workpiece", tangential_sign=float(cfg.grinding.tangential_sign),
             bias_x=cfg.plant.sensor.bias_N[0], bias_y=cfg.plant.sensor.bias_N[1],
             noise_std=cfg.plant.sensor.noise_std_N, lowpass_alpha=alpha, seed=cfg.plant.sensor.seed,
+            part=PartCoordinates.from_config(cfg),
         )
 
 
@@ -95,8 +97,7 @@ def evaluate_contact(model: PlantModel, data: PlantData) -> None:
     """Contact force at the current state without advancing time (the initial sample)."""
     x, y = forward_kinematics(model.arm, data.q1, data.q2)
     f = model.frame
-    s = ((x - model.surface_x0) * f.tx + (y - model.surface_y0) * f.ty) * 1e3 - model.s_origin_mm
-    s += model.timeline.scan_mm(data.t) if model.part_feed else -model.timeline.lead_mm
+    s = model.part.s_mm(x, y, data.t)
     data.s_mm = s
     data.h_surface_mm = data.workpiece.height_before(s)
     data.Sn_mm = max(data.h_surface_mm - tool_height_mm(model, x, y), 0.0)
@@ -113,7 +114,7 @@ def tool_position(model: PlantModel, data: PlantData) -> tuple[float, float]:
 
 def tool_height_mm(model: PlantModel, x: float, y: float) -> float:
     """Distance of the tool point in front of the nominal surface line, mm."""
-    return -((x - model.surface_x0) * model.frame.nx + (y - model.surface_y0) * model.frame.ny) * 1e3
+    return model.part.height_mm(x, y)
 
 
 def step(model: PlantModel, data: PlantData, tau1: float, tau2: float, n: int | None = None) -> None:
