@@ -373,19 +373,15 @@ class PlantDaemon(Node):
         return miss
 
     def _loop(self) -> None:
-        cfg, model, data = self.cfg, self.model, self.data
-        tel = self.tel
         timer = FixedRateTimer(self.Ts, spin_us=spin_us_for(self.Ts))
-        wp = data.workpiece
-        pass_start_profile = wp.profile("before")
-        k_pass = 0
-        nx, ny = model.frame.nx, model.frame.ny
-        tl = model.timeline
+        wp = self.data.workpiece
+        self.pass_start_profile = wp.profile("before")
+        self.k_pass = 0
         prev = None  # (lateness_us, compute_us, period_us) of the previous cycle, closed after its wait
         last_wake = None
         self.next_hb = time.monotonic() + HEARTBEAT_PERIOD_S
         self.next_progress = time.monotonic() + PROGRESS_PERIOD_S
-        post_trip_s = cfg.safety.retract_time_s + POST_TRIP_EXTRA_S
+        post_trip_s = self.cfg.safety.retract_time_s + POST_TRIP_EXTRA_S
         plant_clock = self.clock_mode == "plant"
         wall_loop0 = time.perf_counter()
         timer.start()
@@ -400,61 +396,12 @@ class PlantDaemon(Node):
                 self._close_cycle(k - 1, *prev)
             if not self._supervise(k, post_trip_s):
                 break
-
-            if data.pass_index != k_pass:
-                self.profiles.append((pass_start_profile, wp.profile("before")))
-                pass_start_profile = wp.profile("before")
-                k_pass = data.pass_index
-            tau, flags, kn, cmd_seq, cmd_flags = self._choose_torque(k)
-
-            # sample k: sensor, state out
-            if k == 0:
-                fx, fy = self.sample0
-                send_ns = int(self.send_ns[0])
-            else:
-                fx, fy = measure_force(model, data)
-                send_ns = self._send_state(flags, fx, fy)
-                self.send_ns[k & 255] = send_ns
-            self.kn.sample(k, data.Fn, send_ns)
-            t_apply = time.monotonic_ns()
-            self.kn.applied(k, bool(cmd_flags & CMD_KN_ACTIVE) or kn > 0.0, t_apply)
-            x, y = tool_position(model, data)
-            t_s, fn_s, ft_s, s_s, hs_s = data.t, data.Fn, data.Ft, data.s_mm, data.h_surface_mm
-            q1, q2, qd1, qd2 = data.q1, data.q2, data.qd1, data.qd2
-
-            step(model, data, tau[0], tau[1])
-            t_done = time.monotonic_ns()
-            compute_us = (t_done - wake_ns) * 1e-3
             lateness_us = tick.lateness_ns * 1e-3
-            period_us = (wake_ns - last_wake) * 1e-3 if last_wake is not None else None
-            last_wake = wake_ns
-            prev = (lateness_us, compute_us, period_us)
-
-            xd, yd, _, _ = tl.desired(t_s)
-            rtt = float(self.rtt_us[0]) if k == 0 else math.nan  # filled in when the cycle closes
-            self.rows[k] = (
-                t_s, data.pass_index, q1, q2, qd1, qd2, x, y, s_s, fn_s, ft_s, data.fn_peak, fx * nx + fy * ny,
-                kn, data.tau1, data.tau2, (xd - x) * nx + (yd - y) * ny, hs_s, tool_height_mm(model, x, y),
-                cmd_seq, flags, rtt, lateness_us,
-            )
-            self.n_rows = k + 1
-            self.recorder.append((t_s, self.seq - 1, q1, q2, qd1, qd2, fn_s, ft_s, fx, fy, data.tau1, data.tau2,
-                                  cmd_seq, kn, cmd_flags, flags, lateness_us))
-            if not all(map(math.isfinite, (data.q1, data.q2, data.qd1, data.qd2))):
-                self.end(StopKind.FAULT, f"non-finite joint state at t={data.t:.4f} s")
+            compute_us = self._cycle(k, wake_ns, lateness_us)
+            if compute_us is None:
                 break
-            if self.fault is None and data.fn_peak > self.hard_limit:
-                self._trip(f"hard force limit: true Fn {data.fn_peak:.1f} N > {self.hard_limit:g} N "
-                           f"at t={data.t:.4f} s")
-            if tel is not None:
-                t_tel = time.perf_counter_ns()
-                tel.log("plant", t_s, {
-                    "force/Fn": fn_s, "force/Ft": ft_s, "force/Fn_peak": data.fn_peak,
-                    "force/Fn_measured": fx * nx + fy * ny, "kn_applied": kn, "s_mm": s_s, "surface_mm": hs_s,
-                    "tool/x": x, "tool/y": y, "timing/compute_us": compute_us, "timing/lateness_us": lateness_us,
-                })
-                self._log_geometry(k, t_s, q1, x, y)
-                self.tel_ns[k] = time.perf_counter_ns() - t_tel
+            prev = (lateness_us, compute_us, (wake_ns - last_wake) * 1e-3 if last_wake is not None else None)
+            last_wake = wake_ns
             self._periodic(k)
             # wait for the answer to state k up to the next deadline itself: an answer due this cycle must be
             # in the queue before the next cycle chooses its torque. (Waiting only until the timer's spin
@@ -472,12 +419,67 @@ class PlantDaemon(Node):
             if self.fault is None:
                 self._done_phase(timer)
         self.wall_loop_s = time.perf_counter() - wall_loop0
-        self.profiles.append((pass_start_profile, wp.profile("after")))
+        self.profiles.append((self.pass_start_profile, wp.profile("after")))
         if self.fault is not None:
             if self.watchdog_trip:
                 # at the end of the safe reaction: is the controller still alive (its heartbeats)?
                 self.peer_gone = time.monotonic_ns() - self.last_peer_rx_ns > 3 * HEARTBEAT_PERIOD_S * 1e9
             self.end(StopKind.PEER_LOST if self.peer_gone else StopKind.FAULT, self.fault)
+
+    def _cycle(self, k: int, wake_ns: int, lateness_us: float) -> float | None:
+        """Cycle k: the torque, sample k out, one period of physics, the records. Returns the compute time
+        (wake-up to physics done), us, or None when the run must end (non-finite physics)."""
+        model, data = self.model, self.data
+        nx, ny = model.frame.nx, model.frame.ny
+        wp = data.workpiece
+        if data.pass_index != self.k_pass:
+            self.profiles.append((self.pass_start_profile, wp.profile("before")))
+            self.pass_start_profile = wp.profile("before")
+            self.k_pass = data.pass_index
+        tau, flags, kn, cmd_seq, cmd_flags = self._choose_torque(k)
+        # sample k: sensor, state out
+        if k == 0:
+            fx, fy = self.sample0
+            send_ns = int(self.send_ns[0])
+        else:
+            fx, fy = measure_force(model, data)
+            send_ns = self._send_state(flags, fx, fy)
+            self.send_ns[k & 255] = send_ns
+        self.kn.sample(k, data.Fn, send_ns)
+        self.kn.applied(k, bool(cmd_flags & CMD_KN_ACTIVE) or kn > 0.0, time.monotonic_ns())
+        x, y = tool_position(model, data)
+        t_s, fn_s, ft_s, s_s, hs_s = data.t, data.Fn, data.Ft, data.s_mm, data.h_surface_mm
+        q1, q2, qd1, qd2 = data.q1, data.q2, data.qd1, data.qd2
+
+        step(model, data, tau[0], tau[1])
+        compute_us = (time.monotonic_ns() - wake_ns) * 1e-3
+
+        xd, yd, _, _ = model.timeline.desired(t_s)
+        rtt = float(self.rtt_us[0]) if k == 0 else math.nan  # filled in when the cycle closes
+        self.rows[k] = (
+            t_s, data.pass_index, q1, q2, qd1, qd2, x, y, s_s, fn_s, ft_s, data.fn_peak, fx * nx + fy * ny,
+            kn, data.tau1, data.tau2, (xd - x) * nx + (yd - y) * ny, hs_s, tool_height_mm(model, x, y),
+            cmd_seq, flags, rtt, lateness_us,
+        )
+        self.n_rows = k + 1
+        self.recorder.append((t_s, self.seq - 1, q1, q2, qd1, qd2, fn_s, ft_s, fx, fy, data.tau1, data.tau2,
+                              cmd_seq, kn, cmd_flags, flags, lateness_us))
+        if not all(map(math.isfinite, (data.q1, data.q2, data.qd1, data.qd2))):
+            self.end(StopKind.FAULT, f"non-finite joint state at t={data.t:.4f} s")
+            return None
+        if self.fault is None and data.fn_peak > self.hard_limit:
+            self._trip(f"hard force limit: true Fn {data.fn_peak:.1f} N > {self.hard_limit:g} N at t={data.t:.4f} s")
+        tel = self.tel
+        if tel is not None:
+            t_tel = time.perf_counter_ns()
+            tel.log("plant", t_s, {
+                "force/Fn": fn_s, "force/Ft": ft_s, "force/Fn_peak": data.fn_peak,
+                "force/Fn_measured": fx * nx + fy * ny, "kn_applied": kn, "s_mm": s_s, "surface_mm": hs_s,
+                "tool/x": x, "tool/y": y, "timing/compute_us": compute_us, "timing/lateness_us": lateness_us,
+            })
+            self._log_geometry(k, t_s, q1, x, y)
+            self.tel_ns[k] = time.perf_counter_ns() - t_tel
+        return compute_us
 
     def _supervise(self, k: int, post_trip_s: float) -> bool:
         """Stop request, the controller's CMD_FINAL, the command watchdog; False when the loop must end."""
