@@ -12,8 +12,11 @@ import sys
 from pathlib import Path
 
 from hil_core.config import Config, ConfigError, load_config
+from hil_core.node import ExitCode
 
-EXIT_OK, EXIT_CONFIG, EXIT_FAULT, EXIT_PEER_LOST, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
+# one place for exit codes: hil_core.node.ExitCode
+EXIT_OK, EXIT_CONFIG, EXIT_FAULT, EXIT_PEER_LOST, EXIT_INTERRUPTED = (
+    int(c) for c in (ExitCode.OK, ExitCode.CONFIG, ExitCode.FAULT, ExitCode.PEER_LOST, ExitCode.INTERRUPTED))
 
 
 def load_with_overrides(path: str, overrides: list[str] | None = None) -> Config:
