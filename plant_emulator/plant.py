@@ -46,22 +46,19 @@ class PlantModel:
     @classmethod
     def from_config(cls, cfg: Config) -> "PlantModel":
         frame = cfg.workpiece.surface.frame()
-        px, py = cfg.workpiece.surface.point_m
-        d = cfg.control.desired
-        # world tangential coordinate of the start point; the part's s there is -lead_mm (see Timeline)
-        s_origin_mm = ((d.x_m - px) * frame.tx + (d.y_m - py) * frame.ty) * 1e3
+        part = PartCoordinates.from_config(cfg)
         Ts = cfg.control.period_s
         fc = cfg.plant.sensor.lowpass_hz
         alpha = 1.0 if fc is None else 1.0 - math.exp(-2.0 * math.pi * fc * Ts)
         return cls(
             arm=cfg.arm.params(), frame=frame,
             contact=ContactParams.from_config(cfg.grinding, cfg.workpiece.feed_speed_mps),
-            timeline=Timeline.from_config(cfg), surface_x0=px, surface_y0=py, s_origin_mm=s_origin_mm,
+            timeline=Timeline.from_config(cfg), surface_x0=part.x0, surface_y0=part.y0, s_origin_mm=part.s_origin_mm,
             dt=Ts / cfg.substeps, substeps=cfg.substeps, tau_max=cfg.arm.tau_max_Nm,
             part_feed=cfg.workpiece.feed == "workpiece", tangential_sign=float(cfg.grinding.tangential_sign),
             bias_x=cfg.plant.sensor.bias_N[0], bias_y=cfg.plant.sensor.bias_N[1],
             noise_std=cfg.plant.sensor.noise_std_N, lowpass_alpha=alpha, seed=cfg.plant.sensor.seed,
-            part=PartCoordinates.from_config(cfg),
+            part=part,
         )
 
 
