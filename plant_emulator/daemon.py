@@ -39,7 +39,6 @@ and, on a trip, flight_recorder_plant.csv (last 2 s).
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import sys
@@ -48,24 +47,17 @@ from pathlib import Path
 
 import numpy as np
 
-from hil_core.arm import bias_forces, forward_kinematics, inverse_kinematics, jacobian, mass_matrix
 from hil_core.config import Config, ConfigError, resolved_dict
 from hil_core.flight_recorder import FlightRecorder
-from hil_core.live import (
-    MLOCK_NOTE,
-    can_metrics,
-    io_threads_fifo,
-    open_transport,
-    rt_config,
-    spin_us_for,
-    transport_description,
-)
+from hil_core.live import open_transport, spin_us_for
 from hil_core.metrics import run_metrics
-from hil_core.rt import RtError, RtReport, apply_rt
+from hil_core.node import ExitCode, Node, StopKind, write_json_atomic
 from hil_core.scheduler import FixedRateTimer
-from hil_core.sdnotify import SdNotifier, Watchdog, watchdog_period_s
+from hil_core.sdnotify import SdNotifier
 from hil_core.telemetry import GIL_SWITCH_INTERVAL_S, telemetry_report
 from hil_core.timing import DeadlineMonitor
+from plant_emulator.drive import CommandMailbox, KnSwitchLatency, MissPolicy, Post
+from plant_emulator.hold import JointHold
 from plant_emulator.plant import PlantData, PlantModel, measure_force, step, tool_height_mm, tool_position
 from protocol.messages import (
     CMD_FINAL,
@@ -75,7 +67,6 @@ from protocol.messages import (
     FLAG_FAULT,
     FLAG_HELD_LAST,
     FLAG_SAFE_REACTION,
-    ROLE_PLANT,
     STATUS_FAULT,
     STATUS_OK,
     STATUS_RUNNING,
@@ -87,7 +78,8 @@ from protocol.messages import (
 
 log = logging.getLogger("plant")
 
-EXIT_OK, EXIT_FAULT, EXIT_PEER_LOST, EXIT_INTERRUPTED = 0, 3, 4, 130
+EXIT_OK, EXIT_FAULT, EXIT_PEER_LOST, EXIT_INTERRUPTED = (int(c) for c in (ExitCode.OK, ExitCode.FAULT,
+                                                         ExitCode.PEER_LOST, ExitCode.INTERRUPTED))
 
 TIMESERIES_COLUMNS = (
     "t", "pass_index", "q1", "q2", "qd1", "qd2", "x", "y", "s_mm", "Fn", "Ft", "Fn_peak", "Fn_measured", "kn",
@@ -107,79 +99,24 @@ POST_TRIP_EXTRA_S = 0.1  # after a trip: publish for retract_time_s + this, then
 KN_EVENT_TIMEOUT_S = 0.1  # a crossing not answered by kn within this counts as unanswered
 
 
-class JointHold:
-    """The plant's own hold: damped joint PD + gravity compensation from the plant's model.
+class PlantDaemon(Node):
+    """One run of the live plant. `run()` (hil_core.node) returns the exit code; outputs are written whatever
+    happens."""
 
-    The target pose starts where the arm is and, for the safe reaction, backs the tool off along -n by
-    retract_m over duration_s (raised cosine, zero velocity at both ends); the contact force is then not
-    compensated, so the tool yields out of the material. As the one-cycle substitute's successor (no
-    retract) it also feeds forward the measured contact force, capped at its magnitude when the hold
-    began (`force_cap_N`): the arm neither jumps back from the surface nor presses harder than it did,
-    and pushes into nothing once the contact is gone.
-    """
-
-    def __init__(self, model: PlantModel, data: PlantData, retract_m: float, duration_s: float,
-                 force_cap_N: float | None = None, bandwidth_hz: float = 10.0):
-        p = self.arm = model.arm
-        self.q_target = (data.q1, data.q2)
-        self.x0, self.y0 = forward_kinematics(p, data.q1, data.q2)
-        self.elbow = 1 if data.q2 >= 0.0 else -1
-        self.t0 = data.t
-        self.retract_m, self.duration_s = retract_m, duration_s
-        self.force_cap_N = force_cap_N
-        self.nx, self.ny = model.frame.nx, model.frame.ny
-        m11, _, m22 = mass_matrix(p, data.q2)
-        w = 2.0 * math.pi * bandwidth_hz
-        self.kp = (m11 * w * w, m22 * w * w)
-        self.kd = (2.0 * m11 * w, 2.0 * m22 * w)  # critically damped per joint
-
-    def torque(self, data: PlantData) -> tuple[float, float]:
-        if self.retract_m > 0.0:
-            u = min(max((data.t - self.t0) / self.duration_s, 0.0), 1.0)
-            r = self.retract_m * (0.5 - 0.5 * math.cos(math.pi * u))
-            try:
-                self.q_target = inverse_kinematics(self.arm, self.x0 - self.nx * r, self.y0 - self.ny * r,
-                                                   self.elbow)
-            except ValueError:
-                pass  # unreachable retract point: keep the last reachable target
-        q1, q2 = data.q1, data.q2
-        g1, g2 = bias_forces(self.arm, q1, q2, 0.0, 0.0)
-        tau1 = self.kp[0] * (self.q_target[0] - q1) - self.kd[0] * data.qd1 + g1
-        tau2 = self.kp[1] * (self.q_target[1] - q2) - self.kd[1] * data.qd2 + g2
-        if self.force_cap_N is not None:
-            fx, fy = data.meas_x, data.meas_y  # the wrist sensor's last report
-            f = math.hypot(fx, fy)
-            if f > self.force_cap_N > 0.0:
-                fx, fy = fx * self.force_cap_N / f, fy * self.force_cap_N / f
-            elif self.force_cap_N <= 0.0:
-                fx = fy = 0.0
-            j11, j12, j21, j22 = jacobian(self.arm, q1, q2)
-            tau1 += j11 * fx + j21 * fy
-            tau2 += j12 * fx + j22 * fy
-        return tau1, tau2
-
-
-class PlantDaemon:
-    """One run of the live plant. `run()` returns the exit code; outputs are written whatever happens."""
+    ROLE = "plant"
+    log = log
 
     def __init__(self, cfg: Config, out_dir: Path, telemetry=None, notifier: SdNotifier | None = None):
         if cfg.plant.command_delay_cycles < 1:
             raise ConfigError("plant.command_delay_cycles",
                               "a live plant needs >= 1 (the command computed from state k arrives during "
                               "cycle k and can be applied at cycle k+1 at the earliest)")
-        self.cfg = cfg
-        self.out = Path(out_dir)
-        self.tel = telemetry
-        self.notifier = notifier or SdNotifier()
-        self.watchdog = Watchdog(self.notifier, watchdog_period_s())
-        self.stop_requested: str | None = None  # set by the signal handler
-        self.Ts = cfg.control.period_s
+        super().__init__(cfg, out_dir, telemetry, notifier)
         self.period_ns = int(round(self.Ts * 1e9))
         self.model = PlantModel.from_config(cfg)
         self.data = PlantData(self.model, cfg)
         self.n_cycles = int(round(self.model.timeline.total_s / self.Ts))
         self.delay = cfg.plant.command_delay_cycles
-        self.clock_mode = cfg.transport.clock
         self.F_nmax = cfg.control.F_nmax_N
         self.hard_limit = cfg.hard_force_limit_N
         self.watchdog_cycles = max(1, int(math.ceil(cfg.plant.watchdog_s / self.Ts - 1e-9)))
@@ -201,23 +138,15 @@ class PlantDaemon:
         self.n_rows = 0
         # per-cycle cost of the telemetry calls (ns), reported in plant_metrics.json["telemetry"]
         self.tel_ns = np.zeros(self.n_cycles if telemetry is not None else 0, dtype=np.int64)
-        self.transport = None
-        self.io_threads = "io threads inherited"
-        self.rt_report: RtReport | None = None
-        self.status = "ok"
-        self.exit_code = EXIT_OK
         # loop state
         self.seq = 0  # JointState seq (also counts priming re-sends)
-        self.hb_seq = 0
         self.cycle_seq_base = 0  # state seq of cycle k (k >= 1) = base + k
         self.prime_seq = -1  # seq of the sample-0 state the controller answered
-        self.answers: dict[int, TorqueCommand] = {}  # cycle -> command answering that cycle's state
-        self.newest: TorqueCommand | None = None  # controller clock: newest unapplied command
+        self.mailbox = CommandMailbox(self.delay, self.clock_mode)  # which command drives cycle k
+        self.misses = MissPolicy()
         self.fresh_rtt_us: float | None = None  # controller clock: a new command arrived this cycle
         self.waiting_cycle = -1  # cycle whose answer the plant is waiting for
         self.last_closed_cycle = -1  # an answer arriving after its cycle closed is late, not a hit
-        self.last_applied_cycle = -1  # dedupe: a cycle's command is applied once
-        self.last_chosen_cycle = -1  # torque of this cycle is chosen: answers due by then are late
         self.last_cmd_rx_cycle = 0  # watchdog: cycle in which the last valid command arrived
         self.last_peer_rx_ns = 0  # any valid message from the controller
         self.final_received: TorqueCommand | None = None
@@ -225,7 +154,6 @@ class PlantDaemon:
         self.got_answer = bytearray(256)  # ring: answer of cycle k arrived before its cycle closed
         self.rtt_us = np.full(256, np.nan)
         self.tau = (0.0, 0.0)
-        self.miss_run = 0
         self.hold: JointHold | None = None
         self.fault: str | None = None
         self.fault_t = 0.0
@@ -238,14 +166,15 @@ class PlantDaemon:
                        "late_commands": 0, "duplicate_answers": 0, "future_state_seq": 0,
                        "ignored_after_fault": 0, "overrun_ticks": 0}
         # kn switch latency (plant side): true Fn crosses F_nmax -> a CMD_KN_ACTIVE command is applied
-        self.kn_above = False
-        self.kn_event: tuple[int, int] | None = None  # (cycle, send time ns of that sample)
-        self.kn_lat_us: list[float] = []
-        self.kn_lat_cycles: list[int] = []
-        self.kn_unanswered = 0
+        self.kn = KnSwitchLatency(self.F_nmax, cfg.control.hysteresis_N, KN_EVENT_TIMEOUT_S / self.Ts,
+                                  self.kn_budget_us)
         self.profiles: list[tuple[np.ndarray, np.ndarray]] = []
-        self.wall0 = time.perf_counter()
-        self.wall_loop_s = 0.0
+        # telemetry geometry: arm 50 Hz, cut profile 10 Hz (the scalars go out every cycle)
+        self.surface_every = max(1, int(round(0.1 / self.Ts)))
+        self.arm_every = max(1, int(round(0.02 / self.Ts)))
+        self.part = self._part_profile_slice()
+        self.r_wheel = cfg.grinding.wheel_diameter_mm * 0.5e-3
+        self.next_hb = self.next_progress = 0.0
 
     # ---- messages -----------------------------------------------------------------------------
     def _cycle_of(self, state_seq: int) -> int | None:
@@ -269,19 +198,16 @@ class PlantDaemon:
             self.final_received = msg
         cycle = self._cycle_of(msg.state_seq)
         if cycle is None:
-            self.counts["late_commands"] += 1  # answers a priming state or something older
+            self.counts[Post.UNKNOWN.value] += 1  # answers a priming state or something older
             return
-        if cycle > self.k:
-            self.counts["future_state_seq"] += 1  # answers a state never sent: not ours to apply
-            return
-        if cycle <= self.last_applied_cycle or cycle in self.answers:
-            self.counts["duplicate_answers"] += 1
+        posted = self.mailbox.post(cycle, msg, self.k)
+        if posted is Post.FUTURE or posted is Post.DUPLICATE:
+            self.counts[posted.value] += 1
             return
         i = cycle & 255
         if self.clock_mode == "controller":
             # a cycle is served when any new command arrived during it (the newest is applied next)
-            if self.newest is None or msg.state_seq > self.newest.state_seq:
-                self.newest = msg
+            if posted is Post.ACCEPTED:
                 self.last_cmd_rx_cycle = self.k  # watchdog: fed only by a command that will be applied
                 self.fresh_rtt_us = (rx_ns - int(self.send_ns[i])) * 1e-3 if cycle > self.k - 256 else math.nan
             return
@@ -292,10 +218,9 @@ class PlantDaemon:
             # after its cycle closed: a miss for the monitor, but its round trip still goes into the time
             # series, or the column would hold only the answers faster than a period (censored percentiles)
             self.rows[cycle, RTT_COL] = (rx_ns - int(self.send_ns[i])) * 1e-3
-        if cycle + self.delay <= self.last_chosen_cycle:
+        if posted is Post.LATE:
             self.counts["late_commands"] += 1  # the torque of the cycle it was due in is already chosen
             return
-        self.answers[cycle] = msg
         self.last_cmd_rx_cycle = self.k  # watchdog: fed only by a command that can still be applied
 
     def _drain(self) -> None:
@@ -307,21 +232,13 @@ class PlantDaemon:
             self._on_message(msg, time.monotonic_ns())
 
     def _send_heartbeat(self, status: int, final: bool = False) -> None:
-        m = self.mon
         extra = {"t_s": round(self.data.t, 6), "status": self.fault or self.status,
-                 "kn_switch_events": len(self.kn_lat_us), "final": final}
-        if self.kn_lat_us:
-            extra["kn_switch_max_us"] = round(max(self.kn_lat_us), 1)
+                 "kn_switch_events": len(self.kn.latency_us), "final": final}
+        if self.kn.latency_us:
+            extra["kn_switch_max_us"] = round(max(self.kn.latency_us), 1)
         if final:
-            extra["kn_switch"] = self._kn_summary()
-        hb = Heartbeat(self.cfg.transport.plant_sender_id, self.hb_seq, time.monotonic_ns(), ROLE_PLANT, status,
-                       cycles=m.cycles, misses=m.misses, max_consecutive_misses=m.max_consecutive_misses,
-                       success_rate=m.success_rate, extra=extra)
-        self.hb_seq += 1
-        try:
-            self.transport.send(hb)
-        except Exception as e:  # a closed or broken transport must not stop the loop's own safe stop
-            log.debug("heartbeat send failed: %s", e)
+            extra["kn_switch"] = self.kn.summary()
+        self.send_heartbeat(status, extra)
 
     def _send_state(self, flags: int, fx: float, fy: float) -> int:
         d = self.data
@@ -333,7 +250,7 @@ class PlantDaemon:
         return now
 
     # ---- start-up -------------------------------------------------------------------------------
-    def _handshake(self) -> bool:
+    def handshake(self) -> bool:
         """Heartbeats until the controller's heartbeat arrived and our state publisher matched."""
         deadline = time.monotonic() + self.cfg.transport.ready_timeout_s
         got_peer = False
@@ -350,8 +267,8 @@ class PlantDaemon:
             if got_peer and self.transport.wait_for_peer(0.0):
                 return True
             if now > deadline:
-                self._end("peer lost: no controller within transport.ready_timeout_s = "
-                          f"{self.cfg.transport.ready_timeout_s:g} s", EXIT_PEER_LOST)
+                self.end(StopKind.PEER_LOST, "no controller within transport.ready_timeout_s = "
+                         f"{self.cfg.transport.ready_timeout_s:g} s")
                 return False
         return False
 
@@ -374,19 +291,18 @@ class PlantDaemon:
             if type(msg) is TorqueCommand and msg.state_seq in sent:
                 self.prime_seq = msg.state_seq
                 self.cycle_seq_base = self.seq - 1
-                self.answers[0] = msg
+                self.mailbox.post(0, msg, 0)
                 self.send_ns[0] = sent[msg.state_seq]
                 self.got_answer[0] = 1
                 self.rtt_us[0] = (time.monotonic_ns() - sent[msg.state_seq]) * 1e-3
-                self.newest = msg
                 self.fresh_rtt_us = self.rtt_us[0]
                 self.last_peer_rx_ns = time.monotonic_ns()
                 return True
             if msg is not None:
                 self.last_peer_rx_ns = time.monotonic_ns()
             if now > deadline:
-                self._end("peer lost: the controller did not answer the first state within "
-                          f"transport.ready_timeout_s = {self.cfg.transport.ready_timeout_s:g} s", EXIT_PEER_LOST)
+                self.end(StopKind.PEER_LOST, "the controller did not answer the first state within "
+                         f"transport.ready_timeout_s = {self.cfg.transport.ready_timeout_s:g} s")
                 return False
         return False
 
@@ -399,53 +315,30 @@ class PlantDaemon:
         self.peer_gone = peer_gone
         self.hold = JointHold(self.model, self.data, self.cfg.safety.retract_mm * 1e-3,
                               self.cfg.safety.retract_time_s, bandwidth_hz=self.hold_bw_hz)
-        self.answers.clear()
-        self.newest = None
+        self.mailbox.clear()
         log.warning("trip at t=%.4f s: %s", self.data.t, reason)
         self._send_heartbeat(STATUS_FAULT)  # tells the controller why, before the faulted states arrive
-
-    def _end(self, status: str, code: int) -> None:
-        if self.status == "ok":
-            self.status, self.exit_code = status, code
 
     def _choose_torque(self, k: int):
         """(tau, flags, kn of the applied command, its state_seq or -1, its flags)."""
         if self.fault is not None:
             self.counts["safe_reaction"] += 1
             return self.hold.torque(self.data), FLAG_FAULT | FLAG_SAFE_REACTION, 0.0, -1, 0
-        if self.clock_mode == "controller":
-            cmd = self.newest
-            self.newest = None
+        cmd, startup = self.mailbox.choose(k)
+        if startup:
+            # before the first answer is due the drive holds the first command (as the simulator does)
             if cmd is not None:
-                c = self._cycle_of(cmd.state_seq)
-                if c is None or c <= self.last_applied_cycle:
-                    cmd = None
-                else:
-                    self.last_applied_cycle = c
-        else:
-            j = k - self.delay
-            if j < 0:
-                # before the first answer is due the drive holds the first command (as the simulator does)
-                cmd = self.answers.get(0)
-                if cmd is not None:
-                    self.miss_run = 0
-                    self.tau = cmd.tau
-                    return cmd.tau, 0, cmd.kn, -1, cmd.flags
-            else:
-                cmd = self.answers.pop(j, None)
-                if cmd is not None:
-                    self.last_applied_cycle = j
-                for stale in [c for c in self.answers if c < j]:
-                    del self.answers[stale]
+                self.misses.hit()
+                self.tau = cmd.tau
+                return cmd.tau, 0, cmd.kn, -1, cmd.flags
         if cmd is not None:
-            self.miss_run = 0
+            self.misses.hit()
             self.hold = None
             self.tau = cmd.tau
             self.counts["commands_applied"] += 1
             self.last_cmd = cmd
             return cmd.tau, 0, cmd.kn, cmd.state_seq, cmd.flags
-        self.miss_run += 1
-        if self.miss_run == 1:
+        if self.misses.miss() == MissPolicy.HELD_LAST:
             self.counts["held_last"] += 1
             last = self.last_cmd
             return self.tau, FLAG_HELD_LAST, (last.kn if last else 0.0), -1, (last.flags if last else 0)
@@ -479,65 +372,17 @@ class PlantDaemon:
         self.watchdog.feed(not miss)
         return miss
 
-    def _kn_check(self, k: int, send_ns: int) -> None:
-        Fn = self.data.Fn
-        if not self.kn_above and Fn > self.F_nmax:
-            self.kn_above = True
-            if self.kn_event is None:
-                self.kn_event = (k, send_ns)
-        elif self.kn_above and Fn <= self.F_nmax - self.cfg.control.hysteresis_N:
-            self.kn_above = False
-
-    def _kn_applied(self, k: int, cmd_flags: int, kn: float, t_ns: int) -> None:
-        ev = self.kn_event
-        if ev is None:
-            return
-        if (cmd_flags & CMD_KN_ACTIVE) or kn > 0.0:
-            self.kn_lat_cycles.append(k - ev[0])
-            self.kn_lat_us.append((t_ns - ev[1]) * 1e-3)
-            self.kn_event = None
-        elif (k - ev[0]) * self.Ts > KN_EVENT_TIMEOUT_S:
-            self.kn_unanswered += 1
-            self.kn_event = None
-
-    def _kn_summary(self) -> dict:
-        us = np.array(self.kn_lat_us)
-        cyc = np.array(self.kn_lat_cycles)
-        n = len(us)
-        return {
-            "events": n,
-            "unanswered": self.kn_unanswered,
-            "p50_us": round(float(np.percentile(us, 50)), 1) if n else None,
-            "max_us": round(float(us.max()), 1) if n else None,
-            "p50_cycles": float(np.percentile(cyc, 50)) if n else None,
-            "max_cycles": int(cyc.max()) if n else None,
-            "budget_us": self.kn_budget_us,
-            "over_budget": int((us > self.kn_budget_us).sum()) if n else 0,
-        }
-
     def _loop(self) -> None:
-        cfg, model, data = self.cfg, self.model, self.data
-        tel = self.tel
         timer = FixedRateTimer(self.Ts, spin_us=spin_us_for(self.Ts))
-        wp = data.workpiece
-        pass_start_profile = wp.profile("before")
-        k_pass = 0
-        nx, ny = model.frame.nx, model.frame.ny
-        tl = model.timeline
+        wp = self.data.workpiece
+        self.pass_start_profile = wp.profile("before")
+        self.k_pass = 0
         prev = None  # (lateness_us, compute_us, period_us) of the previous cycle, closed after its wait
         last_wake = None
-        next_hb = time.monotonic() + HEARTBEAT_PERIOD_S
-        next_progress = time.monotonic() + PROGRESS_PERIOD_S
-        post_trip_s = cfg.safety.retract_time_s + POST_TRIP_EXTRA_S
+        self.next_hb = time.monotonic() + HEARTBEAT_PERIOD_S
+        self.next_progress = time.monotonic() + PROGRESS_PERIOD_S
+        post_trip_s = self.cfg.safety.retract_time_s + POST_TRIP_EXTRA_S
         plant_clock = self.clock_mode == "plant"
-        spin_ns = timer.spin_ns
-        recv = self.transport.recv
-        # telemetry: one scalar row per cycle; geometry at low rate (arm 50 Hz, cut profile 10 Hz)
-        surface_every = max(1, int(round(0.1 / self.Ts)))
-        arm_every = max(1, int(round(0.02 / self.Ts)))
-        part, part_x_m = self._part_profile_slice()
-        r_wheel = cfg.grinding.wheel_diameter_mm * 0.5e-3
-        l1 = model.arm.l1
         wall_loop0 = time.perf_counter()
         timer.start()
         for k in range(self.n_cycles):
@@ -549,109 +394,23 @@ class PlantDaemon:
             self._drain()
             if prev is not None:
                 self._close_cycle(k - 1, *prev)
-            if self.stop_requested is not None:
-                if self.fault is None:
-                    self._end(f"interrupted ({self.stop_requested})", EXIT_INTERRUPTED)
+            if not self._supervise(k, post_trip_s):
                 break
-            if self.fault is None:
-                if self.final_received is not None:
-                    self._trip(f"controller stopped before the end (CMD_FINAL"
-                               f"{'|CMD_SAFE_STOP' if self.final_received.flags & CMD_SAFE_STOP else ''} "
-                               f"at t={data.t:.4f} s)", peer_gone=True)
-                elif k - self.last_cmd_rx_cycle >= self.watchdog_cycles:
-                    self._trip(f"watchdog: no valid command for {(k - self.last_cmd_rx_cycle) * self.Ts * 1e3:.0f}"
-                               f" ms (plant.watchdog_s = {cfg.plant.watchdog_s:g} s)")
-                    self.watchdog_trip = True
-            elif data.t - self.fault_t >= post_trip_s:
-                break
-
-            if data.pass_index != k_pass:
-                self.profiles.append((pass_start_profile, wp.profile("before")))
-                pass_start_profile = wp.profile("before")
-                k_pass = data.pass_index
-            tau, flags, kn, cmd_seq, cmd_flags = self._choose_torque(k)
-            self.last_chosen_cycle = k
-
-            # sample k: sensor, state out
-            if k == 0:
-                fx, fy = self.sample0
-                send_ns = int(self.send_ns[0])
-            else:
-                fx, fy = measure_force(model, data)
-                send_ns = self._send_state(flags, fx, fy)
-                self.send_ns[k & 255] = send_ns
-            self._kn_check(k, send_ns)
-            t_apply = time.monotonic_ns()
-            self._kn_applied(k, cmd_flags, kn, t_apply)
-            x, y = tool_position(model, data)
-            t_s, fn_s, ft_s, s_s, hs_s = data.t, data.Fn, data.Ft, data.s_mm, data.h_surface_mm
-            q1, q2, qd1, qd2 = data.q1, data.q2, data.qd1, data.qd2
-
-            step(model, data, tau[0], tau[1])
-            t_done = time.monotonic_ns()
-            compute_us = (t_done - wake_ns) * 1e-3
             lateness_us = tick.lateness_ns * 1e-3
-            period_us = (wake_ns - last_wake) * 1e-3 if last_wake is not None else None
-            last_wake = wake_ns
-            prev = (lateness_us, compute_us, period_us)
-
-            xd, yd, _, _ = tl.desired(t_s)
-            rtt = float(self.rtt_us[0]) if k == 0 else math.nan  # filled in when the cycle closes
-            self.rows[k] = (
-                t_s, data.pass_index, q1, q2, qd1, qd2, x, y, s_s, fn_s, ft_s, data.fn_peak, fx * nx + fy * ny,
-                kn, data.tau1, data.tau2, (xd - x) * nx + (yd - y) * ny, hs_s, tool_height_mm(model, x, y),
-                cmd_seq, flags, rtt, lateness_us,
-            )
-            self.n_rows = k + 1
-            self.recorder.append((t_s, self.seq - 1, q1, q2, qd1, qd2, fn_s, ft_s, fx, fy, data.tau1, data.tau2,
-                                  cmd_seq, kn, cmd_flags, flags, lateness_us))
-            if not all(map(math.isfinite, (data.q1, data.q2, data.qd1, data.qd2))):
-                self._end(f"fault: non-finite joint state at t={data.t:.4f} s", EXIT_FAULT)
+            compute_us = self._cycle(k, wake_ns, lateness_us)
+            if compute_us is None:
                 break
-            if self.fault is None and data.fn_peak > self.hard_limit:
-                self._trip(f"hard force limit: true Fn {data.fn_peak:.1f} N > {self.hard_limit:g} N "
-                           f"at t={data.t:.4f} s")
-            if tel is not None:
-                t_tel = time.perf_counter_ns()
-                tel.log("plant", t_s, {
-                    "force/Fn": fn_s, "force/Ft": ft_s, "force/Fn_peak": data.fn_peak,
-                    "force/Fn_measured": fx * nx + fy * ny, "kn_applied": kn, "s_mm": s_s, "surface_mm": hs_s,
-                    "tool/x": x, "tool/y": y, "timing/compute_us": compute_us, "timing/lateness_us": lateness_us,
-                    # the deadline monitor as of the last closed cycle, beside controller/deadline/*
-                    "deadline/misses": self.mon.misses, "deadline/consecutive_misses": self.mon.consecutive_misses,
-                    "deadline/success_rate": self.mon.success_rate,
-                })
-                if k % arm_every == 0:
-                    # base, elbow, tool point; the wheel touches the part at the tool point, its centre
-                    # stands back from it along -n
-                    tel.log_arm(t_s, ((0.0, 0.0), (l1 * math.cos(q1), l1 * math.sin(q1)), (x, y)),
-                                (x - nx * r_wheel, y - ny * r_wheel), r_wheel)
-                if k % surface_every == 0:
-                    tel.log_surface("after", part_x_m, wp.after[part], t_s)
-                self.tel_ns[k] = time.perf_counter_ns() - t_tel
-            now_s = time.monotonic()
-            if now_s >= next_hb:
-                next_hb = now_s + HEARTBEAT_PERIOD_S
-                self._send_heartbeat(STATUS_FAULT if self.fault else STATUS_RUNNING)
-                self.watchdog.tick()
-                if now_s >= next_progress:  # long runs: scenario time out of total, in the log and STATUS=
-                    next_progress = now_s + PROGRESS_PERIOD_S
-                    line = (f"t = {data.t:.1f} / {tl.total_s:.1f} s ({100.0 * k / self.n_cycles:.0f} %), pass "
-                            f"{data.pass_index + 1}/{tl.passes}, {self.mon.misses} misses")
-                    log.info("%s", line)
-                    self.notifier.status(f"plant running: {line}")
-
-            # wait for the answer to state k, until the next deadline (the timer spins the rest)
+            prev = (lateness_us, compute_us, (wake_ns - last_wake) * 1e-3 if last_wake is not None else None)
+            last_wake = wake_ns
+            self._periodic(k)
+            # wait for the answer to state k up to the next deadline itself: an answer due this cycle must be
+            # in the queue before the next cycle chooses its torque. (Waiting only until the timer's spin
+            # began lost every answer that came in the last spin_us: the spinning loop holds the GIL, so the
+            # transport's receive callback could not queue it before the next cycle's drain.) Answered early,
+            # the timer sleeps and spins to the deadline as usual; not answered, the next tick starts as soon
+            # as the wait times out (a few tens of us late).
             if plant_clock and self.fault is None:
-                self.waiting_cycle = k
-                deadline = timer.deadline_ns(tick.index + 1) - spin_ns
-                while k not in self.answers and self.final_received is None:
-                    remaining = deadline - time.monotonic_ns()
-                    if remaining <= 0:
-                        break
-                    msg = recv(remaining * 1e-9)
-                    if msg is not None:
-                        self._on_message(msg, time.monotonic_ns())
+                self._await_answer(k, timer.deadline_ns(tick.index + 1))
         else:
             self.k = self.n_cycles
             if prev is not None:
@@ -660,13 +419,127 @@ class PlantDaemon:
             if self.fault is None:
                 self._done_phase(timer)
         self.wall_loop_s = time.perf_counter() - wall_loop0
-        self.profiles.append((pass_start_profile, wp.profile("after")))
+        self.profiles.append((self.pass_start_profile, wp.profile("after")))
         if self.fault is not None:
             if self.watchdog_trip:
                 # at the end of the safe reaction: is the controller still alive (its heartbeats)?
                 self.peer_gone = time.monotonic_ns() - self.last_peer_rx_ns > 3 * HEARTBEAT_PERIOD_S * 1e9
-            self._end(("peer lost: " if self.peer_gone else "fault: ") + self.fault,
-                      EXIT_PEER_LOST if self.peer_gone else EXIT_FAULT)
+            self.end(StopKind.PEER_LOST if self.peer_gone else StopKind.FAULT, self.fault)
+
+    def _cycle(self, k: int, wake_ns: int, lateness_us: float) -> float | None:
+        """Cycle k: the torque, sample k out, one period of physics, the records. Returns the compute time
+        (wake-up to physics done), us, or None when the run must end (non-finite physics)."""
+        model, data = self.model, self.data
+        nx, ny = model.frame.nx, model.frame.ny
+        wp = data.workpiece
+        if data.pass_index != self.k_pass:
+            self.profiles.append((self.pass_start_profile, wp.profile("before")))
+            self.pass_start_profile = wp.profile("before")
+            self.k_pass = data.pass_index
+        tau, flags, kn, cmd_seq, cmd_flags = self._choose_torque(k)
+        # sample k: sensor, state out
+        if k == 0:
+            fx, fy = self.sample0
+            send_ns = int(self.send_ns[0])
+        else:
+            fx, fy = measure_force(model, data)
+            send_ns = self._send_state(flags, fx, fy)
+            self.send_ns[k & 255] = send_ns
+        self.kn.sample(k, data.Fn, send_ns)
+        self.kn.applied(k, bool(cmd_flags & CMD_KN_ACTIVE) or kn > 0.0, time.monotonic_ns())
+        x, y = tool_position(model, data)
+        t_s, fn_s, ft_s, s_s, hs_s = data.t, data.Fn, data.Ft, data.s_mm, data.h_surface_mm
+        q1, q2, qd1, qd2 = data.q1, data.q2, data.qd1, data.qd2
+
+        step(model, data, tau[0], tau[1])
+        compute_us = (time.monotonic_ns() - wake_ns) * 1e-3
+
+        xd, yd, _, _ = model.timeline.desired(t_s)
+        rtt = float(self.rtt_us[0]) if k == 0 else math.nan  # filled in when the cycle closes
+        self.rows[k] = (
+            t_s, data.pass_index, q1, q2, qd1, qd2, x, y, s_s, fn_s, ft_s, data.fn_peak, fx * nx + fy * ny,
+            kn, data.tau1, data.tau2, (xd - x) * nx + (yd - y) * ny, hs_s, tool_height_mm(model, x, y),
+            cmd_seq, flags, rtt, lateness_us,
+        )
+        self.n_rows = k + 1
+        self.recorder.append((t_s, self.seq - 1, q1, q2, qd1, qd2, fn_s, ft_s, fx, fy, data.tau1, data.tau2,
+                              cmd_seq, kn, cmd_flags, flags, lateness_us))
+        if not all(map(math.isfinite, (data.q1, data.q2, data.qd1, data.qd2))):
+            self.end(StopKind.FAULT, f"non-finite joint state at t={data.t:.4f} s")
+            return None
+        if self.fault is None and data.fn_peak > self.hard_limit:
+            self._trip(f"hard force limit: true Fn {data.fn_peak:.1f} N > {self.hard_limit:g} N at t={data.t:.4f} s")
+        tel = self.tel
+        if tel is not None:
+            t_tel = time.perf_counter_ns()
+            tel.log("plant", t_s, {
+                "force/Fn": fn_s, "force/Ft": ft_s, "force/Fn_peak": data.fn_peak,
+                "force/Fn_measured": fx * nx + fy * ny, "kn_applied": kn, "s_mm": s_s, "surface_mm": hs_s,
+                "tool/x": x, "tool/y": y, "timing/compute_us": compute_us, "timing/lateness_us": lateness_us,
+                # the deadline monitor as of the last closed cycle, beside controller/deadline/*
+                "deadline/misses": self.mon.misses, "deadline/consecutive_misses": self.mon.consecutive_misses,
+                "deadline/success_rate": self.mon.success_rate,
+            })
+            self._log_geometry(k, t_s, q1, x, y)
+            self.tel_ns[k] = time.perf_counter_ns() - t_tel
+        return compute_us
+
+    def _supervise(self, k: int, post_trip_s: float) -> bool:
+        """Stop request, the controller's CMD_FINAL, the command watchdog; False when the loop must end."""
+        if self.stop_requested is not None:
+            if self.fault is None:
+                self.interrupted()
+            return False
+        if self.fault is None:
+            if self.final_received is not None:
+                self._trip(f"controller stopped before the end (CMD_FINAL"
+                           f"{'|CMD_SAFE_STOP' if self.final_received.flags & CMD_SAFE_STOP else ''} "
+                           f"at t={self.data.t:.4f} s)", peer_gone=True)
+            elif k - self.last_cmd_rx_cycle >= self.watchdog_cycles:
+                self._trip(f"watchdog: no valid command for {(k - self.last_cmd_rx_cycle) * self.Ts * 1e3:.0f}"
+                           f" ms (plant.watchdog_s = {self.cfg.plant.watchdog_s:g} s)")
+                self.watchdog_trip = True
+            return True
+        return self.data.t - self.fault_t < post_trip_s
+
+    def _log_geometry(self, k: int, t_s: float, q1: float, x: float, y: float) -> None:
+        """Telemetry at low rate: the arm at 50 Hz (base, elbow, tool point; the wheel touches the part at the
+        tool point, its centre stands back from it along -n), the cut profile at 10 Hz."""
+        if k % self.arm_every == 0:
+            nx, ny, r, l1 = self.model.frame.nx, self.model.frame.ny, self.r_wheel, self.model.arm.l1
+            self.tel.log_arm(t_s, ((0.0, 0.0), (l1 * math.cos(q1), l1 * math.sin(q1)), (x, y)),
+                             (x - nx * r, y - ny * r), r)
+        if k % self.surface_every == 0:
+            part, part_x_m = self.part
+            self.tel.log_surface("after", part_x_m, self.data.workpiece.after[part], t_s)
+
+    def _periodic(self, k: int) -> None:
+        """Heartbeat (and the systemd watchdog) every HEARTBEAT_PERIOD_S, a progress line on long runs."""
+        now_s = time.monotonic()
+        if now_s < self.next_hb:
+            return
+        self.next_hb = now_s + HEARTBEAT_PERIOD_S
+        self._send_heartbeat(STATUS_FAULT if self.fault else STATUS_RUNNING)
+        self.watchdog.tick()
+        if now_s >= self.next_progress:  # scenario time out of total, in the log and STATUS=
+            self.next_progress = now_s + PROGRESS_PERIOD_S
+            d, tl = self.data, self.model.timeline
+            line = (f"t = {d.t:.1f} / {tl.total_s:.1f} s ({100.0 * k / self.n_cycles:.0f} %), pass "
+                    f"{d.pass_index + 1}/{tl.passes}, {self.mon.misses} misses")
+            log.info("%s", line)
+            self.notifier.status(f"plant running: {line}")
+
+    def _await_answer(self, k: int, deadline_ns: int) -> None:
+        """Receive until the answer to state k (or the controller's final command) is in, or the deadline."""
+        self.waiting_cycle = k
+        recv = self.transport.recv
+        while not self.mailbox.has_answer(k) and self.final_received is None:
+            remaining = deadline_ns - time.monotonic_ns()
+            if remaining <= 0:
+                return
+            msg = recv(remaining * 1e-9)
+            if msg is not None:
+                self._on_message(msg, time.monotonic_ns())
 
     def _done_phase(self, timer: FixedRateTimer) -> None:
         """Scenario over: publish FLAG_DONE states until the controller's CMD_FINAL (or DONE_CYCLES)."""
@@ -681,13 +554,9 @@ class PlantDaemon:
         if self.final_received is None and self.stop_requested is None:
             log.warning("no CMD_FINAL from the controller after the scenario's end")
 
-    # ---- run ------------------------------------------------------------------------------------
-    def start_line(self) -> str:
-        where = transport_description(self.cfg, "plant")
-        rt = self.rt_report.line() if self.rt_report else "rt: not applied"
-        return (f"start {self.cfg.scenario.name}, {self.n_cycles} cycles at {1.0 / self.Ts:g} Hz, "
-                f"transport {where}, clock {self.clock_mode}, {rt}, {self.io_threads}"
-                + (MLOCK_NOTE if self.tel is not None and self.cfg.rt.mlockall else ""))
+    # ---- lifecycle (hil_core.node.Node.run) ---------------------------------------------------------
+    def start_head(self) -> str:
+        return f"start {self.cfg.scenario.name}, {self.n_cycles} cycles at {1.0 / self.Ts:g} Hz"
 
     def summary_line(self) -> str:
         s = self.mon.summary()
@@ -696,54 +565,42 @@ class PlantDaemon:
         return (f"stop, {s['cycles']} cycles, {s['misses']} misses (max run {s['max_consecutive_misses']}), "
                 f"rtt p99.9 {p999 if p999 is not None else '-'} us, status {self.status}")
 
-    def run(self) -> int:
+    def open(self) -> bool:
         try:
-            self.io_threads = io_threads_fifo(self.cfg.rt)
-            try:
-                self.transport = open_transport(self.cfg, "plant")
-            except ConfigError:
-                raise
-            except Exception as e:
-                self._end(f"fault: cannot open the {self.cfg.transport.kind} transport: {e}", EXIT_FAULT)
-                return self.exit_code
-            try:
-                self.rt_report = apply_rt(rt_config(self.cfg.rt, self.tel is not None))
-            except RtError as e:
-                self.rt_report = e.report
-                log.error("%s", self.start_line())
-                self._end(f"fault: rt.strict: {e}", EXIT_FAULT)
-                return self.exit_code
-            log.info("%s", self.start_line())
-            if self.tel is not None:
-                self._log_static_telemetry()
-            # READY once listening: under systemd the controller unit (After=grind-plant) starts only then,
-            # so waiting for the controller first would deadlock the two units
-            self.notifier.ready(f"plant listening: {self.cfg.scenario.name}, waiting for the controller")
-            if self._handshake():
-                self.notifier.status(f"plant running: {self.cfg.scenario.name}")
-                if self.tel is not None:
-                    # the sender shares the GIL: hand it back within ~0.2 ms, not CPython's 5 ms
-                    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-                    # the sender's start (import, SDK warm-up) holds the GIL for a while: not in the loop
-                    self.tel.wait_ready(self.cfg.transport.ready_timeout_s)
-                if self._prime():
-                    self._loop()
-            if self.stop_requested is not None:
-                self._end(f"interrupted ({self.stop_requested})", EXIT_INTERRUPTED)
-            return self.exit_code
-        finally:
-            self.notifier.stopping(f"plant: {self.status}")
-            if self.transport is not None:
-                self._send_heartbeat(STATUS_FAULT if self.exit_code not in (EXIT_OK, EXIT_INTERRUPTED)
-                                     else STATUS_STOPPING, final=True)
-            if self.tel is not None:
-                self.tel.close()  # before the outputs: plant_metrics.json reports the final rows sent / drops
-            try:
-                self.write_outputs()
-            finally:
-                if self.transport is not None:
-                    self.transport.close()
-                log.info("%s", self.summary_line())
+            self.transport = open_transport(self.cfg, "plant")
+        except ConfigError:
+            raise
+        except Exception as e:
+            self.end(StopKind.FAULT, f"cannot open the {self.cfg.transport.kind} transport: {e}")
+            return False
+        return True
+
+    def started(self) -> None:
+        if self.tel is not None:
+            self._log_static_telemetry()
+        # READY once listening: under systemd the controller unit (After=grind-plant) starts only then,
+        # so waiting for the controller first would deadlock the two units
+        self.notifier.ready(f"plant listening: {self.cfg.scenario.name}, waiting for the controller")
+
+    def paired(self) -> None:
+        self.notifier.status(f"plant running: {self.cfg.scenario.name}")
+        if self.tel is not None:
+            # the sender shares the GIL: hand it back within ~0.2 ms, not CPython's 5 ms
+            sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+            # the sender's start (import, SDK warm-up) holds the GIL for a while: not in the loop
+            self.tel.wait_ready(self.cfg.transport.ready_timeout_s)
+
+    def loop(self) -> None:
+        if self._prime():
+            self._loop()
+
+    def finished(self) -> None:
+        if self.stop_requested is not None:
+            self.interrupted()
+
+    def send_final_heartbeat(self) -> None:
+        self._send_heartbeat(STATUS_FAULT if self.exit_code not in (EXIT_OK, EXIT_INTERRUPTED)
+                             else STATUS_STOPPING, final=True)
 
     def _part_profile_slice(self) -> tuple[slice, np.ndarray]:
         """Profile samples on the part only (the air around it sits at AIR_MM = -1 m and would squash the
@@ -771,32 +628,16 @@ class PlantDaemon:
         profiles = self.profiles or [(wp.profile("before"), wp.profile("after"))]
         m = run_metrics(cfg, rec, wp.s_mm, profiles)
         fn = rec["Fn"]
-        wall = time.perf_counter() - self.wall0
         timing = self.mon.summary()
-        timing["kn_switch"] = self._kn_summary()
+        timing["kn_switch"] = self.kn.summary()
         timing["overrun_ticks"] = self.counts["overrun_ticks"]
-        t = self.transport
         m.update(
-            control_period_s=self.Ts,
-            physics_rate_hz=cfg.plant.physics_rate_hz,
-            command_delay_cycles=self.delay,
-            sim_time_s=round(float(self.n_rows * self.Ts), 9),
-            wall_time_s=round(wall, 3),
-            realtime_factor=round(self.n_rows * self.Ts / self.wall_loop_s, 3) if self.wall_loop_s > 0 else None,
-            status=self.status,
-            clock=self.clock_mode,
+            **self.run_figures(self.n_rows * self.Ts),
             fn_true_max_N=float(np.nanmax(fn)) if len(fn) else None,
             fn_peak_true_max_N=float(np.nanmax(rec["Fn_peak"])) if len(fn) else None,
             hard_force_limit_N=self.hard_limit,
             timing=timing,
-            transport={
-                "kind": cfg.transport.kind,
-                "sent": t.sent if t else 0,
-                "received": t.received if t else 0,
-                "rejects": dict(t.rejects) if t else {},
-                "faults": t.fault_stats if t else None,
-                "can": can_metrics(t),
-            },
+            transport=self.transport_metrics(),
             commands=dict(self.counts),
             fault=self.fault,
             rt=self.rt_report.as_dict() if self.rt_report else None,
@@ -812,9 +653,7 @@ class PlantDaemon:
                 path = self.recorder.dump(self.out / "flight_recorder_plant.csv", self.fault or self.status)
                 log.warning("flight recorder: %s", path)
         m = self.metrics()
-        tmp = self.out / "plant_metrics.json.tmp"
-        tmp.write_text(json.dumps(m, indent=2) + "\n")
-        tmp.replace(self.out / "plant_metrics.json")
+        write_json_atomic(self.out / "plant_metrics.json", m)
         rows = self.rows[: self.n_rows]
         np.savetxt(self.out / "plant_timeseries.csv", rows, delimiter=",", header=",".join(TIMESERIES_COLUMNS),
                    comments="", fmt="%.9g")
