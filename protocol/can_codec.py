@@ -9,8 +9,23 @@ Layouts
                HeartbeatStats<Role>). The frames of one message share its Counter: the receiver emits the
                message only when every frame of that counter has arrived, so q, qdot and force are one
                coherent sample.
-    "fd"       CAN FD, one frame per message (48 bytes state, 24 bytes command, 32 bytes heartbeat: the
-               smallest FD lengths that fit; 64-byte frames would load a 1/2 Mbit/s bus 75% at 1 kHz).
+    "fd"       CAN FD, one frame per message (48 bytes state, 32 bytes command, 48 bytes heartbeat, each
+               incl. a 64-bit MAC: the smallest FD lengths that fit; 64-byte frames would load a 1/2 Mbit/s
+               bus 75% at 1 kHz).
+
+Authentication (`auth`, security.mode mac; AUTOSAR SecOC style): the freshness value is the message's seq.
+It travels truncated to 32 bits (Counter = bits 0-7 in every frame, FreshnessHigh = bits 8-31 in the frame
+that carries the MAC) and the receiver rebuilds the full value: the first message of a stream is taken as
+seq = those 32 bits, later ones as the next value above the stream's seq with those low 32 bits. The MAC
+(protocol.security, the sender role's direction key) covers every frame id of the message, every data
+byte before the Mac signal and the full 64-bit seq: 64 bits in the last 8 bytes of each FD frame; classic
+frames are full, so a classic message gets one more 8-byte frame, sent last (TorqueCmdAuth,
+JointStateAuth, HeartbeatAuth<Role>: Counter, FreshnessHigh, a 32-bit Mac). Everything a frame could do to
+the receiver's stream state (window, resync, loss counts, a Restart's reset of the peer's streams, the
+discarding of older incomplete sets) happens only after the MAC of its complete message verified; a
+heartbeat whose SenderId is not the expected peer (`data_sender_id`) is refused before it is even stored.
+With auth the forward window is `seq_window` messages on the full seq (not max_counter_gap), and a
+Restart is honoured only after `restart_holdoff_ns` without a valid message from that role.
 
 Rolling counter (8 bits, every frame): counter = seq mod 256. Why 8 bits: at 1 kHz it wraps after
 256 ms, longer than any outage the link survives (safety trips after ~20 ms), so the receiver can rebuild
@@ -43,6 +58,10 @@ CAN_REJECT_REASONS:
                   (stale replay, or a gap > max_counter_gap; after `resync_after` consecutive in-sequence
                   sets the receiver resynchronises and accepts)
     "range"       a decoded signal outside its DBC [min|max], or a heartbeat role that does not match its id
+    "sender"      a heartbeat whose SenderId is not `data_sender_id` (another node claiming the peer's role)
+    "mac"         (auth) the message's MAC does not verify at the rebuilt freshness value
+    "restart"     (auth) a Restart heartbeat within restart_holdoff_ns of the peer's last valid message
+                  (a replayed restart: the peer is alive)
 Incomplete multi-frame sets (a frame lost or corrupted) are discarded when a newer set of the same stream
 completes, reported once per set as "counter" through `on_reject(reason, detail)` (CanTransport routes it
 to its InboundFilter). Counts are per frame, except incomplete sets (once per set).
@@ -76,7 +95,7 @@ from protocol.messages import (
 
 Layout = Literal["classic", "fd"]
 LAYOUTS: tuple[str, ...] = ("classic", "fd")
-CAN_REJECT_REASONS = ("unknown_id", "dlc", "counter", "range", "nonfinite")
+CAN_REJECT_REASONS = ("unknown_id", "dlc", "counter", "range", "nonfinite", "sender", "mac", "restart")
 DBC_PATH = Path(__file__).with_name("grinding.dbc")
 
 COUNTER_BITS = 8
@@ -85,6 +104,7 @@ _CMD_FLAGS = CMD_KN_ACTIVE | CMD_SAFE_STOP | CMD_FINAL
 _PLANT_TIME_CLASSIC_NS = 100_000  # classic PlantTime step: 0.1 ms
 _PLANT_TIME_CLASSIC_MOD = 1 << 16
 _US32 = 1 << 32
+_FRESH_MOD = 1 << 32  # freshness bits on the wire: Counter (8) + FreshnessHigh (24)
 
 Message = JointState | TorqueCommand | Heartbeat
 
@@ -103,6 +123,9 @@ _GROUPS: dict[str, dict[str, tuple[str, ...]]] = {
         "hb_controller": ("HeartbeatControllerFD",),
     },
 }
+# Classic only: the authenticator frame appended to each group when messages are authenticated.
+_AUTH_FRAMES = {"state": "JointStateAuth", "command": "TorqueCmdAuth", "hb_plant": "HeartbeatAuthPlant",
+                "hb_controller": "HeartbeatAuthController"}  # fmt: skip
 _HB_KIND = {ROLE_PLANT: "hb_plant", ROLE_CONTROLLER: "hb_controller"}
 # The role whose node transmits each stream.
 STREAM_SENDER_ROLE = {"state": ROLE_PLANT, "command": ROLE_CONTROLLER,
@@ -137,13 +160,21 @@ class FrameSpec:
     kind: str  # stream kind: state | command | hb_plant | hb_controller
 
 
-def layout_frames(layout: Layout) -> list[FrameSpec]:
-    """Every frame of a layout, in stream order (state, command, heartbeats). Used by can_budget too."""
+def _group_names(layout: str, mac: bool) -> dict[str, tuple[str, ...]]:
+    groups = _GROUPS[layout]
+    if mac and layout == "classic":
+        return {kind: names + (_AUTH_FRAMES[kind],) for kind, names in groups.items()}
+    return groups
+
+
+def layout_frames(layout: Layout, mac: bool = False) -> list[FrameSpec]:
+    """Every frame of a layout, in stream order (state, command, heartbeats). Used by can_budget too.
+    mac: with the classic authenticator frames (FD frames carry their MAC in any case)."""
     if layout not in _GROUPS:
         raise ValueError(f"layout must be one of {LAYOUTS}, not {layout!r}")
     db = load_dbc()
     out = []
-    for kind, names in _GROUPS[layout].items():
+    for kind, names in _group_names(layout, mac).items():
         for name in names:
             m = db.get_message_by_name(name)
             out.append(FrameSpec(name, m.frame_id, m.length, bool(m.is_fd), kind))
@@ -153,7 +184,8 @@ def layout_frames(layout: Layout) -> list[FrameSpec]:
 class _Frame:
     """One DBC message plus precomputed range limits (half a step of tolerance for float scaling)."""
 
-    __slots__ = ("msg", "name", "frame_id", "length", "is_fd", "kind", "index", "limits")
+    __slots__ = ("msg", "name", "frame_id", "length", "is_fd", "kind", "index", "limits", "mac_off", "mac_len",
+                 "id_bytes")  # fmt: skip
 
     def __init__(self, msg, kind: str, index: int):
         self.msg = msg
@@ -168,6 +200,11 @@ class _Frame:
             for s in msg.signals
             if s.minimum is not None and s.maximum is not None
         ]
+        # The Mac signal (byte aligned, little endian): its bytes are the tag, the bytes before it are MAC'd.
+        mac = next((s for s in msg.signals if s.name == "Mac"), None)
+        self.mac_off = None if mac is None else mac.start // 8
+        self.mac_len = None if mac is None else mac.length // 8
+        self.id_bytes = self.frame_id.to_bytes(2, "little")
 
 
 class _Stream:
@@ -203,6 +240,9 @@ class CanCodec:
         resync_after: int = 3,
         clock_ns: Callable[[], int] = time.monotonic_ns,
         on_reject: Callable[[str, str], None] | None = None,
+        auth=None,
+        seq_window: int = 1000,
+        restart_holdoff_ns: int = 0,
     ):
         if layout not in _GROUPS:
             raise ValueError(f"layout must be one of {LAYOUTS}, not {layout!r}")
@@ -214,10 +254,14 @@ class CanCodec:
         self.resync_after = max(1, resync_after)
         self._clock_ns = clock_ns
         self.on_reject = on_reject
+        self.auth = auth  # protocol.security.Authenticator, or None (security.mode off)
+        self.seq_window = max(1, seq_window)
+        self.restart_holdoff_ns = restart_holdoff_ns
+        self._last_ok_ns: dict[int, int] = {}  # role -> time of its last valid message (restart holdoff)
         db = load_dbc()
         self._groups: dict[str, list[_Frame]] = {}
         self._by_id: dict[int, _Frame] = {}
-        for kind, names in _GROUPS[layout].items():
+        for kind, names in _group_names(layout, auth is not None).items():
             frames = [_Frame(db.get_message_by_name(n), kind, i) for i, n in enumerate(names)]
             self._groups[kind] = frames
             for f in frames:
@@ -252,18 +296,32 @@ class CanCodec:
             values = self._heartbeat_signals(msg, counter)
         else:
             raise TypeError(f"cannot encode {mtype.__name__}")
-        frames = []
-        for f in self._groups[kind]:
+        values["FreshnessHigh"] = (msg.seq >> 8) % (1 << 24)
+        values["Mac"] = 0
+        group = self._groups[kind]
+        datas = []
+        for f in group:
             sub = {s.name: values[s.name] for s in f.msg.signals}
             try:
-                data = f.msg.encode(sub, scaling=True, padding=False, strict=True)
+                datas.append(f.msg.encode(sub, scaling=True, padding=False, strict=True))
             except (_CantoolsEncodeError, OverflowError, ValueError) as exc:
                 raise CanEncodeError("range", f"{mtype.__name__}: {exc}") from None
+        if self.auth is not None:
+            last = group[-1]
+            tag = self._tag(kind, datas, msg.seq)
+            datas[-1] = datas[-1][: last.mac_off] + tag + datas[-1][last.mac_off + last.mac_len :]
+        frames = []
+        for f, data in zip(group, datas):
             frames.append(
                 can.Message(arbitration_id=f.frame_id, data=data, is_extended_id=False, is_fd=f.is_fd,
                             bitrate_switch=f.is_fd, check=False)  # fmt: skip
             )
         return frames
+
+    def _tag(self, kind: str, datas: list[bytes], seq: int) -> bytes:
+        """MAC of one message: frame ids + data before the Mac signal + the full seq (the freshness value)."""
+        n = self._groups[kind][-1].mac_len
+        return self.auth.tag(STREAM_SENDER_ROLE[kind], self._tag_input(kind, datas, seq), n)
 
     @staticmethod
     def _finite(name: str, *values: float) -> None:
@@ -338,6 +396,10 @@ class CanCodec:
         counter = values["Counter"]
         st = self._streams[f.kind]
         is_hb = f.kind in ("hb_plant", "hb_controller")
+        if is_hb and data_sender_id and "SenderId" in values and values["SenderId"] != data_sender_id:
+            # another node claiming the peer's role: refused before it can touch any stream state (a
+            # Restart from it used to reset the real peer's streams, locking its commands out)
+            raise DecodeError("sender", f"{f.name}: SenderId {values['SenderId']}, expected {data_sender_id}")
         # Counter 0 of a heartbeat may be a restart (seq 0), which is allowed to repeat: decided below.
         if st.last_counter is not None and counter == st.last_counter and not (is_hb and counter == 0):
             raise DecodeError("counter", f"{f.name}: counter {counter} repeats the last message")
@@ -345,23 +407,83 @@ class CanCodec:
         sets = st.pending.setdefault(counter, {})
         if f.index in sets:
             raise DecodeError("counter", f"{f.name}: second frame with counter {counter}")
-        sets[f.index] = values
+        sets[f.index] = (values, bytes(data))
         if len(sets) < len(group):
             if len(st.pending) > 4:  # bound memory: evict the oldest incomplete set
                 self._drop_incomplete(st, f.kind, next(iter(st.pending)))
             return None
         del st.pending[counter]
+        merged: dict = {}
+        for part, _ in sets.values():
+            merged.update(part)
+        if self.auth is not None:
+            return self._complete_authenticated(f.kind, st, merged, sets, data_sender_id)
         for c in list(st.pending):  # frames of older sets will not come any more
             self._drop_incomplete(st, f.kind, c)
-        merged: dict = {}
-        for part in sets.values():
-            merged.update(part)
         if is_hb and merged["Restart"]:
             pass  # the window does not apply: _build resets this peer's streams
         elif not self._accept_counter(st, f.kind, counter):
             raise DecodeError("counter", f"{f.kind}: counter {counter} outside the window after "
                                          f"{st.last_counter}")  # fmt: skip
         return self._build(f.kind, merged, st, data_sender_id)
+
+    def _complete_authenticated(self, kind: str, st: _Stream, v: dict, sets: dict, data_sender_id: int | None):
+        """A complete authenticated message: rebuild the freshness value, verify the MAC, and only then let
+        it change the stream (window / resync, Restart, older incomplete sets)."""
+        fresh = (v["FreshnessHigh"] << 8) | v["Counter"]
+        restart = kind in ("hb_plant", "hb_controller") and v["Restart"]
+        d = None
+        if restart:
+            if fresh != 0:
+                raise DecodeError("counter", f"{kind}: Restart with freshness {fresh}, not 0")
+            seq = 0
+        elif st.last_counter is None:
+            seq = fresh  # first message of this stream (senders start at seq 0)
+        else:
+            d = (fresh - st.seq) % _FRESH_MOD
+            if d == 0 or d >= _FRESH_MOD // 2:
+                raise DecodeError("counter", f"{kind}: freshness {fresh} not after the stream's seq {st.seq}")
+            seq = st.seq + d
+        group = self._groups[kind]
+        datas = [sets[i][1] for i in range(len(group))]
+        last = group[-1]
+        tag = datas[-1][last.mac_off : last.mac_off + last.mac_len]
+        if not self.auth.verify(STREAM_SENDER_ROLE[kind], self._tag_input(kind, datas, seq), tag):
+            raise DecodeError("mac", f"{kind}: MAC does not verify (seq {seq})")
+        role = STREAM_SENDER_ROLE[kind]
+        now = self._clock_ns()
+        if restart:
+            last_ok = self._last_ok_ns.get(role)
+            if last_ok is not None and now - last_ok < self.restart_holdoff_ns:
+                raise DecodeError("restart", f"{kind}: Restart {(now - last_ok) * 1e-6:.1f} ms after a valid "
+                                             "message of that peer (a replay: the peer is alive)")  # fmt: skip
+        elif d is not None and d > self.seq_window:
+            # Beyond the window: authentic (the MAC verified), but only a run of consecutive messages proves
+            # a live sender rather than one corrupted-yet-valid outlier; then follow it.
+            if st.probe_counter is not None and seq == st.probe_counter + 1:
+                st.probe_run += 1
+            else:
+                st.probe_run = 1
+            st.probe_counter = seq
+            if st.probe_run < self.resync_after:
+                raise DecodeError("counter", f"{kind}: seq {seq} more than {self.seq_window} after {st.seq}")
+            self.stats["resyncs"] += 1
+        elif d is not None:
+            self.stats["lost"] += d - 1
+        for c in list(st.pending):  # frames of older sets will not come any more
+            self._drop_incomplete(st, kind, c)
+        st.probe_counter, st.probe_run = None, 0
+        st.seq, st.last_counter = seq, v["Counter"]
+        self._last_ok_ns[role] = now
+        return self._build(kind, v, st, data_sender_id)
+
+    def _tag_input(self, kind: str, datas: list[bytes], seq: int) -> bytes:
+        group = self._groups[kind]
+        last = group[-1]
+        parts = [f.id_bytes + d for f, d in zip(group[:-1], datas[:-1])]
+        parts.append(last.id_bytes + datas[-1][: last.mac_off])
+        parts.append((seq % (1 << 64)).to_bytes(8, "little"))
+        return b"".join(parts)
 
     def _drop_incomplete(self, st: _Stream, kind: str, counter: int) -> None:
         st.pending.pop(counter, None)

@@ -10,8 +10,10 @@ InboundFilter (the same role / sender / seq / range checks as every transport) -
 
 Sender identity: CAN data frames carry no sender id (the CAN id is the sender). Data frames are attributed
 to the peer the InboundFilter paired with (by the peer's Heartbeat, which carries its 32-bit sender id),
-so data before pairing is rejected as "sender", exactly as over Zenoh. A second node sending the same ids
-shows up as "counter" rejections (its counters interleave with the legitimate ones).
+so data before pairing is rejected as "sender", exactly as over Zenoh. A heartbeat with another SenderId
+is refused by the codec before it can touch any stream state. Without authentication a second node
+sending the same ids shows up as "counter" rejections (its counters interleave with the legitimate
+ones); with it (`auth`, security.mode mac) its messages fail the MAC ("mac").
 
 udp_multicast: every bus also receives its own frames; frames with ids this role transmits are dropped
 (counted in `own_frames_dropped`). It may only be used inside a private network namespace whose only
@@ -120,13 +122,17 @@ class CanTransport(Transport):
         clock: Callable[[], float] = time.monotonic,
         name: str = "",
         bus: can.BusABC | None = None,
+        auth=None,
+        restart_holdoff_s: float = 0.5,
     ):
         self.config = config or CanConfig()
         name = name or f"can-{role}"
-        super().__init__(role, filter_config, faults, clock=clock, name=name)
+        super().__init__(role, filter_config, faults, clock=clock, name=name, auth=auth,
+                         restart_holdoff_s=restart_holdoff_s)
         self.codec = CanCodec(
             self.config.layout, self.config.max_counter_gap, self.config.resync_after,
-            on_reject=self.filter.reject,
+            on_reject=self.filter.reject, auth=auth, seq_window=self.filter.config.seq_window,
+            restart_holdoff_ns=int(restart_holdoff_s * 1e9),
         )  # fmt: skip
         self._my_role = ROLE_PLANT if role == "plant" else ROLE_CONTROLLER
         self._tx_types = (JointState, Heartbeat) if role == "plant" else (TorqueCommand, Heartbeat)

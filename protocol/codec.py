@@ -5,21 +5,29 @@ Layout (little-endian, no padding):
     header   magic b"GH" (2) | version u8 | msg_type u8 | sender_id u32 | seq u64      16 bytes
     body     fixed per type (see _BODY_FORMATS); Heartbeat adds a UTF-8 JSON blob (extra)
     trailer  CRC32 (zlib.crc32) of header + body, u32                                   4 bytes
+    tag      authenticated messages only (security.mode mac): the first 8 bytes of keyed BLAKE2s over
+             everything before it (header + body + CRC), with the sender role's direction key
+             (protocol.security); such messages set bit 7 of the version byte (AUTH_FLAG)          8 bytes
 
-JointState = 92 bytes, TorqueCommand = 72 bytes, Heartbeat = 58 bytes + len(extra JSON).
+JointState = 92 bytes, TorqueCommand = 72 bytes, Heartbeat = 58 bytes + len(extra JSON); + 8 with the tag.
 
 `decode` checks, in this order, and raises DecodeError(reason) with reason in DECODE_REASONS:
   "length"    shorter than header + CRC, longer than MAX_MESSAGE_BYTES, or wrong size for its type
   "crc"       CRC32 mismatch (corruption on the wire)
   "version"   magic or PROTOCOL_VERSION mismatch (another protocol, or a peer built from other code)
+  "mac"       with an Authenticator: no tag, or a tag that does not verify (forged, or another key);
+              without one: a tagged message (the peer runs security.mode mac, this side off)
+  "key"       the message type does not belong to the key / channel it arrived on (`expect_type`)
   "type"      unknown message type, or a Heartbeat whose extra blob is not a JSON object
   "nonfinite" NaN or +-inf in any float field
-CRC comes before version so that a corrupted version byte counts as corruption, not as a foreign peer.
+CRC comes before version so that a corrupted version byte counts as corruption, not as a foreign peer;
+the MAC comes before anything is parsed from the body, so nothing unauthenticated is ever interpreted.
 
 `encode` does not validate finiteness: the receiver is the guard (the controller's safety layer must
 not emit NaN torques in the first place). Integers out of their field's range raise ValueError.
-Non-finite numbers inside Heartbeat.extra are sent as JSON NaN/Infinity and arrive as None, so that
-a NaN in a statistic never costs a heartbeat (heartbeats keep the watchdog fed).
+Non-finite numbers inside Heartbeat.extra are sent as JSON NaN/Infinity and arrive as None, and so does
+a number that overflows to inf when parsed (1e999), so that a NaN in a statistic never costs a heartbeat
+(heartbeats keep the watchdog fed) and no extra is ever inf.
 """
 
 from __future__ import annotations
@@ -29,7 +37,7 @@ import math
 import struct
 import zlib
 
-from protocol.messages import PROTOCOL_VERSION, Heartbeat, JointState, TorqueCommand
+from protocol.messages import PROTOCOL_VERSION, ROLE_CONTROLLER, ROLE_PLANT, Heartbeat, JointState, TorqueCommand
 
 MAGIC = b"GH"
 MAX_MESSAGE_BYTES = 65536
@@ -38,7 +46,9 @@ MSG_JOINT_STATE = 1
 MSG_TORQUE_COMMAND = 2
 MSG_HEARTBEAT = 3
 
-DECODE_REASONS = ("length", "version", "type", "crc", "nonfinite")
+DECODE_REASONS = ("length", "version", "type", "crc", "nonfinite", "mac", "key")
+AUTH_FLAG = 0x80  # in the version byte: a tag follows the CRC
+TAG_BYTES = 8
 
 _HEADER = "<2sBBIQ"
 # Full fixed part (header + body) per type; the CRC is packed separately.
@@ -48,6 +58,7 @@ _HB = struct.Struct(_HEADER + "qBBQQId")  # send_time_ns, role, status, cycles, 
 _HEAD = struct.Struct(_HEADER)
 _CRC = struct.Struct("<I")
 _MIN_LEN = _HEAD.size + _CRC.size
+_HB_ROLE_OFFSET = _HEAD.size + 8  # Heartbeat.role: after the header and send_time_ns
 
 _isfinite = math.isfinite
 _crc32 = zlib.crc32
@@ -61,25 +72,28 @@ class DecodeError(ValueError):
         self.reason = reason
 
 
-def encode(msg: JointState | TorqueCommand | Heartbeat) -> bytes:
-    """Encode one message; ValueError for out-of-range integers, TypeError for a non-message."""
+def encode(msg: JointState | TorqueCommand | Heartbeat, auth=None) -> bytes:
+    """Encode one message; ValueError for out-of-range integers, TypeError for a non-message.
+
+    auth: a protocol.security.Authenticator to append the tag (signed with the sender role's key)."""
+    version = PROTOCOL_VERSION if auth is None else PROTOCOL_VERSION | AUTH_FLAG
     try:
         if type(msg) is JointState:
             q, qd, f = msg.q, msg.qdot, msg.force_N
             body = _JS.pack(
-                MAGIC, PROTOCOL_VERSION, MSG_JOINT_STATE, msg.sender_id, msg.seq,
+                MAGIC, version, MSG_JOINT_STATE, msg.sender_id, msg.seq,
                 msg.plant_time_ns, msg.send_time_ns, q[0], q[1], qd[0], qd[1], f[0], f[1],
                 msg.flags, msg.pass_index,
             )  # fmt: skip
         elif type(msg) is TorqueCommand:
             tau = msg.tau
             body = _TC.pack(
-                MAGIC, PROTOCOL_VERSION, MSG_TORQUE_COMMAND, msg.sender_id, msg.seq,
+                MAGIC, version, MSG_TORQUE_COMMAND, msg.sender_id, msg.seq,
                 msg.state_seq, msg.state_send_time_ns, msg.send_time_ns, tau[0], tau[1], msg.kn, msg.flags,
             )  # fmt: skip
         elif type(msg) is Heartbeat:
             fixed = _HB.pack(
-                MAGIC, PROTOCOL_VERSION, MSG_HEARTBEAT, msg.sender_id, msg.seq,
+                MAGIC, version, MSG_HEARTBEAT, msg.sender_id, msg.seq,
                 msg.send_time_ns, msg.role, msg.status, msg.cycles, msg.misses,
                 msg.max_consecutive_misses, msg.success_rate,
             )  # fmt: skip
@@ -89,9 +103,14 @@ def encode(msg: JointState | TorqueCommand | Heartbeat) -> bytes:
             raise TypeError(f"cannot encode {type(msg).__name__}")
     except struct.error as exc:
         raise ValueError(f"{type(msg).__name__}: field out of range: {exc}") from exc
-    if len(body) + _CRC.size > MAX_MESSAGE_BYTES:
-        raise ValueError(f"message of {len(body) + _CRC.size} bytes exceeds {MAX_MESSAGE_BYTES}")
-    return body + _CRC.pack(_crc32(body))
+    n = len(body) + _CRC.size + (0 if auth is None else TAG_BYTES)
+    if n > MAX_MESSAGE_BYTES:
+        raise ValueError(f"message of {n} bytes exceeds {MAX_MESSAGE_BYTES}")
+    out = body + _CRC.pack(_crc32(body))
+    if auth is None:
+        return out
+    role = ROLE_PLANT if type(msg) is JointState else ROLE_CONTROLLER if type(msg) is TorqueCommand else msg.role
+    return out + auth.tag(role, out, TAG_BYTES)
 
 
 def _nonfinite_to_none(name: str) -> None:
@@ -99,18 +118,46 @@ def _nonfinite_to_none(name: str) -> None:
     return None
 
 
-def decode(data: bytes) -> JointState | TorqueCommand | Heartbeat:
-    """Decode one message or raise DecodeError(reason). Never raises anything else for any bytes input."""
+def _finite_float_or_none(text: str) -> float | None:
+    # json.loads parse_float hook: 1e999 parses to inf; it arrives as None like a sent Infinity.
+    v = float(text)
+    return v if _isfinite(v) else None
+
+
+_MSG_ROLE = {MSG_JOINT_STATE: ROLE_PLANT, MSG_TORQUE_COMMAND: ROLE_CONTROLLER}
+
+
+def decode(data: bytes, auth=None, expect_type: int | None = None) -> JointState | TorqueCommand | Heartbeat:
+    """Decode one message or raise DecodeError(reason). Never raises anything else for any bytes input.
+
+    auth: a protocol.security.Authenticator: the tag must verify (else "mac"); None: untagged only.
+    expect_type: the only msg_type the channel it arrived on carries (else "key")."""
     n = len(data)
     if n < _MIN_LEN or n > MAX_MESSAGE_BYTES:
         raise DecodeError("length", f"{n} bytes")
-    body_end = n - 4
+    tagged = n > _HEAD.size and data[2] & AUTH_FLAG
+    end = n - TAG_BYTES if tagged else n
+    if end < _MIN_LEN:
+        raise DecodeError("length", f"{n} bytes")
+    body_end = end - 4
     (crc,) = _CRC.unpack_from(data, body_end)
     if _crc32(memoryview(data)[:body_end]) != crc:
         raise DecodeError("crc")
     magic, version, msg_type, _sender, _seq = _HEAD.unpack_from(data)
-    if magic != MAGIC or version != PROTOCOL_VERSION:
+    if magic != MAGIC or version & ~AUTH_FLAG != PROTOCOL_VERSION:
         raise DecodeError("version", f"magic {magic!r} version {version}")
+    if auth is not None:
+        if not tagged:
+            raise DecodeError("mac", "message without a tag (the sender runs security.mode off?)")
+        role = _MSG_ROLE.get(msg_type)
+        if role is None and msg_type == MSG_HEARTBEAT and body_end > _HB_ROLE_OFFSET:
+            role = data[_HB_ROLE_OFFSET]
+        if role is None or not auth.verify(role, bytes(data[:end]), bytes(data[end:])):
+            raise DecodeError("mac", f"tag does not verify (type {msg_type}, sender {_sender}, seq {_seq})")
+    elif tagged:
+        raise DecodeError("mac", "tagged message but security.mode is off here")
+    if expect_type is not None and msg_type != expect_type:
+        raise DecodeError("key", f"message type {msg_type} on the channel of type {expect_type}")
 
     if msg_type == MSG_JOINT_STATE:
         if body_end != _JS.size:
@@ -140,7 +187,8 @@ def decode(data: bytes) -> JointState | TorqueCommand | Heartbeat:
         extra: dict = {}
         if body_end > _HB.size:
             try:
-                extra = json.loads(bytes(data[_HB.size : body_end]).decode("utf-8"), parse_constant=_nonfinite_to_none)
+                extra = json.loads(bytes(data[_HB.size : body_end]).decode("utf-8"), parse_constant=_nonfinite_to_none,
+                                   parse_float=_finite_float_or_none)
             except (UnicodeDecodeError, ValueError, RecursionError) as exc:
                 raise DecodeError("type", f"Heartbeat extra: {exc}") from None
             if not isinstance(extra, dict):

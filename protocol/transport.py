@@ -12,12 +12,17 @@ does the rest: fault injection on send, decode + InboundFilter on receive, the b
 counters. A backend whose items are not bytes overrides `_corrupt_item` for the fault injector.
 
 Rejection reasons counted in `rejects` (reason -> count):
-    codec:   "length", "version", "type", "crc", "nonfinite"   (see protocol.codec)
+    codec:   "length", "version", "type", "crc", "nonfinite", "mac", "key"   (see protocol.codec; the CAN
+             codec adds "unknown_id", "dlc", "counter", "range", "sender", "mac", "restart")
     filter:  "role"     a message type this role never receives (e.g. a JointState at the plant), or a
                         Heartbeat whose role field is not the peer's role
              "sender"   sender_id is not the paired peer (a second controller), or a non-Heartbeat
                         message before pairing
              "seq"      seq not strictly greater than the last accepted seq of that sender and type
+             "window"   seq more than seq_window ahead of the last accepted one (a corrupted or forged huge
+                        seq must not lock the real sender out); `resync_after` consecutive seqs out there
+                        are followed (a sender back after a long gap)
+             "restart"  a peer's restart heartbeat (seq 0) while that peer is alive (restart_holdoff_s)
              "range"    |tau_i| > tau_max_Nm (NaN also fails this test) in a TorqueCommand
     queue:   "overflow" a valid message was dropped because the inbound queue was full (oldest first)
 """
@@ -74,6 +79,19 @@ class InboundFilterConfig(BaseModel):
         le=3600.0,
         description="at most one log line per rejection reason per interval, s",
     )
+    seq_window: int = Field(
+        default=1000,
+        ge=1,
+        le=2**31,
+        description="largest forward jump of a sender's seq accepted, messages (1 s at 1 kHz); the CAN codec's "
+        "window too when messages are authenticated",
+    )
+    resync_after: int = Field(
+        default=3,
+        ge=1,
+        le=100,
+        description="consecutive seqs beyond the window after which the filter follows the sender, count",
+    )
 
 
 class InboundFilter:
@@ -87,10 +105,13 @@ class InboundFilter:
     authentication (use Zenoh ACL / TLS for that).
 
     Sequence numbers: per (sender, message type) seq must strictly increase, which rejects duplicates,
-    replays of old traffic and out-of-order arrivals. One reset is allowed: a Heartbeat with seq 0 from
-    the paired peer means "I restarted" and clears that peer's seq history (so a restarted controller
-    with the same sender_id is not locked out). Consequence: someone replaying a captured seq-0
-    heartbeat re-opens a replay window; forged traffic is for the ACL/TLS layer to stop, not this filter.
+    replays of old traffic and out-of-order arrivals, and may jump ahead by at most seq_window (else
+    "window": one huge seq cannot lock the real sender out; resync_after consecutive ones are followed).
+    One reset is allowed: a Heartbeat with seq 0 from the paired peer means "I restarted" and clears that
+    peer's seq history (so a restarted controller with the same sender_id is not locked out). With
+    `restart_holdoff_s` set (authenticated transports) the reset is honoured only when the peer sent
+    nothing valid for that long, so a replayed seq-0 heartbeat changes nothing while the peer is alive.
+    Forged traffic is stopped by the MAC in the codec (protocol.security), before this filter.
 
     Thread-safe: backends may call it from several receive threads.
     """
@@ -101,6 +122,7 @@ class InboundFilter:
         config: InboundFilterConfig | None = None,
         clock: Callable[[], float] = time.monotonic,
         name: str = "",
+        restart_holdoff_s: float | None = None,
     ):
         if role not in _ACCEPTED_TYPES:
             raise ValueError(f"role must be 'plant' or 'controller', not {role!r}")
@@ -113,6 +135,11 @@ class InboundFilter:
         self._tau_max = self.config.tau_max_Nm
         self.peer_id: int | None = self.config.peer_sender_id or None
         self._last_seq: dict[tuple[int, type], int] = {}
+        self._window = self.config.seq_window
+        self._probe: dict[tuple[int, type], tuple[int, int]] = {}  # beyond-window candidate: (seq, run)
+        self._restart_holdoff_s = restart_holdoff_s
+        self._last_ok_s: dict[int, float] = {}  # sender -> time of its last accepted message
+        self.resyncs = 0
         self.rejects: dict[str, int] = {}
         self.accepted = 0
         self._lock = threading.Lock()
@@ -149,22 +176,61 @@ class InboundFilter:
             elif sender != self.peer_id:
                 return "sender"
             if msg.seq == 0:
-                # Peer restart announcement: forget its seq history (documented replay trade-off).
+                holdoff = self._restart_holdoff_s
+                last_ok = self._last_ok_s.get(sender)
+                if holdoff is not None and last_ok is not None and self._clock() - last_ok < holdoff:
+                    return "restart"
+                # Peer restart announcement: forget its seq history.
                 for key in [k for k in self._last_seq if k[0] == sender]:
                     del self._last_seq[key]
+                for key in [k for k in self._probe if k[0] == sender]:
+                    del self._probe[key]
         elif sender != self.peer_id:
             return "sender"
         key = (sender, mtype)
         last = self._last_seq.get(key)
-        if last is not None and msg.seq <= last:
-            return "seq"
+        resync = False
+        if last is not None:
+            if msg.seq <= last:
+                return "seq"
+            if msg.seq - last > self._window:
+                probe = self._probe.get(key)
+                run = probe[1] + 1 if probe is not None and msg.seq == probe[0] + 1 else 1
+                self._probe[key] = (msg.seq, run)
+                if run < self.config.resync_after:
+                    return "window"
+                resync = True
         if mtype is TorqueCommand:
             tau_max = self._tau_max
             for tau_i in msg.tau:
                 if not abs(tau_i) <= tau_max:  # NaN fails too
                     return "range"
+        if resync:
+            self.resyncs += 1
+            log.warning("%s: following sender %d's seq %d (was %d: %d consecutive seqs beyond the window)",
+                        self._name, sender, msg.seq, last, self.config.resync_after)
+        self._probe.pop(key, None)
         self._last_seq[key] = msg.seq
+        self._last_ok_s[sender] = self._clock()
         return None
+
+    def summary(self) -> str:
+        """What the rejections mean, in words, for a status line ("" if nothing was rejected)."""
+        with self._lock:
+            r = dict(self.rejects)
+        words = []
+        forged = r.get("mac", 0)
+        if forged:
+            words.append(f"rejected {forged} forged message{'s' if forged != 1 else ''} (MAC)")
+        named = {"sender": "from a foreign sender", "seq": "replayed or out of order", "window": "with a seq "
+                 "far ahead", "restart": "replayed restart heartbeat(s)", "key": "on the wrong key or id"}
+        for reason, what in named.items():
+            if r.get(reason):
+                words.append(f"{r[reason]} {what}")
+        rest = sum(v for k, v in r.items() if k != "mac" and k not in named)
+        if rest:
+            words.append(f"{rest} malformed")
+        return "; ".join(words)
 
     def _count(self, reason: str, detail: Any) -> None:
         self.rejects[reason] = self.rejects.get(reason, 0) + 1
@@ -200,9 +266,14 @@ class Transport(ABC):
         faults: FaultConfig | None = None,
         clock: Callable[[], float] = time.monotonic,
         name: str = "",
+        auth=None,
+        restart_holdoff_s: float = 0.5,
     ):
         self.role = role
-        self.filter = InboundFilter(role, filter_config, clock=clock, name=name or role)
+        # protocol.security.Authenticator (security.mode mac) or None: backends tag and verify with it
+        self.auth = auth
+        self.filter = InboundFilter(role, filter_config, clock=clock, name=name or role,
+                                    restart_holdoff_s=restart_holdoff_s if auth is not None else None)
         self.sent = 0
         self.received = 0
         self._queue: deque = deque()

@@ -15,6 +15,10 @@ the plant is not paired yet. So pair first: the plant starts streaming states on
 
 Samples published before the peer's subscriber exists are lost: call wait_for_peer() before the
 first real-time exchange.
+
+Authentication (`auth`, security.mode mac): every payload carries a 64-bit tag (protocol.codec), checked
+before anything is parsed; and each key accepts only its own message type (a TorqueCommand published
+on the heartbeat key is rejected as "key", not treated as a command).
 """
 
 from __future__ import annotations
@@ -155,11 +159,20 @@ class ZenohTransport(Transport):
         faults: FaultConfig | None = None,
         clock: Callable[[], float] = time.monotonic,
         name: str = "",
+        auth=None,
+        restart_holdoff_s: float = 0.5,
     ):
-        super().__init__(role, filter_config, faults, clock=clock, name=name or f"zenoh-{role}")
+        super().__init__(role, filter_config, faults, clock=clock, name=name or f"zenoh-{role}", auth=auth,
+                         restart_holdoff_s=restart_holdoff_s)
         self.config = config or ZenohConfig()
         self.keys: RigKeys = rig_keys(self.config.prefix, self.config.rig)
         peer = "controller" if role == "plant" else "plant"
+        # The only message type each inbound key carries.
+        self._rx_types = {
+            (self.keys.command if role == "plant" else self.keys.state):
+                codec.MSG_TORQUE_COMMAND if role == "plant" else codec.MSG_JOINT_STATE,
+            self.keys.heartbeat(peer): codec.MSG_HEARTBEAT,
+        }  # fmt: skip
         self.session = zenoh.open(self.config.to_zenoh_config(role))
         try:
             # Subscribers first: the peer's wait_for_peer() then sees us as soon as we exist.
@@ -191,13 +204,14 @@ class ZenohTransport(Transport):
     def _encode(self, msg: Message) -> tuple[Any, bytes]:
         # The item carries its publisher so delayed / reordered items still go to the right key.
         if type(msg) is self._control_type:
-            return self._control_pub, codec.encode(msg)
+            return self._control_pub, codec.encode(msg, self.auth)
         if type(msg) is Heartbeat:
-            return self._heartbeat_pub, codec.encode(msg)
+            return self._heartbeat_pub, codec.encode(msg, self.auth)
         raise TypeError(f"{self.role} does not send {type(msg).__name__}")
 
-    def _decode(self, item: bytes) -> Message:
-        return codec.decode(item)
+    def _decode(self, item: tuple[int, bytes]) -> Message:
+        expect_type, payload = item
+        return codec.decode(payload, self.auth, expect_type)
 
     def _write(self, item: tuple[Any, bytes]) -> None:
         publisher, payload = item
@@ -217,10 +231,11 @@ class ZenohTransport(Transport):
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
             payload = sample.payload.to_bytes()
+            expect_type = self._rx_types.get(str(sample.key_expr), -1)
         except Exception as exc:
             self.filter.reject("length", exc)
             return
-        self._deliver(payload)
+        self._deliver((expect_type, payload))
 
     def _on_matching(self, _status: zenoh.MatchingStatus | None) -> None:
         if self._all_matched():
