@@ -166,6 +166,8 @@ class ControllerDaemon:
         self.done = False
         self.counts = {"commands_sent": 0, "stale_states": 0, "skipped_states": 0, "plant_held_last": 0,
                        "fault_states": 0}
+        self.stale_run = 0  # consecutive states too old to compute on (issue 13: say so in the status)
+        self.stale_age_us = 0.0  # age of the latest of them
         self.wall0 = time.perf_counter()
         self.wall_loop_s = 0.0
         self.t_first = None
@@ -237,9 +239,12 @@ class ControllerDaemon:
         if age_ns > self.max_age_ns:
             # never compute on an old state: a miss, the plant holds / substitutes
             self.counts["stale_states"] += 1
+            self.stale_run += 1
+            self.stale_age_us = age_ns * 1e-3
             miss = self.mon.cycle(missed=True, **vals)
             self.watchdog.feed(not miss)
             return self._check_trip(t)
+        self.stale_run = 0
         fx, fy = st.force_N
         out = self.law(RobotState(t, st.q[0], st.q[1], st.qdot[0], st.qdot[1], fx, fy), self.Ts)
         flags = CMD_KN_ACTIVE if out.kn > 0.0 else 0
@@ -276,8 +281,19 @@ class ControllerDaemon:
         if self.safe_stop is None and self.mon.trip_due(self.Ts):
             self._begin_safe_stop(f"{self.mon.consecutive_misses} consecutive misses "
                                   f"(> timing.consecutive_miss_limit_s = {self.cfg.timing.consecutive_miss_limit_s:g}"
-                                  f" s) at t={t:.4f} s", t)
+                                  f" s) at t={t:.4f} s{self._why_no_state()}", t)
         return False
+
+    def _why_no_state(self) -> str:
+        """What the transport and the age check saw meanwhile, for a status line ("" if nothing)."""
+        why = []
+        if self.stale_run:
+            why.append(f"all {self.stale_run} states since the last computed one stale (age "
+                       f"{self.stale_age_us * 1e-3:.1f} ms > {self.max_age_ns * 1e-6:g} ms)")
+        summary = self.transport.filter.summary() if self.transport is not None else ""
+        if summary:
+            why.append(f"transport {summary}")
+        return f": {'; '.join(why)}" if why else ""
 
     def _send(self, st: JointState, tau, kn: float, flags: int, age_us: float = math.nan) -> int:
         now = time.monotonic_ns()
@@ -534,10 +550,12 @@ class ControllerDaemon:
     def _peer_lost(self) -> None:
         waited = (time.monotonic_ns() - self.last_state_rx_ns) * 1e-6
         if self.last_state_seq is None:
-            self._end(f"peer lost: no state from the plant within {waited:.0f} ms of the handshake", EXIT_PEER_LOST)
+            self._end(f"peer lost: no state from the plant within {waited:.0f} ms of the handshake"
+                      f"{self._why_no_state()}", EXIT_PEER_LOST)
         else:
             self._end(f"peer lost: no state from the plant for {waited:.0f} ms (plant.watchdog_s = "
-                      f"{self.cfg.plant.watchdog_s:g} s) after t={self.t_last:.4f} s", EXIT_PEER_LOST)
+                      f"{self.cfg.plant.watchdog_s:g} s) after t={self.t_last:.4f} s{self._why_no_state()}",
+                      EXIT_PEER_LOST)
 
     def _await_plant_reason(self, timeout_s: float = 0.1) -> None:
         """The plant announces its trip on a heartbeat, which a faulted state can overtake (lower priority)."""
@@ -568,7 +586,8 @@ class ControllerDaemon:
         p999 = q.get("p999")
         return (f"stop, {s['cycles']} cycles, {s['misses']} misses "
                 f"(max run {s['max_consecutive_misses']}), state->command p99.9 "
-                f"{p999 if p999 is not None else '-'} us, status {self.status}")
+                f"{p999 if p999 is not None else '-'} us, status {self.status}"
+                + (f"; transport {why}" if self.transport and (why := self.transport.filter.summary()) else ""))
 
     def run(self) -> int:
         try:

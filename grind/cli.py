@@ -1,4 +1,4 @@
-"""`grind` command line: sim, analyze, plant, controller, up, can-budget.
+"""`grind` command line: sim, analyze, plant, controller, up, can-budget, keygen.
 
 Exit codes: 0 ok, 2 bad config or usage, 3 run stopped by a fault or instability (see metrics.json
 `status`), 4 the peer process was lost, 130 interrupted.
@@ -81,17 +81,30 @@ def cmd_can_budget(args) -> int:
 
     cfg = load_with_overrides(args.config, args.set)
     rate = 1.0 / cfg.control.period_s
-    can_budget.main(["--rate", f"{rate:g}"] + (["--json"] if args.json else []))
+    mac = cfg.security.mode == "mac"
+    can_budget.main(["--rate", f"{rate:g}", "--security", cfg.security.mode] + (["--json"] if args.json else []))
     try:
         can = CanConfig.model_validate(cfg.transport.can)
     except Exception as e:  # pydantic ValidationError: name the section
         raise ConfigError("transport.can", str(e).splitlines()[-1].strip()) from None
     try:
-        can_budget.check_budget(rate, can.bitrate_bps, can.layout, can.data_bitrate_bps if can.layout == "fd" else None)
+        can_budget.check_budget(rate, can.bitrate_bps, can.layout, can.data_bitrate_bps if can.layout == "fd" else None,
+                                mac=mac)
     except can_budget.BudgetError as e:
         print(f"configured bus: OVERLOADED: {e}")
         return EXIT_FAULT
-    print(f"configured bus ({can.layout}, {can.bitrate_bps / 1e6:g} Mbit/s): within budget")
+    print(f"configured bus ({can.layout}, {can.bitrate_bps / 1e6:g} Mbit/s, security {cfg.security.mode}): "
+          "within budget")
+    return EXIT_OK
+
+
+def cmd_keygen(args) -> int:
+    from protocol.security import write_key_file
+
+    try:
+        print(f"wrote {write_key_file(args.path)} (mode 0600)")
+    except OSError as e:
+        raise ConfigError("<path>", f"cannot create {args.path}: {e.strerror}") from None
     return EXIT_OK
 
 
@@ -116,6 +129,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(sp)
     sp.add_argument("--json", action="store_true")
     sp.set_defaults(func=cmd_can_budget)
+    sp = sub.add_parser("keygen", help="write a fresh run key (mode 0600) for security.key_path")
+    sp.add_argument("path", help="key file to create (must not exist)")
+    sp.set_defaults(func=cmd_keygen)
     _register_optional(sub)
     return ap
 

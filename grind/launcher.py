@@ -3,8 +3,18 @@
 Starts the plant emulator and the controller daemon as two separate child processes (they talk only
 over the configured transport, loopback by default), waits until both report READY over the
 sd_notify protocol (each child gets its own NOTIFY_SOCKET, exactly as under systemd), forwards
-SIGINT/SIGTERM, and ends with a summary table. Telemetry: by default each child saves its own .rrd
-and the launcher merges them into DIR/recording.rrd (one recording id, one timeline); `--viewer`
+SIGINT/SIGTERM, and ends with a summary table.
+
+Run key (security.mode mac, the default): a fresh random key per run, written with mode 0600 into the
+launcher's private temporary directory (mkdtemp: mode 0700, owned by this user), handed to both children
+as `--set security.key_path=PATH` (a path on the command line, never the key) and removed as soon as both
+are READY (each has read it by then) or at the end. The trust boundary is the user id either way (a
+process of the same uid could read /proc/PID/environ or the file alike; no other user can read either).
+A file rather than an environment variable: the daemons and the systemd services then read the key one
+way only (security.key_path, checked to be 0600), it is not inherited by every grandchild (the Rerun
+viewer, subprocesses) nor shown by `ps e` / dumped with the environment, and it is gone after start-up.
+
+Telemetry: by default each child saves its own .rrd and the launcher merges them into DIR/recording.rrd (one recording id, one timeline); `--viewer`
 starts a local Rerun web viewer (bound to 127.0.0.1) and both children stream to it live.
 """
 
@@ -217,6 +227,12 @@ def cmd_up(args) -> int:
         return mode
 
     notify_dir = Path(tempfile.mkdtemp(prefix="grind-up-"))
+    key_path = None
+    if cfg.security.mode == "mac":
+        from protocol.security import write_key_file
+
+        key_path = write_key_file(notify_dir / "run.key")
+        args.set = list(args.set) + [f"security.key_path={key_path}"]
     children = [
         _Child("plant", _child_argv("plant", args, out, rerun_for("plant")), notify_dir, out / "plant.log"),
         _Child("controller", _child_argv("controller", args, out, rerun_for("controller")), notify_dir,
@@ -243,6 +259,7 @@ def cmd_up(args) -> int:
             now = time.monotonic()
             if not announced and all(c.ready for c in children):
                 announced = True
+                _remove(key_path)  # both have read it: no copy outlives the start-up
                 t_run = now
                 print(f"up: plant pid {children[0].proc.pid} and controller pid {children[1].proc.pid} ready "
                       f"({now - t_start:.1f} s); running {cfg.scenario.name} ({total:.1f} s)", flush=True)
@@ -274,6 +291,7 @@ def cmd_up(args) -> int:
                 c.proc.kill()
                 c.proc.wait()
     finally:
+        _remove(key_path)
         for s, h in old.items():
             signal.signal(s, h)
         for c in children:
@@ -303,6 +321,14 @@ def cmd_up(args) -> int:
         return 130
     bad = [v for v in codes.values() if v != EXIT_OK]
     return EXIT_OK if not bad else (bad[0] if bad[0] > 0 else EXIT_FAULT)
+
+
+def _remove(path: Path | None) -> None:
+    if path is not None:
+        try:
+            path.unlink()
+        except FileNotFoundError:
+            pass
 
 
 def _read_json(path: Path):

@@ -19,6 +19,7 @@ from hil_core.rt import RtConfig
 from hil_core.telemetry import TelemetryConfig
 from hil_core.timing import TimingConfig
 from protocol.faults import FaultConfig
+from protocol.security import SecurityConfig
 from protocol.transport import InboundFilterConfig
 from protocol.zenoh_transport import ZenohConfig
 
@@ -233,6 +234,7 @@ class Config(_Strict):
     plant: PlantConfig = PlantConfig()
     safety: SafetyConfig = SafetyConfig()
     transport: TransportConfig = TransportConfig()
+    security: SecurityConfig = SecurityConfig()  # message authentication (protocol/security.py)
     rt: RtConfig = RtConfig()
     timing: TimingConfig = TimingConfig()
     telemetry: TelemetryConfig = TelemetryConfig()

@@ -25,19 +25,32 @@ def zenoh_config_for(role: str, zc):
     return zc.model_copy(update={"listen_endpoints": [], "connect_endpoints": list(connect)})
 
 
+def authenticator(cfg: Config):
+    """The run key's Authenticator (None with security.mode off); a missing / too open key file is a
+    ConfigError naming security.key_path (exit 2)."""
+    from protocol.security import KeyFileError, authenticator_for
+
+    try:
+        return authenticator_for(cfg.security)
+    except KeyFileError as e:
+        raise ConfigError("security.key_path", str(e)) from None
+
+
 def open_transport(cfg: Config, role: str):
-    """This side's end of the configured transport; inbound messages are accepted only from the paired peer."""
+    """This side's end of the configured transport; inbound messages are accepted only from the paired peer
+    and, with security.mode mac, only when their MAC verifies with the run key."""
     t = cfg.transport
     peer = t.inbound.peer_sender_id or (t.controller_sender_id if role == "plant" else t.plant_sender_id)
     inbound = t.inbound.model_copy(update={"peer_sender_id": peer})
     faults = t.faults if t.faults.enabled else None
+    sec = {"auth": authenticator(cfg), "restart_holdoff_s": cfg.security.restart_holdoff_s}
     if t.kind == "zenoh":
         from protocol.zenoh_transport import ZenohTransport
 
-        return ZenohTransport(role, zenoh_config_for(role, t.zenoh), inbound, faults, name=role)
+        return ZenohTransport(role, zenoh_config_for(role, t.zenoh), inbound, faults, name=role, **sec)
     from protocol.can_transport import CanTransport
 
-    return CanTransport(role, can_config(cfg), inbound, faults, name=role)
+    return CanTransport(role, can_config(cfg), inbound, faults, name=role, **sec)
 
 
 def can_config(cfg: Config):
@@ -52,18 +65,23 @@ def can_config(cfg: Config):
     if can.interface != "virtual":
         try:
             check_budget(1.0 / cfg.control.period_s, can.bitrate_bps, can.layout,
-                         can.data_bitrate_bps if can.layout == "fd" else None)
+                         can.data_bitrate_bps if can.layout == "fd" else None, mac=cfg.security.mode == "mac")
         except BudgetError as e:
             raise ConfigError("transport.can", f"the bus would be overloaded: {e}") from None
     return can
 
 
 def transport_description(cfg: Config, role: str) -> str:
+    """The start line's transport part, with its security (a run with security.mode off says so)."""
+    from protocol.security import describe
+
     t = cfg.transport
     if t.kind == "zenoh":
         zc = zenoh_config_for(role, t.zenoh)
-        return f"zenoh {zc.mode} listen {zc.listen_endpoints} connect {zc.connect_endpoints}"
-    return f"can {t.can.get('interface', 'socketcan')}:{t.can.get('channel', 'vcan0')}"
+        where = f"zenoh {zc.mode} listen {zc.listen_endpoints} connect {zc.connect_endpoints}"
+    else:
+        where = f"can {t.can.get('interface', 'socketcan')}:{t.can.get('channel', 'vcan0')}"
+    return f"{where}, {describe(cfg.security)}"
 
 
 def spin_us_for(period_s: float) -> float:

@@ -265,8 +265,6 @@ class PlantDaemon:
         if self.fault is not None:
             self.counts["ignored_after_fault"] += 1
             return
-        if msg.flags & CMD_FINAL:
-            self.final_received = msg
         cycle = self._cycle_of(msg.state_seq)
         if cycle is None:
             self.counts["late_commands"] += 1  # answers a priming state or something older
@@ -274,6 +272,10 @@ class PlantDaemon:
         if cycle > self.k:
             self.counts["future_state_seq"] += 1  # answers a state never sent: not ours to apply
             return
+        if msg.flags & CMD_FINAL:
+            # honoured only now: authenticated (transport), from the peer, in the seq window, and answering a
+            # state this plant did send (issue 13: a lone forged CMD_FINAL used to end the run)
+            self.final_received = msg
         if cycle <= self.last_applied_cycle or cycle in self.answers:
             self.counts["duplicate_answers"] += 1
             return
@@ -559,8 +561,9 @@ class PlantDaemon:
                                f"{'|CMD_SAFE_STOP' if self.final_received.flags & CMD_SAFE_STOP else ''} "
                                f"at t={data.t:.4f} s)", peer_gone=True)
                 elif k - self.last_cmd_rx_cycle >= self.watchdog_cycles:
+                    why = self.transport.filter.summary()  # issue 13: "rejected N forged messages (MAC)"
                     self._trip(f"watchdog: no valid command for {(k - self.last_cmd_rx_cycle) * self.Ts * 1e3:.0f}"
-                               f" ms (plant.watchdog_s = {cfg.plant.watchdog_s:g} s)")
+                               f" ms (plant.watchdog_s = {cfg.plant.watchdog_s:g} s)" + (f"; {why}" if why else ""))
                     self.watchdog_trip = True
             elif data.t - self.fault_t >= post_trip_s:
                 break
@@ -691,7 +694,8 @@ class PlantDaemon:
         q = s["quantities"].get("rtt_us", {})
         p999 = q.get("p999")
         return (f"stop, {s['cycles']} cycles, {s['misses']} misses (max run {s['max_consecutive_misses']}), "
-                f"rtt p99.9 {p999 if p999 is not None else '-'} us, status {self.status}")
+                f"rtt p99.9 {p999 if p999 is not None else '-'} us, status {self.status}"
+                + (f"; transport {why}" if self.transport and (why := self.transport.filter.summary()) else ""))
 
     def run(self) -> int:
         try:

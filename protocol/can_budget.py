@@ -2,7 +2,10 @@
 
 Frames (from the DBC via can_codec.layout_frames): every state frame (plant -> controller) and command
 frame (controller -> plant) once per control period; both heartbeats (and, classic, their stats frames)
-every 100 ms (10 Hz). Priority = arbitration id (lower wins). Deadline: the control period for state and
+every 100 ms (10 Hz). With `mac` (security.mode mac, the default) classic messages have one more 8-byte
+authenticator frame each (JointStateAuth, TorqueCmdAuth, HeartbeatAuth<Role>); FD frames carry their
+64-bit MAC inside (32-byte command, 48-byte state and heartbeats) whatever the mode.
+Priority = arbitration id (lower wins). Deadline: the control period for state and
 command frames, the heartbeat period for heartbeats. No queuing jitter (J = 0): frames are queued at the
 start of their period, which is how the daemons send them.
 
@@ -102,10 +105,11 @@ def _response_times(frames: list[dict], tau_bit_s: float) -> None:
         m["R_s"] = worst
 
 
-def bus_budget(rate_hz: float, bitrate: float, layout: str, data_bitrate: float | None = None) -> dict:
-    """Bus load (%) and worst-case response times of one layout at a control rate.
+def bus_budget(rate_hz: float, bitrate: float, layout: str, data_bitrate: float | None = None,
+               mac: bool = False) -> dict:
+    """Bus load (%) and worst-case response times of one layout at a control rate (mac: authenticated).
 
-    Returns {layout, rate_hz, period_s, bitrate, data_bitrate, load_pct, cycle_busy_s, frames: [...],
+    Returns {layout, mac, rate_hz, period_s, bitrate, data_bitrate, load_pct, cycle_busy_s, frames: [...],
     messages: {state|command|hb_plant|hb_controller: worst R_s of its frames}, max_cycle_response_s}.
     Each frame: name, id, bytes, kind, C_s (transmission time), T_s (period), D_s (deadline), R_s, ok.
     """
@@ -118,7 +122,7 @@ def bus_budget(rate_hz: float, bitrate: float, layout: str, data_bitrate: float 
     if fd and data_bitrate is None:
         data_bitrate = bitrate
     frames = []
-    for spec in sorted(layout_frames(layout), key=lambda s: s.frame_id):
+    for spec in sorted(layout_frames(layout, mac), key=lambda s: s.frame_id):
         t = HEARTBEAT_PERIOD_S if spec.kind.startswith("hb") else period
         frames.append({
             "name": spec.name, "id": spec.frame_id, "bytes": spec.length, "kind": spec.kind,
@@ -132,7 +136,7 @@ def bus_budget(rate_hz: float, bitrate: float, layout: str, data_bitrate: float 
     for f in frames:
         messages[f["kind"]] = max(messages.get(f["kind"], 0.0), f["R_s"])
     return {
-        "layout": layout, "rate_hz": rate_hz, "period_s": period, "bitrate": bitrate,
+        "layout": layout, "mac": mac, "rate_hz": rate_hz, "period_s": period, "bitrate": bitrate,
         "data_bitrate": data_bitrate if fd else None, "load_pct": 100.0 * load,
         "cycle_busy_s": sum(f["C_s"] for f in frames if f["kind"] in ("state", "command")),
         "frames": frames, "messages": messages,
@@ -146,9 +150,10 @@ def check_budget(
     layout: str,
     data_bitrate: float | None = None,
     load_limit_pct: float = DEFAULT_LOAD_LIMIT_PCT,
+    mac: bool = False,
 ) -> dict:
     """bus_budget(), raising BudgetError if load > load_limit_pct or any frame misses its deadline."""
-    b = bus_budget(rate_hz, bitrate, layout, data_bitrate)
+    b = bus_budget(rate_hz, bitrate, layout, data_bitrate, mac)
     problems = []
     if b["load_pct"] > load_limit_pct:
         problems.append(f"bus load {b['load_pct']:.1f}% > {load_limit_pct:g}%")
@@ -157,7 +162,8 @@ def check_budget(
             r_us, d_us = f["R_s"] * 1e6, f["D_s"] * 1e6
             problems.append(f"{f['name']} response {r_us:.0f} us > deadline {d_us:.0f} us")
     if problems:
-        raise BudgetError(f"{layout} at {bitrate / 1e3:g} kbit/s, {rate_hz:g} Hz: " + "; ".join(problems))
+        raise BudgetError(f"{layout}{' + MAC' if mac else ''} at {bitrate / 1e3:g} kbit/s, {rate_hz:g} Hz: "
+                          + "; ".join(problems))
     return b
 
 
@@ -176,17 +182,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rate", type=float, default=1000.0, help="control rate, Hz (default 1000)")
     p.add_argument("--limit", type=float, default=DEFAULT_LOAD_LIMIT_PCT, help="bus load limit, %%")
     p.add_argument("--fd-bitrate", type=float, default=1e6, help="CAN FD nominal (arbitration) rate, bit/s")
+    p.add_argument("--security", choices=("mac", "off"), default="mac",
+                   help="security.mode: mac adds the classic authenticator frames (default mac)")
     p.add_argument("--json", action="store_true", help="print the full budgets as JSON")
     a = p.parse_args(argv)
+    mac = a.security == "mac"
     cases = [("classic", 500e3, None), ("classic", 1e6, None)]
     cases += [("fd", a.fd_bitrate, 2e6), ("fd", a.fd_bitrate, 5e6)]
-    budgets = [bus_budget(a.rate, br, lay, dbr) for lay, br, dbr in cases]
+    budgets = [bus_budget(a.rate, br, lay, dbr, mac) for lay, br, dbr in cases]
     if a.json:
         json.dump(budgets, sys.stdout, indent=1, default=str)
         print()
         return 0
     print(f"control rate {a.rate:g} Hz, heartbeats 10 Hz per node, load limit {a.limit:g}%, "
-          "worst-case bit stuffing, R = worst-case response time")
+          f"worst-case bit stuffing, R = worst-case response time, security {a.security}"
+          + (" (classic: + 1 authenticator frame per message; FD: 64-bit MAC in the frame)" if mac else ""))
     print(f"{'layout':<8} {'Mbit/s':>9} {'load %':>7} {'busy us':>9} {'R_state us':>10} {'R_cmd us':>10} "
           f"{'period us':>9}  verdict")  # fmt: skip
     for b in budgets:

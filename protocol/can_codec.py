@@ -311,7 +311,7 @@ class CanCodec:
             tag = self._tag(kind, datas, msg.seq)
             datas[-1] = datas[-1][: last.mac_off] + tag + datas[-1][last.mac_off + last.mac_len :]
         frames = []
-        for f, data in zip(group, datas):
+        for f, data in zip(group, datas, strict=True):
             frames.append(
                 can.Message(arbitration_id=f.frame_id, data=data, is_extended_id=False, is_fd=f.is_fd,
                             bitrate_switch=f.is_fd, check=False)  # fmt: skip
@@ -480,7 +480,7 @@ class CanCodec:
     def _tag_input(self, kind: str, datas: list[bytes], seq: int) -> bytes:
         group = self._groups[kind]
         last = group[-1]
-        parts = [f.id_bytes + d for f, d in zip(group[:-1], datas[:-1])]
+        parts = [f.id_bytes + d for f, d in zip(group[:-1], datas[:-1], strict=True)]
         parts.append(last.id_bytes + datas[-1][: last.mac_off])
         parts.append((seq % (1 << 64)).to_bytes(8, "little"))
         return b"".join(parts)

@@ -76,9 +76,27 @@ def test_response_time_analysis_by_hand():
 
 
 def test_cli_prints_the_four_cases(capsys):
-    assert main(["--rate", "1000"]) == 0
+    assert main(["--rate", "1000", "--security", "off"]) == 0
     out = capsys.readouterr().out
     lines = [ln for ln in out.splitlines() if ln.startswith(("classic", "fd"))]
     assert len(lines) == 4
     assert lines[0].endswith("OVER") and lines[1].endswith("ok")  # classic 500k over, 1M ok at 1 kHz
     assert "68.0" in lines[1]
+
+
+def test_mac_costs_one_authenticator_frame_per_classic_message(capsys):
+    # classic + MAC at 1 kHz: 4 state + 3 command frames per period, 6 heartbeat frames per 100 ms:
+    # 7 * 135/1000 + 6 * 135/100000 = 0.945 + 0.0081 = 95.31 % of 1 Mbit/s: over the 70 % limit
+    b = bus_budget(1000.0, 1e6, "classic", mac=True)
+    assert b["load_pct"] == pytest.approx(95.31, abs=1e-9)
+    assert {f["name"] for f in b["frames"]} >= {"TorqueCmdAuth", "JointStateAuth", "HeartbeatAuthPlant"}
+    with pytest.raises(BudgetError, match="MAC"):
+        check_budget(1000.0, 1e6, "classic", mac=True)
+    assert check_budget(500.0, 1e6, "classic", mac=True)["load_pct"] == pytest.approx(48.06)
+    # FD carries the MAC inside its frames: same frames with or without
+    assert bus_budget(1000.0, 1e6, "fd", 5e6, mac=True)["load_pct"] == bus_budget(1000.0, 1e6, "fd", 5e6)["load_pct"]
+    sizes = {f["name"]: f["bytes"] for f in bus_budget(1000.0, 1e6, "fd", 5e6)["frames"]}
+    assert sizes == {"TorqueCmdFD": 32, "JointStateFD": 48, "HeartbeatPlantFD": 48, "HeartbeatControllerFD": 48}
+    assert main(["--rate", "1000"]) == 0  # the default is security mac
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith(("classic", "fd"))]
+    assert "95.3" in lines[1] and lines[1].endswith("OVER") and lines[2].endswith("ok")

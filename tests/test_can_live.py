@@ -51,7 +51,9 @@ pytestmark = [
 ]
 
 CAN_FD = ["transport.kind=can", "transport.can.interface=udp_multicast", "transport.can.layout=fd"]
-CAN_CLASSIC = ["transport.kind=can", "transport.can.interface=udp_multicast", "transport.can.layout=classic"]
+# classic + MAC needs 95 % of a 1 Mbit/s bus at 1 kHz (`grind can-budget`): refused; this leg runs without it
+CAN_CLASSIC = ["transport.kind=can", "transport.can.interface=udp_multicast", "transport.can.layout=classic",
+               "security.mode=off"]
 
 
 def run_leg(out, sets: list[str], timeout_s: float = 90.0) -> tuple[dict, dict, str]:
