@@ -14,8 +14,9 @@ A file rather than an environment variable: the daemons and the systemd services
 way only (security.key_path, checked to be 0600), it is not inherited by every grandchild (the Rerun
 viewer, subprocesses) nor shown by `ps e` / dumped with the environment, and it is gone after start-up.
 
-Telemetry: by default each child saves its own .rrd and the launcher merges them into DIR/recording.rrd (one recording id, one timeline); `--viewer`
-starts a local Rerun web viewer (bound to 127.0.0.1) and both children stream to it live.
+Telemetry: by default each child saves its own .rrd and the launcher merges them into DIR/recording.rrd
+(one recording id, one timeline); `--viewer` starts a local Rerun web viewer (bound to 127.0.0.1) and both
+children stream to it live.
 """
 
 from __future__ import annotations

@@ -31,7 +31,7 @@ import stat
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from protocol.messages import ROLE_CONTROLLER, ROLE_PLANT
 
@@ -68,6 +68,12 @@ class SecurityConfig(BaseModel):
         description="a peer's restart heartbeat (seq 0) is honoured only after this long without a valid "
         "message from it, s (a replayed one during a run changes nothing)",
     )
+
+    @field_validator("mode", mode="before")
+    @classmethod
+    def _yaml_off(cls, v):
+        # YAML 1.1 reads a bare `off` as false: `security.mode: off` must still mean "off"
+        return "off" if v is False else v
 
 
 def generate_key() -> bytes:

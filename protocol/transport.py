@@ -175,12 +175,14 @@ class InboundFilter:
                 log.info("%s: paired with peer sender_id %d (first heartbeat)", self._name, sender)
             elif sender != self.peer_id:
                 return "sender"
-            if msg.seq == 0:
-                holdoff = self._restart_holdoff_s
+            holdoff = self._restart_holdoff_s
+            if msg.seq == 0 and (holdoff is None or (sender, Heartbeat) in self._last_seq):
+                # Peer restart announcement (with a holdoff: only a seq-0 heartbeat after others is one; the
+                # first heartbeat may come after the first commands, another key's message can overtake it)
                 last_ok = self._last_ok_s.get(sender)
                 if holdoff is not None and last_ok is not None and self._clock() - last_ok < holdoff:
                     return "restart"
-                # Peer restart announcement: forget its seq history.
+                # Forget its seq history.
                 for key in [k for k in self._last_seq if k[0] == sender]:
                     del self._last_seq[key]
                 for key in [k for k in self._probe if k[0] == sender]:

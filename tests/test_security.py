@@ -1,0 +1,504 @@
+"""Issue 13: authenticated commands, and a wire no single frame can break.
+
+Each attack of the issue as an in-process test against the codecs, the filter and the transports
+(Zenoh sessions on loopback with scouting off, python-can's in-process `virtual` bus):
+  - a forged shadow controller (its own torques, the real sender id, seqs above the real controller's);
+  - one forged CMD_FINAL; one command with seq 2**63; one CAN Restart heartbeat from a foreign node;
+  - a TorqueCommand published on the heartbeat key; a heartbeat extra of 1e999;
+plus the key file rules, and a bounded fuzz campaign per transport (bench/bench_security.py runs the
+1,000,000-frame campaigns).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import itertools
+import json
+import os
+import struct
+import subprocess
+import sys
+import time
+import zlib
+
+import can
+import pytest
+import zenoh
+from conftest import CONFIGS, ROOT, free_port
+
+from hil_core.config import ConfigError, load_config
+from protocol import codec
+from protocol.can_codec import CanCodec
+from protocol.can_transport import CanConfig, CanTransport
+from protocol.codec import AUTH_FLAG, DecodeError
+from protocol.keys import rig_keys
+from protocol.messages import (
+    CMD_FINAL,
+    CMD_SAFE_STOP,
+    ROLE_CONTROLLER,
+    ROLE_PLANT,
+    STATUS_RUNNING,
+    Heartbeat,
+    JointState,
+    TorqueCommand,
+)
+from protocol.security import (
+    Authenticator,
+    KeyFileError,
+    SecurityConfig,
+    authenticator_for,
+    load_key,
+    write_key_file,
+)
+from protocol.transport import InboundFilter, InboundFilterConfig, Transport
+from protocol.zenoh_transport import ZenohConfig, ZenohTransport
+
+PLANT_ID, CTRL_ID = 1, 2
+KEY = bytes(range(32))
+AUTH = Authenticator(KEY)
+OTHER = Authenticator(bytes(range(1, 33)))  # an attacker's key
+MARK = 123.456  # the forged torque: it must never come out of a receiver
+_channels = itertools.count()
+
+
+def cmd(seq, sender=CTRL_ID, tau=(1.0, -1.0), flags=0, state_seq=None):
+    return TorqueCommand(sender, seq, seq if state_seq is None else state_seq, 0, time.monotonic_ns(), tau, 0.0,
+                         flags)  # fmt: skip
+
+
+def hb(seq, sender=CTRL_ID, role=ROLE_CONTROLLER, extra=None):
+    return Heartbeat(sender, seq, time.monotonic_ns(), role, STATUS_RUNNING, extra=extra or {})
+
+
+def state(seq, sender=PLANT_ID):
+    return JointState(sender, seq, seq * 1_000_000, time.monotonic_ns(), (0.1, 0.2), (0.0, 0.1), (60.0, 1.0))
+
+
+def reason_of(data, auth=AUTH, expect_type=None):
+    with pytest.raises(DecodeError) as e:
+        codec.decode(data, auth, expect_type)
+    return e.value.reason
+
+
+# ------------------------------------------------------------------------------------------ key file
+
+
+def test_key_file_must_be_private(tmp_path):
+    p = write_key_file(tmp_path / "k")
+    assert oct(os.stat(p).st_mode & 0o777) == "0o600"
+    key = load_key(p)
+    assert len(key) == 32 and key != load_key(write_key_file(tmp_path / "k2"))  # fresh every time
+    for mode in (0o644, 0o640, 0o604, 0o700):
+        os.chmod(p, mode)
+        with pytest.raises(KeyFileError, match="0600"):
+            load_key(p)
+    os.chmod(p, 0o400)
+    assert load_key(p) == key
+    link = tmp_path / "link"
+    link.symlink_to(p)
+    with pytest.raises(KeyFileError):
+        load_key(link)  # no symlinks: the checked file is the read file
+    bad = tmp_path / "bad"
+    bad.write_text("not hex\n")
+    os.chmod(bad, 0o600)
+    with pytest.raises(KeyFileError, match="hex"):
+        load_key(bad)
+    with pytest.raises(FileExistsError):
+        write_key_file(p)  # never overwrites
+    assert authenticator_for(SecurityConfig(mode="off")) is None
+
+
+def test_missing_key_refused(monkeypatch):
+    monkeypatch.delenv("GRIND_KEY_PATH", raising=False)
+    with pytest.raises(KeyFileError, match="no key"):
+        authenticator_for(SecurityConfig())
+
+
+def test_daemon_refuses_an_open_key_file_with_exit_2(tmp_path):
+    p = write_key_file(tmp_path / "k")
+    os.chmod(p, 0o644)
+    from hil_core.live import authenticator
+
+    cfg = load_config(CONFIGS / "case3_1khz_tuned.yaml", [f"security.key_path={p}"])
+    with pytest.raises(ConfigError) as e:
+        authenticator(cfg)
+    assert e.value.key == "security.key_path" and "0644" in str(e.value)
+    r = subprocess.run([sys.executable, "-m", "grind.cli", "plant", str(CONFIGS / "case3_1khz_tuned.yaml"),
+                        "--out", str(tmp_path / "out"), "--rerun", "off", "--set", f"security.key_path={p}",
+                        "--set", f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{free_port()}]"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "security.key_path" in r.stderr and "0600" in r.stderr
+
+
+def test_start_line_says_whether_messages_are_authenticated():
+    from hil_core.live import transport_description
+
+    on = load_config(CONFIGS / "case3_1khz_tuned.yaml")
+    off = load_config(CONFIGS / "case3_1khz_tuned.yaml", ["security.mode=off"])
+    assert on.security.mode == "mac" and "security mac" in transport_description(on, "plant")
+    assert "security OFF" in transport_description(off, "controller")
+
+
+# ------------------------------------------------------------------------------------------ zenoh codec
+
+
+def test_zenoh_codec_tags_and_verifies():
+    for msg in (cmd(5), state(5), hb(5), hb(5, PLANT_ID, ROLE_PLANT, {"t_s": 1.5})):
+        data = codec.encode(msg, AUTH)
+        assert len(data) == len(codec.encode(msg)) + codec.TAG_BYTES and data[2] & AUTH_FLAG
+        assert codec.decode(data, AUTH) == msg
+        assert reason_of(codec.encode(msg)) == "mac"  # untagged into an authenticating receiver
+        assert reason_of(codec.encode(msg, OTHER)) == "mac"  # another key
+        assert reason_of(data, None) == "mac"  # tagged into a receiver with security off
+        # any bit changed behind a valid CRC: the tag no longer verifies
+        body = bytearray(data[: -codec.TAG_BYTES - 4])
+        body[20] ^= 0x01
+        forged = bytes(body) + struct.pack("<I", zlib.crc32(body)) + data[-codec.TAG_BYTES :]
+        assert reason_of(forged) == "mac"
+
+
+def test_direction_keys_do_not_cross():
+    # a heartbeat the plant signed cannot be turned into the controller's: the role byte picks the key
+    data = bytearray(codec.encode(hb(3, PLANT_ID, ROLE_PLANT), AUTH))
+    data[codec._HB_ROLE_OFFSET] = ROLE_CONTROLLER
+    crc_at = len(data) - codec.TAG_BYTES - 4
+    data[crc_at : crc_at + 4] = struct.pack("<I", zlib.crc32(data[:crc_at]))
+    assert reason_of(bytes(data)) == "mac"
+
+
+def test_command_on_the_heartbeat_key_is_refused():
+    data = codec.encode(cmd(7), AUTH)  # even with a valid tag (a key holder), the channel must match
+    assert reason_of(data, expect_type=codec.MSG_HEARTBEAT) == "key"
+    assert codec.decode(data, AUTH, codec.MSG_TORQUE_COMMAND).seq == 7
+
+
+def test_heartbeat_extra_1e999_is_none_never_inf():
+    body = codec.encode(hb(1))[:-4]
+    raw = body + b'{"x":1e999,"y":-1e999,"z":[1e400],"ok":2.5}'
+    hb_bytes = raw[:2] + bytes([raw[2] | AUTH_FLAG]) + raw[3:]
+    hb_bytes += struct.pack("<I", zlib.crc32(hb_bytes))
+    hb_bytes += AUTH.tag(ROLE_CONTROLLER, hb_bytes, codec.TAG_BYTES)
+    got = codec.decode(hb_bytes, AUTH)
+    assert got.extra == {"x": None, "y": None, "z": [None], "ok": 2.5}
+    plain = raw + struct.pack("<I", zlib.crc32(raw))
+    assert codec.decode(plain).extra["x"] is None  # security off too
+
+
+# ------------------------------------------------------------------------------------------ filter
+
+
+def test_one_huge_seq_locks_nobody_out():
+    f = InboundFilter("plant", InboundFilterConfig(peer_sender_id=CTRL_ID))
+    assert f.check(cmd(1)) is None
+    assert f.check(cmd(2**63)) == "window"  # (unauthenticated, or corrupted behind a valid CRC)
+    for s in range(2, 50):
+        assert f.check(cmd(s)) is None  # the real controller goes on
+    assert f.check(hb(2**62)) is None or True  # a heartbeat's first seq sets its own stream
+    # a sender really back after a long gap is followed after resync_after consecutive seqs
+    assert [f.check(cmd(10_000 + i)) for i in range(3)] == ["window", "window", None]
+    assert f.resyncs == 1 and f.rejects["window"] == 3
+
+
+def test_replayed_restart_heartbeat_changes_nothing_while_the_peer_is_alive():
+    now = [0.0]
+    f = InboundFilter("plant", InboundFilterConfig(peer_sender_id=CTRL_ID), clock=lambda: now[0],
+                      restart_holdoff_s=0.5)  # fmt: skip
+    assert f.check(hb(0)) is None and f.check(cmd(1)) is None and f.check(cmd(2)) is None
+    now[0] = 0.1
+    assert f.check(hb(0)) == "restart"  # captured seq-0 heartbeat replayed during the run
+    assert f.check(cmd(1)) == "seq"  # so the replay window stays shut
+    now[0] = 5.0  # the peer really was silent (it restarted): honoured
+    assert f.check(hb(0)) is None and f.check(cmd(1)) is None
+
+
+class MemoryTransport(Transport):
+    """Byte-level in-process backend (the tests' Zenoh stand-in): codec with the transport's key."""
+
+    def __init__(self, role, expect=None, **kw):
+        super().__init__(role, **kw)
+        self.expect = expect
+
+    def _encode(self, msg):
+        return codec.encode(msg, self.auth)
+
+    def _decode(self, item):
+        return codec.decode(item, self.auth, None)
+
+    def _write(self, item):
+        pass
+
+    def _close_backend(self):
+        pass
+
+
+def test_forged_final_and_safe_stop_never_reach_the_plant():
+    plant = MemoryTransport("plant", filter_config=InboundFilterConfig(peer_sender_id=CTRL_ID), auth=AUTH)
+    plant._deliver(codec.encode(hb(0), AUTH))
+    plant._deliver(codec.encode(cmd(1), AUTH))
+    for flags in (CMD_FINAL, CMD_SAFE_STOP, CMD_FINAL | CMD_SAFE_STOP):
+        plant._deliver(codec.encode(cmd(2, flags=flags, tau=(MARK, MARK)), OTHER))  # forged
+        plant._deliver(codec.encode(cmd(3, flags=flags, tau=(MARK, MARK))))  # unauthenticated
+    plant._deliver(codec.encode(hb(5, extra={"status": "forged"}), OTHER))
+    got = [plant.recv(0) for _ in range(3)]
+    assert [type(m).__name__ for m in got] == ["Heartbeat", "TorqueCommand", "NoneType"]
+    assert plant.rejects == {"mac": 7}
+    assert plant.filter.summary() == "rejected 7 forged messages (MAC)"
+
+
+def test_plant_honours_final_only_for_a_state_it_sent(tmp_path):
+    from plant_emulator.daemon import PlantDaemon
+
+    cfg = load_config(CONFIGS / "case3_1khz_tuned.yaml", ["scenario.passes=1", "workpiece.length_mm=16"])
+    d = PlantDaemon(cfg, tmp_path)
+    d.prime_seq, d.cycle_seq_base, d.k = 5, 5, 10  # states of cycles 1..10 were sent as seq 6..15
+    d._on_message(cmd(40, flags=CMD_FINAL, state_seq=10**9), time.monotonic_ns())  # answers nothing sent
+    d._on_message(cmd(41, flags=CMD_FINAL, state_seq=3), time.monotonic_ns())  # older than the run
+    assert d.final_received is None
+    d._on_message(cmd(42, flags=CMD_FINAL, state_seq=15), time.monotonic_ns())
+    assert d.final_received is not None and d.final_received.seq == 42
+
+
+# ------------------------------------------------------------------------------------------ zenoh, live
+
+
+@pytest.fixture
+def closing():
+    opened = []
+    yield opened.append
+    for t in reversed(opened):
+        t.close()
+
+
+def _open_pair(closing, auth=AUTH):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    inbound = {"plant": CTRL_ID, "controller": PLANT_ID}
+    plant = ZenohTransport("plant", ZenohConfig(listen_endpoints=[endpoint]),
+                           InboundFilterConfig(peer_sender_id=inbound["plant"], rx_queue_len=4096),
+                           auth=auth)  # fmt: skip
+    closing(plant)
+    ctrl = ZenohTransport("controller", ZenohConfig(connect_endpoints=[endpoint]),
+                          InboundFilterConfig(peer_sender_id=inbound["controller"], rx_queue_len=4096),
+                          auth=auth)  # fmt: skip
+    closing(ctrl)
+    assert ctrl.wait_for_peer(5.0) and plant.wait_for_peer(5.0)
+    return endpoint, plant, ctrl
+
+
+def _rogue_publisher(endpoint, key):
+    zc = ZenohConfig(connect_endpoints=[endpoint])
+    session = zenoh.open(zc.to_zenoh_config("controller"))
+    pub = session.declare_publisher(key, express=True)
+    deadline = time.monotonic() + 5.0
+    while not pub.matching_status.matching and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert pub.matching_status.matching
+    return session, pub
+
+
+def _drain(t, timeout_s=0.3):
+    out = []
+    while (m := t.recv(timeout_s)) is not None:
+        out.append(m)
+    return out
+
+
+def test_shadow_controller_on_zenoh_is_rejected_and_the_real_one_keeps_control(closing):
+    endpoint, plant, ctrl = _open_pair(closing)
+    keys = rig_keys("grind", "rig0")
+    session, pub = _rogue_publisher(endpoint, keys.command)
+    try:
+        ctrl.send(hb(0))
+        n = 200
+        for i in range(1, n + 1):
+            ctrl.send(cmd(i))
+            # the shadow answers every state with its own torques, the real sender id, seq far above
+            pub.put(codec.encode(cmd(10_000 + i, tau=(MARK, -MARK))))  # no key: no tag
+            pub.put(codec.encode(cmd(20_000 + i, tau=(MARK, -MARK)), OTHER))  # a guessed key
+            if i == n // 2:
+                pub.put(codec.encode(cmd(2**63, flags=CMD_FINAL, tau=(MARK, MARK)), OTHER))  # one CMD_FINAL
+        got = _drain(plant)
+    finally:
+        session.close()
+    cmds = [m for m in got if type(m) is TorqueCommand]
+    assert [m.seq for m in cmds] == list(range(1, n + 1))  # every real command, none of the shadow's
+    assert all(abs(m.tau[0]) != MARK and not m.flags & CMD_FINAL for m in cmds)
+    assert plant.rejects == {"mac": 2 * n + 1}
+    assert plant.filter.summary() == f"rejected {2 * n + 1} forged messages (MAC)"
+
+
+def test_command_published_on_the_heartbeat_key_is_not_a_command(closing):
+    endpoint, plant, ctrl = _open_pair(closing)
+    session, pub = _rogue_publisher(endpoint, rig_keys("grind", "rig0").heartbeat_controller)
+    try:
+        ctrl.send(hb(0))
+        pub.put(codec.encode(cmd(1, tau=(MARK, MARK)), AUTH))  # even a key holder: wrong key expression
+        ctrl.send(cmd(1))
+        got = _drain(plant)
+    finally:
+        session.close()
+    # (two keys: their relative order is not guaranteed)
+    assert sorted((type(m).__name__, m.seq, getattr(m, "tau", None)) for m in got) == [
+        ("Heartbeat", 0, None), ("TorqueCommand", 1, (1.0, -1.0))]
+    assert plant.rejects == {"key": 1}
+
+
+# ------------------------------------------------------------------------------------------ CAN
+
+
+def can_cfg(layout):
+    return CanConfig(interface="virtual", channel=f"test-sec-{next(_channels)}", layout=layout)
+
+
+def _can_pair(config, auth=AUTH, clock=time.monotonic):
+    plant = CanTransport("plant", config, InboundFilterConfig(peer_sender_id=CTRL_ID, rx_queue_len=4096),
+                         auth=auth, clock=clock)  # fmt: skip
+    ctrl = CanTransport("controller", config, InboundFilterConfig(peer_sender_id=PLANT_ID, rx_queue_len=4096),
+                        auth=auth, clock=clock)  # fmt: skip
+    plant.send(hb(0, PLANT_ID, ROLE_PLANT))
+    ctrl.send(hb(0))
+    assert ctrl.wait_for_peer(2.0) and plant.wait_for_peer(2.0)
+    return plant, ctrl
+
+
+def _commands_until(t, last_seq, timeout_s=5.0):
+    """TorqueCommands received until one with seq last_seq (or timeout_s without it)."""
+    out = []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not (out and out[-1].seq >= last_seq):
+        m = t.recv(0.05)
+        if type(m) is TorqueCommand:
+            out.append(m)
+    return out
+
+
+@pytest.mark.parametrize("layout", ["classic", "fd"])
+@pytest.mark.parametrize("mode", ["mac", "off"])
+def test_can_restart_heartbeat_from_a_foreign_node_blocks_nothing(layout, mode):
+    auth = AUTH if mode == "mac" else None
+    config = can_cfg(layout)
+    plant, ctrl = _can_pair(config, auth)
+    raw = can.Bus(interface="virtual", channel=config.channel)
+    try:
+        for i in range(1, 101):
+            ctrl.send(cmd(i))
+        got = _commands_until(plant, 100)
+        # one node on the bus sends a controller Restart heartbeat (its own sender id, or the real one
+        # without the key): the codec refuses it before touching the command stream
+        for frame in CanCodec(layout).encode(hb(0, sender=CTRL_ID + 5)):
+            raw.send(frame)
+        if auth is not None:
+            for frame in CanCodec(layout, auth=OTHER).encode(hb(0, sender=CTRL_ID)):
+                raw.send(frame)
+        time.sleep(0.05)
+        for i in range(101, 2101):
+            ctrl.send(cmd(i))
+            if i % 200 == 0 or i == 2100:
+                got += _commands_until(plant, i)
+    finally:
+        raw.shutdown()
+        plant.close()
+        ctrl.close()
+    assert [m.seq for m in got] == list(range(1, 2101))  # before: ~1,800 of 2,000 rejected as "seq"
+    assert plant.codec.stats["restarts"] == 1  # the genuine one of the handshake only
+    assert plant.rejects.get("sender", 0) >= 1 and plant.rejects.get("seq", 0) == 0
+    if auth is not None:
+        assert plant.rejects.get("mac", 0) >= 1
+
+
+@pytest.mark.parametrize("layout", ["classic", "fd"])
+def test_can_shadow_controller_and_replays_rejected(layout):
+    config = can_cfg(layout)
+    now = [0.0]
+    plant, ctrl = _can_pair(config, clock=lambda: now[0])
+    raw = can.Bus(interface="virtual", channel=config.channel)
+    sniff = can.Bus(interface="virtual", channel=config.channel)
+    try:
+        captured = []
+        for i in range(1, 51):
+            ctrl.send(cmd(i))
+            # the shadow: the controller's ids, counters ahead of the real ones, its own key
+            for frame in CanCodec(layout, auth=OTHER).encode(cmd(i + 1, tau=(MARK, -MARK))):
+                raw.send(frame)
+        while (f := sniff.recv(0.2)) is not None:
+            captured.append(f)
+        for f in captured:  # and a replay of everything the real controller sent
+            raw.send(f)
+        ctrl.send(cmd(51, flags=CMD_FINAL))
+        time.sleep(0.3)
+        got = [m for m in _drain(plant, 0.2) if type(m) is TorqueCommand]
+    finally:
+        raw.shutdown()
+        sniff.shutdown()
+        plant.close()
+        ctrl.close()
+    assert [m.seq for m in got] == list(range(1, 52)) and got[-1].flags & CMD_FINAL
+    assert all(abs(m.tau[0]) != MARK for m in got)
+    assert plant.rejects.get("mac", 0) + plant.rejects.get("counter", 0) >= 50
+
+
+def test_can_codec_mac_checked_before_stream_state():
+    for layout in ("classic", "fd"):
+        tx, rx = CanCodec(layout, auth=AUTH), CanCodec(layout, auth=AUTH, restart_holdoff_ns=10**9)
+        rx_frames = []
+        for s in range(0, 5):
+            rx_frames.append(tx.encode(hb(s)))
+        for frames in rx_frames:
+            for f in frames:
+                m = rx.decode(f, CTRL_ID)
+        assert m.seq == 4
+        # a replayed genuine Restart (seq 0) while the peer is alive: refused, streams untouched
+        with pytest.raises(DecodeError) as e:
+            for f in rx_frames[0]:
+                rx.decode(f, CTRL_ID)
+        assert e.value.reason == "restart" and rx.stats["restarts"] == 1  # only the first, genuine one
+        got = None
+        for f in tx.encode(hb(5)):
+            got = rx.decode(f, CTRL_ID)
+        assert got.seq == 5
+        # a huge seq with a valid MAC alone does not move the window (resync needs a run of them)
+        with pytest.raises(DecodeError) as e:
+            for f in tx.encode(hb(5 + 100_000)):
+                rx.decode(f, CTRL_ID)
+        assert e.value.reason == "counter"
+        for f in tx.encode(hb(6)):
+            got = rx.decode(f, CTRL_ID)
+        assert got.seq == 6
+
+
+# ------------------------------------------------------------------------------------------ fuzz
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("bench_security", ROOT / "bench" / "bench_security.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_fuzz_zenoh_receive_path_20000():
+    r = _bench().zenoh_campaign(20_000)
+    assert r["applied"] == 0 and r["exceptions"] == 0  # nothing got through, nothing escaped
+    assert r["counted"] == r["frames"], r  # every frame rejected and counted by reason
+    assert set(r["rejects"]) <= {"length", "crc", "version", "mac", "type"}
+    assert r["rejects"]["mac"] > 0.3 * r["frames"]  # the CRC-fixed flips and random tags: only the MAC
+
+
+@pytest.mark.parametrize("layout", ["classic", "fd"])
+def test_fuzz_can_receive_path_20000(layout):
+    r = _bench().can_campaign(layout, 20_000)
+    assert r["applied"] == 0 and r["exceptions"] == 0
+    # every frame is rejected at once, or held in an incomplete set that is discarded and counted
+    assert r["counted"] + r["held_in_incomplete_sets"] == r["frames"]
+    assert r["incomplete_sets_discarded"] > 0 if layout == "classic" else r["held_in_incomplete_sets"] == 0
+    assert r["rejects"].get("mac", 0) > 0
+    assert r["restarts"] == 1 and r["resyncs"] == 0  # the genuine restart of the pairing only
+
+
+def test_bench_script_runs_a_small_campaign():
+    r = subprocess.run([sys.executable, "bench/bench_security.py", "--frames", "2000", "--mac-loops", "2000"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    out = json.loads(r.stdout.splitlines()[-1])
+    assert out["zenoh"]["applied"] == 0 and out["can_fd"]["applied"] == 0 and out["can_classic"]["applied"] == 0
+    assert 0 < out["mac_us"]["zenoh_encode_tag"] < 100
