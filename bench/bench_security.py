@@ -4,11 +4,12 @@
     .venv/bin/python bench/bench_security.py --frames 20000      # what tests/test_security.py runs
 
 Campaigns (in-process, no network): a receiver paired with its peer (one genuine heartbeat), having
-accepted the valid messages once, gets N frames made from those authenticated messages (commands with a marker torque, heartbeats, states) by random
-bytes, bit flips, bit flips behind a recomputed CRC (only the MAC can tell), truncation / extension,
-random tags; for CAN random ids, random data of the right length, flipped bytes, foreign ids. Zenoh: the
-whole Transport receive path (codec + InboundFilter + queue); CAN: the CanCodec (reassembly, counter,
-MAC). Every frame must be rejected and counted, none may come out as a message.
+accepted the valid messages once, gets N frames made from those authenticated messages (commands with a
+marker torque, heartbeats, states) by random bytes, bit flips, bit flips behind a recomputed CRC (only
+the MAC can tell), truncation / extension, random tags; for CAN random ids, random data of the right
+length, flipped bytes, foreign ids. Zenoh: the whole Transport receive path (codec + InboundFilter +
+queue); CAN: the CanCodec (reassembly, counter, MAC). Every frame must be rejected and counted, none may
+come out as a message.
 
 MAC cost: timeit of encode / decode with and without the tag (per message, microseconds, best of 5).
 The last line of output is one JSON object with everything.
