@@ -189,6 +189,11 @@ class InboundFilter:
                     del self._probe[key]
         elif sender != self.peer_id:
             return "sender"
+        if mtype is TorqueCommand:  # stateless checks before anything that looks at or changes seq state
+            tau_max = self._tau_max
+            for tau_i in msg.tau:
+                if not abs(tau_i) <= tau_max:  # NaN fails too
+                    return "range"
         key = (sender, mtype)
         last = self._last_seq.get(key)
         resync = False
@@ -202,11 +207,6 @@ class InboundFilter:
                 if run < self.config.resync_after:
                     return "window"
                 resync = True
-        if mtype is TorqueCommand:
-            tau_max = self._tau_max
-            for tau_i in msg.tau:
-                if not abs(tau_i) <= tau_max:  # NaN fails too
-                    return "range"
         if resync:
             self.resyncs += 1
             log.warning("%s: following sender %d's seq %d (was %d: %d consecutive seqs beyond the window)",

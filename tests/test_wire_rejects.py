@@ -1,13 +1,15 @@
 """Bad input on the wire against a running plant: a raw Zenoh publisher on the command key sends each
 kind (wrong version, wrong length, NaN/inf, out-of-range torque, a replayed seq, a second controller's
-sender id) while the real controller runs the scenario. Every one is rejected and counted in
+sender id, a huge seq) while the real controller runs the scenario. Every one is rejected and counted in
 plant_metrics.json, none is applied, the plant finishes the run, and the rejections are logged
-rate-limited.
+rate-limited. The publisher signs them with the run key (the checks behind the MAC hold even against a
+key holder), and also sends commands without a tag and with another key (rejected as "mac").
 """
 
 from __future__ import annotations
 
 import math
+import os
 import struct
 import time
 import zlib
@@ -20,6 +22,7 @@ from test_live import GENEROUS, assert_arm_safe, make_pairs
 from protocol import codec
 from protocol.keys import rig_keys
 from protocol.messages import TorqueCommand
+from protocol.security import KEY_PATH_ENV, Authenticator, load_key
 from protocol.zenoh_transport import ZenohConfig
 
 MARK = 123.456  # torque value of every forged command: it must never show up among the applied torques
@@ -31,25 +34,32 @@ def pairs(tmp_path):
     yield from make_pairs(tmp_path)
 
 
-def _recrc(body: bytes) -> bytes:
-    return body + struct.pack("<I", zlib.crc32(body))
-
-
 def forged_payloads(controller_id: int) -> dict[str, list[bytes]]:
-    def cmd(sender=controller_id, seq=2**40, tau=(MARK, -MARK)):
-        return codec.encode(TorqueCommand(sender, seq, 10**9, 0, time.monotonic_ns(), tau, 0.0, 0))
+    auth = Authenticator(load_key(os.environ[KEY_PATH_ENV]))  # the run key of the pair (tests/conftest.py)
+    other = Authenticator(bytes(32))
+    tag = codec.TAG_BYTES
 
-    out: dict[str, list[bytes]] = {k: [] for k in ("version", "length", "nonfinite", "range", "seq", "sender")}
+    def seal(body: bytes) -> bytes:  # CRC + tag over whatever the body is
+        body = body + struct.pack("<I", zlib.crc32(body))
+        return body + auth.tag(2, body, tag)
+
+    def cmd(sender=controller_id, seq=2**40, tau=(MARK, -MARK), key=auth):
+        return codec.encode(TorqueCommand(sender, seq, 10**9, 0, time.monotonic_ns(), tau, 0.0, 0), key)
+
+    out: dict[str, list[bytes]] = {k: [] for k in ("version", "length", "nonfinite", "range", "seq", "sender",
+                                                   "window", "mac")}  # fmt: skip
     for i in range(N_EACH):
         good = cmd(seq=2**40 + i)
-        wrong_version = bytearray(good[:-4])
-        wrong_version[2] ^= 0x7F  # another protocol version, with a valid CRC
-        out["version"].append(_recrc(bytes(wrong_version)))
-        out["length"].append(_recrc(good[: -4 - 3 - i]))  # truncated body, CRC over what is there
+        wrong_version = bytearray(good[: -4 - tag])
+        wrong_version[2] ^= 0x7F  # another protocol version (the tag flag kept), with a valid CRC and tag
+        out["version"].append(seal(bytes(wrong_version)))
+        out["length"].append(seal(good[: -4 - tag - 3 - i]))  # truncated body, CRC and tag over what is there
         out["nonfinite"].append(cmd(seq=2**40 + i, tau=(math.nan, 0.0) if i % 2 else (math.inf, MARK)))
         out["range"].append(cmd(seq=2**40 + i, tau=(1.0e4, MARK)))  # |tau| above transport.inbound.tau_max_Nm
         out["seq"].append(cmd(seq=i))  # a replay: seq long passed by the real controller
         out["sender"].append(cmd(sender=controller_id + 7, seq=i))  # a second controller
+        out["window"].append(cmd(seq=2**63 + 2 * i))  # a huge seq: must lock nobody out
+        out["mac"].append(cmd(seq=2**40 + i, key=None) if i % 2 else cmd(seq=2**40 + i, key=other))
     return out
 
 
@@ -78,7 +88,7 @@ def test_bad_commands_are_rejected_counted_never_applied(pairs):
     pm = pair.plant_metrics()
     assert pm["status"] == "ok"
     rejects = pm["transport"]["rejects"]
-    for reason in ("version", "length", "nonfinite", "range", "seq", "sender"):
+    for reason in ("version", "length", "nonfinite", "range", "seq", "sender", "window", "mac"):
         assert rejects.get(reason, 0) == N_EACH, (reason, rejects)
     # nothing forged got through the filter to the plant's own checks, nothing was applied
     assert pm["commands"]["future_state_seq"] == 0
@@ -88,4 +98,4 @@ def test_bad_commands_are_rejected_counted_never_applied(pairs):
     assert pm["timing"]["cycles"] == round(2 * pair.cfg.pass_duration_s / pair.cfg.control.period_s)
     # logged, rate-limited: at most a first line per reason plus one per second of run
     lines = [ln for ln in pair.plant.text().splitlines() if "rejected" in ln]
-    assert 6 <= len(lines) <= 6 * 4
+    assert 8 <= len(lines) <= 8 * 4
