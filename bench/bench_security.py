@@ -11,7 +11,7 @@ length, flipped bytes, foreign ids. Zenoh: the whole Transport receive path (cod
 queue); CAN: the CanCodec (reassembly, counter, MAC). Every frame must be rejected and counted, none may
 come out as a message.
 
-MAC cost: timeit of encode / decode with and without the tag (per message, microseconds, best of 5).
+MAC cost: timeit of encode / decode with and without the tag (per message, microseconds, min of 25 repeats).
 The last line of output is one JSON object with everything.
 """
 
@@ -161,7 +161,8 @@ def can_campaign(layout: str, n: int, seed: int = 13, key: bytes | None = None) 
 
 
 def _best_us(stmt, number: int) -> float:
-    return round(min(timeit.repeat(stmt, number=number, repeat=5)) / number * 1e6, 3)
+    # min over many short repeats: robust to preemption on a shared machine
+    return round(min(timeit.repeat(stmt, number=max(1, number // 25), repeat=25)) / max(1, number // 25) * 1e6, 3)
 
 
 def mac_cost(loops: int) -> dict:
@@ -205,7 +206,7 @@ def main(argv=None) -> int:
         res[f"can_{layout}"] = can_campaign(layout, a.frames, a.seed)
         print(f"can {layout}: {res[f'can_{layout}']}", file=sys.stderr)
     res["mac_us"] = mac_cost(a.mac_loops)
-    print(f"MAC cost per message (us, best of 5): {res['mac_us']}", file=sys.stderr)
+    print(f"MAC cost per message (us, min of 25 repeats): {res['mac_us']}", file=sys.stderr)
     ok = all(res[k]["applied"] == 0 and res[k]["exceptions"] == 0 for k in ("zenoh", "can_fd", "can_classic"))
     print(json.dumps(res))
     return 0 if ok else 1

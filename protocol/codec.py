@@ -152,7 +152,8 @@ def decode(data: bytes, auth=None, expect_type: int | None = None) -> JointState
         role = _MSG_ROLE.get(msg_type)
         if role is None and msg_type == MSG_HEARTBEAT and body_end > _HB_ROLE_OFFSET:
             role = data[_HB_ROLE_OFFSET]
-        if role is None or not auth.verify(role, bytes(data[:end]), bytes(data[end:])):
+        mv = memoryview(data)
+        if role is None or not auth.verify(role, mv[:end], bytes(mv[end:])):
             raise DecodeError("mac", f"tag does not verify (type {msg_type}, sender {_sender}, seq {_seq})")
     elif tagged:
         raise DecodeError("mac", "tagged message but security.mode is off here")

@@ -144,12 +144,12 @@ class Authenticator:
             for n in (4, 8)
         }
 
-    def tag(self, role: int, data: bytes, n: int | None = None) -> bytes:
+    def tag(self, role: int, data, n: int | None = None) -> bytes:
         h = self._proto[(role, n or self.tag_bytes)].copy()
         h.update(data)
         return h.digest()
 
-    def verify(self, role: int, data: bytes, tag: bytes) -> bool:
+    def verify(self, role: int, data, tag: bytes) -> bool:
         proto = self._proto.get((role, len(tag)))
         if proto is None:
             return False
