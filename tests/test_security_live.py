@@ -1,0 +1,89 @@
+"""Issue 13 against a running pair: 20,000 fuzzed frames from a third Zenoh session (loopback, scouting
+off) on the command and heartbeat keys, made from commands and heartbeats signed with the run key (flips
+behind a fixed CRC, random tags, truncation, random bytes, plain replays). Every one rejected and counted,
+none applied, the run finishes ok and its physics match the offline simulation as an unfuzzed run does."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import random
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from conftest import ROOT
+from test_live import GENEROUS, assert_arm_safe, make_pairs
+
+from grind.sim import simulate
+from protocol import codec
+from protocol.keys import rig_keys
+from protocol.messages import ROLE_CONTROLLER, STATUS_RUNNING, Heartbeat, TorqueCommand
+from protocol.security import KEY_PATH_ENV, Authenticator, load_key
+from protocol.zenoh_transport import ZenohConfig
+
+N_FRAMES = 20_000
+MARK = 123.456
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture
+def pairs(tmp_path):
+    yield from make_pairs(tmp_path)
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("bench_security", ROOT / "bench" / "bench_security.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_fuzz_20000_frames_against_a_running_pair(pairs):
+    pair = pairs(common=[*GENEROUS, "scenario.passes=4"])  # ~4.4 s: the fuzz ends well inside it
+    pair.wait_ready()
+    ctrl_id = pair.cfg.transport.controller_sender_id
+    auth = Authenticator(load_key(os.environ[KEY_PATH_ENV]))
+    now = time.monotonic_ns()
+    signed = [
+        codec.encode(TorqueCommand(ctrl_id, 3, 3, 0, now, (MARK, -MARK), 0.0, 0), auth),  # replayed: seq passed
+        codec.encode(Heartbeat(ctrl_id, 2, now, ROLE_CONTROLLER, STATUS_RUNNING, extra={"status": "ok"}), auth),
+    ]
+    frames = list(_bench().zenoh_frames(signed, random.Random(13), N_FRAMES))
+    zc = ZenohConfig(connect_endpoints=[f"tcp/127.0.0.1:{pair.port}"])
+    keys = rig_keys(zc.prefix, zc.rig)
+    session = zenoh.open(zc.to_zenoh_config("controller"))
+    try:
+        pubs = [session.declare_publisher(k) for k in (keys.command, keys.heartbeat_controller)]
+        deadline = time.monotonic() + 5.0
+        while not all(p.matching_status.matching for p in pubs) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.3)  # inside the run
+        for i, item in enumerate(frames):
+            pubs[i % 2].put(item)
+            if i % 500 == 499:
+                time.sleep(0.02)  # spread over the run rather than one burst
+        assert pair.plant.proc.poll() is None
+    finally:
+        session.close()
+    assert pair.wait() == (0, 0), pair.plant.text() + pair.controller.text()
+    pm, m = pair.plant_metrics(), pair.metrics()
+    assert pm["status"] == "ok" and m["status"] == "ok"
+    rejects = pm["transport"]["rejects"]
+    # every fuzzed frame that reached the plant was rejected and counted (a few may be dropped by Zenoh's
+    # congestion control on the way: DROP), nothing else was rejected
+    assert 0.95 * N_FRAMES <= sum(rejects.values()) <= N_FRAMES, rejects
+    assert set(rejects) <= {"length", "crc", "version", "mac", "type", "seq", "key"}, rejects
+    assert pm["commands"]["future_state_seq"] == 0
+    ts = assert_arm_safe(pair)
+    for c in ("tau1", "tau2"):
+        assert not np.any(np.isclose(np.abs(ts[c]), MARK, atol=1e-6))
+    assert pm["timing"]["cycles"] == round(4 * pair.cfg.pass_duration_s / pair.cfg.control.period_s)
+    # the physics: as an unfuzzed live run (tests/test_live.py's tolerances against the offline sim)
+    sim = simulate(pair.cfg).metrics
+    assert pm["fn_max_N"] == pytest.approx(sim["fn_max_N"], rel=0.10)
+    assert pm["fn_feature_median_N"] == pytest.approx(sim["fn_feature_median_N"], rel=0.05)
+    assert pm["feature_removed_mm"] == pytest.approx(sim["feature_removed_mm"], rel=0.15)
+    assert "forged" in pair.plant.text()  # the stop line names what happened
