@@ -34,28 +34,13 @@ import can  # noqa: E402
 from protocol import codec  # noqa: E402
 from protocol.can_codec import CanCodec  # noqa: E402
 from protocol.codec import DecodeError  # noqa: E402
+from protocol.loopback import LoopbackTransport  # noqa: E402
 from protocol.messages import ROLE_CONTROLLER, STATUS_RUNNING, Heartbeat, JointState, TorqueCommand  # noqa: E402
 from protocol.security import Authenticator, generate_key  # noqa: E402
-from protocol.transport import InboundFilterConfig, Transport  # noqa: E402
+from protocol.transport import InboundFilterConfig  # noqa: E402
 
 CTRL_ID, PLANT_ID = 2, 1
 MARK = 123.456
-
-
-class _Receiver(Transport):
-    """The Transport receive path with nothing behind it (items are fed to _deliver directly)."""
-
-    def _encode(self, msg):
-        return codec.encode(msg, self.auth)
-
-    def _decode(self, item):
-        return codec.decode(item, self.auth, None)
-
-    def _write(self, item):
-        pass
-
-    def _close_backend(self):
-        pass
 
 
 def _messages():
@@ -89,7 +74,7 @@ def zenoh_frames(valid: list[bytes], rng: random.Random, n: int):
 
 def zenoh_campaign(n: int, seed: int = 13, key: bytes | None = None) -> dict:
     auth = Authenticator(key or generate_key())
-    rx = _Receiver("plant", InboundFilterConfig(peer_sender_id=CTRL_ID), auth=auth)
+    rx = LoopbackTransport("plant", InboundFilterConfig(peer_sender_id=CTRL_ID), auth=auth)  # no peer
     rx._deliver(codec.encode(Heartbeat(CTRL_ID, 0, 0, ROLE_CONTROLLER, STATUS_RUNNING), auth))
     assert rx.recv(0) is not None
     valid = [codec.encode(m, auth) for m in _messages()]

@@ -32,6 +32,7 @@ from protocol.can_codec import CanCodec
 from protocol.can_transport import CanConfig, CanTransport
 from protocol.codec import AUTH_FLAG, DecodeError
 from protocol.keys import rig_keys
+from protocol.loopback import LoopbackTransport
 from protocol.messages import (
     CMD_FINAL,
     CMD_SAFE_STOP,
@@ -50,7 +51,7 @@ from protocol.security import (
     load_key,
     write_key_file,
 )
-from protocol.transport import InboundFilter, InboundFilterConfig, Transport
+from protocol.transport import InboundFilter, InboundFilterConfig
 from protocol.zenoh_transport import ZenohConfig, ZenohTransport
 
 PLANT_ID, CTRL_ID = 1, 2
@@ -212,28 +213,8 @@ def test_replayed_restart_heartbeat_changes_nothing_while_the_peer_is_alive():
     assert f.check(hb(0)) is None and f.check(cmd(1)) is None
 
 
-class MemoryTransport(Transport):
-    """Byte-level in-process backend (the tests' Zenoh stand-in): codec with the transport's key."""
-
-    def __init__(self, role, expect=None, **kw):
-        super().__init__(role, **kw)
-        self.expect = expect
-
-    def _encode(self, msg):
-        return codec.encode(msg, self.auth)
-
-    def _decode(self, item):
-        return codec.decode(item, self.auth, None)
-
-    def _write(self, item):
-        pass
-
-    def _close_backend(self):
-        pass
-
-
 def test_forged_final_and_safe_stop_never_reach_the_plant():
-    plant = MemoryTransport("plant", filter_config=InboundFilterConfig(peer_sender_id=CTRL_ID), auth=AUTH)
+    plant = LoopbackTransport("plant", InboundFilterConfig(peer_sender_id=CTRL_ID), auth=AUTH)
     plant._deliver(codec.encode(hb(0), AUTH))
     plant._deliver(codec.encode(cmd(1), AUTH))
     for flags in (CMD_FINAL, CMD_SAFE_STOP, CMD_FINAL | CMD_SAFE_STOP):
@@ -288,7 +269,7 @@ def _open_pair(closing, auth=AUTH):
 def _rogue_publisher(endpoint, key):
     zc = ZenohConfig(connect_endpoints=[endpoint])
     session = zenoh.open(zc.to_zenoh_config("controller"))
-    pub = session.declare_publisher(key, express=True)
+    pub = session.declare_publisher(key, express=True, congestion_control=zenoh.CongestionControl.BLOCK)  # none lost
     deadline = time.monotonic() + 5.0
     while not pub.matching_status.matching and time.monotonic() < deadline:
         time.sleep(0.01)
