@@ -42,7 +42,7 @@ def _bench():
 
 
 def test_fuzz_20000_frames_against_a_running_pair(pairs):
-    pair = pairs(common=[*GENEROUS, "scenario.passes=4"])  # ~4.4 s: the fuzz ends well inside it
+    pair = pairs(common=[*GENEROUS, "scenario.passes=6"])  # ~6.6 s: the fuzz ends well inside it
     pair.wait_ready()
     ctrl_id = pair.cfg.transport.controller_sender_id
     auth = Authenticator(load_key(os.environ[KEY_PATH_ENV]))
@@ -64,8 +64,8 @@ def test_fuzz_20000_frames_against_a_running_pair(pairs):
         for i, item in enumerate(frames):
             pubs[i % 2].put(item)
             if i % 500 == 499:
-                time.sleep(0.02)  # spread over the run rather than one burst
-        assert pair.plant.proc.poll() is None
+                time.sleep(0.005)  # spread over the run rather than one burst
+                assert pair.plant.proc.poll() is None, f"the run ended after {i + 1} fuzzed frames"
     finally:
         session.close()
     assert pair.wait() == (0, 0), pair.plant.text() + pair.controller.text()
@@ -80,7 +80,7 @@ def test_fuzz_20000_frames_against_a_running_pair(pairs):
     ts = assert_arm_safe(pair)
     for c in ("tau1", "tau2"):
         assert not np.any(np.isclose(np.abs(ts[c]), MARK, atol=1e-6))
-    assert pm["timing"]["cycles"] == round(4 * pair.cfg.pass_duration_s / pair.cfg.control.period_s)
+    assert pm["timing"]["cycles"] == round(6 * pair.cfg.pass_duration_s / pair.cfg.control.period_s)
     # the physics: as an unfuzzed live run (tests/test_live.py's tolerances against the offline sim)
     sim = simulate(pair.cfg).metrics
     assert pm["fn_max_N"] == pytest.approx(sim["fn_max_N"], rel=0.10)
