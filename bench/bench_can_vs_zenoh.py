@@ -91,6 +91,9 @@ def run_pair(out: Path, sets: list[str], timeout_s: float) -> dict:
     procs = {}
     env = dict(os.environ, RERUN_ANALYTICS="0", PYTHONUNBUFFERED="1")
     env.pop("NOTIFY_SOCKET", None)
+    from protocol.security import ephemeral_key_file
+
+    sets = [*sets, f"security.key_path={ephemeral_key_file()}"]  # the pair's run key (security.mode mac)
     for role in ("plant", "controller"):
         argv = [sys.executable, "-m", "grind.cli", role, CONFIG, "--out", str(out), "--rerun", "off"]
         for s in sets:

@@ -23,11 +23,14 @@ Key file format: the key as hex on one line (32..128 hex digits = 16..64 bytes).
 
 from __future__ import annotations
 
+import atexit
 import hashlib
 import hmac
 import os
 import secrets
+import shutil
 import stat
+import tempfile
 from pathlib import Path
 from typing import Literal
 
@@ -91,6 +94,14 @@ def write_key_file(path: str | Path, key: bytes | None = None) -> Path:
     finally:
         os.close(fd)
     return path
+
+
+def ephemeral_key_file() -> Path:
+    """A fresh run key in a private (0700) temporary directory, removed when this interpreter exits: for
+    tests and benchmarks that start the daemons themselves (`grind up` removes its own once both are ready)."""
+    d = tempfile.mkdtemp(prefix="grind-key-")
+    atexit.register(shutil.rmtree, d, True)
+    return write_key_file(Path(d) / "run.key")
 
 
 def load_key(path: str | Path) -> bytes:

@@ -1,9 +1,6 @@
-import atexit
 import os
-import shutil
 import socket
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -15,11 +12,9 @@ CONFIGS = ROOT / "configs"
 # security.mode mac is the default: every daemon a test starts directly (not through `grind up`, which
 # makes its own key per run) finds this session's key through $GRIND_KEY_PATH (a path, not the key).
 if not os.environ.get("GRIND_KEY_PATH"):
-    from protocol.security import KEY_PATH_ENV, write_key_file
+    from protocol.security import KEY_PATH_ENV, ephemeral_key_file
 
-    _key_dir = tempfile.mkdtemp(prefix="grind-test-key-")
-    os.environ[KEY_PATH_ENV] = str(write_key_file(Path(_key_dir) / "test.key"))
-    atexit.register(shutil.rmtree, _key_dir, True)
+    os.environ[KEY_PATH_ENV] = str(ephemeral_key_file())
 
 
 def free_port() -> int:
