@@ -483,3 +483,21 @@ def test_bench_script_runs_a_small_campaign():
     out = json.loads(r.stdout.splitlines()[-1])
     assert out["zenoh"]["applied"] == 0 and out["can_fd"]["applied"] == 0 and out["can_classic"]["applied"] == 0
     assert 0 < out["mac_us"]["zenoh_encode_tag"] < 100
+
+
+def test_controller_says_all_states_stale(tmp_path):
+    """A 3 ms delay made every state stale: the status said "no state for 23 ms" after 951 states."""
+    from controller.daemon import ControllerDaemon
+
+    cfg = load_config(CONFIGS / "case3_1khz_tuned.yaml", ["scenario.passes=1", "workpiece.length_mm=16",
+                                                          "timing.consecutive_miss_limit_s=0.005"])  # fmt: skip
+    d = ControllerDaemon(cfg, tmp_path)
+    now = time.monotonic_ns()
+    for i in range(12):
+        st = JointState(PLANT_ID, i, i * 1_000_000, now - 3_100_000, (0.1, 0.2), (0.0, 0.0), (0.0, 0.0))
+        d._process(st, now, None, None)
+    assert d.counts["stale_states"] == 12
+    assert "all 12 states since the last computed one stale (age 3.1 ms > 2 ms)" in d._why_no_state()
+    assert d.safe_stop is not None and "consecutive misses" in d.safe_stop and "stale (age 3.1 ms" in d.safe_stop
+    d._peer_lost()
+    assert "stale (age 3.1 ms > 2 ms)" in d.status and d.status.startswith("peer lost")
