@@ -71,7 +71,9 @@ class CanConfig(BaseModel):
     )  # fmt: skip
     udp_port: int = Field(default=43113, ge=1024, le=65535, description="udp_multicast UDP port")
     max_counter_gap: int = Field(
-        default=32, ge=1, le=127, description="largest forward jump of a rolling counter accepted, messages"
+        default=32, ge=1, le=127,
+        description="largest forward jump of a rolling counter accepted, messages (security.mode off; with the "
+        "MAC the full seq is rebuilt and transport.inbound.seq_window applies)"
     )
     resync_after: int = Field(
         default=3, ge=1, le=100,
