@@ -47,7 +47,6 @@ from pathlib import Path
 
 import numpy as np
 
-from hil_core.arm import bias_forces, forward_kinematics, inverse_kinematics, jacobian, mass_matrix
 from hil_core.config import Config, ConfigError, resolved_dict
 from hil_core.flight_recorder import FlightRecorder
 from hil_core.live import open_transport, spin_us_for
@@ -58,6 +57,7 @@ from hil_core.sdnotify import SdNotifier
 from hil_core.telemetry import GIL_SWITCH_INTERVAL_S, telemetry_report
 from hil_core.timing import DeadlineMonitor
 from plant_emulator.drive import CommandMailbox, KnSwitchLatency, MissPolicy, Post
+from plant_emulator.hold import JointHold
 from plant_emulator.plant import PlantData, PlantModel, measure_force, step, tool_height_mm, tool_position
 from protocol.messages import (
     CMD_FINAL,
@@ -97,58 +97,6 @@ PRIME_RESEND_S = 0.01  # re-send sample 0 this often until the controller answer
 DONE_CYCLES = 50  # publish FLAG_DONE states at most this many cycles, waiting for CMD_FINAL
 POST_TRIP_EXTRA_S = 0.1  # after a trip: publish for retract_time_s + this, then stop
 KN_EVENT_TIMEOUT_S = 0.1  # a crossing not answered by kn within this counts as unanswered
-
-
-class JointHold:
-    """The plant's own hold: damped joint PD + gravity compensation from the plant's model.
-
-    The target pose starts where the arm is and, for the safe reaction, backs the tool off along -n by
-    retract_m over duration_s (raised cosine, zero velocity at both ends); the contact force is then not
-    compensated, so the tool yields out of the material. As the one-cycle substitute's successor (no
-    retract) it also feeds forward the measured contact force, capped at its magnitude when the hold
-    began (`force_cap_N`): the arm neither jumps back from the surface nor presses harder than it did,
-    and pushes into nothing once the contact is gone.
-    """
-
-    def __init__(self, model: PlantModel, data: PlantData, retract_m: float, duration_s: float,
-                 force_cap_N: float | None = None, bandwidth_hz: float = 10.0):
-        p = self.arm = model.arm
-        self.q_target = (data.q1, data.q2)
-        self.x0, self.y0 = forward_kinematics(p, data.q1, data.q2)
-        self.elbow = 1 if data.q2 >= 0.0 else -1
-        self.t0 = data.t
-        self.retract_m, self.duration_s = retract_m, duration_s
-        self.force_cap_N = force_cap_N
-        self.nx, self.ny = model.frame.nx, model.frame.ny
-        m11, _, m22 = mass_matrix(p, data.q2)
-        w = 2.0 * math.pi * bandwidth_hz
-        self.kp = (m11 * w * w, m22 * w * w)
-        self.kd = (2.0 * m11 * w, 2.0 * m22 * w)  # critically damped per joint
-
-    def torque(self, data: PlantData) -> tuple[float, float]:
-        if self.retract_m > 0.0:
-            u = min(max((data.t - self.t0) / self.duration_s, 0.0), 1.0)
-            r = self.retract_m * (0.5 - 0.5 * math.cos(math.pi * u))
-            try:
-                self.q_target = inverse_kinematics(self.arm, self.x0 - self.nx * r, self.y0 - self.ny * r,
-                                                   self.elbow)
-            except ValueError:
-                pass  # unreachable retract point: keep the last reachable target
-        q1, q2 = data.q1, data.q2
-        g1, g2 = bias_forces(self.arm, q1, q2, 0.0, 0.0)
-        tau1 = self.kp[0] * (self.q_target[0] - q1) - self.kd[0] * data.qd1 + g1
-        tau2 = self.kp[1] * (self.q_target[1] - q2) - self.kd[1] * data.qd2 + g2
-        if self.force_cap_N is not None:
-            fx, fy = data.meas_x, data.meas_y  # the wrist sensor's last report
-            f = math.hypot(fx, fy)
-            if f > self.force_cap_N > 0.0:
-                fx, fy = fx * self.force_cap_N / f, fy * self.force_cap_N / f
-            elif self.force_cap_N <= 0.0:
-                fx = fy = 0.0
-            j11, j12, j21, j22 = jacobian(self.arm, q1, q2)
-            tau1 += j11 * fx + j21 * fy
-            tau2 += j12 * fx + j22 * fy
-        return tau1, tau2
 
 
 class PlantDaemon(Node):
@@ -221,6 +169,12 @@ class PlantDaemon(Node):
         self.kn = KnSwitchLatency(self.F_nmax, cfg.control.hysteresis_N, KN_EVENT_TIMEOUT_S / self.Ts,
                                   self.kn_budget_us)
         self.profiles: list[tuple[np.ndarray, np.ndarray]] = []
+        # telemetry geometry: arm 50 Hz, cut profile 10 Hz (the scalars go out every cycle)
+        self.surface_every = max(1, int(round(0.1 / self.Ts)))
+        self.arm_every = max(1, int(round(0.02 / self.Ts)))
+        self.part = self._part_profile_slice()
+        self.r_wheel = cfg.grinding.wheel_diameter_mm * 0.5e-3
+        self.next_hb = self.next_progress = 0.0
 
     # ---- messages -----------------------------------------------------------------------------
     def _cycle_of(self, state_seq: int) -> int | None:
@@ -421,28 +375,16 @@ class PlantDaemon(Node):
         return miss
 
     def _loop(self) -> None:
-        cfg, model, data = self.cfg, self.model, self.data
-        tel = self.tel
         timer = FixedRateTimer(self.Ts, spin_us=spin_us_for(self.Ts))
-        wp = data.workpiece
-        pass_start_profile = wp.profile("before")
-        k_pass = 0
-        nx, ny = model.frame.nx, model.frame.ny
-        tl = model.timeline
+        wp = self.data.workpiece
+        self.pass_start_profile = wp.profile("before")
+        self.k_pass = 0
         prev = None  # (lateness_us, compute_us, period_us) of the previous cycle, closed after its wait
         last_wake = None
-        next_hb = time.monotonic() + HEARTBEAT_PERIOD_S
-        next_progress = time.monotonic() + PROGRESS_PERIOD_S
-        post_trip_s = cfg.safety.retract_time_s + POST_TRIP_EXTRA_S
+        self.next_hb = time.monotonic() + HEARTBEAT_PERIOD_S
+        self.next_progress = time.monotonic() + PROGRESS_PERIOD_S
+        post_trip_s = self.cfg.safety.retract_time_s + POST_TRIP_EXTRA_S
         plant_clock = self.clock_mode == "plant"
-        spin_ns = timer.spin_ns
-        recv = self.transport.recv
-        # telemetry: one scalar row per cycle; geometry at low rate (arm 50 Hz, cut profile 10 Hz)
-        surface_every = max(1, int(round(0.1 / self.Ts)))
-        arm_every = max(1, int(round(0.02 / self.Ts)))
-        part, part_x_m = self._part_profile_slice()
-        r_wheel = cfg.grinding.wheel_diameter_mm * 0.5e-3
-        l1 = model.arm.l1
         wall_loop0 = time.perf_counter()
         timer.start()
         for k in range(self.n_cycles):
@@ -454,106 +396,23 @@ class PlantDaemon(Node):
             self._drain()
             if prev is not None:
                 self._close_cycle(k - 1, *prev)
-            if self.stop_requested is not None:
-                if self.fault is None:
-                    self.interrupted()
+            if not self._supervise(k, post_trip_s):
                 break
-            if self.fault is None:
-                if self.final_received is not None:
-                    self._trip(f"controller stopped before the end (CMD_FINAL"
-                               f"{'|CMD_SAFE_STOP' if self.final_received.flags & CMD_SAFE_STOP else ''} "
-                               f"at t={data.t:.4f} s)", peer_gone=True)
-                elif k - self.last_cmd_rx_cycle >= self.watchdog_cycles:
-                    why = self.transport.filter.summary()  # issue 13: "rejected N forged messages (MAC)"
-                    self._trip(f"watchdog: no valid command for {(k - self.last_cmd_rx_cycle) * self.Ts * 1e3:.0f}"
-                               f" ms (plant.watchdog_s = {cfg.plant.watchdog_s:g} s)" + (f"; {why}" if why else ""))
-                    self.watchdog_trip = True
-            elif data.t - self.fault_t >= post_trip_s:
-                break
-
-            if data.pass_index != k_pass:
-                self.profiles.append((pass_start_profile, wp.profile("before")))
-                pass_start_profile = wp.profile("before")
-                k_pass = data.pass_index
-            tau, flags, kn, cmd_seq, cmd_flags = self._choose_torque(k)
-
-            # sample k: sensor, state out
-            if k == 0:
-                fx, fy = self.sample0
-                send_ns = int(self.send_ns[0])
-            else:
-                fx, fy = measure_force(model, data)
-                send_ns = self._send_state(flags, fx, fy)
-                self.send_ns[k & 255] = send_ns
-            self.kn.sample(k, data.Fn, send_ns)
-            t_apply = time.monotonic_ns()
-            self.kn.applied(k, bool(cmd_flags & CMD_KN_ACTIVE) or kn > 0.0, t_apply)
-            x, y = tool_position(model, data)
-            t_s, fn_s, ft_s, s_s, hs_s = data.t, data.Fn, data.Ft, data.s_mm, data.h_surface_mm
-            q1, q2, qd1, qd2 = data.q1, data.q2, data.qd1, data.qd2
-
-            step(model, data, tau[0], tau[1])
-            t_done = time.monotonic_ns()
-            compute_us = (t_done - wake_ns) * 1e-3
             lateness_us = tick.lateness_ns * 1e-3
-            period_us = (wake_ns - last_wake) * 1e-3 if last_wake is not None else None
-            last_wake = wake_ns
-            prev = (lateness_us, compute_us, period_us)
-
-            xd, yd, _, _ = tl.desired(t_s)
-            rtt = float(self.rtt_us[0]) if k == 0 else math.nan  # filled in when the cycle closes
-            self.rows[k] = (
-                t_s, data.pass_index, q1, q2, qd1, qd2, x, y, s_s, fn_s, ft_s, data.fn_peak, fx * nx + fy * ny,
-                kn, data.tau1, data.tau2, (xd - x) * nx + (yd - y) * ny, hs_s, tool_height_mm(model, x, y),
-                cmd_seq, flags, rtt, lateness_us,
-            )
-            self.n_rows = k + 1
-            self.recorder.append((t_s, self.seq - 1, q1, q2, qd1, qd2, fn_s, ft_s, fx, fy, data.tau1, data.tau2,
-                                  cmd_seq, kn, cmd_flags, flags, lateness_us))
-            if not all(map(math.isfinite, (data.q1, data.q2, data.qd1, data.qd2))):
-                self.end(StopKind.FAULT, f"non-finite joint state at t={data.t:.4f} s")
+            compute_us = self._cycle(k, wake_ns, lateness_us)
+            if compute_us is None:
                 break
-            if self.fault is None and data.fn_peak > self.hard_limit:
-                self._trip(f"hard force limit: true Fn {data.fn_peak:.1f} N > {self.hard_limit:g} N "
-                           f"at t={data.t:.4f} s")
-            if tel is not None:
-                t_tel = time.perf_counter_ns()
-                tel.log("plant", t_s, {
-                    "force/Fn": fn_s, "force/Ft": ft_s, "force/Fn_peak": data.fn_peak,
-                    "force/Fn_measured": fx * nx + fy * ny, "kn_applied": kn, "s_mm": s_s, "surface_mm": hs_s,
-                    "tool/x": x, "tool/y": y, "timing/compute_us": compute_us, "timing/lateness_us": lateness_us,
-                })
-                if k % arm_every == 0:
-                    # base, elbow, tool point; the wheel touches the part at the tool point, its centre
-                    # stands back from it along -n
-                    tel.log_arm(t_s, ((0.0, 0.0), (l1 * math.cos(q1), l1 * math.sin(q1)), (x, y)),
-                                (x - nx * r_wheel, y - ny * r_wheel), r_wheel)
-                if k % surface_every == 0:
-                    tel.log_surface("after", part_x_m, wp.after[part], t_s)
-                self.tel_ns[k] = time.perf_counter_ns() - t_tel
-            now_s = time.monotonic()
-            if now_s >= next_hb:
-                next_hb = now_s + HEARTBEAT_PERIOD_S
-                self._send_heartbeat(STATUS_FAULT if self.fault else STATUS_RUNNING)
-                self.watchdog.tick()
-                if now_s >= next_progress:  # long runs: scenario time out of total, in the log and STATUS=
-                    next_progress = now_s + PROGRESS_PERIOD_S
-                    line = (f"t = {data.t:.1f} / {tl.total_s:.1f} s ({100.0 * k / self.n_cycles:.0f} %), pass "
-                            f"{data.pass_index + 1}/{tl.passes}, {self.mon.misses} misses")
-                    log.info("%s", line)
-                    self.notifier.status(f"plant running: {line}")
-
-            # wait for the answer to state k, until the next deadline (the timer spins the rest)
+            prev = (lateness_us, compute_us, (wake_ns - last_wake) * 1e-3 if last_wake is not None else None)
+            last_wake = wake_ns
+            self._periodic(k)
+            # wait for the answer to state k up to the next deadline itself: an answer due this cycle must be
+            # in the queue before the next cycle chooses its torque. (Waiting only until the timer's spin
+            # began lost every answer that came in the last spin_us: the spinning loop holds the GIL, so the
+            # transport's receive callback could not queue it before the next cycle's drain.) Answered early,
+            # the timer sleeps and spins to the deadline as usual; not answered, the next tick starts as soon
+            # as the wait times out (a few tens of us late).
             if plant_clock and self.fault is None:
-                self.waiting_cycle = k
-                deadline = timer.deadline_ns(tick.index + 1) - spin_ns
-                while not self.mailbox.has_answer(k) and self.final_received is None:
-                    remaining = deadline - time.monotonic_ns()
-                    if remaining <= 0:
-                        break
-                    msg = recv(remaining * 1e-9)
-                    if msg is not None:
-                        self._on_message(msg, time.monotonic_ns())
+                self._await_answer(k, timer.deadline_ns(tick.index + 1))
         else:
             self.k = self.n_cycles
             if prev is not None:
@@ -562,12 +421,125 @@ class PlantDaemon(Node):
             if self.fault is None:
                 self._done_phase(timer)
         self.wall_loop_s = time.perf_counter() - wall_loop0
-        self.profiles.append((pass_start_profile, wp.profile("after")))
+        self.profiles.append((self.pass_start_profile, wp.profile("after")))
         if self.fault is not None:
             if self.watchdog_trip:
                 # at the end of the safe reaction: is the controller still alive (its heartbeats)?
                 self.peer_gone = time.monotonic_ns() - self.last_peer_rx_ns > 3 * HEARTBEAT_PERIOD_S * 1e9
             self.end(StopKind.PEER_LOST if self.peer_gone else StopKind.FAULT, self.fault)
+
+    def _cycle(self, k: int, wake_ns: int, lateness_us: float) -> float | None:
+        """Cycle k: the torque, sample k out, one period of physics, the records. Returns the compute time
+        (wake-up to physics done), us, or None when the run must end (non-finite physics)."""
+        model, data = self.model, self.data
+        nx, ny = model.frame.nx, model.frame.ny
+        wp = data.workpiece
+        if data.pass_index != self.k_pass:
+            self.profiles.append((self.pass_start_profile, wp.profile("before")))
+            self.pass_start_profile = wp.profile("before")
+            self.k_pass = data.pass_index
+        tau, flags, kn, cmd_seq, cmd_flags = self._choose_torque(k)
+        # sample k: sensor, state out
+        if k == 0:
+            fx, fy = self.sample0
+            send_ns = int(self.send_ns[0])
+        else:
+            fx, fy = measure_force(model, data)
+            send_ns = self._send_state(flags, fx, fy)
+            self.send_ns[k & 255] = send_ns
+        self.kn.sample(k, data.Fn, send_ns)
+        self.kn.applied(k, bool(cmd_flags & CMD_KN_ACTIVE) or kn > 0.0, time.monotonic_ns())
+        x, y = tool_position(model, data)
+        t_s, fn_s, ft_s, s_s, hs_s = data.t, data.Fn, data.Ft, data.s_mm, data.h_surface_mm
+        q1, q2, qd1, qd2 = data.q1, data.q2, data.qd1, data.qd2
+
+        step(model, data, tau[0], tau[1])
+        compute_us = (time.monotonic_ns() - wake_ns) * 1e-3
+
+        xd, yd, _, _ = model.timeline.desired(t_s)
+        rtt = float(self.rtt_us[0]) if k == 0 else math.nan  # filled in when the cycle closes
+        self.rows[k] = (
+            t_s, data.pass_index, q1, q2, qd1, qd2, x, y, s_s, fn_s, ft_s, data.fn_peak, fx * nx + fy * ny,
+            kn, data.tau1, data.tau2, (xd - x) * nx + (yd - y) * ny, hs_s, tool_height_mm(model, x, y),
+            cmd_seq, flags, rtt, lateness_us,
+        )
+        self.n_rows = k + 1
+        self.recorder.append((t_s, self.seq - 1, q1, q2, qd1, qd2, fn_s, ft_s, fx, fy, data.tau1, data.tau2,
+                              cmd_seq, kn, cmd_flags, flags, lateness_us))
+        if not all(map(math.isfinite, (data.q1, data.q2, data.qd1, data.qd2))):
+            self.end(StopKind.FAULT, f"non-finite joint state at t={data.t:.4f} s")
+            return None
+        if self.fault is None and data.fn_peak > self.hard_limit:
+            self._trip(f"hard force limit: true Fn {data.fn_peak:.1f} N > {self.hard_limit:g} N at t={data.t:.4f} s")
+        tel = self.tel
+        if tel is not None:
+            t_tel = time.perf_counter_ns()
+            tel.log("plant", t_s, {
+                "force/Fn": fn_s, "force/Ft": ft_s, "force/Fn_peak": data.fn_peak,
+                "force/Fn_measured": fx * nx + fy * ny, "kn_applied": kn, "s_mm": s_s, "surface_mm": hs_s,
+                "tool/x": x, "tool/y": y, "timing/compute_us": compute_us, "timing/lateness_us": lateness_us,
+            })
+            self._log_geometry(k, t_s, q1, x, y)
+            self.tel_ns[k] = time.perf_counter_ns() - t_tel
+        return compute_us
+
+    def _supervise(self, k: int, post_trip_s: float) -> bool:
+        """Stop request, the controller's CMD_FINAL, the command watchdog; False when the loop must end."""
+        if self.stop_requested is not None:
+            if self.fault is None:
+                self.interrupted()
+            return False
+        if self.fault is None:
+            if self.final_received is not None:
+                self._trip(f"controller stopped before the end (CMD_FINAL"
+                           f"{'|CMD_SAFE_STOP' if self.final_received.flags & CMD_SAFE_STOP else ''} "
+                           f"at t={self.data.t:.4f} s)", peer_gone=True)
+            elif k - self.last_cmd_rx_cycle >= self.watchdog_cycles:
+                why = self.transport.filter.summary()  # issue 13: "rejected N forged messages (MAC)"
+                self._trip(f"watchdog: no valid command for {(k - self.last_cmd_rx_cycle) * self.Ts * 1e3:.0f}"
+                           f" ms (plant.watchdog_s = {self.cfg.plant.watchdog_s:g} s)" + (f"; {why}" if why else ""))
+                self.watchdog_trip = True
+            return True
+        return self.data.t - self.fault_t < post_trip_s
+
+    def _log_geometry(self, k: int, t_s: float, q1: float, x: float, y: float) -> None:
+        """Telemetry at low rate: the arm at 50 Hz (base, elbow, tool point; the wheel touches the part at the
+        tool point, its centre stands back from it along -n), the cut profile at 10 Hz."""
+        if k % self.arm_every == 0:
+            nx, ny, r, l1 = self.model.frame.nx, self.model.frame.ny, self.r_wheel, self.model.arm.l1
+            self.tel.log_arm(t_s, ((0.0, 0.0), (l1 * math.cos(q1), l1 * math.sin(q1)), (x, y)),
+                             (x - nx * r, y - ny * r), r)
+        if k % self.surface_every == 0:
+            part, part_x_m = self.part
+            self.tel.log_surface("after", part_x_m, self.data.workpiece.after[part], t_s)
+
+    def _periodic(self, k: int) -> None:
+        """Heartbeat (and the systemd watchdog) every HEARTBEAT_PERIOD_S, a progress line on long runs."""
+        now_s = time.monotonic()
+        if now_s < self.next_hb:
+            return
+        self.next_hb = now_s + HEARTBEAT_PERIOD_S
+        self._send_heartbeat(STATUS_FAULT if self.fault else STATUS_RUNNING)
+        self.watchdog.tick()
+        if now_s >= self.next_progress:  # scenario time out of total, in the log and STATUS=
+            self.next_progress = now_s + PROGRESS_PERIOD_S
+            d, tl = self.data, self.model.timeline
+            line = (f"t = {d.t:.1f} / {tl.total_s:.1f} s ({100.0 * k / self.n_cycles:.0f} %), pass "
+                    f"{d.pass_index + 1}/{tl.passes}, {self.mon.misses} misses")
+            log.info("%s", line)
+            self.notifier.status(f"plant running: {line}")
+
+    def _await_answer(self, k: int, deadline_ns: int) -> None:
+        """Receive until the answer to state k (or the controller's final command) is in, or the deadline."""
+        self.waiting_cycle = k
+        recv = self.transport.recv
+        while not self.mailbox.has_answer(k) and self.final_received is None:
+            remaining = deadline_ns - time.monotonic_ns()
+            if remaining <= 0:
+                return
+            msg = recv(remaining * 1e-9)
+            if msg is not None:
+                self._on_message(msg, time.monotonic_ns())
 
     def _done_phase(self, timer: FixedRateTimer) -> None:
         """Scenario over: publish FLAG_DONE states until the controller's CMD_FINAL (or DONE_CYCLES)."""
