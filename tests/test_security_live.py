@@ -52,11 +52,13 @@ def test_fuzz_20000_frames_against_a_running_pair(pairs):
         codec.encode(Heartbeat(ctrl_id, 2, now, ROLE_CONTROLLER, STATUS_RUNNING, extra={"status": "ok"}), auth),
     ]
     frames = list(_bench().zenoh_frames(signed, random.Random(13), N_FRAMES))
-    zc = ZenohConfig(connect_endpoints=[f"tcp/127.0.0.1:{pair.port}"])
+    zc = ZenohConfig(connect_endpoints=[f"tcp/127.0.0.1:{pair.port}"], connect_timeout_s=10.0)
     keys = rig_keys(zc.prefix, zc.rig)
     session = zenoh.open(zc.to_zenoh_config("controller"))
     try:
-        pubs = [session.declare_publisher(k) for k in (keys.command, keys.heartbeat_controller)]
+        # BLOCK: on a loaded machine the default (DROP) loses a fifth of them on the way
+        pubs = [session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
+                for k in (keys.command, keys.heartbeat_controller)]
         deadline = time.monotonic() + 5.0
         while not all(p.matching_status.matching for p in pubs) and time.monotonic() < deadline:
             time.sleep(0.01)
@@ -72,9 +74,8 @@ def test_fuzz_20000_frames_against_a_running_pair(pairs):
     pm, m = pair.plant_metrics(), pair.metrics()
     assert pm["status"] == "ok" and m["status"] == "ok"
     rejects = pm["transport"]["rejects"]
-    # every fuzzed frame that reached the plant was rejected and counted (a few may be dropped by Zenoh's
-    # congestion control on the way: DROP), nothing else was rejected
-    assert 0.95 * N_FRAMES <= sum(rejects.values()) <= N_FRAMES, rejects
+    # every fuzzed frame was rejected and counted, nothing else was rejected
+    assert 0.99 * N_FRAMES <= sum(rejects.values()) <= N_FRAMES, rejects
     assert set(rejects) <= {"length", "crc", "version", "mac", "type", "seq", "key"}, rejects
     assert pm["commands"]["future_state_seq"] == 0
     ts = assert_arm_safe(pair)
