@@ -231,7 +231,7 @@ class InboundFilter:
                 words.append(f"{r[reason]} {what}")
         rest = sum(v for k, v in r.items() if k != "mac" and k not in named)
         if rest:
-            words.append(f"{rest} malformed")
+            words.append(f"{rest} other rejection{'s' if rest != 1 else ''} (malformed, overflow, ...)")
         return "; ".join(words)
 
     def _count(self, reason: str, detail: Any) -> None:
