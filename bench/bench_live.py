@@ -50,7 +50,6 @@ import platform
 import shutil
 import signal
 import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -58,6 +57,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+from grind.service import ServiceProcess  # noqa: E402
 
 DEFAULT_CONFIG = "configs/case3_1khz_tuned.yaml"
 PHYSICS_RATE_HZ = 20_000
@@ -129,70 +130,16 @@ def machine_busy_s() -> float:
     return (sum(v[:8]) - idle) / CLK_TCK  # user..steal; guest time is already inside user
 
 
-class Child:
-    """One daemon started like a systemd service: its own NOTIFY_SOCKET, output to a log file."""
+class Child(ServiceProcess):
+    """One daemon started like a systemd service (grind.service): its own NOTIFY_SOCKET, output to a log file."""
 
     def __init__(self, role: str, config: str, out: Path, sets: list[str], pin: list[int] | None,
                  rerun: str = "off"):
-        self.role = role
-        self.sock_path = out.parent / f"{out.name}-{role}.notify"
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sock.bind(str(self.sock_path))
-        self.sock.setblocking(False)
-        self.ready = False
         argv = [sys.executable, "-m", "grind.cli", role, config, "--out", str(out), "--rerun", rerun]
         for s in sets:
             argv += ["--set", s]
-        self.log_path = out.parent / f"{out.name}-{role}.log"
-        self.log = open(self.log_path, "w")
-        env = dict(os.environ, NOTIFY_SOCKET=str(self.sock_path), PYTHONUNBUFFERED="1", RERUN_ANALYTICS="0")
-        preexec = (lambda: os.sched_setaffinity(0, pin)) if pin else None
-        self.t_start = time.monotonic()
-        self.proc = subprocess.Popen(argv, cwd=REPO, env=env, stdout=self.log, stderr=subprocess.STDOUT,
-                                     preexec_fn=preexec, start_new_session=True)
-        self.pid = self.proc.pid
-        self.exit_code: int | None = None
-        self.rusage = None
-        self.t_exit: float | None = None
-
-    def poll_notify(self) -> None:
-        while True:
-            try:
-                msg = self.sock.recv(4096).decode(errors="replace")
-            except BlockingIOError:
-                return
-            if "READY=1" in msg.splitlines():
-                self.ready = True
-
-    def reap(self, block: bool = False) -> bool:
-        """os.wait4 the child (its rusage); True once it has exited."""
-        if self.exit_code is not None:
-            return True
-        pid, status, ru = os.wait4(self.pid, 0 if block else os.WNOHANG)
-        if pid == 0:
-            return False
-        self.exit_code = os.waitstatus_to_exitcode(status)
-        self.proc.returncode = self.exit_code  # we reaped it: keep Popen from waiting again
-        self.rusage = ru
-        self.t_exit = time.monotonic()
-        return True
-
-    def signal(self, sig: int) -> None:
-        if self.exit_code is None:
-            try:
-                os.kill(self.pid, sig)
-            except ProcessLookupError:
-                pass
-
-    def close(self) -> None:
-        if self.exit_code is None:
-            self.signal(signal.SIGKILL)
-            self.reap(block=True)
-        self.log.close()
-        self.sock.close()
-
-    def log_tail(self, n: int = 6) -> str:
-        return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
+        super().__init__(role, argv, out.parent / f"{out.name}-{role}.log", out.parent / f"{out.name}-{role}.notify",
+                         cwd=REPO, preexec_fn=(lambda: os.sched_setaffinity(0, pin)) if pin else None)
 
 
 def _q(timing: dict, name: str) -> dict | None:

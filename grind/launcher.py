@@ -22,47 +22,14 @@ import time
 from pathlib import Path
 
 from grind.cli import EXIT_CONFIG, EXIT_FAULT, EXIT_OK, load_with_overrides
+from grind.service import ServiceProcess
 
 VIEWER_GRPC_PORT = 9876
 VIEWER_WEB_PORT = 9090
 
 
-class _Child:
-    def __init__(self, role: str, argv: list[str], notify_dir: Path, log_path: Path):
-        self.role = role
-        self.sock_path = notify_dir / f"{role}.sock"
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sock.bind(str(self.sock_path))
-        self.sock.setblocking(False)
-        env = dict(os.environ, NOTIFY_SOCKET=str(self.sock_path), PYTHONUNBUFFERED="1")
-        self.log = open(log_path, "w")
-        self.proc = subprocess.Popen(argv, env=env, stdout=self.log, stderr=subprocess.STDOUT,
-                                     start_new_session=True)
-        self.ready = False
-        self.status = ""
-
-    def poll_notify(self) -> None:
-        while True:
-            try:
-                msg = self.sock.recv(4096).decode(errors="replace")
-            except BlockingIOError:
-                return
-            for line in msg.splitlines():
-                if line == "READY=1":
-                    self.ready = True
-                elif line.startswith("STATUS="):
-                    self.status = line[7:]
-
-    def terminate(self) -> None:
-        if self.proc.poll() is None:
-            try:
-                self.proc.send_signal(signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-
-    def close(self) -> None:
-        self.sock.close()
-        self.log.close()
+def _Child(role: str, argv: list[str], notify_dir: Path, log_path: Path) -> ServiceProcess:
+    return ServiceProcess(role, argv, log_path, notify_dir / f"{role}.sock")
 
 
 def _child_argv(role: str, args, out: Path, rerun: list[str]) -> list[str]:

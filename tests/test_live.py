@@ -16,10 +16,7 @@ Helpers here are shared with test_live_faults.py and test_wire_rejects.py.
 from __future__ import annotations
 
 import json
-import os
 import signal
-import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -29,6 +26,7 @@ import pytest
 from conftest import CONFIGS, ROOT, free_port
 
 from grind.cli import load_with_overrides
+from grind.service import ServiceProcess
 from grind.sim import simulate
 
 CONFIG = str(CONFIGS / "case3_1khz_tuned.yaml")
@@ -47,62 +45,19 @@ SIM_KEYS = ("fn_nominal_N", "fn_max_N", "fn_feature_median_N", "fn_feature_min_N
 
 
 
-class Daemon:
-    """One live process started like a systemd service: its own NOTIFY_SOCKET, output to a log file."""
+class Daemon(ServiceProcess):
+    """One live process started like a systemd service (grind.service)."""
 
     def __init__(self, role: str, out: Path, sets: list[str], config: str = CONFIG):
-        self.role = role
         self.out = out
-        self.sock_path = out.parent / f"{out.name}-{role}.notify"
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sock.bind(str(self.sock_path))
-        self.notices: list[str] = []
         argv = [sys.executable, "-m", "grind.cli", role, config, "--out", str(out)]
         for s in sets:
             argv += ["--set", s]
-        self.log_path = out.parent / f"{out.name}-{role}.log"
-        self.log = open(self.log_path, "w")
-        env = dict(os.environ, NOTIFY_SOCKET=str(self.sock_path), PYTHONUNBUFFERED="1", RERUN_ANALYTICS="0")
-        self.proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=self.log, stderr=subprocess.STDOUT)
-
-    def _read_notices(self, timeout_s: float) -> bool:
-        self.sock.settimeout(timeout_s)
-        try:
-            self.notices += self.sock.recv(4096).decode().splitlines()
-            return True
-        except (TimeoutError, socket.timeout):
-            return False
-
-    def wait_notice(self, line: str, timeout_s: float = 30.0) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while line not in self.notices:
-            if self.proc.poll() is not None:  # exited: whatever it sent is queued
-                while line not in self.notices and self._read_notices(0.05):
-                    pass
-                return line in self.notices
-            if time.monotonic() > deadline:
-                return False
-            self._read_notices(0.05)
-        return True
+        super().__init__(role, argv, out.parent / f"{out.name}-{role}.log", out.parent / f"{out.name}-{role}.notify",
+                         cwd=ROOT)
 
     def wait(self, timeout_s: float = 40.0) -> int:
-        try:
-            return self.proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-            raise
-
-    def text(self) -> str:
-        self.log.flush()
-        return self.log_path.read_text()
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
-        self.log.close()
-        self.sock.close()
+        return super().wait(timeout_s)
 
 
 class Pair:
