@@ -45,6 +45,10 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from grind.service import ServiceProcess  # noqa: E402
+
 CONFIG = str(REPO / "configs" / "case3_1khz_tuned.yaml")
 # A stall of this VM (50-150 ms) must not end a leg early: the figures are what we want, trips are counted.
 GENEROUS = ["plant.watchdog_s=0.3", "timing.consecutive_miss_limit_s=0.3"]
@@ -89,23 +93,19 @@ def run_pair(out: Path, sets: list[str], timeout_s: float) -> dict:
     """Start the plant and the controller (two processes), wait for both; the leg's figures."""
     out.mkdir(parents=True, exist_ok=True)
     procs = {}
-    env = dict(os.environ, RERUN_ANALYTICS="0", PYTHONUNBUFFERED="1")
-    env.pop("NOTIFY_SOCKET", None)
     for role in ("plant", "controller"):
         argv = [sys.executable, "-m", "grind.cli", role, CONFIG, "--out", str(out), "--rerun", "off"]
         for s in sets:
             argv += ["--set", s]
-        log = open(out / f"{role}.log", "w")
-        procs[role] = (subprocess.Popen(argv, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT), log)
+        procs[role] = ServiceProcess(role, argv, out / f"{role}.log", out / f"{role}.notify", cwd=REPO)
     t0 = time.monotonic()
     codes = {}
-    for role, (p, log) in procs.items():
+    for role, p in procs.items():
         try:
             codes[role] = p.wait(max(1.0, timeout_s - (time.monotonic() - t0)))
         except subprocess.TimeoutExpired:
-            p.kill()
-            codes[role] = p.wait()
-        log.close()
+            codes[role] = p.exit_code
+        p.close()
     m = json.loads((out / "metrics.json").read_text())
     pm = json.loads((out / "plant_metrics.json").read_text())
     ctl = np.genfromtxt(out / "timeseries.csv", delimiter=",", names=True)
