@@ -62,6 +62,25 @@ def leg_wire(n: int, period_s: float) -> dict:
             "lost": r["lost"]}
 
 
+class IdleSpinners:
+    """One busy loop per CPU at SCHED_IDLE (runs only when nothing else wants the CPU): the vCPUs never halt,
+    so a wake-up needs no exit to the hypervisor. An experiment (--awake), not a product setting."""
+
+    CODE = "import os; os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))\nwhile True: pass"
+
+    def __enter__(self):
+        self.procs = [subprocess.Popen([sys.executable, "-c", self.CODE],
+                                       preexec_fn=lambda c=c: os.sched_setaffinity(0, {c}))
+                      for c in sorted(os.sched_getaffinity(0))]
+        time.sleep(0.3)
+        return self
+
+    def __exit__(self, *exc):
+        for p in self.procs:
+            p.kill()
+            p.wait()
+
+
 def leg_pair(cycles: int, rate_hz: float, rerun: str, work: Path, hogs: int = 0) -> dict:
     args = argparse.Namespace(trip_limit_s=0.5, fixed_budgets=False, cpus=(0, 1), rerun=rerun)
     procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(hogs)]
@@ -101,7 +120,10 @@ def summarize(rounds: list[dict], cycles: int) -> dict:
     lp = [r["loop"] for r in rounds]
     late_frac = sum(x["late_half_period"] for x in lp) / max(1, sum(x["ticks"] for x in lp))
     s["loop_late_half_period_per_million"] = round(late_frac * 1e6, 1)
-    for leg in ("pair_off", "pair_save", "pair_hogs"):
+    if any("floor_awake" in r for r in rounds):
+        s["floor_awake_p50_us"] = med([r["floor_awake"]["p50_us"] for r in rounds if "floor_awake" in r])
+        s["floor_awake_p99_us"] = med([r["floor_awake"]["p99_us"] for r in rounds if "floor_awake" in r])
+    for leg in ("pair_off", "pair_save", "pair_hogs", "pair_awake"):
         prs = [r[leg] for r in rounds if leg in r]
         if not prs:
             continue
@@ -161,6 +183,7 @@ def main() -> int:
     ap.add_argument("--rate-hz", type=float, default=1000.0)
     ap.add_argument("--hogs", type=int, default=0, help="also run the pair with N CPU hogs (issue: 2)")
     ap.add_argument("--no-telemetry-leg", action="store_true")
+    ap.add_argument("--awake", action="store_true", help="also: floor and pair with SCHED_IDLE spinners on every CPU")
     ap.add_argument("--out", help="write everything as JSON here")
     a = ap.parse_args()
     period = 1.0 / a.rate_hz
@@ -182,6 +205,12 @@ def main() -> int:
             if not a.no_telemetry_leg:
                 r["pair_save"] = leg_pair(a.cycles, a.rate_hz, "save", Path(tmp) / f"r{i}-save")
                 print(f"round {i + 1}: pair save {json.dumps(r['pair_save'])[:400]}", flush=True)
+            if a.awake:
+                with IdleSpinners():
+                    r["floor_awake"] = leg_floor(a.pings, period, port + 500)
+                    print(f"round {i + 1}: floor, CPUs kept awake {r['floor_awake']}", flush=True)
+                    r["pair_awake"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-awake")
+                    print(f"round {i + 1}: pair off, CPUs kept awake {json.dumps(r['pair_awake'])[:400]}", flush=True)
             if a.hogs:
                 r["pair_hogs"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-hogs", a.hogs)
                 print(f"round {i + 1}: pair hogs {json.dumps(r['pair_hogs'])[:400]}", flush=True)
