@@ -194,13 +194,15 @@ class PlantDaemon(Node):
         if self.fault is not None:
             self.counts["ignored_after_fault"] += 1
             return
-        if msg.flags & CMD_FINAL:
-            self.final_received = msg
         cycle = self._cycle_of(msg.state_seq)
         if cycle is None:
             self.counts[Post.UNKNOWN.value] += 1  # answers a priming state or something older
             return
         posted = self.mailbox.post(cycle, msg, self.k)
+        if posted is not Post.FUTURE and msg.flags & CMD_FINAL:
+            # honoured only here: authenticated (transport), from the peer, in the seq window, and answering a
+            # state this plant did send (issue 13: a lone forged CMD_FINAL used to end the run)
+            self.final_received = msg
         if posted is Post.FUTURE or posted is Post.DUPLICATE:
             self.counts[posted.value] += 1
             return
@@ -496,8 +498,9 @@ class PlantDaemon(Node):
                            f"{'|CMD_SAFE_STOP' if self.final_received.flags & CMD_SAFE_STOP else ''} "
                            f"at t={self.data.t:.4f} s)", peer_gone=True)
             elif k - self.last_cmd_rx_cycle >= self.watchdog_cycles:
+                why = self.transport.filter.summary()  # issue 13: "rejected N forged messages (MAC)"
                 self._trip(f"watchdog: no valid command for {(k - self.last_cmd_rx_cycle) * self.Ts * 1e3:.0f}"
-                           f" ms (plant.watchdog_s = {self.cfg.plant.watchdog_s:g} s)")
+                           f" ms (plant.watchdog_s = {self.cfg.plant.watchdog_s:g} s)" + (f"; {why}" if why else ""))
                 self.watchdog_trip = True
             return True
         return self.data.t - self.fault_t < post_trip_s
@@ -563,7 +566,7 @@ class PlantDaemon(Node):
         q = s["quantities"].get("rtt_us", {})
         p999 = q.get("p999")
         return (f"stop, {s['cycles']} cycles, {s['misses']} misses (max run {s['max_consecutive_misses']}), "
-                f"rtt p99.9 {p999 if p999 is not None else '-'} us, status {self.status}")
+                f"rtt p99.9 {p999 if p999 is not None else '-'} us, status {self.status}{self.rejects_note()}")
 
     def open(self) -> bool:
         try:

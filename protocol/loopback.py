@@ -22,16 +22,17 @@ from protocol.transport import InboundFilterConfig, Message, Role, Transport
 
 class LoopbackTransport(Transport):
     def __init__(self, role: Role, filter_config: InboundFilterConfig | None = None,
-                 faults: FaultConfig | None = None, clock: Callable[[], float] = time.monotonic, name: str = ""):
+                 faults: FaultConfig | None = None, clock: Callable[[], float] = time.monotonic, name: str = "",
+                 auth=None, restart_holdoff_s: float = 0.5):
         super().__init__(role, filter_config, faults, clock=clock, name=name or f"loopback-{role}",
-                         pump_thread=False)
+                         pump_thread=False, auth=auth, restart_holdoff_s=restart_holdoff_s)
         self.peer: LoopbackTransport | None = None
 
     def _encode(self, msg: Message) -> bytes:
-        return codec.encode(msg)
+        return codec.encode(msg, self.auth)
 
     def _decode(self, item: bytes) -> Message:
-        return codec.decode(item)
+        return codec.decode(item, self.auth)
 
     def _write(self, item: bytes) -> None:
         peer = self.peer
@@ -48,9 +49,11 @@ class LoopbackTransport(Transport):
 def loopback_pair(*, plant_filter: InboundFilterConfig | None = None,
                   controller_filter: InboundFilterConfig | None = None, plant_faults: FaultConfig | None = None,
                   controller_faults: FaultConfig | None = None,
-                  clock: Callable[[], float] = time.monotonic) -> tuple[LoopbackTransport, LoopbackTransport]:
-    """(plant end, controller end), joined. Faults apply on the named side's sends."""
-    plant = LoopbackTransport("plant", plant_filter, plant_faults, clock)
-    controller = LoopbackTransport("controller", controller_filter, controller_faults, clock)
+                  clock: Callable[[], float] = time.monotonic,
+                  auth=None) -> tuple[LoopbackTransport, LoopbackTransport]:
+    """(plant end, controller end), joined. Faults apply on the named side's sends; auth: a
+    protocol.security.Authenticator (both ends tag and verify, as with security.mode mac)."""
+    plant = LoopbackTransport("plant", plant_filter, plant_faults, clock, auth=auth)
+    controller = LoopbackTransport("controller", controller_filter, controller_faults, clock, auth=auth)
     plant.peer, controller.peer = controller, plant
     return plant, controller

@@ -1,3 +1,4 @@
+import os
 import socket
 import sys
 import time
@@ -7,6 +8,13 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 CONFIGS = ROOT / "configs"
+
+# security.mode mac is the default: every daemon a test starts directly (not through `grind up`, which
+# makes its own key per run) finds this session's key through $GRIND_KEY_PATH (a path, not the key).
+if not os.environ.get("GRIND_KEY_PATH"):
+    from protocol.security import KEY_PATH_ENV, ephemeral_key_file
+
+    os.environ[KEY_PATH_ENV] = str(ephemeral_key_file())
 
 
 def free_port() -> int:
