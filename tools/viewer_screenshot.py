@@ -5,7 +5,8 @@ browser instead: open the page, take a screenshot every few seconds until `ready
 shows (or a timeout), and keep the last one. Outside requests are blocked by the resolver rules, so
 the page can only talk to 127.0.0.1.
 
-    python tools/viewer_screenshot.py --web-port 9090 --grpc-port 9876 --out shot.png
+    python tools/viewer_screenshot.py --web-port 9090 --grpc-port 9876 --out shot.png   # a running viewer
+    python tools/viewer_screenshot.py --rrd runs/demo/recording.rrd --out docs/viewer.png --timeout-s 300
 
 Needs Debian's chromium and the websocket-client package.
 """
@@ -283,8 +284,43 @@ def screenshot(
     return ok, time.monotonic() - t0
 
 
+def serve_and_shoot(rrd: Path, out_png: Path, timeout_s: float) -> dict:
+    """Serve a saved recording with `rerun --serve-web` (127.0.0.1, analytics off in a private config),
+    open it, and keep the first screenshot that shows the project's layout with its data."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from hil_core.telemetry import rerun_cli
+
+    home = Path(tempfile.mkdtemp(prefix="viewer-shot-"))
+    env = dict(os.environ, XDG_CONFIG_HOME=str(home / "config"), XDG_DATA_HOME=str(home / "data"))
+    subprocess.run([*rerun_cli(), "analytics", "disable"], env=env, capture_output=True, timeout=30, check=False)
+    grpc_port, web_port = free_port(), free_port()
+    server = subprocess.Popen([*rerun_cli(), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
+                               "--web-viewer-port", str(web_port), str(rrd)], env=env, stdin=subprocess.DEVNULL,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        time.sleep(2.0)
+        t0 = time.monotonic()
+        with Browser() as browser:
+            browser.navigate(viewer_url(web_port, grpc_port))
+            ok, png = browser.wait_for(lambda p: project_layout(p)["ok"], timeout_s, poll_s=5.0)
+            time.sleep(5.0)  # let the last frames settle
+            png = browser.screenshot() if ok else png
+            outside = browser.outside_requests()
+        out_png.parent.mkdir(parents=True, exist_ok=True)
+        out_png.write_bytes(png)
+        return {"out": str(out_png), "ready": ok, "seconds": round(time.monotonic() - t0, 1),
+                "layout": project_layout(png), "outside_requests": outside}
+    finally:
+        _stop_group(server)
+        shutil.rmtree(home, ignore_errors=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--rrd", type=Path, help="serve this recording and wait for the project's layout "
+                                             "(e.g. for docs/viewer.png)")
     ap.add_argument("--web-port", type=int, default=9090)
     ap.add_argument("--grpc-port", type=int, default=9876)
     ap.add_argument("--out", type=Path, default=Path("viewer.png"))
@@ -293,6 +329,9 @@ def main() -> None:
     args = ap.parse_args()
     if not os.path.exists(CHROMIUM):
         raise SystemExit(f"{CHROMIUM} missing: apt-get install -y chromium")
+    if args.rrd:
+        print(json.dumps(serve_and_shoot(args.rrd, args.out, args.timeout_s)))
+        return
     ok, took_s = screenshot(
         viewer_url(args.web_port, args.grpc_port), args.out,
         ready=lambda png: png_colour_stats(png)[0] >= args.min_colours, timeout_s=args.timeout_s,
