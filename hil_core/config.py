@@ -192,6 +192,10 @@ class PlantConfig(_Strict):
     command_delay_cycles: int = Field(1, ge=0, le=20)  # offline sim: ZOH command applied this many periods late
     sensor: SensorConfig = SensorConfig()
     watchdog_s: float = Field(0.020, gt=0.0, le=10.0)  # no valid command for this long: plant safe reaction
+    # service mode (the systemd unit sets it): wait for a controller indefinitely, and after each session
+    # (run to the end, tripped, or the controller gone) hold safe, write that session's outputs and wait for
+    # the next controller instead of exiting; false: one run, then exit (`grind plant`, `grind up`)
+    serve: bool = False
 
 
 class SafetyConfig(_Strict):

@@ -46,6 +46,8 @@ NOTES = {
     "plant.command_delay_cycles": "control periods between a sample and its command taking effect",
     "plant.sensor.bias_N": "N (x, y)", "plant.sensor.noise_std_N": "N", "plant.sensor.lowpass_hz": "Hz; null = none",
     "plant.sensor.seed": "-", "plant.watchdog_s": "s without a valid command -> plant safe reaction",
+    "plant.serve": "service mode: wait for controllers indefinitely, re-arm after each session (the systemd "
+                   "unit sets it); false = one run, then exit",
     "safety.hard_force_limit_N": "N; null = 2 F_nmax",
     "safety.retract_mm": "mm", "safety.retract_time_s": "s", "safety.max_state_age_s": "s",
     "safety.runaway_position_error_m": "m (offline: stop as unstable)",
