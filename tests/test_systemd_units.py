@@ -26,8 +26,12 @@ def test_unit_has_the_real_time_and_notify_settings(name):
     svc = parse(UNIT_DIR / name)["Service"]
     role = name.removeprefix("grind-").removesuffix(".service")
     assert svc["Type"] == "notify" and svc["NotifyAccess"] == "main"
-    assert svc["ExecStart"] == f"/usr/local/bin/grind-{role} --config /etc/grind/{role}.yaml"
+    # the plant unit runs the emulator as a service (re-armed for each controller), whatever the scenario file
+    serve = " --set plant.serve=true" if role == "plant" else ""
+    assert svc["ExecStart"] == f"/usr/local/bin/grind-{role} --config /etc/grind/{role}.yaml{serve}"
     assert svc["WatchdogSec"] and svc["Restart"] == "on-failure" and svc["RestartSec"]
+    # a stop by SIGTERM exits 130 with the outputs written: clean, not failed; a config error (2) is final
+    assert "130" in svc["SuccessExitStatus"].split() and "2" in svc["RestartPreventExitStatus"].split()
     assert svc["CPUSchedulingPolicy"] == "fifo" and 1 <= int(svc["CPUSchedulingPriority"]) <= 99
     assert svc["LimitMEMLOCK"] == "infinity"
     # the loop thread is raised to RtConfig.priority (default 80) by apply_rt: RLIMIT_RTPRIO must allow it
@@ -36,10 +40,23 @@ def test_unit_has_the_real_time_and_notify_settings(name):
     assert int(unit["StartLimitBurst"]) >= 1 and unit["StartLimitIntervalSec"]
 
 
-def test_controller_is_bound_to_and_ordered_after_the_plant():
+def test_controller_requires_and_is_ordered_after_the_plant():
+    # Requires=, not BindsTo=: BindsTo= stops the controller when the plant process dies and so cancels the
+    # controller's own restart (tests/test_systemd_services.py runs the faults under a real systemd)
     unit = parse(UNIT_DIR / "grind-controller.service")["Unit"]
-    assert "grind-plant.service" in unit["BindsTo"].split()
+    assert "grind-plant.service" in unit["Requires"].split()
     assert "grind-plant.service" in unit["After"].split()
+    assert "BindsTo" not in unit
+
+
+def test_nothing_ties_the_plant_to_the_controller():
+    # the plant is the long-lived side: PartOf= would restart it with every controller restart,
+    # PropagatesStopTo=/StopPropagatedFrom= would stop it whenever a controller ends
+    unit = parse(UNIT_DIR / "grind-plant.service")["Unit"]
+    for key in ("BindsTo", "Requires", "Wants", "PartOf", "StopPropagatedFrom", "Upholds"):
+        assert "grind-controller" not in unit.get(key, ""), key
+    ctl = parse(UNIT_DIR / "grind-controller.service")["Unit"]
+    assert "grind-plant" not in ctl.get("PropagatesStopTo", "")
 
 
 def _verify(unit_dir: Path) -> subprocess.CompletedProcess:
