@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The whole test suite: unit + live tests natively, then the vcan tests inside the QEMU harness.
+# The whole test suite: unit + live tests natively, then the systemd scenario tests under a real systemd
+# in systemd-nspawn (tools/systemd_harness.sh), then the vcan tests inside the QEMU harness.
 #
 # The live tests run real process pairs at 1 kHz on whatever machine this is; on a shared VM a host stall
 # of 100+ ms can still break one now and then. Failed tests are therefore run once more, alone, and the
@@ -7,9 +8,21 @@
 set -uo pipefail
 cd "$(dirname "$0")/.."
 export RERUN_ANALYTICS=0
-if ! .venv/bin/python -m pytest -q -m "not vcan" "$@"; then
+if ! .venv/bin/python -m pytest -q -m "not vcan and not systemd" "$@"; then
   echo "=== rerunning the failed tests once ==="
-  .venv/bin/python -m pytest -q -m "not vcan" --last-failed --last-failed-no-failures none "$@" || exit $?
+  .venv/bin/python -m pytest -q -m "not vcan and not systemd" --last-failed --last-failed-no-failures none "$@" \
+    || exit $?
+fi
+# systemd tests: one booted container for all scenarios (~2 min); skipped where the harness cannot run
+# (not root, no systemd-nspawn): it says why
+if bash tools/systemd_harness.sh --check; then
+  if ! bash tools/systemd_harness.sh pytest -q -rP -m systemd tests/test_systemd_services.py; then
+    echo "=== rerunning the failed systemd tests once (a fresh container) ==="
+    bash tools/systemd_harness.sh pytest -q -rP -m systemd tests/test_systemd_services.py --last-failed \
+      --last-failed-no-failures none || exit $?
+  fi
+else
+  echo "systemd tests skipped: tools/systemd_harness.sh cannot run on this machine"
 fi
 # vcan tests: natively where vcan0 exists, else inside a stock kernel under QEMU (tools/vcan_harness.sh)
 if ip link show vcan0 >/dev/null 2>&1; then
