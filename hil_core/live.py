@@ -8,6 +8,7 @@ import os
 from hil_core.config import Config, ConfigError
 
 MLOCK_NOTE = " (mlockall skipped: telemetry is on)"
+SCHED_RESET_ON_FORK = 0x40000000  # <linux/sched.h>: or-ed into the policy sched_getscheduler returns
 
 
 def zenoh_config_for(role: str, zc):
@@ -92,11 +93,41 @@ def io_threads_fifo(rt) -> str:
         return "io threads inherited"
     prio = max(1, rt.priority - 30)
     try:
-        if os.sched_getscheduler(0) != os.SCHED_FIFO or os.sched_getparam(0).sched_priority < prio:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        policy = os.sched_getscheduler(0)
+        # A unit's CPUSchedulingResetOnFork=yes sets SCHED_RESET_ON_FORK: the threads the transport starts
+        # would NOT inherit FIFO. Setting the policy again (without the flag) clears it.
+        reset_on_fork = bool(policy & SCHED_RESET_ON_FORK)
+        policy &= ~SCHED_RESET_ON_FORK
+        current = os.sched_getparam(0).sched_priority if policy == os.SCHED_FIFO else 0
+        if policy != os.SCHED_FIFO or current < prio or reset_on_fork:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(prio, current)))
+        how = " (from the unit)" if policy == os.SCHED_FIFO and current >= prio else ""
+        # what the kernel has now, not what was asked
+        if os.sched_getscheduler(0) != os.SCHED_FIFO:
+            return "io threads SCHED_OTHER (the policy did not take)"
+        return f"io threads FIFO {os.sched_getparam(0).sched_priority}{how}"
     except (OSError, AttributeError) as e:
         return f"io threads SCHED_OTHER ({e})"
-    return f"io threads FIFO {prio}"
+
+
+def process_limits() -> str:
+    """The limits a systemd unit asks for (LimitMEMLOCK=, LimitRTPRIO=, OOMScoreAdjust=) as the process
+    really has them (soft limits, read back): in a container without CAP_SYS_RESOURCE, for one, they do
+    not take effect. For the start line, e.g. 'limits memlock unlimited, rtprio 90, oom_score_adj -900'."""
+    import resource
+
+    def rlimit(which) -> str:
+        soft = resource.getrlimit(which)[0]
+        return "unlimited" if soft == resource.RLIM_INFINITY else str(soft)
+
+    memlock = resource.getrlimit(resource.RLIMIT_MEMLOCK)[0]
+    memlock_s = "unlimited" if memlock == resource.RLIM_INFINITY else f"{memlock // 1024}KiB"
+    try:
+        with open("/proc/self/oom_score_adj") as f:
+            oom = f.read().strip()
+    except OSError:
+        oom = "?"
+    return f"limits memlock {memlock_s}, rtprio {rlimit(resource.RLIMIT_RTPRIO)}, oom_score_adj {oom}"
 
 
 def can_metrics(transport) -> dict | None:
