@@ -56,6 +56,7 @@ from hil_core.live import (
     can_metrics,
     io_threads_fifo,
     open_transport,
+    process_limits,
     rt_config,
     spin_us_for,
     transport_description,
@@ -176,7 +177,6 @@ class PlantDaemon:
         self.Ts = cfg.control.period_s
         self.period_ns = int(round(self.Ts * 1e9))
         self.model = PlantModel.from_config(cfg)
-        self.data = PlantData(self.model, cfg)
         self.n_cycles = int(round(self.model.timeline.total_s / self.Ts))
         self.delay = cfg.plant.command_delay_cycles
         self.clock_mode = cfg.transport.clock
@@ -194,21 +194,35 @@ class PlantDaemon:
         # allowed; controller clock: the command waits for our next cycle start on top
         self.kn_budget_us = budgets.pop("kn_switch_us", (self.delay + (1 if self.clock_mode == "plant" else 2))
                                         * self.Ts * 1e6)
-        tcfg = cfg.timing.model_copy(update={"budgets_us": budgets})
-        self.mon = DeadlineMonitor(tcfg)
-        self.recorder = FlightRecorder(RECORDER_COLUMNS, capacity_cycles=int(2.5 / self.Ts) + 10)
+        self.timing_cfg = cfg.timing.model_copy(update={"budgets_us": budgets})
         self.rows = np.full((self.n_cycles, len(TIMESERIES_COLUMNS)), np.nan)
-        self.n_rows = 0
         # per-cycle cost of the telemetry calls (ns), reported in plant_metrics.json["telemetry"]
         self.tel_ns = np.zeros(self.n_cycles if telemetry is not None else 0, dtype=np.int64)
         self.transport = None
         self.io_threads = "io threads inherited"
         self.rt_report: RtReport | None = None
-        self.status = "ok"
-        self.exit_code = EXIT_OK
-        # loop state
+        # across sessions (plant.serve): the message sequence numbers go on, a new controller accepts any
         self.seq = 0  # JointState seq (also counts priming re-sends)
         self.hb_seq = 0
+        self.session = 0  # sessions begun (a controller paired); plant.serve runs one after the other
+        self.session_paired = False  # this session got past the handshake: it has outputs to write
+        self.last_session_status: str | None = None
+        self._new_session()
+
+    def _new_session(self) -> None:
+        """Fresh emulator state for the next controller (plant.serve): a new part, the arm at its start pose,
+        new monitors and counters. Keeps the transport, the RT setup and the sequence numbers."""
+        cfg = self.cfg
+        self.data = PlantData(self.model, cfg)
+        self.mon = DeadlineMonitor(self.timing_cfg)
+        self.recorder = FlightRecorder(RECORDER_COLUMNS, capacity_cycles=int(2.5 / self.Ts) + 10)
+        self.rows.fill(np.nan)
+        self.n_rows = 0
+        self.tel_ns.fill(0)
+        self.status = "ok"
+        self.exit_code = EXIT_OK
+        self.session_paired = False
+        # loop state
         self.cycle_seq_base = 0  # state seq of cycle k (k >= 1) = base + k
         self.prime_seq = -1  # seq of the sample-0 state the controller answered
         self.answers: dict[int, TorqueCommand] = {}  # cycle -> command answering that cycle's state
@@ -333,23 +347,47 @@ class PlantDaemon:
         return now
 
     # ---- start-up -------------------------------------------------------------------------------
+    def _alive(self) -> None:
+        """The loop made progress (any phase): feed systemd's watchdog, ping it when due."""
+        self.watchdog.feed()
+        self.watchdog.tick()
+
+    def _waiting_text(self, waited_s: float | None = None) -> str:
+        text = f"plant waiting for a controller (session {self.session + 1} next"
+        if waited_s is not None:
+            text += f", waited {waited_s:.0f} s"
+        if self.last_session_status is not None:
+            text += f"; session {self.session}: {self.last_session_status}"
+        return text + ")"
+
     def _handshake(self) -> bool:
-        """Heartbeats until the controller's heartbeat arrived and our state publisher matched."""
-        deadline = time.monotonic() + self.cfg.transport.ready_timeout_s
+        """Heartbeats until the controller's heartbeat arrived and our state publisher matched.
+
+        plant.serve: no deadline, the plant waits for a controller indefinitely (STATUS= says so, the loop
+        feeds the watchdog), and pairs only with a controller in its own handshake (a STATUS_OK heartbeat),
+        not with the parting heartbeats of the previous session's controller."""
+        serve = self.cfg.plant.serve
+        t0 = time.monotonic()
+        deadline = t0 + self.cfg.transport.ready_timeout_s
+        next_status = t0 + PROGRESS_PERIOD_S
         got_peer = False
         next_hb = 0.0
         while self.stop_requested is None:
             now = time.monotonic()
+            self._alive()
             if now >= next_hb:
                 self._send_heartbeat(STATUS_OK)
                 next_hb = now + 0.05
+            if serve and now >= next_status:
+                next_status = now + PROGRESS_PERIOD_S
+                self.notifier.status(self._waiting_text(now - t0))
             msg = self.transport.recv(0.02)
-            if type(msg) is Heartbeat:
+            if type(msg) is Heartbeat and (not serve or msg.status == STATUS_OK):
                 got_peer = True
                 self.last_peer_rx_ns = time.monotonic_ns()
             if got_peer and self.transport.wait_for_peer(0.0):
                 return True
-            if now > deadline:
+            if not serve and now > deadline:
                 self._end("peer lost: no controller within transport.ready_timeout_s = "
                           f"{self.cfg.transport.ready_timeout_s:g} s", EXIT_PEER_LOST)
                 return False
@@ -364,6 +402,7 @@ class PlantDaemon:
         next_send = next_hb = 0.0
         while self.stop_requested is None:
             now = time.monotonic()
+            self._alive()
             if now >= next_send:
                 sent[self.seq] = self._send_state(0, fx, fy)
                 next_send = now + PRIME_RESEND_S
@@ -403,6 +442,7 @@ class PlantDaemon:
         self.newest = None
         log.warning("trip at t=%.4f s: %s", self.data.t, reason)
         self._send_heartbeat(STATUS_FAULT)  # tells the controller why, before the faulted states arrive
+        self.notifier.status(f"plant safe hold: session {self.session}, {reason}")
 
     def _end(self, status: str, code: int) -> None:
         if self.status == "ok":
@@ -475,9 +515,7 @@ class PlantDaemon:
             vals["rtt_us"] = rtt
             if j < self.n_rows:
                 self.rows[j, RTT_COL] = rtt
-        miss = self.mon.cycle(missed=not got and self.fault is None, **vals)
-        self.watchdog.feed(not miss)
-        return miss
+        return self.mon.cycle(missed=not got and self.fault is None, **vals)
 
     def _kn_check(self, k: int, send_ns: int) -> None:
         Fn = self.data.Fn
@@ -543,6 +581,9 @@ class PlantDaemon:
         for k in range(self.n_cycles):
             self.k = k
             tick = timer.wait()
+            # systemd's watchdog: fed by every cycle the loop runs, whatever the controller does (a missing
+            # controller is the command watchdog's business, a stuck plant loop is systemd's)
+            self.watchdog.feed()
             wake_ns = tick.deadline_ns + tick.lateness_ns
             if tick.skipped:
                 self.counts["overrun_ticks"] += tick.skipped
@@ -636,7 +677,7 @@ class PlantDaemon:
                     line = (f"t = {data.t:.1f} / {tl.total_s:.1f} s ({100.0 * k / self.n_cycles:.0f} %), pass "
                             f"{data.pass_index + 1}/{tl.passes}, {self.mon.misses} misses")
                     log.info("%s", line)
-                    self.notifier.status(f"plant running: {line}")
+                    self.notifier.status(f"plant running: session {self.session}, {line}")
 
             # wait for the answer to state k, until the next deadline (the timer spins the rest)
             if plant_clock and self.fault is None:
@@ -670,6 +711,7 @@ class PlantDaemon:
         fx, fy = measure_force(self.model, self.data)
         for i in range(DONE_CYCLES):
             timer.wait()
+            self._alive()
             self.k = self.n_cycles + i  # the DONE state of this cycle may be answered (with CMD_FINAL)
             self._drain()
             if self.final_received is not None or self.stop_requested is not None:
@@ -683,7 +725,7 @@ class PlantDaemon:
         where = transport_description(self.cfg, "plant")
         rt = self.rt_report.line() if self.rt_report else "rt: not applied"
         return (f"start {self.cfg.scenario.name}, {self.n_cycles} cycles at {1.0 / self.Ts:g} Hz, "
-                f"transport {where}, clock {self.clock_mode}, {rt}, {self.io_threads}"
+                f"transport {where}, clock {self.clock_mode}, {rt}, {self.io_threads}, {process_limits()}"
                 + (MLOCK_NOTE if self.tel is not None and self.cfg.rt.mlockall else ""))
 
     def summary_line(self) -> str:
@@ -715,18 +757,18 @@ class PlantDaemon:
                 self._log_static_telemetry()
             # READY once listening: under systemd the controller unit (After=grind-plant) starts only then,
             # so waiting for the controller first would deadlock the two units
-            self.notifier.ready(f"plant listening: {self.cfg.scenario.name}, waiting for the controller")
-            if self._handshake():
-                self.notifier.status(f"plant running: {self.cfg.scenario.name}")
-                if self.tel is not None:
-                    # the sender shares the GIL: hand it back within ~0.2 ms, not CPython's 5 ms
-                    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-                    # the sender's start (import, SDK warm-up) holds the GIL for a while: not in the loop
-                    self.tel.wait_ready(self.cfg.transport.ready_timeout_s)
-                if self._prime():
-                    self._loop()
+            self.notifier.ready(self._waiting_text())
+            while True:
+                self._session()
+                if not self.cfg.plant.serve or self.stop_requested is not None:
+                    break
+                self._rearm()
             if self.stop_requested is not None:
                 self._end(f"interrupted ({self.stop_requested})", EXIT_INTERRUPTED)
+                if self.cfg.plant.serve:
+                    # a service stopped on request ends cleanly, whatever its last session's status (that is
+                    # in plant_metrics.json): `systemctl stop` must not leave the unit failed
+                    self.exit_code = EXIT_INTERRUPTED
             return self.exit_code
         finally:
             self.notifier.stopping(f"plant: {self.status}")
@@ -736,11 +778,45 @@ class PlantDaemon:
             if self.tel is not None:
                 self.tel.close()  # before the outputs: plant_metrics.json reports the final rows sent / drops
             try:
-                self.write_outputs()
+                # plant.serve: stopped while waiting, there is no session to write (the last one is on disk)
+                if not self.cfg.plant.serve or self.session_paired:
+                    self.write_outputs()
             finally:
                 if self.transport is not None:
                     self.transport.close()
                 log.info("%s", self.summary_line())
+
+    def _session(self) -> None:
+        """One controller session: handshake, prime, the loop (to the scenario's end or a trip)."""
+        if not self._handshake():
+            return
+        self.session += 1
+        self.session_paired = True
+        self.notifier.status(f"plant pairing: session {self.session}, {self.cfg.scenario.name}")
+        if self.tel is not None and self.session == 1:
+            # the sender shares the GIL: hand it back within ~0.2 ms, not CPython's 5 ms
+            sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+            # the sender's start (import, SDK warm-up) holds the GIL for a while: not in the loop
+            self.tel.wait_ready(self.cfg.transport.ready_timeout_s)
+        if self._prime():
+            self.notifier.status(f"plant running: session {self.session}, {self.cfg.scenario.name}")
+            self._loop()
+
+    def _rearm(self) -> None:
+        """plant.serve, after a session (run to its end, tripped, or its controller gone; the safe hold is
+        over): tell a controller that may still listen, write the session's outputs, then a fresh emulator
+        that waits for the next controller."""
+        if self.session_paired:
+            self._send_heartbeat(STATUS_FAULT if self.exit_code not in (EXIT_OK, EXIT_INTERRUPTED)
+                                 else STATUS_STOPPING, final=True)
+            self._alive()
+            self.write_outputs()
+            log.info("session %d: %s", self.session, self.summary_line())
+            self.last_session_status = self.status
+        self._new_session()
+        self._alive()
+        self.notifier.status(self._waiting_text())
+        log.info("re-armed: waiting for the next controller (session %d)", self.session + 1)
 
     def _part_profile_slice(self) -> tuple[slice, np.ndarray]:
         """Profile samples on the part only (the air around it sits at AIR_MM = -1 m and would squash the
@@ -781,6 +857,7 @@ class PlantDaemon:
             wall_time_s=round(wall, 3),
             realtime_factor=round(self.n_rows * self.Ts / self.wall_loop_s, 3) if self.wall_loop_s > 0 else None,
             status=self.status,
+            session=self.session,
             clock=self.clock_mode,
             fn_true_max_N=float(np.nanmax(fn)) if len(fn) else None,
             fn_peak_true_max_N=float(np.nanmax(rec["Fn_peak"])) if len(fn) else None,
@@ -809,12 +886,14 @@ class PlantDaemon:
                 path = self.recorder.dump(self.out / "flight_recorder_plant.csv", self.fault or self.status)
                 log.warning("flight recorder: %s", path)
         m = self.metrics()
+        self._alive()  # progress: the outputs of a long session take a while to write
         tmp = self.out / "plant_metrics.json.tmp"
         tmp.write_text(json.dumps(m, indent=2) + "\n")
         tmp.replace(self.out / "plant_metrics.json")
         rows = self.rows[: self.n_rows]
         np.savetxt(self.out / "plant_timeseries.csv", rows, delimiter=",", header=",".join(TIMESERIES_COLUMNS),
                    comments="", fmt="%.9g")
+        self._alive()
         wp = self.data.workpiece
         profiles = self.profiles or [(wp.profile("before"), wp.profile("after"))]
         cols = [wp.s_mm, wp.initial] + [a for _, a in profiles]
