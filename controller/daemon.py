@@ -42,6 +42,7 @@ from hil_core.live import (
     can_metrics,
     io_threads_fifo,
     open_transport,
+    process_limits,
     rt_config,
     spin_us_for,
     transport_description,
@@ -237,8 +238,7 @@ class ControllerDaemon:
         if age_ns > self.max_age_ns:
             # never compute on an old state: a miss, the plant holds / substitutes
             self.counts["stale_states"] += 1
-            miss = self.mon.cycle(missed=True, **vals)
-            self.watchdog.feed(not miss)
+            self.mon.cycle(missed=True, **vals)
             return self._check_trip(t)
         fx, fy = st.force_N
         out = self.law(RobotState(t, st.q[0], st.q[1], st.qdot[0], st.qdot[1], fx, fy), self.Ts)
@@ -260,8 +260,7 @@ class ControllerDaemon:
         vals["compute_us"] = (send_ns - rx_ns) * 1e-3
         s2c_us = (send_ns - st.send_time_ns) * 1e-3
         vals["state_to_command_us"] = s2c_us
-        miss = self.mon.cycle(**vals)
-        self.watchdog.feed(not miss)
+        self.mon.cycle(**vals)
         self._record(st, t, out, tau, vals["state_age_us"], s2c_us, flags, vals["compute_us"])
         if final:
             self._end(("fault: " if self.safe_stop_code == EXIT_FAULT else "") + self.safe_stop,
@@ -339,7 +338,9 @@ class ControllerDaemon:
         """Open the transport, retrying until ready_timeout_s (the plant may not listen yet)."""
         deadline = time.monotonic() + self.cfg.transport.ready_timeout_s
         last_err = None
+        self.notifier.status(f"controller connecting to the plant: {self.cfg.scenario.name}")
         while self.stop_requested is None:
+            self._alive()
             try:
                 self.transport = open_transport(self.cfg, "controller")
                 return True
@@ -357,10 +358,17 @@ class ControllerDaemon:
                       f"{self.cfg.transport.ready_timeout_s:g} s ({last_err})", EXIT_PEER_LOST)
         return False
 
+    def _alive(self) -> None:
+        """The daemon made progress (any phase): feed systemd's watchdog, ping it when due."""
+        self.watchdog.feed()
+        self.watchdog.tick()
+
     def _handshake(self) -> bool:
         """Our command publisher matched, then heartbeats until the plant's heartbeat arrives."""
         deadline = time.monotonic() + self.cfg.transport.ready_timeout_s
+        self.notifier.status(f"controller handshake with the plant: {self.cfg.scenario.name}")
         while self.stop_requested is None and not self.transport.wait_for_peer(0.05):
+            self._alive()
             if time.monotonic() > deadline:
                 self._end("peer lost: the plant's command subscriber did not appear within "
                           f"transport.ready_timeout_s = {self.cfg.transport.ready_timeout_s:g} s", EXIT_PEER_LOST)
@@ -368,6 +376,7 @@ class ControllerDaemon:
         next_hb = 0.0
         while self.stop_requested is None:
             now = time.monotonic()
+            self._alive()
             if now >= next_hb:
                 self._send_heartbeat(STATUS_OK)
                 next_hb = now + 0.05
@@ -412,6 +421,9 @@ class ControllerDaemon:
         pending = getattr(self, "pending_state", None)
         grace_s = 2.0 * self.Ts + 0.001
         while True:
+            # systemd's watchdog: fed by every pass of the loop (it waits at most HEARTBEAT_PERIOD_S per
+            # pass), states or not: a missing plant is the peer-lost check's business, a stuck loop systemd's
+            self.watchdog.feed()
             if self.status != "ok":
                 return
             if pending is not None:
@@ -465,6 +477,7 @@ class ControllerDaemon:
         timer.start()
         while self.status == "ok":
             tick = timer.wait()
+            self.watchdog.feed()  # every tick of the loop, states or not (see _loop_plant_clock)
             wake_ns = tick.deadline_ns + tick.lateness_ns
             lateness_us = tick.lateness_ns * 1e-3
             period_us = (wake_ns - last_wake) * 1e-3 if last_wake is not None else None
@@ -491,8 +504,7 @@ class ControllerDaemon:
                     return
                 if started:
                     # no new state this tick: a miss (the plant holds its last torque for one cycle)
-                    miss = self.mon.cycle(missed=True, lateness_us=lateness_us)
-                    self.watchdog.feed(not miss)
+                    self.mon.cycle(missed=True, lateness_us=lateness_us)
                     self._check_trip(self.t_last)
                 elif self.stop_requested is not None:
                     self._end(f"interrupted ({self.stop_requested})", EXIT_INTERRUPTED)
@@ -550,6 +562,7 @@ class ControllerDaemon:
     def _wait_plant_final(self) -> None:
         deadline = time.monotonic() + FINAL_HEARTBEAT_WAIT_S
         while self.plant_final is None and time.monotonic() < deadline:
+            self._alive()
             msg = self.transport.recv(0.02)
             if type(msg) is Heartbeat:
                 self._on_heartbeat(msg)
@@ -559,7 +572,7 @@ class ControllerDaemon:
         where = transport_description(self.cfg, "controller")
         rt = self.rt_report.line() if self.rt_report else "rt: not applied"
         return (f"start {self.cfg.scenario.name} at {1.0 / self.Ts:g} Hz, transport {where}, "
-                f"clock {self.clock_mode}, {rt}, {self.io_threads}"
+                f"clock {self.clock_mode}, {rt}, {self.io_threads}, {process_limits()}"
                 + (MLOCK_NOTE if self.tel is not None and self.cfg.rt.mlockall else ""))
 
     def summary_line(self) -> str:
@@ -593,7 +606,7 @@ class ControllerDaemon:
                 # the sender's start (import, SDK warm-up) holds the GIL for a while: not in the loop
                 self.tel.wait_ready(self.cfg.transport.ready_timeout_s)
             if self._handshake():
-                self.notifier.ready(f"controller ready: {self.cfg.scenario.name}")
+                self.notifier.ready(f"controller running: {self.cfg.scenario.name}")
                 wall_loop0 = time.perf_counter()
                 if self.clock_mode == "plant":
                     self._loop_plant_clock()
@@ -672,6 +685,7 @@ class ControllerDaemon:
             path = self.recorder.dump(self.out / "flight_recorder_controller.csv", self.status)
             log.warning("flight recorder: %s", path)
         m = self.metrics()
+        self._alive()  # progress: the outputs of a long run take a while to write
         tmp = self.out / "metrics.json.tmp"
         tmp.write_text(json.dumps(m, indent=2) + "\n")
         tmp.replace(self.out / "metrics.json")
