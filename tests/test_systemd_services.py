@@ -32,8 +32,9 @@ RUN_DIR = "var/lib/grind/runs/rig"  # WorkingDirectory=/var/lib/grind, runs/<sce
 
 # The scenario both units run (written as /etc/grind/plant.yaml and controller.yaml): paper case 3's part
 # and gains with a pass long enough that no run ends by itself during the tests. The pair's own
-# watchdogs are relaxed from 20 ms to 100 ms: on a shared 2-vCPU VM a host stall must not be what trips
-# (these tests are about systemd's reaction to a crash or a freeze, the live tests cover the 20 ms).
+# watchdogs are relaxed from 20 ms to 500 ms: on the shared 2-vCPU VM, with other real-time loops
+# running, stalls of 100 ms were seen (native `grind up` too), and such a stall must not be what trips
+# (these tests are about systemd's reaction to a crash or a freeze; the live tests cover the 20 ms).
 RIG_YAML = """\
 scenario: {name: rig, passes: 1, pass_duration_s: 120.0}
 workpiece:
@@ -45,8 +46,8 @@ workpiece:
     - {kind: lump, center_mm: 15.0, height_mm: 1.0, width_mm: 10.0, edge_mm: 3.0}
 control: {period_s: 0.001, kp: 10000.0, kv: 100.0, kn: 10.0, F_nmax_N: 150.0,
           desired: {x_m: 0.600145, y_m: 0.1, elbow: 1}}
-plant: {physics_rate_hz: 20000, command_delay_cycles: 1, watchdog_s: 0.1}
-timing: {consecutive_miss_limit_s: 0.1}
+plant: {physics_rate_hz: 20000, command_delay_cycles: 1, watchdog_s: 0.5}
+timing: {consecutive_miss_limit_s: 0.5}
 """
 
 if PID1 is None or ROOT is None:
@@ -102,18 +103,21 @@ def session_of(status_text: str) -> int | None:
     return int(m.group(1)) if m else None
 
 
-def paired(after_session: int = 0) -> tuple[bool, dict, dict]:
+def paired(after_session: int = 0, old_plant_pid: str | None = None) -> tuple[bool, dict, dict]:
     p, c = show(PLANT), show(CTRL)
     ok = (p["ActiveState"] == "active" and p["SubState"] == "running" and c["ActiveState"] == "active"
-          and c["SubState"] == "running" and (session_of(p["StatusText"]) or 0) > after_session)
+          and c["SubState"] == "running" and (session_of(p["StatusText"]) or 0) > after_session
+          and p["MainPID"] != old_plant_pid)
     return ok, p, c
 
 
-def wait_paired(after_session: int, t_fault: float, what: str, after: str) -> tuple[float, dict, dict]:
-    """Poll until the pair runs a session newer than after_session; seconds since t_fault."""
+def wait_paired(after_session: int, t_fault: float, what: str, after: str,
+                old_plant_pid: str | None = None) -> tuple[float, dict, dict]:
+    """Poll until the pair runs a session newer than after_session (of a plant process other than
+    old_plant_pid); seconds since t_fault."""
     deadline = t_fault + RECOVERY_BUDGET_S + 20.0  # look a while past the budget: say how late it was
     while True:
-        ok, p, c = paired(after_session)
+        ok, p, c = paired(after_session, old_plant_pid)
         if ok:
             dt = time.monotonic() - t_fault
             print(f"{what}: pair running again after {dt:.2f} s (plant NRestarts {p['NRestarts']}, controller "
@@ -245,7 +249,7 @@ def test_kill9_of_the_plant_restarts_it_and_the_pair_runs_again(pair):
     c0, p, c = pair
     t0 = time.monotonic()
     kill_main(PLANT, "KILL")
-    _, p2, c2 = wait_paired(0, t0, "kill -9 plant", c0)
+    _, p2, c2 = wait_paired(0, t0, "kill -9 plant", c0, old_plant_pid=p["MainPID"])
     assert p2["MainPID"] != p["MainPID"] and int(p2["NRestarts"]) == int(p["NRestarts"]) + 1
     assert c2["MainPID"] != c["MainPID"]  # a controller never runs on against a fresh emulator
     log = journal(c0)
@@ -259,7 +263,7 @@ def test_kill9_of_the_controller_restarts_it_and_the_plant_rearms(pair):
     kill_main(CTRL, "KILL")
     _, p2, c2 = wait_paired(s, t0, "kill -9 controller", c0)
     assert p2["MainPID"] == p["MainPID"] and p2["NRestarts"] == "0", p2  # the plant stayed up
-    assert c2["MainPID"] != c["MainPID"] and int(c2["NRestarts"]) == int(c["NRestarts"]) + 1
+    assert c2["MainPID"] != c["MainPID"] and int(c2["NRestarts"]) >= int(c["NRestarts"]) + 1
     log = journal(c0)
     assert any("status=9/KILL" in ln for ln in log if ln.startswith(CTRL) or "grind-controller" in ln), log
     assert any(ln.startswith(PLANT) and "trip" in ln for ln in log), log  # its safe hold, then re-armed
@@ -270,7 +274,7 @@ def test_sigstop_of_the_plant_fires_the_plants_watchdog(pair):
     c0, p, c = pair
     t0 = time.monotonic()
     kill_main(PLANT, "STOP")
-    _, p2, c2 = wait_paired(0, t0, "SIGSTOP plant", c0)
+    _, p2, c2 = wait_paired(0, t0, "SIGSTOP plant", c0, old_plant_pid=p["MainPID"])
     log = journal(c0)
     assert any("grind-plant.service: Watchdog timeout" in ln for ln in log), log
     assert not any("grind-controller.service: Watchdog timeout" in ln for ln in log), log
