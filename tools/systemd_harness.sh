@@ -88,10 +88,16 @@ WORK=""
 ROOT=""
 NSPAWN_PID=""
 CPID=""
+CMD_PID=""
 MACHINE="grind-sysd-$$"
 cleanup() {
     local rc=$?
     trap - EXIT INT TERM HUP
+    if [[ -n "$CMD_PID" ]] && kill -0 "$CMD_PID" 2>/dev/null; then
+        # aborted (signal): `timeout` passes the TERM on to the command, then KILLs it after 10 s
+        kill -TERM "$CMD_PID" 2>/dev/null
+        wait "$CMD_PID" 2>/dev/null
+    fi
     if [[ -n "$CPID" && -n "${SYSD_KEEP_LOG:-}" ]]; then
         { cat "$WORK/console.log" 2>/dev/null
           echo "=== journal ==="
@@ -196,8 +202,12 @@ log "container $MACHINE up in $((SECONDS - t0)) s (PID 1 = $CPID here, system $s
 
 export SYSD_PID="$CPID" SYSD_ROOT="$ROOT" SYSD_MACHINE="$MACHINE" SYSD_REPO="$REPO_ROOT" SYSD_VENV="$VENV"
 cd "$REPO_ROOT" || exit 2
-timeout --kill-after=10 "$TIMEOUT_S" "$@" </dev/null
+# in the background + wait: bash runs a trap only once the foreground command is done, wait returns at once
+timeout --kill-after=10 "$TIMEOUT_S" "$@" </dev/null &
+CMD_PID=$!
+wait "$CMD_PID"
 rc=$?
+CMD_PID=""
 if [[ $rc -eq 124 || $rc -eq 137 ]]; then
     log "timed out after ${TIMEOUT_S} s"
     rc=124
