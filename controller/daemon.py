@@ -381,6 +381,12 @@ class ControllerDaemon:
                 self._send_heartbeat(STATUS_OK)
                 next_hb = now + 0.05
             msg = self.transport.recv(0.02)
+            # A plant still ending its previous session (safe hold, FAULT states, its parting STOPPING
+            # heartbeat) is not ready for us: a service plant (plant.serve) re-arms within a moment
+            if type(msg) is Heartbeat and msg.status in (STATUS_STOPPING, STATUS_FAULT):
+                msg = None
+            elif type(msg) is JointState and msg.flags & FLAG_FAULT:
+                msg = None
             if type(msg) is Heartbeat:
                 self._on_heartbeat(msg)
                 self.last_state_rx_ns = time.monotonic_ns()  # the peer-lost clock starts now

@@ -134,7 +134,7 @@ def wait_paired(after_session: int, t_fault: float, what: str, after: str,
 def reset() -> None:
     """Both units stopped, their failed state and start-limit counters cleared."""
     inside("systemctl", "stop", CTRL, PLANT, timeout=40)
-    inside("systemctl", "reset-failed", CTRL, PLANT, check=False)
+    inside("systemctl", "reset-failed", "grind-*")
 
 
 def start_pair() -> tuple[dict, dict]:
@@ -352,3 +352,24 @@ def test_stop_of_the_plant_ends_both_cleanly(pair):
         pm["status"]
     log = journal(c0)
     assert not any("Failed with result" in ln for ln in log), log
+
+
+# ---- the start limit ----------------------------------------------------------------------------------------
+def test_a_start_limited_unit_recovers_with_reset_failed():
+    """StartLimitBurst= counts every start, manual ones too; the README's recovery brings the pair back."""
+    reset()
+    unit_text = (Path(__file__).resolve().parent.parent / "configs" / "systemd" / PLANT).read_text()
+    burst = int(re.search(r"^StartLimitBurst=(\d+)", unit_text, re.M).group(1))
+    for _ in range(burst):
+        inside("systemctl", "restart", PLANT, timeout=60)
+    refused = subprocess.run(["nsenter", "-t", PID1, "-a", "--", "systemctl", "restart", PLANT],
+                             capture_output=True, text=True, timeout=60)
+    p = show(PLANT)
+    assert refused.returncode != 0 and p["Result"] == "start-limit-hit", (refused.stderr, p)
+    assert p["ActiveState"] == "failed"
+    # README "Running as services": reset-failed, then start the controller (it pulls in the plant)
+    inside("systemctl", "reset-failed", "grind-*")  # a pattern: no error for a unit not loaded
+    c0 = cursor()
+    t0 = time.monotonic()
+    inside("systemctl", "start", CTRL, timeout=60)
+    wait_paired(0, t0, "after reset-failed", c0)
