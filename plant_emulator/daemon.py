@@ -25,9 +25,10 @@ Misses and faults (issue 4 policies):
     itself is not blamed on the controller), the controller's CMD_FINAL before the scenario's end, or a
     true normal force above the hard limit (safety.hard_force_limit_N, default 2 x F_nmax): trip. The
     plant applies its safe reaction (joint hold + retract along -n by safety.retract_mm over
-    safety.retract_time_s), sets FLAG_FAULT and ignores every command until re-armed. Re-arming is a
-    restart of the process (systemd's Restart=on-failure does it). It keeps publishing for the
-    retract time + 0.1 s, then dumps its flight recorder and exits;
+    safety.retract_time_s), sets FLAG_FAULT and ignores every command until re-armed. It keeps
+    publishing for the retract time + 0.1 s, then dumps its flight recorder and ends the session: it
+    exits, or with plant.serve (the systemd unit) writes the session's outputs, re-arms with a fresh
+    emulator state and waits for the next controller (indefinitely, feeding systemd's watchdog);
   - a command is applied at most once (dedupe by state_seq); duplicates are counted.
 Plant time is cycle count x period: a stalled plant does not jump its physics, it is late (lateness,
 skipped ticks counted as overruns).
@@ -39,7 +40,6 @@ and, on a trip, flight_recorder_plant.csv (last 2 s).
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import sys
@@ -51,20 +51,11 @@ import numpy as np
 from hil_core.arm import bias_forces, forward_kinematics, inverse_kinematics, jacobian, mass_matrix
 from hil_core.config import Config, ConfigError, resolved_dict
 from hil_core.flight_recorder import FlightRecorder
-from hil_core.live import (
-    MLOCK_NOTE,
-    can_metrics,
-    io_threads_fifo,
-    open_transport,
-    process_limits,
-    rt_config,
-    spin_us_for,
-    transport_description,
-)
+from hil_core.live import open_transport, spin_us_for
 from hil_core.metrics import run_metrics
-from hil_core.rt import RtError, RtReport, apply_rt
+from hil_core.node import RUNNING, ExitCode, Node, StopKind, write_json_atomic
 from hil_core.scheduler import FixedRateTimer
-from hil_core.sdnotify import SdNotifier, Watchdog, watchdog_period_s
+from hil_core.sdnotify import SdNotifier
 from hil_core.telemetry import GIL_SWITCH_INTERVAL_S, telemetry_report
 from hil_core.timing import DeadlineMonitor
 from plant_emulator.plant import PlantData, PlantModel, measure_force, step, tool_height_mm, tool_position
@@ -76,7 +67,6 @@ from protocol.messages import (
     FLAG_FAULT,
     FLAG_HELD_LAST,
     FLAG_SAFE_REACTION,
-    ROLE_PLANT,
     STATUS_FAULT,
     STATUS_OK,
     STATUS_RUNNING,
@@ -88,7 +78,8 @@ from protocol.messages import (
 
 log = logging.getLogger("plant")
 
-EXIT_OK, EXIT_FAULT, EXIT_PEER_LOST, EXIT_INTERRUPTED = 0, 3, 4, 130
+EXIT_OK, EXIT_FAULT, EXIT_PEER_LOST, EXIT_INTERRUPTED = (int(c) for c in (ExitCode.OK, ExitCode.FAULT,
+                                                         ExitCode.PEER_LOST, ExitCode.INTERRUPTED))
 
 TIMESERIES_COLUMNS = (
     "t", "pass_index", "q1", "q2", "qd1", "qd2", "x", "y", "s_mm", "Fn", "Ft", "Fn_peak", "Fn_measured", "kn",
@@ -160,26 +151,23 @@ class JointHold:
         return tau1, tau2
 
 
-class PlantDaemon:
-    """One run of the live plant. `run()` returns the exit code; outputs are written whatever happens."""
+class PlantDaemon(Node):
+    """One run of the live plant. `run()` (hil_core.node) returns the exit code; outputs are written whatever
+    happens."""
+
+    ROLE = "plant"
+    log = log
 
     def __init__(self, cfg: Config, out_dir: Path, telemetry=None, notifier: SdNotifier | None = None):
         if cfg.plant.command_delay_cycles < 1:
             raise ConfigError("plant.command_delay_cycles",
                               "a live plant needs >= 1 (the command computed from state k arrives during "
                               "cycle k and can be applied at cycle k+1 at the earliest)")
-        self.cfg = cfg
-        self.out = Path(out_dir)
-        self.tel = telemetry
-        self.notifier = notifier or SdNotifier()
-        self.watchdog = Watchdog(self.notifier, watchdog_period_s())
-        self.stop_requested: str | None = None  # set by the signal handler
-        self.Ts = cfg.control.period_s
+        super().__init__(cfg, out_dir, telemetry, notifier)
         self.period_ns = int(round(self.Ts * 1e9))
         self.model = PlantModel.from_config(cfg)
         self.n_cycles = int(round(self.model.timeline.total_s / self.Ts))
         self.delay = cfg.plant.command_delay_cycles
-        self.clock_mode = cfg.transport.clock
         self.F_nmax = cfg.control.F_nmax_N
         self.hard_limit = cfg.hard_force_limit_N
         self.watchdog_cycles = max(1, int(math.ceil(cfg.plant.watchdog_s / self.Ts - 1e-9)))
@@ -198,30 +186,27 @@ class PlantDaemon:
         self.rows = np.full((self.n_cycles, len(TIMESERIES_COLUMNS)), np.nan)
         # per-cycle cost of the telemetry calls (ns), reported in plant_metrics.json["telemetry"]
         self.tel_ns = np.zeros(self.n_cycles if telemetry is not None else 0, dtype=np.int64)
-        self.transport = None
-        self.io_threads = "io threads inherited"
-        self.rt_report: RtReport | None = None
-        # across sessions (plant.serve): the message sequence numbers go on, a new controller accepts any
+        # across sessions (plant.serve): the sequence numbers go on (a new controller accepts any)
         self.seq = 0  # JointState seq (also counts priming re-sends)
-        self.hb_seq = 0
         self.session = 0  # sessions begun (a controller paired); plant.serve runs one after the other
         self.session_paired = False  # this session got past the handshake: it has outputs to write
         self.last_session_status: str | None = None
         self._new_session()
 
     def _new_session(self) -> None:
-        """Fresh emulator state for the next controller (plant.serve): a new part, the arm at its start pose,
-        new monitors and counters. Keeps the transport, the RT setup and the sequence numbers."""
-        cfg = self.cfg
-        self.data = PlantData(self.model, cfg)
+        """The emulator's state for the next controller (plant.serve re-arms with it): a fresh part, the
+        arm at its start pose, new monitors and counters. The transport, the RT setup and the sequence
+        numbers stay."""
+        self.stop = RUNNING
+        self.data = PlantData(self.model, self.cfg)
         self.mon = DeadlineMonitor(self.timing_cfg)
         self.recorder = FlightRecorder(RECORDER_COLUMNS, capacity_cycles=int(2.5 / self.Ts) + 10)
         self.rows.fill(np.nan)
         self.n_rows = 0
         self.tel_ns.fill(0)
-        self.status = "ok"
-        self.exit_code = EXIT_OK
         self.session_paired = False
+        self.wall0 = time.perf_counter()
+        self.wall_loop_s = 0.0
         # loop state
         self.cycle_seq_base = 0  # state seq of cycle k (k >= 1) = base + k
         self.prime_seq = -1  # seq of the sample-0 state the controller answered
@@ -258,8 +243,14 @@ class PlantDaemon:
         self.kn_lat_cycles: list[int] = []
         self.kn_unanswered = 0
         self.profiles: list[tuple[np.ndarray, np.ndarray]] = []
-        self.wall0 = time.perf_counter()
-        self.wall_loop_s = 0.0
+
+    @property
+    def exit_code(self) -> int:
+        # a service (plant.serve) stopped on request ends cleanly, whatever its last session's status (that
+        # is in plant_metrics.json): `systemctl stop` must not leave the unit failed
+        if self.cfg.plant.serve and self.stop_requested is not None:
+            return EXIT_INTERRUPTED
+        return self.stop.exit_code
 
     # ---- messages -----------------------------------------------------------------------------
     def _cycle_of(self, state_seq: int) -> int | None:
@@ -321,21 +312,13 @@ class PlantDaemon:
             self._on_message(msg, time.monotonic_ns())
 
     def _send_heartbeat(self, status: int, final: bool = False) -> None:
-        m = self.mon
         extra = {"t_s": round(self.data.t, 6), "status": self.fault or self.status,
                  "kn_switch_events": len(self.kn_lat_us), "final": final}
         if self.kn_lat_us:
             extra["kn_switch_max_us"] = round(max(self.kn_lat_us), 1)
         if final:
             extra["kn_switch"] = self._kn_summary()
-        hb = Heartbeat(self.cfg.transport.plant_sender_id, self.hb_seq, time.monotonic_ns(), ROLE_PLANT, status,
-                       cycles=m.cycles, misses=m.misses, max_consecutive_misses=m.max_consecutive_misses,
-                       success_rate=m.success_rate, extra=extra)
-        self.hb_seq += 1
-        try:
-            self.transport.send(hb)
-        except Exception as e:  # a closed or broken transport must not stop the loop's own safe stop
-            log.debug("heartbeat send failed: %s", e)
+        self.send_heartbeat(status, extra)
 
     def _send_state(self, flags: int, fx: float, fy: float) -> int:
         d = self.data
@@ -347,11 +330,6 @@ class PlantDaemon:
         return now
 
     # ---- start-up -------------------------------------------------------------------------------
-    def _alive(self) -> None:
-        """The loop made progress (any phase): feed systemd's watchdog, ping it when due."""
-        self.watchdog.feed()
-        self.watchdog.tick()
-
     def _waiting_text(self, waited_s: float | None = None) -> str:
         text = f"plant waiting for a controller (session {self.session + 1} next"
         if waited_s is not None:
@@ -360,12 +338,12 @@ class PlantDaemon:
             text += f"; session {self.session}: {self.last_session_status}"
         return text + ")"
 
-    def _handshake(self) -> bool:
+    def handshake(self) -> bool:
         """Heartbeats until the controller's heartbeat arrived and our state publisher matched.
 
-        plant.serve: no deadline, the plant waits for a controller indefinitely (STATUS= says so, the loop
-        feeds the watchdog), and pairs only with a controller in its own handshake (a STATUS_OK heartbeat),
-        not with the parting heartbeats of the previous session's controller."""
+        plant.serve: no deadline, the plant waits for a controller indefinitely (STATUS= says so, its
+        loop feeds the watchdog), and pairs only with a controller in its own handshake (a STATUS_OK
+        heartbeat), not with the parting heartbeats of the previous session's controller."""
         serve = self.cfg.plant.serve
         t0 = time.monotonic()
         deadline = t0 + self.cfg.transport.ready_timeout_s
@@ -374,7 +352,7 @@ class PlantDaemon:
         next_hb = 0.0
         while self.stop_requested is None:
             now = time.monotonic()
-            self._alive()
+            self.alive()
             if now >= next_hb:
                 self._send_heartbeat(STATUS_OK)
                 next_hb = now + 0.05
@@ -388,8 +366,8 @@ class PlantDaemon:
             if got_peer and self.transport.wait_for_peer(0.0):
                 return True
             if not serve and now > deadline:
-                self._end("peer lost: no controller within transport.ready_timeout_s = "
-                          f"{self.cfg.transport.ready_timeout_s:g} s", EXIT_PEER_LOST)
+                self.end(StopKind.PEER_LOST, "no controller within transport.ready_timeout_s = "
+                         f"{self.cfg.transport.ready_timeout_s:g} s")
                 return False
         return False
 
@@ -402,7 +380,7 @@ class PlantDaemon:
         next_send = next_hb = 0.0
         while self.stop_requested is None:
             now = time.monotonic()
-            self._alive()
+            self.alive()
             if now >= next_send:
                 sent[self.seq] = self._send_state(0, fx, fy)
                 next_send = now + PRIME_RESEND_S
@@ -424,8 +402,8 @@ class PlantDaemon:
             if msg is not None:
                 self.last_peer_rx_ns = time.monotonic_ns()
             if now > deadline:
-                self._end("peer lost: the controller did not answer the first state within "
-                          f"transport.ready_timeout_s = {self.cfg.transport.ready_timeout_s:g} s", EXIT_PEER_LOST)
+                self.end(StopKind.PEER_LOST, "the controller did not answer the first state within "
+                         f"transport.ready_timeout_s = {self.cfg.transport.ready_timeout_s:g} s")
                 return False
         return False
 
@@ -443,10 +421,6 @@ class PlantDaemon:
         log.warning("trip at t=%.4f s: %s", self.data.t, reason)
         self._send_heartbeat(STATUS_FAULT)  # tells the controller why, before the faulted states arrive
         self.notifier.status(f"plant safe hold: session {self.session}, {reason}")
-
-    def _end(self, status: str, code: int) -> None:
-        if self.status == "ok":
-            self.status, self.exit_code = status, code
 
     def _choose_torque(self, k: int):
         """(tau, flags, kn of the applied command, its state_seq or -1, its flags)."""
@@ -592,7 +566,7 @@ class PlantDaemon:
                 self._close_cycle(k - 1, *prev)
             if self.stop_requested is not None:
                 if self.fault is None:
-                    self._end(f"interrupted ({self.stop_requested})", EXIT_INTERRUPTED)
+                    self.interrupted()
                 break
             if self.fault is None:
                 if self.final_received is not None:
@@ -647,7 +621,7 @@ class PlantDaemon:
             self.recorder.append((t_s, self.seq - 1, q1, q2, qd1, qd2, fn_s, ft_s, fx, fy, data.tau1, data.tau2,
                                   cmd_seq, kn, cmd_flags, flags, lateness_us))
             if not all(map(math.isfinite, (data.q1, data.q2, data.qd1, data.qd2))):
-                self._end(f"fault: non-finite joint state at t={data.t:.4f} s", EXIT_FAULT)
+                self.end(StopKind.FAULT, f"non-finite joint state at t={data.t:.4f} s")
                 break
             if self.fault is None and data.fn_peak > self.hard_limit:
                 self._trip(f"hard force limit: true Fn {data.fn_peak:.1f} N > {self.hard_limit:g} N "
@@ -703,15 +677,14 @@ class PlantDaemon:
             if self.watchdog_trip:
                 # at the end of the safe reaction: is the controller still alive (its heartbeats)?
                 self.peer_gone = time.monotonic_ns() - self.last_peer_rx_ns > 3 * HEARTBEAT_PERIOD_S * 1e9
-            self._end(("peer lost: " if self.peer_gone else "fault: ") + self.fault,
-                      EXIT_PEER_LOST if self.peer_gone else EXIT_FAULT)
+            self.end(StopKind.PEER_LOST if self.peer_gone else StopKind.FAULT, self.fault)
 
     def _done_phase(self, timer: FixedRateTimer) -> None:
         """Scenario over: publish FLAG_DONE states until the controller's CMD_FINAL (or DONE_CYCLES)."""
         fx, fy = measure_force(self.model, self.data)
         for i in range(DONE_CYCLES):
             timer.wait()
-            self._alive()
+            self.alive()
             self.k = self.n_cycles + i  # the DONE state of this cycle may be answered (with CMD_FINAL)
             self._drain()
             if self.final_received is not None or self.stop_requested is not None:
@@ -720,13 +693,9 @@ class PlantDaemon:
         if self.final_received is None and self.stop_requested is None:
             log.warning("no CMD_FINAL from the controller after the scenario's end")
 
-    # ---- run ------------------------------------------------------------------------------------
-    def start_line(self) -> str:
-        where = transport_description(self.cfg, "plant")
-        rt = self.rt_report.line() if self.rt_report else "rt: not applied"
-        return (f"start {self.cfg.scenario.name}, {self.n_cycles} cycles at {1.0 / self.Ts:g} Hz, "
-                f"transport {where}, clock {self.clock_mode}, {rt}, {self.io_threads}, {process_limits()}"
-                + (MLOCK_NOTE if self.tel is not None and self.cfg.rt.mlockall else ""))
+    # ---- lifecycle (hil_core.node.Node.run) ---------------------------------------------------------
+    def start_head(self) -> str:
+        return f"start {self.cfg.scenario.name}, {self.n_cycles} cycles at {1.0 / self.Ts:g} Hz"
 
     def summary_line(self) -> str:
         s = self.mon.summary()
@@ -735,61 +704,24 @@ class PlantDaemon:
         return (f"stop, {s['cycles']} cycles, {s['misses']} misses (max run {s['max_consecutive_misses']}), "
                 f"rtt p99.9 {p999 if p999 is not None else '-'} us, status {self.status}")
 
-    def run(self) -> int:
+    def open(self) -> bool:
         try:
-            self.io_threads = io_threads_fifo(self.cfg.rt)
-            try:
-                self.transport = open_transport(self.cfg, "plant")
-            except ConfigError:
-                raise
-            except Exception as e:
-                self._end(f"fault: cannot open the {self.cfg.transport.kind} transport: {e}", EXIT_FAULT)
-                return self.exit_code
-            try:
-                self.rt_report = apply_rt(rt_config(self.cfg.rt, self.tel is not None))
-            except RtError as e:
-                self.rt_report = e.report
-                log.error("%s", self.start_line())
-                self._end(f"fault: rt.strict: {e}", EXIT_FAULT)
-                return self.exit_code
-            log.info("%s", self.start_line())
-            if self.tel is not None:
-                self._log_static_telemetry()
-            # READY once listening: under systemd the controller unit (After=grind-plant) starts only then,
-            # so waiting for the controller first would deadlock the two units
-            self.notifier.ready(self._waiting_text())
-            while True:
-                self._session()
-                if not self.cfg.plant.serve or self.stop_requested is not None:
-                    break
-                self._rearm()
-            if self.stop_requested is not None:
-                self._end(f"interrupted ({self.stop_requested})", EXIT_INTERRUPTED)
-                if self.cfg.plant.serve:
-                    # a service stopped on request ends cleanly, whatever its last session's status (that is
-                    # in plant_metrics.json): `systemctl stop` must not leave the unit failed
-                    self.exit_code = EXIT_INTERRUPTED
-            return self.exit_code
-        finally:
-            self.notifier.stopping(f"plant: {self.status}")
-            if self.transport is not None:
-                self._send_heartbeat(STATUS_FAULT if self.exit_code not in (EXIT_OK, EXIT_INTERRUPTED)
-                                     else STATUS_STOPPING, final=True)
-            if self.tel is not None:
-                self.tel.close()  # before the outputs: plant_metrics.json reports the final rows sent / drops
-            try:
-                # plant.serve: stopped while waiting, there is no session to write (the last one is on disk)
-                if not self.cfg.plant.serve or self.session_paired:
-                    self.write_outputs()
-            finally:
-                if self.transport is not None:
-                    self.transport.close()
-                log.info("%s", self.summary_line())
+            self.transport = open_transport(self.cfg, "plant")
+        except ConfigError:
+            raise
+        except Exception as e:
+            self.end(StopKind.FAULT, f"cannot open the {self.cfg.transport.kind} transport: {e}")
+            return False
+        return True
 
-    def _session(self) -> None:
-        """One controller session: handshake, prime, the loop (to the scenario's end or a trip)."""
-        if not self._handshake():
-            return
+    def started(self) -> None:
+        if self.tel is not None:
+            self._log_static_telemetry()
+        # READY once listening: under systemd the controller unit (After=grind-plant) starts only then,
+        # so waiting for the controller first would deadlock the two units
+        self.notifier.ready(self._waiting_text())
+
+    def paired(self) -> None:
         self.session += 1
         self.session_paired = True
         self.notifier.status(f"plant pairing: session {self.session}, {self.cfg.scenario.name}")
@@ -798,25 +730,37 @@ class PlantDaemon:
             sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
             # the sender's start (import, SDK warm-up) holds the GIL for a while: not in the loop
             self.tel.wait_ready(self.cfg.transport.ready_timeout_s)
+
+    def loop(self) -> None:
         if self._prime():
             self.notifier.status(f"plant running: session {self.session}, {self.cfg.scenario.name}")
             self._loop()
 
-    def _rearm(self) -> None:
+    def finished(self) -> None:
+        if self.stop_requested is not None:
+            self.interrupted()
+
+    def rearm(self) -> bool:
         """plant.serve, after a session (run to its end, tripped, or its controller gone; the safe hold is
-        over): tell a controller that may still listen, write the session's outputs, then a fresh emulator
-        that waits for the next controller."""
+        over): the final heartbeat to a controller that may still listen, the session's outputs, then a
+        fresh emulator that waits for the next controller. Without plant.serve, or once stopped: False."""
+        if not self.cfg.plant.serve or self.stop_requested is not None:
+            return False
         if self.session_paired:
-            self._send_heartbeat(STATUS_FAULT if self.exit_code not in (EXIT_OK, EXIT_INTERRUPTED)
-                                 else STATUS_STOPPING, final=True)
-            self._alive()
+            self.send_final_heartbeat()
+            self.alive()
             self.write_outputs()
             log.info("session %d: %s", self.session, self.summary_line())
             self.last_session_status = self.status
         self._new_session()
-        self._alive()
+        self.alive()
         self.notifier.status(self._waiting_text())
         log.info("re-armed: waiting for the next controller (session %d)", self.session + 1)
+        return True
+
+    def send_final_heartbeat(self) -> None:
+        self._send_heartbeat(STATUS_FAULT if self.exit_code not in (EXIT_OK, EXIT_INTERRUPTED)
+                             else STATUS_STOPPING, final=True)
 
     def _part_profile_slice(self) -> tuple[slice, np.ndarray]:
         """Profile samples on the part only (the air around it sits at AIR_MM = -1 m and would squash the
@@ -844,33 +788,17 @@ class PlantDaemon:
         profiles = self.profiles or [(wp.profile("before"), wp.profile("after"))]
         m = run_metrics(cfg, rec, wp.s_mm, profiles)
         fn = rec["Fn"]
-        wall = time.perf_counter() - self.wall0
         timing = self.mon.summary()
         timing["kn_switch"] = self._kn_summary()
         timing["overrun_ticks"] = self.counts["overrun_ticks"]
-        t = self.transport
         m.update(
-            control_period_s=self.Ts,
-            physics_rate_hz=cfg.plant.physics_rate_hz,
-            command_delay_cycles=self.delay,
-            sim_time_s=round(float(self.n_rows * self.Ts), 9),
-            wall_time_s=round(wall, 3),
-            realtime_factor=round(self.n_rows * self.Ts / self.wall_loop_s, 3) if self.wall_loop_s > 0 else None,
-            status=self.status,
+            **self.run_figures(self.n_rows * self.Ts),
             session=self.session,
-            clock=self.clock_mode,
             fn_true_max_N=float(np.nanmax(fn)) if len(fn) else None,
             fn_peak_true_max_N=float(np.nanmax(rec["Fn_peak"])) if len(fn) else None,
             hard_force_limit_N=self.hard_limit,
             timing=timing,
-            transport={
-                "kind": cfg.transport.kind,
-                "sent": t.sent if t else 0,
-                "received": t.received if t else 0,
-                "rejects": dict(t.rejects) if t else {},
-                "faults": t.fault_stats if t else None,
-                "can": can_metrics(t),
-            },
+            transport=self.transport_metrics(),
             commands=dict(self.counts),
             fault=self.fault,
             rt=self.rt_report.as_dict() if self.rt_report else None,
@@ -880,20 +808,20 @@ class PlantDaemon:
         return m
 
     def write_outputs(self) -> None:
+        if self.cfg.plant.serve and not self.session_paired:
+            return  # a service stopped while waiting: no session to write (the last one is on disk)
         self.out.mkdir(parents=True, exist_ok=True)
         if self.fault is not None or self.exit_code not in (EXIT_OK, EXIT_INTERRUPTED):
             if self.recorder.appended:
                 path = self.recorder.dump(self.out / "flight_recorder_plant.csv", self.fault or self.status)
                 log.warning("flight recorder: %s", path)
         m = self.metrics()
-        self._alive()  # progress: the outputs of a long session take a while to write
-        tmp = self.out / "plant_metrics.json.tmp"
-        tmp.write_text(json.dumps(m, indent=2) + "\n")
-        tmp.replace(self.out / "plant_metrics.json")
+        self.alive()  # progress: the outputs of a long session take a while to write
+        write_json_atomic(self.out / "plant_metrics.json", m)
         rows = self.rows[: self.n_rows]
         np.savetxt(self.out / "plant_timeseries.csv", rows, delimiter=",", header=",".join(TIMESERIES_COLUMNS),
                    comments="", fmt="%.9g")
-        self._alive()
+        self.alive()
         wp = self.data.workpiece
         profiles = self.profiles or [(wp.profile("before"), wp.profile("after"))]
         cols = [wp.s_mm, wp.initial] + [a for _, a in profiles]
