@@ -235,7 +235,8 @@ def test_plant_alone_waits_for_a_controller_feeding_its_watchdog():
     p = show(PLANT)
     assert (p["ActiveState"], p["SubState"], p["MainPID"], p["NRestarts"]) == ("active", "running", pid, "0"), p
     assert int(p["WatchdogTimestampMonotonic"]) > wd0 + 15e6, p  # pinged within the last few seconds
-    assert p["StatusText"].startswith("plant waiting for a controller"), p["StatusText"]
+    m = re.match(r"plant waiting for a controller \(session 1 next, waited (\d+) s\)", p["StatusText"])
+    assert m and int(m.group(1)) >= 15, p["StatusText"]  # STATUS= says how long it has been waiting
     assert not [ln for ln in journal(c0, PLANT) if "Watchdog timeout" in ln]
     # and the next controller pairs with it
     t0 = time.monotonic()
@@ -334,6 +335,8 @@ def test_stop_of_the_controller_ends_the_run_cleanly_and_the_plant_rearms(pair):
         time.sleep(0.05)
     p2 = show(PLANT)
     assert p2["ActiveState"] == "active" and p2["MainPID"] == p["MainPID"], p2
+    # STATUS= tells how the last session ended
+    assert "session 1: peer lost: controller stopped before the end" in p2["StatusText"], p2["StatusText"]
 
 
 def test_stop_of_the_plant_ends_both_cleanly(pair):

@@ -78,7 +78,7 @@ fi
 check
 [[ -x "$VENV/bin/python" ]] || { log "no venv at $VENV (set SYSD_VENV)"; exit 2; }
 [[ -r "$CONFIG" ]] || { log "no config $CONFIG (set SYSD_CONFIG)"; exit 2; }
-VENV="$(cd "$VENV" && pwd)"
+VENV="$(cd "$VENV" && pwd -P)"  # a symlinked venv: bind its real folder
 if [[ "$1" == "pytest" ]]; then
     shift
     set -- "$VENV/bin/python" -m pytest "$@"
