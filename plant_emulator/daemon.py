@@ -48,7 +48,6 @@ from pathlib import Path
 
 import numpy as np
 
-from hil_core.arm import bias_forces, forward_kinematics, inverse_kinematics, jacobian, mass_matrix
 from hil_core.config import Config, ConfigError, resolved_dict
 from hil_core.flight_recorder import FlightRecorder
 from hil_core.live import open_transport, spin_us_for
@@ -58,6 +57,8 @@ from hil_core.scheduler import FixedRateTimer
 from hil_core.sdnotify import SdNotifier
 from hil_core.telemetry import GIL_SWITCH_INTERVAL_S, telemetry_report
 from hil_core.timing import DeadlineMonitor
+from plant_emulator.drive import CommandMailbox, KnSwitchLatency, MissPolicy, Post
+from plant_emulator.hold import JointHold
 from plant_emulator.plant import PlantData, PlantModel, measure_force, step, tool_height_mm, tool_position
 from protocol.messages import (
     CMD_FINAL,
@@ -97,58 +98,6 @@ PRIME_RESEND_S = 0.01  # re-send sample 0 this often until the controller answer
 DONE_CYCLES = 50  # publish FLAG_DONE states at most this many cycles, waiting for CMD_FINAL
 POST_TRIP_EXTRA_S = 0.1  # after a trip: publish for retract_time_s + this, then stop
 KN_EVENT_TIMEOUT_S = 0.1  # a crossing not answered by kn within this counts as unanswered
-
-
-class JointHold:
-    """The plant's own hold: damped joint PD + gravity compensation from the plant's model.
-
-    The target pose starts where the arm is and, for the safe reaction, backs the tool off along -n by
-    retract_m over duration_s (raised cosine, zero velocity at both ends); the contact force is then not
-    compensated, so the tool yields out of the material. As the one-cycle substitute's successor (no
-    retract) it also feeds forward the measured contact force, capped at its magnitude when the hold
-    began (`force_cap_N`): the arm neither jumps back from the surface nor presses harder than it did,
-    and pushes into nothing once the contact is gone.
-    """
-
-    def __init__(self, model: PlantModel, data: PlantData, retract_m: float, duration_s: float,
-                 force_cap_N: float | None = None, bandwidth_hz: float = 10.0):
-        p = self.arm = model.arm
-        self.q_target = (data.q1, data.q2)
-        self.x0, self.y0 = forward_kinematics(p, data.q1, data.q2)
-        self.elbow = 1 if data.q2 >= 0.0 else -1
-        self.t0 = data.t
-        self.retract_m, self.duration_s = retract_m, duration_s
-        self.force_cap_N = force_cap_N
-        self.nx, self.ny = model.frame.nx, model.frame.ny
-        m11, _, m22 = mass_matrix(p, data.q2)
-        w = 2.0 * math.pi * bandwidth_hz
-        self.kp = (m11 * w * w, m22 * w * w)
-        self.kd = (2.0 * m11 * w, 2.0 * m22 * w)  # critically damped per joint
-
-    def torque(self, data: PlantData) -> tuple[float, float]:
-        if self.retract_m > 0.0:
-            u = min(max((data.t - self.t0) / self.duration_s, 0.0), 1.0)
-            r = self.retract_m * (0.5 - 0.5 * math.cos(math.pi * u))
-            try:
-                self.q_target = inverse_kinematics(self.arm, self.x0 - self.nx * r, self.y0 - self.ny * r,
-                                                   self.elbow)
-            except ValueError:
-                pass  # unreachable retract point: keep the last reachable target
-        q1, q2 = data.q1, data.q2
-        g1, g2 = bias_forces(self.arm, q1, q2, 0.0, 0.0)
-        tau1 = self.kp[0] * (self.q_target[0] - q1) - self.kd[0] * data.qd1 + g1
-        tau2 = self.kp[1] * (self.q_target[1] - q2) - self.kd[1] * data.qd2 + g2
-        if self.force_cap_N is not None:
-            fx, fy = data.meas_x, data.meas_y  # the wrist sensor's last report
-            f = math.hypot(fx, fy)
-            if f > self.force_cap_N > 0.0:
-                fx, fy = fx * self.force_cap_N / f, fy * self.force_cap_N / f
-            elif self.force_cap_N <= 0.0:
-                fx = fy = 0.0
-            j11, j12, j21, j22 = jacobian(self.arm, q1, q2)
-            tau1 += j11 * fx + j21 * fy
-            tau2 += j12 * fx + j22 * fy
-        return tau1, tau2
 
 
 class PlantDaemon(Node):
@@ -192,13 +141,19 @@ class PlantDaemon(Node):
         self.session_paired = False  # this session got past the handshake: it has outputs to write
         self.last_session_status: str | None = None
         self._new_session()
+        # telemetry geometry: arm 50 Hz, cut profile 10 Hz (the scalars go out every cycle)
+        self.surface_every = max(1, int(round(0.1 / self.Ts)))
+        self.arm_every = max(1, int(round(0.02 / self.Ts)))
+        self.part = self._part_profile_slice()
+        self.r_wheel = cfg.grinding.wheel_diameter_mm * 0.5e-3
 
     def _new_session(self) -> None:
         """The emulator's state for the next controller (plant.serve re-arms with it): a fresh part, the
         arm at its start pose, new monitors and counters. The transport, the RT setup and the sequence
         numbers stay."""
+        cfg = self.cfg
         self.stop = RUNNING
-        self.data = PlantData(self.model, self.cfg)
+        self.data = PlantData(self.model, cfg)
         self.mon = DeadlineMonitor(self.timing_cfg)
         self.recorder = FlightRecorder(RECORDER_COLUMNS, capacity_cycles=int(2.5 / self.Ts) + 10)
         self.rows.fill(np.nan)
@@ -210,13 +165,11 @@ class PlantDaemon(Node):
         # loop state
         self.cycle_seq_base = 0  # state seq of cycle k (k >= 1) = base + k
         self.prime_seq = -1  # seq of the sample-0 state the controller answered
-        self.answers: dict[int, TorqueCommand] = {}  # cycle -> command answering that cycle's state
-        self.newest: TorqueCommand | None = None  # controller clock: newest unapplied command
+        self.mailbox = CommandMailbox(self.delay, self.clock_mode)  # which command drives cycle k
+        self.misses = MissPolicy()
         self.fresh_rtt_us: float | None = None  # controller clock: a new command arrived this cycle
         self.waiting_cycle = -1  # cycle whose answer the plant is waiting for
         self.last_closed_cycle = -1  # an answer arriving after its cycle closed is late, not a hit
-        self.last_applied_cycle = -1  # dedupe: a cycle's command is applied once
-        self.last_chosen_cycle = -1  # torque of this cycle is chosen: answers due by then are late
         self.last_cmd_rx_cycle = 0  # watchdog: cycle in which the last valid command arrived
         self.last_peer_rx_ns = 0  # any valid message from the controller
         self.final_received: TorqueCommand | None = None
@@ -224,7 +177,6 @@ class PlantDaemon(Node):
         self.got_answer = bytearray(256)  # ring: answer of cycle k arrived before its cycle closed
         self.rtt_us = np.full(256, np.nan)
         self.tau = (0.0, 0.0)
-        self.miss_run = 0
         self.hold: JointHold | None = None
         self.fault: str | None = None
         self.fault_t = 0.0
@@ -237,12 +189,10 @@ class PlantDaemon(Node):
                        "late_commands": 0, "duplicate_answers": 0, "future_state_seq": 0,
                        "ignored_after_fault": 0, "overrun_ticks": 0}
         # kn switch latency (plant side): true Fn crosses F_nmax -> a CMD_KN_ACTIVE command is applied
-        self.kn_above = False
-        self.kn_event: tuple[int, int] | None = None  # (cycle, send time ns of that sample)
-        self.kn_lat_us: list[float] = []
-        self.kn_lat_cycles: list[int] = []
-        self.kn_unanswered = 0
+        self.kn = KnSwitchLatency(self.F_nmax, cfg.control.hysteresis_N, KN_EVENT_TIMEOUT_S / self.Ts,
+                                  self.kn_budget_us)
         self.profiles: list[tuple[np.ndarray, np.ndarray]] = []
+        self.next_hb = self.next_progress = 0.0
 
     @property
     def exit_code(self) -> int:
@@ -274,19 +224,16 @@ class PlantDaemon(Node):
             self.final_received = msg
         cycle = self._cycle_of(msg.state_seq)
         if cycle is None:
-            self.counts["late_commands"] += 1  # answers a priming state or something older
+            self.counts[Post.UNKNOWN.value] += 1  # answers a priming state or something older
             return
-        if cycle > self.k:
-            self.counts["future_state_seq"] += 1  # answers a state never sent: not ours to apply
-            return
-        if cycle <= self.last_applied_cycle or cycle in self.answers:
-            self.counts["duplicate_answers"] += 1
+        posted = self.mailbox.post(cycle, msg, self.k)
+        if posted is Post.FUTURE or posted is Post.DUPLICATE:
+            self.counts[posted.value] += 1
             return
         i = cycle & 255
         if self.clock_mode == "controller":
             # a cycle is served when any new command arrived during it (the newest is applied next)
-            if self.newest is None or msg.state_seq > self.newest.state_seq:
-                self.newest = msg
+            if posted is Post.ACCEPTED:
                 self.last_cmd_rx_cycle = self.k  # watchdog: fed only by a command that will be applied
                 self.fresh_rtt_us = (rx_ns - int(self.send_ns[i])) * 1e-3 if cycle > self.k - 256 else math.nan
             return
@@ -297,10 +244,9 @@ class PlantDaemon(Node):
             # after its cycle closed: a miss for the monitor, but its round trip still goes into the time
             # series, or the column would hold only the answers faster than a period (censored percentiles)
             self.rows[cycle, RTT_COL] = (rx_ns - int(self.send_ns[i])) * 1e-3
-        if cycle + self.delay <= self.last_chosen_cycle:
+        if posted is Post.LATE:
             self.counts["late_commands"] += 1  # the torque of the cycle it was due in is already chosen
             return
-        self.answers[cycle] = msg
         self.last_cmd_rx_cycle = self.k  # watchdog: fed only by a command that can still be applied
 
     def _drain(self) -> None:
@@ -313,11 +259,11 @@ class PlantDaemon(Node):
 
     def _send_heartbeat(self, status: int, final: bool = False) -> None:
         extra = {"t_s": round(self.data.t, 6), "status": self.fault or self.status,
-                 "kn_switch_events": len(self.kn_lat_us), "final": final}
-        if self.kn_lat_us:
-            extra["kn_switch_max_us"] = round(max(self.kn_lat_us), 1)
+                 "kn_switch_events": len(self.kn.latency_us), "final": final}
+        if self.kn.latency_us:
+            extra["kn_switch_max_us"] = round(max(self.kn.latency_us), 1)
         if final:
-            extra["kn_switch"] = self._kn_summary()
+            extra["kn_switch"] = self.kn.summary()
         self.send_heartbeat(status, extra)
 
     def _send_state(self, flags: int, fx: float, fy: float) -> int:
@@ -391,11 +337,10 @@ class PlantDaemon(Node):
             if type(msg) is TorqueCommand and msg.state_seq in sent:
                 self.prime_seq = msg.state_seq
                 self.cycle_seq_base = self.seq - 1
-                self.answers[0] = msg
+                self.mailbox.post(0, msg, 0)
                 self.send_ns[0] = sent[msg.state_seq]
                 self.got_answer[0] = 1
                 self.rtt_us[0] = (time.monotonic_ns() - sent[msg.state_seq]) * 1e-3
-                self.newest = msg
                 self.fresh_rtt_us = self.rtt_us[0]
                 self.last_peer_rx_ns = time.monotonic_ns()
                 return True
@@ -416,8 +361,7 @@ class PlantDaemon(Node):
         self.peer_gone = peer_gone
         self.hold = JointHold(self.model, self.data, self.cfg.safety.retract_mm * 1e-3,
                               self.cfg.safety.retract_time_s, bandwidth_hz=self.hold_bw_hz)
-        self.answers.clear()
-        self.newest = None
+        self.mailbox.clear()
         log.warning("trip at t=%.4f s: %s", self.data.t, reason)
         self._send_heartbeat(STATUS_FAULT)  # tells the controller why, before the faulted states arrive
         self.notifier.status(f"plant safe hold: session {self.session}, {reason}")
@@ -427,39 +371,21 @@ class PlantDaemon(Node):
         if self.fault is not None:
             self.counts["safe_reaction"] += 1
             return self.hold.torque(self.data), FLAG_FAULT | FLAG_SAFE_REACTION, 0.0, -1, 0
-        if self.clock_mode == "controller":
-            cmd = self.newest
-            self.newest = None
+        cmd, startup = self.mailbox.choose(k)
+        if startup:
+            # before the first answer is due the drive holds the first command (as the simulator does)
             if cmd is not None:
-                c = self._cycle_of(cmd.state_seq)
-                if c is None or c <= self.last_applied_cycle:
-                    cmd = None
-                else:
-                    self.last_applied_cycle = c
-        else:
-            j = k - self.delay
-            if j < 0:
-                # before the first answer is due the drive holds the first command (as the simulator does)
-                cmd = self.answers.get(0)
-                if cmd is not None:
-                    self.miss_run = 0
-                    self.tau = cmd.tau
-                    return cmd.tau, 0, cmd.kn, -1, cmd.flags
-            else:
-                cmd = self.answers.pop(j, None)
-                if cmd is not None:
-                    self.last_applied_cycle = j
-                for stale in [c for c in self.answers if c < j]:
-                    del self.answers[stale]
+                self.misses.hit()
+                self.tau = cmd.tau
+                return cmd.tau, 0, cmd.kn, -1, cmd.flags
         if cmd is not None:
-            self.miss_run = 0
+            self.misses.hit()
             self.hold = None
             self.tau = cmd.tau
             self.counts["commands_applied"] += 1
             self.last_cmd = cmd
             return cmd.tau, 0, cmd.kn, cmd.state_seq, cmd.flags
-        self.miss_run += 1
-        if self.miss_run == 1:
+        if self.misses.miss() == MissPolicy.HELD_LAST:
             self.counts["held_last"] += 1
             last = self.last_cmd
             return self.tau, FLAG_HELD_LAST, (last.kn if last else 0.0), -1, (last.flags if last else 0)
@@ -491,42 +417,6 @@ class PlantDaemon(Node):
                 self.rows[j, RTT_COL] = rtt
         return self.mon.cycle(missed=not got and self.fault is None, **vals)
 
-    def _kn_check(self, k: int, send_ns: int) -> None:
-        Fn = self.data.Fn
-        if not self.kn_above and Fn > self.F_nmax:
-            self.kn_above = True
-            if self.kn_event is None:
-                self.kn_event = (k, send_ns)
-        elif self.kn_above and Fn <= self.F_nmax - self.cfg.control.hysteresis_N:
-            self.kn_above = False
-
-    def _kn_applied(self, k: int, cmd_flags: int, kn: float, t_ns: int) -> None:
-        ev = self.kn_event
-        if ev is None:
-            return
-        if (cmd_flags & CMD_KN_ACTIVE) or kn > 0.0:
-            self.kn_lat_cycles.append(k - ev[0])
-            self.kn_lat_us.append((t_ns - ev[1]) * 1e-3)
-            self.kn_event = None
-        elif (k - ev[0]) * self.Ts > KN_EVENT_TIMEOUT_S:
-            self.kn_unanswered += 1
-            self.kn_event = None
-
-    def _kn_summary(self) -> dict:
-        us = np.array(self.kn_lat_us)
-        cyc = np.array(self.kn_lat_cycles)
-        n = len(us)
-        return {
-            "events": n,
-            "unanswered": self.kn_unanswered,
-            "p50_us": round(float(np.percentile(us, 50)), 1) if n else None,
-            "max_us": round(float(us.max()), 1) if n else None,
-            "p50_cycles": float(np.percentile(cyc, 50)) if n else None,
-            "max_cycles": int(cyc.max()) if n else None,
-            "budget_us": self.kn_budget_us,
-            "over_budget": int((us > self.kn_budget_us).sum()) if n else 0,
-        }
-
     def _loop(self) -> None:
         cfg, model, data = self.cfg, self.model, self.data
         tel = self.tel
@@ -538,18 +428,11 @@ class PlantDaemon(Node):
         tl = model.timeline
         prev = None  # (lateness_us, compute_us, period_us) of the previous cycle, closed after its wait
         last_wake = None
-        next_hb = time.monotonic() + HEARTBEAT_PERIOD_S
-        next_progress = time.monotonic() + PROGRESS_PERIOD_S
+        self.next_hb = time.monotonic() + HEARTBEAT_PERIOD_S
+        self.next_progress = time.monotonic() + PROGRESS_PERIOD_S
         post_trip_s = cfg.safety.retract_time_s + POST_TRIP_EXTRA_S
         plant_clock = self.clock_mode == "plant"
         spin_ns = timer.spin_ns
-        recv = self.transport.recv
-        # telemetry: one scalar row per cycle; geometry at low rate (arm 50 Hz, cut profile 10 Hz)
-        surface_every = max(1, int(round(0.1 / self.Ts)))
-        arm_every = max(1, int(round(0.02 / self.Ts)))
-        part, part_x_m = self._part_profile_slice()
-        r_wheel = cfg.grinding.wheel_diameter_mm * 0.5e-3
-        l1 = model.arm.l1
         wall_loop0 = time.perf_counter()
         timer.start()
         for k in range(self.n_cycles):
@@ -564,20 +447,7 @@ class PlantDaemon(Node):
             self._drain()
             if prev is not None:
                 self._close_cycle(k - 1, *prev)
-            if self.stop_requested is not None:
-                if self.fault is None:
-                    self.interrupted()
-                break
-            if self.fault is None:
-                if self.final_received is not None:
-                    self._trip(f"controller stopped before the end (CMD_FINAL"
-                               f"{'|CMD_SAFE_STOP' if self.final_received.flags & CMD_SAFE_STOP else ''} "
-                               f"at t={data.t:.4f} s)", peer_gone=True)
-                elif k - self.last_cmd_rx_cycle >= self.watchdog_cycles:
-                    self._trip(f"watchdog: no valid command for {(k - self.last_cmd_rx_cycle) * self.Ts * 1e3:.0f}"
-                               f" ms (plant.watchdog_s = {cfg.plant.watchdog_s:g} s)")
-                    self.watchdog_trip = True
-            elif data.t - self.fault_t >= post_trip_s:
+            if not self._supervise(k, post_trip_s):
                 break
 
             if data.pass_index != k_pass:
@@ -585,7 +455,6 @@ class PlantDaemon(Node):
                 pass_start_profile = wp.profile("before")
                 k_pass = data.pass_index
             tau, flags, kn, cmd_seq, cmd_flags = self._choose_torque(k)
-            self.last_chosen_cycle = k
 
             # sample k: sensor, state out
             if k == 0:
@@ -595,9 +464,9 @@ class PlantDaemon(Node):
                 fx, fy = measure_force(model, data)
                 send_ns = self._send_state(flags, fx, fy)
                 self.send_ns[k & 255] = send_ns
-            self._kn_check(k, send_ns)
+            self.kn.sample(k, data.Fn, send_ns)
             t_apply = time.monotonic_ns()
-            self._kn_applied(k, cmd_flags, kn, t_apply)
+            self.kn.applied(k, bool(cmd_flags & CMD_KN_ACTIVE) or kn > 0.0, t_apply)
             x, y = tool_position(model, data)
             t_s, fn_s, ft_s, s_s, hs_s = data.t, data.Fn, data.Ft, data.s_mm, data.h_surface_mm
             q1, q2, qd1, qd2 = data.q1, data.q2, data.qd1, data.qd2
@@ -633,37 +502,12 @@ class PlantDaemon(Node):
                     "force/Fn_measured": fx * nx + fy * ny, "kn_applied": kn, "s_mm": s_s, "surface_mm": hs_s,
                     "tool/x": x, "tool/y": y, "timing/compute_us": compute_us, "timing/lateness_us": lateness_us,
                 })
-                if k % arm_every == 0:
-                    # base, elbow, tool point; the wheel touches the part at the tool point, its centre
-                    # stands back from it along -n
-                    tel.log_arm(t_s, ((0.0, 0.0), (l1 * math.cos(q1), l1 * math.sin(q1)), (x, y)),
-                                (x - nx * r_wheel, y - ny * r_wheel), r_wheel)
-                if k % surface_every == 0:
-                    tel.log_surface("after", part_x_m, wp.after[part], t_s)
+                self._log_geometry(k, t_s, q1, x, y)
                 self.tel_ns[k] = time.perf_counter_ns() - t_tel
-            now_s = time.monotonic()
-            if now_s >= next_hb:
-                next_hb = now_s + HEARTBEAT_PERIOD_S
-                self._send_heartbeat(STATUS_FAULT if self.fault else STATUS_RUNNING)
-                self.watchdog.tick()
-                if now_s >= next_progress:  # long runs: scenario time out of total, in the log and STATUS=
-                    next_progress = now_s + PROGRESS_PERIOD_S
-                    line = (f"t = {data.t:.1f} / {tl.total_s:.1f} s ({100.0 * k / self.n_cycles:.0f} %), pass "
-                            f"{data.pass_index + 1}/{tl.passes}, {self.mon.misses} misses")
-                    log.info("%s", line)
-                    self.notifier.status(f"plant running: session {self.session}, {line}")
-
+            self._periodic(k)
             # wait for the answer to state k, until the next deadline (the timer spins the rest)
             if plant_clock and self.fault is None:
-                self.waiting_cycle = k
-                deadline = timer.deadline_ns(tick.index + 1) - spin_ns
-                while k not in self.answers and self.final_received is None:
-                    remaining = deadline - time.monotonic_ns()
-                    if remaining <= 0:
-                        break
-                    msg = recv(remaining * 1e-9)
-                    if msg is not None:
-                        self._on_message(msg, time.monotonic_ns())
+                self._await_answer(k, timer.deadline_ns(tick.index + 1) - spin_ns)
         else:
             self.k = self.n_cycles
             if prev is not None:
@@ -678,6 +522,63 @@ class PlantDaemon(Node):
                 # at the end of the safe reaction: is the controller still alive (its heartbeats)?
                 self.peer_gone = time.monotonic_ns() - self.last_peer_rx_ns > 3 * HEARTBEAT_PERIOD_S * 1e9
             self.end(StopKind.PEER_LOST if self.peer_gone else StopKind.FAULT, self.fault)
+
+    def _supervise(self, k: int, post_trip_s: float) -> bool:
+        """Stop request, the controller's CMD_FINAL, the command watchdog; False when the loop must end."""
+        if self.stop_requested is not None:
+            if self.fault is None:
+                self.interrupted()
+            return False
+        if self.fault is None:
+            if self.final_received is not None:
+                self._trip(f"controller stopped before the end (CMD_FINAL"
+                           f"{'|CMD_SAFE_STOP' if self.final_received.flags & CMD_SAFE_STOP else ''} "
+                           f"at t={self.data.t:.4f} s)", peer_gone=True)
+            elif k - self.last_cmd_rx_cycle >= self.watchdog_cycles:
+                self._trip(f"watchdog: no valid command for {(k - self.last_cmd_rx_cycle) * self.Ts * 1e3:.0f}"
+                           f" ms (plant.watchdog_s = {self.cfg.plant.watchdog_s:g} s)")
+                self.watchdog_trip = True
+            return True
+        return self.data.t - self.fault_t < post_trip_s
+
+    def _log_geometry(self, k: int, t_s: float, q1: float, x: float, y: float) -> None:
+        """Telemetry at low rate: the arm at 50 Hz (base, elbow, tool point; the wheel touches the part at the
+        tool point, its centre stands back from it along -n), the cut profile at 10 Hz."""
+        if k % self.arm_every == 0:
+            nx, ny, r, l1 = self.model.frame.nx, self.model.frame.ny, self.r_wheel, self.model.arm.l1
+            self.tel.log_arm(t_s, ((0.0, 0.0), (l1 * math.cos(q1), l1 * math.sin(q1)), (x, y)),
+                             (x - nx * r, y - ny * r), r)
+        if k % self.surface_every == 0:
+            part, part_x_m = self.part
+            self.tel.log_surface("after", part_x_m, self.data.workpiece.after[part], t_s)
+
+    def _periodic(self, k: int) -> None:
+        """Heartbeat (and the systemd watchdog) every HEARTBEAT_PERIOD_S, a progress line on long runs."""
+        now_s = time.monotonic()
+        if now_s < self.next_hb:
+            return
+        self.next_hb = now_s + HEARTBEAT_PERIOD_S
+        self._send_heartbeat(STATUS_FAULT if self.fault else STATUS_RUNNING)
+        self.watchdog.tick()
+        if now_s >= self.next_progress:  # scenario time out of total, in the log and STATUS=
+            self.next_progress = now_s + PROGRESS_PERIOD_S
+            d, tl = self.data, self.model.timeline
+            line = (f"t = {d.t:.1f} / {tl.total_s:.1f} s ({100.0 * k / self.n_cycles:.0f} %), pass "
+                    f"{d.pass_index + 1}/{tl.passes}, {self.mon.misses} misses")
+            log.info("%s", line)
+            self.notifier.status(f"plant running: session {self.session}, {line}")
+
+    def _await_answer(self, k: int, deadline_ns: int) -> None:
+        """Receive until the answer to state k (or the controller's final command) is in, or the deadline."""
+        self.waiting_cycle = k
+        recv = self.transport.recv
+        while not self.mailbox.has_answer(k) and self.final_received is None:
+            remaining = deadline_ns - time.monotonic_ns()
+            if remaining <= 0:
+                return
+            msg = recv(remaining * 1e-9)
+            if msg is not None:
+                self._on_message(msg, time.monotonic_ns())
 
     def _done_phase(self, timer: FixedRateTimer) -> None:
         """Scenario over: publish FLAG_DONE states until the controller's CMD_FINAL (or DONE_CYCLES)."""
@@ -789,7 +690,7 @@ class PlantDaemon(Node):
         m = run_metrics(cfg, rec, wp.s_mm, profiles)
         fn = rec["Fn"]
         timing = self.mon.summary()
-        timing["kn_switch"] = self._kn_summary()
+        timing["kn_switch"] = self.kn.summary()
         timing["overrun_ticks"] = self.counts["overrun_ticks"]
         m.update(
             **self.run_figures(self.n_rows * self.Ts),
