@@ -31,23 +31,31 @@ RECOVERY_BUDGET_S = 10.0
 RUN_DIR = "var/lib/grind/runs/rig"  # WorkingDirectory=/var/lib/grind, runs/<scenario.name>
 
 # The scenario both units run (written as /etc/grind/plant.yaml and controller.yaml): paper case 3's part
-# and gains with a pass long enough that no run ends by itself during the tests. The pair's own
-# watchdogs are relaxed from 20 ms to 500 ms: on the shared 2-vCPU VM, with other real-time loops
-# running, stalls of 100 ms were seen (native `grind up` too), and such a stall must not be what trips
-# (these tests are about systemd's reaction to a crash or a freeze; the live tests cover the 20 ms).
+# with a pass long enough that no run ends by itself during the tests, time-scaled x10 to 100 Hz as in
+# tests/test_vcan.py (masses x100, gravity / 100, kp / 100, kv / 10, feed and wheel speed / 10: the same
+# discrete-time dynamics and forces as at 1 kHz). These tests are about systemd's handling of crashes and
+# freezes, not about the 1 kHz deadlines (the live tests cover those): on the shared 2-vCPU VM, with other
+# engineers' 1 kHz real-time pairs running, a 1 kHz pair here missed most of its deadlines for seconds and
+# tripped again and again. The pair's own watchdogs are 500 ms, the safe hold 0.5 s.
 RIG_YAML = """\
-scenario: {name: rig, passes: 1, pass_duration_s: 120.0}
+scenario: {name: rig, passes: 1, pass_duration_s: 300.0}
 workpiece:
   surface: {point_m: [0.6, 0.0], normal: [1.0, 0.0]}
   length_mm: 30.0
   feed: workpiece
-  feed_speed_mps: 0.02
+  feed_speed_mps: 0.002
   features:
     - {kind: lump, center_mm: 15.0, height_mm: 1.0, width_mm: 10.0, edge_mm: 3.0}
-control: {period_s: 0.001, kp: 10000.0, kv: 100.0, kn: 10.0, F_nmax_N: 150.0,
+arm: {link_masses_kg: [200.0, 200.0], gravity_mps2: 0.0981}
+grinding: {wheel_speed_mps: 3.0}
+control: {period_s: 0.01, kp: 100.0, kv: 10.0, kn: 10.0, F_nmax_N: 150.0,
           desired: {x_m: 0.600145, y_m: 0.1, elbow: 1}}
-plant: {physics_rate_hz: 20000, command_delay_cycles: 1, watchdog_s: 0.5}
-timing: {consecutive_miss_limit_s: 0.5}
+plant: {physics_rate_hz: 1000, command_delay_cycles: 2, watchdog_s: 0.5}
+safety: {retract_time_s: 0.5, max_state_age_s: 0.05}
+timing:
+  consecutive_miss_limit_s: 0.5
+  budgets_us: {lateness_us: 5000, compute_us: 10000, state_age_us: 20000, state_to_command_us: 20000,
+               rtt_us: 20000}
 """
 
 if PID1 is None or ROOT is None:
