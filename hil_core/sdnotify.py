@@ -5,6 +5,11 @@ Protocol: one datagram of newline-separated KEY=VALUE lines to the AF_UNIX socke
 systemd) every call is a cheap no-op returning False. Send errors are counted and logged (rate-limited),
 never raised: the daemons must not die because systemd went away.
 
+WATCHDOG=1 and STATUS= are sent without blocking (MSG_DONTWAIT): they come from the control loop, and a
+receiver that does not read (PID 1 busy; net.unix.max_dgram_qlen is 10 here) would otherwise stall the
+loop in sendto. Such a datagram is dropped and counted; the next ping follows within half the watchdog
+period. READY=1 and STOPPING=1, sent once outside the loop, wait for room.
+
 Watchdog: the control loop calls `feed(healthy)` each cycle; `tick()` (from the loop, or from the helper
 thread started by `start_thread()`) sends WATCHDOG=1 at most every `period_s`, and only if at least one
 healthy feed arrived since the previous ping and no unhealthy feed came after it. A stuck loop stops
@@ -41,15 +46,16 @@ class SdNotifier:
     def enabled(self) -> bool:
         return bool(self.notify_socket)
 
-    def notify(self, *assignments: str) -> bool:
-        """Send 'KEY=VALUE' lines in one datagram. True if sent; False if disabled or failed."""
+    def notify(self, *assignments: str, block: bool = False) -> bool:
+        """Send 'KEY=VALUE' lines in one datagram. True if sent; False if disabled or failed (a full
+        receiver queue fails at once unless block)."""
         if not self.enabled:
             return False
         payload = "\n".join(assignments).encode("utf-8", "replace")
         try:
             if self._sock is None:
                 self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
-            self._sock.sendto(payload, _address(self.notify_socket))
+            self._sock.sendto(payload, 0 if block else socket.MSG_DONTWAIT, _address(self.notify_socket))
         except OSError as exc:
             self.errors += 1
             now = time.monotonic()
@@ -62,10 +68,10 @@ class SdNotifier:
         return True
 
     def ready(self, status: str | None = None) -> bool:
-        return self.notify("READY=1", *([_status_line(status)] if status else []))
+        return self.notify("READY=1", *([_status_line(status)] if status else []), block=True)
 
     def stopping(self, status: str | None = None) -> bool:
-        return self.notify("STOPPING=1", *([_status_line(status)] if status else []))
+        return self.notify("STOPPING=1", *([_status_line(status)] if status else []), block=True)
 
     def watchdog(self) -> bool:
         return self.notify("WATCHDOG=1")

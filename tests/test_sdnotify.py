@@ -132,3 +132,19 @@ def test_watchdog_off_without_period():
     wd = Watchdog(SdNotifier(env={}), period_s=None)
     wd.feed(True)
     assert not wd.enabled and not wd.tick()
+
+
+def test_watchdog_and_status_never_block_on_a_receiver_that_does_not_read(notify_socket):
+    # the control loop sends these: a full receiver queue (net.unix.max_dgram_qlen, 10 here) must drop
+    # them, not stall the loop in sendto
+    path, sock = notify_socket
+    n = SdNotifier(env={"NOTIFY_SOCKET": path})
+    t0 = time.monotonic()
+    for _ in range(2000):
+        n.watchdog()
+        n.status("running")
+    assert time.monotonic() - t0 < 1.0
+    assert n.errors > 0 and n.sent >= 1
+    got = drain(sock)
+    assert got and all(g in (b"WATCHDOG=1", b"STATUS=running") for g in got)
+    assert n.ready("again") and sock.recv(4096) == b"READY=1\nSTATUS=again"  # room again: sent

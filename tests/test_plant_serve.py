@@ -1,0 +1,100 @@
+"""plant.serve without systemd: one plant process serves controller after controller, feeding its watchdog.
+
+The plant runs as its systemd unit runs it (plant.serve=true, a NOTIFY_SOCKET and WATCHDOG_USEC), the
+controllers as one-shot processes: a run to its end, then a controller killed mid-run. Under a real
+systemd the same is tested in tests/test_systemd_services.py (through tools/systemd_harness.sh).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+
+from conftest import CONFIGS, free_port
+from test_live import Daemon
+
+# Case 3 time-scaled x10 to 100 Hz as in tests/test_vcan.py (the same discrete-time dynamics as at 1 kHz),
+# 2 s runs: what is tested is the serving, not the 1 kHz deadlines (other tests cover those), and on the
+# shared 2-vCPU VM a 1 kHz pair under other engineers' real-time load tripped within half a second.
+CONFIG = str(CONFIGS / "paper_case3_lump_1mm.yaml")
+SETS = [
+    "control.period_s=0.01", "plant.physics_rate_hz=1000", "plant.command_delay_cycles=2",
+    "workpiece.feed_speed_mps=0.002", "grinding.wheel_speed_mps=3", "arm.link_masses_kg=[200, 200]",
+    "arm.gravity_mps2=0.0981", "control.kp=100", "control.kv=10", "scenario.pass_duration_s=2.0",
+    "plant.watchdog_s=0.3", "timing.consecutive_miss_limit_s=0.3", "safety.max_state_age_s=0.05",
+]  # fmt: skip
+
+
+def wait_status(d: Daemon, prefix: str, contains: str = "", timeout_s: float = 30.0) -> str:
+    """The first STATUS= line from d starting with prefix and containing `contains` (read as they come:
+    the receiver must keep reading, or the plant drops its STATUS= datagrams rather than block)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        for n in d.notices:
+            if n.startswith("STATUS=" + prefix) and contains in n:
+                return n
+        assert time.monotonic() < deadline, (prefix, d.notices[-10:], d.text())
+        assert d.proc.poll() is None, d.text()
+        d._read_notices(0.05)
+
+
+def wait_exit(c: Daemon, plant: Daemon, timeout_s: float = 60.0) -> int:
+    """Wait for c to exit while reading the plant's notifications."""
+    deadline = time.monotonic() + timeout_s
+    while c.proc.poll() is None:
+        assert time.monotonic() < deadline, c.text()
+        plant._read_notices(0.05)
+    return c.proc.returncode
+
+
+def test_a_serving_plant_rearms_for_each_controller(tmp_path, monkeypatch):
+    out = tmp_path / "serve"
+    sets = [*SETS, f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{free_port()}]"]
+    monkeypatch.setenv("WATCHDOG_USEC", "1000000")  # systemd's WatchdogSec=1s: a ping every 0.5 s
+    plant = Daemon("plant", out, [*sets, "plant.serve=true"], CONFIG)
+    monkeypatch.delenv("WATCHDOG_USEC")
+    controllers = []
+    try:
+        assert plant.wait_notice("READY=1", 30.0), plant.text()
+        # waiting for a controller: the loop feeds the watchdog, STATUS= says it waits
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 2.0:
+            plant._read_notices(0.05)
+        assert plant.notices.count("WATCHDOG=1") >= 3, plant.notices
+        assert any(n.startswith("STATUS=plant waiting for a controller (session 1 next") for n in plant.notices)
+
+        # session 1: a controller runs the scenario to its end (exit 0); the plant stays up
+        c1 = Daemon("controller", tmp_path / "c1", sets, CONFIG)
+        controllers.append(c1)
+        assert wait_exit(c1, plant) == 0, c1.text() + plant.text()
+        wait_status(plant, "plant waiting for a controller (session 2 next", "session 1: ok)")
+        m1 = json.loads((out / "plant_metrics.json").read_text())
+        assert m1["session"] == 1 and m1["status"] == "ok", m1["status"]
+
+        # session 2: a controller killed mid-run; the plant trips, holds safe, writes, re-arms
+        c2 = Daemon("controller", tmp_path / "c2", sets, CONFIG)
+        controllers.append(c2)
+        wait_status(plant, "plant running: session 2")
+        time.sleep(0.3)
+        c2.proc.send_signal(signal.SIGKILL)
+        c2.proc.wait(10)
+        line = wait_status(plant, "plant waiting for a controller (session 3 next", "; session 2: ")
+        assert "watchdog: no valid command" in line, line
+        m2 = json.loads((out / "plant_metrics.json").read_text())
+        assert m2["session"] == 2 and "watchdog" in m2["status"]
+        assert plant.proc.poll() is None, plant.text()
+        pings_before = plant.notices.count("WATCHDOG=1")
+        plant._read_notices(1.0)
+        plant._read_notices(1.0)
+        assert plant.notices.count("WATCHDOG=1") > pings_before  # still fed after the re-arm
+
+        # stopped while waiting: exit 130, and the last session's outputs stay as they were
+        plant.proc.send_signal(signal.SIGTERM)
+        assert plant.wait(20) == 130, plant.text()
+        assert json.loads((out / "plant_metrics.json").read_text())["session"] == 2
+        assert plant.wait_notice("STOPPING=1", 2.0)
+        assert "re-armed: waiting for the next controller (session 3)" in plant.text()
+    finally:
+        for d in (plant, *controllers):
+            d.close()
