@@ -3,9 +3,20 @@
 Starts the plant emulator and the controller daemon as two separate child processes (they talk only
 over the configured transport, loopback by default), waits until both report READY over the
 sd_notify protocol (each child gets its own NOTIFY_SOCKET, exactly as under systemd), forwards
-SIGINT/SIGTERM, and ends with a summary table. Telemetry: by default each child saves its own .rrd
-and the launcher merges them into DIR/recording.rrd (one recording id, one timeline); `--viewer`
-starts a local Rerun web viewer (bound to 127.0.0.1) and both children stream to it live.
+SIGINT/SIGTERM, and ends with a summary table.
+
+Run key (security.mode mac, the default): a fresh random key per run, written with mode 0600 into the
+launcher's private temporary directory (mkdtemp: mode 0700, owned by this user), handed to both children
+as `--set security.key_path=PATH` (a path on the command line, never the key) and removed as soon as both
+are READY (each has read it by then) or at the end. The trust boundary is the user id either way (a
+process of the same uid could read /proc/PID/environ or the file alike; no other user can read either).
+A file rather than an environment variable: the daemons and the systemd services then read the key one
+way only (security.key_path, checked to be 0600), it is not inherited by every grandchild (the Rerun
+viewer, subprocesses) nor shown by `ps e` / dumped with the environment, and it is gone after start-up.
+
+Telemetry: by default each child saves its own .rrd and the launcher merges them into DIR/recording.rrd
+(one recording id, one timeline); `--viewer` starts a local Rerun web viewer (bound to 127.0.0.1) and both
+children stream to it live.
 """
 
 from __future__ import annotations
@@ -22,47 +33,14 @@ import time
 from pathlib import Path
 
 from grind.cli import EXIT_CONFIG, EXIT_FAULT, EXIT_OK, load_with_overrides
+from grind.service import ServiceProcess
 
 VIEWER_GRPC_PORT = 9876
 VIEWER_WEB_PORT = 9090
 
 
-class _Child:
-    def __init__(self, role: str, argv: list[str], notify_dir: Path, log_path: Path):
-        self.role = role
-        self.sock_path = notify_dir / f"{role}.sock"
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sock.bind(str(self.sock_path))
-        self.sock.setblocking(False)
-        env = dict(os.environ, NOTIFY_SOCKET=str(self.sock_path), PYTHONUNBUFFERED="1")
-        self.log = open(log_path, "w")
-        self.proc = subprocess.Popen(argv, env=env, stdout=self.log, stderr=subprocess.STDOUT,
-                                     start_new_session=True)
-        self.ready = False
-        self.status = ""
-
-    def poll_notify(self) -> None:
-        while True:
-            try:
-                msg = self.sock.recv(4096).decode(errors="replace")
-            except BlockingIOError:
-                return
-            for line in msg.splitlines():
-                if line == "READY=1":
-                    self.ready = True
-                elif line.startswith("STATUS="):
-                    self.status = line[7:]
-
-    def terminate(self) -> None:
-        if self.proc.poll() is None:
-            try:
-                self.proc.send_signal(signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-
-    def close(self) -> None:
-        self.sock.close()
-        self.log.close()
+def _Child(role: str, argv: list[str], notify_dir: Path, log_path: Path) -> ServiceProcess:
+    return ServiceProcess(role, argv, log_path, notify_dir / f"{role}.sock")
 
 
 def _child_argv(role: str, args, out: Path, rerun: list[str]) -> list[str]:
@@ -217,6 +195,12 @@ def cmd_up(args) -> int:
         return mode
 
     notify_dir = Path(tempfile.mkdtemp(prefix="grind-up-"))
+    key_path = None
+    if cfg.security.mode == "mac":
+        from protocol.security import write_key_file
+
+        key_path = write_key_file(notify_dir / "run.key")
+        args.set = list(args.set) + [f"security.key_path={key_path}"]
     children = [
         _Child("plant", _child_argv("plant", args, out, rerun_for("plant")), notify_dir, out / "plant.log"),
         _Child("controller", _child_argv("controller", args, out, rerun_for("controller")), notify_dir,
@@ -243,6 +227,7 @@ def cmd_up(args) -> int:
             now = time.monotonic()
             if not announced and all(c.ready for c in children):
                 announced = True
+                _remove(key_path)  # both have read it: no copy outlives the start-up
                 t_run = now
                 print(f"up: plant pid {children[0].proc.pid} and controller pid {children[1].proc.pid} ready "
                       f"({now - t_start:.1f} s); running {cfg.scenario.name} ({total:.1f} s)", flush=True)
@@ -274,6 +259,7 @@ def cmd_up(args) -> int:
                 c.proc.kill()
                 c.proc.wait()
     finally:
+        _remove(key_path)
         for s, h in old.items():
             signal.signal(s, h)
         for c in children:
@@ -303,6 +289,14 @@ def cmd_up(args) -> int:
         return 130
     bad = [v for v in codes.values() if v != EXIT_OK]
     return EXIT_OK if not bad else (bad[0] if bad[0] > 0 else EXIT_FAULT)
+
+
+def _remove(path: Path | None) -> None:
+    if path is not None:
+        try:
+            path.unlink()
+        except FileNotFoundError:
+            pass
 
 
 def _read_json(path: Path):

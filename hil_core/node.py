@@ -190,6 +190,12 @@ class Node:
     def summary_line(self) -> str:
         raise NotImplementedError
 
+    def rejects_note(self) -> str:
+        """What the inbound rejections mean, for the summary line ("; transport rejected 7 forged messages
+        (MAC)"), or "" when nothing was rejected (issue 13: a status that says what happened)."""
+        why = self.transport.filter.summary() if self.transport is not None else ""
+        return f"; transport {why}" if why else ""
+
     def start_head(self) -> str:
         """The subclass's part of the start line, before the transport."""
         raise NotImplementedError

@@ -26,6 +26,16 @@ SETS = [
 ]  # fmt: skip
 
 
+def pump(d: Daemon, seconds: float) -> None:
+    """Read d's notifications for that long."""
+    end = time.monotonic() + seconds
+    while True:
+        d.poll_notify()
+        if time.monotonic() >= end:
+            return
+        time.sleep(0.02)
+
+
 def wait_status(d: Daemon, prefix: str, contains: str = "", timeout_s: float = 30.0) -> str:
     """The first STATUS= line from d starting with prefix and containing `contains` (read as they come:
     the receiver must keep reading, or the plant drops its STATUS= datagrams rather than block)."""
@@ -36,7 +46,7 @@ def wait_status(d: Daemon, prefix: str, contains: str = "", timeout_s: float = 3
                 return n
         assert time.monotonic() < deadline, (prefix, d.notices[-10:], d.text())
         assert d.proc.poll() is None, d.text()
-        d._read_notices(0.05)
+        pump(d, 0.05)
 
 
 def wait_exit(c: Daemon, plant: Daemon, timeout_s: float = 60.0) -> int:
@@ -44,7 +54,7 @@ def wait_exit(c: Daemon, plant: Daemon, timeout_s: float = 60.0) -> int:
     deadline = time.monotonic() + timeout_s
     while c.proc.poll() is None:
         assert time.monotonic() < deadline, c.text()
-        plant._read_notices(0.05)
+        pump(plant, 0.05)
     return c.proc.returncode
 
 
@@ -60,7 +70,7 @@ def test_a_serving_plant_rearms_for_each_controller(tmp_path, monkeypatch):
         # waiting for a controller: the loop feeds the watchdog, STATUS= says it waits
         t0 = time.monotonic()
         while time.monotonic() - t0 < 2.0:
-            plant._read_notices(0.05)
+            pump(plant, 0.05)
         assert plant.notices.count("WATCHDOG=1") >= 3, plant.notices
         assert any(n.startswith("STATUS=plant waiting for a controller (session 1 next") for n in plant.notices)
 
@@ -85,8 +95,8 @@ def test_a_serving_plant_rearms_for_each_controller(tmp_path, monkeypatch):
         assert m2["session"] == 2 and "watchdog" in m2["status"]
         assert plant.proc.poll() is None, plant.text()
         pings_before = plant.notices.count("WATCHDOG=1")
-        plant._read_notices(1.0)
-        plant._read_notices(1.0)
+        pump(plant, 1.0)
+        pump(plant, 1.0)
         assert plant.notices.count("WATCHDOG=1") > pings_before  # still fed after the re-arm
 
         # stopped while waiting: exit 130, and the last session's outputs stay as they were

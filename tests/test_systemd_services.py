@@ -52,6 +52,7 @@ control: {period_s: 0.01, kp: 100.0, kv: 10.0, kn: 10.0, F_nmax_N: 150.0,
           desired: {x_m: 0.600145, y_m: 0.1, elbow: 1}}
 plant: {physics_rate_hz: 1000, command_delay_cycles: 2, watchdog_s: 0.5}
 safety: {retract_time_s: 0.5, max_state_age_s: 0.05}
+security: {key_path: /etc/grind/rig.key}   # the run key tools/systemd_harness.sh made (grind keygen)
 timing:
   consecutive_miss_limit_s: 0.5
   budgets_us: {lateness_us: 5000, compute_us: 10000, state_age_us: 20000, state_to_command_us: 20000,

@@ -13,7 +13,8 @@
 #   - into that root: configs/systemd/*.service copied byte for byte to /etc/systemd/system/,
 #     /usr/local/bin/grind-plant and grind-controller (what `pip install .` would provide: here small
 #     wrappers that exec the venv's console scripts with the repo on PYTHONPATH), and
-#     /etc/grind/plant.yaml + controller.yaml (SYSD_CONFIG);
+#     /etc/grind/plant.yaml + controller.yaml (SYSD_CONFIG), and a run key /etc/grind/rig.key (grind keygen;
+#     a config uses it with `security: {key_path: /etc/grind/rig.key}`);
 #   - systemd-nspawn -b with --register=no --keep-unit (there is no host systemd to register with; it
 #     stops at once without them), --private-network (loopback only), --capability=CAP_IPC_LOCK (zenoh's
 #     shared-memory segment needs mlock), the repo and the venv bound read-only, booted into
@@ -151,6 +152,10 @@ EOF
     chmod 0755 "$ROOT/usr/local/bin/grind-$role"
     install -m 0644 "$CONFIG" "$ROOT/etc/grind/$role.yaml"
 done
+# the pair's run key (security.mode mac): `grind keygen`, as the README's install does; a config names it
+# with security: {key_path: /etc/grind/rig.key}
+PYTHONPATH="$REPO_ROOT" "$VENV/bin/python" -m grind.cli keygen "$ROOT/etc/grind/rig.key" >/dev/null \
+    || { log "grind keygen failed"; exit 125; }
 # a fresh machine-id: the journal of this boot is the container's own
 rm -f "$ROOT/etc/machine-id"
 : >"$ROOT/etc/machine-id"
