@@ -52,10 +52,10 @@ def wait_status(d: Daemon, prefix: str, contains: str = "", timeout_s: float = 3
 def wait_exit(c: Daemon, plant: Daemon, timeout_s: float = 60.0) -> int:
     """Wait for c to exit while reading the plant's notifications."""
     deadline = time.monotonic() + timeout_s
-    while c.proc.poll() is None:
+    while not c.reap():
         assert time.monotonic() < deadline, c.text()
         pump(plant, 0.05)
-    return c.proc.returncode
+    return c.exit_code
 
 
 def test_a_serving_plant_rearms_for_each_controller(tmp_path, monkeypatch):
@@ -87,8 +87,8 @@ def test_a_serving_plant_rearms_for_each_controller(tmp_path, monkeypatch):
         controllers.append(c2)
         wait_status(plant, "plant running: session 2")
         time.sleep(0.3)
-        c2.proc.send_signal(signal.SIGKILL)
-        c2.proc.wait(10)
+        c2.signal(signal.SIGKILL)
+        c2.wait(10)
         line = wait_status(plant, "plant waiting for a controller (session 3 next", "; session 2: ")
         assert "watchdog: no valid command" in line, line
         m2 = json.loads((out / "plant_metrics.json").read_text())
@@ -100,7 +100,7 @@ def test_a_serving_plant_rearms_for_each_controller(tmp_path, monkeypatch):
         assert plant.notices.count("WATCHDOG=1") > pings_before  # still fed after the re-arm
 
         # stopped while waiting: exit 130, and the last session's outputs stay as they were
-        plant.proc.send_signal(signal.SIGTERM)
+        plant.signal(signal.SIGTERM)
         assert plant.wait(20) == 130, plant.text()
         assert json.loads((out / "plant_metrics.json").read_text())["session"] == 2
         assert plant.wait_notice("STOPPING=1", 2.0)
