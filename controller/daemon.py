@@ -202,8 +202,7 @@ class ControllerDaemon(Node):
             self.counts["stale_states"] += 1
             self.stale_run += 1
             self.stale_age_us = age_ns * 1e-3
-            miss = self.mon.cycle(missed=True, **vals)
-            self.watchdog.feed(not miss)
+            self.mon.cycle(missed=True, **vals)
             return self._check_trip(t)
         self.stale_run = 0
         fx, fy = st.force_N
@@ -226,8 +225,7 @@ class ControllerDaemon(Node):
         vals["compute_us"] = (send_ns - rx_ns) * 1e-3
         s2c_us = (send_ns - st.send_time_ns) * 1e-3
         vals["state_to_command_us"] = s2c_us
-        miss = self.mon.cycle(**vals)
-        self.watchdog.feed(not miss)
+        self.mon.cycle(**vals)
         self._record(st, t, out, tau, vals["state_age_us"], s2c_us, flags, vals["compute_us"])
         if final:
             kind = self.safe_stop_kind
@@ -314,7 +312,9 @@ class ControllerDaemon(Node):
         """Open the transport, retrying until ready_timeout_s (the plant may not listen yet)."""
         deadline = time.monotonic() + self.cfg.transport.ready_timeout_s
         last_err = None
+        self.notifier.status(f"controller connecting to the plant: {self.cfg.scenario.name}")
         while self.stop_requested is None:
+            self.alive()
             try:
                 self.transport = open_transport(self.cfg, "controller")
                 return True
@@ -335,7 +335,9 @@ class ControllerDaemon(Node):
     def handshake(self) -> bool:
         """Our command publisher matched, then heartbeats until the plant's heartbeat arrives."""
         deadline = time.monotonic() + self.cfg.transport.ready_timeout_s
+        self.notifier.status(f"controller handshake with the plant: {self.cfg.scenario.name}")
         while self.stop_requested is None and not self.transport.wait_for_peer(0.05):
+            self.alive()
             if time.monotonic() > deadline:
                 self.end(StopKind.PEER_LOST, "the plant's command subscriber did not appear within "
                          f"transport.ready_timeout_s = {self.cfg.transport.ready_timeout_s:g} s")
@@ -343,10 +345,17 @@ class ControllerDaemon(Node):
         next_hb = 0.0
         while self.stop_requested is None:
             now = time.monotonic()
+            self.alive()
             if now >= next_hb:
                 self._send_heartbeat(STATUS_OK)
                 next_hb = now + 0.05
             msg = self.transport.recv(0.02)
+            # A plant still ending its previous session (safe hold, FAULT states, its parting STOPPING
+            # heartbeat) is not ready for us: a service plant (plant.serve) re-arms within a moment
+            if type(msg) is Heartbeat and msg.status in (STATUS_STOPPING, STATUS_FAULT):
+                msg = None
+            elif type(msg) is JointState and msg.flags & FLAG_FAULT:
+                msg = None
             if type(msg) is Heartbeat:
                 self._on_heartbeat(msg)
                 self.last_state_rx_ns = time.monotonic_ns()  # the peer-lost clock starts now
@@ -387,6 +396,9 @@ class ControllerDaemon(Node):
         pending = getattr(self, "pending_state", None)
         grace_s = 2.0 * self.Ts + 0.001
         while True:
+            # systemd's watchdog: fed by every pass of the loop (it waits at most HEARTBEAT_PERIOD_S per
+            # pass), states or not: a missing plant is the peer-lost check's business, a stuck loop systemd's
+            self.watchdog.feed()
             if not self.running:
                 return
             if pending is not None:
@@ -440,6 +452,7 @@ class ControllerDaemon(Node):
         timer.start()
         while self.running:
             tick = timer.wait()
+            self.watchdog.feed()  # every tick of the loop, states or not (see _loop_plant_clock)
             wake_ns = tick.deadline_ns + tick.lateness_ns
             lateness_us = tick.lateness_ns * 1e-3
             period_us = (wake_ns - last_wake) * 1e-3 if last_wake is not None else None
@@ -466,8 +479,7 @@ class ControllerDaemon(Node):
                     return
                 if started:
                     # no new state this tick: a miss (the plant holds its last torque for one cycle)
-                    miss = self.mon.cycle(missed=True, lateness_us=lateness_us)
-                    self.watchdog.feed(not miss)
+                    self.mon.cycle(missed=True, lateness_us=lateness_us)
                     self._check_trip(self.t_last)
                 elif self.stop_requested is not None:
                     self.interrupted()
@@ -526,6 +538,7 @@ class ControllerDaemon(Node):
     def _wait_plant_final(self) -> None:
         deadline = time.monotonic() + FINAL_HEARTBEAT_WAIT_S
         while self.plant_final is None and time.monotonic() < deadline:
+            self.alive()
             msg = self.transport.recv(0.02)
             if type(msg) is Heartbeat:
                 self._on_heartbeat(msg)
@@ -546,7 +559,7 @@ class ControllerDaemon(Node):
             self.tel.wait_ready(self.cfg.transport.ready_timeout_s)
 
     def paired(self) -> None:
-        self.notifier.ready(f"controller ready: {self.cfg.scenario.name}")
+        self.notifier.ready(f"controller running: {self.cfg.scenario.name}")
 
     def loop(self) -> None:
         if self.clock_mode == "plant":
@@ -610,6 +623,7 @@ class ControllerDaemon(Node):
             path = self.recorder.dump(self.out / "flight_recorder_controller.csv", self.status)
             log.warning("flight recorder: %s", path)
         m = self.metrics()
+        self.alive()  # progress: the outputs of a long run take a while to write
         write_json_atomic(self.out / "metrics.json", m)
         np.savetxt(self.out / "timeseries.csv", self.rows[: self.n_rows], delimiter=",",
                    header=",".join(TIMESERIES_COLUMNS), comments="", fmt="%.9g")

@@ -5,9 +5,14 @@ the same on both sides (ros2_control's configure -> activate -> update loop -> d
 lines):
 
     io threads FIFO -> open the transport -> real-time setup -> start line -> started()
-    -> handshake() -> paired() -> loop() -> finished()
+    -> handshake() -> paired() -> loop() -> finished() [-> rearm() -> handshake() ... for a service]
     finally: STOPPING to systemd, a final heartbeat, telemetry closed, outputs written, transport closed,
              summary line
+
+`rearm()` is False by default (one run per process). A service node (the plant with plant.serve) ends
+its session there (outputs, a fresh state) and returns True to wait for its next peer. systemd's
+watchdog is fed with `alive()` by the node's own progress in every phase, never by the peer's messages:
+only a node whose loop is stuck stops feeding it.
 
 A subclass implements only its own steps: open / handshake / loop, the heartbeat's extra fields, its
 metrics and its outputs. Everything about how a run ends lives here: `end(kind, detail)` records the
@@ -27,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from hil_core.config import Config
-from hil_core.live import MLOCK_NOTE, io_threads_fifo, rt_config, transport_description
+from hil_core.live import MLOCK_NOTE, io_threads_fifo, process_limits, rt_config, transport_description
 from hil_core.rt import RtError, RtReport, apply_rt
 from hil_core.sdnotify import SdNotifier, Watchdog, watchdog_period_s
 from hil_core.timing import DeadlineMonitor
@@ -132,6 +137,12 @@ class Node:
     def interrupted(self) -> None:
         self.end(StopKind.INTERRUPTED, f"({self.stop_requested})")
 
+    def alive(self) -> None:
+        """The node made progress (any phase: waiting, handshake, run, safe stop, outputs): feed systemd's
+        watchdog and ping it when due. A loop calling feed() per cycle ticks it at its own pace."""
+        self.watchdog.feed()
+        self.watchdog.tick()
+
     # ---- messaging ----------------------------------------------------------------------------------
     def send_heartbeat(self, status: int, extra: dict) -> None:
         """A heartbeat with this side's deadline-monitor figures; a broken transport never stops the caller."""
@@ -165,6 +176,11 @@ class Node:
     def finished(self) -> None:
         """After the loop (or after a failed handshake)."""
 
+    def rearm(self) -> bool:
+        """After finished(): True to wait for the next peer (a service node, its session ended), False to
+        stop (the default: one run)."""
+        return False
+
     def send_final_heartbeat(self) -> None:
         raise NotImplementedError
 
@@ -187,7 +203,7 @@ class Node:
     def start_line(self) -> str:
         rt = self.rt_report.line() if self.rt_report else "rt: not applied"
         return (f"{self.start_head()}, transport {transport_description(self.cfg, self.ROLE)}, "
-                f"clock {self.clock_mode}, {rt}, {self.io_threads}"
+                f"clock {self.clock_mode}, {rt}, {self.io_threads}, {process_limits()}"
                 + (MLOCK_NOTE if self.tel is not None and self.cfg.rt.mlockall else ""))
 
     def _apply_rt(self) -> bool:
@@ -208,13 +224,16 @@ class Node:
                 return self.exit_code
             self.log.info("%s", self.start_line())
             self.started()
-            if self.handshake():
-                self.paired()
-                wall_loop0 = time.perf_counter()
-                self.loop()
-                if not self.wall_loop_s:  # a subclass may time its steady loop alone (the plant: no priming)
-                    self.wall_loop_s = time.perf_counter() - wall_loop0
-            self.finished()
+            while True:
+                if self.handshake():
+                    self.paired()
+                    wall_loop0 = time.perf_counter()
+                    self.loop()
+                    if not self.wall_loop_s:  # a subclass may time its steady loop alone (the plant: no priming)
+                        self.wall_loop_s = time.perf_counter() - wall_loop0
+                self.finished()
+                if not self.rearm():
+                    break
             return self.exit_code
         finally:
             self.notifier.stopping(f"{self.ROLE}: {self.status}")

@@ -25,9 +25,10 @@ Misses and faults (issue 4 policies):
     itself is not blamed on the controller), the controller's CMD_FINAL before the scenario's end, or a
     true normal force above the hard limit (safety.hard_force_limit_N, default 2 x F_nmax): trip. The
     plant applies its safe reaction (joint hold + retract along -n by safety.retract_mm over
-    safety.retract_time_s), sets FLAG_FAULT and ignores every command until re-armed. Re-arming is a
-    restart of the process (systemd's Restart=on-failure does it). It keeps publishing for the
-    retract time + 0.1 s, then dumps its flight recorder and exits;
+    safety.retract_time_s), sets FLAG_FAULT and ignores every command until re-armed. It keeps
+    publishing for the retract time + 0.1 s, then dumps its flight recorder and ends the session: it
+    exits, or with plant.serve (the systemd unit) writes the session's outputs, re-arms with a fresh
+    emulator state and waits for the next controller (indefinitely, feeding systemd's watchdog);
   - a command is applied at most once (dedupe by state_seq); duplicates are counted.
 Plant time is cycle count x period: a stalled plant does not jump its physics, it is late (lateness,
 skipped ticks counted as overruns).
@@ -51,7 +52,7 @@ from hil_core.config import Config, ConfigError, resolved_dict
 from hil_core.flight_recorder import FlightRecorder
 from hil_core.live import open_transport, spin_us_for
 from hil_core.metrics import run_metrics
-from hil_core.node import ExitCode, Node, StopKind, write_json_atomic
+from hil_core.node import RUNNING, ExitCode, Node, StopKind, write_json_atomic
 from hil_core.scheduler import FixedRateTimer
 from hil_core.sdnotify import SdNotifier
 from hil_core.telemetry import GIL_SWITCH_INTERVAL_S, telemetry_report
@@ -114,7 +115,6 @@ class PlantDaemon(Node):
         super().__init__(cfg, out_dir, telemetry, notifier)
         self.period_ns = int(round(self.Ts * 1e9))
         self.model = PlantModel.from_config(cfg)
-        self.data = PlantData(self.model, cfg)
         self.n_cycles = int(round(self.model.timeline.total_s / self.Ts))
         self.delay = cfg.plant.command_delay_cycles
         self.F_nmax = cfg.control.F_nmax_N
@@ -131,15 +131,38 @@ class PlantDaemon(Node):
         # allowed; controller clock: the command waits for our next cycle start on top
         self.kn_budget_us = budgets.pop("kn_switch_us", (self.delay + (1 if self.clock_mode == "plant" else 2))
                                         * self.Ts * 1e6)
-        tcfg = cfg.timing.model_copy(update={"budgets_us": budgets})
-        self.mon = DeadlineMonitor(tcfg)
-        self.recorder = FlightRecorder(RECORDER_COLUMNS, capacity_cycles=int(2.5 / self.Ts) + 10)
+        self.timing_cfg = cfg.timing.model_copy(update={"budgets_us": budgets})
         self.rows = np.full((self.n_cycles, len(TIMESERIES_COLUMNS)), np.nan)
-        self.n_rows = 0
         # per-cycle cost of the telemetry calls (ns), reported in plant_metrics.json["telemetry"]
         self.tel_ns = np.zeros(self.n_cycles if telemetry is not None else 0, dtype=np.int64)
-        # loop state
+        # across sessions (plant.serve): the sequence numbers go on (a new controller accepts any)
         self.seq = 0  # JointState seq (also counts priming re-sends)
+        self.session = 0  # sessions begun (a controller paired); plant.serve runs one after the other
+        self.session_paired = False  # this session got past the handshake: it has outputs to write
+        self.last_session_status: str | None = None
+        self._new_session()
+        # telemetry geometry: arm 50 Hz, cut profile 10 Hz (the scalars go out every cycle)
+        self.surface_every = max(1, int(round(0.1 / self.Ts)))
+        self.arm_every = max(1, int(round(0.02 / self.Ts)))
+        self.part = self._part_profile_slice()
+        self.r_wheel = cfg.grinding.wheel_diameter_mm * 0.5e-3
+
+    def _new_session(self) -> None:
+        """The emulator's state for the next controller (plant.serve re-arms with it): a fresh part, the
+        arm at its start pose, new monitors and counters. The transport, the RT setup and the sequence
+        numbers stay."""
+        cfg = self.cfg
+        self.stop = RUNNING
+        self.data = PlantData(self.model, cfg)
+        self.mon = DeadlineMonitor(self.timing_cfg)
+        self.recorder = FlightRecorder(RECORDER_COLUMNS, capacity_cycles=int(2.5 / self.Ts) + 10)
+        self.rows.fill(np.nan)
+        self.n_rows = 0
+        self.tel_ns.fill(0)
+        self.session_paired = False
+        self.wall0 = time.perf_counter()
+        self.wall_loop_s = 0.0
+        # loop state
         self.cycle_seq_base = 0  # state seq of cycle k (k >= 1) = base + k
         self.prime_seq = -1  # seq of the sample-0 state the controller answered
         self.mailbox = CommandMailbox(self.delay, self.clock_mode)  # which command drives cycle k
@@ -169,12 +192,15 @@ class PlantDaemon(Node):
         self.kn = KnSwitchLatency(self.F_nmax, cfg.control.hysteresis_N, KN_EVENT_TIMEOUT_S / self.Ts,
                                   self.kn_budget_us)
         self.profiles: list[tuple[np.ndarray, np.ndarray]] = []
-        # telemetry geometry: arm 50 Hz, cut profile 10 Hz (the scalars go out every cycle)
-        self.surface_every = max(1, int(round(0.1 / self.Ts)))
-        self.arm_every = max(1, int(round(0.02 / self.Ts)))
-        self.part = self._part_profile_slice()
-        self.r_wheel = cfg.grinding.wheel_diameter_mm * 0.5e-3
         self.next_hb = self.next_progress = 0.0
+
+    @property
+    def exit_code(self) -> int:
+        # a service (plant.serve) stopped on request ends cleanly, whatever its last session's status (that
+        # is in plant_metrics.json): `systemctl stop` must not leave the unit failed
+        if self.cfg.plant.serve and self.stop_requested is not None:
+            return EXIT_INTERRUPTED
+        return self.stop.exit_code
 
     # ---- messages -----------------------------------------------------------------------------
     def _cycle_of(self, state_seq: int) -> int | None:
@@ -252,23 +278,42 @@ class PlantDaemon(Node):
         return now
 
     # ---- start-up -------------------------------------------------------------------------------
+    def _waiting_text(self, waited_s: float | None = None) -> str:
+        text = f"plant waiting for a controller (session {self.session + 1} next"
+        if waited_s is not None:
+            text += f", waited {waited_s:.0f} s"
+        if self.last_session_status is not None:
+            text += f"; session {self.session}: {self.last_session_status}"
+        return text + ")"
+
     def handshake(self) -> bool:
-        """Heartbeats until the controller's heartbeat arrived and our state publisher matched."""
-        deadline = time.monotonic() + self.cfg.transport.ready_timeout_s
+        """Heartbeats until the controller's heartbeat arrived and our state publisher matched.
+
+        plant.serve: no deadline, the plant waits for a controller indefinitely (STATUS= says so, its
+        loop feeds the watchdog), and pairs only with a controller in its own handshake (a STATUS_OK
+        heartbeat), not with the parting heartbeats of the previous session's controller."""
+        serve = self.cfg.plant.serve
+        t0 = time.monotonic()
+        deadline = t0 + self.cfg.transport.ready_timeout_s
+        next_status = t0 + PROGRESS_PERIOD_S
         got_peer = False
         next_hb = 0.0
         while self.stop_requested is None:
             now = time.monotonic()
+            self.alive()
             if now >= next_hb:
                 self._send_heartbeat(STATUS_OK)
                 next_hb = now + 0.05
+            if serve and now >= next_status:
+                next_status = now + PROGRESS_PERIOD_S
+                self.notifier.status(self._waiting_text(now - t0))
             msg = self.transport.recv(0.02)
-            if type(msg) is Heartbeat:
+            if type(msg) is Heartbeat and (not serve or msg.status == STATUS_OK):
                 got_peer = True
                 self.last_peer_rx_ns = time.monotonic_ns()
             if got_peer and self.transport.wait_for_peer(0.0):
                 return True
-            if now > deadline:
+            if not serve and now > deadline:
                 self.end(StopKind.PEER_LOST, "no controller within transport.ready_timeout_s = "
                          f"{self.cfg.transport.ready_timeout_s:g} s")
                 return False
@@ -283,6 +328,7 @@ class PlantDaemon(Node):
         next_send = next_hb = 0.0
         while self.stop_requested is None:
             now = time.monotonic()
+            self.alive()
             if now >= next_send:
                 sent[self.seq] = self._send_state(0, fx, fy)
                 next_send = now + PRIME_RESEND_S
@@ -320,6 +366,7 @@ class PlantDaemon(Node):
         self.mailbox.clear()
         log.warning("trip at t=%.4f s: %s", self.data.t, reason)
         self._send_heartbeat(STATUS_FAULT)  # tells the controller why, before the faulted states arrive
+        self.notifier.status(f"plant safe hold: session {self.session}, {reason}")
 
     def _choose_torque(self, k: int):
         """(tau, flags, kn of the applied command, its state_seq or -1, its flags)."""
@@ -370,9 +417,7 @@ class PlantDaemon(Node):
             vals["rtt_us"] = rtt
             if j < self.n_rows:
                 self.rows[j, RTT_COL] = rtt
-        miss = self.mon.cycle(missed=not got and self.fault is None, **vals)
-        self.watchdog.feed(not miss)
-        return miss
+        return self.mon.cycle(missed=not got and self.fault is None, **vals)
 
     def _loop(self) -> None:
         timer = FixedRateTimer(self.Ts, spin_us=spin_us_for(self.Ts))
@@ -390,6 +435,9 @@ class PlantDaemon(Node):
         for k in range(self.n_cycles):
             self.k = k
             tick = timer.wait()
+            # systemd's watchdog: fed by every cycle the loop runs, whatever the controller does (a missing
+            # controller is the command watchdog's business, a stuck plant loop is systemd's)
+            self.watchdog.feed()
             wake_ns = tick.deadline_ns + tick.lateness_ns
             if tick.skipped:
                 self.counts["overrun_ticks"] += tick.skipped
@@ -530,7 +578,7 @@ class PlantDaemon(Node):
             line = (f"t = {d.t:.1f} / {tl.total_s:.1f} s ({100.0 * k / self.n_cycles:.0f} %), pass "
                     f"{d.pass_index + 1}/{tl.passes}, {self.mon.misses} misses")
             log.info("%s", line)
-            self.notifier.status(f"plant running: {line}")
+            self.notifier.status(f"plant running: session {self.session}, {line}")
 
     def _await_answer(self, k: int, deadline_ns: int) -> None:
         """Receive until the answer to state k (or the controller's final command) is in, or the deadline."""
@@ -549,6 +597,7 @@ class PlantDaemon(Node):
         fx, fy = measure_force(self.model, self.data)
         for i in range(DONE_CYCLES):
             timer.wait()
+            self.alive()
             self.k = self.n_cycles + i  # the DONE state of this cycle may be answered (with CMD_FINAL)
             self._drain()
             if self.final_received is not None or self.stop_requested is not None:
@@ -583,11 +632,13 @@ class PlantDaemon(Node):
             self._log_static_telemetry()
         # READY once listening: under systemd the controller unit (After=grind-plant) starts only then,
         # so waiting for the controller first would deadlock the two units
-        self.notifier.ready(f"plant listening: {self.cfg.scenario.name}, waiting for the controller")
+        self.notifier.ready(self._waiting_text())
 
     def paired(self) -> None:
-        self.notifier.status(f"plant running: {self.cfg.scenario.name}")
-        if self.tel is not None:
+        self.session += 1
+        self.session_paired = True
+        self.notifier.status(f"plant pairing: session {self.session}, {self.cfg.scenario.name}")
+        if self.tel is not None and self.session == 1:
             # the sender shares the GIL: hand it back within ~0.2 ms, not CPython's 5 ms
             sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
             # the sender's start (import, SDK warm-up) holds the GIL for a while: not in the loop
@@ -595,11 +646,30 @@ class PlantDaemon(Node):
 
     def loop(self) -> None:
         if self._prime():
+            self.notifier.status(f"plant running: session {self.session}, {self.cfg.scenario.name}")
             self._loop()
 
     def finished(self) -> None:
         if self.stop_requested is not None:
             self.interrupted()
+
+    def rearm(self) -> bool:
+        """plant.serve, after a session (run to its end, tripped, or its controller gone; the safe hold is
+        over): the final heartbeat to a controller that may still listen, the session's outputs, then a
+        fresh emulator that waits for the next controller. Without plant.serve, or once stopped: False."""
+        if not self.cfg.plant.serve or self.stop_requested is not None:
+            return False
+        if self.session_paired:
+            self.send_final_heartbeat()
+            self.alive()
+            self.write_outputs()
+            log.info("session %d: %s", self.session, self.summary_line())
+            self.last_session_status = self.status
+        self._new_session()
+        self.alive()
+        self.notifier.status(self._waiting_text())
+        log.info("re-armed: waiting for the next controller (session %d)", self.session + 1)
+        return True
 
     def send_final_heartbeat(self) -> None:
         self._send_heartbeat(STATUS_FAULT if self.exit_code not in (EXIT_OK, EXIT_INTERRUPTED)
@@ -636,6 +706,7 @@ class PlantDaemon(Node):
         timing["overrun_ticks"] = self.counts["overrun_ticks"]
         m.update(
             **self.run_figures(self.n_rows * self.Ts),
+            session=self.session,
             fn_true_max_N=float(np.nanmax(fn)) if len(fn) else None,
             fn_peak_true_max_N=float(np.nanmax(rec["Fn_peak"])) if len(fn) else None,
             hard_force_limit_N=self.hard_limit,
@@ -650,16 +721,20 @@ class PlantDaemon(Node):
         return m
 
     def write_outputs(self) -> None:
+        if self.cfg.plant.serve and not self.session_paired:
+            return  # a service stopped while waiting: no session to write (the last one is on disk)
         self.out.mkdir(parents=True, exist_ok=True)
         if self.fault is not None or self.exit_code not in (EXIT_OK, EXIT_INTERRUPTED):
             if self.recorder.appended:
                 path = self.recorder.dump(self.out / "flight_recorder_plant.csv", self.fault or self.status)
                 log.warning("flight recorder: %s", path)
         m = self.metrics()
+        self.alive()  # progress: the outputs of a long session take a while to write
         write_json_atomic(self.out / "plant_metrics.json", m)
         rows = self.rows[: self.n_rows]
         np.savetxt(self.out / "plant_timeseries.csv", rows, delimiter=",", header=",".join(TIMESERIES_COLUMNS),
                    comments="", fmt="%.9g")
+        self.alive()
         wp = self.data.workpiece
         profiles = self.profiles or [(wp.profile("before"), wp.profile("after"))]
         cols = [wp.s_mm, wp.initial] + [a for _, a in profiles]
