@@ -117,6 +117,9 @@ def summarize(rounds: list[dict], cycles: int) -> dict:
     s["wire_p50_us"], s["wire_p99_us"] = med([x["p50_us"] for x in wi]), med([x["p99_us"] for x in wi])
     s["wire_over_floor_p50"] = round(s["wire_p50_us"] / s["floor_p50_us"], 2)
     s["wire_over_floor_p99"] = round(s["wire_p99_us"] / s["floor_p99_us"], 2)
+    # raw round trips longer than 0.9 period: a pair whose answers took that long would miss those cycles
+    s["floor_over_0p9_period_per_million"] = round(
+        sum(x["over_0p9_period"] for x in fl) * 1e6 / max(1, sum(x["n"] for x in fl)), 0)
     lp = [r["loop"] for r in rounds]
     late_frac = sum(x["late_half_period"] for x in lp) / max(1, sum(x["ticks"] for x in lp))
     s["loop_late_half_period_per_million"] = round(late_frac * 1e6, 1)
@@ -144,6 +147,9 @@ def summarize(rounds: list[dict], cycles: int) -> dict:
         bound = s["floor_p50_us"] + (off["plant_compute_p50_us"] or 0) + (off["controller_compute_p50_us"] or 0) + 50
         s["pair_rtt_p50_bound_us"] = round(bound, 1)
         s["miss_bound_per_million"] = round(2 * s["loop_late_half_period_per_million"] + 10, 1)
+        # the same bound with the transport's own tail in it (not the target; the honest floor)
+        s["miss_floor_bound_per_million"] = round(
+            2 * (s["loop_late_half_period_per_million"] + s["floor_over_0p9_period_per_million"]) + 10, 1)
     on = s.get("pair_save")
     if off and on:
         s["telemetry_misses_ratio"] = round((on["unapplied"] + 1) / (off["unapplied"] + 1), 2)
@@ -164,6 +170,8 @@ def targets(s: dict) -> dict:
         t["pair rtt p50 <= floor p50 + computes + 50 us"] = (off["rtt_p50_us"] or 1e9) <= s["pair_rtt_p50_bound_us"]
         t["pair (tel off) unapplied <= 2 x loop late + 10 ppm"] = \
             off["unapplied_per_million"] <= s["miss_bound_per_million"]
+        t["(floor-aware) pair (tel off) unapplied <= 2 x (loop late + floor > 0.9 T) + 10 ppm"] = \
+            off["unapplied_per_million"] <= s["miss_floor_bound_per_million"]
     if on:
         t["pair (tel on) unapplied <= 2 x loop late + 10 ppm"] = \
             on["unapplied_per_million"] <= s["miss_bound_per_million"]

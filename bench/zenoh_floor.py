@@ -133,8 +133,10 @@ def ping(endpoint: str, style: str, n: int, period_s: float, cpus: tuple[int | N
             t_next += period_s
         lat.sort()
         q = lambda p: round(lat[min(len(lat) - 1, int(p * len(lat)))], 1)  # noqa: E731
+        over = 0.9 * period_s * 1e6  # an answer later than this misses a cycle whose state left at the tick
         return {"style": style, "n": n, "p50_us": q(0.5), "p99_us": q(0.99), "p999_us": q(0.999),
-                "max_us": round(lat[-1], 1), "stale_replies": stale}
+                "max_us": round(lat[-1], 1), "stale_replies": stale,
+                "over_0p9_period": sum(1 for x in lat if x > over)}
     finally:
         child.kill()
         child.wait()
