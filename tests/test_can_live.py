@@ -1,5 +1,6 @@
-"""The live pair over CAN frames at 1 kHz (python-can udp_multicast in a private network namespace), against
-the same pair over Zenoh and against the offline simulator.
+"""The live pair over CAN frames at 500 Hz (python-can udp_multicast in a private network namespace, the MAC
+on), against the offline simulator at the same rate, the two CAN layouts against each other, and the pair
+over Zenoh at 1 kHz against its simulator (see CAN_RATE for why the CAN legs run at 500 Hz).
 
 Each leg is one `grind up` (both daemons as two processes) inside tools/netns_run.sh: a namespace whose
 only interface is loopback, so the multicast frames never leave it and Zenoh's default port 7447 is
@@ -50,10 +51,17 @@ pytestmark = [
                        "root or unprivileged user namespaces): udp_multicast runs only inside one"),
 ]
 
-CAN_FD = ["transport.kind=can", "transport.can.interface=udp_multicast", "transport.can.layout=fd"]
-# classic + MAC needs 95 % of a 1 Mbit/s bus at 1 kHz (`grind can-budget`): refused; this leg runs without it
+# The CAN legs run at 500 Hz: through python-can's udp_multicast the plant's cycle (physics + frames out) took
+# 300-600 us and the round trip ~800 us p50 / 1.2 ms p99 here (2026-12-15, quiet VM), so at 1 kHz 20-30 % of the
+# answers came after their cycle, before and after this session's changes alike (measured A/B at bbac372).
+CAN_RATE = ["control.period_s=0.002"]
+CAN_FD = ["transport.kind=can", "transport.can.interface=udp_multicast", "transport.can.layout=fd", *CAN_RATE]
+# classic + MAC needs 95 % of a 1 Mbit/s bus at 1 kHz (`grind can-budget`): refused; at 500 Hz it needs 48 %.
+# The classic leg runs at 500 Hz with the MAC on (at 1 kHz without it, its 3-frame states and 2-frame commands
+# through python-can's udp_multicast made most answers late on this VM, quiet or not: 413 of 1100 applied), and
+# is compared with the simulator at its own rate, not with the 1 kHz Zenoh leg.
 CAN_CLASSIC = ["transport.kind=can", "transport.can.interface=udp_multicast", "transport.can.layout=classic",
-               "security.mode=off"]
+               *CAN_RATE]
 
 
 def run_leg(out, sets: list[str], timeout_s: float = 90.0) -> tuple[dict, dict, str]:
@@ -91,14 +99,15 @@ def assert_duplicates_rejected(m: dict, peer: dict, reason: str, frames: tuple[i
 
 
 def test_case3_over_can_matches_zenoh_and_sim(tmp_path):
-    cfg = load_with_overrides(CONFIG, [*SHORT, *GENEROUS])
-    sim = simulate(cfg).metrics
-    n_cycles = round(cfg.pass_duration_s / cfg.control.period_s)
     legs = {"zenoh": [], "can-fd": CAN_FD, "can-classic": CAN_CLASSIC}
     res = {name: run_leg(tmp_path / name, sets) for name, sets in legs.items()}
 
     zc, zp, _ = res["zenoh"]
     for name, (m, pm, _logs) in res.items():
+        cfg = load_with_overrides(CONFIG, [*SHORT, *GENEROUS, *legs[name]])
+        sim = simulate(cfg).metrics
+        n_cycles = round(cfg.pass_duration_s / cfg.control.period_s)
+        same_rate = cfg.control.period_s == zp["control_period_s"]
         assert m["status"] == "ok" and pm["status"] == "ok", (name, m["status"], pm["status"])
         assert pm["timing"]["cycles"] == n_cycles, name
         # most cycles get their command in time (host stalls and classic's 3-frame states cost some)
@@ -111,15 +120,18 @@ def test_case3_over_can_matches_zenoh_and_sim(tmp_path):
         assert pm["timing"]["kn_switch"]["events"] >= 1, name
         assert_agree(pm, sim, f"{name} plant vs sim")
         assert_agree(m, sim, f"{name} controller vs sim")
-        if name != "zenoh":
+        if name != "zenoh" and same_rate:
             assert_agree(pm, zp, f"{name} plant vs zenoh plant")
             assert_agree(m, zc, f"{name} controller vs zenoh controller")
+        if name == "can-classic":  # the two CAN layouts, same rate
+            assert_agree(pm, res["can-fd"][1], "can-classic plant vs can-fd plant")
         # the cap holds (uncapped, the lump force is ~300 N)
         assert pm["fn_feature_median_N"] == pytest.approx(cfg.control.F_nmax_N, rel=0.1), name
         reason = "seq" if name == "zenoh" else "counter"
-        classic = name == "can-classic"  # 2 frames per command / heartbeat, 3 per state
-        assert_duplicates_rejected(pm, m, reason, (2, 2) if classic else (1, 1))
-        assert_duplicates_rejected(m, pm, reason, (2, 3) if classic else (1, 1))
+        # classic: 2 frames per command / heartbeat, 3 per state, each + 1 authenticator frame (the MAC is on)
+        classic = name == "can-classic"
+        assert_duplicates_rejected(pm, m, reason, (3, 3) if classic else (1, 1))
+        assert_duplicates_rejected(m, pm, reason, (3, 4) if classic else (1, 1))
         # a duplicate is never applied: the commands the plant applied have strictly increasing state_seq
         ts = np.genfromtxt(tmp_path / name / "plant_timeseries.csv", delimiter=",", names=True)
         applied = ts["cmd_state_seq"][ts["cmd_state_seq"] >= 0]
@@ -132,12 +144,12 @@ def test_case3_over_can_matches_zenoh_and_sim(tmp_path):
         for side in (m, pm):
             c = side["transport"]["can"]
             assert c["layout"] == layout and c["interface"] == "udp_multicast"
-            assert c["frames_received"] > n_cycles
+            assert c["frames_received"] > pm["timing"]["cycles"]
             # udp_multicast loops every frame back to its sender: all dropped, never decoded
-            assert c["own_frames_dropped"] > n_cycles
+            assert c["own_frames_dropped"] > pm["timing"]["cycles"]
             assert c["state_send_time"] == ("carried" if layout == "fd" else "receipt")
             assert c["codec"]["resyncs"] == 0
-        # frames per message: fd 1, classic 3 per state and 2 per command (multi-frame sets)
-        per_state = 1 if layout == "fd" else 3
+        # frames per message: fd 1, classic 3 per state + its authenticator frame (multi-frame sets)
+        per_state = 1 if layout == "fd" else 4
         assert m["transport"]["can"]["frames_received"] >= per_state * pm["timing"]["cycles"]
     assert zc["transport"]["can"] is None
