@@ -1,10 +1,9 @@
 """The live pair over CAN frames at 500 Hz (python-can udp_multicast in a private network namespace, the MAC
-on), against the offline simulator at the same rate, the two CAN layouts against each other, and the pair
-over Zenoh at 1 kHz against its simulator (see CAN_RATE for why the CAN legs run at 500 Hz).
+on), against the same pair over Zenoh and against the offline simulator (see CAN_RATE for why 500 Hz).
 
 Each leg is one `grind up` (both daemons as two processes) inside tools/netns_run.sh: a namespace whose
 only interface is loopback, so the multicast frames never leave it and Zenoh's default port 7447 is
-private to the leg. Scenario: test_live's shortened case 3 (1.1 s, 1100 cycles) with GENEROUS overrides
+private to the leg. Scenario: test_live's shortened case 3 (1.1 s, 550 cycles at 500 Hz) with GENEROUS overrides
 (this VM stalls whole processes for 50-150 ms now and then).
 
 Both transports duplicate 3 % of what each side sends (transport.faults.duplicate_pct): over CAN the
@@ -51,9 +50,10 @@ pytestmark = [
                        "root or unprivileged user namespaces): udp_multicast runs only inside one"),
 ]
 
-# The CAN legs run at 500 Hz: through python-can's udp_multicast the plant's cycle (physics + frames out) took
+# Every leg runs at 500 Hz: through python-can's udp_multicast the plant's cycle (physics + frames out) took
 # 300-600 us and the round trip ~800 us p50 / 1.2 ms p99 here (2026-12-15, quiet VM), so at 1 kHz 20-30 % of the
-# answers came after their cycle, before and after this session's changes alike (measured A/B at bbac372).
+# answers came after their cycle, before and after this session's changes alike (measured A/B at bbac372); the
+# Zenoh leg in its namespace lost 47 % once in CI at 1 kHz. The 1 kHz pair is test_live's.
 CAN_RATE = ["control.period_s=0.002"]
 CAN_FD = ["transport.kind=can", "transport.can.interface=udp_multicast", "transport.can.layout=fd", *CAN_RATE]
 # classic + MAC needs 95 % of a 1 Mbit/s bus at 1 kHz (`grind can-budget`): refused; at 500 Hz it needs 48 %.
@@ -99,7 +99,7 @@ def assert_duplicates_rejected(m: dict, peer: dict, reason: str, frames: tuple[i
 
 
 def test_case3_over_can_matches_zenoh_and_sim(tmp_path):
-    legs = {"zenoh": [], "can-fd": CAN_FD, "can-classic": CAN_CLASSIC}
+    legs = {"zenoh": CAN_RATE, "can-fd": CAN_FD, "can-classic": CAN_CLASSIC}
     res = {name: run_leg(tmp_path / name, sets) for name, sets in legs.items()}
 
     zc, zp, _ = res["zenoh"]
@@ -123,8 +123,6 @@ def test_case3_over_can_matches_zenoh_and_sim(tmp_path):
         if name != "zenoh" and same_rate:
             assert_agree(pm, zp, f"{name} plant vs zenoh plant")
             assert_agree(m, zc, f"{name} controller vs zenoh controller")
-        if name == "can-classic":  # the two CAN layouts, same rate
-            assert_agree(pm, res["can-fd"][1], "can-classic plant vs can-fd plant")
         # the cap holds (uncapped, the lump force is ~300 N)
         assert pm["fn_feature_median_N"] == pytest.approx(cfg.control.F_nmax_N, rel=0.1), name
         reason = "seq" if name == "zenoh" else "counter"

@@ -157,7 +157,11 @@ def test_connect_streams_into_an_open_viewer_which_shows_the_project_layout(tmp_
         _assert_layout(layout, shot, took_s, running, outside)
         assert proc.returncode == 130, rest[-3000:]
         m = json.loads((tmp_path / "run" / "metrics.json").read_text())
-        assert m["telemetry"]["sink"] == "connect" and m["telemetry"]["rows_sent"] > 100, m["telemetry"]
+        # the run is stopped as soon as the layout shows (seconds on a quiet machine): the rows it sent are
+        # its cycles at the decimated rate (controller: 1 in 50), not a fixed number
+        assert m["telemetry"]["sink"] == "connect", m["telemetry"]
+        assert m["telemetry"]["rows_sent"] >= max(10, 0.5 * m["timing"]["cycles"] / 50), (m["telemetry"],
+                                                                                         m["timing"]["cycles"])
     finally:
         if proc is not None and proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -218,7 +222,11 @@ def test_grind_up_viewer_shows_the_project_layout_during_the_run(tmp_path: Path)
             with socket.socket() as s:
                 assert s.connect_ex(("127.0.0.1", port)) != 0, f"port {port} still open after the run"
         m = json.loads((out / "metrics.json").read_text())
-        assert m["telemetry"]["sink"] == "connect" and m["telemetry"]["rows_sent"] > 100, m["telemetry"]
+        # the run is stopped as soon as the layout shows (seconds on a quiet machine): the rows it sent are
+        # its cycles at the decimated rate (controller: 1 in 50), not a fixed number
+        assert m["telemetry"]["sink"] == "connect", m["telemetry"]
+        assert m["telemetry"]["rows_sent"] >= max(10, 0.5 * m["timing"]["cycles"] / 50), (m["telemetry"],
+                                                                                         m["timing"]["cycles"])
     finally:
         if proc.poll() is None:
             # SIGTERM: the launcher stops its children and the viewer (each in its own session, which a
