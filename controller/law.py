@@ -116,6 +116,14 @@ class _PathLaw:
     def retracting(self) -> bool:
         return self._retract is not None
 
+    def _tool(self, s: RobotState):
+        """The tool point from the nominal model: (x, y, J, xdot, ydot)."""
+        p = self.arm
+        x, y = forward_kinematics(p, s.q1, s.q2)
+        jac = jacobian(p, s.q1, s.q2)
+        j11, j12, j21, j22 = jac
+        return x, y, jac, j11 * s.qd1 + j12 * s.qd2, j21 * s.qd1 + j22 * s.qd2
+
     def _desired(self, t: float):
         xd, yd, vxd, vyd = self.timeline.desired(t)
         axd = ayd = 0.0
@@ -163,11 +171,8 @@ class HybridForceLaw(_PathLaw):
     def __call__(self, s: RobotState, dt: float) -> ControlOutput:
         p = self.arm
         q1, q2, qd1, qd2 = s.q1, s.q2, s.qd1, s.qd2
-        x, y = forward_kinematics(p, q1, q2)
-        jac = jacobian(p, q1, q2)
+        x, y, jac, vx, vy = self._tool(s)
         j11, j12, j21, j22 = jac
-        vx = j11 * qd1 + j12 * qd2
-        vy = j21 * qd1 + j22 * qd2
         ref = self._desired(s.t)
         xd, yd = ref[0], ref[1]
 
@@ -217,11 +222,8 @@ class _ShiftedReferenceLaw(_PathLaw):
     def __call__(self, s: RobotState, dt: float) -> ControlOutput:
         p = self.arm
         q1, q2, qd1, qd2 = s.q1, s.q2, s.qd1, s.qd2
-        x, y = forward_kinematics(p, q1, q2)
-        jac = jacobian(p, q1, q2)
+        x, y, jac, vx, vy = self._tool(s)
         j11, j12, j21, j22 = jac
-        vx = j11 * qd1 + j12 * qd2
-        vy = j21 * qd1 + j22 * qd2
         xd, yd, vxd, vyd, axd, ayd = self._desired(s.t)
         nx, ny = self.frame.nx, self.frame.ny
         Fn = s.Fx * nx + s.Fy * ny
