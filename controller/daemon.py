@@ -7,7 +7,7 @@ Clock `controller`: a FixedRateTimer (absolute deadlines, sleep then spin) wakes
 the newest state, records its age and the wake-up lateness, and computes on it if it is new.
 
 Either way the law never runs on a state older than safety.max_state_age_s (send_time_ns against
-time.monotonic_ns(): both processes on one host); such a state is a miss. Per cycle the deadline
+self.now_ns(): both processes on one host); such a state is a miss. Per cycle the deadline
 monitor (hil_core.timing) records state_age_us, compute_us (receipt or wake-up -> command sent),
 state_to_command_us (state sent -> command sent), period_us and, controller clock, lateness_us.
 
@@ -101,8 +101,9 @@ class ControllerDaemon(Node):
     ROLE = "controller"
     log = log
 
-    def __init__(self, cfg: Config, out_dir: Path, telemetry=None, notifier: SdNotifier | None = None):
-        super().__init__(cfg, out_dir, telemetry, notifier)
+    def __init__(self, cfg: Config, out_dir: Path, telemetry=None, notifier: SdNotifier | None = None,
+                 clock_ns=time.monotonic_ns):
+        super().__init__(cfg, out_dir, telemetry, notifier, clock_ns)
         self.law = make_law(cfg)
         self.arm = cfg.nominal_arm().params()
         self.timeline = Timeline.from_config(cfg)
@@ -256,7 +257,7 @@ class ControllerDaemon(Node):
         return f": {'; '.join(why)}" if why else ""
 
     def _send(self, st: JointState, tau, kn: float, flags: int, age_us: float = math.nan) -> int:
-        now = time.monotonic_ns()
+        now = self.now_ns()
         cmd = TorqueCommand(self.cfg.transport.controller_sender_id, self.cmd_seq, st.seq, st.send_time_ns, now,
                             tau, kn, flags)
         self.cmd_seq += 1
@@ -310,7 +311,7 @@ class ControllerDaemon(Node):
     # ---- start-up -----------------------------------------------------------------------------------
     def open(self) -> bool:
         """Open the transport, retrying until ready_timeout_s (the plant may not listen yet)."""
-        deadline = time.monotonic() + self.cfg.transport.ready_timeout_s
+        deadline = self.now_s() + self.cfg.transport.ready_timeout_s
         last_err = None
         self.notifier.status(f"controller connecting to the plant: {self.cfg.scenario.name}")
         while self.stop_requested is None:
@@ -322,7 +323,7 @@ class ControllerDaemon(Node):
                 raise
             except Exception as e:  # zenoh: the plant's endpoint is not listening yet
                 last_err = e
-            if time.monotonic() > deadline:
+            if self.now_s() > deadline:
                 break
             time.sleep(0.2)
         if self.stop_requested is not None:
@@ -334,17 +335,17 @@ class ControllerDaemon(Node):
 
     def handshake(self) -> bool:
         """Our command publisher matched, then heartbeats until the plant's heartbeat arrives."""
-        deadline = time.monotonic() + self.cfg.transport.ready_timeout_s
+        deadline = self.now_s() + self.cfg.transport.ready_timeout_s
         self.notifier.status(f"controller handshake with the plant: {self.cfg.scenario.name}")
         while self.stop_requested is None and not self.transport.wait_for_peer(0.05):
             self.alive()
-            if time.monotonic() > deadline:
+            if self.now_s() > deadline:
                 self.end(StopKind.PEER_LOST, "the plant's command subscriber did not appear within "
                          f"transport.ready_timeout_s = {self.cfg.transport.ready_timeout_s:g} s")
                 return False
         next_hb = 0.0
         while self.stop_requested is None:
-            now = time.monotonic()
+            now = self.now_s()
             self.alive()
             if now >= next_hb:
                 self._send_heartbeat(STATUS_OK)
@@ -358,11 +359,11 @@ class ControllerDaemon(Node):
                 msg = None
             if type(msg) is Heartbeat:
                 self._on_heartbeat(msg)
-                self.last_state_rx_ns = time.monotonic_ns()  # the peer-lost clock starts now
+                self.last_state_rx_ns = self.now_ns()  # the peer-lost clock starts now
                 return True
             if type(msg) is JointState:  # its heartbeat was lost but it is publishing: good enough
                 self.pending_state = msg
-                self.last_state_rx_ns = time.monotonic_ns()
+                self.last_state_rx_ns = self.now_ns()
                 return True
             if now > deadline:
                 self.end(StopKind.PEER_LOST, "no plant heartbeat within transport.ready_timeout_s = "
@@ -391,7 +392,7 @@ class ControllerDaemon(Node):
     def _loop_plant_clock(self) -> None:
         recv = self.transport.recv
         first_wait_ns = int(self.cfg.transport.ready_timeout_s * 1e9)
-        next_hb = time.monotonic() + HEARTBEAT_PERIOD_S
+        next_hb = self.now_s() + HEARTBEAT_PERIOD_S
         prev_rx = None
         pending = getattr(self, "pending_state", None)
         grace_s = 2.0 * self.Ts + 0.001
@@ -405,14 +406,14 @@ class ControllerDaemon(Node):
                 msg, pending = pending, None
             else:
                 limit = self.peer_lost_ns if self.last_state_seq is not None else first_wait_ns
-                remaining = self.last_state_rx_ns + limit - time.monotonic_ns()
+                remaining = self.last_state_rx_ns + limit - self.now_ns()
                 # always listen a little before judging: after a stall of this process (or of the whole
                 # VM) the queue or the next cycle's state shows whether the plant is still there
                 msg = recv(min(max(remaining * 1e-9, grace_s), HEARTBEAT_PERIOD_S))
                 if msg is None and remaining <= 0:
                     self._peer_lost()
                     return
-            now = time.monotonic()
+            now = self.now_s()
             if now >= next_hb:
                 next_hb = now + HEARTBEAT_PERIOD_S
                 self._send_heartbeat(STATUS_FAULT if self.safe_stop else STATUS_RUNNING)
@@ -428,7 +429,7 @@ class ControllerDaemon(Node):
             if type(msg) is not JointState:
                 continue
             st, skipped = self._drain_newest(msg)
-            rx_ns = time.monotonic_ns()
+            rx_ns = self.now_ns()
             self.last_state_rx_ns = rx_ns
             # states never answered (lost on the way, or passed over because we were late) are misses
             gap = skipped if self.last_state_seq is None else st.seq - self.last_state_seq - 1
@@ -444,7 +445,7 @@ class ControllerDaemon(Node):
     def _loop_controller_clock(self) -> None:
         timer = FixedRateTimer(self.Ts, spin_us=spin_us_for(self.Ts))
         first_wait_ns = int(self.cfg.transport.ready_timeout_s * 1e9)
-        next_hb = time.monotonic() + HEARTBEAT_PERIOD_S
+        next_hb = self.now_s() + HEARTBEAT_PERIOD_S
         pending = getattr(self, "pending_state", None)
         last_wake = None
         empty_overdue = 0
@@ -459,7 +460,7 @@ class ControllerDaemon(Node):
             last_wake = wake_ns
             st, skipped = self._drain_newest(pending)
             pending = None
-            now = time.monotonic()
+            now = self.now_s()
             if now >= next_hb:
                 next_hb = now + HEARTBEAT_PERIOD_S
                 self._send_heartbeat(STATUS_FAULT if self.safe_stop else STATUS_RUNNING)
@@ -471,7 +472,7 @@ class ControllerDaemon(Node):
             if st is None:
                 started = self.last_state_seq is not None
                 limit = self.peer_lost_ns if started else first_wait_ns
-                overdue = time.monotonic_ns() - self.last_state_rx_ns > limit
+                overdue = self.now_ns() - self.last_state_rx_ns > limit
                 # two empty ticks past the limit: one late tick after a stall of our own is not a verdict
                 empty_overdue = empty_overdue + 1 if overdue else 0
                 if empty_overdue >= 2:
@@ -487,7 +488,7 @@ class ControllerDaemon(Node):
                 continue
             empty_overdue = 0
             self.counts["skipped_states"] += skipped
-            self.last_state_rx_ns = time.monotonic_ns()
+            self.last_state_rx_ns = self.now_ns()
             self.last_state_seq = st.seq
             if self._process(st, wake_ns, lateness_us, period_us):
                 return
@@ -500,16 +501,16 @@ class ControllerDaemon(Node):
                 phased = True
                 pending = self._next_state(3.0 * self.Ts)
                 if pending is not None:
-                    rx = time.monotonic_ns()
+                    rx = self.now_ns()
                     d = rx - pending.send_time_ns
                     margin = (timer.period_ns - 2 * d - 50_000) // 2
                     timer.start(rx + min(max(margin, timer.period_ns // 10), timer.period_ns // 2))
 
     def _next_state(self, timeout_s: float) -> JointState | None:
         """Block until the next JointState (heartbeats handled on the way), or None after timeout_s."""
-        deadline = time.monotonic() + timeout_s
+        deadline = self.now_s() + timeout_s
         while True:
-            remaining = deadline - time.monotonic()
+            remaining = deadline - self.now_s()
             if remaining <= 0.0:
                 return None
             msg = self.transport.recv(remaining)
@@ -519,7 +520,7 @@ class ControllerDaemon(Node):
                 self._on_heartbeat(msg)
 
     def _peer_lost(self) -> None:
-        waited = (time.monotonic_ns() - self.last_state_rx_ns) * 1e-6
+        waited = (self.now_ns() - self.last_state_rx_ns) * 1e-6
         if self.last_state_seq is None:
             self.end(StopKind.PEER_LOST, f"no state from the plant within {waited:.0f} ms of the handshake"
                      f"{self._why_no_state()}")
@@ -529,15 +530,15 @@ class ControllerDaemon(Node):
 
     def _await_plant_reason(self, timeout_s: float = 0.1) -> None:
         """The plant announces its trip on a heartbeat, which a faulted state can overtake (lower priority)."""
-        deadline = time.monotonic() + timeout_s
-        while self.plant_status_text in ("", "ok") and time.monotonic() < deadline:
+        deadline = self.now_s() + timeout_s
+        while self.plant_status_text in ("", "ok") and self.now_s() < deadline:
             msg = self.transport.recv(0.01)
             if type(msg) is Heartbeat:
                 self._on_heartbeat(msg)
 
     def _wait_plant_final(self) -> None:
-        deadline = time.monotonic() + FINAL_HEARTBEAT_WAIT_S
-        while self.plant_final is None and time.monotonic() < deadline:
+        deadline = self.now_s() + FINAL_HEARTBEAT_WAIT_S
+        while self.plant_final is None and self.now_s() < deadline:
             self.alive()
             msg = self.transport.recv(0.02)
             if type(msg) is Heartbeat:

@@ -29,7 +29,7 @@ import time
 from dataclasses import dataclass
 from enum import Enum, IntEnum
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from hil_core.config import Config
 from hil_core.live import MLOCK_NOTE, io_threads_fifo, process_limits, rt_config, transport_description
@@ -96,8 +96,12 @@ class Node:
     ROLE = ""  # "plant" or "controller"
     log = logging.getLogger("node")
 
-    def __init__(self, cfg: Config, out_dir: Path, telemetry=None, notifier: SdNotifier | None = None):
+    def __init__(self, cfg: Config, out_dir: Path, telemetry=None, notifier: SdNotifier | None = None,
+                 clock_ns: Callable[[], int] = time.monotonic_ns):
         self.cfg = cfg
+        # the one clock of the node's decisions (message times, ages, deadlines, heartbeats): monotonic ns;
+        # the lockstep tests inject a fake one (tests/lockstep_pair.py)
+        self.now_ns = clock_ns
         self.out = Path(out_dir)
         self.tel = telemetry
         self.notifier = notifier or SdNotifier()
@@ -137,6 +141,9 @@ class Node:
     def interrupted(self) -> None:
         self.end(StopKind.INTERRUPTED, f"({self.stop_requested})")
 
+    def now_s(self) -> float:
+        return self.now_ns() * 1e-9
+
     def alive(self) -> None:
         """The node made progress (any phase: waiting, handshake, run, safe stop, outputs): feed systemd's
         watchdog and ping it when due. A loop calling feed() per cycle ticks it at its own pace."""
@@ -147,7 +154,7 @@ class Node:
     def send_heartbeat(self, status: int, extra: dict) -> None:
         """A heartbeat with this side's deadline-monitor figures; a broken transport never stops the caller."""
         m = self.mon
-        hb = Heartbeat(self.sender_id, self.hb_seq, time.monotonic_ns(),
+        hb = Heartbeat(self.sender_id, self.hb_seq, self.now_ns(),
                        ROLE_PLANT if self.ROLE == "plant" else ROLE_CONTROLLER, status,
                        cycles=m.cycles, misses=m.misses, max_consecutive_misses=m.max_consecutive_misses,
                        success_rate=m.success_rate, extra=extra)

@@ -107,12 +107,13 @@ class PlantDaemon(Node):
     ROLE = "plant"
     log = log
 
-    def __init__(self, cfg: Config, out_dir: Path, telemetry=None, notifier: SdNotifier | None = None):
+    def __init__(self, cfg: Config, out_dir: Path, telemetry=None, notifier: SdNotifier | None = None,
+                 clock_ns=time.monotonic_ns):
         if cfg.plant.command_delay_cycles < 1:
             raise ConfigError("plant.command_delay_cycles",
                               "a live plant needs >= 1 (the command computed from state k arrives during "
                               "cycle k and can be applied at cycle k+1 at the earliest)")
-        super().__init__(cfg, out_dir, telemetry, notifier)
+        super().__init__(cfg, out_dir, telemetry, notifier, clock_ns)
         self.period_ns = int(round(self.Ts * 1e9))
         self.model = PlantModel.from_config(cfg)
         self.n_cycles = int(round(self.model.timeline.total_s / self.Ts))
@@ -257,7 +258,7 @@ class PlantDaemon(Node):
             msg = recv(0.0)
             if msg is None:
                 return
-            self._on_message(msg, time.monotonic_ns())
+            self._on_message(msg, self.now_ns())
 
     def _send_heartbeat(self, status: int, final: bool = False) -> None:
         extra = {"t_s": round(self.data.t, 6), "status": self.fault or self.status,
@@ -270,7 +271,7 @@ class PlantDaemon(Node):
 
     def _send_state(self, flags: int, fx: float, fy: float) -> int:
         d = self.data
-        now = time.monotonic_ns()
+        now = self.now_ns()
         self.transport.send(JointState(
             self.cfg.transport.plant_sender_id, self.seq, int(round(d.t * 1e9)), now, (d.q1, d.q2),
             (d.qd1, d.qd2), (fx, fy), flags, d.pass_index))
@@ -293,13 +294,13 @@ class PlantDaemon(Node):
         loop feeds the watchdog), and pairs only with a controller in its own handshake (a STATUS_OK
         heartbeat), not with the parting heartbeats of the previous session's controller."""
         serve = self.cfg.plant.serve
-        t0 = time.monotonic()
+        t0 = self.now_s()
         deadline = t0 + self.cfg.transport.ready_timeout_s
         next_status = t0 + PROGRESS_PERIOD_S
         got_peer = False
         next_hb = 0.0
         while self.stop_requested is None:
-            now = time.monotonic()
+            now = self.now_s()
             self.alive()
             if now >= next_hb:
                 self._send_heartbeat(STATUS_OK)
@@ -310,7 +311,7 @@ class PlantDaemon(Node):
             msg = self.transport.recv(0.02)
             if type(msg) is Heartbeat and (not serve or msg.status == STATUS_OK):
                 got_peer = True
-                self.last_peer_rx_ns = time.monotonic_ns()
+                self.last_peer_rx_ns = self.now_ns()
             if got_peer and self.transport.wait_for_peer(0.0):
                 return True
             if not serve and now > deadline:
@@ -321,13 +322,13 @@ class PlantDaemon(Node):
 
     def _prime(self) -> bool:
         """Publish sample 0 until the controller answers it (the loop then starts in step)."""
-        deadline = time.monotonic() + self.cfg.transport.ready_timeout_s
+        deadline = self.now_s() + self.cfg.transport.ready_timeout_s
         fx, fy = measure_force(self.model, self.data)
         self.sample0 = (fx, fy)
         sent: dict[int, int] = {}
         next_send = next_hb = 0.0
         while self.stop_requested is None:
-            now = time.monotonic()
+            now = self.now_s()
             self.alive()
             if now >= next_send:
                 sent[self.seq] = self._send_state(0, fx, fy)
@@ -342,12 +343,12 @@ class PlantDaemon(Node):
                 self.mailbox.post(0, msg, 0)
                 self.send_ns[0] = sent[msg.state_seq]
                 self.got_answer[0] = 1
-                self.rtt_us[0] = (time.monotonic_ns() - sent[msg.state_seq]) * 1e-3
+                self.rtt_us[0] = (self.now_ns() - sent[msg.state_seq]) * 1e-3
                 self.fresh_rtt_us = self.rtt_us[0]
-                self.last_peer_rx_ns = time.monotonic_ns()
+                self.last_peer_rx_ns = self.now_ns()
                 return True
             if msg is not None:
-                self.last_peer_rx_ns = time.monotonic_ns()
+                self.last_peer_rx_ns = self.now_ns()
             if now > deadline:
                 self.end(StopKind.PEER_LOST, "the controller did not answer the first state within "
                          f"transport.ready_timeout_s = {self.cfg.transport.ready_timeout_s:g} s")
@@ -426,8 +427,8 @@ class PlantDaemon(Node):
         self.k_pass = 0
         prev = None  # (lateness_us, compute_us, period_us) of the previous cycle, closed after its wait
         last_wake = None
-        self.next_hb = time.monotonic() + HEARTBEAT_PERIOD_S
-        self.next_progress = time.monotonic() + PROGRESS_PERIOD_S
+        self.next_hb = self.now_s() + HEARTBEAT_PERIOD_S
+        self.next_progress = self.now_s() + PROGRESS_PERIOD_S
         post_trip_s = self.cfg.safety.retract_time_s + POST_TRIP_EXTRA_S
         plant_clock = self.clock_mode == "plant"
         wall_loop0 = time.perf_counter()
@@ -473,7 +474,7 @@ class PlantDaemon(Node):
         if self.fault is not None:
             if self.watchdog_trip:
                 # at the end of the safe reaction: is the controller still alive (its heartbeats)?
-                self.peer_gone = time.monotonic_ns() - self.last_peer_rx_ns > 3 * HEARTBEAT_PERIOD_S * 1e9
+                self.peer_gone = self.now_ns() - self.last_peer_rx_ns > 3 * HEARTBEAT_PERIOD_S * 1e9
             self.end(StopKind.PEER_LOST if self.peer_gone else StopKind.FAULT, self.fault)
 
     def _cycle(self, k: int, wake_ns: int, lateness_us: float) -> float | None:
@@ -496,13 +497,13 @@ class PlantDaemon(Node):
             send_ns = self._send_state(flags, fx, fy)
             self.send_ns[k & 255] = send_ns
         self.kn.sample(k, data.Fn, send_ns)
-        self.kn.applied(k, bool(cmd_flags & CMD_KN_ACTIVE) or kn > 0.0, time.monotonic_ns())
+        self.kn.applied(k, bool(cmd_flags & CMD_KN_ACTIVE) or kn > 0.0, self.now_ns())
         x, y = tool_position(model, data)
         t_s, fn_s, ft_s, s_s, hs_s = data.t, data.Fn, data.Ft, data.s_mm, data.h_surface_mm
         q1, q2, qd1, qd2 = data.q1, data.q2, data.qd1, data.qd2
 
         step(model, data, tau[0], tau[1])
-        compute_us = (time.monotonic_ns() - wake_ns) * 1e-3
+        compute_us = (self.now_ns() - wake_ns) * 1e-3
 
         xd, yd, _, _ = model.timeline.desired(t_s)
         rtt = float(self.rtt_us[0]) if k == 0 else math.nan  # filled in when the cycle closes
@@ -566,7 +567,7 @@ class PlantDaemon(Node):
 
     def _periodic(self, k: int) -> None:
         """Heartbeat (and the systemd watchdog) every HEARTBEAT_PERIOD_S, a progress line on long runs."""
-        now_s = time.monotonic()
+        now_s = self.now_s()
         if now_s < self.next_hb:
             return
         self.next_hb = now_s + HEARTBEAT_PERIOD_S
@@ -585,12 +586,12 @@ class PlantDaemon(Node):
         self.waiting_cycle = k
         recv = self.transport.recv
         while not self.mailbox.has_answer(k) and self.final_received is None:
-            remaining = deadline_ns - time.monotonic_ns()
+            remaining = deadline_ns - self.now_ns()
             if remaining <= 0:
                 return
             msg = recv(remaining * 1e-9)
             if msg is not None:
-                self._on_message(msg, time.monotonic_ns())
+                self._on_message(msg, self.now_ns())
 
     def _done_phase(self, timer: FixedRateTimer) -> None:
         """Scenario over: publish FLAG_DONE states until the controller's CMD_FINAL (or DONE_CYCLES)."""

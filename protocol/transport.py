@@ -41,7 +41,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from protocol.codec import DecodeError
 from protocol.faults import FaultConfig, FaultInjector, corrupt_bytes
-from protocol.messages import ROLE_CONTROLLER, ROLE_PLANT, Heartbeat, JointState, TorqueCommand
+from protocol.messages import ROLE_CONTROLLER, ROLE_PLANT, STATUS_STOPPING, Heartbeat, JointState, TorqueCommand
 
 log = logging.getLogger(__name__)
 
@@ -110,7 +110,8 @@ class InboundFilter:
     One reset is allowed: a Heartbeat with seq 0 from the paired peer means "I restarted" and clears that
     peer's seq history (so a restarted controller with the same sender_id is not locked out). With
     `restart_holdoff_s` set (authenticated transports) the reset is honoured only when the peer sent
-    nothing valid for that long, so a replayed seq-0 heartbeat changes nothing while the peer is alive.
+    nothing valid for that long, or its last valid message was a STOPPING heartbeat (it left), so a
+    replayed seq-0 heartbeat changes nothing while the peer is alive.
     Forged traffic is stopped by the MAC in the codec (protocol.security), before this filter.
 
     Thread-safe: backends may call it from several receive threads.
@@ -213,7 +214,13 @@ class InboundFilter:
                         self._name, sender, msg.seq, last, self.config.resync_after)
         self._probe.pop(key, None)
         self._last_seq[key] = msg.seq
-        self._last_ok_s[sender] = self._clock()
+        if mtype is Heartbeat and msg.status == STATUS_STOPPING:
+            # the peer said it is leaving (authenticated, in sequence): its restart needs no holdoff. A
+            # service plant's next controller starts with seq 0 within a fraction of a second of the last
+            # one's parting heartbeat on a fast machine; refused, its whole handshake was rejected as "seq"
+            self._last_ok_s.pop(sender, None)
+        else:
+            self._last_ok_s[sender] = self._clock()
         return None
 
     def summary(self) -> str:

@@ -5,20 +5,26 @@
 # The live tests run real process pairs at 1 kHz on whatever machine this is; on a shared VM a host stall
 # of 100+ ms can still break one now and then. Failed tests are therefore run once more, alone, and the
 # suite fails only if they fail again (a broken test fails both times; every rerun is printed).
+#
+# Nothing may hang CI: every test has a timeout (pytest-timeout, pyproject.toml: 300 s unless marked), and
+# each stage runs under `timeout` as well (STAGE_LIMIT_S), so a stuck stage fails the run in minutes with
+# every thread's stack printed rather than at CI's 90-minute limit.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 export RERUN_ANALYTICS=0
-if ! .venv/bin/python -m pytest -q -m "not vcan and not systemd" "$@"; then
+STAGE_LIMIT_S=${STAGE_LIMIT_S:-1200}
+lim() { timeout --kill-after=30 "$STAGE_LIMIT_S" "$@"; }
+if ! lim .venv/bin/python -m pytest -q -m "not vcan and not systemd" "$@"; then
   echo "=== rerunning the failed tests once ==="
-  .venv/bin/python -m pytest -q -m "not vcan and not systemd" --last-failed --last-failed-no-failures none "$@" \
+  lim .venv/bin/python -m pytest -q -m "not vcan and not systemd" --last-failed --last-failed-no-failures none "$@" \
     || exit $?
 fi
 # systemd tests: one booted container for all scenarios (~2 min); skipped where the harness cannot run
 # (not root, no systemd-nspawn): it says why
 if bash tools/systemd_harness.sh --check; then
-  if ! bash tools/systemd_harness.sh pytest -q -rP -m systemd tests/test_systemd_services.py; then
+  if ! lim bash tools/systemd_harness.sh pytest -q -rP -m systemd tests/test_systemd_services.py; then
     echo "=== rerunning the failed systemd tests once (a fresh container) ==="
-    bash tools/systemd_harness.sh pytest -q -rP -m systemd tests/test_systemd_services.py --last-failed \
+    lim bash tools/systemd_harness.sh pytest -q -rP -m systemd tests/test_systemd_services.py --last-failed \
       --last-failed-no-failures none || exit $?
   fi
 else
@@ -26,9 +32,9 @@ else
 fi
 # vcan tests: natively where vcan0 exists, else inside a stock kernel under QEMU (tools/vcan_harness.sh)
 if ip link show vcan0 >/dev/null 2>&1; then
-  .venv/bin/python -m pytest -q -m vcan tests/
+  lim .venv/bin/python -m pytest -q -m vcan tests/
 else
-  bash tools/vcan_harness.sh pytest -q -m vcan tests/
+  lim bash tools/vcan_harness.sh pytest -q -m vcan tests/
 fi
 rc=$?
 [ "$rc" -eq 5 ] && { echo "no vcan tests collected"; rc=0; }

@@ -39,6 +39,7 @@ from protocol.messages import (
     ROLE_CONTROLLER,
     ROLE_PLANT,
     STATUS_RUNNING,
+    STATUS_STOPPING,
     Heartbeat,
     JointState,
     TorqueCommand,
@@ -67,8 +68,8 @@ def cmd(seq, sender=CTRL_ID, tau=(1.0, -1.0), flags=0, state_seq=None):
                          flags)  # fmt: skip
 
 
-def hb(seq, sender=CTRL_ID, role=ROLE_CONTROLLER, extra=None):
-    return Heartbeat(sender, seq, time.monotonic_ns(), role, STATUS_RUNNING, extra=extra or {})
+def hb(seq, sender=CTRL_ID, role=ROLE_CONTROLLER, extra=None, status=STATUS_RUNNING):
+    return Heartbeat(sender, seq, time.monotonic_ns(), role, status, extra=extra or {})
 
 
 def state(seq, sender=PLANT_ID):
@@ -211,6 +212,23 @@ def test_replayed_restart_heartbeat_changes_nothing_while_the_peer_is_alive():
     assert f.check(cmd(1)) == "seq"  # so the replay window stays shut
     now[0] = 5.0  # the peer really was silent (it restarted): honoured
     assert f.check(hb(0)) is None and f.check(cmd(1)) is None
+
+
+def test_a_controller_that_said_stopping_may_restart_at_once():
+    """A service plant's next controller (seq 0 again) right after the last one's parting STOPPING heartbeat:
+    honoured without the holdoff (refused, its handshake heartbeats were all rejected as "seq" and the pair
+    never formed: tests/test_plant_serve.py on a fast machine). A replay during a live run stays refused."""
+    now = [0.0]
+    f = InboundFilter("plant", InboundFilterConfig(peer_sender_id=CTRL_ID), clock=lambda: now[0],
+                      restart_holdoff_s=0.5)  # fmt: skip
+    assert all(f.check(hb(s)) is None for s in range(30))
+    now[0] = 0.05
+    assert f.check(hb(0)) == "restart"  # alive: a replay
+    assert f.check(hb(30, status=STATUS_STOPPING)) is None  # it leaves
+    now[0] = 0.1
+    assert f.check(hb(0)) is None and f.check(hb(1)) is None  # the next controller, at once
+    now[0] = 0.2
+    assert f.check(hb(0)) == "restart"  # and while that one is alive, the holdoff holds again
 
 
 def test_forged_final_and_safe_stop_never_reach_the_plant():

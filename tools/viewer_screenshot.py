@@ -81,14 +81,21 @@ class Cdp:
         import websocket  # websocket-client
 
         self._ws = websocket.create_connection(ws_url, timeout=timeout_s, suppress_origin=True)
+        self.timeout_s = timeout_s
         self._next_id = 0
         self.events: list[dict] = []
 
     def call(self, method: str, **params: object) -> dict:
+        """Send one command and wait for its reply, at most timeout_s in all: the page's events (a streaming
+        viewer sends Network events without pause) keep each recv() short, so the socket's own timeout alone
+        never fires if the reply never comes (a CI run hung here for an hour on Page.captureScreenshot)."""
         self._next_id += 1
         msg_id = self._next_id
         self._ws.send(json.dumps({"id": msg_id, "method": method, "params": params}))
+        deadline = time.monotonic() + self.timeout_s
         while True:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"DevTools {method}: no reply within {self.timeout_s:.0f} s")
             reply = json.loads(self._ws.recv())
             if reply.get("id") == msg_id:
                 if "error" in reply:
