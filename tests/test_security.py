@@ -514,7 +514,7 @@ def test_controller_says_all_states_stale(tmp_path):
     for i in range(12):
         st = JointState(PLANT_ID, i, i * 1_000_000, now - 3_100_000, (0.1, 0.2), (0.0, 0.0), (0.0, 0.0))
         d._process(st, now, None, None)
-    assert d.counts["stale_states"] == 12
+    assert d.gate.stale_states == 12
     assert "all 12 states since the last computed one stale (age 3.1 ms > 2 ms)" in d._why_no_state()
     assert d.safe_stop is not None and "consecutive misses" in d.safe_stop and "stale (age 3.1 ms" in d.safe_stop
     d._peer_lost()

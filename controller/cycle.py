@@ -1,0 +1,264 @@
+"""The controller's decisions per received message, in one class the live daemon and the lockstep tests
+share: the state gate (controller.gate), the law (controller.law), the command out, the deadline monitor,
+the records (controller.records), the safe stop (retract, then CMD_FINAL) and the hard force limit.
+
+ControllerCycle never blocks on the wire, except _await_plant_reason (a bounded number of 10 ms polls
+for the plant's reason when a faulted state came) and reads only the node's clock (self.now_ns), so
+tests/lockstep_pair.py runs it on a fake clock: after the handshake (`gate.begin(now)`), hand each
+received message to `on_message(msg)`. controller.daemon.ControllerDaemon adds the process around it:
+open, handshake, the loops of both clock modes, the lifecycle and the outputs.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from pathlib import Path
+
+from controller.gate import MAX_MISSES_PER_STATE, StateGate
+from controller.law import RobotState, make_law
+from controller.records import ControllerRecords
+from hil_core.config import Config
+from hil_core.node import ExitCode, Node, StopKind
+from hil_core.scenario import Timeline
+from hil_core.sdnotify import SdNotifier
+from hil_core.timing import DeadlineMonitor
+from protocol.messages import (
+    CMD_FINAL,
+    CMD_KN_ACTIVE,
+    CMD_SAFE_STOP,
+    FLAG_DONE,
+    FLAG_FAULT,
+    FLAG_HELD_LAST,
+    STATUS_FAULT,
+    STATUS_RUNNING,
+    STATUS_STOPPING,
+    Heartbeat,
+    JointState,
+    TorqueCommand,
+)
+
+log = logging.getLogger("controller")
+
+EXIT_OK, EXIT_INTERRUPTED = int(ExitCode.OK), int(ExitCode.INTERRUPTED)
+HEARTBEAT_PERIOD_S = 0.1
+
+
+def controller_monitor(cfg: Config) -> DeadlineMonitor:
+    """The deadline monitor with the controller's budgets (the plant's quantities taken out)."""
+    Ts, mode = cfg.control.period_s, cfg.transport.clock
+    budgets = dict(cfg.timing.budgets_us)
+    budgets.pop("kn_switch_us", None)  # measured on the plant side
+    budgets.pop("rtt_us", None)  # the plant's (state sent -> command received there)
+    if mode == "plant":
+        budgets.pop("lateness_us", None)  # no timer of our own: we wake on the state
+    # plant clock: the command must be out before the plant's next cycle starts; controller clock: the
+    # state waits for our tick (up to a period) on top of that
+    budgets.setdefault("state_to_command_us", Ts * 1e6 * (1 if mode == "plant" else 2))
+    return DeadlineMonitor(cfg.timing.model_copy(update={"budgets_us": budgets}))
+
+
+class ControllerCycle(Node):
+    """The controller's per-message decisions and state (see the module docstring)."""
+
+    ROLE = "controller"
+    log = log
+
+    def __init__(self, cfg: Config, out_dir: Path, telemetry=None, notifier: SdNotifier | None = None,
+                 clock_ns=time.monotonic_ns):
+        super().__init__(cfg, out_dir, telemetry, notifier, clock_ns)
+        self.law = make_law(cfg)
+        self.timeline = Timeline.from_config(cfg)
+        self.hard_limit = cfg.hard_force_limit_N
+        self.tau_max = min(cfg.nominal_arm().tau_max_Nm, cfg.transport.inbound.tau_max_Nm)
+        self.mon = controller_monitor(cfg)
+        self.gate = StateGate(max_age_ns=int(cfg.safety.max_state_age_s * 1e9),
+                              peer_lost_ns=int(cfg.plant.watchdog_s * 1e9),
+                              first_wait_ns=int(cfg.transport.ready_timeout_s * 1e9))
+        self.rec = ControllerRecords(cfg, int(round(self.timeline.total_s / self.Ts)), telemetry is not None)
+        self.cmd_seq = 0
+        self.pending_state: JointState | None = None  # a state that ended the handshake
+        self.prev_rx_ns: int | None = None
+        self.next_hb_s = 0.0
+        self.plant_final: dict | None = None
+        self.plant_status_text = ""
+        self.safe_stop: str | None = None  # reason of a safe stop in progress
+        self.safe_stop_t = 0.0
+        self.safe_stop_kind = StopKind.FAULT
+        self.done = False
+        self.counts = {"commands_sent": 0, "plant_held_last": 0, "fault_states": 0}
+
+    # ---- messaging --------------------------------------------------------------------------------
+    def _send_heartbeat(self, status: int, extra: dict | None = None) -> None:
+        self.send_heartbeat(status, extra or {"status": self.safe_stop or self.status})
+
+    def _heartbeat_due(self) -> None:
+        """The periodic heartbeat (and systemd's watchdog ping) from inside the loop."""
+        now = self.now_s()
+        if now >= self.next_hb_s:
+            self.next_hb_s = now + HEARTBEAT_PERIOD_S
+            self._send_heartbeat(STATUS_FAULT if self.safe_stop else STATUS_RUNNING)
+            self.watchdog.tick()
+
+    def _on_heartbeat(self, hb: Heartbeat) -> None:
+        extra = hb.extra or {}
+        if extra.get("status"):
+            self.plant_status_text = str(extra["status"])
+        if extra.get("final"):
+            self.plant_final = extra
+        elif (self.done and self.plant_final is None and hb.status == STATUS_STOPPING
+              and not self.transport.carries_heartbeat_extras):
+            # a wire without heartbeat extras (classic CAN): the plant's STOPPING after the end is its final one
+            self.plant_final = {}
+        if hb.status == STATUS_STOPPING and not self.done and self.safe_stop is None:
+            self.end(StopKind.PEER_LOST, f"the plant is stopping ({self.plant_status_text or 'no reason given'})")
+
+    def _begin_safe_stop(self, reason: str, t: float, kind: StopKind = StopKind.FAULT) -> None:
+        if self.safe_stop is not None:
+            return
+        self.safe_stop = reason
+        self.safe_stop_t = t
+        self.safe_stop_kind = kind
+        self.law.begin_retract(t, self.cfg.safety.retract_mm * 1e-3, self.cfg.safety.retract_time_s)
+        log.warning("safe stop at t=%.4f s: %s", t, reason)
+
+    # ---- one step (plant clock; the lockstep tests call it directly) ----------------------------------
+    def on_message(self, msg) -> bool:
+        """A received message: heartbeats are noted; a state is drained to the newest queued one, gated and
+        answered. True when the run is over."""
+        if type(msg) is Heartbeat:
+            self._on_heartbeat(msg)
+            return False
+        if type(msg) is not JointState:
+            return False
+        st, skipped = self._drain_newest(msg)
+        rx_ns = self.now_ns()
+        missed = self.gate.take(st.seq, skipped, rx_ns, by_seq=True)
+        if missed is None:
+            return False
+        for _ in range(min(max(missed, 0), MAX_MISSES_PER_STATE)):
+            self.mon.cycle(missed=True)  # states never answered: lost on the way, or passed over
+        period_us = (rx_ns - self.prev_rx_ns) * 1e-3 if self.prev_rx_ns is not None else None
+        self.prev_rx_ns = rx_ns
+        return self._process(st, rx_ns, None, period_us)
+
+    def _drain_newest(self, first=None):
+        """(newest JointState among first + the queue, number of states passed over)."""
+        newest = first
+        skipped = 0
+        recv = self.transport.recv
+        while True:
+            msg = recv(0.0)
+            if msg is None:
+                return newest, skipped
+            if type(msg) is JointState:
+                if newest is not None:
+                    skipped += 1
+                newest = msg
+            elif type(msg) is Heartbeat:
+                self._on_heartbeat(msg)
+
+    def _process(self, st: JointState, rx_ns: int, lateness_us: float | None, period_us: float | None) -> bool:
+        """Answer one new state (or count it a miss when stale). True when the run is over."""
+        t = st.plant_time_ns * 1e-9
+        if st.flags & FLAG_DONE:
+            self._send(st, (0.0, 0.0), 0.0, CMD_FINAL)
+            self.done = True
+            return True
+        if st.flags & FLAG_FAULT:
+            self.counts["fault_states"] += 1
+            self._send(st, (0.0, 0.0), 0.0, CMD_FINAL | CMD_SAFE_STOP)
+            self._await_plant_reason()
+            self.end(StopKind.FAULT, f"the plant tripped ({self.plant_status_text or 'FLAG_FAULT'})")
+            return True
+        if st.flags & FLAG_HELD_LAST:
+            self.counts["plant_held_last"] += 1
+        if self.stop_requested is not None and self.safe_stop is None:
+            self._begin_safe_stop(f"interrupted ({self.stop_requested})", t, StopKind.INTERRUPTED)
+        vals = {"state_age_us": (rx_ns - st.send_time_ns) * 1e-3}
+        if lateness_us is not None:
+            vals["lateness_us"] = lateness_us
+        if period_us is not None:
+            vals["period_us"] = period_us
+        if not self.gate.fresh(st.send_time_ns, rx_ns):
+            self.mon.cycle(missed=True, **vals)  # never compute on an old state: the plant holds / substitutes
+            return self._check_trip(t)
+        return self._compute(st, t, rx_ns, vals)
+
+    def _compute(self, st: JointState, t: float, rx_ns: int, vals: dict) -> bool:
+        """The law on a fresh state, the command out, the records; the safe-stop and hard-limit checks."""
+        fx, fy = st.force_N
+        out = self.law(RobotState(t, st.q[0], st.q[1], st.qdot[0], st.qdot[1], fx, fy), self.Ts)
+        flags = CMD_KN_ACTIVE if out.kn > 0.0 else 0
+        final = False
+        if self.safe_stop is not None:
+            flags |= CMD_SAFE_STOP
+            if t - self.safe_stop_t >= self.cfg.safety.retract_time_s:
+                flags |= CMD_FINAL
+                final = True
+        tm = self.tau_max
+        tau = (min(max(out.tau1, -tm), tm), min(max(out.tau2, -tm), tm))
+        if not (math.isfinite(tau[0]) and math.isfinite(tau[1])):
+            # the law never should; if it does, stop rather than send garbage (the plant would reject it)
+            self._send(st, (0.0, 0.0), 0.0, CMD_FINAL | CMD_SAFE_STOP)
+            self.end(StopKind.FAULT, f"non-finite torque from the law at t={t:.4f} s")
+            return True
+        age_us = vals["state_age_us"]
+        send_ns = self._send(st, tau, out.kn, flags, age_us)
+        vals["compute_us"] = compute_us = (send_ns - rx_ns) * 1e-3
+        vals["state_to_command_us"] = s2c_us = (send_ns - st.send_time_ns) * 1e-3
+        self.mon.cycle(**vals)
+        s_mm = self.rec.computed(st, t, out, tau, age_us, s2c_us)
+        if self.tel is not None:
+            self.rec.log_telemetry(self.tel, st, t, out, s_mm, age_us, s2c_us, compute_us, self.mon, self.law.F_nmax)
+        if final:
+            kind = self.safe_stop_kind
+            # an interrupted stop's reason already reads "interrupted (SIGTERM)"
+            self.end(kind, self.safe_stop[len(kind.prefix):] if kind is StopKind.INTERRUPTED else self.safe_stop)
+            return True
+        if out.Fn > self.hard_limit and self.safe_stop is None:
+            self._begin_safe_stop(f"hard force limit: measured Fn {out.Fn:.1f} N > {self.hard_limit:g} N "
+                                  f"at t={t:.4f} s", t)
+        return self._check_trip(t)
+
+    def _check_trip(self, t: float) -> bool:
+        if self.safe_stop is None and self.mon.trip_due(self.Ts):
+            self._begin_safe_stop(f"{self.mon.consecutive_misses} consecutive misses "
+                                  f"(> timing.consecutive_miss_limit_s = {self.cfg.timing.consecutive_miss_limit_s:g}"
+                                  f" s) at t={t:.4f} s{self._why_no_state()}", t)
+        return False
+
+    def _why_no_state(self) -> str:
+        """What the transport and the age check saw meanwhile, for a status line ("" if nothing)."""
+        why = [self.gate.stale_text()] if self.gate.stale_run else []
+        summary = self.transport.filter.summary() if self.transport is not None else ""
+        if summary:
+            why.append(f"transport {summary}")
+        return f": {'; '.join(why)}" if why else ""
+
+    def _send(self, st: JointState, tau, kn: float, flags: int, age_us: float = math.nan) -> int:
+        now = self.now_ns()
+        cmd = TorqueCommand(self.cfg.transport.controller_sender_id, self.cmd_seq, st.seq, st.send_time_ns, now,
+                            tau, kn, flags)
+        self.cmd_seq += 1
+        self.transport.send(cmd)
+        self.counts["commands_sent"] += 1
+        self.rec.sent(st, cmd.seq, tau, kn, flags, age_us, now)
+        return now
+
+    def _recv_heartbeats(self, until, timeout_s: float, poll_s: float = 0.01) -> None:
+        """Receive (heartbeats only matter here) until until(), at most timeout_s / poll_s waits of poll_s
+        (counted, not clocked: an injected clock that stands still cannot make it spin forever)."""
+        for _ in range(max(1, int(round(timeout_s / poll_s)))):
+            if until():
+                return
+            self.alive()
+            msg = self.transport.recv(poll_s)
+            if type(msg) is Heartbeat:
+                self._on_heartbeat(msg)
+
+    def _await_plant_reason(self, timeout_s: float = 0.1) -> None:
+        """The plant announces its trip on a heartbeat, which a faulted state can overtake (lower priority)."""
+        self._recv_heartbeats(lambda: self.plant_status_text not in ("", "ok"), timeout_s)
+

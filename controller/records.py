@@ -1,0 +1,145 @@
+"""What the live controller records: the time series (timeseries.csv, the same columns every run), the
+flight recorder (the last 2 s, dumped on a trip), the per-cycle telemetry row and its cost, and the
+metrics of the run (the keys `grind sim` writes, from the controller's own view).
+
+The controller has no access to the true workpiece: s_mm and the cut profile are estimated from its
+own nominal model (estimate_cut): a part sample the tool point crossed is cut down to the tool.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hil_core.config import Config
+from hil_core.flight_recorder import FlightRecorder
+from hil_core.metrics import run_metrics
+from hil_core.scenario import PartCoordinates
+from hil_core.workpiece import Workpiece
+
+TIMESERIES_COLUMNS = (
+    "t", "pass_index", "q1", "q2", "qd1", "qd2", "x", "y", "s_mm", "Fn", "Fn_peak", "Fn_measured", "kn",
+    "tau1", "tau2", "tau_p1", "tau_p2", "tau_bar1", "tau_bar2", "tau_hat1", "tau_hat2", "error_normal_m",
+    "tool_height_mm", "state_seq", "state_age_us", "state_to_command_us", "plant_flags",
+)
+RECORDER_COLUMNS = (
+    "t_s", "state_seq", "q1", "q2", "qd1", "qd2", "Fx", "Fy", "plant_flags", "state_age_us", "cmd_seq", "tau1",
+    "tau2", "kn", "cmd_flags", "state_to_command_us",
+)
+
+
+def estimate_cut(s_grid: np.ndarray, before: np.ndarray, s_mm: np.ndarray, tool_height_mm: np.ndarray) -> np.ndarray:
+    """The profile after a pass, estimated from the tool's track: every grid sample inside the scanned
+    range is cut down to the tool height there (linear interpolation between recorded cycles)."""
+    after = np.array(before, dtype=float)
+    ok = np.isfinite(s_mm) & np.isfinite(tool_height_mm)
+    s, h = s_mm[ok], tool_height_mm[ok]
+    if len(s) < 2:
+        return after
+    order = np.argsort(s, kind="stable")
+    s, h = s[order], h[order]
+    inside = (s_grid >= s[0]) & (s_grid <= s[-1])
+    after[inside] = np.minimum(after[inside], np.interp(s_grid[inside], s, h))
+    return after
+
+
+class ControllerRecords:
+    """The rows of one run (preallocated for the scenario), the flight recorder, the telemetry cost."""
+
+    def __init__(self, cfg: Config, n_cycles: int, telemetry_on: bool):
+        self.cfg = cfg
+        self.rows = np.full((n_cycles + 16, len(TIMESERIES_COLUMNS)), np.nan)
+        self.n_rows = 0
+        self.rows_dropped = 0
+        self.last_row_t_ns = -1
+        # per-cycle cost of the telemetry call (ns), reported in metrics.json["telemetry"]
+        self.tel_ns = np.zeros(len(self.rows) if telemetry_on else 0, dtype=np.int64)
+        self.n_tel = 0
+        self.recorder = FlightRecorder(RECORDER_COLUMNS, capacity_cycles=int(2.5 / cfg.control.period_s) + 10)
+        self.part = PartCoordinates.from_config(cfg)  # s_mm and tool height from the nominal model
+        self.t_first: float | None = None
+        self.t_last = 0.0
+
+    def sent(self, st, cmd_seq: int, tau, kn: float, flags: int, age_us: float, send_ns: int) -> None:
+        """A command went out (the flight recorder's row)."""
+        self.recorder.append((st.plant_time_ns * 1e-9, st.seq, st.q[0], st.q[1], st.qdot[0], st.qdot[1],
+                              st.force_N[0], st.force_N[1], st.flags, age_us, cmd_seq, tau[0], tau[1], kn, flags,
+                              (send_ns - st.send_time_ns) * 1e-3))
+
+    def computed(self, st, t: float, out, tau, age_us: float, s2c_us: float) -> float:
+        """The time-series row of a computed cycle; returns its s_mm (for the telemetry row)."""
+        x, y = out.x, out.y
+        s_mm, h_tool = self.part.s_mm(x, y, t), self.part.height_mm(x, y)
+        row = (t, st.pass_index, st.q[0], st.q[1], st.qdot[0], st.qdot[1], x, y, s_mm, out.Fn, out.Fn, out.Fn,
+               out.kn, tau[0], tau[1], out.tau_p[0], out.tau_p[1], out.tau_bar[0], out.tau_bar[1], out.tau_hat[0],
+               out.tau_hat[1], out.error_normal_m, h_tool, st.seq, age_us, s2c_us, st.flags)
+        if st.plant_time_ns == self.last_row_t_ns and self.n_rows:
+            self.rows[self.n_rows - 1] = row  # a re-sent sample (start-up): keep the newest answer
+        elif self.n_rows < len(self.rows):
+            self.rows[self.n_rows] = row
+            self.n_rows += 1
+        else:
+            self.rows_dropped += 1
+        self.last_row_t_ns = st.plant_time_ns
+        if self.t_first is None:
+            self.t_first = t
+        self.t_last = t
+        return s_mm
+
+    def log_telemetry(self, tel, st, t: float, out, s_mm: float, age_us: float, s2c_us: float, compute_us: float,
+                      mon, F_nmax: float) -> None:
+        """After the command went out, one call (one ring row) per cycle; the telemetry process makes the
+        columns. The deadline monitor's figures are this cycle's (it was recorded before)."""
+        t_tel = time.perf_counter_ns()
+        tel.log("controller", t, {
+            "force/Fn_measured": out.Fn, "force/Fx_measured": st.force_N[0], "force/Fy_measured": st.force_N[1],
+            "force/F_nmax": F_nmax, "kn": out.kn,
+            "error/normal_mm": out.error_normal_m * 1e3, "s_mm": s_mm,
+            "tool/desired_x": out.x_d, "tool/actual_x": out.x, "tool/desired_y": out.y_d, "tool/actual_y": out.y,
+            "tau_p/0": out.tau_p[0], "tau_p/1": out.tau_p[1], "tau_bar/0": out.tau_bar[0],
+            "tau_bar/1": out.tau_bar[1], "tau_hat/0": out.tau_hat[0], "tau_hat/1": out.tau_hat[1],
+            "timing/state_age_us": age_us, "timing/state_to_command_us": s2c_us,
+            "timing/compute_us": compute_us, "deadline/misses": mon.misses,
+            "deadline/consecutive_misses": mon.consecutive_misses, "deadline/success_rate": mon.success_rate,
+        })
+        if self.n_tel < len(self.tel_ns):
+            self.tel_ns[self.n_tel] = time.perf_counter_ns() - t_tel
+            self.n_tel += 1
+
+    @property
+    def span_s(self) -> float:
+        """Plant time covered by the computed cycles."""
+        Ts = self.cfg.control.period_s
+        return (self.t_last - self.t_first + Ts) if self.t_first is not None else 0.0
+
+    def profiles(self, rec: dict) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
+        wp = Workpiece(self.cfg.workpiece)
+        before = wp.initial.copy()
+        out = []
+        n_passes = int(rec["pass_index"].max()) + 1 if len(rec["pass_index"]) else 1
+        for k in range(n_passes):
+            sel = rec["pass_index"] == k
+            after = estimate_cut(wp.s_mm, before, rec["s_mm"][sel], rec["tool_height_mm"][sel])
+            out.append((before, after))
+            before = after
+        return wp.s_mm, out
+
+    def run_metrics(self) -> dict:
+        """hil_core.metrics.run_metrics of the recorded rows and the estimated profiles."""
+        rows = self.rows[: self.n_rows]
+        rec = {c: rows[:, i] for i, c in enumerate(TIMESERIES_COLUMNS)}
+        rec["pass_index"] = rec["pass_index"].astype(int)
+        s_grid, profiles = self.profiles(rec)
+        return run_metrics(self.cfg, rec, s_grid, profiles)
+
+    def write_timeseries(self, out: Path) -> None:
+        np.savetxt(out / "timeseries.csv", self.rows[: self.n_rows], delimiter=",",
+                   header=",".join(TIMESERIES_COLUMNS), comments="", fmt="%.9g")
+
+    def dump_recorder(self, out: Path, status: str) -> Path | None:
+        return self.recorder.dump(out / "flight_recorder_controller.csv", status) if self.recorder.appended else None
+
+
+__all__ = ["ControllerRecords", "RECORDER_COLUMNS", "TIMESERIES_COLUMNS", "estimate_cut"]
