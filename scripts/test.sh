@@ -2,9 +2,11 @@
 # The whole test suite: unit + live tests natively, then the systemd scenario tests under a real systemd
 # in systemd-nspawn (tools/systemd_harness.sh), then the vcan tests inside the QEMU harness.
 #
-# The live tests run real process pairs at 1 kHz on whatever machine this is; on a shared VM a host stall
-# of 100+ ms can still break one now and then. Failed tests are therefore run once more, alone, and the
-# suite fails only if they fail again (a broken test fails both times; every rerun is printed).
+# Unit and in-process tests (the lockstep pair on a fake clock included) must pass the first time. The
+# process-pair tests (marker `live`, tests/conftest.py) run real controller/plant pairs at 1 kHz on
+# whatever machine this is; on a shared VM a host stall of 100+ ms can still break one now and then, so
+# the failed ones of that stage alone are run once more, alone, and fail the suite only if they fail
+# again (a broken test fails both times; every rerun is printed).
 #
 # Nothing may hang CI: every test has a timeout (pytest-timeout, pyproject.toml: 300 s unless marked), and
 # each stage runs under `timeout` as well (STAGE_LIMIT_S), so a stuck stage fails the run in minutes with
@@ -14,10 +16,12 @@ cd "$(dirname "$0")/.."
 export RERUN_ANALYTICS=0
 STAGE_LIMIT_S=${STAGE_LIMIT_S:-1200}
 lim() { timeout --kill-after=30 "$STAGE_LIMIT_S" "$@"; }
-if ! lim .venv/bin/python -m pytest -q -m "not vcan and not systemd" "$@"; then
-  echo "=== rerunning the failed tests once ==="
-  lim .venv/bin/python -m pytest -q -m "not vcan and not systemd" --last-failed --last-failed-no-failures none "$@" \
-    || exit $?
+# pytest: exit 5 means "nothing collected" (e.g. a path given with no test of that stage): not a failure
+pt() { lim .venv/bin/python -m pytest "$@"; local rc=$?; [ "$rc" -eq 5 ] && rc=0; return "$rc"; }
+pt -q -m "not vcan and not systemd and not live" "$@" || exit $?
+if ! pt -q -m "live and not vcan and not systemd" "$@"; then
+  echo "=== rerunning the failed process-pair tests once ==="
+  pt -q -m "live and not vcan and not systemd" --last-failed --last-failed-no-failures none "$@" || exit $?
 fi
 # systemd tests: one booted container for all scenarios (~2 min); skipped where the harness cannot run
 # (not root, no systemd-nspawn): it says why

@@ -10,8 +10,9 @@ t = k T + transit, computes, answers. Deterministic: the same faults (seeded) gi
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
-from controller.law import RobotState, make_law
+from controller.daemon import ControllerDaemon
 from hil_core.config import Config
 from plant_emulator.drive import CommandMailbox, MissPolicy, Post
 from plant_emulator.plant import PlantData, PlantModel, measure_force, step
@@ -44,6 +45,7 @@ class PairRun:
     controller_rejects: dict = field(default_factory=dict)
     plant_faults: dict | None = None
     controller_faults: dict | None = None
+    controller: object = None  # the ControllerDaemon that ran (its monitor, gate, records)
 
 
 def run_pair(cfg: Config, cycles: int, *, plant_faults: FaultConfig | None = None,
@@ -55,18 +57,21 @@ def run_pair(cfg: Config, cycles: int, *, plant_faults: FaultConfig | None = Non
         plant_filter=InboundFilterConfig(peer_sender_id=CTRL_ID), controller_filter=InboundFilterConfig(
             peer_sender_id=PLANT_ID), plant_faults=plant_faults, controller_faults=controller_faults, clock=clock)
     model, data = PlantModel.from_config(cfg), PlantData(PlantModel.from_config(cfg), cfg)
-    law = make_law(cfg)
+    # the real controller (controller.cycle.ControllerCycle's decisions), on the fake clock
+    ctrl_cfg = cfg if max_state_age_s is None else cfg.model_copy(
+        update={"safety": cfg.safety.model_copy(update={"max_state_age_s": max_state_age_s})})
+    ctrl = ControllerDaemon(ctrl_cfg, Path("/nonexistent"), clock_ns=lambda: int(round(clock.t * 1e9)))
+    ctrl.transport = ctrl_t
     mailbox = CommandMailbox(cfg.plant.command_delay_cycles)
     misses = MissPolicy()
-    max_age_ns = int((max_state_age_s if max_state_age_s is not None else cfg.safety.max_state_age_s) * 1e9)
     run = PairRun()
     # pairing, as the daemons' handshake does
     ctrl_t.send(Heartbeat(CTRL_ID, 0, 0, ROLE_CONTROLLER, 1))
     plant_t.send(Heartbeat(PLANT_ID, 0, 0, ROLE_PLANT, 1))
-    plant_t.recv(0.0), ctrl_t.recv(0.0)
+    plant_t.recv(0.0), ctrl.on_message(ctrl_t.recv(0.0))
+    ctrl.gate.begin(0)
     tau = (0.0, 0.0)
     miss_run = 0
-    cmd_seq = 0
 
     def publish_state(k: int) -> None:
         fx, fy = measure_force(model, data)
@@ -74,23 +79,11 @@ def run_pair(cfg: Config, cycles: int, *, plant_faults: FaultConfig | None = Non
                                 (data.q1, data.q2), (data.qd1, data.qd2), (fx, fy)))
 
     def controller_cycle(t: float) -> None:
-        nonlocal cmd_seq
         clock.t = t
         plant_t.pump_due(), ctrl_t.pump_due()  # each writes its own delayed sends that fell due
-        newest = None
-        while (msg := ctrl_t.recv(0.0)) is not None:
-            if type(msg) is JointState:
-                newest = msg
-        if newest is None:
-            return
-        if int(round(clock.t * 1e9)) - newest.send_time_ns > max_age_ns:
-            run.counts["stale_states"] += 1
-            return
-        out = law(RobotState(newest.plant_time_ns * 1e-9, *newest.q, *newest.qdot, *newest.force_N), Ts)
-        ctrl_t.send(TorqueCommand(CTRL_ID, cmd_seq, newest.seq, newest.send_time_ns, 0, (out.tau1, out.tau2),
-                                  out.kn))
-        cmd_seq += 1
-        run.counts["commands_sent"] += 1
+        while (msg := ctrl_t.recv(0.0)) is not None:  # the real controller's step: gate, law, command out
+            if ctrl.on_message(msg):
+                return
 
     def plant_drain(k: int) -> None:
         plant_t.pump_due(), ctrl_t.pump_due()
@@ -125,6 +118,9 @@ def run_pair(cfg: Config, cycles: int, *, plant_faults: FaultConfig | None = Non
         step(model, data, tau[0], tau[1])
     plant_drain(cycles)  # what arrived after the last cycle is counted too
     run.commands_in_flight = ctrl_t._faults.pending() if ctrl_t._faults is not None else 0
+    run.counts["stale_states"] = ctrl.gate.stale_states
+    run.counts["commands_sent"] = ctrl.counts["commands_sent"]
+    run.controller = ctrl
     run.plant_rejects, run.controller_rejects = dict(plant_t.rejects), dict(ctrl_t.rejects)
     run.plant_faults, run.controller_faults = plant_t.fault_stats, ctrl_t.fault_stats
     return run
