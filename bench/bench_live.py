@@ -162,6 +162,7 @@ def run_once(config: str, rate_hz: float, mode: str, placement: str, cycles: int
     out = work / name
     out.mkdir(parents=True, exist_ok=True)
     sets = run_overrides(rate_hz, cycles, mode, args.trip_limit_s, not args.fixed_budgets, port)
+    sets += list(getattr(args, "extra_sets", None) or [])  # e.g. transport.zenoh.rx=poll (bench_rt_path --rx)
     from protocol.security import ephemeral_key_file
 
     sets.append(f"security.key_path={ephemeral_key_file()}")  # the pair's run key (security.mode mac)

@@ -56,8 +56,8 @@ def leg_loop(seconds: float, rate_hz: float) -> dict:
             "lateness_us": r["lateness_us"], "rt": r["rt"]}
 
 
-def leg_wire(n: int, period_s: float) -> dict:
-    r = bench_zenoh_rtt.run_variant(n, 300, None, period_s)
+def leg_wire(n: int, period_s: float, rx: str = "callback") -> dict:
+    r = bench_zenoh_rtt.run_variant(n, 300, None, period_s, rx)
     return {"p50_us": r["p50_us"], "p99_us": r["p99_us"], "p999_us": r["p99_9_us"], "max_us": r["max_us"],
             "lost": r["lost"]}
 
@@ -81,8 +81,9 @@ class IdleSpinners:
             p.wait()
 
 
-def leg_pair(cycles: int, rate_hz: float, rerun: str, work: Path, hogs: int = 0) -> dict:
-    args = argparse.Namespace(trip_limit_s=0.5, fixed_budgets=False, cpus=(0, 1), rerun=rerun)
+def leg_pair(cycles: int, rate_hz: float, rerun: str, work: Path, hogs: int = 0, rx: str = "callback") -> dict:
+    args = argparse.Namespace(trip_limit_s=0.5, fixed_budgets=False, cpus=(0, 1), rerun=rerun,
+                              extra_sets=[f"transport.zenoh.rx={rx}"])
     procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(hogs)]
     try:
         r = bench_live.run_once(CONFIG, rate_hz, "plant", "none", cycles, args, work)
@@ -126,7 +127,13 @@ def summarize(rounds: list[dict], cycles: int) -> dict:
     if any("floor_awake" in r for r in rounds):
         s["floor_awake_p50_us"] = med([r["floor_awake"]["p50_us"] for r in rounds if "floor_awake" in r])
         s["floor_awake_p99_us"] = med([r["floor_awake"]["p99_us"] for r in rounds if "floor_awake" in r])
-    for leg in ("pair_off", "pair_save", "pair_hogs", "pair_awake"):
+    for extra in sorted({k for r in rounds for k in r if k.startswith("wire_")}):  # --rx: other receive paths
+        xs = [r[extra] for r in rounds if extra in r]
+        s[f"{extra}_p50_us"], s[f"{extra}_p99_us"] = med([x["p50_us"] for x in xs]), med([x["p99_us"] for x in xs])
+        s[f"{extra}_over_floor_p50"] = round(s[f"{extra}_p50_us"] / s["floor_p50_us"], 2)
+        s[f"{extra}_over_floor_p99"] = round(s[f"{extra}_p99_us"] / s["floor_p99_us"], 2)
+    pair_legs = sorted({k for r in rounds for k in r if k.startswith("pair_")})
+    for leg in pair_legs:
         prs = [r[leg] for r in rounds if leg in r]
         if not prs:
             continue
@@ -192,8 +199,12 @@ def main() -> int:
     ap.add_argument("--hogs", type=int, default=0, help="also run the pair with N CPU hogs (issue: 2)")
     ap.add_argument("--no-telemetry-leg", action="store_true")
     ap.add_argument("--awake", action="store_true", help="also: floor and pair with SCHED_IDLE spinners on every CPU")
+    ap.add_argument("--rx", default="callback",
+                    help="transport.zenoh.rx of the wire and pair legs; a comma list adds wire_<rx> / pair_off_<rx> "
+                         "legs for the others, interleaved (e.g. callback,poll)")
     ap.add_argument("--out", help="write everything as JSON here")
     a = ap.parse_args()
+    rxs = a.rx.split(",")
     period = 1.0 / a.rate_hz
     rounds = []
     port = 18100
@@ -206,21 +217,26 @@ def main() -> int:
             print(f"round {i + 1}: floor {r['floor']}", flush=True)
             r["loop"] = leg_loop(a.loop_s, a.rate_hz)
             print(f"round {i + 1}: loop {r['loop']}", flush=True)
-            r["wire"] = leg_wire(a.pings, period)
-            print(f"round {i + 1}: wire {r['wire']}", flush=True)
-            r["pair_off"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-off")
-            print(f"round {i + 1}: pair off {json.dumps(r['pair_off'])[:400]}", flush=True)
+            r["wire"] = leg_wire(a.pings, period, rxs[0])
+            print(f"round {i + 1}: wire ({rxs[0]}) {r['wire']}", flush=True)
+            r["pair_off"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-off", rx=rxs[0])
+            print(f"round {i + 1}: pair off ({rxs[0]}) {json.dumps(r['pair_off'])[:400]}", flush=True)
+            for rx in rxs[1:]:  # the other receive paths, interleaved with the first
+                r[f"wire_{rx}"] = leg_wire(a.pings, period, rx)
+                print(f"round {i + 1}: wire ({rx}) {r[f'wire_{rx}']}", flush=True)
+                r[f"pair_off_{rx}"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-off-{rx}", rx=rx)
+                print(f"round {i + 1}: pair off ({rx}) {json.dumps(r[f'pair_off_{rx}'])[:400]}", flush=True)
             if not a.no_telemetry_leg:
-                r["pair_save"] = leg_pair(a.cycles, a.rate_hz, "save", Path(tmp) / f"r{i}-save")
+                r["pair_save"] = leg_pair(a.cycles, a.rate_hz, "save", Path(tmp) / f"r{i}-save", rx=rxs[0])
                 print(f"round {i + 1}: pair save {json.dumps(r['pair_save'])[:400]}", flush=True)
             if a.awake:
                 with IdleSpinners():
                     r["floor_awake"] = leg_floor(a.pings, period, port + 500)
                     print(f"round {i + 1}: floor, CPUs kept awake {r['floor_awake']}", flush=True)
-                    r["pair_awake"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-awake")
+                    r["pair_awake"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-awake", rx=rxs[0])
                     print(f"round {i + 1}: pair off, CPUs kept awake {json.dumps(r['pair_awake'])[:400]}", flush=True)
             if a.hogs:
-                r["pair_hogs"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-hogs", a.hogs)
+                r["pair_hogs"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-hogs", a.hogs, rx=rxs[0])
                 print(f"round {i + 1}: pair hogs {json.dumps(r['pair_hogs'])[:400]}", flush=True)
             rounds.append(r)
     s = summarize(rounds, a.cycles)

@@ -39,10 +39,10 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def run_controller(endpoint: str, cpu: int | None) -> None:
+def run_controller(endpoint: str, cpu: int | None, rx: str = "callback") -> None:
     if cpu is not None:
         os.sched_setaffinity(0, {cpu})
-    t = ZenohTransport("controller", ZenohConfig(connect_endpoints=[endpoint], connect_timeout_s=10.0))
+    t = ZenohTransport("controller", ZenohConfig(connect_endpoints=[endpoint], connect_timeout_s=10.0, rx=rx))
     try:
         if not t.wait_for_peer(10.0):
             sys.exit("controller: no plant")
@@ -63,7 +63,7 @@ def run_controller(endpoint: str, cpu: int | None) -> None:
         t.close()
 
 
-def run_variant(cycles: int, warmup: int, cpu: int | None, period_s: float = 0.0) -> dict:
+def run_variant(cycles: int, warmup: int, cpu: int | None, period_s: float = 0.0, rx: str = "callback") -> dict:
     """period_s > 0: one exchange per period (sleep to an absolute deadline), as the rig runs."""
     import numpy as np
 
@@ -72,8 +72,8 @@ def run_variant(cycles: int, warmup: int, cpu: int | None, period_s: float = 0.0
         os.sched_setaffinity(0, {cpu})
     else:
         os.sched_setaffinity(0, ALL_CPUS)
-    plant = ZenohTransport("plant", ZenohConfig(listen_endpoints=[endpoint]))
-    args = [sys.executable, __file__, "--role", "controller", "--endpoint", endpoint]
+    plant = ZenohTransport("plant", ZenohConfig(listen_endpoints=[endpoint], rx=rx))
+    args = [sys.executable, __file__, "--role", "controller", "--endpoint", endpoint, "--rx", rx]
     if cpu is not None:
         args += ["--cpu", str(cpu)]
     child = subprocess.Popen(args)
@@ -145,10 +145,11 @@ def main() -> None:
     ap.add_argument("--period-ms", type=float, default=0.0, help="pace: one exchange per period (0: back to back)")
     ap.add_argument("--role", choices=["plant", "controller"], default="plant", help=argparse.SUPPRESS)
     ap.add_argument("--endpoint", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--rx", choices=["callback", "pull"], default="callback", help="transport.zenoh.rx of both sides")
     args = ap.parse_args()
 
     if args.role == "controller":
-        run_controller(args.endpoint, args.cpu)
+        run_controller(args.endpoint, args.cpu, args.rx)
         return
     cpu = args.cpu if args.cpu is not None else min(ALL_CPUS)
     results = {
@@ -160,7 +161,7 @@ def main() -> None:
     }
     for v in args.variants.split(","):
         results["variants"][v] = run_variant(args.cycles, args.warmup, cpu if v == "pinned" else None,
-                                             args.period_ms * 1e-3)
+                                             args.period_ms * 1e-3, args.rx)
         print(v, json.dumps(results["variants"][v]), flush=True)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

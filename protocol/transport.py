@@ -384,17 +384,24 @@ class Transport(ABC):
         self.close()
 
     # ---- receive path (backend thread) -----------------------------------------------------------
-    def _deliver(self, item: Any) -> None:
-        """Decode, filter and queue one inbound item. Never raises."""
+    def _accept(self, item: Any) -> Message | None:
+        """Decode and filter one inbound item: the message, or None (rejected and counted). Never raises."""
         try:
             msg = self._decode(item)
         except DecodeError as exc:
             self.filter.reject(exc.reason, exc)
-            return
+            return None
         except Exception as exc:  # a backend decoder bug must not kill the receive thread
             self.filter.reject("type", exc)
-            return
+            return None
         if self.filter.check(msg) is not None:
+            return None
+        return msg
+
+    def _deliver(self, item: Any) -> None:
+        """Decode, filter and queue one inbound item. Never raises."""
+        msg = self._accept(item)
+        if msg is None:
             return
         with self._queue_cv:
             if len(self._queue) >= self._queue_len:

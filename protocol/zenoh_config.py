@@ -56,6 +56,14 @@ class ZenohConfig(BaseModel):
     wait_for_peer_timeout_s: float = Field(
         default=10.0, ge=0.0, le=3600.0, description="default timeout of wait_for_peer(), s"
     )
+    rx: Literal["callback", "pull"] = Field(
+        default="callback",
+        description="receive path of the control key (state or command): 'callback' (Zenoh's thread decodes, "
+        "filters and queues; recv() waits on the queue: two thread wake-ups per message) or 'pull' (a "
+        "RingChannel handler; recv() blocks in it and decodes in the caller's thread: one wake-up; timeouts "
+        "by a local wake sample from a timer thread, so best where recv() mostly returns a message, e.g. the "
+        "controller in plant clock). Heartbeats always arrive by callback",
+    )
 
     @field_validator("listen_endpoints", "connect_endpoints")
     @classmethod

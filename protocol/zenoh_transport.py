@@ -24,6 +24,7 @@ on the heartbeat key is rejected as "key", not treated as a command).
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -39,6 +40,61 @@ from protocol.transport import InboundFilterConfig, Message, Role, Transport
 from protocol.zenoh_config import DEFAULT_ENDPOINT, ZenohConfig  # noqa: F401  (re-exported)
 
 log = logging.getLogger(__name__)
+
+
+class _Waker:
+    """rx='pull': wakes a recv() blocked in the ring at its deadline, by calling fire(gen) from a daemon thread.
+    Lazy on purpose: arming a later deadline does not wake the thread (it wakes at the earlier one, sees the
+    later one and sleeps on), so a loop that re-arms every cycle costs this thread one wake-up per timeout
+    span, not one per call; a deadline whose call already returned fires nothing."""
+
+    def __init__(self, fire: Callable[[int], None]):
+        self.token = os.urandom(16)  # wake samples start with it (a remote cannot guess it)
+        self._fire = fire
+        self._cv = threading.Condition()
+        self._gen = 0
+        self._target: float | None = None  # deadline of the current call, None: no call waiting
+        self._sleep_until: float | None = None  # what the thread sleeps towards (None: idle)
+        self._closed = False
+        threading.Thread(target=self._run, name="zenoh-pull-waker", daemon=True).start()
+
+    def arm(self, deadline: float | None) -> int:
+        """A new blocking call with this deadline (None: forever): its generation number."""
+        with self._cv:
+            self._gen += 1
+            self._target = deadline
+            if deadline is not None and (self._sleep_until is None or deadline < self._sleep_until):
+                self._cv.notify()  # idle, or asleep towards a later deadline
+            return self._gen
+
+    def disarm(self, gen: int) -> None:
+        """Call gen returned before its deadline: nothing to fire (the thread is not woken for this)."""
+        with self._cv:
+            if self._gen == gen:
+                self._target = None
+
+    def close(self) -> None:
+        with self._cv:
+            self._closed = True
+            self._cv.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                if self._closed:
+                    return
+                target = self._target
+                if target is None:
+                    self._sleep_until = None
+                    self._cv.wait()
+                    continue
+                delay = target - time.monotonic()
+                if delay > 0:
+                    self._sleep_until = target
+                    self._cv.wait(delay)
+                    continue
+                self._target, gen = None, self._gen
+            self._fire(gen)
 
 
 class ZenohTransport(Transport):
@@ -71,7 +127,17 @@ class ZenohTransport(Transport):
         try:
             # Subscribers first: the peer's wait_for_peer() then sees us as soon as we exist.
             rx_keys = [self.keys.command if role == "plant" else self.keys.state, self.keys.heartbeat(peer)]
-            self._subscribers = [self.session.declare_subscriber(k, self._on_sample) for k in rx_keys]
+            self._pull = None
+            if self.config.rx == "pull":
+                # the control key into a ring (a full ring drops its oldest, never blocks Zenoh), taken by
+                # recv() in the caller's thread; heartbeats by callback as always (they also wake recv())
+                qlen = self.filter.config.rx_queue_len
+                self._pull = self.session.declare_subscriber(rx_keys[0], zenoh.handlers.RingChannel(qlen))
+                self._pull_type = self._rx_types[rx_keys[0]]
+                self._subscribers = [self._pull, self.session.declare_subscriber(rx_keys[1], self._on_heartbeat)]
+                self._waker = _Waker(self._wake)
+            else:
+                self._subscribers = [self.session.declare_subscriber(k, self._on_sample) for k in rx_keys]
             control_key = self.keys.state if role == "plant" else self.keys.command
             self._control_pub = self.session.declare_publisher(
                 control_key,
@@ -116,10 +182,59 @@ class ZenohTransport(Transport):
         return publisher, super()._corrupt_item(payload, rng, n_bytes)
 
     def _close_backend(self) -> None:
+        if self._pull is not None:
+            self._waker.close()
+            self._wake(-2)
         try:
             self.session.close()
         except Exception as exc:  # closing twice / runtime shut down: nothing left to release
             log.debug("zenoh session close: %s", exc)
+
+    # ---- receive ('pull') -------------------------------------------------------------------------
+    def recv(self, timeout_s: float | None = 0.0) -> Message | None:
+        """rx='callback': the base class's queue. rx='pull': a queued heartbeat, else the control key's ring:
+        taken at once if something is there, else block in the ring until a sample or a wake sample (the
+        timer thread's at the deadline, or a heartbeat's)."""
+        if self._pull is None:
+            return super().recv(timeout_s)
+        gen = None
+        while True:
+            msg = super().recv(0.0)  # heartbeats (callback)
+            if msg is not None:
+                if gen is not None:
+                    self._waker.disarm(gen)
+                return msg
+            sample = self._pull.try_recv()
+            if sample is None:
+                if self._closed or (timeout_s is not None and timeout_s <= 0.0):
+                    return None
+                if gen is None:  # arm the timer once per call
+                    gen = self._waker.arm(None if timeout_s is None else time.monotonic() + timeout_s)
+                sample = self._pull.recv()
+            payload = sample.payload.to_bytes()
+            if payload.startswith(self._waker.token):
+                if int.from_bytes(payload[len(self._waker.token):], "little") == gen or self._closed:
+                    msg = super().recv(0.0)
+                    return msg  # our deadline (or close): a heartbeat that came with it, else None
+                continue  # a heartbeat's wake (looked at above), or an earlier call's stale deadline
+            msg = self._accept((self._pull_type, payload))
+            if msg is not None:
+                self.received += 1
+                if gen is not None:
+                    self._waker.disarm(gen)
+                return msg
+
+    def _wake(self, gen: int) -> None:
+        """Wake a recv() blocked in the ring: a sample on the control key that never leaves this session."""
+        try:
+            self.session.put(self._pull.key_expr, self._waker.token + gen.to_bytes(8, "little", signed=True),
+                             allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        except Exception as exc:  # closed session: recv() sees _closed
+            log.debug("wake: %s", exc)
+
+    def _on_heartbeat(self, sample: zenoh.Sample) -> None:
+        self._on_sample(sample)
+        self._wake(-1)
 
     # ---- Zenoh callbacks (Zenoh's threads) -----------------------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:

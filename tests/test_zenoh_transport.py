@@ -1,6 +1,7 @@
 """Zenoh transport on loopback: sessions in this process, free ports, scouting off."""
 
 import json
+import threading
 import time
 from pathlib import Path
 
@@ -86,6 +87,46 @@ def test_state_and_command_exchange(endpoint, closing):
     assert ctrl.sent == 21 and plant.received == 21
     assert plant.rejects == {} and ctrl.rejects == {}
     assert ctrl.peer_id == PLANT_ID and plant.peer_id == CTRL_ID
+
+
+def test_pull_receive_path_exchanges_filters_and_times_out(endpoint, closing):
+    """transport.zenoh.rx = pull: the control key in a ring that recv() blocks in (caller's thread), heartbeats
+    by callback. The same messages come out, a rogue sender is rejected and counted when its samples are
+    taken, recv() returns at its timeout (a local wake sample) and at once when a heartbeat comes."""
+    plant, ctrl = open_pair(endpoint, closing, plant_cfg=ZenohConfig(listen_endpoints=[endpoint], rx="pull"),
+                            ctrl_cfg=ZenohConfig(connect_endpoints=[endpoint], rx="pull"))
+    assert plant._pull is not None and ctrl._pull is not None
+    handshake(plant, ctrl)
+    for seq in range(1, 21):
+        sent = JointState(PLANT_ID, seq, seq * 1000, time.monotonic_ns(), (0.1 * seq, -0.2), (0.0, 1.0), (5.0, -3.0))
+        plant.send(sent)
+        assert ctrl.recv(3.0) == sent
+        ctrl.send(TorqueCommand(CTRL_ID, seq, seq, sent.send_time_ns, time.monotonic_ns(), (1.5, -seq * 0.5)))
+        cmd = plant.recv(3.0)
+        assert isinstance(cmd, TorqueCommand) and cmd.state_seq == seq
+    assert plant.received == ctrl.received == 21 and plant.rejects == ctrl.rejects == {}
+    rogue = ZenohTransport("controller", ZenohConfig(connect_endpoints=[endpoint]))
+    closing(rogue)
+    assert rogue.wait_for_peer(5.0)
+    rogue.send(Heartbeat(ROGUE_ID, 0, 0, ROLE_CONTROLLER, 1))
+    for seq in range(1, 4):
+        rogue.send(TorqueCommand(ROGUE_ID, seq, 0, 0, 0, (9.0, 9.0)))
+    time.sleep(0.3)
+    assert plant.recv(0.0) is None  # all rogue: taken, rejected, nothing returned
+    assert plant.rejects == {"sender": 4}
+    for timeout_s in (0.2, 0.05):
+        t0 = time.monotonic()
+        assert plant.recv(timeout_s) is None
+        assert timeout_s - 0.01 <= time.monotonic() - t0 < timeout_s + 0.3
+    threading.Timer(0.1, lambda: ctrl.send(Heartbeat(CTRL_ID, 1, 0, ROLE_CONTROLLER, 1))).start()
+    t0 = time.monotonic()
+    assert isinstance(plant.recv(5.0), Heartbeat)  # woken by the heartbeat, not by the 5 s deadline
+    assert time.monotonic() - t0 < 1.0
+    # an earlier call's deadline firing later does not end a later call early
+    assert plant.recv(0.05) is None
+    t0 = time.monotonic()
+    assert plant.recv(0.3) is None
+    assert time.monotonic() - t0 >= 0.29
 
 
 def test_second_controller_rejected_and_counted(endpoint, closing):
