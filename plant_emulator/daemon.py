@@ -17,25 +17,19 @@ exactly as the simulator applies the first computed command before the delayed o
 Clock `controller`: the plant still runs its fixed-rate physics and publishes each cycle; at each cycle
 start it applies the newest valid command received (no waiting).
 
-Misses and faults (issue 4 policies):
-  - no command for a cycle: the last torque is held for ONE cycle (FLAG_HELD_LAST); from the second
-    consecutive miss the plant applies its own hold (damped joint PD + gravity compensation,
-    FLAG_SAFE_REACTION) until a command comes back;
+Misses and faults (issue 4 policies; the torque of each case in plant_emulator.torque):
+  - no command for a cycle: the last torque is held for ONE cycle, then the plant's own hold;
   - no valid command for plant.watchdog_s of plant time (counted in cycles, so a stall of the plant
     itself is not blamed on the controller), the controller's CMD_FINAL before the scenario's end, or a
     true normal force above the hard limit (safety.hard_force_limit_N, default 2 x F_nmax): trip. The
-    plant applies its safe reaction (joint hold + retract along -n by safety.retract_mm over
-    safety.retract_time_s), sets FLAG_FAULT and ignores every command until re-armed. It keeps
-    publishing for the retract time + 0.1 s, then dumps its flight recorder and ends the session: it
-    exits, or with plant.serve (the systemd unit) writes the session's outputs, re-arms with a fresh
-    emulator state and waits for the next controller (indefinitely, feeding systemd's watchdog);
+    plant applies its safe reaction (joint hold + retract), sets FLAG_FAULT and ignores every command
+    until re-armed. It keeps publishing for the retract time + 0.1 s, then dumps its flight recorder and
+    ends the session: it exits, or with plant.serve (the systemd unit) writes the session's outputs,
+    re-arms with a fresh emulator state and waits for the next controller (indefinitely, feeding
+    systemd's watchdog);
   - a command is applied at most once (dedupe by state_seq); duplicates are counted.
 Plant time is cycle count x period: a stalled plant does not jump its physics, it is late (lateness,
-skipped ticks counted as overruns).
-
-Outputs in the run directory: plant_metrics.json (hil_core.metrics.run_metrics of the TRUE records and
-the real workpiece profiles, timing, transport counters, status), plant_timeseries.csv, plant_profile.csv
-and, on a trip, flight_recorder_plant.csv (last 2 s).
+skipped ticks counted as overruns). Outputs: plant_emulator.records.
 """
 
 from __future__ import annotations
@@ -46,28 +40,22 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from hil_core.config import Config, ConfigError, resolved_dict
-from hil_core.flight_recorder import FlightRecorder
 from hil_core.live import open_transport, spin_us_for
-from hil_core.metrics import run_metrics
-from hil_core.node import RUNNING, ExitCode, Node, StopKind, write_json_atomic
+from hil_core.node import RUNNING, ExitCode, Node, StopKind
 from hil_core.scheduler import FixedRateTimer
 from hil_core.sdnotify import SdNotifier
-from hil_core.telemetry import GIL_SWITCH_INTERVAL_S, telemetry_report
+from hil_core.telemetry import GIL_SWITCH_INTERVAL_S
 from hil_core.timing import DeadlineMonitor
-from plant_emulator.drive import CommandMailbox, KnSwitchLatency, MissPolicy, Post
-from plant_emulator.hold import JointHold
-from plant_emulator.plant import PlantData, PlantModel, measure_force, step, tool_height_mm, tool_position
+from plant_emulator.drive import AnswerLedger, KnSwitchLatency, Post
+from plant_emulator.plant import PlantData, PlantModel, measure_force, step
+from plant_emulator.records import PlantRecords, Sample
+from plant_emulator.torque import DriveTorque
 from protocol.messages import (
     CMD_FINAL,
     CMD_KN_ACTIVE,
     CMD_SAFE_STOP,
     FLAG_DONE,
-    FLAG_FAULT,
-    FLAG_HELD_LAST,
-    FLAG_SAFE_REACTION,
     STATUS_FAULT,
     STATUS_OK,
     STATUS_RUNNING,
@@ -82,27 +70,46 @@ log = logging.getLogger("plant")
 EXIT_OK, EXIT_FAULT, EXIT_PEER_LOST, EXIT_INTERRUPTED = (int(c) for c in (ExitCode.OK, ExitCode.FAULT,
                                                          ExitCode.PEER_LOST, ExitCode.INTERRUPTED))
 
-TIMESERIES_COLUMNS = (
-    "t", "pass_index", "q1", "q2", "qd1", "qd2", "x", "y", "s_mm", "Fn", "Ft", "Fn_peak", "Fn_measured", "kn",
-    "tau1", "tau2", "error_normal_m", "surface_mm", "tool_height_mm", "cmd_state_seq", "flags", "rtt_us",
-    "lateness_us",
-)
-RECORDER_COLUMNS = (
-    "t_s", "seq", "q1", "q2", "qd1", "qd2", "Fn", "Ft", "Fx_measured", "Fy_measured", "tau1", "tau2",
-    "cmd_state_seq", "cmd_kn", "cmd_flags", "flags", "lateness_us",
-)
-RTT_COL = TIMESERIES_COLUMNS.index("rtt_us")
 HEARTBEAT_PERIOD_S = 0.1
 PROGRESS_PERIOD_S = 5.0  # a progress line (and sd_notify STATUS=) this often on long runs
 PRIME_RESEND_S = 0.01  # re-send sample 0 this often until the controller answers
 DONE_CYCLES = 50  # publish FLAG_DONE states at most this many cycles, waiting for CMD_FINAL
 POST_TRIP_EXTRA_S = 0.1  # after a trip: publish for retract_time_s + this, then stop
 KN_EVENT_TIMEOUT_S = 0.1  # a crossing not answered by kn within this counts as unanswered
+COUNTS = ("commands_applied", "held_last", "substitute_hold", "safe_reaction", "late_commands",
+          "duplicate_answers", "future_state_seq", "ignored_after_fault", "overrun_ticks")
 
 
 class PlantDaemon(Node):
     """One run of the live plant. `run()` (hil_core.node) returns the exit code; outputs are written whatever
-    happens."""
+    happens.
+
+    The steps never block and read only the node's clock (`clock_ns`, self.now_ns()), so a test can drive
+    the real daemon on a fake clock, in lockstep with a controller, through protocol/loopback.py's pair
+    (set `transport` to the plant's end instead of calling open()):
+
+        d.prime_send()                      # publish sample 0 (again: a new seq each call)
+        run the controller; d.prime_poll()  # True once the controller answered sample 0 (else re-send)
+        d.begin_loop()
+        for k in range(d.n_cycles):         # the clock at k * period
+            if not d.tick(k, k * period_ns, 0.0):  # drain, close k - 1, supervise, cycle k, heartbeat
+                break                       # tripped and its safe reaction over, stopped, or non-finite
+            run the controller
+            d.drain()                       # its answer to state k, within cycle k (what the live plant's
+                                            # _await_answer receives; without it tick(k + 1) drains it, and
+                                            # the watchdog counts it one cycle later)
+        d.end_loop(completed)               # completed: no break; closes the last cycle, the profiles,
+                                            # the trip's stop reason (d.status / d.exit_code)
+        if completed and d.fault is None:   # optional: the DONE states until the controller's CMD_FINAL
+            for i in range(DONE_CYCLES):
+                if not d.done_tick(i): break
+                run the controller
+        d.write_outputs()
+
+    Live (`loop()`): `_prime()` is prime_send / prime_poll on a 10 ms re-send with heartbeats; `_loop()` is
+    a FixedRateTimer around begin_loop, tick per timer tick (plant clock: then `_await_answer` until the next
+    deadline), end_loop and the blocking `_done_phase`.
+    """
 
     ROLE = "plant"
     log = log
@@ -118,7 +125,6 @@ class PlantDaemon(Node):
         self.model = PlantModel.from_config(cfg)
         self.n_cycles = int(round(self.model.timeline.total_s / self.Ts))
         self.delay = cfg.plant.command_delay_cycles
-        self.F_nmax = cfg.control.F_nmax_N
         self.hard_limit = cfg.hard_force_limit_N
         self.watchdog_cycles = max(1, int(math.ceil(cfg.plant.watchdog_s / self.Ts - 1e-9)))
         # The hold's torque is computed once per control cycle (zero-order hold), so its discrete-time
@@ -133,66 +139,37 @@ class PlantDaemon(Node):
         self.kn_budget_us = budgets.pop("kn_switch_us", (self.delay + (1 if self.clock_mode == "plant" else 2))
                                         * self.Ts * 1e6)
         self.timing_cfg = cfg.timing.model_copy(update={"budgets_us": budgets})
-        self.rows = np.full((self.n_cycles, len(TIMESERIES_COLUMNS)), np.nan)
-        # per-cycle cost of the telemetry calls (ns), reported in plant_metrics.json["telemetry"]
-        self.tel_ns = np.zeros(self.n_cycles if telemetry is not None else 0, dtype=np.int64)
+        self.rec = PlantRecords(cfg, self.model, self.n_cycles, telemetry)
         # across sessions (plant.serve): the sequence numbers go on (a new controller accepts any)
         self.seq = 0  # JointState seq (also counts priming re-sends)
         self.session = 0  # sessions begun (a controller paired); plant.serve runs one after the other
-        self.session_paired = False  # this session got past the handshake: it has outputs to write
         self.last_session_status: str | None = None
         self._new_session()
-        # telemetry geometry: arm 50 Hz, cut profile 10 Hz (the scalars go out every cycle)
-        self.surface_every = max(1, int(round(0.1 / self.Ts)))
-        self.arm_every = max(1, int(round(0.02 / self.Ts)))
-        self.part = self._part_profile_slice()
-        self.r_wheel = cfg.grinding.wheel_diameter_mm * 0.5e-3
 
     def _new_session(self) -> None:
         """The emulator's state for the next controller (plant.serve re-arms with it): a fresh part, the
-        arm at its start pose, new monitors and counters. The transport, the RT setup and the sequence
-        numbers stay."""
-        cfg = self.cfg
+        arm at its start pose, new records, monitors and counters. The transport, the RT setup and the
+        sequence numbers stay."""
         self.stop = RUNNING
-        self.data = PlantData(self.model, cfg)
+        self.session_paired = False  # this session got past the handshake: it has outputs to write
+        self.wall0, self.wall_loop_s = time.perf_counter(), 0.0
+        self.data = PlantData(self.model, self.cfg)
         self.mon = DeadlineMonitor(self.timing_cfg)
-        self.recorder = FlightRecorder(RECORDER_COLUMNS, capacity_cycles=int(2.5 / self.Ts) + 10)
-        self.rows.fill(np.nan)
-        self.n_rows = 0
-        self.tel_ns.fill(0)
-        self.session_paired = False
-        self.wall0 = time.perf_counter()
-        self.wall_loop_s = 0.0
-        # loop state
-        self.cycle_seq_base = 0  # state seq of cycle k (k >= 1) = base + k
-        self.prime_seq = -1  # seq of the sample-0 state the controller answered
-        self.mailbox = CommandMailbox(self.delay, self.clock_mode)  # which command drives cycle k
-        self.misses = MissPolicy()
-        self.fresh_rtt_us: float | None = None  # controller clock: a new command arrived this cycle
-        self.waiting_cycle = -1  # cycle whose answer the plant is waiting for
-        self.last_closed_cycle = -1  # an answer arriving after its cycle closed is late, not a hit
+        self.rec.reset()
+        self.counts = dict.fromkeys(COUNTS, 0)  # reported in plant_metrics.json["commands"]
+        self.drive = DriveTorque(self.cfg, self.model, self.hold_bw_hz, self.counts)  # the torque of cycle k
+        self.answers = AnswerLedger(self.clock_mode)  # state seq -> cycle, round trips, hits
+        self.kn = KnSwitchLatency(self.cfg.control.F_nmax_N, self.cfg.control.hysteresis_N,
+                                  KN_EVENT_TIMEOUT_S / self.Ts, self.kn_budget_us)
+        self.sample0: tuple[float, float] | None = None  # the sensor's report in the priming state
+        self.prime_sent: dict[int, int] = {}  # priming states: seq -> send time
+        self.k = 0  # the cycle running (or, after the scenario, the DONE state's)
         self.last_cmd_rx_cycle = 0  # watchdog: cycle in which the last valid command arrived
         self.last_peer_rx_ns = 0  # any valid message from the controller
         self.final_received: TorqueCommand | None = None
-        self.send_ns = np.zeros(256, dtype=np.int64)  # ring: send time of the state of cycle k
-        self.got_answer = bytearray(256)  # ring: answer of cycle k arrived before its cycle closed
-        self.rtt_us = np.full(256, np.nan)
-        self.tau = (0.0, 0.0)
-        self.hold: JointHold | None = None
         self.fault: str | None = None
         self.fault_t = 0.0
-        self.peer_gone = False
-        self.watchdog_trip = False
-        self.last_cmd: TorqueCommand | None = None
-        self.k = 0
-        # counters reported in plant_metrics.json
-        self.counts = {"commands_applied": 0, "held_last": 0, "substitute_hold": 0, "safe_reaction": 0,
-                       "late_commands": 0, "duplicate_answers": 0, "future_state_seq": 0,
-                       "ignored_after_fault": 0, "overrun_ticks": 0}
-        # kn switch latency (plant side): true Fn crosses F_nmax -> a CMD_KN_ACTIVE command is applied
-        self.kn = KnSwitchLatency(self.F_nmax, cfg.control.hysteresis_N, KN_EVENT_TIMEOUT_S / self.Ts,
-                                  self.kn_budget_us)
-        self.profiles: list[tuple[np.ndarray, np.ndarray]] = []
+        self.peer_gone = self.watchdog_trip = False
         self.next_hb = self.next_progress = 0.0
 
     @property
@@ -204,13 +181,6 @@ class PlantDaemon(Node):
         return self.stop.exit_code
 
     # ---- messages -----------------------------------------------------------------------------
-    def _cycle_of(self, state_seq: int) -> int | None:
-        if state_seq == self.prime_seq:
-            return 0
-        if state_seq > self.cycle_seq_base and self.prime_seq >= 0:
-            return state_seq - self.cycle_seq_base
-        return None
-
     def _on_message(self, msg, rx_ns: int) -> None:
         if type(msg) is Heartbeat:
             self.last_peer_rx_ns = rx_ns
@@ -221,11 +191,11 @@ class PlantDaemon(Node):
         if self.fault is not None:
             self.counts["ignored_after_fault"] += 1
             return
-        cycle = self._cycle_of(msg.state_seq)
+        cycle = self.answers.cycle_of(msg.state_seq)
         if cycle is None:
             self.counts[Post.UNKNOWN.value] += 1  # answers a priming state or something older
             return
-        posted = self.mailbox.post(cycle, msg, self.k)
+        posted = self.drive.mailbox.post(cycle, msg, self.k)
         if posted is not Post.FUTURE and msg.flags & CMD_FINAL:
             # honoured only here: authenticated (transport), from the peer, in the seq window, and answering a
             # state this plant did send (issue 13: a lone forged CMD_FINAL used to end the run)
@@ -233,26 +203,24 @@ class PlantDaemon(Node):
         if posted is Post.FUTURE or posted is Post.DUPLICATE:
             self.counts[posted.value] += 1
             return
-        i = cycle & 255
         if self.clock_mode == "controller":
             # a cycle is served when any new command arrived during it (the newest is applied next)
             if posted is Post.ACCEPTED:
                 self.last_cmd_rx_cycle = self.k  # watchdog: fed only by a command that will be applied
-                self.fresh_rtt_us = (rx_ns - int(self.send_ns[i])) * 1e-3 if cycle > self.k - 256 else math.nan
+                self.answers.fresh(cycle, rx_ns, self.k)
             return
-        if not self.got_answer[i] and cycle > self.last_closed_cycle:
-            self.got_answer[i] = 1
-            self.rtt_us[i] = (rx_ns - int(self.send_ns[i])) * 1e-3
-        elif self.last_closed_cycle - 250 < cycle <= self.last_closed_cycle and 0 < cycle < self.n_rows:
+        late_rtt_us = self.answers.answer(cycle, rx_ns)
+        if late_rtt_us is not None and 0 < cycle < self.rec.n_rows:
             # after its cycle closed: a miss for the monitor, but its round trip still goes into the time
             # series, or the column would hold only the answers faster than a period (censored percentiles)
-            self.rows[cycle, RTT_COL] = (rx_ns - int(self.send_ns[i])) * 1e-3
+            self.rec.set_rtt(cycle, late_rtt_us)
         if posted is Post.LATE:
             self.counts["late_commands"] += 1  # the torque of the cycle it was due in is already chosen
             return
         self.last_cmd_rx_cycle = self.k  # watchdog: fed only by a command that can still be applied
 
-    def _drain(self) -> None:
+    def drain(self) -> None:
+        """Receive everything queued now (no wait)."""
         recv = self.transport.recv
         while True:
             msg = recv(0.0)
@@ -320,222 +288,158 @@ class PlantDaemon(Node):
                 return False
         return False
 
+    def prime_send(self) -> None:
+        """Publish sample 0, the state the loop starts from (each call a re-send with a new seq)."""
+        if self.sample0 is None:
+            self.sample0 = measure_force(self.model, self.data)
+        self.prime_sent[self.seq] = self._send_state(0, *self.sample0)
+
+    def prime_poll(self, timeout_s: float = 0.0) -> bool:
+        """Drain the inbound queue (the first receive may wait timeout_s): True once the controller answered
+        one of the priming states (that command drives cycle 0; the messages after it stay queued)."""
+        recv = self.transport.recv
+        msg = recv(timeout_s)
+        while msg is not None:
+            rx_ns = self.last_peer_rx_ns = self.now_ns()
+            if type(msg) is TorqueCommand and msg.state_seq in self.prime_sent:
+                self.answers.primed(msg.state_seq, self.seq, self.prime_sent[msg.state_seq], rx_ns)
+                self.drive.mailbox.post(0, msg, 0)
+                return True
+            msg = recv(0.0)
+        return False
+
     def _prime(self) -> bool:
         """Publish sample 0 until the controller answers it (the loop then starts in step)."""
         deadline = self.now_s() + self.cfg.transport.ready_timeout_s
-        fx, fy = measure_force(self.model, self.data)
-        self.sample0 = (fx, fy)
-        sent: dict[int, int] = {}
         next_send = next_hb = 0.0
         while self.stop_requested is None:
             now = self.now_s()
             self.alive()
             if now >= next_send:
-                sent[self.seq] = self._send_state(0, fx, fy)
+                self.prime_send()
                 next_send = now + PRIME_RESEND_S
             if now >= next_hb:
                 self._send_heartbeat(STATUS_RUNNING)
                 next_hb = now + HEARTBEAT_PERIOD_S
-            msg = self.transport.recv(0.002)
-            if type(msg) is TorqueCommand and msg.state_seq in sent:
-                self.prime_seq = msg.state_seq
-                self.cycle_seq_base = self.seq - 1
-                self.mailbox.post(0, msg, 0)
-                self.send_ns[0] = sent[msg.state_seq]
-                self.got_answer[0] = 1
-                self.rtt_us[0] = (self.now_ns() - sent[msg.state_seq]) * 1e-3
-                self.fresh_rtt_us = self.rtt_us[0]
-                self.last_peer_rx_ns = self.now_ns()
+            if self.prime_poll(0.002):
                 return True
-            if msg is not None:
-                self.last_peer_rx_ns = self.now_ns()
             if now > deadline:
                 self.end(StopKind.PEER_LOST, "the controller did not answer the first state within "
                          f"transport.ready_timeout_s = {self.cfg.transport.ready_timeout_s:g} s")
                 return False
         return False
 
-    # ---- the loop ---------------------------------------------------------------------------------
-    def _trip(self, reason: str, peer_gone: bool = False) -> None:
-        if self.fault is not None:
-            return
-        self.fault = reason
-        self.fault_t = self.data.t
-        self.peer_gone = peer_gone
-        self.hold = JointHold(self.model, self.data, self.cfg.safety.retract_mm * 1e-3,
-                              self.cfg.safety.retract_time_s, bandwidth_hz=self.hold_bw_hz)
-        self.mailbox.clear()
-        log.warning("trip at t=%.4f s: %s", self.data.t, reason)
-        self._send_heartbeat(STATUS_FAULT)  # tells the controller why, before the faulted states arrive
-        self.notifier.status(f"plant safe hold: session {self.session}, {reason}")
-
-    def _choose_torque(self, k: int):
-        """(tau, flags, kn of the applied command, its state_seq or -1, its flags)."""
-        if self.fault is not None:
-            self.counts["safe_reaction"] += 1
-            return self.hold.torque(self.data), FLAG_FAULT | FLAG_SAFE_REACTION, 0.0, -1, 0
-        cmd, startup = self.mailbox.choose(k)
-        if startup:
-            # before the first answer is due the drive holds the first command (as the simulator does)
-            if cmd is not None:
-                self.misses.hit()
-                self.tau = cmd.tau
-                return cmd.tau, 0, cmd.kn, -1, cmd.flags
-        if cmd is not None:
-            self.misses.hit()
-            self.hold = None
-            self.tau = cmd.tau
-            self.counts["commands_applied"] += 1
-            self.last_cmd = cmd
-            return cmd.tau, 0, cmd.kn, cmd.state_seq, cmd.flags
-        if self.misses.miss() == MissPolicy.HELD_LAST:
-            self.counts["held_last"] += 1
-            last = self.last_cmd
-            return self.tau, FLAG_HELD_LAST, (last.kn if last else 0.0), -1, (last.flags if last else 0)
-        if self.hold is None:
-            d = self.data
-            self.hold = JointHold(self.model, d, 0.0, 1.0, force_cap_N=math.hypot(d.meas_x, d.meas_y),
-                                  bandwidth_hz=self.hold_bw_hz)
-        self.counts["substitute_hold"] += 1
-        self.tau = self.hold.torque(self.data)
-        return self.tau, FLAG_SAFE_REACTION, 0.0, -1, 0
-
-    def _close_cycle(self, j: int, lateness_us: float, compute_us: float, period_us: float | None) -> bool:
-        i = j & 255
-        self.last_closed_cycle = j
-        vals = {"lateness_us": lateness_us, "compute_us": compute_us}
-        if period_us is not None:
-            vals["period_us"] = period_us
-        if self.clock_mode == "controller":
-            got = self.fresh_rtt_us is not None
-            rtt = self.fresh_rtt_us
-            self.fresh_rtt_us = None
-        else:
-            got = bool(self.got_answer[i])
-            rtt = float(self.rtt_us[i])
-            self.got_answer[i] = 0
-        if got and math.isfinite(rtt):
-            vals["rtt_us"] = rtt
-            if j < self.n_rows:
-                self.rows[j, RTT_COL] = rtt
-        return self.mon.cycle(missed=not got and self.fault is None, **vals)
-
-    def _loop(self) -> None:
-        timer = FixedRateTimer(self.Ts, spin_us=spin_us_for(self.Ts))
-        wp = self.data.workpiece
-        self.pass_start_profile = wp.profile("before")
-        self.k_pass = 0
-        prev = None  # (lateness_us, compute_us, period_us) of the previous cycle, closed after its wait
-        last_wake = None
+    # ---- the loop's steps (never blocking, on the node's clock) ------------------------------------------
+    def begin_loop(self) -> None:
+        """After priming, before cycle 0."""
+        self.rec.begin_passes(self.data)
+        self.prev: tuple | None = None  # (lateness_us, compute_us, period_us) of the previous cycle
+        self.last_wake: int | None = None
         self.next_hb = self.now_s() + HEARTBEAT_PERIOD_S
         self.next_progress = self.now_s() + PROGRESS_PERIOD_S
-        post_trip_s = self.cfg.safety.retract_time_s + POST_TRIP_EXTRA_S
-        plant_clock = self.clock_mode == "plant"
-        wall_loop0 = time.perf_counter()
-        timer.start()
-        for k in range(self.n_cycles):
-            self.k = k
-            tick = timer.wait()
-            # systemd's watchdog: fed by every cycle the loop runs, whatever the controller does (a missing
-            # controller is the command watchdog's business, a stuck plant loop is systemd's)
-            self.watchdog.feed()
-            wake_ns = tick.deadline_ns + tick.lateness_ns
-            if tick.skipped:
-                self.counts["overrun_ticks"] += tick.skipped
-            self._drain()
-            if prev is not None:
-                self._close_cycle(k - 1, *prev)
-            if not self._supervise(k, post_trip_s):
-                break
-            lateness_us = tick.lateness_ns * 1e-3
-            compute_us = self._cycle(k, wake_ns, lateness_us)
-            if compute_us is None:
-                break
-            prev = (lateness_us, compute_us, (wake_ns - last_wake) * 1e-3 if last_wake is not None else None)
-            last_wake = wake_ns
-            self._periodic(k)
-            # wait for the answer to state k up to the next deadline itself: an answer due this cycle must be
-            # in the queue before the next cycle chooses its torque. (Waiting only until the timer's spin
-            # began lost every answer that came in the last spin_us: the spinning loop holds the GIL, so the
-            # transport's receive callback could not queue it before the next cycle's drain.) Answered early,
-            # the timer sleeps and spins to the deadline as usual; not answered, the next tick starts as soon
-            # as the wait times out (a few tens of us late).
-            if plant_clock and self.fault is None:
-                self._await_answer(k, timer.deadline_ns(tick.index + 1))
-        else:
+        self.post_trip_s = self.cfg.safety.retract_time_s + POST_TRIP_EXTRA_S
+
+    def tick(self, k: int, wake_ns: int, lateness_us: float, skipped: int = 0) -> bool:
+        """Cycle k, woken at wake_ns (lateness_us after its deadline, `skipped` ticks overrun): drain, close
+        cycle k - 1, supervise, the cycle itself, heartbeat/progress. False when the loop must end."""
+        self.k = k
+        # systemd's watchdog: fed by every cycle the loop runs, whatever the controller does (a missing
+        # controller is the command watchdog's business, a stuck plant loop is systemd's)
+        self.watchdog.feed()
+        if skipped:
+            self.counts["overrun_ticks"] += skipped
+        self.drain()
+        if self.prev is not None:
+            self._close_cycle(k - 1, *self.prev)
+        if not self._supervise(k):
+            return False
+        compute_us = self._cycle(k, wake_ns, lateness_us)
+        if compute_us is None:
+            return False
+        self.prev = (lateness_us, compute_us, (wake_ns - self.last_wake) * 1e-3 if self.last_wake is not None
+                     else None)
+        self.last_wake = wake_ns
+        self._periodic(k)
+        return True
+
+    def end_loop(self, completed: bool) -> None:
+        """After the last tick (`completed`: every cycle ran): the last cycle closed, the last pass's profile,
+        the trip's stop reason."""
+        if completed:
             self.k = self.n_cycles
-            if prev is not None:
-                self._drain()
-                self._close_cycle(self.n_cycles - 1, *prev)
-            if self.fault is None:
-                self._done_phase(timer)
-        self.wall_loop_s = time.perf_counter() - wall_loop0
-        self.profiles.append((self.pass_start_profile, wp.profile("after")))
+            if self.prev is not None:
+                self.drain()
+                self._close_cycle(self.n_cycles - 1, *self.prev)
+        self.rec.end_passes(self.data)
         if self.fault is not None:
             if self.watchdog_trip:
                 # at the end of the safe reaction: is the controller still alive (its heartbeats)?
                 self.peer_gone = self.now_ns() - self.last_peer_rx_ns > 3 * HEARTBEAT_PERIOD_S * 1e9
             self.end(StopKind.PEER_LOST if self.peer_gone else StopKind.FAULT, self.fault)
 
+    def done_tick(self, i: int) -> bool:
+        """The scenario is over: DONE state i (of at most DONE_CYCLES), unless the controller's CMD_FINAL is in
+        (or a stop was requested): then False."""
+        if i == 0:
+            self.done_f = measure_force(self.model, self.data)
+        self.k = self.n_cycles + i  # the DONE state of this cycle may be answered (with CMD_FINAL)
+        self.drain()
+        if self.final_received is not None or self.stop_requested is not None:
+            return False
+        self._send_state(FLAG_DONE, *self.done_f)
+        return True
+
+    def _trip(self, reason: str, peer_gone: bool = False) -> None:
+        if self.fault is not None:
+            return
+        self.fault = reason
+        self.fault_t = self.data.t
+        self.peer_gone = peer_gone
+        self.drive.trip(self.data)
+        log.warning("trip at t=%.4f s: %s", self.data.t, reason)
+        self._send_heartbeat(STATUS_FAULT)  # tells the controller why, before the faulted states arrive
+        self.notifier.status(f"plant safe hold: session {self.session}, {reason}")
+
+    def _close_cycle(self, j: int, lateness_us: float, compute_us: float, period_us: float | None) -> bool:
+        got, rtt = self.answers.close(j)
+        vals = {"lateness_us": lateness_us, "compute_us": compute_us}
+        if period_us is not None:
+            vals["period_us"] = period_us
+        if got and math.isfinite(rtt):
+            vals["rtt_us"] = rtt
+            if j < self.rec.n_rows:
+                self.rec.set_rtt(j, rtt)
+        return self.mon.cycle(missed=not got and self.fault is None, **vals)
+
     def _cycle(self, k: int, wake_ns: int, lateness_us: float) -> float | None:
         """Cycle k: the torque, sample k out, one period of physics, the records. Returns the compute time
         (wake-up to physics done), us, or None when the run must end (non-finite physics)."""
         model, data = self.model, self.data
-        nx, ny = model.frame.nx, model.frame.ny
-        wp = data.workpiece
-        if data.pass_index != self.k_pass:
-            self.profiles.append((self.pass_start_profile, wp.profile("before")))
-            self.pass_start_profile = wp.profile("before")
-            self.k_pass = data.pass_index
-        tau, flags, kn, cmd_seq, cmd_flags = self._choose_torque(k)
-        # sample k: sensor, state out
-        if k == 0:
+        self.rec.track_pass(data)
+        tau, applied = self.drive.choose(k, data)
+        if k == 0:  # sample 0 went out while priming
             fx, fy = self.sample0
-            send_ns = int(self.send_ns[0])
+            send_ns = self.answers.send_time(0)
         else:
             fx, fy = measure_force(model, data)
-            send_ns = self._send_state(flags, fx, fy)
-            self.send_ns[k & 255] = send_ns
+            send_ns = self._send_state(applied.flags, fx, fy)
+            self.answers.sent(k, send_ns)
         self.kn.sample(k, data.Fn, send_ns)
-        self.kn.applied(k, bool(cmd_flags & CMD_KN_ACTIVE) or kn > 0.0, self.now_ns())
-        x, y = tool_position(model, data)
-        t_s, fn_s, ft_s, s_s, hs_s = data.t, data.Fn, data.Ft, data.s_mm, data.h_surface_mm
-        q1, q2, qd1, qd2 = data.q1, data.q2, data.qd1, data.qd2
-
+        self.kn.applied(k, bool(applied.cmd_flags & CMD_KN_ACTIVE) or applied.kn > 0.0, self.now_ns())
+        sample = Sample.of(model, data, fx, fy)
         step(model, data, tau[0], tau[1])
         compute_us = (self.now_ns() - wake_ns) * 1e-3
-
-        xd, yd, _, _ = model.timeline.desired(t_s)
-        rtt = float(self.rtt_us[0]) if k == 0 else math.nan  # filled in when the cycle closes
-        self.rows[k] = (
-            t_s, data.pass_index, q1, q2, qd1, qd2, x, y, s_s, fn_s, ft_s, data.fn_peak, fx * nx + fy * ny,
-            kn, data.tau1, data.tau2, (xd - x) * nx + (yd - y) * ny, hs_s, tool_height_mm(model, x, y),
-            cmd_seq, flags, rtt, lateness_us,
-        )
-        self.n_rows = k + 1
-        self.recorder.append((t_s, self.seq - 1, q1, q2, qd1, qd2, fn_s, ft_s, fx, fy, data.tau1, data.tau2,
-                              cmd_seq, kn, cmd_flags, flags, lateness_us))
+        rtt = float(self.answers.rtt_us[0]) if k == 0 else math.nan  # filled in when the cycle closes
+        self.rec.record(k, sample, data, applied, self.seq - 1, rtt, lateness_us)
         if not all(map(math.isfinite, (data.q1, data.q2, data.qd1, data.qd2))):
             self.end(StopKind.FAULT, f"non-finite joint state at t={data.t:.4f} s")
             return None
         if self.fault is None and data.fn_peak > self.hard_limit:
             self._trip(f"hard force limit: true Fn {data.fn_peak:.1f} N > {self.hard_limit:g} N at t={data.t:.4f} s")
-        tel = self.tel
-        if tel is not None:
-            t_tel = time.perf_counter_ns()
-            tel.log("plant", t_s, {
-                "force/Fn": fn_s, "force/Ft": ft_s, "force/Fn_peak": data.fn_peak,
-                "force/Fn_measured": fx * nx + fy * ny, "kn_applied": kn, "s_mm": s_s, "surface_mm": hs_s,
-                "tool/x": x, "tool/y": y, "timing/compute_us": compute_us, "timing/lateness_us": lateness_us,
-                # the deadline monitor as of the last closed cycle, beside controller/deadline/*
-                "deadline/misses": self.mon.misses, "deadline/consecutive_misses": self.mon.consecutive_misses,
-                "deadline/success_rate": self.mon.success_rate,
-            })
-            self._log_geometry(k, t_s, q1, x, y)
-            self.tel_ns[k] = time.perf_counter_ns() - t_tel
+        self.rec.log_cycle(k, sample, data, applied.kn, compute_us, lateness_us, self.mon)
         return compute_us
 
-    def _supervise(self, k: int, post_trip_s: float) -> bool:
+    def _supervise(self, k: int) -> bool:
         """Stop request, the controller's CMD_FINAL, the command watchdog; False when the loop must end."""
         if self.stop_requested is not None:
             if self.fault is None:
@@ -552,18 +456,7 @@ class PlantDaemon(Node):
                            f" ms (plant.watchdog_s = {self.cfg.plant.watchdog_s:g} s)" + (f"; {why}" if why else ""))
                 self.watchdog_trip = True
             return True
-        return self.data.t - self.fault_t < post_trip_s
-
-    def _log_geometry(self, k: int, t_s: float, q1: float, x: float, y: float) -> None:
-        """Telemetry at low rate: the arm at 50 Hz (base, elbow, tool point; the wheel touches the part at the
-        tool point, its centre stands back from it along -n), the cut profile at 10 Hz."""
-        if k % self.arm_every == 0:
-            nx, ny, r, l1 = self.model.frame.nx, self.model.frame.ny, self.r_wheel, self.model.arm.l1
-            self.tel.log_arm(t_s, ((0.0, 0.0), (l1 * math.cos(q1), l1 * math.sin(q1)), (x, y)),
-                             (x - nx * r, y - ny * r), r)
-        if k % self.surface_every == 0:
-            part, part_x_m = self.part
-            self.tel.log_surface("after", part_x_m, self.data.workpiece.after[part], t_s)
+        return self.data.t - self.fault_t < self.post_trip_s
 
     def _periodic(self, k: int) -> None:
         """Heartbeat (and the systemd watchdog) every HEARTBEAT_PERIOD_S, a progress line on long runs."""
@@ -581,11 +474,36 @@ class PlantDaemon(Node):
             log.info("%s", line)
             self.notifier.status(f"plant running: session {self.session}, {line}")
 
+    # ---- the live loop (blocking, on the FixedRateTimer) ------------------------------------------------
+    def _loop(self) -> None:
+        timer = FixedRateTimer(self.Ts, spin_us=spin_us_for(self.Ts))
+        self.begin_loop()
+        plant_clock = self.clock_mode == "plant"
+        wall_loop0 = time.perf_counter()
+        timer.start()
+        completed = True
+        for k in range(self.n_cycles):
+            tick = timer.wait()
+            if not self.tick(k, tick.deadline_ns + tick.lateness_ns, tick.lateness_ns * 1e-3, tick.skipped):
+                completed = False
+                break
+            # wait for the answer to state k up to the next deadline itself: an answer due this cycle must be
+            # in the queue before the next cycle chooses its torque. (Waiting only until the timer's spin
+            # began lost every answer that came in the last spin_us: the spinning loop holds the GIL, so the
+            # transport's receive callback could not queue it before the next cycle's drain.) Answered early,
+            # the timer sleeps and spins to the deadline as usual; not answered, the next tick starts as soon
+            # as the wait times out (a few tens of us late).
+            if plant_clock and self.fault is None:
+                self._await_answer(k, timer.deadline_ns(tick.index + 1))
+        self.end_loop(completed)
+        if completed and self.fault is None:
+            self._done_phase(timer)
+        self.wall_loop_s = time.perf_counter() - wall_loop0
+
     def _await_answer(self, k: int, deadline_ns: int) -> None:
         """Receive until the answer to state k (or the controller's final command) is in, or the deadline."""
-        self.waiting_cycle = k
         recv = self.transport.recv
-        while not self.mailbox.has_answer(k) and self.final_received is None:
+        while not self.drive.mailbox.has_answer(k) and self.final_received is None:
             remaining = deadline_ns - self.now_ns()
             if remaining <= 0:
                 return
@@ -595,15 +513,11 @@ class PlantDaemon(Node):
 
     def _done_phase(self, timer: FixedRateTimer) -> None:
         """Scenario over: publish FLAG_DONE states until the controller's CMD_FINAL (or DONE_CYCLES)."""
-        fx, fy = measure_force(self.model, self.data)
         for i in range(DONE_CYCLES):
             timer.wait()
             self.alive()
-            self.k = self.n_cycles + i  # the DONE state of this cycle may be answered (with CMD_FINAL)
-            self._drain()
-            if self.final_received is not None or self.stop_requested is not None:
+            if not self.done_tick(i):
                 break
-            self._send_state(FLAG_DONE, fx, fy)
         if self.final_received is None and self.stop_requested is None:
             log.warning("no CMD_FINAL from the controller after the scenario's end")
 
@@ -629,8 +543,7 @@ class PlantDaemon(Node):
         return True
 
     def started(self) -> None:
-        if self.tel is not None:
-            self._log_static_telemetry()
+        self.rec.log_static_telemetry(self.data)
         # READY once listening: under systemd the controller unit (After=grind-plant) starts only then,
         # so waiting for the controller first would deadlock the two units
         self.notifier.ready(self._waiting_text())
@@ -676,69 +589,24 @@ class PlantDaemon(Node):
         self._send_heartbeat(STATUS_FAULT if self.exit_code not in (EXIT_OK, EXIT_INTERRUPTED)
                              else STATUS_STOPPING, final=True)
 
-    def _part_profile_slice(self) -> tuple[slice, np.ndarray]:
-        """Profile samples on the part only (the air around it sits at AIR_MM = -1 m and would squash the
-        plot), every 10th: (slice into the workpiece arrays, their s in m)."""
-        wp = self.data.workpiece
-        inside = np.nonzero((wp.s_mm >= 0.0) & (wp.s_mm <= self.cfg.workpiece.length_mm))[0]
-        part = slice(int(inside[0]), int(inside[-1]) + 1, 10) if len(inside) else slice(0, len(wp.s_mm), 10)
-        return part, wp.s_mm[part] * 1e-3
-
-    def _log_static_telemetry(self) -> None:
-        wp = self.data.workpiece
-        part, x_m = self._part_profile_slice()
-        self.tel.log_surface("before", x_m, wp.initial[part], None)
-        # series colours as in hil_core/blueprint.py, but static on the data: they hold in any layout
-        self.tel.log_series_style("plant/force/Fn", (150, 150, 150), "Fn (plant, true)")
-        self.tel.log_series_style("plant/force/Fn_peak", (110, 110, 110), "Fn peak (plant, true)")
-
-    # ---- outputs ------------------------------------------------------------------------------------
+    # ---- outputs (plant_emulator.records) -----------------------------------------------------------
     def metrics(self) -> dict:
-        cfg = self.cfg
-        rows = self.rows[: self.n_rows]
-        rec = {c: rows[:, i] for i, c in enumerate(TIMESERIES_COLUMNS)}
-        rec["pass_index"] = rec["pass_index"].astype(int)
-        wp = self.data.workpiece
-        profiles = self.profiles or [(wp.profile("before"), wp.profile("after"))]
-        m = run_metrics(cfg, rec, wp.s_mm, profiles)
-        fn = rec["Fn"]
         timing = self.mon.summary()
         timing["kn_switch"] = self.kn.summary()
         timing["overrun_ticks"] = self.counts["overrun_ticks"]
-        m.update(
-            **self.run_figures(self.n_rows * self.Ts),
-            session=self.session,
-            fn_true_max_N=float(np.nanmax(fn)) if len(fn) else None,
-            fn_peak_true_max_N=float(np.nanmax(rec["Fn_peak"])) if len(fn) else None,
-            hard_force_limit_N=self.hard_limit,
-            timing=timing,
-            transport=self.transport_metrics(),
-            commands=dict(self.counts),
-            fault=self.fault,
-            rt=self.rt_report.as_dict() if self.rt_report else None,
-            config=resolved_dict(cfg),
-            telemetry=telemetry_report(self.tel, self.tel_ns[: self.n_rows]),
-        )
-        return m
+        return self.rec.metrics(self.data, self.run_figures(self.rec.n_rows * self.Ts), self.session, dict(
+            hard_force_limit_N=self.hard_limit, timing=timing, transport=self.transport_metrics(),
+            commands=dict(self.counts), fault=self.fault, rt=self.rt_report.as_dict() if self.rt_report else None,
+            config=resolved_dict(self.cfg)))
 
     def write_outputs(self) -> None:
         if self.cfg.plant.serve and not self.session_paired:
             return  # a service stopped while waiting: no session to write (the last one is on disk)
         self.out.mkdir(parents=True, exist_ok=True)
         if self.fault is not None or self.exit_code not in (EXIT_OK, EXIT_INTERRUPTED):
-            if self.recorder.appended:
-                path = self.recorder.dump(self.out / "flight_recorder_plant.csv", self.fault or self.status)
+            path = self.rec.dump_recorder(self.out, self.fault or self.status)
+            if path is not None:
                 log.warning("flight recorder: %s", path)
         m = self.metrics()
         self.alive()  # progress: the outputs of a long session take a while to write
-        write_json_atomic(self.out / "plant_metrics.json", m)
-        rows = self.rows[: self.n_rows]
-        np.savetxt(self.out / "plant_timeseries.csv", rows, delimiter=",", header=",".join(TIMESERIES_COLUMNS),
-                   comments="", fmt="%.9g")
-        self.alive()
-        wp = self.data.workpiece
-        profiles = self.profiles or [(wp.profile("before"), wp.profile("after"))]
-        cols = [wp.s_mm, wp.initial] + [a for _, a in profiles]
-        names = ["s_mm", "initial_mm"] + [f"after_pass{i + 1}_mm" for i in range(len(profiles))]
-        np.savetxt(self.out / "plant_profile.csv", np.column_stack(cols), delimiter=",", header=",".join(names),
-                   comments="", fmt="%.6g")
+        self.rec.write(self.out, self.data, m, self.alive)

@@ -7,6 +7,8 @@ MissPolicy       what a cycle without its command gets: the last torque for ONE 
                  drive's own hold.
 KnSwitchLatency  the plant-side kn switch latency: true Fn crosses F_nmax -> a kn-active command is
                  applied.
+AnswerLedger     which cycle an answer belongs to (by the seq of the state it answers) and its round trip:
+                 answered before its cycle closed (a hit for the deadline monitor) or after (late).
 
 The offline simulator (grind.sim) drives its plant through the same CommandMailbox, so offline and live
 apply a command in the same cycle by construction.
@@ -14,6 +16,7 @@ apply a command in the same cycle by construction.
 
 from __future__ import annotations
 
+import math
 from enum import Enum
 from typing import Any
 
@@ -166,3 +169,80 @@ class KnSwitchLatency:
             "budget_us": self.budget_us,
             "over_budget": sum(1 for u in us if u > self.budget_us),
         }
+
+
+class AnswerLedger:
+    """The answers' bookkeeping: state seq -> cycle, send times, round trips, hits.
+
+    The state of cycle k >= 1 goes out with seq cycle_seq_base + k; cycle 0's state is the priming sample the
+    controller answered (seq prime_seq, possibly one of several re-sends). The last RING cycles' send times
+    are kept. Plant clock: an answer is a hit when it arrives before its cycle closes (the plant closes cycle
+    k at the start of cycle k + 1, after draining); one arriving later is a miss for the monitor, but its
+    round trip is still reported (`answer` returns it) so that the time series is not censored at one period.
+    Controller clock: a cycle is served when any new command arrived during it (`fresh`).
+    Times (ns) are passed in; nothing here reads a clock.
+    """
+
+    RING = 256
+    LATE_WINDOW = 250  # cycles after its close in which a late answer's round trip is still reported
+
+    def __init__(self, mode: str = "plant"):
+        self.mode = mode
+        self.prime_seq = -1  # seq of the sample-0 state the controller answered
+        self.cycle_seq_base = 0  # state seq of cycle k (k >= 1) = base + k
+        self.send_ns = [0] * self.RING  # ring: send time of the state of cycle k
+        self.got_answer = bytearray(self.RING)  # ring: answer of cycle k arrived before its cycle closed
+        self.rtt_us = [math.nan] * self.RING
+        self.last_closed_cycle = -1  # an answer arriving after its cycle closed is late, not a hit
+        self.fresh_rtt_us: float | None = None  # controller clock: a new command arrived this cycle
+
+    def cycle_of(self, state_seq: int) -> int | None:
+        """The cycle whose state `state_seq` answers, None for a priming re-send or anything older."""
+        if state_seq == self.prime_seq:
+            return 0
+        if state_seq > self.cycle_seq_base and self.prime_seq >= 0:
+            return state_seq - self.cycle_seq_base
+        return None
+
+    def primed(self, prime_seq: int, next_seq: int, send_ns: int, rx_ns: int) -> None:
+        """The controller answered the priming state `prime_seq` (sent at send_ns) at rx_ns; the state of
+        cycle 1 will go out with seq next_seq."""
+        self.prime_seq = prime_seq
+        self.cycle_seq_base = next_seq - 1
+        self.send_ns[0] = send_ns
+        self.got_answer[0] = 1
+        self.rtt_us[0] = (rx_ns - send_ns) * 1e-3
+        self.fresh_rtt_us = self.rtt_us[0]
+
+    def sent(self, k: int, send_ns: int) -> None:
+        self.send_ns[k & (self.RING - 1)] = send_ns
+
+    def send_time(self, k: int) -> int:
+        return self.send_ns[k & (self.RING - 1)]
+
+    def answer(self, cycle: int, rx_ns: int) -> float | None:
+        """Plant clock: the first answer to `cycle` arrived at rx_ns (the mailbox filed it, or found it late).
+        Returns its round trip (us) when its cycle closed already (within the ring), else None."""
+        i = cycle & (self.RING - 1)
+        if not self.got_answer[i] and cycle > self.last_closed_cycle:
+            self.got_answer[i] = 1
+            self.rtt_us[i] = (rx_ns - self.send_ns[i]) * 1e-3
+        elif self.last_closed_cycle - self.LATE_WINDOW < cycle <= self.last_closed_cycle:
+            return (rx_ns - self.send_ns[i]) * 1e-3
+        return None
+
+    def fresh(self, cycle: int, rx_ns: int, current: int) -> None:
+        """Controller clock: a new command answering `cycle` arrived at rx_ns, during cycle `current`."""
+        i = cycle & (self.RING - 1)
+        self.fresh_rtt_us = (rx_ns - self.send_ns[i]) * 1e-3 if cycle > current - self.RING else math.nan
+
+    def close(self, j: int) -> tuple[bool, float | None]:
+        """Cycle j closes: (whether it was answered in time, the round trip in us)."""
+        self.last_closed_cycle = j
+        if self.mode == "controller":
+            rtt, self.fresh_rtt_us = self.fresh_rtt_us, None
+            return rtt is not None, rtt
+        i = j & (self.RING - 1)
+        got = bool(self.got_answer[i])
+        self.got_answer[i] = 0
+        return got, self.rtt_us[i]

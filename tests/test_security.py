@@ -250,7 +250,7 @@ def test_plant_honours_final_only_for_a_state_it_sent(tmp_path):
 
     cfg = load_config(CONFIGS / "case3_1khz_tuned.yaml", ["scenario.passes=1", "workpiece.length_mm=16"])
     d = PlantDaemon(cfg, tmp_path)
-    d.prime_seq, d.cycle_seq_base, d.k = 5, 5, 10  # states of cycles 1..10 were sent as seq 6..15
+    d.answers.prime_seq, d.answers.cycle_seq_base, d.k = 5, 5, 10  # states of cycles 1..10 were sent as seq 6..15
     d._on_message(cmd(40, flags=CMD_FINAL, state_seq=10**9), time.monotonic_ns())  # answers nothing sent
     d._on_message(cmd(41, flags=CMD_FINAL, state_seq=3), time.monotonic_ns())  # older than the run
     assert d.final_received is None
