@@ -211,7 +211,8 @@ class PlantNode(Node):
         """Publish sample 0, the state the loop starts from (each call a re-send with a new seq)."""
         if self.sample0 is None:
             self.sample0 = measure_force(self.model, self.data)
-        self.prime_sent[self.seq] = self._send_state(0, *self.sample0)
+        seq = self.seq
+        self.prime_sent[seq] = self._send_state(0, *self.sample0)  # (not [self.seq] =: that is the next seq)
 
     def prime_poll(self, timeout_s: float = 0.0) -> bool:
         """Drain the inbound queue (the first receive may wait timeout_s): True once the controller answered
