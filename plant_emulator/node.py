@@ -139,9 +139,8 @@ class PlantNode(Node):
         self.last_peer_rx_ns = 0  # any valid message from the controller
         self.final_received: TorqueCommand | None = None
         self.fault: str | None = None
-        self.fault_t = 0.0
         self.peer_gone = self.watchdog_trip = False
-        self.next_hb = self.next_progress = 0.0
+        self.fault_t = self.next_hb = self.next_progress = 0.0  # plant time of the trip; heartbeat, progress due
 
     # ---- messages -----------------------------------------------------------------------------------
     def _on_message(self, msg, rx_ns: int) -> None:
@@ -211,8 +210,8 @@ class PlantNode(Node):
         """Publish sample 0, the state the loop starts from (each call a re-send with a new seq)."""
         if self.sample0 is None:
             self.sample0 = measure_force(self.model, self.data)
-        seq = self.seq
-        self.prime_sent[seq] = self._send_state(0, *self.sample0)  # (not [self.seq] =: that is the next seq)
+        seq = self.seq  # read before the send (`prime_sent[self.seq] = send()` keys it with the next seq)
+        self.prime_sent[seq] = self._send_state(0, *self.sample0)
 
     def prime_poll(self, timeout_s: float = 0.0) -> bool:
         """Drain the inbound queue (the first receive may wait timeout_s): True once the controller answered
