@@ -1,126 +1,180 @@
-"""The live pair's decisions, lockstep in one process: the plant's drive (CommandMailbox + MissPolicy +
-the true physics) and the controller's law, exchanging JointState / TorqueCommand through a loopback
-Transport pair (the real codec, InboundFilter and fault injection) on an injected clock.
+"""The live pair in one process, lockstep: the real PlantDaemon (PlantNode's steps) and the real
+ControllerDaemon (ControllerCycle.on_message), exchanging JointState / TorqueCommand / Heartbeat through the
+loopback Transport pair (the real codec, MAC, InboundFilter and fault injection) on one fake clock. No
+sleeping, no threads: the same config and faults (seeded) give the same counts, cycle for cycle.
 
-Cycle k: the plant drains its inbound queue (answers filed by the cycle of the state they answer),
-chooses the torque for k, publishes state k at t = k T, and integrates; the controller receives at
-t = k T + transit, computes, answers. Deterministic: the same faults (seeded) give the same counts.
+What is the live daemons' own code here: every decision (the plant's mailbox, miss policy, watchdog, trips,
+safe reaction, DONE phase; the controller's gate, law, safe stop, CMD_FINAL). What the harness does instead of
+the processes: the pairing (a heartbeat each way), the clock, and the waits: the live plant's priming loop
+(re-send sample 0 every PRIME_RESEND_S until answered) and its wait for the answer within the cycle, the live
+controller's blocking recv.
+
+Cycle k at t = k T: plant.tick(k) (drain, close cycle k - 1, supervise, choose the torque, publish state k,
+one period of physics); at t = k T + transit the controller takes what has arrived and answers; then the plant
+drains (its wait for the answer, which the live loop does until the next deadline).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from controller.daemon import ControllerDaemon
 from hil_core.config import Config
-from plant_emulator.drive import CommandMailbox, MissPolicy, Post
-from plant_emulator.plant import PlantData, PlantModel, measure_force, step
+from plant_emulator.daemon import PRIME_RESEND_S, PlantDaemon
+from plant_emulator.node import DONE_CYCLES
+from plant_emulator.records import TIMESERIES_COLUMNS
 from protocol.faults import FaultConfig
 from protocol.loopback import loopback_pair
-from protocol.messages import ROLE_CONTROLLER, ROLE_PLANT, Heartbeat, JointState, TorqueCommand
+from protocol.messages import STATUS_OK
+from protocol.security import Authenticator
 from protocol.transport import InboundFilterConfig
 
-PLANT_ID, CTRL_ID = 1, 2
+COL = {c: i for i, c in enumerate(TIMESERIES_COLUMNS)}
+NOWHERE = Path("/nonexistent")  # the daemons write nothing unless asked (write_outputs)
 
 
 class FakeClock:
     def __init__(self) -> None:
-        self.t = 0.0
+        self.ns = 0
 
-    def __call__(self) -> float:
-        return self.t
+    def __call__(self) -> int:
+        return self.ns
+
+    def seconds(self) -> float:
+        return self.ns * 1e-9
 
 
 @dataclass
 class PairRun:
-    Fn: list[float] = field(default_factory=list)
-    applied: list[int] = field(default_factory=list)  # cycle whose answer drove each cycle (-1: none)
-    counts: dict = field(default_factory=lambda: {
-        "commands_applied": 0, "startup_hold": 0, "held_last": 0, "substitute_hold": 0, "late_commands": 0,
-        "duplicate_answers": 0, "future_state_seq": 0, "stale_states": 0, "commands_sent": 0})
-    longest_miss_run: int = 0
-    commands_in_flight: int = 0  # still delayed inside the controller's fault injector at the end
-    plant_rejects: dict = field(default_factory=dict)
-    controller_rejects: dict = field(default_factory=dict)
-    plant_faults: dict | None = None
-    controller_faults: dict | None = None
-    controller: object = None  # the ControllerDaemon that ran (its monitor, gate, records)
+    plant: PlantDaemon
+    controller: ControllerDaemon
+    primed: bool
+    cycles_run: int  # plant cycles that ran (a stop ends the loop early)
+    prime_sends: int  # sample-0 states the plant published before one was answered
+    commands_in_flight: int  # still delayed inside the controller's fault injector at the end
+
+    @property
+    def rows(self) -> np.ndarray:
+        return self.plant.rec.rows[: self.plant.rec.n_rows]
+
+    @property
+    def Fn(self) -> np.ndarray:
+        return self.rows[:, COL["Fn"]]
+
+    @property
+    def applied(self) -> list[int]:
+        """Per cycle: the state seq whose answer drove it (-1: none; the start-up hold, a held or a substitute
+        torque). Primed with one send, state seq k is cycle k's."""
+        return [int(x) for x in self.rows[:, COL["cmd_state_seq"]]]
+
+    @property
+    def counts(self) -> dict:
+        c = dict(self.plant.counts)
+        flags = self.rows[:, COL["flags"]]
+        c["startup_hold"] = int(np.sum((self.rows[:, COL["cmd_state_seq"]] == -1) & (flags == 0)))
+        c["stale_states"] = self.controller.gate.stale_states
+        c["skipped_states"] = self.controller.gate.skipped_states
+        c.update(self.controller.counts)
+        return c
+
+    @property
+    def plant_misses(self) -> int:
+        return self.plant.mon.misses
+
+    @property
+    def longest_miss_run(self) -> int:
+        return self.plant.mon.max_consecutive_misses
 
 
-def run_pair(cfg: Config, cycles: int, *, plant_faults: FaultConfig | None = None,
-             controller_faults: FaultConfig | None = None, transit_s: float = 0.0002,
-             max_state_age_s: float | None = None) -> PairRun:
-    Ts = cfg.control.period_s
+def run_pair(cfg: Config, cycles: int | None = None, *, plant_faults: FaultConfig | None = None,
+             controller_faults: FaultConfig | None = None, transit_s: float = 0.0002, prime_timeout_s: float = 0.1,
+             done_phase: bool = True, auth: Authenticator | None = None,
+             before_cycle: Callable[[int, PlantDaemon, ControllerDaemon], None] | None = None) -> PairRun:
+    """Prime, then up to `cycles` plant cycles (all of the scenario by default), then (if the scenario ran to
+    its end) the DONE phase until the controller's CMD_FINAL. before_cycle(k, plant, controller), if given,
+    runs before each plant cycle (e.g. a stop request: what the signal handler sets)."""
     clock = FakeClock()
+    transit_ns = int(round(transit_s * 1e9))
+    t = cfg.transport
     plant_t, ctrl_t = loopback_pair(
-        plant_filter=InboundFilterConfig(peer_sender_id=CTRL_ID), controller_filter=InboundFilterConfig(
-            peer_sender_id=PLANT_ID), plant_faults=plant_faults, controller_faults=controller_faults, clock=clock)
-    model, data = PlantModel.from_config(cfg), PlantData(PlantModel.from_config(cfg), cfg)
-    # the real controller (controller.cycle.ControllerCycle's decisions), on the fake clock
-    ctrl_cfg = cfg if max_state_age_s is None else cfg.model_copy(
-        update={"safety": cfg.safety.model_copy(update={"max_state_age_s": max_state_age_s})})
-    ctrl = ControllerDaemon(ctrl_cfg, Path("/nonexistent"), clock_ns=lambda: int(round(clock.t * 1e9)))
-    ctrl.transport = ctrl_t
-    mailbox = CommandMailbox(cfg.plant.command_delay_cycles)
-    misses = MissPolicy()
-    run = PairRun()
-    # pairing, as the daemons' handshake does
-    ctrl_t.send(Heartbeat(CTRL_ID, 0, 0, ROLE_CONTROLLER, 1))
-    plant_t.send(Heartbeat(PLANT_ID, 0, 0, ROLE_PLANT, 1))
-    plant_t.recv(0.0), ctrl.on_message(ctrl_t.recv(0.0))
-    ctrl.gate.begin(0)
-    tau = (0.0, 0.0)
-    miss_run = 0
+        plant_filter=InboundFilterConfig(peer_sender_id=t.controller_sender_id),
+        controller_filter=InboundFilterConfig(peer_sender_id=t.plant_sender_id),
+        plant_faults=plant_faults, controller_faults=controller_faults, clock=clock.seconds, auth=auth)
+    plant = PlantDaemon(cfg, NOWHERE, clock_ns=clock)
+    ctrl = ControllerDaemon(cfg, NOWHERE, clock_ns=clock)
+    plant.transport, ctrl.transport = plant_t, ctrl_t
 
-    def publish_state(k: int) -> None:
-        fx, fy = measure_force(model, data)
-        plant_t.send(JointState(PLANT_ID, k, int(round(data.t * 1e9)), int(round(clock.t * 1e9)),
-                                (data.q1, data.q2), (data.qd1, data.qd2), (fx, fy)))
-
-    def controller_cycle(t: float) -> None:
-        clock.t = t
+    def pump() -> None:
         plant_t.pump_due(), ctrl_t.pump_due()  # each writes its own delayed sends that fell due
-        while (msg := ctrl_t.recv(0.0)) is not None:  # the real controller's step: gate, law, command out
+
+    def controller_at(t_ns: int) -> None:
+        """The controller takes what has arrived by t_ns (its blocking recv in the live loop)."""
+        clock.ns = max(clock.ns, t_ns)
+        pump()
+        if not ctrl.running:  # the controller process has ended: what still comes reaches nobody
+            while ctrl_t.recv(0.0) is not None:
+                pass
+            return
+        ctrl._heartbeat_due()  # as every pass of its loop does
+        while (msg := ctrl_t.recv(0.0)) is not None:
             if ctrl.on_message(msg):
-                return
+                break
 
-    def plant_drain(k: int) -> None:
-        plant_t.pump_due(), ctrl_t.pump_due()
-        while (msg := plant_t.recv(0.0)) is not None:
-            if type(msg) is TorqueCommand:
-                posted = mailbox.post(msg.state_seq if msg.state_seq <= k else k + 1, msg, k)
-                if posted is not Post.ACCEPTED:
-                    run.counts[posted.value] += 1
+    # pairing, as the handshakes do: a heartbeat each way
+    ctrl._send_heartbeat(STATUS_OK)
+    plant._send_heartbeat(STATUS_OK)
+    plant.drain()
+    controller_at(transit_ns)
+    ctrl.gate.begin(clock.ns)
+    # priming, as the live plant's _prime: sample 0, re-sent every PRIME_RESEND_S until answered
+    primed, sends, last_send = False, 0, 0
+    step_ns = int(round(cfg.control.period_s * 1e9))
+    t_prime = clock.ns
+    while not primed and clock.ns - t_prime <= prime_timeout_s * 1e9:
+        if sends == 0 or clock.ns - last_send >= PRIME_RESEND_S * 1e9:
+            plant.prime_send()
+            sends, last_send = sends + 1, clock.ns
+        controller_at(clock.ns + transit_ns)
+        pump()
+        primed = plant.prime_poll()
+        if not primed:
+            clock.ns += step_ns
+    run = PairRun(plant, ctrl, primed, 0, sends, 0)
+    if not primed:
+        return _finish(run, ctrl_t)
+    n = plant.n_cycles if cycles is None else min(cycles, plant.n_cycles)
+    t0 = clock.ns + step_ns
+    plant.begin_loop()
+    k = 0
+    for k in range(n):
+        clock.ns = t0 + k * plant.period_ns
+        if before_cycle is not None:
+            before_cycle(k, plant, ctrl)
+        pump()
+        if not plant.tick(k, clock.ns, 0.0):
+            break
+        run.cycles_run = k + 1
+        controller_at(clock.ns + transit_ns)
+        pump()
+        plant.drain()
+    completed = run.cycles_run == plant.n_cycles
+    plant.end_loop(completed)
+    if completed and plant.fault is None and done_phase:
+        for i in range(DONE_CYCLES):
+            clock.ns = t0 + (plant.n_cycles + i) * plant.period_ns
+            pump()
+            if not plant.done_tick(i):
+                break
+            controller_at(clock.ns + transit_ns)
+            pump()
+        plant.drain()
+    return _finish(run, ctrl_t)
 
-    # priming, as the live plant does: sample 0 is answered before cycle 0 starts
-    publish_state(0)
-    controller_cycle(transit_s)
-    for k in range(cycles):
-        clock.t = k * Ts
-        plant_drain(k)
-        cmd, startup = mailbox.choose(k)
-        if cmd is not None:
-            misses.hit()
-            miss_run = 0
-            tau = cmd.tau
-            run.counts["startup_hold" if startup else "commands_applied"] += 1
-            run.applied.append(-1 if startup else cmd.state_seq)
-        else:
-            run.counts[misses.miss()] += 1  # the tests compare counts; the torque held is the last one
-            miss_run += 1
-            run.longest_miss_run = max(run.longest_miss_run, miss_run)
-            run.applied.append(-1)
-        if k > 0:
-            publish_state(k)
-        run.Fn.append(data.Fn)
-        controller_cycle(k * Ts + transit_s)
-        step(model, data, tau[0], tau[1])
-    plant_drain(cycles)  # what arrived after the last cycle is counted too
+
+def _finish(run: PairRun, ctrl_t) -> PairRun:
     run.commands_in_flight = ctrl_t._faults.pending() if ctrl_t._faults is not None else 0
-    run.counts["stale_states"] = ctrl.gate.stale_states
-    run.counts["commands_sent"] = ctrl.counts["commands_sent"]
-    run.controller = ctrl
-    run.plant_rejects, run.controller_rejects = dict(plant_t.rejects), dict(ctrl_t.rejects)
-    run.plant_faults, run.controller_faults = plant_t.fault_stats, ctrl_t.fault_stats
     return run

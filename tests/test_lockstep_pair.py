@@ -1,93 +1,168 @@
-"""The drive's decisions under faults, in one process, deterministic (tests/lockstep_pair.py)."""
+"""The live pair in one process: the real PlantDaemon and ControllerDaemon, lockstep on a fake clock through the
+loopback transport (tests/lockstep_pair.py). Every fault is seeded, so every count is exact."""
 
 import numpy as np
 import pytest
 
+from controller.records import RECORDER_COLUMNS
 from grind.sim import simulate
 from hil_core.config import load_config
 from plant_emulator.drive import CommandMailbox, KnSwitchLatency, MissPolicy, Post
 from protocol.faults import FaultConfig
+from protocol.messages import CMD_FINAL, CMD_SAFE_STOP
 from tests.conftest import CONFIGS
 from tests.lockstep_pair import run_pair
 
 CYCLES = 400
 
 
+def config(*sets):
+    return load_config(CONFIGS / "case3_1khz_tuned.yaml", ["scenario.passes=1", *sets])
+
+
 @pytest.fixture(scope="module")
 def cfg():
-    return load_config(CONFIGS / "case3_1khz_tuned.yaml", ["scenario.passes=1"])
+    return config()
 
 
-def test_clean_wire_matches_the_offline_simulator_exactly(cfg):
-    run = run_pair(cfg, CYCLES)
+def controller_flags(run) -> np.ndarray:
+    snap = run.controller.rec.recorder.snapshot()
+    return snap[:, RECORDER_COLUMNS.index("cmd_flags")].astype(int)
+
+
+def test_clean_run_is_the_offline_simulator_exactly_and_ends_on_cmd_final(cfg):
+    run = run_pair(cfg)
     sim = simulate(cfg)
-    np.testing.assert_array_equal(np.array(run.Fn), sim.rec["Fn"][:CYCLES])
+    np.testing.assert_array_equal(run.Fn, sim.rec["Fn"])  # every cycle of the scenario, bit for bit
     c = run.counts
-    assert c["commands_applied"] == CYCLES - 1 and c["startup_hold"] == 1
-    assert c["held_last"] == c["substitute_hold"] == c["late_commands"] == 0
-    assert run.applied[1:] == list(range(CYCLES - 1))  # cycle k applies the answer to state k - 1
+    n = run.plant.n_cycles
+    assert run.prime_sends == 1 and run.cycles_run == n
+    assert c["commands_applied"] == n - 1 and c["startup_hold"] == 1
+    assert c["held_last"] == c["substitute_hold"] == c["late_commands"] == run.plant_misses == 0
+    assert run.applied[1:] == list(range(n - 1))  # cycle k applies the answer to state k - 1
+    # the DONE state is answered with CMD_FINAL: both end ok
+    assert run.controller.done and c["commands_sent"] == n + 1
+    assert (run.plant.status, run.plant.exit_code) == ("ok", 0)
+    assert (run.controller.status, run.controller.exit_code) == ("ok", 0)
 
 
 def test_dropped_commands_are_held_once_then_substituted(cfg):
     run = run_pair(cfg, CYCLES, controller_faults=FaultConfig(drop_pct=10.0, seed=3))
-    dropped = run.controller_faults["dropped"]
     c = run.counts
-    assert dropped > 20
-    # one lost answer = one cycle without its command; every answer that got through was applied
-    assert c["held_last"] + c["substitute_hold"] == dropped
-    assert c["commands_applied"] == CYCLES - 1 - dropped
+    answered = c["commands_applied"] + c["startup_hold"]  # answers that reached the plant (all in time)
+    lost = c["commands_sent"] - answered
+    assert lost == 40 and c["commands_sent"] == CYCLES
+    # one lost answer = one cycle without its command, a plant miss; every answer that got through applied
+    assert c["held_last"] + c["substitute_hold"] == lost == run.plant_misses
+    assert c["commands_applied"] == CYCLES - 1 - lost
     runs = "".join("x" if a == -1 else "." for a in run.applied[1:])
-    assert c["held_last"] == runs.count(".x") + runs.startswith("x")  # the first cycle of each gap
+    assert c["held_last"] == runs.count(".x") + runs.startswith("x") == 35  # the first cycle of each gap
+    assert run.longest_miss_run == max(len(g) for g in runs.split(".")) == 3
+    assert run.plant.status == run.controller.status == "ok"
 
 
 def test_duplicates_are_rejected_by_seq_and_never_applied_twice(cfg):
     run = run_pair(cfg, CYCLES, controller_faults=FaultConfig(duplicate_pct=30.0, seed=1))
-    dup = run.controller_faults["duplicated"]
-    assert dup > 50
+    dup = run.controller.transport.fault_stats["duplicated"]
+    assert dup == 130
     # every duplicated command is rejected as an old seq; a duplicated seq-0 heartbeat (the pairing one)
     # is taken as a restart announcement instead (the replay trade-off of protocol.transport.InboundFilter)
-    assert dup - 1 <= run.plant_rejects.get("seq", 0) <= dup
-    assert run.counts["commands_applied"] == CYCLES - 1
+    assert run.plant.transport.rejects == {"seq": dup - 1}
+    assert run.counts["commands_applied"] == CYCLES - 1 and run.plant_misses == 0
     applied = [a for a in run.applied if a >= 0]
     assert len(applied) == len(set(applied))
 
 
-def test_answers_later_than_a_period_are_late_and_never_applied(cfg):
+def test_answers_later_than_a_period_are_late_and_the_watchdog_trips(cfg):
     run = run_pair(cfg, 50, controller_faults=FaultConfig(delay_s=0.0015))
     c = run.counts
-    # the answer to state k arrives at k T + 1.7 ms: after cycle k + 1's torque was chosen
-    assert c["commands_applied"] == 0
-    # (with no torque applied the arm sags and some answers exceed tau_max: rejected on the wire)
-    assert c["late_commands"] + run.plant_rejects.get("range", 0) == c["commands_sent"] - run.commands_in_flight
-    assert c["held_last"] == 1 and c["substitute_hold"] == 49
+    # the answer to state k arrives at k T + 1.7 ms, after cycle k + 1 chose its torque: late, never applied.
+    # Cycle 0 holds the priming answer, cycle 1 applies it; then one held cycle and substitutes until the
+    # watchdog (plant.watchdog_s = 20 ms = 20 cycles since the last valid command, cycle 0) trips at cycle 20
+    assert c["startup_hold"] == 1 and c["commands_applied"] == 1 and c["held_last"] == 1
+    assert c["substitute_hold"] == 17 and c["safe_reaction"] == 50 - 20
+    assert c["late_commands"] == 18 and run.plant_misses == run.longest_miss_run == 20
+    assert run.plant.status.startswith("fault: watchdog: no valid command for 20 ms")
+    # the controller answers the first faulted state with CMD_FINAL and stops: the plant tripped
+    assert c["fault_states"] == 1 and run.controller.exit_code == 3
+    assert run.controller.status.startswith("fault: the plant tripped (watchdog")
 
 
 def test_reordered_answers_cost_one_cycle_each(cfg):
     run = run_pair(cfg, CYCLES, controller_faults=FaultConfig(reorder_pct=10.0, seed=5))
-    reordered = run.controller_faults["reordered"]
-    assert reordered > 20
+    reordered = run.controller.transport.fault_stats["reordered"]
+    assert reordered == 39
     c = run.counts
     # a held answer is written right after its successor: the filter rejects it as an old seq; when the
     # successor was held too, the first one goes out in order but after its cycle: late
-    lost = run.plant_rejects.get("seq", 0) + c["late_commands"]
-    assert reordered - 1 <= lost <= reordered
-    assert c["held_last"] + c["substitute_hold"] == lost
-    assert c["commands_applied"] == CYCLES - 1 - lost
+    seq = run.plant.transport.rejects["seq"]
+    assert (seq, c["late_commands"]) == (36, 3) and seq + c["late_commands"] == reordered
+    assert c["held_last"] + c["substitute_hold"] == reordered == run.plant_misses
+    assert c["commands_applied"] == CYCLES - 1 - reordered
 
 
-def test_stale_states_are_never_computed_on(cfg):
-    run = run_pair(cfg, 60, plant_faults=FaultConfig(delay_s=0.003), max_state_age_s=0.002)
+def test_stale_states_are_never_computed_on_so_the_plant_never_starts():
+    run = run_pair(config("safety.max_state_age_s=0.002"), 60, plant_faults=FaultConfig(delay_s=0.003),
+                   prime_timeout_s=0.1)
     c = run.counts
-    # the first state arrives after 3 ms, then one per cycle, every one too old to compute on
-    assert c["commands_sent"] == 0 and c["stale_states"] >= 60 - 4
-    assert c["commands_applied"] == 0 and run.longest_miss_run == 60
+    # every priming state (one per 10 ms for 100 ms) arrives 3 ms old: none computed on, none answered
+    assert not run.primed and run.prime_sends == 10
+    assert c["stale_states"] == 9 and c["commands_sent"] == 0  # the tenth is still on its way
+    # 3 ms on the wire, taken at the harness's next poll (the live plant's priming loop polls every 2 ms)
+    assert run.controller.gate.stale_text() == "all 9 states since the last computed one stale (age 3.8 ms > 2 ms)"
 
 
-def test_frozen_controller_gives_one_unbroken_miss_run(cfg):
-    run = run_pair(cfg, 200, controller_faults=FaultConfig(freeze_at_s=0.05, freeze_for_s=0.03))
-    assert run.controller_faults["frozen"] == 30
-    assert run.longest_miss_run == 30
-    assert run.counts["held_last"] == 1 and run.counts["substitute_hold"] == 29
+def test_a_controller_frozen_less_than_the_watchdog_costs_one_unbroken_miss_run(cfg):
+    run = run_pair(cfg, 200, controller_faults=FaultConfig(freeze_at_s=0.05, freeze_for_s=0.015))
+    assert run.controller.transport.fault_stats["frozen"] == 15
+    c = run.counts
+    assert run.longest_miss_run == run.plant_misses == 15
+    assert c["held_last"] == 1 and c["substitute_hold"] == 14 and c["safe_reaction"] == 0
+    assert run.plant.status == run.controller.status == "ok"
+
+
+def test_a_controller_frozen_past_the_watchdog_trips_the_plant_which_holds_safe(cfg):
+    run = run_pair(cfg, CYCLES, controller_faults=FaultConfig(freeze_at_s=0.05, freeze_for_s=0.03))
+    c = run.counts
+    # 19 missed cycles then the trip (20 cycles since the last valid command); the safe reaction runs for
+    # retract_time_s + 0.1 s (301 cycles) and the session ends: the controller's heartbeats were frozen too
+    assert run.longest_miss_run == run.plant_misses == 19
+    assert c["held_last"] == 1 and c["substitute_hold"] == 17 and c["safe_reaction"] == 301
+    assert run.cycles_run == c["commands_applied"] + 1 + 1 + 17 + 301 == 369
+    assert run.plant.status.startswith("peer lost: watchdog: no valid command for 20 ms")
+    assert run.plant.exit_code == 4
+    # the controller's first faulted state after the freeze: CMD_FINAL | CMD_SAFE_STOP, then it stops
+    assert c["fault_states"] == 1 and run.controller.exit_code == 3
+
+
+def test_hard_force_limit_trips_the_plant_in_the_cycle_it_is_crossed():
+    run = run_pair(config("safety.hard_force_limit_N=100"))
+    c = run.counts
+    trip = run.plant.fault
+    assert trip.startswith("hard force limit: true Fn 100.5 N > 100 N at t=0.7040 s")
+    k_trip = int(np.argmax(run.rows[:, 9] > 100.0))  # the first cycle whose true Fn exceeds the limit
+    assert run.rows[k_trip - 1, 9] <= 100.0 < run.rows[k_trip, 9]
+    assert c["commands_applied"] == 703 and c["safe_reaction"] == 301
+    assert (run.plant.exit_code, run.controller.exit_code) == (3, 3)
+    assert run.controller.status == f"fault: the plant tripped ({trip})"
+
+
+def test_sigterm_on_the_controller_retracts_for_retract_time_then_final(cfg):
+    def sigterm(k, plant, controller):
+        if k == 100:
+            controller.stop_requested = "SIGTERM"  # what the signal handler sets
+
+    run = run_pair(cfg, before_cycle=sigterm)
+    flags = controller_flags(run)
+    # the safe stop begins on state 100 (t = 0.100 s): CMD_SAFE_STOP on every answer for retract_time_s
+    # (states 100..300), the last one CMD_FINAL too
+    assert run.controller.safe_stop_t == pytest.approx(0.100)
+    assert int(np.sum((flags & CMD_SAFE_STOP) > 0)) == 201 and int(np.sum((flags & CMD_FINAL) > 0)) == 1
+    assert (flags[-1] & (CMD_FINAL | CMD_SAFE_STOP)) == CMD_FINAL | CMD_SAFE_STOP
+    assert (run.controller.status, run.controller.exit_code) == ("interrupted (SIGTERM)", 130)
+    # the plant honours CMD_FINAL (it answers a state it sent) in the next cycle: trip, safe hold, session over
+    assert run.plant.status == "peer lost: controller stopped before the end (CMD_FINAL|CMD_SAFE_STOP at t=0.3010 s)"
+    assert run.counts["commands_applied"] == 300 and run.counts["safe_reaction"] == 301 and run.cycles_run == 602
 
 
 def test_mailbox_rules():
