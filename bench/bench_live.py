@@ -175,6 +175,7 @@ def run_once(config: str, rate_hz: float, mode: str, placement: str, cycles: int
     for role in ("plant", "controller"):
         loop_cpus, whole = cpus[role]
         role_sets = sets + ([f"rt.cpu_affinity={loop_cpus}"] if loop_cpus is not None else [])
+        role_sets += list((getattr(args, "role_sets", None) or {}).get(role, []))  # e.g. one side's rx
         children[role] = Child(role, config, out, role_sets, loop_cpus if whole else None,
                                getattr(args, "rerun", "off"))
     expected_s = n_cycles * cfg.control.period_s

@@ -56,7 +56,7 @@ def leg_loop(seconds: float, rate_hz: float) -> dict:
             "lateness_us": r["lateness_us"], "rt": r["rt"]}
 
 
-def leg_wire(n: int, period_s: float, rx: str = "callback") -> dict:
+def leg_wire(n: int, period_s: float, rx: str = "pull") -> dict:
     r = bench_zenoh_rtt.run_variant(n, 300, None, period_s, rx)
     return {"p50_us": r["p50_us"], "p99_us": r["p99_us"], "p999_us": r["p99_9_us"], "max_us": r["max_us"],
             "lost": r["lost"]}
@@ -81,9 +81,13 @@ class IdleSpinners:
             p.wait()
 
 
-def leg_pair(cycles: int, rate_hz: float, rerun: str, work: Path, hogs: int = 0, rx: str = "callback") -> dict:
+def leg_pair(cycles: int, rate_hz: float, rerun: str, work: Path, hogs: int = 0, rx: str = "pull") -> dict:
+    # rx: callback | pull (both sides), or pull-controller (the controller pulls, the plant keeps callbacks)
+    role_rx = {"plant": rx, "controller": rx}
+    if rx == "pull-controller":
+        role_rx = {"plant": "callback", "controller": "pull"}
     args = argparse.Namespace(trip_limit_s=0.5, fixed_budgets=False, cpus=(0, 1), rerun=rerun,
-                              extra_sets=[f"transport.zenoh.rx={rx}"])
+                              role_sets={role: [f"transport.zenoh.rx={v}"] for role, v in role_rx.items()})
     procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(hogs)]
     try:
         r = bench_live.run_once(CONFIG, rate_hz, "plant", "none", cycles, args, work)
@@ -199,9 +203,10 @@ def main() -> int:
     ap.add_argument("--hogs", type=int, default=0, help="also run the pair with N CPU hogs (issue: 2)")
     ap.add_argument("--no-telemetry-leg", action="store_true")
     ap.add_argument("--awake", action="store_true", help="also: floor and pair with SCHED_IDLE spinners on every CPU")
-    ap.add_argument("--rx", default="callback",
+    ap.add_argument("--rx", default="pull",
                     help="transport.zenoh.rx of the wire and pair legs; a comma list adds wire_<rx> / pair_off_<rx> "
-                         "legs for the others, interleaved (e.g. callback,poll)")
+                         "legs for the others, interleaved (callback, pull, pull-controller: only the "
+                         "controller pulls)")
     ap.add_argument("--out", help="write everything as JSON here")
     a = ap.parse_args()
     rxs = a.rx.split(",")
@@ -222,8 +227,9 @@ def main() -> int:
             r["pair_off"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-off", rx=rxs[0])
             print(f"round {i + 1}: pair off ({rxs[0]}) {json.dumps(r['pair_off'])[:400]}", flush=True)
             for rx in rxs[1:]:  # the other receive paths, interleaved with the first
-                r[f"wire_{rx}"] = leg_wire(a.pings, period, rx)
-                print(f"round {i + 1}: wire ({rx}) {r[f'wire_{rx}']}", flush=True)
+                if rx in ("callback", "pull"):  # the wire leg has no sides to mix
+                    r[f"wire_{rx}"] = leg_wire(a.pings, period, rx)
+                    print(f"round {i + 1}: wire ({rx}) {r[f'wire_{rx}']}", flush=True)
                 r[f"pair_off_{rx}"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-off-{rx}", rx=rx)
                 print(f"round {i + 1}: pair off ({rx}) {json.dumps(r[f'pair_off_{rx}'])[:400]}", flush=True)
             if not a.no_telemetry_leg:

@@ -39,7 +39,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def run_controller(endpoint: str, cpu: int | None, rx: str = "callback") -> None:
+def run_controller(endpoint: str, cpu: int | None, rx: str = "pull") -> None:
     if cpu is not None:
         os.sched_setaffinity(0, {cpu})
     t = ZenohTransport("controller", ZenohConfig(connect_endpoints=[endpoint], connect_timeout_s=10.0, rx=rx))
@@ -63,7 +63,7 @@ def run_controller(endpoint: str, cpu: int | None, rx: str = "callback") -> None
         t.close()
 
 
-def run_variant(cycles: int, warmup: int, cpu: int | None, period_s: float = 0.0, rx: str = "callback") -> dict:
+def run_variant(cycles: int, warmup: int, cpu: int | None, period_s: float = 0.0, rx: str = "pull") -> dict:
     """period_s > 0: one exchange per period (sleep to an absolute deadline), as the rig runs."""
     import numpy as np
 
@@ -145,7 +145,7 @@ def main() -> None:
     ap.add_argument("--period-ms", type=float, default=0.0, help="pace: one exchange per period (0: back to back)")
     ap.add_argument("--role", choices=["plant", "controller"], default="plant", help=argparse.SUPPRESS)
     ap.add_argument("--endpoint", default=None, help=argparse.SUPPRESS)
-    ap.add_argument("--rx", choices=["callback", "pull"], default="callback", help="transport.zenoh.rx of both sides")
+    ap.add_argument("--rx", choices=["callback", "pull"], default="pull", help="transport.zenoh.rx of both sides")
     args = ap.parse_args()
 
     if args.role == "controller":

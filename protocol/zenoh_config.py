@@ -56,14 +56,20 @@ class ZenohConfig(BaseModel):
     wait_for_peer_timeout_s: float = Field(
         default=10.0, ge=0.0, le=3600.0, description="default timeout of wait_for_peer(), s"
     )
-    rx: Literal["callback", "pull"] = Field(
-        default="callback",
-        description="receive path of the control key (state or command): 'callback' (Zenoh's thread decodes, "
-        "filters and queues; recv() waits on the queue: two thread wake-ups per message) or 'pull' (a "
-        "RingChannel handler; recv() blocks in it and decodes in the caller's thread: one wake-up; timeouts "
-        "by a local wake sample from a timer thread, so best where recv() mostly returns a message, e.g. the "
-        "controller in plant clock). Heartbeats always arrive by callback",
+    rx: Literal["pull", "callback"] = Field(
+        default="pull",
+        description="receive path of the control key (state or command): 'pull' (a RingChannel handler; recv() "
+        "blocks in it and decodes in the caller's thread: one wake-up per message; timeouts by a timer "
+        "thread's session-local wake sample) or 'callback' (Zenoh's thread decodes, filters and queues, recv() "
+        "waits on the queue: one more thread wake-up per message; the pair's round trip p50 ~565 us against "
+        "~320 us pulled, bench/bench_rt_path.py). Heartbeats always arrive by callback",
     )
+    rx_ring_len: int = Field(
+        default=4096, ge=16, le=1_000_000,
+        description="rx='pull': samples the control key's ring holds until recv() takes them (junk included: "
+        "they are checked when taken); a full ring drops its oldest sample uncounted, so it is sized for "
+        "bursts of thousands within one loop period (a 250-frame fuzz burst lost a third in a 64-ring)",
+    )  # fmt: skip
 
     @field_validator("listen_endpoints", "connect_endpoints")
     @classmethod

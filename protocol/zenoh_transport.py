@@ -16,6 +16,14 @@ the plant is not paired yet. So pair first: the plant starts streaming states on
 Samples published before the peer's subscriber exists are lost: call wait_for_peer() before the
 first real-time exchange.
 
+Receive path (`rx`, default 'pull'): the control key (state or command) goes into a RingChannel that recv()
+blocks in; the sample is decoded, MAC-checked and filtered in the caller's (the loop's) thread, so a message
+costs one thread wake-up. Zenoh-Python's handlers have no recv(timeout): a timeout is a session-local wake
+sample (random 16-byte token + the call's generation) put on the same key by a lazy timer thread (_Waker);
+heartbeats arrive by callback into the base queue and wake a blocked recv() the same way. 'callback' is the
+earlier path: Zenoh's thread decodes, filters and queues, recv() waits on the queue (a second wake-up and a
+GIL hand-off per message; the pair's round trip p50 ~565 us against ~320 us pulled, 2-vCPU VM, 2026-12-16).
+
 Authentication (`auth`, security.mode mac): every payload carries a 64-bit tag (protocol.codec), checked
 before anything is parsed; and each key accepts only its own message type (a TorqueCommand published
 on the heartbeat key is rejected as "key", not treated as a command).
@@ -131,8 +139,8 @@ class ZenohTransport(Transport):
             if self.config.rx == "pull":
                 # the control key into a ring (a full ring drops its oldest, never blocks Zenoh), taken by
                 # recv() in the caller's thread; heartbeats by callback as always (they also wake recv())
-                qlen = self.filter.config.rx_queue_len
-                self._pull = self.session.declare_subscriber(rx_keys[0], zenoh.handlers.RingChannel(qlen))
+                ring = zenoh.handlers.RingChannel(self.config.rx_ring_len)
+                self._pull = self.session.declare_subscriber(rx_keys[0], ring)
                 self._pull_type = self._rx_types[rx_keys[0]]
                 self._subscribers = [self._pull, self.session.declare_subscriber(rx_keys[1], self._on_heartbeat)]
                 self._waker = _Waker(self._wake)

@@ -33,9 +33,13 @@ def recv_all(t, timeout_s=1.0, want=None):
     return out
 
 
-def wait_until(pred, timeout_s=3.0):
+def wait_until(pred, timeout_s=3.0, drain=None):
+    """pred() true within timeout_s; drain: a transport whose queue is emptied meanwhile (rx='pull' decodes,
+    filters and counts a sample only when recv() takes it)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
+        while drain is not None and drain.recv(0.0) is not None:
+            pass
         if pred():
             return True
         time.sleep(0.01)
@@ -141,7 +145,7 @@ def test_second_controller_rejected_and_counted(endpoint, closing):
         ctrl.send(TorqueCommand(CTRL_ID, seq, 0, 0, 0, (1.0, 1.0)))
     got = recv_all(plant, timeout_s=0.5, want=5)
     assert [(m.sender_id, m.seq) for m in got] == [(CTRL_ID, s) for s in range(1, 6)]
-    assert wait_until(lambda: plant.rejects.get("sender") == 6)  # 1 heartbeat + 5 commands
+    assert wait_until(lambda: plant.rejects.get("sender") == 6, drain=plant)  # 1 heartbeat + 5 commands
     assert set(plant.rejects) == {"sender"}
 
 
@@ -169,7 +173,7 @@ def test_corruption_on_the_wire_counted_as_crc(endpoint, closing):
         ctrl.send(TorqueCommand(CTRL_ID, seq, 0, 0, 0, (1.0, 1.0)))
     corrupted = ctrl.fault_stats["corrupted"]
     assert 30 <= corrupted <= 70
-    assert wait_until(lambda: sum(plant.rejects.values()) + plant.received == 101)
+    assert wait_until(lambda: sum(plant.rejects.values()) + plant.received == 101, drain=plant)
     # A flipped byte almost always breaks the CRC; a flip in the CRC trailer breaks it too.
     assert plant.rejects.get("crc", 0) + plant.rejects.get("sender", 0) >= corrupted
     assert plant.rejects.get("crc", 0) >= corrupted - 1
