@@ -80,16 +80,12 @@ def cmd_can_budget(args) -> int:
     """Bus load and worst-case response times for the config's control rate (all four standard setups),
     then the configured bus itself: exit 3 if it would be overloaded (the daemons refuse it too)."""
     from protocol import can_budget
-    from protocol.can_transport import CanConfig
 
     cfg = load_with_overrides(args.config, args.set)
     rate = 1.0 / cfg.control.period_s
     mac = cfg.security.mode == "mac"
     can_budget.main(["--rate", f"{rate:g}", "--security", cfg.security.mode] + (["--json"] if args.json else []))
-    try:
-        can = CanConfig.model_validate(cfg.transport.can)
-    except Exception as e:  # pydantic ValidationError: name the section
-        raise ConfigError("transport.can", str(e).splitlines()[-1].strip()) from None
+    can = cfg.transport.can
     try:
         can_budget.check_budget(rate, can.bitrate_bps, can.layout, can.data_bitrate_bps if can.layout == "fd" else None,
                                 mac=mac)

@@ -18,6 +18,7 @@ from hil_core.arm import ArmParams, SurfaceFrame, inverse_kinematics
 from hil_core.rt import RtConfig
 from hil_core.telemetry import TelemetryConfig
 from hil_core.timing import TimingConfig
+from protocol.can_config import CanConfig
 from protocol.faults import FaultConfig
 from protocol.security import SecurityConfig
 from protocol.transport import InboundFilterConfig
@@ -271,7 +272,7 @@ class TransportConfig(_Strict):
     plant_sender_id: int = Field(1, ge=1, le=2**16 - 1)
     controller_sender_id: int = Field(2, ge=1, le=2**16 - 1)
     zenoh: ZenohConfig = ZenohConfig()
-    can: dict = {}  # validated by protocol.can_transport.CanConfig when kind is "can"
+    can: CanConfig = CanConfig()
     inbound: InboundFilterConfig = InboundFilterConfig()
     faults: FaultConfig = FaultConfig()  # transport-side fault injection (sending side), off by default
     ready_timeout_s: float = Field(10.0, gt=0.0, le=600.0)  # wait this long for the peer at start

@@ -65,14 +65,10 @@ def open_transport(cfg: Config, role: str):
 
 
 def can_config(cfg: Config):
-    """transport.can validated (ConfigError naming the section), and refused when it overloads the bus."""
+    """transport.can (validated with the config), refused when it would overload the bus."""
     from protocol.can_budget import BudgetError, check_budget
-    from protocol.can_transport import CanConfig
 
-    try:
-        can = CanConfig.model_validate(cfg.transport.can)
-    except Exception as e:  # pydantic ValidationError
-        raise ConfigError("transport.can", str(e).splitlines()[-1].strip()) from None
+    can = cfg.transport.can
     if can.interface != "virtual":
         try:
             check_budget(1.0 / cfg.control.period_s, can.bitrate_bps, can.layout,
@@ -91,7 +87,7 @@ def transport_description(cfg: Config, role: str) -> str:
         zc = zenoh_config_for(role, t.zenoh)
         where = f"zenoh {zc.mode} listen {zc.listen_endpoints} connect {zc.connect_endpoints}"
     else:
-        where = f"can {t.can.get('interface', 'socketcan')}:{t.can.get('channel', 'vcan0')}"
+        where = f"can {t.can.interface}:{t.can.channel}"
     return f"{where}, {describe(cfg.security)}"
 
 

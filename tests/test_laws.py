@@ -155,8 +155,8 @@ def test_contact_model_is_a_partial_override_of_the_plants():
 
 
 @pytest.mark.parametrize("module", ["controller.law", "hil_core.config", "plant_emulator.drive"])
-def test_importing_the_core_does_not_import_transports_or_telemetry(module):
-    code = (f"import sys, {module}; bad = [m for m in ('zenoh', 'hdrh', 'rerun') if m in sys.modules]; "
+def test_importing_the_core_does_not_import_transports_or_telemetry(module):  # zenoh, python-can, rerun
+    code = (f"import sys, {module}; bad = [m for m in ('zenoh', 'hdrh', 'rerun', 'can') if m in sys.modules]; "
             "print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr

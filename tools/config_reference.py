@@ -53,7 +53,6 @@ NOTES = {
     "safety.runaway_position_error_m": "m (offline: stop as unstable)",
     "transport.kind": "zenoh | can", "transport.clock": "plant | controller",
     "transport.plant_sender_id": "-", "transport.controller_sender_id": "-",
-    "transport.can": "CAN section, see protocol/can_transport.py CanConfig",
     "transport.ready_timeout_s": "s",
     "telemetry.application_id": "Rerun application id (both processes)",
 }
