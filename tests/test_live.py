@@ -143,18 +143,21 @@ def test_live_pair_matches_offline_sim(pairs):
     assert m["transport"]["sent"] > 0.9 * n_cycles and m["transport"]["rejects"] == {}
     # the plant stepped exactly the scenario's cycles and applied almost every command
     assert pm["timing"]["cycles"] == n_cycles
-    assert pm["commands"]["commands_applied"] > 0.9 * n_cycles
+    assert pm["commands"]["commands_applied"] > 0.95 * n_cycles
     # kn switch latency, measured on the plant, reaches the controller's metrics
     kn = t["kn_switch"]
     assert kn is not None and kn["events"] >= 1 and kn["max_cycles"] >= 1
     assert kn == pm["timing"]["kn_switch"]
 
     sim = simulate(pair.cfg).metrics
+    # 2026-12-16, pulled receive path, 5 runs on the 2-vCPU VM: every figure within 0.03 % of the simulator's,
+    # kn_active_fraction within 0.004, 1091-1099 of 1100 commands applied; the bounds leave room for a loaded
+    # CI machine (a few % of cycles held), not for a broken drive or law
     for got in (m, pm):  # the controller's estimate and the plant's truth
-        assert got["fn_max_N"] == pytest.approx(sim["fn_max_N"], rel=0.10)
-        assert got["fn_feature_median_N"] == pytest.approx(sim["fn_feature_median_N"], rel=0.05)
-        assert got["feature_removed_mm"] == pytest.approx(sim["feature_removed_mm"], rel=0.15)
-        assert got["kn_active_fraction"] == pytest.approx(sim["kn_active_fraction"], abs=0.1)
+        assert got["fn_max_N"] == pytest.approx(sim["fn_max_N"], rel=0.02)
+        assert got["fn_feature_median_N"] == pytest.approx(sim["fn_feature_median_N"], rel=0.01)
+        assert got["feature_removed_mm"] == pytest.approx(sim["feature_removed_mm"], rel=0.02)
+        assert got["kn_active_fraction"] == pytest.approx(sim["kn_active_fraction"], abs=0.02)
     # the cap holds: the force in the middle of the lump sits at F_nmax, not at the uncapped ~300 N
     assert pm["fn_feature_median_N"] == pytest.approx(pair.cfg.control.F_nmax_N, rel=0.1)
     ts = assert_arm_safe(pair)
