@@ -26,6 +26,7 @@ import json
 import os
 import platform
 import statistics
+import struct
 import subprocess
 import sys
 import tempfile
@@ -81,13 +82,14 @@ class IdleSpinners:
             p.wait()
 
 
-def leg_pair(cycles: int, rate_hz: float, rerun: str, work: Path, hogs: int = 0, rx: str = "pull") -> dict:
+def leg_pair(cycles: int, rate_hz: float, rerun: str, work: Path, hogs: int = 0, rx: str = "pull",
+             extra_sets: tuple[str, ...] = ()) -> dict:
     # rx: callback | pull (both sides), or pull-controller (the controller pulls, the plant keeps callbacks)
     role_rx = {"plant": rx, "controller": rx}
     if rx == "pull-controller":
         role_rx = {"plant": "callback", "controller": "pull"}
     args = argparse.Namespace(trip_limit_s=0.5, fixed_budgets=False, cpus=(0, 1), rerun=rerun,
-                              role_sets={role: [f"transport.zenoh.rx={v}"] for role, v in role_rx.items()})
+                              role_sets={role: [f"transport.zenoh.rx={v}", *extra_sets] for role, v in role_rx.items()})
     procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(hogs)]
     try:
         r = bench_live.run_once(CONFIG, rate_hz, "plant", "none", cycles, args, work)
@@ -128,6 +130,9 @@ def summarize(rounds: list[dict], cycles: int) -> dict:
     lp = [r["loop"] for r in rounds]
     late_frac = sum(x["late_half_period"] for x in lp) / max(1, sum(x["ticks"] for x in lp))
     s["loop_late_half_period_per_million"] = round(late_frac * 1e6, 1)
+    if any("floor_dma" in r for r in rounds):
+        s["floor_dma_p50_us"] = med([r["floor_dma"]["p50_us"] for r in rounds if "floor_dma" in r])
+        s["floor_dma_p99_us"] = med([r["floor_dma"]["p99_us"] for r in rounds if "floor_dma" in r])
     if any("floor_awake" in r for r in rounds):
         s["floor_awake_p50_us"] = med([r["floor_awake"]["p50_us"] for r in rounds if "floor_awake" in r])
         s["floor_awake_p99_us"] = med([r["floor_awake"]["p99_us"] for r in rounds if "floor_awake" in r])
@@ -207,9 +212,15 @@ def main() -> int:
                     help="transport.zenoh.rx of the wire and pair legs; a comma list adds wire_<rx> / pair_off_<rx> "
                          "legs for the others, interleaved (callback, pull, pull-controller: only the "
                          "controller pulls)")
+    ap.add_argument("--variant", action="append", default=[], metavar="NAME=KEY=VALUE[;KEY=VALUE]",
+                    help="also run the pair (telemetry off) with these --set overrides on both sides, as leg "
+                         "pair_off_NAME, e.g. dma0=rt.cpu_dma_latency_us=0")
+    ap.add_argument("--floor-dma-latency-us", type=int, default=None,
+                    help="also measure the floor while holding this PM QoS request (root), leg floor_dma")
     ap.add_argument("--out", help="write everything as JSON here")
     a = ap.parse_args()
     rxs = a.rx.split(",")
+    variants = [(v.split("=", 1)[0], tuple(v.split("=", 1)[1].split(";"))) for v in a.variant]
     period = 1.0 / a.rate_hz
     rounds = []
     port = 18100
@@ -220,6 +231,11 @@ def main() -> int:
             port += 1
             r["floor"] = leg_floor(a.pings, period, port)
             print(f"round {i + 1}: floor {r['floor']}", flush=True)
+            if a.floor_dma_latency_us is not None:  # the floor with the same PM QoS request the variant holds
+                with open("/dev/cpu_dma_latency", "wb", buffering=0) as qos:
+                    qos.write(struct.pack("<i", a.floor_dma_latency_us))
+                    r["floor_dma"] = leg_floor(a.pings, period, port + 700)
+                print(f"round {i + 1}: floor, cpu_dma_latency {a.floor_dma_latency_us} us {r['floor_dma']}", flush=True)
             r["loop"] = leg_loop(a.loop_s, a.rate_hz)
             print(f"round {i + 1}: loop {r['loop']}", flush=True)
             r["wire"] = leg_wire(a.pings, period, rxs[0])
@@ -232,6 +248,10 @@ def main() -> int:
                     print(f"round {i + 1}: wire ({rx}) {r[f'wire_{rx}']}", flush=True)
                 r[f"pair_off_{rx}"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-off-{rx}", rx=rx)
                 print(f"round {i + 1}: pair off ({rx}) {json.dumps(r[f'pair_off_{rx}'])[:400]}", flush=True)
+            for name, sets in variants:  # --variant: the pair with extra settings, interleaved
+                r[f"pair_off_{name}"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-{name}", rx=rxs[0],
+                                                 extra_sets=sets)
+                print(f"round {i + 1}: pair off ({name}) {json.dumps(r[f'pair_off_{name}'])[:400]}", flush=True)
             if not a.no_telemetry_leg:
                 r["pair_save"] = leg_pair(a.cycles, a.rate_hz, "save", Path(tmp) / f"r{i}-save", rx=rxs[0])
                 print(f"round {i + 1}: pair save {json.dumps(r['pair_save'])[:400]}", flush=True)

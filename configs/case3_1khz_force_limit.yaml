@@ -33,3 +33,8 @@ control:
 plant:
   physics_rate_hz: 20000
   command_delay_cycles: 1
+rt:
+  # idle CPUs poll instead of halting while the daemons run (PM QoS, /dev/cpu_dma_latency, root): on the
+  # 2-vCPU VM the pair's round trip p50 fell from ~320 to ~195 us and its unapplied cycles from ~0.5 % to
+  # ~0.1 % (bench/bench_rt_path.py --variant, 2026-12-16). Costs a busy CPU when idle; null leaves it.
+  cpu_dma_latency_us: 0

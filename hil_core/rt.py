@@ -17,6 +17,7 @@ import ctypes.util
 import gc
 import logging
 import os
+import struct
 from dataclasses import dataclass, field
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -48,12 +49,18 @@ class RtConfig(BaseModel):
         "null = leave as is"
     )
     gc_freeze: bool = Field(True, description="collect, freeze and disable the cyclic garbage collector")
+    cpu_dma_latency_us: int | None = Field(
+        None, ge=0, le=1_000_000,
+        description="PM QoS request held for the process's life (/dev/cpu_dma_latency, root): CPUs use no idle "
+        "state with a longer exit latency, us; 0 = idle CPUs poll instead of halting (a VM's vCPUs then never "
+        "exit to the hypervisor to idle: faster wake-ups, 100 % CPU); null = leave as is",
+    )
     strict: bool = Field(False, description="raise RtError unless every requested item was obtained")
 
 
 @dataclass(slots=True)
 class RtItem:
-    name: str  # "SCHED_FIFO", "mlockall", "affinity", "slack", "gc"
+    name: str  # "SCHED_FIFO", "mlockall", "affinity", "slack", "gc", "cpu_dma_latency"
     detail: str  # what was asked, e.g. "80", "[1]", "1ns"
     reason: str = ""  # why it is missing (empty when obtained)
 
@@ -80,7 +87,8 @@ class RtReport:
             what = f"{it.name} {it.detail}" if it.detail else it.name
             parts.append(f"{what} MISSING ({it.reason})")
         not_requested = {"SCHED_FIFO": "SCHED_OTHER", "mlockall": "mlockall off",
-                         "affinity": "affinity inherited", "slack": "slack unchanged", "gc": "gc on"}
+                         "affinity": "affinity inherited", "slack": "slack unchanged", "gc": "gc on",
+                         "cpu_dma_latency": "idle states unchanged"}
         parts.extend(not_requested[name] for name in self.skipped)
         return "rt: " + (", ".join(parts) if parts else "nothing requested")
 
@@ -179,6 +187,23 @@ def _try_gc_freeze() -> str | None:
     return None
 
 
+DMA_LATENCY_PATH = "/dev/cpu_dma_latency"
+_PM_QOS_HOLD: list = []  # the open request: the kernel drops it when the file is closed (at exit at the latest)
+
+
+def _try_dma_latency(us: int) -> str | None:
+    """Hold a PM QoS CPU latency request of `us` microseconds (what cyclictest does by default)."""
+    try:
+        f = open(DMA_LATENCY_PATH, "wb", buffering=0)  # noqa: SIM115 (held open on purpose)
+        f.write(struct.pack("<i", us))
+    except OSError as exc:
+        return _exc_reason(exc)
+    for old in _PM_QOS_HOLD:  # a second apply_rt replaces the request
+        old.close()
+    _PM_QOS_HOLD[:] = [f]
+    return None
+
+
 def apply_rt(cfg: RtConfig) -> RtReport:
     """Apply each requested item to the calling thread/process; return what was obtained and what not.
 
@@ -201,9 +226,11 @@ def apply_rt(cfg: RtConfig) -> RtReport:
     attempt("slack", f"{cfg.timer_slack_ns}ns", cfg.timer_slack_ns is not None, _try_timer_slack,
             cfg.timer_slack_ns)
     attempt("gc", "", cfg.gc_freeze, _try_gc_freeze)
+    attempt("cpu_dma_latency", f"{cfg.cpu_dma_latency_us}us", cfg.cpu_dma_latency_us is not None,
+            _try_dma_latency, cfg.cpu_dma_latency_us)
 
     # keep the line in the natural reading order regardless of the order applied
-    order = {"SCHED_FIFO": 0, "mlockall": 1, "affinity": 2, "slack": 3, "gc": 4}
+    order = {"SCHED_FIFO": 0, "mlockall": 1, "affinity": 2, "slack": 3, "gc": 4, "cpu_dma_latency": 5}
     report.obtained.sort(key=lambda i: order[i.name])
     report.missing.sort(key=lambda i: order[i.name])
     report.skipped.sort(key=lambda n: order[n])

@@ -6,6 +6,7 @@ import ctypes
 import errno
 import json
 import os
+import struct
 import subprocess
 import sys
 
@@ -97,11 +98,15 @@ def test_impossible_affinity_is_missing_and_changes_nothing():
 
 
 def test_line_when_everything_obtained(monkeypatch):
-    for name in ("_try_fifo", "_try_mlockall", "_try_affinity", "_try_timer_slack", "_try_gc_freeze"):
+    for name in ("_try_fifo", "_try_mlockall", "_try_affinity", "_try_timer_slack", "_try_gc_freeze",
+                 "_try_dma_latency"):
         monkeypatch.setattr(rt, name, lambda *a: None)
     report = apply_rt(RtConfig(cpu_affinity=[1], strict=True))
     assert report.ok
-    assert report.line() == "rt: SCHED_FIFO 80 ok, mlockall ok, affinity [1] ok, slack 1ns ok, gc frozen"
+    assert report.line() == ("rt: SCHED_FIFO 80 ok, mlockall ok, affinity [1] ok, slack 1ns ok, gc frozen, "
+                             "idle states unchanged")
+    report = apply_rt(RtConfig(cpu_affinity=[1], cpu_dma_latency_us=0, strict=True))
+    assert report.line().endswith("gc frozen, cpu_dma_latency 0us ok")
 
 
 _CHILD = r"""
@@ -135,3 +140,27 @@ def test_real_application_in_a_child_process():
     assert "gc" in obtained and not r["gc_enabled"]
     if os.geteuid() == 0:
         assert missing == set(), r["line"]
+
+
+def test_cpu_dma_latency_request_is_written_held_and_replaced(monkeypatch, tmp_path):
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    monkeypatch.setattr(rt, "DMA_LATENCY_PATH", str(dev))
+    monkeypatch.setattr(rt, "_PM_QOS_HOLD", [])
+    base = {"sched_fifo": False, "mlockall": False, "timer_slack_ns": None, "gc_freeze": False}
+    r = rt.apply_rt(rt.RtConfig(**base, cpu_dma_latency_us=0))
+    assert r.ok and "cpu_dma_latency 0us ok" in r.line()
+    assert dev.read_bytes() == struct.pack("<i", 0)
+    held = rt._PM_QOS_HOLD[0]
+    assert not held.closed  # the request lasts as long as the file stays open
+    rt.apply_rt(rt.RtConfig(**base, cpu_dma_latency_us=20))
+    assert held.closed and len(rt._PM_QOS_HOLD) == 1  # replaced, not stacked
+    # not requested: nothing opened, said so
+    r = rt.apply_rt(rt.RtConfig(**base))
+    assert "idle states unchanged" in r.line() and len(rt._PM_QOS_HOLD) == 1
+    # not permitted (no such device, or not root): reported as missing, strict mode refuses
+    monkeypatch.setattr(rt, "DMA_LATENCY_PATH", str(tmp_path / "absent" / "cpu_dma_latency"))
+    r = rt.apply_rt(rt.RtConfig(**base, cpu_dma_latency_us=0))
+    assert not r.ok and "cpu_dma_latency 0us MISSING" in r.line()
+    with pytest.raises(rt.RtError, match="cpu_dma_latency"):
+        rt.apply_rt(rt.RtConfig(**base, cpu_dma_latency_us=0, strict=True))
