@@ -88,6 +88,7 @@ from protocol.messages import (
     CMD_SAFE_STOP,
     ROLE_CONTROLLER,
     ROLE_PLANT,
+    STATUS_STOPPING,
     Heartbeat,
     JointState,
     TorqueCommand,
@@ -474,8 +475,14 @@ class CanCodec:
             self._drop_incomplete(st, kind, c)
         st.probe_counter, st.probe_run = None, 0
         st.seq, st.last_counter = seq, v["Counter"]
-        self._last_ok_ns[role] = now
-        return self._build(kind, v, st, data_sender_id)
+        msg = self._build(kind, v, st, data_sender_id)
+        if type(msg) is Heartbeat and msg.status == STATUS_STOPPING:
+            # the peer said it leaves (authenticated, in sequence): its restart needs no holdoff (as in
+            # protocol.transport.InboundFilter; a serving plant's next controller comes at once)
+            self._last_ok_ns.pop(role, None)
+        else:
+            self._last_ok_ns[role] = now
+        return msg
 
     def _tag_input(self, kind: str, datas: list[bytes], seq: int) -> bytes:
         group = self._groups[kind]

@@ -465,6 +465,33 @@ def test_can_codec_mac_checked_before_stream_state():
         assert got.seq == 6
 
 
+def test_can_codec_restart_right_after_a_stopping_heartbeat_is_honoured():
+    """The CAN side of test_a_controller_that_said_stopping_may_restart_at_once: the next controller's Restart
+    (seq 0) straight after the last one's authenticated STOPPING heartbeat is taken; a replay while the new one
+    is alive is still refused."""
+    for layout in ("classic", "fd"):
+        old, rx = CanCodec(layout, auth=AUTH), CanCodec(layout, auth=AUTH, restart_holdoff_ns=10**9)
+        got = None
+        for s in range(0, 5):
+            for f in old.encode(hb(s)):
+                got = rx.decode(f, CTRL_ID)
+        for f in old.encode(hb(5, status=STATUS_STOPPING)):
+            got = rx.decode(f, CTRL_ID)
+        assert got.status == STATUS_STOPPING
+        new = CanCodec(layout, auth=AUTH)  # the next controller process: its seqs start at 0 again
+        first = new.encode(hb(0))
+        for f in first:
+            got = rx.decode(f, CTRL_ID)
+        assert got is not None and got.seq == 0 and rx.stats["restarts"] == 2
+        for f in new.encode(hb(1)):
+            got = rx.decode(f, CTRL_ID)
+        assert got.seq == 1
+        with pytest.raises(DecodeError) as e:  # its own Restart replayed while it is alive
+            for f in first:
+                rx.decode(f, CTRL_ID)
+        assert e.value.reason == "restart"
+
+
 # ------------------------------------------------------------------------------------------ fuzz
 
 
