@@ -139,11 +139,11 @@ class ZenohTransport(Transport):
             if self.config.rx == "pull":
                 # the control key into a ring (a full ring drops its oldest, never blocks Zenoh), taken by
                 # recv() in the caller's thread; heartbeats by callback as always (they also wake recv())
+                self._waker = _Waker(self._wake)  # before the heartbeat callback can run
                 ring = zenoh.handlers.RingChannel(self.config.rx_ring_len)
                 self._pull = self.session.declare_subscriber(rx_keys[0], ring)
                 self._pull_type = self._rx_types[rx_keys[0]]
                 self._subscribers = [self._pull, self.session.declare_subscriber(rx_keys[1], self._on_heartbeat)]
-                self._waker = _Waker(self._wake)
             else:
                 self._subscribers = [self.session.declare_subscriber(k, self._on_sample) for k in rx_keys]
             control_key = self.keys.state if role == "plant" else self.keys.command
@@ -159,6 +159,8 @@ class ZenohTransport(Transport):
                 priority=zenoh.Priority.DATA,
             )
         except Exception:
+            if getattr(self, "_waker", None) is not None:
+                self._waker.close()
             self.session.close()
             raise
         self._control_type = JointState if role == "plant" else TorqueCommand
