@@ -32,6 +32,7 @@ from protocol.messages import (
     FLAG_FAULT,
     FLAG_HELD_LAST,
     STATUS_FAULT,
+    STATUS_OK,
     STATUS_RUNNING,
     STATUS_STOPPING,
     Heartbeat,
@@ -94,11 +95,15 @@ class ControllerCycle(Node):
         self.send_heartbeat(status, extra or {"status": self.safe_stop or self.status})
 
     def _heartbeat_due(self) -> None:
-        """The periodic heartbeat (and systemd's watchdog ping) from inside the loop."""
+        """The periodic heartbeat (and systemd's watchdog ping) from inside the loop. Until the first state
+        it still says STATUS_OK (ready, waiting for the stream): a serving plant pairs only on that, and the
+        handshake's own OK heartbeats can all be lost to its restart holdoff (a controller restarted by
+        systemd right after kill -9: it waited 10 s for states that never came, tests/test_systemd_services)."""
         now = self.now_s()
         if now >= self.next_hb_s:
             self.next_hb_s = now + HEARTBEAT_PERIOD_S
-            self._send_heartbeat(STATUS_FAULT if self.safe_stop else STATUS_RUNNING)
+            status = STATUS_RUNNING if self.gate.started else STATUS_OK
+            self._send_heartbeat(STATUS_FAULT if self.safe_stop else status)
             self.watchdog.tick()
 
     def _on_heartbeat(self, hb: Heartbeat) -> None:

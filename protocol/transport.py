@@ -140,6 +140,7 @@ class InboundFilter:
         self._probe: dict[tuple[int, type], tuple[int, int]] = {}  # beyond-window candidate: (seq, run)
         self._restart_holdoff_s = restart_holdoff_s
         self._last_ok_s: dict[int, float] = {}  # sender -> time of its last accepted message
+        self._refused_restart: set[int] = set()  # senders whose seq-0 restart came within the holdoff
         self.resyncs = 0
         self.rejects: dict[str, int] = {}
         self.accepted = 0
@@ -177,12 +178,24 @@ class InboundFilter:
             elif sender != self.peer_id:
                 return "sender"
             holdoff = self._restart_holdoff_s
-            if msg.seq == 0 and (holdoff is None or (sender, Heartbeat) in self._last_seq):
+            last_hb = self._last_seq.get((sender, Heartbeat))
+            last_ok = self._last_ok_s.get(sender)
+            quiet = holdoff is None or last_ok is None or self._clock() - last_ok >= holdoff
+            restart = msg.seq == 0 and (holdoff is None or last_hb is not None)
+            # A restart refused within the holdoff (a peer killed with -9 and restarted by systemd at once: no
+            # parting STOPPING heartbeat) is taken once the old stream has been silent for the holdoff and the
+            # new one goes on from below the old seqs; otherwise its whole handshake was rejected as "seq"
+            late_restart = (sender in self._refused_restart and last_hb is not None and msg.seq <= last_hb
+                            and holdoff is not None)
+            if restart or late_restart:
                 # Peer restart announcement (with a holdoff: only a seq-0 heartbeat after others is one; the
                 # first heartbeat may come after the first commands, another key's message can overtake it)
-                last_ok = self._last_ok_s.get(sender)
-                if holdoff is not None and last_ok is not None and self._clock() - last_ok < holdoff:
-                    return "restart"
+                if not quiet:
+                    if restart:
+                        self._refused_restart.add(sender)
+                        return "restart"
+                    return "seq"
+                self._refused_restart.discard(sender)
                 # Forget its seq history.
                 for key in [k for k in self._last_seq if k[0] == sender]:
                     del self._last_seq[key]

@@ -231,6 +231,27 @@ def test_a_controller_that_said_stopping_may_restart_at_once():
     assert f.check(hb(0)) == "restart"  # and while that one is alive, the holdoff holds again
 
 
+def test_a_controller_restarted_within_the_holdoff_is_taken_once_the_old_one_is_silent():
+    """kill -9 of the controller and systemd's immediate restart: no STOPPING heartbeat, and the new process's
+    seq-0 heartbeat comes within the holdoff. Refused then; taken once the old stream has been silent for the
+    holdoff (the new stream goes on below the old seqs). Before: every later heartbeat was "seq" and the
+    pair never formed (test_systemd_services: recovery 12 s, two controller restarts)."""
+    now = [0.0]
+    f = InboundFilter("plant", InboundFilterConfig(peer_sender_id=CTRL_ID), clock=lambda: now[0],
+                      restart_holdoff_s=0.5)  # fmt: skip
+    assert all(f.check(hb(s)) is None and f.check(cmd(s + 1)) is None for s in range(40))  # the old controller,
+    # then killed at t = 0
+    now[0] = 0.2
+    assert f.check(hb(0)) == "restart"  # the new one, 0.2 s later: could be a replay
+    now[0] = 0.3
+    assert f.check(hb(1)) == "seq" and f.check(cmd(1)) == "seq"  # still within the holdoff
+    now[0] = 0.6
+    assert f.check(hb(2)) is None and f.check(cmd(2)) is None  # old stream silent 0.6 s: the new one is taken
+    assert f.check(hb(3)) is None and f.check(hb(1)) == "seq"
+    # while that one is alive, its own seq-0 heartbeat replayed is refused as before
+    assert f.check(hb(0)) == "restart" and f.check(hb(4)) is None
+
+
 def test_forged_final_and_safe_stop_never_reach_the_plant():
     plant = LoopbackTransport("plant", InboundFilterConfig(peer_sender_id=CTRL_ID), auth=AUTH)
     plant._deliver(codec.encode(hb(0), AUTH))
