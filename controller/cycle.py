@@ -20,7 +20,7 @@ from controller.gate import MAX_MISSES_PER_STATE, StateGate
 from controller.law import RobotState, make_law
 from controller.records import ControllerRecords
 from hil_core.config import Config
-from hil_core.node import ExitCode, Node, StopKind
+from hil_core.node import Node, StopKind
 from hil_core.scenario import Timeline
 from hil_core.sdnotify import SdNotifier
 from hil_core.timing import DeadlineMonitor
@@ -42,7 +42,6 @@ from protocol.messages import (
 
 log = logging.getLogger("controller")
 
-EXIT_OK, EXIT_INTERRUPTED = int(ExitCode.OK), int(ExitCode.INTERRUPTED)
 HEARTBEAT_PERIOD_S = 0.1
 
 

@@ -29,11 +29,11 @@ from __future__ import annotations
 import sys
 import time
 
-from controller.cycle import EXIT_INTERRUPTED, EXIT_OK, HEARTBEAT_PERIOD_S, ControllerCycle, log
+from controller.cycle import HEARTBEAT_PERIOD_S, ControllerCycle, log
 from controller.gate import phase_lock_start_ns
 from hil_core.config import ConfigError, resolved_dict
 from hil_core.live import open_transport, spin_us_for
-from hil_core.node import StopKind, write_json_atomic
+from hil_core.node import ExitCode, StopKind, write_json_atomic
 from hil_core.scheduler import FixedRateTimer
 from hil_core.telemetry import GIL_SWITCH_INTERVAL_S, telemetry_report
 from protocol.messages import (
@@ -267,7 +267,7 @@ class ControllerDaemon(ControllerCycle):
 
     def write_outputs(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
-        if self.exit_code not in (EXIT_OK, EXIT_INTERRUPTED):
+        if self.exit_code not in (ExitCode.OK, ExitCode.INTERRUPTED):
             path = self.rec.dump_recorder(self.out, self.status)
             if path is not None:
                 log.warning("flight recorder: %s", path)

@@ -224,8 +224,7 @@ class ZenohTransport(Transport):
             payload = sample.payload.to_bytes()
             if payload.startswith(self._waker.token):
                 if int.from_bytes(payload[len(self._waker.token):], "little") == gen or self._closed:
-                    msg = super().recv(0.0)
-                    return msg  # our deadline (or close): a heartbeat that came with it, else None
+                    return super().recv(0.0)  # our deadline (or close): a heartbeat that came with it, else None
                 continue  # a heartbeat's wake (looked at above), or an earlier call's stale deadline
             msg = self._accept((self._pull_type, payload))
             if msg is not None:

@@ -149,7 +149,6 @@ def run_pair(cfg: Config, cycles: int | None = None, *, plant_faults: FaultConfi
     n = plant.n_cycles if cycles is None else min(cycles, plant.n_cycles)
     t0 = clock.ns + step_ns
     plant.begin_loop()
-    k = 0
     for k in range(n):
         clock.ns = t0 + k * plant.period_ns
         if before_cycle is not None:
