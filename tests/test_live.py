@@ -121,8 +121,11 @@ def assert_arm_safe(pair: Pair) -> np.ndarray:
     return ts
 
 
-def test_live_pair_matches_offline_sim(pairs):
-    pair = pairs(common=GENEROUS)
+@pytest.mark.parametrize("config", [CONFIG, str(CONFIGS / "case3_1khz_force_limit.yaml")],
+                         ids=["paper_kn_tuned", "force_limit"])
+def test_live_pair_matches_offline_sim(pairs, config):
+    """Both law families live: the paper's switch (tuned kn) and the force-limiting law of the README's demo."""
+    pair = pairs(common=GENEROUS, config=config)
     pair.wait_ready()
     rc_plant, rc_ctrl = pair.wait()
     assert (rc_plant, rc_ctrl) == (0, 0), pair.plant.text() + pair.controller.text()
@@ -146,7 +149,11 @@ def test_live_pair_matches_offline_sim(pairs):
     assert pm["commands"]["commands_applied"] > 0.95 * n_cycles
     # kn switch latency, measured on the plant, reaches the controller's metrics
     kn = t["kn_switch"]
-    assert kn is not None and kn["events"] >= 1 and kn["max_cycles"] >= 1
+    assert kn is not None and kn["events"] >= 1 and kn["unanswered"] == 0
+    if pair.cfg.control.law == "paper":  # the switch answers the crossing sample, at least a cycle later
+        assert kn["max_cycles"] >= 1
+    else:  # force_limit bounds the reference before the force gets there: in charge when it crosses
+        assert kn["max_cycles"] <= 1
     assert kn == pm["timing"]["kn_switch"]
 
     sim = simulate(pair.cfg).metrics
