@@ -115,13 +115,9 @@ class _Viewer:
 
     @property
     def page_url(self) -> str:
-        from urllib.parse import quote
+        from hil_core.telemetry import viewer_page_url
 
-        # manifest_url on our own server: the page does not fetch the examples list from app.rerun.io
-        # (what else the page reaches out to, and cannot be turned off: tools/viewer_screenshot.py)
-        manifest = quote(f"http://127.0.0.1:{self.web_port}/examples_manifest.json", safe="")
-        return (f"http://127.0.0.1:{self.web_port}/?url={quote(self.grpc_url, safe='')}"
-                f"&manifest_url={manifest}&hide_welcome_screen")
+        return viewer_page_url(self.web_port, self.grpc_url)
 
     def stop(self) -> None:
         for sig, wait_s in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):

@@ -4,10 +4,11 @@ One table (VIEWS) names every view and the entities it shows; `grind_blueprint()
 blueprint from it and `blueprint_entities()` lists what a recording must hold so that no view is empty
 (the .rrd read-back tests use it). The live layout:
 
-    | Normal force (N): Fn true, Fn measured, F_nmax | Surface profile (mm): before / after, axes    |
-    | kn                                             | Arm (m): links, joints, wheel, workpiece, axes |
-    | Normal error (mm)                              | Tool x (m): desired, measured, true            |
-    | Torques (N m)                                  | Timing (us), both processes                    |
+    | Normal force (N): Fn true, Fn measured, F_nmax | Surface profile: before / after, axes, legend |
+    | kn                                             |                                                |
+    | Normal error (mm)                              | Arm (m): links, joints, wheel, workpiece, axes |
+    | Torques (N m)                                  |                                                |
+    | Tool x (m): desired, measured, true            | Timing (us), both processes                    |
     |                                                | Deadline monitor: misses, both processes       |
 
 Offline (`grind sim`, `live=False`) there is no timing to show: the Timing and Deadline views are left out.
@@ -18,7 +19,10 @@ that coincide (the controller measures the plant's force and position exactly wi
 are drawn as a wide translucent band (the plant's truth) under a thin line (the controller's view).
 
 Rerun's 2D views point y down and draw no axes: the scene (`scene_archetypes`) adds axis lines with
-labelled ticks and the workpiece wall in the arm view; geometry negates y (see hil_core.telemetry).
+labelled ticks and the workpiece wall in the arm view; geometry negates y (see hil_core.telemetry). A
+2D view keeps one scale on both axes, and a part is ~30 mm long and ~1 mm high: the surface view draws
+heights SURFACE_HEIGHT_SCALE times taller (its name and its height tick say so; the tick's label is the
+real height).
 Only this module and the telemetry sender import rerun; `scene_params` needs nothing but the config.
 """
 
@@ -35,10 +39,16 @@ MAGENTA = (255, 0, 255)
 ORANGE = (240, 150, 40)
 BAND = (170, 170, 170, 110)  # wide translucent band under a thin line: both stay visible
 AXIS = (200, 200, 200)
-WORKPIECE = (180, 130, 80)
+WORKPIECE = (230, 170, 100)
+# the cut profiles: light enough that their legend labels (text in the point's colour on Rerun's grey
+# label box) stay readable on the dark 2D background
+SURFACE_BEFORE = (225, 225, 225)
+SURFACE_AFTER = (90, 230, 120)
 # Background of the two 2D views: chosen by the blueprint only, so a browser test can tell the project's
 # layout (these two views, top and middle of the right column) from the viewer's own automatic grid.
 VIEW_BACKGROUND_2D = (22, 30, 46)
+SURFACE_HEIGHT_SCALE = 10.0  # the surface view's vertical exaggeration
+SURFACE_VIEW = f"Surface profile (mm, height x{SURFACE_HEIGHT_SCALE:g})"
 
 # entity -> (colour, legend name, width in ui points[, value below which the sample is left out])
 SERIES: dict[str, tuple] = {
@@ -91,7 +101,7 @@ VIEWS: tuple[tuple[str, str, str, tuple[str, ...], bool], ...] = (
     ("Normal error (mm)", "time", "/", ("controller/error/normal_mm",), False),
     ("Torques (N m)", "time", "/",
      tuple(f"controller/{term}/{j}" for term in ("tau_p", "tau_bar", "tau_hat") for j in (0, 1)), False),
-    ("Surface profile (mm)", "2d", "plant/surface",
+    (SURFACE_VIEW, "2d", "plant/surface",
      ("plant/surface/before", "plant/surface/after", "plant/surface/axes", "plant/surface/ticks",
       "plant/surface/legend"), False),
     ("Arm (m)", "2d", "plant/arm",
@@ -105,7 +115,7 @@ VIEWS: tuple[tuple[str, str, str, tuple[str, ...], bool], ...] = (
      ("controller/deadline/misses", "controller/deadline/consecutive_misses", "plant/deadline/misses",
       "plant/deadline/consecutive_misses"), True),
 )
-LEFT_COLUMN = ("Normal force (N)", "kn", "Normal error (mm)", "Torques (N m)")
+LEFT_COLUMN = ("Normal force (N)", "kn", "Normal error (mm)", "Torques (N m)", "Tool x (m)")  # one time axis
 
 
 def blueprint_entities(live: bool = True) -> set[str]:
@@ -114,7 +124,7 @@ def blueprint_entities(live: bool = True) -> set[str]:
 
 
 def grind_blueprint(live: bool = True) -> Any:
-    """The rerun.blueprint.Blueprint of VIEWS: force/kn/error/torques left, 2D views, tool, timing right."""
+    """The rerun.blueprint.Blueprint of VIEWS: the time series of the law left, 2D views and timing right."""
     import rerun.blueprint as rrb
 
     views = {}
@@ -129,10 +139,14 @@ def grind_blueprint(live: bool = True) -> Any:
     left = [views[n] for n in LEFT_COLUMN]
     right_names = [n for n in views if n not in LEFT_COLUMN]
     right = [views[n] for n in right_names]
-    shares = [2.0 if n in ("Surface profile (mm)", "Arm (m)") else 1.0 for n in right_names]  # 2D views taller
+    shares = [2.0 if n in (SURFACE_VIEW, "Arm (m)") else 1.0 for n in right_names]  # 2D views taller
+    # the side panels (sources and blueprint tree, selection) and the streams list collapsed: the views get
+    # the whole window (at 1280x800 they had half of it); each panel opens again from the top bar
     return rrb.Blueprint(
         rrb.Horizontal(rrb.Vertical(*left), rrb.Vertical(*right, row_shares=shares), column_shares=[3, 2]),
-        collapse_panels=False,
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed"),
     )
 
 
@@ -173,19 +187,20 @@ def scene_params(cfg) -> dict:
 
 
 def _axes(x0: float, x1: float, y0: float, y1: float, x_ticks: list[float], y_ticks: list[float],
-          unit: str) -> tuple[list, list, list]:
-    """(axis strips, tick points, tick labels) in data coordinates (y up; the caller negates y). Few
-    labels: Rerun draws each on a box of fixed pixel size, and the views are small."""
+          unit: str, y_scale: float = 1.0) -> tuple[list, list, list]:
+    """(axis strips, tick points, tick labels) in data coordinates (y up; the caller negates y; y0, y1 and
+    the y ticks in real units, drawn y_scale times taller). Few labels: Rerun draws each on a box of fixed
+    pixel size, and the views are small."""
     tick = 0.015 * (x1 - x0)
-    strips = [[(x0, 0.0), (x1, 0.0)], [(0.0, y0), (0.0, y1)]]
+    strips = [[(x0, 0.0), (x1, 0.0)], [(0.0, y0 * y_scale), (0.0, y1 * y_scale)]]
     points, labels = [], []
     for v in x_ticks:
         strips.append([(v, -tick), (v, tick)])
         points.append((v, -2.5 * tick))
         labels.append(f"{v:g}" + (f" {unit}" if v == x_ticks[-1] else ""))
     for v in y_ticks:
-        strips.append([(-tick, v), (tick, v)])
-        points.append((-2.5 * tick, v))
+        strips.append([(-tick, v * y_scale), (tick, v * y_scale)])
+        points.append((-2.5 * tick, v * y_scale))
         labels.append(f"{v:+g} {unit}")
     return strips, points, labels
 
@@ -200,19 +215,22 @@ def scene_archetypes(p: dict) -> list[tuple[str, Any]]:
         return a * np.array([1.0, -1.0])
 
     out: list[tuple[str, Any]] = []
-    # surface view: s along the part (mm) and height (mm); y labelled at the top of the profile only
+    # surface view: s along the part (mm) and height (mm, drawn SURFACE_HEIGHT_SCALE x taller); y labelled at
+    # the top of the profile only
     L = p["length_mm"]
+    S = SURFACE_HEIGHT_SCALE
     top = round(p["h_hi_mm"], 2) if p["h_hi_mm"] > 0.05 else 0.5
     strips, pts, labels = _axes(-0.03 * L, 1.03 * L, min(-0.3, p["h_lo_mm"] - 0.2), top + 0.3,
-                                [0.0, L], [top], "mm")
+                                [0.0, L], [top], "mm", y_scale=S)
     out.append(("plant/surface/axes", rr.LineStrips2D([flip(s) for s in strips], colors=[AXIS], radii=-0.75)))
     out.append(("plant/surface/ticks", rr.Points2D(flip(pts), labels=labels, colors=[AXIS], radii=-1.0,
                                                   show_labels=True)))
-    # the legend: which colour is the uncut and which the cut profile, above the part
-    # (2 mm above the profile: a label box is about 20 px, and the view shows ~10 px per mm)
-    out.append(("plant/surface/legend", rr.Points2D(flip([(0.3 * L, top + 2.0), (0.7 * L, top + 2.0)]),
+    # the legend: which colour is the uncut and which the cut profile, over the part's ends (features sit
+    # in its middle), below the height tick: inside the view's bounds (a label on them is cut in half)
+    legend_y = 0.7 * top * S
+    out.append(("plant/surface/legend", rr.Points2D(flip([(0.18 * L, legend_y), (0.82 * L, legend_y)]),
                                                    labels=["uncut (before)", "cut (after)"],
-                                                   colors=[list(GREY), list(GREEN)], radii=-3.0,
+                                                   colors=[list(SURFACE_BEFORE), list(SURFACE_AFTER)], radii=-3.0,
                                                    show_labels=True)))
     # arm view: x, y in m from the base
     reach = p["reach_m"]

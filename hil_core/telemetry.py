@@ -49,7 +49,8 @@ the daemon is gone (EOF on its control pipe, e.g. after kill -9): either way it 
 writes the file's footer first.
 
 Geometry helpers negate y because Rerun's 2D views point y down; arm geometry is in metres, the
-surface profile in millimetres on both axes (x_m is multiplied by 1000) so its shape is not distorted.
+surface profile in millimetres (x_m is multiplied by 1000), its heights drawn
+hil_core.blueprint.SURFACE_HEIGHT_SCALE times taller.
 
 One recording from two processes: both use the same `recording_id` and `application_id`.
  - sink "save": each process writes its own file (`path` with "{process}" substituted), each with
@@ -697,6 +698,19 @@ def telemetry_report(tel: Telemetry | None, call_ns: np.ndarray | None = None) -
 def new_recording_id() -> str:
     """A fresh id for one run; the launcher passes it to both processes."""
     return f"grind-{uuid.uuid4()}"
+
+
+def viewer_page_url(web_port: int, grpc_url: str) -> str:
+    """The web viewer's page (served by `rerun --serve-web` on 127.0.0.1:web_port) streaming from grpc_url,
+    with what the page honours to stay local (rerun 0.41): `manifest_url` on its own server (the examples
+    list is not fetched from app.rerun.io), `hide_welcome_screen`, and `persist=0` (an earlier session's
+    layout is not restored from the browser's storage over the project's blueprint). What it reaches out
+    to anyway, and cannot be turned off: README, "Outside requests"."""
+    from urllib.parse import quote
+
+    manifest = quote(f"http://127.0.0.1:{web_port}/examples_manifest.json", safe="")
+    return (f"http://127.0.0.1:{web_port}/?url={quote(grpc_url, safe='')}"
+            f"&manifest_url={manifest}&hide_welcome_screen&persist=0")
 
 
 def rerun_cli() -> list[str]:

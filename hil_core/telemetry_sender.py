@@ -192,15 +192,17 @@ class RerunSink:
         self._count(channel)
 
     def surface(self, which: str, t_s: float | None, x_m: np.ndarray, h_mm: np.ndarray) -> None:
-        """The part's profile at plant/surface/<which>, mm on both axes (y negated: Rerun's 2D y points down)."""
-        from hil_core.blueprint import GREEN, GREY
+        """The part's profile at plant/surface/<which>: s in mm, height in mm x SURFACE_HEIGHT_SCALE (y negated:
+        Rerun's 2D y points down)."""
+        from hil_core.blueprint import SURFACE_AFTER, SURFACE_BEFORE, SURFACE_HEIGHT_SCALE
 
         rr = self.rr
         channel = f"plant/surface/{which}"
-        strip = np.stack([x_m * 1000.0, -h_mm], axis=1)
+        strip = np.stack([x_m * 1000.0, -h_mm * SURFACE_HEIGHT_SCALE], axis=1)
+        before = which == "before"
         try:  # the legend is part of the scene (hil_core.blueprint.scene_archetypes)
-            self._log(channel, rr.LineStrips2D([strip], radii=-2.0 if which == "before" else -1.0,
-                                               colors=[list(GREY if which == "before" else GREEN)]), t_s)
+            self._log(channel, rr.LineStrips2D([strip], radii=-2.0 if before else -1.0,
+                                               colors=[list(SURFACE_BEFORE if before else SURFACE_AFTER)]), t_s)
         except Exception as exc:
             self._error("surface", exc)
             return

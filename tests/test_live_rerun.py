@@ -31,7 +31,7 @@ from conftest import ROOT
 from test_live import CONFIG, GENEROUS, SHORT, free_port
 
 from grind.cli import load_with_overrides
-from hil_core.blueprint import blueprint_entities
+from hil_core.blueprint import SURFACE_HEIGHT_SCALE, blueprint_entities
 from hil_core.metrics import feature_middle_mm
 from hil_core.telemetry import TIMELINE, read_rrd_entities, read_rrd_scalars, read_rrd_timelines
 
@@ -190,7 +190,7 @@ def test_logged_cut_profile_is_the_plants(live_run):
     t_last, pts = last_strip(out / "recording.rrd", "plant/surface/after")
     assert t_last > 0.9 * cfg.pass_duration_s
     prof = np.genfromtxt(out / "plant_profile.csv", delimiter=",", names=True)
-    s_mm, height = pts[:, 0], -pts[:, 1]
+    s_mm, height = pts[:, 0], -pts[:, 1] / SURFACE_HEIGHT_SCALE  # drawn taller in the 2D view
     assert s_mm.min() >= -1e-3 and s_mm.max() <= cfg.workpiece.length_mm + 1e-3  # the part only, no air
     expected = np.interp(s_mm, prof["s_mm"], prof["after_pass1_mm"])
     np.testing.assert_allclose(height, expected, atol=1e-3)  # float32 in the file

@@ -134,6 +134,31 @@ def _assert_layout(layout: dict, shot: Path, took_s: float, running: bool, outsi
     assert all(u.startswith(allowed) for u in outside), outside
 
 
+def test_a_saved_recording_opens_on_the_project_layout_with_its_data(tmp_path: Path) -> None:
+    """`grind sim --rerun save`, served by `rerun --serve-web` and opened on the README's page: the project's
+    views (the 2D views where the blueprint puts them), the F_nmax line over the kn curve in the left column
+    and the cut profile in the surface view, all drawn. No live run: nothing here can be starved."""
+    _needs()
+    vs = _load_tool()
+    from test_live import SHORT
+
+    out = tmp_path / "sim"
+    argv = [sys.executable, "-m", "grind.cli", "sim", str(REPO / "configs" / "case3_1khz_force_limit.yaml"),
+            "--out", str(out), "--rerun", "save"]
+    for s in SHORT:
+        argv += ["--set", s]
+    subprocess.run(argv, cwd=REPO, check=True, capture_output=True, timeout=120)
+    shot = tmp_path / "saved.png"
+    res = _devtools(vs.serve_and_shoot, out / "recording.rrd", shot, 150.0)
+    layout = res["layout"]
+    print(f"viewer screenshot: {shot} ({res})")
+    assert res["ready"] and layout["layout"] and layout["data"], res
+    assert layout["surface_after_px"] > 100, layout  # the cut profile, in its colour, inside the 2D views
+    allowed = ("https://tel.rerun.io/", "https://api.github.com/repos/rerun-io/rerun/releases",
+               "https://fonts.googleapis.com/", "https://fonts.gstatic.com/")
+    assert all(u.startswith(allowed) for u in res["outside_requests"]), res["outside_requests"]
+
+
 def test_connect_streams_into_an_open_viewer_which_shows_the_project_layout(tmp_path: Path) -> None:
     """A viewer the user started (`rerun --serve-web --bind 127.0.0.1`), open in the browser with no data,
     then `grind up --rerun connect URL`: the page switches to the project's layout by itself."""

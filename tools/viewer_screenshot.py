@@ -6,7 +6,8 @@ shows (or a timeout), and keep the last one. Outside requests are blocked by the
 the page can only talk to 127.0.0.1.
 
     python tools/viewer_screenshot.py --web-port 9090 --grpc-port 9876 --out shot.png   # a running viewer
-    python tools/viewer_screenshot.py --rrd runs/demo/recording.rrd --out docs/viewer.png --timeout-s 300
+    python tools/viewer_screenshot.py --rrd runs/demo/recording.rrd --out docs/viewer.png --timeout-s 300 \
+        --settle-s 30 --window 1600,1000                                     # the README's screenshot
 
 Needs Debian's chromium and the websocket-client package.
 """
@@ -66,12 +67,12 @@ def free_port() -> int:
 # fonts (fonts.googleapis.com). The page works without them: block outside requests (as below).
 def viewer_url(web_port: int, grpc_port: int, private: bool = True) -> str:
     """The web viewer's page streaming from the gRPC server; private: the query parameters above."""
+    from hil_core.telemetry import viewer_page_url
+
     proxy = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
-    url = f"http://127.0.0.1:{web_port}/?url={urllib.parse.quote(proxy, safe='')}"
     if private:
-        manifest = urllib.parse.quote(f"http://127.0.0.1:{web_port}/examples_manifest.json", safe="")
-        url += f"&manifest_url={manifest}&hide_welcome_screen&persist=0"
-    return url
+        return viewer_page_url(web_port, proxy)
+    return f"http://127.0.0.1:{web_port}/?url={urllib.parse.quote(proxy, safe='')}"
 
 
 class Cdp:
@@ -141,13 +142,13 @@ def project_layout(png: bytes) -> dict:
 
     layout: the blueprint alone gives the two 2D views (surface, arm) their VIEW_BACKGROUND_2D, which the
     viewer's own automatic layout never has; shown, both fill the top of the right column (a large patch
-    of that colour, right of the middle of the page, from near its top).
+    of that colour, right of the middle of the page, from near its top; offline they fill the column).
     data: left of them, the left column draws the F_nmax line (red) in the normal force view at its top
     and the kn series (magenta) in the view below it."""
     import numpy as np
     from PIL import Image
 
-    from hil_core.blueprint import MAGENTA, RED, VIEW_BACKGROUND_2D
+    from hil_core.blueprint import MAGENTA, RED, SURFACE_AFTER, VIEW_BACKGROUND_2D
 
     img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
     h, w, _ = img.shape
@@ -159,7 +160,10 @@ def project_layout(png: bytes) -> dict:
         return out
     x0 = int(cols.min())
     out.update(bg_x0=x0, bg_x1=int(cols.max()), bg_y0=int(rows.min()), bg_y1=int(rows.max()))
-    out["layout"] = bool(x0 > 0.45 * w and out["bg_y0"] < 0.15 * h and out["bg_y1"] < 0.6 * h)
+    out["layout"] = bool(x0 > 0.45 * w and out["bg_y0"] < 0.15 * h)
+    # the cut profile's colour inside the 2D views (figure only: a live run sends it at a low rate)
+    views_2d = img[out["bg_y0"]:out["bg_y1"] + 1, x0:out["bg_x1"] + 1]
+    out["surface_after_px"] = int(_mask(views_2d, SURFACE_AFTER, 30).sum())
     left = img[:, :x0]
     red = _mask(left, RED, 25)
     magenta = _mask(left, MAGENTA, 40)
@@ -219,11 +223,14 @@ def outside_urls(events: list[dict]) -> list[str]:
 class Browser:
     """Headless Chromium driven over DevTools: open a page, screenshot it while it runs, list requests."""
 
-    def __init__(self, chromium: str = CHROMIUM) -> None:
+    def __init__(self, chromium: str = CHROMIUM, window: str | None = None) -> None:
         self.debug_port = free_port()
         self.profile = tempfile.mkdtemp(prefix="chromium-profile-")
+        flags = [f for f in CHROMIUM_FLAGS if window is None or not f.startswith("--window-size=")]
+        if window is not None:
+            flags.append(f"--window-size={window}")
         self.proc = subprocess.Popen(
-            [chromium, *CHROMIUM_FLAGS, f"--remote-debugging-port={self.debug_port}",
+            [chromium, *flags, f"--remote-debugging-port={self.debug_port}",
              f"--user-data-dir={self.profile}", "about:blank"],
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
             start_new_session=True,
@@ -291,9 +298,11 @@ def screenshot(
     return ok, time.monotonic() - t0
 
 
-def serve_and_shoot(rrd: Path, out_png: Path, timeout_s: float) -> dict:
+def serve_and_shoot(rrd: Path, out_png: Path, timeout_s: float, settle_s: float = 5.0,
+                    window: str | None = None) -> dict:
     """Serve a saved recording with `rerun --serve-web` (127.0.0.1, analytics off in a private config),
-    open it, and keep the first screenshot that shows the project's layout with its data."""
+    open it, wait for the first screenshot that shows the project's layout with its data, then settle_s
+    more (the page goes on loading the rest of the recording) and keep that one."""
     import sys
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -309,10 +318,10 @@ def serve_and_shoot(rrd: Path, out_png: Path, timeout_s: float) -> dict:
     try:
         time.sleep(2.0)
         t0 = time.monotonic()
-        with Browser() as browser:
+        with Browser(window=window) as browser:
             browser.navigate(viewer_url(web_port, grpc_port))
             ok, png = browser.wait_for(lambda p: project_layout(p)["ok"], timeout_s, poll_s=5.0)
-            time.sleep(5.0)  # let the last frames settle
+            time.sleep(settle_s)
             png = browser.screenshot() if ok else png
             outside = browser.outside_requests()
         out_png.parent.mkdir(parents=True, exist_ok=True)
@@ -333,11 +342,13 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("viewer.png"))
     ap.add_argument("--timeout-s", type=float, default=60.0)
     ap.add_argument("--min-colours", type=int, default=200)
+    ap.add_argument("--settle-s", type=float, default=5.0, help="--rrd: seconds to wait after the layout shows")
+    ap.add_argument("--window", help="--rrd: browser window W,H (default 1280,800)")
     args = ap.parse_args()
     if not os.path.exists(CHROMIUM):
         raise SystemExit(f"{CHROMIUM} missing: apt-get install -y chromium")
     if args.rrd:
-        print(json.dumps(serve_and_shoot(args.rrd, args.out, args.timeout_s)))
+        print(json.dumps(serve_and_shoot(args.rrd, args.out, args.timeout_s, args.settle_s, args.window)))
         return
     ok, took_s = screenshot(
         viewer_url(args.web_port, args.grpc_port), args.out,
