@@ -108,6 +108,7 @@ def can_campaign(layout: str, n: int, seed: int = 13, key: bytes | None = None) 
     for f in tx.encode(Heartbeat(CTRL_ID, 0, 0, ROLE_CONTROLLER, STATUS_RUNNING)):
         rx.decode(f, CTRL_ID)
     cmd, hb, js = _messages()
+    rx.encode(JointState(PLANT_ID, cmd.state_seq, 0, 0, (0.1, 0.2), (0.0, 0.1), (60.0, 1.0)))  # what cmd answers
     valid = tx.encode(cmd) + tx.encode(hb) + CanCodec(layout, auth=auth).encode(js)
     for f in valid:  # genuine and fresh: accepted once here, so the campaign's copies are replays
         rx.decode(f, CTRL_ID)
@@ -156,11 +157,12 @@ def mac_cost(loops: int) -> dict:
     plain, tagged = codec.encode(cmd), codec.encode(cmd, auth)
     fd_tx, fd_auth_tx = CanCodec("fd"), CanCodec("fd", auth=auth)
     fd_rx = CanCodec("fd", auth=auth)
+    fd_rx.encode(js)  # the state the commands answer (a plant verifies a command against its own states)
     seq = iter(range(1, 10**9))
 
     def fd_decode():  # a fresh seq every call: a realistic, accepted stream
         s = next(seq)
-        for f in fd_auth_tx.encode(TorqueCommand(CTRL_ID, s, s, 0, 0, (1.0, 2.0), 0.0, 0)):
+        for f in fd_auth_tx.encode(TorqueCommand(CTRL_ID, s, js.seq, 0, 0, (1.0, 2.0), 0.0, 0)):
             fd_rx.decode(f, CTRL_ID)
 
     out = {

@@ -16,6 +16,7 @@ import numpy as np
 from hil_core.config import Config
 from hil_core.flight_recorder import FlightRecorder
 from hil_core.metrics import run_metrics
+from hil_core.node import csv_formats
 from hil_core.scenario import PartCoordinates
 from hil_core.workpiece import Workpiece
 
@@ -136,7 +137,8 @@ class ControllerRecords:
 
     def write_timeseries(self, out: Path) -> None:
         np.savetxt(out / "timeseries.csv", self.rows[: self.n_rows], delimiter=",",
-                   header=",".join(TIMESERIES_COLUMNS), comments="", fmt="%.9g")
+                   header=",".join(TIMESERIES_COLUMNS), comments="",
+                   fmt=csv_formats(TIMESERIES_COLUMNS, ("state_seq",)))
 
     def dump_recorder(self, out: Path, status: str) -> Path | None:
         return self.recorder.dump(out / "flight_recorder_controller.csv", status) if self.recorder.appended else None

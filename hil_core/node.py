@@ -83,6 +83,12 @@ class Stop:
 RUNNING = Stop(StopKind.OK)
 
 
+def csv_formats(columns: tuple[str, ...], seq_columns: tuple[str, ...]) -> list[str]:
+    """np.savetxt formats: 9 significant digits, all of them for sequence numbers (a plant process's state
+    seqs start at a random base up to 2**31: with 9 digits they would come out in steps of 10)."""
+    return ["%.17g" if c in seq_columns else "%.9g" for c in columns]
+
+
 def write_json_atomic(path: Path, obj: Any) -> None:
     """Write obj as indented JSON through a temporary file: a reader never sees half a file."""
     tmp = path.with_name(path.name + ".tmp")

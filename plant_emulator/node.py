@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import math
+import secrets
 import time
 from pathlib import Path
 
@@ -94,7 +95,7 @@ class PlantNode(Node):
     log = log
 
     def __init__(self, cfg: Config, out_dir: Path, telemetry=None, notifier: SdNotifier | None = None,
-                 clock_ns=time.monotonic_ns):
+                 clock_ns=time.monotonic_ns, state_seq_base: int | None = None):
         if cfg.plant.command_delay_cycles < 1:
             raise ConfigError("plant.command_delay_cycles",
                               "a live plant needs >= 1 (the command computed from state k arrives during "
@@ -111,8 +112,11 @@ class PlantNode(Node):
         self.hold_bw_hz = min(10.0, 0.01 / self.Ts)
         self.kn_budget_us, self.timing_cfg = plant_budgets(cfg)
         self.rec = PlantRecords(cfg, self.model, self.n_cycles, telemetry)
-        # across sessions (plant.serve): the sequence numbers go on (a new controller accepts any)
-        self.seq = 0  # JointState seq (also counts priming re-sends)
+        # JointState seq (also counts priming re-sends). Across sessions (plant.serve) the numbers go on (a new
+        # controller accepts any first one). Each process starts at a random base (issue 13): the plant applies
+        # only commands answering states it sent, so commands recorded from an earlier plant process (the
+        # service key outlives it) answer seqs this one never sends. Below 2**31: CAN carries 32 bits of it.
+        self.seq = secrets.randbelow(1 << 31) if state_seq_base is None else state_seq_base
         self.session = 0  # sessions begun (a controller paired); plant.serve runs one after the other
         self.last_session_status: str | None = None
         self._new_session()

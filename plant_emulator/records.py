@@ -18,7 +18,7 @@ import numpy as np
 from hil_core.config import Config
 from hil_core.flight_recorder import FlightRecorder
 from hil_core.metrics import run_metrics
-from hil_core.node import write_json_atomic
+from hil_core.node import csv_formats, write_json_atomic
 from hil_core.telemetry import telemetry_report
 from plant_emulator.plant import PlantData, PlantModel, tool_height_mm, tool_position
 from plant_emulator.torque import Applied
@@ -202,7 +202,7 @@ class PlantRecords:
         write_json_atomic(out / "plant_metrics.json", metrics)
         rows = self.rows[: self.n_rows]
         np.savetxt(out / "plant_timeseries.csv", rows, delimiter=",", header=",".join(TIMESERIES_COLUMNS),
-                   comments="", fmt="%.9g")
+                   comments="", fmt=csv_formats(TIMESERIES_COLUMNS, ("cmd_state_seq",)))
         alive()
         wp = data.workpiece
         profiles = self.session_profiles(data)

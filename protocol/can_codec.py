@@ -309,7 +309,7 @@ class CanCodec:
                 raise CanEncodeError("range", f"{mtype.__name__}: {exc}") from None
         if self.auth is not None:
             last = group[-1]
-            tag = self._tag(kind, datas, msg.seq)
+            tag = self._tag(kind, datas, msg.seq, msg.state_seq if mtype is TorqueCommand else None)
             datas[-1] = datas[-1][: last.mac_off] + tag + datas[-1][last.mac_off + last.mac_len :]
         frames = []
         for f, data in zip(group, datas, strict=True):
@@ -319,10 +319,11 @@ class CanCodec:
             )
         return frames
 
-    def _tag(self, kind: str, datas: list[bytes], seq: int) -> bytes:
-        """MAC of one message: frame ids + data before the Mac signal + the full seq (the freshness value)."""
+    def _tag(self, kind: str, datas: list[bytes], seq: int, state_seq: int | None = None) -> bytes:
+        """MAC of one message: frame ids + data before the Mac signal + the full seq (the freshness value);
+        a command's also covers the full seq of the state it answers (see _tag_input)."""
         n = self._groups[kind][-1].mac_len
-        return self.auth.tag(STREAM_SENDER_ROLE[kind], self._tag_input(kind, datas, seq), n)
+        return self.auth.tag(STREAM_SENDER_ROLE[kind], self._tag_input(kind, datas, seq, state_seq), n)
 
     @staticmethod
     def _finite(name: str, *values: float) -> None:
@@ -449,7 +450,14 @@ class CanCodec:
         datas = [sets[i][1] for i in range(len(group))]
         last = group[-1]
         tag = datas[-1][last.mac_off : last.mac_off + last.mac_len]
-        if not self.auth.verify(STREAM_SENDER_ROLE[kind], self._tag_input(kind, datas, seq), tag):
+        state_seq = None
+        if kind == "command":
+            sent = self._sent_states[v["StateCounter"]]
+            if sent is None:
+                raise DecodeError("mac", f"{kind}: cannot verify, answers state counter {v['StateCounter']} "
+                                         "that this node never sent")  # fmt: skip
+            state_seq = sent[0]
+        if not self.auth.verify(STREAM_SENDER_ROLE[kind], self._tag_input(kind, datas, seq, state_seq), tag):
             raise DecodeError("mac", f"{kind}: MAC does not verify (seq {seq})")
         role = STREAM_SENDER_ROLE[kind]
         now = self._clock_ns()
@@ -484,12 +492,18 @@ class CanCodec:
             self._last_ok_ns[role] = now
         return msg
 
-    def _tag_input(self, kind: str, datas: list[bytes], seq: int) -> bytes:
+    def _tag_input(self, kind: str, datas: list[bytes], seq: int, state_seq: int | None = None) -> bytes:
+        """A command carries only its state's 8-bit counter; its tag covers that state's full seq, which the
+        plant knows from its own log of sent states. A command recorded from an earlier plant process (the
+        service key outlives it; its seqs began at another random base, plant_emulator.node) does not verify
+        against this one's states, even where the counters match."""
         group = self._groups[kind]
         last = group[-1]
         parts = [f.id_bytes + d for f, d in zip(group[:-1], datas[:-1], strict=True)]
         parts.append(last.id_bytes + datas[-1][: last.mac_off])
         parts.append((seq % (1 << 64)).to_bytes(8, "little"))
+        if kind == "command":
+            parts.append(((state_seq or 0) % (1 << 64)).to_bytes(8, "little"))
         return b"".join(parts)
 
     def _drop_incomplete(self, st: _Stream, kind: str, counter: int) -> None:

@@ -93,10 +93,15 @@ class PairRun:
 def run_pair(cfg: Config, cycles: int | None = None, *, plant_faults: FaultConfig | None = None,
              controller_faults: FaultConfig | None = None, transit_s: float = 0.0002, prime_timeout_s: float = 0.1,
              done_phase: bool = True, auth: Authenticator | None = None,
-             before_cycle: Callable[[int, PlantDaemon, ControllerDaemon], None] | None = None) -> PairRun:
+             before_cycle: Callable[[int, PlantDaemon, ControllerDaemon], None] | None = None,
+             after_tick: Callable[[int, PlantDaemon], None] | None = None, state_seq_base: int | None = 0,
+             tap: list[bytes] | None = None) -> PairRun:
     """Prime, then up to `cycles` plant cycles (all of the scenario by default), then (if the scenario ran to
     its end) the DONE phase until the controller's CMD_FINAL. before_cycle(k, plant, controller), if given,
-    runs before each plant cycle (e.g. a stop request: what the signal handler sets)."""
+    runs before each plant cycle (e.g. a stop request: what the signal handler sets); after_tick(k, plant)
+    right after the plant published state k, before the controller answers (e.g. an intruder's frames).
+    state_seq_base: the plant's first state seq (0: state seq k is cycle k's; None: random, as a live plant
+    process). tap: every item the controller's transport writes (encoded, tagged) is appended to it."""
     clock = FakeClock()
     transit_ns = int(round(transit_s * 1e9))
     t = cfg.transport
@@ -104,9 +109,17 @@ def run_pair(cfg: Config, cycles: int | None = None, *, plant_faults: FaultConfi
         plant_filter=InboundFilterConfig(peer_sender_id=t.controller_sender_id),
         controller_filter=InboundFilterConfig(peer_sender_id=t.plant_sender_id),
         plant_faults=plant_faults, controller_faults=controller_faults, clock=clock.seconds, auth=auth)
-    plant = PlantDaemon(cfg, NOWHERE, clock_ns=clock)
+    plant = PlantDaemon(cfg, NOWHERE, clock_ns=clock, state_seq_base=state_seq_base)
     ctrl = ControllerDaemon(cfg, NOWHERE, clock_ns=clock)
     plant.transport, ctrl.transport = plant_t, ctrl_t
+    if tap is not None:
+        write = ctrl_t._write
+
+        def tapped(item: bytes) -> None:
+            tap.append(item)
+            write(item)
+
+        ctrl_t._write = tapped
 
     def pump() -> None:
         plant_t.pump_due(), ctrl_t.pump_due()  # each writes its own delayed sends that fell due
@@ -157,6 +170,8 @@ def run_pair(cfg: Config, cycles: int | None = None, *, plant_faults: FaultConfi
         if not plant.tick(k, clock.ns, 0.0):
             break
         run.cycles_run = k + 1
+        if after_tick is not None:
+            after_tick(k, plant)
         controller_at(clock.ns + transit_ns)
         pump()
         plant.drain()

@@ -32,7 +32,7 @@ def run(tmp_path, answer=lambda seq: True, drain=True, sets=(), resends=0):
     p_t, c_t = loopback_pair(plant_filter=InboundFilterConfig(peer_sender_id=cfg.transport.controller_sender_id),
                              controller_filter=InboundFilterConfig(peer_sender_id=cfg.transport.plant_sender_id),
                              clock=lambda: clock.ns * 1e-9)
-    d = PlantDaemon(cfg, tmp_path, clock_ns=clock)
+    d = PlantDaemon(cfg, tmp_path, clock_ns=clock, state_seq_base=0)
     d.transport = p_t
     law, sent = make_law(cfg), [0]
 
@@ -117,7 +117,7 @@ def test_frozen_controller_trips_the_watchdog_at_its_exact_cycle(tmp_path):
 
 def test_drive_torque_trip_forgets_pending_answers(tmp_path):
     cfg = load_config(CONFIGS / "case3_1khz_tuned.yaml", ["scenario.passes=1", "workpiece.length_mm=16"])
-    d = PlantDaemon(cfg, tmp_path)
+    d = PlantDaemon(cfg, tmp_path, state_seq_base=0)
     drive: DriveTorque = d.drive
     cmd = TorqueCommand(2, 0, 0, 0, 0, (1.0, 2.0), 0.5, 0)
     drive.mailbox.post(0, cmd, 0)

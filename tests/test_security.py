@@ -22,6 +22,7 @@ import time
 import zlib
 
 import can
+import numpy as np
 import pytest
 import zenoh
 from conftest import CONFIGS, ROOT, free_port
@@ -370,6 +371,13 @@ def can_cfg(layout):
     return CanConfig(interface="virtual", channel=f"test-sec-{next(_channels)}", layout=layout)
 
 
+CAN_STATE_SEQ = 7  # the state the CAN tests' commands answer: a plant verifies a command against its own states
+
+
+def can_cmd(seq, **kw):
+    return cmd(seq, state_seq=CAN_STATE_SEQ, **kw)
+
+
 def _can_pair(config, auth=AUTH, clock=time.monotonic):
     plant = CanTransport("plant", config, InboundFilterConfig(peer_sender_id=CTRL_ID, rx_queue_len=4096),
                          auth=auth, clock=clock)  # fmt: skip
@@ -378,6 +386,7 @@ def _can_pair(config, auth=AUTH, clock=time.monotonic):
     plant.send(hb(0, PLANT_ID, ROLE_PLANT))
     ctrl.send(hb(0))
     assert ctrl.wait_for_peer(2.0) and plant.wait_for_peer(2.0)
+    plant.send(state(CAN_STATE_SEQ))
     return plant, ctrl
 
 
@@ -401,7 +410,7 @@ def test_can_restart_heartbeat_from_a_foreign_node_blocks_nothing(layout, mode):
     raw = can.Bus(interface="virtual", channel=config.channel)
     try:
         for i in range(1, 101):
-            ctrl.send(cmd(i))
+            ctrl.send(can_cmd(i))
         got = _commands_until(plant, 100)
         # one node on the bus sends a controller Restart heartbeat (its own sender id, or the real one
         # without the key): the codec refuses it before touching the command stream
@@ -412,7 +421,7 @@ def test_can_restart_heartbeat_from_a_foreign_node_blocks_nothing(layout, mode):
                 raw.send(frame)
         time.sleep(0.05)
         for i in range(101, 2101):
-            ctrl.send(cmd(i))
+            ctrl.send(can_cmd(i))
             if i % 200 == 0 or i == 2100:
                 got += _commands_until(plant, i)
     finally:
@@ -436,15 +445,15 @@ def test_can_shadow_controller_and_replays_rejected(layout):
     try:
         captured = []
         for i in range(1, 51):
-            ctrl.send(cmd(i))
+            ctrl.send(can_cmd(i))
             # the shadow: the controller's ids, counters ahead of the real ones, its own key
-            for frame in CanCodec(layout, auth=OTHER).encode(cmd(i + 1, tau=(MARK, -MARK))):
+            for frame in CanCodec(layout, auth=OTHER).encode(can_cmd(i + 1, tau=(MARK, -MARK))):
                 raw.send(frame)
         while (f := sniff.recv(0.2)) is not None:
             captured.append(f)
         for f in captured:  # and a replay of everything the real controller sent
             raw.send(f)
-        ctrl.send(cmd(51, flags=CMD_FINAL))
+        ctrl.send(can_cmd(51, flags=CMD_FINAL))
         time.sleep(0.3)
         got = [m for m in _drain(plant, 0.2) if type(m) is TorqueCommand]
     finally:
@@ -567,3 +576,68 @@ def test_controller_says_all_states_stale(tmp_path):
     assert d.safe_stop is not None and "consecutive misses" in d.safe_stop and "stale (age 3.1 ms" in d.safe_stop
     d._peer_lost()
     assert "stale (age 3.1 ms > 2 ms)" in d.status and d.status.startswith("peer lost")
+
+
+# ------------------------------------------------------------------------------------------ replay across restarts
+
+
+@pytest.mark.parametrize("random_base", [True, False], ids=["random_state_seq_base", "state_seq_0_as_before"])
+def test_a_recorded_session_replayed_into_a_restarted_plant_drives_nothing(random_base):
+    """A service's key outlives its processes: an intruder who recorded one run (MAC-valid commands) replays
+    them into the next plant process, each one right after the plant's state, ahead of the real controller's
+    answer. A plant process starts its state seqs at a random base, so the recorded commands answer states it
+    never sent: none is applied. With seq 0 at every start (as before), the same replay drives the arm.
+    What a replayed stream still does: its seqs pre-empt the real ones, so the run ends in the safe hold."""
+    from tests.lockstep_pair import COL, run_pair
+
+    base = None if random_base else 0
+    sets = ["scenario.passes=1", "workpiece.length_mm=16"]
+    recorded: list[bytes] = []
+    # the recorded run: other gains, so its torques are told apart from the real controller's
+    run_pair(load_config(CONFIGS / "case3_1khz_tuned.yaml", [*sets, "control.desired.x_m=0.6012"]), cycles=150,
+             auth=AUTH, state_seq_base=base, tap=recorded, done_phase=False)  # fmt: skip
+    old = [raw for raw in recorded if type(codec.decode(raw, AUTH)) is TorqueCommand]
+    old_tau = np.array([codec.decode(raw, AUTH).tau for raw in old])
+    by_state = {codec.decode(raw, AUTH).state_seq: raw for raw in old}
+
+    def replay(k, plant):
+        # states are public: the intruder answers the one just sent with the recorded answer to that seq if it
+        # has one, else with the recorded commands in their order
+        raw = by_state.get(plant.seq - 1, old[k] if k < len(old) else None)
+        if raw is not None:
+            plant.transport._deliver(raw)
+
+    run = run_pair(load_config(CONFIGS / "case3_1khz_tuned.yaml", sets), cycles=150, auth=AUTH,
+                   state_seq_base=base, after_tick=replay, done_phase=False)  # fmt: skip
+    applied = run.rows[:, [COL["tau1"], COL["tau2"]]]
+    # cycles driven by a recorded torque (the recorded run pressed 1 mm deeper: its torques are far apart)
+    hits = int(sum(np.abs(old_tau - tau).max(axis=1).min() < 1e-6 for tau in applied))
+    if random_base:
+        assert hits == 0
+        # they came and passed the MAC, answering no state sent; their seqs pre-empt the real answers (a stream
+        # of replays is a denial of service, as jamming is): the watchdog puts the arm in its safe hold
+        c = run.plant.counts
+        assert c["late_commands"] + c["ignored_after_fault"] >= 100, c
+    else:
+        assert hits >= 100  # the attack the random base stops: the recorded torques drove the arm
+
+
+@pytest.mark.parametrize("layout", ["classic", "fd"])
+def test_can_command_recorded_from_an_earlier_plant_process_does_not_verify(layout):
+    """A CAN command carries only its state's 8-bit counter; its MAC covers that state's full seq. Recorded
+    answering state B1 + 5 of one plant process, it fails the MAC at the next process, whose state with the
+    same counter is B2 + 5 (another random base), and is accepted where it belongs."""
+    b1, b2 = 256 * 1000, 256 * 7000  # same low 8 bits: the counters of states b1 + 5 and b2 + 5 match
+    ctrl = CanCodec(layout, auth=AUTH)
+    frames = ctrl.encode(cmd(1, state_seq=b1 + 5))
+    for base, ok in ((b1, True), (b2, False)):
+        plant = CanCodec(layout, auth=AUTH)
+        plant.encode(state(base + 5))  # the state this plant process sent (its log: counter -> full seq)
+        got = None
+        try:
+            for f in frames:
+                got = plant.decode(f, CTRL_ID)
+        except DecodeError as e:
+            assert not ok and e.reason == "mac"
+            continue
+        assert ok and type(got) is TorqueCommand and got.state_seq == b1 + 5
