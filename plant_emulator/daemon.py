@@ -115,6 +115,10 @@ class PlantDaemon(PlantNode):
                 next_hb = now + HEARTBEAT_PERIOD_S
             if self.prime_poll(0.002):
                 return True
+            if self.peer_gave_up is not None:
+                self.end(StopKind.PEER_LOST, "the controller gave up before answering the first state: "
+                         f"{self.peer_gave_up}")
+                return False
             if now > deadline:
                 self.end(StopKind.PEER_LOST, "the controller did not answer the first state within "
                          f"transport.ready_timeout_s = {self.cfg.transport.ready_timeout_s:g} s")

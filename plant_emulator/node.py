@@ -138,6 +138,7 @@ class PlantNode(Node):
                                   KN_EVENT_TIMEOUT_S / self.Ts, self.kn_budget_us)
         self.sample0: tuple[float, float] | None = None  # the sensor's report in the priming state
         self.prime_sent: dict[int, int] = {}  # priming states: seq -> send time
+        self.peer_gave_up: str | None = None  # priming: the controller's FAULT/STOPPING heartbeat, its status
         self.k = 0  # the cycle running (or, after the scenario, the DONE state's)
         self.last_cmd_rx_cycle = 0  # watchdog: cycle in which the last valid command arrived
         self.last_peer_rx_ns = 0  # any valid message from the controller
@@ -224,6 +225,12 @@ class PlantNode(Node):
         msg = recv(timeout_s)
         while msg is not None:
             rx_ns = self.last_peer_rx_ns = self.now_ns()
+            if type(msg) is Heartbeat and msg.status in (STATUS_FAULT, STATUS_STOPPING):
+                # the paired controller gave up before answering (e.g. every state stale): say why, at once,
+                # rather than at transport.ready_timeout_s (issue 13)
+                why = msg.extra.get("status") if isinstance(msg.extra.get("status"), str) else None
+                self.peer_gave_up = why or ("its heartbeat says FAULT" if msg.status == STATUS_FAULT
+                                            else "its heartbeat says STOPPING")
             if type(msg) is TorqueCommand and msg.state_seq in self.prime_sent:
                 self.answers.primed(msg.state_seq, self.seq, self.prime_sent[msg.state_seq], rx_ns)
                 self.drive.mailbox.post(0, msg, 0)

@@ -112,6 +112,17 @@ def test_stale_states_are_never_computed_on_so_the_plant_never_starts():
     assert run.controller.gate.stale_text() == "all 9 states since the last computed one stale (age 3.8 ms > 2 ms)"
 
 
+def test_a_controller_that_gives_up_on_stale_states_tells_the_priming_plant_why():
+    """Issue 13: the controller gave up (all states stale) and the plant noticed only at its 10 s start-up
+    timeout. Its FAULT heartbeat carries the reason; the priming plant takes it (the live _prime then ends
+    the session at once, test_plant_steps)."""
+    run = run_pair(config("safety.max_state_age_s=0.002", "timing.consecutive_miss_limit_s=0.02"), 60,
+                   plant_faults=FaultConfig(delay_s=0.003), prime_timeout_s=0.5)
+    assert not run.primed and run.controller.safe_stop is not None
+    why = run.plant.peer_gave_up
+    assert why is not None and "consecutive misses" in why and "stale (age 3." in why and "> 2 ms)" in why, why
+
+
 def test_a_controller_frozen_less_than_the_watchdog_costs_one_unbroken_miss_run(cfg):
     run = run_pair(cfg, 200, controller_faults=FaultConfig(freeze_at_s=0.05, freeze_for_s=0.015))
     assert run.controller.transport.fault_stats["frozen"] == 15

@@ -127,3 +127,28 @@ def test_drive_torque_trip_forgets_pending_answers(tmp_path):
     drive.trip(d.data)
     tau, a = drive.choose(2, d.data)
     assert a.flags and a.cmd_seq == -1 and d.counts["safe_reaction"] == 1 and not drive.mailbox.answers
+
+
+def test_priming_ends_at_once_when_the_controller_gives_up_and_says_why(tmp_path):
+    """The controller's FAULT heartbeat (e.g. every state stale) ends the plant's priming with its reason,
+    not the 10 s start-up timeout later (issue 13)."""
+    from protocol.messages import ROLE_CONTROLLER, STATUS_FAULT, Heartbeat
+
+    cfg = load_config(CONFIGS / "case3_1khz_tuned.yaml", ["scenario.passes=1", "workpiece.length_mm=16"])
+    clock = Clock()
+
+    def ticking() -> int:  # 1 ms per reading: without the fix the start-up timeout ends it, 10 s later
+        clock.ns += 1_000_000
+        return clock.ns
+
+    p_t, c_t = loopback_pair(plant_filter=InboundFilterConfig(peer_sender_id=cfg.transport.controller_sender_id),
+                             controller_filter=InboundFilterConfig(peer_sender_id=cfg.transport.plant_sender_id),
+                             clock=lambda: clock.ns * 1e-9)
+    d = PlantDaemon(cfg, tmp_path, clock_ns=ticking)
+    d.transport = p_t
+    why = "21 consecutive misses: all 21 states since the last computed one stale (age 3.8 ms > 2 ms)"
+    c_t.send(Heartbeat(cfg.transport.controller_sender_id, 5, clock.ns, ROLE_CONTROLLER, STATUS_FAULT,
+                       extra={"status": why}))
+    assert d._prime() is False
+    assert d.status == f"peer lost: the controller gave up before answering the first state: {why}"
+    assert d.exit_code == 4 and clock.ns < 0.1e9  # at once, on the fake clock
