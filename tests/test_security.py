@@ -197,7 +197,7 @@ def test_one_huge_seq_locks_nobody_out():
     assert f.check(cmd(2**63)) == "window"  # (unauthenticated, or corrupted behind a valid CRC)
     for s in range(2, 50):
         assert f.check(cmd(s)) is None  # the real controller goes on
-    assert f.check(hb(2**62)) is None or True  # a heartbeat's first seq sets its own stream
+    assert f.check(hb(2**62)) is None  # a heartbeat's first seq sets its own stream, not the commands'
     # a sender really back after a long gap is followed after resync_after consecutive seqs
     assert [f.check(cmd(10_000 + i)) for i in range(3)] == ["window", "window", None]
     assert f.resyncs == 1 and f.rejects["window"] == 3
@@ -493,6 +493,15 @@ def test_can_codec_mac_checked_before_stream_state():
         for f in tx.encode(hb(6)):
             got = rx.decode(f, CTRL_ID)
         assert got.seq == 6
+        # a forged Restart (no key) is refused by its MAC before it may reset any stream
+        rx.restart_holdoff_ns = 0  # even where a genuine restart would be taken
+        with pytest.raises(DecodeError) as e:
+            for f in CanCodec(layout, auth=OTHER).encode(hb(0)):
+                rx.decode(f, CTRL_ID)
+        assert e.value.reason == "mac" and rx.stats["restarts"] == 1
+        for f in tx.encode(hb(7)):
+            got = rx.decode(f, CTRL_ID)
+        assert got.seq == 7  # the stream went on from 6, not from a reset
 
 
 def test_can_codec_restart_right_after_a_stopping_heartbeat_is_honoured():
