@@ -40,7 +40,8 @@ GENEROUS = ["plant.watchdog_s=0.3", "timing.consecutive_miss_limit_s=0.3"]
 SIM_KEYS = ("fn_nominal_N", "fn_max_N", "fn_feature_median_N", "fn_feature_min_N", "fn_feature_max_N",
             "fn_feature_std_N", "feature_height_mm", "feature_removed_mm", "feature_remaining_mm",
             "kn_active_fraction", "position_error_max_mm", "passes", "control_period_s", "physics_rate_hz",
-            "command_delay_cycles", "sim_time_s", "wall_time_s", "realtime_factor", "status", "config")
+            "command_delay_cycles", "sim_time_s", "wall_time_s", "realtime_factor", "status", "config",
+            "gouge_max_mm", "contact_loss_ms", "fn_overshoot_pct")
 
 
 
@@ -165,6 +166,10 @@ def test_live_pair_matches_offline_sim(pairs, config):
         assert got["fn_feature_median_N"] == pytest.approx(sim["fn_feature_median_N"], rel=0.01)
         assert got["feature_removed_mm"] == pytest.approx(sim["feature_removed_mm"], rel=0.02)
         assert got["kn_active_fraction"] == pytest.approx(sim["kn_active_fraction"], abs=0.02)
+    # issue 12's metrics, the plant's truth against the simulator's
+    assert pm["gouge_max_mm"] == pytest.approx(sim["gouge_max_mm"], abs=0.005)
+    assert pm["fn_overshoot_pct"] == pytest.approx(sim["fn_overshoot_pct"], abs=2.0)
+    assert pm["contact_loss_ms"] == pytest.approx(sim["contact_loss_ms"], abs=2.0)
     # the cap holds: the force in the middle of the lump sits at F_nmax, not at the uncapped ~300 N
     assert pm["fn_feature_median_N"] == pytest.approx(pair.cfg.control.F_nmax_N, rel=0.1)
     ts = assert_arm_safe(pair)
