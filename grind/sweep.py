@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import itertools
 import math
+import multiprocessing
 import os
 import sys
 import time
@@ -77,7 +78,9 @@ def sweep(config: str, varies: list[tuple[str, list[str]]], out: Path, overrides
     t0 = time.monotonic()
     if progress:
         _progress(0, len(points), t0)
-    with ProcessPoolExecutor(max_workers=min(jobs, len(points))) as ex:
+    # one fresh interpreter per run (spawned, used once): no state from one run reaches the next
+    with ProcessPoolExecutor(max_workers=min(jobs, len(points)), mp_context=multiprocessing.get_context("spawn"),
+                             max_tasks_per_child=1) as ex:
         futs = {ex.submit(_run_one, config, ov): i for i, ov in enumerate(runs)}
         for n, f in enumerate(as_completed(futs), 1):
             i = futs[f]
@@ -108,6 +111,15 @@ def _num(v: str):
         return None
 
 
+def cell_label(row: dict) -> str:
+    """A map cell's label where it has no value: the simulator stopped the run as unstable, the run failed,
+    or the metric does not apply to it (e.g. no feature on the part)."""
+    status = str(row.get("status", ""))
+    if status.startswith("unstable"):
+        return "unstable"
+    return "n/a" if status == "ok" else "error"
+
+
 def plot_sweep(rows: list[dict], varies, metric: str, path: Path, title: str = "") -> None:
     import matplotlib
 
@@ -119,20 +131,25 @@ def plot_sweep(rows: list[dict], varies, metric: str, path: Path, title: str = "
         v = r.get(metric)
         return float(v) if (v is not None and r["status"] == "ok") else math.nan
 
+
     fig, ax = plt.subplots(figsize=(8, 5.5), constrained_layout=True)
     (k1, v1) = varies[0]
     if len(varies) >= 2:
         (k2, v2) = varies[1]
         Z = np.full((len(v2), len(v1)), math.nan)
+        labels: dict[tuple[int, int], str] = {}
         for r in rows:  # further varied keys: the first value of each (the plot is a slice)
             if all(r[k] == v[0] for k, v in varies[2:]):
-                Z[v2.index(r[k2]), v1.index(r[k1])] = val(r)
+                j, i = v2.index(r[k2]), v1.index(r[k1])
+                Z[j, i] = val(r)
+                labels[j, i] = cell_label(r)
         im = ax.imshow(Z, origin="lower", aspect="auto", cmap="viridis")
         fig.colorbar(im, ax=ax, label=metric)
+        colour = {"unstable": "firebrick", "error": "black", "n/a": "grey"}
         for (j, i), z in np.ndenumerate(Z):
-            ax.text(i, j, "unstable" if math.isnan(z) else f"{z:.3g}", ha="center", va="center", fontsize=7,
-                    color="w" if math.isnan(z) else "k",
-                    bbox=None if not math.isnan(z) else {"facecolor": "firebrick", "edgecolor": "none"})
+            text = labels.get((j, i), "n/a") if math.isnan(z) else f"{z:.3g}"
+            ax.text(i, j, text, ha="center", va="center", fontsize=7, color="w" if math.isnan(z) else "k",
+                    bbox=None if not math.isnan(z) else {"facecolor": colour.get(text, "grey"), "edgecolor": "none"})
         ax.set_xticks(range(len(v1)), v1)
         ax.set_yticks(range(len(v2)), v2)
         ax.set_xlabel(k1)

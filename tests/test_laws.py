@@ -201,3 +201,11 @@ def test_analyze_cli_prints_the_configured_laws_loop(capsys):
     assert main(["analyze", str(CONFIGS / "case3_1khz_force_limit.yaml")]) == 0
     out = capsys.readouterr().out
     assert "control.law: force_limit" in out and "at the cap" in out and "-> stable" in out
+
+
+def test_sweep_map_says_why_a_cell_is_empty():
+    from grind.sweep import cell_label
+
+    assert cell_label({"status": "unstable: tool 60.0 mm from the desired path"}) == "unstable"
+    assert cell_label({"status": "error: RuntimeError: boom"}) == "error"  # a crashed run is not "unstable"
+    assert cell_label({"status": "ok", "fn_feature_std_N": None}) == "n/a"

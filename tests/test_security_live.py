@@ -82,9 +82,9 @@ def test_fuzz_20000_frames_against_a_running_pair(pairs):
     for c in ("tau1", "tau2"):
         assert not np.any(np.isclose(np.abs(ts[c]), MARK, atol=1e-6))
     assert pm["timing"]["cycles"] == round(6 * pair.cfg.pass_duration_s / pair.cfg.control.period_s)
-    # the physics: as an unfuzzed live run (tests/test_live.py's tolerances against the offline sim)
+    # the physics within 1 % of an unfuzzed run: the offline simulator, which an unfuzzed live run matches
+    # to 0.03 % (tests/test_live.py)
     sim = simulate(pair.cfg).metrics
-    assert pm["fn_max_N"] == pytest.approx(sim["fn_max_N"], rel=0.10)
-    assert pm["fn_feature_median_N"] == pytest.approx(sim["fn_feature_median_N"], rel=0.05)
-    assert pm["feature_removed_mm"] == pytest.approx(sim["feature_removed_mm"], rel=0.15)
+    for key in ("fn_max_N", "fn_feature_median_N", "feature_removed_mm"):
+        assert pm[key] == pytest.approx(sim[key], rel=0.01), (key, pm[key], sim[key])
     assert "forged" in pair.plant.text()  # the stop line names what happened
