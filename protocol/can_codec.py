@@ -507,11 +507,14 @@ class CanCodec:
         return b"".join(parts)
 
     def _drop_incomplete(self, st: _Stream, kind: str, counter: int) -> None:
-        st.pending.pop(counter, None)
+        """An incomplete set is given up: each frame it held is a rejection ("counter"), as every other
+        rejected frame is counted one by one."""
+        held = len(st.pending.pop(counter, None) or ())
         self.stats["incomplete_sets"] += 1
-        self.side_rejects["counter"] = self.side_rejects.get("counter", 0) + 1
+        self.side_rejects["counter"] = self.side_rejects.get("counter", 0) + held
         if self.on_reject is not None:
-            self.on_reject("counter", f"{kind}: incomplete frame set with counter {counter}")
+            for _ in range(held):
+                self.on_reject("counter", f"{kind}: incomplete frame set with counter {counter} ({held} frames)")
 
     def _accept_counter(self, st: _Stream, kind: str, counter: int) -> bool:
         """Advance the stream's full seq for a completed set, or refuse it (replay / too far)."""

@@ -151,3 +151,55 @@ def test_case3_over_can_matches_zenoh_and_sim(tmp_path):
         per_state = 1 if layout == "fd" else 4
         assert m["transport"]["can"]["frames_received"] >= per_state * pm["timing"]["cycles"]
     assert zc["transport"]["can"] is None
+
+
+N_FUZZ = 20_000
+
+
+@pytest.mark.parametrize("layout", ["fd", "classic"])
+def test_fuzz_20000_frames_on_the_bus_of_a_running_can_pair(tmp_path, layout):
+    """Issue 13 on CAN: an intruder without the key on the running pair's bus (tests/can_fuzzer.py: flips,
+    random data on real ids, replays, random ids, all made from sniffed frames). The run finishes ok, nothing
+    forged is applied, the fuzz is rejected and counted, and the physics is the simulator's."""
+    out = tmp_path / layout
+    sets = [*SHORT, *GENEROUS, *CAN_RATE, "transport.kind=can", "transport.can.interface=udp_multicast",
+            f"transport.can.layout={layout}", "scenario.passes=4"]
+    up = [sys.executable, "-m", "grind.cli", "up", CONFIG, "--out", str(out), "--rerun", "off"]
+    for s in sets:
+        up += ["--set", s]
+    fuzz = [sys.executable, str(ROOT / "tests" / "can_fuzzer.py"), "--layout", layout, "--frames", str(N_FUZZ),
+            "--out", str(tmp_path / "fuzz.json")]
+    script = '"$@" & up=$!; ' + " ".join(fuzz) + '; fz=$?; wait $up; up_rc=$?; echo "rc $up_rc fuzzer $fz"; ' \
+             'exit $(( up_rc != 0 ? up_rc : fz ))'
+    p = subprocess.run([str(NETNS), "bash", "-c", script, "fuzz", *up], cwd=ROOT, capture_output=True, text=True,
+                       timeout=120, env=dict(os.environ, RERUN_ANALYTICS="0"))
+    logs = p.stdout + p.stderr + "".join((out / f"{r}.log").read_text() for r in ("plant", "controller")
+                                        if (out / f"{r}.log").exists())
+    assert p.returncode == 0, logs[-4000:]
+    fz = json.loads((tmp_path / "fuzz.json").read_text())
+    m, pm = json.loads((out / "metrics.json").read_text()), json.loads((out / "plant_metrics.json").read_text())
+    assert m["status"] == "ok" and pm["status"] == "ok", (m["status"], pm["status"])
+    cfg = load_with_overrides(CONFIG, sets)
+    n_cycles = round(4 * cfg.pass_duration_s / cfg.control.period_s)
+    assert pm["timing"]["cycles"] == n_cycles and fz["frames"] == N_FUZZ
+    # every fuzzed frame reached both nodes; each node rejects those it reads (the reason counted; a frame held
+    # in an incomplete set is counted as "counter" when the set is discarded). Over udp_multicast a node gets
+    # its own frames back and drops every frame on an id it transmits unread (protocol/can_transport.py)
+    from protocol.can_codec import CanCodec
+    from protocol.messages import ROLE_CONTROLLER, ROLE_PLANT
+    from protocol.security import Authenticator
+
+    by_id = {int(k): v for k, v in fz["by_id"].items()}
+    for side, role in ((m, ROLE_CONTROLLER), (pm, ROLE_PLANT)):
+        own = CanCodec(layout, auth=Authenticator(bytes(32))).tx_ids(role)  # with the MAC's frames (classic)
+        read = sum(n for i, n in by_id.items() if i not in own)
+        rejects = side["transport"]["rejects"]
+        assert set(rejects) <= {"unknown_id", "dlc", "counter", "mac", "range", "sender", "restart"}, rejects
+        assert 0.95 * read <= sum(rejects.values()) <= read + 50, (read, rejects, side["transport"])
+    assert pm["commands"]["future_state_seq"] == 0
+    ts = np.genfromtxt(out / "plant_timeseries.csv", delimiter=",", names=True)
+    applied = ts["cmd_state_seq"][ts["cmd_state_seq"] >= 0]
+    assert np.all(np.diff(applied) > 0) and pm["commands"]["commands_applied"] > 0.8 * n_cycles, pm["commands"]
+    sim = simulate(cfg).metrics
+    for key in ("fn_max_N", "fn_feature_median_N", "feature_removed_mm"):
+        assert pm[key] == pytest.approx(sim[key], rel=0.02), (key, pm[key], sim[key])
