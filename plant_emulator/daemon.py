@@ -185,7 +185,7 @@ class PlantDaemon(PlantNode):
 
     def open(self) -> bool:
         try:
-            self.transport = open_transport(self.cfg, "plant")
+            self.use_transport(open_transport(self.cfg, "plant"))
         except ConfigError:
             raise
         except Exception as e:

@@ -127,6 +127,7 @@ class PlantNode(Node):
         sequence numbers stay."""
         self.stop = RUNNING
         self.session_paired = False  # this session got past the handshake: it has outputs to write
+        self.session_first_seq = self.seq  # the states of this session: seqs session_first_seq .. self.seq - 1
         self.wall0, self.wall_loop_s = time.perf_counter(), 0.0
         self.data = PlantData(self.model, self.cfg)
         self.mon = DeadlineMonitor(self.timing_cfg)
@@ -148,6 +149,16 @@ class PlantNode(Node):
         self.fault_t = self.next_hb = self.next_progress = 0.0  # plant time of the trip; heartbeat, progress due
 
     # ---- messages -----------------------------------------------------------------------------------
+    def use_transport(self, transport) -> None:
+        """The node's transport; its inbound filter refuses commands that answer no state of this session
+        (protocol.transport.InboundFilter.answers_state) before they touch its seq history."""
+        self.transport = transport
+        transport.filter.answers_state = self.sent_state
+
+    def sent_state(self, state_seq: int) -> bool:
+        """Did this session send the state with this seq (priming re-sends, cycles, DONE states)?"""
+        return self.session_first_seq <= state_seq < self.seq
+
     def _on_message(self, msg, rx_ns: int) -> None:
         if type(msg) is Heartbeat:
             self.last_peer_rx_ns = rx_ns

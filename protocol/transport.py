@@ -134,6 +134,10 @@ class InboundFilter:
         self._accepted_types = _ACCEPTED_TYPES[role]
         self._peer_role = _PEER_ROLE[role]
         self._tau_max = self.config.tau_max_Nm
+        # the plant's: does this state seq belong to a state it sent in this session? A command answering any
+        # other is refused before it touches the seq history ("state"), so replayed commands of an earlier run
+        # (MAC-valid under a service key) cannot pre-empt the real controller's seqs
+        self.answers_state: Callable[[int], bool] | None = None
         self.peer_id: int | None = self.config.peer_sender_id or None
         self._last_seq: dict[tuple[int, type], int] = {}
         self._window = self.config.seq_window
@@ -208,6 +212,9 @@ class InboundFilter:
             for tau_i in msg.tau:
                 if not abs(tau_i) <= tau_max:  # NaN fails too
                     return "range"
+            answers = self.answers_state
+            if answers is not None and not answers(msg.state_seq):
+                return "state"
         key = (sender, mtype)
         last = self._last_seq.get(key)
         resync = False
@@ -245,7 +252,8 @@ class InboundFilter:
         if forged:
             words.append(f"rejected {forged} forged message{'s' if forged != 1 else ''} (MAC)")
         named = {"sender": "from a foreign sender", "seq": "replayed or out of order", "window": "with a seq "
-                 "far ahead", "restart": "replayed restart heartbeat(s)", "key": "on the wrong key or id"}
+                 "far ahead", "restart": "replayed restart heartbeat(s)", "key": "on the wrong key or id",
+                 "state": "answering no state this plant sent"}
         for reason, what in named.items():
             if r.get(reason):
                 words.append(f"{r[reason]} {what}")

@@ -111,7 +111,8 @@ def run_pair(cfg: Config, cycles: int | None = None, *, plant_faults: FaultConfi
         plant_faults=plant_faults, controller_faults=controller_faults, clock=clock.seconds, auth=auth)
     plant = PlantDaemon(cfg, NOWHERE, clock_ns=clock, state_seq_base=state_seq_base)
     ctrl = ControllerDaemon(cfg, NOWHERE, clock_ns=clock)
-    plant.transport, ctrl.transport = plant_t, ctrl_t
+    plant.use_transport(plant_t)  # as PlantDaemon.open does
+    ctrl.transport = ctrl_t
     if tap is not None:
         write = ctrl_t._write
 

@@ -168,7 +168,7 @@ def test_classic_incoherent_set_rejected_and_reported():
     assert e.value.reason == "counter"
     assert rx.decode(b[1]) is None
     got = rx.decode(b[2])
-    assert got.seq == 3 and side == ["counter"]  # set 2 discarded once, when set 3 completed
+    assert got.seq == 3 and side == ["counter", "counter"]  # set 2's two frames, discarded when set 3 completed
     assert rx.stats["incomplete_sets"] == 1 and rx.stats["lost"] == 1
     # a frame mixing two samples cannot produce a message: q of seq 4 with qdot/force of seq 5
     c, d = tx.encode(state(4, q=(0.1, 0.1))), tx.encode(state(5, q=(0.2, 0.2)))

@@ -33,7 +33,7 @@ def run(tmp_path, answer=lambda seq: True, drain=True, sets=(), resends=0):
                              controller_filter=InboundFilterConfig(peer_sender_id=cfg.transport.plant_sender_id),
                              clock=lambda: clock.ns * 1e-9)
     d = PlantDaemon(cfg, tmp_path, clock_ns=clock, state_seq_base=0)
-    d.transport = p_t
+    d.use_transport(p_t)
     law, sent = make_law(cfg), [0]
 
     def controller():
@@ -145,7 +145,7 @@ def test_priming_ends_at_once_when_the_controller_gives_up_and_says_why(tmp_path
                              controller_filter=InboundFilterConfig(peer_sender_id=cfg.transport.plant_sender_id),
                              clock=lambda: clock.ns * 1e-9)
     d = PlantDaemon(cfg, tmp_path, clock_ns=ticking)
-    d.transport = p_t
+    d.use_transport(p_t)
     why = "21 consecutive misses: all 21 states since the last computed one stale (age 3.8 ms > 2 ms)"
     c_t.send(Heartbeat(cfg.transport.controller_sender_id, 5, clock.ns, ROLE_CONTROLLER, STATUS_FAULT,
                        extra={"status": why}))

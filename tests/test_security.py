@@ -595,8 +595,8 @@ def test_a_recorded_session_replayed_into_a_restarted_plant_drives_nothing(rando
     """A service's key outlives its processes: an intruder who recorded one run (MAC-valid commands) replays
     them into the next plant process, each one right after the plant's state, ahead of the real controller's
     answer. A plant process starts its state seqs at a random base, so the recorded commands answer states it
-    never sent: none is applied. With seq 0 at every start (as before), the same replay drives the arm.
-    What a replayed stream still does: its seqs pre-empt the real ones, so the run ends in the safe hold."""
+    never sent: none is applied, and none touches the seq history the real controller's commands are checked
+    against. With seq 0 at every start (as before), the same replay drives the arm."""
     from tests.lockstep_pair import COL, run_pair
 
     base = None if random_base else 0
@@ -623,10 +623,11 @@ def test_a_recorded_session_replayed_into_a_restarted_plant_drives_nothing(rando
     hits = int(sum(np.abs(old_tau - tau).max(axis=1).min() < 1e-6 for tau in applied))
     if random_base:
         assert hits == 0
-        # they came and passed the MAC, answering no state sent; their seqs pre-empt the real answers (a stream
-        # of replays is a denial of service, as jamming is): the watchdog puts the arm in its safe hold
-        c = run.plant.counts
-        assert c["late_commands"] + c["ignored_after_fault"] >= 100, c
+        # they came and passed the MAC, answering no state this plant sent: refused by the inbound filter
+        # before they touch its seq history ("state"), so they cannot pre-empt the real controller's seqs
+        # either (before the filter knew the plant's states, the plant's watchdog tripped at cycle 20)
+        assert run.plant.transport.rejects.get("state", 0) >= 140, run.plant.transport.rejects
+        assert run.plant.fault is None and run.plant.counts["commands_applied"] >= 145, run.plant.counts
     else:
         assert hits >= 100  # the attack the random base stops: the recorded torques drove the arm
 

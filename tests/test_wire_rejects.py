@@ -27,6 +27,7 @@ from protocol.zenoh_transport import ZenohConfig
 
 MARK = 123.456  # torque value of every forged command: it must never show up among the applied torques
 N_EACH = 5
+REASONS = ("version", "length", "nonfinite", "range", "seq", "sender", "window", "mac", "state")
 
 
 @pytest.fixture
@@ -34,7 +35,9 @@ def pairs(tmp_path):
     yield from make_pairs(tmp_path)
 
 
-def forged_payloads(controller_id: int) -> dict[str, list[bytes]]:
+def forged_payloads(controller_id: int, state_seq: int) -> dict[str, list[bytes]]:
+    """Each kind of bad command, N_EACH times. They answer a state the plant sent (`state_seq`: states are
+    public), so that each reaches the check it is made for; the "state" ones answer a state never sent."""
     auth = Authenticator(load_key(os.environ[KEY_PATH_ENV]))  # the run key of the pair (tests/conftest.py)
     other = Authenticator(bytes(32))
     tag = codec.TAG_BYTES
@@ -43,11 +46,10 @@ def forged_payloads(controller_id: int) -> dict[str, list[bytes]]:
         body = body + struct.pack("<I", zlib.crc32(body))
         return body + auth.tag(2, body, tag)
 
-    def cmd(sender=controller_id, seq=2**40, tau=(MARK, -MARK), key=auth):
-        return codec.encode(TorqueCommand(sender, seq, 10**9, 0, time.monotonic_ns(), tau, 0.0, 0), key)
+    def cmd(sender=controller_id, seq=2**40, tau=(MARK, -MARK), key=auth, answers=state_seq):
+        return codec.encode(TorqueCommand(sender, seq, answers, 0, time.monotonic_ns(), tau, 0.0, 0), key)
 
-    out: dict[str, list[bytes]] = {k: [] for k in ("version", "length", "nonfinite", "range", "seq", "sender",
-                                                   "window", "mac")}  # fmt: skip
+    out: dict[str, list[bytes]] = {k: [] for k in REASONS}
     for i in range(N_EACH):
         good = cmd(seq=2**40 + i)
         wrong_version = bytearray(good[: -4 - tag])
@@ -60,6 +62,7 @@ def forged_payloads(controller_id: int) -> dict[str, list[bytes]]:
         out["sender"].append(cmd(sender=controller_id + 7, seq=i))  # a second controller
         out["window"].append(cmd(seq=2**63 + 2 * i))  # a huge seq: must lock nobody out
         out["mac"].append(cmd(seq=2**40 + i, key=None) if i % 2 else cmd(seq=2**40 + i, key=other))
+        out["state"].append(cmd(seq=2**41 + i, answers=10**12 + i))  # MAC-valid, answering no state sent
     return out
 
 
@@ -69,13 +72,20 @@ def test_bad_commands_are_rejected_counted_never_applied(pairs):
     zc = ZenohConfig(connect_endpoints=[f"tcp/127.0.0.1:{pair.port}"])
     session = zenoh.open(zc.to_zenoh_config("controller"))
     try:
-        pub = session.declare_publisher(rig_keys(zc.prefix, zc.rig).command)
+        keys = rig_keys(zc.prefix, zc.rig)
+        seen: list[int] = []
+        run_key = Authenticator(load_key(os.environ[KEY_PATH_ENV]))  # reading a seq needs no key; decode() does
+        sub = session.declare_subscriber(keys.state,
+                                         lambda s: seen.append(codec.decode(bytes(s.payload.to_bytes()), run_key).seq))
+        pub = session.declare_publisher(keys.command)
         deadline = time.monotonic() + 5.0
         while not pub.matching_status.matching and time.monotonic() < deadline:
             time.sleep(0.01)
         assert pub.matching_status.matching
         time.sleep(0.3)  # well inside the run, past the controller's first commands
-        payloads = forged_payloads(pair.cfg.transport.controller_sender_id)
+        assert seen, "no state seen"
+        sub.undeclare()
+        payloads = forged_payloads(pair.cfg.transport.controller_sender_id, seen[-1])
         for i in range(N_EACH):
             for items in payloads.values():
                 pub.put(items[i])
@@ -88,7 +98,7 @@ def test_bad_commands_are_rejected_counted_never_applied(pairs):
     pm = pair.plant_metrics()
     assert pm["status"] == "ok"
     rejects = pm["transport"]["rejects"]
-    for reason in ("version", "length", "nonfinite", "range", "seq", "sender", "window", "mac"):
+    for reason in REASONS:
         assert rejects.get(reason, 0) == N_EACH, (reason, rejects)
     # nothing forged got through the filter to the plant's own checks, nothing was applied
     assert pm["commands"]["future_state_seq"] == 0
