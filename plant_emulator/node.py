@@ -215,10 +215,11 @@ class PlantNode(Node):
     def _send_state(self, flags: int, fx: float, fy: float) -> int:
         d = self.data
         now = self.now_ns()
+        seq = self.seq
+        self.seq += 1  # before the send: an answer checked on a receive thread (sent_state) finds it sent
         self.transport.send(JointState(
-            self.cfg.transport.plant_sender_id, self.seq, int(round(d.t * 1e9)), now, (d.q1, d.q2),
+            self.cfg.transport.plant_sender_id, seq, int(round(d.t * 1e9)), now, (d.q1, d.q2),
             (d.qd1, d.qd2), (fx, fy), flags, d.pass_index))
-        self.seq += 1
         return now
 
     # ---- the steps (never blocking, on the node's clock) -------------------------------------------------
