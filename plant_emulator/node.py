@@ -66,6 +66,9 @@ def plant_budgets(cfg: Config) -> tuple[float, TimingConfig]:
     return kn_budget_us, cfg.timing.model_copy(update={"budgets_us": budgets})
 
 
+SEQ_REBASE_AT = 1 << 31  # a session starting at or above this state seq starts at a new random base below 2**30
+
+
 class PlantNode(Node):
     """The plant's node: its state per session, its message handling, its steps, its outputs.
 
@@ -127,6 +130,11 @@ class PlantNode(Node):
         sequence numbers stay."""
         self.stop = RUNNING
         self.session_paired = False  # this session got past the handshake: it has outputs to write
+        if self.seq >= SEQ_REBASE_AT:
+            # a service running for weeks: a new controller's CAN codec takes the first state's seq from its
+            # 32-bit freshness value, so every session starts below 2**32 (a fresh random base, far below
+            # the last sessions' seqs)
+            self.seq = secrets.randbelow(1 << 30)
         self.session_first_seq = self.seq  # the states of this session: seqs session_first_seq .. self.seq - 1
         self.wall0, self.wall_loop_s = time.perf_counter(), 0.0
         self.data = PlantData(self.model, self.cfg)

@@ -440,7 +440,8 @@ class CanCodec:
                 raise DecodeError("counter", f"{kind}: Restart with freshness {fresh}, not 0")
             seq = 0
         elif st.last_counter is None:
-            seq = fresh  # first message of this stream (senders start at seq 0)
+            seq = fresh  # first message of this stream: senders keep their seqs below 2**32 (a plant's base is
+            # random below 2**31 and rebased at a session start once past it, plant_emulator.node)
         else:
             d = (fresh - st.seq) % _FRESH_MOD
             if d == 0 or d >= _FRESH_MOD // 2:

@@ -651,3 +651,22 @@ def test_can_command_recorded_from_an_earlier_plant_process_does_not_verify(layo
             assert not ok and e.reason == "mac"
             continue
         assert ok and type(got) is TorqueCommand and got.state_seq == b1 + 5
+
+
+def test_a_long_serving_plant_starts_each_session_below_the_can_freshness_range(tmp_path):
+    """A controller's CAN codec takes the first state's seq from its 32-bit freshness value: a plant whose seq
+    has passed 2**31 (weeks of service) starts its next session at a new random base below 2**30."""
+    from plant_emulator.daemon import PlantDaemon
+
+    cfg = load_config(CONFIGS / "case3_1khz_tuned.yaml", ["scenario.passes=1", "workpiece.length_mm=16"])
+    d = PlantDaemon(cfg, tmp_path, state_seq_base=2**32 + 5)
+    assert d.seq < 2**30 and d.session_first_seq == d.seq
+    kept = PlantDaemon(cfg, tmp_path, state_seq_base=2**31 - 10)
+    assert kept.seq == 2**31 - 10  # below the limit the seqs go on
+    for layout in ("classic", "fd"):  # a fresh controller codec gets the full seq of either right
+        for seq in (d.seq, kept.seq):
+            tx, rx = CanCodec(layout, auth=AUTH), CanCodec(layout, auth=AUTH)
+            got = None
+            for f in tx.encode(state(seq)):
+                got = rx.decode(f, PLANT_ID)
+            assert got.seq == seq

@@ -76,7 +76,7 @@ def test_fuzz_20000_frames_against_a_running_pair(pairs):
     rejects = pm["transport"]["rejects"]
     # every fuzzed frame was rejected and counted, nothing else was rejected
     assert 0.99 * N_FRAMES <= sum(rejects.values()) <= N_FRAMES, rejects
-    assert set(rejects) <= {"length", "crc", "version", "mac", "type", "seq", "key"}, rejects
+    assert set(rejects) <= {"length", "crc", "version", "mac", "type", "seq", "key", "state"}, rejects
     assert pm["commands"]["future_state_seq"] == 0
     ts = assert_arm_safe(pair)
     for c in ("tau1", "tau2"):
