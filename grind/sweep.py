@@ -131,7 +131,6 @@ def plot_sweep(rows: list[dict], varies, metric: str, path: Path, title: str = "
         v = r.get(metric)
         return float(v) if (v is not None and r["status"] == "ok") else math.nan
 
-
     fig, ax = plt.subplots(figsize=(8, 5.5), constrained_layout=True)
     (k1, v1) = varies[0]
     if len(varies) >= 2:

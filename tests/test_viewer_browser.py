@@ -93,6 +93,9 @@ def _stop_run(proc: subprocess.Popen) -> str:
     return rest or ""
 
 
+# the page's own requests off 127.0.0.1 that cannot be switched off (README, "Outside requests"); nothing else
+ALLOWED_OUTSIDE = ("https://tel.rerun.io/", "https://api.github.com/repos/rerun-io/rerun/releases",
+                   "https://fonts.googleapis.com/", "https://fonts.gstatic.com/")
 LAYOUT_TIMEOUT_S = 150.0  # the layout, from the first screenshot of the run
 DATA_TIMEOUT_S = 90.0  # then the live series drawn in it
 
@@ -129,9 +132,7 @@ def _assert_layout(layout: dict, shot: Path, took_s: float, running: bool, outsi
         print(f"WARNING: the live series were not drawn within {DATA_TIMEOUT_S:.0f} s of the layout "
               f"(page starved?); see {shot}")
     # the page's own requests off 127.0.0.1 are the ones documented as not switchable, nothing else
-    allowed = ("https://tel.rerun.io/", "https://api.github.com/repos/rerun-io/rerun/releases",
-               "https://fonts.googleapis.com/", "https://fonts.gstatic.com/")
-    assert all(u.startswith(allowed) for u in outside), outside
+    assert all(u.startswith(ALLOWED_OUTSIDE) for u in outside), outside
 
 
 def test_a_saved_recording_opens_on_the_project_layout_with_its_data(tmp_path: Path) -> None:
@@ -154,9 +155,7 @@ def test_a_saved_recording_opens_on_the_project_layout_with_its_data(tmp_path: P
     print(f"viewer screenshot: {shot} ({res})")
     assert res["ready"] and layout["layout"] and layout["data"], res
     assert layout["surface_after_px"] > 100, layout  # the cut profile, in its colour, inside the 2D views
-    allowed = ("https://tel.rerun.io/", "https://api.github.com/repos/rerun-io/rerun/releases",
-               "https://fonts.googleapis.com/", "https://fonts.gstatic.com/")
-    assert all(u.startswith(allowed) for u in res["outside_requests"]), res["outside_requests"]
+    assert all(u.startswith(ALLOWED_OUTSIDE) for u in res["outside_requests"]), res["outside_requests"]
 
 
 def test_connect_streams_into_an_open_viewer_which_shows_the_project_layout(tmp_path: Path) -> None:
