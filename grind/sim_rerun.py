@@ -23,7 +23,7 @@ def log_sim(res, rerun: list[str], default_path: str) -> str:
     from hil_core.blueprint import grind_blueprint, scene_params
     from hil_core.scenario import Timeline
     from hil_core.telemetry import APPLICATION_ID, new_recording_id
-    from hil_core.telemetry_sender import RerunSink
+    from hil_core.telemetry.sender import RerunSink
 
     mode, rest = rerun[0], rerun[1:]
     sink = RerunSink(APPLICATION_ID, new_recording_id(), process="sim")

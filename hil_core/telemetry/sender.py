@@ -1,8 +1,8 @@
 """The telemetry process: drains a daemon's shared-memory ring and sends it to Rerun.
 
-Started by hil_core.telemetry.Telemetry as `python -m hil_core.telemetry_sender SPEC` (SPEC: JSON with the
+Started by hil_core.telemetry.Telemetry as `python -m hil_core.telemetry.sender SPEC` (SPEC: JSON with the
 config, the process name, the blueprint and the numbers of the inherited file descriptors: the ring's
-memfd, the control pipe it reads, the result pipe it writes). See hil_core.telemetry for the ring.
+memfd, the control pipe it reads, the result pipe it writes). See hil_core/telemetry/ring.py for the ring.
 
 `RerunSink` is the one place that turns rows into Rerun data (entities, styles, the timeline, the
 blueprint); the offline simulator (grind/sim_rerun.py) sends through it too, so an offline and a live
@@ -25,7 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from hil_core.telemetry import (
+from hil_core.telemetry.config import TIMELINE, TelemetryConfig
+from hil_core.telemetry.producer import RateLimitedLog
+from hil_core.telemetry.ring import (
     CAP_OFF,
     HEAD_OFF,
     K_ARM,
@@ -39,11 +41,8 @@ from hil_core.telemetry import (
     RING_HEADER_BYTES,
     RING_MAGIC,
     TAIL_OFF,
-    TIMELINE,
     U64,
-    TelemetryConfig,
     U64x2,
-    _RateLimitedLog,
     record_size,
 )
 
@@ -67,7 +66,7 @@ class RerunSink:
         self.sink_errors = 0
         self.late_flushes = 0
         self._styled: set[str] = set()
-        self._warn = _RateLimitedLog()
+        self._warn = RateLimitedLog()
         self._blueprint_resent = False
 
     # ---- sink ---------------------------------------------------------------------------------------
