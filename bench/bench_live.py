@@ -167,9 +167,9 @@ def run_once(config: str, rate_hz: float, mode: str, placement: str, cycles: int
 
     sets.append(f"security.key_path={ephemeral_key_file()}")  # the pair's run key (security.mode mac)
     cpus = placement_cpus(placement, args.cpus[0], args.cpus[1])
-    from grind.cli import load_with_overrides
+    from hil_core.config_load import load_config
 
-    cfg = load_with_overrides(str(REPO / config), sets)  # refuse a bad override before starting anything
+    cfg = load_config(str(REPO / config), sets)  # refuse a bad override before starting anything
     n_cycles = int(round(cfg.pass_duration_s * cfg.scenario.passes / cfg.control.period_s))
     children = {}
     for role in ("plant", "controller"):

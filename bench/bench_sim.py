@@ -18,8 +18,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from grind.cli import load_with_overrides  # noqa: E402
 from grind.sim import simulate  # noqa: E402
+from hil_core.config_load import load_config  # noqa: E402
 
 
 def main() -> None:
@@ -31,7 +31,7 @@ def main() -> None:
     a = ap.parse_args()
     if a.cpu is not None:
         os.sched_setaffinity(0, {a.cpu})
-    cfg = load_with_overrides(a.config)
+    cfg = load_config(a.config)
     factors = []
     for _ in range(a.repeat):
         t0 = time.perf_counter()

@@ -11,17 +11,9 @@ import json
 import sys
 from pathlib import Path
 
-from hil_core.config import Config, ConfigError, load_config
+from hil_core.config import ConfigError
+from hil_core.config_load import load_config
 from hil_core.node import ExitCode
-
-# one place for exit codes: hil_core.node.ExitCode
-EXIT_OK, EXIT_CONFIG, EXIT_FAULT, EXIT_PEER_LOST, EXIT_INTERRUPTED = (
-    int(c) for c in (ExitCode.OK, ExitCode.CONFIG, ExitCode.FAULT, ExitCode.PEER_LOST, ExitCode.INTERRUPTED))
-
-
-def load_with_overrides(path: str, overrides: list[str] | None = None) -> Config:
-    """The config file with `--set` overrides applied (see hil_core.config.load_config)."""
-    return load_config(path, overrides or ())
 
 
 def _add_config_args(sp: argparse.ArgumentParser) -> None:
@@ -37,7 +29,7 @@ def cmd_sim(args) -> int:
                        or (args.rerun[0] == "off" and len(args.rerun) > 1)):
         raise ConfigError("--rerun", f"expected off | save [PATH] | connect [URL], got {' '.join(args.rerun)!r}")
 
-    cfg = load_with_overrides(args.config, args.set)
+    cfg = load_config(args.config, args.set)
     res = simulate(cfg, progress=not args.quiet)
     out = Path(args.out) if args.out else Path("runs") / cfg.scenario.name
     write_outputs(res, out, plots=not args.no_plots)
@@ -48,7 +40,7 @@ def cmd_sim(args) -> int:
         from grind.sim_rerun import log_sim
 
         print(f"rerun: {log_sim(res, args.rerun, str(out / 'recording.rrd'))}")
-    return EXIT_OK if m["status"] == "ok" else EXIT_FAULT
+    return ExitCode.OK if m["status"] == "ok" else ExitCode.FAULT
 
 
 def summary_table(m: dict) -> str:
@@ -70,10 +62,10 @@ def summary_table(m: dict) -> str:
 def cmd_analyze(args) -> int:
     from grind.analyze import analyze, format_report
 
-    cfg = load_with_overrides(args.config, args.set)
+    cfg = load_config(args.config, args.set)
     a = analyze(cfg)
     print(json.dumps(a, indent=2) if args.json else format_report(a))
-    return EXIT_OK
+    return ExitCode.OK
 
 
 def cmd_can_budget(args) -> int:
@@ -81,7 +73,7 @@ def cmd_can_budget(args) -> int:
     then the configured bus itself: exit 3 if it would be overloaded (the daemons refuse it too)."""
     from protocol import can_budget
 
-    cfg = load_with_overrides(args.config, args.set)
+    cfg = load_config(args.config, args.set)
     rate = 1.0 / cfg.control.period_s
     mac = cfg.security.mode == "mac"
     can_budget.main(["--rate", f"{rate:g}", "--security", cfg.security.mode] + (["--json"] if args.json else []))
@@ -91,10 +83,10 @@ def cmd_can_budget(args) -> int:
                                 mac=mac)
     except can_budget.BudgetError as e:
         print(f"configured bus: OVERLOADED: {e}")
-        return EXIT_FAULT
+        return ExitCode.FAULT
     print(f"configured bus ({can.layout}, {can.bitrate_bps / 1e6:g} Mbit/s, security {cfg.security.mode}): "
           "within budget")
-    return EXIT_OK
+    return ExitCode.OK
 
 
 def cmd_keygen(args) -> int:
@@ -104,7 +96,7 @@ def cmd_keygen(args) -> int:
         print(f"wrote {write_key_file(args.path)} (mode 0600)")
     except OSError as e:
         raise ConfigError("<path>", f"cannot create {args.path}: {e.strerror}") from None
-    return EXIT_OK
+    return ExitCode.OK
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -154,9 +146,9 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except ConfigError as e:
         print(f"grind: config error: {e}", file=sys.stderr)
-        return EXIT_CONFIG
+        return ExitCode.CONFIG
     except KeyboardInterrupt:
-        return EXIT_INTERRUPTED
+        return ExitCode.INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -32,8 +32,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from grind.cli import EXIT_CONFIG, EXIT_FAULT, EXIT_OK, load_with_overrides
 from grind.service import ServiceProcess
+from hil_core.config_load import load_config
+from hil_core.node import ExitCode
 
 VIEWER_GRPC_PORT = 9876
 VIEWER_WEB_PORT = 9090
@@ -169,7 +170,7 @@ def format_summary(rows) -> str:
 
 
 def cmd_up(args) -> int:
-    cfg = load_with_overrides(args.config, args.set)  # refuse a bad config before starting anything
+    cfg = load_config(args.config, args.set)  # refuse a bad config before starting anything
     out = Path(args.out) if args.out else Path("runs") / cfg.scenario.name
     out.mkdir(parents=True, exist_ok=True)
     from hil_core.telemetry import merge_rrd, new_recording_id
@@ -283,12 +284,12 @@ def cmd_up(args) -> int:
         print(format_summary(summary_rows(metrics, plant)))
         _plot_live(cfg, out)
     print(f"up: exit codes {codes}; outputs in {out}/")
-    if any(v == EXIT_CONFIG for v in codes.values()):
-        return EXIT_CONFIG
+    if any(v == ExitCode.CONFIG for v in codes.values()):
+        return ExitCode.CONFIG
     if stop_requested and all(v in (0, 130, -signal.SIGTERM) for v in codes.values()):
         return 130
-    bad = [v for v in codes.values() if v != EXIT_OK]
-    return EXIT_OK if not bad else (bad[0] if bad[0] > 0 else EXIT_FAULT)
+    bad = [v for v in codes.values() if v != ExitCode.OK]
+    return ExitCode.OK if not bad else (bad[0] if bad[0] > 0 else ExitCode.FAULT)
 
 
 def _remove(path: Path | None) -> None:

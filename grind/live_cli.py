@@ -93,14 +93,14 @@ def _cmd_up(args) -> int:
 
 def load_args_config(args) -> tuple[Config, Path]:
     """(config with --set overrides, output directory) from the parsed plant/controller arguments."""
-    from grind.cli import load_with_overrides
+    from hil_core.config_load import load_config
 
     path = args.config_opt or args.config
     if args.config_opt and args.config and args.config_opt != args.config:
         raise ConfigError("<args>", "give the config once (positional or --config)")
     if not path:
         raise ConfigError("<args>", "a config file is required (positional or --config)")
-    cfg = load_with_overrides(path, args.set)
+    cfg = load_config(path, args.set)
     out = Path(args.out) if args.out else Path("runs") / cfg.scenario.name
     return cfg, out
 

@@ -20,7 +20,8 @@ from pathlib import Path
 
 import yaml
 
-from hil_core.config import ConfigError, load_config
+from hil_core.config import ConfigError
+from hil_core.config_load import load_config
 
 METRICS = (
     "fn_max_N", "fn_overshoot_pct", "fn_feature_median_N", "fn_feature_std_N", "fn_nominal_N",

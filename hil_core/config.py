@@ -1,18 +1,17 @@
 """Scenario configuration: one YAML file describes the arm, the workpiece, the grinding process, the
 control law, the plant emulator, safety limits, transports, timing budgets and telemetry.
 
-Validated with pydantic (extra keys forbidden, every key has a default, a unit and a range); any
-problem becomes a ConfigError naming the key, which the CLI turns into one line and exit status 2.
+The schema: pydantic models (extra keys forbidden, every key has a default, a unit and a range) and the
+cross-key checks they cannot express. Reading a file, `--set` overrides and turning a validation error
+into a ConfigError naming the key (one line, exit status 2): hil_core/config_load.py.
 """
 
 from __future__ import annotations
 
 import math
-from pathlib import Path
 from typing import Annotated, Literal, Union
 
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from hil_core.arm import ArmParams, SurfaceFrame, inverse_kinematics
 from hil_core.rt import RtConfig
@@ -328,7 +327,7 @@ class Config(_Strict):
         return self.control.nominal_arm if self.control.nominal_arm is not None else self.arm
 
 
-def _check_semantics(cfg: Config) -> None:
+def check_semantics(cfg: Config) -> None:
     """Cross-key checks pydantic field constraints cannot express."""
     d = cfg.control.desired
     try:
@@ -356,90 +355,6 @@ def _check_semantics(cfg: Config) -> None:
             raise ConfigError(f"workpiece.features.{i}.end_mm", "must be greater than start_mm")
         if isinstance(f, (LumpFeature, PitFeature)) and 2 * f.edge_mm > f.width_mm:
             raise ConfigError(f"workpiece.features.{i}.edge_mm", "two edges must fit inside width_mm")
-
-
-def _format_validation_error(e: ValidationError) -> ConfigError:
-    err = e.errors()[0]
-    loc = [str(x) for x in err["loc"]]
-    # discriminated unions insert the tag into the location; drop it so the key path stays readable
-    loc = [x for x in loc if x not in ("lump", "pit", "step", "ramp", "sine", "file")]
-    key = ".".join(loc) or "<root>"
-    msg = err["msg"]
-    if err["type"] == "extra_forbidden":
-        msg = "unknown key"
-    elif err["type"] == "missing":
-        msg = "required key is missing"
-    elif "input" in err and err["type"] not in ("missing",):
-        msg = f"{msg} (got {err['input']!r})"
-    return ConfigError(key, msg)
-
-
-def config_from_dict(data: dict, base_dir: Path | None = None) -> Config:
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise ConfigError("<root>", "the config must be a YAML mapping")
-    try:
-        cfg = Config.model_validate(data)
-    except ValidationError as e:
-        raise _format_validation_error(e) from None
-    _check_semantics(cfg)
-    if base_dir is not None:
-        # resolve sampled-profile paths relative to the config file
-        feats = []
-        for f in cfg.workpiece.features:
-            if isinstance(f, FileFeature) and not Path(f.path).is_absolute():
-                f = f.model_copy(update={"path": str((base_dir / f.path).resolve())})
-            feats.append(f)
-        cfg = cfg.model_copy(update={"workpiece": cfg.workpiece.model_copy(update={"features": feats})})
-    return cfg
-
-
-def apply_override(data: dict, assignment: str) -> None:
-    """`a.b.c=value` (value parsed as YAML; list items by index, e.g. features.0.height_mm) into `data`."""
-    if "=" not in assignment:
-        raise ConfigError(assignment, "an override must look like key.path=value")
-    key, raw = assignment.split("=", 1)
-    try:
-        value = yaml.safe_load(raw)
-    except yaml.YAMLError:
-        raise ConfigError(key, f"cannot parse value {raw!r}") from None
-    node = data
-    parts = key.split(".")
-    for depth, p in enumerate(parts):
-        last = depth == len(parts) - 1
-        if isinstance(node, list):
-            if not p.isdigit() or int(p) >= len(node):
-                raise ConfigError(key, f"{p!r} is not an index of a list of {len(node)}")
-            p = int(p)
-        elif not isinstance(node, dict):
-            raise ConfigError(key, f"{parts[depth - 1]} is not a section")
-        elif not last and node.get(p) is None:
-            node[p] = {}
-        if last:
-            node[p] = value
-        else:
-            node = node[p]
-
-
-def load_config(path: str | Path, overrides: list[str] | tuple = ()) -> Config:
-    """Read, apply `key=value` overrides, validate. Every problem is a ConfigError naming the key."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise ConfigError("<file>", f"cannot read {path}: {e.strerror}") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        raise ConfigError("<file>", f"{path} is not valid YAML: {str(e).splitlines()[0]}") from None
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise ConfigError("<root>", "the config must be a YAML mapping")
-    for o in overrides:
-        apply_override(data, o)
-    return config_from_dict(data, base_dir=path.parent)
 
 
 def resolved_dict(cfg: Config) -> dict:

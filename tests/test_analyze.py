@@ -3,11 +3,12 @@ import pytest
 from conftest import CONFIGS
 
 from grind.analyze import analyze, discrete_loop, largest_stable_kn, spectral_radius
-from grind.cli import load_with_overrides, main
+from grind.cli import main
+from hil_core.config_load import load_config
 
 
 def test_reports_the_design_notes_quantities():
-    a = analyze(load_with_overrides(str(CONFIGS / "paper_case3_lump_1mm.yaml")))
+    a = analyze(load_config(str(CONFIGS / "paper_case3_lump_1mm.yaml")))
     assert a["effective_normal_mass_kg"] == pytest.approx(0.94, abs=0.01)
     b = a["branches"]["nominal_cut"]
     assert b["contact_stiffness_N_per_m"] == pytest.approx(3e5, rel=0.03)

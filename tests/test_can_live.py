@@ -28,8 +28,8 @@ import pytest
 from conftest import ROOT
 from test_live import CONFIG, GENEROUS, SHORT
 
-from grind.cli import load_with_overrides
 from grind.sim import simulate
+from hil_core.config_load import load_config
 
 NETNS = ROOT / "tools" / "netns_run.sh"
 DUPLICATE_PCT = 3.0
@@ -104,7 +104,7 @@ def test_case3_over_can_matches_zenoh_and_sim(tmp_path):
 
     zc, zp, _ = res["zenoh"]
     for name, (m, pm, _logs) in res.items():
-        cfg = load_with_overrides(CONFIG, [*SHORT, *GENEROUS, *legs[name]])
+        cfg = load_config(CONFIG, [*SHORT, *GENEROUS, *legs[name]])
         sim = simulate(cfg).metrics
         n_cycles = round(cfg.pass_duration_s / cfg.control.period_s)
         same_rate = cfg.control.period_s == zp["control_period_s"]
@@ -179,7 +179,7 @@ def test_fuzz_20000_frames_on_the_bus_of_a_running_can_pair(tmp_path, layout):
     fz = json.loads((tmp_path / "fuzz.json").read_text())
     m, pm = json.loads((out / "metrics.json").read_text()), json.loads((out / "plant_metrics.json").read_text())
     assert m["status"] == "ok" and pm["status"] == "ok", (m["status"], pm["status"])
-    cfg = load_with_overrides(CONFIG, sets)
+    cfg = load_config(CONFIG, sets)
     n_cycles = round(4 * cfg.pass_duration_s / cfg.control.period_s)
     assert pm["timing"]["cycles"] == n_cycles and fz["frames"] == N_FUZZ
     # every fuzzed frame reached both nodes; each node rejects those it reads (the reason counted; a frame held

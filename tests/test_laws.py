@@ -14,8 +14,9 @@ from conftest import CONFIGS, ROOT
 
 from controller.law import AdmittanceLaw, ForceLimitLaw, HybridForceLaw, RobotState, make_law
 from grind.analyze import analyze
-from grind.cli import load_with_overrides, main
+from grind.cli import main
 from grind.sim import simulate
+from hil_core.config_load import load_config
 from hil_core.contact import ContactParams
 
 F_NMAX = 150.0
@@ -24,14 +25,14 @@ STEP = "workpiece.features=[{kind: step, at_mm: 15, height_mm: 0.6, edge_mm: 0.2
 
 
 def run(name, *overrides):
-    res = simulate(load_with_overrides(str(CONFIGS / name), list(overrides)))
+    res = simulate(load_config(str(CONFIGS / name), list(overrides)))
     assert res.metrics["status"] == "ok"
     return res.metrics
 
 
 @pytest.fixture(scope="module")
 def cut_depth_mm():
-    cfg = load_with_overrides(str(CONFIGS / LUMP))
+    cfg = load_config(str(CONFIGS / LUMP))
     return ContactParams.from_config(cfg.grinding, cfg.workpiece.feed_speed_mps).depth_for_force(F_NMAX)
 
 
@@ -100,7 +101,7 @@ def test_admittance_engages_above_the_cap_and_lets_go_below_it():
 
 
 def _cfg(*overrides):
-    return load_with_overrides(str(CONFIGS / LUMP), list(overrides))
+    return load_config(str(CONFIGS / LUMP), list(overrides))
 
 
 def _at_rest(law, Fx):

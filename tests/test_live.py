@@ -25,9 +25,9 @@ import numpy as np
 import pytest
 from conftest import CONFIGS, ROOT, free_port
 
-from grind.cli import load_with_overrides
 from grind.service import ServiceProcess
 from grind.sim import simulate
+from hil_core.config_load import load_config
 
 CONFIG = str(CONFIGS / "case3_1khz_tuned.yaml")
 SHORT = [
@@ -68,7 +68,7 @@ class Pair:
         sets = [*SHORT, f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{self.port}]", *common]
         self.plant = Daemon("plant", self.out, [*sets, *plant], config)
         self.controller = Daemon("controller", self.out, [*sets, *controller], config)
-        self.cfg = load_with_overrides(config, [*sets, *plant])
+        self.cfg = load_config(config, [*sets, *plant])
 
     def wait_ready(self, timeout_s: float = 30.0) -> None:
         assert self.plant.wait_notice("READY=1", timeout_s), self.plant.text()

@@ -30,8 +30,8 @@ import pytest
 from conftest import ROOT
 from test_live import CONFIG, GENEROUS, SHORT, free_port
 
-from grind.cli import load_with_overrides
 from hil_core.blueprint import SURFACE_HEIGHT_SCALE, blueprint_entities
+from hil_core.config_load import load_config
 from hil_core.metrics import feature_middle_mm
 from hil_core.telemetry import TIMELINE, read_rrd_entities, read_rrd_scalars, read_rrd_timelines
 
@@ -90,7 +90,7 @@ def live_run(tmp_path_factory):
         argv += ["--set", s]
     r = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=180, env=dict(os.environ))
     assert r.returncode == 0, r.stdout + r.stderr
-    return out, load_with_overrides(CONFIG, sets)
+    return out, load_config(CONFIG, sets)
 
 
 def test_one_recording_with_both_processes(live_run):

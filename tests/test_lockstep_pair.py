@@ -6,7 +6,7 @@ import pytest
 
 from controller.records import RECORDER_COLUMNS
 from grind.sim import simulate
-from hil_core.config import load_config
+from hil_core.config_load import load_config
 from plant_emulator.drive import CommandMailbox, KnSwitchLatency, MissPolicy, Post
 from protocol.faults import FaultConfig
 from protocol.messages import CMD_FINAL, CMD_SAFE_STOP

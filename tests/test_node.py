@@ -2,7 +2,7 @@
 
 import pytest
 
-from hil_core.config import load_config
+from hil_core.config_load import load_config
 from hil_core.node import RUNNING, ExitCode, Node, Stop, StopKind
 from hil_core.timing import DeadlineMonitor
 from protocol.loopback import loopback_pair

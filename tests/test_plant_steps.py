@@ -5,7 +5,7 @@ import pytest
 from conftest import CONFIGS
 
 from controller.law import RobotState, make_law
-from hil_core.config import load_config
+from hil_core.config_load import load_config
 from plant_emulator.daemon import PlantDaemon
 from plant_emulator.node import DONE_CYCLES
 from plant_emulator.records import RTT_COL

@@ -27,7 +27,8 @@ import pytest
 import zenoh
 from conftest import CONFIGS, ROOT, free_port
 
-from hil_core.config import ConfigError, load_config
+from hil_core.config import ConfigError
+from hil_core.config_load import load_config
 from protocol import codec
 from protocol.can_codec import CanCodec
 from protocol.can_transport import CanConfig, CanTransport

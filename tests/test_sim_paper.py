@@ -11,12 +11,12 @@ import json
 import pytest
 from conftest import CONFIGS
 
-from grind.cli import load_with_overrides
 from grind.sim import simulate, write_outputs
+from hil_core.config_load import load_config
 
 
 def run(name, *overrides):
-    res = simulate(load_with_overrides(str(CONFIGS / name), list(overrides)))
+    res = simulate(load_config(str(CONFIGS / name), list(overrides)))
     assert res.metrics["status"] == "ok"
     return res.metrics
 
@@ -50,7 +50,7 @@ def test_case1_pit_60N_then_0_then_60N_kn_never_active(case1):
 
 
 def test_case1_force_returns_to_nominal_after_the_pit(tmp_path):
-    res = simulate(load_with_overrides(str(CONFIGS / "paper_case1_pit.yaml")))
+    res = simulate(load_config(str(CONFIGS / "paper_case1_pit.yaml")))
     s, fn = res.rec["s_mm"], res.rec["Fn"]
     after = fn[(s > 22.0) & (s < 27.0)]  # the exit wall (s = 17.5 mm) pushes the tool back; it recovers
     assert after.min() == pytest.approx(60.4, abs=2.0) and after.max() == pytest.approx(60.4, abs=2.0)
@@ -100,7 +100,7 @@ def test_fig6_position_only_300N_lump_removed_in_one_pass():
 
 
 def test_same_config_same_outputs_byte_for_byte(tmp_path):
-    cfg = load_with_overrides(str(CONFIGS / "paper_case3_lump_1mm.yaml"), ["workpiece.length_mm=12",
+    cfg = load_config(str(CONFIGS / "paper_case3_lump_1mm.yaml"), ["workpiece.length_mm=12",
                                                                            "workpiece.features.0.center_mm=6"])
     outs = []
     for i in range(2):
@@ -114,7 +114,7 @@ def test_same_config_same_outputs_byte_for_byte(tmp_path):
 
 
 def test_outputs_have_the_documented_keys_and_columns(tmp_path):
-    cfg = load_with_overrides(str(CONFIGS / "paper_case2_lump_0p1mm.yaml"), ["workpiece.length_mm=12",
+    cfg = load_config(str(CONFIGS / "paper_case2_lump_0p1mm.yaml"), ["workpiece.length_mm=12",
                                                                              "workpiece.features.0.center_mm=6"])
     write_outputs(simulate(cfg), tmp_path)
     m = json.loads((tmp_path / "metrics.json").read_text())

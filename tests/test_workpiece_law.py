@@ -5,9 +5,9 @@ import pytest
 from conftest import CONFIGS
 
 from controller.law import HybridForceLaw, RobotState
-from grind.cli import load_with_overrides
 from hil_core.arm import ArmParams, SurfaceFrame, inverse_kinematics, jacobian
-from hil_core.config import WorkpieceConfig, config_from_dict
+from hil_core.config import WorkpieceConfig
+from hil_core.config_load import config_from_dict, load_config
 from hil_core.scenario import Timeline
 from hil_core.workpiece import AIR_MM, Workpiece
 from plant_emulator.plant import PlantData, PlantModel, step
@@ -54,7 +54,7 @@ def test_sampled_profile_from_file(tmp_path):
 
 def test_material_removal_persists_across_passes():
     """Drive the plant with the position law only: pass 1 cuts the lump to the tool path, pass 2 finds it flat."""
-    cfg = load_with_overrides(str(CONFIGS / "paper_fig6_position_only.yaml"),
+    cfg = load_config(str(CONFIGS / "paper_fig6_position_only.yaml"),
                               ["scenario.passes=2", "workpiece.length_mm=12", "workpiece.features.0.center_mm=6",
                                "workpiece.features.0.width_mm=4", "workpiece.features.0.edge_mm=1",
                                "workpiece.features.0.height_mm=0.1"])
@@ -76,7 +76,7 @@ def test_material_removal_persists_across_passes():
 
 
 def _law(**kw):
-    cfg = load_with_overrides(str(CONFIGS / "paper_case3_lump_1mm.yaml"))
+    cfg = load_config(str(CONFIGS / "paper_case3_lump_1mm.yaml"))
     args = dict(kp=1e4, kv=100.0, kn=10.0, F_nmax=150.0, F_nd=150.0)
     args.update(kw)
     return HybridForceLaw(ArmParams(), SurfaceFrame(), Timeline.from_config(cfg), **args)
@@ -136,14 +136,14 @@ def test_retract_moves_the_desired_point_back_along_the_normal_smoothly():
 
 
 def test_model_mismatch_is_a_scenario():
-    cfg = load_with_overrides(str(CONFIGS / "paper_case2_lump_0p1mm.yaml"),
+    cfg = load_config(str(CONFIGS / "paper_case2_lump_0p1mm.yaml"),
                               ["control.nominal_arm.link_masses_kg=[2.2, 1.8]"])
     assert HybridForceLaw.from_config(cfg).arm.m1 == pytest.approx(2.2)
     assert PlantModel.from_config(cfg).arm.m1 == pytest.approx(2.0)
     from grind.sim import simulate
 
     m = simulate(cfg).metrics
-    exact = simulate(load_with_overrides(str(CONFIGS / "paper_case2_lump_0p1mm.yaml"))).metrics
+    exact = simulate(load_config(str(CONFIGS / "paper_case2_lump_0p1mm.yaml"))).metrics
     assert m["status"] == "ok"
     # a wrong nominal mass leaves a gravity-compensation error the position loop fights with kp: the
     # tool sits off the path and the cut (and so the force) differs from the matched run
@@ -153,7 +153,7 @@ def test_model_mismatch_is_a_scenario():
 def test_tool_feed_mode_scans_a_fixed_part():
     from grind.sim import simulate
 
-    cfg = load_with_overrides(str(CONFIGS / "paper_case2_lump_0p1mm.yaml"),
+    cfg = load_config(str(CONFIGS / "paper_case2_lump_0p1mm.yaml"),
                               ["workpiece.feed=tool", "workpiece.length_mm=12", "workpiece.features.0.center_mm=6",
                                "workpiece.features.0.width_mm=4", "workpiece.features.0.edge_mm=1"])
     m = simulate(cfg).metrics
