@@ -9,19 +9,20 @@ into a ConfigError naming the key (one line, exit status 2): hil_core/config_loa
 from __future__ import annotations
 
 import math
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from hil_core.arm import ArmParams, SurfaceFrame, inverse_kinematics
+from hil_core.features import FEATURES
 from hil_core.rt import RtConfig
 from hil_core.telemetry import TelemetryConfig
 from hil_core.timing import TimingConfig
-from protocol.can_config import CanConfig
+from hil_core.transports import TRANSPORTS
 from protocol.faults import FaultConfig
+from protocol.registry import SectionWithVariants
 from protocol.security import SecurityConfig
 from protocol.transport import InboundFilterConfig
-from protocol.zenoh_config import ZenohConfig
 
 
 class ConfigError(Exception):
@@ -86,52 +87,8 @@ class SurfaceConfig(_Strict):
         return SurfaceFrame(self.normal[0] / n, self.normal[1] / n)
 
 
-class LumpFeature(_Strict):
-    kind: Literal["lump"]
-    center_mm: float = Field(ge=-1e4, le=1e4)
-    height_mm: float = Field(gt=0.0, le=50.0)
-    width_mm: float = Field(5.0, gt=0.0, le=1e4)  # full width at the base
-    edge_mm: float = Field(1.5, ge=0.0, le=1e4)  # length of each raised-cosine flank (inside width)
-
-
-class PitFeature(_Strict):
-    kind: Literal["pit"]
-    center_mm: float = Field(ge=-1e4, le=1e4)
-    depth_mm: float = Field(gt=0.0, le=50.0)
-    width_mm: float = Field(5.0, gt=0.0, le=1e4)
-    edge_mm: float = Field(0.5, ge=0.0, le=1e4)
-
-
-class StepFeature(_Strict):
-    kind: Literal["step"]
-    at_mm: float = Field(ge=-1e4, le=1e4)
-    height_mm: float = Field(ge=-50.0, le=50.0)  # > 0 step up (towards the tool), < 0 step down
-    edge_mm: float = Field(0.2, ge=0.0, le=1e4)
-
-
-class RampFeature(_Strict):
-    kind: Literal["ramp"]
-    start_mm: float = Field(ge=-1e4, le=1e4)
-    end_mm: float = Field(ge=-1e4, le=1e4)
-    height_mm: float = Field(ge=-50.0, le=50.0)  # height reached at end_mm, kept after it
-
-
-class SineFeature(_Strict):
-    kind: Literal["sine"]
-    start_mm: float = Field(ge=-1e4, le=1e4)
-    end_mm: float = Field(ge=-1e4, le=1e4)
-    amplitude_mm: float = Field(gt=0.0, le=10.0)
-    wavelength_mm: float = Field(gt=0.0, le=1e4)
-
-
-class FileFeature(_Strict):
-    kind: Literal["file"]
-    path: str  # CSV with columns s_mm,height_mm (relative paths: relative to the config file)
-
-
-Feature = Annotated[
-    Union[LumpFeature, PitFeature, StepFeature, RampFeature, SineFeature, FileFeature], Field(discriminator="kind")
-]
+# each item's `kind` picks its section from the registry (hil_core/features.py)
+Feature = FEATURES.union()
 
 
 class WorkpieceConfig(_Strict):
@@ -262,16 +219,20 @@ class SafetyConfig(_Strict):
     runaway_position_error_m: float = Field(0.05, gt=0.0, le=10.0)  # sim: stop as numerically unstable
 
 
-class TransportConfig(_Strict):
-    """How the two live processes talk (the offline simulator ignores this section)."""
+TransportKind = TRANSPORTS.name_type()  # a registered transport's name
 
-    kind: Literal["zenoh", "can"] = "zenoh"
+
+class TransportConfig(SectionWithVariants):
+    """How the two live processes talk (the offline simulator ignores this section). Each registered
+    transport's own section sits here under its name (transport.zenoh, transport.can: hil_core/transports.py)."""
+
+    variant_registry = TRANSPORTS
+
+    kind: TransportKind = "zenoh"
     # plant: the emulator's drive cycle is the clock (libfranka-like); controller: the daemon's own timer
     clock: Literal["plant", "controller"] = "plant"
     plant_sender_id: int = Field(1, ge=1, le=2**16 - 1)
     controller_sender_id: int = Field(2, ge=1, le=2**16 - 1)
-    zenoh: ZenohConfig = ZenohConfig()
-    can: CanConfig = CanConfig()
     inbound: InboundFilterConfig = InboundFilterConfig()
     faults: FaultConfig = FaultConfig()  # transport-side fault injection (sending side), off by default
     ready_timeout_s: float = Field(10.0, gt=0.0, le=600.0)  # wait this long for the peer at start
@@ -292,7 +253,7 @@ class Config(_Strict):
     control: ControlConfig = ControlConfig()
     plant: PlantConfig = PlantConfig()
     safety: SafetyConfig = SafetyConfig()
-    transport: TransportConfig = TransportConfig()
+    transport: TransportConfig = Field(default_factory=TransportConfig)
     security: SecurityConfig = SecurityConfig()  # message authentication (protocol/security.py)
     rt: RtConfig = RtConfig()
     timing: TimingConfig = TimingConfig()
@@ -351,10 +312,8 @@ def check_semantics(cfg: Config) -> None:
     if 2 * cfg.workpiece.chamfer_mm >= cfg.workpiece.length_mm:
         raise ConfigError("workpiece.chamfer_mm", "two chamfers must fit inside length_mm")
     for i, f in enumerate(cfg.workpiece.features):
-        if isinstance(f, (RampFeature, SineFeature)) and f.end_mm <= f.start_mm:
-            raise ConfigError(f"workpiece.features.{i}.end_mm", "must be greater than start_mm")
-        if isinstance(f, (LumpFeature, PitFeature)) and 2 * f.edge_mm > f.width_mm:
-            raise ConfigError(f"workpiece.features.{i}.edge_mm", "two edges must fit inside width_mm")
+        for key, problem in f.check():
+            raise ConfigError(f"workpiece.features.{i}.{key}", problem)
 
 
 def resolved_dict(cfg: Config) -> dict:

@@ -8,14 +8,12 @@ from pathlib import Path
 import yaml
 from pydantic import ValidationError
 
-from hil_core.config import Config, ConfigError, FileFeature, check_semantics
+from hil_core.config import Config, ConfigError, check_semantics
 
 
 def _format_validation_error(e: ValidationError) -> ConfigError:
     err = e.errors()[0]
     loc = [str(x) for x in err["loc"]]
-    # discriminated unions insert the tag into the location; drop it so the key path stays readable
-    loc = [x for x in loc if x not in ("lump", "pit", "step", "ramp", "sine", "file")]
     key = ".".join(loc) or "<root>"
     msg = err["msg"]
     if err["type"] == "extra_forbidden":
@@ -39,11 +37,7 @@ def config_from_dict(data: dict, base_dir: Path | None = None) -> Config:
     check_semantics(cfg)
     if base_dir is not None:
         # resolve sampled-profile paths relative to the config file
-        feats = []
-        for f in cfg.workpiece.features:
-            if isinstance(f, FileFeature) and not Path(f.path).is_absolute():
-                f = f.model_copy(update={"path": str((base_dir / f.path).resolve())})
-            feats.append(f)
+        feats = [f.resolved(base_dir) for f in cfg.workpiece.features]
         cfg = cfg.model_copy(update={"workpiece": cfg.workpiece.model_copy(update={"features": feats})})
     return cfg
 

@@ -6,24 +6,10 @@ from __future__ import annotations
 import os
 
 from hil_core.config import Config, ConfigError
+from hil_core.transports import TRANSPORTS
 
 MLOCK_NOTE = " (mlockall skipped: telemetry is on)"
 SCHED_RESET_ON_FORK = 0x40000000  # <linux/sched.h>: or-ed into the policy sched_getscheduler returns
-
-
-def zenoh_config_for(role: str, zc):
-    """One config file serves both sides. The plant listens on listen_endpoints (default loopback:7447)
-    and dials only connect endpoints it does not listen on itself (a router); the controller dials
-    connect_endpoints, by default the plant's listen endpoints, and listens nowhere."""
-    if role == "plant":
-        listen, connect = zc.endpoints_for("plant")
-        if zc.connect_endpoints is not None:
-            connect = [e for e in zc.connect_endpoints if e not in listen]
-        return zc.model_copy(update={"listen_endpoints": listen, "connect_endpoints": connect})
-    connect = zc.connect_endpoints
-    if connect is None:
-        connect = zc.endpoints_for("plant")[0]
-    return zc.model_copy(update={"listen_endpoints": [], "connect_endpoints": list(connect)})
 
 
 def authenticator(cfg: Config):
@@ -37,57 +23,22 @@ def authenticator(cfg: Config):
         raise ConfigError("security.key_path", str(e)) from None
 
 
-def _open_zenoh(cfg: Config, role: str, inbound, faults, **security):
-    from protocol.zenoh_transport import ZenohTransport
-
-    return ZenohTransport(role, zenoh_config_for(role, cfg.transport.zenoh), inbound, faults, name=role, **security)
-
-
-def _open_can(cfg: Config, role: str, inbound, faults, **security):
-    from protocol.can_transport import CanTransport
-
-    return CanTransport(role, can_config(cfg), inbound, faults, name=role, **security)
-
-
-# transport.kind -> opener(cfg, role, inbound filter config, faults or None, auth=, restart_holdoff_s=), as
-# python-can's backend table; each backend is imported only when chosen
-TRANSPORTS = {"zenoh": _open_zenoh, "can": _open_can}
-
-
 def open_transport(cfg: Config, role: str):
-    """This side's end of the configured transport; inbound messages are accepted only from the paired peer
-    and, with security.mode mac, only when their MAC verifies with the run key."""
+    """This side's end of the configured transport (hil_core/transports.py); inbound messages are accepted
+    only from the paired peer and, with security.mode mac, only when their MAC verifies with the run key."""
     t = cfg.transport
     peer = t.inbound.peer_sender_id or (t.controller_sender_id if role == "plant" else t.plant_sender_id)
     inbound = t.inbound.model_copy(update={"peer_sender_id": peer})
     security = {"auth": authenticator(cfg), "restart_holdoff_s": cfg.security.restart_holdoff_s}
-    return TRANSPORTS[t.kind](cfg, role, inbound, t.faults if t.faults.enabled else None, **security)
-
-
-def can_config(cfg: Config):
-    """transport.can (validated with the config), refused when it would overload the bus."""
-    from protocol.can_budget import BudgetError, check_budget
-
-    can = cfg.transport.can
-    if can.interface != "virtual":
-        try:
-            check_budget(1.0 / cfg.control.period_s, can.bitrate_bps, can.layout,
-                         can.data_bitrate_bps if can.layout == "fd" else None, mac=cfg.security.mode == "mac")
-        except BudgetError as e:
-            raise ConfigError("transport.can", f"the bus would be overloaded: {e}") from None
-    return can
+    return TRANSPORTS.get(t.kind).factory(cfg, role, inbound, t.faults if t.faults.enabled else None, **security)
 
 
 def transport_description(cfg: Config, role: str) -> str:
     """The start line's transport part, with its security (a run with security.mode off says so)."""
     from protocol.security import describe
 
-    t = cfg.transport
-    if t.kind == "zenoh":
-        zc = zenoh_config_for(role, t.zenoh)
-        where = f"zenoh {zc.mode} listen {zc.listen_endpoints} connect {zc.connect_endpoints}"
-    else:
-        where = f"can {t.can.interface}:{t.can.channel}"
+    describe_transport = TRANSPORTS.get(cfg.transport.kind).hook("describe")
+    where = describe_transport(cfg, role) if describe_transport else cfg.transport.kind
     return f"{where}, {describe(cfg.security)}"
 
 

@@ -11,15 +11,7 @@ import math
 
 import numpy as np
 
-from hil_core.config import (
-    Config,
-    FileFeature,
-    LumpFeature,
-    PitFeature,
-    RampFeature,
-    SineFeature,
-    StepFeature,
-)
+from hil_core.config import Config
 
 RECORD_FIELDS = ("t", "pass_index", "s_mm", "Fn", "Fn_peak", "kn", "error_normal_m")
 SETTLE_S = 0.05  # initial transient excluded from the nominal force
@@ -34,45 +26,6 @@ def desired_height_mm(cfg: Config) -> float:
     f = cfg.workpiece.surface.frame()
     px, py = cfg.workpiece.surface.point_m
     return -((d.x_m - px) * f.nx + (d.y_m - py) * f.ny) * 1e3
-
-
-def feature_extent_mm(f) -> tuple[float, float] | None:
-    """Where a feature changes the surface (for excluding it from the flat-surface statistics)."""
-    if isinstance(f, (LumpFeature, PitFeature)):
-        return f.center_mm - f.width_mm / 2, f.center_mm + f.width_mm / 2
-    if isinstance(f, StepFeature):
-        return f.at_mm - f.edge_mm / 2, math.inf  # after a step the surface is no longer the nominal one
-    if isinstance(f, (RampFeature,)):
-        return f.start_mm, math.inf
-    if isinstance(f, SineFeature):
-        return f.start_mm, f.end_mm
-    if isinstance(f, FileFeature):
-        return -math.inf, math.inf
-    return None
-
-
-def feature_middle_mm(f) -> tuple[float, float, float] | None:
-    """(lo, hi, centre) of the middle half of a feature, or None where that is not defined."""
-    if isinstance(f, (LumpFeature, PitFeature)):
-        return f.center_mm - f.width_mm / 4, f.center_mm + f.width_mm / 4, f.center_mm
-    if isinstance(f, (RampFeature, SineFeature)):
-        q = (f.end_mm - f.start_mm) / 4
-        return f.start_mm + q, f.end_mm - q, 0.5 * (f.start_mm + f.end_mm)
-    if isinstance(f, StepFeature):
-        return f.at_mm + f.edge_mm, f.at_mm + f.edge_mm + 2.0, f.at_mm + f.edge_mm + 1.0
-    return None
-
-
-def feature_height_signed_mm(f) -> float | None:
-    if isinstance(f, LumpFeature):
-        return f.height_mm
-    if isinstance(f, PitFeature):
-        return -f.depth_mm
-    if isinstance(f, (StepFeature, RampFeature)):
-        return f.height_mm
-    if isinstance(f, SineFeature):
-        return f.amplitude_mm
-    return None
 
 
 def _f(x) -> float | None:
@@ -99,7 +52,7 @@ def pass_metrics(cfg: Config, rec: dict, k: int, s_grid: np.ndarray, before: np.
     wpc = cfg.workpiece
     flat = (t_pass >= SETTLE_S) & (s >= wpc.chamfer_mm + 1.0) & (s <= wpc.length_mm - wpc.chamfer_mm - 1.0)
     for f in feats:
-        ext = feature_extent_mm(f)
+        ext = f.extent_mm()
         if ext is not None:
             flat &= ~((s >= ext[0] - 1.0) & (s <= ext[1] + 1.0))
     out = {
@@ -134,8 +87,8 @@ def pass_metrics(cfg: Config, rec: dict, k: int, s_grid: np.ndarray, before: np.
         out["contact_loss_ms"] = None
     if feats:
         f = feats[0]
-        mid = feature_middle_mm(f)
-        out["feature_height_mm"] = _f(feature_height_signed_mm(f))
+        mid = f.middle_mm()
+        out["feature_height_mm"] = _f(f.signed_height_mm())
         if mid is not None:
             lo, hi, c = mid
             m = (s >= lo) & (s <= hi)
@@ -147,10 +100,10 @@ def pass_metrics(cfg: Config, rec: dict, k: int, s_grid: np.ndarray, before: np.
             # removal over the middle half (median: robust to the switching ripple's scallops)
             mg = (s_grid >= lo) & (s_grid <= hi)
             removed = float(np.median(before[mg] - after[mg])) if mg.any() else 0.0
-            out["feature_removed_mm"] = 0.0 if isinstance(f, PitFeature) else _f(max(removed, 0.0))
+            out["feature_removed_mm"] = _f(max(removed, 0.0)) if f.removal_metric else 0.0
             # what is left of a lump above the level the flat surface was cut to
-            flat_after = after[(s_grid < feature_extent_mm(f)[0] - 1.0) & (s_grid > wpc.chamfer_mm + 1.0)]
-            if isinstance(f, LumpFeature) and len(flat_after) and mg.any():
+            flat_after = after[(s_grid < f.extent_mm()[0] - 1.0) & (s_grid > wpc.chamfer_mm + 1.0)]
+            if f.remaining_metric and len(flat_after) and mg.any():
                 out["feature_remaining_mm"] = _f(np.median(after[mg]) - np.median(flat_after))
     return out
 

@@ -270,7 +270,8 @@ class Node:
             "received": t.received if t else 0,
             "rejects": dict(t.rejects) if t else {},
             "faults": t.fault_stats if t else None,
-            "can": t.backend_metrics() if t else None,
+            # the backend's own figures (frames, bus errors), under the transport's name
+            self.cfg.transport.kind: t.backend_metrics() if t else None,
         }
 
     def run_figures(self, sim_time_s: float) -> dict:

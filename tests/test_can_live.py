@@ -150,7 +150,7 @@ def test_case3_over_can_matches_zenoh_and_sim(tmp_path):
         # frames per message: fd 1, classic 3 per state + its authenticator frame (multi-frame sets)
         per_state = 1 if layout == "fd" else 4
         assert m["transport"]["can"]["frames_received"] >= per_state * pm["timing"]["cycles"]
-    assert zc["transport"]["can"] is None
+    assert "can" not in zc["transport"] and zc["transport"]["zenoh"] is None
 
 
 N_FUZZ = 20_000

@@ -32,7 +32,6 @@ from test_live import CONFIG, GENEROUS, SHORT, free_port
 
 from hil_core.blueprint import SURFACE_HEIGHT_SCALE, blueprint_entities
 from hil_core.config_load import load_config
-from hil_core.metrics import feature_middle_mm
 from hil_core.telemetry import TIMELINE, read_rrd_entities, read_rrd_scalars, read_rrd_timelines
 
 PEAK_TOL_N = 0.01
@@ -55,7 +54,7 @@ GEOMETRY = ("plant/arm/links", "plant/arm/joints", "plant/arm/wheel", "plant/sur
 
 def middle_median(cfg, t_s: np.ndarray, fn: np.ndarray, s_t: np.ndarray, s_mm: np.ndarray) -> float:
     """Median of fn over the middle half of the first feature, s taken from the series (s_t, s_mm)."""
-    lo, hi, _ = feature_middle_mm(cfg.workpiece.features[0])
+    lo, hi, _ = cfg.workpiece.features[0].middle_mm()
     assert np.array_equal(t_s, s_t), "force and s_mm were logged in one row: same time stamps"
     sel = (s_mm >= lo) & (s_mm <= hi)
     assert sel.sum() > 50, sel.sum()

@@ -17,6 +17,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from pydantic import BaseModel  # noqa: E402
 
 from hil_core.config import Config  # noqa: E402
+from hil_core.features import FEATURES  # noqa: E402
+from protocol.registry import SectionWithVariants  # noqa: E402
 
 # one line of meaning/unit for keys whose model gives no description
 NOTES = {
@@ -32,7 +34,7 @@ NOTES = {
     "workpiece.length_mm": "mm, part length along the scan", "workpiece.lead_mm": "mm of air before/after the part",
     "workpiece.chamfer_mm": "mm, 45-degree edge chamfers", "workpiece.resolution_um": "um, profile sample spacing",
     "workpiece.feed": "workpiece (part moves, the paper) | tool (tool follows a path)",
-    "workpiece.feed_speed_mps": "m/s, v_w", "workpiece.features": "list: lump, pit, step, ramp, sine, file",
+    "workpiece.feed_speed_mps": "m/s, v_w", "workpiece.features": "list: " + ", ".join(FEATURES.names()),
     "grinding.width_mm": "mm, w", "grinding.wheel_diameter_mm": "mm, ds", "grinding.wheel_speed_mps": "m/s, vg",
     "grinding.loaded_area_pct": "%, La", "grinding.k1_N_per_mm2": "N/mm^2", "grinding.KL_N_per_mm2_pct": "N/(mm^2 %)",
     "grinding.alpha_f_N_per_mm2": "N/mm^2", "grinding.mu": "-", "grinding.lambda": "-",
@@ -94,6 +96,11 @@ def rows(model: type[BaseModel], prefix: str = ""):
             continue
         desc = info.description or NOTES.get(key, "")
         yield key, _default(info), _range(info), desc
+    if isinstance(model, type) and issubclass(model, SectionWithVariants):
+        # one sub-section per registered variant (control.<law>, transport.<kind>)
+        for v in model.variant_registry.variants():
+            if v.section is not None:
+                yield from rows(v.section, f"{prefix}{v.name}.")
 
 
 def table() -> str:
