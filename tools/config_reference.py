@@ -96,6 +96,8 @@ def rows(model: type[BaseModel], prefix: str = ""):
             continue
         desc = info.description or NOTES.get(key, "")
         yield key, _default(info), _range(info), desc
+    for v in getattr(model, "merged_registry", ()):
+        yield from rows(v.section, prefix)  # transport.faults: each fault's keys, flat
     if isinstance(model, type) and issubclass(model, SectionWithVariants):
         # one sub-section per registered variant (control.<law>, transport.<kind>)
         for v in model.variant_registry.variants():
