@@ -1,4 +1,4 @@
-"""The README stays true: its configuration reference lists every key, with the current defaults."""
+"""The docs stay true: the configuration reference lists every key with its current default, the README every config."""
 
 from conftest import ROOT
 
@@ -6,11 +6,11 @@ from hil_core.config import Config
 from tools.config_reference import rows
 
 
-def test_readme_lists_every_config_key_with_its_default():
-    text = (ROOT / "README.md").read_text()
+def test_configuration_reference_lists_every_config_key_with_its_default():
+    text = (ROOT / "docs" / "configuration.md").read_text()
     for key, default, _, _ in rows(Config):
         line = f"| `{key}` | `{default.replace('|', chr(92) + '|')}` |"
-        assert line in text, f"README configuration reference is stale for {key}: run tools/update_readme.py"
+        assert line in text, f"docs/configuration.md is stale for {key}: run tools/update_readme.py"
 
 
 def test_readme_mentions_every_config_file():

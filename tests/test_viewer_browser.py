@@ -93,7 +93,7 @@ def _stop_run(proc: subprocess.Popen) -> str:
     return rest or ""
 
 
-# the page's own requests off 127.0.0.1 that cannot be switched off (README, "Outside requests"); nothing else
+# the page's own requests off 127.0.0.1 that cannot be switched off (docs/live.md, "Outside requests"); nothing else
 ALLOWED_OUTSIDE = ("https://tel.rerun.io/", "https://api.github.com/repos/rerun-io/rerun/releases",
                    "https://fonts.googleapis.com/", "https://fonts.gstatic.com/")
 LAYOUT_TIMEOUT_S = 150.0  # the layout, from the first screenshot of the run

@@ -2,7 +2,7 @@
 
     .venv/bin/python tools/config_reference.py > /tmp/ref.md
 
-The README's "Configuration reference" section is this output; tests/test_readme.py checks that every
+docs/configuration.md holds this output (tools/update_readme.py); tests/test_readme.py checks that every
 key is listed there.
 """
 

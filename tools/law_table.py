@@ -1,4 +1,4 @@
-"""The README's "Control laws at daemon rates" table and plot: every law on every case, offline.
+"""The "Control laws at daemon rates" table and plot of docs/paper.md: every law on every case, offline.
 
     .venv/bin/python tools/law_table.py [--out docs/runs/laws_lump_1mm] > /tmp/laws.md
 

@@ -1,4 +1,5 @@
-"""Regenerate the README's configuration reference between its markers (run after changing a config model)."""
+"""Regenerate the configuration reference in docs/configuration.md between its markers (run after changing a
+config model)."""
 
 import re
 import sys
@@ -7,7 +8,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from tools.config_reference import table  # noqa: E402
 
-readme = Path(__file__).resolve().parent.parent / "README.md"
+readme = Path(__file__).resolve().parent.parent / "docs" / "configuration.md"
 text = readme.read_text()
 block = "<!-- CONFIG-REFERENCE -->\n" + table() + "\n<!-- /CONFIG-REFERENCE -->"
 text = re.sub(r"<!-- CONFIG-REFERENCE -->.*?(<!-- /CONFIG-REFERENCE -->|$)", lambda m: block, text, count=1,
