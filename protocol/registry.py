@@ -15,9 +15,11 @@ like a built-in one:
     transport.<kind>); `split_sections` takes those keys out of a parent section's data.
 
 Packages add variants through Python entry points: `Registry(kind, entry_points="grind.laws")` loads,
-on first lookup, every entry point of that group. An entry point names either a callable, called with
-the registry (it registers what it brings), or a module that registers on import. A package that fails
-to load is logged and skipped; a config naming its variant then fails validation naming the key.
+on first lookup, every entry point of that group, after `modules` (the project's own modules that
+register the built-in variants from a layer above this one, e.g. controller.law). An entry point names
+either a callable, called with the registry (it registers what it brings), or a module that registers
+on import. A package that fails to load is logged and skipped (`load_errors`); a config naming its
+variant then fails validation naming the key.
 
 This module sits at the bottom of the layering (protocol <- hil_core <- controller / plant_emulator
 <- grind) so every layer can declare its variants; it imports nothing of the project.
@@ -25,6 +27,7 @@ This module sits at the bottom of the layering (protocol <- hil_core <- controll
 
 from __future__ import annotations
 
+import importlib
 import logging
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -74,12 +77,14 @@ class UnknownVariant(KeyError):
 class Registry:
     """name -> Variant for one kind of variant, in registration order (built-ins first)."""
 
-    def __init__(self, kind: str, *, entry_points: str | None = None, discriminator: str = "kind"):
+    def __init__(self, kind: str, *, entry_points: str | None = None, modules: tuple[str, ...] = (),
+                 discriminator: str = "kind"):
         self.kind = kind
         self.entry_point_group = entry_points
+        self.modules = modules  # imported on first lookup: where the built-in variants register (a layer up)
         self.discriminator = discriminator
         self._variants: dict[str, Variant] = {}
-        self._entry_points_loaded = entry_points is None
+        self._entry_points_loaded = entry_points is None and not modules
         self._sections_model: tuple[tuple, type[BaseModel]] | None = None
         self.load_errors: dict[str, str] = {}  # entry point name -> why it did not load
 
@@ -107,6 +112,10 @@ class Registry:
         if self._entry_points_loaded:
             return
         self._entry_points_loaded = True  # once, even if one fails
+        for module in self.modules:
+            importlib.import_module(module)  # the built-ins: an error here is the project's own, raised
+        if self.entry_point_group is None:
+            return
         for ep in metadata.entry_points(group=self.entry_point_group):
             if ep.name in self._variants:
                 continue

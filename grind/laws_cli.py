@@ -1,0 +1,57 @@
+"""`grind laws [--json]`: the control laws installed (built in, or from packages through the "grind.laws"
+entry points), each with where it comes from and its keys under control.<law> (default, range, meaning)."""
+
+from __future__ import annotations
+
+import json
+
+from hil_core.laws import LAWS
+from hil_core.node import ExitCode
+
+
+def _range(info) -> str:
+    parts = []
+    for m in info.metadata:
+        for attr, sym in (("ge", ">="), ("gt", ">"), ("le", "<="), ("lt", "<")):
+            v = getattr(m, attr, None)
+            if v is not None:
+                parts.append(f"{sym} {v:g}" if isinstance(v, (int, float)) else f"{sym} {v}")
+    return ", ".join(parts)
+
+
+def law_listing() -> list[dict]:
+    """One entry per registered law: name, description, origin, keys [{key, default, range, description}]."""
+    out = []
+    for v in LAWS:
+        keys = []
+        if v.section is not None:
+            defaults = v.section().model_dump(mode="json", by_alias=True)
+            for name, info in v.section.model_fields.items():
+                key = info.alias or name
+                keys.append({"key": f"control.{v.name}.{key}", "default": defaults.get(key), "range": _range(info),
+                             "description": info.description or ""})
+        out.append({"name": v.name, "description": v.description, "origin": v.origin, "keys": keys})
+    return out
+
+
+def cmd_laws(args) -> int:
+    listing = law_listing()
+    if args.json:
+        print(json.dumps({"laws": listing, "load_errors": LAWS.load_errors}, indent=2))
+        return ExitCode.OK
+    for law in listing:
+        print(f"{law['name']}: {law['description']}  [{law['origin']}]")
+        if not law["keys"]:
+            print("    (no keys of its own)")
+        for k in law["keys"]:
+            rng = f"  [{k['range']}]" if k["range"] else ""
+            print(f"    {k['key']} = {json.dumps(k['default'])}{rng}  {k['description']}".rstrip())
+    for name, why in LAWS.load_errors.items():
+        print(f"{name}: NOT LOADED ({why})")
+    return ExitCode.OK
+
+
+def register(sub) -> None:
+    sp = sub.add_parser("laws", help="the control laws installed, with their config keys")
+    sp.add_argument("--json", action="store_true")
+    sp.set_defaults(func=cmd_laws)
