@@ -31,6 +31,7 @@ from protocol.messages import (
     FLAG_DONE,
     FLAG_FAULT,
     FLAG_HELD_LAST,
+    HEARTBEAT_PERIOD_S,
     STATUS_FAULT,
     STATUS_OK,
     STATUS_RUNNING,
@@ -42,7 +43,6 @@ from protocol.messages import (
 
 log = logging.getLogger("controller")
 
-HEARTBEAT_PERIOD_S = 0.1
 
 
 def controller_monitor(cfg: Config) -> DeadlineMonitor:

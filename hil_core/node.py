@@ -36,7 +36,7 @@ from hil_core.live import MLOCK_NOTE, io_threads_fifo, process_limits, rt_config
 from hil_core.rt import RtError, RtReport, apply_rt
 from hil_core.sdnotify import SdNotifier, Watchdog, watchdog_period_s
 from hil_core.timing import DeadlineMonitor
-from protocol.messages import ROLE_CONTROLLER, ROLE_PLANT, Heartbeat
+from protocol.messages import Heartbeat, Role
 
 
 class ExitCode(IntEnum):
@@ -161,7 +161,7 @@ class Node:
         """A heartbeat with this side's deadline-monitor figures; a broken transport never stops the caller."""
         m = self.mon
         hb = Heartbeat(self.sender_id, self.hb_seq, self.now_ns(),
-                       ROLE_PLANT if self.ROLE == "plant" else ROLE_CONTROLLER, status,
+                       Role.of(self.ROLE), status,
                        cycles=m.cycles, misses=m.misses, max_consecutive_misses=m.max_consecutive_misses,
                        success_rate=m.success_rate, extra=extra)
         self.hb_seq += 1

@@ -35,6 +35,7 @@ from protocol.messages import (
     CMD_KN_ACTIVE,
     CMD_SAFE_STOP,
     FLAG_DONE,
+    HEARTBEAT_PERIOD_S,
     STATUS_FAULT,
     STATUS_RUNNING,
     STATUS_STOPPING,
@@ -45,7 +46,6 @@ from protocol.messages import (
 
 log = logging.getLogger("plant")
 
-HEARTBEAT_PERIOD_S = 0.1
 PROGRESS_PERIOD_S = 5.0  # a progress line (and sd_notify STATUS=) this often on long runs
 DONE_CYCLES = 50  # publish FLAG_DONE states at most this many cycles, waiting for CMD_FINAL
 POST_TRIP_EXTRA_S = 0.1  # after a trip: publish for retract_time_s + this, then stop

@@ -35,9 +35,9 @@ import json
 import math
 import sys
 
-from protocol.can_codec import LAYOUTS, layout_frames
+from protocol.can_signals import LAYOUTS, layout_frames
+from protocol.messages import HEARTBEAT_PERIOD_S
 
-HEARTBEAT_PERIOD_S = 0.1
 DEFAULT_LOAD_LIMIT_PCT = 70.0
 
 

@@ -1,7 +1,9 @@
 """CAN codec: JointState / TorqueCommand / Heartbeat <-> CAN frames, defined by protocol/grinding.dbc.
 
-All bit packing is cantools' (the DBC is the single definition); this module only maps message fields
-onto DBC signals and keeps the per-stream state a CAN receiver needs.
+All bit packing is cantools' (the DBC is the single definition). Three parts: protocol.can_signals maps
+message fields onto DBC signals, protocol.can_frames reassembles multi-frame messages, and the freshness
+rules (the seq window and resync, the restart holdoff) are protocol.freshness's SeqWindow and RestartGuard,
+the same ones the inbound filter applies. This module is the codec that joins them, per stream.
 
 Layouts
     "classic"  8-byte frames. JointState = 3 frames (JointStateQ, JointStateQdot, JointStateForce),
@@ -70,161 +72,56 @@ encode() raises CanEncodeError(reason) with reason "range" or "nonfinite": the s
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Literal
 
 import can
-import cantools
-from cantools.database.errors import EncodeError as _CantoolsEncodeError
 
-from protocol.codec import DecodeError
-from protocol.messages import (
-    CMD_FINAL,
-    CMD_KN_ACTIVE,
-    CMD_SAFE_STOP,
-    ROLE_CONTROLLER,
-    ROLE_PLANT,
-    STATUS_STOPPING,
-    Heartbeat,
-    JointState,
-    TorqueCommand,
+from protocol.can_frames import FrameSets
+from protocol.can_signals import (  # noqa: F401  (re-exported: the codec's public names)
+    COUNTER_BITS,
+    COUNTER_MOD,
+    DBC_PATH,
+    FRESHNESS_BITS,
+    HB_KIND,
+    HEARTBEAT_KINDS,
+    LAYOUTS,
+    STREAM_SENDER_ROLE,
+    CanEncodeError,
+    FrameSpec,
+    Layout,
+    PlantTimeUnwrap,
+    SignalMap,
+    group_names,
+    layout_frames,
+    load_dbc,
 )
+from protocol.codec import DecodeError
+from protocol.freshness import WINDOW, RestartGuard, SeqWindow
+from protocol.messages import STATUS_STOPPING, Heartbeat, Message, Role, TorqueCommand
 
-Layout = Literal["classic", "fd"]
-LAYOUTS: tuple[str, ...] = ("classic", "fd")
 CAN_REJECT_REASONS = ("unknown_id", "dlc", "counter", "range", "nonfinite", "sender", "mac", "restart")
-DBC_PATH = Path(__file__).with_name("grinding.dbc")
-
-COUNTER_BITS = 8
-COUNTER_MOD = 1 << COUNTER_BITS
-_CMD_FLAGS = CMD_KN_ACTIVE | CMD_SAFE_STOP | CMD_FINAL
-_PLANT_TIME_CLASSIC_NS = 100_000  # classic PlantTime step: 0.1 ms
-_PLANT_TIME_CLASSIC_MOD = 1 << 16
-_US32 = 1 << 32
-_FRESH_MOD = 1 << 32  # freshness bits on the wire: Counter (8) + FreshnessHigh (24)
-
-Message = JointState | TorqueCommand | Heartbeat
-
-# Stream kind -> frame (DBC message) names per layout. Frame order = send order.
-_GROUPS: dict[str, dict[str, tuple[str, ...]]] = {
-    "classic": {
-        "state": ("JointStateQ", "JointStateQdot", "JointStateForce"),
-        "command": ("TorqueCmd", "TorqueCmdAux"),
-        "hb_plant": ("HeartbeatPlant", "HeartbeatStatsPlant"),
-        "hb_controller": ("HeartbeatController", "HeartbeatStatsController"),
-    },
-    "fd": {
-        "state": ("JointStateFD",),
-        "command": ("TorqueCmdFD",),
-        "hb_plant": ("HeartbeatPlantFD",),
-        "hb_controller": ("HeartbeatControllerFD",),
-    },
-}
-# Classic only: the authenticator frame appended to each group when messages are authenticated.
-_AUTH_FRAMES = {"state": "JointStateAuth", "command": "TorqueCmdAuth", "hb_plant": "HeartbeatAuthPlant",
-                "hb_controller": "HeartbeatAuthController"}  # fmt: skip
-_HB_KIND = {ROLE_PLANT: "hb_plant", ROLE_CONTROLLER: "hb_controller"}
-# The role whose node transmits each stream.
-STREAM_SENDER_ROLE = {"state": ROLE_PLANT, "command": ROLE_CONTROLLER,
-                      "hb_plant": ROLE_PLANT, "hb_controller": ROLE_CONTROLLER}  # fmt: skip
-
-
-class CanEncodeError(ValueError):
-    """A message that cannot be put on CAN (value outside the DBC range, NaN). `reason`: range|nonfinite."""
-
-    def __init__(self, reason: str, detail: str = ""):
-        super().__init__(f"{reason}: {detail}" if detail else reason)
-        self.reason = reason
-
-
-_db_cache: cantools.database.can.Database | None = None
-
-
-def load_dbc() -> cantools.database.can.Database:
-    """The project DBC (parsed once per process)."""
-    global _db_cache
-    if _db_cache is None:
-        _db_cache = cantools.database.load_file(str(DBC_PATH), strict=True)
-    return _db_cache
-
-
-@dataclass(frozen=True, slots=True)
-class FrameSpec:
-    name: str
-    frame_id: int
-    length: int  # data bytes
-    is_fd: bool
-    kind: str  # stream kind: state | command | hb_plant | hb_controller
-
-
-def _group_names(layout: str, mac: bool) -> dict[str, tuple[str, ...]]:
-    groups = _GROUPS[layout]
-    if mac and layout == "classic":
-        return {kind: names + (_AUTH_FRAMES[kind],) for kind, names in groups.items()}
-    return groups
-
-
-def layout_frames(layout: Layout, mac: bool = False) -> list[FrameSpec]:
-    """Every frame of a layout, in stream order (state, command, heartbeats). Used by can_budget too.
-    mac: with the classic authenticator frames (FD frames carry their MAC in any case)."""
-    if layout not in _GROUPS:
-        raise ValueError(f"layout must be one of {LAYOUTS}, not {layout!r}")
-    db = load_dbc()
-    out = []
-    for kind, names in _group_names(layout, mac).items():
-        for name in names:
-            m = db.get_message_by_name(name)
-            out.append(FrameSpec(name, m.frame_id, m.length, bool(m.is_fd), kind))
-    return out
-
-
-class _Frame:
-    """One DBC message plus precomputed range limits (half a step of tolerance for float scaling)."""
-
-    __slots__ = ("msg", "name", "frame_id", "length", "is_fd", "kind", "index", "limits", "mac_off", "mac_len",
-                 "id_bytes")  # fmt: skip
-
-    def __init__(self, msg, kind: str, index: int):
-        self.msg = msg
-        self.name = msg.name
-        self.frame_id = msg.frame_id
-        self.length = msg.length
-        self.is_fd = bool(msg.is_fd)
-        self.kind = kind
-        self.index = index
-        self.limits = [
-            (s.name, s.minimum - abs(s.scale) / 2, s.maximum + abs(s.scale) / 2)
-            for s in msg.signals
-            if s.minimum is not None and s.maximum is not None
-        ]
-        # The Mac signal (byte aligned, little endian): its bytes are the tag, the bytes before it are MAC'd.
-        mac = next((s for s in msg.signals if s.name == "Mac"), None)
-        self.mac_off = None if mac is None else mac.start // 8
-        self.mac_len = None if mac is None else mac.length // 8
-        self.id_bytes = self.frame_id.to_bytes(2, "little")
+_FRESH_HALF = 1 << (FRESHNESS_BITS - 1)
 
 
 class _Stream:
-    """Receiver state of one stream (one message kind from one sender)."""
+    """Receiver state of one stream (one message kind from one sender): its seq window, the counter of its
+    last accepted message, its pending frame sets and the classic plant-time unwrapping."""
 
-    __slots__ = ("last_counter", "seq", "pending", "probe_counter", "probe_run", "plant_time_ns",
-                 "plant_time_raw")  # fmt: skip
+    __slots__ = ("window", "last_counter", "sets", "plant_time")
 
-    def __init__(self):
-        self.reset()
-
-    def reset(self) -> None:
+    def __init__(self, window: SeqWindow, sets: FrameSets):
+        self.window = window
+        self.sets = sets
         self.last_counter: int | None = None
-        self.seq = 0
-        self.pending: dict[int, dict[int, dict]] = {}  # counter -> {frame index: decoded signals}
-        self.probe_counter: int | None = None  # resync candidate
-        self.probe_run = 0
-        self.plant_time_ns = 0
-        self.plant_time_raw: int | None = None
+        self.plant_time = PlantTimeUnwrap()
+
+    def reset(self, keep_sets: bool = False) -> None:
+        self.window.reset()
+        self.last_counter = None
+        self.plant_time = PlantTimeUnwrap()
+        if not keep_sets:
+            self.sets.clear()
 
 
 class CanCodec:
@@ -245,7 +142,7 @@ class CanCodec:
         seq_window: int = 1000,
         restart_holdoff_ns: int = 0,
     ):
-        if layout not in _GROUPS:
+        if layout not in LAYOUTS:
             raise ValueError(f"layout must be one of {LAYOUTS}, not {layout!r}")
         if not 1 <= max_counter_gap < COUNTER_MOD // 2:
             raise ValueError("max_counter_gap must be in 1..127")
@@ -257,67 +154,49 @@ class CanCodec:
         self.on_reject = on_reject
         self.auth = auth  # protocol.security.Authenticator, or None (security.mode off)
         self.seq_window = max(1, seq_window)
-        self.restart_holdoff_ns = restart_holdoff_ns
-        self._last_ok_ns: dict[int, int] = {}  # role -> time of its last valid message (restart holdoff)
-        db = load_dbc()
-        self._groups: dict[str, list[_Frame]] = {}
-        self._by_id: dict[int, _Frame] = {}
-        for kind, names in _group_names(layout, auth is not None).items():
-            frames = [_Frame(db.get_message_by_name(n), kind, i) for i, n in enumerate(names)]
-            self._groups[kind] = frames
-            for f in frames:
-                self._by_id[f.frame_id] = f
-        self._streams = {kind: _Stream() for kind in self._groups}
+        # With auth the window is on the full seq; without, on the 8-bit counter's forward distance.
+        window = self.seq_window if auth is not None else max_counter_gap
+        self._restarts = RestartGuard(restart_holdoff_ns, clock_ns)  # per sender Role
+        self.signals = SignalMap(layout, auth is not None)
+        self._groups = self.signals.groups
+        self._streams = {
+            kind: _Stream(SeqWindow(window, self.resync_after),
+                          FrameSets(len(frames), lambda c, n, kind=kind: self._given_up(kind, c, n)))
+            for kind, frames in self._groups.items()
+        }  # fmt: skip
         self._sent_states: list[tuple[int, int] | None] = [None] * COUNTER_MOD  # counter -> (seq, send_ns)
-        self.hb_sender_id = {ROLE_PLANT: 0, ROLE_CONTROLLER: 0}
+        self.hb_sender_id = {Role.PLANT: 0, Role.CONTROLLER: 0}
         self.stats = {"lost": 0, "resyncs": 0, "restarts": 0, "incomplete_sets": 0}
         self.side_rejects: dict[str, int] = {}
+
+    @property
+    def restart_holdoff_ns(self) -> int:
+        return self._restarts.holdoff
+
+    @restart_holdoff_ns.setter
+    def restart_holdoff_ns(self, value: int) -> None:
+        self._restarts.holdoff = value
 
     def frame_ids(self, kinds: tuple[str, ...] | None = None) -> set[int]:
         """Arbitration ids of the given stream kinds (all if None)."""
         return {f.frame_id for k, fs in self._groups.items() if kinds is None or k in kinds for f in fs}
 
     def tx_ids(self, role: int) -> set[int]:
-        """Ids a node of this role transmits (ROLE_PLANT or ROLE_CONTROLLER)."""
+        """Ids a node of this role transmits (Role.PLANT or Role.CONTROLLER)."""
         return self.frame_ids(tuple(k for k, r in STREAM_SENDER_ROLE.items() if r == role))
 
     # ---- encode ----------------------------------------------------------------------------------
     def encode(self, msg: Message) -> list[can.Message]:
-        mtype = type(msg)
         counter = msg.seq % COUNTER_MOD
-        if mtype is JointState:
-            kind, values = "state", self._state_signals(msg, counter)
+        kind, values = self.signals.signals(msg, counter)
+        if kind == "state":
             self._sent_states[counter] = (msg.seq, msg.send_time_ns)
-        elif mtype is TorqueCommand:
-            kind, values = "command", self._command_signals(msg, counter)
-        elif mtype is Heartbeat:
-            kind = _HB_KIND.get(msg.role)
-            if kind is None:
-                raise CanEncodeError("range", f"Heartbeat.role {msg.role}")
-            values = self._heartbeat_signals(msg, counter)
-        else:
-            raise TypeError(f"cannot encode {mtype.__name__}")
-        values["FreshnessHigh"] = (msg.seq >> 8) % (1 << 24)
-        values["Mac"] = 0
-        group = self._groups[kind]
-        datas = []
-        for f in group:
-            sub = {s.name: values[s.name] for s in f.msg.signals}
-            try:
-                datas.append(f.msg.encode(sub, scaling=True, padding=False, strict=True))
-            except (_CantoolsEncodeError, OverflowError, ValueError) as exc:
-                raise CanEncodeError("range", f"{mtype.__name__}: {exc}") from None
+        datas = self.signals.pack(kind, values, type(msg).__name__)
         if self.auth is not None:
-            last = group[-1]
-            tag = self._tag(kind, datas, msg.seq, msg.state_seq if mtype is TorqueCommand else None)
+            last = self._groups[kind][-1]
+            tag = self._tag(kind, datas, msg.seq, msg.state_seq if type(msg) is TorqueCommand else None)
             datas[-1] = datas[-1][: last.mac_off] + tag + datas[-1][last.mac_off + last.mac_len :]
-        frames = []
-        for f, data in zip(group, datas, strict=True):
-            frames.append(
-                can.Message(arbitration_id=f.frame_id, data=data, is_extended_id=False, is_fd=f.is_fd,
-                            bitrate_switch=f.is_fd, check=False)  # fmt: skip
-            )
-        return frames
+        return self.signals.frames(kind, datas)
 
     def _tag(self, kind: str, datas: list[bytes], seq: int, state_seq: int | None = None) -> bytes:
         """MAC of one message: frame ids + data before the Mac signal + the full seq (the freshness value);
@@ -325,79 +204,13 @@ class CanCodec:
         n = self._groups[kind][-1].mac_len
         return self.auth.tag(STREAM_SENDER_ROLE[kind], self._tag_input(kind, datas, seq, state_seq), n)
 
-    @staticmethod
-    def _finite(name: str, *values: float) -> None:
-        for v in values:
-            if not math.isfinite(v):
-                raise CanEncodeError("nonfinite", f"{name}={v}")
-
-    def _state_signals(self, m: JointState, counter: int) -> dict:
-        self._finite("JointState", *m.q, *m.qdot, *m.force_N)
-        v = {
-            "Counter": counter, "Flags": m.flags, "PassIndex": m.pass_index,
-            "Q1": m.q[0], "Q2": m.q[1], "Qdot1": m.qdot[0], "Qdot2": m.qdot[1],
-            "Fx": m.force_N[0], "Fy": m.force_N[1],
-        }  # fmt: skip
-        if self.is_fd:
-            v["PlantTime"] = m.plant_time_ns
-            v["SendTime"] = m.send_time_ns
-        else:
-            if m.plant_time_ns < 0:
-                raise CanEncodeError("range", f"plant_time_ns {m.plant_time_ns}")
-            raw = (m.plant_time_ns // _PLANT_TIME_CLASSIC_NS) % _PLANT_TIME_CLASSIC_MOD
-            v["PlantTime"] = raw * 0.1  # DBC unit ms
-        return v
-
-    def _command_signals(self, m: TorqueCommand, counter: int) -> dict:
-        self._finite("TorqueCommand", *m.tau, m.kn)
-        if m.flags & ~_CMD_FLAGS:
-            raise CanEncodeError("range", f"TorqueCommand.flags 0x{m.flags:x} has bits CAN does not carry")
-        return {
-            "Counter": counter, "StateCounter": m.state_seq % COUNTER_MOD,
-            "Tau1": m.tau[0], "Tau2": m.tau[1], "Kn": m.kn,
-            "KnActive": int(bool(m.flags & CMD_KN_ACTIVE)), "SafeStop": int(bool(m.flags & CMD_SAFE_STOP)),
-            "Final": int(bool(m.flags & CMD_FINAL)),
-            "SendTime": m.send_time_ns if self.is_fd else (m.send_time_ns // 1000) % _US32,
-        }  # fmt: skip
-
-    def _heartbeat_signals(self, m: Heartbeat, counter: int) -> dict:
-        self._finite("Heartbeat", m.success_rate)
-        frames = self._groups[_HB_KIND[m.role]]
-        sat = {s.name: s.maximum for f in frames for s in f.msg.signals}
-        return {
-            "Counter": counter, "Role": m.role, "Restart": int(m.seq == 0), "Status": m.status,
-            "SenderId": m.sender_id, "SuccessRate": min(max(m.success_rate, 0.0), 1.0),
-            # Statistics saturate rather than fail: a heartbeat must never be lost to a big count.
-            "MaxConsecMisses": min(m.max_consecutive_misses, sat["MaxConsecMisses"]),
-            "Cycles": min(m.cycles, sat["Cycles"]), "Misses": min(m.misses, sat["Misses"]),
-            "SendTime": m.send_time_ns,
-        }  # fmt: skip
-
     # ---- decode ----------------------------------------------------------------------------------
     def decode(self, frame: can.Message, data_sender_id: int | None = None) -> Message | None:
         """Decode one inbound frame; raise DecodeError(reason) to reject it. Never raises anything else."""
-        if frame.is_error_frame or frame.is_remote_frame:
-            raise DecodeError("dlc", "error or remote frame")
-        if frame.is_extended_id:
-            raise DecodeError("unknown_id", f"extended id 0x{frame.arbitration_id:x}")
-        f = self._by_id.get(frame.arbitration_id)
-        if f is None:
-            raise DecodeError("unknown_id", f"0x{frame.arbitration_id:x}")
-        data = frame.data
-        if data is None or len(data) != f.length:
-            n = 0 if data is None else len(data)
-            raise DecodeError("dlc", f"{f.name}: {n} bytes, expected {f.length}")
-        try:
-            values = f.msg.decode(bytes(data), decode_choices=False, scaling=True)
-        except Exception as exc:  # cantools on malformed input: reject, never crash the rx thread
-            raise DecodeError("dlc", f"{f.name}: {exc}") from None
-        for name, lo, hi in f.limits:
-            v = values[name]
-            if not lo <= v <= hi:
-                raise DecodeError("range", f"{f.name}.{name}={v}")
+        f, values = self.signals.unpack(frame)
         counter = values["Counter"]
         st = self._streams[f.kind]
-        is_hb = f.kind in ("hb_plant", "hb_controller")
+        is_hb = f.kind in HEARTBEAT_KINDS
         if is_hb and data_sender_id and "SenderId" in values and values["SenderId"] != data_sender_id:
             # another node claiming the peer's role: refused before it can touch any stream state (a
             # Restart from it used to reset the real peer's streams, locking its commands out)
@@ -405,48 +218,36 @@ class CanCodec:
         # Counter 0 of a heartbeat may be a restart (seq 0), which is allowed to repeat: decided below.
         if st.last_counter is not None and counter == st.last_counter and not (is_hb and counter == 0):
             raise DecodeError("counter", f"{f.name}: counter {counter} repeats the last message")
-        group = self._groups[f.kind]
-        sets = st.pending.setdefault(counter, {})
-        if f.index in sets:
-            raise DecodeError("counter", f"{f.name}: second frame with counter {counter}")
-        sets[f.index] = (values, bytes(data))
-        if len(sets) < len(group):
-            if len(st.pending) > 4:  # bound memory: evict the oldest incomplete set
-                self._drop_incomplete(st, f.kind, next(iter(st.pending)))
+        sets = st.sets.add(f.name, counter, f.index, values, bytes(frame.data))
+        if sets is None:
             return None
-        del st.pending[counter]
         merged: dict = {}
         for part, _ in sets.values():
             merged.update(part)
         if self.auth is not None:
             return self._complete_authenticated(f.kind, st, merged, sets, data_sender_id)
-        for c in list(st.pending):  # frames of older sets will not come any more
-            self._drop_incomplete(st, f.kind, c)
-        if is_hb and merged["Restart"]:
-            pass  # the window does not apply: _build resets this peer's streams
-        elif not self._accept_counter(st, f.kind, counter):
-            raise DecodeError("counter", f"{f.kind}: counter {counter} outside the window after "
-                                         f"{st.last_counter}")  # fmt: skip
+        st.sets.give_up_older()
+        if not (is_hb and merged["Restart"]):  # a Restart: the window does not apply, _build resets the streams
+            self._advance_counter(st, f.kind, counter)
         return self._build(f.kind, merged, st, data_sender_id)
 
     def _complete_authenticated(self, kind: str, st: _Stream, v: dict, sets: dict, data_sender_id: int | None):
         """A complete authenticated message: rebuild the freshness value, verify the MAC, and only then let
         it change the stream (window / resync, Restart, older incomplete sets)."""
-        fresh = (v["FreshnessHigh"] << 8) | v["Counter"]
-        restart = kind in ("hb_plant", "hb_controller") and v["Restart"]
-        d = None
+        fresh = (v["FreshnessHigh"] << COUNTER_BITS) | v["Counter"]
+        restart = kind in HEARTBEAT_KINDS and v["Restart"]
+        window = st.window
         if restart:
             if fresh != 0:
                 raise DecodeError("counter", f"{kind}: Restart with freshness {fresh}, not 0")
             seq = 0
-        elif st.last_counter is None:
-            seq = fresh  # first message of this stream: senders keep their seqs below 2**32 (a plant's base is
-            # random below 2**31 and rebased at a session start once past it, plant_emulator.node)
         else:
-            d = (fresh - st.seq) % _FRESH_MOD
-            if d == 0 or d >= _FRESH_MOD // 2:
-                raise DecodeError("counter", f"{kind}: freshness {fresh} not after the stream's seq {st.seq}")
-            seq = st.seq + d
+            # the first message of a stream: seq = its 32 bits (senders keep their seqs below 2**32: a plant's
+            # base is random below 2**31 and rebased at a session start once past it, plant_emulator.node);
+            # later ones: the next value above the stream's seq with those low 32 bits, at most half the range
+            seq = window.next_above(fresh, FRESHNESS_BITS)
+            if window.last is not None and seq - window.last >= _FRESH_HALF:
+                raise DecodeError("counter", f"{kind}: freshness {fresh} not after the stream's seq {window.last}")
         group = self._groups[kind]
         datas = [sets[i][1] for i in range(len(group))]
         last = group[-1]
@@ -458,40 +259,43 @@ class CanCodec:
                 raise DecodeError("mac", f"{kind}: cannot verify, answers state counter {v['StateCounter']} "
                                          "that this node never sent")  # fmt: skip
             state_seq = sent[0]
-        if not self.auth.verify(STREAM_SENDER_ROLE[kind], self._tag_input(kind, datas, seq, state_seq), tag):
-            raise DecodeError("mac", f"{kind}: MAC does not verify (seq {seq})")
         role = STREAM_SENDER_ROLE[kind]
-        now = self._clock_ns()
+        if not self.auth.verify(role, self._tag_input(kind, datas, seq, state_seq), tag):
+            raise DecodeError("mac", f"{kind}: MAC does not verify (seq {seq})")
         if restart:
-            last_ok = self._last_ok_ns.get(role)
-            if last_ok is not None and now - last_ok < self.restart_holdoff_ns:
-                raise DecodeError("restart", f"{kind}: Restart {(now - last_ok) * 1e-6:.1f} ms after a valid "
-                                             "message of that peer (a replay: the peer is alive)")  # fmt: skip
-        elif d is not None and d > self.seq_window:
-            # Beyond the window: authentic (the MAC verified), but only a run of consecutive messages proves
-            # a live sender rather than one corrupted-yet-valid outlier; then follow it.
-            if st.probe_counter is not None and seq == st.probe_counter + 1:
-                st.probe_run += 1
-            else:
-                st.probe_run = 1
-            st.probe_counter = seq
-            if st.probe_run < self.resync_after:
-                raise DecodeError("counter", f"{kind}: seq {seq} more than {self.seq_window} after {st.seq}")
-            self.stats["resyncs"] += 1
-        elif d is not None:
-            self.stats["lost"] += d - 1
-        for c in list(st.pending):  # frames of older sets will not come any more
-            self._drop_incomplete(st, kind, c)
-        st.probe_counter, st.probe_run = None, 0
-        st.seq, st.last_counter = seq, v["Counter"]
-        msg = self._build(kind, v, st, data_sender_id)
-        if type(msg) is Heartbeat and msg.status == STATUS_STOPPING:
-            # the peer said it leaves (authenticated, in sequence): its restart needs no holdoff (as in
-            # protocol.transport.InboundFilter; a serving plant's next controller comes at once)
-            self._last_ok_ns.pop(role, None)
+            if not self._restarts.quiet(role):
+                since_ns = self._restarts.since_last_ok(role)
+                raise DecodeError("restart", f"{kind}: Restart {since_ns * 1e-6:.1f} ms after a valid message of "
+                                             "that peer (a replay: the peer is alive)")  # fmt: skip
         else:
-            self._last_ok_ns[role] = now
+            # beyond the window: authentic (the MAC verified), but only a run of consecutive messages proves a
+            # live sender rather than one corrupted-yet-valid outlier; then follow it
+            if window.admit(seq) == WINDOW:
+                raise DecodeError("counter", f"{kind}: seq {seq} more than {window.window} after {window.last}")
+            self._count_advance(window)
+        st.sets.give_up_older()
+        st.last_counter = v["Counter"]
+        msg = self._build(kind, v, st, data_sender_id)
+        # the peer said it leaves (authenticated, in sequence): its restart needs no holdoff (as in the inbound
+        # filter; a serving plant's next controller comes at once)
+        self._restarts.valid(role, leaving=type(msg) is Heartbeat and msg.status == STATUS_STOPPING)
         return msg
+
+    def _advance_counter(self, st: _Stream, kind: str, counter: int) -> None:
+        """Unauthenticated: advance the stream's full seq by the counter's forward distance (1..256) for a
+        completed set, or refuse it (a replay, or too far: a run of consecutive counters resyncs)."""
+        window = st.window
+        seq = counter if st.last_counter is None else window.last + ((counter - st.last_counter - 1) % COUNTER_MOD) + 1
+        if window.admit(seq) is not None:
+            raise DecodeError("counter", f"{kind}: counter {counter} outside the window after {st.last_counter}")
+        self._count_advance(window)
+        st.last_counter = counter
+
+    def _count_advance(self, window: SeqWindow) -> None:
+        if window.resynced:
+            self.stats["resyncs"] += 1
+        else:
+            self.stats["lost"] += window.skipped
 
     def _tag_input(self, kind: str, datas: list[bytes], seq: int, state_seq: int | None = None) -> bytes:
         """A command carries only its state's 8-bit counter; its tag covers that state's full seq, which the
@@ -507,39 +311,14 @@ class CanCodec:
             parts.append(((state_seq or 0) % (1 << 64)).to_bytes(8, "little"))
         return b"".join(parts)
 
-    def _drop_incomplete(self, st: _Stream, kind: str, counter: int) -> None:
+    def _given_up(self, kind: str, counter: int, held: int) -> None:
         """An incomplete set is given up: each frame it held is a rejection ("counter"), as every other
         rejected frame is counted one by one."""
-        held = len(st.pending.pop(counter, None) or ())
         self.stats["incomplete_sets"] += 1
         self.side_rejects["counter"] = self.side_rejects.get("counter", 0) + held
         if self.on_reject is not None:
             for _ in range(held):
                 self.on_reject("counter", f"{kind}: incomplete frame set with counter {counter} ({held} frames)")
-
-    def _accept_counter(self, st: _Stream, kind: str, counter: int) -> bool:
-        """Advance the stream's full seq for a completed set, or refuse it (replay / too far)."""
-        if st.last_counter is None:
-            st.last_counter, st.seq = counter, counter
-            return True
-        d = (counter - st.last_counter) % COUNTER_MOD
-        if 1 <= d <= self.max_counter_gap:
-            self.stats["lost"] += d - 1
-        else:
-            # Outside the window: a stale replay, or the sender came back after a long gap. Only a run of
-            # consecutive counters proves a live sender; then follow it.
-            if st.probe_counter is not None and (counter - st.probe_counter) % COUNTER_MOD == 1:
-                st.probe_run += 1
-            else:
-                st.probe_run = 1
-            st.probe_counter = counter
-            if st.probe_run < self.resync_after:
-                return False
-            self.stats["resyncs"] += 1
-        st.probe_counter, st.probe_run = None, 0
-        st.seq += d
-        st.last_counter = counter
-        return True
 
     def _sender(self, kind: str, data_sender_id: int | None) -> int:
         if data_sender_id is not None:
@@ -549,47 +328,19 @@ class CanCodec:
     def _build(self, kind: str, v: dict, st: _Stream, data_sender_id: int | None) -> Message:
         now_ns = self._clock_ns()
         if kind == "state":
-            if self.is_fd:
-                plant_t, send_t = v["PlantTime"], v["SendTime"]
-            else:
-                raw = round(v["PlantTime"] * 10)
-                if st.plant_time_raw is None:
-                    st.plant_time_ns = raw * _PLANT_TIME_CLASSIC_NS
-                else:
-                    delta = (raw - st.plant_time_raw) % _PLANT_TIME_CLASSIC_MOD
-                    st.plant_time_ns += delta * _PLANT_TIME_CLASSIC_NS
-                st.plant_time_raw = raw
-                plant_t, send_t = st.plant_time_ns, now_ns
-            return JointState(
-                self._sender(kind, data_sender_id), st.seq, plant_t, send_t,
-                (v["Q1"], v["Q2"]), (v["Qdot1"], v["Qdot2"]), (v["Fx"], v["Fy"]), v["Flags"], v["PassIndex"],
-            )  # fmt: skip
+            return self.signals.joint_state(v, self._sender(kind, data_sender_id), st.window.last, st.plant_time,
+                                            now_ns)  # fmt: skip
         if kind == "command":
-            sent = self._sent_states[v["StateCounter"]]
-            state_seq, state_send = sent if sent is not None else (v["StateCounter"], 0)
-            if self.is_fd:
-                send_t = v["SendTime"]
-            else:  # low 32 bits of us: the latest time <= now with those low bits (same host)
-                now_us = now_ns // 1000
-                send_t = (now_us - ((now_us - v["SendTime"]) % _US32)) * 1000
-            flags = ((CMD_KN_ACTIVE if v["KnActive"] else 0) | (CMD_SAFE_STOP if v["SafeStop"] else 0)
-                     | (CMD_FINAL if v["Final"] else 0))  # fmt: skip
-            return TorqueCommand(
-                self._sender(kind, data_sender_id), st.seq, state_seq, state_send, send_t,
-                (v["Tau1"], v["Tau2"]), v["Kn"], flags,
-            )  # fmt: skip
+            return self.signals.torque_command(v, self._sender(kind, data_sender_id), st.window.last,
+                                               self._sent_states[v["StateCounter"]], now_ns)  # fmt: skip
         role = v["Role"]
         if v["Restart"]:
-            # Peer restarted (seq 0): its streams start over, as InboundFilter forgets its seq history.
+            # Peer restarted (seq 0): its streams start over, as the inbound filter forgets its seq history.
             self.stats["restarts"] += 1
             for k, s in self._streams.items():
                 if STREAM_SENDER_ROLE[k] == role:
-                    pending_hb = s.pending if k == kind else {}
-                    s.reset()
-                    s.pending = pending_hb
-            st.last_counter, st.seq = v["Counter"], 0
+                    s.reset(keep_sets=k == kind)
+            st.window.reset(0)
+            st.last_counter = v["Counter"]
         self.hb_sender_id[role] = v["SenderId"]
-        return Heartbeat(
-            v["SenderId"], st.seq, v["SendTime"] if self.is_fd else now_ns, role, v["Status"],
-            v["Cycles"], v["Misses"], v["MaxConsecMisses"], v["SuccessRate"], {},
-        )  # fmt: skip
+        return self.signals.heartbeat(v, st.window.last, now_ns)

@@ -36,8 +36,8 @@ from protocol.can_codec import CanCodec
 from protocol.can_config import CanConfig  # noqa: F401  (re-exported)
 from protocol.codec import DecodeError
 from protocol.faults import FaultConfig
-from protocol.messages import ROLE_CONTROLLER, ROLE_PLANT, Heartbeat, JointState, TorqueCommand
-from protocol.transport import InboundFilterConfig, Message, Role, Transport
+from protocol.messages import Heartbeat, JointState, Message, Role, TorqueCommand
+from protocol.transport import InboundFilterConfig, Transport
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +75,7 @@ class CanTransport(Transport):
 
     def __init__(
         self,
-        role: Role,
+        role: Role | str,
         config: CanConfig | None = None,
         filter_config: InboundFilterConfig | None = None,
         faults: FaultConfig | None = None,
@@ -86,7 +86,8 @@ class CanTransport(Transport):
         restart_holdoff_s: float = 0.5,
     ):
         self.config = config or CanConfig()
-        name = name or f"can-{role}"
+        role = Role.of(role)
+        name = name or f"can-{role.label}"
         super().__init__(role, filter_config, faults, clock=clock, name=name, auth=auth,
                          restart_holdoff_s=restart_holdoff_s)
         self.codec = CanCodec(
@@ -94,8 +95,8 @@ class CanTransport(Transport):
             on_reject=self.filter.reject, auth=auth, seq_window=self.filter.config.seq_window,
             restart_holdoff_ns=int(restart_holdoff_s * 1e9),
         )  # fmt: skip
-        self._my_role = ROLE_PLANT if role == "plant" else ROLE_CONTROLLER
-        self._tx_types = (JointState, Heartbeat) if role == "plant" else (TorqueCommand, Heartbeat)
+        self._my_role = role
+        self._tx_types = (JointState, Heartbeat) if role is Role.PLANT else (TorqueCommand, Heartbeat)
         self._own_ids = self.codec.tx_ids(self._my_role)
         # Own frames come back only over udp_multicast (socketcan/virtual honour receive_own_messages).
         self._drop_own = self.config.interface == "udp_multicast"
@@ -110,7 +111,7 @@ class CanTransport(Transport):
     # ---- Transport hooks ---------------------------------------------------------------------------
     def _encode(self, msg: Message) -> tuple[can.Message, ...]:
         if type(msg) not in self._tx_types or (type(msg) is Heartbeat and msg.role != self._my_role):
-            raise TypeError(f"{self.role} does not send {type(msg).__name__}")
+            raise TypeError(f"{self.role.label} does not send {type(msg).__name__}")
         return tuple(self.codec.encode(msg))
 
     def _decode(self, item: Any) -> Message:

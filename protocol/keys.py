@@ -14,12 +14,14 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from protocol.messages import Role
+
 # Chunks: non-empty, none of Zenoh's reserved characters (* $ ? #) nor whitespace.
 _CHUNK = r"[A-Za-z0-9_\-.]+"
 PREFIX_PATTERN = rf"^{_CHUNK}(/{_CHUNK})*$"
 RIG_PATTERN = rf"^{_CHUNK}$"
 
-ROLES = ("plant", "controller")
+ROLES = tuple(r.label for r in Role)
 
 
 def _check(value: str, pattern: str, what: str) -> str:
@@ -36,10 +38,12 @@ class RigKeys:
     heartbeat_controller: str
     all: str  # "<prefix>/<rig>/**", e.g. for an ACL or a monitoring subscriber
 
-    def heartbeat(self, role: str) -> str:
-        if role not in ROLES:
-            raise ValueError(f"role must be one of {ROLES}, not {role!r}")
-        return self.heartbeat_plant if role == "plant" else self.heartbeat_controller
+    def heartbeat(self, role: Role | str) -> str:
+        try:
+            role = Role.of(role)
+        except ValueError:
+            raise ValueError(f"role must be one of {ROLES}, not {role!r}") from None
+        return self.heartbeat_plant if role is Role.PLANT else self.heartbeat_controller
 
 
 def rig_keys(prefix: str, rig: str) -> RigKeys:

@@ -17,14 +17,15 @@ from collections.abc import Callable
 
 from protocol import codec
 from protocol.faults import FaultConfig
-from protocol.transport import InboundFilterConfig, Message, Role, Transport
+from protocol.messages import Message, Role
+from protocol.transport import InboundFilterConfig, Transport
 
 
 class LoopbackTransport(Transport):
-    def __init__(self, role: Role, filter_config: InboundFilterConfig | None = None,
+    def __init__(self, role: Role | str, filter_config: InboundFilterConfig | None = None,
                  faults: FaultConfig | None = None, clock: Callable[[], float] = time.monotonic, name: str = "",
                  auth=None, restart_holdoff_s: float = 0.5):
-        super().__init__(role, filter_config, faults, clock=clock, name=name or f"loopback-{role}",
+        super().__init__(role, filter_config, faults, clock=clock, name=name or f"loopback-{Role.of(role).label}",
                          pump_thread=False, auth=auth, restart_holdoff_s=restart_holdoff_s)
         self.peer: LoopbackTransport | None = None
 

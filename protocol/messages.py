@@ -11,8 +11,37 @@ low-pass). The controller projects it onto the surface normal to get Fn.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import IntEnum
 
 PROTOCOL_VERSION = 1
+HEARTBEAT_PERIOD_S = 0.1  # each side's heartbeat period in a run (the CAN bus budget counts it too)
+
+
+class Role(IntEnum):
+    """The two sides of the rig. The int is what Heartbeat.role carries on the wire; `label` is the name in
+    configs, key expressions and log lines ("plant", "controller")."""
+
+    PLANT = 1
+    CONTROLLER = 2
+
+    @property
+    def label(self) -> str:
+        return self.name.lower()
+
+    @property
+    def peer(self) -> Role:
+        return Role.CONTROLLER if self is Role.PLANT else Role.PLANT
+
+    @classmethod
+    def of(cls, role: Role | int | str) -> Role:
+        """A Role from itself, its wire number or its label; ValueError for anything else."""
+        if isinstance(role, str):
+            for r in cls:
+                if r.label == role:
+                    return r
+            raise ValueError(f"role must be 'plant' or 'controller', not {role!r}")
+        return cls(role)
+
 
 # Plant status flags (JointState.flags)
 FLAG_FAULT = 1 << 0  # plant tripped (watchdog, hard force limit, ...): commands ignored until re-armed
@@ -62,7 +91,7 @@ class Heartbeat:
     sender_id: int
     seq: int
     send_time_ns: int
-    role: int  # 1 = plant, 2 = controller
+    role: int  # Role: 1 = plant, 2 = controller
     status: int  # 0 ok, 1 running, 2 stopping, 3 fault
     cycles: int = 0
     misses: int = 0
@@ -71,8 +100,10 @@ class Heartbeat:
     extra: dict = field(default_factory=dict)  # not encoded on CAN; JSON-able stats on Zenoh
 
 
-ROLE_PLANT = 1
-ROLE_CONTROLLER = 2
+Message = JointState | TorqueCommand | Heartbeat
+
+ROLE_PLANT = Role.PLANT
+ROLE_CONTROLLER = Role.CONTROLLER
 
 STATUS_OK = 0
 STATUS_RUNNING = 1

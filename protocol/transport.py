@@ -35,25 +35,24 @@ import time
 from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable
-from typing import Any, Literal
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
 from protocol.codec import DecodeError
 from protocol.faults import FaultConfig, FaultInjector, corrupt_bytes
-from protocol.messages import ROLE_CONTROLLER, ROLE_PLANT, STATUS_STOPPING, Heartbeat, JointState, TorqueCommand
+from protocol.freshness import RestartGuard, SeqWindow
+from protocol.messages import STATUS_STOPPING, Heartbeat, JointState, Message, Role, TorqueCommand
 
 log = logging.getLogger(__name__)
 
-Role = Literal["plant", "controller"]
-Message = JointState | TorqueCommand | Heartbeat
+__all__ = ["InboundFilter", "InboundFilterConfig", "Message", "Role", "Transport"]
 
-# What each role may receive, and the role number its peer announces in Heartbeat.role.
-_ACCEPTED_TYPES: dict[str, tuple[type, ...]] = {
-    "plant": (TorqueCommand, Heartbeat),
-    "controller": (JointState, Heartbeat),
+# What each role may receive (its peer announces the peer's Role in Heartbeat.role).
+_ACCEPTED_TYPES: dict[Role, tuple[type, ...]] = {
+    Role.PLANT: (TorqueCommand, Heartbeat),
+    Role.CONTROLLER: (JointState, Heartbeat),
 }
-_PEER_ROLE = {"plant": ROLE_CONTROLLER, "controller": ROLE_PLANT}
 
 
 class InboundFilterConfig(BaseModel):
@@ -119,31 +118,28 @@ class InboundFilter:
 
     def __init__(
         self,
-        role: Role,
+        role: Role | str,
         config: InboundFilterConfig | None = None,
         clock: Callable[[], float] = time.monotonic,
         name: str = "",
         restart_holdoff_s: float | None = None,
     ):
-        if role not in _ACCEPTED_TYPES:
-            raise ValueError(f"role must be 'plant' or 'controller', not {role!r}")
+        role = Role.of(role)
         self.role = role
         self.config = config or InboundFilterConfig()
         self._clock = clock
-        self._name = name or role
+        self._name = name or role.label
         self._accepted_types = _ACCEPTED_TYPES[role]
-        self._peer_role = _PEER_ROLE[role]
+        self._peer_role = role.peer
         self._tau_max = self.config.tau_max_Nm
         # the plant's: does this state seq belong to a state it sent in this session? A command answering any
         # other is refused before it touches the seq history ("state"), so replayed commands of an earlier run
         # (MAC-valid under a service key) cannot pre-empt the real controller's seqs
         self.answers_state: Callable[[int], bool] | None = None
         self.peer_id: int | None = self.config.peer_sender_id or None
-        self._last_seq: dict[tuple[int, type], int] = {}
-        self._window = self.config.seq_window
-        self._probe: dict[tuple[int, type], tuple[int, int]] = {}  # beyond-window candidate: (seq, run)
+        self._windows: dict[tuple[int, type], SeqWindow] = {}  # (sender, message type) -> its seq window
+        self._restarts = RestartGuard(restart_holdoff_s, clock)
         self._restart_holdoff_s = restart_holdoff_s
-        self._last_ok_s: dict[int, float] = {}  # sender -> time of its last accepted message
         self._refused_restart: set[int] = set()  # senders whose seq-0 restart came within the holdoff
         self.resyncs = 0
         self.rejects: dict[str, int] = {}
@@ -182,9 +178,8 @@ class InboundFilter:
             elif sender != self.peer_id:
                 return "sender"
             holdoff = self._restart_holdoff_s
-            last_hb = self._last_seq.get((sender, Heartbeat))
-            last_ok = self._last_ok_s.get(sender)
-            quiet = holdoff is None or last_ok is None or self._clock() - last_ok >= holdoff
+            hb_window = self._windows.get((sender, Heartbeat))
+            last_hb = None if hb_window is None else hb_window.last
             restart = msg.seq == 0 and (holdoff is None or last_hb is not None)
             # A restart refused within the holdoff (a peer killed with -9 and restarted by systemd at once: no
             # parting STOPPING heartbeat) is taken once the old stream has been silent for the holdoff and the
@@ -194,17 +189,13 @@ class InboundFilter:
             if restart or late_restart:
                 # Peer restart announcement (with a holdoff: only a seq-0 heartbeat after others is one; the
                 # first heartbeat may come after the first commands, another key's message can overtake it)
-                if not quiet:
+                if not self._restarts.quiet(sender):
                     if restart:
                         self._refused_restart.add(sender)
                         return "restart"
                     return "seq"
                 self._refused_restart.discard(sender)
-                # Forget its seq history.
-                for key in [k for k in self._last_seq if k[0] == sender]:
-                    del self._last_seq[key]
-                for key in [k for k in self._probe if k[0] == sender]:
-                    del self._probe[key]
+                self._forget_streams(sender)
         elif sender != self.peer_id:
             return "sender"
         if mtype is TorqueCommand:  # stateless checks before anything that looks at or changes seq state
@@ -216,32 +207,27 @@ class InboundFilter:
             if answers is not None and not answers(msg.state_seq):
                 return "state"
         key = (sender, mtype)
-        last = self._last_seq.get(key)
-        resync = False
-        if last is not None:
-            if msg.seq <= last:
-                return "seq"
-            if msg.seq - last > self._window:
-                probe = self._probe.get(key)
-                run = probe[1] + 1 if probe is not None and msg.seq == probe[0] + 1 else 1
-                self._probe[key] = (msg.seq, run)
-                if run < self.config.resync_after:
-                    return "window"
-                resync = True
-        if resync:
+        window = self._windows.get(key)
+        if window is None:
+            window = self._windows[key] = SeqWindow(self.config.seq_window, self.config.resync_after)
+        last = window.last
+        reason = window.admit(msg.seq)
+        if reason is not None:
+            return reason
+        if window.resynced:
             self.resyncs += 1
             log.warning("%s: following sender %d's seq %d (was %d: %d consecutive seqs beyond the window)",
                         self._name, sender, msg.seq, last, self.config.resync_after)
-        self._probe.pop(key, None)
-        self._last_seq[key] = msg.seq
-        if mtype is Heartbeat and msg.status == STATUS_STOPPING:
-            # the peer said it is leaving (authenticated, in sequence): its restart needs no holdoff. A
-            # service plant's next controller starts with seq 0 within a fraction of a second of the last
-            # one's parting heartbeat on a fast machine; refused, its whole handshake was rejected as "seq"
-            self._last_ok_s.pop(sender, None)
-        else:
-            self._last_ok_s[sender] = self._clock()
+        # the peer said it is leaving (authenticated, in sequence): its restart needs no holdoff. A service
+        # plant's next controller starts with seq 0 within a fraction of a second of the last one's parting
+        # heartbeat on a fast machine; refused, its whole handshake was rejected as "seq"
+        self._restarts.valid(sender, leaving=mtype is Heartbeat and msg.status == STATUS_STOPPING)
         return None
+
+    def _forget_streams(self, sender: int) -> None:
+        """Forget a sender's seq history (it restarted)."""
+        for key in [k for k in self._windows if k[0] == sender]:
+            del self._windows[key]
 
     def summary(self) -> str:
         """What the rejections mean, in words, for a status line ("" if nothing was rejected)."""
@@ -291,7 +277,7 @@ class Transport(ABC):
 
     def __init__(
         self,
-        role: Role,
+        role: Role | str,
         filter_config: InboundFilterConfig | None = None,
         faults: FaultConfig | None = None,
         clock: Callable[[], float] = time.monotonic,
@@ -300,10 +286,12 @@ class Transport(ABC):
         auth=None,
         restart_holdoff_s: float = 0.5,
     ):
+        role = Role.of(role)
+        name = name or role.label
         self.role = role
         # protocol.security.Authenticator (security.mode mac) or None: backends tag and verify with it
         self.auth = auth
-        self.filter = InboundFilter(role, filter_config, clock=clock, name=name or role,
+        self.filter = InboundFilter(role, filter_config, clock=clock, name=name,
                                     restart_holdoff_s=restart_holdoff_s if auth is not None else None)
         self.sent = 0
         self.received = 0
@@ -318,7 +306,7 @@ class Transport(ABC):
         if faults is not None and faults.enabled:
             self._faults = FaultInjector(faults, clock=clock, corrupt=self._corrupt_item)
             if faults.needs_timer and pump_thread:
-                self._pump = threading.Thread(target=self._pump_loop, name=f"{name or role}-faults", daemon=True)
+                self._pump = threading.Thread(target=self._pump_loop, name=f"{name}-faults", daemon=True)
                 self._pump.start()
 
     @property

@@ -9,8 +9,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from protocol.keys import PREFIX_PATTERN, RIG_PATTERN
-
-Role = Literal["plant", "controller"]
+from protocol.messages import Role
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 # Config paths callers may not override: discovery must stay off on every node we start.
@@ -88,8 +87,9 @@ class ZenohConfig(BaseModel):
                 raise ValueError(f"override {path!r}: scouting stays off (multicast and gossip)")
         return v
 
-    def endpoints_for(self, role: Role) -> tuple[list[str], list[str]]:
+    def endpoints_for(self, role: Role | str) -> tuple[list[str], list[str]]:
         """(listen, connect) endpoints after applying the role defaults."""
+        role = Role.of(role).label
         listen = self.listen_endpoints
         connect = self.connect_endpoints
         if listen is None:
@@ -98,7 +98,7 @@ class ZenohConfig(BaseModel):
             connect = [] if role == "plant" else [DEFAULT_ENDPOINT]
         return list(listen), list(connect)
 
-    def to_zenoh_config(self, role: Role):
+    def to_zenoh_config(self, role: Role | str):
         """Build the session config (a zenoh.Config); scouting off is applied last so nothing can turn it back
         on."""
         import zenoh

@@ -43,8 +43,8 @@ import zenoh
 from protocol import codec
 from protocol.faults import FaultConfig
 from protocol.keys import RigKeys, rig_keys
-from protocol.messages import Heartbeat, JointState, TorqueCommand
-from protocol.transport import InboundFilterConfig, Message, Role, Transport
+from protocol.messages import Heartbeat, JointState, Message, Role, TorqueCommand
+from protocol.transport import InboundFilterConfig, Transport
 from protocol.zenoh_config import DEFAULT_ENDPOINT, ZenohConfig  # noqa: F401  (re-exported)
 
 log = logging.getLogger(__name__)
@@ -111,7 +111,7 @@ class ZenohTransport(Transport):
 
     def __init__(
         self,
-        role: Role,
+        role: Role | str,
         config: ZenohConfig | None = None,
         filter_config: InboundFilterConfig | None = None,
         faults: FaultConfig | None = None,
@@ -120,21 +120,22 @@ class ZenohTransport(Transport):
         auth=None,
         restart_holdoff_s: float = 0.5,
     ):
-        super().__init__(role, filter_config, faults, clock=clock, name=name or f"zenoh-{role}", auth=auth,
+        role = Role.of(role)
+        plant = role is Role.PLANT
+        super().__init__(role, filter_config, faults, clock=clock, name=name or f"zenoh-{role.label}", auth=auth,
                          restart_holdoff_s=restart_holdoff_s)
         self.config = config or ZenohConfig()
         self.keys: RigKeys = rig_keys(self.config.prefix, self.config.rig)
-        peer = "controller" if role == "plant" else "plant"
         # The only message type each inbound key carries.
         self._rx_types = {
-            (self.keys.command if role == "plant" else self.keys.state):
-                codec.MSG_TORQUE_COMMAND if role == "plant" else codec.MSG_JOINT_STATE,
-            self.keys.heartbeat(peer): codec.MSG_HEARTBEAT,
+            (self.keys.command if plant else self.keys.state):
+                codec.MSG_TORQUE_COMMAND if plant else codec.MSG_JOINT_STATE,
+            self.keys.heartbeat(role.peer.label): codec.MSG_HEARTBEAT,
         }  # fmt: skip
-        self.session = zenoh.open(self.config.to_zenoh_config(role))
+        self.session = zenoh.open(self.config.to_zenoh_config(role.label))
         try:
             # Subscribers first: the peer's wait_for_peer() then sees us as soon as we exist.
-            rx_keys = [self.keys.command if role == "plant" else self.keys.state, self.keys.heartbeat(peer)]
+            rx_keys = [self.keys.command if plant else self.keys.state, self.keys.heartbeat(role.peer.label)]
             self._pull = None
             if self.config.rx == "pull":
                 # the control key into a ring (a full ring drops its oldest, never blocks Zenoh), taken by
@@ -146,7 +147,7 @@ class ZenohTransport(Transport):
                 self._subscribers = [self._pull, self.session.declare_subscriber(rx_keys[1], self._on_heartbeat)]
             else:
                 self._subscribers = [self.session.declare_subscriber(k, self._on_sample) for k in rx_keys]
-            control_key = self.keys.state if role == "plant" else self.keys.command
+            control_key = self.keys.state if plant else self.keys.command
             self._control_pub = self.session.declare_publisher(
                 control_key,
                 express=True,
@@ -154,7 +155,7 @@ class ZenohTransport(Transport):
                 priority=zenoh.Priority.REAL_TIME,
             )
             self._heartbeat_pub = self.session.declare_publisher(
-                self.keys.heartbeat(role),
+                self.keys.heartbeat(role.label),
                 congestion_control=zenoh.CongestionControl.DROP,
                 priority=zenoh.Priority.DATA,
             )
@@ -163,7 +164,7 @@ class ZenohTransport(Transport):
                 self._waker.close()
             self.session.close()
             raise
-        self._control_type = JointState if role == "plant" else TorqueCommand
+        self._control_type = JointState if plant else TorqueCommand
         # Peer present = its subscribers for BOTH our keys exist (declarations may arrive one by one).
         self._publishers = (self._control_pub, self._heartbeat_pub)
         self._matched = threading.Event()
@@ -177,7 +178,7 @@ class ZenohTransport(Transport):
             return self._control_pub, codec.encode(msg, self.auth)
         if type(msg) is Heartbeat:
             return self._heartbeat_pub, codec.encode(msg, self.auth)
-        raise TypeError(f"{self.role} does not send {type(msg).__name__}")
+        raise TypeError(f"{self.role.label} does not send {type(msg).__name__}")
 
     def _decode(self, item: tuple[int, bytes]) -> Message:
         expect_type, payload = item
