@@ -24,10 +24,24 @@ def load_with_overrides(path: str, overrides: list[str] | None = None) -> Config
     return load_config(path, overrides or ())
 
 
+class PlantPreset(argparse.Action):
+    """`--plant NAME`: the same as `--set plant.preset=NAME` (configs/plants/NAME.yaml, or a path)."""
+
+    def __call__(self, parser, namespace, value, option_string=None):
+        sets = list(getattr(namespace, "set", None) or [])
+        namespace.set = sets + [f"plant.preset={value}"]
+
+
+def add_plant_arg(sp: argparse.ArgumentParser) -> None:
+    sp.add_argument("--plant", action=PlantPreset, metavar="PRESET", dest="plant_preset",
+                    help="plant preset: ideal | industrial | a YAML path (the same as --set plant.preset=PRESET)")
+
+
 def _add_config_args(sp: argparse.ArgumentParser) -> None:
     sp.add_argument("config", help="scenario YAML file")
     sp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config key, e.g. --set control.kn=1.0 (repeatable)")
+    add_plant_arg(sp)
 
 
 def cmd_sim(args) -> int:

@@ -48,6 +48,8 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
     pass_start_profile = data.workpiece.profile("before")
     status = "ok"
     mailbox = CommandMailbox(delay)
+    if model.kernel_note and progress:
+        print(f"sim: {model.kernel_note}", file=sys.stderr, flush=True)
     wall0 = time.perf_counter()
     last_report = wall0
     k_pass = 0
@@ -58,7 +60,7 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
             pass_start_profile = data.workpiece.profile("before")
             k_pass = data.pass_index
         fx, fy = measure_force(model, data)
-        state = RobotState(data.t, data.q1, data.q2, data.qd1, data.qd2, fx, fy)
+        state = RobotState(data.t, *data.encoders(model), fx, fy)
         out = law(state, Ts)
         # the live plant's delay line: cycle k applies the answer to state k - delay; before that one is
         # due, the drive holds the first command computed
@@ -105,6 +107,7 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
         wall_time_s=round(wall, 3),
         realtime_factor=round(len(rows) * Ts / wall, 2) if wall > 0 else None,
         status=status,
+        plant_kernel=model.kernel_name,
         config=resolved_dict(cfg),
     )
     return SimResult(cfg, rec, data.workpiece.s_mm, data.workpiece.initial, profiles, metrics)

@@ -92,9 +92,10 @@ AIR_MM = -1000.0  # "height" of empty space: far behind any tool position
 
 
 class Workpiece:
-    """Mutable profile state. `before`/`after` are Python lists: the physics loop reads single samples."""
+    """Mutable profile state. `before`/`after` are Python lists (the pure-Python physics kernel reads single
+    samples, fastest from lists) or, with `arrays`, float64 arrays (the compiled kernel's)."""
 
-    def __init__(self, cfg: WorkpieceConfig):
+    def __init__(self, cfg: WorkpieceConfig, arrays: bool = False):
         self.ds_mm = cfg.resolution_um * 1e-3
         # samples cover the whole scan: the air before and after the part included
         self.s0_mm = -cfg.lead_mm - self.ds_mm
@@ -108,13 +109,14 @@ class Workpiece:
         h = np.minimum(h, np.minimum(self.s_mm - c, cfg.length_mm - c - self.s_mm))
         h[(self.s_mm < 0.0) | (self.s_mm > cfg.length_mm)] = AIR_MM
         self.initial = h.copy()
-        self.before: list[float] = h.tolist()
-        self.after: list[float] = h.tolist()
+        self.arrays = arrays
+        self.before = h.copy() if arrays else h.tolist()
+        self.after = h.copy() if arrays else h.tolist()
         self.n = n
 
     def start_pass(self) -> None:
         """What the last pass left becomes the uncut material of the next."""
-        self.before = list(self.after)
+        self.before = self.after.copy() if self.arrays else list(self.after)
 
     def height_before(self, s_mm: float) -> float:
         """Uncut profile at s (linear interpolation; outside the part: no material)."""

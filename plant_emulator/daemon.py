@@ -174,7 +174,10 @@ class PlantDaemon(PlantNode):
 
     # ---- lifecycle (hil_core.node.Node.run) ---------------------------------------------------------
     def start_head(self) -> str:
-        return f"start {self.cfg.scenario.name}, {self.n_cycles} cycles at {1.0 / self.Ts:g} Hz"
+        from plant_emulator.plant import kernel_line
+
+        return (f"start {self.cfg.scenario.name}, {self.n_cycles} cycles at {1.0 / self.Ts:g} Hz, "
+                f"{kernel_line(self.model)}")
 
     def summary_line(self) -> str:
         s = self.mon.summary()

@@ -22,15 +22,18 @@ class JointHold:
 
     def __init__(self, model: PlantModel, data: PlantData, retract_m: float, duration_s: float,
                  force_cap_N: float | None = None, bandwidth_hz: float = 10.0):
-        p = self.arm = model.arm
-        self.q_target = (data.q1, data.q2)
-        self.x0, self.y0 = forward_kinematics(p, data.q1, data.q2)
-        self.elbow = 1 if data.q2 >= 0.0 else -1
+        # the drive's own controller: the encoders' reading and the arm as configured (not the true one)
+        p = self.arm = model.design_arm
+        self.model = model
+        q1, q2, _, _ = data.encoders(model)
+        self.q_target = (q1, q2)
+        self.x0, self.y0 = forward_kinematics(p, q1, q2)
+        self.elbow = 1 if q2 >= 0.0 else -1
         self.t0 = data.t
         self.retract_m, self.duration_s = retract_m, duration_s
         self.force_cap_N = force_cap_N
         self.nx, self.ny = model.frame.nx, model.frame.ny
-        m11, _, m22 = mass_matrix(p, data.q2)
+        m11, _, m22 = mass_matrix(p, q2)
         w = 2.0 * math.pi * bandwidth_hz
         self.kp = (m11 * w * w, m22 * w * w)
         self.kd = (2.0 * m11 * w, 2.0 * m22 * w)  # critically damped per joint
@@ -43,10 +46,10 @@ class JointHold:
                                                    self.elbow)
             except ValueError:
                 pass  # unreachable retract point: keep the last reachable target
-        q1, q2 = data.q1, data.q2
+        q1, q2, qd1, qd2 = data.encoders(self.model)
         g1, g2 = bias_forces(self.arm, q1, q2, 0.0, 0.0)
-        tau1 = self.kp[0] * (self.q_target[0] - q1) - self.kd[0] * data.qd1 + g1
-        tau2 = self.kp[1] * (self.q_target[1] - q2) - self.kd[1] * data.qd2 + g2
+        tau1 = self.kp[0] * (self.q_target[0] - q1) - self.kd[0] * qd1 + g1
+        tau2 = self.kp[1] * (self.q_target[1] - q2) - self.kd[1] * qd2 + g2
         if self.force_cap_N is not None:
             fx, fy = data.meas_x, data.meas_y  # the wrist sensor's last report
             f = math.hypot(fx, fy)

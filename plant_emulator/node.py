@@ -225,9 +225,10 @@ class PlantNode(Node):
         now = self.now_ns()
         seq = self.seq
         self.seq += 1  # before the send: an answer checked on a receive thread (sent_state) finds it sent
+        q1, q2, qd1, qd2 = d.encoders(self.model)  # what the encoders read (motor side of two-mass joints)
         self.transport.send(JointState(
-            self.cfg.transport.plant_sender_id, seq, int(round(d.t * 1e9)), now, (d.q1, d.q2),
-            (d.qd1, d.qd2), (fx, fy), flags, d.pass_index))
+            self.cfg.transport.plant_sender_id, seq, int(round(d.t * 1e9)), now, (q1, q2),
+            (qd1, qd2), (fx, fy), flags, d.pass_index))
         return now
 
     # ---- the steps (never blocking, on the node's clock) -------------------------------------------------

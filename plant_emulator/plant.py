@@ -1,33 +1,47 @@
-"""The emulated hardware: the arm's true dynamics in contact with the grinding process.
+"""The emulated hardware: one arm model (hil_core/arm.py's equations) with the plant's elements around it
+(plant_emulator/elements/: sensor chain, drives, joints, calibration, process), in contact with the
+grinding process.
 
-MuJoCo-style split: `PlantModel` holds immutable parameters, `PlantData` the mutable state, and
-`step(model, data, tau, n)` advances n physics sub-steps under a zero-order-hold torque. The same
-step runs in the offline lockstep simulator and in the real-time emulator daemon.
+MuJoCo-style split: `PlantModel` holds the immutable parameters (each element's as a flat float array),
+`PlantData` the mutable state (each element's as a flat float array, plus the workpiece), and
+`step(model, data, tau1, tau2, n)` advances n physics sub-steps under a zero-order-hold torque in ONE call
+of the physics kernel (plant_emulator/kernel.py: compiled by numba, or its pure-Python reference). The
+same step runs in the offline lockstep simulator and in the real-time emulator daemon.
 
 Dynamics (eq. 1 with the contact force): M(q) qdd + h(q, qd) = tau - J^T F, where F is the force the
 tool exerts on the workpiece (world frame). Integrated with semi-implicit Euler at the physics rate.
+With every element off (the defaults, configs/plants/ideal.yaml) this is the ideal plant: rigid
+frictionless joints, the commanded torque, a calibrated arm and part, the true force as the reading.
+
+What the controller sees (`encoders`, `measure_force`): the motor-side joint angles and velocities (the
+link side on rigid joints) as the encoders read them, and the F/T sensor chain's report.
 """
 
 from __future__ import annotations
 
-import math
-import random
 from dataclasses import dataclass
 
-from hil_core.arm import ArmParams, SurfaceFrame, forward_kinematics, inverse_kinematics
+import numpy as np
+
+from hil_core.arm import ArmParams, SurfaceFrame, bias_forces, forward_kinematics
 from hil_core.config import Config
 from hil_core.scenario import PartCoordinates, Timeline
 from hil_core.workpiece import AIR_MM, Workpiece
+from plant_emulator import kernel as kn
 from plant_emulator.contact import ContactParams
+from plant_emulator.elements import calibration, drive, joint, process, sensor
 
+NOISE_BLOCK = 8192  # standard normals drawn at a time for the sensor's noise
 
 @dataclass(frozen=True, slots=True)
 class PlantModel:
-    arm: ArmParams
-    frame: SurfaceFrame
+    arm: ArmParams  # the true arm (calibration: its true link lengths)
+    design_arm: ArmParams  # the arm as configured (arm:), which the encoders' start pose and the drive's hold use
+    frame: SurfaceFrame  # the nominal surface frame (the controller's; records project on it)
+    true_frame: SurfaceFrame  # the true surface's
     contact: ContactParams
     timeline: Timeline
-    surface_x0: float  # a point of the nominal surface line, m
+    surface_x0: float  # a point of the true surface line, m
     surface_y0: float
     s_origin_mm: float  # tangential coordinate (world) of s = 0 at the start of a pass
     dt: float  # physics sub-step, s
@@ -35,65 +49,120 @@ class PlantModel:
     tau_max: float
     part_feed: bool
     tangential_sign: float
-    # sensor model
-    bias_x: float
-    bias_y: float
-    noise_std: float
-    lowpass_alpha: float  # 1 = no filtering
+    part: PartCoordinates  # the part's TRUE coordinates (s_mm and tool height)
+    joint_offsets: tuple[float, float]  # rad, true joint angle minus the encoder's reading
+    elastic: bool  # two-mass joints: the encoders read the motor side
+    sensor_on: bool  # any F/T sensor imperfection (else the reading is the true force)
     seed: int
-    part: PartCoordinates  # s_mm and tool height, as the controller computes them (step() inlines them)
+    noise_per_period: int  # standard normals one period may use
+    kernel: object  # plant_emulator.kernel.plant_period, or its compiled copy
+    kernel_name: str  # "python" | "compiled"
+    kernel_note: str | None  # why the kernel is not the one asked for
+    # the kernel's parameter arrays (lists for the Python kernel, float64 arrays for the compiled one)
+    ap: object
+    gp: object
+    dp: object
+    jp: object
+    sp: object
+    pp: object
 
     @classmethod
     def from_config(cls, cfg: Config) -> "PlantModel":
-        frame = cfg.workpiece.surface.frame()
-        part = PartCoordinates.from_config(cfg)
+        pl = cfg.plant
+        cal = pl.calibration
+        design = cfg.arm.params()
+        arm = calibration.true_arm(cal, design)
+        part = calibration.true_part(cal, PartCoordinates.from_config(cfg))
+        true_frame = calibration.true_frame(part)
+        contact = ContactParams.from_config(cfg.grinding, cfg.workpiece.feed_speed_mps)
+        timeline = Timeline.from_config(cfg)
         Ts = cfg.control.period_s
-        fc = cfg.plant.sensor.lowpass_hz
-        alpha = 1.0 if fc is None else 1.0 - math.exp(-2.0 * math.pi * fc * Ts)
-        return cls(
-            arm=cfg.arm.params(), frame=frame,
-            contact=ContactParams.from_config(cfg.grinding, cfg.workpiece.feed_speed_mps),
-            timeline=Timeline.from_config(cfg), surface_x0=part.x0, surface_y0=part.y0, s_origin_mm=part.s_origin_mm,
-            dt=Ts / cfg.substeps, substeps=cfg.substeps, tau_max=cfg.arm.tau_max_Nm,
-            part_feed=cfg.workpiece.feed == "workpiece", tangential_sign=float(cfg.grinding.tangential_sign),
-            bias_x=cfg.plant.sensor.bias_N[0], bias_y=cfg.plant.sensor.bias_N[1],
-            noise_std=cfg.plant.sensor.noise_std_N, lowpass_alpha=alpha, seed=cfg.plant.sensor.seed,
-            part=part,
-        )
+        dt = Ts / cfg.substeps
+        fn, kernel_name, note = kn.select(pl.kernel)
+        conv = (lambda v: np.array(v, dtype=np.float64)) if kernel_name == "compiled" else list
 
+        p = arm
+        m22 = p.m2 * p.lc2 * p.lc2 + p.I2
+        ap = [p.l1, p.l2, p.m2 * p.l1 * p.lc2, m22, p.m1 * p.lc1 * p.lc1 + p.I1 + p.m2 * p.l1 * p.l1 + m22,
+              p.m1 * p.lc1 + p.m2 * p.l1, p.m2 * p.lc2, p.gx, p.gy, p.b1, p.b2]
+        ds_mm = cfg.workpiece.resolution_um * 1e-3
+        wp = Workpiece(cfg.workpiece)  # its sampling only
+        gp = [true_frame.nx, true_frame.ny, part.x0, part.y0, part.s_origin_mm, contact.A, contact.B, contact.At,
+              contact.Bt, float(cfg.grinding.tangential_sign), dt, wp.s0_mm, 1.0 / wp.ds_mm, float(wp.n - 1), ds_mm,
+              float(pl.drive.active), float(pl.joints.friction or pl.joints.elastic), float(pl.sensor.active),
+              float(pl.process.active), AIR_MM]
+        sp = sensor.params(pl.sensor, pl.physics_rate_hz, Ts)
+        model = cls(
+            arm=arm, design_arm=design, frame=cfg.workpiece.surface.frame(), true_frame=true_frame, contact=contact,
+            timeline=timeline, surface_x0=part.x0, surface_y0=part.y0, s_origin_mm=part.s_origin_mm, dt=dt,
+            substeps=cfg.substeps, tau_max=cfg.arm.tau_max_Nm, part_feed=cfg.workpiece.feed == "workpiece",
+            tangential_sign=float(cfg.grinding.tangential_sign), part=part,
+            joint_offsets=calibration.joint_offsets_rad(cal), elastic=pl.joints.elastic, sensor_on=pl.sensor.active,
+            seed=pl.sensor.seed, noise_per_period=2 * sensor.samples_per_period(sp, cfg.substeps),
+            kernel=fn, kernel_name=kernel_name, kernel_note=note,
+            ap=conv(ap), gp=conv(gp), dp=conv(drive.params(pl.drive, dt)), jp=conv(joint.params(pl.joints)),
+            sp=conv(sp), pp=conv(process.params(pl.process, cfg.grinding, timeline.total_s)),
+        )
+        if kernel_name == "compiled":
+            warm_up(model, cfg)
+        return model
+
+    def arrays(self, values):
+        """State as this model's kernel takes it."""
+        return np.array(values, dtype=np.float64) if self.kernel_name == "compiled" else list(values)
 
 class PlantData:
-    """Mutable plant state."""
+    """Mutable plant state: the arm's (true, link side) as attributes, each element's in its array."""
 
     __slots__ = (
         "q1", "q2", "qd1", "qd2", "t", "k", "pass_index", "workpiece", "Fn", "Ft", "Fx", "Fy", "Sn_mm",
         "h_surface_mm", "s_mm", "fn_peak", "last_index", "meas_x", "meas_y", "rng", "tau1", "tau2",
+        "tau_delivered", "s", "ds", "js", "ss", "ps", "noise",
     )
 
     def __init__(self, model: PlantModel, cfg: Config):
         d = cfg.control.desired
-        self.q1, self.q2 = inverse_kinematics(model.arm, d.x_m, d.y_m, d.elbow)
+        self.q1, self.q2 = calibration.start_pose(cfg.plant.calibration, model.design_arm, d.x_m, d.y_m, d.elbow)
         self.qd1 = self.qd2 = 0.0
         self.t = 0.0
         self.k = 0  # sub-steps taken; t = k * dt exactly, without accumulated rounding
         self.pass_index = 0
-        self.workpiece = Workpiece(cfg.workpiece)
+        self.workpiece = Workpiece(cfg.workpiece, arrays=model.kernel_name == "compiled")
         self.Fn = self.Ft = self.Fx = self.Fy = 0.0
         self.Sn_mm = 0.0
         self.h_surface_mm = 0.0
         self.s_mm = 0.0  # tool position along the part
         self.fn_peak = 0.0  # largest Fn inside the last step() (between two samples)
         self.last_index = None
-        self.meas_x = self.meas_y = 0.0
-        self.rng = random.Random(model.seed)
+        self.rng = np.random.Generator(np.random.PCG64(model.seed))
         self.tau1 = self.tau2 = 0.0
         evaluate_contact(model, self)
+        # the static load of the start pose: the drives deliver it, the springs carry it
+        g1, g2 = bias_forces(model.arm, self.q1, self.q2, 0.0, 0.0)
+        self.tau_delivered = (g1, g2)
+        self.s = model.arrays([0.0] * kn.N_STATE)
+        self.ds = model.arrays(drive.initial_state(g1, g2))
+        self.js = model.arrays(joint.initial_state(model.jp, self.q1, self.q2, g1, g2))
+        self.ss = model.arrays(sensor.initial_state(model.sp, self.Fx, self.Fy))
+        self.ps = model.arrays(process.initial_state())
+        self.noise = model.arrays([0.0] * NOISE_BLOCK)
+        self.ss[sensor.NOISE_I] = float(NOISE_BLOCK)  # empty: the first step draws a block
+        self.meas_x, self.meas_y = self.ss[sensor.OUT_X], self.ss[sensor.OUT_Y]
 
+    def encoders(self, model: PlantModel) -> tuple[float, float, float, float]:
+        """(q1, q2, qd1, qd2) as the joint encoders read them: the motor side of two-mass joints (the link
+        side of rigid ones), minus the calibration's joint offsets."""
+        o1, o2 = model.joint_offsets
+        if model.elastic:
+            js = self.js
+            return (float(js[joint.TH1]) - o1, float(js[joint.TH2]) - o2, float(js[joint.THD1]),
+                    float(js[joint.THD2]))
+        return self.q1 - o1, self.q2 - o2, self.qd1, self.qd2
 
 def evaluate_contact(model: PlantModel, data: PlantData) -> None:
     """Contact force at the current state without advancing time (the initial sample)."""
     x, y = forward_kinematics(model.arm, data.q1, data.q2)
-    f = model.frame
+    f = model.true_frame
     s = model.part.s_mm(x, y, data.t)
     data.s_mm = s
     data.h_surface_mm = data.workpiece.height_before(s)
@@ -104,15 +173,13 @@ def evaluate_contact(model: PlantModel, data: PlantData) -> None:
     data.Fy = data.Fn * f.ny + data.Ft * f.ty
     data.fn_peak = data.Fn
 
-
 def tool_position(model: PlantModel, data: PlantData) -> tuple[float, float]:
+    """The true tool point."""
     return forward_kinematics(model.arm, data.q1, data.q2)
 
-
 def tool_height_mm(model: PlantModel, x: float, y: float) -> float:
-    """Distance of the tool point in front of the nominal surface line, mm."""
+    """Distance of the tool point in front of the true surface line, mm."""
     return model.part.height_mm(x, y)
-
 
 def step(model: PlantModel, data: PlantData, tau1: float, tau2: float, n: int | None = None) -> None:
     """Advance `n` physics sub-steps (default: one control period) holding (tau1, tau2)."""
@@ -123,136 +190,62 @@ def step(model: PlantModel, data: PlantData, tau1: float, tau2: float, n: int | 
     tau2 = tm if tau2 > tm else (-tm if tau2 < -tm else tau2)
     data.tau1, data.tau2 = tau1, tau2
 
-    # hoist everything the loop touches into locals (CPython: ~2x faster than attribute access)
-    p = model.arm
-    l1, l2 = p.l1, p.l2
-    m2l1lc2 = p.m2 * p.l1 * p.lc2
-    m22 = p.m2 * p.lc2 * p.lc2 + p.I2
-    m11c = p.m1 * p.lc1 * p.lc1 + p.I1 + p.m2 * p.l1 * p.l1 + m22
-    g_a = p.m1 * p.lc1 + p.m2 * p.l1
-    m2lc2 = p.m2 * p.lc2
-    gx, gy, b1, b2 = p.gx, p.gy, p.b1, p.b2
-    nx, ny = model.frame.nx, model.frame.ny
-    tx, ty = -ny, nx
-    sx0, sy0 = model.surface_x0, model.surface_y0
-    A, B, At, Bt = model.contact.A, model.contact.B, model.contact.At, model.contact.Bt
-    tsign = model.tangential_sign
+    # pass boundaries are handled at control-period granularity
     dt = model.dt
     wp = data.workpiece
-    before, after = wp.before, wp.after
-    inv_ds = 1.0 / wp.ds_mm
-    s0_wp = wp.s0_mm
-    n_last = wp.n - 1
     tl = model.timeline
-    s_origin = model.s_origin_mm
-    part_feed = model.part_feed
-    sin, cos, sqrt, floor = math.sin, math.cos, math.sqrt, math.floor
-
-    q1, q2, qd1, qd2 = data.q1, data.q2, data.qd1, data.qd2
-    k = data.k
-    last_index = data.last_index
-    fn_peak = 0.0
-    Fn = Ft = Fx = Fy = Sn = 0.0
-    hs = AIR_MM
-
-    # pass boundaries are handled at control-period granularity
-    t0 = k * dt
+    t0 = data.k * dt
     k_pass, _ = tl.phase(t0)
     if k_pass != data.pass_index:
         data.pass_index = k_pass
         wp.start_pass()
-        before, after = wp.before, wp.after
-        last_index = None
-    if part_feed:
+        data.last_index = None
+    if model.part_feed:
         scan = tl.scan_mm(t0)  # the part's travel so far in this pass, mm
         dscan = 0.0 if t0 >= tl.total_s else tl.feed_speed_mps * 1e3 * dt
     else:
         scan, dscan = -tl.lead_mm, 0.0  # the tool's own displacement carries the scan
+    ss = data.ss
+    if model.sensor_on and ss[sensor.NOISE_I] + model.noise_per_period > NOISE_BLOCK:
+        data.noise[:] = data.rng.standard_normal(NOISE_BLOCK).tolist()
+        ss[sensor.NOISE_I] = 0.0
 
-    for _ in range(n):
-        s1, c1 = sin(q1), cos(q1)
-        q12 = q1 + q2
-        s12, c12 = sin(q12), cos(q12)
-        s2, c2 = sin(q2), cos(q2)
-        x = l1 * c1 + l2 * c12
-        y = l1 * s1 + l2 * s12
-        # contact: depth of cut against the uncut profile at the tool's position on the part
-        rx, ry = x - sx0, y - sy0
-        h_tool = -(rx * nx + ry * ny) * 1e3
-        s_mm = (rx * tx + ry * ty) * 1e3 - s_origin + scan
-        scan += dscan
-        u = (s_mm - s0_wp) * inv_ds
-        i = int(floor(u))
-        if 0 <= i < n_last:
-            hs = before[i] + (u - i) * (before[i + 1] - before[i])
-            Sn = hs - h_tool
-            # material removal: samples the tool point crossed are cut down to it
-            if last_index is not None and i != last_index:
-                lo, hi = (last_index + 1, i) if i > last_index else (i + 1, last_index)
-                for j in range(lo, hi + 1):
-                    if after[j] > h_tool:
-                        after[j] = h_tool
-            last_index = i
-        else:  # beyond the sampled scan: nothing to cut
-            hs = AIR_MM
-            Sn = 0.0
-            last_index = None
-        if Sn > 0.0:
-            r = sqrt(Sn)
-            Fn = A * Sn + B * r
-            Ft = (At * Sn + Bt * r) * tsign
-            if Fn > fn_peak:
-                fn_peak = Fn
-        else:
-            Fn = Ft = 0.0
-        Fx = Fn * nx + Ft * tx
-        Fy = Fn * ny + Ft * ty
-        # J^T F
-        j11 = -l1 * s1 - l2 * s12
-        j12 = -l2 * s12
-        j21 = l1 * c1 + l2 * c12
-        j22 = l2 * c12
-        e1 = tau1 - (j11 * Fx + j21 * Fy)
-        e2 = tau2 - (j12 * Fx + j22 * Fy)
-        # h(q, qd)
-        hc = m2l1lc2 * s2
-        gl2 = m2lc2 * (gy * c12 - gx * s12)
-        e1 -= -hc * (2.0 * qd1 * qd2 + qd2 * qd2) - g_a * (gy * c1 - gx * s1) - gl2 + b1 * qd1
-        e2 -= hc * qd1 * qd1 - gl2 + b2 * qd2
-        # M qdd = e, closed-form 2x2 solve
-        kc = m2l1lc2 * c2
-        M11 = m11c + 2.0 * kc
-        M12 = m22 + kc
-        det = M11 * m22 - M12 * M12
-        qdd1 = (m22 * e1 - M12 * e2) / det
-        qdd2 = (M11 * e2 - M12 * e1) / det
-        qd1 += qdd1 * dt
-        qd2 += qdd2 * dt
-        q1 += qd1 * dt
-        q2 += qd2 * dt
-        k += 1
-
-    data.q1, data.q2, data.qd1, data.qd2 = q1, q2, qd1, qd2
-    data.k = k
+    s = data.s
+    s[kn.Q1], s[kn.Q2], s[kn.QD1], s[kn.QD2] = data.q1, data.q2, data.qd1, data.qd2
+    s[kn.K] = data.k
+    s[kn.LAST_INDEX] = -1 if data.last_index is None else data.last_index
+    s[kn.S_MM] = data.s_mm
+    model.kernel(n, tau1, tau2, scan, dscan, model.ap, model.gp, s, wp.before, wp.after, model.dp, data.ds,
+                 model.jp, data.js, model.sp, ss, data.noise, model.pp, data.ps)
+    data.q1, data.q2, data.qd1, data.qd2 = float(s[kn.Q1]), float(s[kn.Q2]), float(s[kn.QD1]), float(s[kn.QD2])
+    k = data.k = int(s[kn.K])
     data.t = k * dt
-    data.last_index = last_index
-    data.Fn, data.Ft, data.Fx, data.Fy, data.Sn_mm = Fn, Ft, Fx, Fy, Sn
-    data.h_surface_mm = hs
-    data.s_mm = s_mm
-    data.fn_peak = fn_peak
-
+    li = int(s[kn.LAST_INDEX])
+    data.last_index = None if li < 0 else li
+    data.Fn, data.Ft, data.Fx, data.Fy = float(s[kn.FN]), float(s[kn.FT]), float(s[kn.FX]), float(s[kn.FY])
+    data.Sn_mm = float(s[kn.SN])
+    data.h_surface_mm = float(s[kn.HS])
+    data.s_mm = float(s[kn.S_MM])
+    data.fn_peak = float(s[kn.FN_PEAK])
+    data.tau_delivered = (float(s[kn.TAU_D1]), float(s[kn.TAU_D2]))
 
 def measure_force(model: PlantModel, data: PlantData) -> tuple[float, float]:
-    """The wrist F/T sensor's report of the contact force (bias, Gaussian noise, first-order low-pass)."""
-    fx = data.Fx + model.bias_x
-    fy = data.Fy + model.bias_y
-    if model.noise_std > 0.0:
-        fx += data.rng.gauss(0.0, model.noise_std)
-        fy += data.rng.gauss(0.0, model.noise_std)
-    a = model.lowpass_alpha
-    if a >= 1.0:
-        data.meas_x, data.meas_y = fx, fy
+    """The wrist F/T sensor's report of the contact force (plant_emulator/elements/sensor.py; with the
+    chain off, the true force)."""
+    if model.sensor_on:
+        data.meas_x, data.meas_y = float(data.ss[sensor.OUT_X]), float(data.ss[sensor.OUT_Y])
     else:
-        data.meas_x += a * (fx - data.meas_x)
-        data.meas_y += a * (fy - data.meas_y)
+        data.meas_x, data.meas_y = data.Fx, data.Fy
     return data.meas_x, data.meas_y
+
+def warm_up(model: PlantModel, cfg: Config) -> None:
+    """One call of the compiled kernel with this model's types (n = 0: nothing moves), so it is compiled or
+    loaded from the disk cache now, not in the first cycle."""
+    data = PlantData(model, cfg)
+    step(model, data, 0.0, 0.0, n=0)
+
+def kernel_line(model: PlantModel) -> str:
+    """The start line's note on the physics kernel."""
+    line = f"physics kernel: {model.kernel_name}"
+    return line + (f" ({model.kernel_note})" if model.kernel_note else "")
+

@@ -36,7 +36,8 @@ RTT_COL = TIMESERIES_COLUMNS.index("rtt_us")
 
 
 class Sample(NamedTuple):
-    """The plant's state as sent in cycle k (before its physics step) and the sensor's report of it."""
+    """The plant's state as sent in cycle k (before its physics step: the joints as the encoders read them,
+    the true tool point) and the sensor's report of it."""
 
     t: float
     Fn: float
@@ -55,8 +56,7 @@ class Sample(NamedTuple):
     @classmethod
     def of(cls, model: PlantModel, data: PlantData, fx: float, fy: float) -> Sample:
         x, y = tool_position(model, data)
-        return cls(data.t, data.Fn, data.Ft, data.s_mm, data.h_surface_mm, data.q1, data.q2, data.qd1, data.qd2,
-                   x, y, fx, fy)
+        return cls(data.t, data.Fn, data.Ft, data.s_mm, data.h_surface_mm, *data.encoders(model), x, y, fx, fy)
 
 
 class PlantRecords:

@@ -1,0 +1,120 @@
+"""The joints: friction and two-mass elasticity.
+
+Friction per joint (Coulomb + viscous + Stribeck):  f(v) = -sign(v) (Fc + (Fs - Fc) exp(-(v/vs)^2)) - Fv v.
+The Coulomb/Stribeck part is treated as a stick/slip constraint at the velocity level (implicit): over a
+sub-step of length dt a joint whose velocity would be v_free without it sticks (v = 0) when the torque
+that stops it, |v_free| J_eff / dt, is at most Fs, and slides with the Stribeck torque otherwise. So a
+joint at rest breaks away exactly when the net torque on it exceeds Fs, and never creeps below it. The
+viscous part is explicit.
+
+Two-mass joint (per joint, link side q, motor side theta, both in joint units after the gear):
+    tau_s = K (theta - q) + D (theta' - q')                the gear's spring and damper
+    M(q) q'' + h(q, q') = tau_s - J^T F                   the arm (eq. 1, the link side)
+    Jm theta'' = tau_drive - tau_s + f(theta')            the motor, with the joint's friction
+The encoders sit on the motors: the controller sees theta, not q (plant_emulator/plant.py).
+"""
+
+from __future__ import annotations
+
+import math
+
+# parameters
+FRICTION_ON, ELASTIC_ON, FC1, FC2, FS1, FS2, VS, FV1, FV2, K1, K2, D1, D2, JM1, JM2 = range(15)
+N_PARAMS = 15
+# state: the motor side (two-mass joints)
+TH1, TH2, THD1, THD2 = range(4)
+
+
+def params(j) -> list[float]:
+    """From plant.joints (hil_core.config.JointsConfig)."""
+    fs = j.static_Nm if j.static_Nm is not None else j.coulomb_Nm
+    k = j.stiffness_Nm_per_rad if j.elastic else (0.0, 0.0)
+    return [1.0 if j.friction else 0.0, 1.0 if j.elastic else 0.0, j.coulomb_Nm[0], j.coulomb_Nm[1], fs[0], fs[1],
+            j.stribeck_velocity_radps, j.viscous_Nms[0], j.viscous_Nms[1], k[0], k[1],
+            j.damping_Nms_per_rad[0], j.damping_Nms_per_rad[1], j.motor_inertia_kgm2[0], j.motor_inertia_kgm2[1]]
+
+
+def initial_state(p, q1: float, q2: float, tau1: float, tau2: float) -> list[float]:
+    """Motors at rest, the springs deflected so that they carry (tau1, tau2) (the static load)."""
+    if p[ELASTIC_ON] == 0.0:
+        return [q1, q2, 0.0, 0.0]
+    return [q1 + tau1 / p[K1], q2 + tau2 / p[K2], 0.0, 0.0]
+
+
+def stick_slip(v_free: float, w_dt: float, v_now: float, fc: float, fs: float, vs: float) -> float:
+    """The Coulomb/Stribeck torque over one sub-step: v_free is the velocity without it, w_dt = dt / J_eff,
+    v_now the velocity at the sub-step's start (the Stribeck curve's argument)."""
+    if fs <= 0.0:
+        return 0.0
+    if abs(v_free) <= w_dt * fs:
+        return -v_free / w_dt  # sticks: exactly the torque that stops it, at most Fs
+    mag = kinetic(v_now, fc, fs, vs)
+    return -mag if v_free > 0.0 else mag
+
+
+def kinetic(v: float, fc: float, fs: float, vs: float) -> float:
+    """The Stribeck curve: the Coulomb/Stribeck torque's magnitude while sliding at v."""
+    x = v / vs
+    return fc + (fs - fc) * math.exp(-x * x)
+
+
+def rigid_friction(p, qd1: float, qd2: float, v1: float, v2: float, w11: float, w12: float, w22: float,
+                   dt: float) -> tuple[float, float]:
+    """Stick/slip of the two rigid joints, coupled by the arm's inertia: (w11, w12, w22) = M^-1, (v1, v2) the
+    new velocities without the Coulomb/Stribeck torques; returns the new velocities. The cases in turn:
+    both stick (the torques that stop both are within the static limits), one sticks while the other
+    slides, both slide."""
+    fs1, fs2, vs = p[FS1], p[FS2], p[VS]
+    if fs1 <= 0.0 and fs2 <= 0.0:
+        return v1, v2
+    det = w11 * w22 - w12 * w12
+    m11, m12, m22 = w22 / det, -w12 / det, w11 / det
+    f1 = -(m11 * v1 + m12 * v2) / dt
+    f2 = -(m12 * v1 + m22 * v2) / dt
+    if abs(f1) <= fs1 and abs(f2) <= fs2:
+        return 0.0, 0.0
+    k1 = kinetic(qd1, p[FC1], fs1, vs) if fs1 > 0.0 else 0.0
+    k2 = kinetic(qd2, p[FC2], fs2, vs) if fs2 > 0.0 else 0.0
+    # joint 1 sticks, joint 2 slides the way it would go with joint 1 held
+    f2 = -k2 if v2 - w12 / w11 * v1 > 0.0 else k2
+    f1 = -(v1 + dt * w12 * f2) / (dt * w11)
+    if abs(f1) <= fs1:
+        return 0.0, v2 + dt * (w12 * f1 + w22 * f2)
+    # joint 2 sticks, joint 1 slides
+    f1 = -k1 if v1 - w12 / w22 * v2 > 0.0 else k1
+    f2 = -(v2 + dt * w12 * f1) / (dt * w22)
+    if abs(f2) <= fs2:
+        return v1 + dt * (w11 * f1 + w12 * f2), 0.0
+    f1 = -k1 if v1 > 0.0 else k1
+    f2 = -k2 if v2 > 0.0 else k2
+    return v1 + dt * (w11 * f1 + w12 * f2), v2 + dt * (w12 * f1 + w22 * f2)
+
+
+def spring_torques(p, s, q1: float, q2: float, qd1: float, qd2: float) -> tuple[float, float]:
+    """tau_s of both two-mass joints."""
+    return (p[K1] * (s[TH1] - q1) + p[D1] * (s[THD1] - qd1), p[K2] * (s[TH2] - q2) + p[D2] * (s[THD2] - qd2))
+
+
+def motor_substep(p, s, tau1: float, tau2: float, ts1: float, ts2: float, dt: float) -> None:
+    """The motor sides over one sub-step (semi-implicit Euler), with the joints' friction."""
+    friction = p[FRICTION_ON] != 0.0
+    w = dt / p[JM1]
+    v = s[THD1]
+    e = tau1 - ts1
+    if friction:
+        e -= p[FV1] * v
+    vf = v + w * e
+    if friction:
+        vf += w * stick_slip(vf, w, v, p[FC1], p[FS1], p[VS])
+    s[THD1] = vf
+    s[TH1] += vf * dt
+    w = dt / p[JM2]
+    v = s[THD2]
+    e = tau2 - ts2
+    if friction:
+        e -= p[FV2] * v
+    vf = v + w * e
+    if friction:
+        vf += w * stick_slip(vf, w, v, p[FC2], p[FS2], p[VS])
+    s[THD2] = vf
+    s[TH2] += vf * dt

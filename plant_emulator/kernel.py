@@ -1,0 +1,246 @@
+"""The plant's physics for one control period: all sub-steps (drive, arm, contact, the workpiece cut,
+joints, sensor, process) in one call over flat float arrays.
+
+`plant_period` is written once, in plain Python over indexable floats and the element functions of
+plant_emulator/elements/. It runs as it stands as the pure-Python reference (`plant.kernel: python`: the
+arrays are lists, the fastest indexable floats CPython has), and compiled by numba for
+`plant.kernel: compiled` (float64 arrays): `compiled_kernel()` copies each of these functions with its
+globals pointing at the compiled copies of the others and jit-compiles them (`@njit(cache=True)`), so
+both kernels step the same source and tests/test_kernel.py holds them together.
+
+The compiled code is cached on disk, in a directory named by a hash of the kernel's source files (numba's
+own cache does not see a change in a function another one calls), and compiled or loaded once, when a
+plant model is built (before a live plant says READY=1).
+
+Arrays (index constants below and in the element modules):
+    ap  arm parameters (the true arm)         gp  geometry, contact, time step, element switches
+    s   the arm's state and contact outputs   before/after  the workpiece profile (plant_emulator.plant)
+    dp/ds drive, jp/js joints, sp/ss sensor (noise: its standard normals), pp/ps process
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import os
+import types
+from pathlib import Path
+
+from plant_emulator.elements import drive as drive_el
+from plant_emulator.elements import joint as joint_el
+from plant_emulator.elements import process as process_el
+from plant_emulator.elements import sensor as sensor_el
+from plant_emulator.elements.drive import drive_substep
+from plant_emulator.elements.joint import kinetic, motor_substep, rigid_friction, spring_torques, stick_slip
+from plant_emulator.elements.process import force_scale, wear
+from plant_emulator.elements.sensor import _shape, sensor_substep
+
+log = logging.getLogger("plant")
+
+# ap: the arm's constants (hil_core.arm.ArmParams, folded as the equations use them)
+L1, L2, M2L1LC2, M22, M11C, G_A, M2LC2, GX, GY, B1, B2 = range(11)
+# gp: geometry and contact (true surface line), the sub-step, the profile's sampling, element switches
+(NX, NY, SX0, SY0, S_ORIGIN, CA, CB, CAT, CBT, TSIGN, DT, S0_WP, INV_DS, N_LAST, DS_MM,
+ DRIVE_ON, JOINTS_ON, SENSOR_ON, PROCESS_ON, AIR) = range(20)
+# s: the arm's state (link side), the contact of the last sub-step, the cut's position, the sub-step count
+(Q1, Q2, QD1, QD2, FN, FT, FX, FY, SN, HS, S_MM, FN_PEAK, LAST_INDEX, K, TAU_D1, TAU_D2) = range(16)
+N_STATE = 16
+
+
+def plant_period(n, tau1, tau2, scan, dscan, ap, gp, s, before, after, dp, ds, jp, js, sp, ss, noise, pp, ps):
+    """Advance n sub-steps under the (saturated) command (tau1, tau2), the part's scan at `scan` mm,
+    advancing dscan mm per sub-step. Semi-implicit Euler at gp[DT]; M(q) q'' + h(q, q') = tau - J^T F
+    (eq. 1, F the force of the tool on the part)."""
+    l1, l2 = ap[L1], ap[L2]
+    m2l1lc2, m22, m11c = ap[M2L1LC2], ap[M22], ap[M11C]
+    g_a, m2lc2 = ap[G_A], ap[M2LC2]
+    gx, gy, b1, b2 = ap[GX], ap[GY], ap[B1], ap[B2]
+    nx, ny = gp[NX], gp[NY]
+    tx, ty = -ny, nx
+    sx0, sy0 = gp[SX0], gp[SY0]
+    s_origin = gp[S_ORIGIN]
+    A, B, At, Bt = gp[CA], gp[CB], gp[CAT], gp[CBT]
+    tsign = gp[TSIGN]
+    dt = gp[DT]
+    s0_wp, inv_ds, n_last, ds_mm = gp[S0_WP], gp[INV_DS], int(gp[N_LAST]), gp[DS_MM]
+    air = gp[AIR]
+    drive_on = gp[DRIVE_ON] != 0.0
+    joints_on = gp[JOINTS_ON] != 0.0
+    sensor_on = gp[SENSOR_ON] != 0.0
+    process_on = gp[PROCESS_ON] != 0.0
+    friction_on = joints_on and jp[joint_el.FRICTION_ON] != 0.0
+    elastic = joints_on and jp[joint_el.ELASTIC_ON] != 0.0
+    force_on = process_on and pp[process_el.FORCE_ON] != 0.0
+    wear_on = process_on and pp[process_el.WEAR_ON] != 0.0
+    sin, cos, sqrt, floor = math.sin, math.cos, math.sqrt, math.floor
+
+    q1, q2, qd1, qd2 = s[Q1], s[Q2], s[QD1], s[QD2]
+    k = int(s[K])
+    last_index = int(s[LAST_INDEX])  # -1: none
+    s_mm = s[S_MM]
+    fn_peak = 0.0
+    Fn = Ft = Fx = Fy = Sn = 0.0
+    hs = air
+    wear_mm = ps[process_el.WEAR_MM] if wear_on else 0.0
+    tau_d1, tau_d2 = tau1, tau2
+
+    for _ in range(n):
+        s1, c1 = sin(q1), cos(q1)
+        q12 = q1 + q2
+        s12, c12 = sin(q12), cos(q12)
+        s2, c2 = sin(q2), cos(q2)
+        # the torque the drives deliver over this sub-step
+        if drive_on:
+            if elastic:
+                tau_d1, tau_d2 = drive_substep(dp, ds, tau1, tau2, js[joint_el.TH1], js[joint_el.TH2])
+            else:
+                tau_d1, tau_d2 = drive_substep(dp, ds, tau1, tau2, q1, q2)
+        x = l1 * c1 + l2 * c12
+        y = l1 * s1 + l2 * s12
+        # contact: depth of cut against the uncut profile at the tool's position on the part
+        rx, ry = x - sx0, y - sy0
+        h_tool = -(rx * nx + ry * ny) * 1e3
+        if wear_on:
+            h_tool += wear_mm  # the worn wheel's surface stands that much further from the part
+        s_mm = (rx * tx + ry * ty) * 1e3 - s_origin + scan
+        scan += dscan
+        u = (s_mm - s0_wp) * inv_ds
+        i = int(floor(u))
+        if 0 <= i < n_last:
+            hs = before[i] + (u - i) * (before[i + 1] - before[i])
+            Sn = hs - h_tool
+            # material removal: samples the tool point crossed are cut down to it
+            if last_index >= 0 and i != last_index:
+                if i > last_index:
+                    lo, hi = last_index + 1, i
+                else:
+                    lo, hi = i + 1, last_index
+                for j in range(lo, hi + 1):
+                    if after[j] > h_tool:
+                        if wear_on:
+                            wear(pp, ps, (after[j] - h_tool) * ds_mm)
+                        after[j] = h_tool
+                if wear_on:
+                    wear_mm = ps[process_el.WEAR_MM]
+            last_index = i
+        else:  # beyond the sampled scan: nothing to cut
+            hs = air
+            Sn = 0.0
+            last_index = -1
+        if Sn > 0.0:
+            r = sqrt(Sn)
+            Fn = A * Sn + B * r
+            Ft = (At * Sn + Bt * r) * tsign
+            if force_on:
+                f = force_scale(pp, k * dt)
+                Fn *= f
+                Ft *= f
+            if Fn > fn_peak:
+                fn_peak = Fn
+        else:
+            Fn = Ft = 0.0
+        Fx = Fn * nx + Ft * tx
+        Fy = Fn * ny + Ft * ty
+        if sensor_on:
+            sensor_substep(sp, ss, noise, Fx, Fy, k, dt)
+        # the torque on the links: the drives' (rigid joints) or the gears' springs (two-mass joints)
+        if elastic:
+            ts1, ts2 = spring_torques(jp, js, q1, q2, qd1, qd2)
+            motor_substep(jp, js, tau_d1, tau_d2, ts1, ts2, dt)
+            e1, e2 = ts1, ts2
+        else:
+            e1, e2 = tau_d1, tau_d2
+        # J^T F
+        j11 = -l1 * s1 - l2 * s12
+        j12 = -l2 * s12
+        j21 = l1 * c1 + l2 * c12
+        j22 = l2 * c12
+        e1 = e1 - (j11 * Fx + j21 * Fy)
+        e2 = e2 - (j12 * Fx + j22 * Fy)
+        # h(q, qd)
+        hc = m2l1lc2 * s2
+        gl2 = m2lc2 * (gy * c12 - gx * s12)
+        e1 -= -hc * (2.0 * qd1 * qd2 + qd2 * qd2) - g_a * (gy * c1 - gx * s1) - gl2 + b1 * qd1
+        e2 -= hc * qd1 * qd1 - gl2 + b2 * qd2
+        # M qdd = e, closed-form 2x2 solve
+        kc = m2l1lc2 * c2
+        M11 = m11c + 2.0 * kc
+        M12 = m22 + kc
+        det = M11 * m22 - M12 * M12
+        if friction_on and not elastic:
+            e1 -= jp[joint_el.FV1] * qd1
+            e2 -= jp[joint_el.FV2] * qd2
+            w11, w12, w22 = m22 / det, -M12 / det, M11 / det
+            v1 = qd1 + (w11 * e1 + w12 * e2) * dt
+            v2 = qd2 + (w12 * e1 + w22 * e2) * dt
+            qd1, qd2 = rigid_friction(jp, qd1, qd2, v1, v2, w11, w12, w22, dt)
+        else:
+            qdd1 = (m22 * e1 - M12 * e2) / det
+            qdd2 = (M11 * e2 - M12 * e1) / det
+            qd1 += qdd1 * dt
+            qd2 += qdd2 * dt
+        q1 += qd1 * dt
+        q2 += qd2 * dt
+        k += 1
+
+    s[Q1], s[Q2], s[QD1], s[QD2] = q1, q2, qd1, qd2
+    s[K] = k
+    s[LAST_INDEX] = last_index
+    s[FN], s[FT], s[FX], s[FY], s[SN] = Fn, Ft, Fx, Fy, Sn
+    s[HS] = hs
+    s[S_MM] = s_mm
+    s[FN_PEAK] = fn_peak
+    s[TAU_D1], s[TAU_D2] = tau_d1, tau_d2
+
+
+# every function the kernel runs, for the compiled copies (callees first)
+KERNEL_FUNCTIONS = (_shape, sensor_substep, drive_substep, kinetic, stick_slip, rigid_friction, spring_torques,
+                    motor_substep, force_scale, wear, plant_period)
+_SOURCES = (__file__, sensor_el.__file__, drive_el.__file__, joint_el.__file__, process_el.__file__)
+
+
+def cache_dir() -> Path:
+    """Where the compiled kernel is cached: one directory per version of the kernel's sources."""
+    h = hashlib.sha256()
+    for f in _SOURCES:
+        h.update(Path(f).read_bytes())
+    root = os.environ.get("GRIND_KERNEL_CACHE") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "grind-hil", "kernel")
+    return Path(root) / h.hexdigest()[:16]
+
+
+_compiled = None
+
+
+def compiled_kernel():
+    """plant_period compiled by numba (ImportError when numba is missing); built once per process."""
+    global _compiled
+    if _compiled is not None:
+        return _compiled
+    import numba
+
+    numba.config.CACHE_DIR = str(cache_dir())  # read when each dispatcher below sets up its cache
+    copies = {}
+    for fn in KERNEL_FUNCTIONS:
+        g = dict(fn.__globals__)
+        copies[fn.__name__] = (types.FunctionType(fn.__code__, g, fn.__name__, fn.__defaults__), g)
+    jitted = {name: numba.njit(cache=True)(f) for name, (f, _) in copies.items()}
+    for _, g in copies.values():
+        for name, j in jitted.items():
+            if name in g:
+                g[name] = j
+    _compiled = jitted["plant_period"]
+    return _compiled
+
+
+def select(kind: str):
+    """(the kernel function, the kernel actually used, a note when it is not the one asked for)."""
+    if kind == "python":
+        return plant_period, "python", None
+    try:
+        return compiled_kernel(), "compiled", None
+    except ImportError as e:
+        note = f"plant.kernel: compiled is not available ({e}); running the pure-Python kernel"
+        log.warning("%s", note)
+        return plant_period, "python", note

@@ -1,0 +1,93 @@
+"""The compiled physics kernel against its pure-Python reference (plant_emulator/kernel.py): the same
+equations, so the same run to rounding; and the fallback when numba cannot be imported."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from conftest import CONFIGS
+
+from grind.sim import simulate
+from hil_core.config import load_config
+
+pytest.importorskip("numba")
+
+CASE3 = CONFIGS / "paper_case3_lump_1mm.yaml"
+STATE_COLUMNS = ("q1", "q2", "qd1", "qd2", "x", "y", "s_mm", "Fn", "Ft", "Fn_peak", "Fn_measured", "tau1", "tau2",
+                 "surface_mm", "tool_height_mm")
+
+
+def both(config, overrides=()):
+    return [simulate(load_config(config, [f"plant.kernel={k}", *overrides])) for k in ("python", "compiled")]
+
+
+def assert_equivalent(py, jit):
+    assert py.metrics["plant_kernel"] == "python" and jit.metrics["plant_kernel"] == "compiled"
+    assert len(py.rec["t"]) == len(jit.rec["t"])
+    for c in STATE_COLUMNS:
+        a, b = py.rec[c], jit.rec[c]
+        scale = np.maximum(np.abs(a), 1e-3 * max(np.max(np.abs(a)), 1e-12))  # relative; near zero, of the range
+        assert np.all(np.abs(a - b) <= 1e-9 * scale), c
+    for p, q in zip(py.metrics["passes"], jit.metrics["passes"], strict=True):
+        for k, v in p.items():
+            if isinstance(v, float):
+                assert float(f"{v:.6g}") == float(f"{q[k]:.6g}"), k
+            else:
+                assert v == q[k], k
+    for a, b in zip(py.profiles, jit.profiles, strict=True):
+        assert np.allclose(a[1], b[1], rtol=0, atol=1e-9)
+
+
+def test_case3_both_kernels_agree_every_cycle():
+    assert_equivalent(*both(CASE3))
+
+
+def test_industrial_preset_both_kernels_agree_every_cycle():
+    assert_equivalent(*both(CONFIGS / "case3_1khz_force_limit.yaml", ["plant.preset=industrial"]))
+
+
+ELEMENTS = {
+    "sensor": ["plant.sensor.sample_rate_hz=500", "plant.sensor.latency_s=0.002", "plant.sensor.lowpass_hz=100",
+               "plant.sensor.lowpass_order=2", "plant.sensor.noise_std_N=0.5", "plant.sensor.lsb_N=0.01",
+               "plant.sensor.bias_N=[1, -1]", "plant.sensor.bias_drift_N_per_s=[0.1, 0]", "plant.sensor.range_N=140"],
+    "drive": ["plant.drive.bandwidth_hz=800", "plant.drive.damping=0.5", "plant.drive.ripple_pct=2",
+              "plant.drive.torque_constant_error_pct=[4, -2]"],
+    "friction": ["plant.joints.coulomb_Nm=[2, 1]", "plant.joints.static_Nm=[3, 1.5]",
+                 "plant.joints.viscous_Nms=[1, 1]"],
+    "two_mass": ["plant.joints.stiffness_Nm_per_rad=[85000, 28000]", "plant.joints.damping_Nms_per_rad=[8, 2]",
+                 "plant.joints.coulomb_Nm=[2, 1]", "plant.joints.static_Nm=[3, 1.5]"],
+    "calibration": ["plant.calibration.link_length_error_mm=[0.3, -0.2]",
+                    "plant.calibration.surface_tilt_deg=0.2", "plant.calibration.surface_offset_mm=0.1",
+                    "plant.calibration.joint_offset_error_deg=[0.01, -0.01]"],
+    "process": ["plant.process.spindle_vibration_pct=[3, 2]", "plant.process.grinding_ratio=5",
+                "plant.process.coefficient_drift_pct=-25"],
+}
+
+
+@pytest.mark.parametrize("element", sorted(ELEMENTS))
+def test_each_element_both_kernels_agree(element):
+    assert_equivalent(*both(CASE3, ELEMENTS[element]))
+
+
+def test_ideal_preset_is_the_plant_without_elements_bit_for_bit():
+    plain = simulate(load_config(CASE3))
+    ideal = simulate(load_config(CASE3, ["plant.preset=ideal"]))
+    for c in STATE_COLUMNS:
+        assert np.array_equal(plain.rec[c], ideal.rec[c]), c
+
+
+def test_falls_back_to_python_when_numba_cannot_be_imported():
+    code = (
+        "import sys; sys.modules['numba'] = None\n"
+        "from hil_core.config import load_config\n"
+        "from plant_emulator.plant import PlantModel, kernel_line\n"
+        f"m = PlantModel.from_config(load_config({str(CASE3)!r}))\n"
+        "print(m.kernel_name); print(kernel_line(m))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0] == "python"
+    assert "compiled is not available" in lines[1] and "pure-Python" in lines[1]
+    assert "running the pure-Python kernel" in r.stderr  # logged as a warning too
