@@ -9,7 +9,7 @@ import pytest
 from conftest import CONFIGS
 
 from grind.sim import simulate
-from hil_core.config import load_config
+from hil_core.config_load import load_config
 
 pytest.importorskip("numba")
 
@@ -80,7 +80,7 @@ def test_ideal_preset_is_the_plant_without_elements_bit_for_bit():
 def test_falls_back_to_python_when_numba_cannot_be_imported():
     code = (
         "import sys; sys.modules['numba'] = None\n"
-        "from hil_core.config import load_config\n"
+        "from hil_core.config_load import load_config\n"
         "from plant_emulator.plant import PlantModel, kernel_line\n"
         f"m = PlantModel.from_config(load_config({str(CASE3)!r}))\n"
         "print(m.kernel_name); print(kernel_line(m))\n"

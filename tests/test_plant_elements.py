@@ -10,13 +10,8 @@ import pytest
 from conftest import CONFIGS
 
 from hil_core.arm import bias_forces, forward_kinematics, inverse_kinematics, jacobian, mass_matrix
-from hil_core.config import (
-    DriveConfig,
-    JointsConfig,
-    ProcessConfig,
-    SensorConfig,
-    load_config,
-)
+from hil_core.config import DriveConfig, JointsConfig, ProcessConfig, SensorConfig
+from hil_core.config_load import load_config
 from plant_emulator import kernel as kn
 from plant_emulator.elements import drive, joint, process, sensor
 from plant_emulator.plant import PlantData, PlantModel, measure_force, step
