@@ -10,7 +10,6 @@ from pydantic import ValidationError
 
 from hil_core.config import Config, ConfigError, check_semantics
 
-
 PRESET_DIR = Path(__file__).resolve().parent.parent / "configs" / "plants"
 
 
