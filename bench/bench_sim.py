@@ -1,10 +1,14 @@
-"""Offline simulator speed: simulated seconds per wall second for a config (default: case 3).
+"""Offline simulator speed: simulated seconds per wall second, for the ideal and the industrial plant with the
+pure-Python and the compiled physics kernel, in ONE run (default config: case 3).
 
     .venv/bin/python bench/bench_sim.py [--config configs/paper_case3_lump_1mm.yaml] [--repeat 5]
-        [--cpu N] [--out out/bench/sim.json]
+        [--plants ideal,industrial] [--kernels python,compiled] [--cpu N] [--out out/bench/sim.json]
 
-Runs the lockstep simulation `repeat` times in this process (optionally pinned to one CPU) and reports
-the median and best real-time factor (wall time measured around simulate(), plots and files excluded).
+Each leg (plant preset x kernel) is first run once untimed (the compiled kernel loaded from its disk cache,
+the imports done), then the legs are run round-robin `repeat` times in this process (optionally pinned to
+one CPU), so a change in the machine's load hits every leg alike. Wall time is measured around simulate()
+(plant model included, plots and files excluded). Reported per leg: median and best real-time factor; and
+the ratios of the medians: industrial / ideal per kernel, compiled / python per plant.
 """
 
 import argparse
@@ -26,24 +30,49 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--config", default="configs/paper_case3_lump_1mm.yaml")
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--plants", default="ideal,industrial")
+    ap.add_argument("--kernels", default="python,compiled")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--cpu", type=int, default=None)
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     if a.cpu is not None:
         os.sched_setaffinity(0, {a.cpu})
-    cfg = load_config(a.config)
-    factors = []
+    legs = [(p, k) for p in a.plants.split(",") for k in a.kernels.split(",")]
+    cfgs = {leg: load_config(a.config, [*a.set, f"plant.preset={leg[0]}", f"plant.kernel={leg[1]}"]) for leg in legs}
+    used = {}
+    for leg in cfgs:  # untimed: imports, the compiled kernel's cache
+        used[leg] = simulate(load_config(a.config, [*a.set, f"plant.preset={leg[0]}", f"plant.kernel={leg[1]}",
+                                                    "scenario.pass_duration_s=0.05"])).metrics["plant_kernel"]
+    factors = {leg: [] for leg in legs}
+    sim_time = {}
     for _ in range(a.repeat):
-        t0 = time.perf_counter()
-        res = simulate(cfg)
-        wall = time.perf_counter() - t0
-        factors.append(res.metrics["sim_time_s"] / wall)
+        for leg, cfg in cfgs.items():
+            t0 = time.perf_counter()
+            res = simulate(cfg)
+            wall = time.perf_counter() - t0
+            factors[leg].append(res.metrics["sim_time_s"] / wall)
+            sim_time[leg] = res.metrics["sim_time_s"]
+    med = {leg: statistics.median(f) for leg, f in factors.items()}
     r = {
-        "config": a.config, "physics_rate_hz": cfg.plant.physics_rate_hz, "control_rate_hz": 1 / cfg.control.period_s,
-        "sim_time_s": res.metrics["sim_time_s"], "repeat": a.repeat, "cpu": a.cpu,
-        "realtime_factor_median": round(statistics.median(factors), 2), "realtime_factor_best": round(max(factors), 2),
-        "python": platform.python_version(), "machine": platform.machine(),
+        "config": a.config, "set": a.set, "physics_rate_hz": next(iter(cfgs.values())).plant.physics_rate_hz,
+        "repeat": a.repeat, "cpu": a.cpu, "python": platform.python_version(), "machine": platform.machine(),
+        "nproc": os.cpu_count(),
+        "legs": {f"{p}/{k}": {"kernel_used": used[(p, k)], "sim_time_s": sim_time[(p, k)],
+                              "realtime_factor_median": round(med[(p, k)], 2),
+                              "realtime_factor_best": round(max(factors[(p, k)]), 2)} for p, k in legs},
+        "ratios": {},
     }
+    plants, kernels = a.plants.split(","), a.kernels.split(",")
+    if "ideal" in plants and "industrial" in plants:
+        for k in kernels:
+            r["ratios"][f"industrial/ideal {k}"] = round(med[("industrial", k)] / med[("ideal", k)], 3)
+    if "python" in kernels and "compiled" in kernels:
+        for p in plants:
+            r["ratios"][f"compiled/python {p}"] = round(med[(p, "compiled")] / med[(p, "python")], 2)
+        if "ideal" in plants:
+            for p in plants:
+                r["ratios"][f"{p}/compiled vs ideal/python"] = round(med[(p, "compiled")] / med[("ideal", "python")], 2)
     print(json.dumps(r, indent=2))
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)

@@ -43,7 +43,7 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
     delay = cfg.plant.command_delay_cycles
     runaway = cfg.safety.runaway_position_error_m
 
-    rows = np.full((n_cycles, len(COLUMNS)), np.nan)
+    rows = []  # one tuple per cycle (a list append costs less than a numpy row assignment)
     profiles = []
     pass_start_profile = data.workpiece.profile("before")
     status = "ok"
@@ -71,21 +71,19 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
         fn_sample, ft_sample = data.Fn, data.Ft
         s_sample, hs_sample = data.s_mm, data.h_surface_mm
         step(model, data, tau[0], tau[1])
-        rows[k] = (
+        rows.append((
             t_sample, data.pass_index, state.q1, state.q2, state.qd1, state.qd2, x, y, s_sample, fn_sample,
             ft_sample, data.fn_peak, out.Fn, out.kn, tau[0], tau[1], out.tau_p[0], out.tau_p[1], out.tau_bar[0],
             out.tau_bar[1], out.tau_hat[0], out.tau_hat[1], out.error_normal_m, hs_sample,
             tool_height_mm(model, x, y),
-        )
+        ))
         if not (math.isfinite(data.q1) and math.isfinite(data.q2) and math.isfinite(data.qd1)
                 and math.isfinite(data.qd2)):
             status = f"unstable: non-finite joint state at t={data.t:.4f} s"
-            rows = rows[: k + 1]
             break
         if abs(out.error_normal_m) > runaway or math.hypot(x - out.x_d, y - out.y_d) > runaway:
             status = (f"unstable: tool {math.hypot(x - out.x_d, y - out.y_d) * 1e3:.1f} mm from the desired path "
                       f"at t={data.t:.4f} s (limit safety.runaway_position_error_m = {runaway} m)")
-            rows = rows[: k + 1]
             break
         if progress and (k & 255) == 0:
             now = time.perf_counter()
@@ -95,6 +93,7 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
                       f"({100.0 * k / n_cycles:.0f} %)", file=sys.stderr, flush=True)
     profiles.append((pass_start_profile, data.workpiece.profile("after")))
 
+    rows = np.array(rows, dtype=np.float64).reshape(-1, len(COLUMNS))
     wall = time.perf_counter() - wall0
     rec = {c: rows[:, i] for i, c in enumerate(COLUMNS)}
     rec["pass_index"] = rec["pass_index"].astype(int)

@@ -13,9 +13,11 @@ own cache does not see a change in a function another one calls), and compiled o
 plant model is built (before a live plant says READY=1).
 
 Arrays (index constants below and in the element modules):
-    ap  arm parameters (the true arm)         gp  geometry, contact, time step, element switches
+    P   every parameter, one array: the arm's (ap), geometry and contact (gp), then each element's
+        (dp drive, jp joints, sp sensor, pp process) at the offsets below (fewer arguments: each one
+        costs the compiled call its unboxing)
     s   the arm's state and contact outputs   before/after  the workpiece profile (plant_emulator.plant)
-    dp/ds drive, jp/js joints, sp/ss sensor (noise: its standard normals), pp/ps process
+    ds drive, js joints, ss sensor (noise: its standard normals), ps process: each element's state
 """
 
 from __future__ import annotations
@@ -46,12 +48,24 @@ L1, L2, M2L1LC2, M22, M11C, G_A, M2LC2, GX, GY, B1, B2 = range(11)
 # s: the arm's state (link side), the contact of the last sub-step, the cut's position, the sub-step count
 (Q1, Q2, QD1, QD2, FN, FT, FX, FY, SN, HS, S_MM, FN_PEAK, LAST_INDEX, K, TAU_D1, TAU_D2) = range(16)
 N_STATE = 16
+# where each part of P starts
+AP0 = 0
+GP0 = AP0 + 11
+DP0 = GP0 + 20
+JP0 = DP0 + drive_el.N_PARAMS
+SP0 = JP0 + joint_el.N_PARAMS
+PP0 = SP0 + sensor_el.N_PARAMS
+N_PARAMS = PP0 + process_el.N_PARAMS
 
 
-def plant_period(n, tau1, tau2, scan, dscan, ap, gp, s, before, after, dp, ds, jp, js, sp, ss, noise, pp, ps):
+def plant_period(n, tau1, tau2, scan, dscan, q1, q2, qd1, qd2, k, last_index, s_mm, P, s, before, after, ds, js,
+                 ss, noise, ps):
     """Advance n sub-steps under the (saturated) command (tau1, tau2), the part's scan at `scan` mm,
-    advancing dscan mm per sub-step. Semi-implicit Euler at gp[DT]; M(q) q'' + h(q, q') = tau - J^T F
-    (eq. 1, F the force of the tool on the part)."""
+    advancing dscan mm per sub-step, from the arm's state (q1, q2, qd1, qd2) after k sub-steps (last_index:
+    the profile sample the tool was at, -1 none; s_mm its position on the part). The outputs go to s.
+    Semi-implicit Euler at the sub-step; M(q) q'' + h(q, q') = tau - J^T F (eq. 1, F the force of the tool
+    on the part)."""
+    ap, gp, dp, jp, sp, pp = P[AP0:GP0], P[GP0:DP0], P[DP0:JP0], P[JP0:SP0], P[SP0:PP0], P[PP0:N_PARAMS]
     l1, l2 = ap[L1], ap[L2]
     m2l1lc2, m22, m11c = ap[M2L1LC2], ap[M22], ap[M11C]
     g_a, m2lc2 = ap[G_A], ap[M2LC2]
@@ -75,10 +89,6 @@ def plant_period(n, tau1, tau2, scan, dscan, ap, gp, s, before, after, dp, ds, j
     wear_on = process_on and pp[process_el.WEAR_ON] != 0.0
     sin, cos, sqrt, floor = math.sin, math.cos, math.sqrt, math.floor
 
-    q1, q2, qd1, qd2 = s[Q1], s[Q2], s[QD1], s[QD2]
-    k = int(s[K])
-    last_index = int(s[LAST_INDEX])  # -1: none
-    s_mm = s[S_MM]
     fn_peak = 0.0
     Fn = Ft = Fx = Fy = Sn = 0.0
     hs = air

@@ -58,7 +58,8 @@ class PlantModel:
     kernel: object  # plant_emulator.kernel.plant_period, or its compiled copy
     kernel_name: str  # "python" | "compiled"
     kernel_note: str | None  # why the kernel is not the one asked for
-    # the kernel's parameter arrays (lists for the Python kernel, float64 arrays for the compiled one)
+    params: object  # every parameter, for the kernel: a list (Python kernel) or a float64 array (compiled)
+    # the parts of it (lists)
     ap: object
     gp: object
     dp: object
@@ -79,7 +80,6 @@ class PlantModel:
         Ts = cfg.control.period_s
         dt = Ts / cfg.substeps
         fn, kernel_name, note = kn.select(pl.kernel)
-        conv = (lambda v: np.array(v, dtype=np.float64)) if kernel_name == "compiled" else list
 
         p = arm
         m22 = p.m2 * p.lc2 * p.lc2 + p.I2
@@ -92,6 +92,10 @@ class PlantModel:
               float(pl.drive.active), float(pl.joints.friction or pl.joints.elastic), float(pl.sensor.active),
               float(pl.process.active), AIR_MM]
         sp = sensor.params(pl.sensor, pl.physics_rate_hz, Ts)
+        dp, jp = drive.params(pl.drive, dt), joint.params(pl.joints)
+        pp = process.params(pl.process, cfg.grinding, timeline.total_s)
+        params = ap + gp + dp + jp + sp + pp
+        assert len(params) == kn.N_PARAMS
         model = cls(
             arm=arm, design_arm=design, frame=cfg.workpiece.surface.frame(), true_frame=true_frame, contact=contact,
             timeline=timeline, surface_x0=part.x0, surface_y0=part.y0, s_origin_mm=part.s_origin_mm, dt=dt,
@@ -100,8 +104,8 @@ class PlantModel:
             joint_offsets=calibration.joint_offsets_rad(cal), elastic=pl.joints.elastic, sensor_on=pl.sensor.active,
             seed=pl.sensor.seed, noise_per_period=2 * sensor.samples_per_period(sp, cfg.substeps),
             kernel=fn, kernel_name=kernel_name, kernel_note=note,
-            ap=conv(ap), gp=conv(gp), dp=conv(drive.params(pl.drive, dt)), jp=conv(joint.params(pl.joints)),
-            sp=conv(sp), pp=conv(process.params(pl.process, cfg.grinding, timeline.total_s)),
+            params=np.array(params, dtype=np.float64) if kernel_name == "compiled" else params,
+            ap=ap, gp=gp, dp=dp, jp=jp, sp=sp, pp=pp,
         )
         if kernel_name == "compiled":
             warm_up(model, cfg)
@@ -211,23 +215,17 @@ def step(model: PlantModel, data: PlantData, tau1: float, tau2: float, n: int | 
         ss[sensor.NOISE_I] = 0.0
 
     s = data.s
-    s[kn.Q1], s[kn.Q2], s[kn.QD1], s[kn.QD2] = data.q1, data.q2, data.qd1, data.qd2
-    s[kn.K] = data.k
-    s[kn.LAST_INDEX] = -1 if data.last_index is None else data.last_index
-    s[kn.S_MM] = data.s_mm
-    model.kernel(n, tau1, tau2, scan, dscan, model.ap, model.gp, s, wp.before, wp.after, model.dp, data.ds,
-                 model.jp, data.js, model.sp, ss, data.noise, model.pp, data.ps)
-    data.q1, data.q2, data.qd1, data.qd2 = float(s[kn.Q1]), float(s[kn.Q2]), float(s[kn.QD1]), float(s[kn.QD2])
-    k = data.k = int(s[kn.K])
+    model.kernel(n, tau1, tau2, scan, dscan, data.q1, data.q2, data.qd1, data.qd2, data.k,
+                 -1 if data.last_index is None else data.last_index, data.s_mm, model.params, s, wp.before, wp.after,
+                 data.ds, data.js, ss, data.noise, data.ps)
+    # the outputs, read back in one go (one list of Python floats: the compiled kernel's s is an array)
+    (data.q1, data.q2, data.qd1, data.qd2, data.Fn, data.Ft, data.Fx, data.Fy, data.Sn_mm, data.h_surface_mm,
+     data.s_mm, data.fn_peak, li, k, td1, td2) = s.tolist() if model.kernel_name == "compiled" else s
+    data.k = k = int(k)
     data.t = k * dt
-    li = int(s[kn.LAST_INDEX])
+    li = int(li)
     data.last_index = None if li < 0 else li
-    data.Fn, data.Ft, data.Fx, data.Fy = float(s[kn.FN]), float(s[kn.FT]), float(s[kn.FX]), float(s[kn.FY])
-    data.Sn_mm = float(s[kn.SN])
-    data.h_surface_mm = float(s[kn.HS])
-    data.s_mm = float(s[kn.S_MM])
-    data.fn_peak = float(s[kn.FN_PEAK])
-    data.tau_delivered = (float(s[kn.TAU_D1]), float(s[kn.TAU_D2]))
+    data.tau_delivered = (td1, td2)
 
 def measure_force(model: PlantModel, data: PlantData) -> tuple[float, float]:
     """The wrist F/T sensor's report of the contact force (plant_emulator/elements/sensor.py; with the
