@@ -75,6 +75,7 @@ def zenoh_frames(valid: list[bytes], rng: random.Random, n: int):
 def zenoh_campaign(n: int, seed: int = 13, key: bytes | None = None) -> dict:
     auth = Authenticator(key or generate_key())
     rx = LoopbackTransport("plant", InboundFilterConfig(peer_sender_id=CTRL_ID), auth=auth)  # no peer
+    auth = rx.adopt_session(1, 2)  # the messages of one session (protocol.session), as a handshake makes it
     rx._deliver(codec.encode(Heartbeat(CTRL_ID, 0, 0, ROLE_CONTROLLER, STATUS_RUNNING), auth))
     assert rx.recv(0) is not None
     valid = [codec.encode(m, auth) for m in _messages()]

@@ -230,6 +230,7 @@ class PlantDaemon(PlantNode):
             self.write_outputs()
             log.info("session %d: %s", self.session, self.summary_line())
             self.last_session_status = self.status
+        self.transport.end_session()  # a new session key for the next controller: nothing of this one verifies
         self._new_session()
         self.alive()
         self.notifier.status(self._waiting_text())

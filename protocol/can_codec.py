@@ -85,6 +85,7 @@ from protocol.can_signals import (  # noqa: F401  (re-exported: the codec's publ
     FRESHNESS_BITS,
     HB_KIND,
     HEARTBEAT_KINDS,
+    HELLO_KINDS,
     LAYOUTS,
     STREAM_SENDER_ROLE,
     CanEncodeError,
@@ -100,7 +101,7 @@ from protocol.codec import DecodeError
 from protocol.freshness import WINDOW, RestartGuard, SeqWindow
 from protocol.messages import STATUS_STOPPING, Heartbeat, Message, Role, TorqueCommand
 
-CAN_REJECT_REASONS = ("unknown_id", "dlc", "counter", "range", "nonfinite", "sender", "mac", "restart")
+CAN_REJECT_REASONS = ("unknown_id", "dlc", "counter", "range", "nonfinite", "sender", "mac", "restart", "session")
 _FRESH_HALF = 1 << (FRESHNESS_BITS - 1)
 
 
@@ -141,6 +142,7 @@ class CanCodec:
         auth=None,
         seq_window: int = 1000,
         restart_holdoff_ns: int = 0,
+        hello_auth=None,
     ):
         if layout not in LAYOUTS:
             raise ValueError(f"layout must be one of {LAYOUTS}, not {layout!r}")
@@ -152,12 +154,16 @@ class CanCodec:
         self.resync_after = max(1, resync_after)
         self._clock_ns = clock_ns
         self.on_reject = on_reject
-        self.auth = auth  # protocol.security.Authenticator, or None (security.mode off)
+        # protocol.security.Authenticator of states, commands and heartbeats (the session's), or None: security
+        # off, or (with hello_auth) no session yet: then every such message is refused as "session"
+        self.auth = auth
+        self.hello_auth = hello_auth  # the session handshake's (the rig key's); None: auth's
+        self.mac = auth is not None or hello_auth is not None  # authenticated frames (and the Hello frames)
         self.seq_window = max(1, seq_window)
         # With auth the window is on the full seq; without, on the 8-bit counter's forward distance.
-        window = self.seq_window if auth is not None else max_counter_gap
+        window = self.seq_window if self.mac else max_counter_gap
         self._restarts = RestartGuard(restart_holdoff_ns, clock_ns)  # per sender Role
-        self.signals = SignalMap(layout, auth is not None)
+        self.signals = SignalMap(layout, self.mac)
         self._groups = self.signals.groups
         self._streams = {
             kind: _Stream(SeqWindow(window, self.resync_after),
@@ -177,6 +183,14 @@ class CanCodec:
     def restart_holdoff_ns(self, value: int) -> None:
         self._restarts.holdoff = value
 
+    def set_session(self, auth, peer_role: Role) -> None:
+        """A new session key (None: dropped): the peer's streams start over under it."""
+        self.auth = auth
+        for kind, st in self._streams.items():
+            if STREAM_SENDER_ROLE[kind] == peer_role and kind not in HELLO_KINDS:
+                st.reset()
+        self._restarts.forget(peer_role)
+
     def frame_ids(self, kinds: tuple[str, ...] | None = None) -> set[int]:
         """Arbitration ids of the given stream kinds (all if None)."""
         return {f.frame_id for k, fs in self._groups.items() if kinds is None or k in kinds for f in fs}
@@ -192,9 +206,15 @@ class CanCodec:
         if kind == "state":
             self._sent_states[counter] = (msg.seq, msg.send_time_ns)
         datas = self.signals.pack(kind, values, type(msg).__name__)
-        if self.auth is not None:
+        if self.mac:
             last = self._groups[kind][-1]
-            tag = self._tag(kind, datas, msg.seq, msg.state_seq if type(msg) is TorqueCommand else None)
+            if kind in HELLO_KINDS:
+                tag = (self.hello_auth or self.auth).tag(STREAM_SENDER_ROLE[kind], self._hello_tag_input(kind, datas),
+                                                         last.mac_len)  # fmt: skip
+            elif self.auth is None:
+                raise CanEncodeError("range", f"{type(msg).__name__}: no session key yet")
+            else:
+                tag = self._tag(kind, datas, msg.seq, msg.state_seq if type(msg) is TorqueCommand else None)
             datas[-1] = datas[-1][: last.mac_off] + tag + datas[-1][last.mac_off + last.mac_len :]
         return self.signals.frames(kind, datas)
 
@@ -224,7 +244,11 @@ class CanCodec:
         merged: dict = {}
         for part, _ in sets.values():
             merged.update(part)
-        if self.auth is not None:
+        if f.kind in HELLO_KINDS:
+            return self._complete_hello(f.kind, st, merged, sets, data_sender_id)
+        if self.mac:
+            if self.auth is None:
+                raise DecodeError("session", f"{f.kind} before the session handshake")
             return self._complete_authenticated(f.kind, st, merged, sets, data_sender_id)
         st.sets.give_up_older()
         if not (is_hb and merged["Restart"]):  # a Restart: the window does not apply, _build resets the streams
@@ -280,6 +304,26 @@ class CanCodec:
         # filter; a serving plant's next controller comes at once)
         self._restarts.valid(role, leaving=type(msg) is Heartbeat and msg.status == STATUS_STOPPING)
         return msg
+
+    def _complete_hello(self, kind: str, st: _Stream, v: dict, sets: dict, data_sender_id: int | None):
+        """A complete Hello of the session handshake: its MAC (the rig key) over the frames' ids and data. No
+        freshness: a replayed Hello changes no key (protocol.session)."""
+        group = self._groups[kind]
+        datas = [sets[i][1] for i in range(len(group))]
+        last = group[-1]
+        tag = datas[-1][last.mac_off : last.mac_off + last.mac_len]
+        role = STREAM_SENDER_ROLE[kind]
+        if not (self.hello_auth or self.auth).verify(role, self._hello_tag_input(kind, datas), tag):
+            raise DecodeError("mac", f"{kind}: MAC does not verify")
+        st.sets.give_up_older()
+        return self.signals.hello(v, self._sender(kind, data_sender_id), role)
+
+    def _hello_tag_input(self, kind: str, datas: list[bytes]) -> bytes:
+        group = self._groups[kind]
+        last = group[-1]
+        parts = [f.id_bytes + d for f, d in zip(group[:-1], datas[:-1], strict=True)]
+        parts.append(last.id_bytes + datas[-1][: last.mac_off])
+        return b"".join(parts)
 
     def _advance_counter(self, st: _Stream, kind: str, counter: int) -> None:
         """Unauthenticated: advance the stream's full seq by the counter's forward distance (1..256) for a

@@ -8,7 +8,10 @@ Kinds of stream and the frames of one message, in send order (`groups`):
     hb_plant    classic HeartbeatPlant, HeartbeatStatsPlant                  fd HeartbeatPlantFD
     hb_controller (the same for the controller)
 With `mac` each classic group gets its authenticator frame last (JointStateAuth, TorqueCmdAuth,
-HeartbeatAuth<Role>); FD frames carry their Mac signal in any case.
+HeartbeatAuth<Role>); FD frames carry their Mac signal in any case. With `mac` there are also the session
+handshake's Hellos (protocol.session), sent only while pairing:
+    hello_plant classic HelloPlant, HelloEchoPlant, HelloAuthPlant           fd HelloPlantFD
+    hello_controller (the same for the controller)
 """
 
 from __future__ import annotations
@@ -23,7 +26,16 @@ import cantools
 from cantools.database.errors import EncodeError as _CantoolsEncodeError
 
 from protocol.codec import DecodeError
-from protocol.messages import CMD_FINAL, CMD_KN_ACTIVE, CMD_SAFE_STOP, Heartbeat, JointState, Role, TorqueCommand
+from protocol.messages import (
+    CMD_FINAL,
+    CMD_KN_ACTIVE,
+    CMD_SAFE_STOP,
+    Heartbeat,
+    Hello,
+    JointState,
+    Role,
+    TorqueCommand,
+)
 
 Layout = Literal["classic", "fd"]
 LAYOUTS: tuple[str, ...] = ("classic", "fd")
@@ -52,14 +64,23 @@ _GROUPS: dict[str, dict[str, tuple[str, ...]]] = {
         "hb_controller": ("HeartbeatControllerFD",),
     },
 }
+# The session handshake (authenticated links only): Hello frames per layout.
+_HELLO_GROUPS: dict[str, dict[str, tuple[str, ...]]] = {
+    "classic": {"hello_plant": ("HelloPlant", "HelloEchoPlant", "HelloAuthPlant"),
+                "hello_controller": ("HelloController", "HelloEchoController", "HelloAuthController")},
+    "fd": {"hello_plant": ("HelloPlantFD",), "hello_controller": ("HelloControllerFD",)},
+}  # fmt: skip
 # Classic only: the authenticator frame appended to each group when messages are authenticated.
 _AUTH_FRAMES = {"state": "JointStateAuth", "command": "TorqueCmdAuth", "hb_plant": "HeartbeatAuthPlant",
                 "hb_controller": "HeartbeatAuthController"}  # fmt: skip
 HB_KIND = {Role.PLANT: "hb_plant", Role.CONTROLLER: "hb_controller"}
 HEARTBEAT_KINDS = ("hb_plant", "hb_controller")
+HELLO_KIND = {Role.PLANT: "hello_plant", Role.CONTROLLER: "hello_controller"}
+HELLO_KINDS = ("hello_plant", "hello_controller")
 # The role whose node transmits each stream.
 STREAM_SENDER_ROLE = {"state": Role.PLANT, "command": Role.CONTROLLER,
-                      "hb_plant": Role.PLANT, "hb_controller": Role.CONTROLLER}  # fmt: skip
+                      "hb_plant": Role.PLANT, "hb_controller": Role.CONTROLLER,
+                      "hello_plant": Role.PLANT, "hello_controller": Role.CONTROLLER}  # fmt: skip
 
 
 class CanEncodeError(ValueError):
@@ -90,21 +111,25 @@ class FrameSpec:
     kind: str  # stream kind: state | command | hb_plant | hb_controller
 
 
-def group_names(layout: str, mac: bool) -> dict[str, tuple[str, ...]]:
+def group_names(layout: str, mac: bool, handshake: bool = False) -> dict[str, tuple[str, ...]]:
+    """Stream kind -> its frames' names; mac: the classic authenticator frames; handshake: the Hello groups."""
     if layout not in _GROUPS:
         raise ValueError(f"layout must be one of {LAYOUTS}, not {layout!r}")
     groups = _GROUPS[layout]
     if mac and layout == "classic":
-        return {kind: names + (_AUTH_FRAMES[kind],) for kind, names in groups.items()}
+        groups = {kind: names + (_AUTH_FRAMES[kind],) for kind, names in groups.items()}
+    if handshake:
+        groups = {**groups, **_HELLO_GROUPS[layout]}
     return groups
 
 
-def layout_frames(layout: Layout, mac: bool = False) -> list[FrameSpec]:
+def layout_frames(layout: Layout, mac: bool = False, handshake: bool = False) -> list[FrameSpec]:
     """Every frame of a layout, in stream order (state, command, heartbeats). Used by can_budget too.
-    mac: with the classic authenticator frames (FD frames carry their MAC in any case)."""
+    mac: with the classic authenticator frames (FD frames carry their MAC in any case); handshake: with the
+    session handshake's Hello frames (sent only while pairing: not part of the periodic traffic)."""
     db = load_dbc()
     out = []
-    for kind, names in group_names(layout, mac).items():
+    for kind, names in group_names(layout, mac, handshake).items():
         for name in names:
             m = db.get_message_by_name(name)
             out.append(FrameSpec(name, m.frame_id, m.length, bool(m.is_fd), kind))
@@ -152,7 +177,7 @@ class SignalMap:
         self.is_fd = layout == "fd"
         self.groups: dict[str, list[Frame]] = {}
         self.by_id: dict[int, Frame] = {}
-        for kind, names in group_names(layout, mac).items():
+        for kind, names in group_names(layout, mac, handshake=mac).items():
             frames = [Frame(db.get_message_by_name(n), kind, i) for i, n in enumerate(names)]
             self.groups[kind] = frames
             for f in frames:
@@ -171,6 +196,11 @@ class SignalMap:
             if kind is None:
                 raise CanEncodeError("range", f"Heartbeat.role {msg.role}")
             values = self._heartbeat_signals(msg, counter)
+        elif mtype is Hello:
+            kind = HELLO_KIND.get(msg.role)
+            if kind is None or kind not in self.groups:
+                raise CanEncodeError("range", f"Hello.role {msg.role} (or no handshake without mac)")
+            values = {"Counter": counter, "Nonce": msg.nonce, "Echo": msg.echo}
         else:
             raise TypeError(f"cannot encode {mtype.__name__}")
         values["FreshnessHigh"] = (msg.seq >> COUNTER_BITS) % (1 << (FRESHNESS_BITS - COUNTER_BITS))
@@ -282,6 +312,9 @@ class SignalMap:
         flags = ((CMD_KN_ACTIVE if v["KnActive"] else 0) | (CMD_SAFE_STOP if v["SafeStop"] else 0)
                  | (CMD_FINAL if v["Final"] else 0))  # fmt: skip
         return TorqueCommand(sender, seq, state_seq, state_send, send_t, (v["Tau1"], v["Tau2"]), v["Kn"], flags)
+
+    def hello(self, v: dict, sender: int, role: Role) -> Hello:
+        return Hello(sender, v["Counter"], role, v["Nonce"], v["Echo"])
 
     def heartbeat(self, v: dict, seq: int, now_ns: int) -> Heartbeat:
         return Heartbeat(v["SenderId"], seq, v["SendTime"] if self.is_fd else now_ns, v["Role"], v["Status"],

@@ -36,7 +36,7 @@ from protocol.can_codec import CanCodec
 from protocol.can_config import CanConfig  # noqa: F401  (re-exported)
 from protocol.codec import DecodeError
 from protocol.faults import FaultConfig
-from protocol.messages import Heartbeat, JointState, Message, Role, TorqueCommand
+from protocol.messages import Heartbeat, Hello, JointState, Message, Role, TorqueCommand
 from protocol.transport import InboundFilterConfig, Transport
 
 log = logging.getLogger(__name__)
@@ -90,13 +90,15 @@ class CanTransport(Transport):
         name = name or f"can-{role.label}"
         super().__init__(role, filter_config, faults, clock=clock, name=name, auth=auth,
                          restart_holdoff_s=restart_holdoff_s)
+        # data under the session key (none yet: refused as "session"), the handshake's Hellos under the rig key
         self.codec = CanCodec(
             self.config.layout, self.config.max_counter_gap, self.config.resync_after,
-            on_reject=self.filter.reject, auth=auth, seq_window=self.filter.config.seq_window,
-            restart_holdoff_ns=int(restart_holdoff_s * 1e9),
+            on_reject=self.filter.reject, auth=self.data_auth, seq_window=self.filter.config.seq_window,
+            restart_holdoff_ns=int(restart_holdoff_s * 1e9), hello_auth=self.hello_auth,
         )  # fmt: skip
+        self._codec_lock = threading.RLock()  # the rx thread decodes; a session change resets streams
         self._my_role = role
-        self._tx_types = (JointState, Heartbeat) if role is Role.PLANT else (TorqueCommand, Heartbeat)
+        self._tx_types = (JointState, Heartbeat, Hello) if role is Role.PLANT else (TorqueCommand, Heartbeat, Hello)
         self._own_ids = self.codec.tx_ids(self._my_role)
         # Own frames come back only over udp_multicast (socketcan/virtual honour receive_own_messages).
         self._drop_own = self.config.interface == "udp_multicast"
@@ -110,12 +112,16 @@ class CanTransport(Transport):
 
     # ---- Transport hooks ---------------------------------------------------------------------------
     def _encode(self, msg: Message) -> tuple[can.Message, ...]:
-        if type(msg) not in self._tx_types or (type(msg) is Heartbeat and msg.role != self._my_role):
+        if type(msg) not in self._tx_types or (type(msg) in (Heartbeat, Hello) and msg.role != self._my_role):
             raise TypeError(f"{self.role.label} does not send {type(msg).__name__}")
         return tuple(self.codec.encode(msg))
 
     def _decode(self, item: Any) -> Message:
         return item  # the rx thread hands over messages already reassembled by the codec
+
+    def _session_changed(self, auth) -> None:
+        with self._codec_lock:
+            self.codec.set_session(auth, self.role.peer)
 
     def _write(self, item: tuple[can.Message, ...]) -> None:
         with self._tx_lock:
@@ -154,7 +160,8 @@ class CanTransport(Transport):
                 self.own_frames_dropped += 1
                 continue
             try:
-                msg = codec.decode(frame, data_sender_id=self.filter.peer_id or 0)
+                with self._codec_lock:
+                    msg = codec.decode(frame, data_sender_id=self.filter.peer_id or 0)
             except DecodeError as exc:
                 self.filter.reject(exc.reason, exc)
                 continue

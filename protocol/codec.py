@@ -10,13 +10,19 @@ Layout (little-endian, no padding):
              (protocol.security); such messages set bit 7 of the version byte (AUTH_FLAG)          8 bytes
 
 JointState = 92 bytes, TorqueCommand = 72 bytes, Heartbeat = 58 bytes + len(extra JSON); + 8 with the tag.
+Hello (the session handshake, protocol.session) = 37 bytes + the tag: role u8 | nonce u64 | echo u64.
+
+Keys (protocol.session): a Hello is tagged under the rig key, everything else under the session key. A
+receiver with sessions passes both (`auth` = the session's, None while it has none; `hello_auth` = the rig
+key's); a message other than a Hello while it has no session is refused as "session".
 
 `decode` checks, in this order, and raises DecodeError(reason) with reason in DECODE_REASONS:
   "length"    shorter than header + CRC, longer than MAX_MESSAGE_BYTES, or wrong size for its type
   "crc"       CRC32 mismatch (corruption on the wire)
   "version"   magic or PROTOCOL_VERSION mismatch (another protocol, or a peer built from other code)
-  "mac"       with an Authenticator: no tag, or a tag that does not verify (forged, or another key);
-              without one: a tagged message (the peer runs security.mode mac, this side off)
+  "mac"       with an Authenticator: no tag, or a tag that does not verify (forged, another key, or
+              another session); without one: a tagged message (the peer runs security.mode mac, this side off)
+  "session"   (sessions) a message other than a Hello before this side has a session key
   "key"       the message type does not belong to the key / channel it arrived on (`expect_type`)
   "type"      unknown message type, or a Heartbeat whose extra blob is not a JSON object
   "nonfinite" NaN or +-inf in any float field
@@ -37,7 +43,16 @@ import math
 import struct
 import zlib
 
-from protocol.messages import PROTOCOL_VERSION, ROLE_CONTROLLER, ROLE_PLANT, Heartbeat, JointState, TorqueCommand
+from protocol.messages import (
+    PROTOCOL_VERSION,
+    ROLE_CONTROLLER,
+    ROLE_PLANT,
+    Heartbeat,
+    Hello,
+    JointState,
+    Message,
+    TorqueCommand,
+)
 
 MAGIC = b"GH"
 MAX_MESSAGE_BYTES = 65536
@@ -45,8 +60,9 @@ MAX_MESSAGE_BYTES = 65536
 MSG_JOINT_STATE = 1
 MSG_TORQUE_COMMAND = 2
 MSG_HEARTBEAT = 3
+MSG_HELLO = 4
 
-DECODE_REASONS = ("length", "version", "type", "crc", "nonfinite", "mac", "key")
+DECODE_REASONS = ("length", "version", "type", "crc", "nonfinite", "mac", "key", "session")
 AUTH_FLAG = 0x80  # in the version byte: a tag follows the CRC
 TAG_BYTES = 8
 
@@ -55,10 +71,12 @@ _HEADER = "<2sBBIQ"
 _JS = struct.Struct(_HEADER + "qq6dII")  # plant_time_ns, send_time_ns, q[2], qdot[2], force_N[2], flags, pass
 _TC = struct.Struct(_HEADER + "Qqq3dI")  # state_seq, state_send_time_ns, send_time_ns, tau[2], kn, flags
 _HB = struct.Struct(_HEADER + "qBBQQId")  # send_time_ns, role, status, cycles, misses, max_consec, success
+_HELLO = struct.Struct(_HEADER + "BQQ")  # role, nonce, echo
 _HEAD = struct.Struct(_HEADER)
 _CRC = struct.Struct("<I")
 _MIN_LEN = _HEAD.size + _CRC.size
 _HB_ROLE_OFFSET = _HEAD.size + 8  # Heartbeat.role: after the header and send_time_ns
+_HELLO_ROLE_OFFSET = _HEAD.size  # Hello.role: right after the header
 
 _isfinite = math.isfinite
 _crc32 = zlib.crc32
@@ -72,7 +90,7 @@ class DecodeError(ValueError):
         self.reason = reason
 
 
-def encode(msg: JointState | TorqueCommand | Heartbeat, auth=None) -> bytes:
+def encode(msg: Message | Hello, auth=None) -> bytes:
     """Encode one message; ValueError for out-of-range integers, TypeError for a non-message.
 
     auth: a protocol.security.Authenticator to append the tag (signed with the sender role's key)."""
@@ -99,6 +117,8 @@ def encode(msg: JointState | TorqueCommand | Heartbeat, auth=None) -> bytes:
             )  # fmt: skip
             extra = json.dumps(msg.extra, separators=(",", ":")).encode() if msg.extra else b""
             body = fixed + extra
+        elif type(msg) is Hello:
+            body = _HELLO.pack(MAGIC, version, MSG_HELLO, msg.sender_id, msg.seq, msg.role, msg.nonce, msg.echo)
         else:
             raise TypeError(f"cannot encode {type(msg).__name__}")
     except struct.error as exc:
@@ -127,11 +147,14 @@ def _finite_float_or_none(text: str) -> float | None:
 _MSG_ROLE = {MSG_JOINT_STATE: ROLE_PLANT, MSG_TORQUE_COMMAND: ROLE_CONTROLLER}
 
 
-def decode(data: bytes, auth=None, expect_type: int | None = None) -> JointState | TorqueCommand | Heartbeat:
+def decode(data: bytes, auth=None, expect_type: int | tuple[int, ...] | None = None,
+           hello_auth=None) -> Message | Hello:
     """Decode one message or raise DecodeError(reason). Never raises anything else for any bytes input.
 
-    auth: a protocol.security.Authenticator: the tag must verify (else "mac"); None: untagged only.
-    expect_type: the only msg_type the channel it arrived on carries (else "key")."""
+    auth: a protocol.security.Authenticator: the tag must verify (else "mac"); None: untagged only (unless
+    hello_auth is given: then a session is expected and anything but a Hello is "session").
+    hello_auth: the Authenticator a Hello's tag is verified with (None: auth's).
+    expect_type: the msg_type (or types) the channel it arrived on carries (else "key")."""
     n = len(data)
     if n < _MIN_LEN or n > MAX_MESSAGE_BYTES:
         raise DecodeError("length", f"{n} bytes")
@@ -146,18 +169,24 @@ def decode(data: bytes, auth=None, expect_type: int | None = None) -> JointState
     magic, version, msg_type, _sender, _seq = _HEAD.unpack_from(data)
     if magic != MAGIC or version & ~AUTH_FLAG != PROTOCOL_VERSION:
         raise DecodeError("version", f"magic {magic!r} version {version}")
-    if auth is not None:
+    verifier = (hello_auth or auth) if msg_type == MSG_HELLO else auth
+    if verifier is None and hello_auth is not None:
+        raise DecodeError("session", f"type {msg_type} before the session handshake (sender {_sender}, seq {_seq})")
+    if verifier is not None:
         if not tagged:
             raise DecodeError("mac", "message without a tag (the sender runs security.mode off?)")
         role = _MSG_ROLE.get(msg_type)
         if role is None and msg_type == MSG_HEARTBEAT and body_end > _HB_ROLE_OFFSET:
             role = data[_HB_ROLE_OFFSET]
+        elif role is None and msg_type == MSG_HELLO and body_end > _HELLO_ROLE_OFFSET:
+            role = data[_HELLO_ROLE_OFFSET]
         mv = memoryview(data)
-        if role is None or not auth.verify(role, mv[:end], bytes(mv[end:])):
+        if role is None or not verifier.verify(role, mv[:end], bytes(mv[end:])):
             raise DecodeError("mac", f"tag does not verify (type {msg_type}, sender {_sender}, seq {_seq})")
     elif tagged:
         raise DecodeError("mac", "tagged message but security.mode is off here")
-    if expect_type is not None and msg_type != expect_type:
+    if expect_type is not None and msg_type != expect_type and not (type(expect_type) is tuple
+                                                                   and msg_type in expect_type):
         raise DecodeError("key", f"message type {msg_type} on the channel of type {expect_type}")
 
     if msg_type == MSG_JOINT_STATE:
@@ -195,5 +224,11 @@ def decode(data: bytes, auth=None, expect_type: int | None = None) -> JointState
             if not isinstance(extra, dict):
                 raise DecodeError("type", "Heartbeat extra is not a JSON object")
         return Heartbeat(sender_id, seq, send_t, role, status, cycles, misses, max_consec, success, extra)
+
+    if msg_type == MSG_HELLO:
+        if body_end != _HELLO.size:
+            raise DecodeError("length", f"Hello of {n} bytes")
+        (_, _, _, sender_id, seq, role, nonce, echo) = _HELLO.unpack_from(data)
+        return Hello(sender_id, seq, role, nonce, echo)
 
     raise DecodeError("type", f"message type {msg_type}")

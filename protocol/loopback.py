@@ -30,10 +30,10 @@ class LoopbackTransport(Transport):
         self.peer: LoopbackTransport | None = None
 
     def _encode(self, msg: Message) -> bytes:
-        return codec.encode(msg, self.auth)
+        return codec.encode(msg, self._auth_for(msg))
 
     def _decode(self, item: bytes) -> Message:
-        return codec.decode(item, self.auth)
+        return codec.decode(item, self.data_auth, hello_auth=self.hello_auth)
 
     def _write(self, item: bytes) -> None:
         peer = self.peer

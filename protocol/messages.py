@@ -100,6 +100,21 @@ class Heartbeat:
     extra: dict = field(default_factory=dict)  # not encoded on CAN; JSON-able stats on Zenoh
 
 
+@dataclass(slots=True)
+class Hello:
+    """Either side, in the session handshake only (protocol.session): its nonce for the session key, and the
+    peer's nonce it answers (0: none). Authenticated under the rig key; everything else under the session key.
+    Never delivered to a node: the transport consumes it."""
+
+    sender_id: int
+    seq: int
+    role: int  # Role
+    nonce: int  # NONCE_BITS random bits, never 0
+    echo: int = 0  # the peer's nonce this one answers, 0: none
+
+
+NONCE_BITS = 56  # session nonces (what one classic CAN frame carries beside its counter)
+
 Message = JointState | TorqueCommand | Heartbeat
 
 ROLE_PLANT = Role.PLANT

@@ -36,13 +36,15 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from protocol.messages import ROLE_CONTROLLER, ROLE_PLANT
+from protocol.messages import NONCE_BITS, ROLE_CONTROLLER, ROLE_PLANT
 
 KEY_BYTES = 32
 MIN_KEY_BYTES = 16
 MAX_KEY_BYTES = 64  # BLAKE2s keys are at most 32 bytes: longer keys are hashed down first
 KEY_PATH_ENV = "GRIND_KEY_PATH"  # a PATH (never the key) used when security.key_path is null
 _PERSON = {ROLE_PLANT: b"gh-plant", ROLE_CONTROLLER: b"gh-ctrl "}
+_SESSION_PERSON = b"gh-sess "
+_SESSION_LABEL = b"grind-hil session key v1"
 
 
 class KeyFileError(ValueError):
@@ -133,20 +135,44 @@ def load_key(path: str | Path) -> bytes:
     return key
 
 
+def new_nonce() -> int:
+    """A session nonce: NONCE_BITS random bits, never 0 (0 means "no nonce" in a Hello)."""
+    while True:
+        n = secrets.randbits(NONCE_BITS)
+        if n:
+            return n
+
+
+def derive_session_key(rig_key: bytes, nonce_plant: int, nonce_controller: int) -> bytes:
+    """The session key: keyed BLAKE2s (a PRF, as HKDF's expand step) of both sides' nonces under the rig key,
+    with its own personalisation, so it is independent of the rig key's direction keys and of every other
+    session's key: 32 bytes = BLAKE2s(key = rig key, person = "gh-sess ", label || nonce_plant || nonce_controller)."""
+    if len(rig_key) > 32:
+        rig_key = hashlib.blake2s(rig_key).digest()
+    for n in (nonce_plant, nonce_controller):
+        if not 0 < n < 1 << NONCE_BITS:
+            raise ValueError(f"nonce must be 1..2**{NONCE_BITS} - 1")
+    data = _SESSION_LABEL + nonce_plant.to_bytes(8, "little") + nonce_controller.to_bytes(8, "little")
+    return hashlib.blake2s(data, key=rig_key, person=_SESSION_PERSON).digest()
+
+
 class Authenticator:
-    """Truncated keyed-BLAKE2s tags for the two directions of one rig. Thread-safe (no shared mutable state).
+    """Truncated keyed-BLAKE2s tags for the two directions of one rig (or of one session). Thread-safe (no
+    shared mutable state).
 
     tag(role, data, n): the first n bytes of BLAKE2s(direction key of `role`, data), n <= 32.
     verify(role, data, tag): constant-time comparison against tag(role, data, len(tag)).
+    session(nonce_plant, nonce_controller): the Authenticator of the session key derived from this key.
     """
 
-    __slots__ = ("_proto", "tag_bytes")
+    __slots__ = ("_key", "_proto", "tag_bytes")
 
     def __init__(self, key: bytes, tag_bytes: int = 8):
         if not MIN_KEY_BYTES <= len(key) <= MAX_KEY_BYTES:
             raise ValueError(f"key must be {MIN_KEY_BYTES}..{MAX_KEY_BYTES} bytes")
         if len(key) > 32:
             key = hashlib.blake2s(key).digest()
+        self._key = key
         self.tag_bytes = tag_bytes
         # One keyed, personalised prototype per (direction, length): copy() skips the key block per call.
         self._proto = {
@@ -154,6 +180,9 @@ class Authenticator:
             for role, person in _PERSON.items()
             for n in (4, 8)
         }
+
+    def session(self, nonce_plant: int, nonce_controller: int) -> Authenticator:
+        return Authenticator(derive_session_key(self._key, nonce_plant, nonce_controller), self.tag_bytes)
 
     def tag(self, role: int, data, n: int | None = None) -> bytes:
         h = self._proto[(role, n or self.tag_bytes)].copy()

@@ -42,7 +42,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from protocol.codec import DecodeError
 from protocol.faults import FaultConfig, FaultInjector, corrupt_bytes
 from protocol.freshness import RestartGuard, SeqWindow
-from protocol.messages import STATUS_STOPPING, Heartbeat, JointState, Message, Role, TorqueCommand
+from protocol.messages import STATUS_STOPPING, Heartbeat, Hello, JointState, Message, Role, TorqueCommand
+from protocol.session import SessionHandshake
 
 log = logging.getLogger(__name__)
 
@@ -224,6 +225,20 @@ class InboundFilter:
         self._restarts.valid(sender, leaving=mtype is Heartbeat and msg.status == STATUS_STOPPING)
         return None
 
+    def peer_quiet(self) -> bool:
+        """Has the paired peer been silent for the restart holdoff (or said it leaves)? True when unpaired."""
+        with self._lock:
+            return self.peer_id is None or self._restarts.quiet(self.peer_id)
+
+    def forget_peer(self) -> None:
+        """A new session with the peer (protocol.session): its streams start over, as after a restart."""
+        with self._lock:
+            sender = self.peer_id
+            if sender is not None:
+                self._forget_streams(sender)
+                self._restarts.forget(sender)
+                self._refused_restart.discard(sender)
+
     def _forget_streams(self, sender: int) -> None:
         """Forget a sender's seq history (it restarted)."""
         for key in [k for k in self._windows if k[0] == sender]:
@@ -239,7 +254,7 @@ class InboundFilter:
             words.append(f"rejected {forged} forged message{'s' if forged != 1 else ''} (MAC)")
         named = {"sender": "from a foreign sender", "seq": "replayed or out of order", "window": "with a seq "
                  "far ahead", "restart": "replayed restart heartbeat(s)", "key": "on the wrong key or id",
-                 "state": "answering no state this plant sent"}
+                 "state": "answering no state this plant sent", "session": "before the session handshake"}
         for reason, what in named.items():
             if r.get(reason):
                 words.append(f"{r[reason]} {what}")
@@ -289,8 +304,13 @@ class Transport(ABC):
         role = Role.of(role)
         name = name or role.label
         self.role = role
-        # protocol.security.Authenticator (security.mode mac) or None: backends tag and verify with it
+        # protocol.security.Authenticator of the rig key (security.mode mac) or None. With it every message but
+        # the session handshake's Hellos is tagged and verified under the session key (protocol.session)
         self.auth = auth
+        self.handshake = SessionHandshake(role, auth) if auth is not None else None
+        self.session_auth = None  # the current session's Authenticator (None: no session yet)
+        self.unsent_no_session = 0  # messages send() dropped because no session key existed yet
+        self._sender_id = 0  # ours, from the last heartbeat we sent (a Hello carries it)
         self.filter = InboundFilter(role, filter_config, clock=clock, name=name,
                                     restart_holdoff_s=restart_holdoff_s if auth is not None else None)
         self.sent = 0
@@ -333,6 +353,83 @@ class Transport(ABC):
         """Block until the peer can receive what we send (backend-specific); True by default."""
         return True
 
+    # ---- session keys (protocol.session) ---------------------------------------------------------
+    @property
+    def data_auth(self):
+        """The Authenticator states, commands and heartbeats are tagged and verified with (None: untagged)."""
+        return self.auth if self.handshake is None else self.session_auth
+
+    @property
+    def hello_auth(self):
+        """The Authenticator of the handshake's Hellos (the rig key's), None without sessions."""
+        return self.auth if self.handshake is not None else None
+
+    def _auth_for(self, msg: Any):
+        return self.hello_auth if type(msg) is Hello else self.data_auth
+
+    def end_session(self) -> None:
+        """Drop the session key (a serving plant between two controllers): nothing of the session verifies any
+        more; the next heartbeat sent offers a fresh session."""
+        if self.handshake is not None:
+            self.handshake.end_session()
+            self._use_session(None)
+
+    def adopt_session(self, nonce_plant: int, nonce_controller: int):
+        """Use the session of these nonces as if the handshake had made it; returns its Authenticator (tests
+        and benches that inject messages encoded with it)."""
+        auth = self.handshake.adopt(nonce_plant, nonce_controller)
+        self._use_session(auth)
+        return auth
+
+    def establish_session(self, sender_id: int | None = None, timeout_s: float = 2.0, poll_s: float = 0.02) -> bool:
+        """Run the handshake until this side has a session key (what a node's heartbeats do): send our Hello
+        every poll_s (sender_id: ours, else the one of the last heartbeat sent). True at once without sessions
+        (security off)."""
+        if self.handshake is None:
+            return True
+        if sender_id is not None:
+            self._sender_id = sender_id
+        deadline = time.monotonic() + timeout_s
+        while self.session_auth is None:
+            hello = self.handshake.offer(self._sender_id)
+            if hello is not None:
+                self._send_hello(hello)
+            if time.monotonic() >= deadline:
+                return self.session_auth is not None
+            time.sleep(poll_s)
+        return True
+
+    def _use_session(self, auth) -> None:
+        self.session_auth = auth
+        self.filter.forget_peer()  # the peer's streams start over under the new key
+        self._session_changed(auth)
+
+    def _session_changed(self, auth) -> None:  # noqa: B027  (a hook: most backends need nothing)
+        """Backend hook: the session key changed (None: dropped)."""
+
+    def _send_hello(self, hello: Hello) -> None:
+        """Write a Hello (not through the fault injector: the handshake is not part of the traffic faults act
+        on); a broken link never raises here (a receive thread may call it)."""
+        try:
+            self._write(self._encode(hello))
+        except Exception as exc:
+            log.debug("%s: hello not sent: %s", self.filter._name, exc)
+
+    def _on_hello(self, hello: Hello) -> None:
+        hs = self.handshake
+        if hs is None or hello.role != self.role.peer:
+            self.filter.reject("role" if hs is not None else "type", hello)
+            return
+        # (no sender check: a Hello's tag proves the rig key, its sender_id is informational (a reply may come
+        # before this side's first heartbeat told it its own); the filter pairs by sender id on the heartbeats)
+        reply, new_auth = hs.on_hello(hello, self._sender_id, self.filter.peer_quiet())
+        if new_auth is not None:
+            self._use_session(new_auth)
+            log.info("%s: session key %d taken (nonces plant %x, controller %x)", self.filter._name, hs.sessions,
+                     *hs.nonces)
+        if reply is not None:
+            self._send_hello(reply)
+
     # ---- backend hooks -------------------------------------------------------------------------
     @abstractmethod
     def _encode(self, msg: Message) -> Any: ...
@@ -353,6 +450,18 @@ class Transport(ABC):
     def send(self, msg: Message) -> None:
         if self._closed:
             raise RuntimeError("transport is closed")
+        hs = self.handshake
+        if hs is not None:
+            if type(msg) is Heartbeat:  # the handshake rides on the heartbeats
+                self._sender_id = msg.sender_id
+                if msg.status == STATUS_STOPPING and self.role is Role.CONTROLLER:
+                    hs.leaving = True
+                hello = hs.offer(msg.sender_id)
+                if hello is not None:
+                    self._send_hello(hello)
+            if self.session_auth is None:
+                self.unsent_no_session += 1
+                return
         item = self._encode(msg)
         self.sent += 1
         if self._faults is None:
@@ -402,6 +511,9 @@ class Transport(ABC):
             return None
         except Exception as exc:  # a backend decoder bug must not kill the receive thread
             self.filter.reject("type", exc)
+            return None
+        if type(msg) is Hello:  # the session handshake: consumed here, never queued
+            self._on_hello(msg)
             return None
         if self.filter.check(msg) is not None:
             return None

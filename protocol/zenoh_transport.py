@@ -25,8 +25,9 @@ earlier path: Zenoh's thread decodes, filters and queues, recv() waits on the qu
 GIL hand-off per message; the pair's round trip p50 ~565 us against ~320 us pulled, 2-vCPU VM, 2026-12-16).
 
 Authentication (`auth`, security.mode mac): every payload carries a 64-bit tag (protocol.codec), checked
-before anything is parsed; and each key accepts only its own message type (a TorqueCommand published
-on the heartbeat key is rejected as "key", not treated as a command).
+before anything is parsed, under the session key (protocol.session; the handshake's Hellos, under the rig
+key, travel on the heartbeat keys); and each key accepts only its own message types (a TorqueCommand
+published on the heartbeat key is rejected as "key", not treated as a command).
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ import zenoh
 from protocol import codec
 from protocol.faults import FaultConfig
 from protocol.keys import RigKeys, rig_keys
-from protocol.messages import Heartbeat, JointState, Message, Role, TorqueCommand
+from protocol.messages import Heartbeat, Hello, JointState, Message, Role, TorqueCommand
 from protocol.transport import InboundFilterConfig, Transport
 from protocol.zenoh_config import DEFAULT_ENDPOINT, ZenohConfig  # noqa: F401  (re-exported)
 
@@ -130,7 +131,7 @@ class ZenohTransport(Transport):
         self._rx_types = {
             (self.keys.command if plant else self.keys.state):
                 codec.MSG_TORQUE_COMMAND if plant else codec.MSG_JOINT_STATE,
-            self.keys.heartbeat(role.peer.label): codec.MSG_HEARTBEAT,
+            self.keys.heartbeat(role.peer.label): (codec.MSG_HEARTBEAT, codec.MSG_HELLO),
         }  # fmt: skip
         self.session = zenoh.open(self.config.to_zenoh_config(role.label))
         try:
@@ -175,14 +176,14 @@ class ZenohTransport(Transport):
     def _encode(self, msg: Message) -> tuple[Any, bytes]:
         # The item carries its publisher so delayed / reordered items still go to the right key.
         if type(msg) is self._control_type:
-            return self._control_pub, codec.encode(msg, self.auth)
-        if type(msg) is Heartbeat:
-            return self._heartbeat_pub, codec.encode(msg, self.auth)
+            return self._control_pub, codec.encode(msg, self.data_auth)
+        if type(msg) is Heartbeat or type(msg) is Hello:  # the session handshake on the heartbeat key
+            return self._heartbeat_pub, codec.encode(msg, self._auth_for(msg))
         raise TypeError(f"{self.role.label} does not send {type(msg).__name__}")
 
     def _decode(self, item: tuple[int, bytes]) -> Message:
         expect_type, payload = item
-        return codec.decode(payload, self.auth, expect_type)
+        return codec.decode(payload, self.data_auth, expect_type, self.hello_auth)
 
     def _write(self, item: tuple[Any, bytes]) -> None:
         publisher, payload = item

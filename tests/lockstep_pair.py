@@ -95,13 +95,14 @@ def run_pair(cfg: Config, cycles: int | None = None, *, plant_faults: FaultConfi
              done_phase: bool = True, auth: Authenticator | None = None,
              before_cycle: Callable[[int, PlantDaemon, ControllerDaemon], None] | None = None,
              after_tick: Callable[[int, PlantDaemon], None] | None = None, state_seq_base: int | None = 0,
-             tap: list[bytes] | None = None) -> PairRun:
+             tap: list[bytes] | None = None, plant_tap: list[bytes] | None = None) -> PairRun:
     """Prime, then up to `cycles` plant cycles (all of the scenario by default), then (if the scenario ran to
     its end) the DONE phase until the controller's CMD_FINAL. before_cycle(k, plant, controller), if given,
     runs before each plant cycle (e.g. a stop request: what the signal handler sets); after_tick(k, plant)
     right after the plant published state k, before the controller answers (e.g. an intruder's frames).
     state_seq_base: the plant's first state seq (0: state seq k is cycle k's; None: random, as a live plant
-    process). tap: every item the controller's transport writes (encoded, tagged) is appended to it."""
+    process). tap, plant_tap: every item the controller's (plant's) transport writes (encoded, tagged, the
+    session handshake's too) is appended to it."""
     clock = FakeClock()
     transit_ns = int(round(transit_s * 1e9))
     t = cfg.transport
@@ -113,14 +114,13 @@ def run_pair(cfg: Config, cycles: int | None = None, *, plant_faults: FaultConfi
     ctrl = ControllerDaemon(cfg, NOWHERE, clock_ns=clock)
     plant.use_transport(plant_t)  # as PlantDaemon.open does
     ctrl.transport = ctrl_t
-    if tap is not None:
-        write = ctrl_t._write
+    for transport, into in ((ctrl_t, tap), (plant_t, plant_tap)):
+        if into is not None:
+            def tapped(item: bytes, write=transport._write, into=into) -> None:
+                into.append(item)
+                write(item)
 
-        def tapped(item: bytes) -> None:
-            tap.append(item)
-            write(item)
-
-        ctrl_t._write = tapped
+            transport._write = tapped
 
     def pump() -> None:
         plant_t.pump_due(), ctrl_t.pump_due()  # each writes its own delayed sends that fell due

@@ -39,9 +39,11 @@ from protocol.messages import (
     CMD_SAFE_STOP,
     ROLE_CONTROLLER,
     ROLE_PLANT,
+    STATUS_FAULT,
     STATUS_RUNNING,
     STATUS_STOPPING,
     Heartbeat,
+    Hello,
     JointState,
     TorqueCommand,
 )
@@ -61,6 +63,7 @@ KEY = bytes(range(32))
 AUTH = Authenticator(KEY)
 OTHER = Authenticator(bytes(range(1, 33)))  # an attacker's key
 MARK = 123.456  # the forged torque: it must never come out of a receiver
+NONCE_PLANT, NONCE_CTRL = 0x1234, 0x5678  # a session of the rig key AUTH, for messages encoded by hand
 _channels = itertools.count()
 
 
@@ -255,8 +258,9 @@ def test_a_controller_restarted_within_the_holdoff_is_taken_once_the_old_one_is_
 
 def test_forged_final_and_safe_stop_never_reach_the_plant():
     plant = LoopbackTransport("plant", InboundFilterConfig(peer_sender_id=CTRL_ID), auth=AUTH)
-    plant._deliver(codec.encode(hb(0), AUTH))
-    plant._deliver(codec.encode(cmd(1), AUTH))
+    session = plant.adopt_session(NONCE_PLANT, NONCE_CTRL)  # as the handshake makes it
+    plant._deliver(codec.encode(hb(0), session))
+    plant._deliver(codec.encode(cmd(1), session))
     for flags in (CMD_FINAL, CMD_SAFE_STOP, CMD_FINAL | CMD_SAFE_STOP):
         plant._deliver(codec.encode(cmd(2, flags=flags, tau=(MARK, MARK)), OTHER))  # forged
         plant._deliver(codec.encode(cmd(3, flags=flags, tau=(MARK, MARK))))  # unauthenticated
@@ -303,6 +307,7 @@ def _open_pair(closing, auth=AUTH):
                           auth=auth)  # fmt: skip
     closing(ctrl)
     assert ctrl.wait_for_peer(5.0) and plant.wait_for_peer(5.0)
+    assert ctrl.establish_session(CTRL_ID, 5.0) and plant.session_auth is not None  # (as the nodes' heartbeats do)
     return endpoint, plant, ctrl
 
 
@@ -353,7 +358,7 @@ def test_command_published_on_the_heartbeat_key_is_not_a_command(closing):
     session, pub = _rogue_publisher(endpoint, rig_keys("grind", "rig0").heartbeat_controller)
     try:
         ctrl.send(hb(0))
-        pub.put(codec.encode(cmd(1, tau=(MARK, MARK)), AUTH))  # even a key holder: wrong key expression
+        pub.put(codec.encode(cmd(1, tau=(MARK, MARK)), plant.session_auth))  # even a key holder: wrong key
         ctrl.send(cmd(1))
         got = _drain(plant)
     finally:
@@ -383,6 +388,7 @@ def _can_pair(config, auth=AUTH, clock=time.monotonic):
                          auth=auth, clock=clock)  # fmt: skip
     ctrl = CanTransport("controller", config, InboundFilterConfig(peer_sender_id=PLANT_ID, rx_queue_len=4096),
                         auth=auth, clock=clock)  # fmt: skip
+    assert ctrl.establish_session(CTRL_ID)  # (as the nodes' heartbeats do; True at once with security off)
     plant.send(hb(0, PLANT_ID, ROLE_PLANT))
     ctrl.send(hb(0))
     assert ctrl.wait_for_peer(2.0) and plant.wait_for_peer(2.0)
@@ -590,46 +596,176 @@ def test_controller_says_all_states_stale(tmp_path):
 # ------------------------------------------------------------------------------------------ replay across restarts
 
 
-@pytest.mark.parametrize("random_base", [True, False], ids=["random_state_seq_base", "state_seq_0_as_before"])
-def test_a_recorded_session_replayed_into_a_restarted_plant_drives_nothing(random_base):
-    """A service's key outlives its processes: an intruder who recorded one run (MAC-valid commands) replays
-    them into the next plant process, each one right after the plant's state, ahead of the real controller's
-    answer. A plant process starts its state seqs at a random base, so the recorded commands answer states it
-    never sent: none is applied, and none touches the seq history the real controller's commands are checked
-    against. With seq 0 at every start (as before), the same replay drives the arm."""
+@pytest.mark.parametrize("random_base", [True, False], ids=["random_state_seq_base", "state_seq_0_every_time"])
+def test_an_earlier_session_replayed_into_a_later_one_drives_nothing_and_stops_nothing(random_base):
+    """A service's key outlives its processes: an intruder who recorded one session (MAC-valid under that key:
+    states, commands, heartbeats, the handshake, and a parting STOPPING / FAULT heartbeat of each side) replays
+    all of it into the next session, the commands each right after the plant's state (ahead of the real
+    controller's answer), the states into the controller. Each session has its own key (protocol.session):
+    nothing recorded verifies, so nothing is applied, no seq history is touched, no key changes, and the run
+    goes on as if nothing came; even with a plant that starts its state seqs at 0 every time (the random base
+    was the defence before per-session keys, and without it the same replay drove the arm)."""
     from tests.lockstep_pair import COL, run_pair
 
     base = None if random_base else 0
     sets = ["scenario.passes=1", "workpiece.length_mm=16"]
-    recorded: list[bytes] = []
-    # the recorded run: other gains, so its torques are told apart from the real controller's
-    run_pair(load_config(CONFIGS / "case3_1khz_tuned.yaml", [*sets, "control.desired.x_m=0.6012"]), cycles=150,
-             auth=AUTH, state_seq_base=base, tap=recorded, done_phase=False)  # fmt: skip
-    old = [raw for raw in recorded if type(codec.decode(raw, AUTH)) is TorqueCommand]
-    old_tau = np.array([codec.decode(raw, AUTH).tau for raw in old])
-    by_state = {codec.decode(raw, AUTH).state_seq: raw for raw in old}
+    ctrl_rec: list[bytes] = []
+    plant_rec: list[bytes] = []
+    # the recorded session: other gains, so its torques are told apart from the real controller's
+    old_run = run_pair(load_config(CONFIGS / "case3_1khz_tuned.yaml", [*sets, "control.desired.x_m=0.6012"]),
+                       cycles=150, auth=AUTH, state_seq_base=base, tap=ctrl_rec, plant_tap=plant_rec,
+                       done_phase=False)  # fmt: skip
+    old_run.controller._send_heartbeat(STATUS_STOPPING)  # each side's parting heartbeat, recorded too
+    old_run.plant._send_heartbeat(STATUS_FAULT)
+    old_key = old_run.controller.transport.session_auth
+    decoded = [codec.decode(raw, old_key, hello_auth=AUTH) for raw in ctrl_rec]
+    old_cmds = [raw for raw, m in zip(ctrl_rec, decoded, strict=True) if type(m) is TorqueCommand]
+    old_tau = np.array([m.tau for m in decoded if type(m) is TorqueCommand])
+    by_state = {m.state_seq: raw for raw, m in zip(ctrl_rec, decoded, strict=True) if type(m) is TorqueCommand}
+    kinds = {type(codec.decode(raw, old_key, hello_auth=AUTH)).__name__ for raw in plant_rec}
+    assert len(old_cmds) >= 145 and kinds == {"Hello", "Heartbeat", "JointState"}
+    injected = {"plant": 0, "controller": 0}
 
-    def replay(k, plant):
-        # states are public: the intruder answers the one just sent with the recorded answer to that seq if it
-        # has one, else with the recorded commands in their order
-        raw = by_state.get(plant.seq - 1, old[k] if k < len(old) else None)
-        if raw is not None:
-            plant.transport._deliver(raw)
+    def replay(k, plant, controller):
+        # into the plant: the recorded answer to the state it is about to send if there is one, else the
+        # recorded controller traffic in its order; into the controller: the recorded plant traffic in its order
+        raw = by_state.get(plant.seq, ctrl_rec[k] if k < len(ctrl_rec) else None)
+        for items, t, side in (([raw] if raw else [], plant.transport, "plant"),
+                               (plant_rec[k : k + 1], controller.transport, "controller")):
+            for item in items:
+                t._deliver(item)
+                injected[side] += 1
 
     run = run_pair(load_config(CONFIGS / "case3_1khz_tuned.yaml", sets), cycles=150, auth=AUTH,
-                   state_seq_base=base, after_tick=replay, done_phase=False)  # fmt: skip
+                   state_seq_base=base, before_cycle=replay, done_phase=False)  # fmt: skip
+    for raw in ctrl_rec[150:]:  # the rest of the recording, the parting heartbeat included
+        run.plant.transport._deliver(raw)
+    for raw in plant_rec[150:]:
+        run.controller.transport._deliver(raw)
     applied = run.rows[:, [COL["tau1"], COL["tau2"]]]
-    # cycles driven by a recorded torque (the recorded run pressed 1 mm deeper: its torques are far apart)
     hits = int(sum(np.abs(old_tau - tau).max(axis=1).min() < 1e-6 for tau in applied))
-    if random_base:
-        assert hits == 0
-        # they came and passed the MAC, answering no state this plant sent: refused by the inbound filter
-        # before they touch its seq history ("state"), so they cannot pre-empt the real controller's seqs
-        # either (before the filter knew the plant's states, the plant's watchdog tripped at cycle 20)
-        assert run.plant.transport.rejects.get("state", 0) >= 140, run.plant.transport.rejects
-        assert run.plant.fault is None and run.plant.counts["commands_applied"] >= 145, run.plant.counts
-    else:
-        assert hits >= 100  # the attack the random base stops: the recorded torques drove the arm
+    assert hits == 0  # no cycle was driven by a recorded torque
+    assert injected["plant"] >= 150 and injected["controller"] >= 150
+    # every recorded message but the Hellos failed its MAC under the new session's key; the Hellos changed no key
+    for t in (run.plant.transport, run.controller.transport):
+        assert set(t.rejects) == {"mac"}, t.rejects
+        assert t.handshake.sessions == 1 and t.handshake.nonces != old_run.plant.transport.handshake.nonces
+    assert run.plant.transport.rejects["mac"] >= 145 and run.controller.transport.rejects["mac"] >= 145
+    # and the run went on: every cycle answered, no trip, no stop
+    assert run.plant.fault is None and run.plant.counts["commands_applied"] >= 148, run.plant.counts
+    assert run.controller.running and run.controller.safe_stop is None
+    assert run.plant.peer_gave_up is None
+
+
+def test_a_plant_session_takes_no_message_of_another_session():
+    """The derivation itself: a session's key differs from the rig key and from every other session's, in
+    both nonces and both directions; nothing tagged under one verifies under another."""
+    from protocol.security import derive_session_key
+
+    keys = {derive_session_key(KEY, p, c) for p in (1, 2, 2**56 - 1) for c in (1, 2, 2**56 - 1)}
+    assert len(keys) == 9 and KEY not in keys
+    assert derive_session_key(KEY, 1, 2) != derive_session_key(bytes(range(1, 33)), 1, 2)
+    s1, s2 = AUTH.session(1, 2), AUTH.session(2, 1)
+    msg = codec.encode(cmd(5), s1)
+    assert codec.decode(msg, s1) == cmd(5) or codec.decode(msg, s1).seq == 5
+    for other in (s2, AUTH, AUTH.session(1, 3)):
+        assert reason_of(msg, other) == "mac"
+    with pytest.raises(ValueError):
+        derive_session_key(KEY, 0, 1)  # 0 is "no nonce"
+    # a receiver with sessions and none yet refuses everything but a Hello
+    assert reason_of(msg, None) == "mac"  # (no sessions at all: a tagged message where none is expected)
+    with pytest.raises(DecodeError) as e:
+        codec.decode(msg, None, hello_auth=AUTH)
+    assert e.value.reason == "session"
+
+
+def _loopback_session(plant, ctrl):
+    plant.peer, ctrl.peer = ctrl, plant
+    ctrl.send(hb(0))  # the heartbeats carry the handshake; with a synchronous link it completes here
+    assert plant.session_auth is not None and ctrl.session_auth is not None
+    assert plant.handshake.nonces == ctrl.handshake.nonces
+
+
+def test_a_restarted_controller_takes_over_at_once_and_the_old_session_is_dead():
+    """systemd restarts a killed controller: the new process's first heartbeat carries its Hello, the plant
+    answers with its pending nonce, and the new session begins without any holdoff (before per-session keys
+    the new controller waited for restart_holdoff_s of silence). The dead controller's traffic, replayed,
+    verifies nowhere; a replay of the old controller's Hello offers the pending nonce, which the live
+    controller does not take (its plant is still talking), so no key changes."""
+    now = [0.0]
+    clock = lambda: now[0]  # noqa: E731
+    plant = LoopbackTransport("plant", InboundFilterConfig(peer_sender_id=CTRL_ID), auth=AUTH, clock=clock)
+    old = LoopbackTransport("controller", InboundFilterConfig(peer_sender_id=PLANT_ID), auth=AUTH, clock=clock)
+    recorded = []
+    write = old._write
+    old._write = lambda item: (recorded.append(item), write(item))
+    _loopback_session(plant, old)
+    for i in range(1, 6):
+        old.send(cmd(i))
+    assert [m.seq for m in _drain_loopback(plant)] == [0, 1, 2, 3, 4, 5]
+    # kill -9: nothing more from it. The new process, same sender id, seqs from 0, 0.1 s later
+    now[0] = 0.1
+    new = LoopbackTransport("controller", InboundFilterConfig(peer_sender_id=PLANT_ID), auth=AUTH, clock=clock)
+    new.peer, plant.peer = plant, new
+    new.send(hb(0))
+    assert new.session_auth is not None and plant.handshake.sessions == 2
+    new.send(cmd(1))
+    assert [(type(m).__name__, m.seq) for m in _drain_loopback(plant)] == [("Heartbeat", 0), ("TorqueCommand", 1)]
+    plant.send(hb(0, PLANT_ID, ROLE_PLANT))
+    assert type(new.recv(0)) is Heartbeat
+    for item in recorded:  # the dead session, replayed: its Hello re-offers, nothing else verifies
+        plant._deliver(item)
+    assert _drain_loopback(plant) == [] and plant.handshake.sessions == 2 and new.handshake.sessions == 1
+    assert plant.rejects == {"mac": len(recorded) - 2}  # all but its two Hellos (its offer and its answer)
+    new.send(cmd(2))
+    assert [m.seq for m in _drain_loopback(plant)] == [2]
+
+
+def test_a_serving_plant_rekeys_for_its_next_controller():
+    """plant.serve: at the end of a session the plant sends its parting heartbeat and drops the key. The next
+    controller pairs under a new key; the last session's traffic verifies in it no more. A controller still in
+    session with a plant that is talking ignores a (replayed) offer; once the plant said STOPPING it answers."""
+    plant = LoopbackTransport("plant", InboundFilterConfig(peer_sender_id=CTRL_ID), auth=AUTH)
+    c1 = LoopbackTransport("controller", InboundFilterConfig(peer_sender_id=PLANT_ID), auth=AUTH)
+    _loopback_session(plant, c1)
+    recorded = []
+    plant_write = plant._write
+    plant._write = lambda item: (recorded.append(item), plant_write(item))
+    plant.send(hb(0, PLANT_ID, ROLE_PLANT))
+    plant.send(state(1))
+    c1.send(cmd(1, state_seq=1))
+    c1.send(hb(1, status=STATUS_STOPPING))  # the controller leaves
+    plant.send(hb(1, PLANT_ID, ROLE_PLANT, status=STATUS_STOPPING))  # the plant's parting heartbeat
+    first = plant.handshake.nonces
+    plant.end_session()
+    plant._write = plant_write
+    assert plant.session_auth is None
+    c2 = LoopbackTransport("controller", InboundFilterConfig(peer_sender_id=PLANT_ID), auth=AUTH)
+    c2.peer, plant.peer = plant, c2
+    c2.send(hb(0))  # the next controller, at once
+    assert plant.handshake.nonces not in (None, first) and c2.handshake.nonces == plant.handshake.nonces
+    _drain_loopback(plant)
+    for item in recorded:
+        c2._deliver(item)
+    assert c2.recv(0) is None and set(c2.rejects) <= {"mac"}
+    plant.send(hb(2, PLANT_ID, ROLE_PLANT))
+    assert type(c2.recv(0)) is Heartbeat
+    # c1 said STOPPING: it answers no offer any more (a serving plant's offer is not for it)
+    offer = Hello(PLANT_ID, 99, ROLE_PLANT, plant.handshake.pending, 0)
+    assert c1.handshake.on_hello(offer, CTRL_ID, True) == (None, None)
+    # a controller in session whose plant is talking ignores offers; once the plant said STOPPING, it answers
+    hs = c2.handshake
+    assert hs.on_hello(offer, CTRL_ID, c2.filter.peer_quiet()) == (None, None)
+    c2._deliver(codec.encode(hb(3, PLANT_ID, ROLE_PLANT, status=STATUS_STOPPING), c2.session_auth))
+    reply, _ = hs.on_hello(offer, CTRL_ID, c2.filter.peer_quiet())
+    assert reply is not None and reply.echo == offer.nonce and reply.nonce == hs.nonce
+
+
+def _drain_loopback(t):
+    out = []
+    while (m := t.recv(0)) is not None:
+        out.append(m)
+    return out
 
 
 @pytest.mark.parametrize("layout", ["classic", "fd"])
