@@ -5,6 +5,12 @@ frame (controller -> plant) once per control period; both heartbeats (and, class
 every 100 ms (10 Hz). With `mac` (security.mode mac, the default) classic messages have one more 8-byte
 authenticator frame each (JointStateAuth, TorqueCmdAuth, HeartbeatAuth<Role>); FD frames carry their
 64-bit MAC inside (32-byte command, 48-byte state and heartbeats) whatever the mode.
+The session handshake's Hellos (protocol.session; mac only) are not periodic: a pairing exchanges four (the
+controller's first Hello, the plant's offer, the controller's answer, the plant's confirmation), then none
+until the next session; `handshake` in bus_budget() gives their cost: bus time of one Hello and of one
+pairing, and the load if they came at the heartbeat rate each way (a peer answering replayed Hellos, say).
+Their ids are below every periodic frame's priority and no Hello frame is longer than a periodic one, so they
+change no periodic frame's worst-case blocking or response time.
 Priority = arbitration id (lower wins). Deadline: the control period for state and
 command frames, the heartbeat period for heartbeats. No queuing jitter (J = 0): frames are queued at the
 start of their period, which is how the daemons send them.
@@ -35,7 +41,7 @@ import json
 import math
 import sys
 
-from protocol.can_signals import LAYOUTS, layout_frames
+from protocol.can_signals import HELLO_KINDS, LAYOUTS, layout_frames
 from protocol.messages import HEARTBEAT_PERIOD_S
 
 DEFAULT_LOAD_LIMIT_PCT = 70.0
@@ -110,7 +116,9 @@ def bus_budget(rate_hz: float, bitrate: float, layout: str, data_bitrate: float 
     """Bus load (%) and worst-case response times of one layout at a control rate (mac: authenticated).
 
     Returns {layout, mac, rate_hz, period_s, bitrate, data_bitrate, load_pct, cycle_busy_s, frames: [...],
-    messages: {state|command|hb_plant|hb_controller: worst R_s of its frames}, max_cycle_response_s}.
+    messages: {state|command|hb_plant|hb_controller: worst R_s of its frames}, max_cycle_response_s,
+    handshake (mac only, else None): {frames_per_hello, bits_per_hello, hello_s, hellos_per_pairing,
+    pairing_s, load_pct_at_heartbeat_rate}}.
     Each frame: name, id, bytes, kind, C_s (transmission time), T_s (period), D_s (deadline), R_s, ok.
     """
     if layout not in LAYOUTS:
@@ -131,6 +139,15 @@ def bus_budget(rate_hz: float, bitrate: float, layout: str, data_bitrate: float 
     _response_times(frames, 1.0 / bitrate)
     for f in frames:
         f["ok"] = f["R_s"] <= f["D_s"]
+    handshake = None
+    if mac:
+        hello = [x for x in layout_frames(layout, mac, handshake=True) if x.kind == HELLO_KINDS[0]]
+        hello_s = sum(frame_time_s(x.length, fd, bitrate, data_bitrate) for x in hello)
+        bits = sum(classic_frame_bits(x.length) if not fd else sum(fd_frame_bits(x.length)) for x in hello)
+        assert max(x.length for x in hello) <= max(f["bytes"] for f in frames)  # never a longer blocking frame
+        handshake = {"frames_per_hello": len(hello), "bits_per_hello": bits, "hello_s": hello_s,
+                     "hellos_per_pairing": 4, "pairing_s": 4 * hello_s,
+                     "load_pct_at_heartbeat_rate": 100.0 * 2 * hello_s / HEARTBEAT_PERIOD_S}  # fmt: skip
     load = sum(f["C_s"] / f["T_s"] for f in frames)
     messages: dict[str, float] = {}
     for f in frames:
@@ -141,6 +158,7 @@ def bus_budget(rate_hz: float, bitrate: float, layout: str, data_bitrate: float 
         "cycle_busy_s": sum(f["C_s"] for f in frames if f["kind"] in ("state", "command")),
         "frames": frames, "messages": messages,
         "max_cycle_response_s": max(messages.get("state", 0.0), messages.get("command", 0.0)),
+        "handshake": handshake,
     }  # fmt: skip
 
 
@@ -201,6 +219,16 @@ def main(argv: list[str] | None = None) -> int:
           f"{'period us':>9}  verdict")  # fmt: skip
     for b in budgets:
         print(_row(b, a.limit))
+    if mac:
+        print("session handshake (per-session keys; Hellos only while pairing, lowest priority, no periodic "
+              "load):")
+        for b in budgets:
+            h = b["handshake"]
+            rate = f"{b['bitrate'] / 1e6:g}" + (f"/{b['data_bitrate'] / 1e6:g}" if b["data_bitrate"] else "")
+            print(f"{b['layout']:<8} {rate:>9}  Hello {h['frames_per_hello']} frame(s), {h['bits_per_hello']} bits, "
+                  f"{h['hello_s'] * 1e6:.0f} us; a pairing ({h['hellos_per_pairing']} Hellos) "
+                  f"{h['pairing_s'] * 1e6:.0f} us of bus; at the heartbeat rate each way "
+                  f"{h['load_pct_at_heartbeat_rate']:.2f} % load")
     return 0
 
 

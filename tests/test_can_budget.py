@@ -100,3 +100,18 @@ def test_mac_costs_one_authenticator_frame_per_classic_message(capsys):
     assert main(["--rate", "1000"]) == 0  # the default is security mac
     lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith(("classic", "fd"))]
     assert "95.3" in lines[1] and lines[1].endswith("OVER") and lines[2].endswith("ok")
+
+
+def test_the_session_handshake_costs_bus_time_only_while_pairing():
+    """A Hello against the frame formulas: classic 3 frames of 8 bytes = 3 x 135 bits; FD one 24-byte frame =
+    34 bits at the nominal rate + 278 at the data rate (5 + 192 data-phase bits, 49 stuff, 4 stuff count,
+    CRC 21, 7 fixed stuff). No periodic frame changes: the load is the one without the handshake."""
+    classic = bus_budget(500.0, 1e6, "classic", mac=True)["handshake"]
+    assert classic["frames_per_hello"] == 3 and classic["bits_per_hello"] == 3 * 135
+    assert classic["pairing_s"] == pytest.approx(4 * 405e-6)
+    assert classic["load_pct_at_heartbeat_rate"] == pytest.approx(100 * 2 * 405e-6 / 0.1)
+    fd = bus_budget(1000.0, 1e6, "fd", 2e6, mac=True)["handshake"]
+    assert fd["frames_per_hello"] == 1 and fd["bits_per_hello"] == 34 + 278
+    assert fd["hello_s"] == pytest.approx(34e-6 + 278 / 2e6)
+    assert bus_budget(1000.0, 1e6, "fd", 2e6)["handshake"] is None  # security off: no handshake
+    assert check_budget(500.0, 1e6, "classic", mac=True)["load_pct"] == pytest.approx(48.06)

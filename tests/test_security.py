@@ -472,6 +472,54 @@ def test_can_shadow_controller_and_replays_rejected(layout):
     assert plant.rejects.get("mac", 0) + plant.rejects.get("counter", 0) >= 50
 
 
+@pytest.mark.parametrize("layout", ["classic", "fd"])
+def test_can_frames_of_an_earlier_session_drive_nothing_in_a_later_one(layout):
+    """Every frame of one CAN session recorded off the bus (the handshake, states, commands, heartbeats, the
+    controller's parting STOPPING heartbeat), then replayed on the bus of the next session (new nodes, the
+    same key): none of it is delivered, no key changes, and the real traffic goes on in full."""
+    config = can_cfg(layout)
+    sniff = can.Bus(interface="virtual", channel=config.channel)
+    plant, ctrl = _can_pair(config)
+    try:
+        for i in range(1, 21):
+            plant.send(state(CAN_STATE_SEQ + i))
+            ctrl.send(can_cmd(i))
+        assert [m.seq for m in _commands_until(plant, 20)] == list(range(1, 21))
+        ctrl.send(hb(1, status=STATUS_STOPPING))
+        time.sleep(0.1)
+    finally:
+        plant.close()
+        ctrl.close()
+    recorded = []
+    while (f := sniff.recv(0.1)) is not None:
+        recorded.append(f)
+    sniff.shutdown()
+    assert len(recorded) >= 40
+    plant, ctrl = _can_pair(config)  # the next session
+    raw = can.Bus(interface="virtual", channel=config.channel)
+    try:
+        _drain(plant, 0.1), _drain(ctrl, 0.1)
+        for f in recorded:
+            raw.send(f)
+        time.sleep(0.3)
+        replayed_in = _drain(plant, 0.1) + _drain(ctrl, 0.1)
+        for i in range(1, 21):
+            plant.send(state(CAN_STATE_SEQ + i))
+            ctrl.send(can_cmd(i))
+        got = _commands_until(plant, 20)
+        states = [m for m in _drain(ctrl, 0.2) if type(m) is JointState]
+    finally:
+        raw.shutdown()
+        plant.close()
+        ctrl.close()
+    assert replayed_in == []
+    assert [m.seq for m in got] == list(range(1, 21)) and [m.seq for m in states] == list(range(8, 28))
+    assert plant.handshake.sessions == 1 and ctrl.handshake.sessions == 1
+    for t in (plant, ctrl):
+        # (each node also hears the replayed frames of its own role: "role", "sender")
+        assert t.rejects.get("mac", 0) >= 10 and set(t.rejects) <= {"mac", "counter", "role", "sender"}, t.rejects
+
+
 def test_can_codec_mac_checked_before_stream_state():
     for layout in ("classic", "fd"):
         tx, rx = CanCodec(layout, auth=AUTH), CanCodec(layout, auth=AUTH, restart_holdoff_ns=10**9)

@@ -164,9 +164,11 @@ def test_third_namespace_can_neither_command_nor_stop_the_plant(tmp_path, pki):
     assert sent_observer > 0 and sent_stolen > 0
     rejects = pm["transport"]["rejects"]
     # the observer's puts were stopped by the ACL (never reached the plant); the stolen-password session's
-    # reached it and failed the MAC (the command on the heartbeat key too: its tag is checked first)
-    assert rejects.get("mac", 0) >= 0.9 * sent_stolen and rejects.get("mac", 0) <= sent_stolen, (rejects, logs)
-    assert set(rejects) <= {"mac"}, rejects
+    # reached it and failed the MAC (the command on the heartbeat key too: its tag is checked first), or came
+    # before the session handshake (nothing but a Hello is read then)
+    forged = rejects.get("mac", 0) + rejects.get("session", 0)
+    assert 0.9 * sent_stolen <= forged <= sent_stolen, (rejects, logs)
+    assert set(rejects) <= {"mac", "session"}, rejects
     ts = np.genfromtxt(out / "plant_timeseries.csv", delimiter=",", names=True)
     for c in ("tau1", "tau2"):
         assert not np.any(np.isclose(np.abs(ts[c]), MARK, atol=1e-6))

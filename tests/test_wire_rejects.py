@@ -2,14 +2,17 @@
 kind (wrong version, wrong length, NaN/inf, out-of-range torque, a replayed seq, a second controller's
 sender id, a huge seq) while the real controller runs the scenario. Every one is rejected and counted in
 plant_metrics.json, none is applied, the plant finishes the run, and the rejections are logged
-rate-limited. The publisher signs them with the run key (the checks behind the MAC hold even against a
-key holder), and also sends commands without a tag and with another key (rejected as "mac").
+rate-limited. The publisher signs them with the session's key (a holder of the run key who saw the
+handshake: the nonces travel in clear, here read from the plant's log; the checks behind the MAC hold even
+against it), and also sends commands without a tag, with another key, and with the run key itself (rejected
+as "mac": outside the handshake the run key signs nothing).
 """
 
 from __future__ import annotations
 
 import math
 import os
+import re
 import struct
 import time
 import zlib
@@ -35,11 +38,20 @@ def pairs(tmp_path):
     yield from make_pairs(tmp_path)
 
 
-def forged_payloads(controller_id: int, state_seq: int) -> dict[str, list[bytes]]:
-    """Each kind of bad command, N_EACH times. They answer a state the plant sent (`state_seq`: states are
-    public), so that each reaches the check it is made for; the "state" ones answer a state never sent."""
-    auth = Authenticator(load_key(os.environ[KEY_PATH_ENV]))  # the run key of the pair (tests/conftest.py)
+def session_key(plant_log: str) -> Authenticator:
+    """The pair's session key, from the run key and the nonces of the plant's last session line."""
+    nonces = re.findall(r"session key \d+ taken \(nonces plant ([0-9a-f]+), controller ([0-9a-f]+)\)", plant_log)
+    assert nonces, "no session line in the plant's log"
+    run_key = Authenticator(load_key(os.environ[KEY_PATH_ENV]))  # the run key of the pair (tests/conftest.py)
+    return run_key.session(int(nonces[-1][0], 16), int(nonces[-1][1], 16))
+
+
+def forged_payloads(controller_id: int, state_seq: int, auth: Authenticator) -> dict[str, list[bytes]]:
+    """Each kind of bad command, N_EACH times, signed with `auth` (the session's key). They answer a state the
+    plant sent (`state_seq`: states are public), so that each reaches the check it is made for; the "state"
+    ones answer a state never sent."""
     other = Authenticator(bytes(32))
+    run_key = Authenticator(load_key(os.environ[KEY_PATH_ENV]))
     tag = codec.TAG_BYTES
 
     def seal(body: bytes) -> bytes:  # CRC + tag over whatever the body is
@@ -61,7 +73,7 @@ def forged_payloads(controller_id: int, state_seq: int) -> dict[str, list[bytes]
         out["seq"].append(cmd(seq=i))  # a replay: seq long passed by the real controller
         out["sender"].append(cmd(sender=controller_id + 7, seq=i))  # a second controller
         out["window"].append(cmd(seq=2**63 + 2 * i))  # a huge seq: must lock nobody out
-        out["mac"].append(cmd(seq=2**40 + i, key=None) if i % 2 else cmd(seq=2**40 + i, key=other))
+        out["mac"].append(cmd(seq=2**40 + i, key=(None, other, run_key)[i % 3]))
         out["state"].append(cmd(seq=2**41 + i, answers=10**12 + i))  # MAC-valid, answering no state sent
     return out
 
@@ -73,10 +85,9 @@ def test_bad_commands_are_rejected_counted_never_applied(pairs):
     session = zenoh.open(zc.to_zenoh_config("controller"))
     try:
         keys = rig_keys(zc.prefix, zc.rig)
-        seen: list[int] = []
-        run_key = Authenticator(load_key(os.environ[KEY_PATH_ENV]))  # reading a seq needs no key; decode() does
+        seen: list[int] = []  # state seqs (the header is in clear: reading a seq needs no key)
         sub = session.declare_subscriber(keys.state,
-                                         lambda s: seen.append(codec.decode(bytes(s.payload.to_bytes()), run_key).seq))
+                                         lambda s: seen.append(codec._HEAD.unpack_from(s.payload.to_bytes())[4]))
         pub = session.declare_publisher(keys.command)
         deadline = time.monotonic() + 5.0
         while not pub.matching_status.matching and time.monotonic() < deadline:
@@ -85,7 +96,7 @@ def test_bad_commands_are_rejected_counted_never_applied(pairs):
         time.sleep(0.3)  # well inside the run, past the controller's first commands
         assert seen, "no state seen"
         sub.undeclare()
-        payloads = forged_payloads(pair.cfg.transport.controller_sender_id, seen[-1])
+        payloads = forged_payloads(pair.cfg.transport.controller_sender_id, seen[-1], session_key(pair.plant.text()))
         for i in range(N_EACH):
             for items in payloads.values():
                 pub.put(items[i])
