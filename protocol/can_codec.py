@@ -28,6 +28,11 @@ discarding of older incomplete sets) happens only after the MAC of its complete 
 heartbeat whose SenderId is not the expected peer (`data_sender_id`) is refused before it is even stored.
 With auth the forward window is `seq_window` messages on the full seq (not max_counter_gap), and a
 Restart is honoured only after `restart_holdoff_ns` without a valid message from that role.
+Session keys (protocol.session): `auth` is the session's Authenticator and `hello_auth` the run key's; with
+`hello_auth` the codec also carries the handshake's Hello frames (HelloPlant/HelloEchoPlant/HelloAuthPlant,
+HelloPlantFD, ...: nonce, echo, a MAC over the frames under the run key; no freshness: a replayed Hello changes
+no key), refuses every other message as "session" while it has no session key, and `set_session` resets the
+peer's streams when the key changes.
 
 Rolling counter (8 bits, every frame): counter = seq mod 256. Why 8 bits: at 1 kHz it wraps after
 256 ms, longer than any outage the link survives (safety trips after ~20 ms), so the receiver can rebuild
@@ -64,6 +69,7 @@ CAN_REJECT_REASONS:
     "mac"         (auth) the message's MAC does not verify at the rebuilt freshness value
     "restart"     (auth) a Restart heartbeat within restart_holdoff_ns of the peer's last valid message
                   (a replayed restart: the peer is alive)
+    "session"     (session keys) a state, command or heartbeat before this node has a session key
 Incomplete multi-frame sets (a frame lost or corrupted) are discarded when a newer set of the same stream
 completes, reported once per set as "counter" through `on_reject(reason, detail)` (CanTransport routes it
 to its InboundFilter). Counts are per frame, except incomplete sets (once per set).

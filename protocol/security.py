@@ -11,12 +11,16 @@ needed), truncated as AUTOSAR SecOC does: 64 bits on Zenoh and CAN FD, 32 bits o
 sequence number, inside the MAC'd data; receivers accept it only strictly above the last one and at most
 `transport.inbound.seq_window` ahead (protocol/transport.py InboundFilter).
 
-Keys: one 256-bit run key, two direction keys derived from it (BLAKE2s personalisation "gh-plant" /
-"gh-ctrl "): what the plant signs can never verify as something the controller sent, and the other way
-round. The key lives in a file that only its owner may read (mode 0600 or 0400, a regular file, not a
-symlink); anything else is refused (a ConfigError: exit 2). `grind up` makes a fresh key per run in its
-private 0700 temporary directory and removes it as soon as both children have read it; services read
-`security.key_path` (`grind keygen PATH` writes one).
+Session keys (protocol.session, docs/security.md): the run key signs only the session handshake's Hellos;
+every other message is tagged under the session's key, derive_session_key(run key, both sides' nonces), so
+nothing recorded in one session verifies in another.
+
+Keys: one 256-bit run key, two direction keys derived from it and from each session key (BLAKE2s
+personalisation "gh-plant" / "gh-ctrl "): what the plant signs can never verify as something the controller
+sent, and the other way round. The key lives in a file that only its owner may read (mode 0600 or 0400, a
+regular file, not a symlink); anything else is refused (a ConfigError: exit 2). `grind up` makes a fresh key
+per run in its private 0700 temporary directory and removes it as soon as both children have read it; services
+read `security.key_path` (`grind keygen PATH` writes one).
 
 Key file format: the key as hex on one line (32..128 hex digits = 16..64 bytes).
 """

@@ -12,8 +12,8 @@ does the rest: fault injection on send, decode + InboundFilter on receive, the b
 counters. A backend whose items are not bytes overrides `_corrupt_item` for the fault injector.
 
 Rejection reasons counted in `rejects` (reason -> count):
-    codec:   "length", "version", "type", "crc", "nonfinite", "mac", "key"   (see protocol.codec; the CAN
-             codec adds "unknown_id", "dlc", "counter", "range", "sender", "mac", "restart")
+    codec:   "length", "version", "type", "crc", "nonfinite", "mac", "key", "session"   (see protocol.codec;
+             the CAN codec adds "unknown_id", "dlc", "counter", "range", "sender", "mac", "restart")
     filter:  "role"     a message type this role never receives (e.g. a JointState at the plant), or a
                         Heartbeat whose role field is not the peer's role
              "sender"   sender_id is not the paired peer (a second controller), or a non-Heartbeat
@@ -25,6 +25,13 @@ Rejection reasons counted in `rejects` (reason -> count):
              "restart"  a peer's restart heartbeat (seq 0) while that peer is alive (restart_holdoff_s)
              "range"    |tau_i| > tau_max_Nm (NaN also fails this test) in a TorqueCommand
     queue:   "overflow" a valid message was dropped because the inbound queue was full (oldest first)
+
+Session keys (with `auth`, security.mode mac; protocol.session): the base class runs the handshake. A Hello
+rides on each heartbeat sent while this side has no session, every Hello received is answered at once (it is
+consumed here, never queued or filtered), and states, commands and heartbeats are tagged and verified with
+`data_auth`, the current session's key: none is sent before there is one. A new session makes the filter
+(and the CAN codec) forget the peer's streams. `end_session()` drops the key (a serving plant between
+controllers); `establish_session()` / `adopt_session()` are for tests and benches.
 """
 
 from __future__ import annotations
