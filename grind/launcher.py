@@ -161,6 +161,16 @@ def summary_rows(metrics: dict, plant: dict | None) -> list[tuple[str, str, str]
     return rows
 
 
+def deadlines_note(metrics: dict, plant: dict | None, period_s: float) -> str:
+    """hil_core.timing.missed_deadlines_note for the pair: either side's status, the plant's cycle counts (its
+    truth: cycles without a command) where it wrote them, else the controller's."""
+    from hil_core.timing import missed_deadlines_note
+
+    status = f"{metrics.get('status') or ''} {(plant or {}).get('status') or ''}"
+    t = (plant or {}).get("timing") or metrics.get("timing") or {}
+    return missed_deadlines_note(status, t.get("cycles") or 0, t.get("misses") or 0, period_s)
+
+
 def format_summary(rows) -> str:
     w0 = max(len(r[0]) for r in rows)
     w1 = max(len(r[1]) for r in rows + [("", "controller", "")])
@@ -281,6 +291,9 @@ def cmd_up(args) -> int:
     plant = _read_json(out / "plant_metrics.json")
     if metrics is not None:
         print(format_summary(summary_rows(metrics, plant)))
+        note = deadlines_note(metrics, plant, cfg.control.period_s)
+        if note:
+            print(f"up: {note}")
         _plot_live(cfg, out)
     print(f"up: exit codes {codes}; outputs in {out}/")
     if any(v == EXIT_CONFIG for v in codes.values()):

@@ -35,7 +35,7 @@ from hil_core.config import Config
 from hil_core.live import MLOCK_NOTE, io_threads_fifo, process_limits, rt_config, transport_description
 from hil_core.rt import RtError, RtReport, apply_rt
 from hil_core.sdnotify import SdNotifier, Watchdog, watchdog_period_s
-from hil_core.timing import DeadlineMonitor
+from hil_core.timing import DeadlineMonitor, missed_deadlines_note
 from protocol.messages import ROLE_CONTROLLER, ROLE_PLANT, Heartbeat
 
 
@@ -259,7 +259,8 @@ class Node:
             finally:
                 if self.transport is not None:
                     self.transport.close()
-                self.log.info("%s", self.summary_line())
+                note = missed_deadlines_note(self.status, self.mon.cycles, self.mon.misses, self.Ts) if self.mon else ""
+                self.log.info("%s", self.summary_line() + (f"; {note}" if note else ""))
 
     # ---- outputs ------------------------------------------------------------------------------------
     def transport_metrics(self) -> dict:

@@ -225,3 +225,19 @@ class DeadlineMonitor:
             budget = f"/{q['budget']:g}" if q["budget"] is not None else ""
             parts.append(f"{name} p50 {q['p50']} p99 {q['p99']} max {q['max']:.0f}{budget}")
         return "; ".join(parts)
+
+
+MISSED_DEADLINES_NOTE_SHARE = 0.01  # a run that missed more than this share of its cycles gets the note
+
+
+def missed_deadlines_note(status: str, cycles: int, misses: int, period_s: float) -> str:
+    """A plain sentence for a run's summary when it stopped on missed deadlines (the plant's command
+    watchdog, the controller's consecutive-miss trip) or missed more than MISSED_DEADLINES_NOTE_SHARE of its
+    cycles, pointing to `grind doctor`; "" otherwise. A peer that crashed is not a missed deadline: no note."""
+    stopped = "watchdog:" in status or "consecutive misses" in status
+    share = misses / cycles if cycles else 0.0
+    if not stopped and share <= MISSED_DEADLINES_NOTE_SHARE:
+        return ""
+    what = "stopped on missed deadlines" if stopped else "missed its deadlines"
+    return (f"deadlines: the run {what} ({misses} of {cycles} cycles without their command); this machine may be "
+            f"too slow or too busy for {1e-3 / period_s:g} kHz right now: `grind doctor` measures what it can hold")

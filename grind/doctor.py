@@ -1,0 +1,677 @@
+"""`grind doctor`: can this machine hold the rig's deadlines, and what would help when it cannot.
+
+In one run (about SECONDS plus a few seconds of start-up) it measures, like rt-tests' cyclictest and
+libfranka's communication_test do before a controller runs:
+
+- loop:      the bare FixedRateTimer loop (hil_core.scheduler, the daemons' timer and spin) at --rate-hz for
+             SECONDS / 2, in a child process holding the real-time setup the daemons would get
+             (hil_core.rt.apply_rt of the config's `rt` section): each tick's wake-up lateness;
+- transport: the raw round trip between two processes at the same pacing, for SECONDS / 2: a pinger paced by
+             the same timer, with the same real-time setup, sends a tagged 64-byte ping at each tick and
+             waits for the echo process's reply carrying that tag. Zenoh: peer sessions on tcp loopback,
+             multicast and gossip scouting off, an express REAL_TIME publisher with congestion control DROP,
+             the echo pulling from a FIFO channel (the pair's default receive path). CAN: python-can frames
+             on vcan0 (SocketCAN) when it exists, else udp_multicast inside a private loopback-only network
+             namespace (tools/netns_run.sh), else "not available here". Per tick it records the answer's
+             age: reply received minus the tick's deadline (the pinger's own wake-up lateness included, as
+             the plant's state leaves late when the plant wakes late);
+- steal:     /proc/stat over the whole run: the share of CPU time the hypervisor took (steal) and the share
+             others' work used;
+- rt:        what is obtainable here: SCHED_FIFO, mlockall, the PM QoS request (/dev/cpu_dma_latency),
+             isolated CPUs (/sys/devices/system/cpu/isolated), a PREEMPT_RT kernel (/sys/kernel/realtime,
+             uname -v).
+
+The verdict (`verdicts`, a pure function of the recorded measurements) says per rate (1, 2 and 4 kHz)
+which share of cycles would go without their command and whether a run would likely trip the plant's
+watchdog (plant.watchdog_s of consecutive cycles without a command). A cycle misses when its answer
+arrives later than 0.9 period after its tick (ANSWER_BUDGET_SHARE, the convention of bench/zenoh_floor.py
+and bench/bench_rt_path.py: the state leaves a little after the tick and the plant drains its commands at
+the next one). Rates other than the measured pacing reuse the same answer ages with their own budget
+(estimated, said so in the output). docs/doctor.md explains the model and its limits.
+
+    grind doctor [--rate-hz 1000] [--seconds 10] [--transport zenoh|can] [--config C] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+RATES_HZ = (1000.0, 2000.0, 4000.0)
+ANSWER_BUDGET_SHARE = 0.9  # an answer later than this share of a period after its tick misses the cycle
+REFERENCE_RUN_S = 60.0  # "a run" for the trip estimate from independent misses: one minute
+TRIP_LIKELY_EXPECTED = 0.5  # expected trips per reference run at or above which a trip is "likely"
+TRIP_POSSIBLE_EXPECTED = 0.01  # ... and "possible"
+GAP_POSSIBLE_SHARE = 0.5  # a gap without a command of half the watchdog time: a trip is "possible"
+MISS_SHARE_OK = 0.001  # at most 0.1 % of cycles without their command: the rate is "ok"
+MISS_SHARE_MARGINAL = 0.01  # at most 1 %: "marginal"; above: "too slow"
+STEAL_NOTE_PERCENT = 1.0  # steal above this over the run is worth a line
+BUSY_NOTE_PERCENT = 30.0  # others' work above this share of the CPUs is worth a line
+LOST_AGE_US = -1  # a reply that never came (kept in the answer-age list)
+LOST_WAIT_S = 0.5  # the pinger gives a reply up after this long
+REPO = Path(__file__).resolve().parents[1]
+NETNS_RUN = REPO / "tools" / "netns_run.sh"
+PING_KEY, PONG_KEY = "grind/doctor/ping", "grind/doctor/pong"
+WAKE = b"doctor-wake"
+PING_CAN_ID, PONG_CAN_ID = 0x700, 0x701
+_TAG = struct.Struct("<qq")  # tick index, send time ns
+PAD = b"x" * 48  # 64-byte payloads, about a JointState
+
+
+# ---- the pure part: verdicts over a recorded measurement -------------------------------------------------
+def _served_gaps(indices: list[int], ages_us: list[int], pacing_hz: float, budget_us: float,
+                 total_ticks: int) -> tuple[int, float]:
+    """(ticks whose answer came within budget, longest time in s between two such ticks). Ticks absent from
+    `indices` were skipped by the pinger's timer (an overrun) and count as unserved."""
+    served = 0
+    last = -1  # the run starts served: a gap is measured from the start
+    longest = 0
+    for k, age in zip(indices, ages_us, strict=True):
+        if 0 <= age <= budget_us:
+            served += 1
+            longest = max(longest, k - last)
+            last = k
+    longest = max(longest, total_ticks - last)
+    return served, longest / pacing_hz
+
+
+def rate_verdict(record: dict, rate_hz: float) -> dict:
+    """The verdict for one control rate from a recorded measurement (see `measure`): pure, no clocks.
+
+    miss_share: the share of the transport probe's ticks whose answer came later than ANSWER_BUDGET_SHARE x
+    period (or never, or whose tick the pinger skipped); without a transport measurement, the share of the
+    bare loop's ticks later than that budget (a lower bound). longest_gap_s: the longest time without a
+    timely answer in the probe, or the bare loop's longest stall, whichever is longer. The watchdog trips
+    after plant.watchdog_s without a command: "likely" when such a gap was seen in the sample or the
+    expected number of runs of consecutive misses that long, were misses independent, reaches
+    TRIP_LIKELY_EXPECTED per REFERENCE_RUN_S; "possible" at GAP_POSSIBLE_SHARE of it or
+    TRIP_POSSIBLE_EXPECTED; else "unlikely".
+    """
+    period_us = 1e6 / rate_hz
+    budget_us = ANSWER_BUDGET_SHARE * period_us
+    watchdog_s = record["watchdog_s"]
+    pacing_hz = record["rate_hz"]
+    loop = record["loop"]
+    tr = record["transport"]
+    notes: list[str] = []
+    if rate_hz != pacing_hz:
+        notes.append(f"estimated from the {pacing_hz / 1e3:g} kHz measurement with this rate's budget")
+    loop_stall_s = (loop["lateness_us"]["max"] or 0.0) * 1e-6 if loop.get("ticks") else 0.0
+    if tr.get("available") and tr.get("total_ticks"):
+        total = tr["total_ticks"]
+        served, gap_s = _served_gaps(tr["indices"], tr["answer_age_us"], pacing_hz, budget_us, total)
+        miss_share = 1.0 - served / total
+        source = "transport"
+    else:
+        # the loop's share of ticks later than the budget (the largest recorded threshold within it, so
+        # never less than the true share): the transport's own misses would come on top
+        late = loop.get("late_over_us", {})
+        within = [t for t in late if float(t) <= budget_us]
+        if loop.get("ticks") and within:
+            miss_share = late[max(within, key=float)] / loop["ticks"]
+        else:
+            miss_share = math.nan
+        gap_s = 0.0
+        source = "loop only"
+        notes.append("transport not measured: a lower bound (the loop alone)")
+    longest_gap_s = max(gap_s, loop_stall_s)
+    n_trip = max(1, math.ceil(watchdog_s * rate_hz - 1e-9))  # the plant's watchdog, in cycles
+    p = min(max(miss_share, 0.0), 1.0) if math.isfinite(miss_share) else 0.0
+    # runs of >= n_trip consecutive misses start at a cycle with probability (1 - p) p^n_trip (independent)
+    expected_trips = REFERENCE_RUN_S * rate_hz * (1.0 - p) * p ** n_trip if p < 1.0 else math.inf
+    if longest_gap_s >= watchdog_s or expected_trips >= TRIP_LIKELY_EXPECTED:
+        trip = "likely"
+    elif longest_gap_s >= GAP_POSSIBLE_SHARE * watchdog_s or expected_trips >= TRIP_POSSIBLE_EXPECTED:
+        trip = "possible"
+    else:
+        trip = "unlikely"
+    if trip == "likely" or not (miss_share <= MISS_SHARE_MARGINAL):
+        verdict = "too slow"
+    elif trip == "possible" or miss_share > MISS_SHARE_OK:
+        verdict = "marginal"
+    else:
+        verdict = "ok"
+    return {
+        "rate_hz": rate_hz,
+        "budget_us": round(budget_us, 1),
+        "miss_share": round(miss_share, 6) if math.isfinite(miss_share) else None,
+        "longest_gap_ms": round(longest_gap_s * 1e3, 3),
+        "watchdog_ms": round(watchdog_s * 1e3, 3),
+        "watchdog_cycles": n_trip,
+        "expected_trips_per_min": (round(expected_trips, 6) if math.isfinite(expected_trips) else None),
+        "trip": trip,
+        "verdict": verdict,
+        "source": source,
+        "notes": notes,
+    }
+
+
+def verdicts(record: dict, rates_hz: tuple[float, ...] = RATES_HZ) -> list[dict]:
+    return [rate_verdict(record, r) for r in rates_hz]
+
+
+def improvements(record: dict, vs: list[dict]) -> list[str]:
+    """What would lower the misses here, from what was measured and what is obtainable (pure)."""
+    rt = record["rt_obtainable"]
+    held = record["rt_held"]
+    out: list[str] = []
+    if not rt["isolated_cpus"]:
+        out.append("isolated CPUs: none here (/sys/devices/system/cpu/isolated is empty); boot with "
+                   "isolcpus=/nohz_full= for one or two CPUs and pin the loops there (rt.cpu_affinity)")
+    if not rt["preempt_rt"]:
+        out.append(f"an RT kernel: this one is not PREEMPT_RT ({rt['kernel']}); a PREEMPT_RT kernel bounds "
+                   "wake-up latency")
+    if held.get("cpu_dma_latency_us") is None:
+        if rt["cpu_dma_latency"]["ok"]:
+            out.append("the PM QoS request: obtainable here but not held by this config; set "
+                       "rt.cpu_dma_latency_us: 0 (as configs/case3_1khz_*.yaml do): idle CPUs poll instead of "
+                       "halting, the round trip roughly halves on a VM")
+        else:
+            out.append(f"the PM QoS request: not obtainable ({rt['cpu_dma_latency']['reason']}); run as root or "
+                       "give the daemons write access to /dev/cpu_dma_latency")
+    for item, fix in (("sched_fifo", "CAP_SYS_NICE or an RLIMIT_RTPRIO (LimitRTPRIO= in the unit)"),
+                      ("mlockall", "CAP_IPC_LOCK or LimitMEMLOCK=infinity")):
+        if not rt[item]["ok"]:
+            out.append(f"{item}: not obtainable ({rt[item]['reason']}): {fix}")
+    st = record["steal"]
+    if st["steal_percent"] is not None and st["steal_percent"] >= STEAL_NOTE_PERCENT:
+        out.append(f"fewer shared vCPUs: the hypervisor took {st['steal_percent']:.1f} % of the CPU time (steal) "
+                   "during the run; dedicated or pinned vCPUs, or a less crowded host")
+    if st["others_busy_percent"] is not None and st["others_busy_percent"] >= BUSY_NOTE_PERCENT:
+        out.append(f"a quieter machine: other work used {st['others_busy_percent']:.0f} % of the CPUs during the "
+                   "run (the rig's processes compete with it)")
+    if (record["machine"]["cpus"] or 0) <= 2:
+        out.append(f"more CPUs: {record['machine']['cpus']} here, shared by the plant, the controller and their "
+                   "transport threads")
+    ok = [v["rate_hz"] for v in vs if v["verdict"] == "ok"]
+    if len(ok) < len(vs):
+        if ok:
+            out.append(f"a lower rate: {max(ok) / 1e3:g} kHz holds its deadlines here (control.period_s = "
+                       f"{1.0 / max(ok):g})")
+        out.append("for functional runs that need no wall-clock deadlines: transport.clock: lockstep (the pair "
+                   "paced by command, no budgets, no watchdog on time)")
+    return out
+
+
+def format_report(record: dict, vs: list[dict], tips: list[str]) -> str:
+    loop, tr, st, rt = record["loop"], record["transport"], record["steal"], record["rt_obtainable"]
+    m = record["machine"]
+    lines = [f"grind doctor: {m['cpus']} CPUs, {rt['kernel']}, load {m['loadavg_1min']:.2f}; measured at "
+             f"{record['rate_hz'] / 1e3:g} kHz for {record['seconds']:g} s ({record['started_utc']})"]
+    lat = loop["lateness_us"]
+    lines.append(f"  loop       {loop['ticks']} ticks, lateness us p50 {lat['p50']} p99 {lat['p99']} p99.9 "
+                 f"{lat['p999']} max {lat['max']}; {loop['skipped']} skipped; {loop['rt']}")
+    if tr.get("available"):
+        a = tr["answer_age_us_pct"]
+        r = tr["rtt_us"]
+        lines.append(f"  transport  {tr['kind']} ({tr['path']}), {tr['total_ticks']} ticks: round trip us p50 "
+                     f"{r['p50']} p99 {r['p99']} p99.9 {r['p999']} max {r['max']}; answer after tick p50 {a['p50']} "
+                     f"p99 {a['p99']} max {a['max']}; {tr['lost']} lost, {tr['skipped']} ticks skipped")
+    else:
+        lines.append(f"  transport  {tr['kind']}: not available here ({tr['reason']})")
+    steal = "-" if st["steal_percent"] is None else f"{st['steal_percent']:.2f} %"
+    busy = "-" if st["others_busy_percent"] is None else f"{st['others_busy_percent']:.0f} %"
+    lines.append(f"  steal      {steal} of CPU time over the run; others' work {busy} of the CPUs")
+
+    def yn(item):
+        return "yes" if item["ok"] else f"no ({item['reason']})"
+
+    lines.append(f"  rt here    SCHED_FIFO {yn(rt['sched_fifo'])}, mlockall {yn(rt['mlockall'])}, "
+                 f"cpu_dma_latency {yn(rt['cpu_dma_latency'])}, isolated CPUs "
+                 f"{rt['isolated_cpus'] or 'none'}, PREEMPT_RT {'yes' if rt['preempt_rt'] else 'no'}")
+    lines.append(f"verdict (a cycle misses when its answer comes later than {ANSWER_BUDGET_SHARE:g} period after "
+                 f"its tick; watchdog plant.watchdog_s = {record['watchdog_s']:g} s):")
+    for v in vs:
+        share = "-" if v["miss_share"] is None else f"{100.0 * v['miss_share']:.3g} %"
+        note = f" [{'; '.join(v['notes'])}]" if v["notes"] else ""
+        lines.append(f"  {v['rate_hz'] / 1e3:g} kHz: {v['verdict'].upper()}: {share} of cycles without their "
+                     f"command (budget {v['budget_us']:g} us); watchdog trip {v['trip']} (longest gap "
+                     f"{v['longest_gap_ms']:.1f} ms of {v['watchdog_ms']:g}){note}")
+    if tips:
+        lines.append("what would improve it:")
+        lines += [f"  - {t}" for t in tips]
+    return "\n".join(lines)
+
+
+# ---- measurements (each in a child process: apply_rt cannot be undone) ----------------------------------
+def _pct(values: list[float]) -> dict:
+    if not values:
+        return {"p50": None, "p99": None, "p999": None, "max": None}
+    v = sorted(values)
+
+    def q(p: float) -> float:
+        return round(v[min(len(v) - 1, int(p * len(v)))], 1)
+
+    return {"p50": q(0.5), "p99": q(0.99), "p999": q(0.999), "max": round(v[-1], 1)}
+
+
+LOOP_LATE_THRESHOLDS_US = (25, 50, 100, 200, 225, 250, 450, 500, 900, 1000, 2000, 5000, 10000, 20000)
+
+
+def _loop_child(rate_hz: float, seconds: float, rt_json: str) -> dict:
+    from hil_core.live import spin_us_for
+    from hil_core.rt import RtConfig, apply_rt
+    from hil_core.scheduler import FixedRateTimer
+
+    report = apply_rt(RtConfig.model_validate_json(rt_json))
+    period_s = 1.0 / rate_hz
+    timer = FixedRateTimer(period_s, spin_us=spin_us_for(period_s))
+    n = max(1, int(seconds * rate_hz))
+    lateness = []
+    timer.start()
+    while True:
+        tick = timer.wait()
+        if tick.index >= n:
+            break
+        lateness.append(tick.lateness_ns * 1e-3)
+    return {
+        "ticks": len(lateness), "skipped": timer.skipped_total, "rt": report.line(),
+        "lateness_us": _pct(lateness),
+        "late_over_us": {str(t): sum(1 for x in lateness if x > t) for t in LOOP_LATE_THRESHOLDS_US},
+    }
+
+
+def _zenoh_config(listen: str | None = None, connect: str | None = None):
+    import zenoh
+
+    c = zenoh.Config()
+    c.insert_json5("mode", '"peer"')
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("scouting/gossip/enabled", "false")
+    if listen:
+        c.insert_json5("listen/endpoints", json.dumps([listen]))
+    if connect:
+        c.insert_json5("connect/endpoints", json.dumps([connect]))
+        c.insert_json5("connect/timeout_ms", "5000")
+    return c
+
+
+def _echo_zenoh(endpoint: str, rt_json: str) -> None:
+    import zenoh
+
+    from hil_core.live import io_threads_fifo
+    from hil_core.rt import RtConfig, apply_rt
+
+    rt = RtConfig.model_validate_json(rt_json)
+    io_threads_fifo(rt)  # before the session, as the daemons: Zenoh's threads inherit FIFO
+    s = zenoh.open(_zenoh_config(connect=endpoint))
+    pub = s.declare_publisher(PONG_KEY, express=True, congestion_control=zenoh.CongestionControl.DROP,
+                              priority=zenoh.Priority.REAL_TIME)
+    sub = s.declare_subscriber(PING_KEY, zenoh.handlers.FifoChannel(256))
+    apply_rt(rt)
+    while True:
+        pub.put(sub.recv().payload.to_bytes())
+
+
+class _ZenohPinger:
+    def __init__(self, rt, port: int):
+        import zenoh
+
+        from hil_core.live import io_threads_fifo
+
+        self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.path = f"tcp loopback {self.endpoint}, scouting off"
+        io_threads_fifo(rt)
+        self.s = zenoh.open(_zenoh_config(listen=self.endpoint))
+        self.sub = self.s.declare_subscriber(PONG_KEY, zenoh.handlers.FifoChannel(1024))
+        self.pub = self.s.declare_publisher(PING_KEY, express=True, congestion_control=zenoh.CongestionControl.DROP,
+                                            priority=zenoh.Priority.REAL_TIME)
+        self.waiting_since: float | None = None
+        self.closed = False
+        threading.Thread(target=self._waker, daemon=True).start()
+
+    def echo_argv(self, rt_json: str) -> list[str]:
+        return ["--child", "echo-zenoh", "--endpoint", self.endpoint, "--rt", rt_json]
+
+    def _waker(self) -> None:
+        """A reply that never comes must not block the pinger: after LOST_WAIT_S a local wake sample."""
+        while not self.closed:
+            time.sleep(0.1)
+            since = self.waiting_since
+            if since is not None and time.monotonic() - since > LOST_WAIT_S:
+                self.s.put(PONG_KEY, WAKE)
+
+    def send(self, tag: bytes) -> None:
+        self.pub.put(tag + PAD)
+
+    def recv(self) -> bytes | None:
+        """The next reply's tag (blocking), None when the waker gave it up."""
+        self.waiting_since = time.monotonic()
+        b = self.sub.recv().payload.to_bytes()
+        self.waiting_since = None
+        return None if b == WAKE else b[: _TAG.size]
+
+    def try_recv(self) -> bytes | None:
+        r = self.sub.try_recv()
+        return None if r is None else r.payload.to_bytes()[: _TAG.size]
+
+    def close(self) -> None:
+        self.closed = True
+        self.s.close()
+
+
+def _can_config(interface: str, port: int):
+    from protocol.can_config import CanConfig
+
+    return CanConfig(interface=interface, channel="vcan0", layout="fd", udp_port=port)
+
+
+def _echo_can(interface: str, port: int, rt_json: str) -> None:
+    import can
+
+    from hil_core.rt import RtConfig, apply_rt
+    from protocol.can_transport import open_bus
+
+    bus = open_bus(_can_config(interface, port))
+    apply_rt(RtConfig.model_validate_json(rt_json))
+    while True:
+        f = bus.recv(1.0)
+        if f is not None and f.arbitration_id == PING_CAN_ID:
+            bus.send(can.Message(arbitration_id=PONG_CAN_ID, data=f.data, is_extended_id=False, is_fd=True))
+
+
+class _CanPinger:
+    def __init__(self, rt, port: int, interface: str):
+        from protocol.can_transport import open_bus
+
+        self.interface, self.port = interface, port
+        self.path = ("SocketCAN vcan0, CAN FD frames" if interface == "socketcan" else
+                     "python-can udp_multicast in a private loopback-only network namespace, CAN FD frames")
+        self.bus = open_bus(_can_config(interface, port))
+
+    def echo_argv(self, rt_json: str) -> list[str]:
+        return ["--child", "echo-can", "--interface", self.interface, "--port", str(self.port), "--rt", rt_json]
+
+    def send(self, tag: bytes) -> None:
+        import can
+
+        self.bus.send(can.Message(arbitration_id=PING_CAN_ID, data=tag + PAD, is_extended_id=False, is_fd=True))
+
+    def recv(self) -> bytes | None:
+        deadline = time.monotonic() + LOST_WAIT_S
+        while (left := deadline - time.monotonic()) > 0:
+            f = self.bus.recv(left)
+            if f is not None and f.arbitration_id == PONG_CAN_ID:
+                return bytes(f.data[: _TAG.size])
+        return None
+
+    def try_recv(self) -> bytes | None:
+        f = self.bus.recv(0.0)
+        while f is not None and f.arbitration_id != PONG_CAN_ID:
+            f = self.bus.recv(0.0)
+        return None if f is None else bytes(f.data[: _TAG.size])
+
+    def close(self) -> None:
+        self.bus.shutdown()
+
+
+def _ping_child(kind: str, rate_hz: float, seconds: float, rt_json: str, port: int, interface: str) -> dict:
+    """The transport probe: the pinger (this process) and its echo (a child), both with the rt setup."""
+    from hil_core.live import spin_us_for
+    from hil_core.rt import RtConfig, apply_rt
+    from hil_core.scheduler import FixedRateTimer
+
+    rt = RtConfig.model_validate_json(rt_json)
+    pinger = _ZenohPinger(rt, port) if kind == "zenoh" else _CanPinger(rt, port, interface)
+    echo = subprocess.Popen([sys.executable, "-m", "grind.doctor", *pinger.echo_argv(rt_json)])
+    try:
+        t_give_up = time.monotonic() + 15.0
+        seq = -1
+        while True:  # until the echo answers a ping of its own (its session / bus is up)
+            if time.monotonic() > t_give_up or echo.poll() is not None:
+                raise RuntimeError("the echo process never answered")
+            pinger.send(_TAG.pack(seq, 0))
+            t_wait = time.monotonic() + 0.05
+            got = None
+            while time.monotonic() < t_wait and got is None:
+                got = pinger.try_recv()
+                if got is None:
+                    time.sleep(0.002)
+            if got is not None and _TAG.unpack(got)[0] == seq:
+                break
+            seq -= 1
+        time.sleep(0.05)
+        while pinger.try_recv() is not None:
+            pass
+        report = apply_rt(rt)
+        period_s = 1.0 / rate_hz
+        timer = FixedRateTimer(period_s, spin_us=spin_us_for(period_s))
+        n = max(1, int(seconds * rate_hz))
+        indices: list[int] = []
+        ages: list[int] = []
+        rtts: list[float] = []
+        stale = lost = 0
+        clock = time.monotonic_ns
+        timer.start()
+        while True:
+            tick = timer.wait()
+            if tick.index >= n:
+                break
+            t0 = clock()
+            pinger.send(_TAG.pack(tick.index, t0))
+            while True:
+                got = pinger.recv()
+                if got is None or _TAG.unpack(got)[0] == tick.index:
+                    break
+                stale += 1  # a reply to an earlier ping that had been given up
+            t1 = clock()
+            indices.append(tick.index)
+            if got is None:
+                lost += 1
+                ages.append(LOST_AGE_US)
+            else:
+                ages.append(int(round((t1 - tick.deadline_ns) * 1e-3)))
+                rtts.append((t1 - t0) * 1e-3)
+        answered = [a for a in ages if a >= 0]
+        return {"available": True, "kind": kind, "path": pinger.path, "rt": report.line(), "total_ticks": n,
+                "skipped": timer.skipped_total, "lost": lost, "stale_replies": stale, "rtt_us": _pct(rtts),
+                "answer_age_us_pct": _pct([float(a) for a in answered]), "indices": indices, "answer_age_us": ages}
+    finally:
+        echo.kill()
+        echo.wait()
+        pinger.close()
+
+
+def _rt_probe_child(dma_us: int) -> dict:
+    """Try each real-time item once (this child exits afterwards: nothing it obtained outlives it)."""
+    from hil_core.rt import RtConfig, apply_rt
+
+    def each(**kw) -> dict:
+        r = apply_rt(RtConfig(**{"sched_fifo": False, "mlockall": False, "timer_slack_ns": None,
+                                 "gc_freeze": False, **kw}))
+        return {"ok": r.ok, "reason": "; ".join(i.reason for i in r.missing)}
+
+    return {"mlockall": each(mlockall=True), "cpu_dma_latency": each(cpu_dma_latency_us=dma_us),
+            "sched_fifo": each(sched_fifo=True, priority=80)}
+
+
+def _read_text(path: str) -> str | None:
+    try:
+        return Path(path).read_text().strip()
+    except OSError:
+        return None
+
+
+def kernel_facts() -> dict:
+    realtime = _read_text("/sys/kernel/realtime")
+    version = platform.uname().version
+    return {"isolated_cpus": _read_text("/sys/devices/system/cpu/isolated") or "",
+            "nohz_full": _read_text("/sys/devices/system/cpu/nohz_full") or "",
+            "preempt_rt": realtime == "1" or "PREEMPT_RT" in version,
+            "kernel": f"{platform.release()} {version}"}
+
+
+def cpu_times() -> list[int]:
+    """The machine's /proc/stat 'cpu' counters (USER_HZ ticks): user nice system idle iowait irq softirq steal."""
+    with open("/proc/stat") as f:
+        for line in f:
+            if line.startswith("cpu "):
+                return [int(v) for v in line.split()[1:9]]
+    return []
+
+
+def steal_over(before: list[int], after: list[int], own_cpu_s: float) -> dict:
+    """Steal and the share of the CPUs others used, in percent of the CPU time over the run."""
+    if len(before) < 8 or len(after) < 8:
+        return {"steal_percent": None, "others_busy_percent": None, "busy_percent": None}
+    d = [a - b for a, b in zip(after, before, strict=True)]
+    total = sum(d) or 1
+    hz = os.sysconf("SC_CLK_TCK")
+    busy = total - d[3] - d[4] - d[7]
+    others = max(0.0, busy - own_cpu_s * hz)
+    return {"steal_percent": round(100.0 * d[7] / total, 2), "busy_percent": round(100.0 * busy / total, 1),
+            "others_busy_percent": round(100.0 * others / total, 1)}
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _run_child(argv: list[str], timeout_s: float, prefix: list[str] | None = None) -> dict:
+    cmd = [*(prefix or []), sys.executable, "-m", "grind.doctor", *argv]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p))
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env)
+    lines = out.stdout.strip().splitlines()
+    if out.returncode != 0 or not lines:
+        tail = (out.stderr.strip().splitlines() or ["no output"])[-1]
+        raise RuntimeError(f"exit {out.returncode}: {tail}")
+    return json.loads(lines[-1])
+
+
+def _can_interface() -> tuple[str | None, list[str] | None, str]:
+    """(python-can interface, command prefix, why not) for the native CAN path here."""
+    if Path("/sys/class/net/vcan0").exists():
+        return "socketcan", None, ""
+    if NETNS_RUN.exists():
+        probe = subprocess.run([str(NETNS_RUN), "true"], capture_output=True, timeout=10)
+        if probe.returncode == 0:
+            return "udp_multicast", [str(NETNS_RUN)], ""
+        return None, None, "no vcan0, and no private network namespace for udp_multicast (unshare failed)"
+    return None, None, "no vcan0, and tools/netns_run.sh is not here for udp_multicast"
+
+
+def measure(rate_hz: float, seconds: float, transport: str, rt, watchdog_s: float) -> dict:
+    """Run the measurements (children) and return the record the verdicts are computed from."""
+    rt_json = rt.model_dump_json()
+    half = seconds / 2.0
+    started = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
+    load = os.getloadavg()[0]
+    stat0, self0 = cpu_times(), os.times()
+    rt_obt = {**_run_child(["--child", "rt-probe", "--dma-us", str(rt.cpu_dma_latency_us or 0)], 30),
+              **kernel_facts()}
+    loop = _run_child(["--child", "loop", "--rate-hz", str(rate_hz), "--seconds", str(half), "--rt", rt_json],
+                      half + 60)
+    argv = ["--child", "ping", "--kind", transport, "--rate-hz", str(rate_hz), "--seconds", str(half),
+            "--rt", rt_json, "--port", str(_free_port() if transport == "zenoh" else 43113 + os.getpid() % 1000)]
+    prefix = None
+    reason = ""
+    if transport == "can":
+        interface, prefix, reason = _can_interface()
+        argv += ["--interface", interface or ""]
+    if transport == "can" and interface is None:
+        tr = {"available": False, "kind": transport, "reason": reason}
+    else:
+        try:
+            tr = _run_child(argv, half + 90, prefix)
+        except (RuntimeError, subprocess.TimeoutExpired, ValueError) as e:
+            tr = {"available": False, "kind": transport, "reason": f"the probe failed: {e}"}
+    self1, stat1 = os.times(), cpu_times()
+    own_s = (self1.children_user - self0.children_user) + (self1.children_system - self0.children_system)
+    return {
+        "version": 1,
+        "started_utc": started,
+        "rate_hz": rate_hz,
+        "seconds": seconds,
+        "watchdog_s": watchdog_s,
+        "machine": {"node": platform.node(), "cpus": os.cpu_count(), "python": platform.python_version(),
+                    "loadavg_1min": load},
+        "rt_held": rt.model_dump(),
+        "rt_obtainable": rt_obt,
+        "loop": loop,
+        "transport": tr,
+        "steal": steal_over(stat0, stat1, own_s),
+    }
+
+
+# ---- command line ---------------------------------------------------------------------------------------
+def register(sub) -> None:
+    sp = sub.add_parser("doctor", help="can this machine hold the rig's deadlines? (loop, transport, steal, rt)")
+    sp.add_argument("--rate-hz", type=float, default=1000.0, help="pacing of the loop and transport probes (Hz)")
+    sp.add_argument("--seconds", type=float, default=10.0, help="measurement time, split between the loop and "
+                    "the transport probe (s)")
+    sp.add_argument("--transport", choices=("zenoh", "can"), default="zenoh")
+    sp.add_argument("--config", help="take the rt section and plant.watchdog_s from this config (default: the "
+                    "built-in defaults)")
+    sp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    sp.add_argument("--json", metavar="PATH", help="also write the measurements and verdicts as JSON")
+    sp.set_defaults(func=cmd_doctor)
+
+
+def cmd_doctor(args) -> int:
+    from hil_core.config import Config, ConfigError
+    from hil_core.live import rt_config
+
+    if not (1.0 <= args.rate_hz <= 20000.0):
+        raise ConfigError("--rate-hz", f"must be in [1, 20000] Hz, got {args.rate_hz:g}")
+    if not (0.2 <= args.seconds <= 3600.0):
+        raise ConfigError("--seconds", f"must be in [0.2, 3600] s, got {args.seconds:g}")
+    if args.config:
+        from grind.cli import load_with_overrides
+
+        cfg = load_with_overrides(args.config, args.set)
+    elif args.set:
+        raise ConfigError("--set", "needs --config")
+    else:
+        cfg = Config()
+    record = measure(args.rate_hz, args.seconds, args.transport, rt_config(cfg.rt, False), cfg.plant.watchdog_s)
+    vs = verdicts(record)
+    tips = improvements(record, vs)
+    print(format_report(record, vs, tips))
+    if args.json:
+        path = Path(args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({"measurements": record, "verdicts": vs, "improvements": tips}) + "\n")
+        print(f"wrote {path}")
+    return 0
+
+
+def _child_main(argv: list[str]) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="grind.doctor")
+    ap.add_argument("--child", required=True, choices=("loop", "ping", "echo-zenoh", "echo-can", "rt-probe"))
+    ap.add_argument("--rate-hz", type=float, default=1000.0)
+    ap.add_argument("--seconds", type=float, default=1.0)
+    ap.add_argument("--rt", default="{}")
+    ap.add_argument("--kind", default="zenoh")
+    ap.add_argument("--port", type=int, default=0)
+    ap.add_argument("--interface", default="")
+    ap.add_argument("--endpoint", default="")
+    ap.add_argument("--dma-us", type=int, default=0)
+    a = ap.parse_args(argv)
+    if a.child == "echo-zenoh":
+        _echo_zenoh(a.endpoint, a.rt)
+    elif a.child == "echo-can":
+        _echo_can(a.interface, a.port, a.rt)
+    elif a.child == "loop":
+        print(json.dumps(_loop_child(a.rate_hz, a.seconds, a.rt)))
+    elif a.child == "ping":
+        print(json.dumps(_ping_child(a.kind, a.rate_hz, a.seconds, a.rt, a.port, a.interface)))
+    else:
+        print(json.dumps(_rt_probe_child(a.dma_us)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_child_main(sys.argv[1:]))
