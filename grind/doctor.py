@@ -156,7 +156,9 @@ def rate_verdict(record: dict, rate_hz: float) -> dict:
 
 
 def verdicts(record: dict, rates_hz: tuple[float, ...] = RATES_HZ) -> list[dict]:
-    return [rate_verdict(record, r) for r in rates_hz]
+    """One verdict per rate: RATES_HZ, and the measured pacing where it is not one of them."""
+    rates = sorted(set(rates_hz) | {float(record["rate_hz"])})
+    return [rate_verdict(record, r) for r in rates]
 
 
 def improvements(record: dict, vs: list[dict]) -> list[str]:
@@ -189,10 +191,10 @@ def improvements(record: dict, vs: list[dict]) -> list[str]:
     if st["others_busy_percent"] is not None and st["others_busy_percent"] >= BUSY_NOTE_PERCENT:
         out.append(f"a quieter machine: other work used {st['others_busy_percent']:.0f} % of the CPUs during the "
                    "run (the rig's processes compete with it)")
-    if (record["machine"]["cpus"] or 0) <= 2:
+    ok = [v["rate_hz"] for v in vs if v["verdict"] == "ok"]
+    if len(ok) < len(vs) and (record["machine"]["cpus"] or 0) <= 2:
         out.append(f"more CPUs: {record['machine']['cpus']} here, shared by the plant, the controller and their "
                    "transport threads")
-    ok = [v["rate_hz"] for v in vs if v["verdict"] == "ok"]
     if len(ok) < len(vs):
         if ok:
             out.append(f"a lower rate: {max(ok) / 1e3:g} kHz holds its deadlines here (control.period_s = "
@@ -220,7 +222,8 @@ def format_report(record: dict, vs: list[dict], tips: list[str]) -> str:
         lines.append(f"  transport  {tr['kind']}: not available here ({tr['reason']})")
     steal = "-" if st["steal_percent"] is None else f"{st['steal_percent']:.2f} %"
     busy = "-" if st["others_busy_percent"] is None else f"{st['others_busy_percent']:.0f} %"
-    lines.append(f"  steal      {steal} of CPU time over the run; others' work {busy} of the CPUs")
+    total = "-" if st["busy_percent"] is None else f"{st['busy_percent']:.0f} %"
+    lines.append(f"  steal      {steal} of CPU time over the run; the CPUs were busy {total}, others' work {busy}")
 
     def yn(item):
         return "yes" if item["ok"] else f"no ({item['reason']})"

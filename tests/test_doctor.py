@@ -1,0 +1,225 @@
+"""grind doctor: the verdict logic on recorded measurements (pure), the run-end note on missed deadlines, and
+the command itself (a short run: well-formed output and JSON; no machine timing is asserted)."""
+
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+from conftest import ROOT
+
+from grind.doctor import improvements, rate_verdict, verdicts
+from grind.launcher import deadlines_note
+from hil_core.timing import missed_deadlines_note
+
+PACING_HZ = 1000.0
+
+
+def record(ages_us, indices=None, total_ticks=None, loop_max_us=50.0, steal_percent=0.0, others_percent=5.0,
+           dma_held=None, dma_ok=True, isolated="", preempt_rt=False, cpus=2, transport=True):
+    """A measurement record as grind.doctor.measure writes it, with the transport's answer ages given."""
+    indices = list(range(len(ages_us))) if indices is None else indices
+    ok = {"ok": True, "reason": ""}
+    tr = {"available": True, "kind": "zenoh", "total_ticks": total_ticks or (indices[-1] + 1 if indices else 0),
+          "indices": indices, "answer_age_us": list(ages_us)}
+    if not transport:
+        tr = {"available": False, "kind": "can", "reason": "no vcan0"}
+    return {
+        "rate_hz": PACING_HZ, "seconds": 10.0, "watchdog_s": 0.020, "machine": {"cpus": cpus},
+        "rt_held": {"cpu_dma_latency_us": dma_held},
+        "rt_obtainable": {"sched_fifo": ok, "mlockall": ok,
+                          "cpu_dma_latency": ok if dma_ok else {"ok": False, "reason": "PermissionError"},
+                          "isolated_cpus": isolated, "preempt_rt": preempt_rt, "kernel": "6.1 #1 SMP"},
+        "loop": {"ticks": 5000, "skipped": 0, "lateness_us": {"p50": 0.1, "p99": 20.0, "p999": 200.0,
+                                                               "max": loop_max_us},
+                 "late_over_us": {"225": 12, "450": 6, "900": 3}},
+        "transport": tr,
+        "steal": {"steal_percent": steal_percent, "others_busy_percent": others_percent, "busy_percent": 40.0},
+    }
+
+
+def quiet_vm() -> dict:
+    """5000 ticks: answers 150..350 us after their tick, two of them 1.2 ms late (the 2026-12-16 evening)."""
+    ages = [150 + (k * 37) % 200 for k in range(5000)]
+    ages[1000] = ages[4000] = 1200
+    return record(ages, loop_max_us=300.0)
+
+
+def busy_vm() -> dict:
+    """The issue's busy hour: answers p50 ~550 us, one in five past 0.9 ms, and a 30 ms stall of the VM (the
+    pinger's timer skipped 25 ticks, the answers around them came late)."""
+    ages = [450 + (k * 53) % 200 for k in range(5000)]
+    for k in range(0, 5000, 5):
+        ages[k] = 1100
+    indices = list(range(5000))
+    del indices[2000:2025], ages[2000:2025]  # skipped ticks: no ping went out
+    for i in range(2000, 2005):
+        ages[i] = 3000
+    return record(ages, indices=indices, total_ticks=5000, loop_max_us=31000.0, steal_percent=4.2,
+                  others_percent=70.0)
+
+
+def by_rate(vs):
+    return {v["rate_hz"]: v for v in vs}
+
+
+def test_quiet_and_busy_records_give_different_verdicts():
+    quiet, busy = by_rate(verdicts(quiet_vm())), by_rate(verdicts(busy_vm()))
+    assert quiet[1000.0]["verdict"] == "ok" and quiet[1000.0]["trip"] == "unlikely"
+    assert quiet[1000.0]["miss_share"] == pytest.approx(2 / 5000)
+    assert busy[1000.0]["verdict"] == "too slow" and busy[1000.0]["trip"] == "likely"
+    assert busy[1000.0]["miss_share"] > 0.2
+    # quiet: 2 kHz (budget 450 us) still holds, 4 kHz (225 us) does not: most answers take longer
+    assert quiet[2000.0]["verdict"] == "ok"
+    assert quiet[4000.0]["verdict"] == "too slow" and quiet[4000.0]["miss_share"] > 0.5
+    assert [v["rate_hz"] for v in verdicts(quiet_vm())] == [1000.0, 2000.0, 4000.0]
+    assert quiet[2000.0]["notes"] and not quiet[1000.0]["notes"]  # other rates are said to be estimated
+
+
+def test_miss_share_is_the_share_of_answers_past_0p9_period():
+    # every 10th answer 950 us after its tick, the rest 100 us: 10 % at 1 kHz (budget 900 us) and at 2 and
+    # 4 kHz alike (both budgets are above 100 us); 200 us answers would be in at 4 kHz (225) but not at 8 kHz
+    ages = [950 if k % 10 == 0 else 100 for k in range(4000)]
+    for rate in (1000.0, 2000.0, 4000.0):
+        v = rate_verdict(record(ages), rate)
+        assert v["miss_share"] == pytest.approx(0.1)
+        assert v["budget_us"] == pytest.approx(0.9e6 / rate)
+        assert v["longest_gap_ms"] == pytest.approx(2.0)  # a miss between two answered ticks
+        assert v["trip"] == "unlikely"  # runs of 20+ misses at p = 0.1: ~1e-20 per cycle
+        assert v["verdict"] == "too slow"  # 10 % of cycles without their command
+    ages = [200] * 1000
+    assert rate_verdict(record(ages), 4000.0)["miss_share"] == 0.0
+    assert rate_verdict(record(ages), 8000.0)["miss_share"] == 1.0
+
+
+def test_the_watchdog_needs_a_gap_as_long_as_plant_watchdog_s():
+    # answered ticks 0..99, then 19 ticks late (2 ms), then answered again: 20 ms without a timely command
+    def with_late_run(n_late):
+        ages = [100] * 100 + [2000] * n_late + [100] * 100
+        return rate_verdict(record(ages), 1000.0)
+
+    assert with_late_run(19)["longest_gap_ms"] == pytest.approx(20.0)
+    assert with_late_run(19)["trip"] == "likely"
+    assert with_late_run(18)["trip"] == "possible"  # 19 ms: more than half the watchdog
+    assert with_late_run(5)["trip"] == "unlikely"
+    # the same 20 ms gap at 4 kHz is 80 cycles: the watchdog is time, not cycles
+    v = rate_verdict(record([100] * 100 + [2000] * 19 + [100] * 100), 4000.0)
+    assert v["watchdog_cycles"] == 80 and v["trip"] == "likely"
+
+
+def test_skipped_and_lost_ticks_count_as_cycles_without_their_command():
+    indices = list(range(100)) + list(range(130, 200))  # the pinger's timer skipped ticks 100..129
+    ages = [100] * 170
+    ages[0] = -1  # a reply that never came
+    v = rate_verdict(record(ages, indices=indices, total_ticks=200), 1000.0)
+    assert v["miss_share"] == pytest.approx(31 / 200)
+    assert v["longest_gap_ms"] == pytest.approx(31.0) and v["trip"] == "likely"
+
+
+def test_many_independent_misses_can_trip_the_watchdog_too():
+    # 70 % of answers late, never 20 in a row in the sample: at 1 kHz a minute-long run expects many runs of
+    # 20 (0.7^20 x 0.3 x 60000 = 14)
+    ages = [2000 if (k % 10) < 7 else 100 for k in range(3000)]
+    v = rate_verdict(record(ages), 1000.0)
+    assert v["longest_gap_ms"] < 20.0
+    assert v["expected_trips_per_min"] == pytest.approx(60000 * 0.3 * 0.7 ** 20, rel=1e-3)
+    assert v["trip"] == "likely"
+
+
+def test_the_loop_stall_counts_and_without_a_transport_the_loop_gives_a_lower_bound():
+    v = rate_verdict(record([100] * 1000, loop_max_us=25000.0), 1000.0)
+    assert v["longest_gap_ms"] == pytest.approx(25.0) and v["trip"] == "likely"
+    v = rate_verdict(record([], transport=False), 2000.0)
+    assert v["source"] == "loop only" and "lower bound" in v["notes"][-1]
+    assert v["miss_share"] == pytest.approx(6 / 5000)  # loop ticks later than 450 us
+
+
+def test_improvements_follow_what_was_measured_and_what_is_obtainable():
+    q = quiet_vm()
+    tips = " | ".join(improvements(q, verdicts(q)))
+    assert "isolated CPUs" in tips and "RT kernel" in tips
+    assert "rt.cpu_dma_latency_us: 0" in tips  # obtainable, not held
+    assert "lockstep" in tips  # 4 kHz does not hold
+    assert "steal" not in tips
+    q = record([100] * 1000, dma_held=0, isolated="1", preempt_rt=True)
+    tips = " | ".join(improvements(q, verdicts(q)))
+    assert "isolated" not in tips and "RT kernel" not in tips and "PM QoS" not in tips
+    assert "lockstep" not in tips and "more CPUs" not in tips  # every rate holds
+    b = busy_vm()
+    tips = " | ".join(improvements(b, verdicts(b)))
+    assert "4.2 % of the CPU time (steal)" in tips and "other work used 70 %" in tips
+    tips = " | ".join(improvements(record([100] * 10, dma_ok=False), []))
+    assert "not obtainable (PermissionError)" in tips
+
+
+def test_a_run_stopped_on_missed_deadlines_says_so_and_points_to_the_doctor():
+    watchdog = "fault: watchdog: no valid command for 20 ms (plant.watchdog_s = 0.02 s)"
+    note = missed_deadlines_note(watchdog, 295, 85, 0.001)
+    assert "stopped on missed deadlines" in note and "grind doctor" in note and "85 of 295" in note
+    ctrl = "fault: 21 consecutive misses (> timing.consecutive_miss_limit_s = 0.02 s) at t=0.3 s"
+    assert "grind doctor" in missed_deadlines_note(ctrl, 300, 21, 0.0005)
+    assert "2 kHz" in missed_deadlines_note(ctrl, 300, 21, 0.0005)
+    assert "missed its deadlines" in missed_deadlines_note("ok", 1000, 20, 0.001)  # 2 % > 1 %
+    assert missed_deadlines_note("ok", 1000, 10, 0.001) == ""  # 1 %: no note
+    assert missed_deadlines_note("peer lost: no state from the plant for 2000 ms", 1000, 0, 0.001) == ""
+    # grind up: either side's status, the plant's counts
+    ctrl_m = {"status": "fault: the plant tripped (watchdog: no valid command for 20 ms)",
+              "timing": {"cycles": 290, "misses": 3}}
+    assert "85 of 295" in deadlines_note(ctrl_m, {"status": "fault: watchdog: ...",
+                                                   "timing": {"cycles": 295, "misses": 85}}, 0.001)
+    assert deadlines_note({"status": "ok", "timing": {"cycles": 100, "misses": 0}}, None, 0.001) == ""
+
+
+def _doctor(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "grind.cli", "doctor", *args], cwd=ROOT, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def test_the_command_runs_in_seconds_and_writes_well_formed_json(tmp_path):
+    path = tmp_path / "doctor.json"
+    r = _doctor("--seconds", "1", "--json", str(path))
+    assert r.returncode == 0, r.stderr
+    out = r.stdout
+    for head in ("  loop ", "  transport ", "  steal ", "  rt here ", "verdict"):
+        assert head in out, out
+    for rate in ("1 kHz:", "2 kHz:", "4 kHz:"):
+        line = next(ln for ln in out.splitlines() if ln.strip().startswith(rate))
+        assert any(v in line for v in ("OK", "MARGINAL", "TOO SLOW")) and "watchdog trip" in line
+    doc = json.loads(path.read_text())
+    m = doc["measurements"]
+    assert m["rate_hz"] == 1000.0 and m["loop"]["ticks"] == 500
+    tr = m["transport"]
+    assert tr["available"] and tr["kind"] == "zenoh" and tr["total_ticks"] == 500
+    assert len(tr["indices"]) == len(tr["answer_age_us"]) == 500 - tr["skipped"]
+    assert all(isinstance(a, int) for a in tr["answer_age_us"])
+    assert set(m["rt_obtainable"]) >= {"sched_fifo", "mlockall", "cpu_dma_latency", "isolated_cpus", "preempt_rt"}
+    assert m["steal"]["steal_percent"] is None or 0.0 <= m["steal"]["steal_percent"] <= 100.0
+    vs = doc["verdicts"]
+    assert [v["rate_hz"] for v in vs] == [1000.0, 2000.0, 4000.0]
+    for v in vs:
+        assert v["verdict"] in ("ok", "marginal", "too slow") and v["trip"] in ("likely", "possible", "unlikely")
+        assert 0.0 <= v["miss_share"] <= 1.0 and math.isfinite(v["longest_gap_ms"])
+    assert doc["verdicts"] == verdicts(m)  # the verdicts are a function of the recorded measurements
+    assert isinstance(doc["improvements"], list)
+
+
+def test_can_is_measured_natively_or_said_to_be_unavailable(tmp_path):
+    path = tmp_path / "can.json"
+    r = _doctor("--seconds", "0.6", "--transport", "can", "--json", str(path))
+    assert r.returncode == 0, r.stderr
+    tr = json.loads(path.read_text())["measurements"]["transport"]
+    assert tr["kind"] == "can"
+    if tr["available"]:
+        assert tr["total_ticks"] == 300 and "CAN FD frames" in tr["path"]
+    else:
+        assert "not available here" in r.stdout and tr["reason"]
+
+
+def test_bad_arguments_exit_2_naming_them():
+    r = _doctor("--rate-hz", "0")
+    assert r.returncode == 2 and "--rate-hz" in r.stderr
+    r = _doctor("--set", "rt.priority=50")
+    assert r.returncode == 2 and "--set" in r.stderr
+    r = _doctor("--config", str(ROOT / "configs" / "case3_1khz_tuned.yaml"), "--set", "rt.priority=500")
+    assert r.returncode == 2 and "rt.priority" in r.stderr
