@@ -298,7 +298,15 @@ def _zenoh_config(listen: str | None = None, connect: str | None = None):
     return c
 
 
-def _echo_zenoh(endpoint: str, rt_json: str) -> None:
+def _spin(us: float) -> None:
+    """Busy for `us` microseconds: the CPU a cycle's own work takes (the plant's physics, the law)."""
+    if us > 0.0:
+        end = time.perf_counter_ns() + int(us * 1e3)
+        while time.perf_counter_ns() < end:
+            pass
+
+
+def _echo_zenoh(endpoint: str, rt_json: str, work_us: float) -> None:
     import zenoh
 
     from hil_core.live import io_threads_fifo
@@ -312,7 +320,9 @@ def _echo_zenoh(endpoint: str, rt_json: str) -> None:
     sub = s.declare_subscriber(PING_KEY, zenoh.handlers.FifoChannel(256))
     apply_rt(rt)
     while True:
-        pub.put(sub.recv().payload.to_bytes())
+        b = sub.recv().payload.to_bytes()
+        _spin(work_us)
+        pub.put(b)
 
 
 class _ZenohPinger:
@@ -332,8 +342,8 @@ class _ZenohPinger:
         self.closed = False
         threading.Thread(target=self._waker, daemon=True).start()
 
-    def echo_argv(self, rt_json: str) -> list[str]:
-        return ["--child", "echo-zenoh", "--endpoint", self.endpoint, "--rt", rt_json]
+    def echo_argv(self, rt_json: str, work_us: float) -> list[str]:
+        return ["--child", "echo-zenoh", "--endpoint", self.endpoint, "--rt", rt_json, "--work-us", str(work_us)]
 
     def _waker(self) -> None:
         """A reply that never comes must not block the pinger: after LOST_WAIT_S a local wake sample."""
@@ -368,7 +378,7 @@ def _can_config(interface: str, port: int):
     return CanConfig(interface=interface, channel="vcan0", layout="fd", udp_port=port)
 
 
-def _echo_can(interface: str, port: int, rt_json: str) -> None:
+def _echo_can(interface: str, port: int, rt_json: str, work_us: float) -> None:
     import can
 
     from hil_core.rt import RtConfig, apply_rt
@@ -379,6 +389,7 @@ def _echo_can(interface: str, port: int, rt_json: str) -> None:
     while True:
         f = bus.recv(1.0)
         if f is not None and f.arbitration_id == PING_CAN_ID:
+            _spin(work_us)
             bus.send(can.Message(arbitration_id=PONG_CAN_ID, data=f.data, is_extended_id=False, is_fd=True))
 
 
@@ -391,8 +402,9 @@ class _CanPinger:
                      "python-can udp_multicast in a private loopback-only network namespace, CAN FD frames")
         self.bus = open_bus(_can_config(interface, port))
 
-    def echo_argv(self, rt_json: str) -> list[str]:
-        return ["--child", "echo-can", "--interface", self.interface, "--port", str(self.port), "--rt", rt_json]
+    def echo_argv(self, rt_json: str, work_us: float) -> list[str]:
+        return ["--child", "echo-can", "--interface", self.interface, "--port", str(self.port), "--rt", rt_json,
+                "--work-us", str(work_us)]
 
     def send(self, tag: bytes) -> None:
         import can
@@ -417,7 +429,8 @@ class _CanPinger:
         self.bus.shutdown()
 
 
-def _ping_child(kind: str, rate_hz: float, seconds: float, rt_json: str, port: int, interface: str) -> dict:
+def _ping_child(kind: str, rate_hz: float, seconds: float, rt_json: str, port: int, interface: str,
+                work_us: tuple[float, float]) -> dict:
     """The transport probe: the pinger (this process) and its echo (a child), both with the rt setup."""
     from hil_core.live import spin_us_for
     from hil_core.rt import RtConfig, apply_rt
@@ -425,7 +438,7 @@ def _ping_child(kind: str, rate_hz: float, seconds: float, rt_json: str, port: i
 
     rt = RtConfig.model_validate_json(rt_json)
     pinger = _ZenohPinger(rt, port) if kind == "zenoh" else _CanPinger(rt, port, interface)
-    echo = subprocess.Popen([sys.executable, "-m", "grind.doctor", *pinger.echo_argv(rt_json)])
+    echo = subprocess.Popen([sys.executable, "-m", "grind.doctor", *pinger.echo_argv(rt_json, work_us[1])])
     try:
         t_give_up = time.monotonic() + 15.0
         seq = -1
@@ -474,6 +487,7 @@ def _ping_child(kind: str, rate_hz: float, seconds: float, rt_json: str, port: i
             else:
                 ages.append(int(round((t1 - tick.deadline_ns) * 1e-3)))
                 rtts.append((t1 - t0) * 1e-3)
+            _spin(work_us[0])  # the plant's physics (in the pair it overlaps the round trip: same CPU demand)
         answered = [a for a in ages if a >= 0]
         return {"available": True, "kind": kind, "path": pinger.path, "rt": report.line(), "total_ticks": n,
                 "skipped": timer.skipped_total, "lost": lost, "stale_replies": stale, "rtt_us": _pct(rtts),
@@ -564,7 +578,8 @@ def _can_interface() -> tuple[str | None, list[str] | None, str]:
     return None, None, "no vcan0, and tools/netns_run.sh is not here for udp_multicast"
 
 
-def measure(rate_hz: float, seconds: float, transport: str, rt, watchdog_s: float) -> dict:
+def measure(rate_hz: float, seconds: float, transport: str, rt, watchdog_s: float,
+            work_us: tuple[float, float] = (0.0, 0.0)) -> dict:
     """Run the measurements (children) and return the record the verdicts are computed from."""
     rt_json = rt.model_dump_json()
     half = seconds / 2.0
@@ -576,7 +591,8 @@ def measure(rate_hz: float, seconds: float, transport: str, rt, watchdog_s: floa
     loop = _run_child(["--child", "loop", "--rate-hz", str(rate_hz), "--seconds", str(half), "--rt", rt_json],
                       half + 60)
     argv = ["--child", "ping", "--kind", transport, "--rate-hz", str(rate_hz), "--seconds", str(half),
-            "--rt", rt_json, "--port", str(_free_port() if transport == "zenoh" else 43113 + os.getpid() % 1000)]
+            "--rt", rt_json, "--port", str(_free_port() if transport == "zenoh" else 43113 + os.getpid() % 1000),
+            "--work-us", f"{work_us[0]:g},{work_us[1]:g}"]
     prefix = None
     reason = ""
     if transport == "can":
@@ -586,7 +602,7 @@ def measure(rate_hz: float, seconds: float, transport: str, rt, watchdog_s: floa
         tr = {"available": False, "kind": transport, "reason": reason}
     else:
         try:
-            tr = _run_child(argv, half + 90, prefix)
+            tr = {**_run_child(argv, half + 90, prefix), "work_us": {"plant": work_us[0], "controller": work_us[1]}}
         except (RuntimeError, subprocess.TimeoutExpired, ValueError) as e:
             tr = {"available": False, "kind": transport, "reason": f"the probe failed: {e}"}
     self1, stat1 = os.times(), cpu_times()
@@ -617,6 +633,9 @@ def register(sub) -> None:
     sp.add_argument("--config", help="take the rt section and plant.watchdog_s from this config (default: the "
                     "built-in defaults)")
     sp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    sp.add_argument("--work-us", default="0,0", metavar="PLANT,CONTROLLER",
+                    help="busy time per cycle emulating the pair's own work: the pinger after each answer, "
+                    "the echo before it (us)")
     sp.add_argument("--json", metavar="PATH", help="also write the measurements and verdicts as JSON")
     sp.set_defaults(func=cmd_doctor)
 
@@ -637,7 +656,14 @@ def cmd_doctor(args) -> int:
         raise ConfigError("--set", "needs --config")
     else:
         cfg = Config()
-    record = measure(args.rate_hz, args.seconds, args.transport, rt_config(cfg.rt, False), cfg.plant.watchdog_s)
+    try:
+        work_us = tuple(float(x) for x in args.work_us.split(","))
+    except ValueError:
+        work_us = ()
+    if len(work_us) != 2 or not all(0.0 <= w <= 1e6 / args.rate_hz for w in work_us):
+        raise ConfigError("--work-us", f"expected PLANT,CONTROLLER in [0, one period] us, got {args.work_us!r}")
+    record = measure(args.rate_hz, args.seconds, args.transport, rt_config(cfg.rt, False), cfg.plant.watchdog_s,
+                     work_us)
     vs = verdicts(record)
     tips = improvements(record, vs)
     print(format_report(record, vs, tips))
@@ -662,15 +688,18 @@ def _child_main(argv: list[str]) -> int:
     ap.add_argument("--interface", default="")
     ap.add_argument("--endpoint", default="")
     ap.add_argument("--dma-us", type=int, default=0)
+    ap.add_argument("--work-us", default="0")
     a = ap.parse_args(argv)
     if a.child == "echo-zenoh":
-        _echo_zenoh(a.endpoint, a.rt)
+        _echo_zenoh(a.endpoint, a.rt, float(a.work_us))
     elif a.child == "echo-can":
-        _echo_can(a.interface, a.port, a.rt)
+        _echo_can(a.interface, a.port, a.rt, float(a.work_us))
     elif a.child == "loop":
         print(json.dumps(_loop_child(a.rate_hz, a.seconds, a.rt)))
     elif a.child == "ping":
-        print(json.dumps(_ping_child(a.kind, a.rate_hz, a.seconds, a.rt, a.port, a.interface)))
+        plant_us, controller_us = (float(x) for x in a.work_us.split(","))
+        print(json.dumps(_ping_child(a.kind, a.rate_hz, a.seconds, a.rt, a.port, a.interface,
+                                     (plant_us, controller_us))))
     else:
         print(json.dumps(_rt_probe_child(a.dma_us)))
     return 0

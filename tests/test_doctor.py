@@ -202,6 +202,7 @@ def test_the_command_runs_in_seconds_and_writes_well_formed_json(tmp_path):
         assert 0.0 <= v["miss_share"] <= 1.0 and math.isfinite(v["longest_gap_ms"])
     assert doc["verdicts"] == verdicts(m)  # the verdicts are a function of the recorded measurements
     assert isinstance(doc["improvements"], list)
+    assert tr["work_us"] == {"plant": 0.0, "controller": 0.0}  # the raw round trip by default
 
 
 def test_can_is_measured_natively_or_said_to_be_unavailable(tmp_path):
@@ -219,6 +220,8 @@ def test_can_is_measured_natively_or_said_to_be_unavailable(tmp_path):
 def test_bad_arguments_exit_2_naming_them():
     r = _doctor("--rate-hz", "0")
     assert r.returncode == 2 and "--rate-hz" in r.stderr
+    r = _doctor("--work-us", "100")
+    assert r.returncode == 2 and "--work-us" in r.stderr
     r = _doctor("--set", "rt.priority=50")
     assert r.returncode == 2 and "--set" in r.stderr
     r = _doctor("--config", str(ROOT / "configs" / "case3_1khz_tuned.yaml"), "--set", "rt.priority=500")
