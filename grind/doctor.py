@@ -64,24 +64,32 @@ PING_KEY, PONG_KEY = "grind/doctor/ping", "grind/doctor/pong"
 WAKE = b"doctor-wake"
 PING_CAN_ID, PONG_CAN_ID = 0x700, 0x701
 _TAG = struct.Struct("<qq")  # tick index, send time ns
+_ECHO = struct.Struct("<qq")  # the echo's receive and send times ns (CLOCK_MONOTONIC: one clock per host)
 PAD = b"x" * 48  # 64-byte payloads, about a JointState
+REPLY_SIZE = _TAG.size + _ECHO.size
 
 
 # ---- the pure part: verdicts over a recorded measurement -------------------------------------------------
-def _served_gaps(indices: list[int], ages_us: list[int], pacing_hz: float, budget_us: float,
-                 total_ticks: int) -> tuple[int, float]:
-    """(ticks whose answer came within budget, longest time in s between two such ticks). Ticks absent from
-    `indices` were skipped by the pinger's timer (an overrun) and count as unserved."""
-    served = 0
-    last = -1  # the run starts served: a gap is measured from the start
-    longest = 0
-    for k, age in zip(indices, ages_us, strict=True):
+def _served_gaps(indices: list[int], ages_us: list[int], budget_us: float, total_ticks: int) -> tuple[int, int, int]:
+    """(cycles, cycles without a timely answer, longest run of them) of the probe at one budget.
+
+    A probe tick is a cycle. Ticks the pinger's timer skipped (absent from `indices`) follow a late answer
+    (the pinger waited for it: the echo or the transport was slow, and a plant would have run those cycles
+    without a command) or the pinger's own stall after a timely one (a stalled plant runs no cycles: plant
+    time is cycle count). They count as cycles without an answer in the first case only."""
+    cycles = unserved = run = longest = 0
+    for i, (k, age) in enumerate(zip(indices, ages_us, strict=True)):
         if 0 <= age <= budget_us:
-            served += 1
-            longest = max(longest, k - last)
-            last = k
-    longest = max(longest, total_ticks - last)
-    return served, longest / pacing_hz
+            cycles += 1
+            run = 0
+            continue
+        following = indices[i + 1] if i + 1 < len(indices) else total_ticks
+        n = 1 + max(0, following - k - 1)
+        cycles += n
+        unserved += n
+        run += n
+        longest = max(longest, run)
+    return cycles, unserved, longest
 
 
 def rate_verdict(record: dict, rate_hz: float) -> dict:
@@ -107,9 +115,9 @@ def rate_verdict(record: dict, rate_hz: float) -> dict:
         notes.append(f"estimated from the {pacing_hz / 1e3:g} kHz measurement with this rate's budget")
     loop_stall_s = (loop["lateness_us"]["max"] or 0.0) * 1e-6 if loop.get("ticks") else 0.0
     if tr.get("available") and tr.get("total_ticks"):
-        total = tr["total_ticks"]
-        served, gap_s = _served_gaps(tr["indices"], tr["answer_age_us"], pacing_hz, budget_us, total)
-        miss_share = 1.0 - served / total
+        cycles, unserved, longest = _served_gaps(tr["indices"], tr["answer_age_us"], budget_us, tr["total_ticks"])
+        miss_share = unserved / cycles if cycles else math.nan
+        gap_s = (longest + 1) / pacing_hz  # from the last timely answer to the next
         source = "transport"
     else:
         # the loop's share of ticks later than the budget (the largest recorded threshold within it, so
@@ -143,7 +151,7 @@ def rate_verdict(record: dict, rate_hz: float) -> dict:
     return {
         "rate_hz": rate_hz,
         "budget_us": round(budget_us, 1),
-        "miss_share": round(miss_share, 6) if math.isfinite(miss_share) else None,
+        "miss_share": round(miss_share, 9) if math.isfinite(miss_share) else None,
         "longest_gap_ms": round(longest_gap_s * 1e3, 3),
         "watchdog_ms": round(watchdog_s * 1e3, 3),
         "watchdog_cycles": n_trip,
@@ -216,8 +224,8 @@ def format_report(record: dict, vs: list[dict], tips: list[str]) -> str:
         a = tr["answer_age_us_pct"]
         r = tr["rtt_us"]
         lines.append(f"  transport  {tr['kind']} ({tr['path']}), {tr['total_ticks']} ticks: round trip us p50 "
-                     f"{r['p50']} p99 {r['p99']} p99.9 {r['p999']} max {r['max']}; answer after tick p50 {a['p50']} "
-                     f"p99 {a['p99']} max {a['max']}; {tr['lost']} lost, {tr['skipped']} ticks skipped")
+                     f"{r['p50']} p99 {r['p99']} p99.9 {r['p999']} max {r['max']}; answer queued after its tick p50 "
+                     f"{a['p50']} p99 {a['p99']} max {a['max']}; {tr['lost']} lost, {tr['skipped']} ticks skipped")
     else:
         lines.append(f"  transport  {tr['kind']}: not available here ({tr['reason']})")
     steal = "-" if st["steal_percent"] is None else f"{st['steal_percent']:.2f} %"
@@ -321,8 +329,9 @@ def _echo_zenoh(endpoint: str, rt_json: str, work_us: float) -> None:
     apply_rt(rt)
     while True:
         b = sub.recv().payload.to_bytes()
+        t1 = time.monotonic_ns()
         _spin(work_us)
-        pub.put(b)
+        pub.put(b[: _TAG.size] + _ECHO.pack(t1, time.monotonic_ns()) + PAD[: -_ECHO.size])
 
 
 class _ZenohPinger:
@@ -361,11 +370,11 @@ class _ZenohPinger:
         self.waiting_since = time.monotonic()
         b = self.sub.recv().payload.to_bytes()
         self.waiting_since = None
-        return None if b == WAKE else b[: _TAG.size]
+        return None if b == WAKE else b[:REPLY_SIZE]
 
     def try_recv(self) -> bytes | None:
         r = self.sub.try_recv()
-        return None if r is None else r.payload.to_bytes()[: _TAG.size]
+        return None if r is None else r.payload.to_bytes()[:REPLY_SIZE]
 
     def close(self) -> None:
         self.closed = True
@@ -389,8 +398,10 @@ def _echo_can(interface: str, port: int, rt_json: str, work_us: float) -> None:
     while True:
         f = bus.recv(1.0)
         if f is not None and f.arbitration_id == PING_CAN_ID:
+            t1 = time.monotonic_ns()
             _spin(work_us)
-            bus.send(can.Message(arbitration_id=PONG_CAN_ID, data=f.data, is_extended_id=False, is_fd=True))
+            data = bytes(f.data[: _TAG.size]) + _ECHO.pack(t1, time.monotonic_ns()) + PAD[: -_ECHO.size]
+            bus.send(can.Message(arbitration_id=PONG_CAN_ID, data=data, is_extended_id=False, is_fd=True))
 
 
 class _CanPinger:
@@ -416,14 +427,14 @@ class _CanPinger:
         while (left := deadline - time.monotonic()) > 0:
             f = self.bus.recv(left)
             if f is not None and f.arbitration_id == PONG_CAN_ID:
-                return bytes(f.data[: _TAG.size])
+                return bytes(f.data[:REPLY_SIZE])
         return None
 
     def try_recv(self) -> bytes | None:
         f = self.bus.recv(0.0)
         while f is not None and f.arbitration_id != PONG_CAN_ID:
             f = self.bus.recv(0.0)
-        return None if f is None else bytes(f.data[: _TAG.size])
+        return None if f is None else bytes(f.data[:REPLY_SIZE])
 
     def close(self) -> None:
         self.bus.shutdown()
@@ -452,7 +463,7 @@ def _ping_child(kind: str, rate_hz: float, seconds: float, rt_json: str, port: i
                 got = pinger.try_recv()
                 if got is None:
                     time.sleep(0.002)
-            if got is not None and _TAG.unpack(got)[0] == seq:
+            if got is not None and _TAG.unpack_from(got)[0] == seq:
                 break
             seq -= 1
         time.sleep(0.05)
@@ -463,8 +474,9 @@ def _ping_child(kind: str, rate_hz: float, seconds: float, rt_json: str, port: i
         timer = FixedRateTimer(period_s, spin_us=spin_us_for(period_s))
         n = max(1, int(seconds * rate_hz))
         indices: list[int] = []
-        ages: list[int] = []
+        echo_sent_ns: list[int | None] = []  # the echo's reply sent, after the tick's deadline
         rtts: list[float] = []
+        transfers: list[float] = []  # echo's send -> the pinger has the reply
         stale = lost = 0
         clock = time.monotonic_ns
         timer.start()
@@ -476,22 +488,30 @@ def _ping_child(kind: str, rate_hz: float, seconds: float, rt_json: str, port: i
             pinger.send(_TAG.pack(tick.index, t0))
             while True:
                 got = pinger.recv()
-                if got is None or _TAG.unpack(got)[0] == tick.index:
+                if got is None or _TAG.unpack_from(got)[0] == tick.index:
                     break
                 stale += 1  # a reply to an earlier ping that had been given up
-            t1 = clock()
+            t3 = clock()
             indices.append(tick.index)
             if got is None:
                 lost += 1
-                ages.append(LOST_AGE_US)
+                echo_sent_ns.append(None)
             else:
-                ages.append(int(round((t1 - tick.deadline_ns) * 1e-3)))
-                rtts.append((t1 - t0) * 1e-3)
+                t2 = _ECHO.unpack_from(got, _TAG.size)[1]
+                echo_sent_ns.append(t2 - tick.deadline_ns)
+                rtts.append((t3 - t0) * 1e-3)
+                transfers.append((t3 - t2) * 1e-3)
             _spin(work_us[0])  # the plant's physics (in the pair it overlaps the round trip: same CPU demand)
-        answered = [a for a in ages if a >= 0]
+        # A plant does not wake for the answer: it finds it queued at its next tick. So the answer's age is
+        # the echo's send time after the tick plus the reply's typical transfer (the median), not the
+        # pinger's own wake-up on it (which a stalled pinger would stretch: the plant's own delay, not a miss).
+        transfer_us = _pct(transfers)["p50"] or 0.0
+        ages = [LOST_AGE_US if e is None else max(0, int(round(e * 1e-3 + transfer_us))) for e in echo_sent_ns]
         return {"available": True, "kind": kind, "path": pinger.path, "rt": report.line(), "total_ticks": n,
                 "skipped": timer.skipped_total, "lost": lost, "stale_replies": stale, "rtt_us": _pct(rtts),
-                "answer_age_us_pct": _pct([float(a) for a in answered]), "indices": indices, "answer_age_us": ages}
+                "transfer_us": _pct(transfers),
+                "answer_age_us_pct": _pct([float(a) for a in ages if a >= 0]), "indices": indices,
+                "answer_age_us": ages}
     finally:
         echo.kill()
         echo.wait()

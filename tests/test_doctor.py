@@ -108,13 +108,17 @@ def test_the_watchdog_needs_a_gap_as_long_as_plant_watchdog_s():
     assert v["watchdog_cycles"] == 80 and v["trip"] == "likely"
 
 
-def test_skipped_and_lost_ticks_count_as_cycles_without_their_command():
-    indices = list(range(100)) + list(range(130, 200))  # the pinger's timer skipped ticks 100..129
-    ages = [100] * 170
-    ages[0] = -1  # a reply that never came
-    v = rate_verdict(record(ages, indices=indices, total_ticks=200), 1000.0)
-    assert v["miss_share"] == pytest.approx(31 / 200)
-    assert v["longest_gap_ms"] == pytest.approx(31.0) and v["trip"] == "likely"
+def test_lost_answers_and_the_ticks_a_late_answer_held_up_count_as_cycles_without_their_command():
+    # the pinger skipped ticks 100..129 after a timely answer (its own stall: a stalled plant runs no
+    # cycles) and ticks 230..259 after a 30 ms late one (the echo was slow: a plant would have run them
+    # without a command); the first reply never came
+    indices = list(range(100)) + list(range(130, 230)) + list(range(260, 300))
+    ages = [100] * len(indices)
+    ages[0] = -1
+    ages[indices.index(229)] = 30000
+    v = rate_verdict(record(ages, indices=indices, total_ticks=300), 1000.0)
+    assert v["miss_share"] == pytest.approx((1 + 31) / (240 + 30))
+    assert v["longest_gap_ms"] == pytest.approx(32.0) and v["trip"] == "likely"
 
 
 def test_many_independent_misses_can_trip_the_watchdog_too():
@@ -188,7 +192,7 @@ def test_the_command_runs_in_seconds_and_writes_well_formed_json(tmp_path):
         assert any(v in line for v in ("OK", "MARGINAL", "TOO SLOW")) and "watchdog trip" in line
     doc = json.loads(path.read_text())
     m = doc["measurements"]
-    assert m["rate_hz"] == 1000.0 and m["loop"]["ticks"] == 500
+    assert m["rate_hz"] == 1000.0 and m["loop"]["ticks"] + m["loop"]["skipped"] == 500
     tr = m["transport"]
     assert tr["available"] and tr["kind"] == "zenoh" and tr["total_ticks"] == 500
     assert len(tr["indices"]) == len(tr["answer_age_us"]) == 500 - tr["skipped"]
