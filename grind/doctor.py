@@ -8,13 +8,15 @@ libfranka's communication_test do before a controller runs:
              (hil_core.rt.apply_rt of the config's `rt` section): each tick's wake-up lateness;
 - transport: the raw round trip between two processes at the same pacing, for SECONDS / 2: a pinger paced by
              the same timer, with the same real-time setup, sends a tagged 64-byte ping at each tick and
-             waits for the echo process's reply carrying that tag. Zenoh: peer sessions on tcp loopback,
-             multicast and gossip scouting off, an express REAL_TIME publisher with congestion control DROP,
-             the echo pulling from a FIFO channel (the pair's default receive path). CAN: python-can frames
+             waits for the echo process's reply carrying that tag (the echo stamps its send time in it).
+             Zenoh: peer sessions on tcp loopback, multicast and gossip scouting off, express REAL_TIME
+             publishers with congestion control DROP, the echo pulling from a FIFO channel (the pair's
+             default receive path). CAN: python-can frames
              on vcan0 (SocketCAN) when it exists, else udp_multicast inside a private loopback-only network
              namespace (tools/netns_run.sh), else "not available here". Per tick it records the answer's
-             age: reply received minus the tick's deadline (the pinger's own wake-up lateness included, as
-             the plant's state leaves late when the plant wakes late);
+             age: the echo's send time minus the tick's deadline plus the reply's median transfer time (a
+             plant finds its command queued at its next tick, it does not wake up for it; the pinger's own
+             wake-up lateness at the tick is in the age, as a plant that wakes late sends its state late);
 - steal:     /proc/stat over the whole run: the share of CPU time the hypervisor took (steal) and the share
              others' work used;
 - rt:        what is obtainable here: SCHED_FIFO, mlockall, the PM QoS request (/dev/cpu_dma_latency),
@@ -29,7 +31,11 @@ and bench/bench_rt_path.py: the state leaves a little after the tick and the pla
 the next one). Rates other than the measured pacing reuse the same answer ages with their own budget
 (estimated, said so in the output). docs/doctor.md explains the model and its limits.
 
-    grind doctor [--rate-hz 1000] [--seconds 10] [--transport zenoh|can] [--config C] [--json PATH]
+`--work-us PLANT,CONTROLLER` makes the probe's two sides busy per cycle as the pair's are (default 0,0: the
+raw round trip).
+
+    grind doctor [--rate-hz 1000] [--seconds 10] [--transport zenoh|can] [--config C] [--work-us P,C]
+                 [--json PATH]
 """
 
 from __future__ import annotations
@@ -451,7 +457,7 @@ def _ping_child(kind: str, rate_hz: float, seconds: float, rt_json: str, port: i
     pinger = _ZenohPinger(rt, port) if kind == "zenoh" else _CanPinger(rt, port, interface)
     echo = subprocess.Popen([sys.executable, "-m", "grind.doctor", *pinger.echo_argv(rt_json, work_us[1])])
     try:
-        t_give_up = time.monotonic() + 15.0
+        t_give_up = time.monotonic() + 60.0  # a loaded machine starts a Python process with Zenoh slowly
         seq = -1
         while True:  # until the echo answers a ping of its own (its session / bus is up)
             if time.monotonic() > t_give_up or echo.poll() is not None:
