@@ -76,33 +76,26 @@ REPLY_SIZE = _TAG.size + _ECHO.size
 
 
 # ---- the pure part: verdicts over a recorded measurement -------------------------------------------------
-def _served_gaps(indices: list[int], ages_us: list[int], budget_us: float, total_ticks: int) -> tuple[int, int, int]:
-    """(cycles, cycles without a timely answer, longest run of them) of the probe at one budget.
-
-    A probe tick is a cycle. Ticks the pinger's timer skipped (absent from `indices`) follow a late answer
-    (the pinger waited for it: the echo or the transport was slow, and a plant would have run those cycles
-    without a command) or the pinger's own stall after a timely one (a stalled plant runs no cycles: plant
-    time is cycle count). They count as cycles without an answer in the first case only."""
-    cycles = unserved = run = longest = 0
-    for i, (k, age) in enumerate(zip(indices, ages_us, strict=True)):
+def _served_gaps(ages_us: list[int], budget_us: float) -> tuple[int, int]:
+    """(cycles without a timely answer, the longest run of them) of the probe's cycles at one budget. Ticks
+    the pinger skipped are not cycles: they are its own stalls (it never waits for an answer)."""
+    unserved = run = longest = 0
+    for age in ages_us:
         if 0 <= age <= budget_us:
-            cycles += 1
             run = 0
-            continue
-        following = indices[i + 1] if i + 1 < len(indices) else total_ticks
-        n = 1 + max(0, following - k - 1)
-        cycles += n
-        unserved += n
-        run += n
-        longest = max(longest, run)
-    return cycles, unserved, longest
+        else:
+            unserved += 1
+            run += 1
+            longest = max(longest, run)
+    return unserved, longest
 
 
 def rate_verdict(record: dict, rate_hz: float) -> dict:
     """The verdict for one control rate from a recorded measurement (see `measure`): pure, no clocks.
 
     miss_share: the share of the transport probe's ticks whose answer came later than ANSWER_BUDGET_SHARE x
-    period (or never, or whose tick the pinger skipped); without a transport measurement, the share of the
+    period (or never; ticks the pinger skipped are its own stalls, not cycles); without a transport
+    measurement, the share of the
     bare loop's ticks later than that budget (a lower bound). longest_gap_s: the longest time without a
     timely answer in the probe, or the bare loop's longest stall, whichever is longer. The watchdog trips
     after plant.watchdog_s without a command: "likely" when such a gap was seen in the sample or the
@@ -120,8 +113,9 @@ def rate_verdict(record: dict, rate_hz: float) -> dict:
     if rate_hz != pacing_hz:
         notes.append(f"estimated from the {pacing_hz / 1e3:g} kHz measurement with this rate's budget")
     loop_stall_s = (loop["lateness_us"]["max"] or 0.0) * 1e-6 if loop.get("ticks") else 0.0
-    if tr.get("available") and tr.get("total_ticks"):
-        cycles, unserved, longest = _served_gaps(tr["indices"], tr["answer_age_us"], budget_us, tr["total_ticks"])
+    if tr.get("available") and tr.get("answer_age_us"):
+        cycles = len(tr["answer_age_us"])
+        unserved, longest = _served_gaps(tr["answer_age_us"], budget_us)
         miss_share = unserved / cycles if cycles else math.nan
         gap_s = (longest + 1) / pacing_hz  # from the last timely answer to the next
         source = "transport"
@@ -229,9 +223,12 @@ def format_report(record: dict, vs: list[dict], tips: list[str]) -> str:
     if tr.get("available"):
         a = tr["answer_age_us_pct"]
         r = tr["rtt_us"]
-        lines.append(f"  transport  {tr['kind']} ({tr['path']}), {tr['total_ticks']} ticks: round trip us p50 "
-                     f"{r['p50']} p99 {r['p99']} p99.9 {r['p999']} max {r['max']}; answer queued after its tick p50 "
-                     f"{a['p50']} p99 {a['p99']} max {a['max']}; {tr['lost']} lost, {tr['skipped']} ticks skipped")
+        rt_ = tr["round_trip"]
+        lines.append(f"  transport  {tr['kind']} ({tr['path']}): round trip us p50 {r['p50']} p99 {r['p99']} "
+                     f"p99.9 {r['p999']} max {r['max']} ({rt_['answered']} of {rt_['ticks']} ticks, {rt_['lost']} "
+                     f"lost); paced as the plant ({len(tr['indices'])} of {tr['total_ticks']} ticks): answer "
+                     f"queued after its tick p50 {a['p50']} p99 {a['p99']} p99.9 {a['p999']} max {a['max']}, "
+                     f"{tr['lost']} lost")
     else:
         lines.append(f"  transport  {tr['kind']}: not available here ({tr['reason']})")
     steal = "-" if st["steal_percent"] is None else f"{st['steal_percent']:.2f} %"
@@ -331,7 +328,7 @@ def _echo_zenoh(endpoint: str, rt_json: str, work_us: float) -> None:
     s = zenoh.open(_zenoh_config(connect=endpoint))
     pub = s.declare_publisher(PONG_KEY, express=True, congestion_control=zenoh.CongestionControl.DROP,
                               priority=zenoh.Priority.REAL_TIME)
-    sub = s.declare_subscriber(PING_KEY, zenoh.handlers.FifoChannel(256))
+    sub = s.declare_subscriber(PING_KEY, zenoh.handlers.FifoChannel(16384))
     apply_rt(rt)
     while True:
         b = sub.recv().payload.to_bytes()
@@ -350,7 +347,7 @@ class _ZenohPinger:
         self.path = f"tcp loopback {self.endpoint}, scouting off"
         io_threads_fifo(rt)
         self.s = zenoh.open(_zenoh_config(listen=self.endpoint))
-        self.sub = self.s.declare_subscriber(PONG_KEY, zenoh.handlers.FifoChannel(1024))
+        self.sub = self.s.declare_subscriber(PONG_KEY, zenoh.handlers.FifoChannel(16384))
         self.pub = self.s.declare_publisher(PING_KEY, express=True, congestion_control=zenoh.CongestionControl.DROP,
                                             priority=zenoh.Priority.REAL_TIME)
         self.waiting_since: float | None = None
@@ -477,45 +474,71 @@ def _ping_child(kind: str, rate_hz: float, seconds: float, rt_json: str, port: i
             pass
         report = apply_rt(rt)
         period_s = 1.0 / rate_hz
-        timer = FixedRateTimer(period_s, spin_us=spin_us_for(period_s))
-        n = max(1, int(seconds * rate_hz))
-        indices: list[int] = []
-        echo_sent_ns: list[int | None] = []  # the echo's reply sent, after the tick's deadline
-        rtts: list[float] = []
-        transfers: list[float] = []  # echo's send -> the pinger has the reply
-        stale = lost = 0
+        spin_us = spin_us_for(period_s)
+        n = max(1, int(seconds / 2.0 * rate_hz))
         clock = time.monotonic_ns
+
+        # Phase 1, the raw round trip: at each tick a ping, then wait for its reply (blocking).
+        rtts: list[float] = []
+        transfers: list[float] = []  # the echo's send -> the pinger has the reply
+        rtt_lost = 0
+        timer = FixedRateTimer(period_s, spin_us=spin_us)
         timer.start()
-        while True:
-            tick = timer.wait()
-            if tick.index >= n:
-                break
+        while (tick := timer.wait()).index < n:
             t0 = clock()
             pinger.send(_TAG.pack(tick.index, t0))
-            while True:
-                got = pinger.recv()
-                if got is None or _TAG.unpack_from(got)[0] == tick.index:
-                    break
-                stale += 1  # a reply to an earlier ping that had been given up
+            while (got := pinger.recv()) is not None and _TAG.unpack_from(got)[0] != tick.index:
+                pass  # a reply to an earlier ping that had been given up
             t3 = clock()
-            indices.append(tick.index)
             if got is None:
-                lost += 1
-                echo_sent_ns.append(None)
+                rtt_lost += 1
             else:
-                t2 = _ECHO.unpack_from(got, _TAG.size)[1]
-                echo_sent_ns.append(t2 - tick.deadline_ns)
                 rtts.append((t3 - t0) * 1e-3)
-                transfers.append((t3 - t2) * 1e-3)
-            _spin(work_us[0])  # the plant's physics (in the pair it overlaps the round trip: same CPU demand)
-        # A plant does not wake for the answer: it finds it queued at its next tick. So the answer's age is
-        # the echo's send time after the tick plus the reply's typical transfer (the median), not the
-        # pinger's own wake-up on it (which a stalled pinger would stretch: the plant's own delay, not a miss).
+                transfers.append((t3 - _ECHO.unpack_from(got, _TAG.size)[1]) * 1e-3)
+            _spin(work_us[0])
+        rtt_skipped = timer.skipped_total
+        time.sleep(0.05)
+        while pinger.try_recv() is not None:
+            pass
+
+        # Phase 2, as the plant runs: at each tick take what is queued (no wait), then send the next ping.
+        # The plant finds its command queued at its next tick and does not wake for it: the answer's age is
+        # the echo's send time after the tick's deadline plus the reply's median transfer from phase 1. A
+        # stall of the pinger itself skips ticks (plant time is cycle count: a stalled plant runs no cycles).
+        pending: dict[int, int] = {}  # tick index -> its deadline, ns
+        echo_sent: dict[int, int] = {}  # tick index -> the echo's reply sent after that deadline, ns
+        indices: list[int] = []
+        stale = 0
+
+        def drain() -> None:
+            nonlocal stale
+            while (got := pinger.try_recv()) is not None:
+                k = _TAG.unpack_from(got)[0]
+                deadline = pending.pop(k, None)
+                if deadline is None:
+                    stale += 1
+                else:
+                    echo_sent[k] = _ECHO.unpack_from(got, _TAG.size)[1] - deadline
+
+        timer = FixedRateTimer(period_s, spin_us=spin_us)
+        timer.start()
+        while (tick := timer.wait()).index < n:
+            drain()
+            indices.append(tick.index)
+            pending[tick.index] = tick.deadline_ns
+            pinger.send(_TAG.pack(tick.index, clock()))
+            _spin(work_us[0])  # the plant's physics after its send
+        t_end = time.monotonic() + 0.2  # the last answers
+        while time.monotonic() < t_end and pending:
+            time.sleep(0.005)
+            drain()
         transfer_us = _pct(transfers)["p50"] or 0.0
-        ages = [LOST_AGE_US if e is None else max(0, int(round(e * 1e-3 + transfer_us))) for e in echo_sent_ns]
-        return {"available": True, "kind": kind, "path": pinger.path, "rt": report.line(), "total_ticks": n,
-                "skipped": timer.skipped_total, "lost": lost, "stale_replies": stale, "rtt_us": _pct(rtts),
-                "transfer_us": _pct(transfers),
+        ages = [max(0, int(round(echo_sent[k] * 1e-3 + transfer_us))) if k in echo_sent else LOST_AGE_US
+                for k in indices]
+        return {"available": True, "kind": kind, "path": pinger.path, "rt": report.line(),
+                "round_trip": {"ticks": n, "answered": len(rtts), "lost": rtt_lost, "skipped": rtt_skipped},
+                "rtt_us": _pct(rtts), "transfer_us": _pct(transfers),
+                "total_ticks": n, "skipped": timer.skipped_total, "lost": len(pending), "stale_replies": stale,
                 "answer_age_us_pct": _pct([float(a) for a in ages if a >= 0]), "indices": indices,
                 "answer_age_us": ages}
     finally:

@@ -47,17 +47,14 @@ def quiet_vm() -> dict:
 
 
 def busy_vm() -> dict:
-    """The issue's busy hour: answers p50 ~550 us, one in five past 0.9 ms, and a 30 ms stall of the VM (the
-    pinger's timer skipped 25 ticks, the answers around them came late)."""
+    """The issue's busy hour: answers p50 ~550 us, one in five past 0.9 ms, and a 25 ms stall of the echo
+    (the pings of those 25 ticks answered in a burst after it), a 3 ms stall of the bare loop."""
     ages = [450 + (k * 53) % 200 for k in range(5000)]
     for k in range(0, 5000, 5):
         ages[k] = 1100
-    indices = list(range(5000))
-    del indices[2000:2025], ages[2000:2025]  # skipped ticks: no ping went out
-    for i in range(2000, 2005):
-        ages[i] = 3000
-    return record(ages, indices=indices, total_ticks=5000, loop_max_us=31000.0, steal_percent=4.2,
-                  others_percent=70.0)
+    for j in range(25):
+        ages[2000 + j] = 25000 - 1000 * j
+    return record(ages, loop_max_us=3000.0, steal_percent=4.2, others_percent=70.0)
 
 
 def by_rate(vs):
@@ -108,17 +105,20 @@ def test_the_watchdog_needs_a_gap_as_long_as_plant_watchdog_s():
     assert v["watchdog_cycles"] == 80 and v["trip"] == "likely"
 
 
-def test_lost_answers_and_the_ticks_a_late_answer_held_up_count_as_cycles_without_their_command():
-    # the pinger skipped ticks 100..129 after a timely answer (its own stall: a stalled plant runs no
-    # cycles) and ticks 230..259 after a 30 ms late one (the echo was slow: a plant would have run them
-    # without a command); the first reply never came
-    indices = list(range(100)) + list(range(130, 230)) + list(range(260, 300))
+def test_lost_answers_count_as_cycles_without_their_command_and_the_pingers_own_stalls_do_not():
+    # the pinger skipped ticks 100..129 (its own stall: a stalled plant runs no cycles); the first reply
+    # never came; from tick 200 the echo answered 25 ticks in a row 3 ms late (it was stalled)
+    indices = list(range(100)) + list(range(130, 300))
     ages = [100] * len(indices)
     ages[0] = -1
-    ages[indices.index(229)] = 30000
+    for i in range(indices.index(200), indices.index(225)):
+        ages[i] = 3000
     v = rate_verdict(record(ages, indices=indices, total_ticks=300), 1000.0)
-    assert v["miss_share"] == pytest.approx((1 + 31) / (240 + 30))
-    assert v["longest_gap_ms"] == pytest.approx(32.0) and v["trip"] == "likely"
+    assert v["miss_share"] == pytest.approx(26 / 270)
+    assert v["longest_gap_ms"] == pytest.approx(26.0) and v["trip"] == "likely"
+    ages[indices.index(200):indices.index(225)] = [100] * 25
+    v = rate_verdict(record(ages, indices=indices, total_ticks=300), 1000.0)
+    assert v["miss_share"] == pytest.approx(1 / 270) and v["longest_gap_ms"] == pytest.approx(2.0)
 
 
 def test_many_independent_misses_can_trip_the_watchdog_too():
@@ -194,8 +194,9 @@ def test_the_command_runs_in_seconds_and_writes_well_formed_json(tmp_path):
     m = doc["measurements"]
     assert m["rate_hz"] == 1000.0 and m["loop"]["ticks"] + m["loop"]["skipped"] == 500
     tr = m["transport"]
-    assert tr["available"] and tr["kind"] == "zenoh" and tr["total_ticks"] == 500
-    assert len(tr["indices"]) == len(tr["answer_age_us"]) == 500 - tr["skipped"]
+    assert tr["available"] and tr["kind"] == "zenoh" and tr["total_ticks"] == tr["round_trip"]["ticks"] == 250
+    assert len(tr["indices"]) == len(tr["answer_age_us"]) == 250 - tr["skipped"]
+    assert tr["rtt_us"]["p50"] > 0 and tr["round_trip"]["answered"] + tr["round_trip"]["lost"] <= 250
     assert all(isinstance(a, int) for a in tr["answer_age_us"])
     assert set(m["rt_obtainable"]) >= {"sched_fifo", "mlockall", "cpu_dma_latency", "isolated_cpus", "preempt_rt"}
     assert m["steal"]["steal_percent"] is None or 0.0 <= m["steal"]["steal_percent"] <= 100.0
@@ -216,7 +217,7 @@ def test_can_is_measured_natively_or_said_to_be_unavailable(tmp_path):
     tr = json.loads(path.read_text())["measurements"]["transport"]
     assert tr["kind"] == "can"
     if tr["available"]:
-        assert tr["total_ticks"] == 300 and "CAN FD frames" in tr["path"]
+        assert tr["total_ticks"] == 150 and "CAN FD frames" in tr["path"]
     else:
         assert "not available here" in r.stdout and tr["reason"]
 
