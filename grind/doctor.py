@@ -95,13 +95,14 @@ def rate_verdict(record: dict, rate_hz: float) -> dict:
 
     miss_share: the share of the transport probe's ticks whose answer came later than ANSWER_BUDGET_SHARE x
     period (or never; ticks the pinger skipped are its own stalls, not cycles); without a transport
-    measurement, the share of the
-    bare loop's ticks later than that budget (a lower bound). longest_gap_s: the longest time without a
-    timely answer in the probe, or the bare loop's longest stall, whichever is longer. The watchdog trips
-    after plant.watchdog_s without a command: "likely" when such a gap was seen in the sample or the
-    expected number of runs of consecutive misses that long, were misses independent, reaches
-    TRIP_LIKELY_EXPECTED per REFERENCE_RUN_S; "possible" at GAP_POSSIBLE_SHARE of it or
-    TRIP_POSSIBLE_EXPECTED; else "unlikely".
+    measurement, the share of the bare loop's ticks later than that budget (a lower bound).
+    longest_gap: the longest time without a timely answer while the pinger ran. The watchdog trips after
+    plant.watchdog_s without a command: "likely" when the probe saw such a gap or the expected number of
+    runs of that many consecutive misses, were misses independent, reaches TRIP_LIKELY_EXPECTED per
+    REFERENCE_RUN_S; "possible" at GAP_POSSIBLE_SHARE of that gap, or TRIP_POSSIBLE_EXPECTED, or when the
+    bare loop stalled GAP_POSSIBLE_SHARE of the watchdog time or more (a controller stalled that long
+    answers nothing; a stall of the whole VM stalls the plant too, which then misses nothing: the loop alone
+    cannot tell which); else "unlikely".
     """
     period_us = 1e6 / rate_hz
     budget_us = ANSWER_BUDGET_SHARE * period_us
@@ -131,14 +132,15 @@ def rate_verdict(record: dict, rate_hz: float) -> dict:
         gap_s = 0.0
         source = "loop only"
         notes.append("transport not measured: a lower bound (the loop alone)")
-    longest_gap_s = max(gap_s, loop_stall_s)
+    longest_gap_s = gap_s
     n_trip = max(1, math.ceil(watchdog_s * rate_hz - 1e-9))  # the plant's watchdog, in cycles
     p = min(max(miss_share, 0.0), 1.0) if math.isfinite(miss_share) else 0.0
     # runs of >= n_trip consecutive misses start at a cycle with probability (1 - p) p^n_trip (independent)
     expected_trips = REFERENCE_RUN_S * rate_hz * (1.0 - p) * p ** n_trip if p < 1.0 else math.inf
     if longest_gap_s >= watchdog_s or expected_trips >= TRIP_LIKELY_EXPECTED:
         trip = "likely"
-    elif longest_gap_s >= GAP_POSSIBLE_SHARE * watchdog_s or expected_trips >= TRIP_POSSIBLE_EXPECTED:
+    elif (max(longest_gap_s, loop_stall_s) >= GAP_POSSIBLE_SHARE * watchdog_s
+          or expected_trips >= TRIP_POSSIBLE_EXPECTED):
         trip = "possible"
     else:
         trip = "unlikely"
@@ -153,6 +155,7 @@ def rate_verdict(record: dict, rate_hz: float) -> dict:
         "budget_us": round(budget_us, 1),
         "miss_share": round(miss_share, 9) if math.isfinite(miss_share) else None,
         "longest_gap_ms": round(longest_gap_s * 1e3, 3),
+        "loop_stall_ms": round(loop_stall_s * 1e3, 3),
         "watchdog_ms": round(watchdog_s * 1e3, 3),
         "watchdog_cycles": n_trip,
         "expected_trips_per_min": (round(expected_trips, 6) if math.isfinite(expected_trips) else None),
@@ -247,9 +250,11 @@ def format_report(record: dict, vs: list[dict], tips: list[str]) -> str:
     for v in vs:
         share = "-" if v["miss_share"] is None else f"{100.0 * v['miss_share']:.3g} %"
         note = f" [{'; '.join(v['notes'])}]" if v["notes"] else ""
+        stall = (f"; the bare loop stalled {v['loop_stall_ms']:.1f} ms"
+                 if v["loop_stall_ms"] >= GAP_POSSIBLE_SHARE * v["watchdog_ms"] else "")
         lines.append(f"  {v['rate_hz'] / 1e3:g} kHz: {v['verdict'].upper()}: {share} of cycles without their "
                      f"command (budget {v['budget_us']:g} us); watchdog trip {v['trip']} (longest gap "
-                     f"{v['longest_gap_ms']:.1f} ms of {v['watchdog_ms']:g}){note}")
+                     f"{v['longest_gap_ms']:.1f} ms of {v['watchdog_ms']:g}{stall}){note}")
     if tips:
         lines.append("what would improve it:")
         lines += [f"  - {t}" for t in tips]
@@ -686,6 +691,8 @@ def register(sub) -> None:
                     help="busy time per cycle emulating the pair's own work: the pinger after each answer, "
                     "the echo before it (us)")
     sp.add_argument("--json", metavar="PATH", help="also write the measurements and verdicts as JSON")
+    sp.add_argument("--from", dest="from_json", metavar="JSON", help="measure nothing: judge the measurements "
+                    "recorded in a --json file of an earlier run again")
     sp.set_defaults(func=cmd_doctor)
 
 
@@ -711,8 +718,14 @@ def cmd_doctor(args) -> int:
         work_us = ()
     if len(work_us) != 2 or not all(0.0 <= w <= 1e6 / args.rate_hz for w in work_us):
         raise ConfigError("--work-us", f"expected PLANT,CONTROLLER in [0, one period] us, got {args.work_us!r}")
-    record = measure(args.rate_hz, args.seconds, args.transport, rt_config(cfg.rt, False), cfg.plant.watchdog_s,
-                     work_us)
+    if args.from_json:
+        try:
+            record = json.loads(Path(args.from_json).read_text())["measurements"]
+        except (OSError, ValueError, KeyError) as e:
+            raise ConfigError("--from", f"cannot read measurements from {args.from_json}: {e}") from None
+    else:
+        record = measure(args.rate_hz, args.seconds, args.transport, rt_config(cfg.rt, False),
+                         cfg.plant.watchdog_s, work_us)
     vs = verdicts(record)
     tips = improvements(record, vs)
     print(format_report(record, vs, tips))

@@ -131,9 +131,13 @@ def test_many_independent_misses_can_trip_the_watchdog_too():
     assert v["trip"] == "likely"
 
 
-def test_the_loop_stall_counts_and_without_a_transport_the_loop_gives_a_lower_bound():
+def test_a_loop_stall_makes_a_trip_possible_and_without_a_transport_the_loop_gives_a_lower_bound():
+    # a 25 ms stall of the bare loop: the controller could stall as long (a trip) or the whole VM did (the
+    # plant stalls too: none): possible, not likely
     v = rate_verdict(record([100] * 1000, loop_max_us=25000.0), 1000.0)
-    assert v["longest_gap_ms"] == pytest.approx(25.0) and v["trip"] == "likely"
+    assert v["loop_stall_ms"] == pytest.approx(25.0) and v["longest_gap_ms"] == pytest.approx(1.0)
+    assert v["trip"] == "possible" and v["verdict"] == "marginal"
+    assert rate_verdict(record([100] * 1000, loop_max_us=9000.0), 1000.0)["trip"] == "unlikely"
     v = rate_verdict(record([], transport=False), 2000.0)
     assert v["source"] == "loop only" and "lower bound" in v["notes"][-1]
     assert v["miss_share"] == pytest.approx(6 / 5000)  # loop ticks later than 450 us
@@ -208,6 +212,11 @@ def test_the_command_runs_in_seconds_and_writes_well_formed_json(tmp_path):
     assert doc["verdicts"] == verdicts(m)  # the verdicts are a function of the recorded measurements
     assert isinstance(doc["improvements"], list)
     assert tr["work_us"] == {"plant": 0.0, "controller": 0.0}  # the raw round trip by default
+    # --from judges the recorded measurements again, measuring nothing: the same verdict lines
+    again = _doctor("--from", str(path), "--json", str(tmp_path / "again.json"))
+    assert again.returncode == 0, again.stderr
+    assert [ln for ln in again.stdout.splitlines() if "kHz:" in ln] == [ln for ln in out.splitlines() if "kHz:" in ln]
+    assert json.loads((tmp_path / "again.json").read_text())["verdicts"] == vs
 
 
 def test_can_is_measured_natively_or_said_to_be_unavailable(tmp_path):
@@ -227,6 +236,8 @@ def test_bad_arguments_exit_2_naming_them():
     assert r.returncode == 2 and "--rate-hz" in r.stderr
     r = _doctor("--work-us", "100")
     assert r.returncode == 2 and "--work-us" in r.stderr
+    r = _doctor("--from", str(ROOT / "no-such.json"))
+    assert r.returncode == 2 and "--from" in r.stderr
     r = _doctor("--set", "rt.priority=50")
     assert r.returncode == 2 and "--set" in r.stderr
     r = _doctor("--config", str(ROOT / "configs" / "case3_1khz_tuned.yaml"), "--set", "rt.priority=500")
