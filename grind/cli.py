@@ -134,6 +134,9 @@ def build_parser() -> argparse.ArgumentParser:
     from grind import sweep
 
     sweep.register(sub, _add_config_args)
+    from grind import campaign
+
+    campaign.register(sub)
     _register_optional(sub)
     return ap
 
