@@ -62,15 +62,40 @@ def criterion_config_names(spec: Spec) -> list[str]:
 
 
 def schema_for(spec: Spec) -> pa.Schema:
+    return run_schema(value_columns(spec), [n for n in criterion_config_names(spec) if n not in METRICS],
+                      [c.name for c in spec.criteria])
+
+
+def run_schema(value_cols: dict[str, pa.DataType], config_cols: list[str] = (), criteria: list[str] = ()):
+    """runs.parquet's columns (campaign and sweep alike): one row per draw x case."""
     fields = [pa.field("draw", pa.int64()), pa.field("case", pa.string()), pa.field("seed", pa.int64()),
               pa.field("status", pa.string())]
-    fields += [pa.field(k, t) for k, t in value_columns(spec).items()]
+    fields += [pa.field(k, t) for k, t in value_cols.items()]
     fields += [pa.field(m, pa.float64()) for m in METRICS + RUN_VALUES]
-    fields += [pa.field(n, pa.float64()) for n in criterion_config_names(spec) if n not in METRICS]
-    fields += [pa.field(f"pass.{c.name}", pa.bool_()) for c in spec.criteria] + [pa.field("pass", pa.bool_())]
+    fields += [pa.field(n, pa.float64()) for n in config_cols]
+    fields += [pa.field(f"pass.{c}", pa.bool_()) for c in criteria] + [pa.field("pass", pa.bool_())]
     fields += [pa.field("wall_time_s", pa.float64()), pa.field("worker", pa.string()),
                pa.field("overrides", pa.list_(pa.string()))]
     return pa.schema(fields)
+
+
+def row_maker(schema: pa.Schema, judge_fn=None):
+    """A row from a task and its worker's result, typed for `schema` (judged by `judge_fn` if given)."""
+    types = {f.name: f.type for f in schema}
+
+    def make_row(task: dict, res: dict) -> dict:
+        row = {"draw": task["draw"], "case": task["case"], "seed": task.get("seed"),
+               "overrides": task["overrides"]}
+        for k, v in {**task.get("grid", {}), **task.get("values", {})}.items():
+            row[k] = _cell(v, types[k])
+        for k, v in res.items():
+            if k in types and k not in row:
+                row[k] = _cell(v, types[k])
+        if judge_fn is not None:
+            row.update(judge_fn(row))
+        return row
+
+    return make_row
 
 
 def judge(spec: Spec, row: dict) -> dict:
@@ -100,20 +125,7 @@ def build_tasks(spec: Spec, samples: int, done: set) -> list[dict]:
 
 
 def make_row_fn(spec: Spec, schema: pa.Schema):
-    types = {f.name: f.type for f in schema}
-
-    def make_row(task: dict, res: dict) -> dict:
-        row = {"draw": task["draw"], "case": task["case"], "seed": task.get("seed"),
-               "overrides": task["overrides"]}
-        for k, v in {**task.get("grid", {}), **task.get("values", {})}.items():
-            row[k] = _cell(v, types[k])
-        for k, v in res.items():
-            if k in types and k not in row:
-                row[k] = _cell(v, types[k])
-        row.update(judge(spec, row))
-        return row
-
-    return make_row
+    return row_maker(schema, lambda row: judge(spec, row))
 
 
 # ---------------------------------------------------------------- the campaign

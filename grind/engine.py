@@ -184,13 +184,21 @@ def dashboard_available() -> bool:
     return importlib.util.find_spec("bokeh") is not None
 
 
+def default_workers() -> int:
+    """One worker process per core this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
 def open_client(scheduler: str | None, n_workers: int | None):
     """(client, cluster or None): a LocalCluster of single-threaded processes, or the given scheduler."""
     from distributed import Client, LocalCluster
 
     if scheduler:
         return Client(scheduler, timeout="20s"), None
-    n = n_workers or os.cpu_count() or 1
+    n = n_workers or default_workers()
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
                            dashboard_address="127.0.0.1:0" if dashboard_available() else None,
                            silence_logs=40)

@@ -1,9 +1,12 @@
 """`grind sweep CONFIG --vary KEY=V1,V2,... [--vary ...] --out DIR`: the offline simulator over a grid.
 
 Every combination of the varied keys is one `grind sim` run (the config with `--set` overrides, then the
-grid's own), run in parallel, one process per run, on all cores (or `--jobs`). Writes DIR/sweep.csv (one
-row per run: its keys, status and the first pass's metrics) and DIR/sweep.png (a heat map of `--metric`
-over the first two varied keys, or lines over the first one), with a progress line on stderr.
+grid's own), run on the campaign engine (grind/engine.py: dask.distributed; a local cluster of `--jobs`
+worker processes, default one per core, or an existing cluster with `--scheduler`). Writes
+DIR/runs.parquet (the campaign's format: one row per grid point, draw 0, the point as its case),
+DIR/sweep.csv (one row per run: its keys, status and the first pass's metrics) and DIR/sweep.png (a heat
+map of `--metric` over the first two varied keys, or lines over the first one), with a progress bar on
+stderr. `--resume` keeps the rows already in DIR/runs.parquet and runs only the missing points.
 """
 
 from __future__ import annotations
@@ -11,15 +14,12 @@ from __future__ import annotations
 import csv
 import itertools
 import math
-import multiprocessing
-import os
-import sys
-import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+import shutil
 from pathlib import Path
 
 import yaml
 
+from grind import engine
 from hil_core.config import ConfigError, load_config
 
 METRICS = (
@@ -45,54 +45,58 @@ def grid(varies: list[tuple[str, list[str]]]) -> list[dict[str, str]]:
     return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*(v for _, v in varies))]
 
 
-def _run_one(config: str, overrides: list[str]) -> dict:
-    """One simulation in a worker process: its status and first-pass metrics."""
-    from grind.sim import simulate
-
-    m = simulate(load_config(config, overrides)).metrics
-    return {"status": m["status"], **{k: m.get(k) for k in METRICS}, "wall_time_s": m.get("wall_time_s")}
+def point_name(point: dict[str, str]) -> str:
+    """A grid point as runs.parquet's case: `kn=1/period_s=0.001` (last key component = value)."""
+    return "/".join(f"{k.rsplit('.', 1)[-1]}={v}" for k, v in point.items())
 
 
-def _progress(done: int, total: int, t0: float) -> None:
-    width = 30
-    fill = int(width * done / total) if total else width
-    el = time.monotonic() - t0
-    eta = el / done * (total - done) if done else float("nan")
-    print(f"\rsweep [{'#' * fill}{'.' * (width - fill)}] {done}/{total} runs, {el:.0f} s"
-          + (f", ~{eta:.0f} s left" if done and done < total else "") + " " * 8,
-          end="" if done < total else "\n", file=sys.stderr, flush=True)
+def _yaml(v: str):
+    try:
+        return yaml.safe_load(v)
+    except yaml.YAMLError:
+        return v
 
 
 def sweep(config: str, varies: list[tuple[str, list[str]]], out: Path, overrides: list[str] = (),
-          metric: str = "fn_max_N", jobs: int | None = None, progress: bool = True) -> list[dict]:
+          metric: str = "fn_max_N", jobs: int | None = None, progress: bool = True, scheduler: str | None = None,
+          resume: bool = False) -> list[dict]:
+    from grind.campaign import _column_type, row_maker, run_schema
+
     if metric not in METRICS:
         raise ConfigError("--metric", f"one of {', '.join(METRICS)}")
     points = grid(varies)
+    names = [point_name(p) for p in points]
+    if len(set(names)) < len(names):  # two keys ending alike: name the cases by the whole key
+        names = ["/".join(f"{k}={v}" for k, v in p.items()) for p in points]
     runs = []
     for p in points:  # refuse a bad grid before starting anything: one line naming the key
         ov = list(overrides) + [f"{k}={v}" for k, v in p.items()]
         load_config(config, ov)
         runs.append(ov)
-    jobs = jobs or os.cpu_count() or 1
-    rows: list[dict | None] = [None] * len(points)
-    t0 = time.monotonic()
-    if progress:
-        _progress(0, len(points), t0)
-    # one fresh interpreter per run (spawned, used once): no state from one run reaches the next
-    with ProcessPoolExecutor(max_workers=min(jobs, len(points)), mp_context=multiprocessing.get_context("spawn"),
-                             max_tasks_per_child=1) as ex:
-        futs = {ex.submit(_run_one, config, ov): i for i, ov in enumerate(runs)}
-        for n, f in enumerate(as_completed(futs), 1):
-            i = futs[f]
-            try:
-                res = f.result()
-            except Exception as e:  # a crashed run is a row, not the end of the sweep
-                res = {"status": f"error: {type(e).__name__}: {e}"}
-            rows[i] = {**points[i], **res}
-            if progress:
-                _progress(n, len(points), t0)
-    out.mkdir(parents=True, exist_ok=True)
     keys = [k for k, _ in varies]
+    schema = run_schema({k: _column_type([_yaml(v) for v in vals]) for k, vals in varies})
+    if (out / engine.RUNS).exists() and not resume:
+        shutil.rmtree(out / engine.RUNS)  # a sweep reruns its grid (--resume keeps what is there)
+    existing = engine.read_runs(out) if resume else None
+    if existing is not None and [f.name for f in existing.schema] != schema.names:
+        raise ConfigError("--resume", f"{out}/runs.parquet is not this sweep's: use a new --out")
+    done = set(existing.column("case").to_pylist()) if existing is not None else set()
+    base_text = Path(config).read_text()
+    tasks = [{"draw": 0, "case": n, "seed": None, "grid": {k: _yaml(v) for k, v in p.items()},
+              "base": str(Path(config).resolve()), "base_text": base_text, "overrides": ov}
+             for n, p, ov in zip(names, points, runs, strict=True) if n not in done]
+    if tasks:
+        writer = engine.PartWriter(out, schema)
+        bar = engine.Progress("sweep", len(points), done=len(points) - len(tasks), enabled=progress)
+        engine.run_tasks(tasks, row_maker(schema), writer, scheduler=scheduler,
+                         n_workers=min(jobs or engine.default_workers(), len(tasks)), progress=bar, label="sweep")
+    engine.compact(out)
+    by_case = {r["case"]: r for r in engine.read_runs(out).to_pylist()}
+    rows = []
+    for n, p in zip(names, points, strict=True):
+        r = by_case.get(n, {"status": "error: no result (engine)"})
+        rows.append({**p, "status": r["status"], **{k: r.get(k) for k in METRICS}, "wall_time_s": r.get("wall_time_s")})
+    out.mkdir(parents=True, exist_ok=True)
     cols = keys + ["status", *METRICS, "wall_time_s"]
     with open(out / "sweep.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=cols)
@@ -171,20 +175,25 @@ def plot_sweep(rows: list[dict], varies, metric: str, path: Path, title: str = "
 
 def cmd_sweep(args) -> int:
     varies = [parse_vary(v) for v in args.vary]
+    if args.jobs is not None and (args.jobs < 1 or args.scheduler):
+        raise ConfigError("--jobs", "a positive integer, for the local cluster only (not with --scheduler)")
     rows = sweep(args.config, varies, Path(args.out), args.set, metric=args.metric, jobs=args.jobs,
-                 progress=not args.quiet)
+                 progress=not args.quiet, scheduler=args.scheduler, resume=args.resume)
     bad = sum(1 for r in rows if r["status"] != "ok")
-    print(f"wrote {args.out}/sweep.csv, sweep.png: {len(rows)} runs, {bad} not ok")
+    print(f"wrote {args.out}/runs.parquet, sweep.csv, sweep.png: {len(rows)} runs, {bad} not ok")
     return 0
 
 
 def register(sub, add_config_args) -> None:
-    sp = sub.add_parser("sweep", help="offline simulations over a grid of config values, in parallel")
+    sp = sub.add_parser("sweep", help="offline simulations over a grid of config values, on the campaign engine")
     add_config_args(sp)
     sp.add_argument("--vary", action="append", required=True, metavar="KEY=V1,V2,...",
                     help="a config key and its values (repeatable: the grid is every combination)")
-    sp.add_argument("--out", required=True, help="output directory (sweep.csv, sweep.png)")
+    sp.add_argument("--out", required=True, help="output directory (runs.parquet, sweep.csv, sweep.png)")
     sp.add_argument("--metric", default="fn_max_N", help=f"metric of sweep.png, one of {', '.join(METRICS)}")
-    sp.add_argument("--jobs", type=int, default=None, help="parallel processes (default: all cores)")
-    sp.add_argument("--quiet", action="store_true", help="no progress line")
+    sp.add_argument("--jobs", type=int, default=None, help="local cluster: worker processes (default: all cores)")
+    sp.add_argument("--scheduler", default=None, metavar="tcp://HOST:8786",
+                    help="an existing Dask scheduler (default: a local cluster)")
+    sp.add_argument("--resume", action="store_true", help="keep the rows in DIR/runs.parquet, run the missing points")
+    sp.add_argument("--quiet", action="store_true", help="no progress bar")
     sp.set_defaults(func=cmd_sweep)
