@@ -182,10 +182,12 @@ def plot_report(spec: Spec, s: dict, rows: list[dict], path: Path) -> None:
                 continue
             xs.append(i + (gi - (len(groups) - 1) / 2) * width)
             ys.append(100 * d["rate"])
-            lo.append(100 * (d["rate"] - d["ci95"][0]))
-            hi.append(100 * (d["ci95"][1] - d["rate"]))
+            lo.append(max(0.0, 100 * (d["rate"] - d["ci95"][0])))
+            hi.append(max(0.0, 100 * (d["ci95"][1] - d["rate"])))
         ax.bar(xs, ys, width * 0.95, yerr=[lo, hi], capsize=3, label=g,
                color="0.35" if g == "all" else colours[(gi - 1) % len(colours)])
+        for x, y in zip(xs, ys, strict=True):
+            ax.text(x, y + 1, f"{y:.0f}", ha="center", va="bottom", fontsize=7)
     ax.set_xticks(range(len(names)), [n if n == "overall" else f"{n}\n{s['criteria'][n]}" for n in names],
                   fontsize=8)
     ax.set_ylabel("pass rate, % (95 % Wilson interval)")

@@ -192,6 +192,16 @@ def default_workers() -> int:
         return os.cpu_count() or 1
 
 
+def _answers(url: str) -> bool:
+    import urllib.request
+
+    try:
+        with urllib.request.urlopen(url, timeout=2.0) as r:
+            return r.status == 200
+    except (OSError, ValueError):
+        return False
+
+
 def open_client(scheduler: str | None, n_workers: int | None):
     """(client, cluster or None): a LocalCluster of single-threaded processes, or the given scheduler."""
     from distributed import Client, LocalCluster
@@ -199,9 +209,9 @@ def open_client(scheduler: str | None, n_workers: int | None):
     if scheduler:
         return Client(scheduler, timeout="20s"), None
     n = n_workers or default_workers()
+    # the scheduler's HTTP server (the dashboard with bokeh, health routes without) on loopback, any port
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address="127.0.0.1:0" if dashboard_available() else None,
-                           silence_logs=40)
+                           dashboard_address="127.0.0.1:0", silence_logs=40)
     return Client(cluster), cluster
 
 
@@ -218,14 +228,16 @@ def run_tasks(tasks: Iterable[dict], make_row: Callable[[dict, dict], dict], wri
     try:
         info = client.scheduler_info()
         stats.workers = len(info.get("workers", {}))
-        # a local cluster serves its dashboard only with bokeh installed; a remote scheduler says
+        # the scheduler's HTTP server runs without bokeh too (health routes): a dashboard only where one answers
         if "dashboard" in info.get("services", {}) and (scheduler is not None or dashboard_available()):
-            stats.dashboard = client.dashboard_link
+            stats.dashboard = client.dashboard_link if _answers(client.dashboard_link) else None
         if stats.dashboard:
             print(f"{label}: Dask dashboard {stats.dashboard}", file=sys.stderr)
         elif scheduler is None:
             print(f"{label}: no Dask dashboard (install bokeh, e.g. pip install -e '.[dashboard]', to get one)",
                   file=sys.stderr)
+        else:
+            print(f"{label}: the scheduler serves no dashboard", file=sys.stderr)
         if stats.workers == 0:
             client.wait_for_workers(1, timeout=60)
             stats.workers = len(client.scheduler_info().get("workers", {}))
