@@ -32,7 +32,8 @@ import yaml
 from annotated_types import Ge, Gt, Le, Lt
 from pydantic import BaseModel
 
-from hil_core.config import Config, ConfigError, apply_override, config_from_dict
+from hil_core.config import Config, ConfigError
+from hil_core.config_load import apply_override, config_from_dict
 
 # the metrics of a run's first pass (hil_core/metrics.py pass_metrics; tests/test_campaign.py checks the
 # list against a simulated run) and two of the run's own

@@ -32,7 +32,7 @@ from grind.campaign_spec import (
     yaml_value,
 )
 from grind.cli import main
-from hil_core.config import load_config
+from hil_core.config_load import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = ROOT / "configs" / "case3_1khz_force_limit.yaml"
