@@ -189,7 +189,7 @@ def cmd_campaign(args) -> int:
         print("campaign: no rows", file=sys.stderr)
         return 0
     summary = write_report(spec, table, out, plots=not args.no_report)
-    print_summary(spec, summary, out)
+    print_summary(spec, summary, out, plots=not args.no_report)
     return 0
 
 

@@ -127,7 +127,7 @@ def write_report(spec: Spec, table: pa.Table, out: Path, plots: bool = True) -> 
     return s
 
 
-def print_summary(spec: Spec, s: dict, out: Path) -> None:
+def print_summary(spec: Spec, s: dict, out: Path, plots: bool = True) -> None:
     groups = ["all", *s["cases"]] if len(s["cases"]) > 1 else ["all"]
     names = [*s["criteria"], "overall"]
     w = max(len(n) for n in names)
@@ -150,7 +150,7 @@ def print_summary(spec: Spec, s: dict, out: Path) -> None:
             print(f"    {f['rerun']}")
     else:
         print("no run failed")
-    print(f"wrote {out}/runs.parquet, report.png, report.html, summary.json, failed.txt")
+    print(f"wrote {out}/runs.parquet, summary.json, failed.txt" + (", report.png, report.html" if plots else ""))
 
 
 def _num(v) -> str:
