@@ -726,7 +726,10 @@ def spec_from_dict(raw: Any, path: Path) -> Spec:
         raise SpecError("base", f"cannot read {base}: {e.strerror}") from None
     plant = raw.get("plant")
     if plant is not None:
-        raise SpecError("plant", "plant presets are not available in this build yet")
+        if not isinstance(plant, str) or not plant:
+            raise SpecError("plant", f"a plant preset name (ideal, industrial) or a path, got {plant!r}")
+        if _field_by_name(type(Config().plant), "preset") is None:
+            raise SpecError("plant", "plant presets are not available in this build")
     seed = raw.get("seed", 0)
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise SpecError("seed", f"a non-negative integer, got {seed!r}")
@@ -734,11 +737,14 @@ def spec_from_dict(raw: Any, path: Path) -> Spec:
     if not isinstance(samples, int) or isinstance(samples, bool) or samples < 1:
         raise SpecError("samples", f"a positive integer, got {samples!r}")
 
-    set_overrides = [_override_text(str(k), v) for k, v in _mapping(raw.get("set"), "set").items()]
+    # the plant preset first (the config's own plant keys and the spec's win over it, as with --plant)
+    set_overrides = [_override_text("plant.preset", plant)] if plant is not None else []
+    set_overrides += [_override_text(str(k), v) for k, v in _mapping(raw.get("set"), "set").items()]
     try:
         base_cfg = load_from_text(base_text, base, set_overrides)
     except ConfigError as e:
-        where = f"set.{e.key}" if any(o.startswith(e.key + "=") for o in set_overrides) else f"base: {e.key}"
+        where = ("plant" if e.key == "plant.preset" and plant is not None else f"set.{e.key}"
+                 if any(o.startswith(e.key + "=") for o in set_overrides) else f"base: {e.key}")
         raise SpecError(where, e.message) from None
 
     # cases x grid

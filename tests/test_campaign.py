@@ -153,6 +153,7 @@ def test_criteria_are_parsed_not_evaluated():
     ({"cases": {"deep": {"workpiece.features.0.height_mm": 80}}}, "cases.deep.workpiece.features.0.height_mm",
      "less than or equal to 50"),
     ({"samplez": 3}, "samplez", "unknown spec key"),
+    ({"plant": "nosuchpreset"}, "plant", "preset"),
 ])
 def test_a_bad_spec_is_one_line_naming_it_and_exit_2(tmp_path, capsys, over, where, says):
     p = write_spec(tmp_path, **over)
@@ -198,6 +199,22 @@ def test_wilson_interval_matches_scipy():
     for k, n in ((0, 10), (5, 10), (10, 10), (37, 200), (199, 200)):
         ci = binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
         assert wilson(k, n) == pytest.approx((ci.low, ci.high), abs=1e-9)
+
+
+def test_sweep_writes_the_campaign_format(tmp_path, capsys):
+    short = [a for k, v in SHORT.items() for a in ("--set", f"{k}={v}")]
+    argv = ["sweep", str(BASE), *short, "--vary", "control.law=paper,force_limit", "--out", str(tmp_path),
+            "--jobs", "1", "--quiet"]
+    assert main(argv) == 0
+    t = pq.read_table(tmp_path / "runs.parquet")
+    rows = sorted(t.to_pylist(), key=lambda r: r["case"])
+    assert [r["case"] for r in rows] == ["law=force_limit", "law=paper"] and {r["draw"] for r in rows} == {0}
+    assert [r["control.law"] for r in rows] == ["force_limit", "paper"] and all(r["status"] == "ok" for r in rows)
+    assert rows[0]["fn_max_N"] <= 1.03 * 150 < rows[1]["fn_max_N"]  # the force limit holds the cap, kn=10 not
+    assert rows[0]["overrides"][-1] == "control.law=force_limit"
+    capsys.readouterr()
+    assert main(argv + ["--resume"]) == 0  # nothing missing: nothing runs, the same rows
+    assert pq.read_table(tmp_path / "runs.parquet").num_rows == 2
 
 
 # ---------------------------------------------------------------- the real engine
