@@ -143,6 +143,9 @@ def build_parser() -> argparse.ArgumentParser:
     from grind import doctor
 
     doctor.register(sub)
+    from grind import campaign
+
+    campaign.register(sub)
     _register_optional(sub)
     return ap
 
