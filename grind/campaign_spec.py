@@ -34,6 +34,7 @@ from pydantic import BaseModel
 
 from hil_core.config import Config, ConfigError
 from hil_core.config_load import apply_override, config_from_dict
+from protocol.registry import schema_fields
 
 # the metrics of a run's first pass (hil_core/metrics.py pass_metrics; tests/test_campaign.py checks the
 # list against a simulated run) and two of the run's own
@@ -153,7 +154,7 @@ def _constraints(metadata) -> tuple[float, float, bool, bool]:
 
 
 def _field_by_name(model: type[BaseModel], name: str):
-    fields = model.model_fields
+    fields = schema_fields(model)  # variant sections (control.<law>, transport.<kind>) included
     if name in fields:
         return fields[name]
     for f in fields.values():
@@ -213,10 +214,10 @@ def key_info(cfg: Config, key: str) -> KeyInfo:
             raise ConfigError(key, f"{where} is not a section")
         f = _field_by_name(model, p)
         if f is None:
-            names = ", ".join(fi.alias or n for n, fi in model.model_fields.items())
+            names = ", ".join(fi.alias or n for n, fi in schema_fields(model).items())
             raise ConfigError(key, f"no such config key ({where} has {names})")
         path.append(p)
-        name = next(n for n, fi in model.model_fields.items() if fi is f)
+        name = next(n for n, fi in schema_fields(model).items() if fi is f)
         value = getattr(obj, name) if obj is not None else None
         t, _ = _unwrap(f.annotation)
         if last:
@@ -555,7 +556,7 @@ def config_value(cfg: Config, key: str):
             f = _field_by_name(type(obj), p)
             if f is None:
                 raise KeyError(key)
-            obj = getattr(obj, next(n for n, fi in type(obj).model_fields.items() if fi is f))
+            obj = getattr(obj, next(n for n, fi in schema_fields(type(obj)).items() if fi is f))
         else:
             raise KeyError(key)
     return obj

@@ -29,7 +29,7 @@ def add_daemon_args(ap) -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config key, e.g. --set transport.clock=controller (repeatable)")
     ap.add_argument("--out", help="output directory (default runs/<scenario name>)")
-    from grind.cli import add_plant_arg
+    from grind.cli_args import add_plant_arg
 
     add_plant_arg(ap)
     ap.add_argument("--rerun", nargs="+", metavar=("MODE", "ARG"),

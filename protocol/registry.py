@@ -262,3 +262,25 @@ class _RegistryUnion:
     def __get_pydantic_json_schema__(self, schema: Any, handler: Any) -> dict:
         return {"type": "object", "description": f"one of the registered {self.registry.kind}s: "
                 + ", ".join(self.registry.names())}
+
+
+_SECTION_FIELDS: dict[tuple, Any] = {}
+
+
+def schema_fields(model: type[BaseModel]) -> dict[str, Any]:
+    """A section's keys as a schema walker sees them (the config reference, campaign specs): its own fields,
+    plus one per variant section of a SectionWithVariants (control.<law>, transport.<kind>), plus the keys of
+    a section that merges a registry's sections flat (transport.faults). name -> FieldInfo."""
+    from pydantic.fields import FieldInfo
+
+    fields = dict(model.model_fields)
+    if isinstance(model, type) and issubclass(model, SectionWithVariants):
+        for v in model.variant_registry.variants():
+            if v.section is not None and v.name not in fields:
+                key = (model, v.name, v.section)
+                if key not in _SECTION_FIELDS:  # one FieldInfo per section: callers compare them by identity
+                    _SECTION_FIELDS[key] = FieldInfo(annotation=v.section, default=v.section())
+                fields[v.name] = _SECTION_FIELDS[key]
+    for v in getattr(model, "merged_registry", ()):
+        fields.update(v.section.model_fields)
+    return fields

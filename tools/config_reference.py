@@ -18,7 +18,7 @@ from pydantic import BaseModel  # noqa: E402
 
 from hil_core.config import Config  # noqa: E402
 from hil_core.features import FEATURES  # noqa: E402
-from protocol.registry import SectionWithVariants  # noqa: E402
+from protocol.registry import schema_fields  # noqa: E402
 
 # one line of meaning/unit for keys whose model gives no description
 NOTES = {
@@ -84,7 +84,7 @@ def _default(info) -> str:
 
 
 def rows(model: type[BaseModel], prefix: str = ""):
-    for name, info in model.model_fields.items():
+    for name, info in schema_fields(model).items():  # a registry's sections included (protocol/registry.py)
         key = prefix + (info.alias or name)
         ann = info.annotation
         sub = None
@@ -96,13 +96,6 @@ def rows(model: type[BaseModel], prefix: str = ""):
             continue
         desc = info.description or NOTES.get(key, "")
         yield key, _default(info), _range(info), desc
-    for v in getattr(model, "merged_registry", ()):
-        yield from rows(v.section, prefix)  # transport.faults: each fault's keys, flat
-    if isinstance(model, type) and issubclass(model, SectionWithVariants):
-        # one sub-section per registered variant (control.<law>, transport.<kind>)
-        for v in model.variant_registry.variants():
-            if v.section is not None:
-                yield from rows(v.section, f"{prefix}{v.name}.")
 
 
 def table() -> str:
