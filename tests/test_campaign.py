@@ -48,7 +48,7 @@ CRITERIA = {"peak": "fn_max_N <= 1.03 * F_nmax_N", "nominal": "abs(fn_nominal_N 
 def write_spec(tmp_path: Path, name: str = "spec.yaml", **over) -> Path:
     spec = {"name": "t", "base": str(BASE), "seed": 11, "samples": 4, "set": dict(SHORT),
             "vary": {"plant.sensor.bias_N.0": "normal(0, 0.5)", "plant.sensor.noise_std_N": "uniform(0.1, 0.45)",
-                     "plant.sensor.lowpass_hz": "loguniform(200, 1000)",
+                     "plant.sensor.lowpass_hz": "loguniform(100, 400)",
                      "plant.command_delay_cycles": "choice([1, 2])",
                      "control.nominal_arm.link_masses_kg.0": "normal(2.0, 0.2)"},
             "criteria": dict(CRITERIA)}

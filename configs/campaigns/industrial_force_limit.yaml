@@ -15,7 +15,7 @@ vary:
   plant.sensor.bias_N.0: normal(0.0, 0.5)
   plant.sensor.bias_N.1: normal(0.0, 0.5)
   plant.sensor.noise_std_N: uniform(0.1, 0.45)
-  plant.sensor.lowpass_hz: loguniform(100, 1000)
+  plant.sensor.lowpass_hz: loguniform(100, 400)
   # sensor latency 0.3 / 1 / 2 ms at a 1 kHz control rate: one or two cycles from sample to torque
   plant.command_delay_cycles: choice([1, 2])
   # the controller's arm model: link masses known to 5 % (1 sigma)
