@@ -51,11 +51,13 @@ def controller_monitor(cfg: Config) -> DeadlineMonitor:
     budgets = dict(cfg.timing.budgets_us)
     budgets.pop("kn_switch_us", None)  # measured on the plant side
     budgets.pop("rtt_us", None)  # the plant's (state sent -> command received there)
-    if mode == "plant":
+    if mode != "controller":
         budgets.pop("lateness_us", None)  # no timer of our own: we wake on the state
     # plant clock: the command must be out before the plant's next cycle starts; controller clock: the
     # state waits for our tick (up to a period) on top of that
-    budgets.setdefault("state_to_command_us", Ts * 1e6 * (1 if mode == "plant" else 2))
+    budgets.setdefault("state_to_command_us", Ts * 1e6 * (2 if mode == "controller" else 1))
+    if cfg.transport.paced_by_command:
+        budgets = {}  # lockstep: the quantities are recorded, none makes a cycle a miss
     return DeadlineMonitor(cfg.timing.model_copy(update={"budgets_us": budgets}))
 
 
@@ -73,9 +75,13 @@ class ControllerCycle(Node):
         self.hard_limit = cfg.hard_force_limit_N
         self.tau_max = min(cfg.nominal_arm().tau_max_Nm, cfg.transport.inbound.tau_max_Nm)
         self.mon = controller_monitor(cfg)
-        self.gate = StateGate(max_age_ns=int(cfg.safety.max_state_age_s * 1e9),
-                              peer_lost_ns=int(cfg.plant.watchdog_s * 1e9),
-                              first_wait_ns=int(cfg.transport.ready_timeout_s * 1e9))
+        t = cfg.transport
+        if t.paced_by_command:  # lockstep: no state is too old; the plant is lost after lockstep_timeout_s
+            max_age_s, peer_lost_s = math.inf, t.lockstep_timeout_s
+        else:
+            max_age_s, peer_lost_s = cfg.safety.max_state_age_s, cfg.plant.watchdog_s
+        self.gate = StateGate(max_age_ns=int(min(max_age_s, 1e9) * 1e9), peer_lost_ns=int(peer_lost_s * 1e9),
+                              first_wait_ns=int(t.ready_timeout_s * 1e9))
         self.rec = ControllerRecords(cfg, int(round(self.timeline.total_s / self.Ts)), telemetry is not None)
         self.cmd_seq = 0
         self.pending_state: JointState | None = None  # a state that ended the handshake

@@ -208,8 +208,11 @@ class ControllerDaemon(ControllerCycle):
             self.end(StopKind.PEER_LOST, f"no state from the plant within {waited:.0f} ms of the handshake"
                      f"{self._why_no_state()}")
         else:
-            self.end(StopKind.PEER_LOST, f"no state from the plant for {waited:.0f} ms (plant.watchdog_s = "
-                     f"{self.cfg.plant.watchdog_s:g} s) after t={self.rec.t_last:.4f} s{self._why_no_state()}")
+            t = self.cfg.transport
+            limit = (f"transport.lockstep_timeout_s = {t.lockstep_timeout_s:g} s" if t.paced_by_command
+                     else f"plant.watchdog_s = {self.cfg.plant.watchdog_s:g} s")
+            self.end(StopKind.PEER_LOST, f"no state from the plant for {waited:.0f} ms ({limit}) after "
+                     f"t={self.rec.t_last:.4f} s{self._why_no_state()}")
 
     # ---- lifecycle (hil_core.node.Node.run) ---------------------------------------------------------
     def start_head(self) -> str:
@@ -226,7 +229,7 @@ class ControllerDaemon(ControllerCycle):
         self.notifier.ready(f"controller running: {self.cfg.scenario.name}")
 
     def loop(self) -> None:
-        if self.clock_mode == "plant":
+        if self.clock_mode != "controller":  # plant clock and lockstep: woken by each state
             self._loop_plant_clock()
         else:
             self._loop_controller_clock()

@@ -267,8 +267,9 @@ class TransportConfig(_Strict):
     """How the two live processes talk (the offline simulator ignores this section)."""
 
     kind: Literal["zenoh", "can"] = "zenoh"
-    # plant: the emulator's drive cycle is the clock (libfranka-like); controller: the daemon's own timer
-    clock: Literal["plant", "controller"] = "plant"
+    # plant: the emulator's drive cycle is the clock (libfranka-like); controller: the daemon's own timer;
+    # lockstep: no clock, the plant steps when the command answering its last state is in (docs/lockstep.md)
+    clock: Literal["plant", "controller", "lockstep"] = "plant"
     plant_sender_id: int = Field(1, ge=1, le=2**16 - 1)
     controller_sender_id: int = Field(2, ge=1, le=2**16 - 1)
     zenoh: ZenohConfig = ZenohConfig()
@@ -276,6 +277,18 @@ class TransportConfig(_Strict):
     inbound: InboundFilterConfig = InboundFilterConfig()
     faults: FaultConfig = FaultConfig()  # transport-side fault injection (sending side), off by default
     ready_timeout_s: float = Field(10.0, gt=0.0, le=600.0)  # wait this long for the peer at start
+    # clock lockstep: the peer is lost when it sends nothing the run needs for this long (s); the one time
+    # limit of that mode (every deadline is off): generous, for a loaded host or a controller in a debugger
+    lockstep_timeout_s: float = Field(10.0, gt=0.0, le=86400.0, description="s; clock lockstep: the peer is "
+                                      "lost after this long without the message the run waits for")
+
+    @property
+    def paced_by_command(self) -> bool:
+        """The one decision between the modes: True (clock lockstep) paces the pair by the messages, with
+        every deadline off (no timing budget, no state-age limit; the peer is lost after lockstep_timeout_s
+        without a message); False paces it by a
+        clock (the plant's or the controller's) with the deadlines on."""
+        return self.clock == "lockstep"
 
 
 class ScenarioConfig(_Strict):

@@ -216,8 +216,17 @@ class Node:
     def start_line(self) -> str:
         rt = self.rt_report.line() if self.rt_report else "rt: not applied"
         return (f"{self.start_head()}, transport {transport_description(self.cfg, self.ROLE)}, "
-                f"clock {self.clock_mode}, {rt}, {self.io_threads}, {process_limits()}"
+                f"clock {self.clock_text()}, {rt}, {self.io_threads}, {process_limits()}"
                 + (MLOCK_NOTE if self.tel is not None and self.cfg.rt.mlockall else ""))
+
+    def clock_text(self) -> str:
+        """The clock mode for the start line; lockstep says plainly that no deadline applies."""
+        t = self.cfg.transport
+        if not t.paced_by_command:
+            return self.clock_mode
+        return (f"{self.clock_mode} (DEADLINES OFF: paced by command, not real time; no watchdog trip or miss "
+                f"from slowness, no state-age limit; peer lost after transport.lockstep_timeout_s = "
+                f"{t.lockstep_timeout_s:g} s without a message; authentication and inbound checks unchanged)")
 
     def _apply_rt(self) -> bool:
         try:

@@ -127,29 +127,64 @@ class PlantDaemon(PlantNode):
 
     # ---- the live loop (blocking, on the FixedRateTimer) ------------------------------------------------
     def _loop(self) -> None:
-        timer = FixedRateTimer(self.Ts, spin_us=spin_us_for(self.Ts))
+        # the one place that chooses the pace: a FixedRateTimer (plant and controller clocks), or none
+        # (lockstep: the next cycle starts as soon as the answer to this one's state is in)
+        paced = self.cfg.transport.paced_by_command
+        timer = None if paced else FixedRateTimer(self.Ts, spin_us=spin_us_for(self.Ts))
         self.begin_loop()
         plant_clock = self.clock_mode == "plant"
         wall_loop0 = time.perf_counter()
-        timer.start()
+        if timer is not None:
+            timer.start()
         completed = True
         for k in range(self.n_cycles):
-            tick = timer.wait()
-            if not self.tick(k, tick.deadline_ns + tick.lateness_ns, tick.lateness_ns * 1e-3, tick.skipped):
+            if timer is None:
+                ok = self.tick(k, self.now_ns(), 0.0)
+            else:
+                tick = timer.wait()
+                ok = self.tick(k, tick.deadline_ns + tick.lateness_ns, tick.lateness_ns * 1e-3, tick.skipped)
+            if not ok:
                 completed = False
                 break
-            # wait for the answer to state k up to the next deadline itself: an answer due this cycle must be
-            # in the queue before the next cycle chooses its torque. (Waiting only until the timer's spin
-            # began lost every answer that came in the last spin_us: the spinning loop holds the GIL, so the
-            # transport's receive callback could not queue it before the next cycle's drain.) Answered early,
-            # the timer sleeps and spins to the deadline as usual; not answered, the next tick starts as soon
-            # as the wait times out (a few tens of us late).
-            if plant_clock and self.fault is None:
+            if self.fault is not None:
+                continue
+            if timer is None:
+                self._await_answer_paced(k)
+            elif plant_clock:
+                # wait for the answer to state k up to the next deadline itself: an answer due this cycle must
+                # be in the queue before the next cycle chooses its torque. (Waiting only until the timer's
+                # spin began lost every answer that came in the last spin_us: the spinning loop holds the GIL,
+                # so the transport's receive callback could not queue it before the next cycle's drain.)
+                # Answered early, the timer sleeps and spins to the deadline as usual; not answered, the next
+                # tick starts as soon as the wait times out (a few tens of us late).
                 self._await_answer(k, timer.deadline_ns(tick.index + 1))
         self.end_loop(completed)
         if completed and self.fault is None:
             self._done_phase(timer)
         self.wall_loop_s = time.perf_counter() - wall_loop0
+
+    def _await_answer_paced(self, k: int) -> None:
+        """Lockstep: receive until the answer to state k (or the controller's final command) is in, however
+        long it takes, up to transport.lockstep_timeout_s: then the controller is lost (the command
+        watchdog's trip and safe reaction, its reason naming the limit). A stop request ends the wait."""
+        timeout_ns = int(self.cfg.transport.lockstep_timeout_s * 1e9)
+        recv = self.transport.recv
+        t0 = self.now_ns()
+        while (not self.drive.mailbox.has_answer(k) and self.final_received is None
+               and self.stop_requested is None):
+            waited_ns = self.now_ns() - t0
+            if waited_ns >= timeout_ns:
+                self._trip(f"watchdog: no valid command answering state {k} for {waited_ns * 1e-9:.1f} s "
+                           f"(lockstep: transport.lockstep_timeout_s = {self.cfg.transport.lockstep_timeout_s:g}"
+                           " s)", peer_gone=True)
+                self.watchdog_trip = True
+                return
+            msg = recv(min((timeout_ns - waited_ns) * 1e-9, HEARTBEAT_PERIOD_S))
+            if msg is not None:
+                self._on_message(msg, self.now_ns())
+            else:
+                self.alive()  # waiting for the peer is progress (systemd's watchdog); heartbeats go on
+                self._periodic(k)
 
     def _await_answer(self, k: int, deadline_ns: int) -> None:
         """Receive until the answer to state k (or the controller's final command) is in, or the deadline."""
@@ -162,13 +197,22 @@ class PlantDaemon(PlantNode):
             if msg is not None:
                 self._on_message(msg, self.now_ns())
 
-    def _done_phase(self, timer: FixedRateTimer) -> None:
-        """Scenario over: publish FLAG_DONE states until the controller's CMD_FINAL (or DONE_CYCLES)."""
+    def _done_phase(self, timer: FixedRateTimer | None) -> None:
+        """Scenario over: publish FLAG_DONE states until the controller's CMD_FINAL (or DONE_CYCLES), one per
+        cycle; lockstep (no timer): one per transport.lockstep_timeout_s / DONE_CYCLES unless answered."""
+        wait_ns = int(self.cfg.transport.lockstep_timeout_s * 1e9 / DONE_CYCLES)
         for i in range(DONE_CYCLES):
-            timer.wait()
+            if timer is not None:
+                timer.wait()
             self.alive()
             if not self.done_tick(i):
                 break
+            if timer is None:
+                deadline = self.now_ns() + wait_ns
+                while self.final_received is None and (remaining := deadline - self.now_ns()) > 0:
+                    msg = self.transport.recv(min(remaining * 1e-9, HEARTBEAT_PERIOD_S))
+                    if msg is not None:
+                        self._on_message(msg, self.now_ns())
         if self.final_received is None and self.stop_requested is None:
             log.warning("no CMD_FINAL from the controller after the scenario's end")
 

@@ -61,8 +61,10 @@ def plant_budgets(cfg: Config) -> tuple[float, TimingConfig]:
         budgets.pop(name, None)
     # plant clock: the answer to the crossing sample is applied `delay` cycles later, one held cycle
     # allowed; controller clock: the command waits for our next cycle start on top
-    delay = cfg.plant.command_delay_cycles + (1 if cfg.transport.clock == "plant" else 2)
+    delay = cfg.plant.command_delay_cycles + (2 if cfg.transport.clock == "controller" else 1)
     kn_budget_us = budgets.pop("kn_switch_us", delay * cfg.control.period_s * 1e6)
+    if cfg.transport.paced_by_command:
+        budgets = {}  # lockstep: the quantities are recorded, none makes a cycle a miss
     return kn_budget_us, cfg.timing.model_copy(update={"budgets_us": budgets})
 
 

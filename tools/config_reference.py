@@ -51,7 +51,7 @@ NOTES = {
     "safety.hard_force_limit_N": "N; null = 2 F_nmax",
     "safety.retract_mm": "mm", "safety.retract_time_s": "s", "safety.max_state_age_s": "s",
     "safety.runaway_position_error_m": "m (offline: stop as unstable)",
-    "transport.kind": "zenoh | can", "transport.clock": "plant | controller",
+    "transport.kind": "zenoh | can", "transport.clock": "plant | controller | lockstep (docs/lockstep.md)",
     "transport.plant_sender_id": "-", "transport.controller_sender_id": "-",
     "transport.ready_timeout_s": "s",
     "telemetry.application_id": "Rerun application id (both processes)",
