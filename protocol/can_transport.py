@@ -191,7 +191,37 @@ class CanTransport(Transport):
             "own_frames_dropped": self.own_frames_dropped,
             "codec": dict(self.codec.stats),
             "state_send_time": "carried" if self.codec.is_fd else "receipt",
+            "socket_drops": self.socket_drops(),
         }
+
+    def socket_drops(self) -> int | None:
+        """udp_multicast: the datagrams the kernel dropped at this bus's receive socket so far (receive
+        buffer full while the rx thread was not reading: the `drops` column of /proc/net/udp, found by the
+        socket's inode). None for other interfaces or where it cannot be read."""
+        if self.config.interface != "udp_multicast":
+            return None
+        try:
+            return udp_socket_drops(self._bus.fileno())
+        except (OSError, ValueError, NotImplementedError):
+            return None
+
+
+def udp_socket_drops(fd: int) -> int | None:
+    """The kernel's drop count of the UDP socket `fd` (/proc/net/udp, udp6: the last column, by inode)."""
+    import os
+
+    inode = str(os.fstat(fd).st_ino)
+    for table in ("/proc/net/udp", "/proc/net/udp6"):
+        try:
+            with open(table) as f:
+                next(f)
+                for line in f:
+                    cols = line.split()
+                    if len(cols) >= 13 and cols[9] == inode:
+                        return int(cols[12])
+        except FileNotFoundError:
+            continue
+    return None
 
 
 def corrupt_frame(frame: can.Message, rng, n_bytes: int = 1) -> can.Message:

@@ -1,16 +1,18 @@
 """The live pair: plant emulator and controller daemon as two OS processes over Zenoh on loopback, 1 kHz.
 
-A shortened case 3 (the 1 kHz-tuned law, a 16 mm part with a 1 mm lump, 1.1 s) is compared with the
-offline simulator of the same config. The live loop has the simulator's timing exactly (one cycle of
-command delay) except on missed cycles, where the plant holds / substitutes, so the comparison allows
-for a few: the force cap within 10 %, the removed depth within 15 %. A broken loop (no delay, a wrong
-sign, commands not applied) misses these by far. This VM is a loaded 2-vCPU machine where a whole
-process is sometimes stalled for 50-100 ms; the runs that test agreement therefore set the watchdog and
-the miss limit to 0.3 s (measured: a SCHED_FIFO 90 thread sleeping 0.5 ms here saw 20 gaps of 5-130 ms
-in 8 s while other work ran; the fault tests measure detection in plant cycles, which a stall of the
-whole VM does not advance).
+A shortened case 3 (the 1 kHz-tuned law, a 16 mm part with a 1 mm lump, 1.1 s). The functional checks run
+in lockstep (transport.clock=lockstep, docs/lockstep.md): the real processes and the real transport, the
+plant stepping when the command answering its last state is in, no deadline anywhere. There the live pair is
+the offline simulator exactly (every metric to 1e-9, the plant's force series to the CSV's 9 digits) and the
+controller's metrics are the in-process lockstep pair's (tests/lockstep_pair.py), however loaded the host.
 
-Helpers here are shared with test_live_faults.py and test_wire_rejects.py.
+The tests at a real rate (plant clock, controller clock) assert what the logic guarantees whatever the host
+delivers: every cycle's torque accounted for (applied, held, substituted, safe reaction), every miss counted
+on both sides and in the summary line, and a clean end or a safe stop with its reason. This VM is a loaded
+2-vCPU machine where a whole process is sometimes stalled for 50-100 ms; those runs set the watchdog and the
+miss limit to 0.3 s (GENEROUS) so that a stall rarely trips them.
+
+Helpers here are shared with test_live_faults.py, test_wire_rejects.py and the other live tests.
 """
 
 from __future__ import annotations
@@ -36,6 +38,8 @@ SHORT = [
     "workpiece.features=[{kind: lump, center_mm: 8, height_mm: 1.0, width_mm: 6, edge_mm: 1.5}]",
 ]
 GENEROUS = ["plant.watchdog_s=0.3", "timing.consecutive_miss_limit_s=0.3"]
+LOCKSTEP = ["transport.clock=lockstep"]
+NOT_PHYSICS = ("wall_time_s", "realtime_factor")  # the host's figures, not the run's
 
 SIM_KEYS = ("fn_nominal_N", "fn_max_N", "fn_feature_median_N", "fn_feature_min_N", "fn_feature_max_N",
             "fn_feature_std_N", "feature_height_mm", "feature_removed_mm", "feature_remaining_mm",
@@ -110,6 +114,47 @@ def pairs(tmp_path):
     yield from make_pairs(tmp_path)
 
 
+def assert_is_the_simulator(pm: dict, cfg, ts: np.ndarray | None = None, rel: float = 1e-9) -> None:
+    """The plant's metrics are `grind sim`'s of the same config: every key but the host's figures (wall
+    time, realtime factor) and the config, numbers to `rel` (1e-9: the same floats, up to the JSON's 6
+    decimals), the per-pass list the same way; and the plant's force series is the simulator's to the
+    CSV's 9 significant digits (ts: plant_timeseries.csv)."""
+    sim = simulate(cfg)
+
+    def same(got, want, key):
+        if isinstance(want, dict):
+            for k in want:
+                same(got[k], want[k], f"{key}.{k}")
+        elif isinstance(want, list):
+            assert len(got) == len(want), key
+            for i, (g, w) in enumerate(zip(got, want, strict=True)):
+                same(g, w, f"{key}[{i}]")
+        elif isinstance(want, float):
+            assert got == pytest.approx(want, rel=rel, abs=rel), (key, got, want)
+        else:
+            assert got == want, (key, got, want)
+
+    for key, want in sim.metrics.items():
+        if key in NOT_PHYSICS or key == "config":
+            continue
+        same(pm[key], want, key)
+    if ts is not None:
+        np.testing.assert_allclose(ts["Fn"], sim.rec["Fn"], rtol=1e-8, atol=1e-9)
+
+
+def assert_every_cycle_accounted(pm: dict) -> None:
+    """Real rate: each plant cycle's torque is one of applied / held / substituted / safe reaction / the
+    start-up hold (plant clock: the first `command_delay_cycles`), and every cycle without its command is a
+    counted miss (a miss in the last `delay` cycles drives no cycle: the run ended first)."""
+    c, delay = pm["commands"], pm["command_delay_cycles"]
+    n = pm["timing"]["cycles"]
+    used = c["commands_applied"] + c["held_last"] + c["substitute_hold"] + c["safe_reaction"]
+    assert used + (0 if pm["clock"] == "controller" else delay) == n, (c, n)
+    held = c["held_last"] + c["substitute_hold"]
+    misses = pm["timing"]["marked_misses"]
+    assert held <= misses <= held + delay + c["safe_reaction"], (c, pm["timing"])
+
+
 def assert_arm_safe(pair: Pair) -> np.ndarray:
     """No NaN, the true force under the hard limit, no command applied twice. Returns the plant series."""
     ts = pair.plant_series()
@@ -124,30 +169,35 @@ def assert_arm_safe(pair: Pair) -> np.ndarray:
 
 @pytest.mark.parametrize("config", [CONFIG, str(CONFIGS / "case3_1khz_force_limit.yaml")],
                          ids=["paper_kn_tuned", "force_limit"])
-def test_live_pair_matches_offline_sim(pairs, config):
-    """Both law families live: the paper's switch (tuned kn) and the force-limiting law of the README's demo."""
-    pair = pairs(common=GENEROUS, config=config)
+def test_live_pair_in_lockstep_is_the_offline_sim(pairs, config):
+    """Both law families live, in lockstep: the paper's switch (tuned kn) and the force-limiting law of the
+    README's demo. Every metric is the simulator's, every command is applied, no cycle is missed."""
+    pair = pairs(common=LOCKSTEP, config=config)
     pair.wait_ready()
     rc_plant, rc_ctrl = pair.wait()
     assert (rc_plant, rc_ctrl) == (0, 0), pair.plant.text() + pair.controller.text()
     for d in (pair.plant, pair.controller):  # sd_notify: READY=1 (checked above), then STOPPING=1
         assert d.wait_notice("STOPPING=1", 2.0), d.notices
+        assert "clock lockstep (DEADLINES OFF" in d.text().splitlines()[0]  # the start line says so
     m, pm = pair.metrics(), pair.plant_metrics()
     assert set(SIM_KEYS) <= set(m), set(SIM_KEYS) - set(m)
     assert set(SIM_KEYS) <= set(pm)
     assert m["status"] == "ok" and pm["status"] == "ok"
+    assert m["clock"] == pm["clock"] == "lockstep"
 
-    t = m["timing"]
     n_cycles = round(pair.cfg.pass_duration_s / pair.cfg.control.period_s)
-    assert t["cycles"] >= n_cycles  # one per state answered or missed (plus start-up re-sends)
-    lat = t["quantities"]["state_to_command_us"]
-    assert lat["count"] > 0.9 * n_cycles
-    assert 0 < lat["p50"] <= lat["p99"] <= lat["p999"] <= lat["max"] + 1
-    assert {"misses", "max_consecutive_misses", "success_rate"} <= set(t)
-    assert m["transport"]["sent"] > 0.9 * n_cycles and m["transport"]["rejects"] == {}
-    # the plant stepped exactly the scenario's cycles and applied almost every command
+    t = m["timing"]
+    assert t["misses"] == 0 and pm["timing"]["misses"] == 0
+    # one state answered per cycle (sample 0 is cycle 0's), plus CMD_FINAL for the DONE state
+    assert t["cycles"] == n_cycles and m["commands"]["commands_sent"] == n_cycles + 1
+    lat = t["quantities"]["state_to_command_us"]  # still measured, never a miss
+    assert lat["count"] == n_cycles and 0 < lat["p50"] <= lat["p99"] <= lat["max"] + 1
+    assert m["transport"]["rejects"] == {} and pm["transport"]["rejects"] == {}
+    delay = pair.cfg.plant.command_delay_cycles
     assert pm["timing"]["cycles"] == n_cycles
-    assert pm["commands"]["commands_applied"] > 0.95 * n_cycles
+    c = pm["commands"]
+    assert c["commands_applied"] == n_cycles - delay
+    assert c["held_last"] == c["substitute_hold"] == c["late_commands"] == c["safe_reaction"] == 0
     # kn switch latency, measured on the plant, reaches the controller's metrics
     kn = t["kn_switch"]
     assert kn is not None and kn["events"] >= 1 and kn["unanswered"] == 0
@@ -157,25 +207,42 @@ def test_live_pair_matches_offline_sim(pairs, config):
         assert kn["max_cycles"] <= 1
     assert kn == pm["timing"]["kn_switch"]
 
-    sim = simulate(pair.cfg).metrics
-    # 2026-12-16, pulled receive path, 5 runs on the 2-vCPU VM: every figure within 0.03 % of the simulator's,
-    # kn_active_fraction within 0.004, 1091-1099 of 1100 commands applied; the bounds leave room for a loaded
-    # CI machine (a few % of cycles held), not for a broken drive or law
-    for got in (m, pm):  # the controller's estimate and the plant's truth
-        assert got["fn_max_N"] == pytest.approx(sim["fn_max_N"], rel=0.02)
-        assert got["fn_feature_median_N"] == pytest.approx(sim["fn_feature_median_N"], rel=0.01)
-        assert got["feature_removed_mm"] == pytest.approx(sim["feature_removed_mm"], rel=0.02)
-        assert got["kn_active_fraction"] == pytest.approx(sim["kn_active_fraction"], abs=0.02)
-    # issue 12's metrics, the plant's truth against the simulator's
-    assert pm["gouge_max_mm"] == pytest.approx(sim["gouge_max_mm"], abs=0.005)
-    assert pm["fn_overshoot_pct"] == pytest.approx(sim["fn_overshoot_pct"], abs=2.0)
-    assert pm["contact_loss_ms"] == pytest.approx(sim["contact_loss_ms"], abs=2.0)
-    # the cap holds: the force in the middle of the lump sits at F_nmax, not at the uncapped ~300 N
-    assert pm["fn_feature_median_N"] == pytest.approx(pair.cfg.control.F_nmax_N, rel=0.1)
     ts = assert_arm_safe(pair)
     assert len(ts) == n_cycles
+    assert_is_the_simulator(pm, pair.cfg, ts)
+    # the controller's estimate: the same as the in-process lockstep pair's (its daemon's own code)
+    from lockstep_pair import run_pair
+
+    ref = run_pair(pair.cfg).controller.rec.run_metrics()
+    for key, want in ref.items():
+        assert m[key] == (pytest.approx(want, rel=1e-9, abs=1e-9) if isinstance(want, float) else want), key
+    # the cap holds: the force in the middle of the lump sits at F_nmax, not at the uncapped ~300 N
+    assert pm["fn_feature_median_N"] == pytest.approx(pair.cfg.control.F_nmax_N, rel=0.1)
     for name in ("timeseries.csv", "plant_profile.csv"):
         assert (pair.out / name).stat().st_size > 0
+
+
+def test_live_pair_at_the_plant_clock_counts_every_miss(pairs):
+    """Real rate (plant clock, 1 kHz): whatever the host delivers, every cycle's torque is accounted for,
+    every miss is counted on both sides and in the summary lines, and the run ends cleanly or in a safe
+    stop that says why (a stall of 0.3 s: GENEROUS)."""
+    pair = pairs(common=GENEROUS)
+    rc = pair.wait()
+    m, pm = pair.metrics(), pair.plant_metrics()
+    assert m["clock"] == pm["clock"] == "plant"
+    assert "DEADLINES OFF" not in pair.plant.text()
+    if rc != (0, 0):  # a host stall past the limits: a safe stop with its reason, never a crash
+        assert rc[0] in (3, 4) and rc[1] in (3, 4), pair.plant.text() + pair.controller.text()
+        assert "misses" in pm["status"] + m["status"] or "watchdog" in pm["status"] + m["status"], (
+            pm["status"], m["status"])
+    assert_every_cycle_accounted(pm)
+    for d, mon in ((pair.plant, pm["timing"]), (pair.controller, m["timing"])):
+        assert f"{mon['misses']} misses (max run {mon['max_consecutive_misses']})" in d.text()
+        assert mon["misses"] <= mon["cycles"] and 0.0 <= mon["success_rate"] <= 1.0
+    # every state the controller did not answer is a miss there; every answer in time drove a cycle
+    assert m["timing"]["misses"] >= m["commands"]["skipped_states"] + m["commands"]["stale_states"]
+    assert pm["commands"]["commands_applied"] <= m["commands"]["commands_sent"]
+    assert_arm_safe(pair)
 
 
 def test_controller_clock_mode_with_telemetry(pairs, tmp_path):
@@ -194,17 +261,14 @@ def test_controller_clock_mode_with_telemetry(pairs, tmp_path):
         assert len(ctl[e][0]) > 500, e
     assert m["clock"] == "controller"
     q = m["timing"]["quantities"]
-    assert q["lateness_us"]["count"] > 500 and q["state_age_us"]["count"] > 500
-    # the state used is at most about one period + transit old, and recorded every cycle
-    assert q["state_age_us"]["p50"] < 2000
-    sim = simulate(pair.cfg).metrics
-    assert pm["fn_max_N"] == pytest.approx(sim["fn_max_N"], rel=0.10)
-    assert pm["feature_removed_mm"] == pytest.approx(sim["feature_removed_mm"], rel=0.15)
+    # a tick is a cycle: each one recorded its lateness; a state age for each tick that computed
+    assert q["lateness_us"]["count"] == m["timing"]["cycles"] and q["state_age_us"]["count"] > 500
+    assert_every_cycle_accounted(pm)
     assert_arm_safe(pair)
 
 
 def test_sigterm_controller_plant_reacts_safely(pairs):
-    pair = pairs(common=[*GENEROUS, "scenario.passes=2"])
+    pair = pairs(common=[*LOCKSTEP, "scenario.passes=20"])
     pair.wait_ready()
     time.sleep(0.5)
     t0 = time.monotonic()
@@ -212,7 +276,8 @@ def test_sigterm_controller_plant_reacts_safely(pairs):
     rc_ctrl = pair.controller.wait(10)
     stopped_s = time.monotonic() - t0
     assert rc_ctrl == 130, pair.controller.text()
-    assert stopped_s < 1.0, f"controller took {stopped_s:.2f} s to stop"
+    # its retract (safety.retract_time_s of plant time) then CMD_FINAL: paced by the pair, not the clock
+    assert stopped_s < 10.0, f"controller took {stopped_s:.2f} s to stop"
     rc_plant = pair.plant.wait(10)
     assert rc_plant == 4, pair.plant.text()
     m, pm = pair.metrics(), pair.plant_metrics()
@@ -223,19 +288,19 @@ def test_sigterm_controller_plant_reacts_safely(pairs):
     assert faulted.any() and faulted[-1]
     # the safe reaction retracted the tool: out of contact at the end, and the data up to the fault is kept
     assert ts["Fn"][-1] < 1.0
-    assert ts["t"][np.argmax(faulted)] > 0.3
+    assert ts["t"][np.argmax(faulted)] > 0.05
     assert (pair.out / "flight_recorder_plant.csv").exists()
     assert "trip at" in pair.plant.text()
 
 
 def test_sigterm_plant_controller_stops(pairs):
-    pair = pairs(common=[*GENEROUS, "scenario.passes=2"])
+    pair = pairs(common=[*LOCKSTEP, "scenario.passes=20"])
     pair.wait_ready()
     time.sleep(0.5)
     t0 = time.monotonic()
     pair.plant.proc.send_signal(signal.SIGTERM)
     rc_plant = pair.plant.wait(10)
-    assert time.monotonic() - t0 < 1.0
+    assert time.monotonic() - t0 < 5.0
     rc_ctrl = pair.controller.wait(10)
     assert (rc_plant, rc_ctrl) == (130, 4), pair.plant.text() + pair.controller.text()
     m, pm = pair.metrics(), pair.plant_metrics()

@@ -2,8 +2,11 @@
 detected within its bound, the arm stays safe (no NaN, true force under the hard limit, no command
 applied twice), the stop reason is logged and in the metrics, and the data up to the fault is kept.
 
-Bounds that a stall of this VM could break are counted in plant cycles (a stall does not advance them)
-or given generous wall-clock margins; see test_live.py's docstring for what was measured.
+Faults that lose messages or need a deadline (drops, corruption, stale states, freezes, kills at the real
+rate) run at the plant clock and assert what the logic guarantees (each one counted, each miss accounted,
+detection within bounds counted in plant cycles, which a stall of the VM does not advance). Faults that lose
+nothing (delay, jitter, duplicates, reordering) and the hard force limit run in lockstep, where the
+physics is the simulator's exactly; a killed peer in lockstep is detected after transport.lockstep_timeout_s.
 """
 
 from __future__ import annotations
@@ -14,9 +17,14 @@ import time
 
 import numpy as np
 import pytest
-from test_live import GENEROUS, assert_arm_safe, make_pairs
-
-from grind.sim import simulate
+from test_live import (
+    GENEROUS,
+    LOCKSTEP,
+    assert_arm_safe,
+    assert_every_cycle_accounted,
+    assert_is_the_simulator,
+    make_pairs,
+)
 
 FLAG_FAULT = 1
 
@@ -47,20 +55,20 @@ def test_drop_commands(pairs):
     # every dropped answer is a miss at the plant, substituted (held one cycle, then the plant's own hold)
     assert pm["timing"]["marked_misses"] >= 0.8 * dropped
     assert pm["commands"]["held_last"] >= 0.5 * dropped
+    assert_every_cycle_accounted(pm)
     assert_arm_safe(pair)
-    sim = simulate(pair.cfg).metrics
-    assert pm["fn_max_N"] == pytest.approx(sim["fn_max_N"], rel=0.15)
 
 
-def test_delay_and_jitter_states(pairs):
-    pair = pairs(common=GENEROUS, plant=["transport.faults.delay_s=0.0002", "transport.faults.jitter_s=0.0003"])
+def test_delay_and_jitter_states_in_lockstep(pairs):
+    pair = pairs(common=LOCKSTEP, plant=["transport.faults.delay_s=0.0002", "transport.faults.jitter_s=0.0003"])
     assert pair.wait() == (0, 0), pair.plant.text() + pair.controller.text()
     m, pm = pair.metrics(), pair.plant_metrics()
     assert pm["transport"]["faults"]["delayed"] > 1000
     age = m["timing"]["quantities"]["state_age_us"]
     assert age["p50"] >= 200  # the delay is seen in the state age the controller records
     assert pm["timing"]["quantities"]["rtt_us"]["p50"] >= 200
-    assert_arm_safe(pair)
+    # a late state is only late: paced by command, the physics is the simulator's
+    assert_is_the_simulator(pm, pair.cfg, assert_arm_safe(pair))
 
 
 def test_stale_states_are_never_computed_on(pairs):
@@ -78,18 +86,18 @@ def test_stale_states_are_never_computed_on(pairs):
     assert_arm_safe(pair)
 
 
-def test_duplicate_and_reorder_commands(pairs):
-    pair = pairs(common=GENEROUS, controller=["transport.faults.duplicate_pct=20",
+def test_duplicate_and_reorder_commands_in_lockstep(pairs):
+    pair = pairs(common=LOCKSTEP, controller=["transport.faults.duplicate_pct=20",
                                               "transport.faults.reorder_pct=10", "transport.faults.seed=5"])
     assert pair.wait() == (0, 0), pair.plant.text() + pair.controller.text()
     m, pm = pair.metrics(), pair.plant_metrics()
     f = m["transport"]["faults"]
     assert f["duplicated"] > 50 and f["reordered"] > 20
-    # duplicates and overtaken commands fail the sequence check: counted, never applied
+    # duplicates and overtaken messages fail the sequence check: counted, never applied
     assert pm["transport"]["rejects"]["seq"] >= f["duplicated"]
-    assert_arm_safe(pair)
     assert "rejected" in pair.plant.text()  # logged (rate-limited)
     assert pair.plant.text().count("(seq)") < 10
+    assert_is_the_simulator(pm, pair.cfg, assert_arm_safe(pair))
 
 
 def test_corrupt_states(pairs):
@@ -176,8 +184,42 @@ def test_kill_plant(pairs):
     assert (pair.out / "flight_recorder_controller.csv").exists()
 
 
+def test_kill_controller_in_lockstep_is_detected_after_the_timeout(pairs):
+    pair = pairs(common=[*LOCKSTEP, "scenario.passes=20", "transport.lockstep_timeout_s=1.0"])
+    pair.wait_ready()
+    time.sleep(0.6)
+    pair.controller.proc.send_signal(signal.SIGKILL)
+    t0 = time.monotonic()
+    rc_plant = pair.plant.wait(20)
+    pm = pair.plant_metrics()
+    assert rc_plant == 4, pair.plant.text()
+    assert pm["status"].startswith("peer lost: watchdog: no valid command answering state"), pm["status"]
+    assert "transport.lockstep_timeout_s = 1 s" in pm["status"]
+    assert 1.0 <= time.monotonic() - t0 < 15.0
+    ts = assert_arm_safe(pair)
+    i = _trip_index(ts)
+    assert i == _last_command_before(ts, i) + 1  # nothing is missed before the verdict: the trip is next
+    assert ts["Fn"][-1] < 1.0  # retracted
+    assert (pair.out / "flight_recorder_plant.csv").exists()
+
+
+def test_kill_plant_in_lockstep_is_detected_after_the_timeout(pairs):
+    pair = pairs(common=[*LOCKSTEP, "scenario.passes=20", "transport.lockstep_timeout_s=1.0"])
+    pair.wait_ready()
+    time.sleep(0.6)
+    pair.plant.proc.send_signal(signal.SIGKILL)
+    rc_ctrl = pair.controller.wait(20)
+    m = pair.metrics()
+    assert rc_ctrl == 4, pair.controller.text()
+    assert "transport.lockstep_timeout_s = 1 s" in m["status"], m["status"]
+    ms = int(re.search(r"no state from the plant for (\d+) ms", m["status"]).group(1))
+    assert ms >= 1000
+    assert m["timing"]["misses"] == 0  # slowness is never a miss in lockstep; the loss is the verdict
+    assert (pair.out / "flight_recorder_controller.csv").exists()
+
+
 def test_hard_force_limit_stops_at_once(pairs):
-    pair = pairs(common=[*GENEROUS, "safety.hard_force_limit_N=120"])
+    pair = pairs(common=[*LOCKSTEP, "safety.hard_force_limit_N=120"])
     rc = pair.wait()
     pm, m = pair.plant_metrics(), pair.metrics()
     assert rc == (3, 3), pair.plant.text() + pair.controller.text()
@@ -190,3 +232,11 @@ def test_hard_force_limit_stops_at_once(pairs):
     assert i == first_over + 1
     assert ts["Fn_peak"].max() < 1.2 * 120.0
     assert ts["Fn"][-1] < 1.0 and np.all(np.isfinite(ts["q1"]))
+    # up to the trip, the simulator's force exactly (the same config, which the simulator stops at the limit
+    # or runs on: either way its first cycles are the live ones)
+    from grind.sim import simulate
+
+    sim_fn = simulate(pair.cfg).rec["Fn"]
+    n = min(i, len(sim_fn))
+    assert n > 100
+    np.testing.assert_allclose(ts["Fn"][:n], sim_fn[:n], rtol=1e-8, atol=1e-9)
