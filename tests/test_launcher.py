@@ -1,5 +1,6 @@
 """`grind up`: two separate OS processes on loopback, readiness over sd_notify, summary, recording and plot;
-SIGINT forwarded; a bad config refused before anything starts."""
+SIGINT forwarded; a bad config refused before anything starts. The pairs run in lockstep (docs/lockstep.md):
+what is tested is the launcher, not the deadlines."""
 
 from __future__ import annotations
 
@@ -11,12 +12,12 @@ import sys
 import time
 
 from conftest import ROOT
-from test_live import CONFIG, GENEROUS, SHORT, free_port
+from test_live import CONFIG, LOCKSTEP, SHORT, free_port
 
 
 def up_argv(out, port, *extra):
     argv = [sys.executable, "-m", "grind.cli", "up", CONFIG, "--out", str(out)]
-    for s in SHORT + GENEROUS + [f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{port}]"]:
+    for s in SHORT + LOCKSTEP + [f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{port}]"]:
         argv += ["--set", s]
     return argv + list(extra)
 
@@ -46,7 +47,7 @@ def test_up_runs_the_pair_and_summarises(tmp_path):
 
 def test_up_forwards_sigint_and_still_writes_the_summary(tmp_path):
     out = tmp_path / "run"
-    argv = up_argv(out, free_port(), "--rerun", "off") + ["--set", "scenario.passes=5"]
+    argv = up_argv(out, free_port(), "--rerun", "off") + ["--set", "scenario.passes=30"]
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=dict(os.environ, RERUN_ANALYTICS="0"))
     t0 = time.monotonic()
@@ -62,7 +63,7 @@ def test_up_forwards_sigint_and_still_writes_the_summary(tmp_path):
     assert time.monotonic() - t_sig < 15
     assert rc == 130, rest
     m = json.loads((out / "metrics.json").read_text())
-    assert m["status"] != "ok" and m["sim_time_s"] < 5 * 1.1  # stopped early, outputs written
+    assert m["status"] != "ok" and m["sim_time_s"] < 30 * 1.1  # stopped early, outputs written
     assert "up: exit codes" in rest
 
 

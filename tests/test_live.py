@@ -17,6 +17,7 @@ Helpers here are shared with test_live_faults.py, test_wire_rejects.py and the o
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import sys
@@ -93,6 +94,17 @@ class Pair:
     def close(self) -> None:
         self.plant.close()
         self.controller.close()
+
+    @contextlib.contextmanager
+    def controller_paused(self):
+        """Lockstep: the controller stopped (SIGSTOP, as a debugger's breakpoint) while the body runs; the
+        plant waits for its command meanwhile (up to transport.lockstep_timeout_s), so whatever the body
+        sends arrives mid-run however long it takes on this host."""
+        self.controller.proc.send_signal(signal.SIGSTOP)
+        try:
+            yield
+        finally:
+            self.controller.proc.send_signal(signal.SIGCONT)
 
 
 def make_pairs(tmp_path):

@@ -14,8 +14,8 @@ Tolerance: the logged values are the very floats the metrics come from and nothi
 test asserts 0 drops), so only metrics.json's rounding (1e-6 N) separates them; the bounds (0.01 N for
 the peak, 0.05 N for the median) leave room for the one start-up sample the controller re-answers (the
 CSV keeps the newest answer, telemetry both), and are far below what a wrong channel, a wrong timeline,
-or a lost second of data would give (the force varies by ~100 N over the run). GENEROUS limits: this VM
-stalls whole processes for 5-150 ms now and then.
+or a lost second of data would give (the force varies by ~100 N over the run). The run is in lockstep
+(docs/lockstep.md): the records are what is tested, not the deadlines, so a stall of this VM changes nothing.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import sys
 import numpy as np
 import pytest
 from conftest import ROOT
-from test_live import CONFIG, GENEROUS, SHORT, free_port
+from test_live import CONFIG, LOCKSTEP, SHORT, free_port
 
 from grind.cli import load_with_overrides
 from hil_core.blueprint import SURFACE_HEIGHT_SCALE, blueprint_entities
@@ -84,7 +84,7 @@ def last_strip(path, entity: str) -> tuple[float, np.ndarray]:
 @pytest.fixture(scope="module")
 def live_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("live_rerun") / "run"
-    sets = [*SHORT, *GENEROUS, f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{free_port()}]"]
+    sets = [*SHORT, *LOCKSTEP, f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{free_port()}]"]
     argv = [sys.executable, "-m", "grind.cli", "up", CONFIG, "--out", str(out)]
     for s in sets:
         argv += ["--set", s]

@@ -1,7 +1,9 @@
 """Issue 13 against a running pair: 20,000 fuzzed frames from a third Zenoh session (loopback, scouting
 off) on the command and heartbeat keys, made from commands and heartbeats signed with the run key (flips
 behind a fixed CRC, random tags, truncation, random bytes, plain replays). Every one rejected and counted,
-none applied, the run finishes ok and its physics match the offline simulation as an unfuzzed run does."""
+none applied, the run finishes ok and its physics is the offline simulation's exactly. The pair runs in
+lockstep with the controller paused (SIGSTOP) during the fuzz: the plant waits for its command, so every
+fuzzed frame arrives mid-run however slow this host is."""
 
 from __future__ import annotations
 
@@ -14,9 +16,8 @@ import numpy as np
 import pytest
 import zenoh
 from conftest import ROOT
-from test_live import GENEROUS, assert_arm_safe, make_pairs
+from test_live import LOCKSTEP, assert_arm_safe, assert_is_the_simulator, make_pairs
 
-from grind.sim import simulate
 from protocol import codec
 from protocol.keys import rig_keys
 from protocol.messages import ROLE_CONTROLLER, STATUS_RUNNING, Heartbeat, TorqueCommand
@@ -42,7 +43,7 @@ def _bench():
 
 
 def test_fuzz_20000_frames_against_a_running_pair(pairs):
-    pair = pairs(common=[*GENEROUS, "scenario.passes=6"])  # ~6.6 s: the fuzz ends well inside it
+    pair = pairs(common=[*LOCKSTEP, "scenario.passes=6", "transport.lockstep_timeout_s=120"])
     pair.wait_ready()
     ctrl_id = pair.cfg.transport.controller_sender_id
     auth = Authenticator(load_key(os.environ[KEY_PATH_ENV]))
@@ -63,11 +64,12 @@ def test_fuzz_20000_frames_against_a_running_pair(pairs):
         while not all(p.matching_status.matching for p in pubs) and time.monotonic() < deadline:
             time.sleep(0.01)
         time.sleep(0.3)  # inside the run
-        for i, item in enumerate(frames):
-            pubs[i % 2].put(item)
-            if i % 500 == 499:
-                time.sleep(0.005)  # spread over the run rather than one burst
-                assert pair.plant.proc.poll() is None, f"the run ended after {i + 1} fuzzed frames"
+        with pair.controller_paused():
+            for i, item in enumerate(frames):
+                pubs[i % 2].put(item)
+                if i % 500 == 499:
+                    assert pair.plant.proc.poll() is None, f"the run ended after {i + 1} fuzzed frames"
+            time.sleep(0.2)  # the last ones through the plant's receive path
     finally:
         session.close()
     assert pair.wait() == (0, 0), pair.plant.text() + pair.controller.text()
@@ -82,9 +84,6 @@ def test_fuzz_20000_frames_against_a_running_pair(pairs):
     for c in ("tau1", "tau2"):
         assert not np.any(np.isclose(np.abs(ts[c]), MARK, atol=1e-6))
     assert pm["timing"]["cycles"] == round(6 * pair.cfg.pass_duration_s / pair.cfg.control.period_s)
-    # the physics within 1 % of an unfuzzed run: the offline simulator, which an unfuzzed live run matches
-    # to 0.03 % (tests/test_live.py)
-    sim = simulate(pair.cfg).metrics
-    for key in ("fn_max_N", "fn_feature_median_N", "feature_removed_mm"):
-        assert pm[key] == pytest.approx(sim[key], rel=0.01), (key, pm[key], sim[key])
+    # the physics of an unfuzzed run: the offline simulator's
+    assert_is_the_simulator(pm, pair.cfg, ts)
     assert "forged" in pair.plant.text()  # the stop line names what happened

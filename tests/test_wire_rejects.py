@@ -17,7 +17,7 @@ import zlib
 import numpy as np
 import pytest
 import zenoh
-from test_live import GENEROUS, assert_arm_safe, make_pairs
+from test_live import LOCKSTEP, assert_arm_safe, assert_is_the_simulator, make_pairs
 
 from protocol import codec
 from protocol.keys import rig_keys
@@ -67,7 +67,7 @@ def forged_payloads(controller_id: int, state_seq: int) -> dict[str, list[bytes]
 
 
 def test_bad_commands_are_rejected_counted_never_applied(pairs):
-    pair = pairs(common=[*GENEROUS, "scenario.passes=2"])
+    pair = pairs(common=[*LOCKSTEP, "scenario.passes=6", "transport.lockstep_timeout_s=120"])
     pair.wait_ready()
     zc = ZenohConfig(connect_endpoints=[f"tcp/127.0.0.1:{pair.port}"])
     session = zenoh.open(zc.to_zenoh_config("controller"))
@@ -86,11 +86,13 @@ def test_bad_commands_are_rejected_counted_never_applied(pairs):
         assert seen, "no state seen"
         sub.undeclare()
         payloads = forged_payloads(pair.cfg.transport.controller_sender_id, seen[-1])
-        for i in range(N_EACH):
-            for items in payloads.values():
-                pub.put(items[i])
-            time.sleep(0.01)
-        assert pair.plant.proc.poll() is None  # still running
+        with pair.controller_paused():  # lockstep: the plant waits mid-run, however slow this host
+            for i in range(N_EACH):
+                for items in payloads.values():
+                    pub.put(items[i])
+                time.sleep(0.01)
+            time.sleep(0.2)
+            assert pair.plant.proc.poll() is None  # still running
     finally:
         session.close()
 
@@ -105,7 +107,8 @@ def test_bad_commands_are_rejected_counted_never_applied(pairs):
     ts = assert_arm_safe(pair)
     for c in ("tau1", "tau2"):
         assert not np.any(np.isclose(np.abs(ts[c]), MARK, atol=1e-6))
-    assert pm["timing"]["cycles"] == round(2 * pair.cfg.pass_duration_s / pair.cfg.control.period_s)
+    assert pm["timing"]["cycles"] == round(6 * pair.cfg.pass_duration_s / pair.cfg.control.period_s)
+    assert_is_the_simulator(pm, pair.cfg, ts)  # nothing forged changed a thing
     # logged, rate-limited: at most a first line per reason plus one per second of run
     lines = [ln for ln in pair.plant.text().splitlines() if "rejected" in ln]
     assert 8 <= len(lines) <= 8 * 4
