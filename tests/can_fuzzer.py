@@ -62,11 +62,19 @@ def main() -> int:
                                  bitrate_switch=base.is_fd, check=False))
             sent[kind] += 1
             by_id[arb] = by_id.get(arb, 0) + 1
-            if i % 20 == 19:
+            if i % 50 == 49:
                 time.sleep(0.001)  # spread over the run rather than one burst
+        seconds = time.monotonic() - t0
+        # after the last frame: the ids the pair still sends on (both nodes alive, so both read every frame
+        # sent before: a frame sent after a node closed its bus would be unaccountable at that node)
+        after: set[int] = set()
+        t_after = time.monotonic() + 0.5
+        while time.monotonic() < t_after:
+            if (f := bus.recv(0.01)) is not None:
+                after.add(f.arbitration_id)
         args.out.write_text(json.dumps({"frames": args.frames, "sent": sent, "by_id": by_id, "sniffed": len(sniffed),
-                                        "ids": ids,
-                                        "seconds": round(time.monotonic() - t0, 2)}))
+                                        "ids": ids, "ids_after": sorted(after & set(ids)),
+                                        "seconds": round(seconds, 2)}))
     finally:
         bus.shutdown()
     return 0
