@@ -9,11 +9,11 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 CONFIGS = ROOT / "configs"
 
-# The process-pair tests: the controller and the plant as two OS processes on a real transport, at real
-# rates, on whatever machine this is. Marked `live` here (one explicit list); scripts/test.sh runs them
-# in a stage of their own, the only one where a failure is tried once more (a host stall of 100+ ms on a
-# shared 2-vCPU VM can still break one). Every other test (the lockstep pair on a fake clock included)
-# must pass the first time.
+# The process-pair tests: the controller and the plant as two OS processes on a real transport, on
+# whatever machine this is. Marked `live` here (one explicit list); scripts/test.sh runs them in a stage of
+# their own. Their functional checks run in lockstep (transport.clock=lockstep, docs/lockstep.md: paced by
+# command, no deadline), the few at a real rate assert what the logic guarantees (every miss counted), so
+# like every other test they must pass the first time, however busy the host.
 PROCESS_PAIR_MODULES = frozenset({
     "test_can_live", "test_launcher", "test_live", "test_live_faults", "test_live_rerun", "test_plant_serve",
     "test_security_live", "test_security_netns", "test_viewer_browser", "test_wire_rejects",
