@@ -3,6 +3,11 @@
 Deterministic: the plant integrates at its fixed sub-step under a zero-order-hold torque per control
 period, and the controller's command takes effect `plant.command_delay_cycles` periods after the
 sample it was computed from (1 = one cycle of delay, as on real hardware). Same config, same output.
+
+The wire: over Zenoh the live pair carries float64 values, exactly what the simulator computes with. Over
+CAN (transport.kind can) the state and the command cross as the DBC's scaled integers, so the simulator
+passes them through the same codec (CanWire) and the controller clamps its torque as the live one does:
+a live pair in lockstep (docs/lockstep.md) is then this simulation exactly, whichever the transport.
 """
 
 from __future__ import annotations
@@ -28,6 +33,45 @@ COLUMNS = (
 )
 
 
+class CanWire:
+    """What the live pair's CAN codec makes of a state and a command (the DBC's scaling and ranges; the
+    MAC changes no value and is left out). The plant's codec encodes the state and decodes the command,
+    the controller's the reverse, with sequence numbers one per cycle as in a clean live run."""
+
+    def __init__(self, cfg: Config):
+        from protocol.can_codec import CanCodec
+
+        layout = cfg.transport.can.layout
+        self.plant, self.controller = CanCodec(layout), CanCodec(layout)
+        self.plant_id, self.controller_id = cfg.transport.plant_sender_id, cfg.transport.controller_sender_id
+        self.tau_max = min(cfg.nominal_arm().tau_max_Nm, cfg.transport.inbound.tau_max_Nm)
+
+    @staticmethod
+    def _through(frames, codec, sender_id: int):
+        msg = None
+        for f in frames:
+            msg = codec.decode(f, data_sender_id=sender_id) or msg
+        return msg
+
+    def state(self, k: int, data: PlantData, fx: float, fy: float) -> RobotState:
+        from protocol.messages import JointState
+
+        st = JointState(self.plant_id, k, int(round(data.t * 1e9)), 0, (data.q1, data.q2), (data.qd1, data.qd2),
+                        (fx, fy), 0, data.pass_index)
+        st = self._through(self.plant.encode(st), self.controller, self.plant_id)
+        t = st.plant_time_ns * 1e-9  # as the live controller reads it
+        return RobotState(t, st.q[0], st.q[1], st.qdot[0], st.qdot[1], st.force_N[0], st.force_N[1])
+
+    def command(self, k: int, tau: tuple[float, float], kn: float) -> tuple[tuple[float, float], float]:
+        from protocol.messages import CMD_KN_ACTIVE, TorqueCommand
+
+        tm = self.tau_max
+        tau = (min(max(tau[0], -tm), tm), min(max(tau[1], -tm), tm))
+        cmd = TorqueCommand(self.controller_id, k, k, 0, 0, tau, kn, CMD_KN_ACTIVE if kn > 0.0 else 0)
+        cmd = self._through(self.controller.encode(cmd), self.plant, self.controller_id)
+        return cmd.tau, cmd.kn
+
+
 class SimResult:
     def __init__(self, cfg: Config, rec: dict, s_grid, initial, profiles, metrics: dict):
         self.cfg, self.rec, self.s_grid, self.initial, self.profiles, self.metrics = (
@@ -48,6 +92,8 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
     pass_start_profile = data.workpiece.profile("before")
     status = "ok"
     mailbox = CommandMailbox(delay)
+    wire = CanWire(cfg) if cfg.transport.kind == "can" else None
+    nx, ny = model.frame.nx, model.frame.ny
     wall0 = time.perf_counter()
     last_report = wall0
     k_pass = 0
@@ -59,20 +105,27 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
             k_pass = data.pass_index
         fx, fy = measure_force(model, data)
         state = RobotState(data.t, data.q1, data.q2, data.qd1, data.qd2, fx, fy)
-        out = law(state, Ts)
+        out = law(state if wire is None else wire.state(k, data, fx, fy), Ts)
+        tau_cmd, kn = (out.tau1, out.tau2), out.kn
+        x, y = tool_position(model, data)
+        fn_measured, error_normal_m = out.Fn, out.error_normal_m
+        if wire is not None:
+            tau_cmd, kn = wire.command(k, tau_cmd, kn)
+            # the plant's records: the force as measured before the wire, the error of the true position
+            xd, yd, _, _ = model.timeline.desired(data.t)
+            fn_measured, error_normal_m = fx * nx + fy * ny, (xd - x) * nx + (yd - y) * ny
         # the live plant's delay line: cycle k applies the answer to state k - delay; before that one is
         # due, the drive holds the first command computed
-        mailbox.post(k, (out.tau1, out.tau2), k)
+        mailbox.post(k, tau_cmd, k)
         tau = mailbox.choose(k)[0]
-        x, y = tool_position(model, data)
         t_sample = data.t
         fn_sample, ft_sample = data.Fn, data.Ft
         s_sample, hs_sample = data.s_mm, data.h_surface_mm
         step(model, data, tau[0], tau[1])
         rows[k] = (
             t_sample, data.pass_index, state.q1, state.q2, state.qd1, state.qd2, x, y, s_sample, fn_sample,
-            ft_sample, data.fn_peak, out.Fn, out.kn, tau[0], tau[1], out.tau_p[0], out.tau_p[1], out.tau_bar[0],
-            out.tau_bar[1], out.tau_hat[0], out.tau_hat[1], out.error_normal_m, hs_sample,
+            ft_sample, data.fn_peak, fn_measured, kn, tau[0], tau[1], out.tau_p[0], out.tau_p[1], out.tau_bar[0],
+            out.tau_bar[1], out.tau_hat[0], out.tau_hat[1], error_normal_m, hs_sample,
             tool_height_mm(model, x, y),
         )
         if not (math.isfinite(data.q1) and math.isfinite(data.q2) and math.isfinite(data.qd1)

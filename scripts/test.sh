@@ -2,11 +2,10 @@
 # The whole test suite: unit + live tests natively, then the systemd scenario tests under a real systemd
 # in systemd-nspawn (tools/systemd_harness.sh), then the vcan tests inside the QEMU harness.
 #
-# Unit and in-process tests (the lockstep pair on a fake clock included) must pass the first time. The
-# process-pair tests (marker `live`, tests/conftest.py) run real controller/plant pairs at 1 kHz on
-# whatever machine this is; on a shared VM a host stall of 100+ ms can still break one now and then, so
-# the failed ones of that stage alone are run once more, alone, and fail the suite only if they fail
-# again (a broken test fails both times; every rerun is printed).
+# Every test must pass the first time. The process-pair tests (marker `live`, tests/conftest.py) run real
+# controller/plant pairs on whatever machine this is: their functional checks in lockstep (paced by
+# command, no deadline: docs/lockstep.md), the few at a real rate asserting only what the logic guarantees
+# (every miss counted, a safe stop with its reason), so a busy host cannot fail them and they get no rerun.
 #
 # Nothing may hang CI: every test has a timeout (pytest-timeout, pyproject.toml: 300 s unless marked), and
 # each stage runs under `timeout` as well (STAGE_LIMIT_S), so a stuck stage fails the run in minutes with
@@ -19,10 +18,7 @@ lim() { timeout --kill-after=30 "$STAGE_LIMIT_S" "$@"; }
 # pytest: exit 5 means "nothing collected" (e.g. a path given with no test of that stage): not a failure
 pt() { lim .venv/bin/python -m pytest "$@"; local rc=$?; [ "$rc" -eq 5 ] && rc=0; return "$rc"; }
 pt -q -m "not vcan and not systemd and not live" "$@" || exit $?
-if ! pt -q -m "live and not vcan and not systemd" "$@"; then
-  echo "=== rerunning the failed process-pair tests once ==="
-  pt -q -m "live and not vcan and not systemd" --last-failed --last-failed-no-failures none "$@" || exit $?
-fi
+pt -q -m "live and not vcan and not systemd" "$@" || exit $?
 # systemd tests: one booted container for all scenarios (~2 min); skipped where the harness cannot run
 # (not root, no systemd-nspawn): it says why
 if bash tools/systemd_harness.sh --check; then

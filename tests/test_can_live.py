@@ -5,10 +5,10 @@ Each leg is one `grind up` (both daemons as two processes) inside tools/netns_ru
 only interface is loopback, so the multicast frames never leave it and Zenoh's default port 7447 is
 private to the leg. Scenario: test_live's shortened case 3 (1.1 s, 550 cycles at 500 Hz).
 
-The three legs run in lockstep (docs/lockstep.md): every command applied, no miss, however loaded the host.
-The Zenoh leg is then the simulator exactly; the CAN legs carry the DBC's scaled integers, so their physics
-is the simulator's to the signals' resolution (measured: 1e-4 relative at most), and the two CAN layouts,
-which scale the same signals alike, are the same run.
+The three legs run in lockstep (docs/lockstep.md): every command applied, no miss, however loaded the host,
+and each leg is the simulator exactly (every metric to 1e-9). The CAN legs carry the DBC's scaled integers,
+which `grind sim` of a CAN config passes its state and command through (grind.sim.CanWire): without that
+the CAN physics departs from the float64 simulation by up to 2e-3 relative (position_error_max_mm).
 
 Both transports duplicate 3 % of what each side sends (transport.faults.duplicate_pct): over CAN the
 receiver's codec rejects the repeated counter ("counter"), over Zenoh the InboundFilter the repeated seq
@@ -36,7 +36,6 @@ from grind.sim import simulate
 
 NETNS = ROOT / "tools" / "netns_run.sh"
 DUPLICATE_PCT = 3.0
-QUANTIZED_REL = 5e-3  # CAN legs against the simulator: the DBC signals' resolution (measured <= 2e-3)
 
 
 def _netns_ok() -> bool:
@@ -102,7 +101,6 @@ def test_case3_over_can_in_lockstep_is_the_simulator(tmp_path):
 
     for name, (m, pm, _logs) in res.items():
         cfg = load_with_overrides(CONFIG, [*SHORT, *LOCKSTEP, *legs[name]])
-        sim = simulate(cfg).metrics
         n_cycles = round(cfg.pass_duration_s / cfg.control.period_s)
         assert m["status"] == "ok" and pm["status"] == "ok", (name, m["status"], pm["status"])
         assert m["clock"] == pm["clock"] == "lockstep", name
@@ -116,11 +114,7 @@ def test_case3_over_can_in_lockstep_is_the_simulator(tmp_path):
         rtt = pm["timing"]["quantities"]["rtt_us"]
         assert rtt["count"] >= n_cycles - 1 and 0 < rtt["p50"] <= rtt["p99"], name
         assert pm["timing"]["kn_switch"]["events"] >= 1, name
-        if name == "zenoh":
-            assert_is_the_simulator(pm, cfg)
-        else:
-            for key in SIM_FIGURES:
-                assert pm[key] == pytest.approx(sim[key], rel=QUANTIZED_REL, abs=1e-6), (name, key, pm[key], sim[key])
+        assert_is_the_simulator(pm, cfg)
         # the cap holds (uncapped, the lump force is ~300 N)
         assert pm["fn_feature_median_N"] == pytest.approx(cfg.control.F_nmax_N, rel=0.1), name
         reason = "seq" if name == "zenoh" else "counter"
@@ -133,10 +127,14 @@ def test_case3_over_can_in_lockstep_is_the_simulator(tmp_path):
         applied = ts["cmd_state_seq"][ts["cmd_state_seq"] >= 0]
         assert len(applied) == pm["commands"]["commands_applied"] and np.all(np.diff(applied) > 0), name
         assert ts["Fn_peak"].max() < cfg.hard_force_limit_N, name
-    # the two CAN layouts scale the same signals alike: the same run, to the last digit
+    # the wire is what makes the difference: over CAN, not the float64 simulation (and the two CAN layouts,
+    # which scale the same signals alike, are the same run)
+    zenoh_sim = simulate(load_with_overrides(CONFIG, [*SHORT, *LOCKSTEP, *CAN_RATE])).metrics
     fd, classic = res["can-fd"][1], res["can-classic"][1]
+    assert fd["position_error_max_mm"] != pytest.approx(zenoh_sim["position_error_max_mm"], rel=1e-6)
     for key in SIM_FIGURES:
         assert fd[key] == pytest.approx(classic[key], rel=1e-9, abs=1e-9), (key, fd[key], classic[key])
+        assert fd[key] == pytest.approx(zenoh_sim[key], rel=5e-3, abs=1e-6), (key, fd[key], zenoh_sim[key])
 
     for name, layout in (("can-fd", "fd"), ("can-classic", "classic")):
         m, pm, logs = res[name]
