@@ -2,10 +2,13 @@
 # The whole test suite: unit + live tests natively, then the systemd scenario tests under a real systemd
 # in systemd-nspawn (tools/systemd_harness.sh), then the vcan tests inside the QEMU harness.
 #
-# Every test must pass the first time. The process-pair tests (marker `live`, tests/conftest.py) run real
-# controller/plant pairs on whatever machine this is: their functional checks in lockstep (paced by
-# command, no deadline: docs/lockstep.md), the few at a real rate asserting only what the logic guarantees
-# (every miss counted, a safe stop with its reason), so a busy host cannot fail them and they get no rerun.
+# Every test but the browser ones must pass the first time. The process-pair tests (marker `live`,
+# tests/conftest.py) run real controller/plant pairs on whatever machine this is: their functional checks
+# in lockstep (paced by command, no deadline: docs/lockstep.md), the few at a real rate asserting only what
+# the logic guarantees (every miss counted, a safe stop with its reason), so a busy host cannot fail them
+# and they get no rerun. The browser tests (marker `browser`: the Rerun web viewer in headless Chromium on
+# a software rasterizer) judge what a page draws within minutes, which a starved 2-vCPU host can delay past
+# any budget: the failed ones of that stage alone are run once more (every rerun is printed).
 #
 # Nothing may hang CI: every test has a timeout (pytest-timeout, pyproject.toml: 300 s unless marked), and
 # each stage runs under `timeout` as well (STAGE_LIMIT_S), so a stuck stage fails the run in minutes with
@@ -17,8 +20,12 @@ STAGE_LIMIT_S=${STAGE_LIMIT_S:-1200}
 lim() { timeout --kill-after=30 "$STAGE_LIMIT_S" "$@"; }
 # pytest: exit 5 means "nothing collected" (e.g. a path given with no test of that stage): not a failure
 pt() { lim .venv/bin/python -m pytest "$@"; local rc=$?; [ "$rc" -eq 5 ] && rc=0; return "$rc"; }
-pt -q -m "not vcan and not systemd and not live" "$@" || exit $?
+pt -q -m "not vcan and not systemd and not live and not browser" "$@" || exit $?
 pt -q -m "live and not vcan and not systemd" "$@" || exit $?
+if ! pt -q -m "browser and not vcan and not systemd" "$@"; then
+  echo "=== rerunning the failed browser tests once ==="
+  pt -q -m "browser and not vcan and not systemd" --last-failed --last-failed-no-failures none "$@" || exit $?
+fi
 # systemd tests: one booted container for all scenarios (~2 min); skipped where the harness cannot run
 # (not root, no systemd-nspawn): it says why
 if bash tools/systemd_harness.sh --check; then

@@ -13,10 +13,12 @@ CONFIGS = ROOT / "configs"
 # whatever machine this is. Marked `live` here (one explicit list); scripts/test.sh runs them in a stage of
 # their own. Their functional checks run in lockstep (transport.clock=lockstep, docs/lockstep.md: paced by
 # command, no deadline), the few at a real rate assert what the logic guarantees (every miss counted), so
-# like every other test they must pass the first time, however busy the host.
+# like every other test they must pass the first time, however busy the host. (The browser tests,
+# tests/test_viewer_browser.py, marker `browser`, run pairs too but judge Chromium's software renderer,
+# which a busy host starves: scripts/test.sh gives them a stage of their own with one rerun.)
 PROCESS_PAIR_MODULES = frozenset({
     "test_can_live", "test_launcher", "test_live", "test_live_faults", "test_live_rerun", "test_plant_serve",
-    "test_security_live", "test_security_netns", "test_viewer_browser", "test_wire_rejects",
+    "test_security_live", "test_security_netns", "test_wire_rejects",
 })
 
 

@@ -95,16 +95,30 @@ class Pair:
         self.plant.close()
         self.controller.close()
 
+    def wait_running(self, timeout_s: float = 60.0) -> None:
+        """Until the plant's loop runs (its STATUS= "plant running"): the pair is past its priming."""
+        deadline = time.monotonic() + timeout_s
+        while not any(n.startswith("STATUS=plant running") for n in self.plant.notices):
+            assert time.monotonic() < deadline and self.plant.proc.poll() is None, self.plant.text()
+            self.plant.poll_notify()
+            time.sleep(0.01)
+
+    def pause_controller(self) -> None:
+        self.controller.proc.send_signal(signal.SIGSTOP)
+
+    def resume_controller(self) -> None:
+        self.controller.proc.send_signal(signal.SIGCONT)
+
     @contextlib.contextmanager
     def controller_paused(self):
         """Lockstep: the controller stopped (SIGSTOP, as a debugger's breakpoint) while the body runs; the
         plant waits for its command meanwhile (up to transport.lockstep_timeout_s), so whatever the body
         sends arrives mid-run however long it takes on this host."""
-        self.controller.proc.send_signal(signal.SIGSTOP)
+        self.pause_controller()
         try:
             yield
         finally:
-            self.controller.proc.send_signal(signal.SIGCONT)
+            self.resume_controller()
 
 
 def make_pairs(tmp_path):

@@ -17,13 +17,13 @@ from test_live import Daemon
 # Case 3 time-scaled x10 to 100 Hz as in tests/test_vcan.py (the same discrete-time dynamics as at 1 kHz),
 # Lockstep (paced by command, no deadlines): what is tested is the serving, not the deadlines (other tests
 # cover those), and on the shared 2-vCPU VM a 1 kHz pair under other engineers' real-time load tripped within
-# half a second. 20 s of plant time per session (2000 cycles, a few seconds of wall time here) leave room for
+# half a second. 60 s of plant time per session (6000 cycles, a few seconds of wall time here) leave room for
 # the kill of session 2; its plant finds the controller gone after transport.lockstep_timeout_s = 1 s.
 CONFIG = str(CONFIGS / "paper_case3_lump_1mm.yaml")
 SETS = [
     "control.period_s=0.01", "plant.physics_rate_hz=1000", "plant.command_delay_cycles=2",
     "workpiece.feed_speed_mps=0.002", "grinding.wheel_speed_mps=3", "arm.link_masses_kg=[200, 200]",
-    "arm.gravity_mps2=0.0981", "control.kp=100", "control.kv=10", "scenario.pass_duration_s=20.0",
+    "arm.gravity_mps2=0.0981", "control.kp=100", "control.kv=10", "scenario.pass_duration_s=60.0",
     "plant.watchdog_s=0.3", "timing.consecutive_miss_limit_s=0.3", "safety.max_state_age_s=0.05",
     "transport.clock=lockstep", "transport.lockstep_timeout_s=1.0",
 ]  # fmt: skip

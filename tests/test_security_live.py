@@ -43,8 +43,9 @@ def _bench():
 
 
 def test_fuzz_20000_frames_against_a_running_pair(pairs):
-    pair = pairs(common=[*LOCKSTEP, "scenario.passes=6", "transport.lockstep_timeout_s=120"])
-    pair.wait_ready()
+    pair = pairs(common=[*LOCKSTEP, "scenario.passes=20", "transport.lockstep_timeout_s=120"])
+    pair.wait_running()
+    pair.pause_controller()  # the plant waits mid-run while the intruder connects (however long that takes)
     ctrl_id = pair.cfg.transport.controller_sender_id
     auth = Authenticator(load_key(os.environ[KEY_PATH_ENV]))
     now = time.monotonic_ns()
@@ -53,24 +54,28 @@ def test_fuzz_20000_frames_against_a_running_pair(pairs):
         codec.encode(Heartbeat(ctrl_id, 2, now, ROLE_CONTROLLER, STATUS_RUNNING, extra={"status": "ok"}), auth),
     ]
     frames = list(_bench().zenoh_frames(signed, random.Random(13), N_FRAMES))
-    zc = ZenohConfig(connect_endpoints=[f"tcp/127.0.0.1:{pair.port}"], connect_timeout_s=10.0)
+    zc = ZenohConfig(connect_endpoints=[f"tcp/127.0.0.1:{pair.port}"], connect_timeout_s=30.0)
     keys = rig_keys(zc.prefix, zc.rig)
     session = zenoh.open(zc.to_zenoh_config("controller"))
     try:
         # BLOCK: on a loaded machine the default (DROP) loses a fifth of them on the way
         pubs = [session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
                 for k in (keys.command, keys.heartbeat_controller)]
-        deadline = time.monotonic() + 5.0
+        deadline = time.monotonic() + 10.0
         while not all(p.matching_status.matching for p in pubs) and time.monotonic() < deadline:
             time.sleep(0.01)
-        time.sleep(0.3)  # inside the run
-        with pair.controller_paused():
-            for i, item in enumerate(frames):
-                pubs[i % 2].put(item)
-                if i % 500 == 499:
-                    assert pair.plant.proc.poll() is None, f"the run ended after {i + 1} fuzzed frames"
-            time.sleep(0.2)  # the last ones through the plant's receive path
+        # in bursts of 2000 with the controller paused (the plant receives them while it waits for its
+        # command), the pair running a moment between them: mid-run, and no pause near Zenoh's lease
+        for i, item in enumerate(frames):
+            pubs[i % 2].put(item)
+            if i % 2000 == 1999:
+                assert pair.plant.proc.poll() is None, f"the run ended after {i + 1} fuzzed frames"
+                pair.resume_controller()
+                time.sleep(0.02)
+                pair.pause_controller()
+        time.sleep(0.2)  # the last ones through the plant's receive path
     finally:
+        pair.resume_controller()
         session.close()
     assert pair.wait() == (0, 0), pair.plant.text() + pair.controller.text()
     pm, m = pair.plant_metrics(), pair.metrics()
@@ -83,7 +88,7 @@ def test_fuzz_20000_frames_against_a_running_pair(pairs):
     ts = assert_arm_safe(pair)
     for c in ("tau1", "tau2"):
         assert not np.any(np.isclose(np.abs(ts[c]), MARK, atol=1e-6))
-    assert pm["timing"]["cycles"] == round(6 * pair.cfg.pass_duration_s / pair.cfg.control.period_s)
+    assert pm["timing"]["cycles"] == round(20 * pair.cfg.pass_duration_s / pair.cfg.control.period_s)
     # the physics of an unfuzzed run: the offline simulator's
     assert_is_the_simulator(pm, pair.cfg, ts)
     assert "forged" in pair.plant.text()  # the stop line names what happened

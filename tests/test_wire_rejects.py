@@ -67,9 +67,10 @@ def forged_payloads(controller_id: int, state_seq: int) -> dict[str, list[bytes]
 
 
 def test_bad_commands_are_rejected_counted_never_applied(pairs):
-    pair = pairs(common=[*LOCKSTEP, "scenario.passes=6", "transport.lockstep_timeout_s=120"])
-    pair.wait_ready()
-    zc = ZenohConfig(connect_endpoints=[f"tcp/127.0.0.1:{pair.port}"])
+    pair = pairs(common=[*LOCKSTEP, "scenario.passes=20", "transport.lockstep_timeout_s=120"])
+    pair.wait_running()
+    pair.pause_controller()  # lockstep: the plant waits mid-run while the intruder connects, however slow
+    zc = ZenohConfig(connect_endpoints=[f"tcp/127.0.0.1:{pair.port}"], connect_timeout_s=30.0)
     session = zenoh.open(zc.to_zenoh_config("controller"))
     try:
         keys = rig_keys(zc.prefix, zc.rig)
@@ -78,22 +79,25 @@ def test_bad_commands_are_rejected_counted_never_applied(pairs):
         sub = session.declare_subscriber(keys.state,
                                          lambda s: seen.append(codec.decode(bytes(s.payload.to_bytes()), run_key).seq))
         pub = session.declare_publisher(keys.command)
-        deadline = time.monotonic() + 5.0
+        deadline = time.monotonic() + 10.0
         while not pub.matching_status.matching and time.monotonic() < deadline:
             time.sleep(0.01)
         assert pub.matching_status.matching
-        time.sleep(0.3)  # well inside the run, past the controller's first commands
+        pair.resume_controller()  # a few states, to answer one the plant really sent
+        while not seen and time.monotonic() < deadline:
+            time.sleep(0.001)
+        pair.pause_controller()
         assert seen, "no state seen"
         sub.undeclare()
         payloads = forged_payloads(pair.cfg.transport.controller_sender_id, seen[-1])
-        with pair.controller_paused():  # lockstep: the plant waits mid-run, however slow this host
-            for i in range(N_EACH):
-                for items in payloads.values():
-                    pub.put(items[i])
-                time.sleep(0.01)
-            time.sleep(0.2)
-            assert pair.plant.proc.poll() is None  # still running
+        for i in range(N_EACH):
+            for items in payloads.values():
+                pub.put(items[i])
+            time.sleep(0.01)
+        time.sleep(0.2)
+        assert pair.plant.proc.poll() is None  # still running
     finally:
+        pair.resume_controller()
         session.close()
 
     assert pair.wait() == (0, 0), pair.plant.text() + pair.controller.text()
@@ -107,7 +111,7 @@ def test_bad_commands_are_rejected_counted_never_applied(pairs):
     ts = assert_arm_safe(pair)
     for c in ("tau1", "tau2"):
         assert not np.any(np.isclose(np.abs(ts[c]), MARK, atol=1e-6))
-    assert pm["timing"]["cycles"] == round(6 * pair.cfg.pass_duration_s / pair.cfg.control.period_s)
+    assert pm["timing"]["cycles"] == round(20 * pair.cfg.pass_duration_s / pair.cfg.control.period_s)
     assert_is_the_simulator(pm, pair.cfg, ts)  # nothing forged changed a thing
     # logged, rate-limited: at most a first line per reason plus one per second of run
     lines = [ln for ln in pair.plant.text().splitlines() if "rejected" in ln]
