@@ -28,6 +28,7 @@ def main() -> int:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--wait-s", type=float, default=30.0, help="for the pair's first frames")
     ap.add_argument("--seed", type=int, default=13)
+    ap.add_argument("--spread-s", type=float, default=2.0, help="send the frames over this long (at least)")
     args = ap.parse_args()
     rng = random.Random(args.seed)
     bus = open_bus(CanConfig(interface="udp_multicast", layout=args.layout))
@@ -62,11 +63,17 @@ def main() -> int:
                                  bitrate_switch=base.is_fd, check=False))
             sent[kind] += 1
             by_id[arb] = by_id.get(arb, 0) + 1
-            if i % 50 == 49:
-                time.sleep(0.001)  # spread over the run rather than one burst
+            # spread over --spread-s rather than one burst; paced by the clock, not by sleeps of 1 ms (which
+            # on a loaded host last 10-30 ms each and once stretched the fuzz past the end of the run)
+            ahead = t0 + (i + 1) * args.spread_s / args.frames - time.monotonic()
+            if ahead > 0.001:
+                time.sleep(ahead)
         seconds = time.monotonic() - t0
         # after the last frame: the ids the pair still sends on (both nodes alive, so both read every frame
-        # sent before: a frame sent after a node closed its bus would be unaccountable at that node)
+        # sent before: a frame sent after a node closed its bus would be unaccountable at that node). Our
+        # own frames come back to us too (udp_multicast): those queued so far are read and dropped first.
+        while bus.recv(0.0) is not None:
+            pass
         after: set[int] = set()
         t_after = time.monotonic() + 0.5
         while time.monotonic() < t_after:

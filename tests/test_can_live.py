@@ -165,25 +165,30 @@ def test_fuzz_20000_frames_on_the_bus_of_a_running_can_pair(tmp_path, layout):
     node's rx thread did not run: counted, transport.can.socket_drops)."""
     out = tmp_path / layout
     sets = [*SHORT, *GENEROUS, *CAN_RATE, "transport.kind=can", "transport.can.interface=udp_multicast",
-            f"transport.can.layout={layout}", "scenario.passes=10"]  # 11 s: the fuzz (1-5 s here) inside it
+            f"transport.can.layout={layout}", "scenario.passes=50"]  # 55 s: stopped (SIGINT) once the fuzz is over
     up = [sys.executable, "-m", "grind.cli", "up", CONFIG, "--out", str(out), "--rerun", "off"]
     for s in sets:
         up += ["--set", s]
     fuzz = [sys.executable, str(ROOT / "tests" / "can_fuzzer.py"), "--layout", layout, "--frames", str(N_FUZZ),
             "--out", str(tmp_path / "fuzz.json")]
-    script = '"$@" & up=$!; ' + " ".join(fuzz) + '; fz=$?; wait $up; up_rc=$?; echo "rc $up_rc fuzzer $fz"; ' \
-             'exit $(( up_rc != 0 ? up_rc : fz ))'
+    # the pair runs until the fuzz is over (2 s on a quiet machine, 12 s seen on a loaded one), then SIGINT:
+    # every fuzzed frame is sent while both nodes read (a frame sent after a node closed its bus reaches no
+    # one: that was where a fifth of them went when a fixed-length run ended first)
+    script = '"$@" & up=$!; ' + " ".join(fuzz) + '; fz=$?; kill -INT $up; wait $up; up_rc=$?; ' \
+             'echo "rc $up_rc fuzzer $fz"; exit $(( up_rc != 130 ? 1 : fz ))'
     p = subprocess.run([str(NETNS), "bash", "-c", script, "fuzz", *up], cwd=ROOT, capture_output=True, text=True,
-                       timeout=120, env=dict(os.environ, RERUN_ANALYTICS="0"))
+                       timeout=150, env=dict(os.environ, RERUN_ANALYTICS="0"))
     logs = p.stdout + p.stderr + "".join((out / f"{r}.log").read_text() for r in ("plant", "controller")
                                         if (out / f"{r}.log").exists())
     assert p.returncode == 0, logs[-4000:]
     fz = json.loads((tmp_path / "fuzz.json").read_text())
     m, pm = json.loads((out / "metrics.json").read_text()), json.loads((out / "plant_metrics.json").read_text())
-    assert m["status"] == "ok" and pm["status"] == "ok", (m["status"], pm["status"])
-    cfg = load_with_overrides(CONFIG, sets)
-    n_cycles = round(10 * cfg.pass_duration_s / cfg.control.period_s)
-    assert pm["timing"]["cycles"] == n_cycles and fz["frames"] == N_FUZZ
+    # stopped by the stop request (grind up hands SIGINT to both, SIGTERM to a child still running after a
+    # moment: each stops, or sees the other stop first), and by nothing before it (no trip, no watchdog)
+    stopped = ("interrupted (SIGINT)", "interrupted (SIGTERM)", "peer lost: the plant is stopping",
+               "peer lost: controller stopped before the end (CMD_FINAL|CMD_SAFE_STOP")
+    assert m["status"].startswith(stopped) and pm["status"].startswith(stopped), (m["status"], pm["status"])
+    assert fz["frames"] == N_FUZZ and pm["timing"]["cycles"] > 500
     # every fuzzed frame reached both nodes; each node rejects those it reads (the reason counted; a frame held
     # in an incomplete set is counted as "counter" when the set is discarded). Over udp_multicast a node gets
     # its own frames back and drops every frame on an id it transmits unread (protocol/can_transport.py)
