@@ -27,8 +27,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from grind.cli import load_with_overrides  # noqa: E402
 from grind.sim import simulate  # noqa: E402
+from hil_core.config_load import load_config as load_with_overrides  # noqa: E402
 
 
 def free_port() -> int:

@@ -7,7 +7,8 @@ from conftest import CONFIGS
 
 from controller.cycle import controller_monitor
 from controller.daemon import ControllerDaemon
-from hil_core.config import ConfigError, load_config
+from hil_core.config import ConfigError
+from hil_core.config_load import load_config
 from plant_emulator.daemon import PlantDaemon
 from plant_emulator.node import plant_budgets
 from protocol.loopback import loopback_pair

@@ -41,7 +41,7 @@ CASES = (
 def _one(args):
     config, overrides = args
     from grind.sim import simulate
-    from hil_core.config import load_config
+    from hil_core.config_load import load_config
 
     cfg = load_config(ROOT / "configs" / config, overrides)
     res = simulate(cfg)
