@@ -19,7 +19,7 @@ from pathlib import Path
 from controller.gate import MAX_MISSES_PER_STATE, StateGate
 from controller.law import RobotState, make_law
 from controller.records import ControllerRecords
-from hil_core.config import Config
+from hil_core.config import Config, resolved_dict
 from hil_core.node import Node, StopKind
 from hil_core.scenario import Timeline
 from hil_core.sdnotify import SdNotifier
@@ -88,6 +88,13 @@ class ControllerCycle(Node):
         self.safe_stop_kind = StopKind.FAULT
         self.done = False
         self.counts = {"commands_sent": 0, "plant_held_last": 0, "fault_states": 0}
+
+    # ---- records (controller.records: timeseries.csv streamed from here on) -------------------------
+    def begin_records(self) -> None:
+        self.rec.begin_stream(self.out, resolved_dict(self.cfg))
+
+    def end_records(self) -> None:
+        self.rec.end_stream()
 
     # ---- messaging --------------------------------------------------------------------------------
     def _send_heartbeat(self, status: int, extra: dict | None = None) -> None:

@@ -2,6 +2,11 @@
 flight recorder (the last 2 s, dumped on a trip), the per-cycle telemetry row and its cost, and the
 metrics of the run (the keys `grind sim` writes, from the controller's own view).
 
+timeseries.csv is streamed while the run goes on (hil_core.stream: a writer thread appends the rows every
+0.25 s; the loop only fills its preallocated table), and written whole at the end. config.json (the
+resolved config) is written when the run begins, so `grind report` can recompute metrics.json from the
+streamed rows of a run that did not end cleanly (controller_metrics, the same code the daemon uses).
+
 The controller has no access to the true workpiece: s_mm and the cut profile are estimated from its
 own nominal model (estimate_cut): a part sample the tool point crossed is cut down to the tool.
 """
@@ -16,8 +21,9 @@ import numpy as np
 from hil_core.config import Config
 from hil_core.flight_recorder import FlightRecorder
 from hil_core.metrics import run_metrics
-from hil_core.node import csv_formats
+from hil_core.node import csv_formats, write_json_atomic
 from hil_core.scenario import PartCoordinates
+from hil_core.stream import TableStream, write_csv_atomic
 from hil_core.workpiece import Workpiece
 
 TIMESERIES_COLUMNS = (
@@ -25,6 +31,9 @@ TIMESERIES_COLUMNS = (
     "tau1", "tau2", "tau_p1", "tau_p2", "tau_bar1", "tau_bar2", "tau_hat1", "tau_hat2", "error_normal_m",
     "tool_height_mm", "state_seq", "state_age_us", "state_to_command_us", "plant_flags",
 )
+TIMESERIES_FORMATS = csv_formats(TIMESERIES_COLUMNS, ("state_seq",))
+CONFIG_FILE, METRICS_FILE, TIMESERIES_FILE, RECORDER_FILE = (
+    "config.json", "metrics.json", "timeseries.csv", "flight_recorder_controller.csv")
 RECORDER_COLUMNS = (
     "t_s", "state_seq", "q1", "q2", "qd1", "qd2", "Fx", "Fy", "plant_flags", "state_age_us", "cmd_seq", "tau1",
     "tau2", "kn", "cmd_flags", "state_to_command_us",
@@ -46,6 +55,28 @@ def estimate_cut(s_grid: np.ndarray, before: np.ndarray, s_mm: np.ndarray, tool_
     return after
 
 
+def estimated_profiles(cfg: Config, rec: dict) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
+    """(grid, [(before, after) per pass]) estimated from the tool's track (estimate_cut), pass by pass."""
+    wp = Workpiece(cfg.workpiece)
+    before = wp.initial.copy()
+    out = []
+    n_passes = int(rec["pass_index"].max()) + 1 if len(rec["pass_index"]) else 1
+    for k in range(n_passes):
+        sel = rec["pass_index"] == k
+        after = estimate_cut(wp.s_mm, before, rec["s_mm"][sel], rec["tool_height_mm"][sel])
+        out.append((before, after))
+        before = after
+    return wp.s_mm, out
+
+
+def controller_metrics(cfg: Config, rows: np.ndarray) -> dict:
+    """hil_core.metrics.run_metrics of timeseries rows (TIMESERIES_COLUMNS) and the estimated profiles."""
+    rec = {c: rows[:, i] for i, c in enumerate(TIMESERIES_COLUMNS)}
+    rec["pass_index"] = rec["pass_index"].astype(int)
+    s_grid, profiles = estimated_profiles(cfg, rec)
+    return run_metrics(cfg, rec, s_grid, profiles)
+
+
 class ControllerRecords:
     """The rows of one run (preallocated for the scenario), the flight recorder, the telemetry cost."""
 
@@ -62,6 +93,7 @@ class ControllerRecords:
         self.part = PartCoordinates.from_config(cfg)  # s_mm and tool height from the nominal model
         self.t_first: float | None = None
         self.t_last = 0.0
+        self.stream: TableStream | None = None
 
     def sent(self, st, cmd_seq: int, tau, kn: float, flags: int, age_us: float, send_ns: int) -> None:
         """A command went out (the flight recorder's row)."""
@@ -115,33 +147,31 @@ class ControllerRecords:
         Ts = self.cfg.control.period_s
         return (self.t_last - self.t_first + Ts) if self.t_first is not None else 0.0
 
-    def profiles(self, rec: dict) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
-        wp = Workpiece(self.cfg.workpiece)
-        before = wp.initial.copy()
-        out = []
-        n_passes = int(rec["pass_index"].max()) + 1 if len(rec["pass_index"]) else 1
-        for k in range(n_passes):
-            sel = rec["pass_index"] == k
-            after = estimate_cut(wp.s_mm, before, rec["s_mm"][sel], rec["tool_height_mm"][sel])
-            out.append((before, after))
-            before = after
-        return wp.s_mm, out
-
     def run_metrics(self) -> dict:
-        """hil_core.metrics.run_metrics of the recorded rows and the estimated profiles."""
-        rows = self.rows[: self.n_rows]
-        rec = {c: rows[:, i] for i, c in enumerate(TIMESERIES_COLUMNS)}
-        rec["pass_index"] = rec["pass_index"].astype(int)
-        s_grid, profiles = self.profiles(rec)
-        return run_metrics(self.cfg, rec, s_grid, profiles)
+        return controller_metrics(self.cfg, self.rows[: self.n_rows])
+
+    def begin_stream(self, out: Path, config: dict) -> None:
+        """The run begins: config.json, the stale outputs of an earlier run in `out` removed (their metrics
+        would say this run ended), timeseries.csv streamed from now on. The newest row is held back: a
+        re-sent start-up sample overwrites it."""
+        out.mkdir(parents=True, exist_ok=True)
+        for name in (METRICS_FILE, RECORDER_FILE):
+            (out / name).unlink(missing_ok=True)
+        write_json_atomic(out / CONFIG_FILE, config)
+        self.stream = TableStream(out / TIMESERIES_FILE, TIMESERIES_COLUMNS, TIMESERIES_FORMATS, self,
+                                  hold_back=1).start()
+
+    def end_stream(self) -> None:
+        if self.stream is not None:
+            self.stream.stop()
 
     def write_timeseries(self, out: Path) -> None:
-        np.savetxt(out / "timeseries.csv", self.rows[: self.n_rows], delimiter=",",
-                   header=",".join(TIMESERIES_COLUMNS), comments="",
-                   fmt=csv_formats(TIMESERIES_COLUMNS, ("state_seq",)))
+        """The whole file from memory, atomically (replaces the streamed one)."""
+        self.end_stream()
+        write_csv_atomic(out / TIMESERIES_FILE, TIMESERIES_COLUMNS, TIMESERIES_FORMATS, self.rows[: self.n_rows])
 
     def dump_recorder(self, out: Path, status: str) -> Path | None:
-        return self.recorder.dump(out / "flight_recorder_controller.csv", status) if self.recorder.appended else None
+        return self.recorder.dump(out / RECORDER_FILE, status) if self.recorder.appended else None
 
 
-__all__ = ["ControllerRecords", "RECORDER_COLUMNS", "TIMESERIES_COLUMNS", "estimate_cut"]
+__all__ = ["ControllerRecords", "RECORDER_COLUMNS", "TIMESERIES_COLUMNS", "controller_metrics", "estimate_cut"]

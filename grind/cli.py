@@ -1,4 +1,4 @@
-"""`grind` command line: sim, sweep, analyze, plant, controller, up, can-budget, keygen.
+"""`grind` command line: sim, sweep, analyze, plant, controller, up, report, can-budget, keygen.
 
 Exit codes: 0 ok, 2 bad config or usage, 3 run stopped by a fault or instability (see metrics.json
 `status`), 4 the peer process was lost, 130 interrupted.
@@ -134,6 +134,9 @@ def build_parser() -> argparse.ArgumentParser:
     from grind import sweep
 
     sweep.register(sub, _add_config_args)
+    from grind import report
+
+    report.register(sub)
     _register_optional(sub)
     return ap
 

@@ -5,9 +5,15 @@ the same on both sides (ros2_control's configure -> activate -> update loop -> d
 lines):
 
     io threads FIFO -> open the transport -> real-time setup -> start line -> started()
-    -> handshake() -> paired() -> loop() -> finished() [-> rearm() -> handshake() ... for a service]
-    finally: STOPPING to systemd, a final heartbeat, telemetry closed, outputs written, transport closed,
-             summary line
+    -> handshake() -> paired() -> begin_records() -> loop() -> finished()
+       [-> rearm() -> handshake() ... for a service]
+    finally: STOPPING to systemd, a final heartbeat, telemetry closed, end_records(), outputs written,
+             transport closed, summary line
+
+begin_records() starts streaming the session's time series to its files (hil_core.stream, a writer thread;
+the loop only fills its table), end_records() appends the last rows and stops it; write_outputs() then
+writes the complete files and the metrics. A run killed (kill -9) in between leaves its streamed files,
+from which `grind report` recomputes the metrics.
 
 `rearm()` is False by default (one run per process). A service node (the plant with plant.serve) ends
 its session there (outputs, a fresh state) and returns True to wait for its next peer. systemd's
@@ -183,6 +189,12 @@ class Node:
     def paired(self) -> None:
         """After a successful handshake, before the loop."""
 
+    def begin_records(self) -> None:
+        """After paired(), before the loop: start streaming this session's records."""
+
+    def end_records(self) -> None:
+        """Before write_outputs(): the streamed records complete, their writer stopped (idempotent)."""
+
     def loop(self) -> None:
         raise NotImplementedError
 
@@ -240,6 +252,7 @@ class Node:
             while True:
                 if self.handshake():
                     self.paired()
+                    self.begin_records()
                     wall_loop0 = time.perf_counter()
                     self.loop()
                     if not self.wall_loop_s:  # a subclass may time its steady loop alone (the plant: no priming)
@@ -255,6 +268,7 @@ class Node:
             if self.tel is not None:
                 self.tel.close()  # before the outputs: the metrics report the final rows sent / drops
             try:
+                self.end_records()
                 self.write_outputs()
             finally:
                 if self.transport is not None:

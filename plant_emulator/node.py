@@ -417,15 +417,27 @@ class PlantNode(Node):
             commands=dict(self.counts), fault=self.fault, rt=self.rt_report.as_dict() if self.rt_report else None,
             config=resolved_dict(self.cfg)))
 
+    def session_dir(self) -> Path:
+        """This session's outputs: the run directory, or with plant.serve its own session-0001/, ..."""
+        return self.out / f"session-{self.session:04d}" if self.cfg.plant.serve else self.out
+
+    def begin_records(self) -> None:
+        self.rec.begin_stream(self.session_dir(), resolved_dict(self.cfg), self.data)  # streamed from now on
+
+    def end_records(self) -> None:
+        self.rec.end_stream()
+
     def write_outputs(self) -> None:
+        self.rec.end_stream()
         if self.cfg.plant.serve and not self.session_paired:
             return  # a service stopped while waiting: no session to write (the last one is on disk)
-        self.out.mkdir(parents=True, exist_ok=True)
+        out = self.session_dir()
+        out.mkdir(parents=True, exist_ok=True)
         if self.fault is not None or self.exit_code not in (ExitCode.OK, ExitCode.INTERRUPTED):
-            path = self.rec.dump_recorder(self.out, self.fault or self.status)
+            path = self.rec.dump_recorder(out, self.fault or self.status)
             if path is not None:
                 log.warning("flight recorder: %s", path)
         m = self.metrics()
         self.alive()  # progress: the outputs of a long session take a while to write
-        self.rec.write(self.out, self.data, m, self.alive)
+        self.rec.write(out, self.data, m, self.alive)
 

@@ -1,9 +1,16 @@
 """What the live plant records of a session, and writes: the per-cycle table, the flight recorder, the
 telemetry of each cycle (and its cost), the workpiece profiles per pass, plant_metrics.json and the CSVs.
 
-Outputs in the run directory: plant_metrics.json (hil_core.metrics.run_metrics of the TRUE records and
-the real workpiece profiles, timing, transport counters, status), plant_timeseries.csv, plant_profile.csv
-and, on a trip, flight_recorder_plant.csv (last 2 s).
+Outputs in the run directory (a serving plant: one directory per session, session-0001/ ...):
+plant_metrics.json (hil_core.metrics.run_metrics of the TRUE records and the real workpiece profiles,
+timing, transport counters, status), plant_timeseries.csv, plant_profile.csv, plant_config.json (the
+resolved config) and, on a trip, flight_recorder_plant.csv (last 2 s).
+
+While a session runs, plant_timeseries.csv is streamed (hil_core.stream: a writer thread appends the rows
+every 0.25 s, holding back the last 0.1 s whose round trips may still come in) and plant_profile.csv is
+rewritten every second by the same thread (the passes done and the current one's profile so far), so a
+plant killed at any moment leaves files `grind report` recomputes plant_metrics.json from. At the
+session's end both are written whole from memory.
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ from hil_core.config import Config
 from hil_core.flight_recorder import FlightRecorder
 from hil_core.metrics import run_metrics
 from hil_core.node import csv_formats, write_json_atomic
+from hil_core.stream import TableStream, copy_list, write_csv_atomic
 from hil_core.telemetry import telemetry_report
 from plant_emulator.plant import PlantData, PlantModel, tool_height_mm, tool_position
 from plant_emulator.torque import Applied
@@ -33,6 +41,30 @@ RECORDER_COLUMNS = (
     "cmd_state_seq", "cmd_kn", "cmd_flags", "flags", "lateness_us",
 )
 RTT_COL = TIMESERIES_COLUMNS.index("rtt_us")
+TIMESERIES_FORMATS = csv_formats(TIMESERIES_COLUMNS, ("cmd_state_seq",))
+CONFIG_FILE, METRICS_FILE, TIMESERIES_FILE, PROFILE_FILE, RECORDER_FILE = (
+    "plant_config.json", "plant_metrics.json", "plant_timeseries.csv", "plant_profile.csv",
+    "flight_recorder_plant.csv")
+PROFILE_EVERY_FLUSHES = 4  # the streamed profile: every 4th flush of the time series (1 s)
+ROWS_HELD_BACK_S = 0.1  # streamed rows lag this much: a cycle's round trip is filled in when it closes
+
+
+def write_profile(out: Path, s_mm: np.ndarray, initial: np.ndarray, afters: list[np.ndarray]) -> None:
+    """plant_profile.csv: s_mm, initial_mm, after_pass1_mm ... (atomically)."""
+    names = ["s_mm", "initial_mm"] + [f"after_pass{i + 1}_mm" for i in range(len(afters))]
+    write_csv_atomic(out / PROFILE_FILE, names, ["%.6g"] * len(names), np.column_stack([s_mm, initial, *afters]))
+
+
+def plant_metrics(cfg: Config, rows: np.ndarray, s_grid: np.ndarray,
+                  profiles: list[tuple[np.ndarray, np.ndarray]]) -> dict:
+    """run_metrics of the true rows (TIMESERIES_COLUMNS) and the real profiles, with the true force maxima."""
+    rec = {c: rows[:, i] for i, c in enumerate(TIMESERIES_COLUMNS)}
+    rec["pass_index"] = rec["pass_index"].astype(int)
+    m = run_metrics(cfg, rec, s_grid, profiles)
+    fn = rec["Fn"]
+    m.update(fn_true_max_N=float(np.nanmax(fn)) if len(fn) else None,
+             fn_peak_true_max_N=float(np.nanmax(rec["Fn_peak"])) if len(fn) else None)
+    return m
 
 
 class Sample(NamedTuple):
@@ -77,6 +109,7 @@ class PlantRecords:
         self.part: tuple[slice, np.ndarray] | None = None
         self.pass_start_profile: np.ndarray | None = None
         self.k_pass = 0
+        self.stream: TableStream | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -177,36 +210,55 @@ class PlantRecords:
         self.tel.log_series_style("plant/force/Fn", (150, 150, 150), "Fn (plant, true)")
         self.tel.log_series_style("plant/force/Fn_peak", (110, 110, 110), "Fn peak (plant, true)")
 
+    # ---- streamed outputs (hil_core.stream) ----------------------------------------------------------------
+    def begin_stream(self, out: Path, config: dict, data: PlantData) -> None:
+        """The session begins: plant_config.json, the stale outputs of an earlier run in `out` removed (their
+        metrics would say this one ended), the time series streamed and the profile snapshotted from now on."""
+        out.mkdir(parents=True, exist_ok=True)
+        for name in (METRICS_FILE, RECORDER_FILE, PROFILE_FILE):
+            (out / name).unlink(missing_ok=True)
+        write_json_atomic(out / CONFIG_FILE, config)
+        flushes = [0]
+
+        def profile_snapshot(final: bool) -> None:
+            """The passes done and the current one so far (read from the loop's workpiece in short slices)."""
+            flushes[0] += 1
+            if flushes[0] % PROFILE_EVERY_FLUSHES and not final:
+                return
+            done = [a for _, a in list(self.profiles)]
+            if len(done) <= data.pass_index or not done:
+                done.append(copy_list(data.workpiece.after))
+            wp = data.workpiece
+            write_profile(out, wp.s_mm, wp.initial, done)
+
+        hold = max(2, int(round(ROWS_HELD_BACK_S / self.cfg.control.period_s)))
+        self.stream = TableStream(out / TIMESERIES_FILE, TIMESERIES_COLUMNS, TIMESERIES_FORMATS, self,
+                                  hold_back=hold, jobs=[profile_snapshot]).start()
+
+    def end_stream(self) -> None:
+        if self.stream is not None:
+            self.stream.stop()
+            self.stream = None
+
     # ---- outputs ----------------------------------------------------------------------------------------
     def metrics(self, data: PlantData, figures: dict, session: int, node: dict) -> dict:
         """run_metrics of the true records and the real profiles, the run's figures (Node.run_figures), the
         true force maxima, the node's own keys (`node`, in their order), the telemetry report."""
-        rows = self.rows[: self.n_rows]
-        rec = {c: rows[:, i] for i, c in enumerate(TIMESERIES_COLUMNS)}
-        rec["pass_index"] = rec["pass_index"].astype(int)
-        m = run_metrics(self.cfg, rec, data.workpiece.s_mm, self.session_profiles(data))
-        fn = rec["Fn"]
-        m.update(**figures, session=session,
-                 fn_true_max_N=float(np.nanmax(fn)) if len(fn) else None,
-                 fn_peak_true_max_N=float(np.nanmax(rec["Fn_peak"])) if len(fn) else None,
-                 **node, telemetry=telemetry_report(self.tel, self.tel_ns[: self.n_rows]))
+        m = plant_metrics(self.cfg, self.rows[: self.n_rows], data.workpiece.s_mm, self.session_profiles(data))
+        m.update(**figures, session=session, **node, telemetry=telemetry_report(self.tel, self.tel_ns[: self.n_rows]))
         return m
 
     def dump_recorder(self, out: Path, reason: str) -> Path | None:
         if not self.recorder.appended:
             return None
-        return self.recorder.dump(out / "flight_recorder_plant.csv", reason)
+        return self.recorder.dump(out / RECORDER_FILE, reason)
 
     def write(self, out: Path, data: PlantData, metrics: dict, alive) -> None:
-        """plant_metrics.json, plant_timeseries.csv, plant_profile.csv; alive() between the long steps."""
-        write_json_atomic(out / "plant_metrics.json", metrics)
-        rows = self.rows[: self.n_rows]
-        np.savetxt(out / "plant_timeseries.csv", rows, delimiter=",", header=",".join(TIMESERIES_COLUMNS),
-                   comments="", fmt=csv_formats(TIMESERIES_COLUMNS, ("cmd_state_seq",)))
+        """plant_metrics.json, plant_timeseries.csv, plant_profile.csv (the whole files, replacing the
+        streamed ones); alive() between the long steps."""
+        self.end_stream()
+        write_json_atomic(out / METRICS_FILE, metrics)
+        write_csv_atomic(out / TIMESERIES_FILE, TIMESERIES_COLUMNS, TIMESERIES_FORMATS, self.rows[: self.n_rows])
         alive()
         wp = data.workpiece
-        profiles = self.session_profiles(data)
-        cols = [wp.s_mm, wp.initial] + [a for _, a in profiles]
-        names = ["s_mm", "initial_mm"] + [f"after_pass{i + 1}_mm" for i in range(len(profiles))]
-        np.savetxt(out / "plant_profile.csv", np.column_stack(cols), delimiter=",", header=",".join(names),
-                   comments="", fmt="%.6g")
+        write_profile(out, wp.s_mm, wp.initial, [a for _, a in self.session_profiles(data)])

@@ -1,0 +1,179 @@
+"""Streamed outputs: the time series of a live run appended to its CSV file while the run goes on, so a
+`kill -9` at any moment loses at most the last `period_s` (0.25 s) of rows.
+
+The loop thread never writes a file. It fills the rows of a preallocated table (numpy, one row per cycle)
+and then publishes the new row count (`n_rows`), as the records classes always did. A writer thread
+(`TableStream`) wakes every period_s, copies the rows from the last one it wrote up to the published count
+(minus `hold_back` rows that the loop may still change, e.g. a round trip filled in when a cycle closes),
+formats them as CSV and appends them with os.write. That is the whole hand-off: one producer that only
+moves a count forward, one consumer that only reads behind it; no lock, no queue, nothing the loop waits on.
+
+What the writer costs the loop: it shares the GIL. It formats at most BATCH_ROWS rows between two writes
+(tens of microseconds of Python, interruptible), copies big lists in slices of COPY_CHUNK items (no single
+C call holds the GIL for long), and the stream lowers the interpreter's switch interval to
+hil_core.telemetry.GIL_SWITCH_INTERVAL_S (0.2 ms) so a loop thread waiting for the GIL gets it back
+within that. The thread runs at SCHED_OTHER on the CPUs the loop does not pin (it is started after
+apply_rt and would otherwise inherit SCHED_FIFO and the loop's CPU).
+
+File format: exactly what np.savetxt writes at the end of a clean run (same header line, same number
+formats), appended in whole lines; os.write of a block can be cut short at a page boundary by kill -9,
+so a reader drops a last line without its newline (read_streamed_csv). At a clean end the records write
+the complete file again, atomically (tmp + rename), from memory: the streamed file is then replaced by
+the same rows with every late value filled in. Data goes to the page cache at each write; it survives
+the process (kill -9, a crash), not a power cut (no fsync: the loop's host is not a logger of record).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import threading
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger("hil_core.stream")
+
+PERIOD_S = 0.25  # the writer's wake-up period: at most this much of the run is lost to a kill -9
+BATCH_ROWS = 32  # rows formatted between two writes (bounded GIL hold, ~0.2 ms)
+COPY_CHUNK = 2048  # items per slice when a big Python list is copied (each slice one short C call)
+GIL_SWITCH_INTERVAL_S = 0.0002  # as hil_core.telemetry (not imported: keeps this module light)
+
+
+def csv_line_format(formats: Sequence[str]) -> str:
+    """The per-row format np.savetxt uses for these column formats (delimiter ',')."""
+    return ",".join(formats) + "\n"
+
+
+def copy_list(values: list) -> np.ndarray:
+    """np.array(values) in slices: a list the loop thread mutates is copied without one long GIL hold
+    (a slice may be a cycle newer than the one before it: fine for a profile snapshot)."""
+    n = len(values)
+    out = np.empty(n)
+    for i in range(0, n, COPY_CHUNK):
+        out[i:i + COPY_CHUNK] = values[i:i + COPY_CHUNK]
+    return out
+
+
+def write_csv_atomic(path: Path, columns: Sequence[str], formats: Sequence[str], rows: np.ndarray) -> None:
+    """A whole CSV through a temporary file (a reader never sees half of it), in batches (the GIL)."""
+    tmp = path.with_name(path.name + ".tmp")
+    fmt = csv_line_format(formats)
+    with open(tmp, "w") as f:
+        f.write(",".join(columns) + "\n")
+        for i in range(0, len(rows), BATCH_ROWS * 8):
+            f.write("".join(fmt % tuple(r) for r in rows[i:i + BATCH_ROWS * 8].tolist()))
+    os.replace(tmp, path)
+
+
+def _leave_real_time() -> None:
+    """This thread at SCHED_OTHER, on every CPU the process may use except a single pinned one."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        cpus = os.sched_getaffinity(0)
+        allowed = set(range(os.cpu_count() or 1))
+        if len(cpus) == 1 and len(allowed) > 1:  # inherited the loop's pinning
+            os.sched_setaffinity(0, allowed - cpus)
+    except (OSError, AttributeError) as e:
+        log.debug("writer thread scheduling unchanged: %s", e)
+
+
+class TableStream:
+    """Appends the rows of `source` (an object with `rows`: 2-D array and `n_rows`: int, the producer's
+    published count) to `path` from a writer thread. `jobs`: more callables the thread runs after each
+    flush, job(final) (e.g. a profile snapshot; final: the stream is stopping), each guarded: a failing job is
+    logged once and dropped."""
+
+    def __init__(self, path: Path, columns: Sequence[str], formats: Sequence[str], source, hold_back: int = 0,
+                 period_s: float = PERIOD_S, jobs: Sequence[Callable[[bool], None]] = ()):
+        self.path = Path(path)
+        self.columns = tuple(columns)
+        self.fmt = csv_line_format(formats)
+        self.source = source
+        self.hold_back = max(0, int(hold_back))
+        self.period_s = period_s
+        self.jobs = list(jobs)
+        self.written = 0  # rows appended so far
+        self.flushes = 0
+        self.error: str | None = None
+        self._stop = threading.Event()
+        self._fd: int | None = None
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> TableStream:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
+        os.write(self._fd, (",".join(self.columns) + "\n").encode())
+        if sys.getswitchinterval() > GIL_SWITCH_INTERVAL_S:
+            sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+        self._thread = threading.Thread(target=self._run, name=f"stream {self.path.name}", daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        _leave_real_time()
+        while not self._stop.wait(self.period_s):
+            self._flush(final=False)
+            self._run_jobs(final=False)
+        self._flush(final=True)
+        self._run_jobs(final=True)
+
+    def _run_jobs(self, final: bool) -> None:
+        for job in list(self.jobs):
+            try:
+                job(final)
+            except Exception as e:  # a snapshot must never stop the stream, nor the run
+                log.warning("%s: %s dropped: %s", self.path.name, getattr(job, "__name__", job), e)
+                self.jobs.remove(job)
+
+    def _flush(self, final: bool) -> None:
+        if self.error is not None or self._fd is None:
+            return
+        src = self.source
+        end = src.n_rows if final else src.n_rows - self.hold_back
+        try:
+            while self.written < end:
+                stop = min(self.written + BATCH_ROWS, end)
+                block = src.rows[self.written:stop].tolist()  # one short C call: a consistent copy
+                os.write(self._fd, "".join(self.fmt % tuple(r) for r in block).encode())
+                self.written = stop
+            self.flushes += 1
+        except OSError as e:  # a full disk: the run goes on, its file stops here (said in the log)
+            self.error = str(e)
+            log.error("%s: streaming stopped after %d rows: %s", self.path, self.written, e)
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """The last rows appended (all of them, hold-back included), the thread joined, the file closed.
+        Idempotent."""
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join(timeout_s)
+            self._thread = None
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+
+def read_streamed_csv(path: Path) -> tuple[tuple[str, ...], np.ndarray, bool]:
+    """(columns, rows, torn) of a CSV that may have been cut off mid-write: the header line, then every
+    complete line (a last line without its newline, or with the wrong field count, is dropped: torn)."""
+    text = Path(path).read_text()
+    lines = text.split("\n")
+    torn = not text.endswith("\n")
+    if torn:
+        lines = lines[:-1]
+    elif lines and lines[-1] == "":
+        lines = lines[:-1]
+    if not lines:
+        raise ValueError(f"{path}: empty (no header line)")
+    columns = tuple(lines[0].split(","))
+    body = lines[1:]
+    if body and body[-1].count(",") != len(columns) - 1:
+        body, torn = body[:-1], True
+    if not body:
+        return columns, np.empty((0, len(columns))), torn
+    rows = np.loadtxt(body, delimiter=",", ndmin=2)
+    return columns, rows, torn
