@@ -1,0 +1,164 @@
+"""Streamed outputs (hil_core.stream) and `grind report` (grind/report.py), without live processes.
+
+The real daemons run in one process on a fake clock (tests/lockstep_pair.py) while their writer threads
+stream to real files: what a kill -9 would leave is the directory as it stands at that moment (copied),
+and `grind report` on that copy must give the metrics the daemons themselves write at a clean end.
+The live kill -9 tests are in tests/test_records_kill.py.
+"""
+
+from __future__ import annotations
+
+import filecmp
+import json
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import CONFIGS
+
+from controller import records as crec
+from grind.cli import main as grind_main
+from grind.report import recompute_controller, recompute_plant
+from hil_core.config import load_config
+from hil_core.stream import PERIOD_S, TableStream, read_streamed_csv
+from plant_emulator import records as prec
+from tests.lockstep_pair import run_pair
+
+
+class Table:
+    """A producer as the records classes are: a preallocated table and a published row count."""
+
+    def __init__(self, n: int, cols: int = 3):
+        self.rows = np.full((n, cols), np.nan)
+        self.n_rows = 0
+
+    def add(self, *row) -> None:
+        self.rows[self.n_rows] = row
+        self.n_rows += 1
+
+
+def wait_written(stream: TableStream, n: int, timeout_s: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while stream.written < n:
+        assert time.monotonic() < deadline, (stream.written, n)
+        time.sleep(0.01)
+
+
+def test_the_stream_appends_within_its_period_holds_back_and_flushes_all_at_stop(tmp_path):
+    t = Table(100)
+    s = TableStream(tmp_path / "x.csv", ("t", "a", "seq"), ("%.9g", "%.9g", "%.17g"), t, hold_back=2,
+                    period_s=0.05).start()
+    try:
+        for k in range(10):
+            t.add(k * 0.001, k / 3.0, 2**40 + k)
+        wait_written(s, 8)  # every row but the two held back, without the producer doing anything more
+        time.sleep(3 * 0.05)
+        assert s.written == 8
+        cols, rows, torn = read_streamed_csv(tmp_path / "x.csv")
+        assert cols == ("t", "a", "seq") and not torn and len(rows) == 8
+        t.rows[7, 1] = -1.0  # a held-back row may still change: the file gets the new value
+        t.rows[8, 1] = -2.0
+    finally:
+        s.stop()
+    _, rows, _ = read_streamed_csv(tmp_path / "x.csv")
+    assert len(rows) == 10 and rows[8, 1] == -2.0 and rows[7, 1] == pytest.approx(7 / 3.0)
+    assert rows[9, 2] == 2**40 + 9  # sequence numbers exact (17 digits)
+    assert s.flushes >= 3
+
+
+def test_a_torn_last_line_is_dropped(tmp_path):
+    p = tmp_path / "torn.csv"
+    p.write_text("t,a\n0,1\n0.001,2\n0.002,")
+    cols, rows, torn = read_streamed_csv(p)
+    assert torn and rows.tolist() == [[0.0, 1.0], [0.001, 2.0]]
+    p.write_text("t,a\n0,1\n0.001\n")  # a line cut at a field boundary, newline included by chance
+    _, rows, torn = read_streamed_csv(p)
+    assert torn and rows.tolist() == [[0.0, 1.0]]
+    p.write_text("t,a\n")
+    _, rows, torn = read_streamed_csv(p)
+    assert not torn and rows.shape == (0, 2)
+
+
+def config(*sets):
+    return load_config(CONFIGS / "case3_1khz_tuned.yaml", ["scenario.passes=2", "scenario.pass_duration_s=0.6",
+                                                           *sets])
+
+
+def test_what_a_kill_leaves_is_the_run_so_far_and_grind_report_recomputes_the_daemons_metrics(tmp_path):
+    cfg = config()
+    out, crash, end = tmp_path / "run", tmp_path / "crash", tmp_path / "end"
+    crash_cycle = 1000  # in the second pass (600 cycles each)
+
+    def before_cycle(k, plant, ctrl):
+        if k == 0:
+            plant.out = ctrl.out = out
+            plant.begin_records(), ctrl.begin_records()
+        if k == crash_cycle:
+            # the loop stands still here (a kill -9 would leave this): within the writer's period the files
+            # hold every row but the held-back ones
+            wait_written(plant.rec.stream, plant.rec.n_rows - plant.rec.stream.hold_back)
+            wait_written(ctrl.rec.stream, ctrl.rec.n_rows - 1)
+            time.sleep(4 * PERIOD_S + 0.1)  # and a profile snapshot (every 4th flush) of the pass so far
+            shutil.copytree(out, crash)
+
+    run = run_pair(cfg, before_cycle=before_cycle)
+    plant, ctrl = run.plant, run.controller
+    assert plant.status == "ok" and ctrl.status == "ok"
+    plant.end_records(), ctrl.end_records()
+    shutil.copytree(out, end)  # killed after the loop, before the outputs: every row streamed
+    plant.write_outputs(), ctrl.write_outputs()
+    # the streamed files are the final ones, byte for byte (nothing came late in this clean run)
+    for name in (prec.TIMESERIES_FILE, crec.TIMESERIES_FILE, prec.PROFILE_FILE):
+        assert filecmp.cmp(end / name, out / name, shallow=False), name
+
+    # grind report on the image of the end: the daemons' own pass metrics exactly
+    pm, cm = (json.loads((out / f).read_text()) for f in (prec.METRICS_FILE, crec.METRICS_FILE))
+    rp, rc = recompute_plant(end), recompute_controller(end)
+    assert rp["passes"] == pm["passes"] and len(pm["passes"]) == 2
+    assert rc["passes"] == cm["passes"]
+    assert rp["sim_time_s"] == pm["sim_time_s"] and rc["sim_time_s"] == cm["sim_time_s"]
+    assert rp["fn_true_max_N"] == pytest.approx(pm["fn_true_max_N"], rel=1e-8)
+    assert rp["recomputed"]["notes"] == [] and rp["status"].startswith("did not end cleanly")
+
+    # the image of the kill: the rows so far, exactly as in memory, and the profile of the pass so far
+    _, rows, torn = read_streamed_csv(crash / prec.TIMESERIES_FILE)
+    hold = int(round(prec.ROWS_HELD_BACK_S / cfg.control.period_s))
+    assert not torn and len(rows) == crash_cycle - hold
+    np.testing.assert_allclose(rows, plant.rec.rows[: len(rows)], rtol=1e-8, atol=1e-12)
+    _, crows, _ = read_streamed_csv(crash / crec.TIMESERIES_FILE)
+    np.testing.assert_allclose(crows, ctrl.rec.rows[: len(crows)], rtol=1e-8, atol=1e-12)
+    assert len(crows) >= len(rows)
+    _, prof, _ = read_streamed_csv(crash / prec.PROFILE_FILE)
+    assert prof.shape[1] == 4  # s, initial, pass 1 done, pass 2 so far
+    final_prof = np.genfromtxt(out / prec.PROFILE_FILE, delimiter=",", names=True)
+    np.testing.assert_allclose(prof[:, 2], final_prof["after_pass1_mm"], rtol=1e-6)
+    cut_so_far = prof[:, 2] - prof[:, 3]
+    assert cut_so_far.max() > 0.0  # the second pass had cut by then
+    assert (prof[:, 3] >= final_prof["after_pass2_mm"] - 1e-6).all()  # and not more than by its end
+
+    # `grind report` on the kill image: both metrics written, marked, the first pass as the daemons had it
+    assert grind_main(["report", str(crash), "--no-plots"]) == 0
+    kp, kc = (json.loads((crash / f).read_text()) for f in (prec.METRICS_FILE, crec.METRICS_FILE))
+    for m in (kp, kc):
+        assert m["recomputed"]["by"] == "grind report" and "did not end cleanly" in m["status"]
+        assert len(m["passes"]) == 2
+    assert kp["passes"][0] == pm["passes"][0] and kc["passes"][0] == cm["passes"][0]
+    assert kp["recomputed"]["rows"] == crash_cycle - hold
+    assert kp["sim_time_s"] == pytest.approx((crash_cycle - hold) * cfg.control.period_s)
+
+
+def test_grind_report_on_a_directory_without_a_run_exits_2(tmp_path, capsys):
+    assert grind_main(["report", str(tmp_path)]) == 2
+    assert "RUN_DIR" in capsys.readouterr().err
+    assert grind_main(["report", str(tmp_path / "missing")]) == 2
+
+
+def test_a_clean_run_is_kept_and_said_so(tmp_path, capsys):
+    d = Path(tmp_path)
+    (d / crec.TIMESERIES_FILE).write_text(",".join(crec.TIMESERIES_COLUMNS) + "\n")
+    (d / crec.METRICS_FILE).write_text(json.dumps({"status": "ok", "passes": []}))
+    assert grind_main(["report", str(d)]) == 0
+    assert "ended cleanly, metrics.json is the daemon's own" in capsys.readouterr().out
+    assert json.loads((d / crec.METRICS_FILE).read_text()) == {"status": "ok", "passes": []}
