@@ -277,6 +277,12 @@ def cmd_up(args) -> int:
         except Exception as e:  # a failed merge must not hide the run's result
             print(f"up: could not merge the recordings: {e}", file=sys.stderr)
 
+    # a side that did not end cleanly (kill -9, a crash) left its streamed files: its metrics from them
+    from grind.report import recompute_missing
+
+    for line in recompute_missing(out, plots=False):
+        if "RECOMPUTED" in line:
+            print(f"up: {line}", flush=True)
     metrics = _read_json(out / "metrics.json")
     plant = _read_json(out / "plant_metrics.json")
     if metrics is not None:
@@ -307,22 +313,10 @@ def _read_json(path: Path):
 
 
 def _plot_live(cfg, out: Path) -> None:
-    """plots.png from the plant's true time series (same layout as `grind sim`)."""
-    ts = out / "plant_timeseries.csv"
-    if not ts.exists():
-        return
-    import numpy as np
-
-    from grind.plots import plot_run
+    """plots.png from the plant's true time series (same layout as `grind sim`; grind.report.plot_dir)."""
+    from grind.report import plot_dir
 
     try:
-        arr = np.genfromtxt(ts, delimiter=",", names=True)
-        rec = {n: arr[n] for n in arr.dtype.names}
-        prof = np.genfromtxt(out / "plant_profile.csv", delimiter=",", names=True)
-        names = prof.dtype.names
-        s = prof[names[0]]
-        initial = prof[names[1]]
-        profiles = [(None, prof[n]) for n in names[2:]]
-        plot_run(cfg, rec, s, initial, profiles, out / "plots.png")
+        plot_dir(out)
     except Exception as e:
         print(f"up: no plot: {e}", file=sys.stderr)

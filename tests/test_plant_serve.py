@@ -1,7 +1,9 @@
 """plant.serve without systemd: one plant process serves controller after controller, feeding its watchdog.
 
 The plant runs as its systemd unit runs it (plant.serve=true, a NOTIFY_SOCKET and WATCHDOG_USEC), the
-controllers as one-shot processes: a run to its end, then a controller killed mid-run. Under a real
+controllers as one-shot processes: a run to its end, then a controller killed mid-run. Each session's
+outputs go to their own directory (session-0001/, ...); a plant killed mid-session leaves that session's
+streamed files, from which `grind report` recomputes its metrics. Under a real
 systemd the same is tested in tests/test_systemd_services.py (through tools/systemd_harness.sh).
 """
 
@@ -9,10 +11,14 @@ from __future__ import annotations
 
 import json
 import signal
+import subprocess
+import sys
 import time
 
-from conftest import CONFIGS, free_port
+from conftest import CONFIGS, ROOT, free_port
 from test_live import Daemon
+
+from hil_core.stream import read_streamed_csv
 
 # Case 3 time-scaled x10 to 100 Hz as in tests/test_vcan.py (the same discrete-time dynamics as at 1 kHz),
 # 2 s runs: what is tested is the serving, not the 1 kHz deadlines (other tests cover those), and on the
@@ -79,8 +85,10 @@ def test_a_serving_plant_rearms_for_each_controller(tmp_path, monkeypatch):
         controllers.append(c1)
         assert wait_exit(c1, plant) == 0, c1.text() + plant.text()
         wait_status(plant, "plant waiting for a controller (session 2 next", "session 1: ok)")
-        m1 = json.loads((out / "plant_metrics.json").read_text())
+        m1 = json.loads((out / "session-0001" / "plant_metrics.json").read_text())
         assert m1["session"] == 1 and m1["status"] == "ok", m1["status"]
+        n1 = len(read_streamed_csv(out / "session-0001" / "plant_timeseries.csv")[1])
+        assert n1 == round(2.0 / 0.01), n1  # the whole scenario
 
         # session 2: a controller killed mid-run; the plant trips, holds safe, writes, re-arms
         c2 = Daemon("controller", tmp_path / "c2", sets, CONFIG)
@@ -91,20 +99,58 @@ def test_a_serving_plant_rearms_for_each_controller(tmp_path, monkeypatch):
         c2.wait(10)
         line = wait_status(plant, "plant waiting for a controller (session 3 next", "; session 2: ")
         assert "watchdog: no valid command" in line, line
-        m2 = json.loads((out / "plant_metrics.json").read_text())
+        m2 = json.loads((out / "session-0002" / "plant_metrics.json").read_text())
         assert m2["session"] == 2 and "watchdog" in m2["status"]
+        assert m1 == json.loads((out / "session-0001" / "plant_metrics.json").read_text())  # kept as it was
         assert plant.proc.poll() is None, plant.text()
         pings_before = plant.notices.count("WATCHDOG=1")
         pump(plant, 1.0)
         pump(plant, 1.0)
         assert plant.notices.count("WATCHDOG=1") > pings_before  # still fed after the re-arm
 
-        # stopped while waiting: exit 130, and the last session's outputs stay as they were
+        # stopped while waiting: exit 130, and the sessions' outputs stay as they were
         plant.signal(signal.SIGTERM)
         assert plant.wait(20) == 130, plant.text()
-        assert json.loads((out / "plant_metrics.json").read_text())["session"] == 2
+        assert json.loads((out / "session-0002" / "plant_metrics.json").read_text())["session"] == 2
+        assert sorted(p.name for p in out.glob("session-*")) == ["session-0001", "session-0002"]
         assert plant.wait_notice("STOPPING=1", 2.0)
         assert "re-armed: waiting for the next controller (session 3)" in plant.text()
     finally:
         for d in (plant, *controllers):
             d.close()
+
+
+def test_a_serving_plant_killed_mid_session_leaves_that_session_for_grind_report(tmp_path):
+    out = tmp_path / "serve"
+    sets = [*SETS, f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{free_port()}]"]
+    plant = Daemon("plant", out, [*sets, "plant.serve=true"], CONFIG)
+    controllers = []
+    try:
+        assert plant.wait_notice("READY=1", 30.0), plant.text()
+        c1 = Daemon("controller", tmp_path / "c1", sets, CONFIG)
+        controllers.append(c1)
+        assert wait_exit(c1, plant) == 0, c1.text() + plant.text()
+        wait_status(plant, "plant waiting for a controller (session 2 next")
+        c2 = Daemon("controller", tmp_path / "c2", sets, CONFIG)
+        controllers.append(c2)
+        wait_status(plant, "plant running: session 2")
+        time.sleep(1.2)
+        plant.signal(signal.SIGKILL)
+        assert plant.wait(10) == -signal.SIGKILL
+        assert c2.wait(40) == 4, c2.text()  # peer lost
+    finally:
+        for d in (plant, *controllers):
+            d.close()
+    s2 = out / "session-0002"
+    assert not (s2 / "plant_metrics.json").exists()
+    _, rows, _ = read_streamed_csv(s2 / "plant_timeseries.csv")
+    c_t = read_streamed_csv(tmp_path / "c2" / "timeseries.csv")[1][:, 0]
+    assert rows[-1, 0] >= c_t.max() - 1.0, (rows[-1, 0], c_t.max())  # to within 1 s of what c2 saw
+    r = subprocess.run([sys.executable, "-m", "grind.cli", "report", str(out), "--no-plots"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "session-0001: plant: ended cleanly" in r.stdout, r.stdout
+    assert "session-0002: plant: plant_metrics.json RECOMPUTED" in r.stdout, r.stdout
+    m = json.loads((s2 / "plant_metrics.json").read_text())
+    assert m["session"] == 2 and "did not end cleanly" in m["status"] and m["recomputed"]["rows"] == len(rows)
+    assert json.loads((out / "session-0001" / "plant_metrics.json").read_text())["status"] == "ok"

@@ -305,13 +305,22 @@ def test_sigstop_of_the_controller_fires_the_controllers_watchdog(pair):
 
 
 # ---- clean stops ---------------------------------------------------------------------------------------------
+def _path(name: str) -> Path:
+    """The controller's file in the run directory; the serving plant's in its newest session-000N/."""
+    run = ROOT / RUN_DIR
+    if name.startswith("plant_"):
+        sessions = sorted(run.glob("session-*"))
+        return (sessions[-1] if sessions else run) / name
+    return run / name
+
+
 def _metrics(name: str) -> dict:
-    return json.loads((ROOT / RUN_DIR / name).read_text())
+    return json.loads(_path(name).read_text())
 
 
 def _mtime(name: str) -> float:
     try:
-        return (ROOT / RUN_DIR / name).stat().st_mtime
+        return _path(name).stat().st_mtime
     except FileNotFoundError:
         return 0.0
 
