@@ -128,9 +128,9 @@ class PlantRecords:
     def track_pass(self, data: PlantData) -> None:
         """A new pass began: the profile before and after the one that ended."""
         if data.pass_index != self.k_pass:
-            wp = data.workpiece
-            self.profiles.append((self.pass_start_profile, wp.profile("before")))
-            self.pass_start_profile = wp.profile("before")
+            after = data.workpiece.profile("before")  # one copy per pass: the next pass starts from it
+            self.profiles.append((self.pass_start_profile, after))
+            self.pass_start_profile = after
             self.k_pass = data.pass_index
 
     def end_passes(self, data: PlantData) -> None:

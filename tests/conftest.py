@@ -16,7 +16,7 @@ CONFIGS = ROOT / "configs"
 # must pass the first time.
 PROCESS_PAIR_MODULES = frozenset({
     "test_can_live", "test_launcher", "test_live", "test_live_faults", "test_live_rerun", "test_plant_serve",
-    "test_security_live", "test_security_netns", "test_viewer_browser", "test_wire_rejects",
+    "test_records_kill", "test_security_live", "test_security_netns", "test_viewer_browser", "test_wire_rejects",
 })
 
 
