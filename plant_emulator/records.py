@@ -110,6 +110,7 @@ class PlantRecords:
         self.pass_start_profile: np.ndarray | None = None
         self.k_pass = 0
         self.stream: TableStream | None = None
+        self.profile_snapshots = 0  # plant_profile.csv written by the stream (every second)
         self.reset()
 
     def reset(self) -> None:
@@ -230,6 +231,7 @@ class PlantRecords:
                 done.append(copy_list(data.workpiece.after))
             wp = data.workpiece
             write_profile(out, wp.s_mm, wp.initial, done)
+            self.profile_snapshots += 1
 
         hold = max(2, int(round(ROWS_HELD_BACK_S / self.cfg.control.period_s)))
         self.stream = TableStream(out / TIMESERIES_FILE, TIMESERIES_COLUMNS, TIMESERIES_FORMATS, self,

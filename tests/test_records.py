@@ -22,7 +22,7 @@ from controller import records as crec
 from grind.cli import main as grind_main
 from grind.report import recompute_controller, recompute_plant
 from hil_core.config import load_config
-from hil_core.stream import PERIOD_S, TableStream, read_streamed_csv
+from hil_core.stream import TableStream, read_streamed_csv
 from plant_emulator import records as prec
 from tests.lockstep_pair import run_pair
 
@@ -100,7 +100,11 @@ def test_what_a_kill_leaves_is_the_run_so_far_and_grind_report_recomputes_the_da
             # hold every row but the held-back ones
             wait_written(plant.rec.stream, plant.rec.n_rows - plant.rec.stream.hold_back)
             wait_written(ctrl.rec.stream, ctrl.rec.n_rows - 1)
-            time.sleep(4 * PERIOD_S + 0.1)  # and a profile snapshot (every 4th flush) of the pass so far
+            # and a profile snapshot (every 4th flush) begun after the loop stopped: the pass so far
+            n0, deadline = plant.rec.profile_snapshots, time.monotonic() + 30.0
+            while plant.rec.profile_snapshots < n0 + 2:
+                assert time.monotonic() < deadline
+                time.sleep(0.05)
             shutil.copytree(out, crash)
 
     run = run_pair(cfg, before_cycle=before_cycle)
