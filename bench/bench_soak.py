@@ -91,14 +91,18 @@ def sizes(d: Path, names) -> dict:
 
 
 def growth(samples: list[dict], key: str, after_s: float = 60.0) -> dict:
-    """RSS of one process: at after_s, its max after that, growth in MB (None if not sampled)."""
-    pts = [(s["t_s"], s["rss_kb"].get(key)) for s in samples if s["rss_kb"].get(key) is not None]
+    """RSS of one process while the run was on (samples marked running): at after_s, its max after that,
+    growth in MB (None if not sampled); and its peak while writing the outputs at the end, apart."""
+    pts = [(s["t_s"], s["rss_kb"].get(key)) for s in samples
+           if s["rss_kb"].get(key) is not None and s.get("running", True)]
+    end = [s["rss_kb"][key] for s in samples if s["rss_kb"].get(key) is not None and not s.get("running", True)]
     base = [v for t, v in pts if t >= after_s]
     if not base:
         return {"samples": len(pts), "growth_MB": None}
     return {"samples": len(pts), "first_kb": pts[0][1], "at_60s_kb": base[0], "max_after_kb": max(base),
             "last_kb": base[-1], "growth_MB": round((max(base) - base[0]) / 1024, 2),
-            "pass": (max(base) - base[0]) / 1024 <= RSS_LIMIT_MB}
+            "pass": (max(base) - base[0]) / 1024 <= RSS_LIMIT_MB,
+            "peak_writing_outputs_kb": max(end) if end else None}
 
 
 def miss_windows(run: Path, Ts: float, window_s: float) -> dict:
@@ -165,7 +169,9 @@ def soak_pair(minutes: float, out: Path, extra: list[str]) -> dict:
                 rss[role] = rss_kb(pid)
                 for i, ch in enumerate(children(pid)):
                     rss[f"{role} telemetry" + (f" {i}" if i else "")] = rss_kb(ch)
-            samples.append({"t_s": round(t, 1), "rss_kb": rss, "bytes": sizes(out, names)})
+            # running: the loops are on (neither side has written its metrics yet)
+            running = not ((out / crec.METRICS_FILE).exists() or (out / prec.METRICS_FILE).exists())
+            samples.append({"t_s": round(t, 1), "running": running, "rss_kb": rss, "bytes": sizes(out, names)})
         try:
             chunk = proc.stdout.read()
             if chunk:

@@ -87,7 +87,8 @@ class ControllerRecords:
         self.rows_dropped = 0
         self.last_row_t_ns = -1
         # per-cycle cost of the telemetry call (ns), reported in metrics.json["telemetry"]
-        self.tel_ns = np.zeros(len(self.rows) if telemetry_on else 0, dtype=np.int64)
+        # (np.full, not np.zeros: every page touched now, so the process's RSS does not grow as the run fills it)
+        self.tel_ns = np.full(len(self.rows) if telemetry_on else 0, 0, dtype=np.int64)
         self.n_tel = 0
         self.recorder = FlightRecorder(RECORDER_COLUMNS, capacity_cycles=int(2.5 / cfg.control.period_s) + 10)
         self.part = PartCoordinates.from_config(cfg)  # s_mm and tool height from the nominal model
