@@ -196,10 +196,10 @@ def soak_pair(minutes: float, out: Path, extra: list[str]) -> dict:
     res["rss"] = {k: growth(samples, k) for k in keys}
     grid = None
     try:
-        from grind.cli import load_with_overrides
+        from hil_core.config_load import load_config
         from hil_core.workpiece import Workpiece
 
-        grid = len(Workpiece(load_with_overrides(str(CONFIG), sets).workpiece).s_mm)
+        grid = len(Workpiece(load_config(CONFIG, sets).workpiece).s_mm)
     except Exception:
         pass
     res["plant_profile_bytes_per_pass"] = 8 * grid if grid else None

@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from controller import records as crec
-from hil_core.config import Config, ConfigError, config_from_dict
+from hil_core.config import Config, ConfigError
+from hil_core.config_load import config_from_dict
 from hil_core.node import write_json_atomic
 from hil_core.stream import read_streamed_csv
 from hil_core.workpiece import Workpiece

@@ -1,28 +1,28 @@
 """Scenario configuration: one YAML file describes the arm, the workpiece, the grinding process, the
 control law, the plant emulator, safety limits, transports, timing budgets and telemetry.
 
-Validated with pydantic (extra keys forbidden, every key has a default, a unit and a range); any
-problem becomes a ConfigError naming the key, which the CLI turns into one line and exit status 2.
+The schema: pydantic models (extra keys forbidden, every key has a default, a unit and a range) and the
+cross-key checks they cannot express. Reading a file, `--set` overrides and turning a validation error
+into a ConfigError naming the key (one line, exit status 2): hil_core/config_load.py.
 """
 
 from __future__ import annotations
 
 import math
-from pathlib import Path
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal
 
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from hil_core.arm import ArmParams, SurfaceFrame, inverse_kinematics
+from hil_core.features import FEATURES
 from hil_core.rt import RtConfig
 from hil_core.telemetry import TelemetryConfig
 from hil_core.timing import TimingConfig
-from protocol.can_config import CanConfig
+from hil_core.transports import TRANSPORTS
 from protocol.faults import FaultConfig
+from protocol.registry import SectionWithVariants
 from protocol.security import SecurityConfig
 from protocol.transport import InboundFilterConfig
-from protocol.zenoh_config import ZenohConfig
 
 
 class ConfigError(Exception):
@@ -87,52 +87,8 @@ class SurfaceConfig(_Strict):
         return SurfaceFrame(self.normal[0] / n, self.normal[1] / n)
 
 
-class LumpFeature(_Strict):
-    kind: Literal["lump"]
-    center_mm: float = Field(ge=-1e4, le=1e4)
-    height_mm: float = Field(gt=0.0, le=50.0)
-    width_mm: float = Field(5.0, gt=0.0, le=1e4)  # full width at the base
-    edge_mm: float = Field(1.5, ge=0.0, le=1e4)  # length of each raised-cosine flank (inside width)
-
-
-class PitFeature(_Strict):
-    kind: Literal["pit"]
-    center_mm: float = Field(ge=-1e4, le=1e4)
-    depth_mm: float = Field(gt=0.0, le=50.0)
-    width_mm: float = Field(5.0, gt=0.0, le=1e4)
-    edge_mm: float = Field(0.5, ge=0.0, le=1e4)
-
-
-class StepFeature(_Strict):
-    kind: Literal["step"]
-    at_mm: float = Field(ge=-1e4, le=1e4)
-    height_mm: float = Field(ge=-50.0, le=50.0)  # > 0 step up (towards the tool), < 0 step down
-    edge_mm: float = Field(0.2, ge=0.0, le=1e4)
-
-
-class RampFeature(_Strict):
-    kind: Literal["ramp"]
-    start_mm: float = Field(ge=-1e4, le=1e4)
-    end_mm: float = Field(ge=-1e4, le=1e4)
-    height_mm: float = Field(ge=-50.0, le=50.0)  # height reached at end_mm, kept after it
-
-
-class SineFeature(_Strict):
-    kind: Literal["sine"]
-    start_mm: float = Field(ge=-1e4, le=1e4)
-    end_mm: float = Field(ge=-1e4, le=1e4)
-    amplitude_mm: float = Field(gt=0.0, le=10.0)
-    wavelength_mm: float = Field(gt=0.0, le=1e4)
-
-
-class FileFeature(_Strict):
-    kind: Literal["file"]
-    path: str  # CSV with columns s_mm,height_mm (relative paths: relative to the config file)
-
-
-Feature = Annotated[
-    Union[LumpFeature, PitFeature, StepFeature, RampFeature, SineFeature, FileFeature], Field(discriminator="kind")
-]
+# each item's `kind` picks its section from the registry (hil_core/features.py)
+Feature = FEATURES.union()
 
 
 class WorkpieceConfig(_Strict):
@@ -263,16 +219,20 @@ class SafetyConfig(_Strict):
     runaway_position_error_m: float = Field(0.05, gt=0.0, le=10.0)  # sim: stop as numerically unstable
 
 
-class TransportConfig(_Strict):
-    """How the two live processes talk (the offline simulator ignores this section)."""
+TransportKind = TRANSPORTS.name_type()  # a registered transport's name
 
-    kind: Literal["zenoh", "can"] = "zenoh"
+
+class TransportConfig(SectionWithVariants):
+    """How the two live processes talk (the offline simulator ignores this section). Each registered
+    transport's own section sits here under its name (transport.zenoh, transport.can: hil_core/transports.py)."""
+
+    variant_registry = TRANSPORTS
+
+    kind: TransportKind = "zenoh"
     # plant: the emulator's drive cycle is the clock (libfranka-like); controller: the daemon's own timer
     clock: Literal["plant", "controller"] = "plant"
     plant_sender_id: int = Field(1, ge=1, le=2**16 - 1)
     controller_sender_id: int = Field(2, ge=1, le=2**16 - 1)
-    zenoh: ZenohConfig = ZenohConfig()
-    can: CanConfig = CanConfig()
     inbound: InboundFilterConfig = InboundFilterConfig()
     faults: FaultConfig = FaultConfig()  # transport-side fault injection (sending side), off by default
     ready_timeout_s: float = Field(10.0, gt=0.0, le=600.0)  # wait this long for the peer at start
@@ -293,7 +253,7 @@ class Config(_Strict):
     control: ControlConfig = ControlConfig()
     plant: PlantConfig = PlantConfig()
     safety: SafetyConfig = SafetyConfig()
-    transport: TransportConfig = TransportConfig()
+    transport: TransportConfig = Field(default_factory=TransportConfig)
     security: SecurityConfig = SecurityConfig()  # message authentication (protocol/security.py)
     rt: RtConfig = RtConfig()
     timing: TimingConfig = TimingConfig()
@@ -328,7 +288,7 @@ class Config(_Strict):
         return self.control.nominal_arm if self.control.nominal_arm is not None else self.arm
 
 
-def _check_semantics(cfg: Config) -> None:
+def check_semantics(cfg: Config) -> None:
     """Cross-key checks pydantic field constraints cannot express."""
     d = cfg.control.desired
     try:
@@ -352,94 +312,8 @@ def _check_semantics(cfg: Config) -> None:
     if 2 * cfg.workpiece.chamfer_mm >= cfg.workpiece.length_mm:
         raise ConfigError("workpiece.chamfer_mm", "two chamfers must fit inside length_mm")
     for i, f in enumerate(cfg.workpiece.features):
-        if isinstance(f, (RampFeature, SineFeature)) and f.end_mm <= f.start_mm:
-            raise ConfigError(f"workpiece.features.{i}.end_mm", "must be greater than start_mm")
-        if isinstance(f, (LumpFeature, PitFeature)) and 2 * f.edge_mm > f.width_mm:
-            raise ConfigError(f"workpiece.features.{i}.edge_mm", "two edges must fit inside width_mm")
-
-
-def _format_validation_error(e: ValidationError) -> ConfigError:
-    err = e.errors()[0]
-    loc = [str(x) for x in err["loc"]]
-    # discriminated unions insert the tag into the location; drop it so the key path stays readable
-    loc = [x for x in loc if x not in ("lump", "pit", "step", "ramp", "sine", "file")]
-    key = ".".join(loc) or "<root>"
-    msg = err["msg"]
-    if err["type"] == "extra_forbidden":
-        msg = "unknown key"
-    elif err["type"] == "missing":
-        msg = "required key is missing"
-    elif "input" in err and err["type"] not in ("missing",):
-        msg = f"{msg} (got {err['input']!r})"
-    return ConfigError(key, msg)
-
-
-def config_from_dict(data: dict, base_dir: Path | None = None) -> Config:
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise ConfigError("<root>", "the config must be a YAML mapping")
-    try:
-        cfg = Config.model_validate(data)
-    except ValidationError as e:
-        raise _format_validation_error(e) from None
-    _check_semantics(cfg)
-    if base_dir is not None:
-        # resolve sampled-profile paths relative to the config file
-        feats = []
-        for f in cfg.workpiece.features:
-            if isinstance(f, FileFeature) and not Path(f.path).is_absolute():
-                f = f.model_copy(update={"path": str((base_dir / f.path).resolve())})
-            feats.append(f)
-        cfg = cfg.model_copy(update={"workpiece": cfg.workpiece.model_copy(update={"features": feats})})
-    return cfg
-
-
-def apply_override(data: dict, assignment: str) -> None:
-    """`a.b.c=value` (value parsed as YAML; list items by index, e.g. features.0.height_mm) into `data`."""
-    if "=" not in assignment:
-        raise ConfigError(assignment, "an override must look like key.path=value")
-    key, raw = assignment.split("=", 1)
-    try:
-        value = yaml.safe_load(raw)
-    except yaml.YAMLError:
-        raise ConfigError(key, f"cannot parse value {raw!r}") from None
-    node = data
-    parts = key.split(".")
-    for depth, p in enumerate(parts):
-        last = depth == len(parts) - 1
-        if isinstance(node, list):
-            if not p.isdigit() or int(p) >= len(node):
-                raise ConfigError(key, f"{p!r} is not an index of a list of {len(node)}")
-            p = int(p)
-        elif not isinstance(node, dict):
-            raise ConfigError(key, f"{parts[depth - 1]} is not a section")
-        elif not last and node.get(p) is None:
-            node[p] = {}
-        if last:
-            node[p] = value
-        else:
-            node = node[p]
-
-
-def load_config(path: str | Path, overrides: list[str] | tuple = ()) -> Config:
-    """Read, apply `key=value` overrides, validate. Every problem is a ConfigError naming the key."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise ConfigError("<file>", f"cannot read {path}: {e.strerror}") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        raise ConfigError("<file>", f"{path} is not valid YAML: {str(e).splitlines()[0]}") from None
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise ConfigError("<root>", "the config must be a YAML mapping")
-    for o in overrides:
-        apply_override(data, o)
-    return config_from_dict(data, base_dir=path.parent)
+        for key, problem in f.check():
+            raise ConfigError(f"workpiece.features.{i}.{key}", problem)
 
 
 def resolved_dict(cfg: Config) -> dict:

@@ -21,7 +21,7 @@ from conftest import CONFIGS
 from controller import records as crec
 from grind.cli import main as grind_main
 from grind.report import recompute_controller, recompute_plant
-from hil_core.config import load_config
+from hil_core.config_load import load_config
 from hil_core.stream import TableStream, read_streamed_csv
 from plant_emulator import records as prec
 from tests.lockstep_pair import run_pair
