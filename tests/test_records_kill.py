@@ -34,6 +34,7 @@ from plant_emulator import records as prec
 CONFIG = str(CONFIGS / "paper_case3_lump_1mm.yaml")
 PASS_S = 6.0
 Ts = 0.01
+CONTACT_BY_S = 2.5  # the tool starts 3 mm before the part at 1.8 mm/s: in contact by then
 
 
 def run_sets() -> list[str]:
@@ -102,4 +103,6 @@ def test_kill_9_at_a_random_moment_loses_at_most_the_last_second(tmp_path, victi
     rows = len(p_rows) if victim == "plant" else len(c_rows)
     assert m["recomputed"]["rows"] == rows and m["timing"]["cycles"] == rows
     assert len(m["passes"]) == 1 and m["passes"][0]["position_error_max_mm"] is not None
-    assert m["passes"][0]["fn_max_N"] > 1.0  # in contact by then
+    t_last = m["recomputed"]["t_last_s"]
+    if t_last >= CONTACT_BY_S:  # the wheel reaches the part (s = 0 mm at 1.67 s) before this
+        assert m["passes"][0]["fn_max_N"] > 1.0, (why, t_last)
