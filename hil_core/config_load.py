@@ -10,6 +10,49 @@ from pydantic import ValidationError
 
 from hil_core.config import Config, ConfigError, check_semantics
 
+PRESET_DIR = Path(__file__).resolve().parent.parent / "configs" / "plants"
+
+
+def plant_presets() -> list[str]:
+    return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
+
+
+def _merge(base: dict, over: dict) -> dict:
+    """`over` on top of `base`, mappings merged key by key (over wins)."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _apply_plant_preset(data: dict, base_dir: Path | None) -> dict:
+    """plant.preset: the preset's plant section under the keys the config's own plant section sets."""
+    plant = data.get("plant")
+    if not isinstance(plant, dict) or plant.get("preset") is None:
+        return data
+    name = plant["preset"]
+    if not isinstance(name, str) or not name:
+        raise ConfigError("plant.preset", f"expected a preset name or a path (got {name!r})")
+    if name.endswith((".yaml", ".yml")) or "/" in name:
+        path = Path(name) if Path(name).is_absolute() or base_dir is None else base_dir / name
+    else:
+        path = PRESET_DIR / f"{name}.yaml"
+        if not path.is_file():
+            raise ConfigError("plant.preset", f"unknown preset {name!r} (known: {', '.join(plant_presets())})")
+    try:
+        preset = yaml.safe_load(path.read_text())
+    except OSError as e:
+        raise ConfigError("plant.preset", f"cannot read {path}: {e.strerror}") from None
+    except yaml.YAMLError as e:
+        raise ConfigError("plant.preset", f"{path} is not valid YAML: {str(e).splitlines()[0]}") from None
+    preset = preset or {}
+    if not isinstance(preset, dict) or set(preset) - {"plant"} or not isinstance(preset.get("plant", {}), dict):
+        raise ConfigError("plant.preset", f"{path}: a preset holds one mapping, `plant:`")
+    section = dict(preset.get("plant") or {})
+    if "preset" in section:
+        raise ConfigError("plant.preset", f"{path}: a preset cannot name another preset")
+    return {**data, "plant": _merge(section, plant)}
+
 
 def _format_validation_error(e: ValidationError) -> ConfigError:
     err = e.errors()[0]
@@ -30,6 +73,7 @@ def config_from_dict(data: dict, base_dir: Path | None = None) -> Config:
         data = {}
     if not isinstance(data, dict):
         raise ConfigError("<root>", "the config must be a YAML mapping")
+    data = _apply_plant_preset(data, base_dir)
     try:
         cfg = Config.model_validate(data)
     except ValidationError as e:

@@ -174,7 +174,10 @@ class PlantDaemon(PlantNode):
 
     # ---- lifecycle (hil_core.node.Node.run) ---------------------------------------------------------
     def start_head(self) -> str:
-        return f"start {self.cfg.scenario.name}, {self.n_cycles} cycles at {1.0 / self.Ts:g} Hz"
+        from plant_emulator.plant import kernel_line
+
+        return (f"start {self.cfg.scenario.name}, {self.n_cycles} cycles at {1.0 / self.Ts:g} Hz, "
+                f"{kernel_line(self.model)}")
 
     def summary_line(self) -> str:
         s = self.mon.summary()
@@ -230,6 +233,7 @@ class PlantDaemon(PlantNode):
             self.write_outputs()
             log.info("session %d: %s", self.session, self.summary_line())
             self.last_session_status = self.status
+        self.transport.end_session()  # a new session key for the next controller: nothing of this one verifies
         self._new_session()
         self.alive()
         self.notifier.status(self._waiting_text())
