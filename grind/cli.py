@@ -1,4 +1,4 @@
-"""`grind` command line: sim, sweep, analyze, plant, controller, up, can-budget, keygen, doctor.
+"""`grind` command line: sim, sweep, analyze, plant, controller, up, report, can-budget, keygen, doctor.
 
 Exit codes: 0 ok, 2 bad config or usage, 3 run stopped by a fault or instability (see metrics.json
 `status`), 4 the peer process was lost, 130 interrupted.
@@ -146,6 +146,9 @@ def build_parser() -> argparse.ArgumentParser:
     from grind import campaign
 
     campaign.register(sub)
+    from grind import report
+
+    report.register(sub)
     _register_optional(sub)
     return ap
 
