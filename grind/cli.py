@@ -11,22 +11,10 @@ import json
 import sys
 from pathlib import Path
 
+from grind.args import add_plant_arg
 from hil_core.config import ConfigError
 from hil_core.config_load import load_config
 from hil_core.node import ExitCode
-
-
-class PlantPreset(argparse.Action):
-    """`--plant NAME`: the same as `--set plant.preset=NAME` (configs/plants/NAME.yaml, or a path)."""
-
-    def __call__(self, parser, namespace, value, option_string=None):
-        sets = list(getattr(namespace, "set", None) or [])
-        namespace.set = sets + [f"plant.preset={value}"]
-
-
-def add_plant_arg(sp: argparse.ArgumentParser) -> None:
-    sp.add_argument("--plant", action=PlantPreset, metavar="PRESET", dest="plant_preset",
-                    help="plant preset: ideal | industrial | a YAML path (the same as --set plant.preset=PRESET)")
 
 
 def _add_config_args(sp: argparse.ArgumentParser) -> None:

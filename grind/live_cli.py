@@ -12,6 +12,7 @@ import signal
 import sys
 from pathlib import Path
 
+from grind.args import add_plant_arg
 from hil_core.config import Config, ConfigError
 
 DAEMONS = {
@@ -29,8 +30,6 @@ def add_daemon_args(ap) -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config key, e.g. --set transport.clock=controller (repeatable)")
     ap.add_argument("--out", help="output directory (default runs/<scenario name>)")
-    from grind.cli import add_plant_arg
-
     add_plant_arg(ap)
     ap.add_argument("--rerun", nargs="+", metavar=("MODE", "ARG"),
                     help="telemetry sink: off | save PATH | connect URL (default: the config's telemetry)")
