@@ -1,4 +1,4 @@
-"""`grind` command line: sim, sweep, analyze, plant, controller, up, can-budget, keygen, doctor.
+"""`grind` command line: sim, sweep, analyze, plant, controller, up, report, can-budget, keygen, doctor.
 
 Exit codes: 0 ok, 2 bad config or usage, 3 run stopped by a fault or instability (see metrics.json
 `status`), 4 the peer process was lost, 130 interrupted.
@@ -11,7 +11,7 @@ import json
 import sys
 from pathlib import Path
 
-from grind.cli_args import add_plant_arg
+from grind.args import add_plant_arg
 from hil_core.config import ConfigError
 from hil_core.config_load import load_config
 from hil_core.node import ExitCode
@@ -134,6 +134,9 @@ def build_parser() -> argparse.ArgumentParser:
     from grind import campaign
 
     campaign.register(sub)
+    from grind import report
+
+    report.register(sub)
     _register_optional(sub)
     return ap
 

@@ -1,5 +1,4 @@
-"""Command-line arguments shared by grind/cli.py and grind/live_cli.py (so neither imports the other's module
-for them)."""
+"""Command-line arguments shared by `grind` and the daemons' entry points (grind/cli.py, grind/live_cli.py)."""
 
 from __future__ import annotations
 
