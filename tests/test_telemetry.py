@@ -72,6 +72,12 @@ def expected(process: str, n: int) -> dict[str, np.ndarray]:
     }
 
 
+# The telemetry process imports rerun-sdk before it drains the ring: seconds on a loaded 2-vCPU host (8.8 s
+# seen at load 17), so close() may wait longer than its 5 s default here. These tests check what is
+# written, not how fast.
+LOADED_HOST_CLOSE_S = 90.0
+
+
 def rerun_env(tmp_path: Path) -> dict[str, str]:
     """Environment for rerun processes: private config dirs with analytics off."""
     env = dict(os.environ)
@@ -121,7 +127,8 @@ def assert_both_processes(path: Path, recording_id: str, n: int = N_ROWS) -> Non
 def test_two_processes_save_then_merge_into_one_rrd(tmp_path: Path) -> None:
     env = rerun_env(tmp_path)
     rid = new_recording_id()
-    cfg = TelemetryConfig(sink="save", path=str(tmp_path / "tel_{process}.rrd"), recording_id=rid)
+    cfg = TelemetryConfig(sink="save", path=str(tmp_path / "tel_{process}.rrd"), recording_id=rid,
+                          close_timeout_s=LOADED_HOST_CLOSE_S)
     run_workers(cfg, env)
     parts = [tmp_path / "tel_plant.rrd", tmp_path / "tel_controller.rrd"]
     # Each part alone holds only its own process's series.
@@ -144,7 +151,8 @@ def test_two_processes_connect_to_one_local_server_that_saves(tmp_path: Path) ->
     try:
         wait_for_port(port, 20.0)
         rid = new_recording_id()
-        cfg = TelemetryConfig(sink="connect", url=f"rerun+http://127.0.0.1:{port}/proxy", recording_id=rid)
+        cfg = TelemetryConfig(sink="connect", url=f"rerun+http://127.0.0.1:{port}/proxy", recording_id=rid,
+                              close_timeout_s=LOADED_HOST_CLOSE_S)
         run_workers(cfg, env)
         # Both clients flushed and disconnected; the server writes as data arrives. Poll for it.
         deadline = time.monotonic() + 20.0
@@ -168,6 +176,7 @@ def test_two_processes_connect_to_one_local_server_that_saves(tmp_path: Path) ->
 def test_drop_on_full_counts_drops_and_never_blocks(tmp_path: Path) -> None:
     # The telemetry process drains once per flush period (10 s): until close() the tiny ring stays full.
     cfg = TelemetryConfig(sink="save", path=str(tmp_path / "tiny_{process}.rrd"), queue_cycles=8,
+                          close_timeout_s=LOADED_HOST_CLOSE_S,
                           flush_period_s=10.0, recording_id="drop-test")
     tel = Telemetry(cfg, "controller")
     durations = []
@@ -191,7 +200,8 @@ def test_drop_on_full_counts_drops_and_never_blocks(tmp_path: Path) -> None:
 
 
 def test_bad_input_never_raises_and_is_counted(tmp_path: Path) -> None:
-    cfg = TelemetryConfig(sink="save", path=str(tmp_path / "bad_{process}.rrd"), recording_id="bad")
+    cfg = TelemetryConfig(sink="save", path=str(tmp_path / "bad_{process}.rrd"), recording_id="bad",
+                          close_timeout_s=LOADED_HOST_CLOSE_S)
     with Telemetry(cfg, "plant") as tel:
         assert tel.log("plant/force", 0.0, 12345) is False  # not iterable: caller error
         assert tel.log("plant/force", 0.0, {"Fn": "not a number"}) is False  # cannot be packed: caller error
@@ -209,6 +219,7 @@ def test_bad_input_never_raises_and_is_counted(tmp_path: Path) -> None:
 
 def test_decimate_keeps_every_nth_call(tmp_path: Path) -> None:
     cfg = TelemetryConfig(sink="save", path=str(tmp_path / "dec_{process}.rrd"), recording_id="dec",
+                          close_timeout_s=LOADED_HOST_CLOSE_S,
                           decimate={"plant/tool": 5})
     with Telemetry(cfg, "plant") as tel:
         for i in range(100):
