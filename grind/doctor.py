@@ -6,17 +6,18 @@ libfranka's communication_test do before a controller runs:
 - loop:      the bare FixedRateTimer loop (hil_core.scheduler, the daemons' timer and spin) at --rate-hz for
              SECONDS / 2, in a child process holding the real-time setup the daemons would get
              (hil_core.rt.apply_rt of the config's `rt` section): each tick's wake-up lateness;
-- transport: the raw round trip between two processes at the same pacing, for SECONDS / 2: a pinger paced by
-             the same timer, with the same real-time setup, sends a tagged 64-byte ping at each tick and
-             waits for the echo process's reply carrying that tag (the echo stamps its send time in it).
-             Zenoh: peer sessions on tcp loopback, multicast and gossip scouting off, express REAL_TIME
-             publishers with congestion control DROP, the echo pulling from a FIFO channel (the pair's
-             default receive path). CAN: python-can frames
-             on vcan0 (SocketCAN) when it exists, else udp_multicast inside a private loopback-only network
-             namespace (tools/netns_run.sh), else "not available here". Per tick it records the answer's
-             age: the echo's send time minus the tick's deadline plus the reply's median transfer time (a
-             plant finds its command queued at its next tick, it does not wake up for it; the pinger's own
-             wake-up lateness at the tick is in the age, as a plant that wakes late sends its state late);
+- transport: two processes at the same pacing, for SECONDS / 2, with the same real-time setup, in two phases:
+             the raw round trip (a pinger paced by the same timer sends a tagged 64-byte ping at each tick
+             and blocks until the reply with that tag), then paced as the plant (at each tick the pinger
+             takes what is queued, never waiting, and sends the next ping). The echo stamps its receive
+             and send times in each reply. Zenoh: peer sessions on tcp loopback, multicast and gossip
+             scouting off, express REAL_TIME publishers with congestion control DROP, the echo pulling from
+             a FIFO channel (the pair's default receive path). CAN: python-can frames on vcan0 (SocketCAN)
+             when it exists, else udp_multicast inside a private loopback-only network namespace
+             (tools/netns_run.sh), else "not available here". Per tick of the second phase: the answer's
+             age, the echo's send time minus the tick's deadline plus the reply's median transfer time from
+             the first (a plant finds its command queued at its next tick, it does not wake up for it; the
+             pinger's wake-up lateness at the tick is in the age, as a plant that wakes late sends late);
 - steal:     /proc/stat over the whole run: the share of CPU time the hypervisor took (steal) and the share
              others' work used;
 - rt:        what is obtainable here: SCHED_FIFO, mlockall, the PM QoS request (/dev/cpu_dma_latency),
