@@ -12,8 +12,8 @@ does the rest: fault injection on send, decode + InboundFilter on receive, the b
 counters. A backend whose items are not bytes overrides `_corrupt_item` for the fault injector.
 
 Rejection reasons counted in `rejects` (reason -> count):
-    codec:   "length", "version", "type", "crc", "nonfinite", "mac", "key"   (see protocol.codec; the CAN
-             codec adds "unknown_id", "dlc", "counter", "range", "sender", "mac", "restart")
+    codec:   "length", "version", "type", "crc", "nonfinite", "mac", "key", "session"   (see protocol.codec;
+             the CAN codec adds "unknown_id", "dlc", "counter", "range", "sender", "mac", "restart")
     filter:  "role"     a message type this role never receives (e.g. a JointState at the plant), or a
                         Heartbeat whose role field is not the peer's role
              "sender"   sender_id is not the paired peer (a second controller), or a non-Heartbeat
@@ -25,6 +25,13 @@ Rejection reasons counted in `rejects` (reason -> count):
              "restart"  a peer's restart heartbeat (seq 0) while that peer is alive (restart_holdoff_s)
              "range"    |tau_i| > tau_max_Nm (NaN also fails this test) in a TorqueCommand
     queue:   "overflow" a valid message was dropped because the inbound queue was full (oldest first)
+
+Session keys (with `auth`, security.mode mac; protocol.session): the base class runs the handshake. A Hello
+rides on each heartbeat sent while this side has no session, every Hello received is answered at once (it is
+consumed here, never queued or filtered), and states, commands and heartbeats are tagged and verified with
+`data_auth`, the current session's key: none is sent before there is one. A new session makes the filter
+(and the CAN codec) forget the peer's streams. `end_session()` drops the key (a serving plant between
+controllers); `establish_session()` / `adopt_session()` are for tests and benches.
 """
 
 from __future__ import annotations
@@ -35,25 +42,25 @@ import time
 from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable
-from typing import Any, Literal
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
 from protocol.codec import DecodeError
 from protocol.faults import FaultConfig, FaultInjector, corrupt_bytes
-from protocol.messages import ROLE_CONTROLLER, ROLE_PLANT, STATUS_STOPPING, Heartbeat, JointState, TorqueCommand
+from protocol.freshness import RestartGuard, SeqWindow
+from protocol.messages import STATUS_STOPPING, Heartbeat, Hello, JointState, Message, Role, TorqueCommand
+from protocol.session import SessionHandshake
 
 log = logging.getLogger(__name__)
 
-Role = Literal["plant", "controller"]
-Message = JointState | TorqueCommand | Heartbeat
+__all__ = ["InboundFilter", "InboundFilterConfig", "Message", "Role", "Transport"]
 
-# What each role may receive, and the role number its peer announces in Heartbeat.role.
-_ACCEPTED_TYPES: dict[str, tuple[type, ...]] = {
-    "plant": (TorqueCommand, Heartbeat),
-    "controller": (JointState, Heartbeat),
+# What each role may receive (its peer announces the peer's Role in Heartbeat.role).
+_ACCEPTED_TYPES: dict[Role, tuple[type, ...]] = {
+    Role.PLANT: (TorqueCommand, Heartbeat),
+    Role.CONTROLLER: (JointState, Heartbeat),
 }
-_PEER_ROLE = {"plant": ROLE_CONTROLLER, "controller": ROLE_PLANT}
 
 
 class InboundFilterConfig(BaseModel):
@@ -119,31 +126,28 @@ class InboundFilter:
 
     def __init__(
         self,
-        role: Role,
+        role: Role | str,
         config: InboundFilterConfig | None = None,
         clock: Callable[[], float] = time.monotonic,
         name: str = "",
         restart_holdoff_s: float | None = None,
     ):
-        if role not in _ACCEPTED_TYPES:
-            raise ValueError(f"role must be 'plant' or 'controller', not {role!r}")
+        role = Role.of(role)
         self.role = role
         self.config = config or InboundFilterConfig()
         self._clock = clock
-        self._name = name or role
+        self._name = name or role.label
         self._accepted_types = _ACCEPTED_TYPES[role]
-        self._peer_role = _PEER_ROLE[role]
+        self._peer_role = role.peer
         self._tau_max = self.config.tau_max_Nm
         # the plant's: does this state seq belong to a state it sent in this session? A command answering any
         # other is refused before it touches the seq history ("state"), so replayed commands of an earlier run
         # (MAC-valid under a service key) cannot pre-empt the real controller's seqs
         self.answers_state: Callable[[int], bool] | None = None
         self.peer_id: int | None = self.config.peer_sender_id or None
-        self._last_seq: dict[tuple[int, type], int] = {}
-        self._window = self.config.seq_window
-        self._probe: dict[tuple[int, type], tuple[int, int]] = {}  # beyond-window candidate: (seq, run)
+        self._windows: dict[tuple[int, type], SeqWindow] = {}  # (sender, message type) -> its seq window
+        self._restarts = RestartGuard(restart_holdoff_s, clock)
         self._restart_holdoff_s = restart_holdoff_s
-        self._last_ok_s: dict[int, float] = {}  # sender -> time of its last accepted message
         self._refused_restart: set[int] = set()  # senders whose seq-0 restart came within the holdoff
         self.resyncs = 0
         self.rejects: dict[str, int] = {}
@@ -182,9 +186,8 @@ class InboundFilter:
             elif sender != self.peer_id:
                 return "sender"
             holdoff = self._restart_holdoff_s
-            last_hb = self._last_seq.get((sender, Heartbeat))
-            last_ok = self._last_ok_s.get(sender)
-            quiet = holdoff is None or last_ok is None or self._clock() - last_ok >= holdoff
+            hb_window = self._windows.get((sender, Heartbeat))
+            last_hb = None if hb_window is None else hb_window.last
             restart = msg.seq == 0 and (holdoff is None or last_hb is not None)
             # A restart refused within the holdoff (a peer killed with -9 and restarted by systemd at once: no
             # parting STOPPING heartbeat) is taken once the old stream has been silent for the holdoff and the
@@ -194,17 +197,13 @@ class InboundFilter:
             if restart or late_restart:
                 # Peer restart announcement (with a holdoff: only a seq-0 heartbeat after others is one; the
                 # first heartbeat may come after the first commands, another key's message can overtake it)
-                if not quiet:
+                if not self._restarts.quiet(sender):
                     if restart:
                         self._refused_restart.add(sender)
                         return "restart"
                     return "seq"
                 self._refused_restart.discard(sender)
-                # Forget its seq history.
-                for key in [k for k in self._last_seq if k[0] == sender]:
-                    del self._last_seq[key]
-                for key in [k for k in self._probe if k[0] == sender]:
-                    del self._probe[key]
+                self._forget_streams(sender)
         elif sender != self.peer_id:
             return "sender"
         if mtype is TorqueCommand:  # stateless checks before anything that looks at or changes seq state
@@ -216,32 +215,41 @@ class InboundFilter:
             if answers is not None and not answers(msg.state_seq):
                 return "state"
         key = (sender, mtype)
-        last = self._last_seq.get(key)
-        resync = False
-        if last is not None:
-            if msg.seq <= last:
-                return "seq"
-            if msg.seq - last > self._window:
-                probe = self._probe.get(key)
-                run = probe[1] + 1 if probe is not None and msg.seq == probe[0] + 1 else 1
-                self._probe[key] = (msg.seq, run)
-                if run < self.config.resync_after:
-                    return "window"
-                resync = True
-        if resync:
+        window = self._windows.get(key)
+        if window is None:
+            window = self._windows[key] = SeqWindow(self.config.seq_window, self.config.resync_after)
+        last = window.last
+        reason = window.admit(msg.seq)
+        if reason is not None:
+            return reason
+        if window.resynced:
             self.resyncs += 1
             log.warning("%s: following sender %d's seq %d (was %d: %d consecutive seqs beyond the window)",
                         self._name, sender, msg.seq, last, self.config.resync_after)
-        self._probe.pop(key, None)
-        self._last_seq[key] = msg.seq
-        if mtype is Heartbeat and msg.status == STATUS_STOPPING:
-            # the peer said it is leaving (authenticated, in sequence): its restart needs no holdoff. A
-            # service plant's next controller starts with seq 0 within a fraction of a second of the last
-            # one's parting heartbeat on a fast machine; refused, its whole handshake was rejected as "seq"
-            self._last_ok_s.pop(sender, None)
-        else:
-            self._last_ok_s[sender] = self._clock()
+        # the peer said it is leaving (authenticated, in sequence): its restart needs no holdoff. A service
+        # plant's next controller starts with seq 0 within a fraction of a second of the last one's parting
+        # heartbeat on a fast machine; refused, its whole handshake was rejected as "seq"
+        self._restarts.valid(sender, leaving=mtype is Heartbeat and msg.status == STATUS_STOPPING)
         return None
+
+    def peer_quiet(self) -> bool:
+        """Has the paired peer been silent for the restart holdoff (or said it leaves)? True when unpaired."""
+        with self._lock:
+            return self.peer_id is None or self._restarts.quiet(self.peer_id)
+
+    def forget_peer(self) -> None:
+        """A new session with the peer (protocol.session): its streams start over, as after a restart."""
+        with self._lock:
+            sender = self.peer_id
+            if sender is not None:
+                self._forget_streams(sender)
+                self._restarts.forget(sender)
+                self._refused_restart.discard(sender)
+
+    def _forget_streams(self, sender: int) -> None:
+        """Forget a sender's seq history (it restarted)."""
+        for key in [k for k in self._windows if k[0] == sender]:
+            del self._windows[key]
 
     def summary(self) -> str:
         """What the rejections mean, in words, for a status line ("" if nothing was rejected)."""
@@ -253,7 +261,7 @@ class InboundFilter:
             words.append(f"rejected {forged} forged message{'s' if forged != 1 else ''} (MAC)")
         named = {"sender": "from a foreign sender", "seq": "replayed or out of order", "window": "with a seq "
                  "far ahead", "restart": "replayed restart heartbeat(s)", "key": "on the wrong key or id",
-                 "state": "answering no state this plant sent"}
+                 "state": "answering no state this plant sent", "session": "before the session handshake"}
         for reason, what in named.items():
             if r.get(reason):
                 words.append(f"{r[reason]} {what}")
@@ -291,7 +299,7 @@ class Transport(ABC):
 
     def __init__(
         self,
-        role: Role,
+        role: Role | str,
         filter_config: InboundFilterConfig | None = None,
         faults: FaultConfig | None = None,
         clock: Callable[[], float] = time.monotonic,
@@ -300,10 +308,17 @@ class Transport(ABC):
         auth=None,
         restart_holdoff_s: float = 0.5,
     ):
+        role = Role.of(role)
+        name = name or role.label
         self.role = role
-        # protocol.security.Authenticator (security.mode mac) or None: backends tag and verify with it
+        # protocol.security.Authenticator of the rig key (security.mode mac) or None. With it every message but
+        # the session handshake's Hellos is tagged and verified under the session key (protocol.session)
         self.auth = auth
-        self.filter = InboundFilter(role, filter_config, clock=clock, name=name or role,
+        self.handshake = SessionHandshake(role, auth) if auth is not None else None
+        self.session_auth = None  # the current session's Authenticator (None: no session yet)
+        self.unsent_no_session = 0  # messages send() dropped because no session key existed yet
+        self._sender_id = 0  # ours, from the last heartbeat we sent (a Hello carries it)
+        self.filter = InboundFilter(role, filter_config, clock=clock, name=name,
                                     restart_holdoff_s=restart_holdoff_s if auth is not None else None)
         self.sent = 0
         self.received = 0
@@ -318,7 +333,7 @@ class Transport(ABC):
         if faults is not None and faults.enabled:
             self._faults = FaultInjector(faults, clock=clock, corrupt=self._corrupt_item)
             if faults.needs_timer and pump_thread:
-                self._pump = threading.Thread(target=self._pump_loop, name=f"{name or role}-faults", daemon=True)
+                self._pump = threading.Thread(target=self._pump_loop, name=f"{name}-faults", daemon=True)
                 self._pump.start()
 
     @property
@@ -345,6 +360,83 @@ class Transport(ABC):
         """Block until the peer can receive what we send (backend-specific); True by default."""
         return True
 
+    # ---- session keys (protocol.session) ---------------------------------------------------------
+    @property
+    def data_auth(self):
+        """The Authenticator states, commands and heartbeats are tagged and verified with (None: untagged)."""
+        return self.auth if self.handshake is None else self.session_auth
+
+    @property
+    def hello_auth(self):
+        """The Authenticator of the handshake's Hellos (the rig key's), None without sessions."""
+        return self.auth if self.handshake is not None else None
+
+    def _auth_for(self, msg: Any):
+        return self.hello_auth if type(msg) is Hello else self.data_auth
+
+    def end_session(self) -> None:
+        """Drop the session key (a serving plant between two controllers): nothing of the session verifies any
+        more; the next heartbeat sent offers a fresh session."""
+        if self.handshake is not None:
+            self.handshake.end_session()
+            self._use_session(None)
+
+    def adopt_session(self, nonce_plant: int, nonce_controller: int):
+        """Use the session of these nonces as if the handshake had made it; returns its Authenticator (tests
+        and benches that inject messages encoded with it)."""
+        auth = self.handshake.adopt(nonce_plant, nonce_controller)
+        self._use_session(auth)
+        return auth
+
+    def establish_session(self, sender_id: int | None = None, timeout_s: float = 2.0, poll_s: float = 0.02) -> bool:
+        """Run the handshake until this side has a session key (what a node's heartbeats do): send our Hello
+        every poll_s (sender_id: ours, else the one of the last heartbeat sent). True at once without sessions
+        (security off)."""
+        if self.handshake is None:
+            return True
+        if sender_id is not None:
+            self._sender_id = sender_id
+        deadline = time.monotonic() + timeout_s
+        while self.session_auth is None:
+            hello = self.handshake.offer(self._sender_id)
+            if hello is not None:
+                self._send_hello(hello)
+            if time.monotonic() >= deadline:
+                return self.session_auth is not None
+            time.sleep(poll_s)
+        return True
+
+    def _use_session(self, auth) -> None:
+        self.session_auth = auth
+        self.filter.forget_peer()  # the peer's streams start over under the new key
+        self._session_changed(auth)
+
+    def _session_changed(self, auth) -> None:  # noqa: B027  (a hook: most backends need nothing)
+        """Backend hook: the session key changed (None: dropped)."""
+
+    def _send_hello(self, hello: Hello) -> None:
+        """Write a Hello (not through the fault injector: the handshake is not part of the traffic faults act
+        on); a broken link never raises here (a receive thread may call it)."""
+        try:
+            self._write(self._encode(hello))
+        except Exception as exc:
+            log.debug("%s: hello not sent: %s", self.filter._name, exc)
+
+    def _on_hello(self, hello: Hello) -> None:
+        hs = self.handshake
+        if hs is None or hello.role != self.role.peer:
+            self.filter.reject("role" if hs is not None else "type", hello)
+            return
+        # (no sender check: a Hello's tag proves the rig key, its sender_id is informational (a reply may come
+        # before this side's first heartbeat told it its own); the filter pairs by sender id on the heartbeats)
+        reply, new_auth = hs.on_hello(hello, self._sender_id, self.filter.peer_quiet())
+        if new_auth is not None:
+            self._use_session(new_auth)
+            log.info("%s: session key %d taken (nonces plant %x, controller %x)", self.filter._name, hs.sessions,
+                     *hs.nonces)
+        if reply is not None:
+            self._send_hello(reply)
+
     # ---- backend hooks -------------------------------------------------------------------------
     @abstractmethod
     def _encode(self, msg: Message) -> Any: ...
@@ -365,6 +457,18 @@ class Transport(ABC):
     def send(self, msg: Message) -> None:
         if self._closed:
             raise RuntimeError("transport is closed")
+        hs = self.handshake
+        if hs is not None:
+            if type(msg) is Heartbeat:  # the handshake rides on the heartbeats
+                self._sender_id = msg.sender_id
+                if msg.status == STATUS_STOPPING and self.role is Role.CONTROLLER:
+                    hs.leaving = True
+                hello = hs.offer(msg.sender_id)
+                if hello is not None:
+                    self._send_hello(hello)
+            if self.session_auth is None:
+                self.unsent_no_session += 1
+                return
         item = self._encode(msg)
         self.sent += 1
         if self._faults is None:
@@ -414,6 +518,9 @@ class Transport(ABC):
             return None
         except Exception as exc:  # a backend decoder bug must not kill the receive thread
             self.filter.reject("type", exc)
+            return None
+        if type(msg) is Hello:  # the session handshake: consumed here, never queued
+            self._on_hello(msg)
             return None
         if self.filter.check(msg) is not None:
             return None
