@@ -706,9 +706,9 @@ def cmd_doctor(args) -> int:
     if not (0.2 <= args.seconds <= 3600.0):
         raise ConfigError("--seconds", f"must be in [0.2, 3600] s, got {args.seconds:g}")
     if args.config:
-        from grind.cli import load_with_overrides
+        from hil_core.config_load import load_config
 
-        cfg = load_with_overrides(args.config, args.set)
+        cfg = load_config(args.config, args.set)
     elif args.set:
         raise ConfigError("--set", "needs --config")
     else:

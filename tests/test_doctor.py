@@ -184,7 +184,7 @@ def _doctor(*args, timeout=120):
                           text=True, timeout=timeout)
 
 
-def test_the_command_runs_in_seconds_and_writes_well_formed_json(tmp_path):
+def test_the_command_runs_in_seconds_and_writes_well_formed_json(tmp_path, capsys):
     path = tmp_path / "doctor.json"
     r = _doctor("--seconds", "1", "--json", str(path))
     assert r.returncode == 0, r.stderr
@@ -198,7 +198,8 @@ def test_the_command_runs_in_seconds_and_writes_well_formed_json(tmp_path):
     m = doc["measurements"]
     assert m["rate_hz"] == 1000.0 and m["loop"]["ticks"] + m["loop"]["skipped"] == 500
     tr = m["transport"]
-    assert tr["available"] and tr["kind"] == "zenoh" and tr["total_ticks"] == tr["round_trip"]["ticks"] == 250
+    assert tr["available"], tr.get("reason")
+    assert tr["kind"] == "zenoh" and tr["total_ticks"] == tr["round_trip"]["ticks"] == 250
     assert len(tr["indices"]) == len(tr["answer_age_us"]) == 250 - tr["skipped"]
     assert tr["rtt_us"]["p50"] > 0 and tr["round_trip"]["answered"] + tr["round_trip"]["lost"] <= 250
     assert all(isinstance(a, int) for a in tr["answer_age_us"])
@@ -213,9 +214,11 @@ def test_the_command_runs_in_seconds_and_writes_well_formed_json(tmp_path):
     assert isinstance(doc["improvements"], list)
     assert tr["work_us"] == {"plant": 0.0, "controller": 0.0}  # the raw round trip by default
     # --from judges the recorded measurements again, measuring nothing: the same verdict lines
-    again = _doctor("--from", str(path), "--json", str(tmp_path / "again.json"))
-    assert again.returncode == 0, again.stderr
-    assert [ln for ln in again.stdout.splitlines() if "kHz:" in ln] == [ln for ln in out.splitlines() if "kHz:" in ln]
+    from grind.cli import main
+
+    assert main(["doctor", "--from", str(path), "--json", str(tmp_path / "again.json")]) == 0
+    again = capsys.readouterr().out
+    assert [ln for ln in again.splitlines() if "kHz:" in ln] == [ln for ln in out.splitlines() if "kHz:" in ln]
     assert json.loads((tmp_path / "again.json").read_text())["verdicts"] == vs
 
 
@@ -231,14 +234,12 @@ def test_can_is_measured_natively_or_said_to_be_unavailable(tmp_path):
         assert "not available here" in r.stdout and tr["reason"]
 
 
-def test_bad_arguments_exit_2_naming_them():
-    r = _doctor("--rate-hz", "0")
-    assert r.returncode == 2 and "--rate-hz" in r.stderr
-    r = _doctor("--work-us", "100")
-    assert r.returncode == 2 and "--work-us" in r.stderr
-    r = _doctor("--from", str(ROOT / "no-such.json"))
-    assert r.returncode == 2 and "--from" in r.stderr
-    r = _doctor("--set", "rt.priority=50")
-    assert r.returncode == 2 and "--set" in r.stderr
-    r = _doctor("--config", str(ROOT / "configs" / "case3_1khz_tuned.yaml"), "--set", "rt.priority=500")
-    assert r.returncode == 2 and "rt.priority" in r.stderr
+def test_bad_arguments_exit_2_naming_them(capsys):
+    from grind.cli import main
+
+    for args, key in ((["--rate-hz", "0"], "--rate-hz"), (["--work-us", "100"], "--work-us"),
+                      (["--from", str(ROOT / "no-such.json")], "--from"), (["--set", "rt.priority=50"], "--set"),
+                      (["--config", str(ROOT / "configs" / "case3_1khz_tuned.yaml"), "--set", "rt.priority=500"],
+                       "rt.priority")):
+        assert main(["doctor", *args]) == 2, args
+        assert key in capsys.readouterr().err, args
