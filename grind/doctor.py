@@ -708,7 +708,7 @@ def cmd_doctor(args) -> int:
     if args.config:
         from hil_core.config_load import load_config
 
-        cfg = load_config(args.config, args.set)
+        cfg = load_config(args.config, args.set or ())
     elif args.set:
         raise ConfigError("--set", "needs --config")
     else:
