@@ -293,8 +293,9 @@ def _loop_child(rate_hz: float, seconds: float, rt_json: str) -> dict:
         if tick.index >= n:
             break
         lateness.append(tick.lateness_ns * 1e-3)
+    # skipped: deadlines within the run the timer passed over (not skipped_total: the last wait may jump past n)
     return {
-        "ticks": len(lateness), "skipped": timer.skipped_total, "rt": report.line(),
+        "ticks": len(lateness), "skipped": n - len(lateness), "rt": report.line(),
         "lateness_us": _pct(lateness),
         "late_over_us": {str(t): sum(1 for x in lateness if x > t) for t in LOOP_LATE_THRESHOLDS_US},
     }
@@ -502,7 +503,7 @@ def _ping_child(kind: str, rate_hz: float, seconds: float, rt_json: str, port: i
                 rtts.append((t3 - t0) * 1e-3)
                 transfers.append((t3 - _ECHO.unpack_from(got, _TAG.size)[1]) * 1e-3)
             _spin(work_us[0])
-        rtt_skipped = timer.skipped_total
+        rtt_skipped = n - len(rtts) - rtt_lost
         time.sleep(0.05)
         while pinger.try_recv() is not None:
             pass
@@ -544,7 +545,7 @@ def _ping_child(kind: str, rate_hz: float, seconds: float, rt_json: str, port: i
         return {"available": True, "kind": kind, "path": pinger.path, "rt": report.line(),
                 "round_trip": {"ticks": n, "answered": len(rtts), "lost": rtt_lost, "skipped": rtt_skipped},
                 "rtt_us": _pct(rtts), "transfer_us": _pct(transfers),
-                "total_ticks": n, "skipped": timer.skipped_total, "lost": len(pending), "stale_replies": stale,
+                "total_ticks": n, "skipped": n - len(indices), "lost": len(pending), "stale_replies": stale,
                 "answer_age_us_pct": _pct([float(a) for a in ages if a >= 0]), "indices": indices,
                 "answer_age_us": ages}
     finally:
