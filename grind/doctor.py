@@ -376,15 +376,24 @@ class _ZenohPinger:
         self.pub.put(tag + PAD)
 
     def recv(self) -> bytes | None:
-        """The next reply's tag (blocking), None when the waker gave it up."""
-        self.waiting_since = time.monotonic()
-        b = self.sub.recv().payload.to_bytes()
-        self.waiting_since = None
-        return None if b == WAKE else b[:REPLY_SIZE]
+        """The next reply (blocking), None when it has not come within LOST_WAIT_S (the waker's sample)."""
+        since = self.waiting_since = time.monotonic()
+        try:
+            while True:
+                b = self.sub.recv().payload.to_bytes()
+                if b != WAKE:
+                    return b[:REPLY_SIZE]
+                if time.monotonic() - since > LOST_WAIT_S:  # else a late wake sample meant for an earlier wait
+                    return None
+        finally:
+            self.waiting_since = None
 
     def try_recv(self) -> bytes | None:
-        r = self.sub.try_recv()
-        return None if r is None else r.payload.to_bytes()[:REPLY_SIZE]
+        while (r := self.sub.try_recv()) is not None:
+            b = r.payload.to_bytes()
+            if b != WAKE:
+                return b[:REPLY_SIZE]
+        return None
 
     def close(self) -> None:
         self.closed = True
