@@ -651,10 +651,10 @@ def measure(rate_hz: float, seconds: float, transport: str, rt, watchdog_s: floa
     started = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
     load = os.getloadavg()[0]
     stat0, self0 = cpu_times(), os.times()
-    rt_obt = {**_run_child(["--child", "rt-probe", "--dma-us", str(rt.cpu_dma_latency_us or 0)], 30),
+    rt_obt = {**_run_child(["--child", "rt-probe", "--dma-us", str(rt.cpu_dma_latency_us or 0)], 120),
               **kernel_facts()}
     loop = _run_child(["--child", "loop", "--rate-hz", str(rate_hz), "--seconds", str(half), "--rt", rt_json],
-                      half + 60)
+                      half + 120)
     argv = ["--child", "ping", "--kind", transport, "--rate-hz", str(rate_hz), "--seconds", str(half),
             "--rt", rt_json, "--port", str(_free_port() if transport == "zenoh" else 43113 + os.getpid() % 1000),
             "--work-us", f"{work_us[0]:g},{work_us[1]:g}"]
@@ -667,7 +667,7 @@ def measure(rate_hz: float, seconds: float, transport: str, rt, watchdog_s: floa
         tr = {"available": False, "kind": transport, "reason": reason}
     else:
         try:
-            tr = {**_run_child(argv, half + 90, prefix), "work_us": {"plant": work_us[0], "controller": work_us[1]}}
+            tr = {**_run_child(argv, half + 150, prefix), "work_us": {"plant": work_us[0], "controller": work_us[1]}}
         except (RuntimeError, subprocess.TimeoutExpired, ValueError) as e:
             tr = {"available": False, "kind": transport, "reason": f"the probe failed: {e}"}
     self1, stat1 = os.times(), cpu_times()
@@ -735,8 +735,14 @@ def cmd_doctor(args) -> int:
         except (OSError, ValueError, KeyError) as e:
             raise ConfigError("--from", f"cannot read measurements from {args.from_json}: {e}") from None
     else:
-        record = measure(args.rate_hz, args.seconds, args.transport, rt_config(cfg.rt, False),
-                         cfg.plant.watchdog_s, work_us)
+        try:
+            record = measure(args.rate_hz, args.seconds, args.transport, rt_config(cfg.rt, False),
+                             cfg.plant.watchdog_s, work_us)
+        except (RuntimeError, subprocess.TimeoutExpired, ValueError) as e:
+            # a machine so loaded that a child process cannot even start in time: that is the answer too
+            print(f"grind doctor: could not measure ({e}); the machine is too loaded or lacks a piece, see above",
+                  file=sys.stderr)
+            return 3
     vs = verdicts(record)
     tips = improvements(record, vs)
     print(format_report(record, vs, tips))

@@ -243,3 +243,20 @@ def test_bad_arguments_exit_2_naming_them(capsys):
                        "rt.priority")):
         assert main(["doctor", *args]) == 2, args
         assert key in capsys.readouterr().err, args
+
+
+def test_without_vcan0_or_a_network_namespace_can_is_not_available_here(monkeypatch, tmp_path):
+    import grind.doctor as doctor
+    from hil_core.rt import RtConfig
+
+    real_exists = doctor.Path.exists
+    monkeypatch.setattr(doctor, "NETNS_RUN", tmp_path / "no-netns_run.sh")
+    monkeypatch.setattr(doctor.Path, "exists",
+                        lambda self: False if str(self) == "/sys/class/net/vcan0" else real_exists(self))
+    m = doctor.measure(1000.0, 0.4, "can", RtConfig(sched_fifo=False, mlockall=False), 0.02)
+    assert m["transport"] == {"available": False, "kind": "can",
+                              "reason": "no vcan0, and tools/netns_run.sh is not here for udp_multicast"}
+    vs = doctor.verdicts(m)
+    assert all(v["source"] == "loop only" for v in vs)
+    text = doctor.format_report(m, vs, doctor.improvements(m, vs))
+    assert "transport  can: not available here (no vcan0" in text
