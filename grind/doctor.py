@@ -65,6 +65,8 @@ STEAL_NOTE_PERCENT = 1.0  # steal above this over the run is worth a line
 BUSY_NOTE_PERCENT = 30.0  # others' work above this share of the CPUs is worth a line
 LOST_AGE_US = -1  # a reply that never came (kept in the answer-age list)
 LOST_WAIT_S = 0.5  # the pinger gives a reply up after this long
+STARTUP_TIMEOUT_S = 60.0  # the echo's start (Python, Zenoh or python-can) and first answer, s
+STARTUP_TIMEOUT_TEXT = f"the echo process did not answer within {STARTUP_TIMEOUT_S:g} s of its start"
 REPO = Path(__file__).resolve().parents[1]
 NETNS_RUN = REPO / "tools" / "netns_run.sh"
 PING_KEY, PONG_KEY = "grind/doctor/ping", "grind/doctor/pong"
@@ -147,6 +149,8 @@ def rate_verdict(record: dict, rate_hz: float) -> dict:
         trip = "unlikely"
     if trip == "likely" or not (miss_share <= MISS_SHARE_MARGINAL):
         verdict = "too slow"
+    elif source == "loop only":
+        verdict = "unknown"  # the loop alone holds, but the round trip, the larger part, was not measured
     elif trip == "possible" or miss_share > MISS_SHARE_OK:
         verdict = "marginal"
     else:
@@ -470,11 +474,13 @@ def _ping_child(kind: str, rate_hz: float, seconds: float, rt_json: str, port: i
     pinger = _ZenohPinger(rt, port) if kind == "zenoh" else _CanPinger(rt, port, interface)
     echo = subprocess.Popen([sys.executable, "-m", "grind.doctor", *pinger.echo_argv(rt_json, work_us[1])])
     try:
-        t_give_up = time.monotonic() + 60.0  # a loaded machine starts a Python process with Zenoh slowly
+        t_give_up = time.monotonic() + STARTUP_TIMEOUT_S
         seq = -1
         while True:  # until the echo answers a ping of its own (its session / bus is up)
-            if time.monotonic() > t_give_up or echo.poll() is not None:
-                raise RuntimeError("the echo process never answered")
+            if echo.poll() is not None:
+                raise RuntimeError(f"the echo process exited ({echo.returncode}) before answering")
+            if time.monotonic() > t_give_up:
+                raise RuntimeError(f"{STARTUP_TIMEOUT_TEXT} (a machine too loaded to start a process)")
             pinger.send(_TAG.pack(seq, 0))
             t_wait = time.monotonic() + 0.05
             got = None
@@ -740,7 +746,7 @@ def cmd_doctor(args) -> int:
                              cfg.plant.watchdog_s, work_us)
         except (RuntimeError, subprocess.TimeoutExpired, ValueError) as e:
             # a machine so loaded that a child process cannot even start in time: that is the answer too
-            print(f"grind doctor: could not measure ({e}); the machine is too loaded or lacks a piece, see above",
+            print(f"grind doctor: could not measure ({e})): the machine may be too loaded to start a process in time",
                   file=sys.stderr)
             return 3
     vs = verdicts(record)

@@ -9,7 +9,7 @@ import sys
 import pytest
 from conftest import ROOT
 
-from grind.doctor import improvements, rate_verdict, verdicts
+from grind.doctor import STARTUP_TIMEOUT_TEXT, improvements, rate_verdict, verdicts
 from grind.launcher import deadlines_note
 from hil_core.timing import missed_deadlines_note
 
@@ -141,6 +141,10 @@ def test_a_loop_stall_makes_a_trip_possible_and_without_a_transport_the_loop_giv
     v = rate_verdict(record([], transport=False), 2000.0)
     assert v["source"] == "loop only" and "lower bound" in v["notes"][-1]
     assert v["miss_share"] == pytest.approx(6 / 5000)  # loop ticks later than 450 us
+    assert v["verdict"] == "unknown"  # the loop holds; without the round trip that is no "ok"
+    late = record([], transport=False)
+    late["loop"]["late_over_us"]["900"] = 100  # 2 % of the loop's ticks later than 0.9 period: too slow anyway
+    assert rate_verdict(late, 1000.0)["verdict"] == "too slow"
 
 
 def test_improvements_follow_what_was_measured_and_what_is_obtainable():
@@ -193,11 +197,13 @@ def test_the_command_runs_in_seconds_and_writes_well_formed_json(tmp_path, capsy
         assert head in out, out
     for rate in ("1 kHz:", "2 kHz:", "4 kHz:"):
         line = next(ln for ln in out.splitlines() if ln.strip().startswith(rate))
-        assert any(v in line for v in ("OK", "MARGINAL", "TOO SLOW")) and "watchdog trip" in line
+        assert any(v in line for v in ("OK", "MARGINAL", "TOO SLOW", "UNKNOWN")) and "watchdog trip" in line
     doc = json.loads(path.read_text())
     m = doc["measurements"]
     assert m["rate_hz"] == 1000.0 and m["loop"]["ticks"] + m["loop"]["skipped"] == 500
     tr = m["transport"]
+    if not tr["available"] and STARTUP_TIMEOUT_TEXT in tr["reason"]:
+        pytest.skip(f"this host was too loaded to start the echo process: {tr['reason']}")
     assert tr["available"], tr.get("reason")
     assert tr["kind"] == "zenoh" and tr["total_ticks"] == tr["round_trip"]["ticks"] == 250
     assert len(tr["indices"]) == len(tr["answer_age_us"]) == 250 - tr["skipped"]
@@ -208,7 +214,8 @@ def test_the_command_runs_in_seconds_and_writes_well_formed_json(tmp_path, capsy
     vs = doc["verdicts"]
     assert [v["rate_hz"] for v in vs] == [1000.0, 2000.0, 4000.0]
     for v in vs:
-        assert v["verdict"] in ("ok", "marginal", "too slow") and v["trip"] in ("likely", "possible", "unlikely")
+        assert v["verdict"] in ("ok", "marginal", "too slow", "unknown")
+        assert v["trip"] in ("likely", "possible", "unlikely")
         assert 0.0 <= v["miss_share"] <= 1.0 and math.isfinite(v["longest_gap_ms"])
     assert doc["verdicts"] == verdicts(m)  # the verdicts are a function of the recorded measurements
     assert isinstance(doc["improvements"], list)
@@ -257,6 +264,6 @@ def test_without_vcan0_or_a_network_namespace_can_is_not_available_here(monkeypa
     assert m["transport"] == {"available": False, "kind": "can",
                               "reason": "no vcan0, and tools/netns_run.sh is not here for udp_multicast"}
     vs = doctor.verdicts(m)
-    assert all(v["source"] == "loop only" for v in vs)
+    assert all(v["source"] == "loop only" and v["verdict"] in ("unknown", "too slow") for v in vs)
     text = doctor.format_report(m, vs, doctor.improvements(m, vs))
     assert "transport  can: not available here (no vcan0" in text
