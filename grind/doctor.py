@@ -257,9 +257,13 @@ def format_report(record: dict, vs: list[dict], tips: list[str]) -> str:
         note = f" [{'; '.join(v['notes'])}]" if v["notes"] else ""
         stall = (f"; the bare loop stalled {v['loop_stall_ms']:.1f} ms"
                  if v["loop_stall_ms"] >= GAP_POSSIBLE_SHARE * v["watchdog_ms"] else "")
+        if v["source"] == "loop only":
+            share = f"at least {share}"
+            gap = f"no round trip measured, watchdog {v['watchdog_ms']:g} ms{stall}"
+        else:
+            gap = f"longest gap {v['longest_gap_ms']:.1f} ms of {v['watchdog_ms']:g}{stall}"
         lines.append(f"  {v['rate_hz'] / 1e3:g} kHz: {v['verdict'].upper()}: {share} of cycles without their "
-                     f"command (budget {v['budget_us']:g} us); watchdog trip {v['trip']} (longest gap "
-                     f"{v['longest_gap_ms']:.1f} ms of {v['watchdog_ms']:g}{stall}){note}")
+                     f"command (budget {v['budget_us']:g} us); watchdog trip {v['trip']} ({gap}){note}")
     if tips:
         lines.append("what would improve it:")
         lines += [f"  - {t}" for t in tips]
