@@ -37,6 +37,7 @@ raw round trip).
 
     grind doctor [--rate-hz 1000] [--seconds 10] [--transport zenoh|can] [--config C] [--work-us P,C]
                  [--json PATH]
+    grind doctor --from PATH.json     (judge a recorded measurement again, measuring nothing)
 """
 
 from __future__ import annotations
