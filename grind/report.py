@@ -102,6 +102,11 @@ def plant_profiles(cfg: Config, rows: np.ndarray, run_dir: Path, notes: list[str
         notes.append(f"no {prec.PROFILE_FILE}: the plant stopped before its first profile snapshot")
     pass_index = rows[:, cols.index("pass_index")].astype(int)
     n_passes = int(pass_index.max()) + 1 if len(rows) else 1
+    cur = run_dir / prec.PROFILE_CURRENT_FILE
+    if cur.exists() and len(afters) < n_passes:  # the pass it was in: its cut up to the last snapshot
+        names, prof, _ = read_streamed_csv(cur)
+        if names[1] == f"after_pass{len(afters) + 1}_mm" and len(prof) == len(s_grid):
+            afters.append(prof[:, 1])
     profiles, before = [], initial
     for k in range(n_passes):
         if k < len(afters):
@@ -123,8 +128,8 @@ def recompute_plant(run_dir: Path) -> dict:
     notes: list[str] = []
     s_grid, _, profiles = plant_profiles(cfg, rows, run_dir, notes)
     m = prec.plant_metrics(cfg, rows, s_grid, profiles)
-    files = [prec.CONFIG_FILE, prec.TIMESERIES_FILE] + ([prec.PROFILE_FILE] if (run_dir / prec.PROFILE_FILE).exists()
-                                                       else [])
+    files = [prec.CONFIG_FILE, prec.TIMESERIES_FILE] + [f for f in (prec.PROFILE_FILE, prec.PROFILE_CURRENT_FILE)
+                                                       if (run_dir / f).exists()]
     m.update(_figures(cfg, rows, prec.TIMESERIES_COLUMNS, "plant", files, torn, notes))
     session = re.fullmatch(r"session-(\d+)", run_dir.name)
     m["session"] = int(session.group(1)) if session else 1

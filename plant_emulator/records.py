@@ -7,10 +7,10 @@ timing, transport counters, status), plant_timeseries.csv, plant_profile.csv, pl
 resolved config) and, on a trip, flight_recorder_plant.csv (last 2 s).
 
 While a session runs, plant_timeseries.csv is streamed (hil_core.stream: a writer thread appends the rows
-every 0.25 s, holding back the last 0.1 s whose round trips may still come in) and plant_profile.csv is
-rewritten every second by the same thread (the passes done and the current one's profile so far), so a
-plant killed at any moment leaves files `grind report` recomputes plant_metrics.json from. At the
-session's end both are written whole from memory.
+every 0.25 s, holding back the last 0.1 s whose round trips may still come in); plant_profile.csv gets
+each pass as it ends, and plant_profile_current.csv the current pass's profile so far, every second (the
+same thread), so a plant killed at any moment leaves files `grind report` recomputes plant_metrics.json
+from. At the session's end they are written whole from memory (the current-pass file removed).
 """
 
 from __future__ import annotations
@@ -45,6 +45,7 @@ TIMESERIES_FORMATS = csv_formats(TIMESERIES_COLUMNS, ("cmd_state_seq",))
 CONFIG_FILE, METRICS_FILE, TIMESERIES_FILE, PROFILE_FILE, RECORDER_FILE = (
     "plant_config.json", "plant_metrics.json", "plant_timeseries.csv", "plant_profile.csv",
     "flight_recorder_plant.csv")
+PROFILE_CURRENT_FILE = "plant_profile_current.csv"  # while a session runs: the current pass's profile so far
 PROFILE_EVERY_FLUSHES = 4  # the streamed profile: every 4th flush of the time series (1 s)
 ROWS_HELD_BACK_S = 0.1  # streamed rows lag this much: a cycle's round trip is filled in when it closes
 
@@ -216,21 +217,28 @@ class PlantRecords:
         """The session begins: plant_config.json, the stale outputs of an earlier run in `out` removed (their
         metrics would say this one ended), the time series streamed and the profile snapshotted from now on."""
         out.mkdir(parents=True, exist_ok=True)
-        for name in (METRICS_FILE, RECORDER_FILE, PROFILE_FILE):
+        for name in (METRICS_FILE, RECORDER_FILE, PROFILE_FILE, PROFILE_CURRENT_FILE):
             (out / name).unlink(missing_ok=True)
         write_json_atomic(out / CONFIG_FILE, config)
-        flushes = [0]
+        wp = data.workpiece
+        write_profile(out, wp.s_mm, wp.initial, [])  # s_mm, initial_mm: the passes are added as they end
+        flushes, passes_written = [0], [0]
 
         def profile_snapshot(final: bool) -> None:
-            """The passes done and the current one so far (read from the loop's workpiece in short slices)."""
+            """plant_profile.csv again when a pass has ended (the finished passes: formatted once per pass), and
+            every second the current pass's profile so far in plant_profile_current.csv (read from the loop's
+            workpiece in short slices)."""
             flushes[0] += 1
+            done = [a for _, a in list(self.profiles)]
+            if len(done) > passes_written[0]:
+                write_profile(out, wp.s_mm, wp.initial, done)
+                passes_written[0] = len(done)
             if flushes[0] % PROFILE_EVERY_FLUSHES and not final:
                 return
-            done = [a for _, a in list(self.profiles)]
-            if len(done) <= data.pass_index or not done:
-                done.append(copy_list(data.workpiece.after))
-            wp = data.workpiece
-            write_profile(out, wp.s_mm, wp.initial, done)
+            if len(done) <= data.pass_index:
+                name = f"after_pass{len(done) + 1}_mm"
+                write_csv_atomic(out / PROFILE_CURRENT_FILE, ("s_mm", name), ("%.6g", "%.6g"),
+                                 np.column_stack([wp.s_mm, copy_list(data.workpiece.after)]))
             self.profile_snapshots += 1
 
         hold = max(2, int(round(ROWS_HELD_BACK_S / self.cfg.control.period_s)))
@@ -264,3 +272,4 @@ class PlantRecords:
         alive()
         wp = data.workpiece
         write_profile(out, wp.s_mm, wp.initial, [a for _, a in self.session_profiles(data)])
+        (out / PROFILE_CURRENT_FILE).unlink(missing_ok=True)  # every pass is in plant_profile.csv now

@@ -134,13 +134,16 @@ def test_what_a_kill_leaves_is_the_run_so_far_and_grind_report_recomputes_the_da
     _, crows, _ = read_streamed_csv(crash / crec.TIMESERIES_FILE)
     np.testing.assert_allclose(crows, ctrl.rec.rows[: len(crows)], rtol=1e-8, atol=1e-12)
     assert len(crows) >= len(rows)
-    _, prof, _ = read_streamed_csv(crash / prec.PROFILE_FILE)
-    assert prof.shape[1] == 4  # s, initial, pass 1 done, pass 2 so far
+    names, prof, _ = read_streamed_csv(crash / prec.PROFILE_FILE)
+    assert names == ("s_mm", "initial_mm", "after_pass1_mm")  # the pass done
+    names, cur, _ = read_streamed_csv(crash / prec.PROFILE_CURRENT_FILE)
+    assert names == ("s_mm", "after_pass2_mm")  # and the pass so far
     final_prof = np.genfromtxt(out / prec.PROFILE_FILE, delimiter=",", names=True)
     np.testing.assert_allclose(prof[:, 2], final_prof["after_pass1_mm"], rtol=1e-6)
-    cut_so_far = prof[:, 2] - prof[:, 3]
+    cut_so_far = prof[:, 2] - cur[:, 1]
     assert cut_so_far.max() > 0.0  # the second pass had cut by then
-    assert (prof[:, 3] >= final_prof["after_pass2_mm"] - 1e-6).all()  # and not more than by its end
+    assert (cur[:, 1] >= final_prof["after_pass2_mm"] - 1e-6).all()  # and not more than by its end
+    assert not (out / prec.PROFILE_CURRENT_FILE).exists()  # at the clean end every pass is in the profile
 
     # `grind report` on the kill image: both metrics written, marked, the first pass as the daemons had it
     assert grind_main(["report", str(crash), "--no-plots"]) == 0
