@@ -40,6 +40,7 @@ PERIOD_S = 0.25  # the writer's wake-up period: at most this much of the run is 
 BATCH_ROWS = 32  # rows formatted between two writes (bounded GIL hold, ~0.2 ms)
 COPY_CHUNK = 2048  # items per slice when a big Python list is copied (each slice one short C call)
 GIL_SWITCH_INTERVAL_S = 0.0002  # as hil_core.telemetry (not imported: keeps this module light)
+WRITER_STACK_BYTES = 1 << 20  # the writer's stack (formatting and os.write: shallow)
 
 
 def csv_line_format(formats: Sequence[str]) -> str:
@@ -109,8 +110,13 @@ class TableStream:
         os.write(self._fd, (",".join(self.columns) + "\n").encode())
         if sys.getswitchinterval() > GIL_SWITCH_INTERVAL_S:
             sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-        self._thread = threading.Thread(target=self._run, name=f"stream {self.path.name}", daemon=True)
-        self._thread.start()
+        # a small stack: under mlockall(MCL_FUTURE) a thread's whole stack (8 MiB by default) is locked in RAM
+        old = threading.stack_size(WRITER_STACK_BYTES)
+        try:
+            self._thread = threading.Thread(target=self._run, name=f"stream {self.path.name}", daemon=True)
+            self._thread.start()
+        finally:
+            threading.stack_size(old)
         return self
 
     def _run(self) -> None:

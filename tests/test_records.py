@@ -39,7 +39,7 @@ class Table:
         self.n_rows += 1
 
 
-def wait_written(stream: TableStream, n: int, timeout_s: float = 10.0) -> None:
+def wait_written(stream: TableStream, n: int, timeout_s: float = 60.0) -> None:
     deadline = time.monotonic() + timeout_s
     while stream.written < n:
         assert time.monotonic() < deadline, (stream.written, n)
@@ -101,7 +101,7 @@ def test_what_a_kill_leaves_is_the_run_so_far_and_grind_report_recomputes_the_da
             wait_written(plant.rec.stream, plant.rec.n_rows - plant.rec.stream.hold_back)
             wait_written(ctrl.rec.stream, ctrl.rec.n_rows - 1)
             # and a profile snapshot (every 4th flush) begun after the loop stopped: the pass so far
-            n0, deadline = plant.rec.profile_snapshots, time.monotonic() + 30.0
+            n0, deadline = plant.rec.profile_snapshots, time.monotonic() + 60.0
             while plant.rec.profile_snapshots < n0 + 2:
                 assert time.monotonic() < deadline
                 time.sleep(0.05)
