@@ -91,7 +91,8 @@ def test_a_serving_plant_rearms_for_each_controller(tmp_path, monkeypatch):
         m1 = json.loads((out / "session-0001" / "plant_metrics.json").read_text())
         assert m1["session"] == 1 and m1["status"] == "ok", m1["status"]
         n1 = len(read_streamed_csv(out / "session-0001" / "plant_timeseries.csv")[1])
-        assert n1 == round(2.0 / 0.01), n1  # the whole scenario
+        pass_s = float(next(x.split("=")[1] for x in SETS if x.startswith("scenario.pass_duration_s=")))
+        assert n1 == round(pass_s / 0.01), n1  # the whole scenario, every cycle
 
         # session 2: a controller killed mid-run; the plant trips, holds safe, writes, re-arms
         c2 = Daemon("controller", tmp_path / "c2", sets, CONFIG)
@@ -124,8 +125,11 @@ def test_a_serving_plant_rearms_for_each_controller(tmp_path, monkeypatch):
 
 
 def test_a_serving_plant_killed_mid_session_leaves_that_session_for_grind_report(tmp_path):
+    from test_records_kill import real_rate
+
     out = tmp_path / "serve"
-    sets = [*SETS, f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{free_port()}]"]
+    # at its real rate (6 s sessions): "to within 1 s of what the controller saw" is plant time
+    sets = [*real_rate(SETS, 6.0), f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{free_port()}]"]
     plant = Daemon("plant", out, [*sets, "plant.serve=true"], CONFIG)
     controllers = []
     try:

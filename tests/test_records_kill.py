@@ -37,9 +37,15 @@ Ts = 0.01
 CONTACT_BY_S = 2.5  # the tool starts 3 mm before the part at 1.8 mm/s: in contact by then
 
 
+def real_rate(sets: list[str], pass_s: float) -> list[str]:
+    """The serving tests' time-scaled case 3 at its real rate (plant clock, not lockstep: the kill must fall
+    inside a run, and "within 1 s" is plant time, which lockstep runs many times faster than the wall)."""
+    drop = ("scenario.pass_duration_s", "transport.clock", "transport.lockstep_timeout_s")
+    return [*(s for s in sets if not s.startswith(drop)), "transport.clock=plant", f"scenario.pass_duration_s={pass_s}"]
+
+
 def run_sets() -> list[str]:
-    sets = [s for s in SETS if not s.startswith("scenario.pass_duration_s")]
-    return [*sets, f"scenario.pass_duration_s={PASS_S}", "scenario.passes=1",
+    return [*real_rate(SETS, PASS_S), "scenario.passes=1",
             f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{free_port()}]"]
 
 
