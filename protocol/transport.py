@@ -318,6 +318,7 @@ class Transport(ABC):
         self.session_auth = None  # the current session's Authenticator (None: no session yet)
         self.unsent_no_session = 0  # messages send() dropped because no session key existed yet
         self._sender_id = 0  # ours, from the last heartbeat we sent (a Hello carries it)
+        self._session_lock = threading.Lock()  # a key change and its stream resets, as one step
         self.filter = InboundFilter(role, filter_config, clock=clock, name=name,
                                     restart_holdoff_s=restart_holdoff_s if auth is not None else None)
         self.sent = 0
@@ -378,14 +379,16 @@ class Transport(ABC):
         """Drop the session key (a serving plant between two controllers): nothing of the session verifies any
         more; the next heartbeat sent offers a fresh session."""
         if self.handshake is not None:
-            self.handshake.end_session()
-            self._use_session(None)
+            with self._session_lock:
+                self.handshake.end_session()
+                self._use_session(None)
 
     def adopt_session(self, nonce_plant: int, nonce_controller: int):
         """Use the session of these nonces as if the handshake had made it; returns its Authenticator (tests
         and benches that inject messages encoded with it)."""
-        auth = self.handshake.adopt(nonce_plant, nonce_controller)
-        self._use_session(auth)
+        with self._session_lock:
+            auth = self.handshake.adopt(nonce_plant, nonce_controller)
+            self._use_session(auth)
         return auth
 
     def establish_session(self, sender_id: int | None = None, timeout_s: float = 2.0, poll_s: float = 0.02) -> bool:
@@ -429,9 +432,11 @@ class Transport(ABC):
             return
         # (no sender check: a Hello's tag proves the rig key, its sender_id is informational (a reply may come
         # before this side's first heartbeat told it its own); the filter pairs by sender id on the heartbeats)
-        reply, new_auth = hs.on_hello(hello, self._sender_id, self.filter.peer_quiet())
+        with self._session_lock:  # (the reply is sent outside: on a loopback link its answer comes back here)
+            reply, new_auth = hs.on_hello(hello, self._sender_id, self.filter.peer_quiet())
+            if new_auth is not None:
+                self._use_session(new_auth)
         if new_auth is not None:
-            self._use_session(new_auth)
             log.info("%s: session key %d taken (nonces plant %x, controller %x)", self.filter._name, hs.sessions,
                      *hs.nonces)
         if reply is not None:
