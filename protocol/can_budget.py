@@ -6,8 +6,9 @@ every 100 ms (10 Hz). With `mac` (security.mode mac, the default) classic messag
 authenticator frame each (JointStateAuth, TorqueCmdAuth, HeartbeatAuth<Role>); FD frames carry their
 64-bit MAC inside (32-byte command, 48-byte state and heartbeats) whatever the mode.
 The session handshake's Hellos (protocol.session; mac only) are not periodic: a pairing exchanges four (the
-controller's first Hello, the plant's offer, the controller's answer, the plant's confirmation), then none
-until the next session; `handshake` in bus_budget() gives their cost: bus time of one Hello and of one
+controller's first Hello, the plant's offer, the controller's answer, the plant's confirmation; a few more
+when a side offers before the other is up, at most one per heartbeat, 20 Hz while pairing), then none until
+the next session; `handshake` in bus_budget() gives their cost: bus time of one Hello and of one
 pairing, and the load if they came at the heartbeat rate each way (a peer answering replayed Hellos, say).
 Their ids are below every periodic frame's priority and no Hello frame is longer than a periodic one, so they
 change no periodic frame's worst-case blocking or response time.
