@@ -1,26 +1,25 @@
 """Issue 13 against a running pair: 20,000 fuzzed frames from a third Zenoh session (loopback, scouting
-off) on the command and heartbeat keys, made from commands and heartbeats signed with the run key (flips
+off) on the command and heartbeat keys, made from commands and heartbeats signed with the session's key (flips
 behind a fixed CRC, random tags, truncation, random bytes, plain replays). Every one rejected and counted,
 none applied, the run finishes ok and its physics match the offline simulation as an unfuzzed run does."""
 
 from __future__ import annotations
 
 import importlib.util
-import os
 import random
 import time
 
 import numpy as np
 import pytest
 import zenoh
-from conftest import ROOT
+from conftest import ROOT, free_port
 from test_live import GENEROUS, assert_arm_safe, make_pairs
+from test_wire_rejects import session_key
 
 from grind.sim import simulate
 from protocol import codec
 from protocol.keys import rig_keys
 from protocol.messages import ROLE_CONTROLLER, STATUS_RUNNING, Heartbeat, TorqueCommand
-from protocol.security import KEY_PATH_ENV, Authenticator, load_key
 from protocol.zenoh_transport import ZenohConfig
 
 N_FRAMES = 20_000
@@ -45,7 +44,8 @@ def test_fuzz_20000_frames_against_a_running_pair(pairs):
     pair = pairs(common=[*GENEROUS, "scenario.passes=6"])  # ~6.6 s: the fuzz ends well inside it
     pair.wait_ready()
     ctrl_id = pair.cfg.transport.controller_sender_id
-    auth = Authenticator(load_key(os.environ[KEY_PATH_ENV]))
+    time.sleep(0.3)  # paired: the session's nonces are in the plant's log
+    auth = session_key(pair.plant.text())  # a holder of the run key who saw the handshake
     now = time.monotonic_ns()
     signed = [
         codec.encode(TorqueCommand(ctrl_id, 3, 3, 0, now, (MARK, -MARK), 0.0, 0), auth),  # replayed: seq passed
@@ -88,3 +88,85 @@ def test_fuzz_20000_frames_against_a_running_pair(pairs):
     for key in ("fn_max_N", "fn_feature_median_N", "feature_removed_mm"):
         assert pm[key] == pytest.approx(sim[key], rel=0.01), (key, pm[key], sim[key])
     assert "forged" in pair.plant.text()  # the stop line names what happened
+
+
+def test_a_recorded_live_session_replayed_into_the_next_one_drives_nothing_and_stops_nothing(pairs):
+    """Two runs under the same run key (a service's): a third Zenoh session records every message of the first
+    run (states, commands, heartbeats of both sides, on every key of the rig) and publishes all of it again,
+    on the same keys, while the second run goes on. Each run has its own session key: every replayed message
+    fails its MAC at the side it reaches, the second run finishes ok with the simulator's physics, and its
+    session key never changed."""
+    keys = rig_keys(ZenohConfig().prefix, ZenohConfig().rig)
+    recorded: list[tuple[str, bytes]] = []
+
+    def record(sample) -> None:
+        recorded.append((str(sample.key_expr), sample.payload.to_bytes()))
+
+    # peers route nothing: one spy the controller dials as well (the controller's messages), one that dials
+    # the plant (the plant's)
+    plant_port, spy_port = free_port(), free_port()
+    spies = [zenoh.open(ZenohConfig(listen_endpoints=[f"tcp/127.0.0.1:{spy_port}"], connect_endpoints=[])
+                        .to_zenoh_config("plant"))]
+    try:
+        spies[0].declare_subscriber(keys.all, record)
+        first = pairs(common=[*GENEROUS, "scenario.passes=2"], name="first",
+                      plant=[f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{plant_port}]"],
+                      controller=[f"transport.zenoh.connect_endpoints=[tcp/127.0.0.1:{plant_port},"
+                                  f"tcp/127.0.0.1:{spy_port}]"])  # fmt: skip
+        assert first.plant.wait_notice("READY=1", 30.0), first.plant.text()
+        spies.append(zenoh.open(ZenohConfig(connect_endpoints=[f"tcp/127.0.0.1:{plant_port}"],
+                                            connect_timeout_s=10.0).to_zenoh_config("controller")))
+        spies[1].declare_subscriber(keys.all, record)
+        assert first.wait() == (0, 0), first.plant.text() + first.controller.text()
+    finally:
+        for spy in spies:
+            spy.close()
+    by_key = {k: sum(1 for kk, _ in recorded if kk == k) for k in (keys.state, keys.command)}
+    assert min(by_key.values()) > 1000, by_key  # the run's states and commands, recorded
+
+    # the replayer: dialled by the second controller, dialling the second plant (it reaches both)
+    plant_port, spy_port = free_port(), free_port()
+    session = zenoh.open(ZenohConfig(listen_endpoints=[f"tcp/127.0.0.1:{spy_port}"], connect_endpoints=[])
+                         .to_zenoh_config("plant"))
+    to_plant_session = None
+    try:
+        second = pairs(common=[*GENEROUS, "scenario.passes=6"], name="second",
+                       plant=[f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{plant_port}]"],
+                       controller=[f"transport.zenoh.connect_endpoints=[tcp/127.0.0.1:{plant_port},"
+                                   f"tcp/127.0.0.1:{spy_port}]"])  # fmt: skip
+        second.wait_ready()
+        to_plant_session = zenoh.open(ZenohConfig(connect_endpoints=[f"tcp/127.0.0.1:{plant_port}"],
+                                                  connect_timeout_s=10.0).to_zenoh_config("controller"))
+        into_plant = {keys.command, keys.heartbeat_controller}
+        pubs = {k: (to_plant_session if k in into_plant else session).declare_publisher(
+                    k, congestion_control=zenoh.CongestionControl.BLOCK) for k in {k for k, _ in recorded}}
+        deadline = time.monotonic() + 5.0
+        while not all(p.matching_status.matching for p in pubs.values()) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.3)  # inside the run
+        for i, (k, payload) in enumerate(recorded):
+            pubs[k].put(payload)
+            if i % 200 == 199:
+                time.sleep(0.005)
+                assert second.plant.proc.poll() is None, f"the run ended after {i + 1} replayed messages"
+    finally:
+        for s in (to_plant_session, session):
+            if s is not None:
+                s.close()
+    assert second.wait() == (0, 0), second.plant.text() + second.controller.text()
+    pm, m = second.plant_metrics(), second.metrics()
+    assert pm["status"] == "ok" and m["status"] == "ok"
+    to_plant = sum(1 for k, _ in recorded if k in (keys.command, keys.heartbeat_controller))
+    to_ctrl = sum(1 for k, _ in recorded if k in (keys.state, keys.heartbeat_plant))
+    for side, n in ((pm, to_plant), (m, to_ctrl)):
+        rejects = side["transport"]["rejects"]
+        assert set(rejects) <= {"mac"}, rejects  # (the recorded Hellos, if any, are answered, not rejected)
+        assert 0.95 * n <= rejects.get("mac", 0) <= n, (n, rejects)
+    for log in (second.plant.text(), second.controller.text()):
+        assert len([ln for ln in log.splitlines() if "session key" in ln and "taken" in ln]) == 1, log[-3000:]
+    assert pm["commands"]["future_state_seq"] == 0
+    assert_arm_safe(second)
+    assert pm["timing"]["cycles"] == round(6 * second.cfg.pass_duration_s / second.cfg.control.period_s)
+    sim = simulate(second.cfg).metrics
+    for key in ("fn_max_N", "fn_feature_median_N", "feature_removed_mm"):
+        assert pm[key] == pytest.approx(sim[key], rel=0.01), (key, pm[key], sim[key])
