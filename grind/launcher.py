@@ -162,6 +162,16 @@ def summary_rows(metrics: dict, plant: dict | None) -> list[tuple[str, str, str]
     return rows
 
 
+def deadlines_note(metrics: dict, plant: dict | None, period_s: float) -> str:
+    """hil_core.timing.missed_deadlines_note for the pair: either side's status, the plant's cycle counts (its
+    truth: cycles without a command) where it wrote them, else the controller's."""
+    from hil_core.timing import missed_deadlines_note
+
+    status = f"{metrics.get('status') or ''} {(plant or {}).get('status') or ''}"
+    t = (plant or {}).get("timing") or metrics.get("timing") or {}
+    return missed_deadlines_note(status, t.get("cycles") or 0, t.get("misses") or 0, period_s)
+
+
 def format_summary(rows) -> str:
     w0 = max(len(r[0]) for r in rows)
     w1 = max(len(r[1]) for r in rows + [("", "controller", "")])
@@ -278,10 +288,19 @@ def cmd_up(args) -> int:
         except Exception as e:  # a failed merge must not hide the run's result
             print(f"up: could not merge the recordings: {e}", file=sys.stderr)
 
+    # a side that did not end cleanly (kill -9, a crash) left its streamed files: its metrics from them
+    from grind.report import recompute_missing
+
+    for line in recompute_missing(out, plots=False):
+        if "RECOMPUTED" in line:
+            print(f"up: {line}", flush=True)
     metrics = _read_json(out / "metrics.json")
     plant = _read_json(out / "plant_metrics.json")
     if metrics is not None:
         print(format_summary(summary_rows(metrics, plant)))
+        note = deadlines_note(metrics, plant, cfg.control.period_s)
+        if note:
+            print(f"up: {note}")
         _plot_live(cfg, out)
     print(f"up: exit codes {codes}; outputs in {out}/")
     if any(v == ExitCode.CONFIG for v in codes.values()):
@@ -308,22 +327,10 @@ def _read_json(path: Path):
 
 
 def _plot_live(cfg, out: Path) -> None:
-    """plots.png from the plant's true time series (same layout as `grind sim`)."""
-    ts = out / "plant_timeseries.csv"
-    if not ts.exists():
-        return
-    import numpy as np
-
-    from grind.plots import plot_run
+    """plots.png from the plant's true time series (same layout as `grind sim`; grind.report.plot_dir)."""
+    from grind.report import plot_dir
 
     try:
-        arr = np.genfromtxt(ts, delimiter=",", names=True)
-        rec = {n: arr[n] for n in arr.dtype.names}
-        prof = np.genfromtxt(out / "plant_profile.csv", delimiter=",", names=True)
-        names = prof.dtype.names
-        s = prof[names[0]]
-        initial = prof[names[1]]
-        profiles = [(None, prof[n]) for n in names[2:]]
-        plot_run(cfg, rec, s, initial, profiles, out / "plots.png")
+        plot_dir(out)
     except Exception as e:
         print(f"up: no plot: {e}", file=sys.stderr)

@@ -1,7 +1,9 @@
 """Issue 13 against a running pair: 20,000 fuzzed frames from a third Zenoh session (loopback, scouting
 off) on the command and heartbeat keys, made from commands and heartbeats signed with the session's key (flips
 behind a fixed CRC, random tags, truncation, random bytes, plain replays). Every one rejected and counted,
-none applied, the run finishes ok and its physics match the offline simulation as an unfuzzed run does."""
+none applied, the run finishes ok and its physics is the offline simulation's exactly. The pair runs in
+lockstep with the controller paused (SIGSTOP) during the fuzz: the plant waits for its command, so every
+fuzzed frame arrives mid-run however slow this host is."""
 
 from __future__ import annotations
 
@@ -13,7 +15,7 @@ import numpy as np
 import pytest
 import zenoh
 from conftest import ROOT, free_port
-from test_live import GENEROUS, assert_arm_safe, make_pairs
+from test_live import GENEROUS, LOCKSTEP, assert_arm_safe, assert_is_the_simulator, make_pairs
 from test_wire_rejects import session_key
 
 from grind.sim import simulate
@@ -41,34 +43,39 @@ def _bench():
 
 
 def test_fuzz_20000_frames_against_a_running_pair(pairs):
-    pair = pairs(common=[*GENEROUS, "scenario.passes=6"])  # ~6.6 s: the fuzz ends well inside it
-    pair.wait_ready()
+    pair = pairs(common=[*LOCKSTEP, "scenario.passes=20", "transport.lockstep_timeout_s=120"])
+    pair.wait_running()
+    pair.pause_controller()  # the plant waits mid-run while the intruder connects (however long that takes)
     ctrl_id = pair.cfg.transport.controller_sender_id
-    time.sleep(0.3)  # paired: the session's nonces are in the plant's log
-    auth = session_key(pair.plant.text())  # a holder of the run key who saw the handshake
+    auth = session_key(pair.plant.text())  # a holder of the run key who saw the handshake (its nonces)
     now = time.monotonic_ns()
     signed = [
         codec.encode(TorqueCommand(ctrl_id, 3, 3, 0, now, (MARK, -MARK), 0.0, 0), auth),  # replayed: seq passed
         codec.encode(Heartbeat(ctrl_id, 2, now, ROLE_CONTROLLER, STATUS_RUNNING, extra={"status": "ok"}), auth),
     ]
     frames = list(_bench().zenoh_frames(signed, random.Random(13), N_FRAMES))
-    zc = ZenohConfig(connect_endpoints=[f"tcp/127.0.0.1:{pair.port}"], connect_timeout_s=10.0)
+    zc = ZenohConfig(connect_endpoints=[f"tcp/127.0.0.1:{pair.port}"], connect_timeout_s=30.0)
     keys = rig_keys(zc.prefix, zc.rig)
     session = zenoh.open(zc.to_zenoh_config("controller"))
     try:
         # BLOCK: on a loaded machine the default (DROP) loses a fifth of them on the way
         pubs = [session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
                 for k in (keys.command, keys.heartbeat_controller)]
-        deadline = time.monotonic() + 5.0
+        deadline = time.monotonic() + 10.0
         while not all(p.matching_status.matching for p in pubs) and time.monotonic() < deadline:
             time.sleep(0.01)
-        time.sleep(0.3)  # inside the run
+        # in bursts of 2000 with the controller paused (the plant receives them while it waits for its
+        # command), the pair running a moment between them: mid-run, and no pause near Zenoh's lease
         for i, item in enumerate(frames):
             pubs[i % 2].put(item)
-            if i % 500 == 499:
-                time.sleep(0.005)  # spread over the run rather than one burst
+            if i % 2000 == 1999:
                 assert pair.plant.proc.poll() is None, f"the run ended after {i + 1} fuzzed frames"
+                pair.resume_controller()
+                time.sleep(0.02)
+                pair.pause_controller()
+        time.sleep(0.2)  # the last ones through the plant's receive path
     finally:
+        pair.resume_controller()
         session.close()
     assert pair.wait() == (0, 0), pair.plant.text() + pair.controller.text()
     pm, m = pair.plant_metrics(), pair.metrics()
@@ -81,12 +88,9 @@ def test_fuzz_20000_frames_against_a_running_pair(pairs):
     ts = assert_arm_safe(pair)
     for c in ("tau1", "tau2"):
         assert not np.any(np.isclose(np.abs(ts[c]), MARK, atol=1e-6))
-    assert pm["timing"]["cycles"] == round(6 * pair.cfg.pass_duration_s / pair.cfg.control.period_s)
-    # the physics within 1 % of an unfuzzed run: the offline simulator, which an unfuzzed live run matches
-    # to 0.03 % (tests/test_live.py)
-    sim = simulate(pair.cfg).metrics
-    for key in ("fn_max_N", "fn_feature_median_N", "feature_removed_mm"):
-        assert pm[key] == pytest.approx(sim[key], rel=0.01), (key, pm[key], sim[key])
+    assert pm["timing"]["cycles"] == round(20 * pair.cfg.pass_duration_s / pair.cfg.control.period_s)
+    # the physics of an unfuzzed run: the offline simulator's
+    assert_is_the_simulator(pm, pair.cfg, ts)
     assert "forged" in pair.plant.text()  # the stop line names what happened
 
 
