@@ -40,7 +40,7 @@ SHORT = [
 ]
 GENEROUS = ["plant.watchdog_s=0.3", "timing.consecutive_miss_limit_s=0.3"]
 LOCKSTEP = ["transport.clock=lockstep"]
-NOT_PHYSICS = ("wall_time_s", "realtime_factor", "plant_kernel")  # the host's figures (and the kernel that computed them), not the run's
+NOT_PHYSICS = ("wall_time_s", "realtime_factor", "plant_kernel")  # the host's figures, not the run's
 
 SIM_KEYS = ("fn_nominal_N", "fn_max_N", "fn_feature_median_N", "fn_feature_min_N", "fn_feature_max_N",
             "fn_feature_std_N", "feature_height_mm", "feature_removed_mm", "feature_remaining_mm",
