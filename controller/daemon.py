@@ -259,6 +259,7 @@ class ControllerDaemon(ControllerCycle):
                       "skipped_states": g.skipped_states, "plant_held_last": c["plant_held_last"],
                       "fault_states": c["fault_states"], "rows_dropped": self.rec.rows_dropped},
             plant_status=self.plant_status_text or None,
+            calibration=self.law.calibration_summary(),
             rt=self.rt_report.as_dict() if self.rt_report else None,
             config=resolved_dict(self.cfg),
             telemetry=telemetry_report(self.tel, self.rec.tel_ns[: self.rec.n_tel]),

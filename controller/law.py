@@ -31,6 +31,7 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from controller.calibration import ForceTare, NominalForceRegistration
 from hil_core.arm import (
     ArmParams,
     SurfaceFrame,
@@ -106,6 +107,34 @@ class _PathLaw:
         self.F_nmax, self.F_nd = F_nmax, F_nd
         self._retract = None  # (t_start, distance_m, duration_s)
         self._retract_origin = None  # desired point where the stop began
+        # what the cell does about its sensor and its calibration (controller.calibration); None: nothing
+        self.tare: ForceTare | None = None
+        self.registration: NominalForceRegistration | None = None
+        self._offset_m = 0.0  # the registration's offset of the path along n, m, and its rate
+        self._offset_rate = 0.0
+
+    def _path_in_charge(self) -> bool:
+        """Whether the path (not the force side) was in charge last cycle."""
+        return True
+
+    def _sense(self, s: RobotState, dt: float) -> RobotState:
+        """The state with the tared force reading; the registration's path offset for this cycle."""
+        if self.tare is not None:
+            fx, fy = self.tare.apply(s.t, s.Fx, s.Fy)
+            s = RobotState(s.t, s.q1, s.q2, s.qd1, s.qd2, fx, fy)
+        if self.registration is not None and self._retract is None:
+            Fn = s.Fx * self.frame.nx + s.Fy * self.frame.ny
+            self._offset_m, self._offset_rate = self.registration.update(s.t, dt, Fn, self._path_in_charge())
+        return s
+
+    def calibration_summary(self) -> dict:
+        """For metrics.json: the tares taken and the registration's outcome (empty when neither is on)."""
+        out = {}
+        if self.tare is not None and self.tare.enabled:
+            out["tare"] = self.tare.history
+        if self.registration is not None:
+            out["registration"] = self.registration.summary()
+        return out
 
     def begin_retract(self, t: float, distance_m: float, duration_s: float) -> None:
         """Safe stop: move the desired point back along -n (smoothly), force feedback off."""
@@ -127,6 +156,10 @@ class _PathLaw:
     def _desired(self, t: float):
         xd, yd, vxd, vyd = self.timeline.desired(t)
         axd = ayd = 0.0
+        if self._offset_m != 0.0 or self._offset_rate != 0.0:
+            n = self.frame
+            xd, yd = xd + n.nx * self._offset_m, yd + n.ny * self._offset_m
+            vxd, vyd = vxd + n.nx * self._offset_rate, vyd + n.ny * self._offset_rate
         if self._retract is not None:
             t0, dist, dur = self._retract
             if self._retract_origin is None:
@@ -168,7 +201,11 @@ class HybridForceLaw(_PathLaw):
             tau_hat_rate_limit=c.tau_hat_rate_limit_Nm_per_s,
         )
 
+    def _path_in_charge(self) -> bool:
+        return not self.active
+
     def __call__(self, s: RobotState, dt: float) -> ControlOutput:
+        s = self._sense(s, dt)
         p = self.arm
         q1, q2, qd1, qd2 = s.q1, s.q2, s.qd1, s.qd2
         x, y, jac, vx, vy = self._tool(s)
@@ -219,7 +256,13 @@ class _ShiftedReferenceLaw(_PathLaw):
         """(shift of the normal reference [m], its velocity, its acceleration, engagement 0..1, Fn for J^T F)."""
         raise NotImplementedError
 
+    _engaged = 0.0  # how much the force side was in charge last cycle (0..1)
+
+    def _path_in_charge(self) -> bool:
+        return self._engaged < 0.05
+
     def __call__(self, s: RobotState, dt: float) -> ControlOutput:
+        s = self._sense(s, dt)
         p = self.arm
         q1, q2, qd1, qd2 = s.q1, s.q2, s.qd1, s.qd2
         x, y, jac, vx, vy = self._tool(s)
@@ -234,6 +277,7 @@ class _ShiftedReferenceLaw(_PathLaw):
         else:  # safe stop: the retract path only, the measured force compensated as measured
             dz = dv = da = engaged = 0.0
             Fn_comp = Fn
+        self._engaged = engaged
         ref = (xd + nx * dz, yd + ny * dz, vxd + nx * dv, vyd + ny * dv, axd + nx * da, ayd + ny * da)
         tau_p = _computed_torque(p, q1, q2, qd1, qd2, jac, x, y, vx, vy, ref, self.kp, self.kv)
         # eq. 10 with the normal component replaced by the law's (predicted) Fn; the tangential one scaled alike
@@ -299,7 +343,7 @@ class ForceLimitLaw(_ShiftedReferenceLaw):
 
     def __init__(self, arm, frame, timeline, *, kp, kv, F_nmax, F_nd, model: ContactParams, delay_cycles: int,
                  period_s: float, blend_m: float, horizon_extra_cycles: float, surface_velocity_hz: float,
-                 contact_threshold_N: float, margin_N: float, delay_compensation: bool):
+                 contact_threshold_N: float, margin_N: float, delay_compensation: bool, sensor_delay_s: float = 0.0):
         super().__init__(arm, frame, timeline, kp=kp, kv=kv, F_nmax=F_nmax, F_nd=F_nd)
         self.model = model
         self.delay = delay_cycles
@@ -314,11 +358,32 @@ class ForceLimitLaw(_ShiftedReferenceLaw):
         self.vs = 0.0  # its velocity, filtered, m/s (< 0: the surface advances towards the tool)
         self._t_prev = None  # time of the last state: a live run may skip states, the estimate must not care
         self._prev_vref = None
+        # the force reading is sensor_delay_s old: the surface is the tool position then, less the depth
+        self.sensor_delay_s = sensor_delay_s
+        self._z_hist: list[tuple[float, float]] = []  # (t, z), newest last, covering sensor_delay_s
+
+    def _z_at(self, t: float, z: float) -> float:
+        """The tool's normal position sensor_delay_s before t (linear between recorded states)."""
+        h = self._z_hist
+        h.append((t, z))
+        if self.sensor_delay_s <= 0.0:
+            h.clear()
+            return z
+        t_want = t - self.sensor_delay_s
+        while len(h) > 2 and h[1][0] <= t_want:
+            h.pop(0)
+        if t_want <= h[0][0]:
+            return h[0][1]
+        for (ta, za), (tb, zb) in zip(h, h[1:], strict=False):
+            if ta <= t_want <= tb:
+                return za + (zb - za) * (t_want - ta) / (tb - ta) if tb > ta else zb
+        return z
 
     def _shift(self, s, dt, z, vz, zd, vzd, Fn):
+        z_then = self._z_at(s.t, z)
         if Fn > self.contact_N:
             S_m = self.model.depth_for_force(Fn) * 1e-3
-            zs = z - S_m
+            zs = z_then - S_m
             if self.zs is not None:
                 gap = s.t - self._t_prev if self._t_prev is not None and s.t > self._t_prev else dt
                 self.vs += self.alpha_v * ((zs - self.zs) / gap - self.vs)
@@ -350,7 +415,42 @@ class ForceLimitLaw(_ShiftedReferenceLaw):
 
 def make_law(cfg: Config):
     """The law `control.law` names, built from its config section; the plant's delay and the control
-    period come from `plant.command_delay_cycles` and `control.period_s`."""
+    period come from `plant.command_delay_cycles` and `control.period_s`; the tare and the registration of a
+    regulated nominal force (controller.calibration) from `control.tare` and `control.nominal_force_N`."""
+    law = _make_bare_law(cfg)
+    c = cfg.control
+    tl = law.timeline
+    t = c.tare
+    law.tare = ForceTare(tl, enabled=t.enabled, start_s=t.start_s, window_s=t.window_s, clearance_mm=t.clearance_mm)
+    if c.nominal_force_N is not None:
+        r = c.registration
+        model = ContactParams.from_config(cfg.contact_model(), cfg.workpiece.feed_speed_mps)
+        law.registration = NominalForceRegistration(
+            tl, model, nominal_force_N=c.nominal_force_N, lead_in_mm=r.lead_in_mm, standoff_mm=r.standoff_mm,
+            search_speed_mm_s=r.search_speed_mm_s, touch_rate_hz=r.touch_rate_hz,
+            drift_time_constant_s=r.drift_time_constant_s, drift_band_N=r.drift_band_N,
+            max_offset_mm=r.max_offset_mm)
+    return law
+
+
+def sensor_delay_s(cfg: Config) -> float:
+    """How old the force reading is, s: control.force_limit.sensor_delay_s, or (null) what the plant's sensor
+    section states: its latency plus the group delay of its filter at low frequency."""
+    f = cfg.control.force_limit
+    if f.sensor_delay_s is not None:
+        return f.sensor_delay_s
+    sc = cfg.plant.sensor
+    latency = float(getattr(sc, "latency_s", 0.0) or 0.0)
+    fc = sc.lowpass_hz
+    order = int(getattr(sc, "filter_order", 1) or 1)
+    group = 0.0
+    if fc:
+        # low-frequency group delay: first order 1/wc; Butterworth 2nd order sqrt(2)/wc
+        group = (1.0 if order == 1 else math.sqrt(2.0)) / (2.0 * math.pi * fc)
+    return latency + group
+
+
+def _make_bare_law(cfg: Config):
     from hil_core.scenario import Timeline
 
     c = cfg.control
@@ -369,5 +469,6 @@ def make_law(cfg: Config):
             arm, frame, tl, model=model, delay_cycles=cfg.plant.command_delay_cycles, period_s=c.period_s,
             blend_m=f.blend_mm * 1e-3, horizon_extra_cycles=f.horizon_extra_cycles,
             surface_velocity_hz=f.surface_velocity_hz, contact_threshold_N=f.contact_threshold_N,
-            margin_N=f.margin_N, delay_compensation=f.delay_compensation, **common)
+            margin_N=f.margin_N, delay_compensation=f.delay_compensation, sensor_delay_s=sensor_delay_s(cfg),
+            **common)
     raise ValueError(f"unknown control.law {c.law!r}")

@@ -105,6 +105,7 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
         wall_time_s=round(wall, 3),
         realtime_factor=round(len(rows) * Ts / wall, 2) if wall > 0 else None,
         status=status,
+        calibration=law.calibration_summary(),
         config=resolved_dict(cfg),
     )
     return SimResult(cfg, rec, data.workpiece.s_mm, data.workpiece.initial, profiles, metrics)

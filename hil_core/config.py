@@ -216,6 +216,45 @@ class ForceLimitConfig(_Strict):
     margin_N: float = Field(0.0, ge=0.0, le=1e4, description="N, the limit is placed at F_nmax - margin_N")
     delay_compensation: bool = Field(True, description="predict J^T F across the command delay while the path "
                                      "(not the limit) is in charge")
+    sensor_delay_s: float | None = Field(None, ge=0.0, le=0.1, description="s, the force reading's age (latency "
+                                         "+ filter group delay): the surface is estimated from the tool position "
+                                         "that long ago; null = from the plant's sensor section (its data sheet)")
+
+
+class TareConfig(_Strict):
+    """`control.tare`: zero the F/T reading off contact during each pass's approach (the bias a sensor
+    restart or temperature leaves), as every F/T driver's bias-removal call does."""
+
+    enabled: bool = Field(False, description="average the reading in the air before the part and subtract it")
+    start_s: float = Field(0.02, ge=0.0, le=10.0, description="s into each pass before the window opens "
+                           "(the arm settles)")
+    window_s: float = Field(0.05, gt=0.0, le=10.0, description="s, the readings averaged into the bias")
+    clearance_mm: float = Field(0.5, ge=0.0, le=100.0, description="mm, the window closes at the latest when "
+                                "the part's leading edge is this far from the tool (calibration errors)")
+
+
+class RegistrationConfig(_Strict):
+    """`control.registration`: how a regulated nominal force (`control.nominal_force_N`) is held. A
+    touch-off registers the part on its flat lead-in (the path starts standoff_mm back, searches towards
+    the part and is offset until the nominal force is reached there: done once the force has stayed within
+    2 % of it for 30 ms, or at the end of the lead-in); afterwards a slow correction of drift
+    acts only while the path is in charge and the force is near the nominal (never on a lump or a pit)."""
+
+    lead_in_mm: tuple[Annotated[float, Field(ge=-1e4, le=1e4)], Annotated[float, Field(ge=-1e4, le=1e4)]] = Field(
+        (1.5, 8.0), description="mm, the flat stretch of the part (s from its leading edge) where the first "
+        "pass touches off; keep it clear of chamfers and features")
+    standoff_mm: float = Field(0.3, ge=0.0, le=20.0, description="mm, the path stands this far back until the "
+                               "touch-off (a few tenths: the calibration error it must cover)")
+    search_speed_mm_s: float = Field(10.0, gt=0.0, le=100.0, description="mm/s, speed of the search towards the "
+                                     "part (and fastest motion of the offset)")
+    touch_rate_hz: float = Field(30.0, gt=0.0, le=1000.0, description="1/s, the touch-off's rate: offset "
+                                 "velocity per m of depth error (through the controller's contact model)")
+    drift_time_constant_s: float = Field(0.3, gt=0.0, le=1e4, description="s, time constant of the drift "
+                                         "correction after the touch-off")
+    drift_band_N: float = Field(6.0, ge=0.0, le=1e4, description="N, the drift correction acts only while "
+                                "|Fn - nominal_force_N| is below this (a lump or a pit is no drift)")
+    max_offset_mm: float = Field(2.0, gt=0.0, le=50.0, description="mm, the registered offset stays within "
+                                 "+- this")
 
 
 class ControlConfig(_Strict):
@@ -235,6 +274,11 @@ class ControlConfig(_Strict):
     admittance: AdmittanceConfig = AdmittanceConfig()
     force_limit: ForceLimitConfig = ForceLimitConfig()
     contact_model: ContactModelConfig = ContactModelConfig()
+    tare: TareConfig = TareConfig()
+    nominal_force_N: float | None = Field(None, gt=0.0, le=1e5, description="N, a regulated nominal force "
+                                          "(touch-off + drift correction, see registration); null = the "
+                                          "paper's, defined by the path's interference with the part")
+    registration: RegistrationConfig = RegistrationConfig()
 
 
 class SensorConfig(_Strict):
@@ -349,6 +393,7 @@ def _check_semantics(cfg: Config) -> None:
             "plant.physics_rate_hz",
             f"must be an integer multiple of the control rate {1.0 / cfg.control.period_s:g} Hz (got {ratio:g} x)",
         )
+    _check_control_semantics(cfg)
     if 2 * cfg.workpiece.chamfer_mm >= cfg.workpiece.length_mm:
         raise ConfigError("workpiece.chamfer_mm", "two chamfers must fit inside length_mm")
     for i, f in enumerate(cfg.workpiece.features):
@@ -356,6 +401,23 @@ def _check_semantics(cfg: Config) -> None:
             raise ConfigError(f"workpiece.features.{i}.end_mm", "must be greater than start_mm")
         if isinstance(f, (LumpFeature, PitFeature)) and 2 * f.edge_mm > f.width_mm:
             raise ConfigError(f"workpiece.features.{i}.edge_mm", "two edges must fit inside width_mm")
+
+
+def _check_control_semantics(cfg: Config) -> None:
+    c, w = cfg.control, cfg.workpiece
+    if c.tare.enabled:
+        approach_s = (w.lead_mm - c.tare.clearance_mm) * 1e-3 / w.feed_speed_mps
+        if c.tare.start_s + c.tare.window_s > approach_s + 1e-9:
+            raise ConfigError("control.tare.window_s", f"start_s + window_s must fit in the approach off the part "
+                              f"({approach_s:.3g} s: workpiece.lead_mm - clearance_mm at feed_speed_mps)")
+    if c.nominal_force_N is not None:
+        if c.nominal_force_N >= c.F_nmax_N:
+            raise ConfigError("control.nominal_force_N", f"must be below control.F_nmax_N = {c.F_nmax_N:g} N")
+        lo, hi = c.registration.lead_in_mm
+        if not (w.chamfer_mm <= lo < hi <= w.length_mm - w.chamfer_mm):
+            raise ConfigError("control.registration.lead_in_mm", "must be an interval on the part's face "
+                              f"(chamfer_mm .. length_mm - chamfer_mm = {w.chamfer_mm:g} .. "
+                              f"{w.length_mm - w.chamfer_mm:g} mm)")
 
 
 def _format_validation_error(e: ValidationError) -> ConfigError:

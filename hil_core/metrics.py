@@ -20,12 +20,14 @@ from hil_core.config import (
     SineFeature,
     StepFeature,
 )
+from hil_core.contact import ContactParams
 
 RECORD_FIELDS = ("t", "pass_index", "s_mm", "Fn", "Fn_peak", "kn", "error_normal_m")
 SETTLE_S = 0.05  # initial transient excluded from the nominal force
 CONTACT_N = 1.0  # Fn at or below this counts as no contact (contact_loss_ms; measured Fn is noisy live)
 REMOVED_MM = 1e-4  # a profile sample counts as cut when it lost more than this (gouge_max_mm)
 ABOVE_PATH_MM = 0.02  # contact_loss_ms: material standing this far above the desired path must be touched
+SETTLED_AFTER_CONTACT_S = 0.2  # fn_nominal_settled_N: the flat from this long after the first contact on
 
 
 def desired_height_mm(cfg: Config) -> float:
@@ -94,6 +96,8 @@ def pass_metrics(cfg: Config, rec: dict, k: int, s_grid: np.ndarray, before: np.
     kn = rec["kn"][sel]
     err = rec["error_normal_m"][sel]
     t_pass = t - k * cfg.pass_duration_s if len(t) else t
+    plant_contact = ContactParams.from_config(cfg.grinding, cfg.workpiece.feed_speed_mps)
+    cap_depth_mm = plant_contact.depth_for_force(cfg.control.F_nmax_N)
     feats = cfg.workpiece.features
 
     wpc = cfg.workpiece
@@ -102,8 +106,19 @@ def pass_metrics(cfg: Config, rec: dict, k: int, s_grid: np.ndarray, before: np.
         ext = feature_extent_mm(f)
         if ext is not None:
             flat &= ~((s >= ext[0] - 1.0) & (s <= ext[1] + 1.0))
+    # with a regulated nominal force (control.nominal_force_N) the path is wherever the touch-off put it:
+    # the level it cut the flat to stands for the desired path, and the approach before the first
+    # contact (the standoff and the search) is no loss of contact
+    regulated = cfg.control.nominal_force_N is not None
+    touched = np.flatnonzero(Fn > CONTACT_N)
+    t_contact = float(t_pass[touched[0]]) if len(touched) else None
+    settled = flat & (t_pass >= t_contact + SETTLED_AFTER_CONTACT_S) if t_contact is not None else flat & False
     out = {
         "fn_nominal_N": _f(np.median(Fn[flat])) if flat.any() else None,
+        "first_contact_s": _f(t_contact),
+        "fn_nominal_settled_N": _f(np.median(Fn[settled])) if settled.any() else None,
+        "fn_nominal_settled_p5_N": _f(np.percentile(Fn[settled], 5)) if settled.any() else None,
+        "fn_nominal_settled_p95_N": _f(np.percentile(Fn[settled], 95)) if settled.any() else None,
         "fn_max_N": _f(peak.max()) if len(peak) else None,
         "fn_feature_median_N": None,
         "fn_feature_min_N": None,
@@ -114,6 +129,7 @@ def pass_metrics(cfg: Config, rec: dict, k: int, s_grid: np.ndarray, before: np.
         "feature_remaining_mm": None,
         "kn_active_fraction": _f(np.mean(kn > 0)) if len(kn) else None,
         "position_error_max_mm": _f(np.abs(err).max() * 1e3) if len(err) else None,
+        "feature_removed_vs_allowed": None,
         "fn_overshoot_pct": _f((peak.max() / cfg.control.F_nmax_N - 1.0) * 100.0) if len(peak) else None,
     }
     # gouge: the cut surface below the desired tool path, where this pass removed material that stood
@@ -121,6 +137,16 @@ def pass_metrics(cfg: Config, rec: dict, k: int, s_grid: np.ndarray, before: np.
     # (the chamfered edges, where the tool runs off the part, are not)
     h_d = desired_height_mm(cfg)
     face = (s_grid > wpc.chamfer_mm) & (s_grid < wpc.length_mm - wpc.chamfer_mm)
+    if regulated:
+        flat_grid = face & (s_grid > cfg.control.registration.lead_in_mm[1])
+        for f in feats:
+            ext = feature_extent_mm(f)
+            if ext is not None:
+                flat_grid &= ~((s_grid >= ext[0] - 1.0) & (s_grid <= ext[1] + 1.0))
+        flat_grid &= (before - after) > REMOVED_MM
+        if flat_grid.any():
+            h_d = float(np.median(after[flat_grid]))
+    out["path_height_mm"] = _f(h_d)
     cut = ((before - after) > REMOVED_MM) & (before > h_d) & face
     out["gouge_max_mm"] = _f(max(float(np.max(h_d - after[cut])), 0.0)) if cut.any() else 0.0
     # contact loss: no force while the tool is over material that stands above the desired path (pits,
@@ -128,10 +154,16 @@ def pass_metrics(cfg: Config, rec: dict, k: int, s_grid: np.ndarray, before: np.
     if len(s):
         h_under = np.interp(s, s_grid, before)
         dt_cycle = cfg.control.period_s
-        lost = (Fn <= CONTACT_N) & (h_under > h_d + ABOVE_PATH_MM) & (t_pass >= SETTLE_S)
+        t_from = SETTLE_S if not regulated or t_contact is None or k > 0 else max(SETTLE_S, t_contact)
+        lost = (Fn <= CONTACT_N) & (h_under > h_d + ABOVE_PATH_MM) & (t_pass >= t_from)
         out["contact_loss_ms"] = _f(np.count_nonzero(lost) * dt_cycle * 1e3)
     else:
         out["contact_loss_ms"] = None
+    # the tare's residual: the measured normal force in the air after the part (lead-out), tared or not
+    if "Fn_measured" in rec and len(s):
+        air = s > wpc.length_mm + 0.5
+        fm = rec["Fn_measured"][sel][air]
+        out["fn_measured_off_contact_N"] = _f(np.median(fm)) if len(fm) else None
     if feats:
         f = feats[0]
         mid = feature_middle_mm(f)
@@ -148,6 +180,14 @@ def pass_metrics(cfg: Config, rec: dict, k: int, s_grid: np.ndarray, before: np.
             mg = (s_grid >= lo) & (s_grid <= hi)
             removed = float(np.median(before[mg] - after[mg])) if mg.any() else 0.0
             out["feature_removed_mm"] = 0.0 if isinstance(f, PitFeature) else _f(max(removed, 0.0))
+            # against what the cap allows: down to the path, but at most the depth at F_nmax (the plant's
+            # true contact model) below the uncut surface
+            if mg.any() and not isinstance(f, PitFeature):
+                allowed = before[mg] - np.maximum(h_d, before[mg] - cap_depth_mm)
+                allowed = np.maximum(allowed, 0.0)
+                if allowed.sum() > 0:
+                    cut_mm = np.maximum(before[mg] - after[mg], 0.0)
+                    out["feature_removed_vs_allowed"] = _f(cut_mm.sum() / allowed.sum())
             # what is left of a lump above the level the flat surface was cut to
             flat_after = after[(s_grid < feature_extent_mm(f)[0] - 1.0) & (s_grid > wpc.chamfer_mm + 1.0)]
             if isinstance(f, LumpFeature) and len(flat_after) and mg.any():

@@ -1,0 +1,151 @@
+"""What a grinding cell does about an imperfect sensor and an imperfectly calibrated part, in the
+controller (the same offline and live): a tare of the F/T sensor off contact, and a registration of
+the part that makes the nominal force a regulated one (`control.nominal_force_N`).
+
+Tare: in each pass's approach (the tool in the air before the part), the readings of a short window are
+averaged into the bias, which is subtracted from every later reading. A bias that drifts is taken out
+again at the next pass's approach.
+
+Registration: the paper's nominal force is set by a 0.145 mm interference of the path with the part, so
+a calibration error of that size moves it by tens of N. With a regulated nominal the path is offset
+along the surface normal by an amount the controller finds itself:
+- before the touch-off the path stands `standoff_mm` back from where the model puts it;
+- on the flat lead-in of the first pass (`lead_in_mm`) the offset moves towards the part (at most
+  `search_speed_mm_s`) at a rate proportional to the depth error, the depth read from the measured
+  force through the controller's contact model: a search at low force, then the offset that gives the
+  nominal force;
+- afterwards the offset is kept (the part is registered) and corrected only slowly
+  (`drift_time_constant_s`), only while the path is in charge and the force is within `drift_band_N` of
+  the nominal. A lump (force above the band, or the cap in charge) and a pit (no force) leave it alone,
+  so the path still cuts a lump down to the path or to what the cap allows, instead of riding over it
+  as a fast constant-force loop would.
+"""
+
+from __future__ import annotations
+
+from hil_core.contact import ContactParams
+from hil_core.scenario import Timeline
+
+
+class ForceTare:
+    """The F/T reading less the bias measured in each pass's approach (identity while disabled)."""
+
+    def __init__(self, timeline: Timeline, *, enabled: bool, start_s: float, window_s: float, clearance_mm: float):
+        self.timeline = timeline
+        self.enabled = enabled
+        self.start_s, self.window_s, self.clearance_mm = start_s, window_s, clearance_mm
+        self.bias_N = (0.0, 0.0)
+        self.history: list[dict] = []  # one entry per tare: pass, time, bias, samples, spread
+        self._pass = -1
+        self._sum = [0.0, 0.0, 0.0, 0.0]  # sum x, sum y, sum x^2, sum y^2
+        self._n = 0
+        self._open = False
+
+    def _close(self, k: int, t: float) -> None:
+        self._open = False
+        n = self._n
+        if n == 0:
+            return
+        sx, sy, sxx, syy = self._sum
+        bx, by = sx / n, sy / n
+        spread = max(sxx / n - bx * bx + syy / n - by * by, 0.0) ** 0.5
+        self.bias_N = (bx, by)
+        self.history.append({"pass": k, "t_s": round(t, 6), "bias_N": [round(bx, 6), round(by, 6)], "samples": n,
+                             "spread_N": round(spread, 6)})
+
+    def apply(self, t: float, fx: float, fy: float) -> tuple[float, float]:
+        if not self.enabled:
+            return fx, fy
+        k, tp = self.timeline.phase(t)
+        if k != self._pass:  # a new pass: a new approach, a new tare
+            if self._open:
+                self._close(self._pass, t)
+            self._pass = k
+            self._sum = [0.0, 0.0, 0.0, 0.0]
+            self._n = 0
+            self._open = True
+        if self._open:
+            in_air = self.timeline.scan_mm(t) < -self.clearance_mm
+            if tp >= self.start_s + self.window_s or not in_air:
+                self._close(k, t)
+            elif tp >= self.start_s:
+                self._sum[0] += fx
+                self._sum[1] += fy
+                self._sum[2] += fx * fx
+                self._sum[3] += fy * fy
+                self._n += 1
+        return fx - self.bias_N[0], fy - self.bias_N[1]
+
+
+class NominalForceRegistration:
+    """The path offset along the normal (m, > 0 into the part) that holds a regulated nominal force."""
+
+    def __init__(self, timeline: Timeline, model: ContactParams, *, nominal_force_N: float, lead_in_mm,
+                 standoff_mm: float, search_speed_mm_s: float, touch_rate_hz: float, drift_time_constant_s: float,
+                 drift_band_N: float, max_offset_mm: float):
+        self.timeline = timeline
+        self.model = model
+        self.F_nom = nominal_force_N
+        self.depth_nom_m = model.depth_for_force(nominal_force_N) * 1e-3
+        self.lead_in_mm = lead_in_mm
+        self.standoff_m = standoff_mm * 1e-3
+        self.v_max = search_speed_mm_s * 1e-3
+        self.touch_rate = touch_rate_hz
+        self.tau_drift = drift_time_constant_s
+        self.band_N = drift_band_N
+        self.max_offset = max_offset_mm * 1e-3
+        self.offset_m = 0.0
+        self.rate_mps = 0.0
+        self.registered = False
+        self.touch_s: float | None = None  # when the touch-off first felt the part
+        self.registered_offset_m: float | None = None
+        self.touch_N = 0.25 * nominal_force_N  # the search has felt the part
+        self.settle_band_N = 0.02 * nominal_force_N
+        self.settle_s = 0.03
+        self._settled_s = 0.0
+
+    def _depth_error_m(self, Fn: float) -> float:
+        return self.depth_nom_m - self.model.depth_for_force(Fn) * 1e-3
+
+    def update(self, t: float, dt: float, Fn: float, path_in_charge: bool) -> tuple[float, float]:
+        """(offset m, its rate m/s) for this cycle, from the measured (tared) normal force."""
+        k, _ = self.timeline.phase(t)
+        s = self.timeline.scan_mm(t)
+        lo, hi = self.lead_in_mm
+        if not self.registered and (k > 0 or s > hi):
+            self.registered = True
+            self.registered_offset_m = self.offset_m
+        if self.registered:
+            rate = 0.0
+            if path_in_charge and abs(Fn - self.F_nom) < self.band_N:
+                rate = self._depth_error_m(Fn) / self.tau_drift
+        elif s >= lo:  # touch-off on the flat lead-in
+            if self.touch_s is None and Fn > self.touch_N:
+                self.touch_s = t
+            if self.touch_s is None:
+                rate = self.v_max  # the search: towards the part until it is felt
+            else:
+                rate = self.touch_rate * self._depth_error_m(Fn)
+                if rate > 0.0 and not path_in_charge:
+                    rate = 0.0  # the cap is in charge: never push further in
+                # done once the force has stayed near the nominal for a while
+                self._settled_s = self._settled_s + dt if abs(Fn - self.F_nom) < self.settle_band_N else 0.0
+                if self._settled_s >= self.settle_s:
+                    self.registered = True
+                    self.registered_offset_m = self.offset_m
+        else:  # the approach: stand back
+            rate = (-self.standoff_m - self.offset_m) / dt
+        rate = min(max(rate, -self.v_max), self.v_max)
+        off = min(max(self.offset_m + rate * dt, -self.max_offset), self.max_offset)
+        self.rate_mps = (off - self.offset_m) / dt
+        self.offset_m = off
+        return self.offset_m, self.rate_mps
+
+    def summary(self) -> dict:
+        reg = self.registered_offset_m
+        return {
+            "nominal_force_N": self.F_nom,
+            "touch_s": None if self.touch_s is None else round(self.touch_s, 6),
+            "registered_offset_mm": None if reg is None else round(reg * 1e3, 6),
+            "final_offset_mm": round(self.offset_m * 1e3, 6),
+        }
