@@ -99,7 +99,7 @@ class NominalForceRegistration:
         self.registered = False
         self.touch_s: float | None = None  # when the touch-off first felt the part
         self.registered_offset_m: float | None = None
-        self.touch_N = 0.25 * nominal_force_N  # the search has felt the part
+        self.touch_N = 0.05 * nominal_force_N  # the search has felt the part
         self.settle_band_N = 0.02 * nominal_force_N
         self.settle_s = 0.03
         self._settled_s = 0.0
@@ -107,8 +107,9 @@ class NominalForceRegistration:
     def _depth_error_m(self, Fn: float) -> float:
         return self.depth_nom_m - self.model.depth_for_force(Fn) * 1e-3
 
-    def update(self, t: float, dt: float, Fn: float, path_in_charge: bool) -> tuple[float, float]:
-        """(offset m, its rate m/s) for this cycle, from the measured (tared) normal force."""
+    def update(self, t: float, dt: float, Fn: float, path_in_charge: bool, tool_lag_m: float) -> tuple[float, float]:
+        """(offset m, its rate m/s) for this cycle, from the measured (tared) normal force and how far the tool
+        stands back from the offset path (m, along n)."""
         k, _ = self.timeline.phase(t)
         s = self.timeline.scan_mm(t)
         lo, hi = self.lead_in_mm
@@ -122,6 +123,8 @@ class NominalForceRegistration:
         elif s >= lo:  # touch-off on the flat lead-in
             if self.touch_s is None and Fn > self.touch_N:
                 self.touch_s = t
+                # the tool lags the moving search: restart from where it is, or it overshoots into the part
+                self.offset_m -= tool_lag_m
             if self.touch_s is None:
                 rate = self.v_max  # the search: towards the part until it is felt
             else:

@@ -123,8 +123,12 @@ class _PathLaw:
             fx, fy = self.tare.apply(s.t, s.Fx, s.Fy)
             s = RobotState(s.t, s.q1, s.q2, s.qd1, s.qd2, fx, fy)
         if self.registration is not None and self._retract is None:
-            Fn = s.Fx * self.frame.nx + s.Fy * self.frame.ny
-            self._offset_m, self._offset_rate = self.registration.update(s.t, dt, Fn, self._path_in_charge())
+            n = self.frame
+            Fn = s.Fx * n.nx + s.Fy * n.ny
+            x, y = forward_kinematics(self.arm, s.q1, s.q2)
+            xd, yd, _, _ = self.timeline.desired(s.t)
+            lag = (xd - x) * n.nx + (yd - y) * n.ny + self._offset_m
+            self._offset_m, self._offset_rate = self.registration.update(s.t, dt, Fn, self._path_in_charge(), lag)
         return s
 
     def calibration_summary(self) -> dict:
@@ -343,7 +347,8 @@ class ForceLimitLaw(_ShiftedReferenceLaw):
 
     def __init__(self, arm, frame, timeline, *, kp, kv, F_nmax, F_nd, model: ContactParams, delay_cycles: int,
                  period_s: float, blend_m: float, horizon_extra_cycles: float, surface_velocity_hz: float,
-                 contact_threshold_N: float, margin_N: float, delay_compensation: bool, sensor_delay_s: float = 0.0):
+                 contact_threshold_N: float, margin_N: float, delay_compensation: bool, sensor_delay_s: float = 0.0,
+                 tool_motion_compensation: float = 0.0):
         super().__init__(arm, frame, timeline, kp=kp, kv=kv, F_nmax=F_nmax, F_nd=F_nd)
         self.model = model
         self.delay = delay_cycles
@@ -360,6 +365,7 @@ class ForceLimitLaw(_ShiftedReferenceLaw):
         self._prev_vref = None
         # the force reading is sensor_delay_s old: the surface is the tool position then, less the depth
         self.sensor_delay_s = sensor_delay_s
+        self.tool_comp = tool_motion_compensation
         self._z_hist: list[tuple[float, float]] = []  # (t, z), newest last, covering sensor_delay_s
 
     def _z_at(self, t: float, z: float) -> float:
@@ -402,6 +408,13 @@ class ForceLimitLaw(_ShiftedReferenceLaw):
         a_ref = 0.0 if self._prev_vref is None else (v_ref - self._prev_vref) / dt
         self._prev_vref = v_ref
         Fn_comp = Fn
+        if self.tool_comp > 0.0 and self.zs is not None and w > 0.0:
+            # at the cap: the force when this command acts, from the tool's own motion too (the stale J^T F
+            # otherwise acts as a dashpot k_c T that slows the approach to the cap after a step)
+            age = (self.delay + 0.5) * dt + self.sensor_delay_s
+            S_pred_mm = max(S_m + self.tool_comp * (vz - self.vs) * age, 0.0) * 1e3
+            Fn_at_cap = Fn * self.model.forces(S_pred_mm)[0] / self.model.forces(S_m * 1e3)[0]
+            Fn_comp = w * Fn_at_cap + (1.0 - w) * Fn
         if self.delay_comp and self.zs is not None and w < 1.0:
             # the force when this command acts: depth grows with the tool's and the surface's relative motion
             # the force when this command acts, from the surface's motion only (the command is held over the
@@ -409,7 +422,7 @@ class ForceLimitLaw(_ShiftedReferenceLaw):
             # to the tool's own motion is left in: it damps the tool like a dashpot k_c T (see analyze)
             S_pred_mm = max(S_m - self.vs * (self.delay + 0.5) * dt, 0.0) * 1e3
             Fn_pred = Fn * self.model.forces(S_pred_mm)[0] / self.model.forces(S_m * 1e3)[0]
-            Fn_comp = (1.0 - w) * Fn_pred + w * Fn
+            Fn_comp = (1.0 - w) * Fn_pred + w * Fn_comp
         return z_ref - zd, v_ref - vzd, a_ref, w, Fn_comp
 
 
@@ -434,20 +447,26 @@ def make_law(cfg: Config):
 
 
 def sensor_delay_s(cfg: Config) -> float:
-    """How old the force reading is, s: control.force_limit.sensor_delay_s, or (null) what the plant's sensor
-    section states: its latency plus the group delay of its filter at low frequency."""
+    """How old the force reading is for the force_limit law, s: control.force_limit.sensor_delay_s, or (null)
+    what the sensor's data sheet says (plant_sensor_delay_s)."""
     f = cfg.control.force_limit
-    if f.sensor_delay_s is not None:
-        return f.sensor_delay_s
+    return f.sensor_delay_s if f.sensor_delay_s is not None else plant_sensor_delay_s(cfg)
+
+
+def plant_sensor_delay_s(cfg: Config) -> float:
+    """The age of the plant's force reading at low frequency, s, from its sensor section: the latency, half a
+    sample of the sensor's own sample-and-hold beyond the control period's, and the group delay of its
+    filter (first order 1/wc, 2nd-order Butterworth sqrt(2)/wc)."""
     sc = cfg.plant.sensor
-    latency = float(getattr(sc, "latency_s", 0.0) or 0.0)
+    delay = float(getattr(sc, "latency_s", 0.0) or 0.0)
+    fs = getattr(sc, "sample_rate_hz", None)
+    if fs:
+        delay += max(0.5 / fs - 0.5 * cfg.control.period_s, 0.0)
     fc = sc.lowpass_hz
-    order = int(getattr(sc, "filter_order", 1) or 1)
-    group = 0.0
     if fc:
-        # low-frequency group delay: first order 1/wc; Butterworth 2nd order sqrt(2)/wc
-        group = (1.0 if order == 1 else math.sqrt(2.0)) / (2.0 * math.pi * fc)
-    return latency + group
+        order = int(getattr(sc, "lowpass_order", 1) or 1)
+        delay += (1.0 if order == 1 else math.sqrt(2.0)) / (2.0 * math.pi * fc)
+    return delay
 
 
 def _make_bare_law(cfg: Config):
@@ -470,5 +489,5 @@ def _make_bare_law(cfg: Config):
             blend_m=f.blend_mm * 1e-3, horizon_extra_cycles=f.horizon_extra_cycles,
             surface_velocity_hz=f.surface_velocity_hz, contact_threshold_N=f.contact_threshold_N,
             margin_N=f.margin_N, delay_compensation=f.delay_compensation, sensor_delay_s=sensor_delay_s(cfg),
-            **common)
+            tool_motion_compensation=f.tool_motion_compensation, **common)
     raise ValueError(f"unknown control.law {c.law!r}")

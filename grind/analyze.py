@@ -29,83 +29,119 @@ import math
 import numpy as np
 from scipy.linalg import expm
 
+from controller.law import plant_sensor_delay_s
 from hil_core.arm import inverse_kinematics, normal_effective_mass
 from hil_core.config import Config
 from hil_core.contact import ContactParams
 
 
-def discrete_loop(m: float, k_c: float, kp: float, kv: float, kn: float, T: float, delay: int) -> np.ndarray:
-    """Closed-loop transition matrix of the sampled normal dynamics, state [x, v, u_{k-1}..u_{k-d}]."""
-    A = np.array([[0.0, 1.0], [-k_c / m, 0.0]])
-    B = np.array([[0.0], [1.0 / m]])
-    # ZOH discretisation via the augmented exponential [[A, B], [0, 0]]
-    Maug = np.zeros((3, 3))
-    Maug[:2, :2] = A
-    Maug[:2, 2:] = B
-    E = expm(Maug * T)
-    Ad, Bd = E[:2, :2], E[:2, 2:]
-    K = np.array([[-m * kp + k_c * (1.0 - kn), -m * kv]])
-    n = 2 + delay
-    Acl = np.zeros((n, n))
-    if delay == 0:
-        Acl[:2, :2] = Ad + Bd @ K
-        return Acl
-    Acl[:2, :2] = Ad
-    Acl[:2, n - 1:n] = Bd  # the oldest pending command acts now
-    Acl[2, :2] = K[0]  # the command computed now joins the queue
-    for i in range(3, n):
-        Acl[i, i - 1] = 1.0
-    return Acl
-
-
-def shifted_reference_loop(m: float, k_c: float, kp: float, kv: float, T: float, delay: int, *,
-                           ref_gain: float = 0.0, kf_p: float = 0.0, kf_i: float = 0.0,
-                           vel_ref_gain: float = 0.0) -> np.ndarray:
-    """Closed loop of eq. 9 + 10 tracking a reference that moves with the normal deviation x:
-    x_ref = ref_gain x - kf_p k_c x - I, v_ref = vel_ref_gain v, I_{k+1} = I_k + kf_i k_c x_k T.
-    State [x, v, I, u_{k-1}..u_{k-d}]."""
+def sampled_loop(m: float, k_c: float, T: float, delay: int, sensor_delay: int, *, Kx: float, Kv: float,
+                 Kxs: float = 0.0, KI: float = 0.0, kI: float | None = None) -> np.ndarray:
+    """Closed-loop transition matrix of the sampled normal dynamics m x'' = u - k_c x under
+    u_k = Kx x_k + Kv v_k + Kxs x_{k-ds} + KI I_k, held (ZOH) and applied `delay` periods after its sample;
+    x_{k-ds} is what the force reading says (the sensor chain's delay, ds = sensor_delay periods) and
+    I_{k+1} = I_k + kI x_{k-ds} an optional integrator (kI None: none). State
+    [x, v, x_{k-1}..x_{k-ds}, I, u_{k-1}..u_{k-d}]."""
     A = np.array([[0.0, 1.0], [-k_c / m, 0.0]])
     Maug = np.zeros((3, 3))
     Maug[:2, :2] = A
     Maug[:2, 2] = [0.0, 1.0 / m]
     E = expm(Maug * T)
     Ad, Bd = E[:2, :2], E[:2, 2]
-    # u = m (kp (x_ref - x) - kv v) + k_c x
-    Kx = m * kp * (ref_gain - kf_p * k_c - 1.0) + k_c
-    Kv = -m * kv * (1.0 - vel_ref_gain)
-    KI = -m * kp
-    n = 3 + delay
+    ds = sensor_delay
+    ix_hist = list(range(2, 2 + ds))  # x_{k-1} .. x_{k-ds}
+    iI = 2 + ds if kI is not None else None
+    iu0 = 2 + ds + (1 if kI is not None else 0)
+    n = iu0 + delay
+    row = np.zeros(n)  # u_k as a function of the state
+    row[0] += Kx
+    row[1] += Kv
+    ixs = 0 if ds == 0 else ix_hist[-1]
+    row[ixs] += Kxs
+    if iI is not None:
+        row[iI] += KI
     M = np.zeros((n, n))
-    row_u = np.array([Kx, Kv, KI])
     if delay == 0:
-        M[:2, :3] = np.column_stack([Ad, np.zeros(2)]) + np.outer(Bd, row_u)
+        M[:2, :] = np.outer(Bd, row)
     else:
-        M[:2, :2] = Ad
-        M[:2, n - 1] = Bd
-        M[3, :3] = row_u
-        for i in range(4, n):
+        M[:2, n - 1] = Bd  # the oldest pending command acts now
+        M[iu0, :] = row  # the command computed now joins the queue
+        for i in range(iu0 + 1, n):
             M[i, i - 1] = 1.0
-    M[2, 0] = kf_i * k_c * T
-    M[2, 2] = 1.0
-    if kf_i == 0.0:  # no integrator: drop its (decoupled, marginal) state
-        M = np.delete(np.delete(M, 2, axis=0), 2, axis=1)
+    M[:2, :2] += Ad
+    if ds > 0:
+        M[ix_hist[0], 0] = 1.0
+        for a, b in zip(ix_hist[1:], ix_hist[:-1], strict=True):
+            M[a, b] = 1.0
+    if iI is not None:
+        M[iI, iI] = 1.0
+        M[iI, ixs] += kI
     return M
+
+
+def discrete_loop(m: float, k_c: float, kp: float, kv: float, kn: float, T: float, delay: int,
+                  sensor_delay: int = 0) -> np.ndarray:
+    """The paper's law along the normal: u = -m (kp x + kv v) + k_c x_s - kn k_c x_s, x_s the position the
+    force reading reflects (sensor_delay periods old)."""
+    return sampled_loop(m, k_c, T, delay, sensor_delay, Kx=-m * kp, Kv=-m * kv, Kxs=k_c * (1.0 - kn))
+
+
+def shifted_reference_loop(m: float, k_c: float, kp: float, kv: float, T: float, delay: int, *,
+                           ref_gain: float = 0.0, kf_p: float = 0.0, kf_i: float = 0.0,
+                           vel_ref_gain: float = 0.0, sensor_delay: int = 0) -> np.ndarray:
+    """Closed loop of eq. 9 + 10 tracking a reference that moves with the normal deviation x as the force
+    reading sees it (x_s, sensor_delay periods old): x_ref = ref_gain x_s - kf_p k_c x_s - I,
+    v_ref = vel_ref_gain v, I_{k+1} = I_k + kf_i k_c x_s T; tau_bar = k_c x_s."""
+    return sampled_loop(
+        m, k_c, T, delay, sensor_delay, Kx=-m * kp, Kv=-m * kv * (1.0 - vel_ref_gain),
+        Kxs=m * kp * (ref_gain - kf_p * k_c) + k_c, KI=-m * kp, kI=kf_i * k_c * T if kf_i != 0.0 else None)
+
+
+def butterworth_phase_deg(w: float, fc_hz: float | None, order: int) -> float:
+    """Phase lag (deg, >= 0) of the sensor's low-pass at w rad/s: first order or 2nd-order Butterworth."""
+    if not fc_hz:
+        return 0.0
+    u = w / (2.0 * math.pi * fc_hz)
+    if order == 1:
+        return math.degrees(math.atan(u))
+    return math.degrees(math.atan2(math.sqrt(2.0) * u, 1.0 - u * u))
+
+
+def position_loop_phase_deg(w: float, kp: float, kv: float, extra_damping: float = 0.0) -> float:
+    """Phase lag (deg) of the tool's response to its reference (eq. 9): (kv s + kp) / (s^2 + (kv + c) s + kp),
+    c (1/s) the extra damping of the stale contact compensation in contact (dashpot / m_n)."""
+    num = math.atan2(kv * w, kp)
+    den = math.atan2((kv + extra_damping) * w, kp - w * w)
+    return math.degrees(den - num)
+
+
+def force_loop_margin(name: str, w_c: float, delay_s: float, fc_hz: float | None, order: int, *,
+                      kp: float | None = None, kv: float | None = None, extra_damping: float = 0.0) -> dict:
+    """Phase margin of an integral force loop with crossover w_c by the rule 90 deg - w_c T (T all the
+    loop's delays: command, hold, sensor latency), less the sensor filter's lag at w_c and, where the
+    loop acts through the position loop, that loop's lag."""
+    lag_delay = math.degrees(w_c * delay_s)
+    lag_filter = butterworth_phase_deg(w_c, fc_hz, order)
+    lag_pos = position_loop_phase_deg(w_c, kp, kv, extra_damping) if kp is not None else 0.0
+    pm = 90.0 - lag_delay - lag_filter - lag_pos
+    return {"loop": name, "crossover_rad_s": w_c, "delay_lag_deg": lag_delay, "filter_lag_deg": lag_filter,
+            "position_loop_lag_deg": lag_pos, "phase_margin_deg": pm, "w_c_T": w_c * delay_s}
 
 
 def spectral_radius(M: np.ndarray) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(M))))
 
 
-def largest_stable_kn(m, k_c, kp, kv, T, delay, kn_hi=1e4) -> float:
+def largest_stable_kn(m, k_c, kp, kv, T, delay, kn_hi=1e4, sensor_delay: int = 0) -> float:
     """Largest kn whose branch is stable (spectral radius < 1); 0 if even kn = 0 is not."""
-    if spectral_radius(discrete_loop(m, k_c, kp, kv, 0.0, T, delay)) >= 1.0:
+    if spectral_radius(discrete_loop(m, k_c, kp, kv, 0.0, T, delay, sensor_delay)) >= 1.0:
         return 0.0
     lo, hi = 0.0, kn_hi
-    if spectral_radius(discrete_loop(m, k_c, kp, kv, hi, T, delay)) < 1.0:
+    if spectral_radius(discrete_loop(m, k_c, kp, kv, hi, T, delay, sensor_delay)) < 1.0:
         return hi
     for _ in range(60):
         mid = 0.5 * (lo + hi)
-        if spectral_radius(discrete_loop(m, k_c, kp, kv, mid, T, delay)) < 1.0:
+        if spectral_radius(discrete_loop(m, k_c, kp, kv, mid, T, delay, sensor_delay)) < 1.0:
             lo = mid
         else:
             hi = mid
@@ -124,6 +160,14 @@ def analyze(cfg: Config) -> dict:
     depth_cap_mm = contact.depth_for_force(c.F_nmax_N)
     T = c.period_s
     d = cfg.plant.command_delay_cycles
+    sen = cfg.plant.sensor
+    sensor_s = plant_sensor_delay_s(cfg)
+    ds = int(round(sensor_s / T))
+    fc, order = sen.lowpass_hz, int(getattr(sen, "lowpass_order", 1) or 1)
+    # everything between a force and the torque that answers it: the command delay, the hold (half a period)
+    # and the sensor chain's latency; the filter's lag is counted by its own phase
+    latency_s = float(getattr(sen, "latency_s", 0.0) or 0.0)
+    loop_delay_s = d * T + 0.5 * T + latency_s
     out = {
         "effective_normal_mass_kg": m_n,
         "nominal_depth_mm": depth_nominal_mm,
@@ -131,6 +175,8 @@ def analyze(cfg: Config) -> dict:
         "depth_at_F_nmax_mm": depth_cap_mm,
         "control_period_s": T,
         "command_delay_cycles": d,
+        "sensor_chain": {"latency_s": latency_s, "lowpass_hz": fc, "lowpass_order": order,
+                         "reading_age_s": sensor_s, "reading_age_cycles": ds, "loop_delay_s": loop_delay_s},
         "branches": {},
     }
     for label, depth in (("nominal_cut", depth_nominal_mm), ("at_F_nmax", depth_cap_mm)):
@@ -143,10 +189,10 @@ def analyze(cfg: Config) -> dict:
                 "kn": kn,
                 "continuous_omega_rad_s": w,
                 "continuous_damping_ratio": c.kv / (2.0 * w),
-                "spectral_radius": spectral_radius(discrete_loop(m_n, k_c, c.kp, c.kv, kn, T, d)),
+                "spectral_radius": spectral_radius(discrete_loop(m_n, k_c, c.kp, c.kv, kn, T, d, ds)),
             }
             b[kn_label]["stable"] = b[kn_label]["spectral_radius"] < 1.0
-        b["largest_stable_kn"] = largest_stable_kn(m_n, k_c, c.kp, c.kv, T, d) if k_c > 0 else None
+        b["largest_stable_kn"] = largest_stable_kn(m_n, k_c, c.kp, c.kv, T, d, sensor_delay=ds) if k_c > 0 else None
         out["branches"][label] = b
     out["law"] = c.law
     k_cap = contact.stiffness_N_per_m(depth_cap_mm)
@@ -156,7 +202,7 @@ def analyze(cfg: Config) -> dict:
 
         def rho(ratio):  # the estimated surface's velocity is fed forward too: both gains scale with the ratio
             return spectral_radius(shifted_reference_loop(m_n, k_cap, c.kp, c.kv, T, d, ref_gain=1.0 - ratio,
-                                                          vel_ref_gain=1.0 - ratio))
+                                                          vel_ref_gain=1.0 - ratio, sensor_delay=ds))
 
         ratio = k_cap / k_m
         lo, hi = ratio, 1e3  # the largest k_c/k_m still stable, from the configured model up
@@ -173,11 +219,33 @@ def analyze(cfg: Config) -> dict:
     elif c.law == "admittance":
         a = c.admittance
         r = spectral_radius(shifted_reference_loop(m_n, k_cap, c.kp, c.kv, T, d, ref_gain=0.0,
-                                                   kf_p=a.kp_m_per_N, kf_i=a.ki_m_per_Ns))
+                                                   kf_p=a.kp_m_per_N, kf_i=a.ki_m_per_Ns, sensor_delay=ds))
         out["limit_loop"] = {
             "law": "admittance", "contact_stiffness_N_per_m": k_cap, "force_loop_crossover_rad_s":
             a.ki_m_per_Ns * k_cap, "spectral_radius": r, "stable": r < 1.0,
         }
+    # the contact compensation J^T F (eq. 10) measured that long ago acts as a dashpot k_c T_age on the tool
+    k_nom = out["branches"]["nominal_cut"]["contact_stiffness_N_per_m"]
+    age = d * T + 0.5 * T + sensor_s
+    out["stale_contact_compensation"] = {
+        "reading_age_s": age, "dashpot_Ns_per_m": k_nom * age, "position_loop_damping_Ns_per_m": m_n * c.kv,
+        "approach_time_constant_s": (m_n * c.kv + k_nom * age) / (m_n * c.kp) if c.kp > 0 else None,
+        "mass_reduction_kg": 0.5 * k_nom * age * age,
+    }
+    # the integral force loops and their phase margins (rule of thumb 90 deg - w_c T, keep >= 45 deg); the
+    # registration's loops act through the position loop in contact, slowed by that dashpot
+    c_extra = out["stale_contact_compensation"]["dashpot_Ns_per_m"] / m_n
+    margins = []
+    if c.law == "admittance":
+        margins.append(force_loop_margin("admittance force loop at the cap", c.admittance.ki_m_per_Ns * k_cap,
+                                         loop_delay_s, fc, order, kp=c.kp, kv=c.kv))
+    if c.nominal_force_N is not None:
+        r = c.registration
+        margins.append(force_loop_margin("touch-off (registration)", r.touch_rate_hz, loop_delay_s, fc, order,
+                                         kp=c.kp, kv=c.kv, extra_damping=c_extra))
+        margins.append(force_loop_margin("drift correction", 1.0 / r.drift_time_constant_s, loop_delay_s, fc,
+                                         order, kp=c.kp, kv=c.kv, extra_damping=c_extra))
+    out["force_loops"] = margins
     return out
 
 
@@ -188,6 +256,19 @@ def format_report(a: dict) -> str:
         f"Fn reaches F_nmax at {a['depth_at_F_nmax_mm']:.3f} mm",
         f"control period {a['control_period_s'] * 1e3:g} ms, command delay {a['command_delay_cycles']} cycle(s)",
     ]
+    sc = a.get("sensor_chain")
+    if sc is not None:
+        filt = "no filter" if not sc["lowpass_hz"] else f"low-pass {sc['lowpass_hz']:g} Hz, order {sc['lowpass_order']}"
+        lines.append(f"sensor chain: latency {sc['latency_s'] * 1e3:g} ms, {filt}: the force reading is "
+                     f"{sc['reading_age_s'] * 1e3:.3g} ms old ({sc['reading_age_cycles']} cycle(s) in the "
+                     f"discrete loops below); loop delay T = {sc['loop_delay_s'] * 1e3:.3g} ms")
+    st = a.get("stale_contact_compensation")
+    if st is not None:
+        lines.append(f"J^T F measured {st['reading_age_s'] * 1e3:.3g} ms before it acts: a dashpot of "
+                     f"{st['dashpot_Ns_per_m']:.4g} N s/m at the nominal cut (the position loop's own: "
+                     f"{st['position_loop_damping_Ns_per_m']:.4g}), the tool approaches a new reference with a "
+                     f"time constant of {st['approach_time_constant_s'] * 1e3:.3g} ms; the normal mass looks "
+                     f"{st['mass_reduction_kg']:.3g} kg lighter")
     for label, b in a["branches"].items():
         lines.append(f"[{label}] contact stiffness k_c = {b['contact_stiffness_N_per_m']:.4g} N/m")
         for kl in ("kn_off", "kn_on"):
@@ -201,6 +282,12 @@ def format_report(a: dict) -> str:
             lines.append(f"  largest stable kn at this rate and delay: {b['largest_stable_kn']:.4g}")
     lines.append(f"control.law: {a.get('law', 'paper')}" + (" (the kn branches above are the paper's)"
                                                               if a.get("law", "paper") == "paper" else ""))
+    for fl in a.get("force_loops", []):
+        lines.append(
+            f"{fl['loop']}: crossover {fl['crossover_rad_s']:.4g} rad/s, w_c T = {fl['w_c_T']:.3g} rad; phase "
+            f"margin 90 - {fl['delay_lag_deg']:.3g} (delay) - {fl['filter_lag_deg']:.3g} (filter) - "
+            f"{fl['position_loop_lag_deg']:.3g} (position loop) = {fl['phase_margin_deg']:.3g} deg"
+            f"{'' if fl['phase_margin_deg'] >= 45.0 else '  (below 45 deg)'}")
     ll = a.get("limit_loop")
     if ll is not None:
         st = "stable" if ll["stable"] else "UNSTABLE"

@@ -219,6 +219,9 @@ class ForceLimitConfig(_Strict):
     sensor_delay_s: float | None = Field(None, ge=0.0, le=0.1, description="s, the force reading's age (latency "
                                          "+ filter group delay): the surface is estimated from the tool position "
                                          "that long ago; null = from the plant's sensor section (its data sheet)")
+    tool_motion_compensation: float = Field(0.0, ge=0.0, le=1.5, description="-, at the cap J^T F is predicted "
+                                            "across the delays from the tool's own motion by this fraction "
+                                            "(0 = the measured force: a dashpot k_c T)")
 
 
 class TareConfig(_Strict):
@@ -247,7 +250,7 @@ class RegistrationConfig(_Strict):
                                "touch-off (a few tenths: the calibration error it must cover)")
     search_speed_mm_s: float = Field(10.0, gt=0.0, le=100.0, description="mm/s, speed of the search towards the "
                                      "part (and fastest motion of the offset)")
-    touch_rate_hz: float = Field(30.0, gt=0.0, le=1000.0, description="1/s, the touch-off's rate: offset "
+    touch_rate_hz: float = Field(15.0, gt=0.0, le=1000.0, description="1/s, the touch-off's rate: offset "
                                  "velocity per m of depth error (through the controller's contact model)")
     drift_time_constant_s: float = Field(0.3, gt=0.0, le=1e4, description="s, time constant of the drift "
                                          "correction after the touch-off")
