@@ -102,6 +102,7 @@ class NominalForceRegistration:
         self.touch_N = 0.05 * nominal_force_N  # the search has felt the part
         self.settle_band_N = 0.02 * nominal_force_N
         self.settle_s = 0.03
+        self.lag_reset = 0.5
         self._settled_s = 0.0
 
     def _depth_error_m(self, Fn: float) -> float:
@@ -124,7 +125,7 @@ class NominalForceRegistration:
             if self.touch_s is None and Fn > self.touch_N:
                 self.touch_s = t
                 # the tool lags the moving search: restart from where it is, or it overshoots into the part
-                self.offset_m -= tool_lag_m
+                self.offset_m -= self.lag_reset * tool_lag_m
             if self.touch_s is None:
                 rate = self.v_max  # the search: towards the part until it is felt
             else:

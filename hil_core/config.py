@@ -248,7 +248,7 @@ class RegistrationConfig(_Strict):
         "pass touches off; keep it clear of chamfers and features")
     standoff_mm: float = Field(0.3, ge=0.0, le=20.0, description="mm, the path stands this far back until the "
                                "touch-off (a few tenths: the calibration error it must cover)")
-    search_speed_mm_s: float = Field(10.0, gt=0.0, le=100.0, description="mm/s, speed of the search towards the "
+    search_speed_mm_s: float = Field(5.0, gt=0.0, le=100.0, description="mm/s, speed of the search towards the "
                                      "part (and fastest motion of the offset)")
     touch_rate_hz: float = Field(15.0, gt=0.0, le=1000.0, description="1/s, the touch-off's rate: offset "
                                  "velocity per m of depth error (through the controller's contact model)")
