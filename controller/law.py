@@ -261,6 +261,21 @@ class _ShiftedReferenceLaw(_PathLaw):
         raise NotImplementedError
 
     _engaged = 0.0  # how much the force side was in charge last cycle (0..1)
+    # integral action of the position loop (control.position_integral_rad_s): what an industrial servo has
+    # against friction, which otherwise holds the tool a deadband of static friction / (m_n kp) off its
+    # reference; ki = kp w_i, its acceleration bounded (anti-windup)
+    ki = 0.0
+    integral_limit_mps2 = 0.0
+    _ix = _iy = 0.0
+
+    def _position_integral(self, ex: float, ey: float, dt: float) -> tuple[float, float]:
+        if self.ki <= 0.0 or self._retract is not None:
+            self._ix = self._iy = 0.0
+            return 0.0, 0.0
+        lim = self.integral_limit_mps2 / self.ki
+        self._ix = min(max(self._ix + ex * dt, -lim), lim)
+        self._iy = min(max(self._iy + ey * dt, -lim), lim)
+        return self.ki * self._ix, self.ki * self._iy
 
     def _path_in_charge(self) -> bool:
         return self._engaged < 0.05
@@ -282,7 +297,9 @@ class _ShiftedReferenceLaw(_PathLaw):
             dz = dv = da = engaged = 0.0
             Fn_comp = Fn
         self._engaged = engaged
-        ref = (xd + nx * dz, yd + ny * dz, vxd + nx * dv, vyd + ny * dv, axd + nx * da, ayd + ny * da)
+        xr, yr = xd + nx * dz, yd + ny * dz
+        ix, iy = self._position_integral(xr - x, yr - y, dt)
+        ref = (xr, yr, vxd + nx * dv, vyd + ny * dv, axd + nx * da + ix, ayd + ny * da + iy)
         tau_p = _computed_torque(p, q1, q2, qd1, qd2, jac, x, y, vx, vy, ref, self.kp, self.kv)
         # eq. 10 with the normal component replaced by the law's (predicted) Fn; the tangential one scaled alike
         scale = Fn_comp / Fn if Fn > 1e-9 else 1.0
@@ -433,6 +450,9 @@ def make_law(cfg: Config):
     law = _make_bare_law(cfg)
     c = cfg.control
     tl = law.timeline
+    if c.law != "paper" and c.position_integral_rad_s > 0.0:  # the paper's law stays as written
+        law.ki = c.kp * c.position_integral_rad_s
+        law.integral_limit_mps2 = c.position_integral_limit_N / _normal_mass(cfg)
     t = c.tare
     law.tare = ForceTare(tl, enabled=t.enabled, start_s=t.start_s, window_s=t.window_s, clearance_mm=t.clearance_mm)
     if c.nominal_force_N is not None:
@@ -444,6 +464,14 @@ def make_law(cfg: Config):
             drift_time_constant_s=r.drift_time_constant_s, drift_band_N=r.drift_band_N,
             max_offset_mm=r.max_offset_mm)
     return law
+
+
+def _normal_mass(cfg: Config) -> float:
+    from hil_core.arm import inverse_kinematics, normal_effective_mass
+
+    arm, d = cfg.nominal_arm().params(), cfg.control.desired
+    q1, q2 = inverse_kinematics(arm, d.x_m, d.y_m, d.elbow)
+    return normal_effective_mass(arm, cfg.workpiece.surface.frame(), q1, q2)
 
 
 def sensor_delay_s(cfg: Config) -> float:

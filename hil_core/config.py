@@ -277,6 +277,11 @@ class ControlConfig(_Strict):
     admittance: AdmittanceConfig = AdmittanceConfig()
     force_limit: ForceLimitConfig = ForceLimitConfig()
     contact_model: ContactModelConfig = ContactModelConfig()
+    position_integral_rad_s: float = Field(0.0, ge=0.0, le=100.0, description="rad/s, integral action of the "
+                                           "position loop (ki = kp x this) of the force_limit and admittance laws, "
+                                           "against joint friction; 0 = none (the paper's law never has it)")
+    position_integral_limit_N: float = Field(30.0, gt=0.0, le=1e4, description="N, anti-windup: the integral's "
+                                             "push at the tool stays within this")
     tare: TareConfig = TareConfig()
     nominal_force_N: float | None = Field(None, gt=0.0, le=1e5, description="N, a regulated nominal force "
                                           "(touch-off + drift correction, see registration); null = the "
