@@ -268,6 +268,20 @@ class _ShiftedReferenceLaw(_PathLaw):
     integral_limit_mps2 = 0.0
     _ix = _iy = 0.0
 
+    # joint friction compensation (control.friction_compensation): the controller's model of the Coulomb
+    # friction added in the direction the joint moves, or, standing still, the direction the loop pushes
+    friction_Nm: tuple[float, float] | None = None
+    friction_velocity_radps = 0.01
+    friction_torque_band_Nm = 0.5
+
+    def _friction_compensation(self, tau_p, q1, q2, qd1, qd2):
+        h1, h2 = bias_forces(self.arm, q1, q2, qd1, qd2)
+        out = []
+        for tau, h, qd, fc in ((tau_p[0], h1, qd1, self.friction_Nm[0]), (tau_p[1], h2, qd2, self.friction_Nm[1])):
+            push = (tau - h) / self.friction_torque_band_Nm + qd / self.friction_velocity_radps
+            out.append(tau + fc * math.tanh(push))
+        return (out[0], out[1])
+
     def _position_integral(self, ex: float, ey: float, dt: float) -> tuple[float, float]:
         if self.ki <= 0.0 or self._retract is not None:
             self._ix = self._iy = 0.0
@@ -301,6 +315,8 @@ class _ShiftedReferenceLaw(_PathLaw):
         ix, iy = self._position_integral(xr - x, yr - y, dt)
         ref = (xr, yr, vxd + nx * dv, vyd + ny * dv, axd + nx * da + ix, ayd + ny * da + iy)
         tau_p = _computed_torque(p, q1, q2, qd1, qd2, jac, x, y, vx, vy, ref, self.kp, self.kv)
+        if self.friction_Nm is not None:
+            tau_p = self._friction_compensation(tau_p, q1, q2, qd1, qd2)
         # eq. 10 with the normal component replaced by the law's (predicted) Fn; the tangential one scaled alike
         scale = Fn_comp / Fn if Fn > 1e-9 else 1.0
         fx, fy = s.Fx * scale, s.Fy * scale
@@ -450,6 +466,8 @@ def make_law(cfg: Config):
     law = _make_bare_law(cfg)
     c = cfg.control
     tl = law.timeline
+    if c.law != "paper" and any(c.friction_compensation_Nm):
+        law.friction_Nm = c.friction_compensation_Nm
     if c.law != "paper" and c.position_integral_rad_s > 0.0:  # the paper's law stays as written
         law.ki = c.kp * c.position_integral_rad_s
         law.integral_limit_mps2 = c.position_integral_limit_N / _normal_mass(cfg)

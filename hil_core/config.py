@@ -282,6 +282,10 @@ class ControlConfig(_Strict):
                                            "against joint friction; 0 = none (the paper's law never has it)")
     position_integral_limit_N: float = Field(30.0, gt=0.0, le=1e4, description="N, anti-windup: the integral's "
                                              "push at the tool stays within this")
+    friction_compensation_Nm: tuple[Annotated[float, Field(ge=0.0, le=1e3)],
+                                    Annotated[float, Field(ge=0.0, le=1e3)]] = Field(
+        (0.0, 0.0), description="Nm, (joint 1, joint 2) the controller's model of the joints' Coulomb friction, "
+        "added by the force_limit and admittance laws in the direction each joint moves or is pushed; 0 = none")
     tare: TareConfig = TareConfig()
     nominal_force_N: float | None = Field(None, gt=0.0, le=1e5, description="N, a regulated nominal force "
                                           "(touch-off + drift correction, see registration); null = the "
