@@ -129,7 +129,9 @@ class NominalForceRegistration:
             if self.touch_s is None:
                 rate = self.v_max  # the search: towards the part until it is felt
             else:
-                rate = self.touch_rate * self._depth_error_m(Fn)
+                # the depth the tool will reach once it has caught up with the path: the force's depth plus
+                # how far it still lags (without it, the slow approach in contact makes the loop overshoot)
+                rate = self.touch_rate * (self._depth_error_m(Fn) - tool_lag_m)
                 if rate > 0.0 and not path_in_charge:
                     rate = 0.0  # the cap is in charge: never push further in
                 # done once the force has stayed near the nominal for a while

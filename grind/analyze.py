@@ -233,7 +233,7 @@ def analyze(cfg: Config) -> dict:
         "mass_reduction_kg": 0.5 * k_nom * age * age,
     }
     # the integral force loops and their phase margins (rule of thumb 90 deg - w_c T, keep >= 45 deg); the
-    # registration's loops act through the position loop in contact, slowed by that dashpot
+    # drift correction acts through the position loop in contact, slowed by that dashpot
     c_extra = out["stale_contact_compensation"]["dashpot_Ns_per_m"] / m_n
     margins = []
     if c.law == "admittance":
@@ -241,8 +241,9 @@ def analyze(cfg: Config) -> dict:
                                          loop_delay_s, fc, order, kp=c.kp, kv=c.kv))
     if c.nominal_force_N is not None:
         r = c.registration
-        margins.append(force_loop_margin("touch-off (registration)", r.touch_rate_hz, loop_delay_s, fc, order,
-                                         kp=c.kp, kv=c.kv, extra_damping=c_extra))
+        # the touch-off predicts the depth the tool reaches once it has caught up (force depth + its lag):
+        # the position loop's lag drops out of that loop, the delays and the filter stay
+        margins.append(force_loop_margin("touch-off (registration)", r.touch_rate_hz, loop_delay_s, fc, order))
         margins.append(force_loop_margin("drift correction", 1.0 / r.drift_time_constant_s, loop_delay_s, fc,
                                          order, kp=c.kp, kv=c.kv, extra_damping=c_extra))
     out["force_loops"] = margins

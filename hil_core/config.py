@@ -246,11 +246,11 @@ class RegistrationConfig(_Strict):
     lead_in_mm: tuple[Annotated[float, Field(ge=-1e4, le=1e4)], Annotated[float, Field(ge=-1e4, le=1e4)]] = Field(
         (1.5, 8.0), description="mm, the flat stretch of the part (s from its leading edge) where the first "
         "pass touches off; keep it clear of chamfers and features")
-    standoff_mm: float = Field(0.3, ge=0.0, le=20.0, description="mm, the path stands this far back until the "
+    standoff_mm: float = Field(0.5, ge=0.0, le=20.0, description="mm, the path stands this far back until the "
                                "touch-off (a few tenths: the calibration error it must cover)")
     search_speed_mm_s: float = Field(5.0, gt=0.0, le=100.0, description="mm/s, speed of the search towards the "
                                      "part (and fastest motion of the offset)")
-    touch_rate_hz: float = Field(15.0, gt=0.0, le=1000.0, description="1/s, the touch-off's rate: offset "
+    touch_rate_hz: float = Field(30.0, gt=0.0, le=1000.0, description="1/s, the touch-off's rate: offset "
                                  "velocity per m of depth error (through the controller's contact model)")
     drift_time_constant_s: float = Field(0.3, gt=0.0, le=1e4, description="s, time constant of the drift "
                                          "correction after the touch-off")

@@ -28,6 +28,7 @@ CONTACT_N = 1.0  # Fn at or below this counts as no contact (contact_loss_ms; me
 REMOVED_MM = 1e-4  # a profile sample counts as cut when it lost more than this (gouge_max_mm)
 ABOVE_PATH_MM = 0.02  # contact_loss_ms: material standing this far above the desired path must be touched
 SETTLED_AFTER_CONTACT_S = 0.2  # fn_nominal_settled_N: the flat from this long after the first contact on
+TOUCHDOWN_S = 0.01  # regulated nominal: a bounce this soon after the touch-off's first contact is touch-down
 
 
 def desired_height_mm(cfg: Config) -> float:
@@ -154,9 +155,12 @@ def pass_metrics(cfg: Config, rec: dict, k: int, s_grid: np.ndarray, before: np.
     if len(s):
         h_under = np.interp(s, s_grid, before)
         dt_cycle = cfg.control.period_s
-        t_from = SETTLE_S if not regulated or t_contact is None or k > 0 else max(SETTLE_S, t_contact)
-        lost = (Fn <= CONTACT_N) & (h_under > h_d + ABOVE_PATH_MM) & (t_pass >= t_from)
-        out["contact_loss_ms"] = _f(np.count_nonzero(lost) * dt_cycle * 1e3)
+        t_from = SETTLE_S if not regulated or t_contact is None or k > 0 else max(SETTLE_S, t_contact + TOUCHDOWN_S)
+        above = (Fn <= CONTACT_N) & (h_under > h_d + ABOVE_PATH_MM)
+        out["contact_loss_ms"] = _f(np.count_nonzero(above & (t_pass >= t_from)) * dt_cycle * 1e3)
+        if regulated and t_contact is not None and k == 0:
+            touchdown = above & (t_pass >= t_contact) & (t_pass < t_from)
+            out["touchdown_bounce_ms"] = _f(np.count_nonzero(touchdown) * dt_cycle * 1e3)
     else:
         out["contact_loss_ms"] = None
     # the tare's residual: the measured normal force in the air after the part (lead-out), tared or not

@@ -1,0 +1,224 @@
+"""What the controller does about an imperfect sensor and an imperfectly calibrated arm and part
+(controller/calibration.py): the tare off contact, the regulated nominal force (touch-off on the flat
+lead-in + slow drift correction), force_limit with the sensor chain's delay, and `grind analyze`'s
+figures for the sensor chain. All offline, through the lockstep simulator at 1 kHz with one cycle of
+command delay.
+
+Targets (for the regulated nominal, nominal_force_N = 60 N, tare on, force_limit): peak <= 1.03 F_nmax;
+nominal within +-5 % of 60 N from 0.2 s after the first contact; no contact loss except over a pit;
+gouge <= 0.05 mm; removed depth within 5 % of what the cap allows. Imperfections here: what the plant
+had before its industrial preset (an F/T bias, noise behind a low-pass) and calibration errors made with
+the controller's model (link lengths) or the desired point against the part (the surface a few tenths of
+a mm away from where the path assumes it).
+"""
+
+import math
+
+import numpy as np
+import pytest
+from conftest import CONFIGS
+
+from controller.calibration import ForceTare
+from controller.law import make_law, plant_sensor_delay_s
+from grind.analyze import analyze, butterworth_phase_deg, discrete_loop, force_loop_margin, spectral_radius
+from grind.cli import load_with_overrides, main
+from grind.sim import simulate
+from hil_core.config import ConfigError, load_config
+from hil_core.contact import ContactParams
+from hil_core.scenario import Timeline
+
+F_NMAX = 150.0
+F_NOM = 60.0
+REGULATED = ["control.law=force_limit", "control.tare.enabled=true", f"control.nominal_force_N={F_NOM}"]
+CASES = {
+    "lump 1 mm": ("paper_case3_lump_1mm.yaml", []),
+    "lump 0.1 mm": ("paper_case2_lump_0p1mm.yaml", []),
+    "pit 1 mm": ("paper_case1_pit.yaml", []),
+    "step 0.6 mm": ("paper_case3_lump_1mm.yaml",
+                    ["workpiece.features=[{kind: step, at_mm: 15, height_mm: 0.6, edge_mm: 0.2}]"]),
+    "sine 0.3 mm": ("paper_case3_lump_1mm.yaml",
+                    ["workpiece.features=[{kind: sine, start_mm: 10, end_mm: 24, amplitude_mm: 0.3, "
+                     "wavelength_mm: 7}]"]),
+}
+IMPERFECTIONS = {
+    "F/T bias (1, 1) N": ["plant.sensor.bias_N=[1.0, 1.0]"],
+    "noise 0.25 N behind 250 Hz": ["plant.sensor.noise_std_N=0.25", "plant.sensor.lowpass_hz=250"],
+    "link lengths 0.1 %": ["control.nominal_arm={link_lengths_m: [0.4004, 0.3996]}"],
+    "link lengths 0.2 %": ["control.nominal_arm={link_lengths_m: [0.4008, 0.3992]}"],
+    "part 0.2 mm further": ["control.desired.x_m=0.599945"],  # the path 0.055 mm outside the part
+    "part 0.4 mm nearer": ["control.desired.x_m=0.600545"],  # the path 0.545 mm into it
+}
+
+
+def run(name, *overrides):
+    res = simulate(load_with_overrides(str(CONFIGS / name), list(overrides)))
+    assert res.metrics["status"] == "ok"
+    return res
+
+
+# ---- tare ---------------------------------------------------------------------------------------------
+def test_tare_averages_the_window_in_the_air_and_subtracts_it():
+    cfg = load_config(CONFIGS / "paper_case3_lump_1mm.yaml", ["control.tare.enabled=true"])
+    tl = Timeline.from_config(cfg)
+    tare = ForceTare(tl, enabled=True, start_s=0.02, window_s=0.05, clearance_mm=0.5)
+    rng = np.random.default_rng(1)
+    T = 1e-3
+    readings = []
+    for k in range(200):
+        fx, fy = 1.5 + rng.normal(0, 0.3), -0.7 + rng.normal(0, 0.3)
+        readings.append((k * T, fx, fy))
+        out = tare.apply(k * T, fx, fy)
+    window = [(fx, fy) for t, fx, fy in readings if 0.02 <= t < 0.07 - 1e-12]
+    assert len(window) == 50 and tare.history[0]["samples"] == 50
+    assert tare.bias_N == pytest.approx(tuple(np.mean(window, axis=0)), abs=1e-12)
+    assert out == pytest.approx((readings[-1][1] - tare.bias_N[0], readings[-1][2] - tare.bias_N[1]))
+    assert tare.history[0]["spread_N"] == pytest.approx(0.3 * math.sqrt(2), rel=0.3)
+
+
+def test_tare_closes_before_the_part_arrives():
+    """The window may not reach the part: with a short lead it closes clearance_mm before the edge."""
+    cfg = load_config(CONFIGS / "paper_case3_lump_1mm.yaml", ["workpiece.lead_mm=1.0"])
+    tl = Timeline.from_config(cfg)
+    tare = ForceTare(tl, enabled=True, start_s=0.0, window_s=0.5, clearance_mm=0.5)
+    for k in range(100):
+        tare.apply(k * 1e-3, 2.0, 0.0)
+    # the desired point reaches s = -0.5 mm after 0.5 mm of the 1 mm lead at 20 mm/s: 25 samples
+    assert tare.history[0]["samples"] == 25 and tare.bias_N == pytest.approx((2.0, 0.0))
+
+
+def test_untared_bias_moves_the_nominal_force_and_the_tare_removes_it():
+    bias = "plant.sensor.bias_N=[1.0, 1.0]"
+    raw = run("case3_1khz_force_limit.yaml", "scenario.passes=1", bias).metrics
+    tared = run("case3_1khz_force_limit.yaml", "scenario.passes=1", bias, "control.tare.enabled=true").metrics
+    ideal = run("case3_1khz_force_limit.yaml", "scenario.passes=1").metrics
+    assert raw["fn_nominal_N"] > ideal["fn_nominal_N"] + 10.0  # 1 N along n through kp: +0.1 mm of cut
+    assert raw["fn_measured_off_contact_N"] == pytest.approx(1.0, abs=0.01)  # the bias, read in the air
+    assert tared["fn_nominal_N"] == pytest.approx(ideal["fn_nominal_N"], abs=0.2)
+    assert abs(tared["fn_measured_off_contact_N"]) < 0.01
+    assert tared["calibration"]["tare"][0]["bias_N"] == pytest.approx([1.0, 1.0], abs=1e-6)
+
+
+def test_tare_is_redone_every_pass():
+    m = run("case3_1khz_force_limit.yaml", "control.tare.enabled=true").metrics
+    assert [e["pass"] for e in m["calibration"]["tare"]] == [0, 1]
+
+
+def test_tare_window_must_fit_in_the_approach():
+    with pytest.raises(ConfigError) as e:
+        load_config(CONFIGS / "paper_case3_lump_1mm.yaml", ["control.tare.enabled=true", "control.tare.window_s=0.2"])
+    assert e.value.key == "control.tare.window_s"
+
+
+def test_cli_names_the_bad_registration_keys(capsys):
+    for overrides, key in ((["control.nominal_force_N=150"], "control.nominal_force_N"),
+                           (["control.nominal_force_N=60", "control.registration.lead_in_mm=[0.5, 4]"],
+                            "control.registration.lead_in_mm"),
+                           (["control.registration.drift_band_N=-1"], "control.registration.drift_band_N")):
+        args = ["sim", str(CONFIGS / "paper_case3_lump_1mm.yaml")]
+        for o in overrides:
+            args += ["--set", o]
+        assert main(args) == 2
+        assert key in capsys.readouterr().err
+
+
+# ---- regulated nominal force -----------------------------------------------------------------------------
+def test_position_defined_nominal_moves_with_calibration_the_regulated_one_does_not():
+    far = "control.desired.x_m=0.599945"  # the part 0.2 mm further than the path assumes
+    paper_nominal = run("case3_1khz_force_limit.yaml", "scenario.passes=1", far).metrics
+    regulated = run("case3_1khz_force_limit.yaml", "scenario.passes=1", far, *REGULATED[1:]).metrics
+    assert paper_nominal["fn_nominal_N"] < 5.0  # the path misses the flat: nothing ground there
+    assert regulated["fn_nominal_settled_N"] == pytest.approx(F_NOM, rel=0.05)
+    reg = regulated["calibration"]["registration"]
+    assert reg["registered_offset_mm"] == pytest.approx(0.2, abs=0.03)  # the touch-off found the part
+
+
+def assert_targets(m, case):
+    assert m["fn_max_N"] <= 1.03 * F_NMAX
+    assert m["fn_nominal_settled_N"] == pytest.approx(F_NOM, rel=0.05)
+    assert m["gouge_max_mm"] <= 0.05
+    assert m["touchdown_bounce_ms"] <= 5.0
+    if case != "pit 1 mm":
+        assert m["contact_loss_ms"] <= 1.0  # at most one cycle (noise where a sine's flank meets the path)
+        assert m["feature_removed_vs_allowed"] >= 0.95 or case == "step 0.6 mm"  # the step: see below
+        assert m["feature_removed_vs_allowed"] <= 1.05
+
+
+@pytest.mark.parametrize("imperfection", list(IMPERFECTIONS))
+@pytest.mark.parametrize("case", list(CASES))
+def test_regulated_nominal_targets(case, imperfection):
+    name, ov = CASES[case]
+    m = run(name, *REGULATED, *ov, *IMPERFECTIONS[imperfection]).metrics
+    assert m["calibration"]["registration"]["touch_s"] is not None
+    assert_targets(m, case)
+
+
+def test_sharp_step_removal_falls_short_by_the_stale_contact_compensation():
+    """The 2 mm after a sharp 0.6 mm step: the tool approaches the cap with the time constant of the stale
+    J^T F's dashpot (grind analyze: ~57 ms), so it cuts ~82 % of what the cap allows there, not 95 %.
+    Predicting J^T F from the tool's own motion (tool_motion_compensation) shortens it at the cost of peak."""
+    name, ov = CASES["step 0.6 mm"]
+    m = run(name, *REGULATED, *ov).metrics
+    assert 0.75 < m["feature_removed_vs_allowed"] < 0.9
+    a = analyze(load_with_overrides(str(CONFIGS / name), [*REGULATED, *ov]))
+    assert a["stale_contact_compensation"]["approach_time_constant_s"] == pytest.approx(0.057, rel=0.05)
+    m5 = run(name, *REGULATED, *ov, "control.force_limit.tool_motion_compensation=0.5").metrics
+    assert m5["feature_removed_vs_allowed"] > m["feature_removed_vs_allowed"] + 0.05
+    assert m5["fn_max_N"] <= 1.03 * F_NMAX
+
+
+def test_the_drift_correction_leaves_a_lump_to_be_cut():
+    """A fast constant-force loop would ride over the 0.1 mm lump; the registered path cuts it flat."""
+    m = run("paper_case2_lump_0p1mm.yaml", *REGULATED).metrics
+    assert m["feature_removed_vs_allowed"] >= 0.97  # down to the registered path
+    assert m["fn_feature_median_N"] > 80.0  # the force rose on the lump, as in the paper's case 2
+    reg = m["calibration"]["registration"]
+    assert abs(reg["final_offset_mm"] - reg["registered_offset_mm"]) < 0.005
+
+
+# ---- force_limit and the sensor chain ------------------------------------------------------------------------
+def test_force_limit_takes_the_sensor_delay_from_the_sensor_section():
+    cfg = load_config(CONFIGS / "case3_1khz_force_limit.yaml", ["plant.sensor.lowpass_hz=250"])
+    assert plant_sensor_delay_s(cfg) == pytest.approx(1.0 / (2 * math.pi * 250))
+    assert make_law(cfg).sensor_delay_s == pytest.approx(1.0 / (2 * math.pi * 250))
+    cfg = load_config(CONFIGS / "case3_1khz_force_limit.yaml", ["control.force_limit.sensor_delay_s=0.002"])
+    assert make_law(cfg).sensor_delay_s == 0.002
+
+
+# ---- grind analyze ------------------------------------------------------------------------------------------
+def test_phase_margin_rule_is_90_deg_less_w_c_T():
+    fl = force_loop_margin("pure delay", 100.0, 0.004, None, 1)
+    assert fl["phase_margin_deg"] == pytest.approx(90.0 - math.degrees(0.4), abs=1e-9)
+
+
+@pytest.mark.parametrize("order,lag", [(1, 45.0), (2, 90.0)])
+def test_filter_lag_at_the_cut_off(order, lag):
+    assert butterworth_phase_deg(2 * math.pi * 250.0, 250.0, order) == pytest.approx(lag, abs=1e-9)
+
+
+def test_sensor_delay_in_the_discrete_loop_is_an_exact_delay():
+    """A delayed force term equals the same loop with the delay in the command path when nothing else acts:
+    u = k x_{k-1} with no command delay vs u = k x_k with one cycle of command delay."""
+    m, k, T = 1.0, 400.0, 1e-3
+    a = discrete_loop(m, k, 0.0, 0.0, 0.0, T, 0, sensor_delay=1)  # u = k_c x_{k-1}
+    b = discrete_loop(m, k, 0.0, 0.0, 0.0, T, 1, sensor_delay=0)  # u_k = k_c x_k, applied a period later
+    assert sorted(np.abs(np.linalg.eigvals(a))) == pytest.approx(sorted(np.abs(np.linalg.eigvals(b))), rel=1e-9)
+    # the contact compensation J^T F as measured (kn = 0) is lost once the reading is 3 cycles old: its
+    # staleness takes 0.5 k_c T^2 off the normal mass (grind analyze's stale_contact_compensation)
+    r = [spectral_radius(discrete_loop(0.94, 3e5, 1e4, 100.0, 0.0, 1e-3, 1, sensor_delay=ds)) for ds in range(4)]
+    assert r[0] < r[1] < r[2] < 1.0 < r[3]
+
+
+def test_analyze_reports_the_sensor_chain_and_the_force_loops(capsys):
+    ov = ["--set", "plant.sensor.lowpass_hz=250", "--set", "control.nominal_force_N=60"]
+    assert main(["analyze", str(CONFIGS / "case3_1khz_force_limit.yaml"), *ov]) == 0
+    out = capsys.readouterr().out
+    assert "sensor chain" in out and "touch-off" in out and "phase margin" in out
+    a = analyze(load_with_overrides(str(CONFIGS / "case3_1khz_force_limit.yaml"),
+                                    ["plant.sensor.lowpass_hz=250", "control.nominal_force_N=60"]))
+    sc = a["sensor_chain"]
+    assert sc["reading_age_s"] == pytest.approx(1.0 / (2 * math.pi * 250))
+    touch = next(f for f in a["force_loops"] if f["loop"].startswith("touch-off"))
+    assert touch["phase_margin_deg"] >= 45.0  # the default touch rate keeps the rule's margin
+    model = ContactParams.from_config(load_config(CONFIGS / "case3_1khz_force_limit.yaml").grinding, 0.02)
+    assert a["stale_contact_compensation"]["dashpot_Ns_per_m"] == pytest.approx(
+        model.stiffness_N_per_m(0.145) * (1.5e-3 + sc["reading_age_s"]), rel=1e-6)
