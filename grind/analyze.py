@@ -30,7 +30,7 @@ import numpy as np
 from scipy.linalg import expm
 
 from controller.law import plant_sensor_delay_s
-from hil_core.arm import inverse_kinematics, normal_effective_mass
+from hil_core.arm import inverse_kinematics, jacobian, normal_effective_mass
 from hil_core.config import Config
 from hil_core.contact import ContactParams
 
@@ -247,6 +247,41 @@ def analyze(cfg: Config) -> dict:
         margins.append(force_loop_margin("drift correction", 1.0 / r.drift_time_constant_s, loop_delay_s, fc,
                                          order, kp=c.kp, kv=c.kv, extra_damping=c_extra))
     out["force_loops"] = margins
+    out["plant_limits"] = _plant_limits(cfg, arm, frame, q1, q2, m_n, contact, depth_nominal_mm)
+    return out
+
+
+def _plant_limits(cfg: Config, arm, frame, q1: float, q2: float, m_n: float, contact, depth_nominal_mm: float):
+    """What the plant's imperfections cost a position-defined force, in the controller's terms: the tool force
+    that joint static friction can hold (and the position deadband it gives the position loop, kp m_n), the
+    force ripple of the spindle at the cap, the drift of the grinding coefficients over the run."""
+    c = cfg.control
+    j = getattr(cfg.plant, "joints", None)
+    out = {}
+    if j is not None:
+        static = j.static_Nm if j.static_Nm is not None else j.coulomb_Nm
+        comp = c.friction_compensation_Nm if c.law != "paper" else (0.0, 0.0)
+        held = [max(sv - cv, 0.0) for sv, cv in zip(static, comp, strict=True)]
+        if any(held):
+            # the normal tool force whose joint torques J^T n F just reach the friction each joint holds
+            j11, j12, j21, j22 = jacobian(arm, q1, q2)
+            t1 = abs(j11 * frame.nx + j21 * frame.ny)
+            t2 = abs(j12 * frame.nx + j22 * frame.ny)
+            F_hold = min(h / t for h, t in zip(held, (t1, t2), strict=True) if t > 1e-9)
+            k_pos = c.kp * m_n
+            k_nom = contact.stiffness_N_per_m(depth_nominal_mm) if depth_nominal_mm > 0 else 0.0
+            out["friction"] = {
+                "held_torque_Nm": held, "normal_force_held_N": F_hold, "position_stiffness_N_per_m": k_pos,
+                "position_deadband_mm": F_hold / k_pos * 1e3 if k_pos > 0 else None,
+                "force_deadband_N": F_hold / k_pos * k_nom if k_pos > 0 else None,
+            }
+    p = getattr(cfg.plant, "process", None)
+    if p is not None and any(p.spindle_vibration_pct):
+        amp = sum(p.spindle_vibration_pct) / 100.0
+        out["spindle_vibration"] = {"peak_over_mean": amp, "peak_at_cap_N": c.F_nmax_N * (1.0 + amp)}
+    if p is not None and p.coefficient_drift_pct:
+        out["coefficient_drift"] = {"pct_over_run": p.coefficient_drift_pct,
+                                    "pct_per_s": p.coefficient_drift_pct / (cfg.pass_duration_s * cfg.scenario.passes)}
     return out
 
 
@@ -289,6 +324,23 @@ def format_report(a: dict) -> str:
             f"margin 90 - {fl['delay_lag_deg']:.3g} (delay) - {fl['filter_lag_deg']:.3g} (filter) - "
             f"{fl['position_loop_lag_deg']:.3g} (position loop) = {fl['phase_margin_deg']:.3g} deg"
             f"{'' if fl['phase_margin_deg'] >= 45.0 else '  (below 45 deg)'}")
+    pl = a.get("plant_limits") or {}
+    fr = pl.get("friction")
+    if fr is not None:
+        lines.append(
+            f"joint static friction (less the law's compensation) {fr['held_torque_Nm'][0]:.3g} / "
+            f"{fr['held_torque_Nm'][1]:.3g} Nm holds {fr['normal_force_held_N']:.3g} N along n: with the position "
+            f"loop's {fr['position_stiffness_N_per_m']:.4g} N/m a deadband of {fr['position_deadband_mm']:.3g} mm, "
+            f"{fr['force_deadband_N']:.3g} N at the nominal cut")
+    sv = pl.get("spindle_vibration")
+    if sv is not None:
+        lines.append(f"spindle vibration: peaks {sv['peak_over_mean'] * 100:.3g} % over the mean force, "
+                     f"{sv['peak_at_cap_N']:.4g} N with the mean at F_nmax (no loop at this rate rejects it: "
+                     "a margin_N of that size keeps the peak at the cap)")
+    cd = pl.get("coefficient_drift")
+    if cd is not None:
+        lines.append(f"grinding coefficients drift {cd['pct_over_run']:+.3g} % over the run "
+                     f"({cd['pct_per_s']:+.3g} %/s): the nominal force of a fixed interference drifts alike")
     ll = a.get("limit_loop")
     if ll is not None:
         st = "stable" if ll["stable"] else "UNSTABLE"
