@@ -102,8 +102,7 @@ class NominalForceRegistration:
         self.touch_N = 0.05 * nominal_force_N  # the search has felt the part
         self.settle_band_N = 0.02 * nominal_force_N
         self.settle_s = 0.03
-        self.lag_time_s = 0.1  # what of the tool's lag counts as its approach
-        self._lag_slow = 0.0
+        self.lag_reset = 0.5
         self._settled_s = 0.0
 
     def _depth_error_m(self, Fn: float) -> float:
@@ -126,16 +125,13 @@ class NominalForceRegistration:
             if self.touch_s is None and Fn > self.touch_N:
                 self.touch_s = t
                 # the tool lags the moving search: restart from where it is, or it overshoots into the part
-                self.offset_m -= tool_lag_m
-                tool_lag_m = 0.0
+                self.offset_m -= self.lag_reset * tool_lag_m
             if self.touch_s is None:
                 rate = self.v_max  # the search: towards the part until it is felt
             else:
                 # the depth the tool will reach once it has caught up with the path: the force's depth plus
-                # how far it still lags (without it, the slow approach in contact makes the loop overshoot).
-                # Only the lag's transient: a lag that stays (friction, an elastic joint) is no approach
-                self._lag_slow += (tool_lag_m - self._lag_slow) * min(dt / self.lag_time_s, 1.0)
-                rate = self.touch_rate * (self._depth_error_m(Fn) - (tool_lag_m - self._lag_slow))
+                # how far it still lags (without it, the slow approach in contact makes the loop overshoot)
+                rate = self.touch_rate * (self._depth_error_m(Fn) - tool_lag_m)
                 if rate > 0.0 and not path_in_charge:
                     rate = 0.0  # the cap is in charge: never push further in
                 # done once the force has stayed near the nominal for a while
