@@ -1,9 +1,13 @@
-"""The "Control laws at daemon rates" table and plot of docs/paper.md: every law on every case, offline.
+"""The laws x cases table and plot of docs/paper.md, and the regulated-nominal targets table of
+docs/robust_control.md: every law on every case, offline, one column group per plant preset.
 
-    .venv/bin/python tools/law_table.py [--out docs/runs/laws_lump_1mm] > /tmp/laws.md
+    .venv/bin/python tools/law_table.py [--presets ideal,industrial] [--out docs/runs/laws_lump_1mm] > /tmp/laws.md
 
-Runs in parallel (one process per simulation), prints the Markdown table, writes the three laws on the
-1 mm lump (1 kHz, one cycle of delay) to OUT/plots.png.
+Runs in parallel (one process per simulation), prints the Markdown tables, writes the three laws on the
+1 mm lump (1 kHz, one cycle of delay, the first preset) to OUT/plots.png. A preset is `plant.preset`
+(configs/plants/NAME.yaml); on every preset but the ideal one the controller tares its F/T sensor
+(control.tare), as a cell does. The targets table: force_limit with the tare and a regulated nominal
+force of 60 N (control.nominal_force_N) on the five cases of the robustness targets.
 """
 
 from __future__ import annotations
@@ -38,12 +42,33 @@ CASES = (
 )
 
 
+TARGET_CASES = (
+    ("lump 1 mm", "paper_case3_lump_1mm.yaml", []),
+    ("lump 0.1 mm", "paper_case2_lump_0p1mm.yaml", []),
+    ("pit 1 mm", "paper_case1_pit.yaml", []),
+    ("sharp step 0.6 mm", LUMP, ["workpiece.features=[{kind: step, at_mm: 15, height_mm: 0.6, edge_mm: 0.2}]"]),
+    ("sine 0.3 mm", LUMP, ["workpiece.features=[{kind: sine, start_mm: 10, end_mm: 24, amplitude_mm: 0.3, "
+                           "wavelength_mm: 7}]"]),
+)
+REGULATED = ["control.law=force_limit", "control.tare.enabled=true", "control.nominal_force_N=60"]
+
+
+def preset_overrides(preset: str) -> list[str]:
+    """The overrides that put a case on a plant preset (the ideal one: today's default plant)."""
+    if preset == "ideal":
+        return ["plant.preset=ideal"] if (ROOT / "configs" / "plants" / "ideal.yaml").is_file() else []
+    return [f"plant.preset={preset}", "control.tare.enabled=true"]
+
+
 def _one(args):
     config, overrides = args
     from grind.sim import simulate
-    from hil_core.config import load_config
+    from hil_core.config import ConfigError, load_config
 
-    cfg = load_config(ROOT / "configs" / config, overrides)
+    try:
+        cfg = load_config(ROOT / "configs" / config, overrides)
+    except ConfigError as e:
+        return {"status": f"config: {e}"}, None
     res = simulate(cfg)
     return res.metrics, (res.rec["s_mm"], res.rec["Fn"], res.s_grid, res.initial, res.profiles[0][1])
 
@@ -55,22 +80,69 @@ def fmt(v, nd=1):
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default=str(ROOT / "docs" / "runs" / "laws_lump_1mm"))
+    ap.add_argument("--presets", default="ideal,industrial", help="comma-separated plant presets, one column "
+                    "group each")
     args = ap.parse_args()
-    jobs = [(c, [f"control.law={law}", *ov]) for _, c, ov in CASES for law in LAWS]
+    presets = [p for p in args.presets.split(",") if p]
+    jobs = [(c, [f"control.law={law}", *ov, *preset_overrides(pr)]) for _, c, ov in CASES for law in LAWS
+            for pr in presets]
+    tjobs = [(c, [*REGULATED, *ov, *preset_overrides(pr)]) for _, c, ov in TARGET_CASES for pr in presets]
     with ProcessPoolExecutor() as ex:
-        results = list(ex.map(_one, jobs))
-    print("| case | law | peak Fn [N] | median [N] | std [N] | cut [mm] | gouge [mm] | contact loss [ms] |")
-    print("|---|---|---|---|---|---|---|---|")
+        results = list(ex.map(_one, jobs + tjobs))
+    tresults, results = results[len(jobs):], results[:len(jobs)]
+    cols = ("peak Fn [N]", "median [N]", "cut [mm]", "gouge [mm]", "contact loss [ms]")
+    print("| case | law | " + " | ".join(f"{pr}: {c}" for pr in presets for c in cols) + " |")
+    print("|---|---|" + "---|" * (len(cols) * len(presets)))
     i = 0
     for label, _, _ in CASES:
         for law in LAWS:
+            cells = []
+            for _pr in presets:
+                m = results[i][0]
+                i += 1
+                if m["status"] != "ok":
+                    cells += [m["status"]] + ["-"] * (len(cols) - 1)
+                    continue
+                cells += [fmt(m["fn_max_N"]), fmt(m["fn_feature_median_N"]), fmt(m["feature_removed_mm"], 3),
+                          fmt(m["gouge_max_mm"], 3), fmt(m["contact_loss_ms"], 0)]
+            print(f"| {label} | {law} | " + " | ".join(cells) + " |")
+    print()
+    print_targets(presets, tresults)
+    plot_lump([results[(4 * len(LAWS) + k) * len(presets)][1] for k in range(len(LAWS))], Path(args.out))
+
+
+def print_targets(presets, results) -> None:
+    """The regulated-nominal targets: peak <= 1.03 F_nmax, nominal 60 N +-5 % from 0.2 s after contact, no
+    contact loss (but over the pit), gouge <= 0.05 mm, removed within 5 % of what the cap allows."""
+    print("| case | preset | peak / F_nmax | nominal after 0.2 s [N] (p5-p95) | contact loss [ms] | gouge [mm] | "
+          "removed / allowed | targets missed |")
+    print("|---|---|---|---|---|---|---|---|")
+    i = 0
+    for label, _, _ in TARGET_CASES:
+        for pr in presets:
             m = results[i][0]
             i += 1
-            st = "" if m["status"] == "ok" else f" ({m['status']})"
-            print(f"| {label} | {law}{st} | {fmt(m['fn_max_N'])} | {fmt(m['fn_feature_median_N'])} | "
-                  f"{fmt(m['fn_feature_std_N'])} | {fmt(m['feature_removed_mm'], 3)} | {fmt(m['gouge_max_mm'], 3)} | "
-                  f"{fmt(m['contact_loss_ms'], 0)} |")
-    plot_lump([results[4 * len(LAWS) + k][1] for k in range(len(LAWS))], Path(args.out))
+            if m["status"] != "ok":
+                print(f"| {label} | {pr} | {m['status']} | - | - | - | - | - |")
+                continue
+            peak = m["fn_max_N"] / m["config"]["control"]["F_nmax_N"]
+            nom = m["fn_nominal_settled_N"]
+            ratio = m["feature_removed_vs_allowed"]
+            missed = []
+            if peak > 1.03:
+                missed.append("peak")
+            if nom is None or abs(nom - 60.0) > 3.0:
+                missed.append("nominal")
+            if label != "pit 1 mm" and (m["contact_loss_ms"] or 0) > 0:
+                missed.append("contact")
+            if m["gouge_max_mm"] > 0.05:
+                missed.append("gouge")
+            if label != "pit 1 mm" and (ratio is None or abs(ratio - 1.0) > 0.05):
+                missed.append("removal")
+            band = (f" ({fmt(m['fn_nominal_settled_p5_N'])}-{fmt(m['fn_nominal_settled_p95_N'])})"
+                    if nom is not None else "")
+            print(f"| {label} | {pr} | {peak:.3f} | {fmt(nom)}{band} | {fmt(m['contact_loss_ms'], 0)} | "
+                  f"{fmt(m['gouge_max_mm'], 3)} | {fmt(ratio, 3)} | {', '.join(missed) or 'none'} |")
 
 
 def plot_lump(series, out: Path) -> None:
