@@ -80,9 +80,8 @@ class ControlOutput:
     shift_normal_m: float = 0.0  # n . (X_ref - X_d): how far the force side moved the reference (< 0: back)
 
 
-def _computed_torque(p: ArmParams, q1, q2, qd1, qd2, jac, x, y, vx, vy, ref, kp, kv, rotor=(0.0, 0.0)):
-    """eq. 9 towards the reference (x, y, vx, vy, ax, ay) in task space: tau_p. `rotor`: the drives' rotor
-    inertia reflected to each joint (kg m^2), added to M(q)'s diagonal where the controller knows it."""
+def _computed_torque(p: ArmParams, q1, q2, qd1, qd2, jac, x, y, vx, vy, ref, kp, kv):
+    """eq. 9 towards the reference (x, y, vx, vy, ax, ay) in task space: tau_p."""
     j11, j12, j21, j22 = jac
     xr, yr, vxr, vyr, axr, ayr = ref
     jdx, jdy = jacobian_dot_qdot(p, q1, q2, qd1, qd2)
@@ -92,7 +91,6 @@ def _computed_torque(p: ArmParams, q1, q2, qd1, qd2, jac, x, y, vx, vy, ref, kp,
     a1 = (j22 * ax - j12 * ay) / det
     a2 = (j11 * ay - j21 * ax) / det
     m11, m12, m22 = mass_matrix(p, q2)
-    m11, m22 = m11 + rotor[0], m22 + rotor[1]
     h1, h2 = bias_forces(p, q1, q2, qd1, qd2)
     return (m11 * a1 + m12 * a2 + h1, m12 * a1 + m22 * a2 + h2)
 
@@ -273,7 +271,6 @@ class _ShiftedReferenceLaw(_PathLaw):
     # joint friction compensation (control.friction_compensation): the controller's model of the Coulomb
     # friction added in the direction the joint moves, or, standing still, the direction the loop pushes
     friction_Nm: tuple[float, float] | None = None
-    rotor_kgm2 = (0.0, 0.0)  # control.rotor_inertia_kgm2
     friction_velocity_radps = 0.01
     friction_torque_band_Nm = 0.5
 
@@ -317,7 +314,7 @@ class _ShiftedReferenceLaw(_PathLaw):
         xr, yr = xd + nx * dz, yd + ny * dz
         ix, iy = self._position_integral(xr - x, yr - y, dt)
         ref = (xr, yr, vxd + nx * dv, vyd + ny * dv, axd + nx * da + ix, ayd + ny * da + iy)
-        tau_p = _computed_torque(p, q1, q2, qd1, qd2, jac, x, y, vx, vy, ref, self.kp, self.kv, self.rotor_kgm2)
+        tau_p = _computed_torque(p, q1, q2, qd1, qd2, jac, x, y, vx, vy, ref, self.kp, self.kv)
         if self.friction_Nm is not None:
             tau_p = self._friction_compensation(tau_p, q1, q2, qd1, qd2)
         # eq. 10 with the normal component replaced by the law's (predicted) Fn; the tangential one scaled alike
@@ -469,8 +466,6 @@ def make_law(cfg: Config):
     law = _make_bare_law(cfg)
     c = cfg.control
     tl = law.timeline
-    if c.law != "paper":
-        law.rotor_kgm2 = c.rotor_inertia_kgm2
     if c.law != "paper" and any(c.friction_compensation_Nm):
         law.friction_Nm = c.friction_compensation_Nm
     if c.law != "paper" and c.position_integral_rad_s > 0.0:  # the paper's law stays as written

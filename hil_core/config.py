@@ -286,9 +286,6 @@ class ControlConfig(_Strict):
                                     Annotated[float, Field(ge=0.0, le=1e3)]] = Field(
         (0.0, 0.0), description="Nm, (joint 1, joint 2) the controller's model of the joints' Coulomb friction, "
         "added by the force_limit and admittance laws in the direction each joint moves or is pushed; 0 = none")
-    rotor_inertia_kgm2: tuple[Annotated[float, Field(ge=0.0, le=1e4)], Annotated[float, Field(ge=0.0, le=1e4)]] = Field(
-        (0.0, 0.0), description="kg m^2, (joint 1, joint 2) the drives' rotor + gear inertia reflected to the "
-        "joint, from their data sheets: the force_limit and admittance laws add it to the model's M(q)")
     tare: TareConfig = TareConfig()
     nominal_force_N: float | None = Field(None, gt=0.0, le=1e5, description="N, a regulated nominal force "
                                           "(touch-off + drift correction, see registration); null = the "
