@@ -5,9 +5,15 @@ the same on both sides (ros2_control's configure -> activate -> update loop -> d
 lines):
 
     io threads FIFO -> open the transport -> real-time setup -> start line -> started()
-    -> handshake() -> paired() -> loop() -> finished() [-> rearm() -> handshake() ... for a service]
-    finally: STOPPING to systemd, a final heartbeat, telemetry closed, outputs written, transport closed,
-             summary line
+    -> handshake() -> paired() -> begin_records() -> loop() -> finished()
+       [-> rearm() -> handshake() ... for a service]
+    finally: STOPPING to systemd, a final heartbeat, telemetry closed, end_records(), outputs written,
+             transport closed, summary line
+
+begin_records() starts streaming the session's time series to its files (hil_core.stream, a writer thread;
+the loop only fills its table), end_records() appends the last rows and stops it; write_outputs() then
+writes the complete files and the metrics. A run killed (kill -9) in between leaves its streamed files,
+from which `grind report` recomputes the metrics.
 
 `rearm()` is False by default (one run per process). A service node (the plant with plant.serve) ends
 its session there (outputs, a fresh state) and returns True to wait for its next peer. systemd's
@@ -35,8 +41,8 @@ from hil_core.config import Config
 from hil_core.live import MLOCK_NOTE, io_threads_fifo, process_limits, rt_config, transport_description
 from hil_core.rt import RtError, RtReport, apply_rt
 from hil_core.sdnotify import SdNotifier, Watchdog, watchdog_period_s
-from hil_core.timing import DeadlineMonitor
-from protocol.messages import ROLE_CONTROLLER, ROLE_PLANT, Heartbeat
+from hil_core.timing import DeadlineMonitor, missed_deadlines_note
+from protocol.messages import Heartbeat, Role
 
 
 class ExitCode(IntEnum):
@@ -161,7 +167,7 @@ class Node:
         """A heartbeat with this side's deadline-monitor figures; a broken transport never stops the caller."""
         m = self.mon
         hb = Heartbeat(self.sender_id, self.hb_seq, self.now_ns(),
-                       ROLE_PLANT if self.ROLE == "plant" else ROLE_CONTROLLER, status,
+                       Role.of(self.ROLE), status,
                        cycles=m.cycles, misses=m.misses, max_consecutive_misses=m.max_consecutive_misses,
                        success_rate=m.success_rate, extra=extra)
         self.hb_seq += 1
@@ -182,6 +188,12 @@ class Node:
 
     def paired(self) -> None:
         """After a successful handshake, before the loop."""
+
+    def begin_records(self) -> None:
+        """After paired(), before the loop: start streaming this session's records."""
+
+    def end_records(self) -> None:
+        """Before write_outputs(): the streamed records complete, their writer stopped (idempotent)."""
 
     def loop(self) -> None:
         raise NotImplementedError
@@ -216,8 +228,17 @@ class Node:
     def start_line(self) -> str:
         rt = self.rt_report.line() if self.rt_report else "rt: not applied"
         return (f"{self.start_head()}, transport {transport_description(self.cfg, self.ROLE)}, "
-                f"clock {self.clock_mode}, {rt}, {self.io_threads}, {process_limits()}"
+                f"clock {self.clock_text()}, {rt}, {self.io_threads}, {process_limits()}"
                 + (MLOCK_NOTE if self.tel is not None and self.cfg.rt.mlockall else ""))
+
+    def clock_text(self) -> str:
+        """The clock mode for the start line; lockstep says plainly that no deadline applies."""
+        t = self.cfg.transport
+        if not t.paced_by_command:
+            return self.clock_mode
+        return (f"{self.clock_mode} (DEADLINES OFF: paced by command, not real time; no watchdog trip or miss "
+                f"from slowness, no state-age limit; peer lost after transport.lockstep_timeout_s = "
+                f"{t.lockstep_timeout_s:g} s without a message; authentication and inbound checks unchanged)")
 
     def _apply_rt(self) -> bool:
         try:
@@ -240,6 +261,7 @@ class Node:
             while True:
                 if self.handshake():
                     self.paired()
+                    self.begin_records()
                     wall_loop0 = time.perf_counter()
                     self.loop()
                     if not self.wall_loop_s:  # a subclass may time its steady loop alone (the plant: no priming)
@@ -255,11 +277,13 @@ class Node:
             if self.tel is not None:
                 self.tel.close()  # before the outputs: the metrics report the final rows sent / drops
             try:
+                self.end_records()
                 self.write_outputs()
             finally:
                 if self.transport is not None:
                     self.transport.close()
-                self.log.info("%s", self.summary_line())
+                note = missed_deadlines_note(self.status, self.mon.cycles, self.mon.misses, self.Ts) if self.mon else ""
+                self.log.info("%s", self.summary_line() + (f"; {note}" if note else ""))
 
     # ---- outputs ------------------------------------------------------------------------------------
     def transport_metrics(self) -> dict:
@@ -270,7 +294,8 @@ class Node:
             "received": t.received if t else 0,
             "rejects": dict(t.rejects) if t else {},
             "faults": t.fault_stats if t else None,
-            "can": t.backend_metrics() if t else None,
+            # the backend's own figures (frames, bus errors), under the transport's name
+            self.cfg.transport.kind: t.backend_metrics() if t else None,
         }
 
     def run_figures(self, sim_time_s: float) -> dict:

@@ -35,6 +35,7 @@ from protocol.messages import (
     CMD_KN_ACTIVE,
     CMD_SAFE_STOP,
     FLAG_DONE,
+    HEARTBEAT_PERIOD_S,
     STATUS_FAULT,
     STATUS_RUNNING,
     STATUS_STOPPING,
@@ -45,7 +46,6 @@ from protocol.messages import (
 
 log = logging.getLogger("plant")
 
-HEARTBEAT_PERIOD_S = 0.1
 PROGRESS_PERIOD_S = 5.0  # a progress line (and sd_notify STATUS=) this often on long runs
 DONE_CYCLES = 50  # publish FLAG_DONE states at most this many cycles, waiting for CMD_FINAL
 POST_TRIP_EXTRA_S = 0.1  # after a trip: publish for retract_time_s + this, then stop
@@ -61,8 +61,10 @@ def plant_budgets(cfg: Config) -> tuple[float, TimingConfig]:
         budgets.pop(name, None)
     # plant clock: the answer to the crossing sample is applied `delay` cycles later, one held cycle
     # allowed; controller clock: the command waits for our next cycle start on top
-    delay = cfg.plant.command_delay_cycles + (1 if cfg.transport.clock == "plant" else 2)
+    delay = cfg.plant.command_delay_cycles + (2 if cfg.transport.clock == "controller" else 1)
     kn_budget_us = budgets.pop("kn_switch_us", delay * cfg.control.period_s * 1e6)
+    if cfg.transport.paced_by_command:
+        budgets = {}  # lockstep: the quantities are recorded, none makes a cycle a miss
     return kn_budget_us, cfg.timing.model_copy(update={"budgets_us": budgets})
 
 
@@ -225,9 +227,10 @@ class PlantNode(Node):
         now = self.now_ns()
         seq = self.seq
         self.seq += 1  # before the send: an answer checked on a receive thread (sent_state) finds it sent
+        q1, q2, qd1, qd2 = d.encoders(self.model)  # what the encoders read (motor side of two-mass joints)
         self.transport.send(JointState(
-            self.cfg.transport.plant_sender_id, seq, int(round(d.t * 1e9)), now, (d.q1, d.q2),
-            (d.qd1, d.qd2), (fx, fy), flags, d.pass_index))
+            self.cfg.transport.plant_sender_id, seq, int(round(d.t * 1e9)), now, (q1, q2),
+            (qd1, qd2), (fx, fy), flags, d.pass_index))
         return now
 
     # ---- the steps (never blocking, on the node's clock) -------------------------------------------------
@@ -417,15 +420,27 @@ class PlantNode(Node):
             commands=dict(self.counts), fault=self.fault, rt=self.rt_report.as_dict() if self.rt_report else None,
             config=resolved_dict(self.cfg)))
 
+    def session_dir(self) -> Path:
+        """This session's outputs: the run directory, or with plant.serve its own session-0001/, ..."""
+        return self.out / f"session-{self.session:04d}" if self.cfg.plant.serve else self.out
+
+    def begin_records(self) -> None:
+        self.rec.begin_stream(self.session_dir(), resolved_dict(self.cfg), self.data)  # streamed from now on
+
+    def end_records(self) -> None:
+        self.rec.end_stream()
+
     def write_outputs(self) -> None:
+        self.rec.end_stream()
         if self.cfg.plant.serve and not self.session_paired:
             return  # a service stopped while waiting: no session to write (the last one is on disk)
-        self.out.mkdir(parents=True, exist_ok=True)
+        out = self.session_dir()
+        out.mkdir(parents=True, exist_ok=True)
         if self.fault is not None or self.exit_code not in (ExitCode.OK, ExitCode.INTERRUPTED):
-            path = self.rec.dump_recorder(self.out, self.fault or self.status)
+            path = self.rec.dump_recorder(out, self.fault or self.status)
             if path is not None:
                 log.warning("flight recorder: %s", path)
         m = self.metrics()
         self.alive()  # progress: the outputs of a long session take a while to write
-        self.rec.write(self.out, self.data, m, self.alive)
+        self.rec.write(out, self.data, m, self.alive)
 

@@ -36,8 +36,8 @@ from protocol.can_codec import CanCodec
 from protocol.can_config import CanConfig  # noqa: F401  (re-exported)
 from protocol.codec import DecodeError
 from protocol.faults import FaultConfig
-from protocol.messages import ROLE_CONTROLLER, ROLE_PLANT, Heartbeat, JointState, TorqueCommand
-from protocol.transport import InboundFilterConfig, Message, Role, Transport
+from protocol.messages import Heartbeat, Hello, JointState, Message, Role, TorqueCommand
+from protocol.transport import InboundFilterConfig, Transport
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +75,7 @@ class CanTransport(Transport):
 
     def __init__(
         self,
-        role: Role,
+        role: Role | str,
         config: CanConfig | None = None,
         filter_config: InboundFilterConfig | None = None,
         faults: FaultConfig | None = None,
@@ -86,16 +86,19 @@ class CanTransport(Transport):
         restart_holdoff_s: float = 0.5,
     ):
         self.config = config or CanConfig()
-        name = name or f"can-{role}"
+        role = Role.of(role)
+        name = name or f"can-{role.label}"
         super().__init__(role, filter_config, faults, clock=clock, name=name, auth=auth,
                          restart_holdoff_s=restart_holdoff_s)
+        # data under the session key (none yet: refused as "session"), the handshake's Hellos under the rig key
         self.codec = CanCodec(
             self.config.layout, self.config.max_counter_gap, self.config.resync_after,
-            on_reject=self.filter.reject, auth=auth, seq_window=self.filter.config.seq_window,
-            restart_holdoff_ns=int(restart_holdoff_s * 1e9),
+            on_reject=self.filter.reject, auth=self.data_auth, seq_window=self.filter.config.seq_window,
+            restart_holdoff_ns=int(restart_holdoff_s * 1e9), hello_auth=self.hello_auth,
         )  # fmt: skip
-        self._my_role = ROLE_PLANT if role == "plant" else ROLE_CONTROLLER
-        self._tx_types = (JointState, Heartbeat) if role == "plant" else (TorqueCommand, Heartbeat)
+        self._codec_lock = threading.RLock()  # the rx thread decodes; a session change resets streams
+        self._my_role = role
+        self._tx_types = (JointState, Heartbeat, Hello) if role is Role.PLANT else (TorqueCommand, Heartbeat, Hello)
         self._own_ids = self.codec.tx_ids(self._my_role)
         # Own frames come back only over udp_multicast (socketcan/virtual honour receive_own_messages).
         self._drop_own = self.config.interface == "udp_multicast"
@@ -109,12 +112,16 @@ class CanTransport(Transport):
 
     # ---- Transport hooks ---------------------------------------------------------------------------
     def _encode(self, msg: Message) -> tuple[can.Message, ...]:
-        if type(msg) not in self._tx_types or (type(msg) is Heartbeat and msg.role != self._my_role):
-            raise TypeError(f"{self.role} does not send {type(msg).__name__}")
+        if type(msg) not in self._tx_types or (type(msg) in (Heartbeat, Hello) and msg.role != self._my_role):
+            raise TypeError(f"{self.role.label} does not send {type(msg).__name__}")
         return tuple(self.codec.encode(msg))
 
     def _decode(self, item: Any) -> Message:
         return item  # the rx thread hands over messages already reassembled by the codec
+
+    def _session_changed(self, auth) -> None:
+        with self._codec_lock:
+            self.codec.set_session(auth, self.role.peer)
 
     def _write(self, item: tuple[can.Message, ...]) -> None:
         with self._tx_lock:
@@ -153,7 +160,8 @@ class CanTransport(Transport):
                 self.own_frames_dropped += 1
                 continue
             try:
-                msg = codec.decode(frame, data_sender_id=self.filter.peer_id or 0)
+                with self._codec_lock:
+                    msg = codec.decode(frame, data_sender_id=self.filter.peer_id or 0)
             except DecodeError as exc:
                 self.filter.reject(exc.reason, exc)
                 continue
@@ -191,7 +199,37 @@ class CanTransport(Transport):
             "own_frames_dropped": self.own_frames_dropped,
             "codec": dict(self.codec.stats),
             "state_send_time": "carried" if self.codec.is_fd else "receipt",
+            "socket_drops": self.socket_drops(),
         }
+
+    def socket_drops(self) -> int | None:
+        """udp_multicast: the datagrams the kernel dropped at this bus's receive socket so far (receive
+        buffer full while the rx thread was not reading: the `drops` column of /proc/net/udp, found by the
+        socket's inode). None for other interfaces or where it cannot be read."""
+        if self.config.interface != "udp_multicast":
+            return None
+        try:
+            return udp_socket_drops(self._bus.fileno())
+        except (OSError, ValueError, NotImplementedError):
+            return None
+
+
+def udp_socket_drops(fd: int) -> int | None:
+    """The kernel's drop count of the UDP socket `fd` (/proc/net/udp, udp6: the last column, by inode)."""
+    import os
+
+    inode = str(os.fstat(fd).st_ino)
+    for table in ("/proc/net/udp", "/proc/net/udp6"):
+        try:
+            with open(table) as f:
+                next(f)
+                for line in f:
+                    cols = line.split()
+                    if len(cols) >= 13 and cols[9] == inode:
+                        return int(cols[12])
+        except FileNotFoundError:
+            continue
+    return None
 
 
 def corrupt_frame(frame: can.Message, rng, n_bytes: int = 1) -> can.Message:

@@ -23,7 +23,8 @@ from controller.law import make_law, plant_sensor_delay_s
 from grind.analyze import analyze, butterworth_phase_deg, discrete_loop, force_loop_margin, spectral_radius
 from grind.cli import load_with_overrides, main
 from grind.sim import simulate
-from hil_core.config import ConfigError, load_config
+from hil_core.config import ConfigError
+from hil_core.config_load import load_config
 from hil_core.contact import ContactParams
 from hil_core.scenario import Timeline
 

@@ -63,7 +63,8 @@ def preset_overrides(preset: str) -> list[str]:
 def _one(args):
     config, overrides = args
     from grind.sim import simulate
-    from hil_core.config import ConfigError, load_config
+    from hil_core.config import ConfigError
+    from hil_core.config_load import load_config
 
     try:
         cfg = load_config(ROOT / "configs" / config, overrides)

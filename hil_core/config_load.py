@@ -1,0 +1,133 @@
+"""Reading a scenario config: YAML file, `key=value` overrides, validation against the schema
+(hil_core/config.py), every problem a ConfigError naming the key (the CLI prints it as one line, exit 2)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import yaml
+from pydantic import ValidationError
+
+from hil_core.config import Config, ConfigError, check_semantics
+
+PRESET_DIR = Path(__file__).resolve().parent.parent / "configs" / "plants"
+
+
+def plant_presets() -> list[str]:
+    return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
+
+
+def _merge(base: dict, over: dict) -> dict:
+    """`over` on top of `base`, mappings merged key by key (over wins)."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _apply_plant_preset(data: dict, base_dir: Path | None) -> dict:
+    """plant.preset: the preset's plant section under the keys the config's own plant section sets."""
+    plant = data.get("plant")
+    if not isinstance(plant, dict) or plant.get("preset") is None:
+        return data
+    name = plant["preset"]
+    if not isinstance(name, str) or not name:
+        raise ConfigError("plant.preset", f"expected a preset name or a path (got {name!r})")
+    if name.endswith((".yaml", ".yml")) or "/" in name:
+        path = Path(name) if Path(name).is_absolute() or base_dir is None else base_dir / name
+    else:
+        path = PRESET_DIR / f"{name}.yaml"
+        if not path.is_file():
+            raise ConfigError("plant.preset", f"unknown preset {name!r} (known: {', '.join(plant_presets())})")
+    try:
+        preset = yaml.safe_load(path.read_text())
+    except OSError as e:
+        raise ConfigError("plant.preset", f"cannot read {path}: {e.strerror}") from None
+    except yaml.YAMLError as e:
+        raise ConfigError("plant.preset", f"{path} is not valid YAML: {str(e).splitlines()[0]}") from None
+    preset = preset or {}
+    if not isinstance(preset, dict) or set(preset) - {"plant"} or not isinstance(preset.get("plant", {}), dict):
+        raise ConfigError("plant.preset", f"{path}: a preset holds one mapping, `plant:`")
+    section = dict(preset.get("plant") or {})
+    if "preset" in section:
+        raise ConfigError("plant.preset", f"{path}: a preset cannot name another preset")
+    return {**data, "plant": _merge(section, plant)}
+
+
+def _format_validation_error(e: ValidationError) -> ConfigError:
+    err = e.errors()[0]
+    loc = [str(x) for x in err["loc"]]
+    key = ".".join(loc) or "<root>"
+    msg = err["msg"]
+    if err["type"] == "extra_forbidden":
+        msg = "unknown key"
+    elif err["type"] == "missing":
+        msg = "required key is missing"
+    elif "input" in err and err["type"] not in ("missing",):
+        msg = f"{msg} (got {err['input']!r})"
+    return ConfigError(key, msg)
+
+
+def config_from_dict(data: dict, base_dir: Path | None = None) -> Config:
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError("<root>", "the config must be a YAML mapping")
+    data = _apply_plant_preset(data, base_dir)
+    try:
+        cfg = Config.model_validate(data)
+    except ValidationError as e:
+        raise _format_validation_error(e) from None
+    check_semantics(cfg)
+    if base_dir is not None:
+        # resolve sampled-profile paths relative to the config file
+        feats = [f.resolved(base_dir) for f in cfg.workpiece.features]
+        cfg = cfg.model_copy(update={"workpiece": cfg.workpiece.model_copy(update={"features": feats})})
+    return cfg
+
+
+def apply_override(data: dict, assignment: str) -> None:
+    """`a.b.c=value` (value parsed as YAML; list items by index, e.g. features.0.height_mm) into `data`."""
+    if "=" not in assignment:
+        raise ConfigError(assignment, "an override must look like key.path=value")
+    key, raw = assignment.split("=", 1)
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError:
+        raise ConfigError(key, f"cannot parse value {raw!r}") from None
+    node = data
+    parts = key.split(".")
+    for depth, p in enumerate(parts):
+        last = depth == len(parts) - 1
+        if isinstance(node, list):
+            if not p.isdigit() or int(p) >= len(node):
+                raise ConfigError(key, f"{p!r} is not an index of a list of {len(node)}")
+            p = int(p)
+        elif not isinstance(node, dict):
+            raise ConfigError(key, f"{parts[depth - 1]} is not a section")
+        elif not last and node.get(p) is None:
+            node[p] = {}
+        if last:
+            node[p] = value
+        else:
+            node = node[p]
+
+
+def load_config(path: str | Path, overrides: list[str] | tuple = ()) -> Config:
+    """Read, apply `key=value` overrides, validate. Every problem is a ConfigError naming the key."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ConfigError("<file>", f"cannot read {path}: {e.strerror}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ConfigError("<file>", f"{path} is not valid YAML: {str(e).splitlines()[0]}") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError("<root>", "the config must be a YAML mapping")
+    for o in overrides:
+        apply_override(data, o)
+    return config_from_dict(data, base_dir=path.parent)
