@@ -71,7 +71,8 @@ def _one(args):
     except ConfigError as e:
         return {"status": f"config: {e}"}, None
     res = simulate(cfg)
-    return res.metrics, (res.rec["s_mm"], res.rec["Fn"], res.s_grid, res.initial, res.profiles[0][1])
+    return res.metrics, (res.rec["s_mm"], res.rec["Fn"], res.s_grid, res.initial, res.profiles[0][1],
+                         res.rec["error_normal_m"])
 
 
 def fmt(v, nd=1):
@@ -83,11 +84,21 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "docs" / "runs" / "laws_lump_1mm"))
     ap.add_argument("--presets", default="ideal,industrial", help="comma-separated plant presets, one column "
                     "group each")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="an override for the targets table's runs (repeatable)")
+    ap.add_argument("--targets-only", action="store_true", help="only the regulated-nominal targets table")
     args = ap.parse_args()
     presets = [p for p in args.presets.split(",") if p]
+    if args.targets_only:
+        tjobs = [(c, [*REGULATED, *ov, *preset_overrides(pr), *args.set]) for _, c, ov in TARGET_CASES
+                 for pr in presets]
+        with ProcessPoolExecutor() as ex:
+            print_targets(presets, list(ex.map(_one, tjobs)))
+        return
     jobs = [(c, [f"control.law={law}", *ov, *preset_overrides(pr)]) for _, c, ov in CASES for law in LAWS
             for pr in presets]
-    tjobs = [(c, [*REGULATED, *ov, *preset_overrides(pr)]) for _, c, ov in TARGET_CASES for pr in presets]
+    tjobs = [(c, [*REGULATED, *ov, *preset_overrides(pr), *args.set]) for _, c, ov in TARGET_CASES
+             for pr in presets]
     with ProcessPoolExecutor() as ex:
         results = list(ex.map(_one, jobs + tjobs))
     tresults, results = results[len(jobs):], results[:len(jobs)]
@@ -110,6 +121,44 @@ def main() -> None:
     print()
     print_targets(presets, tresults)
     plot_lump([results[(4 * len(LAWS) + k) * len(presets)][1] for k in range(len(LAWS))], Path(args.out))
+    plot_targets(presets, tresults, Path(args.out) / "targets.png")
+
+
+def plot_targets(presets, results, path: Path) -> None:
+    """The regulated nominal on each target case, one row per case: Fn on every preset, and how far the tool
+    stands back from its (registered) path (> 0: behind it; what friction holds it at)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(TARGET_CASES)
+    fig, ax = plt.subplots(n, 2, figsize=(12, 2.4 * n), constrained_layout=True, sharex=True)
+    i = 0
+    for row, (label, _, _) in enumerate(TARGET_CASES):
+        for pr in presets:
+            series = results[i][1]
+            i += 1
+            if series is None:
+                continue
+            s, fn, err = series[0], series[1], series[5]
+            ax[row, 0].plot(s, fn, lw=0.8, label=pr)
+            ax[row, 1].plot(s, err * 1e3, lw=0.8, label=pr)
+        ax[row, 0].axhline(150.0, color="r", ls="--", lw=0.8)
+        ax[row, 0].axhline(60.0, color="g", ls=":", lw=0.8)
+        ax[row, 0].set_ylabel(f"{label}\nFn [N]")
+        ax[row, 1].set_ylabel("path - tool [mm]")
+        for a in ax[row]:
+            a.grid(alpha=0.3)
+            a.legend(loc="upper right", fontsize=7)
+    ax[0, 0].set_title("force_limit, tare, nominal_force_N 60: normal force (plant)")
+    ax[0, 1].set_title("how far the tool stands back from its registered path")
+    ax[-1, 0].set_xlabel("position along the part s [mm]")
+    ax[-1, 1].set_xlabel("position along the part s [mm]")
+    ax[0, 0].set_xlim(-3, 33)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
 
 
 def print_targets(presets, results) -> None:
@@ -157,7 +206,7 @@ def plot_lump(series, out: Path) -> None:
 
     out.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(2, 1, figsize=(9, 7.5), constrained_layout=True, sharex=True)
-    for law, (s, fn, s_grid, _initial, after) in zip(LAWS, series, strict=True):
+    for law, (s, fn, s_grid, _initial, after, _err) in zip(LAWS, series, strict=True):
         ax[0].plot(s, fn, lw=0.9, label=law)
         h = np.array(after, dtype=float)
         h[h <= AIR_MM + 1.0] = np.nan
