@@ -104,6 +104,8 @@ class NominalForceRegistration:
         self.settle_s = 0.03
         self.lag_reset = 0.5
         self._settled_s = 0.0
+        self._pending_m = 0.0  # what is left of the touch-off's last correction, m
+        self._Fn_avg = 0.0
 
     def _depth_error_m(self, Fn: float) -> float:
         return self.depth_nom_m - self.model.depth_for_force(Fn) * 1e-3
@@ -116,10 +118,20 @@ class NominalForceRegistration:
         lo, hi = self.lead_in_mm
         if not self.registered and (k > 0 or s > hi):
             self.registered = True
-            self.registered_offset_m = self.offset_m
+            if self.touch_s is not None and path_in_charge:
+                # the lead-in ended before the touch-off settled (a lag that stays: friction, a drive's
+                # torque error): the rest of the depth error, as the force says it, in one move
+                self._pending_m = self._depth_error_m(self._Fn_avg)
+            self.registered_offset_m = self.offset_m + self._pending_m
+        if self.touch_s is not None:
+            self._Fn_avg += (Fn - self._Fn_avg) * min(dt / 0.02, 1.0)  # 20 ms mean: noise, vibration
         if self.registered:
             rate = 0.0
-            if path_in_charge and abs(Fn - self.F_nom) < self.band_N:
+            if self._pending_m != 0.0:
+                step = min(max(self._pending_m, -self.v_max * dt), self.v_max * dt)
+                self._pending_m -= step
+                rate = step / dt
+            elif path_in_charge and abs(Fn - self.F_nom) < self.band_N:
                 rate = self._depth_error_m(Fn) / self.tau_drift
         elif s >= lo:  # touch-off on the flat lead-in
             if self.touch_s is None and Fn > self.touch_N:
