@@ -145,8 +145,8 @@ def assert_targets(m, case):
 
 
 # measured shortfall: behind a 250 Hz filter, 0.25 N rms of noise deepens the re-contact cut at the pit's
-# far wall (0.038 mm without noise) to 0.052 mm, over the 0.05 mm target
-SHORTFALLS = {("pit 1 mm", "noise 0.25 N behind 250 Hz"): "gouge 0.052 mm at the pit's far wall"}
+# far wall (0.038 mm without noise) to 0.05-0.06 mm, over the 0.05 mm target
+SHORTFALLS = {("pit 1 mm", "noise 0.25 N behind 250 Hz"): "gouge 0.05-0.06 mm at the far wall of the pit"}
 
 
 @pytest.mark.parametrize("imperfection", list(IMPERFECTIONS))
