@@ -230,3 +230,18 @@ def test_analyze_reports_the_sensor_chain_and_the_force_loops(capsys):
     model = ContactParams.from_config(load_config(CONFIGS / "case3_1khz_force_limit.yaml").grinding, 0.02)
     assert a["stale_contact_compensation"]["dashpot_Ns_per_m"] == pytest.approx(
         model.stiffness_N_per_m(0.145) * (1.5e-3 + sc["reading_age_s"]), rel=1e-6)
+
+
+# ---- the same live ------------------------------------------------------------------------------------
+def test_tare_and_registration_run_the_same_in_the_lockstep_pair():
+    """The live daemons' code (controller.cycle, the plant daemon) on a fake clock: the tared, registered
+    run on the industrial preset is the offline simulation, cycle for cycle, and registers the same offset."""
+    from lockstep_pair import run_pair
+
+    cfg = load_config(CONFIGS / "case3_1khz_force_limit.yaml",
+                      ["scenario.passes=1", "plant.preset=industrial", *REGULATED[1:]])
+    run = run_pair(cfg)
+    sim = simulate(cfg)
+    np.testing.assert_array_equal(run.Fn, sim.rec["Fn"])
+    assert run.controller.law.calibration_summary() == sim.metrics["calibration"]
+    assert sim.metrics["calibration"]["tare"][0]["bias_N"] == pytest.approx([1.0, -0.8], abs=0.1)
