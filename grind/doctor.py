@@ -6,17 +6,18 @@ libfranka's communication_test do before a controller runs:
 - loop:      the bare FixedRateTimer loop (hil_core.scheduler, the daemons' timer and spin) at --rate-hz for
              SECONDS / 2, in a child process holding the real-time setup the daemons would get
              (hil_core.rt.apply_rt of the config's `rt` section): each tick's wake-up lateness;
-- transport: the raw round trip between two processes at the same pacing, for SECONDS / 2: a pinger paced by
-             the same timer, with the same real-time setup, sends a tagged 64-byte ping at each tick and
-             waits for the echo process's reply carrying that tag (the echo stamps its send time in it).
-             Zenoh: peer sessions on tcp loopback, multicast and gossip scouting off, express REAL_TIME
-             publishers with congestion control DROP, the echo pulling from a FIFO channel (the pair's
-             default receive path). CAN: python-can frames
-             on vcan0 (SocketCAN) when it exists, else udp_multicast inside a private loopback-only network
-             namespace (tools/netns_run.sh), else "not available here". Per tick it records the answer's
-             age: the echo's send time minus the tick's deadline plus the reply's median transfer time (a
-             plant finds its command queued at its next tick, it does not wake up for it; the pinger's own
-             wake-up lateness at the tick is in the age, as a plant that wakes late sends its state late);
+- transport: two processes at the same pacing, for SECONDS / 2, with the same real-time setup, in two phases:
+             the raw round trip (a pinger paced by the same timer sends a tagged 64-byte ping at each tick
+             and blocks until the reply with that tag), then paced as the plant (at each tick the pinger
+             takes what is queued, never waiting, and sends the next ping). The echo stamps its receive
+             and send times in each reply. Zenoh: peer sessions on tcp loopback, multicast and gossip
+             scouting off, express REAL_TIME publishers with congestion control DROP, the echo pulling from
+             a FIFO channel (the pair's default receive path). CAN: python-can frames on vcan0 (SocketCAN)
+             when it exists, else udp_multicast inside a private loopback-only network namespace
+             (tools/netns_run.sh), else "not available here". Per tick of the second phase: the answer's
+             age, the echo's send time minus the tick's deadline plus the reply's median transfer time from
+             the first (a plant finds its command queued at its next tick, it does not wake up for it; the
+             pinger's wake-up lateness at the tick is in the age, as a plant that wakes late sends late);
 - steal:     /proc/stat over the whole run: the share of CPU time the hypervisor took (steal) and the share
              others' work used;
 - rt:        what is obtainable here: SCHED_FIFO, mlockall, the PM QoS request (/dev/cpu_dma_latency),
@@ -36,6 +37,7 @@ raw round trip).
 
     grind doctor [--rate-hz 1000] [--seconds 10] [--transport zenoh|can] [--config C] [--work-us P,C]
                  [--json PATH]
+    grind doctor --from PATH.json     (judge a recorded measurement again, measuring nothing)
 """
 
 from __future__ import annotations
@@ -64,6 +66,8 @@ STEAL_NOTE_PERCENT = 1.0  # steal above this over the run is worth a line
 BUSY_NOTE_PERCENT = 30.0  # others' work above this share of the CPUs is worth a line
 LOST_AGE_US = -1  # a reply that never came (kept in the answer-age list)
 LOST_WAIT_S = 0.5  # the pinger gives a reply up after this long
+STARTUP_TIMEOUT_S = 60.0  # the echo's start (Python, Zenoh or python-can) and first answer, s
+STARTUP_TIMEOUT_TEXT = f"the echo process did not answer within {STARTUP_TIMEOUT_S:g} s of its start"
 REPO = Path(__file__).resolve().parents[1]
 NETNS_RUN = REPO / "tools" / "netns_run.sh"
 PING_KEY, PONG_KEY = "grind/doctor/ping", "grind/doctor/pong"
@@ -146,6 +150,8 @@ def rate_verdict(record: dict, rate_hz: float) -> dict:
         trip = "unlikely"
     if trip == "likely" or not (miss_share <= MISS_SHARE_MARGINAL):
         verdict = "too slow"
+    elif source == "loop only":
+        verdict = "unknown"  # the loop alone holds, but the round trip, the larger part, was not measured
     elif trip == "possible" or miss_share > MISS_SHARE_OK:
         verdict = "marginal"
     else:
@@ -252,9 +258,13 @@ def format_report(record: dict, vs: list[dict], tips: list[str]) -> str:
         note = f" [{'; '.join(v['notes'])}]" if v["notes"] else ""
         stall = (f"; the bare loop stalled {v['loop_stall_ms']:.1f} ms"
                  if v["loop_stall_ms"] >= GAP_POSSIBLE_SHARE * v["watchdog_ms"] else "")
+        if v["source"] == "loop only":
+            share = f"at least {share}"
+            gap = f"no round trip measured, watchdog {v['watchdog_ms']:g} ms{stall}"
+        else:
+            gap = f"longest gap {v['longest_gap_ms']:.1f} ms of {v['watchdog_ms']:g}{stall}"
         lines.append(f"  {v['rate_hz'] / 1e3:g} kHz: {v['verdict'].upper()}: {share} of cycles without their "
-                     f"command (budget {v['budget_us']:g} us); watchdog trip {v['trip']} (longest gap "
-                     f"{v['longest_gap_ms']:.1f} ms of {v['watchdog_ms']:g}{stall}){note}")
+                     f"command (budget {v['budget_us']:g} us); watchdog trip {v['trip']} ({gap}){note}")
     if tips:
         lines.append("what would improve it:")
         lines += [f"  - {t}" for t in tips]
@@ -292,8 +302,9 @@ def _loop_child(rate_hz: float, seconds: float, rt_json: str) -> dict:
         if tick.index >= n:
             break
         lateness.append(tick.lateness_ns * 1e-3)
+    # skipped: deadlines within the run the timer passed over (not skipped_total: the last wait may jump past n)
     return {
-        "ticks": len(lateness), "skipped": timer.skipped_total, "rt": report.line(),
+        "ticks": len(lateness), "skipped": n - len(lateness), "rt": report.line(),
         "lateness_us": _pct(lateness),
         "late_over_us": {str(t): sum(1 for x in lateness if x > t) for t in LOOP_LATE_THRESHOLDS_US},
     }
@@ -374,15 +385,24 @@ class _ZenohPinger:
         self.pub.put(tag + PAD)
 
     def recv(self) -> bytes | None:
-        """The next reply's tag (blocking), None when the waker gave it up."""
-        self.waiting_since = time.monotonic()
-        b = self.sub.recv().payload.to_bytes()
-        self.waiting_since = None
-        return None if b == WAKE else b[:REPLY_SIZE]
+        """The next reply (blocking), None when it has not come within LOST_WAIT_S (the waker's sample)."""
+        since = self.waiting_since = time.monotonic()
+        try:
+            while True:
+                b = self.sub.recv().payload.to_bytes()
+                if b != WAKE:
+                    return b[:REPLY_SIZE]
+                if time.monotonic() - since > LOST_WAIT_S:  # else a late wake sample meant for an earlier wait
+                    return None
+        finally:
+            self.waiting_since = None
 
     def try_recv(self) -> bytes | None:
-        r = self.sub.try_recv()
-        return None if r is None else r.payload.to_bytes()[:REPLY_SIZE]
+        while (r := self.sub.try_recv()) is not None:
+            b = r.payload.to_bytes()
+            if b != WAKE:
+                return b[:REPLY_SIZE]
+        return None
 
     def close(self) -> None:
         self.closed = True
@@ -459,11 +479,13 @@ def _ping_child(kind: str, rate_hz: float, seconds: float, rt_json: str, port: i
     pinger = _ZenohPinger(rt, port) if kind == "zenoh" else _CanPinger(rt, port, interface)
     echo = subprocess.Popen([sys.executable, "-m", "grind.doctor", *pinger.echo_argv(rt_json, work_us[1])])
     try:
-        t_give_up = time.monotonic() + 60.0  # a loaded machine starts a Python process with Zenoh slowly
+        t_give_up = time.monotonic() + STARTUP_TIMEOUT_S
         seq = -1
         while True:  # until the echo answers a ping of its own (its session / bus is up)
-            if time.monotonic() > t_give_up or echo.poll() is not None:
-                raise RuntimeError("the echo process never answered")
+            if echo.poll() is not None:
+                raise RuntimeError(f"the echo process exited ({echo.returncode}) before answering")
+            if time.monotonic() > t_give_up:
+                raise RuntimeError(f"{STARTUP_TIMEOUT_TEXT} (a machine too loaded to start a process)")
             pinger.send(_TAG.pack(seq, 0))
             t_wait = time.monotonic() + 0.05
             got = None
@@ -501,7 +523,7 @@ def _ping_child(kind: str, rate_hz: float, seconds: float, rt_json: str, port: i
                 rtts.append((t3 - t0) * 1e-3)
                 transfers.append((t3 - _ECHO.unpack_from(got, _TAG.size)[1]) * 1e-3)
             _spin(work_us[0])
-        rtt_skipped = timer.skipped_total
+        rtt_skipped = n - len(rtts) - rtt_lost
         time.sleep(0.05)
         while pinger.try_recv() is not None:
             pass
@@ -543,7 +565,7 @@ def _ping_child(kind: str, rate_hz: float, seconds: float, rt_json: str, port: i
         return {"available": True, "kind": kind, "path": pinger.path, "rt": report.line(),
                 "round_trip": {"ticks": n, "answered": len(rtts), "lost": rtt_lost, "skipped": rtt_skipped},
                 "rtt_us": _pct(rtts), "transfer_us": _pct(transfers),
-                "total_ticks": n, "skipped": timer.skipped_total, "lost": len(pending), "stale_replies": stale,
+                "total_ticks": n, "skipped": n - len(indices), "lost": len(pending), "stale_replies": stale,
                 "answer_age_us_pct": _pct([float(a) for a in ages if a >= 0]), "indices": indices,
                 "answer_age_us": ages}
     finally:
@@ -640,10 +662,10 @@ def measure(rate_hz: float, seconds: float, transport: str, rt, watchdog_s: floa
     started = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
     load = os.getloadavg()[0]
     stat0, self0 = cpu_times(), os.times()
-    rt_obt = {**_run_child(["--child", "rt-probe", "--dma-us", str(rt.cpu_dma_latency_us or 0)], 30),
+    rt_obt = {**_run_child(["--child", "rt-probe", "--dma-us", str(rt.cpu_dma_latency_us or 0)], 120),
               **kernel_facts()}
     loop = _run_child(["--child", "loop", "--rate-hz", str(rate_hz), "--seconds", str(half), "--rt", rt_json],
-                      half + 60)
+                      half + 120)
     argv = ["--child", "ping", "--kind", transport, "--rate-hz", str(rate_hz), "--seconds", str(half),
             "--rt", rt_json, "--port", str(_free_port() if transport == "zenoh" else 43113 + os.getpid() % 1000),
             "--work-us", f"{work_us[0]:g},{work_us[1]:g}"]
@@ -656,7 +678,7 @@ def measure(rate_hz: float, seconds: float, transport: str, rt, watchdog_s: floa
         tr = {"available": False, "kind": transport, "reason": reason}
     else:
         try:
-            tr = {**_run_child(argv, half + 90, prefix), "work_us": {"plant": work_us[0], "controller": work_us[1]}}
+            tr = {**_run_child(argv, half + 150, prefix), "work_us": {"plant": work_us[0], "controller": work_us[1]}}
         except (RuntimeError, subprocess.TimeoutExpired, ValueError) as e:
             tr = {"available": False, "kind": transport, "reason": f"the probe failed: {e}"}
     self1, stat1 = os.times(), cpu_times()
@@ -724,8 +746,14 @@ def cmd_doctor(args) -> int:
         except (OSError, ValueError, KeyError) as e:
             raise ConfigError("--from", f"cannot read measurements from {args.from_json}: {e}") from None
     else:
-        record = measure(args.rate_hz, args.seconds, args.transport, rt_config(cfg.rt, False),
-                         cfg.plant.watchdog_s, work_us)
+        try:
+            record = measure(args.rate_hz, args.seconds, args.transport, rt_config(cfg.rt, False),
+                             cfg.plant.watchdog_s, work_us)
+        except (RuntimeError, subprocess.TimeoutExpired, ValueError) as e:
+            # a machine so loaded that a child process cannot even start in time: that is the answer too
+            print(f"grind doctor: could not measure ({e})): the machine may be too loaded to start a process in time",
+                  file=sys.stderr)
+            return 3
     vs = verdicts(record)
     tips = improvements(record, vs)
     print(format_report(record, vs, tips))
