@@ -159,6 +159,7 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
         wall_time_s=round(wall, 3),
         realtime_factor=round(len(rows) * Ts / wall, 2) if wall > 0 else None,
         status=status,
+        calibration=law.calibration_summary(),
         plant_kernel=model.kernel_name,
         config=resolved_dict(cfg),
     )
