@@ -254,3 +254,20 @@ def select(kind: str):
         note = f"plant.kernel: compiled is not available ({e}); running the pure-Python kernel"
         log.warning("%s", note)
         return plant_period, "python", note
+
+
+def warm_cache() -> str:
+    """Compile the kernel into its disk cache (scripts/setup.sh runs this: the first `grind plant` after an
+    install then loads it instead of compiling). Returns where the cache is."""
+    from hil_core.config_load import config_from_dict
+    from plant_emulator.plant import PlantModel
+
+    PlantModel.from_config(config_from_dict({"plant": {"kernel": "compiled"}}))
+    return str(cache_dir())
+
+
+if __name__ == "__main__":
+    try:
+        print(f"plant kernel compiled, cached in {warm_cache()}")
+    except ImportError as e:
+        print(f"plant kernel: numba is not importable ({e}); the pure-Python kernel will run")

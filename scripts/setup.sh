@@ -7,3 +7,5 @@ PY=${PYTHON:-python3}
 .venv/bin/pip install -q --upgrade pip
 .venv/bin/pip install -q -e '.[test]'
 .venv/bin/rerun analytics disable >/dev/null 2>&1 || true
+# compile the plant's physics kernel into its disk cache now, not at the first `grind plant`
+.venv/bin/python -m plant_emulator.kernel || true

@@ -1,0 +1,104 @@
+"""Start-up time of the live plant: process start to READY=1 (sd_notify), for the pure-Python kernel, the
+compiled kernel with an empty disk cache (cold: numba compiles) and with its cache (warm).
+
+    .venv/bin/python bench/bench_plant_start.py [--config configs/paper_case3_lump_1mm.yaml] [--repeat 3]
+        [--out out/bench/plant_start.json]
+
+Each start is `python -m grind.cli plant CONFIG` with NOTIFY_SOCKET pointing at a socket of this script's:
+the time from spawning the process to the READY=1 datagram, then the process is stopped (SIGTERM; it is
+waiting for a controller by then). Legs run round-robin `repeat` times; the cold leg gets a fresh cache
+directory (GRIND_KERNEL_CACHE) each time, the warm leg one filled beforehand. Reported: median and min
+per leg, and the differences cold - python, warm - python (the numbers the kernel adds to a start).
+"""
+
+import argparse
+import json
+import os
+import platform
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def start_to_ready(config: str, kernel: str, cache: str, timeout_s: float = 300.0) -> tuple[float, float]:
+    """(wall seconds from the spawn to READY=1, CPU seconds the process used in all: user + sys, to its exit
+    right after READY; on a loaded machine the wall time is mostly waiting for a CPU)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "notify")
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        sock.bind(path)
+        sock.settimeout(0.2)
+        key = os.path.join(tmp, "key")
+        subprocess.run([sys.executable, "-m", "grind.cli", "keygen", key], cwd=REPO, check=True,
+                       stdout=subprocess.DEVNULL)
+        env = dict(os.environ, NOTIFY_SOCKET=path, GRIND_KERNEL_CACHE=cache, GRIND_KEY_PATH=key)
+        t0 = time.perf_counter()  # the key is written before: grind up does that too, before the plant starts
+        p = subprocess.Popen([sys.executable, "-m", "grind.cli", "plant", config, "--set", f"plant.kernel={kernel}",
+                              "--set", "transport.ready_timeout_s=600", "--out", os.path.join(tmp, "out")],
+                             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        try:
+            while time.perf_counter() - t0 < timeout_s:
+                try:
+                    msg = sock.recv(4096).decode()
+                except TimeoutError:
+                    if p.poll() is not None:
+                        raise RuntimeError(f"the plant exited ({p.returncode}): "
+                                           f"{p.stderr.read().decode()[-2000:]}") from None
+                    continue
+                if "READY=1" in msg.split("\n"):
+                    wall = time.perf_counter() - t0
+                    p.send_signal(signal.SIGTERM)
+                    _, _, ru = os.wait4(p.pid, 0)
+                    p.returncode = 0
+                    return wall, ru.ru_utime + ru.ru_stime
+            raise RuntimeError(f"no READY=1 within {timeout_s} s")
+        finally:
+            if p.returncode is None:
+                p.kill()
+                p.wait()
+            sock.close()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--config", default="configs/paper_case3_lump_1mm.yaml")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args()
+    times = {"python": [], "compiled_cold": [], "compiled_warm": []}
+    cpu = {k: [] for k in times}
+    with tempfile.TemporaryDirectory() as warm_cache:
+        start_to_ready(a.config, "compiled", warm_cache)  # fills the warm leg's cache
+        for _ in range(a.repeat):
+            for leg in times:
+                with tempfile.TemporaryDirectory() as cold_cache:
+                    w, c = start_to_ready(a.config, "python" if leg == "python" else "compiled",
+                                          cold_cache if leg == "compiled_cold" else warm_cache)
+                times[leg].append(w)
+                cpu[leg].append(c)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    cmed = {k: statistics.median(v) for k, v in cpu.items()}
+    r = {"config": a.config, "repeat": a.repeat, "python": platform.python_version(), "nproc": os.cpu_count(),
+         "start_to_ready_s": {k: {"median": round(med[k], 3), "min": round(min(v), 3), "all": [round(x, 3) for x in v]}
+                              for k, v in times.items()},
+         "cpu_s_median": {k: round(v, 3) for k, v in cmed.items()},
+         "load_average_1min": round(os.getloadavg()[0], 2),
+         "cold_minus_python_s": round(med["compiled_cold"] - med["python"], 3),
+         "warm_minus_python_s": round(med["compiled_warm"] - med["python"], 3),
+         "cold_minus_python_cpu_s": round(cmed["compiled_cold"] - cmed["python"], 3),
+         "warm_minus_python_cpu_s": round(cmed["compiled_warm"] - cmed["python"], 3)}
+    print(json.dumps(r, indent=2))
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(json.dumps(r, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
