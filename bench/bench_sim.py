@@ -8,7 +8,8 @@ Each leg (plant preset x kernel) is first run once untimed (the compiled kernel 
 the imports done), then the legs are run round-robin `repeat` times in this process (optionally pinned to
 one CPU), so a change in the machine's load hits every leg alike. Wall time is measured around simulate()
 (plant model included, plots and files excluded). Reported per leg: median and best real-time factor; and
-the ratios of the medians: industrial / ideal per kernel, compiled / python per plant.
+the ratios of the medians: industrial / ideal per kernel, compiled / python per plant; and from one extra
+run per leg with the plant's step and the control law timed per call, where a cycle's time goes (us).
 """
 
 import argparse
@@ -22,8 +23,44 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+import grind.sim  # noqa: E402
 from grind.sim import simulate  # noqa: E402
 from hil_core.config_load import load_config  # noqa: E402
+
+
+def breakdown(cfg) -> dict:
+    """One more run with the plant's step and the law timed per call (perf_counter around each): where a
+    control period's wall time goes, us per cycle."""
+    acc = {"plant_step_us": 0.0, "law_us": 0.0}
+    real_step, real_make_law = grind.sim.step, grind.sim.make_law
+
+    def timed_step(*a, **k):
+        t0 = time.perf_counter()
+        real_step(*a, **k)
+        acc["plant_step_us"] += time.perf_counter() - t0
+
+    def timed_make_law(c):
+        law = real_make_law(c)
+
+        def timed_law(state, Ts):
+            t0 = time.perf_counter()
+            out = law(state, Ts)
+            acc["law_us"] += time.perf_counter() - t0
+            return out
+        return timed_law
+
+    grind.sim.step, grind.sim.make_law = timed_step, timed_make_law
+    try:
+        t0 = time.perf_counter()
+        res = simulate(cfg)
+        wall = time.perf_counter() - t0
+    finally:
+        grind.sim.step, grind.sim.make_law = real_step, real_make_law
+    n = len(res.rec["t"])
+    out = {k: round(v / n * 1e6, 2) for k, v in acc.items()}
+    out["cycle_us"] = round(wall / n * 1e6, 2)
+    out["rest_us"] = round(out["cycle_us"] - out["plant_step_us"] - out["law_us"], 2)
+    return out
 
 
 def main() -> None:
@@ -54,13 +91,15 @@ def main() -> None:
             factors[leg].append(res.metrics["sim_time_s"] / wall)
             sim_time[leg] = res.metrics["sim_time_s"]
     med = {leg: statistics.median(f) for leg, f in factors.items()}
+    split = {leg: breakdown(cfg) for leg, cfg in cfgs.items()}
     r = {
         "config": a.config, "set": a.set, "physics_rate_hz": next(iter(cfgs.values())).plant.physics_rate_hz,
         "repeat": a.repeat, "cpu": a.cpu, "python": platform.python_version(), "machine": platform.machine(),
         "nproc": os.cpu_count(),
         "legs": {f"{p}/{k}": {"kernel_used": used[(p, k)], "sim_time_s": sim_time[(p, k)],
                               "realtime_factor_median": round(med[(p, k)], 2),
-                              "realtime_factor_best": round(max(factors[(p, k)]), 2)} for p, k in legs},
+                              "realtime_factor_best": round(max(factors[(p, k)]), 2),
+                              "per_cycle_us": split[(p, k)]} for p, k in legs},
         "ratios": {},
     }
     plants, kernels = a.plants.split(","), a.kernels.split(",")
