@@ -415,7 +415,8 @@ class PlantNode(Node):
         timing["overrun_ticks"] = self.counts["overrun_ticks"]
         return self.rec.metrics(self.data, self.run_figures(self.rec.n_rows * self.Ts), self.session, dict(
             hard_force_limit_N=self.hard_limit, timing=timing, transport=self.transport_metrics(),
-            commands=dict(self.counts), fault=self.fault, rt=self.rt_report.as_dict() if self.rt_report else None,
+            commands=dict(self.counts), fault=self.fault, plant_kernel=self.model.kernel_name,
+            rt=self.rt_report.as_dict() if self.rt_report else None,
             config=resolved_dict(self.cfg)))
 
     def write_outputs(self) -> None:

@@ -229,3 +229,18 @@ def test_kn_switch_latency_counts_cycles_and_times():
     assert s["events"] == 1 and s["unanswered"] == 1
     assert s["p50_cycles"] == 1 and s["max_us"] == pytest.approx(1000.1)
     assert s["over_budget"] == 0
+
+
+@pytest.mark.parametrize("sets", [["plant.preset=industrial"], ["plant.preset=industrial", "plant.kernel=python"]])
+def test_industrial_plant_live_is_the_offline_simulator_exactly(sets):
+    """Every element on (the sensor chain, two-mass joints read on the motor side, ...): the live pair and
+    `grind sim` still agree bit for bit, compiled or pure-Python kernel."""
+    cfg = config("scenario.pass_duration_s=0.3", *sets)
+    run = run_pair(cfg)
+    sim = simulate(cfg)
+    np.testing.assert_array_equal(run.Fn, sim.rec["Fn"])
+    snap = run.controller.rec.recorder.snapshot()
+    n = len(sim.rec["t"])  # the states of the scenario's cycles, then the DONE state
+    for c in ("q1", "q2", "qd1", "qd2"):  # what the controller was sent: the motor-side encoders
+        np.testing.assert_array_equal(snap[:n, RECORDER_COLUMNS.index(c)], sim.rec[c])
+    assert np.any(sim.rec["q1"] != sim.rec["q1"][0])
