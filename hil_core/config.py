@@ -263,6 +263,8 @@ class JointsConfig(_Strict):
     damping_Nms_per_rad: NonNegPair = Field((0.0, 0.0), description="N m s/rad, gear damping (two-mass joints)")
     motor_inertia_kgm2: tuple[Annotated[float, Field(gt=0.0, le=1e4)], Annotated[float, Field(gt=0.0, le=1e4)]] = (
         Field((0.5, 0.5), description="kg m^2, motor + gear inertia reflected to the joint (two-mass joints)"))
+    backlash_arcmin: tuple[Annotated[float, Field(ge=0.0, le=60.0)], Annotated[float, Field(ge=0.0, le=60.0)]] = (
+        Field((0.0, 0.0), description="arcmin, the gear's lost motion (two-mass joints only)"))
 
     @property
     def friction(self) -> bool:
@@ -276,6 +278,8 @@ class JointsConfig(_Strict):
     def _static_above_coulomb(self):
         if self.static_Nm is not None and any(s < c for s, c in zip(self.static_Nm, self.coulomb_Nm, strict=True)):
             raise ValueError("static_Nm must be >= coulomb_Nm")
+        if any(self.backlash_arcmin) and self.stiffness_Nm_per_rad is None:
+            raise ValueError("backlash_arcmin needs two-mass joints (stiffness_Nm_per_rad)")
         return self
 
 

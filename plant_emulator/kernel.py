@@ -34,7 +34,14 @@ from plant_emulator.elements import joint as joint_el
 from plant_emulator.elements import process as process_el
 from plant_emulator.elements import sensor as sensor_el
 from plant_emulator.elements.drive import drive_substep
-from plant_emulator.elements.joint import kinetic, motor_substep, rigid_friction, spring_torques, stick_slip
+from plant_emulator.elements.joint import (
+    gear_torque,
+    kinetic,
+    motor_substep,
+    rigid_friction,
+    spring_torques,
+    stick_slip,
+)
 from plant_emulator.elements.process import force_scale, wear
 from plant_emulator.elements.sensor import _shape, sensor_substep
 
@@ -205,8 +212,8 @@ def plant_period(n, tau1, tau2, scan, dscan, q1, q2, qd1, qd2, k, last_index, s_
 
 
 # every function the kernel runs, for the compiled copies (callees first)
-KERNEL_FUNCTIONS = (_shape, sensor_substep, drive_substep, kinetic, stick_slip, rigid_friction, spring_torques,
-                    motor_substep, force_scale, wear, plant_period)
+KERNEL_FUNCTIONS = (_shape, sensor_substep, drive_substep, kinetic, stick_slip, rigid_friction, gear_torque,
+                    spring_torques, motor_substep, force_scale, wear, plant_period)
 _SOURCES = (__file__, sensor_el.__file__, drive_el.__file__, joint_el.__file__, process_el.__file__)
 
 

@@ -56,6 +56,7 @@ ELEMENTS = {
     "friction": ["plant.joints.coulomb_Nm=[2, 1]", "plant.joints.static_Nm=[3, 1.5]",
                  "plant.joints.viscous_Nms=[1, 1]"],
     "two_mass": ["plant.joints.stiffness_Nm_per_rad=[85000, 28000]", "plant.joints.damping_Nms_per_rad=[8, 2]",
+                 "plant.joints.backlash_arcmin=[0.5, 0.5]",
                  "plant.joints.coulomb_Nm=[2, 1]", "plant.joints.static_Nm=[3, 1.5]"],
     "calibration": ["plant.calibration.link_length_error_mm=[0.3, -0.2]",
                     "plant.calibration.surface_tilt_deg=0.2", "plant.calibration.surface_offset_mm=0.1",

@@ -361,3 +361,24 @@ def test_element_params_have_the_documented_layout():
     assert len(joint.params(JointsConfig())) == joint.N_PARAMS
     assert len(process.params(ProcessConfig(), _G, 1.0)) == process.N_PARAMS
     assert kn.N_STATE == kn.TAU_D2 + 1
+
+
+def test_backlash_is_a_dead_zone_of_the_gear():
+    K, D, gap = 85000.0, 8.0, math.radians(0.3 / 60) / 2
+    assert joint.gear_torque(K, D, gap, 0.9 * gap, 1.0) == 0.0  # inside the lost motion: no torque, no damping
+    assert joint.gear_torque(K, D, gap, -0.9 * gap, 1.0) == 0.0
+    assert joint.gear_torque(K, D, gap, 3 * gap, 0.5) == pytest.approx(K * 2 * gap + D * 0.5)
+    assert joint.gear_torque(K, D, gap, -3 * gap, 0.0) == pytest.approx(-K * 2 * gap)
+    assert joint.gear_torque(K, D, 0.0, 3 * gap, 0.0) == pytest.approx(K * 3 * gap)
+    # at rest under gravity the teeth touch on the loaded side: the motor stands g / K + b / 2 ahead
+    cfg = load_config(CASE3, ["plant.kernel=python", "plant.joints.stiffness_Nm_per_rad=[85000, 28000]",
+                              "plant.joints.backlash_arcmin=[0.3, 0.3]"])
+    model = PlantModel.from_config(cfg)
+    data = PlantData(model, cfg)
+    g1, g2 = bias_forces(model.arm, data.q1, data.q2, 0.0, 0.0)
+    assert data.js[joint.TH1] - data.q1 == pytest.approx(g1 / 85000.0 + math.copysign(gap, g1), rel=1e-9)
+    # and it is a static state: holding the gravity torque, nothing moves
+    q0 = (data.q1, data.q2)
+    for _ in range(50):
+        step(model, data, g1, g2)
+    assert (data.q1, data.q2) == pytest.approx(q0, abs=1e-9)

@@ -32,7 +32,7 @@ def test_ideal_preset_and_no_preset_are_the_same_plant():
 
 def test_the_configs_own_plant_keys_win_over_the_preset(tmp_path):
     cfg = load_config(CASE3, ["plant.preset=industrial", "plant.sensor.noise_std_N=0",
-                              "plant.joints.stiffness_Nm_per_rad=null"])
+                              "plant.joints.stiffness_Nm_per_rad=null", "plant.joints.backlash_arcmin=[0, 0]"])
     assert cfg.plant.sensor.noise_std_N == 0.0 and cfg.plant.sensor.lowpass_hz == 250.0
     assert not cfg.plant.joints.elastic and cfg.plant.joints.coulomb_Nm == (2.0, 2.0)
     # a preset by path, relative to the config, as an include key in the file
@@ -68,6 +68,7 @@ def test_grind_sim_with_plant_industrial(tmp_path, capsys):
     ("plant.joints.static_Nm=[1, 1]", "plant.joints"),  # below coulomb_Nm (set to 2 below)
     ("plant.joints.stiffness_Nm_per_rad=[1e9, 1e9]", "plant.joints.stiffness_Nm_per_rad"),  # too stiff to integrate
     ("plant.drive.damping=0", "plant.drive.damping"),
+    ("plant.joints.backlash_arcmin=[1, 1]", "plant.joints"),  # needs two-mass joints
     ("plant.kernel=fortran", "plant.kernel"),
     ("plant.calibration.surface_tilt_deg=45", "plant.calibration.surface_tilt_deg"),
     ("plant.process.grinding_ratio=-1", "plant.process.grinding_ratio"),

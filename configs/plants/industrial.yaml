@@ -28,6 +28,7 @@ plant:
     stiffness_Nm_per_rad: [85000.0, 28000.0]  # CSF-32 harmonic drive K3 ~ 9.8e4; first mode ~100 Hz here
     damping_Nms_per_rad: [7.8, 2.3]  # modal damping ratio ~3 % (2-3.6 %)
     motor_inertia_kgm2: [0.3, 0.1]   # assumption: servo rotor x a 100:1 gear squared
+    backlash_arcmin: [0.3, 0.3]    # harmonic drives: 10-30 arcsec of lost motion
   calibration:
     link_length_error_mm: [0.3, -0.2]   # absolute accuracy: a few tenths of a mm after calibration
     joint_offset_error_deg: [0.01, -0.01]  # ~0.1 mm at the tool

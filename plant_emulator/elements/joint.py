@@ -8,7 +8,9 @@ joint at rest breaks away exactly when the net torque on it exceeds Fs, and neve
 viscous part is explicit.
 
 Two-mass joint (per joint, link side q, motor side theta, both in joint units after the gear):
-    tau_s = K (theta - q) + D (theta' - q')                the gear's spring and damper
+    tau_s = K (theta - q) + D (theta' - q')                the gear's spring and damper; with backlash b
+                                                           the teeth touch only beyond +-b/2 of deflection:
+                                                           tau_s = K (d -+ b/2) + D d', and 0 inside the gap
     M(q) q'' + h(q, q') = tau_s - J^T F                   the arm (eq. 1, the link side)
     Jm theta'' = tau_drive - tau_s + f(theta')            the motor, with the joint's friction
 The encoders sit on the motors: the controller sees theta, not q (plant_emulator/plant.py).
@@ -19,8 +21,8 @@ from __future__ import annotations
 import math
 
 # parameters
-FRICTION_ON, ELASTIC_ON, FC1, FC2, FS1, FS2, VS, FV1, FV2, K1, K2, D1, D2, JM1, JM2 = range(15)
-N_PARAMS = 15
+FRICTION_ON, ELASTIC_ON, FC1, FC2, FS1, FS2, VS, FV1, FV2, K1, K2, D1, D2, JM1, JM2, GAP1, GAP2 = range(17)
+N_PARAMS = 17
 # state: the motor side (two-mass joints)
 TH1, TH2, THD1, THD2 = range(4)
 
@@ -31,14 +33,17 @@ def params(j) -> list[float]:
     k = j.stiffness_Nm_per_rad if j.elastic else (0.0, 0.0)
     return [1.0 if j.friction else 0.0, 1.0 if j.elastic else 0.0, j.coulomb_Nm[0], j.coulomb_Nm[1], fs[0], fs[1],
             j.stribeck_velocity_radps, j.viscous_Nms[0], j.viscous_Nms[1], k[0], k[1],
-            j.damping_Nms_per_rad[0], j.damping_Nms_per_rad[1], j.motor_inertia_kgm2[0], j.motor_inertia_kgm2[1]]
+            j.damping_Nms_per_rad[0], j.damping_Nms_per_rad[1], j.motor_inertia_kgm2[0], j.motor_inertia_kgm2[1],
+            math.radians(j.backlash_arcmin[0] / 60.0) / 2.0, math.radians(j.backlash_arcmin[1] / 60.0) / 2.0]
 
 
 def initial_state(p, q1: float, q2: float, tau1: float, tau2: float) -> list[float]:
-    """Motors at rest, the springs deflected so that they carry (tau1, tau2) (the static load)."""
+    """Motors at rest, the springs deflected so that they carry (tau1, tau2) (the static load; with backlash the
+    teeth in contact on the loaded side)."""
     if p[ELASTIC_ON] == 0.0:
         return [q1, q2, 0.0, 0.0]
-    return [q1 + tau1 / p[K1], q2 + tau2 / p[K2], 0.0, 0.0]
+    return [q1 + tau1 / p[K1] + math.copysign(p[GAP1], tau1), q2 + tau2 / p[K2] + math.copysign(p[GAP2], tau2),
+            0.0, 0.0]
 
 
 def stick_slip(v_free: float, w_dt: float, v_now: float, fc: float, fs: float, vs: float) -> float:
@@ -90,9 +95,22 @@ def rigid_friction(p, qd1: float, qd2: float, v1: float, v2: float, w11: float, 
     return v1 + dt * (w11 * f1 + w12 * f2), v2 + dt * (w12 * f1 + w22 * f2)
 
 
+def gear_torque(k: float, d: float, gap: float, deflection: float, rate: float) -> float:
+    """The gear's torque at a deflection (motor minus link) and its rate; `gap` is half the backlash."""
+    if gap > 0.0:
+        if deflection > gap:
+            deflection -= gap
+        elif deflection < -gap:
+            deflection += gap
+        else:
+            return 0.0  # inside the backlash: the teeth do not touch
+    return k * deflection + d * rate
+
+
 def spring_torques(p, s, q1: float, q2: float, qd1: float, qd2: float) -> tuple[float, float]:
     """tau_s of both two-mass joints."""
-    return (p[K1] * (s[TH1] - q1) + p[D1] * (s[THD1] - qd1), p[K2] * (s[TH2] - q2) + p[D2] * (s[THD2] - qd2))
+    return (gear_torque(p[K1], p[D1], p[GAP1], s[TH1] - q1, s[THD1] - qd1),
+            gear_torque(p[K2], p[D2], p[GAP2], s[TH2] - q2, s[THD2] - qd2))
 
 
 def motor_substep(p, s, tau1: float, tau2: float, ts1: float, ts2: float, dt: float) -> None:
