@@ -92,6 +92,7 @@ def plant_period(n, tau1, tau2, scan, dscan, q1, q2, qd1, qd2, k, last_index, s_
     process_on = gp[PROCESS_ON] != 0.0
     friction_on = joints_on and jp[joint_el.FRICTION_ON] != 0.0
     elastic = joints_on and jp[joint_el.ELASTIC_ON] != 0.0
+    friction_rigid = friction_on and not elastic
     force_on = process_on and pp[process_el.FORCE_ON] != 0.0
     wear_on = process_on and pp[process_el.WEAR_ON] != 0.0
     sin, cos, sqrt, floor = math.sin, math.cos, math.sqrt, math.floor
@@ -161,20 +162,20 @@ def plant_period(n, tau1, tau2, scan, dscan, q1, q2, qd1, qd2, k, last_index, s_
         Fy = Fn * ny + Ft * ty
         if sensor_on:
             sensor_substep(sp, ss, noise, Fx, Fy, k, dt)
-        # the torque on the links: the drives' (rigid joints) or the gears' springs (two-mass joints)
-        if elastic:
-            ts1, ts2 = spring_torques(jp, js, q1, q2, qd1, qd2)
-            motor_substep(jp, js, tau_d1, tau_d2, ts1, ts2, dt)
-            e1, e2 = ts1, ts2
-        else:
-            e1, e2 = tau_d1, tau_d2
         # J^T F
         j11 = -l1 * s1 - l2 * s12
         j12 = -l2 * s12
         j21 = l1 * c1 + l2 * c12
         j22 = l2 * c12
-        e1 = e1 - (j11 * Fx + j21 * Fy)
-        e2 = e2 - (j12 * Fx + j22 * Fy)
+        # the torque on the links: the drives' (rigid joints) or the gears' springs (two-mass joints)
+        if elastic:
+            ts1, ts2 = spring_torques(jp, js, q1, q2, qd1, qd2)
+            motor_substep(jp, js, tau_d1, tau_d2, ts1, ts2, dt)
+            e1 = ts1 - (j11 * Fx + j21 * Fy)
+            e2 = ts2 - (j12 * Fx + j22 * Fy)
+        else:
+            e1 = tau_d1 - (j11 * Fx + j21 * Fy)
+            e2 = tau_d2 - (j12 * Fx + j22 * Fy)
         # h(q, qd)
         hc = m2l1lc2 * s2
         gl2 = m2lc2 * (gy * c12 - gx * s12)
@@ -185,7 +186,7 @@ def plant_period(n, tau1, tau2, scan, dscan, q1, q2, qd1, qd2, k, last_index, s_
         M11 = m11c + 2.0 * kc
         M12 = m22 + kc
         det = M11 * m22 - M12 * M12
-        if friction_on and not elastic:
+        if friction_rigid:
             e1 -= jp[joint_el.FV1] * qd1
             e2 -= jp[joint_el.FV2] * qd2
             w11, w12, w22 = m22 / det, -M12 / det, M11 / det
