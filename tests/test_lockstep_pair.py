@@ -244,3 +244,19 @@ def test_industrial_plant_live_is_the_offline_simulator_exactly(sets):
     for c in ("q1", "q2", "qd1", "qd2"):  # what the controller was sent: the motor-side encoders
         np.testing.assert_array_equal(snap[:n, RECORDER_COLUMNS.index(c)], sim.rec[c])
     assert np.any(sim.rec["q1"] != sim.rec["q1"][0])
+
+
+def test_the_compiled_kernel_is_ready_before_the_first_cycle():
+    """Building the plant compiles (or loads) the kernel for the types the loop calls it with: the live cycles
+    add no specialisation (no compile inside the loop)."""
+    pytest.importorskip("numba")
+    cfg = config("scenario.pass_duration_s=0.1", "plant.preset=industrial")
+    from plant_emulator.plant import PlantModel
+
+    model = PlantModel.from_config(cfg)
+    assert model.kernel_name == "compiled"
+    before = list(model.kernel.signatures)
+    assert len(before) == 1
+    run = run_pair(cfg)
+    assert run.plant.model.kernel is model.kernel  # one compiled kernel per process
+    assert list(model.kernel.signatures) == before
