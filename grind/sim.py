@@ -92,8 +92,6 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
     pass_start_profile = data.workpiece.profile("before")
     status = "ok"
     mailbox = CommandMailbox(delay)
-    if model.kernel_note and progress:
-        print(f"sim: {model.kernel_note}", file=sys.stderr, flush=True)
     wire = CanWire(cfg) if cfg.transport.kind == "can" else None
     nx, ny = model.frame.nx, model.frame.ny
     wall0 = time.perf_counter()
