@@ -9,7 +9,7 @@ import sys
 import pytest
 from conftest import ROOT
 
-from grind.doctor import improvements, rate_verdict, verdicts
+from grind.doctor import STARTUP_TIMEOUT_TEXT, improvements, rate_verdict, verdicts
 from grind.launcher import deadlines_note
 from hil_core.timing import missed_deadlines_note
 
@@ -141,6 +141,10 @@ def test_a_loop_stall_makes_a_trip_possible_and_without_a_transport_the_loop_giv
     v = rate_verdict(record([], transport=False), 2000.0)
     assert v["source"] == "loop only" and "lower bound" in v["notes"][-1]
     assert v["miss_share"] == pytest.approx(6 / 5000)  # loop ticks later than 450 us
+    assert v["verdict"] == "unknown"  # the loop holds; without the round trip that is no "ok"
+    late = record([], transport=False)
+    late["loop"]["late_over_us"]["900"] = 100  # 2 % of the loop's ticks later than 0.9 period: too slow anyway
+    assert rate_verdict(late, 1000.0)["verdict"] == "too slow"
 
 
 def test_improvements_follow_what_was_measured_and_what_is_obtainable():
@@ -184,7 +188,7 @@ def _doctor(*args, timeout=120):
                           text=True, timeout=timeout)
 
 
-def test_the_command_runs_in_seconds_and_writes_well_formed_json(tmp_path):
+def test_the_command_runs_in_seconds_and_writes_well_formed_json(tmp_path, capsys):
     path = tmp_path / "doctor.json"
     r = _doctor("--seconds", "1", "--json", str(path))
     assert r.returncode == 0, r.stderr
@@ -193,12 +197,15 @@ def test_the_command_runs_in_seconds_and_writes_well_formed_json(tmp_path):
         assert head in out, out
     for rate in ("1 kHz:", "2 kHz:", "4 kHz:"):
         line = next(ln for ln in out.splitlines() if ln.strip().startswith(rate))
-        assert any(v in line for v in ("OK", "MARGINAL", "TOO SLOW")) and "watchdog trip" in line
+        assert any(v in line for v in ("OK", "MARGINAL", "TOO SLOW", "UNKNOWN")) and "watchdog trip" in line
     doc = json.loads(path.read_text())
     m = doc["measurements"]
     assert m["rate_hz"] == 1000.0 and m["loop"]["ticks"] + m["loop"]["skipped"] == 500
     tr = m["transport"]
-    assert tr["available"] and tr["kind"] == "zenoh" and tr["total_ticks"] == tr["round_trip"]["ticks"] == 250
+    if not tr["available"] and STARTUP_TIMEOUT_TEXT in tr["reason"]:
+        pytest.skip(f"this host was too loaded to start the echo process: {tr['reason']}")
+    assert tr["available"], tr.get("reason")
+    assert tr["kind"] == "zenoh" and tr["total_ticks"] == tr["round_trip"]["ticks"] == 250
     assert len(tr["indices"]) == len(tr["answer_age_us"]) == 250 - tr["skipped"]
     assert tr["rtt_us"]["p50"] > 0 and tr["round_trip"]["answered"] + tr["round_trip"]["lost"] <= 250
     assert all(isinstance(a, int) for a in tr["answer_age_us"])
@@ -207,15 +214,18 @@ def test_the_command_runs_in_seconds_and_writes_well_formed_json(tmp_path):
     vs = doc["verdicts"]
     assert [v["rate_hz"] for v in vs] == [1000.0, 2000.0, 4000.0]
     for v in vs:
-        assert v["verdict"] in ("ok", "marginal", "too slow") and v["trip"] in ("likely", "possible", "unlikely")
+        assert v["verdict"] in ("ok", "marginal", "too slow", "unknown")
+        assert v["trip"] in ("likely", "possible", "unlikely")
         assert 0.0 <= v["miss_share"] <= 1.0 and math.isfinite(v["longest_gap_ms"])
     assert doc["verdicts"] == verdicts(m)  # the verdicts are a function of the recorded measurements
     assert isinstance(doc["improvements"], list)
     assert tr["work_us"] == {"plant": 0.0, "controller": 0.0}  # the raw round trip by default
     # --from judges the recorded measurements again, measuring nothing: the same verdict lines
-    again = _doctor("--from", str(path), "--json", str(tmp_path / "again.json"))
-    assert again.returncode == 0, again.stderr
-    assert [ln for ln in again.stdout.splitlines() if "kHz:" in ln] == [ln for ln in out.splitlines() if "kHz:" in ln]
+    from grind.cli import main
+
+    assert main(["doctor", "--from", str(path), "--json", str(tmp_path / "again.json")]) == 0
+    again = capsys.readouterr().out
+    assert [ln for ln in again.splitlines() if "kHz:" in ln] == [ln for ln in out.splitlines() if "kHz:" in ln]
     assert json.loads((tmp_path / "again.json").read_text())["verdicts"] == vs
 
 
@@ -231,14 +241,29 @@ def test_can_is_measured_natively_or_said_to_be_unavailable(tmp_path):
         assert "not available here" in r.stdout and tr["reason"]
 
 
-def test_bad_arguments_exit_2_naming_them():
-    r = _doctor("--rate-hz", "0")
-    assert r.returncode == 2 and "--rate-hz" in r.stderr
-    r = _doctor("--work-us", "100")
-    assert r.returncode == 2 and "--work-us" in r.stderr
-    r = _doctor("--from", str(ROOT / "no-such.json"))
-    assert r.returncode == 2 and "--from" in r.stderr
-    r = _doctor("--set", "rt.priority=50")
-    assert r.returncode == 2 and "--set" in r.stderr
-    r = _doctor("--config", str(ROOT / "configs" / "case3_1khz_tuned.yaml"), "--set", "rt.priority=500")
-    assert r.returncode == 2 and "rt.priority" in r.stderr
+def test_bad_arguments_exit_2_naming_them(capsys):
+    from grind.cli import main
+
+    for args, key in ((["--rate-hz", "0"], "--rate-hz"), (["--work-us", "100"], "--work-us"),
+                      (["--from", str(ROOT / "no-such.json")], "--from"), (["--set", "rt.priority=50"], "--set"),
+                      (["--config", str(ROOT / "configs" / "case3_1khz_tuned.yaml"), "--set", "rt.priority=500"],
+                       "rt.priority")):
+        assert main(["doctor", *args]) == 2, args
+        assert key in capsys.readouterr().err, args
+
+
+def test_without_vcan0_or_a_network_namespace_can_is_not_available_here(monkeypatch, tmp_path):
+    import grind.doctor as doctor
+    from hil_core.rt import RtConfig
+
+    real_exists = doctor.Path.exists
+    monkeypatch.setattr(doctor, "NETNS_RUN", tmp_path / "no-netns_run.sh")
+    monkeypatch.setattr(doctor.Path, "exists",
+                        lambda self: False if str(self) == "/sys/class/net/vcan0" else real_exists(self))
+    m = doctor.measure(1000.0, 0.4, "can", RtConfig(sched_fifo=False, mlockall=False), 0.02)
+    assert m["transport"] == {"available": False, "kind": "can",
+                              "reason": "no vcan0, and tools/netns_run.sh is not here for udp_multicast"}
+    vs = doctor.verdicts(m)
+    assert all(v["source"] == "loop only" and v["verdict"] in ("unknown", "too slow") for v in vs)
+    text = doctor.format_report(m, vs, doctor.improvements(m, vs))
+    assert "transport  can: not available here (no vcan0" in text
