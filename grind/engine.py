@@ -72,6 +72,12 @@ def _warm() -> int:
     return os.getpid()
 
 
+def _ignore_sigint() -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 # ---------------------------------------------------------------- results on disk
 
 class PartWriter:
@@ -242,6 +248,10 @@ def run_tasks(tasks: Iterable[dict], make_row: Callable[[dict, dict], dict], wri
             client.wait_for_workers(1, timeout=60)
             stats.workers = len(client.scheduler_info().get("workers", {}))
         client.run(_warm)
+        if cluster is not None:
+            # Ctrl-C in a terminal reaches the whole process group: the campaign's client closes its local
+            # cluster, so its workers need not each print the interrupt
+            client.run(_ignore_sigint)
         stats.startup_s = time.monotonic() - t0
         t1 = time.monotonic()
         token = uuid.uuid4().hex[:8]
