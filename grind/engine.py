@@ -202,7 +202,7 @@ def _answers(url: str) -> bool:
     import urllib.request
 
     try:
-        with urllib.request.urlopen(url, timeout=2.0) as r:
+        with urllib.request.urlopen(url, timeout=5.0) as r:
             return r.status == 200
     except (OSError, ValueError):
         return False
@@ -235,8 +235,11 @@ def run_tasks(tasks: Iterable[dict], make_row: Callable[[dict, dict], dict], wri
         info = client.scheduler_info()
         stats.workers = len(info.get("workers", {}))
         # the scheduler's HTTP server runs without bokeh too (health routes): a dashboard only where one answers
-        if "dashboard" in info.get("services", {}) and (scheduler is not None or dashboard_available()):
-            stats.dashboard = client.dashboard_link if _answers(client.dashboard_link) else None
+        if "dashboard" in info.get("services", {}):
+            if scheduler is None:
+                stats.dashboard = client.dashboard_link if dashboard_available() else None
+            else:
+                stats.dashboard = client.dashboard_link if _answers(client.dashboard_link) else None
         if stats.dashboard:
             print(f"{label}: Dask dashboard {stats.dashboard}", file=sys.stderr)
         elif scheduler is None:
