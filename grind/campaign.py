@@ -18,7 +18,7 @@ from pathlib import Path
 import pyarrow as pa
 
 from grind import engine
-from grind.campaign_spec import METRICS, RUN_VALUES, Case, Spec, SpecError, load_spec, yaml_value
+from grind.campaign_spec import METRICS, RUN_VALUES, Spec, SpecError, config_value_of, load_spec, yaml_value
 
 # ---------------------------------------------------------------- rows and their schema
 
@@ -55,6 +55,12 @@ def value_columns(spec: Spec) -> dict[str, pa.DataType]:
         if k not in cols:
             cols[k] = _column_type([c.values.get(k) for c in spec.cases])
     return cols
+
+
+def _run_columns(names: list[str]) -> list[str]:
+    """The columns that must match for --resume: all but the judgement (criteria may change)."""
+    return [n for n in names if n in METRICS or n in RUN_VALUES or n in (
+        "draw", "case", "seed", "status", "wall_time_s", "worker", "overrides")]
 
 
 def criterion_config_names(spec: Spec) -> list[str]:
@@ -103,6 +109,11 @@ def judge(spec: Spec, row: dict) -> dict:
     criterion false)."""
     out = {}
     ok = row.get("status") == "ok"
+    missing = [n for n in criterion_config_names(spec) if row.get(n) is None]
+    if ok and missing and row.get("overrides") is not None:
+        # rows run before a criterion naming this config value was added: read it from the run's config
+        cfg = spec.load_draw(row["overrides"])
+        row = {**row, **{n: config_value_of(cfg, n) for n in missing}}
     for c in spec.criteria:
         out[f"pass.{c.name}"] = c.evaluate(row) if ok else False
     out["pass"] = ok and all(v is not False for v in out.values())
@@ -148,7 +159,7 @@ def run_campaign(spec: Spec, out: Path, samples: int | None = None, scheduler: s
     if existing is not None:
         done = set(zip(existing.column("draw").to_pylist(), existing.column("case").to_pylist(), strict=True))
     schema = schema_for(spec)
-    if existing is not None and [f.name for f in existing.schema] != schema.names:
+    if existing is not None and _run_columns(existing.schema.names) != _run_columns(schema.names):
         raise SpecError("--resume", f"{out}/runs.parquet has other columns than this spec makes: use a new --out")
     tasks = build_tasks(spec, samples, done)
     out.mkdir(parents=True, exist_ok=True)
@@ -207,5 +218,3 @@ def register(sub) -> None:
     sp.add_argument("--quiet", action="store_true", help="no progress bar")
     sp.set_defaults(func=cmd_campaign)
 
-
-__all__ = ["Case", "cmd_campaign", "register", "run_campaign"]

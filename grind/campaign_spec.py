@@ -617,7 +617,8 @@ class Spec:
                 out.append(f"{k}={seed}")
         return out
 
-    def load_draw(self, case: Case, overrides: list[str]) -> Config:
+    def load_draw(self, overrides: list[str]) -> Config:
+        """The config of a run from its overrides (a row's `overrides` column)."""
         return load_from_text(self.base_text, self.base, overrides)
 
     def rerun_line(self, overrides: list[str]) -> str:
@@ -817,7 +818,7 @@ def spec_from_dict(raw: Any, path: Path) -> Spec:
             for case in cases:
                 ov = spec.draw_overrides(case, {k: v}, None)
                 try:
-                    spec.load_draw(case, ov)
+                    spec.load_draw(ov)
                 except ConfigError as e:
                     raise SpecError(f"vary.{k}", f"value {yaml_value(v)} refused: {e}") from None
     return spec

@@ -384,6 +384,12 @@ def test_resume_after_a_killed_campaign_runs_only_the_missing_draws(cluster, tmp
     for r in after:  # the rows of the killed run are kept as they were, not run again
         if (r["draw"], r["case"]) in done:
             assert r["wall_time_s"] == done[r["draw"], r["case"]]["wall_time_s"]
+    # new criteria on the same draws: --resume runs nothing and judges every row again
+    rejudge = write_spec(tmp_path, name="rejudge.yaml", samples=N_KILL, criteria={
+        **CRITERIA, "contact": "contact_loss_ms <= 0.5 * control.F_nmax_N"})
+    assert main(["campaign", str(rejudge), "--out", str(out), "--resume", "--no-report", "--quiet"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["rates"]["all"]["contact"]["n"] == N_KILL and pq.read_table(out / "runs.parquet").num_rows == N_KILL
     # the same spec without --resume refuses to mix into a finished campaign; a changed spec refuses --resume
     assert main(["campaign", str(spec), "--out", str(out)]) == 2
     changed = write_spec(tmp_path, name="changed.yaml", samples=N_KILL, seed=12)
