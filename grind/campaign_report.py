@@ -120,7 +120,8 @@ def write_report(spec: Spec, table: pa.Table, out: Path, plots: bool = True) -> 
     (out / "failed.txt").write_text("".join(
         f"# draw {f['draw']} case {f['case']}: {f['status']}; failed {', '.join(f['failed']) or '-'}\n{f['rerun']}\n"
         for f in s["failed"]))
-    (out / "summary.json").write_text(json.dumps(s, indent=2, default=str) + "\n")
+    brief = {**s, "failed_count": len(s["failed"]), "failed": s["failed"][:100]}  # all of them: failed.txt
+    (out / "summary.json").write_text(json.dumps(brief, indent=2, default=str) + "\n")
     if plots:
         plot_report(spec, s, rows, out / "report.png")
         write_html(spec, s, out / "report.html")

@@ -628,7 +628,11 @@ class Spec:
             base = str(rel)
         except ValueError:
             pass
-        return "grind sim " + shlex.quote(base) + "".join(
+        plant = ""
+        if overrides and overrides[0].startswith("plant.preset=") and self.plant is not None:
+            plant = f" --plant {shlex.quote(overrides[0].split('=', 1)[1])}"  # the same as --set plant.preset=
+            overrides = overrides[1:]
+        return "grind sim " + shlex.quote(base) + plant + "".join(
             f" --set {shlex.quote(o)}" for o in overrides) + " --out runs/rerun"
 
     def identity_hash(self) -> str:

@@ -48,7 +48,7 @@ CRITERIA = {"peak": "fn_max_N <= 1.03 * F_nmax_N", "nominal": "abs(fn_nominal_N 
 def write_spec(tmp_path: Path, name: str = "spec.yaml", **over) -> Path:
     spec = {"name": "t", "base": str(BASE), "seed": 11, "samples": 4, "set": dict(SHORT),
             "vary": {"plant.sensor.bias_N.0": "normal(0, 0.5)", "plant.sensor.noise_std_N": "uniform(0.1, 0.45)",
-                     "plant.sensor.lowpass_hz": "loguniform(200, 1000)",
+                     "plant.sensor.lowpass_hz": "loguniform(100, 450)",
                      "plant.command_delay_cycles": "choice([1, 2])",
                      "control.nominal_arm.link_masses_kg.0": "normal(2.0, 0.2)"},
             "criteria": dict(CRITERIA)}
@@ -168,13 +168,13 @@ def test_a_draw_is_its_seed_bit_for_bit(tmp_path):
     from grind.campaign import build_tasks
     from grind.engine import run_case
 
-    spec = load_spec(write_spec(tmp_path))
-    again = load_spec(write_spec(tmp_path, name="again.yaml"))
+    spec = load_spec(write_spec(tmp_path, plant="industrial"))  # every element of the plant on
+    again = load_spec(write_spec(tmp_path, name="again.yaml", plant="industrial"))
     t1 = build_tasks(spec, 3, set())
     assert [t["overrides"] for t in t1] == [t["overrides"] for t in build_tasks(again, 3, set())]
     assert len({t["seed"] for t in t1}) == 3 and t1[0]["values"] != t1[1]["values"]
     # another key in the spec leaves the others' values alone (each key draws from its own stream)
-    more = load_spec(write_spec(tmp_path, name="more.yaml", vary={
+    more = load_spec(write_spec(tmp_path, name="more.yaml", plant="industrial", vary={
         **yaml.safe_load(write_spec(tmp_path).read_text())["vary"], "control.kv": "uniform(80, 120)"}))
     assert all(build_tasks(more, 3, set())[i]["values"][k] == t1[i]["values"][k] for i in range(3)
                for k in t1[i]["values"])
@@ -183,6 +183,7 @@ def test_a_draw_is_its_seed_bit_for_bit(tmp_path):
     assert {k: a[k] for k in METRICS} == {k: b[k] for k in METRICS} and a["status"] == "ok"
     line = shlex.split(spec.rerun_line(task["overrides"]))
     assert line[:2] == ["grind", "sim"] and "plant.sensor.seed=%d" % task["seed"] in line
+    assert line[3:5] == ["--plant", "industrial"]
     out = tmp_path / "rerun"
     line[line.index("--out") + 1] = str(out)
     main(line[1:] + ["--no-plots", "--quiet"])

@@ -1,22 +1,41 @@
-# Robustness campaign: how often does each force-control law hold over the spread of an industrial cell?
-# Each draw samples the sensor chain, the controller's arm model and the command delay (ranges from
-# ../../shared/design/plant-realism.md, "Recommended"), then runs on every case x every law.
+# Robustness campaign: how often does each force-control law hold on an industrial cell, over the spread
+# of sensors, drives, calibrations and processes such cells see? The base is the industrial plant preset
+# (configs/plants/industrial.yaml, every value sourced in docs/plant.md); each draw moves its values
+# within the ranges of ../../shared/design/plant-realism.md ("Recommended"), then runs on every case x
+# every law.
 #   .venv/bin/grind campaign configs/campaigns/industrial_force_limit.yaml --out runs/campaign_industrial
 # Format: docs/campaigns.md.
 name: industrial_force_limit
 base: ../case3_1khz_force_limit.yaml   # 1 kHz control, one cycle of delay, 20 kHz physics, F_nmax 150 N
+plant: industrial
 seed: 20261217
 samples: 200
 set:
   scenario.passes: 1
 vary:
-  # F/T sensor: a per-run bias of +-1 N (2 sigma), untared; 0.1-0.45 N rms noise; a 100 Hz (harsh) to
-  # 1 kHz first-order low-pass (250 Hz typical)
+  # F/T sensor (1 kHz sample-and-hold in the preset): a per-run bias of +-1 N (2 sigma), untared;
+  # 0.1-0.45 N rms noise; the low-pass from harsh (100 Hz) to below Nyquist; 0.3 / 1 / 2 ms latency
   plant.sensor.bias_N.0: normal(0.0, 0.5)
   plant.sensor.bias_N.1: normal(0.0, 0.5)
   plant.sensor.noise_std_N: uniform(0.1, 0.45)
-  plant.sensor.lowpass_hz: loguniform(100, 1000)
-  # sensor latency 0.3 / 1 / 2 ms at a 1 kHz control rate: one or two cycles from sample to torque
+  plant.sensor.lowpass_hz: loguniform(100, 450)
+  plant.sensor.latency_s: choice([0.0003, 0.001, 0.002])
+  # drives: torque bandwidth 1-2 kHz, torque-constant error +-5 %
+  plant.drive.bandwidth_hz: uniform(1000, 2000)
+  plant.drive.torque_constant_error_pct.0: uniform(-5, 5)
+  plant.drive.torque_constant_error_pct.1: uniform(-5, 5)
+  # joints: Coulomb friction 0.5-1.3 % of the 200 Nm rated torque (the preset's static friction is 2.6 Nm)
+  plant.joints.coulomb_Nm.0: uniform(1.0, 2.6)
+  plant.joints.coulomb_Nm.1: uniform(1.0, 2.6)
+  # calibration: absolute accuracy of a few tenths of a mm, part registration likewise
+  plant.calibration.link_length_error_mm.0: normal(0.0, 0.2)
+  plant.calibration.link_length_error_mm.1: normal(0.0, 0.2)
+  plant.calibration.surface_offset_mm: normal(0.0, 0.2)
+  plant.calibration.surface_tilt_deg: normal(0.0, 0.1)
+  # process: grinding coefficients drifting -10 to -30 % over a run; spindle ripple 2-5 % of Fn
+  plant.process.coefficient_drift_pct: uniform(-30, -10)
+  plant.process.spindle_vibration_pct.0: uniform(2, 5)
+  # one or two control cycles from sample to torque
   plant.command_delay_cycles: choice([1, 2])
   # the controller's arm model: link masses known to 5 % (1 sigma)
   control.nominal_arm.link_masses_kg.0: normal(2.0, 0.1)
