@@ -148,6 +148,10 @@ class Progress:
         self.last = 0.0
         self.draw(force=True)
 
+    def start(self) -> None:
+        """The clock of the rate and the ETA starts here (the cluster is up, the first task submitted)."""
+        self.t0 = time.monotonic()
+
     def step(self, n: int = 1, failed: int = 0) -> None:
         self.done += n
         self.failed += failed
@@ -257,6 +261,8 @@ def run_tasks(tasks: Iterable[dict], make_row: Callable[[dict, dict], dict], wri
             client.run(_ignore_sigint)
         stats.startup_s = time.monotonic() - t0
         t1 = time.monotonic()
+        if progress is not None:
+            progress.start()
         token = uuid.uuid4().hex[:8]
         futures, submitted = {}, []
         for i, t in enumerate(tasks):
