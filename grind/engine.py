@@ -217,7 +217,13 @@ def open_client(scheduler: str | None, n_workers: int | None):
     from distributed import Client, LocalCluster
 
     if scheduler:
-        return Client(scheduler, timeout="20s"), None
+        from hil_core.config import ConfigError
+
+        try:
+            return Client(scheduler, timeout="15s"), None
+        except (OSError, ValueError, TypeError) as e:  # refused, timed out, not an address
+            raise ConfigError("--scheduler", f"cannot reach a Dask scheduler at {scheduler}: "
+                              f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
     n = n_workers or default_workers()
     # the scheduler's HTTP server (the dashboard with bokeh, health routes without) on loopback, any port
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
@@ -252,7 +258,12 @@ def run_tasks(tasks: Iterable[dict], make_row: Callable[[dict, dict], dict], wri
         else:
             print(f"{label}: the scheduler serves no dashboard", file=sys.stderr)
         if stats.workers == 0:
-            client.wait_for_workers(1, timeout=60)
+            try:
+                client.wait_for_workers(1, timeout=60)
+            except TimeoutError:
+                from hil_core.config import ConfigError
+
+                raise ConfigError("--scheduler", f"no worker joined {scheduler} within 60 s") from None
             stats.workers = len(client.scheduler_info().get("workers", {}))
         client.run(_warm)
         if cluster is not None:
