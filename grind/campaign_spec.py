@@ -223,7 +223,9 @@ def key_info(cfg: Config, key: str) -> KeyInfo:
             return _leaf_info(key, f.annotation, f.metadata, emit_at)
         if isinstance(t, type) and issubclass(t, BaseModel):
             if value is None and emit_at is None:
-                emit_at = ".".join(path)  # a null section: --set the whole section
+                if ".".join(path) != "control.nominal_arm":
+                    raise ConfigError(key, f"{'.'.join(path)} is null here: set it (spec `set:`) to sample inside it")
+                emit_at = ".".join(path)  # null = the plant's arm: --set the whole section
             obj, model = value, t
             continue
         origin = typing.get_origin(t)
@@ -234,6 +236,8 @@ def key_info(cfg: Config, key: str) -> KeyInfo:
                 raise ConfigError(key, f"{'.'.join(path)} is a tuple of {len(args)}: index it 0..{len(args) - 1}")
             if depth + 1 != len(parts) - 1:
                 raise ConfigError(key, f"{'.'.join(path)}.{nxt} is not a section")
+            if value is None and obj is not None:
+                raise ConfigError(key, f"{'.'.join(path)} is null here: set it (spec `set:`) to sample an element")
             if emit_at is None:
                 emit_at = ".".join(path)
             return _leaf_info(key, args[int(nxt)], (), emit_at)
@@ -339,6 +343,7 @@ def parse_distribution(key: str, raw: Any, where: str) -> Distribution:
         if len(args) != 1 or not isinstance(args[0], list) or not args[0]:
             raise SpecError(where, "choice takes one non-empty list: choice([a, b, ...])")
         return Distribution(key, name, (args[0],))
+    args = [_number(a) for a in args]  # YAML 1.1 reads 1e4 (no dot) as text
     if len(args) != 2 or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in args):
         raise SpecError(where, f"{name} takes two numbers, got {raw!r}")
     a, b = float(args[0]), float(args[1])
@@ -349,6 +354,15 @@ def parse_distribution(key: str, raw: Any, where: str) -> Distribution:
     if name == "loguniform" and not a > 0:
         raise SpecError(where, f"loguniform(a, b) needs a > 0, got {a:g}")
     return Distribution(key, name, (a, b))
+
+
+def _number(a):
+    if isinstance(a, str):
+        try:
+            return float(a)
+        except ValueError:
+            return a
+    return a
 
 
 def check_distribution_range(d: Distribution, info: KeyInfo, where: str) -> None:
@@ -785,6 +799,8 @@ def spec_from_dict(raw: Any, path: Path) -> Spec:
     for k, rd in _mapping(raw.get("vary"), "vary").items():
         k = str(k)
         where = f"vary.{k}"
+        if k in grid_keys:
+            raise SpecError(where, "is a grid key too: sample it or grid it")
         d = parse_distribution(k, rd, where)
         for case in cases:
             try:

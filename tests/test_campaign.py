@@ -154,6 +154,11 @@ def test_criteria_are_parsed_not_evaluated():
      "less than or equal to 50"),
     ({"samplez": 3}, "samplez", "unknown spec key"),
     ({"plant": "nosuchpreset"}, "plant", "preset"),
+    ({"vary": {"plant.joints.stiffness_Nm_per_rad.0": "uniform(1e4, 1e5)"}},
+     "vary.plant.joints.stiffness_Nm_per_rad.0", "is null here"),
+    ({"vary": {"plant.sensor.bias_N.2": "normal(0, 1)"}}, "vary.plant.sensor.bias_N.2", "tuple of 2"),
+    ({"grid": {"plant.command_delay_cycles": [1, 2]}, "vary": {"plant.command_delay_cycles": "choice([1, 2])"}},
+     "vary.plant.command_delay_cycles", "grid key too"),
 ])
 def test_a_bad_spec_is_one_line_naming_it_and_exit_2(tmp_path, capsys, over, where, says):
     p = write_spec(tmp_path, **over)
