@@ -246,7 +246,8 @@ def plot_report(spec: Spec, s: dict, rows: list[dict], path: Path) -> None:
         cells = [[w["draw"], w["case"], w["seed"], w["status"][:40], ", ".join(w["failed"]) or "-",
                   *(_num(w[m]) for m in HEADLINE), _num(w["score"])] for w in worst]
         t = ax.table(cellText=cells, colLabels=["draw", "case", "seed", "status", "failed", *HEADLINE, "margin"],
-                     loc="upper center", cellLoc="left")
+                     loc="upper center", cellLoc="left",
+                     colWidths=[0.05, 0.19, 0.08, 0.2, 0.12, 0.08, 0.09, 0.09, 0.06])
         t.auto_set_font_size(False)
         t.set_fontsize(8)
         t.scale(1, 1.3)
