@@ -92,8 +92,6 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
     pass_start_profile = data.workpiece.profile("before")
     status = "ok"
     mailbox = CommandMailbox(delay)
-    if model.kernel_note and progress:
-        print(f"sim: {model.kernel_note}", file=sys.stderr, flush=True)
     wire = CanWire(cfg) if cfg.transport.kind == "can" else None
     nx, ny = model.frame.nx, model.frame.ny
     wall0 = time.perf_counter()
@@ -159,6 +157,7 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
         wall_time_s=round(wall, 3),
         realtime_factor=round(len(rows) * Ts / wall, 2) if wall > 0 else None,
         status=status,
+        calibration=law.calibration_summary(),
         plant_kernel=model.kernel_name,
         config=resolved_dict(cfg),
     )
