@@ -31,7 +31,9 @@ TIMESERIES_COLUMNS = (
     "tau1", "tau2", "tau_p1", "tau_p2", "tau_bar1", "tau_bar2", "tau_hat1", "tau_hat2", "error_normal_m",
     "tool_height_mm", "state_seq", "state_age_us", "state_to_command_us", "plant_flags",
 )
-TIMESERIES_FORMATS = csv_formats(TIMESERIES_COLUMNS, ("state_seq",))
+# t exactly (repr: the shortest text that reads back as the same float; the metrics compare times against
+# thresholds, so `grind report` must see the times the daemon saw), the rest at 9 significant digits
+TIMESERIES_FORMATS = ["%r"] + csv_formats(TIMESERIES_COLUMNS, ("state_seq",))[1:]
 CONFIG_FILE, METRICS_FILE, TIMESERIES_FILE, RECORDER_FILE = (
     "config.json", "metrics.json", "timeseries.csv", "flight_recorder_controller.csv")
 RECORDER_COLUMNS = (

@@ -41,7 +41,9 @@ RECORDER_COLUMNS = (
     "cmd_state_seq", "cmd_kn", "cmd_flags", "flags", "lateness_us",
 )
 RTT_COL = TIMESERIES_COLUMNS.index("rtt_us")
-TIMESERIES_FORMATS = csv_formats(TIMESERIES_COLUMNS, ("cmd_state_seq",))
+# t exactly (repr: the shortest text that reads back as the same float; the metrics compare times against
+# thresholds, so `grind report` must see the times the daemon saw), the rest at 9 significant digits
+TIMESERIES_FORMATS = ["%r"] + csv_formats(TIMESERIES_COLUMNS, ("cmd_state_seq",))[1:]
 CONFIG_FILE, METRICS_FILE, TIMESERIES_FILE, PROFILE_FILE, RECORDER_FILE = (
     "plant_config.json", "plant_metrics.json", "plant_timeseries.csv", "plant_profile.csv",
     "flight_recorder_plant.csv")

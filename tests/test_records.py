@@ -39,6 +39,16 @@ class Table:
         self.n_rows += 1
 
 
+def approx_tree(x):
+    """x with every float as pytest.approx: the series are stored at 9 significant digits (the times exactly),
+    the metrics rounded to 6 decimals, so a recomputed figure may differ in its last digit."""
+    if isinstance(x, dict):
+        return {k: approx_tree(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [approx_tree(v) for v in x]
+    return pytest.approx(x, rel=1e-6, abs=2e-6) if isinstance(x, float) else x
+
+
 def wait_written(stream: TableStream, n: int, timeout_s: float = 60.0) -> None:
     deadline = time.monotonic() + timeout_s
     while stream.written < n:
@@ -120,8 +130,8 @@ def test_what_a_kill_leaves_is_the_run_so_far_and_grind_report_recomputes_the_da
     # grind report on the image of the end: the daemons' own pass metrics exactly
     pm, cm = (json.loads((out / f).read_text()) for f in (prec.METRICS_FILE, crec.METRICS_FILE))
     rp, rc = recompute_plant(end), recompute_controller(end)
-    assert rp["passes"] == pm["passes"] and len(pm["passes"]) == 2
-    assert rc["passes"] == cm["passes"]
+    assert rp["passes"] == approx_tree(pm["passes"]) and len(pm["passes"]) == 2
+    assert rc["passes"] == approx_tree(cm["passes"])
     assert rp["sim_time_s"] == pm["sim_time_s"] and rc["sim_time_s"] == cm["sim_time_s"]
     assert rp["fn_true_max_N"] == pytest.approx(pm["fn_true_max_N"], rel=1e-8)
     assert rp["recomputed"]["notes"] == [] and rp["status"].startswith("did not end cleanly")
@@ -151,7 +161,7 @@ def test_what_a_kill_leaves_is_the_run_so_far_and_grind_report_recomputes_the_da
     for m in (kp, kc):
         assert m["recomputed"]["by"] == "grind report" and "did not end cleanly" in m["status"]
         assert len(m["passes"]) == 2
-    assert kp["passes"][0] == pm["passes"][0] and kc["passes"][0] == cm["passes"][0]
+    assert kp["passes"][0] == approx_tree(pm["passes"][0]) and kc["passes"][0] == approx_tree(cm["passes"][0])
     assert kp["recomputed"]["rows"] == crash_cycle - hold
     assert kp["sim_time_s"] == pytest.approx((crash_cycle - hold) * cfg.control.period_s)
 
