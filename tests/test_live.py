@@ -204,7 +204,9 @@ def test_live_pair_in_lockstep_is_the_offline_sim(pairs, config):
     assert (rc_plant, rc_ctrl) == (0, 0), pair.plant.text() + pair.controller.text()
     for d in (pair.plant, pair.controller):  # sd_notify: READY=1 (checked above), then STOPPING=1
         assert d.wait_notice("STOPPING=1", 2.0), d.notices
-        assert "clock lockstep (DEADLINES OFF" in d.text().splitlines()[0]  # the start line says so
+        # the start line says so (the session handshake, on the transport's threads, may log before it)
+        start = next(line for line in d.text().splitlines() if ", clock " in line)
+        assert "clock lockstep (DEADLINES OFF" in start
     m, pm = pair.metrics(), pair.plant_metrics()
     assert set(SIM_KEYS) <= set(m), set(SIM_KEYS) - set(m)
     assert set(SIM_KEYS) <= set(pm)
