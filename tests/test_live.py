@@ -40,6 +40,7 @@ SHORT = [
 ]
 GENEROUS = ["plant.watchdog_s=0.3", "timing.consecutive_miss_limit_s=0.3"]
 LOCKSTEP = ["transport.clock=lockstep"]
+CONTROLLER_VIEW = ("calibration",)  # the controller's own records (its tare, its registration): in metrics.json
 NOT_PHYSICS = ("wall_time_s", "realtime_factor", "plant_kernel")  # the host's figures, not the run's
 
 SIM_KEYS = ("fn_nominal_N", "fn_max_N", "fn_feature_median_N", "fn_feature_min_N", "fn_feature_max_N",
@@ -161,7 +162,7 @@ def assert_is_the_simulator(pm: dict, cfg, ts: np.ndarray | None = None, rel: fl
             assert got == want, (key, got, want)
 
     for key, want in sim.metrics.items():
-        if key in NOT_PHYSICS or key == "config":
+        if key in NOT_PHYSICS or key in CONTROLLER_VIEW or key == "config":
             continue
         same(pm[key], want, key)
     if ts is not None:
