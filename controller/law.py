@@ -31,6 +31,7 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from controller.calibration import ForceTare, NominalForceRegistration
 from hil_core.arm import (
     ArmParams,
     SurfaceFrame,
@@ -106,6 +107,38 @@ class _PathLaw:
         self.F_nmax, self.F_nd = F_nmax, F_nd
         self._retract = None  # (t_start, distance_m, duration_s)
         self._retract_origin = None  # desired point where the stop began
+        # what the cell does about its sensor and its calibration (controller.calibration); None: nothing
+        self.tare: ForceTare | None = None
+        self.registration: NominalForceRegistration | None = None
+        self._offset_m = 0.0  # the registration's offset of the path along n, m, and its rate
+        self._offset_rate = 0.0
+
+    def _path_in_charge(self) -> bool:
+        """Whether the path (not the force side) was in charge last cycle."""
+        return True
+
+    def _sense(self, s: RobotState, dt: float) -> RobotState:
+        """The state with the tared force reading; the registration's path offset for this cycle."""
+        if self.tare is not None:
+            fx, fy = self.tare.apply(s.t, s.Fx, s.Fy)
+            s = RobotState(s.t, s.q1, s.q2, s.qd1, s.qd2, fx, fy)
+        if self.registration is not None and self._retract is None:
+            n = self.frame
+            Fn = s.Fx * n.nx + s.Fy * n.ny
+            x, y = forward_kinematics(self.arm, s.q1, s.q2)
+            xd, yd, _, _ = self.timeline.desired(s.t)
+            lag = (xd - x) * n.nx + (yd - y) * n.ny + self._offset_m
+            self._offset_m, self._offset_rate = self.registration.update(s.t, dt, Fn, self._path_in_charge(), lag)
+        return s
+
+    def calibration_summary(self) -> dict:
+        """For metrics.json: the tares taken and the registration's outcome (empty when neither is on)."""
+        out = {}
+        if self.tare is not None and self.tare.enabled:
+            out["tare"] = self.tare.history
+        if self.registration is not None:
+            out["registration"] = self.registration.summary()
+        return out
 
     def begin_retract(self, t: float, distance_m: float, duration_s: float) -> None:
         """Safe stop: move the desired point back along -n (smoothly), force feedback off."""
@@ -127,6 +160,10 @@ class _PathLaw:
     def _desired(self, t: float):
         xd, yd, vxd, vyd = self.timeline.desired(t)
         axd = ayd = 0.0
+        if self._offset_m != 0.0 or self._offset_rate != 0.0:
+            n = self.frame
+            xd, yd = xd + n.nx * self._offset_m, yd + n.ny * self._offset_m
+            vxd, vyd = vxd + n.nx * self._offset_rate, vyd + n.ny * self._offset_rate
         if self._retract is not None:
             t0, dist, dur = self._retract
             if self._retract_origin is None:
@@ -168,7 +205,11 @@ class HybridForceLaw(_PathLaw):
             tau_hat_rate_limit=c.tau_hat_rate_limit_Nm_per_s,
         )
 
+    def _path_in_charge(self) -> bool:
+        return not self.active
+
     def __call__(self, s: RobotState, dt: float) -> ControlOutput:
+        s = self._sense(s, dt)
         p = self.arm
         q1, q2, qd1, qd2 = s.q1, s.q2, s.qd1, s.qd2
         x, y, jac, vx, vy = self._tool(s)
@@ -219,7 +260,42 @@ class _ShiftedReferenceLaw(_PathLaw):
         """(shift of the normal reference [m], its velocity, its acceleration, engagement 0..1, Fn for J^T F)."""
         raise NotImplementedError
 
+    _engaged = 0.0  # how much the force side was in charge last cycle (0..1)
+    # integral action of the position loop (control.position_integral_rad_s): what an industrial servo has
+    # against friction, which otherwise holds the tool a deadband of static friction / (m_n kp) off its
+    # reference; ki = kp w_i, its acceleration bounded (anti-windup)
+    ki = 0.0
+    integral_limit_mps2 = 0.0
+    _ix = _iy = 0.0
+
+    # joint friction compensation (control.friction_compensation): the controller's model of the Coulomb
+    # friction added in the direction the joint moves, or, standing still, the direction the loop pushes
+    friction_Nm: tuple[float, float] | None = None
+    friction_velocity_radps = 0.01
+    friction_torque_band_Nm = 0.5
+
+    def _friction_compensation(self, tau_p, q1, q2, qd1, qd2):
+        h1, h2 = bias_forces(self.arm, q1, q2, qd1, qd2)
+        out = []
+        for tau, h, qd, fc in ((tau_p[0], h1, qd1, self.friction_Nm[0]), (tau_p[1], h2, qd2, self.friction_Nm[1])):
+            push = (tau - h) / self.friction_torque_band_Nm + qd / self.friction_velocity_radps
+            out.append(tau + fc * math.tanh(push))
+        return (out[0], out[1])
+
+    def _position_integral(self, ex: float, ey: float, dt: float) -> tuple[float, float]:
+        if self.ki <= 0.0 or self._retract is not None:
+            self._ix = self._iy = 0.0
+            return 0.0, 0.0
+        lim = self.integral_limit_mps2 / self.ki
+        self._ix = min(max(self._ix + ex * dt, -lim), lim)
+        self._iy = min(max(self._iy + ey * dt, -lim), lim)
+        return self.ki * self._ix, self.ki * self._iy
+
+    def _path_in_charge(self) -> bool:
+        return self._engaged < 0.05
+
     def __call__(self, s: RobotState, dt: float) -> ControlOutput:
+        s = self._sense(s, dt)
         p = self.arm
         q1, q2, qd1, qd2 = s.q1, s.q2, s.qd1, s.qd2
         x, y, jac, vx, vy = self._tool(s)
@@ -234,8 +310,13 @@ class _ShiftedReferenceLaw(_PathLaw):
         else:  # safe stop: the retract path only, the measured force compensated as measured
             dz = dv = da = engaged = 0.0
             Fn_comp = Fn
-        ref = (xd + nx * dz, yd + ny * dz, vxd + nx * dv, vyd + ny * dv, axd + nx * da, ayd + ny * da)
+        self._engaged = engaged
+        xr, yr = xd + nx * dz, yd + ny * dz
+        ix, iy = self._position_integral(xr - x, yr - y, dt)
+        ref = (xr, yr, vxd + nx * dv, vyd + ny * dv, axd + nx * da + ix, ayd + ny * da + iy)
         tau_p = _computed_torque(p, q1, q2, qd1, qd2, jac, x, y, vx, vy, ref, self.kp, self.kv)
+        if self.friction_Nm is not None:
+            tau_p = self._friction_compensation(tau_p, q1, q2, qd1, qd2)
         # eq. 10 with the normal component replaced by the law's (predicted) Fn; the tangential one scaled alike
         scale = Fn_comp / Fn if Fn > 1e-9 else 1.0
         fx, fy = s.Fx * scale, s.Fy * scale
@@ -299,7 +380,8 @@ class ForceLimitLaw(_ShiftedReferenceLaw):
 
     def __init__(self, arm, frame, timeline, *, kp, kv, F_nmax, F_nd, model: ContactParams, delay_cycles: int,
                  period_s: float, blend_m: float, horizon_extra_cycles: float, surface_velocity_hz: float,
-                 contact_threshold_N: float, margin_N: float, delay_compensation: bool):
+                 contact_threshold_N: float, margin_N: float, delay_compensation: bool, sensor_delay_s: float = 0.0,
+                 tool_motion_compensation: float = 0.0):
         super().__init__(arm, frame, timeline, kp=kp, kv=kv, F_nmax=F_nmax, F_nd=F_nd)
         self.model = model
         self.delay = delay_cycles
@@ -314,11 +396,33 @@ class ForceLimitLaw(_ShiftedReferenceLaw):
         self.vs = 0.0  # its velocity, filtered, m/s (< 0: the surface advances towards the tool)
         self._t_prev = None  # time of the last state: a live run may skip states, the estimate must not care
         self._prev_vref = None
+        # the force reading is sensor_delay_s old: the surface is the tool position then, less the depth
+        self.sensor_delay_s = sensor_delay_s
+        self.tool_comp = tool_motion_compensation
+        self._z_hist: list[tuple[float, float]] = []  # (t, z), newest last, covering sensor_delay_s
+
+    def _z_at(self, t: float, z: float) -> float:
+        """The tool's normal position sensor_delay_s before t (linear between recorded states)."""
+        h = self._z_hist
+        h.append((t, z))
+        if self.sensor_delay_s <= 0.0:
+            h.clear()
+            return z
+        t_want = t - self.sensor_delay_s
+        while len(h) > 2 and h[1][0] <= t_want:
+            h.pop(0)
+        if t_want <= h[0][0]:
+            return h[0][1]
+        for (ta, za), (tb, zb) in zip(h, h[1:], strict=False):
+            if ta <= t_want <= tb:
+                return za + (zb - za) * (t_want - ta) / (tb - ta) if tb > ta else zb
+        return z
 
     def _shift(self, s, dt, z, vz, zd, vzd, Fn):
+        z_then = self._z_at(s.t, z)
         if Fn > self.contact_N:
             S_m = self.model.depth_for_force(Fn) * 1e-3
-            zs = z - S_m
+            zs = z_then - S_m
             if self.zs is not None:
                 gap = s.t - self._t_prev if self._t_prev is not None and s.t > self._t_prev else dt
                 self.vs += self.alpha_v * ((zs - self.zs) / gap - self.vs)
@@ -337,6 +441,13 @@ class ForceLimitLaw(_ShiftedReferenceLaw):
         a_ref = 0.0 if self._prev_vref is None else (v_ref - self._prev_vref) / dt
         self._prev_vref = v_ref
         Fn_comp = Fn
+        if self.tool_comp > 0.0 and self.zs is not None and w > 0.0:
+            # at the cap: the force when this command acts, from the tool's own motion too (the stale J^T F
+            # otherwise acts as a dashpot k_c T that slows the approach to the cap after a step)
+            age = (self.delay + 0.5) * dt + self.sensor_delay_s
+            S_pred_mm = max(S_m + self.tool_comp * (vz - self.vs) * age, 0.0) * 1e3
+            Fn_at_cap = Fn * self.model.forces(S_pred_mm)[0] / self.model.forces(S_m * 1e3)[0]
+            Fn_comp = w * Fn_at_cap + (1.0 - w) * Fn
         if self.delay_comp and self.zs is not None and w < 1.0:
             # the force when this command acts: depth grows with the tool's and the surface's relative motion
             # the force when this command acts, from the surface's motion only (the command is held over the
@@ -344,13 +455,67 @@ class ForceLimitLaw(_ShiftedReferenceLaw):
             # to the tool's own motion is left in: it damps the tool like a dashpot k_c T (see analyze)
             S_pred_mm = max(S_m - self.vs * (self.delay + 0.5) * dt, 0.0) * 1e3
             Fn_pred = Fn * self.model.forces(S_pred_mm)[0] / self.model.forces(S_m * 1e3)[0]
-            Fn_comp = (1.0 - w) * Fn_pred + w * Fn
+            Fn_comp = (1.0 - w) * Fn_pred + w * Fn_comp
         return z_ref - zd, v_ref - vzd, a_ref, w, Fn_comp
 
 
 def make_law(cfg: Config):
     """The law `control.law` names, built from its config section; the plant's delay and the control
-    period come from `plant.command_delay_cycles` and `control.period_s`."""
+    period come from `plant.command_delay_cycles` and `control.period_s`; the tare and the registration of a
+    regulated nominal force (controller.calibration) from `control.tare` and `control.nominal_force_N`."""
+    law = _make_bare_law(cfg)
+    c = cfg.control
+    tl = law.timeline
+    if c.law != "paper" and any(c.friction_compensation_Nm):
+        law.friction_Nm = c.friction_compensation_Nm
+    if c.law != "paper" and c.position_integral_rad_s > 0.0:  # the paper's law stays as written
+        law.ki = c.kp * c.position_integral_rad_s
+        law.integral_limit_mps2 = c.position_integral_limit_N / _normal_mass(cfg)
+    t = c.tare
+    law.tare = ForceTare(tl, enabled=t.enabled, start_s=t.start_s, window_s=t.window_s, clearance_mm=t.clearance_mm)
+    if c.nominal_force_N is not None:
+        r = c.registration
+        model = ContactParams.from_config(cfg.contact_model(), cfg.workpiece.feed_speed_mps)
+        law.registration = NominalForceRegistration(
+            tl, model, nominal_force_N=c.nominal_force_N, lead_in_mm=r.lead_in_mm, standoff_mm=r.standoff_mm,
+            search_speed_mm_s=r.search_speed_mm_s, touch_rate_hz=r.touch_rate_hz,
+            drift_time_constant_s=r.drift_time_constant_s, drift_band_N=r.drift_band_N,
+            max_offset_mm=r.max_offset_mm)
+    return law
+
+
+def _normal_mass(cfg: Config) -> float:
+    from hil_core.arm import inverse_kinematics, normal_effective_mass
+
+    arm, d = cfg.nominal_arm().params(), cfg.control.desired
+    q1, q2 = inverse_kinematics(arm, d.x_m, d.y_m, d.elbow)
+    return normal_effective_mass(arm, cfg.workpiece.surface.frame(), q1, q2)
+
+
+def sensor_delay_s(cfg: Config) -> float:
+    """How old the force reading is for the force_limit law, s: control.force_limit.sensor_delay_s, or (null)
+    what the sensor's data sheet says (plant_sensor_delay_s)."""
+    f = cfg.control.force_limit
+    return f.sensor_delay_s if f.sensor_delay_s is not None else plant_sensor_delay_s(cfg)
+
+
+def plant_sensor_delay_s(cfg: Config) -> float:
+    """The age of the plant's force reading at low frequency, s, from its sensor section: the latency, half a
+    sample of the sensor's own sample-and-hold beyond the control period's, and the group delay of its
+    filter (first order 1/wc, 2nd-order Butterworth sqrt(2)/wc)."""
+    sc = cfg.plant.sensor
+    delay = float(getattr(sc, "latency_s", 0.0) or 0.0)
+    fs = getattr(sc, "sample_rate_hz", None)
+    if fs:
+        delay += max(0.5 / fs - 0.5 * cfg.control.period_s, 0.0)
+    fc = sc.lowpass_hz
+    if fc:
+        order = int(getattr(sc, "lowpass_order", 1) or 1)
+        delay += (1.0 if order == 1 else math.sqrt(2.0)) / (2.0 * math.pi * fc)
+    return delay
+
+
+def _make_bare_law(cfg: Config):
     from hil_core.scenario import Timeline
 
     c = cfg.control
@@ -369,5 +534,6 @@ def make_law(cfg: Config):
             arm, frame, tl, model=model, delay_cycles=cfg.plant.command_delay_cycles, period_s=c.period_s,
             blend_m=f.blend_mm * 1e-3, horizon_extra_cycles=f.horizon_extra_cycles,
             surface_velocity_hz=f.surface_velocity_hz, contact_threshold_N=f.contact_threshold_N,
-            margin_N=f.margin_N, delay_compensation=f.delay_compensation, **common)
+            margin_N=f.margin_N, delay_compensation=f.delay_compensation, sensor_delay_s=sensor_delay_s(cfg),
+            tool_motion_compensation=f.tool_motion_compensation, **common)
     raise ValueError(f"unknown control.law {c.law!r}")

@@ -72,6 +72,12 @@ def _warm() -> int:
     return os.getpid()
 
 
+def _ignore_sigint() -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 # ---------------------------------------------------------------- results on disk
 
 class PartWriter:
@@ -142,6 +148,10 @@ class Progress:
         self.last = 0.0
         self.draw(force=True)
 
+    def start(self) -> None:
+        """The clock of the rate and the ETA starts here (the cluster is up, the first task submitted)."""
+        self.t0 = time.monotonic()
+
     def step(self, n: int = 1, failed: int = 0) -> None:
         self.done += n
         self.failed += failed
@@ -196,7 +206,7 @@ def _answers(url: str) -> bool:
     import urllib.request
 
     try:
-        with urllib.request.urlopen(url, timeout=2.0) as r:
+        with urllib.request.urlopen(url, timeout=5.0) as r:
             return r.status == 200
     except (OSError, ValueError):
         return False
@@ -207,7 +217,13 @@ def open_client(scheduler: str | None, n_workers: int | None):
     from distributed import Client, LocalCluster
 
     if scheduler:
-        return Client(scheduler, timeout="20s"), None
+        from hil_core.config import ConfigError
+
+        try:
+            return Client(scheduler, timeout="15s"), None
+        except (OSError, ValueError, TypeError) as e:  # refused, timed out, not an address
+            raise ConfigError("--scheduler", f"cannot reach a Dask scheduler at {scheduler}: "
+                              f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
     n = n_workers or default_workers()
     # the scheduler's HTTP server (the dashboard with bokeh, health routes without) on loopback, any port
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
@@ -229,8 +245,11 @@ def run_tasks(tasks: Iterable[dict], make_row: Callable[[dict, dict], dict], wri
         info = client.scheduler_info()
         stats.workers = len(info.get("workers", {}))
         # the scheduler's HTTP server runs without bokeh too (health routes): a dashboard only where one answers
-        if "dashboard" in info.get("services", {}) and (scheduler is not None or dashboard_available()):
-            stats.dashboard = client.dashboard_link if _answers(client.dashboard_link) else None
+        if "dashboard" in info.get("services", {}):
+            if scheduler is None:
+                stats.dashboard = client.dashboard_link if dashboard_available() else None
+            else:
+                stats.dashboard = client.dashboard_link if _answers(client.dashboard_link) else None
         if stats.dashboard:
             print(f"{label}: Dask dashboard {stats.dashboard}", file=sys.stderr)
         elif scheduler is None:
@@ -239,11 +258,22 @@ def run_tasks(tasks: Iterable[dict], make_row: Callable[[dict, dict], dict], wri
         else:
             print(f"{label}: the scheduler serves no dashboard", file=sys.stderr)
         if stats.workers == 0:
-            client.wait_for_workers(1, timeout=60)
+            try:
+                client.wait_for_workers(1, timeout=60)
+            except TimeoutError:
+                from hil_core.config import ConfigError
+
+                raise ConfigError("--scheduler", f"no worker joined {scheduler} within 60 s") from None
             stats.workers = len(client.scheduler_info().get("workers", {}))
         client.run(_warm)
+        if cluster is not None:
+            # Ctrl-C in a terminal reaches the whole process group: the campaign's client closes its local
+            # cluster, so its workers need not each print the interrupt
+            client.run(_ignore_sigint)
         stats.startup_s = time.monotonic() - t0
         t1 = time.monotonic()
+        if progress is not None:
+            progress.start()
         token = uuid.uuid4().hex[:8]
         futures, submitted = {}, []
         for i, t in enumerate(tasks):

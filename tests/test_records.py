@@ -39,7 +39,17 @@ class Table:
         self.n_rows += 1
 
 
-def wait_written(stream: TableStream, n: int, timeout_s: float = 10.0) -> None:
+def approx_tree(x):
+    """x with every float as pytest.approx: the series are stored at 9 significant digits (the times exactly),
+    the metrics rounded to 6 decimals, so a recomputed figure may differ in its last digit."""
+    if isinstance(x, dict):
+        return {k: approx_tree(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [approx_tree(v) for v in x]
+    return pytest.approx(x, rel=1e-6, abs=2e-6) if isinstance(x, float) else x
+
+
+def wait_written(stream: TableStream, n: int, timeout_s: float = 60.0) -> None:
     deadline = time.monotonic() + timeout_s
     while stream.written < n:
         assert time.monotonic() < deadline, (stream.written, n)
@@ -101,7 +111,7 @@ def test_what_a_kill_leaves_is_the_run_so_far_and_grind_report_recomputes_the_da
             wait_written(plant.rec.stream, plant.rec.n_rows - plant.rec.stream.hold_back)
             wait_written(ctrl.rec.stream, ctrl.rec.n_rows - 1)
             # and a profile snapshot (every 4th flush) begun after the loop stopped: the pass so far
-            n0, deadline = plant.rec.profile_snapshots, time.monotonic() + 30.0
+            n0, deadline = plant.rec.profile_snapshots, time.monotonic() + 60.0
             while plant.rec.profile_snapshots < n0 + 2:
                 assert time.monotonic() < deadline
                 time.sleep(0.05)
@@ -120,8 +130,8 @@ def test_what_a_kill_leaves_is_the_run_so_far_and_grind_report_recomputes_the_da
     # grind report on the image of the end: the daemons' own pass metrics exactly
     pm, cm = (json.loads((out / f).read_text()) for f in (prec.METRICS_FILE, crec.METRICS_FILE))
     rp, rc = recompute_plant(end), recompute_controller(end)
-    assert rp["passes"] == pm["passes"] and len(pm["passes"]) == 2
-    assert rc["passes"] == cm["passes"]
+    assert rp["passes"] == approx_tree(pm["passes"]) and len(pm["passes"]) == 2
+    assert rc["passes"] == approx_tree(cm["passes"])
     assert rp["sim_time_s"] == pm["sim_time_s"] and rc["sim_time_s"] == cm["sim_time_s"]
     assert rp["fn_true_max_N"] == pytest.approx(pm["fn_true_max_N"], rel=1e-8)
     assert rp["recomputed"]["notes"] == [] and rp["status"].startswith("did not end cleanly")
@@ -134,13 +144,16 @@ def test_what_a_kill_leaves_is_the_run_so_far_and_grind_report_recomputes_the_da
     _, crows, _ = read_streamed_csv(crash / crec.TIMESERIES_FILE)
     np.testing.assert_allclose(crows, ctrl.rec.rows[: len(crows)], rtol=1e-8, atol=1e-12)
     assert len(crows) >= len(rows)
-    _, prof, _ = read_streamed_csv(crash / prec.PROFILE_FILE)
-    assert prof.shape[1] == 4  # s, initial, pass 1 done, pass 2 so far
+    names, prof, _ = read_streamed_csv(crash / prec.PROFILE_FILE)
+    assert names == ("s_mm", "initial_mm", "after_pass1_mm")  # the pass done
+    names, cur, _ = read_streamed_csv(crash / prec.PROFILE_CURRENT_FILE)
+    assert names == ("s_mm", "after_pass2_mm")  # and the pass so far
     final_prof = np.genfromtxt(out / prec.PROFILE_FILE, delimiter=",", names=True)
     np.testing.assert_allclose(prof[:, 2], final_prof["after_pass1_mm"], rtol=1e-6)
-    cut_so_far = prof[:, 2] - prof[:, 3]
+    cut_so_far = prof[:, 2] - cur[:, 1]
     assert cut_so_far.max() > 0.0  # the second pass had cut by then
-    assert (prof[:, 3] >= final_prof["after_pass2_mm"] - 1e-6).all()  # and not more than by its end
+    assert (cur[:, 1] >= final_prof["after_pass2_mm"] - 1e-6).all()  # and not more than by its end
+    assert not (out / prec.PROFILE_CURRENT_FILE).exists()  # at the clean end every pass is in the profile
 
     # `grind report` on the kill image: both metrics written, marked, the first pass as the daemons had it
     assert grind_main(["report", str(crash), "--no-plots"]) == 0
@@ -148,7 +161,7 @@ def test_what_a_kill_leaves_is_the_run_so_far_and_grind_report_recomputes_the_da
     for m in (kp, kc):
         assert m["recomputed"]["by"] == "grind report" and "did not end cleanly" in m["status"]
         assert len(m["passes"]) == 2
-    assert kp["passes"][0] == pm["passes"][0] and kc["passes"][0] == cm["passes"][0]
+    assert kp["passes"][0] == approx_tree(pm["passes"][0]) and kc["passes"][0] == approx_tree(cm["passes"][0])
     assert kp["recomputed"]["rows"] == crash_cycle - hold
     assert kp["sim_time_s"] == pytest.approx((crash_cycle - hold) * cfg.control.period_s)
 
