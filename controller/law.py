@@ -1,6 +1,8 @@
 """Control laws, chosen by name from config (`control.law`), all with libfranka's callback shape
 `law(state, dt) -> ControlOutput`: a pure function of the state and the law's own small memory.
-No I/O, no clock. `make_law(cfg)` builds the configured one.
+No I/O, no clock. `make_law(cfg)` builds the configured one. Each law registers in hil_core.laws.LAWS at
+the end of this file (its section, its factory, its hooks); a law in another package does the same
+through an entry point (examples/custom_law/), usually on PathLaw or ShiftedReferenceLaw below.
 
 `paper`: the paper's adaptive hybrid position/force law (eqs. 8-11 with the switching rule of eq. 16).
 
@@ -29,7 +31,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
+
+from pydantic import Field
 
 from controller.calibration import ForceTare, NominalForceRegistration
 from hil_core.arm import (
@@ -42,14 +46,13 @@ from hil_core.arm import (
     mass_matrix,
 )
 from hil_core.contact import ContactParams
+from hil_core.laws import LAWS
 from hil_core.profiles import raised_cosine
+from protocol.registry import Section
 
 if TYPE_CHECKING:  # the config (and through it the transports) is not needed to run a law
     from hil_core.config import Config
     from hil_core.scenario import Timeline
-
-LAWS = ("paper", "admittance", "force_limit")
-
 
 @dataclass(slots=True)
 class RobotState:
@@ -80,6 +83,24 @@ class ControlOutput:
     shift_normal_m: float = 0.0  # n . (X_ref - X_d): how far the force side moved the reference (< 0: back)
 
 
+class ControlLaw(Protocol):
+    """What the controller (controller.cycle, the offline simulator) asks of a law."""
+
+    F_nmax: float  # N, the force cap the telemetry and the records show
+
+    def __call__(self, s: RobotState, dt: float) -> ControlOutput:
+        """One control period: the torques for the state `s` (dt = the control period, s)."""
+
+    def begin_retract(self, t: float, distance_m: float, duration_s: float) -> None:
+        """Safe stop: back off along -n by distance_m over duration_s from time t; force feedback off."""
+
+    @property
+    def retracting(self) -> bool: ...
+
+    def calibration_summary(self) -> dict:
+        """metrics.json's calibration section (the tare, the registration); {} when there is none."""
+
+
 def _computed_torque(p: ArmParams, q1, q2, qd1, qd2, jac, x, y, vx, vy, ref, kp, kv):
     """eq. 9 towards the reference (x, y, vx, vy, ax, ay) in task space: tau_p."""
     j11, j12, j21, j22 = jac
@@ -95,7 +116,7 @@ def _computed_torque(p: ArmParams, q1, q2, qd1, qd2, jac, x, y, vx, vy, ref, kp,
     return (m11 * a1 + m12 * a2 + h1, m12 * a1 + m22 * a2 + h2)
 
 
-class _PathLaw:
+class PathLaw:
     """What every law shares: the desired path (eq. 17, from the timeline) and the safe-stop retract."""
 
     def __init__(self, arm: ArmParams, frame: SurfaceFrame, timeline: Timeline, *, kp: float, kv: float,
@@ -177,7 +198,7 @@ class _PathLaw:
         return xd, yd, vxd, vyd, axd, ayd
 
 
-class HybridForceLaw(_PathLaw):
+class HybridForceLaw(PathLaw):
     """`paper`: eqs. 8-11 with the switch of eq. 16, exactly as the paper writes them."""
 
     name = "paper"
@@ -253,7 +274,7 @@ class HybridForceLaw(_PathLaw):
         )
 
 
-class _ShiftedReferenceLaw(_PathLaw):
+class ShiftedReferenceLaw(PathLaw):
     """eqs. 9 and 10 tracking the desired path shifted along the normal by what `_shift` decides."""
 
     def _shift(self, s: RobotState, dt: float, z: float, vz: float, zd: float, vzd: float, Fn: float):
@@ -328,7 +349,7 @@ class _ShiftedReferenceLaw(_PathLaw):
         )
 
 
-class AdmittanceLaw(_ShiftedReferenceLaw):
+class AdmittanceLaw(ShiftedReferenceLaw):
     """`admittance`: PI force loop on the normal position reference, engaged above F_nmax."""
 
     name = "admittance"
@@ -373,7 +394,7 @@ def _smooth_min(a: float, b: float, width: float) -> tuple[float, float]:
     return min(a, b) - (width - abs(u)) ** 2 / (4.0 * width), w_b
 
 
-class ForceLimitLaw(_ShiftedReferenceLaw):
+class ForceLimitLaw(ShiftedReferenceLaw):
     """`force_limit`: the normal reference bounded by the predicted surface + the depth at F_nmax."""
 
     name = "force_limit"
@@ -463,14 +484,17 @@ def make_law(cfg: Config):
     """The law `control.law` names, built from its config section; the plant's delay and the control
     period come from `plant.command_delay_cycles` and `control.period_s`; the tare and the registration of a
     regulated nominal force (controller.calibration) from `control.tare` and `control.nominal_force_N`."""
-    law = _make_bare_law(cfg)
+    law = LAWS.get(cfg.control.law).factory(cfg)
     c = cfg.control
     tl = law.timeline
-    if c.law != "paper" and any(c.friction_compensation_Nm):
+    shifted = isinstance(law, ShiftedReferenceLaw)  # the paper's law stays as written
+    if shifted and any(c.friction_compensation_Nm):
         law.friction_Nm = c.friction_compensation_Nm
-    if c.law != "paper" and c.position_integral_rad_s > 0.0:  # the paper's law stays as written
+    if shifted and c.position_integral_rad_s > 0.0:
         law.ki = c.kp * c.position_integral_rad_s
         law.integral_limit_mps2 = c.position_integral_limit_N / _normal_mass(cfg)
+    if not isinstance(law, PathLaw):  # a law of its own making: no calibration to fit it with
+        return law
     t = c.tare
     law.tare = ForceTare(tl, enabled=t.enabled, start_s=t.start_s, window_s=t.window_s, clearance_mm=t.clearance_mm)
     if c.nominal_force_N is not None:
@@ -515,25 +539,76 @@ def plant_sensor_delay_s(cfg: Config) -> float:
     return delay
 
 
-def _make_bare_law(cfg: Config):
+# ---- the laws' sections and registrations --------------------------------------------------------------
+
+
+class AdmittanceConfig(Section):
+    """`control.law: admittance`: the industrial baseline. Position control along the path; above F_nmax
+    a PI force loop shifts the normal position reference back (admittance), with anti-windup."""
+
+    kp_m_per_N: float = Field(2.0e-6, ge=0.0, le=1e-2, description="m/N, proportional shift of the reference "
+                              "per N of force error")
+    ki_m_per_Ns: float = Field(3.0e-4, ge=0.0, le=1.0, description="m/(N s), integral gain of the force loop")
+    max_shift_mm: float = Field(2.0, gt=0.0, le=100.0, description="mm, anti-windup: the reference moves back by "
+                                "at most this much (and never forward of the path)")
+
+
+class ForceLimitConfig(Section):
+    """`control.law: force_limit`: position control along the path, the normal reference bounded so the
+    force cannot pass F_nmax: surface estimated from the measured force (inverse contact model) plus
+    the tool position, predicted across the known command delay, smooth minimum with the path."""
+
+    blend_mm: float = Field(0.02, ge=0.0, le=10.0, description="mm, width of the smooth minimum between the "
+                            "path and the force limit (0 = a hard min)")
+    horizon_extra_cycles: float = Field(1.0, ge=0.0, le=50.0, description="control periods predicted beyond "
+                                        "plant.command_delay_cycles (an advancing surface only)")
+    surface_velocity_hz: float = Field(100.0, gt=0.0, le=1e5, description="Hz, first-order filter on the "
+                                       "estimated surface velocity")
+    contact_threshold_N: float = Field(2.0, ge=0.0, le=1e4, description="N, below this measured Fn the surface "
+                                       "position is unknown (no contact)")
+    margin_N: float = Field(0.0, ge=0.0, le=1e4, description="N, the limit is placed at F_nmax - margin_N")
+    delay_compensation: bool = Field(True, description="predict J^T F across the command delay while the path "
+                                     "(not the limit) is in charge")
+    sensor_delay_s: float | None = Field(None, ge=0.0, le=0.1, description="s, the force reading's age (latency "
+                                         "+ filter group delay): the surface is estimated from the tool position "
+                                         "that long ago; null = from the plant's sensor section (its data sheet)")
+    tool_motion_compensation: float = Field(0.0, ge=0.0, le=1.5, description="-, at the cap J^T F is predicted "
+                                            "across the delays from the tool's own motion by this fraction "
+                                            "(0 = the measured force: a dashpot k_c T)")
+
+
+def _common(cfg: Config):
     from hil_core.scenario import Timeline
 
     c = cfg.control
-    if c.law == "paper":
-        return HybridForceLaw.from_config(cfg)
-    common = dict(kp=c.kp, kv=c.kv, F_nmax=c.F_nmax_N, F_nd=cfg.F_nd_N)
-    arm, frame, tl = cfg.nominal_arm().params(), cfg.workpiece.surface.frame(), Timeline.from_config(cfg)
-    if c.law == "admittance":
-        a = c.admittance
-        return AdmittanceLaw(arm, frame, tl, kf_p=a.kp_m_per_N, kf_i=a.ki_m_per_Ns,
-                             max_shift_m=a.max_shift_mm * 1e-3, **common)
-    if c.law == "force_limit":
-        f = c.force_limit
-        model = ContactParams.from_config(cfg.contact_model(), cfg.workpiece.feed_speed_mps)
-        return ForceLimitLaw(
-            arm, frame, tl, model=model, delay_cycles=cfg.plant.command_delay_cycles, period_s=c.period_s,
-            blend_m=f.blend_mm * 1e-3, horizon_extra_cycles=f.horizon_extra_cycles,
-            surface_velocity_hz=f.surface_velocity_hz, contact_threshold_N=f.contact_threshold_N,
-            margin_N=f.margin_N, delay_compensation=f.delay_compensation, sensor_delay_s=sensor_delay_s(cfg),
-            tool_motion_compensation=f.tool_motion_compensation, **common)
-    raise ValueError(f"unknown control.law {c.law!r}")
+    return (cfg.nominal_arm().params(), cfg.workpiece.surface.frame(), Timeline.from_config(cfg)), dict(
+        kp=c.kp, kv=c.kv, F_nmax=c.F_nmax_N, F_nd=cfg.F_nd_N)
+
+
+def _make_admittance(cfg: Config) -> AdmittanceLaw:
+    a = cfg.control.admittance
+    args, common = _common(cfg)
+    return AdmittanceLaw(*args, kf_p=a.kp_m_per_N, kf_i=a.ki_m_per_Ns, max_shift_m=a.max_shift_mm * 1e-3, **common)
+
+
+def _make_force_limit(cfg: Config) -> ForceLimitLaw:
+    c, f = cfg.control, cfg.control.force_limit
+    args, common = _common(cfg)
+    model = ContactParams.from_config(cfg.contact_model(), cfg.workpiece.feed_speed_mps)
+    return ForceLimitLaw(
+        *args, model=model, delay_cycles=cfg.plant.command_delay_cycles, period_s=c.period_s,
+        blend_m=f.blend_mm * 1e-3, horizon_extra_cycles=f.horizon_extra_cycles,
+        surface_velocity_hz=f.surface_velocity_hz, contact_threshold_N=f.contact_threshold_N,
+        margin_N=f.margin_N, delay_compensation=f.delay_compensation, sensor_delay_s=sensor_delay_s(cfg),
+        tool_motion_compensation=f.tool_motion_compensation, **common)
+
+
+LAWS.register("paper", factory=HybridForceLaw.from_config, plot_label="kn",
+              plot_title=lambda cfg: f", kn = {cfg.control.kn:g}",
+              description="the paper's adaptive hybrid position/force law (eqs. 8-11, the switch of eq. 16)")
+LAWS.register("admittance", section=AdmittanceConfig, factory=_make_admittance,
+              analysis="grind.analyze:admittance_at_cap", analysis_report="grind.analyze:admittance_report",
+              description="position control; above F_nmax a PI force loop shifts the reference back")
+LAWS.register("force_limit", section=ForceLimitConfig, factory=_make_force_limit,
+              analysis="grind.analyze:force_limit_at_cap", analysis_report="grind.analyze:force_limit_report",
+              description="position control with the normal reference bounded so Fn cannot pass F_nmax")

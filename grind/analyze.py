@@ -25,6 +25,7 @@ Both keep tau_bar = J^T F as measured (a stale one with the delay), as the law d
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import expm
@@ -33,6 +34,8 @@ from controller.law import plant_sensor_delay_s
 from hil_core.arm import inverse_kinematics, jacobian, normal_effective_mass
 from hil_core.config import Config
 from hil_core.contact import ContactParams
+from hil_core.laws import LAWS
+from protocol.registry import resolve_hook
 
 
 def sampled_loop(m: float, k_c: float, T: float, delay: int, sensor_delay: int, *, Kx: float, Kv: float,
@@ -196,34 +199,12 @@ def analyze(cfg: Config) -> dict:
         out["branches"][label] = b
     out["law"] = c.law
     k_cap = contact.stiffness_N_per_m(depth_cap_mm)
-    if c.law == "force_limit":
-        model = ContactParams.from_config(cfg.contact_model(), cfg.workpiece.feed_speed_mps)
-        k_m = model.stiffness_N_per_m(model.depth_for_force(c.F_nmax_N))
-
-        def rho(ratio):  # the estimated surface's velocity is fed forward too: both gains scale with the ratio
-            return spectral_radius(shifted_reference_loop(m_n, k_cap, c.kp, c.kv, T, d, ref_gain=1.0 - ratio,
-                                                          vel_ref_gain=1.0 - ratio, sensor_delay=ds))
-
-        ratio = k_cap / k_m
-        lo, hi = ratio, 1e3  # the largest k_c/k_m still stable, from the configured model up
-        if rho(lo) < 1.0:
-            for _ in range(60):
-                mid = 0.5 * (lo + hi)
-                lo, hi = (mid, hi) if rho(mid) < 1.0 else (lo, mid)
-        out["limit_loop"] = {
-            "law": "force_limit", "contact_stiffness_N_per_m": k_cap, "model_stiffness_N_per_m": k_m,
-            "effective_kp": c.kp * ratio, "effective_kv": c.kv * ratio, "spectral_radius": rho(ratio),
-            "stable": rho(ratio) < 1.0,
-            "stiffness_ratio": ratio, "largest_stable_stiffness_ratio": lo if rho(ratio) < 1.0 else None,
-        }
-    elif c.law == "admittance":
-        a = c.admittance
-        r = spectral_radius(shifted_reference_loop(m_n, k_cap, c.kp, c.kv, T, d, ref_gain=0.0,
-                                                   kf_p=a.kp_m_per_N, kf_i=a.ki_m_per_Ns, sensor_delay=ds))
-        out["limit_loop"] = {
-            "law": "admittance", "contact_stiffness_N_per_m": k_cap, "force_loop_crossover_rad_s":
-            a.ki_m_per_Ns * k_cap, "spectral_radius": r, "stable": r < 1.0,
-        }
+    loop = LoopContext(m_n=m_n, k_cap=k_cap, T=T, delay=d, sensor_delay=ds, loop_delay_s=loop_delay_s,
+                       lowpass_hz=fc, lowpass_order=order)
+    law_analysis = LAWS.get(c.law).hook("analysis")  # the law's own loops at the cap (hil_core/laws.py)
+    law_out = resolve_hook(law_analysis)(cfg, loop) if law_analysis is not None else {}
+    if "limit_loop" in law_out:
+        out["limit_loop"] = law_out["limit_loop"]
     # the contact compensation J^T F (eq. 10) measured that long ago acts as a dashpot k_c T_age on the tool
     k_nom = out["branches"]["nominal_cut"]["contact_stiffness_N_per_m"]
     age = d * T + 0.5 * T + sensor_s
@@ -235,10 +216,7 @@ def analyze(cfg: Config) -> dict:
     # the integral force loops and their phase margins (rule of thumb 90 deg - w_c T, keep >= 45 deg); the
     # drift correction acts through the position loop in contact, slowed by that dashpot
     c_extra = out["stale_contact_compensation"]["dashpot_Ns_per_m"] / m_n
-    margins = []
-    if c.law == "admittance":
-        margins.append(force_loop_margin("admittance force loop at the cap", c.admittance.ki_m_per_Ns * k_cap,
-                                         loop_delay_s, fc, order, kp=c.kp, kv=c.kv))
+    margins = list(law_out.get("force_loops", []))
     if c.nominal_force_N is not None:
         r = c.registration
         # the touch-off predicts the depth the tool reaches once it has caught up (force depth + its lag):
@@ -316,8 +294,10 @@ def format_report(a: dict) -> str:
             )
         if b["largest_stable_kn"] is not None:
             lines.append(f"  largest stable kn at this rate and delay: {b['largest_stable_kn']:.4g}")
-    lines.append(f"control.law: {a.get('law', 'paper')}" + (" (the kn branches above are the paper's)"
-                                                              if a.get("law", "paper") == "paper" else ""))
+    law = a.get("law", "paper")
+    has_analysis = law in LAWS and LAWS.get(law).hook("analysis") is not None
+    lines.append(f"control.law: {law}" + ("" if has_analysis else " (the kn branches above are the paper's"
+                                          + (")" if law == "paper" else "; this law registers no analysis)")))
     for fl in a.get("force_loops", []):
         lines.append(
             f"{fl['loop']}: crossover {fl['crossover_rad_s']:.4g} rad/s, w_c T = {fl['w_c_T']:.3g} rad; phase "
@@ -341,20 +321,84 @@ def format_report(a: dict) -> str:
     if cd is not None:
         lines.append(f"grinding coefficients drift {cd['pct_over_run']:+.3g} % over the run "
                      f"({cd['pct_per_s']:+.3g} %/s): the nominal force of a fixed interference drifts alike")
-    ll = a.get("limit_loop")
-    if ll is not None:
-        st = "stable" if ll["stable"] else "UNSTABLE"
-        if ll["law"] == "force_limit":
-            lines.append(
-                f"  at the cap: k_c = {ll['contact_stiffness_N_per_m']:.4g} N/m, the controller's model "
-                f"{ll['model_stiffness_N_per_m']:.4g} N/m (ratio {ll['stiffness_ratio']:.3g}): position loop "
-                f"with kp {ll['effective_kp']:.4g}, kv {ll['effective_kv']:.4g}, spectral radius "
-                f"{ll['spectral_radius']:.4f} -> {st}")
-            if ll["largest_stable_stiffness_ratio"] is not None:
-                lines.append(f"  stable while the true contact is at most {ll['largest_stable_stiffness_ratio']:.3g}x "
-                             "as stiff as the model")
-        else:
-            lines.append(
-                f"  at the cap: k_c = {ll['contact_stiffness_N_per_m']:.4g} N/m, force loop crossover "
-                f"{ll['force_loop_crossover_rad_s']:.4g} rad/s, spectral radius {ll['spectral_radius']:.4f} -> {st}")
+    report = LAWS.get(law).hook("analysis_report") if law in LAWS else None
+    if report is not None and a.get("limit_loop") is not None:
+        lines += resolve_hook(report)(a["limit_loop"])
     return "\n".join(lines)
+
+
+# ---- the built-in laws' analyses (hooks of their registrations in controller/law.py) --------------------
+
+
+@dataclass(frozen=True)
+class LoopContext:
+    """What a law's `analysis` hook gets besides the config: the normal loop at the cap."""
+
+    m_n: float  # kg, effective mass along the normal
+    k_cap: float  # N/m, the plant's contact stiffness at F_nmax
+    T: float  # s, control period
+    delay: int  # command delay, periods
+    sensor_delay: int  # age of the force reading, periods
+    loop_delay_s: float  # s, command delay + hold + sensor latency
+    lowpass_hz: float | None  # the sensor's filter (None: none)
+    lowpass_order: int
+
+
+def force_limit_at_cap(cfg: Config, loop: LoopContext) -> dict:
+    """`force_limit` linearised at the cap (module docstring): the position loop with kp, kv scaled by k_c/k_m."""
+    c = cfg.control
+    m_n, k_cap, T, d, ds = loop.m_n, loop.k_cap, loop.T, loop.delay, loop.sensor_delay
+    model = ContactParams.from_config(cfg.contact_model(), cfg.workpiece.feed_speed_mps)
+    k_m = model.stiffness_N_per_m(model.depth_for_force(c.F_nmax_N))
+
+    def rho(ratio):  # the estimated surface's velocity is fed forward too: both gains scale with the ratio
+        return spectral_radius(shifted_reference_loop(m_n, k_cap, c.kp, c.kv, T, d, ref_gain=1.0 - ratio,
+                                                      vel_ref_gain=1.0 - ratio, sensor_delay=ds))
+
+    ratio = k_cap / k_m
+    lo, hi = ratio, 1e3  # the largest k_c/k_m still stable, from the configured model up
+    if rho(lo) < 1.0:
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if rho(mid) < 1.0 else (lo, mid)
+    return {"limit_loop": {
+        "law": "force_limit", "contact_stiffness_N_per_m": k_cap, "model_stiffness_N_per_m": k_m,
+        "effective_kp": c.kp * ratio, "effective_kv": c.kv * ratio, "spectral_radius": rho(ratio),
+        "stable": rho(ratio) < 1.0,
+        "stiffness_ratio": ratio, "largest_stable_stiffness_ratio": lo if rho(ratio) < 1.0 else None,
+    }}
+
+
+def force_limit_report(ll: dict) -> list[str]:
+    st = "stable" if ll["stable"] else "UNSTABLE"
+    lines = [
+        f"  at the cap: k_c = {ll['contact_stiffness_N_per_m']:.4g} N/m, the controller's model "
+        f"{ll['model_stiffness_N_per_m']:.4g} N/m (ratio {ll['stiffness_ratio']:.3g}): position loop "
+        f"with kp {ll['effective_kp']:.4g}, kv {ll['effective_kv']:.4g}, spectral radius "
+        f"{ll['spectral_radius']:.4f} -> {st}"]
+    if ll["largest_stable_stiffness_ratio"] is not None:
+        lines.append(f"  stable while the true contact is at most {ll['largest_stable_stiffness_ratio']:.3g}x "
+                     "as stiff as the model")
+    return lines
+
+
+def admittance_at_cap(cfg: Config, loop: LoopContext) -> dict:
+    """`admittance` at the cap: the reference moved back by kf_p F + kf_i * integral of F; its force loop's
+    phase margin."""
+    c, a = cfg.control, cfg.control.admittance
+    r = spectral_radius(shifted_reference_loop(loop.m_n, loop.k_cap, c.kp, c.kv, loop.T, loop.delay, ref_gain=0.0,
+                                               kf_p=a.kp_m_per_N, kf_i=a.ki_m_per_Ns, sensor_delay=loop.sensor_delay))
+    return {
+        "limit_loop": {"law": "admittance", "contact_stiffness_N_per_m": loop.k_cap,
+                       "force_loop_crossover_rad_s": a.ki_m_per_Ns * loop.k_cap, "spectral_radius": r,
+                       "stable": r < 1.0},
+        "force_loops": [force_loop_margin("admittance force loop at the cap", a.ki_m_per_Ns * loop.k_cap,
+                                          loop.loop_delay_s, loop.lowpass_hz, loop.lowpass_order, kp=c.kp,
+                                          kv=c.kv)],
+    }
+
+
+def admittance_report(ll: dict) -> list[str]:
+    st = "stable" if ll["stable"] else "UNSTABLE"
+    return [f"  at the cap: k_c = {ll['contact_stiffness_N_per_m']:.4g} N/m, force loop crossover "
+            f"{ll['force_loop_crossover_rad_s']:.4g} rad/s, spectral radius {ll['spectral_radius']:.4f} -> {st}"]

@@ -10,6 +10,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hil_core.config import Config  # noqa: E402
+from hil_core.laws import LAWS  # noqa: E402
 from hil_core.workpiece import AIR_MM  # noqa: E402
 
 
@@ -21,13 +22,14 @@ def plot_run(cfg: Config, rec: dict, s_grid, initial, profiles, path) -> None:
         ax[0].plot(t, rec["Fn_measured"], lw=0.6, alpha=0.6, label="Fn measured")
     ax[0].axhline(cfg.control.F_nmax_N, color="r", ls="--", lw=1, label=f"F_nmax = {cfg.control.F_nmax_N:g} N")
     ax[0].set_ylabel("normal force Fn [N]")
-    law = cfg.control.law
+    law = LAWS.get(cfg.control.law)  # its plot hooks (hil_core/laws.py)
+    title = law.hook("plot_title")
     ax[0].set_title(f"{cfg.scenario.name}: control {1 / cfg.control.period_s:g} Hz, "
-                    f"delay {cfg.plant.command_delay_cycles} cycle(s), law {law}"
-                    + (f", kn = {cfg.control.kn:g}" if law == "paper" else ""))
+                    f"delay {cfg.plant.command_delay_cycles} cycle(s), law {law.name}"
+                    + (title(cfg) if title is not None else ""))
     ax[0].legend(loc="upper right", fontsize=8)
     ax[1].step(t, rec["kn"], where="post", lw=0.8)
-    ax[1].set_ylabel("kn" if law == "paper" else "force side in charge (0..1)")
+    ax[1].set_ylabel(law.hook("plot_label", "force side in charge (0..1)"))
     ax[2].plot(t, rec["error_normal_m"] * 1e3, lw=0.8)
     ax[2].set_ylabel("normal position error [mm]")
     ax[2].set_xlabel("time [s]")

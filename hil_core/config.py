@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from hil_core.arm import ArmParams, SurfaceFrame, inverse_kinematics
 from hil_core.features import FEATURES
+from hil_core.laws import LAWS, LawName
 from hil_core.rt import RtConfig
 from hil_core.telemetry import TelemetryConfig
 from hil_core.timing import TimingConfig
@@ -145,41 +146,6 @@ class ContactModelConfig(_Strict):
         return g.model_copy(update=upd)
 
 
-class AdmittanceConfig(_Strict):
-    """`control.law: admittance`: the industrial baseline. Position control along the path; above F_nmax
-    a PI force loop shifts the normal position reference back (admittance), with anti-windup."""
-
-    kp_m_per_N: float = Field(2.0e-6, ge=0.0, le=1e-2, description="m/N, proportional shift of the reference "
-                              "per N of force error")
-    ki_m_per_Ns: float = Field(3.0e-4, ge=0.0, le=1.0, description="m/(N s), integral gain of the force loop")
-    max_shift_mm: float = Field(2.0, gt=0.0, le=100.0, description="mm, anti-windup: the reference moves back by "
-                                "at most this much (and never forward of the path)")
-
-
-class ForceLimitConfig(_Strict):
-    """`control.law: force_limit`: position control along the path, the normal reference bounded so the
-    force cannot pass F_nmax: surface estimated from the measured force (inverse contact model) plus
-    the tool position, predicted across the known command delay, smooth minimum with the path."""
-
-    blend_mm: float = Field(0.02, ge=0.0, le=10.0, description="mm, width of the smooth minimum between the "
-                            "path and the force limit (0 = a hard min)")
-    horizon_extra_cycles: float = Field(1.0, ge=0.0, le=50.0, description="control periods predicted beyond "
-                                        "plant.command_delay_cycles (an advancing surface only)")
-    surface_velocity_hz: float = Field(100.0, gt=0.0, le=1e5, description="Hz, first-order filter on the "
-                                       "estimated surface velocity")
-    contact_threshold_N: float = Field(2.0, ge=0.0, le=1e4, description="N, below this measured Fn the surface "
-                                       "position is unknown (no contact)")
-    margin_N: float = Field(0.0, ge=0.0, le=1e4, description="N, the limit is placed at F_nmax - margin_N")
-    delay_compensation: bool = Field(True, description="predict J^T F across the command delay while the path "
-                                     "(not the limit) is in charge")
-    sensor_delay_s: float | None = Field(None, ge=0.0, le=0.1, description="s, the force reading's age (latency "
-                                         "+ filter group delay): the surface is estimated from the tool position "
-                                         "that long ago; null = from the plant's sensor section (its data sheet)")
-    tool_motion_compensation: float = Field(0.0, ge=0.0, le=1.5, description="-, at the cap J^T F is predicted "
-                                            "across the delays from the tool's own motion by this fraction "
-                                            "(0 = the measured force: a dashpot k_c T)")
-
-
 class TareConfig(_Strict):
     """`control.tare`: zero the F/T reading off contact during each pass's approach (the bias a sensor
     restart or temperature leaves), as every F/T driver's bias-removal call does."""
@@ -216,10 +182,14 @@ class RegistrationConfig(_Strict):
                                  "+- this")
 
 
-class ControlConfig(_Strict):
-    law: Literal["paper", "admittance", "force_limit"] = Field(
-        "paper", description="paper (eqs. 8-11 + 16) / admittance (PI force loop on the reference) / "
-        "force_limit (bounded reference)")
+class ControlConfig(SectionWithVariants):
+    """The controller. Each registered law's own section sits here under its name (control.admittance,
+    control.force_limit, a package's control.<law>: hil_core/laws.py)."""
+
+    variant_registry = LAWS
+
+    law: LawName = Field("paper", description="a registered law (`grind laws`): paper (eqs. 8-11 + 16) / "
+                         "admittance (PI force loop on the reference) / force_limit (bounded reference)")
     period_s: float = Field(0.001, ge=1e-5, le=0.1)
     kp: float = Field(1.0e4, ge=0.0, le=1e8)  # eq. 18, 1/s^2 (times identity)
     kv: float = Field(100.0, ge=0.0, le=1e5)  # eq. 18, 1/s
@@ -230,8 +200,6 @@ class ControlConfig(_Strict):
     tau_hat_rate_limit_Nm_per_s: float | None = Field(None, gt=0.0, le=1e7)  # null: no limit (paper)
     desired: DesiredConfig = DesiredConfig()
     nominal_arm: ArmConfig | None = None  # the controller's model; null: same as the plant's arm (no mismatch)
-    admittance: AdmittanceConfig = AdmittanceConfig()
-    force_limit: ForceLimitConfig = ForceLimitConfig()
     contact_model: ContactModelConfig = ContactModelConfig()
     position_integral_rad_s: float = Field(0.0, ge=0.0, le=100.0, description="rad/s, integral action of the "
                                            "position loop (ki = kp x this) of the force_limit and admittance laws, "
@@ -451,7 +419,7 @@ class Config(_Strict):
     arm: ArmConfig = ArmConfig()
     workpiece: WorkpieceConfig = WorkpieceConfig()
     grinding: GrindingConfig = GrindingConfig()
-    control: ControlConfig = ControlConfig()
+    control: ControlConfig = Field(default_factory=ControlConfig)
     plant: PlantConfig = PlantConfig()
     safety: SafetyConfig = SafetyConfig()
     transport: TransportConfig = Field(default_factory=TransportConfig)

@@ -284,3 +284,15 @@ def schema_fields(model: type[BaseModel]) -> dict[str, Any]:
     for v in getattr(model, "merged_registry", ()):
         fields.update(v.section.model_fields)
     return fields
+
+
+def resolve_hook(hook: Any) -> Any:
+    """A hook given as "module:attribute" (so a variant can name code in a layer above its own without
+    importing it, e.g. a law's analysis in grind.analyze) imported now; any other value as it is."""
+    if isinstance(hook, str) and ":" in hook:
+        module, _, attr = hook.partition(":")
+        obj = importlib.import_module(module)
+        for part in attr.split("."):
+            obj = getattr(obj, part)
+        return obj
+    return hook

@@ -7,7 +7,8 @@ Runs in parallel (one process per simulation), prints the Markdown tables, write
 1 mm lump (1 kHz, one cycle of delay, the first preset) to OUT/plots.png. A preset is `plant.preset`
 (configs/plants/NAME.yaml); on every preset but the ideal one the controller tares its F/T sensor
 (control.tare), as a cell does. The targets table: force_limit with the tare and a regulated nominal
-force of 60 N (control.nominal_force_N) on the five cases of the robustness targets.
+force of 60 N (control.nominal_force_N) on the five cases of the robustness targets. The laws are the
+registry's (hil_core/laws.py).
 """
 
 from __future__ import annotations
@@ -19,8 +20,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from hil_core.laws import LAWS as LAW_REGISTRY  # noqa: E402
+
 ROOT = Path(__file__).resolve().parent.parent
-LAWS = ("paper", "admittance", "force_limit")
+LAWS = LAW_REGISTRY.names()  # the table's columns: every law installed (`grind laws`), the built-ins first
 LUMP = "paper_case3_lump_1mm.yaml"
 # (label, config, overrides); the lump cases are paper_case3_lump_1mm.yaml (1 kHz, delay 1) unless said
 CASES = (
