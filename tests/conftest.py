@@ -17,8 +17,8 @@ CONFIGS = ROOT / "configs"
 # tests/test_viewer_browser.py, marker `browser`, run pairs too but judge Chromium's software renderer,
 # which a busy host starves: scripts/test.sh gives them a stage of their own with one rerun.)
 PROCESS_PAIR_MODULES = frozenset({
-    "test_can_live", "test_launcher", "test_live", "test_live_faults", "test_live_rerun", "test_plant_serve",
-    "test_records_kill", "test_security_live", "test_security_netns", "test_wire_rejects",
+    "test_can_live", "test_custom_law", "test_launcher", "test_live", "test_live_faults", "test_live_rerun",
+    "test_plant_serve", "test_records_kill", "test_security_live", "test_security_netns", "test_wire_rejects",
 })
 
 

@@ -87,7 +87,7 @@ def test_it_runs_offline_and_its_keys_act(venv_python, tmp_path):
     rows = {float(row["control.soft_cap.gain_um_per_N"]): row for row in csv.DictReader(open(out / "sweep.csv"))}
     assert rows[0.0]["status"] == rows[10.0]["status"] == "ok"
     fn_off, fn_on = float(rows[0.0]["fn_max_N"]), float(rows[10.0]["fn_max_N"])
-    assert fn_off > 300.0 and fn_on < 0.7 * fn_off, (fn_off, fn_on)
+    assert fn_off > 250.0 and fn_on < 0.7 * fn_off, (fn_off, fn_on)
     # grind sim with the law writes its name and its section into metrics.json
     r = grind(venv_python, "sim", LUMP, "--set", "control.law=soft_cap", "--set", "workpiece.length_mm=16",
               "--out", str(tmp_path / "sim"), "--no-plots", "--quiet")

@@ -217,3 +217,62 @@ def test_registry_rules():
     assert model().a.buffer_frames == 64
     reg.register("b", section=TruncateFault)
     assert set(reg.sections_model().model_fields) == {"a", "b"}  # rebuilt with the new variant
+
+
+# ---- a control law ---------------------------------------------------------------------------------
+
+
+class HoldConfig(Section):
+    shift_mm: float = Field(0.5, ge=0.0, le=10.0)
+
+
+@pytest.fixture
+def hold_law():
+    from controller.law import ShiftedReferenceLaw
+    from hil_core.laws import LAWS
+
+    class HoldLaw(ShiftedReferenceLaw):
+        """Tracks the path moved back by a constant shift_mm."""
+
+        def _shift(self, s, dt, z, vz, zd, vzd, Fn):
+            return -self.shift_m, 0.0, 0.0, 1.0, Fn
+
+    def make(cfg):
+        from hil_core.scenario import Timeline
+
+        c = cfg.control
+        law = HoldLaw(cfg.nominal_arm().params(), cfg.workpiece.surface.frame(), Timeline.from_config(cfg),
+                      kp=c.kp, kv=c.kv, F_nmax=c.F_nmax_N, F_nd=cfg.F_nd_N)
+        law.shift_m = c.hold.shift_mm * 1e-3
+        return law
+
+    LAWS.register("hold", section=HoldConfig, factory=make, plot_label="held back")
+    yield
+    LAWS.unregister("hold")
+
+
+def test_a_registered_law_is_validated_built_and_run(hold_law):
+    from controller.law import RobotState, make_law
+    from grind.analyze import analyze, format_report
+
+    cfg = config_from_dict({"control": {"law": "hold", "hold": {"shift_mm": 2.0}}})
+    assert cfg.control.hold.shift_mm == 2.0 and resolved_dict(cfg)["control"]["hold"] == {"shift_mm": 2.0}
+    law = make_law(cfg)
+    assert type(law).__name__ == "HoldLaw"
+    # one cycle at rest on the desired point: the reference it tracks is 2 mm back along -n
+    from hil_core.arm import inverse_kinematics
+
+    d = cfg.control.desired
+    q1, q2 = inverse_kinematics(cfg.arm.params(), d.x_m, d.y_m, d.elbow)
+    out = law(RobotState(0.0, q1, q2, 0.0, 0.0, 0.0, 0.0), cfg.control.period_s)
+    assert out.shift_normal_m == pytest.approx(-2e-3)
+    # grind analyze says it has no analysis of this law rather than passing the paper's off as one
+    assert "control.law: hold (the kn branches above are the paper's; this law registers no analysis)" in (
+        format_report(analyze(cfg)))
+    assert _error({"control": {"hold": {"shift_mm": 20}}}).startswith("control.hold.shift_mm: ")
+    assert _error({"control": {"hold": {"shift": 1}}}) == "control.hold.shift: unknown key"
+
+
+def test_an_unknown_law_names_the_key():
+    assert _error({"control": {"law": "hold"}}) == (
+        "control.law: unknown control law 'hold' (registered: paper, admittance, force_limit) (got 'hold')")
