@@ -18,7 +18,7 @@ import sysconfig
 
 import pytest
 from conftest import CONFIGS, ROOT, free_port
-from test_live import GENEROUS, SHORT
+from test_live import LOCKSTEP, SHORT
 
 LUMP = str(CONFIGS / "paper_case3_lump_1mm.yaml")
 ENV = dict(os.environ, RERUN_ANALYTICS="0", PIP_NO_INDEX="1", PIP_DISABLE_PIP_VERSION_CHECK="1")
@@ -99,10 +99,10 @@ def test_it_runs_offline_and_its_keys_act(venv_python, tmp_path):
 
 
 def test_it_runs_live(venv_python, tmp_path):
-    """grind up: the controller daemon builds the package's law; the run finishes ok and the force the
-    plant saw agrees with the offline simulation of the same config."""
+    """grind up in lockstep (docs/lockstep.md): the controller daemon builds the package's law; the run
+    finishes ok and the plant's physics is the offline simulation's of the same config."""
     out = tmp_path / "up"
-    sets = [*SHORT, *GENEROUS, f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{free_port()}]",
+    sets = [*SHORT, *LOCKSTEP, f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{free_port()}]",
             "control.law=soft_cap"]
     args = ["up", str(CONFIGS / "case3_1khz_tuned.yaml"), "--out", str(out), "--rerun", "off"]
     for s in sets:
@@ -117,4 +117,5 @@ def test_it_runs_live(venv_python, tmp_path):
                 "--out", str(tmp_path / "sim"), "--no-plots", "--quiet")
     assert sim.returncode == 0, sim.stdout + sim.stderr
     offline = json.loads((tmp_path / "sim" / "metrics.json").read_text())
-    assert pm["fn_max_N"] == pytest.approx(offline["fn_max_N"], rel=0.1)
+    for key in ("fn_max_N", "fn_feature_median_N", "feature_removed_mm"):
+        assert pm[key] == pytest.approx(offline[key], rel=1e-6), (key, pm[key], offline[key])
