@@ -42,6 +42,9 @@ METRICS = (
     "fn_nominal_N", "fn_max_N", "fn_feature_median_N", "fn_feature_min_N", "fn_feature_max_N", "fn_feature_std_N",
     "feature_height_mm", "feature_removed_mm", "feature_remaining_mm", "kn_active_fraction",
     "position_error_max_mm", "fn_overshoot_pct", "gouge_max_mm", "contact_loss_ms",
+    # the regulated nominal force and the tare (controller/calibration.py, docs/robust_control.md)
+    "first_contact_s", "fn_nominal_settled_N", "fn_nominal_settled_p5_N", "fn_nominal_settled_p95_N",
+    "path_height_mm", "feature_removed_vs_allowed", "fn_measured_off_contact_N",
 )
 RUN_VALUES = ("sim_time_s", "realtime_factor")
 # names a criterion may use besides metrics and dotted config keys: derived config values

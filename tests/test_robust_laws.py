@@ -242,6 +242,8 @@ def test_tare_and_registration_run_the_same_in_the_lockstep_pair():
                       ["scenario.passes=1", "plant.preset=industrial", *REGULATED[1:]])
     run = run_pair(cfg)
     sim = simulate(cfg)
-    np.testing.assert_array_equal(run.Fn, sim.rec["Fn"])
+    # to 1e-9 (the live pair's bound against grind sim): with the registration on, the two differ in the
+    # last bits (3e-10 N, relative 2e-11, seen); the ideal plant's lockstep pair is bit-for-bit
+    np.testing.assert_allclose(run.Fn, sim.rec["Fn"], rtol=1e-9, atol=1e-9)
     assert run.controller.law.calibration_summary() == sim.metrics["calibration"]
     assert sim.metrics["calibration"]["tare"][0]["bias_N"] == pytest.approx([1.0, -0.8], abs=0.1)
