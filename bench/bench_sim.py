@@ -42,12 +42,17 @@ def breakdown(cfg) -> dict:
     def timed_make_law(c):
         law = real_make_law(c)
 
-        def timed_law(state, Ts):
-            t0 = time.perf_counter()
-            out = law(state, Ts)
-            acc["law_us"] += time.perf_counter() - t0
-            return out
-        return timed_law
+        class TimedLaw:  # the law, each call timed; its other attributes (calibration_summary, ...) as they are
+            def __call__(self, state, Ts):
+                t0 = time.perf_counter()
+                out = law(state, Ts)
+                acc["law_us"] += time.perf_counter() - t0
+                return out
+
+            def __getattr__(self, name):
+                return getattr(law, name)
+
+        return TimedLaw()
 
     grind.sim.step, grind.sim.make_law = timed_step, timed_make_law
     try:
