@@ -53,11 +53,12 @@ class CanWire:
             msg = codec.decode(f, data_sender_id=sender_id) or msg
         return msg
 
-    def state(self, k: int, data: PlantData, fx: float, fy: float) -> RobotState:
+    def state(self, k: int, t: float, encoders: tuple[float, float, float, float], fx: float, fy: float,
+              pass_index: int) -> RobotState:
         from protocol.messages import JointState
 
-        st = JointState(self.plant_id, k, int(round(data.t * 1e9)), 0, (data.q1, data.q2), (data.qd1, data.qd2),
-                        (fx, fy), 0, data.pass_index)
+        q1, q2, qd1, qd2 = encoders
+        st = JointState(self.plant_id, k, int(round(t * 1e9)), 0, (q1, q2), (qd1, qd2), (fx, fy), 0, pass_index)
         st = self._through(self.plant.encode(st), self.controller, self.plant_id)
         t = st.plant_time_ns * 1e-9  # as the live controller reads it
         return RobotState(t, st.q[0], st.q[1], st.qdot[0], st.qdot[1], st.force_N[0], st.force_N[1])
@@ -87,13 +88,15 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
     delay = cfg.plant.command_delay_cycles
     runaway = cfg.safety.runaway_position_error_m
 
-    rows = np.full((n_cycles, len(COLUMNS)), np.nan)
+    rows = []  # one tuple per cycle (a list append costs less than a numpy row assignment)
     profiles = []
     pass_start_profile = data.workpiece.profile("before")
     status = "ok"
     mailbox = CommandMailbox(delay)
     wire = CanWire(cfg) if cfg.transport.kind == "can" else None
     nx, ny = model.frame.nx, model.frame.ny
+    if model.kernel_note and progress:
+        print(f"sim: {model.kernel_note}", file=sys.stderr, flush=True)
     wall0 = time.perf_counter()
     last_report = wall0
     k_pass = 0
@@ -104,8 +107,9 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
             pass_start_profile = data.workpiece.profile("before")
             k_pass = data.pass_index
         fx, fy = measure_force(model, data)
-        state = RobotState(data.t, data.q1, data.q2, data.qd1, data.qd2, fx, fy)
-        out = law(state if wire is None else wire.state(k, data, fx, fy), Ts)
+        encoders = data.encoders(model)  # what the plant sends: the encoders' reading
+        state = RobotState(data.t, *encoders, fx, fy)
+        out = law(state if wire is None else wire.state(k, data.t, encoders, fx, fy, data.pass_index), Ts)
         tau_cmd, kn = (out.tau1, out.tau2), out.kn
         x, y = tool_position(model, data)
         fn_measured, error_normal_m = out.Fn, out.error_normal_m
@@ -122,21 +126,19 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
         fn_sample, ft_sample = data.Fn, data.Ft
         s_sample, hs_sample = data.s_mm, data.h_surface_mm
         step(model, data, tau[0], tau[1])
-        rows[k] = (
+        rows.append((
             t_sample, data.pass_index, state.q1, state.q2, state.qd1, state.qd2, x, y, s_sample, fn_sample,
             ft_sample, data.fn_peak, fn_measured, kn, tau[0], tau[1], out.tau_p[0], out.tau_p[1], out.tau_bar[0],
             out.tau_bar[1], out.tau_hat[0], out.tau_hat[1], error_normal_m, hs_sample,
             tool_height_mm(model, x, y),
-        )
+        ))
         if not (math.isfinite(data.q1) and math.isfinite(data.q2) and math.isfinite(data.qd1)
                 and math.isfinite(data.qd2)):
             status = f"unstable: non-finite joint state at t={data.t:.4f} s"
-            rows = rows[: k + 1]
             break
         if abs(out.error_normal_m) > runaway or math.hypot(x - out.x_d, y - out.y_d) > runaway:
             status = (f"unstable: tool {math.hypot(x - out.x_d, y - out.y_d) * 1e3:.1f} mm from the desired path "
                       f"at t={data.t:.4f} s (limit safety.runaway_position_error_m = {runaway} m)")
-            rows = rows[: k + 1]
             break
         if progress and (k & 255) == 0:
             now = time.perf_counter()
@@ -146,6 +148,7 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
                       f"({100.0 * k / n_cycles:.0f} %)", file=sys.stderr, flush=True)
     profiles.append((pass_start_profile, data.workpiece.profile("after")))
 
+    rows = np.array(rows, dtype=np.float64).reshape(-1, len(COLUMNS))
     wall = time.perf_counter() - wall0
     rec = {c: rows[:, i] for i, c in enumerate(COLUMNS)}
     rec["pass_index"] = rec["pass_index"].astype(int)
@@ -158,6 +161,7 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
         wall_time_s=round(wall, 3),
         realtime_factor=round(len(rows) * Ts / wall, 2) if wall > 0 else None,
         status=status,
+        plant_kernel=model.kernel_name,
         config=resolved_dict(cfg),
     )
     return SimResult(cfg, rec, data.workpiece.s_mm, data.workpiece.initial, profiles, metrics)

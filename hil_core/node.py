@@ -35,8 +35,8 @@ from hil_core.config import Config
 from hil_core.live import MLOCK_NOTE, io_threads_fifo, process_limits, rt_config, transport_description
 from hil_core.rt import RtError, RtReport, apply_rt
 from hil_core.sdnotify import SdNotifier, Watchdog, watchdog_period_s
-from hil_core.timing import DeadlineMonitor
-from protocol.messages import ROLE_CONTROLLER, ROLE_PLANT, Heartbeat
+from hil_core.timing import DeadlineMonitor, missed_deadlines_note
+from protocol.messages import Heartbeat, Role
 
 
 class ExitCode(IntEnum):
@@ -161,7 +161,7 @@ class Node:
         """A heartbeat with this side's deadline-monitor figures; a broken transport never stops the caller."""
         m = self.mon
         hb = Heartbeat(self.sender_id, self.hb_seq, self.now_ns(),
-                       ROLE_PLANT if self.ROLE == "plant" else ROLE_CONTROLLER, status,
+                       Role.of(self.ROLE), status,
                        cycles=m.cycles, misses=m.misses, max_consecutive_misses=m.max_consecutive_misses,
                        success_rate=m.success_rate, extra=extra)
         self.hb_seq += 1
@@ -268,7 +268,8 @@ class Node:
             finally:
                 if self.transport is not None:
                     self.transport.close()
-                self.log.info("%s", self.summary_line())
+                note = missed_deadlines_note(self.status, self.mon.cycles, self.mon.misses, self.Ts) if self.mon else ""
+                self.log.info("%s", self.summary_line() + (f"; {note}" if note else ""))
 
     # ---- outputs ------------------------------------------------------------------------------------
     def transport_metrics(self) -> dict:
@@ -279,7 +280,8 @@ class Node:
             "received": t.received if t else 0,
             "rejects": dict(t.rejects) if t else {},
             "faults": t.fault_stats if t else None,
-            "can": t.backend_metrics() if t else None,
+            # the backend's own figures (frames, bus errors), under the transport's name
+            self.cfg.transport.kind: t.backend_metrics() if t else None,
         }
 
     def run_figures(self, sim_time_s: float) -> dict:

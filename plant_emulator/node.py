@@ -35,6 +35,7 @@ from protocol.messages import (
     CMD_KN_ACTIVE,
     CMD_SAFE_STOP,
     FLAG_DONE,
+    HEARTBEAT_PERIOD_S,
     STATUS_FAULT,
     STATUS_RUNNING,
     STATUS_STOPPING,
@@ -45,7 +46,6 @@ from protocol.messages import (
 
 log = logging.getLogger("plant")
 
-HEARTBEAT_PERIOD_S = 0.1
 PROGRESS_PERIOD_S = 5.0  # a progress line (and sd_notify STATUS=) this often on long runs
 DONE_CYCLES = 50  # publish FLAG_DONE states at most this many cycles, waiting for CMD_FINAL
 POST_TRIP_EXTRA_S = 0.1  # after a trip: publish for retract_time_s + this, then stop
@@ -227,9 +227,10 @@ class PlantNode(Node):
         now = self.now_ns()
         seq = self.seq
         self.seq += 1  # before the send: an answer checked on a receive thread (sent_state) finds it sent
+        q1, q2, qd1, qd2 = d.encoders(self.model)  # what the encoders read (motor side of two-mass joints)
         self.transport.send(JointState(
-            self.cfg.transport.plant_sender_id, seq, int(round(d.t * 1e9)), now, (d.q1, d.q2),
-            (d.qd1, d.qd2), (fx, fy), flags, d.pass_index))
+            self.cfg.transport.plant_sender_id, seq, int(round(d.t * 1e9)), now, (q1, q2),
+            (qd1, qd2), (fx, fy), flags, d.pass_index))
         return now
 
     # ---- the steps (never blocking, on the node's clock) -------------------------------------------------

@@ -31,8 +31,8 @@ import pytest
 from conftest import ROOT
 from test_live import CONFIG, GENEROUS, LOCKSTEP, SHORT, assert_every_cycle_accounted, assert_is_the_simulator
 
-from grind.cli import load_with_overrides
 from grind.sim import simulate
+from hil_core.config_load import load_config
 
 NETNS = ROOT / "tools" / "netns_run.sh"
 DUPLICATE_PCT = 3.0
@@ -100,7 +100,7 @@ def test_case3_over_can_in_lockstep_is_the_simulator(tmp_path):
     res = {name: run_leg(tmp_path / name, sets) for name, sets in legs.items()}
 
     for name, (m, pm, _logs) in res.items():
-        cfg = load_with_overrides(CONFIG, [*SHORT, *LOCKSTEP, *legs[name]])
+        cfg = load_config(CONFIG, [*SHORT, *LOCKSTEP, *legs[name]])
         n_cycles = round(cfg.pass_duration_s / cfg.control.period_s)
         assert m["status"] == "ok" and pm["status"] == "ok", (name, m["status"], pm["status"])
         assert m["clock"] == pm["clock"] == "lockstep", name
@@ -129,7 +129,7 @@ def test_case3_over_can_in_lockstep_is_the_simulator(tmp_path):
         assert ts["Fn_peak"].max() < cfg.hard_force_limit_N, name
     # the wire is what makes the difference: over CAN, not the float64 simulation (and the two CAN layouts,
     # which scale the same signals alike, are the same run)
-    zenoh_sim = simulate(load_with_overrides(CONFIG, [*SHORT, *LOCKSTEP, *CAN_RATE])).metrics
+    zenoh_sim = simulate(load_config(CONFIG, [*SHORT, *LOCKSTEP, *CAN_RATE])).metrics
     fd, classic = res["can-fd"][1], res["can-classic"][1]
     assert fd["position_error_max_mm"] != pytest.approx(zenoh_sim["position_error_max_mm"], rel=1e-6)
     for key in SIM_FIGURES:
@@ -150,7 +150,8 @@ def test_case3_over_can_in_lockstep_is_the_simulator(tmp_path):
         # frames per message: fd 1, classic 3 per state + its authenticator frame (multi-frame sets)
         per_state = 1 if layout == "fd" else 4
         assert m["transport"]["can"]["frames_received"] >= per_state * pm["timing"]["cycles"]
-    assert res["zenoh"][0]["transport"]["can"] is None
+    zc = res["zenoh"][0]
+    assert "can" not in zc["transport"] and zc["transport"]["zenoh"] is None
 
 
 N_FUZZ = 20_000
