@@ -104,6 +104,7 @@ class CanTransport(Transport):
         self._drop_own = self.config.interface == "udp_multicast"
         self.own_frames_dropped = 0
         self.frames_received = 0
+        self.hellos_received = 0  # session Hellos that verified (the handshake's, and replays of them)
         self._bus = bus if bus is not None else open_bus(self.config)
         self._tx_lock = threading.Lock()
         self._paired = threading.Event()
@@ -170,6 +171,8 @@ class CanTransport(Transport):
                 continue
             if msg is None:
                 continue
+            if type(msg) is Hello:
+                self.hellos_received += 1  # verified (rig key): answered, never queued (Transport._on_hello)
             self._deliver(msg)
             if type(msg) is Heartbeat and self.filter.peer_id is not None:
                 self._paired.set()
@@ -199,6 +202,7 @@ class CanTransport(Transport):
             "own_frames_dropped": self.own_frames_dropped,
             "codec": dict(self.codec.stats),
             "state_send_time": "carried" if self.codec.is_fd else "receipt",
+            "hellos_received": self.hellos_received,
             "socket_drops": self.socket_drops(),
         }
 

@@ -17,8 +17,11 @@ from pathlib import Path
 import can
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from protocol.can_codec import CanCodec  # noqa: E402
 from protocol.can_config import CanConfig  # noqa: E402
 from protocol.can_transport import open_bus  # noqa: E402
+from protocol.messages import ROLE_CONTROLLER, ROLE_PLANT  # noqa: E402
+from protocol.security import Authenticator  # noqa: E402
 
 
 def main() -> int:
@@ -26,24 +29,27 @@ def main() -> int:
     ap.add_argument("--layout", choices=("classic", "fd"), required=True)
     ap.add_argument("--frames", type=int, default=20_000)
     ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--wait-s", type=float, default=30.0, help="for the pair's first frames")
+    ap.add_argument("--wait-s", type=float, default=60.0, help="for the frames of both nodes")
     ap.add_argument("--seed", type=int, default=13)
     ap.add_argument("--spread-s", type=float, default=2.0, help="send the frames over this long (at least)")
     args = ap.parse_args()
     rng = random.Random(args.seed)
     bus = open_bus(CanConfig(interface="udp_multicast", layout=args.layout))
     try:
+        # wait for the loop itself (frames of both nodes: the plant's heartbeats alone come before the
+        # controller has opened its bus, which would then miss the first fuzzed frames)
+        roles = [CanCodec(args.layout, auth=Authenticator(bytes(32))).tx_ids(r) for r in (ROLE_PLANT, ROLE_CONTROLLER)]
         deadline = time.monotonic() + args.wait_s
         sniffed: list[can.Message] = []
-        while not sniffed and time.monotonic() < deadline:
+        while not all(ids & {f.arbitration_id for f in sniffed} for ids in roles) and time.monotonic() < deadline:
             if (f := bus.recv(0.1)) is not None:
                 sniffed.append(f)
         t_sniff = time.monotonic() + 0.3  # the pair is running: a moment of its traffic
         while time.monotonic() < t_sniff:
             if (f := bus.recv(0.01)) is not None:
                 sniffed.append(f)
-        if not sniffed:
-            print("no traffic on the bus", file=sys.stderr)
+        if not all(ids & {f.arbitration_id for f in sniffed} for ids in roles):
+            print(f"no traffic of both nodes on the bus within {args.wait_s:g} s", file=sys.stderr)
             return 1
         ids = sorted({f.arbitration_id for f in sniffed})
         sent = {"flip": 0, "random_data": 0, "replay": 0, "random_id": 0}

@@ -207,16 +207,19 @@ def test_fuzz_20000_frames_on_the_bus_of_a_running_can_pair(tmp_path, layout):
         own = CanCodec(layout, auth=Authenticator(bytes(32))).tx_ids(role)  # with the MAC's frames (classic)
         read = sum(n for i, n in by_id.items() if i not in own)
         rejects = side["transport"]["rejects"]
-        drops = side["transport"]["can"]["socket_drops"]
-        assert drops is not None, side["transport"]["can"]
+        can = side["transport"]["can"]
+        drops, hellos = can["socket_drops"], can["hellos_received"]
+        assert drops is not None, can
         assert set(rejects) <= {"unknown_id", "dlc", "counter", "mac", "range", "sender", "restart"}, rejects
         rejected = sum(rejects.values())
         # every fuzzed frame this node reads is rejected (a few genuine frames around them too: a classic set
-        # broken by a fuzzed frame, +50), and every one not rejected was dropped at its socket, counted
-        # (drops also count genuine frames lost in the overrun: an upper bound on the fuzzed ones)
-        assert read - drops <= rejected <= read + 50, (who, read, drops, rejects, side["transport"])
-        accounting[who] = dict(fuzz_frames_read=read, rejected=rejected, socket_drops=drops,
-                               unexplained=max(0, read - rejected - drops))
+        # broken by a fuzzed frame, +50), or is a verbatim replay of the peer's session Hello (its MAC is the
+        # rig key's: it verifies, is answered and changes no key, protocol/session.py; counted with the
+        # handshake's own few), and every one neither was dropped at its socket, counted (drops also count
+        # genuine frames lost in the overrun: an upper bound on the fuzzed ones)
+        assert read - drops - hellos <= rejected <= read + 50, (who, read, drops, hellos, rejects, can)
+        accounting[who] = dict(fuzz_frames_read=read, rejected=rejected, hellos=hellos, socket_drops=drops,
+                               unexplained=max(0, read - rejected - hellos - drops))
     print("frame accounting", layout, accounting)
     assert pm["commands"]["future_state_seq"] == 0
     ts = np.genfromtxt(out / "plant_timeseries.csv", delimiter=",", names=True)

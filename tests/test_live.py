@@ -40,7 +40,7 @@ SHORT = [
 ]
 GENEROUS = ["plant.watchdog_s=0.3", "timing.consecutive_miss_limit_s=0.3"]
 LOCKSTEP = ["transport.clock=lockstep"]
-NOT_PHYSICS = ("wall_time_s", "realtime_factor")  # the host's figures, not the run's
+NOT_PHYSICS = ("wall_time_s", "realtime_factor", "plant_kernel")  # the host's figures and how sim ran
 
 SIM_KEYS = ("fn_nominal_N", "fn_max_N", "fn_feature_median_N", "fn_feature_min_N", "fn_feature_max_N",
             "fn_feature_std_N", "feature_height_mm", "feature_removed_mm", "feature_remaining_mm",
@@ -142,9 +142,9 @@ def pairs(tmp_path):
 
 def assert_is_the_simulator(pm: dict, cfg, ts: np.ndarray | None = None, rel: float = 1e-9) -> None:
     """The plant's metrics are `grind sim`'s of the same config: every key but the host's figures (wall
-    time, realtime factor) and the config, numbers to `rel` (1e-9: the same floats, up to the JSON's 6
-    decimals), the per-pass list the same way; and the plant's force series is the simulator's to the
-    CSV's 9 significant digits (ts: plant_timeseries.csv)."""
+    time, realtime factor, the kernel grind sim used) and the config, numbers to `rel` (1e-9: the same
+    floats, up to the JSON's 6 decimals), the per-pass list the same way; and the plant's force series is
+    the simulator's to the CSV's 9 significant digits (ts: plant_timeseries.csv)."""
     sim = simulate(cfg)
 
     def same(got, want, key):
@@ -204,7 +204,8 @@ def test_live_pair_in_lockstep_is_the_offline_sim(pairs, config):
     assert (rc_plant, rc_ctrl) == (0, 0), pair.plant.text() + pair.controller.text()
     for d in (pair.plant, pair.controller):  # sd_notify: READY=1 (checked above), then STOPPING=1
         assert d.wait_notice("STOPPING=1", 2.0), d.notices
-        assert "clock lockstep (DEADLINES OFF" in d.text().splitlines()[0]  # the start line says so
+        start = [ln for ln in d.text().splitlines() if ": start " in ln]
+        assert start and "clock lockstep (DEADLINES OFF" in start[0], start  # the start line says so
     m, pm = pair.metrics(), pair.plant_metrics()
     assert set(SIM_KEYS) <= set(m), set(SIM_KEYS) - set(m)
     assert set(SIM_KEYS) <= set(pm)
