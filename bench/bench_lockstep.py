@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from grind.sim import simulate  # noqa: E402
-from hil_core.config_load import load_config  # noqa: E402
+from hil_core.config_load import load_config as load_with_overrides  # noqa: E402
 
 
 def free_port() -> int:
@@ -74,7 +74,7 @@ def main() -> int:
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     sets = [f"scenario.passes={args.passes}", "transport.clock=lockstep"]
-    cfg = load_config(args.config, sets)
+    cfg = load_with_overrides(args.config, sets)
     sim_runs = [simulate(cfg) for _ in range(args.repeats)]
     sim = sim_runs[0].metrics
     sim_rtf = statistics.median(r.metrics["realtime_factor"] for r in sim_runs)

@@ -53,12 +53,11 @@ class CanWire:
             msg = codec.decode(f, data_sender_id=sender_id) or msg
         return msg
 
-    def state(self, k: int, t: float, encoders: tuple[float, float, float, float], fx: float, fy: float,
-              pass_index: int) -> RobotState:
+    def state(self, k: int, state: RobotState, pass_index: int) -> RobotState:
         from protocol.messages import JointState
 
-        q1, q2, qd1, qd2 = encoders
-        st = JointState(self.plant_id, k, int(round(t * 1e9)), 0, (q1, q2), (qd1, qd2), (fx, fy), 0, pass_index)
+        st = JointState(self.plant_id, k, int(round(state.t * 1e9)), 0, (state.q1, state.q2), (state.qd1, state.qd2),
+                        (state.Fx, state.Fy), 0, pass_index)
         st = self._through(self.plant.encode(st), self.controller, self.plant_id)
         t = st.plant_time_ns * 1e-9  # as the live controller reads it
         return RobotState(t, st.q[0], st.q[1], st.qdot[0], st.qdot[1], st.force_N[0], st.force_N[1])
@@ -93,10 +92,10 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
     pass_start_profile = data.workpiece.profile("before")
     status = "ok"
     mailbox = CommandMailbox(delay)
-    wire = CanWire(cfg) if cfg.transport.kind == "can" else None
-    nx, ny = model.frame.nx, model.frame.ny
     if model.kernel_note and progress:
         print(f"sim: {model.kernel_note}", file=sys.stderr, flush=True)
+    wire = CanWire(cfg) if cfg.transport.kind == "can" else None
+    nx, ny = model.frame.nx, model.frame.ny
     wall0 = time.perf_counter()
     last_report = wall0
     k_pass = 0
@@ -107,9 +106,8 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
             pass_start_profile = data.workpiece.profile("before")
             k_pass = data.pass_index
         fx, fy = measure_force(model, data)
-        encoders = data.encoders(model)  # what the plant sends: the encoders' reading
-        state = RobotState(data.t, *encoders, fx, fy)
-        out = law(state if wire is None else wire.state(k, data.t, encoders, fx, fy, data.pass_index), Ts)
+        state = RobotState(data.t, *data.encoders(model), fx, fy)
+        out = law(state if wire is None else wire.state(k, state, data.pass_index), Ts)
         tau_cmd, kn = (out.tau1, out.tau2), out.kn
         x, y = tool_position(model, data)
         fn_measured, error_normal_m = out.Fn, out.error_normal_m
