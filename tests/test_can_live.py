@@ -187,6 +187,7 @@ def test_fuzz_20000_frames_on_the_bus_of_a_running_can_pair(tmp_path, layout):
     # stopped by the stop request (grind up hands SIGINT to both, SIGTERM to a child still running after a
     # moment: each stops, or sees the other stop first), and by nothing before it (no trip, no watchdog)
     stopped = ("interrupted (SIGINT)", "interrupted (SIGTERM)", "peer lost: the plant is stopping",
+               "peer lost: no state from the plant for",  # the plant stopped, its STOPPING heartbeat not seen
                "peer lost: controller stopped before the end (CMD_FINAL|CMD_SAFE_STOP")
     assert m["status"].startswith(stopped) and pm["status"].startswith(stopped), (m["status"], pm["status"])
     assert fz["frames"] == N_FUZZ and pm["timing"]["cycles"] > 500

@@ -21,18 +21,22 @@ from test_live import Daemon
 from hil_core.stream import read_streamed_csv
 
 # Case 3 time-scaled x10 to 100 Hz as in tests/test_vcan.py (the same discrete-time dynamics as at 1 kHz),
-# Lockstep (paced by command, no deadlines): what is tested is the serving, not the deadlines (other tests
-# cover those), and on the shared 2-vCPU VM a 1 kHz pair under other engineers' real-time load tripped within
-# half a second. 60 s of plant time per session (6000 cycles, a few seconds of wall time here) leave room for
-# the kill of session 2; its plant finds the controller gone after transport.lockstep_timeout_s = 1 s.
+# 2 s runs at the real rate (SETS: what the records tests kill at a random wall-clock moment).
 CONFIG = str(CONFIGS / "paper_case3_lump_1mm.yaml")
 SETS = [
     "control.period_s=0.01", "plant.physics_rate_hz=1000", "plant.command_delay_cycles=2",
     "workpiece.feed_speed_mps=0.002", "grinding.wheel_speed_mps=3", "arm.link_masses_kg=[200, 200]",
-    "arm.gravity_mps2=0.0981", "control.kp=100", "control.kv=10", "scenario.pass_duration_s=60.0",
+    "arm.gravity_mps2=0.0981", "control.kp=100", "control.kv=10", "scenario.pass_duration_s=2.0",
     "plant.watchdog_s=0.3", "timing.consecutive_miss_limit_s=0.3", "safety.max_state_age_s=0.05",
-    "transport.clock=lockstep", "transport.lockstep_timeout_s=1.0",
 ]  # fmt: skip
+# The serving test in lockstep (paced by command, no deadlines): what it tests is the serving, not the
+# deadlines, and on the shared 2-vCPU VM a pair under other engineers' real-time load tripped within half a
+# second. 60 s of plant time per session (6000 cycles, a few seconds of wall time here) leave room for the
+# kill of session 2; its plant finds the controller gone after transport.lockstep_timeout_s = 1 s.
+SERVE_PASS_S = 60.0
+SERVE_SETS = [*(s for s in SETS if not s.startswith("scenario.pass_duration_s")),
+              f"scenario.pass_duration_s={SERVE_PASS_S}", "transport.clock=lockstep",
+              "transport.lockstep_timeout_s=1.0"]
 
 
 def pump(d: Daemon, seconds: float) -> None:
@@ -69,7 +73,7 @@ def wait_exit(c: Daemon, plant: Daemon, timeout_s: float = 60.0) -> int:
 
 def test_a_serving_plant_rearms_for_each_controller(tmp_path, monkeypatch):
     out = tmp_path / "serve"
-    sets = [*SETS, f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{free_port()}]"]
+    sets = [*SERVE_SETS, f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{free_port()}]"]
     monkeypatch.setenv("WATCHDOG_USEC", "1000000")  # systemd's WatchdogSec=1s: a ping every 0.5 s
     plant = Daemon("plant", out, [*sets, "plant.serve=true"], CONFIG)
     monkeypatch.delenv("WATCHDOG_USEC")
@@ -91,7 +95,7 @@ def test_a_serving_plant_rearms_for_each_controller(tmp_path, monkeypatch):
         m1 = json.loads((out / "session-0001" / "plant_metrics.json").read_text())
         assert m1["session"] == 1 and m1["status"] == "ok", m1["status"]
         n1 = len(read_streamed_csv(out / "session-0001" / "plant_timeseries.csv")[1])
-        assert n1 == round(2.0 / 0.01), n1  # the whole scenario
+        assert n1 == round(SERVE_PASS_S / 0.01), n1  # the whole scenario
 
         # session 2: a controller killed mid-run; the plant trips, holds safe, writes, re-arms
         c2 = Daemon("controller", tmp_path / "c2", sets, CONFIG)
