@@ -119,8 +119,10 @@ def test_third_namespace_can_neither_command_nor_stop_the_plant(tmp_path, pki):
     creds = tmp_path / "creds.txt"
     creds.write_text("controller:pw-c\nobserver:pw-o\n")
     endpoint = f"tls/{PLANT_IP}:{PORT}"
-    # watchdogs of 1 s: this 2-vCPU VM stalls for 100s of ms under load, which is not what is tested here
-    common = [*SHORT, "plant.watchdog_s=1.0", "timing.consecutive_miss_limit_s=1.0", "scenario.passes=3",
+    # watchdogs of 1 s: this 2-vCPU VM stalls for 100s of ms under load, which is not what is tested here;
+    # 10 passes (11 s): the intruder's 300 sleeps of 1 ms last 10-30 ms each at load 10+, and its puts
+    # must all come while the plant runs (one that comes after it stopped reaches no one, counted nowhere)
+    common = [*SHORT, "plant.watchdog_s=1.0", "timing.consecutive_miss_limit_s=1.0", "scenario.passes=10",
               "transport.ready_timeout_s=30"]
     plant_sets = common + [
         f"transport.zenoh.base_config_path={CONFIGS / 'zenoh' / 'plant-acl.json5'}",
