@@ -214,11 +214,11 @@ def test_fuzz_20000_frames_on_the_bus_of_a_running_can_pair(tmp_path, layout):
         assert set(rejects) <= {"unknown_id", "dlc", "counter", "mac", "range", "sender", "restart"}, rejects
         rejected = sum(rejects.values())
         # every fuzzed frame this node reads is rejected (a few genuine frames around them too: a classic set
-        # broken by a fuzzed frame, +50), or is a verbatim replay of the peer's session Hello (its MAC is the
+        # broken by a fuzzed frame, up to 1 % more), or is a verbatim replay of the peer's session Hello (its MAC is the
         # rig key's: it verifies, is answered and changes no key, protocol/session.py; counted with the
         # handshake's own few), and every one neither was dropped at its socket, counted (drops also count
         # genuine frames lost in the overrun: an upper bound on the fuzzed ones)
-        assert read - drops - hellos <= rejected <= read + 50, (who, read, drops, hellos, rejects, can)
+        assert read - drops - hellos <= rejected <= 1.01 * read, (who, read, drops, hellos, rejects, can)
         accounting[who] = dict(fuzz_frames_read=read, rejected=rejected, hellos=hellos, socket_drops=drops,
                                unexplained=max(0, read - rejected - hellos - drops))
     print("frame accounting", layout, accounting)

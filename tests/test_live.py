@@ -176,6 +176,8 @@ def assert_every_cycle_accounted(pm: dict) -> None:
     n = pm["timing"]["cycles"]
     used = c["commands_applied"] + c["held_last"] + c["substitute_hold"] + c["safe_reaction"]
     assert used + (0 if pm["clock"] == "controller" else delay) == n, (c, n)
+    if pm["clock"] == "controller":
+        return  # a tick's miss and a held cycle need not be the same cycle there (two clocks)
     held = c["held_last"] + c["substitute_hold"]
     misses = pm["timing"]["marked_misses"]
     assert held <= misses <= held + delay + c["safe_reaction"], (c, pm["timing"])

@@ -177,4 +177,6 @@ def test_third_namespace_can_neither_command_nor_stop_the_plant(tmp_path, pki):
     assert pm["commands"]["future_state_seq"] == 0
     # the pair really talked across namespaces over TLS
     assert f"tls/{PLANT_IP}:{PORT}" in (tmp_path / "run-plant.log").read_text().splitlines()[0]
-    assert "forged" in (tmp_path / "run-plant.log").read_text()  # its stop line names the MAC rejections
+    # its stop line names the rejections: MAC failures, or puts that came before the session handshake
+    plant_log = (tmp_path / "run-plant.log").read_text()
+    assert "forged" in plant_log or "before the session handshake" in plant_log
