@@ -40,6 +40,9 @@ from protocol.messages import STATUS_OK, STATUS_RUNNING, Heartbeat
 log = logging.getLogger("plant")
 
 PRIME_RESEND_S = 0.01  # re-send sample 0 this often until the controller answers
+# lockstep: the same, as rarely as the DONE state's re-send (a re-send the controller answers too costs the
+# law one extra call on sample 0, so a busy host must not trigger it: the wire delivers every message)
+PRIME_RESEND_LOCKSTEP_FRACTION = 1 / 50
 
 
 class PlantDaemon(PlantNode):
@@ -103,13 +106,15 @@ class PlantDaemon(PlantNode):
     def _prime(self) -> bool:
         """Publish sample 0 until the controller answers it (the loop then starts in step)."""
         deadline = self.now_s() + self.cfg.transport.ready_timeout_s
+        t = self.cfg.transport
+        resend_s = t.lockstep_timeout_s * PRIME_RESEND_LOCKSTEP_FRACTION if t.paced_by_command else PRIME_RESEND_S
         next_send = next_hb = 0.0
         while self.stop_requested is None:
             now = self.now_s()
             self.alive()
             if now >= next_send:
                 self.prime_send()
-                next_send = now + PRIME_RESEND_S
+                next_send = now + resend_s
             if now >= next_hb:
                 self._send_heartbeat(STATUS_RUNNING)
                 next_hb = now + HEARTBEAT_PERIOD_S
