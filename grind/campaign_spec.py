@@ -34,6 +34,7 @@ from pydantic import BaseModel
 
 from hil_core.config import Config, ConfigError
 from hil_core.config_load import apply_override, config_from_dict
+from protocol.registry import schema_fields
 
 # the metrics of a run's first pass (hil_core/metrics.py pass_metrics; tests/test_campaign.py checks the
 # list against a simulated run) and two of the run's own
@@ -41,6 +42,9 @@ METRICS = (
     "fn_nominal_N", "fn_max_N", "fn_feature_median_N", "fn_feature_min_N", "fn_feature_max_N", "fn_feature_std_N",
     "feature_height_mm", "feature_removed_mm", "feature_remaining_mm", "kn_active_fraction",
     "position_error_max_mm", "fn_overshoot_pct", "gouge_max_mm", "contact_loss_ms",
+    # the regulated nominal force and the tare (controller/calibration.py, docs/robust_control.md)
+    "first_contact_s", "fn_nominal_settled_N", "fn_nominal_settled_p5_N", "fn_nominal_settled_p95_N",
+    "path_height_mm", "feature_removed_vs_allowed", "fn_measured_off_contact_N",
 )
 RUN_VALUES = ("sim_time_s", "realtime_factor")
 # names a criterion may use besides metrics and dotted config keys: derived config values
@@ -153,7 +157,7 @@ def _constraints(metadata) -> tuple[float, float, bool, bool]:
 
 
 def _field_by_name(model: type[BaseModel], name: str):
-    fields = model.model_fields
+    fields = schema_fields(model)  # variant sections (control.<law>, transport.<kind>) included
     if name in fields:
         return fields[name]
     for f in fields.values():
@@ -213,17 +217,19 @@ def key_info(cfg: Config, key: str) -> KeyInfo:
             raise ConfigError(key, f"{where} is not a section")
         f = _field_by_name(model, p)
         if f is None:
-            names = ", ".join(fi.alias or n for n, fi in model.model_fields.items())
+            names = ", ".join(fi.alias or n for n, fi in schema_fields(model).items())
             raise ConfigError(key, f"no such config key ({where} has {names})")
         path.append(p)
-        name = next(n for n, fi in model.model_fields.items() if fi is f)
+        name = next(n for n, fi in schema_fields(model).items() if fi is f)
         value = getattr(obj, name) if obj is not None else None
         t, _ = _unwrap(f.annotation)
         if last:
             return _leaf_info(key, f.annotation, f.metadata, emit_at)
         if isinstance(t, type) and issubclass(t, BaseModel):
             if value is None and emit_at is None:
-                emit_at = ".".join(path)  # a null section: --set the whole section
+                if ".".join(path) != "control.nominal_arm":
+                    raise ConfigError(key, f"{'.'.join(path)} is null here: set it (spec `set:`) to sample inside it")
+                emit_at = ".".join(path)  # null = the plant's arm: --set the whole section
             obj, model = value, t
             continue
         origin = typing.get_origin(t)
@@ -234,6 +240,8 @@ def key_info(cfg: Config, key: str) -> KeyInfo:
                 raise ConfigError(key, f"{'.'.join(path)} is a tuple of {len(args)}: index it 0..{len(args) - 1}")
             if depth + 1 != len(parts) - 1:
                 raise ConfigError(key, f"{'.'.join(path)}.{nxt} is not a section")
+            if value is None and obj is not None:
+                raise ConfigError(key, f"{'.'.join(path)} is null here: set it (spec `set:`) to sample an element")
             if emit_at is None:
                 emit_at = ".".join(path)
             return _leaf_info(key, args[int(nxt)], (), emit_at)
@@ -339,6 +347,7 @@ def parse_distribution(key: str, raw: Any, where: str) -> Distribution:
         if len(args) != 1 or not isinstance(args[0], list) or not args[0]:
             raise SpecError(where, "choice takes one non-empty list: choice([a, b, ...])")
         return Distribution(key, name, (args[0],))
+    args = [_number(a) for a in args]  # YAML 1.1 reads 1e4 (no dot) as text
     if len(args) != 2 or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in args):
         raise SpecError(where, f"{name} takes two numbers, got {raw!r}")
     a, b = float(args[0]), float(args[1])
@@ -349,6 +358,15 @@ def parse_distribution(key: str, raw: Any, where: str) -> Distribution:
     if name == "loguniform" and not a > 0:
         raise SpecError(where, f"loguniform(a, b) needs a > 0, got {a:g}")
     return Distribution(key, name, (a, b))
+
+
+def _number(a):
+    if isinstance(a, str):
+        try:
+            return float(a)
+        except ValueError:
+            return a
+    return a
 
 
 def check_distribution_range(d: Distribution, info: KeyInfo, where: str) -> None:
@@ -555,7 +573,7 @@ def config_value(cfg: Config, key: str):
             f = _field_by_name(type(obj), p)
             if f is None:
                 raise KeyError(key)
-            obj = getattr(obj, next(n for n, fi in type(obj).model_fields.items() if fi is f))
+            obj = getattr(obj, next(n for n, fi in schema_fields(type(obj)).items() if fi is f))
         else:
             raise KeyError(key)
     return obj
@@ -617,7 +635,8 @@ class Spec:
                 out.append(f"{k}={seed}")
         return out
 
-    def load_draw(self, case: Case, overrides: list[str]) -> Config:
+    def load_draw(self, overrides: list[str]) -> Config:
+        """The config of a run from its overrides (a row's `overrides` column)."""
         return load_from_text(self.base_text, self.base, overrides)
 
     def rerun_line(self, overrides: list[str]) -> str:
@@ -627,7 +646,11 @@ class Spec:
             base = str(rel)
         except ValueError:
             pass
-        return "grind sim " + shlex.quote(base) + "".join(
+        plant = ""
+        if overrides and overrides[0].startswith("plant.preset=") and self.plant is not None:
+            plant = f" --plant {shlex.quote(overrides[0].split('=', 1)[1])}"  # the same as --set plant.preset=
+            overrides = overrides[1:]
+        return "grind sim " + shlex.quote(base) + plant + "".join(
             f" --set {shlex.quote(o)}" for o in overrides) + " --out runs/rerun"
 
     def identity_hash(self) -> str:
@@ -780,6 +803,8 @@ def spec_from_dict(raw: Any, path: Path) -> Spec:
     for k, rd in _mapping(raw.get("vary"), "vary").items():
         k = str(k)
         where = f"vary.{k}"
+        if k in grid_keys:
+            raise SpecError(where, "is a grid key too: sample it or grid it")
         d = parse_distribution(k, rd, where)
         for case in cases:
             try:
@@ -817,7 +842,7 @@ def spec_from_dict(raw: Any, path: Path) -> Spec:
             for case in cases:
                 ov = spec.draw_overrides(case, {k: v}, None)
                 try:
-                    spec.load_draw(case, ov)
+                    spec.load_draw(ov)
                 except ConfigError as e:
                     raise SpecError(f"vary.{k}", f"value {yaml_value(v)} refused: {e}") from None
     return spec

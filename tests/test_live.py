@@ -40,7 +40,8 @@ SHORT = [
 ]
 GENEROUS = ["plant.watchdog_s=0.3", "timing.consecutive_miss_limit_s=0.3"]
 LOCKSTEP = ["transport.clock=lockstep"]
-NOT_PHYSICS = ("wall_time_s", "realtime_factor", "plant_kernel")  # the host's figures and how sim ran
+CONTROLLER_VIEW = ("calibration",)  # the controller's own records (its tare, its registration): in metrics.json
+NOT_PHYSICS = ("wall_time_s", "realtime_factor", "plant_kernel")  # the host's figures, not the run's
 
 SIM_KEYS = ("fn_nominal_N", "fn_max_N", "fn_feature_median_N", "fn_feature_min_N", "fn_feature_max_N",
             "fn_feature_std_N", "feature_height_mm", "feature_removed_mm", "feature_remaining_mm",
@@ -161,7 +162,7 @@ def assert_is_the_simulator(pm: dict, cfg, ts: np.ndarray | None = None, rel: fl
             assert got == want, (key, got, want)
 
     for key, want in sim.metrics.items():
-        if key in NOT_PHYSICS or key == "config":
+        if key in NOT_PHYSICS or key in CONTROLLER_VIEW or key == "config":
             continue
         same(pm[key], want, key)
     if ts is not None:
@@ -206,8 +207,9 @@ def test_live_pair_in_lockstep_is_the_offline_sim(pairs, config):
     assert (rc_plant, rc_ctrl) == (0, 0), pair.plant.text() + pair.controller.text()
     for d in (pair.plant, pair.controller):  # sd_notify: READY=1 (checked above), then STOPPING=1
         assert d.wait_notice("STOPPING=1", 2.0), d.notices
-        start = [ln for ln in d.text().splitlines() if ": start " in ln]
-        assert start and "clock lockstep (DEADLINES OFF" in start[0], start  # the start line says so
+        # the start line says so (the session handshake, on the transport's threads, may log before it)
+        start = next(line for line in d.text().splitlines() if ", clock " in line)
+        assert "clock lockstep (DEADLINES OFF" in start
     m, pm = pair.metrics(), pair.plant_metrics()
     assert set(SIM_KEYS) <= set(m), set(SIM_KEYS) - set(m)
     assert set(SIM_KEYS) <= set(pm)

@@ -128,8 +128,11 @@ def test_a_serving_plant_rearms_for_each_controller(tmp_path, monkeypatch):
 
 
 def test_a_serving_plant_killed_mid_session_leaves_that_session_for_grind_report(tmp_path):
+    from test_records_kill import real_rate
+
     out = tmp_path / "serve"
-    sets = [*SETS, f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{free_port()}]"]
+    # at its real rate (6 s sessions): "to within 1 s of what the controller saw" is plant time
+    sets = [*real_rate(SETS, 6.0), f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{free_port()}]"]
     plant = Daemon("plant", out, [*sets, "plant.serve=true"], CONFIG)
     controllers = []
     try:

@@ -1,9 +1,14 @@
-"""The "Control laws at daemon rates" table and plot of docs/paper.md: every law on every case, offline.
+"""The laws x cases table and plot of docs/paper.md, and the regulated-nominal targets table of
+docs/robust_control.md: every law on every case, offline, one column group per plant preset.
 
-    .venv/bin/python tools/law_table.py [--out docs/runs/laws_lump_1mm] > /tmp/laws.md
+    .venv/bin/python tools/law_table.py [--presets ideal,industrial] [--out docs/runs/laws_lump_1mm] > /tmp/laws.md
 
-Runs in parallel (one process per simulation), prints the Markdown table, writes the three laws on the
-1 mm lump (1 kHz, one cycle of delay) to OUT/plots.png.
+Runs in parallel (one process per simulation), prints the Markdown tables, writes the three laws on the
+1 mm lump (1 kHz, one cycle of delay, the first preset) to OUT/plots.png. A preset is `plant.preset`
+(configs/plants/NAME.yaml); on every preset but the ideal one the controller tares its F/T sensor
+(control.tare), as a cell does. The targets table: force_limit with the tare and a regulated nominal
+force of 60 N (control.nominal_force_N) on the five cases of the robustness targets. The laws are the
+registry's (hil_core/laws.py).
 """
 
 from __future__ import annotations
@@ -15,8 +20,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from hil_core.laws import LAWS as LAW_REGISTRY  # noqa: E402
+
 ROOT = Path(__file__).resolve().parent.parent
-LAWS = ("paper", "admittance", "force_limit")
+LAWS = LAW_REGISTRY.names()  # the table's columns: every law installed (`grind laws`), the built-ins first
 LUMP = "paper_case3_lump_1mm.yaml"
 # (label, config, overrides); the lump cases are paper_case3_lump_1mm.yaml (1 kHz, delay 1) unless said
 CASES = (
@@ -38,14 +45,37 @@ CASES = (
 )
 
 
+TARGET_CASES = (
+    ("lump 1 mm", "paper_case3_lump_1mm.yaml", []),
+    ("lump 0.1 mm", "paper_case2_lump_0p1mm.yaml", []),
+    ("pit 1 mm", "paper_case1_pit.yaml", []),
+    ("sharp step 0.6 mm", LUMP, ["workpiece.features=[{kind: step, at_mm: 15, height_mm: 0.6, edge_mm: 0.2}]"]),
+    ("sine 0.3 mm", LUMP, ["workpiece.features=[{kind: sine, start_mm: 10, end_mm: 24, amplitude_mm: 0.3, "
+                           "wavelength_mm: 7}]"]),
+)
+REGULATED = ["control.law=force_limit", "control.tare.enabled=true", "control.nominal_force_N=60"]
+
+
+def preset_overrides(preset: str) -> list[str]:
+    """The overrides that put a case on a plant preset (the ideal one: today's default plant)."""
+    if preset == "ideal":
+        return ["plant.preset=ideal"] if (ROOT / "configs" / "plants" / "ideal.yaml").is_file() else []
+    return [f"plant.preset={preset}", "control.tare.enabled=true"]
+
+
 def _one(args):
     config, overrides = args
     from grind.sim import simulate
+    from hil_core.config import ConfigError
     from hil_core.config_load import load_config
 
-    cfg = load_config(ROOT / "configs" / config, overrides)
+    try:
+        cfg = load_config(ROOT / "configs" / config, overrides)
+    except ConfigError as e:
+        return {"status": f"config: {e}"}, None
     res = simulate(cfg)
-    return res.metrics, (res.rec["s_mm"], res.rec["Fn"], res.s_grid, res.initial, res.profiles[0][1])
+    return res.metrics, (res.rec["s_mm"], res.rec["Fn"], res.s_grid, res.initial, res.profiles[0][1],
+                         res.rec["error_normal_m"])
 
 
 def fmt(v, nd=1):
@@ -55,22 +85,117 @@ def fmt(v, nd=1):
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default=str(ROOT / "docs" / "runs" / "laws_lump_1mm"))
+    ap.add_argument("--presets", default="ideal,industrial", help="comma-separated plant presets, one column "
+                    "group each")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="an override for the targets table's runs (repeatable)")
+    ap.add_argument("--targets-only", action="store_true", help="only the regulated-nominal targets table")
     args = ap.parse_args()
-    jobs = [(c, [f"control.law={law}", *ov]) for _, c, ov in CASES for law in LAWS]
+    presets = [p for p in args.presets.split(",") if p]
+    if args.targets_only:
+        tjobs = [(c, [*REGULATED, *ov, *preset_overrides(pr), *args.set]) for _, c, ov in TARGET_CASES
+                 for pr in presets]
+        with ProcessPoolExecutor() as ex:
+            print_targets(presets, list(ex.map(_one, tjobs)))
+        return
+    jobs = [(c, [f"control.law={law}", *ov, *preset_overrides(pr)]) for _, c, ov in CASES for law in LAWS
+            for pr in presets]
+    tjobs = [(c, [*REGULATED, *ov, *preset_overrides(pr), *args.set]) for _, c, ov in TARGET_CASES
+             for pr in presets]
     with ProcessPoolExecutor() as ex:
-        results = list(ex.map(_one, jobs))
-    print("| case | law | peak Fn [N] | median [N] | std [N] | cut [mm] | gouge [mm] | contact loss [ms] |")
-    print("|---|---|---|---|---|---|---|---|")
+        results = list(ex.map(_one, jobs + tjobs))
+    tresults, results = results[len(jobs):], results[:len(jobs)]
+    cols = ("peak Fn [N]", "median [N]", "cut [mm]", "gouge [mm]", "contact loss [ms]")
+    print("| case | law | " + " | ".join(f"{pr}: {c}" for pr in presets for c in cols) + " |")
+    print("|---|---|" + "---|" * (len(cols) * len(presets)))
     i = 0
     for label, _, _ in CASES:
         for law in LAWS:
+            cells = []
+            for _pr in presets:
+                m = results[i][0]
+                i += 1
+                if m["status"] != "ok":
+                    cells += [m["status"]] + ["-"] * (len(cols) - 1)
+                    continue
+                cells += [fmt(m["fn_max_N"]), fmt(m["fn_feature_median_N"]), fmt(m["feature_removed_mm"], 3),
+                          fmt(m["gouge_max_mm"], 3), fmt(m["contact_loss_ms"], 0)]
+            print(f"| {label} | {law} | " + " | ".join(cells) + " |")
+    print()
+    print_targets(presets, tresults)
+    plot_lump([results[(4 * len(LAWS) + k) * len(presets)][1] for k in range(len(LAWS))], Path(args.out))
+    plot_targets(presets, tresults, Path(args.out) / "targets.png")
+
+
+def plot_targets(presets, results, path: Path) -> None:
+    """The regulated nominal on each target case, one row per case: Fn on every preset, and how far the tool
+    stands back from its (registered) path (> 0: behind it; what friction holds it at)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(TARGET_CASES)
+    fig, ax = plt.subplots(n, 2, figsize=(12, 2.4 * n), constrained_layout=True, sharex=True)
+    i = 0
+    for row, (label, _, _) in enumerate(TARGET_CASES):
+        for pr in presets:
+            series = results[i][1]
+            i += 1
+            if series is None:
+                continue
+            s, fn, err = series[0], series[1], series[5]
+            ax[row, 0].plot(s, fn, lw=0.8, label=pr)
+            ax[row, 1].plot(s, err * 1e3, lw=0.8, label=pr)
+        ax[row, 0].axhline(150.0, color="r", ls="--", lw=0.8)
+        ax[row, 0].axhline(60.0, color="g", ls=":", lw=0.8)
+        ax[row, 0].set_ylabel(f"{label}\nFn [N]")
+        ax[row, 1].set_ylabel("path - tool [mm]")
+        for a in ax[row]:
+            a.grid(alpha=0.3)
+            a.legend(loc="upper right", fontsize=7)
+    ax[0, 0].set_title("force_limit, tare, nominal_force_N 60: normal force (plant)")
+    ax[0, 1].set_title("how far the tool stands back from its registered path")
+    ax[-1, 0].set_xlabel("position along the part s [mm]")
+    ax[-1, 1].set_xlabel("position along the part s [mm]")
+    ax[0, 0].set_xlim(-3, 33)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def print_targets(presets, results) -> None:
+    """The regulated-nominal targets: peak <= 1.03 F_nmax, nominal 60 N +-5 % from 0.2 s after contact, no
+    contact loss (but over the pit), gouge <= 0.05 mm, removed within 5 % of what the cap allows."""
+    print("| case | preset | peak / F_nmax | nominal after 0.2 s [N] (p5-p95) | contact loss [ms] | gouge [mm] | "
+          "removed / allowed | targets missed |")
+    print("|---|---|---|---|---|---|---|---|")
+    i = 0
+    for label, _, _ in TARGET_CASES:
+        for pr in presets:
             m = results[i][0]
             i += 1
-            st = "" if m["status"] == "ok" else f" ({m['status']})"
-            print(f"| {label} | {law}{st} | {fmt(m['fn_max_N'])} | {fmt(m['fn_feature_median_N'])} | "
-                  f"{fmt(m['fn_feature_std_N'])} | {fmt(m['feature_removed_mm'], 3)} | {fmt(m['gouge_max_mm'], 3)} | "
-                  f"{fmt(m['contact_loss_ms'], 0)} |")
-    plot_lump([results[4 * len(LAWS) + k][1] for k in range(len(LAWS))], Path(args.out))
+            if m["status"] != "ok":
+                print(f"| {label} | {pr} | {m['status']} | - | - | - | - | - |")
+                continue
+            peak = m["fn_max_N"] / m["config"]["control"]["F_nmax_N"]
+            nom = m["fn_nominal_settled_N"]
+            ratio = m["feature_removed_vs_allowed"]
+            missed = []
+            if peak > 1.03:
+                missed.append("peak")
+            if nom is None or abs(nom - 60.0) > 3.0:
+                missed.append("nominal")
+            if label != "pit 1 mm" and (m["contact_loss_ms"] or 0) > 0:
+                missed.append("contact")
+            if m["gouge_max_mm"] > 0.05:
+                missed.append("gouge")
+            if label != "pit 1 mm" and (ratio is None or abs(ratio - 1.0) > 0.05):
+                missed.append("removal")
+            band = (f" ({fmt(m['fn_nominal_settled_p5_N'])}-{fmt(m['fn_nominal_settled_p95_N'])})"
+                    if nom is not None else "")
+            print(f"| {label} | {pr} | {peak:.3f} | {fmt(nom)}{band} | {fmt(m['contact_loss_ms'], 0)} | "
+                  f"{fmt(m['gouge_max_mm'], 3)} | {fmt(ratio, 3)} | {', '.join(missed) or 'none'} |")
 
 
 def plot_lump(series, out: Path) -> None:
@@ -84,7 +209,7 @@ def plot_lump(series, out: Path) -> None:
 
     out.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(2, 1, figsize=(9, 7.5), constrained_layout=True, sharex=True)
-    for law, (s, fn, s_grid, _initial, after) in zip(LAWS, series, strict=True):
+    for law, (s, fn, s_grid, _initial, after, _err) in zip(LAWS, series, strict=True):
         ax[0].plot(s, fn, lw=0.9, label=law)
         h = np.array(after, dtype=float)
         h[h <= AIR_MM + 1.0] = np.nan
