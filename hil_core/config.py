@@ -402,8 +402,7 @@ class TransportConfig(SectionWithVariants):
     def paced_by_command(self) -> bool:
         """The one decision between the modes: True (clock lockstep) paces the pair by the messages, with
         every deadline off (no timing budget, no state-age limit; the peer is lost after lockstep_timeout_s
-        without a message); False paces it by a
-        clock (the plant's or the controller's) with the deadlines on."""
+        without a message); False paces it by a clock (the plant's or the controller's), deadlines on."""
         return self.clock == "lockstep"
 
 

@@ -143,9 +143,9 @@ def pairs(tmp_path):
 
 def assert_is_the_simulator(pm: dict, cfg, ts: np.ndarray | None = None, rel: float = 1e-9) -> None:
     """The plant's metrics are `grind sim`'s of the same config: every key but the host's figures (wall
-    time, realtime factor) and the config, numbers to `rel` (1e-9: the same floats, up to the JSON's 6
-    decimals), the per-pass list the same way; and the plant's force series is the simulator's to the
-    CSV's 9 significant digits (ts: plant_timeseries.csv)."""
+    time, realtime factor, the kernel grind sim used) and the config, numbers to `rel` (1e-9: the same
+    floats, up to the JSON's 6 decimals), the per-pass list the same way; and the plant's force series is
+    the simulator's to the CSV's 9 significant digits (ts: plant_timeseries.csv)."""
     sim = simulate(cfg)
 
     def same(got, want, key):
@@ -177,6 +177,8 @@ def assert_every_cycle_accounted(pm: dict) -> None:
     n = pm["timing"]["cycles"]
     used = c["commands_applied"] + c["held_last"] + c["substitute_hold"] + c["safe_reaction"]
     assert used + (0 if pm["clock"] == "controller" else delay) == n, (c, n)
+    if pm["clock"] == "controller":
+        return  # a tick's miss and a held cycle need not be the same cycle there (two clocks)
     held = c["held_last"] + c["substitute_hold"]
     misses = pm["timing"]["marked_misses"]
     assert held <= misses <= held + delay + c["safe_reaction"], (c, pm["timing"])
