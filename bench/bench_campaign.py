@@ -10,7 +10,7 @@ median wall time per run = t_single. Then the campaign on a LocalCluster of 1 wo
 (grind.campaign.run_campaign, results to a temporary DIR as in `grind campaign`), each timed from the
 first submit to the last row written (run_s) and with the cluster's start and warm-up (total_s).
 
-Targets (issue 21): T(2 workers) <= 0.6 x T(1 worker); overhead = T(w) / (N x t_single / w) <= 1.1.
+Targets: T(2 workers) <= 0.6 x T(1 worker); overhead = T(w) / (N x t_single / w) <= 1.1.
 On the 2-vCPU VM the client and the scheduler share the two cores with the workers, and other load moves
 every figure: run it on a quiet machine and read the ratios, which are measured in one run.
 """

@@ -30,7 +30,7 @@ counts `unapplied`: plant cycles that did not apply the command due for them (he
 substitute_hold + safe_reaction from plant_metrics.json `commands`), since an answer that arrives after
 the torque for its cycle was chosen is not a monitor miss but is not applied either.
 
-Target (issue 3): per rate, misses <= 10 per million cycles in BOTH processes (plant: the larger of its
+Target: per rate, misses <= 10 per million cycles in BOTH processes (plant: the larger of its
 monitor misses and the unapplied cycles), p99.9 controller
 state-to-command latency below min(500 us, T/2) (500 us = half the 1 kHz period), no trip. With N cycles
 one miss is 1e6/N ppm: below 100 000 cycles "0 misses" does not resolve 10 ppm, the table says so.
@@ -284,7 +284,7 @@ def run_once(config: str, rate_hz: float, mode: str, placement: str, cycles: int
 
 
 def judge(r: dict) -> dict:
-    """Issue 3's target for this run: both processes <= 10 misses per million cycles, p99.9 state-to-command
+    """The target for this run: both processes <= 10 misses per million cycles, p99.9 state-to-command
     latency below min(500 us, half a period), no trip. `resolvable` says whether the cycle count can show
     10 ppm at all."""
     limit_us = min(TARGET_P999_US, 0.5e6 / r["rate_hz"])

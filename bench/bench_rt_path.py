@@ -1,4 +1,4 @@
-"""The live real-time path against the machine's floors, interleaved in one invocation (issue 10; not a test).
+"""The live real-time path against the machine's floors, interleaved in one invocation (not a test).
 
 Per round, in this order (so slow drift of the machine hits every leg alike):
   (a) floor    raw Zenoh-Python round trip between two processes, one every period, tagged replies
@@ -11,7 +11,7 @@ Per round, in this order (so slow drift of the machine hits every leg alike):
   (e) pair+tel the same, both processes saving a Rerun recording
   (f) pair+hog optional (--hogs N): (d) with N `while True: pass` processes at normal priority alongside
 
-Then the issue's ratios: wire / floor (p50, p99); pair rtt p50 against floor p50 + plant compute p50 +
+Then the targets' ratios: wire / floor (p50, p99); pair rtt p50 against floor p50 + plant compute p50 +
 controller compute p50 + 50 us; plant cycles that did not apply their command against 2 x the loop's
 late ticks (scaled to the pair's cycle count) + 10 per million; telemetry on / off; hogs / no hogs.
 Every figure is pooled over the rounds (the percentile of the pooled round medians is not used).
@@ -163,7 +163,7 @@ def summarize(rounds: list[dict], cycles: int) -> dict:
         bound = s["floor_p50_us"] + (off["plant_compute_p50_us"] or 0) + (off["controller_compute_p50_us"] or 0) + 50
         s["pair_rtt_p50_bound_us"] = round(bound, 1)
         s["miss_bound_per_million"] = round(2 * s["loop_late_half_period_per_million"] + 10, 1)
-        # the same bound with the transport's own tail in it (not the issue's target; the honest floor)
+        # the same bound with the transport's own tail in it (not the target; the honest floor)
         s["miss_floor_bound_per_million"] = round(
             2 * (s["loop_late_half_period_per_million"] + s["floor_over_0p9_period_per_million"]) + 10, 1)
     on = s.get("pair_save")
@@ -205,7 +205,7 @@ def main() -> int:
     ap.add_argument("--pings", type=int, default=3000, help="round trips per floor / wire leg and round")
     ap.add_argument("--loop-s", type=float, default=5.0, help="bare loop seconds per round")
     ap.add_argument("--rate-hz", type=float, default=1000.0)
-    ap.add_argument("--hogs", type=int, default=0, help="also run the pair with N CPU hogs (issue: 2)")
+    ap.add_argument("--hogs", type=int, default=0, help="also run the pair with N CPU hogs (2 in the published runs)")
     ap.add_argument("--no-telemetry-leg", action="store_true")
     ap.add_argument("--awake", action="store_true", help="also: floor and pair with SCHED_IDLE spinners on every CPU")
     ap.add_argument("--rx", default="pull",

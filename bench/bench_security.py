@@ -1,4 +1,4 @@
-"""Issue 13: fuzz campaigns against the authenticated receive paths, and the cost of the MAC per message.
+"""Fuzz campaigns against the authenticated receive paths, and the cost of the MAC per message.
 
     .venv/bin/python bench/bench_security.py                     # 1,000,000 frames per transport (minutes)
     .venv/bin/python bench/bench_security.py --frames 20000      # what tests/test_security.py runs

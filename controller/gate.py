@@ -79,7 +79,7 @@ class StateGate:
         return True
 
     def stale_text(self) -> str:
-        """The stale run in words, or "" (issue 13: a status that says why no state was computed on)."""
+        """The stale run in words, or "" (a status that says why no state was computed on)."""
         if not self.stale_run:
             return ""
         return (f"all {self.stale_run} states since the last computed one stale (age "

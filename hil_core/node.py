@@ -217,7 +217,7 @@ class Node:
 
     def rejects_note(self) -> str:
         """What the inbound rejections mean, for the summary line ("; transport rejected 7 forged messages
-        (MAC)"), or "" when nothing was rejected (issue 13: a status that says what happened)."""
+        (MAC)"), or "" when nothing was rejected (a status that says what happened)."""
         why = self.transport.filter.summary() if self.transport is not None else ""
         return f"; transport {why}" if why else ""
 

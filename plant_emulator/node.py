@@ -118,7 +118,7 @@ class PlantNode(Node):
         self.kn_budget_us, self.timing_cfg = plant_budgets(cfg)
         self.rec = PlantRecords(cfg, self.model, self.n_cycles, telemetry)
         # JointState seq (also counts priming re-sends). Across sessions (plant.serve) the numbers go on (a new
-        # controller accepts any first one). Each process starts at a random base (issue 13): the plant applies
+        # controller accepts any first one). Each process starts at a random base: the plant applies
         # only commands answering states it sent, so commands recorded from an earlier plant process (the
         # service key outlives it) answer seqs this one never sends. Below 2**31: CAN carries 32 bits of it.
         self.seq = secrets.randbelow(1 << 31) if state_seq_base is None else state_seq_base
@@ -186,7 +186,7 @@ class PlantNode(Node):
         posted = self.drive.mailbox.post(cycle, msg, self.k)
         if posted is not Post.FUTURE and msg.flags & CMD_FINAL:
             # honoured only here: authenticated (transport), from the peer, in the seq window, and answering a
-            # state this plant did send (issue 13: a lone forged CMD_FINAL used to end the run)
+            # state this plant did send (a lone forged CMD_FINAL must not end the run)
             self.final_received = msg
         if posted is Post.FUTURE or posted is Post.DUPLICATE:
             self.counts[posted.value] += 1
@@ -250,7 +250,7 @@ class PlantNode(Node):
             rx_ns = self.last_peer_rx_ns = self.now_ns()
             if type(msg) is Heartbeat and msg.status in (STATUS_FAULT, STATUS_STOPPING):
                 # the paired controller gave up before answering (e.g. every state stale): say why, at once,
-                # rather than at transport.ready_timeout_s (issue 13)
+                # rather than at transport.ready_timeout_s
                 why = msg.extra.get("status") if isinstance(msg.extra.get("status"), str) else None
                 self.peer_gave_up = why or ("its heartbeat says FAULT" if msg.status == STATUS_FAULT
                                             else "its heartbeat says STOPPING")
@@ -382,7 +382,7 @@ class PlantNode(Node):
                            f"{'|CMD_SAFE_STOP' if self.final_received.flags & CMD_SAFE_STOP else ''} "
                            f"at t={self.data.t:.4f} s)", peer_gone=True)
             elif k - self.last_cmd_rx_cycle >= self.watchdog_cycles:
-                why = self.transport.filter.summary()  # issue 13: "rejected N forged messages (MAC)"
+                why = self.transport.filter.summary()  # e.g. "rejected N forged messages (MAC)"
                 self._trip(f"watchdog: no valid command for {(k - self.last_cmd_rx_cycle) * self.Ts * 1e3:.0f}"
                            f" ms (plant.watchdog_s = {self.cfg.plant.watchdog_s:g} s)" + (f"; {why}" if why else ""))
                 self.watchdog_trip = True

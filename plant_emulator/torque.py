@@ -1,4 +1,4 @@
-"""The torque the drive applies in cycle k (issue 4 policies), on top of drive.CommandMailbox / MissPolicy.
+"""The torque the drive applies in cycle k (the miss policies), on top of drive.CommandMailbox / MissPolicy.
 
   - the command due this cycle (the mailbox's choice); before the first answer is due, the first command
     (as the simulator holds it);

@@ -159,7 +159,7 @@ N_FUZZ = 20_000
 
 @pytest.mark.parametrize("layout", ["fd", "classic"])
 def test_fuzz_20000_frames_on_the_bus_of_a_running_can_pair(tmp_path, layout):
-    """Issue 13 on CAN: an intruder without the key on the running pair's bus (tests/can_fuzzer.py: flips,
+    """The authenticated wire on CAN: an intruder without the key on the running pair's bus (tests/can_fuzzer.py: flips,
     random data on real ids, replays, random ids, all made from sniffed frames). At the real rate: the run
     finishes ok, nothing forged is applied, and every fuzzed frame is accounted for at each node: rejected and
     counted under its reason, or dropped by the kernel at the node's socket (its receive buffer full while the

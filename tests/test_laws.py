@@ -1,4 +1,4 @@
-"""The three control laws (issue 12): targets of `force_limit` at the daemon's rate, `admittance` as the
+"""The three control laws: targets of `force_limit` at the daemon's rate, `admittance` as the
 industrial baseline, `paper` unchanged; the factory, the controller's contact model, the new metrics,
 `grind sweep` and the analysis of the configured law. All offline, through the lockstep simulator.
 

@@ -113,7 +113,7 @@ def test_stale_states_are_never_computed_on_so_the_plant_never_starts():
 
 
 def test_a_controller_that_gives_up_on_stale_states_tells_the_priming_plant_why():
-    """Issue 13: the controller gave up (all states stale) and the plant noticed only at its 10 s start-up
+    """The controller gave up (all states stale) and the plant noticed only at its 10 s start-up
     timeout. Its FAULT heartbeat carries the reason; the priming plant takes it (the live _prime then ends
     the session at once, test_plant_steps)."""
     run = run_pair(config("safety.max_state_age_s=0.002", "timing.consecutive_miss_limit_s=0.02"), 60,

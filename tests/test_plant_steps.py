@@ -131,7 +131,7 @@ def test_drive_torque_trip_forgets_pending_answers(tmp_path):
 
 def test_priming_ends_at_once_when_the_controller_gives_up_and_says_why(tmp_path):
     """The controller's FAULT heartbeat (e.g. every state stale) ends the plant's priming with its reason,
-    not the 10 s start-up timeout later (issue 13)."""
+    not the 10 s start-up timeout later."""
     from protocol.messages import ROLE_CONTROLLER, STATUS_FAULT, Heartbeat
 
     cfg = load_config(CONFIGS / "case3_1khz_tuned.yaml", ["scenario.passes=1", "workpiece.length_mm=16"])

@@ -1,4 +1,4 @@
-"""Issue 13: authenticated commands, and a wire no single frame can break.
+"""Authenticated commands, and a wire no single frame can break.
 
 Each attack of the issue as an in-process test against the codecs, the filter and the transports
 (Zenoh sessions on loopback with scouting off, python-can's in-process `virtual` bus):

@@ -1,4 +1,4 @@
-"""Issue 13 against a running pair: 20,000 fuzzed frames from a third Zenoh session (loopback, scouting
+"""The authenticated wire against a running pair: 20,000 fuzzed frames from a third Zenoh session (loopback, scouting
 off) on the command and heartbeat keys, made from commands and heartbeats signed with the session's key (flips
 behind a fixed CRC, random tags, truncation, random bytes, plain replays). Every one rejected and counted,
 none applied, the run finishes ok and its physics is the offline simulation's exactly. The pair runs in

@@ -1,4 +1,4 @@
-"""Issue 13 across hosts for real: plant, controller and an intruder in three network namespaces the test
+"""The authenticated wire across hosts for real: plant, controller and an intruder in three network namespaces the test
 makes itself (inside a private network + mount namespace: nothing of it is visible outside, nothing can
 leave), joined by veth pairs on a bridge that carries nothing else. The pair runs over Zenoh TLS with the
 plant's access-control file (configs/zenoh/plant-acl.json5) and the MAC on. The intruder's sessions, one
