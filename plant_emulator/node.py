@@ -123,6 +123,9 @@ class PlantNode(Node):
         # service key outlives it) answer seqs this one never sends. Below 2**31: CAN carries 32 bits of it.
         self.seq = secrets.randbelow(1 << 31) if state_seq_base is None else state_seq_base
         self.session = 0  # sessions begun (a controller paired); plant.serve runs one after the other
+        # a serving plant restarted into the same run directory (systemd) numbers its session directories on
+        # after the ones already there: nothing an earlier plant process wrote is overwritten
+        self.session_dir_base = existing_sessions(self.out) if cfg.plant.serve else 0
         self.last_session_status: str | None = None
         self._new_session()
 
@@ -423,7 +426,9 @@ class PlantNode(Node):
 
     def session_dir(self) -> Path:
         """This session's outputs: the run directory, or with plant.serve its own session-0001/, ..."""
-        return self.out / f"session-{self.session:04d}" if self.cfg.plant.serve else self.out
+        if not self.cfg.plant.serve:
+            return self.out
+        return self.out / f"session-{self.session_dir_base + self.session:04d}"
 
     def begin_records(self) -> None:
         self.rec.begin_stream(self.session_dir(), resolved_dict(self.cfg), self.data)  # streamed from now on
@@ -445,3 +450,8 @@ class PlantNode(Node):
         self.alive()  # progress: the outputs of a long session take a while to write
         self.rec.write(out, self.data, m, self.alive)
 
+
+def existing_sessions(out: Path) -> int:
+    """The highest N of the session-000N/ directories in `out` (0 when there are none)."""
+    found = [int(p.name[len("session-"):]) for p in out.glob("session-*") if p.name[len("session-"):].isdigit()]
+    return max(found, default=0)

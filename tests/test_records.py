@@ -179,3 +179,21 @@ def test_a_clean_run_is_kept_and_said_so(tmp_path, capsys):
     assert grind_main(["report", str(d)]) == 0
     assert "ended cleanly, metrics.json is the daemon's own" in capsys.readouterr().out
     assert json.loads((d / crec.METRICS_FILE).read_text()) == {"status": "ok", "passes": []}
+
+
+def test_a_restarted_serving_plant_numbers_its_sessions_after_the_ones_on_disk(tmp_path):
+    """systemd restarts a serving plant into the same run directory: its sessions go to new directories,
+    and nothing an earlier plant process wrote is overwritten."""
+    from hil_core.config_load import load_config
+    from plant_emulator.daemon import PlantDaemon
+
+    cfg = load_config(CONFIGS / "paper_case3_lump_1mm.yaml", ["plant.serve=true"])
+    first = PlantDaemon(cfg, tmp_path)
+    assert first.session_dir().name == f"session-{first.session:04d}"  # an empty run directory: from 1 on
+    (tmp_path / "session-0001").mkdir()
+    (tmp_path / "session-0007").mkdir()
+    (tmp_path / "session-notes").mkdir()  # not a session directory
+    restarted = PlantDaemon(cfg, tmp_path)
+    assert restarted.session_dir().name == f"session-{7 + restarted.session:04d}"
+    one_shot = PlantDaemon(load_config(CONFIGS / "paper_case3_lump_1mm.yaml"), tmp_path)
+    assert one_shot.session_dir() == tmp_path

@@ -12,6 +12,10 @@ seed: 20261217
 samples: 200
 set:
   scenario.passes: 1
+  # what a cell does about it (docs/robust_control.md): tare the F/T sensor in the air, register the part
+  # by a touch-off and hold a regulated 60 N nominal
+  control.tare.enabled: true
+  control.nominal_force_N: 60.0
 vary:
   # F/T sensor (1 kHz sample-and-hold in the preset): a per-run bias of +-1 N (2 sigma), untared;
   # 0.1-0.45 N rms noise; the low-pass from harsh (100 Hz) to below Nyquist; 0.3 / 1 / 2 ms latency
@@ -49,7 +53,8 @@ cases:
 grid:
   control.law: [paper, admittance, force_limit]
 criteria:
-  # issue 19's targets for the industrial cell
+  # the industrial cell's targets: peak within 3 % of the cap, nominal within 3 N of 60 N after 0.2 s of
+  # contact, gouge at most 0.05 mm
   peak: fn_max_N <= 1.03 * F_nmax_N
-  nominal: abs(fn_nominal_N - 60) <= 3
+  nominal: abs(fn_nominal_settled_N - 60) <= 3
   gouge: gouge_max_mm <= 0.05
