@@ -487,13 +487,17 @@ def _ping_child(kind: str, rate_hz: float, seconds: float, rt_json: str, port: i
             if time.monotonic() > t_give_up:
                 raise RuntimeError(f"{STARTUP_TIMEOUT_TEXT} (a machine too loaded to start a process)")
             pinger.send(_TAG.pack(seq, 0))
+            # read every reply that comes within 50 ms: one to an earlier ping, answered late while the
+            # echo's session came up, must not stand in the queue ahead of this ping's reply
             t_wait = time.monotonic() + 0.05
-            got = None
-            while time.monotonic() < t_wait and got is None:
+            answered = False
+            while time.monotonic() < t_wait and not answered:
                 got = pinger.try_recv()
                 if got is None:
                     time.sleep(0.002)
-            if got is not None and _TAG.unpack_from(got)[0] == seq:
+                else:
+                    answered = _TAG.unpack_from(got)[0] == seq
+            if answered:
                 break
             seq -= 1
         time.sleep(0.05)
