@@ -9,7 +9,8 @@ from hil_core.laws import LAWS
 from hil_core.node import ExitCode
 
 
-def _range(info) -> str:
+def field_range(info) -> str:
+    """A pydantic field's bounds as text, e.g. '> 0, <= 1e+05' (also the configuration reference's)."""
     parts = []
     for m in info.metadata:
         for attr, sym in (("ge", ">="), ("gt", ">"), ("le", "<="), ("lt", "<")):
@@ -28,7 +29,7 @@ def law_listing() -> list[dict]:
             defaults = v.section().model_dump(mode="json", by_alias=True)
             for name, info in v.section.model_fields.items():
                 key = info.alias or name
-                keys.append({"key": f"control.{v.name}.{key}", "default": defaults.get(key), "range": _range(info),
+                keys.append({"key": f"control.{v.name}.{key}", "default": defaults.get(key), "range": field_range(info),
                              "description": info.description or ""})
         out.append({"name": v.name, "description": v.description, "origin": v.origin, "keys": keys})
     return out

@@ -16,6 +16,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from pydantic import BaseModel  # noqa: E402
 
+from grind.laws_cli import field_range  # noqa: E402
 from hil_core.config import Config  # noqa: E402
 from hil_core.features import FEATURES  # noqa: E402
 from protocol.registry import schema_fields  # noqa: E402
@@ -60,16 +61,6 @@ NOTES = {
 }
 
 
-def _range(info) -> str:
-    parts = []
-    for m in info.metadata:
-        for attr, sym in (("ge", ">="), ("gt", ">"), ("le", "<="), ("lt", "<")):
-            v = getattr(m, attr, None)
-            if v is not None:
-                parts.append(f"{sym} {v:g}" if isinstance(v, (int, float)) else f"{sym} {v}")
-    return ", ".join(parts)
-
-
 def _default(info) -> str:
     if info.default_factory is not None:
         v = info.default_factory()
@@ -95,7 +86,7 @@ def rows(model: type[BaseModel], prefix: str = ""):
             yield from rows(sub, key + ".")
             continue
         desc = info.description or NOTES.get(key, "")
-        yield key, _default(info), _range(info), desc
+        yield key, _default(info), field_range(info), desc
 
 
 def table() -> str:
