@@ -35,6 +35,7 @@ from hil_core.node import ExitCode, StopKind
 from hil_core.scheduler import FixedRateTimer
 from hil_core.telemetry import GIL_SWITCH_INTERVAL_S
 from plant_emulator.node import DONE_CYCLES, HEARTBEAT_PERIOD_S, PROGRESS_PERIOD_S, PlantNode
+from plant_emulator.supervisor import Action
 from protocol.messages import STATUS_OK, STATUS_RUNNING, Heartbeat
 
 log = logging.getLogger("plant")
@@ -178,11 +179,10 @@ class PlantDaemon(PlantNode):
         while (not self.drive.mailbox.has_answer(k) and self.final_received is None
                and self.stop_requested is None):
             waited_ns = self.now_ns() - t0
-            if waited_ns >= timeout_ns:
-                self._trip(f"watchdog: no valid command answering state {k} for {waited_ns * 1e-9:.1f} s "
-                           f"(lockstep: transport.lockstep_timeout_s = {self.cfg.transport.lockstep_timeout_s:g}"
-                           " s)", peer_gone=True)
-                self.watchdog_trip = True
+            decision = self.supervisor.check_wait(k, waited_ns, self.data.t)
+            if decision.action is not Action.RUN:
+                if decision.action is Action.TRIP:
+                    self._enter_safe_reaction(decision.reason)
                 return
             msg = recv(min((timeout_ns - waited_ns) * 1e-9, HEARTBEAT_PERIOD_S))
             if msg is not None:

@@ -5,11 +5,12 @@ torque (plant_emulator.torque: the answer to the state of cycle k - plant.comman
 offline simulator applies it, or the miss policies) -> send JointState k -> one period of physics -> the
 records (plant_emulator.records) -> heartbeat / progress when due.
 
-Trips: no valid command for plant.watchdog_s of plant time (counted in cycles: a stall of the plant itself
-is not blamed on the controller), the controller's CMD_FINAL before the scenario's end, or a true normal
-force above safety.hard_force_limit_N (default 2 x F_nmax). Then the safe reaction (joint hold + retract,
-FLAG_FAULT), every command ignored until re-armed, states published for the retract time + 0.1 s, and
-the session ends (flight recorder dumped with the outputs). A command is applied at most once (dedupe by
+Trips (decided by plant_emulator.supervisor.PlantSupervisor): no valid command for plant.watchdog_s of
+plant time (counted in cycles: a stall of the plant itself is not blamed on the controller), the
+controller's CMD_FINAL before the scenario's end, or a true normal force above
+safety.hard_force_limit_N (default 2 x F_nmax). Then the safe reaction (joint hold + retract, FLAG_FAULT),
+every command ignored until re-armed, states published for the retract time + 0.1 s, and the session
+ends (flight recorder dumped with the outputs). A command is applied at most once (dedupe by
 state_seq). Plant time is cycle count x period: a stalled plant does not jump its physics, it is late.
 plant_emulator.daemon.PlantDaemon is the live process around these steps.
 """
@@ -29,11 +30,11 @@ from hil_core.timing import DeadlineMonitor, TimingConfig
 from plant_emulator.drive import AnswerLedger, KnSwitchLatency, Post
 from plant_emulator.plant import PlantData, PlantModel, measure_force, step
 from plant_emulator.records import PlantRecords, Sample
+from plant_emulator.supervisor import Action, PlantSupervisor
 from plant_emulator.torque import DriveTorque
 from protocol.messages import (
     CMD_FINAL,
     CMD_KN_ACTIVE,
-    CMD_SAFE_STOP,
     FLAG_DONE,
     HEARTBEAT_PERIOD_S,
     STATUS_FAULT,
@@ -48,7 +49,6 @@ log = logging.getLogger("plant")
 
 PROGRESS_PERIOD_S = 5.0  # a progress line (and sd_notify STATUS=) this often on long runs
 DONE_CYCLES = 50  # publish FLAG_DONE states at most this many cycles, waiting for CMD_FINAL
-POST_TRIP_EXTRA_S = 0.1  # after a trip: publish for retract_time_s + this, then stop
 KN_EVENT_TIMEOUT_S = 0.1  # a crossing not answered by kn within this counts as unanswered
 COUNTS = ("commands_applied", "held_last", "substitute_hold", "safe_reaction", "late_commands",
           "duplicate_answers", "future_state_seq", "ignored_after_fault", "overrun_ticks")
@@ -110,7 +110,6 @@ class PlantNode(Node):
         self.model = PlantModel.from_config(cfg)
         self.n_cycles = int(round(self.model.timeline.total_s / self.Ts))
         self.hard_limit = cfg.hard_force_limit_N
-        self.watchdog_cycles = max(1, int(math.ceil(cfg.plant.watchdog_s / self.Ts - 1e-9)))
         # The hold's torque is computed once per control cycle (zero-order hold), so its discrete-time
         # stability depends on bandwidth x period: keep 10 Hz at 1 kHz, and the same product at slower
         # rates (the ~100 Hz runs inside the QEMU vcan harness: 10 Hz there pushed the tool into the part).
@@ -154,12 +153,32 @@ class PlantNode(Node):
         self.prime_sent: dict[int, int] = {}  # priming states: seq -> send time
         self.peer_gave_up: str | None = None  # priming: the controller's FAULT/STOPPING heartbeat, its status
         self.k = 0  # the cycle running (or, after the scenario, the DONE state's)
-        self.last_cmd_rx_cycle = 0  # watchdog: cycle in which the last valid command arrived
         self.last_peer_rx_ns = 0  # any valid message from the controller
-        self.final_received: TorqueCommand | None = None
-        self.fault: str | None = None
-        self.peer_gone = self.watchdog_trip = False
-        self.fault_t = self.next_hb = self.next_progress = 0.0  # plant time of the trip; heartbeat, progress due
+        # the watchdog, CMD_FINAL, the hard force limit, the trip
+        self.supervisor = PlantSupervisor.from_config(self.cfg, rejects=self._rejects)
+        self.next_hb = self.next_progress = 0.0  # heartbeat, progress due (node clock, s)
+
+    # ---- the supervisor's state, read by the daemon, the outputs and the tests -----------------------------
+    @property
+    def fault(self) -> str | None:
+        """The trip's reason (None: not tripped)."""
+        return self.supervisor.fault
+
+    @property
+    def final_received(self) -> TorqueCommand | None:
+        return self.supervisor.final_received
+
+    @property
+    def watchdog_trip(self) -> bool:
+        return self.supervisor.watchdog_trip
+
+    @property
+    def watchdog_cycles(self) -> int:
+        return self.supervisor.watchdog_cycles
+
+    def _rejects(self) -> str:
+        """What the inbound filter refused (e.g. "rejected N forged messages (MAC)"), for a watchdog trip."""
+        return self.transport.filter.summary()
 
     # ---- messages -----------------------------------------------------------------------------------
     def use_transport(self, transport) -> None:
@@ -190,14 +209,14 @@ class PlantNode(Node):
         if posted is not Post.FUTURE and msg.flags & CMD_FINAL:
             # honoured only here: authenticated (transport), from the peer, in the seq window, and answering a
             # state this plant did send (a lone forged CMD_FINAL must not end the run)
-            self.final_received = msg
+            self.supervisor.final(msg)
         if posted is Post.FUTURE or posted is Post.DUPLICATE:
             self.counts[posted.value] += 1
             return
         if self.clock_mode == "controller":
             # a cycle is served when any new command arrived during it (the newest is applied next)
             if posted is Post.ACCEPTED:
-                self.last_cmd_rx_cycle = self.k  # watchdog: fed only by a command that will be applied
+                self.supervisor.command(self.k)  # watchdog: fed only by a command that will be applied
                 self.answers.fresh(cycle, rx_ns, self.k)
             return
         late_rtt_us = self.answers.answer(cycle, rx_ns)
@@ -208,7 +227,7 @@ class PlantNode(Node):
         if posted is Post.LATE:
             self.counts["late_commands"] += 1  # the torque of the cycle it was due in is already chosen
             return
-        self.last_cmd_rx_cycle = self.k  # watchdog: fed only by a command that can still be applied
+        self.supervisor.command(self.k)  # watchdog: fed only by a command that can still be applied
 
     def drain(self) -> None:
         """Receive everything queued now (no wait)."""
@@ -271,7 +290,6 @@ class PlantNode(Node):
         self.last_wake: int | None = None
         self.next_hb = self.now_s() + HEARTBEAT_PERIOD_S
         self.next_progress = self.now_s() + PROGRESS_PERIOD_S
-        self.post_trip_s = self.cfg.safety.retract_time_s + POST_TRIP_EXTRA_S
 
     def tick(self, k: int, wake_ns: int, lateness_us: float, skipped: int = 0) -> bool:
         """Cycle k, woken at wake_ns (lateness_us after its deadline, `skipped` ticks overrun): drain, close
@@ -306,10 +324,9 @@ class PlantNode(Node):
                 self._close_cycle(self.n_cycles - 1, *self.prev)
         self.rec.end_passes(self.data)
         if self.fault is not None:
-            if self.watchdog_trip:
-                # at the end of the safe reaction: is the controller still alive (its heartbeats)?
-                self.peer_gone = self.now_ns() - self.last_peer_rx_ns > 3 * HEARTBEAT_PERIOD_S * 1e9
-            self.end(StopKind.PEER_LOST if self.peer_gone else StopKind.FAULT, self.fault)
+            # at the end of the safe reaction: is the controller still alive (its heartbeats)?
+            peer_lost = self.supervisor.peer_lost(self.now_ns() - self.last_peer_rx_ns)
+            self.end(StopKind.PEER_LOST if peer_lost else StopKind.FAULT, self.fault)
 
     def done_tick(self, i: int) -> bool:
         """The scenario is over: DONE state i (of at most DONE_CYCLES), unless the controller's CMD_FINAL is in
@@ -318,17 +335,13 @@ class PlantNode(Node):
             self.done_f = measure_force(self.model, self.data)
         self.k = self.n_cycles + i  # the DONE state of this cycle may be answered (with CMD_FINAL)
         self.drain()
-        if self.final_received is not None or self.stop_requested is not None:
+        if self.supervisor.check_done(self.stop_requested is not None).ends:
             return False
         self._send_state(FLAG_DONE, *self.done_f)
         return True
 
-    def _trip(self, reason: str, peer_gone: bool = False) -> None:
-        if self.fault is not None:
-            return
-        self.fault = reason
-        self.fault_t = self.data.t
-        self.peer_gone = peer_gone
+    def _enter_safe_reaction(self, reason: str) -> None:
+        """The supervisor decided a trip: the drive's safe reaction, the log, the FAULT heartbeat."""
         self.drive.trip(self.data)
         log.warning("trip at t=%.4f s: %s", self.data.t, reason)
         self._send_heartbeat(STATUS_FAULT)  # tells the controller why, before the faulted states arrive
@@ -368,29 +381,20 @@ class PlantNode(Node):
         if not all(map(math.isfinite, (data.q1, data.q2, data.qd1, data.qd2))):
             self.end(StopKind.FAULT, f"non-finite joint state at t={data.t:.4f} s")
             return None
-        if self.fault is None and data.fn_peak > self.hard_limit:
-            self._trip(f"hard force limit: true Fn {data.fn_peak:.1f} N > {self.hard_limit:g} N at t={data.t:.4f} s")
+        if (trip := self.supervisor.check_force(data.fn_peak, data.t)).action is Action.TRIP:
+            self._enter_safe_reaction(trip.reason)
         self.rec.log_cycle(k, sample, data, applied.kn, compute_us, lateness_us, self.mon)
         return compute_us
 
     def _supervise(self, k: int) -> bool:
-        """Stop request, the controller's CMD_FINAL, the command watchdog; False when the loop must end."""
-        if self.stop_requested is not None:
-            if self.fault is None:
-                self.interrupted()
-            return False
-        if self.fault is None:
-            if self.final_received is not None:
-                self._trip(f"controller stopped before the end (CMD_FINAL"
-                           f"{'|CMD_SAFE_STOP' if self.final_received.flags & CMD_SAFE_STOP else ''} "
-                           f"at t={self.data.t:.4f} s)", peer_gone=True)
-            elif k - self.last_cmd_rx_cycle >= self.watchdog_cycles:
-                why = self.transport.filter.summary()  # e.g. "rejected N forged messages (MAC)"
-                self._trip(f"watchdog: no valid command for {(k - self.last_cmd_rx_cycle) * self.Ts * 1e3:.0f}"
-                           f" ms (plant.watchdog_s = {self.cfg.plant.watchdog_s:g} s)" + (f"; {why}" if why else ""))
-                self.watchdog_trip = True
-            return True
-        return self.data.t - self.fault_t < self.post_trip_s
+        """Stop request, the controller's CMD_FINAL, the command watchdog, the end of the safe reaction (the
+        supervisor decides); False when the loop must end."""
+        decision = self.supervisor.check(k, self.data.t, self.stop_requested is not None)
+        if decision.action is Action.TRIP:
+            self._enter_safe_reaction(decision.reason)
+        elif decision.action is Action.INTERRUPT:
+            self.interrupted()
+        return not decision.ends
 
     def _periodic(self, k: int) -> None:
         """Heartbeat (and the systemd watchdog) every HEARTBEAT_PERIOD_S, a progress line on long runs."""
