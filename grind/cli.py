@@ -1,4 +1,4 @@
-"""`grind` command line: sim, sweep, analyze, laws, plant, controller, up, report, can-budget, keygen, doctor.
+"""`grind` command line: sim, sweep, analyze, laws, elements, plant, controller, up, report, can-budget, keygen, doctor.
 
 Exit codes: 0 ok, 2 bad config or usage, 3 run stopped by a fault or instability (see metrics.json
 `status`), 4 the peer process was lost, 130 interrupted.
@@ -140,6 +140,9 @@ def build_parser() -> argparse.ArgumentParser:
     from grind import laws_cli
 
     laws_cli.register(sub)
+    from grind import elements_cli
+
+    elements_cli.register(sub)
     _register_optional(sub)
     return ap
 

@@ -20,19 +20,31 @@ def field_range(info) -> str:
     return ", ".join(parts)
 
 
+def section_keys(prefix: str, section) -> list[dict]:
+    """A variant's section's keys [{key (prefix + name), default, range, description}] (None: no keys)."""
+    if section is None:
+        return []
+    defaults = section().model_dump(mode="json", by_alias=True)
+    keys = []
+    for name, info in section.model_fields.items():
+        key = info.alias or name
+        keys.append({"key": prefix + key, "default": defaults.get(key), "range": field_range(info),
+                     "description": info.description or ""})
+    return keys
+
+
+def print_keys(keys: list[dict]) -> None:
+    if not keys:
+        print("    (no keys of its own)")
+    for k in keys:
+        rng = f"  [{k['range']}]" if k["range"] else ""
+        print(f"    {k['key']} = {json.dumps(k['default'])}{rng}  {k['description']}".rstrip())
+
+
 def law_listing() -> list[dict]:
     """One entry per registered law: name, description, origin, keys [{key, default, range, description}]."""
-    out = []
-    for v in LAWS:
-        keys = []
-        if v.section is not None:
-            defaults = v.section().model_dump(mode="json", by_alias=True)
-            for name, info in v.section.model_fields.items():
-                key = info.alias or name
-                keys.append({"key": f"control.{v.name}.{key}", "default": defaults.get(key), "range": field_range(info),
-                             "description": info.description or ""})
-        out.append({"name": v.name, "description": v.description, "origin": v.origin, "keys": keys})
-    return out
+    return [{"name": v.name, "description": v.description, "origin": v.origin,
+             "keys": section_keys(f"control.{v.name}.", v.section)} for v in LAWS]
 
 
 def cmd_laws(args) -> int:
@@ -42,11 +54,7 @@ def cmd_laws(args) -> int:
         return ExitCode.OK
     for law in listing:
         print(f"{law['name']}: {law['description']}  [{law['origin']}]")
-        if not law["keys"]:
-            print("    (no keys of its own)")
-        for k in law["keys"]:
-            rng = f"  [{k['range']}]" if k["range"] else ""
-            print(f"    {k['key']} = {json.dumps(k['default'])}{rng}  {k['description']}".rstrip())
+        print_keys(law["keys"])
     for name, why in LAWS.load_errors.items():
         print(f"{name}: NOT LOADED ({why})")
     return ExitCode.OK

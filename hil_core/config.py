@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from hil_core.arm import ArmParams, SurfaceFrame, inverse_kinematics
 from hil_core.features import FEATURES
 from hil_core.laws import LAWS, LawName
+from hil_core.plant_elements import ELEMENTS
 from hil_core.rt import RtConfig
 from hil_core.telemetry import TelemetryConfig
 from hil_core.timing import TimingConfig
@@ -217,136 +218,13 @@ class ControlConfig(SectionWithVariants):
     registration: RegistrationConfig = RegistrationConfig()
 
 
-Pair2 = tuple[Annotated[float, Field(ge=-1e4, le=1e4)], Annotated[float, Field(ge=-1e4, le=1e4)]]
-NonNegPair = tuple[Annotated[float, Field(ge=0.0, le=1e5)], Annotated[float, Field(ge=0.0, le=1e5)]]
+class PlantConfig(SectionWithVariants):
+    """The plant emulator. Each registered plant element's own section sits here under its name
+    (plant.sensor, plant.drive, plant.joints, plant.calibration, plant.process: hil_core/plant_elements.py);
+    every one's defaults leave it off (the ideal plant)."""
 
+    variant_registry = ELEMENTS
 
-class SensorConfig(_Strict):
-    """plant.sensor: the wrist F/T sensor chain (plant_emulator/elements/sensor.py). Per axis, in order:
-    bias + drift, sample-and-hold at the sensor's rate, low-pass, white noise, quantisation, saturation,
-    transport latency. All defaults: the true contact force at each control sample (the ideal sensor)."""
-
-    sample_rate_hz: float | None = Field(None, gt=0.0, le=1e6, description="Hz, the sensor's own sample rate "
-                                         "(sample-and-hold); null = the control rate. Must divide "
-                                         "plant.physics_rate_hz")
-    latency_s: float = Field(0.0, ge=0.0, le=0.1, description="s, transport latency from a sample to its report; "
-                             "a whole number of physics sub-steps")
-    bias_N: Pair2 = Field((0.0, 0.0), description="N, (x, y) offset of the reading at the start of the run")
-    bias_drift_N_per_s: tuple[Annotated[float, Field(ge=-100.0, le=100.0)],
-                              Annotated[float, Field(ge=-100.0, le=100.0)]] = Field(
-        (0.0, 0.0), description="N/s, (x, y) linear drift of the bias over the run")
-    lowpass_hz: float | None = Field(None, gt=0.0, le=1e6, description="Hz, the sensor's low-pass cut-off at its "
-                                     "sample rate; null: none")
-    lowpass_order: Literal[1, 2] = Field(1, description="1: first-order (exponential smoothing); 2: 2nd-order "
-                                         "Butterworth (bilinear, pre-warped: -3 dB at lowpass_hz)")
-    noise_std_N: float = Field(0.0, ge=0.0, le=1000.0, description="N rms, white noise on each sample and axis "
-                               "(after the filter: the figure a datasheet gives)")
-    lsb_N: float = Field(0.0, ge=0.0, le=100.0, description="N per LSB, quantisation of the reading; 0: none")
-    range_N: float | None = Field(None, gt=0.0, le=1e6, description="N, saturation of each axis at +-range_N; "
-                                  "null: none")
-    seed: int = Field(0, ge=0, description="seed of the noise")
-
-    @property
-    def active(self) -> bool:
-        return (self.sample_rate_hz is not None or self.latency_s > 0.0 or any(self.bias_N)
-                or any(self.bias_drift_N_per_s) or self.lowpass_hz is not None or self.noise_std_N > 0.0
-                or self.lsb_N > 0.0 or self.range_N is not None)
-
-
-class DriveConfig(_Strict):
-    """plant.drive: the joint drives' torque response (plant_emulator/elements/drive.py); the saturation is
-    arm.tau_max_Nm. Defaults: the ideal drive (the commanded torque, at once)."""
-
-    bandwidth_hz: float | None = Field(None, gt=0.0, le=1e5, description="Hz, natural frequency of the 2nd-order "
-                                       "torque response to the command; null: ideal (instant) torque")
-    damping: float = Field(0.7, gt=0.0, le=10.0, description="-, damping ratio of that response")
-    torque_constant_error_pct: tuple[Annotated[float, Field(ge=-50.0, le=50.0)],
-                                     Annotated[float, Field(ge=-50.0, le=50.0)]] = Field(
-        (0.0, 0.0), description="%, (joint 1, joint 2) error of the torque constant: torque = (1 + e) x command")
-    ripple_pct: float = Field(0.0, ge=0.0, le=50.0, description="%, torque ripple amplitude, of the applied torque")
-    ripple_periods_per_rev: float = Field(600.0, gt=0.0, le=1e5, description="ripple periods per joint "
-                                          "revolution (motor poles x gear ratio): its frequency follows joint speed")
-
-    @property
-    def active(self) -> bool:
-        return self.bandwidth_hz is not None or any(self.torque_constant_error_pct) or self.ripple_pct > 0.0
-
-
-class JointsConfig(_Strict):
-    """plant.joints: friction and elasticity of the joints (plant_emulator/elements/joint.py). Friction acts
-    on the motor side of an elastic joint. Defaults: rigid, frictionless joints."""
-
-    coulomb_Nm: NonNegPair = Field((0.0, 0.0), description="Nm, (joint 1, joint 2) Coulomb friction")
-    static_Nm: NonNegPair | None = Field(None, description="Nm, static friction (breakaway torque), >= coulomb_Nm; "
-                                         "null: = coulomb_Nm (no Stribeck effect)")
-    stribeck_velocity_radps: float = Field(0.1, gt=0.0, le=100.0, description="rad/s, Stribeck velocity")
-    viscous_Nms: NonNegPair = Field((0.0, 0.0), description="N m s/rad, viscous friction")
-    stiffness_Nm_per_rad: tuple[Annotated[float, Field(gt=0.0, le=1e9)],
-                                Annotated[float, Field(gt=0.0, le=1e9)]] | None = Field(
-        None, description="Nm/rad, gear stiffness of a two-mass joint; null: rigid joints")
-    damping_Nms_per_rad: NonNegPair = Field((0.0, 0.0), description="N m s/rad, gear damping (two-mass joints)")
-    motor_inertia_kgm2: tuple[Annotated[float, Field(gt=0.0, le=1e4)], Annotated[float, Field(gt=0.0, le=1e4)]] = (
-        Field((0.5, 0.5), description="kg m^2, motor + gear inertia reflected to the joint (two-mass joints)"))
-    backlash_arcmin: tuple[Annotated[float, Field(ge=0.0, le=60.0)], Annotated[float, Field(ge=0.0, le=60.0)]] = (
-        Field((0.0, 0.0), description="arcmin, the gear's lost motion (two-mass joints only)"))
-
-    @property
-    def friction(self) -> bool:
-        return any(self.coulomb_Nm) or any(self.viscous_Nms) or (self.static_Nm is not None and any(self.static_Nm))
-
-    @property
-    def elastic(self) -> bool:
-        return self.stiffness_Nm_per_rad is not None
-
-    @model_validator(mode="after")
-    def _static_above_coulomb(self):
-        if self.static_Nm is not None and any(s < c for s, c in zip(self.static_Nm, self.coulomb_Nm, strict=True)):
-            raise ValueError("static_Nm must be >= coulomb_Nm")
-        if any(self.backlash_arcmin) and self.stiffness_Nm_per_rad is None:
-            raise ValueError("backlash_arcmin needs two-mass joints (stiffness_Nm_per_rad)")
-        return self
-
-
-class CalibrationConfig(_Strict):
-    """plant.calibration: where the true arm and part differ from what the controller's model says
-    (plant_emulator/elements/calibration.py). Defaults: perfectly calibrated."""
-
-    link_length_error_mm: tuple[Annotated[float, Field(ge=-50.0, le=50.0)],
-                                Annotated[float, Field(ge=-50.0, le=50.0)]] = Field(
-        (0.0, 0.0), description="mm, true link lengths minus arm.link_lengths_m")
-    joint_offset_error_deg: tuple[Annotated[float, Field(ge=-10.0, le=10.0)],
-                                  Annotated[float, Field(ge=-10.0, le=10.0)]] = Field(
-        (0.0, 0.0), description="deg, true joint angle minus the encoder's reading")
-    surface_offset_mm: float = Field(0.0, ge=-50.0, le=50.0, description="mm, true surface line minus the nominal, "
-                                     "along the nominal normal (+ = further into the material)")
-    surface_tilt_deg: float = Field(0.0, ge=-10.0, le=10.0, description="deg, rotation of the true surface about "
-                                    "the foot of the desired tool point (counter-clockwise +)")
-
-    @property
-    def active(self) -> bool:
-        return (any(self.link_length_error_mm) or any(self.joint_offset_error_deg) or self.surface_offset_mm != 0.0
-                or self.surface_tilt_deg != 0.0)
-
-
-class ProcessConfig(_Strict):
-    """plant.process: the grinding process beyond the nominal contact model (plant_emulator/elements/
-    process.py). Defaults: a perfect wheel, constant coefficients."""
-
-    spindle_vibration_pct: tuple[Annotated[float, Field(ge=0.0, le=50.0)], Annotated[float, Field(ge=0.0, le=50.0)]] = (
-        Field((0.0, 0.0), description="%, force ripple at the spindle frequency and its 2nd harmonic, of Fn (and Ft)"))
-    spindle_speed_hz: float | None = Field(None, gt=0.0, le=1e4, description="Hz, wheel revolutions per second; "
-                                           "null: grinding.wheel_speed_mps / (pi x wheel_diameter_mm)")
-    grinding_ratio: float | None = Field(None, gt=0.0, le=1e6, description="-, G: removed volume per volume of "
-                                         "wheel worn; the wheel's radius shrinks accordingly. null: no wear")
-    coefficient_drift_pct: float = Field(0.0, ge=-90.0, le=100.0, description="%, linear change of the contact "
-                                         "model's coefficients over the whole scenario")
-
-    @property
-    def active(self) -> bool:
-        return any(self.spindle_vibration_pct) or self.grinding_ratio is not None or self.coefficient_drift_pct != 0.0
-
-
-class PlantConfig(_Strict):
     physics_rate_hz: float = Field(20000.0, ge=100.0, le=1e6)
     command_delay_cycles: int = Field(1, ge=0, le=20)  # offline sim: ZOH command applied this many periods late
     # a preset of the plant's elements (configs/plants/NAME.yaml, or a path to such a file relative to the
@@ -355,11 +233,6 @@ class PlantConfig(_Strict):
     # the physics step: compiled (numba, the default; falls back to python with a note when numba is missing)
     # or the pure-Python reference of the same equations
     kernel: Literal["python", "compiled"] = Field("compiled", description="python | compiled")
-    sensor: SensorConfig = SensorConfig()
-    drive: DriveConfig = DriveConfig()
-    joints: JointsConfig = JointsConfig()
-    calibration: CalibrationConfig = CalibrationConfig()
-    process: ProcessConfig = ProcessConfig()
     watchdog_s: float = Field(0.020, gt=0.0, le=10.0)  # no valid command for this long: plant safe reaction
     # service mode (the systemd unit sets it): wait for a controller indefinitely, and after each session
     # (run to the end, tripped, or the controller gone) hold safe, write that session's outputs and wait for
@@ -419,7 +292,7 @@ class Config(_Strict):
     workpiece: WorkpieceConfig = WorkpieceConfig()
     grinding: GrindingConfig = GrindingConfig()
     control: ControlConfig = Field(default_factory=ControlConfig)
-    plant: PlantConfig = PlantConfig()
+    plant: PlantConfig = Field(default_factory=PlantConfig)
     safety: SafetyConfig = SafetyConfig()
     transport: TransportConfig = Field(default_factory=TransportConfig)
     security: SecurityConfig = SecurityConfig()  # message authentication (protocol/security.py)
@@ -478,7 +351,9 @@ def check_semantics(cfg: Config) -> None:
             f"must be an integer multiple of the control rate {1.0 / cfg.control.period_s:g} Hz (got {ratio:g} x)",
         )
     _check_control_semantics(cfg)
-    _check_plant_elements(cfg)
+    for element in ELEMENTS:  # each plant element's cross-key checks
+        if (check := element.hook("check")) is not None:
+            check(cfg)
     if 2 * cfg.workpiece.chamfer_mm >= cfg.workpiece.length_mm:
         raise ConfigError("workpiece.chamfer_mm", "two chamfers must fit inside length_mm")
     for i, f in enumerate(cfg.workpiece.features):
@@ -501,41 +376,6 @@ def _check_control_semantics(cfg: Config) -> None:
             raise ConfigError("control.registration.lead_in_mm", "must be an interval on the part's face "
                               f"(chamfer_mm .. length_mm - chamfer_mm = {w.chamfer_mm:g} .. "
                               f"{w.length_mm - w.chamfer_mm:g} mm)")
-
-
-def _check_plant_elements(cfg: Config) -> None:
-    """The plant elements' cross-key checks: rates that divide, a filter below Nyquist, a stable elastic joint."""
-    pl = cfg.plant
-    dt = 1.0 / pl.physics_rate_hz
-    sen = pl.sensor
-    fs = sen.sample_rate_hz if sen.sample_rate_hz is not None else 1.0 / cfg.control.period_s
-    every = pl.physics_rate_hz / fs
-    if abs(every - round(every)) > 1e-6 or round(every) < 1:
-        raise ConfigError("plant.sensor.sample_rate_hz", f"must divide plant.physics_rate_hz {pl.physics_rate_hz:g} Hz "
-                          f"(got {fs:g} Hz)")
-    lat = sen.latency_s / dt
-    if abs(lat - round(lat)) > 1e-6:
-        raise ConfigError("plant.sensor.latency_s", f"must be a whole number of physics sub-steps ({dt * 1e6:g} us), "
-                          f"got {sen.latency_s:g} s")
-    if sen.lowpass_hz is not None and sen.lowpass_hz >= 0.5 * fs:
-        raise ConfigError("plant.sensor.lowpass_hz", f"must be below half the sensor's sample rate ({0.5 * fs:g} Hz)")
-    j = pl.joints
-    if j.elastic:
-        # semi-implicit Euler at the physics rate: the fastest joint mode must stay well below it
-        from hil_core.arm import mass_matrix
-
-        d = cfg.control.desired
-        arm = cfg.arm.params()
-        _, q2 = inverse_kinematics(arm, d.x_m, d.y_m, d.elbow)
-        m11, m12, m22 = mass_matrix(arm, q2)
-        det = m11 * m22 - m12 * m12
-        w_link = (m22 / det, m11 / det)  # diagonal of M^-1
-        for i in range(2):
-            K, Jm = j.stiffness_Nm_per_rad[i], j.motor_inertia_kgm2[i]
-            w = math.sqrt(K * (1.0 / Jm + w_link[i]))
-            if w * dt > 0.5:
-                raise ConfigError("plant.joints.stiffness_Nm_per_rad", f"joint {i + 1}: a {w / (2 * math.pi):.0f} Hz "
-                                  f"mode needs plant.physics_rate_hz >= {2.0 * w:.0f} Hz")
 
 
 def resolved_dict(cfg: Config) -> dict:

@@ -25,11 +25,12 @@ import numpy as np
 
 from hil_core.arm import ArmParams, SurfaceFrame, bias_forces, forward_kinematics
 from hil_core.config import Config
+from hil_core.plant_elements import StartState, enabled, kernel_elements
 from hil_core.scenario import PartCoordinates, Timeline
 from hil_core.workpiece import AIR_MM, Workpiece
 from plant_emulator import kernel as kn
 from plant_emulator.contact import ContactParams
-from plant_emulator.elements import calibration, drive, joint, process, sensor
+from plant_emulator.elements import calibration, joint, sensor
 
 NOISE_BLOCK = 8192  # standard normals drawn at a time for the sensor's noise
 
@@ -59,13 +60,10 @@ class PlantModel:
     kernel_name: str  # "python" | "compiled"
     kernel_note: str | None  # why the kernel is not the one asked for
     params: object  # every parameter, for the kernel: a list (Python kernel) or a float64 array (compiled)
-    # the parts of it (lists)
+    # the parts of it (lists): the arm's, the geometry's, each kernel element's (plant_elements.kernel_elements)
     ap: object
     gp: object
-    dp: object
-    jp: object
-    sp: object
-    pp: object
+    element_params: dict  # element name -> its parameters
 
     @classmethod
     def from_config(cls, cfg: Config) -> "PlantModel":
@@ -87,15 +85,22 @@ class PlantModel:
               p.m1 * p.lc1 + p.m2 * p.l1, p.m2 * p.lc2, p.gx, p.gy, p.b1, p.b2]
         ds_mm = cfg.workpiece.resolution_um * 1e-3
         wp = Workpiece(cfg.workpiece)  # its sampling only
+        # each element with a part in the kernel: its on/off switch (in gp) and its parameters (after gp), in
+        # the kernel's order
+        elements = kernel_elements()
+        sections = [getattr(pl, v.name) for v in elements]
+        element_params = {}
+        for v, sec in zip(elements, sections, strict=True):
+            element_params[v.name] = v.hook("params")(sec, cfg, timeline)
+            if len(element_params[v.name]) != v.hook("n_params"):
+                raise AssertionError(f"plant element {v.name}: {len(element_params[v.name])} parameters, "
+                                     f"declared {v.hook('n_params')}")
         gp = [true_frame.nx, true_frame.ny, part.x0, part.y0, part.s_origin_mm, contact.A, contact.B, contact.At,
               contact.Bt, float(cfg.grinding.tangential_sign), dt, wp.s0_mm, 1.0 / wp.ds_mm, float(wp.n - 1), ds_mm,
-              float(pl.drive.active), float(pl.joints.friction or pl.joints.elastic), float(pl.sensor.active),
-              float(pl.process.active), AIR_MM]
-        sp = sensor.params(pl.sensor, pl.physics_rate_hz, Ts)
-        dp, jp = drive.params(pl.drive, dt), joint.params(pl.joints)
-        pp = process.params(pl.process, cfg.grinding, timeline.total_s)
-        params = ap + gp + dp + jp + sp + pp
+              *(float(enabled(v, sec)) for v, sec in zip(elements, sections, strict=True)), AIR_MM]
+        params = ap + gp + [x for v in elements for x in element_params[v.name]]
         assert len(params) == kn.N_PARAMS
+        sp = element_params["sensor"]
         model = cls(
             arm=arm, design_arm=design, frame=cfg.workpiece.surface.frame(), true_frame=true_frame, contact=contact,
             timeline=timeline, surface_x0=part.x0, surface_y0=part.y0, s_origin_mm=part.s_origin_mm, dt=dt,
@@ -105,7 +110,7 @@ class PlantModel:
             seed=pl.sensor.seed, noise_per_period=2 * sensor.samples_per_period(sp, cfg.substeps),
             kernel=fn, kernel_name=kernel_name, kernel_note=note,
             params=np.array(params, dtype=np.float64) if kernel_name == "compiled" else params,
-            ap=ap, gp=gp, dp=dp, jp=jp, sp=sp, pp=pp,
+            ap=ap, gp=gp, element_params=element_params,
         )
         if kernel_name == "compiled":
             warm_up(model, cfg)
@@ -121,7 +126,7 @@ class PlantData:
     __slots__ = (
         "q1", "q2", "qd1", "qd2", "t", "k", "pass_index", "workpiece", "Fn", "Ft", "Fx", "Fy", "Sn_mm",
         "h_surface_mm", "s_mm", "fn_peak", "last_index", "meas_x", "meas_y", "rng", "tau1", "tau2",
-        "tau_delivered", "s", "ds", "js", "ss", "ps", "noise",
+        "tau_delivered", "s", "ds", "js", "ss", "ps", "noise",  # ds .. ps: the kernel elements' data_slot
     )
 
     def __init__(self, model: PlantModel, cfg: Config):
@@ -145,10 +150,10 @@ class PlantData:
         g1, g2 = bias_forces(model.arm, self.q1, self.q2, 0.0, 0.0)
         self.tau_delivered = (g1, g2)
         self.s = model.arrays([0.0] * kn.N_STATE)
-        self.ds = model.arrays(drive.initial_state(g1, g2))
-        self.js = model.arrays(joint.initial_state(model.jp, self.q1, self.q2, g1, g2))
-        self.ss = model.arrays(sensor.initial_state(model.sp, self.Fx, self.Fy))
-        self.ps = model.arrays(process.initial_state())
+        start = StartState(self.q1, self.q2, g1, g2, self.Fx, self.Fy)
+        for v in kernel_elements():  # each element's state, in the array the kernel takes it in
+            state = v.hook("initial_state")(model.element_params[v.name], start)
+            setattr(self, v.hook("data_slot"), model.arrays(state))
         self.noise = model.arrays([0.0] * NOISE_BLOCK)
         self.ss[sensor.NOISE_I] = float(NOISE_BLOCK)  # empty: the first step draws a block
         self.meas_x, self.meas_y = self.ss[sensor.OUT_X], self.ss[sensor.OUT_Y]

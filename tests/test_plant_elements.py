@@ -10,10 +10,13 @@ import pytest
 from conftest import CONFIGS
 
 from hil_core.arm import bias_forces, forward_kinematics, inverse_kinematics, jacobian, mass_matrix
-from hil_core.config import DriveConfig, JointsConfig, ProcessConfig, SensorConfig
 from hil_core.config_load import load_config
 from plant_emulator import kernel as kn
 from plant_emulator.elements import drive, joint, process, sensor
+from plant_emulator.elements.drive import DriveConfig
+from plant_emulator.elements.joint import JointsConfig
+from plant_emulator.elements.process import ProcessConfig
+from plant_emulator.elements.sensor import SensorConfig
 from plant_emulator.plant import PlantData, PlantModel, measure_force, step
 
 CASE3 = CONFIGS / "paper_case3_lump_1mm.yaml"

@@ -14,9 +14,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Annotated
+
+from pydantic import Field
 
 from hil_core.arm import ArmParams, SurfaceFrame, inverse_kinematics
+from hil_core.plant_elements import register
 from hil_core.scenario import PartCoordinates
+from protocol.registry import Section
 
 
 def true_arm(c, arm: ArmParams) -> ArmParams:
@@ -64,3 +69,31 @@ def start_pose(c, design_arm: ArmParams, x_d: float, y_d: float, elbow: int) -> 
     r1, r2 = inverse_kinematics(design_arm, x_d, y_d, elbow)
     o1, o2 = joint_offsets_rad(c)
     return r1 + o1, r2 + o2
+
+
+# ---- the element's declaration: its config section (plant.calibration) and its registration ----------------------
+
+class CalibrationConfig(Section):
+    """plant.calibration: where the true arm and part differ from what the controller's model says
+    (plant_emulator/elements/calibration.py). Defaults: perfectly calibrated."""
+
+    link_length_error_mm: tuple[Annotated[float, Field(ge=-50.0, le=50.0)],
+                                Annotated[float, Field(ge=-50.0, le=50.0)]] = Field(
+        (0.0, 0.0), description="mm, true link lengths minus arm.link_lengths_m")
+    joint_offset_error_deg: tuple[Annotated[float, Field(ge=-10.0, le=10.0)],
+                                  Annotated[float, Field(ge=-10.0, le=10.0)]] = Field(
+        (0.0, 0.0), description="deg, true joint angle minus the encoder's reading")
+    surface_offset_mm: float = Field(0.0, ge=-50.0, le=50.0, description="mm, true surface line minus the nominal, "
+                                     "along the nominal normal (+ = further into the material)")
+    surface_tilt_deg: float = Field(0.0, ge=-10.0, le=10.0, description="deg, rotation of the true surface about "
+                                    "the foot of the desired tool point (counter-clockwise +)")
+
+    @property
+    def active(self) -> bool:
+        return (any(self.link_length_error_mm) or any(self.joint_offset_error_deg) or self.surface_offset_mm != 0.0
+                or self.surface_tilt_deg != 0.0)
+
+
+# no part in the physics kernel: it shapes the model (the true arm and part, the encoders' offsets, the start pose)
+register("calibration", section=CalibrationConfig, enabled=lambda s: s.active,
+         description="the true arm and part against the controller's model: link lengths, joint offsets, surface")

@@ -13,9 +13,13 @@ exponential), so its samples are the continuous step response's. Ripple follows 
 from __future__ import annotations
 
 import math
+from typing import Annotated
 
 import numpy as np
-from scipy.linalg import expm
+from pydantic import Field
+
+from hil_core.plant_elements import register
+from protocol.registry import Section
 
 # parameters
 BANDWIDTH_ON, KT1, KT2, RIPPLE, RIPPLE_P, AD11, AD12, AD21, AD22, BD1, BD2 = range(11)
@@ -29,6 +33,8 @@ def params(d, dt: float) -> list[float]:
     ad = np.eye(2)
     bd = np.zeros(2)
     if d.bandwidth_hz is not None:
+        from scipy.linalg import expm  # here: a config is validated (this module imported) without scipy
+
         wn = 2.0 * math.pi * d.bandwidth_hz
         a = np.array([[0.0, 1.0], [-wn * wn, -2.0 * d.damping * wn]])
         b = np.array([0.0, wn * wn])
@@ -64,3 +70,30 @@ def drive_substep(p, s, tau1: float, tau2: float, th1: float, th2: float) -> tup
         u1 *= 1.0 + r * math.sin(p[RIPPLE_P] * th1)
         u2 *= 1.0 + r * math.sin(p[RIPPLE_P] * th2)
     return u1, u2
+
+
+# ---- the element's declaration: its config section (plant.drive) and its registration ----------------------
+
+class DriveConfig(Section):
+    """plant.drive: the joint drives' torque response (plant_emulator/elements/drive.py); the saturation is
+    arm.tau_max_Nm. Defaults: the ideal drive (the commanded torque, at once)."""
+
+    bandwidth_hz: float | None = Field(None, gt=0.0, le=1e5, description="Hz, natural frequency of the 2nd-order "
+                                       "torque response to the command; null: ideal (instant) torque")
+    damping: float = Field(0.7, gt=0.0, le=10.0, description="-, damping ratio of that response")
+    torque_constant_error_pct: tuple[Annotated[float, Field(ge=-50.0, le=50.0)],
+                                     Annotated[float, Field(ge=-50.0, le=50.0)]] = Field(
+        (0.0, 0.0), description="%, (joint 1, joint 2) error of the torque constant: torque = (1 + e) x command")
+    ripple_pct: float = Field(0.0, ge=0.0, le=50.0, description="%, torque ripple amplitude, of the applied torque")
+    ripple_periods_per_rev: float = Field(600.0, gt=0.0, le=1e5, description="ripple periods per joint "
+                                          "revolution (motor poles x gear ratio): its frequency follows joint speed")
+
+    @property
+    def active(self) -> bool:
+        return self.bandwidth_hz is not None or any(self.torque_constant_error_pct) or self.ripple_pct > 0.0
+
+
+register("drive", section=DriveConfig, enabled=lambda s: s.active,
+         description="the joint drives' torque response: 2nd-order bandwidth, torque-constant error, ripple",
+         params=lambda sec, cfg, timeline: params(sec, cfg.control.period_s / cfg.substeps), n_params=N_PARAMS,
+         initial_state=lambda p, start: initial_state(start.tau1, start.tau2), data_slot="ds", kernel_order=0)

@@ -19,6 +19,13 @@ The encoders sit on the motors: the controller sees theta, not q (plant_emulator
 from __future__ import annotations
 
 import math
+from typing import Annotated
+
+from pydantic import Field, model_validator
+
+from hil_core.config import ConfigError
+from hil_core.plant_elements import register
+from protocol.registry import Section
 
 # parameters
 FRICTION_ON, ELASTIC_ON, FC1, FC2, FS1, FS2, VS, FV1, FV2, K1, K2, D1, D2, JM1, JM2, GAP1, GAP2 = range(17)
@@ -136,3 +143,72 @@ def motor_substep(p, s, tau1: float, tau2: float, ts1: float, ts2: float, dt: fl
         vf += w * stick_slip(vf, w, v, p[FC2], p[FS2], p[VS])
     s[THD2] = vf
     s[TH2] += vf * dt
+
+
+# ---- the element's declaration: its config section (plant.joints) and its registration ----------------------
+
+NonNegPair = tuple[Annotated[float, Field(ge=0.0, le=1e5)], Annotated[float, Field(ge=0.0, le=1e5)]]
+
+
+class JointsConfig(Section):
+    """plant.joints: friction and elasticity of the joints (plant_emulator/elements/joint.py). Friction acts
+    on the motor side of an elastic joint. Defaults: rigid, frictionless joints."""
+
+    coulomb_Nm: NonNegPair = Field((0.0, 0.0), description="Nm, (joint 1, joint 2) Coulomb friction")
+    static_Nm: NonNegPair | None = Field(None, description="Nm, static friction (breakaway torque), >= coulomb_Nm; "
+                                         "null: = coulomb_Nm (no Stribeck effect)")
+    stribeck_velocity_radps: float = Field(0.1, gt=0.0, le=100.0, description="rad/s, Stribeck velocity")
+    viscous_Nms: NonNegPair = Field((0.0, 0.0), description="N m s/rad, viscous friction")
+    stiffness_Nm_per_rad: tuple[Annotated[float, Field(gt=0.0, le=1e9)],
+                                Annotated[float, Field(gt=0.0, le=1e9)]] | None = Field(
+        None, description="Nm/rad, gear stiffness of a two-mass joint; null: rigid joints")
+    damping_Nms_per_rad: NonNegPair = Field((0.0, 0.0), description="N m s/rad, gear damping (two-mass joints)")
+    motor_inertia_kgm2: tuple[Annotated[float, Field(gt=0.0, le=1e4)], Annotated[float, Field(gt=0.0, le=1e4)]] = (
+        Field((0.5, 0.5), description="kg m^2, motor + gear inertia reflected to the joint (two-mass joints)"))
+    backlash_arcmin: tuple[Annotated[float, Field(ge=0.0, le=60.0)], Annotated[float, Field(ge=0.0, le=60.0)]] = (
+        Field((0.0, 0.0), description="arcmin, the gear's lost motion (two-mass joints only)"))
+
+    @property
+    def friction(self) -> bool:
+        return any(self.coulomb_Nm) or any(self.viscous_Nms) or (self.static_Nm is not None and any(self.static_Nm))
+
+    @property
+    def elastic(self) -> bool:
+        return self.stiffness_Nm_per_rad is not None
+
+    @model_validator(mode="after")
+    def _static_above_coulomb(self):
+        if self.static_Nm is not None and any(s < c for s, c in zip(self.static_Nm, self.coulomb_Nm, strict=True)):
+            raise ValueError("static_Nm must be >= coulomb_Nm")
+        if any(self.backlash_arcmin) and self.stiffness_Nm_per_rad is None:
+            raise ValueError("backlash_arcmin needs two-mass joints (stiffness_Nm_per_rad)")
+        return self
+
+
+def check(cfg) -> None:
+    """Two-mass joints: semi-implicit Euler at the physics rate, so the fastest joint mode must stay well below it."""
+    j = cfg.plant.joints
+    if not j.elastic:
+        return
+    from hil_core.arm import inverse_kinematics, mass_matrix
+
+    dt = 1.0 / cfg.plant.physics_rate_hz
+    d = cfg.control.desired
+    arm = cfg.arm.params()
+    _, q2 = inverse_kinematics(arm, d.x_m, d.y_m, d.elbow)
+    m11, m12, m22 = mass_matrix(arm, q2)
+    det = m11 * m22 - m12 * m12
+    w_link = (m22 / det, m11 / det)  # diagonal of M^-1
+    for i in range(2):
+        K, Jm = j.stiffness_Nm_per_rad[i], j.motor_inertia_kgm2[i]
+        w = math.sqrt(K * (1.0 / Jm + w_link[i]))
+        if w * dt > 0.5:
+            raise ConfigError("plant.joints.stiffness_Nm_per_rad", f"joint {i + 1}: a {w / (2 * math.pi):.0f} Hz "
+                              f"mode needs plant.physics_rate_hz >= {2.0 * w:.0f} Hz")
+
+
+register("joints", section=JointsConfig, enabled=lambda s: s.friction or s.elastic, check=check,
+         description="joint friction (Coulomb + viscous + Stribeck, stick/slip) and two-mass elasticity with backlash",
+         params=lambda sec, cfg, timeline: params(sec), n_params=N_PARAMS,
+         initial_state=lambda p, start: initial_state(p, start.q1, start.q2, start.tau1, start.tau2), data_slot="js",
+         kernel_order=1)

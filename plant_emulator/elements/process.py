@@ -11,6 +11,12 @@
 from __future__ import annotations
 
 import math
+from typing import Annotated
+
+from pydantic import Field
+
+from hil_core.plant_elements import register
+from protocol.registry import Section
 
 # parameters
 FORCE_ON, OMEGA, VIB1, VIB2, DRIFT_PER_S, WEAR_ON, WEAR_PER_AREA = range(7)
@@ -47,3 +53,29 @@ def wear(p, s, area_mm2: float) -> None:
     """Another `area_mm2` cut (sample spacing x depth): the wheel's radius loss grows."""
     s[AREA_MM2] += area_mm2
     s[WEAR_MM] = s[AREA_MM2] * p[WEAR_PER_AREA]
+
+
+# ---- the element's declaration: its config section (plant.process) and its registration ----------------------
+
+class ProcessConfig(Section):
+    """plant.process: the grinding process beyond the nominal contact model (plant_emulator/elements/
+    process.py). Defaults: a perfect wheel, constant coefficients."""
+
+    spindle_vibration_pct: tuple[Annotated[float, Field(ge=0.0, le=50.0)], Annotated[float, Field(ge=0.0, le=50.0)]] = (
+        Field((0.0, 0.0), description="%, force ripple at the spindle frequency and its 2nd harmonic, of Fn (and Ft)"))
+    spindle_speed_hz: float | None = Field(None, gt=0.0, le=1e4, description="Hz, wheel revolutions per second; "
+                                           "null: grinding.wheel_speed_mps / (pi x wheel_diameter_mm)")
+    grinding_ratio: float | None = Field(None, gt=0.0, le=1e6, description="-, G: removed volume per volume of "
+                                         "wheel worn; the wheel's radius shrinks accordingly. null: no wear")
+    coefficient_drift_pct: float = Field(0.0, ge=-90.0, le=100.0, description="%, linear change of the contact "
+                                         "model's coefficients over the whole scenario")
+
+    @property
+    def active(self) -> bool:
+        return any(self.spindle_vibration_pct) or self.grinding_ratio is not None or self.coefficient_drift_pct != 0.0
+
+
+register("process", section=ProcessConfig, enabled=lambda s: s.active,
+         description="the grinding process beyond the contact model: spindle vibration, wheel wear, coefficient drift",
+         params=lambda sec, cfg, timeline: params(sec, cfg.grinding, timeline.total_s), n_params=N_PARAMS,
+         initial_state=lambda p, start: initial_state(), data_slot="ps", kernel_order=3)

@@ -13,6 +13,13 @@ Generator seeded by plant.sensor.seed, in blocks) so the Python and compiled ker
 from __future__ import annotations
 
 import math
+from typing import Annotated, Literal
+
+from pydantic import Field
+
+from hil_core.config import ConfigError
+from hil_core.plant_elements import register
+from protocol.registry import Section
 
 # parameters
 EVERY, DELAY, ORDER, B0, B1, B2, A1, A2, NOISE, LSB, RANGE, BIAS_X, BIAS_Y, DRIFT_X, DRIFT_Y = range(15)
@@ -106,3 +113,65 @@ def sensor_substep(p, s, noise, fx: float, fy: float, k: int, dt: float) -> None
         s[OUT_X], s[OUT_Y] = s[j], s[j + 1]
         s[j], s[j + 1] = s[HELD_X], s[HELD_Y]
         s[RING_I] = (int(s[RING_I]) + 1) % d
+
+
+# ---- the element's declaration: its config section (plant.sensor) and its registration ----------------------
+
+Pair2 = tuple[Annotated[float, Field(ge=-1e4, le=1e4)], Annotated[float, Field(ge=-1e4, le=1e4)]]
+
+
+class SensorConfig(Section):
+    """plant.sensor: the wrist F/T sensor chain (plant_emulator/elements/sensor.py). Per axis, in order:
+    bias + drift, sample-and-hold at the sensor's rate, low-pass, white noise, quantisation, saturation,
+    transport latency. All defaults: the true contact force at each control sample (the ideal sensor)."""
+
+    sample_rate_hz: float | None = Field(None, gt=0.0, le=1e6, description="Hz, the sensor's own sample rate "
+                                         "(sample-and-hold); null = the control rate. Must divide "
+                                         "plant.physics_rate_hz")
+    latency_s: float = Field(0.0, ge=0.0, le=0.1, description="s, transport latency from a sample to its report; "
+                             "a whole number of physics sub-steps")
+    bias_N: Pair2 = Field((0.0, 0.0), description="N, (x, y) offset of the reading at the start of the run")
+    bias_drift_N_per_s: tuple[Annotated[float, Field(ge=-100.0, le=100.0)],
+                              Annotated[float, Field(ge=-100.0, le=100.0)]] = Field(
+        (0.0, 0.0), description="N/s, (x, y) linear drift of the bias over the run")
+    lowpass_hz: float | None = Field(None, gt=0.0, le=1e6, description="Hz, the sensor's low-pass cut-off at its "
+                                     "sample rate; null: none")
+    lowpass_order: Literal[1, 2] = Field(1, description="1: first-order (exponential smoothing); 2: 2nd-order "
+                                         "Butterworth (bilinear, pre-warped: -3 dB at lowpass_hz)")
+    noise_std_N: float = Field(0.0, ge=0.0, le=1000.0, description="N rms, white noise on each sample and axis "
+                               "(after the filter: the figure a datasheet gives)")
+    lsb_N: float = Field(0.0, ge=0.0, le=100.0, description="N per LSB, quantisation of the reading; 0: none")
+    range_N: float | None = Field(None, gt=0.0, le=1e6, description="N, saturation of each axis at +-range_N; "
+                                  "null: none")
+    seed: int = Field(0, ge=0, description="seed of the noise")
+
+    @property
+    def active(self) -> bool:
+        return (self.sample_rate_hz is not None or self.latency_s > 0.0 or any(self.bias_N)
+                or any(self.bias_drift_N_per_s) or self.lowpass_hz is not None or self.noise_std_N > 0.0
+                or self.lsb_N > 0.0 or self.range_N is not None)
+
+
+def check(cfg) -> None:
+    """Rates that divide, a latency of whole sub-steps, a filter below Nyquist."""
+    pl = cfg.plant
+    dt = 1.0 / pl.physics_rate_hz
+    sen = pl.sensor
+    fs = sen.sample_rate_hz if sen.sample_rate_hz is not None else 1.0 / cfg.control.period_s
+    every = pl.physics_rate_hz / fs
+    if abs(every - round(every)) > 1e-6 or round(every) < 1:
+        raise ConfigError("plant.sensor.sample_rate_hz", f"must divide plant.physics_rate_hz {pl.physics_rate_hz:g} Hz "
+                          f"(got {fs:g} Hz)")
+    lat = sen.latency_s / dt
+    if abs(lat - round(lat)) > 1e-6:
+        raise ConfigError("plant.sensor.latency_s", f"must be a whole number of physics sub-steps ({dt * 1e6:g} us), "
+                          f"got {sen.latency_s:g} s")
+    if sen.lowpass_hz is not None and sen.lowpass_hz >= 0.5 * fs:
+        raise ConfigError("plant.sensor.lowpass_hz", f"must be below half the sensor's sample rate ({0.5 * fs:g} Hz)")
+
+
+register("sensor", section=SensorConfig, enabled=lambda s: s.active, check=check,
+         description="the wrist F/T sensor chain: sample-and-hold, bias + drift, low-pass, noise, LSB, range, latency",
+         params=lambda sec, cfg, timeline: params(sec, cfg.plant.physics_rate_hz, cfg.control.period_s),
+         n_params=N_PARAMS, initial_state=lambda p, start: initial_state(p, start.fx, start.fy), data_slot="ss",
+         kernel_order=2)
