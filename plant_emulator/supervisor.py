@@ -101,6 +101,10 @@ class PlantSupervisor:
     def check(self, k: int, t_s: float, stop_requested: bool = False) -> Decision:
         """At the start of cycle k (plant time t_s): a stop request, CMD_FINAL, the watchdog, the end of the
         safe reaction. A TRIP decision is recorded (`trip`) before it is returned."""
+        # the common case first, in few operations: it runs every cycle
+        if not stop_requested and self.fault is None and self.final_received is None and \
+                k - self.last_cmd_rx_cycle < self.watchdog_cycles:
+            return RUN
         if stop_requested:
             return Decision(Action.END if self.tripped else Action.INTERRUPT, "stop requested")
         if self.tripped:
@@ -110,17 +114,17 @@ class PlantSupervisor:
             return self.trip(f"controller stopped before the end (CMD_FINAL{safe} at t={t_s:.4f} s)", t_s,
                              peer_gone=True)
         silent = k - self.last_cmd_rx_cycle
-        if silent >= self.watchdog_cycles:
-            why = self.rejects()
-            return self.trip(f"watchdog: no valid command for {silent * self.period_s * 1e3:.0f} ms "
-                             f"(plant.watchdog_s = {self.watchdog_s:g} s)" + (f"; {why}" if why else ""), t_s,
-                             watchdog=True)
-        return RUN
+        why = self.rejects()
+        return self.trip(f"watchdog: no valid command for {silent * self.period_s * 1e3:.0f} ms "
+                         f"(plant.watchdog_s = {self.watchdog_s:g} s)" + (f"; {why}" if why else ""), t_s,
+                         watchdog=True)
 
     def check_force(self, fn_peak_N: float, t_s: float) -> Decision:
         """After a cycle's physics (ending at plant time t_s), its largest true normal force."""
-        if self.tripped or not fn_peak_N > self.hard_force_limit_N:
-            return HOLD if self.tripped else RUN
+        if not fn_peak_N > self.hard_force_limit_N:
+            return RUN if self.fault is None else HOLD
+        if self.fault is not None:
+            return HOLD
         return self.trip(f"hard force limit: true Fn {fn_peak_N:.1f} N > {self.hard_force_limit_N:g} N at "
                          f"t={t_s:.4f} s", t_s)
 

@@ -29,7 +29,7 @@ TAU1, TAUD1, TAU2, TAUD2 = range(4)
 
 
 def params(d, dt: float) -> list[float]:
-    """From plant.drive (hil_core.config.DriveConfig) at the physics sub-step dt."""
+    """From plant.drive (DriveConfig, below) at the physics sub-step dt."""
     ad = np.eye(2)
     bd = np.zeros(2)
     if d.bandwidth_hz is not None:

@@ -35,7 +35,7 @@ TH1, TH2, THD1, THD2 = range(4)
 
 
 def params(j) -> list[float]:
-    """From plant.joints (hil_core.config.JointsConfig)."""
+    """From plant.joints (JointsConfig, below)."""
     fs = j.static_Nm if j.static_Nm is not None else j.coulomb_Nm
     k = j.stiffness_Nm_per_rad if j.elastic else (0.0, 0.0)
     return [1.0 if j.friction else 0.0, 1.0 if j.elastic else 0.0, j.coulomb_Nm[0], j.coulomb_Nm[1], fs[0], fs[1],

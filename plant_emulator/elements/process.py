@@ -26,7 +26,7 @@ AREA_MM2, WEAR_MM = range(2)
 
 
 def params(pr, grinding, total_s: float) -> list[float]:
-    """From plant.process (hil_core.config.ProcessConfig), the grinding section and the scenario's length."""
+    """From plant.process (ProcessConfig, below), the grinding section and the scenario's length."""
     f_hz = pr.spindle_speed_hz
     if f_hz is None:
         f_hz = grinding.wheel_speed_mps / (math.pi * grinding.wheel_diameter_mm * 1e-3)

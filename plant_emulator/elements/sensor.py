@@ -44,7 +44,7 @@ def filter_coefficients(order: int, fc_hz: float | None, fs_hz: float) -> tuple[
 
 
 def params(s, physics_rate_hz: float, control_period_s: float) -> list[float]:
-    """From plant.sensor (hil_core.config.SensorConfig)."""
+    """From plant.sensor (SensorConfig, below)."""
     fs = s.sample_rate_hz if s.sample_rate_hz is not None else 1.0 / control_period_s
     every = round(physics_rate_hz / fs)
     delay = round(s.latency_s * physics_rate_hz)
