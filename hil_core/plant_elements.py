@@ -49,7 +49,7 @@ class StartState(NamedTuple):
 
 
 def enabled(variant: Variant, section) -> bool:
-    return bool(variant.hook("enabled", lambda s: False)(section))
+    return bool(variant.hook("enabled")(section))
 
 
 def kernel_elements() -> list[Variant]:
