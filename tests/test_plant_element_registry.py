@@ -3,6 +3,7 @@ model's parameters and the data's state come from it, laid out as the physics ke
 element registered in one place (here, in the test) is validated, checked, listed and documented."""
 
 import inspect
+import json
 
 import pytest
 from conftest import CONFIGS
@@ -121,3 +122,20 @@ def test_an_elements_kernel_hooks_come_together_and_enabled_is_required():
     with pytest.raises(ValueError, match="enabled"):
         register("blind", section=ThermalConfig)
     assert "half" not in ELEMENTS and "blind" not in ELEMENTS
+
+
+def test_grind_elements_lists_them_and_what_a_preset_turns_on(capsys):
+    from grind.cli import main
+
+    assert main(["elements", "--plant", "industrial"]) == 0
+    out = capsys.readouterr().out
+    for v in ELEMENTS:
+        assert f"\n{v.name} (on): {v.description}" in "\n" + out
+        assert all(f"    {key} = " in out for key in (f"plant.{v.name}.{k}" for k in v.keys()))
+    assert main(["elements", "--json"]) == 0
+    listing = json.loads(capsys.readouterr().out)["elements"]
+    assert {e["name"]: e["kernel"] for e in listing} == {"calibration": False, "drive": True, "joints": True,
+                                                        "process": True, "sensor": True}
+    assert all(e["enabled"] is None for e in listing)
+    assert main(["elements", "--plant", "no_such_preset"]) == 2
+    assert "plant.preset: unknown preset 'no_such_preset'" in capsys.readouterr().err
