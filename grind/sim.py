@@ -16,15 +16,16 @@ import json
 import math
 import sys
 import time
+from array import array
 from pathlib import Path
 
 import numpy as np
 
 from controller.law import RobotState, make_law
+from hil_core.arm import forward_kinematics
 from hil_core.config import Config, resolved_dict
 from hil_core.metrics import run_metrics
-from plant_emulator.drive import CommandMailbox
-from plant_emulator.plant import PlantData, PlantModel, measure_force, step, tool_height_mm, tool_position
+from plant_emulator.plant import PlantData, PlantModel, measure_force, step
 
 COLUMNS = (
     "t", "pass_index", "q1", "q2", "qd1", "qd2", "x", "y", "s_mm", "Fn", "Ft", "Fn_peak", "Fn_measured", "kn",
@@ -87,13 +88,24 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
     delay = cfg.plant.command_delay_cycles
     runaway = cfg.safety.runaway_position_error_m
 
-    rows = []  # one tuple per cycle (a list append costs less than a numpy row assignment)
+    # the records: one flat float buffer, a row of len(COLUMNS) per cycle (array.extend of a tuple costs
+    # less than a numpy row assignment, and the buffer becomes the table without a conversion)
+    rows = array("d")
     profiles = []
     pass_start_profile = data.workpiece.profile("before")
     status = "ok"
-    mailbox = CommandMailbox(delay)
+    # the live plant's delay line (plant_emulator.drive.CommandMailbox, plant clock): cycle k applies the
+    # answer to state k - delay; before that one is due, the drive holds the answer to state 0. Every
+    # state is answered in its own cycle here, so the mailbox reduces to a list indexed by cycle.
+    commands = []
     wire = CanWire(cfg) if cfg.transport.kind == "can" else None
     nx, ny = model.frame.nx, model.frame.ny
+    # what the loop calls, looked up once (module globals: bench/bench_sim.py times them by replacing them)
+    plant_step, encoders, isfinite, hypot = step, data.encoders, math.isfinite, math.hypot
+    part_height_mm = model.part.height_mm
+    desired = model.timeline.desired
+    arm = model.arm
+    total_s = model.timeline.total_s
     wall0 = time.perf_counter()
     last_report = wall0
     k_pass = 0
@@ -104,47 +116,44 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
             pass_start_profile = data.workpiece.profile("before")
             k_pass = data.pass_index
         fx, fy = measure_force(model, data)
-        state = RobotState(data.t, *data.encoders(model), fx, fy)
+        t_sample = data.t
+        state = RobotState(t_sample, *encoders(model), fx, fy)
         out = law(state if wire is None else wire.state(k, state, data.pass_index), Ts)
         tau_cmd, kn = (out.tau1, out.tau2), out.kn
-        x, y = tool_position(model, data)
+        x, y = forward_kinematics(arm, data.q1, data.q2)
         fn_measured, error_normal_m = out.Fn, out.error_normal_m
         if wire is not None:
             tau_cmd, kn = wire.command(k, tau_cmd, kn)
             # the plant's records: the force as measured before the wire, the error of the true position
-            xd, yd, _, _ = model.timeline.desired(data.t)
+            xd, yd, _, _ = desired(t_sample)
             fn_measured, error_normal_m = fx * nx + fy * ny, (xd - x) * nx + (yd - y) * ny
-        # the live plant's delay line: cycle k applies the answer to state k - delay; before that one is
-        # due, the drive holds the first command computed
-        mailbox.post(k, tau_cmd, k)
-        tau = mailbox.choose(k)[0]
-        t_sample = data.t
+        commands.append(tau_cmd)
+        tau = commands[k - delay] if k >= delay else commands[0]
         fn_sample, ft_sample = data.Fn, data.Ft
         s_sample, hs_sample = data.s_mm, data.h_surface_mm
-        step(model, data, tau[0], tau[1])
-        rows.append((
+        plant_step(model, data, tau[0], tau[1])
+        tau_p, tau_bar, tau_hat = out.tau_p, out.tau_bar, out.tau_hat
+        rows.extend((
             t_sample, data.pass_index, state.q1, state.q2, state.qd1, state.qd2, x, y, s_sample, fn_sample,
-            ft_sample, data.fn_peak, fn_measured, kn, tau[0], tau[1], out.tau_p[0], out.tau_p[1], out.tau_bar[0],
-            out.tau_bar[1], out.tau_hat[0], out.tau_hat[1], error_normal_m, hs_sample,
-            tool_height_mm(model, x, y),
+            ft_sample, data.fn_peak, fn_measured, kn, tau[0], tau[1], tau_p[0], tau_p[1], tau_bar[0],
+            tau_bar[1], tau_hat[0], tau_hat[1], error_normal_m, hs_sample, part_height_mm(x, y),
         ))
-        if not (math.isfinite(data.q1) and math.isfinite(data.q2) and math.isfinite(data.qd1)
-                and math.isfinite(data.qd2)):
+        if not (isfinite(data.q1) and isfinite(data.q2) and isfinite(data.qd1) and isfinite(data.qd2)):
             status = f"unstable: non-finite joint state at t={data.t:.4f} s"
             break
-        if abs(out.error_normal_m) > runaway or math.hypot(x - out.x_d, y - out.y_d) > runaway:
-            status = (f"unstable: tool {math.hypot(x - out.x_d, y - out.y_d) * 1e3:.1f} mm from the desired path "
+        if abs(out.error_normal_m) > runaway or hypot(x - out.x_d, y - out.y_d) > runaway:
+            status = (f"unstable: tool {hypot(x - out.x_d, y - out.y_d) * 1e3:.1f} mm from the desired path "
                       f"at t={data.t:.4f} s (limit safety.runaway_position_error_m = {runaway} m)")
             break
         if progress and (k & 255) == 0:
             now = time.perf_counter()
             if now - last_report > 1.0:
                 last_report = now
-                print(f"sim: {data.t:.2f} / {model.timeline.total_s:.2f} s simulated "
+                print(f"sim: {data.t:.2f} / {total_s:.2f} s simulated "
                       f"({100.0 * k / n_cycles:.0f} %)", file=sys.stderr, flush=True)
     profiles.append((pass_start_profile, data.workpiece.profile("after")))
 
-    rows = np.array(rows, dtype=np.float64).reshape(-1, len(COLUMNS))
+    rows = np.frombuffer(rows, dtype=np.float64).reshape(-1, len(COLUMNS)).copy()
     wall = time.perf_counter() - wall0
     rec = {c: rows[:, i] for i, c in enumerate(COLUMNS)}
     rec["pass_index"] = rec["pass_index"].astype(int)

@@ -32,6 +32,7 @@ from plant_emulator.contact import ContactParams
 from plant_emulator.elements import calibration, drive, joint, process, sensor
 
 NOISE_BLOCK = 8192  # standard normals drawn at a time for the sensor's noise
+_warmed_up = False  # the compiled kernel has been called once in this process (compiled or loaded)
 
 @dataclass(frozen=True, slots=True)
 class PlantModel:
@@ -107,8 +108,10 @@ class PlantModel:
             params=np.array(params, dtype=np.float64) if kernel_name == "compiled" else params,
             ap=ap, gp=gp, dp=dp, jp=jp, sp=sp, pp=pp,
         )
-        if kernel_name == "compiled":
-            warm_up(model, cfg)
+        global _warmed_up
+        if kernel_name == "compiled" and not _warmed_up:
+            warm_up(model, cfg)  # once per process: every model calls the kernel with the same types
+            _warmed_up = True
         return model
 
     def arrays(self, values):
@@ -194,19 +197,26 @@ def step(model: PlantModel, data: PlantData, tau1: float, tau2: float, n: int | 
     tau2 = tm if tau2 > tm else (-tm if tau2 < -tm else tau2)
     data.tau1, data.tau2 = tau1, tau2
 
-    # pass boundaries are handled at control-period granularity
+    # pass boundaries are handled at control-period granularity; Timeline.phase and Timeline.scan_mm inlined
+    # (the same arithmetic: this runs once per control period)
     dt = model.dt
     wp = data.workpiece
     tl = model.timeline
     t0 = data.k * dt
-    k_pass, _ = tl.phase(t0)
+    pass_s = tl.pass_duration_s
+    ended = t0 >= pass_s * tl.passes
+    if ended:
+        k_pass, tp = tl.passes - 1, pass_s
+    else:
+        k_pass = int(t0 // pass_s)
+        tp = t0 - k_pass * pass_s
     if k_pass != data.pass_index:
         data.pass_index = k_pass
         wp.start_pass()
         data.last_index = None
     if model.part_feed:
-        scan = tl.scan_mm(t0)  # the part's travel so far in this pass, mm
-        dscan = 0.0 if t0 >= tl.total_s else tl.feed_speed_mps * 1e3 * dt
+        scan = tl.feed_speed_mps * tp * 1e3 - tl.lead_mm  # the part's travel so far in this pass, mm
+        dscan = 0.0 if ended else tl.feed_speed_mps * 1e3 * dt
     else:
         scan, dscan = -tl.lead_mm, 0.0  # the tool's own displacement carries the scan
     ss = data.ss
