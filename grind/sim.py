@@ -16,7 +16,6 @@ import json
 import math
 import sys
 import time
-from array import array
 from pathlib import Path
 
 import numpy as np
@@ -88,9 +87,7 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
     delay = cfg.plant.command_delay_cycles
     runaway = cfg.safety.runaway_position_error_m
 
-    # the records: one flat float buffer, a row of len(COLUMNS) per cycle (array.extend of a tuple costs
-    # less than a numpy row assignment, and the buffer becomes the table without a conversion)
-    rows = array("d")
+    rows = []  # one tuple per cycle (a list append costs less than a numpy row assignment or array.extend)
     profiles = []
     pass_start_profile = data.workpiece.profile("before")
     status = "ok"
@@ -133,7 +130,7 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
         s_sample, hs_sample = data.s_mm, data.h_surface_mm
         plant_step(model, data, tau[0], tau[1])
         tau_p, tau_bar, tau_hat = out.tau_p, out.tau_bar, out.tau_hat
-        rows.extend((
+        rows.append((
             t_sample, data.pass_index, state.q1, state.q2, state.qd1, state.qd2, x, y, s_sample, fn_sample,
             ft_sample, data.fn_peak, fn_measured, kn, tau[0], tau[1], tau_p[0], tau_p[1], tau_bar[0],
             tau_bar[1], tau_hat[0], tau_hat[1], error_normal_m, hs_sample, part_height_mm(x, y),
@@ -153,7 +150,7 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
                       f"({100.0 * k / n_cycles:.0f} %)", file=sys.stderr, flush=True)
     profiles.append((pass_start_profile, data.workpiece.profile("after")))
 
-    rows = np.frombuffer(rows, dtype=np.float64).reshape(-1, len(COLUMNS)).copy()
+    rows = np.array(rows, dtype=np.float64).reshape(-1, len(COLUMNS))
     wall = time.perf_counter() - wall0
     rec = {c: rows[:, i] for i, c in enumerate(COLUMNS)}
     rec["pass_index"] = rec["pass_index"].astype(int)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from math import cos, sin
 
 
 @dataclass(frozen=True, slots=True)
@@ -57,7 +58,8 @@ class ArmParams:
 def forward_kinematics(p: ArmParams, q1: float, q2: float) -> tuple[float, float]:
     """Tool-point position (x, y) in metres."""
     q12 = q1 + q2
-    return (p.l1 * math.cos(q1) + p.l2 * math.cos(q12), p.l1 * math.sin(q1) + p.l2 * math.sin(q12))
+    l1, l2 = p.l1, p.l2
+    return (l1 * cos(q1) + l2 * cos(q12), l1 * sin(q1) + l2 * sin(q12))
 
 
 def inverse_kinematics(p: ArmParams, x: float, y: float, elbow: int = 1) -> tuple[float, float]:
@@ -78,9 +80,10 @@ def inverse_kinematics(p: ArmParams, x: float, y: float, elbow: int = 1) -> tupl
 
 def jacobian(p: ArmParams, q1: float, q2: float) -> tuple[float, float, float, float]:
     """Tool-point Jacobian d(x, y)/dq as (J11, J12, J21, J22)."""
-    s1, c1 = math.sin(q1), math.cos(q1)
-    s12, c12 = math.sin(q1 + q2), math.cos(q1 + q2)
-    return (-p.l1 * s1 - p.l2 * s12, -p.l2 * s12, p.l1 * c1 + p.l2 * c12, p.l2 * c12)
+    q12 = q1 + q2
+    l1, l2 = p.l1, p.l2
+    s12, c12 = sin(q12), cos(q12)
+    return (-l1 * sin(q1) - l2 * s12, -l2 * s12, l1 * cos(q1) + l2 * c12, l2 * c12)
 
 
 def jacobian_dot_qdot(p: ArmParams, q1: float, q2: float, qd1: float, qd2: float) -> tuple[float, float]:
@@ -88,29 +91,29 @@ def jacobian_dot_qdot(p: ArmParams, q1: float, q2: float, qd1: float, qd2: float
     w12 = qd1 + qd2
     a = qd1 * qd1
     b = w12 * w12
-    return (
-        -p.l1 * math.cos(q1) * a - p.l2 * math.cos(q1 + q2) * b,
-        -p.l1 * math.sin(q1) * a - p.l2 * math.sin(q1 + q2) * b,
-    )
+    q12 = q1 + q2
+    l1, l2 = p.l1, p.l2
+    return (-l1 * cos(q1) * a - l2 * cos(q12) * b, -l1 * sin(q1) * a - l2 * sin(q12) * b)
 
 
 def mass_matrix(p: ArmParams, q2: float) -> tuple[float, float, float]:
     """M(q) as (M11, M12, M22); symmetric, depends on q2 only."""
-    k = p.m2 * p.l1 * p.lc2 * math.cos(q2)
-    m22 = p.m2 * p.lc2 * p.lc2 + p.I2
+    m2, l1, lc2 = p.m2, p.l1, p.lc2
+    k = m2 * l1 * lc2 * cos(q2)
+    m22 = m2 * lc2 * lc2 + p.I2
     m12 = m22 + k
-    m11 = p.m1 * p.lc1 * p.lc1 + p.I1 + p.m2 * p.l1 * p.l1 + m22 + 2.0 * k
+    m11 = p.m1 * p.lc1 * p.lc1 + p.I1 + m2 * l1 * l1 + m22 + 2.0 * k
     return m11, m12, m22
 
 
 def bias_forces(p: ArmParams, q1: float, q2: float, qd1: float, qd2: float) -> tuple[float, float]:
     """h(q, qdot): Coriolis, centrifugal, gravity and viscous joint damping torques (eq. 1)."""
-    hc = p.m2 * p.l1 * p.lc2 * math.sin(q2)
+    m2, l1, lc2, gx, gy = p.m2, p.l1, p.lc2, p.gx, p.gy
+    hc = m2 * l1 * lc2 * sin(q2)
     # gravity torque = -dP/dq with P = -sum m_k g . p_ck; only the in-plane gravity vector matters
-    s1, c1 = math.sin(q1), math.cos(q1)
-    s12, c12 = math.sin(q1 + q2), math.cos(q1 + q2)
-    g_link2 = p.m2 * p.lc2 * (p.gy * c12 - p.gx * s12)
-    g1 = -(p.m1 * p.lc1 + p.m2 * p.l1) * (p.gy * c1 - p.gx * s1) - g_link2
+    q12 = q1 + q2
+    g_link2 = m2 * lc2 * (gy * cos(q12) - gx * sin(q12))
+    g1 = -(p.m1 * p.lc1 + m2 * l1) * (gy * cos(q1) - gx * sin(q1)) - g_link2
     g2 = -g_link2
     return (
         -hc * (2.0 * qd1 * qd2 + qd2 * qd2) + g1 + p.b1 * qd1,
