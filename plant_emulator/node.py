@@ -98,6 +98,7 @@ class PlantNode(Node):
 
     ROLE = "plant"
     log = log
+    _closed: tuple | None = None  # the cycle closed this tick, not yet in the deadline monitor
 
     def __init__(self, cfg: Config, out_dir: Path, telemetry=None, notifier: SdNotifier | None = None,
                  clock_ns=time.monotonic_ns, state_seq_base: int | None = None):
@@ -283,9 +284,11 @@ class PlantNode(Node):
         if skipped:
             self.counts["overrun_ticks"] += skipped
         self.drain()
-        if self.prev is not None:
-            self._close_cycle(k - 1, *self.prev)
+        # cycle k - 1 closes now (answered in time or not); its accounting in the deadline monitor waits
+        # until cycle k's state is out and its physics done (_account_closed): not on the path to the send
+        self._closed = self._close_answer(k - 1, *self.prev) if self.prev is not None else None
         if not self._supervise(k):
+            self._account_closed()
             return False
         compute_us = self._cycle(k, wake_ns, lateness_us)
         if compute_us is None:
@@ -335,7 +338,20 @@ class PlantNode(Node):
         self.notifier.status(f"plant safe hold: session {self.session}, {reason}")
 
     def _close_cycle(self, j: int, lateness_us: float, compute_us: float, period_us: float | None) -> bool:
+        self._closed = self._close_answer(j, lateness_us, compute_us, period_us)
+        return self._account_closed()
+
+    def _close_answer(self, j: int, lateness_us: float, compute_us: float, period_us: float | None) -> tuple:
+        """Cycle j closes: an answer arriving from now on is late. What the monitor is to record of it."""
         got, rtt = self.answers.close(j)
+        return j, got, rtt, self.fault is None, lateness_us, compute_us, period_us
+
+    def _account_closed(self) -> bool:
+        """The closed cycle into the deadline monitor (and its round trip into the records); True: a miss."""
+        closed, self._closed = self._closed, None
+        if closed is None:
+            return False
+        j, got, rtt, fault_free, lateness_us, compute_us, period_us = closed
         vals = {"lateness_us": lateness_us, "compute_us": compute_us}
         if period_us is not None:
             vals["period_us"] = period_us
@@ -343,7 +359,7 @@ class PlantNode(Node):
             vals["rtt_us"] = rtt
             if j < self.rec.n_rows:
                 self.rec.set_rtt(j, rtt)
-        return self.mon.cycle(missed=not got and self.fault is None, **vals)
+        return self.mon.cycle(missed=not got and fault_free, **vals)
 
     def _cycle(self, k: int, wake_ns: int, lateness_us: float) -> float | None:
         """Cycle k: the torque, sample k out, one period of physics, the records. Returns the compute time
@@ -363,6 +379,7 @@ class PlantNode(Node):
         sample = Sample.of(model, data, fx, fy)
         step(model, data, tau[0], tau[1])
         compute_us = (self.now_ns() - wake_ns) * 1e-3
+        self._account_closed()  # cycle k - 1's, before anything reads the monitor
         rtt = float(self.answers.rtt_us[0]) if k == 0 else math.nan  # filled in when the cycle closes
         self.rec.record(k, sample, data, applied, self.seq - 1, rtt, lateness_us)
         if not all(map(math.isfinite, (data.q1, data.q2, data.qd1, data.qd2))):
