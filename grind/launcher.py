@@ -186,7 +186,9 @@ def cmd_up(args) -> int:
     from hil_core.telemetry import merge_rrd, new_recording_id
 
     rec_id = new_recording_id()
-    args.set = list(args.set) + [f"telemetry.recording_id={rec_id}"]
+    # the per-process files carry no chunk manifest (the SDK would hold it in memory for the whole run);
+    # their merge below writes recording.rrd with one. A --set of the user's comes later and wins.
+    args.set = ["telemetry.rrd_footer=false", *args.set, f"telemetry.recording_id={rec_id}"]
     viewer = None
     mode = list(args.rerun) if args.rerun else ["save"]
     if args.viewer:

@@ -138,6 +138,33 @@ def test_two_processes_save_then_merge_into_one_rrd(tmp_path: Path) -> None:
     assert_both_processes(merged, rid)
 
 
+def _footer_warnings(path: Path) -> list[str]:
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        RrdReader(str(path)).recordings()
+    return [str(w.message) for w in caught if "footer" in str(w.message)]
+
+
+def test_without_footer_the_parts_hold_everything_and_the_merge_has_one(tmp_path: Path) -> None:
+    """rrd_footer=false (what grind up sets): no chunk manifest in the per-process files (the SDK would keep
+    it in memory for the whole run), every value still in them, and the merged file ends with a footer."""
+    env = rerun_env(tmp_path)
+    rid = new_recording_id()
+    cfg = TelemetryConfig(sink="save", path=str(tmp_path / "nf_{process}.rrd"), recording_id=rid,
+                          rrd_footer=False, close_timeout_s=LOADED_HOST_CLOSE_S)
+    run_workers(cfg, env)
+    parts = [tmp_path / "nf_plant.rrd", tmp_path / "nf_controller.rrd"]
+    for part in parts:
+        assert _footer_warnings(part), f"{part.name} has a footer"
+    merged = merge_rrd(parts, tmp_path / "run.rrd")
+    assert _footer_warnings(merged) == []
+    assert_both_processes(merged, rid)
+
+
 def test_two_processes_connect_to_one_local_server_that_saves(tmp_path: Path) -> None:
     """The live variant: a headless `rerun --serve-grpc --bind 127.0.0.1 --save` records both."""
     env = rerun_env(tmp_path)
@@ -255,6 +282,8 @@ def test_config_is_validated() -> None:
         TelemetryConfig(recording_id="has spaces")
     with pytest.raises(ValidationError):
         TelemetryConfig(sinks="save")  # extra key
+    with pytest.raises(ValidationError, match="rrd_footer"):
+        TelemetryConfig(rrd_footer="sometimes")
     assert TelemetryConfig().path_for("plant") == Path("telemetry_plant.rrd")
 
 

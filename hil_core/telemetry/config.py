@@ -31,6 +31,12 @@ class TelemetryConfig(BaseModel):
         min_length=1,
         description="output file for sink=save; '{process}' is replaced by the process name",
     )
+    rrd_footer: bool = Field(
+        True,
+        description="sink=save: end the .rrd with its chunk manifest; the SDK keeps it in memory until close "
+                    "(grows with the chunks sent, ~2.7 MB per minute of 20 series at 1 kHz): off for long runs "
+                    "(the file stays readable; grind up turns it off, its merged recording.rrd has a footer)",
+    )
     url: str = Field(
         "rerun+http://127.0.0.1:9876/proxy", description="gRPC proxy URL of a Rerun server for sink=connect"
     )

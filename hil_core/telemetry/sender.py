@@ -70,11 +70,14 @@ class RerunSink:
         self._blueprint_resent = False
 
     # ---- sink ---------------------------------------------------------------------------------------
-    def open_save(self, path: str, blueprint: Any = None) -> None:
+    def open_save(self, path: str, blueprint: Any = None, footer: bool = True) -> None:
+        """footer=False: no chunk manifest at the end, so the SDK keeps no per-chunk record in memory (it
+        would grow for as long as the run sends); the file is still a valid .rrd (`rerun rrd merge` or
+        `rerun rrd optimize` writes one with a footer)."""
         from pathlib import Path
 
         Path(path).parent.mkdir(parents=True, exist_ok=True)
-        self.rec.save(path)
+        self.rec.save(path, write_footer=footer)
         self._set_blueprint(blueprint, resend=False)
 
     def open_connect(self, url: str, blueprint: Any = None) -> None:
@@ -381,7 +384,7 @@ def main(argv: list[str]) -> int:
             except Exception as exc:  # a layout problem must not cost the run
                 log_.warning("telemetry %s: no blueprint: %s", process, exc)
         if cfg.sink == "save":
-            sink.open_save(str(cfg.path_for(process)), blueprint)
+            sink.open_save(str(cfg.path_for(process)), blueprint, footer=cfg.rrd_footer)
         else:
             sink.open_connect(cfg.url, blueprint)
     except Exception as exc:
