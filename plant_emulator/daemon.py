@@ -25,6 +25,7 @@ writes the session's outputs, re-arms with a fresh emulator state and waits for 
 
 from __future__ import annotations
 
+import gc
 import logging
 import sys
 import time
@@ -284,6 +285,10 @@ class PlantDaemon(PlantNode):
             self.last_session_status = self.status
         self.transport.end_session()  # a new session key for the next controller: nothing of this one verifies
         self._new_session()
+        # the collector is off in a live daemon (rt.gc_freeze): free what the finished session left in
+        # reference cycles (hdrhistogram's histograms and encoders, ~140 KB each, 8 per session), or a
+        # service keeps every session's
+        gc.collect()
         self.alive()
         self.notifier.status(self._waiting_text())
         log.info("re-armed: waiting for the next controller (session %d)", self.session + 1)
