@@ -21,8 +21,9 @@ plant:
     ripple_pct: 1.5                # ripple 1-2 %
     ripple_periods_per_rev: 600.0  # assumption: 6 per motor revolution x a 100:1 gear
   joints:
-    coulomb_Nm: [2.0, 2.0]         # Coulomb 1-5 % of rated torque (1 % of arm.tau_max_Nm = 200 Nm)
-    static_Nm: [2.6, 2.6]          # static friction 1.2-1.5 x Coulomb
+    # the drive this arm needs (docs/plant.md): T = 1.5 x (gravity + the 150 N cap at full reach) = 204 / 96 Nm
+    coulomb_Nm: [1.02, 0.48]       # Franka Panda fit (Gaz et al. 2019): 0.3-0.7 % of max torque; 0.5 % of T
+    static_Nm: [1.37, 0.65]        # static friction 1.2-1.5 x Coulomb: 1.35 x
     stribeck_velocity_radps: 0.1   # Stribeck velocity 0.05-0.2 rad/s
     viscous_Nms: [0.5, 0.5]        # assumption
     stiffness_Nm_per_rad: [85000.0, 28000.0]  # CSF-32 harmonic drive K3 ~ 9.8e4; first mode ~100 Hz here
