@@ -17,7 +17,7 @@ def test_industrial_preset_switches_every_element_on():
     assert pl.preset == "industrial"
     assert pl.sensor.active and pl.drive.active and pl.joints.friction and pl.joints.elastic
     assert pl.calibration.active and pl.process.active
-    assert pl.sensor.lowpass_hz == 250.0 and pl.sensor.latency_s == 0.001 and pl.joints.static_Nm == (2.6, 2.6)
+    assert pl.sensor.lowpass_hz == 250.0 and pl.sensor.latency_s == 0.001 and pl.joints.static_Nm == (1.37, 0.65)
 
 
 def test_ideal_preset_and_no_preset_are_the_same_plant():
@@ -34,7 +34,7 @@ def test_the_configs_own_plant_keys_win_over_the_preset(tmp_path):
     cfg = load_config(CASE3, ["plant.preset=industrial", "plant.sensor.noise_std_N=0",
                               "plant.joints.stiffness_Nm_per_rad=null", "plant.joints.backlash_arcmin=[0, 0]"])
     assert cfg.plant.sensor.noise_std_N == 0.0 and cfg.plant.sensor.lowpass_hz == 250.0
-    assert not cfg.plant.joints.elastic and cfg.plant.joints.coulomb_Nm == (2.0, 2.0)
+    assert not cfg.plant.joints.elastic and cfg.plant.joints.coulomb_Nm == (1.02, 0.48)
     # a preset by path, relative to the config, as an include key in the file
     (tmp_path / "mine.yaml").write_text("plant:\n  sensor: {latency_s: 0.002}\n")
     (tmp_path / "c.yaml").write_text("plant:\n  preset: mine.yaml\n  physics_rate_hz: 20000\n")

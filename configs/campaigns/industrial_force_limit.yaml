@@ -28,9 +28,10 @@ vary:
   plant.drive.bandwidth_hz: uniform(1000, 2000)
   plant.drive.torque_constant_error_pct.0: uniform(-5, 5)
   plant.drive.torque_constant_error_pct.1: uniform(-5, 5)
-  # joints: Coulomb friction 0.5-1.3 % of the 200 Nm rated torque (the preset's static friction is 2.6 Nm)
-  plant.joints.coulomb_Nm.0: uniform(1.0, 2.6)
-  plant.joints.coulomb_Nm.1: uniform(1.0, 2.6)
+  # joints: Coulomb friction 0.3-0.7 % of the 204 / 96 Nm drive torque (Franka fit; docs/plant.md), the top
+  # held at the preset's static friction (1.37 / 0.65 Nm: static >= Coulomb)
+  plant.joints.coulomb_Nm.0: uniform(0.61, 1.37)
+  plant.joints.coulomb_Nm.1: uniform(0.29, 0.65)
   # calibration: absolute accuracy of a few tenths of a mm, part registration likewise
   plant.calibration.link_length_error_mm.0: normal(0.0, 0.2)
   plant.calibration.link_length_error_mm.1: normal(0.0, 0.2)
