@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Literal, Protocol
 
 from pydantic import Field
 
@@ -303,10 +303,22 @@ class ShiftedReferenceLaw(PathLaw):
             out.append(tau + fc * math.tanh(push))
         return (out[0], out[1])
 
+    # while the force side is in charge its reference already follows the measured force: the integral's
+    # normal part is held there, except what pulls the tool back (integrating the approach to the cap
+    # would push the tool past it: the 1 mm lump peaked at 1.19 F_nmax that way)
+    hold_normal_integral = False
+
     def _position_integral(self, ex: float, ey: float, dt: float) -> tuple[float, float]:
         if self.ki <= 0.0 or self._retract is not None:
             self._ix = self._iy = 0.0
             return 0.0, 0.0
+        if self.hold_normal_integral and self._engaged > 0.0:
+            nx, ny = self.frame.nx, self.frame.ny
+            en = ex * nx + ey * ny
+            # at the cap only what pulls the tool back (the force above the limit) is integrated
+            en = en * (1.0 - self._engaged) + min(en, 0.0) * self._engaged
+            et = -ex * ny + ey * nx
+            ex, ey = en * nx - et * ny, en * ny + et * nx
         lim = self.integral_limit_mps2 / self.ki
         self._ix = min(max(self._ix + ex * dt, -lim), lim)
         self._iy = min(max(self._iy + ey * dt, -lim), lim)
@@ -394,6 +406,73 @@ def _smooth_min(a: float, b: float, width: float) -> tuple[float, float]:
     return min(a, b) - (width - abs(u)) ** 2 / (4.0 * width), w_b
 
 
+def lowpass_coefficients(order: int, fc_hz: float, fs_hz: float) -> tuple[float, float, float, float, float]:
+    """(b0, b1, b2, a1, a2) of y = b0 x + b1 x' + b2 x'' - a1 y' - a2 y'' (primes: earlier samples): order 1
+    an exponential smoothing, order 2 a Butterworth by the bilinear transform pre-warped to -3 dB at fc."""
+    if order == 1:
+        alpha = 1.0 - math.exp(-2.0 * math.pi * fc_hz / fs_hz)
+        return alpha, 0.0, 0.0, alpha - 1.0, 0.0
+    k = math.tan(math.pi * fc_hz / fs_hz)
+    norm = 1.0 / (1.0 + math.sqrt(2.0) * k + k * k)
+    b0 = k * k * norm
+    return b0, 2.0 * b0, b0, 2.0 * (k * k - 1.0) * norm, (1.0 - math.sqrt(2.0) * k + k * k) * norm
+
+
+def notch_coefficients(f0_hz: float, q: float, fs_hz: float) -> tuple[float, float, float, float, float]:
+    """A notch (zero gain at f0, -3 dB width f0 / q, unit gain at DC and Nyquist), bilinear with pre-warping."""
+    w0 = 2.0 * math.pi * f0_hz / fs_hz
+    alpha = math.sin(w0) / (2.0 * q)
+    a0 = 1.0 + alpha
+    c = -2.0 * math.cos(w0)
+    return 1.0 / a0, c / a0, 1.0 / a0, c / a0, (1.0 - alpha) / a0
+
+
+class ForceFilter:
+    """The law's own filter on the F/T reading, per axis: a cascade of biquads (transposed direct form II).
+    `delay_s`: its group delay at low frequency (what the surface estimate must allow for)."""
+
+    def __init__(self, sections: list[tuple[float, float, float, float, float]], delay_s: float):
+        self.sections = sections
+        self.delay_s = delay_s
+        self._z = [[0.0, 0.0, 0.0, 0.0] for _ in sections]  # (x: z1, z2, y: z1, z2) per section
+        self._primed = False
+
+    @classmethod
+    def from_config(cls, f, period_s: float, spindle_hz: float | None) -> ForceFilter | None:
+        fs = 1.0 / period_s
+        sections, delay = [], 0.0
+        if f.force_lowpass_hz is not None:
+            sections.append(lowpass_coefficients(f.force_lowpass_order, f.force_lowpass_hz, fs))
+            wc = 2.0 * math.pi * f.force_lowpass_hz
+            delay += (1.0 if f.force_lowpass_order == 1 else math.sqrt(2.0)) / wc
+        notch = f.notch_hz if f.notch_hz is not None else (spindle_hz if f.notch_spindle else None)
+        if notch is not None:
+            for h in range(1, f.notch_harmonics + 1):
+                if h * notch < 0.5 * fs:
+                    sections.append(notch_coefficients(h * notch, f.notch_q, fs))
+                    delay += 1.0 / (f.notch_q * 2.0 * math.pi * h * notch)  # a notch's group delay at DC
+        return cls(sections, delay) if sections else None
+
+    def __call__(self, fx: float, fy: float) -> tuple[float, float]:
+        if not self._primed:  # start at rest on the first reading (no step response from zero)
+            self._primed = True
+            for z, (b0, b1, b2, a1, a2) in zip(self._z, self.sections, strict=True):
+                g = (b0 + b1 + b2) / (1.0 + a1 + a2)
+                z[0], z[1] = (b1 + b2 - g * (a1 + a2)) * fx, (b2 - g * a2) * fx
+                z[2], z[3] = (b1 + b2 - g * (a1 + a2)) * fy, (b2 - g * a2) * fy
+                fx, fy = g * fx, g * fy
+            return fx, fy
+        for z, (b0, b1, b2, a1, a2) in zip(self._z, self.sections, strict=True):
+            yx = b0 * fx + z[0]
+            z[0] = b1 * fx - a1 * yx + z[1]
+            z[1] = b2 * fx - a2 * yx
+            yy = b0 * fy + z[2]
+            z[2] = b1 * fy - a1 * yy + z[3]
+            z[3] = b2 * fy - a2 * yy
+            fx, fy = yx, yy
+        return fx, fy
+
+
 class ForceLimitLaw(ShiftedReferenceLaw):
     """`force_limit`: the normal reference bounded by the predicted surface + the depth at F_nmax."""
 
@@ -402,9 +481,16 @@ class ForceLimitLaw(ShiftedReferenceLaw):
     def __init__(self, arm, frame, timeline, *, kp, kv, F_nmax, F_nd, model: ContactParams, delay_cycles: int,
                  period_s: float, blend_m: float, horizon_extra_cycles: float, surface_velocity_hz: float,
                  contact_threshold_N: float, margin_N: float, delay_compensation: bool, sensor_delay_s: float = 0.0,
-                 tool_motion_compensation: float = 0.0):
+                 tool_motion_compensation: float = 0.0, force_filter: ForceFilter | None = None,
+                 hold_normal_integral: bool = False):
         super().__init__(arm, frame, timeline, kp=kp, kv=kv, F_nmax=F_nmax, F_nd=F_nd)
+        self.hold_normal_integral = hold_normal_integral
         self.model = model
+        # the law's own filter on the reading (low-pass, notch at the spindle's frequency): its group delay
+        # adds to the reading's age
+        self.force_filter = force_filter
+        if force_filter is not None:
+            sensor_delay_s += force_filter.delay_s
         self.delay = delay_cycles
         self.period = period_s
         self.blend = blend_m
@@ -421,6 +507,13 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self.sensor_delay_s = sensor_delay_s
         self.tool_comp = tool_motion_compensation
         self._z_hist: list[tuple[float, float]] = []  # (t, z), newest last, covering sensor_delay_s
+
+    def _sense(self, s: RobotState, dt: float) -> RobotState:
+        s = super()._sense(s, dt)
+        if self.force_filter is None:
+            return s
+        fx, fy = self.force_filter(s.Fx, s.Fy)
+        return RobotState(s.t, s.q1, s.q2, s.qd1, s.qd2, fx, fy)
 
     def _z_at(self, t: float, z: float) -> float:
         """The tool's normal position sensor_delay_s before t (linear between recorded states)."""
@@ -575,6 +668,18 @@ class ForceLimitConfig(Section):
     tool_motion_compensation: float = Field(0.0, ge=0.0, le=1.5, description="-, at the cap J^T F is predicted "
                                             "across the delays from the tool's own motion by this fraction "
                                             "(0 = the measured force: a dashpot k_c T)")
+    hold_integral_at_cap: bool = Field(True, description="with control.position_integral_rad_s: while the "
+                                       "limit is in charge the integral along n only pulls back, never pushes in")
+    force_lowpass_hz: float | None = Field(None, gt=0.0, le=1e4, description="Hz, the law's own low-pass on the "
+                                           "F/T reading (its group delay is added to the reading's age); null: none")
+    force_lowpass_order: Literal[1, 2] = Field(2, description="1: first-order; 2: 2nd-order Butterworth")
+    notch_spindle: bool = Field(False, description="a notch on the F/T reading at the spindle's frequency "
+                                "(plant.process.spindle_speed_hz, or the wheel speed over its circumference)")
+    notch_hz: float | None = Field(None, gt=0.0, le=1e4, description="Hz, a notch at this frequency; null: at the "
+                                   "spindle's when notch_spindle, else none")
+    notch_harmonics: int = Field(2, ge=1, le=4, description="notches at 1..this many times the notch frequency "
+                                 "(those below the control rate's Nyquist)")
+    notch_q: float = Field(2.0, gt=0.1, le=100.0, description="-, the notch's quality factor (-3 dB width f / q)")
 
 
 def _common(cfg: Config):
@@ -600,7 +705,19 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         blend_m=f.blend_mm * 1e-3, horizon_extra_cycles=f.horizon_extra_cycles,
         surface_velocity_hz=f.surface_velocity_hz, contact_threshold_N=f.contact_threshold_N,
         margin_N=f.margin_N, delay_compensation=f.delay_compensation, sensor_delay_s=sensor_delay_s(cfg),
-        tool_motion_compensation=f.tool_motion_compensation, **common)
+        tool_motion_compensation=f.tool_motion_compensation,
+        force_filter=ForceFilter.from_config(f, c.period_s, spindle_hz(cfg)),
+        hold_normal_integral=f.hold_integral_at_cap, **common)
+
+
+def spindle_hz(cfg: Config) -> float:
+    """The wheel's revolution frequency, Hz: what a cell commands its spindle to (plant.process.spindle_speed_hz,
+    or the grinding section's wheel speed over its circumference)."""
+    f = cfg.plant.process.spindle_speed_hz
+    if f is None:
+        g = cfg.grinding
+        f = g.wheel_speed_mps / (math.pi * g.wheel_diameter_mm * 1e-3)
+    return f
 
 
 LAWS.register("paper", factory=HybridForceLaw.from_config, plot_label="kn",

@@ -2,6 +2,7 @@
 docs/robust_control.md: every law on every case, offline, one column group per plant preset.
 
     .venv/bin/python tools/law_table.py [--presets ideal,industrial] [--out docs/runs/laws_lump_1mm] > /tmp/laws.md
+    .venv/bin/python tools/law_table.py --targets-only --robust --presets ideal,industrial,industrial_harsh
 
 Runs in parallel (one process per simulation), prints the Markdown tables, writes the three laws on the
 1 mm lump (1 kHz, one cycle of delay, the first preset) to OUT/plots.png. A preset is `plant.preset`
@@ -56,6 +57,23 @@ TARGET_CASES = (
 REGULATED = ["control.law=force_limit", "control.tare.enabled=true", "control.nominal_force_N=60"]
 
 
+# what a cell does about a non-ideal plant (configs/case3_1khz_force_limit_industrial.yaml, docs/robust_control.md):
+# the law's own options; the friction compensation is the preset's Coulomb friction times --friction-identified
+ROBUST = ["control.force_limit.surface_velocity_hz=20", "control.force_limit.margin_N=7.5",
+          "control.registration.drift_time_constant_s=0.1", "control.position_integral_rad_s=20"]
+
+
+def robust_overrides(preset: str, identified: float) -> list[str]:
+    """ROBUST plus a friction compensation of `identified` x the preset's Coulomb friction; none on ideal."""
+    if preset == "ideal":
+        return []
+    import yaml
+
+    joints = yaml.safe_load((ROOT / "configs" / "plants" / f"{preset}.yaml").read_text())["plant"].get("joints", {})
+    fc = [round(identified * c, 4) for c in joints.get("coulomb_Nm", [0.0, 0.0])]
+    return [*ROBUST, f"control.friction_compensation_Nm=[{fc[0]}, {fc[1]}]"]
+
+
 def preset_overrides(preset: str) -> list[str]:
     """The overrides that put a case on a plant preset (the ideal one: today's default plant)."""
     if preset == "ideal":
@@ -90,17 +108,22 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="an override for the targets table's runs (repeatable)")
     ap.add_argument("--targets-only", action="store_true", help="only the regulated-nominal targets table")
+    ap.add_argument("--robust", action="store_true", help="the targets table with what a cell does about a "
+                    "non-ideal preset (ROBUST, and the friction compensation below)")
+    ap.add_argument("--friction-identified", type=float, default=0.8, help="with --robust: the friction "
+                    "compensation as this fraction of the preset's Coulomb friction (default 0.8)")
     args = ap.parse_args()
     presets = [p for p in args.presets.split(",") if p]
+    robust = {pr: robust_overrides(pr, args.friction_identified) if args.robust else [] for pr in presets}
     if args.targets_only:
-        tjobs = [(c, [*REGULATED, *ov, *preset_overrides(pr), *args.set]) for _, c, ov in TARGET_CASES
+        tjobs = [(c, [*REGULATED, *ov, *preset_overrides(pr), *robust[pr], *args.set]) for _, c, ov in TARGET_CASES
                  for pr in presets]
         with ProcessPoolExecutor() as ex:
             print_targets(presets, list(ex.map(_one, tjobs)))
         return
     jobs = [(c, [f"control.law={law}", *ov, *preset_overrides(pr)]) for _, c, ov in CASES for law in LAWS
             for pr in presets]
-    tjobs = [(c, [*REGULATED, *ov, *preset_overrides(pr), *args.set]) for _, c, ov in TARGET_CASES
+    tjobs = [(c, [*REGULATED, *ov, *preset_overrides(pr), *robust[pr], *args.set]) for _, c, ov in TARGET_CASES
              for pr in presets]
     with ProcessPoolExecutor() as ex:
         results = list(ex.map(_one, jobs + tjobs))

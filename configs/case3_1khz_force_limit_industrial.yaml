@@ -1,0 +1,61 @@
+# Case 3's force-limiting law on the industrial plant preset, with what a cell does about that plant
+# (docs/robust_control.md, "The industrial preset"): tare the F/T sensor in the air, register the part by a
+# touch-off and hold a regulated 60 N nominal, compensate the joints' friction from an identified model,
+# integral action in the position loop, a cap margin for the spindle's periodic force.
+#   grind sim configs/case3_1khz_force_limit_industrial.yaml        (grind up: the same, live)
+# The rest is case3_1khz_force_limit.yaml:
+# Case 3 (the 1 mm lump) at the daemon's rate with the force-limiting law: Fn <= F_nmax by construction.
+# control.law: force_limit keeps position control along the path (eqs. 9-10, the paper's kp and kv) and
+# bounds the normal reference by the surface estimated from the measured force (inverse of the contact
+# model) plus the depth at F_nmax, predicted across the one cycle of command delay (README, "Control laws
+# at daemon rates"). Two passes: the first cuts the ~0.49 mm the cap allows, the second most of the rest.
+# Everything else is paper_case3_lump_1mm.yaml:
+#   - lump: 10 mm wide at the base with 3 mm raised-cosine flanks, centred 15 mm into a 30 mm scan;
+#     the part moves past the tool at v_w = 20 mm/s (1.8 s per pass with the 3 mm leads)
+#   - arm: uniform rods, gravity in the arm's plane (-y); control at 1 kHz with one cycle of command
+#     delay and 20 kHz physics (the rates of the live HIL rig)
+scenario:
+  name: case3_1khz_force_limit_industrial
+  passes: 2
+workpiece:
+  surface: {point_m: [0.6, 0.0], normal: [1.0, 0.0]}   # the paper's vertical surface X_w = 0.6 m
+  length_mm: 30.0
+  feed: workpiece
+  feed_speed_mps: 0.02
+  features:
+    - {kind: lump, center_mm: 15.0, height_mm: 1.0, width_mm: 10.0, edge_mm: 3.0}
+control:
+  law: force_limit
+  period_s: 0.001
+  kp: 10000.0
+  kv: 100.0
+  F_nmax_N: 150.0
+  desired: {x_m: 0.600145, y_m: 0.1, elbow: 1}
+  force_limit:
+    blend_mm: 0.02            # smooth minimum of path and limit over 20 um
+    horizon_extra_cycles: 1.0 # predict an advancing surface delay + 1 periods ahead
+    # the surface velocity filtered at 20 Hz, below the arm's first elastic mode (~100-120 Hz): at 100 Hz the
+    # limit follows the mode and the cap oscillates (the 1 mm lump: 0-220 N at 120 Hz)
+    surface_velocity_hz: 20.0
+    # the spindle's periodic force is real and +5 % of the mean (grind analyze): the limit 7.5 N lower
+    margin_N: 7.5
+  contact_model: {}           # the controller believes the plant's own grinding model
+  tare: {enabled: true}       # zero the F/T reading in the air during the approach
+  nominal_force_N: 60.0       # regulated: a touch-off registers the part, a drift correction holds it
+  registration:
+    drift_time_constant_s: 0.1  # follows the -20 % coefficient drift (-11 %/s) within ~1 N
+  # the joints' Coulomb friction as identified: 80 % of the preset's 1.02 / 0.48 Nm (an identification 20 %
+  # low, as a fit that leaves the Stribeck rise and the static excess out does)
+  friction_compensation_Nm: [0.82, 0.38]
+  # integral action of the position loop (ki = kp x 20/s): what is left of the friction and the drives' 3 %
+  # torque-constant error no longer holds the tool a deadband off its path
+  position_integral_rad_s: 20.0
+plant:
+  preset: industrial
+  physics_rate_hz: 20000
+  command_delay_cycles: 1
+rt:
+  # idle CPUs poll instead of halting while the daemons run (PM QoS, /dev/cpu_dma_latency, root): on the
+  # 2-vCPU VM the pair's round trip p50 fell from ~320 to ~195 us and its unapplied cycles from ~0.5 % to
+  # ~0.1 % (bench/bench_rt_path.py --variant, 2026-12-16). Costs a busy CPU when idle; null leaves it.
+  cpu_dma_latency_us: 0
