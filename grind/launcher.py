@@ -216,8 +216,6 @@ def cmd_up(args) -> int:
         args.set = list(args.set) + [f"security.key_path={key_path}"]
     children = [
         _Child("plant", _child_argv("plant", args, out, rerun_for("plant")), notify_dir, out / "plant.log"),
-        _Child("controller", _child_argv("controller", args, out, rerun_for("controller")), notify_dir,
-               out / "controller.log"),
     ]
     stop_requested = []
 
@@ -229,6 +227,17 @@ def cmd_up(args) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     t_start = time.monotonic()
     ready_deadline = t_start + cfg.transport.ready_timeout_s + 30.0  # + interpreter and library start-up
+    # The controller starts once the plant listens (its READY=1), as the systemd units order them: on a busy
+    # host the plant's start-up (imports, the model, the kernel) can take longer than the controller's
+    # transport.ready_timeout_s, which counts from the controller's own start.
+    plant_child = children[0]
+    while (not plant_child.ready and plant_child.proc.poll() is None and not stop_requested
+           and time.monotonic() < ready_deadline):
+        plant_child.poll_notify()
+        time.sleep(0.02)
+    if plant_child.proc.poll() is None and not stop_requested:
+        children.append(_Child("controller", _child_argv("controller", args, out, rerun_for("controller")),
+                               notify_dir, out / "controller.log"))
     total = cfg.pass_duration_s * cfg.scenario.passes
     announced = False
     last_progress = t_start
@@ -238,7 +247,7 @@ def cmd_up(args) -> int:
             for c in children:
                 c.poll_notify()
             now = time.monotonic()
-            if not announced and all(c.ready for c in children):
+            if not announced and len(children) == 2 and all(c.ready for c in children):
                 announced = True
                 _remove(key_path)  # both have read it: no copy outlives the start-up
                 t_run = now

@@ -93,8 +93,9 @@ def test_duplicate_and_reorder_commands_in_lockstep(pairs):
     m, pm = pair.metrics(), pair.plant_metrics()
     f = m["transport"]["faults"]
     assert f["duplicated"] > 50 and f["reordered"] > 20
-    # duplicates and overtaken messages fail the sequence check: counted, never applied
-    assert pm["transport"]["rejects"]["seq"] >= f["duplicated"]
+    # duplicates and overtaken messages fail the sequence check: counted, never applied (a duplicate of the
+    # last command or two can arrive after the plant has ended its session and closed its subscriber)
+    assert pm["transport"]["rejects"]["seq"] >= f["duplicated"] - 2
     assert "rejected" in pair.plant.text()  # logged (rate-limited)
     assert pair.plant.text().count("(seq)") < 10
     assert_is_the_simulator(pm, pair.cfg, assert_arm_safe(pair))

@@ -138,6 +138,10 @@ class TelemetryProducer:
             }
             root = str(Path(__file__).resolve().parents[2])
             env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
+            if not self.config.rrd_footer and "RUST_LOG" not in env:
+                # the SDK warns at every file saved without a footer; the one who asked for that (grind up)
+                # writes the footer in its merge, so the warning would only bury the start line in the log
+                env["RUST_LOG"] = "warn,re_log_encoding::rrd::file_sink=error"
             try:
                 self._proc = subprocess.Popen(
                     [sys.executable, "-m", "hil_core.telemetry.sender", json.dumps(spec)],
