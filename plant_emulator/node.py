@@ -110,7 +110,6 @@ class PlantNode(Node):
         self.period_ns = int(round(self.Ts * 1e9))
         self.model = PlantModel.from_config(cfg)
         self.n_cycles = int(round(self.model.timeline.total_s / self.Ts))
-        self.hard_limit = cfg.hard_force_limit_N
         # The hold's torque is computed once per control cycle (zero-order hold), so its discrete-time
         # stability depends on bandwidth x period: keep 10 Hz at 1 kHz, and the same product at slower
         # rates (the ~100 Hz runs inside the QEMU vcan harness: 10 Hz there pushed the tool into the part).
@@ -440,7 +439,7 @@ class PlantNode(Node):
         timing["kn_switch"] = self.kn.summary()
         timing["overrun_ticks"] = self.counts["overrun_ticks"]
         return self.rec.metrics(self.data, self.run_figures(self.rec.n_rows * self.Ts), self.session, dict(
-            hard_force_limit_N=self.hard_limit, timing=timing, transport=self.transport_metrics(),
+            hard_force_limit_N=self.supervisor.hard_force_limit_N, timing=timing, transport=self.transport_metrics(),
             commands=dict(self.counts), fault=self.fault, plant_kernel=self.model.kernel_name,
             rt=self.rt_report.as_dict() if self.rt_report else None,
             config=resolved_dict(self.cfg)))
