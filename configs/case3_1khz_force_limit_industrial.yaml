@@ -46,7 +46,7 @@ control:
     drift_time_constant_s: 0.1  # follows the -20 % coefficient drift (-11 %/s) within ~1 N
   # the joints' Coulomb friction as identified: 80 % of the preset's 1.02 / 0.48 Nm (an identification 20 %
   # low, as a fit that leaves the Stribeck rise and the static excess out does)
-  friction_compensation_Nm: [0.82, 0.38]
+  friction_compensation_Nm: [0.816, 0.384]
   # integral action of the position loop (ki = kp x 20/s): what is left of the friction and the drives' 3 %
   # torque-constant error no longer holds the tool a deadband off its path
   position_integral_rad_s: 20.0

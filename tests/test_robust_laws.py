@@ -247,3 +247,128 @@ def test_tare_and_registration_run_the_same_in_the_lockstep_pair():
     np.testing.assert_allclose(run.Fn, sim.rec["Fn"], rtol=1e-9, atol=1e-9)
     assert run.controller.law.calibration_summary() == sim.metrics["calibration"]
     assert sim.metrics["calibration"]["tare"][0]["bias_N"] == pytest.approx([1.0, -0.8], abs=0.1)
+
+
+# ---- the industrial preset: force_limit with what a cell does about it ----------------------------------------
+# configs/case3_1khz_force_limit_industrial.yaml: the preset, tare, the regulated 60 N, the joints' friction
+# compensated from a model identified 20 % low, integral action in the position loop held at the cap, the
+# surface velocity below the elastic mode, a cap margin for the spindle's force (docs/robust_control.md)
+INDUSTRIAL = "case3_1khz_force_limit_industrial.yaml"
+# what tools/law_table.py --robust measures on the preset and the targets each case meets there; the rest
+# are the shortfalls docs/robust_control.md explains
+INDUSTRIAL_MET = {
+    "lump 1 mm": ("peak", "nominal", "contact", "gouge", "removal"),
+    "lump 0.1 mm": ("peak", "nominal", "contact", "gouge"),
+    "pit 1 mm": ("peak", "nominal"),
+    "step 0.6 mm": ("peak", "contact", "gouge"),
+    "sine 0.3 mm": ("peak", "contact"),
+}
+
+
+def industrial(case, *overrides):
+    """The case's feature on the industrial configuration, one pass."""
+    name, ov = CASES[case]
+    features = [o for o in ov if o.startswith("workpiece.features")]
+    if name != "paper_case3_lump_1mm.yaml":  # the pit and the 0.1 mm lump: their own feature
+        cfg = load_config(CONFIGS / name)
+        features = ["workpiece.features=" + repr([f.model_dump(exclude_none=True) for f in cfg.workpiece.features])]
+    return run(INDUSTRIAL, "scenario.passes=1", *features, *overrides).metrics
+
+
+def target_met(m, target, case):
+    if target == "peak":
+        return m["fn_max_N"] <= 1.03 * F_NMAX
+    if target == "nominal":
+        return abs(m["fn_nominal_settled_N"] - F_NOM) <= 0.05 * F_NOM
+    if target == "contact":
+        return m["contact_loss_ms"] <= 1.0
+    if target == "gouge":
+        return m["gouge_max_mm"] <= 0.05
+    return abs(m["feature_removed_vs_allowed"] - 1.0) <= 0.05
+
+
+@pytest.mark.parametrize("case", list(INDUSTRIAL_MET))
+def test_industrial_preset_targets_met(case):
+    m = industrial(case)
+    assert m["calibration"]["registration"]["touch_s"] is not None
+    missed = [t for t in INDUSTRIAL_MET[case] if not target_met(m, t, case)]
+    assert not missed, (missed, {k: m[k] for k in ("fn_max_N", "fn_nominal_settled_N", "contact_loss_ms",
+                                                   "gouge_max_mm", "feature_removed_vs_allowed")})
+
+
+def test_industrial_case_is_the_law_tables_case():
+    """The test's way to the cases is the table's (tools/law_table.py --robust): the same run."""
+    from tools.law_table import REGULATED as TABLE_REGULATED
+    from tools.law_table import preset_overrides, robust_overrides
+
+    name, ov = CASES["lump 0.1 mm"]
+    table = run(name, *TABLE_REGULATED, *ov, *preset_overrides("industrial"),
+                *robust_overrides("industrial", 0.8)).metrics
+    assert industrial("lump 0.1 mm")["fn_max_N"] == pytest.approx(table["fn_max_N"], rel=1e-9)
+
+
+@pytest.mark.parametrize("off,fails", [
+    (["control.force_limit.surface_velocity_hz=100"], "peak"),  # the limit follows the ~120 Hz elastic mode
+    (["control.force_limit.margin_N=0"], "peak"),  # the spindle's +5 % over the mean
+    (["control.friction_compensation_Nm=[0, 0]"], "peak"),
+    (["control.position_integral_rad_s=0"], "nominal"),  # friction's deadband holds the tool back
+    (["control.force_limit.hold_integral_at_cap=false"], "peak"),  # the integral pushes past the cap
+])
+def test_each_measure_is_needed_on_the_industrial_lump(off, fails):
+    assert target_met(industrial("lump 1 mm"), fails, "lump 1 mm")
+    assert not target_met(industrial("lump 1 mm", *off), fails, "lump 1 mm")
+
+
+def test_the_paper_gains_alone_miss_the_industrial_targets():
+    """Without the measures (tare and the regulated nominal only) the nominal is far off: what friction's
+    deadband does with the paper's 9.4 kN/m position loop (grind analyze)."""
+    name, _ = CASES["lump 1 mm"]
+    m = run(name, *REGULATED, "plant.preset=industrial").metrics
+    assert m["fn_nominal_settled_N"] < 0.8 * F_NOM
+    a = analyze(load_config(CONFIGS / name, [*REGULATED, "plant.preset=industrial"]))
+    assert a["plant_limits"]["friction"]["position_deadband_mm"] == pytest.approx(0.226, abs=0.005)
+
+
+# ---- the law's own force filter (force_limit.force_lowpass_hz, notch_spindle) ------------------------------------
+def _steady_gain(flt, f_hz, fs=1000.0, n=4000):
+    out = [flt(math.sin(2 * math.pi * f_hz * k / fs), 0.0)[0] for k in range(n)]
+    return float(np.max(np.abs(out[n // 2:])))
+
+
+@pytest.mark.parametrize("order,fc", [(1, 40.0), (2, 40.0), (2, 250.0)])
+def test_force_filter_low_pass_is_3_db_down_at_its_cut_off(order, fc):
+    from controller.law import ForceFilter, ForceLimitConfig
+
+    f = ForceLimitConfig(force_lowpass_hz=fc, force_lowpass_order=order)
+    if order == 2:  # the bilinear Butterworth, pre-warped: exactly 1/sqrt(2) at fc
+        assert _steady_gain(ForceFilter.from_config(f, 1e-3, None), fc) == pytest.approx(2 ** -0.5, rel=2e-3)
+    else:  # exponential smoothing: |alpha / (1 - (1 - alpha) e^-jw)|
+        a = 1.0 - math.exp(-2 * math.pi * fc / 1000.0)
+        w = 2 * math.pi * fc / 1000.0
+        g = a / abs(1.0 - (1.0 - a) * complex(math.cos(w), -math.sin(w)))
+        assert _steady_gain(ForceFilter.from_config(f, 1e-3, None), fc) == pytest.approx(g, rel=2e-3)
+    flt = ForceFilter.from_config(f, 1e-3, None)
+    assert [flt(7.0, -3.0) for _ in range(3)] == [pytest.approx((7.0, -3.0))] * 3  # starts at rest, DC gain 1
+    assert flt.delay_s == pytest.approx((1.0 if order == 1 else math.sqrt(2.0)) / (2 * math.pi * fc))
+
+
+def test_force_filter_notch_removes_the_spindle_frequency_and_its_harmonic():
+    from controller.law import ForceFilter, ForceLimitConfig, spindle_hz
+
+    cfg = load_config(CONFIGS / INDUSTRIAL)
+    f_s = spindle_hz(cfg)
+    assert f_s == pytest.approx(cfg.grinding.wheel_speed_mps / (math.pi * cfg.grinding.wheel_diameter_mm * 1e-3))
+    f = ForceLimitConfig(notch_spindle=True, notch_harmonics=2, notch_q=2.0)
+    for h in (1, 2):
+        assert _steady_gain(ForceFilter.from_config(f, 1e-3, f_s), h * f_s) < 1e-3
+    assert _steady_gain(ForceFilter.from_config(f, 1e-3, f_s), 5.0) == pytest.approx(1.0, abs=0.02)
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, ["control.force_limit.notch_spindle=true"]))
+    assert law.force_filter is not None and law.sensor_delay_s > make_law(cfg).sensor_delay_s
+
+
+@pytest.mark.parametrize("key,value", [("force_lowpass_hz", "0"), ("force_lowpass_order", "3"), ("notch_q", "0"),
+                                       ("notch_harmonics", "9"), ("notch_hz", "-5")])
+def test_cli_names_the_bad_force_filter_keys(key, value, capsys):
+    assert main(["sim", str(CONFIGS / INDUSTRIAL), "--set", f"control.force_limit.{key}={value}"]) == 2
+    err = capsys.readouterr().err
+    assert f"control.force_limit.{key}" in err and len(err.strip().splitlines()) == 1
