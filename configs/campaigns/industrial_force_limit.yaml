@@ -6,7 +6,12 @@
 #   .venv/bin/grind campaign configs/campaigns/industrial_force_limit.yaml --out runs/campaign_industrial
 # Format: docs/campaigns.md.
 name: industrial_force_limit
-base: ../case3_1khz_force_limit.yaml   # 1 kHz control, one cycle of delay, 20 kHz physics, F_nmax 150 N
+# 1 kHz control, one cycle of delay, 20 kHz physics, F_nmax 150 N, and what a cell does about the industrial
+# plant (docs/robust_control.md): the joints' friction compensated at 0.816 / 0.384 Nm (the drawn Coulomb
+# friction below makes that an identification error of -40 to +34 % on joint 1), integral action in the
+# position loop, a cap margin for the spindle; paper's law: none of these (they apply to force_limit and
+# admittance)
+base: ../case3_1khz_force_limit_industrial.yaml
 plant: industrial
 seed: 20261217
 samples: 200
