@@ -319,6 +319,17 @@ def test_each_measure_is_needed_on_the_industrial_lump(off, fails):
     assert not target_met(industrial("lump 1 mm", *off), fails, "lump 1 mm")
 
 
+def test_the_measures_hold_the_cap_at_two_cycles_of_delay():
+    """At two cycles of command delay the plain force_limit on the industrial preset loses the elastic mode
+    (a surface velocity filtered at 100 Hz follows it); with the measures the 1 mm lump stays under the cap."""
+    m = industrial("lump 1 mm", "plant.command_delay_cycles=2")
+    assert m["fn_max_N"] <= 1.03 * F_NMAX and m["contact_loss_ms"] == 0.0
+    name, _ = CASES["lump 1 mm"]
+    plain = run(name, "control.law=force_limit", "control.tare.enabled=true", "plant.preset=industrial",
+                "plant.command_delay_cycles=2").metrics
+    assert plain["fn_max_N"] > 2.0 * F_NMAX
+
+
 def test_the_paper_gains_alone_miss_the_industrial_targets():
     """Without the measures (tare and the regulated nominal only) the nominal is far off: what friction's
     deadband does with the paper's 9.4 kN/m position loop (grind analyze)."""
