@@ -1,9 +1,10 @@
 """`grind up CONFIG`: run the live HIL pair on this machine.
 
-Starts the plant emulator and the controller daemon as two separate child processes (they talk only
-over the configured transport, loopback by default), waits until both report READY over the
-sd_notify protocol (each child gets its own NOTIFY_SOCKET, exactly as under systemd), forwards
-SIGINT/SIGTERM, and ends with a summary table.
+Starts the plant emulator and, once the plant listens (its READY), the controller daemon as two
+separate child processes (they talk only over the configured transport, loopback by default), waits
+until both report READY over the sd_notify protocol (each child gets its own NOTIFY_SOCKET, exactly as
+under systemd), forwards SIGINT/SIGTERM, and ends with a summary table. The plant, started first, waits
+transport.ready_timeout_s + 30 s for its controller (the controller's own start-up included).
 
 Run key (security.mode mac, the default): a fresh random key per run, written with mode 0600 into the
 launcher's private temporary directory (mkdtemp: mode 0700, owned by this user), handed to both children
@@ -44,9 +45,9 @@ def _Child(role: str, argv: list[str], notify_dir: Path, log_path: Path) -> Serv
     return ServiceProcess(role, argv, log_path, notify_dir / f"{role}.sock")
 
 
-def _child_argv(role: str, args, out: Path, rerun: list[str]) -> list[str]:
+def _child_argv(role: str, args, out: Path, rerun: list[str], extra_sets: tuple[str, ...] = ()) -> list[str]:
     argv = [sys.executable, "-m", "grind.cli", role, args.config, "--out", str(out)]
-    for s in args.set:
+    for s in (*args.set, *extra_sets):
         argv += ["--set", s]
     return argv + ["--rerun", *rerun]
 
@@ -214,9 +215,12 @@ def cmd_up(args) -> int:
 
         key_path = write_key_file(notify_dir / "run.key")
         args.set = list(args.set) + [f"security.key_path={key_path}"]
-    children = [
-        _Child("plant", _child_argv("plant", args, out, rerun_for("plant")), notify_dir, out / "plant.log"),
-    ]
+    # The plant starts first and the controller once the plant listens (below), so the plant's wait for its
+    # controller also covers the controller's interpreter and library start-up: the same 30 s the launcher
+    # allows both for readiness.
+    plant_argv = _child_argv("plant", args, out, rerun_for("plant"),
+                             (f"transport.ready_timeout_s={cfg.transport.ready_timeout_s + 30.0:g}",))
+    children = [_Child("plant", plant_argv, notify_dir, out / "plant.log")]
     stop_requested = []
 
     def on_signal(signum, _frame):
