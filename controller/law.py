@@ -40,10 +40,9 @@ from hil_core.arm import (
     ArmParams,
     SurfaceFrame,
     bias_forces,
+    dynamics_terms,
     forward_kinematics,
     jacobian,
-    jacobian_dot_qdot,
-    mass_matrix,
 )
 from hil_core.contact import ContactParams
 from hil_core.laws import LAWS
@@ -105,14 +104,12 @@ def _computed_torque(p: ArmParams, q1, q2, qd1, qd2, jac, x, y, vx, vy, ref, kp,
     """eq. 9 towards the reference (x, y, vx, vy, ax, ay) in task space: tau_p."""
     j11, j12, j21, j22 = jac
     xr, yr, vxr, vyr, axr, ayr = ref
-    jdx, jdy = jacobian_dot_qdot(p, q1, q2, qd1, qd2)
+    (jdx, jdy), (m11, m12, m22), (h1, h2) = dynamics_terms(p, q1, q2, qd1, qd2)  # Jdot qdot, M(q), h
     ax = axr + kv * (vxr - vx) + kp * (xr - x) - jdx
     ay = ayr + kv * (vyr - vy) + kp * (yr - y) - jdy
     det = j11 * j22 - j12 * j21
     a1 = (j22 * ax - j12 * ay) / det
     a2 = (j11 * ay - j21 * ax) / det
-    m11, m12, m22 = mass_matrix(p, q2)
-    h1, h2 = bias_forces(p, q1, q2, qd1, qd2)
     return (m11 * a1 + m12 * a2 + h1, m12 * a1 + m22 * a2 + h2)
 
 

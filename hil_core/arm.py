@@ -121,6 +121,29 @@ def bias_forces(p: ArmParams, q1: float, q2: float, qd1: float, qd2: float) -> t
     )
 
 
+def dynamics_terms(p: ArmParams, q1: float, q2: float, qd1: float, qd2: float):
+    """What computed torque (eq. 9) needs of the arm at one state, in one call: (jacobian_dot_qdot,
+    mass_matrix, bias_forces) = ((jdx, jdy), (M11, M12, M22), (h1, h2)). The same expressions as those three
+    functions (same results to the bit), the sines and cosines taken once instead of in each."""
+    m2, l1, l2, lc2, gx, gy = p.m2, p.l1, p.l2, p.lc2, p.gx, p.gy
+    q12 = q1 + q2
+    s1, c1, s12, c12, s2, c2 = sin(q1), cos(q1), sin(q12), cos(q12), sin(q2), cos(q2)
+    w12 = qd1 + qd2
+    a = qd1 * qd1
+    b = w12 * w12
+    k = m2 * l1 * lc2 * c2
+    m22 = m2 * lc2 * lc2 + p.I2
+    hc = m2 * l1 * lc2 * s2
+    g_link2 = m2 * lc2 * (gy * c12 - gx * s12)
+    g1 = -(p.m1 * p.lc1 + m2 * l1) * (gy * c1 - gx * s1) - g_link2
+    g2 = -g_link2
+    return (
+        (-l1 * c1 * a - l2 * c12 * b, -l1 * s1 * a - l2 * s12 * b),
+        (p.m1 * p.lc1 * p.lc1 + p.I1 + m2 * l1 * l1 + m22 + 2.0 * k, m22 + k, m22),
+        (-hc * (2.0 * qd1 * qd2 + qd2 * qd2) + g1 + p.b1 * qd1, hc * qd1 * qd1 + g2 + p.b2 * qd2),
+    )
+
+
 @dataclass(frozen=True, slots=True)
 class SurfaceFrame:
     """Orientation of the workpiece surface: unit normal n (pointing into the material) and tangent t.

@@ -7,6 +7,7 @@ from hil_core.arm import (
     ArmParams,
     SurfaceFrame,
     bias_forces,
+    dynamics_terms,
     forward_kinematics,
     inverse_kinematics,
     jacobian,
@@ -113,3 +114,15 @@ def test_surface_jacobian_and_effective_mass_at_paper_pose():
     assert J1 == pytest.approx((J[0], J[1])) and J2 == pytest.approx((J[2], J[3]))
     # the shared design notes: 1 / (J1 M^-1 J1^T) = 1 / 1.06 at the paper's pose
     assert normal_effective_mass(ArmParams(), SurfaceFrame(), *q) == pytest.approx(0.94, abs=0.01)
+
+
+def test_dynamics_terms_are_the_three_functions_to_the_bit():
+    """The fused call the control law makes (one set of sines) gives exactly what jacobian_dot_qdot, mass_matrix
+    and bias_forces (each checked against the Lagrangian above) give, damping and in-plane gravity included."""
+    arms = [P, ArmParams.uniform_rods(lengths=(0.5, 0.3), masses=(3.0, 1.2), gravity=(2.0, -9.81), damping=(0.4, 0.1),
+                                      com_fractions=(0.4, 0.6))]
+    rng = np.random.default_rng(7)
+    for p in arms:
+        for q1, q2, qd1, qd2 in rng.uniform(-4.0, 4.0, (2000, 4)).tolist():
+            assert dynamics_terms(p, q1, q2, qd1, qd2) == (
+                jacobian_dot_qdot(p, q1, q2, qd1, qd2), mass_matrix(p, q2), bias_forces(p, q1, q2, qd1, qd2))
