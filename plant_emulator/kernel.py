@@ -6,11 +6,14 @@ plant_emulator/elements/. It runs as it stands as the pure-Python reference (`pl
 arrays are lists, the fastest indexable floats CPython has), and compiled by numba for
 `plant.kernel: compiled` (float64 arrays): `compiled_kernel()` copies each of these functions with its
 globals pointing at the compiled copies of the others and jit-compiles them (`@njit(cache=True)`), so
-both kernels step the same source and tests/test_kernel.py holds them together.
+both kernels step the same source and tests/test_kernel.py holds them together. Each copy is a variant for
+one set of enabled elements: the elements' switches (WITH_DRIVE, ...) are constants in its globals, so
+numba neither types nor compiles the branches, and the functions, of the elements a configuration leaves
+off (the ideal plant's variant compiles in about a third of the time of the kernel with every branch).
 
 The compiled code is cached on disk, in a directory named by a hash of the kernel's source files (numba's
-own cache does not see a change in a function another one calls), and compiled or loaded once, when a
-plant model is built (before a live plant says READY=1).
+own cache does not see a change in a function another one calls) and in it one per variant, and compiled
+or loaded once per variant, when a plant model is built (before a live plant says READY=1).
 
 Arrays (index constants below and in the element modules):
     P   every parameter, one array: the arm's (ap), geometry and contact (gp), then each element's
@@ -86,21 +89,12 @@ def plant_period(n, tau1, tau2, scan, dscan, q1, q2, qd1, qd2, k, last_index, s_
     dt = gp[DT]
     s0_wp, inv_ds, n_last, ds_mm = gp[S0_WP], gp[INV_DS], int(gp[N_LAST]), gp[DS_MM]
     air = gp[AIR]
-    drive_on = gp[DRIVE_ON] != 0.0
-    joints_on = gp[JOINTS_ON] != 0.0
-    sensor_on = gp[SENSOR_ON] != 0.0
-    process_on = gp[PROCESS_ON] != 0.0
-    friction_on = joints_on and jp[joint_el.FRICTION_ON] != 0.0
-    elastic = joints_on and jp[joint_el.ELASTIC_ON] != 0.0
-    friction_rigid = friction_on and not elastic
-    force_on = process_on and pp[process_el.FORCE_ON] != 0.0
-    wear_on = process_on and pp[process_el.WEAR_ON] != 0.0
     sin, cos, sqrt, floor = math.sin, math.cos, math.sqrt, math.floor
 
     fn_peak = 0.0
     Fn = Ft = Fx = Fy = Sn = 0.0
     hs = air
-    wear_mm = ps[process_el.WEAR_MM] if wear_on else 0.0
+    wear_mm = ps[process_el.WEAR_MM] if WITH_WEAR else 0.0
     tau_d1, tau_d2 = tau1, tau2
 
     for _ in range(n):
@@ -109,8 +103,8 @@ def plant_period(n, tau1, tau2, scan, dscan, q1, q2, qd1, qd2, k, last_index, s_
         s12, c12 = sin(q12), cos(q12)
         s2, c2 = sin(q2), cos(q2)
         # the torque the drives deliver over this sub-step
-        if drive_on:
-            if elastic:
+        if WITH_DRIVE:
+            if WITH_ELASTIC:
                 tau_d1, tau_d2 = drive_substep(dp, ds, tau1, tau2, js[joint_el.TH1], js[joint_el.TH2])
             else:
                 tau_d1, tau_d2 = drive_substep(dp, ds, tau1, tau2, q1, q2)
@@ -119,7 +113,7 @@ def plant_period(n, tau1, tau2, scan, dscan, q1, q2, qd1, qd2, k, last_index, s_
         # contact: depth of cut against the uncut profile at the tool's position on the part
         rx, ry = x - sx0, y - sy0
         h_tool = -(rx * nx + ry * ny) * 1e3
-        if wear_on:
+        if WITH_WEAR:
             h_tool += wear_mm  # the worn wheel's surface stands that much further from the part
         s_mm = (rx * tx + ry * ty) * 1e3 - s_origin + scan
         scan += dscan
@@ -136,10 +130,10 @@ def plant_period(n, tau1, tau2, scan, dscan, q1, q2, qd1, qd2, k, last_index, s_
                     lo, hi = i + 1, last_index
                 for j in range(lo, hi + 1):
                     if after[j] > h_tool:
-                        if wear_on:
+                        if WITH_WEAR:
                             wear(pp, ps, (after[j] - h_tool) * ds_mm)
                         after[j] = h_tool
-                if wear_on:
+                if WITH_WEAR:
                     wear_mm = ps[process_el.WEAR_MM]
             last_index = i
         else:  # beyond the sampled scan: nothing to cut
@@ -150,7 +144,7 @@ def plant_period(n, tau1, tau2, scan, dscan, q1, q2, qd1, qd2, k, last_index, s_
             r = sqrt(Sn)
             Fn = A * Sn + B * r
             Ft = (At * Sn + Bt * r) * tsign
-            if force_on:
+            if WITH_FORCE_SCALE:
                 f = force_scale(pp, k * dt)
                 Fn *= f
                 Ft *= f
@@ -160,7 +154,7 @@ def plant_period(n, tau1, tau2, scan, dscan, q1, q2, qd1, qd2, k, last_index, s_
             Fn = Ft = 0.0
         Fx = Fn * nx + Ft * tx
         Fy = Fn * ny + Ft * ty
-        if sensor_on:
+        if WITH_SENSOR:
             sensor_substep(sp, ss, noise, Fx, Fy, k, dt)
         # J^T F
         j11 = -l1 * s1 - l2 * s12
@@ -168,7 +162,7 @@ def plant_period(n, tau1, tau2, scan, dscan, q1, q2, qd1, qd2, k, last_index, s_
         j21 = l1 * c1 + l2 * c12
         j22 = l2 * c12
         # the torque on the links: the drives' (rigid joints) or the gears' springs (two-mass joints)
-        if elastic:
+        if WITH_ELASTIC:
             ts1, ts2 = spring_torques(jp, js, q1, q2, qd1, qd2)
             motor_substep(jp, js, tau_d1, tau_d2, ts1, ts2, dt)
             e1 = ts1 - (j11 * Fx + j21 * Fy)
@@ -186,7 +180,7 @@ def plant_period(n, tau1, tau2, scan, dscan, q1, q2, qd1, qd2, k, last_index, s_
         M11 = m11c + 2.0 * kc
         M12 = m22 + kc
         det = M11 * m22 - M12 * M12
-        if friction_rigid:
+        if WITH_RIGID_FRICTION:
             e1 -= jp[joint_el.FV1] * qd1
             e2 -= jp[joint_el.FV2] * qd2
             w11, w12, w22 = m22 / det, -M12 / det, M11 / det
@@ -212,14 +206,41 @@ def plant_period(n, tau1, tau2, scan, dscan, q1, q2, qd1, qd2, k, last_index, s_
     s[TAU_D1], s[TAU_D2] = tau_d1, tau_d2
 
 
-# every function the kernel runs, for the compiled copies (callees first)
+# The elements' switches as the kernel reads them: module constants, set in each variant's copy of the
+# functions (variant()), so the compiled kernel of a configuration holds only the branches of the elements
+# it turns on (numba drops a branch on a constant before it types it: the ideal plant's kernel is the arm,
+# the contact and the cut). The values here are placeholders: call a variant.
+WITH_DRIVE = WITH_ELASTIC = WITH_RIGID_FRICTION = WITH_SENSOR = WITH_FORCE_SCALE = WITH_WEAR = False
+SWITCH_NAMES = ("WITH_DRIVE", "WITH_ELASTIC", "WITH_RIGID_FRICTION", "WITH_SENSOR", "WITH_FORCE_SCALE", "WITH_WEAR")
+
+
+def switches(P) -> tuple[bool, ...]:
+    """The switches (in SWITCH_NAMES' order) of the parameters P (plant.py's PlantModel.params): what the
+    configuration turns on."""
+    gp, jp, pp = P[GP0:DP0], P[JP0:SP0], P[PP0:N_PARAMS]
+    joints_on = gp[JOINTS_ON] != 0.0
+    process_on = gp[PROCESS_ON] != 0.0
+    elastic = joints_on and jp[joint_el.ELASTIC_ON] != 0.0
+    friction = joints_on and jp[joint_el.FRICTION_ON] != 0.0
+    return (gp[DRIVE_ON] != 0.0, elastic, friction and not elastic, gp[SENSOR_ON] != 0.0,
+            process_on and pp[process_el.FORCE_ON] != 0.0, process_on and pp[process_el.WEAR_ON] != 0.0)
+
+
+def variant_name(sw: tuple[bool, ...]) -> str:
+    """A variant's name: the switches it turns on ('ideal' for none), e.g. 'drive+rigid_friction+sensor'."""
+    on = [n.removeprefix("WITH_").lower() for n, v in zip(SWITCH_NAMES, sw, strict=True) if v]
+    return "+".join(on) or "ideal"
+
+
+# every function the kernel runs, for the copies (callees first)
 KERNEL_FUNCTIONS = (_shape, sensor_substep, drive_substep, kinetic, stick_slip, rigid_friction, gear_torque,
                     spring_torques, motor_substep, force_scale, wear, plant_period)
 _SOURCES = (__file__, sensor_el.__file__, drive_el.__file__, joint_el.__file__, process_el.__file__)
 
 
 def cache_dir() -> Path:
-    """Where the compiled kernel is cached: one directory per version of the kernel's sources."""
+    """Where the compiled kernel is cached: one directory per version of the kernel's sources (and in it
+    one per variant: numba's cache tells the copies apart by their code, not by their constants)."""
     h = hashlib.sha256()
     for f in _SOURCES:
         h.update(Path(f).read_bytes())
@@ -228,54 +249,83 @@ def cache_dir() -> Path:
     return Path(root) / h.hexdigest()[:16]
 
 
-_compiled = None
-
-
-def compiled_kernel():
-    """plant_period compiled by numba (ImportError when numba is missing); built once per process."""
-    global _compiled
-    if _compiled is not None:
-        return _compiled
-    import numba
-
-    numba.config.CACHE_DIR = str(cache_dir())  # read when each dispatcher below sets up its cache
+def _copies(sw: tuple[bool, ...], wrap) -> dict:
+    """Each kernel function copied with its globals holding the switches sw and, for each function it calls,
+    that function's copy; wrap (identity, or numba's njit) applied to each copy."""
+    consts = dict(zip(SWITCH_NAMES, sw, strict=True))
     copies = {}
     for fn in KERNEL_FUNCTIONS:
         g = dict(fn.__globals__)
+        g.update(consts)
         copies[fn.__name__] = (types.FunctionType(fn.__code__, g, fn.__name__, fn.__defaults__), g)
-    jitted = {name: numba.njit(cache=True)(f) for name, (f, _) in copies.items()}
+    wrapped = {name: wrap(f) for name, (f, _) in copies.items()}
     for _, g in copies.values():
-        for name, j in jitted.items():
+        for name, w in wrapped.items():
             if name in g:
-                g[name] = j
-    _compiled = jitted["plant_period"]
-    return _compiled
+                g[name] = w
+    return wrapped
 
 
-def select(kind: str):
-    """(the kernel function, the kernel actually used, a note when it is not the one asked for)."""
+_python = {}
+_compiled = {}
+
+
+def python_kernel(sw: tuple[bool, ...]):
+    """plant_period with the switches sw, as pure Python."""
+    if sw not in _python:
+        _python[sw] = _copies(sw, lambda f: f)["plant_period"]
+    return _python[sw]
+
+
+def compiled_kernel(sw: tuple[bool, ...]):
+    """plant_period with the switches sw, compiled by numba (ImportError when numba is missing); built once
+    per process and variant, cached on disk. Only what the variant calls is compiled (numba compiles a
+    function at its first call, or when a compiled caller is typed)."""
+    if sw in _compiled:
+        return _compiled[sw]
+    import numba
+
+    numba.config.CACHE_DIR = str(cache_dir() / variant_name(sw))  # read as each dispatcher sets up its cache
+    _compiled[sw] = _copies(sw, numba.njit(cache=True))["plant_period"]
+    return _compiled[sw]
+
+
+def select(kind: str, sw: tuple[bool, ...]):
+    """(the kernel function for the switches sw, the kernel actually used, a note when it is not the one
+    asked for)."""
     if kind == "python":
-        return plant_period, "python", None
+        return python_kernel(sw), "python", None
     try:
-        return compiled_kernel(), "compiled", None
+        return compiled_kernel(sw), "compiled", None
     except ImportError as e:
         note = f"plant.kernel: compiled is not available ({e}); running the pure-Python kernel"
         log.warning("%s", note)
-        return plant_period, "python", note
+        return python_kernel(sw), "python", note
 
 
-def warm_cache() -> str:
-    """Compile the kernel into its disk cache (scripts/setup.sh runs this: the first `grind plant` after an
-    install then loads it instead of compiling). Returns where the cache is."""
+# the plant presets scripts/setup.sh compiles (configs/plants/): one cached variant each
+SHIPPED_PRESETS = (None, "ideal", "industrial", "industrial_harsh")
+
+
+def warm_cache(presets=SHIPPED_PRESETS) -> list[str]:
+    """Compile the kernel's variants for the plant presets (None: no preset, every element off) into the
+    disk cache (scripts/setup.sh runs this: the first `grind plant` after an install then loads its variant
+    instead of compiling it). Returns the variants' cache directories."""
     from hil_core.config_load import config_from_dict
     from plant_emulator.plant import PlantModel
 
-    PlantModel.from_config(config_from_dict({"plant": {"kernel": "compiled"}}))
-    return str(cache_dir())
+    dirs = []
+    for preset in presets:
+        m = PlantModel.from_config(config_from_dict({"plant": {"kernel": "compiled", "preset": preset}}))
+        d = str(cache_dir() / variant_name(switches(m.params)))
+        if d not in dirs:
+            dirs.append(d)
+    return dirs
 
 
 if __name__ == "__main__":
     try:
-        print(f"plant kernel compiled, cached in {warm_cache()}")
+        for d in warm_cache():
+            print(f"plant kernel compiled, cached in {d}")
     except ImportError as e:
         print(f"plant kernel: numba is not importable ({e}); the pure-Python kernel will run")

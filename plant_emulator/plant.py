@@ -33,7 +33,7 @@ from plant_emulator.contact import ContactParams
 from plant_emulator.elements import calibration, joint, sensor
 
 NOISE_BLOCK = 8192  # standard normals drawn at a time for the sensor's noise
-_warmed_up = False  # the compiled kernel has been called once in this process (compiled or loaded)
+_warmed_up = set()  # the compiled kernel variants called once in this process (compiled or loaded)
 
 @dataclass(frozen=True, slots=True)
 class PlantModel:
@@ -57,7 +57,7 @@ class PlantModel:
     sensor_on: bool  # any F/T sensor imperfection (else the reading is the true force)
     seed: int
     noise_per_period: int  # standard normals one period may use
-    kernel: object  # plant_emulator.kernel.plant_period, or its compiled copy
+    kernel: object  # plant_emulator.kernel.plant_period's variant for this model's elements, Python or compiled
     kernel_name: str  # "python" | "compiled"
     kernel_note: str | None  # why the kernel is not the one asked for
     params: object  # every parameter, for the kernel: a list (Python kernel) or a float64 array (compiled)
@@ -78,7 +78,6 @@ class PlantModel:
         timeline = Timeline.from_config(cfg)
         Ts = cfg.control.period_s
         dt = Ts / cfg.substeps
-        fn, kernel_name, note = kn.select(pl.kernel)
 
         p = arm
         m22 = p.m2 * p.lc2 * p.lc2 + p.I2
@@ -101,6 +100,9 @@ class PlantModel:
               *(float(enabled(v, sec)) for v, sec in zip(elements, sections, strict=True)), AIR_MM]
         params = ap + gp + [x for v in elements for x in element_params[v.name]]
         assert len(params) == kn.N_PARAMS
+        # the kernel's variant: compiled with only the branches of the elements this configuration turns on
+        variant = kn.switches(params)
+        fn, kernel_name, note = kn.select(pl.kernel, variant)
         sp = element_params["sensor"]
         model = cls(
             arm=arm, design_arm=design, frame=cfg.workpiece.surface.frame(), true_frame=true_frame, contact=contact,
@@ -113,10 +115,9 @@ class PlantModel:
             params=np.array(params, dtype=np.float64) if kernel_name == "compiled" else params,
             ap=ap, gp=gp, element_params=element_params,
         )
-        global _warmed_up
-        if kernel_name == "compiled" and not _warmed_up:
-            warm_up(model, cfg)  # once per process: every model calls the kernel with the same types
-            _warmed_up = True
+        if kernel_name == "compiled" and variant not in _warmed_up:
+            warm_up(model, cfg)  # once per process and variant: every model calls it with the same types
+            _warmed_up.add(variant)
         return model
 
     def arrays(self, values):

@@ -7,5 +7,6 @@ PY=${PYTHON:-python3}
 .venv/bin/pip install -q --upgrade pip
 .venv/bin/pip install -q -e '.[test]'
 .venv/bin/rerun analytics disable >/dev/null 2>&1 || true
-# compile the plant's physics kernel into its disk cache now, not at the first `grind plant`
+# compile the plant's physics kernel into its disk cache now, not at the first `grind plant`: one variant per
+# set of enabled elements, those of the shipped presets (configs/plants/: ideal, industrial, industrial_harsh)
 .venv/bin/python -m plant_emulator.kernel || true

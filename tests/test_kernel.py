@@ -1,6 +1,7 @@
 """The compiled physics kernel against its pure-Python reference (plant_emulator/kernel.py): the same
 equations, so the same run to rounding; and the fallback when numba cannot be imported."""
 
+import os
 import subprocess
 import sys
 
@@ -10,6 +11,8 @@ from conftest import CONFIGS
 
 from grind.sim import simulate
 from hil_core.config_load import load_config
+from plant_emulator import kernel as kn
+from plant_emulator.plant import PlantData, PlantModel
 
 pytest.importorskip("numba")
 
@@ -92,3 +95,64 @@ def test_falls_back_to_python_when_numba_cannot_be_imported():
     assert lines[0] == "python"
     assert "compiled is not available" in lines[1] and "pure-Python" in lines[1]
     assert "running the pure-Python kernel" in r.stderr  # logged as a warning too
+
+
+# element sets the presets and the single-element cases above do not cover: each is its own compiled variant
+COMBINED = {
+    "drive+rigid_friction+sensor": ELEMENTS["drive"] + ELEMENTS["friction"] + ELEMENTS["sensor"],
+    "elastic+force_scale": ELEMENTS["two_mass"][:3] + ["plant.process.spindle_vibration_pct=[3, 2]"],
+}
+
+
+@pytest.mark.parametrize("name", sorted(COMBINED))
+def test_each_combined_element_set_both_kernels_agree(name):
+    py, jit = both(CASE3, COMBINED[name])
+    m = PlantModel.from_config(load_config(CASE3, ["plant.kernel=python", *COMBINED[name]]))
+    assert kn.variant_name(kn.switches(m.params)) == name
+    assert_equivalent(py, jit)
+
+
+def test_a_variant_compiles_only_the_elements_it_turns_on():
+    """The ideal variant compiles with every element's function left as plain Python (numba cannot call one:
+    a branch that reached it would fail to type), the sensor-only variant with only the sensor's compiled."""
+    import numba
+
+    sensor_fns = {"sensor_substep", "_shape"}
+    ideal = (False,) * len(kn.SWITCH_NAMES)
+    sensor_only = tuple(n == "WITH_SENSOR" for n in kn.SWITCH_NAMES)
+    for sw, jitted in ((ideal, set()), (sensor_only, sensor_fns)):
+        fns = kn._copies(sw, lambda f, jitted=jitted: numba.njit(f) if f.__name__ in {"plant_period", *jitted} else f)
+        m = PlantModel.from_config(load_config(CASE3, ["plant.kernel=compiled",
+                                                       *(ELEMENTS["sensor"] if sw == sensor_only else [])]))
+        assert kn.switches(m.params) == sw
+        data = PlantData(m, load_config(CASE3))
+        fns["plant_period"](20, 1.0, 1.0, 0.0, 0.0, data.q1, data.q2, 0.0, 0.0, 0, -1, 0.0, m.params, data.s,
+                            data.workpiece.before, data.workpiece.after, data.ds, data.js, data.ss, data.noise, data.ps)
+    with pytest.raises(numba.core.errors.TypingError):  # and the check can fail: the sensor variant needs it
+        fns = kn._copies(sensor_only, lambda f: numba.njit(f) if f.__name__ == "plant_period" else f)
+        fns["plant_period"](20, 1.0, 1.0, 0.0, 0.0, data.q1, data.q2, 0.0, 0.0, 0, -1, 0.0, m.params, data.s,
+                            data.workpiece.before, data.workpiece.after, data.ds, data.js, data.ss, data.noise, data.ps)
+
+
+def test_variants_are_cached_apart(tmp_path):
+    """Two variants share their code and differ in their constants only: each has its own cache, so a
+    process that loads them from the disk gets each one's own code."""
+    code = (
+        "import numpy as np\n"
+        "from grind.sim import simulate\n"
+        "from hil_core.config_load import load_config\n"
+        f"for sets in ([], {ELEMENTS['sensor']!r}):\n"
+        f"    r = simulate(load_config({str(CASE3)!r}, ['plant.kernel=compiled', *sets]))\n"
+        "    print(repr(float(np.sum(r.rec['Fn_measured']))))\n"
+    )
+    env = dict(os.environ, GRIND_KERNEL_CACHE=str(tmp_path))
+    runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
+            for _ in range(2)]  # the first compiles both into the empty cache, the second loads them
+    for r in runs:
+        assert r.returncode == 0, r.stderr
+    assert runs[0].stdout == runs[1].stdout
+    expected = [repr(float(np.sum(simulate(load_config(CASE3, ["plant.kernel=python", *sets])).rec["Fn_measured"])))
+                for sets in ([], ELEMENTS["sensor"])]
+    assert runs[1].stdout.split() == expected
+    assert expected[0] != expected[1]
+    assert sorted(p.name for p in next(tmp_path.iterdir()).iterdir()) == ["ideal", "sensor"]
