@@ -29,7 +29,9 @@ import hashlib
 import logging
 import math
 import os
+import sys
 import types
+from contextlib import contextmanager
 from pathlib import Path
 
 from plant_emulator.elements import drive as drive_el
@@ -288,6 +290,26 @@ def compiled_kernel(sw: tuple[bool, ...]):
     numba.config.CACHE_DIR = str(cache_dir() / variant_name(sw))  # read as each dispatcher sets up its cache
     _compiled[sw] = _copies(sw, numba.njit(cache=True))["plant_period"]
     return _compiled[sw]
+
+
+@contextmanager
+def first_call():
+    """Around a process's first call of a compiled variant (its compile, or its load from the disk cache).
+    That call loads numba's CPU target, whose numpy registry probes for scipy's BLAS by importing
+    scipy.linalg: ~0.45 s of a warm start's ~0.7 s where nothing else has imported scipy. The kernel uses
+    no BLAS, so the probe is answered "absent" while the target loads (numba then takes its own loop for
+    np.dot of vectors in this process; nothing here uses it). Where scipy.linalg is imported already the
+    probe costs nothing and is left alone."""
+    name = "scipy.linalg.cython_blas"
+    if "scipy.linalg" in sys.modules:
+        yield
+        return
+    sys.modules[name] = None  # an import of it raises ImportError
+    try:
+        yield
+    finally:
+        if sys.modules.get(name, 0) is None:
+            del sys.modules[name]
 
 
 def select(kind: str, sw: tuple[bool, ...]):

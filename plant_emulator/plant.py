@@ -256,7 +256,8 @@ def warm_up(model: PlantModel, cfg: Config) -> None:
     """One call of the compiled kernel with this model's types (n = 0: nothing moves), so it is compiled or
     loaded from the disk cache now, not in the first cycle."""
     data = PlantData(model, cfg)
-    step(model, data, 0.0, 0.0, n=0)
+    with kn.first_call():
+        step(model, data, 0.0, 0.0, n=0)
 
 def kernel_line(model: PlantModel) -> str:
     """The start line's note on the physics kernel."""

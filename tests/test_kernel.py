@@ -156,3 +156,22 @@ def test_variants_are_cached_apart(tmp_path):
     assert runs[1].stdout.split() == expected
     assert expected[0] != expected[1]
     assert sorted(p.name for p in next(tmp_path.iterdir()).iterdir()) == ["ideal", "sensor"]
+
+
+def test_the_first_call_leaves_scipy_out_and_importable(tmp_path):
+    """Loading the compiled kernel does not import scipy (numba's BLAS probe, answered absent while the
+    kernel loads), and scipy.linalg imports as usual afterwards."""
+    code = (
+        "import sys\n"
+        "from hil_core.config_load import load_config\n"
+        "from plant_emulator.plant import PlantModel\n"
+        f"m = PlantModel.from_config(load_config({str(CASE3)!r}, ['plant.kernel=compiled']))\n"
+        "print(m.kernel_name, 'scipy' in sys.modules)\n"
+        "import scipy.linalg.cython_blas\n"
+        "from scipy.linalg import expm\n"
+        "print(float(expm([[0.0]])[0][0]))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                       env=dict(os.environ, GRIND_KERNEL_CACHE=str(tmp_path)))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["compiled", "False", "1.0"]
