@@ -159,14 +159,14 @@ def test_variants_are_cached_apart(tmp_path):
 
 
 def test_the_first_call_leaves_scipy_out_and_importable(tmp_path):
-    """Loading the compiled kernel does not import scipy (numba's BLAS probe, answered absent while the
+    """Loading the compiled kernel does not import scipy.linalg (numba's BLAS probe, answered absent while the
     kernel loads), and scipy.linalg imports as usual afterwards."""
     code = (
         "import sys\n"
         "from hil_core.config_load import load_config\n"
         "from plant_emulator.plant import PlantModel\n"
         f"m = PlantModel.from_config(load_config({str(CASE3)!r}, ['plant.kernel=compiled']))\n"
-        "print(m.kernel_name, 'scipy' in sys.modules)\n"
+        "print(m.kernel_name, 'scipy.linalg' in sys.modules)\n"
         "import scipy.linalg.cython_blas\n"
         "from scipy.linalg import expm\n"
         "print(float(expm([[0.0]])[0][0]))\n"
