@@ -2,7 +2,7 @@
 compiled kernel with an empty disk cache (cold: numba compiles) and with its cache (warm).
 
     .venv/bin/python bench/bench_plant_start.py [--config configs/paper_case3_lump_1mm.yaml] [--repeat 3]
-        [--out out/bench/plant_start.json]
+        [--set plant.preset=industrial ...] [--out out/bench/plant_start.json]
 
 Each start is `python -m grind.cli plant CONFIG` with NOTIFY_SOCKET pointing at a socket of this script's:
 the time from spawning the process to the READY=1 datagram, then the process is stopped (SIGTERM; it is
@@ -27,7 +27,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 
 
-def start_to_ready(config: str, kernel: str, cache: str, timeout_s: float = 300.0) -> tuple[float, float]:
+def start_to_ready(config: str, kernel: str, cache: str, sets=(), timeout_s: float = 300.0) -> tuple[float, float]:
     """(wall seconds from the spawn to READY=1, CPU seconds the process used in all: user + sys, to its exit
     right after READY; on a loaded machine the wall time is mostly waiting for a CPU)."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -41,7 +41,8 @@ def start_to_ready(config: str, kernel: str, cache: str, timeout_s: float = 300.
         env = dict(os.environ, NOTIFY_SOCKET=path, GRIND_KERNEL_CACHE=cache, GRIND_KEY_PATH=key)
         t0 = time.perf_counter()  # the key is written before: grind up does that too, before the plant starts
         p = subprocess.Popen([sys.executable, "-m", "grind.cli", "plant", config, "--set", f"plant.kernel={kernel}",
-                              "--set", "transport.ready_timeout_s=600", "--out", os.path.join(tmp, "out")],
+                              "--set", "transport.ready_timeout_s=600", *(x for v in sets for x in ("--set", v)),
+                              "--out", os.path.join(tmp, "out")],
                              cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         try:
             while time.perf_counter() - t0 < timeout_s:
@@ -70,26 +71,29 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--config", default="configs/paper_case3_lump_1mm.yaml")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--set", action="append", default=[], help="a config override for every leg (repeatable)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     times = {"python": [], "compiled_cold": [], "compiled_warm": []}
     cpu = {k: [] for k in times}
+    load0 = [round(x, 2) for x in os.getloadavg()]
     with tempfile.TemporaryDirectory() as warm_cache:
-        start_to_ready(a.config, "compiled", warm_cache)  # fills the warm leg's cache
+        start_to_ready(a.config, "compiled", warm_cache, a.set)  # fills the warm leg's cache
         for _ in range(a.repeat):
             for leg in times:
                 with tempfile.TemporaryDirectory() as cold_cache:
                     w, c = start_to_ready(a.config, "python" if leg == "python" else "compiled",
-                                          cold_cache if leg == "compiled_cold" else warm_cache)
+                                          cold_cache if leg == "compiled_cold" else warm_cache, a.set)
                 times[leg].append(w)
                 cpu[leg].append(c)
     med = {k: statistics.median(v) for k, v in times.items()}
     cmed = {k: statistics.median(v) for k, v in cpu.items()}
-    r = {"config": a.config, "repeat": a.repeat, "python": platform.python_version(), "nproc": os.cpu_count(),
+    r = {"config": a.config, "set": a.set, "repeat": a.repeat, "python": platform.python_version(),
+         "nproc": os.cpu_count(),
          "start_to_ready_s": {k: {"median": round(med[k], 3), "min": round(min(v), 3), "all": [round(x, 3) for x in v]}
                               for k, v in times.items()},
          "cpu_s_median": {k: round(v, 3) for k, v in cmed.items()},
-         "load_average_1min": round(os.getloadavg()[0], 2),
+         "load_average_1min": round(os.getloadavg()[0], 2), "load_average_at_start": load0,
          "cold_minus_python_s": round(med["compiled_cold"] - med["python"], 3),
          "warm_minus_python_s": round(med["compiled_warm"] - med["python"], 3),
          "cold_minus_python_cpu_s": round(cmed["compiled_cold"] - cmed["python"], 3),

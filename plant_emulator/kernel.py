@@ -280,16 +280,70 @@ def python_kernel(sw: tuple[bool, ...]):
 
 
 def compiled_kernel(sw: tuple[bool, ...]):
-    """plant_period with the switches sw, compiled by numba (ImportError when numba is missing); built once
-    per process and variant, cached on disk. Only what the variant calls is compiled (numba compiles a
-    function at its first call, or when a compiled caller is typed)."""
+    """plant_period with the switches sw, compiled (ImportError when it cannot be: numba missing, and no
+    module built ahead of time); once per process and variant. The variant's ahead-of-time module when
+    build_ahead() made one (its import needs no numba: a warm start imports a shared library), else numba's
+    JIT with its disk cache: only what the variant calls is compiled (numba compiles a function at its first
+    call, or when a compiled caller is typed)."""
     if sw in _compiled:
         return _compiled[sw]
+    aot = _load_ahead(sw)
+    if aot is not None:
+        _compiled[sw] = aot
+        return aot
     import numba
 
     numba.config.CACHE_DIR = str(cache_dir() / variant_name(sw))  # read as each dispatcher sets up its cache
     _compiled[sw] = _copies(sw, numba.njit(cache=True))["plant_period"]
     return _compiled[sw]
+
+
+# plant_period's argument types, for the ahead-of-time build: n, k and last_index integers, arrays float64
+_F = "f8[::1]"
+AHEAD_SIGNATURE = f"void(i8, f8, f8, f8, f8, f8, f8, f8, f8, i8, i8, f8, {', '.join([_F] * 9)})"
+
+
+def _ahead_name(sw: tuple[bool, ...]) -> str:
+    """The ahead-of-time module's name (an identifier): the switches as bits."""
+    return "plant_kernel_" + "".join("1" if v else "0" for v in sw)
+
+
+def _load_ahead(sw: tuple[bool, ...]):
+    """The variant's plant_period from its ahead-of-time module in the cache, or None where none is built."""
+    import importlib.machinery
+    import importlib.util
+
+    name = _ahead_name(sw)
+    d = cache_dir() / "aot"
+    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+        f = d / (name + suffix)
+        if f.exists():
+            spec = importlib.util.spec_from_file_location(name, f)
+            mod = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(mod)
+            return mod.plant_period
+    return None
+
+
+def build_ahead(sw: tuple[bool, ...]) -> Path:
+    """Compile the variant ahead of time (numba.pycc: a C extension module in the cache, the same typed code
+    as the JIT's) so that a plant with this set of elements starts without importing numba. Needs numba and
+    a C compiler; scripts/setup.sh builds those of the shipped presets."""
+    import warnings
+
+    import numba
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)  # pycc: announced, not gone
+        from numba.pycc import CC
+
+        fns = _copies(sw, lambda f: f if f.__name__ == "plant_period" else numba.njit(f))
+        cc = CC(_ahead_name(sw))
+        cc.output_dir = str(cache_dir() / "aot")
+        cc.verbose = False
+        cc.export("plant_period", AHEAD_SIGNATURE)(fns["plant_period"])
+        cc.compile()
+    _compiled.pop(sw, None)
+    return Path(cc.output_dir)
 
 
 @contextmanager
@@ -329,25 +383,37 @@ def select(kind: str, sw: tuple[bool, ...]):
 SHIPPED_PRESETS = (None, "ideal", "industrial", "industrial_harsh")
 
 
-def warm_cache(presets=SHIPPED_PRESETS) -> list[str]:
+def warm_cache(presets=SHIPPED_PRESETS, ahead: bool = True) -> list[str]:
     """Compile the kernel's variants for the plant presets (None: no preset, every element off) into the
     disk cache (scripts/setup.sh runs this: the first `grind plant` after an install then loads its variant
-    instead of compiling it). Returns the variants' cache directories."""
+    instead of compiling it): numba's JIT cache, and with `ahead` the ahead-of-time module too (where it
+    fails, the JIT cache serves). Returns what was built, a line per variant."""
     from hil_core.config_load import config_from_dict
     from plant_emulator.plant import PlantModel
 
-    dirs = []
+    lines = []
+    done = set()
     for preset in presets:
         m = PlantModel.from_config(config_from_dict({"plant": {"kernel": "compiled", "preset": preset}}))
-        d = str(cache_dir() / variant_name(switches(m.params)))
-        if d not in dirs:
-            dirs.append(d)
-    return dirs
+        sw = switches(m.params)
+        if sw in done:
+            continue
+        done.add(sw)
+        line = f"{variant_name(sw)}: cached in {cache_dir() / variant_name(sw)}"
+        if ahead and _load_ahead(sw) is not None:
+            line += f", ahead of time in {cache_dir() / 'aot'} (built before)"
+        elif ahead:
+            try:
+                line += f", ahead of time in {build_ahead(sw)}"
+            except Exception as e:  # no C compiler, or numba without pycc: the JIT cache is there
+                line += f" (no ahead-of-time module: {type(e).__name__}: {e})"
+        lines.append(line)
+    return lines
 
 
 if __name__ == "__main__":
     try:
-        for d in warm_cache():
-            print(f"plant kernel compiled, cached in {d}")
+        for line in warm_cache():
+            print(f"plant kernel {line}")
     except ImportError as e:
         print(f"plant kernel: numba is not importable ({e}); the pure-Python kernel will run")

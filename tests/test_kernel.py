@@ -81,7 +81,7 @@ def test_ideal_preset_is_the_plant_without_elements_bit_for_bit():
         assert np.array_equal(plain.rec[c], ideal.rec[c]), c
 
 
-def test_falls_back_to_python_when_numba_cannot_be_imported():
+def test_falls_back_to_python_when_numba_cannot_be_imported(tmp_path):
     code = (
         "import sys; sys.modules['numba'] = None\n"
         "from hil_core.config_load import load_config\n"
@@ -89,7 +89,8 @@ def test_falls_back_to_python_when_numba_cannot_be_imported():
         f"m = PlantModel.from_config(load_config({str(CASE3)!r}))\n"
         "print(m.kernel_name); print(kernel_line(m))\n"
     )
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ, GRIND_KERNEL_CACHE=str(tmp_path)))  # no module built ahead of time
     assert r.returncode == 0, r.stderr
     lines = r.stdout.splitlines()
     assert lines[0] == "python"
@@ -175,3 +176,41 @@ def test_the_first_call_leaves_scipy_out_and_importable(tmp_path):
                        env=dict(os.environ, GRIND_KERNEL_CACHE=str(tmp_path)))
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == ["compiled", "False", "1.0"]
+
+
+AHEAD_RUN = """
+import sys
+import numpy as np
+if sys.argv[1] == "ahead":
+    from plant_emulator import kernel as kn
+    for sw in [(False,) * 6, (True, True, False, True, True, True)]:
+        kn.build_ahead(sw)
+    sys.modules["numba"] = None  # what is built ahead of time runs without numba
+from grind.sim import simulate
+from hil_core.config_load import load_config
+for i, sets in enumerate(([], ["plant.preset=industrial"])):
+    r = simulate(load_config(sys.argv[2], ["plant.kernel=compiled", *sets]))
+    assert r.metrics["plant_kernel"] == "compiled"
+    np.savez(sys.argv[3] + str(i) + ".npz", **{c: r.rec[c] for c in sys.argv[4:]})
+"""
+
+
+def test_the_ahead_of_time_modules_run_the_jits_code(tmp_path):
+    """The ideal and industrial variants built ahead of time (numba.pycc), run with numba unimportable: the
+    same records as numba's JIT to the bit, and within 1e-9 of the Python reference."""
+    out = {}
+    for how in ("ahead", "jit"):
+        cache = tmp_path / how
+        r = subprocess.run([sys.executable, "-c", AHEAD_RUN, how, str(CASE3), str(tmp_path / how), *STATE_COLUMNS],
+                           capture_output=True, text=True, timeout=600,
+                           env=dict(os.environ, GRIND_KERNEL_CACHE=str(cache)))
+        assert r.returncode == 0, r.stderr
+        out[how] = [np.load(tmp_path / f"{how}{i}.npz") for i in range(2)]
+    assert sorted(p.name for p in next((tmp_path / "ahead").iterdir()).iterdir()) == ["aot"]  # no JIT cache
+    for i, sets in enumerate(([], ["plant.preset=industrial"])):
+        py = simulate(load_config(CASE3, ["plant.kernel=python", *sets]))
+        for c in STATE_COLUMNS:
+            a, b = out["ahead"][i][c], out["jit"][i][c]
+            assert np.array_equal(a, b), c
+            scale = np.maximum(np.abs(py.rec[c]), 1e-3 * max(np.max(np.abs(py.rec[c])), 1e-12))
+            assert np.all(np.abs(py.rec[c] - a) <= 1e-9 * scale), c
