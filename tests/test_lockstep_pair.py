@@ -246,10 +246,17 @@ def test_industrial_plant_live_is_the_offline_simulator_exactly(sets):
     assert np.any(sim.rec["q1"] != sim.rec["q1"][0])
 
 
-def test_the_compiled_kernel_is_ready_before_the_first_cycle():
+def test_the_compiled_kernel_is_ready_before_the_first_cycle(tmp_path, monkeypatch):
     """Building the plant compiles (or loads) the kernel for the types the loop calls it with: the live cycles
-    add no specialisation (no compile inside the loop)."""
+    add no specialisation (no compile inside the loop). numba's JIT here (an empty cache: no module built
+    ahead of time, whose one signature is fixed when it is built)."""
     pytest.importorskip("numba")
+    from plant_emulator import kernel as kn
+    from plant_emulator import plant
+
+    monkeypatch.setenv("GRIND_KERNEL_CACHE", str(tmp_path))
+    monkeypatch.setattr(kn, "_compiled", {})
+    monkeypatch.setattr(plant, "_warmed_up", set())
     cfg = config("scenario.pass_duration_s=0.1", "plant.preset=industrial")
     from plant_emulator.plant import PlantModel
 
