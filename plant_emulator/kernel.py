@@ -298,6 +298,11 @@ def compiled_kernel(sw: tuple[bool, ...]):
     return _compiled[sw]
 
 
+def how_compiled(fn) -> str:
+    """'ahead of time' (a module build_ahead() made) or 'numba JIT', for a compiled kernel's start line."""
+    return "numba JIT" if hasattr(fn, "signatures") else "ahead of time"
+
+
 # plant_period's argument types, for the ahead-of-time build: n, k and last_index integers, arrays float64
 _F = "f8[::1]"
 AHEAD_SIGNATURE = f"void(i8, f8, f8, f8, f8, f8, f8, f8, f8, i8, i8, f8, {', '.join([_F] * 9)})"

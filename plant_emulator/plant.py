@@ -262,5 +262,7 @@ def warm_up(model: PlantModel, cfg: Config) -> None:
 def kernel_line(model: PlantModel) -> str:
     """The start line's note on the physics kernel."""
     line = f"physics kernel: {model.kernel_name}"
+    if model.kernel_name == "compiled":
+        line += f" ({kn.variant_name(kn.switches(model.params))}, {kn.how_compiled(model.kernel)})"
     return line + (f" ({model.kernel_note})" if model.kernel_note else "")
 
