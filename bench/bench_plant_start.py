@@ -1,5 +1,6 @@
 """Start-up time of the live plant: process start to READY=1 (sd_notify), for the pure-Python kernel, the
-compiled kernel with an empty disk cache (cold: numba compiles) and with its cache (warm).
+compiled kernel with an empty disk cache (cold: numba compiles), with numba's cache (warm) and with the
+variant built ahead of time (ahead: scripts/setup.sh's build, no numba imported).
 
     .venv/bin/python bench/bench_plant_start.py [--config configs/paper_case3_lump_1mm.yaml] [--repeat 3]
         [--set plant.preset=industrial ...] [--out out/bench/plant_start.json]
@@ -7,8 +8,9 @@ compiled kernel with an empty disk cache (cold: numba compiles) and with its cac
 Each start is `python -m grind.cli plant CONFIG` with NOTIFY_SOCKET pointing at a socket of this script's:
 the time from spawning the process to the READY=1 datagram, then the process is stopped (SIGTERM; it is
 waiting for a controller by then). Legs run round-robin `repeat` times; the cold leg gets a fresh cache
-directory (GRIND_KERNEL_CACHE) each time, the warm leg one filled beforehand. Reported: median and min
-per leg, and the differences cold - python, warm - python (the numbers the kernel adds to a start).
+directory (GRIND_KERNEL_CACHE) each time, the warm leg one filled beforehand by a start, the ahead leg one
+with the variant's ahead-of-time module. Reported: median and min per leg, and the differences cold - python,
+warm - python, ahead - python (the numbers the kernel adds to a start).
 """
 
 import argparse
@@ -67,6 +69,17 @@ def start_to_ready(config: str, kernel: str, cache: str, sets=(), timeout_s: flo
             sock.close()
 
 
+# the config's kernel variant built ahead of time into $GRIND_KERNEL_CACHE (as scripts/setup.sh does)
+AHEAD = """
+import sys
+from hil_core.config_load import load_config
+from plant_emulator import kernel as kn
+from plant_emulator.plant import PlantModel
+m = PlantModel.from_config(load_config(sys.argv[1], ["plant.kernel=python", *sys.argv[2:]]))
+kn.build_ahead(kn.switches(m.params))
+"""
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--config", default="configs/paper_case3_lump_1mm.yaml")
@@ -74,16 +87,18 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], help="a config override for every leg (repeatable)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
-    times = {"python": [], "compiled_cold": [], "compiled_warm": []}
+    times = {"python": [], "compiled_cold": [], "compiled_warm": [], "compiled_ahead": []}
     cpu = {k: [] for k in times}
     load0 = [round(x, 2) for x in os.getloadavg()]
-    with tempfile.TemporaryDirectory() as warm_cache:
-        start_to_ready(a.config, "compiled", warm_cache, a.set)  # fills the warm leg's cache
+    with tempfile.TemporaryDirectory() as warm_cache, tempfile.TemporaryDirectory() as ahead_cache:
+        start_to_ready(a.config, "compiled", warm_cache, a.set)  # fills the warm leg's cache (numba's JIT)
+        subprocess.run([sys.executable, "-c", AHEAD, a.config, *a.set], cwd=REPO, check=True,
+                       env=dict(os.environ, GRIND_KERNEL_CACHE=ahead_cache))  # what scripts/setup.sh builds
         for _ in range(a.repeat):
             for leg in times:
                 with tempfile.TemporaryDirectory() as cold_cache:
-                    w, c = start_to_ready(a.config, "python" if leg == "python" else "compiled",
-                                          cold_cache if leg == "compiled_cold" else warm_cache, a.set)
+                    cache = {"compiled_cold": cold_cache, "compiled_ahead": ahead_cache}.get(leg, warm_cache)
+                    w, c = start_to_ready(a.config, "python" if leg == "python" else "compiled", cache, a.set)
                 times[leg].append(w)
                 cpu[leg].append(c)
     med = {k: statistics.median(v) for k, v in times.items()}
@@ -97,7 +112,9 @@ def main() -> None:
          "cold_minus_python_s": round(med["compiled_cold"] - med["python"], 3),
          "warm_minus_python_s": round(med["compiled_warm"] - med["python"], 3),
          "cold_minus_python_cpu_s": round(cmed["compiled_cold"] - cmed["python"], 3),
-         "warm_minus_python_cpu_s": round(cmed["compiled_warm"] - cmed["python"], 3)}
+         "warm_minus_python_cpu_s": round(cmed["compiled_warm"] - cmed["python"], 3),
+         "ahead_minus_python_s": round(med["compiled_ahead"] - med["python"], 3),
+         "ahead_minus_python_cpu_s": round(cmed["compiled_ahead"] - cmed["python"], 3)}
     print(json.dumps(r, indent=2))
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
