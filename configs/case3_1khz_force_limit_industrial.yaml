@@ -43,7 +43,9 @@ control:
   tare: {enabled: true}       # zero the F/T reading in the air during the approach
   nominal_force_N: 60.0       # regulated: a touch-off registers the part, a drift correction holds it
   registration:
-    drift_time_constant_s: 0.1  # follows the -20 % coefficient drift (-11 %/s) within ~1 N
+    # follows the -20 % coefficient drift (-11 %/s) within ~1-2 N; 0.12 s, not 0.1, keeps the rule's 45 deg
+    # phase margin with the position loop's lag (grind analyze: 48.7 deg; 0.1 s gave 44.1)
+    drift_time_constant_s: 0.12
   # the joints' Coulomb friction as identified: 80 % of the preset's 1.02 / 0.48 Nm (an identification 20 %
   # low, as a fit that leaves the Stribeck rise and the static excess out does)
   friction_compensation_Nm: [0.816, 0.384]

@@ -296,6 +296,35 @@ def test_industrial_preset_targets_met(case):
                                                    "gouge_max_mm", "feature_removed_vs_allowed")})
 
 
+# the targets each case misses on the preset (docs/robust_control.md, "Why the rest is missed"): strict xfail, so a
+# change that meets one of them fails here until the tables say so
+INDUSTRIAL_SHORTFALLS = {
+    ("lump 0.1 mm", "removal"): "the tool yields ~0.09 mm when the joints' friction reverses on the lump",
+    ("pit 1 mm", "gouge"): "J^T F acts on a reading 3.4 ms old: the tool plunges at the pit's edge",
+    ("step 0.6 mm", "nominal"): "the touch-off ends ~10 N over the nominal, outside the drift band",
+    ("step 0.6 mm", "removal"): "the stale J^T F's dashpot: too slow an approach to the cap for 100 ms",
+    ("sine 0.3 mm", "nominal"): "the short flats beside the sine, after the yield on it",
+    ("sine 0.3 mm", "gouge"): "the yield on the sine's rises, then the friction reversal on its falls",
+    ("sine 0.3 mm", "removal"): "the yield on the sine's rises",
+}
+
+
+@pytest.mark.parametrize("case,target", list(INDUSTRIAL_SHORTFALLS))
+def test_industrial_preset_shortfalls(case, target, request):
+    request.applymarker(pytest.mark.xfail(strict=True, reason=INDUSTRIAL_SHORTFALLS[(case, target)]))
+    assert target_met(industrial(case), target, case)
+
+
+def test_industrial_drift_correction_keeps_the_phase_margin():
+    """The drift correction's time constant on the industrial configuration keeps the rule's 45 deg with the
+    sensor chain's delay and the position loop's lag (0.1 s gave 44.1 deg)."""
+    a = analyze(load_config(CONFIGS / INDUSTRIAL))
+    drift = next(f for f in a["force_loops"] if f["loop"].startswith("drift"))
+    assert drift["phase_margin_deg"] >= 45.0
+    faster = analyze(load_config(CONFIGS / INDUSTRIAL, ["control.registration.drift_time_constant_s=0.1"]))
+    assert next(f for f in faster["force_loops"] if f["loop"].startswith("drift"))["phase_margin_deg"] < 45.0
+
+
 def test_industrial_case_is_the_law_tables_case():
     """The test's way to the cases is the table's (tools/law_table.py --robust): the same run."""
     from tools.law_table import REGULATED as TABLE_REGULATED
