@@ -39,6 +39,11 @@ control:
     surface_velocity_hz: 20.0
     # the spindle's periodic force is real and +5 % of the mean (grind analyze): the limit 7.5 N lower
     margin_N: 7.5
+    # or more: 1.25 x the force's relative ripple rms as the law measures it on the flat (x F_nmax). Over the
+    # campaign's spread the spindle's force is 2-5 % of Fn and the arm's first mode (~100 Hz, the spindle 95 Hz)
+    # amplifies it more at two cycles of delay and 2 ms of latency; a fixed margin cannot know that
+    # (docs/robust_control.md: 1.25 keeps the preset's lump removal within 5 %, 1.5 leaves it at 0.951)
+    ripple_margin_gain: 1.25
   contact_model: {}           # the controller believes the plant's own grinding model
   tare: {enabled: true}       # zero the F/T reading in the air during the approach
   nominal_force_N: 60.0       # regulated: a touch-off registers the part, a drift correction holds it

@@ -482,7 +482,8 @@ class ForceLimitLaw(ShiftedReferenceLaw):
                  period_s: float, blend_m: float, horizon_extra_cycles: float, surface_velocity_hz: float,
                  contact_threshold_N: float, margin_N: float, delay_compensation: bool, sensor_delay_s: float = 0.0,
                  tool_motion_compensation: float = 0.0, force_filter: ForceFilter | None = None,
-                 hold_normal_integral: bool = False):
+                 hold_normal_integral: bool = False, ripple_margin_gain: float = 0.0,
+                 ripple_decay_s: float = 1.0):
         super().__init__(arm, frame, timeline, kp=kp, kv=kv, F_nmax=F_nmax, F_nd=F_nd)
         self.hold_normal_integral = hold_normal_integral
         self.model = model
@@ -498,7 +499,20 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self.alpha_v = 1.0 - math.exp(-2.0 * math.pi * surface_velocity_hz * period_s)
         self.contact_N = contact_threshold_N
         self.delay_comp = delay_compensation
+        self.margin_N = margin_N
         self.depth_cap_m = model.depth_for_force(max(F_nmax - margin_N, 0.0)) * 1e-3
+        # a margin from the force's own ripple (ripple_margin_gain): with the path in charge in steady contact, the
+        # rms of the reading's excursion about its 10 Hz mean relative to that mean (the spindle's periodic force,
+        # as much as the arm's first mode amplifies it at this draw's delays), forgotten over ripple_decay_s; the
+        # limit is placed gain x that x F_nmax under F_nmax, at least margin_N under it
+        self.ripple_gain = ripple_margin_gain
+        self.ripple_decay = math.exp(-period_s / ripple_decay_s)
+        self.alpha_mean = 1.0 - math.exp(-2.0 * math.pi * 10.0 * period_s)
+        self.ripple_rel = 0.0  # the rms of (Fn - mean) / mean
+        self._ms_sum = self._ms_w = 0.0
+        self._F_mean = None
+        self.alpha_slow = 1.0 - math.exp(-2.0 * math.pi * 2.0 * period_s)
+        self._F_slow = 0.0
         self.zs = None  # estimated normal position of the uncut surface under the tool, m (None: no contact)
         self.vs = 0.0  # its velocity, filtered, m/s (< 0: the surface advances towards the tool)
         self._t_prev = None  # time of the last state: a live run may skip states, the estimate must not care
@@ -532,7 +546,26 @@ class ForceLimitLaw(ShiftedReferenceLaw):
                 return za + (zb - za) * (t_want - ta) / (tb - ta) if tb > ta else zb
         return z
 
+    def _ripple_margin(self, Fn: float, dt: float) -> None:
+        if self._F_mean is None:
+            self._F_mean = self._F_slow = Fn
+        self._F_mean += self.alpha_mean * (Fn - self._F_mean)
+        # only in steady contact: the mean well above the contact threshold and within 20 % of its 2 Hz mean (a
+        # flank's or the touch-down's rise would read as ripple)
+        self._F_slow += self.alpha_slow * (Fn - self._F_slow)
+        steady = abs(self._F_mean - self._F_slow) < 0.2 * self._F_slow
+        if self._engaged == 0.0 and steady and self._F_mean > 10.0 * max(self.contact_N, 1.0) and self._retract is None:
+            # the mean square of the relative excursion, weighted to forget over ripple_decay_s, normalised (so it
+            # is the mean square from the first steady sample on, not a filter still rising from zero)
+            self._ms_sum = self._ms_sum * self.ripple_decay + ((Fn - self._F_mean) / self._F_mean) ** 2
+            self._ms_w = self._ms_w * self.ripple_decay + 1.0
+            self.ripple_rel = math.sqrt(self._ms_sum / self._ms_w)
+        margin = max(self.margin_N, self.ripple_gain * self.ripple_rel * self.F_nmax)
+        self.depth_cap_m = self.model.depth_for_force(max(self.F_nmax - margin, 0.0)) * 1e-3
+
     def _shift(self, s, dt, z, vz, zd, vzd, Fn):
+        if self.ripple_gain > 0.0:
+            self._ripple_margin(Fn, dt)
         z_then = self._z_at(s.t, z)
         if Fn > self.contact_N:
             S_m = self.model.depth_for_force(Fn) * 1e-3
@@ -670,6 +703,11 @@ class ForceLimitConfig(Section):
                                             "(0 = the measured force: a dashpot k_c T)")
     hold_integral_at_cap: bool = Field(True, description="with control.position_integral_rad_s: while the "
                                        "limit is in charge the integral along n only pulls back, never pushes in")
+    ripple_margin_gain: float = Field(0.0, ge=0.0, le=10.0, description="-, the limit this times the force's "
+                                      "measured relative ripple (rms about its 10 Hz mean, the path in charge) x "
+                                      "F_nmax under F_nmax, at least margin_N; 0 = margin_N only")
+    ripple_decay_s: float = Field(1.0, gt=0.0, le=100.0, description="s, the ripple rms forgets its samples over "
+                                  "this time constant")
     force_lowpass_hz: float | None = Field(None, gt=0.0, le=1e4, description="Hz, the law's own low-pass on the "
                                            "F/T reading (its group delay is added to the reading's age); null: none")
     force_lowpass_order: Literal[1, 2] = Field(2, description="1: first-order; 2: 2nd-order Butterworth")
@@ -707,7 +745,8 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         margin_N=f.margin_N, delay_compensation=f.delay_compensation, sensor_delay_s=sensor_delay_s(cfg),
         tool_motion_compensation=f.tool_motion_compensation,
         force_filter=ForceFilter.from_config(f, c.period_s, spindle_hz(cfg)),
-        hold_normal_integral=f.hold_integral_at_cap, **common)
+        hold_normal_integral=f.hold_integral_at_cap, ripple_margin_gain=f.ripple_margin_gain,
+        ripple_decay_s=f.ripple_decay_s, **common)
 
 
 def spindle_hz(cfg: Config) -> float:

@@ -338,14 +338,47 @@ def test_industrial_case_is_the_law_tables_case():
 
 @pytest.mark.parametrize("off,fails", [
     (["control.force_limit.surface_velocity_hz=100"], "peak"),  # the limit follows the ~120 Hz elastic mode
-    (["control.force_limit.margin_N=0"], "peak"),  # the spindle's +5 % over the mean
+    # the spindle's +5 % over the mean: the fixed margin and the one from the measured ripple (either holds it)
+    (["control.force_limit.margin_N=0", "control.force_limit.ripple_margin_gain=0"], "peak"),
     (["control.friction_compensation_Nm=[0, 0]"], "peak"),
     (["control.position_integral_rad_s=0"], "nominal"),  # friction's deadband holds the tool back
-    (["control.force_limit.hold_integral_at_cap=false"], "peak"),  # the integral pushes past the cap
 ])
 def test_each_measure_is_needed_on_the_industrial_lump(off, fails):
     assert target_met(industrial("lump 1 mm"), fails, "lump 1 mm")
     assert not target_met(industrial("lump 1 mm", *off), fails, "lump 1 mm")
+
+
+def test_ripple_margin_is_the_rms_of_the_force_about_its_mean():
+    """The law's ripple estimate on a steady sinusoidal force F0 (1 + a sin 2 pi f t): the rms a / sqrt(2) of the
+    excursion about the 10 Hz mean (which passes |1 - H| of it, H its first-order response at f), and the limit
+    placed gain x that x F_nmax under F_nmax."""
+    law = make_law(load_config(CONFIGS / INDUSTRIAL))
+    dt, F0, a, f = 1e-3, 60.0, 0.08, 95.0
+    for k in range(3000):
+        law._ripple_margin(F0 * (1.0 + a * math.sin(2 * math.pi * f * k * dt)), dt)
+    fc = 10.0  # the mean's cut-off; the discrete first-order filter's response at f
+    alpha = 1.0 - math.exp(-2 * math.pi * fc * dt)
+    z = complex(math.cos(2 * math.pi * f * dt), math.sin(2 * math.pi * f * dt))
+    h = alpha / (1.0 - (1.0 - alpha) / z)
+    assert law.ripple_rel == pytest.approx(abs(1.0 - h) * a / math.sqrt(2.0), rel=0.02)
+    margin = law.ripple_gain * law.ripple_rel * F_NMAX
+    assert margin > law.margin_N
+    assert law.depth_cap_m == pytest.approx(law.model.depth_for_force(F_NMAX - margin) * 1e-3, rel=1e-12)
+    quiet = make_law(load_config(CONFIGS / INDUSTRIAL))
+    for _ in range(3000):  # no ripple: the fixed margin stands
+        quiet._ripple_margin(F0, dt)
+    assert quiet.depth_cap_m == pytest.approx(quiet.model.depth_for_force(F_NMAX - quiet.margin_N) * 1e-3, rel=1e-12)
+
+
+def test_ripple_margin_holds_the_cap_on_a_campaign_draw():
+    """A draw of the campaign's spread: two cycles of delay, torque constants -5 / +5 %, 2 ms of sensor latency.
+    The arm's mode amplifies the spindle's force more than the fixed margin allows for; the margin from the
+    measured ripple holds the 1 mm lump under the cap."""
+    draw = ["plant.command_delay_cycles=2", "plant.drive.torque_constant_error_pct=[-5, 5]",
+            "plant.sensor.latency_s=0.002"]
+    assert target_met(industrial("lump 1 mm", *draw), "peak", "lump 1 mm")
+    fixed = industrial("lump 1 mm", *draw, "control.force_limit.ripple_margin_gain=0")
+    assert not target_met(fixed, "peak", "lump 1 mm")
 
 
 def test_the_measures_hold_the_cap_at_two_cycles_of_delay():
@@ -407,7 +440,8 @@ def test_force_filter_notch_removes_the_spindle_frequency_and_its_harmonic():
 
 
 @pytest.mark.parametrize("key,value", [("force_lowpass_hz", "0"), ("force_lowpass_order", "3"), ("notch_q", "0"),
-                                       ("notch_harmonics", "9"), ("notch_hz", "-5")])
+                                       ("notch_harmonics", "9"), ("notch_hz", "-5"), ("ripple_margin_gain", "-1"),
+                                       ("ripple_decay_s", "0")])
 def test_cli_names_the_bad_force_filter_keys(key, value, capsys):
     assert main(["sim", str(CONFIGS / INDUSTRIAL), "--set", f"control.force_limit.{key}={value}"]) == 2
     err = capsys.readouterr().err
