@@ -13,13 +13,18 @@ Checks, each reported with its figure (pass / FAIL), never asserted:
     in the output; everything else is preallocated);
   - misses in the last window <= 1.2 x the first window (window: 10 min, or a third of a shorter run):
     the plant's unanswered cycles (FLAG_HELD_LAST / a substitute, from its streamed plant_timeseries.csv)
-    and the controller's unanswered states (gaps in its state_seq), both per 1000 cycles;
+    and the controller's unanswered states (gaps in its state_seq), both per 1000 cycles. Beside them, the
+    host's floor in the same windows: a bare 1 kHz loop probe in its own process (the config's rt section,
+    FixedRateTimer without the spin, so it costs next to nothing), started when the pair is ready and
+    stopped when it ends; its misses are deadlines skipped or woken more than PROBE_LATE_US late, counted
+    per second. The verdict: the pair's ratio <= 1.2 x max(1, the probe's ratio) (a host that got worse
+    by 2x in the run lets the pair's ratio be 2.4x); both ratios and the raw verdict are in the JSON;
   - file sizes: every cycle in plant_timeseries.csv / timeseries.csv (rows = cycles run), bytes per row
     steady (what each streamed sample showed against the rows it held), the .rrd files growing;
   - every serving session's outputs complete: session-000N/ with plant_metrics.json (status ok), a time
     series with every cycle, a profile, and its controller's metrics.json (ok).
 The miss figures depend on what else runs on the host: run it on a quiet machine; the machine, its load
-average at the start and end, and the duration are in the JSON.
+average at every sample (min / mean / max over the pair's run), and the duration are in the JSON.
 
     .venv/bin/python bench/bench_soak.py --minutes 30 --sessions 20 --out docs/runs/soak_30min.json
     .venv/bin/python bench/bench_soak.py --minutes 3 --sessions 5 --out docs/runs/soak_smoke.json   # smoke
@@ -58,6 +63,8 @@ BASE_PASS_S, BASE_FEED_MPS = 1.5, 0.02
 GENEROUS = ["plant.watchdog_s=1.0", "timing.consecutive_miss_limit_s=1.0"]
 RSS_LIMIT_MB = 5.0
 MISS_RATIO_LIMIT = 1.2
+PROBE_RATE_HZ = 1000.0
+PROBE_LATE_US = (100, 500)  # counted per second; a probe miss: skipped, or woken > PROBE_LATE_US[-1] late
 
 
 def free_port() -> int:
@@ -86,6 +93,62 @@ def children(pid: int) -> list[int]:
     return out
 
 
+def probe_child(path: Path) -> int:
+    """The floor probe (its own process): the config's rt section, a 1 kHz FixedRateTimer without the final
+    spin; one line per second: seconds since start, ticks, skipped deadlines, ticks later than each
+    PROBE_LATE_US. Ends at SIGTERM."""
+    import signal
+
+    from hil_core.config_load import load_config
+    from hil_core.rt import apply_rt
+    from hil_core.scheduler import FixedRateTimer
+
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    report = apply_rt(load_config(CONFIG, []).rt)
+    timer = FixedRateTimer(1.0 / PROBE_RATE_HZ, spin_us=0.0)
+    per_s = int(PROBE_RATE_HZ)
+    with open(path, "w") as f:
+        f.write(f"# rt: {report.line()}\n")
+        f.flush()
+        ticks = skipped = 0
+        late = [0] * len(PROBE_LATE_US)
+        second = 1
+        timer.start()
+        while not stop:
+            tick = timer.wait()
+            ticks += 1
+            skipped += tick.skipped
+            for i, us in enumerate(PROBE_LATE_US):
+                late[i] += tick.lateness_ns > us * 1000
+            if tick.index >= second * per_s:
+                f.write(" ".join(str(x) for x in (second, ticks, skipped, *late)) + "\n")
+                f.flush()
+                ticks = skipped = 0
+                late = [0] * len(PROBE_LATE_US)
+                second += 1
+    return 0
+
+
+def probe_windows(path: Path, run_s: float, window_s: float) -> dict:
+    """The probe's misses per 1000 deadlines in the first and the last window of the pair's run."""
+    rows = np.array([[float(x) for x in line.split()] for line in path.read_text().splitlines()
+                     if line and not line.startswith("#")]).reshape(-1, 3 + len(PROBE_LATE_US))
+    rt = path.read_text().splitlines()[0][len("# rt: "):] if path.stat().st_size else None
+    t, ticks, skipped = rows[:, 0], rows[:, 1], rows[:, 2]
+    out = {"rt": rt, "seconds": int(len(t)), "rate_hz": PROBE_RATE_HZ,
+           "miss": f"skipped or > {PROBE_LATE_US[-1]} us late"}
+    first, last = t <= window_s, (t > run_s - window_s) & (t <= run_s)
+    for name, sel in (("first", first), ("last", last)):
+        n = max(float(ticks[sel].sum() + skipped[sel].sum()), 1.0)
+        out[f"{name}_per_1000"] = round(1000.0 * float(skipped[sel].sum() + rows[sel, -1].sum()) / n, 3)
+        for i, us in enumerate(PROBE_LATE_US):
+            out[f"{name}_late_over_{us}us_per_1000"] = round(1000.0 * float(rows[sel, 3 + i].sum()) / n, 3)
+    f = out["first_per_1000"]
+    out["ratio_last_first"] = round(out["last_per_1000"] / f, 3) if f > 0 else None
+    return out
+
+
 def sizes(d: Path, names) -> dict:
     return {n: (d / n).stat().st_size if (d / n).exists() else 0 for n in names}
 
@@ -105,8 +168,9 @@ def growth(samples: list[dict], key: str, after_s: float = 60.0) -> dict:
             "peak_writing_outputs_kb": max(end) if end else None}
 
 
-def miss_windows(run: Path, Ts: float, window_s: float) -> dict:
-    """Unanswered cycles per 1000 in the first and the last window, plant and controller side."""
+def miss_windows(run: Path, Ts: float, window_s: float, probe: dict | None = None) -> dict:
+    """Unanswered cycles per 1000 in the first and the last window, plant and controller side; with the
+    floor probe's ratio in the same windows, each side's verdict allows 1.2 x max(1, that ratio)."""
     _, p, _ = read_streamed_csv(run / prec.TIMESERIES_FILE)
     _, c, _ = read_streamed_csv(run / crec.TIMESERIES_FILE)
     P = {k: p[:, i] for i, k in enumerate(prec.TIMESERIES_COLUMNS)}
@@ -117,6 +181,8 @@ def miss_windows(run: Path, Ts: float, window_s: float) -> dict:
     ctrl_gap = np.concatenate(([0.0], np.maximum(np.diff(seq) - 1, 0)))  # states never answered before this one
     T = P["t"][-1] + Ts if len(P["t"]) else 0.0
     out = {"run_s": round(float(T), 3), "window_s": window_s}
+    probe_ratio = (probe or {}).get("ratio_last_first")
+    allowed = MISS_RATIO_LIMIT * max(1.0, probe_ratio or 1.0)
     for side, t, miss in (("plant", P["t"], plant_miss.astype(float)), ("controller", C["t"], ctrl_gap)):
         first = t < window_s
         last = t >= T - window_s
@@ -127,7 +193,9 @@ def miss_windows(run: Path, Ts: float, window_s: float) -> dict:
         out[side] = {"first_per_1000": round(f, 3), "last_per_1000": round(la, 3),
                      "total": int(miss.sum()), "cycles": int(len(t)),
                      "ratio_last_first": round(la / f, 3) if f > 0 else None,
-                     "pass": bool(la <= MISS_RATIO_LIMIT * max(f, floor))}
+                     "floor_probe_ratio": probe_ratio, "ratio_allowed": round(allowed, 3),
+                     "pass_raw": bool(la <= MISS_RATIO_LIMIT * max(f, floor)),
+                     "pass": bool(la <= allowed * max(f, floor))}
     return out
 
 
@@ -156,6 +224,9 @@ def soak_pair(minutes: float, out: Path, extra: list[str]) -> dict:
         proc.wait()
         return {"error": "the pair did not start", "output": "".join(lines)[-2000:]}
     os.set_blocking(proc.stdout.fileno(), False)
+    probe_path = out.parent / f"{out.name}-probe.txt"
+    probe = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--probe-child", str(probe_path)],
+                             cwd=ROOT)
     t0 = time.monotonic()
     samples = []
     names = (prec.TIMESERIES_FILE, crec.TIMESERIES_FILE, "telemetry_plant.rrd", "telemetry_controller.rrd")
@@ -171,7 +242,11 @@ def soak_pair(minutes: float, out: Path, extra: list[str]) -> dict:
                     rss[f"{role} telemetry" + (f" {i}" if i else "")] = rss_kb(ch)
             # running: the loops are on (neither side has written its metrics yet)
             running = not ((out / crec.METRICS_FILE).exists() or (out / prec.METRICS_FILE).exists())
-            samples.append({"t_s": round(t, 1), "running": running, "rss_kb": rss, "bytes": sizes(out, names)})
+            rss["floor probe"] = rss_kb(probe.pid)
+            samples.append({"t_s": round(t, 1), "running": running, "rss_kb": rss, "bytes": sizes(out, names),
+                            "loadavg": [round(x, 2) for x in os.getloadavg()]})
+            if not running and probe.poll() is None:
+                probe.terminate()  # the loops are over: the floor's windows are the run's
         try:
             chunk = proc.stdout.read()
             if chunk:
@@ -180,6 +255,9 @@ def soak_pair(minutes: float, out: Path, extra: list[str]) -> dict:
             pass
         time.sleep(0.5)
     wall_s = time.monotonic() - t_start
+    if probe.poll() is None:
+        probe.terminate()
+    probe.wait(30)
     lines.append(proc.stdout.read() or "")
     cfg_ts = 0.001
     res: dict = {"minutes": minutes, "passes": passes, "pass_s": round(pass_s, 3), "feed_speed_mps": feed,
@@ -203,8 +281,17 @@ def soak_pair(minutes: float, out: Path, extra: list[str]) -> dict:
     except Exception:
         pass
     res["plant_profile_bytes_per_pass"] = 8 * grid if grid else None
+    window_s = min(600.0, minutes * 60.0 / 3.0)
+    run_samples = [s for s in samples if s["running"]]
+    loads = np.array([s["loadavg"][0] for s in run_samples]) if run_samples else np.zeros(1)
+    res["loadavg_1min_during_run"] = {"min": round(float(loads.min()), 2), "mean": round(float(loads.mean()), 2),
+                                      "max": round(float(loads.max()), 2), "samples": len(run_samples)}
     try:
-        res["misses"] = miss_windows(out, cfg_ts, min(600.0, minutes * 60.0 / 3.0))
+        res["floor_probe"] = probe_windows(probe_path, minutes * 60.0, window_s)
+    except (OSError, ValueError, IndexError) as e:
+        res["floor_probe"] = {"error": str(e)}
+    try:
+        res["misses"] = miss_windows(out, cfg_ts, window_s, res["floor_probe"])
     except (OSError, ValueError) as e:
         res["misses"] = {"error": str(e)}
     res["files"] = file_check(out, samples, pm, m)
@@ -335,7 +422,10 @@ def main() -> int:
     ap.add_argument("--skip-pair", action="store_true")
     ap.add_argument("--skip-serve", action="store_true")
     ap.add_argument("--out", type=Path, help="write the JSON here (e.g. docs/runs/soak.json)")
+    ap.add_argument("--probe-child", type=Path, help=argparse.SUPPRESS)  # the floor probe's own process
     args = ap.parse_args()
+    if args.probe_child:
+        return probe_child(args.probe_child)
     base = args.keep or Path(tempfile.mkdtemp(prefix="grind-soak-"))
     base.mkdir(parents=True, exist_ok=True)
     res = {"bench": "bench_soak", "machine": f"{platform.node()} {platform.machine()}, {os.cpu_count()} CPUs, "
@@ -351,7 +441,7 @@ def main() -> int:
     verdicts = {}
     if "pair" in res and "rss" in res["pair"]:
         p = res["pair"]
-        verdicts.update({f"pair rss {k}": v.get("pass") for k, v in p["rss"].items()})
+        verdicts.update({f"pair rss {k}": v.get("pass") for k, v in p["rss"].items() if k != "floor probe"})
         verdicts.update({f"pair misses {s}": (p.get("misses") or {}).get(s, {}).get("pass")
                          for s in ("plant", "controller")})
         verdicts.update({f"pair file {k}": v.get("pass") for k, v in p.get("files", {}).items()})
@@ -366,7 +456,8 @@ def main() -> int:
     summary = {k: v for k, v in res.items() if k not in ("pair", "serve")}
     if "pair" in res:
         summary["pair"] = {k: res["pair"].get(k) for k in ("exit_code", "status", "plant_status", "wall_s", "rss",
-                                                           "misses", "files", "timing", "telemetry")}
+                                                           "misses", "floor_probe", "loadavg_1min_during_run",
+                                                           "files", "timing", "telemetry")}
     if "serve" in res:
         summary["serve"] = {k: res["serve"].get(k) for k in ("rss", "sessions_complete", "every_session_complete")}
     print(json.dumps(summary, indent=2))

@@ -46,9 +46,14 @@ def rerun_cli() -> list[str]:
     return [str(binary)]
 
 
-def merge_rrd(inputs: Iterable[str | Path], output: str | Path, timeout_s: float = 120.0) -> Path:
-    """Merge .rrd files (e.g. the plant's and the controller's, same recording_id) into one file."""
+def merge_rrd(inputs: Iterable[str | Path], output: str | Path, timeout_s: float | None = None) -> Path:
+    """Merge .rrd files (e.g. the plant's and the controller's, same recording_id) into one file.
+
+    timeout_s: default 120 s plus 1 s per 5 MB of input (369 MB of input took 13 s on this
+    2-vCPU VM at load ~2; merging writes the footer the per-process files may lack)."""
     srcs = [str(p) for p in inputs]
+    if timeout_s is None:
+        timeout_s = 120.0 + sum(Path(p).stat().st_size for p in srcs if Path(p).exists()) / 5e6
     out = Path(output)
     out.parent.mkdir(parents=True, exist_ok=True)
     proc = subprocess.run(
