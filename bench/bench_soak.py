@@ -63,6 +63,8 @@ BASE_PASS_S, BASE_FEED_MPS = 1.5, 0.02
 GENEROUS = ["plant.watchdog_s=1.0", "timing.consecutive_miss_limit_s=1.0"]
 RSS_LIMIT_MB = 5.0
 MISS_RATIO_LIMIT = 1.2
+LATE_GROWTH_FROM_S = 600.0
+SESSIONS_WARM_UP = 2  # serving: RSS growth counted from the end of session 3 on (after_session_kb[2:])
 PROBE_RATE_HZ = 1000.0
 PROBE_LATE_US = (100, 500)  # counted per second; a probe miss: skipped, or woken > PROBE_LATE_US[-1] late
 
@@ -153,19 +155,37 @@ def sizes(d: Path, names) -> dict:
     return {n: (d / n).stat().st_size if (d / n).exists() else 0 for n in names}
 
 
-def growth(samples: list[dict], key: str, after_s: float = 60.0) -> dict:
-    """RSS of one process while the run was on (samples marked running): at after_s, its max after that,
-    growth in MB (None if not sampled); and its peak while writing the outputs at the end, apart."""
-    pts = [(s["t_s"], s["rss_kb"].get(key)) for s in samples
-           if s["rss_kb"].get(key) is not None and s.get("running", True)]
-    end = [s["rss_kb"][key] for s in samples if s["rss_kb"].get(key) is not None and not s.get("running", True)]
+def growth(samples: list[dict], key: str, after_s: float = 60.0, loop_s: float = float("inf")) -> dict:
+    """RSS of one process while the loops ran (samples marked running, at most loop_s after the pair was
+    ready): at after_s, its max after that, growth in MB (None if not sampled); and its peak after the
+    loops (the end of the last pass, the outputs written), apart."""
+    def during(s: dict) -> bool:
+        return s.get("running", True) and s["t_s"] <= loop_s
+
+    pts = [(s["t_s"], s["rss_kb"].get(key)) for s in samples if s["rss_kb"].get(key) is not None and during(s)]
+    end = [s["rss_kb"][key] for s in samples if s["rss_kb"].get(key) is not None and not during(s)]
     base = [v for t, v in pts if t >= after_s]
     if not base:
         return {"samples": len(pts), "growth_MB": None}
+    late = [v for t, v in pts if t >= LATE_GROWTH_FROM_S]  # does it level off? (not a verdict)
     return {"samples": len(pts), "first_kb": pts[0][1], "at_60s_kb": base[0], "max_after_kb": max(base),
             "last_kb": base[-1], "growth_MB": round((max(base) - base[0]) / 1024, 2),
+            "growth_after_10min_MB": round((max(late) - late[0]) / 1024, 2) if late else None,
             "pass": (max(base) - base[0]) / 1024 <= RSS_LIMIT_MB,
             "peak_writing_outputs_kb": max(end) if end else None}
+
+
+def session_growth(rss_after_kb: list[int | None], skip: int = SESSIONS_WARM_UP) -> dict:
+    """The serving plant's RSS after each session: growth from session skip + 1 to the last (the first
+    sessions fault in what the process keeps), in MB and per session; the limit is RSS_LIMIT_MB over all."""
+    v = [x for x in rss_after_kb[skip:] if x is not None]
+    if len(v) < 2:
+        return {"growth_MB": None}
+    g = (max(v) - v[0]) / 1024
+    half = v[len(v) // 2:]
+    return {"after_session_kb": rss_after_kb, "from_session": skip + 1, "growth_MB": round(g, 2),
+            "growth_last_half_MB": round((max(half) - half[0]) / 1024, 2),
+            "per_session_MB": round((v[-1] - v[0]) / 1024 / (len(v) - 1), 3), "pass": g <= RSS_LIMIT_MB}
 
 
 def miss_windows(run: Path, Ts: float, window_s: float, probe: dict | None = None) -> dict:
@@ -271,7 +291,7 @@ def soak_pair(minutes: float, out: Path, extra: list[str]) -> dict:
     res["telemetry"] = {side: {k: (mm.get("telemetry") or {}).get(k) for k in ("rows_sent", "drops")}
                         for side, mm in (("controller", m), ("plant", pm))}
     keys = sorted({k for s in samples for k in s["rss_kb"]})
-    res["rss"] = {k: growth(samples, k) for k in keys}
+    res["rss"] = {k: growth(samples, k, loop_s=minutes * 60.0) for k in keys}
     grid = None
     try:
         from hil_core.config_load import load_config
@@ -375,6 +395,8 @@ def soak_serve(sessions: int, out: Path, extra: list[str]) -> dict:
             while not (sd / prec.METRICS_FILE).exists() and time.monotonic() < deadline:
                 sample()
                 time.sleep(0.1)
+            time.sleep(0.5)  # its re-arm (a fresh state, the collector) follows the metrics file
+            runs[-1]["plant_rss_kb_after"] = rss_kb(plant.pid)
         # a minute's worth of samples at least, so growth after the first minute means something
         while time.monotonic() - t0 < 70.0:
             sample()
@@ -400,8 +422,10 @@ def soak_serve(sessions: int, out: Path, extra: list[str]) -> dict:
         r.update(plant_status=pm.get("status"), rows=n, cycles=(pm.get("timing") or {}).get("cycles"),
                  plant_misses=(pm.get("timing") or {}).get("misses"), complete=ok)
         complete.append(ok)
+    per_session = [r.get("plant_rss_kb_after") for r in runs]
     return {"sessions": sessions, "plant_exit": plant.returncode, "runs": runs, "samples": samples,
-            "rss": {"serving plant": growth(samples, "serving plant")},
+            "rss": {"serving plant": growth(samples, "serving plant"),
+                    "serving plant per session": session_growth(per_session)},
             "every_session_complete": all(complete) and len(complete) == sessions,
             "sessions_complete": sum(complete)}
 
@@ -411,6 +435,43 @@ def _read(p: Path) -> dict | None:
         return json.loads(p.read_text())
     except (OSError, ValueError):
         return None
+
+
+def verdicts_of(res: dict) -> dict:
+    verdicts = {}
+    if "pair" in res and "rss" in res["pair"]:
+        p = res["pair"]
+        verdicts.update({f"pair rss {k}": v.get("pass") for k, v in p["rss"].items() if k != "floor probe"})
+        verdicts.update({f"pair misses {s}": (p.get("misses") or {}).get(s, {}).get("pass")
+                         for s in ("plant", "controller")})
+        verdicts.update({f"pair file {k}": v.get("pass") for k, v in p.get("files", {}).items()})
+    if "serve" in res:
+        verdicts["serve rss"] = res["serve"]["rss"]["serving plant"].get("pass")
+        if "serving plant per session" in res["serve"]["rss"]:
+            verdicts["serve rss per session"] = res["serve"]["rss"]["serving plant per session"].get("pass")
+        verdicts["serve every session complete"] = res["serve"]["every_session_complete"]
+    return verdicts
+
+
+def reanalyse(path: Path) -> int:
+    """The pair's RSS growth recomputed from the samples with this file's growth() (samples after the loops'
+    scheduled end count as 'after the loops'), the verdicts again; rewrites the JSON, says what changed."""
+    res = json.loads(path.read_text())
+    p = res.get("pair", {"rss": {}, "samples": [], "minutes": 0})
+    keys = sorted({k for s in p["samples"] for k in s["rss_kb"]})
+    old = {k: v.get("growth_MB") for k, v in p["rss"].items()}
+    if "pair" in res:
+        p["rss"] = {k: growth(p["samples"], k, loop_s=p["minutes"] * 60.0) for k in keys}
+    if "serve" in res and any("plant_rss_kb_after" in r for r in res["serve"]["runs"]):
+        res["serve"]["rss"]["serving plant per session"] = session_growth(
+            [r.get("plant_rss_kb_after") for r in res["serve"]["runs"]])
+    res["verdicts"] = verdicts_of(res)
+    res["reanalysed_utc"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    path.write_text(json.dumps(res, indent=2) + "\n")
+    for k, v in p["rss"].items():
+        print(f"{k}: growth {old.get(k)} -> {v.get('growth_MB')} MB, after 10 min {v.get('growth_after_10min_MB')}")
+    print(json.dumps(res["verdicts"], indent=2))
+    return 0
 
 
 def main() -> int:
@@ -423,9 +484,13 @@ def main() -> int:
     ap.add_argument("--skip-serve", action="store_true")
     ap.add_argument("--out", type=Path, help="write the JSON here (e.g. docs/runs/soak.json)")
     ap.add_argument("--probe-child", type=Path, help=argparse.SUPPRESS)  # the floor probe's own process
+    ap.add_argument("--reanalyse", type=Path, metavar="JSON",
+                    help="recompute the pair's RSS figures and the verdicts of an earlier run's JSON from its samples")
     args = ap.parse_args()
     if args.probe_child:
         return probe_child(args.probe_child)
+    if args.reanalyse:
+        return reanalyse(args.reanalyse)
     base = args.keep or Path(tempfile.mkdtemp(prefix="grind-soak-"))
     base.mkdir(parents=True, exist_ok=True)
     res = {"bench": "bench_soak", "machine": f"{platform.node()} {platform.machine()}, {os.cpu_count()} CPUs, "
@@ -438,17 +503,7 @@ def main() -> int:
     if not args.skip_serve:
         res["serve"] = soak_serve(args.sessions, base / "serve", args.set)
     res["loadavg_end"] = os.getloadavg()
-    verdicts = {}
-    if "pair" in res and "rss" in res["pair"]:
-        p = res["pair"]
-        verdicts.update({f"pair rss {k}": v.get("pass") for k, v in p["rss"].items() if k != "floor probe"})
-        verdicts.update({f"pair misses {s}": (p.get("misses") or {}).get(s, {}).get("pass")
-                         for s in ("plant", "controller")})
-        verdicts.update({f"pair file {k}": v.get("pass") for k, v in p.get("files", {}).items()})
-    if "serve" in res:
-        verdicts["serve rss"] = res["serve"]["rss"]["serving plant"].get("pass")
-        verdicts["serve every session complete"] = res["serve"]["every_session_complete"]
-    res["verdicts"] = verdicts
+    res["verdicts"] = verdicts_of(res)
     text = json.dumps(res, indent=2)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
