@@ -39,11 +39,18 @@ control:
     surface_velocity_hz: 20.0
     # the spindle's periodic force is real and +5 % of the mean (grind analyze): the limit 7.5 N lower
     margin_N: 7.5
+    # or more: 1.25 x the force's relative ripple rms as the law measures it on the flat (x F_nmax). Over the
+    # campaign's spread the spindle's force is 2-5 % of Fn and the arm's first mode (~100 Hz, the spindle 95 Hz)
+    # amplifies it more at two cycles of delay and 2 ms of latency; a fixed margin cannot know that
+    # (docs/robust_control.md: 1.25 keeps the preset's lump removal within 5 %, 1.5 leaves it at 0.951)
+    ripple_margin_gain: 1.25
   contact_model: {}           # the controller believes the plant's own grinding model
   tare: {enabled: true}       # zero the F/T reading in the air during the approach
   nominal_force_N: 60.0       # regulated: a touch-off registers the part, a drift correction holds it
   registration:
-    drift_time_constant_s: 0.1  # follows the -20 % coefficient drift (-11 %/s) within ~1 N
+    # follows the -20 % coefficient drift (-11 %/s) within ~1-2 N; 0.12 s, not 0.1, keeps the rule's 45 deg
+    # phase margin with the position loop's lag (grind analyze: 48.7 deg; 0.1 s gave 44.1)
+    drift_time_constant_s: 0.12
   # the joints' Coulomb friction as identified: 80 % of the preset's 1.02 / 0.48 Nm (an identification 20 %
   # low, as a fit that leaves the Stribeck rise and the static excess out does)
   friction_compensation_Nm: [0.816, 0.384]
