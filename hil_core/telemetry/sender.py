@@ -193,6 +193,42 @@ class RerunSink:
             return
         self._count(channel)
 
+    def arm_rows(self, rows: list[tuple[float | None, np.ndarray, tuple[np.ndarray, np.ndarray] | None]],
+                 channel: str = "plant/arm") -> None:
+        """Many arm poses at once, as columns (one chunk per entity): the same entities and values as arm()
+        row by row, but a row-wise log() per pose made the SDK's memory grow (~0.7 MB per minute at 50 Hz),
+        columns do not. A static pose (t None) goes through arm()."""
+        rr = self.rr
+        timed = [r for r in rows if r[0] is not None and math.isfinite(r[0])]
+        for r in rows:
+            if r[0] is None or not math.isfinite(r[0]):
+                self.arm(r[0], r[1], r[2], channel)
+        if not timed:
+            return
+        try:
+            t = np.array([r[0] for r in timed])
+            flipped = [r[1] * np.array([1.0, -1.0]) for r in timed]
+            n = len(timed)
+            index = [rr.TimeColumn(TIMELINE, duration=t)]
+            self.rec.send_columns(f"{channel}/links", indexes=index, columns=rr.LineStrips2D.columns(
+                strips=flipped, radii=[-2.0] * n, colors=[[200, 200, 200]] * n))
+            lengths = [len(f) for f in flipped]
+            self.rec.send_columns(f"{channel}/joints", indexes=index, columns=rr.Points2D.columns(
+                positions=np.concatenate(flipped), radii=[-5.0] * sum(lengths),
+                colors=[[70, 130, 230]] * sum(lengths)).partition(lengths))
+            wheels = [(r[0], r[2]) for r in timed if r[2] is not None]
+            if wheels:
+                angle = np.linspace(0.0, 2.0 * np.pi, 65)
+                rings = [np.stack([c[0] + radii[0] * np.cos(angle), -(c[1] + radii[1] * np.sin(angle))], axis=1)
+                         for _, (c, radii) in wheels]
+                wheel_index = [rr.TimeColumn(TIMELINE, duration=[w[0] for w in wheels])]
+                self.rec.send_columns(f"{channel}/wheel", indexes=wheel_index, columns=rr.LineStrips2D.columns(
+                    strips=rings, radii=[-1.5] * len(rings), colors=[[240, 150, 40]] * len(rings)))
+        except Exception as exc:
+            self._error("arm", exc)
+            return
+        self._count(channel, len(timed))
+
     def surface(self, which: str, t_s: float | None, x_m: np.ndarray, h_mm: np.ndarray) -> None:
         """The part's profile at plant/surface/<which>: s in mm, height in mm x SURFACE_HEIGHT_SCALE (y negated:
         Rerun's 2D y points down)."""
@@ -303,9 +339,29 @@ class RingReader:
                 continue
             values = np.frombuffer(b"".join(payloads), dtype="<f8").reshape(len(ts), len(names))
             sink.scalars(channel, names, np.asarray(ts, dtype=np.float64), values)
+        arms = []
         for kind, ident, t_s, payload in other:
+            if kind == K_ARM:  # sent together, as columns, after the loop
+                try:
+                    arms.append(_arm_row(ident, t_s, payload))
+                except Exception as exc:
+                    sink.rejected += 1
+                    sink._warn.warning("reject", "telemetry %s: rejected an arm record: %s", sink.process, exc)
+                continue
             _dispatch(sink, kind, ident, t_s, payload)
+        if arms:
+            sink.arm_rows(arms)
         return n
+
+
+def _arm_row(ident: int, t_s: float, payload: bytes):
+    """(t or None, joints (ident, 2), (wheel centre, radii) or None) of a K_ARM record."""
+    v = np.frombuffer(payload, dtype="<f8")
+    if v.size < 2 * ident:
+        raise ValueError(f"arm record of {v.size} values for {ident} joints")
+    joints = v[: 2 * ident].reshape(ident, 2)
+    wheel = (v[2 * ident:2 * ident + 2], v[2 * ident + 2:2 * ident + 4]) if v.size >= 2 * ident + 4 else None
+    return (None if math.isnan(t_s) else t_s, joints, wheel)
 
 
 def _dispatch(sink: RerunSink, kind: int, ident: int, t_s: float, payload: bytes) -> None:
