@@ -238,9 +238,13 @@ class RerunSink:
         channel = f"plant/surface/{which}"
         strip = np.stack([x_m * 1000.0, -h_mm * SURFACE_HEIGHT_SCALE], axis=1)
         before = which == "before"
+        radius, color = -2.0 if before else -1.0, list(SURFACE_BEFORE if before else SURFACE_AFTER)
         try:  # the legend is part of the scene (hil_core.blueprint.scene_archetypes)
-            self._log(channel, rr.LineStrips2D([strip], radii=-2.0 if before else -1.0,
-                                               colors=[list(SURFACE_BEFORE if before else SURFACE_AFTER)]), t_s)
+            if t_s is None or not math.isfinite(t_s):
+                self._log(channel, rr.LineStrips2D([strip], radii=radius, colors=[color]), t_s)
+            else:  # as a column, like arm_rows: a row-wise log() made the SDK's memory grow
+                self.rec.send_columns(channel, indexes=[rr.TimeColumn(TIMELINE, duration=[t_s])],
+                                      columns=rr.LineStrips2D.columns(strips=[strip], radii=[radius], colors=[color]))
         except Exception as exc:
             self._error("surface", exc)
             return
