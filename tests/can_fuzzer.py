@@ -80,9 +80,10 @@ def main() -> int:
         # own frames come back to us too (udp_multicast): those queued so far are read and dropped first.
         while bus.recv(0.0) is not None:
             pass
+        # until both nodes were heard (a loaded host can stall one for a moment), at most 3 s
         after: set[int] = set()
-        t_after = time.monotonic() + 0.5
-        while time.monotonic() < t_after:
+        t_after = time.monotonic() + 3.0
+        while time.monotonic() < t_after and not all(ids & after for ids in roles):
             if (f := bus.recv(0.01)) is not None:
                 after.add(f.arbitration_id)
         args.out.write_text(json.dumps({"frames": args.frames, "sent": sent, "by_id": by_id, "sniffed": len(sniffed),
