@@ -36,9 +36,11 @@ def test_up_runs_the_pair_and_summarises(tmp_path):
     p = json.loads((out / "plant_metrics.json").read_text())
     assert m["status"] == "ok" and p["status"] == "ok"
     assert abs(m["fn_max_N"] - p["fn_max_N"]) < 0.1 * p["fn_max_N"]  # measured vs true force agree
-    # they talked over loopback only: both start lines name the 127.0.0.1 endpoint
+    # they talked over loopback only: both start lines name the 127.0.0.1 endpoint (the controller, started
+    # once the plant listens, may log its session key from the transport's thread before its start line)
     for role in ("plant", "controller"):
-        start = (out / f"{role}.log").read_text().splitlines()[0]
+        start = [line for line in (out / f"{role}.log").read_text().splitlines()
+                 if line.startswith(f"{role}: start ")][0]
         assert "127.0.0.1" in start and "0.0.0.0" not in start
     assert (out / "recording.rrd").stat().st_size > 10_000  # both telemetry files merged into one
     assert not (out / "telemetry_plant.rrd").exists()
