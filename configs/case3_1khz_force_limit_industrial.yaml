@@ -44,6 +44,10 @@ control:
     # amplifies it more at two cycles of delay and 2 ms of latency; a fixed margin cannot know that
     # (docs/robust_control.md: 1.25 keeps the preset's lump removal within 5 %, 1.5 leaves it at 0.951)
     ripple_margin_gain: 1.25
+    # the surface estimate is as old as the reading (1.9 ms of sensor chain here): predicted across that age as well
+    # as the command delay, or an advancing flank's force runs ~8 N over the limit (k_c x age x its speed). The
+    # campaign's 1 mm lump holds the cap in 75 of 100 draws with it, 67 without (docs/robust_control.md)
+    horizon_includes_sensor_delay: true
   contact_model: {}           # the controller believes the plant's own grinding model
   tare: {enabled: true}       # zero the F/T reading in the air during the approach
   nominal_force_N: 60.0       # regulated: a touch-off registers the part, a drift correction holds it

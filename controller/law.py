@@ -304,6 +304,10 @@ class ShiftedReferenceLaw(PathLaw):
     # normal part is held there, except what pulls the tool back (integrating the approach to the cap
     # would push the tool past it: the 1 mm lump peaked at 1.19 F_nmax that way)
     hold_normal_integral = False
+    # the integral's push into the part (along n) bounded apart, m/s^2 (None: as the rest, integral_limit_mps2):
+    # what it needs in is the joints' friction, what it may need back is more (a drive's torque-constant error on
+    # J^T F at the cap); wound in against friction on the slow approach it pushes the tool past its path
+    integral_push_limit_mps2: float | None = None
 
     def _position_integral(self, ex: float, ey: float, dt: float) -> tuple[float, float]:
         if self.ki <= 0.0 or self._retract is not None:
@@ -317,8 +321,18 @@ class ShiftedReferenceLaw(PathLaw):
             et = -ex * ny + ey * nx
             ex, ey = en * nx - et * ny, en * ny + et * nx
         lim = self.integral_limit_mps2 / self.ki
-        self._ix = min(max(self._ix + ex * dt, -lim), lim)
-        self._iy = min(max(self._iy + ey * dt, -lim), lim)
+        if self.integral_push_limit_mps2 is None:
+            self._ix = min(max(self._ix + ex * dt, -lim), lim)
+            self._iy = min(max(self._iy + ey * dt, -lim), lim)
+        else:  # along n: back at most lim, in at most the push limit; along the surface: lim
+            nx, ny = self.frame.nx, self.frame.ny
+            ix, iy = self._ix + ex * dt, self._iy + ey * dt
+            # at the cap none of it pushes in: the contact force is compensated there, so a push of dF holds the
+            # tool dF / (m kp) past the limit's reference, k_c / (m kp) (~25) times that in force
+            lim_in = self.integral_push_limit_mps2 / self.ki * (1.0 - self._engaged)
+            i_n = min(max(ix * nx + iy * ny, -lim), lim_in)
+            i_t = min(max(-ix * ny + iy * nx, -lim), lim)
+            self._ix, self._iy = i_n * nx - i_t * ny, i_n * ny + i_t * nx
         return self.ki * self._ix, self.ki * self._iy
 
     def _path_in_charge(self) -> bool:
@@ -480,7 +494,7 @@ class ForceLimitLaw(ShiftedReferenceLaw):
                  contact_threshold_N: float, margin_N: float, delay_compensation: bool, sensor_delay_s: float = 0.0,
                  tool_motion_compensation: float = 0.0, force_filter: ForceFilter | None = None,
                  hold_normal_integral: bool = False, ripple_margin_gain: float = 0.0,
-                 ripple_decay_s: float = 1.0):
+                 ripple_decay_s: float = 1.0, horizon_includes_sensor_delay: bool = False):
         super().__init__(arm, frame, timeline, kp=kp, kv=kv, F_nmax=F_nmax, F_nd=F_nd)
         self.hold_normal_integral = hold_normal_integral
         self.model = model
@@ -517,6 +531,10 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         # the force reading is sensor_delay_s old: the surface is the tool position then, less the depth
         self.sensor_delay_s = sensor_delay_s
         self.tool_comp = tool_motion_compensation
+        # the surface estimate is as old as the reading: predicted across that age too (else an advancing
+        # surface's force overshoots the limit by k_c x the reading's age x its speed, ~8 N on a lump's flank)
+        if horizon_includes_sensor_delay:
+            self.horizon_s += sensor_delay_s
         self._z_hist: list[tuple[float, float]] = []  # (t, z), newest last, covering sensor_delay_s
 
     def _sense(self, s: RobotState, dt: float) -> RobotState:
@@ -705,6 +723,12 @@ class ForceLimitConfig(Section):
                                       "F_nmax under F_nmax, at least margin_N; 0 = margin_N only")
     ripple_decay_s: float = Field(1.0, gt=0.0, le=100.0, description="s, the ripple rms forgets its samples over "
                                   "this time constant")
+    integral_push_limit_N: float | None = Field(None, gt=0.0, le=1e4, description="N, with control."
+                                                "position_integral_rad_s: the integral's push into the part (along "
+                                                "n) at most this, pulling back up to position_integral_limit_N; "
+                                                "null: position_integral_limit_N both ways")
+    horizon_includes_sensor_delay: bool = Field(False, description="the advancing surface predicted across the "
+                                                "force reading's age (sensor_delay_s) as well as the command delay")
     force_lowpass_hz: float | None = Field(None, gt=0.0, le=1e4, description="Hz, the law's own low-pass on the "
                                            "F/T reading (its group delay is added to the reading's age); null: none")
     force_lowpass_order: Literal[1, 2] = Field(2, description="1: first-order; 2: 2nd-order Butterworth")
@@ -735,7 +759,7 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
     c, f = cfg.control, cfg.control.force_limit
     args, common = _common(cfg)
     model = ContactParams.from_config(cfg.contact_model(), cfg.workpiece.feed_speed_mps)
-    return ForceLimitLaw(
+    law = ForceLimitLaw(
         *args, model=model, delay_cycles=cfg.plant.command_delay_cycles, period_s=c.period_s,
         blend_m=f.blend_mm * 1e-3, horizon_extra_cycles=f.horizon_extra_cycles,
         surface_velocity_hz=f.surface_velocity_hz, contact_threshold_N=f.contact_threshold_N,
@@ -743,7 +767,10 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         tool_motion_compensation=f.tool_motion_compensation,
         force_filter=ForceFilter.from_config(f, c.period_s, spindle_hz(cfg)),
         hold_normal_integral=f.hold_integral_at_cap, ripple_margin_gain=f.ripple_margin_gain,
-        ripple_decay_s=f.ripple_decay_s, **common)
+        ripple_decay_s=f.ripple_decay_s, horizon_includes_sensor_delay=f.horizon_includes_sensor_delay, **common)
+    if f.integral_push_limit_N is not None:
+        law.integral_push_limit_mps2 = f.integral_push_limit_N / _normal_mass(cfg)
+    return law
 
 
 def spindle_hz(cfg: Config) -> float:

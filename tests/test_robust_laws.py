@@ -338,14 +338,71 @@ def test_industrial_case_is_the_law_tables_case():
 
 @pytest.mark.parametrize("off,fails", [
     (["control.force_limit.surface_velocity_hz=100"], "peak"),  # the limit follows the ~120 Hz elastic mode
-    # the spindle's +5 % over the mean: the fixed margin and the one from the measured ripple (either holds it)
-    (["control.force_limit.margin_N=0", "control.force_limit.ripple_margin_gain=0"], "peak"),
+    # the spindle's +5 % over the mean: the fixed margin and the one from the measured ripple (either holds it); with
+    # the surface predicted across the reading's age the preset's lump holds 1.024 F_nmax without either (1.038
+    # without that too): the margins are for the spread (test_ripple_margin_holds_the_cap_on_a_campaign_draw)
+    (["control.force_limit.margin_N=0", "control.force_limit.ripple_margin_gain=0",
+      "control.force_limit.horizon_includes_sensor_delay=false"], "peak"),
     (["control.friction_compensation_Nm=[0, 0]"], "peak"),
     (["control.position_integral_rad_s=0"], "nominal"),  # friction's deadband holds the tool back
 ])
 def test_each_measure_is_needed_on_the_industrial_lump(off, fails):
     assert target_met(industrial("lump 1 mm"), fails, "lump 1 mm")
     assert not target_met(industrial("lump 1 mm", *off), fails, "lump 1 mm")
+
+
+def test_horizon_includes_the_reading_age_and_lowers_the_flank_overshoot():
+    """The surface estimate is as old as the force reading: predicted across the command delay and the extra
+    cycles, and with horizon_includes_sensor_delay across the sensor chain's age as well. On the preset's 1 mm lump
+    the advancing flank then runs less over the limit (measured: 147.7 N against 150.1 N at the peak)."""
+    on = make_law(load_config(CONFIGS / INDUSTRIAL))
+    off = make_law(load_config(CONFIGS / INDUSTRIAL, ["control.force_limit.horizon_includes_sensor_delay=false"]))
+    T = 1e-3
+    assert off.horizon_s == pytest.approx((1 + 1.0) * T, rel=1e-12)
+    assert on.horizon_s == pytest.approx((1 + 1.0) * T + on.sensor_delay_s, rel=1e-12)
+    assert on.sensor_delay_s > 1.5e-3  # the preset's 1 ms latency, the 250 Hz Butterworth's group delay
+    peak_on = industrial("lump 1 mm")["fn_max_N"]
+    peak_off = industrial("lump 1 mm", "control.force_limit.horizon_includes_sensor_delay=false")["fn_max_N"]
+    assert peak_on < peak_off - 1.0
+
+
+def test_integral_push_limit_bounds_the_push_in_not_the_pull_back():
+    """integral_push_limit_N: along n the position integral pushes in with at most that force (on the normal
+    mass), pulls back with up to position_integral_limit_N, and at the cap (the limit fully in charge) does not push
+    in at all; along the surface it keeps position_integral_limit_N."""
+    from controller.law import _normal_mass
+
+    cfg = load_config(CONFIGS / INDUSTRIAL, ["control.force_limit.integral_push_limit_N=1.5"])
+    law, m_n, dt = make_law(cfg), _normal_mass(cfg), 1e-3
+    nx, ny = law.frame.nx, law.frame.ny
+    for _ in range(2000):  # the tool 1 mm short of its reference along n and along the surface
+        ax, ay = law._position_integral(1e-3 * nx - 1e-3 * ny, 1e-3 * ny + 1e-3 * nx, dt)
+    a_n, a_t = ax * nx + ay * ny, -ax * ny + ay * nx
+    assert a_n * m_n == pytest.approx(1.5, rel=1e-9)
+    assert a_t * m_n == pytest.approx(cfg.control.position_integral_limit_N, rel=1e-9)
+    for _ in range(20000):  # past it: the pull back goes to the full limit
+        ax, ay = law._position_integral(-1e-3 * nx, -1e-3 * ny, dt)
+    assert (ax * nx + ay * ny) * m_n == pytest.approx(-cfg.control.position_integral_limit_N, rel=1e-9)
+    for _ in range(20000):
+        law._position_integral(1e-3 * nx, 1e-3 * ny, dt)
+    law._engaged = 1.0  # the cap in charge: the push is let go at once
+    ax, ay = law._position_integral(0.0, 0.0, dt)
+    assert ax * nx + ay * ny == pytest.approx(0.0, abs=1e-12)
+    off = make_law(load_config(CONFIGS / INDUSTRIAL))  # null: the box of position_integral_limit_N as before
+    assert off.integral_push_limit_mps2 is None
+
+
+def test_integral_push_limit_lets_the_tool_stay_on_its_path():
+    """Measured, not shipped (docs/robust_control.md): with the push limited to 1.5 N the touch-off's approach no
+    longer winds the integral up to push the tool ~65 um past its path, so the preset's 0.1 mm lump is cut deeper
+    (removal 0.76 -> 0.86) and the step's nominal from 5.7 N over to 3.0 N under (65.7 -> 57.0 N); the cost is the
+    1 mm lump's peak over the campaign's spread (held in 53 of 100 draws against 75)."""
+    push = ["control.force_limit.integral_push_limit_N=1.5"]
+    base, limited = industrial("lump 0.1 mm"), industrial("lump 0.1 mm", *push)
+    assert limited["feature_removed_vs_allowed"] > base["feature_removed_vs_allowed"] + 0.05
+    assert limited["gouge_max_mm"] < base["gouge_max_mm"]
+    step, step_limited = industrial("step 0.6 mm"), industrial("step 0.6 mm", *push)
+    assert abs(step_limited["fn_nominal_settled_N"] - F_NOM) < abs(step["fn_nominal_settled_N"] - F_NOM) - 2.0
 
 
 def test_ripple_margin_is_the_rms_of_the_force_about_its_mean():
@@ -441,7 +498,8 @@ def test_force_filter_notch_removes_the_spindle_frequency_and_its_harmonic():
 
 @pytest.mark.parametrize("key,value", [("force_lowpass_hz", "0"), ("force_lowpass_order", "3"), ("notch_q", "0"),
                                        ("notch_harmonics", "9"), ("notch_hz", "-5"), ("ripple_margin_gain", "-1"),
-                                       ("ripple_decay_s", "0")])
+                                       ("ripple_decay_s", "0"), ("integral_push_limit_N", "0"),
+                                       ("integral_push_limit_N", "-1.5"), ("horizon_includes_sensor_delay", "maybe")])
 def test_cli_names_the_bad_force_filter_keys(key, value, capsys):
     assert main(["sim", str(CONFIGS / INDUSTRIAL), "--set", f"control.force_limit.{key}={value}"]) == 2
     err = capsys.readouterr().err

@@ -60,7 +60,7 @@ REGULATED = ["control.law=force_limit", "control.tare.enabled=true", "control.no
 # what a cell does about a non-ideal plant (configs/case3_1khz_force_limit_industrial.yaml, docs/robust_control.md):
 # the law's own options; the friction compensation is the preset's Coulomb friction times --friction-identified
 ROBUST = ["control.force_limit.surface_velocity_hz=20", "control.force_limit.margin_N=7.5",
-          "control.force_limit.ripple_margin_gain=1.25",
+          "control.force_limit.ripple_margin_gain=1.25", "control.force_limit.horizon_includes_sensor_delay=true",
           "control.registration.drift_time_constant_s=0.12", "control.position_integral_rad_s=20"]
 
 
