@@ -299,8 +299,9 @@ def test_industrial_preset_targets_met(case):
 # the targets each case misses on the preset (docs/robust_control.md, "Why the rest is missed"): strict xfail, so a
 # change that meets one of them fails here until the tables say so
 INDUSTRIAL_SHORTFALLS = {
-    ("lump 0.1 mm", "removal"): "the tool yields ~0.09 mm when the joints' friction reverses on the lump",
-    ("pit 1 mm", "gouge"): "J^T F acts on a reading 3.4 ms old: the tool plunges at the pit's edge",
+    ("lump 0.1 mm", "removal"): "the tool, left ~65 um past its path by the touch-off, crosses the friction "
+                                "deadband on the lump: ~0.09 mm ridden over",
+    ("pit 1 mm", "gouge"): "the tool sinks into the pit at its edge (not the stale J^T F alone: see the docs)",
     ("step 0.6 mm", "nominal"): "the touch-off ends ~10 N over the nominal, outside the drift band",
     ("step 0.6 mm", "removal"): "the stale J^T F's dashpot: too slow an approach to the cap for 100 ms",
     ("sine 0.3 mm", "nominal"): "the short flats beside the sine, after the yield on it",
