@@ -494,7 +494,7 @@ class ForceLimitLaw(ShiftedReferenceLaw):
                  contact_threshold_N: float, margin_N: float, delay_compensation: bool, sensor_delay_s: float = 0.0,
                  tool_motion_compensation: float = 0.0, force_filter: ForceFilter | None = None,
                  hold_normal_integral: bool = False, ripple_margin_gain: float = 0.0,
-                 ripple_decay_s: float = 1.0, horizon_includes_sensor_delay: bool = False):
+                 ripple_decay_s: float = 1.0, horizon_includes_sensor_delay: bool = False, cap_gain: float = 1.0):
         super().__init__(arm, frame, timeline, kp=kp, kv=kv, F_nmax=F_nmax, F_nd=F_nd)
         self.hold_normal_integral = hold_normal_integral
         self.model = model
@@ -535,6 +535,11 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         # surface's force overshoots the limit by k_c x the reading's age x its speed, ~8 N on a lump's flank)
         if horizon_includes_sensor_delay:
             self.horizon_s += sensor_delay_s
+        # gain scheduling at the cap (cap_gain): the contact force is compensated by J^T F there, so the position
+        # loop alone holds the depth and a push dF on the tool moves the force by k_c / (m kp) x dF (~25 on this arm);
+        # the limit's depth error (the depth at the cap less the measured one) taken cap_gain times stiffens it
+        # there only, and shortens the stale J^T F's approach time constant (k_c T / (m kp)) by as much
+        self.cap_gain = cap_gain
         self._z_hist: list[tuple[float, float]] = []  # (t, z), newest last, covering sensor_delay_s
 
     def _sense(self, s: RobotState, dt: float) -> RobotState:
@@ -597,6 +602,8 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         else:
             v_adv = min(self.vs, 0.0)
             z_lim = self.zs + v_adv * self.horizon_s + self.depth_cap_m
+            if self.cap_gain != 1.0:
+                z_lim += (self.cap_gain - 1.0) * (self.depth_cap_m - S_m)
             z_ref, w = _smooth_min(zd, z_lim, self.blend)
             v_lim = self.vs
         v_ref = (1.0 - w) * vzd + w * v_lim
@@ -727,6 +734,9 @@ class ForceLimitConfig(Section):
                                                 "position_integral_rad_s: the integral's push into the part (along "
                                                 "n) at most this, pulling back up to position_integral_limit_N; "
                                                 "null: position_integral_limit_N both ways")
+    cap_gain: float = Field(1.0, ge=1.0, le=10.0, description="-, the limit's depth error (depth at F_nmax less "
+                            "the measured depth) taken this many times: the position loop's stiffness along n this "
+                            "many times at the cap only (1 = as the depth says)")
     horizon_includes_sensor_delay: bool = Field(False, description="the advancing surface predicted across the "
                                                 "force reading's age (sensor_delay_s) as well as the command delay")
     force_lowpass_hz: float | None = Field(None, gt=0.0, le=1e4, description="Hz, the law's own low-pass on the "
@@ -767,7 +777,8 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         tool_motion_compensation=f.tool_motion_compensation,
         force_filter=ForceFilter.from_config(f, c.period_s, spindle_hz(cfg)),
         hold_normal_integral=f.hold_integral_at_cap, ripple_margin_gain=f.ripple_margin_gain,
-        ripple_decay_s=f.ripple_decay_s, horizon_includes_sensor_delay=f.horizon_includes_sensor_delay, **common)
+        ripple_decay_s=f.ripple_decay_s, horizon_includes_sensor_delay=f.horizon_includes_sensor_delay,
+        cap_gain=f.cap_gain, **common)
     if f.integral_push_limit_N is not None:
         law.integral_push_limit_mps2 = f.integral_push_limit_N / _normal_mass(cfg)
     return law

@@ -406,6 +406,37 @@ def test_integral_push_limit_lets_the_tool_stay_on_its_path():
     assert abs(step_limited["fn_nominal_settled_N"] - F_NOM) < abs(step["fn_nominal_settled_N"] - F_NOM) - 2.0
 
 
+def test_cap_gain_scales_the_limits_depth_error():
+    """cap_gain: the limit's reference moved by (gain - 1) x (depth at the cap - measured depth), nothing else: the
+    same state gives the gain-1 law's shift plus exactly that once the limit is in charge."""
+    from controller.law import RobotState
+
+    base = make_law(load_config(CONFIGS / INDUSTRIAL))
+    hi = make_law(load_config(CONFIGS / INDUSTRIAL, ["control.force_limit.cap_gain=2.5"]))
+    st = RobotState(1.0, 0.3, 1.2, 0.0, 0.0, 120.0, 0.0)  # 120 N along n = (1, 0): under the limit
+    z, zd = 0.6, 0.6 + 2e-3  # the path 2 mm into the part: the limit is in charge
+    for law in (base, hi):
+        law.sensor_delay_s = 0.0  # the surface from this state's tool position
+        out = law._shift(st, 1e-3, z, 0.0, zd, 0.0, 120.0)
+        assert out[3] == 1.0
+    d_base = base._shift(st, 1e-3, z, 0.0, zd, 0.0, 120.0)[0]
+    d_hi = hi._shift(st, 1e-3, z, 0.0, zd, 0.0, 120.0)[0]
+    S_m = base.model.depth_for_force(120.0) * 1e-3
+    assert d_hi - d_base == pytest.approx(1.5 * (base.depth_cap_m - S_m), rel=1e-9, abs=1e-12)
+    assert d_hi > d_base  # under the cap: in further
+
+
+def test_cap_gain_speeds_the_approach_to_the_cap_after_the_step():
+    """Measured, not shipped (docs/robust_control.md): at the cap the stale J^T F's dashpot sets the approach
+    (analyze: 117 ms on the preset); twice the stiffness there cuts the step's removal shortfall (0.49 -> 0.62 of
+    what the cap allows) with the peak held; over the campaign's spread it costs the 1 mm lump's peak (69 of 100
+    draws against 75) and at three times the step goes unstable at two cycles of delay."""
+    base = industrial("step 0.6 mm")
+    hi = industrial("step 0.6 mm", "control.force_limit.cap_gain=2")
+    assert hi["feature_removed_vs_allowed"] > base["feature_removed_vs_allowed"] + 0.08
+    assert hi["fn_max_N"] <= 1.03 * F_NMAX and hi["contact_loss_ms"] == 0.0
+
+
 def test_ripple_margin_is_the_rms_of_the_force_about_its_mean():
     """The law's ripple estimate on a steady sinusoidal force F0 (1 + a sin 2 pi f t): the rms a / sqrt(2) of the
     excursion about the 10 Hz mean (which passes |1 - H| of it, H its first-order response at f), and the limit
@@ -500,7 +531,8 @@ def test_force_filter_notch_removes_the_spindle_frequency_and_its_harmonic():
 @pytest.mark.parametrize("key,value", [("force_lowpass_hz", "0"), ("force_lowpass_order", "3"), ("notch_q", "0"),
                                        ("notch_harmonics", "9"), ("notch_hz", "-5"), ("ripple_margin_gain", "-1"),
                                        ("ripple_decay_s", "0"), ("integral_push_limit_N", "0"),
-                                       ("integral_push_limit_N", "-1.5"), ("horizon_includes_sensor_delay", "maybe")])
+                                       ("integral_push_limit_N", "-1.5"), ("horizon_includes_sensor_delay", "maybe"),
+                                       ("cap_gain", "0.5"), ("cap_gain", "11")])
 def test_cli_names_the_bad_force_filter_keys(key, value, capsys):
     assert main(["sim", str(CONFIGS / INDUSTRIAL), "--set", f"control.force_limit.{key}={value}"]) == 2
     err = capsys.readouterr().err
