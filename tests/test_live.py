@@ -42,6 +42,12 @@ GENEROUS = ["plant.watchdog_s=0.3", "timing.consecutive_miss_limit_s=0.3"]
 LOCKSTEP = ["transport.clock=lockstep"]
 CONTROLLER_VIEW = ("calibration",)  # the controller's own records (its tare, its registration): in metrics.json
 NOT_PHYSICS = ("wall_time_s", "realtime_factor", "plant_kernel")  # the host's figures, not the run's
+# grind sim records two figures from the law's side: Fn_measured is the law's (tared, filtered) force and
+# error_normal_m the law's error from its own path (its kinematic model, its encoders). The plant records
+# the sensor's raw output and the true tool's error from the nominal path. On the ideal plant the two
+# views are the same numbers; on a non-ideal one (bias, calibration error, elastic joints) they are not,
+# and these keys of grind sim's metrics are then the controller's metrics.json, not plant_metrics.json.
+LAW_VIEW = ("position_error_max_mm", "fn_measured_off_contact_N")
 
 SIM_KEYS = ("fn_nominal_N", "fn_max_N", "fn_feature_median_N", "fn_feature_min_N", "fn_feature_max_N",
             "fn_feature_std_N", "feature_height_mm", "feature_removed_mm", "feature_remaining_mm",
@@ -141,12 +147,26 @@ def pairs(tmp_path):
     yield from make_pairs(tmp_path)
 
 
-def assert_is_the_simulator(pm: dict, cfg, ts: np.ndarray | None = None, rel: float = 1e-9) -> None:
+def assert_is_the_simulator(pm: dict, cfg, ts: np.ndarray | None = None, rel: float = 1e-9,
+                            m: dict | None = None) -> None:
     """The plant's metrics are `grind sim`'s of the same config: every key but the host's figures (wall
     time, realtime factor, the kernel grind sim used) and the config, numbers to `rel` (1e-9: the same
     floats, up to the JSON's 6 decimals), the per-pass list the same way; and the plant's force series is
-    the simulator's to the CSV's 9 significant digits (ts: plant_timeseries.csv)."""
+    the simulator's to the CSV's 9 significant digits (ts: plant_timeseries.csv). With the controller's
+    metrics `m`, the LAW_VIEW keys (top level and per pass) are checked against them instead."""
     sim = simulate(cfg)
+    if m is not None:
+        # the law's error is the controller's own figure exactly; its reading in the air after the part is
+        # the controller's median over the samples its estimate of s puts there (grind sim selects them by
+        # the true s): the same signal, a window a cycle or two apart
+        for got, want in [(m, sim.metrics), *zip(m["passes"], sim.metrics["passes"], strict=True)]:
+            assert got["position_error_max_mm"] == pytest.approx(want["position_error_max_mm"], rel=rel, abs=rel)
+            if "fn_measured_off_contact_N" in want:
+                assert got["fn_measured_off_contact_N"] == pytest.approx(want["fn_measured_off_contact_N"],
+                                                                         abs=0.02)
+        law = {k: sim.metrics[k] for k in LAW_VIEW if k in sim.metrics}
+        pm = {**pm, **law, "passes": [{**p, **{k: sp[k] for k in LAW_VIEW if k in sp}}
+                                      for p, sp in zip(pm["passes"], sim.metrics["passes"], strict=True)]}
 
     def same(got, want, key):
         if isinstance(want, dict):
@@ -196,8 +216,9 @@ def assert_arm_safe(pair: Pair) -> np.ndarray:
     return ts
 
 
-@pytest.mark.parametrize("config", [CONFIG, str(CONFIGS / "case3_1khz_force_limit.yaml")],
-                         ids=["paper_kn_tuned", "force_limit"])
+@pytest.mark.parametrize("config", [CONFIG, str(CONFIGS / "case3_1khz_force_limit.yaml"),
+                                    str(CONFIGS / "case3_1khz_force_limit_industrial.yaml")],
+                         ids=["paper_kn_tuned", "force_limit", "force_limit_industrial"])
 def test_live_pair_in_lockstep_is_the_offline_sim(pairs, config):
     """Both law families live, in lockstep: the paper's switch (tuned kn) and the force-limiting law of the
     README's demo. Every metric is the simulator's, every command is applied, no cycle is missed."""
@@ -231,7 +252,11 @@ def test_live_pair_in_lockstep_is_the_offline_sim(pairs, config):
     assert c["held_last"] == c["substitute_hold"] == c["late_commands"] == c["safe_reaction"] == 0
     # kn switch latency, measured on the plant, reaches the controller's metrics
     kn = t["kn_switch"]
-    assert kn is not None and kn["events"] >= 1 and kn["unanswered"] == 0
+    assert kn is not None and kn["events"] >= 1
+    # the true force's crossings, each answered by kn; on the industrial plant the law sees the sensor's
+    # delayed, tared force, and a crossing by less than the sensor chain's error may go unseen by it
+    ideal = "industrial" not in config
+    assert kn["unanswered"] == 0 or not ideal
     if pair.cfg.control.law == "paper":  # the switch answers the crossing sample, at least a cycle later
         assert kn["max_cycles"] >= 1
     else:  # force_limit bounds the reference before the force gets there: in charge when it crosses
@@ -240,7 +265,7 @@ def test_live_pair_in_lockstep_is_the_offline_sim(pairs, config):
 
     ts = assert_arm_safe(pair)
     assert len(ts) == n_cycles
-    assert_is_the_simulator(pm, pair.cfg, ts)
+    assert_is_the_simulator(pm, pair.cfg, ts, m=m)
     # the controller's estimate: the same as the in-process lockstep pair's (its daemon's own code)
     from lockstep_pair import run_pair
 
