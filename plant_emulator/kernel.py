@@ -42,6 +42,7 @@ from plant_emulator.elements.drive import drive_substep
 from plant_emulator.elements.joint import (
     gear_torque,
     kinetic,
+    lugre,
     motor_substep,
     rigid_friction,
     spring_torques,
@@ -186,9 +187,19 @@ def plant_period(n, tau1, tau2, scan, dscan, q1, q2, qd1, qd2, k, last_index, s_
             e1 -= jp[joint_el.FV1] * qd1
             e2 -= jp[joint_el.FV2] * qd2
             w11, w12, w22 = m22 / det, -M12 / det, M11 / det
-            v1 = qd1 + (w11 * e1 + w12 * e2) * dt
-            v2 = qd2 + (w12 * e1 + w22 * e2) * dt
-            qd1, qd2 = rigid_friction(jp, qd1, qd2, v1, v2, w11, w12, w22, dt)
+            if jp[joint_el.LUGRE_ON] != 0.0:  # the bristles' torque, explicit (their deflection integrated exactly)
+                f1, js[joint_el.Z1] = lugre(js[joint_el.Z1], qd1, jp[joint_el.FC1], jp[joint_el.FS1], jp[joint_el.VS],
+                                            jp[joint_el.SIGMA0_1], jp[joint_el.SIGMA1_1], dt)
+                f2, js[joint_el.Z2] = lugre(js[joint_el.Z2], qd2, jp[joint_el.FC2], jp[joint_el.FS2], jp[joint_el.VS],
+                                            jp[joint_el.SIGMA0_2], jp[joint_el.SIGMA1_2], dt)
+                e1 += f1
+                e2 += f2
+                qd1 += (w11 * e1 + w12 * e2) * dt
+                qd2 += (w12 * e1 + w22 * e2) * dt
+            else:
+                v1 = qd1 + (w11 * e1 + w12 * e2) * dt
+                v2 = qd2 + (w12 * e1 + w22 * e2) * dt
+                qd1, qd2 = rigid_friction(jp, qd1, qd2, v1, v2, w11, w12, w22, dt)
         else:
             qdd1 = (m22 * e1 - M12 * e2) / det
             qdd2 = (M11 * e2 - M12 * e1) / det
@@ -235,7 +246,7 @@ def variant_name(sw: tuple[bool, ...]) -> str:
 
 
 # every function the kernel runs, for the copies (callees first)
-KERNEL_FUNCTIONS = (_shape, sensor_substep, drive_substep, kinetic, stick_slip, rigid_friction, gear_torque,
+KERNEL_FUNCTIONS = (_shape, sensor_substep, drive_substep, kinetic, stick_slip, lugre, rigid_friction, gear_torque,
                     spring_torques, motor_substep, force_scale, wear, plant_period)
 _SOURCES = (__file__, sensor_el.__file__, drive_el.__file__, joint_el.__file__, process_el.__file__)
 

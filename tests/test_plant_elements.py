@@ -178,6 +178,87 @@ def test_two_mass_motor_breaks_away_at_the_static_friction_torque():
     assert data.js[joint.THD1] > 0.0
 
 
+LUGRE = ["plant.joints.friction_model=lugre", "plant.joints.coulomb_Nm=[2.0, 2.0]", "plant.joints.static_Nm=[3.0, 3.0]"]
+
+
+def test_lugre_sliding_torque_is_the_stribeck_curve():
+    """At a constant velocity the bristles settle at sign(v) g(v) / sigma0 and the torque is g(v) exactly."""
+    fc, fs, vs, s0, s1 = 2.0, 3.0, 0.1, 1e4, 100.0
+    for v in (0.02, 0.1, 0.3, -0.2):
+        z = 0.0
+        for _ in range(20000):  # 1 s at 20 kHz
+            f, z = joint.lugre(z, v, fc, fs, vs, s0, s1, DT)
+        g = fc + (fs - fc) * math.exp(-(v / vs) ** 2)
+        assert f == pytest.approx(-math.copysign(g, v), rel=1e-9)
+        assert z == pytest.approx(math.copysign(g, v) / s0, rel=1e-9)
+    # at rest the bristles are a spring: the torque is -sigma0 z, whatever their deflection
+    assert joint.lugre(2e-4, 0.0, fc, fs, vs, s0, s1, DT) == (pytest.approx(-2.0), 2e-4)
+
+
+def lugre_ramp(extra=(), motor=False):
+    """Joint 1 of the horizontal arm under a slow torque ramp (1 Nm/s, to 3.3 Nm) from rest: (torque, its
+    displacement) per period, the motor side's for a two-mass joint."""
+    cfg = horizontal([*LUGRE, *extra])
+    model = PlantModel.from_config(cfg)
+    data = PlantData(model, cfg)
+    x0 = data.js[joint.TH1] if motor else data.q1
+    out = []
+    for i in range(3301):
+        tau = 0.001 * i
+        step(model, data, tau, 0.0)
+        out.append((tau, (data.js[joint.TH1] if motor else data.q1) - x0, data.js[joint.THD1] if motor else data.qd1))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("motor", [False, True], ids=["rigid", "two_mass_motor"])
+def test_lugre_presliding_displacement_and_breakaway(motor):
+    """Quasi-static loading from rest (v -> 0, g = Fs): dz/dx = 1 - sigma0 z / Fs, so the pre-sliding
+    displacement at a torque F is x(F) = -(Fs / sigma0) ln(1 - F / Fs), within 2 % at a 1 Nm/s ramp; it grows
+    without bound as F reaches Fs: the joint breaks away there (3 Nm). Slides: faster than vs / 10, reached
+    once the torque is past Fs and by 1.05 Fs (the ramp's lag: 0.06 Nm at the link's inertia, 0.09 Nm for the
+    motor that drags the link)."""
+    two_mass = ["plant.joints.stiffness_Nm_per_rad=[85000, 28000]", "plant.joints.damping_Nms_per_rad=[8, 2]"]
+    extra = two_mass if motor else []
+    r = lugre_ramp(extra, motor)
+    fs, s0 = 3.0, 1e4
+    for F in (1.0, 1.5, 2.0, 2.5):
+        i = int(round(F * 1000))
+        assert r[i, 1] == pytest.approx(-(fs / s0) * math.log(1.0 - F / fs), rel=0.02), F
+    sliding = r[:, 2] > 0.1 / 10.0
+    assert sliding.any()
+    broke = r[np.argmax(sliding), 0]
+    assert fs <= broke < 1.05 * fs
+
+
+def test_lugre_presliding_resonance_is_the_bristles_spring():
+    """Held by friction below breakaway, the arm rings on the bristles' springs: the linear modes of
+    M(q) q'' = -diag(sigma0) q, within 1 % (lightly damped, sigma1 = 0.5)."""
+    s0 = (1e4, 5e3)
+    cfg = horizontal([*LUGRE, f"plant.joints.lugre_stiffness_Nm_per_rad=[{s0[0]}, {s0[1]}]",
+                      "plant.joints.lugre_damping_Nms_per_rad=[0.5, 0.5]"])
+    model = PlantModel.from_config(cfg)
+    m11, m12, m22 = mass_matrix(model.arm, PlantData(model, cfg).q2)
+    w2, vec = np.linalg.eig(np.linalg.solve(np.array([[m11, m12], [m12, m22]]), np.diag(s0)))
+    order = np.argsort(w2)
+    f_hz, vec = np.sqrt(w2[order]) / (2 * math.pi), vec[:, order]
+    assert 15.0 < f_hz[0] < f_hz[1] < 60.0
+    for mode in (0, 1):
+        data = PlantData(model, cfg)
+        q10 = data.q1
+        shape = vec[:, mode] / np.abs(vec[:, mode]).max() * 2e-5  # 0.07 sigma0 Fs: well inside pre-sliding
+        data.q1 += shape[0]
+        data.q2 += shape[1]
+        data.js[joint.Z1], data.js[joint.Z2] = shape
+        x = []
+        for _ in range(300):
+            step(model, data, 0.0, 0.0)
+            x.append(data.q1 - q10)
+        z = np.flatnonzero(np.diff(np.sign(x)) != 0)
+        measured = (len(z) - 1) / 2 / ((z[-1] - z[0]) * 1e-3)
+        assert measured == pytest.approx(f_hz[mode], rel=0.01)
+        assert np.abs(x[-50:]).max() < 2e-5  # it rings about rest: no drift, nothing broke away
+
+
 def linear_modes_hz(arm, q2, K, Jm):
     """Undamped eigenfrequencies of the linearised two-mass arm: links M(q), motors Jm, springs K."""
     m11, m12, m22 = mass_matrix(arm, q2)

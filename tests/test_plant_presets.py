@@ -70,11 +70,17 @@ def test_grind_sim_with_plant_industrial(tmp_path, capsys):
     ("plant.drive.damping=0", "plant.drive.damping"),
     ("plant.joints.backlash_arcmin=[1, 1]", "plant.joints"),  # needs two-mass joints
     ("plant.kernel=fortran", "plant.kernel"),
+    ("plant.joints.friction_model=dahl", "plant.joints.friction_model"),
+    ("plant.joints.lugre_stiffness_Nm_per_rad=[1e8, 1e4]", "plant.joints.lugre_stiffness_Nm_per_rad"),  # too stiff
+    ("plant.joints.lugre_damping_Nms_per_rad=[1e5, 1]", "plant.joints.lugre_damping_Nms_per_rad"),
+    ("plant.joints.lugre_stiffness_Nm_per_rad=[0, 1e4]", "plant.joints.lugre_stiffness_Nm_per_rad"),
     ("plant.calibration.surface_tilt_deg=45", "plant.calibration.surface_tilt_deg"),
     ("plant.process.grinding_ratio=-1", "plant.process.grinding_ratio"),
 ])
 def test_bad_element_keys_exit_2_naming_the_key(override, key, capsys):
-    extra = ["--set", "plant.joints.coulomb_Nm=[2, 2]"] if "static" in override else []
+    extra = ["--set", "plant.joints.coulomb_Nm=[2, 2]"] if "static" in override or "lugre" in override else []
+    if "lugre_" in override:
+        extra += ["--set", "plant.joints.friction_model=lugre"]
     rc = main(["sim", str(CASE3), "--set", override, *extra, "--no-plots", "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and key in err[0], err

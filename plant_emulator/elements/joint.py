@@ -7,6 +7,14 @@ that stops it, |v_free| J_eff / dt, is at most Fs, and slides with the Stribeck 
 joint at rest breaks away exactly when the net torque on it exceeds Fs, and never creeps below it. The
 viscous part is explicit.
 
+Or (`friction_model: lugre`) the LuGre model (Canudas de Wit, Olsson, Astrom, Lischinsky 1995), with
+pre-sliding: a bristle deflection z per joint,
+    z' = v - sigma0 |v| z / g(v),   g(v) = Fc + (Fs - Fc) exp(-(v/vs)^2),   f = -(sigma0 z + sigma1 z' + Fv v).
+Below breakaway the joint is a spring sigma0 (damped by sigma1): a small displacement from rest is elastic
+and comes back; sliding at a constant v the torque is the Stribeck curve g(v) + Fv v. Over a sub-step, v
+held, z' is linear in z and is integrated exactly (z relaxes to sign(v) g(v) / sigma0 at the rate
+sigma0 |v| / g(v)), so a stiff bristle is stable at any sub-step; the torque is explicit.
+
 Two-mass joint (per joint, link side q, motor side theta, both in joint units after the gear):
     tau_s = K (theta - q) + D (theta' - q')                the gear's spring and damper; with backlash b
                                                            the teeth touch only beyond +-b/2 of deflection:
@@ -19,7 +27,7 @@ The encoders sit on the motors: the controller sees theta, not q (plant_emulator
 from __future__ import annotations
 
 import math
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
@@ -28,10 +36,11 @@ from hil_core.plant_elements import register
 from protocol.registry import Section
 
 # parameters
-FRICTION_ON, ELASTIC_ON, FC1, FC2, FS1, FS2, VS, FV1, FV2, K1, K2, D1, D2, JM1, JM2, GAP1, GAP2 = range(17)
-N_PARAMS = 17
-# state: the motor side (two-mass joints)
-TH1, TH2, THD1, THD2 = range(4)
+(FRICTION_ON, ELASTIC_ON, FC1, FC2, FS1, FS2, VS, FV1, FV2, K1, K2, D1, D2, JM1, JM2, GAP1, GAP2,
+ LUGRE_ON, SIGMA0_1, SIGMA0_2, SIGMA1_1, SIGMA1_2) = range(22)
+N_PARAMS = 22
+# state: the motor side (two-mass joints), the LuGre bristles' deflection (rad)
+TH1, TH2, THD1, THD2, Z1, Z2 = range(6)
 
 
 def params(j) -> list[float]:
@@ -41,16 +50,18 @@ def params(j) -> list[float]:
     return [1.0 if j.friction else 0.0, 1.0 if j.elastic else 0.0, j.coulomb_Nm[0], j.coulomb_Nm[1], fs[0], fs[1],
             j.stribeck_velocity_radps, j.viscous_Nms[0], j.viscous_Nms[1], k[0], k[1],
             j.damping_Nms_per_rad[0], j.damping_Nms_per_rad[1], j.motor_inertia_kgm2[0], j.motor_inertia_kgm2[1],
-            math.radians(j.backlash_arcmin[0] / 60.0) / 2.0, math.radians(j.backlash_arcmin[1] / 60.0) / 2.0]
+            math.radians(j.backlash_arcmin[0] / 60.0) / 2.0, math.radians(j.backlash_arcmin[1] / 60.0) / 2.0,
+            1.0 if j.friction_model == "lugre" else 0.0, j.lugre_stiffness_Nm_per_rad[0],
+            j.lugre_stiffness_Nm_per_rad[1], j.lugre_damping_Nms_per_rad[0], j.lugre_damping_Nms_per_rad[1]]
 
 
 def initial_state(p, q1: float, q2: float, tau1: float, tau2: float) -> list[float]:
     """Motors at rest, the springs deflected so that they carry (tau1, tau2) (the static load; with backlash the
     teeth in contact on the loaded side)."""
     if p[ELASTIC_ON] == 0.0:
-        return [q1, q2, 0.0, 0.0]
+        return [q1, q2, 0.0, 0.0, 0.0, 0.0]
     return [q1 + tau1 / p[K1] + math.copysign(p[GAP1], tau1), q2 + tau2 / p[K2] + math.copysign(p[GAP2], tau2),
-            0.0, 0.0]
+            0.0, 0.0, 0.0, 0.0]
 
 
 def stick_slip(v_free: float, w_dt: float, v_now: float, fc: float, fs: float, vs: float) -> float:
@@ -68,6 +79,22 @@ def kinetic(v: float, fc: float, fs: float, vs: float) -> float:
     """The Stribeck curve: the Coulomb/Stribeck torque's magnitude while sliding at v."""
     x = v / vs
     return fc + (fs - fc) * math.exp(-x * x)
+
+
+def lugre(z: float, v: float, fc: float, fs: float, vs: float, sigma0: float, sigma1: float,
+          dt: float) -> tuple[float, float]:
+    """The LuGre torque on a joint over one sub-step at velocity v from the bristle deflection z: (torque,
+    the deflection at the sub-step's end). Viscous friction is not in it (the caller's, as for stick_slip)."""
+    if fs <= 0.0:
+        return 0.0, z
+    g = kinetic(v, fc, fs, vs)
+    a = sigma0 * abs(v) / g
+    if a * dt < 1e-12:
+        z_new = z + v * dt  # at rest: the bristles move with the joint
+    else:
+        z_ss = v / a  # sign(v) g / sigma0: the deflection while sliding
+        z_new = z_ss + (z - z_ss) * math.exp(-a * dt)
+    return -(sigma0 * z_new + sigma1 * (z_new - z) / dt), z_new
 
 
 def rigid_friction(p, qd1: float, qd2: float, v1: float, v2: float, w11: float, w12: float, w22: float,
@@ -123,13 +150,17 @@ def spring_torques(p, s, q1: float, q2: float, qd1: float, qd2: float) -> tuple[
 def motor_substep(p, s, tau1: float, tau2: float, ts1: float, ts2: float, dt: float) -> None:
     """The motor sides over one sub-step (semi-implicit Euler), with the joints' friction."""
     friction = p[FRICTION_ON] != 0.0
+    bristles = friction and p[LUGRE_ON] != 0.0
     w = dt / p[JM1]
     v = s[THD1]
     e = tau1 - ts1
     if friction:
         e -= p[FV1] * v
+    if bristles:
+        f, s[Z1] = lugre(s[Z1], v, p[FC1], p[FS1], p[VS], p[SIGMA0_1], p[SIGMA1_1], dt)
+        e += f
     vf = v + w * e
-    if friction:
+    if friction and not bristles:
         vf += w * stick_slip(vf, w, v, p[FC1], p[FS1], p[VS])
     s[THD1] = vf
     s[TH1] += vf * dt
@@ -138,8 +169,11 @@ def motor_substep(p, s, tau1: float, tau2: float, ts1: float, ts2: float, dt: fl
     e = tau2 - ts2
     if friction:
         e -= p[FV2] * v
+    if bristles:
+        f, s[Z2] = lugre(s[Z2], v, p[FC2], p[FS2], p[VS], p[SIGMA0_2], p[SIGMA1_2], dt)
+        e += f
     vf = v + w * e
-    if friction:
+    if friction and not bristles:
         vf += w * stick_slip(vf, w, v, p[FC2], p[FS2], p[VS])
     s[THD2] = vf
     s[TH2] += vf * dt
@@ -148,6 +182,7 @@ def motor_substep(p, s, tau1: float, tau2: float, ts1: float, ts2: float, dt: fl
 # ---- the element's declaration: its config section (plant.joints) and its registration ----------------------
 
 NonNegPair = tuple[Annotated[float, Field(ge=0.0, le=1e5)], Annotated[float, Field(ge=0.0, le=1e5)]]
+PosPair = tuple[Annotated[float, Field(gt=0.0, le=1e9)], Annotated[float, Field(gt=0.0, le=1e9)]]
 
 
 class JointsConfig(Section):
@@ -167,6 +202,14 @@ class JointsConfig(Section):
         Field((0.5, 0.5), description="kg m^2, motor + gear inertia reflected to the joint (two-mass joints)"))
     backlash_arcmin: tuple[Annotated[float, Field(ge=0.0, le=60.0)], Annotated[float, Field(ge=0.0, le=60.0)]] = (
         Field((0.0, 0.0), description="arcmin, the gear's lost motion (two-mass joints only)"))
+    friction_model: Literal["stribeck", "lugre"] = Field(
+        "stribeck", description="stribeck: Coulomb + Stribeck as stick/slip (no motion below breakaway) / lugre: "
+        "the LuGre model, with pre-sliding (the bristles' spring below breakaway)")
+    lugre_stiffness_Nm_per_rad: PosPair = Field(
+        (1.0e4, 1.0e4), description="Nm/rad, LuGre sigma0: the pre-sliding stiffness (the deflection at breakaway "
+        "is static_Nm / sigma0: 1.4e-4 rad, 0.5 arcmin, for the industrial preset's joint 1)")
+    lugre_damping_Nms_per_rad: NonNegPair = Field(
+        (100.0, 100.0), description="N m s/rad, LuGre sigma1: the bristles' damping")
 
     @property
     def friction(self) -> bool:
@@ -186,9 +229,11 @@ class JointsConfig(Section):
 
 
 def check(cfg) -> None:
-    """Two-mass joints: semi-implicit Euler at the physics rate, so the fastest joint mode must stay well below it."""
+    """Semi-implicit Euler at the physics rate: the fastest joint mode (a two-mass joint's gear, the LuGre
+    bristles' spring) must stay well below it, and the bristles' damping must not overshoot in a sub-step."""
     j = cfg.plant.joints
-    if not j.elastic:
+    lugre = j.friction and j.friction_model == "lugre"
+    if not j.elastic and not lugre:
         return
     from hil_core.arm import inverse_kinematics, mass_matrix
 
@@ -200,15 +245,28 @@ def check(cfg) -> None:
     det = m11 * m22 - m12 * m12
     w_link = (m22 / det, m11 / det)  # diagonal of M^-1
     for i in range(2):
-        K, Jm = j.stiffness_Nm_per_rad[i], j.motor_inertia_kgm2[i]
-        w = math.sqrt(K * (1.0 / Jm + w_link[i]))
-        if w * dt > 0.5:
-            raise ConfigError("plant.joints.stiffness_Nm_per_rad", f"joint {i + 1}: a {w / (2 * math.pi):.0f} Hz "
-                              f"mode needs plant.physics_rate_hz >= {2.0 * w:.0f} Hz")
+        if j.elastic:
+            K, Jm = j.stiffness_Nm_per_rad[i], j.motor_inertia_kgm2[i]
+            w = math.sqrt(K * (1.0 / Jm + w_link[i]))
+            if w * dt > 0.5:
+                raise ConfigError("plant.joints.stiffness_Nm_per_rad", f"joint {i + 1}: a {w / (2 * math.pi):.0f} "
+                                  f"Hz mode needs plant.physics_rate_hz >= {2.0 * w:.0f} Hz")
+        if lugre:  # the bristles act on the motor (two-mass joints) or on the link
+            inv_j = 1.0 / j.motor_inertia_kgm2[i] if j.elastic else w_link[i]
+            w = math.sqrt(j.lugre_stiffness_Nm_per_rad[i] * inv_j)
+            if w * dt > 0.5:
+                raise ConfigError("plant.joints.lugre_stiffness_Nm_per_rad", f"joint {i + 1}: a "
+                                  f"{w / (2 * math.pi):.0f} Hz pre-sliding mode needs plant.physics_rate_hz >= "
+                                  f"{2.0 * w:.0f} Hz")
+            if j.lugre_damping_Nms_per_rad[i] * inv_j * dt > 0.5:
+                raise ConfigError("plant.joints.lugre_damping_Nms_per_rad", f"joint {i + 1}: at most "
+                                  f"{0.5 / (inv_j * dt):.0f} N m s/rad at plant.physics_rate_hz "
+                                  f"{cfg.plant.physics_rate_hz:.0f}")
 
 
 register("joints", section=JointsConfig, enabled=lambda s: s.friction or s.elastic, check=check,
-         description="joint friction (Coulomb + viscous + Stribeck, stick/slip) and two-mass elasticity with backlash",
+         description="joint friction (Coulomb + viscous + Stribeck: stick/slip, or LuGre with pre-sliding) and "
+                     "two-mass elasticity with backlash",
          params=lambda sec, cfg, timeline: params(sec), n_params=N_PARAMS,
          initial_state=lambda p, start: initial_state(p, start.q1, start.q2, start.tau1, start.tau2), data_slot="js",
          kernel_order=1)
