@@ -39,6 +39,8 @@ from controller.calibration import ForceTare, NominalForceRegistration
 from hil_core.arm import (
     ArmParams,
     SurfaceFrame,
+    arm_constants,
+    arm_terms,
     bias_forces,
     dynamics_terms,
     forward_kinematics,
@@ -113,12 +115,25 @@ def _computed_torque(p: ArmParams, q1, q2, qd1, qd2, jac, x, y, vx, vy, ref, kp,
     return (m11 * a1 + m12 * a2 + h1, m12 * a1 + m22 * a2 + h2)
 
 
+def _computed_torque_terms(terms: tuple, ref, kp, kv):
+    """eq. 9 as _computed_torque, from the arm's terms at this state (hil_core.arm.arm_terms: the same
+    values, computed once per cycle): tau_p."""
+    x, y, j11, j12, j21, j22, vx, vy, jdx, jdy, m11, m12, m22, h1, h2 = terms
+    xr, yr, vxr, vyr, axr, ayr = ref
+    ax = axr + kv * (vxr - vx) + kp * (xr - x) - jdx
+    ay = ayr + kv * (vyr - vy) + kp * (yr - y) - jdy
+    det = j11 * j22 - j12 * j21
+    a1 = (j22 * ax - j12 * ay) / det
+    a2 = (j11 * ay - j21 * ax) / det
+    return (m11 * a1 + m12 * a2 + h1, m12 * a1 + m22 * a2 + h2)
+
+
 class PathLaw:
     """What every law shares: the desired path (eq. 17, from the timeline) and the safe-stop retract."""
 
     def __init__(self, arm: ArmParams, frame: SurfaceFrame, timeline: Timeline, *, kp: float, kv: float,
                  F_nmax: float, F_nd: float):
-        self.arm = arm
+        self.arm = arm  # (its constants for arm_terms with it: the property below)
         self.frame = frame
         self.timeline = timeline
         self.kp, self.kv = kp, kv
@@ -131,13 +146,28 @@ class PathLaw:
         self._offset_m = 0.0  # the registration's offset of the path along n, m, and its rate
         self._offset_rate = 0.0
 
+    @property
+    def arm(self) -> ArmParams:
+        """The controller's (nominal) arm model."""
+        return self._arm
+
+    @arm.setter
+    def arm(self, p: ArmParams) -> None:
+        self._arm = p
+        self._arm_c = arm_constants(p)
+
+    def _arm_terms(self, s: RobotState) -> tuple:
+        """The arm's terms at the state s (hil_core.arm.arm_terms): (x, y, J11, J12, J21, J22, xdot, ydot, Jdot
+        qdot, M(q), h(q, qdot)) from the nominal model, what _tool and eq. 9 need, in one call."""
+        return arm_terms(self._arm_c, s.q1, s.q2, s.qd1, s.qd2)
+
     def _path_in_charge(self) -> bool:
         """Whether the path (not the force side) was in charge last cycle."""
         return True
 
     def _sense(self, s: RobotState, dt: float) -> RobotState:
         """The state with the tared force reading; the registration's path offset for this cycle."""
-        if self.tare is not None:
+        if self.tare is not None and self.tare.enabled:  # (a tare that is off returns the reading as it is)
             fx, fy = self.tare.apply(s.t, s.Fx, s.Fy)
             s = RobotState(s.t, s.q1, s.q2, s.qd1, s.qd2, fx, fy)
         if self.registration is not None and self._retract is None:
@@ -228,46 +258,44 @@ class HybridForceLaw(PathLaw):
 
     def __call__(self, s: RobotState, dt: float) -> ControlOutput:
         s = self._sense(s, dt)
-        p = self.arm
-        q1, q2, qd1, qd2 = s.q1, s.q2, s.qd1, s.qd2
-        x, y, jac, vx, vy = self._tool(s)
-        j11, j12, j21, j22 = jac
+        terms = self._arm_terms(s)  # the nominal arm at this state: tool point, J, its velocity, M, h, ...
+        x, y, j11, j12, j21, j22 = terms[0], terms[1], terms[2], terms[3], terms[4], terms[5]
         ref = self._desired(s.t)
         xd, yd = ref[0], ref[1]
 
         # eq. 9: computed torque in task space
-        tau_p = _computed_torque(p, q1, q2, qd1, qd2, jac, x, y, vx, vy, ref, self.kp, self.kv)
+        tau_p1, tau_p2 = _computed_torque_terms(terms, ref, self.kp, self.kv)
 
         # eq. 10: J^T F
-        tau_bar = (j11 * s.Fx + j21 * s.Fy, j12 * s.Fx + j22 * s.Fy)
+        fx, fy = s.Fx, s.Fy
+        tau_bar1, tau_bar2 = j11 * fx + j21 * fy, j12 * fx + j22 * fy
 
         # eq. 16 switch (with optional hysteresis), eq. 11 feedback along the normal row J1 = n^T J
-        nx, ny = self.frame.nx, self.frame.ny
-        Fn = s.Fx * nx + s.Fy * ny
-        if self.active:
+        frame = self.frame
+        nx, ny = frame.nx, frame.ny
+        Fn = fx * nx + fy * ny
+        retracting = self._retract is not None
+        if retracting:
+            self.active = False
+        elif self.active:
             self.active = Fn > self.F_nmax - self.hysteresis_N
         else:
             self.active = Fn > self.F_nmax
-        if self._retract is not None:
-            self.active = False
         kn = self.kn_on if self.active else 0.0
-        J1 = (nx * j11 + ny * j21, nx * j12 + ny * j22)
         g = -kn * (Fn - self.F_nd)
-        tau_hat = (J1[0] * g, J1[1] * g)
+        tau_hat1, tau_hat2 = (nx * j11 + ny * j21) * g, (nx * j12 + ny * j22) * g
         if self.tau_hat_rate_limit is not None:
             lim = self.tau_hat_rate_limit * dt
             prev = self._tau_hat
-            tau_hat = (
-                min(max(tau_hat[0], prev[0] - lim), prev[0] + lim),
-                min(max(tau_hat[1], prev[1] - lim), prev[1] + lim),
-            )
-        self._tau_hat = tau_hat
+            tau_hat1 = min(max(tau_hat1, prev[0] - lim), prev[0] + lim)
+            tau_hat2 = min(max(tau_hat2, prev[1] - lim), prev[1] + lim)
+        self._tau_hat = tau_hat = (tau_hat1, tau_hat2)
 
+        # positional (the fields' order: tau1, tau2, tau_p, tau_bar, tau_hat, kn, Fn, x, y, x_d, y_d,
+        # error_normal_m, retracting): a dataclass built from keywords costs 0.6 us more per cycle
         return ControlOutput(
-            tau1=tau_p[0] + tau_bar[0] + tau_hat[0],
-            tau2=tau_p[1] + tau_bar[1] + tau_hat[1],
-            tau_p=tau_p, tau_bar=tau_bar, tau_hat=tau_hat, kn=kn, Fn=Fn, x=x, y=y, x_d=xd, y_d=yd,
-            error_normal_m=(xd - x) * nx + (yd - y) * ny, retracting=self._retract is not None,
+            tau_p1 + tau_bar1 + tau_hat1, tau_p2 + tau_bar2 + tau_hat2, (tau_p1, tau_p2), (tau_bar1, tau_bar2),
+            tau_hat, kn, Fn, x, y, xd, yd, (xd - x) * nx + (yd - y) * ny, retracting,
         )
 
 
@@ -326,10 +354,9 @@ class ShiftedReferenceLaw(PathLaw):
 
     def __call__(self, s: RobotState, dt: float) -> ControlOutput:
         s = self._sense(s, dt)
-        p = self.arm
         q1, q2, qd1, qd2 = s.q1, s.q2, s.qd1, s.qd2
-        x, y, jac, vx, vy = self._tool(s)
-        j11, j12, j21, j22 = jac
+        terms = self._arm_terms(s)  # the nominal arm at this state: tool point, J, its velocity, M, h, ...
+        x, y, j11, j12, j21, j22, vx, vy = terms[:8]
         xd, yd, vxd, vyd, axd, ayd = self._desired(s.t)
         nx, ny = self.frame.nx, self.frame.ny
         Fn = s.Fx * nx + s.Fy * ny
@@ -344,17 +371,18 @@ class ShiftedReferenceLaw(PathLaw):
         xr, yr = xd + nx * dz, yd + ny * dz
         ix, iy = self._position_integral(xr - x, yr - y, dt)
         ref = (xr, yr, vxd + nx * dv, vyd + ny * dv, axd + nx * da + ix, ayd + ny * da + iy)
-        tau_p = _computed_torque(p, q1, q2, qd1, qd2, jac, x, y, vx, vy, ref, self.kp, self.kv)
+        tau_p = _computed_torque_terms(terms, ref, self.kp, self.kv)
         if self.friction_Nm is not None:
             tau_p = self._friction_compensation(tau_p, q1, q2, qd1, qd2)
         # eq. 10 with the normal component replaced by the law's (predicted) Fn; the tangential one scaled alike
         scale = Fn_comp / Fn if Fn > 1e-9 else 1.0
         fx, fy = s.Fx * scale, s.Fy * scale
         tau_bar = (j11 * fx + j21 * fy, j12 * fx + j22 * fy)
+        # positional, in the fields' order (tau1, tau2, tau_p, tau_bar, tau_hat, kn, Fn, x, y, x_d, y_d,
+        # error_normal_m, retracting, shift_normal_m): from keywords it costs 0.6 us more per cycle
         return ControlOutput(
-            tau1=tau_p[0] + tau_bar[0], tau2=tau_p[1] + tau_bar[1], tau_p=tau_p, tau_bar=tau_bar,
-            tau_hat=(0.0, 0.0), kn=engaged, Fn=Fn, x=x, y=y, x_d=xd, y_d=yd,
-            error_normal_m=(xd - x) * nx + (yd - y) * ny, retracting=self._retract is not None, shift_normal_m=dz,
+            tau_p[0] + tau_bar[0], tau_p[1] + tau_bar[1], tau_p, tau_bar, (0.0, 0.0), engaged, Fn, x, y, xd, yd,
+            (xd - x) * nx + (yd - y) * ny, self._retract is not None, dz,
         )
 
 

@@ -144,6 +144,39 @@ def dynamics_terms(p: ArmParams, q1: float, q2: float, qd1: float, qd2: float):
     )
 
 
+def arm_constants(p: ArmParams) -> tuple:
+    """The parts of dynamics_terms that depend on the parameters only, for arm_terms: (l1, l2, m2 l1 lc2,
+    M22, the constant part of M11, -(m1 lc1 + m2 l1), m2 lc2, gx, gy, b1, b2). Each is the same expression,
+    grouped as Python groups it there (left to right), so arm_terms gives the same results to the bit."""
+    m22 = p.m2 * p.lc2 * p.lc2 + p.I2
+    return (p.l1, p.l2, p.m2 * p.l1 * p.lc2, m22, p.m1 * p.lc1 * p.lc1 + p.I1 + p.m2 * p.l1 * p.l1 + m22,
+            -(p.m1 * p.lc1 + p.m2 * p.l1), p.m2 * p.lc2, p.gx, p.gy, p.b1, p.b2)
+
+
+def arm_terms(c: tuple, q1: float, q2: float, qd1: float, qd2: float) -> tuple:
+    """Everything a control law needs of the arm at one state, in one call, from arm_constants(p):
+    (x, y, J11, J12, J21, J22, xdot, ydot, jdx, jdy, M11, M12, M22, h1, h2): forward_kinematics, jacobian,
+    J qdot, jacobian_dot_qdot, mass_matrix and bias_forces, each the same expression (the same results to
+    the bit, tests/test_arm.py), the six sines and cosines taken once."""
+    l1, l2, k0, m22, m11_0, g1_0, g2_0, gx, gy, b1, b2 = c
+    q12 = q1 + q2
+    s1, c1, s12, c12, s2, c2 = sin(q1), cos(q1), sin(q12), cos(q12), sin(q2), cos(q2)
+    j11, j12, j21, j22 = -l1 * s1 - l2 * s12, -l2 * s12, l1 * c1 + l2 * c12, l2 * c12
+    w12 = qd1 + qd2
+    a = qd1 * qd1
+    b = w12 * w12
+    k = k0 * c2
+    hc = k0 * s2
+    g_link2 = g2_0 * (gy * c12 - gx * s12)
+    g1 = g1_0 * (gy * c1 - gx * s1) - g_link2
+    return (
+        l1 * c1 + l2 * c12, l1 * s1 + l2 * s12, j11, j12, j21, j22, j11 * qd1 + j12 * qd2, j21 * qd1 + j22 * qd2,
+        -l1 * c1 * a - l2 * c12 * b, -l1 * s1 * a - l2 * s12 * b,
+        m11_0 + 2.0 * k, m22 + k, m22,
+        -hc * (2.0 * qd1 * qd2 + qd2 * qd2) + g1 + b1 * qd1, hc * qd1 * qd1 - g_link2 + b2 * qd2,
+    )
+
+
 @dataclass(frozen=True, slots=True)
 class SurfaceFrame:
     """Orientation of the workpiece surface: unit normal n (pointing into the material) and tangent t.

@@ -6,6 +6,8 @@ import pytest
 from hil_core.arm import (
     ArmParams,
     SurfaceFrame,
+    arm_constants,
+    arm_terms,
     bias_forces,
     dynamics_terms,
     forward_kinematics,
@@ -126,3 +128,28 @@ def test_dynamics_terms_are_the_three_functions_to_the_bit():
         for q1, q2, qd1, qd2 in rng.uniform(-4.0, 4.0, (2000, 4)).tolist():
             assert dynamics_terms(p, q1, q2, qd1, qd2) == (
                 jacobian_dot_qdot(p, q1, q2, qd1, qd2), mass_matrix(p, q2), bias_forces(p, q1, q2, qd1, qd2))
+
+
+def _bits(values) -> bytes:
+    """The floats' bit patterns (== would let 0.0 and -0.0 pass as equal)."""
+    return np.array(values, dtype=np.float64).tobytes()
+
+
+def test_arm_terms_are_the_separate_functions_to_the_bit():
+    """The law's one call per cycle (the constants taken once, six sines and cosines) gives exactly what
+    forward_kinematics, jacobian, J qdot, jacobian_dot_qdot, mass_matrix and bias_forces give, bit for bit."""
+    arms = [P, ArmParams(), ArmParams.uniform_rods(lengths=(0.5, 0.3), masses=(3.0, 1.2), gravity=(2.0, -9.81),
+                                                   damping=(0.4, 0.1), com_fractions=(0.4, 0.6))]
+    rng = np.random.default_rng(11)
+    for p in arms:
+        c = arm_constants(p)
+        for q1, q2, qd1, qd2 in rng.uniform(-4.0, 4.0, (2000, 4)).tolist():
+            j11, j12, j21, j22 = jacobian(p, q1, q2)
+            want = (*forward_kinematics(p, q1, q2), j11, j12, j21, j22, j11 * qd1 + j12 * qd2,
+                    j21 * qd1 + j22 * qd2, *jacobian_dot_qdot(p, q1, q2, qd1, qd2), *mass_matrix(p, q2),
+                    *bias_forces(p, q1, q2, qd1, qd2))
+            assert _bits(arm_terms(c, q1, q2, qd1, qd2)) == _bits(want)
+    # and the check can fail: one constant off by 1e-12 relative changes the bits
+    c = list(arm_constants(P))
+    c[4] *= 1.0 + 1e-12
+    assert _bits(arm_terms(tuple(c), 0.3, 1.1, 0.2, -0.4)) != _bits(arm_terms(arm_constants(P), 0.3, 1.1, 0.2, -0.4))
