@@ -9,7 +9,8 @@ Per round: one child process per tree (base first), each runs the config once un
 kernel's cache) and then `repeat` times timed around simulate(). Two real-time factors per run: simulated
 seconds per wall second, and per CPU second of the process (time.process_time: on a shared machine the
 wall time also counts the time the process waited for its CPU, the CPU time does not). Reported: per round
-the medians of both trees and their ratio (this / base); over the rounds the median and range of the ratios.
+the medians of both trees and their ratio (this / base), and the ratio of the two best runs' CPU figures
+(ratio_best_cpu: the runs the load disturbed least); over the rounds the median and range of the ratios.
 `--set` applies to this tree only (the base may not know the key), `--base-set` to the base.
 """
 
@@ -76,10 +77,12 @@ def main() -> None:
         for kind in ("wall", "cpu"):
             mb, mt = statistics.median(b[kind]), statistics.median(t[kind])
             r[f"base_{kind}"], r[f"this_{kind}"], r[f"ratio_{kind}"] = round(mb, 2), round(mt, 2), round(mt / mb, 2)
+        # the best run of each (the one the machine's load disturbed least)
+        r["ratio_best_cpu"] = round(max(t["cpu"]) / max(b["cpu"]), 2)
         rounds.append(r)
         print(json.dumps(r), file=sys.stderr, flush=True)
     summary = {}
-    for kind in ("wall", "cpu"):
+    for kind in ("wall", "cpu", "best_cpu"):
         ratios = [r[f"ratio_{kind}"] for r in rounds]
         summary[f"ratio_{kind}_median"] = round(statistics.median(ratios), 2)
         summary[f"ratio_{kind}_range"] = [min(ratios), max(ratios)]

@@ -16,6 +16,7 @@ import json
 import math
 import sys
 import time
+from itertools import chain
 from pathlib import Path
 
 import numpy as np
@@ -150,7 +151,9 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
                       f"({100.0 * k / n_cycles:.0f} %)", file=sys.stderr, flush=True)
     profiles.append((pass_start_profile, data.workpiece.profile("after")))
 
-    rows = np.array(rows, dtype=np.float64).reshape(-1, len(COLUMNS))
+    # one pass over the floats (np.array of a list of tuples first works out the nesting: 1.4x the time)
+    rows = np.fromiter(chain.from_iterable(rows), dtype=np.float64, count=len(rows) * len(COLUMNS))
+    rows = rows.reshape(-1, len(COLUMNS))
     wall = time.perf_counter() - wall0
     rec = {c: rows[:, i] for i, c in enumerate(COLUMNS)}
     rec["pass_index"] = rec["pass_index"].astype(int)

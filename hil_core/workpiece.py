@@ -27,11 +27,15 @@ class Workpiece:
     """Mutable profile state. `before`/`after` are Python lists (the pure-Python physics kernel reads single
     samples, fastest from lists) or, with `arrays`, float64 arrays (the compiled kernel's)."""
 
+    @staticmethod
+    def sampling(cfg: WorkpieceConfig) -> tuple[float, float, int]:
+        """(s0_mm, ds_mm, n): the first sample, the spacing, the number of samples; they cover the whole
+        scan, the air before and after the part included."""
+        ds_mm = cfg.resolution_um * 1e-3
+        return -cfg.lead_mm - ds_mm, ds_mm, int(math.ceil((cfg.length_mm + 2 * cfg.lead_mm) / ds_mm)) + 3
+
     def __init__(self, cfg: WorkpieceConfig, arrays: bool = False):
-        self.ds_mm = cfg.resolution_um * 1e-3
-        # samples cover the whole scan: the air before and after the part included
-        self.s0_mm = -cfg.lead_mm - self.ds_mm
-        n = int(math.ceil((cfg.length_mm + 2 * cfg.lead_mm) / self.ds_mm)) + 3
+        self.s0_mm, self.ds_mm, n = self.sampling(cfg)
         self.s_mm = self.s0_mm + np.arange(n) * self.ds_mm
         h = np.zeros(n)
         for f in cfg.features:

@@ -83,8 +83,7 @@ class PlantModel:
         m22 = p.m2 * p.lc2 * p.lc2 + p.I2
         ap = [p.l1, p.l2, p.m2 * p.l1 * p.lc2, m22, p.m1 * p.lc1 * p.lc1 + p.I1 + p.m2 * p.l1 * p.l1 + m22,
               p.m1 * p.lc1 + p.m2 * p.l1, p.m2 * p.lc2, p.gx, p.gy, p.b1, p.b2]
-        ds_mm = cfg.workpiece.resolution_um * 1e-3
-        wp = Workpiece(cfg.workpiece)  # its sampling only
+        s0_mm, ds_mm, n_samples = Workpiece.sampling(cfg.workpiece)  # (the profile itself is the data's)
         # each element with a part in the kernel: its on/off switch (in gp) and its parameters (after gp), in
         # the kernel's order
         elements = kernel_elements()
@@ -96,7 +95,7 @@ class PlantModel:
                 raise AssertionError(f"plant element {v.name}: {len(element_params[v.name])} parameters, "
                                      f"declared {v.hook('n_params')}")
         gp = [true_frame.nx, true_frame.ny, part.x0, part.y0, part.s_origin_mm, contact.A, contact.B, contact.At,
-              contact.Bt, float(cfg.grinding.tangential_sign), dt, wp.s0_mm, 1.0 / wp.ds_mm, float(wp.n - 1), ds_mm,
+              contact.Bt, float(cfg.grinding.tangential_sign), dt, s0_mm, 1.0 / ds_mm, float(n_samples - 1), ds_mm,
               *(float(enabled(v, sec)) for v, sec in zip(elements, sections, strict=True)), AIR_MM]
         params = ap + gp + [x for v in elements for x in element_params[v.name]]
         assert len(params) == kn.N_PARAMS
@@ -158,7 +157,8 @@ class PlantData:
         for v in kernel_elements():  # each element's state, in the array the kernel takes it in
             state = v.hook("initial_state")(model.element_params[v.name], start)
             setattr(self, v.hook("data_slot"), model.arrays(state))
-        self.noise = model.arrays([0.0] * NOISE_BLOCK)
+        # (zeros made as an array directly: through a list of 8192 floats it costs 0.2 ms a run)
+        self.noise = np.zeros(NOISE_BLOCK) if model.kernel_name == "compiled" else [0.0] * NOISE_BLOCK
         self.ss[sensor.NOISE_I] = float(NOISE_BLOCK)  # empty: the first step draws a block
         self.meas_x, self.meas_y = self.ss[sensor.OUT_X], self.ss[sensor.OUT_Y]
 
