@@ -33,9 +33,12 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal, Protocol
 
+import numpy as np
 from pydantic import Field
 
+from controller import law_kernel
 from controller.calibration import ForceTare, NominalForceRegistration
+from controller.law_kernel import task_torque
 from hil_core.arm import (
     ArmParams,
     SurfaceFrame,
@@ -115,19 +118,6 @@ def _computed_torque(p: ArmParams, q1, q2, qd1, qd2, jac, x, y, vx, vy, ref, kp,
     return (m11 * a1 + m12 * a2 + h1, m12 * a1 + m22 * a2 + h2)
 
 
-def _computed_torque_terms(terms: tuple, ref, kp, kv):
-    """eq. 9 as _computed_torque, from the arm's terms at this state (hil_core.arm.arm_terms: the same
-    values, computed once per cycle): tau_p."""
-    x, y, j11, j12, j21, j22, vx, vy, jdx, jdy, m11, m12, m22, h1, h2 = terms
-    xr, yr, vxr, vyr, axr, ayr = ref
-    ax = axr + kv * (vxr - vx) + kp * (xr - x) - jdx
-    ay = ayr + kv * (vyr - vy) + kp * (yr - y) - jdy
-    det = j11 * j22 - j12 * j21
-    a1 = (j22 * ax - j12 * ay) / det
-    a2 = (j11 * ay - j21 * ax) / det
-    return (m11 * a1 + m12 * a2 + h1, m12 * a1 + m22 * a2 + h2)
-
-
 class PathLaw:
     """What every law shares: the desired path (eq. 17, from the timeline) and the safe-stop retract."""
 
@@ -155,6 +145,7 @@ class PathLaw:
     def arm(self, p: ArmParams) -> None:
         self._arm = p
         self._arm_c = arm_constants(p)
+        self._arm_ca = np.array(self._arm_c, dtype=np.float64)  # the same, for a compiled call
 
     def _arm_terms(self, s: RobotState) -> tuple:
         """The arm's terms at the state s (hil_core.arm.arm_terms): (x, y, J11, J12, J21, J22, xdot, ydot, Jdot
@@ -233,6 +224,7 @@ class HybridForceLaw(PathLaw):
     def __init__(
         self, arm: ArmParams, frame: SurfaceFrame, timeline: Timeline, *, kp: float, kv: float, kn: float,
         F_nmax: float, F_nd: float, hysteresis_N: float = 0.0, tau_hat_rate_limit: float | None = None,
+        kernel: Literal["python", "compiled"] = "python",
     ):
         super().__init__(arm, frame, timeline, kp=kp, kv=kv, F_nmax=F_nmax, F_nd=F_nd)
         self.kn_on = kn
@@ -240,6 +232,9 @@ class HybridForceLaw(PathLaw):
         self.tau_hat_rate_limit = tau_hat_rate_limit
         self.active = False
         self._tau_hat = (0.0, 0.0)
+        # eqs. 9-11's arithmetic at the state (controller.law_kernel.paper_torques): the Python reference, or
+        # the same compiled (control.kernel); kernel_name is the one that runs, kernel_note why not the other
+        self._torques, self.kernel_name, self.kernel_note = law_kernel.select(kernel)
 
     @classmethod
     def from_config(cls, cfg: Config) -> "HybridForceLaw":
@@ -250,7 +245,7 @@ class HybridForceLaw(PathLaw):
         return cls(
             cfg.nominal_arm().params(), cfg.workpiece.surface.frame(), Timeline.from_config(cfg),
             kp=c.kp, kv=c.kv, kn=c.kn, F_nmax=c.F_nmax_N, F_nd=cfg.F_nd_N, hysteresis_N=c.hysteresis_N,
-            tau_hat_rate_limit=c.tau_hat_rate_limit_Nm_per_s,
+            tau_hat_rate_limit=c.tau_hat_rate_limit_Nm_per_s, kernel=c.kernel,
         )
 
     def _path_in_charge(self) -> bool:
@@ -258,22 +253,13 @@ class HybridForceLaw(PathLaw):
 
     def __call__(self, s: RobotState, dt: float) -> ControlOutput:
         s = self._sense(s, dt)
-        terms = self._arm_terms(s)  # the nominal arm at this state: tool point, J, its velocity, M, h, ...
-        x, y, j11, j12, j21, j22 = terms[0], terms[1], terms[2], terms[3], terms[4], terms[5]
-        ref = self._desired(s.t)
-        xd, yd = ref[0], ref[1]
-
-        # eq. 9: computed torque in task space
-        tau_p1, tau_p2 = _computed_torque_terms(terms, ref, self.kp, self.kv)
-
-        # eq. 10: J^T F
+        xr, yr, vxr, vyr, axr, ayr = self._desired(s.t)
         fx, fy = s.Fx, s.Fy
-        tau_bar1, tau_bar2 = j11 * fx + j21 * fy, j12 * fx + j22 * fy
-
-        # eq. 16 switch (with optional hysteresis), eq. 11 feedback along the normal row J1 = n^T J
         frame = self.frame
         nx, ny = frame.nx, frame.ny
         Fn = fx * nx + fy * ny
+
+        # eq. 16 switch (with optional hysteresis)
         retracting = self._retract is not None
         if retracting:
             self.active = False
@@ -283,7 +269,13 @@ class HybridForceLaw(PathLaw):
             self.active = Fn > self.F_nmax
         kn = self.kn_on if self.active else 0.0
         g = -kn * (Fn - self.F_nd)
-        tau_hat1, tau_hat2 = (nx * j11 + ny * j21) * g, (nx * j12 + ny * j22) * g
+
+        # eq. 9 (computed torque in task space), eq. 10 (J^T F), eq. 11 (J1^T g along the normal row J1 = n^T J)
+        # and the tool point, from the nominal arm at this state
+        tau_p1, tau_p2, tau_bar1, tau_bar2, tau_hat1, tau_hat2, x, y = self._torques(
+            self._arm_ca if self.kernel_name == "compiled" else self._arm_c, s.q1, s.q2, s.qd1, s.qd2, fx, fy,
+            xr, yr, vxr, vyr, axr, ayr, self.kp, self.kv, nx, ny, g)
+        xd, yd = xr, yr
         if self.tau_hat_rate_limit is not None:
             lim = self.tau_hat_rate_limit * dt
             prev = self._tau_hat
@@ -371,7 +363,7 @@ class ShiftedReferenceLaw(PathLaw):
         xr, yr = xd + nx * dz, yd + ny * dz
         ix, iy = self._position_integral(xr - x, yr - y, dt)
         ref = (xr, yr, vxd + nx * dv, vyd + ny * dv, axd + nx * da + ix, ayd + ny * da + iy)
-        tau_p = _computed_torque_terms(terms, ref, self.kp, self.kv)
+        tau_p = task_torque(terms, ref, self.kp, self.kv)
         if self.friction_Nm is not None:
             tau_p = self._friction_compensation(tau_p, q1, q2, qd1, qd2)
         # eq. 10 with the normal component replaced by the law's (predicted) Fn; the tangential one scaled alike

@@ -199,6 +199,10 @@ class ControlConfig(SectionWithVariants):
     F_nd_N: float | None = Field(None, gt=0.0, le=1e5)  # null: F_nmax_N
     hysteresis_N: float = Field(0.0, ge=0.0, le=1e4)  # kn turns off below F_nmax - hysteresis (0 = paper)
     tau_hat_rate_limit_Nm_per_s: float | None = Field(None, gt=0.0, le=1e7)  # null: no limit (paper)
+    kernel: Literal["python", "compiled"] = Field("compiled", description="python | compiled: the paper law's "
+                                                  "arithmetic per cycle (controller/law_kernel.py) as the "
+                                                  "pure-Python reference or compiled (numba; python where "
+                                                  "numba is missing)")
     desired: DesiredConfig = DesiredConfig()
     nominal_arm: ArmConfig | None = None  # the controller's model; null: same as the plant's arm (no mismatch)
     contact_model: ContactModelConfig = ContactModelConfig()

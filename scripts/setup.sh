@@ -10,3 +10,5 @@ PY=${PYTHON:-python3}
 # compile the plant's physics kernel into its disk cache now, not at the first `grind plant`: one variant per
 # set of enabled elements, those of the shipped presets (configs/plants/: ideal, industrial, industrial_harsh)
 .venv/bin/python -m plant_emulator.kernel || true
+# and the paper law's arithmetic (controller/law_kernel.py), ahead of time: the controller then needs no numba
+.venv/bin/python -m controller.law_kernel || true
