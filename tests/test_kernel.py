@@ -156,7 +156,7 @@ def test_variants_are_cached_apart(tmp_path):
                 for sets in ([], ELEMENTS["sensor"])]
     assert runs[1].stdout.split() == expected
     assert expected[0] != expected[1]
-    assert sorted(p.name for p in next(tmp_path.iterdir()).iterdir()) == ["ideal", "sensor"]
+    assert sorted(p.name for p in (tmp_path / kn.cache_dir().name).iterdir()) == ["ideal", "sensor"]
 
 
 def test_the_first_call_leaves_scipy_out_and_importable(tmp_path):
