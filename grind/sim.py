@@ -100,7 +100,6 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
     nx, ny = model.frame.nx, model.frame.ny
     # what the loop calls, looked up once (module globals: bench/bench_sim.py times them by replacing them)
     plant_step, encoders, isfinite, hypot = step, data.encoders, math.isfinite, math.hypot
-    part_height_mm = model.part.height_mm
     desired = model.timeline.desired
     arm = model.arm
     total_s = model.timeline.total_s
@@ -134,7 +133,7 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
         rows.append((
             t_sample, data.pass_index, state.q1, state.q2, state.qd1, state.qd2, x, y, s_sample, fn_sample,
             ft_sample, data.fn_peak, fn_measured, kn, tau[0], tau[1], tau_p[0], tau_p[1], tau_bar[0],
-            tau_bar[1], tau_hat[0], tau_hat[1], error_normal_m, hs_sample, part_height_mm(x, y),
+            tau_bar[1], tau_hat[0], tau_hat[1], error_normal_m, hs_sample,
         ))
         if not (isfinite(data.q1) and isfinite(data.q2) and isfinite(data.qd1) and isfinite(data.qd2)):
             status = f"unstable: non-finite joint state at t={data.t:.4f} s"
@@ -152,19 +151,21 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
     profiles.append((pass_start_profile, data.workpiece.profile("after")))
 
     # one pass over the floats (np.array of a list of tuples first works out the nesting: 1.4x the time)
-    rows = np.fromiter(chain.from_iterable(rows), dtype=np.float64, count=len(rows) * len(COLUMNS))
-    rows = rows.reshape(-1, len(COLUMNS))
+    n_rows, n_cols = len(rows), len(COLUMNS) - 1
+    rows = np.fromiter(chain.from_iterable(rows), dtype=np.float64, count=n_rows * n_cols).reshape(n_rows, n_cols)
+    rec = {c: rows[:, i] for i, c in enumerate(COLUMNS[:-1])}
+    # the tool's height over the true surface, from the true tool point: the same expression per element
+    rec["tool_height_mm"] = model.part.height_mm(rec["x"], rec["y"])
     wall = time.perf_counter() - wall0
-    rec = {c: rows[:, i] for i, c in enumerate(COLUMNS)}
     rec["pass_index"] = rec["pass_index"].astype(int)
     metrics = run_metrics(cfg, rec, data.workpiece.s_mm, profiles)
     metrics.update(
         control_period_s=Ts,
         physics_rate_hz=cfg.plant.physics_rate_hz,
         command_delay_cycles=delay,
-        sim_time_s=round(float(len(rows) * Ts), 9),
+        sim_time_s=round(float(n_rows * Ts), 9),
         wall_time_s=round(wall, 3),
-        realtime_factor=round(len(rows) * Ts / wall, 2) if wall > 0 else None,
+        realtime_factor=round(n_rows * Ts / wall, 2) if wall > 0 else None,
         status=status,
         calibration=law.calibration_summary(),
         plant_kernel=model.kernel_name,
