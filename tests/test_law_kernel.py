@@ -97,15 +97,16 @@ np.savez(sys.argv[3], **{c: r.rec[c] for c in sys.argv[4:]})
 """
 
 
-def test_the_ahead_of_time_module_runs_without_numba_to_the_bit(tmp_path):
-    """The module numba.pycc builds (scripts/setup.sh) loads with numba unimportable, and its run is the
-    Python reference's to the bit."""
-    out = tmp_path / "ahead.npz"
-    r = subprocess.run([sys.executable, "-c", AHEAD_RUN, "ahead", str(CASE3), str(out), *COLUMNS],
+@pytest.mark.parametrize("how,line", [("ahead", "compiled ahead of time"), ("jit", "compiled numba JIT")])
+def test_the_ahead_of_time_module_and_the_jit_run_the_reference_to_the_bit(tmp_path, how, line):
+    """The module numba.pycc builds (scripts/setup.sh) loads with numba unimportable; without it (an empty
+    cache) numba's JIT compiles the same function; either run is the Python reference's to the bit."""
+    out = tmp_path / f"{how}.npz"
+    r = subprocess.run([sys.executable, "-c", AHEAD_RUN, how, str(CASE3), str(out), *COLUMNS],
                        capture_output=True, text=True, timeout=600,
                        env=dict(os.environ, GRIND_KERNEL_CACHE=str(tmp_path / "cache")))
     assert r.returncode == 0, r.stderr
-    assert r.stdout.splitlines()[0] == "compiled ahead of time"
+    assert r.stdout.splitlines()[0] == line
     got = np.load(out)
     py = _run(CASE3, "python")
     for c in COLUMNS:
