@@ -102,6 +102,7 @@ def leg_pair(cycles: int, rate_hz: float, rerun: str, work: Path, hogs: int = 0,
         "cycles": p["cycles"], "plant_misses": p["misses"], "unapplied": p.get("unapplied"),
         "controller_misses": c["misses"], "exit_codes": r["exit_codes"], "status": r["status"],
         "rtt_us": p["rtt_us"], "plant_compute_us": p["compute_us"], "controller_compute_us": c["compute_us"],
+        "plant_cycle_parts": p.get("cycle_parts"),
         "state_to_command_us": c["state_to_command_us"], "plant_lateness_us": p["lateness_us"],
         "late_commands": (p.get("commands") or {}).get("late_commands"),
     }
@@ -156,6 +157,11 @@ def summarize(rounds: list[dict], cycles: int) -> dict:
             "plant_compute_p50_us": med([q(x["plant_compute_us"], "p50") for x in prs]),
             "controller_compute_p50_us": med([q(x["controller_compute_us"], "p50") for x in prs]),
             "s2c_p99_us": med([q(x["state_to_command_us"], "p99") for x in prs]),
+            # plant.cycle_parts (a --variant ...=plant.cycle_parts=true): each part's p50, median over the rounds
+            **({"plant_cycle_parts_p50_us": {k: med([x["plant_cycle_parts"][k]["p50"] for x in prs
+                                                     if x.get("plant_cycle_parts")])
+                                             for k in prs[0]["plant_cycle_parts"] if k != "cycles"}}
+               if prs[0].get("plant_cycle_parts") else {}),
             "exit_codes": [x["exit_codes"] for x in prs],
         }
     off = s.get("pair_off")

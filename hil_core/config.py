@@ -238,6 +238,10 @@ class PlantConfig(SectionWithVariants):
     # (run to the end, tripped, or the controller gone) hold safe, write that session's outputs and wait for
     # the next controller instead of exiting; false: one run, then exit (`grind plant`, `grind up`)
     serve: bool = False
+    # a measurement aid: the live cycle's parts timed (plant_emulator/cycle_parts.py), their percentiles in
+    # plant_metrics.json timing.cycle_parts; costs ~1 us a cycle
+    cycle_parts: bool = Field(False, description="live plant: time the cycle's parts (plant_metrics.json "
+                              "timing.cycle_parts, us); ~1 us a cycle")
 
 
 class SafetyConfig(_Strict):

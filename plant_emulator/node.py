@@ -27,6 +27,7 @@ from hil_core.config import Config, ConfigError, resolved_dict
 from hil_core.node import RUNNING, ExitCode, Node, StopKind
 from hil_core.sdnotify import SdNotifier
 from hil_core.timing import DeadlineMonitor, TimingConfig
+from plant_emulator import cycle_parts as cp
 from plant_emulator.drive import AnswerLedger, KnSwitchLatency, Post
 from plant_emulator.plant import PlantData, PlantModel, measure_force, step
 from plant_emulator.records import PlantRecords, Sample
@@ -157,6 +158,10 @@ class PlantNode(Node):
         # the watchdog, CMD_FINAL, the hard force limit, the trip
         self.supervisor = PlantSupervisor.from_config(self.cfg, rejects=self._rejects)
         self.next_hb = self.next_progress = 0.0  # heartbeat, progress due (node clock, s)
+        # plant.cycle_parts: the cycle's parts timed (plant_emulator/cycle_parts.py); None: not timed
+        self.parts = cp.CycleParts(self.n_cycles) if self.cfg.plant.cycle_parts else None
+        if self.parts is not None and getattr(self, "transport", None) is not None:
+            self._time_writes(self.transport)
 
     # ---- the supervisor's state, read by the daemon, the outputs and the tests -----------------------------
     @property
@@ -186,6 +191,14 @@ class PlantNode(Node):
         (protocol.transport.InboundFilter.answers_state) before they touch its seq history."""
         self.transport = transport
         transport.filter.answers_state = self.sent_state
+        if self.parts is not None:
+            self._time_writes(transport)
+
+    def _time_writes(self, transport) -> None:
+        """plant.cycle_parts: the transport's write (the put) timed into this session's parts."""
+        write = getattr(transport, "_untimed_write", None) or transport._write
+        transport._untimed_write = write
+        transport._write = self.parts.timed_write(write)
 
     def sent_state(self, state_seq: int) -> bool:
         """Did this session send the state with this seq (priming re-sends, cycles, DONE states)?"""
@@ -250,9 +263,14 @@ class PlantNode(Node):
         seq = self.seq
         self.seq += 1  # before the send: an answer checked on a receive thread (sent_state) finds it sent
         q1, q2, qd1, qd2 = d.encoders(self.model)  # what the encoders read (motor side of two-mass joints)
-        self.transport.send(JointState(
-            self.cfg.transport.plant_sender_id, seq, int(round(d.t * 1e9)), now, (q1, q2),
-            (qd1, qd2), (fx, fy), flags, d.pass_index))
+        msg = JointState(self.cfg.transport.plant_sender_id, seq, int(round(d.t * 1e9)), now, (q1, q2),
+                         (qd1, qd2), (fx, fy), flags, d.pass_index)
+        parts = self.parts
+        if parts is not None:
+            parts.mark(cp.STATE)
+        self.transport.send(msg)
+        if parts is not None:
+            parts.mark_send()
         return now
 
     # ---- the steps (never blocking, on the node's clock) -------------------------------------------------
@@ -295,18 +313,27 @@ class PlantNode(Node):
         """Cycle k, woken at wake_ns (lateness_us after its deadline, `skipped` ticks overrun): drain, close
         cycle k - 1, supervise, the cycle itself, heartbeat/progress. False when the loop must end."""
         self.k = k
+        parts = self.parts
+        if parts is not None:
+            parts.begin(wake_ns)
         # systemd's watchdog: fed by every cycle the loop runs, whatever the controller does (a missing
         # controller is the command watchdog's business, a stuck plant loop is systemd's)
         self.watchdog.feed()
         if skipped:
             self.counts["overrun_ticks"] += skipped
         self.drain()
+        if parts is not None:
+            parts.mark(cp.DRAIN)
         # cycle k - 1 closes now (answered in time or not); its accounting in the deadline monitor waits
         # until cycle k's state is out and its physics done (_account_closed): not on the path to the send
         self._closed = self._close_answer(k - 1, *self.prev) if self.prev is not None else None
+        if parts is not None:
+            parts.mark(cp.CLOSE)
         if not self._supervise(k):
             self._account_closed()
             return False
+        if parts is not None:
+            parts.mark(cp.SUPERVISE)
         compute_us = self._cycle(k, wake_ns, lateness_us)
         if compute_us is None:
             return False
@@ -314,6 +341,8 @@ class PlantNode(Node):
                      else None)
         self.last_wake = wake_ns
         self._periodic(k)
+        if parts is not None:
+            parts.end(k)
         return True
 
     def end_loop(self, completed: bool) -> None:
@@ -379,6 +408,9 @@ class PlantNode(Node):
         model, data = self.model, self.data
         self.rec.track_pass(data)
         tau, applied = self.drive.choose(k, data)
+        parts = self.parts
+        if parts is not None:
+            parts.mark(cp.TORQUE)
         if k == 0:  # sample 0 went out while priming
             fx, fy = self.sample0
             send_ns = self.answers.send_time(0)
@@ -389,8 +421,12 @@ class PlantNode(Node):
         self.kn.sample(k, data.Fn, send_ns)
         self.kn.applied(k, bool(applied.cmd_flags & CMD_KN_ACTIVE) or applied.kn > 0.0, self.now_ns())
         sample = Sample.of(model, data, fx, fy)
+        if parts is not None:
+            parts.mark(cp.SAMPLE)
         step(model, data, tau[0], tau[1])
         compute_us = (self.now_ns() - wake_ns) * 1e-3
+        if parts is not None:
+            parts.mark(cp.PHYSICS)
         self._account_closed()  # cycle k - 1's, before anything reads the monitor
         rtt = float(self.answers.rtt_us[0]) if k == 0 else math.nan  # filled in when the cycle closes
         self.rec.record(k, sample, data, applied, self.seq - 1, rtt, lateness_us)
@@ -438,6 +474,8 @@ class PlantNode(Node):
         timing = self.mon.summary()
         timing["kn_switch"] = self.kn.summary()
         timing["overrun_ticks"] = self.counts["overrun_ticks"]
+        if self.parts is not None:
+            timing["cycle_parts"] = self.parts.summary()
         return self.rec.metrics(self.data, self.run_figures(self.rec.n_rows * self.Ts), self.session, dict(
             hard_force_limit_N=self.supervisor.hard_force_limit_N, timing=timing, transport=self.transport_metrics(),
             commands=dict(self.counts), fault=self.fault, plant_kernel=self.model.kernel_name,

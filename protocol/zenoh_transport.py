@@ -81,6 +81,11 @@ class _Waker:
         with self._cv:
             if self._gen == gen:
                 self._target = None
+                if self._sleep_until is not None:
+                    # wake the thread now, while the caller goes on towards its own sleep, and let it go
+                    # idle: left asleep it would wake at the old deadline, which for the live plant is the
+                    # next cycle's start, and take the GIL from the cycle at its first release (~25 us)
+                    self._cv.notify()
 
     def close(self) -> None:
         with self._cv:

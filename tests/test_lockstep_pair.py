@@ -267,3 +267,22 @@ def test_the_compiled_kernel_is_ready_before_the_first_cycle(tmp_path, monkeypat
     run = run_pair(cfg)
     assert run.plant.model.kernel is model.kernel  # one compiled kernel per process
     assert list(model.kernel.signatures) == before
+
+
+def test_cycle_parts_time_every_cycle_and_change_no_result(cfg):
+    """plant.cycle_parts: every cycle's parts recorded (the put split from the encode), the same run otherwise."""
+    timed = run_pair(config("plant.cycle_parts=true"), CYCLES)
+    plain = run_pair(cfg, CYCLES)
+    np.testing.assert_array_equal(timed.Fn, plain.Fn)
+    assert timed.counts == plain.counts
+    parts = timed.plant.metrics()["timing"]["cycle_parts"]
+    assert parts["cycles"] == CYCLES
+    assert "cycle_parts" not in plain.plant.metrics()["timing"]
+    from plant_emulator.cycle_parts import PARTS
+
+    assert set(PARTS) | {"total", "cycles"} == set(parts)
+    # the loopback transport's write is a real call: timed apart from the encode
+    assert parts["put"]["mean"] > 0.0 and parts["encode"]["mean"] > 0.0
+    from plant_emulator.cycle_parts import COMPUTE_PARTS
+
+    assert parts["total"]["mean"] == pytest.approx(sum(parts[p]["mean"] for p in COMPUTE_PARTS), abs=0.1)

@@ -287,3 +287,32 @@ def test_acl_denies_second_publisher(tmp_path, endpoint, closing, acl):
     # The plant's state still reaches the observer (observing is allowed).
     plant.send(Heartbeat(PLANT_ID, 0, 0, ROLE_PLANT, 1))
     assert isinstance(observer.recv(3.0), Heartbeat)
+
+
+def test_pull_waker_goes_idle_when_its_call_returns_early():
+    """A recv() answered before its deadline: the waker thread stops sleeping towards that deadline at once (it
+    does not wake there: for the live plant that is the next cycle's start) and fires nothing."""
+    import time
+
+    from protocol.zenoh_transport import _Waker
+
+    fired = []
+    w = _Waker(fired.append)
+    try:
+        gen = w.arm(time.monotonic() + 0.3)
+        t0 = time.monotonic()
+        while w._sleep_until is None and time.monotonic() - t0 < 2.0:  # the thread took the deadline
+            time.sleep(0.001)
+        assert w._sleep_until is not None
+        w.disarm(gen)
+        t0 = time.monotonic()
+        while w._sleep_until is not None and time.monotonic() - t0 < 2.0:
+            time.sleep(0.001)
+        assert w._sleep_until is None and time.monotonic() - t0 < 0.25  # idle well before the deadline
+        time.sleep(0.4)
+        assert fired == []
+        gen = w.arm(time.monotonic() + 0.05)  # a call that times out still fires, once, with its generation
+        time.sleep(0.3)
+        assert fired == [gen]
+    finally:
+        w.close()
