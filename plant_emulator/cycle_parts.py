@@ -13,12 +13,13 @@ plant_metrics.json gets, under timing.cycle_parts, the percentiles of each part 
     state      the force sensor's report and the JointState built (encoders)
     encode     the state encoded: struct, CRC32, the MAC tag
     put        the Zenoh publisher's put() (the transport's write)
-    sample     the answer ledger's send time, the kn latency's sample, the record's sample of the state
+    sample     the state as sent read for what comes after the step, the command's apply time
     physics    the kernel's period of physics (plant_emulator.plant.step)
     total      the sum (= compute_us, but for the few hundred ns the marks cost)
 
-    after      what the cycle does after its compute (records, the force check, telemetry, the deadline
-               monitor's accounting of cycle k - 1): not part of compute_us, but before the wait
+    after      what the cycle does after its compute (the answer ledger's send time, the kn latency, cycle
+               k - 1's close and its deadline accounting, the records, the force check, telemetry,
+               heartbeats): not part of compute_us, but before the wait for the answer
 
 The marks cost ~0.1 us each (about 1 us a cycle): the figures to compare against another build are the
 plain compute_us with this off; these tell where a cycle's time goes.

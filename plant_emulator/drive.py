@@ -90,8 +90,9 @@ class CommandMailbox:
         cmd = self.answers.pop(j, None)
         if cmd is not None:
             self.last_applied = j
-        for stale in [c for c in self.answers if c < j]:
-            del self.answers[stale]
+        if self.answers:  # usually empty: the answer due next arrives during this cycle
+            for stale in [c for c in self.answers if c < j]:
+                del self.answers[stale]
         return cmd, False
 
     def clear(self) -> None:

@@ -23,6 +23,7 @@ import secrets
 import time
 from pathlib import Path
 
+from hil_core.arm import forward_kinematics
 from hil_core.config import Config, ConfigError, resolved_dict
 from hil_core.node import RUNNING, ExitCode, Node, StopKind
 from hil_core.sdnotify import SdNotifier
@@ -31,6 +32,7 @@ from plant_emulator import cycle_parts as cp
 from plant_emulator.drive import AnswerLedger, KnSwitchLatency, Post
 from plant_emulator.plant import PlantData, PlantModel, measure_force, step
 from plant_emulator.records import PlantRecords, Sample
+from plant_emulator.supervisor import RUN as RUN_DECISION
 from plant_emulator.supervisor import Action, PlantSupervisor
 from plant_emulator.torque import DriveTorque
 from protocol.messages import (
@@ -257,12 +259,14 @@ class PlantNode(Node):
             extra["kn_switch"] = self.kn.summary()
         self.send_heartbeat(status, extra)
 
-    def _send_state(self, flags: int, fx: float, fy: float) -> int:
+    def _send_state(self, flags: int, fx: float, fy: float, enc: tuple | None = None) -> int:
+        """JointState out (enc: the encoders' reading, when the caller has it); returns its send time."""
         d = self.data
         now = self.now_ns()
         seq = self.seq
         self.seq += 1  # before the send: an answer checked on a receive thread (sent_state) finds it sent
-        q1, q2, qd1, qd2 = d.encoders(self.model)  # what the encoders read (motor side of two-mass joints)
+        # what the encoders read (motor side of two-mass joints)
+        q1, q2, qd1, qd2 = d.encoders(self.model) if enc is None else enc
         msg = JointState(self.cfg.transport.plant_sender_id, seq, int(round(d.t * 1e9)), now, (q1, q2),
                          (qd1, qd2), (fx, fy), flags, d.pass_index)
         parts = self.parts
@@ -324,17 +328,20 @@ class PlantNode(Node):
         self.drain()
         if parts is not None:
             parts.mark(cp.DRAIN)
-        # cycle k - 1 closes now (answered in time or not); its accounting in the deadline monitor waits
-        # until cycle k's state is out and its physics done (_account_closed): not on the path to the send
-        self._closed = self._close_answer(k - 1, *self.prev) if self.prev is not None else None
+        # cycle k - 1 closes now (answered in time or not): no answer is taken in from here to the end of the
+        # cycle, so the ledger's close itself and the deadline monitor's accounting wait until cycle k's state
+        # is out and its physics done (_cycle): not on the path to the send. Whether the cycle counts as
+        # fault-free is decided now, before this cycle's supervision may trip.
+        closing = (k - 1, self.fault is None) if self.prev is not None else None
         if parts is not None:
             parts.mark(cp.CLOSE)
         if not self._supervise(k):
+            self._close_prev(closing)
             self._account_closed()
             return False
         if parts is not None:
             parts.mark(cp.SUPERVISE)
-        compute_us = self._cycle(k, wake_ns, lateness_us)
+        compute_us = self._cycle(k, wake_ns, lateness_us, closing)
         if compute_us is None:
             return False
         self.prev = (lateness_us, compute_us, (wake_ns - self.last_wake) * 1e-3 if self.last_wake is not None
@@ -382,10 +389,16 @@ class PlantNode(Node):
         self._closed = self._close_answer(j, lateness_us, compute_us, period_us)
         return self._account_closed()
 
-    def _close_answer(self, j: int, lateness_us: float, compute_us: float, period_us: float | None) -> tuple:
+    def _close_answer(self, j: int, lateness_us: float, compute_us: float, period_us: float | None,
+                      fault_free: bool | None = None) -> tuple:
         """Cycle j closes: an answer arriving from now on is late. What the monitor is to record of it."""
         got, rtt = self.answers.close(j)
-        return j, got, rtt, self.fault is None, lateness_us, compute_us, period_us
+        return j, got, rtt, self.fault is None if fault_free is None else fault_free, lateness_us, compute_us, \
+            period_us
+
+    def _close_prev(self, closing: tuple | None) -> None:
+        """tick()'s close of cycle k - 1 ((k - 1, fault-free), None for cycle 0), for _account_closed."""
+        self._closed = self._close_answer(closing[0], *self.prev, closing[1]) if closing is not None else None
 
     def _account_closed(self) -> bool:
         """The closed cycle into the deadline monitor (and its round trip into the records); True: a miss."""
@@ -402,31 +415,40 @@ class PlantNode(Node):
                 self.rec.set_rtt(j, rtt)
         return self.mon.cycle(missed=not got and fault_free, **vals)
 
-    def _cycle(self, k: int, wake_ns: int, lateness_us: float) -> float | None:
-        """Cycle k: the torque, sample k out, one period of physics, the records. Returns the compute time
-        (wake-up to physics done), us, or None when the run must end (non-finite physics)."""
+    def _cycle(self, k: int, wake_ns: int, lateness_us: float, closing: tuple | None = None) -> float | None:
+        """Cycle k: the torque, sample k out, one period of physics, then cycle k - 1's close (`closing`, from
+        tick()) and the records. Returns the compute time (wake-up to physics done), us, or None when the run
+        must end (non-finite physics)."""
         model, data = self.model, self.data
         self.rec.track_pass(data)
         tau, applied = self.drive.choose(k, data)
         parts = self.parts
         if parts is not None:
             parts.mark(cp.TORQUE)
+        enc = data.encoders(model)  # the state as sent (the encoders' reading), before its physics step
         if k == 0:  # sample 0 went out while priming
             fx, fy = self.sample0
             send_ns = self.answers.send_time(0)
         else:
             fx, fy = measure_force(model, data)
-            send_ns = self._send_state(applied.flags, fx, fy)
-            self.answers.sent(k, send_ns)
-        self.kn.sample(k, data.Fn, send_ns)
-        self.kn.applied(k, bool(applied.cmd_flags & CMD_KN_ACTIVE) or applied.kn > 0.0, self.now_ns())
-        sample = Sample.of(model, data, fx, fy)
+            send_ns = self._send_state(applied.flags, fx, fy, enc)
+        # what the records, the ledger and the kn latency take of the state as sent, read before the step
+        # and used after it (the step changes data in place)
+        t, Fn, Ft, s_mm, surface_mm, q1, q2 = data.t, data.Fn, data.Ft, data.s_mm, data.h_surface_mm, data.q1, data.q2
+        applied_ns = self.now_ns()  # the command is applied with this step
         if parts is not None:
             parts.mark(cp.SAMPLE)
         step(model, data, tau[0], tau[1])
         compute_us = (self.now_ns() - wake_ns) * 1e-3
         if parts is not None:
             parts.mark(cp.PHYSICS)
+        if k != 0:
+            self.answers.sent(k, send_ns)
+        self.kn.sample(k, Fn, send_ns)
+        self.kn.applied(k, bool(applied.cmd_flags & CMD_KN_ACTIVE) or applied.kn > 0.0, applied_ns)
+        x, y = forward_kinematics(model.arm, q1, q2)  # the true tool point (plant.tool_position) as sent
+        sample = Sample(t, Fn, Ft, s_mm, surface_mm, *enc, x, y, fx, fy)
+        self._close_prev(closing)
         self._account_closed()  # cycle k - 1's, before anything reads the monitor
         rtt = float(self.answers.rtt_us[0]) if k == 0 else math.nan  # filled in when the cycle closes
         self.rec.record(k, sample, data, applied, self.seq - 1, rtt, lateness_us)
@@ -442,6 +464,8 @@ class PlantNode(Node):
         """Stop request, the controller's CMD_FINAL, the command watchdog, the end of the safe reaction (the
         supervisor decides); False when the loop must end."""
         decision = self.supervisor.check(k, self.data.t, self.stop_requested is not None)
+        if decision is RUN_DECISION:  # every cycle but the last few of a session
+            return True
         if decision.action is Action.TRIP:
             self._enter_safe_reaction(decision.reason)
         elif decision.action is Action.INTERRUPT:

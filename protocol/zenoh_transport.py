@@ -215,8 +215,11 @@ class ZenohTransport(Transport):
         if self._pull is None:
             return super().recv(timeout_s)
         gen = None
+        queue = self._queue
         while True:
-            msg = super().recv(0.0)  # heartbeats (callback)
+            # heartbeats (callback); the lock only when there is one (a deque's length is read atomically: one
+            # queued after this read wakes the ring, and the next pass finds it)
+            msg = super().recv(0.0) if queue else None
             if msg is not None:
                 if gen is not None:
                     self._waker.disarm(gen)
