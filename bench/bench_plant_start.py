@@ -108,6 +108,7 @@ def main() -> None:
          "start_to_ready_s": {k: {"median": round(med[k], 3), "min": round(min(v), 3), "all": [round(x, 3) for x in v]}
                               for k, v in times.items()},
          "cpu_s_median": {k: round(v, 3) for k, v in cmed.items()},
+         "cpu_s_all": {k: [round(x, 3) for x in v] for k, v in cpu.items()},
          "load_average_1min": round(os.getloadavg()[0], 2), "load_average_at_start": load0,
          "cold_minus_python_s": round(med["compiled_cold"] - med["python"], 3),
          "warm_minus_python_s": round(med["compiled_warm"] - med["python"], 3),
