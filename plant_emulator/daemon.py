@@ -165,6 +165,7 @@ class PlantDaemon(PlantNode):
                 # Answered early, the timer sleeps and spins to the deadline as usual; not answered, the next
                 # tick starts as soon as the wait times out (a few tens of us late).
                 self._await_answer(k, timer.deadline_ns(tick.index + 1))
+                self.transport.idle()  # the timer sleeps next: the transport's threads may run now
         self.end_loop(completed)
         if completed and self.fault is None:
             self._done_phase(timer)

@@ -485,6 +485,10 @@ class Transport(ABC):
         for it in now_items:
             self._write(it)
 
+    def idle(self) -> None:  # noqa: B027  (a hook: most backends need nothing)
+        """The caller's loop is about to sleep until its next deadline: a moment for a backend's own threads
+        (protocol.zenoh_transport's pull waker) that costs the loop nothing."""
+
     def recv(self, timeout_s: float | None = 0.0) -> Message | None:
         with self._queue_cv:
             if not self._queue:

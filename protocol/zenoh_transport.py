@@ -81,11 +81,15 @@ class _Waker:
         with self._cv:
             if self._gen == gen:
                 self._target = None
-                if self._sleep_until is not None:
-                    # wake the thread now, while the caller goes on towards its own sleep, and let it go
-                    # idle: left asleep it would wake at the old deadline, which for the live plant is the
-                    # next cycle's start, and take the GIL from the cycle at its first release (~25 us)
-                    self._cv.notify()
+
+    def idle(self) -> None:
+        """The caller is about to sleep: a thread still asleep towards a deadline whose call returned early
+        wakes now and goes idle, instead of at that deadline (for the live plant the next cycle's start,
+        where it took the GIL from the cycle at its first release: ~25-45 us of its compute). Not on disarm:
+        a controller computes right after its receive, and the thread's wake-up would take the GIL then."""
+        with self._cv:
+            if self._target is None and self._sleep_until is not None:
+                self._cv.notify()
 
     def close(self) -> None:
         with self._cv:
@@ -242,6 +246,12 @@ class ZenohTransport(Transport):
                 if gen is not None:
                     self._waker.disarm(gen)
                 return msg
+
+    def idle(self) -> None:
+        """The loop is about to sleep (the live plant, after its wait for the answer): the pull waker's
+        housekeeping now rather than at the next cycle's start."""
+        if self._pull is not None:
+            self._waker.idle()
 
     def _wake(self, gen: int) -> None:
         """Wake a recv() blocked in the ring: a sample on the control key that never leaves this session."""

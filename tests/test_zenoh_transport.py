@@ -289,9 +289,10 @@ def test_acl_denies_second_publisher(tmp_path, endpoint, closing, acl):
     assert isinstance(observer.recv(3.0), Heartbeat)
 
 
-def test_pull_waker_goes_idle_when_its_call_returns_early():
-    """A recv() answered before its deadline: the waker thread stops sleeping towards that deadline at once (it
-    does not wake there: for the live plant that is the next cycle's start) and fires nothing."""
+def test_pull_waker_goes_idle_when_told_after_its_call_returned_early():
+    """A recv() answered before its deadline, then idle() (the plant's loop about to sleep): the waker thread
+    stops sleeping towards that deadline at once (it does not wake there: for the live plant that is the next
+    cycle's start) and fires nothing."""
     import time
 
     from protocol.zenoh_transport import _Waker
@@ -305,6 +306,9 @@ def test_pull_waker_goes_idle_when_its_call_returns_early():
             time.sleep(0.001)
         assert w._sleep_until is not None
         w.disarm(gen)
+        time.sleep(0.05)
+        assert w._sleep_until is not None  # disarmed only: still asleep towards the deadline
+        w.idle()
         t0 = time.monotonic()
         while w._sleep_until is not None and time.monotonic() - t0 < 2.0:
             time.sleep(0.001)
