@@ -43,6 +43,12 @@ from hil_core.telemetry.ring import (
 log_ = logging.getLogger("hil_core.telemetry")
 
 
+# The telemetry process's allocators (hil_core/telemetry/memtrace.py, docs/outputs.md): the Rerun SDK's
+# bundled mimalloc returns freed pages to the kernel at once (its default purge delay left the pages of
+# large drains resident: RSS grew without the Python heap or glibc's arenas growing), and pyarrow takes
+# its buffers from glibc's malloc (trimmed by the sender after each drain) instead of its own mimalloc.
+SENDER_ALLOCATOR_ENV = {"MIMALLOC_PURGE_DELAY": "0", "ARROW_DEFAULT_MEMORY_POOL": "system"}
+
 @dataclass
 class TelemetryStats:
     rows_sent: dict[str, int] = field(default_factory=dict)  # log calls sent, per channel
@@ -138,6 +144,8 @@ class TelemetryProducer:
             }
             root = str(Path(__file__).resolve().parents[2])
             env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
+            for key, value in SENDER_ALLOCATOR_ENV.items():  # what the caller's environment sets wins
+                env.setdefault(key, value)
             if not self.config.rrd_footer and "RUST_LOG" not in env:
                 # the SDK warns at every file saved without a footer; the one who asked for that (grind up)
                 # writes the footer in its merge, so the warning would only bury the start line in the log

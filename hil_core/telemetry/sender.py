@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from hil_core.telemetry.config import TIMELINE, TelemetryConfig
+from hil_core.telemetry.memtrace import MemoryTrace, release_free_memory
 from hil_core.telemetry.producer import RateLimitedLog
 from hil_core.telemetry.ring import (
     CAP_OFF,
@@ -48,6 +49,8 @@ from hil_core.telemetry.ring import (
 
 log_ = logging.getLogger("hil_core.telemetry")
 STATS_PERIOD_S = 0.5
+# "0": no malloc_trim after a drain (for an A/B of the allocator's retained pages; see memtrace.py)
+TRIM_ENV = "GRIND_TELEMETRY_MALLOC_TRIM"
 
 
 class RerunSink:
@@ -453,6 +456,8 @@ def main(argv: list[str]) -> int:
         return 1
     _send(result, {"ready": True, "pid": os.getpid()}, True)
     next_stats = time.monotonic() + STATS_PERIOD_S
+    trace = MemoryTrace.from_env(process)
+    trim = os.environ.get(TRIM_ENV, "1") != "0"
     parent = spec["parent_pid"]
     stop = False
     while not stop:
@@ -465,7 +470,13 @@ def main(argv: list[str]) -> int:
             stop = not data or b"c" in data  # close() asked, or EOF: the daemon is gone
         if os.getppid() != parent:
             stop = True
-        ring.drain(sink)
+        tail = ring.tail
+        n = ring.drain(sink)
+        if trim and ring.tail != tail:
+            release_free_memory()
+        if trace is not None:
+            trace.drained(n, ring.tail - tail)
+            trace.maybe_write()
         if time.monotonic() >= next_stats:
             next_stats = time.monotonic() + STATS_PERIOD_S
             _send(result, {"stats": sink.counters()}, False)
