@@ -199,6 +199,10 @@ class ControlConfig(SectionWithVariants):
     F_nd_N: float | None = Field(None, gt=0.0, le=1e5)  # null: F_nmax_N
     hysteresis_N: float = Field(0.0, ge=0.0, le=1e4)  # kn turns off below F_nmax - hysteresis (0 = paper)
     tau_hat_rate_limit_Nm_per_s: float | None = Field(None, gt=0.0, le=1e7)  # null: no limit (paper)
+    kernel: Literal["python", "compiled"] = Field("compiled", description="python | compiled: the paper law's "
+                                                  "arithmetic per cycle (controller/law_kernel.py) as the "
+                                                  "pure-Python reference or compiled (numba; python where "
+                                                  "numba is missing)")
     desired: DesiredConfig = DesiredConfig()
     nominal_arm: ArmConfig | None = None  # the controller's model; null: same as the plant's arm (no mismatch)
     contact_model: ContactModelConfig = ContactModelConfig()
@@ -238,6 +242,10 @@ class PlantConfig(SectionWithVariants):
     # (run to the end, tripped, or the controller gone) hold safe, write that session's outputs and wait for
     # the next controller instead of exiting; false: one run, then exit (`grind plant`, `grind up`)
     serve: bool = False
+    # a measurement aid: the live cycle's parts timed (plant_emulator/cycle_parts.py), their percentiles in
+    # plant_metrics.json timing.cycle_parts; costs ~1 us a cycle
+    cycle_parts: bool = Field(False, description="live plant: time the cycle's parts (plant_metrics.json "
+                              "timing.cycle_parts, us); ~1 us a cycle")
 
 
 class SafetyConfig(_Strict):

@@ -23,13 +23,16 @@ import secrets
 import time
 from pathlib import Path
 
+from hil_core.arm import forward_kinematics
 from hil_core.config import Config, ConfigError, resolved_dict
 from hil_core.node import RUNNING, ExitCode, Node, StopKind
 from hil_core.sdnotify import SdNotifier
 from hil_core.timing import DeadlineMonitor, TimingConfig
+from plant_emulator import cycle_parts as cp
 from plant_emulator.drive import AnswerLedger, KnSwitchLatency, Post
 from plant_emulator.plant import PlantData, PlantModel, measure_force, step
 from plant_emulator.records import PlantRecords, Sample
+from plant_emulator.supervisor import RUN as RUN_DECISION
 from plant_emulator.supervisor import Action, PlantSupervisor
 from plant_emulator.torque import DriveTorque
 from protocol.messages import (
@@ -157,6 +160,10 @@ class PlantNode(Node):
         # the watchdog, CMD_FINAL, the hard force limit, the trip
         self.supervisor = PlantSupervisor.from_config(self.cfg, rejects=self._rejects)
         self.next_hb = self.next_progress = 0.0  # heartbeat, progress due (node clock, s)
+        # plant.cycle_parts: the cycle's parts timed (plant_emulator/cycle_parts.py); None: not timed
+        self.parts = cp.CycleParts(self.n_cycles) if self.cfg.plant.cycle_parts else None
+        if self.parts is not None and getattr(self, "transport", None) is not None:
+            self._time_writes(self.transport)
 
     # ---- the supervisor's state, read by the daemon, the outputs and the tests -----------------------------
     @property
@@ -186,6 +193,14 @@ class PlantNode(Node):
         (protocol.transport.InboundFilter.answers_state) before they touch its seq history."""
         self.transport = transport
         transport.filter.answers_state = self.sent_state
+        if self.parts is not None:
+            self._time_writes(transport)
+
+    def _time_writes(self, transport) -> None:
+        """plant.cycle_parts: the transport's write (the put) timed into this session's parts."""
+        write = getattr(transport, "_untimed_write", None) or transport._write
+        transport._untimed_write = write
+        transport._write = self.parts.timed_write(write)
 
     def sent_state(self, state_seq: int) -> bool:
         """Did this session send the state with this seq (priming re-sends, cycles, DONE states)?"""
@@ -244,15 +259,22 @@ class PlantNode(Node):
             extra["kn_switch"] = self.kn.summary()
         self.send_heartbeat(status, extra)
 
-    def _send_state(self, flags: int, fx: float, fy: float) -> int:
+    def _send_state(self, flags: int, fx: float, fy: float, enc: tuple | None = None) -> int:
+        """JointState out (enc: the encoders' reading, when the caller has it); returns its send time."""
         d = self.data
         now = self.now_ns()
         seq = self.seq
         self.seq += 1  # before the send: an answer checked on a receive thread (sent_state) finds it sent
-        q1, q2, qd1, qd2 = d.encoders(self.model)  # what the encoders read (motor side of two-mass joints)
-        self.transport.send(JointState(
-            self.cfg.transport.plant_sender_id, seq, int(round(d.t * 1e9)), now, (q1, q2),
-            (qd1, qd2), (fx, fy), flags, d.pass_index))
+        # what the encoders read (motor side of two-mass joints)
+        q1, q2, qd1, qd2 = d.encoders(self.model) if enc is None else enc
+        msg = JointState(self.cfg.transport.plant_sender_id, seq, int(round(d.t * 1e9)), now, (q1, q2),
+                         (qd1, qd2), (fx, fy), flags, d.pass_index)
+        parts = self.parts
+        if parts is not None:
+            parts.mark(cp.STATE)
+        self.transport.send(msg)
+        if parts is not None:
+            parts.mark_send()
         return now
 
     # ---- the steps (never blocking, on the node's clock) -------------------------------------------------
@@ -295,25 +317,39 @@ class PlantNode(Node):
         """Cycle k, woken at wake_ns (lateness_us after its deadline, `skipped` ticks overrun): drain, close
         cycle k - 1, supervise, the cycle itself, heartbeat/progress. False when the loop must end."""
         self.k = k
+        parts = self.parts
+        if parts is not None:
+            parts.begin(wake_ns)
         # systemd's watchdog: fed by every cycle the loop runs, whatever the controller does (a missing
         # controller is the command watchdog's business, a stuck plant loop is systemd's)
         self.watchdog.feed()
         if skipped:
             self.counts["overrun_ticks"] += skipped
         self.drain()
-        # cycle k - 1 closes now (answered in time or not); its accounting in the deadline monitor waits
-        # until cycle k's state is out and its physics done (_account_closed): not on the path to the send
-        self._closed = self._close_answer(k - 1, *self.prev) if self.prev is not None else None
+        if parts is not None:
+            parts.mark(cp.DRAIN)
+        # cycle k - 1 closes now (answered in time or not): no answer is taken in from here to the end of the
+        # cycle, so the ledger's close itself and the deadline monitor's accounting wait until cycle k's state
+        # is out and its physics done (_cycle): not on the path to the send. Whether the cycle counts as
+        # fault-free is decided now, before this cycle's supervision may trip.
+        closing = (k - 1, self.fault is None) if self.prev is not None else None
+        if parts is not None:
+            parts.mark(cp.CLOSE)
         if not self._supervise(k):
+            self._close_prev(closing)
             self._account_closed()
             return False
-        compute_us = self._cycle(k, wake_ns, lateness_us)
+        if parts is not None:
+            parts.mark(cp.SUPERVISE)
+        compute_us = self._cycle(k, wake_ns, lateness_us, closing)
         if compute_us is None:
             return False
         self.prev = (lateness_us, compute_us, (wake_ns - self.last_wake) * 1e-3 if self.last_wake is not None
                      else None)
         self.last_wake = wake_ns
         self._periodic(k)
+        if parts is not None:
+            parts.end(k)
         return True
 
     def end_loop(self, completed: bool) -> None:
@@ -353,10 +389,16 @@ class PlantNode(Node):
         self._closed = self._close_answer(j, lateness_us, compute_us, period_us)
         return self._account_closed()
 
-    def _close_answer(self, j: int, lateness_us: float, compute_us: float, period_us: float | None) -> tuple:
+    def _close_answer(self, j: int, lateness_us: float, compute_us: float, period_us: float | None,
+                      fault_free: bool | None = None) -> tuple:
         """Cycle j closes: an answer arriving from now on is late. What the monitor is to record of it."""
         got, rtt = self.answers.close(j)
-        return j, got, rtt, self.fault is None, lateness_us, compute_us, period_us
+        return j, got, rtt, self.fault is None if fault_free is None else fault_free, lateness_us, compute_us, \
+            period_us
+
+    def _close_prev(self, closing: tuple | None) -> None:
+        """tick()'s close of cycle k - 1 ((k - 1, fault-free), None for cycle 0), for _account_closed."""
+        self._closed = self._close_answer(closing[0], *self.prev, closing[1]) if closing is not None else None
 
     def _account_closed(self) -> bool:
         """The closed cycle into the deadline monitor (and its round trip into the records); True: a miss."""
@@ -373,24 +415,40 @@ class PlantNode(Node):
                 self.rec.set_rtt(j, rtt)
         return self.mon.cycle(missed=not got and fault_free, **vals)
 
-    def _cycle(self, k: int, wake_ns: int, lateness_us: float) -> float | None:
-        """Cycle k: the torque, sample k out, one period of physics, the records. Returns the compute time
-        (wake-up to physics done), us, or None when the run must end (non-finite physics)."""
+    def _cycle(self, k: int, wake_ns: int, lateness_us: float, closing: tuple | None = None) -> float | None:
+        """Cycle k: the torque, sample k out, one period of physics, then cycle k - 1's close (`closing`, from
+        tick()) and the records. Returns the compute time (wake-up to physics done), us, or None when the run
+        must end (non-finite physics)."""
         model, data = self.model, self.data
         self.rec.track_pass(data)
         tau, applied = self.drive.choose(k, data)
+        parts = self.parts
+        if parts is not None:
+            parts.mark(cp.TORQUE)
+        enc = data.encoders(model)  # the state as sent (the encoders' reading), before its physics step
         if k == 0:  # sample 0 went out while priming
             fx, fy = self.sample0
             send_ns = self.answers.send_time(0)
         else:
             fx, fy = measure_force(model, data)
-            send_ns = self._send_state(applied.flags, fx, fy)
-            self.answers.sent(k, send_ns)
-        self.kn.sample(k, data.Fn, send_ns)
-        self.kn.applied(k, bool(applied.cmd_flags & CMD_KN_ACTIVE) or applied.kn > 0.0, self.now_ns())
-        sample = Sample.of(model, data, fx, fy)
+            send_ns = self._send_state(applied.flags, fx, fy, enc)
+        # what the records, the ledger and the kn latency take of the state as sent, read before the step
+        # and used after it (the step changes data in place)
+        t, Fn, Ft, s_mm, surface_mm, q1, q2 = data.t, data.Fn, data.Ft, data.s_mm, data.h_surface_mm, data.q1, data.q2
+        applied_ns = self.now_ns()  # the command is applied with this step
+        if parts is not None:
+            parts.mark(cp.SAMPLE)
         step(model, data, tau[0], tau[1])
         compute_us = (self.now_ns() - wake_ns) * 1e-3
+        if parts is not None:
+            parts.mark(cp.PHYSICS)
+        if k != 0:
+            self.answers.sent(k, send_ns)
+        self.kn.sample(k, Fn, send_ns)
+        self.kn.applied(k, bool(applied.cmd_flags & CMD_KN_ACTIVE) or applied.kn > 0.0, applied_ns)
+        x, y = forward_kinematics(model.arm, q1, q2)  # the true tool point (plant.tool_position) as sent
+        sample = Sample(t, Fn, Ft, s_mm, surface_mm, *enc, x, y, fx, fy)
+        self._close_prev(closing)
         self._account_closed()  # cycle k - 1's, before anything reads the monitor
         rtt = float(self.answers.rtt_us[0]) if k == 0 else math.nan  # filled in when the cycle closes
         self.rec.record(k, sample, data, applied, self.seq - 1, rtt, lateness_us)
@@ -406,6 +464,8 @@ class PlantNode(Node):
         """Stop request, the controller's CMD_FINAL, the command watchdog, the end of the safe reaction (the
         supervisor decides); False when the loop must end."""
         decision = self.supervisor.check(k, self.data.t, self.stop_requested is not None)
+        if decision is RUN_DECISION:  # every cycle but the last few of a session
+            return True
         if decision.action is Action.TRIP:
             self._enter_safe_reaction(decision.reason)
         elif decision.action is Action.INTERRUPT:
@@ -438,6 +498,8 @@ class PlantNode(Node):
         timing = self.mon.summary()
         timing["kn_switch"] = self.kn.summary()
         timing["overrun_ticks"] = self.counts["overrun_ticks"]
+        if self.parts is not None:
+            timing["cycle_parts"] = self.parts.summary()
         return self.rec.metrics(self.data, self.run_figures(self.rec.n_rows * self.Ts), self.session, dict(
             hard_force_limit_N=self.supervisor.hard_force_limit_N, timing=timing, transport=self.transport_metrics(),
             commands=dict(self.counts), fault=self.fault, plant_kernel=self.model.kernel_name,

@@ -61,6 +61,11 @@ ELEMENTS = {
     "two_mass": ["plant.joints.stiffness_Nm_per_rad=[85000, 28000]", "plant.joints.damping_Nms_per_rad=[8, 2]",
                  "plant.joints.backlash_arcmin=[0.5, 0.5]",
                  "plant.joints.coulomb_Nm=[2, 1]", "plant.joints.static_Nm=[3, 1.5]"],
+    "lugre": ["plant.joints.friction_model=lugre", "plant.joints.coulomb_Nm=[2, 1]", "plant.joints.static_Nm=[3, 1.5]",
+              "plant.joints.viscous_Nms=[1, 1]"],
+    "two_mass_lugre": ["plant.joints.stiffness_Nm_per_rad=[85000, 28000]", "plant.joints.damping_Nms_per_rad=[8, 2]",
+                       "plant.joints.friction_model=lugre", "plant.joints.coulomb_Nm=[2, 1]",
+                       "plant.joints.static_Nm=[3, 1.5]"],
     "calibration": ["plant.calibration.link_length_error_mm=[0.3, -0.2]",
                     "plant.calibration.surface_tilt_deg=0.2", "plant.calibration.surface_offset_mm=0.1",
                     "plant.calibration.joint_offset_error_deg=[0.01, -0.01]"],
@@ -156,7 +161,7 @@ def test_variants_are_cached_apart(tmp_path):
                 for sets in ([], ELEMENTS["sensor"])]
     assert runs[1].stdout.split() == expected
     assert expected[0] != expected[1]
-    assert sorted(p.name for p in next(tmp_path.iterdir()).iterdir()) == ["ideal", "sensor"]
+    assert sorted(p.name for p in (tmp_path / kn.cache_dir().name).iterdir()) == ["ideal", "sensor"]
 
 
 def test_the_first_call_leaves_scipy_out_and_importable(tmp_path):
