@@ -61,8 +61,9 @@ def test_up_forwards_sigint_and_still_writes_the_summary(tmp_path):
     proc.send_signal(signal.SIGINT)
     t_sig = time.monotonic()
     rest = proc.stdout.read()
-    rc = proc.wait(timeout=30)
-    assert time.monotonic() - t_sig < 15
+    rc = proc.wait(timeout=90)
+    # a hang guard, not a timing figure: the stop writes both sides' outputs and plots (16 s seen at load 7)
+    assert time.monotonic() - t_sig < 60
     assert rc == 130, rest
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] != "ok" and m["sim_time_s"] < 30 * 1.1  # stopped early, outputs written

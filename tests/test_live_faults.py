@@ -156,7 +156,9 @@ def test_freeze_plant_sender_controller_detects(pairs):
 
 
 def test_kill_controller(pairs):
-    pair = pairs(common=["scenario.passes=2"], plant=["plant.watchdog_s=0.06"], controller=["plant.watchdog_s=0.3"])
+    """Real rate: the plant's watchdog (0.15 s) trips on a killed controller, counted from its last command.
+    The controller is GENEROUS so that a host stall before the kill does not make it stop safely first."""
+    pair = pairs(common=["scenario.passes=2"], plant=["plant.watchdog_s=0.15"], controller=GENEROUS)
     pair.wait_ready()
     time.sleep(0.6)
     pair.controller.proc.send_signal(signal.SIGKILL)
@@ -165,7 +167,7 @@ def test_kill_controller(pairs):
     assert rc_plant == 4 and pm["status"].startswith("peer lost: watchdog"), pm["status"]
     ts = assert_arm_safe(pair)
     i = _trip_index(ts)
-    assert i - _last_command_before(ts, i) <= round(0.06 / pair.cfg.control.period_s) + 2
+    assert i - _last_command_before(ts, i) <= round(0.15 / pair.cfg.control.period_s) + 2
     assert i > 400  # the trip is the kill (0.6 s after ready), not an earlier host stall
     assert ts["Fn"][-1] < 1.0
     assert (pair.out / "flight_recorder_plant.csv").exists()

@@ -15,10 +15,9 @@ import numpy as np
 import pytest
 import zenoh
 from conftest import ROOT, free_port
-from test_live import GENEROUS, LOCKSTEP, assert_arm_safe, assert_is_the_simulator, make_pairs
+from test_live import LOCKSTEP, assert_arm_safe, assert_is_the_simulator, make_pairs
 from test_wire_rejects import session_key
 
-from grind.sim import simulate
 from protocol import codec
 from protocol.keys import rig_keys
 from protocol.messages import ROLE_CONTROLLER, STATUS_RUNNING, Heartbeat, TorqueCommand
@@ -99,7 +98,8 @@ def test_a_recorded_live_session_replayed_into_the_next_one_drives_nothing_and_s
     run (states, commands, heartbeats of both sides, on every key of the rig) and publishes all of it again,
     on the same keys, while the second run goes on. Each run has its own session key: every replayed message
     fails its MAC at the side it reaches, the second run finishes ok with the simulator's physics, and its
-    session key never changed."""
+    session key never changed. Both runs in lockstep (the real wire, no deadline): the flood of replayed
+    messages loads the host, and what is tested is what they drive, not how fast the host answers."""
     keys = rig_keys(ZenohConfig().prefix, ZenohConfig().rig)
     recorded: list[tuple[str, bytes]] = []
 
@@ -113,7 +113,7 @@ def test_a_recorded_live_session_replayed_into_the_next_one_drives_nothing_and_s
                         .to_zenoh_config("plant"))]
     try:
         spies[0].declare_subscriber(keys.all, record)
-        first = pairs(common=[*GENEROUS, "scenario.passes=2"], name="first",
+        first = pairs(common=[*LOCKSTEP, "scenario.passes=2"], name="first",
                       plant=[f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{plant_port}]"],
                       controller=[f"transport.zenoh.connect_endpoints=[tcp/127.0.0.1:{plant_port},"
                                   f"tcp/127.0.0.1:{spy_port}]"])  # fmt: skip
@@ -134,7 +134,7 @@ def test_a_recorded_live_session_replayed_into_the_next_one_drives_nothing_and_s
                          .to_zenoh_config("plant"))
     to_plant_session = None
     try:
-        second = pairs(common=[*GENEROUS, "scenario.passes=6"], name="second",
+        second = pairs(common=[*LOCKSTEP, "scenario.passes=10"], name="second",
                        plant=[f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{plant_port}]"],
                        controller=[f"transport.zenoh.connect_endpoints=[tcp/127.0.0.1:{plant_port},"
                                    f"tcp/127.0.0.1:{spy_port}]"])  # fmt: skip
@@ -170,7 +170,5 @@ def test_a_recorded_live_session_replayed_into_the_next_one_drives_nothing_and_s
         assert len([ln for ln in log.splitlines() if "session key" in ln and "taken" in ln]) == 1, log[-3000:]
     assert pm["commands"]["future_state_seq"] == 0
     assert_arm_safe(second)
-    assert pm["timing"]["cycles"] == round(6 * second.cfg.pass_duration_s / second.cfg.control.period_s)
-    sim = simulate(second.cfg).metrics
-    for key in ("fn_max_N", "fn_feature_median_N", "feature_removed_mm"):
-        assert pm[key] == pytest.approx(sim[key], rel=0.01), (key, pm[key], sim[key])
+    assert pm["timing"]["cycles"] == round(10 * second.cfg.pass_duration_s / second.cfg.control.period_s)
+    assert_is_the_simulator(pm, second.cfg)  # nothing replayed changed a thing
