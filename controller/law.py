@@ -135,9 +135,6 @@ class PathLaw:
         self.registration: NominalForceRegistration | None = None
         self._offset_m = 0.0  # the registration's offset of the path along n, m, and its rate
         self._offset_rate = 0.0
-        # the gears' identified stiffness (control.joint_stiffness_Nm_per_rad), Nm/rad: the encoders read the
-        # motors, the link angles are estimated from the torque the gears carry (link_angles); None: as read
-        self.joint_stiffness: tuple[float, float] | None = None
 
     @property
     def arm(self) -> ArmParams:
@@ -164,9 +161,6 @@ class PathLaw:
         if self.tare is not None and self.tare.enabled:  # (a tare that is off returns the reading as it is)
             fx, fy = self.tare.apply(s.t, s.Fx, s.Fy)
             s = RobotState(s.t, s.q1, s.q2, s.qd1, s.qd2, fx, fy)
-        if self.joint_stiffness is not None:
-            q1, q2 = self.link_angles(s.q1, s.q2, s.Fx, s.Fy)
-            s = RobotState(s.t, q1, q2, s.qd1, s.qd2, s.Fx, s.Fy)
         if self.registration is not None and self._retract is None:
             n = self.frame
             Fn = s.Fx * n.nx + s.Fy * n.ny
@@ -175,18 +169,6 @@ class PathLaw:
             lag = (xd - x) * n.nx + (yd - y) * n.ny + self._offset_m
             self._offset_m, self._offset_rate = self.registration.update(s.t, dt, Fn, self._path_in_charge(), lag)
         return s
-
-    def link_angles(self, q1: float, q2: float, fx: float, fy: float) -> tuple[float, float]:
-        """The link angles from the motor-side encoders, static deflection compensated: q_link = q_motor - K^-1
-        tau_s, with tau_s the torque each gear carries estimated quasi-statically as gravity + J^T F (F the
-        measured force of the tool on the part). The joints' friction acts on the motor side, so it does not pass
-        through the gear and is not in tau_s; the commanded torque would carry it and the drives' torque-constant
-        error too. g and J are evaluated at the motor angles (the error is second order in the deflection)."""
-        p = self.arm
-        g1, g2 = bias_forces(p, q1, q2, 0.0, 0.0)
-        j11, j12, j21, j22 = jacobian(p, q1, q2)
-        k1, k2 = self.joint_stiffness
-        return q1 - (g1 + j11 * fx + j21 * fy) / k1, q2 - (g2 + j12 * fx + j22 * fy) / k2
 
     def calibration_summary(self) -> dict:
         """For metrics.json: the tares taken and the registration's outcome (empty when neither is on)."""
@@ -681,8 +663,6 @@ def make_law(cfg: Config):
         law.integral_limit_mps2 = c.position_integral_limit_N / _normal_mass(cfg)
     if not isinstance(law, PathLaw):  # a law of its own making: no calibration to fit it with
         return law
-    if c.joint_stiffness_Nm_per_rad is not None:
-        law.joint_stiffness = tuple(c.joint_stiffness_Nm_per_rad)
     t = c.tare
     law.tare = ForceTare(tl, enabled=t.enabled, start_s=t.start_s, window_s=t.window_s, clearance_mm=t.clearance_mm)
     if c.nominal_force_N is not None:
@@ -692,7 +672,7 @@ def make_law(cfg: Config):
             tl, model, nominal_force_N=c.nominal_force_N, lead_in_mm=r.lead_in_mm, standoff_mm=r.standoff_mm,
             search_speed_mm_s=r.search_speed_mm_s, touch_rate_hz=r.touch_rate_hz,
             drift_time_constant_s=r.drift_time_constant_s, drift_band_N=r.drift_band_N,
-            max_offset_mm=r.max_offset_mm)
+            max_offset_mm=r.max_offset_mm, contact_window_mm=r.contact_window_mm)
     return law
 
 

@@ -181,6 +181,10 @@ class RegistrationConfig(_Strict):
                                 "|Fn - nominal_force_N| is below this (a lump or a pit is no drift)")
     max_offset_mm: float = Field(2.0, gt=0.0, le=50.0, description="mm, the registered offset stays within "
                                  "+- this")
+    contact_window_mm: float | None = Field(None, gt=0.0, le=1e4, description="mm of s, null = the touch-off "
+                                            "ends at lead_in_mm[1]; else the search goes on past it until the "
+                                            "part is felt and the touch-off ends this far along s after the first "
+                                            "contact (the part found where it really is along the surface)")
 
 
 class ControlConfig(SectionWithVariants):
@@ -215,11 +219,6 @@ class ControlConfig(SectionWithVariants):
                                     Annotated[float, Field(ge=0.0, le=1e3)]] = Field(
         (0.0, 0.0), description="Nm, (joint 1, joint 2) the controller's model of the joints' Coulomb friction, "
         "added by the force_limit and admittance laws in the direction each joint moves or is pushed; 0 = none")
-    joint_stiffness_Nm_per_rad: tuple[Annotated[float, Field(gt=0.0, le=1e9)],
-                                      Annotated[float, Field(gt=0.0, le=1e9)]] | None = Field(
-        None, description="Nm/rad, (joint 1, joint 2) the gears' identified stiffness: the laws take the link angles "
-        "as the motor encoders' less the static deflection (gravity + J^T F) / K for the tool point and J; "
-        "null = the encoders as read (rigid joints)")
     tare: TareConfig = TareConfig()
     nominal_force_N: float | None = Field(None, gt=0.0, le=1e5, description="N, a regulated nominal force "
                                           "(touch-off + drift correction, see registration); null = the "
