@@ -35,6 +35,7 @@ from hil_core.live import open_transport, spin_us_for
 from hil_core.node import ExitCode, StopKind
 from hil_core.scheduler import FixedRateTimer
 from hil_core.telemetry import GIL_SWITCH_INTERVAL_S
+from hil_core.telemetry.memtrace import release_free_memory
 from plant_emulator.node import DONE_CYCLES, HEARTBEAT_PERIOD_S, PROGRESS_PERIOD_S, PlantNode
 from plant_emulator.supervisor import Action
 from protocol.messages import STATUS_OK, STATUS_RUNNING, Heartbeat
@@ -289,6 +290,7 @@ class PlantDaemon(PlantNode):
         # reference cycles (hdrhistogram's histograms and encoders, ~140 KB each, 8 per session), or a
         # service keeps every session's
         gc.collect()
+        release_free_memory()  # and the heap pages those tables held go back to the kernel (glibc keeps them)
         self.alive()
         self.notifier.status(self._waiting_text())
         log.info("re-armed: waiting for the next controller (session %d)", self.session + 1)
