@@ -123,10 +123,10 @@ class MemoryTrace:
         self.next_t = self.t0
         self.first = self.prev = None
         self._reset_drains()
+        with open(path, "w"):  # first: a path that cannot be written costs nothing further
+            pass
         if top > 0:
             tracemalloc.start(1)
-        with open(path, "w"):
-            pass
 
     @classmethod
     def from_env(cls, process: str) -> MemoryTrace | None:
