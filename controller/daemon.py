@@ -216,7 +216,9 @@ class ControllerDaemon(ControllerCycle):
 
     # ---- lifecycle (hil_core.node.Node.run) ---------------------------------------------------------
     def start_head(self) -> str:
-        return f"start {self.cfg.scenario.name} at {1.0 / self.Ts:g} Hz"
+        from controller.law_kernel import kernel_line
+
+        return f"start {self.cfg.scenario.name} at {1.0 / self.Ts:g} Hz, {kernel_line(self.law)}"
 
     def started(self) -> None:
         if self.tel is not None:
@@ -263,6 +265,7 @@ class ControllerDaemon(ControllerCycle):
                       "fault_states": c["fault_states"], "rows_dropped": self.rec.rows_dropped},
             plant_status=self.plant_status_text or None,
             calibration=self.law.calibration_summary(),
+            law_kernel=getattr(self.law, "kernel_name", "python"),
             rt=self.rt_report.as_dict() if self.rt_report else None,
             config=resolved_dict(self.cfg),
             telemetry=telemetry_report(self.tel, self.rec.tel_ns[: self.rec.n_tel]),

@@ -129,6 +129,17 @@ def how_compiled(fn) -> str:
     return "numba JIT" if hasattr(fn, "signatures") else "ahead of time"
 
 
+def kernel_line(law) -> str:
+    """The start line's note on the law's arithmetic: which kernel runs it (the laws without a compiled
+    kernel, force_limit and admittance, run their Python)."""
+    name = getattr(law, "kernel_name", "python")
+    line = f"law kernel: {name}"
+    if name == "compiled":
+        line += f" ({how_compiled(law._torques)})"
+    note = getattr(law, "kernel_note", None)
+    return line + (f" ({note})" if note else "")
+
+
 def select(kind: str):
     """(the paper_torques to run, the kernel actually used, a note when it is not the one asked for)."""
     if kind == "python":

@@ -169,6 +169,7 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
         status=status,
         calibration=law.calibration_summary(),
         plant_kernel=model.kernel_name,
+        law_kernel=getattr(law, "kernel_name", "python"),
         config=resolved_dict(cfg),
     )
     return SimResult(cfg, rec, data.workpiece.s_mm, data.workpiece.initial, profiles, metrics)

@@ -49,7 +49,7 @@ def _run(config, kernel, sets=()):
 
 
 def _physics(metrics: dict) -> dict:
-    m = {k: v for k, v in metrics.items() if k not in ("wall_time_s", "realtime_factor", "config")}
+    m = {k: v for k, v in metrics.items() if k not in ("wall_time_s", "realtime_factor", "config", "law_kernel")}
     return m
 
 
@@ -77,6 +77,19 @@ def test_the_laws_kernel_is_the_one_configured():
     assert cfg.control.kernel == "compiled"
     assert make_law(cfg).kernel_name == "compiled"
     assert make_law(load_config(CASE3, ["control.kernel=python"])).kernel_name == "python"
+
+
+def test_the_run_and_the_start_line_say_which_law_kernel_ran():
+    from controller.law import make_law
+
+    short = ["scenario.pass_duration_s=0.02"]
+    assert simulate(load_config(CASE3, short)).metrics["law_kernel"] == "compiled"
+    assert simulate(load_config(CASE3, [*short, "control.kernel=python"])).metrics["law_kernel"] == "python"
+    fl = load_config(CONFIGS / "case3_1khz_force_limit.yaml", short)
+    assert simulate(fl).metrics["law_kernel"] == "python"  # force_limit has no compiled kernel
+    line = law_kernel.kernel_line(make_law(load_config(CASE3)))
+    assert line in ("law kernel: compiled (ahead of time)", "law kernel: compiled (numba JIT)"), line
+    assert law_kernel.kernel_line(make_law(fl)) == "law kernel: python"
 
 
 AHEAD_RUN = """

@@ -41,7 +41,7 @@ SHORT = [
 GENEROUS = ["plant.watchdog_s=0.3", "timing.consecutive_miss_limit_s=0.3"]
 LOCKSTEP = ["transport.clock=lockstep"]
 CONTROLLER_VIEW = ("calibration",)  # the controller's own records (its tare, its registration): in metrics.json
-NOT_PHYSICS = ("wall_time_s", "realtime_factor", "plant_kernel")  # the host's figures, not the run's
+NOT_PHYSICS = ("wall_time_s", "realtime_factor", "plant_kernel", "law_kernel")  # the host's figures, not the run's
 # grind sim records two figures from the law's side: Fn_measured is the law's (tared, filtered) force and
 # error_normal_m the law's error from its own path (its kinematic model, its encoders). The plant records
 # the sensor's raw output and the true tool's error from the nominal path. On the ideal plant the two
