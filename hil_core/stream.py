@@ -12,8 +12,9 @@ What the writer costs the loop: it shares the GIL. It formats at most BATCH_ROWS
 (tens of microseconds of Python, interruptible), copies big lists in slices of COPY_CHUNK items (no single
 C call holds the GIL for long), and the stream lowers the interpreter's switch interval to
 hil_core.telemetry.GIL_SWITCH_INTERVAL_S (0.2 ms) so a loop thread waiting for the GIL gets it back
-within that. The thread runs at SCHED_OTHER on the CPUs the loop does not pin (it is started after
-apply_rt and would otherwise inherit SCHED_FIFO and the loop's CPU).
+within that. The thread runs on the CPUs the loop does not pin, and below the loop (it is started after
+apply_rt and would otherwise inherit the loop's priority and CPU): at SCHED_FIFO priority 1 under a
+real-time loop, so no normal process preempts it while it holds the GIL.
 
 File format: exactly what np.savetxt writes at the end of a clean run (same header line, same number
 formats), appended in whole lines; os.write of a block can be cut short at a page boundary by kill -9,
@@ -69,10 +70,19 @@ def write_csv_atomic(path: Path, columns: Sequence[str], formats: Sequence[str],
     os.replace(tmp, path)
 
 
+WRITER_FIFO_PRIORITY = 1  # under a real-time loop: the lowest SCHED_FIFO priority
+
+
 def _leave_real_time() -> None:
-    """This thread at SCHED_OTHER, on every CPU the process may use except a single pinned one."""
+    """This thread on every CPU the process may use except a single pinned one, and under a SCHED_FIFO
+    process at SCHED_FIFO priority 1: below the loop and the transport's threads, above every normal process.
+    At SCHED_OTHER a loaded host preempted it while it held the GIL, and the loop then waited for the GIL
+    until the writer next got a CPU (milliseconds; the switch interval only reaches a running thread)."""
     try:
-        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+        if os.sched_getscheduler(0) == os.SCHED_FIFO:
+            if os.sched_getparam(0).sched_priority != WRITER_FIFO_PRIORITY:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(WRITER_FIFO_PRIORITY))
+        elif os.sched_getscheduler(0) != os.SCHED_OTHER:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         cpus = os.sched_getaffinity(0)
         allowed = set(range(os.cpu_count() or 1))
