@@ -23,6 +23,8 @@ along the surface normal by an amount the controller finds itself:
 
 from __future__ import annotations
 
+import math
+
 from hil_core.contact import ContactParams
 from hil_core.scenario import Timeline
 
@@ -82,7 +84,7 @@ class NominalForceRegistration:
 
     def __init__(self, timeline: Timeline, model: ContactParams, *, nominal_force_N: float, lead_in_mm,
                  standoff_mm: float, search_speed_mm_s: float, touch_rate_hz: float, drift_time_constant_s: float,
-                 drift_band_N: float, max_offset_mm: float):
+                 drift_band_N: float, max_offset_mm: float, contact_window_mm: float | None = None):
         self.timeline = timeline
         self.model = model
         self.F_nom = nominal_force_N
@@ -94,6 +96,8 @@ class NominalForceRegistration:
         self.tau_drift = drift_time_constant_s
         self.band_N = drift_band_N
         self.max_offset = max_offset_mm * 1e-3
+        self.contact_window_mm = contact_window_mm
+        self.touch_scan_mm: float | None = None  # s (the model's) where the touch-off first felt the part
         self.offset_m = 0.0
         self.rate_mps = 0.0
         self.registered = False
@@ -116,6 +120,9 @@ class NominalForceRegistration:
         k, _ = self.timeline.phase(t)
         s = self.timeline.scan_mm(t)
         lo, hi = self.lead_in_mm
+        if self.contact_window_mm is not None:
+            # the window follows the part as the first contact finds it along s: before it the search goes on
+            hi = math.inf if self.touch_scan_mm is None else self.touch_scan_mm + self.contact_window_mm
         if not self.registered and (k > 0 or s > hi):
             self.registered = True
             if self.touch_s is not None and path_in_charge:
@@ -136,6 +143,7 @@ class NominalForceRegistration:
         elif s >= lo:  # touch-off on the flat lead-in
             if self.touch_s is None and Fn > self.touch_N:
                 self.touch_s = t
+                self.touch_scan_mm = s
                 # the tool lags the moving search: restart from where it is, or it overshoots into the part
                 self.offset_m -= self.lag_reset * tool_lag_m
             if self.touch_s is None:
@@ -166,4 +174,6 @@ class NominalForceRegistration:
             "touch_s": None if self.touch_s is None else round(self.touch_s, 6),
             "registered_offset_mm": None if reg is None else round(reg * 1e3, 6),
             "final_offset_mm": round(self.offset_m * 1e3, 6),
+            **({} if self.contact_window_mm is None else
+               {"touch_scan_mm": None if self.touch_scan_mm is None else round(self.touch_scan_mm, 6)}),
         }

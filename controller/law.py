@@ -647,7 +647,7 @@ def make_law(cfg: Config):
             tl, model, nominal_force_N=c.nominal_force_N, lead_in_mm=r.lead_in_mm, standoff_mm=r.standoff_mm,
             search_speed_mm_s=r.search_speed_mm_s, touch_rate_hz=r.touch_rate_hz,
             drift_time_constant_s=r.drift_time_constant_s, drift_band_N=r.drift_band_N,
-            max_offset_mm=r.max_offset_mm)
+            max_offset_mm=r.max_offset_mm, contact_window_mm=r.contact_window_mm)
     return law
 
 

@@ -181,6 +181,10 @@ class RegistrationConfig(_Strict):
                                 "|Fn - nominal_force_N| is below this (a lump or a pit is no drift)")
     max_offset_mm: float = Field(2.0, gt=0.0, le=50.0, description="mm, the registered offset stays within "
                                  "+- this")
+    contact_window_mm: float | None = Field(None, gt=0.0, le=1e4, description="mm of s, null = the touch-off "
+                                            "ends at lead_in_mm[1]; else the search goes on past it until the "
+                                            "part is felt and the touch-off ends this far along s after the first "
+                                            "contact (the part found where it really is along the surface)")
 
 
 class ControlConfig(SectionWithVariants):
