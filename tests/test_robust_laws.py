@@ -114,7 +114,8 @@ def test_cli_names_the_bad_registration_keys(capsys):
     for overrides, key in ((["control.nominal_force_N=150"], "control.nominal_force_N"),
                            (["control.nominal_force_N=60", "control.registration.lead_in_mm=[0.5, 4]"],
                             "control.registration.lead_in_mm"),
-                           (["control.registration.drift_band_N=-1"], "control.registration.drift_band_N")):
+                           (["control.registration.drift_band_N=-1"], "control.registration.drift_band_N"),
+                           (["control.registration.contact_window_mm=0"], "control.registration.contact_window_mm")):
         args = ["sim", str(CONFIGS / "paper_case3_lump_1mm.yaml")]
         for o in overrides:
             args += ["--set", o]
@@ -446,3 +447,26 @@ def test_cli_names_the_bad_force_filter_keys(key, value, capsys):
     assert main(["sim", str(CONFIGS / INDUSTRIAL), "--set", f"control.force_limit.{key}={value}"]) == 2
     err = capsys.readouterr().err
     assert f"control.force_limit.{key}" in err and len(err.strip().splitlines()) == 1
+
+
+# ---- link lengths 1 %: the touch-off window in the part's true s ------------------------------------------
+LINKS_1PCT = "plant.calibration.link_length_error_mm=[4.0, -4.0]"  # true links 0.404 / 0.396 m
+
+
+def test_link_lengths_1pct_touch_off_window_from_the_first_contact():
+    """True links 0.404 / 0.396 m against the model's 0.4 / 0.4: at the (fixed) desired point the tool is
+    0.854 mm deeper and 5.124 mm behind along s, so the fixed window (model s 1.5-8 mm) is true s -3.6-2.9 mm:
+    the search runs in the air, the part's edge strikes the deep tool, the window closes before the touch-off
+    settles and the offset is left 0.13 mm short (76 N), outside the drift band. Measured from the first
+    contact, the window covers the true flat: the nominal and the peak are met again (the gouge is not: the
+    edge strike cuts the leading 5 mm deeper than the flat, docs/robust_control.md)."""
+    before = industrial("lump 1 mm", LINKS_1PCT)
+    assert not target_met(before, "nominal", "lump 1 mm")
+    assert not target_met(before, "peak", "lump 1 mm")
+    after = industrial("lump 1 mm", LINKS_1PCT, "control.registration.contact_window_mm=6.5")
+    assert target_met(after, "nominal", "lump 1 mm")
+    assert target_met(after, "peak", "lump 1 mm")
+    assert target_met(after, "contact", "lump 1 mm")
+    # the part was felt where it really is: its edge, 5.1 mm later along the model's s than the model puts it
+    assert after["calibration"]["registration"]["touch_scan_mm"] == pytest.approx(5.124, abs=0.5)
+
