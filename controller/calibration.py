@@ -98,6 +98,8 @@ class NominalForceRegistration:
         self.max_offset = max_offset_mm * 1e-3
         self.contact_window_mm = contact_window_mm
         self.touch_scan_mm: float | None = None  # s (the model's) where the touch-off first felt the part
+        self.edge_rise_s = 0.02
+        self.edge_found = False
         self.offset_m = 0.0
         self.rate_mps = 0.0
         self.registered = False
@@ -121,8 +123,17 @@ class NominalForceRegistration:
         s = self.timeline.scan_mm(t)
         lo, hi = self.lead_in_mm
         if self.contact_window_mm is not None:
-            # the window follows the part as the first contact finds it along s: before it the search goes on
-            hi = math.inf if self.touch_scan_mm is None else self.touch_scan_mm + self.contact_window_mm
+            # the window follows the part as the first contact finds it along s: before it the search goes on.
+            # Only an edge strike says where the part is (the force passes half the nominal within edge_rise_s of
+            # the first touch: the part's edge slid into a tool already past the face); a touch on the face
+            # (the force rising at the search's pace) says nothing about s, and the fixed window stays
+            if self.touch_s is None:
+                hi = math.inf
+            elif self.edge_found:
+                hi = self.touch_scan_mm + self.contact_window_mm
+            elif t - self.touch_s <= self.edge_rise_s and Fn > 0.5 * self.F_nom:
+                self.edge_found = True
+                hi = self.touch_scan_mm + self.contact_window_mm
         if not self.registered and (k > 0 or s > hi):
             self.registered = True
             if self.touch_s is not None and path_in_charge:
@@ -175,5 +186,6 @@ class NominalForceRegistration:
             "registered_offset_mm": None if reg is None else round(reg * 1e3, 6),
             "final_offset_mm": round(self.offset_m * 1e3, 6),
             **({} if self.contact_window_mm is None else
-               {"touch_scan_mm": None if self.touch_scan_mm is None else round(self.touch_scan_mm, 6)}),
+               {"touch_scan_mm": None if self.touch_scan_mm is None else round(self.touch_scan_mm, 6),
+                "edge_found": self.edge_found}),
         }

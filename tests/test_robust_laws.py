@@ -469,4 +469,18 @@ def test_link_lengths_1pct_touch_off_window_from_the_first_contact():
     assert target_met(after, "contact", "lump 1 mm")
     # the part was felt where it really is: its edge, 5.1 mm later along the model's s than the model puts it
     assert after["calibration"]["registration"]["touch_scan_mm"] == pytest.approx(5.124, abs=0.5)
+    assert after["calibration"]["registration"]["edge_found"]
+
+
+def test_contact_window_keeps_the_fixed_window_after_a_touch_on_the_face():
+    """The tool 2.6 mm ahead along s (links 0.398 / 0.402 m): the search starts over the face and touches it at
+    the search's pace; that says nothing about where the part is along s, so the window stays the fixed one
+    (a window from that contact would reach onto the lump: 0 N nominal after it)."""
+    ov = ("plant.calibration.link_length_error_mm=[-2.0, 2.0]",)
+    fixed = industrial("lump 1 mm", *ov)
+    m = industrial("lump 1 mm", *ov, "control.registration.contact_window_mm=6.5")
+    assert not m["calibration"]["registration"]["edge_found"]
+    assert m["calibration"]["registration"]["registered_offset_mm"] == fixed["calibration"]["registration"][
+        "registered_offset_mm"]
+    assert target_met(m, "nominal", "lump 1 mm")
 
