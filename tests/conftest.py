@@ -29,6 +29,16 @@ def pytest_collection_modifyitems(config, items):
         if item.module is not None and item.module.__name__.rsplit(".", 1)[-1] in PROCESS_PAIR_MODULES:
             item.add_marker(pytest.mark.live)
 
+def pytest_runtest_teardown(item, nextitem):
+    """No test may leave the test runner real-time (SCHED_FIFO, as a daemon's rt section makes its own
+    process) or with the garbage collector off: every later test would run that way."""
+    import gc
+
+    policy = os.sched_getscheduler(0)
+    assert policy == os.SCHED_OTHER, f"{item.nodeid} left the test runner at scheduling policy {policy}"
+    assert gc.isenabled(), f"{item.nodeid} left the garbage collector disabled"
+
+
 # security.mode mac is the default: every daemon a test starts directly (not through `grind up`, which
 # makes its own key per run) finds this session's key through $GRIND_KEY_PATH (a path, not the key).
 if not os.environ.get("GRIND_KEY_PATH"):

@@ -82,7 +82,11 @@ class FakeNode(Node):
 
 @pytest.fixture
 def cfg():
-    return load_config(CONFIGS / "case3_1khz_tuned.yaml")
+    # the node applies the rt section to its process: here that is the test runner, which must not end up
+    # SCHED_FIFO with locked memory and a frozen collector for every test after this file's
+    return load_config(CONFIGS / "case3_1khz_tuned.yaml", ["rt.sched_fifo=false", "rt.mlockall=false",
+                                                          "rt.gc_freeze=false", "rt.timer_slack_ns=null",
+                                                          "rt.cpu_dma_latency_us=null"])
 
 
 def test_lifecycle_order_and_a_clean_exit(cfg, tmp_path):
