@@ -45,7 +45,6 @@ from hil_core.arm import (
     arm_constants,
     arm_terms,
     bias_forces,
-    dynamics_terms,
     forward_kinematics,
     jacobian,
 )
@@ -103,19 +102,6 @@ class ControlLaw(Protocol):
 
     def calibration_summary(self) -> dict:
         """metrics.json's calibration section (the tare, the registration); {} when there is none."""
-
-
-def _computed_torque(p: ArmParams, q1, q2, qd1, qd2, jac, x, y, vx, vy, ref, kp, kv):
-    """eq. 9 towards the reference (x, y, vx, vy, ax, ay) in task space: tau_p."""
-    j11, j12, j21, j22 = jac
-    xr, yr, vxr, vyr, axr, ayr = ref
-    (jdx, jdy), (m11, m12, m22), (h1, h2) = dynamics_terms(p, q1, q2, qd1, qd2)  # Jdot qdot, M(q), h
-    ax = axr + kv * (vxr - vx) + kp * (xr - x) - jdx
-    ay = ayr + kv * (vyr - vy) + kp * (yr - y) - jdy
-    det = j11 * j22 - j12 * j21
-    a1 = (j22 * ax - j12 * ay) / det
-    a2 = (j11 * ay - j21 * ax) / det
-    return (m11 * a1 + m12 * a2 + h1, m12 * a1 + m22 * a2 + h2)
 
 
 class PathLaw:
