@@ -22,6 +22,7 @@ import types
 from pathlib import Path
 
 from hil_core import arm as arm_module
+from hil_core.ahead import load_extension
 from hil_core.arm import arm_terms
 
 log = logging.getLogger(__name__)
@@ -89,18 +90,8 @@ def _copies(wrap) -> dict:
 
 def _load_ahead():
     """paper_torques from the module built ahead of time in the cache, or None where there is none."""
-    import importlib.machinery
-    import importlib.util
-
-    d = cache_dir() / "aot"
-    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
-        f = d / (AHEAD_NAME + suffix)
-        if f.exists():
-            spec = importlib.util.spec_from_file_location(AHEAD_NAME, f)
-            mod = importlib.util.module_from_spec(spec)
-            spec.loader.exec_module(mod)
-            return mod.paper_torques
-    return None
+    mod = load_extension(cache_dir() / "aot", AHEAD_NAME)
+    return None if mod is None else mod.paper_torques
 
 
 _compiled = []

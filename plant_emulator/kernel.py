@@ -34,6 +34,7 @@ import types
 from contextlib import contextmanager
 from pathlib import Path
 
+from hil_core.ahead import load_extension
 from plant_emulator.elements import drive as drive_el
 from plant_emulator.elements import joint as joint_el
 from plant_emulator.elements import process as process_el
@@ -326,19 +327,8 @@ def _ahead_name(sw: tuple[bool, ...]) -> str:
 
 def _load_ahead(sw: tuple[bool, ...]):
     """The variant's plant_period from its ahead-of-time module in the cache, or None where none is built."""
-    import importlib.machinery
-    import importlib.util
-
-    name = _ahead_name(sw)
-    d = cache_dir() / "aot"
-    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
-        f = d / (name + suffix)
-        if f.exists():
-            spec = importlib.util.spec_from_file_location(name, f)
-            mod = importlib.util.module_from_spec(spec)
-            spec.loader.exec_module(mod)
-            return mod.plant_period
-    return None
+    mod = load_extension(cache_dir() / "aot", _ahead_name(sw))
+    return None if mod is None else mod.plant_period
 
 
 def build_ahead(sw: tuple[bool, ...]) -> Path:
