@@ -344,6 +344,9 @@ def test_shadow_controller_on_zenoh_is_rejected_and_the_real_one_keeps_control(c
             pub.put(codec.encode(cmd(20_000 + i, tau=(MARK, -MARK)), OTHER))  # a guessed key
             if i == n // 2:
                 pub.put(codec.encode(cmd(2**63, flags=CMD_FINAL, tau=(MARK, MARK)), OTHER))  # one CMD_FINAL
+            # one command a control period, as the controller sends them: its publisher drops on congestion
+            # (a late command is worthless), so a burst of 600 puts with no pause can lose real ones
+            time.sleep(0.001)
         got = _drain(plant)
     finally:
         session.close()
