@@ -84,7 +84,8 @@ class NominalForceRegistration:
 
     def __init__(self, timeline: Timeline, model: ContactParams, *, nominal_force_N: float, lead_in_mm,
                  standoff_mm: float, search_speed_mm_s: float, touch_rate_hz: float, drift_time_constant_s: float,
-                 drift_band_N: float, max_offset_mm: float, contact_window_mm: float | None = None):
+                 drift_band_N: float, max_offset_mm: float, contact_window_mm: float | None = None,
+                 measured_stiffness: bool = False):
         self.timeline = timeline
         self.model = model
         self.F_nom = nominal_force_N
@@ -112,6 +113,14 @@ class NominalForceRegistration:
         self._settled_s = 0.0
         self._pending_m = 0.0  # what is left of the touch-off's last correction, m
         self._Fn_avg = 0.0
+        # the stiffness the touch-off sees (measured_stiffness): the 20 ms mean force against the 20 ms mean of the
+        # tool's normal position (the motor-side encoders' tool, so the arm's own compliance is in it), from where
+        # the mean force first passes stiffness_from x the nominal to the end of the touch-off
+        self.measured_stiffness = measured_stiffness
+        self.stiffness_from = 0.6
+        self._z_avg: float | None = None  # m, the tool's normal position (offset less lag), the same 20 ms mean
+        self._stiffness_anchor: tuple[float, float] | None = None  # (mean tool position m, mean force N)
+        self.stiffness_N_per_m: float | None = None
 
     def _depth_error_m(self, Fn: float) -> float:
         return self.depth_nom_m - self.model.depth_for_force(Fn) * 1e-3
@@ -140,9 +149,20 @@ class NominalForceRegistration:
                 # the lead-in ended before the touch-off settled (a lag that stays: friction, a drive's
                 # torque error): the rest of the depth error, as the force says it, in one move
                 self._pending_m = self._depth_error_m(self._Fn_avg)
+                stiffness = self._measured_stiffness()
+                if stiffness is not None:
+                    # through the stiffness measured: the path where the tool, once back on it, cuts at the
+                    # nominal (the mean force and the mean tool position are a point of the same line)
+                    self._pending_m = self._z_avg + (self.F_nom - self._Fn_avg) / stiffness - self.offset_m
             self.registered_offset_m = self.offset_m + self._pending_m
         if self.touch_s is not None:
-            self._Fn_avg += (Fn - self._Fn_avg) * min(dt / 0.02, 1.0)  # 20 ms mean: noise, vibration
+            a = min(dt / 0.02, 1.0)
+            self._Fn_avg += (Fn - self._Fn_avg) * a  # 20 ms mean: noise, vibration
+            if self.measured_stiffness and not self.registered:
+                z_tool = self.offset_m - tool_lag_m
+                self._z_avg = z_tool if self._z_avg is None else self._z_avg + (z_tool - self._z_avg) * a
+                if self._stiffness_anchor is None and self._Fn_avg > self.stiffness_from * self.F_nom:
+                    self._stiffness_anchor = (self._z_avg, self._Fn_avg)
         if self.registered:
             rate = 0.0
             if self._pending_m != 0.0:
@@ -178,6 +198,18 @@ class NominalForceRegistration:
         self.offset_m = off
         return self.offset_m, self.rate_mps
 
+    def _measured_stiffness(self) -> float | None:
+        """N/m along n, the mean force's rise over the mean tool's advance since the anchor; None: not measured
+        (off, the anchor not reached, or too little advance or rise to say)."""
+        if not self.measured_stiffness or self._stiffness_anchor is None:
+            return None
+        z0, F0 = self._stiffness_anchor
+        dz, dF = self._z_avg - z0, self._Fn_avg - F0
+        if dz < 5e-6 or dF < 0.05 * self.F_nom:
+            return None
+        self.stiffness_N_per_m = dF / dz
+        return self.stiffness_N_per_m
+
     def summary(self) -> dict:
         reg = self.registered_offset_m
         return {
@@ -188,4 +220,7 @@ class NominalForceRegistration:
             **({} if self.contact_window_mm is None else
                {"touch_scan_mm": None if self.touch_scan_mm is None else round(self.touch_scan_mm, 6),
                 "edge_found": self.edge_found}),
+            **({} if not self.measured_stiffness else
+               {"stiffness_N_per_um": None if self.stiffness_N_per_m is None else
+                round(self.stiffness_N_per_m * 1e-6, 6)}),
         }

@@ -153,8 +153,14 @@ class PathLaw:
             x, y = forward_kinematics(self.arm, s.q1, s.q2)
             xd, yd, _, _ = self.timeline.desired(s.t)
             lag = (xd - x) * n.nx + (yd - y) * n.ny + self._offset_m
+            was_registered = self.registration.registered
             self._offset_m, self._offset_rate = self.registration.update(s.t, dt, Fn, self._path_in_charge(), lag)
+            if self.registration.registered and not was_registered:
+                self._hand_over()
         return s
+
+    def _hand_over(self) -> None:
+        """The touch-off has just ended (the part registered): what the law does at the hand-over."""
 
     def calibration_summary(self) -> dict:
         """For metrics.json: the tares taken and the registration's outcome (empty when neither is on)."""
@@ -310,6 +316,22 @@ class ShiftedReferenceLaw(PathLaw):
     # normal part is held there, except what pulls the tool back (integrating the approach to the cap
     # would push the tool past it: the 1 mm lump peaked at 1.19 F_nmax that way)
     hold_normal_integral = False
+    # at the touch-off's end the integral's push into the part (along n) scaled by this (None: kept): wound in
+    # against friction while the tool lagged the slow approach, it holds the tool past its path for ~0.3 s after
+    # (the force 5-10 N over the nominal); its pull back (a drive's torque-constant error) is kept
+    handover_integral_fraction: float | None = None
+
+    def _hand_over(self) -> None:
+        f = self.handover_integral_fraction
+        if f is None or self.ki <= 0.0:
+            return
+        nx, ny = self.frame.nx, self.frame.ny
+        i_n = self._ix * nx + self._iy * ny
+        i_t = -self._ix * ny + self._iy * nx
+        if i_n > 0.0:
+            i_n *= f
+            self._ix, self._iy = i_n * nx - i_t * ny, i_n * ny + i_t * nx
+
     # the integral's push into the part (along n) bounded apart, m/s^2 (None: as the rest, integral_limit_mps2):
     # what it needs in is the joints' friction, what it may need back is more (a drive's torque-constant error on
     # J^T F at the cap); wound in against friction on the slow approach it pushes the tool past its path
@@ -658,7 +680,10 @@ def make_law(cfg: Config):
             tl, model, nominal_force_N=c.nominal_force_N, lead_in_mm=r.lead_in_mm, standoff_mm=r.standoff_mm,
             search_speed_mm_s=r.search_speed_mm_s, touch_rate_hz=r.touch_rate_hz,
             drift_time_constant_s=r.drift_time_constant_s, drift_band_N=r.drift_band_N,
-            max_offset_mm=r.max_offset_mm, contact_window_mm=r.contact_window_mm)
+            max_offset_mm=r.max_offset_mm, contact_window_mm=r.contact_window_mm,
+            measured_stiffness=r.measured_stiffness)
+        if shifted:
+            law.handover_integral_fraction = r.handover_integral_fraction
     return law
 
 

@@ -185,6 +185,16 @@ class RegistrationConfig(_Strict):
                                             "ends at lead_in_mm[1]; else the search goes on past it until the "
                                             "part is felt and the touch-off ends this far along s after the first "
                                             "contact (the part found where it really is along the surface)")
+    handover_integral_fraction: float | None = Field(None, ge=0.0, le=1.0, description="-, null = off; at the "
+                                                     "end of the touch-off the position integral's push into the "
+                                                     "part (along n) is scaled by this (its pull back is kept): "
+                                                     "what it wound in against friction on the slow approach "
+                                                     "no longer holds the tool past its path")
+    measured_stiffness: bool = Field(False, description="the last correction of a touch-off cut short at the end "
+                                     "of the lead-in from the stiffness the touch-off measured (the force's rise "
+                                     "over the tool's advance along n from 60 % of the nominal on, the arm's "
+                                     "compliance included), counting the tool's return to its path; false: from "
+                                     "the controller's contact model, the tool where it stands")
 
 
 class ControlConfig(SectionWithVariants):

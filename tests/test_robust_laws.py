@@ -115,7 +115,11 @@ def test_cli_names_the_bad_registration_keys(capsys):
                            (["control.nominal_force_N=60", "control.registration.lead_in_mm=[0.5, 4]"],
                             "control.registration.lead_in_mm"),
                            (["control.registration.drift_band_N=-1"], "control.registration.drift_band_N"),
-                           (["control.registration.contact_window_mm=0"], "control.registration.contact_window_mm")):
+                           (["control.registration.contact_window_mm=0"], "control.registration.contact_window_mm"),
+                           (["control.registration.handover_integral_fraction=1.5"],
+                            "control.registration.handover_integral_fraction"),
+                           (["control.registration.measured_stiffness=maybe"],
+                            "control.registration.measured_stiffness")):
         args = ["sim", str(CONFIGS / "paper_case3_lump_1mm.yaml")]
         for o in overrides:
             args += ["--set", o]
@@ -300,8 +304,8 @@ def test_industrial_preset_targets_met(case):
 # the targets each case misses on the preset (docs/robust_control.md, "Why the rest is missed"): strict xfail, so a
 # change that meets one of them fails here until the tables say so
 INDUSTRIAL_SHORTFALLS = {
-    ("lump 0.1 mm", "removal"): "the tool, left ~65 um past its path by the touch-off, crosses the friction "
-                                "deadband on the lump: ~0.09 mm ridden over",
+    ("lump 0.1 mm", "removal"): "the tool crosses the friction deadband on the lump: ~0.09 mm ridden over (0.75 "
+                                "as well with the tool on its path there: handover_integral_fraction 0)",
     ("pit 1 mm", "gouge"): "the tool sinks into the pit at its edge (not the stale J^T F alone: see the docs)",
     ("step 0.6 mm", "nominal"): "the touch-off ends ~10 N over the nominal, outside the drift band",
     ("step 0.6 mm", "removal"): "the stale J^T F's dashpot: too slow an approach to the cap for 100 ms",
@@ -575,3 +579,84 @@ def test_contact_window_keeps_the_fixed_window_after_a_touch_on_the_face():
         "registered_offset_mm"]
     assert target_met(m, "nominal", "lump 1 mm")
 
+
+
+# ---- the touch-off's hand-over ------------------------------------------------------------------------
+def _touch_off_on_a_spring(k_N_per_m, lag_m, **keys):
+    """NominalForceRegistration on a linear spring (force = k x the tool's depth past z0 = 0.1 mm), the tool
+    standing lag_m behind its path throughout: the touch-off, slowed to 15/s so the lead-in cuts it short, and
+    its last correction. Returns (registration, the tool's depth at the registered offset once back on it)."""
+    from controller.calibration import NominalForceRegistration
+
+    cfg = load_config(CONFIGS / "paper_case3_lump_1mm.yaml", REGULATED)
+    tl = Timeline.from_config(cfg)
+    model = ContactParams.from_config(cfg.contact_model(), cfg.workpiece.feed_speed_mps)
+    r = cfg.control.registration
+    reg = NominalForceRegistration(tl, model, nominal_force_N=F_NOM, lead_in_mm=r.lead_in_mm, standoff_mm=r.standoff_mm,
+                                   search_speed_mm_s=r.search_speed_mm_s, touch_rate_hz=15.0,
+                                   drift_time_constant_s=r.drift_time_constant_s, drift_band_N=r.drift_band_N,
+                                   max_offset_mm=r.max_offset_mm, **keys)
+    z0, dt, t, Fn = 1e-4, 1e-3, 0.0, 0.0
+    while not reg.registered or reg._pending_m != 0.0:
+        reg.update(t, dt, Fn, True, lag_m)
+        Fn = k_N_per_m * max(reg.offset_m - lag_m - z0, 0.0)
+        t += dt
+    assert reg._settled_s < reg.settle_s  # cut short by the lead-in's end, not settled
+    return reg, reg.registered_offset_m - z0
+
+
+def test_measured_stiffness_ends_the_touch_off_at_the_nominal_on_any_spring():
+    """measured_stiffness: the touch-off's last correction through the stiffness it measured on the way in (the
+    mean force over the mean tool position) and the tool back on its path, so on a linear spring the registered
+    path cuts at the nominal whatever the spring and the lag (the analytic answer: k x depth = F_nom). The contact
+    model's local slope (~0.29 N/um at 60 N here) and the tool where it stands miss it."""
+    for k, lag in ((0.17e6, 0.0), (0.17e6, -40e-6), (0.5e6, 30e-6)):
+        reg, depth = _touch_off_on_a_spring(k, lag, measured_stiffness=True)
+        assert reg.touch_s is not None and reg.stiffness_N_per_m == pytest.approx(k, rel=0.02)
+        assert k * depth == pytest.approx(F_NOM, rel=0.01), (k, lag)
+        assert reg.summary()["stiffness_N_per_um"] == pytest.approx(k * 1e-6, rel=0.02)
+        _, depth_model = _touch_off_on_a_spring(k, lag)
+        assert abs(k * depth_model - F_NOM) > 0.02 * F_NOM, (k, lag)  # without it: off by more than 2 %
+
+
+def test_handover_scales_the_integrals_push_in_and_keeps_its_pull_back():
+    """handover_integral_fraction: at the touch-off's end the normal integral's push into the part is scaled by
+    the fraction; a pull back, and the integral along the surface, stay as they were."""
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, ["control.registration.handover_integral_fraction=0.25"]))
+    nx, ny = law.frame.nx, law.frame.ny
+    for i_n, i_t, want in ((2e-4, 3e-5, 0.5e-4), (-2e-4, 3e-5, -2e-4)):
+        law._ix, law._iy = i_n * nx - i_t * ny, i_n * ny + i_t * nx
+        law._hand_over()
+        assert law._ix * nx + law._iy * ny == pytest.approx(want, rel=1e-12)
+        assert -law._ix * ny + law._iy * nx == pytest.approx(i_t, rel=1e-12)
+    off = make_law(load_config(CONFIGS / INDUSTRIAL))  # null: kept
+    off._ix, off._iy = 2e-4 * nx, 2e-4 * ny
+    off._hand_over()
+    assert off._ix * nx + off._iy * ny == pytest.approx(2e-4, rel=1e-12)
+
+
+def test_handover_happens_once_when_the_touch_off_ends():
+    """In a run the hand-over acts once, in the cycle the registration ends the touch-off (the step's flat on the
+    industrial configuration): right after it the integral pushes in with at most the fraction of what it did."""
+    cfg = load_config(CONFIGS / INDUSTRIAL, ["scenario.passes=1", "control.registration.handover_integral_fraction=0"])
+    law = make_law(cfg)
+    calls, orig = [], law._hand_over
+
+    def counted():
+        nx, ny = law.frame.nx, law.frame.ny
+        calls.append((law.registration.registered, law._ix * nx + law._iy * ny))
+        orig()
+        calls[-1] += (law._ix * nx + law._iy * ny,)
+
+    law._hand_over = counted
+    import grind.sim as sim
+
+    real = sim.make_law
+    sim.make_law = lambda _cfg: law
+    try:
+        assert sim.simulate(cfg).metrics["status"] == "ok"
+    finally:
+        sim.make_law = real
+    assert len(calls) == 1
+    registered, before, after = calls[0]
+    assert registered and before > 0.0 and after == 0.0  # it had wound in against friction; let go
