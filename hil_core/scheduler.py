@@ -24,6 +24,9 @@ class Tick(NamedTuple):
     skipped: int  # deadlines passed over before this one (overrun)
 
 
+_new_tuple = tuple.__new__
+
+
 class FixedRateTimer:
     def __init__(
         self,
@@ -70,14 +73,17 @@ class FixedRateTimer:
                 skipped = behind
                 k += behind
                 deadline += behind * self.period_ns
-        else:
+        # the timer's own bookkeeping before the wait, not between the deadline and the caller's cycle
+        self._next_index = k + 1
+        self.ticks += 1
+        self.skipped_total += skipped
+        if now <= deadline:
             sleep_ns = deadline - now - self.spin_ns
             if sleep_ns > 0:
                 self._sleep(sleep_ns * 1e-9)
             now = clock()
             while now < deadline:  # spin the last bit: sleep's wake-up jitter is far larger than this
                 now = clock()
-        self._next_index = k + 1
-        self.ticks += 1
-        self.skipped_total += skipped
-        return Tick(k, deadline, now - deadline, skipped)
+        # the tuple built directly: a NamedTuple's own __new__ is a Python function, ~3 us the first thing
+        # after a spin on this VM (its caches cold), against ~0.3 us in a hot loop
+        return _new_tuple(Tick, (k, deadline, now - deadline, skipped))

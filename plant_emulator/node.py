@@ -44,7 +44,6 @@ from protocol.messages import (
     STATUS_RUNNING,
     STATUS_STOPPING,
     Heartbeat,
-    JointState,
     TorqueCommand,
 )
 
@@ -267,12 +266,12 @@ class PlantNode(Node):
         self.seq += 1  # before the send: an answer checked on a receive thread (sent_state) finds it sent
         # what the encoders read (motor side of two-mass joints)
         q1, q2, qd1, qd2 = d.encoders(self.model) if enc is None else enc
-        msg = JointState(self.cfg.transport.plant_sender_id, seq, int(round(d.t * 1e9)), now, (q1, q2),
-                         (qd1, qd2), (fx, fy), flags, d.pass_index)
         parts = self.parts
         if parts is not None:
             parts.mark(cp.STATE)
-        self.transport.send(msg)
+        # send(JointState(...)) without the message object (protocol.transport.Transport.send_state)
+        self.transport.send_state(self.sender_id, seq, int(round(d.t * 1e9)), now, q1, q2, qd1, qd2, fx, fy,
+                                  flags, d.pass_index)
         if parts is not None:
             parts.mark_send()
         return now
@@ -332,7 +331,7 @@ class PlantNode(Node):
         # cycle, so the ledger's close itself and the deadline monitor's accounting wait until cycle k's state
         # is out and its physics done (_cycle): not on the path to the send. Whether the cycle counts as
         # fault-free is decided now, before this cycle's supervision may trip.
-        closing = (k - 1, self.fault is None) if self.prev is not None else None
+        closing = (k - 1, self.supervisor.fault is None) if self.prev is not None else None
         if parts is not None:
             parts.mark(cp.CLOSE)
         if not self._supervise(k):
@@ -420,7 +419,9 @@ class PlantNode(Node):
         tick()) and the records. Returns the compute time (wake-up to physics done), us, or None when the run
         must end (non-finite physics)."""
         model, data = self.model, self.data
-        self.rec.track_pass(data)
+        rec = self.rec
+        if data.pass_index != rec.k_pass:  # a new pass began (the test of rec.track_pass, once a cycle)
+            rec.track_pass(data)
         tau, applied = self.drive.choose(k, data)
         parts = self.parts
         if parts is not None:
@@ -431,7 +432,16 @@ class PlantNode(Node):
             send_ns = self.answers.send_time(0)
         else:
             fx, fy = measure_force(model, data)
-            send_ns = self._send_state(applied.flags, fx, fy, enc)
+            # _send_state(applied.flags, fx, fy, enc), inline: one Python call less on the way to the send
+            send_ns = self.now_ns()
+            seq = self.seq
+            self.seq += 1  # before the send: an answer checked on a receive thread (sent_state) finds it sent
+            if parts is not None:
+                parts.mark(cp.STATE)
+            self.transport.send_state(self.sender_id, seq, int(round(data.t * 1e9)), send_ns, *enc, fx, fy,
+                                      applied.flags, data.pass_index)
+            if parts is not None:
+                parts.mark_send()
         # what the records, the ledger and the kn latency take of the state as sent, read before the step
         # and used after it (the step changes data in place)
         t, Fn, Ft, s_mm, surface_mm, q1, q2 = data.t, data.Fn, data.Ft, data.s_mm, data.h_surface_mm, data.q1, data.q2

@@ -33,6 +33,8 @@ class Applied(NamedTuple):
     cmd_flags: int
 
 
+# the cycle's Applied built as a tuple directly: a NamedTuple's own __new__ is one more Python call per cycle
+_applied = tuple.__new__
 SAFE_REACTION = Applied(0.0, -1, FLAG_FAULT | FLAG_SAFE_REACTION, 0)
 SUBSTITUTE = Applied(0.0, -1, FLAG_SAFE_REACTION, 0)
 
@@ -68,13 +70,13 @@ class DriveTorque:
             self.misses.hit()
             self.tau = cmd.tau
             return cmd.tau, Applied(cmd.kn, -1, 0, cmd.flags)
-        if cmd is not None:
+        if cmd is not None:  # the common case
             self.misses.hit()
             self.hold = None
-            self.tau = cmd.tau
+            self.tau = tau = cmd.tau
             self.counts["commands_applied"] += 1
             self.last_cmd = cmd
-            return cmd.tau, Applied(cmd.kn, cmd.state_seq, 0, cmd.flags)
+            return tau, _applied(Applied, (cmd.kn, cmd.state_seq, 0, cmd.flags))
         if self.misses.miss() == MissPolicy.HELD_LAST:
             self.counts["held_last"] += 1
             last = self.last_cmd

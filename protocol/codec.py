@@ -65,6 +65,7 @@ MSG_HELLO = 4
 DECODE_REASONS = ("length", "version", "type", "crc", "nonfinite", "mac", "key", "session")
 AUTH_FLAG = 0x80  # in the version byte: a tag follows the CRC
 TAG_BYTES = 8
+_VERSION_AUTH = PROTOCOL_VERSION | AUTH_FLAG
 
 _HEADER = "<2sBBIQ"
 # Full fixed part (header + body) per type; the CRC is packed separately.
@@ -95,15 +96,12 @@ def encode(msg: Message | Hello, auth=None) -> bytes:
 
     auth: a protocol.security.Authenticator to append the tag (signed with the sender role's key)."""
     version = PROTOCOL_VERSION if auth is None else PROTOCOL_VERSION | AUTH_FLAG
+    if type(msg) is JointState:
+        q, qd, f = msg.q, msg.qdot, msg.force_N
+        return encode_joint_state(msg.sender_id, msg.seq, msg.plant_time_ns, msg.send_time_ns, q[0], q[1], qd[0],
+                                  qd[1], f[0], f[1], msg.flags, msg.pass_index, auth)
     try:
-        if type(msg) is JointState:
-            q, qd, f = msg.q, msg.qdot, msg.force_N
-            body = _JS.pack(
-                MAGIC, version, MSG_JOINT_STATE, msg.sender_id, msg.seq,
-                msg.plant_time_ns, msg.send_time_ns, q[0], q[1], qd[0], qd[1], f[0], f[1],
-                msg.flags, msg.pass_index,
-            )  # fmt: skip
-        elif type(msg) is TorqueCommand:
+        if type(msg) is TorqueCommand:
             tau = msg.tau
             body = _TC.pack(
                 MAGIC, version, MSG_TORQUE_COMMAND, msg.sender_id, msg.seq,
@@ -131,6 +129,24 @@ def encode(msg: Message | Hello, auth=None) -> bytes:
         return out
     role = ROLE_PLANT if type(msg) is JointState else ROLE_CONTROLLER if type(msg) is TorqueCommand else msg.role
     return out + auth.tag(role, out, TAG_BYTES)
+
+
+def encode_joint_state(sender_id: int, seq: int, plant_time_ns: int, send_time_ns: int, q1: float, q2: float,
+                       qd1: float, qd2: float, fx: float, fy: float, flags: int, pass_index: int,
+                       auth=None) -> bytes:
+    """encode(JointState(...), auth) from the fields themselves: the one JointState encoding (encode calls it),
+    and the plant's per-cycle send (protocol.transport.Transport.send_state) without building the message."""
+    try:
+        body = _JS.pack(MAGIC, PROTOCOL_VERSION if auth is None else _VERSION_AUTH, MSG_JOINT_STATE, sender_id, seq,
+                        plant_time_ns, send_time_ns, q1, q2, qd1, qd2, fx, fy, flags, pass_index)
+    except struct.error as exc:
+        raise ValueError(f"JointState: field out of range: {exc}") from exc
+    out = body + _CRC.pack(_crc32(body))
+    if auth is None:
+        return out
+    h = auth.prototype(ROLE_PLANT, TAG_BYTES).copy()
+    h.update(out)
+    return out + h.digest()
 
 
 def _nonfinite_to_none(name: str) -> None:

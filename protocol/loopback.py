@@ -32,6 +32,9 @@ class LoopbackTransport(Transport):
     def _encode(self, msg: Message) -> bytes:
         return codec.encode(msg, self._auth_for(msg))
 
+    def _state_item(self, payload: bytes) -> bytes:
+        return payload
+
     def _decode(self, item: bytes) -> Message:
         return codec.decode(item, self.data_auth, hello_auth=self.hello_auth)
 

@@ -188,6 +188,10 @@ class Authenticator:
     def session(self, nonce_plant: int, nonce_controller: int) -> Authenticator:
         return Authenticator(derive_session_key(self._key, nonce_plant, nonce_controller), self.tag_bytes)
 
+    def prototype(self, role: int, n: int):
+        """The keyed hash object of `role`'s n-byte tags; copy() it and update the copy (tag() does that)."""
+        return self._proto[(role, n)]
+
     def tag(self, role: int, data, n: int | None = None) -> bytes:
         h = self._proto[(role, n or self.tag_bytes)].copy()
         h.update(data)

@@ -46,7 +46,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from protocol.codec import DecodeError
+from protocol.codec import DecodeError, encode_joint_state
 from protocol.faults import FaultConfig, FaultInjector, corrupt_bytes
 from protocol.freshness import RestartGuard, SeqWindow
 from protocol.messages import STATUS_STOPPING, Heartbeat, Hello, JointState, Message, Role, TorqueCommand
@@ -484,6 +484,32 @@ class Transport(ABC):
             self._pump_cv.notify()
         for it in now_items:
             self._write(it)
+
+    # A backend whose wire item for a JointState is its codec bytes (protocol.codec) defines
+    # _state_item(payload) -> item: send_state then encodes the plant's state without building the message
+    _state_item = None
+
+    def send_state(self, sender_id: int, seq: int, plant_time_ns: int, send_time_ns: int, q1: float, q2: float,
+                   qd1: float, qd2: float, fx: float, fy: float, flags: int, pass_index: int) -> None:
+        """send(JointState(...)) from its fields (the plant's send every cycle): the same bytes on the wire, the
+        same counts and checks. Where the backend writes codec bytes (_state_item) and no faults are injected,
+        the fields go straight into protocol.codec.encode_joint_state, without the message object and the
+        dispatch on its type; anywhere else, send() of the message."""
+        if self._state_item is None or self._faults is not None or self._closed or self.role is not Role.PLANT:
+            self.send(JointState(sender_id, seq, plant_time_ns, send_time_ns, (q1, q2), (qd1, qd2), (fx, fy), flags,
+                                 pass_index))
+            return
+        if self.handshake is None:
+            auth = self.auth
+        else:
+            auth = self.session_auth
+            if auth is None:
+                self.unsent_no_session += 1
+                return
+        item = self._state_item(encode_joint_state(sender_id, seq, plant_time_ns, send_time_ns, q1, q2, qd1, qd2,
+                                                   fx, fy, flags, pass_index, auth))
+        self.sent += 1
+        self._write(item)
 
     def idle(self) -> None:  # noqa: B027  (a hook: most backends need nothing)
         """The caller's loop is about to sleep until its next deadline: a moment for a backend's own threads

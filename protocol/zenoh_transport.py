@@ -190,6 +190,9 @@ class ZenohTransport(Transport):
             return self._heartbeat_pub, codec.encode(msg, self._auth_for(msg))
         raise TypeError(f"{self.role.label} does not send {type(msg).__name__}")
 
+    def _state_item(self, payload: bytes) -> tuple[Any, bytes]:
+        return self._control_pub, payload  # (the plant's JointState; send_state checks the role)
+
     def _decode(self, item: tuple[int, bytes]) -> Message:
         expect_type, payload = item
         return codec.decode(payload, self.data_auth, expect_type, self.hello_auth)

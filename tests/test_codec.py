@@ -157,3 +157,45 @@ def test_random_garbage_only_raises_decode_error():
             assert exc.reason in codec.DECODE_REASONS
             reasons.add(exc.reason)
     assert {"length", "crc"} <= reasons
+
+
+def test_joint_state_bytes_are_the_documented_layout():
+    """The JointState encoding, built here by hand from the module docstring's layout (header, body, CRC32,
+    the first 8 bytes of keyed BLAKE2s under the plant's direction key), without and with a tag."""
+    import hashlib
+
+    from protocol.security import Authenticator
+
+    m = js()
+    body = struct.pack("<2sBBIQqq6dII", b"GH", PROTOCOL_VERSION, codec.MSG_JOINT_STATE, m.sender_id, m.seq,
+                       m.plant_time_ns, m.send_time_ns, *m.q, *m.qdot, *m.force_N, m.flags, m.pass_index)
+    plain = body + struct.pack("<I", zlib.crc32(body))
+    assert encode(m) == plain
+    key = bytes(range(32))
+    tagged_body = body[:2] + bytes([PROTOCOL_VERSION | codec.AUTH_FLAG]) + body[3:]
+    tagged = tagged_body + struct.pack("<I", zlib.crc32(tagged_body))
+    plant_key = hashlib.blake2s(key, person=b"gh-plant").digest()
+    tag = hashlib.blake2s(tagged, key=plant_key, digest_size=8).digest()
+    assert encode(m, Authenticator(key)) == tagged + tag
+
+
+def test_encode_joint_state_from_fields_is_encode_of_the_message():
+    """codec.encode_joint_state (the plant's per-cycle path) gives encode(JointState)'s bytes, for random
+    fields, signs, non-finite floats and the range edges; out-of-range integers raise ValueError as encode does."""
+    from protocol.security import Authenticator
+
+    rng = random.Random(3)
+    auth = Authenticator(bytes(range(1, 33)))
+    floats = [0.0, -0.0, 1e300, -1e-300, math.inf, -math.inf, math.nan]
+    for i in range(300):
+        f = [rng.choice(floats) if i % 5 == 0 else rng.uniform(-1e3, 1e3) for _ in range(6)]
+        ints = [rng.randrange(2**32), rng.randrange(2**64), rng.randrange(-2**63, 2**63), rng.randrange(-2**63, 2**63)]
+        flags, pass_index = rng.randrange(2**32), rng.randrange(2**32)
+        m = JointState(ints[0], ints[1], ints[2], ints[3], (f[0], f[1]), (f[2], f[3]), (f[4], f[5]), flags, pass_index)
+        for a in (None, auth):
+            assert codec.encode_joint_state(*ints, *f, flags, pass_index, a) == encode(m, a)
+    for bad in (dict(sender_id=2**32), dict(seq=-1), dict(flags=-1), dict(pass_index=2**32)):
+        m = js(**bad)
+        with pytest.raises(ValueError):
+            codec.encode_joint_state(m.sender_id, m.seq, m.plant_time_ns, m.send_time_ns, *m.q, *m.qdot,
+                                     *m.force_N, m.flags, m.pass_index)

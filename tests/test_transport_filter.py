@@ -274,3 +274,19 @@ def test_delayed_items_are_written_by_the_pump():
     assert isinstance(msg, Heartbeat)
     assert elapsed >= 0.025
     assert plant.fault_stats["delayed"] == 1 and len(plant.wire) == 1
+
+
+def test_send_state_with_faults_goes_through_the_injector():
+    """With fault injection on, send_state is send(JointState): the injector sees (and here drops) every state;
+    without faults the same states arrive, equal to the messages send() would have carried."""
+    from protocol.loopback import loopback_pair
+
+    fields = (1, 5, 1000, 2000, 0.1, 0.2, 0.3, 0.4, 5.0, -3.0, 0, 2)
+    msg = JointState(*fields[:4], fields[4:6], fields[6:8], fields[8:10], *fields[10:])
+    plant, ctrl = loopback_pair(plant_faults=FaultConfig(drop_pct=100.0, seed=1),
+                                controller_filter=InboundFilterConfig(peer_sender_id=1))
+    plant.send_state(*fields)
+    assert plant.fault_stats["dropped"] == 1 and ctrl.recv(0.0) is None
+    plant, ctrl = loopback_pair(controller_filter=InboundFilterConfig(peer_sender_id=1))
+    plant.send_state(*fields)
+    assert ctrl.recv(0.0) == msg and plant.sent == 1

@@ -320,3 +320,32 @@ def test_pull_waker_goes_idle_when_told_after_its_call_returned_early():
         assert fired == [gen]
     finally:
         w.close()
+
+
+def test_send_state_is_send_of_the_joint_state(endpoint, closing):
+    """Transport.send_state (the plant's per-cycle send, no JointState built) puts on the wire exactly what
+    send(JointState(...)) puts there, under the session key, and the controller receives that message."""
+    from protocol import codec
+    from protocol.security import Authenticator
+
+    auth = Authenticator(bytes(range(32)))
+    plant = ZenohTransport("plant", ZenohConfig(listen_endpoints=[endpoint]), auth=auth)
+    closing(plant)
+    ctrl = ZenohTransport("controller", ZenohConfig(connect_endpoints=[endpoint]), auth=auth)
+    closing(ctrl)
+    assert ctrl.wait_for_peer(5.0) and plant.wait_for_peer(5.0)
+    plant.send_state(PLANT_ID, 1, 0, 1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, 0)
+    assert plant.unsent_no_session == 1 and plant.sent == 0  # no session key yet: nothing goes out
+    nonces = (0x1234, 0x5678)
+    plant.adopt_session(*nonces), ctrl.adopt_session(*nonces)
+    handshake(plant, ctrl)
+    written = []
+    write = plant._write
+    plant._write = lambda item: (written.append(item), write(item))
+    for seq in range(1, 11):
+        fields = (PLANT_ID, seq, seq * 1000, time.monotonic_ns(), 0.1 * seq, -0.2, 0.0, 1.0, 5.0, -3.0, 4, 1)
+        plant.send_state(*fields)
+        got = ctrl.recv(3.0)
+        assert got == JointState(*fields[:4], fields[4:6], fields[6:8], fields[8:10], *fields[10:])
+        assert written[-1] == (plant._control_pub, codec.encode(got, plant.session_auth))
+    assert plant.sent == 11 and ctrl.rejects == {}
