@@ -38,7 +38,6 @@ from protocol.messages import (
     STATUS_STOPPING,
     Heartbeat,
     JointState,
-    TorqueCommand,
 )
 
 log = logging.getLogger("controller")
@@ -256,12 +255,12 @@ class ControllerCycle(Node):
 
     def _send(self, st: JointState, tau, kn: float, flags: int, age_us: float = math.nan) -> int:
         now = self.now_ns()
-        cmd = TorqueCommand(self.cfg.transport.controller_sender_id, self.cmd_seq, st.seq, st.send_time_ns, now,
-                            tau, kn, flags)
+        seq = self.cmd_seq
         self.cmd_seq += 1
-        self.transport.send(cmd)
+        # send(TorqueCommand(...)) without the message object (protocol.transport.Transport.send_command)
+        self.transport.send_command(self.sender_id, seq, st.seq, st.send_time_ns, now, tau[0], tau[1], kn, flags)
         self.counts["commands_sent"] += 1
-        self.rec.sent(st, cmd.seq, tau, kn, flags, age_us, now)
+        self.rec.sent(st, seq, tau, kn, flags, age_us, now)
         return now
 
     def _recv_heartbeats(self, until, timeout_s: float, poll_s: float = 0.01) -> None:

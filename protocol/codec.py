@@ -103,11 +103,9 @@ def encode(msg: Message | Hello, auth=None) -> bytes:
     try:
         if type(msg) is TorqueCommand:
             tau = msg.tau
-            body = _TC.pack(
-                MAGIC, version, MSG_TORQUE_COMMAND, msg.sender_id, msg.seq,
-                msg.state_seq, msg.state_send_time_ns, msg.send_time_ns, tau[0], tau[1], msg.kn, msg.flags,
-            )  # fmt: skip
-        elif type(msg) is Heartbeat:
+            return encode_torque_command(msg.sender_id, msg.seq, msg.state_seq, msg.state_send_time_ns,
+                                         msg.send_time_ns, tau[0], tau[1], msg.kn, msg.flags, auth)
+        if type(msg) is Heartbeat:
             fixed = _HB.pack(
                 MAGIC, version, MSG_HEARTBEAT, msg.sender_id, msg.seq,
                 msg.send_time_ns, msg.role, msg.status, msg.cycles, msg.misses,
@@ -145,6 +143,23 @@ def encode_joint_state(sender_id: int, seq: int, plant_time_ns: int, send_time_n
     if auth is None:
         return out
     h = auth.prototype(ROLE_PLANT, TAG_BYTES).copy()
+    h.update(out)
+    return out + h.digest()
+
+
+def encode_torque_command(sender_id: int, seq: int, state_seq: int, state_send_time_ns: int, send_time_ns: int,
+                          tau1: float, tau2: float, kn: float, flags: int, auth=None) -> bytes:
+    """encode(TorqueCommand(...), auth) from the fields themselves: the one TorqueCommand encoding (encode calls
+    it), and the controller's per-cycle send (Transport.send_command)."""
+    try:
+        body = _TC.pack(MAGIC, PROTOCOL_VERSION if auth is None else _VERSION_AUTH, MSG_TORQUE_COMMAND, sender_id,
+                        seq, state_seq, state_send_time_ns, send_time_ns, tau1, tau2, kn, flags)
+    except struct.error as exc:
+        raise ValueError(f"TorqueCommand: field out of range: {exc}") from exc
+    out = body + _CRC.pack(_crc32(body))
+    if auth is None:
+        return out
+    h = auth.prototype(ROLE_CONTROLLER, TAG_BYTES).copy()
     h.update(out)
     return out + h.digest()
 

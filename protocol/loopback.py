@@ -32,7 +32,7 @@ class LoopbackTransport(Transport):
     def _encode(self, msg: Message) -> bytes:
         return codec.encode(msg, self._auth_for(msg))
 
-    def _state_item(self, payload: bytes) -> bytes:
+    def _control_item(self, payload: bytes) -> bytes:
         return payload
 
     def _decode(self, item: bytes) -> Message:

@@ -46,7 +46,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from protocol.codec import DecodeError, encode_joint_state
+from protocol.codec import DecodeError, encode_joint_state, encode_torque_command
 from protocol.faults import FaultConfig, FaultInjector, corrupt_bytes
 from protocol.freshness import RestartGuard, SeqWindow
 from protocol.messages import STATUS_STOPPING, Heartbeat, Hello, JointState, Message, Role, TorqueCommand
@@ -485,29 +485,43 @@ class Transport(ABC):
         for it in now_items:
             self._write(it)
 
-    # A backend whose wire item for a JointState is its codec bytes (protocol.codec) defines
-    # _state_item(payload) -> item: send_state then encodes the plant's state without building the message
-    _state_item = None
+    # A backend whose wire item for a state or a command is its codec bytes (protocol.codec) defines
+    # _control_item(payload) -> item: send_state and send_command then encode without building the message
+    _control_item = None
 
     def send_state(self, sender_id: int, seq: int, plant_time_ns: int, send_time_ns: int, q1: float, q2: float,
                    qd1: float, qd2: float, fx: float, fy: float, flags: int, pass_index: int) -> None:
         """send(JointState(...)) from its fields (the plant's send every cycle): the same bytes on the wire, the
-        same counts and checks. Where the backend writes codec bytes (_state_item) and no faults are injected,
+        same counts and checks. Where the backend writes codec bytes (_control_item) and no faults are injected,
         the fields go straight into protocol.codec.encode_joint_state, without the message object and the
         dispatch on its type; anywhere else, send() of the message."""
-        if self._state_item is None or self._faults is not None or self._closed or self.role is not Role.PLANT:
+        if self._control_item is None or self._faults is not None or self._closed or self.role is not Role.PLANT:
             self.send(JointState(sender_id, seq, plant_time_ns, send_time_ns, (q1, q2), (qd1, qd2), (fx, fy), flags,
                                  pass_index))
             return
-        if self.handshake is None:
-            auth = self.auth
-        else:
-            auth = self.session_auth
-            if auth is None:
-                self.unsent_no_session += 1
-                return
-        item = self._state_item(encode_joint_state(sender_id, seq, plant_time_ns, send_time_ns, q1, q2, qd1, qd2,
-                                                   fx, fy, flags, pass_index, auth))
+        auth = self.auth if self.handshake is None else self.session_auth
+        if auth is None and self.handshake is not None:
+            self.unsent_no_session += 1  # no session key yet: as send() does
+            return
+        item = self._control_item(encode_joint_state(sender_id, seq, plant_time_ns, send_time_ns, q1, q2, qd1, qd2,
+                                                     fx, fy, flags, pass_index, auth))
+        self.sent += 1
+        self._write(item)
+
+    def send_command(self, sender_id: int, seq: int, state_seq: int, state_send_time_ns: int, send_time_ns: int,
+                     tau1: float, tau2: float, kn: float, flags: int) -> None:
+        """send(TorqueCommand(...)) from its fields (the controller's send every cycle), as send_state."""
+        if (self._control_item is None or self._faults is not None or self._closed
+                or self.role is not Role.CONTROLLER):
+            self.send(TorqueCommand(sender_id, seq, state_seq, state_send_time_ns, send_time_ns, (tau1, tau2), kn,
+                                    flags))
+            return
+        auth = self.auth if self.handshake is None else self.session_auth
+        if auth is None and self.handshake is not None:
+            self.unsent_no_session += 1
+            return
+        item = self._control_item(encode_torque_command(sender_id, seq, state_seq, state_send_time_ns, send_time_ns,
+                                                        tau1, tau2, kn, flags, auth))
         self.sent += 1
         self._write(item)
 

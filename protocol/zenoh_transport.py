@@ -190,8 +190,8 @@ class ZenohTransport(Transport):
             return self._heartbeat_pub, codec.encode(msg, self._auth_for(msg))
         raise TypeError(f"{self.role.label} does not send {type(msg).__name__}")
 
-    def _state_item(self, payload: bytes) -> tuple[Any, bytes]:
-        return self._control_pub, payload  # (the plant's JointState; send_state checks the role)
+    def _control_item(self, payload: bytes) -> tuple[Any, bytes]:
+        return self._control_pub, payload  # (our role's state or command: send_state / send_command check it)
 
     def _decode(self, item: tuple[int, bytes]) -> Message:
         expect_type, payload = item

@@ -199,3 +199,25 @@ def test_encode_joint_state_from_fields_is_encode_of_the_message():
         with pytest.raises(ValueError):
             codec.encode_joint_state(m.sender_id, m.seq, m.plant_time_ns, m.send_time_ns, *m.q, *m.qdot,
                                      *m.force_N, m.flags, m.pass_index)
+
+
+def test_encode_torque_command_from_fields_is_encode_of_the_message():
+    """codec.encode_torque_command (the controller's per-cycle path) gives encode(TorqueCommand)'s bytes, tagged
+    with the controller's direction key (never verifying as the plant's)."""
+    from protocol.security import Authenticator
+
+    rng = random.Random(4)
+    auth = Authenticator(bytes(range(2, 34)))
+    for i in range(300):
+        f = [math.nan if i % 7 == 0 else rng.uniform(-300, 300) for _ in range(3)]
+        ints = [rng.randrange(2**32), rng.randrange(2**64), rng.randrange(2**64), rng.randrange(-2**63, 2**63),
+                rng.randrange(-2**63, 2**63)]
+        flags = rng.randrange(2**32)
+        m = TorqueCommand(*ints, (f[0], f[1]), f[2], flags)
+        for a in (None, auth):
+            assert codec.encode_torque_command(*ints, *f, flags, a) == encode(m, a)
+    tagged = encode(tc(), auth)
+    assert decode(tagged, auth) == tc()
+    assert not auth.verify(1, tagged[:-8], tagged[-8:])  # ROLE_PLANT's key: another tag
+    with pytest.raises(ValueError):
+        codec.encode_torque_command(-1, 0, 0, 0, 0, 0.0, 0.0, 0.0, 0)

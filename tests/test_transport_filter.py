@@ -290,3 +290,20 @@ def test_send_state_with_faults_goes_through_the_injector():
     plant, ctrl = loopback_pair(controller_filter=InboundFilterConfig(peer_sender_id=1))
     plant.send_state(*fields)
     assert ctrl.recv(0.0) == msg and plant.sent == 1
+
+
+def test_send_command_is_send_of_the_torque_command():
+    """send_command: the controller's command from its fields arrives as the TorqueCommand send() would carry;
+    with faults on it goes through the injector."""
+    from protocol.loopback import loopback_pair
+
+    fields = (2, 9, 5, 2000, 3000, 1.5, -2.5, 0.001, 1)
+    msg = TorqueCommand(*fields[:5], fields[5:7], *fields[7:])
+    plant, ctrl = loopback_pair(plant_filter=InboundFilterConfig(peer_sender_id=2),
+                                controller_faults=FaultConfig(drop_pct=100.0, seed=1))
+    ctrl.send_command(*fields)
+    assert ctrl.fault_stats["dropped"] == 1
+    plant, ctrl = loopback_pair(plant_filter=InboundFilterConfig(peer_sender_id=2))
+    plant.filter.answers_state = lambda seq: True
+    ctrl.send_command(*fields)
+    assert plant.recv(0.0) == msg and ctrl.sent == 1
