@@ -48,6 +48,12 @@ control:
     # as the command delay, or an advancing flank's force runs ~8 N over the limit (k_c x age x its speed). The
     # campaign's 1 mm lump holds the cap in 75 of 100 draws with it, 67 without (docs/robust_control.md)
     horizon_includes_sensor_delay: true
+    # the gears' stiffness as identified (the preset's CSF-32 figures, docs/plant.md): over a pit the tool, relieved of
+    # the nominal force, would spring ~0.13 mm past the level the flat was cut to (the motor-side encoders do not see
+    # the deflection) and meet the far wall there; the path is pulled back by that deflection below 10 N. The pit's
+    # gouge 0.081 -> 0.067 mm, the rest as before; over the campaign's 20-draw smoke the pit holds the cap in 20 of 20
+    # draws against 18 (docs/robust_control.md)
+    gear_stiffness_Nm_per_rad: [85000.0, 28000.0]
   contact_model: {}           # the controller believes the plant's own grinding model
   tare: {enabled: true}       # zero the F/T reading in the air during the approach
   nominal_force_N: 60.0       # regulated: a touch-off registers the part, a drift correction holds it

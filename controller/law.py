@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal, Protocol
+from typing import TYPE_CHECKING, Annotated, Literal, Protocol
 
 import numpy as np
 from pydantic import Field
@@ -547,6 +547,17 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         # there only, and shortens the stale J^T F's approach time constant (k_c T / (m kp)) by as much
         self.cap_gain = cap_gain
         self._z_hist: list[tuple[float, float]] = []  # (t, z), newest last, covering sensor_delay_s
+        # the gears' release where the contact goes (gear_stiffness_Nm_per_rad): the encoders are on the motor side,
+        # so under the nominal force the tool stands n^T J K^-1 J^T F behind what the controller sees, and the
+        # registration holds the path that much into the part. Over a pit the force goes and the tool springs
+        # forward by it, to where the far wall is met below the level the flat was cut to; the path is pulled back
+        # by that deflection as the measured force falls below release_below_N (0 above it: on the flat, a lump or
+        # a shallow trough the path is as registered)
+        self.gear_compliance: tuple[float, float] | None = None  # (1/K1, 1/K2), rad/Nm; None: off
+        self.release_below_N = 10.0
+        self.release_m = 0.0  # the pull-back this cycle, m along n (<= 0)
+        self._ft_ratio: float | None = None  # the measured tangential over normal force in firm contact, filtered
+        self._release_pass: int | None = None  # the pass in which the tool was last loaded past release_below_N
 
     def _sense(self, s: RobotState, dt: float) -> RobotState:
         s = super()._sense(s, dt)
@@ -589,7 +600,43 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         margin = max(self.margin_N, self.ripple_gain * self.ripple_rel * self.F_nmax)
         self.depth_cap_m = self.model.depth_for_force(max(self.F_nmax - margin, 0.0)) * 1e-3
 
+    def tool_compliance_m_per_N(self, q1: float, q2: float) -> float:
+        """The tool's deflection along n per N of normal force, m/N, under a force with the tangential part the
+        measured proportion (the cut's Ft / Fn): n^T C (n + r t), C = J K^-1 J^T (the gears' compliance at the tool)."""
+        nx, ny = self.frame.nx, self.frame.ny
+        j11, j12, j21, j22 = jacobian(self.arm, q1, q2)
+        jn1, jn2 = nx * j11 + ny * j21, nx * j12 + ny * j22  # n^T J
+        jt1, jt2 = -ny * j11 + nx * j21, -ny * j12 + nx * j22  # t^T J
+        k1, k2 = self.gear_compliance
+        r = 0.0 if self._ft_ratio is None else self._ft_ratio
+        return jn1 * (jn1 + r * jt1) * k1 + jn2 * (jn2 + r * jt2) * k2
+
+    def _release(self, s: RobotState, Fn: float) -> float:
+        """The path's pull-back along n, m (<= 0): the deflection at the nominal force, ramped in linearly as the
+        measured force falls from release_below_N to 0; none before the touch-off has registered the part."""
+        reg = self.registration
+        if reg is None or not reg.registered:
+            return 0.0
+        if Fn > 0.25 * reg.F_nom:  # the tangential proportion as the force says it in firm contact
+            r = (-s.Fx * self.frame.ny + s.Fy * self.frame.nx) / Fn
+            self._ft_ratio = r if self._ft_ratio is None else self._ft_ratio + 0.01 * (r - self._ft_ratio)
+        k, _ = self.timeline.phase(s.t)
+        if Fn >= self.release_below_N:
+            self._release_pass = k  # in contact in this pass: from now on a loss of force is a release
+            return 0.0
+        if self._release_pass != k:  # a pass's approach: the tool has not been loaded yet
+            return 0.0
+        return -self.tool_compliance_m_per_N(s.q1, s.q2) * reg.F_nom * (1.0 - max(Fn, 0.0) / self.release_below_N)
+
     def _shift(self, s, dt, z, vz, zd, vzd, Fn):
+        if self.gear_compliance is None:
+            return self._shift_to(s, dt, z, vz, zd, vzd, Fn)
+        self.release_m = self._release(s, Fn)
+        dz, dv, a_ref, w, Fn_comp = self._shift_to(s, dt, z, vz, zd + self.release_m, vzd, Fn)
+        return dz + self.release_m, dv, a_ref, w, Fn_comp
+
+    def _shift_to(self, s, dt, z, vz, zd, vzd, Fn):
+        """The shift of the normal reference from zd (the path, the pull-back included), as _shift returns it."""
         if self.ripple_gain > 0.0:
             self._ripple_margin(Fn, dt)
         z_then = self._z_at(s.t, z)
@@ -740,6 +787,15 @@ class ForceLimitConfig(Section):
                                                 "position_integral_rad_s: the integral's push into the part (along "
                                                 "n) at most this, pulling back up to position_integral_limit_N; "
                                                 "null: position_integral_limit_N both ways")
+    gear_stiffness_Nm_per_rad: tuple[Annotated[float, Field(gt=0.0, le=1e9)],
+                                     Annotated[float, Field(gt=0.0, le=1e9)]] | None = Field(
+        None, description="Nm/rad, (joint 1, joint 2) the gears' stiffness as identified: as the measured force falls "
+        "below release_below_N the path is pulled back by the tool's deflection at the nominal force (n^T J K^-1 J^T "
+        "F), which the motor-side encoders do not see, so that over a pit the tool does not spring past the level "
+        "the flat was cut to; needs control.nominal_force_N; null = off")
+    release_below_N: float = Field(10.0, gt=0.0, le=1e4, description="N, with gear_stiffness_Nm_per_rad: the "
+                                   "pull-back ramps in from 0 at this measured force to all of it at 0 N; below "
+                                   "control.nominal_force_N")
     cap_gain: float = Field(1.0, ge=1.0, le=10.0, description="-, the limit's depth error (depth at F_nmax less "
                             "the measured depth) taken this many times: the position loop's stiffness along n this "
                             "many times at the cap only (1 = as the depth says)")
@@ -787,6 +843,9 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         cap_gain=f.cap_gain, **common)
     if f.integral_push_limit_N is not None:
         law.integral_push_limit_mps2 = f.integral_push_limit_N / _normal_mass(cfg)
+    if f.gear_stiffness_Nm_per_rad is not None:
+        law.gear_compliance = (1.0 / f.gear_stiffness_Nm_per_rad[0], 1.0 / f.gear_stiffness_Nm_per_rad[1])
+        law.release_below_N = f.release_below_N
     return law
 
 

@@ -380,9 +380,16 @@ def _check_control_semantics(cfg: Config) -> None:
         if c.tare.start_s + c.tare.window_s > approach_s + 1e-9:
             raise ConfigError("control.tare.window_s", f"start_s + window_s must fit in the approach off the part "
                               f"({approach_s:.3g} s: workpiece.lead_mm - clearance_mm at feed_speed_mps)")
+    if c.nominal_force_N is None and c.force_limit.gear_stiffness_Nm_per_rad is not None:
+        raise ConfigError("control.force_limit.gear_stiffness_Nm_per_rad", "needs control.nominal_force_N (the "
+                          "deflection it pulls the path back by is the one at the regulated nominal force)")
     if c.nominal_force_N is not None:
         if c.nominal_force_N >= c.F_nmax_N:
             raise ConfigError("control.nominal_force_N", f"must be below control.F_nmax_N = {c.F_nmax_N:g} N")
+        fl = c.force_limit
+        if fl.gear_stiffness_Nm_per_rad is not None and fl.release_below_N >= c.nominal_force_N:
+            raise ConfigError("control.force_limit.release_below_N", f"must be below control.nominal_force_N = "
+                              f"{c.nominal_force_N:g} N")
         lo, hi = c.registration.lead_in_mm
         if not (w.chamfer_mm <= lo < hi <= w.length_mm - w.chamfer_mm):
             raise ConfigError("control.registration.lead_in_mm", "must be an interval on the part's face "

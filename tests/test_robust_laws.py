@@ -23,6 +23,7 @@ from controller.law import make_law, plant_sensor_delay_s
 from grind.analyze import analyze, butterworth_phase_deg, discrete_loop, force_loop_margin, spectral_radius
 from grind.cli import main
 from grind.sim import simulate
+from hil_core.arm import jacobian
 from hil_core.config import ConfigError
 from hil_core.config_load import load_config
 from hil_core.contact import ContactParams
@@ -302,7 +303,8 @@ def test_industrial_preset_targets_met(case):
 INDUSTRIAL_SHORTFALLS = {
     ("lump 0.1 mm", "removal"): "the tool, left ~65 um past its path by the touch-off, crosses the friction "
                                 "deadband on the lump: ~0.09 mm ridden over",
-    ("pit 1 mm", "gouge"): "the tool sinks into the pit at its edge (not the stale J^T F alone: see the docs)",
+    ("pit 1 mm", "gouge"): "the near wall: the gears' release as the force falls, faster than the reading (the far "
+                           "wall is met at the flat's level with the gears' pull-back)",
     ("step 0.6 mm", "nominal"): "the touch-off ends ~10 N over the nominal, outside the drift band",
     ("step 0.6 mm", "removal"): "the stale J^T F's dashpot: too slow an approach to the cap for 100 ms",
     ("sine 0.3 mm", "nominal"): "the short flats beside the sine, after the yield on it",
@@ -527,6 +529,84 @@ def test_force_filter_notch_removes_the_spindle_frequency_and_its_harmonic():
     assert _steady_gain(ForceFilter.from_config(f, 1e-3, f_s), 5.0) == pytest.approx(1.0, abs=0.02)
     law = make_law(load_config(CONFIGS / INDUSTRIAL, ["control.force_limit.notch_spindle=true"]))
     assert law.force_filter is not None and law.sensor_delay_s > make_law(cfg).sensor_delay_s
+
+
+GEARS = "control.force_limit.gear_stiffness_Nm_per_rad=[85000, 28000]"  # the preset's gears, as identified
+NO_GEARS = "control.force_limit.gear_stiffness_Nm_per_rad=null"
+
+
+def test_release_pulls_the_path_back_by_the_deflection_at_the_nominal():
+    """gear_stiffness_Nm_per_rad: once the part is registered and the tool has been loaded in this pass, the path is
+    pulled back along n by n^T J K^-1 J^T (n + r t) x the nominal force (r the cut's measured Ft / Fn), all of it at
+    0 N, half at half of release_below_N, none above it; none in a pass's approach or before the registration."""
+    from controller.law import RobotState
+
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [GEARS]))
+    reg, k = law.registration, (85000.0, 28000.0)
+    q1, q2 = 0.3, 1.2
+    t_pass = law.timeline.total_s / 2  # within the only pass
+    loaded = RobotState(t_pass, q1, q2, 0.0, 0.0, 60.0, 21.0)  # n = (1, 0): Fn 60 N, Ft 21 N along t = (0, 1)
+    assert law._release(loaded, 60.0) == 0.0 and law._release_pass is None  # not registered yet
+    reg.registered = True
+    assert law._release(RobotState(t_pass, q1, q2, 0.0, 0.0, 0.0, 0.0), 0.0) == 0.0  # not loaded in this pass
+    for _ in range(2000):  # firm contact: the tangential proportion settles at 21 / 60
+        assert law._release(loaded, 60.0) == 0.0
+    J = np.array(jacobian(law.arm, q1, q2)).reshape(2, 2)
+    C = J @ np.diag([1.0 / k[0], 1.0 / k[1]]) @ J.T  # the gears' compliance at the tool
+    expected = -(C @ np.array([1.0, 21.0 / 60.0]))[0] * F_NOM
+    assert expected < -50e-6  # ~0.1 mm: the size of a cut
+    free = RobotState(t_pass, q1, q2, 0.0, 0.0, 0.0, 0.0)
+    assert law._release(free, 0.0) == pytest.approx(expected, rel=1e-6)
+    half = 0.5 * law.release_below_N
+    assert law._release(RobotState(t_pass, q1, q2, 0.0, 0.0, half, 0.0), half) == pytest.approx(0.5 * expected,
+                                                                                               rel=1e-6)
+    assert law._release(RobotState(t_pass, q1, q2, 0.0, 0.0, 30.0, 0.0), 30.0) == 0.0
+    off = make_law(load_config(CONFIGS / INDUSTRIAL, [NO_GEARS]))
+    assert off.gear_compliance is None  # null: the path as registered
+
+
+def test_release_keeps_the_tool_off_the_pits_far_wall():
+    """Over the pit the force goes and the tool, relieved of the gears' deflection (~2.2 um/N at the nominal),
+    stands ~0.1 mm below the level the flat was cut to when the far wall comes back; with the pull-back it meets
+    the wall at that level. Measured on the preset (docs/robust_control.md): the far wall's cut 0.081 -> under
+    0.03 mm below the flat; what is left is the near wall's (0.067 mm, the release faster than the reading)."""
+    def far_wall_gouge(*ov):
+        res = run(INDUSTRIAL, "scenario.passes=1", "workpiece.features=[{kind: pit, center_mm: 15.0, depth_mm: 1.0, "
+                  "width_mm: 5.0, edge_mm: 0.5}]", *ov)
+        before, after = res.profiles[0]
+        h = res.metrics["path_height_mm"]
+        wall = (res.s_grid > 17.0) & (res.s_grid < 17.6) & (before > h)
+        return float(np.max(h - after[wall])), res.metrics
+
+    base, m_base = far_wall_gouge(NO_GEARS)
+    released, m_rel = far_wall_gouge(GEARS)
+    assert base > 0.07 and released < 0.03
+    assert m_rel["gouge_max_mm"] < m_base["gouge_max_mm"] - 0.01
+    assert abs(m_rel["fn_nominal_settled_N"] - F_NOM) <= 0.05 * F_NOM
+
+
+def test_release_leaves_the_lump_as_it_was():
+    """On the 1 mm lump the force never falls under release_below_N on the part's face: the targets' figures are the
+    same with the key as without."""
+    base, released = industrial("lump 1 mm", NO_GEARS), industrial("lump 1 mm", GEARS)
+    for key in ("fn_max_N", "fn_nominal_settled_N", "gouge_max_mm", "feature_removed_vs_allowed"):
+        assert released[key] == pytest.approx(base[key], rel=1e-6), key
+
+
+@pytest.mark.parametrize("overrides,key", [
+    (["control.force_limit.gear_stiffness_Nm_per_rad=[0, 28000]"], "control.force_limit.gear_stiffness_Nm_per_rad"),
+    (["control.force_limit.gear_stiffness_Nm_per_rad=[85000]"], "control.force_limit.gear_stiffness_Nm_per_rad"),
+    ([GEARS, "control.force_limit.release_below_N=0"], "control.force_limit.release_below_N"),
+    ([GEARS, "control.force_limit.release_below_N=60"], "control.force_limit.release_below_N"),
+    ([GEARS, "control.nominal_force_N=null"], "control.force_limit.gear_stiffness_Nm_per_rad"),
+])
+def test_cli_names_the_bad_release_keys(overrides, key, capsys):
+    args = ["sim", str(CONFIGS / INDUSTRIAL)]
+    for o in overrides:
+        args += ["--set", o]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert key in err and len(err.strip().splitlines()) == 1
 
 
 @pytest.mark.parametrize("key,value", [("force_lowpass_hz", "0"), ("force_lowpass_order", "3"), ("notch_q", "0"),

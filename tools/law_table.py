@@ -65,14 +65,19 @@ ROBUST = ["control.force_limit.surface_velocity_hz=20", "control.force_limit.mar
 
 
 def robust_overrides(preset: str, identified: float) -> list[str]:
-    """ROBUST plus a friction compensation of `identified` x the preset's Coulomb friction; none on ideal."""
+    """ROBUST plus a friction compensation of `identified` x the preset's Coulomb friction and the preset's gear
+    stiffness (as identified); none on ideal."""
     if preset == "ideal":
         return []
     import yaml
 
     joints = yaml.safe_load((ROOT / "configs" / "plants" / f"{preset}.yaml").read_text())["plant"].get("joints", {})
     fc = [round(identified * c, 4) for c in joints.get("coulomb_Nm", [0.0, 0.0])]
-    return [*ROBUST, f"control.friction_compensation_Nm=[{fc[0]}, {fc[1]}]"]
+    out = [*ROBUST, f"control.friction_compensation_Nm=[{fc[0]}, {fc[1]}]"]
+    if "stiffness_Nm_per_rad" in joints:  # the gears' stiffness as identified: the path's pull-back over a pit
+        k = joints["stiffness_Nm_per_rad"]
+        out.append(f"control.force_limit.gear_stiffness_Nm_per_rad=[{k[0]}, {k[1]}]")
+    return out
 
 
 def preset_overrides(preset: str) -> list[str]:
