@@ -324,7 +324,9 @@ class PlantNode(Node):
         self.watchdog.feed()
         if skipped:
             self.counts["overrun_ticks"] += skipped
-        self.drain()
+        recv = self.transport.recv  # drain(), inline: everything queued now, no wait
+        while (msg := recv(0.0)) is not None:
+            self._on_message(msg, self.now_ns())
         if parts is not None:
             parts.mark(cp.DRAIN)
         # cycle k - 1 closes now (answered in time or not): no answer is taken in from here to the end of the
@@ -334,7 +336,10 @@ class PlantNode(Node):
         closing = (k - 1, self.supervisor.fault is None) if self.prev is not None else None
         if parts is not None:
             parts.mark(cp.CLOSE)
-        if not self._supervise(k):
+        # stop request, the controller's CMD_FINAL, the command watchdog, the end of the safe reaction (the
+        # supervisor decides; RUN, every cycle but the last few of a session, needs nothing more)
+        decision = self.supervisor.check(k, self.data.t, self.stop_requested is not None)
+        if decision is not RUN_DECISION and not self._act_on(decision):
             self._close_prev(closing)
             self._account_closed()
             return False
@@ -470,12 +475,9 @@ class PlantNode(Node):
         self.rec.log_cycle(k, sample, data, applied.kn, compute_us, lateness_us, self.mon)
         return compute_us
 
-    def _supervise(self, k: int) -> bool:
-        """Stop request, the controller's CMD_FINAL, the command watchdog, the end of the safe reaction (the
-        supervisor decides); False when the loop must end."""
-        decision = self.supervisor.check(k, self.data.t, self.stop_requested is not None)
-        if decision is RUN_DECISION:  # every cycle but the last few of a session
-            return True
+    def _act_on(self, decision) -> bool:
+        """A supervisor's decision at the start of a cycle, other than RUN: the trip's safe reaction, or the stop
+        request's interrupt; False when the loop must end."""
         if decision.action is Action.TRIP:
             self._enter_safe_reaction(decision.reason)
         elif decision.action is Action.INTERRUPT:

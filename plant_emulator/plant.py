@@ -19,6 +19,7 @@ link side on rigid joints) as the encoders read them, and the F/T sensor chain's
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +33,7 @@ from plant_emulator import kernel as kn
 from plant_emulator.contact import ContactParams
 from plant_emulator.elements import calibration, joint, sensor
 
+_unpack_state = struct.Struct(f"={kn.N_STATE}d").unpack_from  # the kernel's outputs (float64, native order)
 NOISE_BLOCK = 8192  # standard normals drawn at a time for the sensor's noise
 _warmed_up = set()  # the compiled kernel variants called once in this process (compiled or loaded)
 
@@ -129,7 +131,7 @@ class PlantData:
     __slots__ = (
         "q1", "q2", "qd1", "qd2", "t", "k", "pass_index", "workpiece", "Fn", "Ft", "Fx", "Fy", "Sn_mm",
         "h_surface_mm", "s_mm", "fn_peak", "last_index", "meas_x", "meas_y", "rng", "tau1", "tau2",
-        "tau_delivered", "s", "ds", "js", "ss", "ps", "noise",  # ds .. ps: the kernel elements' data_slot
+        "tau_delivered", "s", "s_view", "ds", "js", "ss", "ps", "noise",  # ds .. ps: the kernel elements' data_slot
     )
 
     def __init__(self, model: PlantModel, cfg: Config):
@@ -153,6 +155,7 @@ class PlantData:
         g1, g2 = bias_forces(model.arm, self.q1, self.q2, 0.0, 0.0)
         self.tau_delivered = (g1, g2)
         self.s = model.arrays([0.0] * kn.N_STATE)
+        self.s_view = memoryview(self.s) if model.kernel_name == "compiled" else None  # step()'s read of s
         start = StartState(self.q1, self.q2, g1, g2, self.Fx, self.Fy)
         for v in kernel_elements():  # each element's state, in the array the kernel takes it in
             state = v.hook("initial_state")(model.element_params[v.name], start)
@@ -234,9 +237,10 @@ def step(model: PlantModel, data: PlantData, tau1: float, tau2: float, n: int | 
     model.kernel(n, tau1, tau2, scan, dscan, data.q1, data.q2, data.qd1, data.qd2, data.k,
                  -1 if data.last_index is None else data.last_index, data.s_mm, model.params, s, wp.before, wp.after,
                  data.ds, data.js, ss, data.noise, data.ps)
-    # the outputs, read back in one go (one list of Python floats: the compiled kernel's s is an array)
+    # the outputs, read back in one go (the compiled kernel's s is an array: its doubles unpacked from a view
+    # held since the data was made, the same floats as s.tolist() for a fraction of numpy's call)
     (data.q1, data.q2, data.qd1, data.qd2, data.Fn, data.Ft, data.Fx, data.Fy, data.Sn_mm, data.h_surface_mm,
-     data.s_mm, data.fn_peak, li, k, td1, td2) = s.tolist() if model.kernel_name == "compiled" else s
+     data.s_mm, data.fn_peak, li, k, td1, td2) = _unpack_state(data.s_view) if data.s_view is not None else s
     data.k = k = int(k)
     data.t = k * dt
     li = int(li)
