@@ -84,6 +84,6 @@ class FixedRateTimer:
             now = clock()
             while now < deadline:  # spin the last bit: sleep's wake-up jitter is far larger than this
                 now = clock()
-        # the tuple built directly: a NamedTuple's own __new__ is a Python function, ~3 us the first thing
-        # after a spin on this VM (its caches cold), against ~0.3 us in a hot loop
+        # the tuple built directly: a NamedTuple's own __new__ is a Python function (on this VM 5.3 against
+        # 3.3 us right after the sleep and spin, 0.8 against 0.4 us in a hot loop: bench/bench_cold_calls.py)
         return _new_tuple(Tick, (k, deadline, now - deadline, skipped))

@@ -1,0 +1,152 @@
+"""What the live plant's Python costs when it runs as the live loop runs it: right after the timer's sleep and
+spin, against the same call in a hot loop (not a test).
+
+The live cycle starts after a sleep (an hrtimer wake-up) and a spin to the deadline. On this VM the code and
+data the cycle touches are then not in the CPU's caches any more, and each piece costs several times its
+hot-loop figure. Per piece here: the median of --n calls, each made right after time.sleep(--sleep-us) and
+a spin of --spin-us (as hil_core.scheduler.FixedRateTimer does), against the mean of a hot loop; alternated
+over --rounds rounds, medians reported. Optionally at SCHED_FIFO 80 and holding /dev/cpu_dma_latency = 0
+(--rt, root: what the live daemons hold with configs/case3_1khz_tuned.yaml).
+
+Pieces: an empty Python call; a NamedTuple built by its own __new__ and by tuple.__new__ (the timer's Tick);
+the plant's state sent through the loopback transport (MAC on, session key) as send(JointState(...)) and as
+send_state(...); the physics kernel's call with n = 0 (its arguments only) and n = 20 (a 1 kHz period); the
+kernel's 16 outputs read by ndarray.tolist() and by struct.unpack_from on a held memoryview; try_recv() on an
+empty Zenoh RingChannel.
+
+    .venv/bin/python bench/bench_cold_calls.py --rounds 3 --rt
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import struct
+import sys
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+_clock = time.monotonic_ns
+
+
+class _Tick(NamedTuple):
+    index: int
+    deadline_ns: int
+    lateness_ns: int
+    skipped: int
+
+
+def after_spin_us(fn, n: int, sleep_s: float, spin_ns: int) -> float:
+    """Median time of fn() right after a sleep and a spin, us."""
+    out = []
+    for _ in range(n):
+        time.sleep(sleep_s)
+        deadline = _clock() + spin_ns
+        now = _clock()
+        while now < deadline:
+            now = _clock()
+        t0 = _clock()
+        fn()
+        out.append(_clock() - t0)
+    return statistics.median(out) * 1e-3
+
+
+def hot_us(fn, n: int = 5000) -> float:
+    t0 = _clock()
+    for _ in range(n):
+        fn()
+    return (_clock() - t0) / n * 1e-3
+
+
+def pieces() -> dict:
+    import zenoh
+
+    from hil_core.config_load import load_config
+    from plant_emulator.plant import PlantData, PlantModel
+    from protocol.loopback import LoopbackTransport
+    from protocol.messages import JointState
+    from protocol.security import Authenticator
+
+    cfg = load_config(str(REPO / "configs/case3_1khz_tuned.yaml"), [])
+    model = PlantModel.from_config(cfg)
+    data = PlantData(model, cfg)
+    wp, kernel = data.workpiece, model.kernel
+    t = LoopbackTransport("plant", auth=Authenticator(bytes(range(32))))
+    t.adopt_session(5, 6)
+    unpack = struct.Struct(f"={len(data.s)}d").unpack_from
+    view = memoryview(data.s) if model.kernel_name == "compiled" else None
+    zc = zenoh.Config()
+    for k, v in (("mode", '"peer"'), ("scouting/multicast/enabled", "false"), ("scouting/gossip/enabled", "false"),
+                 ("listen/endpoints", "[]")):
+        zc.insert_json5(k, v)
+    session = zenoh.open(zc)
+    ring = session.declare_subscriber("bench/cold", zenoh.handlers.RingChannel(64))
+    new = tuple.__new__
+
+    def kernel_call(n):
+        return lambda: kernel(n, 1.0, 2.0, 0.0, 0.0, data.q1, data.q2, data.qd1, data.qd2, data.k, -1, data.s_mm,
+                              model.params, data.s, wp.before, wp.after, data.ds, data.js, data.ss, data.noise,
+                              data.ps)
+
+    p = {
+        "empty call": lambda: None,
+        "NamedTuple(...)": lambda: _Tick(1, 2, 3, 0),
+        "tuple.__new__(NamedTuple, ...)": lambda: new(_Tick, (1, 2, 3, 0)),
+        "send(JointState(...)), MAC": lambda: t.send(JointState(7, 1, 10**9, 5, (0.1, 0.2), (0.3, 0.4), (1.0, 2.0),
+                                                                 0, 1)),
+        "send_state(...), MAC": lambda: t.send_state(7, 1, 10**9, 5, 0.1, 0.2, 0.3, 0.4, 1.0, 2.0, 0, 1),
+        f"kernel call, n=0 ({model.kernel_name})": kernel_call(0),
+        f"kernel call, n=20 ({model.kernel_name})": kernel_call(20),
+        "kernel outputs: tolist()": (lambda: data.s.tolist()) if view is not None else None,
+        "kernel outputs: unpack_from(view)": (lambda: unpack(view)) if view is not None else None,
+        "zenoh try_recv(), empty ring": ring.try_recv,
+    }
+    return {k: v for k, v in p.items() if v is not None}, session
+
+
+def hold_rt() -> str:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(80))
+        fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+        os.write(fd, struct.pack("i", 0))  # held while the process lives
+        return "SCHED_FIFO 80, cpu_dma_latency 0"
+    except OSError as exc:
+        return f"rt not held: {exc}"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--n", type=int, default=400, help="calls after a spin per piece and round")
+    ap.add_argument("--sleep-us", type=float, default=700.0)
+    ap.add_argument("--spin-us", type=float, default=200.0)
+    ap.add_argument("--rt", action="store_true", help="SCHED_FIFO 80 and /dev/cpu_dma_latency 0 (root)")
+    ap.add_argument("--out", help="write the figures as JSON here")
+    a = ap.parse_args()
+    rt = hold_rt() if a.rt else "normal priority"
+    p, _session = pieces()
+    load0 = os.getloadavg()[0]
+    rounds = {name: {"hot": [], "after_spin": []} for name in p}
+    for _ in range(a.rounds):
+        for name, fn in p.items():
+            rounds[name]["hot"].append(hot_us(fn))
+            rounds[name]["after_spin"].append(after_spin_us(fn, a.n, a.sleep_us * 1e-6, int(a.spin_us * 1e3)))
+    res = {"rt": rt, "load_1min": [round(load0, 2), round(os.getloadavg()[0], 2)], "rounds": a.rounds, "n": a.n,
+           "pieces_us": {name: {k: round(statistics.median(v), 2) for k, v in r.items()} for name, r in rounds.items()}}
+    for name, r in res["pieces_us"].items():
+        print(f"{name:42s} hot {r['hot']:6.2f} us   after sleep + spin {r['after_spin']:6.2f} us")
+    print(f"({rt}; load {res['load_1min']})")
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
