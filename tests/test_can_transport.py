@@ -205,3 +205,31 @@ def test_udp_multicast_in_netns():
     assert out["seqs"] == list(range(1, 51))
     assert out["own"] >= 100  # each bus saw its own frames and dropped them
     assert out["rejects"] == [{}, {}]
+
+
+@pytest.mark.parametrize("layout", ["classic", "fd"])
+def test_send_state_and_send_command_over_can_are_send_of_the_messages(layout):
+    """The live nodes' per-cycle sends (Transport.send_state / send_command) on CAN, whose wire items are frames,
+    not the codec's bytes: they fall back to send() of the message, so the CAN codec, its MAC and the filter act
+    as on send(); a role's wrong type is refused as by send()."""
+    plant, ctrl = paired_pair(cfg(layout))
+    try:
+        for seq in range(1, 11):
+            t_ns = time.monotonic_ns()
+            plant.send_state(11, seq, seq * 1_000_000, t_ns, seq * 0.01, 0.2, 0.0, 0.1, 60.0, 1.0, 4, 1)
+            s = recv_type(ctrl, JointState)
+            assert s is not None and (s.sender_id, s.seq, s.plant_time_ns, s.flags, s.pass_index) == (
+                11, seq, seq * 1_000_000, 4, 1)
+            assert s.q[0] == pytest.approx(seq * 0.01, abs=1e-6) and s.force_N[0] == pytest.approx(60.0, abs=1e-3)
+            ctrl.send_command(22, seq, s.seq, s.send_time_ns, time.monotonic_ns(), 1.5, -2.5, 0.0, 0)
+            c = recv_type(plant, TorqueCommand)
+            assert c is not None and c.state_seq == seq and c.sender_id == 22 and c.tau == (1.5, -2.5)
+        assert plant.sent == ctrl.sent == 11  # the pairing heartbeat and ten each
+        assert plant.rejects == {} and ctrl.rejects == {}
+        with pytest.raises(TypeError):
+            plant.send_command(11, 1, 0, 0, 0, 0.0, 0.0, 0.0, 0)  # the plant does not send commands
+        with pytest.raises(TypeError):
+            ctrl.send_state(22, 1, 0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, 0)
+    finally:
+        plant.close()
+        ctrl.close()

@@ -544,7 +544,7 @@ def test_release_pulls_the_path_back_by_the_deflection_at_the_nominal():
     law = make_law(load_config(CONFIGS / INDUSTRIAL, [GEARS]))
     reg, k = law.registration, (85000.0, 28000.0)
     q1, q2 = 0.3, 1.2
-    t_pass = law.timeline.total_s / 2  # within the only pass
+    t_pass = law.timeline.total_s / 2  # the second pass's start (of two): one pass throughout
     loaded = RobotState(t_pass, q1, q2, 0.0, 0.0, 60.0, 21.0)  # n = (1, 0): Fn 60 N, Ft 21 N along t = (0, 1)
     assert law._release(loaded, 60.0) == 0.0 and law._release_pass is None  # not registered yet
     reg.registered = True
@@ -563,6 +563,28 @@ def test_release_pulls_the_path_back_by_the_deflection_at_the_nominal():
     assert law._release(RobotState(t_pass, q1, q2, 0.0, 0.0, 30.0, 0.0), 30.0) == 0.0
     off = make_law(load_config(CONFIGS / INDUSTRIAL, [NO_GEARS]))
     assert off.gear_compliance is None  # null: the path as registered
+
+
+def test_release_is_off_in_the_next_pass_until_the_tool_is_loaded_there():
+    """The configuration's two passes: loaded in the first, the path is pulled back when the force goes there; in
+    the second pass's approach (no force yet) it is not, though the first pass was loaded; once the tool is loaded
+    in the second pass a loss of force is a release again."""
+    from controller.law import RobotState
+
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [GEARS]))
+    tl = law.timeline
+    assert tl.passes == 2
+    law.registration.registered = True
+    q1, q2 = 0.3, 1.2
+    t0, t1 = 0.5 * tl.pass_duration_s, 1.5 * tl.pass_duration_s  # within pass 0, within pass 1
+    assert tl.phase(t0)[0] == 0 and tl.phase(t1)[0] == 1
+    assert law._release(RobotState(t0, q1, q2, 0.0, 0.0, 60.0, 21.0), 60.0) == 0.0  # loaded in pass 0
+    released = law._release(RobotState(t0, q1, q2, 0.0, 0.0, 0.0, 0.0), 0.0)
+    assert released < -50e-6
+    assert law._release(RobotState(t1, q1, q2, 0.0, 0.0, 0.0, 0.0), 0.0) == 0.0  # pass 1's approach
+    assert law._release(RobotState(t1, q1, q2, 0.0, 0.0, 5.0, 0.0), 5.0) == 0.0  # touching, not yet loaded
+    assert law._release(RobotState(t1, q1, q2, 0.0, 0.0, 60.0, 21.0), 60.0) == 0.0  # loaded in pass 1
+    assert law._release(RobotState(t1, q1, q2, 0.0, 0.0, 0.0, 0.0), 0.0) == pytest.approx(released, rel=1e-3)
 
 
 def test_release_keeps_the_tool_off_the_pits_far_wall():

@@ -307,3 +307,21 @@ def test_send_command_is_send_of_the_torque_command():
     plant.filter.answers_state = lambda seq: True
     ctrl.send_command(*fields)
     assert plant.recv(0.0) == msg and ctrl.sent == 1
+
+
+def test_send_state_and_send_command_on_a_closed_transport_raise_as_send():
+    """A closed transport refuses the live nodes' per-cycle sends as send() does (RuntimeError), writes nothing and
+    counts nothing, on the backends whose fast path encodes the fields directly (loopback here, Zenoh)."""
+    from protocol.loopback import loopback_pair
+
+    plant, ctrl = loopback_pair(plant_filter=InboundFilterConfig(peer_sender_id=2),
+                                controller_filter=InboundFilterConfig(peer_sender_id=1))
+    plant.close()
+    ctrl.close()
+    written = []
+    plant._write = ctrl._write = written.append
+    with pytest.raises(RuntimeError):
+        plant.send_state(1, 5, 1000, 2000, 0.1, 0.2, 0.3, 0.4, 5.0, -3.0, 0, 2)
+    with pytest.raises(RuntimeError):
+        ctrl.send_command(2, 9, 5, 2000, 3000, 1.5, -2.5, 0.001, 1)
+    assert written == [] and plant.sent == ctrl.sent == 0
