@@ -677,3 +677,17 @@ def test_contact_window_keeps_the_fixed_window_after_a_touch_on_the_face():
         "registered_offset_mm"]
     assert target_met(m, "nominal", "lump 1 mm")
 
+
+
+def test_law_table_robust_overrides_of_a_rigid_jointed_preset(tmp_path, monkeypatch):
+    """tools/law_table.py --robust on a preset whose joints say `stiffness_Nm_per_rad: null` (rigid joints, as the
+    plant's config allows): friction compensation, and no gear stiffness to pull the path back by."""
+    import tools.law_table as law_table
+
+    (tmp_path / "configs" / "plants").mkdir(parents=True)
+    (tmp_path / "configs" / "plants" / "rigid.yaml").write_text(
+        "plant:\n  joints:\n    coulomb_Nm: [2.0, 1.0]\n    stiffness_Nm_per_rad: null\n")
+    monkeypatch.setattr(law_table, "ROOT", tmp_path)
+    out = law_table.robust_overrides("rigid", 0.8)
+    assert "control.friction_compensation_Nm=[1.6, 0.8]" in out
+    assert not any("gear_stiffness" in o for o in out)

@@ -74,8 +74,8 @@ def robust_overrides(preset: str, identified: float) -> list[str]:
     joints = yaml.safe_load((ROOT / "configs" / "plants" / f"{preset}.yaml").read_text())["plant"].get("joints", {})
     fc = [round(identified * c, 4) for c in joints.get("coulomb_Nm", [0.0, 0.0])]
     out = [*ROBUST, f"control.friction_compensation_Nm=[{fc[0]}, {fc[1]}]"]
-    if "stiffness_Nm_per_rad" in joints:  # the gears' stiffness as identified: the path's pull-back over a pit
-        k = joints["stiffness_Nm_per_rad"]
+    k = joints.get("stiffness_Nm_per_rad")  # null or absent: rigid joints, no gears to pull the path back by
+    if k is not None:  # the gears' stiffness as identified: the path's pull-back over a pit
         out.append(f"control.force_limit.gear_stiffness_Nm_per_rad=[{k[0]}, {k[1]}]")
     return out
 
