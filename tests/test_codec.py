@@ -179,21 +179,40 @@ def test_joint_state_bytes_are_the_documented_layout():
     assert encode(m, Authenticator(key)) == tagged + tag
 
 
+def _documented_bytes(fmt: str, mtype: int, fields, key: bytes | None, person: bytes) -> bytes:
+    """A state's or a command's encoding built by hand from the module docstring's layout (header, body, CRC32,
+    then with a key the first 8 bytes of keyed BLAKE2s under the sender's direction key): not through the codec,
+    which encode() and the from-fields functions share."""
+    import hashlib
+
+    version = PROTOCOL_VERSION if key is None else PROTOCOL_VERSION | codec.AUTH_FLAG
+    body = struct.pack("<2sBB" + fmt, b"GH", version, mtype, *fields)
+    out = body + struct.pack("<I", zlib.crc32(body))
+    if key is None:
+        return out
+    direction_key = hashlib.blake2s(key, person=person).digest()
+    return out + hashlib.blake2s(out, key=direction_key, digest_size=8).digest()
+
+
 def test_encode_joint_state_from_fields_is_encode_of_the_message():
-    """codec.encode_joint_state (the plant's per-cycle path) gives encode(JointState)'s bytes, for random
-    fields, signs, non-finite floats and the range edges; out-of-range integers raise ValueError as encode does."""
+    """codec.encode_joint_state (the plant's per-cycle path) and encode(JointState) give the documented layout's
+    bytes (built by hand, not by the codec they share), for random fields, signs, non-finite floats and the range
+    edges; out-of-range integers raise ValueError as encode does."""
     from protocol.security import Authenticator
 
     rng = random.Random(3)
-    auth = Authenticator(bytes(range(1, 33)))
+    key = bytes(range(1, 33))
+    auth = Authenticator(key)
     floats = [0.0, -0.0, 1e300, -1e-300, math.inf, -math.inf, math.nan]
     for i in range(300):
         f = [rng.choice(floats) if i % 5 == 0 else rng.uniform(-1e3, 1e3) for _ in range(6)]
         ints = [rng.randrange(2**32), rng.randrange(2**64), rng.randrange(-2**63, 2**63), rng.randrange(-2**63, 2**63)]
         flags, pass_index = rng.randrange(2**32), rng.randrange(2**32)
         m = JointState(ints[0], ints[1], ints[2], ints[3], (f[0], f[1]), (f[2], f[3]), (f[4], f[5]), flags, pass_index)
-        for a in (None, auth):
-            assert codec.encode_joint_state(*ints, *f, flags, pass_index, a) == encode(m, a)
+        for a, k in ((None, None), (auth, key)):
+            want = _documented_bytes("IQqq6dII", codec.MSG_JOINT_STATE, (*ints, *f, flags, pass_index), k, b"gh-plant")
+            assert codec.encode_joint_state(*ints, *f, flags, pass_index, a) == want
+            assert encode(m, a) == want
     for bad in (dict(sender_id=2**32), dict(seq=-1), dict(flags=-1), dict(pass_index=2**32)):
         m = js(**bad)
         with pytest.raises(ValueError):
@@ -202,20 +221,23 @@ def test_encode_joint_state_from_fields_is_encode_of_the_message():
 
 
 def test_encode_torque_command_from_fields_is_encode_of_the_message():
-    """codec.encode_torque_command (the controller's per-cycle path) gives encode(TorqueCommand)'s bytes, tagged
-    with the controller's direction key (never verifying as the plant's)."""
+    """codec.encode_torque_command (the controller's per-cycle path) and encode(TorqueCommand) give the documented
+    layout's bytes (built by hand), tagged with the controller's direction key (never verifying as the plant's)."""
     from protocol.security import Authenticator
 
     rng = random.Random(4)
-    auth = Authenticator(bytes(range(2, 34)))
+    key = bytes(range(2, 34))
+    auth = Authenticator(key)
     for i in range(300):
         f = [math.nan if i % 7 == 0 else rng.uniform(-300, 300) for _ in range(3)]
         ints = [rng.randrange(2**32), rng.randrange(2**64), rng.randrange(2**64), rng.randrange(-2**63, 2**63),
                 rng.randrange(-2**63, 2**63)]
         flags = rng.randrange(2**32)
         m = TorqueCommand(*ints, (f[0], f[1]), f[2], flags)
-        for a in (None, auth):
-            assert codec.encode_torque_command(*ints, *f, flags, a) == encode(m, a)
+        for a, k in ((None, None), (auth, key)):
+            want = _documented_bytes("IQQqq3dI", codec.MSG_TORQUE_COMMAND, (*ints, *f, flags), k, b"gh-ctrl ")
+            assert codec.encode_torque_command(*ints, *f, flags, a) == want
+            assert encode(m, a) == want
     tagged = encode(tc(), auth)
     assert decode(tagged, auth) == tc()
     assert not auth.verify(1, tagged[:-8], tagged[-8:])  # ROLE_PLANT's key: another tag
