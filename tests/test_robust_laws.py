@@ -607,6 +607,25 @@ def test_release_keeps_the_tool_off_the_pits_far_wall():
     assert abs(m_rel["fn_nominal_settled_N"] - F_NOM) <= 0.05 * F_NOM
 
 
+@pytest.mark.xfail(strict=True, reason="known: on the harsh preset the force after the pit recovers at ~12 N and dips "
+                   "through the 10 N ramp; the pull-back (~12.5 um/N across it) follows each dip at the arm's first "
+                   "mode, the force bounces 0-27 N on the far wall and the tool loses contact for 17 ms (none without "
+                   "the key). Needs a change of the ramp's design, and the figures measured again")
+def test_release_does_not_lose_contact_on_the_harsh_pit():
+    """The pull-back must not cost contact where the plain law keeps it: tools/law_table.py --robust's pit 1 mm on
+    the harsh preset, with the gears' stiffness as identified and without it."""
+    from tools.law_table import REGULATED as TABLE_REGULATED
+    from tools.law_table import preset_overrides, robust_overrides
+
+    ov = [*TABLE_REGULATED, *preset_overrides("industrial_harsh"), *robust_overrides("industrial_harsh", 0.8)]
+    cfg = load_config(CONFIGS / "paper_case1_pit.yaml", ov)
+    assert cfg.control.force_limit.gear_stiffness_Nm_per_rad == (85000.0, 28000.0)
+    with_key = simulate(cfg).metrics
+    without = simulate(load_config(CONFIGS / "paper_case1_pit.yaml", [*ov, NO_GEARS])).metrics
+    assert without["contact_loss_ms"] == 0.0
+    assert with_key["contact_loss_ms"] <= without["contact_loss_ms"]
+
+
 def test_release_leaves_the_lump_as_it_was():
     """On the 1 mm lump the force never falls under release_below_N on the part's face: the targets' figures are the
     same with the key as without."""
