@@ -548,7 +548,7 @@ def test_release_pulls_the_path_back_by_the_deflection_at_the_nominal():
     law = make_law(load_config(CONFIGS / INDUSTRIAL, [GEARS]))
     reg, k = law.registration, (85000.0, 28000.0)
     q1, q2 = 0.3, 1.2
-    t_pass = law.timeline.total_s / 2  # within the only pass
+    t_pass = law.timeline.total_s / 2  # the second pass's start (of two): one pass throughout
     loaded = RobotState(t_pass, q1, q2, 0.0, 0.0, 60.0, 21.0)  # n = (1, 0): Fn 60 N, Ft 21 N along t = (0, 1)
     assert law._release(loaded, 60.0) == 0.0 and law._release_pass is None  # not registered yet
     reg.registered = True
@@ -569,6 +569,28 @@ def test_release_pulls_the_path_back_by_the_deflection_at_the_nominal():
     assert off.gear_compliance is None  # null: the path as registered
 
 
+def test_release_is_off_in_the_next_pass_until_the_tool_is_loaded_there():
+    """The configuration's two passes: loaded in the first, the path is pulled back when the force goes there; in
+    the second pass's approach (no force yet) it is not, though the first pass was loaded; once the tool is loaded
+    in the second pass a loss of force is a release again."""
+    from controller.law import RobotState
+
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [GEARS]))
+    tl = law.timeline
+    assert tl.passes == 2
+    law.registration.registered = True
+    q1, q2 = 0.3, 1.2
+    t0, t1 = 0.5 * tl.pass_duration_s, 1.5 * tl.pass_duration_s  # within pass 0, within pass 1
+    assert tl.phase(t0)[0] == 0 and tl.phase(t1)[0] == 1
+    assert law._release(RobotState(t0, q1, q2, 0.0, 0.0, 60.0, 21.0), 60.0) == 0.0  # loaded in pass 0
+    released = law._release(RobotState(t0, q1, q2, 0.0, 0.0, 0.0, 0.0), 0.0)
+    assert released < -50e-6
+    assert law._release(RobotState(t1, q1, q2, 0.0, 0.0, 0.0, 0.0), 0.0) == 0.0  # pass 1's approach
+    assert law._release(RobotState(t1, q1, q2, 0.0, 0.0, 5.0, 0.0), 5.0) == 0.0  # touching, not yet loaded
+    assert law._release(RobotState(t1, q1, q2, 0.0, 0.0, 60.0, 21.0), 60.0) == 0.0  # loaded in pass 1
+    assert law._release(RobotState(t1, q1, q2, 0.0, 0.0, 0.0, 0.0), 0.0) == pytest.approx(released, rel=1e-3)
+
+
 def test_release_keeps_the_tool_off_the_pits_far_wall():
     """Over the pit the force goes and the tool, relieved of the gears' deflection (~2.2 um/N at the nominal),
     stands ~0.1 mm below the level the flat was cut to when the far wall comes back; with the pull-back it meets
@@ -587,6 +609,25 @@ def test_release_keeps_the_tool_off_the_pits_far_wall():
     assert base > 0.07 and released < 0.03
     assert m_rel["gouge_max_mm"] < m_base["gouge_max_mm"] - 0.01
     assert abs(m_rel["fn_nominal_settled_N"] - F_NOM) <= 0.05 * F_NOM
+
+
+@pytest.mark.xfail(strict=True, reason="known: on the harsh preset the force after the pit recovers at ~12 N and dips "
+                   "through the 10 N ramp; the pull-back (~12.5 um/N across it) follows each dip (one every 7-8 ms), "
+                   "the force bounces 0-27 N on the far wall and the tool loses contact for 17 ms (none without "
+                   "the key). Needs a change of the ramp's design, and the figures measured again")
+def test_release_does_not_lose_contact_on_the_harsh_pit():
+    """The pull-back must not cost contact where the plain law keeps it: tools/law_table.py --robust's pit 1 mm on
+    the harsh preset, with the gears' stiffness as identified and without it."""
+    from tools.law_table import REGULATED as TABLE_REGULATED
+    from tools.law_table import preset_overrides, robust_overrides
+
+    ov = [*TABLE_REGULATED, *preset_overrides("industrial_harsh"), *robust_overrides("industrial_harsh", 0.8)]
+    cfg = load_config(CONFIGS / "paper_case1_pit.yaml", ov)
+    assert cfg.control.force_limit.gear_stiffness_Nm_per_rad == (85000.0, 28000.0)
+    with_key = simulate(cfg).metrics
+    without = simulate(load_config(CONFIGS / "paper_case1_pit.yaml", [*ov, NO_GEARS])).metrics
+    assert without["contact_loss_ms"] == 0.0
+    assert with_key["contact_loss_ms"] <= without["contact_loss_ms"]
 
 
 def test_release_leaves_the_lump_as_it_was():
@@ -743,3 +784,17 @@ def test_handover_happens_once_when_the_touch_off_ends():
     registered, before, after = calls[0]
     push_N = before * law.ki * _normal_mass(cfg)
     assert registered and push_N > 1.0 and after == 0.0  # ~2.5 N wound in against friction; let go
+
+
+def test_law_table_robust_overrides_of_a_rigid_jointed_preset(tmp_path, monkeypatch):
+    """tools/law_table.py --robust on a preset whose joints say `stiffness_Nm_per_rad: null` (rigid joints, as the
+    plant's config allows): friction compensation, and no gear stiffness to pull the path back by."""
+    import tools.law_table as law_table
+
+    (tmp_path / "configs" / "plants").mkdir(parents=True)
+    (tmp_path / "configs" / "plants" / "rigid.yaml").write_text(
+        "plant:\n  joints:\n    coulomb_Nm: [2.0, 1.0]\n    stiffness_Nm_per_rad: null\n")
+    monkeypatch.setattr(law_table, "ROOT", tmp_path)
+    out = law_table.robust_overrides("rigid", 0.8)
+    assert "control.friction_compensation_Nm=[1.6, 0.8]" in out
+    assert not any("gear_stiffness" in o for o in out)
