@@ -611,10 +611,10 @@ def test_release_keeps_the_tool_off_the_pits_far_wall():
     assert abs(m_rel["fn_nominal_settled_N"] - F_NOM) <= 0.05 * F_NOM
 
 
-@pytest.mark.xfail(strict=True, reason="known: on the harsh preset the force after the pit recovers at ~12 N and dips "
-                   "through the 10 N ramp; the pull-back (~12.5 um/N across it) follows each dip (one every 7-8 ms), "
-                   "the force bounces 0-27 N on the far wall and the tool loses contact for 17 ms (none without "
-                   "the key). Needs a change of the ramp's design, and the figures measured again")
+@pytest.mark.xfail(strict=True, reason="known: on the harsh preset the force after the pit recovers at ~12 N and rings "
+                   "(a dip every 7-8 ms); met at the flat's level (the pull-back's purpose) the far wall sets it "
+                   "ringing 0-20 N and the tool loses contact for 17 ms (none without the key). A ramp that cannot "
+                   "follow the force still loses 13-17 ms (docs/robust_control.md): the light contact, not the ramp")
 def test_release_does_not_lose_contact_on_the_harsh_pit():
     """The pull-back must not cost contact where the plain law keeps it: tools/law_table.py --robust's pit 1 mm on
     the harsh preset, with the gears' stiffness as identified and without it."""
