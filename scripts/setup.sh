@@ -9,6 +9,9 @@ PY=${PYTHON:-python3}
 .venv/bin/rerun analytics disable >/dev/null 2>&1 || true
 # compile the plant's physics kernel into its disk cache now, not at the first `grind plant`: one variant per
 # set of enabled elements, those of the shipped presets (configs/plants/: ideal, industrial, industrial_harsh)
-.venv/bin/python -m plant_emulator.kernel || true
-# and the paper law's arithmetic (controller/law_kernel.py), ahead of time: the controller then needs no numba
+# and the paper law's arithmetic (controller/law_kernel.py), ahead of time: the controller then needs no numba.
+# The two builds are independent (each its own cache folder) and single-threaded: they run side by side.
+.venv/bin/python -m plant_emulator.kernel &
+plant_build=$!
 .venv/bin/python -m controller.law_kernel || true
+wait "$plant_build" || true

@@ -20,8 +20,16 @@ STAGE_LIMIT_S=${STAGE_LIMIT_S:-1200}
 lim() { timeout --kill-after=30 "$STAGE_LIMIT_S" "$@"; }
 # pytest: exit 5 means "nothing collected" (e.g. a path given with no test of that stage): not a failure
 pt() { lim .venv/bin/python -m pytest "$@"; local rc=$?; [ "$rc" -eq 5 ] && rc=0; return "$rc"; }
-pt -q -m "not vcan and not systemd and not live and not browser" "$@" || exit $?
-pt -q -m "live and not vcan and not systemd" "$@" || exit $?
+# pytest-xdist workers for the stages that may run in parallel: one a CPU (TEST_WORKERS to change it), each
+# test file on one worker (--dist loadfile: a module's fixtures are made once, its tests keep their order).
+# The unit tests share no state (each its own tmp_path, free ports, kernel caches under tmp_path) and none
+# runs the pair at a real rate.
+WORKERS=${TEST_WORKERS:-auto}
+pt -q -n "$WORKERS" --dist loadfile -m "not vcan and not systemd and not live and not browser" "$@" || exit $?
+# the live stage: the lockstep tests that may share the CPUs (marker live_parallel, tests/conftest.py) on every
+# CPU, then the rest (a real rate, or a 1 s lockstep timeout) one at a time with nothing beside them
+pt -q -n "$WORKERS" --dist loadfile -m "live and live_parallel and not vcan and not systemd" "$@" || exit $?
+pt -q -m "live and not live_parallel and not vcan and not systemd" "$@" || exit $?
 if ! pt -q -m "browser and not vcan and not systemd" "$@"; then
   echo "=== rerunning the failed browser tests once ==="
   pt -q -m "browser and not vcan and not systemd" --last-failed --last-failed-no-failures none "$@" || exit $?
@@ -37,11 +45,18 @@ if bash tools/systemd_harness.sh --check; then
 else
   echo "systemd tests skipped: tools/systemd_harness.sh cannot run on this machine"
 fi
-# vcan tests: natively where vcan0 exists, else inside a stock kernel under QEMU (tools/vcan_harness.sh)
-if ip link show vcan0 >/dev/null 2>&1; then
-  lim .venv/bin/python -m pytest -q -m vcan tests/
+# vcan tests: natively where vcan0 exists, else inside a stock kernel under QEMU (tools/vcan_harness.sh).
+# Only the files that mark tests `pytest.mark.vcan` are handed over: the guest runs ~30x slower, and
+# collecting all of tests/ there (importing every test module) took minutes for the 3 tests of test_vcan.py.
+vcan_files=$(grep -l 'mark\.vcan' tests/test_*.py)
+if [ -z "$vcan_files" ]; then
+  echo "no vcan tests (no file marks pytest.mark.vcan)"; exit 0
+elif ip link show vcan0 >/dev/null 2>&1; then
+  # shellcheck disable=SC2086
+  lim .venv/bin/python -m pytest -q -m vcan $vcan_files
 else
-  lim bash tools/vcan_harness.sh pytest -q -m vcan tests/
+  # shellcheck disable=SC2086
+  lim bash tools/vcan_harness.sh pytest -q -p no:xdist -m vcan $vcan_files
 fi
 rc=$?
 [ "$rc" -eq 5 ] && { echo "no vcan tests collected"; rc=0; }

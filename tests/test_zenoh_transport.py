@@ -171,9 +171,12 @@ def test_corruption_on_the_wire_counted_as_crc(endpoint, closing):
     ctrl.send(Heartbeat(CTRL_ID, 0, 0, ROLE_CONTROLLER, 1))  # may itself be corrupted
     for seq in range(1, 101):
         ctrl.send(TorqueCommand(CTRL_ID, seq, 0, 0, 0, (1.0, 1.0)))
+        # one command a control period, as the controller sends them: the command publisher drops on
+        # congestion (a late command is worthless), so a burst of 100 with no pause can lose some on a busy host
+        time.sleep(0.001)
     corrupted = ctrl.fault_stats["corrupted"]
     assert 30 <= corrupted <= 70
-    assert wait_until(lambda: sum(plant.rejects.values()) + plant.received == 101, drain=plant)
+    assert wait_until(lambda: sum(plant.rejects.values()) + plant.received == 101, timeout_s=10.0, drain=plant)
     # A flipped byte almost always breaks the CRC; a flip in the CRC trailer breaks it too.
     assert plant.rejects.get("crc", 0) + plant.rejects.get("sender", 0) >= corrupted
     assert plant.rejects.get("crc", 0) >= corrupted - 1

@@ -87,11 +87,22 @@ modprobe vcan && ip link add dev vcan0 type vcan && ip link set vcan0 mtu 72 && 
 cd $(printf '%q' "$REPO_ROOT") && ${quoted_cmd} </dev/null
 rc=\$?; echo \$rc > $STATUS_DIR/rc; exit \$rc"
 
+# The boot, made shorter (under TCG every second of the guest is ~30 of a native one):
+#   --force-9p: the root over 9p at once (virtiofsd does not start here: vng waited ~4 s, then fell back to 9p);
+#   modprobe.blacklist: udev's coldplug loads a module for every device and CPU feature of QEMU's q35
+#   machine; those named here (KVM for the emulated CPU's SVM/VMX, the CD-ROM, SCSI, SATA, watchdogs, mouse,
+#   speaker, SMBus, the CPU's crypto helpers) have nothing to do with CAN, and loading them took ~40 s of
+#   the ~75 s boot. vcan/can are not named: `modprobe vcan` above loads them.
+BLACKLIST=kvm,kvm_amd,kvm_intel,sr_mod,cdrom,sg,ahci,libahci,libata,iTCO_wdt,iTCO_vendor_support,i6300esb
+BLACKLIST+=,intel_pmc_bxt,lpc_ich,i2c_i801,i2c_smbus,psmouse,pcspkr,serio_raw,evdev,joydev,button
+BLACKLIST+=,crct10dif_pclmul,crc32_pclmul,crc32c_intel,ghash_clmulni_intel,sha512_ssse3,sha256_ssse3
+BLACKLIST+=,sha1_ssse3,aesni_intel,polyval_clmulni,polyval_generic,powernow_k8,amd64_edac,edac_mce_amd
+BLACKLIST+=,ccp,sp5100_tco,k10temp,rapl,intel_rapl_msr,intel_rapl_common,bochs,drm,virtio_balloon
 # Output goes through a pipe: with stdout and stderr redirected to one regular file, parts of the guest
 # console output were lost in a trial run.
 timeout --kill-after=10 "$TIMEOUT_S" \
-    vng --disable-kvm --run "$KERNEL" --memory "${VCAN_MEMORY:-2G}" --cpus "${VCAN_CPUS:-2}" \
-        "${rw_args[@]}" --exec "$inner" </dev/null 2>&1 | cat
+    vng --disable-kvm --force-9p --run "$KERNEL" --memory "${VCAN_MEMORY:-2G}" --cpus "${VCAN_CPUS:-2}" \
+        --append "modprobe.blacklist=$BLACKLIST" "${rw_args[@]}" --exec "$inner" </dev/null 2>&1 | cat
 vng_rc=${PIPESTATUS[0]}
 
 if [[ $vng_rc -eq 124 || $vng_rc -eq 137 ]]; then
