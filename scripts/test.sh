@@ -20,16 +20,13 @@ STAGE_LIMIT_S=${STAGE_LIMIT_S:-1200}
 lim() { timeout --kill-after=30 "$STAGE_LIMIT_S" "$@"; }
 # pytest: exit 5 means "nothing collected" (e.g. a path given with no test of that stage): not a failure
 pt() { lim .venv/bin/python -m pytest "$@"; local rc=$?; [ "$rc" -eq 5 ] && rc=0; return "$rc"; }
-# pytest-xdist workers for the stages that may run in parallel: one a CPU (TEST_WORKERS to change it), each
-# test file on one worker (--dist loadfile: a module's fixtures are made once, its tests keep their order).
-# The unit tests share no state (each its own tmp_path, free ports, kernel caches under tmp_path) and none
-# runs the pair at a real rate.
+# the unit stage on pytest-xdist workers: one a CPU (TEST_WORKERS to change it), each test file on one worker
+# (--dist loadfile: a module's fixtures are made once, its tests keep their order). The unit tests share no
+# state (each its own tmp_path, free ports, kernel caches under tmp_path) and none runs the pair at a real rate.
 WORKERS=${TEST_WORKERS:-auto}
 pt -q -n "$WORKERS" --dist loadfile -m "not vcan and not systemd and not live and not browser" "$@" || exit $?
-# the live stage: the lockstep tests that may share the CPUs (marker live_parallel, tests/conftest.py) on every
-# CPU, then the rest (a real rate, or a 1 s lockstep timeout) one at a time with nothing beside them
-pt -q -n "$WORKERS" --dist loadfile -m "live and live_parallel and not vcan and not systemd" "$@" || exit $?
-pt -q -m "live and not live_parallel and not vcan and not systemd" "$@" || exit $?
+# the live stage one test at a time, nothing beside it (some pairs run at a real rate: docs/ci.md)
+pt -q -m "live and not vcan and not systemd" "$@" || exit $?
 if ! pt -q -m "browser and not vcan and not systemd" "$@"; then
   echo "=== rerunning the failed browser tests once ==="
   pt -q -m "browser and not vcan and not systemd" --last-failed --last-failed-no-failures none "$@" || exit $?

@@ -20,31 +20,14 @@ PROCESS_PAIR_MODULES = frozenset({
     "test_can_live", "test_custom_law", "test_launcher", "test_live", "test_live_faults", "test_live_rerun",
     "test_plant_serve", "test_records_kill", "test_security_live", "test_security_netns", "test_wire_rejects",
 })
-# The live tests that may share the CPUs with one another (marker `live_parallel`: scripts/test.sh runs them
-# with a worker a CPU): their pairs run in lockstep and no bound of theirs is under several seconds of wall
-# time, so a busier host only makes them slower. Every other live test runs one at a time, alone: those at a
-# real rate, and those whose lockstep timeout is 1 s (a starved live peer could reach it). A module's name
-# (all its tests) or module::test.
-PARALLEL_LIVE_TESTS = frozenset({
-    "test_custom_law", "test_launcher", "test_live_rerun", "test_security_live", "test_wire_rejects",
-    "test_can_live::test_case3_over_can_in_lockstep_is_the_simulator",
-    "test_live::test_live_pair_in_lockstep_is_the_offline_sim",
-    "test_live::test_sigterm_controller_plant_reacts_safely", "test_live::test_sigterm_plant_controller_stops",
-    "test_live_faults::test_delay_and_jitter_states_in_lockstep",
-    "test_live_faults::test_duplicate_and_reorder_commands_in_lockstep",
-    "test_live_faults::test_hard_force_limit_stops_at_once",
-})
 
 
 def pytest_collection_modifyitems(config, items):
     import pytest
 
     for item in items:
-        module = item.module.__name__.rsplit(".", 1)[-1] if item.module is not None else None
-        if module in PROCESS_PAIR_MODULES:
+        if item.module is not None and item.module.__name__.rsplit(".", 1)[-1] in PROCESS_PAIR_MODULES:
             item.add_marker(pytest.mark.live)
-            if module in PARALLEL_LIVE_TESTS or f"{module}::{item.originalname}" in PARALLEL_LIVE_TESTS:
-                item.add_marker(pytest.mark.live_parallel)
 
 def pytest_runtest_teardown(item, nextitem):
     """No test may leave the test runner real-time (SCHED_FIFO, as a daemon's rt section makes its own
