@@ -139,12 +139,7 @@ def encode_joint_state(sender_id: int, seq: int, plant_time_ns: int, send_time_n
                         plant_time_ns, send_time_ns, q1, q2, qd1, qd2, fx, fy, flags, pass_index)
     except struct.error as exc:
         raise ValueError(f"JointState: field out of range: {exc}") from exc
-    out = body + _CRC.pack(_crc32(body))
-    if auth is None:
-        return out
-    h = auth.prototype(ROLE_PLANT, TAG_BYTES).copy()
-    h.update(out)
-    return out + h.digest()
+    return _sealed(body, auth, ROLE_PLANT)
 
 
 def encode_torque_command(sender_id: int, seq: int, state_seq: int, state_send_time_ns: int, send_time_ns: int,
@@ -156,10 +151,15 @@ def encode_torque_command(sender_id: int, seq: int, state_seq: int, state_send_t
                         seq, state_seq, state_send_time_ns, send_time_ns, tau1, tau2, kn, flags)
     except struct.error as exc:
         raise ValueError(f"TorqueCommand: field out of range: {exc}") from exc
+    return _sealed(body, auth, ROLE_CONTROLLER)
+
+
+def _sealed(body: bytes, auth, role: int) -> bytes:
+    # body + CRC32, then (authenticated) the role's keyed tag over both, from the role's prepared hash state
     out = body + _CRC.pack(_crc32(body))
     if auth is None:
         return out
-    h = auth.prototype(ROLE_CONTROLLER, TAG_BYTES).copy()
+    h = auth.prototype(role, TAG_BYTES).copy()
     h.update(out)
     return out + h.digest()
 
