@@ -48,7 +48,8 @@ def main() -> int:
         i = args.index("--out")
         a.out = a.out or args[i + 1]
         del args[i:i + 2]
-    new_extra = ["--variant", "python_kernel=plant.kernel=python", "--variant", "parts=plant.cycle_parts=true"]
+    new_extra = ["--variant", "python_kernel=plant.kernel=python", "--variant", "parts=plant.cycle_parts=true",
+                 "--variant", "no_warm=plant.warm_cycle=false"]
     rounds = []
     t0 = time.time()
     for _ in range(a.rounds):
@@ -63,21 +64,26 @@ def main() -> int:
             "new_compute_p50_us": ns["pair_off"]["plant_compute_p50_us"],
             "python_kernel_compute_p50_us": ns["pair_off_python_kernel"]["plant_compute_p50_us"],
             "parts_compute_p50_us": ns["pair_off_parts"]["plant_compute_p50_us"],
+            "no_warm_compute_p50_us": ns["pair_off_no_warm"]["plant_compute_p50_us"],
             "put_p50_us": parts.get("put"),
             "parts_p50_us": parts,
             "base_floor_p50_us": bs["floor_p50_us"], "new_floor_p50_us": ns["floor_p50_us"],
             "base_unapplied_per_million": bs["pair_off"]["unapplied_per_million"],
             "new_unapplied_per_million": ns["pair_off"]["unapplied_per_million"],
+            "no_warm_unapplied_per_million": ns["pair_off_no_warm"]["unapplied_per_million"],
             "base_summary": bs, "new_summary": ns,
         }
         put = r["put_p50_us"] or 0.0
-        for name, ref in (("base", r["base_compute_p50_us"]), ("python_kernel", r["python_kernel_compute_p50_us"])):
+        for name, ref in (("base", r["base_compute_p50_us"]), ("python_kernel", r["python_kernel_compute_p50_us"]),
+                          ("no_warm", r["no_warm_compute_p50_us"])):
             r[f"new_over_{name}"] = round(r["new_compute_p50_us"] / ref, 3)
             r[f"new_over_{name}_minus_put"] = round((r["new_compute_p50_us"] - put) / (ref - put), 3)
+        r["no_warm_over_base"] = round(r["no_warm_compute_p50_us"] / r["base_compute_p50_us"], 3)
         rounds.append(r)
         print(json.dumps({k: v for k, v in r.items() if not k.endswith("summary")}), flush=True)
-    keys = ("base_compute_p50_us", "new_compute_p50_us", "python_kernel_compute_p50_us", "put_p50_us",
-            "new_over_base", "new_over_base_minus_put", "new_over_python_kernel", "new_over_python_kernel_minus_put")
+    keys = ("base_compute_p50_us", "new_compute_p50_us", "python_kernel_compute_p50_us", "no_warm_compute_p50_us",
+            "put_p50_us", "new_over_base", "new_over_base_minus_put", "new_over_python_kernel",
+            "new_over_python_kernel_minus_put", "new_over_no_warm", "no_warm_over_base")
     med = {k: round(statistics.median(r[k] for r in rounds), 3) for k in keys}
     doc = {"bench": "rt_path_ab", "base": str(a.base), "args": args, "rounds": rounds, "median": med,
            "wall_s": round(time.time() - t0, 1)}

@@ -260,6 +260,10 @@ class PlantConfig(SectionWithVariants):
     # plant_metrics.json timing.cycle_parts; costs ~1 us a cycle
     cycle_parts: bool = Field(False, description="live plant: time the cycle's parts (plant_metrics.json "
                               "timing.cycle_parts, us); ~1 us a cycle")
+    # in the timer's spin before each deadline, the cycle's native code run once on scratch data (the state
+    # encoded and sealed but not sent, the kernel's call with nothing to step): after the sleep it is cold
+    warm_cycle: bool = Field(True, description="live plant: in the spin before each deadline, run the cycle's "
+                             "encoding and kernel call once on scratch data (nothing sent, no state changed)")
 
 
 class SafetyConfig(_Strict):

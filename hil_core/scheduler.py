@@ -57,8 +57,12 @@ class FixedRateTimer:
         assert self.start_ns is not None
         return self.start_ns + index * self.period_ns
 
-    def wait(self) -> Tick:
-        """Block until the next deadline; return which tick it is and how late we woke."""
+    def wait(self, before_spin: Callable[[], None] | None = None) -> Tick:
+        """Block until the next deadline; return which tick it is and how late we woke.
+
+        before_spin: called once after the sleep, before the spin, only where the timer slept (so at least
+        the spin's length was left before the deadline): work that uses the spin's time (the live plant runs
+        its cycle's native code once on scratch data there, plant.warm_cycle)."""
         if self.start_ns is None:
             self.start()
         clock = self._clock
@@ -81,6 +85,8 @@ class FixedRateTimer:
             sleep_ns = deadline - now - self.spin_ns
             if sleep_ns > 0:
                 self._sleep(sleep_ns * 1e-9)
+                if before_spin is not None:
+                    before_spin()
             now = clock()
             while now < deadline:  # spin the last bit: sleep's wake-up jitter is far larger than this
                 now = clock()

@@ -508,6 +508,19 @@ class Transport(ABC):
         self.sent += 1
         self._write(item)
 
+    def warm_send_state(self, sender_id: int, seq: int, plant_time_ns: int, send_time_ns: int, q1: float, q2: float,
+                        qd1: float, qd2: float, fx: float, fy: float, flags: int, pass_index: int) -> None:
+        """send_state's encoding, CRC and tag (the same key) and its wire item, thrown away: nothing is written
+        or counted (the live plant runs it in the timer's spin so that the send after the deadline is not the
+        first touch of that code, plant.warm_cycle). Does nothing where send_state would not encode itself."""
+        if self._control_item is None or self._faults is not None or self._closed or self.role is not Role.PLANT:
+            return
+        auth = self.auth if self.handshake is None else self.session_auth
+        if auth is None and self.handshake is not None:
+            return
+        self._control_item(encode_joint_state(sender_id, seq, plant_time_ns, send_time_ns, q1, q2, qd1, qd2, fx, fy,
+                                              flags, pass_index, auth))
+
     def send_command(self, sender_id: int, seq: int, state_seq: int, state_send_time_ns: int, send_time_ns: int,
                      tau1: float, tau2: float, kn: float, flags: int) -> None:
         """send(TorqueCommand(...)) from its fields (the controller's send every cycle), as send_state."""

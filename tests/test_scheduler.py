@@ -130,3 +130,24 @@ def test_real_clock_keeps_the_rate():
         assert tick.lateness_ns >= 0
     elapsed_ms = (time.monotonic_ns() - t0) / 1e6
     assert 100.0 <= elapsed_ms < 100.0 + 2.0 * 3 + 2.0 * timer.skipped_total + 50.0
+
+
+def test_before_spin_runs_once_after_the_sleep_and_only_where_the_timer_slept():
+    timer, clock = make()
+    timer.start()
+    calls: list[tuple[int, int]] = []  # (clock at the call, the sleeps so far)
+
+    def before_spin():
+        calls.append((clock.now_ns, len(clock.sleeps)))
+        clock.work(30 * US)  # the plant's warm-up takes a while: still inside the spin, not past the deadline
+
+    timer.wait(before_spin)  # deadline 0 is now: no sleep, so no call
+    assert calls == []
+    clock.work(300 * US)
+    tick = timer.wait(before_spin)
+    assert len(calls) == 1 and calls[0][1] == 1  # once, after the one sleep
+    assert tick.deadline_ns - calls[0][0] >= 150 * US  # it ran with the spin's time still ahead
+    assert 0 <= tick.lateness_ns <= clock.read_cost_ns  # and the deadline is met as without it
+    clock.work(1500 * US)  # an overrun: the next deadline is past, no sleep, no call
+    timer.wait(before_spin)
+    assert len(calls) == 1
