@@ -12,7 +12,13 @@ Pieces: an empty Python call; a NamedTuple built by its own __new__ and by tuple
 the plant's state sent through the loopback transport (MAC on, session key) as send(JointState(...)) and as
 send_state(...); the physics kernel's call with n = 0 (its arguments only) and n = 20 (a 1 kHz period); the
 kernel's 16 outputs read by ndarray.tolist() and by struct.unpack_from on a held memoryview; try_recv() on an
-empty Zenoh RingChannel.
+empty Zenoh RingChannel; the state's encoding alone (encode_joint_state, session key), and an alternative to it
+the plant does not use: the frame held in a buffer, one numba call writing its send time, flags and CRC32, then
+the keyed BLAKE2s tag (compiled_seal: byte-for-byte the codec's, checked at start).
+
+Each piece three ways: the mean of a hot loop; right after the sleep and spin; and right after the sleep and
+spin with the piece called once at the spin's start ("warmed in the spin": what plant.warm_cycle does for the
+cycle's encoding and kernel call).
 
     .venv/bin/python bench/bench_cold_calls.py --rounds 3 --rt
 """
@@ -42,12 +48,15 @@ class _Tick(NamedTuple):
     skipped: int
 
 
-def after_spin_us(fn, n: int, sleep_s: float, spin_ns: int) -> float:
-    """Median time of fn() right after a sleep and a spin, us."""
+def after_spin_us(fn, n: int, sleep_s: float, spin_ns: int, warm: bool = False) -> float:
+    """Median time of fn() right after a sleep and a spin, us (warm: fn() also called once at the spin's start,
+    as plant.warm_cycle runs the cycle's code in the timer's spin)."""
     out = []
     for _ in range(n):
         time.sleep(sleep_s)
         deadline = _clock() + spin_ns
+        if warm:
+            fn()
         now = _clock()
         while now < deadline:
             now = _clock()
@@ -69,6 +78,7 @@ def pieces() -> dict:
 
     from hil_core.config_load import load_config
     from plant_emulator.plant import PlantData, PlantModel
+    from protocol.codec import encode_joint_state
     from protocol.loopback import LoopbackTransport
     from protocol.messages import JointState
     from protocol.security import Authenticator
@@ -89,6 +99,8 @@ def pieces() -> dict:
     ring = session.declare_subscriber("bench/cold", zenoh.handlers.RingChannel(64))
     new = tuple.__new__
 
+    seal = compiled_seal(t)
+
     def kernel_call(n):
         return lambda: kernel(n, 1.0, 2.0, 0.0, 0.0, data.q1, data.q2, data.qd1, data.qd2, data.k, -1, data.s_mm,
                               model.params, data.s, wp.before, wp.after, data.ds, data.js, data.ss, data.noise,
@@ -106,8 +118,59 @@ def pieces() -> dict:
         "kernel outputs: tolist()": (lambda: data.s.tolist()) if view is not None else None,
         "kernel outputs: unpack_from(view)": (lambda: unpack(view)) if view is not None else None,
         "zenoh try_recv(), empty ring": ring.try_recv,
+        "encode_joint_state(...), MAC": lambda: encode_joint_state(7, 1, 10**9, 5, 0.1, 0.2, 0.3, 0.4, 1.0, 2.0, 0, 1,
+                                                                     t.session_auth),
+        "compiled seal (send time, flags, CRC) + MAC": seal,
     }
     return {k: v for k, v in p.items() if v is not None}, session
+
+
+def compiled_seal(t):
+    """The alternative to encode_joint_state measured here (not used by the plant): the state's frame held in a
+    buffer, and per send one numba call that writes the send time and flags into it and its CRC32 (a table
+    CRC), then hashlib's keyed BLAKE2s tag over it as the codec makes it. Checked against the codec's bytes."""
+    import numba
+    import numpy as np
+
+    from protocol import codec
+    from protocol.messages import ROLE_PLANT
+
+    n_body = codec._JS.size
+    buf = bytearray(n_body + 4)
+    codec._JS.pack_into(buf, 0, codec.MAGIC, codec._VERSION_AUTH, codec.MSG_JOINT_STATE, 7, 1, 10**9, 5, 0.1, 0.2,
+                        0.3, 0.4, 1.0, 2.0, 0, 1)
+    table = np.zeros(256, np.uint32)
+    for i in range(256):
+        c = i
+        for _ in range(8):
+            c = (0xEDB88320 ^ (c >> 1)) if c & 1 else c >> 1
+        table[i] = c
+
+    @numba.njit
+    def seal(b, table, send_ns, flags, n):
+        for i in range(8):
+            b[24 + i] = (send_ns >> (8 * i)) & 0xFF
+        for i in range(4):
+            b[80 + i] = (flags >> (8 * i)) & 0xFF
+        c = np.uint32(0xFFFFFFFF)
+        for i in range(n):
+            c = table[(c ^ b[i]) & 0xFF] ^ (c >> 8)
+        c ^= np.uint32(0xFFFFFFFF)
+        for i in range(4):
+            b[n + i] = (c >> (8 * i)) & 0xFF
+
+    arr = np.frombuffer(buf, dtype=np.uint8)
+    proto = t.session_auth.prototype(ROLE_PLANT, codec.TAG_BYTES)
+
+    def sealed() -> bytes:
+        seal(arr, table, 5, 0, n_body)
+        h = proto.copy()
+        h.update(buf)
+        return bytes(buf) + h.digest()
+
+    want = codec.encode_joint_state(7, 1, 10**9, 5, 0.1, 0.2, 0.3, 0.4, 1.0, 2.0, 0, 1, t.session_auth)
+    assert sealed() == want, "the compiled seal's bytes differ from the codec's"
+    return sealed
 
 
 def hold_rt() -> str:
@@ -132,15 +195,18 @@ def main() -> int:
     rt = hold_rt() if a.rt else "normal priority"
     p, _session = pieces()
     load0 = os.getloadavg()[0]
-    rounds = {name: {"hot": [], "after_spin": []} for name in p}
+    rounds = {name: {"hot": [], "after_spin": [], "warmed_in_spin": []} for name in p}
     for _ in range(a.rounds):
         for name, fn in p.items():
             rounds[name]["hot"].append(hot_us(fn))
             rounds[name]["after_spin"].append(after_spin_us(fn, a.n, a.sleep_us * 1e-6, int(a.spin_us * 1e3)))
+            rounds[name]["warmed_in_spin"].append(after_spin_us(fn, a.n, a.sleep_us * 1e-6, int(a.spin_us * 1e3),
+                                                                warm=True))
     res = {"rt": rt, "load_1min": [round(load0, 2), round(os.getloadavg()[0], 2)], "rounds": a.rounds, "n": a.n,
            "pieces_us": {name: {k: round(statistics.median(v), 2) for k, v in r.items()} for name, r in rounds.items()}}
     for name, r in res["pieces_us"].items():
-        print(f"{name:42s} hot {r['hot']:6.2f} us   after sleep + spin {r['after_spin']:6.2f} us")
+        print(f"{name:44s} hot {r['hot']:6.2f} us   after sleep + spin {r['after_spin']:6.2f} us   warmed in the "
+              f"spin {r['warmed_in_spin']:6.2f} us")
     print(f"({rt}; load {res['load_1min']})")
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)

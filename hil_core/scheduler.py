@@ -60,9 +60,10 @@ class FixedRateTimer:
     def wait(self, before_spin: Callable[[], None] | None = None) -> Tick:
         """Block until the next deadline; return which tick it is and how late we woke.
 
-        before_spin: called once after the sleep, before the spin, only where the timer slept (so at least
-        the spin's length was left before the deadline): work that uses the spin's time (the live plant runs
-        its cycle's native code once on scratch data there, plant.warm_cycle)."""
+        before_spin: called once after the sleep, before the spin, where the timer slept and at least half the
+        spin is still left before the deadline (a sleep that woke late skips it, so that it does not turn the
+        sleep's jitter into lateness): work that uses the spin's time (the live plant runs its cycle's native
+        code once on scratch data there, plant.warm_cycle)."""
         if self.start_ns is None:
             self.start()
         clock = self._clock
@@ -85,7 +86,7 @@ class FixedRateTimer:
             sleep_ns = deadline - now - self.spin_ns
             if sleep_ns > 0:
                 self._sleep(sleep_ns * 1e-9)
-                if before_spin is not None:
+                if before_spin is not None and deadline - clock() >= self.spin_ns >> 1:
                     before_spin()
             now = clock()
             while now < deadline:  # spin the last bit: sleep's wake-up jitter is far larger than this

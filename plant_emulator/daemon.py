@@ -145,12 +145,14 @@ class PlantDaemon(PlantNode):
         if timer is not None:
             timer.start()
         completed = True
+        # plant.warm_cycle: the cycle's encoding and kernel call run once on scratch data in the timer's spin,
+        # so that the cycle after the deadline does not meet them cold after the sleep
         warm = self.warm_cycle if self.cfg.plant.warm_cycle else None
         for k in range(self.n_cycles):
             if timer is None:
                 ok = self.tick(k, self.now_ns(), 0.0)
             else:
-                tick = timer.wait(warm if k > 0 and self.fault is None else None)
+                tick = timer.wait(warm)
                 ok = self.tick(k, tick.deadline_ns + tick.lateness_ns, tick.lateness_ns * 1e-3, tick.skipped)
             if not ok:
                 completed = False

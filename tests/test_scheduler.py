@@ -151,3 +151,21 @@ def test_before_spin_runs_once_after_the_sleep_and_only_where_the_timer_slept():
     clock.work(1500 * US)  # an overrun: the next deadline is past, no sleep, no call
     timer.wait(before_spin)
     assert len(calls) == 1
+
+
+def test_before_spin_is_skipped_when_the_sleep_woke_with_less_than_half_the_spin_left():
+    timer, clock = make(oversleep_ns=120 * US)  # 80 us of the 200 us spin left after the sleep
+    timer.start()
+    calls = []
+    timer.wait(calls.append)
+    for _ in range(5):
+        clock.work(300 * US)
+        tick = timer.wait(lambda: calls.append(1))
+        assert 0 <= tick.lateness_ns <= clock.read_cost_ns
+    assert calls == []
+    timer, clock = make(oversleep_ns=90 * US)  # 110 us left: called
+    timer.start()
+    timer.wait()
+    clock.work(300 * US)
+    timer.wait(lambda: calls.append(1))
+    assert calls == [1]

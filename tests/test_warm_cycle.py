@@ -37,7 +37,7 @@ def _run(sets: list[str], warm: bool, monkeypatch) -> tuple:
     def before_cycle(k, plant, controller):
         if warm and k > 0:  # as the daemon's loop: the first tick has no sleep before it
             plant.warm_cycle()
-            warms.append(k)
+            warms.append(plant.data.q1)
 
     tap: list[bytes] = []
     run = run_pair(load_config(CONFIGS / "case3_1khz_tuned.yaml", ["scenario.passes=1", *sets]), cycles=CYCLES,
@@ -77,6 +77,8 @@ def test_warm_cycle_changes_nothing_the_plant_sends_or_records(sets, monkeypatch
     key = warm.plant.transport.session_auth
     assert key is not None
     assert type(codec.decode(warm_encodes[-1], key, hello_auth=AUTH)) is JointState
+    # and the kernel's call wrote its scratch outputs (the arm's state as it stood), not the plant's
+    assert warm.plant._warm_s[0] == warms[-1] != 0.0 and plain.plant._warm_s[0] == 0.0
 
 
 def test_warm_send_state_writes_and_counts_nothing_and_needs_the_session_key():
