@@ -1,11 +1,13 @@
 """bench_rt_path.py of another tree (an older commit) and of this one, alternated round by round (not a test).
 
 Each round runs `bench/bench_rt_path.py --rounds 1 ...` from the base tree (with this interpreter: its
-children import the base tree's code, their working directory) and then from this tree, which adds two legs
-of its own: `plant.kernel: python` (the reference kernel) and `plant.cycle_parts: true` (the cycle's parts
+children import the base tree's code, their working directory) and then from this tree, which adds three
+legs of its own: `plant.kernel: python` (the reference kernel), `plant.cycle_parts: true` (the cycle's parts
 timed; its put p50 is the floor of the plant's compute: the Zenoh publisher's put() of the state, which no
-change of ours makes cheaper). Reported per round and as medians: plant compute p50 of each leg, and the
-ratios new / base and new / python kernel, both as they stand and with the put floor taken off both sides.
+change of ours makes cheaper) and `plant.warm_cycle: false` (no_warm: the cycle without its warm-up in the
+timer's spin). Reported per round and as medians: plant compute p50 of each leg, and the ratios new / base,
+new / python kernel and new / no_warm, both as they stand and with the put floor taken off both sides, and
+no_warm / base.
 
     mkdir -p /tmp/base && git archive cb47840 | tar -x -C /tmp/base
     .venv/bin/python bench/bench_rt_path_ab.py --base /tmp/base --rounds 3 -- --cycles 10000 --pings 3000 \\
