@@ -30,8 +30,7 @@ from hil_core.sdnotify import SdNotifier
 from hil_core.timing import DeadlineMonitor, TimingConfig
 from plant_emulator import cycle_parts as cp
 from plant_emulator.drive import AnswerLedger, KnSwitchLatency, Post
-from plant_emulator.kernel import N_STATE
-from plant_emulator.plant import PlantData, PlantModel, measure_force, step, warm_step
+from plant_emulator.plant import PlantData, PlantModel, measure_force, step
 from plant_emulator.records import PlantRecords, Sample
 from plant_emulator.supervisor import RUN as RUN_DECISION
 from plant_emulator.supervisor import Action, PlantSupervisor
@@ -119,7 +118,6 @@ class PlantNode(Node):
         self.hold_bw_hz = min(10.0, 0.01 / self.Ts)
         self.kn_budget_us, self.timing_cfg = plant_budgets(cfg)
         self.rec = PlantRecords(cfg, self.model, self.n_cycles, telemetry)
-        self._warm_s = self.model.arrays([0.0] * N_STATE)  # warm_cycle()'s scratch kernel outputs
         # JointState seq (also counts priming re-sends). Across sessions (plant.serve) the numbers go on (a new
         # controller accepts any first one). Each process starts at a random base: the plant applies
         # only commands answering states it sent, so commands recorded from an earlier plant process (the
@@ -146,6 +144,10 @@ class PlantNode(Node):
         self.session_first_seq = self.seq  # the states of this session: seqs session_first_seq .. self.seq - 1
         self.wall0, self.wall_loop_s = time.perf_counter(), 0.0
         self.data = PlantData(self.model, self.cfg)
+        # warm_cycle()'s scratch plant: stepped by nothing (n = 0), so never moves; its first step now (it draws
+        # the sensor's first noise block), not in the first warm-up
+        self._warm_data = PlantData(self.model, self.cfg)
+        step(self.model, self._warm_data, 0.0, 0.0, n=0)
         self.mon = DeadlineMonitor(self.timing_cfg)
         self.rec.reset()
         self.counts = dict.fromkeys(COUNTS, 0)  # reported in plant_metrics.json["commands"]
@@ -248,12 +250,13 @@ class PlantNode(Node):
     def warm_cycle(self) -> None:
         """Before a deadline, in the timer's spin (plant.warm_cycle; the daemon's loop passes it to the timer):
         the native code the next cycle reaches first, run once on scratch data, so that the cycle does not
-        meet it cold after the sleep. The state as it stands encoded and sealed but not sent (nothing counted),
-        the kernel's call with nothing to step into a scratch output. Changes no state of the plant's."""
+        meet it cold after the sleep: the state as it stands encoded and sealed but not sent (nothing counted),
+        and the physics step (its wrapper and the kernel's call) with nothing to step on a scratch plant of its
+        own. Changes no state of the plant's."""
         data = self.data
         self.transport.warm_send_state(self.sender_id, self.seq, int(round(data.t * 1e9)), self.now_ns(),
                                        *data.encoders(self.model), data.Fx, data.Fy, 0, data.pass_index)
-        warm_step(self.model, data, self._warm_s)
+        step(self.model, self._warm_data, data.tau1, data.tau2, n=0)
 
     def drain(self) -> None:
         """Receive everything queued now (no wait)."""

@@ -247,18 +247,6 @@ def step(model: PlantModel, data: PlantData, tau1: float, tau2: float, n: int | 
     data.last_index = None if li < 0 else li
     data.tau_delivered = (td1, td2)
 
-def warm_step(model: PlantModel, data: PlantData, scratch) -> None:
-    """step()'s kernel call with n = 0 (no sub-step runs) and its outputs written to `scratch` (an array like
-    data.s) and read back as step() reads them: the call's code and its arguments' unboxing run once, and
-    nothing of data or the part changes (the live plant's warm-up before a deadline, plant.warm_cycle)."""
-    wp = data.workpiece
-    model.kernel(0, data.tau1, data.tau2, 0.0, 0.0, data.q1, data.q2, data.qd1, data.qd2, data.k,
-                 -1 if data.last_index is None else data.last_index, data.s_mm, model.params, scratch, wp.before,
-                 wp.after, data.ds, data.js, data.ss, data.noise, data.ps)
-    if data.s_view is not None:
-        _unpack_state(memoryview(scratch))
-
-
 def measure_force(model: PlantModel, data: PlantData) -> tuple[float, float]:
     """The wrist F/T sensor's report of the contact force (plant_emulator/elements/sensor.py; with the
     chain off, the true force)."""

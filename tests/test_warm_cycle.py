@@ -10,7 +10,7 @@ import pytest
 import protocol.transport as transport_mod
 from hil_core.config import ConfigError
 from hil_core.config_load import config_from_dict, load_config
-from plant_emulator.plant import PlantData, PlantModel, step, warm_step
+from plant_emulator.elements import sensor
 from protocol import codec
 from protocol.loopback import LoopbackTransport
 from protocol.messages import Hello, JointState
@@ -37,7 +37,7 @@ def _run(sets: list[str], warm: bool, monkeypatch) -> tuple:
     def before_cycle(k, plant, controller):
         if warm and k > 0:  # as the daemon's loop: the first tick has no sleep before it
             plant.warm_cycle()
-            warms.append(plant.data.q1)
+            warms.append(plant.data.tau1)
 
     tap: list[bytes] = []
     run = run_pair(load_config(CONFIGS / "case3_1khz_tuned.yaml", ["scenario.passes=1", *sets]), cycles=CYCLES,
@@ -77,8 +77,12 @@ def test_warm_cycle_changes_nothing_the_plant_sends_or_records(sets, monkeypatch
     key = warm.plant.transport.session_auth
     assert key is not None
     assert type(codec.decode(warm_encodes[-1], key, hello_auth=AUTH)) is JointState
-    # and the kernel's call wrote its scratch outputs (the arm's state as it stood), not the plant's
-    assert warm.plant._warm_s[0] == warms[-1] != 0.0 and plain.plant._warm_s[0] == 0.0
+    # and the step ran on the scratch plant (it took the torque the plant held then), which never moved
+    wd, pd = warm.plant._warm_data, plain.plant._warm_data
+    assert wd.tau1 == warms[-1] != 0.0 and pd.tau1 == 0.0
+    assert wd.k == pd.k == 0 and (wd.q1, wd.qd1) == (pd.q1, pd.qd1)
+    if warm.plant.model.sensor_on:  # its noise block was drawn before the loop, not in a warm-up
+        assert wd.ss[sensor.NOISE_I] == 0.0
 
 
 def test_warm_send_state_writes_and_counts_nothing_and_needs_the_session_key():
@@ -96,23 +100,6 @@ def test_warm_send_state_writes_and_counts_nothing_and_needs_the_session_key():
     plant.send_state(*fields)
     assert len(made) == 2 and made[0] == made[1] == written[0]  # the very bytes send_state then wrote
     assert plant.sent == 1
-
-
-def test_warm_step_changes_no_state_of_the_plant():
-    cfg = config_from_dict({"plant": {"preset": "industrial"}})
-    model = PlantModel.from_config(cfg)
-    a, b = PlantData(model, cfg), PlantData(model, cfg)
-    scratch = model.arrays([0.0] * len(a.s))
-    for _ in range(30):
-        step(model, a, 3.0, -2.0)
-        step(model, b, 3.0, -2.0)
-        warm_step(model, b, scratch)
-    for name in ("ds", "js", "ss", "ps", "s", "noise"):
-        np.testing.assert_array_equal(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)), err_msg=name)
-    np.testing.assert_array_equal(np.asarray(a.workpiece.after), np.asarray(b.workpiece.after))
-    assert (a.q1, a.q2, a.qd1, a.qd2, a.k, a.Fn) == (b.q1, b.q2, b.qd1, b.qd2, b.k, b.Fn)
-    # the scratch did take the kernel's outputs (n = 0: the arm's state as given)
-    assert scratch[0] == b.q1 and scratch[2] == b.qd1
 
 
 def test_warm_cycle_key_is_a_bool():
