@@ -31,6 +31,26 @@ def desired_height_mm(cfg: Config) -> float:
     return -((d.x_m - px) * f.nx + (d.y_m - py) * f.ny) * 1e3
 
 
+def coefficient_drift_per_s(cfg: Config) -> float:
+    """The plant's contact coefficients' relative change per second (plant.process.coefficient_drift_pct, linear
+    over the whole scenario, as plant_emulator/elements/process.py applies it: the forces times 1 + this x t)."""
+    p = getattr(cfg.plant, "process", None)
+    if p is None or not p.coefficient_drift_pct:
+        return 0.0
+    return p.coefficient_drift_pct / 100.0 / (cfg.pass_duration_s * cfg.scenario.passes)
+
+
+def cap_depth_mm(cfg: Config, contact: ContactParams, t_s) -> np.ndarray:
+    """The depth of cut at F_nmax, mm, in the plant's true contact model at the times t_s: with the coefficients
+    drifted by a factor f the same force is a deeper cut, the depth for F_nmax / f."""
+    t_s = np.asarray(t_s, dtype=float)
+    drift = coefficient_drift_per_s(cfg)
+    F = cfg.control.F_nmax_N
+    if drift == 0.0:
+        return np.full(t_s.shape, contact.depth_for_force(F))
+    return np.array([contact.depth_for_force(F / (1.0 + drift * t)) for t in t_s.ravel()]).reshape(t_s.shape)
+
+
 def _f(x) -> float | None:
     """JSON-friendly float: None for empty/NaN, rounded to keep files readable."""
     if x is None:
@@ -51,7 +71,6 @@ def pass_metrics(cfg: Config, rec: dict, k: int, s_grid: np.ndarray, before: np.
     err = rec["error_normal_m"][sel]
     t_pass = t - k * cfg.pass_duration_s if len(t) else t
     plant_contact = ContactParams.from_config(cfg.grinding, cfg.workpiece.feed_speed_mps)
-    cap_depth_mm = plant_contact.depth_for_force(cfg.control.F_nmax_N)
     feats = cfg.workpiece.features
 
     wpc = cfg.workpiece
@@ -138,9 +157,16 @@ def pass_metrics(cfg: Config, rec: dict, k: int, s_grid: np.ndarray, before: np.
             removed = float(np.median(before[mg] - after[mg])) if mg.any() else 0.0
             out["feature_removed_mm"] = _f(max(removed, 0.0)) if f.removal_metric else 0.0
             # against what the cap allows: down to the path, but at most the depth at F_nmax (the plant's
-            # true contact model) below the uncut surface
+            # true contact model, its coefficients as drifted when the tool crossed the sample) below the uncut
+            # surface
             if mg.any() and f.removal_metric:
-                allowed = before[mg] - np.maximum(h_d, before[mg] - cap_depth_mm)
+                if len(s) > 1:
+                    order = np.argsort(s, kind="stable")
+                    t_cross = np.interp(s_grid[mg], s[order], t[order])
+                else:
+                    t_cross = np.zeros(int(mg.sum()))
+                cap_mm = cap_depth_mm(cfg, plant_contact, t_cross)
+                allowed = before[mg] - np.maximum(h_d, before[mg] - cap_mm)
                 allowed = np.maximum(allowed, 0.0)
                 if allowed.sum() > 0:
                     cut_mm = np.maximum(before[mg] - after[mg], 0.0)

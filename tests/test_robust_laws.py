@@ -263,7 +263,7 @@ INDUSTRIAL = "case3_1khz_force_limit_industrial.yaml"
 # what tools/law_table.py --robust measures on the preset and the targets each case meets there; the rest
 # are the shortfalls docs/robust_control.md explains
 INDUSTRIAL_MET = {
-    "lump 1 mm": ("peak", "nominal", "contact", "gouge", "removal"),
+    "lump 1 mm": ("peak", "nominal", "contact", "gouge"),
     "lump 0.1 mm": ("peak", "nominal", "contact", "gouge"),
     "pit 1 mm": ("peak", "nominal"),
     "step 0.6 mm": ("peak", "contact", "gouge"),
@@ -305,6 +305,9 @@ def test_industrial_preset_targets_met(case):
 # the targets each case misses on the preset (docs/robust_control.md, "Why the rest is missed"): strict xfail, so a
 # change that meets one of them fails here until the tables say so
 INDUSTRIAL_SHORTFALLS = {
+    ("lump 1 mm", "removal"): "the cap holds 124-139 N, and with the plant's coefficients drifted ~10 % by then "
+                              "the cap allows ~0.07 mm more than the undrifted model's 0.49 mm (0.836; the metric "
+                              "took the undrifted depth until 2026-12-17 and read 0.958)",
     ("lump 0.1 mm", "removal"): "the tool crosses the friction deadband on the lump: ~0.09 mm ridden over (0.75 "
                                 "as well with the tool on its path there: handover_integral_fraction 0)",
     ("pit 1 mm", "gouge"): "the near wall: the gears' release as the force falls, faster than the reading (the far "
