@@ -308,8 +308,9 @@ INDUSTRIAL_SHORTFALLS = {
     ("lump 1 mm", "removal"): "the cap holds 124-139 N, and with the plant's coefficients drifted ~10 % by then "
                               "the cap allows ~0.07 mm more than the undrifted model's 0.49 mm (0.836; the metric "
                               "took the undrifted depth until 2026-12-17 and read 0.958)",
-    ("lump 0.1 mm", "removal"): "the tool crosses the friction deadband on the lump: ~0.09 mm ridden over (0.75 "
-                                "as well with the tool on its path there: handover_integral_fraction 0)",
+    ("lump 0.1 mm", "removal"): "the position integral wound up by the touch-off lets go while the lump passes (the "
+                                "tool 68 um past its path before it, 23 um behind on it), and the gears' unseen "
+                                "deflection (~2 um/N) on the force the lump adds (docs/robust_control.md)",
     ("pit 1 mm", "gouge"): "the near wall: the gears' release as the force falls, faster than the reading (the far "
                            "wall is met at the flat's level with the gears' pull-back)",
     ("step 0.6 mm", "nominal"): "the touch-off ends ~10 N over the nominal, outside the drift band",
