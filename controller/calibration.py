@@ -18,7 +18,13 @@ along the surface normal by an amount the controller finds itself:
   (`drift_time_constant_s`), only while the path is in charge and the force is within `drift_band_N` of
   the nominal. A lump (force above the band, or the cap in charge) and a pit (no force) leave it alone,
   so the path still cuts a lump down to the path or to what the cap allows, instead of riding over it
-  as a fast constant-force loop would.
+  as a fast constant-force loop would;
+- a drift that is a ramp (the wheel's wear, the grinding coefficients' drift) would accumulate while the
+  correction waits on a feature: with `drift_rate_mm_s` the offset goes on moving at an estimated drift
+  rate there (the identified rate, or, with `drift_rate_time_constant_s`, the correction's own rate
+  averaged while it acts), within +- `drift_rate_max_mm_s`. On a ramp the first-order correction lags by
+  the ramp's rate x drift_time_constant_s; a feature of duration T adds rate x T to that lag without the
+  estimate, and nothing with an estimate equal to the rate.
 """
 
 from __future__ import annotations
@@ -85,7 +91,8 @@ class NominalForceRegistration:
     def __init__(self, timeline: Timeline, model: ContactParams, *, nominal_force_N: float, lead_in_mm,
                  standoff_mm: float, search_speed_mm_s: float, touch_rate_hz: float, drift_time_constant_s: float,
                  drift_band_N: float, max_offset_mm: float, contact_window_mm: float | None = None,
-                 measured_stiffness: bool = False):
+                 measured_stiffness: bool = False, drift_rate_mm_s: float | None = None,
+                 drift_rate_time_constant_s: float | None = None, drift_rate_max_mm_s: float = 0.05):
         self.timeline = timeline
         self.model = model
         self.F_nom = nominal_force_N
@@ -97,6 +104,11 @@ class NominalForceRegistration:
         self.tau_drift = drift_time_constant_s
         self.band_N = drift_band_N
         self.max_offset = max_offset_mm * 1e-3
+        # the drift's rate carried across a feature (m/s along n): on when either key is set
+        self.drift_rate_on = drift_rate_mm_s is not None or drift_rate_time_constant_s is not None
+        self.drift_rate_max = drift_rate_max_mm_s * 1e-3
+        self.drift_rate_tau = drift_rate_time_constant_s
+        self.drift_rate_mps = min(max((drift_rate_mm_s or 0.0) * 1e-3, -self.drift_rate_max), self.drift_rate_max)
         self.contact_window_mm = contact_window_mm
         self.touch_scan_mm: float | None = None  # s (the model's) where the touch-off first felt the part
         self.edge_rise_s = 0.02
@@ -171,6 +183,11 @@ class NominalForceRegistration:
                 rate = step / dt
             elif path_in_charge and abs(Fn - self.F_nom) < self.band_N:
                 rate = self._depth_error_m(Fn) / self.tau_drift
+                if self.drift_rate_tau is not None:  # on a ramp the correction's rate is the ramp's
+                    est = self.drift_rate_mps + (rate - self.drift_rate_mps) * min(dt / self.drift_rate_tau, 1.0)
+                    self.drift_rate_mps = min(max(est, -self.drift_rate_max), self.drift_rate_max)
+            elif self.drift_rate_on:
+                rate = self.drift_rate_mps  # the correction waits; the drift goes on
         elif s >= lo:  # touch-off on the flat lead-in
             if self.touch_s is None and Fn > self.touch_N:
                 self.touch_s = t
@@ -220,6 +237,7 @@ class NominalForceRegistration:
             **({} if self.contact_window_mm is None else
                {"touch_scan_mm": None if self.touch_scan_mm is None else round(self.touch_scan_mm, 6),
                 "edge_found": self.edge_found}),
+            **({} if not self.drift_rate_on else {"drift_rate_mm_s": round(self.drift_rate_mps * 1e3, 6)}),
             **({} if not self.measured_stiffness else
                {"stiffness_N_per_um": None if self.stiffness_N_per_m is None else
                 round(self.stiffness_N_per_m * 1e-6, 6)}),

@@ -181,6 +181,19 @@ class RegistrationConfig(_Strict):
                                 "|Fn - nominal_force_N| is below this (a lump or a pit is no drift)")
     max_offset_mm: float = Field(2.0, gt=0.0, le=50.0, description="mm, the registered offset stays within "
                                  "+- this")
+    drift_rate_mm_s: float | None = Field(None, ge=-1.0, le=1.0, description="mm/s along n (> 0: into the part), "
+                                          "null = off; the drift's rate as identified (the wheel's wear and the "
+                                          "grinding coefficients' drift, from earlier parts): while the drift "
+                                          "correction waits (a feature, the force outside drift_band_N, the cap in "
+                                          "charge) the offset goes on at the estimated rate instead of standing "
+                                          "still. The estimate starts here (0: learnt from nothing)")
+    drift_rate_time_constant_s: float | None = Field(None, gt=0.0, le=1e4, description="s, null = the estimate "
+                                                     "stays drift_rate_mm_s; else it follows the drift "
+                                                     "correction's own rate, averaged over this time while the "
+                                                     "correction acts (from drift_rate_mm_s, 0 when that is null)")
+    drift_rate_max_mm_s: float = Field(0.05, ge=0.0, le=1.0, description="mm/s, the estimated rate stays within "
+                                       "+- this (a transient the estimate took for drift moves the path at most "
+                                       "this fast over a feature)")
     contact_window_mm: float | None = Field(None, gt=0.0, le=1e4, description="mm of s, null = the touch-off "
                                             "ends at lead_in_mm[1]; else the search goes on past it until the "
                                             "part is felt and the touch-off ends this far along s after the first "
@@ -400,6 +413,10 @@ def _check_control_semantics(cfg: Config) -> None:
         if fl.gear_stiffness_Nm_per_rad is not None and fl.release_below_N >= c.nominal_force_N:
             raise ConfigError("control.force_limit.release_below_N", f"must be below control.nominal_force_N = "
                               f"{c.nominal_force_N:g} N")
+        r = c.registration
+        if r.drift_rate_mm_s is not None and abs(r.drift_rate_mm_s) > r.drift_rate_max_mm_s:
+            raise ConfigError("control.registration.drift_rate_mm_s", f"must be within +- drift_rate_max_mm_s = "
+                              f"{r.drift_rate_max_mm_s:g} mm/s")
         lo, hi = c.registration.lead_in_mm
         if not (w.chamfer_mm <= lo < hi <= w.length_mm - w.chamfer_mm):
             raise ConfigError("control.registration.lead_in_mm", "must be an interval on the part's face "
