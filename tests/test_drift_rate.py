@@ -138,7 +138,8 @@ def test_a_coefficient_ramp_loses_its_drift_over_a_feature_only_without_the_rate
 
 def test_a_zero_rate_without_learning_is_the_correction_as_before():
     """drift_rate_mm_s: 0 and no learning carries a rate of 0: the run is the one with the key off."""
-    off = load_config(CONFIGS / "case3_1khz_force_limit_industrial.yaml", ["scenario.passes=1"])
+    off = load_config(CONFIGS / "case3_1khz_force_limit_industrial.yaml",
+                      ["scenario.passes=1", "control.registration.drift_rate_mm_s=null"])
     zero = load_config(CONFIGS / "case3_1khz_force_limit_industrial.yaml",
                        ["scenario.passes=1", "control.registration.drift_rate_mm_s=0"])
     from grind.sim import simulate

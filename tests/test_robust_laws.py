@@ -267,7 +267,7 @@ INDUSTRIAL_MET = {
     "lump 0.1 mm": ("peak", "nominal", "contact", "gouge"),
     "pit 1 mm": ("peak", "nominal"),
     "step 0.6 mm": ("peak", "contact", "gouge"),
-    "sine 0.3 mm": ("peak", "contact"),
+    "sine 0.3 mm": ("peak", "nominal", "contact"),
 }
 
 
@@ -311,7 +311,6 @@ INDUSTRIAL_SHORTFALLS = {
                            "wall is met at the flat's level with the gears' pull-back)",
     ("step 0.6 mm", "nominal"): "the touch-off ends ~10 N over the nominal, outside the drift band",
     ("step 0.6 mm", "removal"): "the stale J^T F's dashpot: too slow an approach to the cap for 100 ms",
-    ("sine 0.3 mm", "nominal"): "the short flats beside the sine, after the yield on it",
     ("sine 0.3 mm", "gouge"): "the yield on the sine's rises, then the friction reversal on its falls",
     ("sine 0.3 mm", "removal"): "the yield on the sine's rises",
 }

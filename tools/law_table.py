@@ -61,7 +61,8 @@ REGULATED = ["control.law=force_limit", "control.tare.enabled=true", "control.no
 # the law's own options; the friction compensation is the preset's Coulomb friction times --friction-identified
 ROBUST = ["control.force_limit.surface_velocity_hz=20", "control.force_limit.margin_N=7.5",
           "control.force_limit.ripple_margin_gain=1.25", "control.force_limit.horizon_includes_sensor_delay=true",
-          "control.registration.drift_time_constant_s=0.12", "control.position_integral_rad_s=20"]
+          "control.registration.drift_time_constant_s=0.12", "control.registration.drift_rate_mm_s=0.024",
+          "control.position_integral_rad_s=20"]
 
 
 def robust_overrides(preset: str, identified: float) -> list[str]:
