@@ -164,3 +164,15 @@ def test_bad_drift_rate_keys_exit_2_naming_the_key(override, key, capsys):
     assert main(args) == 2
     err = capsys.readouterr().err
     assert key in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_the_sines_nominal_is_met_with_the_rate_and_missed_without():
+    """The industrial configuration's sine (one pass, offline): the flats on either side of it are out of the drift
+    band, so without the rate the drift accumulates over it (54.2 N); with the shipped 0.024 mm/s it reads 57.2 N."""
+    from test_robust_laws import industrial, target_met
+
+    with_rate = industrial("sine 0.3 mm")
+    without = industrial("sine 0.3 mm", "control.registration.drift_rate_mm_s=null")
+    assert target_met(with_rate, "nominal", "sine 0.3 mm") and not target_met(without, "nominal", "sine 0.3 mm")
+    assert with_rate["fn_nominal_settled_N"] - without["fn_nominal_settled_N"] > 2.0
+    assert with_rate["calibration"]["registration"]["drift_rate_mm_s"] == 0.024
