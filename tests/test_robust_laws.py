@@ -263,11 +263,11 @@ INDUSTRIAL = "case3_1khz_force_limit_industrial.yaml"
 # what tools/law_table.py --robust measures on the preset and the targets each case meets there; the rest
 # are the shortfalls docs/robust_control.md explains
 INDUSTRIAL_MET = {
-    "lump 1 mm": ("peak", "nominal", "contact", "gouge", "removal"),
+    "lump 1 mm": ("peak", "nominal", "contact", "gouge"),
     "lump 0.1 mm": ("peak", "nominal", "contact", "gouge"),
     "pit 1 mm": ("peak", "nominal"),
     "step 0.6 mm": ("peak", "contact", "gouge"),
-    "sine 0.3 mm": ("peak", "contact"),
+    "sine 0.3 mm": ("peak", "nominal", "contact"),
 }
 
 
@@ -305,13 +305,16 @@ def test_industrial_preset_targets_met(case):
 # the targets each case misses on the preset (docs/robust_control.md, "Why the rest is missed"): strict xfail, so a
 # change that meets one of them fails here until the tables say so
 INDUSTRIAL_SHORTFALLS = {
-    ("lump 0.1 mm", "removal"): "the tool crosses the friction deadband on the lump: ~0.09 mm ridden over (0.75 "
-                                "as well with the tool on its path there: handover_integral_fraction 0)",
+    ("lump 1 mm", "removal"): "the cap holds 124-139 N, and with the plant's coefficients drifted ~10 % by then "
+                              "the cap allows ~0.07 mm more than the undrifted model's 0.49 mm (0.836; the metric "
+                              "took the undrifted depth until 2026-12-17 and read 0.958)",
+    ("lump 0.1 mm", "removal"): "the position integral wound up by the touch-off lets go while the lump passes (the "
+                                "tool 68 um past its path before it, 23 um behind on it), and the gears' unseen "
+                                "deflection (~2 um/N) on the force the lump adds (docs/robust_control.md)",
     ("pit 1 mm", "gouge"): "the near wall: the gears' release as the force falls, faster than the reading (the far "
                            "wall is met at the flat's level with the gears' pull-back)",
     ("step 0.6 mm", "nominal"): "the touch-off ends ~10 N over the nominal, outside the drift band",
     ("step 0.6 mm", "removal"): "the stale J^T F's dashpot: too slow an approach to the cap for 100 ms",
-    ("sine 0.3 mm", "nominal"): "the short flats beside the sine, after the yield on it",
     ("sine 0.3 mm", "gouge"): "the yield on the sine's rises, then the friction reversal on its falls",
     ("sine 0.3 mm", "removal"): "the yield on the sine's rises",
 }
