@@ -105,3 +105,35 @@ def test_warm_send_state_writes_and_counts_nothing_and_needs_the_session_key():
 def test_warm_cycle_key_is_a_bool():
     with pytest.raises(ConfigError, match="plant.warm_cycle"):
         config_from_dict({"plant": {"warm_cycle": "sometimes"}})
+
+
+@pytest.mark.parametrize("where", ["encoding", "kernel_call"])
+def test_a_warm_up_that_raises_ends_nothing_and_is_turned_off(where, monkeypatch, caplog):
+    """The warm-up is optional work in the timer's spin: whatever goes wrong inside it must not leave the loop
+    (an exception there would end the live plant with the arm mid-cut). It is logged once, not tried again this
+    session, and the run is the one without it."""
+    plain, *_ = _run([], False, monkeypatch)
+    tries = []
+
+    def broken(*_a, **_kw):
+        tries.append(1)
+        raise RuntimeError("warm-up broke")
+
+    def before_cycle(k, plant, controller):
+        if k == 1:
+            if where == "encoding":
+                plant.transport.warm_send_state = broken
+            else:
+                plant._warm_data = None  # the scratch plant's step raises
+                tries.append(1)
+        if k > 0:
+            plant.warm_cycle()  # as the daemon's loop: every cycle after the first
+
+    with caplog.at_level("WARNING", logger="plant"):
+        run = run_pair(load_config(CONFIGS / "case3_1khz_tuned.yaml", ["scenario.passes=1"]), cycles=CYCLES,
+                       auth=AUTH, before_cycle=before_cycle, done_phase=False)
+    assert run.cycles_run == CYCLES
+    assert len(tries) == 1  # not tried again after the first failure
+    assert sum("warm_cycle" in r.getMessage() for r in caplog.records) == 1
+    np.testing.assert_array_equal(run.rows, plain.rows)
+    assert run.counts == plain.counts
