@@ -148,6 +148,7 @@ class PlantNode(Node):
         # the sensor's first noise block), not in the first warm-up
         self._warm_data = PlantData(self.model, self.cfg)
         step(self.model, self._warm_data, 0.0, 0.0, n=0)
+        self.warm_cycle_error: str | None = None  # the warm-up's failure this session (it is then off)
         self.mon = DeadlineMonitor(self.timing_cfg)
         self.rec.reset()
         self.counts = dict.fromkeys(COUNTS, 0)  # reported in plant_metrics.json["commands"]
@@ -252,11 +253,19 @@ class PlantNode(Node):
         the native code the next cycle reaches first, run once on scratch data, so that the cycle does not
         meet it cold after the sleep: the state as it stands encoded and sealed but not sent (nothing counted),
         and the physics step (its wrapper and the kernel's call) with nothing to step on a scratch plant of its
-        own. Changes no state of the plant's."""
-        data = self.data
-        self.transport.warm_send_state(self.sender_id, self.seq, int(round(data.t * 1e9)), self.now_ns(),
-                                       *data.encoders(self.model), data.Fx, data.Fy, 0, data.pass_index)
-        step(self.model, self._warm_data, data.tau1, data.tau2, n=0)
+        own. Changes no state of the plant's. It only saves time: an exception in it is logged once and turns it
+        off for the rest of the session; it never leaves here (it would end the live run mid-cut)."""
+        if self.warm_cycle_error is not None:
+            return
+        try:
+            data = self.data
+            self.transport.warm_send_state(self.sender_id, self.seq, int(round(data.t * 1e9)), self.now_ns(),
+                                           *data.encoders(self.model), data.Fx, data.Fy, 0, data.pass_index)
+            step(self.model, self._warm_data, data.tau1, data.tau2, n=0)
+        except Exception as exc:
+            self.warm_cycle_error = f"{type(exc).__name__}: {exc}"
+            log.warning("plant.warm_cycle: the warm-up failed (%s); off for the rest of this session",
+                        self.warm_cycle_error)
 
     def drain(self) -> None:
         """Receive everything queued now (no wait)."""
