@@ -137,3 +137,25 @@ def test_a_warm_up_that_raises_ends_nothing_and_is_turned_off(where, monkeypatch
     assert sum("warm_cycle" in r.getMessage() for r in caplog.records) == 1
     np.testing.assert_array_equal(run.rows, plain.rows)
     assert run.counts == plain.counts
+
+
+def test_on_can_the_warm_up_encodes_nothing_and_leaves_the_codec_as_it_was():
+    """The CAN codec's encoding is not stateless (a state's counter and send time are kept to check the commands
+    answering it): its transport has no codec-bytes wire item, so warm_send_state builds nothing there and only the
+    kernel's call is warmed. Pinned: a warm-up that ran the CAN encoding would file a state never sent."""
+    from protocol.can_transport import CanConfig, CanTransport
+
+    bus_cfg = CanConfig(interface="virtual", channel="test-warm-cycle-can", layout="fd")
+    plant = CanTransport("plant", bus_cfg, auth=AUTH)
+    try:
+        plant.adopt_session(5, 6)
+        encodes = []
+        plant.codec.encode = lambda msg: encodes.append(msg) or []
+        written = []
+        plant._write = written.append
+        plant.warm_send_state(7, 1, 10**9, 5, 0.1, 0.2, 0.3, 0.4, 1.0, 2.0, 0, 0)
+        assert encodes == [] and written == [] and plant.sent == 0 and plant.unsent_no_session == 0
+        plant.send_state(7, 1, 10**9, 5, 0.1, 0.2, 0.3, 0.4, 1.0, 2.0, 0, 0)  # the real send does encode
+        assert len(encodes) == 1 and plant.sent == 1
+    finally:
+        plant.close()
