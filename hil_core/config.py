@@ -276,7 +276,8 @@ class PlantConfig(SectionWithVariants):
     # in the timer's spin before each deadline, the cycle's native code run once on scratch data (the state
     # encoded and sealed but not sent, the kernel's call with nothing to step): after the sleep it is cold
     warm_cycle: bool = Field(True, description="live plant: in the spin before each deadline, run the cycle's "
-                             "encoding and kernel call once on scratch data (nothing sent, no state changed)")
+                             "encoding and kernel call once on scratch data (nothing sent, no state changed; "
+                             "on CAN, with transport faults or before a session key: the kernel call alone)")
 
 
 class SafetyConfig(_Strict):
