@@ -61,8 +61,10 @@ control:
     # follows the -20 % coefficient drift (-11 %/s) within ~1-2 N; 0.12 s, not 0.1, keeps the rule's 45 deg
     # phase margin with the position loop's lag (grind analyze: 48.7 deg; 0.1 s gave 44.1)
     drift_time_constant_s: 0.12
-    # the drift's rate as identified, carried while the correction waits on a feature: 80 % of the ~29.5 um/s the
-    # preset's -20 % over a 1.8 s pass needs mid-pass (the sine's nominal 54.2 -> 57.2 N; docs/robust_control.md)
+    # the drift's rate as identified, carried while the correction waits on a feature: 80 % of the ~29 um/s the
+    # preset's -20 % needs mid-pass in a one-pass run (the robust table's; the sine's nominal 54.2 -> 57.2 N;
+    # docs/robust_control.md). The plant spreads its drift over the whole run: this file's two passes need
+    # 13-16 um/s, so here it carries 1.5-1.9x the drift (pass 1's nominal 61.9 N at 0.013, 62.7 N at 0.024)
     drift_rate_mm_s: 0.024
   # the joints' Coulomb friction as identified: 80 % of the preset's 1.02 / 0.48 Nm (an identification 20 %
   # low, as a fit that leaves the Stribeck rise and the static excess out does)
