@@ -12,7 +12,7 @@ from hil_core.config import ConfigError
 from hil_core.config_load import config_from_dict, load_config
 from plant_emulator.elements import sensor
 from protocol import codec
-from protocol.loopback import LoopbackTransport
+from protocol.loopback import LoopbackTransport, loopback_pair
 from protocol.messages import Hello, JointState
 from protocol.security import Authenticator
 from tests.conftest import CONFIGS
@@ -159,3 +159,37 @@ def test_on_can_the_warm_up_encodes_nothing_and_leaves_the_codec_as_it_was():
         assert len(encodes) == 1 and plant.sent == 1
     finally:
         plant.close()
+
+
+@pytest.mark.parametrize("on", [True, False])
+def test_the_daemons_loop_hands_the_warm_up_to_its_timer_only_with_the_key_on(on, monkeypatch):
+    """PlantDaemon._loop: timer.wait(before_spin) gets the plant's warm_cycle with plant.warm_cycle on, nothing
+    with it off (the key must switch the warm-up, which the lockstep tests above call by hand)."""
+    import plant_emulator.daemon as daemon_mod
+    from hil_core.scheduler import Tick
+    from tests.lockstep_pair import NOWHERE
+
+    handed = []
+
+    class Timer:
+        def __init__(self, period_s, **_kw):
+            self.period_ns = int(round(period_s * 1e9))
+
+        def start(self):
+            pass
+
+        def wait(self, before_spin=None):
+            handed.append(before_spin)
+            return Tick(len(handed) - 1, len(handed) * self.period_ns, 0, 0)
+
+        def deadline_ns(self, index):
+            return 0  # (the daemon's clock stands at 0: its wait for an answer is over at once)
+
+    monkeypatch.setattr(daemon_mod, "FixedRateTimer", Timer)
+    cfg = load_config(CONFIGS / "case3_1khz_tuned.yaml", ["scenario.passes=1", f"plant.warm_cycle={str(on).lower()}"])
+    plant = daemon_mod.PlantDaemon(cfg, NOWHERE, clock_ns=lambda: 0)
+    plant.use_transport(loopback_pair()[0])  # (its wait for an answer between the cycles: none comes)
+    monkeypatch.setattr(plant, "tick", lambda *a, **kw: len(handed) < 3)  # three cycles, then the loop ends
+    plant._loop()
+    assert len(handed) == 3
+    assert all(h == plant.warm_cycle for h in handed) if on else handed == [None] * 3
