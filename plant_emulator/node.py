@@ -536,6 +536,8 @@ class PlantNode(Node):
         timing["overrun_ticks"] = self.counts["overrun_ticks"]
         if self.parts is not None:
             timing["cycle_parts"] = self.parts.summary()
+        if self.warm_cycle_error is not None:  # plant.warm_cycle failed and was turned off (only then)
+            timing["warm_cycle_error"] = self.warm_cycle_error
         return self.rec.metrics(self.data, self.run_figures(self.rec.n_rows * self.Ts), self.session, dict(
             hard_force_limit_N=self.supervisor.hard_force_limit_N, timing=timing, transport=self.transport_metrics(),
             commands=dict(self.counts), fault=self.fault, plant_kernel=self.model.kernel_name,

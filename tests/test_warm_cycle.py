@@ -137,6 +137,9 @@ def test_a_warm_up_that_raises_ends_nothing_and_is_turned_off(where, monkeypatch
     assert sum("warm_cycle" in r.getMessage() for r in caplog.records) == 1
     np.testing.assert_array_equal(run.rows, plain.rows)
     assert run.counts == plain.counts
+    # and plant_metrics.json says so (the key is there only after a failure)
+    assert (where == "encoding") == ("warm-up broke" in run.plant.metrics()["timing"]["warm_cycle_error"])
+    assert "warm_cycle_error" not in plain.plant.metrics()["timing"]
 
 
 def test_on_can_the_warm_up_encodes_nothing_and_leaves_the_codec_as_it_was():
