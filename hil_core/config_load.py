@@ -17,6 +17,11 @@ def plant_presets() -> list[str]:
     return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
 
 
+def read_text(path: Path) -> str:
+    """A config or spec file's text. YAML is UTF-8 (UnicodeDecodeError for anything else, whatever the locale)."""
+    return path.read_text(encoding="utf-8")
+
+
 def _merge(base: dict, over: dict) -> dict:
     """`over` on top of `base`, mappings merged key by key (over wins)."""
     out = dict(base)
@@ -40,9 +45,11 @@ def _apply_plant_preset(data: dict, base_dir: Path | None) -> dict:
         if not path.is_file():
             raise ConfigError("plant.preset", f"unknown preset {name!r} (known: {', '.join(plant_presets())})")
     try:
-        preset = yaml.safe_load(path.read_text())
+        preset = yaml.safe_load(read_text(path))
     except OSError as e:
         raise ConfigError("plant.preset", f"cannot read {path}: {e.strerror}") from None
+    except UnicodeDecodeError:
+        raise ConfigError("plant.preset", f"{path} is not UTF-8 text (a YAML file?)") from None
     except yaml.YAMLError as e:
         raise ConfigError("plant.preset", f"{path} is not valid YAML: {str(e).splitlines()[0]}") from None
     preset = preset or {}
@@ -55,11 +62,19 @@ def _apply_plant_preset(data: dict, base_dir: Path | None) -> dict:
 
 
 def _format_validation_error(e: ValidationError) -> ConfigError:
-    err = e.errors()[0]
+    errors = e.errors()
+    # a misspelt key also leaves the key it meant missing: name the misspelling, the cause
+    err = next((x for x in errors if x["type"] == "extra_forbidden"), errors[0])
     loc = [str(x) for x in err["loc"]]
     key = ".".join(loc) or "<root>"
     msg = err["msg"]
-    if err["type"] == "extra_forbidden":
+    if err["type"] == "missing" and err["loc"] and isinstance(err["loc"][-1], int) \
+            and isinstance(err.get("input"), list):
+        # a fixed-length list (a pair per joint, a point) given too few items: one error per missing item
+        missing = [x for x in errors if x["type"] == "missing" and x["loc"][:-1] == err["loc"][:-1]]
+        key = ".".join(loc[:-1])
+        msg = f"expected {len(err['input']) + len(missing)} items (got {err['input']!r})"
+    elif err["type"] == "extra_forbidden":
         msg = "unknown key"
     elif err["type"] == "missing":
         msg = "required key is missing"
@@ -117,9 +132,11 @@ def load_config(path: str | Path, overrides: list[str] | tuple = ()) -> Config:
     """Read, apply `key=value` overrides, validate. Every problem is a ConfigError naming the key."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = read_text(path)
     except OSError as e:
         raise ConfigError("<file>", f"cannot read {path}: {e.strerror}") from None
+    except UnicodeDecodeError:
+        raise ConfigError("<file>", f"{path} is not UTF-8 text (a YAML file?)") from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:
