@@ -3,7 +3,7 @@ a directory, a typo in a feature's key, a list too short, a doctor file that is 
 line naming the key or the option, never a traceback."""
 
 import pytest
-from conftest import CONFIGS, ROOT
+from conftest import CONFIGS
 
 from grind.cli import main
 
