@@ -18,6 +18,7 @@ from pathlib import Path
 import pyarrow as pa
 
 from grind import engine
+from grind.args import make_out_dir
 from grind.campaign_spec import METRICS, RUN_VALUES, Spec, SpecError, config_value_of, load_spec, yaml_value
 
 # ---------------------------------------------------------------- rows and their schema
@@ -193,7 +194,7 @@ def cmd_campaign(args) -> int:
         raise SpecError("--samples", f"a positive integer, got {args.samples}")
     if args.workers is not None and (args.workers < 1 or args.scheduler):
         raise SpecError("--workers", "a positive integer, for the local cluster only (not with --scheduler)")
-    out = Path(args.out)
+    out = make_out_dir(args.out)
     run_campaign(spec, out, args.samples, args.scheduler, args.workers, args.resume, progress=not args.quiet)
     table = engine.read_runs(out)
     if table is None:

@@ -11,7 +11,7 @@ import json
 import sys
 from pathlib import Path
 
-from grind.args import add_plant_arg
+from grind.args import add_plant_arg, make_out_dir
 from hil_core.config import ConfigError
 from hil_core.config_load import load_config
 from hil_core.node import ExitCode
@@ -32,8 +32,8 @@ def cmd_sim(args) -> int:
         raise ConfigError("--rerun", f"expected off | save [PATH] | connect [URL], got {' '.join(args.rerun)!r}")
 
     cfg = load_config(args.config, args.set)
+    out = make_out_dir(args.out if args.out else Path("runs") / cfg.scenario.name)
     res = simulate(cfg, progress=not args.quiet)
-    out = Path(args.out) if args.out else Path("runs") / cfg.scenario.name
     write_outputs(res, out, plots=not args.no_plots)
     m = res.metrics
     print(summary_table(m))

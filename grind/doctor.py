@@ -723,6 +723,7 @@ def register(sub) -> None:
 
 
 def cmd_doctor(args) -> int:
+    from grind.args import make_out_dir
     from hil_core.config import Config, ConfigError
     from hil_core.live import rt_config
 
@@ -744,10 +745,14 @@ def cmd_doctor(args) -> int:
         work_us = ()
     if len(work_us) != 2 or not all(0.0 <= w <= 1e6 / args.rate_hz for w in work_us):
         raise ConfigError("--work-us", f"expected PLANT,CONTROLLER in [0, one period] us, got {args.work_us!r}")
+    if args.json:
+        if Path(args.json).is_dir():
+            raise ConfigError("--json", f"{args.json} is a directory: give a file name")
+        make_out_dir(Path(args.json).parent, "--json")  # before measuring, not after
     if args.from_json:
         try:
             record = json.loads(Path(args.from_json).read_text())["measurements"]
-        except (OSError, ValueError, KeyError) as e:
+        except (OSError, ValueError, KeyError, TypeError) as e:
             raise ConfigError("--from", f"cannot read measurements from {args.from_json}: {e}") from None
     else:
         try:
@@ -755,12 +760,19 @@ def cmd_doctor(args) -> int:
                              cfg.plant.watchdog_s, work_us)
         except (RuntimeError, subprocess.TimeoutExpired, ValueError) as e:
             # a machine so loaded that a child process cannot even start in time: that is the answer too
-            print(f"grind doctor: could not measure ({e})): the machine may be too loaded to start a process in time",
+            print(f"grind doctor: could not measure ({e}): the machine may be too loaded to start a process in time",
                   file=sys.stderr)
             return 3
-    vs = verdicts(record)
-    tips = improvements(record, vs)
-    print(format_report(record, vs, tips))
+    try:
+        vs = verdicts(record)
+        tips = improvements(record, vs)
+        report = format_report(record, vs, tips)
+    except (KeyError, TypeError, AttributeError) as e:
+        if not args.from_json:
+            raise  # our own measurement: a bug, not bad input
+        raise ConfigError("--from", f"{args.from_json} is not a `grind doctor --json` record "
+                          f"({type(e).__name__}: {e})") from None
+    print(report)
     if args.json:
         path = Path(args.json)
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -33,6 +33,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from grind.args import make_out_dir
 from grind.service import ServiceProcess
 from hil_core.config_load import load_config
 from hil_core.node import ExitCode
@@ -182,8 +183,7 @@ def format_summary(rows) -> str:
 
 def cmd_up(args) -> int:
     cfg = load_config(args.config, args.set)  # refuse a bad config before starting anything
-    out = Path(args.out) if args.out else Path("runs") / cfg.scenario.name
-    out.mkdir(parents=True, exist_ok=True)
+    out = make_out_dir(args.out if args.out else Path("runs") / cfg.scenario.name)
     from hil_core.telemetry import merge_rrd, new_recording_id
 
     rec_id = new_recording_id()

@@ -12,7 +12,7 @@ import signal
 import sys
 from pathlib import Path
 
-from grind.args import add_plant_arg
+from grind.args import add_plant_arg, make_out_dir
 from hil_core.config import Config, ConfigError
 
 DAEMONS = {
@@ -103,7 +103,7 @@ def load_args_config(args) -> tuple[Config, Path]:
     if not path:
         raise ConfigError("<args>", "a config file is required (positional or --config)")
     cfg = load_config(path, args.set)
-    out = Path(args.out) if args.out else Path("runs") / cfg.scenario.name
+    out = make_out_dir(args.out if args.out else Path("runs") / cfg.scenario.name)
     return cfg, out
 
 

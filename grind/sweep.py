@@ -20,6 +20,7 @@ from pathlib import Path
 import yaml
 
 from grind import engine
+from grind.args import make_out_dir
 from hil_core.config import ConfigError
 from hil_core.config_load import load_config
 
@@ -178,7 +179,7 @@ def cmd_sweep(args) -> int:
     varies = [parse_vary(v) for v in args.vary]
     if args.jobs is not None and (args.jobs < 1 or args.scheduler):
         raise ConfigError("--jobs", "a positive integer, for the local cluster only (not with --scheduler)")
-    rows = sweep(args.config, varies, Path(args.out), args.set, metric=args.metric, jobs=args.jobs,
+    rows = sweep(args.config, varies, make_out_dir(args.out), args.set, metric=args.metric, jobs=args.jobs,
                  progress=not args.quiet, scheduler=args.scheduler, resume=args.resume)
     bad = sum(1 for r in rows if r["status"] != "ok")
     print(f"wrote {args.out}/runs.parquet, sweep.csv, sweep.png: {len(rows)} runs, {bad} not ok")

@@ -2,8 +2,11 @@
 a directory, a typo in a feature's key, a list too short, a doctor file that is not one. Each exits 2 with one
 line naming the key or the option, never a traceback."""
 
+import subprocess
+import sys
+
 import pytest
-from conftest import CONFIGS
+from conftest import CONFIGS, ROOT
 
 from grind.cli import main
 
@@ -55,3 +58,48 @@ def test_a_pair_given_one_value_says_how_many_it_needs(capsys):
     assert main(["analyze", CASE3, "--set", "arm.link_lengths_m=[0.4]"]) == 2
     line = one_error_line(capsys)
     assert "arm.link_lengths_m" in line and "2 items" in line and "[0.4]" in line
+
+
+@pytest.mark.parametrize("argv", [
+    ["sim", CASE3, "--no-plots", "--quiet", "--out"],
+    ["sweep", CASE3, "--vary", "control.kn=1,2", "--quiet", "--out"],
+    ["campaign", str(CONFIGS / "campaigns" / "industrial_force_limit.yaml"), "--samples", "1", "--out"],
+    ["up", CASE3, "--out"],
+    ["plant", "--config", CASE3, "--out"],
+    ["controller", "--config", CASE3, "--out"],
+])
+def test_an_output_directory_that_is_a_file_exits_2_before_anything_runs(argv, tmp_path):
+    taken = tmp_path / "a_file"
+    taken.write_text("not a directory\n")
+    # a process of its own: before the fix the daemons got as far as making their process real-time
+    r = subprocess.run([sys.executable, "-m", "grind.cli", *argv, str(taken)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=120)
+    err = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(err) == 1, r.stderr
+    assert "--out" in err[0] and str(taken) in err[0]
+    assert taken.read_text() == "not a directory\n"
+
+
+def test_doctor_json_path_that_cannot_be_written_exits_2_before_measuring(tmp_path, capsys):
+    taken = tmp_path / "a_file"
+    taken.write_text("x\n")
+    assert main(["doctor", "--seconds", "0.2", "--json", str(taken / "doctor.json")]) == 2
+    line = one_error_line(capsys)
+    assert "--json" in line and str(taken) in line
+
+
+@pytest.mark.parametrize("content", ["[]", '{"measurements": {}}', '{"measurements": {"rate_hz": 1000}}',
+                                     '{"measurements": []}'])
+def test_doctor_from_a_file_that_is_not_a_doctor_record_exits_2(content, tmp_path, capsys):
+    f = tmp_path / "m.json"
+    f.write_text(content)
+    assert main(["doctor", "--from", str(f)]) == 2
+    line = one_error_line(capsys)
+    assert "--from" in line and str(f) in line
+
+
+def test_doctor_from_its_own_json_still_judges_it(capsys):
+    """The check above refuses only what is not a record: a record --json wrote is judged again."""
+    rc = main(["doctor", "--from", str(ROOT / "docs" / "runs" / "doctor_2026-12-17" / "quiet_force_limit.json")])
+    out = capsys.readouterr().out
+    assert rc == 0 and "1 kHz: TOO SLOW" in out
