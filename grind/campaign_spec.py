@@ -515,7 +515,9 @@ class Criterion:
             op = type(n.op)
             if op is ast.Div:
                 return a / b if b != 0 else math.copysign(math.inf, a) if a else math.nan
-            return {ast.Add: a + b, ast.Sub: a - b, ast.Mult: a * b}.get(op) if op is not ast.Pow else a ** b
+            if op is ast.Pow:
+                return _power(a, b)
+            return {ast.Add: a + b, ast.Sub: a - b, ast.Mult: a * b}[op]
         if isinstance(n, ast.Call):
             return _FUNCS[n.func.id](*(self._eval(x, values, cfg) for x in n.args))
         if isinstance(n, ast.Constant):
@@ -546,6 +548,17 @@ class Criterion:
             except (_Unknown, TypeError, KeyError, AttributeError, ValueError):
                 return None
         return None
+
+
+def _power(a: float, b: float) -> float:
+    """a ** b in floats: an overflow is the infinity of the true result's sign (as a * b overflows); no real
+    value (a negative base to a fractional power, 0 to a negative one) leaves the criterion undefined."""
+    try:
+        return math.pow(a, b)
+    except OverflowError:
+        return -math.inf if a < 0 and b % 2 == 1 else math.inf
+    except ValueError:
+        raise _Unknown from None
 
 
 def _compare(op, a, b) -> bool:

@@ -134,6 +134,18 @@ def test_criteria_are_parsed_not_evaluated():
             Criterion.parse("x", bad, "criteria.x")
 
 
+def test_a_criterion_power_that_overflows_or_has_no_real_value_never_raises():
+    """`**` is allowed: a float overflow is an infinity (as `*` gives), a negative base to a fractional power
+    is no real number, so the criterion is undefined for that run (None), as for a missing metric."""
+    big = Criterion.parse("big", "9 ** 9 ** 9 <= fn_max_N", "criteria.big")
+    assert big.evaluate({"fn_max_N": 150.0}) is False
+    assert Criterion.parse("neg", "-(fn_max_N ** 3.0) <= 0", "c").evaluate({"fn_max_N": -1e200}) is False
+    root = Criterion.parse("root", "fn_overshoot_pct ** 0.5 <= 2", "criteria.root")
+    assert root.evaluate({"fn_overshoot_pct": 3.0}) is True
+    assert root.evaluate({"fn_overshoot_pct": -3.0}) is None
+    assert root.margin({"fn_overshoot_pct": -3.0}) is None
+
+
 @pytest.mark.parametrize("over, where, says", [
     ({"vary": {"plant.sensor.noise_stdd_N": "uniform(0, 1)"}}, "vary.plant.sensor.noise_stdd_N",
      "no such config key"),
