@@ -1,8 +1,9 @@
 # Case 3 (the 1 mm lump) at the daemon's rate with the force-limiting law: Fn <= F_nmax by construction.
 # control.law: force_limit keeps position control along the path (eqs. 9-10, the paper's kp and kv) and
 # bounds the normal reference by the surface estimated from the measured force (inverse of the contact
-# model) plus the depth at F_nmax, predicted across the one cycle of command delay (README, "Control laws
-# at daemon rates"). Two passes: the first cuts the ~0.49 mm the cap allows, the second most of the rest.
+# model) plus the depth at F_nmax, predicted across the one cycle of command delay (README, "The laws and
+# what they achieve"; docs/paper.md). Two passes: the first cuts the ~0.49 mm the cap allows, the second
+# most of the rest.
 # Everything else is paper_case3_lump_1mm.yaml:
 #   - lump: 10 mm wide at the base with 3 mm raised-cosine flanks, centred 15 mm into a 30 mm scan;
 #     the part moves past the tool at v_w = 20 mm/s (1.8 s per pass with the 3 mm leads)

@@ -3,7 +3,8 @@
 # kn = 0.75 holds Fn within a few N of the cap (proportional force loop: a small steady offset above it)
 # and cuts the full ~0.5 mm. Everything else is paper_case3_lump_1mm.yaml:
 #   - lump: 10 mm wide at the base with 3 mm raised-cosine flanks (a smooth weld-bead-like bump),
-#     centred 15 mm into a 30 mm scan; the part moves past the tool at v_w = 20 mm/s (1.5 s per pass)
+#     centred 15 mm into a 30 mm scan; the part moves past the tool at v_w = 20 mm/s (1.5 s over the part,
+#     1.8 s per pass with the 3 mm leads)
 #   - arm: uniform rods, gravity in the arm's plane (-y); control at 1 kHz with one cycle of command
 #     delay and 20 kHz physics (the rates of the live HIL rig)
 scenario:

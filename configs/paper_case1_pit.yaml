@@ -1,7 +1,8 @@
 # Paper case 1 (Fig. 3): a 1 mm deep pit; Fn ~60 N, 0 N over the pit (no contact), back to ~60 N.
 # Eq. 17 positions, eq. 18 gains. What the paper leaves open, chosen here:
 #   - pit: 1 mm deep, 5 mm wide with 0.5 mm raised-cosine edges,
-#     centred 15 mm into a 30 mm scan; the part moves past the tool at v_w = 20 mm/s (1.5 s per pass)
+#     centred 15 mm into a 30 mm scan; the part moves past the tool at v_w = 20 mm/s (1.5 s over the part,
+#     1.8 s per pass with the 3 mm leads)
 #   - arm: uniform rods, gravity in the arm's plane (-y); control at 1 kHz with one cycle of command
 #     delay and 20 kHz physics (the rates of the live HIL rig)
 scenario:

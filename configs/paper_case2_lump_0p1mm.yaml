@@ -1,7 +1,8 @@
 # Paper case 2 (Fig. 4): a 0.1 mm lump; Fn rises from ~60 N to ~90 N, stays below F_nmax, lump removed.
 # Eq. 17 positions, eq. 18 gains. What the paper leaves open, chosen here:
 #   - lump: 0.1 mm high, 10 mm wide at the base with 3 mm raised-cosine flanks,
-#     centred 15 mm into a 30 mm scan; the part moves past the tool at v_w = 20 mm/s (1.5 s per pass)
+#     centred 15 mm into a 30 mm scan; the part moves past the tool at v_w = 20 mm/s (1.5 s over the part,
+#     1.8 s per pass with the 3 mm leads)
 #   - arm: uniform rods, gravity in the arm's plane (-y); control at 1 kHz with one cycle of command
 #     delay and 20 kHz physics (the rates of the live HIL rig)
 scenario:

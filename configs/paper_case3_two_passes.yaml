@@ -1,7 +1,9 @@
-# Paper case 3 with a second pass: the second pass grinds what the first left, again capped at F_nmax.
+# Paper case 3 with a second pass: the second pass grinds what the first left. At the daemon's 1 kHz with one
+# cycle of delay the paper's kn = 10 switch chatters (grind analyze): pass 2 peaks at ~175 N, above F_nmax.
 # Eq. 17 positions, eq. 18 gains. What the paper leaves open, chosen here:
 #   - lump: 10 mm wide at the base with 3 mm raised-cosine flanks (a smooth weld-bead-like bump),
-#     centred 15 mm into a 30 mm scan; the part moves past the tool at v_w = 20 mm/s (1.5 s per pass)
+#     centred 15 mm into a 30 mm scan; the part moves past the tool at v_w = 20 mm/s (1.5 s over the part,
+#     1.8 s per pass with the 3 mm leads)
 #   - arm: uniform rods, gravity in the arm's plane (-y); control at 1 kHz with one cycle of command
 #     delay and 20 kHz physics (the rates of the live HIL rig)
 scenario:

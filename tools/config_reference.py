@@ -3,7 +3,7 @@
     .venv/bin/python tools/config_reference.py > /tmp/ref.md
 
 docs/configuration.md holds this output (tools/update_readme.py); tests/test_readme.py checks that every
-key is listed there.
+key is listed there, and that the table is exactly its output.
 """
 
 from __future__ import annotations
