@@ -317,6 +317,9 @@ def cmd_up(args) -> int:
         if note:
             print(f"up: {note}")
         _plot_live(cfg, out)
+    for role, code in codes.items():
+        if code not in (ExitCode.OK, 130, -signal.SIGTERM):
+            print(f"up: {role}: {_stop_reason(out, role)}", file=sys.stderr)
     print(f"up: exit codes {codes}; outputs in {out}/")
     if any(v == ExitCode.CONFIG for v in codes.values()):
         return ExitCode.CONFIG
@@ -324,6 +327,18 @@ def cmd_up(args) -> int:
         return 130
     bad = [v for v in codes.values() if v != ExitCode.OK]
     return ExitCode.OK if not bad else (bad[0] if bad[0] > 0 else ExitCode.FAULT)
+
+
+def _stop_reason(out: Path, role: str) -> str:
+    """Why a child ended badly: the status in its metrics file, else the last line of its log."""
+    m = _read_json(out / ("plant_metrics.json" if role == "plant" else "metrics.json"))
+    if isinstance(m, dict) and m.get("status"):
+        return str(m["status"])
+    try:
+        lines = [x for x in (out / f"{role}.log").read_text(errors="replace").splitlines() if x.strip()]
+    except OSError:
+        lines = []
+    return lines[-1] if lines else f"no metrics and no log (see {out})"
 
 
 def _remove(path: Path | None) -> None:

@@ -103,3 +103,13 @@ def test_doctor_from_its_own_json_still_judges_it(capsys):
     rc = main(["doctor", "--from", str(ROOT / "docs" / "runs" / "doctor_2026-12-17" / "quiet_force_limit.json")])
     out = capsys.readouterr().out
     assert rc == 0 and "1 kHz: TOO SLOW" in out
+
+
+def test_up_says_why_a_process_stopped_when_it_ends_before_the_run(tmp_path):
+    """A CAN channel that does not exist (or no CAN in this kernel at all): the plant cannot open its transport
+    and ends with a fault. The user reads why on the terminal, not only in plant.log."""
+    r = subprocess.run([sys.executable, "-m", "grind.cli", "up", CASE3, "--out", str(tmp_path / "o"), "--rerun", "off",
+                        "--set", "transport.kind=can", "--set", "transport.can.channel=nocan9"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 3, r.stdout + r.stderr
+    assert "up: plant: fault: cannot open the can transport" in r.stderr
