@@ -164,11 +164,14 @@ def summary_rows(metrics: dict, plant: dict | None) -> list[tuple[str, str, str]
     return rows
 
 
-def deadlines_note(metrics: dict, plant: dict | None, period_s: float) -> str:
+def deadlines_note(metrics: dict, plant: dict | None, period_s: float, codes: dict | None = None) -> str:
     """hil_core.timing.missed_deadlines_note for the pair: either side's status, the plant's cycle counts (its
-    truth: cycles without a command) where it wrote them, else the controller's."""
+    truth: cycles without a command) where it wrote them, else the controller's. A side killed by a signal
+    (exit code < 0: kill -9, a crash) explains the other's watchdog itself: no note then."""
     from hil_core.timing import missed_deadlines_note
 
+    if codes and any(c is not None and c < 0 and c != -signal.SIGTERM for c in codes.values()):
+        return ""
     status = f"{metrics.get('status') or ''} {(plant or {}).get('status') or ''}"
     t = (plant or {}).get("timing") or metrics.get("timing") or {}
     return missed_deadlines_note(status, t.get("cycles") or 0, t.get("misses") or 0, period_s)
@@ -313,13 +316,14 @@ def cmd_up(args) -> int:
     plant = _read_json(out / "plant_metrics.json")
     if metrics is not None:
         print(format_summary(summary_rows(metrics, plant)))
-        note = deadlines_note(metrics, plant, cfg.control.period_s)
+        note = deadlines_note(metrics, plant, cfg.control.period_s, codes)
         if note:
             print(f"up: {note}")
         _plot_live(cfg, out)
     for role, code in codes.items():
         if code not in (ExitCode.OK, 130, -signal.SIGTERM):
-            print(f"up: {role}: {_stop_reason(out, role)}", file=sys.stderr)
+            killed = f"killed by {signal.Signals(-code).name}; " if code < 0 and -code in signal.valid_signals() else ""
+            print(f"up: {role}: {killed}{_stop_reason(out, role)}", file=sys.stderr)
     print(f"up: exit codes {codes}; outputs in {out}/")
     if any(v == ExitCode.CONFIG for v in codes.values()):
         return ExitCode.CONFIG

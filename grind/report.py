@@ -182,7 +182,12 @@ def recompute_missing(run_dir: Path, plots: bool = True) -> list[str]:
             if not (d / series).exists():
                 continue
             if (d / metrics).exists():
-                lines.append(f"{d}: {side}: ended cleanly, {metrics} is the daemon's own")
+                earlier = (_read(d / metrics) or {}).get("recomputed")
+                if isinstance(earlier, dict):  # written here (or by grind up) before, not by the daemon
+                    lines.append(f"{d}: {side}: did not end cleanly, {metrics} was recomputed before from the "
+                                 f"streamed files ({earlier.get('rows')} rows): left as it is")
+                else:
+                    lines.append(f"{d}: {side}: ended cleanly, {metrics} is the daemon's own")
                 continue
             if not (d / config).exists():
                 lines.append(f"{d}: {side}: {series} without {config} (an older version's run): not recomputed")

@@ -183,6 +183,18 @@ def test_a_run_stopped_on_missed_deadlines_says_so_and_points_to_the_doctor():
     assert deadlines_note({"status": "ok", "timing": {"cycles": 100, "misses": 0}}, None, 0.001) == ""
 
 
+def test_a_controller_killed_mid_run_is_not_called_a_missed_deadline():
+    """kill -9 of the controller: the plant's watchdog trips (it cannot tell dead from late), but grind up knows
+    the controller died by a signal, so it does not send the user to grind doctor."""
+    plant_m = {"status": "peer lost: watchdog: no valid command for 20 ms (plant.watchdog_s = 0.02 s)",
+               "timing": {"cycles": 2598, "misses": 25}}
+    ctrl_m = {"status": "did not end cleanly (metrics recomputed by grind report from the streamed files)",
+              "timing": {"cycles": 2046, "misses": 0}}
+    assert deadlines_note(ctrl_m, plant_m, 0.001, {"plant": 4, "controller": -9}) == ""
+    assert "stopped on missed deadlines" in deadlines_note(ctrl_m, plant_m, 0.001, {"plant": 4, "controller": 4})
+    assert "stopped on missed deadlines" in deadlines_note(ctrl_m, plant_m, 0.001)
+
+
 def _doctor(*args, timeout=120):
     return subprocess.run([sys.executable, "-m", "grind.cli", "doctor", *args], cwd=ROOT, capture_output=True,
                           text=True, timeout=timeout)

@@ -197,3 +197,20 @@ def test_a_restarted_serving_plant_numbers_its_sessions_after_the_ones_on_disk(t
     assert restarted.session_dir().name == f"session-{7 + restarted.session:04d}"
     one_shot = PlantDaemon(load_config(CONFIGS / "paper_case3_lump_1mm.yaml"), tmp_path)
     assert one_shot.session_dir() == tmp_path
+
+
+def test_report_after_a_recompute_does_not_call_the_recomputed_metrics_the_daemons_own(tmp_path):
+    """grind up recomputes a killed side's metrics at its end; a later `grind report` must still say that
+    side did not end cleanly, not that the file is the daemon's own."""
+    from grind.report import recompute_missing
+
+    (tmp_path / crec.TIMESERIES_FILE).write_text("t_s\n0.0\n")
+    (tmp_path / crec.METRICS_FILE).write_text(json.dumps(
+        {"status": "did not end cleanly (metrics recomputed by grind report from the streamed files)",
+         "recomputed": {"rows": 2046, "t_last_s": 2.046, "notes": [], "torn_last_line_dropped": False}}))
+    (tmp_path / prec.TIMESERIES_FILE).write_text("t_s\n0.0\n")
+    (tmp_path / prec.METRICS_FILE).write_text(json.dumps({"status": "ok"}))
+    lines = recompute_missing(tmp_path, plots=False)
+    assert any("controller: did not end cleanly" in x and "recomputed" in x and "2046 rows" in x for x in lines), lines
+    assert any("plant: ended cleanly" in x for x in lines), lines
+    assert not any("controller: ended cleanly" in x for x in lines), lines
