@@ -113,3 +113,20 @@ def test_up_says_why_a_process_stopped_when_it_ends_before_the_run(tmp_path):
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 3, r.stdout + r.stderr
     assert "up: plant: fault: cannot open the can transport" in r.stderr
+
+
+class _ClosedPipe:
+    """stdout of `grind ... | head -1` once head has gone."""
+
+    def write(self, _text):
+        raise BrokenPipeError(32, "Broken pipe")
+
+    def flush(self):
+        raise BrokenPipeError(32, "Broken pipe")
+
+
+def test_output_into_a_closed_pipe_ends_quietly(monkeypatch, capsys):
+    monkeypatch.setattr(sys, "stdout", _ClosedPipe())
+    rc = main(["analyze", CASE3])
+    assert rc == 141  # 128 + SIGPIPE, as a shell reports a process killed by it
+    assert "Traceback" not in capsys.readouterr().err
