@@ -93,11 +93,11 @@ def config_from_dict(data: dict, base_dir: Path | None = None) -> Config:
         cfg = Config.model_validate(data)
     except ValidationError as e:
         raise _format_validation_error(e) from None
-    check_semantics(cfg)
     if base_dir is not None:
-        # resolve sampled-profile paths relative to the config file
+        # resolve sampled-profile paths relative to the config file (before the checks, which read them)
         feats = [f.resolved(base_dir) for f in cfg.workpiece.features]
         cfg = cfg.model_copy(update={"workpiece": cfg.workpiece.model_copy(update={"features": feats})})
+    check_semantics(cfg)
     return cfg
 
 

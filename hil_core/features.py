@@ -9,7 +9,7 @@ kinds. What a feature answers (WorkpieceFeature's methods; the defaults mean "no
   signed_height_mm()  its height (> 0 towards the tool), metrics feature_height_mm
   removal_metric      whether feature_removed_mm measures it (False: reported as 0, a pit)
   remaining_metric    whether feature_remaining_mm measures it (a lump)
-  check()             cross-key problems as [(key below the item, message)] (exit 2 naming the key)
+  check()             problems of its keys (cross-key, a file it reads) as [(key below the item, message)] (exit 2)
   resolved(base_dir)  a copy with paths made absolute against the config file's folder
 
 A new feature: one section class here (or in any module) and one FEATURES.register call.
@@ -189,6 +189,19 @@ class FileFeature(WorkpieceFeature):
     def extent_mm(self):
         return -math.inf, math.inf
 
+    def check(self):
+        # read now, at config load: a missing or malformed file is a config error naming this key, not a
+        # traceback once the workpiece is built (in a live plant: after it started)
+        try:
+            load_profile_csv(self.path)
+        except OSError as e:
+            return [("path", f"cannot read {self.path}: {e.strerror}")]
+        except UnicodeDecodeError:
+            return [("path", f"{self.path} is not UTF-8 text (a CSV of s_mm,height_mm?)")]
+        except ValueError as e:
+            return [("path", str(e))]
+        return []
+
     def resolved(self, base_dir):
         if Path(self.path).is_absolute():
             return self
@@ -198,7 +211,7 @@ class FileFeature(WorkpieceFeature):
 def load_profile_csv(path: str) -> tuple[np.ndarray, np.ndarray]:
     """A sampled profile: CSV rows `s_mm,height_mm` (a header row is allowed), s increasing."""
     s_vals, h_vals = [], []
-    with open(path, newline="") as f:
+    with open(path, newline="", encoding="utf-8") as f:
         for row in csv.reader(f):
             if not row or row[0].strip().startswith("#"):
                 continue

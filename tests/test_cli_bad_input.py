@@ -130,3 +130,22 @@ def test_output_into_a_closed_pipe_ends_quietly(monkeypatch, capsys):
     rc = main(["analyze", CASE3])
     assert rc == 141  # 128 + SIGPIPE, as a shell reports a process killed by it
     assert "Traceback" not in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("content, says", [
+    (None, "No such file or directory"),
+    (b"s_mm,height_mm\n0,0\n1,abc\n", "bad row"),
+    (b"s_mm,height_mm\n0,0\n", "at least two rows"),
+    (b"\xff\xfe\x00\x01", "UTF-8"),
+])
+def test_a_sampled_profile_that_cannot_be_read_is_a_config_error(content, says, tmp_path, capsys):
+    """kind: file reads its CSV when the config is loaded: a bad one exits 2 naming the key, before a run
+    (or a live plant) starts, not with a traceback once the workpiece is built."""
+    csv = tmp_path / "profile.csv"
+    if content is not None:
+        csv.write_bytes(content)
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("workpiece:\n  features:\n    - {kind: file, path: profile.csv}\n")
+    assert main(["sim", str(cfg), "--out", str(tmp_path / "o"), "--no-plots", "--quiet"]) == 2
+    line = one_error_line(capsys)
+    assert "workpiece.features.0.path" in line and says in line
