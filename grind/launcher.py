@@ -35,6 +35,7 @@ from pathlib import Path
 
 from grind.args import make_out_dir
 from grind.service import ServiceProcess
+from hil_core.config import ConfigError
 from hil_core.config_load import load_config
 from hil_core.node import ExitCode
 
@@ -186,7 +187,14 @@ def format_summary(rows) -> str:
 
 def cmd_up(args) -> int:
     cfg = load_config(args.config, args.set)  # refuse a bad config before starting anything
-    out = make_out_dir(args.out if args.out else Path("runs") / cfg.scenario.name)
+    if args.duration is not None and not args.duration > 0:
+        raise ConfigError("--duration", f"must be > 0 s, got {args.duration:g}")
+    out_arg = Path(args.out) if args.out else Path("runs") / cfg.scenario.name
+    if args.rerun:
+        from grind.live_cli import telemetry_config
+
+        telemetry_config(cfg, args.rerun, out_arg)  # a bad mode or URL: refused here, not by both children
+    out = make_out_dir(out_arg)
     from hil_core.telemetry import merge_rrd, new_recording_id
 
     rec_id = new_recording_id()
@@ -247,6 +255,7 @@ def cmd_up(args) -> int:
                                notify_dir, out / "controller.log"))
     total = cfg.pass_duration_s * cfg.scenario.passes
     announced = False
+    duration_stop = False
     last_progress = t_start
     grace_deadline = None
     try:
@@ -268,9 +277,11 @@ def cmd_up(args) -> int:
             if announced and now - last_progress >= 1.0:
                 last_progress = now
                 print(f"up: {min(now - t_run, total):.1f} / {total:.1f} s", flush=True)
-            if announced and args.duration is not None and now - t_run > args.duration:
-                for c in children:
-                    c.terminate()
+            if announced and args.duration is not None and now - t_run > args.duration and not duration_stop:
+                # once, and the controller only: it retracts and sends CMD_FINAL, so the plant ends the run
+                # itself (the order of `systemctl stop grind-plant`); the grace below covers a plant that does not
+                duration_stop = True
+                children[1].terminate()
             if any(c.proc.poll() is not None for c in children):
                 # one side ended: give the other its own safe stop (watchdog / peer lost), then insist
                 if all(c.proc.poll() is not None for c in children):
@@ -320,8 +331,10 @@ def cmd_up(args) -> int:
         if note:
             print(f"up: {note}")
         _plot_live(cfg, out)
+    duration_stopped = (duration_stop and codes.get("controller") in (0, 130)
+                        and codes.get("plant") in (0, 130, ExitCode.PEER_LOST))  # the plant saw its controller end
     for role, code in codes.items():
-        if code not in (ExitCode.OK, 130, -signal.SIGTERM):
+        if code not in (ExitCode.OK, 130, -signal.SIGTERM) and not duration_stopped:
             killed = f"killed by {signal.Signals(-code).name}; " if code < 0 and -code in signal.valid_signals() else ""
             print(f"up: {role}: {killed}{_stop_reason(out, role)}", file=sys.stderr)
     print(f"up: exit codes {codes}; outputs in {out}/")
@@ -329,6 +342,8 @@ def cmd_up(args) -> int:
         return ExitCode.CONFIG
     if stop_requested and all(v in (0, 130, -signal.SIGTERM) for v in codes.values()):
         return 130
+    if duration_stopped:
+        return ExitCode.OK  # the stop --duration asked for
     bad = [v for v in codes.values() if v != ExitCode.OK]
     return ExitCode.OK if not bad else (bad[0] if bad[0] > 0 else ExitCode.FAULT)
 

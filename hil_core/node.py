@@ -37,7 +37,7 @@ from enum import Enum, IntEnum
 from pathlib import Path
 from typing import Any, Callable
 
-from hil_core.config import Config
+from hil_core.config import Config, ConfigError
 from hil_core.live import MLOCK_NOTE, io_threads_fifo, process_limits, rt_config, transport_description
 from hil_core.rt import RtError, RtReport, apply_rt
 from hil_core.sdnotify import SdNotifier, Watchdog, watchdog_period_s
@@ -251,10 +251,18 @@ class Node:
         return True
 
     def run(self) -> int:
-        """The whole lifecycle; returns the exit code. Outputs are written whatever happens."""
+        """The whole lifecycle; returns the exit code. Outputs are written whatever happens once the transport
+        is open; a config problem found while opening it (a ConfigError: the key file) propagates, the caller
+        prints its one line and exits 2, and nothing is written: no run began."""
+        refused = False
         try:
             self.io_threads = io_threads_fifo(self.cfg.rt)
-            if not self.open() or not self._apply_rt():
+            try:
+                opened = self.open()
+            except ConfigError:
+                refused = True
+                raise
+            if not opened or not self._apply_rt():
                 return self.exit_code
             self.log.info("%s", self.start_line())
             self.started()
@@ -271,19 +279,22 @@ class Node:
                     break
             return self.exit_code
         finally:
-            self.notifier.stopping(f"{self.ROLE}: {self.status}")
+            self.notifier.stopping(f"{self.ROLE}: {'config error' if refused else self.status}")
             if self.transport is not None:
                 self.send_final_heartbeat()
             if self.tel is not None:
                 self.tel.close()  # before the outputs: the metrics report the final rows sent / drops
             try:
-                self.end_records()
-                self.write_outputs()
+                if not refused:
+                    self.end_records()
+                    self.write_outputs()
             finally:
                 if self.transport is not None:
                     self.transport.close()
-                note = missed_deadlines_note(self.status, self.mon.cycles, self.mon.misses, self.Ts) if self.mon else ""
-                self.log.info("%s", self.summary_line() + (f"; {note}" if note else ""))
+                if not refused:
+                    note = (missed_deadlines_note(self.status, self.mon.cycles, self.mon.misses, self.Ts)
+                            if self.mon else "")
+                    self.log.info("%s", self.summary_line() + (f"; {note}" if note else ""))
 
     # ---- outputs ------------------------------------------------------------------------------------
     def transport_metrics(self) -> dict:

@@ -149,3 +149,27 @@ def test_a_sampled_profile_that_cannot_be_read_is_a_config_error(content, says, 
     assert main(["sim", str(cfg), "--out", str(tmp_path / "o"), "--no-plots", "--quiet"]) == 2
     line = one_error_line(capsys)
     assert "workpiece.features.0.path" in line and says in line
+
+
+@pytest.mark.parametrize("role", ["plant", "controller"])
+def test_a_daemon_refused_its_key_says_so_in_one_line_and_writes_no_metrics(role, tmp_path):
+    """A missing key file is found when the transport opens: exit 2 with the one line naming
+    security.key_path, and no metrics file saying `ok` for a run that never started."""
+    out = tmp_path / "o"
+    r = subprocess.run([sys.executable, "-m", "grind.cli", role, "--config", CASE3, "--out", str(out),
+                        "--set", f"security.key_path={tmp_path / 'no.key'}"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=120)
+    err = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(err) == 1, r.stderr
+    assert "security.key_path" in err[0] and "no.key" in err[0]
+    assert not (out / "plant_metrics.json").exists() and not (out / "metrics.json").exists()
+
+
+def test_up_refuses_a_bad_rerun_or_duration_before_starting_anything(tmp_path, capsys):
+    assert main(["up", CASE3, "--out", str(tmp_path / "o"), "--rerun", "bogus"]) == 2
+    assert one_error_line(capsys).startswith("grind: config error: --rerun:")
+    assert main(["up", CASE3, "--out", str(tmp_path / "o"), "--rerun", "connect", "foo"]) == 2
+    assert one_error_line(capsys).startswith("grind: config error: telemetry")
+    assert main(["up", CASE3, "--out", str(tmp_path / "o"), "--duration", "-1"]) == 2
+    assert one_error_line(capsys).startswith("grind: config error: --duration:")
+    assert not (tmp_path / "o" / "plant.log").exists()

@@ -75,3 +75,19 @@ def test_up_refuses_a_bad_config_before_starting(tmp_path):
                         "control.kp=-5"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "control.kp" in r.stderr
     assert not (tmp_path / "x" / "plant.log").exists()
+
+
+def test_up_duration_stops_the_pair_cleanly(tmp_path):
+    """--duration S: the controller is stopped once (its retract and CMD_FINAL reach the plant, which ends
+    the run), both write their outputs, and the stop the user asked for is a success: exit 0, not a fault
+    of a plant killed by a second SIGTERM and a controller that lost its peer."""
+    out = tmp_path / "run"
+    argv = up_argv(out, free_port(), "--rerun", "off", "--duration", "0.3") + ["--set", "scenario.passes=30"]
+    r = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=180,
+                       env=dict(os.environ, RERUN_ANALYTICS="0"))
+    assert r.returncode == 0, r.stdout + r.stderr
+    codes = [line for line in r.stdout.splitlines() if line.startswith("up: exit codes")][0]
+    assert "'controller': 130" in codes and "-15" not in codes, codes  # no second SIGTERM killed anyone
+    m = json.loads((out / "metrics.json").read_text())
+    p = json.loads((out / "plant_metrics.json").read_text())
+    assert m["sim_time_s"] < 30 * 1.1 and p["status"] != ""  # stopped early, both outputs written
