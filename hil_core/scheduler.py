@@ -57,8 +57,13 @@ class FixedRateTimer:
         assert self.start_ns is not None
         return self.start_ns + index * self.period_ns
 
-    def wait(self) -> Tick:
-        """Block until the next deadline; return which tick it is and how late we woke."""
+    def wait(self, before_spin: Callable[[], None] | None = None) -> Tick:
+        """Block until the next deadline; return which tick it is and how late we woke.
+
+        before_spin: called once after the sleep, before the spin, where the timer slept and at least half the
+        spin is still left before the deadline (a sleep that woke late skips it, so that it does not turn the
+        sleep's jitter into lateness): work that uses the spin's time (the live plant runs its cycle's native
+        code once on scratch data there, plant.warm_cycle)."""
         if self.start_ns is None:
             self.start()
         clock = self._clock
@@ -81,6 +86,8 @@ class FixedRateTimer:
             sleep_ns = deadline - now - self.spin_ns
             if sleep_ns > 0:
                 self._sleep(sleep_ns * 1e-9)
+                if before_spin is not None and deadline - clock() >= self.spin_ns >> 1:
+                    before_spin()
             now = clock()
             while now < deadline:  # spin the last bit: sleep's wake-up jitter is far larger than this
                 now = clock()
