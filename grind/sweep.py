@@ -75,6 +75,7 @@ def sweep(config: str, varies: list[tuple[str, list[str]]], out: Path, overrides
         ov = list(overrides) + [f"{k}={v}" for k, v in p.items()]
         load_config(config, ov)
         runs.append(ov)
+    out = make_out_dir(out)
     keys = [k for k, _ in varies]
     schema = run_schema({k: _column_type([_yaml(v) for v in vals]) for k, vals in varies})
     if (out / engine.RUNS).exists() and not resume:
@@ -179,7 +180,11 @@ def cmd_sweep(args) -> int:
     varies = [parse_vary(v) for v in args.vary]
     if args.jobs is not None and (args.jobs < 1 or args.scheduler):
         raise ConfigError("--jobs", "a positive integer, for the local cluster only (not with --scheduler)")
-    rows = sweep(args.config, varies, make_out_dir(args.out), args.set, metric=args.metric, jobs=args.jobs,
+    seen = [k for k, _ in varies]
+    for k in seen:
+        if seen.count(k) > 1:
+            raise ConfigError("--vary", f"{k} is given twice: one --vary per key, with all its values")
+    rows = sweep(args.config, varies, Path(args.out), args.set, metric=args.metric, jobs=args.jobs,
                  progress=not args.quiet, scheduler=args.scheduler, resume=args.resume)
     bad = sum(1 for r in rows if r["status"] != "ok")
     print(f"wrote {args.out}/runs.parquet, sweep.csv, sweep.png: {len(rows)} runs, {bad} not ok")

@@ -173,3 +173,14 @@ def test_up_refuses_a_bad_rerun_or_duration_before_starting_anything(tmp_path, c
     assert main(["up", CASE3, "--out", str(tmp_path / "o"), "--duration", "-1"]) == 2
     assert one_error_line(capsys).startswith("grind: config error: --duration:")
     assert not (tmp_path / "o" / "plant.log").exists()
+
+
+def test_sweep_refuses_a_key_varied_twice_and_makes_no_folder_for_a_bad_grid(tmp_path, capsys):
+    out = tmp_path / "sw"
+    assert main(["sweep", CASE3, "--vary", "control.kn=1,2", "--vary", "control.kn=3", "--out", str(out),
+                 "--quiet"]) == 2
+    line = one_error_line(capsys)
+    assert "--vary" in line and "control.kn" in line and "twice" in line
+    assert main(["sweep", CASE3, "--vary", "control.law=paper,nosuch", "--out", str(out), "--quiet"]) == 2
+    assert "control.law" in one_error_line(capsys)
+    assert not out.exists()
