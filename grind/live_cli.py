@@ -32,7 +32,7 @@ def add_daemon_args(ap) -> None:
     ap.add_argument("--out", help="output directory (default runs/<scenario name>)")
     add_plant_arg(ap)
     ap.add_argument("--rerun", nargs="+", metavar=("MODE", "ARG"),
-                    help="telemetry sink: off | save PATH | connect URL (default: the config's telemetry)")
+                    help="telemetry sink: off | save [PATH] | connect [URL] (default: the config's telemetry)")
 
 
 def run_role(role: str, args) -> int:
@@ -82,7 +82,7 @@ def register(sub, add_config_args) -> None:
     sp.add_argument("--duration", type=float, metavar="S", help="stop both after S seconds of the run")
     sp.add_argument("--out", help="output directory (default runs/<scenario name>)")
     sp.add_argument("--rerun", nargs="+", metavar=("MODE", "ARG"),
-                    help="telemetry: off | save [PATH] | connect URL (default: save, merged into recording.rrd)")
+                    help="telemetry: off | save [PATH] | connect [URL] (default: save, merged into recording.rrd)")
     sp.add_argument("--viewer", action="store_true", help="start a local Rerun web viewer and stream to it")
     sp.set_defaults(func=_cmd_up)
 
