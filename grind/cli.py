@@ -86,10 +86,11 @@ def cmd_can_budget(args) -> int:
         can_budget.check_budget(rate, can.bitrate_bps, can.layout, can.data_bitrate_bps if can.layout == "fd" else None,
                                 mac=mac)
     except can_budget.BudgetError as e:
-        print(f"configured bus: OVERLOADED: {e}")
+        print(f"configured bus: OVERLOADED: {e}", file=sys.stderr if args.json else sys.stdout)
         return ExitCode.FAULT
+    # with --json the verdict goes to stderr: stdout stays one JSON document
     print(f"configured bus ({can.layout}, {can.bitrate_bps / 1e6:g} Mbit/s, security {cfg.security.mode}): "
-          "within budget")
+          "within budget", file=sys.stderr if args.json else sys.stdout)
     return ExitCode.OK
 
 

@@ -2,6 +2,7 @@
 a directory, a typo in a feature's key, a list too short, a doctor file that is not one. Each exits 2 with one
 line naming the key or the option, never a traceback."""
 
+import json
 import subprocess
 import sys
 
@@ -184,3 +185,11 @@ def test_sweep_refuses_a_key_varied_twice_and_makes_no_folder_for_a_bad_grid(tmp
     assert main(["sweep", CASE3, "--vary", "control.law=paper,nosuch", "--out", str(out), "--quiet"]) == 2
     assert "control.law" in one_error_line(capsys)
     assert not out.exists()
+
+
+def test_can_budget_json_is_json_alone_on_stdout(capsys):
+    assert main(["can-budget", CASE3, "--json"]) == 0
+    captured = capsys.readouterr()
+    rows = json.loads(captured.out)
+    assert {r["layout"] for r in rows} >= {"classic", "fd"}
+    assert "within budget" in captured.err
