@@ -38,6 +38,7 @@ from grind.service import ServiceProcess
 from hil_core.config import ConfigError
 from hil_core.config_load import load_config
 from hil_core.node import ExitCode
+from protocol.zenoh_config import DEFAULT_ENDPOINT
 
 VIEWER_GRPC_PORT = 9876
 VIEWER_WEB_PORT = 9090
@@ -61,6 +62,19 @@ def _port_free(port: int) -> bool:
         except OSError:
             return False
     return True
+
+
+def _free_zenoh_endpoint(cfg) -> str | None:
+    """A free loopback endpoint for the pair when its config leaves the Zenoh endpoints at their default and
+    the default port is taken (two `grind up` at once on one machine); None: keep the config's."""
+    z = cfg.transport.zenoh
+    if (cfg.transport.kind != "zenoh" or z.listen_endpoints is not None or z.connect_endpoints is not None
+            or z.base_config_path is not None):
+        return None
+    default_port = int(DEFAULT_ENDPOINT.rsplit(":", 1)[1])
+    if _port_free(default_port):
+        return None
+    return f"tcp/127.0.0.1:{_pick_port(default_port, {default_port})}"
 
 
 def _pick_port(preferred: int, taken: set[int]) -> int:
@@ -195,6 +209,10 @@ def cmd_up(args) -> int:
 
         telemetry_config(cfg, args.rerun, out_arg)  # a bad mode or URL: refused here, not by both children
     out = make_out_dir(out_arg)
+    moved = _free_zenoh_endpoint(cfg)
+    if moved:
+        print(f"up: {DEFAULT_ENDPOINT} is in use (another pair?); this run listens on {moved}", flush=True)
+        args.set = [*args.set, f"transport.zenoh.listen_endpoints=[{moved}]"]
     from hil_core.telemetry import merge_rrd, new_recording_id
 
     rec_id = new_recording_id()

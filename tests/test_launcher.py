@@ -91,3 +91,26 @@ def test_up_duration_stops_the_pair_cleanly(tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     p = json.loads((out / "plant_metrics.json").read_text())
     assert m["sim_time_s"] < 30 * 1.1 and p["status"] != ""  # stopped early, both outputs written
+
+
+def test_up_moves_to_a_free_port_when_the_default_one_is_taken(tmp_path):
+    """Another pair (another user's `grind up`) holds tcp/127.0.0.1:7447: a config that leaves the endpoints
+    at their default runs on a free loopback port instead, and says so."""
+    import socket
+
+    holder = socket.socket()
+    try:
+        holder.bind(("127.0.0.1", 7447))
+        holder.listen()
+    except OSError:
+        pass  # taken already: the same situation
+    try:
+        argv = [sys.executable, "-m", "grind.cli", "up", CONFIG, "--out", str(tmp_path / "run"), "--rerun", "off"]
+        for s in SHORT + LOCKSTEP:
+            argv += ["--set", s]
+        r = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=180,
+                           env=dict(os.environ, RERUN_ANALYTICS="0"))
+    finally:
+        holder.close()
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "tcp/127.0.0.1:7447 is in use" in r.stdout
