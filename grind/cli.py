@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import signal
 import sys
 from pathlib import Path
 
-from grind.args import add_plant_arg
+from grind.args import add_plant_arg, make_out_dir
 from hil_core.config import ConfigError
 from hil_core.config_load import load_config
 from hil_core.node import ExitCode
@@ -32,8 +34,8 @@ def cmd_sim(args) -> int:
         raise ConfigError("--rerun", f"expected off | save [PATH] | connect [URL], got {' '.join(args.rerun)!r}")
 
     cfg = load_config(args.config, args.set)
+    out = make_out_dir(args.out if args.out else Path("runs") / cfg.scenario.name)
     res = simulate(cfg, progress=not args.quiet)
-    out = Path(args.out) if args.out else Path("runs") / cfg.scenario.name
     write_outputs(res, out, plots=not args.no_plots)
     m = res.metrics
     print(summary_table(m))
@@ -84,10 +86,11 @@ def cmd_can_budget(args) -> int:
         can_budget.check_budget(rate, can.bitrate_bps, can.layout, can.data_bitrate_bps if can.layout == "fd" else None,
                                 mac=mac)
     except can_budget.BudgetError as e:
-        print(f"configured bus: OVERLOADED: {e}")
+        print(f"configured bus: OVERLOADED: {e}", file=sys.stderr if args.json else sys.stdout)
         return ExitCode.FAULT
+    # with --json the verdict goes to stderr: stdout stays one JSON document
     print(f"configured bus ({can.layout}, {can.bitrate_bps / 1e6:g} Mbit/s, security {cfg.security.mode}): "
-          "within budget")
+          "within budget", file=sys.stderr if args.json else sys.stdout)
     return ExitCode.OK
 
 
@@ -166,6 +169,13 @@ def main(argv: list[str] | None = None) -> int:
         return ExitCode.CONFIG
     except KeyboardInterrupt:
         return ExitCode.INTERRUPTED
+    except BrokenPipeError:
+        # `grind ... | head`: the reader has gone; the rest of the output goes nowhere, quietly
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (AttributeError, OSError, ValueError):
+            pass
+        return 128 + signal.SIGPIPE
 
 
 if __name__ == "__main__":

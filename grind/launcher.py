@@ -33,9 +33,12 @@ import tempfile
 import time
 from pathlib import Path
 
+from grind.args import make_out_dir
 from grind.service import ServiceProcess
+from hil_core.config import ConfigError
 from hil_core.config_load import load_config
 from hil_core.node import ExitCode
+from protocol.zenoh_config import DEFAULT_ENDPOINT
 
 VIEWER_GRPC_PORT = 9876
 VIEWER_WEB_PORT = 9090
@@ -59,6 +62,19 @@ def _port_free(port: int) -> bool:
         except OSError:
             return False
     return True
+
+
+def _free_zenoh_endpoint(cfg) -> str | None:
+    """A free loopback endpoint for the pair when its config leaves the Zenoh endpoints at their default and
+    the default port is taken (two `grind up` at once on one machine); None: keep the config's."""
+    z = cfg.transport.zenoh
+    if (cfg.transport.kind != "zenoh" or z.listen_endpoints is not None or z.connect_endpoints is not None
+            or z.base_config_path is not None):
+        return None
+    default_port = int(DEFAULT_ENDPOINT.rsplit(":", 1)[1])
+    if _port_free(default_port):
+        return None
+    return f"tcp/127.0.0.1:{_pick_port(default_port, {default_port})}"
 
 
 def _pick_port(preferred: int, taken: set[int]) -> int:
@@ -163,11 +179,14 @@ def summary_rows(metrics: dict, plant: dict | None) -> list[tuple[str, str, str]
     return rows
 
 
-def deadlines_note(metrics: dict, plant: dict | None, period_s: float) -> str:
+def deadlines_note(metrics: dict, plant: dict | None, period_s: float, codes: dict | None = None) -> str:
     """hil_core.timing.missed_deadlines_note for the pair: either side's status, the plant's cycle counts (its
-    truth: cycles without a command) where it wrote them, else the controller's."""
+    truth: cycles without a command) where it wrote them, else the controller's. A side killed by a signal
+    (exit code < 0: kill -9, a crash) explains the other's watchdog itself: no note then."""
     from hil_core.timing import missed_deadlines_note
 
+    if codes and any(c is not None and c < 0 and c != -signal.SIGTERM for c in codes.values()):
+        return ""
     status = f"{metrics.get('status') or ''} {(plant or {}).get('status') or ''}"
     t = (plant or {}).get("timing") or metrics.get("timing") or {}
     return missed_deadlines_note(status, t.get("cycles") or 0, t.get("misses") or 0, period_s)
@@ -182,8 +201,18 @@ def format_summary(rows) -> str:
 
 def cmd_up(args) -> int:
     cfg = load_config(args.config, args.set)  # refuse a bad config before starting anything
-    out = Path(args.out) if args.out else Path("runs") / cfg.scenario.name
-    out.mkdir(parents=True, exist_ok=True)
+    if args.duration is not None and not args.duration > 0:
+        raise ConfigError("--duration", f"must be > 0 s, got {args.duration:g}")
+    out_arg = Path(args.out) if args.out else Path("runs") / cfg.scenario.name
+    if args.rerun:
+        from grind.live_cli import telemetry_config
+
+        telemetry_config(cfg, args.rerun, out_arg)  # a bad mode or URL: refused here, not by both children
+    out = make_out_dir(out_arg)
+    moved = _free_zenoh_endpoint(cfg)
+    if moved:
+        print(f"up: {DEFAULT_ENDPOINT} is in use (another pair?); this run listens on {moved}", flush=True)
+        args.set = [*args.set, f"transport.zenoh.listen_endpoints=[{moved}]"]
     from hil_core.telemetry import merge_rrd, new_recording_id
 
     rec_id = new_recording_id()
@@ -244,6 +273,7 @@ def cmd_up(args) -> int:
                                notify_dir, out / "controller.log"))
     total = cfg.pass_duration_s * cfg.scenario.passes
     announced = False
+    duration_stop = False
     last_progress = t_start
     grace_deadline = None
     try:
@@ -265,9 +295,11 @@ def cmd_up(args) -> int:
             if announced and now - last_progress >= 1.0:
                 last_progress = now
                 print(f"up: {min(now - t_run, total):.1f} / {total:.1f} s", flush=True)
-            if announced and args.duration is not None and now - t_run > args.duration:
-                for c in children:
-                    c.terminate()
+            if announced and args.duration is not None and now - t_run > args.duration and not duration_stop:
+                # once, and the controller only: it retracts and sends CMD_FINAL, so the plant ends the run
+                # itself (the order of `systemctl stop grind-plant`); the grace below covers a plant that does not
+                duration_stop = True
+                children[1].terminate()
             if any(c.proc.poll() is not None for c in children):
                 # one side ended: give the other its own safe stop (watchdog / peer lost), then insist
                 if all(c.proc.poll() is not None for c in children):
@@ -313,17 +345,37 @@ def cmd_up(args) -> int:
     plant = _read_json(out / "plant_metrics.json")
     if metrics is not None:
         print(format_summary(summary_rows(metrics, plant)))
-        note = deadlines_note(metrics, plant, cfg.control.period_s)
+        note = deadlines_note(metrics, plant, cfg.control.period_s, codes)
         if note:
             print(f"up: {note}")
         _plot_live(cfg, out)
+    duration_stopped = (duration_stop and codes.get("controller") in (0, 130)
+                        and codes.get("plant") in (0, 130, ExitCode.PEER_LOST))  # the plant saw its controller end
+    for role, code in codes.items():
+        if code not in (ExitCode.OK, 130, -signal.SIGTERM) and not duration_stopped:
+            killed = f"killed by {signal.Signals(-code).name}; " if code < 0 and -code in signal.valid_signals() else ""
+            print(f"up: {role}: {killed}{_stop_reason(out, role)}", file=sys.stderr)
     print(f"up: exit codes {codes}; outputs in {out}/")
     if any(v == ExitCode.CONFIG for v in codes.values()):
         return ExitCode.CONFIG
     if stop_requested and all(v in (0, 130, -signal.SIGTERM) for v in codes.values()):
         return 130
+    if duration_stopped:
+        return ExitCode.OK  # the stop --duration asked for
     bad = [v for v in codes.values() if v != ExitCode.OK]
     return ExitCode.OK if not bad else (bad[0] if bad[0] > 0 else ExitCode.FAULT)
+
+
+def _stop_reason(out: Path, role: str) -> str:
+    """Why a child ended badly: the status in its metrics file, else the last line of its log."""
+    m = _read_json(out / ("plant_metrics.json" if role == "plant" else "metrics.json"))
+    if isinstance(m, dict) and m.get("status"):
+        return str(m["status"])
+    try:
+        lines = [x for x in (out / f"{role}.log").read_text(errors="replace").splitlines() if x.strip()]
+    except OSError:
+        lines = []
+    return lines[-1] if lines else f"no metrics and no log (see {out})"
 
 
 def _remove(path: Path | None) -> None:
