@@ -146,8 +146,10 @@ class PlantNode(Node):
         self.data = PlantData(self.model, self.cfg)
         # warm_cycle()'s scratch plant: stepped by nothing (n = 0), so never moves; its first step now (it draws
         # the sensor's first noise block), not in the first warm-up
-        self._warm_data = PlantData(self.model, self.cfg)
-        step(self.model, self._warm_data, 0.0, 0.0, n=0)
+        self._warm_data = None
+        if self.cfg.plant.warm_cycle:
+            self._warm_data = PlantData(self.model, self.cfg)
+            step(self.model, self._warm_data, 0.0, 0.0, n=0)
         self.warm_cycle_error: str | None = None  # the warm-up's failure this session (it is then off)
         self.mon = DeadlineMonitor(self.timing_cfg)
         self.rec.reset()
@@ -255,7 +257,7 @@ class PlantNode(Node):
         and the physics step (its wrapper and the kernel's call) with nothing to step on a scratch plant of its
         own. Changes no state of the plant's. It only saves time: an exception in it is logged once and turns it
         off for the rest of the session; it never leaves here (it would end the live run mid-cut)."""
-        if self.warm_cycle_error is not None:
+        if self.warm_cycle_error is not None or self._warm_data is None:
             return
         try:
             data = self.data

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import gc
 
+import pytest
 from conftest import CONFIGS
 from lockstep_pair import NOWHERE, run_pair
 
@@ -26,8 +27,9 @@ def _alive(type_name: str) -> int:
     return sum(type(o).__name__ == type_name for o in gc.get_objects())
 
 
-def test_rearm_keeps_no_cycle_of_a_finished_session() -> None:
-    cfg = load_config(CONFIG, ["scenario.passes=1", "plant.serve=true"])
+@pytest.mark.parametrize("warm_cycle", [True, False])
+def test_rearm_keeps_no_cycle_of_a_finished_session(warm_cycle: bool) -> None:
+    cfg = load_config(CONFIG, ["scenario.passes=1", "plant.serve=true", f"plant.warm_cycle={str(warm_cycle).lower()}"])
     t = cfg.transport
     plant_t, _ = loopback_pair(plant_filter=InboundFilterConfig(peer_sender_id=t.controller_sender_id),
                                controller_filter=InboundFilterConfig(peer_sender_id=t.plant_sender_id))
@@ -39,7 +41,8 @@ def test_rearm_keeps_no_cycle_of_a_finished_session() -> None:
         plant.use_transport(plant_t)
         assert plant.rearm()
         after_one = {name: _alive(name) for name in ("HdrHistogram", "PlantData", "DeadlineMonitor")}
-        assert after_one["HdrHistogram"] > 0 and after_one["PlantData"] == 1
+        # the session's plant, and with plant.warm_cycle the warm-up's scratch plant
+        assert after_one["HdrHistogram"] > 0 and after_one["PlantData"] == 1 + warm_cycle
         for _ in range(5):
             assert plant.rearm()
         after_six = {name: _alive(name) for name in after_one}

@@ -124,7 +124,7 @@ def test_a_warm_up_that_raises_ends_nothing_and_is_turned_off(where, monkeypatch
             if where == "encoding":
                 plant.transport.warm_send_state = broken
             else:
-                plant._warm_data = None  # the scratch plant's step raises
+                plant._warm_data = object()  # not a PlantData: the scratch plant's step raises
                 tries.append(1)
         if k > 0:
             plant.warm_cycle()  # as the daemon's loop: every cycle after the first
