@@ -522,7 +522,10 @@ class ForceLimitLaw(ShiftedReferenceLaw):
                  contact_threshold_N: float, margin_N: float, delay_compensation: bool, sensor_delay_s: float = 0.0,
                  tool_motion_compensation: float = 0.0, force_filter: ForceFilter | None = None,
                  hold_normal_integral: bool = False, ripple_margin_gain: float = 0.0,
-                 ripple_decay_s: float = 1.0, horizon_includes_sensor_delay: bool = False, cap_gain: float = 1.0):
+                 ripple_decay_s: float = 1.0, horizon_includes_sensor_delay: bool = False, cap_gain: float = 1.0,
+                 cap_regulation_per_s: float = 0.0, cap_regulation_lowpass_hz: float = 10.0,
+                 cap_regulation_push_N: float = 20.0, cap_regulation_pull_N: float = 0.0,
+                 cap_regulation_lead_s: float = 0.0):
         super().__init__(arm, frame, timeline, kp=kp, kv=kv, F_nmax=F_nmax, F_nd=F_nd)
         self.hold_normal_integral = hold_normal_integral
         self.model = model
@@ -539,7 +542,27 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self.contact_N = contact_threshold_N
         self.delay_comp = delay_compensation
         self.margin_N = margin_N
-        self.depth_cap_m = model.depth_for_force(max(F_nmax - margin_N, 0.0)) * 1e-3
+        self.F_lim = max(F_nmax - margin_N, 0.0)  # the force the limit is placed at, N
+        self.depth_cap_m = model.depth_for_force(self.F_lim) * 1e-3
+        # the cap's own regulation (cap_regulation_per_s): at the cap the contact force is compensated by J^T F, so
+        # the position loop alone holds the depth, and any push dF on the tool (the held integral, friction left
+        # over, a drive's torque-constant error) moves the force it holds by k_c / (m kp) x dF (~25 on this arm).
+        # The limit's force reference F_lim + cap_correction_N is moved by the low-passed force error at the cap
+        # (F_lim less the mean force, weighted by how much the limit is in charge) at this rate, bounded to
+        # [-pull, +push] N: the cap settles at F_lim whatever pushes the tool. The low-pass keeps the spindle's
+        # ripple out of it, so the bounds do not rectify it; held while the path is in charge, 0 without contact
+        self.cap_reg_rate = cap_regulation_per_s
+        self.cap_reg_alpha = 1.0 - math.exp(-2.0 * math.pi * cap_regulation_lowpass_hz * period_s)
+        self.cap_reg_push_N, self.cap_reg_pull_N = cap_regulation_push_N, cap_regulation_pull_N
+        # the error is the limit less where the mean force is heading (the mean plus lead x its rate, the approach's
+        # time constant): on the way in to the cap the force is still rising, and integrating that would wind the
+        # correction up before the cap has settled; the rate from a second low-pass of the mean (the ripple's rate
+        # is otherwise the mean's ripple times 2 pi f)
+        self.cap_reg_lead_s = cap_regulation_lead_s
+        self.cap_reg_wc = 2.0 * math.pi * cap_regulation_lowpass_hz
+        self.cap_correction_N = 0.0
+        self._F_cap_mean: float | None = None
+        self._F_cap_mean2 = 0.0
         # a margin from the force's own ripple (ripple_margin_gain): with the path in charge in steady contact, the
         # rms of the reading's excursion about its 10 Hz mean relative to that mean (the spindle's periodic force,
         # as much as the arm's first mode amplifies it at this draw's delays), forgotten over ripple_decay_s; the
@@ -620,7 +643,30 @@ class ForceLimitLaw(ShiftedReferenceLaw):
             self._ms_w = self._ms_w * self.ripple_decay + 1.0
             self.ripple_rel = math.sqrt(self._ms_sum / self._ms_w)
         margin = max(self.margin_N, self.ripple_gain * self.ripple_rel * self.F_nmax)
-        self.depth_cap_m = self.model.depth_for_force(max(self.F_nmax - margin, 0.0)) * 1e-3
+        self.F_lim = max(self.F_nmax - margin, 0.0)
+        self.depth_cap_m = self.model.depth_for_force(self.F_lim) * 1e-3
+
+    def _cap_regulation(self, Fn: float, dt: float, zd: float) -> None:
+        """The limit's force reference corrected by the low-passed force error at the cap (cap_regulation_per_s);
+        sets depth_cap_m for the reference F_lim + cap_correction_N."""
+        if self.zs is None or self._retract is not None:  # no contact: nothing to regulate, start afresh
+            self.cap_correction_N, self._F_cap_mean = 0.0, None
+        else:
+            if self._F_cap_mean is None:
+                self._F_cap_mean = self._F_cap_mean2 = Fn
+            self._F_cap_mean += self.cap_reg_alpha * (Fn - self._F_cap_mean)
+            self._F_cap_mean2 += self.cap_reg_alpha * (self._F_cap_mean - self._F_cap_mean2)
+            heading = self._F_cap_mean2 + self.cap_reg_lead_s * self.cap_reg_wc * (self._F_cap_mean - self._F_cap_mean2)
+            e = self.F_lim - heading
+            # it makes up a cap that holds too little only where the limit is in charge; a force over the limit takes
+            # it back wherever it is (else a correction left over would let the path push past the limit)
+            c = self.cap_correction_N + self.cap_reg_rate * (self._engaged if e > 0.0 else 1.0) * e * dt
+            # and never as deep as the path (less the smooth minimum's width): a reference that reaches the path's
+            # would hand the tool to the path, and the position integral no longer held, with the correction still in
+            F_path = self.model.forces((zd - self.blend - self.zs) * 1e3)[0]
+            upper = min(self.cap_reg_push_N, max(F_path - self.F_lim, 0.0))
+            self.cap_correction_N = min(max(c, -self.cap_reg_pull_N), upper)
+        self.depth_cap_m = self.model.depth_for_force(max(self.F_lim + self.cap_correction_N, 0.0)) * 1e-3
 
     def tool_compliance_m_per_N(self, q1: float, q2: float) -> float:
         """The tool's deflection along n per N of normal force, m/N, under a force with the tangential part the
@@ -672,6 +718,8 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         else:
             self.zs, self.vs, S_m = None, 0.0, 0.0
         self._t_prev = s.t
+        if self.cap_reg_rate > 0.0:
+            self._cap_regulation(Fn, dt, zd)
         if self.zs is None:
             z_ref, w, v_lim = zd, 0.0, 0.0
         else:
@@ -826,6 +874,20 @@ class ForceLimitConfig(Section):
                             "many times at the cap only (1 = as the depth says)")
     horizon_includes_sensor_delay: bool = Field(False, description="the advancing surface predicted across the "
                                                 "force reading's age (sensor_delay_s) as well as the command delay")
+    cap_regulation_per_s: float = Field(0.0, ge=0.0, le=100.0, description="1/s, the cap's own regulation: while the "
+                                        "limit is in charge its force reference is moved by this times the "
+                                        "low-passed force error (F_nmax - margin less the mean force) per second, so "
+                                        "the cap settles at its limit whatever pushes the tool; 0 = off")
+    cap_regulation_lowpass_hz: float = Field(10.0, gt=0.0, le=1000.0, description="Hz, first-order low-pass of the "
+                                             "force the cap's regulation compares with the limit (below the "
+                                             "spindle's frequency: the ripple stays out of it)")
+    cap_regulation_push_N: float = Field(20.0, ge=0.0, le=1e4, description="N, the cap's regulation moves the "
+                                         "limit's force reference at most this much above F_nmax - margin")
+    cap_regulation_pull_N: float = Field(0.0, ge=0.0, le=1e4, description="N, and at most this much below it "
+                                         "(0 = it only makes up a cap that holds too little)")
+    cap_regulation_lead_s: float = Field(0.0, ge=0.0, le=1.0, description="s, the cap's regulation compares the "
+                                         "limit with the mean force plus this times its rate (where an approach "
+                                         "with this time constant is heading), so the approach does not wind it up")
     force_lowpass_hz: float | None = Field(None, gt=0.0, le=1e4, description="Hz, the law's own low-pass on the "
                                            "F/T reading (its group delay is added to the reading's age); null: none")
     force_lowpass_order: Literal[1, 2] = Field(2, description="1: first-order; 2: 2nd-order Butterworth")
@@ -865,7 +927,9 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         force_filter=ForceFilter.from_config(f, c.period_s, spindle_hz(cfg)),
         hold_normal_integral=f.hold_integral_at_cap, ripple_margin_gain=f.ripple_margin_gain,
         ripple_decay_s=f.ripple_decay_s, horizon_includes_sensor_delay=f.horizon_includes_sensor_delay,
-        cap_gain=f.cap_gain, **common)
+        cap_gain=f.cap_gain, cap_regulation_per_s=f.cap_regulation_per_s,
+        cap_regulation_lowpass_hz=f.cap_regulation_lowpass_hz, cap_regulation_push_N=f.cap_regulation_push_N,
+        cap_regulation_pull_N=f.cap_regulation_pull_N, cap_regulation_lead_s=f.cap_regulation_lead_s, **common)
     if f.integral_push_limit_N is not None:
         law.integral_push_limit_mps2 = f.integral_push_limit_N / _normal_mass(cfg)
     if f.gear_stiffness_Nm_per_rad is not None:
