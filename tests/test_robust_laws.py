@@ -444,6 +444,103 @@ def test_cap_gain_speeds_the_approach_to_the_cap_after_the_step():
     assert hi["fn_max_N"] <= 1.03 * F_NMAX and hi["contact_loss_ms"] == 0.0
 
 
+# ---- the cap's own regulation (cap_regulation_per_s) ---------------------------------------------------------------
+CAP_REG = ["control.force_limit.cap_regulation_per_s=10", "control.force_limit.cap_regulation_push_N=40"]
+
+
+def _cap_on_a_spring(overrides, k_N_per_m, push_N, kt_error, t_end_s=2.0):
+    """force_limit's cap alone along n on a linear spring (F = k x the tool's depth past the surface, at 0.6 m), the
+    path 1 mm into it, one cycle of command delay, the reading fresh: the tool a mass m_n under the law's position
+    loop (kp, kv on the reference the cap returns) and J^T F (the law's Fn_comp) through a drive whose torque constant
+    is off by kt_error, plus a constant push_N along n (the held integral, friction left over). The measured force's
+    mean over the last 0.3 s, and the law."""
+    from controller.law import RobotState, _normal_mass
+
+    cfg = load_config(CONFIGS / INDUSTRIAL, list(overrides))
+    law, m = make_law(cfg), _normal_mass(cfg)
+    law.sensor_delay_s, law.ripple_gain = 0.0, 0.0  # the limit fixed at F_nmax - margin_N
+    assert (law.frame.nx, law.frame.ny) == (1.0, 0.0)
+    T, sub = cfg.control.period_s, 20
+    z_s, zd = 0.6, 0.6 + 1e-3
+    z, v = z_s + 60.0 / k_N_per_m, 0.0  # at rest at 60 N
+    cmd_prev = cmd = 0.0
+    forces = []
+    n = int(round(t_end_s / T))
+    for i in range(n):
+        F = k_N_per_m * max(z - z_s, 0.0)
+        dz, dv, da, w, F_comp = law._shift(RobotState(i * T, 0.3, 1.2, 0.0, 0.0, F, 0.0), T, z, v, zd, 0.0, F)
+        law._engaged = w
+        # the command: the acceleration of the position loop on the shifted reference, and J^T F as a force
+        cmd_prev, cmd = cmd, (cfg.control.kp * (zd + dz - z) + cfg.control.kv * (dv - v) + da, F_comp)
+        a_cmd, f_comp = cmd_prev if i > 0 else cmd  # one cycle of command delay
+        for _ in range(sub):
+            F = k_N_per_m * max(z - z_s, 0.0)
+            v += (a_cmd + ((1.0 + kt_error) * f_comp - F + push_N) / m) * T / sub
+            z += v * T / sub
+        if i * T >= t_end_s - 0.3:
+            forces.append(k_N_per_m * max(z - z_s, 0.0))
+    return float(np.mean(forces)), law, m
+
+
+@pytest.mark.parametrize("k_N_per_m", [0.17e6, 0.5e6])
+@pytest.mark.parametrize("push_N,kt_error", [(-1.0, 0.0), (0.0, -0.005), (-0.3, -0.005)])
+def test_cap_regulation_settles_at_the_limit_on_a_spring(k_N_per_m, push_N, kt_error):
+    """At the cap the contact force is compensated by J^T F, so the position loop alone holds the depth: the analytic
+    fixed point without the regulation is m kp (S(F_lim) - S(F)) + push + kt_error x F = 0 (S the law's contact model's
+    depth for a force, whatever the spring), 10-40 N under the limit for 1 N of push or 0.5 % of torque constant
+    (k_c / (m kp) ~ 25). With cap_regulation_per_s the mean force settles at F_lim = F_nmax - margin_N within 1 %."""
+    from scipy.optimize import brentq
+
+    F_off, law, m = _cap_on_a_spring([], k_N_per_m, push_N, kt_error)
+    kp, F_lim = law.kp, law.F_lim
+    assert F_lim == pytest.approx(F_NMAX - 7.5)
+
+    def S(F):
+        return law.model.depth_for_force(F) * 1e-3
+
+    F_fixed = brentq(lambda F: m * kp * (S(F_lim) - S(F)) + push_N + kt_error * F, 1.0, F_lim)
+    assert F_off == pytest.approx(F_fixed, rel=0.01)  # the toy is the analytic loop
+    assert F_off < 0.93 * F_lim  # the cap alone holds too little
+    F_on, law_on, _ = _cap_on_a_spring(CAP_REG, k_N_per_m, push_N, kt_error)
+    assert F_on == pytest.approx(F_lim, rel=0.01)
+    assert 0.0 < law_on.cap_correction_N < 40.0  # within its bound, not held there
+
+
+def test_cap_regulation_is_bounded_and_one_sided():
+    """The correction stops at cap_regulation_push_N (a cap that needs more holds what that gives), and with
+    cap_regulation_pull_N 0 a push that holds the tool past the limit is not taken back by it (the position
+    integral's pull back is for that); with a pull bound it settles there too."""
+    F_lim = F_NMAX - 7.5
+    F_small, law, _ = _cap_on_a_spring([*CAP_REG[:1], "control.force_limit.cap_regulation_push_N=5"], 0.17e6, -1.0, 0.0)
+    assert law.cap_correction_N == pytest.approx(5.0) and F_small < 0.97 * F_lim
+    F_over, law, _ = _cap_on_a_spring(CAP_REG, 0.17e6, 0.4, 0.0)
+    assert law.cap_correction_N == 0.0 and F_over > 1.03 * F_lim
+    F_pulled, law, _ = _cap_on_a_spring([*CAP_REG, "control.force_limit.cap_regulation_pull_N=20"], 0.17e6, 0.4, 0.0)
+    assert F_pulled == pytest.approx(F_lim, rel=0.01) and law.cap_correction_N < 0.0
+
+
+def test_cap_regulation_keeps_out_of_the_paths_way_and_resets_without_contact():
+    """The correction never puts the limit's reference as deep as the path (less the blend), which would hand the
+    tool to the path with the correction still in; without contact it is 0."""
+    from controller.law import RobotState
+
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, CAP_REG))
+    law.sensor_delay_s = 0.0
+    z, zd = 0.6, 0.6 + 0.5e-3  # the path 0.5 mm past the tool
+    st = RobotState(1.0, 0.3, 1.2, 0.0, 0.0, 60.0, 0.0)
+    for _ in range(3000):  # the force held at 60 N under the cap: the correction would grow without end
+        law._engaged = 1.0
+        law._shift(st, 1e-3, z, 0.0, zd, 0.0, 60.0)
+    zs = z - law.model.depth_for_force(60.0) * 1e-3
+    F_path = law.model.forces((zd - law.blend - zs) * 1e3)[0]
+    assert law.cap_correction_N == pytest.approx(min(40.0, F_path - law.F_lim), rel=1e-6)
+    assert law.zs + law.depth_cap_m <= zd - law.blend + 1e-12
+    law._shift(RobotState(1.1, 0.3, 1.2, 0.0, 0.0, 0.0, 0.0), 1e-3, z, 0.0, zd, 0.0, 0.0)
+    assert law.cap_correction_N == 0.0
+    off = make_law(load_config(CONFIGS / INDUSTRIAL))
+    assert off.cap_reg_rate == 0.0 and off.cap_correction_N == 0.0
+
+
 def test_ripple_margin_is_the_rms_of_the_force_about_its_mean():
     """The law's ripple estimate on a steady sinusoidal force F0 (1 + a sin 2 pi f t): the rms a / sqrt(2) of the
     excursion about the 10 Hz mean (which passes |1 - H| of it, H its first-order response at f), and the limit
@@ -658,7 +755,10 @@ def test_cli_names_the_bad_release_keys(overrides, key, capsys):
                                        ("notch_harmonics", "9"), ("notch_hz", "-5"), ("ripple_margin_gain", "-1"),
                                        ("ripple_decay_s", "0"), ("integral_push_limit_N", "0"),
                                        ("integral_push_limit_N", "-1.5"), ("horizon_includes_sensor_delay", "maybe"),
-                                       ("cap_gain", "0.5"), ("cap_gain", "11")])
+                                       ("cap_gain", "0.5"), ("cap_gain", "11"), ("cap_regulation_per_s", "-1"),
+                                       ("cap_regulation_per_s", "101"), ("cap_regulation_lowpass_hz", "0"),
+                                       ("cap_regulation_push_N", "-5"), ("cap_regulation_pull_N", "-1"),
+                                       ("cap_regulation_lead_s", "2")])
 def test_cli_names_the_bad_force_filter_keys(key, value, capsys):
     assert main(["sim", str(CONFIGS / INDUSTRIAL), "--set", f"control.force_limit.{key}={value}"]) == 2
     err = capsys.readouterr().err
