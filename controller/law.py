@@ -524,8 +524,9 @@ class ForceLimitLaw(ShiftedReferenceLaw):
                  hold_normal_integral: bool = False, ripple_margin_gain: float = 0.0,
                  ripple_decay_s: float = 1.0, horizon_includes_sensor_delay: bool = False, cap_gain: float = 1.0,
                  cap_regulation_per_s: float = 0.0, cap_regulation_lowpass_hz: float = 10.0,
-                 cap_regulation_push_N: float = 20.0, cap_regulation_pull_N: float = 0.0,
-                 cap_regulation_lead_s: float = 0.0):
+                 cap_regulation_push_N: float = 40.0, cap_regulation_pull_N: float = 0.0,
+                 cap_regulation_back_per_s: float | None = None,
+                 cap_regulation_after_s: float = 0.0):
         super().__init__(arm, frame, timeline, kp=kp, kv=kv, F_nmax=F_nmax, F_nd=F_nd)
         self.hold_normal_integral = hold_normal_integral
         self.model = model
@@ -549,17 +550,20 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         # over, a drive's torque-constant error) moves the force it holds by k_c / (m kp) x dF (~25 on this arm).
         # The limit's force reference F_lim + cap_correction_N is moved by the low-passed force error at the cap
         # (F_lim less the mean force, weighted by how much the limit is in charge) at this rate, bounded to
-        # [-pull, +push] N: the cap settles at F_lim whatever pushes the tool. The low-pass keeps the spindle's
-        # ripple out of it, so the bounds do not rectify it; held while the path is in charge, 0 without contact
+        # [-pull, +push] N: the cap settles at F_lim whatever pushes the tool. The low-pass (two first-order stages)
+        # keeps the spindle's ripple out of it, so the bounds do not rectify it; held while the path is in charge, 0
+        # without contact
         self.cap_reg_rate = cap_regulation_per_s
+        # the rate at which a force over the limit takes the correction back (None: the same): faster than it builds,
+        # so what the approach wound in does not hold the cap over its limit for long
+        back = cap_regulation_back_per_s
+        self.cap_reg_back_rate = cap_regulation_per_s if back is None else back
         self.cap_reg_alpha = 1.0 - math.exp(-2.0 * math.pi * cap_regulation_lowpass_hz * period_s)
         self.cap_reg_push_N, self.cap_reg_pull_N = cap_regulation_push_N, cap_regulation_pull_N
-        # the error is the limit less where the mean force is heading (the mean plus lead x its rate, the approach's
-        # time constant): on the way in to the cap the force is still rising, and integrating that would wind the
-        # correction up before the cap has settled; the rate from a second low-pass of the mean (the ripple's rate
-        # is otherwise the mean's ripple times 2 pi f)
-        self.cap_reg_lead_s = cap_regulation_lead_s
-        self.cap_reg_wc = 2.0 * math.pi * cap_regulation_lowpass_hz
+        # it builds only once the limit has been in charge for cap_regulation_after_s (the approach to the cap after a
+        # step or on a flank is the position loop's, ~0.1 s: what it would wind in then holds the cap over afterwards)
+        self.cap_reg_after_s = cap_regulation_after_s
+        self._cap_since: float | None = None  # when the limit last took charge (engagement over one half)
         self.cap_correction_N = 0.0
         self._F_cap_mean: float | None = None
         self._F_cap_mean2 = 0.0
@@ -650,17 +654,24 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         """The limit's force reference corrected by the low-passed force error at the cap (cap_regulation_per_s);
         sets depth_cap_m for the reference F_lim + cap_correction_N."""
         if self.zs is None or self._retract is not None:  # no contact: nothing to regulate, start afresh
-            self.cap_correction_N, self._F_cap_mean = 0.0, None
+            self.cap_correction_N, self._F_cap_mean, self._cap_since = 0.0, None, None
         else:
             if self._F_cap_mean is None:
                 self._F_cap_mean = self._F_cap_mean2 = Fn
             self._F_cap_mean += self.cap_reg_alpha * (Fn - self._F_cap_mean)
             self._F_cap_mean2 += self.cap_reg_alpha * (self._F_cap_mean - self._F_cap_mean2)
-            heading = self._F_cap_mean2 + self.cap_reg_lead_s * self.cap_reg_wc * (self._F_cap_mean - self._F_cap_mean2)
-            e = self.F_lim - heading
+            e = self.F_lim - self._F_cap_mean2
+            if self._engaged < 0.5:
+                self._cap_since = None
+            elif self._cap_since is None:
+                self._cap_since = self._t_prev
+            settled = self._cap_since is not None and self._t_prev - self._cap_since >= self.cap_reg_after_s
+            if e > 0.0 and not settled:  # the approach: not wound in
+                e = 0.0
             # it makes up a cap that holds too little only where the limit is in charge; a force over the limit takes
             # it back wherever it is (else a correction left over would let the path push past the limit)
-            c = self.cap_correction_N + self.cap_reg_rate * (self._engaged if e > 0.0 else 1.0) * e * dt
+            rate = self.cap_reg_rate * self._engaged if e > 0.0 else self.cap_reg_back_rate
+            c = self.cap_correction_N + rate * e * dt
             # and never as deep as the path (less the smooth minimum's width): a reference that reaches the path's
             # would hand the tool to the path, and the position integral no longer held, with the correction still in
             F_path = self.model.forces((zd - self.blend - self.zs) * 1e3)[0]
@@ -878,16 +889,19 @@ class ForceLimitConfig(Section):
                                         "limit is in charge its force reference is moved by this times the "
                                         "low-passed force error (F_nmax - margin less the mean force) per second, so "
                                         "the cap settles at its limit whatever pushes the tool; 0 = off")
-    cap_regulation_lowpass_hz: float = Field(10.0, gt=0.0, le=1000.0, description="Hz, first-order low-pass of the "
-                                             "force the cap's regulation compares with the limit (below the "
-                                             "spindle's frequency: the ripple stays out of it)")
-    cap_regulation_push_N: float = Field(20.0, ge=0.0, le=1e4, description="N, the cap's regulation moves the "
+    cap_regulation_lowpass_hz: float = Field(10.0, gt=0.0, le=1000.0, description="Hz, the corner of the low-pass "
+                                             "(two first-order stages) of the force the cap's regulation compares "
+                                             "with the limit; below the spindle's frequency, so the ripple stays out")
+    cap_regulation_push_N: float = Field(40.0, ge=0.0, le=1e4, description="N, the cap's regulation moves the "
                                          "limit's force reference at most this much above F_nmax - margin")
     cap_regulation_pull_N: float = Field(0.0, ge=0.0, le=1e4, description="N, and at most this much below it "
                                          "(0 = it only makes up a cap that holds too little)")
-    cap_regulation_lead_s: float = Field(0.0, ge=0.0, le=1.0, description="s, the cap's regulation compares the "
-                                         "limit with the mean force plus this times its rate (where an approach "
-                                         "with this time constant is heading), so the approach does not wind it up")
+    cap_regulation_back_per_s: float | None = Field(None, ge=0.0, le=1000.0, description="1/s, the rate at which a "
+                                                    "mean force over the limit takes the correction back (wherever "
+                                                    "the limit is in charge or not); null = cap_regulation_per_s")
+    cap_regulation_after_s: float = Field(0.0, ge=0.0, le=10.0, description="s, the cap's regulation builds only "
+                                          "once the limit has been in charge this long (the approach to the cap is "
+                                          "not wound in)")
     force_lowpass_hz: float | None = Field(None, gt=0.0, le=1e4, description="Hz, the law's own low-pass on the "
                                            "F/T reading (its group delay is added to the reading's age); null: none")
     force_lowpass_order: Literal[1, 2] = Field(2, description="1: first-order; 2: 2nd-order Butterworth")
@@ -929,7 +943,8 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         ripple_decay_s=f.ripple_decay_s, horizon_includes_sensor_delay=f.horizon_includes_sensor_delay,
         cap_gain=f.cap_gain, cap_regulation_per_s=f.cap_regulation_per_s,
         cap_regulation_lowpass_hz=f.cap_regulation_lowpass_hz, cap_regulation_push_N=f.cap_regulation_push_N,
-        cap_regulation_pull_N=f.cap_regulation_pull_N, cap_regulation_lead_s=f.cap_regulation_lead_s, **common)
+        cap_regulation_pull_N=f.cap_regulation_pull_N, cap_regulation_back_per_s=f.cap_regulation_back_per_s,
+        cap_regulation_after_s=f.cap_regulation_after_s, **common)
     if f.integral_push_limit_N is not None:
         law.integral_push_limit_mps2 = f.integral_push_limit_N / _normal_mass(cfg)
     if f.gear_stiffness_Nm_per_rad is not None:

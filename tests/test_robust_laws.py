@@ -541,6 +541,55 @@ def test_cap_regulation_keeps_out_of_the_paths_way_and_resets_without_contact():
     assert off.cap_reg_rate == 0.0 and off.cap_correction_N == 0.0
 
 
+def test_cap_regulation_waits_out_the_approach_and_gives_back_faster():
+    """cap_regulation_after_s: nothing is wound in for the first after_s the limit is in charge (the approach to the
+    cap), then it builds at cap_regulation_per_s; cap_regulation_back_per_s: a mean force over the limit takes it
+    back at that rate, exactly (the mean held at a constant force: rate x error per second)."""
+    from controller.law import RobotState
+
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [*CAP_REG, "control.force_limit.cap_regulation_after_s=0.1",
+                                                      "control.force_limit.cap_regulation_back_per_s=50"]))
+    law.sensor_delay_s, law.ripple_gain = 0.0, 0.0
+    z, zd, dt = 0.6, 0.6 + 2e-3, 1e-3
+
+    def cycle(i, F):
+        law._engaged = 1.0
+        law._shift(RobotState(i * dt, 0.3, 1.2, 0.0, 0.0, F, 0.0), dt, z, 0.0, zd, 0.0, F)
+
+    F_under = law.F_lim - 10.0
+    for i in range(100):  # the first 0.1 s under the cap: held at 0 (the mean starts at the reading: no transient)
+        cycle(i, F_under)
+        assert law.cap_correction_N == 0.0
+    for i in range(100, 200):  # then 10/s x 10 N for ~0.1 s
+        cycle(i, F_under)
+    assert law.cap_correction_N == pytest.approx(10.0 * 10.0 * 0.1, rel=0.02)
+    c0 = law.cap_correction_N
+    law._F_cap_mean = law._F_cap_mean2 = law.F_lim + 4.0  # the mean 4 N over: back at 50/s
+    law.cap_reg_alpha = 0.0  # the mean held there
+    cycle(200, law.F_lim + 4.0)
+    assert law.cap_correction_N == pytest.approx(c0 - 50.0 * 4.0 * dt, rel=1e-9)
+
+
+HANDOVER = ["control.registration.measured_stiffness=true", "control.registration.handover_integral_fraction=0"]
+# the cap's regulation as measured with the hand-over (docs/robust_control.md, "The cap's own regulation")
+CAP_REG_MEASURED = ["control.force_limit.cap_regulation_per_s=20", "control.force_limit.cap_regulation_back_per_s=300",
+                    "control.force_limit.cap_regulation_after_s=0.05", "control.force_limit.cap_regulation_pull_N=40",
+                    "control.force_limit.cap_regulation_lowpass_hz=20", "control.force_limit.integral_push_limit_N=3"]
+
+
+def test_cap_regulation_gives_the_lump_its_cut_back_with_the_handover():
+    """Measured, not shipped (docs/robust_control.md): with the touch-off's hand-over the step's nominal is met but the
+    1 mm lump's cap holds 110-124 N and removes 0.84 of what it allows; with the cap regulating itself (and the
+    integral's push at the cap let go, integral_push_limit_N) the lump removes within 5 % again at <= 1.03 F_nmax,
+    and the step's nominal stays met."""
+    lump = industrial("lump 1 mm", *HANDOVER)
+    assert not target_met(lump, "removal", "lump 1 mm")
+    lump = industrial("lump 1 mm", *HANDOVER, *CAP_REG_MEASURED)
+    assert all(target_met(lump, t, "lump 1 mm") for t in ("peak", "removal", "nominal", "gouge", "contact")), lump
+    step = industrial("step 0.6 mm", *HANDOVER, *CAP_REG_MEASURED)
+    assert all(target_met(step, t, "step 0.6 mm") for t in ("peak", "nominal", "gouge", "contact"))
+
+
 def test_ripple_margin_is_the_rms_of_the_force_about_its_mean():
     """The law's ripple estimate on a steady sinusoidal force F0 (1 + a sin 2 pi f t): the rms a / sqrt(2) of the
     excursion about the 10 Hz mean (which passes |1 - H| of it, H its first-order response at f), and the limit
@@ -758,7 +807,7 @@ def test_cli_names_the_bad_release_keys(overrides, key, capsys):
                                        ("cap_gain", "0.5"), ("cap_gain", "11"), ("cap_regulation_per_s", "-1"),
                                        ("cap_regulation_per_s", "101"), ("cap_regulation_lowpass_hz", "0"),
                                        ("cap_regulation_push_N", "-5"), ("cap_regulation_pull_N", "-1"),
-                                       ("cap_regulation_lead_s", "2")])
+                                       ("cap_regulation_after_s", "-0.1"), ("cap_regulation_back_per_s", "-1")])
 def test_cli_names_the_bad_force_filter_keys(key, value, capsys):
     assert main(["sim", str(CONFIGS / INDUSTRIAL), "--set", f"control.force_limit.{key}={value}"]) == 2
     err = capsys.readouterr().err
