@@ -572,9 +572,8 @@ def test_cap_regulation_waits_out_the_approach_and_gives_back_faster():
 
 HANDOVER = ["control.registration.measured_stiffness=true", "control.registration.handover_integral_fraction=0"]
 # the cap's regulation as measured with the hand-over (docs/robust_control.md, "The cap's own regulation")
-CAP_REG_MEASURED = ["control.force_limit.cap_regulation_per_s=20", "control.force_limit.cap_regulation_back_per_s=300",
-                    "control.force_limit.cap_regulation_after_s=0.05", "control.force_limit.cap_regulation_pull_N=40",
-                    "control.force_limit.cap_regulation_lowpass_hz=20", "control.force_limit.integral_push_limit_N=3"]
+CAP_REG_MEASURED = ["control.force_limit.cap_regulation_per_s=20", "control.force_limit.cap_regulation_back_per_s=100",
+                    "control.force_limit.cap_regulation_after_s=0.05", "control.force_limit.integral_push_limit_N=3"]
 
 
 def test_cap_regulation_gives_the_lump_its_cut_back_with_the_handover():
