@@ -144,6 +144,10 @@ class PlantNode(Node):
         self.session_first_seq = self.seq  # the states of this session: seqs session_first_seq .. self.seq - 1
         self.wall0, self.wall_loop_s = time.perf_counter(), 0.0
         self.data = PlantData(self.model, self.cfg)
+        # warm_cycle()'s scratch plant: stepped by nothing (n = 0), so never moves; its first step now (it draws
+        # the sensor's first noise block), not in the first warm-up
+        self._warm_data = PlantData(self.model, self.cfg)
+        step(self.model, self._warm_data, 0.0, 0.0, n=0)
         self.mon = DeadlineMonitor(self.timing_cfg)
         self.rec.reset()
         self.counts = dict.fromkeys(COUNTS, 0)  # reported in plant_metrics.json["commands"]
@@ -242,6 +246,17 @@ class PlantNode(Node):
             self.counts["late_commands"] += 1  # the torque of the cycle it was due in is already chosen
             return
         self.supervisor.command(self.k)  # watchdog: fed only by a command that can still be applied
+
+    def warm_cycle(self) -> None:
+        """Before a deadline, in the timer's spin (plant.warm_cycle; the daemon's loop passes it to the timer):
+        the native code the next cycle reaches first, run once on scratch data, so that the cycle does not
+        meet it cold after the sleep: the state as it stands encoded and sealed but not sent (nothing counted),
+        and the physics step (its wrapper and the kernel's call) with nothing to step on a scratch plant of its
+        own. Changes no state of the plant's."""
+        data = self.data
+        self.transport.warm_send_state(self.sender_id, self.seq, int(round(data.t * 1e9)), self.now_ns(),
+                                       *data.encoders(self.model), data.Fx, data.Fy, 0, data.pass_index)
+        step(self.model, self._warm_data, data.tau1, data.tau2, n=0)
 
     def drain(self) -> None:
         """Receive everything queued now (no wait)."""
