@@ -25,6 +25,11 @@ along the surface normal by an amount the controller finds itself:
   averaged while it acts), within +- `drift_rate_max_mm_s`. On a ramp the first-order correction lags by
   the ramp's rate x drift_time_constant_s; a feature of duration T adds rate x T to that lag without the
   estimate, and nothing with an estimate equal to the rate.
+- a late search (`late_search_mm`): a search that has gone past the model's face line by this much without
+  feeling the part is in a part further away than the model says; it goes on at `late_search_speed_mm_s`, so
+  that it still meets the face before what comes after the lead-in, and a touch made that late ends the
+  touch-off window `late_window_mm` of s after the contact (never later than lead_in_mm[1]): with the tool
+  ahead along s (a link-length error) the fixed window would otherwise reach onto the part's first feature.
 """
 
 from __future__ import annotations
@@ -92,7 +97,9 @@ class NominalForceRegistration:
                  standoff_mm: float, search_speed_mm_s: float, touch_rate_hz: float, drift_time_constant_s: float,
                  drift_band_N: float, max_offset_mm: float, contact_window_mm: float | None = None,
                  measured_stiffness: bool = False, drift_rate_mm_s: float | None = None,
-                 drift_rate_time_constant_s: float | None = None, drift_rate_max_mm_s: float = 0.05):
+                 drift_rate_time_constant_s: float | None = None, drift_rate_max_mm_s: float = 0.05,
+                 late_search_mm: float | None = None, late_search_speed_mm_s: float = 15.0,
+                 late_window_mm: float = 1.0):
         self.timeline = timeline
         self.model = model
         self.F_nom = nominal_force_N
@@ -110,6 +117,11 @@ class NominalForceRegistration:
         self.drift_rate_tau = drift_rate_time_constant_s
         self.drift_rate_mps = min(max((drift_rate_mm_s or 0.0) * 1e-3, -self.drift_rate_max), self.drift_rate_max)
         self.contact_window_mm = contact_window_mm
+        self.late_search_m = None if late_search_mm is None else late_search_mm * 1e-3
+        self.v_late = late_search_speed_mm_s * 1e-3
+        self.late_window_mm = late_window_mm
+        self.searching_late = False  # the search has passed late_search_mm without a touch
+        self.late_touch = False  # the part was first felt by a late search
         self.touch_scan_mm: float | None = None  # s (the model's) where the touch-off first felt the part
         self.edge_rise_s = 0.02
         self.edge_found = False
@@ -155,6 +167,10 @@ class NominalForceRegistration:
             elif t - self.touch_s <= self.edge_rise_s and Fn > 0.5 * self.F_nom:
                 self.edge_found = True
                 hi = self.touch_scan_mm + self.contact_window_mm
+        if self.late_touch and not self.edge_found:
+            # a touch on the face, late: the part is further than the model says, so the kinematics may put it
+            # ahead along s as well; the window ends a short way after the contact, before the fixed one would
+            hi = min(hi, self.touch_scan_mm + self.late_window_mm)
         if not self.registered and (k > 0 or s > hi):
             self.registered = True
             if self.touch_s is not None and path_in_charge:
@@ -192,10 +208,15 @@ class NominalForceRegistration:
             if self.touch_s is None and Fn > self.touch_N:
                 self.touch_s = t
                 self.touch_scan_mm = s
+                self.late_touch = self.searching_late
                 # the tool lags the moving search: restart from where it is, or it overshoots into the part
                 self.offset_m -= self.lag_reset * tool_lag_m
             if self.touch_s is None:
                 rate = self.v_max  # the search: towards the part until it is felt
+                if self.late_search_m is not None and self.offset_m > self.late_search_m:
+                    self.searching_late = True
+                if self.searching_late:
+                    rate = self.v_late
             else:
                 # the depth the tool will reach once it has caught up with the path: the force's depth plus
                 # how far it still lags (without it, the slow approach in contact makes the loop overshoot)
@@ -209,7 +230,8 @@ class NominalForceRegistration:
                     self.registered_offset_m = self.offset_m
         else:  # the approach: stand back
             rate = (-self.standoff_m - self.offset_m) / dt
-        rate = min(max(rate, -self.v_max), self.v_max)
+        v_max = self.v_late if self.searching_late and self.touch_s is None else self.v_max
+        rate = min(max(rate, -v_max), v_max)
         off = min(max(self.offset_m + rate * dt, -self.max_offset), self.max_offset)
         self.rate_mps = (off - self.offset_m) / dt
         self.offset_m = off
@@ -237,6 +259,7 @@ class NominalForceRegistration:
             **({} if self.contact_window_mm is None else
                {"touch_scan_mm": None if self.touch_scan_mm is None else round(self.touch_scan_mm, 6),
                 "edge_found": self.edge_found}),
+            **({} if self.late_search_m is None else {"late_touch": self.late_touch}),
             **({} if not self.drift_rate_on else {"drift_rate_mm_s": round(self.drift_rate_mps * 1e3, 6)}),
             **({} if not self.measured_stiffness else
                {"stiffness_N_per_um": None if self.stiffness_N_per_m is None else

@@ -788,7 +788,9 @@ def make_law(cfg: Config):
             drift_time_constant_s=r.drift_time_constant_s, drift_band_N=r.drift_band_N,
             max_offset_mm=r.max_offset_mm, contact_window_mm=r.contact_window_mm,
             measured_stiffness=r.measured_stiffness, drift_rate_mm_s=r.drift_rate_mm_s,
-            drift_rate_time_constant_s=r.drift_rate_time_constant_s, drift_rate_max_mm_s=r.drift_rate_max_mm_s)
+            drift_rate_time_constant_s=r.drift_rate_time_constant_s, drift_rate_max_mm_s=r.drift_rate_max_mm_s,
+            late_search_mm=r.late_search_mm, late_search_speed_mm_s=r.late_search_speed_mm_s,
+            late_window_mm=r.late_window_mm)
         if shifted:
             law.handover_integral_fraction = r.handover_integral_fraction
     return law

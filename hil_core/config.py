@@ -198,6 +198,17 @@ class RegistrationConfig(_Strict):
                                             "ends at lead_in_mm[1]; else the search goes on past it until the "
                                             "part is felt and the touch-off ends this far along s after the first "
                                             "contact (the part found where it really is along the surface)")
+    late_search_mm: float | None = Field(None, ge=0.0, le=20.0, description="mm along n past the model's face line, "
+                                         "null = off; a search that gets this far without feeling the part goes on "
+                                         "at late_search_speed_mm_s, and a touch on the face made that late ends "
+                                         "the touch-off window late_window_mm after the contact (at most at "
+                                         "lead_in_mm[1]): the part further than the model says, the tool may be "
+                                         "ahead along s as well (a link-length error), and the fixed window "
+                                         "would reach onto the first feature")
+    late_search_speed_mm_s: float = Field(15.0, gt=0.0, le=100.0, description="mm/s, the search's speed once "
+                                          "late (late_search_mm)")
+    late_window_mm: float = Field(1.0, gt=0.0, le=1e4, description="mm of s, the touch-off window after a "
+                                  "late touch (late_search_mm)")
     handover_integral_fraction: float | None = Field(None, ge=0.0, le=1.0, description="-, null = off; at the "
                                                      "end of the touch-off the position integral's push into the "
                                                      "part (along n) is scaled by this (its pull back is kept): "
