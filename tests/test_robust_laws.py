@@ -120,7 +120,11 @@ def test_cli_names_the_bad_registration_keys(capsys):
                            (["control.registration.handover_integral_fraction=1.5"],
                             "control.registration.handover_integral_fraction"),
                            (["control.registration.measured_stiffness=maybe"],
-                            "control.registration.measured_stiffness")):
+                            "control.registration.measured_stiffness"),
+                           (["control.registration.late_search_mm=-0.1"], "control.registration.late_search_mm"),
+                           (["control.registration.late_search_speed_mm_s=0"],
+                            "control.registration.late_search_speed_mm_s"),
+                           (["control.registration.late_window_mm=0"], "control.registration.late_window_mm")):
         args = ["sim", str(CONFIGS / "paper_case3_lump_1mm.yaml")]
         for o in overrides:
             args += ["--set", o]
@@ -852,6 +856,83 @@ def test_contact_window_keeps_the_fixed_window_after_a_touch_on_the_face():
         "registered_offset_mm"]
     assert target_met(m, "nominal", "lump 1 mm")
 
+
+LINKS_MINUS_1PCT = "plant.calibration.link_length_error_mm=[-4.0, 4.0]"  # true links 0.396 / 0.404 m
+LATE_SEARCH = "control.registration.late_search_mm=0"
+LUMP_FLANK_MM = (10.0, 13.0)  # the 1 mm lump's rising flank in the part's true s (centre 15, width 10, edge 3)
+
+
+def _tool_offset_mm(link_error_mm):
+    """(along n, along s) of the true arm's tool point from where the model puts it, mm, at the model's inverse
+    kinematics of the desired point: closed-form two-link kinematics (n = +x into the part, s = +y)."""
+    cfg = load_config(CONFIGS / INDUSTRIAL)
+    x, y = cfg.control.desired.x_m, cfg.control.desired.y_m
+    m = cfg.nominal_arm().params()
+    q2 = math.acos((x * x + y * y - m.l1 ** 2 - m.l2 ** 2) / (2.0 * m.l1 * m.l2))  # elbow 1
+    q1 = math.atan2(y, x) - math.atan2(m.l2 * math.sin(q2), m.l1 + m.l2 * math.cos(q2))
+    l1, l2 = m.l1 + link_error_mm[0] * 1e-3, m.l2 + link_error_mm[1] * 1e-3
+    x_true, y_true = l1 * math.cos(q1) + l2 * math.cos(q1 + q2), l1 * math.sin(q1) + l2 * math.sin(q1 + q2)
+    return (x_true - x) * 1e3, (y_true - y) * 1e3
+
+
+def _true_touch_s_mm(m, link_error_mm):
+    """Where on the part (its true s) the touch-off first felt it: the model's s at the touch plus the arm's error."""
+    cfg = load_config(CONFIGS / INDUSTRIAL)
+    return Timeline.from_config(cfg).scan_mm(m["calibration"]["registration"]["touch_s"]) + _tool_offset_mm(
+        link_error_mm)[1]
+
+
+def test_link_length_errors_offset_the_tool_as_the_forward_kinematics_say():
+    """docs/robust_control.md's table: 1 % and 0.5 % link errors of opposite sign on the two links move the tool
+    0.854 / 0.427 mm along n and 5.124 / 2.562 mm along s, the sign with the error's."""
+    for err, (dn, ds) in (((4.0, -4.0), (0.854, -5.124)), ((2.0, -2.0), (0.427, -2.562)),
+                          ((-2.0, 2.0), (-0.427, 2.562)), ((-4.0, 4.0), (-0.854, 5.124))):
+        assert _tool_offset_mm(err) == pytest.approx((dn, ds), abs=1e-3)
+
+
+def test_late_search_registers_on_the_flat_before_the_lump_at_minus_1pct():
+    """True links 0.396 / 0.404 m: the tool is 5.1 mm ahead along s and 0.854 mm short along n. The search at
+    5 mm/s from the lead-in's start (true s 6.6 mm) needs 1.35 mm of normal travel, 5.4 mm of part: it first
+    feels the lump's rising flank, the window registers the lump's top as the flat and behind the lump the
+    contact is lost. With the late search (faster once past the model's face line, the window ended 1 mm after
+    the late touch) the touch is on the flat before the lump and the nominal and the contact are met."""
+    err = (-4.0, 4.0)
+    before = industrial("lump 1 mm", LINKS_MINUS_1PCT)
+    assert LUMP_FLANK_MM[0] < _true_touch_s_mm(before, err) < LUMP_FLANK_MM[1]
+    assert not target_met(before, "nominal", "lump 1 mm")
+    assert not target_met(before, "contact", "lump 1 mm")
+    after = industrial("lump 1 mm", LINKS_MINUS_1PCT, LATE_SEARCH)
+    assert after["calibration"]["registration"]["late_touch"]
+    assert 1.0 < _true_touch_s_mm(after, err) < LUMP_FLANK_MM[0]  # past the chamfer, before the flank
+    # the flat registered: the offset covers the arm's 0.854 mm plus the nominal's depth
+    assert after["calibration"]["registration"]["registered_offset_mm"] > -_tool_offset_mm(err)[0]
+    for target in ("nominal", "contact", "peak", "gouge"):
+        assert target_met(after, target, "lump 1 mm"), target
+
+
+def test_late_search_costs_the_tool_behind_sign_at_plus_1pct():
+    """True links 0.404 / 0.396 m: the tool 5.1 mm behind along s, 0.854 mm deep. The search runs in the air and
+    is late there too (nothing along n tells the two signs apart before a touch); faster, it stands deeper
+    inside the face's line when the part's edge arrives: the edge strike peaks at ~2 F_nmax (docs). The first
+    touch is the part's edge either way."""
+    err = (4.0, -4.0)
+    base = industrial("lump 1 mm", LINKS_1PCT)
+    late = industrial("lump 1 mm", LINKS_1PCT, LATE_SEARCH)
+    for m in (base, late):
+        assert -0.5 < _true_touch_s_mm(m, err) < 1.0  # the leading chamfer
+    assert late["calibration"]["registration"]["late_touch"]
+    assert late["fn_max_N"] > 1.5 * F_NMAX > base["fn_max_N"]
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_late_search_leaves_the_preset_cases_bit_for_bit(case):
+    """On the industrial preset (0.3 / -0.2 mm link errors: 0.13 mm along n) every search touches before the
+    model's face line: the late search never acts and every metric is the fixed window's."""
+    base, late = industrial(case), industrial(case, LATE_SEARCH)
+    assert late["calibration"]["registration"].pop("late_touch") is False
+    for key in set(base) | set(late):
+        if key not in ("config", "realtime_factor", "wall_time_s"):
+            assert late.get(key) == base.get(key), key
 
 
 # ---- the touch-off's hand-over ------------------------------------------------------------------------
