@@ -604,6 +604,7 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         # a shallow trough the path is as registered)
         self.gear_compliance: tuple[float, float] | None = None  # (1/K1, 1/K2), rad/Nm; None: off
         self.release_below_N = 10.0
+        self.release_scale = 1.0  # the fraction of that deflection the path is pulled back by
         self.release_m = 0.0  # the pull-back this cycle, m along n (<= 0)
         self._ft_ratio: float | None = None  # the measured tangential over normal force in firm contact, filtered
         self._release_pass: int | None = None  # the pass in which the tool was last loaded past release_below_N
@@ -691,8 +692,9 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         return jn1 * (jn1 + r * jt1) * k1 + jn2 * (jn2 + r * jt2) * k2
 
     def _release(self, s: RobotState, Fn: float) -> float:
-        """The path's pull-back along n, m (<= 0): the deflection at the nominal force, ramped in linearly as the
-        measured force falls from release_below_N to 0; none before the touch-off has registered the part."""
+        """The path's pull-back along n, m (<= 0): release_scale x the deflection at the nominal force, ramped in
+        linearly as the measured force falls from release_below_N to 0; none before the touch-off has registered the
+        part."""
         reg = self.registration
         if reg is None or not reg.registered:
             return 0.0
@@ -705,7 +707,8 @@ class ForceLimitLaw(ShiftedReferenceLaw):
             return 0.0
         if self._release_pass != k:  # a pass's approach: the tool has not been loaded yet
             return 0.0
-        return -self.tool_compliance_m_per_N(s.q1, s.q2) * reg.F_nom * (1.0 - max(Fn, 0.0) / self.release_below_N)
+        return -self.release_scale * self.tool_compliance_m_per_N(s.q1, s.q2) * reg.F_nom * (
+            1.0 - max(Fn, 0.0) / self.release_below_N)
 
     def _shift(self, s, dt, z, vz, zd, vzd, Fn):
         if self.gear_compliance is None:
@@ -881,6 +884,9 @@ class ForceLimitConfig(Section):
     release_below_N: float = Field(10.0, gt=0.0, le=1e4, description="N, with gear_stiffness_Nm_per_rad: the "
                                    "pull-back ramps in from 0 at this measured force to all of it at 0 N; below "
                                    "control.nominal_force_N")
+    release_scale: float = Field(1.0, ge=0.0, le=1.0, description="-, with gear_stiffness_Nm_per_rad: the path is "
+                                 "pulled back by this fraction of the tool's deflection at the nominal force (1 = "
+                                 "all of it: the far wall met at the flat's level; 0 = none)")
     cap_gain: float = Field(1.0, ge=1.0, le=10.0, description="-, the limit's depth error (depth at F_nmax less "
                             "the measured depth) taken this many times: the position loop's stiffness along n this "
                             "many times at the cap only (1 = as the depth says)")
@@ -951,6 +957,7 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
     if f.gear_stiffness_Nm_per_rad is not None:
         law.gear_compliance = (1.0 / f.gear_stiffness_Nm_per_rad[0], 1.0 / f.gear_stiffness_Nm_per_rad[1])
         law.release_below_N = f.release_below_N
+        law.release_scale = f.release_scale
     return law
 
 

@@ -718,6 +718,33 @@ def test_release_pulls_the_path_back_by_the_deflection_at_the_nominal():
     assert off.gear_compliance is None  # null: the path as registered
 
 
+@pytest.mark.parametrize("scale", [0.0, 0.25, 0.35, 0.5, 1.0])
+def test_release_scale_pulls_the_path_back_by_that_fraction(scale):
+    """release_scale: the pull-back is scale x n^T J K^-1 J^T (n + r t) x the nominal force (the analytic
+    compliance at the tool, r the cut's measured Ft / Fn), within 1e-9 m at 0 N, half of it at half of
+    release_below_N, none above it."""
+    from controller.law import RobotState
+
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [GEARS, f"control.force_limit.release_scale={scale}"]))
+    assert law.release_scale == scale
+    law.registration.registered = True
+    k, q1, q2 = (85000.0, 28000.0), 0.4, 1.1
+    t_pass = law.timeline.total_s / 2
+    for _ in range(2000):  # firm contact, Ft / Fn = 0.35
+        assert law._release(RobotState(t_pass, q1, q2, 0.0, 0.0, 60.0, 21.0), 60.0) == 0.0
+    r = law._ft_ratio
+    assert r == pytest.approx(0.35, rel=1e-6)
+    J = np.array(jacobian(law.arm, q1, q2)).reshape(2, 2)
+    C = J @ np.diag([1.0 / k[0], 1.0 / k[1]]) @ J.T
+    full = -(C @ np.array([1.0, r]))[0] * F_NOM  # n = (1, 0), t = (0, 1)
+    assert full < -50e-6
+    assert law._release(RobotState(t_pass, q1, q2, 0.0, 0.0, 0.0, 0.0), 0.0) == pytest.approx(scale * full, abs=1e-9)
+    half = 0.5 * law.release_below_N
+    assert law._release(RobotState(t_pass, q1, q2, 0.0, 0.0, half, 0.0), half) == pytest.approx(
+        0.5 * scale * full, abs=1e-9)
+    assert law._release(RobotState(t_pass, q1, q2, 0.0, 0.0, 30.0, 0.0), 30.0) == 0.0
+
+
 def test_release_is_off_in_the_next_pass_until_the_tool_is_loaded_there():
     """The configuration's two passes: loaded in the first, the path is pulled back when the force goes there; in
     the second pass's approach (no force yet) it is not, though the first pass was loaded; once the tool is loaded
@@ -793,6 +820,9 @@ def test_release_leaves_the_lump_as_it_was():
     ([GEARS, "control.force_limit.release_below_N=0"], "control.force_limit.release_below_N"),
     ([GEARS, "control.force_limit.release_below_N=60"], "control.force_limit.release_below_N"),
     ([GEARS, "control.nominal_force_N=null"], "control.force_limit.gear_stiffness_Nm_per_rad"),
+    ([GEARS, "control.force_limit.release_scale=-0.1"], "control.force_limit.release_scale"),
+    ([GEARS, "control.force_limit.release_scale=1.5"], "control.force_limit.release_scale"),
+    ([GEARS, "control.force_limit.release_scale=half"], "control.force_limit.release_scale"),
 ])
 def test_cli_names_the_bad_release_keys(overrides, key, capsys):
     args = ["sim", str(CONFIGS / INDUSTRIAL)]
