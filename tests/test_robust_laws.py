@@ -347,6 +347,19 @@ def test_industrial_case_is_the_law_tables_case():
     assert industrial("lump 0.1 mm")["fn_max_N"] == pytest.approx(table["fn_max_N"], rel=1e-9)
 
 
+def test_industrial_configuration_is_the_law_tables_control():
+    """What tools/law_table.py --robust puts on a case (ROBUST, the friction compensation, the gears) is the
+    industrial configuration's control section, key for key (release_scale included)."""
+    from tools.law_table import REGULATED as TABLE_REGULATED
+    from tools.law_table import preset_overrides, robust_overrides
+
+    table = load_config(CONFIGS / "paper_case1_pit.yaml", [*TABLE_REGULATED, *preset_overrides("industrial"),
+                                                          *robust_overrides("industrial", 0.8)])
+    shipped = load_config(CONFIGS / INDUSTRIAL)
+    assert table.control.model_dump() == shipped.control.model_dump()
+    assert shipped.control.force_limit.release_scale == 0.3
+
+
 @pytest.mark.parametrize("off,fails", [
     (["control.force_limit.surface_velocity_hz=100"], "peak"),  # the limit follows the ~120 Hz elastic mode
     # the spindle's +5 % over the mean: the fixed margin and the one from the measured ripple (either holds it); with
@@ -685,6 +698,7 @@ def test_force_filter_notch_removes_the_spindle_frequency_and_its_harmonic():
 
 
 GEARS = "control.force_limit.gear_stiffness_Nm_per_rad=[85000, 28000]"  # the preset's gears, as identified
+FULL = "control.force_limit.release_scale=1"  # all of the deflection (the configuration ships 0.3 of it)
 NO_GEARS = "control.force_limit.gear_stiffness_Nm_per_rad=null"
 
 
@@ -694,7 +708,7 @@ def test_release_pulls_the_path_back_by_the_deflection_at_the_nominal():
     0 N, half at half of release_below_N, none above it; none in a pass's approach or before the registration."""
     from controller.law import RobotState
 
-    law = make_law(load_config(CONFIGS / INDUSTRIAL, [GEARS]))
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [GEARS, FULL]))
     reg, k = law.registration, (85000.0, 28000.0)
     q1, q2 = 0.3, 1.2
     t_pass = law.timeline.total_s / 2  # the second pass's start (of two): one pass throughout
@@ -751,7 +765,7 @@ def test_release_is_off_in_the_next_pass_until_the_tool_is_loaded_there():
     in the second pass a loss of force is a release again."""
     from controller.law import RobotState
 
-    law = make_law(load_config(CONFIGS / INDUSTRIAL, [GEARS]))
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [GEARS, FULL]))
     tl = law.timeline
     assert tl.passes == 2
     law.registration.registered = True
@@ -769,41 +783,48 @@ def test_release_is_off_in_the_next_pass_until_the_tool_is_loaded_there():
 
 def test_release_keeps_the_tool_off_the_pits_far_wall():
     """Over the pit the force goes and the tool, relieved of the gears' deflection (~2.2 um/N at the nominal),
-    stands ~0.1 mm below the level the flat was cut to when the far wall comes back; with the pull-back it meets
-    the wall at that level. Measured on the preset (docs/robust_control.md): the far wall's cut 0.081 -> under
-    0.03 mm below the flat; what is left is the near wall's (0.067 mm, the release faster than the reading)."""
-    def far_wall_gouge(*ov):
+    stands ~0.1 mm below the level the flat was cut to when the far wall comes back; with all of the pull-back it
+    meets the wall at that level. Measured on the preset (docs/robust_control.md): the far wall's cut 0.095 -> under
+    0.03 mm below the flat with all of it, ~0.06 mm with the 0.3 the configuration ships; the pit's gouge is the
+    near wall's either way (0.070 mm, the release faster than the reading)."""
+    def wall_gouges(*ov):
         res = run(INDUSTRIAL, "scenario.passes=1", "workpiece.features=[{kind: pit, center_mm: 15.0, depth_mm: 1.0, "
                   "width_mm: 5.0, edge_mm: 0.5}]", *ov)
         before, after = res.profiles[0]
         h = res.metrics["path_height_mm"]
-        wall = (res.s_grid > 17.0) & (res.s_grid < 17.6) & (before > h)
-        return float(np.max(h - after[wall])), res.metrics
+        far = (res.s_grid > 17.0) & (res.s_grid < 17.6) & (before > h)
+        return float(np.max(h - after[far])), res.metrics
 
-    base, m_base = far_wall_gouge(NO_GEARS)
-    released, m_rel = far_wall_gouge(GEARS)
-    assert base > 0.07 and released < 0.03
-    assert m_rel["gouge_max_mm"] < m_base["gouge_max_mm"] - 0.01
-    assert abs(m_rel["fn_nominal_settled_N"] - F_NOM) <= 0.05 * F_NOM
+    base, m_base = wall_gouges(NO_GEARS)
+    full, m_full = wall_gouges(GEARS, FULL)
+    shipped, m_shipped = wall_gouges()
+    assert base > 0.07 and full < 0.03
+    assert full + 0.03 < shipped < base - 0.02  # 0.3 of the pull-back: part of the way
+    assert m_full["gouge_max_mm"] < m_base["gouge_max_mm"] - 0.01
+    assert m_shipped["gouge_max_mm"] == pytest.approx(m_full["gouge_max_mm"], abs=0.002)  # the near wall's
+    for m in (m_full, m_shipped):
+        assert abs(m["fn_nominal_settled_N"] - F_NOM) <= 0.05 * F_NOM
 
 
-@pytest.mark.xfail(strict=True, reason="known: on the harsh preset the force after the pit recovers at ~12 N and rings "
-                   "(a dip every 7-8 ms); met at the flat's level (the pull-back's purpose) the far wall sets it "
-                   "ringing 0-20 N and the tool loses contact for 17 ms (none without the key). A ramp that cannot "
-                   "follow the force still loses 13-17 ms (docs/robust_control.md): the light contact, not the ramp")
 def test_release_does_not_lose_contact_on_the_harsh_pit():
     """The pull-back must not cost contact where the plain law keeps it: tools/law_table.py --robust's pit 1 mm on
-    the harsh preset, with the gears' stiffness as identified and without it."""
+    the harsh preset, with the gears' stiffness as identified and without it. All of the deflection meets the far
+    wall at the flat's level, where the light contact after the pit rings to 0 N (15 ms lost); the 0.3 of it that
+    the configuration ships keeps the contact."""
     from tools.law_table import REGULATED as TABLE_REGULATED
     from tools.law_table import preset_overrides, robust_overrides
 
     ov = [*TABLE_REGULATED, *preset_overrides("industrial_harsh"), *robust_overrides("industrial_harsh", 0.8)]
     cfg = load_config(CONFIGS / "paper_case1_pit.yaml", ov)
     assert cfg.control.force_limit.gear_stiffness_Nm_per_rad == (85000.0, 28000.0)
+    assert cfg.control.force_limit.release_scale == 0.3
     with_key = simulate(cfg).metrics
     without = simulate(load_config(CONFIGS / "paper_case1_pit.yaml", [*ov, NO_GEARS])).metrics
+    full = simulate(load_config(CONFIGS / "paper_case1_pit.yaml", [*ov, FULL])).metrics
     assert without["contact_loss_ms"] == 0.0
     assert with_key["contact_loss_ms"] <= without["contact_loss_ms"]
+    assert full["contact_loss_ms"] > 5.0  # what the scale is for
+    assert with_key["gouge_max_mm"] < without["gouge_max_mm"] - 0.01  # the far wall still pulled back
 
 
 def test_release_leaves_the_lump_as_it_was():
