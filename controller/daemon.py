@@ -31,6 +31,7 @@ import time
 
 from controller.cycle import HEARTBEAT_PERIOD_S, ControllerCycle, log
 from controller.gate import phase_lock_start_ns
+from controller.records import plant_session, session_run_dir
 from hil_core.config import ConfigError, resolved_dict
 from hil_core.live import open_transport, spin_us_for
 from hil_core.node import ExitCode, StopKind, write_json_atomic
@@ -51,6 +52,8 @@ FINAL_HEARTBEAT_WAIT_S = 0.5  # after the scenario: wait this long for the plant
 class ControllerDaemon(ControllerCycle):
     """One run of the live controller. `run()` (hil_core.node) returns the exit code; outputs are written
     whatever happens."""
+
+    plant_session: int | None = None  # the serving plant's session this run paired with (None: a one-shot plant)
 
     # ---- start-up -----------------------------------------------------------------------------------
     def open(self) -> bool:
@@ -105,8 +108,10 @@ class ControllerDaemon(ControllerCycle):
             if type(msg) in (Heartbeat, JointState):
                 if type(msg) is Heartbeat:
                     self._on_heartbeat(msg)
+                    self._take_session(msg)
                 else:  # its heartbeat was lost but it is publishing: good enough
                     self.pending_state = msg
+                    self._await_session_heartbeat()
                 self.gate.begin(self.now_ns())  # the peer-lost clock starts now
                 return True
             if now > deadline:
@@ -114,6 +119,32 @@ class ControllerDaemon(ControllerCycle):
                 return False
         self.interrupted()
         return False
+
+    def _take_session(self, hb: Heartbeat) -> None:
+        """A serving plant announces the session we pair with: this run's files go into a session-000N/ of
+        its own (controller.records.session_run_dir), beside the plant's when both share the directory."""
+        n = plant_session(hb.extra)
+        if n is not None:
+            self.plant_session = n
+            self.out = session_run_dir(self.out, n)
+            log.info("paired with the plant's session %d: outputs in %s", n, self.out)
+
+    def _await_session_heartbeat(self) -> None:
+        """The handshake ended on a state (a plant that paired on our heartbeat before we heard its own): its
+        next heartbeat (sent with its first states, then every HEARTBEAT_PERIOD_S) says whether it serves
+        sessions and which one, before any file is written. The newest state is kept for the loop."""
+        if not self.transport.carries_heartbeat_extras:
+            return
+        deadline = self.now_s() + 2.0 * HEARTBEAT_PERIOD_S + 0.05
+        while self.stop_requested is None and self.now_s() < deadline:
+            self.alive()
+            msg = self.transport.recv(0.01)
+            if type(msg) is JointState:
+                self.pending_state = msg
+            elif type(msg) is Heartbeat:
+                self._on_heartbeat(msg)
+                self._take_session(msg)
+                return
 
     # ---- loops --------------------------------------------------------------------------------------
     def _loop_plant_clock(self) -> None:
@@ -264,6 +295,7 @@ class ControllerDaemon(ControllerCycle):
                       "skipped_states": g.skipped_states, "plant_held_last": c["plant_held_last"],
                       "fault_states": c["fault_states"], "rows_dropped": self.rec.rows_dropped},
             plant_status=self.plant_status_text or None,
+            plant_session=self.plant_session,
             calibration=self.law.calibration_summary(),
             law_kernel=getattr(self.law, "kernel_name", "python"),
             rt=self.rt_report.as_dict() if self.rt_report else None,

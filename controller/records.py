@@ -7,6 +7,11 @@ timeseries.csv is streamed while the run goes on (hil_core.stream: a writer thre
 resolved config) is written when the run begins, so `grind report` can recompute metrics.json from the
 streamed rows of a run that did not end cleanly (controller_metrics, the same code the daemon uses).
 
+Paired with a serving plant (plant.serve: its heartbeats announce the session's number), a run writes into
+a session-000N/ of its own inside the output directory, N being the plant's session: a controller restarted
+after a crash never replaces the crashed run's files (session_run_dir). Paired with a one-shot plant, the
+files go into the output directory itself.
+
 The controller has no access to the true workpiece: s_mm and the cut profile are estimated from its
 own nominal model (estimate_cut): a part sample the tool point crossed is cut down to the tool.
 """
@@ -21,7 +26,7 @@ import numpy as np
 from hil_core.config import Config
 from hil_core.flight_recorder import FlightRecorder
 from hil_core.metrics import run_metrics
-from hil_core.node import csv_formats, write_json_atomic
+from hil_core.node import csv_formats, session_dir_path, write_json_atomic
 from hil_core.scenario import PartCoordinates
 from hil_core.stream import TableStream, write_csv_atomic
 from hil_core.workpiece import Workpiece
@@ -40,6 +45,28 @@ RECORDER_COLUMNS = (
     "t_s", "state_seq", "q1", "q2", "qd1", "qd2", "Fx", "Fy", "plant_flags", "state_age_us", "cmd_seq", "tau1",
     "tau2", "kn", "cmd_flags", "state_to_command_us",
 )
+
+
+MAX_SESSION = 10**6 - 1  # a session number above this in a heartbeat is not a plant's: ignored
+
+
+def plant_session(extra: dict) -> int | None:
+    """The session number a serving plant's heartbeat announces (its `extra["session"]`), or None: a one-shot
+    plant, a wire without heartbeat extras (classic CAN), or a value that is not a session number."""
+    n = extra.get("session") if isinstance(extra, dict) else None
+    return n if type(n) is int and 1 <= n <= MAX_SESSION else None
+
+
+def session_run_dir(out: Path, session: int) -> Path:
+    """Where a run paired with the plant's session N writes: out/session-000N/, or where that already holds a
+    controller's run (a controller that paired with the same announced session and then died before the plant
+    counted it), out/session-000N-2/, -3/, ...: an earlier run's files are never replaced."""
+    base = session_dir_path(out, session)
+    d, k = base, 1
+    while (d / CONFIG_FILE).exists() or (d / TIMESERIES_FILE).exists():
+        k += 1
+        d = base.with_name(f"{base.name}-{k}")
+    return d
 
 
 def estimate_cut(s_grid: np.ndarray, before: np.ndarray, s_mm: np.ndarray, tool_height_mm: np.ndarray) -> np.ndarray:
@@ -177,4 +204,5 @@ class ControllerRecords:
         return self.recorder.dump(out / RECORDER_FILE, status) if self.recorder.appended else None
 
 
-__all__ = ["ControllerRecords", "RECORDER_COLUMNS", "TIMESERIES_COLUMNS", "controller_metrics", "estimate_cut"]
+__all__ = ["ControllerRecords", "RECORDER_COLUMNS", "TIMESERIES_COLUMNS", "controller_metrics", "estimate_cut",
+           "plant_session", "session_run_dir"]

@@ -95,6 +95,12 @@ def csv_formats(columns: tuple[str, ...], seq_columns: tuple[str, ...]) -> list[
     return ["%.17g" if c in seq_columns else "%.9g" for c in columns]
 
 
+def session_dir_path(out: Path, session: int) -> Path:
+    """A serving plant's session N writes into out/session-000N/; the controller that paired with that
+    session writes into its own out/session-000N/ (the same directory when both share `out`, as under systemd)."""
+    return out / f"session-{session:04d}"
+
+
 def write_json_atomic(path: Path, obj: Any) -> None:
     """Write obj as indented JSON through a temporary file: a reader never sees half a file."""
     tmp = path.with_name(path.name + ".tmp")

@@ -25,7 +25,7 @@ from pathlib import Path
 
 from hil_core.arm import forward_kinematics
 from hil_core.config import Config, ConfigError, resolved_dict
-from hil_core.node import RUNNING, ExitCode, Node, StopKind
+from hil_core.node import RUNNING, ExitCode, Node, StopKind, session_dir_path
 from hil_core.sdnotify import SdNotifier
 from hil_core.timing import DeadlineMonitor, TimingConfig
 from plant_emulator import cycle_parts as cp
@@ -267,6 +267,8 @@ class PlantNode(Node):
     def _send_heartbeat(self, status: int, final: bool = False) -> None:
         extra = {"t_s": round(self.data.t, 6), "status": self.fault or self.status,
                  "kn_switch_events": len(self.kn.latency_us), "final": final}
+        if self.cfg.plant.serve:
+            extra["session"] = self.session_number()
         if self.kn.latency_us:
             extra["kn_switch_max_us"] = round(max(self.kn.latency_us), 1)
         if final:
@@ -533,11 +535,17 @@ class PlantNode(Node):
             rt=self.rt_report.as_dict() if self.rt_report else None,
             config=resolved_dict(self.cfg)))
 
+    def session_number(self) -> int:
+        """plant.serve: the number of this session's directory (session-000N/): the session running (or
+        ending), or while the plant waits for a controller, the next one. The heartbeats announce it, so
+        the controller that pairs writes its files into a session-000N/ of its own (controller.daemon)."""
+        return self.session_dir_base + self.session + (0 if self.session_paired else 1)
+
     def session_dir(self) -> Path:
         """This session's outputs: the run directory, or with plant.serve its own session-0001/, ..."""
         if not self.cfg.plant.serve:
             return self.out
-        return self.out / f"session-{self.session_dir_base + self.session:04d}"
+        return session_dir_path(self.out, self.session_number())
 
     def begin_records(self) -> None:
         self.rec.begin_stream(self.session_dir(), resolved_dict(self.cfg), self.data)  # streamed from now on

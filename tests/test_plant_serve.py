@@ -2,8 +2,9 @@
 
 The plant runs as its systemd unit runs it (plant.serve=true, a NOTIFY_SOCKET and WATCHDOG_USEC), the
 controllers as one-shot processes: a run to its end, then a controller killed mid-run. Each session's
-outputs go to their own directory (session-0001/, ...); a plant killed mid-session leaves that session's
-streamed files, from which `grind report` recomputes its metrics. Under a real
+outputs go to their own directory (session-0001/, ...), the plant's and its controller's; a plant or a
+controller killed mid-session leaves that session's streamed files, from which `grind report` recomputes
+its metrics, and the next session's files go beside them, not over them. Under a real
 systemd the same is tested in tests/test_systemd_services.py (through tools/systemd_harness.sh).
 """
 
@@ -154,7 +155,7 @@ def test_a_serving_plant_killed_mid_session_leaves_that_session_for_grind_report
     s2 = out / "session-0002"
     assert not (s2 / "plant_metrics.json").exists()
     _, rows, _ = read_streamed_csv(s2 / "plant_timeseries.csv")
-    c_t = read_streamed_csv(tmp_path / "c2" / "timeseries.csv")[1][:, 0]
+    c_t = read_streamed_csv(tmp_path / "c2" / "session-0002" / "timeseries.csv")[1][:, 0]
     assert rows[-1, 0] >= c_t.max() - 1.0, (rows[-1, 0], c_t.max())  # to within 1 s of what c2 saw
     r = subprocess.run([sys.executable, "-m", "grind.cli", "report", str(out), "--no-plots"], cwd=ROOT,
                        capture_output=True, text=True, timeout=120)
@@ -164,3 +165,72 @@ def test_a_serving_plant_killed_mid_session_leaves_that_session_for_grind_report
     m = json.loads((s2 / "plant_metrics.json").read_text())
     assert m["session"] == 2 and "did not end cleanly" in m["status"] and m["recomputed"]["rows"] == len(rows)
     assert json.loads((out / "session-0001" / "plant_metrics.json").read_text())["status"] == "ok"
+
+
+def _rows(path) -> int:
+    try:
+        return len(read_streamed_csv(path)[1])
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+def test_a_controller_killed_and_restarted_keeps_the_crashed_runs_files_for_grind_report(tmp_path):
+    """What systemd does after a kill -9 of grind-controller: the same command again, against the serving
+    plant, into the same directory as the plant's (the units share /var/lib/grind/runs/<scenario>). The killed
+    run's streamed timeseries.csv stays in session-0001/ as it was, `grind report` recomputes its metrics;
+    the restarted run writes its own files into session-0002/."""
+    out = tmp_path / "rig"
+    sets = [*SERVE_SETS, f"transport.zenoh.listen_endpoints=[tcp/127.0.0.1:{free_port()}]"]
+    plant = Daemon("plant", out, [*sets, "plant.serve=true"], CONFIG)
+    controllers = []
+    s1, s2 = out / "session-0001", out / "session-0002"
+    try:
+        assert plant.wait_notice("READY=1", 30.0), plant.text()
+        c1 = Daemon("controller", out, sets, CONFIG)
+        controllers.append(c1)
+        wait_status(plant, "plant running: session 1")
+        deadline = time.monotonic() + 30.0
+        while _rows(s1 / "timeseries.csv") < 200:  # two flushes of the stream at least
+            assert time.monotonic() < deadline and c1.proc.poll() is None, c1.text() + plant.text()
+            pump(plant, 0.05)
+        c1.signal(signal.SIGKILL)
+        assert c1.wait(10) == -signal.SIGKILL
+        streamed = (s1 / "timeseries.csv").read_bytes()  # what the kill left
+        wait_status(plant, "plant waiting for a controller (session 2 next", "; session 1: ")
+        c1.close()  # its log and notify socket make way for the restart's (the same paths)
+        c1.log_path.rename(tmp_path / "killed-controller.log")
+        c1.sock_path.unlink()
+
+        # systemd's restart: the same command, the same directory
+        c2 = Daemon("controller", out, sets, CONFIG)
+        controllers.append(c2)
+        assert wait_exit(c2, plant) == 0, c2.text() + plant.text()
+        wait_status(plant, "plant waiting for a controller (session 3 next", "session 2: ok)")
+        assert "paired with the plant's session 2: outputs in" in c2.text(), c2.text()
+    finally:
+        for d in (plant, *controllers):
+            d.close()
+    # the crashed run: its streamed rows as the kill left them, no metrics (it did not end)
+    assert (s1 / "timeseries.csv").read_bytes() == streamed
+    assert not (s1 / "metrics.json").exists()
+    n_killed = _rows(s1 / "timeseries.csv")
+    assert n_killed >= 200
+    # the restarted run: every file its own, the whole scenario, paired with session 2
+    m2 = json.loads((s2 / "metrics.json").read_text())
+    assert m2["status"] == "ok" and m2["plant_session"] == 2, m2["status"]
+    assert _rows(s2 / "timeseries.csv") >= round(SERVE_PASS_S / 0.01) - 5
+    assert json.loads((s2 / "plant_metrics.json").read_text())["session"] == 2
+    # nothing of either run in the run directory itself
+    assert not any((out / f).exists() for f in ("config.json", "timeseries.csv", "metrics.json"))
+
+    r = subprocess.run([sys.executable, "-m", "grind.cli", "report", str(out), "--no-plots"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "session-0001: controller: metrics.json RECOMPUTED" in r.stdout, r.stdout
+    assert "session-0002: controller: ended cleanly" in r.stdout, r.stdout
+    m1 = json.loads((s1 / "metrics.json").read_text())
+    assert "did not end cleanly" in m1["status"] and m1["recomputed"]["rows"] == n_killed, m1["recomputed"]
+    # the killed run's rows are the plant's session 1 states: its last row a state the plant sent then
+    c_t = read_streamed_csv(s1 / "timeseries.csv")[1][:, 0]
+    p_t = read_streamed_csv(s1 / "plant_timeseries.csv")[1][:, 0]
+    assert 0.0 < c_t.max() <= p_t.max() + 1e-9, (c_t.max(), p_t.max())

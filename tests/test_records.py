@@ -214,3 +214,27 @@ def test_report_after_a_recompute_does_not_call_the_recomputed_metrics_the_daemo
     assert any("controller: did not end cleanly" in x and "recomputed" in x and "2046 rows" in x for x in lines), lines
     assert any("plant: ended cleanly" in x for x in lines), lines
     assert not any("controller: ended cleanly" in x for x in lines), lines
+
+
+def test_the_plant_session_a_heartbeat_announces_and_where_the_controller_writes_it(tmp_path):
+    """A serving plant's heartbeat says {"session": N}; anything else there (a one-shot plant says nothing,
+    classic CAN carries no extras) leaves the controller in its output directory. The run paired with
+    session N writes into session-000N/, and never over a controller run already there."""
+    assert crec.plant_session({"session": 3}) == 3
+    for extra in ({}, {"session": 0}, {"session": -1}, {"session": True}, {"session": "3"}, {"session": 3.0},
+                  {"session": 10**6}, {"session": None}, None, []):
+        assert crec.plant_session(extra) is None, extra
+    assert crec.plant_session({"session": 10**6 - 1}) == 10**6 - 1
+
+    d = crec.session_run_dir(tmp_path, 3)
+    assert d == tmp_path / "session-0003"
+    d.mkdir()
+    (d / "plant_config.json").write_text("{}")  # the plant's files of that session: the same directory
+    assert crec.session_run_dir(tmp_path, 3) == d
+    (d / crec.TIMESERIES_FILE).write_text("t\n")  # a controller's run already there (it died unpaired)
+    d2 = crec.session_run_dir(tmp_path, 3)
+    assert d2 == tmp_path / "session-0003-2"
+    d2.mkdir()
+    (d2 / crec.CONFIG_FILE).write_text("{}")
+    assert crec.session_run_dir(tmp_path, 3) == tmp_path / "session-0003-3"
+    assert crec.session_run_dir(tmp_path, 4) == tmp_path / "session-0004"
