@@ -387,8 +387,9 @@ def soak_serve(sessions: int, out: Path, extra: list[str]) -> dict:
                     time.sleep(0.2)
                     if time.monotonic() - t0 > 120.0 * sessions:
                         c.kill()
+            # paired with the serving plant's session i: the controller's files are in d/session-000i/
             runs.append({"session": i, "controller_exit": c.returncode,
-                         "controller_status": (_read(d / crec.METRICS_FILE) or {}).get("status")})
+                         "controller_status": (_read(d / f"session-{i:04d}" / crec.METRICS_FILE) or {}).get("status")})
             # the plant writes the session and re-arms: its outputs are there before the next controller pairs
             sd = out / f"session-{i:04d}"
             deadline = time.monotonic() + 30.0

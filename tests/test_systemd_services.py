@@ -266,17 +266,50 @@ def test_kill9_of_the_plant_restarts_it_and_the_pair_runs_again(pair):
     assert any("grind-plant.service: Main process exited, code=killed, status=9/KILL" in ln for ln in log), log
 
 
+def _controller_session_dirs(after: str) -> list[Path]:
+    """The session-000N/ of every controller run since the cursor, in order (its journal says where)."""
+    found = [re.search(r"paired with the plant's session \d+: outputs in (\S+)", ln) for ln in journal(after)
+             if ln.startswith(CTRL)]
+    # a path relative to the unit's WorkingDirectory=/var/lib/grind (the default runs/<scenario>), or absolute
+    return [ROOT / "var/lib/grind" / m.group(1) if not m.group(1).startswith("/") else ROOT / m.group(1)[1:]
+            for m in found if m]
+
+
+def _streamed_rows(path: Path) -> int:
+    try:
+        return max(0, len(path.read_text().splitlines()) - 1)
+    except FileNotFoundError:
+        return 0
+
+
 def test_kill9_of_the_controller_restarts_it_and_the_plant_rearms(pair):
     c0, p, c = pair
     s = session_of(p["StatusText"])
+    deadline = time.monotonic() + 10.0
+    while True:  # the running controller's directory (its journal line), and its first streamed rows
+        dirs = _controller_session_dirs(c0)
+        if dirs and _streamed_rows(dirs[-1] / "timeseries.csv") >= 20:
+            killed = dirs[-1]
+            break
+        assert time.monotonic() < deadline, f"no streamed rows of the running controller: {dirs}"
+        time.sleep(0.05)
     t0 = time.monotonic()
     kill_main(CTRL, "KILL")
+    streamed = (killed / "timeseries.csv").read_bytes()
     _, p2, c2 = wait_paired(s, t0, "kill -9 controller", c0)
     assert p2["MainPID"] == p["MainPID"] and p2["NRestarts"] == "0", p2  # the plant stayed up
     assert c2["MainPID"] != c["MainPID"] and int(c2["NRestarts"]) >= int(c["NRestarts"]) + 1
     log = journal(c0)
     assert any("status=9/KILL" in ln for ln in log if ln.startswith(CTRL) or "grind-controller" in ln), log
     assert any(ln.startswith(PLANT) and "trip" in ln for ln in log), log  # its safe hold, then re-armed
+    # the restarted controller writes into the plant's next session's directory: the killed run's
+    # streamed rows stay as the kill left them, beside that session's plant files, for `grind report`
+    dirs = _controller_session_dirs(c0)
+    assert killed in dirs and dirs[-1] != killed, dirs
+    time.sleep(0.5)  # the restart streams meanwhile
+    assert (killed / "timeseries.csv").read_bytes() == streamed
+    assert not (killed / "metrics.json").exists() and (killed / "plant_config.json").exists()
+    assert _streamed_rows(dirs[-1] / "timeseries.csv") > 0
 
 
 # ---- freezes: the frozen one's watchdog fires --------------------------------------------------------------
@@ -306,12 +339,11 @@ def test_sigstop_of_the_controller_fires_the_controllers_watchdog(pair):
 
 # ---- clean stops ---------------------------------------------------------------------------------------------
 def _path(name: str) -> Path:
-    """The controller's file in the run directory; the serving plant's in its newest session-000N/."""
+    """The file in the newest session-000N/: the serving plant writes each session there, and the controller
+    that paired with it its own files beside the plant's (both units share the run directory)."""
     run = ROOT / RUN_DIR
-    if name.startswith("plant_"):
-        sessions = sorted(run.glob("session-*"))
-        return (sessions[-1] if sessions else run) / name
-    return run / name
+    sessions = sorted(p for p in run.glob("session-*") if p.is_dir())
+    return (sessions[-1] if sessions else run) / name
 
 
 def _metrics(name: str) -> dict:
