@@ -189,12 +189,14 @@ def test_a_restarted_serving_plant_numbers_its_sessions_after_the_ones_on_disk(t
 
     cfg = load_config(CONFIGS / "paper_case3_lump_1mm.yaml", ["plant.serve=true"])
     first = PlantDaemon(cfg, tmp_path)
-    assert first.session_dir().name == f"session-{first.session:04d}"  # an empty run directory: from 1 on
+    # before its first controller: the directory that session will write (an empty run directory: from 1 on),
+    # the number its heartbeats announce
+    assert first.session_dir().name == "session-0001" and first.session_number() == 1
     (tmp_path / "session-0001").mkdir()
     (tmp_path / "session-0007").mkdir()
     (tmp_path / "session-notes").mkdir()  # not a session directory
     restarted = PlantDaemon(cfg, tmp_path)
-    assert restarted.session_dir().name == f"session-{7 + restarted.session:04d}"
+    assert restarted.session_dir().name == "session-0008" and restarted.session_number() == 8
     one_shot = PlantDaemon(load_config(CONFIGS / "paper_case3_lump_1mm.yaml"), tmp_path)
     assert one_shot.session_dir() == tmp_path
 
