@@ -9,8 +9,10 @@ streamed rows of a run that did not end cleanly (controller_metrics, the same co
 
 Paired with a serving plant (plant.serve: its heartbeats announce the session's number), a run writes into
 a session-000N/ of its own inside the output directory, N being the plant's session: a controller restarted
-after a crash never replaces the crashed run's files (session_run_dir). Paired with a one-shot plant, the
-files go into the output directory itself.
+after a crash never replaces the crashed run's files (session_run_dir). Paired with a one-shot plant, or
+over CAN (its heartbeats carry no extras, so no session number), the files go into the output directory
+itself; a run that finds there the files of one that did not end (config.json and timeseries.csv, no
+metrics.json: killed) moves them into unfinished-000K/ first (keep_unfinished), for `grind report`.
 
 The controller has no access to the true workpiece: s_mm and the cut profile are estimated from its
 own nominal model (estimate_cut): a part sample the tool point crossed is cut down to the tool.
@@ -18,6 +20,7 @@ own nominal model (estimate_cut): a part sample the tool point crossed is cut do
 
 from __future__ import annotations
 
+import logging
 import time
 from pathlib import Path
 
@@ -30,6 +33,8 @@ from hil_core.node import csv_formats, session_dir_path, write_json_atomic
 from hil_core.scenario import PartCoordinates
 from hil_core.stream import TableStream, write_csv_atomic
 from hil_core.workpiece import Workpiece
+
+log = logging.getLogger("controller")
 
 TIMESERIES_COLUMNS = (
     "t", "pass_index", "q1", "q2", "qd1", "qd2", "x", "y", "s_mm", "Fn", "Fn_peak", "Fn_measured", "kn",
@@ -67,6 +72,28 @@ def session_run_dir(out: Path, session: int) -> Path:
         k += 1
         d = base.with_name(f"{base.name}-{k}")
     return d
+
+
+UNFINISHED_DIR = "unfinished-{:04d}"
+UNFINISHED_FILES = (CONFIG_FILE, TIMESERIES_FILE, RECORDER_FILE)
+
+
+def keep_unfinished(out: Path) -> Path | None:
+    """The files of a run in `out` that did not end (its config.json and streamed timeseries.csv, but no
+    metrics.json) moved into out/unfinished-000K/ (the next free K), so that the run beginning there does not
+    replace them; the directory, or None when there was nothing to keep. A run that ended (metrics.json, the
+    daemon's or grind report's) is replaced, as always."""
+    if not ((out / CONFIG_FILE).exists() and (out / TIMESERIES_FILE).exists()) or (out / METRICS_FILE).exists():
+        return None
+    k = 1
+    while (out / UNFINISHED_DIR.format(k)).exists():
+        k += 1
+    keep = out / UNFINISHED_DIR.format(k)
+    keep.mkdir()
+    for name in UNFINISHED_FILES:
+        if (out / name).exists():
+            (out / name).replace(keep / name)
+    return keep
 
 
 def estimate_cut(s_grid: np.ndarray, before: np.ndarray, s_mm: np.ndarray, tool_height_mm: np.ndarray) -> np.ndarray:
@@ -180,16 +207,21 @@ class ControllerRecords:
     def run_metrics(self) -> dict:
         return controller_metrics(self.cfg, self.rows[: self.n_rows])
 
-    def begin_stream(self, out: Path, config: dict) -> None:
-        """The run begins: config.json, the stale outputs of an earlier run in `out` removed (their metrics
-        would say this run ended), timeseries.csv streamed from now on. The newest row is held back: a
-        re-sent start-up sample overwrites it."""
+    def begin_stream(self, out: Path, config: dict) -> Path | None:
+        """The run begins: the files of an earlier run in `out` that did not end moved aside (keep_unfinished:
+        the directory, returned), config.json, the stale outputs of an earlier run that ended removed (their
+        metrics would say this run ended), timeseries.csv streamed from now on. The newest row is held back:
+        a re-sent start-up sample overwrites it."""
         out.mkdir(parents=True, exist_ok=True)
+        kept = keep_unfinished(out)
+        if kept is not None:
+            log.warning("the files of an earlier run that did not end moved to %s (grind report %s)", kept, out)
         for name in (METRICS_FILE, RECORDER_FILE):
             (out / name).unlink(missing_ok=True)
         write_json_atomic(out / CONFIG_FILE, config)
         self.stream = TableStream(out / TIMESERIES_FILE, TIMESERIES_COLUMNS, TIMESERIES_FORMATS, self,
                                   hold_back=1).start()
+        return kept
 
     def end_stream(self) -> None:
         if self.stream is not None:
@@ -205,4 +237,4 @@ class ControllerRecords:
 
 
 __all__ = ["ControllerRecords", "RECORDER_COLUMNS", "TIMESERIES_COLUMNS", "controller_metrics", "estimate_cut",
-           "plant_session", "session_run_dir"]
+           "keep_unfinished", "plant_session", "session_run_dir"]

@@ -11,7 +11,8 @@ latencies) is not in the files and is left out; the timing quantiles come from t
 
 A pass whose profile the plant never wrote (killed within a second of its start, or before the pass's
 first snapshot) is estimated from the tool's track as the controller estimates it (estimate_cut): the
-report says which. A serving plant's RUN_DIR holds session-0001/, ...: each is reported.
+report says which. A serving plant's RUN_DIR holds session-0001/, ... (its files and its controllers'), and
+unfinished-0001/, ... hold a killed controller's files that a later run in RUN_DIR moved aside: each is reported.
 """
 
 from __future__ import annotations
@@ -168,8 +169,10 @@ SIDES = (("controller", crec.TIMESERIES_FILE, crec.CONFIG_FILE, crec.METRICS_FIL
 
 
 def run_dirs(run_dir: Path) -> list[Path]:
-    """RUN_DIR and its session directories (a serving plant's), in order."""
-    return [run_dir] + sorted(p for p in run_dir.glob("session-*") if p.is_dir())
+    """RUN_DIR, its session directories (a serving plant's and its controllers') and the unfinished-000K/ a
+    controller moved an earlier run's files into (controller.records.keep_unfinished), in order."""
+    return [run_dir] + sorted(p for pattern in ("session-*", "unfinished-*") for p in run_dir.glob(pattern)
+                              if p.is_dir())
 
 
 def recompute_missing(run_dir: Path, plots: bool = True) -> list[str]:
@@ -219,7 +222,7 @@ def cmd_report(args) -> int:
     lines = recompute_missing(run_dir, plots=not args.no_plots)
     if not lines:
         raise ConfigError("RUN_DIR", f"{run_dir} holds no live run's files ({crec.TIMESERIES_FILE}, "
-                          f"{prec.TIMESERIES_FILE}, or session-*/)")
+                          f"{prec.TIMESERIES_FILE}, or session-*/, unfinished-*/)")
     for line in lines:
         print(line)
     for d in run_dirs(run_dir):
@@ -241,7 +244,7 @@ def _read(path: Path) -> dict | None:
 def register(sub) -> None:
     sp = sub.add_parser("report", help="recompute metrics.json / plant_metrics.json and plots.png of a live run "
                         "that did not end cleanly, from its streamed files")
-    sp.add_argument("run_dir", metavar="RUN_DIR", help="the run's output directory (a serving plant's: every "
-                    "session-*/ in it)")
+    sp.add_argument("run_dir", metavar="RUN_DIR", help="the run's output directory (and every "
+                    "session-*/, unfinished-*/ in it)")
     sp.add_argument("--no-plots", action="store_true")
     sp.set_defaults(func=cmd_report)

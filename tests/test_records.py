@@ -240,3 +240,40 @@ def test_the_plant_session_a_heartbeat_announces_and_where_the_controller_writes
     (d2 / crec.CONFIG_FILE).write_text("{}")
     assert crec.session_run_dir(tmp_path, 3) == tmp_path / "session-0003-3"
     assert crec.session_run_dir(tmp_path, 4) == tmp_path / "session-0004"
+
+
+def test_a_run_in_the_directory_of_one_that_did_not_end_moves_its_files_aside_for_grind_report(tmp_path):
+    """Where the controller learns no session number (a one-shot plant; CAN, whose heartbeats carry no
+    extras), it writes into the output directory itself: a run that begins where a killed run left its
+    config.json and streamed timeseries.csv (no metrics.json) moves them into unfinished-0001/ first, as they
+    were, and `grind report` recomputes them there; the files of a run that ended are replaced as before."""
+    cfg = config()
+    out = tmp_path / "run"
+
+    def run(write_outputs: bool):
+        def before_cycle(k, plant, ctrl):
+            if k == 0:
+                plant.out, ctrl.out = tmp_path / "plant", out
+                plant.begin_records(), ctrl.begin_records()
+
+        r = run_pair(cfg, cycles=300, before_cycle=before_cycle)
+        r.plant.end_records(), r.controller.end_records()
+        if write_outputs:
+            r.controller.write_outputs()
+        return r.controller
+
+    run(write_outputs=False)  # killed after its loop: streamed files, no metrics.json
+    killed = {name: (out / name).read_bytes() for name in (crec.CONFIG_FILE, crec.TIMESERIES_FILE)}
+    n_killed = len(read_streamed_csv(out / crec.TIMESERIES_FILE)[1])
+    assert n_killed > 200
+    ctrl = run(write_outputs=True)  # the next run, into the same directory, ends cleanly
+    kept = out / "unfinished-0001"
+    assert {name: (kept / name).read_bytes() for name in killed} == killed
+    assert not (kept / crec.METRICS_FILE).exists()
+    assert json.loads((out / crec.METRICS_FILE).read_text())["status"] == ctrl.status
+    assert grind_main(["report", str(out), "--no-plots"]) == 0
+    m = json.loads((kept / crec.METRICS_FILE).read_text())
+    assert "did not end cleanly" in m["status"] and m["recomputed"]["rows"] == n_killed
+    run(write_outputs=True)  # after a run that ended: replaced, nothing more kept
+    assert sorted(p.name for p in out.glob("unfinished-*")) == ["unfinished-0001"]
+    assert crec.keep_unfinished(tmp_path / "empty") is None
