@@ -48,15 +48,19 @@ class _Tick(NamedTuple):
     skipped: int
 
 
-def after_spin_us(fn, n: int, sleep_s: float, spin_ns: int, warm: bool = False) -> float:
+def after_spin_us(fn, n: int, sleep_s: float, spin_ns: int, warm: bool = False, resleep_s: float = 0.0) -> float:
     """Median time of fn() right after a sleep and a spin, us (warm: fn() also called once at the spin's start,
-    as plant.warm_cycle runs the cycle's code in the timer's spin)."""
+    as plant.warm_cycle runs the cycle's code in the timer's spin; resleep_s > 0: after that call a second sleep
+    of this long before the spin, as the controller warms and then blocks in its receive until the state)."""
     out = []
     for _ in range(n):
         time.sleep(sleep_s)
         deadline = _clock() + spin_ns
         if warm:
             fn()
+            if resleep_s > 0.0:
+                time.sleep(resleep_s)
+                deadline = _clock() + spin_ns
         now = _clock()
         while now < deadline:
             now = _clock()
@@ -73,7 +77,7 @@ def hot_us(fn, n: int = 5000) -> float:
     return (_clock() - t0) / n * 1e-3
 
 
-def pieces() -> dict:
+def pieces(config: str = "configs/case3_1khz_tuned.yaml") -> dict:
     import zenoh
 
     from hil_core.config_load import load_config
@@ -83,7 +87,7 @@ def pieces() -> dict:
     from protocol.messages import JointState
     from protocol.security import Authenticator
 
-    cfg = load_config(str(REPO / "configs/case3_1khz_tuned.yaml"), [])
+    cfg = load_config(str(REPO / config), [])
     model = PlantModel.from_config(cfg)
     data = PlantData(model, cfg)
     wp, kernel = data.workpiece, model.kernel
@@ -122,7 +126,53 @@ def pieces() -> dict:
                                                                      t.session_auth),
         "compiled seal (send time, flags, CRC) + MAC": seal,
     }
+    p.update(controller_pieces(cfg))
     return {k: v for k, v in p.items() if v is not None}, session
+
+
+def controller_pieces(cfg) -> dict:
+    """The controller's side of a cycle (what it runs between a state's receipt and its command's put): the
+    state's frame decoded and its tag checked (codec.decode, session key), the law on a state (a law of its
+    own, the configured one), the command encoded and sealed (encode_torque_command), send_command through the
+    loopback transport, and the three in a row (decode, law, encode: what control.warm_cycle can warm)."""
+    from controller.law import RobotState, make_law
+    from protocol import codec
+    from protocol.loopback import LoopbackTransport
+    from protocol.security import Authenticator
+
+    key = bytes(range(32))
+    plant = LoopbackTransport("plant", auth=Authenticator(key))
+    plant.adopt_session(5, 6)
+    ctl = LoopbackTransport("controller", auth=Authenticator(key))
+    ctl.adopt_session(5, 6)
+    frame = codec.encode_joint_state(7, 1, 10**9, 5, 0.5, 1.2, 0.01, -0.02, 120.0, 3.0, 0, 1, plant.session_auth)
+    auth = ctl.session_auth
+    codec.decode(frame, auth, codec.MSG_JOINT_STATE)  # checks the frame's tag once (raises if the keys differ)
+    law = make_law(cfg)
+    Ts = cfg.control.period_s
+    state = RobotState(1.0, 0.5, 1.2, 0.01, -0.02, 120.0, 3.0)
+
+    def encode():
+        return codec.encode_torque_command(3, 9, 7, 5, 6, 1.5, -2.5, 0.75, 1, auth)
+
+    def decode():
+        return codec.decode(frame, auth, codec.MSG_JOINT_STATE)
+
+    def law_call():
+        return law(state, Ts)
+
+    def all_three():
+        decode()
+        law_call()
+        encode()
+
+    return {
+        "ctl: decode(JointState), MAC": decode,
+        f"ctl: law(state) ({cfg.control.law}, {getattr(law, 'kernel_name', 'python')})": law_call,
+        "ctl: encode_torque_command(...), MAC": encode,
+        "ctl: send_command(...), MAC, loopback": lambda: ctl.send_command(3, 9, 7, 5, 6, 1.5, -2.5, 0.75, 1),
+        "ctl: decode + law + encode": all_three,
+    }
 
 
 def compiled_seal(t):
@@ -189,24 +239,32 @@ def main() -> int:
     ap.add_argument("--n", type=int, default=400, help="calls after a spin per piece and round")
     ap.add_argument("--sleep-us", type=float, default=700.0)
     ap.add_argument("--spin-us", type=float, default=200.0)
+    ap.add_argument("--resleep-us", type=float, default=50.0,
+                    help="the last column: after the warm-up a second sleep of this long (then the spin)")
     ap.add_argument("--rt", action="store_true", help="SCHED_FIFO 80 and /dev/cpu_dma_latency 0 (root)")
+    ap.add_argument("--only", default="", help="only the pieces whose name starts with this (e.g. 'ctl:')")
+    ap.add_argument("--config", default="configs/case3_1khz_tuned.yaml", help="the config of the plant and the law")
     ap.add_argument("--out", help="write the figures as JSON here")
     a = ap.parse_args()
     rt = hold_rt() if a.rt else "normal priority"
-    p, _session = pieces()
+    p, _session = pieces(a.config)
+    p = {k: v for k, v in p.items() if k.startswith(a.only)}
     load0 = os.getloadavg()[0]
-    rounds = {name: {"hot": [], "after_spin": [], "warmed_in_spin": []} for name in p}
+    rounds = {name: {"hot": [], "after_spin": [], "warmed_in_spin": [], "warmed_then_slept": []} for name in p}
     for _ in range(a.rounds):
         for name, fn in p.items():
             rounds[name]["hot"].append(hot_us(fn))
             rounds[name]["after_spin"].append(after_spin_us(fn, a.n, a.sleep_us * 1e-6, int(a.spin_us * 1e3)))
             rounds[name]["warmed_in_spin"].append(after_spin_us(fn, a.n, a.sleep_us * 1e-6, int(a.spin_us * 1e3),
                                                                 warm=True))
+            rounds[name]["warmed_then_slept"].append(after_spin_us(fn, a.n, a.sleep_us * 1e-6, int(a.spin_us * 1e3),
+                                                                   warm=True, resleep_s=a.resleep_us * 1e-6))
     res = {"rt": rt, "load_1min": [round(load0, 2), round(os.getloadavg()[0], 2)], "rounds": a.rounds, "n": a.n,
            "pieces_us": {name: {k: round(statistics.median(v), 2) for k, v in r.items()} for name, r in rounds.items()}}
     for name, r in res["pieces_us"].items():
         print(f"{name:44s} hot {r['hot']:6.2f} us   after sleep + spin {r['after_spin']:6.2f} us   warmed in the "
-              f"spin {r['warmed_in_spin']:6.2f} us")
+              f"spin {r['warmed_in_spin']:6.2f} us   warmed, slept {a.resleep_us:g} us "
+              f"{r['warmed_then_slept']:6.2f} us")
     print(f"({rt}; load {res['load_1min']})")
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)

@@ -24,6 +24,7 @@ from hil_core.node import Node, StopKind
 from hil_core.scenario import Timeline
 from hil_core.sdnotify import SdNotifier
 from hil_core.timing import DeadlineMonitor
+from protocol import codec
 from protocol.messages import (
     CMD_FINAL,
     CMD_KN_ACTIVE,
@@ -41,6 +42,9 @@ from protocol.messages import (
 )
 
 log = logging.getLogger("controller")
+
+WARM_MIN_LEFT_NS = 50_000  # control.warm_cycle: the warm-up (cold ~30-40 us here) starts at least this long before
+# the next state is due
 
 
 
@@ -93,6 +97,21 @@ class ControllerCycle(Node):
         self.safe_stop_kind = StopKind.FAULT
         self.done = False
         self.counts = {"commands_sent": 0, "plant_held_last": 0, "fault_states": 0}
+        # control.warm_cycle: a law of its own for warm_cycle() (the law is stateful: the warm-up never calls
+        # self.law), the last state computed on and its command, and the scratch frame (made once per key)
+        self._warm_law = make_law(cfg) if cfg.control.warm_cycle else None
+        self._warm_last: tuple | None = None  # (JointState, RobotState, torque, kn, flags) of the last command
+        self._warm_frame: tuple | None = None  # (the key it is sealed with, the frame)
+        self.warm_due_ns = 0  # when the daemon's loop runs warm_cycle() (0: not due); set by each command
+        # ... that long after the state's send time: a period on (the next state's), less control.warm_lead_us
+        # (at most half a period)
+        period_ns = int(round(self.Ts * 1e9))
+        lead_ns = min(int(round(cfg.control.warm_lead_us * 1e3)), period_ns // 2)
+        self._warm_at_ns = period_ns - lead_ns
+        # a warm-up that would start later than WARM_MIN_LEFT_US before the state is due is skipped (it could still
+        # run when the state comes, and delay its answer)
+        self._warm_slack_ns = max(0, lead_ns - WARM_MIN_LEFT_NS)
+        self.warms = 0  # warm-ups run
 
     # ---- records (controller.records: timeseries.csv streamed from here on) -------------------------
     def begin_records(self) -> None:
@@ -205,7 +224,8 @@ class ControllerCycle(Node):
     def _compute(self, st: JointState, t: float, rx_ns: int, vals: dict) -> bool:
         """The law on a fresh state, the command out, the records; the safe-stop and hard-limit checks."""
         fx, fy = st.force_N
-        out = self.law(RobotState(t, st.q[0], st.q[1], st.qdot[0], st.qdot[1], fx, fy), self.Ts)
+        s = RobotState(t, st.q[0], st.q[1], st.qdot[0], st.qdot[1], fx, fy)
+        out = self.law(s, self.Ts)
         flags = CMD_KN_ACTIVE if out.kn > 0.0 else 0
         final = False
         if self.safe_stop is not None:
@@ -222,6 +242,9 @@ class ControllerCycle(Node):
             return True
         age_us = vals["state_age_us"]
         send_ns = self._send(st, tau, out.kn, flags, age_us)
+        if self._warm_law is not None:
+            self._warm_last = (st, s, tau, out.kn, flags)
+            self.warm_due_ns = st.send_time_ns + self._warm_at_ns
         vals["compute_us"] = compute_us = (send_ns - rx_ns) * 1e-3
         vals["state_to_command_us"] = s2c_us = (send_ns - st.send_time_ns) * 1e-3
         self.mon.cycle(**vals)
@@ -237,6 +260,30 @@ class ControllerCycle(Node):
             self._begin_safe_stop(f"hard force limit: measured Fn {out.Fn:.1f} N > {self.hard_limit:g} N "
                                   f"at t={t:.4f} s", t)
         return self._check_trip(t)
+
+    def warm_cycle(self) -> None:
+        """Before the next state is due (control.warm_cycle; the daemon's loop calls it): the native code the
+        next cycle reaches first, run once on scratch data, so that the cycle after the wake-up does not meet it
+        cold: the last state's frame (re-sealed once per session key) decoded and its tag checked as the
+        transport does, the law of its own (never self.law: the law is stateful) on the last state, and the last
+        command encoded and sealed under the same key, thrown away. Changes nothing of the cycle's: no state of
+        the law, no record, no count, no seq, nothing written."""
+        last = self._warm_last
+        if last is None or self._warm_law is None:
+            return
+        st, s, tau, kn, flags = last
+        auth = self.transport.data_auth
+        frame = self._warm_frame
+        if frame is None or frame[0] is not auth:
+            q, qd, f = st.q, st.qdot, st.force_N
+            frame = self._warm_frame = (auth, codec.encode_joint_state(
+                st.sender_id, st.seq, st.plant_time_ns, st.send_time_ns, q[0], q[1], qd[0], qd[1], f[0], f[1],
+                st.flags, st.pass_index, auth))
+        codec.decode(frame[1], auth, codec.MSG_JOINT_STATE, self.transport.hello_auth)
+        self._warm_law(s, self.Ts)
+        codec.encode_torque_command(self.sender_id, self.cmd_seq, st.seq, st.send_time_ns, self.now_ns(), tau[0],
+                                    tau[1], kn, flags, auth)
+        self.warms += 1
 
     def _check_trip(self, t: float) -> bool:
         if self.safe_stop is None and self.mon.trip_due(self.Ts):

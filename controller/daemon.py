@@ -122,6 +122,9 @@ class ControllerDaemon(ControllerCycle):
         cycle's state shows whether the plant is still there)."""
         grace_s = 2.0 * self.Ts + 0.001
         self.next_hb_s = self.now_s() + HEARTBEAT_PERIOD_S
+        # control.warm_cycle: where states come at a rate (not lockstep), listen until the warm-up is due, run it,
+        # then listen on
+        warm = self._warm_law is not None and not self.cfg.transport.paced_by_command
         while True:
             # systemd's watchdog: fed by every pass of the loop, states or not: a missing plant is the
             # peer-lost check's business, a stuck loop systemd's
@@ -129,6 +132,8 @@ class ControllerDaemon(ControllerCycle):
             if not self.running:
                 return
             msg, self.pending_state = self.pending_state, None
+            if msg is None and warm and self.warm_due_ns:
+                msg = self._listen_then_warm()
             if msg is None:
                 remaining_s = self.gate.remaining_ns(self.now_ns()) * 1e-9
                 msg = self.transport.recv(min(max(remaining_s, grace_s), HEARTBEAT_PERIOD_S))
@@ -144,6 +149,23 @@ class ControllerDaemon(ControllerCycle):
             if self.on_message(msg):
                 return
 
+    def _listen_then_warm(self):
+        """control.warm_cycle, plant clock: receive until the warm-up is due (a period after the last state's
+        send time, less control.warm_lead_us); nothing came: run warm_cycle() if the next state is still at
+        least WARM_MIN_LEFT_NS away, then return None (the loop listens on as usual). A message that came
+        first is returned (a heartbeat leaves the warm-up due)."""
+        due = self.warm_due_ns
+        now = self.now_ns()
+        if now < due:
+            msg = self.transport.recv((due - now) * 1e-9)
+            if msg is not None:
+                return msg
+            now = self.now_ns()
+        self.warm_due_ns = 0
+        if now <= due + self._warm_slack_ns:
+            self.warm_cycle()
+        return None
+
     def _loop_controller_clock(self) -> None:
         timer = FixedRateTimer(self.Ts, spin_us=spin_us_for(self.Ts))
         self.next_hb_s = self.now_s() + HEARTBEAT_PERIOD_S
@@ -151,8 +173,10 @@ class ControllerDaemon(ControllerCycle):
         empty_overdue = 0
         phased = False
         timer.start()
+        # control.warm_cycle: in the timer's spin before each tick (FixedRateTimer.wait's before_spin)
+        warm = self.warm_cycle if self._warm_law is not None else None
         while self.running:
-            tick = timer.wait()
+            tick = timer.wait(warm)
             self.watchdog.feed()  # every tick of the loop, states or not (see _loop_plant_clock)
             wake_ns = tick.deadline_ns + tick.lateness_ns
             lateness_us = tick.lateness_ns * 1e-3
