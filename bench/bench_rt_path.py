@@ -83,7 +83,9 @@ class IdleSpinners:
 
 
 def leg_pair(cycles: int, rate_hz: float, rerun: str, work: Path, hogs: int = 0, rx: str = "pull",
-             extra_sets: tuple[str, ...] = ()) -> dict:
+             extra_sets: tuple[str, ...] = (), placement: str = "none") -> dict:
+    # placement: bench_live's (none: unpinned; split: the plant's loop thread on CPU 0, the controller's on 1,
+    # rt.cpu_affinity; same: both on 1; -all: the whole process pinned, Zenoh's threads too)
     # rx: callback | pull (both sides), or pull-controller (the controller pulls, the plant keeps callbacks)
     role_rx = {"plant": rx, "controller": rx}
     if rx == "pull-controller":
@@ -92,7 +94,7 @@ def leg_pair(cycles: int, rate_hz: float, rerun: str, work: Path, hogs: int = 0,
                               role_sets={role: [f"transport.zenoh.rx={v}", *extra_sets] for role, v in role_rx.items()})
     procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(hogs)]
     try:
-        r = bench_live.run_once(CONFIG, rate_hz, "plant", "none", cycles, args, work)
+        r = bench_live.run_once(CONFIG, rate_hz, "plant", placement, cycles, args, work)
     finally:
         for p in procs:
             p.kill()
@@ -156,6 +158,7 @@ def summarize(rounds: list[dict], cycles: int) -> dict:
             "rtt_p99_us": med([q(x["rtt_us"], "p99") for x in prs]),
             "plant_compute_p50_us": med([q(x["plant_compute_us"], "p50") for x in prs]),
             "controller_compute_p50_us": med([q(x["controller_compute_us"], "p50") for x in prs]),
+            "s2c_p50_us": med([q(x["state_to_command_us"], "p50") for x in prs]),
             "s2c_p99_us": med([q(x["state_to_command_us"], "p99") for x in prs]),
             # plant.cycle_parts (a --variant ...=plant.cycle_parts=true): each part's p50, median over the rounds
             **({"plant_cycle_parts_p50_us": {k: med([x["plant_cycle_parts"][k]["p50"] for x in prs
@@ -172,6 +175,22 @@ def summarize(rounds: list[dict], cycles: int) -> dict:
         # the same bound with the transport's own tail in it (not the target; the honest floor)
         s["miss_floor_bound_per_million"] = round(
             2 * (s["loop_late_half_period_per_million"] + s["floor_over_0p9_period_per_million"]) + 10, 1)
+    # the floor-aware line round by round (the issue's "in N of N rounds"): each round's unapplied commands per
+    # million against the bound from that round's own loop and floor legs
+    per_round = []
+    for r in rounds:
+        lp, fr = r["loop"], r["floor"]
+        bound = 2 * (lp["late_half_period"] / max(1, lp["ticks"]) + fr["over_0p9_period"] / max(1, fr["n"])) * 1e6 + 10
+        row = {"floor_bound_per_million": round(bound, 1)}
+        for leg in pair_legs:
+            if leg in r and r[leg]["cycles"]:
+                row[leg] = round((r[leg]["unapplied"] or 0) * 1e6 / r[leg]["cycles"], 0)
+        per_round.append(row)
+    s["per_round_floor_aware"] = per_round
+    for leg in pair_legs:
+        rows = [x for x in per_round if leg in x]
+        met = sum(x[leg] <= x["floor_bound_per_million"] for x in rows)
+        s[leg]["rounds_within_floor_bound"] = f"{met} of {len(rows)}"
     on = s.get("pair_save")
     if off and on:
         s["telemetry_misses_ratio"] = round((on["unapplied"] + 1) / (off["unapplied"] + 1), 2)
@@ -194,6 +213,9 @@ def targets(s: dict) -> dict:
             off["unapplied_per_million"] <= s["miss_bound_per_million"]
         t["(floor-aware) pair (tel off) unapplied <= 2 x (loop late + floor > 0.9 T) + 10 ppm"] = \
             off["unapplied_per_million"] <= s["miss_floor_bound_per_million"]
+        got, of = off["rounds_within_floor_bound"].split(" of ")
+        t[f"(floor-aware, round by round) pair (tel off) within its round's bound in every round ({got} of {of})"] = \
+            got == of
     if on:
         t["pair (tel on) unapplied <= 2 x loop late + 10 ppm"] = \
             on["unapplied_per_million"] <= s["miss_bound_per_million"]
@@ -221,6 +243,10 @@ def main() -> int:
     ap.add_argument("--variant", action="append", default=[], metavar="NAME=KEY=VALUE[;KEY=VALUE]",
                     help="also run the pair (telemetry off) with these --set overrides on both sides, as leg "
                          "pair_off_NAME, e.g. dma0=rt.cpu_dma_latency_us=0")
+    ap.add_argument("--placement", action="append", default=[], metavar="PLACEMENT",
+                    help="also run the pair (telemetry off) with bench_live's CPU placement (split, same, split-all, "
+                         "same-all: rt.cpu_affinity of the loop threads, -all the whole processes on CPUs 0 / 1) "
+                         "as leg pair_off_place_PLACEMENT, interleaved")
     ap.add_argument("--floor-dma-latency-us", type=int, default=None,
                     help="also measure the floor while holding this PM QoS request (root), leg floor_dma")
     ap.add_argument("--out", help="write everything as JSON here")
@@ -258,6 +284,11 @@ def main() -> int:
                 r[f"pair_off_{name}"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-{name}", rx=rxs[0],
                                                  extra_sets=sets)
                 print(f"round {i + 1}: pair off ({name}) {json.dumps(r[f'pair_off_{name}'])[:400]}", flush=True)
+            for pl in a.placement:  # --placement: the pair pinned, interleaved
+                r[f"pair_off_place_{pl}"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-place-{pl}",
+                                                     rx=rxs[0], placement=pl)
+                print(f"round {i + 1}: pair off (placement {pl}) {json.dumps(r[f'pair_off_place_{pl}'])[:400]}",
+                      flush=True)
             if not a.no_telemetry_leg:
                 r["pair_save"] = leg_pair(a.cycles, a.rate_hz, "save", Path(tmp) / f"r{i}-save", rx=rxs[0])
                 print(f"round {i + 1}: pair save {json.dumps(r['pair_save'])[:400]}", flush=True)
