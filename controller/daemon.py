@@ -153,16 +153,18 @@ class ControllerDaemon(ControllerCycle):
         """control.warm_cycle, plant clock: receive until the warm-up is due (a period after the last state's
         send time, less control.warm_lead_us); nothing came: run warm_cycle() if the next state is still at
         least WARM_MIN_LEFT_NS away, then return None (the loop listens on as usual). A message that came
-        first is returned (a heartbeat leaves the warm-up due)."""
+        first is returned (a heartbeat leaves the warm-up due). Called when the warm-up's time has already
+        passed (the last cycle ended late): no warm-up this cycle."""
         due = self.warm_due_ns
         now = self.now_ns()
-        if now < due:
-            msg = self.transport.recv((due - now) * 1e-9)
-            if msg is not None:
-                return msg
-            now = self.now_ns()
+        if now >= due:  # the last cycle ended after the warm-up's time: no room for it (a short period, a late
+            self.warm_due_ns = 0  # state); warming now would only take CPU from the transport's threads
+            return None
+        msg = self.transport.recv((due - now) * 1e-9)
+        if msg is not None:
+            return msg
         self.warm_due_ns = 0
-        if now <= due + self._warm_slack_ns:
+        if self.now_ns() <= due + self._warm_slack_ns:  # the wait's wake-up may come late
             self.warm_cycle()
         return None
 

@@ -155,13 +155,26 @@ def test_listen_then_warm_returns_what_came_and_keeps_the_warm_up_for_a_heartbea
 
 def test_listen_then_warm_skips_a_warm_up_too_close_to_the_state():
     d, clock, ran = _daemon(lead_us=250.0)  # 1 kHz: the state is due 250 us after the warm-up's time
+
+    class LateWake(_Wire):  # the wait's wake-up comes late by `late_ns`
+        def recv(self, timeout_s=0.0):
+            out = super().recv(timeout_s)
+            self.clock.ns += self.late_ns
+            return out
+
+    d.transport = LateWake(clock, [])
+    for late_ns, warms in ((250_000 - WARM_MIN_LEFT_NS, True), (250_000 - WARM_MIN_LEFT_NS + 1, False)):
+        ran.clear()
+        clock.ns, d.warm_due_ns, d.transport.late_ns = 1_000_000, 1_400_000, late_ns
+        assert d._listen_then_warm() is None and d.warm_due_ns == 0
+        assert ran == ([1_400_000 + late_ns] if warms else [])
+
+
+def test_listen_then_warm_skips_the_warm_up_when_the_last_cycle_ended_after_its_time():
+    d, clock, ran = _daemon()
     d.transport = _Wire(clock, [])
-    clock.ns = 1_400_000 + 250_000 - WARM_MIN_LEFT_NS  # the latest start that still warms
-    d.warm_due_ns = 1_400_000
-    assert d._listen_then_warm() is None and ran == [clock.ns] and d.transport.waits == []
-    clock.ns += 1
-    d.warm_due_ns = 1_400_000
-    assert d._listen_then_warm() is None and ran == [clock.ns - 1] and d.warm_due_ns == 0
+    clock.ns, d.warm_due_ns = 1_400_000, 1_400_000
+    assert d._listen_then_warm() is None and ran == [] and d.warm_due_ns == 0 and d.transport.waits == []
 
 
 def test_warm_lead_is_at_most_half_a_period():
