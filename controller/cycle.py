@@ -266,24 +266,28 @@ class ControllerCycle(Node):
         next cycle reaches first, run once on scratch data, so that the cycle after the wake-up does not meet it
         cold: the last state's frame (re-sealed once per session key) decoded and its tag checked as the
         transport does, the law of its own (never self.law: the law is stateful) on the last state, and the last
-        command encoded and sealed under the same key, thrown away. Changes nothing of the cycle's: no state of
-        the law, no record, no count, no seq, nothing written."""
+        command encoded and sealed under the same key, thrown away (the decode and the encode only where the
+        wire carries codec bytes: not on CAN). Changes nothing of the cycle's: no state of the law, no record,
+        no count, no seq, nothing written."""
         last = self._warm_last
         if last is None or self._warm_law is None:
             return
         st, s, tau, kn, flags = last
-        auth = self.transport.data_auth
+        t = self.transport
+        self._warm_law(s, self.Ts)
+        self.warms += 1
+        if t._control_item is None:  # a wire that is not codec bytes (CAN): its own frames, not warmed here
+            return
+        auth = t.data_auth
         frame = self._warm_frame
         if frame is None or frame[0] is not auth:
             q, qd, f = st.q, st.qdot, st.force_N
             frame = self._warm_frame = (auth, codec.encode_joint_state(
                 st.sender_id, st.seq, st.plant_time_ns, st.send_time_ns, q[0], q[1], qd[0], qd[1], f[0], f[1],
                 st.flags, st.pass_index, auth))
-        codec.decode(frame[1], auth, codec.MSG_JOINT_STATE, self.transport.hello_auth)
-        self._warm_law(s, self.Ts)
+        codec.decode(frame[1], auth, codec.MSG_JOINT_STATE, t.hello_auth)
         codec.encode_torque_command(self.sender_id, self.cmd_seq, st.seq, st.send_time_ns, self.now_ns(), tau[0],
                                     tau[1], kn, flags, auth)
-        self.warms += 1
 
     def _check_trip(self, t: float) -> bool:
         if self.safe_stop is None and self.mon.trip_due(self.Ts):

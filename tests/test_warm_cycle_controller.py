@@ -191,6 +191,20 @@ def test_warm_cycle_before_any_state_does_nothing():
     assert d.warms == 0
 
 
+def test_warm_cycle_on_a_wire_without_codec_bytes_runs_the_law_only(monkeypatch):
+    run = run_pair(load_config(CONFIGS / "case3_1khz_tuned.yaml", ["scenario.passes=1"]), cycles=20, auth=AUTH,
+                   done_phase=False)
+    c = run.controller
+    law_calls = []
+    real = c._warm_law
+    c._warm_law = lambda s, dt: law_calls.append(s) or real(s, dt)
+    monkeypatch.setattr(type(c.transport), "_control_item", None)  # as CanTransport: no codec bytes on the wire
+    monkeypatch.setattr(cycle_mod.codec, "decode", lambda *a, **kw: pytest.fail("decoded a codec frame"))
+    monkeypatch.setattr(cycle_mod.codec, "encode_torque_command", lambda *a, **kw: pytest.fail("encoded"))
+    c.warm_cycle()
+    assert c.warms == 1 and law_calls == [c._warm_last[1]]
+
+
 @pytest.mark.parametrize("key,value", [("warm_cycle", "sometimes"), ("warm_lead_us", 1.0),
                                        ("warm_lead_us", 1e9)])
 def test_warm_cycle_keys_are_validated(key, value):
