@@ -249,10 +249,11 @@ class ControlConfig(SectionWithVariants):
     registration: RegistrationConfig = RegistrationConfig()
     # the live controller, before the next state is due: the cycle's decode, law and encode run once on scratch
     # data (a law of its own, the last state's frame, the last command), so the cycle after the wake-up does not
-    # meet that code cold (controller.cycle.ControllerCycle.warm_cycle)
-    warm_cycle: bool = Field(True, description="live controller: before the next state is due, run the cycle's "
+    # meet that code cold (controller.cycle.ControllerCycle.warm_cycle). Off by default: the receive's block
+    # between the warm-up and the state cools it again here (bench/bench_cold_calls.py)
+    warm_cycle: bool = Field(False, description="live controller: before the next state is due, run the cycle's "
                              "decode, law and encode once on scratch data (a law of its own; nothing sent, no state "
-                             "changed)")
+                             "changed); off: no measurable gain in lost cycles on the 2-vCPU VM (docs/plant.md)")
     warm_lead_us: float = Field(250.0, ge=10.0, le=100000.0, description="us, how long before the next state is due "
                                 "(the last state's send time + a period) the controller's warm-up runs; at most half "
                                 "a period")

@@ -185,15 +185,15 @@ def test_warm_lead_is_at_most_half_a_period():
 
 
 def test_warm_cycle_before_any_state_does_nothing():
-    cfg = load_config(CONFIGS / "case3_1khz_tuned.yaml", [])
+    cfg = load_config(CONFIGS / "case3_1khz_tuned.yaml", ["control.warm_cycle=true"])
     d = ControllerDaemon(cfg, NOWHERE)
     d.warm_cycle()  # no transport yet, nothing computed: nothing to warm, nothing raised
     assert d.warms == 0
 
 
 def test_warm_cycle_on_a_wire_without_codec_bytes_runs_the_law_only(monkeypatch):
-    run = run_pair(load_config(CONFIGS / "case3_1khz_tuned.yaml", ["scenario.passes=1"]), cycles=20, auth=AUTH,
-                   done_phase=False)
+    run = run_pair(load_config(CONFIGS / "case3_1khz_tuned.yaml", ["scenario.passes=1", "control.warm_cycle=true"]),
+                   cycles=20, auth=AUTH, done_phase=False)
     c = run.controller
     law_calls = []
     real = c._warm_law
@@ -203,6 +203,14 @@ def test_warm_cycle_on_a_wire_without_codec_bytes_runs_the_law_only(monkeypatch)
     monkeypatch.setattr(cycle_mod.codec, "encode_torque_command", lambda *a, **kw: pytest.fail("encoded"))
     c.warm_cycle()
     assert c.warms == 1 and law_calls == [c._warm_last[1]]
+
+
+def test_warm_cycle_is_off_by_default():
+    d = ControllerDaemon(load_config(CONFIGS / "case3_1khz_tuned.yaml", []), NOWHERE)
+    assert d._warm_law is None
+    d._warm_last = ("any",)
+    d.warm_cycle()
+    assert d.warms == 0
 
 
 @pytest.mark.parametrize("key,value", [("warm_cycle", "sometimes"), ("warm_lead_us", 1.0),
