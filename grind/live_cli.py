@@ -12,7 +12,7 @@ import signal
 import sys
 from pathlib import Path
 
-from grind.args import add_plant_arg
+from grind.args import add_plant_arg, make_out_dir
 from hil_core.config import Config, ConfigError
 
 DAEMONS = {
@@ -32,7 +32,7 @@ def add_daemon_args(ap) -> None:
     ap.add_argument("--out", help="output directory (default runs/<scenario name>)")
     add_plant_arg(ap)
     ap.add_argument("--rerun", nargs="+", metavar=("MODE", "ARG"),
-                    help="telemetry sink: off | save PATH | connect URL (default: the config's telemetry)")
+                    help="telemetry sink: off | save [PATH] | connect [URL] (default: the config's telemetry)")
 
 
 def run_role(role: str, args) -> int:
@@ -82,7 +82,7 @@ def register(sub, add_config_args) -> None:
     sp.add_argument("--duration", type=float, metavar="S", help="stop both after S seconds of the run")
     sp.add_argument("--out", help="output directory (default runs/<scenario name>)")
     sp.add_argument("--rerun", nargs="+", metavar=("MODE", "ARG"),
-                    help="telemetry: off | save [PATH] | connect URL (default: save, merged into recording.rrd)")
+                    help="telemetry: off | save [PATH] | connect [URL] (default: save, merged into recording.rrd)")
     sp.add_argument("--viewer", action="store_true", help="start a local Rerun web viewer and stream to it")
     sp.set_defaults(func=_cmd_up)
 
@@ -103,7 +103,7 @@ def load_args_config(args) -> tuple[Config, Path]:
     if not path:
         raise ConfigError("<args>", "a config file is required (positional or --config)")
     cfg = load_config(path, args.set)
-    out = Path(args.out) if args.out else Path("runs") / cfg.scenario.name
+    out = make_out_dir(args.out if args.out else Path("runs") / cfg.scenario.name)
     return cfg, out
 
 
