@@ -20,7 +20,13 @@ Each piece three ways: the mean of a hot loop; right after the sleep and spin; a
 spin with the piece called once at the spin's start ("warmed in the spin": what plant.warm_cycle does for the
 cycle's encoding and kernel call).
 
+The controller's side ('ctl:' pieces): a JointState frame decoded and its tag checked, the configured law on a
+state (a law of its own), the command encoded and sealed, send_command through the loopback transport, and the
+first three in a row (what control.warm_cycle runs). A fourth column: warmed, then asleep --resleep-us before the
+call (the controller blocks in its receive between the warm-up and the state).
+
     .venv/bin/python bench/bench_cold_calls.py --rounds 3 --rt
+    .venv/bin/python bench/bench_cold_calls.py --rounds 3 --n 300 --only ctl: --rt --spin-us 0 --resleep-us 300
 """
 
 from __future__ import annotations

@@ -15,6 +15,9 @@ Then the targets' ratios: wire / floor (p50, p99); pair rtt p50 against floor p5
 controller compute p50 + 50 us; plant cycles that did not apply their command against 2 x the loop's
 late ticks (scaled to the pair's cycle count) + 10 per million; telemetry on / off; hogs / no hogs.
 Every figure is pooled over the rounds (the percentile of the pooled round medians is not used).
+The floor-aware line is also given round by round (each round's unapplied commands against the bound from that
+round's own loop and floor legs: summary.per_round_floor_aware, and per leg rounds_within_floor_bound "N of M").
+--placement P adds the pair pinned as bench_live places it (split, same, split-all, same-all), interleaved.
 
     .venv/bin/python bench/bench_rt_path.py --rounds 2 --cycles 5000 --out out/rt_path.json
 """
