@@ -292,6 +292,7 @@ class ControllerDaemon(ControllerCycle):
             plant_status=self.plant_status_text or None,
             calibration=self.law.calibration_summary(),
             law_kernel=getattr(self.law, "kernel_name", "python"),
+            warm_ups=self.warms if self._warm_law is not None else None,  # control.warm_cycle: warm-ups run
             rt=self.rt_report.as_dict() if self.rt_report else None,
             config=resolved_dict(self.cfg),
             telemetry=telemetry_report(self.tel, self.rec.tel_ns[: self.rec.n_tel]),
