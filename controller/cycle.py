@@ -112,6 +112,7 @@ class ControllerCycle(Node):
         # run when the state comes, and delay its answer)
         self._warm_slack_ns = max(0, lead_ns - WARM_MIN_LEFT_NS)
         self.warms = 0  # warm-ups run
+        self.warm_cycle_error: str | None = None  # the warm-up's failure this run (it is then off)
 
     # ---- records (controller.records: timeseries.csv streamed from here on) -------------------------
     def begin_records(self) -> None:
@@ -268,11 +269,19 @@ class ControllerCycle(Node):
         transport does, the law of its own (never self.law: the law is stateful) on the last state, and the last
         command encoded and sealed under the same key, thrown away (the decode and the encode only where the
         wire carries codec bytes: not on CAN). Changes nothing of the cycle's: no state of the law, no record,
-        no count, no seq, nothing written."""
+        no count, no seq, nothing written. It only saves time: an exception in it is logged once and turns it off
+        for the rest of the run; it never leaves here (it would end the live run mid-cut)."""
         last = self._warm_last
-        if last is None or self._warm_law is None:
+        if last is None or self._warm_law is None or self.warm_cycle_error is not None:
             return
-        st, s, tau, kn, flags = last
+        try:
+            self._warm_up(*last)
+        except Exception as exc:
+            self.warm_cycle_error = f"{type(exc).__name__}: {exc}"
+            log.warning("control.warm_cycle: the warm-up failed (%s); off for the rest of this run",
+                        self.warm_cycle_error)
+
+    def _warm_up(self, st: JointState, s: RobotState, tau, kn: float, flags: int) -> None:
         t = self.transport
         self._warm_law(s, self.Ts)
         self.warms += 1

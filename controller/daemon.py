@@ -293,6 +293,7 @@ class ControllerDaemon(ControllerCycle):
             calibration=self.law.calibration_summary(),
             law_kernel=getattr(self.law, "kernel_name", "python"),
             warm_ups=self.warms if self._warm_law is not None else None,  # control.warm_cycle: warm-ups run
+            warm_cycle_error=self.warm_cycle_error,  # why the warm-up was turned off (None: it was not)
             rt=self.rt_report.as_dict() if self.rt_report else None,
             config=resolved_dict(self.cfg),
             telemetry=telemetry_report(self.tel, self.rec.tel_ns[: self.rec.n_tel]),

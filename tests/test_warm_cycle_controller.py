@@ -205,6 +205,26 @@ def test_warm_cycle_on_a_wire_without_codec_bytes_runs_the_law_only(monkeypatch)
     assert c.warms == 1 and law_calls == [c._warm_last[1]]
 
 
+def test_a_warm_up_that_fails_is_logged_once_turned_off_and_changes_nothing(monkeypatch, caplog):
+    cfg = load_config(CONFIGS / "case3_1khz_tuned.yaml", ["scenario.passes=1", "control.warm_cycle=true"])
+    plain = run_pair(cfg, cycles=50, auth=AUTH, done_phase=False)
+    calls = []
+
+    def broken(*a, **kw):
+        calls.append(1)
+        raise ValueError("TorqueCommand: field out of range")
+
+    monkeypatch.setattr(cycle_mod.codec, "encode_torque_command", broken)
+    run = run_pair(cfg, cycles=50, auth=AUTH, done_phase=False,
+                   before_cycle=lambda k, plant, controller: controller.warm_cycle())
+    c = run.controller
+    assert calls == [1] and c.warm_cycle_error == "ValueError: TorqueCommand: field out of range"
+    assert sum("control.warm_cycle: the warm-up failed" in r.getMessage() for r in caplog.records) == 1
+    assert c.cmd_seq == plain.controller.cmd_seq == 50 and run.counts == plain.counts  # it computed on
+    np.testing.assert_array_equal(run.rows, plain.rows)
+    assert c.metrics()["warm_cycle_error"] == c.warm_cycle_error and c.metrics()["warm_ups"] == 1
+
+
 def test_warm_cycle_is_off_by_default():
     d = ControllerDaemon(load_config(CONFIGS / "case3_1khz_tuned.yaml", []), NOWHERE)
     assert d._warm_law is None
