@@ -12,7 +12,7 @@ from hil_core.config import ConfigError
 from hil_core.config_load import config_from_dict, load_config
 from plant_emulator.elements import sensor
 from protocol import codec
-from protocol.loopback import LoopbackTransport
+from protocol.loopback import LoopbackTransport, loopback_pair
 from protocol.messages import Hello, JointState
 from protocol.security import Authenticator
 from tests.conftest import CONFIGS
@@ -105,3 +105,94 @@ def test_warm_send_state_writes_and_counts_nothing_and_needs_the_session_key():
 def test_warm_cycle_key_is_a_bool():
     with pytest.raises(ConfigError, match="plant.warm_cycle"):
         config_from_dict({"plant": {"warm_cycle": "sometimes"}})
+
+
+@pytest.mark.parametrize("where", ["encoding", "kernel_call"])
+def test_a_warm_up_that_raises_ends_nothing_and_is_turned_off(where, monkeypatch, caplog):
+    """The warm-up is optional work in the timer's spin: whatever goes wrong inside it must not leave the loop
+    (an exception there would end the live plant with the arm mid-cut). It is logged once, not tried again this
+    session, and the run is the one without it."""
+    plain, *_ = _run([], False, monkeypatch)
+    tries = []
+
+    def broken(*_a, **_kw):
+        tries.append(1)
+        raise RuntimeError("warm-up broke")
+
+    def before_cycle(k, plant, controller):
+        if k == 1:
+            if where == "encoding":
+                plant.transport.warm_send_state = broken
+            else:
+                plant._warm_data = object()  # not a PlantData: the scratch plant's step raises
+                tries.append(1)
+        if k > 0:
+            plant.warm_cycle()  # as the daemon's loop: every cycle after the first
+
+    with caplog.at_level("WARNING", logger="plant"):
+        run = run_pair(load_config(CONFIGS / "case3_1khz_tuned.yaml", ["scenario.passes=1"]), cycles=CYCLES,
+                       auth=AUTH, before_cycle=before_cycle, done_phase=False)
+    assert run.cycles_run == CYCLES
+    assert len(tries) == 1  # not tried again after the first failure
+    assert sum("warm_cycle" in r.getMessage() for r in caplog.records) == 1
+    np.testing.assert_array_equal(run.rows, plain.rows)
+    assert run.counts == plain.counts
+    # and plant_metrics.json says so (the key is there only after a failure)
+    assert (where == "encoding") == ("warm-up broke" in run.plant.metrics()["timing"]["warm_cycle_error"])
+    assert "warm_cycle_error" not in plain.plant.metrics()["timing"]
+
+
+def test_on_can_the_warm_up_encodes_nothing_and_leaves_the_codec_as_it_was():
+    """The CAN codec's encoding is not stateless (a state's counter and send time are kept to check the commands
+    answering it): its transport has no codec-bytes wire item, so warm_send_state builds nothing there and only the
+    kernel's call is warmed. Pinned: a warm-up that ran the CAN encoding would file a state never sent."""
+    from protocol.can_transport import CanConfig, CanTransport
+
+    bus_cfg = CanConfig(interface="virtual", channel="test-warm-cycle-can", layout="fd")
+    plant = CanTransport("plant", bus_cfg, auth=AUTH)
+    try:
+        plant.adopt_session(5, 6)
+        encodes = []
+        plant.codec.encode = lambda msg: encodes.append(msg) or []
+        written = []
+        plant._write = written.append
+        plant.warm_send_state(7, 1, 10**9, 5, 0.1, 0.2, 0.3, 0.4, 1.0, 2.0, 0, 0)
+        assert encodes == [] and written == [] and plant.sent == 0 and plant.unsent_no_session == 0
+        plant.send_state(7, 1, 10**9, 5, 0.1, 0.2, 0.3, 0.4, 1.0, 2.0, 0, 0)  # the real send does encode
+        assert len(encodes) == 1 and plant.sent == 1
+    finally:
+        plant.close()
+
+
+@pytest.mark.parametrize("on", [True, False])
+def test_the_daemons_loop_hands_the_warm_up_to_its_timer_only_with_the_key_on(on, monkeypatch):
+    """PlantDaemon._loop: timer.wait(before_spin) gets the plant's warm_cycle with plant.warm_cycle on, nothing
+    with it off (the key must switch the warm-up, which the lockstep tests above call by hand)."""
+    import plant_emulator.daemon as daemon_mod
+    from hil_core.scheduler import Tick
+    from tests.lockstep_pair import NOWHERE
+
+    handed = []
+
+    class Timer:
+        def __init__(self, period_s, **_kw):
+            self.period_ns = int(round(period_s * 1e9))
+
+        def start(self):
+            pass
+
+        def wait(self, before_spin=None):
+            handed.append(before_spin)
+            return Tick(len(handed) - 1, len(handed) * self.period_ns, 0, 0)
+
+        def deadline_ns(self, index):
+            return 0  # (the daemon's clock stands at 0: its wait for an answer is over at once)
+
+    monkeypatch.setattr(daemon_mod, "FixedRateTimer", Timer)
+    cfg = load_config(CONFIGS / "case3_1khz_tuned.yaml", ["scenario.passes=1", f"plant.warm_cycle={str(on).lower()}"])
+    plant = daemon_mod.PlantDaemon(cfg, NOWHERE, clock_ns=lambda: 0)
+    plant.use_transport(loopback_pair()[0])  # (its wait for an answer between the cycles: none comes)
+    monkeypatch.setattr(plant, "tick", lambda *a, **kw: len(handed) < 3)  # three cycles, then the loop ends
+    plant._loop()
+    assert len(handed) == 3
+    assert all(h == plant.warm_cycle for h in handed) if on else handed == [None] * 3
