@@ -18,7 +18,8 @@ CMD_SAFE_STOP), then a CMD_FINAL command. A plant state with FLAG_FAULT: the pla
 now, so the controller sends CMD_FINAL at once and stops. SIGTERM/SIGINT: the same retract, then
 CMD_FINAL, exit 130. Peer lost (no state for plant.watchdog_s, or the plant announced it is
 stopping): exit 4. Every run writes metrics.json (same keys as `grind sim` plus timing, transport),
-timeseries.csv, and on a trip flight_recorder_controller.csv (last 2 s).
+timeseries.csv, and on a trip flight_recorder_controller.csv (last 2 s); paired with a serving plant, into
+the session-000N/ of the plant's session that its heartbeats announce (controller.records.session_run_dir).
 
 In one process (tests/lockstep_pair.py): after the handshake (`gate.begin(now)`), hand every received
 message to `on_message(msg)` (plant clock); it never blocks and reads only the injected clock.
