@@ -277,3 +277,47 @@ def test_a_run_in_the_directory_of_one_that_did_not_end_moves_its_files_aside_fo
     run(write_outputs=True)  # after a run that ended: replaced, nothing more kept
     assert sorted(p.name for p in out.glob("unfinished-*")) == ["unfinished-0001"]
     assert crec.keep_unfinished(tmp_path / "empty") is None
+
+
+class _Wire:
+    """A transport stand-in for the controller's handshake: recv() hands out the queued messages in order."""
+
+    carries_heartbeat_extras = True
+
+    def __init__(self, messages):
+        self.messages = list(messages)
+
+    def wait_for_peer(self, timeout_s):
+        return True
+
+    def send(self, msg):
+        pass
+
+    def recv(self, timeout_s):
+        return self.messages.pop(0) if self.messages else None
+
+
+@pytest.mark.parametrize("first", ["heartbeat", "state"])
+def test_the_controllers_handshake_takes_the_session_the_serving_plant_announces(tmp_path, first):
+    """Whether the handshake ends on the plant's heartbeat or on its first state (a plant that paired on our
+    heartbeat before we heard its own), the run's directory is the announced session's, chosen before any
+    file is written; the newest state is kept for the loop. A plant that announces nothing: the directory."""
+    from controller.daemon import ControllerDaemon
+    from protocol.messages import STATUS_OK, STATUS_RUNNING, Heartbeat, JointState
+
+    def state(seq):
+        return JointState(1, seq, 0, 0, (0.0, 0.0), (0.0, 0.0), (0.0, 0.0))
+
+    def heartbeat(status, extra):
+        return Heartbeat(1, 0, 0, 1, status, extra=extra)
+
+    for extra, where in (({"session": 7, "status": "ok"}, tmp_path / "session-0007"), ({"status": "ok"}, tmp_path)):
+        ctrl = ControllerDaemon(config(), tmp_path)
+        wire = ([heartbeat(STATUS_OK, extra), state(1)] if first == "heartbeat"
+                else [state(1), state(2), heartbeat(STATUS_RUNNING, extra), state(3)])
+        ctrl.transport = _Wire(wire)
+        assert ctrl.handshake()
+        assert ctrl.out == where and ctrl.plant_session == extra.get("session")
+        assert not any(tmp_path.iterdir())  # nothing written yet: the records begin after the handshake
+        if first == "state":
+            assert ctrl.pending_state.seq == 2 and ctrl.transport.messages == [wire[-1]]
