@@ -18,7 +18,8 @@ CMD_SAFE_STOP), then a CMD_FINAL command. A plant state with FLAG_FAULT: the pla
 now, so the controller sends CMD_FINAL at once and stops. SIGTERM/SIGINT: the same retract, then
 CMD_FINAL, exit 130. Peer lost (no state for plant.watchdog_s, or the plant announced it is
 stopping): exit 4. Every run writes metrics.json (same keys as `grind sim` plus timing, transport),
-timeseries.csv, and on a trip flight_recorder_controller.csv (last 2 s).
+timeseries.csv, and on a trip flight_recorder_controller.csv (last 2 s); paired with a serving plant, into
+the session-000N/ of the plant's session that its heartbeats announce (controller.records.session_run_dir).
 
 In one process (tests/lockstep_pair.py): after the handshake (`gate.begin(now)`), hand every received
 message to `on_message(msg)` (plant clock); it never blocks and reads only the injected clock.
@@ -31,6 +32,7 @@ import time
 
 from controller.cycle import HEARTBEAT_PERIOD_S, ControllerCycle, log
 from controller.gate import phase_lock_start_ns
+from controller.records import plant_session, session_run_dir
 from hil_core.config import ConfigError, resolved_dict
 from hil_core.live import open_transport, spin_us_for
 from hil_core.node import ExitCode, StopKind, write_json_atomic
@@ -51,6 +53,8 @@ FINAL_HEARTBEAT_WAIT_S = 0.5  # after the scenario: wait this long for the plant
 class ControllerDaemon(ControllerCycle):
     """One run of the live controller. `run()` (hil_core.node) returns the exit code; outputs are written
     whatever happens."""
+
+    plant_session: int | None = None  # the serving plant's session this run paired with (None: a one-shot plant)
 
     # ---- start-up -----------------------------------------------------------------------------------
     def open(self) -> bool:
@@ -105,8 +109,10 @@ class ControllerDaemon(ControllerCycle):
             if type(msg) in (Heartbeat, JointState):
                 if type(msg) is Heartbeat:
                     self._on_heartbeat(msg)
+                    self._take_session(msg)
                 else:  # its heartbeat was lost but it is publishing: good enough
                     self.pending_state = msg
+                    self._await_session_heartbeat()
                 self.gate.begin(self.now_ns())  # the peer-lost clock starts now
                 return True
             if now > deadline:
@@ -115,6 +121,32 @@ class ControllerDaemon(ControllerCycle):
         self.interrupted()
         return False
 
+    def _take_session(self, hb: Heartbeat) -> None:
+        """A serving plant announces the session we pair with: this run's files go into a session-000N/ of
+        its own (controller.records.session_run_dir), beside the plant's when both share the directory."""
+        n = plant_session(hb.extra)
+        if n is not None:
+            self.plant_session = n
+            self.out = session_run_dir(self.out, n)
+            log.info("paired with the plant's session %d: outputs in %s", n, self.out)
+
+    def _await_session_heartbeat(self) -> None:
+        """The handshake ended on a state (a plant that paired on our heartbeat before we heard its own): its
+        next heartbeat (sent with its first states, then every HEARTBEAT_PERIOD_S) says whether it serves
+        sessions and which one, before any file is written. The newest state is kept for the loop."""
+        if not self.transport.carries_heartbeat_extras:
+            return
+        deadline = self.now_s() + 2.0 * HEARTBEAT_PERIOD_S + 0.05
+        while self.stop_requested is None and self.now_s() < deadline:
+            self.alive()
+            msg = self.transport.recv(0.01)
+            if type(msg) is JointState:
+                self.pending_state = msg
+            elif type(msg) is Heartbeat:
+                self._on_heartbeat(msg)
+                self._take_session(msg)
+                return
+
     # ---- loops --------------------------------------------------------------------------------------
     def _loop_plant_clock(self) -> None:
         """Wake on each state; listen at most a heartbeat period per pass, and a little past the peer-lost
@@ -122,6 +154,9 @@ class ControllerDaemon(ControllerCycle):
         cycle's state shows whether the plant is still there)."""
         grace_s = 2.0 * self.Ts + 0.001
         self.next_hb_s = self.now_s() + HEARTBEAT_PERIOD_S
+        # control.warm_cycle: where states come at a rate (not lockstep), listen until the warm-up is due, run it,
+        # then listen on
+        warm = self._warm_law is not None and not self.cfg.transport.paced_by_command
         while True:
             # systemd's watchdog: fed by every pass of the loop, states or not: a missing plant is the
             # peer-lost check's business, a stuck loop systemd's
@@ -129,6 +164,8 @@ class ControllerDaemon(ControllerCycle):
             if not self.running:
                 return
             msg, self.pending_state = self.pending_state, None
+            if msg is None and warm and self.warm_due_ns:
+                msg = self._listen_then_warm()
             if msg is None:
                 remaining_s = self.gate.remaining_ns(self.now_ns()) * 1e-9
                 msg = self.transport.recv(min(max(remaining_s, grace_s), HEARTBEAT_PERIOD_S))
@@ -144,6 +181,25 @@ class ControllerDaemon(ControllerCycle):
             if self.on_message(msg):
                 return
 
+    def _listen_then_warm(self):
+        """control.warm_cycle, plant clock: receive until the warm-up is due (a period after the last state's
+        send time, less control.warm_lead_us); nothing came: run warm_cycle() if the next state is still at
+        least WARM_MIN_LEFT_NS away, then return None (the loop listens on as usual). A message that came
+        first is returned (a heartbeat leaves the warm-up due). Called when the warm-up's time has already
+        passed (the last cycle ended late): no warm-up this cycle."""
+        due = self.warm_due_ns
+        now = self.now_ns()
+        if now >= due:  # the last cycle ended after the warm-up's time: no room for it (a short period, a late
+            self.warm_due_ns = 0  # state); warming now would only take CPU from the transport's threads
+            return None
+        msg = self.transport.recv((due - now) * 1e-9)
+        if msg is not None:
+            return msg
+        self.warm_due_ns = 0
+        if self.now_ns() <= due + self._warm_slack_ns:  # the wait's wake-up may come late
+            self.warm_cycle()
+        return None
+
     def _loop_controller_clock(self) -> None:
         timer = FixedRateTimer(self.Ts, spin_us=spin_us_for(self.Ts))
         self.next_hb_s = self.now_s() + HEARTBEAT_PERIOD_S
@@ -151,8 +207,10 @@ class ControllerDaemon(ControllerCycle):
         empty_overdue = 0
         phased = False
         timer.start()
+        # control.warm_cycle: in the timer's spin before each tick (FixedRateTimer.wait's before_spin)
+        warm = self.warm_cycle if self._warm_law is not None else None
         while self.running:
-            tick = timer.wait()
+            tick = timer.wait(warm)
             self.watchdog.feed()  # every tick of the loop, states or not (see _loop_plant_clock)
             wake_ns = tick.deadline_ns + tick.lateness_ns
             lateness_us = tick.lateness_ns * 1e-3
@@ -264,8 +322,11 @@ class ControllerDaemon(ControllerCycle):
                       "skipped_states": g.skipped_states, "plant_held_last": c["plant_held_last"],
                       "fault_states": c["fault_states"], "rows_dropped": self.rec.rows_dropped},
             plant_status=self.plant_status_text or None,
+            plant_session=self.plant_session,
             calibration=self.law.calibration_summary(),
             law_kernel=getattr(self.law, "kernel_name", "python"),
+            warm_ups=self.warms if self._warm_law is not None else None,  # control.warm_cycle: warm-ups run
+            warm_cycle_error=self.warm_cycle_error,  # why the warm-up was turned off (None: it was not)
             rt=self.rt_report.as_dict() if self.rt_report else None,
             config=resolved_dict(self.cfg),
             telemetry=telemetry_report(self.tel, self.rec.tel_ns[: self.rec.n_tel]),

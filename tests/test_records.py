@@ -189,12 +189,14 @@ def test_a_restarted_serving_plant_numbers_its_sessions_after_the_ones_on_disk(t
 
     cfg = load_config(CONFIGS / "paper_case3_lump_1mm.yaml", ["plant.serve=true"])
     first = PlantDaemon(cfg, tmp_path)
-    assert first.session_dir().name == f"session-{first.session:04d}"  # an empty run directory: from 1 on
+    # before its first controller: the directory that session will write (an empty run directory: from 1 on),
+    # the number its heartbeats announce
+    assert first.session_dir().name == "session-0001" and first.session_number() == 1
     (tmp_path / "session-0001").mkdir()
     (tmp_path / "session-0007").mkdir()
     (tmp_path / "session-notes").mkdir()  # not a session directory
     restarted = PlantDaemon(cfg, tmp_path)
-    assert restarted.session_dir().name == f"session-{7 + restarted.session:04d}"
+    assert restarted.session_dir().name == "session-0008" and restarted.session_number() == 8
     one_shot = PlantDaemon(load_config(CONFIGS / "paper_case3_lump_1mm.yaml"), tmp_path)
     assert one_shot.session_dir() == tmp_path
 
@@ -214,3 +216,108 @@ def test_report_after_a_recompute_does_not_call_the_recomputed_metrics_the_daemo
     assert any("controller: did not end cleanly" in x and "recomputed" in x and "2046 rows" in x for x in lines), lines
     assert any("plant: ended cleanly" in x for x in lines), lines
     assert not any("controller: ended cleanly" in x for x in lines), lines
+
+
+def test_the_plant_session_a_heartbeat_announces_and_where_the_controller_writes_it(tmp_path):
+    """A serving plant's heartbeat says {"session": N}; anything else there (a one-shot plant says nothing,
+    classic CAN carries no extras) leaves the controller in its output directory. The run paired with
+    session N writes into session-000N/, and never over a controller run already there."""
+    assert crec.plant_session({"session": 3}) == 3
+    for extra in ({}, {"session": 0}, {"session": -1}, {"session": True}, {"session": "3"}, {"session": 3.0},
+                  {"session": 10**6}, {"session": None}, None, []):
+        assert crec.plant_session(extra) is None, extra
+    assert crec.plant_session({"session": 10**6 - 1}) == 10**6 - 1
+
+    d = crec.session_run_dir(tmp_path, 3)
+    assert d == tmp_path / "session-0003"
+    d.mkdir()
+    (d / "plant_config.json").write_text("{}")  # the plant's files of that session: the same directory
+    assert crec.session_run_dir(tmp_path, 3) == d
+    (d / crec.TIMESERIES_FILE).write_text("t\n")  # a controller's run already there (it died unpaired)
+    d2 = crec.session_run_dir(tmp_path, 3)
+    assert d2 == tmp_path / "session-0003-2"
+    d2.mkdir()
+    (d2 / crec.CONFIG_FILE).write_text("{}")
+    assert crec.session_run_dir(tmp_path, 3) == tmp_path / "session-0003-3"
+    assert crec.session_run_dir(tmp_path, 4) == tmp_path / "session-0004"
+
+
+def test_a_run_in_the_directory_of_one_that_did_not_end_moves_its_files_aside_for_grind_report(tmp_path):
+    """Where the controller learns no session number (a one-shot plant; CAN, whose heartbeats carry no
+    extras), it writes into the output directory itself: a run that begins where a killed run left its
+    config.json and streamed timeseries.csv (no metrics.json) moves them into unfinished-0001/ first, as they
+    were, and `grind report` recomputes them there; the files of a run that ended are replaced as before."""
+    cfg = config()
+    out = tmp_path / "run"
+
+    def run(write_outputs: bool):
+        def before_cycle(k, plant, ctrl):
+            if k == 0:
+                plant.out, ctrl.out = tmp_path / "plant", out
+                plant.begin_records(), ctrl.begin_records()
+
+        r = run_pair(cfg, cycles=300, before_cycle=before_cycle)
+        r.plant.end_records(), r.controller.end_records()
+        if write_outputs:
+            r.controller.write_outputs()
+        return r.controller
+
+    run(write_outputs=False)  # killed after its loop: streamed files, no metrics.json
+    killed = {name: (out / name).read_bytes() for name in (crec.CONFIG_FILE, crec.TIMESERIES_FILE)}
+    n_killed = len(read_streamed_csv(out / crec.TIMESERIES_FILE)[1])
+    assert n_killed > 200
+    ctrl = run(write_outputs=True)  # the next run, into the same directory, ends cleanly
+    kept = out / "unfinished-0001"
+    assert {name: (kept / name).read_bytes() for name in killed} == killed
+    assert not (kept / crec.METRICS_FILE).exists()
+    assert json.loads((out / crec.METRICS_FILE).read_text())["status"] == ctrl.status
+    assert grind_main(["report", str(out), "--no-plots"]) == 0
+    m = json.loads((kept / crec.METRICS_FILE).read_text())
+    assert "did not end cleanly" in m["status"] and m["recomputed"]["rows"] == n_killed
+    run(write_outputs=True)  # after a run that ended: replaced, nothing more kept
+    assert sorted(p.name for p in out.glob("unfinished-*")) == ["unfinished-0001"]
+    assert crec.keep_unfinished(tmp_path / "empty") is None
+
+
+class _Wire:
+    """A transport stand-in for the controller's handshake: recv() hands out the queued messages in order."""
+
+    carries_heartbeat_extras = True
+
+    def __init__(self, messages):
+        self.messages = list(messages)
+
+    def wait_for_peer(self, timeout_s):
+        return True
+
+    def send(self, msg):
+        pass
+
+    def recv(self, timeout_s):
+        return self.messages.pop(0) if self.messages else None
+
+
+@pytest.mark.parametrize("first", ["heartbeat", "state"])
+def test_the_controllers_handshake_takes_the_session_the_serving_plant_announces(tmp_path, first):
+    """Whether the handshake ends on the plant's heartbeat or on its first state (a plant that paired on our
+    heartbeat before we heard its own), the run's directory is the announced session's, chosen before any
+    file is written; the newest state is kept for the loop. A plant that announces nothing: the directory."""
+    from controller.daemon import ControllerDaemon
+    from protocol.messages import STATUS_OK, STATUS_RUNNING, Heartbeat, JointState
+
+    def state(seq):
+        return JointState(1, seq, 0, 0, (0.0, 0.0), (0.0, 0.0), (0.0, 0.0))
+
+    def heartbeat(status, extra):
+        return Heartbeat(1, 0, 0, 1, status, extra=extra)
+
+    for extra, where in (({"session": 7, "status": "ok"}, tmp_path / "session-0007"), ({"status": "ok"}, tmp_path)):
+        ctrl = ControllerDaemon(config(), tmp_path)
+        wire = ([heartbeat(STATUS_OK, extra), state(1)] if first == "heartbeat"
+                else [state(1), state(2), heartbeat(STATUS_RUNNING, extra), state(3)])
+        ctrl.transport = _Wire(wire)
+        assert ctrl.handshake()
+        assert ctrl.out == where and ctrl.plant_session == extra.get("session")
+        assert not any(tmp_path.iterdir())  # nothing written yet: the records begin after the handshake
+        if first == "state":
+            assert ctrl.pending_state.seq == 2 and ctrl.transport.messages == [wire[-1]]
