@@ -54,11 +54,11 @@ control:
     # gouge 0.081 -> 0.067 mm, the rest as before; over the campaign's 20-draw smoke the pit holds the cap in 20 of 20
     # draws against 18 (docs/robust_control.md)
     gear_stiffness_Nm_per_rad: [85000.0, 28000.0]
-    # by 0.3 of that deflection: all of it meets the far wall at the flat's level, where on the harsh preset's light
-    # contact after the pit the force rings to 0 N (15 ms of contact lost, none without the pull-back); 0.25-0.35
-    # keep that contact and the industrial preset's targets and pit gouge (0.070 mm) as with all of it; 0.5 loses
-    # 2 ms, 0.2 leaves a 0.074 mm gouge (docs/robust_control.md, "The pull-back's size")
-    release_scale: 0.3
+    # by all of that deflection (release_scale 1). 0.25-0.35 keep the harsh preset's light contact after the pit
+    # (all of it loses 15 ms there) and this preset's targets, but over the campaign's 200 draws 0.3 lets 5 pits go
+    # over the cap (3 unstable, up to 962 N) where all of it holds every one (docs/robust_control.md, "The
+    # pull-back's size")
+    release_scale: 1.0
   contact_model: {}           # the controller believes the plant's own grinding model
   tare: {enabled: true}       # zero the F/T reading in the air during the approach
   nominal_force_N: 60.0       # regulated: a touch-off registers the part, a drift correction holds it

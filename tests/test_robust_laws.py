@@ -361,7 +361,7 @@ def test_industrial_configuration_is_the_law_tables_control():
                                                           *robust_overrides("industrial", 0.8)])
     shipped = load_config(CONFIGS / INDUSTRIAL)
     assert table.control.model_dump() == shipped.control.model_dump()
-    assert shipped.control.force_limit.release_scale == 0.3
+    assert shipped.control.force_limit.release_scale == 1.0
 
 
 @pytest.mark.parametrize("off,fails", [
@@ -702,7 +702,8 @@ def test_force_filter_notch_removes_the_spindle_frequency_and_its_harmonic():
 
 
 GEARS = "control.force_limit.gear_stiffness_Nm_per_rad=[85000, 28000]"  # the preset's gears, as identified
-FULL = "control.force_limit.release_scale=1"  # all of the deflection (the configuration ships 0.3 of it)
+FULL = "control.force_limit.release_scale=1"  # all of the deflection (what the configuration ships)
+PART = "control.force_limit.release_scale=0.3"  # the fraction that keeps the harsh pit's contact
 NO_GEARS = "control.force_limit.gear_stiffness_Nm_per_rad=null"
 
 
@@ -789,8 +790,8 @@ def test_release_keeps_the_tool_off_the_pits_far_wall():
     """Over the pit the force goes and the tool, relieved of the gears' deflection (~2.2 um/N at the nominal),
     stands ~0.1 mm below the level the flat was cut to when the far wall comes back; with all of the pull-back it
     meets the wall at that level. Measured on the preset (docs/robust_control.md): the far wall's cut 0.095 -> under
-    0.03 mm below the flat with all of it, ~0.06 mm with the 0.3 the configuration ships; the pit's gouge is the
-    near wall's either way (0.070 mm, the release faster than the reading)."""
+    0.03 mm below the flat with all of it (shipped), ~0.06 mm with 0.3 of it; the pit's gouge is the near wall's
+    either way (0.070 mm, the release faster than the reading)."""
     def wall_gouges(*ov):
         res = run(INDUSTRIAL, "scenario.passes=1", "workpiece.features=[{kind: pit, center_mm: 15.0, depth_mm: 1.0, "
                   "width_mm: 5.0, edge_mm: 0.5}]", *ov)
@@ -801,7 +802,7 @@ def test_release_keeps_the_tool_off_the_pits_far_wall():
 
     base, m_base = wall_gouges(NO_GEARS)
     full, m_full = wall_gouges(GEARS, FULL)
-    shipped, m_shipped = wall_gouges()
+    shipped, m_shipped = wall_gouges(PART)
     assert base > 0.07 and full < 0.03
     assert full + 0.03 < shipped < base - 0.02  # 0.3 of the pull-back: part of the way
     assert m_full["gouge_max_mm"] < m_base["gouge_max_mm"] - 0.01
@@ -810,25 +811,33 @@ def test_release_keeps_the_tool_off_the_pits_far_wall():
         assert abs(m["fn_nominal_settled_N"] - F_NOM) <= 0.05 * F_NOM
 
 
-def test_release_does_not_lose_contact_on_the_harsh_pit():
-    """The pull-back must not cost contact where the plain law keeps it: tools/law_table.py --robust's pit 1 mm on
-    the harsh preset, with the gears' stiffness as identified and without it. All of the deflection meets the far
-    wall at the flat's level, where the light contact after the pit rings to 0 N (15 ms lost); the 0.3 of it that
-    the configuration ships keeps the contact."""
+def _harsh_pit(*extra):
     from tools.law_table import REGULATED as TABLE_REGULATED
     from tools.law_table import preset_overrides, robust_overrides
 
     ov = [*TABLE_REGULATED, *preset_overrides("industrial_harsh"), *robust_overrides("industrial_harsh", 0.8)]
-    cfg = load_config(CONFIGS / "paper_case1_pit.yaml", ov)
-    assert cfg.control.force_limit.gear_stiffness_Nm_per_rad == (85000.0, 28000.0)
-    assert cfg.control.force_limit.release_scale == 0.3
-    with_key = simulate(cfg).metrics
-    without = simulate(load_config(CONFIGS / "paper_case1_pit.yaml", [*ov, NO_GEARS])).metrics
-    full = simulate(load_config(CONFIGS / "paper_case1_pit.yaml", [*ov, FULL])).metrics
+    return simulate(load_config(CONFIGS / "paper_case1_pit.yaml", [*ov, *extra])).metrics
+
+
+def test_part_of_the_pull_back_keeps_the_contact_on_the_harsh_pit():
+    """tools/law_table.py --robust's pit 1 mm on the harsh preset: all of the deflection meets the far wall at the
+    flat's level, where the light contact after the pit rings to 0 N (15 ms lost); 0.3 of it keeps the contact
+    the plain law keeps, and still pulls the far wall back."""
+    without, full, part = _harsh_pit(NO_GEARS), _harsh_pit(FULL), _harsh_pit(PART)
     assert without["contact_loss_ms"] == 0.0
-    assert with_key["contact_loss_ms"] <= without["contact_loss_ms"]
-    assert full["contact_loss_ms"] > 5.0  # what the scale is for
-    assert with_key["gouge_max_mm"] < without["gouge_max_mm"] - 0.01  # the far wall still pulled back
+    assert full["contact_loss_ms"] > 5.0
+    assert part["contact_loss_ms"] <= without["contact_loss_ms"]
+    assert part["gouge_max_mm"] < without["gouge_max_mm"] - 0.01
+
+
+@pytest.mark.xfail(strict=True, reason="the shipped configuration pulls back all of the deflection (release_scale 1):"
+                   " 15 ms of contact lost on the harsh pit; 0.3 keeps it but lets 5 of the campaign's 200 pits go"
+                   " over the cap (docs/robust_control.md, \"The pull-back's size\")")
+def test_release_does_not_lose_contact_on_the_harsh_pit():
+    """The pull-back must not cost contact where the plain law keeps it, as shipped (the gears' stiffness as
+    identified)."""
+    shipped = _harsh_pit()
+    assert shipped["contact_loss_ms"] <= _harsh_pit(NO_GEARS)["contact_loss_ms"]
 
 
 def test_release_leaves_the_lump_as_it_was():
