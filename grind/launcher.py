@@ -349,8 +349,9 @@ def cmd_up(args) -> int:
         if note:
             print(f"up: {note}")
         _plot_live(cfg, out)
+    # the plant: 0 when the controller's CMD_FINAL ended its run, 4 when it saw its controller go without one
     duration_stopped = (duration_stop and codes.get("controller") in (0, 130)
-                        and codes.get("plant") in (0, 130, ExitCode.PEER_LOST))  # the plant saw its controller end
+                        and codes.get("plant") in (0, 130, ExitCode.PEER_LOST))
     for role, code in codes.items():
         if code not in (ExitCode.OK, 130, -signal.SIGTERM) and not duration_stopped:
             killed = f"killed by {signal.Signals(-code).name}; " if code < 0 and -code in signal.valid_signals() else ""

@@ -61,6 +61,7 @@ class StopKind(Enum):
     OK = (ExitCode.OK, "")
     FAULT = (ExitCode.FAULT, "fault: ")
     PEER_LOST = (ExitCode.PEER_LOST, "peer lost: ")
+    ENDED_EARLY = (ExitCode.OK, "ended early: ")  # the peer announced its stop (CMD_FINAL) before the end
     INTERRUPTED = (ExitCode.INTERRUPTED, "interrupted ")
 
     @property

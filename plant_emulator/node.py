@@ -393,7 +393,11 @@ class PlantNode(Node):
                 self.drain()
                 self._close_cycle(self.n_cycles - 1, *self.prev)
         self.rec.end_passes(self.data)
-        if self.fault is not None:
+        if self.fault is not None and self.supervisor.final_trip:
+            # the controller announced its stop (CMD_FINAL) before the scenario's end: after the safe
+            # reaction the session ends cleanly (exit 0), the status says it ended early
+            self.end(StopKind.ENDED_EARLY, self.fault)
+        elif self.fault is not None:
             # at the end of the safe reaction: is the controller still alive (its heartbeats)?
             peer_lost = self.supervisor.peer_lost(self.now_ns() - self.last_peer_rx_ns)
             self.end(StopKind.PEER_LOST if peer_lost else StopKind.FAULT, self.fault)

@@ -78,6 +78,7 @@ class PlantSupervisor:
         self.fault_t = 0.0  # plant time of the trip, s
         self.watchdog_trip = False
         self.peer_gone = False
+        self.final_trip = False  # the trip is the controller's CMD_FINAL before the end: an announced stop
 
     @classmethod
     def from_config(cls, cfg: Config, rejects: Callable[[], str] = lambda: "") -> PlantSupervisor:
@@ -111,6 +112,7 @@ class PlantSupervisor:
             return HOLD if t_s - self.fault_t < self.post_trip_s else Decision(Action.END, "safe reaction over")
         if self.final_received is not None:
             safe = "|CMD_SAFE_STOP" if self.final_received.flags & CMD_SAFE_STOP else ""
+            self.final_trip = True
             return self.trip(f"controller stopped before the end (CMD_FINAL{safe} at t={t_s:.4f} s)", t_s,
                              peer_gone=True)
         silent = k - self.last_cmd_rx_cycle

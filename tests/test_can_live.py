@@ -188,7 +188,7 @@ def test_fuzz_20000_frames_on_the_bus_of_a_running_can_pair(tmp_path, layout):
     # moment: each stops, or sees the other stop first), and by nothing before it (no trip, no watchdog)
     stopped = ("interrupted (SIGINT)", "interrupted (SIGTERM)", "peer lost: the plant is stopping",
                "peer lost: no state from the plant for",  # the plant stopped, its STOPPING heartbeat not seen
-               "peer lost: controller stopped before the end (CMD_FINAL|CMD_SAFE_STOP")
+               "ended early: controller stopped before the end (CMD_FINAL|CMD_SAFE_STOP")
     assert m["status"].startswith(stopped) and pm["status"].startswith(stopped), (m["status"], pm["status"])
     assert fz["frames"] == N_FUZZ and pm["timing"]["cycles"] > 500
     # every fuzzed frame reached both nodes; each node rejects those it reads (the reason counted; a frame held

@@ -88,9 +88,10 @@ def test_up_duration_stops_the_pair_cleanly(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     codes = [line for line in r.stdout.splitlines() if line.startswith("up: exit codes")][0]
     assert "'controller': 130" in codes and "-15" not in codes, codes  # no second SIGTERM killed anyone
+    assert "'plant': 0" in codes, codes  # the controller's CMD_FINAL announced the stop: the plant ends cleanly
     m = json.loads((out / "metrics.json").read_text())
     p = json.loads((out / "plant_metrics.json").read_text())
-    assert m["sim_time_s"] < 30 * 1.1 and p["status"] != ""  # stopped early, both outputs written
+    assert m["sim_time_s"] < 30 * 1.1 and p["status"].startswith("ended early: "), p["status"]
 
 
 def test_up_moves_to_a_free_port_when_the_default_one_is_taken(tmp_path):

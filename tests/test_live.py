@@ -335,10 +335,10 @@ def test_sigterm_controller_plant_reacts_safely(pairs):
     # its retract (safety.retract_time_s of plant time) then CMD_FINAL: paced by the pair, not the clock
     assert stopped_s < 10.0, f"controller took {stopped_s:.2f} s to stop"
     rc_plant = pair.plant.wait(10)
-    assert rc_plant == 4, pair.plant.text()
+    assert rc_plant == 0, pair.plant.text()  # an announced stop (CMD_FINAL): the plant ends cleanly
     m, pm = pair.metrics(), pair.plant_metrics()
     assert m["status"] == "interrupted (SIGTERM)"
-    assert "controller stopped before the end" in pm["status"]
+    assert pm["status"].startswith("ended early: controller stopped before the end"), pm["status"]
     ts = assert_arm_safe(pair)
     faulted = (ts["flags"].astype(int) & 1) != 0
     assert faulted.any() and faulted[-1]

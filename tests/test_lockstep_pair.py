@@ -171,8 +171,10 @@ def test_sigterm_on_the_controller_retracts_for_retract_time_then_final(cfg):
     assert int(np.sum((flags & CMD_SAFE_STOP) > 0)) == 201 and int(np.sum((flags & CMD_FINAL) > 0)) == 1
     assert (flags[-1] & (CMD_FINAL | CMD_SAFE_STOP)) == CMD_FINAL | CMD_SAFE_STOP
     assert (run.controller.status, run.controller.exit_code) == ("interrupted (SIGTERM)", 130)
-    # the plant honours CMD_FINAL (it answers a state it sent) in the next cycle: trip, safe hold, session over
-    assert run.plant.status == "peer lost: controller stopped before the end (CMD_FINAL|CMD_SAFE_STOP at t=0.3010 s)"
+    # the plant honours CMD_FINAL (it answers a state it sent) in the next cycle: trip, safe hold, session over;
+    # an announced stop, not a lost peer: the plant ends cleanly
+    assert run.plant.status == "ended early: controller stopped before the end (CMD_FINAL|CMD_SAFE_STOP at t=0.3010 s)"
+    assert run.plant.exit_code == 0
     assert run.counts["commands_applied"] == 300 and run.counts["safe_reaction"] == 301 and run.cycles_run == 602
 
 

@@ -131,5 +131,5 @@ def test_no_transport_no_final_heartbeat(cfg, tmp_path):
 
 
 def test_exit_codes_are_defined_once():
-    assert [k.exit_code for k in StopKind] == [0, 3, 4, 130]
+    assert [k.exit_code for k in StopKind] == [0, 3, 4, 0, 130]  # ENDED_EARLY: an announced stop, exit 0
     assert RUNNING.status == "ok" and Stop(StopKind.OK).exit_code == 0

@@ -386,7 +386,7 @@ def test_stop_of_the_controller_ends_the_run_cleanly_and_the_plant_rearms(pair):
     p2 = show(PLANT)
     assert p2["ActiveState"] == "active" and p2["MainPID"] == p["MainPID"], p2
     # STATUS= tells how the last session ended
-    assert "session 1: peer lost: controller stopped before the end" in p2["StatusText"], p2["StatusText"]
+    assert "session 1: ended early: controller stopped before the end" in p2["StatusText"], p2["StatusText"]
 
 
 def test_stop_of_the_plant_ends_both_cleanly(pair):
