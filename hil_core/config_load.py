@@ -83,6 +83,22 @@ def _format_validation_error(e: ValidationError) -> ConfigError:
     return ConfigError(key, msg)
 
 
+def _reject_bools_as_numbers(raw, validated, key: str) -> None:
+    """pydantic reads true/false as 1/0 (1.0/0.0) for a number key: name the key instead. Walks the YAML as
+    given beside the validated config (every section's keys, the variant sections, list items)."""
+    if isinstance(raw, bool):
+        if not isinstance(validated, bool):
+            kind = "an integer" if isinstance(validated, int) else "a number"
+            raise ConfigError(key, f"expected {kind}, got a bool ({raw!r})")
+    elif isinstance(raw, dict) and not isinstance(validated, dict):
+        for k, v in raw.items():
+            if isinstance(k, str) and hasattr(validated, k):
+                _reject_bools_as_numbers(v, getattr(validated, k), f"{key}.{k}" if key else k)
+    elif isinstance(raw, list) and isinstance(validated, (list, tuple)) and len(raw) == len(validated):
+        for i, (r, v) in enumerate(zip(raw, validated)):
+            _reject_bools_as_numbers(r, v, f"{key}.{i}")
+
+
 def config_from_dict(data: dict, base_dir: Path | None = None) -> Config:
     if data is None:
         data = {}
@@ -93,6 +109,7 @@ def config_from_dict(data: dict, base_dir: Path | None = None) -> Config:
         cfg = Config.model_validate(data)
     except ValidationError as e:
         raise _format_validation_error(e) from None
+    _reject_bools_as_numbers(data, cfg, "")
     if base_dir is not None:
         # resolve sampled-profile paths relative to the config file (before the checks, which read them)
         feats = [f.resolved(base_dir) for f in cfg.workpiece.features]

@@ -27,6 +27,20 @@ def test_bad_config_exits_2_with_one_line_naming_the_key(override, key, capsys):
     assert len(err) == 1 and key in err[0]
 
 
+@pytest.mark.parametrize("override, key, kind", [
+    ("scenario.passes=true", "scenario.passes", "an integer"),
+    ("plant.command_delay_cycles=false", "plant.command_delay_cycles", "an integer"),
+    ("timing.success_window_cycles=true", "timing.success_window_cycles", "an integer"),  # another module
+    ("control.kp=true", "control.kp", "a number"),
+    ("workpiece.features.0.height_mm=true", "workpiece.features.0.height_mm", "a number"),  # a list item
+])
+def test_a_bool_for_a_number_key_exits_2_naming_the_key(override, key, kind, capsys):
+    rc = main(["sim", str(CONFIGS / "paper_case2_lump_0p1mm.yaml"), "--set", override, "--no-plots", "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert len(err) == 1 and key in err[0] and f"expected {kind}, got a bool" in err[0], err
+
+
 def test_missing_required_key_and_bad_yaml(tmp_path):
     f = tmp_path / "c.yaml"
     f.write_text("workpiece:\n  features:\n    - {kind: lump, height_mm: 1.0}\n")
