@@ -95,7 +95,7 @@ def _reject_bools_as_numbers(raw, validated, key: str) -> None:
             if isinstance(k, str) and hasattr(validated, k):
                 _reject_bools_as_numbers(v, getattr(validated, k), f"{key}.{k}" if key else k)
     elif isinstance(raw, list) and isinstance(validated, (list, tuple)) and len(raw) == len(validated):
-        for i, (r, v) in enumerate(zip(raw, validated)):
+        for i, (r, v) in enumerate(zip(raw, validated, strict=True)):
             _reject_bools_as_numbers(r, v, f"{key}.{i}")
 
 
