@@ -189,6 +189,8 @@ def recompute_missing(run_dir: Path, plots: bool = True) -> list[str]:
                 if isinstance(earlier, dict):  # written here (or by grind up) before, not by the daemon
                     lines.append(f"{d}: {side}: did not end cleanly, {metrics} was recomputed before from the "
                                  f"streamed files ({earlier.get('rows')} rows): left as it is")
+                elif side == "controller" and _offline(_read(d / metrics)):
+                    lines.append(f"{d}: an offline run (grind sim): {metrics} is its own, nothing to recompute")
                 else:
                     lines.append(f"{d}: {side}: ended cleanly, {metrics} is the daemon's own")
                 continue
@@ -232,6 +234,12 @@ def cmd_report(args) -> int:
             print(f"\n{d}:")
             print(format_summary(summary_rows(m or {}, p)))
     return 0
+
+
+def _offline(m: dict | None) -> bool:
+    """metrics.json written by grind sim: the same file names as a live controller's, but no daemon ran (a
+    daemon's metrics always hold its timing and transport)."""
+    return isinstance(m, dict) and "status" in m and "timing" not in m and "transport" not in m
 
 
 def _read(path: Path) -> dict | None:

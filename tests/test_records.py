@@ -175,10 +175,23 @@ def test_grind_report_on_a_directory_without_a_run_exits_2(tmp_path, capsys):
 def test_a_clean_run_is_kept_and_said_so(tmp_path, capsys):
     d = Path(tmp_path)
     (d / crec.TIMESERIES_FILE).write_text(",".join(crec.TIMESERIES_COLUMNS) + "\n")
-    (d / crec.METRICS_FILE).write_text(json.dumps({"status": "ok", "passes": []}))
+    (d / crec.METRICS_FILE).write_text(json.dumps({"status": "ok", "passes": [], "transport": {}}))
     assert grind_main(["report", str(d)]) == 0
     assert "ended cleanly, metrics.json is the daemon's own" in capsys.readouterr().out
-    assert json.loads((d / crec.METRICS_FILE).read_text()) == {"status": "ok", "passes": []}
+    assert json.loads((d / crec.METRICS_FILE).read_text()) == {"status": "ok", "passes": [], "transport": {}}
+
+
+def test_report_on_an_offline_sim_folder_says_it_is_an_offline_run(tmp_path, capsys):
+    out = tmp_path / "sim"
+    assert grind_main(["sim", str(CONFIGS / "paper_case2_lump_0p1mm.yaml"), "--out", str(out), "--no-plots",
+                       "--quiet", "--set", "scenario.passes=1"]) == 0
+    before = (out / crec.METRICS_FILE).read_text()
+    capsys.readouterr()
+    assert grind_main(["report", str(out)]) == 0
+    said = capsys.readouterr().out
+    assert f"{out}: an offline run (grind sim): metrics.json is its own" in said, said
+    assert "daemon" not in said.splitlines()[0], said
+    assert (out / crec.METRICS_FILE).read_text() == before  # nothing recomputed
 
 
 def test_a_restarted_serving_plant_numbers_its_sessions_after_the_ones_on_disk(tmp_path):
