@@ -325,6 +325,15 @@ def clip_to_range(x: float, info: KeyInfo | None):
 _DIST_RE = re.compile(r"^\s*([A-Za-z_]\w*)\s*\((.*)\)\s*$", re.S)
 
 
+def _unbalanced_hint(raw: Any) -> str:
+    """A value cut short at a comma (`{key: uniform(0, 1)}`: YAML's flow style ends the value there): why."""
+    if not (isinstance(raw, str) and raw.count("(") != raw.count(")")):
+        return ""
+    name = raw.split("(", 1)[0].strip() or "uniform"
+    return (f" (an unbalanced parenthesis: in a YAML flow mapping {{key: value, ...}} a comma ends the value; "
+            f"quote it: '{name}(0, 1)')")
+
+
 def parse_distribution(key: str, raw: Any, where: str) -> Distribution:
     """`normal(mu, sigma)` / `uniform(a, b)` / `loguniform(a, b)` / `choice([v1, v2, ...])`, or the
     same as a mapping ({normal: [mu, sigma]}); arguments are YAML (no code is evaluated)."""
@@ -340,7 +349,8 @@ def parse_distribution(key: str, raw: Any, where: str) -> Distribution:
         except yaml.YAMLError:
             raise SpecError(where, f"cannot read the arguments of {raw!r}") from None
     else:
-        raise SpecError(where, f"expected one of {', '.join(d + '(...)' for d in DISTRIBUTIONS)}, got {raw!r}")
+        raise SpecError(where, f"expected one of {', '.join(d + '(...)' for d in DISTRIBUTIONS)}, got {raw!r}"
+                        + _unbalanced_hint(raw))
     if name not in DISTRIBUTIONS:
         raise SpecError(where, f"unknown distribution {name!r} (one of {', '.join(DISTRIBUTIONS)})")
     if name == "choice":

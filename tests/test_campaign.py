@@ -180,6 +180,18 @@ def test_a_bad_spec_is_one_line_naming_it_and_exit_2(tmp_path, capsys, over, whe
     assert not (tmp_path / "out").exists()  # nothing ran
 
 
+def test_a_distribution_cut_at_its_comma_by_yaml_flow_style_says_to_quote_it(tmp_path, capsys):
+    p = tmp_path / "flow.yaml"
+    p.write_text(f"name: t\nbase: {BASE}\nsamples: 2\nvary: {{plant.sensor.noise_std_N: uniform(0, 1)}}\n")
+    assert main(["campaign", str(p), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "vary.plant.sensor.noise_std_N" in err and "got 'uniform(0'" in err, err
+    assert "unbalanced parenthesis" in err and "quote it: 'uniform(0, 1)'" in err, err
+    # quoted, the same spec is read
+    p.write_text(f"name: t\nbase: {BASE}\nsamples: 2\nvary: {{plant.sensor.noise_std_N: 'uniform(0, 1)'}}\n")
+    assert load_spec(p).vary["plant.sensor.noise_std_N"].args == (0.0, 1.0)
+
+
 def test_a_draw_is_its_seed_bit_for_bit(tmp_path):
     """The same seed gives the same values and the same run; the printed `grind sim` line reruns it."""
     from grind.campaign import build_tasks
