@@ -10,7 +10,8 @@ plant time (counted in cycles: a stall of the plant itself is not blamed on the 
 controller's CMD_FINAL before the scenario's end, or a true normal force above
 safety.hard_force_limit_N (default 2 x F_nmax). Then the safe reaction (joint hold + retract, FLAG_FAULT),
 every command ignored until re-armed, states published for the retract time + 0.1 s, and the session
-ends (flight recorder dumped with the outputs). A command is applied at most once (dedupe by
+ends (flight recorder dumped with the outputs; after an early CMD_FINAL, an announced stop, it ends cleanly:
+exit 0, status "ended early: ..."). A command is applied at most once (dedupe by
 state_seq). Plant time is cycle count x period: a stalled plant does not jump its physics, it is late.
 plant_emulator.daemon.PlantDaemon is the live process around these steps.
 """
