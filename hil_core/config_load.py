@@ -87,7 +87,8 @@ def _reject_bools_as_numbers(raw, validated, key: str) -> None:
     """pydantic reads true/false as 1/0 (1.0/0.0) for a number key: name the key instead. Walks the YAML as
     given beside the validated config (every section's keys, the variant sections, list items)."""
     if isinstance(raw, bool):
-        if not isinstance(validated, bool):
+        # only a number key: a key whose own validator reads YAML's off/on (security.mode: off) keeps its value
+        if isinstance(validated, (int, float)) and not isinstance(validated, bool):
             kind = "an integer" if isinstance(validated, int) else "a number"
             raise ConfigError(key, f"expected {kind}, got a bool ({raw!r})")
     elif isinstance(raw, dict) and not isinstance(validated, dict):
