@@ -24,7 +24,9 @@ along the surface normal by an amount the controller finds itself:
   rate there (the identified rate, or, with `drift_rate_time_constant_s`, the correction's own rate
   averaged while it acts), within +- `drift_rate_max_mm_s`. On a ramp the first-order correction lags by
   the ramp's rate x drift_time_constant_s; a feature of duration T adds rate x T to that lag without the
-  estimate, and nothing with an estimate equal to the rate.
+  estimate, and nothing with an estimate equal to the rate. With `drift_rate_contact_fraction` the rate is
+  carried only while the tool is in contact (the measured force above that fraction of the nominal): over a
+  pit and in the air between passes the wheel removes nothing, so nothing drifts and the offset stands still.
 - a late search (`late_search_mm`): a search that has gone past the model's face line by this much without
   feeling the part is in a part further away than the model says; it goes on at `late_search_speed_mm_s`, so
   that it still meets the face before what comes after the lead-in, and a touch made that late ends the
@@ -99,7 +101,7 @@ class NominalForceRegistration:
                  measured_stiffness: bool = False, drift_rate_mm_s: float | None = None,
                  drift_rate_time_constant_s: float | None = None, drift_rate_max_mm_s: float = 0.05,
                  late_search_mm: float | None = None, late_search_speed_mm_s: float = 15.0,
-                 late_window_mm: float = 1.0):
+                 late_window_mm: float = 1.0, drift_rate_contact_fraction: float | None = None):
         self.timeline = timeline
         self.model = model
         self.F_nom = nominal_force_N
@@ -116,6 +118,9 @@ class NominalForceRegistration:
         self.drift_rate_max = drift_rate_max_mm_s * 1e-3
         self.drift_rate_tau = drift_rate_time_constant_s
         self.drift_rate_mps = min(max((drift_rate_mm_s or 0.0) * 1e-3, -self.drift_rate_max), self.drift_rate_max)
+        # the rate carried only while the measured force is above this (N); None: whatever the force
+        self.drift_rate_contact_N = (None if drift_rate_contact_fraction is None
+                                     else drift_rate_contact_fraction * nominal_force_N)
         self.contact_window_mm = contact_window_mm
         self.late_search_m = None if late_search_mm is None else late_search_mm * 1e-3
         self.v_late = late_search_speed_mm_s * 1e-3
@@ -202,8 +207,8 @@ class NominalForceRegistration:
                 if self.drift_rate_tau is not None:  # on a ramp the correction's rate is the ramp's
                     est = self.drift_rate_mps + (rate - self.drift_rate_mps) * min(dt / self.drift_rate_tau, 1.0)
                     self.drift_rate_mps = min(max(est, -self.drift_rate_max), self.drift_rate_max)
-            elif self.drift_rate_on:
-                rate = self.drift_rate_mps  # the correction waits; the drift goes on
+            elif self.drift_rate_on and (self.drift_rate_contact_N is None or Fn > self.drift_rate_contact_N):
+                rate = self.drift_rate_mps  # the correction waits; the drift goes on (in contact)
         elif s >= lo:  # touch-off on the flat lead-in
             if self.touch_s is None and Fn > self.touch_N:
                 self.touch_s = t
@@ -265,3 +270,11 @@ class NominalForceRegistration:
                {"stiffness_N_per_um": None if self.stiffness_N_per_m is None else
                 round(self.stiffness_N_per_m * 1e-6, 6)}),
         }
+
+
+def configure_drift_rate_contact(law, cfg) -> None:
+    """control.registration.drift_rate_contact_fraction onto a built law's registration (none: nothing to do)."""
+    reg = getattr(law, "registration", None)
+    f = cfg.control.registration.drift_rate_contact_fraction
+    if isinstance(reg, NominalForceRegistration):
+        reg.drift_rate_contact_N = None if f is None else f * reg.F_nom

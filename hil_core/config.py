@@ -194,6 +194,11 @@ class RegistrationConfig(_Strict):
     drift_rate_max_mm_s: float = Field(0.05, ge=0.0, le=1.0, description="mm/s, the estimated rate stays within "
                                        "+- this (a transient the estimate took for drift moves the path at most "
                                        "this fast over a feature)")
+    drift_rate_contact_fraction: float | None = Field(None, gt=0.0, le=1.0, description="fraction of "
+                                                      "nominal_force_N, null = the drift rate is carried "
+                                                      "whatever the force; else only while the measured force "
+                                                      "is above this fraction of the nominal (the tool in "
+                                                      "contact: not over a pit, not in the air)")
     contact_window_mm: float | None = Field(None, gt=0.0, le=1e4, description="mm of s, null = the touch-off "
                                             "ends at lead_in_mm[1]; else the search goes on past it until the "
                                             "part is felt and the touch-off ends this far along s after the first "

@@ -176,3 +176,54 @@ def test_the_sines_nominal_is_met_with_the_rate_and_missed_without():
     assert target_met(with_rate, "nominal", "sine 0.3 mm") and not target_met(without, "nominal", "sine 0.3 mm")
     assert with_rate["fn_nominal_settled_N"] - without["fn_nominal_settled_N"] > 2.0
     assert with_rate["calibration"]["registration"]["drift_rate_mm_s"] == 0.024
+
+
+def _carried(Fn_steps, **keys):
+    """The offset's change (m) over each (force N, duration s) interval of Fn_steps, the correction waiting
+    throughout (every force out of drift_band_N), drift_rate_mm_s = 0.024."""
+    reg, _ = _registered(drift_rate_mm_s=0.024, **keys)
+    out, t = [], 1.0
+    for Fn, duration in Fn_steps:
+        start = reg.offset_m
+        for _ in range(round(duration / DT)):
+            reg.update(t, DT, Fn, True, 0.0)
+            t += DT
+        out.append(reg.offset_m - start)
+    return out
+
+
+def test_drift_rate_contact_fraction_carries_the_rate_only_in_contact():
+    """drift_rate_contact_fraction = 0.5: no offset change over 0.2 s without contact (a pit, the air), and
+    exactly rate x time over 0.3 s in contact above the band (a lump) and 0.1 s under it but above 30 N; the key
+    off: the rate over all of it."""
+    steps = [(0.0, 0.2), (F_NOM + 20.0, 0.3), (0.4 * F_NOM, 0.1), (0.6 * F_NOM, 0.1)]
+    gated = _carried(steps, drift_rate_contact_fraction=0.5)
+    assert gated[0] == 0.0  # out of contact: stands still
+    assert gated[1] == pytest.approx(0.024e-3 * 0.3, rel=1e-9)  # in contact: the rate x the time
+    assert gated[2] == 0.0  # 24 N, under half the nominal
+    assert gated[3] == pytest.approx(0.024e-3 * 0.1, rel=1e-9)
+    assert _carried(steps) == pytest.approx([0.024e-3 * d for _, d in steps], rel=1e-9)
+
+
+def test_drift_rate_contact_fraction_reaches_the_built_law():
+    """The key from the config onto the simulator's law (grind/sim.py builds it so), null by default."""
+    from controller.calibration import configure_drift_rate_contact
+    from controller.law import make_law
+
+    def built(*extra):
+        cfg = load_config(CONFIGS / "paper_case3_lump_1mm.yaml", [*REGULATED, *extra])
+        law = make_law(cfg)
+        configure_drift_rate_contact(law, cfg)
+        return law.registration.drift_rate_contact_N
+
+    assert built() is None
+    assert built("control.registration.drift_rate_contact_fraction=0.25") == pytest.approx(0.25 * F_NOM)
+
+
+@pytest.mark.parametrize("value", ["0", "1.5", "fast"])
+def test_bad_drift_rate_contact_fraction_exits_2_naming_the_key(value, capsys):
+    args = ["sim", str(CONFIGS / "paper_case3_lump_1mm.yaml"), "--set", "control.nominal_force_N=60", "--set",
+            f"control.registration.drift_rate_contact_fraction={value}"]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "control.registration.drift_rate_contact_fraction" in err and len(err.strip().splitlines()) == 1, err
