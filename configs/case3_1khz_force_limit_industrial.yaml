@@ -71,6 +71,9 @@ control:
     # docs/robust_control.md). The plant spreads its drift over the whole run: this file's two passes need
     # 13-16 um/s, so here it carries 1.5-1.9x the drift (pass 1's nominal 61.9 N at 0.013, 62.7 N at 0.024)
     drift_rate_mm_s: 0.024
+    # ... and only while the tool is in contact (the force above 10 % of the nominal): not over a pit, not in the
+    # air; the pit's nominal 62.6 -> 61.9 N, the campaign's pit nominal (force_limit) 52 -> 60 %
+    drift_rate_contact_fraction: 0.1
   # the joints' Coulomb friction as identified: 80 % of the preset's 1.02 / 0.48 Nm (an identification 20 %
   # low, as a fit that leaves the Stribeck rise and the static excess out does)
   friction_compensation_Nm: [0.816, 0.384]
