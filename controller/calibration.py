@@ -270,11 +270,3 @@ class NominalForceRegistration:
                {"stiffness_N_per_um": None if self.stiffness_N_per_m is None else
                 round(self.stiffness_N_per_m * 1e-6, 6)}),
         }
-
-
-def configure_drift_rate_contact(law, cfg) -> None:
-    """control.registration.drift_rate_contact_fraction onto a built law's registration (none: nothing to do)."""
-    reg = getattr(law, "registration", None)
-    f = cfg.control.registration.drift_rate_contact_fraction
-    if isinstance(reg, NominalForceRegistration):
-        reg.drift_rate_contact_N = None if f is None else f * reg.F_nom

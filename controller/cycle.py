@@ -16,7 +16,6 @@ import math
 import time
 from pathlib import Path
 
-from controller.calibration import configure_drift_rate_contact
 from controller.gate import MAX_MISSES_PER_STATE, StateGate
 from controller.law import RobotState, make_law
 from controller.records import ControllerRecords
@@ -75,7 +74,6 @@ class ControllerCycle(Node):
                  clock_ns=time.monotonic_ns):
         super().__init__(cfg, out_dir, telemetry, notifier, clock_ns)
         self.law = make_law(cfg)
-        configure_drift_rate_contact(self.law, cfg)
         self.timeline = Timeline.from_config(cfg)
         self.hard_limit = cfg.hard_force_limit_N
         self.tau_max = min(cfg.nominal_arm().tau_max_Nm, cfg.transport.inbound.tau_max_Nm)
@@ -102,7 +100,6 @@ class ControllerCycle(Node):
         # control.warm_cycle: a law of its own for warm_cycle() (the law is stateful: the warm-up never calls
         # self.law), the last state computed on and its command, and the scratch frame (made once per key)
         self._warm_law = make_law(cfg) if cfg.control.warm_cycle else None
-        configure_drift_rate_contact(self._warm_law, cfg)
         self._warm_last: tuple | None = None  # (JointState, RobotState, torque, kn, flags) of the last command
         self._warm_frame: tuple | None = None  # (the key it is sealed with, the frame)
         self.warm_due_ns = 0  # when the daemon's loop runs warm_cycle() (0: not due); set by each command

@@ -793,7 +793,7 @@ def make_law(cfg: Config):
             measured_stiffness=r.measured_stiffness, drift_rate_mm_s=r.drift_rate_mm_s,
             drift_rate_time_constant_s=r.drift_rate_time_constant_s, drift_rate_max_mm_s=r.drift_rate_max_mm_s,
             late_search_mm=r.late_search_mm, late_search_speed_mm_s=r.late_search_speed_mm_s,
-            late_window_mm=r.late_window_mm)
+            late_window_mm=r.late_window_mm, drift_rate_contact_fraction=r.drift_rate_contact_fraction)
         if shifted:
             law.handover_integral_fraction = r.handover_integral_fraction
     return law

@@ -21,7 +21,6 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.calibration import configure_drift_rate_contact
 from controller.law import RobotState, make_law
 from hil_core.arm import forward_kinematics
 from hil_core.config import Config, resolved_dict
@@ -84,7 +83,6 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
     model = PlantModel.from_config(cfg)
     data = PlantData(model, cfg)
     law = make_law(cfg)
-    configure_drift_rate_contact(law, cfg)
     Ts = cfg.control.period_s
     n_cycles = int(round(model.timeline.total_s / Ts))
     delay = cfg.plant.command_delay_cycles

@@ -206,15 +206,13 @@ def test_drift_rate_contact_fraction_carries_the_rate_only_in_contact():
 
 
 def test_drift_rate_contact_fraction_reaches_the_built_law():
-    """The key from the config onto the simulator's law (grind/sim.py builds it so), null by default."""
-    from controller.calibration import configure_drift_rate_contact
+    """The key from the config onto the law make_law builds (the simulator's and the live controller's), null by
+    default."""
     from controller.law import make_law
 
     def built(*extra):
         cfg = load_config(CONFIGS / "paper_case3_lump_1mm.yaml", [*REGULATED, *extra])
-        law = make_law(cfg)
-        configure_drift_rate_contact(law, cfg)
-        return law.registration.drift_rate_contact_N
+        return make_law(cfg).registration.drift_rate_contact_N
 
     assert built() is None
     assert built("control.registration.drift_rate_contact_fraction=0.25") == pytest.approx(0.25 * F_NOM)
