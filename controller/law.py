@@ -586,6 +586,10 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         # the force reading is sensor_delay_s old: the surface is the tool position then, less the depth
         self.sensor_delay_s = sensor_delay_s
         self.tool_comp = tool_motion_compensation
+        # at the cap, J^T F from the force predicted across the reading's whole age from the surface's advance
+        # beyond edge_deadband_mps (cap_edge_prediction): see _edge_predicted_force
+        self.edge_prediction = 0.0
+        self.edge_deadband_mps = 0.01
         # the surface estimate is as old as the reading: predicted across that age too (else an advancing
         # surface's force overshoots the limit by k_c x the reading's age x its speed, ~8 N on a lump's flank)
         if horizon_includes_sensor_delay:
@@ -710,6 +714,21 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         return -self.release_scale * self.tool_compliance_m_per_N(s.q1, s.q2) * reg.F_nom * (
             1.0 - max(Fn, 0.0) / self.release_below_N)
 
+    def _edge_predicted_force(self, Fn: float, S_m: float, dt: float) -> float:
+        """The normal force when this cycle's command acts, N, from the surface's estimated advance into the tool
+        (cap_edge_prediction): the reading is sensor_delay_s old and the command acts (delay + 1/2) periods later,
+        so a surface advancing at v raises the depth by v x that age before J^T F sees it. At a step's edge (0.6 mm
+        in 10 ms) the stale J^T F under-compensates the rise by ~k_c v T and throws the tool back past the limit
+        (the force falls to the flat's level and returns at the stale J^T F's ~0.1 s). Only the advance faster than
+        edge_deadband_mps is predicted: a lump's flank (<= ~10 mm/s) keeps that push, which carries the tool back
+        through the joints' friction there (without it the 1 mm lump's flank peaks at 1.2 F_nmax)."""
+        v_adv = min(self.vs + self.edge_deadband_mps, 0.0)  # m/s, < 0: advancing faster than the deadband
+        if v_adv == 0.0:
+            return Fn
+        age = (self.delay + 0.5) * dt + self.sensor_delay_s
+        S_pred_mm = (S_m - self.edge_prediction * v_adv * age) * 1e3
+        return Fn * self.model.forces(S_pred_mm)[0] / self.model.forces(S_m * 1e3)[0]
+
     def _shift(self, s, dt, z, vz, zd, vzd, Fn):
         if self.gear_compliance is None:
             return self._shift_to(s, dt, z, vz, zd, vzd, Fn)
@@ -754,6 +773,8 @@ class ForceLimitLaw(ShiftedReferenceLaw):
             S_pred_mm = max(S_m + self.tool_comp * (vz - self.vs) * age, 0.0) * 1e3
             Fn_at_cap = Fn * self.model.forces(S_pred_mm)[0] / self.model.forces(S_m * 1e3)[0]
             Fn_comp = w * Fn_at_cap + (1.0 - w) * Fn
+        if self.edge_prediction > 0.0 and self.zs is not None and w > 0.0:
+            Fn_comp += w * (self._edge_predicted_force(Fn, S_m, dt) - Fn)
         if self.delay_comp and self.zs is not None and w < 1.0:
             # the force when this command acts: depth grows with the tool's and the surface's relative motion
             # the force when this command acts, from the surface's motion only (the command is held over the
@@ -866,6 +887,13 @@ class ForceLimitConfig(Section):
     tool_motion_compensation: float = Field(0.0, ge=0.0, le=1.5, description="-, at the cap J^T F is predicted "
                                             "across the delays from the tool's own motion by this fraction "
                                             "(0 = the measured force: a dashpot k_c T)")
+    cap_edge_prediction: float = Field(0.0, ge=0.0, le=1.5, description="-, at the cap J^T F is predicted across "
+                                       "the reading's whole age (sensor chain + command delay) from the surface's "
+                                       "advance faster than cap_edge_deadband_mm_s, times this (0 = off): a step's "
+                                       "edge then does not throw the tool back past the limit")
+    cap_edge_deadband_mm_s: float = Field(10.0, ge=0.0, le=1000.0, description="mm/s, with cap_edge_prediction: "
+                                          "only the surface's advance beyond this is predicted (a lump's flank "
+                                          "slower than it keeps the stale J^T F's push back)")
     hold_integral_at_cap: bool = Field(True, description="with control.position_integral_rad_s: while the "
                                        "limit is in charge the integral along n only pulls back, never pushes in")
     ripple_margin_gain: float = Field(0.0, ge=0.0, le=10.0, description="-, the limit this times the force's "
@@ -954,6 +982,8 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         cap_regulation_lowpass_hz=f.cap_regulation_lowpass_hz, cap_regulation_push_N=f.cap_regulation_push_N,
         cap_regulation_pull_N=f.cap_regulation_pull_N, cap_regulation_back_per_s=f.cap_regulation_back_per_s,
         cap_regulation_after_s=f.cap_regulation_after_s, **common)
+    law.edge_prediction = f.cap_edge_prediction
+    law.edge_deadband_mps = f.cap_edge_deadband_mm_s * 1e-3
     if f.integral_push_limit_N is not None:
         law.integral_push_limit_mps2 = f.integral_push_limit_N / _normal_mass(cfg)
     if f.gear_stiffness_Nm_per_rad is not None:

@@ -97,3 +97,52 @@ def test_without_drift_the_cap_depth_is_the_contact_models():
     rec, s_grid, before, after = cut_at_the_cap(cfg, 0.0)
     assert pass_metrics(cfg, rec, 0, s_grid, before, after)["feature_removed_vs_allowed"] == pytest.approx(1.0,
                                                                                                           abs=2e-3)
+
+
+STEP = "workpiece.features=[{kind: step, at_mm: 15, height_mm: 0.6, edge_mm: 0.2}]"
+
+
+def cut_at_a_force(cfg, F_N: float, drift_per_s: float):
+    """One pass at the feed speed, the tool cutting everything that stands above the path down to the depth where the
+    plant's force is F_N (its coefficients drifted by 1 + drift_per_s x t when the tool crosses the sample), never
+    below the path: (rec, s_grid, before, after, the depth at F_N per sample)."""
+    contact = ContactParams.from_config(cfg.grinding, cfg.workpiece.feed_speed_mps)
+    wp = Workpiece(cfg.workpiece, arrays=True)
+    s_grid, before = wp.s_mm, wp.initial.copy()
+    T, v = cfg.pass_duration_s, cfg.workpiece.feed_speed_mps * 1e3
+    t = np.arange(0.0, T, cfg.control.period_s)
+    s = v * t - cfg.workpiece.lead_mm
+    t_grid = (s_grid + cfg.workpiece.lead_mm) / v
+    h_d = -0.145
+    depth = np.array([depth_at_force(contact, F_N / (1.0 + drift_per_s * tg)) for tg in t_grid])
+    after = np.where(before > h_d, np.maximum(h_d, before - depth), before)
+    n = len(t)
+    rec = {"t": t, "pass_index": np.zeros(n, dtype=int), "s_mm": s, "Fn": np.full(n, 60.0),
+           "Fn_peak": np.full(n, F_N), "kn": np.zeros(n), "error_normal_m": np.zeros(n)}
+    return rec, s_grid, before, after, t_grid
+
+
+@pytest.mark.parametrize("F_N", [150.0, 136.0, 98.0])
+def test_a_step_held_at_a_force_is_removed_as_that_forces_depth_over_the_caps(F_N):
+    """A sharp 0.6 mm step: after the edge the surface stays 0.745 mm above the paper's path, more than the cap's
+    depth (~0.5 mm), so the cap bounds the cut over the whole higher level. A tool holding F from the edge on cuts
+    S(F) there; what the cap allows is S(F_nmax), both in the plant's drifted model at the time the tool crosses the
+    sample. So removed / allowed over the metric's 2 mm after the edge is sum S(F) / sum S(F_nmax), by bisection on
+    the forward model here (150 N: 1; the industrial step's limit of 136 N: ~0.88; the ~98 N it holds: ~0.58)."""
+    cfg = load_config(CONFIGS / LUMP, [STEP, "plant.process.coefficient_drift_pct=-20"])
+    drift = coefficient_drift_per_s(cfg)
+    rec, s_grid, before, after, t_grid = cut_at_a_force(cfg, F_N, drift)
+    f = cfg.workpiece.features[0]
+    lo, hi, _ = f.middle_mm()
+    assert (lo, hi) == (15.2, 17.2)  # the edge spans 14.9-15.1 mm: the window starts 0.1 mm after its top
+    mg = (s_grid >= lo) & (s_grid <= hi)
+    assert np.all(before[mg] == pytest.approx(0.6))  # the higher level, whole
+    contact = ContactParams.from_config(cfg.grinding, cfg.workpiece.feed_speed_mps)
+    expected = sum(depth_at_force(contact, F_N / (1.0 + drift * tg)) for tg in t_grid[mg]) / sum(
+        depth_at_force(contact, cfg.control.F_nmax_N / (1.0 + drift * tg)) for tg in t_grid[mg])
+    m = pass_metrics(cfg, rec, 0, s_grid, before, after)
+    assert m["feature_removed_vs_allowed"] == pytest.approx(expected, rel=2e-3)
+    if F_N == 150.0:
+        assert expected == pytest.approx(1.0)
+    if F_N == 136.0:  # the limit the industrial configuration places (its ripple margin): 0.95 is out of reach
+        assert 0.85 < expected < 0.92
