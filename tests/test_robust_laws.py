@@ -318,7 +318,9 @@ INDUSTRIAL_SHORTFALLS = {
     ("pit 1 mm", "gouge"): "the near wall: the gears' release as the force falls, faster than the reading (the far "
                            "wall is met at the flat's level with the gears' pull-back)",
     ("step 0.6 mm", "nominal"): "the touch-off ends ~10 N over the nominal, outside the drift band",
-    ("step 0.6 mm", "removal"): "the stale J^T F's dashpot: too slow an approach to the cap for 100 ms",
+    ("step 0.6 mm", "removal"): "the edge throws the tool back (the stale J^T F; cap_edge_prediction takes that "
+                                "off: 0.60), and the cap then holds ~98 N against its 136 N limit (the drives' "
+                                "torque-constant error against the position loop's stiffness at the cap)",
     ("sine 0.3 mm", "gouge"): "the yield on the sine's rises, then the friction reversal on its falls",
     ("sine 0.3 mm", "removal"): "the yield on the sine's rises",
 }
