@@ -138,7 +138,7 @@ def main() -> None:
     fig.tight_layout()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out / "trace.png", dpi=80)
+    fig.savefig(out / "trace.png", dpi=72)
     print(f"wrote {out / 'trace.png'}")
 
 
