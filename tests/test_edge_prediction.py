@@ -6,6 +6,8 @@ command acts (delay + 1/2) periods after it. A surface advancing into the tool a
 before the reading shows it, so the stale J^T F under-compensates the rise by k_c v T. At a sharp step's edge (0.6 mm
 in 10 ms) that throws the tool back past the limit: the force falls to the flat's level and comes back at the stale
 J^T F's ~0.1 s (docs/robust_control.md, "The sharp step traced"). The prediction takes the advance beyond a deadband.
+Off by default and in the industrial configuration: over the campaign's draws the step at two cycles of delay then goes
+into an oscillation at the cap that the slow approach otherwise keeps it from (docs/robust_control.md).
 """
 
 import math
