@@ -319,8 +319,10 @@ INDUSTRIAL_SHORTFALLS = {
                            "wall is met at the flat's level with the gears' pull-back)",
     ("step 0.6 mm", "nominal"): "the touch-off ends ~10 N over the nominal, outside the drift band",
     ("step 0.6 mm", "removal"): "the stale J^T F's dashpot: too slow an approach to the cap for 100 ms",
-    ("sine 0.3 mm", "gouge"): "the yield on the sine's rises, then the friction reversal on its falls",
-    ("sine 0.3 mm", "removal"): "the yield on the sine's rises",
+    ("sine 0.3 mm", "gouge"): "the tool yields ~3.3 um/N where the flanks pass the flat's level (~35 N): the gears' "
+                              "unseen 2.0 um/N alone leave 0.059 mm, the motors' yield the rest; not a friction "
+                              "reversal (docs/robust_control.md, \"The sine traced\")",
+    ("sine 0.3 mm", "removal"): "the same yield on the crest (up to 0.17 mm left at 91 N): the gears alone leave 0.856",
 }
 
 
