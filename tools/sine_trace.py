@@ -176,6 +176,11 @@ def main() -> None:
         print(f"  {x:5.2f}  {flank:7s}  {g:6.3f} | {Fn[i]:5.1f} | {(h_path[i] - h_d) * 1e3:+13.1f} | "
               f"{(h_motor[i] - h_path[i]) * 1e3:+14.1f} | {(h_tool[i] - h_motor[i]) * 1e3:+17.1f} | "
               f"{tr['thd1'][i]:+.4f} {tr['thd2'][i]:+.4f}")
+    after_flat = (s > feat.end_mm + 1.0) & (s < feat.end_mm + 3.0)  # the flat after the sine, which sets the level
+    med = {k: float(np.median(v[after_flat])) * 1e3 for k, v in
+           (("path", h_path - h_d), ("motors", h_motor - h_path), ("gears", h_tool - h_motor))}
+    print(f"  the flat after ({feat.end_mm + 1:g}-{feat.end_mm + 3:g} mm):  {np.median(Fn[after_flat]):5.1f} N | "
+          f"{med['path']:+13.1f} | {med['motors']:+14.1f} | {med['gears']:+17.1f}")
     on = (s > s0 + 0.5) & (s < feat.end_mm - 0.5) & (Fn > 20.0)
     C_g, _ = np.polyfit(Fn[on], (h_tool - h_motor)[on] * 1e3, 1)
     sine = (s > s0) & (s < feat.end_mm)
