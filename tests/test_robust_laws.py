@@ -321,8 +321,10 @@ INDUSTRIAL_SHORTFALLS = {
     ("step 0.6 mm", "removal"): "the edge throws the tool back (the stale J^T F; cap_edge_prediction takes that "
                                 "off: 0.60), and the cap then holds ~98 N against its 136 N limit (the drives' "
                                 "torque-constant error against the position loop's stiffness at the cap)",
-    ("sine 0.3 mm", "gouge"): "the yield on the sine's rises, then the friction reversal on its falls",
-    ("sine 0.3 mm", "removal"): "the yield on the sine's rises",
+    ("sine 0.3 mm", "gouge"): "the tool yields ~3.3 um/N where the flanks pass the flat's level (~35 N): the gears' "
+                              "unseen 2.0 um/N alone leave 0.059 mm, the motors' yield the rest; not a friction "
+                              "reversal (docs/robust_control.md, \"The sine traced\")",
+    ("sine 0.3 mm", "removal"): "the same yield on the crest (up to 0.17 mm left at 91 N): the gears alone leave 0.856",
 }
 
 
