@@ -337,10 +337,28 @@ class ShiftedReferenceLaw(PathLaw):
     # J^T F at the cap); wound in against friction on the slow approach it pushes the tool past its path
     integral_push_limit_mps2: float | None = None
 
+    # once the part is registered, while the measured normal force is within (lo, hi) N (in contact, under the
+    # nominal's band: a trough, the surface falling away) the integral along n never unwinds, only pushes in: the
+    # tool standing past its path there is the stale J^T F and the gears' spring-back, not friction, and what the
+    # integral let go would have to be wound in again against friction on the next rise (the tool behind its path,
+    # the force low, for ~0.2 s); None: off
+    light_contact_hold_N: tuple[float, float] | None = None
+    _Fn_last = 0.0  # the measured normal force of the last cycle, N
+
+    def _light_contact_hold(self) -> bool:
+        band = self.light_contact_hold_N
+        return (band is not None and self.registration is not None and self.registration.registered
+                and band[0] < self._Fn_last < band[1])
+
     def _position_integral(self, ex: float, ey: float, dt: float) -> tuple[float, float]:
         if self.ki <= 0.0 or self._retract is not None:
             self._ix = self._iy = 0.0
             return 0.0, 0.0
+        if self._light_contact_hold():
+            nx, ny = self.frame.nx, self.frame.ny
+            en = max(ex * nx + ey * ny, 0.0)  # only what pushes the tool in
+            et = -ex * ny + ey * nx
+            ex, ey = en * nx - et * ny, en * ny + et * nx
         if self.hold_normal_integral and self._engaged > 0.0:
             nx, ny = self.frame.nx, self.frame.ny
             en = ex * nx + ey * ny
@@ -382,6 +400,7 @@ class ShiftedReferenceLaw(PathLaw):
             dz = dv = da = engaged = 0.0
             Fn_comp = Fn
         self._engaged = engaged
+        self._Fn_last = Fn
         xr, yr = xd + nx * dz, yd + ny * dz
         ix, iy = self._position_integral(xr - x, yr - y, dt)
         ref = (xr, yr, vxd + nx * dv, vyd + ny * dv, axd + nx * da + ix, ayd + ny * da + iy)
@@ -817,6 +836,8 @@ def make_law(cfg: Config):
             late_window_mm=r.late_window_mm, drift_rate_contact_fraction=r.drift_rate_contact_fraction)
         if shifted:
             law.handover_integral_fraction = r.handover_integral_fraction
+            if r.light_contact_integral_hold_N is not None:
+                law.light_contact_hold_N = tuple(r.light_contact_integral_hold_N)
     return law
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from hil_core.arm import ArmParams, SurfaceFrame, inverse_kinematics
 from hil_core.features import FEATURES
@@ -219,11 +219,25 @@ class RegistrationConfig(_Strict):
                                                      "part (along n) is scaled by this (its pull back is kept): "
                                                      "what it wound in against friction on the slow approach "
                                                      "no longer holds the tool past its path")
+    light_contact_integral_hold_N: tuple[Annotated[float, Field(ge=0.0, le=1e4)],
+                                         Annotated[float, Field(ge=0.0, le=1e4)]] | None = Field(
+        None, description="N, (from, to), null = off; with control.position_integral_rad_s: once the part is "
+        "registered, while the measured normal force is within this range (in contact, under the nominal's "
+        "band: a trough) the position integral along n only pushes in, never unwinds (what it let go there it "
+        "would wind in again against friction on the next rise)")
     measured_stiffness: bool = Field(False, description="the last correction of a touch-off cut short at the end "
                                      "of the lead-in from the stiffness the touch-off measured (the force's rise "
                                      "over the tool's advance along n from 60 % of the nominal on, the arm's "
                                      "compliance included), counting the tool's return to its path; false: from "
                                      "the controller's contact model, the tool where it stands")
+
+
+    @field_validator("light_contact_integral_hold_N")
+    @classmethod
+    def _light_contact_range(cls, r):
+        if r is not None and not r[0] < r[1]:
+            raise ValueError("must be (from, to) with from < to")
+        return r
 
 
 class ControlConfig(SectionWithVariants):
