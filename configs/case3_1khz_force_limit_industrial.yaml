@@ -74,6 +74,12 @@ control:
     # ... and only while the tool is in contact (the force above 10 % of the nominal): not over a pit, not in the
     # air; the pit's nominal 62.6 -> 61.9 N, the campaign's pit nominal (force_limit) 52 -> 60 %
     drift_rate_contact_fraction: 0.1
+    # once registered, with the force between 10 and 54 N (in contact, under the band: the sine's troughs) the
+    # position integral along n only pushes in: what it unwound there (the tool past its path from the stale J^T F
+    # and the gears' spring-back, not friction) it wound back in against friction on the next rise, the flat after
+    # the sine 55.7 N while it did; with it 59-61 N, the sine's nominal 57.2 -> 61.1 N (docs/robust_control.md,
+    # "The nominal after the touch-off and after the sine")
+    light_contact_integral_hold_N: [10.0, 54.0]
   # the joints' Coulomb friction as identified: 80 % of the preset's 1.02 / 0.48 Nm (an identification 20 %
   # low, as a fit that leaves the Stribeck rise and the static excess out does)
   friction_compensation_Nm: [0.816, 0.384]

@@ -168,13 +168,18 @@ def test_bad_drift_rate_keys_exit_2_naming_the_key(override, key, capsys):
 
 def test_the_sines_nominal_is_met_with_the_rate_and_missed_without():
     """The industrial configuration's sine (one pass, offline): the flats on either side of it are out of the drift
-    band, so without the rate the drift accumulates over it (54.2 N); with the shipped 0.024 mm/s it reads 57.2 N."""
+    band, so without the rate the drift accumulates over it (54.2 N); with the shipped 0.024 mm/s it reads 57.2 N.
+    Measured without light_contact_integral_hold_N, which brings the flat after the sine back to the nominal (with
+    it: 61.1 N with the rate, 58.8 N without, both met; tests/test_light_contact_hold.py)."""
     from test_robust_laws import industrial, target_met
 
-    with_rate = industrial("sine 0.3 mm")
-    without = industrial("sine 0.3 mm", "control.registration.drift_rate_mm_s=null")
+    off = "control.registration.light_contact_integral_hold_N=null"
+    with_rate = industrial("sine 0.3 mm", off)
+    without = industrial("sine 0.3 mm", off, "control.registration.drift_rate_mm_s=null")
     assert target_met(with_rate, "nominal", "sine 0.3 mm") and not target_met(without, "nominal", "sine 0.3 mm")
     assert with_rate["fn_nominal_settled_N"] - without["fn_nominal_settled_N"] > 2.0
+    held = industrial("sine 0.3 mm")
+    assert target_met(held, "nominal", "sine 0.3 mm") and held["fn_nominal_settled_N"] > 60.0
     assert with_rate["calibration"]["registration"]["drift_rate_mm_s"] == 0.024
 
 

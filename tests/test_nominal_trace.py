@@ -11,8 +11,12 @@ from tools.nominal_trace import run, table
 SINE = "sine 0.3 mm"
 
 
+# as it was before light_contact_integral_hold_N (tests/test_light_contact_hold.py)
+OFF = "control.registration.light_contact_integral_hold_N=null"
+
+
 def _rows(extra=()):
-    cfg, res, law = run(SINE, "industrial", list(extra))
+    cfg, res, law = run(SINE, "industrial", [OFF, *extra])
     return res.metrics, {r["s_mm"]: r for r in table(cfg, res, law)}
 
 

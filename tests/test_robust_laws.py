@@ -795,10 +795,12 @@ def test_release_keeps_the_tool_off_the_pits_far_wall():
     stands ~0.1 mm below the level the flat was cut to when the far wall comes back; with all of the pull-back it
     meets the wall at that level. Measured on the preset (docs/robust_control.md): the far wall's cut 0.095 -> under
     0.03 mm below the flat with all of it (shipped), ~0.06 mm with 0.3 of it; the pit's gouge is the near wall's
-    either way (0.068 / 0.071 mm, the release faster than the reading)."""
+    either way (0.068 / 0.071 mm, the release faster than the reading). Measured without
+    light_contact_integral_hold_N (with it, all of the pull-back the same; with 0.3 of it the far wall 0.066 mm, the
+    gouge 0.070 mm)."""
     def wall_gouges(*ov):
         res = run(INDUSTRIAL, "scenario.passes=1", "workpiece.features=[{kind: pit, center_mm: 15.0, depth_mm: 1.0, "
-                  "width_mm: 5.0, edge_mm: 0.5}]", *ov)
+                  "width_mm: 5.0, edge_mm: 0.5}]", "control.registration.light_contact_integral_hold_N=null", *ov)
         before, after = res.profiles[0]
         h = res.metrics["path_height_mm"]
         far = (res.s_grid > 17.0) & (res.s_grid < 17.6) & (before > h)
