@@ -512,6 +512,9 @@ class ForceFilter:
         return fx, fy
 
 
+FALL_MEAN_HZ = 20.0  # release_rate_N_per_s: the force's own mean a fall is measured from (below the spindle's ripple)
+
+
 class ForceLimitLaw(ShiftedReferenceLaw):
     """`force_limit`: the normal reference bounded by the predicted surface + the depth at F_nmax."""
 
@@ -605,9 +608,31 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self.gear_compliance: tuple[float, float] | None = None  # (1/K1, 1/K2), rad/Nm; None: off
         self.release_below_N = 10.0
         self.release_scale = 1.0  # the fraction of that deflection the path is pulled back by
+        # ... times how long the force has been under release_below_N this time over release_ramp_s (at most 1):
+        # over a pit (~0.2 s light) all of it, in the few-ms dips of a light contact's ringing little of it.
+        # None: all of it at once
+        self.release_ramp_s: float | None = None
+        self._light_since: float | None = None  # when the force last went under release_below_N
         self.release_m = 0.0  # the pull-back this cycle, m along n (<= 0)
         self._ft_ratio: float | None = None  # the measured tangential over normal force in firm contact, filtered
         self._release_pass: int | None = None  # the pass in which the tool was last loaded past release_below_N
+        # the surface dropping away under a loaded tool (release_rate_N_per_s): at a pit's near wall the contact
+        # force goes in a few ms, faster than the reading (its age, ~3.4 ms here), so J^T F of the stale reading
+        # pushes the motors into the part while the gears unwind the tool into it. While the measured force falls
+        # faster than this (its rate low-passed at release_rate_lowpass_hz), under the nominal by
+        # release_rate_below_N and under its own 20 Hz mean by release_rate_drop_N (a fall from a loaded contact,
+        # not the spindle's ripple or the way back from the cap), the path in charge, J^T F is not compensated:
+        # the gears' spring, still wound, pulls the motors back instead. None: off
+        self.release_rate_N_per_s: float | None = None
+        self.release_rate_alpha = 1.0 - math.exp(-2.0 * math.pi * 400.0 * period_s)
+        self.release_rate_below_N = 2.0
+        self.release_rate_drop_N = 5.0
+        self.release_rate_fraction = 1.0  # the fraction of J^T F left out while the surface drops away
+        self._fall_alpha_mean = 1.0 - math.exp(-2.0 * math.pi * FALL_MEAN_HZ * period_s)
+        self._fall_prev: float | None = None  # the last reading's Fn
+        self.fall_rate_N_per_s = 0.0  # its rate, low-passed
+        self._fall_mean = 0.0  # its 20 Hz mean
+        self.falling = False  # J^T F left out this cycle (the surface drops away)
 
     def _sense(self, s: RobotState, dt: float) -> RobotState:
         s = super()._sense(s, dt)
@@ -704,18 +729,45 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         k, _ = self.timeline.phase(s.t)
         if Fn >= self.release_below_N:
             self._release_pass = k  # in contact in this pass: from now on a loss of force is a release
+            self._light_since = None
             return 0.0
         if self._release_pass != k:  # a pass's approach: the tool has not been loaded yet
             return 0.0
-        return -self.release_scale * self.tool_compliance_m_per_N(s.q1, s.q2) * reg.F_nom * (
+        scale = self.release_scale
+        if self.release_ramp_s is not None:  # by how long the force has been light (this time)
+            if self._light_since is None:
+                self._light_since = s.t
+            scale *= min((s.t - self._light_since) / self.release_ramp_s, 1.0)
+        return -scale * self.tool_compliance_m_per_N(s.q1, s.q2) * reg.F_nom * (
             1.0 - max(Fn, 0.0) / self.release_below_N)
+
+    def _surface_falls(self, Fn: float, dt: float, w: float) -> bool:
+        """Whether the surface drops away under the loaded tool this cycle (release_rate_N_per_s): the measured
+        force falling faster than that, under the nominal by release_rate_below_N and under its own 20 Hz mean by
+        release_rate_drop_N, in contact with the path in charge, the part registered. Updates the rate and mean."""
+        if self._fall_prev is None:
+            self._fall_prev = self._fall_mean = Fn
+        self.fall_rate_N_per_s += self.release_rate_alpha * ((Fn - self._fall_prev) / dt - self.fall_rate_N_per_s)
+        self._fall_prev = Fn
+        drop = self._fall_mean - Fn  # under the mean before this reading
+        self._fall_mean += self._fall_alpha_mean * (Fn - self._fall_mean)
+        reg = self.registration
+        return (reg is not None and reg.registered and self.zs is not None and w < 1.0
+                and -self.fall_rate_N_per_s > self.release_rate_N_per_s
+                and Fn < reg.F_nom - self.release_rate_below_N and drop > self.release_rate_drop_N)
 
     def _shift(self, s, dt, z, vz, zd, vzd, Fn):
         if self.gear_compliance is None:
-            return self._shift_to(s, dt, z, vz, zd, vzd, Fn)
-        self.release_m = self._release(s, Fn)
-        dz, dv, a_ref, w, Fn_comp = self._shift_to(s, dt, z, vz, zd + self.release_m, vzd, Fn)
-        return dz + self.release_m, dv, a_ref, w, Fn_comp
+            out = self._shift_to(s, dt, z, vz, zd, vzd, Fn)
+        else:
+            self.release_m = self._release(s, Fn)
+            dz, dv, a_ref, w, Fn_comp = self._shift_to(s, dt, z, vz, zd + self.release_m, vzd, Fn)
+            out = (dz + self.release_m, dv, a_ref, w, Fn_comp)
+        if self.release_rate_N_per_s is not None:
+            self.falling = self._surface_falls(Fn, dt, out[3])
+            if self.falling:  # J^T F (that fraction of it) left out: the gears' spring pulls the motors back
+                out = (*out[:4], (1.0 - self.release_rate_fraction) * out[4])
+        return out
 
     def _shift_to(self, s, dt, z, vz, zd, vzd, Fn):
         """The shift of the normal reference from zd (the path, the pull-back included), as _shift returns it."""
@@ -889,6 +941,28 @@ class ForceLimitConfig(Section):
     release_scale: float = Field(1.0, ge=0.0, le=1.0, description="-, with gear_stiffness_Nm_per_rad: the path is "
                                  "pulled back by this fraction of the tool's deflection at the nominal force (1 = "
                                  "all of it: the far wall met at the flat's level; 0 = none)")
+    release_rate_N_per_s: float | None = Field(None, gt=0.0, le=1e7, description="N/s: while the measured normal "
+                                               "force falls faster than this (low-passed at "
+                                               "release_rate_lowpass_hz), under the nominal by release_rate_below_N "
+                                               "and under its own 20 Hz mean by release_rate_drop_N, the path in "
+                                               "charge, J^T F is left out, so the gears' wound spring pulls the "
+                                               "motors back where the surface drops away (a pit's near wall) "
+                                               "instead of the stale reading pushing them in; needs "
+                                               "control.nominal_force_N; null = off")
+    release_rate_lowpass_hz: float = Field(400.0, gt=0.0, le=1e5, description="Hz, with release_rate_N_per_s: the "
+                                           "first-order low-pass on the measured force's rate")
+    release_rate_below_N: float = Field(2.0, ge=0.0, le=1e4, description="N, with release_rate_N_per_s: only with "
+                                        "the measured force at least this far under the nominal")
+    release_rate_drop_N: float = Field(5.0, ge=0.0, le=1e4, description="N, with release_rate_N_per_s: only with the "
+                                       "measured force at least this far under its own 20 Hz mean (a fall from a "
+                                       "loaded contact)")
+    release_rate_fraction: float = Field(1.0, gt=0.0, le=1.0, description="-, with release_rate_N_per_s: the "
+                                         "fraction of J^T F left out while the surface drops away (1 = all of it)")
+    release_ramp_s: float | None = Field(None, gt=0.0, le=10.0, description="s, with gear_stiffness_Nm_per_rad: "
+                                         "the pull-back is scaled by how long the force has been under "
+                                         "release_below_N this time over this (at most 1): all of it over a pit, "
+                                         "little in the few-ms dips of a light contact's ringing; null = all of it "
+                                         "at once")
     cap_gain: float = Field(1.0, ge=1.0, le=10.0, description="-, the limit's depth error (depth at F_nmax less "
                             "the measured depth) taken this many times: the position loop's stiffness along n this "
                             "many times at the cap only (1 = as the depth says)")
@@ -960,6 +1034,13 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         law.gear_compliance = (1.0 / f.gear_stiffness_Nm_per_rad[0], 1.0 / f.gear_stiffness_Nm_per_rad[1])
         law.release_below_N = f.release_below_N
         law.release_scale = f.release_scale
+        law.release_ramp_s = f.release_ramp_s
+    if f.release_rate_N_per_s is not None:
+        law.release_rate_N_per_s = f.release_rate_N_per_s
+        law.release_rate_alpha = 1.0 - math.exp(-2.0 * math.pi * f.release_rate_lowpass_hz * c.period_s)
+        law.release_rate_below_N = f.release_rate_below_N
+        law.release_rate_drop_N = f.release_rate_drop_N
+        law.release_rate_fraction = f.release_rate_fraction
     return law
 
 

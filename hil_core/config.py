@@ -437,6 +437,9 @@ def _check_control_semantics(cfg: Config) -> None:
     if c.nominal_force_N is None and c.force_limit.gear_stiffness_Nm_per_rad is not None:
         raise ConfigError("control.force_limit.gear_stiffness_Nm_per_rad", "needs control.nominal_force_N (the "
                           "deflection it pulls the path back by is the one at the regulated nominal force)")
+    if c.nominal_force_N is None and c.force_limit.release_rate_N_per_s is not None:
+        raise ConfigError("control.force_limit.release_rate_N_per_s", "needs control.nominal_force_N (a fall is "
+                          "a release only under the regulated nominal force)")
     if c.nominal_force_N is not None:
         if c.nominal_force_N >= c.F_nmax_N:
             raise ConfigError("control.nominal_force_N", f"must be below control.F_nmax_N = {c.F_nmax_N:g} N")

@@ -869,6 +869,163 @@ def test_cli_names_the_bad_release_keys(overrides, key, capsys):
     assert key in err and len(err.strip().splitlines()) == 1
 
 
+# ---- the surface dropping away under a loaded tool (release_rate_N_per_s) ------------------------------------
+RATE = "control.force_limit.release_rate_N_per_s=4500"
+
+
+def _falls_on_a_ramp(law, rate_N_per_s, F0=60.0, n_settle=400, n_ramp=40):
+    """law._surface_falls over n_settle cycles at F0, then a ramp at rate_N_per_s (N/s, < 0: falling)."""
+    dt = law.period
+    law.zs = 0.0  # in contact (the surface estimate is known)
+    for _ in range(n_settle):
+        assert not law._surface_falls(F0, dt, 0.0)
+    return [law._surface_falls(F0 + rate_N_per_s * dt * k, dt, 0.0) for k in range(1, n_ramp + 1)]
+
+
+@pytest.mark.parametrize("rate", [-6000.0, -9000.0])
+def test_surface_falls_when_the_force_falls_fast_from_the_nominal(rate):
+    """release_rate_N_per_s: on a ramp down from the nominal the rate low-passed at release_rate_lowpass_hz (first
+    order, a = 1 - exp(-2 pi f T)) is rate (1 - (1 - a)^k) after k readings, and the 20 Hz mean before reading k lags
+    the ramp by |rate| T (1 - b) / b (1 - (1 - b)^(k-1)); the surface falls exactly where the closed forms are past
+    all three thresholds (rate, release_rate_below_N under the nominal, release_rate_drop_N under the mean)."""
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [RATE]))
+    law.registration.registered = True
+    T = law.period
+    a = 1.0 - math.exp(-2.0 * math.pi * 400.0 * T)
+    b = 1.0 - math.exp(-2.0 * math.pi * 20.0 * T)
+    got = _falls_on_a_ramp(law, rate)
+    expected = []
+    for k in range(1, len(got) + 1):
+        r = rate * (1.0 - (1.0 - a) ** k)
+        F = F_NOM + rate * T * k
+        mean_before = F_NOM + rate * T * ((k - 1) - (1.0 - b) / b * (1.0 - (1.0 - b) ** (k - 1)))
+        expected.append(-r > 4500.0 and F < F_NOM - 2.0 and mean_before - F > 5.0)
+    assert got == expected
+    assert any(got)
+
+
+def test_surface_does_not_fall_slowly_from_the_cap_or_before_the_registration():
+    """Not on a fall slower than the threshold (the sine's flanks, the spindle's ripple: under 2.2 kN/s on the
+    preset), not on a fast fall from the cap that stays over the nominal, not before the touch-off registered the
+    part, not with the limit in charge."""
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [RATE]))
+    law.registration.registered = True
+    assert not any(_falls_on_a_ramp(law, -3000.0, n_ramp=19))  # 60 -> 3 N at 3 kN/s
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [RATE]))
+    law.registration.registered = True
+    assert not any(_falls_on_a_ramp(law, -10000.0, F0=150.0, n_ramp=8))  # 150 -> 70 N: over the nominal
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [RATE]))
+    assert not any(_falls_on_a_ramp(law, -9000.0))  # not registered
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [RATE]))
+    law.registration.registered = True
+    law.zs, dt = 0.0, law.period
+    for _ in range(400):
+        law._surface_falls(F_NOM, dt, 1.0)
+    assert not any(law._surface_falls(F_NOM - 9000.0 * dt * k, dt, 1.0) for k in range(1, 40))  # the cap's
+
+
+@pytest.mark.parametrize("fraction", [1.0, 0.5])
+def test_surface_falling_leaves_that_fraction_of_j_t_f_out(fraction, monkeypatch):
+    """While the surface falls the force J^T F compensates is (1 - release_rate_fraction) x what it is otherwise."""
+    from controller.law import ForceLimitLaw, RobotState
+
+    def shift(falls):
+        frac = f"control.force_limit.release_rate_fraction={fraction}"
+        law = make_law(load_config(CONFIGS / INDUSTRIAL, [RATE, frac]))
+        monkeypatch.setattr(ForceLimitLaw, "_surface_falls", lambda self, Fn, dt, w: falls)
+        s = RobotState(1.0, 0.3, 1.2, 0.0, 0.0, 40.0, 14.0)
+        return law._shift(s, law.period, 0.6, 0.0, 0.6001, 0.0, 40.0)
+    on, off = shift(True), shift(False)
+    assert off[4] > 30.0
+    assert on[4] == pytest.approx((1.0 - fraction) * off[4], rel=1e-12)
+    assert on[:4] == off[:4]
+
+
+def test_surface_falling_meets_the_pits_gouge():
+    """The pit 1 mm on the industrial configuration: at the near wall the force goes in ~7 ms, faster than the
+    reading (3.4 ms old); the stale J^T F pushes the motors ~40 um in while the gears unwind the tool ~56 um
+    (docs/robust_control.md, "The near wall in figures"). With J^T F left out while the force falls (4.5 kN/s,
+    under the nominal) the wound gears pull the motors back: the gouge 0.068 -> 0.041 mm (<= 0.05), the nominal
+    within 5 %."""
+    base, m = industrial("pit 1 mm"), industrial("pit 1 mm", RATE)
+    assert base["gouge_max_mm"] > 0.05
+    assert m["gouge_max_mm"] <= 0.05
+    assert abs(m["fn_nominal_settled_N"] - F_NOM) <= 0.05 * F_NOM
+    assert m["fn_max_N"] <= 1.03 * F_NMAX
+
+
+def test_surface_falling_leaves_the_lump_as_it_was():
+    """On the 1 mm lump the force never falls fast under the nominal on the part's face: the same figures."""
+    base, on = industrial("lump 1 mm"), industrial("lump 1 mm", RATE)
+    for key in ("fn_max_N", "fn_nominal_settled_N", "gouge_max_mm", "feature_removed_vs_allowed", "contact_loss_ms"):
+        assert on[key] == pytest.approx(base[key], rel=1e-9), key
+
+
+@pytest.mark.parametrize("overrides,key", [
+    (["control.force_limit.release_rate_N_per_s=0"], "control.force_limit.release_rate_N_per_s"),
+    (["control.force_limit.release_rate_N_per_s=fast"], "control.force_limit.release_rate_N_per_s"),
+    ([RATE, "control.nominal_force_N=null", "control.force_limit.gear_stiffness_Nm_per_rad=null"],
+     "control.force_limit.release_rate_N_per_s"),
+    ([RATE, "control.force_limit.release_rate_lowpass_hz=0"], "control.force_limit.release_rate_lowpass_hz"),
+    ([RATE, "control.force_limit.release_rate_below_N=-1"], "control.force_limit.release_rate_below_N"),
+    ([RATE, "control.force_limit.release_rate_drop_N=-1"], "control.force_limit.release_rate_drop_N"),
+    ([RATE, "control.force_limit.release_rate_fraction=0"], "control.force_limit.release_rate_fraction"),
+    ([RATE, "control.force_limit.release_rate_fraction=1.5"], "control.force_limit.release_rate_fraction"),
+    (["control.force_limit.release_ramp_s=0"], "control.force_limit.release_ramp_s"),
+    (["control.force_limit.release_ramp_s=20"], "control.force_limit.release_ramp_s"),
+])
+def test_cli_names_the_bad_falling_keys(overrides, key, capsys):
+    args = ["sim", str(CONFIGS / INDUSTRIAL)]
+    for o in overrides:
+        args += ["--set", o]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert key in err and len(err.strip().splitlines()) == 1
+
+
+# ---- the pull-back scaled by how long the force has been light (release_ramp_s) -------------------------------
+RAMP = "control.force_limit.release_ramp_s=0.02"
+
+
+def test_release_ramp_scales_the_pull_back_by_the_time_light():
+    """release_ramp_s: the pull-back is the unramped one x (time under release_below_N this time) / release_ramp_s,
+    at most 1; a force back over release_below_N starts the time afresh."""
+    from controller.law import RobotState
+
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [GEARS, FULL, RAMP]))
+    ref = make_law(load_config(CONFIGS / INDUSTRIAL, [GEARS, FULL]))
+    q1, q2 = 0.3, 1.2
+    t0 = 0.3
+    for lw in (law, ref):
+        lw.registration.registered = True
+        for k in range(2000):
+            lw._release(RobotState(t0 - 2.0 + k * 1e-3, q1, q2, 0.0, 0.0, 60.0, 21.0), 60.0)
+    full = ref._release(RobotState(t0, q1, q2, 0.0, 0.0, 0.0, 0.0), 0.0)
+    assert full < -50e-6
+    for dt_light, frac in ((0.0, 0.0), (0.005, 0.25), (0.01, 0.5), (0.02, 1.0), (0.1, 1.0)):
+        got = law._release(RobotState(t0 + dt_light, q1, q2, 0.0, 0.0, 0.0, 0.0), 0.0)
+        assert got == pytest.approx(frac * full, abs=1e-12), dt_light
+    assert law._release(RobotState(t0 + 0.2, q1, q2, 0.0, 0.0, 30.0, 10.5), 30.0) == 0.0  # back in contact
+    assert law._release(RobotState(t0 + 0.201, q1, q2, 0.0, 0.0, 0.0, 0.0), 0.0) == 0.0  # afresh
+    half = law._release(RobotState(t0 + 0.211, q1, q2, 0.0, 0.0, 0.0, 0.0), 0.0)
+    assert half == pytest.approx(0.5 * full, rel=1e-6)
+
+
+def test_release_ramp_keeps_the_far_wall_and_shortens_the_harsh_pits_loss():
+    """Over the pit (~0.2 s light) the ramped pull-back is all of it before the far wall: the industrial pit's far
+    wall is met at the flat's level as without the ramp; on the harsh preset the light contact's dips after the
+    pit pull back little, and the contact lost falls (15 -> 10 ms measured; not to 0: the far wall's impact leaves
+    the motors ~70 um behind the pulled-back path in the friction deadband and the tool chatters on the surface,
+    docs/robust_control.md)."""
+    assert _harsh_pit(RAMP)["contact_loss_ms"] < _harsh_pit()["contact_loss_ms"]
+    res = run(INDUSTRIAL, "scenario.passes=1", "workpiece.features=[{kind: pit, center_mm: 15.0, depth_mm: 1.0, "
+              "width_mm: 5.0, edge_mm: 0.5}]", RAMP)
+    before, after = res.profiles[0]
+    h = res.metrics["path_height_mm"]
+    far = (res.s_grid > 17.0) & (res.s_grid < 17.6) & (before > h)
+    assert float(np.max(h - after[far])) < 0.03  # the far wall as with all of it at once
+
+
 @pytest.mark.parametrize("key,value", [("force_lowpass_hz", "0"), ("force_lowpass_order", "3"), ("notch_q", "0"),
                                        ("notch_harmonics", "9"), ("notch_hz", "-5"), ("ripple_margin_gain", "-1"),
                                        ("ripple_decay_s", "0"), ("integral_push_limit_N", "0"),
