@@ -633,6 +633,9 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self.fall_rate_N_per_s = 0.0  # its rate, low-passed
         self._fall_mean = 0.0  # its 20 Hz mean
         self.falling = False  # J^T F left out this cycle (the surface drops away)
+        # armed once the 20 Hz mean is within release_rate_drop_N of the nominal (a loaded contact), disarmed by a
+        # loss of contact: a light contact's chatter after a pit is not a release (each dip would feed it)
+        self._fall_armed = False
 
     def _sense(self, s: RobotState, dt: float) -> RobotState:
         s = super()._sense(s, dt)
@@ -744,7 +747,8 @@ class ForceLimitLaw(ShiftedReferenceLaw):
     def _surface_falls(self, Fn: float, dt: float, w: float) -> bool:
         """Whether the surface drops away under the loaded tool this cycle (release_rate_N_per_s): the measured
         force falling faster than that, under the nominal by release_rate_below_N and under its own 20 Hz mean by
-        release_rate_drop_N, in contact with the path in charge, the part registered. Updates the rate and mean."""
+        release_rate_drop_N, in contact with the path in charge, the part registered, and armed: since the contact
+        was last made, the 20 Hz mean has been within release_rate_drop_N of the nominal. Updates the rate and mean."""
         if self._fall_prev is None:
             self._fall_prev = self._fall_mean = Fn
         self.fall_rate_N_per_s += self.release_rate_alpha * ((Fn - self._fall_prev) / dt - self.fall_rate_N_per_s)
@@ -752,8 +756,12 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         drop = self._fall_mean - Fn  # under the mean before this reading
         self._fall_mean += self._fall_alpha_mean * (Fn - self._fall_mean)
         reg = self.registration
-        return (reg is not None and reg.registered and self.zs is not None and w < 1.0
-                and -self.fall_rate_N_per_s > self.release_rate_N_per_s
+        if reg is None or not reg.registered or self.zs is None:  # no contact: armed again only at the nominal
+            self._fall_armed = False
+            return False
+        if self._fall_mean >= reg.F_nom - self.release_rate_drop_N:
+            self._fall_armed = True  # loaded at the nominal: a fall may be a release (not a light contact's chatter)
+        return (w < 1.0 and self._fall_armed and -self.fall_rate_N_per_s > self.release_rate_N_per_s
                 and Fn < reg.F_nom - self.release_rate_below_N and drop > self.release_rate_drop_N)
 
     def _shift(self, s, dt, z, vz, zd, vzd, Fn):
@@ -945,8 +953,9 @@ class ForceLimitConfig(Section):
                                                "force falls faster than this (low-passed at "
                                                "release_rate_lowpass_hz), under the nominal by release_rate_below_N "
                                                "and under its own 20 Hz mean by release_rate_drop_N, the path in "
-                                               "charge, J^T F is left out, so the gears' wound spring pulls the "
-                                               "motors back where the surface drops away (a pit's near wall) "
+                                               "charge, the mean within release_rate_drop_N of the nominal since the "
+                                               "contact was made, J^T F is left out, so the gears' wound spring "
+                                               "pulls the motors back where the surface drops away (a pit's near wall) "
                                                "instead of the stale reading pushing them in; needs "
                                                "control.nominal_force_N; null = off")
     release_rate_lowpass_hz: float = Field(400.0, gt=0.0, le=1e5, description="Hz, with release_rate_N_per_s: the "

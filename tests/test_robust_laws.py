@@ -924,6 +924,24 @@ def test_surface_does_not_fall_slowly_from_the_cap_or_before_the_registration():
     assert not any(law._surface_falls(F_NOM - 9000.0 * dt * k, dt, 1.0) for k in range(1, 40))  # the cap's
 
 
+def test_surface_falls_only_once_loaded_at_the_nominal_again():
+    """Armed once the 20 Hz mean is within release_rate_drop_N of the nominal, disarmed by a loss of contact: the
+    light contact's chatter after a pit (0-25 N at ~140 Hz) is not a release, however fast it falls; back at the
+    nominal it is armed again."""
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [RATE]))
+    law.registration.registered = True
+    dt = law.period
+    assert any(_falls_on_a_ramp(law, -9000.0))  # from the nominal: a release
+    law.zs = None  # the contact lost (over the pit)
+    assert not law._surface_falls(0.0, dt, 0.0)
+    law.zs = 0.0  # the chatter after the far wall: 25 N falling to 5 N at 6.7 kN/s, up again, over and over
+    chatter = [(25.0, 18.3, 11.7, 5.0, 11.7, 18.3)[k % 6] for k in range(600)]
+    assert not any(law._surface_falls(F, dt, 0.0) for F in chatter)
+    law._fall_armed = True  # (were it armed, the chatter's falls would pass the other thresholds)
+    assert any(law._surface_falls(F, dt, 0.0) for F in chatter[:12])
+    assert any(_falls_on_a_ramp(law, -9000.0))  # loaded at the nominal again: armed
+
+
 @pytest.mark.parametrize("fraction", [1.0, 0.5])
 def test_surface_falling_leaves_that_fraction_of_j_t_f_out(fraction, monkeypatch):
     """While the surface falls the force J^T F compensates is (1 - release_rate_fraction) x what it is otherwise."""
