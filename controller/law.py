@@ -513,6 +513,8 @@ class ForceFilter:
 
 
 FALL_MEAN_HZ = 20.0  # release_rate_N_per_s: the force's own mean a fall is measured from (below the spindle's ripple)
+FALL_ARM_S = 0.15  # ... and how long that mean must have been at the nominal (the limit out of charge) before a fall
+# counts as a release: the way back from the cap on a lump's trailing flank is not one
 
 
 class ForceLimitLaw(ShiftedReferenceLaw):
@@ -633,9 +635,11 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self.fall_rate_N_per_s = 0.0  # its rate, low-passed
         self._fall_mean = 0.0  # its 20 Hz mean
         self.falling = False  # J^T F left out this cycle (the surface drops away)
-        # armed once the 20 Hz mean is within release_rate_drop_N of the nominal (a loaded contact), disarmed by a
-        # loss of contact: a light contact's chatter after a pit is not a release (each dip would feed it)
-        self._fall_armed = False
+        # armed once the 20 Hz mean has been between release_rate_drop_N under the nominal and halfway to the cap for
+        # FALL_ARM_S with the path in charge (a loaded flat), disarmed by a loss of contact, the limit in charge or a
+        # mean over halfway to the cap: a light contact's chatter after a pit (each dip would feed it) and the way
+        # back from the cap are not releases
+        self._fall_band_since: float | None = None
 
     def _sense(self, s: RobotState, dt: float) -> RobotState:
         s = super()._sense(s, dt)
@@ -744,11 +748,12 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         return -scale * self.tool_compliance_m_per_N(s.q1, s.q2) * reg.F_nom * (
             1.0 - max(Fn, 0.0) / self.release_below_N)
 
-    def _surface_falls(self, Fn: float, dt: float, w: float) -> bool:
+    def _surface_falls(self, t: float, Fn: float, dt: float, w: float) -> bool:
         """Whether the surface drops away under the loaded tool this cycle (release_rate_N_per_s): the measured
         force falling faster than that, under the nominal by release_rate_below_N and under its own 20 Hz mean by
-        release_rate_drop_N, in contact with the path in charge, the part registered, and armed: since the contact
-        was last made, the 20 Hz mean has been within release_rate_drop_N of the nominal. Updates the rate and mean."""
+        release_rate_drop_N, in contact with the path in charge, the part registered, and armed: the 20 Hz mean
+        over the nominal less release_rate_drop_N for FALL_ARM_S since it last came there, without a loss of contact,
+        the limit in charge or a mean over halfway to the cap since. Updates the rate and mean."""
         if self._fall_prev is None:
             self._fall_prev = self._fall_mean = Fn
         self.fall_rate_N_per_s += self.release_rate_alpha * ((Fn - self._fall_prev) / dt - self.fall_rate_N_per_s)
@@ -757,11 +762,14 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self._fall_mean += self._fall_alpha_mean * (Fn - self._fall_mean)
         reg = self.registration
         if reg is None or not reg.registered or self.zs is None:  # no contact: armed again only at the nominal
-            self._fall_armed = False
+            self._fall_band_since = None
             return False
-        if self._fall_mean >= reg.F_nom - self.release_rate_drop_N:
-            self._fall_armed = True  # loaded at the nominal: a fall may be a release (not a light contact's chatter)
-        return (w < 1.0 and self._fall_armed and -self.fall_rate_N_per_s > self.release_rate_N_per_s
+        if w > 0.0 or self._fall_mean > 0.5 * (reg.F_nom + self.F_nmax):  # the cap's, or halfway: disarmed
+            self._fall_band_since = None
+        elif self._fall_mean >= reg.F_nom - self.release_rate_drop_N and self._fall_band_since is None:
+            self._fall_band_since = t  # the mean at the nominal from now on
+        armed = self._fall_band_since is not None and t - self._fall_band_since >= FALL_ARM_S - 1e-9
+        return (w < 1.0 and armed and -self.fall_rate_N_per_s > self.release_rate_N_per_s
                 and Fn < reg.F_nom - self.release_rate_below_N and drop > self.release_rate_drop_N)
 
     def _shift(self, s, dt, z, vz, zd, vzd, Fn):
@@ -772,7 +780,7 @@ class ForceLimitLaw(ShiftedReferenceLaw):
             dz, dv, a_ref, w, Fn_comp = self._shift_to(s, dt, z, vz, zd + self.release_m, vzd, Fn)
             out = (dz + self.release_m, dv, a_ref, w, Fn_comp)
         if self.release_rate_N_per_s is not None:
-            self.falling = self._surface_falls(Fn, dt, out[3])
+            self.falling = self._surface_falls(s.t, Fn, dt, out[3])
             if self.falling:  # J^T F (that fraction of it) left out: the gears' spring pulls the motors back
                 out = (*out[:4], (1.0 - self.release_rate_fraction) * out[4])
         return out
@@ -953,11 +961,11 @@ class ForceLimitConfig(Section):
                                                "force falls faster than this (low-passed at "
                                                "release_rate_lowpass_hz), under the nominal by release_rate_below_N "
                                                "and under its own 20 Hz mean by release_rate_drop_N, the path in "
-                                               "charge, the mean within release_rate_drop_N of the nominal since the "
-                                               "contact was made, J^T F is left out, so the gears' wound spring "
-                                               "pulls the motors back where the surface drops away (a pit's near wall) "
-                                               "instead of the stale reading pushing them in; needs "
-                                               "control.nominal_force_N; null = off")
+                                               "charge, that mean over the nominal less release_rate_drop_N for "
+                                               "0.15 s before (not over halfway to the cap, no loss of contact, the "
+                                               "limit out of charge since), J^T F is left out, so the gears' wound "
+                                               "spring pulls the motors back where the surface drops away (a pit's near wall) instead of the stale reading "
+                                               "pushing them in; needs control.nominal_force_N; null = off")
     release_rate_lowpass_hz: float = Field(400.0, gt=0.0, le=1e5, description="Hz, with release_rate_N_per_s: the "
                                            "first-order low-pass on the measured force's rate")
     release_rate_below_N: float = Field(2.0, ge=0.0, le=1e4, description="N, with release_rate_N_per_s: only with "

@@ -877,9 +877,13 @@ def _falls_on_a_ramp(law, rate_N_per_s, F0=60.0, n_settle=400, n_ramp=40):
     """law._surface_falls over n_settle cycles at F0, then a ramp at rate_N_per_s (N/s, < 0: falling)."""
     dt = law.period
     law.zs = 0.0  # in contact (the surface estimate is known)
-    for _ in range(n_settle):
-        assert not law._surface_falls(F0, dt, 0.0)
-    return [law._surface_falls(F0 + rate_N_per_s * dt * k, dt, 0.0) for k in range(1, n_ramp + 1)]
+    t0 = getattr(law, "_test_t", 0.0)
+    for k in range(n_settle):
+        assert not law._surface_falls(t0 + k * dt, F0, dt, 0.0)
+    t0 += n_settle * dt
+    out = [law._surface_falls(t0 + k * dt, F0 + rate_N_per_s * dt * k, dt, 0.0) for k in range(1, n_ramp + 1)]
+    law._test_t = t0 + (n_ramp + 1) * dt
+    return out
 
 
 @pytest.mark.parametrize("rate", [-6000.0, -9000.0])
@@ -919,26 +923,29 @@ def test_surface_does_not_fall_slowly_from_the_cap_or_before_the_registration():
     law = make_law(load_config(CONFIGS / INDUSTRIAL, [RATE]))
     law.registration.registered = True
     law.zs, dt = 0.0, law.period
-    for _ in range(400):
-        law._surface_falls(F_NOM, dt, 1.0)
-    assert not any(law._surface_falls(F_NOM - 9000.0 * dt * k, dt, 1.0) for k in range(1, 40))  # the cap's
+    for k in range(400):
+        law._surface_falls(k * dt, F_NOM, dt, 1.0)
+    assert not any(law._surface_falls((400 + k) * dt, F_NOM - 9000.0 * dt * k, dt, 1.0)
+                   for k in range(1, 40))  # the cap's
 
 
 def test_surface_falls_only_once_loaded_at_the_nominal_again():
-    """Armed once the 20 Hz mean is within release_rate_drop_N of the nominal, disarmed by a loss of contact: the
-    light contact's chatter after a pit (0-25 N at ~140 Hz) is not a release, however fast it falls; back at the
-    nominal it is armed again."""
+    """Armed once the 20 Hz mean has been within release_rate_drop_N of the nominal for 0.15 s, disarmed by a loss of
+    contact: the light contact's chatter after a pit (0-25 N at ~140 Hz) is not a release, however fast it falls;
+    back at the nominal it is armed again."""
     law = make_law(load_config(CONFIGS / INDUSTRIAL, [RATE]))
     law.registration.registered = True
     dt = law.period
     assert any(_falls_on_a_ramp(law, -9000.0))  # from the nominal: a release
+    t0 = law._test_t
     law.zs = None  # the contact lost (over the pit)
-    assert not law._surface_falls(0.0, dt, 0.0)
+    assert not law._surface_falls(t0, 0.0, dt, 0.0)
     law.zs = 0.0  # the chatter after the far wall: 25 N falling to 5 N at 6.7 kN/s, up again, over and over
     chatter = [(25.0, 18.3, 11.7, 5.0, 11.7, 18.3)[k % 6] for k in range(600)]
-    assert not any(law._surface_falls(F, dt, 0.0) for F in chatter)
-    law._fall_armed = True  # (were it armed, the chatter's falls would pass the other thresholds)
-    assert any(law._surface_falls(F, dt, 0.0) for F in chatter[:12])
+    assert not any(law._surface_falls(t0 + (k + 1) * dt, F, dt, 0.0) for k, F in enumerate(chatter))
+    law._fall_band_since = 0.0  # (were it armed, the chatter's falls would pass the other thresholds)
+    assert any(law._surface_falls(t0 + (601 + k) * dt, F, dt, 0.0) for k, F in enumerate(chatter[:12]))
+    law._test_t = t0 + 700 * dt
     assert any(_falls_on_a_ramp(law, -9000.0))  # loaded at the nominal again: armed
 
 
@@ -950,7 +957,7 @@ def test_surface_falling_leaves_that_fraction_of_j_t_f_out(fraction, monkeypatch
     def shift(falls):
         frac = f"control.force_limit.release_rate_fraction={fraction}"
         law = make_law(load_config(CONFIGS / INDUSTRIAL, [RATE, frac]))
-        monkeypatch.setattr(ForceLimitLaw, "_surface_falls", lambda self, Fn, dt, w: falls)
+        monkeypatch.setattr(ForceLimitLaw, "_surface_falls", lambda self, t, Fn, dt, w: falls)
         s = RobotState(1.0, 0.3, 1.2, 0.0, 0.0, 40.0, 14.0)
         return law._shift(s, law.period, 0.6, 0.0, 0.6001, 0.0, 40.0)
     on, off = shift(True), shift(False)
