@@ -964,8 +964,9 @@ class ForceLimitConfig(Section):
                                                "charge, that mean over the nominal less release_rate_drop_N for "
                                                "0.15 s before (not over halfway to the cap, no loss of contact, the "
                                                "limit out of charge since), J^T F is left out, so the gears' wound "
-                                               "spring pulls the motors back where the surface drops away (a pit's near wall) instead of the stale reading "
-                                               "pushing them in; needs control.nominal_force_N; null = off")
+                                               "spring pulls the motors back where the surface drops away (a pit's "
+                                               "near wall) instead of the stale reading pushing them in; needs "
+                                               "control.nominal_force_N; null = off")
     release_rate_lowpass_hz: float = Field(400.0, gt=0.0, le=1e5, description="Hz, with release_rate_N_per_s: the "
                                            "first-order low-pass on the measured force's rate")
     release_rate_below_N: float = Field(2.0, ge=0.0, le=1e4, description="N, with release_rate_N_per_s: only with "
