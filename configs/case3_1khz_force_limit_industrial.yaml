@@ -59,6 +59,13 @@ control:
     # over the cap (3 unstable, up to 962 N) where all of it holds every one (docs/robust_control.md, "The
     # pull-back's size")
     release_scale: 1.0
+    # at the pit's near wall the force goes in ~7 ms, faster than the 3.4 ms-old reading: J^T F of the stale reading
+    # pushes the motors ~40 um in while the gears unwind the tool ~56 um into the part. While the reading falls faster
+    # than 4.5 kN/s under the nominal (armed after 0.15 s at the nominal, never from the cap), J^T F is left out and
+    # the wound gears pull the motors back: the pit's gouge 0.068 -> 0.041 mm; over the campaign's 200 draws the cap
+    # and the lumps as before, the pit's gouge 2 -> 5 and nominal 119 -> 123 of 200 (docs/robust_control.md, "The
+    # near wall in figures")
+    release_rate_N_per_s: 4500.0
   contact_model: {}           # the controller believes the plant's own grinding model
   tare: {enabled: true}       # zero the F/T reading in the air during the approach
   nominal_force_N: 60.0       # regulated: a touch-off registers the part, a drift correction holds it

@@ -269,7 +269,7 @@ INDUSTRIAL = "case3_1khz_force_limit_industrial.yaml"
 INDUSTRIAL_MET = {
     "lump 1 mm": ("peak", "nominal", "contact", "gouge"),
     "lump 0.1 mm": ("peak", "nominal", "contact", "gouge"),
-    "pit 1 mm": ("peak", "nominal"),
+    "pit 1 mm": ("peak", "nominal", "gouge"),
     "step 0.6 mm": ("peak", "contact", "gouge"),
     "sine 0.3 mm": ("peak", "nominal", "contact"),
 }
@@ -315,8 +315,6 @@ INDUSTRIAL_SHORTFALLS = {
     ("lump 0.1 mm", "removal"): "the position integral wound up by the touch-off lets go while the lump passes (the "
                                 "tool 68 um past its path before it, 23 um behind on it), and the gears' unseen "
                                 "deflection (~2 um/N) on the force the lump adds (docs/robust_control.md)",
-    ("pit 1 mm", "gouge"): "the near wall: the gears' release as the force falls, faster than the reading (the far "
-                           "wall is met at the flat's level with the gears' pull-back)",
     ("step 0.6 mm", "nominal"): "the touch-off ends ~10 N over the nominal, outside the drift band",
     ("step 0.6 mm", "removal"): "the stale J^T F's dashpot: too slow an approach to the cap for 100 ms",
     ("sine 0.3 mm", "gouge"): "the yield on the sine's rises, then the friction reversal on its falls",
@@ -791,10 +789,11 @@ def test_release_keeps_the_tool_off_the_pits_far_wall():
     stands ~0.1 mm below the level the flat was cut to when the far wall comes back; with all of the pull-back it
     meets the wall at that level. Measured on the preset (docs/robust_control.md): the far wall's cut 0.095 -> under
     0.03 mm below the flat with all of it (shipped), ~0.06 mm with 0.3 of it; the pit's gouge is the near wall's
-    either way (0.068 / 0.071 mm, the release faster than the reading)."""
+    either way (0.068 / 0.071 mm, the release faster than the reading). The near wall's own measure
+    (release_rate_N_per_s) is off here: test_surface_falling_meets_the_pits_gouge is its."""
     def wall_gouges(*ov):
         res = run(INDUSTRIAL, "scenario.passes=1", "workpiece.features=[{kind: pit, center_mm: 15.0, depth_mm: 1.0, "
-                  "width_mm: 5.0, edge_mm: 0.5}]", *ov)
+                  "width_mm: 5.0, edge_mm: 0.5}]", "control.force_limit.release_rate_N_per_s=null", *ov)
         before, after = res.profiles[0]
         h = res.metrics["path_height_mm"]
         far = (res.s_grid > 17.0) & (res.s_grid < 17.6) & (before > h)
@@ -870,7 +869,8 @@ def test_cli_names_the_bad_release_keys(overrides, key, capsys):
 
 
 # ---- the surface dropping away under a loaded tool (release_rate_N_per_s) ------------------------------------
-RATE = "control.force_limit.release_rate_N_per_s=4500"
+RATE = "control.force_limit.release_rate_N_per_s=4500"  # what the industrial configuration ships
+NO_RATE = "control.force_limit.release_rate_N_per_s=null"
 
 
 def _falls_on_a_ramp(law, rate_N_per_s, F0=60.0, n_settle=400, n_ramp=40):
@@ -972,7 +972,7 @@ def test_surface_falling_meets_the_pits_gouge():
     (docs/robust_control.md, "The near wall in figures"). With J^T F left out while the force falls (4.5 kN/s,
     under the nominal) the wound gears pull the motors back: the gouge 0.068 -> 0.041 mm (<= 0.05), the nominal
     within 5 %."""
-    base, m = industrial("pit 1 mm"), industrial("pit 1 mm", RATE)
+    base, m = industrial("pit 1 mm", NO_RATE), industrial("pit 1 mm", RATE)
     assert base["gouge_max_mm"] > 0.05
     assert m["gouge_max_mm"] <= 0.05
     assert abs(m["fn_nominal_settled_N"] - F_NOM) <= 0.05 * F_NOM
@@ -981,7 +981,7 @@ def test_surface_falling_meets_the_pits_gouge():
 
 def test_surface_falling_leaves_the_lump_as_it_was():
     """On the 1 mm lump the force never falls fast under the nominal on the part's face: the same figures."""
-    base, on = industrial("lump 1 mm"), industrial("lump 1 mm", RATE)
+    base, on = industrial("lump 1 mm", NO_RATE), industrial("lump 1 mm", RATE)
     for key in ("fn_max_N", "fn_nominal_settled_N", "gouge_max_mm", "feature_removed_vs_allowed", "contact_loss_ms"):
         assert on[key] == pytest.approx(base[key], rel=1e-9), key
 

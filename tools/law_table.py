@@ -63,7 +63,7 @@ ROBUST = ["control.force_limit.surface_velocity_hz=20", "control.force_limit.mar
           "control.force_limit.ripple_margin_gain=1.25", "control.force_limit.horizon_includes_sensor_delay=true",
           "control.registration.drift_time_constant_s=0.12", "control.registration.drift_rate_mm_s=0.024",
           "control.registration.drift_rate_contact_fraction=0.1", "control.position_integral_rad_s=20",
-          "control.force_limit.release_scale=1"]
+          "control.force_limit.release_scale=1", "control.force_limit.release_rate_N_per_s=4500"]
 
 
 def robust_overrides(preset: str, identified: float) -> list[str]:
