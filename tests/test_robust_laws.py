@@ -832,8 +832,9 @@ def test_part_of_the_pull_back_keeps_the_contact_on_the_harsh_pit():
 
 
 @pytest.mark.xfail(strict=True, reason="the shipped configuration pulls back all of the deflection (release_scale 1):"
-                   " 15 ms of contact lost on the harsh pit; 0.3 keeps it but lets 5 of the campaign's 200 pits go"
-                   " over the cap (docs/robust_control.md, \"The pull-back's size\")")
+                   " 14 ms of contact lost on the harsh pit (10 with release_ramp_s, which costs the cap at two"
+                   " cycles); 0.3 keeps it but lets 5 of the campaign's 200 pits go over the cap"
+                   " (docs/robust_control.md, \"The pull-back's size\", \"The near wall in figures\")")
 def test_release_does_not_lose_contact_on_the_harsh_pit():
     """The pull-back must not cost contact where the plain law keeps it, as shipped (the gears' stiffness as
     identified)."""
