@@ -608,6 +608,13 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self.release_m = 0.0  # the pull-back this cycle, m along n (<= 0)
         self._ft_ratio: float | None = None  # the measured tangential over normal force in firm contact, filtered
         self._release_pass: int | None = None  # the pass in which the tool was last loaded past release_below_N
+        # the gears' deflection under the force a feature adds (deflection_compensation, with gear_compliance): the
+        # tool yields n^T J K^-1 J^T (n + r t) per N more than the motor-side encoders show, so a lump that raises the
+        # force by dF is cut that much short; the path is moved into the part by this fraction of it, for the force
+        # over the nominal (at most deflection_max_excess_N of it), once the part is registered
+        self.deflection_gain = 0.0
+        self.deflection_max_excess_N = 20.0
+        self.advance_m = 0.0  # the advance this cycle, m along n (>= 0)
 
     def _sense(self, s: RobotState, dt: float) -> RobotState:
         s = super()._sense(s, dt)
@@ -710,12 +717,27 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         return -self.release_scale * self.tool_compliance_m_per_N(s.q1, s.q2) * reg.F_nom * (
             1.0 - max(Fn, 0.0) / self.release_below_N)
 
+    def _deflection_advance(self, s: RobotState, Fn: float) -> float:
+        """The path's advance into the part along n, m (>= 0): deflection_gain x the tool's deflection under the
+        measured force's excess over the nominal (n^T J K^-1 J^T (n + r t) x min(Fn - F_nom, max excess)); none at
+        or below the nominal and none before the touch-off has registered the part."""
+        reg = self.registration
+        if self.deflection_gain <= 0.0 or reg is None or not reg.registered:
+            return 0.0
+        excess = min(max(Fn - reg.F_nom, 0.0), self.deflection_max_excess_N)
+        if excess == 0.0:
+            return 0.0
+        return self.deflection_gain * self.tool_compliance_m_per_N(s.q1, s.q2) * excess
+
     def _shift(self, s, dt, z, vz, zd, vzd, Fn):
         if self.gear_compliance is None:
             return self._shift_to(s, dt, z, vz, zd, vzd, Fn)
         self.release_m = self._release(s, Fn)
-        dz, dv, a_ref, w, Fn_comp = self._shift_to(s, dt, z, vz, zd + self.release_m, vzd, Fn)
-        return dz + self.release_m, dv, a_ref, w, Fn_comp
+        self.advance_m = self._deflection_advance(s, Fn)
+        # the path moved (the limit bounds the advanced path as it bounds the path)
+        moved = self.release_m + self.advance_m
+        dz, dv, a_ref, w, Fn_comp = self._shift_to(s, dt, z, vz, zd + moved, vzd, Fn)
+        return dz + moved, dv, a_ref, w, Fn_comp
 
     def _shift_to(self, s, dt, z, vz, zd, vzd, Fn):
         """The shift of the normal reference from zd (the path, the pull-back included), as _shift returns it."""
@@ -889,6 +911,13 @@ class ForceLimitConfig(Section):
     release_scale: float = Field(1.0, ge=0.0, le=1.0, description="-, with gear_stiffness_Nm_per_rad: the path is "
                                  "pulled back by this fraction of the tool's deflection at the nominal force (1 = "
                                  "all of it: the far wall met at the flat's level; 0 = none)")
+    deflection_compensation: float = Field(0.0, ge=0.0, le=1.5, description="-, with gear_stiffness_Nm_per_rad: "
+                                           "the path is moved into the part by this fraction of the tool's "
+                                           "deflection under the measured force's excess over the nominal (n^T J "
+                                           "K^-1 J^T (n + r t) (Fn - F_nom)), which the motor-side encoders do not "
+                                           "see, once the part is registered; 0 = off")
+    deflection_max_excess_N: float = Field(20.0, gt=0.0, le=1e4, description="N, with deflection_compensation: at "
+                                           "most this much of the force over the nominal is counted")
     cap_gain: float = Field(1.0, ge=1.0, le=10.0, description="-, the limit's depth error (depth at F_nmax less "
                             "the measured depth) taken this many times: the position loop's stiffness along n this "
                             "many times at the cap only (1 = as the depth says)")
@@ -960,6 +989,8 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         law.gear_compliance = (1.0 / f.gear_stiffness_Nm_per_rad[0], 1.0 / f.gear_stiffness_Nm_per_rad[1])
         law.release_below_N = f.release_below_N
         law.release_scale = f.release_scale
+        law.deflection_gain = f.deflection_compensation
+        law.deflection_max_excess_N = f.deflection_max_excess_N
     return law
 
 

@@ -437,6 +437,9 @@ def _check_control_semantics(cfg: Config) -> None:
     if c.nominal_force_N is None and c.force_limit.gear_stiffness_Nm_per_rad is not None:
         raise ConfigError("control.force_limit.gear_stiffness_Nm_per_rad", "needs control.nominal_force_N (the "
                           "deflection it pulls the path back by is the one at the regulated nominal force)")
+    if c.force_limit.deflection_compensation > 0.0 and c.force_limit.gear_stiffness_Nm_per_rad is None:
+        raise ConfigError("control.force_limit.deflection_compensation", "needs control.force_limit."
+                          "gear_stiffness_Nm_per_rad (the deflection is the identified gears')")
     if c.nominal_force_N is not None:
         if c.nominal_force_N >= c.F_nmax_N:
             raise ConfigError("control.nominal_force_N", f"must be below control.F_nmax_N = {c.F_nmax_N:g} N")

@@ -1,0 +1,92 @@
+"""control.force_limit.deflection_compensation: the path moved into the part by a fraction of the gears' deflection
+under the force a feature adds (n^T J K^-1 J^T (n + r t) x (Fn - F_nom)), which the motor-side encoders do not see
+(docs/robust_control.md, "The gears' deflection on a lump, and the touch-off's transient")."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import CONFIGS
+from test_robust_laws import F_NOM, GEARS, INDUSTRIAL, industrial, run, target_met
+
+from controller.law import RobotState, make_law
+from grind.cli import main
+from hil_core.arm import jacobian
+from hil_core.config_load import load_config
+
+KEY = "control.force_limit.deflection_compensation"
+# the 0.1 mm lump moved past the touch-off's transient: a 45 mm part, the lump centred at 30 mm (its rising flank at
+# 25 mm, 17 mm after the lead-in's end), so the tool meets it in steady contact
+LATE_LUMP = ["scenario.passes=1", "workpiece.length_mm=45",
+             "workpiece.features=[{kind: lump, center_mm: 30.0, height_mm: 0.1, width_mm: 10.0, edge_mm: 3.0}]"]
+
+
+def _law(gain, *extra):
+    return make_law(load_config(CONFIGS / INDUSTRIAL, [GEARS, f"{KEY}={gain}", *extra]))
+
+
+@pytest.mark.parametrize("gain", [0.5, 0.7, 1.0])
+def test_advance_is_the_deflection_under_the_force_over_the_nominal(gain):
+    """gain x n^T J K^-1 J^T (n + r t) x (Fn - F_nom) within 1e-12 m (J the model's Jacobian, K the identified gears,
+    r the cut's measured Ft / Fn), none at or below the nominal, capped at deflection_max_excess_N of excess, none
+    before the touch-off has registered the part."""
+    law = _law(gain)
+    reg, k, q1, q2 = law.registration, (85000.0, 28000.0), 0.4, 1.1
+    t = law.timeline.total_s / 2
+    assert law._deflection_advance(RobotState(t, q1, q2, 0.0, 0.0, 75.0, 26.25), 75.0) == 0.0  # not registered
+    reg.registered = True
+    for _ in range(2000):  # firm contact: the tangential proportion settles at 0.35 (the release's own estimate)
+        law._release(RobotState(t, q1, q2, 0.0, 0.0, 60.0, 21.0), 60.0)
+    r = law._ft_ratio
+    assert r == pytest.approx(0.35, rel=1e-6)
+    J = np.array(jacobian(law.arm, q1, q2)).reshape(2, 2)
+    c_n = (J @ np.diag([1.0 / k[0], 1.0 / k[1]]) @ J.T @ np.array([1.0, r]))[0]  # n = (1, 0), t = (0, 1)
+    assert c_n > 1e-6  # m/N: um per N, the size that matters on a 0.1 mm lump
+    for Fn, excess in ((75.0, 15.0), (F_NOM + 5.0, 5.0), (F_NOM, 0.0), (40.0, 0.0), (130.0, 20.0)):
+        got = law._deflection_advance(RobotState(t, q1, q2, 0.0, 0.0, Fn, r * Fn), Fn)
+        assert got == pytest.approx(gain * c_n * excess, abs=1e-12), Fn
+    law.deflection_max_excess_N = 40.0
+    got = law._deflection_advance(RobotState(t, q1, q2, 0.0, 0.0, 130.0, r * 130.0), 130.0)
+    assert got == pytest.approx(gain * c_n * 40.0, abs=1e-12)
+
+
+def test_off_by_default_and_the_shipped_figures_unchanged():
+    """Off (0) the industrial configuration's 0.1 mm lump is the same run, bit for bit, as without the key."""
+    assert make_law(load_config(CONFIGS / INDUSTRIAL)).deflection_gain == 0.0
+    base, zero = industrial("lump 0.1 mm"), industrial("lump 0.1 mm", f"{KEY}=0")
+    for key in ("fn_max_N", "fn_nominal_settled_N", "gouge_max_mm", "feature_removed_vs_allowed"):
+        assert zero[key] == base[key], key
+
+
+def test_lump_in_steady_contact_is_cut_flat_with_the_advance():
+    """The 0.1 mm lump met in steady contact (past the touch-off's transient): without the key the gears' unseen
+    deflection on the ~20 N it adds leaves it cut ~10 % short (0.894); with 0.7 of it, within 5 % (0.997), and the
+    peak, nominal, contact and gouge targets stay met."""
+    base = run(INDUSTRIAL, *LATE_LUMP).metrics
+    assert not target_met(base, "removal", "lump 0.1 mm")
+    assert base["feature_removed_vs_allowed"] < 0.92
+    m = run(INDUSTRIAL, *LATE_LUMP, f"{KEY}=0.7").metrics
+    for target in ("removal", "peak", "nominal", "contact", "gouge"):
+        assert target_met(m, target, "lump 0.1 mm"), target
+
+
+@pytest.mark.xfail(strict=True, reason="the target case's lump starts 2 mm after the touch-off's end: the position "
+                   "integral wound up by the touch-off lets go while the lump passes (the tool 68 um past its path "
+                   "before it, ~30 um behind on it); the advance takes the removal 0.758 -> 0.865 only")
+def test_target_lump_removal_with_the_advance():
+    assert target_met(industrial("lump 0.1 mm", f"{KEY}=0.7"), "removal", "lump 0.1 mm")
+
+
+@pytest.mark.parametrize("overrides", [
+    [f"{KEY}=-0.1"], [f"{KEY}=1.6"], [f"{KEY}=lots"],
+    ["control.force_limit.deflection_max_excess_N=0"],
+    ["control.force_limit.gear_stiffness_Nm_per_rad=null", f"{KEY}=0.7"],
+])
+def test_cli_names_the_bad_deflection_keys(overrides, capsys):
+    args = ["sim", str(CONFIGS / INDUSTRIAL)]
+    for o in overrides:
+        args += ["--set", o]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    name = overrides[-1].split("=")[0]
+    assert name in err and len(err.strip().splitlines()) == 1
