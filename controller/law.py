@@ -337,10 +337,33 @@ class ShiftedReferenceLaw(PathLaw):
     # J^T F at the cap); wound in against friction on the slow approach it pushes the tool past its path
     integral_push_limit_mps2: float | None = None
 
+    # until the touch-off has registered the part the integral's push into the part (along n) bounded at this, m/s^2
+    # (None: as the rest): on the slow approach in contact the tool lags its path against static friction, and what
+    # the integral winds in meanwhile holds it past its path afterwards, and lets go over the next ~0.4 s of the part
+    touch_push_limit_mps2: float | None = None
+
+    def _touch_push_bound(self) -> None:
+        reg = self.registration
+        if self.touch_push_limit_mps2 is None or reg is None or reg.registered:
+            return
+        nx, ny = self.frame.nx, self.frame.ny
+        i_n = self._ix * nx + self._iy * ny
+        lim_in = self.touch_push_limit_mps2 / self.ki
+        if i_n > lim_in:
+            i_t = -self._ix * ny + self._iy * nx
+            self._ix, self._iy = lim_in * nx - i_t * ny, lim_in * ny + i_t * nx
+
     def _position_integral(self, ex: float, ey: float, dt: float) -> tuple[float, float]:
         if self.ki <= 0.0 or self._retract is not None:
             self._ix = self._iy = 0.0
             return 0.0, 0.0
+        out = self._position_integral_step(ex, ey, dt)
+        if self.touch_push_limit_mps2 is None:
+            return out
+        self._touch_push_bound()
+        return self.ki * self._ix, self.ki * self._iy
+
+    def _position_integral_step(self, ex: float, ey: float, dt: float) -> tuple[float, float]:
         if self.hold_normal_integral and self._engaged > 0.0:
             nx, ny = self.frame.nx, self.frame.ny
             en = ex * nx + ey * ny
@@ -818,6 +841,8 @@ def make_law(cfg: Config):
             late_window_mm=r.late_window_mm, drift_rate_contact_fraction=r.drift_rate_contact_fraction)
         if shifted:
             law.handover_integral_fraction = r.handover_integral_fraction
+            if r.touch_integral_push_N is not None and law.ki > 0.0:
+                law.touch_push_limit_mps2 = r.touch_integral_push_N / _normal_mass(cfg)
     return law
 
 

@@ -219,6 +219,11 @@ class RegistrationConfig(_Strict):
                                                      "part (along n) is scaled by this (its pull back is kept): "
                                                      "what it wound in against friction on the slow approach "
                                                      "no longer holds the tool past its path")
+    touch_integral_push_N: float | None = Field(None, gt=0.0, le=1e4, description="N, null = off; with "
+                                                "control.position_integral_rad_s: until the touch-off has registered "
+                                                "the part the position integral's push into the part (along n) is at "
+                                                "most this (its pull back as the rest): what the slow approach winds "
+                                                "in against friction then holds the tool past its path after it")
     measured_stiffness: bool = Field(False, description="the last correction of a touch-off cut short at the end "
                                      "of the lead-in from the stiffness the touch-off measured (the force's rise "
                                      "over the tool's advance along n from 60 % of the nominal on, the arm's "

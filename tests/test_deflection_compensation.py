@@ -15,6 +15,7 @@ from hil_core.arm import jacobian
 from hil_core.config_load import load_config
 
 KEY = "control.force_limit.deflection_compensation"
+TOUCH = "control.registration.touch_integral_push_N"
 # the 0.1 mm lump moved past the touch-off's transient: a 45 mm part, the lump centred at 30 mm (its rising flank at
 # 25 mm, 17 mm after the lead-in's end), so the tool meets it in steady contact
 LATE_LUMP = ["scenario.passes=1", "workpiece.length_mm=45",
@@ -81,6 +82,7 @@ def test_target_lump_removal_with_the_advance():
     [f"{KEY}=-0.1"], [f"{KEY}=1.6"], [f"{KEY}=lots"],
     ["control.force_limit.deflection_max_excess_N=0"],
     ["control.force_limit.gear_stiffness_Nm_per_rad=null", f"{KEY}=0.7"],
+    [f"{TOUCH}=0"], [f"{TOUCH}=-1"], [f"{TOUCH}=soft"],
 ])
 def test_cli_names_the_bad_deflection_keys(overrides, capsys):
     args = ["sim", str(CONFIGS / INDUSTRIAL)]
@@ -90,3 +92,61 @@ def test_cli_names_the_bad_deflection_keys(overrides, capsys):
     err = capsys.readouterr().err
     name = overrides[-1].split("=")[0]
     assert name in err and len(err.strip().splitlines()) == 1
+
+
+
+def test_touch_off_push_is_bounded_until_the_registration():
+    """touch_integral_push_N: until the part is registered the integral's push along n (ki x its normal part, times
+    the normal effective mass) stops at the bound under a constant error behind the path, its tangential part and a
+    pull back are integrated as ever; once registered it integrates past the bound (ki dt x the error per cycle)."""
+    from controller.law import _normal_mass
+
+    cfg = load_config(CONFIGS / INDUSTRIAL, [f"{TOUCH}=1.5"])
+    law, m_n, dt = make_law(cfg), _normal_mass(cfg), 1e-3
+    assert law.touch_push_limit_mps2 == pytest.approx(1.5 / m_n, rel=1e-12)
+    n_x, n_y = law.frame.nx, law.frame.ny
+    e_n, e_t = 80e-6, 10e-6  # the tool 80 um behind its path along n, 10 um along the surface
+    ex, ey = e_n * n_x - e_t * n_y, e_n * n_y + e_t * n_x
+    for _ in range(2000):  # 2 s: unbounded, ki x 2 s x 80 um = 3.2 N-equivalent
+        ax, ay = law._position_integral(ex, ey, dt)
+    push_N = (ax * n_x + ay * n_y) * m_n
+    assert push_N == pytest.approx(1.5, rel=1e-9)
+    tang = -ax * n_y + ay * n_x
+    assert tang == pytest.approx(law.ki * e_t * 2000 * dt, rel=1e-9)  # along the surface: as ever
+    for _ in range(100):  # a pull back takes it under the bound at the integral's own rate
+        ax, ay = law._position_integral(-ex, -ey, dt)
+    assert (ax * n_x + ay * n_y) * m_n == pytest.approx(1.5 - law.ki * e_n * 100 * dt * m_n, rel=1e-9)
+    law.registration.registered = True
+    before = law._ix * n_x + law._iy * n_y
+    for _ in range(500):  # (0.5 s: under position_integral_limit_N)
+        ax, ay = law._position_integral(ex, ey, dt)
+    assert (law._ix * n_x + law._iy * n_y) - before == pytest.approx(e_n * 500 * dt, rel=1e-9)
+    assert (ax * n_x + ay * n_y) * m_n > 1.5
+
+
+def test_touch_off_push_bound_off_by_default():
+    law = make_law(load_config(CONFIGS / INDUSTRIAL))
+    assert law.touch_push_limit_mps2 is None
+
+
+# the combination that meets every target of the 0.1 mm lump on the industrial preset (docs/robust_control.md): the
+# touch-off's push bounded, the advance, and no integral push at the cap (integral_push_limit_N high enough to bound
+# nothing but the cap's "none of it pushes in")
+LUMP_SET = [f"{TOUCH}=1.5", f"{KEY}=0.7", "control.force_limit.integral_push_limit_N=30"]
+
+
+def test_target_lump_met_with_the_bounded_touch_off_push_and_the_advance():
+    """With the three keys the 0.1 mm lump meets its five targets (removal 0.975 against 0.758); the advance alone
+    leaves 0.865, the bounded push alone 0.897."""
+    m = industrial("lump 0.1 mm", *LUMP_SET)
+    for target in ("removal", "peak", "nominal", "contact", "gouge"):
+        assert target_met(m, target, "lump 0.1 mm"), target
+    assert not target_met(industrial("lump 0.1 mm", f"{TOUCH}=1.5"), "removal", "lump 0.1 mm")
+
+
+@pytest.mark.parametrize("case,target", [("pit 1 mm", "nominal"), ("step 0.6 mm", "peak")])
+def test_the_lump_set_costs_the_pits_nominal_and_the_steps_peak(case, target):
+    """What keeps the combination off: the pit's nominal (63.2 N) and the step's peak (1.031 F_nmax), met without it,
+    are missed by a hair with it (the touch-off slower with the bounded push, p5 of the flats ~40 N)."""
+    assert target_met(industrial(case), target, case)
+    assert not target_met(industrial(case, *LUMP_SET), target, case)
