@@ -357,13 +357,6 @@ class ShiftedReferenceLaw(PathLaw):
         if self.ki <= 0.0 or self._retract is not None:
             self._ix = self._iy = 0.0
             return 0.0, 0.0
-        out = self._position_integral_step(ex, ey, dt)
-        if self.touch_push_limit_mps2 is None:
-            return out
-        self._touch_push_bound()
-        return self.ki * self._ix, self.ki * self._iy
-
-    def _position_integral_step(self, ex: float, ey: float, dt: float) -> tuple[float, float]:
         if self.hold_normal_integral and self._engaged > 0.0:
             nx, ny = self.frame.nx, self.frame.ny
             en = ex * nx + ey * ny
@@ -384,6 +377,8 @@ class ShiftedReferenceLaw(PathLaw):
             i_n = min(max(ix * nx + iy * ny, -lim), lim_in)
             i_t = min(max(-ix * ny + iy * nx, -lim), lim)
             self._ix, self._iy = i_n * nx - i_t * ny, i_n * ny + i_t * nx
+        if self.touch_push_limit_mps2 is not None:
+            self._touch_push_bound()
         return self.ki * self._ix, self.ki * self._iy
 
     def _path_in_charge(self) -> bool:
@@ -756,7 +751,7 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         if self.gear_compliance is None:
             return self._shift_to(s, dt, z, vz, zd, vzd, Fn)
         self.release_m = self._release(s, Fn)
-        self.advance_m = self._deflection_advance(s, Fn)
+        self.advance_m = self._deflection_advance(s, Fn) if self.deflection_gain > 0.0 else 0.0
         # the path moved (the limit bounds the advanced path as it bounds the path)
         moved = self.release_m + self.advance_m
         dz, dv, a_ref, w, Fn_comp = self._shift_to(s, dt, z, vz, zd + moved, vzd, Fn)
