@@ -136,12 +136,15 @@ LUMP_SET = [f"{TOUCH}=1.5", f"{KEY}=0.7", "control.force_limit.integral_push_lim
 
 
 def test_target_lump_met_with_the_bounded_touch_off_push_and_the_advance():
-    """With the three keys the 0.1 mm lump meets its five targets (removal 0.975 against 0.758); the advance alone
-    leaves 0.865, the bounded push alone 0.897."""
+    """With the three keys the 0.1 mm lump meets its five targets (removal 0.975 against 0.758; the bounded push alone
+    0.897), but by timing: the cut-short touch-off's integral carries the tool past its path just as the lump comes.
+    The same lump in steady contact (at 30 mm) is cut short with them (0.898), where the advance alone meets it."""
     m = industrial("lump 0.1 mm", *LUMP_SET)
     for target in ("removal", "peak", "nominal", "contact", "gouge"):
         assert target_met(m, target, "lump 0.1 mm"), target
     assert not target_met(industrial("lump 0.1 mm", f"{TOUCH}=1.5"), "removal", "lump 0.1 mm")
+    late = run(INDUSTRIAL, *LATE_LUMP, *LUMP_SET).metrics
+    assert not target_met(late, "removal", "lump 0.1 mm")
 
 
 @pytest.mark.parametrize("case,target", [("pit 1 mm", "nominal"), ("step 0.6 mm", "peak")])
