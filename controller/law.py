@@ -436,6 +436,9 @@ class AdmittanceLaw(ShiftedReferenceLaw):
         return dz, dv, 0.0, 1.0 if self.engaged else 0.0, Fn
 
 
+RIPPLE_LOCKIN_HZ = 5.0  # the periodic ripple's demodulation low-pass: two stages pass 1/360 of a 95 Hz mix product
+
+
 def _smooth_min(a: float, b: float, width: float) -> tuple[float, float]:
     """C1 smooth minimum: exactly min(a, b) when they differ by more than `width`; (value, weight of b)."""
     u = a - b
@@ -492,6 +495,17 @@ class ForceFilter:
                     delay += 1.0 / (f.notch_q * 2.0 * math.pi * h * notch)  # a notch's group delay at DC
         return cls(sections, delay) if sections else None
 
+    @classmethod
+    def spindle_notch(cls, f, period_s: float, spindle_hz: float) -> ForceFilter:
+        """Notches at the spindle's frequency and its harmonics (f.notch_harmonics, those below Nyquist, f.notch_q)."""
+        fs = 1.0 / period_s
+        sections, delay = [], 0.0
+        for h in range(1, f.notch_harmonics + 1):
+            if h * spindle_hz < 0.5 * fs:
+                sections.append(notch_coefficients(h * spindle_hz, f.notch_q, fs))
+                delay += 1.0 / (f.notch_q * 2.0 * math.pi * h * spindle_hz)
+        return cls(sections, delay)
+
     def __call__(self, fx: float, fy: float) -> tuple[float, float]:
         if not self._primed:  # start at rest on the first reading (no step response from zero)
             self._primed = True
@@ -526,7 +540,8 @@ class ForceLimitLaw(ShiftedReferenceLaw):
                  cap_regulation_per_s: float = 0.0, cap_regulation_lowpass_hz: float = 10.0,
                  cap_regulation_push_N: float = 40.0, cap_regulation_pull_N: float = 0.0,
                  cap_regulation_back_per_s: float | None = None,
-                 cap_regulation_after_s: float = 0.0):
+                 cap_regulation_after_s: float = 0.0, ripple_spindle_hz: float | None = None,
+                 ripple_harmonics: int = 2, surface_filter: ForceFilter | None = None):
         super().__init__(arm, frame, timeline, kp=kp, kv=kv, F_nmax=F_nmax, F_nd=F_nd)
         self.hold_normal_integral = hold_normal_integral
         self.model = model
@@ -535,6 +550,12 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self.force_filter = force_filter
         if force_filter is not None:
             sensor_delay_s += force_filter.delay_s
+        # the surface estimate's own filter (surface_notch_spindle): the force the limit is placed from, notched at the
+        # spindle's frequency and its harmonics, so the limit does not follow the spindle's ripple (through the
+        # one-sided surface velocity it would rectify it and hold the mean low); J^T F keeps the unfiltered reading.
+        # The notch's group delay is added to that force's age only (the tool position it is paired with)
+        self.surface_filter = surface_filter
+        self.surface_filter_delay_s = surface_filter.delay_s if surface_filter is not None else 0.0
         self.delay = delay_cycles
         self.period = period_s
         self.blend = blend_m
@@ -577,6 +598,15 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self.ripple_rel = 0.0  # the rms of (Fn - mean) / mean
         self._ms_sum = self._ms_w = 0.0
         self._F_mean = None
+        # the ripple taken as the reading's periodic part only (ripple_spindle_hz): its components at the spindle's
+        # frequency and its harmonics, each demodulated (the excursion about the 10 Hz mean times e^-jhwt) and
+        # low-passed (two first-order stages at RIPPLE_LOCKIN_HZ); their mean square 2 |I_h|^2 is what enters the
+        # rms. A feature's flank or the touch-down (slow next to the spindle) then is not ripple, the spindle's force
+        # as the arm's mode amplifies it is
+        self.ripple_spindle_hz = ripple_spindle_hz
+        self.ripple_harmonics = ripple_harmonics
+        self.alpha_lockin = 1.0 - math.exp(-2.0 * math.pi * RIPPLE_LOCKIN_HZ * period_s)
+        self._lockin = [[0j, 0j] for _ in range(ripple_harmonics)]  # per harmonic: the two stages' outputs
         self.alpha_slow = 1.0 - math.exp(-2.0 * math.pi * 2.0 * period_s)
         self._F_slow = 0.0
         self.zs = None  # estimated normal position of the uncut surface under the tool, m (None: no contact)
@@ -620,10 +650,11 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         """The tool's normal position sensor_delay_s before t (linear between recorded states)."""
         h = self._z_hist
         h.append((t, z))
-        if self.sensor_delay_s <= 0.0:
+        age = self.sensor_delay_s + self.surface_filter_delay_s
+        if age <= 0.0:
             h.clear()
             return z
-        t_want = t - self.sensor_delay_s
+        t_want = t - age
         while len(h) > 2 and h[1][0] <= t_want:
             h.pop(0)
         if t_want <= h[0][0]:
@@ -633,10 +664,21 @@ class ForceLimitLaw(ShiftedReferenceLaw):
                 return za + (zb - za) * (t_want - ta) / (tb - ta) if tb > ta else zb
         return z
 
-    def _ripple_margin(self, Fn: float, dt: float) -> None:
+    def _periodic_ms(self, x: float, t: float) -> float:
+        """The mean square of the periodic part of x (N^2) at the spindle's frequency and its harmonics at time t:
+        sum over h of 2 |I_h|^2, I_h the low-passed x e^-jh w t (a sinusoid of amplitude A gives |I_h| = A / 2)."""
+        w, a, ms = 2.0 * math.pi * self.ripple_spindle_hz * t, self.alpha_lockin, 0.0
+        for h, st in enumerate(self._lockin, start=1):
+            st[0] += a * (x * complex(math.cos(h * w), -math.sin(h * w)) - st[0])
+            st[1] += a * (st[0] - st[1])
+            ms += 2.0 * (st[1].real ** 2 + st[1].imag ** 2)
+        return ms
+
+    def _ripple_margin(self, Fn: float, dt: float, t: float = 0.0) -> None:
         if self._F_mean is None:
             self._F_mean = self._F_slow = Fn
         self._F_mean += self.alpha_mean * (Fn - self._F_mean)
+        periodic_ms = None if self.ripple_spindle_hz is None else self._periodic_ms(Fn - self._F_mean, t)
         # only in steady contact: the mean well above the contact threshold and within 20 % of its 2 Hz mean (a
         # flank's or the touch-down's rise would read as ripple)
         self._F_slow += self.alpha_slow * (Fn - self._F_slow)
@@ -644,7 +686,8 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         if self._engaged == 0.0 and steady and self._F_mean > 10.0 * max(self.contact_N, 1.0) and self._retract is None:
             # the mean square of the relative excursion, weighted to forget over ripple_decay_s, normalised (so it
             # is the mean square from the first steady sample on, not a filter still rising from zero)
-            self._ms_sum = self._ms_sum * self.ripple_decay + ((Fn - self._F_mean) / self._F_mean) ** 2
+            ms = (Fn - self._F_mean) ** 2 if periodic_ms is None else periodic_ms
+            self._ms_sum = self._ms_sum * self.ripple_decay + ms / self._F_mean ** 2
             self._ms_w = self._ms_w * self.ripple_decay + 1.0
             self.ripple_rel = math.sqrt(self._ms_sum / self._ms_w)
         margin = max(self.margin_N, self.ripple_gain * self.ripple_rel * self.F_nmax)
@@ -720,10 +763,11 @@ class ForceLimitLaw(ShiftedReferenceLaw):
     def _shift_to(self, s, dt, z, vz, zd, vzd, Fn):
         """The shift of the normal reference from zd (the path, the pull-back included), as _shift returns it."""
         if self.ripple_gain > 0.0:
-            self._ripple_margin(Fn, dt)
+            self._ripple_margin(Fn, dt, s.t)
         z_then = self._z_at(s.t, z)
+        Fn_s = Fn if self.surface_filter is None else self.surface_filter(Fn, 0.0)[0]
         if Fn > self.contact_N:
-            S_m = self.model.depth_for_force(Fn) * 1e-3
+            S_m = self.model.depth_for_force(max(Fn_s, 0.0)) * 1e-3
             zs = z_then - S_m
             if self.zs is not None:
                 gap = s.t - self._t_prev if self._t_prev is not None and s.t > self._t_prev else dt
@@ -873,6 +917,13 @@ class ForceLimitConfig(Section):
                                       "F_nmax under F_nmax, at least margin_N; 0 = margin_N only")
     ripple_decay_s: float = Field(1.0, gt=0.0, le=100.0, description="s, the ripple rms forgets its samples over "
                                   "this time constant")
+    ripple_periodic: bool = Field(False, description="with ripple_margin_gain: the ripple's rms from the reading's "
+                                  "periodic part only, its components at the spindle's frequency (plant.process."
+                                  "spindle_speed_hz, or the wheel speed over its circumference) and its harmonics, "
+                                  "by synchronous demodulation: a feature's flank is not ripple; false = all of the "
+                                  "excursion about the 10 Hz mean")
+    ripple_harmonics: int = Field(2, ge=1, le=4, description="-, with ripple_periodic: the spindle's frequency "
+                                  "times 1..this many (those below the control rate's Nyquist)")
     integral_push_limit_N: float | None = Field(None, gt=0.0, le=1e4, description="N, with control."
                                                 "position_integral_rad_s: the integral's push into the part (along "
                                                 "n) at most this, pulling back up to position_integral_limit_N; "
@@ -921,6 +972,10 @@ class ForceLimitConfig(Section):
     notch_harmonics: int = Field(2, ge=1, le=4, description="notches at 1..this many times the notch frequency "
                                  "(those below the control rate's Nyquist)")
     notch_q: float = Field(2.0, gt=0.1, le=100.0, description="-, the notch's quality factor (-3 dB width f / q)")
+    surface_notch_spindle: bool = Field(False, description="the surface estimate (where the limit is placed) from the "
+                                        "reading notched at the spindle's frequency and its harmonics "
+                                        "(notch_harmonics, notch_q), paired with the tool position as old as the "
+                                        "notch's group delay; J^T F keeps the unfiltered reading")
 
 
 def _common(cfg: Config):
@@ -953,7 +1008,11 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         cap_gain=f.cap_gain, cap_regulation_per_s=f.cap_regulation_per_s,
         cap_regulation_lowpass_hz=f.cap_regulation_lowpass_hz, cap_regulation_push_N=f.cap_regulation_push_N,
         cap_regulation_pull_N=f.cap_regulation_pull_N, cap_regulation_back_per_s=f.cap_regulation_back_per_s,
-        cap_regulation_after_s=f.cap_regulation_after_s, **common)
+        cap_regulation_after_s=f.cap_regulation_after_s,
+        ripple_spindle_hz=spindle_hz(cfg) if f.ripple_periodic else None,
+        ripple_harmonics=_harmonics_below_nyquist(spindle_hz(cfg), f.ripple_harmonics, c.period_s),
+        surface_filter=ForceFilter.spindle_notch(f, c.period_s, spindle_hz(cfg)) if f.surface_notch_spindle else None,
+        **common)
     if f.integral_push_limit_N is not None:
         law.integral_push_limit_mps2 = f.integral_push_limit_N / _normal_mass(cfg)
     if f.gear_stiffness_Nm_per_rad is not None:
@@ -961,6 +1020,12 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         law.release_below_N = f.release_below_N
         law.release_scale = f.release_scale
     return law
+
+
+def _harmonics_below_nyquist(f_hz: float, n: int, period_s: float) -> int:
+    """How many of f, 2f, ... n f lie below the control rate's Nyquist frequency (0: the reading cannot show the
+    spindle's force, the periodic ripple reads 0 and margin_N stands)."""
+    return max(0, min(n, int(0.5 / period_s / f_hz - 1e-9)))
 
 
 def spindle_hz(cfg: Config) -> float:

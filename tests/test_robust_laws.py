@@ -632,6 +632,125 @@ def test_ripple_margin_is_the_rms_of_the_force_about_its_mean():
     assert quiet.depth_cap_m == pytest.approx(quiet.model.depth_for_force(F_NMAX - quiet.margin_N) * 1e-3, rel=1e-12)
 
 
+def _ripple_law(*overrides):
+    return make_law(load_config(CONFIGS / INDUSTRIAL, ["control.force_limit.ripple_periodic=true", *overrides]))
+
+
+def _mean_passes(f_hz, dt=1e-3, fc=10.0):
+    """|1 - H| at f: how much of a sinusoid the excursion about the law's 10 Hz mean (first-order) keeps."""
+    alpha = 1.0 - math.exp(-2 * math.pi * fc * dt)
+    z = complex(math.cos(2 * math.pi * f_hz * dt), math.sin(2 * math.pi * f_hz * dt))
+    return abs(1.0 - alpha / (1.0 - (1.0 - alpha) / z))
+
+
+def test_periodic_ripple_is_the_spindle_components_rms():
+    """ripple_periodic: on a steady force F0 (1 + a1 sin w t + a2 sin 2 w t), w the spindle's, the ripple is the rms
+    of the two components about the 10 Hz mean, sqrt((|1 - H1| a1)^2 + (|1 - H2| a2)^2) / sqrt(2), as the plain
+    estimate gives; a component at another frequency (30 Hz) is not ripple, where the plain estimate counts it."""
+    from controller.law import spindle_hz
+
+    f_s = spindle_hz(load_config(CONFIGS / INDUSTRIAL))
+    dt, F0, a1, a2 = 1e-3, 60.0, 0.03, 0.02
+    law, plain = _ripple_law(), make_law(load_config(CONFIGS / INDUSTRIAL))
+    assert law.ripple_spindle_hz == pytest.approx(f_s) and law.ripple_harmonics == 2
+    for k in range(3000):
+        t = k * dt
+        F = F0 * (1.0 + a1 * math.sin(2 * math.pi * f_s * t) + a2 * math.sin(4 * math.pi * f_s * t))
+        law._ripple_margin(F, dt, t)
+        plain._ripple_margin(F, dt, t)
+    expected = math.hypot(_mean_passes(f_s) * a1, _mean_passes(2 * f_s) * a2) / math.sqrt(2.0)
+    assert law.ripple_rel == pytest.approx(expected, rel=0.02)
+    assert plain.ripple_rel == pytest.approx(expected, rel=0.02)
+    other, plain = _ripple_law(), make_law(load_config(CONFIGS / INDUSTRIAL))
+    for k in range(3000):
+        F = F0 * (1.0 + 0.05 * math.sin(2 * math.pi * 30.0 * k * dt))
+        other._ripple_margin(F, dt, k * dt)
+        plain._ripple_margin(F, dt, k * dt)
+    assert plain.ripple_rel == pytest.approx(_mean_passes(30.0) * 0.05 / math.sqrt(2.0), rel=0.02)
+    assert other.ripple_rel < 0.02 * plain.ripple_rel
+
+
+def test_periodic_ripple_does_not_read_a_flank_as_ripple():
+    """The 1 mm lump's rising flank as the law sees it before the cap engages: the force 70 -> 110 N over 40 ms,
+    steady by the law's test (the 10 Hz mean within 20 % of the 2 Hz one). The plain estimate reads the rise as
+    ripple (on the preset: 1.85 -> 5.96 % rms, the margin 7.5 -> 11.2 N); the periodic one stays at the spindle's."""
+    from controller.law import spindle_hz
+
+    f_s = spindle_hz(load_config(CONFIGS / INDUSTRIAL))
+    dt, a = 1e-3, 0.03
+    law, plain = _ripple_law(), make_law(load_config(CONFIGS / INDUSTRIAL))
+
+    def force(t):
+        rise = 40.0 * min(max((t - 2.0) / 0.04, 0.0), 1.0)  # the flank, from t = 2 s
+        return (70.0 + rise) * (1.0 + a * math.sin(2 * math.pi * f_s * t))
+
+    for k in range(2000):  # the flat before it
+        law._ripple_margin(force(k * dt), dt, k * dt)
+        plain._ripple_margin(force(k * dt), dt, k * dt)
+    before, plain_before = law.ripple_rel, plain.ripple_rel
+    assert before == pytest.approx(_mean_passes(f_s) * a / math.sqrt(2.0), rel=0.02)
+    for k in range(2000, 2040):
+        law._ripple_margin(force(k * dt), dt, k * dt)
+        plain._ripple_margin(force(k * dt), dt, k * dt)
+    assert plain.ripple_rel > 1.5 * plain_before  # the plain estimate counts the flank
+    assert law.ripple_rel == pytest.approx(before, rel=0.05)
+
+
+def test_periodic_ripple_harmonics_stay_below_nyquist():
+    """At 1 kHz the spindle's 95.5 Hz has its first 5 harmonics below the 500 Hz Nyquist; at 400 Hz control 2; at
+    150 Hz none (the reading cannot show the spindle's force: the periodic ripple reads 0, margin_N stands)."""
+    from controller.law import _harmonics_below_nyquist
+
+    assert _harmonics_below_nyquist(95.5, 4, 1e-3) == 4
+    assert _harmonics_below_nyquist(95.5, 4, 1.0 / 400.0) == 2  # 191 Hz < 200 Hz < 286.5 Hz
+    assert _harmonics_below_nyquist(95.5, 2, 1.0 / 150.0) == 0
+
+
+def test_periodic_ripple_gives_the_lump_more_of_its_cut():
+    """On the preset (one pass) the plain ripple estimate reads the 1 mm lump's own flank as ripple and places the
+    limit 11.2 N under F_nmax; the periodic one leaves it at the fixed 7.5 N: more of the cut (0.840 -> 0.864 in the
+    targets table), the peak still within 1.03 F_nmax (docs/robust_control.md, "Where the 1 mm lump's cut is lost")."""
+    plain = industrial("lump 1 mm")
+    periodic = industrial("lump 1 mm", "control.force_limit.ripple_periodic=true")
+    assert periodic["feature_removed_vs_allowed"] > plain["feature_removed_vs_allowed"] + 0.015
+    assert all(target_met(periodic, t, "lump 1 mm") for t in ("peak", "nominal", "contact", "gouge")), periodic
+
+
+def test_surface_notch_removes_the_spindle_from_the_surface_estimate_only():
+    """surface_notch_spindle: the force the surface estimate is taken from passes notches at the spindle's frequency
+    and its 2nd harmonic (gain < 1e-3 there, ~1 at 5 Hz), its group delay sum 1 / (q 2 pi h f) is added to the age
+    of the tool position paired with it (exact on a ramp), and J^T F keeps the unfiltered reading."""
+    from controller.law import ForceFilter, spindle_hz
+
+    cfg = load_config(CONFIGS / INDUSTRIAL, ["control.force_limit.surface_notch_spindle=true"])
+    f_s, fl = spindle_hz(cfg), cfg.control.force_limit
+    for h in (1, 2):
+        assert _steady_gain(ForceFilter.spindle_notch(fl, 1e-3, f_s), h * f_s) < 1e-3
+    assert _steady_gain(ForceFilter.spindle_notch(fl, 1e-3, f_s), 5.0) == pytest.approx(1.0, abs=0.02)
+    law = make_law(cfg)
+    delay = sum(1.0 / (fl.notch_q * 2 * math.pi * h * f_s) for h in (1, 2))
+    assert law.surface_filter_delay_s == pytest.approx(delay, rel=1e-12)
+    assert law.sensor_delay_s == pytest.approx(make_law(load_config(CONFIGS / INDUSTRIAL)).sensor_delay_s, rel=1e-12)
+    age = law.sensor_delay_s + delay
+    for k in range(20):  # the tool on a ramp z = 1e-3 t: the position paired with the force is age old
+        z_then = law._z_at(k * 1e-3, 1e-3 * k * 1e-3)
+    assert z_then == pytest.approx(1e-3 * (19e-3 - age), abs=1e-12)
+    # the force the law compensates (J^T F) is the reading itself: the ripple passes
+    assert law.force_filter is None
+
+
+def test_surface_notch_gives_the_lump_more_of_its_cut():
+    """On the preset the limit follows the spindle's ripple through the surface estimate, and the one-sided surface
+    velocity (only an advancing surface is predicted) rectifies it: the mean force at the cap sits lower. With the
+    estimate notched the 1 mm lump's mean over its middle is ~4 N higher, its removal 0.840 -> 0.872 in the targets
+    table, the peak within 1.03 F_nmax (docs/robust_control.md, "Where the 1 mm lump's cut is lost")."""
+    plain = industrial("lump 1 mm")
+    notched = industrial("lump 1 mm", "control.force_limit.surface_notch_spindle=true")
+    assert notched["feature_removed_vs_allowed"] > plain["feature_removed_vs_allowed"] + 0.015
+    assert notched["fn_feature_median_N"] > plain["fn_feature_median_N"] + 2.0
+    assert all(target_met(notched, t, "lump 1 mm") for t in ("peak", "nominal", "contact", "gouge")), notched
+
+
 def test_ripple_margin_holds_the_cap_on_a_campaign_draw():
     """A draw of the campaign's spread: two cycles of delay, torque constants -5 / +5 %, 2 ms of sensor latency.
     The arm's mode amplifies the spindle's force more than the fixed margin allows for; the margin from the
@@ -876,7 +995,9 @@ def test_cli_names_the_bad_release_keys(overrides, key, capsys):
                                        ("cap_gain", "0.5"), ("cap_gain", "11"), ("cap_regulation_per_s", "-1"),
                                        ("cap_regulation_per_s", "101"), ("cap_regulation_lowpass_hz", "0"),
                                        ("cap_regulation_push_N", "-5"), ("cap_regulation_pull_N", "-1"),
-                                       ("cap_regulation_after_s", "-0.1"), ("cap_regulation_back_per_s", "-1")])
+                                       ("cap_regulation_after_s", "-0.1"), ("cap_regulation_back_per_s", "-1"),
+                                       ("ripple_periodic", "maybe"), ("ripple_harmonics", "0"),
+                                       ("ripple_harmonics", "5"), ("surface_notch_spindle", "maybe")])
 def test_cli_names_the_bad_force_filter_keys(key, value, capsys):
     assert main(["sim", str(CONFIGS / INDUSTRIAL), "--set", f"control.force_limit.{key}={value}"]) == 2
     err = capsys.readouterr().err
