@@ -765,9 +765,15 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         if self.ripple_gain > 0.0:
             self._ripple_margin(Fn, dt, s.t)
         z_then = self._z_at(s.t, z)
-        Fn_s = Fn if self.surface_filter is None else self.surface_filter(Fn, 0.0)[0]
+        Fn_s = Fn
+        if self.surface_filter is not None:
+            # the notched force while it is in contact too (its ringing after a force's step, a pit's edge, can take
+            # it below the threshold while the reading is above it: there the reading as it is)
+            Fn_s = self.surface_filter(Fn, 0.0)[0]
+            if Fn_s <= self.contact_N:
+                Fn_s = Fn
         if Fn > self.contact_N:
-            S_m = self.model.depth_for_force(max(Fn_s, 0.0)) * 1e-3
+            S_m = self.model.depth_for_force(Fn_s) * 1e-3
             zs = z_then - S_m
             if self.zs is not None:
                 gap = s.t - self._t_prev if self._t_prev is not None and s.t > self._t_prev else dt

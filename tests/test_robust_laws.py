@@ -751,6 +751,17 @@ def test_surface_notch_gives_the_lump_more_of_its_cut():
     assert all(target_met(notched, t, "lump 1 mm") for t in ("peak", "nominal", "contact", "gouge")), notched
 
 
+def test_surface_notch_keeps_the_reading_where_its_ringing_leaves_contact():
+    """A campaign draw's pit (two cycles of delay, 2 ms of latency): at the pit's edge the notched force rings below
+    the contact threshold while the reading is above it; the surface is then taken from the reading (the run used to
+    divide by a zero depth there)."""
+    m = industrial("pit 1 mm", "control.force_limit.surface_notch_spindle=true", "plant.command_delay_cycles=2",
+                   "plant.sensor.latency_s=0.002", "plant.drive.torque_constant_error_pct=[4.56, -4.68]",
+                   "plant.calibration.link_length_error_mm=[-0.42, -0.47]", "plant.sensor.seed=1468114303",
+                   "plant.calibration.surface_offset_mm=0.128", "plant.process.coefficient_drift_pct=-10.5")
+    assert m["fn_max_N"] <= 1.03 * F_NMAX
+
+
 def test_ripple_margin_holds_the_cap_on_a_campaign_draw():
     """A draw of the campaign's spread: two cycles of delay, torque constants -5 / +5 %, 2 ms of sensor latency.
     The arm's mode amplifies the spindle's force more than the fixed margin allows for; the margin from the
