@@ -219,6 +219,11 @@ class RegistrationConfig(_Strict):
                                                      "part (along n) is scaled by this (its pull back is kept): "
                                                      "what it wound in against friction on the slow approach "
                                                      "no longer holds the tool past its path")
+    touch_integral_push_N: float | None = Field(None, gt=0.0, le=1e4, description="N, null = off; with "
+                                                "control.position_integral_rad_s: until the touch-off has registered "
+                                                "the part the position integral's push into the part (along n) is at "
+                                                "most this (its pull back as the rest): what the slow approach winds "
+                                                "in against friction then holds the tool past its path after it")
     measured_stiffness: bool = Field(False, description="the last correction of a touch-off cut short at the end "
                                      "of the lead-in from the stiffness the touch-off measured (the force's rise "
                                      "over the tool's advance along n from 60 % of the nominal on, the arm's "
@@ -440,6 +445,9 @@ def _check_control_semantics(cfg: Config) -> None:
     if c.nominal_force_N is None and c.force_limit.release_rate_N_per_s is not None:
         raise ConfigError("control.force_limit.release_rate_N_per_s", "needs control.nominal_force_N (a fall is "
                           "a release only under the regulated nominal force)")
+    if c.force_limit.deflection_compensation > 0.0 and c.force_limit.gear_stiffness_Nm_per_rad is None:
+        raise ConfigError("control.force_limit.deflection_compensation", "needs control.force_limit."
+                          "gear_stiffness_Nm_per_rad (the deflection is the identified gears')")
     if c.nominal_force_N is not None:
         if c.nominal_force_N >= c.F_nmax_N:
             raise ConfigError("control.nominal_force_N", f"must be below control.F_nmax_N = {c.F_nmax_N:g} N")
