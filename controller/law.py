@@ -684,6 +684,7 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self.release_rate_fraction = 1.0  # the fraction of J^T F left out while the surface drops away
         self._fall_alpha_mean = 1.0 - math.exp(-2.0 * math.pi * FALL_MEAN_HZ * period_s)
         self._fall_prev: float | None = None  # the last reading's Fn
+        self._fall_t = 0.0  # and its time
         self.fall_rate_N_per_s = 0.0  # its rate, low-passed
         self._fall_mean = 0.0  # its 20 Hz mean
         self.falling = False  # J^T F left out this cycle (the surface drops away)
@@ -827,9 +828,10 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         over the nominal less release_rate_drop_N for FALL_ARM_S since it last came there, without a loss of contact,
         the limit in charge or a mean over halfway to the cap since. Updates the rate and mean."""
         if self._fall_prev is None:
-            self._fall_prev = self._fall_mean = Fn
-        self.fall_rate_N_per_s += self.release_rate_alpha * ((Fn - self._fall_prev) / dt - self.fall_rate_N_per_s)
-        self._fall_prev = Fn
+            self._fall_prev, self._fall_mean, self._fall_t = Fn, Fn, t - dt
+        gap = t - self._fall_t if t > self._fall_t else dt  # a live run may skip a state: the rate over the gap
+        self.fall_rate_N_per_s += self.release_rate_alpha * ((Fn - self._fall_prev) / gap - self.fall_rate_N_per_s)
+        self._fall_prev, self._fall_t = Fn, t
         drop = self._fall_mean - Fn  # under the mean before this reading
         self._fall_mean += self._fall_alpha_mean * (Fn - self._fall_mean)
         reg = self.registration

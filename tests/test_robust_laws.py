@@ -1015,7 +1015,7 @@ def _falls_on_a_ramp(law, rate_N_per_s, F0=60.0, n_settle=400, n_ramp=40):
     t0 = getattr(law, "_test_t", 0.0)
     for k in range(n_settle):
         assert not law._surface_falls(t0 + k * dt, F0, dt, 0.0)
-    t0 += n_settle * dt
+    t0 += (n_settle - 1) * dt  # the last settled reading's time: the ramp's readings follow one period apart
     out = [law._surface_falls(t0 + k * dt, F0 + rate_N_per_s * dt * k, dt, 0.0) for k in range(1, n_ramp + 1)]
     law._test_t = t0 + (n_ramp + 1) * dt
     return out
@@ -1412,3 +1412,16 @@ def test_law_table_robust_overrides_of_a_rigid_jointed_preset(tmp_path, monkeypa
     out = law_table.robust_overrides("rigid", 0.8)
     assert "control.friction_compensation_Nm=[1.6, 0.8]" in out
     assert not any("gear_stiffness" in o for o in out)
+
+
+def test_surface_falls_rate_is_over_the_states_time_gap():
+    """A live run may skip a state: the force's rate is its change over the states' time gap, not over the control
+    period (a fall of 6 N over two periods is 3 kN/s, under the threshold, not 6 kN/s)."""
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [RATE]))
+    law.registration.registered = True
+    law.zs, dt = 0.0, law.period
+    for k in range(400):
+        law._surface_falls(k * dt, F_NOM, dt, 0.0)
+    a = law.release_rate_alpha
+    law._surface_falls(401 * dt, F_NOM - 6.0, dt, 0.0)  # the state at 400 dt skipped
+    assert law.fall_rate_N_per_s == pytest.approx(a * -3000.0, rel=1e-9)
