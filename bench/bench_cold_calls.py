@@ -112,6 +112,9 @@ def pieces(config: str = "configs/case3_1khz_tuned.yaml") -> dict:
     seal = compiled_seal(t)
 
     def kernel_call(n):
+        if data.X is not None:  # compiled: the state arrays packed in one (kernel.plant_period_packed)
+            return lambda: kernel(n, 1.0, 2.0, 0.0, 0.0, data.q1, data.q2, data.qd1, data.qd2, data.k, -1, data.s_mm,
+                                  model.params, data.X, wp.before, wp.after)
         return lambda: kernel(n, 1.0, 2.0, 0.0, 0.0, data.q1, data.q2, data.qd1, data.qd2, data.k, -1, data.s_mm,
                               model.params, data.s, wp.before, wp.after, data.ds, data.js, data.ss, data.noise,
                               data.ps)

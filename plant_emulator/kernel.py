@@ -21,6 +21,8 @@ Arrays (index constants below and in the element modules):
         costs the compiled call its unboxing)
     s   the arm's state and contact outputs   before/after  the workpiece profile (plant_emulator.plant)
     ds drive, js joints, ss sensor (noise: its standard normals), ps process: each element's state
+    X   the compiled kernel's call (plant_period_packed): s, ds, js, ps, noise and ss, one array (the plant
+        data's arrays are views of it), at the offsets below: 4 arrays for the call to unbox instead of 9
 """
 
 from __future__ import annotations
@@ -70,6 +72,13 @@ JP0 = DP0 + drive_el.N_PARAMS
 SP0 = JP0 + joint_el.N_PARAMS
 PP0 = SP0 + sensor_el.N_PARAMS
 N_PARAMS = PP0 + process_el.N_PARAMS
+# where each part of X starts (the sensor's state last: its length is its delay ring's, a parameter)
+NOISE_BLOCK = 8192  # standard normals drawn at a time for the sensor's noise
+XDS0 = N_STATE
+XJS0 = XDS0 + drive_el.N_STATE
+XPS0 = XJS0 + joint_el.N_STATE
+XNOISE0 = XPS0 + process_el.N_STATE
+XSS0 = XNOISE0 + NOISE_BLOCK
 
 
 def plant_period(n, tau1, tau2, scan, dscan, q1, q2, qd1, qd2, k, last_index, s_mm, P, s, before, after, ds, js,
@@ -220,6 +229,14 @@ def plant_period(n, tau1, tau2, scan, dscan, q1, q2, qd1, qd2, k, last_index, s_
     s[TAU_D1], s[TAU_D2] = tau_d1, tau_d2
 
 
+def plant_period_packed(n, tau1, tau2, scan, dscan, q1, q2, qd1, qd2, k, last_index, s_mm, P, X, before, after):
+    """plant_period with the state arrays packed in one, X (s, ds, js, ps, noise, ss at XDS0 ...): the compiled
+    kernel's entry, whose slices of X are views (numba), so the call unboxes 4 arrays instead of 9. Not for the
+    Python reference (a slice of a list is a copy): it calls plant_period with the arrays themselves."""
+    plant_period(n, tau1, tau2, scan, dscan, q1, q2, qd1, qd2, k, last_index, s_mm, P, X[:XDS0], before, after,
+                 X[XDS0:XJS0], X[XJS0:XPS0], X[XSS0:], X[XNOISE0:XSS0], X[XPS0:XNOISE0])
+
+
 # The elements' switches as the kernel reads them: module constants, set in each variant's copy of the
 # functions (variant()), so the compiled kernel of a configuration holds only the branches of the elements
 # it turns on (numba drops a branch on a constant before it types it: the ideal plant's kernel is the arm,
@@ -248,7 +265,7 @@ def variant_name(sw: tuple[bool, ...]) -> str:
 
 # every function the kernel runs, for the copies (callees first)
 KERNEL_FUNCTIONS = (_shape, sensor_substep, drive_substep, kinetic, stick_slip, lugre, rigid_friction, gear_torque,
-                    spring_torques, motor_substep, force_scale, wear, plant_period)
+                    spring_torques, motor_substep, force_scale, wear, plant_period, plant_period_packed)
 _SOURCES = (__file__, sensor_el.__file__, drive_el.__file__, joint_el.__file__, process_el.__file__)
 
 
@@ -292,7 +309,7 @@ def python_kernel(sw: tuple[bool, ...]):
 
 
 def compiled_kernel(sw: tuple[bool, ...]):
-    """plant_period with the switches sw, compiled (ImportError when it cannot be: numba missing, and no
+    """plant_period_packed with the switches sw, compiled (ImportError when it cannot be: numba missing, and no
     module built ahead of time); once per process and variant. The variant's ahead-of-time module when
     build_ahead() made one (its import needs no numba: a warm start imports a shared library), else numba's
     JIT with its disk cache: only what the variant calls is compiled (numba compiles a function at its first
@@ -306,7 +323,7 @@ def compiled_kernel(sw: tuple[bool, ...]):
     import numba
 
     numba.config.CACHE_DIR = str(cache_dir() / variant_name(sw))  # read as each dispatcher sets up its cache
-    _compiled[sw] = _copies(sw, numba.njit(cache=True))["plant_period"]
+    _compiled[sw] = _copies(sw, numba.njit(cache=True))["plant_period_packed"]
     return _compiled[sw]
 
 
@@ -315,9 +332,9 @@ def how_compiled(fn) -> str:
     return "numba JIT" if hasattr(fn, "signatures") else "ahead of time"
 
 
-# plant_period's argument types, for the ahead-of-time build: n, k and last_index integers, arrays float64
+# plant_period_packed's argument types, for the ahead-of-time build: n, k and last_index integers, arrays float64
 _F = "f8[::1]"
-AHEAD_SIGNATURE = f"void(i8, f8, f8, f8, f8, f8, f8, f8, f8, i8, i8, f8, {', '.join([_F] * 9)})"
+AHEAD_SIGNATURE = f"void(i8, f8, f8, f8, f8, f8, f8, f8, f8, i8, i8, f8, {', '.join([_F] * 4)})"
 
 
 def _ahead_name(sw: tuple[bool, ...]) -> str:
@@ -328,7 +345,7 @@ def _ahead_name(sw: tuple[bool, ...]) -> str:
 def _load_ahead(sw: tuple[bool, ...]):
     """The variant's plant_period from its ahead-of-time module in the cache, or None where none is built."""
     mod = load_extension(cache_dir() / "aot", _ahead_name(sw))
-    return None if mod is None else mod.plant_period
+    return None if mod is None else getattr(mod, "plant_period_packed", None)
 
 
 def build_ahead(sw: tuple[bool, ...]) -> Path:
@@ -342,11 +359,11 @@ def build_ahead(sw: tuple[bool, ...]) -> Path:
         warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)  # pycc: announced, not gone
         from numba.pycc import CC
 
-        fns = _copies(sw, lambda f: f if f.__name__ == "plant_period" else numba.njit(f))
+        fns = _copies(sw, lambda f: f if f.__name__ == "plant_period_packed" else numba.njit(f))
         cc = CC(_ahead_name(sw))
         cc.output_dir = str(cache_dir() / "aot")
         cc.verbose = False
-        cc.export("plant_period", AHEAD_SIGNATURE)(fns["plant_period"])
+        cc.export("plant_period_packed", AHEAD_SIGNATURE)(fns["plant_period_packed"])
         cc.compile()
     _compiled.pop(sw, None)
     return Path(cc.output_dir)

@@ -34,7 +34,7 @@ from plant_emulator.contact import ContactParams
 from plant_emulator.elements import calibration, joint, sensor
 
 _unpack_state = struct.Struct(f"={kn.N_STATE}d").unpack_from  # the kernel's outputs (float64, native order)
-NOISE_BLOCK = 8192  # standard normals drawn at a time for the sensor's noise
+NOISE_BLOCK = kn.NOISE_BLOCK  # standard normals drawn at a time for the sensor's noise
 _warmed_up = set()  # the compiled kernel variants called once in this process (compiled or loaded)
 
 @dataclass(frozen=True, slots=True)
@@ -132,6 +132,7 @@ class PlantData:
         "q1", "q2", "qd1", "qd2", "t", "k", "pass_index", "workpiece", "Fn", "Ft", "Fx", "Fy", "Sn_mm",
         "h_surface_mm", "s_mm", "fn_peak", "last_index", "meas_x", "meas_y", "rng", "tau1", "tau2",
         "tau_delivered", "s", "s_view", "ds", "js", "ss", "ps", "noise",  # ds .. ps: the kernel elements' data_slot
+        "X",  # the compiled kernel's: s .. noise are views of it (kernel.plant_period_packed); None: Python kernel
     )
 
     def __init__(self, model: PlantModel, cfg: Config):
@@ -154,14 +155,24 @@ class PlantData:
         # the static load of the start pose: the drives deliver it, the springs carry it
         g1, g2 = bias_forces(model.arm, self.q1, self.q2, 0.0, 0.0)
         self.tau_delivered = (g1, g2)
-        self.s = model.arrays([0.0] * kn.N_STATE)
-        self.s_view = memoryview(self.s) if model.kernel_name == "compiled" else None  # step()'s read of s
         start = StartState(self.q1, self.q2, g1, g2, self.Fx, self.Fy)
-        for v in kernel_elements():  # each element's state, in the array the kernel takes it in
-            state = v.hook("initial_state")(model.element_params[v.name], start)
-            setattr(self, v.hook("data_slot"), model.arrays(state))
-        # (zeros made as an array directly: through a list of 8192 floats it costs 0.2 ms a run)
-        self.noise = np.zeros(NOISE_BLOCK) if model.kernel_name == "compiled" else [0.0] * NOISE_BLOCK
+        states = {v.hook("data_slot"): v.hook("initial_state")(model.element_params[v.name], start)
+                  for v in kernel_elements()}  # each element's state
+        if model.kernel_name == "compiled":
+            # one array, the kernel's X, and each part of it a view (s, ds, js, ps, noise, ss at kernel.XDS0 ...)
+            X = np.zeros(kn.XSS0 + len(states["ss"]))
+            X[kn.XDS0:kn.XJS0], X[kn.XJS0:kn.XPS0], X[kn.XPS0:kn.XNOISE0] = states["ds"], states["js"], states["ps"]
+            X[kn.XSS0:] = states["ss"]
+            self.X = X
+            self.s, self.ds, self.js = X[:kn.XDS0], X[kn.XDS0:kn.XJS0], X[kn.XJS0:kn.XPS0]
+            self.ps, self.noise, self.ss = X[kn.XPS0:kn.XNOISE0], X[kn.XNOISE0:kn.XSS0], X[kn.XSS0:]
+            self.s_view = memoryview(self.s)  # step()'s read of s
+        else:
+            self.X = self.s_view = None
+            self.s = [0.0] * kn.N_STATE
+            for slot, state in states.items():
+                setattr(self, slot, list(state))
+            self.noise = [0.0] * NOISE_BLOCK
         self.ss[sensor.NOISE_I] = float(NOISE_BLOCK)  # empty: the first step draws a block
         self.meas_x, self.meas_y = self.ss[sensor.OUT_X], self.ss[sensor.OUT_Y]
 
@@ -233,14 +244,19 @@ def step(model: PlantModel, data: PlantData, tau1: float, tau2: float, n: int | 
         data.noise[:] = data.rng.standard_normal(NOISE_BLOCK).tolist()
         ss[sensor.NOISE_I] = 0.0
 
-    s = data.s
-    model.kernel(n, tau1, tau2, scan, dscan, data.q1, data.q2, data.qd1, data.qd2, data.k,
-                 -1 if data.last_index is None else data.last_index, data.s_mm, model.params, s, wp.before, wp.after,
-                 data.ds, data.js, ss, data.noise, data.ps)
-    # the outputs, read back in one go (the compiled kernel's s is an array: its doubles unpacked from a view
-    # held since the data was made, the same floats as s.tolist() for a fraction of numpy's call)
+    li = -1 if data.last_index is None else data.last_index
+    if data.X is not None:  # compiled: the state arrays as one (kernel.plant_period_packed)
+        model.kernel(n, tau1, tau2, scan, dscan, data.q1, data.q2, data.qd1, data.qd2, data.k, li, data.s_mm,
+                     model.params, data.X, wp.before, wp.after)
+        # the outputs, read back in one go: s's doubles unpacked from a view held since the data was made (the
+        # same floats as s.tolist() for a fraction of numpy's call)
+        out = _unpack_state(data.s_view)
+    else:
+        model.kernel(n, tau1, tau2, scan, dscan, data.q1, data.q2, data.qd1, data.qd2, data.k, li, data.s_mm,
+                     model.params, data.s, wp.before, wp.after, data.ds, data.js, ss, data.noise, data.ps)
+        out = data.s
     (data.q1, data.q2, data.qd1, data.qd2, data.Fn, data.Ft, data.Fx, data.Fy, data.Sn_mm, data.h_surface_mm,
-     data.s_mm, data.fn_peak, li, k, td1, td2) = _unpack_state(data.s_view) if data.s_view is not None else s
+     data.s_mm, data.fn_peak, li, k, td1, td2) = out
     data.k = k = int(k)
     data.t = k * dt
     li = int(li)

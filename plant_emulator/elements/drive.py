@@ -26,6 +26,7 @@ BANDWIDTH_ON, KT1, KT2, RIPPLE, RIPPLE_P, AD11, AD12, AD21, AD22, BD1, BD2 = ran
 N_PARAMS = 11
 # state: (torque, its rate) per joint
 TAU1, TAUD1, TAU2, TAUD2 = range(4)
+N_STATE = 4  # the state's length
 
 
 def params(d, dt: float) -> list[float]:

@@ -41,6 +41,7 @@ from protocol.registry import Section
 N_PARAMS = 22
 # state: the motor side (two-mass joints), the LuGre bristles' deflection (rad)
 TH1, TH2, THD1, THD2, Z1, Z2 = range(6)
+N_STATE = 6  # the state's length
 
 
 def params(j) -> list[float]:

@@ -23,6 +23,7 @@ FORCE_ON, OMEGA, VIB1, VIB2, DRIFT_PER_S, WEAR_ON, WEAR_PER_AREA = range(7)
 N_PARAMS = 7
 # state: the area cut so far (mm^2, per unit width), the wheel's radius loss (mm)
 AREA_MM2, WEAR_MM = range(2)
+N_STATE = 2  # the state's length
 
 
 def params(pr, grinding, total_s: float) -> list[float]:
