@@ -129,17 +129,40 @@ def encode(msg: Message | Hello, auth=None) -> bytes:
     return out + auth.tag(role, out, TAG_BYTES)
 
 
+def joint_state_encoder(auth=None):
+    """The one JointState encoding, with its key bound: a function of the fields (sender_id, seq, plant_time_ns,
+    send_time_ns, q1, q2, qd1, qd2, fx, fy, flags, pass_index) -> the frame (header + body, CRC32, the plant
+    role's tag under `auth`). The plant's send every cycle (protocol.transport.Transport.send_state) keeps one per
+    key: the struct, the CRC and the keyed hash state are looked up once, and a frame costs one Python call (on
+    this VM right after the timer's sleep ~8 against ~12 us for encode_joint_state's three, docs/plant.md)."""
+    version = PROTOCOL_VERSION if auth is None else _VERSION_AUTH
+    pack, crc_pack, crc32 = _JS.pack, _CRC.pack, _crc32
+    tag_copy = None if auth is None else auth.prototype(ROLE_PLANT, TAG_BYTES).copy
+
+    def encode(sender_id: int, seq: int, plant_time_ns: int, send_time_ns: int, q1: float, q2: float, qd1: float,
+               qd2: float, fx: float, fy: float, flags: int, pass_index: int) -> bytes:
+        try:
+            body = pack(MAGIC, version, MSG_JOINT_STATE, sender_id, seq, plant_time_ns, send_time_ns, q1, q2, qd1, qd2,
+                        fx, fy, flags, pass_index)
+        except struct.error as exc:
+            raise ValueError(f"JointState: field out of range: {exc}") from exc
+        out = body + crc_pack(crc32(body))
+        if tag_copy is None:
+            return out
+        h = tag_copy()  # the keyed, personalised prototype's copy (protocol.security.Authenticator)
+        h.update(out)
+        return out + h.digest()
+
+    return encode
+
+
 def encode_joint_state(sender_id: int, seq: int, plant_time_ns: int, send_time_ns: int, q1: float, q2: float,
                        qd1: float, qd2: float, fx: float, fy: float, flags: int, pass_index: int,
                        auth=None) -> bytes:
-    """encode(JointState(...), auth) from the fields themselves: the one JointState encoding (encode calls it),
-    and the plant's per-cycle send (protocol.transport.Transport.send_state) without building the message."""
-    try:
-        body = _JS.pack(MAGIC, PROTOCOL_VERSION if auth is None else _VERSION_AUTH, MSG_JOINT_STATE, sender_id, seq,
-                        plant_time_ns, send_time_ns, q1, q2, qd1, qd2, fx, fy, flags, pass_index)
-    except struct.error as exc:
-        raise ValueError(f"JointState: field out of range: {exc}") from exc
-    return _sealed(body, auth, ROLE_PLANT)
+    """encode(JointState(...), auth) from the fields themselves (encode calls it): joint_state_encoder(auth)'s
+    frame."""
+    return joint_state_encoder(auth)(sender_id, seq, plant_time_ns, send_time_ns, q1, q2, qd1, qd2, fx, fy, flags,
+                                     pass_index)
 
 
 def encode_torque_command(sender_id: int, seq: int, state_seq: int, state_send_time_ns: int, send_time_ns: int,

@@ -46,7 +46,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from protocol.codec import DecodeError, encode_joint_state, encode_torque_command
+from protocol.codec import DecodeError, encode_torque_command, joint_state_encoder
 from protocol.faults import FaultConfig, FaultInjector, corrupt_bytes
 from protocol.freshness import RestartGuard, SeqWindow
 from protocol.messages import STATUS_STOPPING, Heartbeat, Hello, JointState, Message, Role, TorqueCommand
@@ -287,6 +287,9 @@ class InboundFilter:
             self._log_pending[reason] = pending
 
 
+_NO_KEY = object()  # Transport._state_encoding before its first encoder
+
+
 class Transport(ABC):
     """One bidirectional link between the plant and the controller.
 
@@ -317,6 +320,9 @@ class Transport(ABC):
         self.handshake = SessionHandshake(role, auth) if auth is not None else None
         self.session_auth = None  # the current session's Authenticator (None: no session yet)
         self.unsent_no_session = 0  # messages send() dropped because no session key existed yet
+        # send_state's encoder (protocol.codec.joint_state_encoder) and the key it was made for, remade when the
+        # key changes (_NO_KEY: none made yet)
+        self._state_encoding: tuple = (_NO_KEY, None)
         self._sender_id = 0  # ours, from the last heartbeat we sent (a Hello carries it)
         self._session_lock = threading.Lock()  # a key change and its stream resets, as one step
         self.filter = InboundFilter(role, filter_config, clock=clock, name=name,
@@ -503,8 +509,11 @@ class Transport(ABC):
         if auth is None and self.handshake is not None:
             self.unsent_no_session += 1  # no session key yet: as send() does
             return
-        item = self._control_item(encode_joint_state(sender_id, seq, plant_time_ns, send_time_ns, q1, q2, qd1, qd2,
-                                                     fx, fy, flags, pass_index, auth))
+        key, encode = self._state_encoding
+        if key is not auth:  # the first state under this key (a session's, or the rig's)
+            key, encode = self._state_encoding = (auth, joint_state_encoder(auth))
+        item = self._control_item(encode(sender_id, seq, plant_time_ns, send_time_ns, q1, q2, qd1, qd2, fx, fy, flags,
+                                         pass_index))
         self.sent += 1
         self._write(item)
 
@@ -518,8 +527,11 @@ class Transport(ABC):
         auth = self.auth if self.handshake is None else self.session_auth
         if auth is None and self.handshake is not None:
             return
-        self._control_item(encode_joint_state(sender_id, seq, plant_time_ns, send_time_ns, q1, q2, qd1, qd2, fx, fy,
-                                              flags, pass_index, auth))
+        key, encode = self._state_encoding
+        if key is not auth:
+            key, encode = self._state_encoding = (auth, joint_state_encoder(auth))
+        self._control_item(encode(sender_id, seq, plant_time_ns, send_time_ns, q1, q2, qd1, qd2, fx, fy, flags,
+                                  pass_index))
 
     def send_command(self, sender_id: int, seq: int, state_seq: int, state_send_time_ns: int, send_time_ns: int,
                      tau1: float, tau2: float, kn: float, flags: int) -> None:

@@ -195,15 +195,16 @@ def _documented_bytes(fmt: str, mtype: int, fields, key: bytes | None, person: b
 
 
 def test_encode_joint_state_from_fields_is_encode_of_the_message():
-    """codec.encode_joint_state (the plant's per-cycle path) and encode(JointState) give the documented layout's
-    bytes (built by hand, not by the codec they share), for random fields, signs, non-finite floats and the range
-    edges; out-of-range integers raise ValueError as encode does."""
+    """codec.encode_joint_state, the encoder of one key the plant's per-cycle path reuses (joint_state_encoder) and
+    encode(JointState) give the documented layout's bytes (built by hand, not by the codec they share), for random
+    fields, signs, non-finite floats and the range edges; out-of-range integers raise ValueError as encode does."""
     from protocol.security import Authenticator
 
     rng = random.Random(3)
     key = bytes(range(1, 33))
     auth = Authenticator(key)
     floats = [0.0, -0.0, 1e300, -1e-300, math.inf, -math.inf, math.nan]
+    encoders = {None: codec.joint_state_encoder(None), auth: codec.joint_state_encoder(auth)}  # one per key, reused
     for i in range(300):
         f = [rng.choice(floats) if i % 5 == 0 else rng.uniform(-1e3, 1e3) for _ in range(6)]
         ints = [rng.randrange(2**32), rng.randrange(2**64), rng.randrange(-2**63, 2**63), rng.randrange(-2**63, 2**63)]
@@ -212,12 +213,16 @@ def test_encode_joint_state_from_fields_is_encode_of_the_message():
         for a, k in ((None, None), (auth, key)):
             want = _documented_bytes("IQqq6dII", codec.MSG_JOINT_STATE, (*ints, *f, flags, pass_index), k, b"gh-plant")
             assert codec.encode_joint_state(*ints, *f, flags, pass_index, a) == want
+            assert encoders[a](*ints, *f, flags, pass_index) == want  # the plant's send_state's encoder
             assert encode(m, a) == want
     for bad in (dict(sender_id=2**32), dict(seq=-1), dict(flags=-1), dict(pass_index=2**32)):
         m = js(**bad)
         with pytest.raises(ValueError):
             codec.encode_joint_state(m.sender_id, m.seq, m.plant_time_ns, m.send_time_ns, *m.q, *m.qdot,
                                      *m.force_N, m.flags, m.pass_index)
+        with pytest.raises(ValueError):
+            encoders[auth](m.sender_id, m.seq, m.plant_time_ns, m.send_time_ns, *m.q, *m.qdot, *m.force_N, m.flags,
+                           m.pass_index)
 
 
 def test_encode_torque_command_from_fields_is_encode_of_the_message():

@@ -24,14 +24,19 @@ CYCLES = 300
 
 def _run(sets: list[str], warm: bool, monkeypatch) -> tuple:
     encodes = []
-    real = transport_mod.encode_joint_state
+    real = transport_mod.joint_state_encoder
 
-    def counting(*a, **kw):
-        out = real(*a, **kw)
-        encodes.append(out)
-        return out
+    def counting_encoder(auth=None):  # send_state's and warm_send_state's encoder of a key, every frame counted
+        encode = real(auth)
 
-    monkeypatch.setattr(transport_mod, "encode_joint_state", counting)
+        def counting(*a):
+            out = encode(*a)
+            encodes.append(out)
+            return out
+
+        return counting
+
+    monkeypatch.setattr(transport_mod, "joint_state_encoder", counting_encoder)
     warms = []
 
     def before_cycle(k, plant, controller):
@@ -42,7 +47,7 @@ def _run(sets: list[str], warm: bool, monkeypatch) -> tuple:
     tap: list[bytes] = []
     run = run_pair(load_config(CONFIGS / "case3_1khz_tuned.yaml", ["scenario.passes=1", *sets]), cycles=CYCLES,
                    auth=AUTH, before_cycle=before_cycle, plant_tap=tap, done_phase=False)
-    monkeypatch.setattr(transport_mod, "encode_joint_state", real)
+    monkeypatch.setattr(transport_mod, "joint_state_encoder", real)
     run.plant_tap = tap
     return run, tap, encodes, warms
 
@@ -100,6 +105,25 @@ def test_warm_send_state_writes_and_counts_nothing_and_needs_the_session_key():
     plant.send_state(*fields)
     assert len(made) == 2 and made[0] == made[1] == written[0]  # the very bytes send_state then wrote
     assert plant.sent == 1
+
+
+def test_send_state_seals_under_the_key_of_the_session_it_runs_in():
+    """send_state keeps its encoder per key: after a new session (plant.serve's next controller) its frames carry
+    the new session's tag, and the old session's key no longer verifies them."""
+    plant = LoopbackTransport("plant", auth=AUTH)
+    written = []
+    plant._write = written.append
+    fields = (7, 1, 10**9, 5, 0.1, 0.2, 0.3, 0.4, 1.0, 2.0, 0, 1)
+    first = plant.adopt_session(5, 6)
+    plant.send_state(*fields)
+    plant.warm_send_state(*fields)
+    second = plant.adopt_session(7, 8)
+    plant.send_state(*fields)
+    assert written[0] == codec.encode_joint_state(*fields, first)
+    assert written[1] == codec.encode_joint_state(*fields, second) != written[0]
+    assert type(codec.decode(written[1], second, hello_auth=AUTH)) is JointState
+    with pytest.raises(codec.DecodeError, match="mac"):
+        codec.decode(written[1], first, hello_auth=AUTH)
 
 
 def test_warm_cycle_key_is_a_bool():
