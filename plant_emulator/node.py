@@ -254,7 +254,8 @@ class PlantNode(Node):
     def warm_cycle(self) -> None:
         """Before a deadline, in the timer's spin (plant.warm_cycle; the daemon's loop passes it to the timer):
         the native code the next cycle reaches first, run once on scratch data, so that the cycle does not
-        meet it cold after the sleep: the state as it stands encoded and sealed but not sent (nothing counted),
+        meet it cold after the sleep: the receive's (Transport.warm_recv: Zenoh's pull ring read, a sample it
+        holds kept for the drain), the state as it stands encoded and sealed but not sent (nothing counted),
         and the physics step (its wrapper and the kernel's call) with nothing to step on a scratch plant of its
         own. Changes no state of the plant's. It only saves time: an exception in it is logged once and turns it
         off for the rest of the session; it never leaves here (it would end the live run mid-cut)."""
@@ -262,6 +263,7 @@ class PlantNode(Node):
             return
         try:
             data = self.data
+            self.transport.warm_recv()  # the receive's native code (Zenoh's pull ring), for the cycle's drain
             self.transport.warm_send_state(self.sender_id, self.seq, int(round(data.t * 1e9)), self.now_ns(),
                                            *data.encoders(self.model), data.Fx, data.Fy, 0, data.pass_index)
             step(self.model, self._warm_data, data.tau1, data.tau2, n=0)

@@ -554,6 +554,11 @@ class Transport(ABC):
         """The caller's loop is about to sleep until its next deadline: a moment for a backend's own threads
         (protocol.zenoh_transport's pull waker) that costs the loop nothing."""
 
+    def warm_recv(self) -> None:  # noqa: B027  (a hook: most backends need nothing)
+        """The live plant's warm-up in the timer's spin (plant.warm_cycle): a backend whose receive runs native
+        code of its own (protocol.zenoh_transport's pull ring) runs it once now, so that the cycle's drain after
+        the deadline does not meet it cold. Takes in, drops, decodes and reorders nothing."""
+
     def recv(self, timeout_s: float | None = 0.0) -> Message | None:
         with self._queue_cv:
             if not self._queue:

@@ -147,6 +147,7 @@ class ZenohTransport(Transport):
             # Subscribers first: the peer's wait_for_peer() then sees us as soon as we exist.
             rx_keys = [self.keys.command if plant else self.keys.state, self.keys.heartbeat(role.peer.label)]
             self._pull = None
+            self._held = None  # rx='pull': a sample warm_recv() took out of the ring, for the next recv()
             if self.config.rx == "pull":
                 # the control key into a ring (a full ring drops its oldest, never blocks Zenoh), taken by
                 # recv() in the caller's thread; heartbeats by callback as always (they also wake recv())
@@ -231,7 +232,11 @@ class ZenohTransport(Transport):
                 if gen is not None:
                     self._waker.disarm(gen)
                 return msg
-            sample = self._pull.try_recv()
+            sample = self._held
+            if sample is None:
+                sample = self._pull.try_recv()
+            else:  # the sample warm_recv() took out of the ring: the oldest there was
+                self._held = None
             if sample is None:
                 if self._closed or (timeout_s is not None and timeout_s <= 0.0):
                     return None
@@ -249,6 +254,14 @@ class ZenohTransport(Transport):
                 if gen is not None:
                     self._waker.disarm(gen)
                 return msg
+
+    def warm_recv(self) -> None:
+        """rx='pull' (plant.warm_cycle, in the timer's spin): the control key's ring read once (its try_recv right
+        after the sleep costs ~3 us, warmed ~0.7: bench/bench_cold_calls.py), so that the cycle's drain after the
+        deadline meets it warm. A sample it takes is held, first in line for the next recv(), which takes it as
+        it would have taken it from the ring: nothing is decoded, counted, dropped or reordered here."""
+        if self._pull is not None and self._held is None:
+            self._held = self._pull.try_recv()
 
     def idle(self) -> None:
         """The loop is about to sleep (the live plant, after its wait for the answer): the pull waker's

@@ -133,6 +133,27 @@ def test_pull_receive_path_exchanges_filters_and_times_out(endpoint, closing):
     assert time.monotonic() - t0 >= 0.29
 
 
+def test_pull_warm_recv_takes_nothing_in_and_keeps_the_order(endpoint, closing):
+    """warm_recv (the live plant's warm-up in the timer's spin) reads the ring once: a sample it takes out is
+    neither decoded nor counted there, and the next recv() returns it first, then the rest in their order."""
+    plant, ctrl = open_pair(endpoint, closing, plant_cfg=ZenohConfig(listen_endpoints=[endpoint], rx="pull"))
+    handshake(plant, ctrl)
+    time.sleep(0.1)
+    assert plant.recv(0.0) is None  # the heartbeat's wake sample taken (and skipped): the ring is empty
+    plant.warm_recv()
+    assert plant._held is None
+    received = plant.received
+    for seq in range(1, 4):
+        ctrl.send(TorqueCommand(CTRL_ID, seq, seq, 0, time.monotonic_ns(), (1.5, -seq * 0.5)))
+    time.sleep(0.3)
+    plant.warm_recv()
+    plant.warm_recv()  # one sample held at most
+    assert plant._held is not None and plant.received == received  # taken out of the ring, not received
+    got = [plant.recv(0.0) for _ in range(3)]
+    assert [m.state_seq for m in got] == [1, 2, 3]
+    assert plant.recv(0.0) is None and plant.received == received + 3 and plant.rejects == {}
+
+
 def test_second_controller_rejected_and_counted(endpoint, closing):
     plant, ctrl = open_pair(endpoint, closing)
     handshake(plant, ctrl)
