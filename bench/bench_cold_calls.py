@@ -12,8 +12,10 @@ Pieces: an empty Python call; a NamedTuple built by its own __new__ and by tuple
 the plant's state sent through the loopback transport (MAC on, session key) as send(JointState(...)) and as
 send_state(...); the physics kernel's call with n = 0 (its arguments only) and n = 20 (a 1 kHz period); the
 kernel's 16 outputs read by ndarray.tolist() and by struct.unpack_from on a held memoryview; try_recv() on an
-empty Zenoh RingChannel; the state's encoding alone (encode_joint_state, session key), and an alternative to it
-the plant does not use: the frame held in a buffer, one numba call writing its send time, flags and CRC32, then
+empty Zenoh RingChannel and the plant's drain on one (ZenohTransport rx=pull recv(0.0); its warmed column
+with warm_recv(), what plant.warm_cycle runs); the state's encoding alone (encode_joint_state, session key; and
+the encoder of that key send_state keeps, codec.joint_state_encoder), and an alternative to it the plant does
+not use: the frame held in a buffer, one numba call writing its send time, flags and CRC32, then
 the keyed BLAKE2s tag (compiled_seal: byte-for-byte the codec's, checked at start).
 
 Each piece three ways: the mean of a hot loop; right after the sleep and spin; and right after the sleep and
@@ -63,7 +65,7 @@ def after_spin_us(fn, n: int, sleep_s: float, spin_ns: int, warm: bool = False, 
         time.sleep(sleep_s)
         deadline = _clock() + spin_ns
         if warm:
-            fn()
+            getattr(fn, "warm", fn)()  # a piece's own warm-up where it has one (the pull ring's warm_recv)
             if resleep_s > 0.0:
                 time.sleep(resleep_s)
                 deadline = _clock() + spin_ns
@@ -88,7 +90,7 @@ def pieces(config: str = "configs/case3_1khz_tuned.yaml") -> dict:
 
     from hil_core.config_load import load_config
     from plant_emulator.plant import PlantData, PlantModel
-    from protocol.codec import encode_joint_state
+    from protocol.codec import encode_joint_state, joint_state_encoder
     from protocol.loopback import LoopbackTransport
     from protocol.messages import JointState
     from protocol.security import Authenticator
@@ -107,9 +109,11 @@ def pieces(config: str = "configs/case3_1khz_tuned.yaml") -> dict:
         zc.insert_json5(k, v)
     session = zenoh.open(zc)
     ring = session.declare_subscriber("bench/cold", zenoh.handlers.RingChannel(64))
+    pull = pull_transport()
     new = tuple.__new__
 
     seal = compiled_seal(t)
+    encoder = joint_state_encoder(t.session_auth)
 
     def kernel_call(n):
         if data.X is not None:  # compiled: the state arrays packed in one (kernel.plant_period_packed)
@@ -131,12 +135,41 @@ def pieces(config: str = "configs/case3_1khz_tuned.yaml") -> dict:
         "kernel outputs: tolist()": (lambda: data.s.tolist()) if view is not None else None,
         "kernel outputs: unpack_from(view)": (lambda: unpack(view)) if view is not None else None,
         "zenoh try_recv(), empty ring": ring.try_recv,
+        "ZenohTransport rx=pull recv(0.0), empty ring (warmed: warm_recv)": pull,
         "encode_joint_state(...), MAC": lambda: encode_joint_state(7, 1, 10**9, 5, 0.1, 0.2, 0.3, 0.4, 1.0, 2.0, 0, 1,
                                                                      t.session_auth),
+        "joint_state_encoder(key)(...), MAC (send_state's)": lambda: encoder(7, 1, 10**9, 5, 0.1, 0.2, 0.3, 0.4, 1.0,
+                                                                             2.0, 0, 1),
         "compiled seal (send time, flags, CRC) + MAC": seal,
     }
     p.update(controller_pieces(cfg))
-    return {k: v for k, v in p.items() if v is not None}, session
+    return {k: v for k, v in p.items() if v is not None}, (session, pull)
+
+
+def pull_transport():
+    """The plant's drain on an empty ring: recv(0.0) of a ZenohTransport with rx=pull (a controller's transport
+    paired with it on a loopback port), as the live plant's cycle calls it; its `warm` is warm_recv(), what
+    plant.warm_cycle runs in the spin."""
+    import socket
+
+    from protocol.zenoh_transport import ZenohConfig, ZenohTransport
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    plant = ZenohTransport("plant", ZenohConfig(listen_endpoints=[endpoint], rx="pull"))
+    ctrl = ZenohTransport("controller", ZenohConfig(connect_endpoints=[endpoint]))
+    assert ctrl.wait_for_peer(5.0) and plant.wait_for_peer(5.0)
+    time.sleep(0.2)
+    while plant.recv(0.0) is not None:
+        pass
+
+    def recv():
+        return plant.recv(0.0)
+
+    recv.warm = plant.warm_recv
+    recv.transports = (plant, ctrl)  # held open while the bench runs
+    return recv
 
 
 def controller_pieces(cfg) -> dict:
