@@ -156,6 +156,11 @@ class PlantNode(Node):
         self.rec.reset()
         self.counts = dict.fromkeys(COUNTS, 0)  # reported in plant_metrics.json["commands"]
         self.drive = DriveTorque(self.cfg, self.model, self.hold_bw_hz, self.counts)  # the torque of cycle k
+        # warm_cycle()'s scratch drive: its own mailbox, miss policy and counters, fed the command the plant's drive
+        # last applied; nothing reads what it chooses
+        self._warm_drive = None
+        if self.cfg.plant.warm_cycle:
+            self._warm_drive = DriveTorque(self.cfg, self.model, self.hold_bw_hz, dict.fromkeys(COUNTS, 0))
         self.answers = AnswerLedger(self.clock_mode)  # state seq -> cycle, round trips, hits
         self.kn = KnSwitchLatency(self.cfg.control.F_nmax_N, self.cfg.control.hysteresis_N,
                                   KN_EVENT_TIMEOUT_S / self.Ts, self.kn_budget_us)
@@ -255,7 +260,8 @@ class PlantNode(Node):
         """Before a deadline, in the timer's spin (plant.warm_cycle; the daemon's loop passes it to the timer):
         the native code the next cycle reaches first, run once on scratch data, so that the cycle does not
         meet it cold after the sleep: the receive's (Transport.warm_recv: Zenoh's pull ring read, a sample it
-        holds kept for the drain), the state as it stands encoded and sealed but not sent (nothing counted),
+        holds kept for the drain), the drive's choice of torque (on a scratch drive of its own, given the command
+        the plant's drive last applied), the state as it stands encoded and sealed but not sent (nothing counted),
         and the physics step (its wrapper and the kernel's call) with nothing to step on a scratch plant of its
         own. Changes no state of the plant's. It only saves time: an exception in it is logged once and turns it
         off for the rest of the session; it never leaves here (it would end the live run mid-cut)."""
@@ -264,6 +270,12 @@ class PlantNode(Node):
         try:
             data = self.data
             self.transport.warm_recv()  # the receive's native code (Zenoh's pull ring), for the cycle's drain
+            cmd, k = self.drive.last_cmd, self.k + 1
+            delay = self.drive.mailbox.delay
+            if cmd is not None and k >= delay:  # the drive's choice of the next cycle's torque, on the scratch drive
+                wd = self._warm_drive
+                wd.mailbox.post(k - delay, cmd, k)
+                wd.choose(k, self._warm_data)
             self.transport.warm_send_state(self.sender_id, self.seq, int(round(data.t * 1e9)), self.now_ns(),
                                            *data.encoders(self.model), data.Fx, data.Fy, 0, data.pass_index)
             step(self.model, self._warm_data, data.tau1, data.tau2, n=0)

@@ -88,6 +88,9 @@ def test_warm_cycle_changes_nothing_the_plant_sends_or_records(sets, monkeypatch
     assert wd.k == pd.k == 0 and (wd.q1, wd.qd1) == (pd.q1, pd.qd1)
     if warm.plant.model.sensor_on:  # its noise block was drawn before the loop, not in a warm-up
         assert wd.ss[sensor.NOISE_I] == 0.0
+    # and the scratch drive chose the command the plant's drive had applied, in (nearly) every warm-up
+    drive = warm.plant._warm_drive
+    assert drive.counts["commands_applied"] >= len(warms) - 2 and drive.last_cmd is not None
 
 
 def test_warm_send_state_writes_and_counts_nothing_and_needs_the_session_key():
