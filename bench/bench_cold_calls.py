@@ -289,7 +289,7 @@ def main() -> int:
     ap.add_argument("--out", help="write the figures as JSON here")
     a = ap.parse_args()
     rt = hold_rt() if a.rt else "normal priority"
-    p, _session = pieces(a.config)
+    p, (_session, pull) = pieces(a.config)
     p = {k: v for k, v in p.items() if k.startswith(a.only)}
     load0 = os.getloadavg()[0]
     rounds = {name: {"hot": [], "after_spin": [], "warmed_in_spin": [], "warmed_then_slept": []} for name in p}
@@ -311,6 +311,8 @@ def main() -> int:
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         Path(a.out).write_text(json.dumps(res, indent=1))
+    for t in pull.transports:  # (left open, the Zenoh sessions hold up the interpreter's exit)
+        t.close()
     return 0
 
 
