@@ -259,8 +259,8 @@ class PlantNode(Node):
     def warm_cycle(self) -> None:
         """Before a deadline, in the timer's spin (plant.warm_cycle; the daemon's loop passes it to the timer):
         the native code the next cycle reaches first, run once on scratch data, so that the cycle does not
-        meet it cold after the sleep: the receive's (Transport.warm_recv: Zenoh's pull ring read, a sample it
-        holds kept for the drain), the drive's choice of torque (on a scratch drive of its own, given the command
+        meet it cold after the sleep: the receive's (Transport.warm_recv: Zenoh's recv(0.0) run, what it takes
+        kept for the drain), the drive's choice of torque (on a scratch drive of its own, given the command
         the plant's drive last applied), the state as it stands encoded and sealed but not sent (nothing counted),
         and the physics step (its wrapper and the kernel's call) with nothing to step on a scratch plant of its
         own. Changes no state of the plant's. It only saves time: an exception in it is logged once and turns it
@@ -269,7 +269,7 @@ class PlantNode(Node):
             return
         try:
             data = self.data
-            self.transport.warm_recv()  # the receive's native code (Zenoh's pull ring), for the cycle's drain
+            self.transport.warm_recv()  # the receive's code (Zenoh's pull ring), for the cycle's drain
             cmd, k = self.drive.last_cmd, self.k + 1
             delay = self.drive.mailbox.delay
             if cmd is not None and k >= delay:  # the drive's choice of the next cycle's torque, on the scratch drive

@@ -557,7 +557,8 @@ class Transport(ABC):
     def warm_recv(self) -> None:  # noqa: B027  (a hook: most backends need nothing)
         """The live plant's warm-up in the timer's spin (plant.warm_cycle): a backend whose receive runs native
         code of its own (protocol.zenoh_transport's pull ring) runs it once now, so that the cycle's drain after
-        the deadline does not meet it cold. Takes in, drops, decodes and reorders nothing."""
+        the deadline does not meet it cold; what it takes in, the next recv() returns first (nothing dropped or
+        reordered)."""
 
     def recv(self, timeout_s: float | None = 0.0) -> Message | None:
         with self._queue_cv:

@@ -147,7 +147,7 @@ class ZenohTransport(Transport):
             # Subscribers first: the peer's wait_for_peer() then sees us as soon as we exist.
             rx_keys = [self.keys.command if plant else self.keys.state, self.keys.heartbeat(role.peer.label)]
             self._pull = None
-            self._held = None  # rx='pull': a sample warm_recv() took out of the ring, for the next recv()
+            self._held = None  # rx='pull': the message warm_recv() took, for the next recv()
             if self.config.rx == "pull":
                 # the control key into a ring (a full ring drops its oldest, never blocks Zenoh), taken by
                 # recv() in the caller's thread; heartbeats by callback as always (they also wake recv())
@@ -222,6 +222,10 @@ class ZenohTransport(Transport):
         timer thread's at the deadline, or a heartbeat's)."""
         if self._pull is None:
             return super().recv(timeout_s)
+        msg = self._held
+        if msg is not None:  # what warm_recv() took: the next message there was
+            self._held = None
+            return msg
         gen = None
         queue = self._queue
         while True:
@@ -232,11 +236,7 @@ class ZenohTransport(Transport):
                 if gen is not None:
                     self._waker.disarm(gen)
                 return msg
-            sample = self._held
-            if sample is None:
-                sample = self._pull.try_recv()
-            else:  # the sample warm_recv() took out of the ring: the oldest there was
-                self._held = None
+            sample = self._pull.try_recv()
             if sample is None:
                 if self._closed or (timeout_s is not None and timeout_s <= 0.0):
                     return None
@@ -256,12 +256,13 @@ class ZenohTransport(Transport):
                 return msg
 
     def warm_recv(self) -> None:
-        """rx='pull' (plant.warm_cycle, in the timer's spin): the control key's ring read once (its try_recv right
-        after the sleep costs ~3 us, warmed ~0.7: bench/bench_cold_calls.py), so that the cycle's drain after the
-        deadline meets it warm. A sample it takes is held, first in line for the next recv(), which takes it as
-        it would have taken it from the ring: nothing is decoded, counted, dropped or reordered here."""
+        """rx='pull' (plant.warm_cycle, in the timer's spin): recv(0.0) run once, so that the cycle's drain after
+        the deadline meets its code warm (the ring's try_recv right after the sleep ~2-3 us, warmed ~0.4; the
+        whole recv(0.0) ~3.9 against ~2.0 with the ring alone warmed: bench/bench_cold_calls.py). What it
+        returns (the next message, decoded, filtered and counted as any recv() does) is held, and the next
+        recv() returns it first: nothing is dropped or reordered, only taken in a little earlier."""
         if self._pull is not None and self._held is None:
-            self._held = self._pull.try_recv()
+            self._held = self.recv(0.0)
 
     def idle(self) -> None:
         """The loop is about to sleep (the live plant, after its wait for the answer): the pull waker's

@@ -133,22 +133,22 @@ def test_pull_receive_path_exchanges_filters_and_times_out(endpoint, closing):
     assert time.monotonic() - t0 >= 0.29
 
 
-def test_pull_warm_recv_takes_nothing_in_and_keeps_the_order(endpoint, closing):
-    """warm_recv (the live plant's warm-up in the timer's spin) reads the ring once: a sample it takes out is
-    neither decoded nor counted there, and the next recv() returns it first, then the rest in their order."""
+def test_pull_warm_recv_keeps_the_order_and_drops_nothing(endpoint, closing):
+    """warm_recv (the live plant's warm-up in the timer's spin) runs recv(0.0) once: the message it takes is the
+    next recv()'s, returned first, the rest after it in their order; an empty ring holds nothing."""
     plant, ctrl = open_pair(endpoint, closing, plant_cfg=ZenohConfig(listen_endpoints=[endpoint], rx="pull"))
     handshake(plant, ctrl)
     time.sleep(0.1)
     assert plant.recv(0.0) is None  # the heartbeat's wake sample taken (and skipped): the ring is empty
     plant.warm_recv()
-    assert plant._held is None
+    assert plant._held is None and plant.recv(0.0) is None
     received = plant.received
     for seq in range(1, 4):
         ctrl.send(TorqueCommand(CTRL_ID, seq, seq, 0, time.monotonic_ns(), (1.5, -seq * 0.5)))
     time.sleep(0.3)
     plant.warm_recv()
-    plant.warm_recv()  # one sample held at most
-    assert plant._held is not None and plant.received == received  # taken out of the ring, not received
+    plant.warm_recv()  # one message held at most
+    assert plant._held.state_seq == 1 and plant.received == received + 1
     got = [plant.recv(0.0) for _ in range(3)]
     assert [m.state_seq for m in got] == [1, 2, 3]
     assert plant.recv(0.0) is None and plant.received == received + 3 and plant.rejects == {}
