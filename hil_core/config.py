@@ -299,11 +299,13 @@ class PlantConfig(SectionWithVariants):
     # plant_metrics.json timing.cycle_parts; costs ~1 us a cycle
     cycle_parts: bool = Field(False, description="live plant: time the cycle's parts (plant_metrics.json "
                               "timing.cycle_parts, us); ~1 us a cycle")
-    # in the timer's spin before each deadline, the cycle's native code run once on scratch data (the state
-    # encoded and sealed but not sent, the kernel's call with nothing to step): after the sleep it is cold
+    # in the timer's spin before each deadline, the cycle's code run once (the receive, its message kept for the
+    # drain; the drive's choice on a scratch drive; the state encoded and sealed but not sent; the kernel's call
+    # with nothing to step): after the sleep it is cold
     warm_cycle: bool = Field(True, description="live plant: in the spin before each deadline, run the cycle's "
-                             "encoding and kernel call once on scratch data (nothing sent, no state changed; "
-                             "on CAN, with transport faults or before a session key: the kernel call alone)")
+                             "receive, torque choice, encoding and kernel call once (scratch data; what the "
+                             "receive takes is kept for the cycle; nothing sent, no state changed; on CAN, with "
+                             "transport faults or before a session key: no encoding)")
 
 
 class SafetyConfig(_Strict):
