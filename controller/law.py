@@ -337,6 +337,22 @@ class ShiftedReferenceLaw(PathLaw):
     # J^T F at the cap); wound in against friction on the slow approach it pushes the tool past its path
     integral_push_limit_mps2: float | None = None
 
+    # until the touch-off has registered the part the integral's push into the part (along n) bounded at this, m/s^2
+    # (None: as the rest): on the slow approach in contact the tool lags its path against static friction, and what
+    # the integral winds in meanwhile holds it past its path afterwards, and lets go over the next ~0.4 s of the part
+    touch_push_limit_mps2: float | None = None
+
+    def _touch_push_bound(self) -> None:
+        reg = self.registration
+        if self.touch_push_limit_mps2 is None or reg is None or reg.registered:
+            return
+        nx, ny = self.frame.nx, self.frame.ny
+        i_n = self._ix * nx + self._iy * ny
+        lim_in = self.touch_push_limit_mps2 / self.ki
+        if i_n > lim_in:
+            i_t = -self._ix * ny + self._iy * nx
+            self._ix, self._iy = lim_in * nx - i_t * ny, lim_in * ny + i_t * nx
+
     def _position_integral(self, ex: float, ey: float, dt: float) -> tuple[float, float]:
         if self.ki <= 0.0 or self._retract is not None:
             self._ix = self._iy = 0.0
@@ -361,6 +377,8 @@ class ShiftedReferenceLaw(PathLaw):
             i_n = min(max(ix * nx + iy * ny, -lim), lim_in)
             i_t = min(max(-ix * ny + iy * nx, -lim), lim)
             self._ix, self._iy = i_n * nx - i_t * ny, i_n * ny + i_t * nx
+        if self.touch_push_limit_mps2 is not None:
+            self._touch_push_bound()
         return self.ki * self._ix, self.ki * self._iy
 
     def _path_in_charge(self) -> bool:
@@ -436,6 +454,9 @@ class AdmittanceLaw(ShiftedReferenceLaw):
         return dz, dv, 0.0, 1.0 if self.engaged else 0.0, Fn
 
 
+RIPPLE_LOCKIN_HZ = 5.0  # the periodic ripple's demodulation low-pass: two stages pass 1/360 of a 95 Hz mix product
+
+
 def _smooth_min(a: float, b: float, width: float) -> tuple[float, float]:
     """C1 smooth minimum: exactly min(a, b) when they differ by more than `width`; (value, weight of b)."""
     u = a - b
@@ -492,6 +513,17 @@ class ForceFilter:
                     delay += 1.0 / (f.notch_q * 2.0 * math.pi * h * notch)  # a notch's group delay at DC
         return cls(sections, delay) if sections else None
 
+    @classmethod
+    def spindle_notch(cls, f, period_s: float, spindle_hz: float) -> ForceFilter:
+        """Notches at the spindle's frequency and its harmonics (f.notch_harmonics, those below Nyquist, f.notch_q)."""
+        fs = 1.0 / period_s
+        sections, delay = [], 0.0
+        for h in range(1, f.notch_harmonics + 1):
+            if h * spindle_hz < 0.5 * fs:
+                sections.append(notch_coefficients(h * spindle_hz, f.notch_q, fs))
+                delay += 1.0 / (f.notch_q * 2.0 * math.pi * h * spindle_hz)
+        return cls(sections, delay)
+
     def __call__(self, fx: float, fy: float) -> tuple[float, float]:
         if not self._primed:  # start at rest on the first reading (no step response from zero)
             self._primed = True
@@ -526,7 +558,8 @@ class ForceLimitLaw(ShiftedReferenceLaw):
                  cap_regulation_per_s: float = 0.0, cap_regulation_lowpass_hz: float = 10.0,
                  cap_regulation_push_N: float = 40.0, cap_regulation_pull_N: float = 0.0,
                  cap_regulation_back_per_s: float | None = None,
-                 cap_regulation_after_s: float = 0.0):
+                 cap_regulation_after_s: float = 0.0, ripple_spindle_hz: float | None = None,
+                 ripple_harmonics: int = 2, surface_filter: ForceFilter | None = None):
         super().__init__(arm, frame, timeline, kp=kp, kv=kv, F_nmax=F_nmax, F_nd=F_nd)
         self.hold_normal_integral = hold_normal_integral
         self.model = model
@@ -535,6 +568,12 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self.force_filter = force_filter
         if force_filter is not None:
             sensor_delay_s += force_filter.delay_s
+        # the surface estimate's own filter (surface_notch_spindle): the force the limit is placed from, notched at the
+        # spindle's frequency and its harmonics, so the limit does not follow the spindle's ripple (through the
+        # one-sided surface velocity it would rectify it and hold the mean low); J^T F keeps the unfiltered reading.
+        # The notch's group delay is added to that force's age only (the tool position it is paired with)
+        self.surface_filter = surface_filter
+        self.surface_filter_delay_s = surface_filter.delay_s if surface_filter is not None else 0.0
         self.delay = delay_cycles
         self.period = period_s
         self.blend = blend_m
@@ -577,6 +616,15 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self.ripple_rel = 0.0  # the rms of (Fn - mean) / mean
         self._ms_sum = self._ms_w = 0.0
         self._F_mean = None
+        # the ripple taken as the reading's periodic part only (ripple_spindle_hz): its components at the spindle's
+        # frequency and its harmonics, each demodulated (the excursion about the 10 Hz mean times e^-jhwt) and
+        # low-passed (two first-order stages at RIPPLE_LOCKIN_HZ); their mean square 2 |I_h|^2 is what enters the
+        # rms. A feature's flank or the touch-down (slow next to the spindle) then is not ripple, the spindle's force
+        # as the arm's mode amplifies it is
+        self.ripple_spindle_hz = ripple_spindle_hz
+        self.ripple_harmonics = ripple_harmonics
+        self.alpha_lockin = 1.0 - math.exp(-2.0 * math.pi * RIPPLE_LOCKIN_HZ * period_s)
+        self._lockin = [[0j, 0j] for _ in range(ripple_harmonics)]  # per harmonic: the two stages' outputs
         self.alpha_slow = 1.0 - math.exp(-2.0 * math.pi * 2.0 * period_s)
         self._F_slow = 0.0
         self.zs = None  # estimated normal position of the uncut surface under the tool, m (None: no contact)
@@ -586,6 +634,10 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         # the force reading is sensor_delay_s old: the surface is the tool position then, less the depth
         self.sensor_delay_s = sensor_delay_s
         self.tool_comp = tool_motion_compensation
+        # at the cap, J^T F from the force predicted across the reading's whole age from the surface's advance
+        # beyond edge_deadband_mps (cap_edge_prediction): see _edge_predicted_force
+        self.edge_prediction = 0.0
+        self.edge_deadband_mps = 0.01
         # the surface estimate is as old as the reading: predicted across that age too (else an advancing
         # surface's force overshoots the limit by k_c x the reading's age x its speed, ~8 N on a lump's flank)
         if horizon_includes_sensor_delay:
@@ -608,6 +660,13 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self.release_m = 0.0  # the pull-back this cycle, m along n (<= 0)
         self._ft_ratio: float | None = None  # the measured tangential over normal force in firm contact, filtered
         self._release_pass: int | None = None  # the pass in which the tool was last loaded past release_below_N
+        # the gears' deflection under the force a feature adds (deflection_compensation, with gear_compliance): the
+        # tool yields n^T J K^-1 J^T (n + r t) per N more than the motor-side encoders show, so a lump that raises the
+        # force by dF is cut that much short; the path is moved into the part by this fraction of it, for the force
+        # over the nominal (at most deflection_max_excess_N of it), once the part is registered
+        self.deflection_gain = 0.0
+        self.deflection_max_excess_N = 20.0
+        self.advance_m = 0.0  # the advance this cycle, m along n (>= 0)
 
     def _sense(self, s: RobotState, dt: float) -> RobotState:
         s = super()._sense(s, dt)
@@ -620,10 +679,11 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         """The tool's normal position sensor_delay_s before t (linear between recorded states)."""
         h = self._z_hist
         h.append((t, z))
-        if self.sensor_delay_s <= 0.0:
+        age = self.sensor_delay_s + self.surface_filter_delay_s
+        if age <= 0.0:
             h.clear()
             return z
-        t_want = t - self.sensor_delay_s
+        t_want = t - age
         while len(h) > 2 and h[1][0] <= t_want:
             h.pop(0)
         if t_want <= h[0][0]:
@@ -633,10 +693,21 @@ class ForceLimitLaw(ShiftedReferenceLaw):
                 return za + (zb - za) * (t_want - ta) / (tb - ta) if tb > ta else zb
         return z
 
-    def _ripple_margin(self, Fn: float, dt: float) -> None:
+    def _periodic_ms(self, x: float, t: float) -> float:
+        """The mean square of the periodic part of x (N^2) at the spindle's frequency and its harmonics at time t:
+        sum over h of 2 |I_h|^2, I_h the low-passed x e^-jh w t (a sinusoid of amplitude A gives |I_h| = A / 2)."""
+        w, a, ms = 2.0 * math.pi * self.ripple_spindle_hz * t, self.alpha_lockin, 0.0
+        for h, st in enumerate(self._lockin, start=1):
+            st[0] += a * (x * complex(math.cos(h * w), -math.sin(h * w)) - st[0])
+            st[1] += a * (st[0] - st[1])
+            ms += 2.0 * (st[1].real ** 2 + st[1].imag ** 2)
+        return ms
+
+    def _ripple_margin(self, Fn: float, dt: float, t: float = 0.0) -> None:
         if self._F_mean is None:
             self._F_mean = self._F_slow = Fn
         self._F_mean += self.alpha_mean * (Fn - self._F_mean)
+        periodic_ms = None if self.ripple_spindle_hz is None else self._periodic_ms(Fn - self._F_mean, t)
         # only in steady contact: the mean well above the contact threshold and within 20 % of its 2 Hz mean (a
         # flank's or the touch-down's rise would read as ripple)
         self._F_slow += self.alpha_slow * (Fn - self._F_slow)
@@ -644,7 +715,8 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         if self._engaged == 0.0 and steady and self._F_mean > 10.0 * max(self.contact_N, 1.0) and self._retract is None:
             # the mean square of the relative excursion, weighted to forget over ripple_decay_s, normalised (so it
             # is the mean square from the first steady sample on, not a filter still rising from zero)
-            self._ms_sum = self._ms_sum * self.ripple_decay + ((Fn - self._F_mean) / self._F_mean) ** 2
+            ms = (Fn - self._F_mean) ** 2 if periodic_ms is None else periodic_ms
+            self._ms_sum = self._ms_sum * self.ripple_decay + ms / self._F_mean ** 2
             self._ms_w = self._ms_w * self.ripple_decay + 1.0
             self.ripple_rel = math.sqrt(self._ms_sum / self._ms_w)
         margin = max(self.margin_N, self.ripple_gain * self.ripple_rel * self.F_nmax)
@@ -710,20 +782,57 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         return -self.release_scale * self.tool_compliance_m_per_N(s.q1, s.q2) * reg.F_nom * (
             1.0 - max(Fn, 0.0) / self.release_below_N)
 
+    def _deflection_advance(self, s: RobotState, Fn: float) -> float:
+        """The path's advance into the part along n, m (>= 0): deflection_gain x the tool's deflection under the
+        measured force's excess over the nominal (n^T J K^-1 J^T (n + r t) x min(Fn - F_nom, max excess)); none at
+        or below the nominal and none before the touch-off has registered the part."""
+        reg = self.registration
+        if self.deflection_gain <= 0.0 or reg is None or not reg.registered:
+            return 0.0
+        excess = min(max(Fn - reg.F_nom, 0.0), self.deflection_max_excess_N)
+        if excess == 0.0:
+            return 0.0
+        return self.deflection_gain * self.tool_compliance_m_per_N(s.q1, s.q2) * excess
+
+    def _edge_predicted_force(self, Fn: float, S_m: float, dt: float) -> float:
+        """The normal force when this cycle's command acts, N, from the surface's estimated advance into the tool
+        (cap_edge_prediction): the reading is sensor_delay_s old and the command acts (delay + 1/2) periods later,
+        so a surface advancing at v raises the depth by v x that age before J^T F sees it. At a step's edge (0.6 mm
+        in 10 ms) the stale J^T F under-compensates the rise by ~k_c v T and throws the tool back past the limit
+        (the force falls to the flat's level and returns at the stale J^T F's ~0.1 s). Only the advance faster than
+        edge_deadband_mps is predicted: a lump's flank (<= ~10 mm/s) keeps that push, which carries the tool back
+        through the joints' friction there (without it the 1 mm lump's flank peaks at 1.2 F_nmax)."""
+        v_adv = min(self.vs + self.edge_deadband_mps, 0.0)  # m/s, < 0: advancing faster than the deadband
+        if v_adv == 0.0:
+            return Fn
+        age = (self.delay + 0.5) * dt + self.sensor_delay_s
+        S_pred_mm = (S_m - self.edge_prediction * v_adv * age) * 1e3
+        return Fn * self.model.forces(S_pred_mm)[0] / self.model.forces(S_m * 1e3)[0]
+
     def _shift(self, s, dt, z, vz, zd, vzd, Fn):
         if self.gear_compliance is None:
             return self._shift_to(s, dt, z, vz, zd, vzd, Fn)
         self.release_m = self._release(s, Fn)
-        dz, dv, a_ref, w, Fn_comp = self._shift_to(s, dt, z, vz, zd + self.release_m, vzd, Fn)
-        return dz + self.release_m, dv, a_ref, w, Fn_comp
+        self.advance_m = self._deflection_advance(s, Fn) if self.deflection_gain > 0.0 else 0.0
+        # the path moved (the limit bounds the advanced path as it bounds the path)
+        moved = self.release_m + self.advance_m
+        dz, dv, a_ref, w, Fn_comp = self._shift_to(s, dt, z, vz, zd + moved, vzd, Fn)
+        return dz + moved, dv, a_ref, w, Fn_comp
 
     def _shift_to(self, s, dt, z, vz, zd, vzd, Fn):
         """The shift of the normal reference from zd (the path, the pull-back included), as _shift returns it."""
         if self.ripple_gain > 0.0:
-            self._ripple_margin(Fn, dt)
+            self._ripple_margin(Fn, dt, s.t)
         z_then = self._z_at(s.t, z)
+        Fn_s = Fn
+        if self.surface_filter is not None:
+            # the notched force while it is in contact too (its ringing after a force's step, a pit's edge, can take
+            # it below the threshold while the reading is above it: there the reading as it is)
+            Fn_s = self.surface_filter(Fn, 0.0)[0]
+            if Fn_s <= self.contact_N:
+                Fn_s = Fn
         if Fn > self.contact_N:
-            S_m = self.model.depth_for_force(Fn) * 1e-3
+            S_m = self.model.depth_for_force(Fn_s) * 1e-3
             zs = z_then - S_m
             if self.zs is not None:
                 gap = s.t - self._t_prev if self._t_prev is not None and s.t > self._t_prev else dt
@@ -754,6 +863,8 @@ class ForceLimitLaw(ShiftedReferenceLaw):
             S_pred_mm = max(S_m + self.tool_comp * (vz - self.vs) * age, 0.0) * 1e3
             Fn_at_cap = Fn * self.model.forces(S_pred_mm)[0] / self.model.forces(S_m * 1e3)[0]
             Fn_comp = w * Fn_at_cap + (1.0 - w) * Fn
+        if self.edge_prediction > 0.0 and self.zs is not None and w > 0.0:
+            Fn_comp += w * (self._edge_predicted_force(Fn, S_m, dt) - Fn)
         if self.delay_comp and self.zs is not None and w < 1.0:
             # the force when this command acts: depth grows with the tool's and the surface's relative motion
             # the force when this command acts, from the surface's motion only (the command is held over the
@@ -796,6 +907,8 @@ def make_law(cfg: Config):
             late_window_mm=r.late_window_mm, drift_rate_contact_fraction=r.drift_rate_contact_fraction)
         if shifted:
             law.handover_integral_fraction = r.handover_integral_fraction
+            if r.touch_integral_push_N is not None and law.ki > 0.0:
+                law.touch_push_limit_mps2 = r.touch_integral_push_N / _normal_mass(cfg)
     return law
 
 
@@ -866,6 +979,13 @@ class ForceLimitConfig(Section):
     tool_motion_compensation: float = Field(0.0, ge=0.0, le=1.5, description="-, at the cap J^T F is predicted "
                                             "across the delays from the tool's own motion by this fraction "
                                             "(0 = the measured force: a dashpot k_c T)")
+    cap_edge_prediction: float = Field(0.0, ge=0.0, le=1.5, description="-, at the cap J^T F is predicted across "
+                                       "the reading's whole age (sensor chain + command delay) from the surface's "
+                                       "advance faster than cap_edge_deadband_mm_s, times this (0 = off): a step's "
+                                       "edge then does not throw the tool back past the limit")
+    cap_edge_deadband_mm_s: float = Field(10.0, ge=0.0, le=1000.0, description="mm/s, with cap_edge_prediction: "
+                                          "only the surface's advance beyond this is predicted (a lump's flank "
+                                          "slower than it keeps the stale J^T F's push back)")
     hold_integral_at_cap: bool = Field(True, description="with control.position_integral_rad_s: while the "
                                        "limit is in charge the integral along n only pulls back, never pushes in")
     ripple_margin_gain: float = Field(0.0, ge=0.0, le=10.0, description="-, the limit this times the force's "
@@ -873,6 +993,13 @@ class ForceLimitConfig(Section):
                                       "F_nmax under F_nmax, at least margin_N; 0 = margin_N only")
     ripple_decay_s: float = Field(1.0, gt=0.0, le=100.0, description="s, the ripple rms forgets its samples over "
                                   "this time constant")
+    ripple_periodic: bool = Field(False, description="with ripple_margin_gain: the ripple's rms from the reading's "
+                                  "periodic part only, its components at the spindle's frequency (plant.process."
+                                  "spindle_speed_hz, or the wheel speed over its circumference) and its harmonics, "
+                                  "by synchronous demodulation: a feature's flank is not ripple; false = all of the "
+                                  "excursion about the 10 Hz mean")
+    ripple_harmonics: int = Field(2, ge=1, le=4, description="-, with ripple_periodic: the spindle's frequency "
+                                  "times 1..this many (those below the control rate's Nyquist)")
     integral_push_limit_N: float | None = Field(None, gt=0.0, le=1e4, description="N, with control."
                                                 "position_integral_rad_s: the integral's push into the part (along "
                                                 "n) at most this, pulling back up to position_integral_limit_N; "
@@ -889,6 +1016,13 @@ class ForceLimitConfig(Section):
     release_scale: float = Field(1.0, ge=0.0, le=1.0, description="-, with gear_stiffness_Nm_per_rad: the path is "
                                  "pulled back by this fraction of the tool's deflection at the nominal force (1 = "
                                  "all of it: the far wall met at the flat's level; 0 = none)")
+    deflection_compensation: float = Field(0.0, ge=0.0, le=1.5, description="-, with gear_stiffness_Nm_per_rad: "
+                                           "the path is moved into the part by this fraction of the tool's "
+                                           "deflection under the measured force's excess over the nominal (n^T J "
+                                           "K^-1 J^T (n + r t) (Fn - F_nom)), which the motor-side encoders do not "
+                                           "see, once the part is registered; 0 = off")
+    deflection_max_excess_N: float = Field(20.0, gt=0.0, le=1e4, description="N, with deflection_compensation: at "
+                                           "most this much of the force over the nominal is counted")
     cap_gain: float = Field(1.0, ge=1.0, le=10.0, description="-, the limit's depth error (depth at F_nmax less "
                             "the measured depth) taken this many times: the position loop's stiffness along n this "
                             "many times at the cap only (1 = as the depth says)")
@@ -921,6 +1055,10 @@ class ForceLimitConfig(Section):
     notch_harmonics: int = Field(2, ge=1, le=4, description="notches at 1..this many times the notch frequency "
                                  "(those below the control rate's Nyquist)")
     notch_q: float = Field(2.0, gt=0.1, le=100.0, description="-, the notch's quality factor (-3 dB width f / q)")
+    surface_notch_spindle: bool = Field(False, description="the surface estimate (where the limit is placed) from the "
+                                        "reading notched at the spindle's frequency and its harmonics "
+                                        "(notch_harmonics, notch_q), paired with the tool position as old as the "
+                                        "notch's group delay; J^T F keeps the unfiltered reading")
 
 
 def _common(cfg: Config):
@@ -953,14 +1091,28 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         cap_gain=f.cap_gain, cap_regulation_per_s=f.cap_regulation_per_s,
         cap_regulation_lowpass_hz=f.cap_regulation_lowpass_hz, cap_regulation_push_N=f.cap_regulation_push_N,
         cap_regulation_pull_N=f.cap_regulation_pull_N, cap_regulation_back_per_s=f.cap_regulation_back_per_s,
-        cap_regulation_after_s=f.cap_regulation_after_s, **common)
+        cap_regulation_after_s=f.cap_regulation_after_s,
+        ripple_spindle_hz=spindle_hz(cfg) if f.ripple_periodic else None,
+        ripple_harmonics=_harmonics_below_nyquist(spindle_hz(cfg), f.ripple_harmonics, c.period_s),
+        surface_filter=ForceFilter.spindle_notch(f, c.period_s, spindle_hz(cfg)) if f.surface_notch_spindle else None,
+        **common)
+    law.edge_prediction = f.cap_edge_prediction
+    law.edge_deadband_mps = f.cap_edge_deadband_mm_s * 1e-3
     if f.integral_push_limit_N is not None:
         law.integral_push_limit_mps2 = f.integral_push_limit_N / _normal_mass(cfg)
     if f.gear_stiffness_Nm_per_rad is not None:
         law.gear_compliance = (1.0 / f.gear_stiffness_Nm_per_rad[0], 1.0 / f.gear_stiffness_Nm_per_rad[1])
         law.release_below_N = f.release_below_N
         law.release_scale = f.release_scale
+        law.deflection_gain = f.deflection_compensation
+        law.deflection_max_excess_N = f.deflection_max_excess_N
     return law
+
+
+def _harmonics_below_nyquist(f_hz: float, n: int, period_s: float) -> int:
+    """How many of f, 2f, ... n f lie below the control rate's Nyquist frequency (0: the reading cannot show the
+    spindle's force, the periodic ripple reads 0 and margin_N stands)."""
+    return max(0, min(n, int(0.5 / period_s / f_hz - 1e-9)))
 
 
 def spindle_hz(cfg: Config) -> float:
