@@ -133,8 +133,9 @@ def joint_state_encoder(auth=None):
     """The one JointState encoding, with its key bound: a function of the fields (sender_id, seq, plant_time_ns,
     send_time_ns, q1, q2, qd1, qd2, fx, fy, flags, pass_index) -> the frame (header + body, CRC32, the plant
     role's tag under `auth`). The plant's send every cycle (protocol.transport.Transport.send_state) keeps one per
-    key: the struct, the CRC and the keyed hash state are looked up once, and a frame costs one Python call (on
-    this VM right after the timer's sleep ~8 against ~12 us for encode_joint_state's three, docs/plant.md)."""
+    key: the struct, the CRC and the keyed hash state are looked up once, and a frame costs one Python call
+    instead of three (on this VM right after the timer's sleep ~7.8 against ~8.7 us, bench/bench_cold_calls.py;
+    docs/plant.md). encode_joint_state makes one per call."""
     version = PROTOCOL_VERSION if auth is None else _VERSION_AUTH
     pack, crc_pack, crc32 = _JS.pack, _CRC.pack, _crc32
     tag_copy = None if auth is None else auth.prototype(ROLE_PLANT, TAG_BYTES).copy
