@@ -39,6 +39,7 @@ from pydantic import Field
 from controller import law_kernel
 from controller.calibration import ForceTare, NominalForceRegistration
 from controller.law_kernel import task_torque
+from controller.torque_scale import TorqueScaleEstimate
 from hil_core.arm import (
     ArmParams,
     SurfaceFrame,
@@ -169,6 +170,9 @@ class PathLaw:
             out["tare"] = self.tare.history
         if self.registration is not None:
             out["registration"] = self.registration.summary()
+        ts = getattr(self, "torque_scale", None)
+        if ts is not None:
+            out["torque_scale"] = ts.summary()
         return out
 
     def begin_retract(self, t: float, distance_m: float, duration_s: float) -> None:
@@ -291,6 +295,8 @@ class ShiftedReferenceLaw(PathLaw):
         raise NotImplementedError
 
     _engaged = 0.0  # how much the force side was in charge last cycle (0..1)
+    # the drives' torque scale, estimated and divided out of the command (control.torque_scale); None: off
+    torque_scale: TorqueScaleEstimate | None = None
     # integral action of the position loop (control.position_integral_rad_s): what an industrial servo has
     # against friction, which otherwise holds the tool a deadband of static friction / (m_n kp) off its
     # reference; ki = kp w_i, its acceleration bounded (anti-windup)
@@ -392,10 +398,15 @@ class ShiftedReferenceLaw(PathLaw):
         scale = Fn_comp / Fn if Fn > 1e-9 else 1.0
         fx, fy = s.Fx * scale, s.Fy * scale
         tau_bar = (j11 * fx + j21 * fy, j12 * fx + j22 * fy)
+        tau1, tau2 = tau_p[0] + tau_bar[0], tau_p[1] + tau_bar[1]
+        ts = self.torque_scale
+        if ts is not None:  # the drives' scale divided out; its fit from h + J^T F as measured
+            ts.update(Fn, qd1, qd2, terms[13] + j11 * s.Fx + j21 * s.Fy, terms[14] + j12 * s.Fx + j22 * s.Fy)
+            tau1, tau2 = ts.command(tau1, tau2)
         # positional, in the fields' order (tau1, tau2, tau_p, tau_bar, tau_hat, kn, Fn, x, y, x_d, y_d,
         # error_normal_m, retracting, shift_normal_m): from keywords it costs 0.6 us more per cycle
         return ControlOutput(
-            tau_p[0] + tau_bar[0], tau_p[1] + tau_bar[1], tau_p, tau_bar, (0.0, 0.0), engaged, Fn, x, y, xd, yd,
+            tau1, tau2, tau_p, tau_bar, (0.0, 0.0), engaged, Fn, x, y, xd, yd,
             (xd - x) * nx + (yd - y) * ny, self._retract is not None, dz,
         )
 
@@ -849,6 +860,13 @@ def make_law(cfg: Config):
     if shifted and c.position_integral_rad_s > 0.0:
         law.ki = c.kp * c.position_integral_rad_s
         law.integral_limit_mps2 = c.position_integral_limit_N / _normal_mass(cfg)
+    ts = c.torque_scale
+    if shifted and ts.enabled:
+        law.torque_scale = TorqueScaleEstimate(
+            period_s=c.period_s, initial_scale=ts.initial_scale, adapt=ts.adapt, time_constant_s=ts.time_constant_s,
+            lowpass_hz=ts.lowpass_hz, min_excitation_Nm=ts.min_excitation_Nm, contact_N=ts.contact_N,
+            min_speed_radps=ts.min_speed_radps, max_speed_radps=ts.max_speed_radps, rate_per_s=ts.rate_per_s,
+            max_error_pct=ts.max_error_pct)
     if not isinstance(law, PathLaw):  # a law of its own making: no calibration to fit it with
         return law
     t = c.tare

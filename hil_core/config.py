@@ -226,6 +226,35 @@ class RegistrationConfig(_Strict):
                                      "the controller's contact model, the tool where it stands")
 
 
+class TorqueScaleConfig(_Strict):
+    """`control.torque_scale`: the drives' torque scale (delivered / commanded: 1 + the torque constant's error),
+    identified and divided out of the force_limit and admittance laws' commands (controller/torque_scale.py):
+    an online fit of each joint's quasi-static torque balance against the F/T reading while the contact force
+    changes, frozen out of contact, while the joints move fast and where the force does not change enough."""
+
+    enabled: bool = Field(False, description="divide the laws' torques by the estimated scale; off: sent as the "
+                          "laws compute them")
+    initial_scale: tuple[Annotated[float, Field(ge=0.5, le=2.0)], Annotated[float, Field(ge=0.5, le=2.0)]] = Field(
+        (1.0, 1.0), description="-, (joint 1, joint 2) the scale the estimate starts from: 1 = nothing known, or "
+        "one identified before (commissioning, an earlier part)")
+    adapt: bool = Field(True, description="fit the scale online; false: initial_scale is used as it is")
+    time_constant_s: float = Field(1.0, gt=0.0, le=1e4, description="s, the fit's memory (exponential window)")
+    lowpass_hz: float = Field(5.0, gt=0.0, le=1e3, description="Hz, both sides of the fit low-passed alike "
+                              "(two first-order stages): the spindle's ripple and the arm's mode out")
+    min_excitation_Nm: float = Field(0.5, gt=0.0, le=1e3, description="Nm, the window's standard deviation of "
+                                     "a joint's torque needed before its estimate moves")
+    contact_N: float = Field(5.0, ge=0.0, le=1e4, description="N, the fit runs only while the measured normal "
+                             "force is above this (its window restarts at each contact)")
+    min_speed_radps: float = Field(0.002, ge=0.0, le=100.0, description="rad/s, a joint's fit runs only while it "
+                                   "slides one way at least this fast (a sticking joint's friction takes any "
+                                   "imbalance up to its breakaway); its window restarts when it turns")
+    max_speed_radps: float = Field(0.2, gt=0.0, le=100.0, description="rad/s, frozen while a joint moves "
+                                   "faster (the acceleration torques are not in the balance)")
+    rate_per_s: float = Field(0.05, gt=0.0, le=100.0, description="1/s, the estimate moves towards the fit at "
+                              "most this fast")
+    max_error_pct: float = Field(10.0, gt=0.0, le=50.0, description="%, the estimate stays within 1 +- this")
+
+
 class ControlConfig(SectionWithVariants):
     """The controller. Each registered law's own section sits here under its name (control.admittance,
     control.force_limit, a package's control.<law>: hil_core/laws.py)."""
@@ -259,6 +288,7 @@ class ControlConfig(SectionWithVariants):
         (0.0, 0.0), description="Nm, (joint 1, joint 2) the controller's model of the joints' Coulomb friction, "
         "added by the force_limit and admittance laws in the direction each joint moves or is pushed; 0 = none")
     tare: TareConfig = TareConfig()
+    torque_scale: TorqueScaleConfig = TorqueScaleConfig()
     nominal_force_N: float | None = Field(None, gt=0.0, le=1e5, description="N, a regulated nominal force "
                                           "(touch-off + drift correction, see registration); null = the "
                                           "paper's, defined by the path's interference with the part")
