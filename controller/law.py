@@ -396,10 +396,12 @@ class ShiftedReferenceLaw(PathLaw):
             tau_p = self._friction_compensation(tau_p, q1, q2, qd1, qd2)
         # eq. 10 with the normal component replaced by the law's (predicted) Fn; the tangential one scaled alike
         scale = Fn_comp / Fn if Fn > 1e-9 else 1.0
+        ts = self.torque_scale
+        if ts is not None:  # the contact force compensated by design short of all of it (with the scale known)
+            scale *= ts.force_compensation_fraction
         fx, fy = s.Fx * scale, s.Fy * scale
         tau_bar = (j11 * fx + j21 * fy, j12 * fx + j22 * fy)
         tau1, tau2 = tau_p[0] + tau_bar[0], tau_p[1] + tau_bar[1]
-        ts = self.torque_scale
         if ts is not None:  # the drives' scale divided out; its fit from h + J^T F as measured
             ts.update(Fn, qd1, qd2, terms[13] + j11 * s.Fx + j21 * s.Fy, terms[14] + j12 * s.Fx + j22 * s.Fy)
             tau1, tau2 = ts.command(tau1, tau2)
@@ -866,7 +868,7 @@ def make_law(cfg: Config):
             period_s=c.period_s, initial_scale=ts.initial_scale, adapt=ts.adapt, time_constant_s=ts.time_constant_s,
             lowpass_hz=ts.lowpass_hz, min_excitation_Nm=ts.min_excitation_Nm, contact_N=ts.contact_N,
             min_speed_radps=ts.min_speed_radps, max_speed_radps=ts.max_speed_radps, rate_per_s=ts.rate_per_s,
-            max_error_pct=ts.max_error_pct)
+            max_error_pct=ts.max_error_pct, force_compensation_fraction=ts.force_compensation_fraction)
     if not isinstance(law, PathLaw):  # a law of its own making: no calibration to fit it with
         return law
     t = c.tare

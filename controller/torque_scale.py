@@ -45,8 +45,9 @@ class TorqueScaleEstimate:
     def __init__(self, *, period_s: float, initial_scale: tuple[float, float] = (1.0, 1.0), adapt: bool = True,
                  time_constant_s: float = 1.0, lowpass_hz: float = 5.0, min_excitation_Nm: float = 0.5,
                  contact_N: float = 5.0, min_speed_radps: float = 0.002, max_speed_radps: float = 0.2,
-                 rate_per_s: float = 0.05, max_error_pct: float = 10.0):
+                 rate_per_s: float = 0.05, max_error_pct: float = 10.0, force_compensation_fraction: float = 1.0):
         self.period = period_s
+        self.force_compensation_fraction = force_compensation_fraction
         self.scale = [float(initial_scale[0]), float(initial_scale[1])]
         self.adapt = adapt
         self.alpha_lp = 1.0 - math.exp(-2.0 * math.pi * lowpass_hz * period_s)

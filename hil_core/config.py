@@ -253,6 +253,11 @@ class TorqueScaleConfig(_Strict):
     rate_per_s: float = Field(0.05, gt=0.0, le=100.0, description="1/s, the estimate moves towards the fit at "
                               "most this fast")
     max_error_pct: float = Field(10.0, gt=0.0, le=50.0, description="%, the estimate stays within 1 +- this")
+    force_compensation_fraction: float = Field(1.0, ge=0.5, le=1.0, description="-, J^T F (eq. 10) sent as this "
+                                               "fraction of the measured force, the scale divided out: what is left "
+                                               "of the contact force acts on the tool as a spring (1 - f) k_c beside "
+                                               "the position loop's, so the cap has a fixed point whatever the drives "
+                                               "do; 1 = all of it (the paper's)")
 
 
 class ControlConfig(SectionWithVariants):

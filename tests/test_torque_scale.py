@@ -111,6 +111,31 @@ def test_cap_steady_force_with_and_without_the_scale():
     assert _cap_1d(1.0 / (1.0 - g) + 0.01, T=1.0)[-1][1] > 1e4  # runs away
 
 
+def _cap_1d_fraction(s_true, f, *, T=1.5, m=5.0, kp=1e4, kv=100.0, k_c=1.25e6, F_lim=150.0):
+    """_cap_1d with the scale known and J^T F sent as f x the measured force, through the law's own estimate class."""
+    est = TorqueScaleEstimate(period_s=DT, initial_scale=(s_true, 1.0), adapt=False, force_compensation_fraction=f)
+    z = v = 0.0
+    zs = -F_lim / k_c
+    for _ in range(int(T / DT)):
+        F = k_c * max(z - zs, 0.0)
+        u = m * (kp * (F_lim - F) / k_c - kv * v) + est.force_compensation_fraction * F
+        u, _ = est.command(u, 0.0)
+        for _ in range(10):
+            F = k_c * max(z - zs, 0.0)
+            v += (s_true * u - F) / m * (DT / 10)
+            z += v * (DT / 10)
+    return F
+
+
+def test_a_fraction_of_the_force_compensated_gives_the_cap_a_fixed_point():
+    # with the scale divided out and J^T F sent at f: g (F_lim - F) + f F = F, F = g F_lim / (1 - f + g): f = 0.96
+    # holds 0.5 F_lim in this frictionless 1-D (g = 0.04), whatever the drive's error; f = 1 holds F_lim
+    g = 5.0 * 1e4 / 1.25e6
+    for s in (0.95, 1.05):
+        assert _cap_1d_fraction(s, 0.96) == pytest.approx(g * 150.0 / (1.0 - 0.96 + g), rel=1e-3)
+        assert _cap_1d_fraction(s, 1.0) == pytest.approx(150.0, rel=1e-4)
+
+
 def test_cap_adapts_online_on_a_rising_limit():
     # the limit rising 60 -> 150 N over 1 s (a feature's flank) while the surface advances 4 mm/s and the tool
     # slides back against 2 N of friction: the fit, in closed loop, within 1 % of the drive's scale after 1.5 s, and
@@ -139,7 +164,8 @@ def test_the_law_divides_its_torques_by_the_estimate():
 
 
 @pytest.mark.parametrize("key,value", [("time_constant_s", "0"), ("initial_scale", "[1.0, 3.0]"),
-                                       ("max_error_pct", "80"), ("min_speed_radps", "-1")])
+                                       ("max_error_pct", "80"), ("min_speed_radps", "-1"),
+                                       ("force_compensation_fraction", "1.2")])
 def test_bad_values_exit_2_naming_the_key(key, value, capsys):
     assert main(["sim", str(CONFIGS / INDUSTRIAL), "--set", f"control.torque_scale.{key}={value}"]) == 2
     err = capsys.readouterr().err
