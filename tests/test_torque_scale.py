@@ -170,3 +170,37 @@ def test_bad_values_exit_2_naming_the_key(key, value, capsys):
     assert main(["sim", str(CONFIGS / INDUSTRIAL), "--set", f"control.torque_scale.{key}={value}"]) == 2
     err = capsys.readouterr().err
     assert f"control.torque_scale.{key}" in err and len(err.strip().splitlines()) == 1
+
+
+# draw 129 of the shipped campaign's 1 mm lump (configs/campaigns/industrial_force_limit.yaml, force_limit): drives
+# -1.0 / +4.8 %, so the delivered J^T F along n is +5.8 % over the measured force; the shipped configuration peaks at
+# 1.179 F_nmax there (nominal 78.5 N, gouge 0.151 mm)
+DRAW_129 = [
+    "plant.preset=industrial", "scenario.passes=1", "plant.sensor.noise_std_N=0.20791266712895365",
+    "plant.sensor.lowpass_hz=211.668929245828", "plant.sensor.latency_s=0.002",
+    "plant.drive.bandwidth_hz=1940.975886491145", "plant.calibration.surface_offset_mm=-0.22492757471288313",
+    "plant.calibration.surface_tilt_deg=0.03964971984384574",
+    "plant.process.coefficient_drift_pct=-10.830010576968021", "plant.command_delay_cycles=1",
+    "plant.sensor.bias_N=[0.5370358135059848, -0.19607960944793662]",
+    "plant.drive.torque_constant_error_pct=[-0.994816578556712, 4.817736543423051]",
+    "plant.joints.coulomb_Nm=[1.0726144470772279, 0.45184380864202667]",
+    "plant.calibration.link_length_error_mm=[0.0408209375333425, 0.13251397277774835]",
+    "plant.process.spindle_vibration_pct=[4.5034755339518115, 2.0]",
+    "control.nominal_arm={link_masses_kg: [2.228163801219695, 1.9540596704642665]}", "plant.sensor.seed=2081082887"]
+
+
+def test_identified_drives_and_a_fraction_hold_a_lost_campaign_draw():
+    from grind.sim import simulate
+
+    def run(*extra):
+        m = simulate(load_config(CONFIGS / INDUSTRIAL, [*DRAW_129, *extra])).metrics
+        return m["fn_max_N"] / 150.0, m["gouge_max_mm"], m["fn_nominal_settled_N"]
+
+    known = ["control.torque_scale.enabled=true", "control.torque_scale.adapt=false",
+             "control.torque_scale.initial_scale=[0.9901, 1.0482]"]
+    peak, gouge, nominal = run()
+    assert peak > 1.15 and gouge > 0.1  # as the campaign found it
+    peak, gouge, nominal = run(*known)  # the drives' scale divided out: the cap held, the gouge still 0.11 mm
+    assert peak <= 1.03 and gouge > 0.05
+    peak, gouge, nominal = run(*known, "control.torque_scale.force_compensation_fraction=0.96")
+    assert peak <= 0.9 and abs(nominal - 60.0) <= 3.0 and gouge < 0.06
