@@ -219,6 +219,11 @@ class RegistrationConfig(_Strict):
                                                      "part (along n) is scaled by this (its pull back is kept): "
                                                      "what it wound in against friction on the slow approach "
                                                      "no longer holds the tool past its path")
+    touch_integral_push_N: float | None = Field(None, gt=0.0, le=1e4, description="N, null = off; with "
+                                                "control.position_integral_rad_s: until the touch-off has registered "
+                                                "the part the position integral's push into the part (along n) is at "
+                                                "most this (its pull back as the rest): what the slow approach winds "
+                                                "in against friction then holds the tool past its path after it")
     measured_stiffness: bool = Field(False, description="the last correction of a touch-off cut short at the end "
                                      "of the lead-in from the stiffness the touch-off measured (the force's rise "
                                      "over the tool's advance along n from 60 % of the nominal on, the arm's "
@@ -334,11 +339,13 @@ class PlantConfig(SectionWithVariants):
     # plant_metrics.json timing.cycle_parts; costs ~1 us a cycle
     cycle_parts: bool = Field(False, description="live plant: time the cycle's parts (plant_metrics.json "
                               "timing.cycle_parts, us); ~1 us a cycle")
-    # in the timer's spin before each deadline, the cycle's native code run once on scratch data (the state
-    # encoded and sealed but not sent, the kernel's call with nothing to step): after the sleep it is cold
+    # in the timer's spin before each deadline, the cycle's code run once (the receive, its message kept for the
+    # drain; the drive's choice on a scratch drive; the state encoded and sealed but not sent; the kernel's call
+    # with nothing to step): after the sleep it is cold
     warm_cycle: bool = Field(True, description="live plant: in the spin before each deadline, run the cycle's "
-                             "encoding and kernel call once on scratch data (nothing sent, no state changed; "
-                             "on CAN, with transport faults or before a session key: the kernel call alone)")
+                             "receive, torque choice, encoding and kernel call once (scratch data; what the "
+                             "receive takes is kept for the cycle; nothing sent, no state changed; on CAN, with "
+                             "transport faults or before a session key: no encoding)")
 
 
 class SafetyConfig(_Strict):
@@ -472,6 +479,9 @@ def _check_control_semantics(cfg: Config) -> None:
     if c.nominal_force_N is None and c.force_limit.gear_stiffness_Nm_per_rad is not None:
         raise ConfigError("control.force_limit.gear_stiffness_Nm_per_rad", "needs control.nominal_force_N (the "
                           "deflection it pulls the path back by is the one at the regulated nominal force)")
+    if c.force_limit.deflection_compensation > 0.0 and c.force_limit.gear_stiffness_Nm_per_rad is None:
+        raise ConfigError("control.force_limit.deflection_compensation", "needs control.force_limit."
+                          "gear_stiffness_Nm_per_rad (the deflection is the identified gears')")
     if c.nominal_force_N is not None:
         if c.nominal_force_N >= c.F_nmax_N:
             raise ConfigError("control.nominal_force_N", f"must be below control.F_nmax_N = {c.F_nmax_N:g} N")
