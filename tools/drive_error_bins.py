@@ -69,9 +69,10 @@ def main() -> None:
             if not k.any():
                 continue
             rem = f"{np.nanmedian(removal[k]):.3f}" if np.isfinite(removal[k]).any() else "-"
-            print(f"| {lo * 100:+.0f} to {hi * 100:+.0f} % | {k.sum()} | {np.mean(peak[k] <= 1.03) * 100:.0f} % | "
-                  f"{np.mean(gouge[k] <= 0.05) * 100:.0f} % | {np.mean(np.abs(nominal[k] - 60.0) <= 3.0) * 100:.0f} % | "
-                  f"{rem} |")
+            cap, ok_gouge = np.mean(peak[k] <= 1.03) * 100, np.mean(gouge[k] <= 0.05) * 100
+            ok_nominal = np.mean(np.abs(nominal[k] - 60.0) <= 3.0) * 100
+            print(f"| {lo * 100:+.0f} to {hi * 100:+.0f} % | {k.sum()} | {cap:.0f} % | {ok_gouge:.0f} % | "
+                  f"{ok_nominal:.0f} % | {rem} |")
 
 
 if __name__ == "__main__":
