@@ -225,12 +225,16 @@ class RegistrationConfig(_Strict):
         "registered, while the measured normal force is within this range (in contact, under the nominal's "
         "band: a trough) the position integral along n only pushes in, never unwinds (what it let go there it "
         "would wind in again against friction on the next rise)")
+    touch_integral_push_N: float | None = Field(None, gt=0.0, le=1e4, description="N, null = off; with "
+                                                "control.position_integral_rad_s: until the touch-off has registered "
+                                                "the part the position integral's push into the part (along n) is at "
+                                                "most this (its pull back as the rest): what the slow approach winds "
+                                                "in against friction then holds the tool past its path after it")
     measured_stiffness: bool = Field(False, description="the last correction of a touch-off cut short at the end "
                                      "of the lead-in from the stiffness the touch-off measured (the force's rise "
                                      "over the tool's advance along n from 60 % of the nominal on, the arm's "
                                      "compliance included), counting the tool's return to its path; false: from "
                                      "the controller's contact model, the tool where it stands")
-
 
     @field_validator("light_contact_integral_hold_N")
     @classmethod
@@ -238,6 +242,40 @@ class RegistrationConfig(_Strict):
         if r is not None and not r[0] < r[1]:
             raise ValueError("must be (from, to) with from < to")
         return r
+
+
+class TorqueScaleConfig(_Strict):
+    """`control.torque_scale`: the drives' torque scale (delivered / commanded: 1 + the torque constant's error),
+    identified and divided out of the force_limit and admittance laws' commands (controller/torque_scale.py):
+    an online fit of each joint's quasi-static torque balance against the F/T reading while the contact force
+    changes, frozen out of contact, while the joints move fast and where the force does not change enough."""
+
+    enabled: bool = Field(False, description="divide the laws' torques by the estimated scale; off: sent as the "
+                          "laws compute them")
+    initial_scale: tuple[Annotated[float, Field(ge=0.5, le=2.0)], Annotated[float, Field(ge=0.5, le=2.0)]] = Field(
+        (1.0, 1.0), description="-, (joint 1, joint 2) the scale the estimate starts from: 1 = nothing known, or "
+        "one identified before (commissioning, an earlier part)")
+    adapt: bool = Field(True, description="fit the scale online; false: initial_scale is used as it is")
+    time_constant_s: float = Field(1.0, gt=0.0, le=1e4, description="s, the fit's memory (exponential window)")
+    lowpass_hz: float = Field(5.0, gt=0.0, le=1e3, description="Hz, both sides of the fit low-passed alike "
+                              "(two first-order stages): the spindle's ripple and the arm's mode out")
+    min_excitation_Nm: float = Field(0.5, gt=0.0, le=1e3, description="Nm, the window's standard deviation of "
+                                     "a joint's torque needed before its estimate moves")
+    contact_N: float = Field(5.0, ge=0.0, le=1e4, description="N, the fit runs only while the measured normal "
+                             "force is above this (its window restarts at each contact)")
+    min_speed_radps: float = Field(0.002, ge=0.0, le=100.0, description="rad/s, a joint's fit runs only while it "
+                                   "slides one way at least this fast (a sticking joint's friction takes any "
+                                   "imbalance up to its breakaway); its window restarts when it turns")
+    max_speed_radps: float = Field(0.2, gt=0.0, le=100.0, description="rad/s, frozen while a joint moves "
+                                   "faster (the acceleration torques are not in the balance)")
+    rate_per_s: float = Field(0.05, gt=0.0, le=100.0, description="1/s, the estimate moves towards the fit at "
+                              "most this fast")
+    max_error_pct: float = Field(10.0, gt=0.0, le=50.0, description="%, the estimate stays within 1 +- this")
+    force_compensation_fraction: float = Field(1.0, ge=0.5, le=1.0, description="-, J^T F (eq. 10) sent as this "
+                                               "fraction of the measured force, the scale divided out: what is left "
+                                               "of the contact force acts on the tool as a spring (1 - f) k_c beside "
+                                               "the position loop's, so the cap has a fixed point whatever the drives "
+                                               "do; 1 = all of it (the paper's)")
 
 
 class ControlConfig(SectionWithVariants):
@@ -273,6 +311,7 @@ class ControlConfig(SectionWithVariants):
         (0.0, 0.0), description="Nm, (joint 1, joint 2) the controller's model of the joints' Coulomb friction, "
         "added by the force_limit and admittance laws in the direction each joint moves or is pushed; 0 = none")
     tare: TareConfig = TareConfig()
+    torque_scale: TorqueScaleConfig = TorqueScaleConfig()
     nominal_force_N: float | None = Field(None, gt=0.0, le=1e5, description="N, a regulated nominal force "
                                           "(touch-off + drift correction, see registration); null = the "
                                           "paper's, defined by the path's interference with the part")
@@ -313,11 +352,13 @@ class PlantConfig(SectionWithVariants):
     # plant_metrics.json timing.cycle_parts; costs ~1 us a cycle
     cycle_parts: bool = Field(False, description="live plant: time the cycle's parts (plant_metrics.json "
                               "timing.cycle_parts, us); ~1 us a cycle")
-    # in the timer's spin before each deadline, the cycle's native code run once on scratch data (the state
-    # encoded and sealed but not sent, the kernel's call with nothing to step): after the sleep it is cold
+    # in the timer's spin before each deadline, the cycle's code run once (the receive, its message kept for the
+    # drain; the drive's choice on a scratch drive; the state encoded and sealed but not sent; the kernel's call
+    # with nothing to step): after the sleep it is cold
     warm_cycle: bool = Field(True, description="live plant: in the spin before each deadline, run the cycle's "
-                             "encoding and kernel call once on scratch data (nothing sent, no state changed; "
-                             "on CAN, with transport faults or before a session key: the kernel call alone)")
+                             "receive, torque choice, encoding and kernel call once (scratch data; what the "
+                             "receive takes is kept for the cycle; nothing sent, no state changed; on CAN, with "
+                             "transport faults or before a session key: no encoding)")
 
 
 class SafetyConfig(_Strict):
@@ -451,6 +492,12 @@ def _check_control_semantics(cfg: Config) -> None:
     if c.nominal_force_N is None and c.force_limit.gear_stiffness_Nm_per_rad is not None:
         raise ConfigError("control.force_limit.gear_stiffness_Nm_per_rad", "needs control.nominal_force_N (the "
                           "deflection it pulls the path back by is the one at the regulated nominal force)")
+    if c.nominal_force_N is None and c.force_limit.release_rate_N_per_s is not None:
+        raise ConfigError("control.force_limit.release_rate_N_per_s", "needs control.nominal_force_N (a fall is "
+                          "a release only under the regulated nominal force)")
+    if c.force_limit.deflection_compensation > 0.0 and c.force_limit.gear_stiffness_Nm_per_rad is None:
+        raise ConfigError("control.force_limit.deflection_compensation", "needs control.force_limit."
+                          "gear_stiffness_Nm_per_rad (the deflection is the identified gears')")
     if c.nominal_force_N is not None:
         if c.nominal_force_N >= c.F_nmax_N:
             raise ConfigError("control.nominal_force_N", f"must be below control.F_nmax_N = {c.F_nmax_N:g} N")

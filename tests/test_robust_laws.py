@@ -269,7 +269,7 @@ INDUSTRIAL = "case3_1khz_force_limit_industrial.yaml"
 INDUSTRIAL_MET = {
     "lump 1 mm": ("peak", "nominal", "contact", "gouge"),
     "lump 0.1 mm": ("peak", "nominal", "contact", "gouge"),
-    "pit 1 mm": ("peak", "nominal"),
+    "pit 1 mm": ("peak", "nominal", "gouge"),
     "step 0.6 mm": ("peak", "contact", "gouge"),
     "sine 0.3 mm": ("peak", "nominal", "contact"),
 }
@@ -315,8 +315,6 @@ INDUSTRIAL_SHORTFALLS = {
     ("lump 0.1 mm", "removal"): "the position integral wound up by the touch-off lets go while the lump passes (the "
                                 "tool 68 um past its path before it, 23 um behind on it), and the gears' unseen "
                                 "deflection (~2 um/N) on the force the lump adds (docs/robust_control.md)",
-    ("pit 1 mm", "gouge"): "the near wall: the gears' release as the force falls, faster than the reading (the far "
-                           "wall is met at the flat's level with the gears' pull-back)",
     ("step 0.6 mm", "nominal"): "the touch-off ends ~10 N over the nominal, outside the drift band",
     ("step 0.6 mm", "removal"): "the edge throws the tool back (the stale J^T F; cap_edge_prediction takes that "
                                 "off: 0.60), and the cap then holds ~98 N against its 136 N limit (the drives' "
@@ -636,6 +634,136 @@ def test_ripple_margin_is_the_rms_of_the_force_about_its_mean():
     assert quiet.depth_cap_m == pytest.approx(quiet.model.depth_for_force(F_NMAX - quiet.margin_N) * 1e-3, rel=1e-12)
 
 
+def _ripple_law(*overrides):
+    return make_law(load_config(CONFIGS / INDUSTRIAL, ["control.force_limit.ripple_periodic=true", *overrides]))
+
+
+def _mean_passes(f_hz, dt=1e-3, fc=10.0):
+    """|1 - H| at f: how much of a sinusoid the excursion about the law's 10 Hz mean (first-order) keeps."""
+    alpha = 1.0 - math.exp(-2 * math.pi * fc * dt)
+    z = complex(math.cos(2 * math.pi * f_hz * dt), math.sin(2 * math.pi * f_hz * dt))
+    return abs(1.0 - alpha / (1.0 - (1.0 - alpha) / z))
+
+
+def test_periodic_ripple_is_the_spindle_components_rms():
+    """ripple_periodic: on a steady force F0 (1 + a1 sin w t + a2 sin 2 w t), w the spindle's, the ripple is the rms
+    of the two components about the 10 Hz mean, sqrt((|1 - H1| a1)^2 + (|1 - H2| a2)^2) / sqrt(2), as the plain
+    estimate gives; a component at another frequency (30 Hz) is not ripple, where the plain estimate counts it."""
+    from controller.law import spindle_hz
+
+    f_s = spindle_hz(load_config(CONFIGS / INDUSTRIAL))
+    dt, F0, a1, a2 = 1e-3, 60.0, 0.03, 0.02
+    law, plain = _ripple_law(), make_law(load_config(CONFIGS / INDUSTRIAL))
+    assert law.ripple_spindle_hz == pytest.approx(f_s) and law.ripple_harmonics == 2
+    for k in range(3000):
+        t = k * dt
+        F = F0 * (1.0 + a1 * math.sin(2 * math.pi * f_s * t) + a2 * math.sin(4 * math.pi * f_s * t))
+        law._ripple_margin(F, dt, t)
+        plain._ripple_margin(F, dt, t)
+    expected = math.hypot(_mean_passes(f_s) * a1, _mean_passes(2 * f_s) * a2) / math.sqrt(2.0)
+    assert law.ripple_rel == pytest.approx(expected, rel=0.02)
+    assert plain.ripple_rel == pytest.approx(expected, rel=0.02)
+    other, plain = _ripple_law(), make_law(load_config(CONFIGS / INDUSTRIAL))
+    for k in range(3000):
+        F = F0 * (1.0 + 0.05 * math.sin(2 * math.pi * 30.0 * k * dt))
+        other._ripple_margin(F, dt, k * dt)
+        plain._ripple_margin(F, dt, k * dt)
+    assert plain.ripple_rel == pytest.approx(_mean_passes(30.0) * 0.05 / math.sqrt(2.0), rel=0.02)
+    assert other.ripple_rel < 0.02 * plain.ripple_rel
+
+
+def test_periodic_ripple_does_not_read_a_flank_as_ripple():
+    """The 1 mm lump's rising flank as the law sees it before the cap engages: the force 70 -> 110 N over 40 ms,
+    steady by the law's test (the 10 Hz mean within 20 % of the 2 Hz one). The plain estimate reads the rise as
+    ripple (on the preset: 1.85 -> 5.96 % rms, the margin 7.5 -> 11.2 N); the periodic one stays at the spindle's."""
+    from controller.law import spindle_hz
+
+    f_s = spindle_hz(load_config(CONFIGS / INDUSTRIAL))
+    dt, a = 1e-3, 0.03
+    law, plain = _ripple_law(), make_law(load_config(CONFIGS / INDUSTRIAL))
+
+    def force(t):
+        rise = 40.0 * min(max((t - 2.0) / 0.04, 0.0), 1.0)  # the flank, from t = 2 s
+        return (70.0 + rise) * (1.0 + a * math.sin(2 * math.pi * f_s * t))
+
+    for k in range(2000):  # the flat before it
+        law._ripple_margin(force(k * dt), dt, k * dt)
+        plain._ripple_margin(force(k * dt), dt, k * dt)
+    before, plain_before = law.ripple_rel, plain.ripple_rel
+    assert before == pytest.approx(_mean_passes(f_s) * a / math.sqrt(2.0), rel=0.02)
+    for k in range(2000, 2040):
+        law._ripple_margin(force(k * dt), dt, k * dt)
+        plain._ripple_margin(force(k * dt), dt, k * dt)
+    assert plain.ripple_rel > 1.5 * plain_before  # the plain estimate counts the flank
+    assert law.ripple_rel == pytest.approx(before, rel=0.05)
+
+
+def test_periodic_ripple_harmonics_stay_below_nyquist():
+    """At 1 kHz the spindle's 95.5 Hz has its first 5 harmonics below the 500 Hz Nyquist; at 400 Hz control 2; at
+    150 Hz none (the reading cannot show the spindle's force: the periodic ripple reads 0, margin_N stands)."""
+    from controller.law import _harmonics_below_nyquist
+
+    assert _harmonics_below_nyquist(95.5, 4, 1e-3) == 4
+    assert _harmonics_below_nyquist(95.5, 4, 1.0 / 400.0) == 2  # 191 Hz < 200 Hz < 286.5 Hz
+    assert _harmonics_below_nyquist(95.5, 2, 1.0 / 150.0) == 0
+
+
+def test_periodic_ripple_gives_the_lump_more_of_its_cut():
+    """On the preset (one pass) the plain ripple estimate reads the 1 mm lump's own flank as ripple and places the
+    limit 11.2 N under F_nmax; the periodic one leaves it at the fixed 7.5 N: more of the cut (0.840 -> 0.864 in the
+    targets table), the peak still within 1.03 F_nmax (docs/robust_control.md, "Where the 1 mm lump's cut is lost")."""
+    plain = industrial("lump 1 mm")
+    periodic = industrial("lump 1 mm", "control.force_limit.ripple_periodic=true")
+    assert periodic["feature_removed_vs_allowed"] > plain["feature_removed_vs_allowed"] + 0.015
+    assert all(target_met(periodic, t, "lump 1 mm") for t in ("peak", "nominal", "contact", "gouge")), periodic
+
+
+def test_surface_notch_removes_the_spindle_from_the_surface_estimate_only():
+    """surface_notch_spindle: the force the surface estimate is taken from passes notches at the spindle's frequency
+    and its 2nd harmonic (gain < 1e-3 there, ~1 at 5 Hz), its group delay sum 1 / (q 2 pi h f) is added to the age
+    of the tool position paired with it (exact on a ramp), and J^T F keeps the unfiltered reading."""
+    from controller.law import ForceFilter, spindle_hz
+
+    cfg = load_config(CONFIGS / INDUSTRIAL, ["control.force_limit.surface_notch_spindle=true"])
+    f_s, fl = spindle_hz(cfg), cfg.control.force_limit
+    for h in (1, 2):
+        assert _steady_gain(ForceFilter.spindle_notch(fl, 1e-3, f_s), h * f_s) < 1e-3
+    assert _steady_gain(ForceFilter.spindle_notch(fl, 1e-3, f_s), 5.0) == pytest.approx(1.0, abs=0.02)
+    law = make_law(cfg)
+    delay = sum(1.0 / (fl.notch_q * 2 * math.pi * h * f_s) for h in (1, 2))
+    assert law.surface_filter_delay_s == pytest.approx(delay, rel=1e-12)
+    assert law.sensor_delay_s == pytest.approx(make_law(load_config(CONFIGS / INDUSTRIAL)).sensor_delay_s, rel=1e-12)
+    age = law.sensor_delay_s + delay
+    for k in range(20):  # the tool on a ramp z = 1e-3 t: the position paired with the force is age old
+        z_then = law._z_at(k * 1e-3, 1e-3 * k * 1e-3)
+    assert z_then == pytest.approx(1e-3 * (19e-3 - age), abs=1e-12)
+    # the force the law compensates (J^T F) is the reading itself: the ripple passes
+    assert law.force_filter is None
+
+
+def test_surface_notch_gives_the_lump_more_of_its_cut():
+    """On the preset the limit follows the spindle's ripple through the surface estimate, and the one-sided surface
+    velocity (only an advancing surface is predicted) rectifies it: the mean force at the cap sits lower. With the
+    estimate notched the 1 mm lump's mean over its middle is ~4 N higher, its removal 0.840 -> 0.872 in the targets
+    table, the peak within 1.03 F_nmax (docs/robust_control.md, "Where the 1 mm lump's cut is lost")."""
+    plain = industrial("lump 1 mm")
+    notched = industrial("lump 1 mm", "control.force_limit.surface_notch_spindle=true")
+    assert notched["feature_removed_vs_allowed"] > plain["feature_removed_vs_allowed"] + 0.015
+    assert notched["fn_feature_median_N"] > plain["fn_feature_median_N"] + 2.0
+    assert all(target_met(notched, t, "lump 1 mm") for t in ("peak", "nominal", "contact", "gouge")), notched
+
+
+def test_surface_notch_keeps_the_reading_where_its_ringing_leaves_contact():
+    """A campaign draw's pit (two cycles of delay, 2 ms of latency): at the pit's edge the notched force rings below
+    the contact threshold while the reading is above it; the surface is then taken from the reading (the run used to
+    divide by a zero depth there)."""
+    m = industrial("pit 1 mm", "control.force_limit.surface_notch_spindle=true", "plant.command_delay_cycles=2",
+                   "plant.sensor.latency_s=0.002", "plant.drive.torque_constant_error_pct=[4.56, -4.68]",
+                   "plant.calibration.link_length_error_mm=[-0.42, -0.47]", "plant.sensor.seed=1468114303",
+                   "plant.calibration.surface_offset_mm=0.128", "plant.process.coefficient_drift_pct=-10.5")
+    assert m["fn_max_N"] <= 1.03 * F_NMAX
+
+
 def test_ripple_margin_holds_the_cap_on_a_campaign_draw():
     """A draw of the campaign's spread: two cycles of delay, torque constants -5 / +5 %, 2 ms of sensor latency.
     The arm's mode amplifies the spindle's force more than the fixed margin allows for; the margin from the
@@ -795,12 +923,14 @@ def test_release_keeps_the_tool_off_the_pits_far_wall():
     stands ~0.1 mm below the level the flat was cut to when the far wall comes back; with all of the pull-back it
     meets the wall at that level. Measured on the preset (docs/robust_control.md): the far wall's cut 0.095 -> under
     0.03 mm below the flat with all of it (shipped), ~0.06 mm with 0.3 of it; the pit's gouge is the near wall's
-    either way (0.068 / 0.071 mm, the release faster than the reading). Measured without
-    light_contact_integral_hold_N (with it, all of the pull-back the same; with 0.3 of it the far wall 0.066 mm, the
-    gouge 0.070 mm)."""
+    either way (0.068 / 0.071 mm, the release faster than the reading). The near wall's own measure
+    (release_rate_N_per_s) is off here: test_surface_falling_meets_the_pits_gouge is its. Measured without
+    light_contact_integral_hold_N too (with it, all of the pull-back the same; with 0.3 of it the far wall 0.066 mm,
+    the gouge 0.070 mm)."""
     def wall_gouges(*ov):
         res = run(INDUSTRIAL, "scenario.passes=1", "workpiece.features=[{kind: pit, center_mm: 15.0, depth_mm: 1.0, "
-                  "width_mm: 5.0, edge_mm: 0.5}]", "control.registration.light_contact_integral_hold_N=null", *ov)
+                  "width_mm: 5.0, edge_mm: 0.5}]", "control.force_limit.release_rate_N_per_s=null",
+                  "control.registration.light_contact_integral_hold_N=null", *ov)
         before, after = res.profiles[0]
         h = res.metrics["path_height_mm"]
         far = (res.s_grid > 17.0) & (res.s_grid < 17.6) & (before > h)
@@ -839,8 +969,9 @@ def test_part_of_the_pull_back_keeps_the_contact_on_the_harsh_pit():
 
 
 @pytest.mark.xfail(strict=True, reason="the shipped configuration pulls back all of the deflection (release_scale 1):"
-                   " 15 ms of contact lost on the harsh pit; 0.3 keeps it but lets 5 of the campaign's 200 pits go"
-                   " over the cap (docs/robust_control.md, \"The pull-back's size\")")
+                   " 14 ms of contact lost on the harsh pit (10 with release_ramp_s, which costs the cap at two"
+                   " cycles); 0.3 keeps it but lets 5 of the campaign's 200 pits go over the cap"
+                   " (docs/robust_control.md, \"The pull-back's size\", \"The near wall in figures\")")
 def test_release_does_not_lose_contact_on_the_harsh_pit():
     """The pull-back must not cost contact where the plain law keeps it, as shipped (the gears' stiffness as
     identified)."""
@@ -875,6 +1006,189 @@ def test_cli_names_the_bad_release_keys(overrides, key, capsys):
     assert key in err and len(err.strip().splitlines()) == 1
 
 
+# ---- the surface dropping away under a loaded tool (release_rate_N_per_s) ------------------------------------
+RATE = "control.force_limit.release_rate_N_per_s=4500"  # what the industrial configuration ships
+NO_RATE = "control.force_limit.release_rate_N_per_s=null"
+
+
+def _falls_on_a_ramp(law, rate_N_per_s, F0=60.0, n_settle=400, n_ramp=40):
+    """law._surface_falls over n_settle cycles at F0, then a ramp at rate_N_per_s (N/s, < 0: falling)."""
+    dt = law.period
+    law.zs = 0.0  # in contact (the surface estimate is known)
+    t0 = getattr(law, "_test_t", 0.0)
+    for k in range(n_settle):
+        assert not law._surface_falls(t0 + k * dt, F0, dt, 0.0)
+    t0 += (n_settle - 1) * dt  # the last settled reading's time: the ramp's readings follow one period apart
+    out = [law._surface_falls(t0 + k * dt, F0 + rate_N_per_s * dt * k, dt, 0.0) for k in range(1, n_ramp + 1)]
+    law._test_t = t0 + (n_ramp + 1) * dt
+    return out
+
+
+@pytest.mark.parametrize("rate", [-6000.0, -9000.0])
+def test_surface_falls_when_the_force_falls_fast_from_the_nominal(rate):
+    """release_rate_N_per_s: on a ramp down from the nominal the rate low-passed at release_rate_lowpass_hz (first
+    order, a = 1 - exp(-2 pi f T)) is rate (1 - (1 - a)^k) after k readings, and the 20 Hz mean before reading k lags
+    the ramp by |rate| T (1 - b) / b (1 - (1 - b)^(k-1)); the surface falls exactly where the closed forms are past
+    all three thresholds (rate, release_rate_below_N under the nominal, release_rate_drop_N under the mean)."""
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [RATE]))
+    law.registration.registered = True
+    T = law.period
+    a = 1.0 - math.exp(-2.0 * math.pi * 400.0 * T)
+    b = 1.0 - math.exp(-2.0 * math.pi * 20.0 * T)
+    got = _falls_on_a_ramp(law, rate)
+    expected = []
+    for k in range(1, len(got) + 1):
+        r = rate * (1.0 - (1.0 - a) ** k)
+        F = F_NOM + rate * T * k
+        mean_before = F_NOM + rate * T * ((k - 1) - (1.0 - b) / b * (1.0 - (1.0 - b) ** (k - 1)))
+        expected.append(-r > 4500.0 and F < F_NOM - 2.0 and mean_before - F > 5.0)
+    assert got == expected
+    assert any(got)
+
+
+def test_surface_does_not_fall_slowly_from_the_cap_or_before_the_registration():
+    """Not on a fall slower than the threshold (the sine's flanks, the spindle's ripple: under 2.2 kN/s on the
+    preset), not on a fast fall from the cap that stays over the nominal, not before the touch-off registered the
+    part, not with the limit in charge."""
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [RATE]))
+    law.registration.registered = True
+    assert not any(_falls_on_a_ramp(law, -3000.0, n_ramp=19))  # 60 -> 3 N at 3 kN/s
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [RATE]))
+    law.registration.registered = True
+    assert not any(_falls_on_a_ramp(law, -10000.0, F0=150.0, n_ramp=8))  # 150 -> 70 N: over the nominal
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [RATE]))
+    assert not any(_falls_on_a_ramp(law, -9000.0))  # not registered
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [RATE]))
+    law.registration.registered = True
+    law.zs, dt = 0.0, law.period
+    for k in range(400):
+        law._surface_falls(k * dt, F_NOM, dt, 1.0)
+    assert not any(law._surface_falls((400 + k) * dt, F_NOM - 9000.0 * dt * k, dt, 1.0)
+                   for k in range(1, 40))  # the cap's
+
+
+def test_surface_falls_only_once_loaded_at_the_nominal_again():
+    """Armed once the 20 Hz mean has been within release_rate_drop_N of the nominal for 0.15 s, disarmed by a loss of
+    contact: the light contact's chatter after a pit (0-25 N at ~140 Hz) is not a release, however fast it falls;
+    back at the nominal it is armed again."""
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [RATE]))
+    law.registration.registered = True
+    dt = law.period
+    assert any(_falls_on_a_ramp(law, -9000.0))  # from the nominal: a release
+    t0 = law._test_t
+    law.zs = None  # the contact lost (over the pit)
+    assert not law._surface_falls(t0, 0.0, dt, 0.0)
+    law.zs = 0.0  # the chatter after the far wall: 25 N falling to 5 N at 6.7 kN/s, up again, over and over
+    chatter = [(25.0, 18.3, 11.7, 5.0, 11.7, 18.3)[k % 6] for k in range(600)]
+    assert not any(law._surface_falls(t0 + (k + 1) * dt, F, dt, 0.0) for k, F in enumerate(chatter))
+    law._fall_band_since = 0.0  # (were it armed, the chatter's falls would pass the other thresholds)
+    assert any(law._surface_falls(t0 + (601 + k) * dt, F, dt, 0.0) for k, F in enumerate(chatter[:12]))
+    law._test_t = t0 + 700 * dt
+    assert any(_falls_on_a_ramp(law, -9000.0))  # loaded at the nominal again: armed
+
+
+@pytest.mark.parametrize("fraction", [1.0, 0.5])
+def test_surface_falling_leaves_that_fraction_of_j_t_f_out(fraction, monkeypatch):
+    """While the surface falls the force J^T F compensates is (1 - release_rate_fraction) x what it is otherwise."""
+    from controller.law import ForceLimitLaw, RobotState
+
+    def shift(falls):
+        frac = f"control.force_limit.release_rate_fraction={fraction}"
+        law = make_law(load_config(CONFIGS / INDUSTRIAL, [RATE, frac]))
+        monkeypatch.setattr(ForceLimitLaw, "_surface_falls", lambda self, t, Fn, dt, w: falls)
+        s = RobotState(1.0, 0.3, 1.2, 0.0, 0.0, 40.0, 14.0)
+        return law._shift(s, law.period, 0.6, 0.0, 0.6001, 0.0, 40.0)
+    on, off = shift(True), shift(False)
+    assert off[4] > 30.0
+    assert on[4] == pytest.approx((1.0 - fraction) * off[4], rel=1e-12)
+    assert on[:4] == off[:4]
+
+
+def test_surface_falling_meets_the_pits_gouge():
+    """The pit 1 mm on the industrial configuration: at the near wall the force goes in ~7 ms, faster than the
+    reading (3.4 ms old); the stale J^T F pushes the motors ~40 um in while the gears unwind the tool ~56 um
+    (docs/robust_control.md, "The near wall in figures"). With J^T F left out while the force falls (4.5 kN/s,
+    under the nominal) the wound gears pull the motors back: the gouge 0.068 -> 0.041 mm (<= 0.05), the nominal
+    within 5 %."""
+    base, m = industrial("pit 1 mm", NO_RATE), industrial("pit 1 mm", RATE)
+    assert base["gouge_max_mm"] > 0.05
+    assert m["gouge_max_mm"] <= 0.05
+    assert abs(m["fn_nominal_settled_N"] - F_NOM) <= 0.05 * F_NOM
+    assert m["fn_max_N"] <= 1.03 * F_NMAX
+
+
+def test_surface_falling_leaves_the_lump_as_it_was():
+    """On the 1 mm lump the force never falls fast under the nominal on the part's face: the same figures."""
+    base, on = industrial("lump 1 mm", NO_RATE), industrial("lump 1 mm", RATE)
+    for key in ("fn_max_N", "fn_nominal_settled_N", "gouge_max_mm", "feature_removed_vs_allowed", "contact_loss_ms"):
+        assert on[key] == pytest.approx(base[key], rel=1e-9), key
+
+
+@pytest.mark.parametrize("overrides,key", [
+    (["control.force_limit.release_rate_N_per_s=0"], "control.force_limit.release_rate_N_per_s"),
+    (["control.force_limit.release_rate_N_per_s=fast"], "control.force_limit.release_rate_N_per_s"),
+    ([RATE, "control.nominal_force_N=null", "control.force_limit.gear_stiffness_Nm_per_rad=null"],
+     "control.force_limit.release_rate_N_per_s"),
+    ([RATE, "control.force_limit.release_rate_lowpass_hz=0"], "control.force_limit.release_rate_lowpass_hz"),
+    ([RATE, "control.force_limit.release_rate_below_N=-1"], "control.force_limit.release_rate_below_N"),
+    ([RATE, "control.force_limit.release_rate_drop_N=-1"], "control.force_limit.release_rate_drop_N"),
+    ([RATE, "control.force_limit.release_rate_fraction=0"], "control.force_limit.release_rate_fraction"),
+    ([RATE, "control.force_limit.release_rate_fraction=1.5"], "control.force_limit.release_rate_fraction"),
+    (["control.force_limit.release_ramp_s=0"], "control.force_limit.release_ramp_s"),
+    (["control.force_limit.release_ramp_s=20"], "control.force_limit.release_ramp_s"),
+])
+def test_cli_names_the_bad_falling_keys(overrides, key, capsys):
+    args = ["sim", str(CONFIGS / INDUSTRIAL)]
+    for o in overrides:
+        args += ["--set", o]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert key in err and len(err.strip().splitlines()) == 1
+
+
+# ---- the pull-back scaled by how long the force has been light (release_ramp_s) -------------------------------
+RAMP = "control.force_limit.release_ramp_s=0.02"
+
+
+def test_release_ramp_scales_the_pull_back_by_the_time_light():
+    """release_ramp_s: the pull-back is the unramped one x (time under release_below_N this time) / release_ramp_s,
+    at most 1; a force back over release_below_N starts the time afresh."""
+    from controller.law import RobotState
+
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [GEARS, FULL, RAMP]))
+    ref = make_law(load_config(CONFIGS / INDUSTRIAL, [GEARS, FULL]))
+    q1, q2 = 0.3, 1.2
+    t0 = 0.3
+    for lw in (law, ref):
+        lw.registration.registered = True
+        for k in range(2000):
+            lw._release(RobotState(t0 - 2.0 + k * 1e-3, q1, q2, 0.0, 0.0, 60.0, 21.0), 60.0)
+    full = ref._release(RobotState(t0, q1, q2, 0.0, 0.0, 0.0, 0.0), 0.0)
+    assert full < -50e-6
+    for dt_light, frac in ((0.0, 0.0), (0.005, 0.25), (0.01, 0.5), (0.02, 1.0), (0.1, 1.0)):
+        got = law._release(RobotState(t0 + dt_light, q1, q2, 0.0, 0.0, 0.0, 0.0), 0.0)
+        assert got == pytest.approx(frac * full, abs=1e-12), dt_light
+    assert law._release(RobotState(t0 + 0.2, q1, q2, 0.0, 0.0, 30.0, 10.5), 30.0) == 0.0  # back in contact
+    assert law._release(RobotState(t0 + 0.201, q1, q2, 0.0, 0.0, 0.0, 0.0), 0.0) == 0.0  # afresh
+    half = law._release(RobotState(t0 + 0.211, q1, q2, 0.0, 0.0, 0.0, 0.0), 0.0)
+    assert half == pytest.approx(0.5 * full, rel=1e-6)
+
+
+def test_release_ramp_keeps_the_far_wall_and_shortens_the_harsh_pits_loss():
+    """Over the pit (~0.2 s light) the ramped pull-back is all of it before the far wall: the industrial pit's far
+    wall is met at the flat's level as without the ramp; on the harsh preset the light contact's dips after the
+    pit pull back little, and the contact lost falls (15 -> 10 ms measured; not to 0: the far wall's impact leaves
+    the motors ~70 um behind the pulled-back path in the friction deadband and the tool chatters on the surface,
+    docs/robust_control.md)."""
+    assert _harsh_pit(RAMP)["contact_loss_ms"] < _harsh_pit()["contact_loss_ms"]
+    res = run(INDUSTRIAL, "scenario.passes=1", "workpiece.features=[{kind: pit, center_mm: 15.0, depth_mm: 1.0, "
+              "width_mm: 5.0, edge_mm: 0.5}]", RAMP)
+    before, after = res.profiles[0]
+    h = res.metrics["path_height_mm"]
+    far = (res.s_grid > 17.0) & (res.s_grid < 17.6) & (before > h)
+    assert float(np.max(h - after[far])) < 0.03  # the far wall as with all of it at once
+
+
 @pytest.mark.parametrize("key,value", [("force_lowpass_hz", "0"), ("force_lowpass_order", "3"), ("notch_q", "0"),
                                        ("notch_harmonics", "9"), ("notch_hz", "-5"), ("ripple_margin_gain", "-1"),
                                        ("ripple_decay_s", "0"), ("integral_push_limit_N", "0"),
@@ -882,7 +1196,9 @@ def test_cli_names_the_bad_release_keys(overrides, key, capsys):
                                        ("cap_gain", "0.5"), ("cap_gain", "11"), ("cap_regulation_per_s", "-1"),
                                        ("cap_regulation_per_s", "101"), ("cap_regulation_lowpass_hz", "0"),
                                        ("cap_regulation_push_N", "-5"), ("cap_regulation_pull_N", "-1"),
-                                       ("cap_regulation_after_s", "-0.1"), ("cap_regulation_back_per_s", "-1")])
+                                       ("cap_regulation_after_s", "-0.1"), ("cap_regulation_back_per_s", "-1"),
+                                       ("ripple_periodic", "maybe"), ("ripple_harmonics", "0"),
+                                       ("ripple_harmonics", "5"), ("surface_notch_spindle", "maybe")])
 def test_cli_names_the_bad_force_filter_keys(key, value, capsys):
     assert main(["sim", str(CONFIGS / INDUSTRIAL), "--set", f"control.force_limit.{key}={value}"]) == 2
     err = capsys.readouterr().err
@@ -1099,3 +1415,16 @@ def test_law_table_robust_overrides_of_a_rigid_jointed_preset(tmp_path, monkeypa
     out = law_table.robust_overrides("rigid", 0.8)
     assert "control.friction_compensation_Nm=[1.6, 0.8]" in out
     assert not any("gear_stiffness" in o for o in out)
+
+
+def test_surface_falls_rate_is_over_the_states_time_gap():
+    """A live run may skip a state: the force's rate is its change over the states' time gap, not over the control
+    period (a fall of 6 N over two periods is 3 kN/s, under the threshold, not 6 kN/s)."""
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [RATE]))
+    law.registration.registered = True
+    law.zs, dt = 0.0, law.period
+    for k in range(400):
+        law._surface_falls(k * dt, F_NOM, dt, 0.0)
+    a = law.release_rate_alpha
+    law._surface_falls(401 * dt, F_NOM - 6.0, dt, 0.0)  # the state at 400 dt skipped
+    assert law.fall_rate_N_per_s == pytest.approx(a * -3000.0, rel=1e-9)
