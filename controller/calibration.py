@@ -72,6 +72,8 @@ class ForceTare:
         if not self.enabled:
             return fx, fy
         k, tp = self.timeline.phase(t)
+        if tp < 0.0:  # a touch-off before the first pass (controller.touch_off tares for itself)
+            return fx - self.bias_N[0], fy - self.bias_N[1]
         if k != self._pass:  # a new pass: a new approach, a new tare
             if self._open:
                 self._close(self._pass, t)

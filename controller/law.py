@@ -39,6 +39,7 @@ from pydantic import Field
 from controller import law_kernel
 from controller.calibration import ForceTare, NominalForceRegistration
 from controller.law_kernel import task_torque
+from controller.touch_off import TouchOff
 from hil_core.arm import (
     ArmParams,
     SurfaceFrame,
@@ -104,6 +105,9 @@ class ControlLaw(Protocol):
         """metrics.json's calibration section (the tare, the registration); {} when there is none."""
 
 
+TOUCH_OFF_FAULT_RETRACT_M = 0.005  # a touch-off that found nothing backs the tool off this far and stops
+
+
 class PathLaw:
     """What every law shares: the desired path (eq. 17, from the timeline) and the safe-stop retract."""
 
@@ -119,6 +123,7 @@ class PathLaw:
         # what the cell does about its sensor and its calibration (controller.calibration); None: nothing
         self.tare: ForceTare | None = None
         self.registration: NominalForceRegistration | None = None
+        self.touch_off: TouchOff | None = None  # a touch-off before the first pass (control.touch_off)
         self._offset_m = 0.0  # the registration's offset of the path along n, m, and its rate
         self._offset_rate = 0.0
 
@@ -153,11 +158,27 @@ class PathLaw:
             x, y = forward_kinematics(self.arm, s.q1, s.q2)
             xd, yd, _, _ = self.timeline.desired(s.t)
             lag = (xd - x) * n.nx + (yd - y) * n.ny + self._offset_m
+            if self.touch_off is not None and not self.touch_off.done:
+                self._touch_off(s.t, dt, Fn, lag)
+                return s
             was_registered = self.registration.registered
             self._offset_m, self._offset_rate = self.registration.update(s.t, dt, Fn, self._path_in_charge(), lag)
             if self.registration.registered and not was_registered:
                 self._hand_over()
         return s
+
+    def _touch_off(self, t: float, dt: float, Fn: float, lag: float) -> None:
+        """The touch-off before the first pass (controller.touch_off) sets the offset; at its end the
+        registration takes over; nothing found: a safe stop."""
+        to = self.touch_off
+        if to.hand_over_due(t) and to.chosen is not None:
+            to.hand_over(self.registration)
+            self._hand_over()
+            self._offset_m, self._offset_rate = self.registration.update(t, dt, Fn, self._path_in_charge(), lag)
+            return
+        self._offset_m, self._offset_rate = to.update(t, dt, Fn, self._path_in_charge(), lag)
+        if to.fault is not None:
+            self.begin_retract(t, TOUCH_OFF_FAULT_RETRACT_M, 0.2)
 
     def _hand_over(self) -> None:
         """The touch-off has just ended (the part registered): what the law does at the hand-over."""
@@ -169,6 +190,8 @@ class PathLaw:
             out["tare"] = self.tare.history
         if self.registration is not None:
             out["registration"] = self.registration.summary()
+        if self.touch_off is not None:
+            out["touch_off"] = self.touch_off.summary()
         return out
 
     def begin_retract(self, t: float, distance_m: float, duration_s: float) -> None:
@@ -796,7 +819,22 @@ def make_law(cfg: Config):
             late_window_mm=r.late_window_mm, drift_rate_contact_fraction=r.drift_rate_contact_fraction)
         if shifted:
             law.handover_integral_fraction = r.handover_integral_fraction
+        law.touch_off = make_touch_off(cfg, tl, model)
     return law
+
+
+def make_touch_off(cfg: Config, timeline: Timeline, model: ContactParams) -> TouchOff | None:
+    """control.touch_off's search before the first pass; None when it is off."""
+    to = cfg.control.touch_off
+    if not to.enabled or not timeline.pre_scan_mm:
+        return None
+    c = cfg.control
+    hold_s = c.tare.start_s + c.tare.window_s if c.tare.enabled else 0.0
+    return TouchOff(timeline, model, nominal_force_N=c.nominal_force_N, standoff_mm=to.standoff_mm,
+                    speed_mm_s=to.speed_mm_s, threshold_N=to.threshold_N, max_travel_mm=to.max_travel_mm,
+                    settle_s=to.settle_s, retract_speed_mm_s=to.retract_speed_mm_s, clearance_mm=to.clearance_mm,
+                    touch_rate_hz=c.registration.touch_rate_hz, sensor_delay_s=plant_sensor_delay_s(cfg),
+                    hold_s=hold_s)
 
 
 def _normal_mass(cfg: Config) -> float:

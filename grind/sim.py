@@ -149,6 +149,9 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
                 print(f"sim: {data.t:.2f} / {total_s:.2f} s simulated "
                       f"({100.0 * k / n_cycles:.0f} %)", file=sys.stderr, flush=True)
     profiles.append((pass_start_profile, data.workpiece.profile("after")))
+    touch_off = getattr(law, "touch_off", None)
+    if touch_off is not None and touch_off.fault is not None and status == "ok":
+        status = f"fault: {touch_off.fault}"
 
     # one pass over the floats (np.array of a list of tuples first works out the nesting: 1.4x the time)
     n_rows, n_cols = len(rows), len(COLUMNS) - 1

@@ -226,6 +226,38 @@ class RegistrationConfig(_Strict):
                                      "the controller's contact model, the tool where it stands")
 
 
+class TouchOffConfig(_Strict):
+    """`control.touch_off`: a touch-off (search) move before the first pass, as a cell does it. The part stands
+    still at each of `scan_mm` in turn (the model's s, mm from its leading edge); the tool, `standoff_mm` back from
+    the model's path along n (further back than any calibration error puts it), approaches along n at
+    `speed_mm_s` until the tared force passes `threshold_N`, registers the surface there (the reading's age and
+    the contact depth at the threshold taken off), closes on the nominal force at the same spot, and backs off.
+    The deepest surface found is the part's face (a feature stands above it, air below is not found); the pass
+    then runs at the offset that gave the nominal force there. A touch-off that finds nothing within
+    `max_travel_mm` at any point is a fault: the controller stops (safe retract). Needs control.nominal_force_N
+    and workpiece.feed: workpiece. The schedule (how long the part stands at each point) is fixed in advance,
+    for the worst case, so that the plant and the controller share it."""
+
+    enabled: bool = Field(False, description="touch off before the first pass (off: the touch-off on the move of "
+                          "control.registration)")
+    scan_mm: list[Annotated[float, Field(ge=-1e4, le=1e4)]] = Field(
+        [4.0, 7.0], min_length=1, max_length=8, description="mm, the model's s (from the part's leading edge) "
+        "where the part stands for each touch, in order")
+    standoff_mm: float = Field(1.25, gt=0.0, le=20.0, description="mm back from the model's path along n where "
+                               "each search starts (more than the calibration error along n)")
+    speed_mm_s: float = Field(10.0, gt=0.0, le=100.0, description="mm/s, the search's speed along n")
+    threshold_N: float = Field(5.0, gt=0.0, le=1e4, description="N, the tared normal force that stops the search "
+                               "(the surface is registered there)")
+    max_travel_mm: float = Field(2.5, gt=0.0, le=50.0, description="mm, how far each search goes from "
+                                 "standoff_mm before that point counts as nothing found")
+    settle_s: float = Field(0.2, gt=0.0, le=10.0, description="s, at most, closing on the nominal force at the "
+                            "touch (done once within 2 % for 30 ms; else the rest of the depth error in one move)")
+    retract_speed_mm_s: float = Field(20.0, gt=0.0, le=200.0, description="mm/s, backing off in the air")
+    clearance_mm: float = Field(0.3, gt=0.0, le=20.0, description="mm above the registered surface the tool "
+                                "waits at for the pass (it approaches the registered offset from there at "
+                                "control.registration.search_speed_mm_s)")
+
+
 class ControlConfig(SectionWithVariants):
     """The controller. Each registered law's own section sits here under its name (control.admittance,
     control.force_limit, a package's control.<law>: hil_core/laws.py)."""
@@ -263,6 +295,7 @@ class ControlConfig(SectionWithVariants):
                                           "(touch-off + drift correction, see registration); null = the "
                                           "paper's, defined by the path's interference with the part")
     registration: RegistrationConfig = RegistrationConfig()
+    touch_off: TouchOffConfig = TouchOffConfig()
     # the live controller, before the next state is due: the cycle's decode, law and encode run once on scratch
     # data (a law of its own, the last state's frame, the last command), so the cycle after the wake-up does not
     # meet that code cold (controller.cycle.ControllerCycle.warm_cycle). Off by default: the receive's block
@@ -434,6 +467,9 @@ def _check_control_semantics(cfg: Config) -> None:
         if c.tare.start_s + c.tare.window_s > approach_s + 1e-9:
             raise ConfigError("control.tare.window_s", f"start_s + window_s must fit in the approach off the part "
                               f"({approach_s:.3g} s: workpiece.lead_mm - clearance_mm at feed_speed_mps)")
+    if c.nominal_force_N is None and c.touch_off.enabled:
+        raise ConfigError("control.touch_off.enabled", "needs control.nominal_force_N (the touch-off registers the "
+                          "offset that holds it)")
     if c.nominal_force_N is None and c.force_limit.gear_stiffness_Nm_per_rad is not None:
         raise ConfigError("control.force_limit.gear_stiffness_Nm_per_rad", "needs control.nominal_force_N (the "
                           "deflection it pulls the path back by is the one at the regulated nominal force)")
@@ -448,11 +484,26 @@ def _check_control_semantics(cfg: Config) -> None:
         if r.drift_rate_mm_s is not None and abs(r.drift_rate_mm_s) > r.drift_rate_max_mm_s:
             raise ConfigError("control.registration.drift_rate_mm_s", f"must be within +- drift_rate_max_mm_s = "
                               f"{r.drift_rate_max_mm_s:g} mm/s")
+        _check_touch_off(cfg)
         lo, hi = c.registration.lead_in_mm
         if not (w.chamfer_mm <= lo < hi <= w.length_mm - w.chamfer_mm):
             raise ConfigError("control.registration.lead_in_mm", "must be an interval on the part's face "
                               f"(chamfer_mm .. length_mm - chamfer_mm = {w.chamfer_mm:g} .. "
                               f"{w.length_mm - w.chamfer_mm:g} mm)")
+
+
+def _check_touch_off(cfg: Config) -> None:
+    """control.touch_off's cross-key checks (with control.nominal_force_N set)."""
+    t, w = cfg.control.touch_off, cfg.workpiece
+    if not t.enabled:
+        return
+    if w.feed != "workpiece":
+        raise ConfigError("control.touch_off.enabled", "needs workpiece.feed: workpiece (the part stands still "
+                          "under the tool for each touch)")
+    for x in t.scan_mm:
+        if not (0.0 <= x <= w.length_mm):
+            raise ConfigError("control.touch_off.scan_mm", f"every point must lie on the part (0 .. length_mm = "
+                              f"{w.length_mm:g} mm), got {x:g}")
 
 
 def resolved_dict(cfg: Config) -> dict:

@@ -13,6 +13,7 @@ import numpy as np
 
 from hil_core.config import Config
 from hil_core.contact import ContactParams
+from hil_core.scenario import touch_off_schedule
 
 RECORD_FIELDS = ("t", "pass_index", "s_mm", "Fn", "Fn_peak", "kn", "error_normal_m")
 SETTLE_S = 0.05  # initial transient excluded from the nominal force
@@ -37,7 +38,7 @@ def coefficient_drift_per_s(cfg: Config) -> float:
     p = getattr(cfg.plant, "process", None)
     if p is None or not p.coefficient_drift_pct:
         return 0.0
-    return p.coefficient_drift_pct / 100.0 / (cfg.pass_duration_s * cfg.scenario.passes)
+    return p.coefficient_drift_pct / 100.0 / (cfg.pass_duration_s * cfg.scenario.passes + touch_off_s(cfg))
 
 
 def cap_depth_mm(cfg: Config, contact: ContactParams, t_s) -> np.ndarray:
@@ -69,7 +70,7 @@ def pass_metrics(cfg: Config, rec: dict, k: int, s_grid: np.ndarray, before: np.
     peak = rec["Fn_peak"][sel]
     kn = rec["kn"][sel]
     err = rec["error_normal_m"][sel]
-    t_pass = t - k * cfg.pass_duration_s if len(t) else t
+    t_pass = t - touch_off_s(cfg) - k * cfg.pass_duration_s if len(t) else t
     plant_contact = ContactParams.from_config(cfg.grinding, cfg.workpiece.feed_speed_mps)
     feats = cfg.workpiece.features
 
@@ -178,7 +179,18 @@ def pass_metrics(cfg: Config, rec: dict, k: int, s_grid: np.ndarray, before: np.
     return out
 
 
+def touch_off_s(cfg: Config) -> float:
+    """How long the touch-off before the first pass lasts (control.touch_off), s; 0 without one."""
+    air_s, slot_s, points = touch_off_schedule(cfg)
+    return air_s + slot_s * len(points)
+
+
 def run_metrics(cfg: Config, rec: dict, s_grid, profiles: list[tuple[np.ndarray, np.ndarray]]) -> dict:
+    pre_s = touch_off_s(cfg)
+    if pre_s > 0.0:  # the passes' figures: the touch-off before the first pass is not part of them
+        keep = rec["t"] >= pre_s - 1e-9
+        rec = {c: (v[keep] if isinstance(v, np.ndarray) and v.shape[:1] == keep.shape else v)
+               for c, v in rec.items()}
     passes = [pass_metrics(cfg, rec, k, s_grid, b, a) for k, (b, a) in enumerate(profiles)]
     m = dict(passes[0]) if passes else {}
     m["passes"] = passes

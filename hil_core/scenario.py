@@ -20,24 +20,45 @@ class Timeline:
     y_d: float
     tx: float
     ty: float
+    # the touch-off before the first pass (control.touch_off; 0: none): pre_air_s in the air (the part at
+    # -lead_mm), then pre_slot_s with the part standing at each of pre_scan_mm (model s, mm) in turn
+    pre_s: float = 0.0
+    pre_air_s: float = 0.0
+    pre_slot_s: float = 0.0
+    pre_scan_mm: tuple[float, ...] = ()
 
     @classmethod
     def from_config(cls, cfg: Config) -> "Timeline":
         f = cfg.workpiece.surface.frame()
         d = cfg.control.desired
+        air_s, slot_s, points = touch_off_schedule(cfg)
         return cls(cfg.pass_duration_s, cfg.scenario.passes, cfg.workpiece.feed_speed_mps,
-                   cfg.workpiece.feed == "tool", cfg.workpiece.lead_mm, d.x_m, d.y_m, f.tx, f.ty)
+                   cfg.workpiece.feed == "tool", cfg.workpiece.lead_mm, d.x_m, d.y_m, f.tx, f.ty,
+                   air_s + slot_s * len(points), air_s, slot_s, points)
 
     @property
     def total_s(self) -> float:
-        return self.pass_duration_s * self.passes
+        return self.pre_s + self.pass_duration_s * self.passes
 
     def phase(self, t: float) -> tuple[int, float]:
-        """(pass index, time into that pass); past the end: the last pass at its end."""
-        if t >= self.total_s:
+        """(pass index, time into that pass); past the end: the last pass at its end. During a touch-off
+        before the first pass: pass 0 at a negative time."""
+        t -= self.pre_s
+        if t < 0.0:
+            return 0, t
+        if t >= self.pass_duration_s * self.passes:
             return self.passes - 1, self.pass_duration_s
         k = int(t // self.pass_duration_s)
         return k, t - k * self.pass_duration_s
+
+    def touch_slot(self, t: float) -> tuple[int, float] | None:
+        """During the touch-off: (point index, time at it), (-1, t) in the air before the first; else None."""
+        if t >= self.pre_s:
+            return None
+        if t < self.pre_air_s:
+            return -1, t
+        j = min(int((t - self.pre_air_s) // self.pre_slot_s), len(self.pre_scan_mm) - 1)
+        return j, t - self.pre_air_s - j * self.pre_slot_s
 
     def scan_mm(self, t: float) -> float:
         """Where on the part (s, mm) the desired tool point is: -lead_mm at the start of a pass.
@@ -47,6 +68,9 @@ class Timeline:
         passes run the other way (no jump of the arm).
         """
         k, tp = self.phase(t)
+        if tp < 0.0:  # the touch-off: the part stands at each point in turn
+            j, _ = self.touch_slot(t)
+            return -self.lead_mm if j < 0 else self.pre_scan_mm[j]
         travel = self.feed_speed_mps * tp * 1e3
         if self.tool_feed and k % 2 == 1:
             return self.pass_duration_s * self.feed_speed_mps * 1e3 - self.lead_mm - travel
@@ -62,6 +86,23 @@ class Timeline:
         if t >= self.total_s:
             v = 0.0
         return self.x_d + self.tx * s_m, self.y_d + self.ty * s_m, self.tx * v, self.ty * v
+
+
+def touch_off_schedule(cfg: Config) -> tuple[float, float, tuple[float, ...]]:
+    """control.touch_off's fixed schedule: (s in the air, s per point, the points), (0, 0, ()) when off. In the
+    air the tool backs off to standoff_mm and the reading is averaged for the tare (50 ms); at each point the
+    worst case: a search of max_travel_mm, settle_s, and the way back (max_travel_mm and 0.5 mm more)."""
+    t = cfg.control.touch_off
+    if not t.enabled or cfg.control.nominal_force_N is None:
+        return 0.0, 0.0, ()
+    air_s = t.standoff_mm / t.retract_speed_mm_s + TOUCH_OFF_TARE_S + 0.01
+    slot_s = t.max_travel_mm / t.speed_mm_s + t.settle_s + (t.max_travel_mm + 0.5) / t.retract_speed_mm_s + 0.02
+    period = cfg.control.period_s  # whole control periods, so that the plant and the controller agree exactly
+    air_s, slot_s = round(air_s / period + 0.5) * period, round(slot_s / period + 0.5) * period
+    return air_s, slot_s, tuple(float(x) for x in t.scan_mm)
+
+
+TOUCH_OFF_TARE_S = 0.05  # the touch-off's own tare: the reading averaged over the air phase's last 50 ms
 
 
 @dataclass(frozen=True, slots=True)

@@ -132,6 +132,7 @@ class PlantData:
         "q1", "q2", "qd1", "qd2", "t", "k", "pass_index", "workpiece", "Fn", "Ft", "Fx", "Fy", "Sn_mm",
         "h_surface_mm", "s_mm", "fn_peak", "last_index", "meas_x", "meas_y", "rng", "tau1", "tau2",
         "tau_delivered", "s", "s_view", "ds", "js", "ss", "ps", "noise",  # ds .. ps: the kernel elements' data_slot
+        "touch_scan_mm",
     )
 
     def __init__(self, model: PlantModel, cfg: Config):
@@ -148,6 +149,7 @@ class PlantData:
         self.s_mm = 0.0  # tool position along the part
         self.fn_peak = 0.0  # largest Fn inside the last step() (between two samples)
         self.last_index = None
+        self.touch_scan_mm = None  # where the part stands during a touch-off (control.touch_off), mm
         self.rng = np.random.Generator(np.random.PCG64(model.seed))
         self.tau1 = self.tau2 = 0.0
         evaluate_contact(model, self)
@@ -211,11 +213,13 @@ def step(model: PlantModel, data: PlantData, tau1: float, tau2: float, n: int | 
     dt = model.dt
     wp = data.workpiece
     tl = model.timeline
-    t0 = data.k * dt
+    t0 = data.k * dt - tl.pre_s
     pass_s = tl.pass_duration_s
     ended = t0 >= pass_s * tl.passes
     if ended:
         k_pass, tp = tl.passes - 1, pass_s
+    elif t0 < 0.0:  # the touch-off before the first pass (control.touch_off): pass 0, the part standing still
+        k_pass, tp = 0, t0
     else:
         k_pass = int(t0 // pass_s)
         tp = t0 - k_pass * pass_s
@@ -223,7 +227,11 @@ def step(model: PlantModel, data: PlantData, tau1: float, tau2: float, n: int | 
         data.pass_index = k_pass
         wp.start_pass()
         data.last_index = None
-    if model.part_feed:
+    if model.part_feed and tp < 0.0:
+        scan, dscan = tl.scan_mm(data.k * dt), 0.0
+        if scan != data.touch_scan_mm:  # the part moved to the next point: no cut in between
+            data.touch_scan_mm, data.last_index = scan, None
+    elif model.part_feed:
         scan = tl.feed_speed_mps * tp * 1e3 - tl.lead_mm  # the part's travel so far in this pass, mm
         dscan = 0.0 if ended else tl.feed_speed_mps * 1e3 * dt
     else:
