@@ -155,7 +155,8 @@ class TouchOff:
     def hand_over_due(self, t: float) -> bool:
         """Whether the touch-off is over and the passes' registration takes the offset now."""
         k, tp = self.timeline.phase(t)
-        return not self.done and (k > 0 or tp >= self.hold_s)
+        waiting = abs(self.offset_m - self._final_m) > 1e-6  # still on its way to the level it waits at
+        return not self.done and (k > 0 or (tp >= self.hold_s and not waiting))
 
     def hand_over(self, registration) -> None:
         """The registration (controller.calibration.NominalForceRegistration) takes over: registered at the chosen
