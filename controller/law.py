@@ -173,6 +173,7 @@ class PathLaw:
         to = self.touch_off
         if to.hand_over_due(t) and to.chosen is not None:
             to.hand_over(self.registration)
+            self._touch_off_over()
             self._hand_over()
             self._offset_m, self._offset_rate = self.registration.update(t, dt, Fn, self._path_in_charge(), lag)
             return
@@ -182,6 +183,9 @@ class PathLaw:
 
     def _hand_over(self) -> None:
         """The touch-off has just ended (the part registered): what the law does at the hand-over."""
+
+    def _touch_off_over(self) -> None:
+        """The touch-off before the first pass has handed over: what the law learnt from its forces is forgotten."""
 
     def calibration_summary(self) -> dict:
         """For metrics.json: the tares taken and the registration's outcome (empty when neither is on)."""
@@ -655,6 +659,11 @@ class ForceLimitLaw(ShiftedReferenceLaw):
             if ta <= t_want <= tb:
                 return za + (zb - za) * (t_want - ta) / (tb - ta) if tb > ta else zb
         return z
+
+    def _touch_off_over(self) -> None:
+        # the touch-off's rise and fall of the force at standstill is not the spindle's ripple on the flat: the
+        # margin is learnt afresh in the pass (kept, it reads ~0.5 of the mean and holds the flat at ~28 N)
+        self.ripple_rel, self._ms_sum, self._ms_w, self._F_mean, self._F_slow = 0.0, 0.0, 0.0, None, 0.0
 
     def _ripple_margin(self, Fn: float, dt: float) -> None:
         if self._F_mean is None:
