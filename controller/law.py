@@ -171,7 +171,7 @@ class PathLaw:
         """The touch-off before the first pass (controller.touch_off) sets the offset; at its end the
         registration takes over; nothing found: a safe stop."""
         to = self.touch_off
-        if to.hand_over_due(t) and to.chosen is not None:
+        if to.hand_over_due(t):
             to.hand_over(self.registration)
             self._touch_off_over()
             self._hand_over()
@@ -828,22 +828,32 @@ def make_law(cfg: Config):
             late_window_mm=r.late_window_mm, drift_rate_contact_fraction=r.drift_rate_contact_fraction)
         if shifted:
             law.handover_integral_fraction = r.handover_integral_fraction
-        law.touch_off = make_touch_off(cfg, tl, model)
+        law.touch_off = make_touch_off(cfg, law, tl, model)
     return law
 
 
-def make_touch_off(cfg: Config, timeline: Timeline, model: ContactParams) -> TouchOff | None:
+def make_touch_off(cfg: Config, law, timeline: Timeline, model: ContactParams) -> TouchOff | None:
     """control.touch_off's search before the first pass; None when it is off."""
     to = cfg.control.touch_off
     if not to.enabled or not timeline.pre_scan_mm:
         return None
     c = cfg.control
     hold_s = c.tare.start_s + c.tare.window_s if c.tare.enabled else 0.0
+    from hil_core.arm import inverse_kinematics
+
+    # the arm's deflection along n per N at the desired pose (the gears' as identified), under the cut's tangential
+    # proportion as the controller's contact model has it at the nominal force (the sign: the wheel's direction)
+    compliance = 0.0
+    if getattr(law, "gear_compliance", None) is not None:
+        Fn, Ft = model.forces(model.depth_for_force(c.nominal_force_N))
+        learnt, law._ft_ratio = law._ft_ratio, cfg.contact_model().tangential_sign * Ft / Fn
+        compliance = law.tool_compliance_m_per_N(*inverse_kinematics(law.arm, c.desired.x_m, c.desired.y_m,
+                                                                     c.desired.elbow))
+        law._ft_ratio = learnt
     return TouchOff(timeline, model, nominal_force_N=c.nominal_force_N, standoff_mm=to.standoff_mm,
                     speed_mm_s=to.speed_mm_s, threshold_N=to.threshold_N, max_travel_mm=to.max_travel_mm,
-                    settle_s=to.settle_s, retract_speed_mm_s=to.retract_speed_mm_s, clearance_mm=to.clearance_mm,
-                    touch_rate_hz=c.registration.touch_rate_hz, sensor_delay_s=plant_sensor_delay_s(cfg),
-                    hold_s=hold_s)
+                    retract_speed_mm_s=to.retract_speed_mm_s, clearance_mm=to.clearance_mm,
+                    sensor_delay_s=plant_sensor_delay_s(cfg), hold_s=hold_s, compliance_m_per_N=compliance)
 
 
 def _normal_mass(cfg: Config) -> float:

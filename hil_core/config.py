@@ -231,12 +231,12 @@ class TouchOffConfig(_Strict):
     still at each of `scan_mm` in turn (the model's s, mm from its leading edge); the tool, `standoff_mm` back from
     the model's path along n (further back than any calibration error puts it), approaches along n at
     `speed_mm_s` until the tared force passes `threshold_N`, registers the surface there (the reading's age and
-    the contact depth at the threshold taken off), closes on the nominal force at the same spot, and backs off.
-    The deepest surface found is the part's face (a feature stands above it, air below is not found); the pass
-    then runs at the offset that gave the nominal force there. A touch-off that finds nothing within
-    `max_travel_mm` at any point is a fault: the controller stops (safe retract). Needs control.nominal_force_N
-    and workpiece.feed: workpiece. The schedule (how long the part stands at each point) is fixed in advance,
-    for the worst case, so that the plant and the controller share it."""
+    the contact depth at the threshold taken off) and backs off. The deepest surface found is the part's face (a
+    feature stands above it, air below is not found); the pass runs at that surface plus the contact depth of
+    the nominal force plus the arm's deflection under it (the gears' stiffness as identified, if set). A
+    touch-off that finds nothing within `max_travel_mm` at any point is a fault: the controller stops (safe
+    retract). Needs control.nominal_force_N and workpiece.feed: workpiece. The schedule (how long the part stands
+    at each point) is fixed in advance, for the worst case, so that the plant and the controller share it."""
 
     enabled: bool = Field(False, description="touch off before the first pass (off: the touch-off on the move of "
                           "control.registration)")
@@ -250,8 +250,6 @@ class TouchOffConfig(_Strict):
                                "(the surface is registered there)")
     max_travel_mm: float = Field(2.5, gt=0.0, le=50.0, description="mm, how far each search goes from "
                                  "standoff_mm before that point counts as nothing found")
-    settle_s: float = Field(0.2, gt=0.0, le=10.0, description="s, at most, closing on the nominal force at the "
-                            "touch (done once within 2 % for 30 ms; else the rest of the depth error in one move)")
     retract_speed_mm_s: float = Field(20.0, gt=0.0, le=200.0, description="mm/s, backing off in the air")
     clearance_mm: float = Field(0.3, gt=0.0, le=20.0, description="mm above the registered surface the tool "
                                 "waits at for the pass (it approaches the registered offset from there at "

@@ -91,18 +91,22 @@ class Timeline:
 def touch_off_schedule(cfg: Config) -> tuple[float, float, tuple[float, ...]]:
     """control.touch_off's fixed schedule: (s in the air, s per point, the points), (0, 0, ()) when off. In the
     air the tool backs off to standoff_mm and the reading is averaged for the tare (50 ms); at each point the
-    worst case: a search of max_travel_mm, settle_s, and the way back (max_travel_mm and 0.5 mm more)."""
+    worst case: a search of max_travel_mm and the way back (max_travel_mm and 0.5 mm more)."""
     t = cfg.control.touch_off
     if not t.enabled or cfg.control.nominal_force_N is None:
         return 0.0, 0.0, ()
-    air_s = t.standoff_mm / t.retract_speed_mm_s + TOUCH_OFF_TARE_S + 0.01
-    slot_s = t.max_travel_mm / t.speed_mm_s + t.settle_s + (t.max_travel_mm + 0.5) / t.retract_speed_mm_s + 0.02
+    ramp_s = 2.0 * t.retract_speed_mm_s * 1e-3 / TOUCH_OFF_ACCEL_MPS2  # speeding up and slowing down
+    air_s = t.standoff_mm / t.retract_speed_mm_s + ramp_s + TOUCH_OFF_TARE_S + 0.01
+    slot_s = t.max_travel_mm / t.speed_mm_s + (t.max_travel_mm + 0.5) / t.retract_speed_mm_s + ramp_s + 0.02
     period = cfg.control.period_s  # whole control periods, so that the plant and the controller agree exactly
     air_s, slot_s = round(air_s / period + 0.5) * period, round(slot_s / period + 0.5) * period
     return air_s, slot_s, tuple(float(x) for x in t.scan_mm)
 
 
 TOUCH_OFF_TARE_S = 0.05  # the touch-off's own tare: the reading averaged over the air phase's last 50 ms
+# the touch-off's moves along n speed up and slow down at most this fast (m/s^2): a step of the path's speed is an
+# acceleration spike the arm's position loop answers with a ringing that grows at two cycles of command delay
+TOUCH_OFF_ACCEL_MPS2 = 0.5
 
 
 @dataclass(frozen=True, slots=True)

@@ -18,8 +18,8 @@ def _touch_off(cfg, delay_s):
     model = ContactParams.from_config(cfg.contact_model(), cfg.workpiece.feed_speed_mps)
     return model, TouchOff(Timeline.from_config(cfg), model, nominal_force_N=60.0, standoff_mm=t.standoff_mm,
                            speed_mm_s=t.speed_mm_s, threshold_N=t.threshold_N, max_travel_mm=t.max_travel_mm,
-                           settle_s=t.settle_s, retract_speed_mm_s=t.retract_speed_mm_s, clearance_mm=t.clearance_mm,
-                           touch_rate_hz=30.0, sensor_delay_s=delay_s, hold_s=0.0)
+                           retract_speed_mm_s=t.retract_speed_mm_s, clearance_mm=t.clearance_mm,
+                           sensor_delay_s=delay_s, hold_s=0.0)
 
 
 @pytest.mark.parametrize("delay_s", [0.0, 0.0019, 0.005])
