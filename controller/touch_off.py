@@ -13,11 +13,12 @@ Unlike the touch-off on the move (controller.calibration.NominalForceRegistratio
 above the part whatever the sign of the error along n, so a tool that is further in than the model says is not
 driven into the part's edge, and one further out still finds the face before a feature arrives.
 
-The registered surface: the tool's normal position (the encoders, through the nominal kinematics) where the
-force crossed the threshold (linear between two samples), less the way the tool went on while the reading was
-on its way (search speed x the sensor chain's age: latency, sample-and-hold, filter group delay), less the
-contact depth at the threshold in the controller's contact model. Positions are along n in the offset's
-coordinates: m past the model's path, > 0 into the part.
+The registered surface: the tool's normal position (the encoders, through the nominal kinematics) as old as the
+reading when the force crossed the threshold (the crossing linear between two samples, the reading's age the
+sensor chain's: latency, sample-and-hold, filter group delay), less the contact depth at the threshold in the
+controller's contact model. A tool searching at v stands v x the age past that point when the reading arrives;
+taking its recorded position instead of subtracting v x the age also holds when the contact stops it. Positions
+are along n in the offset's coordinates: m past the model's path, > 0 into the part.
 """
 
 from __future__ import annotations
@@ -60,15 +61,30 @@ class TouchOff:
         self.done = False
         self._j = -1
         self._state = "air"
-        self._prev: tuple[float, float] | None = None  # (Fn, tool position) of the last cycle in the search
+        self._prev: tuple[float, float] | None = None  # (t, Fn) of the last cycle in the search
+        self._z_hist: list[tuple[float, float]] = []  # (t, tool position along n), the search's last cycles
+        self._z_hist_n = 200  # enough for a reading 0.2 s old at 1 kHz
         self._target_m = -self.standoff_m
         self._final_m = -self.standoff_m  # where the tool waits for the pass (once the part has left the last point)
 
-    def surface_from_crossing(self, z_before: float, F_before: float, z_after: float, F_after: float) -> float:
-        """The surface (m along n) from the two samples the tared force crossed the threshold between."""
+    def surface_from_crossing(self, t_before: float, F_before: float, t_after: float, F_after: float) -> float:
+        """The surface (m along n) from the two samples the tared force crossed the threshold between: the tool's
+        position as old as the reading (the crossing's time, linear between the samples, less the reading's age),
+        less the contact depth at the threshold. (Not the search speed x the age: the contact stops a tool that
+        strikes it, so the tool is not where the speed would have put it.)"""
         f = (self.threshold_N - F_before) / (F_after - F_before) if F_after > F_before else 1.0
-        z_c = z_before + min(max(f, 0.0), 1.0) * (z_after - z_before)
-        return z_c - self.v * self.sensor_delay_s - self.depth_threshold_m
+        t_c = t_before + min(max(f, 0.0), 1.0) * (t_after - t_before)
+        return self.z_at(t_c - self.sensor_delay_s) - self.depth_threshold_m
+
+    def z_at(self, t: float) -> float:
+        """The tool's normal position at t from the positions recorded in the search (linear between them)."""
+        h = self._z_hist
+        if t <= h[0][0]:
+            return h[0][1]
+        for (t0, z0), (t1, z1) in zip(h, h[1:], strict=False):
+            if t <= t1:
+                return z0 + (z1 - z0) * (t - t0) / (t1 - t0) if t1 > t0 else z1
+        return h[-1][1]
 
     def update(self, t: float, dt: float, Fn: float, path_in_charge: bool, tool_lag_m: float) -> tuple[float, float]:
         """(offset m, rate m/s) for this cycle from the (untared) normal reading and the tool's lag behind the
@@ -82,7 +98,7 @@ class TouchOff:
             j, t_in = slot
             if j != self._j:  # the part stands at the next point: search from the stand-off
                 self._finish_point()
-                self._j, self._state, self._prev = j, "search", None
+                self._j, self._state, self._prev, self._z_hist = j, "search", None, []
                 self.points.append({"scan_mm": self.timeline.pre_scan_mm[j], "found": False})
                 if self._bias_n:
                     self.bias_N, self._bias_n = self._bias_sum / self._bias_n, 0
@@ -110,9 +126,12 @@ class TouchOff:
             return (-self.standoff_m - self.offset_m) / dt, self.v_retract
         p = self.points[-1]
         if self._state == "search":
+            self._z_hist.append((t, z_tool))
+            if len(self._z_hist) > self._z_hist_n:
+                del self._z_hist[0]
             if self._prev is not None and Fn > self.threshold_N:
-                F0, z0 = self._prev
-                surface_m = self.surface_from_crossing(z0, F0, z_tool, Fn)
+                t0, F0 = self._prev
+                surface_m = self.surface_from_crossing(t0, F0, t, Fn)
                 # the offset that holds the nominal force there: its contact depth and the arm's deflection under it
                 offset_m = surface_m + self.depth_nom_m + self.compliance_m_per_N * self.F_nom
                 p.update(found=True, touch_s=round(t, 6), surface_mm=round(surface_m * 1e3, 6),
@@ -123,7 +142,7 @@ class TouchOff:
                 self._state = "retract"  # nothing here
                 self._target_m = -self.standoff_m
             else:
-                self._prev = (Fn, z_tool)
+                self._prev = (t, Fn)
                 return self.v, self.v
         if self._state == "retract" and self._j == len(self.timeline.pre_scan_mm) - 1:
             self._choose()

@@ -38,7 +38,7 @@ def coefficient_drift_per_s(cfg: Config) -> float:
     p = getattr(cfg.plant, "process", None)
     if p is None or not p.coefficient_drift_pct:
         return 0.0
-    return p.coefficient_drift_pct / 100.0 / (cfg.pass_duration_s * cfg.scenario.passes + touch_off_s(cfg))
+    return p.coefficient_drift_pct / 100.0 / (cfg.pass_duration_s * cfg.scenario.passes)
 
 
 def cap_depth_mm(cfg: Config, contact: ContactParams, t_s) -> np.ndarray:
@@ -49,7 +49,9 @@ def cap_depth_mm(cfg: Config, contact: ContactParams, t_s) -> np.ndarray:
     F = cfg.control.F_nmax_N
     if drift == 0.0:
         return np.full(t_s.shape, contact.depth_for_force(F))
-    return np.array([contact.depth_for_force(F / (1.0 + drift * t)) for t in t_s.ravel()]).reshape(t_s.shape)
+    t0 = touch_off_s(cfg)  # the coefficients drift over the passes, not over a touch-off before them
+    return np.array([contact.depth_for_force(F / (1.0 + drift * max(t - t0, 0.0))) for t in t_s.ravel()]).reshape(
+        t_s.shape)
 
 
 def _f(x) -> float | None:

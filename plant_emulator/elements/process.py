@@ -19,24 +19,25 @@ from hil_core.plant_elements import register
 from protocol.registry import Section
 
 # parameters
-FORCE_ON, OMEGA, VIB1, VIB2, DRIFT_PER_S, WEAR_ON, WEAR_PER_AREA = range(7)
-N_PARAMS = 7
+FORCE_ON, OMEGA, VIB1, VIB2, DRIFT_PER_S, WEAR_ON, WEAR_PER_AREA, DRIFT_FROM_S = range(8)
+N_PARAMS = 8
 # state: the area cut so far (mm^2, per unit width), the wheel's radius loss (mm)
 AREA_MM2, WEAR_MM = range(2)
 
 
-def params(pr, grinding, total_s: float) -> list[float]:
-    """From plant.process (ProcessConfig, below), the grinding section and the scenario's length."""
+def params(pr, grinding, total_s: float, drift_from_s: float = 0.0) -> list[float]:
+    """From plant.process (ProcessConfig, below), the grinding section and the scenario's length; the coefficients
+    drift over the passes (from drift_from_s: a touch-off before the first pass grinds nothing)."""
     f_hz = pr.spindle_speed_hz
     if f_hz is None:
         f_hz = grinding.wheel_speed_mps / (math.pi * grinding.wheel_diameter_mm * 1e-3)
-    drift = pr.coefficient_drift_pct / 100.0 / total_s
+    drift = pr.coefficient_drift_pct / 100.0 / (total_s - drift_from_s)
     force_on = any(pr.spindle_vibration_pct) or drift != 0.0
     wear_on = pr.grinding_ratio is not None
     # dr (mm) per mm^2 of area cut: w A / (G pi d_s w) = A / (G pi d_s)
     per_area = 1.0 / (pr.grinding_ratio * math.pi * grinding.wheel_diameter_mm) if wear_on else 0.0
     return [1.0 if force_on else 0.0, 2.0 * math.pi * f_hz, pr.spindle_vibration_pct[0] / 100.0,
-            pr.spindle_vibration_pct[1] / 100.0, drift, 1.0 if wear_on else 0.0, per_area]
+            pr.spindle_vibration_pct[1] / 100.0, drift, 1.0 if wear_on else 0.0, per_area, drift_from_s]
 
 
 def initial_state() -> list[float]:
@@ -46,7 +47,8 @@ def initial_state() -> list[float]:
 def force_scale(p, t: float) -> float:
     """The factor on (Fn, Ft) at time t: vibration and drift."""
     wt = p[OMEGA] * t
-    return (1.0 + p[VIB1] * math.sin(wt) + p[VIB2] * math.sin(2.0 * wt)) * (1.0 + p[DRIFT_PER_S] * t)
+    return (1.0 + p[VIB1] * math.sin(wt) + p[VIB2] * math.sin(2.0 * wt)) * (
+        1.0 + p[DRIFT_PER_S] * max(t - p[DRIFT_FROM_S], 0.0))
 
 
 def wear(p, s, area_mm2: float) -> None:
@@ -77,5 +79,6 @@ class ProcessConfig(Section):
 
 register("process", section=ProcessConfig, enabled=lambda s: s.active,
          description="the grinding process beyond the contact model: spindle vibration, wheel wear, coefficient drift",
-         params=lambda sec, cfg, timeline: params(sec, cfg.grinding, timeline.total_s), n_params=N_PARAMS,
+         params=lambda sec, cfg, timeline: params(sec, cfg.grinding, timeline.total_s, timeline.pre_s),
+         n_params=N_PARAMS,
          initial_state=lambda p, start: initial_state(), data_slot="ps", kernel_order=3)
