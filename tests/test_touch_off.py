@@ -168,3 +168,19 @@ def test_touch_off_takes_the_deepest_surface():
                                              *LINK_CASES["+1 % (0.404 / 0.396 m)"]])).metrics
     assert plus["calibration"]["touch_off"]["points"][0]["found"] is False
     assert plus["calibration"]["touch_off"]["chosen"] == 1
+
+
+def test_touch_off_live_is_the_offline_simulator_exactly():
+    """The live pair (the real daemons, lockstep on a fake clock) with the touch-off: the plant holds the part at
+    each point on the same schedule, the controller runs the same code; `grind sim` and the pair agree bit for bit
+    over the touch-off and the pass after it."""
+    import numpy as np
+
+    from tests.lockstep_pair import run_pair
+
+    cfg = load_config(INDUSTRIAL, ["scenario.passes=1", "scenario.pass_duration_s=0.3", "control.touch_off.enabled=true"])
+    run = run_pair(cfg)
+    sim = simulate(cfg)
+    assert len(sim.rec["t"]) == round(Timeline.from_config(cfg).total_s / cfg.control.period_s)
+    assert sim.rec["Fn"].max() > 3.0  # the touches happened
+    np.testing.assert_array_equal(run.Fn, sim.rec["Fn"])
