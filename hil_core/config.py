@@ -498,6 +498,9 @@ def _check_touch_off(cfg: Config) -> None:
     if w.feed != "workpiece":
         raise ConfigError("control.touch_off.enabled", "needs workpiece.feed: workpiece (the part stands still "
                           "under the tool for each touch)")
+    if t.threshold_N >= cfg.control.nominal_force_N:
+        raise ConfigError("control.touch_off.threshold_N", f"must be below control.nominal_force_N = "
+                          f"{cfg.control.nominal_force_N:g} N")
     for x in t.scan_mm:
         if not (0.0 <= x <= w.length_mm):
             raise ConfigError("control.touch_off.scan_mm", f"every point must lie on the part (0 .. length_mm = "

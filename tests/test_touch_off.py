@@ -79,6 +79,8 @@ def test_touch_off_finds_nothing_is_a_fault():
     ("workpiece.feed=tool", "control.touch_off.enabled"),
     ("control.touch_off.scan_mm=[40.0]", "control.touch_off.scan_mm"),
     ("control.nominal_force_N=null", "control.touch_off.enabled"),
+    ("control.touch_off.threshold_N=80", "control.touch_off.threshold_N"),
+    ("control.touch_off.speed_mm_s=0", "control.touch_off.speed_mm_s"),
 ])
 def test_touch_off_bad_input_names_the_key(override, key):
     with pytest.raises(ConfigError) as e:
