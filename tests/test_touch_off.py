@@ -180,7 +180,8 @@ def test_touch_off_live_is_the_offline_simulator_exactly():
 
     from tests.lockstep_pair import run_pair
 
-    cfg = load_config(INDUSTRIAL, ["scenario.passes=1", "scenario.pass_duration_s=0.3", "control.touch_off.enabled=true"])
+    cfg = load_config(INDUSTRIAL, ["scenario.passes=1", "scenario.pass_duration_s=0.3",
+                                   "control.touch_off.enabled=true"])
     run = run_pair(cfg)
     sim = simulate(cfg)
     assert len(sim.rec["t"]) == round(Timeline.from_config(cfg).total_s / cfg.control.period_s)
