@@ -250,9 +250,7 @@ class TouchOffConfig(_Strict):
                                "(the surface is registered there)")
     max_travel_mm: float = Field(2.5, gt=0.0, le=50.0, description="mm, how far each search goes from "
                                  "standoff_mm before that point counts as nothing found")
-    retract_speed_mm_s: float = Field(5.0, gt=0.0, le=200.0, description="mm/s, backing off (10 and 20: at two "
-                                      "cycles of command delay 2-3 of the campaign's 200 draws ring up into an "
-                                      "instability in the air)")
+    retract_speed_mm_s: float = Field(20.0, gt=0.0, le=200.0, description="mm/s, backing off in the air")
     clearance_mm: float = Field(0.3, gt=0.0, le=20.0, description="mm above the registered surface the tool "
                                 "waits at for the pass (it approaches the registered offset from there at "
                                 "control.registration.search_speed_mm_s)")
