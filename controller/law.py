@@ -39,6 +39,7 @@ from pydantic import Field
 from controller import law_kernel
 from controller.calibration import ForceTare, NominalForceRegistration
 from controller.law_kernel import task_torque
+from controller.torque_scale import TorqueScaleEstimate
 from controller.touch_off import TouchOff
 from hil_core.arm import (
     ArmParams,
@@ -196,6 +197,9 @@ class PathLaw:
             out["registration"] = self.registration.summary()
         if self.touch_off is not None:
             out["touch_off"] = self.touch_off.summary()
+        ts = getattr(self, "torque_scale", None)
+        if ts is not None:
+            out["torque_scale"] = ts.summary()
         return out
 
     def begin_retract(self, t: float, distance_m: float, duration_s: float) -> None:
@@ -318,6 +322,8 @@ class ShiftedReferenceLaw(PathLaw):
         raise NotImplementedError
 
     _engaged = 0.0  # how much the force side was in charge last cycle (0..1)
+    # the drives' torque scale, estimated and divided out of the command (control.torque_scale); None: off
+    torque_scale: TorqueScaleEstimate | None = None
     # integral action of the position loop (control.position_integral_rad_s): what an industrial servo has
     # against friction, which otherwise holds the tool a deadband of static friction / (m_n kp) off its
     # reference; ki = kp w_i, its acceleration bounded (anti-windup)
@@ -364,6 +370,22 @@ class ShiftedReferenceLaw(PathLaw):
     # J^T F at the cap); wound in against friction on the slow approach it pushes the tool past its path
     integral_push_limit_mps2: float | None = None
 
+    # until the touch-off has registered the part the integral's push into the part (along n) bounded at this, m/s^2
+    # (None: as the rest): on the slow approach in contact the tool lags its path against static friction, and what
+    # the integral winds in meanwhile holds it past its path afterwards, and lets go over the next ~0.4 s of the part
+    touch_push_limit_mps2: float | None = None
+
+    def _touch_push_bound(self) -> None:
+        reg = self.registration
+        if self.touch_push_limit_mps2 is None or reg is None or reg.registered:
+            return
+        nx, ny = self.frame.nx, self.frame.ny
+        i_n = self._ix * nx + self._iy * ny
+        lim_in = self.touch_push_limit_mps2 / self.ki
+        if i_n > lim_in:
+            i_t = -self._ix * ny + self._iy * nx
+            self._ix, self._iy = lim_in * nx - i_t * ny, lim_in * ny + i_t * nx
+
     def _position_integral(self, ex: float, ey: float, dt: float) -> tuple[float, float]:
         if self.ki <= 0.0 or self._retract is not None:
             self._ix = self._iy = 0.0
@@ -388,6 +410,8 @@ class ShiftedReferenceLaw(PathLaw):
             i_n = min(max(ix * nx + iy * ny, -lim), lim_in)
             i_t = min(max(-ix * ny + iy * nx, -lim), lim)
             self._ix, self._iy = i_n * nx - i_t * ny, i_n * ny + i_t * nx
+        if self.touch_push_limit_mps2 is not None:
+            self._touch_push_bound()
         return self.ki * self._ix, self.ki * self._iy
 
     def _path_in_charge(self) -> bool:
@@ -417,12 +441,19 @@ class ShiftedReferenceLaw(PathLaw):
             tau_p = self._friction_compensation(tau_p, q1, q2, qd1, qd2)
         # eq. 10 with the normal component replaced by the law's (predicted) Fn; the tangential one scaled alike
         scale = Fn_comp / Fn if Fn > 1e-9 else 1.0
+        ts = self.torque_scale
+        if ts is not None:  # the contact force compensated by design short of all of it (with the scale known)
+            scale *= ts.force_compensation_fraction
         fx, fy = s.Fx * scale, s.Fy * scale
         tau_bar = (j11 * fx + j21 * fy, j12 * fx + j22 * fy)
+        tau1, tau2 = tau_p[0] + tau_bar[0], tau_p[1] + tau_bar[1]
+        if ts is not None:  # the drives' scale divided out; its fit from h + J^T F as measured
+            ts.update(Fn, qd1, qd2, terms[13] + j11 * s.Fx + j21 * s.Fy, terms[14] + j12 * s.Fx + j22 * s.Fy)
+            tau1, tau2 = ts.command(tau1, tau2)
         # positional, in the fields' order (tau1, tau2, tau_p, tau_bar, tau_hat, kn, Fn, x, y, x_d, y_d,
         # error_normal_m, retracting, shift_normal_m): from keywords it costs 0.6 us more per cycle
         return ControlOutput(
-            tau_p[0] + tau_bar[0], tau_p[1] + tau_bar[1], tau_p, tau_bar, (0.0, 0.0), engaged, Fn, x, y, xd, yd,
+            tau1, tau2, tau_p, tau_bar, (0.0, 0.0), engaged, Fn, x, y, xd, yd,
             (xd - x) * nx + (yd - y) * ny, self._retract is not None, dz,
         )
 
@@ -461,6 +492,9 @@ class AdmittanceLaw(ShiftedReferenceLaw):
         self._prev_shift = dz
         self._prev_dv = dv
         return dz, dv, 0.0, 1.0 if self.engaged else 0.0, Fn
+
+
+RIPPLE_LOCKIN_HZ = 5.0  # the periodic ripple's demodulation low-pass: two stages pass 1/360 of a 95 Hz mix product
 
 
 def _smooth_min(a: float, b: float, width: float) -> tuple[float, float]:
@@ -519,6 +553,17 @@ class ForceFilter:
                     delay += 1.0 / (f.notch_q * 2.0 * math.pi * h * notch)  # a notch's group delay at DC
         return cls(sections, delay) if sections else None
 
+    @classmethod
+    def spindle_notch(cls, f, period_s: float, spindle_hz: float) -> ForceFilter:
+        """Notches at the spindle's frequency and its harmonics (f.notch_harmonics, those below Nyquist, f.notch_q)."""
+        fs = 1.0 / period_s
+        sections, delay = [], 0.0
+        for h in range(1, f.notch_harmonics + 1):
+            if h * spindle_hz < 0.5 * fs:
+                sections.append(notch_coefficients(h * spindle_hz, f.notch_q, fs))
+                delay += 1.0 / (f.notch_q * 2.0 * math.pi * h * spindle_hz)
+        return cls(sections, delay)
+
     def __call__(self, fx: float, fy: float) -> tuple[float, float]:
         if not self._primed:  # start at rest on the first reading (no step response from zero)
             self._primed = True
@@ -539,6 +584,11 @@ class ForceFilter:
         return fx, fy
 
 
+FALL_MEAN_HZ = 20.0  # release_rate_N_per_s: the force's own mean a fall is measured from (below the spindle's ripple)
+FALL_ARM_S = 0.15  # ... and how long that mean must have been at the nominal (the limit out of charge) before a fall
+# counts as a release: the way back from the cap on a lump's trailing flank is not one
+
+
 class ForceLimitLaw(ShiftedReferenceLaw):
     """`force_limit`: the normal reference bounded by the predicted surface + the depth at F_nmax."""
 
@@ -553,7 +603,8 @@ class ForceLimitLaw(ShiftedReferenceLaw):
                  cap_regulation_per_s: float = 0.0, cap_regulation_lowpass_hz: float = 10.0,
                  cap_regulation_push_N: float = 40.0, cap_regulation_pull_N: float = 0.0,
                  cap_regulation_back_per_s: float | None = None,
-                 cap_regulation_after_s: float = 0.0):
+                 cap_regulation_after_s: float = 0.0, ripple_spindle_hz: float | None = None,
+                 ripple_harmonics: int = 2, surface_filter: ForceFilter | None = None):
         super().__init__(arm, frame, timeline, kp=kp, kv=kv, F_nmax=F_nmax, F_nd=F_nd)
         self.hold_normal_integral = hold_normal_integral
         self.model = model
@@ -562,6 +613,12 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self.force_filter = force_filter
         if force_filter is not None:
             sensor_delay_s += force_filter.delay_s
+        # the surface estimate's own filter (surface_notch_spindle): the force the limit is placed from, notched at the
+        # spindle's frequency and its harmonics, so the limit does not follow the spindle's ripple (through the
+        # one-sided surface velocity it would rectify it and hold the mean low); J^T F keeps the unfiltered reading.
+        # The notch's group delay is added to that force's age only (the tool position it is paired with)
+        self.surface_filter = surface_filter
+        self.surface_filter_delay_s = surface_filter.delay_s if surface_filter is not None else 0.0
         self.delay = delay_cycles
         self.period = period_s
         self.blend = blend_m
@@ -604,6 +661,15 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self.ripple_rel = 0.0  # the rms of (Fn - mean) / mean
         self._ms_sum = self._ms_w = 0.0
         self._F_mean = None
+        # the ripple taken as the reading's periodic part only (ripple_spindle_hz): its components at the spindle's
+        # frequency and its harmonics, each demodulated (the excursion about the 10 Hz mean times e^-jhwt) and
+        # low-passed (two first-order stages at RIPPLE_LOCKIN_HZ); their mean square 2 |I_h|^2 is what enters the
+        # rms. A feature's flank or the touch-down (slow next to the spindle) then is not ripple, the spindle's force
+        # as the arm's mode amplifies it is
+        self.ripple_spindle_hz = ripple_spindle_hz
+        self.ripple_harmonics = ripple_harmonics
+        self.alpha_lockin = 1.0 - math.exp(-2.0 * math.pi * RIPPLE_LOCKIN_HZ * period_s)
+        self._lockin = [[0j, 0j] for _ in range(ripple_harmonics)]  # per harmonic: the two stages' outputs
         self.alpha_slow = 1.0 - math.exp(-2.0 * math.pi * 2.0 * period_s)
         self._F_slow = 0.0
         self.zs = None  # estimated normal position of the uncut surface under the tool, m (None: no contact)
@@ -613,6 +679,10 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         # the force reading is sensor_delay_s old: the surface is the tool position then, less the depth
         self.sensor_delay_s = sensor_delay_s
         self.tool_comp = tool_motion_compensation
+        # at the cap, J^T F from the force predicted across the reading's whole age from the surface's advance
+        # beyond edge_deadband_mps (cap_edge_prediction): see _edge_predicted_force
+        self.edge_prediction = 0.0
+        self.edge_deadband_mps = 0.01
         # the surface estimate is as old as the reading: predicted across that age too (else an advancing
         # surface's force overshoots the limit by k_c x the reading's age x its speed, ~8 N on a lump's flank)
         if horizon_includes_sensor_delay:
@@ -632,9 +702,44 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self.gear_compliance: tuple[float, float] | None = None  # (1/K1, 1/K2), rad/Nm; None: off
         self.release_below_N = 10.0
         self.release_scale = 1.0  # the fraction of that deflection the path is pulled back by
+        # ... times how long the force has been under release_below_N this time over release_ramp_s (at most 1):
+        # over a pit (~0.2 s light) all of it, in the few-ms dips of a light contact's ringing little of it.
+        # None: all of it at once
+        self.release_ramp_s: float | None = None
+        self._light_since: float | None = None  # when the force last went under release_below_N
         self.release_m = 0.0  # the pull-back this cycle, m along n (<= 0)
         self._ft_ratio: float | None = None  # the measured tangential over normal force in firm contact, filtered
         self._release_pass: int | None = None  # the pass in which the tool was last loaded past release_below_N
+        # the surface dropping away under a loaded tool (release_rate_N_per_s): at a pit's near wall the contact
+        # force goes in a few ms, faster than the reading (its age, ~3.4 ms here), so J^T F of the stale reading
+        # pushes the motors into the part while the gears unwind the tool into it. While the measured force falls
+        # faster than this (its rate low-passed at release_rate_lowpass_hz), under the nominal by
+        # release_rate_below_N and under its own 20 Hz mean by release_rate_drop_N (a fall from a loaded contact,
+        # not the spindle's ripple or the way back from the cap), the path in charge, J^T F is not compensated:
+        # the gears' spring, still wound, pulls the motors back instead. None: off
+        self.release_rate_N_per_s: float | None = None
+        self.release_rate_alpha = 1.0 - math.exp(-2.0 * math.pi * 400.0 * period_s)
+        self.release_rate_below_N = 2.0
+        self.release_rate_drop_N = 5.0
+        self.release_rate_fraction = 1.0  # the fraction of J^T F left out while the surface drops away
+        self._fall_alpha_mean = 1.0 - math.exp(-2.0 * math.pi * FALL_MEAN_HZ * period_s)
+        self._fall_prev: float | None = None  # the last reading's Fn
+        self._fall_t = 0.0  # and its time
+        self.fall_rate_N_per_s = 0.0  # its rate, low-passed
+        self._fall_mean = 0.0  # its 20 Hz mean
+        self.falling = False  # J^T F left out this cycle (the surface drops away)
+        # armed once the 20 Hz mean has been between release_rate_drop_N under the nominal and halfway to the cap for
+        # FALL_ARM_S with the path in charge (a loaded flat), disarmed by a loss of contact, the limit in charge or a
+        # mean over halfway to the cap: a light contact's chatter after a pit (each dip would feed it) and the way
+        # back from the cap are not releases
+        self._fall_band_since: float | None = None
+        # the gears' deflection under the force a feature adds (deflection_compensation, with gear_compliance): the
+        # tool yields n^T J K^-1 J^T (n + r t) per N more than the motor-side encoders show, so a lump that raises the
+        # force by dF is cut that much short; the path is moved into the part by this fraction of it, for the force
+        # over the nominal (at most deflection_max_excess_N of it), once the part is registered
+        self.deflection_gain = 0.0
+        self.deflection_max_excess_N = 20.0
+        self.advance_m = 0.0  # the advance this cycle, m along n (>= 0)
 
     def _sense(self, s: RobotState, dt: float) -> RobotState:
         s = super()._sense(s, dt)
@@ -647,10 +752,11 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         """The tool's normal position sensor_delay_s before t (linear between recorded states)."""
         h = self._z_hist
         h.append((t, z))
-        if self.sensor_delay_s <= 0.0:
+        age = self.sensor_delay_s + self.surface_filter_delay_s
+        if age <= 0.0:
             h.clear()
             return z
-        t_want = t - self.sensor_delay_s
+        t_want = t - age
         while len(h) > 2 and h[1][0] <= t_want:
             h.pop(0)
         if t_want <= h[0][0]:
@@ -664,11 +770,24 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         # the touch-off's rise and fall of the force at standstill is not the spindle's ripple on the flat: the
         # margin is learnt afresh in the pass (kept, it reads ~0.5 of the mean and holds the flat at ~28 N)
         self.ripple_rel, self._ms_sum, self._ms_w, self._F_mean, self._F_slow = 0.0, 0.0, 0.0, None, 0.0
+        for st in getattr(self, "_lockin", ()):
+            st[0] = st[1] = 0j
 
-    def _ripple_margin(self, Fn: float, dt: float) -> None:
+    def _periodic_ms(self, x: float, t: float) -> float:
+        """The mean square of the periodic part of x (N^2) at the spindle's frequency and its harmonics at time t:
+        sum over h of 2 |I_h|^2, I_h the low-passed x e^-jh w t (a sinusoid of amplitude A gives |I_h| = A / 2)."""
+        w, a, ms = 2.0 * math.pi * self.ripple_spindle_hz * t, self.alpha_lockin, 0.0
+        for h, st in enumerate(self._lockin, start=1):
+            st[0] += a * (x * complex(math.cos(h * w), -math.sin(h * w)) - st[0])
+            st[1] += a * (st[0] - st[1])
+            ms += 2.0 * (st[1].real ** 2 + st[1].imag ** 2)
+        return ms
+
+    def _ripple_margin(self, Fn: float, dt: float, t: float = 0.0) -> None:
         if self._F_mean is None:
             self._F_mean = self._F_slow = Fn
         self._F_mean += self.alpha_mean * (Fn - self._F_mean)
+        periodic_ms = None if self.ripple_spindle_hz is None else self._periodic_ms(Fn - self._F_mean, t)
         # only in steady contact: the mean well above the contact threshold and within 20 % of its 2 Hz mean (a
         # flank's or the touch-down's rise would read as ripple)
         self._F_slow += self.alpha_slow * (Fn - self._F_slow)
@@ -676,7 +795,8 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         if self._engaged == 0.0 and steady and self._F_mean > 10.0 * max(self.contact_N, 1.0) and self._retract is None:
             # the mean square of the relative excursion, weighted to forget over ripple_decay_s, normalised (so it
             # is the mean square from the first steady sample on, not a filter still rising from zero)
-            self._ms_sum = self._ms_sum * self.ripple_decay + ((Fn - self._F_mean) / self._F_mean) ** 2
+            ms = (Fn - self._F_mean) ** 2 if periodic_ms is None else periodic_ms
+            self._ms_sum = self._ms_sum * self.ripple_decay + ms / self._F_mean ** 2
             self._ms_w = self._ms_w * self.ripple_decay + 1.0
             self.ripple_rel = math.sqrt(self._ms_sum / self._ms_w)
         margin = max(self.margin_N, self.ripple_gain * self.ripple_rel * self.F_nmax)
@@ -736,26 +856,100 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         k, _ = self.timeline.phase(s.t)
         if Fn >= self.release_below_N:
             self._release_pass = k  # in contact in this pass: from now on a loss of force is a release
+            self._light_since = None
             return 0.0
         if self._release_pass != k:  # a pass's approach: the tool has not been loaded yet
             return 0.0
-        return -self.release_scale * self.tool_compliance_m_per_N(s.q1, s.q2) * reg.F_nom * (
+        scale = self.release_scale
+        if self.release_ramp_s is not None:  # by how long the force has been light (this time)
+            if self._light_since is None:
+                self._light_since = s.t
+            scale *= min((s.t - self._light_since) / self.release_ramp_s, 1.0)
+        return -scale * self.tool_compliance_m_per_N(s.q1, s.q2) * reg.F_nom * (
             1.0 - max(Fn, 0.0) / self.release_below_N)
+
+    def _surface_falls(self, t: float, Fn: float, dt: float, w: float) -> bool:
+        """Whether the surface drops away under the loaded tool this cycle (release_rate_N_per_s): the measured
+        force falling faster than that, under the nominal by release_rate_below_N and under its own 20 Hz mean by
+        release_rate_drop_N, in contact with the path in charge, the part registered, and armed: the 20 Hz mean
+        over the nominal less release_rate_drop_N for FALL_ARM_S since it last came there, without a loss of contact,
+        the limit in charge or a mean over halfway to the cap since. Updates the rate and mean."""
+        if self._fall_prev is None:
+            self._fall_prev, self._fall_mean, self._fall_t = Fn, Fn, t - dt
+        gap = t - self._fall_t if t > self._fall_t else dt  # a live run may skip a state: the rate over the gap
+        self.fall_rate_N_per_s += self.release_rate_alpha * ((Fn - self._fall_prev) / gap - self.fall_rate_N_per_s)
+        self._fall_prev, self._fall_t = Fn, t
+        drop = self._fall_mean - Fn  # under the mean before this reading
+        self._fall_mean += self._fall_alpha_mean * (Fn - self._fall_mean)
+        reg = self.registration
+        if reg is None or not reg.registered or self.zs is None:  # no contact: armed again only at the nominal
+            self._fall_band_since = None
+            return False
+        if w > 0.0 or self._fall_mean > 0.5 * (reg.F_nom + self.F_nmax):  # the cap's, or halfway: disarmed
+            self._fall_band_since = None
+        elif self._fall_mean >= reg.F_nom - self.release_rate_drop_N and self._fall_band_since is None:
+            self._fall_band_since = t  # the mean at the nominal from now on
+        armed = self._fall_band_since is not None and t - self._fall_band_since >= FALL_ARM_S - 1e-9
+        return (w < 1.0 and armed and -self.fall_rate_N_per_s > self.release_rate_N_per_s
+                and Fn < reg.F_nom - self.release_rate_below_N and drop > self.release_rate_drop_N)
+
+    def _deflection_advance(self, s: RobotState, Fn: float) -> float:
+        """The path's advance into the part along n, m (>= 0): deflection_gain x the tool's deflection under the
+        measured force's excess over the nominal (n^T J K^-1 J^T (n + r t) x min(Fn - F_nom, max excess)); none at
+        or below the nominal and none before the touch-off has registered the part."""
+        reg = self.registration
+        if self.deflection_gain <= 0.0 or reg is None or not reg.registered:
+            return 0.0
+        excess = min(max(Fn - reg.F_nom, 0.0), self.deflection_max_excess_N)
+        if excess == 0.0:
+            return 0.0
+        return self.deflection_gain * self.tool_compliance_m_per_N(s.q1, s.q2) * excess
+
+    def _edge_predicted_force(self, Fn: float, S_m: float, dt: float) -> float:
+        """The normal force when this cycle's command acts, N, from the surface's estimated advance into the tool
+        (cap_edge_prediction): the reading is sensor_delay_s old and the command acts (delay + 1/2) periods later,
+        so a surface advancing at v raises the depth by v x that age before J^T F sees it. At a step's edge (0.6 mm
+        in 10 ms) the stale J^T F under-compensates the rise by ~k_c v T and throws the tool back past the limit
+        (the force falls to the flat's level and returns at the stale J^T F's ~0.1 s). Only the advance faster than
+        edge_deadband_mps is predicted: a lump's flank (<= ~10 mm/s) keeps that push, which carries the tool back
+        through the joints' friction there (without it the 1 mm lump's flank peaks at 1.2 F_nmax)."""
+        v_adv = min(self.vs + self.edge_deadband_mps, 0.0)  # m/s, < 0: advancing faster than the deadband
+        if v_adv == 0.0:
+            return Fn
+        age = (self.delay + 0.5) * dt + self.sensor_delay_s
+        S_pred_mm = (S_m - self.edge_prediction * v_adv * age) * 1e3
+        return Fn * self.model.forces(S_pred_mm)[0] / self.model.forces(S_m * 1e3)[0]
 
     def _shift(self, s, dt, z, vz, zd, vzd, Fn):
         if self.gear_compliance is None:
-            return self._shift_to(s, dt, z, vz, zd, vzd, Fn)
-        self.release_m = self._release(s, Fn)
-        dz, dv, a_ref, w, Fn_comp = self._shift_to(s, dt, z, vz, zd + self.release_m, vzd, Fn)
-        return dz + self.release_m, dv, a_ref, w, Fn_comp
+            out = self._shift_to(s, dt, z, vz, zd, vzd, Fn)
+        else:
+            self.release_m = self._release(s, Fn)
+            self.advance_m = self._deflection_advance(s, Fn) if self.deflection_gain > 0.0 else 0.0
+            # the path moved (the limit bounds the advanced path as it bounds the path)
+            moved = self.release_m + self.advance_m
+            dz, dv, a_ref, w, Fn_comp = self._shift_to(s, dt, z, vz, zd + moved, vzd, Fn)
+            out = (dz + moved, dv, a_ref, w, Fn_comp)
+        if self.release_rate_N_per_s is not None:
+            self.falling = self._surface_falls(s.t, Fn, dt, out[3])
+            if self.falling:  # J^T F (that fraction of it) left out: the gears' spring pulls the motors back
+                out = (*out[:4], (1.0 - self.release_rate_fraction) * out[4])
+        return out
 
     def _shift_to(self, s, dt, z, vz, zd, vzd, Fn):
         """The shift of the normal reference from zd (the path, the pull-back included), as _shift returns it."""
         if self.ripple_gain > 0.0:
-            self._ripple_margin(Fn, dt)
+            self._ripple_margin(Fn, dt, s.t)
         z_then = self._z_at(s.t, z)
+        Fn_s = Fn
+        if self.surface_filter is not None:
+            # the notched force while it is in contact too (its ringing after a force's step, a pit's edge, can take
+            # it below the threshold while the reading is above it: there the reading as it is)
+            Fn_s = self.surface_filter(Fn, 0.0)[0]
+            if Fn_s <= self.contact_N:
+                Fn_s = Fn
         if Fn > self.contact_N:
-            S_m = self.model.depth_for_force(Fn) * 1e-3
+            S_m = self.model.depth_for_force(Fn_s) * 1e-3
             zs = z_then - S_m
             if self.zs is not None:
                 gap = s.t - self._t_prev if self._t_prev is not None and s.t > self._t_prev else dt
@@ -786,6 +980,8 @@ class ForceLimitLaw(ShiftedReferenceLaw):
             S_pred_mm = max(S_m + self.tool_comp * (vz - self.vs) * age, 0.0) * 1e3
             Fn_at_cap = Fn * self.model.forces(S_pred_mm)[0] / self.model.forces(S_m * 1e3)[0]
             Fn_comp = w * Fn_at_cap + (1.0 - w) * Fn
+        if self.edge_prediction > 0.0 and self.zs is not None and w > 0.0:
+            Fn_comp += w * (self._edge_predicted_force(Fn, S_m, dt) - Fn)
         if self.delay_comp and self.zs is not None and w < 1.0:
             # the force when this command acts: depth grows with the tool's and the surface's relative motion
             # the force when this command acts, from the surface's motion only (the command is held over the
@@ -810,6 +1006,13 @@ def make_law(cfg: Config):
     if shifted and c.position_integral_rad_s > 0.0:
         law.ki = c.kp * c.position_integral_rad_s
         law.integral_limit_mps2 = c.position_integral_limit_N / _normal_mass(cfg)
+    ts = c.torque_scale
+    if shifted and ts.enabled:
+        law.torque_scale = TorqueScaleEstimate(
+            period_s=c.period_s, initial_scale=ts.initial_scale, adapt=ts.adapt, time_constant_s=ts.time_constant_s,
+            lowpass_hz=ts.lowpass_hz, min_excitation_Nm=ts.min_excitation_Nm, contact_N=ts.contact_N,
+            min_speed_radps=ts.min_speed_radps, max_speed_radps=ts.max_speed_radps, rate_per_s=ts.rate_per_s,
+            max_error_pct=ts.max_error_pct, force_compensation_fraction=ts.force_compensation_fraction)
     if not isinstance(law, PathLaw):  # a law of its own making: no calibration to fit it with
         return law
     t = c.tare
@@ -828,6 +1031,8 @@ def make_law(cfg: Config):
             late_window_mm=r.late_window_mm, drift_rate_contact_fraction=r.drift_rate_contact_fraction)
         if shifted:
             law.handover_integral_fraction = r.handover_integral_fraction
+            if r.touch_integral_push_N is not None and law.ki > 0.0:
+                law.touch_push_limit_mps2 = r.touch_integral_push_N / _normal_mass(cfg)
         law.touch_off = make_touch_off(cfg, law, tl, model)
     return law
 
@@ -923,6 +1128,13 @@ class ForceLimitConfig(Section):
     tool_motion_compensation: float = Field(0.0, ge=0.0, le=1.5, description="-, at the cap J^T F is predicted "
                                             "across the delays from the tool's own motion by this fraction "
                                             "(0 = the measured force: a dashpot k_c T)")
+    cap_edge_prediction: float = Field(0.0, ge=0.0, le=1.5, description="-, at the cap J^T F is predicted across "
+                                       "the reading's whole age (sensor chain + command delay) from the surface's "
+                                       "advance faster than cap_edge_deadband_mm_s, times this (0 = off): a step's "
+                                       "edge then does not throw the tool back past the limit")
+    cap_edge_deadband_mm_s: float = Field(10.0, ge=0.0, le=1000.0, description="mm/s, with cap_edge_prediction: "
+                                          "only the surface's advance beyond this is predicted (a lump's flank "
+                                          "slower than it keeps the stale J^T F's push back)")
     hold_integral_at_cap: bool = Field(True, description="with control.position_integral_rad_s: while the "
                                        "limit is in charge the integral along n only pulls back, never pushes in")
     ripple_margin_gain: float = Field(0.0, ge=0.0, le=10.0, description="-, the limit this times the force's "
@@ -930,6 +1142,13 @@ class ForceLimitConfig(Section):
                                       "F_nmax under F_nmax, at least margin_N; 0 = margin_N only")
     ripple_decay_s: float = Field(1.0, gt=0.0, le=100.0, description="s, the ripple rms forgets its samples over "
                                   "this time constant")
+    ripple_periodic: bool = Field(False, description="with ripple_margin_gain: the ripple's rms from the reading's "
+                                  "periodic part only, its components at the spindle's frequency (plant.process."
+                                  "spindle_speed_hz, or the wheel speed over its circumference) and its harmonics, "
+                                  "by synchronous demodulation: a feature's flank is not ripple; false = all of the "
+                                  "excursion about the 10 Hz mean")
+    ripple_harmonics: int = Field(2, ge=1, le=4, description="-, with ripple_periodic: the spindle's frequency "
+                                  "times 1..this many (those below the control rate's Nyquist)")
     integral_push_limit_N: float | None = Field(None, gt=0.0, le=1e4, description="N, with control."
                                                 "position_integral_rad_s: the integral's push into the part (along "
                                                 "n) at most this, pulling back up to position_integral_limit_N; "
@@ -946,6 +1165,37 @@ class ForceLimitConfig(Section):
     release_scale: float = Field(1.0, ge=0.0, le=1.0, description="-, with gear_stiffness_Nm_per_rad: the path is "
                                  "pulled back by this fraction of the tool's deflection at the nominal force (1 = "
                                  "all of it: the far wall met at the flat's level; 0 = none)")
+    release_rate_N_per_s: float | None = Field(None, gt=0.0, le=1e7, description="N/s: while the measured normal "
+                                               "force falls faster than this (low-passed at "
+                                               "release_rate_lowpass_hz), under the nominal by release_rate_below_N "
+                                               "and under its own 20 Hz mean by release_rate_drop_N, the path in "
+                                               "charge, that mean over the nominal less release_rate_drop_N for "
+                                               "0.15 s before (not over halfway to the cap, no loss of contact, the "
+                                               "limit out of charge since), J^T F is left out, so the gears' wound "
+                                               "spring pulls the motors back where the surface drops away (a pit's "
+                                               "near wall) instead of the stale reading pushing them in; needs "
+                                               "control.nominal_force_N; null = off")
+    release_rate_lowpass_hz: float = Field(400.0, gt=0.0, le=1e5, description="Hz, with release_rate_N_per_s: the "
+                                           "first-order low-pass on the measured force's rate")
+    release_rate_below_N: float = Field(2.0, ge=0.0, le=1e4, description="N, with release_rate_N_per_s: only with "
+                                        "the measured force at least this far under the nominal")
+    release_rate_drop_N: float = Field(5.0, ge=0.0, le=1e4, description="N, with release_rate_N_per_s: only with the "
+                                       "measured force at least this far under its own 20 Hz mean (a fall from a "
+                                       "loaded contact)")
+    release_rate_fraction: float = Field(1.0, gt=0.0, le=1.0, description="-, with release_rate_N_per_s: the "
+                                         "fraction of J^T F left out while the surface drops away (1 = all of it)")
+    release_ramp_s: float | None = Field(None, gt=0.0, le=10.0, description="s, with gear_stiffness_Nm_per_rad: "
+                                         "the pull-back is scaled by how long the force has been under "
+                                         "release_below_N this time over this (at most 1): all of it over a pit, "
+                                         "little in the few-ms dips of a light contact's ringing; null = all of it "
+                                         "at once")
+    deflection_compensation: float = Field(0.0, ge=0.0, le=1.5, description="-, with gear_stiffness_Nm_per_rad: "
+                                           "the path is moved into the part by this fraction of the tool's "
+                                           "deflection under the measured force's excess over the nominal (n^T J "
+                                           "K^-1 J^T (n + r t) (Fn - F_nom)), which the motor-side encoders do not "
+                                           "see, once the part is registered; 0 = off")
+    deflection_max_excess_N: float = Field(20.0, gt=0.0, le=1e4, description="N, with deflection_compensation: at "
+                                           "most this much of the force over the nominal is counted")
     cap_gain: float = Field(1.0, ge=1.0, le=10.0, description="-, the limit's depth error (depth at F_nmax less "
                             "the measured depth) taken this many times: the position loop's stiffness along n this "
                             "many times at the cap only (1 = as the depth says)")
@@ -978,6 +1228,10 @@ class ForceLimitConfig(Section):
     notch_harmonics: int = Field(2, ge=1, le=4, description="notches at 1..this many times the notch frequency "
                                  "(those below the control rate's Nyquist)")
     notch_q: float = Field(2.0, gt=0.1, le=100.0, description="-, the notch's quality factor (-3 dB width f / q)")
+    surface_notch_spindle: bool = Field(False, description="the surface estimate (where the limit is placed) from the "
+                                        "reading notched at the spindle's frequency and its harmonics "
+                                        "(notch_harmonics, notch_q), paired with the tool position as old as the "
+                                        "notch's group delay; J^T F keeps the unfiltered reading")
 
 
 def _common(cfg: Config):
@@ -1010,14 +1264,35 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         cap_gain=f.cap_gain, cap_regulation_per_s=f.cap_regulation_per_s,
         cap_regulation_lowpass_hz=f.cap_regulation_lowpass_hz, cap_regulation_push_N=f.cap_regulation_push_N,
         cap_regulation_pull_N=f.cap_regulation_pull_N, cap_regulation_back_per_s=f.cap_regulation_back_per_s,
-        cap_regulation_after_s=f.cap_regulation_after_s, **common)
+        cap_regulation_after_s=f.cap_regulation_after_s,
+        ripple_spindle_hz=spindle_hz(cfg) if f.ripple_periodic else None,
+        ripple_harmonics=_harmonics_below_nyquist(spindle_hz(cfg), f.ripple_harmonics, c.period_s),
+        surface_filter=ForceFilter.spindle_notch(f, c.period_s, spindle_hz(cfg)) if f.surface_notch_spindle else None,
+        **common)
+    law.edge_prediction = f.cap_edge_prediction
+    law.edge_deadband_mps = f.cap_edge_deadband_mm_s * 1e-3
     if f.integral_push_limit_N is not None:
         law.integral_push_limit_mps2 = f.integral_push_limit_N / _normal_mass(cfg)
     if f.gear_stiffness_Nm_per_rad is not None:
         law.gear_compliance = (1.0 / f.gear_stiffness_Nm_per_rad[0], 1.0 / f.gear_stiffness_Nm_per_rad[1])
         law.release_below_N = f.release_below_N
         law.release_scale = f.release_scale
+        law.release_ramp_s = f.release_ramp_s
+        law.deflection_gain = f.deflection_compensation
+        law.deflection_max_excess_N = f.deflection_max_excess_N
+    if f.release_rate_N_per_s is not None:
+        law.release_rate_N_per_s = f.release_rate_N_per_s
+        law.release_rate_alpha = 1.0 - math.exp(-2.0 * math.pi * f.release_rate_lowpass_hz * c.period_s)
+        law.release_rate_below_N = f.release_rate_below_N
+        law.release_rate_drop_N = f.release_rate_drop_N
+        law.release_rate_fraction = f.release_rate_fraction
     return law
+
+
+def _harmonics_below_nyquist(f_hz: float, n: int, period_s: float) -> int:
+    """How many of f, 2f, ... n f lie below the control rate's Nyquist frequency (0: the reading cannot show the
+    spindle's force, the periodic ripple reads 0 and margin_N stands)."""
+    return max(0, min(n, int(0.5 / period_s / f_hz - 1e-9)))
 
 
 def spindle_hz(cfg: Config) -> float:
