@@ -40,6 +40,7 @@ from controller import law_kernel
 from controller.calibration import ForceTare, NominalForceRegistration
 from controller.law_kernel import task_torque
 from controller.torque_scale import TorqueScaleEstimate
+from controller.touch_off import TouchOff
 from hil_core.arm import (
     ArmParams,
     SurfaceFrame,
@@ -105,6 +106,9 @@ class ControlLaw(Protocol):
         """metrics.json's calibration section (the tare, the registration); {} when there is none."""
 
 
+TOUCH_OFF_FAULT_RETRACT_M = 0.005  # a touch-off that found nothing backs the tool off this far and stops
+
+
 class PathLaw:
     """What every law shares: the desired path (eq. 17, from the timeline) and the safe-stop retract."""
 
@@ -120,6 +124,7 @@ class PathLaw:
         # what the cell does about its sensor and its calibration (controller.calibration); None: nothing
         self.tare: ForceTare | None = None
         self.registration: NominalForceRegistration | None = None
+        self.touch_off: TouchOff | None = None  # a touch-off before the first pass (control.touch_off)
         self._offset_m = 0.0  # the registration's offset of the path along n, m, and its rate
         self._offset_rate = 0.0
 
@@ -154,14 +159,34 @@ class PathLaw:
             x, y = forward_kinematics(self.arm, s.q1, s.q2)
             xd, yd, _, _ = self.timeline.desired(s.t)
             lag = (xd - x) * n.nx + (yd - y) * n.ny + self._offset_m
+            if self.touch_off is not None and not self.touch_off.done:
+                self._touch_off(s.t, dt, Fn, lag)
+                return s
             was_registered = self.registration.registered
             self._offset_m, self._offset_rate = self.registration.update(s.t, dt, Fn, self._path_in_charge(), lag)
             if self.registration.registered and not was_registered:
                 self._hand_over()
         return s
 
+    def _touch_off(self, t: float, dt: float, Fn: float, lag: float) -> None:
+        """The touch-off before the first pass (controller.touch_off) sets the offset; at its end the
+        registration takes over; nothing found: a safe stop."""
+        to = self.touch_off
+        if to.hand_over_due(t):
+            to.hand_over(self.registration)
+            self._touch_off_over()
+            self._hand_over()
+            self._offset_m, self._offset_rate = self.registration.update(t, dt, Fn, self._path_in_charge(), lag)
+            return
+        self._offset_m, self._offset_rate = to.update(t, dt, Fn, self._path_in_charge(), lag)
+        if to.fault is not None:
+            self.begin_retract(t, TOUCH_OFF_FAULT_RETRACT_M, 0.2)
+
     def _hand_over(self) -> None:
         """The touch-off has just ended (the part registered): what the law does at the hand-over."""
+
+    def _touch_off_over(self) -> None:
+        """The touch-off before the first pass has handed over: what the law learnt from its forces is forgotten."""
 
     def calibration_summary(self) -> dict:
         """For metrics.json: the tares taken and the registration's outcome (empty when neither is on)."""
@@ -170,6 +195,8 @@ class PathLaw:
             out["tare"] = self.tare.history
         if self.registration is not None:
             out["registration"] = self.registration.summary()
+        if self.touch_off is not None:
+            out["touch_off"] = self.touch_off.summary()
         ts = getattr(self, "torque_scale", None)
         if ts is not None:
             out["torque_scale"] = ts.summary()
@@ -757,6 +784,13 @@ class ForceLimitLaw(ShiftedReferenceLaw):
                 return za + (zb - za) * (t_want - ta) / (tb - ta) if tb > ta else zb
         return z
 
+    def _touch_off_over(self) -> None:
+        # the touch-off's rise and fall of the force at standstill is not the spindle's ripple on the flat: the
+        # margin is learnt afresh in the pass (kept, it reads ~0.5 of the mean and holds the flat at ~28 N)
+        self.ripple_rel, self._ms_sum, self._ms_w, self._F_mean, self._F_slow = 0.0, 0.0, 0.0, None, 0.0
+        for st in getattr(self, "_lockin", ()):
+            st[0] = st[1] = 0j
+
     def _periodic_ms(self, x: float, t: float) -> float:
         """The mean square of the periodic part of x (N^2) at the spindle's frequency and its harmonics at time t:
         sum over h of 2 |I_h|^2, I_h the low-passed x e^-jh w t (a sinusoid of amplitude A gives |I_h| = A / 2)."""
@@ -1019,7 +1053,32 @@ def make_law(cfg: Config):
                 law.light_contact_hold_N = tuple(r.light_contact_integral_hold_N)
             if r.touch_integral_push_N is not None and law.ki > 0.0:
                 law.touch_push_limit_mps2 = r.touch_integral_push_N / _normal_mass(cfg)
+        law.touch_off = make_touch_off(cfg, law, tl, model)
     return law
+
+
+def make_touch_off(cfg: Config, law, timeline: Timeline, model: ContactParams) -> TouchOff | None:
+    """control.touch_off's search before the first pass; None when it is off."""
+    to = cfg.control.touch_off
+    if not to.enabled or not timeline.pre_scan_mm:
+        return None
+    c = cfg.control
+    hold_s = c.tare.start_s + c.tare.window_s if c.tare.enabled else 0.0
+    from hil_core.arm import inverse_kinematics
+
+    # the arm's deflection along n per N at the desired pose (the gears' as identified), under the cut's tangential
+    # proportion as the controller's contact model has it at the nominal force (the sign: the wheel's direction)
+    compliance = 0.0
+    if getattr(law, "gear_compliance", None) is not None:
+        Fn, Ft = model.forces(model.depth_for_force(c.nominal_force_N))
+        learnt, law._ft_ratio = law._ft_ratio, cfg.contact_model().tangential_sign * Ft / Fn
+        compliance = law.tool_compliance_m_per_N(*inverse_kinematics(law.arm, c.desired.x_m, c.desired.y_m,
+                                                                     c.desired.elbow))
+        law._ft_ratio = learnt
+    return TouchOff(timeline, model, nominal_force_N=c.nominal_force_N, standoff_mm=to.standoff_mm,
+                    speed_mm_s=to.speed_mm_s, threshold_N=to.threshold_N, max_travel_mm=to.max_travel_mm,
+                    retract_speed_mm_s=to.retract_speed_mm_s, clearance_mm=to.clearance_mm,
+                    sensor_delay_s=plant_sensor_delay_s(cfg), hold_s=hold_s, compliance_m_per_N=compliance)
 
 
 def _normal_mass(cfg: Config) -> float:
