@@ -119,6 +119,8 @@ class ZenohTransport(Transport):
     """Transport over one Zenoh session. Plant: publishes state + heartbeat/plant, subscribes command +
     heartbeat/controller. Controller: the mirror image."""
 
+    _held = None  # rx='pull': the message warm_recv() took, for the next recv() (set before any session change)
+
     def __init__(
         self,
         role: Role | str,
@@ -207,6 +209,7 @@ class ZenohTransport(Transport):
         return publisher, super()._corrupt_item(payload, rng, n_bytes)
 
     def _close_backend(self) -> None:
+        self._held = None  # a closed transport hands nothing on
         if self._pull is not None:
             self._waker.close()
             self._wake(-2)
@@ -260,9 +263,18 @@ class ZenohTransport(Transport):
         the deadline meets its code warm (the ring's try_recv right after the sleep ~2-3 us, warmed ~0.4; the
         whole recv(0.0) ~3.9 against ~2.0 with the ring alone warmed: bench/bench_cold_calls.py). What it
         returns (the next message, decoded, filtered and counted as any recv() does) is held, and the next
-        recv() returns it first: nothing is dropped or reordered, only taken in a little earlier."""
+        recv() returns it first: nothing is dropped or reordered, only taken in a little earlier (unless the session
+        key changes first: then it is refused, _session_changed)."""
         if self._pull is not None and self._held is None:
             self._held = self.recv(0.0)
+
+    def _session_changed(self, auth) -> None:
+        """The session key changed or was dropped: a message warm_recv() took under the old key is not handed
+        on under the new one (a ring sample is decoded at recv(), so what is still there meets the new key);
+        refused and counted as "session"."""
+        held, self._held = self._held, None
+        if held is not None:
+            self.filter.reject("session", f"{type(held).__name__} taken under the previous session key")
 
     def idle(self) -> None:
         """The loop is about to sleep (the live plant, after its wait for the answer): the pull waker's

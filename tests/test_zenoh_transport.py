@@ -373,3 +373,34 @@ def test_send_state_is_send_of_the_joint_state(endpoint, closing):
         assert got == JointState(*fields[:4], fields[4:6], fields[6:8], fields[8:10], *fields[10:])
         assert written[-1] == (plant._control_pub, codec.encode(got, plant.session_auth))
     assert plant.sent == 11 and ctrl.rejects == {}
+
+
+def test_pull_warm_recv_drops_what_it_held_at_a_session_change(endpoint, closing):
+    """A command warm_recv took under one session key is not handed on after the key changes or is dropped
+    (a serving plant's end_session between two controllers, a re-key): refused and counted as "session"; the
+    next command under the new key comes through."""
+    from protocol.security import Authenticator
+
+    auth = Authenticator(bytes(range(32)))
+    plant = ZenohTransport("plant", ZenohConfig(listen_endpoints=[endpoint], rx="pull"), auth=auth)
+    closing(plant)
+    ctrl = ZenohTransport("controller", ZenohConfig(connect_endpoints=[endpoint]), auth=auth)
+    closing(ctrl)
+    assert ctrl.wait_for_peer(5.0) and plant.wait_for_peer(5.0)
+    plant.adopt_session(0x1234, 0x5678), ctrl.adopt_session(0x1234, 0x5678)
+    handshake(plant, ctrl)
+    time.sleep(0.1)
+    while plant.recv(0.0) is not None:
+        pass
+    ctrl.send(TorqueCommand(CTRL_ID, 1, 1, 0, time.monotonic_ns(), (1.5, -0.5)))
+    assert wait_until(lambda: (plant.warm_recv(), plant._held)[1] is not None)
+    assert plant._held.state_seq == 1
+    plant.end_session()
+    assert plant.recv(0.0) is None and plant._held is None and plant.rejects.get("session") == 1
+    # under a new key: a held command is dropped at the change, the next one received
+    plant.adopt_session(0x9abc, 0xdef0), ctrl.adopt_session(0x9abc, 0xdef0)
+    handshake(plant, ctrl)
+    ctrl.send(TorqueCommand(CTRL_ID, 2, 2, 0, time.monotonic_ns(), (1.5, -0.5)))
+    assert wait_until(lambda: (plant.warm_recv(), plant._held)[1] is not None)
+    plant.adopt_session(0x1111, 0x2222)
+    assert plant.recv(0.0) is None and plant.rejects.get("session") == 2
