@@ -447,6 +447,13 @@ def _check_control_semantics(cfg: Config) -> None:
     if c.nominal_force_N is None and c.force_limit.release_rate_N_per_s is not None:
         raise ConfigError("control.force_limit.release_rate_N_per_s", "needs control.nominal_force_N (a fall is "
                           "a release only under the regulated nominal force)")
+    if c.force_limit.release_ramp_s is not None and c.force_limit.gear_stiffness_Nm_per_rad is None:
+        raise ConfigError("control.force_limit.release_ramp_s", "needs control.force_limit.gear_stiffness_Nm_per_rad "
+                          "(it scales the gears' pull-back)")
+    if c.registration.touch_integral_push_N is not None and (c.position_integral_rad_s <= 0.0
+                                                             or c.nominal_force_N is None):
+        raise ConfigError("control.registration.touch_integral_push_N", "needs control.position_integral_rad_s > 0 "
+                          "and control.nominal_force_N (it bounds the position integral until the touch-off registers)")
     if c.force_limit.deflection_compensation > 0.0 and c.force_limit.gear_stiffness_Nm_per_rad is None:
         raise ConfigError("control.force_limit.deflection_compensation", "needs control.force_limit."
                           "gear_stiffness_Nm_per_rad (the deflection is the identified gears')")

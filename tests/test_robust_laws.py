@@ -1133,6 +1133,11 @@ def test_surface_falling_leaves_the_lump_as_it_was():
     ([RATE, "control.force_limit.release_rate_fraction=1.5"], "control.force_limit.release_rate_fraction"),
     (["control.force_limit.release_ramp_s=0"], "control.force_limit.release_ramp_s"),
     (["control.force_limit.release_ramp_s=20"], "control.force_limit.release_ramp_s"),
+    # inert without what they act on: refused, not silently ignored
+    (["control.force_limit.release_ramp_s=0.02", "control.force_limit.gear_stiffness_Nm_per_rad=null"],
+     "control.force_limit.release_ramp_s"),
+    (["control.registration.touch_integral_push_N=5", "control.position_integral_rad_s=0"],
+     "control.registration.touch_integral_push_N"),
 ])
 def test_cli_names_the_bad_falling_keys(overrides, key, capsys):
     args = ["sim", str(CONFIGS / INDUSTRIAL)]
