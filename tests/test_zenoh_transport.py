@@ -145,11 +145,10 @@ def test_pull_warm_recv_keeps_the_order_and_drops_nothing(endpoint, closing):
     received = plant.received
     for seq in range(1, 4):
         ctrl.send(TorqueCommand(CTRL_ID, seq, seq, 0, time.monotonic_ns(), (1.5, -seq * 0.5)))
-    time.sleep(0.3)
-    plant.warm_recv()
+    assert wait_until(lambda: (plant.warm_recv(), plant._held)[1] is not None)  # no fixed sleep: a loaded host
     plant.warm_recv()  # one message held at most
     assert plant._held.state_seq == 1 and plant.received == received + 1
-    got = [plant.recv(0.0) for _ in range(3)]
+    got = [plant.recv(3.0) for _ in range(3)]
     assert [m.state_seq for m in got] == [1, 2, 3]
     assert plant.recv(0.0) is None and plant.received == received + 3 and plant.rejects == {}
 
