@@ -447,6 +447,9 @@ def _check_control_semantics(cfg: Config) -> None:
     if c.nominal_force_N is None and c.force_limit.release_rate_N_per_s is not None:
         raise ConfigError("control.force_limit.release_rate_N_per_s", "needs control.nominal_force_N (a fall is "
                           "a release only under the regulated nominal force)")
+    if c.force_limit.ripple_periodic and c.force_limit.ripple_margin_gain <= 0.0:
+        raise ConfigError("control.force_limit.ripple_periodic", "needs control.force_limit.ripple_margin_gain > 0 "
+                          "(it changes how the ripple that margin scales with is measured)")
     if c.force_limit.release_ramp_s is not None and c.force_limit.gear_stiffness_Nm_per_rad is None:
         raise ConfigError("control.force_limit.release_ramp_s", "needs control.force_limit.gear_stiffness_Nm_per_rad "
                           "(it scales the gears' pull-back)")

@@ -1138,6 +1138,8 @@ def test_surface_falling_leaves_the_lump_as_it_was():
      "control.force_limit.release_ramp_s"),
     (["control.registration.touch_integral_push_N=5", "control.position_integral_rad_s=0"],
      "control.registration.touch_integral_push_N"),
+    (["control.force_limit.ripple_periodic=true", "control.force_limit.ripple_margin_gain=0"],
+     "control.force_limit.ripple_periodic"),
 ])
 def test_cli_names_the_bad_falling_keys(overrides, key, capsys):
     args = ["sim", str(CONFIGS / INDUSTRIAL)]
