@@ -219,3 +219,22 @@ def test_the_ahead_of_time_modules_run_the_jits_code(tmp_path):
             assert np.array_equal(a, b), c
             scale = np.maximum(np.abs(py.rec[c]), 1e-3 * max(np.max(np.abs(py.rec[c])), 1e-12))
             assert np.all(np.abs(py.rec[c] - a) <= 1e-9 * scale), c
+
+
+def test_the_compiled_datas_state_arrays_are_views_of_the_packed_one():
+    """The compiled kernel writes the state into X (plant_period_packed); the plant reads s, ds, js, ps, the noise
+    and ss: each must be a view of X at the kernel's offsets, still after steps (an array replaced by a new one
+    would leave the plant reading a buffer the kernel no longer writes)."""
+    from plant_emulator.plant import step
+
+    cfg = load_config(CASE3, ["plant.kernel=compiled", "plant.preset=industrial"])
+    m = PlantModel.from_config(cfg)
+    data = PlantData(m, cfg)
+    parts = {"s": (0, kn.XDS0), "ds": (kn.XDS0, kn.XJS0), "js": (kn.XJS0, kn.XPS0), "ps": (kn.XPS0, kn.XNOISE0),
+             "noise": (kn.XNOISE0, kn.XSS0), "ss": (kn.XSS0, len(data.X))}
+    for _ in range(3):
+        for name, (lo, hi) in parts.items():
+            a = getattr(data, name)
+            assert a.base is data.X and a.ctypes.data == data.X[lo:].ctypes.data and len(a) == hi - lo, name
+        step(m, data, 1.0, -1.0)
+    assert data.k > 0 and data.X[kn.XJS0:kn.XPS0].tolist() == data.js.tolist()
