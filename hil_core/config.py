@@ -231,6 +231,70 @@ class RegistrationConfig(_Strict):
                                      "the controller's contact model, the tool where it stands")
 
 
+class TouchOffConfig(_Strict):
+    """`control.touch_off`: a touch-off (search) move before the first pass, as a cell does it. The part stands
+    still at each of `scan_mm` in turn (the model's s, mm from its leading edge); the tool, `standoff_mm` back from
+    the model's path along n (further back than any calibration error puts it), approaches along n at
+    `speed_mm_s` until the tared force passes `threshold_N`, registers the surface there (the reading's age and
+    the contact depth at the threshold taken off) and backs off. The deepest surface found is the part's face (a
+    feature stands above it, air below is not found); the pass runs at that surface plus the contact depth of
+    the nominal force plus the arm's deflection under it (the gears' stiffness as identified, if set). A
+    touch-off that finds nothing within `max_travel_mm` at any point is a fault: the controller stops (safe
+    retract). Needs control.nominal_force_N and workpiece.feed: workpiece. The schedule (how long the part stands
+    at each point) is fixed in advance, for the worst case, so that the plant and the controller share it."""
+
+    enabled: bool = Field(False, description="touch off before the first pass (off: the touch-off on the move of "
+                          "control.registration)")
+    scan_mm: list[Annotated[float, Field(ge=-1e4, le=1e4)]] = Field(
+        [4.0, 7.0], min_length=1, max_length=8, description="mm, the model's s (from the part's leading edge) "
+        "where the part stands for each touch, in order")
+    standoff_mm: float = Field(1.25, gt=0.0, le=20.0, description="mm back from the model's path along n where "
+                               "each search starts (more than the calibration error along n)")
+    speed_mm_s: float = Field(10.0, gt=0.0, le=100.0, description="mm/s, the search's speed along n")
+    threshold_N: float = Field(5.0, gt=0.0, le=1e4, description="N, the tared normal force that stops the search "
+                               "(the surface is registered there)")
+    max_travel_mm: float = Field(2.5, gt=0.0, le=50.0, description="mm, how far each search goes from "
+                                 "standoff_mm before that point counts as nothing found")
+    retract_speed_mm_s: float = Field(20.0, gt=0.0, le=200.0, description="mm/s, backing off in the air")
+    clearance_mm: float = Field(0.3, gt=0.0, le=20.0, description="mm above the registered surface the tool "
+                                "waits at for the pass (it approaches the registered offset from there at "
+                                "control.registration.search_speed_mm_s)")
+
+
+class TorqueScaleConfig(_Strict):
+    """`control.torque_scale`: the drives' torque scale (delivered / commanded: 1 + the torque constant's error),
+    identified and divided out of the force_limit and admittance laws' commands (controller/torque_scale.py):
+    an online fit of each joint's quasi-static torque balance against the F/T reading while the contact force
+    changes, frozen out of contact, while the joints move fast and where the force does not change enough."""
+
+    enabled: bool = Field(False, description="divide the laws' torques by the estimated scale; off: sent as the "
+                          "laws compute them")
+    initial_scale: tuple[Annotated[float, Field(ge=0.5, le=2.0)], Annotated[float, Field(ge=0.5, le=2.0)]] = Field(
+        (1.0, 1.0), description="-, (joint 1, joint 2) the scale the estimate starts from: 1 = nothing known, or "
+        "one identified before (commissioning, an earlier part)")
+    adapt: bool = Field(True, description="fit the scale online; false: initial_scale is used as it is")
+    time_constant_s: float = Field(1.0, gt=0.0, le=1e4, description="s, the fit's memory (exponential window)")
+    lowpass_hz: float = Field(5.0, gt=0.0, le=1e3, description="Hz, both sides of the fit low-passed alike "
+                              "(two first-order stages): the spindle's ripple and the arm's mode out")
+    min_excitation_Nm: float = Field(0.5, gt=0.0, le=1e3, description="Nm, the window's standard deviation of "
+                                     "a joint's torque needed before its estimate moves")
+    contact_N: float = Field(5.0, ge=0.0, le=1e4, description="N, the fit runs only while the measured normal "
+                             "force is above this (its window restarts at each contact)")
+    min_speed_radps: float = Field(0.002, ge=0.0, le=100.0, description="rad/s, a joint's fit runs only while it "
+                                   "slides one way at least this fast (a sticking joint's friction takes any "
+                                   "imbalance up to its breakaway); its window restarts when it turns")
+    max_speed_radps: float = Field(0.2, gt=0.0, le=100.0, description="rad/s, frozen while a joint moves "
+                                   "faster (the acceleration torques are not in the balance)")
+    rate_per_s: float = Field(0.05, gt=0.0, le=100.0, description="1/s, the estimate moves towards the fit at "
+                              "most this fast")
+    max_error_pct: float = Field(10.0, gt=0.0, le=50.0, description="%, the estimate stays within 1 +- this")
+    force_compensation_fraction: float = Field(1.0, ge=0.5, le=1.0, description="-, J^T F (eq. 10) sent as this "
+                                               "fraction of the measured force, the scale divided out: what is left "
+                                               "of the contact force acts on the tool as a spring (1 - f) k_c beside "
+                                               "the position loop's, so the cap has a fixed point whatever the drives "
+                                               "do; 1 = all of it (the paper's)")
+
+
 class ControlConfig(SectionWithVariants):
     """The controller. Each registered law's own section sits here under its name (control.admittance,
     control.force_limit, a package's control.<law>: hil_core/laws.py)."""
@@ -264,10 +328,12 @@ class ControlConfig(SectionWithVariants):
         (0.0, 0.0), description="Nm, (joint 1, joint 2) the controller's model of the joints' Coulomb friction, "
         "added by the force_limit and admittance laws in the direction each joint moves or is pushed; 0 = none")
     tare: TareConfig = TareConfig()
+    torque_scale: TorqueScaleConfig = TorqueScaleConfig()
     nominal_force_N: float | None = Field(None, gt=0.0, le=1e5, description="N, a regulated nominal force "
                                           "(touch-off + drift correction, see registration); null = the "
                                           "paper's, defined by the path's interference with the part")
     registration: RegistrationConfig = RegistrationConfig()
+    touch_off: TouchOffConfig = TouchOffConfig()
     # the live controller, before the next state is due: the cycle's decode, law and encode run once on scratch
     # data (a law of its own, the last state's frame, the last command), so the cycle after the wake-up does not
     # meet that code cold (controller.cycle.ControllerCycle.warm_cycle). Off by default: the receive's block
@@ -441,6 +507,9 @@ def _check_control_semantics(cfg: Config) -> None:
         if c.tare.start_s + c.tare.window_s > approach_s + 1e-9:
             raise ConfigError("control.tare.window_s", f"start_s + window_s must fit in the approach off the part "
                               f"({approach_s:.3g} s: workpiece.lead_mm - clearance_mm at feed_speed_mps)")
+    if c.nominal_force_N is None and c.touch_off.enabled:
+        raise ConfigError("control.touch_off.enabled", "needs control.nominal_force_N (the touch-off registers the "
+                          "offset that holds it)")
     if c.nominal_force_N is None and c.force_limit.gear_stiffness_Nm_per_rad is not None:
         raise ConfigError("control.force_limit.gear_stiffness_Nm_per_rad", "needs control.nominal_force_N (the "
                           "deflection it pulls the path back by is the one at the regulated nominal force)")
@@ -471,11 +540,29 @@ def _check_control_semantics(cfg: Config) -> None:
         if r.drift_rate_mm_s is not None and abs(r.drift_rate_mm_s) > r.drift_rate_max_mm_s:
             raise ConfigError("control.registration.drift_rate_mm_s", f"must be within +- drift_rate_max_mm_s = "
                               f"{r.drift_rate_max_mm_s:g} mm/s")
+        _check_touch_off(cfg)
         lo, hi = c.registration.lead_in_mm
         if not (w.chamfer_mm <= lo < hi <= w.length_mm - w.chamfer_mm):
             raise ConfigError("control.registration.lead_in_mm", "must be an interval on the part's face "
                               f"(chamfer_mm .. length_mm - chamfer_mm = {w.chamfer_mm:g} .. "
                               f"{w.length_mm - w.chamfer_mm:g} mm)")
+
+
+def _check_touch_off(cfg: Config) -> None:
+    """control.touch_off's cross-key checks (with control.nominal_force_N set)."""
+    t, w = cfg.control.touch_off, cfg.workpiece
+    if not t.enabled:
+        return
+    if w.feed != "workpiece":
+        raise ConfigError("control.touch_off.enabled", "needs workpiece.feed: workpiece (the part stands still "
+                          "under the tool for each touch)")
+    if t.threshold_N >= cfg.control.nominal_force_N:
+        raise ConfigError("control.touch_off.threshold_N", f"must be below control.nominal_force_N = "
+                          f"{cfg.control.nominal_force_N:g} N")
+    for x in t.scan_mm:
+        if not (0.0 <= x <= w.length_mm):
+            raise ConfigError("control.touch_off.scan_mm", f"every point must lie on the part (0 .. length_mm = "
+                              f"{w.length_mm:g} mm), got {x:g}")
 
 
 def resolved_dict(cfg: Config) -> dict:
