@@ -51,12 +51,30 @@ def test_advance_is_the_deflection_under_the_force_over_the_nominal(gain):
     assert got == pytest.approx(gain * c_n * 40.0, abs=1e-12)
 
 
-def test_off_by_default_and_the_shipped_figures_unchanged():
-    """Off (0) the industrial configuration's 0.1 mm lump is the same run, bit for bit, as without the key."""
+def test_off_by_default_and_never_moves_the_path(monkeypatch):
+    """Off by default: on the industrial configuration's 0.1 mm lump the path is never advanced, though the force
+    passes the nominal by more than 10 N with the part registered (where the key, on, would advance it)."""
+    import grind.sim as gs
+
     assert make_law(load_config(CONFIGS / INDUSTRIAL)).deflection_gain == 0.0
-    base, zero = industrial("lump 0.1 mm"), industrial("lump 0.1 mm", f"{KEY}=0")
-    for key in ("fn_max_N", "fn_nominal_settled_N", "gouge_max_mm", "feature_removed_vs_allowed"):
-        assert zero[key] == base[key], key
+    seen, make = [], gs.make_law
+
+    def recording(cfg):
+        law = make(cfg)
+        shift = law._shift
+
+        def traced(s, dt, z, vz, zd, vzd, Fn):
+            out = shift(s, dt, z, vz, zd, vzd, Fn)
+            seen.append((law.advance_m, Fn, law.registration.registered))
+            return out
+
+        law._shift = traced
+        return law
+
+    monkeypatch.setattr(gs, "make_law", recording)
+    industrial("lump 0.1 mm")
+    assert seen and all(a == 0.0 for a, _, _ in seen)
+    assert any(reg and Fn > F_NOM + 10.0 for _, Fn, reg in seen)
 
 
 def test_lump_in_steady_contact_is_cut_flat_with_the_advance():
