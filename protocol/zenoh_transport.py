@@ -134,6 +134,7 @@ class ZenohTransport(Transport):
     ):
         role = Role.of(role)
         plant = role is Role.PLANT
+        self._held_lock = threading.Lock()  # _held: taken by recv() or refused by _session_changed(), once
         super().__init__(role, filter_config, faults, clock=clock, name=name or f"zenoh-{role.label}", auth=auth,
                          restart_holdoff_s=restart_holdoff_s)
         self.config = config or ZenohConfig()
@@ -225,10 +226,11 @@ class ZenohTransport(Transport):
         timer thread's at the deadline, or a heartbeat's)."""
         if self._pull is None:
             return super().recv(timeout_s)
-        msg = self._held
-        if msg is not None:  # what warm_recv() took: the next message there was
-            self._held = None
-            return msg
+        if self._held is not None:  # what warm_recv() took: the next message there was
+            with self._held_lock:  # taken here or refused by a session change on Zenoh's thread, never both
+                msg, self._held = self._held, None
+            if msg is not None:
+                return msg
         gen = None
         queue = self._queue
         while True:
@@ -272,7 +274,8 @@ class ZenohTransport(Transport):
         """The session key changed or was dropped: a message warm_recv() took under the old key is not handed
         on under the new one (a ring sample is decoded at recv(), so what is still there meets the new key);
         refused and counted as "session"."""
-        held, self._held = self._held, None
+        with self._held_lock:
+            held, self._held = self._held, None
         if held is not None:
             self.filter.reject("session", f"{type(held).__name__} taken under the previous session key")
 
