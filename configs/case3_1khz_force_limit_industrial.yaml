@@ -90,6 +90,12 @@ control:
   # the joints' Coulomb friction as identified: 80 % of the preset's 1.02 / 0.48 Nm (an identification 20 %
   # low, as a fit that leaves the Stribeck rise and the static excess out does)
   friction_compensation_Nm: [0.816, 0.384]
+  # J^T F (eq. 10) sent as 98 % of the measured force, the drives' scale not identified (taken as 1): the 2 % left
+  # acts as a spring beside the position loop's, so a drive that delivers more than its command no longer runs the
+  # cap away. Over the campaign's 200 draws the cap 152 -> 177 of 200 on the 1 mm lump, nominal 128/81/126 ->
+  # 148/109/130, gouge 80/55/6 -> 118/106/9, none unstable; 0.96 gains more but costs the preset's pit its gouge
+  # (0.041 -> 0.066 mm) (docs/robust_control.md, "The contact force compensated short of all of it, re-measured")
+  torque_scale: {enabled: true, adapt: false, force_compensation_fraction: 0.98}
   # integral action of the position loop (ki = kp x 20/s): what is left of the friction and the drives' 3 %
   # torque-constant error no longer holds the tool a deadband off its path
   position_integral_rad_s: 20.0

@@ -370,9 +370,10 @@ def test_industrial_configuration_is_the_law_tables_control():
     (["control.force_limit.surface_velocity_hz=100"], "peak"),  # the limit follows the ~120 Hz elastic mode
     # the spindle's +5 % over the mean: the fixed margin and the one from the measured ripple (either holds it); with
     # the surface predicted across the reading's age the preset's lump holds 1.024 F_nmax without either (1.038
-    # without that too): the margins are for the spread (test_ripple_margin_holds_the_cap_on_a_campaign_draw)
+    # without that too): the margins are for the spread (test_ripple_margin_holds_the_cap_on_a_campaign_draw). With
+    # J^T F sent at 98 % (control.torque_scale) it holds 1.007 without any of the three: here J^T F is sent whole
     (["control.force_limit.margin_N=0", "control.force_limit.ripple_margin_gain=0",
-      "control.force_limit.horizon_includes_sensor_delay=false"], "peak"),
+      "control.force_limit.horizon_includes_sensor_delay=false", "control.torque_scale.enabled=false"], "peak"),
     (["control.friction_compensation_Nm=[0, 0]"], "peak"),
     (["control.position_integral_rad_s=0"], "nominal"),  # friction's deadband holds the tool back
 ])

@@ -152,9 +152,9 @@ def test_cap_adapts_online_on_a_rising_limit():
 
 def test_the_law_divides_its_torques_by_the_estimate():
     over = ["control.torque_scale.enabled=true", "control.torque_scale.adapt=false",
-            "control.torque_scale.initial_scale=[1.03, 0.97]"]
+            "control.torque_scale.initial_scale=[1.03, 0.97]", "control.torque_scale.force_compensation_fraction=1"]
     cfg = load_config(CONFIGS / INDUSTRIAL, over)
-    plain, scaled = make_law(load_config(CONFIGS / INDUSTRIAL)), make_law(cfg)
+    plain, scaled = make_law(load_config(CONFIGS / INDUSTRIAL, ["control.torque_scale.enabled=false"])), make_law(cfg)
     assert plain.torque_scale is None and scaled.torque_scale is not None
     from controller.law import RobotState
     st = RobotState(0.1, 0.3, 1.2, 0.0, 0.0, 0.0, 0.0)
@@ -197,10 +197,42 @@ def test_identified_drives_and_a_fraction_hold_a_lost_campaign_draw():
         return m["fn_max_N"] / 150.0, m["gouge_max_mm"], m["fn_nominal_settled_N"]
 
     known = ["control.torque_scale.enabled=true", "control.torque_scale.adapt=false",
-             "control.torque_scale.initial_scale=[0.9901, 1.0482]"]
-    peak, gouge, nominal = run()
+             "control.torque_scale.initial_scale=[0.9901, 1.0482]",
+             "control.torque_scale.force_compensation_fraction=1"]
+    peak, gouge, nominal = run("control.torque_scale.enabled=false")
     assert peak > 1.15 and gouge > 0.1  # as the campaign found it
     peak, gouge, nominal = run(*known)  # the drives' scale divided out: the cap held, the gouge still 0.11 mm
     assert peak <= 1.03 and gouge > 0.05
     peak, gouge, nominal = run(*known, "control.torque_scale.force_compensation_fraction=0.96")
     assert peak <= 0.9 and abs(nominal - 60.0) <= 3.0 and gouge < 0.06
+
+
+# draw 81 of the campaign's pit (two cycles of delay, 2 ms of latency, drives +3.0 / -3.3 %): before
+# control.force_limit.release_rate_N_per_s, f = 0.96 lost contact there for 295 ms and peaked at 2.34 F_nmax
+DRAW_81_PIT = [
+    "plant.preset=industrial", "scenario.passes=1",
+    "workpiece.features=[{kind: pit, center_mm: 15.0, depth_mm: 1.0, width_mm: 5.0, edge_mm: 0.5}]",
+    "plant.sensor.noise_std_N=0.3363995105838021", "plant.sensor.lowpass_hz=187.92902565129262",
+    "plant.sensor.latency_s=0.002", "plant.drive.bandwidth_hz=1458.0737412522624",
+    "plant.calibration.surface_offset_mm=-0.17197334491704933",
+    "plant.calibration.surface_tilt_deg=-0.14531159800582275",
+    "plant.process.coefficient_drift_pct=-26.89285076183907", "plant.command_delay_cycles=2",
+    "plant.sensor.bias_N=[-0.7344576658007637, -0.1090676541346391]",
+    "plant.drive.torque_constant_error_pct=[3.0319591408167597, -3.344514015518506]",
+    "plant.joints.coulomb_Nm=[1.1102628793655407, 0.48599406190669114]",
+    "plant.calibration.link_length_error_mm=[0.001963686323838812, -0.36435780895068437]",
+    "plant.process.spindle_vibration_pct=[2.938557862138494, 2.0]",
+    "control.nominal_arm={link_masses_kg: [2.036070672204671, 2.1399980105989513]}", "plant.sensor.seed=79318956"]
+
+
+def test_shipped_fraction_holds_the_pit_draw_it_once_lost():
+    from grind.sim import simulate
+
+    shipped = load_config(CONFIGS / INDUSTRIAL)
+    assert shipped.control.torque_scale.enabled and not shipped.control.torque_scale.adapt
+    assert shipped.control.torque_scale.initial_scale == (1.0, 1.0)  # nothing identified
+    assert shipped.control.torque_scale.force_compensation_fraction == 0.98
+    for f in (0.96, 0.98):  # the shipped value and the one that once lost this draw: in contact but for the drop
+        m = simulate(load_config(CONFIGS / INDUSTRIAL, [*DRAW_81_PIT,
+                                                        f"control.torque_scale.force_compensation_fraction={f}"])).metrics
+        assert m["fn_max_N"] <= 0.6 * 150.0 and m["contact_loss_ms"] <= 20.0, (f, m["fn_max_N"], m["contact_loss_ms"])
