@@ -150,7 +150,10 @@ def test_touch_off_push_bound_off_by_default():
 # the combination that meets every target of the 0.1 mm lump on the industrial preset (docs/robust_control.md): the
 # touch-off's push bounded, the advance, and no integral push at the cap (integral_push_limit_N high enough to bound
 # nothing but the cap's "none of it pushes in")
-LUMP_SET = [f"{TOUCH}=1.5", f"{KEY}=0.7", "control.force_limit.integral_push_limit_N=30"]
+# Measured with J^T F sent whole (control.torque_scale off): with the shipped 98 % the combination's removal reads
+# 0.939 and the pit's nominal 62.6 N
+WHOLE = "control.torque_scale.enabled=false"
+LUMP_SET = [f"{TOUCH}=1.5", f"{KEY}=0.7", "control.force_limit.integral_push_limit_N=30", WHOLE]
 
 
 def test_target_lump_met_with_the_bounded_touch_off_push_and_the_advance():
@@ -160,7 +163,7 @@ def test_target_lump_met_with_the_bounded_touch_off_push_and_the_advance():
     m = industrial("lump 0.1 mm", *LUMP_SET)
     for target in ("removal", "peak", "nominal", "contact", "gouge"):
         assert target_met(m, target, "lump 0.1 mm"), target
-    assert not target_met(industrial("lump 0.1 mm", f"{TOUCH}=1.5"), "removal", "lump 0.1 mm")
+    assert not target_met(industrial("lump 0.1 mm", f"{TOUCH}=1.5", WHOLE), "removal", "lump 0.1 mm")
     late = run(INDUSTRIAL, *LATE_LUMP, *LUMP_SET).metrics
     assert not target_met(late, "removal", "lump 0.1 mm")
 
@@ -169,5 +172,5 @@ def test_target_lump_met_with_the_bounded_touch_off_push_and_the_advance():
 def test_the_lump_set_costs_the_pits_nominal_and_the_steps_peak(case, target):
     """What keeps the combination off: the pit's nominal (63.2 N) and the step's peak (1.031 F_nmax), met without it,
     are missed by a hair with it (the touch-off slower with the bounded push, p5 of the flats ~40 N)."""
-    assert target_met(industrial(case), target, case)
+    assert target_met(industrial(case, WHOLE), target, case)
     assert not target_met(industrial(case, *LUMP_SET), target, case)

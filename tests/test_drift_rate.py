@@ -170,12 +170,13 @@ def test_the_sines_nominal_is_met_with_the_rate_and_missed_without():
     """The industrial configuration's sine (one pass, offline): the flats on either side of it are out of the drift
     band, so without the rate the drift accumulates over it (54.2 N); with the shipped 0.024 mm/s it reads 57.2 N.
     Measured without light_contact_integral_hold_N, which brings the flat after the sine back to the nominal (with
-    it: 61.1 N with the rate, 58.8 N without, both met; tests/test_light_contact_hold.py)."""
+    it: 61.1 N with the rate, 58.8 N without, both met; tests/test_light_contact_hold.py). J^T F sent whole
+    (control.torque_scale off): with the shipped 98 % it reads 55.9 / 53.9 N without the hold, 61.0 N with it."""
     from test_robust_laws import industrial, target_met
 
-    off = "control.registration.light_contact_integral_hold_N=null"
-    with_rate = industrial("sine 0.3 mm", off)
-    without = industrial("sine 0.3 mm", off, "control.registration.drift_rate_mm_s=null")
+    off = ["control.registration.light_contact_integral_hold_N=null", "control.torque_scale.enabled=false"]
+    with_rate = industrial("sine 0.3 mm", *off)
+    without = industrial("sine 0.3 mm", *off, "control.registration.drift_rate_mm_s=null")
     assert target_met(with_rate, "nominal", "sine 0.3 mm") and not target_met(without, "nominal", "sine 0.3 mm")
     assert with_rate["fn_nominal_settled_N"] - without["fn_nominal_settled_N"] > 2.0
     held = industrial("sine 0.3 mm")

@@ -150,8 +150,17 @@ def test_touch_off_meets_the_calibration_row(case):
 
 @pytest.mark.xfail(strict=True, reason="+1 %: the lump's rising flank peaks at ~1.09 F_nmax with the touch-off "
                    "(1.0-1.1 as the registration moves by ~20 um: the cap's overshoot on the flank, not the touch; "
-                   "0.96 at two cycles of delay); docs/robust_control.md")
+                   "0.96 at two cycles of delay), with J^T F sent whole; docs/robust_control.md")
 def test_touch_off_plus_1pct_peak():
+    m = simulate(load_config(INDUSTRIAL, ["scenario.passes=1", "control.touch_off.enabled=true",
+                                          *LINK_CASES["+1 % (0.404 / 0.396 m)"],
+                                          "control.torque_scale.enabled=false"])).metrics
+    assert m["fn_max_N"] <= 1.03 * 150.0
+
+
+def test_touch_off_plus_1pct_peak_met_with_the_shipped_fraction():
+    """J^T F sent at 98 % (the shipped control.torque_scale): the 2 % left is a spring beside the position loop's
+    that pulls the flank's overshoot back (0.926 F_nmax against 1.084 with J^T F whole)."""
     m = simulate(load_config(INDUSTRIAL, ["scenario.passes=1", "control.touch_off.enabled=true",
                                           *LINK_CASES["+1 % (0.404 / 0.396 m)"]])).metrics
     assert m["fn_max_N"] <= 1.03 * 150.0
