@@ -275,6 +275,12 @@ INDUSTRIAL_MET = {
 }
 
 
+# J^T F sent whole (control.torque_scale off), for the tests below that measure a key's effect as it was measured
+# before the configuration sent 98 % of it (docs/robust_control.md, "The contact force compensated short of all of
+# it, re-measured")
+WHOLE = "control.torque_scale.enabled=false"
+
+
 def industrial(case, *overrides):
     """The case's feature on the industrial configuration, one pass."""
     name, ov = CASES[case]
@@ -428,11 +434,11 @@ def test_integral_push_limit_lets_the_tool_stay_on_its_path():
     longer winds the integral up to push the tool ~65 um past its path, so the preset's 0.1 mm lump is cut deeper
     (removal 0.76 -> 0.86) and the step's nominal from 5.7 N over to 3.0 N under (65.7 -> 57.0 N); the cost is the
     1 mm lump's peak over the campaign's spread (held in 53 of 100 draws against 75)."""
-    push = ["control.force_limit.integral_push_limit_N=1.5"]
-    base, limited = industrial("lump 0.1 mm"), industrial("lump 0.1 mm", *push)
+    push = ["control.force_limit.integral_push_limit_N=1.5", WHOLE]  # at 98 %: removal 0.793 -> 0.765
+    base, limited = industrial("lump 0.1 mm", WHOLE), industrial("lump 0.1 mm", *push)
     assert limited["feature_removed_vs_allowed"] > base["feature_removed_vs_allowed"] + 0.05
     assert limited["gouge_max_mm"] < base["gouge_max_mm"]
-    step, step_limited = industrial("step 0.6 mm"), industrial("step 0.6 mm", *push)
+    step, step_limited = industrial("step 0.6 mm", WHOLE), industrial("step 0.6 mm", *push)
     assert abs(step_limited["fn_nominal_settled_N"] - F_NOM) < abs(step["fn_nominal_settled_N"] - F_NOM) - 2.0
 
 
@@ -593,7 +599,8 @@ def test_cap_regulation_waits_out_the_approach_and_gives_back_faster():
     assert law.cap_correction_N == pytest.approx(c0 - 50.0 * 4.0 * dt, rel=1e-9)
 
 
-HANDOVER = ["control.registration.measured_stiffness=true", "control.registration.handover_integral_fraction=0"]
+HANDOVER = ["control.registration.measured_stiffness=true", "control.registration.handover_integral_fraction=0",
+            WHOLE]  # at 98 %: the lump's removal 0.692 -> 0.718 with the cap's regulation
 # the cap's regulation as measured with the hand-over (docs/robust_control.md, "The cap's own regulation")
 CAP_REG_MEASURED = ["control.force_limit.cap_regulation_per_s=20", "control.force_limit.cap_regulation_back_per_s=100",
                     "control.force_limit.cap_regulation_after_s=0.05", "control.force_limit.integral_push_limit_N=3"]
@@ -770,7 +777,7 @@ def test_ripple_margin_holds_the_cap_on_a_campaign_draw():
     The arm's mode amplifies the spindle's force more than the fixed margin allows for; the margin from the
     measured ripple holds the 1 mm lump under the cap."""
     draw = ["plant.command_delay_cycles=2", "plant.drive.torque_constant_error_pct=[-5, 5]",
-            "plant.sensor.latency_s=0.002"]
+            "plant.sensor.latency_s=0.002", WHOLE]  # at 98 % the fixed margin alone holds it too
     assert target_met(industrial("lump 1 mm", *draw), "peak", "lump 1 mm")
     fixed = industrial("lump 1 mm", *draw, "control.force_limit.ripple_margin_gain=0")
     assert not target_met(fixed, "peak", "lump 1 mm")
@@ -1240,7 +1247,7 @@ def test_contact_window_keeps_the_fixed_window_after_a_touch_on_the_face():
     """The tool 2.6 mm ahead along s (links 0.398 / 0.402 m): the search starts over the face and touches it at
     the search's pace; that says nothing about where the part is along s, so the window stays the fixed one
     (a window from that contact would reach onto the lump: 0 N nominal after it)."""
-    ov = ("plant.calibration.link_length_error_mm=[-2.0, 2.0]",)
+    ov = ("plant.calibration.link_length_error_mm=[-2.0, 2.0]", WHOLE)  # at 98 %: 64.5 N, missed
     fixed = industrial("lump 1 mm", *ov)
     m = industrial("lump 1 mm", *ov, "control.registration.contact_window_mm=6.5")
     assert not m["calibration"]["registration"]["edge_found"]
