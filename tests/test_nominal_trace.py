@@ -13,10 +13,12 @@ SINE = "sine 0.3 mm"
 
 # as it was before light_contact_integral_hold_N (tests/test_light_contact_hold.py)
 OFF = "control.registration.light_contact_integral_hold_N=null"
+# and with J^T F sent whole (before control.torque_scale's 98 %: the tool 34 um past its path at 8 mm, not 50)
+WHOLE = "control.torque_scale.enabled=false"
 
 
 def _rows(extra=()):
-    cfg, res, law = run(SINE, "industrial", [OFF, *extra])
+    cfg, res, law = run(SINE, "industrial", [OFF, WHOLE, *extra])
     return res.metrics, {r["s_mm"]: r for r in table(cfg, res, law)}
 
 

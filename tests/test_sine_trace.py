@@ -16,7 +16,7 @@ from tools.sine_trace import case_config, quasi_static_cut, traced_simulate
 
 @pytest.fixture(scope="module")
 def traced():
-    cfg = case_config("industrial")
+    cfg = case_config("industrial", ["control.torque_scale.enabled=false"])  # J^T F sent whole, as traced
     res, tr = traced_simulate(cfg)
     return cfg, res, tr
 
@@ -54,7 +54,7 @@ def test_a_yielding_tool_meets_the_levels_crossing_at_the_fixed_point(traced):
 def test_the_trace_is_the_simulators_run(traced):
     """Wrapping the law and the plant's step to record them changes nothing: the same metrics as simulate."""
     cfg, res, tr = traced
-    plain = simulate(case_config("industrial")).metrics
+    plain = simulate(case_config("industrial", ["control.torque_scale.enabled=false"])).metrics
     for k in ("fn_max_N", "fn_nominal_settled_N", "gouge_max_mm", "feature_removed_vs_allowed"):
         assert res.metrics[k] == pytest.approx(plain[k], rel=1e-12), k
     assert len(tr["th1"]) == len(res.rec["t"])

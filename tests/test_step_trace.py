@@ -11,7 +11,8 @@ from tools.step_trace import run
 
 
 def test_after_the_edge_the_cap_holds_well_under_its_limit():
-    cfg, res, law = run("industrial", [])
+    # J^T F sent whole (before control.torque_scale's 98 %, with which the nominal's flat reads 63.3 N, p95 67.1 N)
+    cfg, res, law = run("industrial", ["control.torque_scale.enabled=false"])
     s, Fn = res.rec["s_mm"], res.rec["Fn"]
     after = (s >= 15.5) & (s <= cfg.workpiece.length_mm - 2.0)
     assert np.all(law["engaged"][after] > 0.95)  # the cap is in charge for the rest of the pass
