@@ -382,6 +382,15 @@ class ShiftedReferenceLaw(PathLaw):
         band = self.light_contact_hold_N
         return (band is not None and self.registration is not None and self.registration.registered
                 and band[0] < self._Fn_last < band[1])
+    # until the touch-off first feels the part the integral along n is held (control.registration.air_integral_hold):
+    # what it would wind in against the joints' friction while the tool lags the search in the air it carries into
+    # the contact, and that push then holds the tool past its path after the touch-off
+    air_integral_hold = False
+
+    def _in_air_hold(self) -> bool:
+        reg = self.registration
+        return (self.air_integral_hold and reg is not None and not reg.registered and reg.touch_s is None)
+
     # until the touch-off has registered the part the integral's push into the part (along n) bounded at this, m/s^2
     # (None: as the rest): on the slow approach in contact the tool lags its path against static friction, and what
     # the integral winds in meanwhile holds it past its path afterwards, and lets go over the next ~0.4 s of the part
@@ -402,6 +411,10 @@ class ShiftedReferenceLaw(PathLaw):
         if self.ki <= 0.0 or self._retract is not None:
             self._ix = self._iy = 0.0
             return 0.0, 0.0
+        if self._in_air_hold():
+            nx, ny = self.frame.nx, self.frame.ny
+            et = -ex * ny + ey * nx  # along the surface as before; along n nothing until the first contact
+            ex, ey = -et * ny, et * nx
         if self._light_contact_hold():
             nx, ny = self.frame.nx, self.frame.ny
             en = max(ex * nx + ey * ny, 0.0)  # only what pushes the tool in
@@ -1049,6 +1062,7 @@ def make_law(cfg: Config):
             late_window_mm=r.late_window_mm, drift_rate_contact_fraction=r.drift_rate_contact_fraction)
         if shifted:
             law.handover_integral_fraction = r.handover_integral_fraction
+            law.air_integral_hold = r.air_integral_hold and law.ki > 0.0
             if r.light_contact_integral_hold_N is not None:
                 law.light_contact_hold_N = tuple(r.light_contact_integral_hold_N)
             if r.touch_integral_push_N is not None and law.ki > 0.0:

@@ -230,6 +230,10 @@ class RegistrationConfig(_Strict):
                                                 "the part the position integral's push into the part (along n) is at "
                                                 "most this (its pull back as the rest): what the slow approach winds "
                                                 "in against friction then holds the tool past its path after it")
+    air_integral_hold: bool = Field(False, description="with control.position_integral_rad_s: until the "
+                                    "touch-off first feels the part the position integral along n is held (only "
+                                    "in contact is it wound in); false: it is wound in the air as well, against "
+                                    "the joints' friction while the tool lags the search")
     measured_stiffness: bool = Field(False, description="the last correction of a touch-off cut short at the end "
                                      "of the lead-in from the stiffness the touch-off measured (the force's rise "
                                      "over the tool's advance along n from 60 % of the nominal on, the arm's "
