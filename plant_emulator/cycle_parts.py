@@ -5,8 +5,9 @@ What the plant calls its compute (timing.compute_us, bench_rt_path's "plant comp
 monotonic clock between its parts (time.monotonic_ns: the clock the timer's wake-up time is on) and
 plant_metrics.json gets, under timing.cycle_parts, the percentiles of each part in us over the session:
 
-    wake       the timer's wake-up -> tick() entered (the loop's own step, the systemd watchdog's feed)
-    drain      the inbound queue drained (commands already waited for arrive here only when late)
+    wake       the timer's wake-up -> tick() entered (the loop's own step)
+    drain      the systemd watchdog's feed, then the inbound queue drained (commands already waited for arrive
+               here only when late)
     close      cycle k - 1 closed (the answer ledger)
     supervise  the stop request, CMD_FINAL, the command watchdog
     torque     the pass's tracking and the drive's choice of torque
@@ -36,6 +37,7 @@ COMPUTE_PARTS = PARTS[:-1]  # wake .. physics: what compute_us covers
 (WAKE, DRAIN, CLOSE, SUPERVISE, TORQUE, STATE, ENCODE, PUT, SAMPLE, PHYSICS, AFTER) = range(len(PARTS))
 
 _now = time.monotonic_ns
+_ZEROS = [0] * len(PARTS)
 
 
 class CycleParts:
@@ -49,12 +51,11 @@ class CycleParts:
         self.put_ns = 0  # the transport's write of this cycle (timed around it, in the send)
 
     def begin(self, wake_ns: int) -> None:
-        """tick() entered (wake_ns: the timer's wake-up on the same clock; 0 or an injected clock: no wake part)."""
+        """tick() entered (wake_ns: the timer's wake-up on the same clock; 0 or an injected clock: no wake part).
+        The row is all zeros here (end() cleared it): clearing it here, a Python loop run cold after the sleep,
+        put ~3 us of this timing's own cost into the drain part (measured live, docs/plant.md)."""
         now = _now()
-        row = self.row
-        for i in range(len(row)):
-            row[i] = 0
-        row[WAKE] = now - wake_ns if 0 < wake_ns <= now and now - wake_ns < 1_000_000_000 else 0
+        self.row[WAKE] = now - wake_ns if 0 < wake_ns <= now and now - wake_ns < 1_000_000_000 else 0
         self.last = now
         self.put_ns = 0
 
@@ -74,9 +75,11 @@ class CycleParts:
     def end(self, k: int) -> None:
         """Cycle k's after-part is over: its row stored."""
         self.mark(AFTER)
+        row = self.row
         if k < len(self.ns):
-            self.ns[k] = self.row
+            self.ns[k] = row
             self.n = max(self.n, k + 1)
+        row[:] = _ZEROS  # for the next cycle's begin(), after this cycle's last mark (counted in no part)
 
     def timed_write(self, write):
         """The transport's write (the Zenoh put) wrapped: its time goes into this cycle's put part."""

@@ -151,6 +151,7 @@ class PlantNode(Node):
         if self.cfg.plant.warm_cycle:
             self._warm_data = PlantData(self.model, self.cfg)
             step(self.model, self._warm_data, 0.0, 0.0, n=0)
+        self.warm_ups = 0  # warm_cycle() runs this session (the timer skips it after a late sleep)
         self.warm_cycle_error: str | None = None  # the warm-up's failure this session (it is then off)
         self.mon = DeadlineMonitor(self.timing_cfg)
         self.rec.reset()
@@ -267,6 +268,7 @@ class PlantNode(Node):
         off for the rest of the session; it never leaves here (it would end the live run mid-cut)."""
         if self.warm_cycle_error is not None or self._warm_data is None:
             return
+        self.warm_ups += 1
         try:
             data = self.data
             self.transport.warm_recv()  # the receive's code (Zenoh's pull ring), for the cycle's drain
@@ -559,6 +561,8 @@ class PlantNode(Node):
         timing["overrun_ticks"] = self.counts["overrun_ticks"]
         if self.parts is not None:
             timing["cycle_parts"] = self.parts.summary()
+        # plant.warm_cycle: the warm-ups run (null when off); the cycles minus these met their code cold
+        timing["warm_ups"] = self.warm_ups if self._warm_data is not None else None
         if self.warm_cycle_error is not None:  # plant.warm_cycle failed and was turned off (only then)
             timing["warm_cycle_error"] = self.warm_cycle_error
         return self.rec.metrics(self.data, self.run_figures(self.rec.n_rows * self.Ts), self.session, dict(

@@ -78,6 +78,10 @@ def test_warm_cycle_changes_nothing_the_plant_sends_or_records(sets, monkeypatch
     np.testing.assert_array_equal(warm.rows, plain.rows)  # every recorded column of every cycle, bit for bit
     assert warm.counts == plain.counts
     assert warm.plant.seq == plain.plant.seq
+    # plant_metrics.json counts the warm-ups run (the live loop's timer skips some): here one before every cycle
+    # but the first; the plain run called none (warm_cycle is on in both: the count is 0, not null)
+    assert warm.plant.metrics()["timing"]["warm_ups"] == len(warms)
+    assert plain.plant.metrics()["timing"]["warm_ups"] == 0
     # what it sealed is a valid state of this session: the key it used is the session's
     key = warm.plant.transport.session_auth
     assert key is not None
