@@ -242,7 +242,7 @@ def run_once(config: str, rate_hz: float, mode: str, placement: str, cycles: int
             "misses_per_million": pt.get("misses_per_million"),
             "max_consecutive_misses": pt.get("max_consecutive_misses"),
             "rtt_us": _q(pt, "rtt_us"), "lateness_us": _q(pt, "lateness_us"),
-            "compute_us": _q(pt, "compute_us"), "cycle_parts": pt.get("cycle_parts"),
+            "compute_us": _q(pt, "compute_us"), "cycle_parts": pt.get("cycle_parts"), "warm_ups": pt.get("warm_ups"),
             "overrun_ticks": pt.get("overrun_ticks"), "commands": pm.get("commands"), "rt": pm.get("rt"),
             "realtime_factor": pm.get("realtime_factor"),
         },

@@ -107,7 +107,7 @@ def leg_pair(cycles: int, rate_hz: float, rerun: str, work: Path, hogs: int = 0,
         "cycles": p["cycles"], "plant_misses": p["misses"], "unapplied": p.get("unapplied"),
         "controller_misses": c["misses"], "exit_codes": r["exit_codes"], "status": r["status"],
         "rtt_us": p["rtt_us"], "plant_compute_us": p["compute_us"], "controller_compute_us": c["compute_us"],
-        "plant_cycle_parts": p.get("cycle_parts"),
+        "plant_cycle_parts": p.get("cycle_parts"), "plant_warm_ups": p.get("warm_ups"),
         "state_to_command_us": c["state_to_command_us"], "plant_lateness_us": p["lateness_us"],
         "late_commands": (p.get("commands") or {}).get("late_commands"),
     }
