@@ -211,7 +211,9 @@ def test_fuzz_20000_frames_on_the_bus_of_a_running_can_pair(tmp_path, layout):
         can = side["transport"]["can"]
         drops, hellos = can["socket_drops"], can["hellos_received"]
         assert drops is not None, can
-        assert set(rejects) <= {"unknown_id", "dlc", "counter", "mac", "range", "sender", "restart"}, rejects
+        # "session": a frame read while this node holds no session key (before its handshake, or after its stop
+        # dropped the key with fuzzed frames still queued): refused and counted, as any other
+        assert set(rejects) <= {"unknown_id", "dlc", "counter", "mac", "range", "sender", "restart", "session"}, rejects
         rejected = sum(rejects.values())
         # every fuzzed frame this node reads is rejected (a few genuine frames around them too: a classic set
         # broken by a fuzzed frame, up to 1 % more), or is a verbatim replay of the peer's session Hello (its MAC is the
