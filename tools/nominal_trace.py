@@ -20,32 +20,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from tools import law_table as lt  # noqa: E402
 from tools import step_trace as st  # noqa: E402
 
 
 def run(label: str, preset: str = "industrial", extra: list[str] | None = None):
     """(config, SimResult, law's state columns) of the targets table's case `label` on the preset."""
-    import grind.sim as gs
-    from hil_core.config_load import load_config
-
-    _, name, ov = next(c for c in lt.TARGET_CASES if c[0] == label)
-    cfg = load_config(ROOT / "configs" / name, [*lt.REGULATED, *ov, *lt.preset_overrides(preset),
-                                                *lt.robust_overrides(preset, 0.8), *(extra or [])])
-    made = {}
-    make = gs.make_law
-
-    def traced(c):
-        made["law"] = st._Traced(make(c))
-        return made["law"]
-
-    gs.make_law = traced
-    try:
-        res = gs.simulate(cfg)
-    finally:
-        gs.make_law = make
-    a = np.array(made["law"].rows)
-    return cfg, res, dict(engaged=a[:, 0], F_lim=a[:, 1], zref_err=a[:, 2], integral=a[:, 3], offset=a[:, 4])
+    return st.run_case(label, preset, extra)
 
 
 def table(cfg, res, law, bin_mm: float = 1.0) -> list[dict]:

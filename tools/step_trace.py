@@ -52,12 +52,18 @@ class _Traced:
 
 def run(preset: str, extra: list[str]):
     """(config, SimResult, law's state columns) of the step on the preset with the table's --robust keys."""
+    return run_case(STEP_LABEL, preset, extra)
+
+
+def run_case(label: str, preset: str = "industrial", extra: list[str] | None = None):
+    """(config, SimResult, law's state columns) of the targets table's case `label` on the preset with the table's
+    --robust keys."""
     import grind.sim as gs
     from hil_core.config_load import load_config
 
-    _, name, ov = next(c for c in lt.TARGET_CASES if c[0] == STEP_LABEL)
+    _, name, ov = next(c for c in lt.TARGET_CASES if c[0] == label)
     cfg = load_config(ROOT / "configs" / name, [*lt.REGULATED, *ov, *lt.preset_overrides(preset),
-                                                *lt.robust_overrides(preset, 0.8), *extra])
+                                                *lt.robust_overrides(preset, 0.8), *(extra or [])])
     made = {}
     make = gs.make_law
 
