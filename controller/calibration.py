@@ -27,6 +27,8 @@ along the surface normal by an amount the controller finds itself:
   estimate, and nothing with an estimate equal to the rate. With `drift_rate_contact_fraction` the rate is
   carried only while the tool is in contact (the measured force above that fraction of the nominal): over a
   pit and in the air between passes the wheel removes nothing, so nothing drifts and the offset stands still.
+  With `drift_backoff_max_mm_s` the correction backs the path off at most that fast: the process's drift lowers
+  the force (wear, dulling), so a faster rise is a feature's flank or the touch-off's transient.
 - a late search (`late_search_mm`): a search that has gone past the model's face line by this much without
   feeling the part is in a part further away than the model says; it goes on at `late_search_speed_mm_s`, so
   that it still meets the face before what comes after the lead-in, and a touch made that late ends the
@@ -103,7 +105,8 @@ class NominalForceRegistration:
                  measured_stiffness: bool = False, drift_rate_mm_s: float | None = None,
                  drift_rate_time_constant_s: float | None = None, drift_rate_max_mm_s: float = 0.05,
                  late_search_mm: float | None = None, late_search_speed_mm_s: float = 15.0,
-                 late_window_mm: float = 1.0, drift_rate_contact_fraction: float | None = None):
+                 late_window_mm: float = 1.0, drift_rate_contact_fraction: float | None = None,
+                 drift_backoff_max_mm_s: float | None = None):
         self.timeline = timeline
         self.model = model
         self.F_nom = nominal_force_N
@@ -123,6 +126,8 @@ class NominalForceRegistration:
         # the rate carried only while the measured force is above this (N); None: whatever the force
         self.drift_rate_contact_N = (None if drift_rate_contact_fraction is None
                                      else drift_rate_contact_fraction * nominal_force_N)
+        # the drift correction's rate away from the part bounded (m/s, > 0; None: unbounded): drift lowers the force
+        self.drift_backoff_max = None if drift_backoff_max_mm_s is None else drift_backoff_max_mm_s * 1e-3
         self.contact_window_mm = contact_window_mm
         self.late_search_m = None if late_search_mm is None else late_search_mm * 1e-3
         self.v_late = late_search_speed_mm_s * 1e-3
@@ -152,6 +157,11 @@ class NominalForceRegistration:
         self._z_avg: float | None = None  # m, the tool's normal position (offset less lag), the same 20 ms mean
         self._stiffness_anchor: tuple[float, float] | None = None  # (mean tool position m, mean force N)
         self.stiffness_N_per_m: float | None = None
+
+    @property
+    def mean_force_N(self) -> float:
+        """The 20 ms mean of the measured normal force since the touch-off first felt the part (0 before)."""
+        return self._Fn_avg
 
     def _depth_error_m(self, Fn: float) -> float:
         return self.depth_nom_m - self.model.depth_for_force(Fn) * 1e-3
@@ -206,6 +216,8 @@ class NominalForceRegistration:
                 rate = step / dt
             elif path_in_charge and abs(Fn - self.F_nom) < self.band_N:
                 rate = self._depth_error_m(Fn) / self.tau_drift
+                if self.drift_backoff_max is not None:
+                    rate = max(rate, -self.drift_backoff_max)
                 if self.drift_rate_tau is not None:  # on a ramp the correction's rate is the ramp's
                     est = self.drift_rate_mps + (rate - self.drift_rate_mps) * min(dt / self.drift_rate_tau, 1.0)
                     self.drift_rate_mps = min(max(est, -self.drift_rate_max), self.drift_rate_max)

@@ -355,6 +355,7 @@ class ShiftedReferenceLaw(PathLaw):
     handover_integral_fraction: float | None = None
 
     def _hand_over(self) -> None:
+        self._handover_t = self._t_last
         f = self.handover_integral_fraction
         if f is None or self.ki <= 0.0:
             return
@@ -442,12 +443,45 @@ class ShiftedReferenceLaw(PathLaw):
             self._ix, self._iy = i_n * nx - i_t * ny, i_n * ny + i_t * nx
         if self.touch_push_limit_mps2 is not None:
             self._touch_push_bound()
+        if self.bleed_per_s is not None:
+            self._handover_bleed(dt)
         return self.ki * self._ix, self.ki * self._iy
+
+    # after the touch-off's end (control.registration.handover_integral_bleed_*), for bleed_s, while the path is in
+    # charge and the 20 ms mean force is over the nominal by bleed_band_N[0] to bleed_band_N[1], the integral's push
+    # into the part (along n) is let go at bleed_per_s x the excess over nominal + bleed_band_N[0] (N/s), never past
+    # zero: wound in against friction while the tool lagged the slow approach, it holds the tool past its path once
+    # the approach stops (the force 5-6 N over the nominal for ~0.25 s while it unwinds on its own); None: off
+    bleed_per_s: float | None = None
+    bleed_s = 0.12
+    bleed_band_N = (1.0, 6.0)
+    normal_mass_kg = 1.0  # the arm's effective mass along n at the desired pose (the integral's push in N per m/s^2)
+    _handover_t: float | None = None  # when the touch-off ended
+    _t_last = 0.0  # the time of this cycle's state
+
+    def _handover_bleed(self, dt: float) -> None:
+        reg = self.registration
+        if reg is None or self._handover_t is None or self._engaged >= 0.05:
+            return
+        if self._t_last - self._handover_t > self.bleed_s:
+            return
+        over = reg.mean_force_N - reg.F_nom
+        if not self.bleed_band_N[0] < over < self.bleed_band_N[1]:
+            return
+        nx, ny = self.frame.nx, self.frame.ny
+        i_n = self._ix * nx + self._iy * ny
+        if i_n <= 0.0:
+            return
+        i_t = -self._ix * ny + self._iy * nx
+        # the push is normal_mass_kg x ki x i_n (N): let go at bleed_per_s x the excess (N/s)
+        i_n = max(i_n - self.bleed_per_s * (over - self.bleed_band_N[0]) * dt / (self.normal_mass_kg * self.ki), 0.0)
+        self._ix, self._iy = i_n * nx - i_t * ny, i_n * ny + i_t * nx
 
     def _path_in_charge(self) -> bool:
         return self._engaged < 0.05
 
     def __call__(self, s: RobotState, dt: float) -> ControlOutput:
+        self._t_last = s.t
         s = self._sense(s, dt)
         q1, q2, qd1, qd2 = s.q1, s.q2, s.qd1, s.qd2
         terms = self._arm_terms(s)  # the nominal arm at this state: tool point, J, its velocity, M, h, ...
@@ -1036,7 +1070,8 @@ def make_law(cfg: Config):
         law.friction_Nm = c.friction_compensation_Nm
     if shifted and c.position_integral_rad_s > 0.0:
         law.ki = c.kp * c.position_integral_rad_s
-        law.integral_limit_mps2 = c.position_integral_limit_N / _normal_mass(cfg)
+        law.normal_mass_kg = _normal_mass(cfg)
+        law.integral_limit_mps2 = c.position_integral_limit_N / law.normal_mass_kg
     ts = c.torque_scale
     if shifted and ts.enabled:
         law.torque_scale = TorqueScaleEstimate(
@@ -1059,12 +1094,17 @@ def make_law(cfg: Config):
             measured_stiffness=r.measured_stiffness, drift_rate_mm_s=r.drift_rate_mm_s,
             drift_rate_time_constant_s=r.drift_rate_time_constant_s, drift_rate_max_mm_s=r.drift_rate_max_mm_s,
             late_search_mm=r.late_search_mm, late_search_speed_mm_s=r.late_search_speed_mm_s,
-            late_window_mm=r.late_window_mm, drift_rate_contact_fraction=r.drift_rate_contact_fraction)
+            late_window_mm=r.late_window_mm, drift_rate_contact_fraction=r.drift_rate_contact_fraction,
+            drift_backoff_max_mm_s=r.drift_backoff_max_mm_s)
         if shifted:
             law.handover_integral_fraction = r.handover_integral_fraction
             law.air_integral_hold = r.air_integral_hold and law.ki > 0.0
             if r.light_contact_integral_hold_N is not None:
                 law.light_contact_hold_N = tuple(r.light_contact_integral_hold_N)
+            if r.handover_integral_bleed_per_s is not None and law.ki > 0.0:
+                law.bleed_per_s = r.handover_integral_bleed_per_s
+                law.bleed_s = r.handover_integral_bleed_s
+                law.bleed_band_N = tuple(r.handover_integral_bleed_band_N)
             if r.touch_integral_push_N is not None and law.ki > 0.0:
                 law.touch_push_limit_mps2 = r.touch_integral_push_N / _normal_mass(cfg)
         law.touch_off = make_touch_off(cfg, law, tl, model)

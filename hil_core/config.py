@@ -234,13 +234,36 @@ class RegistrationConfig(_Strict):
                                     "touch-off first feels the part the position integral along n is held (only "
                                     "in contact is it wound in); false: it is wound in the air as well, against "
                                     "the joints' friction while the tool lags the search")
+    handover_integral_bleed_per_s: float | None = Field(None, gt=0.0, le=1000.0, description="1/s (N/s per N), "
+                                                        "null = off; with control.position_integral_rad_s: for "
+                                                        "handover_integral_bleed_s after the touch-off's end, while "
+                                                        "the path is in charge and the 20 ms mean force is over the "
+                                                        "nominal by an amount within handover_integral_bleed_band_N, "
+                                                        "the position integral's push into the part (along n) is let "
+                                                        "go at this x that excess, never past zero: what the slow "
+                                                        "approach wound in against friction, once the force says the "
+                                                        "tool is deep enough")
+    handover_integral_bleed_s: float = Field(0.12, gt=0.0, le=10.0, description="s after the touch-off's end that "
+                                             "handover_integral_bleed_per_s acts (the flat between the lead-in's end "
+                                             "and the part's first feature)")
+    handover_integral_bleed_band_N: tuple[Annotated[float, Field(ge=0.0, le=1e4)],
+                                          Annotated[float, Field(ge=0.0, le=1e4)]] = Field(
+        (1.0, 6.0), description="N over the nominal, (from, to): handover_integral_bleed_per_s acts on the mean "
+        "force's excess over nominal_force_N + from while it is below to (above it: a feature, not the touch-off's "
+        "overshoot)")
+    drift_backoff_max_mm_s: float | None = Field(None, gt=0.0, le=100.0, description="mm/s, null = off; the drift "
+                                                 "correction backs the path off the part at most this fast (into "
+                                                 "it as before): the process's drift (the wheel's wear, the "
+                                                 "coefficients dulling) lowers the force, so a force rising over the "
+                                                 "nominal faster than the drift is a feature's flank or the "
+                                                 "touch-off's transient, not drift")
     measured_stiffness: bool = Field(False, description="the last correction of a touch-off cut short at the end "
                                      "of the lead-in from the stiffness the touch-off measured (the force's rise "
                                      "over the tool's advance along n from 60 % of the nominal on, the arm's "
                                      "compliance included), counting the tool's return to its path; false: from "
                                      "the controller's contact model, the tool where it stands")
 
-    @field_validator("light_contact_integral_hold_N")
+    @field_validator("light_contact_integral_hold_N", "handover_integral_bleed_band_N")
     @classmethod
     def _light_contact_range(cls, r):
         if r is not None and not r[0] < r[1]:
