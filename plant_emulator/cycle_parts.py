@@ -6,8 +6,7 @@ monotonic clock between its parts (time.monotonic_ns: the clock the timer's wake
 plant_metrics.json gets, under timing.cycle_parts, the percentiles of each part in us over the session:
 
     wake       the timer's wake-up -> tick() entered (the loop's own step)
-    drain      the systemd watchdog's feed, then the inbound queue drained (commands already waited for arrive
-               here only when late)
+    drain      the inbound queue drained (commands already waited for arrive here only when late)
     close      cycle k - 1 closed (the answer ledger)
     supervise  the stop request, CMD_FINAL, the command watchdog
     torque     the pass's tracking and the drive's choice of torque
@@ -20,7 +19,7 @@ plant_metrics.json gets, under timing.cycle_parts, the percentiles of each part 
 
     after      what the cycle does after its compute (the answer ledger's send time, the kn latency, cycle
                k - 1's close and its deadline accounting, the records, the force check, telemetry,
-               heartbeats): not part of compute_us, but before the wait for the answer
+               the systemd watchdog's feed, heartbeats): not part of compute_us, but before the wait for the answer
 
 The marks cost ~0.1 us each (about 1 us a cycle): the figures to compare against another build are the
 plain compute_us with this off; these tell where a cycle's time goes.

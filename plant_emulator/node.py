@@ -210,10 +210,16 @@ class PlantNode(Node):
             self._time_writes(transport)
 
     def _time_writes(self, transport) -> None:
-        """plant.cycle_parts: the transport's write (the put) timed into this session's parts."""
+        """plant.cycle_parts: the transport's write (the put) timed into this session's parts: _write, and the
+        state's own write where the backend binds one (Zenoh's put, Transport._write_control)."""
         write = getattr(transport, "_untimed_write", None) or transport._write
         transport._untimed_write = write
         transport._write = self.parts.timed_write(write)
+        own = vars(transport)
+        control = own.get("_untimed_write_control") or own.get("_write_control")
+        if control is not None:
+            transport._untimed_write_control = control
+            transport._write_control = self.parts.timed_write(control)
 
     def sent_state(self, state_seq: int) -> bool:
         """Did this session send the state with this seq (priming re-sends, cycles, DONE states)?"""
@@ -364,9 +370,6 @@ class PlantNode(Node):
         parts = self.parts
         if parts is not None:
             parts.begin(wake_ns)
-        # systemd's watchdog: fed by every cycle the loop runs, whatever the controller does (a missing
-        # controller is the command watchdog's business, a stuck plant loop is systemd's)
-        self.watchdog.feed()
         if skipped:
             self.counts["overrun_ticks"] += skipped
         recv = self.transport.recv  # drain(), inline: everything queued now, no wait
@@ -393,6 +396,10 @@ class PlantNode(Node):
         compute_us = self._cycle(k, wake_ns, lateness_us, closing)
         if compute_us is None:
             return False
+        # systemd's watchdog: fed by every cycle the loop runs, whatever the controller does (a missing
+        # controller is the command watchdog's business, a stuck plant loop is systemd's); after the state's send
+        # and the physics, not on the way to them
+        self.watchdog.feed()
         self.prev = (lateness_us, compute_us, (wake_ns - self.last_wake) * 1e-3 if self.last_wake is not None
                      else None)
         self.last_wake = wake_ns

@@ -67,6 +67,17 @@ class PlantModel:
     ap: object
     gp: object
     element_params: dict  # element name -> its parameters
+    # what step() reads of the model every period, in one tuple (one load and an unpack instead of ~15 attribute
+    # loads across three objects; the products are the ones step() computed, evaluated once): made from the
+    # fields above (frozen), so it cannot drift from them
+    step_constants: tuple = ()
+
+    def __post_init__(self):
+        tl = self.timeline
+        object.__setattr__(self, "step_constants", (
+            self.substeps, self.tau_max, self.dt, tl, tl.pre_s, tl.pass_duration_s, tl.passes,
+            tl.pass_duration_s * tl.passes, self.part_feed, tl.feed_speed_mps, tl.lead_mm,
+            tl.feed_speed_mps * 1e3 * self.dt, self.sensor_on, self.noise_per_period, self.kernel, self.params))
 
     @classmethod
     def from_config(cls, cfg: Config) -> "PlantModel":
@@ -212,23 +223,21 @@ def tool_height_mm(model: PlantModel, x: float, y: float) -> float:
 
 def step(model: PlantModel, data: PlantData, tau1: float, tau2: float, n: int | None = None) -> None:
     """Advance `n` physics sub-steps (default: one control period) holding (tau1, tau2)."""
+    (substeps, tm, dt, tl, pre_s, pass_s, passes, passes_s, part_feed, feed_speed_mps, lead_mm, dscan_feed,
+     sensor_on, noise_per_period, kernel, params) = model.step_constants
     if n is None:
-        n = model.substeps
-    tm = model.tau_max
+        n = substeps
     tau1 = tm if tau1 > tm else (-tm if tau1 < -tm else tau1)
     tau2 = tm if tau2 > tm else (-tm if tau2 < -tm else tau2)
     data.tau1, data.tau2 = tau1, tau2
 
     # pass boundaries are handled at control-period granularity; Timeline.phase and Timeline.scan_mm inlined
     # (the same arithmetic: this runs once per control period)
-    dt = model.dt
     wp = data.workpiece
-    tl = model.timeline
-    t0 = data.k * dt - tl.pre_s
-    pass_s = tl.pass_duration_s
-    ended = t0 >= pass_s * tl.passes
+    t0 = data.k * dt - pre_s
+    ended = t0 >= passes_s
     if ended:
-        k_pass, tp = tl.passes - 1, pass_s
+        k_pass, tp = passes - 1, pass_s
     elif t0 < 0.0:  # the touch-off before the first pass (control.touch_off): pass 0, the part standing still
         k_pass, tp = 0, t0
     else:
@@ -238,30 +247,31 @@ def step(model: PlantModel, data: PlantData, tau1: float, tau2: float, n: int | 
         data.pass_index = k_pass
         wp.start_pass()
         data.last_index = None
-    if model.part_feed and tp < 0.0:
+    if part_feed and tp < 0.0:
         scan, dscan = tl.scan_mm(data.k * dt), 0.0
         if scan != data.touch_scan_mm:  # the part moved to the next point: no cut in between
             data.touch_scan_mm, data.last_index = scan, None
-    elif model.part_feed:
-        scan = tl.feed_speed_mps * tp * 1e3 - tl.lead_mm  # the part's travel so far in this pass, mm
-        dscan = 0.0 if ended else tl.feed_speed_mps * 1e3 * dt
+    elif part_feed:
+        scan = feed_speed_mps * tp * 1e3 - lead_mm  # the part's travel so far in this pass, mm
+        dscan = 0.0 if ended else dscan_feed  # feed_speed_mps * 1e3 * dt
     else:
-        scan, dscan = -tl.lead_mm, 0.0  # the tool's own displacement carries the scan
+        scan, dscan = -lead_mm, 0.0  # the tool's own displacement carries the scan
     ss = data.ss
-    if model.sensor_on and ss[sensor.NOISE_I] + model.noise_per_period > NOISE_BLOCK:
+    if sensor_on and ss[sensor.NOISE_I] + noise_per_period > NOISE_BLOCK:
         data.noise[:] = data.rng.standard_normal(NOISE_BLOCK).tolist()
         ss[sensor.NOISE_I] = 0.0
 
     li = -1 if data.last_index is None else data.last_index
-    if data.X is not None:  # compiled: the state arrays as one (kernel.plant_period_packed)
-        model.kernel(n, tau1, tau2, scan, dscan, data.q1, data.q2, data.qd1, data.qd2, data.k, li, data.s_mm,
-                     model.params, data.X, wp.before, wp.after)
+    X = data.X
+    if X is not None:  # compiled: the state arrays as one (kernel.plant_period_packed)
+        kernel(n, tau1, tau2, scan, dscan, data.q1, data.q2, data.qd1, data.qd2, data.k, li, data.s_mm, params, X,
+               wp.before, wp.after)
         # the outputs, read back in one go: s's doubles unpacked from a view held since the data was made (the
         # same floats as s.tolist() for a fraction of numpy's call)
         out = _unpack_state(data.s_view)
     else:
-        model.kernel(n, tau1, tau2, scan, dscan, data.q1, data.q2, data.qd1, data.qd2, data.k, li, data.s_mm,
-                     model.params, data.s, wp.before, wp.after, data.ds, data.js, ss, data.noise, data.ps)
+        kernel(n, tau1, tau2, scan, dscan, data.q1, data.q2, data.qd1, data.qd2, data.k, li, data.s_mm, params,
+               data.s, wp.before, wp.after, data.ds, data.js, ss, data.noise, data.ps)
         out = data.s
     (data.q1, data.q2, data.qd1, data.qd2, data.Fn, data.Ft, data.Fx, data.Fy, data.Sn_mm, data.h_surface_mm,
      data.s_mm, data.fn_peak, li, k, td1, td2) = out

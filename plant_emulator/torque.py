@@ -71,7 +71,7 @@ class DriveTorque:
             self.tau = cmd.tau
             return cmd.tau, Applied(cmd.kn, -1, 0, cmd.flags)
         if cmd is not None:  # the common case
-            self.misses.hit()
+            self.misses.miss_run = 0  # MissPolicy.hit(), inline: a Python call less every cycle
             self.hold = None
             self.tau = tau = cmd.tau
             self.counts["commands_applied"] += 1

@@ -5,6 +5,8 @@ A backend (Zenoh, CAN) subclasses Transport and implements four small hooks:
     _encode(msg) -> item          message -> whatever the backend writes (bytes, a can.Message, ...)
     _decode(item) -> msg          raises protocol.codec.DecodeError(reason) for invalid input
     _write(item) -> None          put one item on the wire (must be thread-safe: the fault pump calls it)
+    _write_control(payload)       optional: a state's or command's codec bytes onto the wire in one native call
+                                  (Zenoh binds its publisher's put); unset: _write(_control_item(payload))
     _close_backend() -> None
 
 and calls `self._deliver(item)` from its receive thread/callback for every inbound item. The base class
@@ -495,43 +497,52 @@ class Transport(ABC):
     # _control_item(payload) -> item: send_state and send_command then encode without building the message
     _control_item = None
 
+    # A backend whose write of a state's or command's codec bytes is one native call (Zenoh's publisher.put) binds
+    # it here: send_state and send_command then call it with the bytes, no Python frame between the encoding and
+    # the wire; None: _write(_control_item(payload))
+    _write_control = None
+
     def send_state(self, sender_id: int, seq: int, plant_time_ns: int, send_time_ns: int, q1: float, q2: float,
-                   qd1: float, qd2: float, fx: float, fy: float, flags: int, pass_index: int) -> None:
+                   qd1: float, qd2: float, fx: float, fy: float, flags: int, pass_index: int,
+                   write: bool = True) -> None:
         """send(JointState(...)) from its fields (the plant's send every cycle): the same bytes on the wire, the
         same counts and checks. Where the backend writes codec bytes (_control_item) and no faults are injected,
         the fields go straight into protocol.codec.encode_joint_state, without the message object and the
-        dispatch on its type; anywhere else, send() of the message."""
+        dispatch on its type; anywhere else, send() of the message.
+
+        write=False (warm_send_state, the live plant's warm-up in the timer's spin): the same code up to the
+        encoding, CRC and tag under the same key, then nothing written, counted or numbered: one code object
+        for both, so the warm-up runs the very bytecode (and its specialisations) the send runs after it."""
         if self._control_item is None or self._faults is not None or self._closed or self.role is not Role.PLANT:
-            self.send(JointState(sender_id, seq, plant_time_ns, send_time_ns, (q1, q2), (qd1, qd2), (fx, fy), flags,
-                                 pass_index))
+            if write:
+                self.send(JointState(sender_id, seq, plant_time_ns, send_time_ns, (q1, q2), (qd1, qd2), (fx, fy),
+                                     flags, pass_index))
             return
         auth = self.auth if self.handshake is None else self.session_auth
         if auth is None and self.handshake is not None:
-            self.unsent_no_session += 1  # no session key yet: as send() does
+            if write:
+                self.unsent_no_session += 1  # no session key yet: as send() does
             return
         key, encode = self._state_encoding
         if key is not auth:  # the first state under this key (a session's, or the rig's)
             key, encode = self._state_encoding = (auth, joint_state_encoder(auth))
-        item = self._control_item(encode(sender_id, seq, plant_time_ns, send_time_ns, q1, q2, qd1, qd2, fx, fy, flags,
-                                         pass_index))
-        self.sent += 1
-        self._write(item)
+        payload = encode(sender_id, seq, plant_time_ns, send_time_ns, q1, q2, qd1, qd2, fx, fy, flags, pass_index)
+        if write:
+            self.sent += 1
+            put = self._write_control
+            if put is None:
+                self._write(self._control_item(payload))
+            else:
+                put(payload)
 
     def warm_send_state(self, sender_id: int, seq: int, plant_time_ns: int, send_time_ns: int, q1: float, q2: float,
                         qd1: float, qd2: float, fx: float, fy: float, flags: int, pass_index: int) -> None:
-        """send_state's encoding, CRC and tag (the same key) and its wire item, thrown away: nothing is written
-        or counted (the live plant runs it in the timer's spin so that the send after the deadline is not the
-        first touch of that code, plant.warm_cycle). Does nothing where send_state would not encode itself."""
-        if self._control_item is None or self._faults is not None or self._closed or self.role is not Role.PLANT:
-            return
-        auth = self.auth if self.handshake is None else self.session_auth
-        if auth is None and self.handshake is not None:
-            return
-        key, encode = self._state_encoding
-        if key is not auth:
-            key, encode = self._state_encoding = (auth, joint_state_encoder(auth))
-        self._control_item(encode(sender_id, seq, plant_time_ns, send_time_ns, q1, q2, qd1, qd2, fx, fy, flags,
-                                  pass_index))
+        """send_state's encoding, CRC and tag (the same key, the same code: send_state with write=False), thrown
+        away: nothing is written or counted (the live plant runs it in the timer's spin so that the send after
+        the deadline is not the first touch of that code, plant.warm_cycle). Does nothing where send_state would
+        not encode itself."""
+        self.send_state(sender_id, seq, plant_time_ns, send_time_ns, q1, q2, qd1, qd2, fx, fy, flags, pass_index,
+                        False)
 
     def send_command(self, sender_id: int, seq: int, state_seq: int, state_send_time_ns: int, send_time_ns: int,
                      tau1: float, tau2: float, kn: float, flags: int) -> None:
@@ -545,10 +556,14 @@ class Transport(ABC):
         if auth is None and self.handshake is not None:
             self.unsent_no_session += 1
             return
-        item = self._control_item(encode_torque_command(sender_id, seq, state_seq, state_send_time_ns, send_time_ns,
-                                                        tau1, tau2, kn, flags, auth))
+        payload = encode_torque_command(sender_id, seq, state_seq, state_send_time_ns, send_time_ns, tau1, tau2, kn,
+                                        flags, auth)
         self.sent += 1
-        self._write(item)
+        put = self._write_control
+        if put is None:
+            self._write(self._control_item(payload))
+        else:
+            put(payload)
 
     def idle(self) -> None:  # noqa: B027  (a hook: most backends need nothing)
         """The caller's loop is about to sleep until its next deadline: a moment for a backend's own threads

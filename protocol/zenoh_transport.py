@@ -179,6 +179,9 @@ class ZenohTransport(Transport):
             self.session.close()
             raise
         self._control_type = JointState if plant else TorqueCommand
+        # a state's or command's bytes go straight to the publisher's put (Transport._write_control): no Python
+        # frame between the encoding and Zenoh on the plant's and the controller's per-cycle send
+        self._write_control = self._control_pub.put
         # Peer present = its subscribers for BOTH our keys exist (declarations may arrive one by one).
         self._publishers = (self._control_pub, self._heartbeat_pub)
         self._matched = threading.Event()

@@ -102,15 +102,20 @@ def test_warm_send_state_writes_and_counts_nothing_and_needs_the_session_key():
     written = []
     plant._write = written.append
     fields = (7, 1, 10**9, 5, 0.1, 0.2, 0.3, 0.4, 1.0, 2.0, 0, 1)
-    made = []
-    plant._control_item = lambda payload: made.append(payload) or payload
     plant.warm_send_state(*fields)  # a handshaking transport without a session key: nothing encoded
-    assert made == [] and plant.unsent_no_session == 0
+    assert plant._state_encoding[1] is None and plant.unsent_no_session == 0
     plant.adopt_session(5, 6)
+    plant.warm_send_state(*fields)
+    assert written == [] and plant.sent == 0 and plant.unsent_no_session == 0
+    key, encode = plant._state_encoding  # the encoder the warm-up made: the session's key
+    assert key is plant.session_auth
+    made = []
+    plant._state_encoding = (key, lambda *f: made.append(encode(*f)) or made[-1])
     plant.warm_send_state(*fields)
     assert written == [] and plant.sent == 0
     plant.send_state(*fields)
     assert len(made) == 2 and made[0] == made[1] == written[0]  # the very bytes send_state then wrote
+    assert written[0] == codec.encode_joint_state(*fields, plant.session_auth)
     assert plant.sent == 1
 
 

@@ -363,14 +363,15 @@ def test_send_state_is_send_of_the_joint_state(endpoint, closing):
     plant.adopt_session(*nonces), ctrl.adopt_session(*nonces)
     handshake(plant, ctrl)
     written = []
-    write = plant._write
-    plant._write = lambda item: (written.append(item), write(item))
+    write = plant._write_control  # the publisher's put itself (no Python frame on the way)
+    assert write == plant._control_pub.put
+    plant._write_control = lambda payload: (written.append(payload), write(payload))
     for seq in range(1, 11):
         fields = (PLANT_ID, seq, seq * 1000, time.monotonic_ns(), 0.1 * seq, -0.2, 0.0, 1.0, 5.0, -3.0, 4, 1)
         plant.send_state(*fields)
         got = ctrl.recv(3.0)
         assert got == JointState(*fields[:4], fields[4:6], fields[6:8], fields[8:10], *fields[10:])
-        assert written[-1] == (plant._control_pub, codec.encode(got, plant.session_auth))
+        assert written[-1] == codec.encode(got, plant.session_auth)
     assert plant.sent == 11 and ctrl.rejects == {}
 
 
