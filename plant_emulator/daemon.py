@@ -152,8 +152,9 @@ class PlantDaemon(PlantNode):
             if timer is None:
                 ok = self.tick(k, self.now_ns(), 0.0)
             else:
-                tick = timer.wait(warm)
-                ok = self.tick(k, tick.deadline_ns + tick.lateness_ns, tick.lateness_ns * 1e-3, tick.skipped)
+                # the Tick unpacked in one step (index, deadline_ns, lateness_ns, skipped), not four attribute reads
+                index, deadline_ns, lateness_ns, skipped = timer.wait(warm)
+                ok = self.tick(k, deadline_ns + lateness_ns, lateness_ns * 1e-3, skipped)
             if not ok:
                 completed = False
                 break
@@ -168,7 +169,7 @@ class PlantDaemon(PlantNode):
                 # so the transport's receive callback could not queue it before the next cycle's drain.)
                 # Answered early, the timer sleeps and spins to the deadline as usual; not answered, the next
                 # tick starts as soon as the wait times out (a few tens of us late).
-                self._await_answer(k, timer.deadline_ns(tick.index + 1))
+                self._await_answer(k, timer.deadline_ns(index + 1))
                 self.transport.idle()  # the timer sleeps next: the transport's threads may run now
         self.end_loop(completed)
         if completed and self.fault is None:
