@@ -49,6 +49,7 @@ from hil_core.arm import (
     bias_forces,
     forward_kinematics,
     jacobian,
+    mass_matrix,
 )
 from hil_core.contact import ContactParams
 from hil_core.laws import LAWS
@@ -759,6 +760,15 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self.fall_rate_N_per_s = 0.0  # its rate, low-passed
         self._fall_mean = 0.0  # its 20 Hz mean
         self.falling = False  # J^T F left out this cycle (the surface drops away)
+        # the position loop's push for the contact force left uncompensated (release_uncompensated_scale, with
+        # torque_scale's force_compensation_fraction f < 1): on a loaded flat the position integral carries
+        # (1 - f) F_nom along n (the path's reference stands that push over the loop's stiffness along n deeper
+        # than the tool), and while the force falls through light_contact_integral_hold_N it cannot unwind, so
+        # where the surface drops away that push plunges the tool. At a detected fall's first cycle this fraction
+        # of (1 - f) F_nom is taken out of the integral's normal push at once (not past none); 0: off
+        self.release_uncompensated_scale = 0.0
+        self.uncompensated_taken_N = 0.0  # the normal push taken out at the last fall, N
+        self._was_falling = False
         # armed once the 20 Hz mean has been between release_rate_drop_N under the nominal and halfway to the cap for
         # FALL_ARM_S with the path in charge (a loaded flat), disarmed by a loss of contact, the limit in charge or a
         # mean over halfway to the cap: a light contact's chatter after a pit (each dip would feed it) and the way
@@ -924,6 +934,43 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         return (w < 1.0 and armed and -self.fall_rate_N_per_s > self.release_rate_N_per_s
                 and Fn < reg.F_nom - self.release_rate_below_N and drop > self.release_rate_drop_N)
 
+    def normal_stiffness_N_per_m(self, q1: float, q2: float) -> float:
+        """The position loop's stiffness along n, N/m: the normal force eq. 9 commands per m of its reference moved
+        along n, kp n^T Lambda n with Lambda = J^-T M J^-1 (the nominal arm's task-space inertia at q)."""
+        nx, ny = self.frame.nx, self.frame.ny
+        j11, j12, j21, j22 = jacobian(self.arm, q1, q2)
+        det = j11 * j22 - j12 * j21
+        v1, v2 = (j22 * nx - j12 * ny) / det, (j11 * ny - j21 * nx) / det  # J^-1 n
+        m11, m12, m22 = mass_matrix(self.arm, q2)
+        return self.kp * (m11 * v1 * v1 + 2.0 * m12 * v1 * v2 + m22 * v2 * v2)
+
+    def integral_normal_push_N(self, q1: float, q2: float) -> float:
+        """The position integral's push along n, N: n^T Lambda ki I (the force its acceleration term commands)."""
+        nx, ny = self.frame.nx, self.frame.ny
+        j11, j12, j21, j22 = jacobian(self.arm, q1, q2)
+        det = j11 * j22 - j12 * j21
+        v1, v2 = (j22 * nx - j12 * ny) / det, (j11 * ny - j21 * nx) / det  # J^-1 n
+        ax, ay = self.ki * self._ix, self.ki * self._iy
+        w1, w2 = (j22 * ax - j12 * ay) / det, (j11 * ay - j21 * ax) / det  # J^-1 a
+        m11, m12, m22 = mass_matrix(self.arm, q2)
+        return v1 * (m11 * w1 + m12 * w2) + v2 * (m12 * w1 + m22 * w2)
+
+    def _take_uncompensated_push(self, s: RobotState) -> None:
+        """At a fall's first cycle: the integral's normal push lowered by release_uncompensated_scale x (1 - f) F_nom
+        (at most to none), along n only: the integral moved by -n dP / (ki n^T Lambda n)."""
+        reg, ts = self.registration, self.torque_scale
+        f = 1.0 if ts is None else ts.force_compensation_fraction
+        if self.ki <= 0.0 or reg is None or f >= 1.0:
+            return
+        push = self.integral_normal_push_N(s.q1, s.q2)
+        dP = min(self.release_uncompensated_scale * (1.0 - f) * reg.F_nom, max(push, 0.0))
+        self.uncompensated_taken_N = dP
+        if dP <= 0.0:
+            return
+        d = dP / (self.ki * self.normal_stiffness_N_per_m(s.q1, s.q2) / self.kp)  # along n, in the integral's units
+        self._ix -= d * self.frame.nx
+        self._iy -= d * self.frame.ny
+
     def _deflection_advance(self, s: RobotState, Fn: float) -> float:
         """The path's advance into the part along n, m (>= 0): deflection_gain x the tool's deflection under the
         measured force's excess over the nominal (n^T J K^-1 J^T (n + r t) x min(Fn - F_nom, max excess)); none at
@@ -965,6 +1012,9 @@ class ForceLimitLaw(ShiftedReferenceLaw):
             self.falling = self._surface_falls(s.t, Fn, dt, out[3])
             if self.falling:  # J^T F (that fraction of it) left out: the gears' spring pulls the motors back
                 out = (*out[:4], (1.0 - self.release_rate_fraction) * out[4])
+            if self.falling and not self._was_falling and self.release_uncompensated_scale > 0.0:
+                self._take_uncompensated_push(s)  # and the position loop's push for what is not compensated
+            self._was_falling = self.falling
         return out
 
     def _shift_to(self, s, dt, z, vz, zd, vzd, Fn):
@@ -1218,6 +1268,12 @@ class ForceLimitConfig(Section):
                                        "loaded contact)")
     release_rate_fraction: float = Field(1.0, gt=0.0, le=1.0, description="-, with release_rate_N_per_s: the "
                                          "fraction of J^T F left out while the surface drops away (1 = all of it)")
+    release_uncompensated_scale: float = Field(0.0, ge=0.0, le=1.0, description="-, with release_rate_N_per_s, "
+                                               "control.position_integral_rad_s and control.torque_scale."
+                                               "force_compensation_fraction f < 1: at a detected fall's first cycle "
+                                               "this fraction of (1 - f) F_nom, the push the position integral "
+                                               "carries along n for the contact force J^T F leaves out, is taken "
+                                               "out of it at once (at most all of its push in); 0 = off")
     release_ramp_s: float | None = Field(None, gt=0.0, le=10.0, description="s, with gear_stiffness_Nm_per_rad: "
                                          "the pull-back is scaled by how long the force has been under "
                                          "release_below_N this time over this (at most 1): all of it over a pit, "
@@ -1320,6 +1376,7 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         law.release_rate_below_N = f.release_rate_below_N
         law.release_rate_drop_N = f.release_rate_drop_N
         law.release_rate_fraction = f.release_rate_fraction
+        law.release_uncompensated_scale = f.release_uncompensated_scale
     return law
 
 

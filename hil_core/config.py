@@ -533,6 +533,12 @@ def _check_control_semantics(cfg: Config) -> None:
     if c.nominal_force_N is None and c.force_limit.release_rate_N_per_s is not None:
         raise ConfigError("control.force_limit.release_rate_N_per_s", "needs control.nominal_force_N (a fall is "
                           "a release only under the regulated nominal force)")
+    if c.force_limit.release_uncompensated_scale > 0.0 and c.force_limit.release_rate_N_per_s is None:
+        raise ConfigError("control.force_limit.release_uncompensated_scale", "needs control.force_limit."
+                          "release_rate_N_per_s (the push is taken out at a detected fall)")
+    if c.force_limit.release_uncompensated_scale > 0.0 and c.position_integral_rad_s <= 0.0:
+        raise ConfigError("control.force_limit.release_uncompensated_scale", "needs control.position_integral_rad_s "
+                          "> 0 (the push it takes out is the position integral's)")
     if c.force_limit.ripple_periodic and c.force_limit.ripple_margin_gain <= 0.0:
         raise ConfigError("control.force_limit.ripple_periodic", "needs control.force_limit.ripple_margin_gain > 0 "
                           "(it changes how the ripple that margin scales with is measured)")
