@@ -382,6 +382,36 @@ class ShiftedReferenceLaw(PathLaw):
         band = self.light_contact_hold_N
         return (band is not None and self.registration is not None and self.registration.registered
                 and band[0] < self._Fn_last < band[1])
+
+    # once the part is registered, while the measured normal force (its 20 ms mean: the spindle's ripple is not a
+    # feature) stands more than this over the nominal (N; a feature that raises the force: a lump) and the path is
+    # in charge, the integral along n never unwinds, only pushes in: the tool pushed back by the feature is not
+    # friction the integral has over-wound, and what it lets go there the feature's cut loses. Each hold ends after
+    # feature_hold_max_s, and the next waits for the force to come back under the bound, so a force that stays over
+    # it (a touch-off that ended over the band) is not held for good; None: off
+    feature_hold_over_N: float | None = None
+    feature_hold_max_s = 0.6
+    feature_mean_s = 0.02
+    _feature_Fn: float | None = None  # the 20 ms mean of the measured normal force, N
+    _feature_held_s = 0.0
+
+    def _feature_hold(self, dt: float) -> bool:
+        reg = self.registration
+        if self.feature_hold_over_N is None or reg is None or not reg.registered:
+            self._feature_Fn = None
+            return False
+        if self._feature_Fn is None:
+            self._feature_Fn, self._feature_held_s = self._Fn_last, 0.0
+        self._feature_Fn += (self._Fn_last - self._feature_Fn) * min(dt / self.feature_mean_s, 1.0)
+        if self._feature_Fn <= reg.F_nom + self.feature_hold_over_N:
+            self._feature_held_s = 0.0
+            return False
+        if self._engaged > 0.0 or self._feature_held_s >= self.feature_hold_max_s:
+            self._feature_held_s = self.feature_hold_max_s  # over until the force comes back under the bound
+            return False
+        self._feature_held_s += dt
+        return True
+
     # until the touch-off first feels the part the integral along n is held (control.registration.air_integral_hold):
     # what it would wind in against the joints' friction while the tool lags the search in the air it carries into
     # the contact, and that push then holds the tool past its path after the touch-off
@@ -415,7 +445,7 @@ class ShiftedReferenceLaw(PathLaw):
             nx, ny = self.frame.nx, self.frame.ny
             et = -ex * ny + ey * nx  # along the surface as before; along n nothing until the first contact
             ex, ey = -et * ny, et * nx
-        if self._light_contact_hold():
+        if self._feature_hold(dt) or self._light_contact_hold():
             nx, ny = self.frame.nx, self.frame.ny
             en = max(ex * nx + ey * ny, 0.0)  # only what pushes the tool in
             et = -ex * ny + ey * nx
@@ -1065,6 +1095,8 @@ def make_law(cfg: Config):
             law.air_integral_hold = r.air_integral_hold and law.ki > 0.0
             if r.light_contact_integral_hold_N is not None:
                 law.light_contact_hold_N = tuple(r.light_contact_integral_hold_N)
+            law.feature_hold_over_N = r.feature_integral_hold_N
+            law.feature_hold_max_s = r.feature_integral_hold_max_s
             if r.touch_integral_push_N is not None and law.ki > 0.0:
                 law.touch_push_limit_mps2 = r.touch_integral_push_N / _normal_mass(cfg)
         law.touch_off = make_touch_off(cfg, law, tl, model)

@@ -225,6 +225,14 @@ class RegistrationConfig(_Strict):
         "registered, while the measured normal force is within this range (in contact, under the nominal's "
         "band: a trough) the position integral along n only pushes in, never unwinds (what it let go there it "
         "would wind in again against friction on the next rise)")
+    feature_integral_hold_N: float | None = Field(
+        None, ge=0.0, le=1e4, description="N over the nominal, null = off; with control.position_integral_rad_s: "
+        "once the part is registered, while the measured normal force's 20 ms mean is more than this over the "
+        "nominal and the path is in charge (a feature: a lump) the position integral along n only pushes in, never "
+        "unwinds, for at most feature_integral_hold_max_s at a time")
+    feature_integral_hold_max_s: float = Field(0.6, gt=0.0, le=100.0, description="s, with "
+                                               "feature_integral_hold_N: the longest hold; the next waits for the "
+                                               "force to come back under the bound")
     touch_integral_push_N: float | None = Field(None, gt=0.0, le=1e4, description="N, null = off; with "
                                                 "control.position_integral_rad_s: until the touch-off has registered "
                                                 "the part the position integral's push into the part (along n) is at "
