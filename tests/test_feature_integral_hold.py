@@ -3,7 +3,8 @@ mean stands more than this over the nominal and the path is in charge (a feature
 position integral along n only pushes in, for at most feature_integral_hold_max_s at a time. Without it the integral
 unwinds across the 0.1 mm lump what the touch-off wound in, and the tool rises with the lump (docs/robust_control.md,
 "The 0.1 mm lump's removal traced"); with it the touch-off's own excess over the band is held too, which is why it is
-off (docs/robust_control.md, "The integral held over a feature")."""
+off (docs/robust_control.md, "The 0.1 mm lump: the gears' deflection and the integral's unwinding removed
+together")."""
 
 import pytest
 from conftest import CONFIGS
@@ -106,7 +107,8 @@ def test_the_lump_keeps_more_of_its_cut():
 
 
 @pytest.mark.xfail(strict=True, reason="the touch-off's excess over the band is held as a feature too: 0.866 at one "
-                   "cycle (docs/robust_control.md, 'The integral held over a feature')")
+                   "cycle (docs/robust_control.md, 'The 0.1 mm lump: the gears' deflection and the integral's "
+                   "unwinding removed together')")
 def test_the_lump_is_cut_flat():
     _, on, _ = run("lump 0.1 mm", "industrial", [f"{KEY}=6"])
     assert on.metrics["feature_removed_vs_allowed"] >= 0.95
