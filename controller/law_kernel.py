@@ -15,14 +15,12 @@ float arguments are most of it). The law's state (the switch, the rate limit, th
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import os
 import types
 from pathlib import Path
 
-from hil_core import arm as arm_module
-from hil_core.ahead import load_extension
+from hil_core.ahead import code_fingerprint, load_extension
 from hil_core.arm import arm_terms
 
 log = logging.getLogger(__name__)
@@ -53,9 +51,8 @@ def paper_torques(c, q1, q2, qd1, qd2, fx, fy, xr, yr, vxr, vyr, axr, ayr, kp, k
             (nx * j12 + ny * j22) * g, terms[0], terms[1])
 
 
-# what paper_torques runs (callees first), for the compiled copies; and the sources that name the cache
+# what paper_torques runs (callees first), for the compiled copies; their code names the cache
 FUNCTIONS = (arm_terms, task_torque, paper_torques)
-_SOURCES = (__file__, arm_module.__file__)
 # the compiled call's types: the constants an array, the rest floats; 8 floats back
 _F = "f8"
 AHEAD_SIGNATURE = f"UniTuple(f8, 8)(f8[::1], {', '.join([_F] * 17)})"
@@ -64,13 +61,11 @@ AHEAD_NAME = "law_kernel_paper"
 
 def cache_dir() -> Path:
     """Where the compiled law is cached: beside the plant kernel's (`$GRIND_KERNEL_CACHE` or
-    ~/.cache/grind-hil/kernel), one directory per version of its sources."""
-    h = hashlib.sha256()
-    for f in _SOURCES:
-        h.update(Path(f).read_bytes())
+    ~/.cache/grind-hil/kernel), one directory per version of its code as this process imported it
+    (hil_core.ahead.code_fingerprint)."""
     root = os.environ.get("GRIND_KERNEL_CACHE") or os.path.join(
         os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "grind-hil", "kernel")
-    return Path(root) / f"law-{h.hexdigest()[:16]}"
+    return Path(root) / f"law-{code_fingerprint(FUNCTIONS)}"
 
 
 def _copies(wrap) -> dict:

@@ -11,9 +11,9 @@ one set of enabled elements: the elements' switches (WITH_DRIVE, ...) are consta
 numba neither types nor compiles the branches, and the functions, of the elements a configuration leaves
 off (the ideal plant's variant compiles in about a third of the time of the kernel with every branch).
 
-The compiled code is cached on disk, in a directory named by a hash of the kernel's source files (numba's
-own cache does not see a change in a function another one calls) and in it one per variant, and compiled
-or loaded once per variant, when a plant model is built (before a live plant says READY=1).
+The compiled code is cached on disk, in a directory named by a hash of the kernel's code as imported (numba's
+own cache does not see a change in a function another one calls, nor in a constant) and in it one per variant,
+and compiled or loaded once per variant, when a plant model is built (before a live plant says READY=1).
 
 Arrays (index constants below and in the element modules):
     P   every parameter, one array: the arm's (ap), geometry and contact (gp), then each element's
@@ -27,7 +27,6 @@ Arrays (index constants below and in the element modules):
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import math
 import os
@@ -36,7 +35,7 @@ import types
 from contextlib import contextmanager
 from pathlib import Path
 
-from hil_core.ahead import load_extension
+from hil_core.ahead import code_fingerprint, load_extension
 from plant_emulator.elements import drive as drive_el
 from plant_emulator.elements import joint as joint_el
 from plant_emulator.elements import process as process_el
@@ -266,18 +265,15 @@ def variant_name(sw: tuple[bool, ...]) -> str:
 # every function the kernel runs, for the copies (callees first)
 KERNEL_FUNCTIONS = (_shape, sensor_substep, drive_substep, kinetic, stick_slip, lugre, rigid_friction, gear_torque,
                     spring_torques, motor_substep, force_scale, wear, plant_period, plant_period_packed)
-_SOURCES = (__file__, sensor_el.__file__, drive_el.__file__, joint_el.__file__, process_el.__file__)
 
 
 def cache_dir() -> Path:
-    """Where the compiled kernel is cached: one directory per version of the kernel's sources (and in it
-    one per variant: numba's cache tells the copies apart by their code, not by their constants)."""
-    h = hashlib.sha256()
-    for f in _SOURCES:
-        h.update(Path(f).read_bytes())
+    """Where the compiled kernel is cached: one directory per version of the kernel's code as this process
+    imported it (hil_core.ahead.code_fingerprint: not the files on disk, which may have changed since), and in
+    it one per variant (numba's cache tells the copies apart by their code, not by their constants)."""
     root = os.environ.get("GRIND_KERNEL_CACHE") or os.path.join(
         os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "grind-hil", "kernel")
-    return Path(root) / h.hexdigest()[:16]
+    return Path(root) / code_fingerprint(KERNEL_FUNCTIONS)
 
 
 def _copies(sw: tuple[bool, ...], wrap) -> dict:
