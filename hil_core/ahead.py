@@ -47,7 +47,9 @@ def code_fingerprint(functions) -> str:
         if fn in seen:
             continue
         seen.add(fn)
-        h.update(f"{fn.__module__}.{fn.__qualname__} {_value(fn.__defaults__, todo)}\n".encode())
+        # not its module's name: run as a script (python -m plant_emulator.kernel, as setup builds it) the
+        # same code is __main__'s
+        h.update(f"{fn.__qualname__} {_value(fn.__defaults__, todo)}\n".encode())
         codes = [fn.__code__]
         while codes:
             code = codes.pop(0)

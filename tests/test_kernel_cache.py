@@ -88,6 +88,10 @@ def test_a_callees_constant_changed_in_another_module_names_a_new_cache_and_not_
     new = run_python(NAMES, src, env).split()
     assert new[0] != at_import[0] and new[1] != at_import[1]
     assert run_python(NAMES, src, env).split() == new  # and every process of the new code names the same one
+    # and so does the module run as a script (python -m plant_emulator.kernel: setup's build, its module __main__)
+    as_script = ("import runpy; print(*(runpy.run_module(m, run_name='__main__x')['cache_dir']().name "
+                 "for m in ('plant_emulator.kernel', 'controller.law_kernel')))")
+    assert run_python(as_script, src, env).split() == new
 
 
 def test_a_process_that_imported_before_an_edit_does_not_poison_the_new_codes_cache(tmp_path):
