@@ -20,7 +20,7 @@ import os
 import types
 from pathlib import Path
 
-from hil_core.ahead import code_fingerprint, load_extension
+from hil_core.ahead import code_fingerprint, installing, load_extension
 from hil_core.arm import arm_terms
 
 log = logging.getLogger(__name__)
@@ -150,13 +150,15 @@ def build_ahead() -> Path:
         from numba.pycc import CC
 
         fns = _copies(lambda f: f if f.__name__ == "paper_torques" else numba.njit(f))
+        aot = cache_dir() / "aot"
         cc = CC(AHEAD_NAME)
-        cc.output_dir = str(cache_dir() / "aot")
         cc.verbose = False
         cc.export("paper_torques", AHEAD_SIGNATURE)(fns["paper_torques"])
-        cc.compile()
+        with installing(aot) as build:  # built beside, then moved in whole
+            cc.output_dir = str(build)
+            cc.compile()
     _compiled.clear()
-    return Path(cc.output_dir)
+    return aot
 
 
 def warm_cache(ahead: bool = True) -> str:

@@ -7,7 +7,11 @@ from __future__ import annotations
 import hashlib
 import importlib.machinery
 import importlib.util
+import os
+import shutil
+import tempfile
 import types
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -24,6 +28,21 @@ def load_extension(directory: Path, name: str):
     return None
 
 
+
+
+@contextmanager
+def installing(directory: Path):
+    """A fresh directory beside `directory` for a build to write its modules into; when the build is done, each
+    file is moved into `directory` (os.replace: a process loading a module meanwhile finds the whole file or
+    the one before, never a half-linked one). The build directory is removed whatever happens."""
+    directory.mkdir(parents=True, exist_ok=True)
+    build = Path(tempfile.mkdtemp(prefix=".build-", dir=directory.parent))
+    try:
+        yield build
+        for f in build.iterdir():
+            os.replace(f, directory / f.name)
+    finally:
+        shutil.rmtree(build, ignore_errors=True)
 
 _PLAIN = (bool, int, float, complex, str, bytes, type(None))
 

@@ -35,7 +35,7 @@ import types
 from contextlib import contextmanager
 from pathlib import Path
 
-from hil_core.ahead import code_fingerprint, load_extension
+from hil_core.ahead import code_fingerprint, installing, load_extension
 from plant_emulator.elements import drive as drive_el
 from plant_emulator.elements import joint as joint_el
 from plant_emulator.elements import process as process_el
@@ -356,13 +356,15 @@ def build_ahead(sw: tuple[bool, ...]) -> Path:
         from numba.pycc import CC
 
         fns = _copies(sw, lambda f: f if f.__name__ == "plant_period_packed" else numba.njit(f))
+        aot = cache_dir() / "aot"
         cc = CC(_ahead_name(sw))
-        cc.output_dir = str(cache_dir() / "aot")
         cc.verbose = False
         cc.export("plant_period_packed", AHEAD_SIGNATURE)(fns["plant_period_packed"])
-        cc.compile()
+        with installing(aot) as build:  # built beside, then moved in whole
+            cc.output_dir = str(build)
+            cc.compile()
     _compiled.pop(sw, None)
-    return Path(cc.output_dir)
+    return aot
 
 
 @contextmanager

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
-from hil_core.ahead import code_fingerprint
+from hil_core.ahead import code_fingerprint, installing
 
 PACKAGES = ("controller", "plant_emulator", "protocol", "hil_core", "grind", "configs")
 
@@ -158,3 +158,18 @@ def test_the_fingerprint_sees_constants_callees_globals_and_module_attributes_no
     fp_array = code_fingerprint([arr.f])
     arr.A[1] = 1.0
     assert code_fingerprint([arr.f]) != fp_array
+
+
+def test_a_module_built_ahead_of_time_appears_whole_or_not_at_all(tmp_path):
+    aot = tmp_path / "cache" / "aot"
+    with installing(aot) as build:
+        (build / "kernel.so").write_bytes(b"half")
+        assert not (aot / "kernel.so").exists()  # a process loading now finds none, not a half-linked one
+        (build / "kernel.so").write_bytes(b"half and the rest")
+    assert (aot / "kernel.so").read_bytes() == b"half and the rest"
+    assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == ["aot"]  # the build directory is gone
+    with pytest.raises(RuntimeError), installing(aot) as build:  # a failed build leaves what was there
+        (build / "kernel.so").write_bytes(b"broken")
+        raise RuntimeError("the linker failed")
+    assert (aot / "kernel.so").read_bytes() == b"half and the rest"
+    assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == ["aot"]
