@@ -44,6 +44,7 @@ def installing(directory: Path):
     finally:
         shutil.rmtree(build, ignore_errors=True)
 
+
 _PLAIN = (bool, int, float, complex, str, bytes, type(None))
 
 
@@ -79,7 +80,7 @@ def code_fingerprint(functions) -> str:
                 if isinstance(c, types.CodeType):
                     codes.append(c)
                 else:
-                    h.update(f"const {_plain_repr(c)}\n".encode())
+                    h.update(f"const {_value(c, todo)}\n".encode())
             for name in code.co_names:
                 v = fn.__globals__.get(name)
                 if isinstance(v, types.ModuleType):
@@ -93,8 +94,8 @@ def code_fingerprint(functions) -> str:
 
 
 def _value(v, todo: list) -> str:
-    """A global's part of the fingerprint: a plain value itself, a Python function by name (its code is queued
-    in todo), anything else (a builtin such as math.sin, a class) by its type and name."""
+    """A global's or a constant's part of the fingerprint: a plain value itself, a Python function by name (its
+    code is queued in todo), anything else (a builtin such as math.sin, a class, Ellipsis) by its type and name."""
     if isinstance(v, types.FunctionType) or hasattr(v, "py_func"):
         todo.append(v)
         return f"function {getattr(v, '__qualname__', '?')}"
