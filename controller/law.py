@@ -615,6 +615,7 @@ class ForceFilter:
         return fx, fy
 
 
+CAP_SETTLED_ENGAGED = 0.95  # cap_regulation_carry: the correction is learnt only where the limit is this much in charge
 FALL_MEAN_HZ = 20.0  # release_rate_N_per_s: the force's own mean a fall is measured from (below the spindle's ripple)
 FALL_ARM_S = 0.15  # ... and how long that mean must have been at the nominal (the limit out of charge) before a fall
 # counts as a release: the way back from the cap on a lump's trailing flank is not one
@@ -680,6 +681,19 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self.cap_reg_after_s = cap_regulation_after_s
         self._cap_since: float | None = None  # when the limit last took charge (engagement over one half)
         self.cap_correction_N = 0.0
+        # the correction carried from one cap to the next (cap_regulation_carry): what it makes up is persistent (the
+        # drives' torque-constant errors on J^T F, the integral held at the cap, the friction left over), but on the
+        # flat between two features the path's bound takes it to 0, and the next cap would wind it in afresh from its
+        # entry. The correction the cap had settled to (the limit fully in charge, the path's bound not reached) is
+        # learnt when the cap hands over, learnt += carry_gain x (that - learnt); at the next cap the correction is
+        # at least carry x learnt from the limit's taking charge (within the path's bound, as the rest of it) until
+        # its mean first goes over the limit, where the floor is let go and the back rate acts as before. Kept over
+        # losses of contact and passes (it is the cell's, not the contact's); 0 = off
+        self.cap_carry = 0.0
+        self.cap_carry_gain = 1.0
+        self.cap_learned_N = 0.0
+        self._cap_settled_N: float | None = None  # this cap's last settled correction, N (None: not settled yet)
+        self._cap_carried = False  # the carried floor let go in this cap already
         self._F_cap_mean: float | None = None
         self._F_cap_mean2 = 0.0
         # a margin from the force's own ripple (ripple_margin_gain): with the path in charge in steady contact, the
@@ -838,6 +852,7 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         """The limit's force reference corrected by the low-passed force error at the cap (cap_regulation_per_s);
         sets depth_cap_m for the reference F_lim + cap_correction_N."""
         if self.zs is None or self._retract is not None:  # no contact: nothing to regulate, start afresh
+            self._cap_learn()
             self.cap_correction_N, self._F_cap_mean, self._cap_since = 0.0, None, None
         else:
             if self._F_cap_mean is None:
@@ -846,10 +861,16 @@ class ForceLimitLaw(ShiftedReferenceLaw):
             self._F_cap_mean2 += self.cap_reg_alpha * (self._F_cap_mean - self._F_cap_mean2)
             e = self.F_lim - self._F_cap_mean2
             if self._engaged < 0.5:
+                self._cap_learn()
                 self._cap_since = None
             elif self._cap_since is None:
                 self._cap_since = self._t_prev
             settled = self._cap_since is not None and self._t_prev - self._cap_since >= self.cap_reg_after_s
+            if self.cap_carry > 0.0 and self._cap_since is not None and not self._cap_carried:
+                if e < 0.0:  # the mean over the limit: the carried floor is let go for the rest of this cap
+                    self._cap_carried = True
+                else:
+                    self.cap_correction_N = max(self.cap_correction_N, self.cap_carry * self.cap_learned_N)
             if e > 0.0 and not settled:  # the approach: not wound in
                 e = 0.0
             # it makes up a cap that holds too little only where the limit is in charge; a force over the limit takes
@@ -861,7 +882,16 @@ class ForceLimitLaw(ShiftedReferenceLaw):
             F_path = self.model.forces((zd - self.blend - self.zs) * 1e3)[0]
             upper = min(self.cap_reg_push_N, max(F_path - self.F_lim, 0.0))
             self.cap_correction_N = min(max(c, -self.cap_reg_pull_N), upper)
+            if settled and self._engaged >= CAP_SETTLED_ENGAGED and F_path - self.F_lim >= self.cap_reg_push_N:
+                self._cap_settled_N = self.cap_correction_N  # what this cap settles to, the path's bound out of reach
         self.depth_cap_m = self.model.depth_for_force(max(self.F_lim + self.cap_correction_N, 0.0)) * 1e-3
+
+    def _cap_learn(self) -> None:
+        """At a cap's end (the limit out of charge, or no contact): its settled correction learnt for the next cap
+        (cap_regulation_carry), learnt += carry_gain x (settled - learnt); a cap that never settled teaches nothing."""
+        if self._cap_settled_N is not None:
+            self.cap_learned_N += self.cap_carry_gain * (self._cap_settled_N - self.cap_learned_N)
+        self._cap_settled_N, self._cap_carried = None, False
 
     def tool_compliance_m_per_N(self, q1: float, q2: float) -> float:
         """The tool's deflection along n per N of normal force, m/N, under a force with the tangential part the
@@ -1252,6 +1282,13 @@ class ForceLimitConfig(Section):
     cap_regulation_after_s: float = Field(0.0, ge=0.0, le=10.0, description="s, the cap's regulation builds only "
                                           "once the limit has been in charge this long (the approach to the cap is "
                                           "not wound in)")
+    cap_regulation_carry: float = Field(0.0, ge=0.0, le=1.5, description="-, with cap_regulation_per_s: the "
+                                        "correction a cap settled to is carried to the next cap: from the limit's "
+                                        "taking charge until its mean first goes over the limit the correction is at "
+                                        "least this times it; 0 = off (each cap winds it in afresh)")
+    cap_regulation_carry_gain: float = Field(1.0, gt=0.0, le=1.0, description="-, how much of each cap's settled "
+                                             "correction the carried value takes up (1 = the last cap's, less: an "
+                                             "average over caps)")
     force_lowpass_hz: float | None = Field(None, gt=0.0, le=1e4, description="Hz, the law's own low-pass on the "
                                            "F/T reading (its group delay is added to the reading's age); null: none")
     force_lowpass_order: Literal[1, 2] = Field(2, description="1: first-order; 2: 2nd-order Butterworth")
@@ -1304,6 +1341,7 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         surface_filter=ForceFilter.spindle_notch(f, c.period_s, spindle_hz(cfg)) if f.surface_notch_spindle else None,
         **common)
     law.edge_prediction = f.cap_edge_prediction
+    law.cap_carry, law.cap_carry_gain = f.cap_regulation_carry, f.cap_regulation_carry_gain
     law.edge_deadband_mps = f.cap_edge_deadband_mm_s * 1e-3
     if f.integral_push_limit_N is not None:
         law.integral_push_limit_mps2 = f.integral_push_limit_N / _normal_mass(cfg)
