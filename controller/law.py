@@ -1286,6 +1286,9 @@ class ForceLimitConfig(Section):
                                         "correction a cap settled to is carried to the next cap: from the limit's "
                                         "taking charge until its mean first goes over the limit the correction is at "
                                         "least this times it; 0 = off (each cap winds it in afresh)")
+    cap_regulation_learned_N: float = Field(0.0, ge=0.0, le=1e4, description="N, with cap_regulation_carry: the "
+                                            "carried correction at the run's start (what this cell's caps settled "
+                                            "to on an earlier part); 0 = nothing learnt yet")
     cap_regulation_carry_gain: float = Field(1.0, gt=0.0, le=1.0, description="-, how much of each cap's settled "
                                              "correction the carried value takes up (1 = the last cap's, less: an "
                                              "average over caps)")
@@ -1342,6 +1345,7 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         **common)
     law.edge_prediction = f.cap_edge_prediction
     law.cap_carry, law.cap_carry_gain = f.cap_regulation_carry, f.cap_regulation_carry_gain
+    law.cap_learned_N = f.cap_regulation_learned_N
     law.edge_deadband_mps = f.cap_edge_deadband_mm_s * 1e-3
     if f.integral_push_limit_N is not None:
         law.integral_push_limit_mps2 = f.integral_push_limit_N / _normal_mass(cfg)

@@ -137,11 +137,23 @@ def test_carry_fraction_gain_and_the_floor_let_go_over_the_limit():
     assert law.cap_learned_N == pytest.approx(30.0 + 0.25 * (settled - 30.0), rel=1e-12)
 
 
+def test_a_correction_learnt_on_an_earlier_part_serves_the_first_cap():
+    """cap_regulation_learned_N: the carried value at the run's start (an earlier part's): the first cap then holds
+    F_lim from 0.15 s after its entry, as the second one does with the carry; without it that window sits lower."""
+    _, law, m = _two_caps(REG)
+    c_star = _correction_at_the_limit(law, m)
+    given, _, _ = _two_caps([*CARRY, f"control.force_limit.cap_regulation_learned_N={c_star:.3f}"])
+    plain, _, _ = _two_caps(REG)
+    assert _mean(given, 0.15, 0.3) == pytest.approx(law.F_lim, rel=0.01)
+    assert _mean(plain, 0.15, 0.3) < 0.97 * law.F_lim
+
+
 def test_off_by_default_and_bad_values_exit_2_naming_the_key(tmp_path):
     law = make_law(load_config(CONFIGS / INDUSTRIAL))
     assert law.cap_carry == 0.0 and law.cap_learned_N == 0.0
     for key, value in (("cap_regulation_carry", "-0.1"), ("cap_regulation_carry", "2"),
-                       ("cap_regulation_carry_gain", "0"), ("cap_regulation_carry_gain", "1.5")):
+                       ("cap_regulation_carry_gain", "0"), ("cap_regulation_carry_gain", "1.5"),
+                       ("cap_regulation_learned_N", "-1")):
         r = subprocess.run([sys.executable, "-m", "grind.cli", "sim", str(CONFIGS / INDUSTRIAL), "--set",
                             f"control.force_limit.{key}={value}", "--out", str(tmp_path / "o")],
                            capture_output=True, text=True, cwd=ROOT)
