@@ -220,7 +220,7 @@ class ControllerRecords:
             (out / name).unlink(missing_ok=True)
         write_json_atomic(out / CONFIG_FILE, config)
         self.stream = TableStream(out / TIMESERIES_FILE, TIMESERIES_COLUMNS, TIMESERIES_FORMATS, self,
-                                  hold_back=1).start()
+                                  hold_back=1, writer=self.cfg.rt.stream_writer).start()
         return kept
 
     def end_stream(self) -> None:

@@ -19,6 +19,7 @@ import logging
 import os
 import struct
 from dataclasses import dataclass, field
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -54,6 +55,12 @@ class RtConfig(BaseModel):
         description="PM QoS request held for the process's life (/dev/cpu_dma_latency, root): CPUs use no idle "
         "state with a longer exit latency, us; 0 = idle CPUs poll instead of halting (a VM's vCPUs then never "
         "exit to the hypervisor to idle: faster wake-ups, 100 % CPU); null = leave as is",
+    )
+    stream_writer: Literal["thread", "process"] = Field(
+        "process",
+        description="who formats the streamed time series (hil_core/stream.py): 'process', a child process "
+        "(the daemon's writer thread only copies the rows to it; no formatting holds the daemon's GIL), or "
+        "'thread', the writer thread itself (~20 us of GIL a row); the same bytes in the files",
     )
     strict: bool = Field(False, description="raise RtError unless every requested item was obtained")
 

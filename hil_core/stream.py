@@ -5,10 +5,17 @@ The loop thread never writes a file. It fills the rows of a preallocated table (
 and then publishes the new row count (`n_rows`), as the records classes always did. A writer thread
 (`TableStream`) wakes every period_s, copies the rows from the last one it wrote up to the published count
 (minus `hold_back` rows that the loop may still change, e.g. a round trip filled in when a cycle closes),
-formats them as CSV and appends them with os.write. That is the whole hand-off: one producer that only
-moves a count forward, one consumer that only reads behind it; no lock, no queue, nothing the loop waits on.
+formats them as CSV and appends them with os.write (or has a child process do it, below). That is the whole
+hand-off: one producer that only moves a count forward, one consumer that only reads behind it; no lock, no
+queue, nothing the loop waits on.
 
-What the writer costs the loop: it shares the GIL. It formats at most BATCH_ROWS rows between two writes
+What the writer costs the loop: with rt.stream_writer: process (the default) almost nothing of the GIL. The
+thread copies the new rows (one short C call) and writes them as float64 bytes to a child process
+(hil_core/stream_writer.py, SCHED_OTHER), which formats them and appends them to the file; the jobs' whole files
+(write_csv) go the same way. Formatting in the thread cost ~20 us of GIL a row: at 2 kHz each flush was a burst of
+10-50 ms in which the loop waited for the GIL after each of its sleeps and receives, and most of the live pair's lost
+cycles fell in those bursts (docs/plant.md, "The tail at 2 kHz"). With rt.stream_writer: thread, or where the child
+cannot start or dies, the thread formats, and shares the GIL: it formats at most BATCH_ROWS rows between two writes
 (tens of microseconds of Python, interruptible), copies big lists in slices of COPY_CHUNK items (no single
 C call holds the GIL for long), and the stream lowers the interpreter's switch interval to
 hil_core.telemetry.GIL_SWITCH_INTERVAL_S (0.2 ms) so a loop thread waiting for the GIL gets it back
@@ -92,14 +99,65 @@ def _leave_real_time() -> None:
         log.debug("writer thread scheduling unchanged: %s", e)
 
 
+WRITERS = ("thread", "process")
+WRITER_SCRIPT = Path(__file__).with_name("stream_writer.py")
+CHILD_EXIT_WAIT_S = 10.0  # at stop(): the formatter's last rows written
+
+
+class _Formatter:
+    """rt.stream_writer: process. The child (hil_core/stream_writer.py) that formats and writes; the writer thread
+    sends it the rows as float64 bytes: one copy and a pipe write, the GIL released during the write (and while
+    the pipe is full), so no Python formatting runs in the daemon."""
+
+    def __init__(self):
+        import subprocess
+
+        self.proc = subprocess.Popen([sys.executable, "-I", "-S", str(WRITER_SCRIPT)], stdin=subprocess.PIPE,
+                                     stdout=subprocess.DEVNULL, close_fds=True, bufsize=0)
+        self.fd = self.proc.stdin.fileno()
+
+    def send(self, kind: int, path: Path, first: str, fmt: str, rows: np.ndarray) -> None:
+        from hil_core.stream_writer import HEADER
+
+        rows = np.ascontiguousarray(rows, dtype=np.float64)
+        nrows, ncols = rows.shape if rows.ndim == 2 else (0, 0)
+        p, f, r = str(path).encode(), first.encode(), fmt.encode()
+        data = HEADER.pack(kind, ncols, nrows, len(p), len(f), len(r)) + p + f + r
+        view = memoryview(data + rows.tobytes())
+        while view:
+            view = view[os.write(self.fd, view):]
+
+    def close(self) -> str | None:
+        """Input closed, the child waited for: None, or what went wrong."""
+        try:
+            self.proc.stdin.close()
+        except OSError:
+            pass
+        try:
+            rc = self.proc.wait(CHILD_EXIT_WAIT_S)
+        except Exception as e:  # noqa: BLE001 - a hung formatter is killed, the daemon goes on
+            self.proc.kill()
+            return f"formatter did not exit: {e}"
+        return None if rc == 0 else f"formatter exited with {rc}"
+
+
 class TableStream:
     """Appends the rows of `source` (an object with `rows`: 2-D array and `n_rows`: int, the producer's
     published count) to `path` from a writer thread. `jobs`: more callables the thread runs after each
     flush, job(final) (e.g. a profile snapshot; final: the stream is stopping), each guarded: a failing job is
-    logged once and dropped."""
+    logged once and dropped. A job writes a whole file with `write_csv` (the writer's way, below).
+
+    writer (rt.stream_writer): "thread" formats the rows in the writer thread (Python, holding the GIL ~20 us a
+    row); "process" has a child process format and write them (hil_core/stream_writer.py: the thread only copies
+    the rows and writes them to a pipe), the same bytes in the files. Where the child cannot start, or dies,
+    the thread formats from there on (logged)."""
 
     def __init__(self, path: Path, columns: Sequence[str], formats: Sequence[str], source, hold_back: int = 0,
-                 period_s: float = PERIOD_S, jobs: Sequence[Callable[[bool], None]] = ()):
+                 period_s: float = PERIOD_S, jobs: Sequence[Callable[[bool], None]] = (), writer: str = "thread"):
+        if writer not in WRITERS:
+            raise ValueError(f"writer must be one of {WRITERS}, got {writer!r}")
+        self.writer = writer
+        self._formatter: _Formatter | None = None
         self.path = Path(path)
         self.columns = tuple(columns)
         self.fmt = csv_line_format(formats)
@@ -131,11 +189,41 @@ class TableStream:
 
     def _run(self) -> None:
         _leave_real_time()
+        if self.writer == "process":  # started from this thread: the child starts at its policy, not the loop's
+            try:
+                self._formatter = _Formatter()
+            except OSError as e:
+                log.warning("%s: the formatter process did not start (%s); formatting in the writer thread",
+                            self.path.name, e)
         while not self._stop.wait(self.period_s):
             self._flush(final=False)
             self._run_jobs(final=False)
         self._flush(final=True)
         self._run_jobs(final=True)
+        if self._formatter is not None:
+            err = self._formatter.close()
+            self._formatter = None
+            if err is not None:
+                log.warning("%s: %s", self.path.name, err)
+
+    def _to_formatter(self, kind: int, path: Path, first: str, fmt: str, rows) -> bool:
+        """rows to the child; False where there is none (or it just died: formatted here from now on)."""
+        if self._formatter is None:
+            return False
+        try:
+            self._formatter.send(kind, path, first, fmt, rows)
+            return True
+        except OSError as e:
+            log.warning("%s: the formatter process failed (%s); formatting in the writer thread", self.path.name, e)
+            self._formatter = None
+            return False
+
+    def write_csv(self, path: Path, columns: Sequence[str], formats: Sequence[str], rows: np.ndarray) -> None:
+        """A whole CSV, atomically (write_csv_atomic), by this stream's writer (for the jobs: in the thread)."""
+        from hil_core.stream_writer import WHOLE
+
+        if not self._to_formatter(WHOLE, Path(path), ",".join(columns) + "\n", csv_line_format(formats), rows):
+            write_csv_atomic(Path(path), columns, formats, rows)
 
     def _run_jobs(self, final: bool) -> None:
         for job in list(self.jobs):
@@ -151,6 +239,12 @@ class TableStream:
         src = self.source
         end = src.n_rows if final else src.n_rows - self.hold_back
         try:
+            if self.written < end and self._formatter is not None:
+                from hil_core.stream_writer import APPEND
+
+                # one copy of the rows (a short C call) and a pipe write; the child formats and appends
+                if self._to_formatter(APPEND, self.path, "", self.fmt, src.rows[self.written:end]):
+                    self.written = end
             while self.written < end:
                 stop = min(self.written + BATCH_ROWS, end)
                 block = src.rows[self.written:stop].tolist()  # one short C call: a consistent copy

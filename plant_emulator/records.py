@@ -52,10 +52,11 @@ PROFILE_EVERY_FLUSHES = 4  # the streamed profile: every 4th flush of the time s
 ROWS_HELD_BACK_S = 0.1  # streamed rows lag this much: a cycle's round trip is filled in when it closes
 
 
-def write_profile(out: Path, s_mm: np.ndarray, initial: np.ndarray, afters: list[np.ndarray]) -> None:
-    """plant_profile.csv: s_mm, initial_mm, after_pass1_mm ... (atomically)."""
+def write_profile(out: Path, s_mm: np.ndarray, initial: np.ndarray, afters: list[np.ndarray],
+                  write_csv=write_csv_atomic) -> None:
+    """plant_profile.csv: s_mm, initial_mm, after_pass1_mm ... (atomically; write_csv: a stream's, while it runs)."""
     names = ["s_mm", "initial_mm"] + [f"after_pass{i + 1}_mm" for i in range(len(afters))]
-    write_csv_atomic(out / PROFILE_FILE, names, ["%.6g"] * len(names), np.column_stack([s_mm, initial, *afters]))
+    write_csv(out / PROFILE_FILE, names, ["%.6g"] * len(names), np.column_stack([s_mm, initial, *afters]))
 
 
 def plant_metrics(cfg: Config, rows: np.ndarray, s_grid: np.ndarray,
@@ -232,20 +233,22 @@ class PlantRecords:
             workpiece in short slices)."""
             flushes[0] += 1
             done = [a for _, a in list(self.profiles)]
+            stream = self.stream  # its writer (rt.stream_writer): a child process, not the loop's GIL
+            write_csv = stream.write_csv if stream is not None else write_csv_atomic
             if len(done) > passes_written[0]:
-                write_profile(out, wp.s_mm, wp.initial, done)
+                write_profile(out, wp.s_mm, wp.initial, done, write_csv)
                 passes_written[0] = len(done)
             if flushes[0] % PROFILE_EVERY_FLUSHES and not final:
                 return
             if len(done) <= data.pass_index:
                 name = f"after_pass{len(done) + 1}_mm"
-                write_csv_atomic(out / PROFILE_CURRENT_FILE, ("s_mm", name), ("%.6g", "%.6g"),
-                                 np.column_stack([wp.s_mm, copy_list(data.workpiece.after)]))
+                write_csv(out / PROFILE_CURRENT_FILE, ("s_mm", name), ("%.6g", "%.6g"),
+                          np.column_stack([wp.s_mm, copy_list(data.workpiece.after)]))
             self.profile_snapshots += 1
 
         hold = max(2, int(round(ROWS_HELD_BACK_S / self.cfg.control.period_s)))
         self.stream = TableStream(out / TIMESERIES_FILE, TIMESERIES_COLUMNS, TIMESERIES_FORMATS, self,
-                                  hold_back=hold, jobs=[profile_snapshot]).start()
+                                  hold_back=hold, jobs=[profile_snapshot], writer=self.cfg.rt.stream_writer).start()
 
     def end_stream(self) -> None:
         if self.stream is not None:
