@@ -35,12 +35,16 @@ from __future__ import annotations
 
 import logging
 import os
+import subprocess
 import sys
 import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
+
+# imported here, not in the writer thread: a first import there held the GIL ~1 ms in the loop's run
+from hil_core.stream_writer import APPEND, HEADER, WHOLE
 
 log = logging.getLogger("hil_core.stream")
 
@@ -110,15 +114,11 @@ class _Formatter:
     the pipe is full), so no Python formatting runs in the daemon."""
 
     def __init__(self):
-        import subprocess
-
         self.proc = subprocess.Popen([sys.executable, "-I", "-S", str(WRITER_SCRIPT)], stdin=subprocess.PIPE,
                                      stdout=subprocess.DEVNULL, close_fds=True, bufsize=0)
         self.fd = self.proc.stdin.fileno()
 
     def send(self, kind: int, path: Path, first: str, fmt: str, rows: np.ndarray) -> None:
-        from hil_core.stream_writer import HEADER
-
         rows = np.ascontiguousarray(rows, dtype=np.float64)
         nrows, ncols = rows.shape if rows.ndim == 2 else (0, 0)
         p, f, r = str(path).encode(), first.encode(), fmt.encode()
@@ -220,8 +220,6 @@ class TableStream:
 
     def write_csv(self, path: Path, columns: Sequence[str], formats: Sequence[str], rows: np.ndarray) -> None:
         """A whole CSV, atomically (write_csv_atomic), by this stream's writer (for the jobs: in the thread)."""
-        from hil_core.stream_writer import WHOLE
-
         if not self._to_formatter(WHOLE, Path(path), ",".join(columns) + "\n", csv_line_format(formats), rows):
             write_csv_atomic(Path(path), columns, formats, rows)
 
@@ -240,8 +238,6 @@ class TableStream:
         end = src.n_rows if final else src.n_rows - self.hold_back
         try:
             if self.written < end and self._formatter is not None:
-                from hil_core.stream_writer import APPEND
-
                 # one copy of the rows (a short C call) and a pipe write; the child formats and appends
                 if self._to_formatter(APPEND, self.path, "", self.fmt, src.rows[self.written:end]):
                     self.written = end
