@@ -4,8 +4,10 @@ Loaded by every Python process started with this directory on PYTHONPATH (as sit
 set; it does nothing otherwise. In `grind plant` / `grind controller` it wraps a few methods (the timer's sleep and
 wait, the plant's cycle, send, wait for the answer and message handling, the controller's receive and command
 send, both sides' heartbeat send and receive callback) to stamp time.monotonic_ns() into preallocated arrays, and
-writes PREFIX_<role>_<pid>.npz at exit. TAILPROBE_SCHED=1 adds the loop thread's schedstat (run and runqueue-wait
-ns) and getrusage (minor faults, context switches) per cycle: ~10 us a cycle more. Both processes read the same
+writes PREFIX_<role>_<pid>.npz at exit (the heartbeat callback split into its decode + queue and its wake put).
+TP_DROP_HB_AFTER=N drops the heartbeats received after the first N (an experiment: what heartbeats cost the
+loop); TP_STREAM_PERIOD=S sets the streamed outputs' flush period (1000: no flush in a short run). TAILPROBE_SCHED=1
+adds the loop thread's schedstat (run and runqueue-wait ns) and getrusage (minor faults, context switches) per cycle: ~10 us a cycle more. Both processes read the same
 CLOCK_MONOTONIC, so the spans join across them by state seq. bench/tailprobe/report.py reads the files:
 
     PYTHONPATH=bench/tailprobe TAILPROBE=/tmp/tp .venv/bin/python bench/bench_rt_path.py --rounds 1 --cycles 10000 \
@@ -51,16 +53,22 @@ if os.environ.get("TAILPROBE"):
             if a in ("plant", "controller"):
                 role = a; break
         rec = {}
-        HB = np.zeros((20000, 2), dtype=np.int64)
+        HB = np.zeros((20000, 3), dtype=np.int64)
         rec["HB"] = HB
         hbi = [0]
         ohb = zt.ZenohTransport._on_heartbeat
+        drop_after = int(os.environ.get("TP_DROP_HB_AFTER", "0") or 0)
         def onhb(self, sample):
+            if drop_after and hbi[0] >= drop_after:
+                hbi[0] += 1
+                return
             t0 = _now()
-            ohb(self, sample)
+            self._on_sample(sample)
+            t1 = _now()
+            self._wake(-1)
             i = hbi[0]
             if i < len(HB):
-                HB[i] = (t0, _now())
+                HB[i] = (t0, _now(), t1)
             hbi[0] = i + 1
         zt.ZenohTransport._on_heartbeat = onhb
         SH = np.zeros((20000, 2), dtype=np.int64)
