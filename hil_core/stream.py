@@ -12,7 +12,9 @@ queue, nothing the loop waits on.
 What the writer costs the loop: with rt.stream_writer: process (the default) almost nothing of the GIL. The
 thread copies the new rows (one short C call) and writes them as float64 bytes to a child process
 (hil_core/stream_writer.py, SCHED_OTHER), which formats them and appends them to the file; the jobs' whole files
-(write_csv) go the same way. Formatting in the thread cost ~20 us of GIL a row: at 2 kHz each flush was a burst of
+(write_csv) go the same way. A kill -9 of the daemon closes the pipe: the child writes what it has and exits; a
+SIGKILL of the whole process group (systemd's final kill of a unit) loses the rows still in the pipe too, at most
+the last flush's. Formatting in the thread cost ~20 us of GIL a row: at 2 kHz each flush was a burst of
 10-50 ms in which the loop waited for the GIL after each of its sleeps and receives, and most of the live pair's lost
 cycles fell in those bursts (docs/plant.md, "The tail at 2 kHz"). With rt.stream_writer: thread, or where the child
 cannot start or dies, the thread formats, and shares the GIL: it formats at most BATCH_ROWS rows between two writes

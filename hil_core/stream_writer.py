@@ -13,12 +13,15 @@ float64 (native order). kind APPEND: the rows appended to the file at path (the 
 header; opened once, O_APPEND; a first line, if any, written when it is first opened); kind WHOLE: the file at
 path written whole through a temporary file and renamed (first line, then the rows). The text is byte for byte what
 `fmt % tuple(row)` gives in the daemon (the same Python floats). End of input (the daemon's stop, or its death,
-kill -9 included): a message cut short is dropped, the files are closed, the process exits.
+kill -9 included): a message cut short is dropped, the files are closed, the process exits. SIGINT and SIGTERM
+are ignored (they reach it with the daemon's: a terminal's Ctrl-C, systemd's stop of the unit's cgroup); a SIGKILL of
+the whole group (systemd's final kill) loses the rows still in the pipe, at most the last flush's.
 """
 
 from __future__ import annotations
 
 import os
+import signal
 import struct
 import sys
 from array import array
@@ -45,6 +48,10 @@ def _lines(fmt: str, values: list, ncols: int, start: int, stop: int) -> bytes:
 
 
 def main() -> int:
+    # the daemon's stop is this process's end of input: a Ctrl-C in the terminal or systemd's SIGTERM to the unit's
+    # whole cgroup reaches this process too, and must not cut the rows still in the pipe short
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (OSError, AttributeError):

@@ -37,7 +37,8 @@ def stream_rows(tmp: Path, writer: str, n: int = 2500) -> tuple[bytes, bytes, Ta
     whole = tmp / "whole.csv"
     s = TableStream(tmp / "ts.csv", TIMESERIES_COLUMNS, TIMESERIES_FORMATS, src, hold_back=3, period_s=0.02,
                     jobs=[lambda final: s.write_csv(whole, ("s_mm", "h_mm"), ("%.6g", "%.6g"), src.rows[:50, 1:3])],
-                    writer=writer).start()
+                    writer=writer)
+    s.start()  # after `s` is bound: the job's first run may come before a loaded host returns from start()
     for i in range(n):  # the producer: rows published while the writer flushes behind it
         src.n_rows = i + 1
         if i % 250 == 0:
@@ -169,6 +170,26 @@ def test_the_formatter_exits_when_the_daemon_is_killed(tmp_path):
         if p.poll() is None:
             p.kill()
             p.wait()
+
+
+def test_the_formatter_outlives_the_signals_that_stop_the_daemon(tmp_path):
+    src = Src(1200)
+    s = TableStream(tmp_path / "ts.csv", TIMESERIES_COLUMNS, TIMESERIES_FORMATS, src, period_s=0.02,
+                    writer="process").start()
+    try:
+        deadline = time.monotonic() + 5.0
+        while s._formatter is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.2)  # the child's interpreter up, its handlers set
+        pid = s._formatter.proc.pid
+        os.kill(pid, signal.SIGTERM)  # systemd's stop of the unit's cgroup, a terminal's Ctrl-C
+        os.kill(pid, signal.SIGINT)
+        src.n_rows = 1200
+        time.sleep(0.1)
+        assert s._formatter is not None and s._formatter.proc.poll() is None
+    finally:
+        s.stop()
+    assert (tmp_path / "ts.csv").read_bytes().count(b"\n") == 1201
 
 
 def test_the_key_is_validated(tmp_path):
