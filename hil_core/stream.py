@@ -217,6 +217,7 @@ class TableStream:
             return True
         except OSError as e:
             log.warning("%s: the formatter process failed (%s); formatting in the writer thread", self.path.name, e)
+            self._formatter.proc.poll()  # reaped if it is gone
             self._formatter = None
             return False
 
