@@ -49,6 +49,7 @@ from hil_core.arm import (
     bias_forces,
     forward_kinematics,
     jacobian,
+    mass_matrix,
 )
 from hil_core.contact import ContactParams
 from hil_core.laws import LAWS
@@ -383,6 +384,36 @@ class ShiftedReferenceLaw(PathLaw):
         band = self.light_contact_hold_N
         return (band is not None and self.registration is not None and self.registration.registered
                 and band[0] < self._Fn_last < band[1])
+
+    # once the part is registered, while the measured normal force (its 20 ms mean: the spindle's ripple is not a
+    # feature) stands more than this over the nominal (N; a feature that raises the force: a lump) and the path is
+    # in charge, the integral along n never unwinds, only pushes in: the tool pushed back by the feature is not
+    # friction the integral has over-wound, and what it lets go there the feature's cut loses. Each hold ends after
+    # feature_hold_max_s, and the next waits for the force to come back under the bound, so a force that stays over
+    # it (a touch-off that ended over the band) is not held for good; None: off
+    feature_hold_over_N: float | None = None
+    feature_hold_max_s = 0.6
+    feature_mean_s = 0.02
+    _feature_Fn: float | None = None  # the 20 ms mean of the measured normal force, N
+    _feature_held_s = 0.0
+
+    def _feature_hold(self, dt: float) -> bool:
+        reg = self.registration
+        if self.feature_hold_over_N is None or reg is None or not reg.registered:
+            self._feature_Fn = None
+            return False
+        if self._feature_Fn is None:
+            self._feature_Fn, self._feature_held_s = self._Fn_last, 0.0
+        self._feature_Fn += (self._Fn_last - self._feature_Fn) * min(dt / self.feature_mean_s, 1.0)
+        if self._feature_Fn <= reg.F_nom + self.feature_hold_over_N:
+            self._feature_held_s = 0.0
+            return False
+        if self._engaged > 0.0 or self._feature_held_s >= self.feature_hold_max_s:
+            self._feature_held_s = self.feature_hold_max_s  # over until the force comes back under the bound
+            return False
+        self._feature_held_s += dt
+        return True
+
     # until the touch-off first feels the part the integral along n is held (control.registration.air_integral_hold):
     # what it would wind in against the joints' friction while the tool lags the search in the air it carries into
     # the contact, and that push then holds the tool past its path after the touch-off
@@ -416,7 +447,7 @@ class ShiftedReferenceLaw(PathLaw):
             nx, ny = self.frame.nx, self.frame.ny
             et = -ex * ny + ey * nx  # along the surface as before; along n nothing until the first contact
             ex, ey = -et * ny, et * nx
-        if self._light_contact_hold():
+        if self._feature_hold(dt) or self._light_contact_hold():
             nx, ny = self.frame.nx, self.frame.ny
             en = max(ex * nx + ey * ny, 0.0)  # only what pushes the tool in
             et = -ex * ny + ey * nx
@@ -649,6 +680,7 @@ class ForceFilter:
         return fx, fy
 
 
+CAP_SETTLED_ENGAGED = 0.95  # cap_regulation_carry: the correction is learnt only where the limit is this much in charge
 FALL_MEAN_HZ = 20.0  # release_rate_N_per_s: the force's own mean a fall is measured from (below the spindle's ripple)
 FALL_ARM_S = 0.15  # ... and how long that mean must have been at the nominal (the limit out of charge) before a fall
 # counts as a release: the way back from the cap on a lump's trailing flank is not one
@@ -714,6 +746,19 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self.cap_reg_after_s = cap_regulation_after_s
         self._cap_since: float | None = None  # when the limit last took charge (engagement over one half)
         self.cap_correction_N = 0.0
+        # the correction carried from one cap to the next (cap_regulation_carry): what it makes up is persistent (the
+        # drives' torque-constant errors on J^T F, the integral held at the cap, the friction left over), but on the
+        # flat between two features the path's bound takes it to 0, and the next cap would wind it in afresh from its
+        # entry. The correction the cap had settled to (the limit fully in charge, the path's bound not reached) is
+        # learnt when the cap hands over, learnt += carry_gain x (that - learnt); at the next cap the correction is
+        # at least carry x learnt from the limit's taking charge (within the path's bound, as the rest of it) until
+        # its mean first goes over the limit, where the floor is let go and the back rate acts as before. Kept over
+        # losses of contact and passes (it is the cell's, not the contact's); 0 = off
+        self.cap_carry = 0.0
+        self.cap_carry_gain = 1.0
+        self.cap_learned_N = 0.0
+        self._cap_settled_N: float | None = None  # this cap's last settled correction, N (None: not settled yet)
+        self._cap_carried = False  # the carried floor let go in this cap already
         self._F_cap_mean: float | None = None
         self._F_cap_mean2 = 0.0
         # a margin from the force's own ripple (ripple_margin_gain): with the path in charge in steady contact, the
@@ -793,6 +838,15 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self.fall_rate_N_per_s = 0.0  # its rate, low-passed
         self._fall_mean = 0.0  # its 20 Hz mean
         self.falling = False  # J^T F left out this cycle (the surface drops away)
+        # the position loop's push for the contact force left uncompensated (release_uncompensated_scale, with
+        # torque_scale's force_compensation_fraction f < 1): on a loaded flat the position integral carries
+        # (1 - f) F_nom along n (the path's reference stands that push over the loop's stiffness along n deeper
+        # than the tool), and while the force falls through light_contact_integral_hold_N it cannot unwind, so
+        # where the surface drops away that push plunges the tool. At a detected fall's first cycle this fraction
+        # of (1 - f) F_nom is taken out of the integral's normal push at once (not past none); 0: off
+        self.release_uncompensated_scale = 0.0
+        self.uncompensated_taken_N = 0.0  # the normal push taken out at the last fall, N
+        self._was_falling = False
         # armed once the 20 Hz mean has been between release_rate_drop_N under the nominal and halfway to the cap for
         # FALL_ARM_S with the path in charge (a loaded flat), disarmed by a loss of contact, the limit in charge or a
         # mean over halfway to the cap: a light contact's chatter after a pit (each dip would feed it) and the way
@@ -872,6 +926,7 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         """The limit's force reference corrected by the low-passed force error at the cap (cap_regulation_per_s);
         sets depth_cap_m for the reference F_lim + cap_correction_N."""
         if self.zs is None or self._retract is not None:  # no contact: nothing to regulate, start afresh
+            self._cap_learn()
             self.cap_correction_N, self._F_cap_mean, self._cap_since = 0.0, None, None
         else:
             if self._F_cap_mean is None:
@@ -880,10 +935,16 @@ class ForceLimitLaw(ShiftedReferenceLaw):
             self._F_cap_mean2 += self.cap_reg_alpha * (self._F_cap_mean - self._F_cap_mean2)
             e = self.F_lim - self._F_cap_mean2
             if self._engaged < 0.5:
+                self._cap_learn()
                 self._cap_since = None
             elif self._cap_since is None:
                 self._cap_since = self._t_prev
             settled = self._cap_since is not None and self._t_prev - self._cap_since >= self.cap_reg_after_s
+            if self.cap_carry > 0.0 and self._cap_since is not None and not self._cap_carried:
+                if e < 0.0:  # the mean over the limit: the carried floor is let go for the rest of this cap
+                    self._cap_carried = True
+                else:
+                    self.cap_correction_N = max(self.cap_correction_N, self.cap_carry * self.cap_learned_N)
             if e > 0.0 and not settled:  # the approach: not wound in
                 e = 0.0
             # it makes up a cap that holds too little only where the limit is in charge; a force over the limit takes
@@ -895,7 +956,16 @@ class ForceLimitLaw(ShiftedReferenceLaw):
             F_path = self.model.forces((zd - self.blend - self.zs) * 1e3)[0]
             upper = min(self.cap_reg_push_N, max(F_path - self.F_lim, 0.0))
             self.cap_correction_N = min(max(c, -self.cap_reg_pull_N), upper)
+            if settled and self._engaged >= CAP_SETTLED_ENGAGED and F_path - self.F_lim >= self.cap_reg_push_N:
+                self._cap_settled_N = self.cap_correction_N  # what this cap settles to, the path's bound out of reach
         self.depth_cap_m = self.model.depth_for_force(max(self.F_lim + self.cap_correction_N, 0.0)) * 1e-3
+
+    def _cap_learn(self) -> None:
+        """At a cap's end (the limit out of charge, or no contact): its settled correction learnt for the next cap
+        (cap_regulation_carry), learnt += carry_gain x (settled - learnt); a cap that never settled teaches nothing."""
+        if self._cap_settled_N is not None:
+            self.cap_learned_N += self.cap_carry_gain * (self._cap_settled_N - self.cap_learned_N)
+        self._cap_settled_N, self._cap_carried = None, False
 
     def tool_compliance_m_per_N(self, q1: float, q2: float) -> float:
         """The tool's deflection along n per N of normal force, m/N, under a force with the tangential part the
@@ -958,6 +1028,43 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         return (w < 1.0 and armed and -self.fall_rate_N_per_s > self.release_rate_N_per_s
                 and Fn < reg.F_nom - self.release_rate_below_N and drop > self.release_rate_drop_N)
 
+    def normal_stiffness_N_per_m(self, q1: float, q2: float) -> float:
+        """The position loop's stiffness along n, N/m: the normal force eq. 9 commands per m of its reference moved
+        along n, kp n^T Lambda n with Lambda = J^-T M J^-1 (the nominal arm's task-space inertia at q)."""
+        nx, ny = self.frame.nx, self.frame.ny
+        j11, j12, j21, j22 = jacobian(self.arm, q1, q2)
+        det = j11 * j22 - j12 * j21
+        v1, v2 = (j22 * nx - j12 * ny) / det, (j11 * ny - j21 * nx) / det  # J^-1 n
+        m11, m12, m22 = mass_matrix(self.arm, q2)
+        return self.kp * (m11 * v1 * v1 + 2.0 * m12 * v1 * v2 + m22 * v2 * v2)
+
+    def integral_normal_push_N(self, q1: float, q2: float) -> float:
+        """The position integral's push along n, N: n^T Lambda ki I (the force its acceleration term commands)."""
+        nx, ny = self.frame.nx, self.frame.ny
+        j11, j12, j21, j22 = jacobian(self.arm, q1, q2)
+        det = j11 * j22 - j12 * j21
+        v1, v2 = (j22 * nx - j12 * ny) / det, (j11 * ny - j21 * nx) / det  # J^-1 n
+        ax, ay = self.ki * self._ix, self.ki * self._iy
+        w1, w2 = (j22 * ax - j12 * ay) / det, (j11 * ay - j21 * ax) / det  # J^-1 a
+        m11, m12, m22 = mass_matrix(self.arm, q2)
+        return v1 * (m11 * w1 + m12 * w2) + v2 * (m12 * w1 + m22 * w2)
+
+    def _take_uncompensated_push(self, s: RobotState) -> None:
+        """At a fall's first cycle: the integral's normal push lowered by release_uncompensated_scale x (1 - f) F_nom
+        (at most to none), along n only: the integral moved by -n dP / (ki n^T Lambda n)."""
+        reg, ts = self.registration, self.torque_scale
+        f = 1.0 if ts is None else ts.force_compensation_fraction
+        if self.ki <= 0.0 or reg is None or f >= 1.0:
+            return
+        push = self.integral_normal_push_N(s.q1, s.q2)
+        dP = min(self.release_uncompensated_scale * (1.0 - f) * reg.F_nom, max(push, 0.0))
+        self.uncompensated_taken_N = dP
+        if dP <= 0.0:
+            return
+        d = dP / (self.ki * self.normal_stiffness_N_per_m(s.q1, s.q2) / self.kp)  # along n, in the integral's units
+        self._ix -= d * self.frame.nx
+        self._iy -= d * self.frame.ny
+
     def _deflection_advance(self, s: RobotState, Fn: float) -> float:
         """The path's advance into the part along n, m (>= 0): deflection_gain x the tool's deflection under the
         measured force's excess over the nominal (n^T J K^-1 J^T (n + r t) x min(Fn - F_nom, max excess)); none at
@@ -999,6 +1106,9 @@ class ForceLimitLaw(ShiftedReferenceLaw):
             self.falling = self._surface_falls(s.t, Fn, dt, out[3])
             if self.falling:  # J^T F (that fraction of it) left out: the gears' spring pulls the motors back
                 out = (*out[:4], (1.0 - self.release_rate_fraction) * out[4])
+            if self.falling and not self._was_falling and self.release_uncompensated_scale > 0.0:
+                self._take_uncompensated_push(s)  # and the position loop's push for what is not compensated
+            self._was_falling = self.falling
         return out
 
     def _shift_to(self, s, dt, z, vz, zd, vzd, Fn):
@@ -1105,6 +1215,8 @@ def make_law(cfg: Config):
                 law.bleed_per_s = r.handover_integral_bleed_per_s
                 law.bleed_s = r.handover_integral_bleed_s
                 law.bleed_band_N = tuple(r.handover_integral_bleed_band_N)
+            law.feature_hold_over_N = r.feature_integral_hold_N
+            law.feature_hold_max_s = r.feature_integral_hold_max_s
             if r.touch_integral_push_N is not None and law.ki > 0.0:
                 law.touch_push_limit_mps2 = r.touch_integral_push_N / _normal_mass(cfg)
         law.touch_off = make_touch_off(cfg, law, tl, model)
@@ -1258,6 +1370,12 @@ class ForceLimitConfig(Section):
                                        "loaded contact)")
     release_rate_fraction: float = Field(1.0, gt=0.0, le=1.0, description="-, with release_rate_N_per_s: the "
                                          "fraction of J^T F left out while the surface drops away (1 = all of it)")
+    release_uncompensated_scale: float = Field(0.0, ge=0.0, le=1.0, description="-, with release_rate_N_per_s, "
+                                               "control.position_integral_rad_s and control.torque_scale."
+                                               "force_compensation_fraction f < 1: at a detected fall's first cycle "
+                                               "this fraction of (1 - f) F_nom, the push the position integral "
+                                               "carries along n for the contact force J^T F leaves out, is taken "
+                                               "out of it at once (at most all of its push in); 0 = off")
     release_ramp_s: float | None = Field(None, gt=0.0, le=10.0, description="s, with gear_stiffness_Nm_per_rad: "
                                          "the pull-back is scaled by how long the force has been under "
                                          "release_below_N this time over this (at most 1): all of it over a pit, "
@@ -1292,6 +1410,16 @@ class ForceLimitConfig(Section):
     cap_regulation_after_s: float = Field(0.0, ge=0.0, le=10.0, description="s, the cap's regulation builds only "
                                           "once the limit has been in charge this long (the approach to the cap is "
                                           "not wound in)")
+    cap_regulation_carry: float = Field(0.0, ge=0.0, le=1.5, description="-, with cap_regulation_per_s: the "
+                                        "correction a cap settled to is carried to the next cap: from the limit's "
+                                        "taking charge until its mean first goes over the limit the correction is at "
+                                        "least this times it; 0 = off (each cap winds it in afresh)")
+    cap_regulation_learned_N: float = Field(0.0, ge=0.0, le=1e4, description="N, with cap_regulation_carry: the "
+                                            "carried correction at the run's start (what this cell's caps settled "
+                                            "to on an earlier part); 0 = nothing learnt yet")
+    cap_regulation_carry_gain: float = Field(1.0, gt=0.0, le=1.0, description="-, how much of each cap's settled "
+                                             "correction the carried value takes up (1 = the last cap's, less: an "
+                                             "average over caps)")
     force_lowpass_hz: float | None = Field(None, gt=0.0, le=1e4, description="Hz, the law's own low-pass on the "
                                            "F/T reading (its group delay is added to the reading's age); null: none")
     force_lowpass_order: Literal[1, 2] = Field(2, description="1: first-order; 2: 2nd-order Butterworth")
@@ -1344,6 +1472,8 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         surface_filter=ForceFilter.spindle_notch(f, c.period_s, spindle_hz(cfg)) if f.surface_notch_spindle else None,
         **common)
     law.edge_prediction = f.cap_edge_prediction
+    law.cap_carry, law.cap_carry_gain = f.cap_regulation_carry, f.cap_regulation_carry_gain
+    law.cap_learned_N = f.cap_regulation_learned_N
     law.edge_deadband_mps = f.cap_edge_deadband_mm_s * 1e-3
     if f.integral_push_limit_N is not None:
         law.integral_push_limit_mps2 = f.integral_push_limit_N / _normal_mass(cfg)
@@ -1360,6 +1490,7 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         law.release_rate_below_N = f.release_rate_below_N
         law.release_rate_drop_N = f.release_rate_drop_N
         law.release_rate_fraction = f.release_rate_fraction
+        law.release_uncompensated_scale = f.release_uncompensated_scale
     return law
 
 
