@@ -319,9 +319,9 @@ def test_industrial_preset_targets_met(case):
 # the targets each case misses on the preset (docs/robust_control.md, "Why the rest is missed"): strict xfail, so a
 # change that meets one of them fails here until the tables say so
 INDUSTRIAL_SHORTFALLS = {
-    ("lump 1 mm", "removal"): "the cap holds 124-139 N, and with the plant's coefficients drifted ~10 % by then "
-                              "the cap allows ~0.07 mm more than the undrifted model's 0.49 mm (0.836; the metric "
-                              "took the undrifted depth until 2026-12-17 and read 0.958)",
+    ("lump 1 mm", "removal"): "the cap holds what the integral's push sets (~25 x): 109-119 N with the touch-off's "
+                              "excess let go (0.705; 124-134 N and 0.824 without), and with the plant's coefficients "
+                              "drifted ~10 % by then the cap allows ~0.07 mm more than the undrifted model's 0.49 mm",
     ("lump 0.1 mm", "removal"): "the position integral wound up by the touch-off lets go while the lump passes (the "
                                 "tool 68 um past its path before it, 23 um behind on it), and the gears' unseen "
                                 "deflection (~2 um/N) on the force the lump adds (docs/robust_control.md)",
