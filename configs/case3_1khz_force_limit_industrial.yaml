@@ -87,16 +87,6 @@ control:
     # the sine 55.7 N while it did; with it 59-61 N, the sine's nominal 57.2 -> 61.1 N (docs/robust_control.md,
     # "The nominal after the touch-off and after the sine")
     light_contact_integral_hold_N: [10.0, 54.0]
-    # for 0.12 s after the touch-off's end (the flat between the lead-in's end and the first feature), while the
-    # 20 ms mean force is 1-6 N over the nominal, the position integral's push into the part is let go at 5 N/s per N
-    # over 61 N: what the slow approach wound in against friction (+3.1 N) otherwise holds the tool past its path,
-    # 64-66 N for ~0.25 s. And the drift correction backs the path off at most 0.06 mm/s (the process's drift lowers
-    # the force; a faster rise is a feature or that transient): with the first alone the 0.1 mm lump's top falls
-    # into the drift band and is taken for drift (its nominal 53 N). The step's nominal 63.3 -> 60.8 N, 17 -> 18 of
-    # 23 targets (two cycles: 16, the same); the campaign's cap 177 -> 178 of 200 on the 1 mm lump, nominal 148/109/130
-    # -> 142/130/123, gouge 118/106/9 -> 120/116/16 (docs/robust_control.md, "The touch-off's excess let go")
-    handover_integral_bleed_per_s: 5.0
-    drift_backoff_max_mm_s: 0.06
   # the joints' Coulomb friction as identified: 80 % of the preset's 1.02 / 0.48 Nm (an identification 20 %
   # low, as a fit that leaves the Stribeck rise and the static excess out does)
   friction_compensation_Nm: [0.816, 0.384]

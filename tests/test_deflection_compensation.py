@@ -80,15 +80,11 @@ def test_off_by_default_and_never_moves_the_path(monkeypatch):
 def test_lump_in_steady_contact_is_cut_flat_with_the_advance():
     """The 0.1 mm lump met in steady contact (past the touch-off's transient): without the key the gears' unseen
     deflection on the ~20 N it adds leaves it cut ~10 % short (0.894); with 0.7 of it, within 5 % (0.997), and the
-    peak, nominal, contact and gouge targets stay met. Measured without the touch-off's excess let go and the drift
-    correction's back-off bound (tests/test_handover_bleed.py): with them and 0.7 the removal is 0.962 and the gouge
-    0.052 mm (the bound holds the path in on the lump's top)."""
-    off = ["control.registration.handover_integral_bleed_per_s=null",
-           "control.registration.drift_backoff_max_mm_s=null"]
-    base = run(INDUSTRIAL, *LATE_LUMP, *off).metrics
+    peak, nominal, contact and gouge targets stay met."""
+    base = run(INDUSTRIAL, *LATE_LUMP).metrics
     assert not target_met(base, "removal", "lump 0.1 mm")
     assert base["feature_removed_vs_allowed"] < 0.92
-    m = run(INDUSTRIAL, *LATE_LUMP, *off, f"{KEY}=0.7").metrics
+    m = run(INDUSTRIAL, *LATE_LUMP, f"{KEY}=0.7").metrics
     for target in ("removal", "peak", "nominal", "contact", "gouge"):
         assert target_met(m, target, "lump 0.1 mm"), target
 

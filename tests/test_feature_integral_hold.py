@@ -98,13 +98,9 @@ def test_bad_values_exit_2_naming_the_key(key, value, capsys):
 
 def test_the_lump_keeps_more_of_its_cut():
     """The targets table's 0.1 mm lump on the industrial preset (1 kHz, one cycle of delay): removal 0.793 without
-    the key, 0.866 with it at 6 N, its other targets kept. Measured without the touch-off's excess let go and the
-    drift correction's back-off bound (tests/test_handover_bleed.py): with them the lump meets its flank with the push
-    let go, and the hold keeps that (0.727 without the key, 0.728 with it)."""
-    bleed_off = ["control.registration.handover_integral_bleed_per_s=null",
-                 "control.registration.drift_backoff_max_mm_s=null"]
-    _, off, _ = run("lump 0.1 mm", "industrial", bleed_off)
-    _, on, _ = run("lump 0.1 mm", "industrial", [*bleed_off, f"{KEY}=6"])
+    the key, 0.866 with it at 6 N, its other targets kept."""
+    _, off, _ = run("lump 0.1 mm", "industrial", [])
+    _, on, _ = run("lump 0.1 mm", "industrial", [f"{KEY}=6"])
     assert on.metrics["feature_removed_vs_allowed"] > off.metrics["feature_removed_vs_allowed"] + 0.05
     assert 57.0 < on.metrics["fn_nominal_settled_N"] < 63.0
     assert on.metrics["contact_loss_ms"] == 0

@@ -67,12 +67,8 @@ def test_bad_ranges_exit_2_naming_the_key(value, capsys):
 def test_the_flat_after_the_sine_comes_back_to_the_nominal():
     """The targets table's sine on the industrial preset (1 kHz, one cycle of delay): the integral held through the
     last trough, the flat after the sine reads within the band (without the key 55.6-56.0 N:
-    tests/test_nominal_trace.py) and the sine's nominal is met with a margin. Measured without the touch-off's excess
-    let go and the drift correction's back-off bound (tests/test_handover_bleed.py): with them the flat reads 60.6-63.2
-    N, the bound slowing the correction's way down from the sine's last rise."""
-    off = ["control.registration.drift_backoff_max_mm_s=null",
-           "control.registration.handover_integral_bleed_per_s=null"]
-    cfg, res, law = run("sine 0.3 mm", "industrial", [f"{KEY}=[10, 54]", *off])
+    tests/test_nominal_trace.py) and the sine's nominal is met with a margin."""
+    cfg, res, law = run("sine 0.3 mm", "industrial", [f"{KEY}=[10, 54]"])
     rows = {r["s_mm"]: r for r in table(cfg, res, law)}
     for s in (25.0, 26.0, 27.0):
         assert 58.0 < rows[s]["Fn_N"] < 62.0

@@ -275,10 +275,9 @@ def test_live_pair_in_lockstep_is_the_offline_sim(pairs, config):
     for key, want in ref.items():
         assert m[key] == (pytest.approx(want, rel=1e-9, abs=1e-9) if isinstance(want, float) else want), key
     # the cap holds: the force in the middle of the lump sits at F_nmax, not at the uncapped ~300 N; on the industrial
-    # configuration J^T F sent at 98 % (control.torque_scale) leaves the cap a spring's sag under it, and with the
-    # touch-off's excess push let go (control.registration.handover_integral_bleed_per_s) the lump meets the cap with
-    # less of the integral's push: 113 N (129 N without it, within 10 % of F_nmax with J^T F whole)
-    sag = 0.1 if ideal else 0.3
+    # configuration J^T F sent at 98 % (control.torque_scale) leaves the cap a spring's sag under it: 125 N, within
+    # 10 % of F_nmax with J^T F whole
+    sag = 0.1 if ideal else 0.2
     assert pm["fn_feature_median_N"] == pytest.approx(pair.cfg.control.F_nmax_N, rel=sag)
     for name in ("timeseries.csv", "plant_profile.csv"):
         assert (pair.out / name).stat().st_size > 0

@@ -270,7 +270,7 @@ INDUSTRIAL_MET = {
     "lump 1 mm": ("peak", "nominal", "contact", "gouge"),
     "lump 0.1 mm": ("peak", "nominal", "contact", "gouge"),
     "pit 1 mm": ("peak", "nominal", "gouge"),
-    "step 0.6 mm": ("peak", "nominal", "contact", "gouge"),
+    "step 0.6 mm": ("peak", "contact", "gouge"),
     "sine 0.3 mm": ("peak", "nominal", "contact"),
 }
 
@@ -279,10 +279,6 @@ INDUSTRIAL_MET = {
 # before the configuration sent 98 % of it (docs/robust_control.md, "The contact force compensated short of all of
 # it, re-measured")
 WHOLE = "control.torque_scale.enabled=false"
-# the touch-off's excess let go and the drift correction's back-off bounded off (tests/test_handover_bleed.py), for the
-# tests below that measure a key's effect as it was measured before them
-BLEED_OFF = ["control.registration.handover_integral_bleed_per_s=null",
-             "control.registration.drift_backoff_max_mm_s=null"]
 
 
 def industrial(case, *overrides):
@@ -319,12 +315,13 @@ def test_industrial_preset_targets_met(case):
 # the targets each case misses on the preset (docs/robust_control.md, "Why the rest is missed"): strict xfail, so a
 # change that meets one of them fails here until the tables say so
 INDUSTRIAL_SHORTFALLS = {
-    ("lump 1 mm", "removal"): "the cap holds what the integral's push sets (~25 x): 109-119 N with the touch-off's "
-                              "excess let go (0.705; 124-134 N and 0.824 without), and with the plant's coefficients "
-                              "drifted ~10 % by then the cap allows ~0.07 mm more than the undrifted model's 0.49 mm",
+    ("lump 1 mm", "removal"): "the cap holds 124-139 N, and with the plant's coefficients drifted ~10 % by then "
+                              "the cap allows ~0.07 mm more than the undrifted model's 0.49 mm (0.836; the metric "
+                              "took the undrifted depth until 2026-12-17 and read 0.958)",
     ("lump 0.1 mm", "removal"): "the position integral wound up by the touch-off lets go while the lump passes (the "
                                 "tool 68 um past its path before it, 23 um behind on it), and the gears' unseen "
                                 "deflection (~2 um/N) on the force the lump adds (docs/robust_control.md)",
+    ("step 0.6 mm", "nominal"): "the touch-off ends ~10 N over the nominal, outside the drift band",
     ("step 0.6 mm", "removal"): "the edge throws the tool back (the stale J^T F; cap_edge_prediction takes that "
                                 "off: 0.60), and the cap then holds ~98 N against its 136 N limit (the drives' "
                                 "torque-constant error against the position loop's stiffness at the cap)",
@@ -376,18 +373,13 @@ def test_industrial_configuration_is_the_law_tables_control():
 
 
 @pytest.mark.parametrize("off,fails", [
-    # the limit follows the ~120 Hz elastic mode (1.24 F_nmax); with the touch-off's excess let go the lump meets the
-    # cap with less push and it does not ring up here (0.82): measured as before that
-    (["control.force_limit.surface_velocity_hz=100", *BLEED_OFF], "peak"),
+    (["control.force_limit.surface_velocity_hz=100"], "peak"),  # the limit follows the ~120 Hz elastic mode
     # the spindle's +5 % over the mean: the fixed margin and the one from the measured ripple (either holds it); with
     # the surface predicted across the reading's age the preset's lump holds 1.024 F_nmax without either (1.038
     # without that too): the margins are for the spread (test_ripple_margin_holds_the_cap_on_a_campaign_draw). With
-    # J^T F sent at 98 % (control.torque_scale) it holds 1.007 without any of the three: here J^T F is sent whole;
-    # and with the touch-off's excess let go the lump enters the cap with ~1.3 N less push and holds it without the
-    # three as well: here it is kept
+    # J^T F sent at 98 % (control.torque_scale) it holds 1.007 without any of the three: here J^T F is sent whole
     (["control.force_limit.margin_N=0", "control.force_limit.ripple_margin_gain=0",
-      "control.force_limit.horizon_includes_sensor_delay=false", "control.torque_scale.enabled=false", *BLEED_OFF],
-     "peak"),
+      "control.force_limit.horizon_includes_sensor_delay=false", "control.torque_scale.enabled=false"], "peak"),
     (["control.friction_compensation_Nm=[0, 0]"], "peak"),
     (["control.position_integral_rad_s=0"], "nominal"),  # friction's deadband holds the tool back
 ])
@@ -946,7 +938,7 @@ def test_release_keeps_the_tool_off_the_pits_far_wall():
     def wall_gouges(*ov):
         res = run(INDUSTRIAL, "scenario.passes=1", "workpiece.features=[{kind: pit, center_mm: 15.0, depth_mm: 1.0, "
                   "width_mm: 5.0, edge_mm: 0.5}]", "control.force_limit.release_rate_N_per_s=null",
-                  "control.registration.light_contact_integral_hold_N=null", *BLEED_OFF, *ov)
+                  "control.registration.light_contact_integral_hold_N=null", *ov)
         before, after = res.profiles[0]
         h = res.metrics["path_height_mm"]
         far = (res.s_grid > 17.0) & (res.s_grid < 17.6) & (before > h)
