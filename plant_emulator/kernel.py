@@ -273,18 +273,27 @@ def cache_dir() -> Path:
     it one per variant (numba's cache tells the copies apart by their code, not by their constants)."""
     root = os.environ.get("GRIND_KERNEL_CACHE") or os.path.join(
         os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "grind-hil", "kernel")
-    return Path(root) / code_fingerprint(KERNEL_FUNCTIONS)
+    return Path(root) / code_fingerprint((*KERNEL_FUNCTIONS, _copies))
 
 
 def _copies(sw: tuple[bool, ...], wrap) -> dict:
     """Each kernel function copied with its globals holding the switches sw and, for each function it calls,
-    that function's copy; wrap (identity, or numba's njit) applied to each copy."""
+    that function's copy; wrap (identity, or numba's njit) applied to each copy.
+
+    Each copy's qualified name carries the variant (plant_period_packed__drive__sensor): numba names a compiled
+    function's symbols by module, qualified name, argument types and a counter of the process that compiled it
+    (plant_period_packed[abi:v1]), and one process's machine code resolves a symbol by name to the first
+    definition loaded. Two variants compiled by two processes (each its first compile) had the same names for
+    different code, and a process that loaded or compiled one of them first ran its code for the other too."""
     consts = dict(zip(SWITCH_NAMES, sw, strict=True))
+    tag = variant_name(sw).replace("+", "__")
     copies = {}
     for fn in KERNEL_FUNCTIONS:
         g = dict(fn.__globals__)
         g.update(consts)
-        copies[fn.__name__] = (types.FunctionType(fn.__code__, g, fn.__name__, fn.__defaults__), g)
+        f = types.FunctionType(fn.__code__, g, fn.__name__, fn.__defaults__)
+        f.__qualname__ = f"{fn.__qualname__}__{tag}"
+        copies[fn.__name__] = (f, g)
     wrapped = {name: wrap(f) for name, (f, _) in copies.items()}
     for _, g in copies.values():
         for name, w in wrapped.items():

@@ -4,6 +4,7 @@ while runs start, a pool's worker forked from an older parent) must not store it
 running the new code look, and a change anywhere the compiled code reads (a callee in another module, a
 constant) must give a new cache directory. Each test works on a copy of the packages with its own cache."""
 
+import json
 import os
 import shutil
 import subprocess
@@ -173,3 +174,67 @@ def test_a_module_built_ahead_of_time_appears_whole_or_not_at_all(tmp_path):
         raise RuntimeError("the linker failed")
     assert (aot / "kernel.so").read_bytes() == b"half and the rest"
     assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == ["aot"]
+
+
+# runs the named element sets' compiled plant, each after the one before it in this process, and prints for each
+# whether its periods equal its Python reference's to the bit
+VARIANTS_IN_ORDER = """
+import json
+import sys
+from hil_core.config_load import load_config
+from plant_emulator.plant import PlantData, PlantModel, measure_force, step
+
+def run(kind, sets):
+    cfg = load_config(sys.argv[1], [f"plant.kernel={kind}", *sets])
+    m = PlantModel.from_config(cfg)
+    assert m.kernel_name == kind
+    d = PlantData(m, cfg)
+    out = []
+    for _ in range(300):
+        step(m, d, 2.0, -1.0)
+        out.append((d.q1, d.q2, d.qd1, d.qd2, *measure_force(m, d)))
+    return out
+
+for name, sets in json.loads(sys.argv[2]):
+    print(name, "same" if run("compiled", sets) == run("python", sets) else "differs", flush=True)
+"""
+
+
+def test_no_variant_runs_another_variants_code_whatever_process_cached_it(tmp_path):
+    """Two variants differ in their constants only. Compiled each by a process of its own (each its first
+    compile), they had the same symbol names (module, name, argument types, the process's compile counter:
+    plant_period_packed[abi:v1]); a process that then compiled or loaded the drive variant and loaded the
+    sensor variant from the cache ran the drive variant's code for both (the sensor's readings never moved).
+    Each variant, in each process and order, must run its own code: its Python reference to the bit."""
+    pytest.importorskip("numba")
+    from test_kernel import CASE3, ELEMENTS
+
+    env = dict(os.environ, GRIND_KERNEL_CACHE=str(tmp_path / "cache"))
+    sensor, drive = ["sensor", ELEMENTS["sensor"]], ["drive", ELEMENTS["drive"]]
+    outputs = []
+    for order in ([sensor], [drive, sensor], [drive, sensor], [sensor, drive]):
+        # 1: compiles the sensor variant; 2: compiles the drive variant, then loads the sensor's (1's);
+        # 3 and 4: load both (written by two processes), in either order
+        r = subprocess.run([sys.executable, "-c", VARIANTS_IN_ORDER, str(CASE3), json.dumps(order)], cwd=ROOT,
+                           env=env, capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr[-3000:]
+        outputs.append(r.stdout.split())
+    assert outputs == [["sensor", "same"], ["drive", "same", "sensor", "same"], ["drive", "same", "sensor", "same"],
+                       ["sensor", "same", "drive", "same"]]
+
+
+def test_every_variants_copies_have_names_of_their_own():
+    """What keeps the variants' compiled symbols apart: each copy's qualified name names its variant, one name
+    per set of switches."""
+    import itertools
+
+    from plant_emulator import kernel as kn
+
+    names = {}
+    for sw in itertools.product((False, True), repeat=len(kn.SWITCH_NAMES)):
+        copies = kn._copies(sw, lambda f: f)
+        assert set(copies) == {f.__name__ for f in kn.KERNEL_FUNCTIONS}
+        for name, f in copies.items():
+            assert f.__name__ == name
+            names.setdefault(f.__qualname__, set()).add(sw)
+    assert len(names) == len(kn.KERNEL_FUNCTIONS) * 2 ** len(kn.SWITCH_NAMES)
