@@ -82,6 +82,8 @@ def code_fingerprint(functions) -> str:
                 else:
                     h.update(f"const {_value(c, todo)}\n".encode())
             for name in code.co_names:
+                if name.startswith("__") and name.endswith("__"):
+                    continue  # an attribute such as f.__name__, not the module's own __name__ (the module's name)
                 v = fn.__globals__.get(name)
                 if isinstance(v, types.ModuleType):
                     attrs = {a: getattr(v, a) for a in code.co_names if hasattr(v, a)}

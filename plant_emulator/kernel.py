@@ -269,8 +269,9 @@ KERNEL_FUNCTIONS = (_shape, sensor_substep, drive_substep, kinetic, stick_slip, 
 
 def cache_dir() -> Path:
     """Where the compiled kernel is cached: one directory per version of the kernel's code as this process
-    imported it (hil_core.ahead.code_fingerprint: not the files on disk, which may have changed since), and in
-    it one per variant (numba's cache tells the copies apart by their code, not by their constants)."""
+    imported it (hil_core.ahead.code_fingerprint: not the files on disk, which may have changed since; _copies
+    too, whose naming of the copies is part of the code compiled), and in it one per variant (numba's cache
+    tells the copies apart by their code, not by their constants)."""
     root = os.environ.get("GRIND_KERNEL_CACHE") or os.path.join(
         os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "grind-hil", "kernel")
     return Path(root) / code_fingerprint((*KERNEL_FUNCTIONS, _copies))
