@@ -199,6 +199,11 @@ def _finite_float_or_none(text: str) -> float | None:
     return v if _isfinite(v) else None
 
 
+# Heartbeat.extra's parser, made once: json.loads with hooks builds a JSONDecoder and its scanner per call (~8 us of
+# Python on Zenoh's thread per heartbeat here, more when cold). decode() parses what json.loads(text, **hooks) does:
+# a BOM or anything after the object is a ValueError from either.
+_EXTRA_DECODER = json.JSONDecoder(parse_constant=_nonfinite_to_none, parse_float=_finite_float_or_none)
+
 _MSG_ROLE = {MSG_JOINT_STATE: ROLE_PLANT, MSG_TORQUE_COMMAND: ROLE_CONTROLLER}
 
 
@@ -272,8 +277,7 @@ def decode(data: bytes, auth=None, expect_type: int | tuple[int, ...] | None = N
         extra: dict = {}
         if body_end > _HB.size:
             try:
-                extra = json.loads(bytes(data[_HB.size : body_end]).decode("utf-8"), parse_constant=_nonfinite_to_none,
-                                   parse_float=_finite_float_or_none)
+                extra = _EXTRA_DECODER.decode(bytes(data[_HB.size : body_end]).decode("utf-8"))
             except (UnicodeDecodeError, ValueError, RecursionError) as exc:
                 raise DecodeError("type", f"Heartbeat extra: {exc}") from None
             if not isinstance(extra, dict):

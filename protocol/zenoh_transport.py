@@ -20,9 +20,11 @@ Receive path (`rx`, default 'pull'): the control key (state or command) goes int
 blocks in; the sample is decoded, MAC-checked and filtered in the caller's (the loop's) thread, so a message
 costs one thread wake-up. Zenoh-Python's handlers have no recv(timeout): a timeout is a session-local wake
 sample (random 16-byte token + the call's generation) put on the same key by a lazy timer thread (_Waker);
-heartbeats arrive by callback into the base queue and wake a blocked recv() the same way. 'callback' is the
-earlier path: Zenoh's thread decodes, filters and queues, recv() waits on the queue (a second wake-up and a
-GIL hand-off per message; the pair's round trip p50 ~565 us against ~320 us pulled, 2-vCPU VM, 2026-12-16).
+heartbeats arrive by callback into the base queue and wake a blocked recv() the same way (unless its deadline is
+within HEARTBEAT_WAKE_SLACK_S: then it returns by itself and the next recv() takes the heartbeat first).
+'callback' is the earlier path: Zenoh's thread decodes, filters and queues, recv() waits on the queue (a second
+wake-up and a GIL hand-off per message; the pair's round trip p50 ~565 us against ~320 us pulled, 2-vCPU VM,
+2026-12-16).
 
 Authentication (`auth`, security.mode mac): every payload carries a 64-bit tag (protocol.codec), checked
 before anything is parsed, under the session key (protocol.session; the handshake's Hellos, under the rig
@@ -49,6 +51,15 @@ from protocol.transport import InboundFilterConfig, Transport
 from protocol.zenoh_config import DEFAULT_ENDPOINT, ZenohConfig  # noqa: F401  (re-exported)
 
 log = logging.getLogger(__name__)
+
+# rx='pull': a heartbeat that arrives while recv() is blocked in the ring with a deadline at most this far off does
+# not wake it (no wake sample put from Zenoh's thread, no extra pass of the caller's loop): the call returns by its
+# deadline anyway (then with the heartbeat) or with the control message first, and the next recv() takes the queued
+# heartbeat before anything else. So a heartbeat reaches the caller at most this much later (0.02 of
+# HEARTBEAT_PERIOD_S); a call blocked for longer (or forever) is woken as before. At 1-2 kHz the live plant's
+# wait for the answer is always within it.
+HEARTBEAT_WAKE_SLACK_S = 0.002
+_FOREVER = float("inf")  # _blocked_until when recv() is not blocked in the ring, or blocked without a deadline
 
 
 class _Waker:
@@ -151,9 +162,11 @@ class ZenohTransport(Transport):
             rx_keys = [self.keys.command if plant else self.keys.state, self.keys.heartbeat(role.peer.label)]
             self._pull = None
             self._held = None  # rx='pull': the message warm_recv() took, for the next recv()
+            self._blocked_until = _FOREVER  # rx='pull': the deadline (monotonic s) of a recv() blocked in the ring
             if self.config.rx == "pull":
                 # the control key into a ring (a full ring drops its oldest, never blocks Zenoh), taken by
-                # recv() in the caller's thread; heartbeats by callback as always (they also wake recv())
+                # recv() in the caller's thread; heartbeats by callback as always (they also wake a recv() not near
+                # its deadline)
                 self._waker = _Waker(self._wake)  # before the heartbeat callback can run
                 ring = zenoh.handlers.RingChannel(self.config.rx_ring_len)
                 self._pull = self.session.declare_subscriber(rx_keys[0], ring)
@@ -249,8 +262,11 @@ class ZenohTransport(Transport):
                 if self._closed or (timeout_s is not None and timeout_s <= 0.0):
                     return None
                 if gen is None:  # arm the timer once per call
-                    gen = self._waker.arm(None if timeout_s is None else time.monotonic() + timeout_s)
+                    deadline = None if timeout_s is None else time.monotonic() + timeout_s
+                    gen = self._waker.arm(deadline)
+                self._blocked_until = _FOREVER if deadline is None else deadline  # read by _on_heartbeat
                 sample = self._pull.recv()
+                self._blocked_until = _FOREVER
             payload = sample.payload.to_bytes()
             if payload.startswith(self._waker.token):
                 if int.from_bytes(payload[len(self._waker.token):], "little") == gen or self._closed:
@@ -297,8 +313,11 @@ class ZenohTransport(Transport):
             log.debug("wake: %s", exc)
 
     def _on_heartbeat(self, sample: zenoh.Sample) -> None:
+        """Queue the heartbeat; wake a recv() blocked in the ring unless its deadline is near
+        (HEARTBEAT_WAKE_SLACK_S). Not blocked (_FOREVER): woken as well, which a call about to block needs."""
         self._on_sample(sample)
-        self._wake(-1)
+        if self._blocked_until - time.monotonic() > HEARTBEAT_WAKE_SLACK_S:
+            self._wake(-1)
 
     # ---- Zenoh callbacks (Zenoh's threads) -----------------------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:

@@ -404,3 +404,60 @@ def test_pull_warm_recv_drops_what_it_held_at_a_session_change(endpoint, closing
     assert wait_until(lambda: (plant.warm_recv(), plant._held)[1] is not None)
     plant.adopt_session(0x1111, 0x2222)
     assert plant.recv(0.0) is None and plant.rejects.get("session") == 2
+
+
+def test_pull_heartbeat_wakes_a_blocked_recv_only_when_its_deadline_is_far(endpoint, closing):
+    """rx='pull': a heartbeat's callback queues it and puts the wake sample only when the recv() blocked in the
+    ring has more than HEARTBEAT_WAKE_SLACK_S left (or no deadline, or none is blocked); a call near its deadline
+    returns by itself. Then, live: a recv() blocked for long is woken by a heartbeat at once, and short recv()s
+    lose none of them, in order."""
+    from protocol import zenoh_transport as zt
+
+    plant = ZenohTransport("plant", ZenohConfig(listen_endpoints=[endpoint]))
+    closing(plant)
+    ctrl = ZenohTransport("controller", ZenohConfig(connect_endpoints=[endpoint]))
+    closing(ctrl)
+    assert ctrl.wait_for_peer(5.0) and plant.wait_for_peer(5.0)
+
+    wakes, samples = [], []
+    real_wake, real_on_sample = plant._wake, plant._on_sample
+    plant._wake, plant._on_sample = wakes.append, samples.append
+    try:
+        for until, woken in ((time.monotonic() + 0.5 * zt.HEARTBEAT_WAKE_SLACK_S, False),
+                             (time.monotonic() + 0.5, True), (zt._FOREVER, True)):
+            plant._blocked_until = until
+            wakes.clear()
+            plant._on_heartbeat("sample")
+            assert wakes == ([-1] if woken else []), until
+        assert samples == ["sample"] * 3  # queued (decoded, filtered) in every case
+    finally:
+        plant._wake, plant._on_sample = real_wake, real_on_sample
+        plant._blocked_until = zt._FOREVER
+
+    got = []
+    t = threading.Thread(target=lambda: got.append((plant.recv(5.0), time.monotonic())))
+    t.start()
+    time.sleep(0.2)
+    t_sent = time.monotonic()
+    ctrl.send(Heartbeat(CTRL_ID, 0, 0, ROLE_CONTROLLER, 1))
+    t.join(6.0)
+    assert isinstance(got[0][0], Heartbeat) and got[0][1] - t_sent < 2.0  # woken, not at the 5 s deadline
+
+    seqs = []
+    stop = threading.Event()
+
+    def short_recvs():  # the live plant's wait for the answer: deadlines well within the slack
+        while not stop.is_set():
+            m = plant.recv(0.001)
+            if type(m) is Heartbeat:
+                seqs.append(m.seq)
+
+    t = threading.Thread(target=short_recvs)
+    t.start()
+    for seq in range(1, 21):
+        ctrl.send(Heartbeat(CTRL_ID, seq, 0, ROLE_CONTROLLER, 1))
+        time.sleep(0.01)
+    assert wait_until(lambda: len(seqs) >= 20, 5.0)
+    stop.set()
+    t.join(5.0)
+    assert seqs == list(range(1, 21))
