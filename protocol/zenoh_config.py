@@ -69,6 +69,13 @@ class ZenohConfig(BaseModel):
         "they are checked when taken); a full ring drops its oldest sample uncounted, so it is sized for "
         "bursts of thousands within one loop period (a 250-frame fuzz burst lost a third in a 64-ring)",
     )  # fmt: skip
+    heartbeat_wake_slack_ms: float = Field(
+        default=2.0, ge=0.0, le=10.0,
+        description="rx='pull': a heartbeat arriving while recv() is blocked with at most this long left before its "
+        "deadline does not wake it (the call returns by its deadline or with the control message, and the next "
+        "recv() takes the heartbeat first: it reaches the loop at most this much later); 0: every heartbeat wakes "
+        "the blocked recv(), ms",
+    )
 
     @field_validator("listen_endpoints", "connect_endpoints")
     @classmethod

@@ -21,7 +21,7 @@ blocks in; the sample is decoded, MAC-checked and filtered in the caller's (the 
 costs one thread wake-up. Zenoh-Python's handlers have no recv(timeout): a timeout is a session-local wake
 sample (random 16-byte token + the call's generation) put on the same key by a lazy timer thread (_Waker);
 heartbeats arrive by callback into the base queue and wake a blocked recv() the same way (unless its deadline is
-within HEARTBEAT_WAKE_SLACK_S: then it returns by itself and the next recv() takes the heartbeat first).
+within heartbeat_wake_slack_ms: then it returns by itself and the next recv() takes the heartbeat first).
 'callback' is the earlier path: Zenoh's thread decodes, filters and queues, recv() waits on the queue (a second
 wake-up and a GIL hand-off per message; the pair's round trip p50 ~565 us against ~320 us pulled, 2-vCPU VM,
 2026-12-16).
@@ -52,13 +52,12 @@ from protocol.zenoh_config import DEFAULT_ENDPOINT, ZenohConfig  # noqa: F401  (
 
 log = logging.getLogger(__name__)
 
-# rx='pull': a heartbeat that arrives while recv() is blocked in the ring with a deadline at most this far off does
-# not wake it (no wake sample put from Zenoh's thread, no extra pass of the caller's loop): the call returns by its
-# deadline anyway (then with the heartbeat) or with the control message first, and the next recv() takes the queued
-# heartbeat before anything else. So a heartbeat reaches the caller at most this much later (0.02 of
-# HEARTBEAT_PERIOD_S); a call blocked for longer (or forever) is woken as before. At 1-2 kHz the live plant's
-# wait for the answer is always within it.
-HEARTBEAT_WAKE_SLACK_S = 0.002
+# rx='pull' (ZenohConfig.heartbeat_wake_slack_ms): a heartbeat that arrives while recv() is blocked in the ring with
+# its deadline at most this far off does not wake it (no wake sample put from Zenoh's thread, no extra pass of the
+# caller's loop): the call returns by its deadline anyway (then with the heartbeat) or with the control message
+# first, and the next recv() takes the queued heartbeat before anything else. So a heartbeat reaches the caller at
+# most this much later (the default 2 ms: 0.02 of HEARTBEAT_PERIOD_S); a call blocked for longer (or forever) is
+# woken as before. At 1-2 kHz the live plant's wait for the answer is always within it.
 _FOREVER = float("inf")  # _blocked_until when recv() is not blocked in the ring, or blocked without a deadline
 
 
@@ -163,6 +162,7 @@ class ZenohTransport(Transport):
             self._pull = None
             self._held = None  # rx='pull': the message warm_recv() took, for the next recv()
             self._blocked_until = _FOREVER  # rx='pull': the deadline (monotonic s) of a recv() blocked in the ring
+            self._hb_wake_slack_s = self.config.heartbeat_wake_slack_ms * 1e-3
             if self.config.rx == "pull":
                 # the control key into a ring (a full ring drops its oldest, never blocks Zenoh), taken by
                 # recv() in the caller's thread; heartbeats by callback as always (they also wake a recv() not near
@@ -314,9 +314,9 @@ class ZenohTransport(Transport):
 
     def _on_heartbeat(self, sample: zenoh.Sample) -> None:
         """Queue the heartbeat; wake a recv() blocked in the ring unless its deadline is near
-        (HEARTBEAT_WAKE_SLACK_S). Not blocked (_FOREVER): woken as well, which a call about to block needs."""
+        (heartbeat_wake_slack_ms). Not blocked (_FOREVER): woken as well, which a call about to block needs."""
         self._on_sample(sample)
-        if self._blocked_until - time.monotonic() > HEARTBEAT_WAKE_SLACK_S:
+        if self._blocked_until - time.monotonic() > self._hb_wake_slack_s:
             self._wake(-1)
 
     # ---- Zenoh callbacks (Zenoh's threads) -----------------------------------------------------

@@ -408,9 +408,9 @@ def test_pull_warm_recv_drops_what_it_held_at_a_session_change(endpoint, closing
 
 def test_pull_heartbeat_wakes_a_blocked_recv_only_when_its_deadline_is_far(endpoint, closing):
     """rx='pull': a heartbeat's callback queues it and puts the wake sample only when the recv() blocked in the
-    ring has more than HEARTBEAT_WAKE_SLACK_S left (or no deadline, or none is blocked); a call near its deadline
-    returns by itself. Then, live: a recv() blocked for long is woken by a heartbeat at once, and short recv()s
-    lose none of them, in order."""
+    ring has more than transport.zenoh.heartbeat_wake_slack_ms left (or no deadline, or none is blocked); a call
+    near its deadline returns by itself. Then, live: a recv() blocked for long is woken by a heartbeat at once,
+    and short recv()s lose none of them, in order."""
     from protocol import zenoh_transport as zt
 
     plant = ZenohTransport("plant", ZenohConfig(listen_endpoints=[endpoint]))
@@ -423,7 +423,7 @@ def test_pull_heartbeat_wakes_a_blocked_recv_only_when_its_deadline_is_far(endpo
     real_wake, real_on_sample = plant._wake, plant._on_sample
     plant._wake, plant._on_sample = wakes.append, samples.append
     try:
-        for until, woken in ((time.monotonic() + 0.5 * zt.HEARTBEAT_WAKE_SLACK_S, False),
+        for until, woken in ((time.monotonic() + 0.5 * plant._hb_wake_slack_s, False),
                              (time.monotonic() + 0.5, True), (zt._FOREVER, True)):
             plant._blocked_until = until
             wakes.clear()
@@ -461,3 +461,22 @@ def test_pull_heartbeat_wakes_a_blocked_recv_only_when_its_deadline_is_far(endpo
     stop.set()
     t.join(5.0)
     assert seqs == list(range(1, 21))
+
+
+def test_pull_heartbeat_wake_slack_zero_wakes_every_time(endpoint):
+    """heartbeat_wake_slack_ms: 0 is the old path (every heartbeat wakes the blocked recv()); out of range is
+    refused by the config."""
+    from protocol import zenoh_transport as zt
+
+    plant = ZenohTransport("plant", ZenohConfig(listen_endpoints=[endpoint], heartbeat_wake_slack_ms=0.0))
+    try:
+        wakes = []
+        plant._wake, plant._on_sample = wakes.append, lambda sample: None
+        plant._blocked_until = time.monotonic() + 0.0005
+        plant._on_heartbeat("sample")
+        assert wakes == [-1]
+        plant._blocked_until = zt._FOREVER
+    finally:
+        plant.close()
+    with pytest.raises(ValidationError, match="heartbeat_wake_slack_ms"):
+        ZenohConfig(heartbeat_wake_slack_ms=11.0)
