@@ -171,6 +171,7 @@ class ZenohTransport(Transport):
                 ring = zenoh.handlers.RingChannel(self.config.rx_ring_len)
                 self._pull = self.session.declare_subscriber(rx_keys[0], ring)
                 self._pull_type = self._rx_types[rx_keys[0]]
+                self._hb_rx_types = self._rx_types[rx_keys[1]]
                 self._subscribers = [self._pull, self.session.declare_subscriber(rx_keys[1], self._on_heartbeat)]
             else:
                 self._subscribers = [self.session.declare_subscriber(k, self._on_sample) for k in rx_keys]
@@ -315,7 +316,12 @@ class ZenohTransport(Transport):
     def _on_heartbeat(self, sample: zenoh.Sample) -> None:
         """Queue the heartbeat; wake a recv() blocked in the ring unless its deadline is near
         (heartbeat_wake_slack_ms). Not blocked (_FOREVER): woken as well, which a call about to block needs."""
-        self._on_sample(sample)
+        try:  # _on_sample with the key's types bound: the subscription is on this one key
+            payload = sample.payload.to_bytes()
+        except Exception as exc:
+            self.filter.reject("length", exc)
+            return
+        self._deliver((self._hb_rx_types, payload))
         if self._blocked_until - time.monotonic() > self._hb_wake_slack_s:
             self._wake(-1)
 

@@ -411,6 +411,7 @@ def test_pull_heartbeat_wakes_a_blocked_recv_only_when_its_deadline_is_far(endpo
     ring has more than transport.zenoh.heartbeat_wake_slack_ms left (or no deadline, or none is blocked); a call
     near its deadline returns by itself. Then, live: a recv() blocked for long is woken by a heartbeat at once,
     and short recv()s lose none of them, in order."""
+    from protocol import codec
     from protocol import zenoh_transport as zt
 
     plant = ZenohTransport("plant", ZenohConfig(listen_endpoints=[endpoint]))
@@ -419,19 +420,24 @@ def test_pull_heartbeat_wakes_a_blocked_recv_only_when_its_deadline_is_far(endpo
     closing(ctrl)
     assert ctrl.wait_for_peer(5.0) and plant.wait_for_peer(5.0)
 
-    wakes, samples = [], []
-    real_wake, real_on_sample = plant._wake, plant._on_sample
-    plant._wake, plant._on_sample = wakes.append, samples.append
+    class Sample:  # what the callback reads of a zenoh.Sample
+        class payload:
+            to_bytes = staticmethod(lambda: b"hb")
+
+    wakes, items = [], []
+    real_wake, real_deliver = plant._wake, plant._deliver
+    plant._wake, plant._deliver = wakes.append, items.append
     try:
         for until, woken in ((time.monotonic() + 0.5 * plant._hb_wake_slack_s, False),
                              (time.monotonic() + 0.5, True), (zt._FOREVER, True)):
             plant._blocked_until = until
             wakes.clear()
-            plant._on_heartbeat("sample")
+            plant._on_heartbeat(Sample)
             assert wakes == ([-1] if woken else []), until
-        assert samples == ["sample"] * 3  # queued (decoded, filtered) in every case
+        # decoded, filtered and queued in every case, as the heartbeat key's types
+        assert items == [((codec.MSG_HEARTBEAT, codec.MSG_HELLO), b"hb")] * 3
     finally:
-        plant._wake, plant._on_sample = real_wake, real_on_sample
+        plant._wake, plant._deliver = real_wake, real_deliver
         plant._blocked_until = zt._FOREVER
 
     got = []
@@ -471,9 +477,12 @@ def test_pull_heartbeat_wake_slack_zero_wakes_every_time(endpoint):
     plant = ZenohTransport("plant", ZenohConfig(listen_endpoints=[endpoint], heartbeat_wake_slack_ms=0.0))
     try:
         wakes = []
-        plant._wake, plant._on_sample = wakes.append, lambda sample: None
+        plant._wake, plant._deliver = wakes.append, lambda item: None
         plant._blocked_until = time.monotonic() + 0.0005
-        plant._on_heartbeat("sample")
+        plant._on_heartbeat(None)  # no payload: rejected as "length", and still no crash
+        assert wakes == [] and plant.filter.rejects.get("length") == 1
+        plant._blocked_until = time.monotonic() + 0.0005
+        plant._on_heartbeat(type("S", (), {"payload": type("P", (), {"to_bytes": staticmethod(lambda: b"x")})}))
         assert wakes == [-1]
         plant._blocked_until = zt._FOREVER
     finally:

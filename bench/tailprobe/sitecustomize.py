@@ -6,7 +6,7 @@ wait, the plant's cycle, send, wait for the answer and message handling, the con
 send, both sides' heartbeat send and receive callback) to stamp time.monotonic_ns() into preallocated arrays, and
 writes PREFIX_<role>_<pid>.npz at exit (the heartbeat callback split into its decode + queue and its wake put).
 TP_DROP_HB_AFTER=N drops the heartbeats received after the first N (an experiment: what heartbeats cost the
-loop); TP_STREAM_PERIOD=S sets the streamed outputs' flush period (1000: no flush in a short run). TAILPROBE_SCHED=1
+loop); TP_HB_WAKE_ALWAYS=1 wakes the blocked receive on every heartbeat (transport.zenoh.heartbeat_wake_slack_ms 0); TP_STREAM_PERIOD=S sets the streamed outputs' flush period (1000: no flush in a short run). TAILPROBE_SCHED=1
 adds the loop thread's schedstat (run and runqueue-wait ns) and getrusage (minor faults, context switches) per cycle: ~10 us a cycle more. Both processes read the same
 CLOCK_MONOTONIC, so the spans join across them by state seq. bench/tailprobe/report.py reads the files:
 
@@ -22,6 +22,7 @@ if os.environ.get("TAILPROBE"):
     import atexit, resource, threading, time, gc
     import numpy as np
     _now = time.monotonic_ns
+    _INF = float("inf")
     PFX = os.environ["TAILPROBE"]
     N = int(os.environ.get("TAILPROBE_N", "50000"))
     _fds = threading.local()
@@ -58,6 +59,7 @@ if os.environ.get("TAILPROBE"):
         hbi = [0]
         ohb = zt.ZenohTransport._on_heartbeat
         drop_after = int(os.environ.get("TP_DROP_HB_AFTER", "0") or 0)
+        wake_always = bool(os.environ.get("TP_HB_WAKE_ALWAYS"))
         def onhb(self, sample):
             if drop_after and hbi[0] >= drop_after:
                 hbi[0] += 1
@@ -65,7 +67,10 @@ if os.environ.get("TAILPROBE"):
             t0 = _now()
             self._on_sample(sample)
             t1 = _now()
-            self._wake(-1)
+            # the transport's own rule (heartbeat_wake_slack_ms) where it has one: no wake near the deadline;
+            # TP_HB_WAKE_ALWAYS=1: wake on every heartbeat (as heartbeat_wake_slack_ms: 0)
+            if wake_always or getattr(self, "_blocked_until", _INF) - time.monotonic() > getattr(self, "_hb_wake_slack_s", -1.0):
+                self._wake(-1)
             i = hbi[0]
             if i < len(HB):
                 HB[i] = (t0, _now(), t1)
