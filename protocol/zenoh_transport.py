@@ -266,8 +266,10 @@ class ZenohTransport(Transport):
                     deadline = None if timeout_s is None else time.monotonic() + timeout_s
                     gen = self._waker.arm(deadline)
                 self._blocked_until = _FOREVER if deadline is None else deadline  # read by _on_heartbeat
-                sample = self._pull.recv()
-                self._blocked_until = _FOREVER
+                try:
+                    sample = self._pull.recv()
+                finally:  # a stale deadline would hold back every later heartbeat's wake
+                    self._blocked_until = _FOREVER
             payload = sample.payload.to_bytes()
             if payload.startswith(self._waker.token):
                 if int.from_bytes(payload[len(self._waker.token):], "little") == gen or self._closed:
