@@ -70,11 +70,12 @@ class ZenohConfig(BaseModel):
         "bursts of thousands within one loop period (a 250-frame fuzz burst lost a third in a 64-ring)",
     )  # fmt: skip
     heartbeat_wake_slack_ms: float = Field(
-        default=2.0, ge=0.0, le=10.0,
+        default=0.0, ge=0.0, le=10.0,
         description="rx='pull': a heartbeat arriving while recv() is blocked with at most this long left before its "
         "deadline does not wake it (the call returns by its deadline or with the control message, and the next "
-        "recv() takes the heartbeat first: it reaches the loop at most this much later); 0: every heartbeat wakes "
-        "the blocked recv(), ms",
+        "recv() takes the heartbeat first: it reaches the loop at most this much later); 0 (default): every "
+        "heartbeat wakes the blocked recv(); 2 was measured at 2 kHz without a gain beyond the round-to-round "
+        "noise (docs/plant.md), ms",
     )
 
     @field_validator("listen_endpoints", "connect_endpoints")

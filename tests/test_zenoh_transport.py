@@ -418,7 +418,7 @@ def test_pull_heartbeat_wakes_a_blocked_recv_only_when_its_deadline_is_far(endpo
     from protocol import codec
     from protocol import zenoh_transport as zt
 
-    plant = ZenohTransport("plant", ZenohConfig(listen_endpoints=[endpoint]))
+    plant = ZenohTransport("plant", ZenohConfig(listen_endpoints=[endpoint], heartbeat_wake_slack_ms=2.0))
     closing(plant)
     ctrl = ZenohTransport("controller", ZenohConfig(connect_endpoints=[endpoint]))
     closing(ctrl)
@@ -474,8 +474,8 @@ def test_pull_heartbeat_wakes_a_blocked_recv_only_when_its_deadline_is_far(endpo
 
 
 def test_pull_heartbeat_wake_slack_zero_wakes_every_time(endpoint):
-    """heartbeat_wake_slack_ms: 0 is the old path (every heartbeat wakes the blocked recv()); out of range is
-    refused by the config."""
+    """heartbeat_wake_slack_ms: 0 (the default) is the old path (every heartbeat wakes the blocked recv()); out of
+    range is refused by the config."""
     from protocol import zenoh_transport as zt
 
     plant = ZenohTransport("plant", ZenohConfig(listen_endpoints=[endpoint], heartbeat_wake_slack_ms=0.0))
