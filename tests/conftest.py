@@ -47,6 +47,18 @@ if not os.environ.get("GRIND_KEY_PATH"):
     os.environ[KEY_PATH_ENV] = str(ephemeral_key_file())
 
 
+def sim_refusal_err(config, overrides, capsys) -> str:
+    """`grind sim CONFIG --set O ...` must refuse the overrides with exit 2: its stderr (the caller checks that it
+    names the key in one line)."""
+    from grind.cli import main
+
+    args = ["sim", str(config)]
+    for o in overrides:
+        args += ["--set", o]
+    assert main(args) == 2
+    return capsys.readouterr().err
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that nothing listens on right now."""
     with socket.socket() as s:

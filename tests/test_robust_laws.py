@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import CONFIGS
+from conftest import CONFIGS, sim_refusal_err
 
 from controller.calibration import ForceTare
 from controller.law import make_law, plant_sensor_delay_s
@@ -1006,11 +1006,7 @@ def test_release_leaves_the_lump_as_it_was():
     ([GEARS, "control.force_limit.release_scale=half"], "control.force_limit.release_scale"),
 ])
 def test_cli_names_the_bad_release_keys(overrides, key, capsys):
-    args = ["sim", str(CONFIGS / INDUSTRIAL)]
-    for o in overrides:
-        args += ["--set", o]
-    assert main(args) == 2
-    err = capsys.readouterr().err
+    err = sim_refusal_err(CONFIGS / INDUSTRIAL, overrides, capsys)
     assert key in err and len(err.strip().splitlines()) == 1
 
 
@@ -1153,11 +1149,7 @@ def test_surface_falling_leaves_the_lump_as_it_was():
      "control.force_limit.ripple_periodic"),
 ])
 def test_cli_names_the_bad_falling_keys(overrides, key, capsys):
-    args = ["sim", str(CONFIGS / INDUSTRIAL)]
-    for o in overrides:
-        args += ["--set", o]
-    assert main(args) == 2
-    err = capsys.readouterr().err
+    err = sim_refusal_err(CONFIGS / INDUSTRIAL, overrides, capsys)
     assert key in err and len(err.strip().splitlines()) == 1
 
 

@@ -5,12 +5,11 @@ loop's push for the uncompensated share taken out at the near wall")."""
 
 import numpy as np
 import pytest
-from conftest import CONFIGS
+from conftest import CONFIGS, sim_refusal_err
 from test_robust_laws import F_NMAX, F_NOM, INDUSTRIAL, RATE, industrial
 
 from controller.law import ForceLimitLaw, RobotState, make_law
 from controller.law_kernel import task_torque
-from grind.cli import main
 from hil_core.arm import arm_terms, inverse_kinematics, jacobian, mass_matrix
 from hil_core.config_load import load_config
 
@@ -121,9 +120,5 @@ def test_uncompensated_push_taken_out_meets_the_pits_gouge_at_96_percent():
     ([RATE, "control.position_integral_rad_s=0", f"{KEY}=1"], KEY),
 ])
 def test_cli_names_the_bad_uncompensated_keys(overrides, key, capsys):
-    args = ["sim", str(CONFIGS / INDUSTRIAL)]
-    for o in overrides:
-        args += ["--set", o]
-    assert main(args) == 2
-    err = capsys.readouterr().err
+    err = sim_refusal_err(CONFIGS / INDUSTRIAL, overrides, capsys)
     assert key in err and len(err.strip().splitlines()) == 1
