@@ -802,6 +802,12 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         # the limit's depth error (the depth at the cap less the measured one) taken cap_gain times stiffens it
         # there only, and shortens the stale J^T F's approach time constant (k_c T / (m kp)) by as much
         self.cap_gain = cap_gain
+        # ... with the depth in that error predicted to when this command acts (cap_gain_prediction, a Smith
+        # predictor): the measured depth is the tool's depth sensor_delay_s ago, and the command acts (delay + 1/2)
+        # periods from now; the tool's own motion over both (the encoders see it now, the reading does not yet) is
+        # added, so the gain acts on the encoders' fresh position and not through the reading's age. At rest the two
+        # agree (the same fixed point as cap_gain alone); 0 = the measured depth
+        self.cap_gain_prediction = 0.0
         self._z_hist: list[tuple[float, float]] = []  # (t, z), newest last, covering sensor_delay_s
         # the gears' release where the contact goes (gear_stiffness_Nm_per_rad): the encoders are on the motor side,
         # so under the nominal force the tool stands n^T J K^-1 J^T F behind what the controller sees, and the
@@ -1092,6 +1098,14 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         S_pred_mm = (S_m - self.edge_prediction * v_adv * age) * 1e3
         return Fn * self.model.forces(S_pred_mm)[0] / self.model.forces(S_m * 1e3)[0]
 
+    def _cap_predicted_depth_m(self, S_m: float, z: float, z_then: float, vz: float, dt: float) -> float:
+        """The tool's depth when this cycle's command acts, m, as the limit's depth error with cap_gain takes it
+        (cap_gain_prediction p): S_m + p ((z - z_then) + vz (delay + 1/2) dt), S_m the depth the reading says (the
+        tool's at z_then, the reading's age ago), z and vz the encoders' position and velocity along n now. The
+        surface is taken as still (its advance is the horizon's, in the limit itself)."""
+        ahead = (self.delay + 0.5) * dt
+        return S_m + self.cap_gain_prediction * ((z - z_then) + vz * ahead)
+
     def _shift(self, s, dt, z, vz, zd, vzd, Fn):
         if self.gear_compliance is None:
             out = self._shift_to(s, dt, z, vz, zd, vzd, Fn)
@@ -1141,7 +1155,8 @@ class ForceLimitLaw(ShiftedReferenceLaw):
             v_adv = min(self.vs, 0.0)
             z_lim = self.zs + v_adv * self.horizon_s + self.depth_cap_m
             if self.cap_gain != 1.0:
-                z_lim += (self.cap_gain - 1.0) * (self.depth_cap_m - S_m)
+                S_err = S_m if self.cap_gain_prediction == 0.0 else self._cap_predicted_depth_m(S_m, z, z_then, vz, dt)
+                z_lim += (self.cap_gain - 1.0) * (self.depth_cap_m - S_err)
             z_ref, w = _smooth_min(zd, z_lim, self.blend)
             v_lim = self.vs
         v_ref = (1.0 - w) * vzd + w * v_lim
@@ -1391,6 +1406,12 @@ class ForceLimitConfig(Section):
     cap_gain: float = Field(1.0, ge=1.0, le=10.0, description="-, the limit's depth error (depth at F_nmax less "
                             "the measured depth) taken this many times: the position loop's stiffness along n this "
                             "many times at the cap only (1 = as the depth says)")
+    cap_gain_prediction: float = Field(0.0, ge=0.0, le=1.5, description="-, with cap_gain > 1: the depth in the "
+                                       "limit's depth error predicted to when this command acts (a Smith "
+                                       "predictor): the measured depth plus this times the tool's own motion "
+                                       "since the reading's time (sensor_delay_s) and over the command's delay "
+                                       "(its velocity x (command_delay_cycles + 1/2) periods); 0 = the measured "
+                                       "depth, as old as the reading")
     horizon_includes_sensor_delay: bool = Field(False, description="the advancing surface predicted across the "
                                                 "force reading's age (sensor_delay_s) as well as the command delay")
     cap_regulation_per_s: float = Field(0.0, ge=0.0, le=100.0, description="1/s, the cap's own regulation: while the "
@@ -1472,6 +1493,7 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         surface_filter=ForceFilter.spindle_notch(f, c.period_s, spindle_hz(cfg)) if f.surface_notch_spindle else None,
         **common)
     law.edge_prediction = f.cap_edge_prediction
+    law.cap_gain_prediction = f.cap_gain_prediction
     law.cap_carry, law.cap_carry_gain = f.cap_regulation_carry, f.cap_regulation_carry_gain
     law.cap_learned_N = f.cap_regulation_learned_N
     law.edge_deadband_mps = f.cap_edge_deadband_mm_s * 1e-3

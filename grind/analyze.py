@@ -39,13 +39,13 @@ from protocol.registry import resolve_hook
 
 
 def sampled_loop(m: float, k_c: float, T: float, delay: int, sensor_delay: int, *, Kx: float, Kv: float,
-                 Kxs: float = 0.0, KI: float = 0.0, kI: float | None = None) -> np.ndarray:
+                 Kxs: float = 0.0, KI: float = 0.0, kI: float | None = None, damping: float = 0.0) -> np.ndarray:
     """Closed-loop transition matrix of the sampled normal dynamics m x'' = u - k_c x under
     u_k = Kx x_k + Kv v_k + Kxs x_{k-ds} + KI I_k, held (ZOH) and applied `delay` periods after its sample;
     x_{k-ds} is what the force reading says (the sensor chain's delay, ds = sensor_delay periods) and
-    I_{k+1} = I_k + kI x_{k-ds} an optional integrator (kI None: none). State
-    [x, v, x_{k-1}..x_{k-ds}, I, u_{k-1}..u_{k-d}]."""
-    A = np.array([[0.0, 1.0], [-k_c / m, 0.0]])
+    I_{k+1} = I_k + kI x_{k-ds} an optional integrator (kI None: none); damping (N s/m) a dashpot on the tool.
+    State [x, v, x_{k-1}..x_{k-ds}, I, u_{k-1}..u_{k-d}]."""
+    A = np.array([[0.0, 1.0], [-k_c / m, -damping / m]])
     Maug = np.zeros((3, 3))
     Maug[:2, :2] = A
     Maug[:2, 2] = [0.0, 1.0 / m]
@@ -344,16 +344,68 @@ class LoopContext:
     lowpass_order: int
 
 
+def cap_loop(m: float, k_c: float, kp: float, kv: float, T: float, delay: int, sensor_delay: int, *,
+             ratio: float, cap_gain: float = 1.0, prediction: float = 0.0) -> dict:
+    """force_limit's normal loop at the cap, linearised, as sampled_loop's gains (u = Kx x + Kv v + Kxs x_s): the
+    reference is the estimated surface x_s - S_m plus the depth at the cap, S_m = ratio x_s the depth the reading
+    says (ratio = k_c / k_m), and with cap_gain G (G - 1) x (the depth at the cap - S) more, S = S_m or with
+    cap_gain_prediction p the depth predicted to when the command acts, S_m + p ((x - x_s) + v (delay + 1/2) T);
+    the reference's velocity (the surface's) (1 - ratio) v. tau_bar = k_c x_s is not in these gains: the caller
+    adds it (the full loop) or takes it as the dashpot k_c x the reading's age on the tool (the slow loop, below
+    the contact's resonance: what the cap's gain acts through)."""
+    g, ahead = cap_gain - 1.0, (delay + 0.5) * T
+    return {"Kx": -m * kp * (1.0 + g * prediction), "Kv": -m * kv * ratio - m * kp * g * prediction * ahead,
+            "Kxs": m * kp * ((1.0 - ratio) - g * (ratio - prediction))}
+
+
+def loop_phase_margin_deg(m: float, damping: float, T: float, delay: int, sensor_delay: int, *, Kx: float,
+                          Kv: float, Kxs: float, n: int = 20000) -> float | None:
+    """The phase margin of sampled_loop's loop (no spring, a dashpot) broken at the command, deg: L(z) = -(Kx Px +
+    Kv Pv + Kxs z^-ds Px) z^-delay, (Px, Pv) = (zI - Ad)^-1 Bd the ZOH plant from the command to the sampled
+    position and velocity; the smallest 180 deg + arg L over the frequencies (up to Nyquist) where |L| = 1.
+    None: |L| never crosses 1."""
+    A = np.array([[0.0, 1.0], [0.0, -damping / m]])
+    Maug = np.zeros((3, 3))
+    Maug[:2, :2] = A
+    Maug[:2, 2] = [0.0, 1.0 / m]
+    E = expm(Maug * T)
+    Ad, Bd = E[:2, :2], E[:2, 2]
+    th = np.linspace(1e-4, math.pi, n)  # w T
+    z = np.exp(1j * th)
+    det = (z - Ad[0, 0]) * (z - Ad[1, 1]) - Ad[0, 1] * Ad[1, 0]
+    Px = ((z - Ad[1, 1]) * Bd[0] + Ad[0, 1] * Bd[1]) / det
+    Pv = (Ad[1, 0] * Bd[0] + (z - Ad[0, 0]) * Bd[1]) / det
+    L = -(Kx * Px + Kv * Pv + Kxs * z ** (-sensor_delay) * Px) * z ** (-delay)
+    mag = np.abs(L)
+    cross = np.nonzero(np.diff(np.sign(mag - 1.0)) != 0)[0]
+    if len(cross) == 0:
+        return None
+    pm = [(math.degrees(float(np.angle(L[i]))) + 180.0 + 180.0) % 360.0 - 180.0 for i in cross]
+    return float(min(pm))
+
+
 def force_limit_at_cap(cfg: Config, loop: LoopContext) -> dict:
-    """`force_limit` linearised at the cap (module docstring): the position loop with kp, kv scaled by k_c/k_m."""
-    c = cfg.control
+    """`force_limit` linearised at the cap (module docstring): the position loop with kp, kv scaled by k_c/k_m, and
+    with cap_gain (and cap_gain_prediction) the limit's depth error taken that many times."""
+    c, f = cfg.control, cfg.control.force_limit
     m_n, k_cap, T, d, ds = loop.m_n, loop.k_cap, loop.T, loop.delay, loop.sensor_delay
     model = ContactParams.from_config(cfg.contact_model(), cfg.workpiece.feed_speed_mps)
     k_m = model.stiffness_N_per_m(model.depth_for_force(c.F_nmax_N))
 
-    def rho(ratio):  # the estimated surface's velocity is fed forward too: both gains scale with the ratio
-        return spectral_radius(shifted_reference_loop(m_n, k_cap, c.kp, c.kv, T, d, ref_gain=1.0 - ratio,
-                                                      vel_ref_gain=1.0 - ratio, sensor_delay=ds))
+    def gains(ratio, G=f.cap_gain, p=f.cap_gain_prediction, delay=d):
+        return cap_loop(m_n, k_cap, c.kp, c.kv, T, delay, ds, ratio=ratio, cap_gain=G, prediction=p)
+
+    def rho(ratio, **kw):  # the full loop: J^T F of the stale reading, the contact's spring
+        g = gains(ratio, **kw)
+        g["Kxs"] += k_cap
+        return spectral_radius(sampled_loop(m_n, k_cap, T, kw.get("delay", d), ds, **g))
+
+    def dashpot(delay):  # the slow loop: J^T F of the reading (delay + 1/2 periods + its age old) as a dashpot
+        return k_cap * ((delay + 0.5) * T + plant_sensor_delay_s(cfg))
+
+    def rho_slow(ratio, G, p, delay):
+        return spectral_radius(sampled_loop(m_n, 0.0, T, delay, ds, damping=dashpot(delay),
+                                            **gains(ratio, G=G, p=p, delay=delay)))
 
     ratio = k_cap / k_m
     lo, hi = ratio, 1e3  # the largest k_c/k_m still stable, from the configured model up
@@ -361,11 +413,44 @@ def force_limit_at_cap(cfg: Config, loop: LoopContext) -> dict:
         for _ in range(60):
             mid = 0.5 * (lo + hi)
             lo, hi = (mid, hi) if rho(mid) < 1.0 else (lo, mid)
+
+    def largest_gain(p, delay, pm_min=None):  # the largest cap_gain (1-100) of the slow loop stable (or with
+        # this phase margin at least) with this prediction at this delay
+
+        def ok(G):
+            if pm_min is None:
+                return rho_slow(ratio, G, p, delay) < 1.0
+            pm = loop_phase_margin_deg(m_n, dashpot(delay), T, delay, ds, **gains(ratio, G=G, p=p, delay=delay))
+            return rho_slow(ratio, G, p, delay) < 1.0 and (pm is None or pm >= pm_min)
+
+        if not ok(1.0):
+            return None
+        g_lo, g_hi = 1.0, 100.0
+        if ok(g_hi):
+            return g_hi
+        for _ in range(40):
+            mid = 0.5 * (g_lo + g_hi)
+            g_lo, g_hi = (mid, g_hi) if ok(mid) else (g_lo, mid)
+        return g_lo
+
+    cap = {}
+    for delay in (d, d + 1):  # as configured and one cycle more
+        pm = {p: loop_phase_margin_deg(m_n, dashpot(delay), T, delay, ds, **gains(ratio, p=p, delay=delay))
+              for p in (f.cap_gain_prediction, 0.0)}
+        cap[f"delay_{delay}"] = {
+            "spectral_radius_full": rho(ratio, delay=delay),
+            "dashpot_Ns_per_m": dashpot(delay),
+            "spectral_radius": rho_slow(ratio, f.cap_gain, f.cap_gain_prediction, delay),
+            "phase_margin_deg": pm[f.cap_gain_prediction], "phase_margin_deg_unpredicted": pm[0.0],
+            "largest_cap_gain_45deg": largest_gain(f.cap_gain_prediction, delay, 45.0),
+            "largest_cap_gain_45deg_unpredicted": largest_gain(0.0, delay, 45.0),
+        }
     return {"limit_loop": {
         "law": "force_limit", "contact_stiffness_N_per_m": k_cap, "model_stiffness_N_per_m": k_m,
         "effective_kp": c.kp * ratio, "effective_kv": c.kv * ratio, "spectral_radius": rho(ratio),
         "stable": rho(ratio) < 1.0,
         "stiffness_ratio": ratio, "largest_stable_stiffness_ratio": lo if rho(ratio) < 1.0 else None,
+        "cap_gain": f.cap_gain, "cap_gain_prediction": f.cap_gain_prediction, "cap_loop": cap,
     }}
 
 
@@ -379,6 +464,18 @@ def force_limit_report(ll: dict) -> list[str]:
     if ll["largest_stable_stiffness_ratio"] is not None:
         lines.append(f"  stable while the true contact is at most {ll['largest_stable_stiffness_ratio']:.3g}x "
                      "as stiff as the model")
+    def fmt(x, unit=""):
+        return "-" if x is None else f"{x:.3g}{unit}"
+
+    for key, c in ll.get("cap_loop", {}).items():
+        lines.append(
+            f"  cap loop (J^T F as a dashpot of {c['dashpot_Ns_per_m']:.4g} N s/m), cap_gain {ll['cap_gain']:g}, "
+            f"prediction {ll['cap_gain_prediction']:g}, command delay {key.split('_')[1]} cycle(s): spectral radius "
+            f"{c['spectral_radius']:.4f}, phase margin {fmt(c['phase_margin_deg'], ' deg')} (without the prediction "
+            f"{fmt(c['phase_margin_deg_unpredicted'], ' deg')}); the largest cap_gain with 45 deg "
+            f"{fmt(c['largest_cap_gain_45deg'])} (without the prediction "
+            f"{fmt(c['largest_cap_gain_45deg_unpredicted'])}); the full loop's spectral radius "
+            f"{c['spectral_radius_full']:.4f}")
     return lines
 
 
