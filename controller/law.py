@@ -439,6 +439,11 @@ class ShiftedReferenceLaw(PathLaw):
             i_t = -self._ix * ny + self._iy * nx
             self._ix, self._iy = lim_in * nx - i_t * ny, lim_in * ny + i_t * nx
 
+    def _cap_integral_scale(self) -> float:
+        """The share of the normal error at the cap the position integral's pull-back takes (ForceLimitLaw: less
+        with a predicted cap gain)."""
+        return 1.0
+
     def _position_integral(self, ex: float, ey: float, dt: float) -> tuple[float, float]:
         if self.ki <= 0.0 or self._retract is not None:
             self._ix = self._iy = 0.0
@@ -456,7 +461,7 @@ class ShiftedReferenceLaw(PathLaw):
             nx, ny = self.frame.nx, self.frame.ny
             en = ex * nx + ey * ny
             # at the cap only what pulls the tool back (the force above the limit) is integrated
-            en = en * (1.0 - self._engaged) + min(en, 0.0) * self._engaged
+            en = en * (1.0 - self._engaged) + min(en, 0.0) * self._engaged * self._cap_integral_scale()
             et = -ex * ny + ey * nx
             ex, ey = en * nx - et * ny, en * ny + et * nx
         lim = self.integral_limit_mps2 / self.ki
@@ -808,6 +813,12 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         # added, so the gain acts on the encoders' fresh position and not through the reading's age. At rest the two
         # agree (the same fixed point as cap_gain alone); 0 = the measured depth
         self.cap_gain_prediction = 0.0
+        # the surface's estimated advance over the same age predicted too (cap_gain_surface; one-sided, as the
+        # limit's): on a lump's flank the depth grows with it before the reading shows it
+        self.cap_gain_surface = False
+        # while the estimated surface recedes faster than cap_gain_recede_mps (None: off) the gain only pulls back:
+        # where the surface drops away (a lump's far flank) it would push the tool after it, into the part
+        self.cap_gain_recede_mps: float | None = None
         self._z_hist: list[tuple[float, float]] = []  # (t, z), newest last, covering sensor_delay_s
         # the gears' release where the contact goes (gear_stiffness_Nm_per_rad): the encoders are on the motor side,
         # so under the nominal force the tool stands n^T J K^-1 J^T F behind what the controller sees, and the
@@ -1098,13 +1109,21 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         S_pred_mm = (S_m - self.edge_prediction * v_adv * age) * 1e3
         return Fn * self.model.forces(S_pred_mm)[0] / self.model.forces(S_m * 1e3)[0]
 
+    def _cap_integral_scale(self) -> float:
+        """The share of the normal error at the cap the position integral's pull-back takes: 1, or with the predicted
+        cap gain 1 / cap_gain (the error there is the gain times the depth error: the pull-back wound during a cap's
+        entry would be that many times larger, and it is held for the rest of the cap)."""
+        return 1.0 / self.cap_gain if self.cap_gain_prediction > 0.0 else 1.0
+
     def _cap_predicted_depth_m(self, S_m: float, z: float, z_then: float, vz: float, dt: float) -> float:
         """The tool's depth when this cycle's command acts, m, as the limit's depth error with cap_gain takes it
         (cap_gain_prediction p): S_m + p ((z - z_then) + vz (delay + 1/2) dt), S_m the depth the reading says (the
         tool's at z_then, the reading's age ago), z and vz the encoders' position and velocity along n now. The
         surface is taken as still (its advance is the horizon's, in the limit itself)."""
         ahead = (self.delay + 0.5) * dt
-        return S_m + self.cap_gain_prediction * ((z - z_then) + vz * ahead)
+        surface = -min(self.vs, 0.0) * (self.sensor_delay_s + self.surface_filter_delay_s + ahead) \
+            if self.cap_gain_surface else 0.0
+        return S_m + self.cap_gain_prediction * ((z - z_then) + vz * ahead + surface)
 
     def _shift(self, s, dt, z, vz, zd, vzd, Fn):
         if self.gear_compliance is None:
@@ -1156,7 +1175,10 @@ class ForceLimitLaw(ShiftedReferenceLaw):
             z_lim = self.zs + v_adv * self.horizon_s + self.depth_cap_m
             if self.cap_gain != 1.0:
                 S_err = S_m if self.cap_gain_prediction == 0.0 else self._cap_predicted_depth_m(S_m, z, z_then, vz, dt)
-                z_lim += (self.cap_gain - 1.0) * (self.depth_cap_m - S_err)
+                e = self.depth_cap_m - S_err
+                if self.cap_gain_recede_mps is not None and self.vs > self.cap_gain_recede_mps:
+                    e = min(e, 0.0)  # the surface drops away: the gain does not push the tool after it
+                z_lim += (self.cap_gain - 1.0) * e
             z_ref, w = _smooth_min(zd, z_lim, self.blend)
             v_lim = self.vs
         v_ref = (1.0 - w) * vzd + w * v_lim
@@ -1412,6 +1434,12 @@ class ForceLimitConfig(Section):
                                        "since the reading's time (sensor_delay_s) and over the command's delay "
                                        "(its velocity x (command_delay_cycles + 1/2) periods); 0 = the measured "
                                        "depth, as old as the reading")
+    cap_gain_surface: bool = Field(False, description="with cap_gain_prediction: the surface's estimated advance "
+                                   "over the same age added to the predicted depth (one-sided, as the limit's)")
+    cap_gain_recede_mm_s: float | None = Field(None, ge=0.0, le=1000.0, description="mm/s, with cap_gain > 1: "
+                                               "while the estimated surface recedes faster than this (a lump's far "
+                                               "flank, the part's end) the gain only pulls the tool back, it does "
+                                               "not push it after the surface; null = off")
     horizon_includes_sensor_delay: bool = Field(False, description="the advancing surface predicted across the "
                                                 "force reading's age (sensor_delay_s) as well as the command delay")
     cap_regulation_per_s: float = Field(0.0, ge=0.0, le=100.0, description="1/s, the cap's own regulation: while the "
@@ -1494,6 +1522,8 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         **common)
     law.edge_prediction = f.cap_edge_prediction
     law.cap_gain_prediction = f.cap_gain_prediction
+    law.cap_gain_surface = f.cap_gain_surface
+    law.cap_gain_recede_mps = None if f.cap_gain_recede_mm_s is None else f.cap_gain_recede_mm_s * 1e-3
     law.cap_carry, law.cap_carry_gain = f.cap_regulation_carry, f.cap_regulation_carry_gain
     law.cap_learned_N = f.cap_regulation_learned_N
     law.edge_deadband_mps = f.cap_edge_deadband_mm_s * 1e-3

@@ -76,6 +76,65 @@ def test_at_rest_the_prediction_changes_nothing():
     assert off.cap_gain_prediction == 0.0
 
 
+def test_an_advancing_surface_is_predicted_with_cap_gain_surface():
+    """The tool still, the surface advancing into it at constant speed (a lump's flank): with cap_gain_surface the
+    predicted depth is the depth the surface's advance gives when the command acts, S_m + |v_s| (age + (delay + 1/2)
+    T), exactly; without it the measured depth (the tool does not move)."""
+    overrides = ["scenario.passes=1", "control.force_limit.cap_gain=2.5", f"{KEY}=1"]
+    for surface in (True, False):
+        cfg = load_config(CONFIGS / INDUSTRIAL, [*overrides, f"control.force_limit.cap_gain_surface={surface}"])
+        law = make_law(cfg)
+        law.ripple_gain = 0.0
+        Ts, dt, v_s, z = plant_sensor_delay_s(cfg), cfg.control.period_s, 8e-3, 0.6
+        # the surface at z - depth: the depth grows at v_s (an advancing surface: z_s falls, the estimate's vs < 0)
+        for i in range(400):  # the 100 Hz surface-velocity filter settled to the advance
+            t = 1.0 + i * dt
+            depth_then = 0.2e-3 + v_s * (t - 1.0 - Ts)
+            F = law.model.forces(depth_then * 1e3)[0]
+            law._shift(RobotState(t, 0.3, 1.2, 0.0, 0.0, F, 0.0), dt, z, 0.0, z + 2e-3, 0.0, F)
+        assert law.vs == pytest.approx(-v_s, rel=1e-6)
+        S_m = depth_then
+        S_pred = law._cap_predicted_depth_m(S_m, z, z, 0.0, dt)
+        age = Ts + (cfg.plant.command_delay_cycles + 0.5) * dt
+        assert S_pred == pytest.approx(S_m + (v_s * age if surface else 0.0), rel=1e-6)
+
+
+def test_a_receding_surface_takes_the_gains_push_in_away():
+    """cap_gain_recede_mm_s: while the estimated surface recedes faster than it the gain's push in (the depth under
+    the cap's) is dropped: the shift is the plain limit's; a depth over the cap's is still pulled back by it."""
+    base = ["scenario.passes=1", "control.force_limit.cap_gain=3", f"{KEY}=1"]
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, [*base, "control.force_limit.cap_gain_recede_mm_s=5"]))
+    plain = make_law(load_config(CONFIGS / INDUSTRIAL, ["scenario.passes=1"]))
+    st = RobotState(1.0, 0.3, 1.2, 0.0, 0.0, 120.0, 0.0)  # under the cap
+    for lw in (law, plain):
+        lw.sensor_delay_s = 0.0
+        lw._shift(st, 1e-3, 0.6, 0.0, 0.602, 0.0, 120.0)
+        lw.vs = 30e-3  # receding at 30 mm/s
+    a = law._shift(RobotState(1.001, 0.3, 1.2, 0.0, 0.0, 120.0, 0.0), 1e-3, 0.6, 0.0, 0.602, 0.0, 120.0)
+    for lw in (law, plain):
+        lw.vs = 30e-3
+    b = plain._shift(RobotState(1.001, 0.3, 1.2, 0.0, 0.0, 120.0, 0.0), 1e-3, 0.6, 0.0, 0.602, 0.0, 120.0)
+    assert a[0] == pytest.approx(b[0], rel=1e-9, abs=1e-12)
+    # over the cap (160 N): pulled back by (G - 1) x the excess depth even while receding
+    S_over = law.model.depth_for_force(160.0) * 1e-3
+    law.vs = 30e-3
+    over = law._shift(RobotState(1.002, 0.3, 1.2, 0.0, 0.0, 160.0, 0.0), 1e-3, 0.6, 0.0, 0.602, 0.0, 160.0)
+    z_lim_plain = law.zs + min(law.vs, 0.0) * law.horizon_s + law.depth_cap_m
+    assert over[0] + 0.602 == pytest.approx(z_lim_plain + 2.0 * (law.depth_cap_m - S_over), abs=2e-6)
+
+
+def test_the_integral_at_the_cap_takes_one_over_the_gain_of_the_error():
+    """With the predicted cap gain the position integral's pull-back at the cap integrates 1 / cap_gain of the normal
+    error (the error there is the gain times the depth error: as wound as the gain-1 cap would wind it)."""
+    law = make_law(load_config(CONFIGS / INDUSTRIAL, ["control.force_limit.cap_gain=4", f"{KEY}=1"]))
+    plain = make_law(load_config(CONFIGS / INDUSTRIAL, ["control.force_limit.cap_gain=4"]))
+    assert law._cap_integral_scale() == pytest.approx(0.25) and plain._cap_integral_scale() == 1.0
+    for lw in (law, plain):
+        lw._engaged, lw._ix, lw._iy = 1.0, 0.0, 0.0
+        lw._position_integral(-1e-4, 0.0, 1e-3)  # 100 um past the reference along n = (1, 0) for a cycle
+    assert law._ix == pytest.approx(0.25 * plain._ix, rel=1e-12) and plain._ix == pytest.approx(-1e-7)
+
+
 def _step(*overrides):
     cfg = load_config(CONFIGS / INDUSTRIAL, ["scenario.passes=1", STEP, *overrides])
     return simulate(cfg).metrics
@@ -95,8 +154,10 @@ def test_the_prediction_keeps_the_step_stable_at_two_cycles_with_three_times_the
     assert predicted["feature_removed_vs_allowed"] > base["feature_removed_vs_allowed"] + 0.15
 
 
-@pytest.mark.parametrize("value", ["-0.1", "1.6", "abc"])
-def test_bad_values_exit_2_naming_the_key(value, capsys):
-    assert main(["sim", str(CONFIGS / INDUSTRIAL), "--set", f"{KEY}={value}"]) == 2
+@pytest.mark.parametrize("key,value", [(KEY, "-0.1"), (KEY, "1.6"), (KEY, "abc"),
+                                       ("control.force_limit.cap_gain_recede_mm_s", "-1"),
+                                       ("control.force_limit.cap_gain_surface", "maybe")])
+def test_bad_values_exit_2_naming_the_key(key, value, capsys):
+    assert main(["sim", str(CONFIGS / INDUSTRIAL), "--set", f"{key}={value}"]) == 2
     err = capsys.readouterr().err
-    assert KEY in err and len(err.strip().splitlines()) == 1
+    assert key in err and len(err.strip().splitlines()) == 1
