@@ -42,3 +42,37 @@ def test_cli_prints_a_report(capsys):
     assert main(["analyze", str(CONFIGS / "case3_1khz_tuned.yaml")]) == 0
     out = capsys.readouterr().out
     assert "largest stable kn" in out and "stable" in out
+
+
+def test_the_loops_phase_margin_is_the_analytic_one_for_a_mass_under_pd():
+    """A unit mass under u = -(kp x + kv v), kp 1e4, kv 100, sampled at 1 kHz: continuous L = (kv s + kp) / s^2 crosses
+    1 at w^2 = (kv^2 + sqrt(kv^4 + 4 kp^2)) / 2 (127.2 rad/s) with atan(kv w / kp) = 51.83 deg; the hold takes w T / 2
+    more and each period of command delay w T (48.2 and 40.9 deg)."""
+    import math
+
+    from grind.analyze import loop_phase_margin_deg
+
+    kp, kv, T = 1e4, 100.0, 1e-3
+    w = math.sqrt((kv * kv + math.sqrt(kv ** 4 + 4.0 * kp * kp)) / 2.0)
+    pm = math.degrees(math.atan(kv * w / kp))
+    assert w == pytest.approx(127.2, abs=0.1) and pm == pytest.approx(51.83, abs=0.01)
+    for delay, lag in ((0, 0.5), (1, 1.5)):
+        got = loop_phase_margin_deg(1.0, 0.0, T, delay, 0, Kx=-kp, Kv=-kv, Kxs=0.0)
+        assert got == pytest.approx(pm - math.degrees(lag * w * T), abs=0.2)
+
+
+@pytest.mark.parametrize("delay", [1, 2])
+def test_the_cap_gains_prediction_gives_back_the_phase_the_readings_age_takes(delay):
+    """force_limit at the cap with cap_gain 3: through the reading's age the gain costs phase; with the depth predicted
+    (cap_gain_prediction 1) the margin is the gain-1 loop's within ~2 deg, and the gain with 45 deg is larger."""
+    def cap(*o):
+        a = analyze(load_config(CONFIGS / "case3_1khz_force_limit_industrial.yaml",
+                                [f"plant.command_delay_cycles={delay}", *o]))
+        return a["limit_loop"]["cap_loop"][f"delay_{delay}"]
+
+    plain, gained = cap(), cap("control.force_limit.cap_gain=3")
+    predicted = cap("control.force_limit.cap_gain=3", "control.force_limit.cap_gain_prediction=1")
+    assert gained["phase_margin_deg"] < plain["phase_margin_deg"] - 4.0
+    assert predicted["phase_margin_deg"] > gained["phase_margin_deg"] + 3.0
+    assert predicted["phase_margin_deg"] == pytest.approx(plain["phase_margin_deg"], abs=2.0)
+    assert predicted["largest_cap_gain_45deg"] > 1.5 * predicted["largest_cap_gain_45deg_unpredicted"]
