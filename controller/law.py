@@ -813,9 +813,11 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         # added, so the gain acts on the encoders' fresh position and not through the reading's age. At rest the two
         # agree (the same fixed point as cap_gain alone); 0 = the measured depth
         self.cap_gain_prediction = 0.0
-        # the surface's estimated advance over the same age predicted too (cap_gain_surface; one-sided, as the
-        # limit's): on a lump's flank the depth grows with it before the reading shows it
-        self.cap_gain_surface = False
+        # the surface's estimated advance over the same age predicted too, up to cap_gain_surface_mps (0: off;
+        # one-sided, as the limit's): on a lump's flank the depth grows with it before the reading shows it. Bounded:
+        # a step's edge (~36 mm/s in the estimate) predicted whole pulls the tool back into a limit cycle at the cap
+        # at two cycles of delay and a short sensor chain, as cap_edge_prediction does
+        self.cap_gain_surface_mps = 0.0
         # while the estimated surface recedes faster than cap_gain_recede_mps (None: off) the gain only pulls back:
         # where the surface drops away (a lump's far flank) it would push the tool after it, into the part
         self.cap_gain_recede_mps: float | None = None
@@ -1121,8 +1123,8 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         tool's at z_then, the reading's age ago), z and vz the encoders' position and velocity along n now. The
         surface is taken as still (its advance is the horizon's, in the limit itself)."""
         ahead = (self.delay + 0.5) * dt
-        surface = -min(self.vs, 0.0) * (self.sensor_delay_s + self.surface_filter_delay_s + ahead) \
-            if self.cap_gain_surface else 0.0
+        v_adv = min(-min(self.vs, 0.0), self.cap_gain_surface_mps)  # the advance, up to that speed
+        surface = v_adv * (self.sensor_delay_s + self.surface_filter_delay_s + ahead)
         return S_m + self.cap_gain_prediction * ((z - z_then) + vz * ahead + surface)
 
     def _shift(self, s, dt, z, vz, zd, vzd, Fn):
@@ -1434,8 +1436,9 @@ class ForceLimitConfig(Section):
                                        "since the reading's time (sensor_delay_s) and over the command's delay "
                                        "(its velocity x (command_delay_cycles + 1/2) periods); 0 = the measured "
                                        "depth, as old as the reading")
-    cap_gain_surface: bool = Field(False, description="with cap_gain_prediction: the surface's estimated advance "
-                                   "over the same age added to the predicted depth (one-sided, as the limit's)")
+    cap_gain_surface_mm_s: float = Field(0.0, ge=0.0, le=1000.0, description="mm/s, with cap_gain_prediction: the "
+                                         "surface's estimated advance up to this speed, over the same age, added to "
+                                         "the predicted depth (one-sided, as the limit's); 0 = off")
     cap_gain_recede_mm_s: float | None = Field(None, ge=0.0, le=1000.0, description="mm/s, with cap_gain > 1: "
                                                "while the estimated surface recedes faster than this (a lump's far "
                                                "flank, the part's end) the gain only pulls the tool back, it does "
@@ -1522,7 +1525,7 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         **common)
     law.edge_prediction = f.cap_edge_prediction
     law.cap_gain_prediction = f.cap_gain_prediction
-    law.cap_gain_surface = f.cap_gain_surface
+    law.cap_gain_surface_mps = f.cap_gain_surface_mm_s * 1e-3
     law.cap_gain_recede_mps = None if f.cap_gain_recede_mm_s is None else f.cap_gain_recede_mm_s * 1e-3
     law.cap_carry, law.cap_carry_gain = f.cap_regulation_carry, f.cap_regulation_carry_gain
     law.cap_learned_N = f.cap_regulation_learned_N

@@ -76,27 +76,28 @@ def test_at_rest_the_prediction_changes_nothing():
     assert off.cap_gain_prediction == 0.0
 
 
-def test_an_advancing_surface_is_predicted_with_cap_gain_surface():
-    """The tool still, the surface advancing into it at constant speed (a lump's flank): with cap_gain_surface the
-    predicted depth is the depth the surface's advance gives when the command acts, S_m + |v_s| (age + (delay + 1/2)
-    T), exactly; without it the measured depth (the tool does not move)."""
+@pytest.mark.parametrize("bound_mm_s,predicted_mm_s", [(0.0, 0.0), (20.0, 8.0), (5.0, 5.0)])
+def test_an_advancing_surface_is_predicted_up_to_cap_gain_surface_mm_s(bound_mm_s, predicted_mm_s):
+    """The tool still, the surface advancing into it at 8 mm/s (a lump's flank): with cap_gain_surface_mm_s the
+    predicted depth is the depth the surface's advance (up to that speed) gives when the command acts, S_m + v (age +
+    (delay + 1/2) T), exactly; with 0 the measured depth (the tool does not move)."""
     overrides = ["scenario.passes=1", "control.force_limit.cap_gain=2.5", f"{KEY}=1"]
-    for surface in (True, False):
-        cfg = load_config(CONFIGS / INDUSTRIAL, [*overrides, f"control.force_limit.cap_gain_surface={surface}"])
-        law = make_law(cfg)
-        law.ripple_gain = 0.0
-        Ts, dt, v_s, z = plant_sensor_delay_s(cfg), cfg.control.period_s, 8e-3, 0.6
-        # the surface at z - depth: the depth grows at v_s (an advancing surface: z_s falls, the estimate's vs < 0)
-        for i in range(400):  # the 100 Hz surface-velocity filter settled to the advance
-            t = 1.0 + i * dt
-            depth_then = 0.2e-3 + v_s * (t - 1.0 - Ts)
-            F = law.model.forces(depth_then * 1e3)[0]
-            law._shift(RobotState(t, 0.3, 1.2, 0.0, 0.0, F, 0.0), dt, z, 0.0, z + 2e-3, 0.0, F)
-        assert law.vs == pytest.approx(-v_s, rel=1e-6)
-        S_m = depth_then
-        S_pred = law._cap_predicted_depth_m(S_m, z, z, 0.0, dt)
-        age = Ts + (cfg.plant.command_delay_cycles + 0.5) * dt
-        assert S_pred == pytest.approx(S_m + (v_s * age if surface else 0.0), rel=1e-6)
+    key = "control.force_limit.cap_gain_surface_mm_s"
+    cfg = load_config(CONFIGS / INDUSTRIAL, [*overrides, f"{key}={bound_mm_s}"])
+    law = make_law(cfg)
+    law.ripple_gain = 0.0
+    Ts, dt, v_s, z = plant_sensor_delay_s(cfg), cfg.control.period_s, 8e-3, 0.6
+    # the surface at z - depth: the depth grows at v_s (an advancing surface: z_s falls, the estimate's vs < 0)
+    for i in range(400):  # the surface-velocity filter settled to the advance
+        t = 1.0 + i * dt
+        depth_then = 0.2e-3 + v_s * (t - 1.0 - Ts)
+        F = law.model.forces(depth_then * 1e3)[0]
+        law._shift(RobotState(t, 0.3, 1.2, 0.0, 0.0, F, 0.0), dt, z, 0.0, z + 2e-3, 0.0, F)
+    assert law.vs == pytest.approx(-v_s, rel=1e-6)
+    S_m = depth_then
+    S_pred = law._cap_predicted_depth_m(S_m, z, z, 0.0, dt)
+    age = Ts + (cfg.plant.command_delay_cycles + 0.5) * dt
+    assert S_pred == pytest.approx(S_m + predicted_mm_s * 1e-3 * age, rel=1e-6)
 
 
 def test_a_receding_surface_takes_the_gains_push_in_away():
@@ -156,7 +157,7 @@ def test_the_prediction_keeps_the_step_stable_at_two_cycles_with_three_times_the
 
 @pytest.mark.parametrize("key,value", [(KEY, "-0.1"), (KEY, "1.6"), (KEY, "abc"),
                                        ("control.force_limit.cap_gain_recede_mm_s", "-1"),
-                                       ("control.force_limit.cap_gain_surface", "maybe")])
+                                       ("control.force_limit.cap_gain_surface_mm_s", "-2")])
 def test_bad_values_exit_2_naming_the_key(key, value, capsys):
     assert main(["sim", str(CONFIGS / INDUSTRIAL), "--set", f"{key}={value}"]) == 2
     err = capsys.readouterr().err
