@@ -1,0 +1,94 @@
+"""docs/shortfalls.md's claims, as runs: each target the industrial preset misses is missed as shipped, and the plant
+change the page names meets it (tools/shortfalls.py, the targets table's cases). A change to the law or the plant
+that meets a shortfall, or takes its "what it would take" away, fails here until the page says so."""
+
+from functools import lru_cache
+
+import pytest
+from conftest import CONFIGS
+from test_robust_laws import INDUSTRIAL_SHORTFALLS
+
+from hil_core.config_load import load_config
+from tools import law_table as lt
+from tools import shortfalls as sf
+
+BY_NAME = {s.name: s for s in sf.SHORTFALLS}
+# the table's label for the step against tests/test_robust_laws.py's
+ROBUST_TESTS_LABEL = {"sharp step 0.6 mm": "step 0.6 mm"}
+
+
+@lru_cache(maxsize=None)
+def missed(case: str, v: sf.Variant) -> tuple[str, ...]:
+    r, _ = sf.run(case, v)
+    assert r["status"] == "ok", r["status"]
+    return tuple(r["missed"])
+
+
+def test_the_page_covers_every_strict_xfail_of_the_preset():
+    """The shortfalls explained are tests/test_robust_laws.py's INDUSTRIAL_SHORTFALLS, no more, no fewer."""
+    explained = {(ROBUST_TESTS_LABEL.get(s.case, s.case), s.target) for s in sf.SHORTFALLS}
+    assert explained == set(INDUSTRIAL_SHORTFALLS)
+
+
+def test_as_shipped_is_the_law_tables_case():
+    config, overrides = sf.case_overrides("sine 0.3 mm", sf.SHIPPED)
+    _, name, ov = next(c for c in lt.TARGET_CASES if c[0] == "sine 0.3 mm")
+    table = [*lt.REGULATED, *ov, *lt.preset_overrides("industrial"), *lt.robust_overrides("industrial", 0.8)]
+    assert (config, overrides) == (name, table)
+
+
+def test_a_changed_plant_is_identified_again():
+    """Frictionless joints: no friction compensation; rigid gears: no gears' stiffness; 3x stiffer: 3x the table's."""
+    def control(v):
+        config, overrides = sf.case_overrides("lump 1 mm", v)
+        return load_config(CONFIGS / config, overrides).control
+
+    shipped = control(sf.SHIPPED)
+    assert shipped.friction_compensation_Nm == pytest.approx((0.816, 0.384))  # 0.8 x the preset's 1.02 / 0.48 Nm
+    assert control(sf.Variant("f", tuple(sf.FRICTION))).friction_compensation_Nm == (0.0, 0.0)
+    assert control(sf.Variant("r", tuple(sf.RIGID_GEARS))).force_limit.gear_stiffness_Nm_per_rad is None
+    stiff = control(sf.Variant("s", tuple(sf.STIFFER["gears 3x stiffer"]))).force_limit.gear_stiffness_Nm_per_rad
+    assert stiff == pytest.approx(tuple(3 * k for k in shipped.force_limit.gear_stiffness_Nm_per_rad))
+    spindle = control(sf.Variant("p", tuple(sf.SPINDLE)))
+    assert spindle.model_dump() == shipped.model_dump()  # a change the controller does not identify leaves it alone
+
+
+@pytest.mark.parametrize("name", list(BY_NAME))
+def test_missed_as_shipped(name):
+    s = BY_NAME[name]
+    assert s.target in missed(s.case, sf.SHIPPED)
+
+
+@pytest.mark.parametrize("name,variant", [(s.name, v) for s in sf.SHORTFALLS for v in s.variants],
+                         ids=lambda x: x.label if isinstance(x, sf.Variant) else x)
+def test_what_it_would_take_meets_it(name, variant):
+    s = BY_NAME[name]
+    assert s.target not in missed(s.case, variant)
+
+
+@pytest.mark.parametrize("name,variant", [(s.name, v) for s in sf.SHORTFALLS for v in s.misses],
+                         ids=lambda x: x.label if isinstance(x, sf.Variant) else x)
+def test_what_is_not_enough_misses_it(name, variant):
+    s = BY_NAME[name]
+    assert s.target in missed(s.case, variant)
+
+
+@pytest.mark.parametrize("name", ["lump_1mm_removal", "lump_0p1mm_removal", "step_removal"])
+def test_the_last_change_named_meets_every_target(name):
+    """Where the page says so, the change takes every target of the case, not only the one it was missing."""
+    s = BY_NAME[name]
+    assert missed(s.case, s.variants[-1]) == ()
+
+
+def test_the_1mm_lumps_removal_alone_costs_the_peak():
+    """Without the spindle the cut comes back and the cap's mean goes over 1.03 F_nmax: the window is that narrow."""
+    s = BY_NAME["lump_1mm_removal"]
+    assert missed(s.case, s.variants[0]) == ("peak",)
+
+
+@pytest.mark.parametrize("name", ["lump_0p1mm_removal", "step_removal", "sine_gouge"])
+def test_no_single_element_made_ideal_meets_it(name):
+    """The page's "no single element": each of the preset's elements at its ideal value, one at a time."""
+    s = BY_NAME[name]
+    met = [e for e, ov in sf.ELEMENTS.items() if s.target not in missed(s.case, sf.Variant(e, tuple(ov)))]
+    assert not met
