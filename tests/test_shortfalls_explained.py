@@ -73,11 +73,16 @@ def test_what_is_not_enough_misses_it(name, variant):
     assert s.target in missed(s.case, variant)
 
 
-@pytest.mark.parametrize("name", ["lump_1mm_removal", "lump_0p1mm_removal", "step_removal"])
-def test_the_last_change_named_meets_every_target(name):
-    """Where the page says so, the change takes every target of the case, not only the one it was missing."""
+# (shortfall, which of its variants): the changes that cost none of the targets the case meets as shipped
+KEEPS_THE_REST = [("lump_1mm_removal", 1), ("lump_0p1mm_removal", 0), ("step_nominal", 0), ("step_nominal", 1),
+                  ("step_removal", 0), ("sine_gouge", 0), ("sine_removal", 0)]
+
+
+@pytest.mark.parametrize("name,i", KEEPS_THE_REST)
+def test_the_change_costs_no_other_target(name, i):
+    """Where the page says so, the change meets its target and loses none the case meets as shipped."""
     s = BY_NAME[name]
-    assert missed(s.case, s.variants[-1]) == ()
+    assert set(missed(s.case, s.variants[i])) <= set(missed(s.case, sf.SHIPPED)) - {s.target}
 
 
 def test_the_1mm_lumps_removal_alone_costs_the_peak():

@@ -110,8 +110,8 @@ SHORTFALLS = (
         "step_nominal", "sharp step 0.6 mm", "nominal",
         "the touch-off ends ~10 N over the nominal and the integral unwinds over the 0.4 s of flat before the step, "
         "the only flat the nominal is judged on",
-        "no spindle vibration (the motors then stay where the touch-off left them, nearer the nominal)",
-        (Variant("no spindle vibration", tuple(SPINDLE)),),
+        "no spindle vibration, or rigid gears: either alone brings the flat before the step into the band",
+        (Variant("no spindle vibration", tuple(SPINDLE)), Variant("rigid gears", tuple(RIGID_GEARS))),
         section="the-sharp-step-traced-2026-12-18-0125-0240-utc"),
     Shortfall(
         "step_removal", "sharp step 0.6 mm", "removal",
@@ -138,11 +138,12 @@ SHORTFALLS = (
         section="the-sine-traced-2026-12-18-0125-0155-utc"),
     Shortfall(
         "sine_removal", "sine 0.3 mm", "removal",
-        "the same yield on the crests (up to 0.17 mm left at ~90 N): the motors stick and slip on the joints' "
-        "friction, dithered by the spindle's 95 Hz",
-        "frictionless joints (the crests cut; the gouge worse), or no spindle vibration (1.045: over-cut, at the "
-        "band's edge)",
-        (Variant("frictionless joints", tuple(FRICTION)), Variant("no spindle vibration", tuple(SPINDLE))),
+        "the same yield on the crests (up to 0.17 mm left at ~90 N): the gears' unseen deflection and the motors' "
+        "stick-slip on the joints' friction",
+        "gears 3x stiffer (nothing else lost); or frictionless joints (1 ms of contact lost), or no spindle "
+        "vibration (over-cut, at the band's edge)",
+        (Variant("gears 3x stiffer", tuple(STIFFER["gears 3x stiffer"])), Variant("frictionless joints", tuple(FRICTION)),
+         Variant("no spindle vibration", tuple(SPINDLE))),
         section="the-sine-traced-2026-12-18-0125-0155-utc"),
 )
 
@@ -267,6 +268,30 @@ def scan(pairs: bool, workers: int) -> None:
         print(f"\n{c}: peak / F_nmax, nominal N, contact loss ms, gouge mm, removed / allowed")
         for j, (n, _) in enumerate(named):
             print(f"  {n:62s} {fmt_row(rows[i * len(named) + j])}")
+    # the shortfalls' own figures, one column each (bold: the target met; the targets it costs in brackets)
+    print("\n| made ideal | " + " | ".join(f"{s.case}: {s.target}" for s in SHORTFALLS) + " |")
+    print("|---|" + "---|" * len(SHORTFALLS))
+    key = {"removal": "removed_per_allowed", "gouge": "gouge_mm", "nominal": "nominal_N"}
+    for j, (n, _) in enumerate(named):
+        cells = []
+        for s in SHORTFALLS:
+            r = rows[cases.index(s.case) * len(named) + j]
+            if r["status"] != "ok":
+                cells.append(r["status"].split(":")[0])
+                continue
+            v = r[key[s.target]]
+            txt = f"{v:.1f}" if s.target == "nominal" else f"{v:.3f}"
+            lost = [t for t in r["missed"] if t != s.target and t not in missed_shipped(rows, cases, named, s.case)]
+            txt = txt if s.target in r["missed"] else f"**{txt}**"
+            cells.append(txt + (f" ({', '.join(lost)})" if lost else ""))
+        print(f"| {n} | " + " | ".join(cells) + " |")
+
+
+def missed_shipped(rows, cases, named, case) -> list[str]:
+    """What the case misses as shipped, from a scan's rows (its first row is the shipped run)."""
+    if named[0][0] != "as shipped":
+        return []
+    return rows[cases.index(case) * len(named)]["missed"]
 
 
 def plot(path: Path, sf: Shortfall, runs: list[tuple[dict, dict]]) -> None:
