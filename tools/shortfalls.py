@@ -142,8 +142,8 @@ SHORTFALLS = (
         "stick-slip on the joints' friction",
         "gears 3x stiffer (nothing else lost); or frictionless joints (1 ms of contact lost), or no spindle "
         "vibration (over-cut, at the band's edge)",
-        (Variant("gears 3x stiffer", tuple(STIFFER["gears 3x stiffer"])), Variant("frictionless joints", tuple(FRICTION)),
-         Variant("no spindle vibration", tuple(SPINDLE))),
+        (Variant("gears 3x stiffer", tuple(STIFFER["gears 3x stiffer"])),
+         Variant("frictionless joints", tuple(FRICTION)), Variant("no spindle vibration", tuple(SPINDLE))),
         section="the-sine-traced-2026-12-18-0125-0155-utc"),
 )
 
