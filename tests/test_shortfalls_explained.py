@@ -97,3 +97,17 @@ def test_no_single_element_made_ideal_meets_it(name):
     s = BY_NAME[name]
     met = [e for e, ov in sf.ELEMENTS.items() if s.target not in missed(s.case, sf.Variant(e, tuple(ov)))]
     assert not met
+
+
+def test_the_page_shows_every_figure_and_links_every_section():
+    """docs/shortfalls.md: each shortfall's figure (committed, < 150 kB) and its section of docs/robust_control.md."""
+    import re
+
+    docs = lt.ROOT / "docs"
+    page = (docs / "shortfalls.md").read_text()
+    headings = [re.sub(r"[^a-z0-9 _-]", "", h.lstrip("#").strip().lower()).replace(" ", "-")
+                for h in (docs / "robust_control.md").read_text().splitlines() if h.startswith("#")]
+    for s in sf.SHORTFALLS:
+        figure = docs / "runs" / "shortfalls" / f"{s.name}.png"
+        assert f"(runs/shortfalls/{s.name}.png)" in page and figure.stat().st_size < 150_000, s.name
+        assert s.section in headings and f"robust_control.md#{s.section}" in page, s.section
