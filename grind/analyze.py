@@ -232,7 +232,8 @@ def analyze(cfg: Config) -> dict:
 def _plant_limits(cfg: Config, arm, frame, q1: float, q2: float, m_n: float, contact, depth_nominal_mm: float):
     """What the plant's imperfections cost a position-defined force, in the controller's terms: the tool force
     that joint static friction can hold (and the position deadband it gives the position loop, kp m_n), the
-    force ripple of the spindle at the cap, the drift of the grinding coefficients over the run."""
+    gears' deflection at the tool (two-mass joints), the force ripple of the spindle at the cap, the drift of the
+    grinding coefficients over the run."""
     c = cfg.control
     j = getattr(cfg.plant, "joints", None)
     out = {}
@@ -253,6 +254,20 @@ def _plant_limits(cfg: Config, arm, frame, q1: float, q2: float, m_n: float, con
                 "position_deadband_mm": F_hold / k_pos * 1e3 if k_pos > 0 else None,
                 "force_deadband_N": F_hold / k_pos * k_nom if k_pos > 0 else None,
             }
+    if j is not None and j.stiffness_Nm_per_rad is not None:
+        # the gears' deflection at the tool along n per N of normal force, under the cut's force (Fn along n, the
+        # tangential share r Fn along t): n^T J K^-1 J^T (n + r t). The encoders are on the motor side, so the
+        # controller does not see it
+        j11, j12, j21, j22 = jacobian(arm, q1, q2)
+        nx, ny = frame.nx, frame.ny
+        jn = (j11 * nx + j21 * ny, j12 * nx + j22 * ny)
+        jt = (-j11 * ny + j21 * nx, -j12 * ny + j22 * nx)
+        Fn, Ft = contact.forces(depth_nominal_mm) if depth_nominal_mm > 0 else (0.0, 0.0)
+        r = cfg.grinding.tangential_sign * Ft / Fn if Fn > 0 else 0.0
+        C = sum(a * (a + r * b) / k for a, b, k in zip(jn, jt, j.stiffness_Nm_per_rad, strict=True))
+        out["gears"] = {"stiffness_Nm_per_rad": list(j.stiffness_Nm_per_rad), "tangential_share": r,
+                        "tool_compliance_um_per_N": C * 1e6, "deflection_at_nominal_mm": C * Fn * 1e3,
+                        "deflection_at_F_nmax_mm": C * c.F_nmax_N * 1e3}
     p = getattr(cfg.plant, "process", None)
     if p is not None and any(p.spindle_vibration_pct):
         amp = sum(p.spindle_vibration_pct) / 100.0
@@ -312,6 +327,15 @@ def format_report(a: dict) -> str:
             f"{fr['held_torque_Nm'][1]:.3g} Nm holds {fr['normal_force_held_N']:.3g} N along n: with the position "
             f"loop's {fr['position_stiffness_N_per_m']:.4g} N/m a deadband of {fr['position_deadband_mm']:.3g} mm, "
             f"{fr['force_deadband_N']:.3g} N at the nominal cut")
+    g = pl.get("gears")
+    if g is not None:
+        k = g["stiffness_Nm_per_rad"]
+        lines.append(f"gears ({k[0]:.4g} / {k[1]:.4g} Nm/rad): the tool "
+                     f"yields {g['tool_compliance_um_per_N']:.3g} um per N of normal force (Ft / Fn "
+                     f"{g['tangential_share']:+.2g}), which the motor-side "
+                     f"encoders do not see: {g['deflection_at_nominal_mm']:.3g} mm at the nominal cut, "
+                     f"{g['deflection_at_F_nmax_mm']:.3g} mm at F_nmax; a feature that raises the force by dF lifts "
+                     "the tool by that x dF")
     sv = pl.get("spindle_vibration")
     if sv is not None:
         lines.append(f"spindle vibration: peaks {sv['peak_over_mean'] * 100:.3g} % over the mean force, "

@@ -111,3 +111,34 @@ def test_the_page_shows_every_figure_and_links_every_section():
         figure = docs / "runs" / "shortfalls" / f"{s.name}.png"
         assert f"(runs/shortfalls/{s.name}.png)" in page and figure.stat().st_size < 150_000, s.name
         assert s.section in headings and f"robust_control.md#{s.section}" in page, s.section
+
+
+def test_analyze_gives_the_gears_deflection_at_the_tool():
+    """`grind analyze`'s gears line: n^T J K^-1 J^T (n + r t), checked against the arm's geometry (joint i turns the
+    tool about its own axis: per rad the tool moves perpendicular to the lever from that axis, by its length); none
+    for rigid joints. On the preset, the ~2 um/N tools/sine_trace.py fits."""
+    import math
+
+    from grind.analyze import analyze
+    from hil_core.arm import forward_kinematics, inverse_kinematics
+    from hil_core.contact import ContactParams
+
+    name = "case3_1khz_force_limit_industrial.yaml"
+    assert 1.9 <= analyze(load_config(CONFIGS / name))["plant_limits"]["gears"]["tool_compliance_um_per_N"] <= 2.2
+    assert "gears" not in analyze(load_config(CONFIGS / name, sf.RIGID_GEARS))["plant_limits"]
+    for stiff in ((85000.0, 28000.0), (20000.0, 90000.0)):
+        cfg = load_config(CONFIGS / name, [f"plant.joints.stiffness_Nm_per_rad=[{stiff[0]}, {stiff[1]}]"])
+        a = analyze(cfg)
+        g = a["plant_limits"]["gears"]
+        arm, c, fr = cfg.nominal_arm().params(), cfg.control, cfg.workpiece.surface.frame()
+        q1, q2 = inverse_kinematics(arm, c.desired.x_m, c.desired.y_m, c.desired.elbow)
+        x, y = forward_kinematics(arm, q1, q2)
+        Fn, Ft = ContactParams.from_config(cfg.grinding, cfg.workpiece.feed_speed_mps).forces(a["nominal_depth_mm"])
+        r = cfg.grinding.tangential_sign * Ft / Fn
+        expected = 0.0
+        for (ax, ay), k in zip(((0.0, 0.0), (arm.l1 * math.cos(q1), arm.l1 * math.sin(q1))), stiff, strict=True):
+            vx, vy = -(y - ay), x - ax  # the tool's velocity per rad of this joint (its axis at ax, ay)
+            vn, vt = vx * fr.nx + vy * fr.ny, -vx * fr.ny + vy * fr.nx
+            expected += vn * (vn + r * vt) / k
+        assert g["tool_compliance_um_per_N"] == pytest.approx(expected * 1e6, rel=1e-9)
+        assert g["deflection_at_F_nmax_mm"] == pytest.approx(expected * 1e3 * c.F_nmax_N, rel=1e-9)

@@ -194,6 +194,8 @@ def analyze_figures(cfg) -> dict:
     if "friction" in limits:
         out["friction_deadband_mm"] = limits["friction"]["position_deadband_mm"]
         out["friction_deadband_N"] = limits["friction"]["force_deadband_N"]
+    if "gears" in limits:
+        out["gears_tool_compliance_um_per_N"] = limits["gears"]["tool_compliance_um_per_N"]
     if "spindle_vibration" in limits:
         out["spindle_peak_over_mean"] = limits["spindle_vibration"]["peak_over_mean"]
     return out
