@@ -33,7 +33,7 @@ from annotated_types import Ge, Gt, Le, Lt
 from pydantic import BaseModel
 
 from hil_core.config import Config, ConfigError
-from hil_core.config_load import apply_override, config_from_dict, read_text
+from hil_core.config_load import apply_override, config_from_dict, read_yaml, read_yaml_text
 from protocol.registry import schema_fields
 
 # the metrics of a run's first pass (hil_core/metrics.py pass_metrics; tests/test_campaign.py checks the
@@ -746,15 +746,7 @@ def _mapping(raw, where: str) -> dict:
 
 def load_spec(path: str | Path) -> Spec:
     path = Path(path)
-    try:
-        raw = yaml.safe_load(read_text(path))
-    except OSError as e:
-        raise SpecError("<file>", f"cannot read {path}: {e.strerror}") from None
-    except UnicodeDecodeError:
-        raise SpecError("<file>", f"{path} is not UTF-8 text (a YAML file?)") from None
-    except yaml.YAMLError as e:
-        raise SpecError("<file>", f"{path} is not valid YAML: {str(e).splitlines()[0]}") from None
-    return spec_from_dict(raw, path)
+    return spec_from_dict(read_yaml(path, "<file>", SpecError), path)
 
 
 def spec_from_dict(raw: Any, path: Path) -> Spec:
@@ -768,12 +760,7 @@ def spec_from_dict(raw: Any, path: Path) -> Spec:
     base = Path(str(raw["base"]))
     if not base.is_absolute():
         base = (path.parent / base).resolve()
-    try:
-        base_text = read_text(base)
-    except OSError as e:
-        raise SpecError("base", f"cannot read {base}: {e.strerror}") from None
-    except UnicodeDecodeError:
-        raise SpecError("base", f"{base} is not UTF-8 text (a YAML file?)") from None
+    base_text = read_yaml_text(base, "base", SpecError)
     plant = raw.get("plant")
     if plant is not None:
         if not isinstance(plant, str) or not plant:

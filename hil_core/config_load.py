@@ -22,6 +22,30 @@ def read_text(path: Path) -> str:
     return path.read_text(encoding="utf-8")
 
 
+def read_yaml_text(path: Path, key: str, error: type[ConfigError] = ConfigError) -> str:
+    """read_text, a file that cannot be read or is not UTF-8 an `error(key, ...)` (a config, a preset, a campaign
+    spec and its base all read so)."""
+    try:
+        return read_text(path)
+    except OSError as e:
+        raise error(key, f"cannot read {path}: {e.strerror}") from None
+    except UnicodeDecodeError:
+        raise error(key, f"{path} is not UTF-8 text (a YAML file?)") from None
+
+
+def parse_yaml(text: str, path: Path, key: str, error: type[ConfigError] = ConfigError):
+    """yaml.safe_load of a file's text, YAML that does not parse an `error(key, ...)` naming the file."""
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise error(key, f"{path} is not valid YAML: {str(e).splitlines()[0]}") from None
+
+
+def read_yaml(path: Path, key: str, error: type[ConfigError] = ConfigError):
+    """A YAML file's content: read_yaml_text, then parse_yaml."""
+    return parse_yaml(read_yaml_text(path, key, error), path, key, error)
+
+
 def _merge(base: dict, over: dict) -> dict:
     """`over` on top of `base`, mappings merged key by key (over wins)."""
     out = dict(base)
@@ -44,15 +68,7 @@ def _apply_plant_preset(data: dict, base_dir: Path | None) -> dict:
         path = PRESET_DIR / f"{name}.yaml"
         if not path.is_file():
             raise ConfigError("plant.preset", f"unknown preset {name!r} (known: {', '.join(plant_presets())})")
-    try:
-        preset = yaml.safe_load(read_text(path))
-    except OSError as e:
-        raise ConfigError("plant.preset", f"cannot read {path}: {e.strerror}") from None
-    except UnicodeDecodeError:
-        raise ConfigError("plant.preset", f"{path} is not UTF-8 text (a YAML file?)") from None
-    except yaml.YAMLError as e:
-        raise ConfigError("plant.preset", f"{path} is not valid YAML: {str(e).splitlines()[0]}") from None
-    preset = preset or {}
+    preset = read_yaml(path, "plant.preset") or {}
     if not isinstance(preset, dict) or set(preset) - {"plant"} or not isinstance(preset.get("plant", {}), dict):
         raise ConfigError("plant.preset", f"{path}: a preset holds one mapping, `plant:`")
     section = dict(preset.get("plant") or {})
@@ -149,16 +165,7 @@ def apply_override(data: dict, assignment: str) -> None:
 def load_config(path: str | Path, overrides: list[str] | tuple = ()) -> Config:
     """Read, apply `key=value` overrides, validate. Every problem is a ConfigError naming the key."""
     path = Path(path)
-    try:
-        text = read_text(path)
-    except OSError as e:
-        raise ConfigError("<file>", f"cannot read {path}: {e.strerror}") from None
-    except UnicodeDecodeError:
-        raise ConfigError("<file>", f"{path} is not UTF-8 text (a YAML file?)") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        raise ConfigError("<file>", f"{path} is not valid YAML: {str(e).splitlines()[0]}") from None
+    data = read_yaml(path, "<file>")
     if data is None:
         data = {}
     if not isinstance(data, dict):
