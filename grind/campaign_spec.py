@@ -33,7 +33,7 @@ from annotated_types import Ge, Gt, Le, Lt
 from pydantic import BaseModel
 
 from hil_core.config import Config, ConfigError
-from hil_core.config_load import apply_override, config_from_dict, read_yaml, read_yaml_text
+from hil_core.config_load import config_from_text, read_yaml, read_yaml_text
 from protocol.registry import schema_fields
 
 # the metrics of a run's first pass (hil_core/metrics.py pass_metrics; tests/test_campaign.py checks the
@@ -660,7 +660,7 @@ class Spec:
 
     def load_draw(self, overrides: list[str]) -> Config:
         """The config of a run from its overrides (a row's `overrides` column)."""
-        return load_from_text(self.base_text, self.base, overrides)
+        return config_from_text(self.base_text, self.base, overrides)
 
     def rerun_line(self, overrides: list[str]) -> str:
         base = str(self.base)
@@ -722,16 +722,6 @@ def _set_in(node, parts: list[str], v) -> None:
             node = node[key]
 
 
-def load_from_text(base_text: str, base: Path, overrides: list[str]) -> Config:
-    """hil_core.config.load_config on the base file's text (workers need not see the client's files)."""
-    data = yaml.safe_load(base_text) or {}
-    if not isinstance(data, dict):
-        raise ConfigError("<root>", "the config must be a YAML mapping")
-    for o in overrides:
-        apply_override(data, o)
-    return config_from_dict(data, base_dir=base.parent)
-
-
 def _override_text(key: str, value: Any) -> str:
     return f"{key}={yaml_value(value)}"
 
@@ -778,7 +768,7 @@ def spec_from_dict(raw: Any, path: Path) -> Spec:
     set_overrides = [_override_text("plant.preset", plant)] if plant is not None else []
     set_overrides += [_override_text(str(k), v) for k, v in _mapping(raw.get("set"), "set").items()]
     try:
-        base_cfg = load_from_text(base_text, base, set_overrides)
+        base_cfg = config_from_text(base_text, base, set_overrides)
     except ConfigError as e:
         where = ("plant" if e.key == "plant.preset" and plant is not None else f"set.{e.key}"
                  if any(o.startswith(e.key + "=") for o in set_overrides) else f"base: {e.key}")
@@ -805,7 +795,7 @@ def spec_from_dict(raw: Any, path: Path) -> Spec:
             label += [f"{k.rsplit('.', 1)[-1]}={yaml_value(v)}" for k, v in p.items()]
             case = Case("/".join(label), c_over + g_over, dict(p))
             try:
-                base_configs[case.name] = load_from_text(base_text, base, set_overrides + case.overrides)
+                base_configs[case.name] = config_from_text(base_text, base, set_overrides + case.overrides)
             except ConfigError as e:
                 gk = next((k for k in p if e.key == k or e.key.startswith(k + ".")), None)
                 where = f"grid.{gk}" if gk else f"cases.{cname}.{e.key}"

@@ -37,13 +37,14 @@ def run_case(task: dict) -> dict:
     """One simulation on a worker: the base config's text with the task's overrides (the same path as
     `grind sim BASE --set ...`), its status, every first-pass metric, wall time and the worker."""
     t0 = time.perf_counter()
-    from grind.campaign_spec import METRICS, RUN_VALUES, config_value_of, load_from_text
+    from grind.campaign_spec import METRICS, RUN_VALUES, config_value_of
     from grind.sim import simulate
     from hil_core.config import ConfigError
+    from hil_core.config_load import config_from_text
 
     out = {"worker": _worker_name()}
     try:
-        cfg = load_from_text(task["base_text"], Path(task["base"]), task["overrides"])
+        cfg = config_from_text(task["base_text"], Path(task["base"]), task["overrides"])
     except ConfigError as e:  # a draw the cross-key checks refuse (e.g. an unreachable path): a row
         out.update(status=f"invalid: {e}", wall_time_s=time.perf_counter() - t0)
         return out

@@ -162,10 +162,10 @@ def apply_override(data: dict, assignment: str) -> None:
             node = node[p]
 
 
-def load_config(path: str | Path, overrides: list[str] | tuple = ()) -> Config:
-    """Read, apply `key=value` overrides, validate. Every problem is a ConfigError naming the key."""
-    path = Path(path)
-    data = read_yaml(path, "<file>")
+def config_from_text(text: str, path: Path, overrides: list[str] | tuple = ()) -> Config:
+    """load_config on a config file's text (a campaign's workers get the base file's text, not the file): `path`
+    is where it came from (errors name it, relative paths resolve from its folder)."""
+    data = parse_yaml(text, path, "<file>")
     if data is None:
         data = {}
     if not isinstance(data, dict):
@@ -173,3 +173,9 @@ def load_config(path: str | Path, overrides: list[str] | tuple = ()) -> Config:
     for o in overrides:
         apply_override(data, o)
     return config_from_dict(data, base_dir=path.parent)
+
+
+def load_config(path: str | Path, overrides: list[str] | tuple = ()) -> Config:
+    """Read, apply `key=value` overrides, validate. Every problem is a ConfigError naming the key."""
+    path = Path(path)
+    return config_from_text(read_yaml_text(path, "<file>"), path, overrides)

@@ -180,6 +180,22 @@ def test_a_bad_spec_is_one_line_naming_it_and_exit_2(tmp_path, capsys, over, whe
     assert not (tmp_path / "out").exists()  # nothing ran
 
 
+@pytest.mark.parametrize("base_text, says", [
+    ("control: {law: [paper\n", "is not valid YAML"),
+    ("[]\n", "the config must be a YAML mapping"),
+])
+def test_a_base_config_that_is_no_config_is_one_line_naming_base_and_exit_2(tmp_path, capsys, base_text, says):
+    """The base file is read as `grind sim BASE` reads it (hil_core.config_load.config_from_text): YAML that does
+    not parse, or is no mapping, is the spec's `base` error, not a traceback or the default config."""
+    base = tmp_path / "base.yaml"
+    base.write_text(base_text)
+    p = write_spec(tmp_path, base=str(base))
+    assert main(["campaign", str(p), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "base: " in err and says in err, err
+    assert not (tmp_path / "out").exists()
+
+
 def test_a_distribution_cut_at_its_comma_by_yaml_flow_style_says_to_quote_it(tmp_path, capsys):
     p = tmp_path / "flow.yaml"
     p.write_text(f"name: t\nbase: {BASE}\nsamples: 2\nvary: {{plant.sensor.noise_std_N: uniform(0, 1)}}\n")
