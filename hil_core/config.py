@@ -43,6 +43,14 @@ class _Strict(BaseModel):
 Pair = tuple[float, float]
 
 
+def _direction_norm(v: Pair, key: str) -> float:
+    """|v| of a key that gives a direction (unit vectors are made from it): a zero vector is no direction."""
+    n = math.hypot(*v)
+    if n < 1e-9:
+        raise ValueError(f"{key} must be a non-zero vector")
+    return n
+
+
 class ArmConfig(_Strict):
     link_lengths_m: tuple[Annotated[float, Field(gt=0.01, le=5.0)], Annotated[float, Field(gt=0.01, le=5.0)]] = (
         0.4, 0.4)
@@ -61,12 +69,11 @@ class ArmConfig(_Strict):
 
     @model_validator(mode="after")
     def _unit_gravity(self):
-        if math.hypot(*self.gravity_direction) < 1e-9:
-            raise ValueError("gravity_direction must be a non-zero vector")
+        _direction_norm(self.gravity_direction, "gravity_direction")
         return self
 
     def params(self) -> ArmParams:
-        gn = math.hypot(*self.gravity_direction)
+        gn = _direction_norm(self.gravity_direction, "gravity_direction")
         g = (self.gravity_mps2 * self.gravity_direction[0] / gn, self.gravity_mps2 * self.gravity_direction[1] / gn)
         return ArmParams.uniform_rods(
             self.link_lengths_m, self.link_masses_kg, self.com_fractions, self.link_inertias_kgm2, g,
@@ -80,12 +87,11 @@ class SurfaceConfig(_Strict):
 
     @model_validator(mode="after")
     def _unit_normal(self):
-        if math.hypot(*self.normal) < 1e-9:
-            raise ValueError("normal must be a non-zero vector")
+        _direction_norm(self.normal, "normal")
         return self
 
     def frame(self) -> SurfaceFrame:
-        n = math.hypot(*self.normal)
+        n = _direction_norm(self.normal, "normal")
         return SurfaceFrame(self.normal[0] / n, self.normal[1] / n)
 
 
