@@ -45,6 +45,7 @@ from plant_emulator.elements.joint import (
     gear_torque,
     kinetic,
     lugre,
+    motor_joint,
     motor_substep,
     rigid_friction,
     spring_torques,
@@ -264,7 +265,7 @@ def variant_name(sw: tuple[bool, ...]) -> str:
 
 # every function the kernel runs, for the copies (callees first)
 KERNEL_FUNCTIONS = (_shape, sensor_substep, drive_substep, kinetic, stick_slip, lugre, rigid_friction, gear_torque,
-                    spring_torques, motor_substep, force_scale, wear, plant_period, plant_period_packed)
+                    spring_torques, motor_joint, motor_substep, force_scale, wear, plant_period, plant_period_packed)
 
 
 def cache_dir() -> Path:

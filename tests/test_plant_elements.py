@@ -178,6 +178,30 @@ def test_two_mass_motor_breaks_away_at_the_static_friction_torque():
     assert data.js[joint.THD1] > 0.0
 
 
+@pytest.mark.parametrize("lugre", [False, True], ids=["stribeck", "lugre"])
+def test_the_second_two_mass_motor_breaks_away_at_its_own_static_friction_torque(lugre):
+    """Joint 2's motor under joint 2's friction (1.5 Nm static; joint 1's is 3 Nm): held at 1.2 Nm (stick/slip: not
+    a creep; LuGre: the bristles' pre-sliding x(F) = -(Fs / sigma0) ln(1 - F / Fs), a step's response within twice
+    that), sliding at 1.7 Nm, while joint 1 stays held."""
+    fs, s0 = 1.5, 1e4
+    cfg = horizontal(["plant.joints.coulomb_Nm=[2.0, 1.0]", "plant.joints.static_Nm=[3.0, 1.5]",
+                      "plant.joints.stiffness_Nm_per_rad=[85000, 28000]", "plant.joints.damping_Nms_per_rad=[8, 2]",
+                      *(["plant.joints.friction_model=lugre"] if lugre else [])])
+    model = PlantModel.from_config(cfg)
+    data = PlantData(model, cfg)
+    th0 = data.js[joint.TH2]
+    for _ in range(300):
+        step(model, data, 0.0, 1.2)
+    if lugre:
+        assert 0.0 < data.js[joint.TH2] - th0 < 2.0 * -(fs / s0) * math.log(1.0 - 1.2 / fs)
+    else:
+        assert data.js[joint.TH2] == th0 and data.js[joint.THD2] == 0.0
+    for _ in range(300):
+        step(model, data, 0.0, 1.7)
+    assert data.js[joint.THD2] > 0.01 and data.js[joint.TH2] - th0 > 1e-3  # past 1.5 Nm: slides
+    assert abs(data.js[joint.THD1]) < 1e-3  # joint 1 (3 Nm) stays held
+
+
 LUGRE = ["plant.joints.friction_model=lugre", "plant.joints.coulomb_Nm=[2.0, 2.0]", "plant.joints.static_Nm=[3.0, 3.0]"]
 
 

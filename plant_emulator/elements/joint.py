@@ -148,36 +148,30 @@ def spring_torques(p, s, q1: float, q2: float, qd1: float, qd2: float) -> tuple[
             gear_torque(p[K2], p[D2], p[GAP2], s[TH2] - q2, s[THD2] - qd2))
 
 
+def motor_joint(p, s, i: int, tau: float, ts: float, friction: bool, bristles: bool, dt: float) -> None:
+    """Joint i's (0: joint 1, 1: joint 2) motor side over one sub-step (semi-implicit Euler), with its friction.
+    Each per-joint parameter and state of joint 2 sits one index after joint 1's (FC2 = FC1 + 1, ...)."""
+    w = dt / p[JM1 + i]
+    v = s[THD1 + i]
+    e = tau - ts
+    if friction:
+        e -= p[FV1 + i] * v
+    if bristles:
+        f, s[Z1 + i] = lugre(s[Z1 + i], v, p[FC1 + i], p[FS1 + i], p[VS], p[SIGMA0_1 + i], p[SIGMA1_1 + i], dt)
+        e += f
+    vf = v + w * e
+    if friction and not bristles:
+        vf += w * stick_slip(vf, w, v, p[FC1 + i], p[FS1 + i], p[VS])
+    s[THD1 + i] = vf
+    s[TH1 + i] += vf * dt
+
+
 def motor_substep(p, s, tau1: float, tau2: float, ts1: float, ts2: float, dt: float) -> None:
     """The motor sides over one sub-step (semi-implicit Euler), with the joints' friction."""
     friction = p[FRICTION_ON] != 0.0
     bristles = friction and p[LUGRE_ON] != 0.0
-    w = dt / p[JM1]
-    v = s[THD1]
-    e = tau1 - ts1
-    if friction:
-        e -= p[FV1] * v
-    if bristles:
-        f, s[Z1] = lugre(s[Z1], v, p[FC1], p[FS1], p[VS], p[SIGMA0_1], p[SIGMA1_1], dt)
-        e += f
-    vf = v + w * e
-    if friction and not bristles:
-        vf += w * stick_slip(vf, w, v, p[FC1], p[FS1], p[VS])
-    s[THD1] = vf
-    s[TH1] += vf * dt
-    w = dt / p[JM2]
-    v = s[THD2]
-    e = tau2 - ts2
-    if friction:
-        e -= p[FV2] * v
-    if bristles:
-        f, s[Z2] = lugre(s[Z2], v, p[FC2], p[FS2], p[VS], p[SIGMA0_2], p[SIGMA1_2], dt)
-        e += f
-    vf = v + w * e
-    if friction and not bristles:
-        vf += w * stick_slip(vf, w, v, p[FC2], p[FS2], p[VS])
-    s[THD2] = vf
-    s[TH2] += vf * dt
+    motor_joint(p, s, 0, tau1, ts1, friction, bristles, dt)
+    motor_joint(p, s, 1, tau2, ts2, friction, bristles, dt)
 
 
 # ---- the element's declaration: its config section (plant.joints) and its registration ----------------------
