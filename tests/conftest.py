@@ -4,6 +4,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
@@ -23,8 +25,6 @@ PROCESS_PAIR_MODULES = frozenset({
 
 
 def pytest_collection_modifyitems(config, items):
-    import pytest
-
     for item in items:
         if item.module is not None and item.module.__name__.rsplit(".", 1)[-1] in PROCESS_PAIR_MODULES:
             item.add_marker(pytest.mark.live)
@@ -57,6 +57,15 @@ def sim_refusal_err(config, overrides, capsys) -> str:
         args += ["--set", o]
     assert main(args) == 2
     return capsys.readouterr().err
+
+
+@pytest.fixture
+def closing():
+    """closing(t): t.close() after the test, the last opened first (transports a test opens, on any exit)."""
+    opened = []
+    yield opened.append
+    for t in reversed(opened):
+        t.close()
 
 
 def free_port() -> int:

@@ -288,14 +288,6 @@ def test_plant_honours_final_only_for_a_state_it_sent(tmp_path):
 # ------------------------------------------------------------------------------------------ zenoh, live
 
 
-@pytest.fixture
-def closing():
-    opened = []
-    yield opened.append
-    for t in reversed(opened):
-        t.close()
-
-
 def _open_pair(closing, auth=AUTH):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     inbound = {"plant": CTRL_ID, "controller": PLANT_ID}

@@ -51,14 +51,6 @@ def endpoint():
     return f"tcp/127.0.0.1:{free_port()}"
 
 
-@pytest.fixture
-def closing():
-    opened = []
-    yield opened.append
-    for t in reversed(opened):
-        t.close()
-
-
 def open_pair(endpoint, closing, plant_cfg=None, ctrl_cfg=None, **plant_kw):
     plant = ZenohTransport("plant", plant_cfg or ZenohConfig(listen_endpoints=[endpoint]), **plant_kw)
     closing(plant)
