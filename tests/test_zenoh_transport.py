@@ -60,6 +60,16 @@ def open_pair(endpoint, closing, plant_cfg=None, ctrl_cfg=None, **plant_kw):
     return plant, ctrl
 
 
+def open_rogue(endpoint, closing):
+    """A second controller (sender ROGUE_ID) on the pair's endpoint, its heartbeat sent: the plant paired with
+    CTRL_ID must reject everything it sends."""
+    rogue = ZenohTransport("controller", ZenohConfig(connect_endpoints=[endpoint]))
+    closing(rogue)
+    assert rogue.wait_for_peer(5.0)
+    rogue.send(Heartbeat(ROGUE_ID, 0, 0, ROLE_CONTROLLER, 1))
+    return rogue
+
+
 def handshake(plant, ctrl, ctrl_id=CTRL_ID):
     ctrl.send(Heartbeat(ctrl_id, 0, time.monotonic_ns(), ROLE_CONTROLLER, 1))
     plant.send(Heartbeat(PLANT_ID, 0, time.monotonic_ns(), ROLE_PLANT, 1))
@@ -101,10 +111,7 @@ def test_pull_receive_path_exchanges_filters_and_times_out(endpoint, closing):
         cmd = plant.recv(3.0)
         assert isinstance(cmd, TorqueCommand) and cmd.state_seq == seq
     assert plant.received == ctrl.received == 21 and plant.rejects == ctrl.rejects == {}
-    rogue = ZenohTransport("controller", ZenohConfig(connect_endpoints=[endpoint]))
-    closing(rogue)
-    assert rogue.wait_for_peer(5.0)
-    rogue.send(Heartbeat(ROGUE_ID, 0, 0, ROLE_CONTROLLER, 1))
+    rogue = open_rogue(endpoint, closing)
     for seq in range(1, 4):
         rogue.send(TorqueCommand(ROGUE_ID, seq, 0, 0, 0, (9.0, 9.0)))
     time.sleep(0.3)
@@ -148,10 +155,7 @@ def test_pull_warm_recv_keeps_the_order_and_drops_nothing(endpoint, closing):
 def test_second_controller_rejected_and_counted(endpoint, closing):
     plant, ctrl = open_pair(endpoint, closing)
     handshake(plant, ctrl)
-    rogue = ZenohTransport("controller", ZenohConfig(connect_endpoints=[endpoint]))
-    closing(rogue)
-    assert rogue.wait_for_peer(5.0)
-    rogue.send(Heartbeat(ROGUE_ID, 0, 0, ROLE_CONTROLLER, 1))
+    rogue = open_rogue(endpoint, closing)
     for seq in range(1, 6):
         rogue.send(TorqueCommand(ROGUE_ID, seq, 0, 0, 0, (9.0, 9.0)))
         ctrl.send(TorqueCommand(CTRL_ID, seq, 0, 0, 0, (1.0, 1.0)))
