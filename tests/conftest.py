@@ -1,5 +1,6 @@
 import os
 import socket
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -66,6 +67,16 @@ def closing():
     yield opened.append
     for t in reversed(opened):
         t.close()
+
+
+def run_without_numba(code: str, kernel_cache: Path) -> subprocess.CompletedProcess:
+    """`code` in a fresh interpreter in which numba cannot be imported, the kernel cache in `kernel_cache` (an
+    empty one: no module built ahead of time either); it must exit 0. Its stdout and stderr for the caller."""
+    r = subprocess.run([sys.executable, "-c", "import sys; sys.modules['numba'] = None\n" + code],
+                       capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ, GRIND_KERNEL_CACHE=str(kernel_cache)))
+    assert r.returncode == 0, r.stderr
+    return r
 
 
 def free_port() -> int:

@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import CONFIGS
+from conftest import CONFIGS, run_without_numba
 
 from grind.sim import simulate
 from hil_core.config_load import load_config
@@ -88,15 +88,12 @@ def test_ideal_preset_is_the_plant_without_elements_bit_for_bit():
 
 def test_falls_back_to_python_when_numba_cannot_be_imported(tmp_path):
     code = (
-        "import sys; sys.modules['numba'] = None\n"
         "from hil_core.config_load import load_config\n"
         "from plant_emulator.plant import PlantModel, kernel_line\n"
         f"m = PlantModel.from_config(load_config({str(CASE3)!r}))\n"
         "print(m.kernel_name); print(kernel_line(m))\n"
     )
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                       env=dict(os.environ, GRIND_KERNEL_CACHE=str(tmp_path)))  # no module built ahead of time
-    assert r.returncode == 0, r.stderr
+    r = run_without_numba(code, tmp_path)
     lines = r.stdout.splitlines()
     assert lines[0] == "python"
     assert "compiled is not available" in lines[1] and "pure-Python" in lines[1]

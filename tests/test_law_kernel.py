@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import CONFIGS
+from conftest import CONFIGS, run_without_numba
 
 from controller import law_kernel
 from grind.sim import COLUMNS, simulate
@@ -128,15 +128,12 @@ def test_the_ahead_of_time_module_and_the_jit_run_the_reference_to_the_bit(tmp_p
 
 def test_falls_back_to_python_when_numba_cannot_be_imported(tmp_path):
     code = (
-        "import sys; sys.modules['numba'] = None\n"
         "from controller.law import make_law\n"
         "from hil_core.config_load import load_config\n"
         f"law = make_law(load_config({str(CASE3)!r}))\n"
         "print(law.kernel_name); print(law.kernel_note)\n"
     )
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                       env=dict(os.environ, GRIND_KERNEL_CACHE=str(tmp_path)))  # no module built ahead of time
-    assert r.returncode == 0, r.stderr
+    r = run_without_numba(code, tmp_path)
     lines = r.stdout.splitlines()
     assert lines[0] == "python"
     assert "control.kernel: compiled is not available" in lines[1]
