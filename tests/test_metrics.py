@@ -31,10 +31,11 @@ def depth_at_force(contact: ContactParams, F: float) -> float:
     return 0.5 * (lo + hi)
 
 
-def cut_at_the_cap(cfg, drift_per_s: float):
-    """One pass at the feed speed, the tool cutting the lump's middle exactly down to where the plant's force is
-    F_nmax with its coefficients drifted by 1 + drift_per_s x t (t when the tool crosses the sample), the rest of the
-    face to the path: (rec, s_grid, before, after)."""
+def cut_at_a_force(cfg, F_N: float, drift_per_s: float):
+    """One pass at the feed speed, the tool cutting everything that stands above the path down to the depth where the
+    plant's force is F_N (its coefficients drifted by 1 + drift_per_s x t when the tool crosses the sample), never
+    below the path: (rec, s_grid, before, after, t_grid: when the tool crosses each sample). At F_N = F_nmax: the
+    lump's middle cut exactly to what the cap allows."""
     contact = ContactParams.from_config(cfg.grinding, cfg.workpiece.feed_speed_mps)
     wp = Workpiece(cfg.workpiece, arrays=True)
     s_grid, before = wp.s_mm, wp.initial.copy()
@@ -43,12 +44,12 @@ def cut_at_the_cap(cfg, drift_per_s: float):
     s = v * t - cfg.workpiece.lead_mm
     t_grid = (s_grid + cfg.workpiece.lead_mm) / v
     h_d = -0.145  # the paper's path: 0.145 mm into the nominal surface
-    cap = np.array([depth_at_force(contact, cfg.control.F_nmax_N / (1.0 + drift_per_s * tg)) for tg in t_grid])
-    after = np.where(before > h_d, np.maximum(h_d, before - cap), before)
+    depth = np.array([depth_at_force(contact, F_N / (1.0 + drift_per_s * tg)) for tg in t_grid])
+    after = np.where(before > h_d, np.maximum(h_d, before - depth), before)
     n = len(t)
     rec = {"t": t, "pass_index": np.zeros(n, dtype=int), "s_mm": s, "Fn": np.full(n, 60.0),
-           "Fn_peak": np.full(n, 60.0), "kn": np.zeros(n), "error_normal_m": np.zeros(n)}
-    return rec, s_grid, before, after
+           "Fn_peak": np.full(n, F_N), "kn": np.zeros(n), "error_normal_m": np.zeros(n)}
+    return rec, s_grid, before, after, t_grid
 
 
 def test_the_lump_cut_to_the_drifted_cap_is_all_the_cap_allows():
@@ -58,7 +59,7 @@ def test_the_lump_cut_to_the_drifted_cap_is_all_the_cap_allows():
     cfg = load_config(CONFIGS / LUMP, ["plant.process.coefficient_drift_pct=-20"])
     drift = coefficient_drift_per_s(cfg)
     assert drift == pytest.approx(-0.20 / cfg.pass_duration_s, rel=1e-12)
-    rec, s_grid, before, after = cut_at_the_cap(cfg, drift)
+    rec, s_grid, before, after, _ = cut_at_a_force(cfg, cfg.control.F_nmax_N, drift)  # the cut to the cap
     m = pass_metrics(cfg, rec, 0, s_grid, before, after)
     assert m["feature_removed_vs_allowed"] == pytest.approx(1.0, abs=2e-3)
     # the same cut against the undrifted cap depth: more removed than that "allows"
@@ -94,32 +95,12 @@ def test_the_drift_is_the_plants():
 def test_without_drift_the_cap_depth_is_the_contact_models():
     cfg = load_config(CONFIGS / LUMP)
     assert coefficient_drift_per_s(cfg) == 0.0
-    rec, s_grid, before, after = cut_at_the_cap(cfg, 0.0)
+    rec, s_grid, before, after, _ = cut_at_a_force(cfg, cfg.control.F_nmax_N, 0.0)
     assert pass_metrics(cfg, rec, 0, s_grid, before, after)["feature_removed_vs_allowed"] == pytest.approx(1.0,
                                                                                                           abs=2e-3)
 
 
 STEP = "workpiece.features=[{kind: step, at_mm: 15, height_mm: 0.6, edge_mm: 0.2}]"
-
-
-def cut_at_a_force(cfg, F_N: float, drift_per_s: float):
-    """One pass at the feed speed, the tool cutting everything that stands above the path down to the depth where the
-    plant's force is F_N (its coefficients drifted by 1 + drift_per_s x t when the tool crosses the sample), never
-    below the path: (rec, s_grid, before, after, the depth at F_N per sample)."""
-    contact = ContactParams.from_config(cfg.grinding, cfg.workpiece.feed_speed_mps)
-    wp = Workpiece(cfg.workpiece, arrays=True)
-    s_grid, before = wp.s_mm, wp.initial.copy()
-    T, v = cfg.pass_duration_s, cfg.workpiece.feed_speed_mps * 1e3
-    t = np.arange(0.0, T, cfg.control.period_s)
-    s = v * t - cfg.workpiece.lead_mm
-    t_grid = (s_grid + cfg.workpiece.lead_mm) / v
-    h_d = -0.145
-    depth = np.array([depth_at_force(contact, F_N / (1.0 + drift_per_s * tg)) for tg in t_grid])
-    after = np.where(before > h_d, np.maximum(h_d, before - depth), before)
-    n = len(t)
-    rec = {"t": t, "pass_index": np.zeros(n, dtype=int), "s_mm": s, "Fn": np.full(n, 60.0),
-           "Fn_peak": np.full(n, F_N), "kn": np.zeros(n), "error_normal_m": np.zeros(n)}
-    return rec, s_grid, before, after, t_grid
 
 
 @pytest.mark.parametrize("F_N", [150.0, 136.0, 98.0])
