@@ -69,6 +69,16 @@ def closing():
         t.close()
 
 
+def sim_metrics(config_name: str, *overrides: str) -> dict:
+    """The metrics of `grind sim configs/CONFIG_NAME --set OVERRIDE ...`, run in this process; it must end ok."""
+    from grind.sim import simulate
+    from hil_core.config_load import load_config
+
+    res = simulate(load_config(str(CONFIGS / config_name), list(overrides)))
+    assert res.metrics["status"] == "ok"
+    return res.metrics
+
+
 def run_without_numba(code: str, kernel_cache: Path) -> subprocess.CompletedProcess:
     """`code` in a fresh interpreter in which numba cannot be imported, the kernel cache in `kernel_cache` (an
     empty one: no module built ahead of time either); it must exit 0. Its stdout and stderr for the caller."""

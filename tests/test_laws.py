@@ -10,24 +10,17 @@ import subprocess
 import sys
 
 import pytest
-from conftest import CONFIGS, ROOT
+from conftest import CONFIGS, ROOT, sim_metrics
 
 from controller.law import AdmittanceLaw, ForceLimitLaw, HybridForceLaw, RobotState, make_law
 from grind.analyze import analyze
 from grind.cli import main
-from grind.sim import simulate
 from hil_core.config_load import load_config
 from hil_core.contact import ContactParams
 
 F_NMAX = 150.0
 LUMP = "paper_case3_lump_1mm.yaml"
 STEP = "workpiece.features=[{kind: step, at_mm: 15, height_mm: 0.6, edge_mm: 0.2}]"
-
-
-def run(name, *overrides):
-    res = simulate(load_config(str(CONFIGS / name), list(overrides)))
-    assert res.metrics["status"] == "ok"
-    return res.metrics
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +34,7 @@ def test_force_limited_depth_is_the_papers_half_millimetre(cut_depth_mm):
 
 
 def test_force_limit_config_holds_the_cap_on_the_1mm_lump_at_1khz(cut_depth_mm):
-    m = run("case3_1khz_force_limit.yaml", "scenario.passes=1")
+    m = sim_metrics("case3_1khz_force_limit.yaml", "scenario.passes=1")
     assert m["config"]["control"]["law"] == "force_limit"
     assert m["config"]["plant"]["command_delay_cycles"] == 1 and m["control_period_s"] == 0.001
     assert m["fn_max_N"] <= 1.02 * F_NMAX
@@ -54,7 +47,7 @@ def test_force_limit_config_holds_the_cap_on_the_1mm_lump_at_1khz(cut_depth_mm):
 
 @pytest.mark.parametrize("width_mm", [5.0, 20.0])  # the controller's model 0.5x / 2x the plant's
 def test_force_limit_with_a_wrong_contact_model(width_mm, cut_depth_mm):
-    m = run("case3_1khz_force_limit.yaml", "scenario.passes=1", f"control.contact_model.width_mm={width_mm}")
+    m = sim_metrics("case3_1khz_force_limit.yaml", "scenario.passes=1", f"control.contact_model.width_mm={width_mm}")
     assert m["config"]["grinding"]["width_mm"] == 10.0  # the plant keeps its own model
     assert m["fn_max_N"] <= 1.03 * F_NMAX
     assert m["feature_removed_mm"] == pytest.approx(cut_depth_mm, rel=0.04)
@@ -62,23 +55,23 @@ def test_force_limit_with_a_wrong_contact_model(width_mm, cut_depth_mm):
 
 
 def test_force_limit_on_a_sharp_step_keeps_the_cap_and_the_contact():
-    m = run("case3_1khz_force_limit.yaml", "scenario.passes=1", STEP)
+    m = sim_metrics("case3_1khz_force_limit.yaml", "scenario.passes=1", STEP)
     assert m["fn_max_N"] <= 1.03 * F_NMAX
     assert m["contact_loss_ms"] == 0.0
 
 
 def test_force_limit_with_two_cycles_of_delay():
-    m = run("case3_1khz_force_limit.yaml", "scenario.passes=1", "plant.command_delay_cycles=2")
+    m = sim_metrics("case3_1khz_force_limit.yaml", "scenario.passes=1", "plant.command_delay_cycles=2")
     assert m["fn_max_N"] <= 1.05 * F_NMAX
     assert m["gouge_max_mm"] <= 0.05
 
 
 def test_force_limit_never_engages_on_the_papers_cases_1_and_2():
-    c1 = run("paper_case1_pit.yaml", "control.law=force_limit")
+    c1 = sim_metrics("paper_case1_pit.yaml", "control.law=force_limit")
     assert c1["kn_active_fraction"] == 0.0
     assert c1["fn_nominal_N"] == pytest.approx(60.0, abs=2.0) and c1["fn_feature_max_N"] == 0.0
     assert c1["fn_max_N"] < 62.0
-    c2 = run("paper_case2_lump_0p1mm.yaml", "control.law=force_limit")
+    c2 = sim_metrics("paper_case2_lump_0p1mm.yaml", "control.law=force_limit")
     assert c2["kn_active_fraction"] == 0.0
     assert c2["fn_feature_median_N"] == pytest.approx(88.4, abs=3.0)
     assert c2["feature_remaining_mm"] == pytest.approx(0.0, abs=0.01)
@@ -86,17 +79,17 @@ def test_force_limit_never_engages_on_the_papers_cases_1_and_2():
 
 def test_the_papers_law_at_1khz_gouges_and_undercuts():
     """What the issue starts from: the new metrics show the paper's switch at the daemon's rate."""
-    m = run(LUMP)
+    m = sim_metrics(LUMP)
     assert m["config"]["control"]["law"] == "paper"
     assert m["gouge_max_mm"] > 0.1 and m["feature_removed_mm"] < 0.3
     assert m["fn_overshoot_pct"] > 5.0
 
 
 def test_admittance_engages_above_the_cap_and_lets_go_below_it():
-    m = run(LUMP, "control.law=admittance")
+    m = sim_metrics(LUMP, "control.law=admittance")
     assert m["fn_feature_median_N"] == pytest.approx(F_NMAX, rel=0.02)  # the integral removes the offset
     assert m["fn_max_N"] > 1.05 * F_NMAX  # engaged only once above the cap: the flank overshoots
-    c2 = run("paper_case2_lump_0p1mm.yaml", "control.law=admittance")
+    c2 = sim_metrics("paper_case2_lump_0p1mm.yaml", "control.law=admittance")
     assert c2["kn_active_fraction"] == 0.0
 
 

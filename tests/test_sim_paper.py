@@ -9,36 +9,30 @@ chatters, so case 3 is asserted twice: with the law running at 20 kHz (the paper
 import json
 
 import pytest
-from conftest import CONFIGS
+from conftest import CONFIGS, sim_metrics
 
 from grind.sim import simulate, write_outputs
 from hil_core.config_load import load_config
 
 
-def run(name, *overrides):
-    res = simulate(load_config(str(CONFIGS / name), list(overrides)))
-    assert res.metrics["status"] == "ok"
-    return res.metrics
-
-
 @pytest.fixture(scope="module")
 def case1():
-    return run("paper_case1_pit.yaml")
+    return sim_metrics("paper_case1_pit.yaml")
 
 
 @pytest.fixture(scope="module")
 def case2():
-    return run("paper_case2_lump_0p1mm.yaml")
+    return sim_metrics("paper_case2_lump_0p1mm.yaml")
 
 
 @pytest.fixture(scope="module")
 def case3_fast():
-    return run("paper_case3_two_passes.yaml", "control.period_s=0.00005")
+    return sim_metrics("paper_case3_two_passes.yaml", "control.period_s=0.00005")
 
 
 @pytest.fixture(scope="module")
 def case3_1khz():
-    return run("paper_case3_lump_1mm.yaml")
+    return sim_metrics("paper_case3_lump_1mm.yaml")
 
 
 def test_case1_pit_60N_then_0_then_60N_kn_never_active(case1):
@@ -85,7 +79,7 @@ def test_case3_at_1khz_caps_the_force_but_chatters(case3_1khz):
 
 
 def test_case3_retuned_for_1khz_holds_the_cap_and_cuts_half_a_millimetre():
-    m = run("case3_1khz_tuned.yaml")
+    m = sim_metrics("case3_1khz_tuned.yaml")
     p1, p2 = m["passes"]
     assert p1["fn_max_N"] < 162.0 and p1["fn_feature_std_N"] < 2.0
     assert p1["feature_removed_mm"] == pytest.approx(0.5, abs=0.05)
@@ -93,7 +87,7 @@ def test_case3_retuned_for_1khz_holds_the_cap_and_cuts_half_a_millimetre():
 
 
 def test_fig6_position_only_300N_lump_removed_in_one_pass():
-    m = run("paper_fig6_position_only.yaml")
+    m = sim_metrics("paper_fig6_position_only.yaml")
     assert m["fn_feature_median_N"] == pytest.approx(298.0, abs=10.0)
     assert m["kn_active_fraction"] == 0.0
     assert m["feature_remaining_mm"] == pytest.approx(0.0, abs=0.02)
