@@ -45,42 +45,37 @@ def pki(tmp_path_factory):
     return {"ca": ca, "cert": d / "server.pem", "key": d / "server.key", "other_ca": other_ca}
 
 
-def test_tls_session_carries_a_command(pki):
+def tls_plant(pki, closing):
+    """A plant listening on a fresh TLS endpoint with the test CA's server certificate: (endpoint, plant)."""
     endpoint = f"tls/localhost:{free_port()}"
     plant = ZenohTransport(
         "plant",
         ZenohConfig(listen_endpoints=[endpoint], tls_cert_path=str(pki["cert"]), tls_key_path=str(pki["key"])),
     )
-    try:
-        ctrl = ZenohTransport("controller", ZenohConfig(connect_endpoints=[endpoint], tls_root_ca_path=str(pki["ca"])))
-        try:
-            assert ctrl.wait_for_peer(5.0)
-            links = ctrl.session.info.links()
-            assert links and all(str(link.src).startswith("tls/") for link in links)
-            ctrl.send(Heartbeat(2, 0, time.monotonic_ns(), ROLE_CONTROLLER, 1))
-            # Pair first: heartbeats travel at a lower priority and may be overtaken by a command.
-            assert isinstance(plant.recv(3.0), Heartbeat)
-            ctrl.send(TorqueCommand(2, 1, 7, 0, time.monotonic_ns(), (3.25, -1.5), kn=0.01))
-            cmd = plant.recv(3.0)
-            assert isinstance(cmd, TorqueCommand) and cmd.tau == (3.25, -1.5) and cmd.state_seq == 7
-            assert plant.rejects == {}
-        finally:
-            ctrl.close()
-    finally:
-        plant.close()
+    closing(plant)
+    return endpoint, plant
 
 
-def test_tls_rejects_a_server_signed_by_another_ca(pki):
-    endpoint = f"tls/localhost:{free_port()}"
-    plant = ZenohTransport(
-        "plant",
-        ZenohConfig(listen_endpoints=[endpoint], tls_cert_path=str(pki["cert"]), tls_key_path=str(pki["key"])),
-    )
-    try:
-        with pytest.raises(zenoh.ZError):
-            ZenohTransport(
-                "controller",
-                ZenohConfig(connect_endpoints=[endpoint], tls_root_ca_path=str(pki["other_ca"]), connect_timeout_s=1.0),
-            )
-    finally:
-        plant.close()
+def test_tls_session_carries_a_command(pki, closing):
+    endpoint, plant = tls_plant(pki, closing)
+    ctrl = ZenohTransport("controller", ZenohConfig(connect_endpoints=[endpoint], tls_root_ca_path=str(pki["ca"])))
+    closing(ctrl)
+    assert ctrl.wait_for_peer(5.0)
+    links = ctrl.session.info.links()
+    assert links and all(str(link.src).startswith("tls/") for link in links)
+    ctrl.send(Heartbeat(2, 0, time.monotonic_ns(), ROLE_CONTROLLER, 1))
+    # Pair first: heartbeats travel at a lower priority and may be overtaken by a command.
+    assert isinstance(plant.recv(3.0), Heartbeat)
+    ctrl.send(TorqueCommand(2, 1, 7, 0, time.monotonic_ns(), (3.25, -1.5), kn=0.01))
+    cmd = plant.recv(3.0)
+    assert isinstance(cmd, TorqueCommand) and cmd.tau == (3.25, -1.5) and cmd.state_seq == 7
+    assert plant.rejects == {}
+
+
+def test_tls_rejects_a_server_signed_by_another_ca(pki, closing):
+    endpoint, _ = tls_plant(pki, closing)
+    with pytest.raises(zenoh.ZError):
+        ZenohTransport(
+            "controller",
+            ZenohConfig(connect_endpoints=[endpoint], tls_root_ca_path=str(pki["other_ca"]), connect_timeout_s=1.0),
+        )
