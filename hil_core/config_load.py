@@ -116,11 +116,17 @@ def _reject_bools_as_numbers(raw, validated, key: str) -> None:
             _reject_bools_as_numbers(r, v, f"{key}.{i}")
 
 
-def config_from_dict(data: dict, base_dir: Path | None = None) -> Config:
+def _config_mapping(data) -> dict:
+    """A config's top level as read from YAML: a mapping (an empty file: no key set)."""
     if data is None:
-        data = {}
+        return {}
     if not isinstance(data, dict):
         raise ConfigError("<root>", "the config must be a YAML mapping")
+    return data
+
+
+def config_from_dict(data: dict, base_dir: Path | None = None) -> Config:
+    data = _config_mapping(data)
     data = _apply_plant_preset(data, base_dir)
     try:
         cfg = Config.model_validate(data)
@@ -165,11 +171,7 @@ def apply_override(data: dict, assignment: str) -> None:
 def config_from_text(text: str, path: Path, overrides: list[str] | tuple = ()) -> Config:
     """load_config on a config file's text (a campaign's workers get the base file's text, not the file): `path`
     is where it came from (errors name it, relative paths resolve from its folder)."""
-    data = parse_yaml(text, path, "<file>")
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise ConfigError("<root>", "the config must be a YAML mapping")
+    data = _config_mapping(parse_yaml(text, path, "<file>"))
     for o in overrides:
         apply_override(data, o)
     return config_from_dict(data, base_dir=path.parent)
