@@ -1,6 +1,6 @@
 """The targets the industrial preset misses, and what it would take to meet each: docs/shortfalls.md.
 
-    .venv/bin/python tools/shortfalls.py [--out docs/runs/shortfalls]   # each shortfall: its runs, JSON, a figure
+    .venv/bin/python tools/shortfalls.py [--out docs/runs/shortfalls] [--set KEY=VALUE ...]   # runs, JSON, figures
     .venv/bin/python tools/shortfalls.py --scan                          # every element made ideal, one at a time
     .venv/bin/python tools/shortfalls.py --pairs                         # every pair of them
 
@@ -24,7 +24,7 @@ import argparse
 import json
 import sys
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from itertools import combinations
 from pathlib import Path
 
@@ -359,12 +359,14 @@ def plot(path: Path, sf: Shortfall, runs: list[tuple[dict, dict]]) -> None:
     plt.close(fig)
 
 
-def explain(out: Path, workers: int) -> dict:
-    """Every shortfall's runs (as shipped, its variants, the changes that do not meet it): the JSON and figures."""
-    jobs = [(sf.case, v, True) for sf in SHORTFALLS for v in (SHIPPED, *sf.variants, *sf.misses)]
+def explain(out: Path, workers: int, extra: list[str] | None = None) -> dict:
+    """Every shortfall's runs (as shipped, its variants, the changes that do not meet it): the JSON and figures.
+    `extra`: overrides put on every run last (e.g. plant.command_delay_cycles=2)."""
+    jobs = [(sf.case, replace(v, control=(*v.control, *(extra or []))), True) for sf in SHORTFALLS
+            for v in (SHIPPED, *sf.variants, *sf.misses)]
     with ProcessPoolExecutor(workers) as ex:
         results = list(ex.map(_run, jobs))
-    report, i = {"preset": PRESET, "shortfalls": []}, 0
+    report, i = {"preset": PRESET, "extra_overrides": list(extra or []), "shortfalls": []}, 0
     for sf in SHORTFALLS:
         n = 1 + len(sf.variants) + len(sf.misses)
         runs, i = results[i:i + n], i + n
@@ -390,12 +392,14 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "runs" / "shortfalls")
     ap.add_argument("--scan", action="store_true", help="each element made ideal, one at a time, on every case")
     ap.add_argument("--pairs", action="store_true", help="every pair of elements made ideal, on every case")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="an override on every run of the shortfalls (repeatable; not with --scan / --pairs)")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     if args.scan or args.pairs:
         scan(args.pairs, args.workers)
     else:
-        explain(args.out, args.workers)
+        explain(args.out, args.workers, args.set)
 
 
 if __name__ == "__main__":
