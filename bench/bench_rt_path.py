@@ -19,6 +19,20 @@ The floor-aware line is also given round by round (each round's unapplied comman
 round's own loop and floor legs: summary.per_round_floor_aware, and per leg rounds_within_floor_bound "N of M").
 --placement P adds the pair pinned as bench_live places it (split, same, split-all, same-all), interleaved.
 
+What the machine did in each leg (bench/machine_counters.py), in rounds[i]["machine"][leg] and printed as a table
+at the end: per CPU the steal, irq and softirq ms (/proc/stat deltas; also per second of the leg, since the legs
+differ in length), the machine's interrupts and context switches per second, the voluntary and involuntary
+context switches of the bench process and of the leg's children (getrusage), and the worst 100 ms window of
+steal and softirq (a sampler process started once per run). So a round whose pair lost a burst can be checked
+for steal or interrupts its floor leg did not have.
+
+--pair-length-floor also runs, each round after the others, a floor leg of --cycles pings and a loop leg of
+--cycles / --rate-hz seconds (floor_pairlen, loop_pairlen: as long as the pair leg, where the default floor and
+loop legs are --pings and --loop-s long): a stall that comes every few seconds is as likely to land in them as in
+the pair. Each round's bound from them is reported beside the default one (per_round_floor_aware[i]
+["floor_bound_pairlen_per_million"], per leg "rounds_within_pairlen_floor_bound"); the default bound, and the
+targets, stay those of the --pings / --loop-s legs.
+
     .venv/bin/python bench/bench_rt_path.py --rounds 2 --cycles 5000 --out out/rt_path.json
 """
 
@@ -42,6 +56,7 @@ sys.path.insert(0, str(REPO / "bench"))
 
 import bench_live  # noqa: E402
 import bench_zenoh_rtt  # noqa: E402
+import machine_counters  # noqa: E402
 import zenoh_floor  # noqa: E402
 
 CONFIG = "configs/case3_1khz_tuned.yaml"
@@ -122,6 +137,29 @@ def q(d: dict | None, k: str):
     return None if not d else d.get(k)
 
 
+def round_bound(lp: dict, fr: dict) -> float:
+    """One round's floor-aware bound per million: 2 x (the loop's ticks later than half a period / its ticks +
+    the floor's round trips over 0.9 T / its pings) x 1e6 + 10."""
+    return round(2 * (lp["late_half_period"] / max(1, lp["ticks"]) + fr["over_0p9_period"] / max(1, fr["n"])) * 1e6
+                 + 10, 1)
+
+
+def machine_table(rounds: list[dict]) -> list[str]:
+    """One line per round and leg: what the machine did (bench/machine_counters.py), the pair's losses beside."""
+    lines = ["round leg                  wall_s steal_ms/s softirq_ms/s worst100ms(steal,softirq)_ms "
+             "intr/s ctxt/s children_csw(vol,invol) lost_per_million"]
+    for i, r in enumerate(rounds):
+        for leg, m in (r.get("machine") or {}).items():
+            lost = ""
+            if leg.startswith("pair") and r.get(leg, {}).get("cycles"):
+                lost = round((r[leg]["unapplied"] or 0) * 1e6 / r[leg]["cycles"])
+            lines.append(f"{i + 1:>5} {leg:<20} {m['wall_s']:>6} {m['steal_ms_per_s']:>10} {m['softirq_ms_per_s']:>12} "
+                         f"{m.get('worst_100ms_steal_ms', '-')!s:>14},{m.get('worst_100ms_softirq_ms', '-')!s:<14} "
+                         f"{m['intr_per_s']:>6} {m['ctxt_per_s']:>6} "
+                         f"{m['children_csw']['voluntary']:>10},{m['children_csw']['involuntary']:<12} {lost}")
+    return lines
+
+
 def summarize(rounds: list[dict], cycles: int) -> dict:
     s: dict = {}
     fl = [r["floor"] for r in rounds]
@@ -182,9 +220,9 @@ def summarize(rounds: list[dict], cycles: int) -> dict:
     # million against the bound from that round's own loop and floor legs
     per_round = []
     for r in rounds:
-        lp, fr = r["loop"], r["floor"]
-        bound = 2 * (lp["late_half_period"] / max(1, lp["ticks"]) + fr["over_0p9_period"] / max(1, fr["n"])) * 1e6 + 10
-        row = {"floor_bound_per_million": round(bound, 1)}
+        row = {"floor_bound_per_million": round_bound(r["loop"], r["floor"])}
+        if "floor_pairlen" in r:  # --pair-length-floor: the same bound from legs as long as the pair's
+            row["floor_bound_pairlen_per_million"] = round_bound(r["loop_pairlen"], r["floor_pairlen"])
         for leg in pair_legs:
             if leg in r and r[leg]["cycles"]:
                 row[leg] = round((r[leg]["unapplied"] or 0) * 1e6 / r[leg]["cycles"], 0)
@@ -194,6 +232,9 @@ def summarize(rounds: list[dict], cycles: int) -> dict:
         rows = [x for x in per_round if leg in x]
         met = sum(x[leg] <= x["floor_bound_per_million"] for x in rows)
         s[leg]["rounds_within_floor_bound"] = f"{met} of {len(rows)}"
+        if rows and all("floor_bound_pairlen_per_million" in x for x in rows):
+            met = sum(x[leg] <= x["floor_bound_pairlen_per_million"] for x in rows)
+            s[leg]["rounds_within_pairlen_floor_bound"] = f"{met} of {len(rows)}"
     on = s.get("pair_save")
     if off and on:
         s["telemetry_misses_ratio"] = round((on["unapplied"] + 1) / (off["unapplied"] + 1), 2)
@@ -252,6 +293,10 @@ def main() -> int:
                          "as leg pair_off_place_PLACEMENT, interleaved")
     ap.add_argument("--floor-dma-latency-us", type=int, default=None,
                     help="also measure the floor while holding this PM QoS request (root), leg floor_dma")
+    ap.add_argument("--pair-length-floor", action="store_true",
+                    help="also a floor leg of --cycles pings and a loop leg of --cycles / --rate-hz s per round "
+                         "(floor_pairlen, loop_pairlen): the round's bound from legs as long as the pair's, reported "
+                         "beside the default one (which stays the target's)")
     ap.add_argument("--out", help="write everything as JSON here")
     a = ap.parse_args()
     rxs = a.rx.split(",")
@@ -260,57 +305,60 @@ def main() -> int:
     rounds = []
     port = 18100
     t0 = time.time()
+    sampler = None
     with tempfile.TemporaryDirectory(prefix="rt_path_") as tmp:
-        for i in range(a.rounds):
-            r: dict = {}
-            port += 1
-            r["floor"] = leg_floor(a.pings, period, port)
-            print(f"round {i + 1}: floor {r['floor']}", flush=True)
-            if a.floor_dma_latency_us is not None:  # the floor with the same PM QoS request the variant holds
-                with open("/dev/cpu_dma_latency", "wb", buffering=0) as qos:
-                    qos.write(struct.pack("<i", a.floor_dma_latency_us))
-                    r["floor_dma"] = leg_floor(a.pings, period, port + 700)
-                print(f"round {i + 1}: floor, cpu_dma_latency {a.floor_dma_latency_us} us {r['floor_dma']}", flush=True)
-            r["loop"] = leg_loop(a.loop_s, a.rate_hz)
-            print(f"round {i + 1}: loop {r['loop']}", flush=True)
-            r["wire"] = leg_wire(a.pings, period, rxs[0])
-            print(f"round {i + 1}: wire ({rxs[0]}) {r['wire']}", flush=True)
-            r["pair_off"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-off", rx=rxs[0])
-            print(f"round {i + 1}: pair off ({rxs[0]}) {json.dumps(r['pair_off'])[:400]}", flush=True)
-            for rx in rxs[1:]:  # the other receive paths, interleaved with the first
-                if rx in ("callback", "pull"):  # the wire leg has no sides to mix
-                    r[f"wire_{rx}"] = leg_wire(a.pings, period, rx)
-                    print(f"round {i + 1}: wire ({rx}) {r[f'wire_{rx}']}", flush=True)
-                r[f"pair_off_{rx}"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-off-{rx}", rx=rx)
-                print(f"round {i + 1}: pair off ({rx}) {json.dumps(r[f'pair_off_{rx}'])[:400]}", flush=True)
-            for name, sets in variants:  # --variant: the pair with extra settings, interleaved
-                r[f"pair_off_{name}"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-{name}", rx=rxs[0],
-                                                 extra_sets=sets)
-                print(f"round {i + 1}: pair off ({name}) {json.dumps(r[f'pair_off_{name}'])[:400]}", flush=True)
-            for pl in a.placement:  # --placement: the pair pinned, interleaved
-                r[f"pair_off_place_{pl}"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-place-{pl}",
-                                                     rx=rxs[0], placement=pl)
-                print(f"round {i + 1}: pair off (placement {pl}) {json.dumps(r[f'pair_off_place_{pl}'])[:400]}",
-                      flush=True)
-            if not a.no_telemetry_leg:
-                r["pair_save"] = leg_pair(a.cycles, a.rate_hz, "save", Path(tmp) / f"r{i}-save", rx=rxs[0])
-                print(f"round {i + 1}: pair save {json.dumps(r['pair_save'])[:400]}", flush=True)
-            if a.awake:
-                with IdleSpinners():
-                    r["floor_awake"] = leg_floor(a.pings, period, port + 500)
-                    print(f"round {i + 1}: floor, CPUs kept awake {r['floor_awake']}", flush=True)
-                    r["pair_awake"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-awake", rx=rxs[0])
-                    print(f"round {i + 1}: pair off, CPUs kept awake {json.dumps(r['pair_awake'])[:400]}", flush=True)
-            if a.hogs:
-                r["pair_hogs"] = leg_pair(a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-hogs", a.hogs, rx=rxs[0])
-                print(f"round {i + 1}: pair hogs {json.dumps(r['pair_hogs'])[:400]}", flush=True)
-            rounds.append(r)
+        sampler = machine_counters.MachineSampler(Path(tmp) / "machine.txt")
+        try:
+            for i in range(a.rounds):
+                r: dict = {"machine": {}}
+
+                def leg(key: str, fn, *args, r=r, i=i, **kw):
+                    """r[key] = fn(...), with what the machine did meanwhile in r["machine"][key]."""
+                    with machine_counters.Leg() as m:
+                        r[key] = fn(*args, **kw)
+                    r["machine"][key] = {**m.result, **sampler.worst(m.t0, m.t1)}
+                    print(f"round {i + 1}: {key} {json.dumps(r[key])[:400]}", flush=True)
+
+                port += 1
+                leg("floor", leg_floor, a.pings, period, port)
+                if a.floor_dma_latency_us is not None:  # the floor with the same PM QoS request the variant holds
+                    with open("/dev/cpu_dma_latency", "wb", buffering=0) as qos:
+                        qos.write(struct.pack("<i", a.floor_dma_latency_us))
+                        leg("floor_dma", leg_floor, a.pings, period, port + 700)
+                leg("loop", leg_loop, a.loop_s, a.rate_hz)
+                leg("wire", leg_wire, a.pings, period, rxs[0])
+                leg("pair_off", leg_pair, a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-off", rx=rxs[0])
+                for rx in rxs[1:]:  # the other receive paths, interleaved with the first
+                    if rx in ("callback", "pull"):  # the wire leg has no sides to mix
+                        leg(f"wire_{rx}", leg_wire, a.pings, period, rx)
+                    leg(f"pair_off_{rx}", leg_pair, a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-off-{rx}", rx=rx)
+                for name, sets in variants:  # --variant: the pair with extra settings, interleaved
+                    leg(f"pair_off_{name}", leg_pair, a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-{name}",
+                        rx=rxs[0], extra_sets=sets)
+                for pl in a.placement:  # --placement: the pair pinned, interleaved
+                    leg(f"pair_off_place_{pl}", leg_pair, a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-place-{pl}",
+                        rx=rxs[0], placement=pl)
+                if not a.no_telemetry_leg:
+                    leg("pair_save", leg_pair, a.cycles, a.rate_hz, "save", Path(tmp) / f"r{i}-save", rx=rxs[0])
+                if a.awake:
+                    with IdleSpinners():
+                        leg("floor_awake", leg_floor, a.pings, period, port + 500)
+                        leg("pair_awake", leg_pair, a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-awake", rx=rxs[0])
+                if a.hogs:
+                    leg("pair_hogs", leg_pair, a.cycles, a.rate_hz, "off", Path(tmp) / f"r{i}-hogs", a.hogs, rx=rxs[0])
+                if a.pair_length_floor:  # the floor and the loop as long as the pair leg (the bound beside)
+                    leg("floor_pairlen", leg_floor, a.cycles, period, port + 300)
+                    leg("loop_pairlen", leg_loop, a.cycles / a.rate_hz, a.rate_hz)
+                rounds.append(r)
+        finally:
+            sampler.close()
     s = summarize(rounds, a.cycles)
     t = targets(s)
     doc = {"bench": "rt_path", "host": platform.node(), "cpus": os.cpu_count(), "python": platform.python_version(),
            "kernel": platform.release(), "rate_hz": a.rate_hz, "rounds": rounds, "summary": s, "targets": t,
            "wall_s": round(time.time() - t0, 1), "loadavg_end": os.getloadavg()}
     print(json.dumps(s, indent=1))
+    print("\n".join(machine_table(rounds)))
     for k, v in t.items():
         print(f"{'MET ' if v else 'MISS'} {k}")
     if a.out:
