@@ -148,29 +148,45 @@ class PlantDaemon(PlantNode):
         # plant.warm_cycle: the cycle's encoding and kernel call run once on scratch data in the timer's spin,
         # so that the cycle after the deadline does not meet them cold after the sleep
         warm = self.warm_cycle if self.cfg.plant.warm_cycle else None
-        for k in range(self.n_cycles):
-            if timer is None:
-                ok = self.tick(k, self.now_ns(), 0.0)
-            else:
-                # the Tick unpacked in one step (index, deadline_ns, lateness_ns, skipped), not four attribute reads
-                index, deadline_ns, lateness_ns, skipped = timer.wait(warm)
-                ok = self.tick(k, deadline_ns + lateness_ns, lateness_ns * 1e-3, skipped)
-            if not ok:
-                completed = False
-                break
-            if self.fault is not None:
-                continue
-            if timer is None:
-                self._await_answer_paced(k)
-            elif plant_clock:
-                # wait for the answer to state k up to the next deadline itself: an answer due this cycle must
-                # be in the queue before the next cycle chooses its torque. (Waiting only until the timer's
-                # spin began lost every answer that came in the last spin_us: the spinning loop holds the GIL,
-                # so the transport's receive callback could not queue it before the next cycle's drain.)
-                # Answered early, the timer sleeps and spins to the deadline as usual; not answered, the next
-                # tick starts as soon as the wait times out (a few tens of us late).
-                self._await_answer(k, timer.deadline_ns(index + 1))
-                self.transport.idle()  # the timer sleeps next: the transport's threads may run now
+        # on the timer, the controller's heartbeats (and Hellos) are decoded in this thread after each cycle's
+        # state is out and its answer waited for (take_heartbeats), not on the transport's receive thread, where
+        # their decode held the GIL while the cycle waited for the answer; they reach _on_message (the peer's
+        # liveness) at the next cycle's drain, at most a period later. Lockstep (no timer) decodes as before.
+        hold = timer is not None
+        if hold:
+            self.transport.hold_heartbeats(True)
+        try:
+            for k in range(self.n_cycles):
+                if timer is None:
+                    ok = self.tick(k, self.now_ns(), 0.0)
+                else:
+                    # the Tick unpacked in one step (index, deadline_ns, lateness_ns, skipped), not four attribute
+                    # reads
+                    index, deadline_ns, lateness_ns, skipped = timer.wait(warm)
+                    ok = self.tick(k, deadline_ns + lateness_ns, lateness_ns * 1e-3, skipped)
+                if not ok:
+                    completed = False
+                    break
+                waited = False
+                if self.fault is None:
+                    if timer is None:
+                        self._await_answer_paced(k)
+                    elif plant_clock:
+                        # wait for the answer to state k up to the next deadline itself: an answer due this cycle
+                        # must be in the queue before the next cycle chooses its torque. (Waiting only until the
+                        # timer's spin began lost every answer that came in the last spin_us: the spinning loop
+                        # holds the GIL, so the transport's receive callback could not queue it before the next
+                        # cycle's drain.) Answered early, the timer sleeps and spins to the deadline as usual; not
+                        # answered, the next tick starts as soon as the wait times out (a few tens of us late).
+                        self._await_answer(k, timer.deadline_ns(index + 1))
+                        waited = True
+                if hold:
+                    self.transport.take_heartbeats()  # the cycle's slack: its state sent, its answer in
+                if waited:
+                    self.transport.idle()  # the timer sleeps next: the transport's threads may run now
+        finally:
+            if hold:
+                self.transport.hold_heartbeats(False)  # what is held is taken: end_loop's drain sees it
         self.end_loop(completed)
         if completed and self.fault is None:
             self._done_phase(timer)

@@ -565,6 +565,18 @@ class Transport(ABC):
         else:
             put(payload)
 
+    def hold_heartbeats(self, on: bool) -> None:  # noqa: B027  (a hook: most backends need nothing)
+        """A backend that decodes the heartbeat key on a receive thread of its own (protocol.zenoh_transport's pull
+        path) keeps its samples raw while this is on, for take_heartbeats() to decode in the caller's thread, and
+        wakes no blocked recv() for them; off: it takes what it holds and decodes on its thread again. The live
+        plant's timed loop holds them (plant_emulator.daemon), so that the heartbeat's decode runs where the cycle
+        has slack, not on the receive thread while the cycle waits for its answer or its wake-up."""
+
+    def take_heartbeats(self) -> int:
+        """hold_heartbeats: decode, filter and queue (Hellos: the handshake) the heartbeat key's samples held
+        since the last call, in the caller's thread; the next recv() returns them. Returns how many were taken."""
+        return 0
+
     def idle(self) -> None:  # noqa: B027  (a hook: most backends need nothing)
         """The caller's loop is about to sleep until its next deadline: a moment for a backend's own threads
         (protocol.zenoh_transport's pull waker) that costs the loop nothing."""

@@ -22,6 +22,9 @@ costs one thread wake-up. Zenoh-Python's handlers have no recv(timeout): a timeo
 sample (random 16-byte token + the call's generation) put on the same key by a lazy timer thread (_Waker);
 heartbeats arrive by callback into the base queue and wake a blocked recv() the same way (unless its deadline is
 within heartbeat_wake_slack_ms: then it returns by itself and the next recv() takes the heartbeat first).
+While the caller holds them (hold_heartbeats(True): the live plant's timed loop), the callback only keeps the
+heartbeat key's bytes and wakes nothing; take_heartbeats() decodes them (MAC, Hellos, filter) in the caller's
+thread, where its cycle has slack, and queues them for the next recv().
 'callback' is the earlier path: Zenoh's thread decodes, filters and queues, recv() waits on the queue (a second
 wake-up and a GIL hand-off per message; the pair's round trip p50 ~565 us against ~320 us pulled, 2-vCPU VM,
 2026-12-16).
@@ -38,6 +41,7 @@ import logging
 import os
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -130,6 +134,7 @@ class ZenohTransport(Transport):
     heartbeat/controller. Controller: the mirror image."""
 
     _held = None  # rx='pull': the message warm_recv() took, for the next recv() (set before any session change)
+    _hold_heartbeats = False  # rx='pull', hold_heartbeats(): the heartbeat key's samples kept raw in _heartbeat_raw
 
     def __init__(
         self,
@@ -163,6 +168,10 @@ class ZenohTransport(Transport):
             self._held = None  # rx='pull': the message warm_recv() took, for the next recv()
             self._blocked_until = _FOREVER  # rx='pull': the deadline (monotonic s) of a recv() blocked in the ring
             self._hb_wake_slack_s = self.config.heartbeat_wake_slack_ms * 1e-3
+            # hold_heartbeats(): the heartbeat key's payloads, not decoded yet (bounded as the inbound queue)
+            self._heartbeat_raw: deque = deque(maxlen=self.filter.config.rx_queue_len)
+            self.heartbeat_samples = 0  # samples on the heartbeat key (the callback's count)
+            self.heartbeats_taken = 0  # of them, decoded by take_heartbeats() in the caller's thread
             if self.config.rx == "pull":
                 # the control key into a ring (a full ring drops its oldest, never blocks Zenoh), taken by
                 # recv() in the caller's thread; heartbeats by callback as always (they also wake a recv() not near
@@ -243,6 +252,8 @@ class ZenohTransport(Transport):
         timer thread's at the deadline, or a heartbeat's)."""
         if self._pull is None:
             return super().recv(timeout_s)
+        if self._heartbeat_raw and not self._hold_heartbeats:  # held ones left over from a hold just ended
+            self.take_heartbeats()
         if self._held is not None:  # what warm_recv() took: the next message there was
             with self._held_lock:  # taken here or refused by a session change on Zenoh's thread, never both
                 msg, self._held = self._held, None
@@ -301,6 +312,33 @@ class ZenohTransport(Transport):
         if held is not None:
             self.filter.reject("session", f"{type(held).__name__} taken under the previous session key")
 
+    def hold_heartbeats(self, on: bool) -> None:
+        """rx='pull' (see Transport.hold_heartbeats): on, the heartbeat callback keeps the samples' bytes and wakes
+        nothing; off, what is held is taken now and the callback decodes again. A sample the callback keeps just
+        as the hold ends is taken by the next recv()."""
+        if self._pull is None:
+            return
+        self._hold_heartbeats = on
+        if not on:
+            self.take_heartbeats()
+
+    def take_heartbeats(self) -> int:
+        """rx='pull': the held heartbeat-key samples decoded, filtered (Hellos: the handshake answered) and queued,
+        oldest first, in the caller's thread."""
+        if self._pull is None:
+            return 0
+        raw, n = self._heartbeat_raw, 0
+        while raw:
+            self._deliver((self._hb_rx_types, raw.popleft()))
+            n += 1
+        self.heartbeats_taken += n
+        return n
+
+    def backend_metrics(self) -> dict | None:
+        if self._pull is None:
+            return None
+        return {"heartbeat_samples": self.heartbeat_samples, "heartbeats_taken_in_loop": self.heartbeats_taken}
+
     def idle(self) -> None:
         """The loop is about to sleep (the live plant, after its wait for the answer): the pull waker's
         housekeeping now rather than at the next cycle's start."""
@@ -316,12 +354,20 @@ class ZenohTransport(Transport):
             log.debug("wake: %s", exc)
 
     def _on_heartbeat(self, sample: zenoh.Sample) -> None:
-        """Queue the heartbeat; wake a recv() blocked in the ring unless its deadline is near
-        (heartbeat_wake_slack_ms). Not blocked (_FOREVER): woken as well, which a call about to block needs."""
+        """Held (hold_heartbeats): keep the bytes for take_heartbeats(), nothing else. Else queue the heartbeat
+        and wake a recv() blocked in the ring unless its deadline is near (heartbeat_wake_slack_ms). Not blocked
+        (_FOREVER): woken as well, which a call about to block needs."""
         try:  # _on_sample with the key's types bound: the subscription is on this one key
             payload = sample.payload.to_bytes()
         except Exception as exc:
             self.filter.reject("length", exc)
+            return
+        self.heartbeat_samples += 1
+        if self._hold_heartbeats:
+            raw = self._heartbeat_raw
+            if len(raw) == raw.maxlen:  # the caller has not taken any for rx_queue_len samples: oldest dropped
+                self.filter.reject("overflow", "held heartbeats full, oldest dropped")
+            raw.append(payload)
             return
         self._deliver((self._hb_rx_types, payload))
         if self._blocked_until - time.monotonic() > self._hb_wake_slack_s:

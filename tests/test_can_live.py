@@ -151,7 +151,8 @@ def test_case3_over_can_in_lockstep_is_the_simulator(tmp_path):
         per_state = 1 if layout == "fd" else 4
         assert m["transport"]["can"]["frames_received"] >= per_state * pm["timing"]["cycles"]
     zc = res["zenoh"][0]
-    assert "can" not in zc["transport"] and zc["transport"]["zenoh"] is None
+    assert "can" not in zc["transport"]
+    assert set(zc["transport"]["zenoh"]) == {"heartbeat_samples", "heartbeats_taken_in_loop"}  # (pull's counts)
 
 
 N_FUZZ = 20_000

@@ -493,3 +493,83 @@ def test_pull_heartbeat_wake_slack_zero_wakes_every_time(endpoint):
         plant.close()
     with pytest.raises(ValidationError, match="heartbeat_wake_slack_ms"):
         ZenohConfig(heartbeat_wake_slack_ms=11.0)
+
+
+def test_pull_held_heartbeats_are_decoded_only_when_taken_in_order(endpoint, closing):
+    """hold_heartbeats(True) (the live plant's timed loop): the heartbeat callback keeps the samples' bytes, decodes
+    and wakes nothing; take_heartbeats() decodes, filters and queues them in the caller's thread, oldest first (a
+    rogue sender's rejected and counted then); hold_heartbeats(False) takes what is held and the callback decodes
+    and wakes again."""
+    plant, ctrl = open_pair(endpoint, closing, plant_cfg=ZenohConfig(listen_endpoints=[endpoint], rx="pull"))
+    handshake(plant, ctrl)
+    rogue = ZenohTransport("controller", ZenohConfig(connect_endpoints=[endpoint]))
+    closing(rogue)
+    assert rogue.wait_for_peer(5.0)
+    time.sleep(0.1)
+    while plant.recv(0.0) is not None:
+        pass
+    samples0, received0 = plant.heartbeat_samples, plant.received
+    plant.hold_heartbeats(True)
+    for seq in range(1, 6):
+        ctrl.send(Heartbeat(CTRL_ID, seq, 0, ROLE_CONTROLLER, 1))
+    rogue.send(Heartbeat(ROGUE_ID, 1, 0, ROLE_CONTROLLER, 1))
+    assert wait_until(lambda: plant.heartbeat_samples == samples0 + 6)
+    # nothing decoded or queued yet: no recv() returns them, none is woken by them
+    assert plant.received == received0 and plant.rejects == {} and len(plant._heartbeat_raw) == 6
+    t0 = time.monotonic()
+    assert plant.recv(0.2) is None and time.monotonic() - t0 >= 0.19
+    threading.Timer(0.05, lambda: ctrl.send(Heartbeat(CTRL_ID, 6, 0, ROLE_CONTROLLER, 1))).start()
+    t0 = time.monotonic()
+    assert plant.recv(0.3) is None and time.monotonic() - t0 >= 0.29  # a held heartbeat wakes no recv()
+    assert plant.take_heartbeats() == 7 and plant.heartbeats_taken == 7
+    assert plant.rejects == {"sender": 1}  # the rogue's, counted when taken
+    assert [m.seq for m in recv_all(plant, 0.05)] == [1, 2, 3, 4, 5, 6]
+    assert plant.take_heartbeats() == 0
+    # held again, then released: what is held comes out at once, later ones by callback (and wake a recv())
+    ctrl.send(Heartbeat(CTRL_ID, 7, 0, ROLE_CONTROLLER, 1))
+    assert wait_until(lambda: len(plant._heartbeat_raw) == 1)
+    plant.hold_heartbeats(False)
+    assert not plant._heartbeat_raw and [m.seq for m in recv_all(plant, 0.05)] == [7]
+    threading.Timer(0.1, lambda: ctrl.send(Heartbeat(CTRL_ID, 8, 0, ROLE_CONTROLLER, 1))).start()
+    t0 = time.monotonic()
+    msg = plant.recv(5.0)
+    assert isinstance(msg, Heartbeat) and msg.seq == 8 and time.monotonic() - t0 < 2.0
+    assert plant.backend_metrics() == {"heartbeat_samples": plant.heartbeat_samples, "heartbeats_taken_in_loop": 8}
+    # a sample kept just as the hold ended is taken by the next recv()
+    plant._heartbeat_raw.append(codec_heartbeat(CTRL_ID, 9))
+    assert plant.recv(0.0).seq == 9
+
+
+def codec_heartbeat(sender_id: int, seq: int) -> bytes:
+    from protocol import codec
+
+    return codec.encode(Heartbeat(sender_id, seq, 0, ROLE_CONTROLLER, 1), None)
+
+
+def test_pull_held_heartbeats_keep_the_handshake(endpoint, closing):
+    """The session handshake's Hellos travel on the heartbeat key: held, the plant answers a controller's Hello only
+    when it takes its heartbeats (in the live plant's loop thread), and the session is made as without the hold;
+    heartbeats under the new key are then accepted."""
+    from protocol.security import Authenticator
+
+    auth = Authenticator(bytes(range(32)))
+    plant = ZenohTransport("plant", ZenohConfig(listen_endpoints=[endpoint], rx="pull"), auth=auth)
+    closing(plant)
+    ctrl = ZenohTransport("controller", ZenohConfig(connect_endpoints=[endpoint], rx="pull"), auth=auth)
+    closing(ctrl)
+    assert ctrl.wait_for_peer(5.0) and plant.wait_for_peer(5.0)
+    plant.hold_heartbeats(True)
+    made = []
+    t = threading.Thread(target=lambda: made.append(ctrl.establish_session(CTRL_ID, timeout_s=5.0)))
+    t.start()
+    assert wait_until(lambda: len(plant._heartbeat_raw) >= 2)
+    assert plant.session_auth is None and ctrl.session_auth is None  # not answered while held
+    assert wait_until(lambda: (plant.take_heartbeats(), ctrl.recv(0.0), ctrl.session_auth)[2] is not None, 5.0)
+    t.join(6.0)
+    assert made == [True] and plant.session_auth is not None
+    assert plant.handshake.nonces == ctrl.handshake.nonces
+    ctrl.send(Heartbeat(CTRL_ID, 1, 0, ROLE_CONTROLLER, 1))
+    assert wait_until(lambda: len(plant._heartbeat_raw) >= 1)
+    plant.take_heartbeats()
+    got = [m for m in recv_all(plant, 0.05) if isinstance(m, Heartbeat)]
+    assert [m.seq for m in got] == [1] and plant.rejects.get("mac", 0) == 0
