@@ -303,6 +303,11 @@ def test_live_pair_at_the_plant_clock_counts_every_miss(pairs):
     # every state the controller did not answer is a miss there; every answer in time drove a cycle
     assert m["timing"]["misses"] >= m["commands"]["skipped_states"] + m["commands"]["stale_states"]
     assert pm["commands"]["commands_applied"] <= m["commands"]["commands_sent"]
+    # the plant's timed loop decoded the controller's heartbeats in its own thread (Transport.hold_heartbeats):
+    # those of the loop's span; the ones before it (handshake, priming) on Zenoh's thread. The controller holds none.
+    pz, cz = pm["transport"]["zenoh"], m["transport"]["zenoh"]
+    assert 1 <= pz["heartbeats_taken_in_loop"] < pz["heartbeat_samples"], pz
+    assert cz["heartbeats_taken_in_loop"] == 0 and cz["heartbeat_samples"] >= 1, cz
     assert_arm_safe(pair)
 
 
