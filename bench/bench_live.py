@@ -183,6 +183,7 @@ def run_once(config: str, rate_hz: float, mode: str, placement: str, cycles: int
     load0 = os.getloadavg()
     samples: list[tuple[float, float, float | None, float | None]] = []
     t_ready = None
+    t_loop = None  # CLOCK_MONOTONIC, s: when the plant's loop started (bench_rt_path places its cycles in time)
     next_sample = 0.0
     deadline = t0 + 60.0 + expected_s * 3
     killed = None
@@ -191,6 +192,8 @@ def run_once(config: str, rate_hz: float, mode: str, placement: str, cycles: int
             now = time.monotonic()
             for c in children.values():
                 c.poll_notify()
+            if t_loop is None and children["plant"].status.startswith("plant running"):
+                t_loop = now  # the plant's STATUS= just before its timed loop (seen within this poll's 20 ms)
             if t_ready is None and all(c.ready for c in children.values()):
                 t_ready = now
             if t_ready is not None and now >= next_sample:
@@ -250,6 +253,7 @@ def run_once(config: str, rate_hz: float, mode: str, placement: str, cycles: int
         "kn_switch": pt.get("kn_switch") or ct.get("kn_switch"),
         "fn_feature_median_N": pm.get("fn_feature_median_N"),
         "loadavg_start": [round(x, 2) for x in load0], "loadavg_end": [round(x, 2) for x in load1],
+        "plant_loop_start_monotonic_s": t_loop, "out_dir": str(out),
     }
     # CPU per process over each child's whole life (os.wait4) ...
     for role, c in children.items():

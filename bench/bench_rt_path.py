@@ -50,6 +50,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
@@ -118,7 +120,13 @@ def leg_pair(cycles: int, rate_hz: float, rerun: str, work: Path, hogs: int = 0,
             p.kill()
             p.wait()
     p, c = r["plant"], r["controller"]
+    lost_at = []  # the cycles the plant did not apply its command in, placed in time (CLOCK_MONOTONIC s)
+    ts = Path(r["out_dir"]) / "plant_timeseries.csv"
+    if r.get("plant_loop_start_monotonic_s") is not None and ts.exists():
+        seqs = np.genfromtxt(ts, delimiter=",", names=True, usecols=("cmd_state_seq",))["cmd_state_seq"]
+        lost_at = [r["plant_loop_start_monotonic_s"] + k / rate_hz for k in np.flatnonzero(~(seqs >= 0))]
     return {
+        "_lost_at": lost_at,
         "cycles": p["cycles"], "plant_misses": p["misses"], "unapplied": p.get("unapplied"),
         "controller_misses": c["misses"], "exit_codes": r["exit_codes"], "status": r["status"],
         "rtt_us": p["rtt_us"], "plant_compute_us": p["compute_us"], "controller_compute_us": c["compute_us"],
@@ -153,6 +161,12 @@ def machine_table(rounds: list[dict]) -> list[str]:
             lost = ""
             if leg.startswith("pair") and r.get(leg, {}).get("cycles"):
                 lost = round((r[leg]["unapplied"] or 0) * 1e6 / r[leg]["cycles"])
+                a = m.get("lost_cycles") or {}
+                if a.get("windows"):
+                    lost = (f"{lost} (in steal windows {a['events_in_steal_windows']}/{a['events']}, bursts "
+                            f"{a['burst_windows']}: steal {a['burst_windows_with_steal']}, next to steal "
+                            f"{a['burst_windows_next_to_steal']}, softirq > median "
+                            f"{a['burst_windows_softirq_over_median']})")
             lines.append(f"{i + 1:>5} {leg:<20} {m['wall_s']:>6} {m['steal_ms_per_s']:>10} {m['softirq_ms_per_s']:>12} "
                          f"{m.get('worst_100ms_steal_ms', '-')!s:>14},{m.get('worst_100ms_softirq_ms', '-')!s:<14} "
                          f"{m['intr_per_s']:>6} {m['ctxt_per_s']:>6} "
@@ -317,6 +331,9 @@ def main() -> int:
                     with machine_counters.Leg() as m:
                         r[key] = fn(*args, **kw)
                     r["machine"][key] = {**m.result, **sampler.worst(m.t0, m.t1)}
+                    lost_at = r[key].pop("_lost_at", None) if isinstance(r[key], dict) else None
+                    if lost_at is not None:  # a pair leg: its lost cycles against the machine's windows
+                        r["machine"][key]["lost_cycles"] = sampler.attribute(m.t0, m.t1, lost_at)
                     print(f"round {i + 1}: {key} {json.dumps(r[key])[:400]}", flush=True)
 
                 port += 1

@@ -16,10 +16,15 @@ machine was doing meanwhile, leg by leg:
 
 The irq column is 0 on a kernel built without IRQ time accounting (this VM): then only softirq and the
 interrupt counts say anything about interrupts.
+
+For a pair leg, MachineSampler.attribute() places each lost cycle in time (the plant's loop start, seen by
+bench_live from its STATUS=, + k periods) and says how many fell in a 100 ms window with steal or next to one,
+and how many of the burst windows (>= BURST_EVENTS lost cycles) had steal or more softirq than the leg's median.
 """
 
 from __future__ import annotations
 
+import bisect
 import os
 import resource
 import subprocess
@@ -31,6 +36,7 @@ CLK_TCK = os.sysconf("SC_CLK_TCK")
 # /proc/stat's cpuN fields: user nice system idle iowait irq softirq steal guest guest_nice
 _IRQ, _SOFTIRQ, _STEAL = 5, 6, 7
 WINDOW_S = 0.1
+BURST_EVENTS = 10  # a burst: this many lost cycles in one 100 ms window (5 % of them at 2 kHz)
 
 
 def read_stat() -> dict:
@@ -112,7 +118,8 @@ class MachineSampler:
         self.proc.kill()
         self.proc.wait()
 
-    def worst(self, t0: float, t1: float) -> dict:
+    def windows(self, t0: float, t1: float) -> list[tuple[float, float, float, float]]:
+        """The sampler's windows within [t0, t1]: (start, end, softirq_ms, steal_ms), summed over the CPUs."""
         rows = []
         for line in self.path.read_text().splitlines():
             parts = line.split()
@@ -121,8 +128,40 @@ class MachineSampler:
                 if t0 <= t <= t1:
                     rows.append((t, int(parts[1]), int(parts[2])))
         ms = 1e3 / CLK_TCK
-        soft = [(b[1] - a[1]) * ms for a, b in zip(rows, rows[1:], strict=False)]
-        steal = [(b[2] - a[2]) * ms for a, b in zip(rows, rows[1:], strict=False)]
-        return {"windows": len(soft), "worst_100ms_steal_ms": round(max(steal, default=0.0)),
-                "worst_100ms_softirq_ms": round(max(soft, default=0.0)),
-                "windows_with_steal": sum(1 for x in steal if x > 0)}
+        return [(a[0], b[0], (b[1] - a[1]) * ms, (b[2] - a[2]) * ms) for a, b in zip(rows, rows[1:], strict=False)]
+
+    def worst(self, t0: float, t1: float) -> dict:
+        w = self.windows(t0, t1)
+        return {"windows": len(w), "worst_100ms_steal_ms": round(max((x[3] for x in w), default=0.0)),
+                "worst_100ms_softirq_ms": round(max((x[2] for x in w), default=0.0)),
+                "windows_with_steal": sum(1 for x in w if x[3] > 0)}
+
+    def attribute(self, t0: float, t1: float, event_times: list[float]) -> dict:
+        """Where the events (the pair's lost cycles, placed in time) fell among the windows of [t0, t1]: how many
+        in a window with steal, or next to one (the events' placement is good to ~20 ms: the loop's start is
+        seen by a 20 ms poll), the burst windows (>= BURST_EVENTS events) and how many of them had steal or
+        softirq above the leg's median window."""
+        w = self.windows(t0, t1)
+        if not w:
+            return {"windows": 0}
+        counts = [0] * len(w)
+        starts = [x[0] for x in w]
+        for t in event_times:
+            i = bisect.bisect_right(starts, t) - 1
+            if 0 <= i < len(w) and t < w[i][1]:
+                counts[i] += 1
+        steal = [x[3] > 0 for x in w]
+        near = [any(steal[max(0, i - 1):i + 2]) for i in range(len(w))]
+        soft = sorted(x[2] for x in w)
+        soft_median = soft[len(soft) // 2]
+        bursts = [i for i, c in enumerate(counts) if c >= BURST_EVENTS]
+        return {
+            "windows": len(w), "windows_with_steal": sum(steal), "events": sum(counts),
+            "events_in_steal_windows": sum(c for c, s in zip(counts, steal, strict=True) if s),
+            "events_next_to_steal": sum(c for c, s in zip(counts, near, strict=True) if s),
+            "burst_windows": len(bursts), "burst_windows_with_steal": sum(steal[i] for i in bursts),
+            "burst_windows_next_to_steal": sum(near[i] for i in bursts),
+            "burst_windows_softirq_over_median": sum(w[i][2] > soft_median for i in bursts),
+            "events_in_bursts": sum(counts[i] for i in bursts),
+            "burst_at_s": [round(w[i][0] - t0, 2) for i in bursts][:20],
+        }
