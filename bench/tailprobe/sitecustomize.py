@@ -65,12 +65,16 @@ if os.environ.get("TAILPROBE"):
                 hbi[0] += 1
                 return
             t0 = _now()
-            self._on_sample(sample)
-            t1 = _now()
-            # the transport's own rule (heartbeat_wake_slack_ms) where it has one: no wake near the deadline;
-            # TP_HB_WAKE_ALWAYS=1: wake on every heartbeat (as heartbeat_wake_slack_ms: 0)
-            if wake_always or getattr(self, "_blocked_until", _INF) - time.monotonic() > getattr(self, "_hb_wake_slack_s", -1.0):
-                self._wake(-1)
+            if getattr(self, "_hold_heartbeats", False) and not wake_always:
+                ohb(self, sample)  # held (the plant's timed loop): the transport's own callback keeps the bytes
+                t1 = _now()
+            else:
+                self._on_sample(sample)
+                t1 = _now()
+                # the transport's own rule (heartbeat_wake_slack_ms) where it has one: no wake near the deadline;
+                # TP_HB_WAKE_ALWAYS=1: decode here and wake on every heartbeat (the path before the hold)
+                if wake_always or getattr(self, "_blocked_until", _INF) - time.monotonic() > getattr(self, "_hb_wake_slack_s", -1.0):
+                    self._wake(-1)
             i = hbi[0]
             if i < len(HB):
                 HB[i] = (t0, _now(), t1)
