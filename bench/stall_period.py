@@ -1,0 +1,82 @@
+"""Does the machine stall periodically? A SCHED_FIFO sleeper on absolute deadlines (not a test).
+
+One thread at SCHED_FIFO (root; SCHED_OTHER otherwise, said in the output) sleeps to a deadline every --period-us
+for --seconds and records how late each wake-up is. For the wake-ups later than each threshold it gives their
+count and how strongly their times line up with a period between 50 and 260 ms: the resultant length
+|mean(exp(2 pi i t / P))| (1: every event at the same phase of P; ~1/sqrt(N): no alignment), its best P (a divisor of a true period aligns as well: 50 ms for 100) and its value
+at 100 ms and 250 ms beside the chance level. A process that nothing in this project shares: what it sees is the
+machine's (the hypervisor, interrupts, other real-time processes), not the pair's. Its own 2 kHz wake-ups cost a
+few % of one CPU. bench/tailprobe/report.py gives the same figure for the lost cycles of a probed pair.
+
+    .venv/bin/python bench/stall_period.py --seconds 20 --out out/stall_period.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def alignment(t_ms: np.ndarray, periods_ms: np.ndarray) -> np.ndarray:
+    """|mean(exp(2 pi i t / P))| for each P."""
+    return np.abs(np.exp(2j * np.pi * t_ms[None, :] / periods_ms[:, None]).mean(axis=1))
+
+
+def periodicity(t_ms: np.ndarray) -> dict:
+    if len(t_ms) < 3:
+        return {"events": int(len(t_ms))}
+    periods = np.arange(50.0, 260.0, 0.05)
+    r = alignment(t_ms, periods)
+    i = int(np.argmax(r))
+    at = alignment(t_ms, np.array([100.0, 250.0]))
+    return {"events": int(len(t_ms)), "best_period_ms": round(float(periods[i]), 2), "best_r": round(float(r[i]), 2),
+            "r_at_100ms": round(float(at[0]), 2), "r_at_250ms": round(float(at[1]), 2),
+            "chance_r": round(float(1.0 / np.sqrt(len(t_ms))), 2)}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--period-us", type=float, default=500.0)
+    ap.add_argument("--priority", type=int, default=50, help="SCHED_FIFO priority (the pair's loop threads: 80)")
+    ap.add_argument("--out", help="write the result as JSON here")
+    a = ap.parse_args()
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(a.priority))
+        policy = f"SCHED_FIFO {a.priority}"
+    except PermissionError:
+        policy = "SCHED_OTHER (no permission for SCHED_FIFO)"
+    period_ns = int(a.period_us * 1e3)
+    n = int(a.seconds * 1e9 / period_ns)
+    late = np.zeros(n, dtype=np.int64)
+    deadline = np.zeros(n, dtype=np.int64)
+    load0 = os.getloadavg()
+    t = time.monotonic_ns() + period_ns
+    for i in range(n):
+        d = t - time.monotonic_ns()
+        if d > 0:
+            time.sleep(d * 1e-9)
+        late[i] = time.monotonic_ns() - t
+        deadline[i] = t
+        t += period_ns
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    out = {"bench": "stall_period", "policy": policy, "seconds": a.seconds, "period_us": a.period_us, "wakeups": n,
+           "lateness_us": {k: round(float(np.percentile(late, p)) / 1e3, 1) for k, p in
+                           (("p50", 50), ("p99", 99), ("p999", 99.9))} | {"max": round(float(late.max()) / 1e3, 1)},
+           "loadavg": [round(x, 2) for x in (*load0, *os.getloadavg())]}
+    for thr_us in (200, 500):
+        out[f"late_over_{thr_us}us"] = periodicity(deadline[late > thr_us * 1e3] / 1e6)
+    print(json.dumps(out, indent=1))
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(json.dumps(out, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
