@@ -3,10 +3,11 @@
 One thread at SCHED_FIFO (root; SCHED_OTHER otherwise, said in the output) sleeps to a deadline every --period-us
 for --seconds and records how late each wake-up is. For the wake-ups later than each threshold it gives their
 count and how strongly their times line up with a period between 50 and 260 ms: the resultant length
-|mean(exp(2 pi i t / P))| (1: every event at the same phase of P; ~1/sqrt(N): no alignment), its best P (a divisor of a true period aligns as well: 50 ms for 100) and its value
-at 100 ms and 250 ms beside the chance level. A process that nothing in this project shares: what it sees is the
-machine's (the hypervisor, interrupts, other real-time processes), not the pair's. Its own 2 kHz wake-ups cost a
-few % of one CPU. bench/tailprobe/report.py gives the same figure for the lost cycles of a probed pair.
+|mean(exp(2 pi i t / P))| (1: every event at the same phase of P; ~1/sqrt(N): no alignment), its best P (a divisor
+of a true period aligns as well: 50 ms for 100) and its value at 100 ms and 250 ms beside the chance level.
+A process that nothing in this project shares: what it sees is the machine's (the hypervisor, interrupts, other
+real-time processes), not the pair's. Its own 2 kHz wake-ups cost a few % of one CPU. bench/tailprobe/report.py
+gives the same figure for the lost cycles of a probed pair.
 
     .venv/bin/python bench/stall_period.py --seconds 20 --out out/stall_period.json
 """
