@@ -10,6 +10,8 @@ real-time processes), not the pair's. Its own 2 kHz wake-ups cost a few % of one
 gives the same figure for the lost cycles of a probed pair.
 
     .venv/bin/python bench/stall_period.py --seconds 20 --out out/stall_period.json
+    (two at once, one per CPU: --cpu 0 / --cpu 1; the same phase on both: the whole machine stalled; the
+    per-CPU steal over the run is in "machine")
 """
 
 from __future__ import annotations
@@ -17,10 +19,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import machine_counters  # noqa: E402
 
 
 def alignment(t_ms: np.ndarray, periods_ms: np.ndarray) -> np.ndarray:
@@ -35,8 +41,12 @@ def periodicity(t_ms: np.ndarray) -> dict:
     r = alignment(t_ms, periods)
     i = int(np.argmax(r))
     at = alignment(t_ms, np.array([100.0, 250.0]))
+    # where in the 100 ms period of CLOCK_MONOTONIC they sit (the same clock for every process: two sleepers on
+    # two CPUs that stall at the same phase see one stall of the whole machine)
+    phase = float(np.angle(np.exp(2j * np.pi * t_ms / 100.0).mean())) / (2 * np.pi) * 100.0 % 100.0
     return {"events": int(len(t_ms)), "best_period_ms": round(float(periods[i]), 2), "best_r": round(float(r[i]), 2),
             "r_at_100ms": round(float(at[0]), 2), "r_at_250ms": round(float(at[1]), 2),
+            "phase_in_100ms_of_monotonic_ms": round(phase, 1),
             "chance_r": round(float(1.0 / np.sqrt(len(t_ms))), 2)}
 
 
@@ -45,6 +55,7 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--period-us", type=float, default=500.0)
     ap.add_argument("--priority", type=int, default=50, help="SCHED_FIFO priority (the pair's loop threads: 80)")
+    ap.add_argument("--cpu", type=int, default=None, help="pin the sleeper to this CPU")
     ap.add_argument("--out", help="write the result as JSON here")
     a = ap.parse_args()
     try:
@@ -52,11 +63,14 @@ def main() -> int:
         policy = f"SCHED_FIFO {a.priority}"
     except PermissionError:
         policy = "SCHED_OTHER (no permission for SCHED_FIFO)"
+    if a.cpu is not None:
+        os.sched_setaffinity(0, {a.cpu})
     period_ns = int(a.period_us * 1e3)
     n = int(a.seconds * 1e9 / period_ns)
     late = np.zeros(n, dtype=np.int64)
     deadline = np.zeros(n, dtype=np.int64)
     load0 = os.getloadavg()
+    counters = machine_counters.Leg().__enter__()
     t = time.monotonic_ns() + period_ns
     for i in range(n):
         d = t - time.monotonic_ns()
@@ -66,10 +80,12 @@ def main() -> int:
         deadline[i] = t
         t += period_ns
     os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    counters.__exit__(None, None, None)
     out = {"bench": "stall_period", "policy": policy, "seconds": a.seconds, "period_us": a.period_us, "wakeups": n,
            "lateness_us": {k: round(float(np.percentile(late, p)) / 1e3, 1) for k, p in
                            (("p50", 50), ("p99", 99), ("p999", 99.9))} | {"max": round(float(late.max()) / 1e3, 1)},
-           "loadavg": [round(x, 2) for x in (*load0, *os.getloadavg())]}
+           "cpu": a.cpu, "loadavg": [round(x, 2) for x in (*load0, *os.getloadavg())],
+           "machine": {k: counters.result[k] for k in ("cpus", "steal_ms_per_s", "softirq_ms_per_s", "intr_per_s")}}
     for thr_us in (200, 500):
         out[f"late_over_{thr_us}us"] = periodicity(deadline[late > thr_us * 1e3] / 1e6)
     print(json.dumps(out, indent=1))
