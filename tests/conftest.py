@@ -1,8 +1,11 @@
 import os
 import socket
+import subprocess
 import sys
 import time
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
@@ -23,8 +26,6 @@ PROCESS_PAIR_MODULES = frozenset({
 
 
 def pytest_collection_modifyitems(config, items):
-    import pytest
-
     for item in items:
         if item.module is not None and item.module.__name__.rsplit(".", 1)[-1] in PROCESS_PAIR_MODULES:
             item.add_marker(pytest.mark.live)
@@ -57,6 +58,35 @@ def sim_refusal_err(config, overrides, capsys) -> str:
         args += ["--set", o]
     assert main(args) == 2
     return capsys.readouterr().err
+
+
+@pytest.fixture
+def closing():
+    """closing(t): t.close() after the test, the last opened first (transports a test opens, on any exit)."""
+    opened = []
+    yield opened.append
+    for t in reversed(opened):
+        t.close()
+
+
+def sim_metrics(config_name: str, *overrides: str) -> dict:
+    """The metrics of `grind sim configs/CONFIG_NAME --set OVERRIDE ...`, run in this process; it must end ok."""
+    from grind.sim import simulate
+    from hil_core.config_load import load_config
+
+    res = simulate(load_config(str(CONFIGS / config_name), list(overrides)))
+    assert res.metrics["status"] == "ok"
+    return res.metrics
+
+
+def run_without_numba(code: str, kernel_cache: Path) -> subprocess.CompletedProcess:
+    """`code` in a fresh interpreter in which numba cannot be imported, the kernel cache in `kernel_cache` (an
+    empty one: no module built ahead of time either); it must exit 0. Its stdout and stderr for the caller."""
+    r = subprocess.run([sys.executable, "-c", "import sys; sys.modules['numba'] = None\n" + code],
+                       capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ, GRIND_KERNEL_CACHE=str(kernel_cache)))
+    assert r.returncode == 0, r.stderr
+    return r
 
 
 def free_port() -> int:
