@@ -39,6 +39,7 @@ from pydantic import Field
 from controller import law_kernel
 from controller.calibration import ForceTare, NominalForceRegistration
 from controller.law_kernel import task_torque
+from controller.spindle_cancel import SpindleCancel
 from controller.torque_scale import TorqueScaleEstimate
 from controller.touch_off import TouchOff
 from hil_core.arm import (
@@ -323,6 +324,9 @@ class ShiftedReferenceLaw(PathLaw):
         raise NotImplementedError
 
     _engaged = 0.0  # how much the force side was in charge last cycle (0..1)
+    # the spindle's periodic force cancelled by an adaptive feedforward along n (control.force_limit.spindle_cancel,
+    # controller/spindle_cancel.py); None: off
+    spindle_cancel: SpindleCancel | None = None
     # the drives' torque scale, estimated and divided out of the command (control.torque_scale); None: off
     torque_scale: TorqueScaleEstimate | None = None
     # integral action of the position loop (control.position_integral_rad_s): what an industrial servo has
@@ -541,6 +545,10 @@ class ShiftedReferenceLaw(PathLaw):
         if ts is not None:  # the contact force compensated by design short of all of it (with the scale known)
             scale *= ts.force_compensation_fraction
         fx, fy = s.Fx * scale, s.Fy * scale
+        sc = self.spindle_cancel
+        if sc is not None and self._retract is None:  # the spindle's periodic force cancelled, a force along n
+            u = sc.command(s.t, Fn, dt)
+            fx, fy = fx + u * nx, fy + u * ny
         tau_bar = (j11 * fx + j21 * fy, j12 * fx + j22 * fy)
         tau1, tau2 = tau_p[0] + tau_bar[0], tau_p[1] + tau_bar[1]
         if ts is not None:  # the drives' scale divided out; its fit from h + J^T F as measured
@@ -1434,6 +1442,27 @@ class ForceLimitConfig(Section):
                                         "reading notched at the spindle's frequency and its harmonics "
                                         "(notch_harmonics, notch_q), paired with the tool position as old as the "
                                         "notch's group delay; J^T F keeps the unfiltered reading")
+    spindle_cancel: bool = Field(False, description="the spindle's periodic force cancelled by an adaptive "
+                                 "feedforward along n at its frequency and harmonics, learnt by LMS from the "
+                                 "reading in contact (controller/spindle_cancel.py)")
+    spindle_cancel_frequency_hz: float | None = Field(None, gt=0.0, le=1e4, description="Hz, with spindle_cancel: "
+                                                      "the frequency cancelled; null: the spindle's (plant.process."
+                                                      "spindle_speed_hz, or the wheel speed over its circumference)")
+    spindle_cancel_harmonics: int = Field(2, ge=1, le=2, description="-, with spindle_cancel: the frequency times "
+                                          "1..this many (those below the control rate's Nyquist)")
+    spindle_cancel_gain_per_s: float = Field(20.0, gt=0.0, le=1000.0, description="1/s, with spindle_cancel: the "
+                                             "LMS rate (the cancellation's time constant is 1 / this with the "
+                                             "path identified exactly)")
+    spindle_cancel_path_gain: tuple[Annotated[float, Field(gt=0.0, le=1e3)],
+                                    Annotated[float, Field(gt=0.0, le=1e3)]] = (
+        Field((1.0, 1.0), description="N/N, with spindle_cancel: the path's gain at 1x and 2x the frequency, from "
+              "the normal force commanded to the one measured (tools/spindle_path.py identifies it)"))
+    spindle_cancel_path_phase_deg: tuple[Annotated[float, Field(ge=-720.0, le=720.0)],
+                                         Annotated[float, Field(ge=-720.0, le=720.0)]] = (
+        Field((0.0, 0.0), description="deg, with spindle_cancel: the path's phase lag at 1x and 2x the frequency "
+              "(the LMS converges while it is within 90 deg of the true one)"))
+    spindle_cancel_max_pct: float = Field(20.0, gt=0.0, le=100.0, description="%, with spindle_cancel: each "
+                                          "harmonic's command at most this of the measured mean force")
 
 
 def _common(cfg: Config):
@@ -1484,6 +1513,13 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         law.release_ramp_s = f.release_ramp_s
         law.deflection_gain = f.deflection_compensation
         law.deflection_max_excess_N = f.deflection_max_excess_N
+    if f.spindle_cancel:
+        hz = f.spindle_cancel_frequency_hz if f.spindle_cancel_frequency_hz is not None else spindle_hz(cfg)
+        n = _harmonics_below_nyquist(hz, f.spindle_cancel_harmonics, c.period_s)
+        if n > 0:
+            law.spindle_cancel = SpindleCancel(
+                hz, c.period_s, n, f.spindle_cancel_gain_per_s, f.spindle_cancel_path_gain,
+                f.spindle_cancel_path_phase_deg, f.spindle_cancel_max_pct / 100.0, f.contact_threshold_N)
     if f.release_rate_N_per_s is not None:
         law.release_rate_N_per_s = f.release_rate_N_per_s
         law.release_rate_alpha = 1.0 - math.exp(-2.0 * math.pi * f.release_rate_lowpass_hz * c.period_s)
