@@ -327,6 +327,7 @@ class ShiftedReferenceLaw(PathLaw):
     # the spindle's periodic force cancelled by an adaptive feedforward along n (control.force_limit.spindle_cancel,
     # controller/spindle_cancel.py); None: off
     spindle_cancel: SpindleCancel | None = None
+    spindle_cancel_at_cap_only = False  # the command times the limit's engagement, learnt only at the cap
     # the drives' torque scale, estimated and divided out of the command (control.torque_scale); None: off
     torque_scale: TorqueScaleEstimate | None = None
     # integral action of the position loop (control.position_integral_rad_s): what an industrial servo has
@@ -547,7 +548,7 @@ class ShiftedReferenceLaw(PathLaw):
         fx, fy = s.Fx * scale, s.Fy * scale
         sc = self.spindle_cancel
         if sc is not None and self._retract is None:  # the spindle's periodic force cancelled, a force along n
-            u = sc.command(s.t, Fn, dt)
+            u = sc.command(s.t, Fn, dt, engaged if self.spindle_cancel_at_cap_only else 1.0)
             fx, fy = fx + u * nx, fy + u * ny
         tau_bar = (j11 * fx + j21 * fy, j12 * fx + j22 * fy)
         tau1, tau2 = tau_p[0] + tau_bar[0], tau_p[1] + tau_bar[1]
@@ -1461,6 +1462,9 @@ class ForceLimitConfig(Section):
                                          Annotated[float, Field(ge=-720.0, le=720.0)]] = (
         Field((0.0, 0.0), description="deg, with spindle_cancel: the path's phase lag at 1x and 2x the frequency "
               "(the LMS converges while it is within 90 deg of the true one)"))
+    spindle_cancel_at_cap_only: bool = Field(False, description="with spindle_cancel: the command only where the "
+                                             "limit is in charge (times its engagement), learnt there only; on the "
+                                             "path the tool's motion against the ripple would cut below the path")
     spindle_cancel_max_pct: float = Field(20.0, gt=0.0, le=100.0, description="%, with spindle_cancel: each "
                                           "harmonic's command at most this of the measured mean force")
 
@@ -1520,6 +1524,7 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
             law.spindle_cancel = SpindleCancel(
                 hz, c.period_s, n, f.spindle_cancel_gain_per_s, f.spindle_cancel_path_gain,
                 f.spindle_cancel_path_phase_deg, f.spindle_cancel_max_pct / 100.0, f.contact_threshold_N)
+            law.spindle_cancel_at_cap_only = f.spindle_cancel_at_cap_only
     if f.release_rate_N_per_s is not None:
         law.release_rate_N_per_s = f.release_rate_N_per_s
         law.release_rate_alpha = 1.0 - math.exp(-2.0 * math.pi * f.release_rate_lowpass_hz * c.period_s)

@@ -44,9 +44,10 @@ class SpindleCancel:
         self.adapt = True  # False: U held (an identification's probe)
         self.u_N = 0.0  # the command this cycle, N along n
 
-    def command(self, t: float, Fn: float, dt: float) -> float:
-        """The normal force command at time t, N, from the measured normal force Fn (N); U_h learnt in contact
-        (Fn over contact_N) and held without it, where the command is 0."""
+    def command(self, t: float, Fn: float, dt: float, weight: float = 1.0) -> float:
+        """The normal force command at time t, N, from the measured normal force Fn (N), times weight (0..1);
+        U_h learnt in contact (Fn over contact_N) while weight is at least one half, held otherwise; no command
+        without contact."""
         if Fn <= self.contact_N:
             self.F_mean = None
             self.u_N = 0.0
@@ -58,11 +59,11 @@ class SpindleCancel:
         u = 0.0
         for h in range(self.harmonics):
             rot = cmath.exp(1j * (h + 1) * self.w * t)
-            if self.adapt:
+            if self.adapt and weight >= 0.5:
                 U = self.U[h] - self.gain * dt * 2.0 * e * rot.conjugate() * self.inv_path[h]
                 if abs(U) > self.max_fraction:
                     U *= self.max_fraction / abs(U)
                 self.U[h] = U
             u += (self.U[h] * rot).real
-        self.u_N = self.F_mean * u
+        self.u_N = weight * self.F_mean * u
         return self.u_N
