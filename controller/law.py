@@ -1465,6 +1465,10 @@ class ForceLimitConfig(Section):
     spindle_cancel_at_cap_only: bool = Field(False, description="with spindle_cancel: the command only where the "
                                              "limit is in charge (times its engagement), learnt there only; on the "
                                              "path the tool's motion against the ripple would cut below the path")
+    spindle_cancel_excursion_max_pct: float | None = Field(None, gt=0.0, le=1000.0, description="%, with "
+                                                           "spindle_cancel: a reading further than this from its "
+                                                           "10 Hz mean is a transient and not learnt from; null: "
+                                                           "every reading in contact")
     spindle_cancel_max_pct: float = Field(20.0, gt=0.0, le=100.0, description="%, with spindle_cancel: each "
                                           "harmonic's command at most this of the measured mean force")
 
@@ -1523,7 +1527,9 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         if n > 0:
             law.spindle_cancel = SpindleCancel(
                 hz, c.period_s, n, f.spindle_cancel_gain_per_s, f.spindle_cancel_path_gain,
-                f.spindle_cancel_path_phase_deg, f.spindle_cancel_max_pct / 100.0, f.contact_threshold_N)
+                f.spindle_cancel_path_phase_deg, f.spindle_cancel_max_pct / 100.0, f.contact_threshold_N,
+                excursion_max=(math.inf if f.spindle_cancel_excursion_max_pct is None
+                               else f.spindle_cancel_excursion_max_pct / 100.0))
             law.spindle_cancel_at_cap_only = f.spindle_cancel_at_cap_only
     if f.release_rate_N_per_s is not None:
         law.release_rate_N_per_s = f.release_rate_N_per_s

@@ -29,7 +29,7 @@ class SpindleCancel:
 
     def __init__(self, frequency_hz: float, period_s: float, harmonics: int, gain_per_s: float,
                  path_gain: tuple[float, ...], path_phase_deg: tuple[float, ...], max_fraction: float,
-                 contact_N: float, mean_hz: float = 10.0):
+                 contact_N: float, mean_hz: float = 10.0, excursion_max: float = math.inf):
         self.w = 2.0 * math.pi * frequency_hz
         self.harmonics = harmonics
         self.gain = gain_per_s
@@ -37,6 +37,9 @@ class SpindleCancel:
         self.inv_path = [1.0 / (path_gain[h] * cmath.exp(-1j * math.radians(path_phase_deg[h])))
                          for h in range(harmonics)]
         self.max_fraction = max_fraction
+        # a reading further than this from its mean (relative) is a transient (a feature's edge, the touch-down), not
+        # the spindle's ripple: not learnt from
+        self.excursion_max = excursion_max
         self.contact_N = contact_N
         self.alpha_mean = 1.0 - math.exp(-2.0 * math.pi * mean_hz * period_s)
         self.U = [0j] * harmonics  # the command's complex amplitude per harmonic, relative to the mean force
@@ -46,8 +49,8 @@ class SpindleCancel:
 
     def command(self, t: float, Fn: float, dt: float, weight: float = 1.0) -> float:
         """The normal force command at time t, N, from the measured normal force Fn (N), times weight (0..1);
-        U_h learnt in contact (Fn over contact_N) while weight is at least one half, held otherwise; no command
-        without contact."""
+        U_h learnt in contact (Fn over contact_N) while weight is at least one half and the reading within
+        excursion_max of its mean, held otherwise; no command without contact."""
         if Fn <= self.contact_N:
             self.F_mean = None
             self.u_N = 0.0
@@ -56,10 +59,11 @@ class SpindleCancel:
             self.F_mean = Fn
         self.F_mean += self.alpha_mean * (Fn - self.F_mean)
         e = (Fn - self.F_mean) / self.F_mean
+        learn = self.adapt and weight >= 0.5 and abs(e) <= self.excursion_max
         u = 0.0
         for h in range(self.harmonics):
             rot = cmath.exp(1j * (h + 1) * self.w * t)
-            if self.adapt and weight >= 0.5:
+            if learn:
                 U = self.U[h] - self.gain * dt * 2.0 * e * rot.conjugate() * self.inv_path[h]
                 if abs(U) > self.max_fraction:
                     U *= self.max_fraction / abs(U)

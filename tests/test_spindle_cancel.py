@@ -88,6 +88,24 @@ def test_no_command_without_contact_and_held_there():
     assert sc.command(0.02, 60.0, TS, weight=0.2) != 0.0 and sc.U == [0.05 + 0.0j]  # weight < 1/2: held
 
 
+def test_a_transient_beyond_the_excursion_bound_is_not_learnt():
+    """excursion_max: a reading 20 % off its mean (a feature's edge) leaves U as it was, one 5 % off moves it by
+    gain dt 2 e e^{-jwt} / G exactly."""
+    sc = SpindleCancel(F_HZ, TS, 1, 20.0, (0.3, 1.0), (30.0, 0.0), 0.2, 2.0, excursion_max=0.1)
+    sc.command(0.0, 60.0, TS)  # the mean starts at 60 N
+    U0 = sc.U[0]
+    sc.command(TS, 75.0, TS)  # 75 N: (75 - 60.9) / 60.9 = 23 % over the mean
+    assert sc.U[0] == U0
+    F_mean = sc.F_mean
+    t = 2 * TS
+    sc.command(t, 63.0, TS)
+    m = F_mean + sc.alpha_mean * (63.0 - F_mean)
+    e = (63.0 - m) / m
+    assert 0.0 < e < 0.1
+    want = U0 - 20.0 * TS * 2.0 * e * cmath.exp(-1j * sc.w * t) / (0.3 * cmath.exp(-1j * math.radians(30.0)))
+    assert abs(sc.U[0] - want) < 1e-12
+
+
 def test_off_by_default_and_the_keys_reach_the_law():
     assert make_law(load_config(CONFIGS / INDUSTRIAL)).spindle_cancel is None
     law = make_law(load_config(CONFIGS / INDUSTRIAL, [f"{KEY}=true", f"{KEY}_harmonics=1", f"{KEY}_gain_per_s=5",
@@ -114,7 +132,7 @@ def test_lump_cut_deeper_at_the_cap_with_the_ripple_cancelled():
 @pytest.mark.parametrize("key,value", [
     ("spindle_cancel", "maybe"), ("spindle_cancel_gain_per_s", "0"), ("spindle_cancel_harmonics", "3"),
     ("spindle_cancel_path_gain", "[0, 1]"), ("spindle_cancel_path_phase_deg", "[1000, 0]"),
-    ("spindle_cancel_max_pct", "0"), ("spindle_cancel_frequency_hz", "-1"), ("spindle_cancel_at_cap_only", "x"),
+    ("spindle_cancel_max_pct", "0"), ("spindle_cancel_excursion_max_pct", "0"), ("spindle_cancel_frequency_hz", "-1"), ("spindle_cancel_at_cap_only", "x"),
 ])
 def test_cli_names_the_bad_spindle_cancel_keys(key, value, capsys):
     assert main(["sim", str(CONFIGS / INDUSTRIAL), "--set", f"control.force_limit.{key}={value}"]) == 2
