@@ -132,7 +132,8 @@ def test_lump_cut_deeper_at_the_cap_with_the_ripple_cancelled():
 @pytest.mark.parametrize("key,value", [
     ("spindle_cancel", "maybe"), ("spindle_cancel_gain_per_s", "0"), ("spindle_cancel_harmonics", "3"),
     ("spindle_cancel_path_gain", "[0, 1]"), ("spindle_cancel_path_phase_deg", "[1000, 0]"),
-    ("spindle_cancel_max_pct", "0"), ("spindle_cancel_excursion_max_pct", "0"), ("spindle_cancel_frequency_hz", "-1"), ("spindle_cancel_at_cap_only", "x"),
+    ("spindle_cancel_max_pct", "0"), ("spindle_cancel_excursion_max_pct", "0"), ("spindle_cancel_frequency_hz", "-1"),
+    ("spindle_cancel_at_cap_only", "x"),
 ])
 def test_cli_names_the_bad_spindle_cancel_keys(key, value, capsys):
     assert main(["sim", str(CONFIGS / INDUSTRIAL), "--set", f"control.force_limit.{key}={value}"]) == 2
