@@ -170,6 +170,9 @@ class ZenohTransport(Transport):
             self._hb_wake_slack_s = self.config.heartbeat_wake_slack_ms * 1e-3
             # hold_heartbeats(): the heartbeat key's payloads, not decoded yet (bounded as the inbound queue)
             self._heartbeat_raw: deque = deque(maxlen=self.filter.config.rx_queue_len)
+            # the hold's state and _heartbeat_raw, changed as one step by the callback and the caller's thread (an
+            # RLock: a Hello answered in take_heartbeats() may come back here on a session-local link)
+            self._heartbeat_lock = threading.RLock()
             self.heartbeat_samples = 0  # samples on the heartbeat key (the callback's count)
             self.heartbeats_taken = 0  # of them, decoded by take_heartbeats() in the caller's thread
             if self.config.rx == "pull":
@@ -314,13 +317,15 @@ class ZenohTransport(Transport):
 
     def hold_heartbeats(self, on: bool) -> None:
         """rx='pull' (see Transport.hold_heartbeats): on, the heartbeat callback keeps the samples' bytes and wakes
-        nothing; off, what is held is taken now and the callback decodes again. A sample the callback keeps just
-        as the hold ends is taken by the next recv()."""
+        nothing; off, what is held is taken now and the callback decodes again. A sample the callback is keeping
+        just as the hold ends is kept first and taken with the rest (_heartbeat_lock), under the session it came
+        in, not left for a later recv()."""
         if self._pull is None:
             return
-        self._hold_heartbeats = on
-        if not on:
-            self.take_heartbeats()
+        with self._heartbeat_lock:  # a callback keeping a sample finishes first: it is taken here with the rest
+            self._hold_heartbeats = on
+            if not on:
+                self.take_heartbeats()
 
     def take_heartbeats(self) -> int:
         """rx='pull': the held heartbeat-key samples decoded, filtered (Hellos: the handshake answered) and queued,
@@ -328,9 +333,12 @@ class ZenohTransport(Transport):
         if self._pull is None:
             return 0
         raw, n = self._heartbeat_raw, 0
-        while raw:
-            self._deliver((self._hb_rx_types, raw.popleft()))
-            n += 1
+        if not raw:
+            return 0
+        with self._heartbeat_lock:  # oldest first, whichever thread decodes (the callback's when the hold is full)
+            while raw:
+                self._deliver((self._hb_rx_types, raw.popleft()))
+                n += 1
         self.heartbeats_taken += n
         return n
 
@@ -354,9 +362,9 @@ class ZenohTransport(Transport):
             log.debug("wake: %s", exc)
 
     def _on_heartbeat(self, sample: zenoh.Sample) -> None:
-        """Held (hold_heartbeats): keep the bytes for take_heartbeats(), nothing else. Else queue the heartbeat
-        and wake a recv() blocked in the ring unless its deadline is near (heartbeat_wake_slack_ms). Not blocked
-        (_FOREVER): woken as well, which a call about to block needs."""
+        """Held (hold_heartbeats): keep the bytes for take_heartbeats(), nothing else (a full hold: its oldest decoded
+        here first). Else queue the heartbeat and wake a recv() blocked in the ring unless its deadline is near
+        (heartbeat_wake_slack_ms). Not blocked (_FOREVER): woken as well, which a call about to block needs."""
         try:  # _on_sample with the key's types bound: the subscription is on this one key
             payload = sample.payload.to_bytes()
         except Exception as exc:
@@ -364,11 +372,16 @@ class ZenohTransport(Transport):
             return
         self.heartbeat_samples += 1
         if self._hold_heartbeats:
-            raw = self._heartbeat_raw
-            if len(raw) == raw.maxlen:  # the caller has not taken any for rx_queue_len samples: oldest dropped
-                self.filter.reject("overflow", "held heartbeats full, oldest dropped")
-            raw.append(payload)
-            return
+            with self._heartbeat_lock:
+                if self._hold_heartbeats:  # (not ended meanwhile: then decoded below, after what was held)
+                    raw = self._heartbeat_raw
+                    if len(raw) == raw.maxlen:
+                        # the caller has not taken any for rx_queue_len samples (a burst of junk): the oldest is
+                        # decoded here, not dropped undecoded (a FAULT heartbeat or a Hello before the burst is
+                        # kept, each forged sample rejected as what it is); the base queue bounds what is valid
+                        self._deliver((self._hb_rx_types, raw.popleft()))
+                    raw.append(payload)
+                    return
         self._deliver((self._hb_rx_types, payload))
         if self._blocked_until - time.monotonic() > self._hb_wake_slack_s:
             self._wake(-1)

@@ -569,3 +569,68 @@ def test_pull_held_heartbeats_keep_the_handshake(endpoint, closing):
     plant.take_heartbeats()
     got = [m for m in recv_all(plant, 0.05) if isinstance(m, Heartbeat)]
     assert [m.seq for m in got] == [1] and plant.rejects.get("mac", 0) == 0
+
+
+def _sample(payload: bytes):
+    """What Zenoh hands the heartbeat callback: a sample whose payload gives these bytes."""
+    return type("S", (), {"payload": type("P", (), {"to_bytes": staticmethod(lambda: payload)})})
+
+
+def test_pull_full_hold_decodes_its_oldest_sample_instead_of_dropping_it(endpoint, closing):
+    """A hold that fills up (rx_queue_len samples not taken: here a burst of forged heartbeats within one cycle)
+    decodes its oldest sample on the callback's thread rather than dropping it undecoded: the controller's FAULT
+    heartbeat before the burst still reaches recv(), and every forged sample is rejected as what it is ("mac"),
+    counted and logged as such, not as an overflow."""
+    from protocol import codec
+    from protocol.messages import STATUS_FAULT
+    from protocol.security import Authenticator
+
+    rig = Authenticator(bytes(range(32)))
+    plant = ZenohTransport("plant", ZenohConfig(listen_endpoints=[endpoint], rx="pull"),
+                           InboundFilterConfig(rx_queue_len=4), auth=rig)
+    closing(plant)
+    session = plant.adopt_session(11, 22)
+    forger = Authenticator(bytes(32))  # not the session's key
+    plant.hold_heartbeats(True)
+    plant._on_heartbeat(_sample(codec.encode(Heartbeat(CTRL_ID, 1, 0, ROLE_CONTROLLER, STATUS_FAULT), session)))
+    for seq in range(2, 12):
+        plant._on_heartbeat(_sample(codec.encode(Heartbeat(CTRL_ID, seq, 0, ROLE_CONTROLLER, 1), forger)))
+    plant.take_heartbeats()
+    got = recv_all(plant, 0.0)
+    assert [(m.seq, m.status) for m in got] == [(1, STATUS_FAULT)]
+    assert plant.rejects == {"mac": 10}
+
+
+def test_pull_a_sample_kept_just_as_the_hold_ends_is_taken_with_it(endpoint, closing):
+    """The callback preempted between its look at the hold and its keeping of the bytes while the loop ends the
+    hold: the sample is taken with the hold's end (under the session it came in), not left for a later recv(),
+    which after the serving plant's end_session() would count the controller's genuine heartbeat as forged."""
+    from collections import deque
+
+    from protocol import codec
+    from protocol.security import Authenticator
+
+    plant = ZenohTransport("plant", ZenohConfig(listen_endpoints=[endpoint], rx="pull"),
+                           auth=Authenticator(bytes(range(32))))
+    closing(plant)
+    session = plant.adopt_session(11, 22)
+    plant.hold_heartbeats(True)
+    in_append, released = threading.Event(), threading.Event()
+
+    class Preempted(deque):
+        def append(self, item):
+            in_append.set()
+            released.wait(0.5)
+            super().append(item)
+
+    plant._heartbeat_raw = Preempted(maxlen=plant._heartbeat_raw.maxlen)
+    payload = codec.encode(Heartbeat(CTRL_ID, 1, 0, ROLE_CONTROLLER, 1), session)
+    callback = threading.Thread(target=plant._on_heartbeat, args=(_sample(payload),))
+    callback.start()
+    assert in_append.wait(5.0)
+    plant.hold_heartbeats(False)  # the loop's end
+    released.set()
+    callback.join(5.0)
+    assert not plant._heartbeat_raw
+    plant.end_session()  # plant.serve's rearm
+    assert [m.seq for m in recv_all(plant, 0.0)] == [1] and plant.rejects == {}
