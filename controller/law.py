@@ -866,6 +866,20 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self.fall_rate_N_per_s = 0.0  # its rate, low-passed
         self._fall_mean = 0.0  # its 20 Hz mean
         self.falling = False  # J^T F left out this cycle (the surface drops away)
+        # a fall from the cap (release_cap_rate_N_per_s): where a feature the cap bounds runs off the part (a step's
+        # raised level at the part's end) the force falls from the cap with the path in charge, and J^T F of the
+        # reading, as old as the reading (sensor_delay_s) and acting (delay + 1/2) periods later, compensates a force
+        # that is no longer there: the surplus pushes the motors past the path (~8 N at 2.5 kN/s here). While the
+        # force's 20 Hz mean falls faster than this, armed by the limit having been in charge, J^T F's force is
+        # lowered by that rate times the age to when the command acts (at least to 0). Disarmed by a loss of contact or
+        # the mean within release_cap_drop_N of the nominal; None: off
+        self.release_cap_rate_N_per_s: float | None = None
+        self.release_cap_drop_N = 8.0
+        self._cap_fall_mean: float | None = None  # the reading's 20 Hz mean
+        self._cap_fall_t = 0.0  # and the time of the last reading
+        self.cap_fall_rate_N_per_s = 0.0  # that mean's rate
+        self._cap_fall_armed = False
+        self.cap_falling = False  # J^T F from the extrapolated force this cycle
         # the position loop's push for the contact force left uncompensated (release_uncompensated_scale, with
         # torque_scale's force_compensation_fraction f < 1): on a loaded flat the position integral carries
         # (1 - f) F_nom along n (the path's reference stands that push over the loop's stiffness along n deeper
@@ -1136,6 +1150,34 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         surface = v_adv * (self.sensor_delay_s + self.surface_filter_delay_s + ahead)
         return S_m + self.cap_gain_prediction * ((z - z_then) + vz * ahead + surface)
 
+    def _cap_fall_force(self, t: float, Fn: float, dt: float, w: float, Fn_comp: float) -> float:
+        """The force J^T F compensates this cycle with release_cap_rate_N_per_s, N: Fn_comp, or while the force falls
+        from the cap, max(Fn_comp + r (sensor_delay_s + (delay + 1/2) dt), 0), r (< 0) the rate of the reading's
+        20 Hz mean (over the gap since the last reading): the fall carried on over the reading's age and the command's
+        delay (on top of the delay compensation's, from the surface estimate, which lags the fall). A fall: r under
+        -release_cap_rate_N_per_s, the path in charge (w < 1/2), armed by the limit in charge (w >= 1/2) since the
+        last loss of contact or the mean's coming within release_cap_drop_N of the nominal. Updates the mean, its rate
+        and the arming."""
+        gap = t - self._cap_fall_t if self._cap_fall_mean is not None and t > self._cap_fall_t else dt
+        if self._cap_fall_mean is None:
+            self._cap_fall_mean = Fn
+        before = self._cap_fall_mean
+        self._cap_fall_mean += self._fall_alpha_mean * (Fn - before)
+        self.cap_fall_rate_N_per_s = (self._cap_fall_mean - before) / gap
+        self._cap_fall_t = t
+        reg = self.registration
+        F_nom = reg.F_nom if reg is not None else self.F_nd
+        if self.zs is None or self._cap_fall_mean < F_nom + self.release_cap_drop_N:
+            self._cap_fall_armed = False
+        elif w >= 0.5:
+            self._cap_fall_armed = True
+        self.cap_falling = (self._cap_fall_armed and w < 0.5
+                            and -self.cap_fall_rate_N_per_s > self.release_cap_rate_N_per_s)
+        if not self.cap_falling:
+            return Fn_comp
+        age = self.sensor_delay_s + (self.delay + 0.5) * dt
+        return max(Fn_comp + self.cap_fall_rate_N_per_s * age, 0.0)
+
     def _shift(self, s, dt, z, vz, zd, vzd, Fn):
         if self.gear_compliance is None:
             out = self._shift_to(s, dt, z, vz, zd, vzd, Fn)
@@ -1153,6 +1195,8 @@ class ForceLimitLaw(ShiftedReferenceLaw):
             if self.falling and not self._was_falling and self.release_uncompensated_scale > 0.0:
                 self._take_uncompensated_push(s)  # and the position loop's push for what is not compensated
             self._was_falling = self.falling
+        if self.release_cap_rate_N_per_s is not None:
+            out = (*out[:4], self._cap_fall_force(s.t, Fn, dt, out[3], out[4]))
         return out
 
     def _shift_to(self, s, dt, z, vz, zd, vzd, Fn):
@@ -1424,6 +1468,17 @@ class ForceLimitConfig(Section):
                                                "this fraction of (1 - f) F_nom, the push the position integral "
                                                "carries along n for the contact force J^T F leaves out, is taken "
                                                "out of it at once (at most all of its push in); 0 = off")
+    release_cap_rate_N_per_s: float | None = Field(None, gt=0.0, le=1e7, description="N/s: a fall from the cap "
+                                                   "(a feature the cap bounds running off the part): while the "
+                                                   "reading's 20 Hz mean falls faster than this with the path in "
+                                                   "charge, the limit in charge before (since the last loss of "
+                                                   "contact or that mean's coming within release_cap_drop_N of the "
+                                                   "nominal), the force J^T F compensates is lowered by that rate "
+                                                   "times the reading's age and the command's delay (at least to 0), "
+                                                   "not the stale reading's; needs control.nominal_force_N; "
+                                                   "null = off")
+    release_cap_drop_N: float = Field(8.0, ge=0.0, le=1e4, description="N, with release_cap_rate_N_per_s: disarmed "
+                                      "once the 20 Hz mean is within this of the nominal (back on the flat)")
     release_ramp_s: float | None = Field(None, gt=0.0, le=10.0, description="s, with gear_stiffness_Nm_per_rad: "
                                          "the pull-back is scaled by how long the force has been under "
                                          "release_below_N this time over this (at most 1): all of it over a pit, "
@@ -1586,6 +1641,8 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
                 excursion_max=(math.inf if f.spindle_cancel_excursion_max_pct is None
                                else f.spindle_cancel_excursion_max_pct / 100.0))
             law.spindle_cancel_at_cap_only = f.spindle_cancel_at_cap_only
+    law.release_cap_rate_N_per_s = f.release_cap_rate_N_per_s
+    law.release_cap_drop_N = f.release_cap_drop_N
     if f.release_rate_N_per_s is not None:
         law.release_rate_N_per_s = f.release_rate_N_per_s
         law.release_rate_alpha = 1.0 - math.exp(-2.0 * math.pi * f.release_rate_lowpass_hz * c.period_s)
