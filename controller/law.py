@@ -880,6 +880,11 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self.cap_fall_rate_N_per_s = 0.0  # that mean's rate
         self._cap_fall_armed = False
         self.cap_falling = False  # J^T F from the extrapolated force this cycle
+        # ... and at a fall's first cycle this fraction of the position integral's push along n into the part taken out
+        # of it (release_cap_integral_scale): what it wound while the path was in charge on the feature's top pushes
+        # the tool past the path where the surface goes; 0 = off
+        self.release_cap_integral_scale = 0.0
+        self.cap_fall_integral_taken_N = 0.0  # the push taken out at the last fall from the cap, N
         # the position loop's push for the contact force left uncompensated (release_uncompensated_scale, with
         # torque_scale's force_compensation_fraction f < 1): on a loaded flat the position integral carries
         # (1 - f) F_nom along n (the path's reference stands that push over the loop's stiffness along n deeper
@@ -1107,6 +1112,18 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         self._ix -= d * self.frame.nx
         self._iy -= d * self.frame.ny
 
+    def _take_integral_push(self, q1: float, q2: float, scale: float) -> float:
+        """The integral's normal push into the part lowered by scale x itself (none if it pulls back), along n only:
+        the integral moved by -n dP / (ki n^T Lambda n); the push taken out, N."""
+        if self.ki <= 0.0:
+            return 0.0
+        dP = scale * max(self.integral_normal_push_N(q1, q2), 0.0)
+        if dP > 0.0:
+            d = dP / (self.ki * self.normal_stiffness_N_per_m(q1, q2) / self.kp)
+            self._ix -= d * self.frame.nx
+            self._iy -= d * self.frame.ny
+        return dP
+
     def _deflection_advance(self, s: RobotState, Fn: float) -> float:
         """The path's advance into the part along n, m (>= 0): deflection_gain x the tool's deflection under the
         measured force's excess over the nominal (n^T J K^-1 J^T (n + r t) x min(Fn - F_nom, max excess)); none at
@@ -1150,14 +1167,16 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         surface = v_adv * (self.sensor_delay_s + self.surface_filter_delay_s + ahead)
         return S_m + self.cap_gain_prediction * ((z - z_then) + vz * ahead + surface)
 
-    def _cap_fall_force(self, t: float, Fn: float, dt: float, w: float, Fn_comp: float) -> float:
+    def _cap_fall_force(self, t: float, Fn: float, dt: float, w: float, Fn_comp: float,
+                        q: tuple[float, float] | None = None) -> float:
         """The force J^T F compensates this cycle with release_cap_rate_N_per_s, N: Fn_comp, or while the force falls
         from the cap, max(Fn_comp + r (sensor_delay_s + (delay + 1/2) dt), 0), r (< 0) the rate of the reading's
         20 Hz mean (over the gap since the last reading): the fall carried on over the reading's age and the command's
         delay (on top of the delay compensation's, from the surface estimate, which lags the fall). A fall: r under
         -release_cap_rate_N_per_s, the path in charge (w < 1/2), armed by the limit in charge (w >= 1/2) since the
-        last loss of contact or the mean's coming within release_cap_drop_N of the nominal. Updates the mean, its rate
-        and the arming."""
+        last loss of contact or the mean's coming within release_cap_drop_N of the nominal. At a fall's first cycle
+        (with the joint angles q) release_cap_integral_scale of the integral's push into the part is taken out.
+        Updates the mean, its rate and the arming."""
         gap = t - self._cap_fall_t if self._cap_fall_mean is not None and t > self._cap_fall_t else dt
         if self._cap_fall_mean is None:
             self._cap_fall_mean = Fn
@@ -1171,10 +1190,13 @@ class ForceLimitLaw(ShiftedReferenceLaw):
             self._cap_fall_armed = False
         elif w >= 0.5:
             self._cap_fall_armed = True
+        was = self.cap_falling
         self.cap_falling = (self._cap_fall_armed and w < 0.5
                             and -self.cap_fall_rate_N_per_s > self.release_cap_rate_N_per_s)
         if not self.cap_falling:
             return Fn_comp
+        if not was and self.release_cap_integral_scale > 0.0 and q is not None:
+            self.cap_fall_integral_taken_N = self._take_integral_push(q[0], q[1], self.release_cap_integral_scale)
         age = self.sensor_delay_s + (self.delay + 0.5) * dt
         return max(Fn_comp + self.cap_fall_rate_N_per_s * age, 0.0)
 
@@ -1196,7 +1218,7 @@ class ForceLimitLaw(ShiftedReferenceLaw):
                 self._take_uncompensated_push(s)  # and the position loop's push for what is not compensated
             self._was_falling = self.falling
         if self.release_cap_rate_N_per_s is not None:
-            out = (*out[:4], self._cap_fall_force(s.t, Fn, dt, out[3], out[4]))
+            out = (*out[:4], self._cap_fall_force(s.t, Fn, dt, out[3], out[4], (s.q1, s.q2)))
         return out
 
     def _shift_to(self, s, dt, z, vz, zd, vzd, Fn):
@@ -1477,6 +1499,10 @@ class ForceLimitConfig(Section):
                                                    "times the reading's age and the command's delay (at least to 0), "
                                                    "not the stale reading's; needs control.nominal_force_N; "
                                                    "null = off")
+    release_cap_integral_scale: float = Field(0.0, ge=0.0, le=1.0, description="-, with release_cap_rate_N_per_s "
+                                              "and control.position_integral_rad_s: at a fall from the cap's first "
+                                              "cycle this fraction of the position integral's push along n into "
+                                              "the part is taken out of it; 0 = off")
     release_cap_drop_N: float = Field(8.0, ge=0.0, le=1e4, description="N, with release_cap_rate_N_per_s: disarmed "
                                       "once the 20 Hz mean is within this of the nominal (back on the flat)")
     release_ramp_s: float | None = Field(None, gt=0.0, le=10.0, description="s, with gear_stiffness_Nm_per_rad: "
@@ -1643,6 +1669,7 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
             law.spindle_cancel_at_cap_only = f.spindle_cancel_at_cap_only
     law.release_cap_rate_N_per_s = f.release_cap_rate_N_per_s
     law.release_cap_drop_N = f.release_cap_drop_N
+    law.release_cap_integral_scale = f.release_cap_integral_scale
     if f.release_rate_N_per_s is not None:
         law.release_rate_N_per_s = f.release_rate_N_per_s
         law.release_rate_alpha = 1.0 - math.exp(-2.0 * math.pi * f.release_rate_lowpass_hz * c.period_s)

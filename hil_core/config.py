@@ -573,6 +573,9 @@ def _check_control_semantics(cfg: Config) -> None:
     if c.nominal_force_N is None and c.force_limit.release_cap_rate_N_per_s is not None:
         raise ConfigError("control.force_limit.release_cap_rate_N_per_s", "needs control.nominal_force_N (the fall "
                           "is disarmed back at the regulated nominal force)")
+    if c.force_limit.release_cap_integral_scale > 0.0 and c.force_limit.release_cap_rate_N_per_s is None:
+        raise ConfigError("control.force_limit.release_cap_integral_scale", "needs control.force_limit."
+                          "release_cap_rate_N_per_s (the push is taken out at a detected fall from the cap)")
     if c.force_limit.release_uncompensated_scale > 0.0 and c.force_limit.release_rate_N_per_s is None:
         raise ConfigError("control.force_limit.release_uncompensated_scale", "needs control.force_limit."
                           "release_rate_N_per_s (the push is taken out at a detected fall)")

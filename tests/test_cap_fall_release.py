@@ -107,6 +107,36 @@ def test_off_by_default_and_the_shift_is_unchanged_but_for_j_t_f():
     assert out_on == pytest.approx(out_off, rel=1e-12) and not on.cap_falling
 
 
+@pytest.mark.parametrize("scale", [1.0, 0.4])
+def test_a_fall_takes_that_share_of_the_integrals_push_out_at_its_first_cycle(scale):
+    """release_cap_integral_scale: at the fall's first cycle the position integral's push along n into the part is
+    (1 - scale) of itself (n^T Lambda ki I, the law's own push), along n only (its tangential part as it was); at
+    the later cycles of the same fall nothing more; a push that pulls back is left."""
+    law = _law(f"control.force_limit.release_cap_integral_scale={scale}")
+    q = (0.3, 1.2)
+    nx, ny = law.frame.nx, law.frame.ny
+    law._ix, law._iy = 4e-4 * nx + 1e-4 * (-ny), 4e-4 * ny + 1e-4 * nx  # along n into the part, and a tangential part
+    push = law.integral_normal_push_N(*q)
+    assert push > 1.0
+    tangential = -law._ix * ny + law._iy * nx
+    T = law.period
+    t0 = _settle(law, 140.0, 1.0)
+    k = 1
+    while not law.cap_falling:
+        F = 140.0 - 6000.0 * T * k
+        law._cap_fall_force(t0 + k * T, F, T, 0.0, F, q)
+        k += 1
+    assert law.integral_normal_push_N(*q) == pytest.approx((1.0 - scale) * push, rel=1e-9, abs=1e-9)
+    assert law.cap_fall_integral_taken_N == pytest.approx(scale * push, rel=1e-9)
+    assert -law._ix * ny + law._iy * nx == pytest.approx(tangential, rel=1e-12)
+    after = law.integral_normal_push_N(*q)
+    law._cap_fall_force(t0 + k * T, 140.0 - 6000.0 * T * k, T, 0.0, 0.0, q)
+    assert law.cap_falling and law.integral_normal_push_N(*q) == pytest.approx(after, rel=1e-12, abs=1e-12)
+    law = _law(f"control.force_limit.release_cap_integral_scale={scale}")
+    law._ix, law._iy = -4e-4 * nx, -4e-4 * ny  # pulling back
+    assert law._take_integral_push(*q, scale) == 0.0 and law._ix == pytest.approx(-4e-4 * nx)
+
+
 def _step(*overrides):
     cfg = load_config(CONFIGS / INDUSTRIAL, ["scenario.passes=1", STEP, *overrides])
     return simulate(cfg).metrics
@@ -137,13 +167,17 @@ def test_the_release_keeps_the_steps_end_within_the_gouge_target(delay):
 
 
 @pytest.mark.parametrize("key,value", [(KEY, "0"), (KEY, "-5"), (KEY, "abc"),
-                                       ("control.force_limit.release_cap_drop_N", "-1")])
+                                       ("control.force_limit.release_cap_drop_N", "-1"),
+                                       ("control.force_limit.release_cap_integral_scale", "1.5")])
 def test_bad_values_exit_2_naming_the_key(key, value, capsys):
     assert main(["sim", str(CONFIGS / INDUSTRIAL), "--set", f"{key}={value}"]) == 2
     err = capsys.readouterr().err
     assert key in err and len(err.strip().splitlines()) == 1
 
 
-def test_it_needs_the_regulated_nominal(capsys):
+def test_it_needs_the_regulated_nominal_and_the_integral_share_the_release(capsys):
     assert main(["sim", str(CONFIGS / "paper_case3_lump_1mm.yaml"), "--set", f"{KEY}=2200"]) == 2
     assert KEY in capsys.readouterr().err
+    share = "control.force_limit.release_cap_integral_scale"
+    assert main(["sim", str(CONFIGS / INDUSTRIAL), "--set", f"{share}=0.5"]) == 2
+    assert share in capsys.readouterr().err
