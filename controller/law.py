@@ -442,6 +442,7 @@ class ShiftedReferenceLaw(PathLaw):
     def _position_integral(self, ex: float, ey: float, dt: float) -> tuple[float, float]:
         if self.ki <= 0.0 or self._retract is not None:
             self._ix = self._iy = 0.0
+            self._bled_aside = 0.0
             return 0.0, 0.0
         if self._in_air_hold():
             nx, ny = self.frame.nx, self.frame.ny
@@ -476,6 +477,8 @@ class ShiftedReferenceLaw(PathLaw):
             self._touch_push_bound()
         if self.bleed_per_s is not None:
             self._handover_bleed(dt)
+            if self.bleed_restore_fraction is not None:
+                self._bleed_restore()
         return self.ki * self._ix, self.ki * self._iy
 
     # after the touch-off's end (control.registration.handover_integral_bleed_*), for bleed_s, while the path is in
@@ -505,8 +508,36 @@ class ShiftedReferenceLaw(PathLaw):
             return
         i_t = -self._ix * ny + self._iy * nx
         # the push is normal_mass_kg x ki x i_n (N): let go at bleed_per_s x the excess (N/s)
-        i_n = max(i_n - self.bleed_per_s * (over - self.bleed_band_N[0]) * dt / (self.normal_mass_kg * self.ki), 0.0)
+        let_go = min(self.bleed_per_s * (over - self.bleed_band_N[0]) * dt / (self.normal_mass_kg * self.ki), i_n)
+        self._bled_aside += let_go
+        i_n -= let_go
         self._ix, self._iy = i_n * nx - i_t * ny, i_n * ny + i_t * nx
+
+    # what the bleed let go is kept aside (control.registration.handover_integral_bleed_restore_fraction), and this
+    # share of it is given back at once when the 20 ms mean force rises over the nominal by more than the bleed's
+    # band (bleed_band_N[1]): a feature's flank (a lump, a step's edge) meets the push the touch-off would have
+    # carried into it, what the path's cut on a lump and the cap's mean were set by; the flat before it gets its
+    # nominal. Dropped when the force falls as far under the nominal (a pit, contact lost) or at the retract;
+    # None: off (what the bleed lets go is gone)
+    bleed_restore_fraction: float | None = None
+    _bled_aside = 0.0  # the integral's units along n (m s)
+
+    def _bleed_restore(self) -> None:
+        reg = self.registration
+        if self._bled_aside <= 0.0 or reg is None:
+            return
+        over = reg.mean_force_N - reg.F_nom
+        if over < -self.bleed_band_N[1]:
+            self._bled_aside = 0.0
+            return
+        if over <= self.bleed_band_N[1]:
+            return
+        nx, ny = self.frame.nx, self.frame.ny
+        lim = self.integral_limit_mps2 / self.ki
+        i_n = min(self._ix * nx + self._iy * ny + self.bleed_restore_fraction * self._bled_aside, lim)
+        i_t = -self._ix * ny + self._iy * nx
+        self._ix, self._iy = i_n * nx - i_t * ny, i_n * ny + i_t * nx
+        self._bled_aside = 0.0
 
     def _path_in_charge(self) -> bool:
         return self._engaged < 0.05
@@ -1215,6 +1246,7 @@ def make_law(cfg: Config):
                 law.bleed_per_s = r.handover_integral_bleed_per_s
                 law.bleed_s = r.handover_integral_bleed_s
                 law.bleed_band_N = tuple(r.handover_integral_bleed_band_N)
+                law.bleed_restore_fraction = r.handover_integral_bleed_restore_fraction
             law.feature_hold_over_N = r.feature_integral_hold_N
             law.feature_hold_max_s = r.feature_integral_hold_max_s
             if r.touch_integral_push_N is not None and law.ki > 0.0:
