@@ -477,7 +477,7 @@ class ShiftedReferenceLaw(PathLaw):
             self._touch_push_bound()
         if self.bleed_per_s is not None:
             self._handover_bleed(dt)
-            if self.bleed_restore_fraction is not None:
+            if self.bleed_restore_s is not None:
                 self._bleed_restore()
         return self.ki * self._ix, self.ki * self._iy
 
@@ -513,28 +513,29 @@ class ShiftedReferenceLaw(PathLaw):
         i_n -= let_go
         self._ix, self._iy = i_n * nx - i_t * ny, i_n * ny + i_t * nx
 
-    # what the bleed let go is kept aside (control.registration.handover_integral_bleed_restore_fraction), and this
-    # share of it is given back at once when the 20 ms mean force rises over the nominal by more than the bleed's
-    # band (bleed_band_N[1]): a feature's flank (a lump, a step's edge) meets the push the touch-off would have
+    # what the bleed let go is kept aside (control.registration.handover_integral_bleed_restore_s) and given back at
+    # once when, within bleed_restore_s of the touch-off's end, the 20 ms mean force rises over the nominal by more
+    # than the bleed's band (bleed_band_N[1]): a feature's flank (a lump) meets the push the touch-off would have
     # carried into it, what the path's cut on a lump and the cap's mean were set by; the flat before it gets its
-    # nominal. Dropped when the force falls as far under the nominal (a pit, contact lost) or at the retract;
-    # None: off (what the bleed lets go is gone)
-    bleed_restore_fraction: float | None = None
+    # nominal. Dropped after bleed_restore_s (the integral would have let it go on its own by then: given back to a
+    # feature met later it is a push that feature never had, and a 1 mm lump 1 s on went over its cap), when the
+    # force falls as far under the nominal (a pit, contact lost) and at the retract; None: off
+    bleed_restore_s: float | None = None
     _bled_aside = 0.0  # the integral's units along n (m s)
 
     def _bleed_restore(self) -> None:
         reg = self.registration
-        if self._bled_aside <= 0.0 or reg is None:
+        if self._bled_aside <= 0.0 or reg is None or self._handover_t is None:
             return
         over = reg.mean_force_N - reg.F_nom
-        if over < -self.bleed_band_N[1]:
+        if over < -self.bleed_band_N[1] or self._t_last - self._handover_t > self.bleed_restore_s:
             self._bled_aside = 0.0
             return
         if over <= self.bleed_band_N[1]:
             return
         nx, ny = self.frame.nx, self.frame.ny
         lim = self.integral_limit_mps2 / self.ki
-        i_n = min(self._ix * nx + self._iy * ny + self.bleed_restore_fraction * self._bled_aside, lim)
+        i_n = min(self._ix * nx + self._iy * ny + self._bled_aside, lim)
         i_t = -self._ix * ny + self._iy * nx
         self._ix, self._iy = i_n * nx - i_t * ny, i_n * ny + i_t * nx
         self._bled_aside = 0.0
@@ -1246,7 +1247,7 @@ def make_law(cfg: Config):
                 law.bleed_per_s = r.handover_integral_bleed_per_s
                 law.bleed_s = r.handover_integral_bleed_s
                 law.bleed_band_N = tuple(r.handover_integral_bleed_band_N)
-                law.bleed_restore_fraction = r.handover_integral_bleed_restore_fraction
+                law.bleed_restore_s = r.handover_integral_bleed_restore_s
             law.feature_hold_over_N = r.feature_integral_hold_N
             law.feature_hold_max_s = r.feature_integral_hold_max_s
             if r.touch_integral_push_N is not None and law.ki > 0.0:

@@ -259,12 +259,13 @@ class RegistrationConfig(_Strict):
         (1.0, 6.0), description="N over the nominal, (from, to): handover_integral_bleed_per_s acts on the mean "
         "force's excess over nominal_force_N + from while it is below to (above it: a feature, not the touch-off's "
         "overshoot)")
-    handover_integral_bleed_restore_fraction: float | None = Field(
-        None, ge=0.0, le=1.0, description="-, null = off; with handover_integral_bleed_per_s: what the bleed let go "
-        "is kept aside, and this share of it is given back to the integral's push at once when the 20 ms mean force "
-        "rises over the nominal by more than handover_integral_bleed_band_N[1] (a feature's flank: a lump, a step's "
-        "edge meets the push the touch-off carried without the bleed; the flat before it keeps its nominal). What is "
-        "kept aside is dropped when the force falls as far under the nominal (a pit, contact lost) or at the retract")
+    handover_integral_bleed_restore_s: float | None = Field(
+        None, gt=0.0, le=10.0, description="s, null = off; with handover_integral_bleed_per_s: what the bleed let go "
+        "is kept aside and given back to the integral's push at once when, within this long after the touch-off's "
+        "end, the 20 ms mean force rises over the nominal by more than handover_integral_bleed_band_N[1] (a feature's "
+        "flank meets the push the touch-off carried into it without the bleed; the flat before it keeps its "
+        "nominal). Dropped after this long (by then the integral would have let it go on its own), when the force "
+        "falls as far under the nominal (a pit, contact lost) and at the retract")
     drift_backoff_max_mm_s: float | None = Field(None, gt=0.0, le=100.0, description="mm/s, null = off; the drift "
                                                  "correction backs the path off the part at most this fast (into "
                                                  "it as before): the process's drift (the wheel's wear, the "

@@ -8,6 +8,11 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 CONFIGS = ROOT / "configs"
+# the industrial configuration's hand-over bleed (with its restore and back-off bound) off: for the tests that measure
+# another key as it was measured before the bleed shipped (docs/robust_control.md, "The touch-off's excess kept aside
+# for the feature")
+NO_HANDOVER_BLEED = ["control.registration.handover_integral_bleed_per_s=null",
+                     "control.registration.drift_backoff_max_mm_s=null"]
 
 # The process-pair tests: the controller and the plant as two OS processes on a real transport, on
 # whatever machine this is. Marked `live` here (one explicit list); scripts/test.sh runs them in a stage of

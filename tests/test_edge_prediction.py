@@ -13,7 +13,7 @@ into an oscillation at the cap that the slow approach otherwise keeps it from (d
 import math
 
 import pytest
-from conftest import CONFIGS
+from conftest import CONFIGS, NO_HANDOVER_BLEED
 
 from controller.law import make_law, plant_sensor_delay_s
 from grind.cli import main
@@ -85,9 +85,10 @@ def test_on_the_industrial_step_the_edge_no_longer_throws_the_tool_back():
     the level the cap holds (~100 N) and the cut is ~0.60. The peak is the edge's own (unchanged), the 1 mm lump's
     stays within 1.03 F_nmax (its flank is slower than the deadband). The removal target (0.95) is still missed:
     the cap holds ~100 N against its 136 N limit (the drives' torque-constant error on J^T F against the position
-    loop's stiffness), a strict xfail in test_robust_laws.py."""
-    off = _metrics(STEP)
-    on = _metrics(STEP, f"{KEY}=1.0")
+    loop's stiffness), a strict xfail in test_robust_laws.py. As measured, without the hand-over bleed (whose restore
+    gives the edge the touch-off's push back: 0.496 without the prediction)."""
+    off = _metrics(STEP, *NO_HANDOVER_BLEED)
+    on = _metrics(STEP, f"{KEY}=1.0", *NO_HANDOVER_BLEED)
     assert off["feature_removed_vs_allowed"] < 0.47
     assert on["feature_removed_vs_allowed"] > off["feature_removed_vs_allowed"] + 0.12
     assert on["fn_max_N"] <= 1.03 * F_NMAX

@@ -18,9 +18,11 @@ INDUSTRIAL = "case3_1khz_force_limit_industrial.yaml"
 BLEED = "control.registration.handover_integral_bleed_per_s"
 BAND = "control.registration.handover_integral_bleed_band_N"
 BACKOFF = "control.registration.drift_backoff_max_mm_s"
+RESTORE = "control.registration.handover_integral_bleed_restore_s"
 OFF = [f"{BLEED}=null", f"{BACKOFF}=null"]
-# measured, not shipped (docs/robust_control.md, "The touch-off's excess let go"): the two keys as they were measured
-ON = [f"{BLEED}=5", f"{BACKOFF}=0.06"]
+# the two keys as they were measured (docs/robust_control.md, "The touch-off's excess let go"), the bleed alone: the
+# shipped configuration gives what it lets go back at a feature (tests/test_bleed_restore.py)
+ON = [f"{BLEED}=5", f"{BACKOFF}=0.06", f"{RESTORE}=null"]
 DT = 1e-3
 STEP = "sharp step 0.6 mm"
 
@@ -45,12 +47,12 @@ def _push_after_one_cycle(law, mean_force_N, t=0.05, push_N=3.0, i_t=1e-5, engag
     return (law._ix * nx + law._iy * ny) * law.normal_mass_kg * law.ki, -law._ix * ny + law._iy * nx
 
 
-def test_the_keys_bleed_at_5_per_s_for_0p12_s_from_1_to_6_N_over_and_are_off_as_shipped():
-    law = _law()
-    assert (law.bleed_per_s, law.bleed_s, law.bleed_band_N) == (5.0, 0.12, (1.0, 6.0))
-    assert law.registration.drift_backoff_max == pytest.approx(0.06e-3, rel=1e-12)
-    shipped = make_law(load_config(CONFIGS / INDUSTRIAL, []))
-    assert shipped.bleed_per_s is None and shipped.registration.drift_backoff_max is None
+def test_the_keys_bleed_at_5_per_s_for_0p12_s_from_1_to_6_N_over_as_shipped():
+    for law in (_law(), make_law(load_config(CONFIGS / INDUSTRIAL, []))):
+        assert (law.bleed_per_s, law.bleed_s, law.bleed_band_N) == (5.0, 0.12, (1.0, 6.0))
+        assert law.registration.drift_backoff_max == pytest.approx(0.06e-3, rel=1e-12)
+    off = make_law(load_config(CONFIGS / INDUSTRIAL, OFF))
+    assert off.bleed_per_s is None and off.registration.drift_backoff_max is None
 
 
 @pytest.mark.parametrize("mean_force_N", [61.5, 63.0, 65.9])
@@ -118,7 +120,7 @@ def test_the_steps_nominal_is_met_with_the_bleed_and_missed_without():
     """The targets table's sharp step on the industrial preset (1 kHz, one cycle of delay): the flat before the edge,
     0.2 s after the first contact, is the touch-off's end. Without the two keys it reads 63.3 N (the band's 63 N
     missed), the push +2.1 N at 10 mm; with them 60.8 N, the push let go to under 1 N by 10 mm."""
-    _, res_off, law_off = run(STEP, "industrial")
+    _, res_off, law_off = run(STEP, "industrial", OFF)
     cfg, res, law = run(STEP, "industrial", ON)
     assert res_off.metrics["fn_nominal_settled_N"] > 63.0
     assert 60.0 < res.metrics["fn_nominal_settled_N"] < 62.0

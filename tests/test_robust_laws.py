@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import CONFIGS, sim_refusal_err
+from conftest import CONFIGS, NO_HANDOVER_BLEED, sim_refusal_err
 
 from controller.calibration import ForceTare
 from controller.law import make_law, plant_sensor_delay_s
@@ -270,7 +270,7 @@ INDUSTRIAL_MET = {
     "lump 1 mm": ("peak", "nominal", "contact", "gouge"),
     "lump 0.1 mm": ("peak", "nominal", "contact", "gouge"),
     "pit 1 mm": ("peak", "nominal", "gouge"),
-    "step 0.6 mm": ("peak", "contact", "gouge"),
+    "step 0.6 mm": ("peak", "nominal", "contact", "gouge"),
     "sine 0.3 mm": ("peak", "nominal", "contact"),
 }
 
@@ -321,7 +321,6 @@ INDUSTRIAL_SHORTFALLS = {
     ("lump 0.1 mm", "removal"): "the position integral wound up by the touch-off lets go while the lump passes (the "
                                 "tool 68 um past its path before it, 23 um behind on it), and the gears' unseen "
                                 "deflection (~2 um/N) on the force the lump adds (docs/robust_control.md)",
-    ("step 0.6 mm", "nominal"): "the touch-off ends ~10 N over the nominal, outside the drift band",
     ("step 0.6 mm", "removal"): "the edge throws the tool back (the stale J^T F; cap_edge_prediction takes that "
                                 "off: 0.60), and the cap then holds ~98 N against its 136 N limit (the drives' "
                                 "torque-constant error against the position loop's stiffness at the cap)",
@@ -934,11 +933,11 @@ def test_release_keeps_the_tool_off_the_pits_far_wall():
     either way (0.068 / 0.071 mm, the release faster than the reading). The near wall's own measure
     (release_rate_N_per_s) is off here: test_surface_falling_meets_the_pits_gouge is its. Measured without
     light_contact_integral_hold_N too (with it, all of the pull-back the same; with 0.3 of it the far wall 0.066 mm,
-    the gouge 0.070 mm)."""
+    the gouge 0.070 mm), and without the hand-over bleed (with it the near wall's 0.062 against 0.058 mm)."""
     def wall_gouges(*ov):
         res = run(INDUSTRIAL, "scenario.passes=1", "workpiece.features=[{kind: pit, center_mm: 15.0, depth_mm: 1.0, "
                   "width_mm: 5.0, edge_mm: 0.5}]", "control.force_limit.release_rate_N_per_s=null",
-                  "control.registration.light_contact_integral_hold_N=null", *ov)
+                  "control.registration.light_contact_integral_hold_N=null", *NO_HANDOVER_BLEED, *ov)
         before, after = res.profiles[0]
         h = res.metrics["path_height_mm"]
         far = (res.s_grid > 17.0) & (res.s_grid < 17.6) & (before > h)

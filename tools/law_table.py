@@ -65,6 +65,9 @@ ROBUST = ["control.force_limit.surface_velocity_hz=20", "control.force_limit.mar
           "control.registration.drift_rate_contact_fraction=0.1", "control.position_integral_rad_s=20",
           "control.force_limit.release_scale=1", "control.force_limit.release_rate_N_per_s=4500",
           "control.registration.light_contact_integral_hold_N=[10, 54]",
+          "control.registration.handover_integral_bleed_per_s=5",
+          "control.registration.handover_integral_bleed_restore_s=0.25",
+          "control.registration.drift_backoff_max_mm_s=0.06",
           "control.torque_scale.enabled=true", "control.torque_scale.adapt=false",
           "control.torque_scale.force_compensation_fraction=0.98"]
 
