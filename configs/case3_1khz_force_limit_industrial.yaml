@@ -89,9 +89,10 @@ control:
     light_contact_integral_hold_N: [10.0, 54.0]
     # the touch-off hands over with the position integral pushing ~3 N into the part (wound in against friction on
     # the slow approach): for 0.12 s after, while the 20 ms mean force is 1-6 N over the nominal, that push is let go
-    # at 5 N/s per N of excess, and what is let go is kept aside and given back at once when the force rises over
-    # the nominal by more than 6 N (a feature's flank: the lumps meet it with the push they had without the bleed);
-    # the drift correction backs off at most 0.06 mm/s (drift lowers the force; a faster rise is a feature). The
+    # at 5 N/s per N of excess, and what is let go is kept aside and given back at once when, within 0.25 s of the
+    # hand-over, the force rises over the nominal by more than 6 N (a feature's flank: the lumps meet it with the push
+    # they had without the bleed; later the integral would have let it go on its own, so it is dropped); the drift
+    # correction backs off at most 0.06 mm/s (drift lowers the force; a faster rise is a feature). The
     # step's nominal 63.3 -> 60.8 N, the lumps' removal 0.824 / 0.793 -> 0.842 / 0.809; over the campaign's 200
     # draws the cap in the same runs (docs/robust_control.md, "The touch-off's excess kept aside for the feature")
     handover_integral_bleed_per_s: 5.0
