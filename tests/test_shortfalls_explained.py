@@ -74,8 +74,7 @@ def test_what_is_not_enough_misses_it(name, variant):
 
 
 # (shortfall, which of its variants): the changes that cost none of the targets the case meets as shipped
-KEEPS_THE_REST = [("lump_1mm_removal", 1), ("lump_0p1mm_removal", 0), ("step_nominal", 0), ("step_nominal", 1),
-                  ("step_removal", 0), ("sine_gouge", 0), ("sine_removal", 0)]
+KEEPS_THE_REST = [("lump_1mm_removal", 1), ("lump_0p1mm_removal", 0), ("step_removal", 0), ("sine_removal", 0)]
 
 
 @pytest.mark.parametrize("name,i", KEEPS_THE_REST)

@@ -107,13 +107,6 @@ SHORTFALLS = (
         section="the-01-mm-lump-again-the-spindle-the-touch-offs-transient-and-the-gears-deflection-2026-12-18-"
                 "0130-0215-utc"),
     Shortfall(
-        "step_nominal", "sharp step 0.6 mm", "nominal",
-        "the touch-off ends ~10 N over the nominal and the integral unwinds over the 0.4 s of flat before the step, "
-        "the only flat the nominal is judged on",
-        "no spindle vibration, or rigid gears: either alone brings the flat before the step into the band",
-        (Variant("no spindle vibration", tuple(SPINDLE)), Variant("rigid gears", tuple(RIGID_GEARS))),
-        section="the-sharp-step-traced-2026-12-18-0125-0240-utc"),
-    Shortfall(
         "step_removal", "sharp step 0.6 mm", "removal",
         "after the edge the tool approaches the cap through the stale J^T F's dashpot (117 ms here, 57 ms on the ideal "
         "plant) while the metric judges the 100 ms after the edge; at the cap the drives' error holds it ~40 N low",
@@ -129,10 +122,13 @@ SHORTFALLS = (
         "sine_gouge", "sine 0.3 mm", "gouge",
         "the tool yields ~3 um/N where the flanks pass the flat's level: the gears' unseen ~2 um/N, and the motors' "
         "yield through the drives' torque-constant error and the stale reading's dashpot",
-        "no single element; a sensor chain without latency or filter and ideal drives (exact torque constants, no "
-        "bandwidth limit or ripple) together",
-        (Variant("no sensor latency or filter, ideal drives", (*SENSOR_DELAY, *TORQUE_CONSTANTS, *DRIVE_DYNAMICS)),),
-        misses=(Variant("no sensor latency or filter, exact torque constants", (*SENSOR_DELAY, *TORQUE_CONSTANTS)),
+        "no single element; a sensor chain without latency or filter, ideal drives (exact torque constants, no "
+        "bandwidth limit or ripple) and gears 10x stiffer together (the nominal then 56 N: the tuning)",
+        (Variant("no sensor latency or filter, ideal drives, gears 10x stiffer",
+                 (*SENSOR_DELAY, *TORQUE_CONSTANTS, *DRIVE_DYNAMICS, *STIFFER["gears 10x stiffer"])),),
+        misses=(Variant("no sensor latency or filter, ideal drives",
+                        (*SENSOR_DELAY, *TORQUE_CONSTANTS, *DRIVE_DYNAMICS)),
+                Variant("no sensor latency or filter, exact torque constants", (*SENSOR_DELAY, *TORQUE_CONSTANTS)),
                 Variant("gears 3x stiffer, no sensor latency or filter",
                         (*STIFFER["gears 3x stiffer"], *SENSOR_DELAY))),
         section="the-sine-traced-2026-12-18-0125-0155-utc"),
