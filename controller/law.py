@@ -39,6 +39,7 @@ from pydantic import Field
 from controller import law_kernel
 from controller.calibration import ForceTare, NominalForceRegistration
 from controller.law_kernel import task_torque
+from controller.spindle_cancel import SpindleCancel
 from controller.torque_scale import TorqueScaleEstimate
 from controller.touch_off import TouchOff
 from hil_core.arm import (
@@ -323,6 +324,10 @@ class ShiftedReferenceLaw(PathLaw):
         raise NotImplementedError
 
     _engaged = 0.0  # how much the force side was in charge last cycle (0..1)
+    # the spindle's periodic force cancelled by an adaptive feedforward along n (control.force_limit.spindle_cancel,
+    # controller/spindle_cancel.py); None: off
+    spindle_cancel: SpindleCancel | None = None
+    spindle_cancel_at_cap_only = False  # the command times the limit's engagement, learnt only at the cap
     # the drives' torque scale, estimated and divided out of the command (control.torque_scale); None: off
     torque_scale: TorqueScaleEstimate | None = None
     # integral action of the position loop (control.position_integral_rad_s): what an industrial servo has
@@ -439,6 +444,11 @@ class ShiftedReferenceLaw(PathLaw):
             i_t = -self._ix * ny + self._iy * nx
             self._ix, self._iy = lim_in * nx - i_t * ny, lim_in * ny + i_t * nx
 
+    def _cap_integral_scale(self) -> float:
+        """The share of the normal error at the cap the position integral's pull-back takes (ForceLimitLaw: less
+        with a predicted cap gain)."""
+        return 1.0
+
     def _position_integral(self, ex: float, ey: float, dt: float) -> tuple[float, float]:
         if self.ki <= 0.0 or self._retract is not None:
             self._ix = self._iy = 0.0
@@ -457,7 +467,7 @@ class ShiftedReferenceLaw(PathLaw):
             nx, ny = self.frame.nx, self.frame.ny
             en = ex * nx + ey * ny
             # at the cap only what pulls the tool back (the force above the limit) is integrated
-            en = en * (1.0 - self._engaged) + min(en, 0.0) * self._engaged
+            en = en * (1.0 - self._engaged) + min(en, 0.0) * self._engaged * self._cap_integral_scale()
             et = -ex * ny + ey * nx
             ex, ey = en * nx - et * ny, en * ny + et * nx
         lim = self.integral_limit_mps2 / self.ki
@@ -573,6 +583,10 @@ class ShiftedReferenceLaw(PathLaw):
         if ts is not None:  # the contact force compensated by design short of all of it (with the scale known)
             scale *= ts.force_compensation_fraction
         fx, fy = s.Fx * scale, s.Fy * scale
+        sc = self.spindle_cancel
+        if sc is not None and self._retract is None:  # the spindle's periodic force cancelled, a force along n
+            u = sc.command(s.t, Fn, dt, engaged if self.spindle_cancel_at_cap_only else 1.0)
+            fx, fy = fx + u * nx, fy + u * ny
         tau_bar = (j11 * fx + j21 * fy, j12 * fx + j22 * fy)
         tau1, tau2 = tau_p[0] + tau_bar[0], tau_p[1] + tau_bar[1]
         if ts is not None:  # the drives' scale divided out; its fit from h + J^T F as measured
@@ -834,6 +848,20 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         # the limit's depth error (the depth at the cap less the measured one) taken cap_gain times stiffens it
         # there only, and shortens the stale J^T F's approach time constant (k_c T / (m kp)) by as much
         self.cap_gain = cap_gain
+        # ... with the depth in that error predicted to when this command acts (cap_gain_prediction, a Smith
+        # predictor): the measured depth is the tool's depth sensor_delay_s ago, and the command acts (delay + 1/2)
+        # periods from now; the tool's own motion over both (the encoders see it now, the reading does not yet) is
+        # added, so the gain acts on the encoders' fresh position and not through the reading's age. At rest the two
+        # agree (the same fixed point as cap_gain alone); 0 = the measured depth
+        self.cap_gain_prediction = 0.0
+        # the surface's estimated advance over the same age predicted too, up to cap_gain_surface_mps (0: off;
+        # one-sided, as the limit's): on a lump's flank the depth grows with it before the reading shows it. Bounded:
+        # a step's edge (~36 mm/s in the estimate) predicted whole pulls the tool back into a limit cycle at the cap
+        # at two cycles of delay and a short sensor chain, as cap_edge_prediction does
+        self.cap_gain_surface_mps = 0.0
+        # while the estimated surface recedes faster than cap_gain_recede_mps (None: off) the gain only pulls back:
+        # where the surface drops away (a lump's far flank) it would push the tool after it, into the part
+        self.cap_gain_recede_mps: float | None = None
         self._z_hist: list[tuple[float, float]] = []  # (t, z), newest last, covering sensor_delay_s
         # the gears' release where the contact goes (gear_stiffness_Nm_per_rad): the encoders are on the motor side,
         # so under the nominal force the tool stands n^T J K^-1 J^T F behind what the controller sees, and the
@@ -1124,6 +1152,22 @@ class ForceLimitLaw(ShiftedReferenceLaw):
         S_pred_mm = (S_m - self.edge_prediction * v_adv * age) * 1e3
         return Fn * self.model.forces(S_pred_mm)[0] / self.model.forces(S_m * 1e3)[0]
 
+    def _cap_integral_scale(self) -> float:
+        """The share of the normal error at the cap the position integral's pull-back takes: 1, or with the predicted
+        cap gain 1 / cap_gain (the error there is the gain times the depth error: the pull-back wound during a cap's
+        entry would be that many times larger, and it is held for the rest of the cap)."""
+        return 1.0 / self.cap_gain if self.cap_gain_prediction > 0.0 else 1.0
+
+    def _cap_predicted_depth_m(self, S_m: float, z: float, z_then: float, vz: float, dt: float) -> float:
+        """The tool's depth when this cycle's command acts, m, as the limit's depth error with cap_gain takes it
+        (cap_gain_prediction p): S_m + p ((z - z_then) + vz (delay + 1/2) dt), S_m the depth the reading says (the
+        tool's at z_then, the reading's age ago), z and vz the encoders' position and velocity along n now. The
+        surface is taken as still (its advance is the horizon's, in the limit itself)."""
+        ahead = (self.delay + 0.5) * dt
+        v_adv = min(-min(self.vs, 0.0), self.cap_gain_surface_mps)  # the advance, up to that speed
+        surface = v_adv * (self.sensor_delay_s + self.surface_filter_delay_s + ahead)
+        return S_m + self.cap_gain_prediction * ((z - z_then) + vz * ahead + surface)
+
     def _shift(self, s, dt, z, vz, zd, vzd, Fn):
         if self.gear_compliance is None:
             out = self._shift_to(s, dt, z, vz, zd, vzd, Fn)
@@ -1173,7 +1217,11 @@ class ForceLimitLaw(ShiftedReferenceLaw):
             v_adv = min(self.vs, 0.0)
             z_lim = self.zs + v_adv * self.horizon_s + self.depth_cap_m
             if self.cap_gain != 1.0:
-                z_lim += (self.cap_gain - 1.0) * (self.depth_cap_m - S_m)
+                S_err = S_m if self.cap_gain_prediction == 0.0 else self._cap_predicted_depth_m(S_m, z, z_then, vz, dt)
+                e = self.depth_cap_m - S_err
+                if self.cap_gain_recede_mps is not None and self.vs > self.cap_gain_recede_mps:
+                    e = min(e, 0.0)  # the surface drops away: the gain does not push the tool after it
+                z_lim += (self.cap_gain - 1.0) * e
             z_ref, w = _smooth_min(zd, z_lim, self.blend)
             v_lim = self.vs
         v_ref = (1.0 - w) * vzd + w * v_lim
@@ -1424,6 +1472,19 @@ class ForceLimitConfig(Section):
     cap_gain: float = Field(1.0, ge=1.0, le=10.0, description="-, the limit's depth error (depth at F_nmax less "
                             "the measured depth) taken this many times: the position loop's stiffness along n this "
                             "many times at the cap only (1 = as the depth says)")
+    cap_gain_prediction: float = Field(0.0, ge=0.0, le=1.5, description="-, with cap_gain > 1: the depth in the "
+                                       "limit's depth error predicted to when this command acts (a Smith "
+                                       "predictor): the measured depth plus this times the tool's own motion "
+                                       "since the reading's time (sensor_delay_s) and over the command's delay "
+                                       "(its velocity x (command_delay_cycles + 1/2) periods); 0 = the measured "
+                                       "depth, as old as the reading")
+    cap_gain_surface_mm_s: float = Field(0.0, ge=0.0, le=1000.0, description="mm/s, with cap_gain_prediction: the "
+                                         "surface's estimated advance up to this speed, over the same age, added to "
+                                         "the predicted depth (one-sided, as the limit's); 0 = off")
+    cap_gain_recede_mm_s: float | None = Field(None, ge=0.0, le=1000.0, description="mm/s, with cap_gain > 1: "
+                                               "while the estimated surface recedes faster than this (a lump's far "
+                                               "flank, the part's end) the gain only pulls the tool back, it does "
+                                               "not push it after the surface; null = off")
     horizon_includes_sensor_delay: bool = Field(False, description="the advancing surface predicted across the "
                                                 "force reading's age (sensor_delay_s) as well as the command delay")
     cap_regulation_per_s: float = Field(0.0, ge=0.0, le=100.0, description="1/s, the cap's own regulation: while the "
@@ -1467,6 +1528,34 @@ class ForceLimitConfig(Section):
                                         "reading notched at the spindle's frequency and its harmonics "
                                         "(notch_harmonics, notch_q), paired with the tool position as old as the "
                                         "notch's group delay; J^T F keeps the unfiltered reading")
+    spindle_cancel: bool = Field(False, description="the spindle's periodic force cancelled by an adaptive "
+                                 "feedforward along n at its frequency and harmonics, learnt by LMS from the "
+                                 "reading in contact (controller/spindle_cancel.py)")
+    spindle_cancel_frequency_hz: float | None = Field(None, gt=0.0, le=1e4, description="Hz, with spindle_cancel: "
+                                                      "the frequency cancelled; null: the spindle's (plant.process."
+                                                      "spindle_speed_hz, or the wheel speed over its circumference)")
+    spindle_cancel_harmonics: int = Field(2, ge=1, le=2, description="-, with spindle_cancel: the frequency times "
+                                          "1..this many (those below the control rate's Nyquist)")
+    spindle_cancel_gain_per_s: float = Field(20.0, gt=0.0, le=1000.0, description="1/s, with spindle_cancel: the "
+                                             "LMS rate (the cancellation's time constant is 1 / this with the "
+                                             "path identified exactly)")
+    spindle_cancel_path_gain: tuple[Annotated[float, Field(gt=0.0, le=1e3)],
+                                    Annotated[float, Field(gt=0.0, le=1e3)]] = (
+        Field((1.0, 1.0), description="N/N, with spindle_cancel: the path's gain at 1x and 2x the frequency, from "
+              "the normal force commanded to the one measured (tools/spindle_path.py identifies it)"))
+    spindle_cancel_path_phase_deg: tuple[Annotated[float, Field(ge=-720.0, le=720.0)],
+                                         Annotated[float, Field(ge=-720.0, le=720.0)]] = (
+        Field((0.0, 0.0), description="deg, with spindle_cancel: the path's phase lag at 1x and 2x the frequency "
+              "(the LMS converges while it is within 90 deg of the true one)"))
+    spindle_cancel_at_cap_only: bool = Field(False, description="with spindle_cancel: the command only where the "
+                                             "limit is in charge (times its engagement), learnt there only; on the "
+                                             "path the tool's motion against the ripple would cut below the path")
+    spindle_cancel_excursion_max_pct: float | None = Field(None, gt=0.0, le=1000.0, description="%, with "
+                                                           "spindle_cancel: a reading further than this from its "
+                                                           "10 Hz mean is a transient and not learnt from; null: "
+                                                           "every reading in contact")
+    spindle_cancel_max_pct: float = Field(20.0, gt=0.0, le=100.0, description="%, with spindle_cancel: each "
+                                          "harmonic's command at most this of the measured mean force")
 
 
 def _common(cfg: Config):
@@ -1505,6 +1594,9 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         surface_filter=ForceFilter.spindle_notch(f, c.period_s, spindle_hz(cfg)) if f.surface_notch_spindle else None,
         **common)
     law.edge_prediction = f.cap_edge_prediction
+    law.cap_gain_prediction = f.cap_gain_prediction
+    law.cap_gain_surface_mps = f.cap_gain_surface_mm_s * 1e-3
+    law.cap_gain_recede_mps = None if f.cap_gain_recede_mm_s is None else f.cap_gain_recede_mm_s * 1e-3
     law.cap_carry, law.cap_carry_gain = f.cap_regulation_carry, f.cap_regulation_carry_gain
     law.cap_learned_N = f.cap_regulation_learned_N
     law.edge_deadband_mps = f.cap_edge_deadband_mm_s * 1e-3
@@ -1517,6 +1609,16 @@ def _make_force_limit(cfg: Config) -> ForceLimitLaw:
         law.release_ramp_s = f.release_ramp_s
         law.deflection_gain = f.deflection_compensation
         law.deflection_max_excess_N = f.deflection_max_excess_N
+    if f.spindle_cancel:
+        hz = f.spindle_cancel_frequency_hz if f.spindle_cancel_frequency_hz is not None else spindle_hz(cfg)
+        n = _harmonics_below_nyquist(hz, f.spindle_cancel_harmonics, c.period_s)
+        if n > 0:
+            law.spindle_cancel = SpindleCancel(
+                hz, c.period_s, n, f.spindle_cancel_gain_per_s, f.spindle_cancel_path_gain,
+                f.spindle_cancel_path_phase_deg, f.spindle_cancel_max_pct / 100.0, f.contact_threshold_N,
+                excursion_max=(math.inf if f.spindle_cancel_excursion_max_pct is None
+                               else f.spindle_cancel_excursion_max_pct / 100.0))
+            law.spindle_cancel_at_cap_only = f.spindle_cancel_at_cap_only
     if f.release_rate_N_per_s is not None:
         law.release_rate_N_per_s = f.release_rate_N_per_s
         law.release_rate_alpha = 1.0 - math.exp(-2.0 * math.pi * f.release_rate_lowpass_hz * c.period_s)
