@@ -9,7 +9,7 @@ Off by default (docs/robust_control.md, "A delay-aware cap gain").
 """
 
 import pytest
-from conftest import CONFIGS
+from conftest import CONFIGS, NO_HANDOVER_BLEED
 
 from controller.law import RobotState, make_law, plant_sensor_delay_s
 from grind.cli import main
@@ -144,11 +144,12 @@ def _step(*overrides):
 def test_the_prediction_keeps_the_step_stable_at_two_cycles_with_three_times_the_cap_gain():
     """Measured (docs/robust_control.md): cap_gain 3 alone sends the sharp step into a limit cycle at the cap at two
     cycles of delay (~1.2 F_nmax, ~0.5 s of contact lost); with the depth predicted it holds the cap and cuts ~0.65
-    of what the cap allows against 0.41 without the gain."""
-    two = "plant.command_delay_cycles=2"
-    base = _step(two)
-    unpredicted = _step(two, "control.force_limit.cap_gain=3")
-    predicted = _step(two, "control.force_limit.cap_gain=3", f"{KEY}=1")
+    of what the cap allows against 0.41 without the gain. As measured, without the hand-over bleed (with it, shipped:
+    the gain alone 1.04 F_nmax and 479 ms of contact lost, with the prediction 0.97 F_nmax, none lost, 0.654 cut)."""
+    two = "plant.command_delay_cycles=2", *NO_HANDOVER_BLEED
+    base = _step(*two)
+    unpredicted = _step(*two, "control.force_limit.cap_gain=3")
+    predicted = _step(*two, "control.force_limit.cap_gain=3", f"{KEY}=1")
     assert unpredicted["fn_max_N"] > 1.1 * F_NMAX and unpredicted["contact_loss_ms"] > 100.0
     assert predicted["fn_max_N"] <= 1.03 * F_NMAX and predicted["contact_loss_ms"] == 0.0
     assert predicted["gouge_max_mm"] <= 0.05
