@@ -158,9 +158,10 @@ COMBINED = ["control.force_limit.cap_gain=3", "control.force_limit.cap_gain_pred
 @pytest.mark.parametrize("delay", [1, 2])
 def test_the_release_keeps_the_steps_end_within_the_gouge_target(delay):
     """Measured (docs/robust_control.md): with the combination above the step's end gouges past 0.05 mm at one and two
-    cycles of delay; with the release at 2.2 kN/s it stays within it, and nothing else of the run changes much."""
+    cycles of delay (0.083 / 0.070 mm); with the release at 1.5 kN/s it stays within it (0.028 / 0.020 mm), and the
+    cut on the raised level is the same."""
     d = f"plant.command_delay_cycles={delay}"
-    off, on = _step(d, *COMBINED), _step(d, *COMBINED, f"{KEY}=2200")
+    off, on = _step(d, *COMBINED), _step(d, *COMBINED, f"{KEY}=1500")
     assert off["gouge_max_mm"] > 0.05
     assert on["gouge_max_mm"] <= 0.05 and on["contact_loss_ms"] == 0.0
     assert on["feature_removed_vs_allowed"] == pytest.approx(off["feature_removed_vs_allowed"], abs=0.01)
