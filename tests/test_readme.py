@@ -33,16 +33,49 @@ def test_readme_stays_a_users_guide_of_at_most_300_lines():
     assert len(lines) <= 300, f"README.md has {len(lines)} lines: move long text to docs/<topic>.md"
 
 
-def test_readme_links_and_paths_exist():
-    text = (ROOT / "README.md").read_text()
+def _anchors(md_file):
+    """The heading anchors of a Markdown file as GitHub makes them (lower case, punctuation dropped, - for space)."""
+    text = re.sub(r"^```.*?^```", "", md_file.read_text(), flags=re.S | re.M)
+    return [re.sub(r"[^a-z0-9 _-]", "", h.lstrip("#").strip().lower()).replace(" ", "-")
+            for h in text.splitlines() if h.startswith("#")]
+
+
+def _broken_links(md_file):
+    """Relative links of md_file (outside code blocks) whose file, or heading, does not exist."""
+    text = re.sub(r"^```.*?^```", "", md_file.read_text(), flags=re.S | re.M)
+    broken = []
     for target in re.findall(r"\]\(([^)\s]+)\)", text):
-        if "://" in target:
+        if "://" in target or target.startswith("mailto:"):
             continue
         path, _, anchor = target.partition("#")
-        assert (ROOT / path).exists(), f"README links to {target}: no such file"
-        if anchor:
-            headings = [re.sub(r"[^a-z0-9 _-]", "", h.lstrip("#").strip().lower()).replace(" ", "-")
-                        for h in (ROOT / path).read_text().splitlines() if h.startswith("#")]
-            assert anchor in headings, f"README links to {target}: no such heading"
+        linked = (md_file.parent / path) if path else md_file
+        if not linked.exists():
+            broken.append(f"{target}: no such file")
+        elif anchor and linked.suffix == ".md" and anchor not in _anchors(linked):
+            broken.append(f"{target}: no such heading")
+    return broken
+
+
+def test_readme_links_and_paths_exist():
+    text = (ROOT / "README.md").read_text()
+    assert not _broken_links(ROOT / "README.md"), f"README links to {_broken_links(ROOT / 'README.md')}"
     for path in re.findall(r"`((?:configs|docs|tools|examples|protocol|scripts|bench)/[^`\s]+)`", text):
         assert (ROOT / path).exists(), f"README names {path}: no such file"
+
+
+def test_docs_links_resolve():
+    """Every relative link in docs/ (file and heading) leads somewhere: a renamed doc or section shows up here."""
+    docs = sorted((ROOT / "docs").rglob("*.md"))
+    assert len(docs) >= 10
+    broken = {str(f.relative_to(ROOT)): b for f in docs if (b := _broken_links(f))}
+    assert not broken, f"broken links in docs/: {broken}"
+
+
+def test_broken_link_finder_finds_a_missing_file_and_a_missing_heading(tmp_path):
+    (tmp_path / "other.md").write_text("# A heading, with punctuation\n\n```\n# not a heading\n```\n")
+    (tmp_path / "doc.md").write_text(
+        "[ok](other.md) [ok](other.md#a-heading-with-punctuation) [web](https://example.org/x)\n"
+        "[gone](missing.md) [no heading](other.md#not-a-heading) [self](#nowhere)\n"
+        "```\n[in a code block](missing_too.md)\n```\n")
+    assert _broken_links(tmp_path / "doc.md") == [
+        "missing.md: no such file", "other.md#not-a-heading: no such heading", "#nowhere: no such heading"]
