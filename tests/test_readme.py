@@ -79,25 +79,3 @@ def test_broken_link_finder_finds_a_missing_file_and_a_missing_heading(tmp_path)
         "```\n[in a code block](missing_too.md)\n```\n")
     assert _broken_links(tmp_path / "doc.md") == [
         "missing.md: no such file", "other.md#not-a-heading: no such heading", "#nowhere: no such heading"]
-
-
-def test_configuration_reference_leaves_out_a_law_installed_from_elsewhere():
-    """A law from another package (examples/custom_law, installed) keeps its keys out of the generated
-    reference, which documents this repository's keys; the config and campaign specs still see them."""
-    from pydantic import BaseModel, Field
-
-    from hil_core.laws import LAWS
-    from protocol.registry import schema_fields
-
-    class ElsewhereConfig(BaseModel):
-        gain_per_N: float = Field(1.0, ge=0, le=10, description="-, a key of a law from another package")
-
-    before = table()
-    LAWS.register("elsewhere", section=ElsewhereConfig, factory=lambda cfg: None, origin="some_package.law")
-    try:
-        control_model = Config.model_fields["control"].annotation
-        assert "elsewhere" in schema_fields(control_model)
-        assert not [k for k, *_ in rows(Config) if k.startswith("control.elsewhere")]
-        assert table() == before
-    finally:
-        LAWS.unregister("elsewhere")

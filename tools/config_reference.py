@@ -74,32 +74,8 @@ def _default(info) -> str:
         return str(v)
 
 
-# the packages of this repository: a law, transport or fault registered from anywhere else (an installed
-# package such as examples/custom_law, a test) has its keys documented there, not in docs/configuration.md
-OWN_PACKAGES = ("controller", "grind", "hil_core", "plant_emulator", "protocol")
-
-
-def _from_elsewhere(model: type[BaseModel]) -> set[str]:
-    """The keys of model that a variant registered outside this repository's packages contributes:
-    its section (control.<law>, transport.<kind>) or, for a section that merges a registry's flat, its keys."""
-    def elsewhere(v):
-        return v.section is not None and v.origin.split(".")[0] not in OWN_PACKAGES
-
-    keys = set()
-    variant_registry = getattr(model, "variant_registry", None)
-    if variant_registry is not None:
-        keys.update(v.name for v in variant_registry.variants() if elsewhere(v))
-    for v in getattr(model, "merged_registry", ()):
-        if elsewhere(v):
-            keys.update(v.section.model_fields)
-    return keys - set(model.model_fields)
-
-
 def rows(model: type[BaseModel], prefix: str = ""):
-    skip = _from_elsewhere(model)
     for name, info in schema_fields(model).items():  # a registry's sections included (protocol/registry.py)
-        if name in skip:
-            continue
         key = prefix + (info.alias or name)
         ann = info.annotation
         sub = None
