@@ -28,26 +28,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import machine_counters  # noqa: E402
 
-
-def alignment(t_ms: np.ndarray, periods_ms: np.ndarray) -> np.ndarray:
-    """|mean(exp(2 pi i t / P))| for each P."""
-    return np.abs(np.exp(2j * np.pi * t_ms[None, :] / periods_ms[:, None]).mean(axis=1))
-
-
-def periodicity(t_ms: np.ndarray) -> dict:
-    if len(t_ms) < 3:
-        return {"events": int(len(t_ms))}
-    periods = np.arange(50.0, 260.0, 0.05)
-    r = alignment(t_ms, periods)
-    i = int(np.argmax(r))
-    at = alignment(t_ms, np.array([100.0, 250.0]))
-    # where in the 100 ms period of CLOCK_MONOTONIC they sit (the same clock for every process: two sleepers on
-    # two CPUs that stall at the same phase see one stall of the whole machine)
-    phase = float(np.angle(np.exp(2j * np.pi * t_ms / 100.0).mean())) / (2 * np.pi) * 100.0 % 100.0
-    return {"events": int(len(t_ms)), "best_period_ms": round(float(periods[i]), 2), "best_r": round(float(r[i]), 2),
-            "r_at_100ms": round(float(at[0]), 2), "r_at_250ms": round(float(at[1]), 2),
-            "phase_in_100ms_of_monotonic_ms": round(phase, 1),
-            "chance_r": round(float(1.0 / np.sqrt(len(t_ms))), 2)}
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from hil_core.timing import periodicity  # noqa: E402  (one implementation: grind doctor's stall check uses it)
 
 
 def main() -> int:

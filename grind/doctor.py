@@ -20,6 +20,11 @@ libfranka's communication_test do before a controller runs:
              pinger's wake-up lateness at the tick is in the age, as a plant that wakes late sends late);
 - steal:     /proc/stat over the whole run: the share of CPU time the hypervisor took (steal) and the share
              others' work used;
+- stall:     does the machine stall periodically? The loop's wake-ups later than STALL_LATE_US (its own ticks:
+             no extra time) and their alignment to a 100 ms period against chance (hil_core.timing.periodicity),
+             with the steal over the loop's time in ms/s, and the cgroup's CPU quota where one is readable
+             (cpu.max, cpu.cfs_quota_us / cpu.cfs_period_us): an exhausted quota throttles the whole machine
+             until its next 100 ms period; `stall_verdict` says which it is;
 - rt:        what is obtainable here: SCHED_FIFO, mlockall, the PM QoS request (/dev/cpu_dma_latency),
              isolated CPUs (/sys/devices/system/cpu/isolated), a PREEMPT_RT kernel (/sys/kernel/realtime,
              uname -v).
@@ -64,6 +69,13 @@ MISS_SHARE_OK = 0.001  # at most 0.1 % of cycles without their command: the rate
 MISS_SHARE_MARGINAL = 0.01  # at most 1 %: "marginal"; above: "too slow"
 STEAL_NOTE_PERCENT = 1.0  # steal above this over the run is worth a line
 BUSY_NOTE_PERCENT = 30.0  # others' work above this share of the CPUs is worth a line
+STALL_LATE_US = 100.0  # a loop wake-up later than this is a stall event (the loop spins to its deadline: ~20 us)
+STALL_MIN_EVENTS = 5  # fewer late wake-ups than this: nothing to line up
+STALL_MIN_SECONDS = 1.0  # a loop shorter than ten 100 ms periods cannot tell a period
+STALL_RAYLEIGH_Z = 6.9  # N r^2 above this: aligned with p < 0.001 were the events at random phases (Rayleigh)
+STALL_MIN_R = 0.5  # ... and at least half of the events' weight at one phase
+STALL_STEAL_MS_PER_S = 1.0  # steal above this (all CPUs summed) says the host took the CPUs
+CGROUP_ROOT = Path("/sys/fs/cgroup")
 LOST_AGE_US = -1  # a reply that never came (kept in the answer-age list)
 LOST_WAIT_S = 0.5  # the pinger gives a reply up after this long
 STARTUP_TIMEOUT_S = 60.0  # the echo's start (Python, Zenoh or python-can) and first answer, s
@@ -178,6 +190,76 @@ def verdicts(record: dict, rates_hz: tuple[float, ...] = RATES_HZ) -> list[dict]
     return [rate_verdict(record, r) for r in rates]
 
 
+# ---- the machine's periodic stall (pure) -----------------------------------------------------------------
+def parse_cpu_max(text: str) -> dict | None:
+    """cgroup v2 cpu.max ("QUOTA PERIOD", QUOTA "max" for none): {"quota_us", "period_us", "cpus"}; cpus is
+    quota / period, None without a quota. None when the text is not that."""
+    parts = text.split()
+    try:
+        period_us = int(parts[1]) if len(parts) > 1 else 100000
+        quota_us = None if parts[0] == "max" else int(parts[0])
+    except (IndexError, ValueError):
+        return None
+    if len(parts) > 2 or period_us <= 0 or (quota_us is not None and quota_us <= 0):
+        return None
+    return {"quota_us": quota_us, "period_us": period_us,
+            "cpus": None if quota_us is None else round(quota_us / period_us, 3)}
+
+
+def parse_cfs(quota_text: str, period_text: str) -> dict | None:
+    """cgroup v1 cpu.cfs_quota_us (-1: none) and cpu.cfs_period_us: as parse_cpu_max."""
+    try:
+        quota_us, period_us = int(quota_text.strip()), int(period_text.strip())
+    except ValueError:
+        return None
+    if period_us <= 0 or (quota_us <= 0 and quota_us != -1):
+        return None
+    return {"quota_us": None if quota_us == -1 else quota_us, "period_us": period_us,
+            "cpus": None if quota_us == -1 else round(quota_us / period_us, 3)}
+
+
+def stall_verdict(stall: dict | None, quota: dict | None) -> str:
+    """One line: does the machine stall every 100 ms, and is it the host's (steal) or a CPU quota's? (pure)"""
+    if not stall:
+        return "machine: the stall check is not in this record (recorded before it existed)"
+    steal = stall.get("steal_ms_per_s")
+    steal_text = "steal not readable" if steal is None else f"steal {steal:.1f} ms/s"
+    limited = [q for q in (quota or {}).get("files", []) if q.get("cpus") is not None]
+    if stall["seconds"] < STALL_MIN_SECONDS:
+        return (f"machine: too short to tell a 100 ms stall ({stall['seconds']:g} s of loop; --seconds 4 or more), "
+                f"{steal_text}")
+    n = stall["events"]
+    if n < STALL_MIN_EVENTS:
+        return (f"machine: no periodic stall seen ({n} wake-ups later than {stall['late_over_us']:g} us in "
+                f"{stall['seconds']:g} s), {steal_text}")
+    r, chance = stall["r_at_100ms"], stall["chance_r"]
+    stat = f"r {r:.2f} vs chance {chance:.2f}, {n} wake-ups later than {stall['late_over_us']:g} us"
+    if not (n * r * r >= STALL_RAYLEIGH_Z and r >= STALL_MIN_R):
+        if steal is not None and steal >= STALL_STEAL_MS_PER_S:
+            return (f"machine: no periodic stall seen ({stat}), {steal_text}: the host takes the CPUs at no fixed "
+                    "period (a crowded host, not a quota)")
+        return f"machine: no periodic stall seen ({stat}), {steal_text}"
+    head = f"machine: periodic stall every 100 ms ({stat}, up to {stall['late_max_us']:.0f} us)"
+    tail = "lost cycles at 2 kHz come from it, not from the product"
+    if limited:
+        q = min(limited, key=lambda q: q["cpus"])
+        return (f"{head} with {steal_text} and a CPU quota of {q['cpus']:g} CPUs per {q['period_us'] / 1e3:g} ms "
+                f"({q['path']}): the quota throttles this machine; {tail}")
+    if steal is not None and steal >= STALL_STEAL_MS_PER_S:
+        return f"{head} with {steal_text}: the host throttles this machine (a CPU quota); {tail}"
+    return (f"{head}, {steal_text}: something stalls this machine every 100 ms (a host's CPU quota that steal does "
+            f"not show, or a periodic interrupt); {tail}")
+
+def quota_text(quota: dict) -> str:
+    """The cgroup CPU quota line of the report."""
+    files = quota.get("files", [])
+    if not files:
+        return f"cgroup CPU quota not readable ({quota.get('reason', 'no cpu.max or cpu.cfs_quota_us here')})"
+    return "; ".join(f"{q['path']}: " + ("no quota" if q["cpus"] is None else
+                                          f"{q['cpus']:g} CPUs ({q['quota_us']} us per {q['period_us']} us)")
+                     for q in files)
+
+
 def improvements(record: dict, vs: list[dict]) -> list[str]:
     """What would lower the misses here, from what was measured and what is obtainable (pure)."""
     rt = record["rt_obtainable"]
@@ -244,6 +326,16 @@ def format_report(record: dict, vs: list[dict], tips: list[str]) -> str:
     busy = "-" if st["others_busy_percent"] is None else f"{st['others_busy_percent']:.0f} %"
     total = "-" if st["busy_percent"] is None else f"{st['busy_percent']:.0f} %"
     lines.append(f"  steal      {steal} of CPU time over the run; the CPUs were busy {total}, others' work {busy}")
+    sl = loop.get("stall")
+    if sl:
+        steal_ms = "not readable" if sl["steal_ms_per_s"] is None else f"{sl['steal_ms_per_s']:.1f} ms/s"
+        align = (f": r at 100 ms {sl['r_at_100ms']:.2f} (chance {sl['chance_r']:.2f}), best period "
+                 f"{sl['best_period_ms']:g} ms (r {sl['best_r']:.2f}), phase {sl['phase_in_100ms_of_monotonic_ms']:g} "
+                 f"ms of the clock's 100 ms" if "r_at_100ms" in sl else "")
+        lines.append(f"  stall      {sl['events']} loop wake-ups later than {sl['late_over_us']:g} us in "
+                     f"{sl['seconds']:g} s{align}; steal {steal_ms} (all CPUs) over the loop")
+    if "cpu_quota" in record:
+        lines.append(f"  quota      {quota_text(record['cpu_quota'])}")
 
     def yn(item):
         return "yes" if item["ok"] else f"no ({item['reason']})"
@@ -265,6 +357,7 @@ def format_report(record: dict, vs: list[dict], tips: list[str]) -> str:
             gap = f"longest gap {v['longest_gap_ms']:.1f} ms of {v['watchdog_ms']:g}{stall}"
         lines.append(f"  {v['rate_hz'] / 1e3:g} kHz: {v['verdict'].upper()}: {share} of cycles without their "
                      f"command (budget {v['budget_us']:g} us); watchdog trip {v['trip']} ({gap}){note}")
+    lines.append(stall_verdict(loop.get("stall"), record.get("cpu_quota")))
     if tips:
         lines.append("what would improve it:")
         lines += [f"  - {t}" for t in tips]
@@ -290,23 +383,37 @@ def _loop_child(rate_hz: float, seconds: float, rt_json: str) -> dict:
     from hil_core.live import spin_us_for
     from hil_core.rt import RtConfig, apply_rt
     from hil_core.scheduler import FixedRateTimer
+    from hil_core.timing import periodicity
 
     report = apply_rt(RtConfig.model_validate_json(rt_json))
     period_s = 1.0 / rate_hz
     timer = FixedRateTimer(period_s, spin_us=spin_us_for(period_s))
     n = max(1, int(seconds * rate_hz))
     lateness = []
+    late_at_ms: list[float] = []  # deadlines (CLOCK_MONOTONIC, ms) of the wake-ups later than STALL_LATE_US
+    late_us: list[float] = []
+    stat0, t0 = cpu_times(), time.monotonic()
     timer.start()
     while True:
         tick = timer.wait()
         if tick.index >= n:
             break
         lateness.append(tick.lateness_ns * 1e-3)
+        if lateness[-1] > STALL_LATE_US:
+            late_at_ms.append(tick.deadline_ns * 1e-6)
+            late_us.append(lateness[-1])
+    stat1, wall_s = cpu_times(), time.monotonic() - t0
+    steal = None
+    if len(stat0) == len(stat1) == 8 and wall_s > 0:
+        steal = round((stat1[7] - stat0[7]) * 1e3 / os.sysconf("SC_CLK_TCK") / wall_s, 2)
+    stall = {"late_over_us": STALL_LATE_US, "seconds": round(wall_s, 2), "steal_ms_per_s": steal,
+             "late_max_us": round(max(late_us, default=0.0), 1), **periodicity(late_at_ms)}
     # skipped: deadlines within the run the timer passed over (not skipped_total: the last wait may jump past n)
     return {
         "ticks": len(lateness), "skipped": n - len(lateness), "rt": report.line(),
         "lateness_us": _pct(lateness),
         "late_over_us": {str(t): sum(1 for x in lateness if x > t) for t in LOOP_LATE_THRESHOLDS_US},
+        "stall": stall,
     }
 
 
@@ -609,11 +716,52 @@ def kernel_facts() -> dict:
 
 def cpu_times() -> list[int]:
     """The machine's /proc/stat 'cpu' counters (USER_HZ ticks): user nice system idle iowait irq softirq steal."""
-    with open("/proc/stat") as f:
-        for line in f:
-            if line.startswith("cpu "):
-                return [int(v) for v in line.split()[1:9]]
+    try:
+        with open("/proc/stat") as f:
+            for line in f:
+                if line.startswith("cpu "):
+                    return [int(v) for v in line.split()[1:9]]
+    except (OSError, ValueError):
+        pass  # not readable here (a sandbox, not Linux): the steal figures say "-" / "not readable"
     return []
+
+
+def cpu_quota(root: Path = CGROUP_ROOT, proc_cgroup: str = "/proc/self/cgroup") -> dict:
+    """The CFS bandwidth quotas over this process where readable: cgroup v2 cpu.max, v1 cpu.cfs_quota_us and
+    cpu.cfs_period_us, at the hierarchy's root as this process sees it and along its own cgroup's path (a
+    quota on any of them throttles it). {"files": [{"path", "quota_us", "period_us", "cpus"}...]}, with a
+    "reason" when none could be read."""
+    own: dict[str, str] = {}  # controller list ("" for v2) -> this process's cgroup path
+    for line in (_read_text(proc_cgroup) or "").splitlines():
+        parts = line.split(":", 2)
+        if len(parts) == 3:
+            own[parts[1]] = parts[2]
+
+    def chain(base: Path, rel: str) -> list[Path]:
+        rel_parts = [p for p in rel.split("/") if p]
+        return list(dict.fromkeys([base, *(base.joinpath(*rel_parts[:k]) for k in range(1, len(rel_parts) + 1))]))
+
+    files: list[dict] = []
+    for d in chain(root, own.get("", "")):
+        text = _read_text(str(d / "cpu.max"))
+        q = parse_cpu_max(text) if text is not None else None
+        if q:
+            files.append({"path": str(d / "cpu.max"), **q})
+    v1_rel = next((path for ctl, path in own.items() if "cpu" in ctl.split(",")), "")
+    seen: set[Path] = set()
+    for base in (root / "cpu", root / "cpu,cpuacct"):  # one is often a link to the other
+        if not base.is_dir() or base.resolve() in seen:
+            continue
+        seen.add(base.resolve())
+        for d in chain(base, v1_rel):
+            quota, period = _read_text(str(d / "cpu.cfs_quota_us")), _read_text(str(d / "cpu.cfs_period_us"))
+            q = parse_cfs(quota, period) if quota is not None and period is not None else None
+            if q:
+                files.append({"path": str(d / "cpu.cfs_quota_us"), **q})
+    out: dict = {"files": files}
+    if not files:
+        out["reason"] = f"no readable cpu.max or cpu.cfs_quota_us under {root}"
+    return out
 
 
 def steal_over(before: list[int], after: list[int], own_cpu_s: float) -> dict:
@@ -700,6 +848,7 @@ def measure(rate_hz: float, seconds: float, transport: str, rt, watchdog_s: floa
         "loop": loop,
         "transport": tr,
         "steal": steal_over(stat0, stat1, own_s),
+        "cpu_quota": cpu_quota(),
     }
 
 

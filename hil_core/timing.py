@@ -241,3 +241,40 @@ def missed_deadlines_note(status: str, cycles: int, misses: int, period_s: float
     what = "stopped on missed deadlines" if stopped else "missed its deadlines"
     return (f"deadlines: the run {what} ({misses} of {cycles} cycles without their command); this machine may be "
             f"too slow or too busy for {1e-3 / period_s:g} kHz right now: `grind doctor` measures what it can hold")
+
+
+# ---- do late events line up with a period? (a machine that stalls every 100 ms: a CPU quota's period) ------
+STALL_PERIOD_MS = 100.0  # the period of a CFS bandwidth quota (cpu.cfs_period_us, cpu.max) and of docker --cpus
+
+
+def alignment(t_ms, periods_ms):
+    """The resultant length |mean(exp(2 pi i t / P))| of event times t (ms) for each period P (ms): 1 when every
+    event sits at the same phase of P, about 1 / sqrt(N) for N events at random phases (the chance level)."""
+    import numpy as np
+
+    t = np.asarray(t_ms, dtype=float)
+    p = np.asarray(periods_ms, dtype=float)
+    return np.abs(np.exp(2j * np.pi * t[None, :] / p[:, None]).mean(axis=1))
+
+
+def periodicity(t_ms) -> dict:
+    """How strongly event times (ms, CLOCK_MONOTONIC) line up with a period between 50 and 260 ms: the best period
+    and its resultant length, the resultant length at 100 and 250 ms, the events' mean phase within the 100 ms of
+    the clock, and the chance level 1 / sqrt(N). A divisor of a true period aligns as well (50 ms for 100), so the
+    best period of a 100 ms stall may come out as 50. Fewer than 3 events: only their count."""
+    import numpy as np
+
+    t = np.asarray(t_ms, dtype=float)
+    if len(t) < 3:
+        return {"events": int(len(t))}
+    periods = np.arange(50.0, 260.0, 0.05)
+    r = alignment(t, periods)
+    i = int(np.argmax(r))
+    at = alignment(t, np.array([STALL_PERIOD_MS, 250.0]))
+    # the phase within the 100 ms of CLOCK_MONOTONIC (one clock for every process: two sleepers on two CPUs that
+    # stall at the same phase saw one stall of the whole machine)
+    phase = float(np.angle(np.exp(2j * np.pi * t / STALL_PERIOD_MS).mean())) / (2 * np.pi) * STALL_PERIOD_MS
+    return {"events": int(len(t)), "best_period_ms": round(float(periods[i]), 2), "best_r": round(float(r[i]), 2),
+            "r_at_100ms": round(float(at[0]), 2), "r_at_250ms": round(float(at[1]), 2),
+            "phase_in_100ms_of_monotonic_ms": round(phase % STALL_PERIOD_MS, 1),
+            "chance_r": round(float(1.0 / np.sqrt(len(t))), 2)}

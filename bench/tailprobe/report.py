@@ -61,8 +61,8 @@ for name, x in spans:
 badk = np.where(bad)[0]
 print("not applied at (ms from the first cycle):", np.round((wk[badk] - wk[0]) / 1e6).astype(int).tolist()[:200])
 # do the lost cycles line up with a period (bench/stall_period.py gives the same figure for a bare FIFO sleeper)?
-sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
-from stall_period import periodicity  # noqa: E402
+sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[2]))
+from hil_core.timing import periodicity  # noqa: E402
 
 print("lost cycles' alignment with a period:", periodicity(dl[bad] / 1e6))
 for name, f, key in [("heartbeat received by the plant (callback)", PF, "HB"), ("heartbeat sent by the plant", PF, "SH"),
