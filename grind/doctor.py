@@ -76,6 +76,7 @@ STALL_RAYLEIGH_Z = 6.9  # N r^2 above this: aligned with p < 0.001 were the even
 STALL_MIN_R = 0.5  # ... and at least half of the events' weight at one phase
 STALL_STEAL_MS_PER_S = 1.0  # steal above this (all CPUs summed) says the host took the CPUs
 CGROUP_ROOT = Path("/sys/fs/cgroup")
+PROC_STAT = "/proc/stat"
 LOST_AGE_US = -1  # a reply that never came (kept in the answer-age list)
 LOST_WAIT_S = 0.5  # the pinger gives a reply up after this long
 STARTUP_TIMEOUT_S = 60.0  # the echo's start (Python, Zenoh or python-can) and first answer, s
@@ -717,7 +718,7 @@ def kernel_facts() -> dict:
 def cpu_times() -> list[int]:
     """The machine's /proc/stat 'cpu' counters (USER_HZ ticks): user nice system idle iowait irq softirq steal."""
     try:
-        with open("/proc/stat") as f:
+        with open(PROC_STAT) as f:
             for line in f:
                 if line.startswith("cpu "):
                     return [int(v) for v in line.split()[1:9]]

@@ -231,6 +231,11 @@ def test_the_command_runs_in_seconds_and_writes_well_formed_json(tmp_path, capsy
         assert 0.0 <= v["miss_share"] <= 1.0 and math.isfinite(v["longest_gap_ms"])
     assert doc["verdicts"] == verdicts(m)  # the verdicts are a function of the recorded measurements
     assert isinstance(doc["improvements"], list)
+    sl = m["loop"]["stall"]  # the stall check rides on the loop's own ticks: 0.5 s here, too short to tell a period
+    assert sl["seconds"] > 0.3 and sl["late_over_us"] == 100.0 and sl["events"] >= 0
+    assert sl["steal_ms_per_s"] is None or sl["steal_ms_per_s"] >= 0.0
+    assert "files" in m["cpu_quota"] and "  stall " in out and "  quota " in out
+    assert "machine: too short to tell a 100 ms stall" in out
     assert tr["work_us"] == {"plant": 0.0, "controller": 0.0}  # the raw round trip by default
     # --from judges the recorded measurements again, measuring nothing: the same verdict lines
     from grind.cli import main
@@ -279,3 +284,103 @@ def test_without_vcan0_or_a_network_namespace_can_is_not_available_here(monkeypa
     assert all(v["source"] == "loop only" and v["verdict"] in ("unknown", "too slow") for v in vs)
     text = doctor.format_report(m, vs, doctor.improvements(m, vs))
     assert "transport  can: not available here (no vcan0" in text
+
+
+# ---- the machine's 100 ms stall: the alignment statistic, the cgroup quota, the verdict's wording -------------
+def test_events_every_100_ms_align_and_their_phase_is_recovered_random_ones_sit_at_chance():
+    import numpy as np
+
+    from hil_core.timing import periodicity
+
+    t_ms = 5_000.0 + 23.0 + 100.0 * np.arange(40)  # a stall at 23 ms of every 100 ms of the clock, 4 s
+    p = periodicity(t_ms)
+    assert p["r_at_100ms"] == pytest.approx(1.0, abs=1e-6)
+    assert p["chance_r"] == pytest.approx(1 / math.sqrt(40), abs=0.01)
+    assert p["phase_in_100ms_of_monotonic_ms"] == pytest.approx(23.0, abs=0.1)
+    assert p["best_period_ms"] in (pytest.approx(50.0, abs=0.1), pytest.approx(100.0, abs=0.1))  # 50 divides 100
+    assert p["r_at_250ms"] < 0.5  # 2.5 periods of 100 ms: the phases of 250 ms alternate
+    jittered = t_ms + np.random.default_rng(1).normal(0.0, 5.0, len(t_ms))  # +-5 ms: still aligned
+    assert periodicity(jittered)["r_at_100ms"] > 0.9
+    rng = np.random.default_rng(7)
+    for _ in range(5):  # uniform random times over 20 s: r near 1 / sqrt(N) (Rayleigh: N r^2 ~ Exp(1))
+        q = periodicity(rng.uniform(0.0, 20_000.0, 400))
+        assert q["chance_r"] == pytest.approx(0.05) and q["r_at_100ms"] < 3 * q["chance_r"]
+    assert periodicity([1.0, 2.0]) == {"events": 2}
+
+
+def test_the_cgroup_cpu_quota_parsers():
+    from grind.doctor import parse_cfs, parse_cpu_max
+
+    assert parse_cpu_max("max 100000") == {"quota_us": None, "period_us": 100000, "cpus": None}
+    assert parse_cpu_max("200000 100000") == {"quota_us": 200000, "period_us": 100000, "cpus": 2.0}
+    assert parse_cpu_max("50000 100000\n")["cpus"] == 0.5
+    assert parse_cpu_max("max")["period_us"] == 100000  # the kernel's default period
+    for bad in ("", "lots 100000", "100000 0", "1 2 3"):
+        assert parse_cpu_max(bad) is None, bad
+    assert parse_cfs("-1", "100000") == {"quota_us": None, "period_us": 100000, "cpus": None}
+    assert parse_cfs("150000\n", "100000\n") == {"quota_us": 150000, "period_us": 100000, "cpus": 1.5}
+    assert parse_cfs("x", "100000") is None and parse_cfs("1000", "0") is None
+
+
+def test_the_cpu_quota_is_read_from_v2_and_v1_files_and_said_not_readable_without_them(tmp_path):
+    from grind.doctor import cpu_quota, quota_text
+
+    v2 = tmp_path / "v2"
+    (v2 / "docker" / "abc").mkdir(parents=True)
+    (v2 / "docker" / "abc" / "cpu.max").write_text("200000 100000\n")
+    (tmp_path / "cg2").write_text("0::/docker/abc\n")
+    q = cpu_quota(v2, str(tmp_path / "cg2"))
+    assert q["files"] == [{"path": str(v2 / "docker" / "abc" / "cpu.max"), "quota_us": 200000, "period_us": 100000,
+                           "cpus": 2.0}]
+    assert "2 CPUs (200000 us per 100000 us)" in quota_text(q)
+    v1 = tmp_path / "v1"
+    (v1 / "cpu").mkdir(parents=True)
+    (v1 / "cpu" / "cpu.cfs_quota_us").write_text("-1\n")
+    (v1 / "cpu" / "cpu.cfs_period_us").write_text("100000\n")
+    (v1 / "cpu,cpuacct").symlink_to(v1 / "cpu")  # as systemd mounts it: read once
+    (tmp_path / "cg1").write_text("4:memory:/x\n1:cpu,cpuacct:/\n0::/\n")
+    q = cpu_quota(v1, str(tmp_path / "cg1"))
+    assert [f["cpus"] for f in q["files"]] == [None] and "no quota" in quota_text(q)
+    q = cpu_quota(tmp_path / "nothing", str(tmp_path / "no-such-file"))
+    assert q["files"] == [] and quota_text(q).startswith("cgroup CPU quota not readable")
+
+
+def test_without_proc_stat_the_steal_is_not_readable(monkeypatch, tmp_path):
+    import grind.doctor as doctor
+
+    monkeypatch.setattr(doctor, "PROC_STAT", str(tmp_path / "no-stat"))
+    assert doctor.cpu_times() == []
+    assert doctor.steal_over([], [], 0.0)["steal_percent"] is None
+
+
+def stall(events=30, r=0.8, steal=5.0, seconds=5.0):
+    return {"late_over_us": 100.0, "seconds": seconds, "steal_ms_per_s": steal, "late_max_us": 260.0,
+            "events": events, "r_at_100ms": r, "chance_r": round(1 / math.sqrt(max(events, 1)), 2)}
+
+
+def test_the_stall_verdict_says_which_it_is():
+    from grind.doctor import stall_verdict
+
+    none = {"files": [{"path": "/sys/fs/cgroup/cpu/cpu.cfs_quota_us", "quota_us": None, "period_us": 100000,
+                       "cpus": None}]}
+    quota = {"files": [{"path": "/sys/fs/cgroup/cpu.max", "quota_us": 150000, "period_us": 100000, "cpus": 1.5}]}
+    v = stall_verdict(stall(), none)
+    assert v == ("machine: periodic stall every 100 ms (r 0.80 vs chance 0.18, 30 wake-ups later than 100 us, up to "
+                 "260 us) with steal 5.0 ms/s: the host throttles this machine (a CPU quota); lost cycles at 2 kHz "
+                 "come from it, not from the product")
+    v = stall_verdict(stall(), quota)
+    assert "a CPU quota of 1.5 CPUs per 100 ms (/sys/fs/cgroup/cpu.max): the quota throttles" in v
+    assert "not from the product" in v
+    v = stall_verdict(stall(steal=0.2), {"files": []})
+    assert "periodic stall every 100 ms" in v and "steal 0.2 ms/s: something stalls this machine" in v
+    assert "periodic stall" in stall_verdict(stall(steal=None), None)  # steal unreadable: still the stall
+    assert "steal not readable" in stall_verdict(stall(steal=None), None)
+    # 30 events at r 0.3: N r^2 = 2.7, what random phases give (p ~ 0.07): no stall
+    assert stall_verdict(stall(r=0.3, steal=0.0), none) == (
+        "machine: no periodic stall seen (r 0.30 vs chance 0.18, 30 wake-ups later than 100 us), steal 0.0 ms/s")
+    assert "at no fixed period" in stall_verdict(stall(r=0.3, steal=60.0), none)
+    # r 0.79 of 14 events (N r^2 = 8.7): the FIFO 99 sleeper's run in docs/plant.md counts as aligned
+    assert "periodic stall every" in stall_verdict(stall(events=14, r=0.79), none)
+    assert stall_verdict(stall(events=3, r=1.0), none).startswith("machine: no periodic stall seen (3 wake-ups")
+    assert stall_verdict(stall(seconds=0.5), none).startswith("machine: too short to tell")
+    assert "not in this record" in stall_verdict(None, None)
