@@ -69,7 +69,12 @@ MISS_SHARE_OK = 0.001  # at most 0.1 % of cycles without their command: the rate
 MISS_SHARE_MARGINAL = 0.01  # at most 1 %: "marginal"; above: "too slow"
 STEAL_NOTE_PERCENT = 1.0  # steal above this over the run is worth a line
 BUSY_NOTE_PERCENT = 30.0  # others' work above this share of the CPUs is worth a line
-STALL_LATE_US = 100.0  # a loop wake-up later than this is a stall event (the loop spins to its deadline: ~20 us)
+# a loop wake-up later than a threshold is a stall event (the loop spins to its deadline: p99 ~0.1 us on this VM
+# when nothing stalls); the alignment is taken at each threshold: a host's stall of 200-300 us shows at 100 us, an
+# exhausted quota's throttle (tens of ms) at 10 ms, where the shorter waits of a CPU shared with others do not
+# dilute it
+STALL_LATE_US = (100.0, 1000.0, 10000.0)
+STALL_KEEP_EVENTS = 5000  # the late wake-ups kept in the record (times and lateness)
 STALL_MIN_EVENTS = 5  # fewer late wake-ups than this: nothing to line up
 STALL_MIN_SECONDS = 1.0  # a loop shorter than ten 100 ms periods cannot tell a period
 STALL_RAYLEIGH_Z = 6.9  # N r^2 above this: aligned with p < 0.001 were the events at random phases (Rayleigh)
@@ -219,6 +224,22 @@ def parse_cfs(quota_text: str, period_text: str) -> dict | None:
             "cpus": None if quota_us == -1 else round(quota_us / period_us, 3)}
 
 
+def _time_text(us: float) -> str:
+    return f"{us:.0f} us" if us < 1000.0 else f"{us / 1e3:.3g} ms"
+
+
+def _aligned(a: dict) -> bool:
+    """N r^2 past the Rayleigh bound, and r at least STALL_MIN_R: aligned to 100 ms beyond chance."""
+    n, r = a["events"], a.get("r_at_100ms", 0.0)
+    return n >= STALL_MIN_EVENTS and n * r * r >= STALL_RAYLEIGH_Z and r >= STALL_MIN_R
+
+
+def stall_pick(stall: dict) -> dict:
+    """The threshold that tells most: the best aligned one among those aligned beyond chance, else the lowest."""
+    aligned = [a for a in stall["by_threshold"] if _aligned(a)]
+    return max(aligned, key=lambda a: a["r_at_100ms"]) if aligned else stall["by_threshold"][0]
+
+
 def stall_verdict(stall: dict | None, quota: dict | None) -> str:
     """One line: does the machine stall every 100 ms, and is it the host's (steal) or a CPU quota's? (pure)"""
     if not stall:
@@ -229,18 +250,19 @@ def stall_verdict(stall: dict | None, quota: dict | None) -> str:
     if stall["seconds"] < STALL_MIN_SECONDS:
         return (f"machine: too short to tell a 100 ms stall ({stall['seconds']:g} s of loop; --seconds 4 or more), "
                 f"{steal_text}")
-    n = stall["events"]
+    a = stall_pick(stall)
+    n = a["events"]
     if n < STALL_MIN_EVENTS:
-        return (f"machine: no periodic stall seen ({n} wake-ups later than {stall['late_over_us']:g} us in "
-                f"{stall['seconds']:g} s), {steal_text}")
-    r, chance = stall["r_at_100ms"], stall["chance_r"]
-    stat = f"r {r:.2f} vs chance {chance:.2f}, {n} wake-ups later than {stall['late_over_us']:g} us"
-    if not (n * r * r >= STALL_RAYLEIGH_Z and r >= STALL_MIN_R):
+        return (f"machine: no periodic stall seen ({n} wake-up{'' if n == 1 else 's'} later than "
+                f"{_time_text(a['late_over_us'])} in {stall['seconds']:g} s), {steal_text}")
+    stat = (f"r {a['r_at_100ms']:.2f} vs chance {a['chance_r']:.2f}, {n} wake-ups later than "
+            f"{_time_text(a['late_over_us'])}")
+    if not _aligned(a):
         if steal is not None and steal >= STALL_STEAL_MS_PER_S:
             return (f"machine: no periodic stall seen ({stat}), {steal_text}: the host takes the CPUs at no fixed "
                     "period (a crowded host, not a quota)")
         return f"machine: no periodic stall seen ({stat}), {steal_text}"
-    head = f"machine: periodic stall every 100 ms ({stat}, up to {stall['late_max_us']:.0f} us)"
+    head = f"machine: periodic stall every 100 ms ({stat}, up to {_time_text(a['late_max_us'])})"
     tail = "lost cycles at 2 kHz come from it, not from the product"
     if limited:
         q = min(limited, key=lambda q: q["cpus"])
@@ -250,6 +272,7 @@ def stall_verdict(stall: dict | None, quota: dict | None) -> str:
         return f"{head} with {steal_text}: the host throttles this machine (a CPU quota); {tail}"
     return (f"{head}, {steal_text}: something stalls this machine every 100 ms (a host's CPU quota that steal does "
             f"not show, or a periodic interrupt); {tail}")
+
 
 def quota_text(quota: dict) -> str:
     """The cgroup CPU quota line of the report."""
@@ -330,11 +353,13 @@ def format_report(record: dict, vs: list[dict], tips: list[str]) -> str:
     sl = loop.get("stall")
     if sl:
         steal_ms = "not readable" if sl["steal_ms_per_s"] is None else f"{sl['steal_ms_per_s']:.1f} ms/s"
-        align = (f": r at 100 ms {sl['r_at_100ms']:.2f} (chance {sl['chance_r']:.2f}), best period "
-                 f"{sl['best_period_ms']:g} ms (r {sl['best_r']:.2f}), phase {sl['phase_in_100ms_of_monotonic_ms']:g} "
-                 f"ms of the clock's 100 ms" if "r_at_100ms" in sl else "")
-        lines.append(f"  stall      {sl['events']} loop wake-ups later than {sl['late_over_us']:g} us in "
-                     f"{sl['seconds']:g} s{align}; steal {steal_ms} (all CPUs) over the loop")
+        parts = [f"> {a['late_over_us'] / 1e3:g} ms: {a['events']}" +
+                 (f" r {a['r_at_100ms']:.2f} (chance {a['chance_r']:.2f}) phase "
+                  f"{a['phase_in_100ms_of_monotonic_ms']:g} ms" if "r_at_100ms" in a else "")
+                 for a in sl["by_threshold"]]
+        lines.append(f"  stall      loop wake-ups late by, over {sl['seconds']:g} s, with their alignment to 100 ms of "
+                     f"the clock: {'; '.join(parts)}; max {sl['by_threshold'][0]['late_max_us'] / 1e3:g} ms; steal "
+                     f"{steal_ms} (all CPUs) over the loop")
     if "cpu_quota" in record:
         lines.append(f"  quota      {quota_text(record['cpu_quota'])}")
 
@@ -391,7 +416,9 @@ def _loop_child(rate_hz: float, seconds: float, rt_json: str) -> dict:
     timer = FixedRateTimer(period_s, spin_us=spin_us_for(period_s))
     n = max(1, int(seconds * rate_hz))
     lateness = []
-    late_at_ms: list[float] = []  # deadlines (CLOCK_MONOTONIC, ms) of the wake-ups later than STALL_LATE_US
+    # the wake-ups later than STALL_LATE_US: when they came (CLOCK_MONOTONIC, ms; the end of the stall, for a
+    # quota the refill at its period's start) and how late
+    late_at_ms: list[float] = []
     late_us: list[float] = []
     stat0, t0 = cpu_times(), time.monotonic()
     timer.start()
@@ -400,15 +427,19 @@ def _loop_child(rate_hz: float, seconds: float, rt_json: str) -> dict:
         if tick.index >= n:
             break
         lateness.append(tick.lateness_ns * 1e-3)
-        if lateness[-1] > STALL_LATE_US:
-            late_at_ms.append(tick.deadline_ns * 1e-6)
+        if lateness[-1] > STALL_LATE_US[0]:
+            late_at_ms.append((tick.deadline_ns + tick.lateness_ns) * 1e-6)
             late_us.append(lateness[-1])
     stat1, wall_s = cpu_times(), time.monotonic() - t0
     steal = None
     if len(stat0) == len(stat1) == 8 and wall_s > 0:
         steal = round((stat1[7] - stat0[7]) * 1e3 / os.sysconf("SC_CLK_TCK") / wall_s, 2)
-    stall = {"late_over_us": STALL_LATE_US, "seconds": round(wall_s, 2), "steal_ms_per_s": steal,
-             "late_max_us": round(max(late_us, default=0.0), 1), **periodicity(late_at_ms)}
+    stall = {"seconds": round(wall_s, 2), "steal_ms_per_s": steal,
+             "by_threshold": [{"late_over_us": thr, "late_max_us": round(max(late_us, default=0.0), 1),
+                               **periodicity([t for t, x in zip(late_at_ms, late_us, strict=True) if x > thr])}
+                              for thr in STALL_LATE_US],
+             "late_at_ms": [round(t, 3) for t in late_at_ms[:STALL_KEEP_EVENTS]],
+             "late_us": [round(x, 1) for x in late_us[:STALL_KEEP_EVENTS]]}
     # skipped: deadlines within the run the timer passed over (not skipped_total: the last wait may jump past n)
     return {
         "ticks": len(lateness), "skipped": n - len(lateness), "rt": report.line(),

@@ -232,7 +232,9 @@ def test_the_command_runs_in_seconds_and_writes_well_formed_json(tmp_path, capsy
     assert doc["verdicts"] == verdicts(m)  # the verdicts are a function of the recorded measurements
     assert isinstance(doc["improvements"], list)
     sl = m["loop"]["stall"]  # the stall check rides on the loop's own ticks: 0.5 s here, too short to tell a period
-    assert sl["seconds"] > 0.3 and sl["late_over_us"] == 100.0 and sl["events"] >= 0
+    assert sl["seconds"] > 0.3 and [a["late_over_us"] for a in sl["by_threshold"]] == [100.0, 1000.0, 10000.0]
+    assert len(sl["late_at_ms"]) == len(sl["late_us"]) == sl["by_threshold"][0]["events"]
+    assert all(x > 100.0 for x in sl["late_us"])
     assert sl["steal_ms_per_s"] is None or sl["steal_ms_per_s"] >= 0.0
     assert "files" in m["cpu_quota"] and "  stall " in out and "  quota " in out
     assert "machine: too short to tell a 100 ms stall" in out
@@ -353,9 +355,17 @@ def test_without_proc_stat_the_steal_is_not_readable(monkeypatch, tmp_path):
     assert doctor.steal_over([], [], 0.0)["steal_percent"] is None
 
 
-def stall(events=30, r=0.8, steal=5.0, seconds=5.0):
-    return {"late_over_us": 100.0, "seconds": seconds, "steal_ms_per_s": steal, "late_max_us": 260.0,
-            "events": events, "r_at_100ms": r, "chance_r": round(1 / math.sqrt(max(events, 1)), 2)}
+def stall(events=30, r=0.8, steal=5.0, seconds=5.0, big=None):
+    """A loop's stall record: `events` wake-ups later than 100 us at alignment r; `big` = (events, r) later than
+    10 ms (none by default), with 20 more later than 1 ms at 0.7 of that alignment."""
+    def at(thr, n, r_):
+        return {"late_over_us": thr, "late_max_us": 260.0 if big is None else 60000.0, "events": n,
+                **({"r_at_100ms": r_, "chance_r": round(1 / math.sqrt(n), 2), "phase_in_100ms_of_monotonic_ms": 5.0}
+                   if n >= 3 else {})}
+    n_big, r_big = big or (0, 0.0)
+    return {"seconds": seconds, "steal_ms_per_s": steal,
+            "by_threshold": [at(100.0, events, r), at(1000.0, n_big + 20 if big else 0, 0.7 * r_big),
+                             at(10000.0, n_big, r_big)]}
 
 
 def test_the_stall_verdict_says_which_it_is():
@@ -368,7 +378,10 @@ def test_the_stall_verdict_says_which_it_is():
     assert v == ("machine: periodic stall every 100 ms (r 0.80 vs chance 0.18, 30 wake-ups later than 100 us, up to "
                  "260 us) with steal 5.0 ms/s: the host throttles this machine (a CPU quota); lost cycles at 2 kHz "
                  "come from it, not from the product")
-    v = stall_verdict(stall(), quota)
+    # a quota's throttle: the short waits of a shared CPU are at no phase, the 40 long ones all at its refill
+    v = stall_verdict(stall(events=500, r=0.27, steal=0.0, big=(40, 1.0)), quota)
+    assert v.startswith("machine: periodic stall every 100 ms (r 1.00 vs chance 0.16, 40 wake-ups later than 10 ms, "
+                        "up to 60 ms)")
     assert "a CPU quota of 1.5 CPUs per 100 ms (/sys/fs/cgroup/cpu.max): the quota throttles" in v
     assert "not from the product" in v
     v = stall_verdict(stall(steal=0.2), {"files": []})
@@ -378,9 +391,12 @@ def test_the_stall_verdict_says_which_it_is():
     # 30 events at r 0.3: N r^2 = 2.7, what random phases give (p ~ 0.07): no stall
     assert stall_verdict(stall(r=0.3, steal=0.0), none) == (
         "machine: no periodic stall seen (r 0.30 vs chance 0.18, 30 wake-ups later than 100 us), steal 0.0 ms/s")
+    # 500 events at r 0.27: beyond chance (N r^2 = 36) but most of them at no one phase: no stall either
+    assert stall_verdict(stall(events=500, r=0.27, steal=0.0), none).startswith("machine: no periodic stall seen")
     assert "at no fixed period" in stall_verdict(stall(r=0.3, steal=60.0), none)
     # r 0.79 of 14 events (N r^2 = 8.7): the FIFO 99 sleeper's run in docs/plant.md counts as aligned
     assert "periodic stall every" in stall_verdict(stall(events=14, r=0.79), none)
     assert stall_verdict(stall(events=3, r=1.0), none).startswith("machine: no periodic stall seen (3 wake-ups")
+    assert stall_verdict(stall(events=1, r=1.0), none).startswith("machine: no periodic stall seen (1 wake-up later")
     assert stall_verdict(stall(seconds=0.5), none).startswith("machine: too short to tell")
     assert "not in this record" in stall_verdict(None, None)
