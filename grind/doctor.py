@@ -314,6 +314,11 @@ def improvements(record: dict, vs: list[dict]) -> list[str]:
     if st["others_busy_percent"] is not None and st["others_busy_percent"] >= BUSY_NOTE_PERCENT:
         out.append(f"a quieter machine: other work used {st['others_busy_percent']:.0f} % of the CPUs during the "
                    "run (the rig's processes compete with it)")
+    sl = record["loop"].get("stall")
+    if sl and sl["seconds"] >= STALL_MIN_SECONDS and _aligned(stall_pick(sl)):
+        out.append("no CPU quota on this machine: it stalls every 100 ms, as an exhausted quota does (the host's, "
+                   "or the cgroup's: cpu.max, docker --cpus); a VM with dedicated vCPUs, or a quota above the pair's "
+                   "use, removes the stall")
     ok = [v["rate_hz"] for v in vs if v["verdict"] == "ok"]
     if len(ok) < len(vs) and (record["machine"]["cpus"] or 0) <= 2:
         out.append(f"more CPUs: {record['machine']['cpus']} here, shared by the plant, the controller and their "

@@ -400,3 +400,7 @@ def test_the_stall_verdict_says_which_it_is():
     assert stall_verdict(stall(events=1, r=1.0), none).startswith("machine: no periodic stall seen (1 wake-up later")
     assert stall_verdict(stall(seconds=0.5), none).startswith("machine: too short to tell")
     assert "not in this record" in stall_verdict(None, None)
+    periodic, quiet = record([100] * 1000), record([100] * 1000)
+    periodic["loop"]["stall"], quiet["loop"]["stall"] = stall(), stall(r=0.3)
+    assert "no CPU quota" in " | ".join(improvements(periodic, verdicts(periodic)))
+    assert "no CPU quota" not in " | ".join(improvements(quiet, verdicts(quiet)))
