@@ -79,6 +79,7 @@ STALL_MIN_EVENTS = 5  # fewer late wake-ups than this: nothing to line up
 STALL_MIN_SECONDS = 1.0  # a loop shorter than ten 100 ms periods cannot tell a period
 STALL_RAYLEIGH_Z = 6.9  # N r^2 above this: aligned with p < 0.001 were the events at random phases (Rayleigh)
 STALL_MIN_R = 0.5  # ... and at least half of the events' weight at one phase
+STALL_HINT_Z = 3.0  # N r^2 above this (p < 0.05) with r >= STALL_MIN_R: a hint, worth a longer run
 STALL_STEAL_MS_PER_S = 1.0  # steal above this (all CPUs summed) says the host took the CPUs
 CGROUP_ROOT = Path("/sys/fs/cgroup")
 PROC_STAT = "/proc/stat"
@@ -258,6 +259,13 @@ def stall_verdict(stall: dict | None, quota: dict | None) -> str:
     stat = (f"r {a['r_at_100ms']:.2f} vs chance {a['chance_r']:.2f}, {n} wake-ups later than "
             f"{_time_text(a['late_over_us'])}")
     if not _aligned(a):
+        hint = [b for b in stall["by_threshold"] if b["events"] >= STALL_MIN_EVENTS and b.get("r_at_100ms", 0.0)
+                >= STALL_MIN_R and b["events"] * b["r_at_100ms"] ** 2 >= STALL_HINT_Z]
+        if hint:
+            b = max(hint, key=lambda b: b["r_at_100ms"])
+            return (f"machine: maybe a stall every 100 ms (r {b['r_at_100ms']:.2f} vs chance {b['chance_r']:.2f}, "
+                    f"{b['events']} wake-ups later than {_time_text(b['late_over_us'])}: too few to be sure), "
+                    f"{steal_text}; a longer run tells (--seconds 20)")
         if steal is not None and steal >= STALL_STEAL_MS_PER_S:
             return (f"machine: no periodic stall seen ({stat}), {steal_text}: the host takes the CPUs at no fixed "
                     "period (a crowded host, not a quota)")
@@ -358,13 +366,13 @@ def format_report(record: dict, vs: list[dict], tips: list[str]) -> str:
     sl = loop.get("stall")
     if sl:
         steal_ms = "not readable" if sl["steal_ms_per_s"] is None else f"{sl['steal_ms_per_s']:.1f} ms/s"
-        parts = [f"> {a['late_over_us'] / 1e3:g} ms: {a['events']}" +
-                 (f" r {a['r_at_100ms']:.2f} (chance {a['chance_r']:.2f}) phase "
-                  f"{a['phase_in_100ms_of_monotonic_ms']:g} ms" if "r_at_100ms" in a else "")
+        parts = [f"later than {_time_text(a['late_over_us'])}: {a['events']}" +
+                 (f" (r {a['r_at_100ms']:.2f} vs chance {a['chance_r']:.2f}, phase "
+                  f"{a['phase_in_100ms_of_monotonic_ms']:g} ms)" if "r_at_100ms" in a else "")
                  for a in sl["by_threshold"]]
-        lines.append(f"  stall      loop wake-ups late by, over {sl['seconds']:g} s, with their alignment to 100 ms of "
-                     f"the clock: {'; '.join(parts)}; max {sl['by_threshold'][0]['late_max_us'] / 1e3:g} ms; steal "
-                     f"{steal_ms} (all CPUs) over the loop")
+        lines.append(f"  stall      loop wake-ups in {sl['seconds']:g} s and their alignment to the clock's 100 ms: "
+                     f"{'; '.join(parts)}; max {_time_text(sl['by_threshold'][0]['late_max_us'])}; steal {steal_ms} "
+                     "(all CPUs) over the loop")
     if "cpu_quota" in record:
         lines.append(f"  quota      {quota_text(record['cpu_quota'])}")
 

@@ -394,6 +394,10 @@ def test_the_stall_verdict_says_which_it_is():
     # 500 events at r 0.27: beyond chance (N r^2 = 36) but most of them at no one phase: no stall either
     assert stall_verdict(stall(events=500, r=0.27, steal=0.0), none).startswith("machine: no periodic stall seen")
     assert "at no fixed period" in stall_verdict(stall(r=0.3, steal=60.0), none)
+    # 12 at r 0.66 (N r^2 = 5.2, p ~ 0.005): a hint, not a finding (this VM at load 1.1-1.7, 2 kHz, 08:20)
+    assert stall_verdict(stall(events=12, r=0.66, steal=2.0), none) == (
+        "machine: maybe a stall every 100 ms (r 0.66 vs chance 0.29, 12 wake-ups later than 100 us: too few to be "
+        "sure), steal 2.0 ms/s; a longer run tells (--seconds 20)")
     # r 0.79 of 14 events (N r^2 = 8.7): the FIFO 99 sleeper's run in docs/plant.md counts as aligned
     assert "periodic stall every" in stall_verdict(stall(events=14, r=0.79), none)
     assert stall_verdict(stall(events=3, r=1.0), none).startswith("machine: no periodic stall seen (3 wake-ups")
