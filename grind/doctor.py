@@ -324,9 +324,9 @@ def improvements(record: dict, vs: list[dict]) -> list[str]:
                    "run (the rig's processes compete with it)")
     sl = record["loop"].get("stall")
     if sl and sl["seconds"] >= STALL_MIN_SECONDS and _aligned(stall_pick(sl)):
-        out.append("no CPU quota on this machine: it stalls every 100 ms, as an exhausted quota does (the host's, "
-                   "or the cgroup's: cpu.max, docker --cpus); a VM with dedicated vCPUs, or a quota above the pair's "
-                   "use, removes the stall")
+        out.append("a machine without a CPU quota: this one stalls every 100 ms, as an exhausted quota does (the "
+                   "host's, or the cgroup's: cpu.max, docker --cpus); a VM with dedicated vCPUs, or a quota above "
+                   "the pair's use, removes the stall")
     ok = [v["rate_hz"] for v in vs if v["verdict"] == "ok"]
     if len(ok) < len(vs) and (record["machine"]["cpus"] or 0) <= 2:
         out.append(f"more CPUs: {record['machine']['cpus']} here, shared by the plant, the controller and their "

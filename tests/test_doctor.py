@@ -406,5 +406,5 @@ def test_the_stall_verdict_says_which_it_is():
     assert "not in this record" in stall_verdict(None, None)
     periodic, quiet = record([100] * 1000), record([100] * 1000)
     periodic["loop"]["stall"], quiet["loop"]["stall"] = stall(), stall(r=0.3)
-    assert "no CPU quota" in " | ".join(improvements(periodic, verdicts(periodic)))
-    assert "no CPU quota" not in " | ".join(improvements(quiet, verdicts(quiet)))
+    assert "without a CPU quota" in " | ".join(improvements(periodic, verdicts(periodic)))
+    assert "without a CPU quota" not in " | ".join(improvements(quiet, verdicts(quiet)))
