@@ -408,3 +408,25 @@ def test_the_stall_verdict_says_which_it_is():
     periodic["loop"]["stall"], quiet["loop"]["stall"] = stall(), stall(r=0.3)
     assert "without a CPU quota" in " | ".join(improvements(periodic, verdicts(periodic)))
     assert "without a CPU quota" not in " | ".join(improvements(quiet, verdicts(quiet)))
+
+
+def test_the_stall_check_on_a_real_loop_gives_a_verdict_line():
+    """1.2 s of the loop child at 2 kHz (no real-time setup: the test process stays as it is): the stall record is
+    well-formed and its wake-up times lie within the loop's time; which verdict it gives is the machine's."""
+    import time
+
+    from grind.doctor import STALL_LATE_US, stall_verdict
+
+    t0_ms = time.monotonic_ns() * 1e-6
+    rt = json.dumps({"sched_fifo": False, "mlockall": False, "gc_freeze": False})
+    out = subprocess.run([sys.executable, "-m", "grind.doctor", "--child", "loop", "--rate-hz", "2000", "--seconds",
+                          "1.2", "--rt", rt], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    loop = json.loads(out.stdout.strip().splitlines()[-1])
+    sl = loop["stall"]
+    assert sl["seconds"] == pytest.approx(1.2, abs=0.3)
+    assert [a["late_over_us"] for a in sl["by_threshold"]] == list(STALL_LATE_US)
+    counts = [a["events"] for a in sl["by_threshold"]]
+    assert counts == sorted(counts, reverse=True) and counts[0] == loop["late_over_us"]["100"]
+    assert all(t0_ms < t < time.monotonic_ns() * 1e-6 for t in sl["late_at_ms"])
+    assert stall_verdict(sl, {"files": []}).startswith("machine: ")
