@@ -30,7 +30,7 @@ from __future__ import annotations
 import importlib
 import logging
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import metadata
 from typing import Annotated, Any, ClassVar
 
@@ -54,6 +54,7 @@ class Variant:
     description: str = ""
     hooks: Mapping[str, Any] = field(default_factory=dict)
     origin: str = ""  # the module (or distribution) that registered it
+    installed_from: str = ""  # the distribution whose entry point brought it; "" = the project's own (or a test's)
 
     def hook(self, name: str, default: Any = None) -> Any:
         return self.hooks.get(name, default)
@@ -119,12 +120,16 @@ class Registry:
         for ep in metadata.entry_points(group=self.entry_point_group):
             if ep.name in self._variants:
                 continue
+            before = set(self._variants)
             try:
                 obj = ep.load()
                 if callable(obj):
                     obj(self)
                 if ep.name not in self._variants:
                     raise RuntimeError(f"{ep.value} did not register a {self.kind} named {ep.name!r}")
+                dist = ep.dist.name if ep.dist is not None else ep.value
+                for name in set(self._variants) - before:
+                    self._variants[name] = replace(self._variants[name], installed_from=dist)
             except Exception as e:  # a broken package must not take the built-ins down with it
                 self.load_errors[ep.name] = f"{type(e).__name__}: {e}"
                 log.warning("%s %r from entry point %s not loaded: %s", self.kind, ep.name, ep.value, e)
@@ -267,15 +272,18 @@ class _RegistryUnion:
 _SECTION_FIELDS: dict[tuple, Any] = {}
 
 
-def schema_fields(model: type[BaseModel]) -> dict[str, Any]:
+def schema_fields(model: type[BaseModel], *, installed: bool = True) -> dict[str, Any]:
     """A section's keys as a schema walker sees them (the config reference, campaign specs): its own fields,
     plus one per variant section of a SectionWithVariants (control.<law>, transport.<kind>), plus the keys of
-    a section that merges a registry's sections flat (transport.faults). name -> FieldInfo."""
+    a section that merges a registry's sections flat (transport.faults). name -> FieldInfo.
+    installed=False leaves out the sections of variants that installed packages brought (entry points)."""
     from pydantic.fields import FieldInfo
 
     fields = dict(model.model_fields)
     if isinstance(model, type) and issubclass(model, SectionWithVariants):
         for v in model.variant_registry.variants():
+            if not installed and v.installed_from:
+                continue
             if v.section is not None and v.name not in fields:
                 key = (model, v.name, v.section)
                 if key not in _SECTION_FIELDS:  # one FieldInfo per section: callers compare them by identity

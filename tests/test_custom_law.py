@@ -62,6 +62,20 @@ def test_grind_laws_lists_the_installed_law_with_its_keys(venv_python):
     assert "soft_cap: position control" in text and "control.soft_cap.max_shift_mm = 2.0" in text
 
 
+def test_the_config_reference_documents_its_keys_unless_asked_for_the_built_in_ones(venv_python):
+    def reference(*args):
+        r = subprocess.run([venv_python, "tools/config_reference.py", *args], cwd=ROOT, capture_output=True,
+                           text=True, timeout=120, env=ENV)
+        assert r.returncode == 0, r.stderr
+        return r.stdout
+
+    everything, builtin = reference(), reference("--builtin-only")
+    assert "| `control.soft_cap.gain_um_per_N` | `10.0` | >= 0, <= 100 |" in everything
+    assert "control.soft_cap" not in builtin and "| `control.force_limit." in builtin
+    committed = (ROOT / "docs" / "configuration.md").read_text()
+    assert "<!-- CONFIG-REFERENCE -->\n" + builtin.rstrip("\n") + "\n" in committed
+
+
 def test_its_section_is_validated_like_a_built_in_one(venv_python):
     r = grind(venv_python, "sim", LUMP, "--set", "control.law=soft_cap", "--set", "control.soft_cap.gain_um_per_N=500")
     assert r.returncode == 2 and "control.soft_cap.gain_um_per_N" in r.stderr, r.stderr

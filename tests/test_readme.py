@@ -10,7 +10,7 @@ from tools.config_reference import rows, table
 
 def test_configuration_reference_lists_every_config_key_with_its_default():
     text = (ROOT / "docs" / "configuration.md").read_text()
-    for key, default, _, _ in rows(Config):
+    for key, default, _, _ in rows(Config, installed=False):  # an installed law's keys are not in the committed docs
         line = f"| `{key}` | `{default.replace('|', chr(92) + '|')}` |"
         assert line in text, f"docs/configuration.md is stale for {key}: run tools/update_readme.py"
 
@@ -24,7 +24,7 @@ def test_readme_mentions_every_config_file():
 def test_configuration_reference_is_the_generated_table_itself():
     """Not only every key and default: ranges and meanings too (a changed Field shows up here)."""
     text = (ROOT / "docs" / "configuration.md").read_text()
-    assert "<!-- CONFIG-REFERENCE -->\n" + table() + "\n<!-- /CONFIG-REFERENCE -->" in text, \
+    assert "<!-- CONFIG-REFERENCE -->\n" + table(installed=False) + "\n<!-- /CONFIG-REFERENCE -->" in text, \
         "docs/configuration.md is stale: run tools/update_readme.py"
 
 

@@ -1,9 +1,14 @@
 """Print the configuration reference (every key: default, unit/meaning, range) as a Markdown table.
 
-    .venv/bin/python tools/config_reference.py > /tmp/ref.md
+    .venv/bin/python tools/config_reference.py > /tmp/ref.md                 # everything installed
+    .venv/bin/python tools/config_reference.py --builtin-only > /tmp/ref.md  # grind-hil's own keys only
 
-docs/configuration.md holds this output (tools/update_readme.py); tests/test_readme.py checks that every
-key is listed there, and that the table is exactly its output.
+By default the reference documents every key this environment accepts: grind-hil's own, plus the sections
+of variants that installed packages bring through entry points (e.g. `control.soft_cap.*` after
+`pip install ./examples/custom_law`). `--builtin-only` (`table(installed=False)`) leaves those out:
+docs/configuration.md holds that output (tools/update_readme.py), so the committed reference does not depend
+on what is installed; tests/test_readme.py checks that every built-in key is listed there, and that the
+table is exactly that output.
 """
 
 from __future__ import annotations
@@ -74,8 +79,10 @@ def _default(info) -> str:
         return str(v)
 
 
-def rows(model: type[BaseModel], prefix: str = ""):
-    for name, info in schema_fields(model).items():  # a registry's sections included (protocol/registry.py)
+def rows(model: type[BaseModel], prefix: str = "", *, installed: bool = True):
+    """(key, default, range, meaning) of every key; installed=False: without installed packages' sections."""
+    # a registry's sections included (protocol/registry.py)
+    for name, info in schema_fields(model, installed=installed).items():
         key = prefix + (info.alias or name)
         ann = info.annotation
         sub = None
@@ -83,19 +90,24 @@ def rows(model: type[BaseModel], prefix: str = ""):
             if isinstance(cand, type) and issubclass(cand, BaseModel):
                 sub = cand
         if sub is not None and key not in NOTES:
-            yield from rows(sub, key + ".")
+            yield from rows(sub, key + ".", installed=installed)
             continue
         desc = info.description or NOTES.get(key, "")
         yield key, _default(info), field_range(info), desc
 
 
-def table() -> str:
+def table(installed: bool = True) -> str:
     out = ["| key | default | range | unit / meaning |", "|---|---|---|---|"]
-    for key, d, r, desc in rows(Config):
+    for key, d, r, desc in rows(Config, installed=installed):
         d = d.replace("|", "\\|")
         out.append(f"| `{key}` | `{d}` | {r} | {desc.replace('|', '/')} |")
     return "\n".join(out)
 
 
 if __name__ == "__main__":
-    print(table())
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--builtin-only", action="store_true",
+                    help="grind-hil's own keys only, without installed packages' sections (docs/configuration.md)")
+    print(table(installed=not ap.parse_args().builtin_only))

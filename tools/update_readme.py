@@ -10,7 +10,8 @@ from tools.config_reference import table  # noqa: E402
 
 readme = Path(__file__).resolve().parent.parent / "docs" / "configuration.md"
 text = readme.read_text()
-block = "<!-- CONFIG-REFERENCE -->\n" + table() + "\n<!-- /CONFIG-REFERENCE -->"
+# the built-in keys only: the committed reference must not depend on which packages are installed here
+block = "<!-- CONFIG-REFERENCE -->\n" + table(installed=False) + "\n<!-- /CONFIG-REFERENCE -->"
 text = re.sub(r"<!-- CONFIG-REFERENCE -->.*?(<!-- /CONFIG-REFERENCE -->|$)", lambda m: block, text, count=1,
               flags=re.S) if "<!-- /CONFIG-REFERENCE -->" in text else text.replace("<!-- CONFIG-REFERENCE -->", block)
 readme.write_text(text)
