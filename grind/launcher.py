@@ -152,15 +152,30 @@ class _Viewer:
         shutil.rmtree(self.home, ignore_errors=True)
 
 
-def summary_rows(metrics: dict, plant: dict | None) -> list[tuple[str, str, str]]:
-    """(key, controller's estimate, plant's truth) for the summary table."""
+# the statuses the stop that --duration asks for leaves: the controller's SIGTERM, and the plant's end of the
+# run after the controller's CMD_FINAL (or, had none reached it, its controller gone)
+_DURATION_STOP_STATUS = {"controller": ("interrupted (SIGTERM)",), "plant": ("ended early: ", "peer lost: ")}
+
+
+def summary_rows(metrics: dict, plant: dict | None, duration_s: float | None = None) -> list[tuple[str, str, str]]:
+    """(key, controller's estimate, plant's truth) for the summary table. duration_s: the run was stopped by
+    `--duration duration_s` (no outside signal); the status that stop leaves then reads as the stop asked
+    for, not as an interruption (a fault or any other status stays as it is)."""
     keys = ("fn_nominal_N", "fn_max_N", "fn_feature_median_N", "feature_removed_mm", "feature_remaining_mm",
             "kn_active_fraction", "position_error_max_mm")
 
     def fmt(v):
         return "-" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
 
-    rows = [("status", fmt(metrics.get("status")), fmt(plant.get("status") if plant else None))]
+    def as_asked(role, m):
+        s = m.get("status") if m else None
+        return duration_s is not None and isinstance(s, str) and s.startswith(_DURATION_STOP_STATUS[role])
+
+    asked = f"stopped after --duration {duration_s} s, as asked"
+    c_asked = as_asked("controller", metrics)
+    p_asked = c_asked and as_asked("plant", plant)  # the plant's end follows from the controller's stop only
+    rows = [("status", asked if c_asked else fmt(metrics.get("status")),
+             asked if p_asked else fmt(plant.get("status") if plant else None))]
     for i, p in enumerate(metrics.get("passes", [])):
         pp = (plant or {}).get("passes", [{}] * (i + 1))
         pp = pp[i] if i < len(pp) else {}
@@ -343,15 +358,16 @@ def cmd_up(args) -> int:
             print(f"up: {line}", flush=True)
     metrics = _read_json(out / "metrics.json")
     plant = _read_json(out / "plant_metrics.json")
+    # the plant: 0 when the controller's CMD_FINAL ended its run, 4 when it saw its controller go without one
+    duration_stopped = (duration_stop and codes.get("controller") in (0, 130)
+                        and codes.get("plant") in (0, 130, ExitCode.PEER_LOST))
     if metrics is not None:
-        print(format_summary(summary_rows(metrics, plant)))
+        as_asked = args.duration if duration_stopped and not stop_requested else None  # not a Ctrl-C / kill
+        print(format_summary(summary_rows(metrics, plant, as_asked)))
         note = deadlines_note(metrics, plant, cfg.control.period_s, codes)
         if note:
             print(f"up: {note}")
         _plot_live(cfg, out)
-    # the plant: 0 when the controller's CMD_FINAL ended its run, 4 when it saw its controller go without one
-    duration_stopped = (duration_stop and codes.get("controller") in (0, 130)
-                        and codes.get("plant") in (0, 130, ExitCode.PEER_LOST))
     for role, code in codes.items():
         if code not in (ExitCode.OK, 130, -signal.SIGTERM) and not duration_stopped:
             killed = f"killed by {signal.Signals(-code).name}; " if code < 0 and -code in signal.valid_signals() else ""

@@ -68,6 +68,8 @@ def test_up_forwards_sigint_and_still_writes_the_summary(tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] != "ok" and m["sim_time_s"] < 30 * 1.1  # stopped early, outputs written
     assert "up: exit codes" in rest
+    status = [line for line in rest.splitlines() if line.startswith("status ")][0]
+    assert "interrupted (SIG" in status and "as asked" not in status, status  # a Ctrl-C is an interruption
 
 
 def test_up_refuses_a_bad_config_before_starting(tmp_path):
@@ -92,6 +94,25 @@ def test_up_duration_stops_the_pair_cleanly(tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     p = json.loads((out / "plant_metrics.json").read_text())
     assert m["sim_time_s"] < 30 * 1.1 and p["status"].startswith("ended early: "), p["status"]
+    # the summary says the stop was the one asked for, on both sides, not "interrupted ... ended early"
+    status = [line for line in r.stdout.splitlines() if line.startswith("status ")][0]
+    assert status.split() == ["status"] + "stopped after --duration 0.3 s, as asked".split() * 2, status
+    assert "interrupted" not in r.stdout and "ended early" not in r.stdout, r.stdout
+
+
+def test_the_summary_reads_a_duration_stop_as_asked_and_anything_else_as_it_was():
+    from grind.launcher import summary_rows
+
+    m, p = {"status": "interrupted (SIGTERM)"}, {"status": "ended early: controller stopped before the end"}
+    assert summary_rows(m, p, 2.0)[0] == ("status", "stopped after --duration 2.0 s, as asked",
+                                          "stopped after --duration 2.0 s, as asked")
+    assert summary_rows(m, p)[0] == ("status", "interrupted (SIGTERM)", p["status"])  # an outside SIGTERM
+    fault = {"status": "fault: hard force limit"}  # a fault before the duration ran out stays a fault
+    assert summary_rows(fault, p, 2.0)[0] == ("status", "fault: hard force limit", p["status"])
+    plant_fault = {"status": "fault: watchdog"}
+    assert summary_rows(m, plant_fault, 2.0)[0] == ("status", "stopped after --duration 2.0 s, as asked",
+                                                    "fault: watchdog")
+    assert summary_rows({"status": "interrupted (SIGINT)"}, None, 2.0)[0] == ("status", "interrupted (SIGINT)", "-")
 
 
 def test_up_moves_to_a_free_port_when_the_default_one_is_taken(tmp_path):
