@@ -114,7 +114,9 @@ def simulate(cfg: Config, progress: bool = False) -> SimResult:
             k_pass = data.pass_index
         fx, fy = measure_force(model, data)
         t_sample = data.t
-        state = RobotState(t_sample, *encoders(model), fx, fy)
+        # the law's time as the live controller reads it off the wire (the plant's time in whole ns): the law's
+        # windows (the touch-off's, the hand-over bleed's) then end on the same cycle offline and live
+        state = RobotState(round(t_sample * 1e9) * 1e-9, *encoders(model), fx, fy)
         out = law(state if wire is None else wire.state(k, state, data.pass_index), Ts)
         tau_cmd, kn = (out.tau1, out.tau2), out.kn
         x, y = forward_kinematics(arm, data.q1, data.q2)

@@ -288,3 +288,16 @@ def test_cycle_parts_time_every_cycle_and_change_no_result(cfg):
     from plant_emulator.cycle_parts import COMPUTE_PARTS
 
     assert parts["total"]["mean"] == pytest.approx(sum(parts[p]["mean"] for p in COMPUTE_PARTS), abs=0.1)
+
+
+def test_the_industrial_run_with_the_hand_over_bleed_is_the_offline_simulator_exactly():
+    """The industrial configuration (the touch-off, the hand-over bleed and its restore on, two passes): the live
+    controller reads the plant's time in whole ns off the wire, and the offline simulator hands the law the same
+    time, so the bleed's and the restore's windows after the touch-off end on the same cycle in both, and every
+    cycle of the run is the same to the bit."""
+    cfg = load_config(CONFIGS / "case3_1khz_force_limit_industrial.yaml")
+    assert cfg.control.registration.handover_integral_bleed_restore_s is not None and cfg.scenario.passes == 2
+    run = run_pair(cfg)
+    sim = simulate(cfg)
+    np.testing.assert_array_equal(run.Fn, sim.rec["Fn"])
+    assert run.controller.status == "ok"
