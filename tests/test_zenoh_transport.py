@@ -565,9 +565,16 @@ def test_pull_held_heartbeats_keep_the_handshake(endpoint, closing):
     assert made == [True] and plant.session_auth is not None
     assert plant.handshake.nonces == ctrl.handshake.nonces
     ctrl.send(Heartbeat(CTRL_ID, 1, 0, ROLE_CONTROLLER, 1))
-    assert wait_until(lambda: len(plant._heartbeat_raw) >= 1)
-    plant.take_heartbeats()
-    got = [m for m in recv_all(plant, 0.05) if isinstance(m, Heartbeat)]
+    # what is held may still begin with a Hello the controller re-sent before the session was made: take and
+    # receive until the heartbeat has come through (or the wait ends)
+    got = []
+
+    def heartbeat_came():
+        plant.take_heartbeats()
+        got.extend(m for m in recv_all(plant, 0.01) if isinstance(m, Heartbeat))
+        return bool(got)
+
+    assert wait_until(heartbeat_came, 5.0)
     assert [m.seq for m in got] == [1] and plant.rejects.get("mac", 0) == 0
 
 
