@@ -201,6 +201,25 @@ def plot_targets(presets, results, path: Path) -> None:
     plt.close(fig)
 
 
+def targets_missed(label: str, m: dict) -> list[str]:
+    """The issue's targets a run's metrics miss: peak <= 1.03 F_nmax, nominal 60 N +-5 % after 0.2 s of contact,
+    no contact loss and removed within 5 % of what the cap allows (both except on the pit), gouge <= 0.05 mm."""
+    missed = []
+    if m["fn_max_N"] / m["config"]["control"]["F_nmax_N"] > 1.03:
+        missed.append("peak")
+    nom = m["fn_nominal_settled_N"]
+    if nom is None or abs(nom - 60.0) > 3.0:
+        missed.append("nominal")
+    if label != "pit 1 mm" and (m["contact_loss_ms"] or 0) > 0:
+        missed.append("contact")
+    if m["gouge_max_mm"] > 0.05:
+        missed.append("gouge")
+    r = m["feature_removed_vs_allowed"]
+    if label != "pit 1 mm" and (r is None or abs(r - 1.0) > 0.05):
+        missed.append("removal")
+    return missed
+
+
 def print_targets(presets, results) -> None:
     """The regulated-nominal targets: peak <= 1.03 F_nmax, nominal 60 N +-5 % from 0.2 s after contact, no
     contact loss (but over the pit), gouge <= 0.05 mm, removed within 5 % of what the cap allows."""
@@ -218,17 +237,7 @@ def print_targets(presets, results) -> None:
             peak = m["fn_max_N"] / m["config"]["control"]["F_nmax_N"]
             nom = m["fn_nominal_settled_N"]
             ratio = m["feature_removed_vs_allowed"]
-            missed = []
-            if peak > 1.03:
-                missed.append("peak")
-            if nom is None or abs(nom - 60.0) > 3.0:
-                missed.append("nominal")
-            if label != "pit 1 mm" and (m["contact_loss_ms"] or 0) > 0:
-                missed.append("contact")
-            if m["gouge_max_mm"] > 0.05:
-                missed.append("gouge")
-            if label != "pit 1 mm" and (ratio is None or abs(ratio - 1.0) > 0.05):
-                missed.append("removal")
+            missed = targets_missed(label, m)
             band = (f" ({fmt(m['fn_nominal_settled_p5_N'])}-{fmt(m['fn_nominal_settled_p95_N'])})"
                     if nom is not None else "")
             print(f"| {label} | {pr} | {peak:.3f} | {fmt(nom)}{band} | {fmt(m['contact_loss_ms'], 0)} | "

@@ -161,24 +161,6 @@ def case_overrides(label: str, v: Variant) -> tuple[str, list[str]]:
     return config, [*out, *v.control]
 
 
-def targets_missed(label: str, m: dict) -> list[str]:
-    """The targets the run misses (tools/law_table.py's print_targets, rule for rule)."""
-    missed = []
-    if m["fn_max_N"] > 1.03 * m["config"]["control"]["F_nmax_N"]:
-        missed.append("peak")
-    nom = m["fn_nominal_settled_N"]
-    if nom is None or abs(nom - 60.0) > 3.0:
-        missed.append("nominal")
-    if label != "pit 1 mm" and (m["contact_loss_ms"] or 0) > 0:
-        missed.append("contact")
-    if m["gouge_max_mm"] > 0.05:
-        missed.append("gouge")
-    r = m["feature_removed_vs_allowed"]
-    if label != "pit 1 mm" and (r is None or abs(r - 1.0) > 0.05):
-        missed.append("removal")
-    return missed
-
-
 def analyze_figures(cfg) -> dict:
     """What `grind analyze` gives for the run's configuration that bears on the shortfalls."""
     from grind.analyze import analyze
@@ -221,7 +203,7 @@ def run(label: str, v: Variant, traces: bool = False):
     out.update(peak_per_F_nmax=m["fn_max_N"] / cfg.control.F_nmax_N, nominal_N=m["fn_nominal_settled_N"],
                contact_loss_ms=m["contact_loss_ms"], gouge_mm=m["gouge_max_mm"],
                removed_per_allowed=m["feature_removed_vs_allowed"], flat_level_mm=m["path_height_mm"],
-               missed=targets_missed(label, m), analyze=analyze_figures(cfg))
+               missed=lt.targets_missed(label, m), analyze=analyze_figures(cfg))
     if not traces:
         return out, None
     rec = res.rec
